@@ -1,0 +1,72 @@
+"""`harvest`: entry point. Sub-commands are registered by the modules that own them; every
+error is one line on stderr and exit status 2 (1 is kept for a failed gate)."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+from collections.abc import Sequence
+
+from harvest_core.errors import HarvestError
+
+EXIT_ERROR = 2
+
+DESCRIPTION = """\
+harvest: robustness evaluation of multi-agent data-harvesting policies.
+
+Typical use:
+  harvest presets                                   list the built-in scenarios
+  harvest policy init --scenario preset:paper-4-targets --out p.safetensors
+  harvest evaluate --scenario preset:paper-4-targets --policy p.safetensors \\
+      --attack uniform pgd --epsilon 0.025 0.05 --episodes 100 --out report.json
+  harvest serve                                     start the HTTP service (SQLite, 2 workers)
+
+Run `harvest COMMAND --help` for each command. Semantics: SPEC.md."""
+
+# Modules that add sub-commands: (module, why it may be absent from a partial install).
+COMMAND_MODULES = ("harvest_cli.core_commands", "harvest_cli.train_command", "harvest_cli.service_commands")
+
+
+class CommandError(HarvestError):
+    """A command-line argument that parsed but makes no sense."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="harvest", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name != name:  # a real missing dependency: say so, don't hide it
+                raise
+            continue
+        module.register(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help(sys.stderr)
+        return EXIT_ERROR
+    try:
+        return int(args.func(args) or 0)
+    except HarvestError as exc:
+        print(f"harvest: error: {exc}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print("harvest: interrupted", file=sys.stderr)
+    except BrokenPipeError:
+        pass
+    except Exception as exc:  # noqa: BLE001 - the CLI promises one line, never a traceback
+        if os.environ.get("HARVEST_DEBUG"):
+            raise
+        print(f"harvest: internal error: {type(exc).__name__}: {exc} (set HARVEST_DEBUG=1 for a traceback)", file=sys.stderr)
+    return EXIT_ERROR
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,129 @@
+"""The radio channel (SPEC §2) and what one straight move harvests (SPEC §3).
+
+Rate from target i to an agent at p, flying at height h:
+
+    psi(p) = B * log2(1 + K / (|p - s|^2 + h^2))
+
+Along a move p(t) = p0 + t v, t in [0, 1], write x for the signed distance along the move
+(measured from the foot of the perpendicular from s) and r1^2 = (perpendicular distance)^2 + h^2,
+r2^2 = r1^2 + K. Then |p - s|^2 + h^2 = x^2 + r1^2 and an antiderivative of
+ln((x^2 + r2^2) / (x^2 + r1^2)) in x is
+
+    G(x) = x ln((x^2 + r2^2)/(x^2 + r1^2)) + 2 r2 atan(x / r2) - 2 r1 atan(x / r1).
+
+The time integral over the move is (G(x0 + L) - G(x0)) / (L ln 2). Two numerical cares:
+- the atan differences are taken as one atan2, which neither loses the branch when the move
+  crosses the foot of the perpendicular nor cancels when the move is far from the target;
+- when L is small against r1 the difference G(x1) - G(x0) cancels catastrophically, so there
+  a 16-point Gauss-Legendre rule is used instead; for L <= r1 the integrand's nearest complex
+  singularity (x = +-i r1) is far enough that the rule's error is below 1e-18 relative.
+All functions take float64 tensors and broadcast over leading dimensions.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import Tensor
+
+LN2 = math.log(2.0)
+
+_GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(16)
+# Mapped from [-1, 1] to [0, 1]; weights then sum to 1, so the rule gives a mean.
+_GL_T = (_GL_NODES + 1.0) / 2.0
+_GL_W = _GL_WEIGHTS / 2.0
+
+
+def rate(positions: Tensor, target_xy: Tensor, bandwidth: Tensor, k: Tensor, height: float) -> Tensor:
+    """Rate psi_ij of every target to every agent.
+
+    positions (..., M, 2); target_xy (T, 2); bandwidth, k (T,)  ->  (..., M, T)
+    """
+    diff = positions[..., :, None, :] - target_xy
+    dist_sq = (diff * diff).sum(-1) + height * height
+    return bandwidth / LN2 * torch.log1p(k / dist_sq)
+
+
+def mean_log_gain(x0: Tensor, length: Tensor, r1_sq: Tensor, k: Tensor) -> Tensor:
+    """(1/L) * integral_{x0}^{x0+L} ln(1 + k/(x^2 + r1^2)) dx, exact to ~1e-15 relative.
+
+    L = 0 gives the integrand at x0. All arguments broadcast together.
+    """
+    r1 = torch.sqrt(r1_sq)
+    r2_sq = r1_sq + k
+    r2 = torch.sqrt(r2_sq)
+    x1 = x0 + length
+    safe_length = torch.where(length > 0, length, torch.ones_like(length))
+    closed = (
+        x1 * torch.log1p(k / (x1 * x1 + r1_sq))
+        - x0 * torch.log1p(k / (x0 * x0 + r1_sq))
+        + 2.0 * r2 * torch.atan2(length * r2, r2_sq + x0 * x1)
+        - 2.0 * r1 * torch.atan2(length * r1, r1_sq + x0 * x1)
+    ) / safe_length
+    t = torch.as_tensor(_GL_T, dtype=x0.dtype, device=x0.device)
+    w = torch.as_tensor(_GL_W, dtype=x0.dtype, device=x0.device)
+    xs = x0[..., None] + length[..., None] * t
+    quad = (w * torch.log1p(k[..., None] / (xs * xs + r1_sq[..., None]))).sum(-1)
+    return torch.where(length > r1, closed, quad)
+
+
+def move_geometry(start: Tensor, end: Tensor, target_xy: Tensor, height: float) -> tuple[Tensor, Tensor, Tensor]:
+    """Along-track start x0, move length L and r1^2 for every (agent, target) pair.
+
+    start, end (..., M, 2); target_xy (T, 2)  ->  x0 (..., M, T), L (..., M, 1), r1_sq (..., M, T)
+    """
+    move = end - start
+    length = torch.linalg.vector_norm(move, dim=-1, keepdim=True)
+    # A zero move has no direction; any unit vector gives the right (constant) integrand.
+    unit_x = torch.where(length > 0, move[..., :1] / torch.where(length > 0, length, 1.0), 1.0)
+    unit_y = torch.where(length > 0, move[..., 1:] / torch.where(length > 0, length, 1.0), 0.0)
+    diff = start[..., :, None, :] - target_xy
+    dx, dy = diff[..., 0], diff[..., 1]
+    x0 = dx * unit_x + dy * unit_y
+    cross = dx * unit_y - dy * unit_x
+    return x0, length, cross * cross + height * height
+
+
+def harvest_along(start: Tensor, end: Tensor, target_xy: Tensor, bandwidth: Tensor, k: Tensor, height: float, fraction: Tensor | None = None) -> Tensor:
+    """Data each agent harvests from each target while moving start -> end in one time unit.
+
+    With `fraction` (broadcastable to (..., 1, 1)), only the first `fraction` of the unit step.
+    start, end (..., M, 2) -> (..., M, T)
+    """
+    x0, length, r1_sq = move_geometry(start, end, target_xy, height)
+    if fraction is not None:
+        length = length * fraction
+    gain = mean_log_gain(x0, length.expand_as(x0), r1_sq, k.expand_as(x0))
+    duration = 1.0 if fraction is None else fraction
+    return duration * bandwidth / LN2 * gain
+
+
+def completion_instant(start: Tensor, end: Tensor, target_xy: Tensor, bandwidth: Tensor, k: Tensor, height: float, remaining: Tensor, iterations: int = 60) -> Tensor:
+    """Smallest t in (0, 1] at which the harvest of the step reaches `remaining`.
+
+    Safeguarded Newton on F(t) = sum_j harvest_j(t) - remaining (F is increasing, F' = the rates
+    at time t). start, end (B, M, 2); target_xy (B, 2); bandwidth, k, remaining (B,) -> t (B,).
+    Rows whose total harvest falls short of `remaining` (within the completion tolerance) get 1.
+    """
+    lo = torch.zeros_like(remaining)
+    hi = torch.ones_like(remaining)
+    t = torch.full_like(remaining, 0.5)
+    # One target per row: (B, 1, 1, 2) broadcasts against the (B, M, 1, 2) agent offsets.
+    tgt, bw, kk = target_xy[:, None, None, :], bandwidth[:, None, None], k[:, None, None]
+    for _ in range(iterations):
+        got = harvest_along(start, end, tgt, bw, kk, height, fraction=t[:, None, None])
+        f = got.sum(dim=(-2, -1)) - remaining
+        lo = torch.where(f < 0, t, lo)
+        hi = torch.where(f >= 0, t, hi)
+        here = start + t[:, None, None] * (end - start)
+        slope = rate(here, tgt, bw, kk, height).sum(dim=(-2, -1))
+        newton = t - f / slope
+        inside = (newton > lo) & (newton < hi)
+        t_next = torch.where(inside, newton, 0.5 * (lo + hi))
+        if bool(torch.all((t_next - t).abs() <= 1e-15)):
+            t = t_next
+            break
+        t = t_next
+    return t.clamp(0.0, 1.0)

@@ -1,0 +1,206 @@
+"""`evaluate`: the single entry point the CLI and the workers call (SPEC §6-7).
+
+For each condition (attack, epsilon) it rolls out every episode at once with the deterministic
+mean action on the perturbed observation, checks the attack's budget at every step, and
+scores the episodes with the exact ECT accounting. Each condition draws from its own
+generator, seeded from (seed, attack, epsilon), so a condition's numbers do not depend on
+which other conditions were asked for.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from pydantic import ValidationError
+from torch import Tensor
+
+from harvest_core import __version__
+from harvest_core.bundle import PolicyBundle
+from harvest_core.env import BatchedEnv, EnvState
+from harvest_core.errors import BudgetViolation, EvaluationCancelled, EvaluationError
+from harvest_core.perturbations import AttackContext, get_attack
+from harvest_core.policy import PolicyNetwork, displacement, polar_action
+from harvest_core.report import Condition, Report, Trajectory, ect_stats
+from harvest_core.scenario import Scenario, scenario_sha256
+
+BUDGET_RTOL = 1e-6
+MAX_EPISODES = 1_000_000
+
+ProgressFn = Callable[[float], None]
+
+
+@dataclass(frozen=True)
+class ConditionSpec:
+    attack: str
+    epsilon: float
+
+
+def condition_seed(seed: int, attack: str, epsilon: float) -> int:
+    """A 63-bit seed per condition, stable across processes and machines."""
+    digest = hashlib.sha256(f"{seed}|{attack}|{float(epsilon)!r}".encode()).digest()
+    return int.from_bytes(digest[:8], "little") & (2**63 - 1)
+
+
+def plan_conditions(attacks: Sequence[str], epsilons: Sequence[float]) -> list[ConditionSpec]:
+    """Nominal first, then every attack at every epsilon (SPEC §7), duplicates dropped."""
+    for eps in epsilons:
+        if not (isinstance(eps, int | float) and math.isfinite(eps) and eps >= 0):
+            raise EvaluationError(f"epsilon must be a finite number >= 0, got {eps!r}")
+    real_attacks = [a for a in dict.fromkeys(attacks) if a != "none"]
+    for name in real_attacks:
+        get_attack(name)
+    if real_attacks and not epsilons:
+        raise EvaluationError("attacks need at least one epsilon (e.g. --epsilon 0.05)")
+    plan = [ConditionSpec("none", 0.0)]
+    plan += [ConditionSpec(a, float(e)) for a in real_attacks for e in dict.fromkeys(epsilons)]
+    return plan
+
+
+def _check_budget(obs: Tensor, obs_hat: Tensor, epsilon: float, attack: str, step: int) -> None:
+    if obs_hat.shape != obs.shape or not bool(torch.isfinite(obs_hat).all()):
+        raise BudgetViolation(f"attack {attack!r} returned a malformed or non-finite observation at step {step}")
+    worst = float((obs_hat - obs).abs().max()) if obs.numel() else 0.0
+    if worst > epsilon * (1.0 + BUDGET_RTOL):
+        raise BudgetViolation(f"attack {attack!r} exceeded its budget at step {step}: |delta|_inf = {worst:.3g} > epsilon = {epsilon:.3g}")
+
+
+def _run_condition(
+    scenario: Scenario,
+    network: PolicyNetwork,
+    spec: ConditionSpec,
+    settings: dict[str, Any],
+    episodes: int,
+    seed: int,
+    progress: ProgressFn,
+    should_cancel: Callable[[], bool],
+) -> tuple[Condition, np.ndarray]:
+    attack = get_attack(spec.attack)
+    try:
+        parsed = attack.settings_model.model_validate(settings)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        raise EvaluationError(f"settings of attack {spec.attack!r}: {'.'.join(map(str, first['loc']))}: {first['msg']}") from None
+    generator = torch.Generator().manual_seed(condition_seed(seed, spec.attack, spec.epsilon))
+    env = BatchedEnv(scenario, episodes)
+    prep_share = 0.5 if attack.prepares else 0.0
+    context = AttackContext(network, env, spec.epsilon, generator, lambda f: progress(prep_share * f))
+    perturbation = attack.build(context, parsed)
+    head, rho_max = network.manifest.action_head, env.rho_max
+
+    state: EnvState = env.initial_state()
+    positions, collected = [state.positions[0].tolist()], [state.collected[0].tolist()]
+    shift_sum, shift_count = 0.0, 0
+    for step in range(env.max_steps):
+        live = env.live(state)
+        if not bool(live.any()):
+            break
+        if should_cancel():
+            raise EvaluationCancelled("evaluation cancelled")
+        obs = env.observe(state)
+        obs_hat = perturbation.perturb(obs, generator)
+        _check_budget(obs, obs_hat, spec.epsilon, spec.attack, step + 1)
+        with torch.no_grad():
+            out = network.mean_output(obs_hat)
+            if spec.attack != "none":
+                taken = displacement(out, head, rho_max)
+                true = displacement(network.mean_output(obs), head, rho_max)
+                gap = torch.linalg.vector_norm(taken - true, dim=-1)[live]
+                shift_sum += float(gap.sum())
+                shift_count += gap.numel()
+        rho, alpha = polar_action(out, head, rho_max)
+        was_live0 = bool(live[0])
+        state = env.step(state, rho, alpha).state
+        if was_live0:
+            positions.append(state.positions[0].tolist())
+            collected.append(state.collected[0].tolist())
+        progress(prep_share + (1 - prep_share) * (step + 1) / env.max_steps)
+
+    outcome = env.outcome(state)
+    ect = outcome.ect.numpy()
+    stats_rng = np.random.default_rng(condition_seed(seed, spec.attack + "/stats", spec.epsilon))
+    condition = Condition(
+        attack=spec.attack,
+        epsilon=spec.epsilon,
+        episodes=episodes,
+        ect=ect_stats(ect, stats_rng),
+        completion_rate=float(outcome.completed.double().mean()),
+        steps_mean=float(outcome.steps.double().mean()),
+        hover_time_mean=float(outcome.hover_time.mean()),
+        travel_time_mean=float(outcome.travel_time.mean()),
+        target_completion_time_mean=outcome.target_time.mean(dim=0).tolist(),
+        degradation=0.0,
+        action_shift_mean=shift_sum / shift_count if shift_count else 0.0,
+        attack_settings=parsed.model_dump(mode="json"),
+        diagnostics=perturbation.diagnostics(),
+        sample_trajectory=Trajectory(positions=positions, collected=collected),
+    )
+    return condition, ect
+
+
+def evaluate(
+    scenario: Scenario,
+    bundle: PolicyBundle,
+    *,
+    attacks: Sequence[str] = (),
+    epsilons: Sequence[float] = (),
+    episodes: int = 100,
+    seed: int = 0,
+    gate: dict[str, Any] | None = None,
+    attack_settings: dict[str, dict[str, Any]] | None = None,
+    progress: ProgressFn | None = None,
+    should_cancel: Callable[[], bool] | None = None,
+) -> dict[str, Any]:
+    """Evaluate a policy bundle on a scenario; returns the SPEC §7 report as a JSON-able dict.
+
+    attack_settings maps an attack name to its settings (see each attack's settings model).
+    progress(fraction) is called with 0..1; should_cancel() is polled every step.
+    """
+    if not 1 <= episodes <= MAX_EPISODES:
+        raise EvaluationError(f"episodes must be between 1 and {MAX_EPISODES}, got {episodes}")
+    bundle.check_scenario(scenario)
+    plan = plan_conditions(attacks, epsilons)
+    settings = attack_settings or {}
+    unknown = sorted(set(settings) - {c.attack for c in plan})
+    if unknown:
+        raise EvaluationError(f"settings given for attacks not evaluated: {', '.join(unknown)}")
+    gate_spec = None
+    if gate is not None:
+        from harvest_core.gate import parse_gate  # the gate arrives with the attacks (issue 3)
+
+        gate_spec = parse_gate(gate)
+    network = PolicyNetwork.from_bundle(bundle)
+    network.requires_grad_(False)
+    report_progress = progress or (lambda fraction: None)
+    cancelled = should_cancel or (lambda: False)
+
+    conditions: list[Condition] = []
+    for index, spec in enumerate(plan):
+        def condition_progress(fraction: float, index: int = index) -> None:
+            report_progress((index + min(max(fraction, 0.0), 1.0)) / len(plan))
+
+        condition, _ = _run_condition(scenario, network, spec, settings.get(spec.attack, {}), episodes, seed, condition_progress, cancelled)
+        conditions.append(condition)
+    nominal = conditions[0].ect.mean
+    for condition in conditions:
+        condition.degradation = condition.ect.mean / nominal - 1.0 if nominal > 0 else 0.0
+
+    report = Report(
+        scenario_sha256=scenario_sha256(scenario),
+        policy_sha256=bundle.sha256,
+        seed=seed,
+        episodes=episodes,
+        version=__version__,
+        conditions=conditions,
+    )
+    if gate_spec is not None:
+        from harvest_core.gate import apply_gate
+
+        report.gate = apply_gate(report, gate_spec)
+    report_progress(1.0)
+    return report.model_dump(mode="json")

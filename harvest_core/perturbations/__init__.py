@@ -1,0 +1,19 @@
+"""Registry of attacks. An attack module exposes `ATTACK` (an `Attack`); list it here."""
+
+from __future__ import annotations
+
+from harvest_core.errors import EvaluationError
+from harvest_core.perturbations import none, uniform
+from harvest_core.perturbations.base import Attack, AttackContext, Perturbation
+
+ATTACKS: dict[str, Attack] = {module.ATTACK.name: module.ATTACK for module in (none, uniform)}
+ATTACK_NAMES: tuple[str, ...] = tuple(ATTACKS)
+
+
+def get_attack(name: str) -> Attack:
+    if name not in ATTACKS:
+        raise EvaluationError(f"unknown attack {name!r}; known: {', '.join(ATTACK_NAMES)}")
+    return ATTACKS[name]
+
+
+__all__ = ["ATTACKS", "ATTACK_NAMES", "Attack", "AttackContext", "Perturbation", "get_attack"]

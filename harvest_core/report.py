@@ -1,0 +1,89 @@
+"""The evaluation report (SPEC §7): its models, and the statistics of one condition."""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import BaseModel, Field
+
+CI_METHOD = "percentile bootstrap of the mean ECT, 2000 resamples, seeded from the evaluation seed"
+BOOTSTRAP_RESAMPLES = 2000
+
+
+class EctStats(BaseModel):
+    mean: float
+    std: float = Field(description="ddof 1; 0 for one episode")
+    min: float
+    max: float
+    p50: float
+    p95: float
+    ci95: tuple[float, float] = Field(description="95% interval of the mean (see the report's ci_method)")
+
+
+class Trajectory(BaseModel):
+    positions: list[list[list[float]]] = Field(description="N+1 rows of M [x, y] points")
+    collected: list[list[float]] = Field(description="N+1 rows of T collected amounts")
+
+
+class Condition(BaseModel):
+    attack: str
+    epsilon: float
+    episodes: int
+    ect: EctStats
+    completion_rate: float
+    steps_mean: float
+    hover_time_mean: float
+    travel_time_mean: float
+    target_completion_time_mean: list[float]
+    degradation: float = Field(description="mean ECT / nominal mean ECT - 1")
+    action_shift_mean: float = Field(description="mean over steps and agents of |displacement taken - displacement for the true state|")
+    attack_settings: dict[str, object] = Field(default_factory=dict)
+    diagnostics: dict[str, float] = Field(default_factory=dict)
+    sample_trajectory: Trajectory
+
+
+class GateCheck(BaseModel):
+    attack: str
+    epsilon: float
+    metric: str
+    value: float | None
+    threshold: float
+    passed: bool
+    message: str
+
+
+class GateResult(BaseModel):
+    passed: bool
+    checks: list[GateCheck]
+
+
+class Report(BaseModel):
+    scenario_sha256: str
+    policy_sha256: str
+    seed: int
+    episodes: int
+    version: str
+    ci_method: str = CI_METHOD
+    conditions: list[Condition]
+    gate: GateResult | None = None
+
+
+def ect_stats(ect: np.ndarray, rng: np.random.Generator) -> EctStats:
+    """Summary of one condition's per-episode ECTs (float64 array of length >= 1)."""
+    n = ect.shape[0]
+    mean = float(ect.mean())
+    if n > 1 and float(ect.max() - ect.min()) > 0.0:
+        resampled = ect[rng.integers(0, n, size=(BOOTSTRAP_RESAMPLES, n))].mean(axis=1)
+        low, high = np.percentile(resampled, [2.5, 97.5])
+        ci = (min(float(low), mean), max(float(high), mean))
+    else:
+        # Every episode alike (or only one): the mean is known exactly; no interval to draw.
+        ci = (mean, mean)
+    return EctStats(
+        mean=mean,
+        std=float(ect.std(ddof=1)) if n > 1 else 0.0,
+        min=float(ect.min()),
+        max=float(ect.max()),
+        p50=float(np.percentile(ect, 50)),
+        p95=float(np.percentile(ect, 95)),
+        ci95=ci,
+    )

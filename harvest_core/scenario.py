@@ -1,0 +1,169 @@
+"""Scenario model (SPEC §1): validation that names the bad field, the paper's presets,
+canonical JSON and its sha256."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Annotated, Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from harvest_core.errors import ScenarioError
+
+Point = tuple[float, float]
+PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+FinitePoint = tuple[FiniteFloat, FiniteFloat]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Target(_Strict):
+    """A sensor node: where it is, how much data it holds, and its channel."""
+
+    position: FinitePoint
+    data: NonNegFloat = Field(description="D_i, data to harvest")
+    bandwidth: PositiveFloat = Field(description="B_i of the Shannon-Hartley rate")
+    k: PositiveFloat = Field(description="K_i, the Friis constant")
+
+
+class Agent(_Strict):
+    """A drone: where it starts and where it must end."""
+
+    start: FinitePoint
+    final: FinitePoint
+
+
+class Scenario(_Strict):
+    """One harvesting problem. All numbers finite; see SPEC §1 for every constraint."""
+
+    name: str = Field(default="unnamed", max_length=200)
+    targets: list[Target] = Field(min_length=1)
+    agents: list[Agent] = Field(min_length=1)
+    height: PositiveFloat
+    rho_max: PositiveFloat
+    max_steps: int = Field(ge=1)
+    arrive_tol: NonNegFloat
+    bounds: tuple[tuple[FiniteFloat, FiniteFloat], tuple[FiniteFloat, FiniteFloat]] | None = None
+
+    @field_validator("max_steps", mode="before")
+    @classmethod
+    def _integral_steps(cls, value: Any) -> Any:
+        # JSON has no int type of its own: accept 100.0 but never 100.5 or true.
+        if isinstance(value, bool):
+            raise ValueError("must be an integer")
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        return value
+
+    @model_validator(mode="after")
+    def _inside_bounds(self) -> Scenario:
+        if self.bounds is None:
+            return self
+        for axis, (low, high) in enumerate(self.bounds):
+            if not low < high:
+                raise ValueError(f"bounds[{axis}] must be [min, max] with min < max")
+        # Why: a destination outside the clamped area can never be reached, so every
+        # episode would be scored as failed; that is a mistake in the scenario, not a result.
+        for j, agent in enumerate(self.agents):
+            for field in ("start", "final"):
+                point = getattr(agent, field)
+                if not all(lo <= c <= hi for c, (lo, hi) in zip(point, self.bounds, strict=True)):
+                    raise ValueError(f"agents[{j}].{field} {list(point)} lies outside bounds")
+        return self
+
+    @property
+    def n_agents(self) -> int:
+        return len(self.agents)
+
+    @property
+    def n_targets(self) -> int:
+        return len(self.targets)
+
+    @property
+    def obs_dim(self) -> int:
+        return 2 * self.n_agents + self.n_targets
+
+
+def _format_validation_error(err: ValidationError) -> str:
+    parts = []
+    for item in err.errors()[:5]:
+        loc = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in item["loc"]).lstrip(".")
+        msg = item["msg"].removeprefix("Value error, ")
+        parts.append(f"{loc or 'scenario'}: {msg}")
+    more = len(err.errors()) - 5
+    return "invalid scenario: " + "; ".join(parts) + (f" (and {more} more)" if more > 0 else "")
+
+
+def parse_scenario(data: dict[str, Any] | str | bytes) -> Scenario:
+    """Validate a scenario given as a dict or JSON text; ScenarioError names the bad field."""
+    if isinstance(data, str | bytes):
+        try:
+            data = json.loads(data)
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise ScenarioError(f"scenario is not valid JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise ScenarioError("scenario must be a JSON object")
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as exc:
+        raise ScenarioError(_format_validation_error(exc)) from None
+
+
+def _paper_scenario(name: str, targets: list[tuple[Point, float, float]], agents: list[tuple[Point, Point]]) -> Scenario:
+    return Scenario(
+        name=name,
+        targets=[Target(position=p, data=d, bandwidth=b, k=0.7) for p, d, b in targets],
+        agents=[Agent(start=s, final=f) for s, f in agents],
+        height=0.5,
+        rho_max=1.0,
+        max_steps=100,
+        arrive_tol=0.05,
+        bounds=((0.0, 10.0), (0.0, 10.0)),
+    )
+
+
+PRESETS: dict[str, Scenario] = {
+    "paper-4-targets": _paper_scenario(
+        "paper-4-targets",
+        [((3, 1), 5, 0.5), ((7, 1), 6, 1.0), ((7, 5), 3, 1.5), ((7, 7), 3, 2.0)],
+        [((0, 1), (7, 9))] * 3,
+    ),
+    "paper-5-targets": _paper_scenario(
+        "paper-5-targets",
+        [((3, 1), 5, 0.5), ((6, 7), 6, 1.0), ((8, 2), 3, 1.5), ((1, 6), 4, 2.0), ((3, 9), 4, 2.5)],
+        [((0, 0), (9, 6)), ((0, 0), (5, 5)), ((0, 0), (7, 8))],
+    ),
+}
+
+PRESET_PREFIX = "preset:"
+
+
+def load_scenario(ref: str) -> Scenario:
+    """`preset:NAME` or the path of a scenario JSON file."""
+    if ref.startswith(PRESET_PREFIX):
+        name = ref.removeprefix(PRESET_PREFIX)
+        if name not in PRESETS:
+            raise ScenarioError(f"unknown preset {name!r}; known: {', '.join(sorted(PRESETS))}")
+        return PRESETS[name]
+    path = Path(ref)
+    try:
+        text = path.read_bytes()
+    except OSError as exc:
+        raise ScenarioError(f"cannot read scenario file {ref!r}: {exc.strerror or exc}") from None
+    return parse_scenario(text)
+
+
+def canonical_json(scenario: Scenario) -> str:
+    """Sorted keys, no spaces; numbers as floats so 3 and 3.0 hash alike."""
+    return json.dumps(scenario.model_dump(mode="json"), sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
+def scenario_sha256(scenario: Scenario) -> str:
+    return hashlib.sha256(canonical_json(scenario).encode()).hexdigest()
+

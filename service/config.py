@@ -1,0 +1,28 @@
+"""Service settings, from HARVEST_* environment variables (see DatabaseSettings for the shared
+ones: HARVEST_DATABASE_URL, HARVEST_DATA_DIR, HARVEST_LEASE_SECONDS)."""
+
+from __future__ import annotations
+
+from pydantic import Field
+
+from workers.config import DatabaseSettings
+
+MiB = 2**20
+
+
+class Settings(DatabaseSettings):
+    max_upload_bytes: int = Field(default=16 * MiB, gt=0, description="largest policy file accepted")
+    max_json_bytes: int = Field(default=1 * MiB, gt=0, description="largest JSON request body")
+    # What one scenario or evaluation may ask for; beyond these a request is a 422, because one
+    # tenant's job must not occupy a worker for hours or exhaust its memory.
+    max_agents: int = Field(default=16, ge=1)
+    max_targets: int = Field(default=64, ge=1)
+    max_steps: int = Field(default=10_000, ge=1)
+    max_episodes: int = Field(default=10_000, ge=1)
+    max_epsilons: int = Field(default=16, ge=1)
+    max_epsilon: float = Field(default=1.0, gt=0)
+    max_attempts: int = Field(default=3, ge=1)
+    # Alembic upgrade when the app starts (`harvest db upgrade` does the same by hand).
+    migrate_on_start: bool = True
+    # Seconds a client is told to wait (Retry-After) before polling a job again.
+    poll_after_seconds: int = Field(default=1, ge=1)

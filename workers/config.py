@@ -1,0 +1,29 @@
+"""Settings the worker side reads from HARVEST_* environment variables.
+
+The service extends DatabaseSettings with its own limits; a worker started on another machine
+needs nothing but these."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class DatabaseSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="HARVEST_", extra="ignore")
+
+    database_url: str = "sqlite:///./harvest.db"
+    data_dir: Path = Path("./harvest-data")
+    # A job's lease: a worker that has not renewed it for this long is presumed dead.
+    lease_seconds: float = Field(default=30.0, gt=0)
+    # SQLite only: how long a writer waits for the lock before giving up.
+    sqlite_busy_timeout_seconds: float = Field(default=30.0, gt=0)
+
+
+class WorkerSettings(DatabaseSettings):
+    # How often an idle worker looks for work; also bounds the latency a job sees in the queue.
+    poll_seconds: float = Field(default=0.25, gt=0)
+    # On SIGTERM a running job gets this long to finish before it is released to the queue.
+    grace_seconds: float = Field(default=20.0, ge=0)

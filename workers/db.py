@@ -1,0 +1,124 @@
+"""Engine creation shared by the service and the workers, and the database clock.
+
+SQLite: WAL (readers never block the writer), a busy timeout (a writer waits for the lock instead
+of failing with "database is locked"), and `BEGIN IMMEDIATE` for write transactions, so that a
+transaction takes the write lock up front instead of upgrading a read lock midway, which SQLite
+can only refuse. PostgreSQL goes through psycopg 3 (`postgresql+psycopg://`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
+
+from sqlalchemy import Connection, Engine, Float, create_engine, event
+from sqlalchemy.engine import make_url
+from sqlalchemy.ext.compiler import compiles
+from sqlalchemy.sql.functions import FunctionElement
+
+_WRITE = "harvest_write"
+
+
+class DatabaseConfigError(ValueError):
+    """The database URL names a backend harvest does not support."""
+
+
+def make_engine(url: str, *, busy_timeout_s: float = 30.0, pool_size: int = 20) -> Engine:
+    """An engine for `sqlite:///PATH` or `postgresql+psycopg://...`; connects lazily."""
+    try:
+        parsed = make_url(url)
+    except Exception as exc:  # sqlalchemy raises ArgumentError with a long message
+        raise DatabaseConfigError(f"HARVEST_DATABASE_URL is not a database URL: {url!r}") from exc
+    backend = parsed.get_backend_name()
+    if backend == "sqlite":
+        return _sqlite_engine(url, busy_timeout_s, pool_size)
+    if backend == "postgresql":
+        if parsed.get_driver_name() != "psycopg":
+            raise DatabaseConfigError("use a postgresql+psycopg:// URL (psycopg 3) for PostgreSQL")
+        return create_engine(url, pool_size=pool_size, max_overflow=pool_size, pool_pre_ping=True)
+    raise DatabaseConfigError(f"unsupported database {backend!r}: use sqlite:/// or postgresql+psycopg://")
+
+
+def _sqlite_engine(url: str, busy_timeout_s: float, pool_size: int) -> Engine:
+    engine = create_engine(
+        url,
+        connect_args={"check_same_thread": False, "timeout": busy_timeout_s},
+        pool_size=pool_size,
+        max_overflow=pool_size,
+    )
+    busy_ms = int(busy_timeout_s * 1000)
+
+    @event.listens_for(engine, "connect")
+    def _on_connect(dbapi_conn: Any, _record: Any) -> None:
+        # Autocommit at the driver level: pysqlite's own implicit BEGIN would defeat the
+        # BEGIN IMMEDIATE below.
+        dbapi_conn.isolation_level = None
+        cur = dbapi_conn.cursor()
+        cur.execute("PRAGMA journal_mode=WAL")
+        cur.execute(f"PRAGMA busy_timeout={busy_ms}")
+        # NORMAL in WAL mode is durable across process crashes (not power loss), which is what
+        # "an accepted job is never lost when the API dies" needs.
+        cur.execute("PRAGMA synchronous=NORMAL")
+        cur.execute("PRAGMA foreign_keys=ON")
+        cur.close()
+
+    @event.listens_for(engine, "begin")
+    def _on_begin(conn: Connection) -> None:
+        conn.exec_driver_sql("BEGIN IMMEDIATE" if conn.get_execution_options().get(_WRITE) else "BEGIN")
+
+    return engine
+
+
+class Database:
+    """An engine and the two kinds of transaction harvest uses."""
+
+    def __init__(self, url: str, *, busy_timeout_s: float = 30.0, pool_size: int = 20) -> None:
+        self.url = url
+        self.engine = make_engine(url, busy_timeout_s=busy_timeout_s, pool_size=pool_size)
+        # Same pool; the option only changes how SQLite begins (BEGIN IMMEDIATE).
+        self._write_engine = self.engine.execution_options(**{_WRITE: True})
+
+    @property
+    def dialect(self) -> str:
+        return self.engine.dialect.name
+
+    @contextmanager
+    def write(self) -> Iterator[Connection]:
+        """A transaction that may write: takes SQLite's write lock at BEGIN; commits on exit."""
+        with self._write_engine.begin() as conn:
+            yield conn
+
+    @contextmanager
+    def read(self) -> Iterator[Connection]:
+        """A read-only transaction (a consistent snapshot; never blocks writers in WAL mode)."""
+        with self.engine.connect() as conn, conn.begin():
+            yield conn
+
+    def ping(self) -> None:
+        with self.read() as conn:
+            conn.exec_driver_sql("SELECT 1")
+
+    def dispose(self) -> None:
+        self.engine.dispose()
+
+
+class epoch_now(FunctionElement[float]):
+    """The database's clock in seconds since the epoch.
+
+    Leases are compared against one clock, the database's, so workers on machines whose clocks
+    disagree still agree on when a lease has expired."""
+
+    type = Float()
+    inherit_cache = True
+
+
+@compiles(epoch_now, "sqlite")
+def _epoch_now_sqlite(_element: epoch_now, _compiler: Any, **_kw: Any) -> str:
+    # julianday('now') carries milliseconds; unixepoch('subsec') needs SQLite 3.42.
+    return "((julianday('now') - 2440587.5) * 86400.0)"
+
+
+@compiles(epoch_now, "postgresql")
+def _epoch_now_postgresql(_element: epoch_now, _compiler: Any, **_kw: Any) -> str:
+    return "CAST(EXTRACT(EPOCH FROM clock_timestamp()) AS DOUBLE PRECISION)"

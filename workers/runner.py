@@ -1,0 +1,59 @@
+"""The default job a worker runs: a payload in, the SPEC §7 report out, through harvest_core."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Protocol
+
+from workers.blobs import read_policy
+from workers.jobs import JobPayload
+
+
+class RunJob(Protocol):
+    """What a worker calls for each job; tests inject slow or failing ones."""
+
+    def __call__(
+        self,
+        payload: JobPayload,
+        *,
+        data_dir: Path,
+        progress: Callable[[float], None],
+        should_cancel: Callable[[], bool],
+    ) -> dict[str, Any]: ...
+
+
+def run_evaluation(
+    payload: JobPayload,
+    *,
+    data_dir: Path,
+    progress: Callable[[float], None],
+    should_cancel: Callable[[], bool],
+) -> dict[str, Any]:
+    # Imported here so that the queue machinery (and its tests) does not pay for torch.
+    from harvest_core.bundle import read_bundle
+    from harvest_core.evaluate import evaluate
+    from harvest_core.scenario import parse_scenario
+
+    scenario = parse_scenario(payload.scenario)
+    try:
+        data = read_policy(data_dir, payload.policy_sha256)
+    except OSError as exc:
+        # Not a HarvestError on purpose: a worker on a machine without the API's data dir should
+        # let the job be retried (by a worker that has it) rather than fail it for good.
+        raise RuntimeError(
+            f"policy file {payload.policy_sha256} not readable under {data_dir} "
+            f"(is HARVEST_DATA_DIR the API's?): {exc.strerror or exc}"
+        ) from None
+    return evaluate(
+        scenario,
+        read_bundle(data),
+        attacks=payload.attacks,
+        epsilons=payload.epsilons,
+        episodes=payload.episodes,
+        seed=payload.seed,
+        gate=payload.gate,
+        attack_settings=payload.attack_settings,
+        progress=progress,
+        should_cancel=should_cancel,
+    )

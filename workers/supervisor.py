@@ -1,0 +1,112 @@
+"""N worker processes for `harvest serve`, each restarted when it dies.
+
+Workers are separate interpreters (`python -m workers`), not forks: torch and database
+connections do not survive fork() well, and a crashed worker cannot take the API down. They run
+in their own process group, so a Ctrl-C in the terminal reaches only the server, which then
+stops them in order (SIGTERM, a grace period, SIGKILL); each also watches its parent and stops
+if the server vanishes without doing that.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+log = logging.getLogger("harvest.supervisor")
+
+MIN_UPTIME_S = 5.0  # a worker that dies sooner than this is crash-looping: back off
+MAX_BACKOFF_S = 30.0
+
+
+@dataclass
+class _Slot:
+    index: int
+    proc: subprocess.Popen[bytes] | None = None
+    started: float = 0.0
+    backoff: float = 0.0
+    restart_at: float = 0.0
+    restarts: int = field(default=0)
+
+
+class Supervisor:
+    def __init__(
+        self,
+        n: int,
+        *,
+        command: Sequence[str] | None = None,
+        env: dict[str, str] | None = None,
+        grace_seconds: float = 20.0,
+        check_interval: float = 0.5,
+    ) -> None:
+        if n < 0:
+            raise ValueError("the number of workers must be >= 0")
+        self.command = list(command or [sys.executable, "-m", "workers", "--parent-pid", str(os.getpid())])
+        self.env = env
+        self.grace_seconds = grace_seconds
+        self.check_interval = check_interval
+        self.slots = [_Slot(i) for i in range(n)]
+        self._stopping = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="supervisor", daemon=True)
+        self._lock = threading.Lock()
+
+    @property
+    def pids(self) -> list[int]:
+        with self._lock:
+            return [s.proc.pid for s in self.slots if s.proc is not None and s.proc.poll() is None]
+
+    def start(self) -> None:
+        with self._lock:
+            for slot in self.slots:
+                self._spawn(slot)
+        self._thread.start()
+
+    def _spawn(self, slot: _Slot) -> None:
+        slot.proc = subprocess.Popen(self.command, env=self.env, process_group=0)
+        slot.started = time.monotonic()
+        log.info("worker %d started (pid %d)", slot.index, slot.proc.pid)
+
+    def _watch(self) -> None:
+        while not self._stopping.wait(self.check_interval):
+            with self._lock:
+                if self._stopping.is_set():
+                    return
+                now = time.monotonic()
+                for slot in self.slots:
+                    if slot.proc is None:
+                        if now >= slot.restart_at:
+                            self._spawn(slot)
+                            slot.restarts += 1
+                        continue
+                    code = slot.proc.poll()
+                    if code is None:
+                        continue
+                    uptime = now - slot.started
+                    slot.backoff = 0.0 if uptime >= MIN_UPTIME_S else min(max(1.0, slot.backoff * 2), MAX_BACKOFF_S)
+                    slot.restart_at = now + slot.backoff
+                    slot.proc = None
+                    log.warning("worker %d exited with %s after %.1f s; restarting in %.0f s", slot.index, code, uptime, slot.backoff)
+
+    def stop(self) -> None:
+        """SIGTERM every worker (they finish or give back their job), SIGKILL stragglers."""
+        self._stopping.set()
+        if self._thread.is_alive():
+            self._thread.join()
+        procs = [s.proc for s in self.slots if s.proc is not None]
+        for proc in procs:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + self.grace_seconds + 5.0
+        for proc in procs:
+            try:
+                proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                log.warning("worker pid %d did not stop in time; killing it", proc.pid)
+                proc.kill()
+                proc.wait()

@@ -1,0 +1,70 @@
+"""The queue's tables. The service's ORM models share this MetaData, so one Alembic history
+(service/migrations) creates everything, while the workers never import the service."""
+
+from __future__ import annotations
+
+from sqlalchemy import (
+    JSON,
+    Boolean,
+    Column,
+    Float,
+    Index,
+    Integer,
+    MetaData,
+    String,
+    Table,
+    Text,
+    UniqueConstraint,
+)
+
+metadata = MetaData(
+    naming_convention={
+        "ix": "ix_%(table_name)s_%(column_0_N_name)s",
+        "uq": "uq_%(table_name)s_%(column_0_N_name)s",
+        "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+        "pk": "pk_%(table_name)s",
+    }
+)
+
+# One row per evaluation job; the API's "evaluation" resource is this row. Times are seconds
+# since the epoch by the database's clock (workers.db.epoch_now).
+jobs = Table(
+    "jobs",
+    metadata,
+    Column("id", String(40), primary_key=True),  # time-sortable: lists page by id
+    Column("owner", String(40), nullable=False),
+    Column("status", String(16), nullable=False),
+    Column("payload", JSON, nullable=False),
+    Column("policy_id", String(40), nullable=False),  # copied out of payload for the list filter
+    Column("idempotency_key", String(255), nullable=True),
+    Column("request_sha256", String(64), nullable=True),
+    Column("progress", Float, nullable=False, default=0.0),
+    Column("result", JSON, nullable=True),
+    Column("error", Text, nullable=True),
+    Column("attempts", Integer, nullable=False, default=0),
+    Column("max_attempts", Integer, nullable=False),
+    Column("cancel_requested", Boolean, nullable=False, default=False),
+    # The fence: a fresh random token per attempt; only its holder may write progress or result.
+    Column("lease_token", String(64), nullable=True),
+    Column("lease_expires_at", Float, nullable=True),
+    Column("worker_id", String(128), nullable=True),
+    Column("created_at", Float, nullable=False),
+    Column("started_at", Float, nullable=True),
+    Column("finished_at", Float, nullable=True),
+    UniqueConstraint("owner", "idempotency_key"),
+    Index(None, "status", "id"),  # claim: oldest queued first
+    Index(None, "owner", "id"),  # list and get, always by owner
+    Index(None, "status", "lease_expires_at"),  # reclaim
+)
+
+# One row per live worker process, renewed by its heartbeat; /readyz counts recent ones.
+worker_heartbeats = Table(
+    "worker_heartbeats",
+    metadata,
+    Column("id", String(128), primary_key=True),
+    Column("hostname", String(255), nullable=False),
+    Column("pid", Integer, nullable=False),
+    Column("started_at", Float, nullable=False),
+    Column("heartbeat_at", Float, nullable=False),
+    Column("current_job", String(40), nullable=True),
+)

@@ -1,0 +1,258 @@
+"""The worker loop: claim a job, run it under a renewed lease, write the outcome (fenced).
+
+Threads: the main thread runs jobs; one heartbeat thread renews the current job's lease, reads
+its cancel flag and keeps this worker's row in worker_heartbeats fresh. SIGTERM/SIGINT stop
+claiming; the job in hand gets `grace_seconds` to finish and is otherwise given back.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import os
+import secrets
+import signal
+import socket
+import threading
+import time
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+from sqlalchemy.exc import SQLAlchemyError
+
+from harvest_core.errors import EvaluationCancelled, HarvestError
+from workers.config import WorkerSettings
+from workers.db import Database
+from workers.jobs import Claim, JobStatus
+from workers.runner import RunJob, run_evaluation
+from workers.store import JobStore
+
+log = logging.getLogger("harvest.worker")
+T = TypeVar("T")
+
+PROGRESS_INTERVAL_S = 0.25  # progress writes are throttled; the last one (1.0) always goes
+
+
+class _Attempt:
+    """One attempt at one job, as the job's code and the heartbeat thread both see it."""
+
+    def __init__(self, claim: Claim, store: JobStore, stop_deadline: Callable[[], float | None]) -> None:
+        self.claim = claim
+        self.store = store
+        self.lost = False  # another attempt holds the job now: write nothing more
+        self.cancel_requested = claim.job.cancel_requested
+        self._stop_deadline = stop_deadline
+        self._last_progress = 0.0
+
+    @property
+    def shutting_down(self) -> bool:
+        deadline = self._stop_deadline()
+        return deadline is not None and time.monotonic() >= deadline
+
+    def should_cancel(self) -> bool:
+        return self.lost or self.cancel_requested or self.shutting_down
+
+    def progress(self, fraction: float) -> None:
+        now = time.monotonic()
+        if fraction < 1.0 and now - self._last_progress < PROGRESS_INTERVAL_S:
+            return
+        self._last_progress = now
+        try:
+            if not self.store.set_progress(self.claim.job.id, self.claim.lease_token, fraction):
+                self.lost = True
+        except SQLAlchemyError as exc:  # progress is advisory: the job goes on without it
+            log.warning("progress of %s not recorded: %s", self.claim.job.id, exc)
+
+
+class Worker:
+    def __init__(
+        self,
+        store: JobStore,
+        settings: WorkerSettings,
+        *,
+        run_job: RunJob = run_evaluation,
+        worker_id: str | None = None,
+        parent_pid: int | None = None,
+    ) -> None:
+        self.store = store
+        self.parent_pid = parent_pid
+        self.settings = settings
+        self.run_job = run_job
+        self.worker_id = worker_id or f"{socket.gethostname()}:{os.getpid()}:{secrets.token_hex(3)}"
+        self._stopping = threading.Event()
+        self._deadline: float | None = None
+        self._current: _Attempt | None = None
+        # Renew well inside the lease, and often enough that a cancel is seen within ~2 s.
+        self.beat_interval = min(settings.lease_seconds / 3.0, 2.0)
+
+    # -- lifecycle -------------------------------------------------------------------------
+
+    def request_stop(self, *_signal_args: Any) -> None:
+        if not self._stopping.is_set():
+            self._deadline = time.monotonic() + self.settings.grace_seconds
+            self._stopping.set()
+            log.info("worker %s stopping (grace %.0f s)", self.worker_id, self.settings.grace_seconds)
+
+    def run(self, *, max_jobs: int | None = None, install_signals: bool = True) -> int:
+        if install_signals:
+            signal.signal(signal.SIGTERM, self.request_stop)
+            signal.signal(signal.SIGINT, self.request_stop)
+        beat = threading.Thread(target=self._beat_loop, name="heartbeat", daemon=True)
+        beat.start()
+        log.info("worker %s polling %s", self.worker_id, _redact(self.store.db.url))
+        done, backoff = 0, self.settings.poll_seconds
+        try:
+            while not self._stopping.is_set():
+                if self.parent_pid is not None and os.getppid() != self.parent_pid:
+                    log.warning("parent process %d is gone", self.parent_pid)
+                    self.request_stop()
+                    break
+                try:
+                    worked = self.run_once()
+                    backoff = self.settings.poll_seconds
+                except SQLAlchemyError as exc:
+                    # The database is away (restart, network): wait and try again, more slowly.
+                    log.warning("database error, retrying in %.1f s: %s", backoff, _first_line(exc))
+                    self._stopping.wait(backoff)
+                    backoff = min(backoff * 2, 10.0)
+                    continue
+                if worked:
+                    done += 1
+                    if max_jobs is not None and done >= max_jobs:
+                        break
+                else:
+                    self._stopping.wait(self.settings.poll_seconds)
+        finally:
+            self._stopping.set()
+            beat.join(timeout=self.beat_interval + 5)
+            try:
+                self.store.worker_gone(self.worker_id)
+            except SQLAlchemyError:
+                pass  # the row ages out of /readyz by itself
+        log.info("worker %s stopped after %d job(s)", self.worker_id, done)
+        return 0
+
+    def run_once(self) -> bool:
+        """Reclaim expired leases, then claim and run at most one job; False when idle."""
+        self.store.reclaim_expired()
+        claim = self.store.claim(self.worker_id, self.settings.lease_seconds)
+        if claim is None:
+            return False
+        self._execute(claim)
+        return True
+
+    # -- one job ---------------------------------------------------------------------------
+
+    def _execute(self, claim: Claim) -> None:
+        job = claim.job
+        attempt = _Attempt(claim, self.store, lambda: self._deadline)
+        self._current = attempt
+        log.info("job %s claimed (attempt %d/%d)", job.id, job.attempts, job.max_attempts)
+        started = time.monotonic()
+        try:
+            if attempt.should_cancel():  # cancelled between the claim and now
+                raise EvaluationCancelled("cancelled before it started")
+            result = self.run_job(
+                job.payload,
+                data_dir=self.settings.data_dir,
+                progress=attempt.progress,
+                should_cancel=attempt.should_cancel,
+            )
+        except EvaluationCancelled:
+            self._after_cancel(attempt)
+        except HarvestError as exc:
+            # The request itself is wrong (bad gate, budget violation...): another attempt
+            # would fail the same way, so fail now with the core's one-line message.
+            self._write(attempt, lambda: self.store.finish(job.id, claim.lease_token, JobStatus.FAILED, error=str(exc)))
+        except Exception as exc:
+            log.exception("job %s attempt %d crashed", job.id, job.attempts)
+            message = f"attempt {job.attempts} failed: {type(exc).__name__}: {exc}"
+            self._write(attempt, lambda: self.store.retry_or_fail(job.id, claim.lease_token, message) is not None)
+        else:
+            self._write(attempt, lambda: self.store.finish(job.id, claim.lease_token, JobStatus.SUCCEEDED, result=result))
+        finally:
+            self._current = None
+        log.info("job %s attempt %d done in %.2f s", job.id, job.attempts, time.monotonic() - started)
+
+    def _after_cancel(self, attempt: _Attempt) -> None:
+        job, token = attempt.claim.job, attempt.claim.lease_token
+        if attempt.lost:
+            log.warning("job %s: lease lost, stopped without writing", job.id)
+        elif attempt.cancel_requested:
+            self._write(attempt, lambda: self.store.finish(job.id, token, JobStatus.CANCELLED, error="cancelled on request"))
+        else:  # shutting down: give it back; its next attempt starts afresh elsewhere
+            self._write(attempt, lambda: self.store.release(job.id, token))
+
+    def _write(self, attempt: _Attempt, write: Callable[[], bool]) -> None:
+        """An outcome write, retried through brief database trouble. If it never lands, the
+        lease lapses and another worker runs the job again: at-least-once, never lost."""
+        for delay in (0.2, 0.5, 1.0, 2.0, 4.0, None):
+            try:
+                if not write():
+                    attempt.lost = True
+                    log.warning("job %s: lease lost before the outcome was written; discarded", attempt.claim.job.id)
+                return
+            except SQLAlchemyError as exc:
+                if delay is None:
+                    log.error("job %s: outcome not written (%s); its lease will lapse", attempt.claim.job.id, _first_line(exc))
+                    return
+                time.sleep(delay)
+
+    # -- heartbeat thread ------------------------------------------------------------------
+
+    def _beat_loop(self) -> None:
+        host, pid = socket.gethostname(), os.getpid()
+        while True:
+            attempt = self._current
+            try:
+                if attempt is not None and not attempt.lost:
+                    lease = self.store.heartbeat(attempt.claim.job.id, attempt.claim.lease_token, self.settings.lease_seconds)
+                    attempt.lost = not lease.held
+                    attempt.cancel_requested = attempt.cancel_requested or lease.cancel_requested
+                self.store.worker_beat(self.worker_id, hostname=host, pid=pid, current_job=attempt.claim.job.id if attempt else None)
+            except SQLAlchemyError as exc:
+                log.warning("heartbeat failed: %s", _first_line(exc))
+            if not self._stopping.is_set():
+                self._stopping.wait(self.beat_interval)
+            elif self._current is None:
+                return
+            else:  # stop was asked but a job is still in hand (its grace period): keep its lease
+                time.sleep(self.beat_interval)
+
+
+def _first_line(exc: BaseException) -> str:
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+
+
+def _redact(url: str) -> str:
+    from sqlalchemy.engine import make_url
+
+    return make_url(url).render_as_string(hide_password=True)
+
+
+def _load_callable(spec: str) -> RunJob:
+    module, _, attr = spec.partition(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """One worker process (`harvest worker`, or `python -m workers`); settings from HARVEST_*."""
+    parser = argparse.ArgumentParser(prog="python -m workers", description=main.__doc__)
+    # For tests and experiments: run module:function instead of harvest_core's evaluate.
+    parser.add_argument("--run-job", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--max-jobs", type=int, default=None, help="exit after this many jobs")
+    parser.add_argument("--parent-pid", type=int, default=None, help="stop when this process is gone")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s[%(process)d] %(levelname)s %(message)s")
+    import torch
+
+    # Workers are processes, several a machine: one intra-op thread each avoids oversubscription.
+    torch.set_num_threads(1)
+    settings = WorkerSettings()
+    store = JobStore(Database(settings.database_url, busy_timeout_s=settings.sqlite_busy_timeout_seconds, pool_size=2))
+    run_job = _load_callable(args.run_job) if args.run_job else run_evaluation
+    try:
+        return Worker(store, settings, run_job=run_job, parent_pid=args.parent_pid).run(max_jobs=args.max_jobs)
+    finally:
+        store.db.dispose()
