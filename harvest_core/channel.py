@@ -14,9 +14,10 @@ ln((x^2 + r2^2) / (x^2 + r1^2)) in x is
 The time integral over the move is (G(x0 + L) - G(x0)) / (L ln 2). Two numerical cares:
 - the atan differences are taken as one atan2, which neither loses the branch when the move
   crosses the foot of the perpendicular nor cancels when the move is far from the target;
-- when L is small against r1 the difference G(x1) - G(x0) cancels catastrophically, so there
-  a 16-point Gauss-Legendre rule is used instead; for L <= r1 the integrand's nearest complex
-  singularity (x = +-i r1) is far enough that the rule's error is below 1e-18 relative.
+- when L is tiny against the distance to the target, G(x1) - G(x0) cancels (the relative
+  error grows like 1e-16 * distance / L), so below L = 1e-3 * distance a 6-point
+  Gauss-Legendre rule is used instead; there the integrand's nearest complex singularity is
+  a thousand move-lengths away and the rule is exact to rounding.
 All functions take float64 tensors and broadcast over leading dimensions.
 """
 
@@ -30,7 +31,8 @@ from torch import Tensor
 
 LN2 = math.log(2.0)
 
-_GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(16)
+SHORT_MOVE_RATIO = 1e-3
+_GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(6)
 # Mapped from [-1, 1] to [0, 1]; weights then sum to 1, so the rule gives a mean.
 _GL_T = (_GL_NODES + 1.0) / 2.0
 _GL_W = _GL_WEIGHTS / 2.0
@@ -51,22 +53,38 @@ def mean_log_gain(x0: Tensor, length: Tensor, r1_sq: Tensor, k: Tensor) -> Tenso
 
     L = 0 gives the integrand at x0. All arguments broadcast together.
     """
+    x0, length, r1_sq, k = torch.broadcast_tensors(x0, length, r1_sq, k)
     r1 = torch.sqrt(r1_sq)
     r2_sq = r1_sq + k
     r2 = torch.sqrt(r2_sq)
     x1 = x0 + length
+    cross = x0 * x1
     safe_length = torch.where(length > 0, length, torch.ones_like(length))
-    closed = (
+    gain = (
         x1 * torch.log1p(k / (x1 * x1 + r1_sq))
         - x0 * torch.log1p(k / (x0 * x0 + r1_sq))
-        + 2.0 * r2 * torch.atan2(length * r2, r2_sq + x0 * x1)
-        - 2.0 * r1 * torch.atan2(length * r1, r1_sq + x0 * x1)
+        + 2.0 * r2 * torch.atan2(length * r2, r2_sq + cross)
+        - 2.0 * r1 * torch.atan2(length * r1, r1_sq + cross)
     ) / safe_length
+    # Closed-form relative error is about 1e-16 * distance / L: only moves shorter than a
+    # thousandth of their distance to the target go to the quadrature (there the integrand
+    # varies by under 0.1% and a 6-point Gauss-Legendre rule is exact to rounding).
+    short = length <= SHORT_MOVE_RATIO * torch.sqrt(x0 * x0 + r1_sq)
+    # Zero-length moves (hovering, or pushing against a bound) are common: the integrand is
+    # then constant and needs no quadrature.
+    gain = torch.where(short, torch.log1p(k / (x0 * x0 + r1_sq)), gain)
+    tiny = short & (length > 0)
+    if bool(tiny.any()):
+        idx = tiny.nonzero(as_tuple=True)
+        gain = gain.index_put(idx, _gauss_legendre_mean(x0[idx], length[idx], r1_sq[idx], k[idx]))
+    return gain
+
+
+def _gauss_legendre_mean(x0: Tensor, length: Tensor, r1_sq: Tensor, k: Tensor) -> Tensor:
     t = torch.as_tensor(_GL_T, dtype=x0.dtype, device=x0.device)
     w = torch.as_tensor(_GL_W, dtype=x0.dtype, device=x0.device)
     xs = x0[..., None] + length[..., None] * t
-    quad = (w * torch.log1p(k[..., None] / (xs * xs + r1_sq[..., None]))).sum(-1)
-    return torch.where(length > r1, closed, quad)
+    return (w * torch.log1p(k[..., None] / (xs * xs + r1_sq[..., None]))).sum(-1)
 
 
 def move_geometry(start: Tensor, end: Tensor, target_xy: Tensor, height: float) -> tuple[Tensor, Tensor, Tensor]:
@@ -95,7 +113,7 @@ def harvest_along(start: Tensor, end: Tensor, target_xy: Tensor, bandwidth: Tens
     x0, length, r1_sq = move_geometry(start, end, target_xy, height)
     if fraction is not None:
         length = length * fraction
-    gain = mean_log_gain(x0, length.expand_as(x0), r1_sq, k.expand_as(x0))
+    gain = mean_log_gain(x0, length, r1_sq, k)
     duration = 1.0 if fraction is None else fraction
     return duration * bandwidth / LN2 * gain
 

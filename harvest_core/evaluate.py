@@ -87,10 +87,10 @@ def _run_condition(
         first = exc.errors()[0]
         raise EvaluationError(f"settings of attack {spec.attack!r}: {'.'.join(map(str, first['loc']))}: {first['msg']}") from None
     generator = torch.Generator().manual_seed(condition_seed(seed, spec.attack, spec.epsilon))
-    env = BatchedEnv(scenario, episodes)
     prep_share = 0.5 if attack.prepares else 0.0
-    context = AttackContext(network, env, spec.epsilon, generator, lambda f: progress(prep_share * f))
+    context = AttackContext(network, BatchedEnv(scenario, episodes), spec.epsilon, generator, lambda f: progress(prep_share * f))
     perturbation = attack.build(context, parsed)
+    env = context.env if attack.stochastic else BatchedEnv(scenario, 1)
     head, rho_max = network.manifest.action_head, env.rho_max
 
     state: EnvState = env.initial_state()
@@ -122,6 +122,8 @@ def _run_condition(
         progress(prep_share + (1 - prep_share) * (step + 1) / env.max_steps)
 
     outcome = env.outcome(state)
+    if not attack.stochastic:  # every episode is the one simulated
+        outcome = type(outcome)(*(t.expand(episodes, *t.shape[1:]) for t in outcome))
     ect = outcome.ect.numpy()
     stats_rng = np.random.default_rng(condition_seed(seed, spec.attack + "/stats", spec.epsilon))
     condition = Condition(
@@ -174,7 +176,10 @@ def evaluate(
         from harvest_core.gate import parse_gate  # the gate arrives with the attacks (issue 3)
 
         gate_spec = parse_gate(gate)
-    network = PolicyNetwork.from_bundle(bundle)
+    # The network runs in the precision its weights were stored in (float32 bundles are the
+    # norm); the simulator is float64 whatever the policy.
+    stored_f64 = any(code == "F64" for name, code in bundle.dtypes.items() if name.startswith("actor."))
+    network = PolicyNetwork.from_bundle(bundle, dtype=torch.float64 if stored_f64 else torch.float32)
     network.requires_grad_(False)
     report_progress = progress or (lambda fraction: None)
     cancelled = should_cancel or (lambda: False)

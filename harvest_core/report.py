@@ -72,7 +72,12 @@ def ect_stats(ect: np.ndarray, rng: np.random.Generator) -> EctStats:
     n = ect.shape[0]
     mean = float(ect.mean())
     if n > 1 and float(ect.max() - ect.min()) > 0.0:
-        resampled = ect[rng.integers(0, n, size=(BOOTSTRAP_RESAMPLES, n))].mean(axis=1)
+        # In chunks, so that memory stays linear in n (100,000 episodes fit easily).
+        chunk = max(1, min(BOOTSTRAP_RESAMPLES, 2_000_000 // n))
+        resampled = np.concatenate([
+            ect[rng.integers(0, n, size=(min(chunk, BOOTSTRAP_RESAMPLES - start), n))].mean(axis=1)
+            for start in range(0, BOOTSTRAP_RESAMPLES, chunk)
+        ])
         low, high = np.percentile(resampled, [2.5, 97.5])
         ci = (min(float(low), mean), max(float(high), mean))
     else:

@@ -65,4 +65,8 @@ class Attack:
     build: Callable[[AttackContext, BaseModel], Perturbation]
     # Attacks that train before use take a share of the progress bar for it.
     prepares: bool = False
+    # A deterministic attack (x_hat a function of x alone) makes every episode of a condition
+    # identical, since all start alike and the policy acts on its mean: the evaluator then
+    # simulates one episode and counts it `episodes` times (the same numbers, far cheaper).
+    stochastic: bool = True
     description: str = ""

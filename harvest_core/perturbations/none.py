@@ -21,4 +21,4 @@ def build(context: AttackContext, settings: BaseModel) -> Nominal:
     return Nominal()
 
 
-ATTACK = Attack("none", NoSettings, build, description="no perturbation (the nominal condition)")
+ATTACK = Attack("none", NoSettings, build, stochastic=False, description="no perturbation (the nominal condition)")
