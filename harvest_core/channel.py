@@ -118,18 +118,20 @@ def harvest_along(start: Tensor, end: Tensor, target_xy: Tensor, bandwidth: Tens
     return duration * bandwidth / LN2 * gain
 
 
-def completion_instant(start: Tensor, end: Tensor, target_xy: Tensor, bandwidth: Tensor, k: Tensor, height: float, remaining: Tensor, iterations: int = 60) -> Tensor:
+def completion_instant(start: Tensor, end: Tensor, target_xy: Tensor, bandwidth: Tensor, k: Tensor, height: float, remaining: Tensor, total: Tensor | None = None, iterations: int = 50) -> Tensor:
     """Smallest t in (0, 1] at which the harvest of the step reaches `remaining`.
 
     Safeguarded Newton on F(t) = sum_j harvest_j(t) - remaining (F is increasing, F' = the rates
-    at time t). start, end (B, M, 2); target_xy (B, 2); bandwidth, k, remaining (B,) -> t (B,).
+    at time t), started from the constant-rate guess remaining / total, where `total` is the
+    harvest of the whole step; it converges in a handful of iterations.
+    start, end (B, M, 2); target_xy (B, 2); bandwidth, k, remaining, total (B,) -> t (B,).
     Rows whose total harvest falls short of `remaining` (within the completion tolerance) get 1.
     """
-    lo = torch.zeros_like(remaining)
-    hi = torch.ones_like(remaining)
-    t = torch.full_like(remaining, 0.5)
     # One target per row: (B, 1, 1, 2) broadcasts against the (B, M, 1, 2) agent offsets.
     tgt, bw, kk = target_xy[:, None, None, :], bandwidth[:, None, None], k[:, None, None]
+    lo = torch.zeros_like(remaining)
+    hi = torch.ones_like(remaining)
+    t = torch.full_like(remaining, 0.5) if total is None else (remaining / total).clamp(1e-6, 1.0)
     for _ in range(iterations):
         got = harvest_along(start, end, tgt, bw, kk, height, fraction=t[:, None, None])
         f = got.sum(dim=(-2, -1)) - remaining
@@ -138,10 +140,12 @@ def completion_instant(start: Tensor, end: Tensor, target_xy: Tensor, bandwidth:
         here = start + t[:, None, None] * (end - start)
         slope = rate(here, tgt, bw, kk, height).sum(dim=(-2, -1))
         newton = t - f / slope
-        inside = (newton > lo) & (newton < hi)
+        inside = (newton >= lo) & (newton <= hi)  # inclusive: at the root newton == t == hi
         t_next = torch.where(inside, newton, 0.5 * (lo + hi))
-        if bool(torch.all((t_next - t).abs() <= 1e-15)):
-            t = t_next
-            break
+        # 1e-14 in t is far below the 1e-9 the SPEC asks; waiting for exact equality would
+        # spin on rounding noise.
+        converged = bool(torch.all(((t_next - t).abs() <= 1e-14) | (hi - lo <= 1e-14)))
         t = t_next
+        if converged:
+            break
     return t.clamp(0.0, 1.0)

@@ -150,7 +150,7 @@ class BatchedEnv:
         """tau_i = (n - 1) + t* for each target completed during this step (SPEC §3.5)."""
         st = self.tensors
         ep, tg = newly.nonzero(as_tuple=True)
-        t_star = completion_instant(start[ep], end[ep], st.target_xy[tg], st.bandwidth[tg], st.k[tg], self.height, remaining[ep, tg])
+        t_star = completion_instant(start[ep], end[ep], st.target_xy[tg], st.bandwidth[tg], st.k[tg], self.height, remaining[ep, tg], harvest[ep, tg])
         # Completed within tolerance without the integral reaching what was left: the end of the step.
         t_star = torch.where(harvest[ep, tg] >= remaining[ep, tg], t_star, torch.ones_like(t_star))
         completion = state.completion_time.clone()
