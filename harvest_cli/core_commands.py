@@ -78,11 +78,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     import torch
 
+    from harvest_cli.progress import ProgressBar
     from harvest_core.bundle import load_bundle
     from harvest_core.evaluate import evaluate
     from harvest_core.scenario import load_scenario
-
-    from harvest_cli.progress import ProgressBar
 
     # One thread, as the workers use: the same request then gives the same bits from the CLI
     # and from the service (multi-threaded reductions may round differently).
