@@ -8,6 +8,7 @@ import importlib
 import os
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 from harvest_core.errors import HarvestError
 
@@ -29,12 +30,15 @@ Run `harvest COMMAND --help` for each command. Semantics: SPEC.md."""
 COMMAND_MODULES = ("harvest_cli.core_commands", "harvest_cli.train_command", "harvest_cli.service_commands")
 
 
-class CommandError(HarvestError):
-    """A command-line argument that parsed but makes no sense."""
+class OneLineParser(argparse.ArgumentParser):
+    """Usage errors as one line (SPEC §8), pointing at the help; sub-parsers inherit it."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_ERROR, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="harvest", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = OneLineParser(prog="harvest", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         try:

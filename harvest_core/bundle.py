@@ -14,7 +14,7 @@ import math
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
@@ -39,7 +39,7 @@ class PolicyManifest(BaseModel):
     format_version: Literal[1]
     n_agents: int = Field(ge=1, le=1024)
     n_targets: int = Field(ge=1, le=1024)
-    hidden: list[int] = Field(max_length=16)
+    hidden: list[Annotated[int, Field(ge=1, le=4096)]] = Field(max_length=16)
     activation: Literal["tanh", "relu"]
     action_head: Literal["polar_clip", "unit_squash"]
 
@@ -135,8 +135,17 @@ def _sniff(data: bytes) -> None:
     """Name the usual wrong files, so the message says what was sent."""
     if data[:4] == b"PK\x03\x04":
         raise BundleError("this is a zip archive (a PyTorch .pt checkpoint?); only safetensors bundles are accepted")
-    if data[:1] == b"\x80" and len(data) > 1 and data[1] in range(2, 6):
+    # A safetensors header length can start with the same bytes; its JSON then starts at 8.
+    if data[:1] == b"\x80" and len(data) > 1 and data[1] in range(2, 6) and data[8:9] != b"{":
         raise BundleError("this is a Python pickle; only safetensors bundles are accepted, and pickles are never loaded")
+
+
+def _no_duplicate_keys(pairs: list[tuple[str, object]]) -> dict[str, object]:
+    # A repeated key would let two readers of one file see different tensors.
+    keys = [k for k, _ in pairs]
+    if len(set(keys)) != len(keys):
+        raise BundleError(f"header repeats the key {next(k for k in keys if keys.count(k) > 1)!r}")
+    return dict(pairs)
 
 
 def _parse_header(data: bytes) -> tuple[dict[str, object], memoryview]:
@@ -148,7 +157,7 @@ def _parse_header(data: bytes) -> tuple[dict[str, object], memoryview]:
     if header_len > MAX_HEADER_BYTES:
         raise BundleError(f"header of {header_len} bytes is over the {MAX_HEADER_BYTES}-byte limit")
     try:
-        header = json.loads(bytes(data[8 : 8 + header_len]).decode("utf-8"))
+        header = json.loads(bytes(data[8 : 8 + header_len]).decode("utf-8"), object_pairs_hook=_no_duplicate_keys)
     except (UnicodeDecodeError, json.JSONDecodeError):
         raise BundleError("header is not valid UTF-8 JSON: not a safetensors file") from None
     if not isinstance(header, dict):

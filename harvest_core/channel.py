@@ -17,7 +17,9 @@ The time integral over the move is (G(x0 + L) - G(x0)) / (L ln 2). Two numerical
 - when L is tiny against the distance to the target, G(x1) - G(x0) cancels (the relative
   error grows like 1e-16 * distance / L), so below L = 1e-3 * distance a 6-point
   Gauss-Legendre rule is used instead; there the integrand's nearest complex singularity is
-  a thousand move-lengths away and the rule is exact to rounding.
+  a thousand move-lengths away and the rule is exact to rounding;
+- when the line of the move passes far from the target (r1^2 > 1e3 k) the atan2 terms cancel
+  (error ~1e-16 r1^2 / k), so moves no longer than r1 use a 16-point rule there.
 All functions take float64 tensors and broadcast over leading dimensions.
 """
 
@@ -32,10 +34,16 @@ from torch import Tensor
 LN2 = math.log(2.0)
 
 SHORT_MOVE_RATIO = 1e-3
-_GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(6)
-# Mapped from [-1, 1] to [0, 1]; weights then sum to 1, so the rule gives a mean.
-_GL_T = (_GL_NODES + 1.0) / 2.0
-_GL_W = _GL_WEIGHTS / 2.0
+FAR_LINE_RATIO = 1e3
+
+
+def _unit_rule(points: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Legendre mapped from [-1, 1] to [0, 1]; weights sum to 1, so it gives a mean."""
+    nodes, weights = np.polynomial.legendre.leggauss(points)
+    return (nodes + 1.0) / 2.0, weights / 2.0
+
+
+_GL6, _GL16 = _unit_rule(6), _unit_rule(16)
 
 
 def rate(positions: Tensor, target_xy: Tensor, bandwidth: Tensor, k: Tensor, height: float) -> Tensor:
@@ -76,13 +84,20 @@ def mean_log_gain(x0: Tensor, length: Tensor, r1_sq: Tensor, k: Tensor) -> Tenso
     tiny = short & (length > 0)
     if bool(tiny.any()):
         idx = tiny.nonzero(as_tuple=True)
-        gain = gain.index_put(idx, _gauss_legendre_mean(x0[idx], length[idx], r1_sq[idx], k[idx]))
+        gain = gain.index_put(idx, _gauss_legendre_mean(x0[idx], length[idx], r1_sq[idx], k[idx], _GL6))
+    # Far from the line of the move (r1^2 >> k) the two atan2 terms nearly cancel (relative
+    # error ~1e-16 r1^2 / k); a move no longer than r1 is then integrated by 16-point
+    # Gauss-Legendre, whose error there is below 1e-18 (singularities >= r1 away).
+    smooth = ~short & (length <= r1) & (r1_sq > FAR_LINE_RATIO * k)
+    if bool(smooth.any()):
+        idx = smooth.nonzero(as_tuple=True)
+        gain = gain.index_put(idx, _gauss_legendre_mean(x0[idx], length[idx], r1_sq[idx], k[idx], _GL16))
     return gain
 
 
-def _gauss_legendre_mean(x0: Tensor, length: Tensor, r1_sq: Tensor, k: Tensor) -> Tensor:
-    t = torch.as_tensor(_GL_T, dtype=x0.dtype, device=x0.device)
-    w = torch.as_tensor(_GL_W, dtype=x0.dtype, device=x0.device)
+def _gauss_legendre_mean(x0: Tensor, length: Tensor, r1_sq: Tensor, k: Tensor, rule: tuple[np.ndarray, np.ndarray]) -> Tensor:
+    t = torch.as_tensor(rule[0], dtype=x0.dtype, device=x0.device)
+    w = torch.as_tensor(rule[1], dtype=x0.dtype, device=x0.device)
     xs = x0[..., None] + length[..., None] * t
     return (w * torch.log1p(k[..., None] / (xs * xs + r1_sq[..., None]))).sum(-1)
 

@@ -70,8 +70,10 @@ class Report(BaseModel):
 def ect_stats(ect: np.ndarray, rng: np.random.Generator) -> EctStats:
     """Summary of one condition's per-episode ECTs (float64 array of length >= 1)."""
     n = ect.shape[0]
-    mean = float(ect.mean())
-    if n > 1 and float(ect.max() - ect.min()) > 0.0:
+    alike = bool(ect.max() == ect.min())
+    # Summation rounding can put the mean of equal values one ulp outside them; clamp it.
+    mean = float(ect[0]) if alike else min(max(float(ect.mean()), float(ect.min())), float(ect.max()))
+    if n > 1 and not alike:
         # In chunks, so that memory stays linear in n (100,000 episodes fit easily).
         chunk = max(1, min(BOOTSTRAP_RESAMPLES, 2_000_000 // n))
         resampled = np.concatenate([
@@ -85,7 +87,7 @@ def ect_stats(ect: np.ndarray, rng: np.random.Generator) -> EctStats:
         ci = (mean, mean)
     return EctStats(
         mean=mean,
-        std=float(ect.std(ddof=1)) if n > 1 else 0.0,
+        std=float(ect.std(ddof=1)) if n > 1 and not alike else 0.0,
         min=float(ect.min()),
         max=float(ect.max()),
         p50=float(np.percentile(ect, 50)),

@@ -13,9 +13,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from harvest_core.errors import ScenarioError
 
 Point = tuple[float, float]
-PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
-NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+# strict: JSON numbers only (ints are still taken as floats); true or "0.5" are errors.
+PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False, strict=True)]
+NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False, strict=True)]
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False, strict=True)]
 FinitePoint = tuple[FiniteFloat, FiniteFloat]
 
 
@@ -47,7 +48,7 @@ class Scenario(_Strict):
     agents: list[Agent] = Field(min_length=1)
     height: PositiveFloat
     rho_max: PositiveFloat
-    max_steps: int = Field(ge=1)
+    max_steps: int = Field(ge=1, strict=True)
     arrive_tol: NonNegFloat
     bounds: tuple[tuple[FiniteFloat, FiniteFloat], tuple[FiniteFloat, FiniteFloat]] | None = None
 
