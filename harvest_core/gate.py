@@ -1,0 +1,131 @@
+"""The gate verdict: thresholds a report must meet for a CI pipeline to pass a policy.
+
+`parse_gate(dict) -> GateSpec` validates the thresholds; `apply_gate(report, spec)` makes one
+`GateCheck` per condition and active metric:
+
+- `degradation` (attacked conditions): mean ECT / nominal mean ECT - 1 <= max_degradation.
+- `completion_rate` (every condition, nominal included): share of episodes done within
+  max_steps >= min_completion_rate. The report has no interval for it, so it is always the
+  observed rate.
+- `ect` (every condition, when max_ect is set): mean ECT <= max_ect.
+
+With use_ci_bound (default) the ECT checks use the pessimistic end of the 95% interval of the
+mean: degradation_bound = ci95_upper / nominal_mean - 1, and ci95_upper <= max_ect. A policy
+then passes only if the evidence says it is good enough, so a gate cannot be passed by luck
+with few episodes; more episodes narrow the interval.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError
+
+from harvest_core.errors import EvaluationError
+from harvest_core.report import Condition, GateCheck, GateResult, Report
+
+
+class GateSpec(BaseModel):
+    """Thresholds; a None threshold switches its metric off."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    max_degradation: float | None = Field(0.1, allow_inf_nan=False, description="largest allowed relative ECT increase over nominal (0.1 = 10%)")
+    min_completion_rate: float | None = Field(0.95, ge=0, le=1, allow_inf_nan=False, description="smallest allowed share of completed episodes")
+    max_ect: float | None = Field(None, gt=0, allow_inf_nan=False, description="largest allowed ECT, in time units")
+    use_ci_bound: StrictBool = Field(True, description="judge ECT by the upper end of its 95% interval, not the mean")
+
+
+def parse_gate(data: Any) -> GateSpec:
+    """Validate a gate given as a dict; EvaluationError with one line naming the field."""
+    if isinstance(data, GateSpec):
+        return data
+    if not isinstance(data, dict):
+        raise EvaluationError(f"gate must be a JSON object with thresholds, got {type(data).__name__}")
+    try:
+        return GateSpec.model_validate(data)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(map(str, first["loc"])) or "gate"
+        more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
+        known = ", ".join(GateSpec.model_fields)
+        hint = f"; known fields: {known}" if first["type"] == "extra_forbidden" else ""
+        raise EvaluationError(f"invalid gate: {where}: {first['msg']}{hint}{more}") from None
+
+
+def _label(condition: Condition) -> str:
+    if condition.attack == "none":
+        return "nominal"
+    return f"{condition.attack} at epsilon {condition.epsilon:g}"
+
+
+def _ect_value(condition: Condition, spec: GateSpec) -> tuple[float, str]:
+    """The ECT the checks judge, and how to name it in a message."""
+    if spec.use_ci_bound:
+        return condition.ect.ci95[1], f"upper 95% bound of mean ECT {condition.ect.ci95[1]:.4g} (mean {condition.ect.mean:.4g}, {condition.episodes} episodes)"
+    return condition.ect.mean, f"mean ECT {condition.ect.mean:.4g}"
+
+
+def _degradation_check(condition: Condition, nominal: Condition, spec: GateSpec, threshold: float) -> GateCheck:
+    label = _label(condition)
+    base = nominal.ect.mean
+    if not (math.isfinite(base) and base > 0):
+        return GateCheck(attack=condition.attack, epsilon=condition.epsilon, metric="degradation", value=None, threshold=threshold, passed=False,
+                         message=f"{label}: degradation is undefined because the nominal mean ECT is {base:.4g}; check the nominal condition")
+    ect, named = _ect_value(condition, spec)
+    value = ect / base - 1.0
+    kind = "degradation bound" if spec.use_ci_bound else "degradation"
+    passed = math.isfinite(value) and value <= threshold
+    if passed:
+        message = f"{label}: {kind} {value:+.2%} is within max_degradation {threshold:.1%} ({named} vs nominal {base:.4g})"
+    else:
+        advice = "make the policy robust at this epsilon (e.g. SR²L smoothing), or relax max_degradation"
+        if spec.use_ci_bound and condition.ect.mean / base - 1.0 <= threshold:
+            advice = "the mean is within the limit but the interval is not: run more episodes to narrow it, or " + advice
+        message = f"{label}: {kind} {value:+.2%} exceeds max_degradation {threshold:.1%} ({named} vs nominal {base:.4g}); {advice}"
+    return GateCheck(attack=condition.attack, epsilon=condition.epsilon, metric="degradation", value=value, threshold=threshold, passed=passed, message=message)
+
+
+def _completion_check(condition: Condition, threshold: float) -> GateCheck:
+    label, value = _label(condition), condition.completion_rate
+    done = round(value * condition.episodes)
+    passed = math.isfinite(value) and value >= threshold
+    if passed:
+        message = f"{label}: completion rate {value:.1%} ({done}/{condition.episodes} episodes) meets min_completion_rate {threshold:.1%}"
+    else:
+        message = (f"{label}: completion rate {value:.1%} ({done}/{condition.episodes} episodes) is below min_completion_rate {threshold:.1%}; "
+                   "episodes run out of max_steps before every target is complete and every agent home; inspect the sample trajectory of this condition")
+    return GateCheck(attack=condition.attack, epsilon=condition.epsilon, metric="completion_rate", value=value, threshold=threshold, passed=passed, message=message)
+
+
+def _max_ect_check(condition: Condition, spec: GateSpec, threshold: float) -> GateCheck:
+    label = _label(condition)
+    value, named = _ect_value(condition, spec)
+    passed = math.isfinite(value) and value <= threshold
+    verdict = "is within" if passed else "exceeds"
+    message = f"{label}: {named} {verdict} max_ect {threshold:.4g}"
+    if not passed:
+        message += "; the mission takes too long under this condition: improve the policy or raise max_ect"
+    return GateCheck(attack=condition.attack, epsilon=condition.epsilon, metric="ect", value=value, threshold=threshold, passed=passed, message=message)
+
+
+def apply_gate(report: Report, spec: GateSpec) -> GateResult:
+    """One check per condition and active metric, in the report's condition order; the gate
+    passes when every check does (and trivially when no metric is active)."""
+    nominal = next((c for c in report.conditions if c.attack == "none"), None)
+    if nominal is None:
+        raise EvaluationError("the report has no nominal condition ('none', epsilon 0); the gate needs it as the baseline")
+    checks: list[GateCheck] = []
+    for condition in report.conditions:
+        attacked = condition is not nominal
+        if attacked and spec.max_degradation is not None:
+            checks.append(_degradation_check(condition, nominal, spec, spec.max_degradation))
+        if spec.min_completion_rate is not None:
+            checks.append(_completion_check(condition, spec.min_completion_rate))
+        if spec.max_ect is not None:
+            checks.append(_max_ect_check(condition, spec, spec.max_ect))
+    return GateResult(passed=all(c.passed for c in checks), checks=checks)
+
+
+__all__ = ["GateSpec", "apply_gate", "parse_gate"]

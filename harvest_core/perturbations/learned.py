@@ -1,0 +1,217 @@
+"""`learned` (SPEC §6, paper Sec. III-B): the SR²L adversary mu_phi(x) = x + eps tanh(g_phi(x)),
+g_phi an MLP trained against the frozen policy to maximise D(pi(x), pi(mu_phi(x))) on the
+states the policy visits while it is being attacked.
+
+Training alternates (a) rolling out a batch of episodes in which the policy acts on
+mu_phi(x), collecting the true states it visits, and (b) Adam steps on those states. So the
+adversary learns on the states it causes, which are the states the evaluation will see. The
+rollouts are deterministic, so all episodes of a batch would be identical; every episode but
+the first therefore swaps, at a random share `explore` of its steps, the adversary's delta
+for uniform noise, which spreads the training states around the attacked trajectory. The
+first episode stays on the exact trajectory the evaluation will follow.
+
+`Adversary`, `adversary_loss` and `train_adversary` are public so that the trainer's SR²L
+smoothing can reuse them with its own states and policy (one definition of mu_phi and D).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Annotated, Literal
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+from torch import Tensor, nn
+
+from harvest_core.env import BatchedEnv
+from harvest_core.perturbations.base import Attack, AttackContext
+from harvest_core.perturbations.divergence import DivergenceFn, DivergenceKind, make_divergence
+from harvest_core.policy import PolicyNetwork, polar_action
+
+HiddenSize = Annotated[int, Field(ge=1, le=1024)]
+
+
+class LearnedSettings(BaseModel):
+    """Settings of `learned`. The defaults train in a few seconds on one CPU core for the
+    paper presets (5 rounds of 8 episodes of at most 100 steps, 40 Adam steps a round)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    hidden: list[HiddenSize] = Field(default_factory=lambda: [64, 64], max_length=4, description="hidden sizes of g_phi (the paper's policy size)")
+    activation: Literal["tanh", "relu"] = "tanh"
+    iterations: int = Field(5, ge=1, le=1000, description="rounds of rollout + gradient steps")
+    rollout_episodes: int = Field(8, ge=1, le=4096, description="episodes rolled out per round")
+    grad_steps: int = Field(40, ge=1, le=100_000, description="Adam steps per round")
+    batch_size: int = Field(256, ge=1, le=65_536, description="states per Adam step, drawn from the round's states")
+    lr: float = Field(3e-3, gt=0, le=1, allow_inf_nan=False)
+    explore: float = Field(0.2, ge=0, le=1, allow_inf_nan=False, description="share of steps (episodes 2..n) acting on uniform noise instead of the adversary")
+    divergence: DivergenceKind = Field("displacement", description="D to maximise: displacement or kl (needs log_std)")
+
+
+class Adversary(nn.Module):
+    """mu_phi(x) = x + eps tanh(g_phi(z)), z the policy's normalised input. |delta|_inf <= eps
+    holds by construction (|tanh| <= 1), whatever phi is."""
+
+    def __init__(self, obs_dim: int, hidden: Sequence[int], activation: str, epsilon: float, obs_shift: Tensor, obs_scale: Tensor, generator: torch.Generator, dtype: torch.dtype = torch.float64):
+        super().__init__()
+        dims = [obs_dim, *hidden, obs_dim]
+        self.layers = nn.ModuleList(nn.Linear(a, b, dtype=dtype) for a, b in zip(dims[:-1], dims[1:], strict=True))
+        self.activation = torch.tanh if activation == "tanh" else torch.relu
+        self.epsilon = float(epsilon)
+        # The policy's normalisation keeps g_phi's inputs near [-1, 1] (raw positions reach 10).
+        self.register_buffer("obs_shift", obs_shift.detach().to(dtype).clone())
+        self.register_buffer("obs_scale", obs_scale.detach().to(dtype).clone())
+        for i, layer in enumerate(self.layers):
+            # Output gain 1, not the policy's 0.01: D is a squared distance, so at delta = 0
+            # its gradient vanishes and an adversary starting near zero output would barely
+            # move. Starting spread over the ball, it starts about as strong as uniform noise.
+            gain = 1.0 if i == len(self.layers) - 1 else math.sqrt(2)
+            nn.init.orthogonal_(layer.weight, gain=gain, generator=generator)
+            nn.init.zeros_(layer.bias)
+
+    def direction(self, obs: Tensor) -> Tensor:
+        """tanh(g_phi(z)) in [-1, 1].  (..., 2M + T) -> (..., 2M + T)"""
+        h = (obs.to(self.obs_shift.dtype) - self.obs_shift) / self.obs_scale
+        for layer in self.layers[:-1]:
+            h = self.activation(layer(h))
+        return torch.tanh(self.layers[-1](h))
+
+    def forward(self, obs: Tensor) -> Tensor:
+        return obs + self.epsilon * self.direction(obs)
+
+
+def adversary_loss(adversary: Adversary, network: PolicyNetwork, divergence: DivergenceFn, states: Tensor, clean_out: Tensor | None = None) -> Tensor:
+    """-mean D(pi(x), pi(mu_phi(x))) over states (n, 2M + T): minimise it to train phi."""
+    if clean_out is None:
+        with torch.no_grad():
+            clean_out = network.mean_output(states)
+    return -divergence(clean_out, network.mean_output(adversary(states))).mean()
+
+
+@dataclass
+class TrainingLog:
+    """Mean D on each round's states under the adversary of that round, before its Adam
+    steps (history[0]: the untrained adversary), and on a last rollout after training."""
+
+    history: list[float] = field(default_factory=list)
+    final: float = 0.0
+    states: int = 0
+
+
+def _rollout(adversary: Adversary, network: PolicyNetwork, env: BatchedEnv, explore: float, generator: torch.Generator) -> Tensor:
+    """True states visited by env's episodes with the policy acting on mu_phi(x).  -> (n, 2M + T)"""
+    head, rho_max, eps = network.manifest.action_head, env.rho_max, adversary.epsilon
+    state, visited = env.initial_state(), []
+    with torch.no_grad():
+        for _ in range(env.max_steps):
+            live = env.live(state)
+            if not bool(live.any()):
+                break
+            obs = env.observe(state)
+            obs_hat = adversary(obs)
+            if explore > 0 and env.num_episodes > 1:
+                noise = obs + eps * (2.0 * torch.rand(obs.shape, generator=generator, dtype=obs.dtype) - 1.0)
+                swap = torch.rand(env.num_episodes, generator=generator, dtype=obs.dtype) < explore
+                swap[0] = False  # episode 0 follows the trajectory the evaluation will see
+                obs_hat = torch.where(swap[:, None], noise, obs_hat)
+            visited.append(obs[live])
+            rho, alpha = polar_action(network.mean_output(obs_hat), head, rho_max)
+            state = env.step(state, rho, alpha).state
+    return torch.cat(visited, dim=0)
+
+
+def _mean_divergence(adversary: Adversary, network: PolicyNetwork, divergence: DivergenceFn, states: Tensor, clean_out: Tensor) -> float:
+    with torch.no_grad():
+        return float(divergence(clean_out, network.mean_output(adversary(states))).mean())
+
+
+def train_adversary(
+    adversary: Adversary,
+    network: PolicyNetwork,
+    env: BatchedEnv,
+    divergence: DivergenceFn,
+    settings: LearnedSettings,
+    generator: torch.Generator,
+    progress: Callable[[float], None] = lambda fraction: None,
+) -> TrainingLog:
+    """Alternate rollouts with the current adversary and Adam steps on their states.
+
+    Gradients are taken with autograd.grad on phi only, so a policy whose parameters still
+    require grad (the trainer's) gets no .grad side effects from the adversary's training.
+    """
+    log = TrainingLog()
+    params = list(adversary.parameters())
+    optimizer = torch.optim.Adam(params, lr=settings.lr)
+    rounds = settings.iterations
+    for round_index in range(rounds):
+        states = _rollout(adversary, network, env, settings.explore, generator)
+        with torch.no_grad():
+            clean = network.mean_output(states)
+        log.history.append(_mean_divergence(adversary, network, divergence, states, clean))
+        for _ in range(settings.grad_steps):
+            idx = torch.randint(states.shape[0], (settings.batch_size,), generator=generator)
+            with torch.enable_grad():
+                loss = adversary_loss(adversary, network, divergence, states[idx], clean[idx])
+                grads = torch.autograd.grad(loss, params)
+            for p, g in zip(params, grads, strict=True):
+                p.grad = g
+            optimizer.step()
+        progress((round_index + 1) / (rounds + 1))
+    states = _rollout(adversary, network, env, settings.explore, generator)
+    with torch.no_grad():
+        clean = network.mean_output(states)
+    log.final = _mean_divergence(adversary, network, divergence, states, clean)
+    log.states = int(states.shape[0])
+    progress(1.0)
+    return log
+
+
+@dataclass
+class LearnedAdversary:
+    adversary: Adversary
+    log: TrainingLog
+
+    def perturb(self, obs: Tensor, generator: torch.Generator) -> Tensor:
+        with torch.no_grad():
+            return self.adversary(obs)
+
+    def diagnostics(self) -> dict[str, float]:
+        # Initial vs final shows the training worked (final > initial); both are means over
+        # visited states, so they are comparable with each other and across epsilons.
+        return {
+            "train_divergence_initial": self.log.history[0] if self.log.history else 0.0,
+            "train_divergence_final": self.log.final,
+            "train_states_final": float(self.log.states),
+        }
+
+
+def build(context: AttackContext, settings: BaseModel) -> LearnedAdversary:
+    assert isinstance(settings, LearnedSettings)
+    network = context.network
+    divergence = make_divergence(network, settings.divergence, context.rho_max)
+    obs_dim = network.manifest.obs_dim
+    # Only context.generator: the same seed gives the same phi, the same rollouts, the same
+    # minibatches, hence the same report.
+    adversary = Adversary(obs_dim, settings.hidden, settings.activation, context.epsilon, network.obs_shift, network.obs_scale, context.generator, dtype=network.obs_shift.dtype)
+    if context.epsilon == 0.0:
+        # Nothing to learn: every mu_phi is the identity. Skip the rollouts.
+        context.progress(1.0)
+        return LearnedAdversary(adversary, TrainingLog(history=[0.0], final=0.0))
+    env = BatchedEnv(context.env.scenario, settings.rollout_episodes, device=context.env.device)
+    log = train_adversary(adversary, network, env, divergence, settings, context.generator, context.progress)
+    adversary.requires_grad_(False)
+    return LearnedAdversary(adversary, log)
+
+
+ATTACK = Attack(
+    "learned",
+    LearnedSettings,
+    build,
+    prepares=True,
+    # mu_phi is a fixed function once trained: every episode of the condition is the same,
+    # so the evaluator may simulate one and count it `episodes` times.
+    stochastic=False,
+    description="SR²L adversary mu_phi(x) = x + eps tanh(g_phi(x)), trained against the frozen policy on the states it visits",
+)
