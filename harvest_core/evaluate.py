@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 from torch import Tensor
 
 from harvest_core import __version__
@@ -62,6 +62,47 @@ def plan_conditions(attacks: Sequence[str], epsilons: Sequence[float]) -> list[C
     return plan
 
 
+@dataclass(frozen=True)
+class CheckedRequest:
+    """An evaluation request whose every part has been validated, before anything runs."""
+
+    conditions: list[ConditionSpec]
+    settings: dict[str, BaseModel]  # attack name -> its parsed settings
+    gate: Any  # harvest_core.gate.GateSpec | None
+
+
+def check_request(
+    attacks: Sequence[str],
+    epsilons: Sequence[float],
+    attack_settings: dict[str, dict[str, Any]] | None = None,
+    gate: dict[str, Any] | None = None,
+) -> CheckedRequest:
+    """Validate attacks, epsilons, per-attack settings and gate; EvaluationError names the
+    first problem. The service calls this at submission, so a bad request is a 4xx, not a
+    failed job."""
+    plan = plan_conditions(attacks, epsilons)
+    given = attack_settings or {}
+    if not isinstance(given, dict):
+        raise EvaluationError("attack_settings must map attack names to objects")
+    unknown = sorted(set(given) - {c.attack for c in plan})
+    if unknown:
+        raise EvaluationError(f"settings given for attacks not evaluated: {', '.join(unknown)}")
+    parsed: dict[str, BaseModel] = {}
+    for name in dict.fromkeys(c.attack for c in plan):
+        try:
+            parsed[name] = get_attack(name).settings_model.model_validate(given.get(name, {}))
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            where = ".".join(map(str, first["loc"])) or "settings"
+            raise EvaluationError(f"settings of attack {name!r}: {where}: {first['msg']}") from None
+    gate_spec = None
+    if gate is not None:
+        from harvest_core.gate import parse_gate
+
+        gate_spec = parse_gate(gate)
+    return CheckedRequest(plan, parsed, gate_spec)
+
+
 def _check_budget(obs: Tensor, obs_hat: Tensor, epsilon: float, attack: str, step: int) -> None:
     if obs_hat.shape != obs.shape or not bool(torch.isfinite(obs_hat).all()):
         raise BudgetViolation(f"attack {attack!r} returned a malformed or non-finite observation at step {step}")
@@ -74,18 +115,13 @@ def _run_condition(
     scenario: Scenario,
     network: PolicyNetwork,
     spec: ConditionSpec,
-    settings: dict[str, Any],
+    parsed: BaseModel,
     episodes: int,
     seed: int,
     progress: ProgressFn,
     should_cancel: Callable[[], bool],
 ) -> tuple[Condition, np.ndarray]:
     attack = get_attack(spec.attack)
-    try:
-        parsed = attack.settings_model.model_validate(settings)
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        raise EvaluationError(f"settings of attack {spec.attack!r}: {'.'.join(map(str, first['loc']))}: {first['msg']}") from None
     generator = torch.Generator().manual_seed(condition_seed(seed, spec.attack, spec.epsilon))
     prep_share = 0.5 if attack.prepares else 0.0
     context = AttackContext(network, BatchedEnv(scenario, episodes), spec.epsilon, generator, lambda f: progress(prep_share * f))
@@ -166,16 +202,8 @@ def evaluate(
     if not 1 <= episodes <= MAX_EPISODES:
         raise EvaluationError(f"episodes must be between 1 and {MAX_EPISODES}, got {episodes}")
     bundle.check_scenario(scenario)
-    plan = plan_conditions(attacks, epsilons)
-    settings = attack_settings or {}
-    unknown = sorted(set(settings) - {c.attack for c in plan})
-    if unknown:
-        raise EvaluationError(f"settings given for attacks not evaluated: {', '.join(unknown)}")
-    gate_spec = None
-    if gate is not None:
-        from harvest_core.gate import parse_gate  # the gate arrives with the attacks (issue 3)
-
-        gate_spec = parse_gate(gate)
+    request = check_request(attacks, epsilons, attack_settings, gate)
+    plan = request.conditions
     # The network runs in the precision its weights were stored in (float32 bundles are the
     # norm); the simulator is float64 whatever the policy.
     stored_f64 = any(code == "F64" for name, code in bundle.dtypes.items() if name.startswith("actor."))
@@ -189,7 +217,7 @@ def evaluate(
         def condition_progress(fraction: float, index: int = index) -> None:
             report_progress((index + min(max(fraction, 0.0), 1.0)) / len(plan))
 
-        condition, _ = _run_condition(scenario, network, spec, settings.get(spec.attack, {}), episodes, seed, condition_progress, cancelled)
+        condition, _ = _run_condition(scenario, network, spec, request.settings[spec.attack], episodes, seed, condition_progress, cancelled)
         conditions.append(condition)
     nominal = conditions[0].ect.mean
     for condition in conditions:
@@ -203,9 +231,9 @@ def evaluate(
         version=__version__,
         conditions=conditions,
     )
-    if gate_spec is not None:
+    if request.gate is not None:
         from harvest_core.gate import apply_gate
 
-        report.gate = apply_gate(report, gate_spec)
+        report.gate = apply_gate(report, request.gate)
     report_progress(1.0)
     return report.model_dump(mode="json")

@@ -24,5 +24,7 @@ class Settings(DatabaseSettings):
     max_attempts: int = Field(default=3, ge=1)
     # Alembic upgrade when the app starts (`harvest db upgrade` does the same by hand).
     migrate_on_start: bool = True
+    # How long a verified token is remembered (so revocation takes up to this long); 0 = off.
+    auth_cache_seconds: float = Field(default=2.0, ge=0)
     # Seconds a client is told to wait (Retry-After) before polling a job again.
     poll_after_seconds: int = Field(default=1, ge=1)

@@ -3,13 +3,14 @@
 SQLite: WAL (readers never block the writer), a busy timeout (a writer waits for the lock instead
 of failing with "database is locked"), and `BEGIN IMMEDIATE` for write transactions, so that a
 transaction takes the write lock up front instead of upgrading a read lock midway, which SQLite
-can only refuse. PostgreSQL goes through psycopg 3 (`postgresql+psycopg://`).
+can only refuse (with "database is locked", whatever the busy timeout). PostgreSQL goes through psycopg 3 (`postgresql+psycopg://`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 from sqlalchemy import Connection, Engine, Float, create_engine, event
@@ -32,6 +33,9 @@ def make_engine(url: str, *, busy_timeout_s: float = 30.0, pool_size: int = 20) 
         raise DatabaseConfigError(f"HARVEST_DATABASE_URL is not a database URL: {url!r}") from exc
     backend = parsed.get_backend_name()
     if backend == "sqlite":
+        if parsed.database and parsed.database != ":memory:" and not parsed.database.startswith("file:"):
+            # SQLite creates the file but not its folder; `sqlite:///./state/harvest.db` should work.
+            Path(parsed.database).parent.mkdir(parents=True, exist_ok=True)
         return _sqlite_engine(url, busy_timeout_s, pool_size)
     if backend == "postgresql":
         if parsed.get_driver_name() != "psycopg":
@@ -65,7 +69,11 @@ def _sqlite_engine(url: str, busy_timeout_s: float, pool_size: int) -> Engine:
 
     @event.listens_for(engine, "begin")
     def _on_begin(conn: Connection) -> None:
-        conn.exec_driver_sql("BEGIN IMMEDIATE" if conn.get_execution_options().get(_WRITE) else "BEGIN")
+        # Writes take the lock up front. Reads send no BEGIN at all: each statement is then its
+        # own snapshot, which is all a single-statement read needs (every read here is one),
+        # and it saves a round trip on the hottest path (polling a job).
+        if conn.get_execution_options().get(_WRITE):
+            conn.exec_driver_sql("BEGIN IMMEDIATE")
 
     return engine
 
@@ -91,7 +99,8 @@ class Database:
 
     @contextmanager
     def read(self) -> Iterator[Connection]:
-        """A read-only transaction (a consistent snapshot; never blocks writers in WAL mode)."""
+        """For reads (never blocks writers in WAL mode). On SQLite a snapshot per statement, on
+        PostgreSQL a READ COMMITTED transaction: keep each read to one statement."""
         with self.engine.connect() as conn, conn.begin():
             yield conn
 

@@ -75,7 +75,11 @@ class Claim:
     lease_token: str
 
 
+def sortable_id(prefix: str) -> str:
+    """prefix + 12 hex digits of milliseconds + 12 random hex digits: ids sort by creation time,
+    so lists page by id, and no two API processes collide."""
+    return f"{prefix}{time.time_ns() // 1_000_000:012x}{secrets.token_hex(6)}"
+
+
 def new_job_id() -> str:
-    """`ev_` + 12 hex digits of milliseconds + 12 random hex digits: ids sort by creation time,
-    so listing pages by id, and no two API processes can collide."""
-    return f"ev_{time.time_ns() // 1_000_000:012x}{secrets.token_hex(6)}"
+    return sortable_id("ev_")

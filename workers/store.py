@@ -17,7 +17,20 @@ import secrets
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import Row, String, and_, case, cast, delete, func, insert, literal, select, update
+from sqlalchemy import (
+    Row,
+    String,
+    and_,
+    bindparam,
+    case,
+    cast,
+    delete,
+    func,
+    insert,
+    literal,
+    select,
+    update,
+)
 from sqlalchemy.exc import IntegrityError
 
 from workers.db import Database, epoch_now
@@ -64,6 +77,9 @@ def _held(job_id: str, token: str) -> Any:
 
 
 _RELEASE_LEASE = {"lease_token": None, "lease_expires_at": None}
+# Built once: polling a job is the hottest query, and building a statement costs more than
+# SQLite takes to answer it.
+_GET = select(jobs).where(jobs.c.owner == bindparam("owner"), jobs.c.id == bindparam("id"))
 
 
 class JobStore:
@@ -121,7 +137,7 @@ class JobStore:
 
     def get(self, owner: str, job_id: str) -> Job | None:
         with self.db.read() as conn:
-            row = conn.execute(select(jobs).where(jobs.c.owner == owner, jobs.c.id == job_id)).first()
+            row = conn.execute(_GET, {"owner": owner, "id": job_id}).first()
         return None if row is None else _job(row)
 
     def list(

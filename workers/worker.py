@@ -1,13 +1,15 @@
 """The worker loop: claim a job, run it under a renewed lease, write the outcome (fenced).
 
-Threads: the main thread runs jobs; one heartbeat thread renews the current job's lease, reads
-its cancel flag and keeps this worker's row in worker_heartbeats fresh. SIGTERM/SIGINT stop
-claiming; the job in hand gets `grace_seconds` to finish and is otherwise given back.
+Threads: the main thread runs jobs; while one runs, a heartbeat thread renews its lease, reads
+its cancel flag and keeps this worker's row in worker_heartbeats fresh (the idle loop does the
+latter between jobs). SIGTERM/SIGINT stop claiming; the job in hand gets `grace_seconds` to
+finish and is otherwise given back.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import logging
 import os
@@ -82,7 +84,7 @@ class Worker:
         self.worker_id = worker_id or f"{socket.gethostname()}:{os.getpid()}:{secrets.token_hex(3)}"
         self._stopping = threading.Event()
         self._deadline: float | None = None
-        self._current: _Attempt | None = None
+        self._host = socket.gethostname()
         # Renew well inside the lease, and often enough that a cancel is seen within ~2 s.
         self.beat_interval = min(settings.lease_seconds / 3.0, 2.0)
 
@@ -98,10 +100,8 @@ class Worker:
         if install_signals:
             signal.signal(signal.SIGTERM, self.request_stop)
             signal.signal(signal.SIGINT, self.request_stop)
-        beat = threading.Thread(target=self._beat_loop, name="heartbeat", daemon=True)
-        beat.start()
         log.info("worker %s polling %s", self.worker_id, _redact(self.store.db.url))
-        done, backoff = 0, self.settings.poll_seconds
+        done, backoff, last_beat = 0, self.settings.poll_seconds, 0.0
         try:
             while not self._stopping.is_set():
                 if self.parent_pid is not None and os.getppid() != self.parent_pid:
@@ -109,6 +109,9 @@ class Worker:
                     self.request_stop()
                     break
                 try:
+                    if time.monotonic() - last_beat >= self.beat_interval:
+                        self._worker_beat(current_job=None)
+                        last_beat = time.monotonic()
                     worked = self.run_once()
                     backoff = self.settings.poll_seconds
                 except SQLAlchemyError as exc:
@@ -125,11 +128,8 @@ class Worker:
                     self._stopping.wait(self.settings.poll_seconds)
         finally:
             self._stopping.set()
-            beat.join(timeout=self.beat_interval + 5)
-            try:
+            with contextlib.suppress(SQLAlchemyError):  # else the row ages out of /readyz
                 self.store.worker_gone(self.worker_id)
-            except SQLAlchemyError:
-                pass  # the row ages out of /readyz by itself
         log.info("worker %s stopped after %d job(s)", self.worker_id, done)
         return 0
 
@@ -147,7 +147,9 @@ class Worker:
     def _execute(self, claim: Claim) -> None:
         job = claim.job
         attempt = _Attempt(claim, self.store, lambda: self._deadline)
-        self._current = attempt
+        done = threading.Event()
+        beat = threading.Thread(target=self._beat_job, args=(attempt, done), name="heartbeat", daemon=True)
+        beat.start()
         log.info("job %s claimed (attempt %d/%d)", job.id, job.attempts, job.max_attempts)
         started = time.monotonic()
         try:
@@ -164,7 +166,8 @@ class Worker:
         except HarvestError as exc:
             # The request itself is wrong (bad gate, budget violation...): another attempt
             # would fail the same way, so fail now with the core's one-line message.
-            self._write(attempt, lambda: self.store.finish(job.id, claim.lease_token, JobStatus.FAILED, error=str(exc)))
+            error = str(exc)
+            self._write(attempt, lambda: self.store.finish(job.id, claim.lease_token, JobStatus.FAILED, error=error))
         except Exception as exc:
             log.exception("job %s attempt %d crashed", job.id, job.attempts)
             message = f"attempt {job.attempts} failed: {type(exc).__name__}: {exc}"
@@ -172,7 +175,8 @@ class Worker:
         else:
             self._write(attempt, lambda: self.store.finish(job.id, claim.lease_token, JobStatus.SUCCEEDED, result=result))
         finally:
-            self._current = None
+            done.set()
+            beat.join()
         log.info("job %s attempt %d done in %.2f s", job.id, job.attempts, time.monotonic() - started)
 
     def _after_cancel(self, attempt: _Attempt) -> None:
@@ -199,26 +203,24 @@ class Worker:
                     return
                 time.sleep(delay)
 
-    # -- heartbeat thread ------------------------------------------------------------------
+    # -- heartbeats ------------------------------------------------------------------------
 
-    def _beat_loop(self) -> None:
-        host, pid = socket.gethostname(), os.getpid()
-        while True:
-            attempt = self._current
+    def _beat_job(self, attempt: _Attempt, done: threading.Event) -> None:
+        """While a job runs: renew its lease, pick up a cancel request, show the worker alive."""
+        job, token = attempt.claim.job, attempt.claim.lease_token
+        while not done.wait(self.beat_interval):
             try:
-                if attempt is not None and not attempt.lost:
-                    lease = self.store.heartbeat(attempt.claim.job.id, attempt.claim.lease_token, self.settings.lease_seconds)
-                    attempt.lost = not lease.held
-                    attempt.cancel_requested = attempt.cancel_requested or lease.cancel_requested
-                self.store.worker_beat(self.worker_id, hostname=host, pid=pid, current_job=attempt.claim.job.id if attempt else None)
-            except SQLAlchemyError as exc:
-                log.warning("heartbeat failed: %s", _first_line(exc))
-            if not self._stopping.is_set():
-                self._stopping.wait(self.beat_interval)
-            elif self._current is None:
+                lease = self.store.heartbeat(job.id, token, self.settings.lease_seconds)
+                attempt.lost = attempt.lost or not lease.held
+                attempt.cancel_requested = attempt.cancel_requested or lease.cancel_requested
+                self._worker_beat(current_job=job.id)
+            except SQLAlchemyError as exc:  # the next beat may get through before the lease lapses
+                log.warning("heartbeat of %s failed: %s", job.id, _first_line(exc))
+            if attempt.lost:
                 return
-            else:  # stop was asked but a job is still in hand (its grace period): keep its lease
-                time.sleep(self.beat_interval)
+
+    def _worker_beat(self, current_job: str | None) -> None:
+        self.store.worker_beat(self.worker_id, hostname=self._host, pid=os.getpid(), current_job=current_job)
 
 
 def _first_line(exc: BaseException) -> str:

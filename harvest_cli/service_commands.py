@@ -1,0 +1,226 @@
+"""`harvest serve | worker | apikey | db`: the service's commands.
+
+Imports of the service and of uvicorn happen inside the commands, so that `harvest --help` and
+the science commands do not pay for them. Errors are one line on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import socket
+import sys
+from collections.abc import Callable
+from typing import Any
+
+EXIT_ERROR = 2
+
+
+def register(subparsers: Any) -> None:
+    serve = subparsers.add_parser(
+        "serve",
+        help="run the HTTP API and N worker processes",
+        description="Run the HTTP API (uvicorn) and supervise N worker processes, restarting any that die. "
+        "Settings come from HARVEST_* variables: HARVEST_DATABASE_URL (default sqlite:///./harvest.db), "
+        "HARVEST_DATA_DIR (default ./harvest-data), HARVEST_LEASE_SECONDS (default 30).",
+    )
+    serve.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    serve.add_argument("--port", type=int, default=8000, help="port (default 8000)")
+    serve.add_argument("--workers", type=_non_negative, default=2, help="worker processes to run beside the API (default 2)")
+    serve.set_defaults(func=_guard(cmd_serve))
+
+    worker = subparsers.add_parser(
+        "worker",
+        help="run one worker against HARVEST_DATABASE_URL",
+        description="Run one worker process: it claims evaluation jobs from the database and runs them.",
+    )
+    worker.set_defaults(func=_guard(cmd_worker))
+
+    apikey = subparsers.add_parser("apikey", help="create, list or revoke API keys")
+    keys = apikey.add_subparsers(dest="apikey_command", metavar="ACTION", required=True)
+    create = keys.add_parser("create", help="create a key and print its token (alone on one line)")
+    create.add_argument("--name", required=True, help="what the key is for")
+    create.set_defaults(func=_guard(cmd_apikey_create))
+    listing = keys.add_parser("list", help="list keys (never their tokens)")
+    listing.set_defaults(func=_guard(cmd_apikey_list))
+    revoke = keys.add_parser("revoke", help="revoke a key: its token stops working within HARVEST_AUTH_CACHE_SECONDS (default 2 s)")
+    revoke.add_argument("id", help="the key's id, as `harvest apikey list` shows it")
+    revoke.set_defaults(func=_guard(cmd_apikey_revoke))
+
+    db = subparsers.add_parser("db", help="database maintenance")
+    actions = db.add_subparsers(dest="db_command", metavar="ACTION", required=True)
+    up = actions.add_parser("upgrade", help="apply the schema migrations (the API also does on start)")
+    up.add_argument("--revision", default="head", help=argparse.SUPPRESS)
+    up.set_defaults(func=_guard(cmd_db_upgrade))
+
+
+def _non_negative(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError("must be >= 0")
+    return value
+
+
+class _Fail(Exception):
+    """One line for stderr."""
+
+
+def _guard(command: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    """Turn the errors a person can fix (bad URL, database down, port taken) into one line."""
+
+    def run(args: argparse.Namespace) -> int:
+        from pydantic import ValidationError
+        from sqlalchemy.exc import SQLAlchemyError
+
+        from workers.db import DatabaseConfigError
+
+        try:
+            return command(args)
+        except _Fail as exc:
+            message = str(exc)
+        except DatabaseConfigError as exc:
+            message = str(exc)
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            message = f"invalid setting HARVEST_{str(first['loc'][0]).upper()}: {first['msg']}"
+        except SQLAlchemyError as exc:
+            detail = str(getattr(exc, "orig", None) or exc).strip().splitlines()
+            message = f"database error: {detail[0] if detail else type(exc).__name__}"
+        print(f"harvest: error: {message}", file=sys.stderr)
+        return EXIT_ERROR
+
+    return run
+
+
+def _database() -> Any:
+    from service.config import Settings
+    from service.migrate import upgrade
+    from workers.db import Database
+
+    settings = Settings()
+    upgrade(settings.database_url)
+    return Database(settings.database_url, busy_timeout_s=settings.sqlite_busy_timeout_seconds, pool_size=1)
+
+
+def cmd_db_upgrade(args: argparse.Namespace) -> int:
+    from service.config import Settings
+    from service.migrate import current_revision, upgrade
+    from workers.db import Database
+
+    settings = Settings()
+    upgrade(settings.database_url, args.revision)
+    db = Database(settings.database_url, pool_size=1)
+    try:
+        print(f"database at revision {current_revision(db)}")
+    finally:
+        db.dispose()
+    return 0
+
+
+def cmd_apikey_create(args: argparse.Namespace) -> int:
+    from service.auth import create_key
+
+    db = _database()
+    try:
+        _, token = create_key(db, args.name)
+    except ValueError as exc:
+        raise _Fail(str(exc)) from None
+    finally:
+        db.dispose()
+    print(token)  # alone on its line, so that `TOKEN=$(harvest apikey create --name x)` works
+    return 0
+
+
+def cmd_apikey_list(_args: argparse.Namespace) -> int:
+    from datetime import UTC, datetime
+
+    from service.auth import list_keys
+
+    db = _database()
+    try:
+        keys = list_keys(db)
+    finally:
+        db.dispose()
+    print(f"{'ID':<28} {'PREFIX':<13} {'CREATED (UTC)':<20} {'STATUS':<8} NAME")
+    for key in keys:
+        created = datetime.fromtimestamp(key.created_at, tz=UTC).strftime("%Y-%m-%d %H:%M:%S")
+        status = "revoked" if key.revoked_at is not None else "active"
+        print(f"{key.id:<28} {key.prefix + '…':<13} {created:<20} {status:<8} {key.name}")
+    return 0
+
+
+def cmd_apikey_revoke(args: argparse.Namespace) -> int:
+    from service.auth import revoke_key
+
+    db = _database()
+    try:
+        found = revoke_key(db, args.id)
+    finally:
+        db.dispose()
+    if not found:
+        raise _Fail(f"no API key {args.id!r} (see `harvest apikey list`)")
+    print(f"revoked {args.id}")
+    return 0
+
+
+def cmd_worker(_args: argparse.Namespace) -> int:
+    from service.config import Settings
+    from service.migrate import upgrade
+    from workers.worker import main as worker_main
+
+    # A worker may be the first process to meet a fresh database; upgrading is idempotent and
+    # serialised between processes (see service/migrations/env.py).
+    upgrade(Settings().database_url)
+    return worker_main([])
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    import logging
+
+    import uvicorn
+
+    from service.config import Settings
+    from service.main import create_app
+    from service.migrate import upgrade
+    from workers.config import WorkerSettings
+    from workers.supervisor import Supervisor
+
+    settings = Settings()
+    upgrade(settings.database_url)  # before the workers start, so they find the tables
+    _check_port(args.host, args.port)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    app = create_app(settings.model_copy(update={"migrate_on_start": False}))
+    supervisor = Supervisor(args.workers, grace_seconds=WorkerSettings().grace_seconds)
+    host = f"[{args.host}]" if ":" in args.host else args.host
+    print(
+        f"harvest: API on http://{host}:{args.port} (OpenAPI at /docs), {args.workers} worker(s), "
+        f"database {_redacted(settings.database_url)}\n"
+        f"harvest: create a token with `harvest apikey create --name NAME`, then send "
+        f"`Authorization: Bearer TOKEN`; stop with Ctrl-C",
+        flush=True,
+    )
+    supervisor.start()
+    try:
+        uvicorn.run(app, host=args.host, port=args.port, log_level="info", timeout_graceful_shutdown=10)
+    except SystemExit as exc:  # uvicorn exits when it cannot start (e.g. the port was taken)
+        if exc.code not in (0, None):
+            raise _Fail(f"the API could not start on {args.host}:{args.port}") from None
+    finally:
+        supervisor.stop()
+    return 0
+
+
+def _check_port(host: str, port: int) -> None:
+    """Fail with one clear line before anything starts when the address cannot be bound."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind((host, port))
+        except OSError as exc:
+            raise _Fail(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
+
+
+def _redacted(url: str) -> str:
+    from sqlalchemy.engine import make_url
+
+    return make_url(url).render_as_string(hide_password=True)

@@ -1,0 +1,71 @@
+"""What routes depend on: the app's services (built once in the lifespan) and the caller."""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, field
+from typing import Annotated
+
+from fastapi import Depends, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from harvest_core.bundle import PolicyBundle, read_bundle
+from service.auth import TokenCache, authenticate, hash_token
+from service.config import Settings
+from service.errors import Problem
+from service.metrics import RequestMetrics
+from workers.blobs import read_policy
+from workers.db import Database
+from workers.store import JobStore
+
+
+@dataclass
+class Services:
+    settings: Settings
+    db: Database
+    store: JobStore
+    metrics: RequestMetrics = field(default_factory=RequestMetrics)
+
+    def __post_init__(self) -> None:
+        self.tokens = TokenCache(self.settings.auth_cache_seconds)
+        # Bundles are content-addressed, hence immutable: a parsed one can be reused by every
+        # submission that names it. A handful, because a bundle may be 16 MiB.
+        self.bundle = functools.lru_cache(maxsize=4)(self._load_bundle)
+
+    def _load_bundle(self, sha256: str) -> PolicyBundle:
+        return read_bundle(read_policy(self.settings.data_dir, sha256), max_bytes=self.settings.max_upload_bytes)
+
+    @classmethod
+    def open(cls, settings: Settings, metrics: RequestMetrics) -> Services:
+        db = Database(settings.database_url, busy_timeout_s=settings.sqlite_busy_timeout_seconds)
+        return cls(settings=settings, db=db, store=JobStore(db), metrics=metrics)
+
+
+async def get_services(request: Request) -> Services:  # async: no threadpool hop for a lookup
+    return request.app.state.services
+
+
+ServicesDep = Annotated[Services, Depends(get_services)]
+
+_bearer = HTTPBearer(auto_error=False, description="a token from `harvest apikey create --name NAME`")
+_CHALLENGE = {"WWW-Authenticate": 'Bearer realm="harvest"'}
+_INVALID = {"WWW-Authenticate": 'Bearer realm="harvest", error="invalid_token"'}
+
+
+async def current_owner(
+    services: ServicesDep, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
+) -> str:
+    """The id of the API key presenting the request; 401 (with a Bearer challenge) otherwise."""
+    if credentials is None:
+        raise Problem(401, "missing bearer token: send Authorization: Bearer TOKEN", headers=_CHALLENGE)
+    token = credentials.credentials
+    owner = services.tokens.get(hash_token(token))  # in memory: no thread hop, no query
+    if owner is None:
+        owner = await run_in_threadpool(authenticate, services.db, token, services.tokens)
+    if owner is None:
+        raise Problem(401, "invalid or revoked API key", headers=_INVALID)
+    return owner
+
+
+CurrentOwner = Annotated[str, Depends(current_owner)]

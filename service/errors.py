@@ -1,0 +1,161 @@
+"""RFC 9457 problem details for every error the API returns, from a bad field to an unknown
+route, so a client needs one error parser and a person always gets a `detail` to act on."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, Sequence
+from http import HTTPStatus
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel, Field
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
+
+from harvest_core.errors import HarvestError
+
+log = logging.getLogger("harvest.service")
+
+PROBLEM_JSON = "application/problem+json"
+
+
+class FieldError(BaseModel):
+    loc: list[str | int] = Field(description="path to the offending field, e.g. ['body', 'episodes']")
+    field: str = Field(description="the same path as one string, e.g. 'body.targets[0].k'")
+    msg: str
+    type: str
+
+
+class ProblemDetail(BaseModel):
+    """RFC 9457 problem details."""
+
+    type: str = "about:blank"
+    title: str
+    status: int
+    detail: str
+    instance: str | None = None
+    errors: list[FieldError] | None = None
+
+
+class Problem(Exception):
+    """Raise from a route to answer with a problem document."""
+
+    def __init__(
+        self,
+        status: int,
+        detail: str,
+        *,
+        errors: Sequence[FieldError] | None = None,
+        headers: Mapping[str, str] | None = None,
+    ) -> None:
+        super().__init__(detail)
+        self.status = status
+        self.detail = detail
+        self.errors = list(errors) if errors is not None else None
+        self.headers = dict(headers or {})
+
+
+def field_error(loc: Sequence[str | int], msg: str, type_: str = "value_error") -> FieldError:
+    return FieldError(loc=list(loc), field=_dotted(loc), msg=msg, type=type_)
+
+
+def problem_response(
+    request: Request,
+    status: int,
+    detail: str,
+    *,
+    errors: Sequence[FieldError] | None = None,
+    headers: Mapping[str, str] | None = None,
+) -> JSONResponse:
+    body = ProblemDetail(
+        title=_title(status), status=status, detail=detail, instance=request.url.path, errors=errors
+    ).model_dump(exclude_none=True)
+    return JSONResponse(body, status_code=status, media_type=PROBLEM_JSON, headers=dict(headers or {}))
+
+
+def _title(status: int) -> str:
+    try:
+        return HTTPStatus(status).phrase
+    except ValueError:
+        return "Error"
+
+
+def _dotted(loc: Sequence[str | int]) -> str:
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out
+
+
+_STATUS_DETAIL = {
+    404: "no such resource (or it belongs to another API key)",
+    405: "method not allowed on this resource",
+}
+
+
+def install(app: FastAPI) -> None:
+    @app.exception_handler(Problem)
+    async def _problem(request: Request, exc: Problem) -> JSONResponse:
+        return problem_response(request, exc.status, exc.detail, errors=exc.errors, headers=exc.headers)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        # Starlette's own 404 (unknown route), 405 (with its Allow header) and body-parse 400.
+        detail = exc.detail if isinstance(exc.detail, str) and exc.detail != _title(exc.status_code) else None
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:
+            headers["Allow"] = _allowed_methods(request)
+        return problem_response(
+            request, exc.status_code, detail or _STATUS_DETAIL.get(exc.status_code, _title(exc.status_code)), headers=headers
+        )
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = [_from_pydantic(e) for e in exc.errors()]
+        summary = "; ".join(f"{e.field}: {e.msg}" for e in errors[:3]) + (f" (and {len(errors) - 3} more)" if len(errors) > 3 else "")
+        return problem_response(request, 422, f"invalid request: {summary}", errors=errors)
+
+    @app.exception_handler(HarvestError)
+    async def _harvest(request: Request, exc: HarvestError) -> JSONResponse:
+        # The core's errors are about the input (a scenario, a bundle, an evaluation request).
+        return problem_response(request, 422, str(exc))
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return problem_response(request, 500, "internal error; it has been logged")
+
+
+def _allowed_methods(request: Request) -> str:
+    """Every method some route offers for this path (Starlette names only the first route's)."""
+    allowed = []
+    for method in ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"):
+        scope = {**request.scope, "method": method}
+        if any(route.matches(scope)[0] is Match.FULL for route in request.app.router.routes):
+            allowed.append(method)
+    return ", ".join(allowed)
+
+
+def _from_pydantic(error: Mapping[str, Any]) -> FieldError:
+    loc = [p if isinstance(p, int) else str(p) for p in error.get("loc", ())]
+    msg = str(error.get("msg", "invalid value")).removeprefix("Value error, ")
+    return field_error(loc, msg, str(error.get("type", "value_error")))
+
+
+# For the OpenAPI document: what every error response looks like.
+_PROBLEM_REF = {"$ref": "#/components/schemas/ProblemDetail"}
+
+
+def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    return {s: {"description": _title(s), "content": {PROBLEM_JSON: {"schema": _PROBLEM_REF}}} for s in statuses}
+
+
+def add_problem_schemas(doc: dict[str, Any]) -> None:
+    """Register ProblemDetail (referenced by problem_responses) in the document's components."""
+    schema = ProblemDetail.model_json_schema(ref_template="#/components/schemas/{model}")
+    components = doc.setdefault("components", {}).setdefault("schemas", {})
+    components.update(schema.pop("$defs", {}))
+    components["ProblemDetail"] = schema

@@ -1,0 +1,81 @@
+"""`create_app(settings)`: the harvest API. Building the app touches nothing; the database is
+opened (and migrated) when the app starts, so `create_app().openapi()` works anywhere."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.concurrency import run_in_threadpool
+from fastapi.routing import APIRoute
+
+from service import errors
+from service.body_limit import BodyLimitMiddleware
+from service.config import Settings
+from service.deps import Services
+from service.metrics import MetricsMiddleware, RequestMetrics
+from service.migrate import upgrade
+from service.routes import evaluations, health, policies, presets, scenarios
+
+API_VERSION = "1.0.0"  # of the HTTP interface; fixed here so the exported document is stable
+
+log = logging.getLogger("harvest.service")
+
+DESCRIPTION = """Robustness evaluation of multi-agent data-harvesting policies (SPEC §9).
+
+Every `/v1` call needs `Authorization: Bearer TOKEN` (from `harvest apikey create --name NAME`);
+a token sees only what was created with it. Errors are `application/problem+json` (RFC 9457)."""
+
+
+def _operation_id(route: APIRoute) -> str:
+    # Stable, readable operationIds (create_evaluation, ...) instead of path-derived ones.
+    return route.name
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+    request_metrics = RequestMetrics()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if settings.migrate_on_start:
+            await run_in_threadpool(upgrade, settings.database_url)
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+        services = Services.open(settings, request_metrics)
+        app.state.services = services
+        log.info("harvest API ready (database %s)", services.db.engine.url.render_as_string(hide_password=True))
+        try:
+            yield
+        finally:
+            services.db.dispose()
+
+    app = FastAPI(
+        title="harvest",
+        version=API_VERSION,
+        description=DESCRIPTION,
+        lifespan=lifespan,
+        generate_unique_id_function=_operation_id,
+    )
+    errors.install(app)
+    generate_openapi = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            errors.add_problem_schemas(generate_openapi())  # caches in app.openapi_schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+    for module in (health, presets, scenarios, policies, evaluations):
+        app.include_router(module.router)
+    # Outermost last: metrics time everything, including requests the body limit turns away.
+    app.add_middleware(
+        BodyLimitMiddleware,
+        json_limit=settings.max_json_bytes,
+        upload_limit=settings.max_upload_bytes,
+        upload_paths=("/v1/policies",),
+    )
+    app.add_middleware(MetricsMiddleware, metrics=request_metrics)
+    return app

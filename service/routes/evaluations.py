@@ -1,0 +1,172 @@
+"""/v1/evaluations (SPEC §9): submit (202 + Location), poll, list, cancel.
+
+A submission is checked here as far as it can be without running it (references, sizes, the
+policy against the scenario, attack names and epsilons, the gate) so that a bad request is a
+422 now rather than a failed job later; then it becomes a queued row in the job store."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from typing import Annotated
+
+from fastapi import APIRouter, Header, Query, Response
+
+from harvest_core.evaluate import check_request
+from harvest_core.scenario import PRESET_PREFIX, PRESETS, Scenario, scenario_sha256
+from service.deps import CurrentOwner, Services, ServicesDep
+from service.errors import Problem, field_error, problem_responses
+from service.routes.common import Cursor, Limit, check_cursor, not_found, well_formed
+from service.routes.policies import find_policy
+from service.routes.scenarios import check_limits, find_scenario
+from service.schemas import EvaluationCreate, EvaluationPublic, Page
+from workers.jobs import Job, JobPayload, JobStatus
+
+router = APIRouter(prefix="/v1/evaluations", tags=["evaluations"], responses=problem_responses(401, 422))
+
+IdempotencyKey = Annotated[
+    str | None,
+    Header(
+        alias="Idempotency-Key",
+        min_length=1,
+        max_length=255,
+        description="a retry with the same key and body returns the same job; another body is a 422",
+    ),
+]
+
+
+def _resolve_scenario(services: Services, owner: str, ref: str) -> tuple[Scenario, str]:
+    if ref.startswith(PRESET_PREFIX):
+        name = ref.removeprefix(PRESET_PREFIX)
+        if name not in PRESETS:
+            raise Problem(404, f"no preset {name[:64]!r}; known: {', '.join(sorted(PRESETS))}")
+        return PRESETS[name], ref
+    row = find_scenario(services, owner, ref)
+    if row is None:
+        raise not_found("scenario", ref)
+    return Scenario.model_validate(row.body), row.id
+
+
+def _check_request(body: EvaluationCreate, services: Services) -> None:
+    s = services.settings
+    errors = []
+    if body.episodes > s.max_episodes:
+        errors.append(field_error(["body", "episodes"], f"{body.episodes} is over this server's limit of {s.max_episodes}", "limit_exceeded"))
+    if len(body.epsilons) > s.max_epsilons:
+        errors.append(field_error(["body", "epsilons"], f"{len(body.epsilons)} epsilons is over this server's limit of {s.max_epsilons}", "limit_exceeded"))
+    errors += [
+        field_error(["body", "epsilons", i], f"{e} is over this server's limit of {s.max_epsilon}", "limit_exceeded")
+        for i, e in enumerate(body.epsilons)
+        if e > s.max_epsilon
+    ]
+    if errors:
+        raise Problem(422, "request over this server's limits: " + "; ".join(f"{e.field}: {e.msg}" for e in errors), errors=errors)
+    # Attack names, epsilons, per-attack settings and gate: EvaluationError -> 422.
+    check_request(body.attacks, body.epsilons, body.attack_settings, body.gate)
+
+
+def _request_sha256(body: EvaluationCreate) -> str:
+    canonical = json.dumps(body.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(canonical.encode()).hexdigest()
+
+
+def _job_headers(response: Response, job: Job, services: Services) -> None:
+    response.headers["Location"] = f"/v1/evaluations/{job.id}"
+    if not job.status.terminal:
+        response.headers["Retry-After"] = str(services.settings.poll_after_seconds)
+
+
+@router.post("", status_code=202, name="create_evaluation", response_model=EvaluationPublic, responses=problem_responses(404, 413))
+def create_evaluation(
+    body: EvaluationCreate,
+    owner: CurrentOwner,
+    services: ServicesDep,
+    response: Response,
+    idempotency_key: IdempotencyKey = None,
+) -> EvaluationPublic:
+    """Queue an evaluation; poll the Location it returns."""
+    _check_request(body, services)
+    scenario, scenario_ref = _resolve_scenario(services, owner, body.scenario)
+    check_limits(scenario, services.settings, ["body", "scenario"])
+    policy = find_policy(services, owner, body.policy)
+    if policy is None:
+        raise not_found("policy", body.policy)
+    services.bundle(policy.sha256).check_scenario(scenario)  # BundleError -> 422
+    payload = JobPayload(
+        scenario=scenario.model_dump(mode="json"),
+        scenario_ref=scenario_ref,
+        scenario_sha256=scenario_sha256(scenario),
+        policy_id=policy.id,
+        policy_sha256=policy.sha256,
+        attacks=body.attacks,
+        epsilons=body.epsilons,
+        episodes=body.episodes,
+        seed=body.seed,
+        gate=body.gate,
+        attack_settings=body.attack_settings,
+    )
+    digest = _request_sha256(body)
+    job, created = services.store.enqueue(
+        owner=owner,
+        payload=payload,
+        max_attempts=services.settings.max_attempts,
+        idempotency_key=idempotency_key,
+        request_sha256=digest,
+    )
+    if not created and job.request_sha256 != digest:
+        raise Problem(
+            422,
+            f"Idempotency-Key {idempotency_key!r} was used for another request body ({job.id}); use a new key for a new request",
+            errors=[field_error(["header", "Idempotency-Key"], "reused with a different body", "idempotency_conflict")],
+        )
+    _job_headers(response, job, services)
+    return EvaluationPublic.of(job)
+
+
+@router.get("", name="list_evaluations", response_model=Page[EvaluationPublic])
+def list_evaluations(
+    owner: CurrentOwner,
+    services: ServicesDep,
+    status: Annotated[JobStatus | None, Query(description="only jobs in this status")] = None,
+    policy: Annotated[str | None, Query(max_length=64, description="only jobs of this policy id")] = None,
+    limit: Limit = 50,
+    cursor: Cursor = None,
+) -> Page[EvaluationPublic]:
+    """This key's evaluations, newest first."""
+    before = check_cursor(cursor)
+    if policy is not None and not well_formed(policy):
+        return Page[EvaluationPublic](items=[], next_cursor=None)
+    jobs = services.store.list(owner, status=status, policy_id=policy, before=before, limit=limit + 1)
+    more = len(jobs) > limit
+    jobs = jobs[:limit]
+    return Page[EvaluationPublic](items=[EvaluationPublic.of(j) for j in jobs], next_cursor=jobs[-1].id if more else None)
+
+
+@router.get("/{evaluation_id}", name="get_evaluation", response_model=EvaluationPublic, responses=problem_responses(404))
+def get_evaluation(evaluation_id: str, owner: CurrentOwner, services: ServicesDep, response: Response) -> EvaluationPublic:
+    """The job: status, progress, and the report once it has succeeded."""
+    job = services.store.get(owner, evaluation_id) if well_formed(evaluation_id) else None
+    if job is None:
+        raise not_found("evaluation", evaluation_id)
+    if not job.status.terminal:
+        response.headers["Retry-After"] = str(services.settings.poll_after_seconds)
+    return EvaluationPublic.of(job)
+
+
+@router.post(
+    "/{evaluation_id}/cancel",
+    name="cancel_evaluation",
+    response_model=EvaluationPublic,
+    responses={202: {"description": "running: its worker has been asked to stop", "model": EvaluationPublic}, **problem_responses(404, 409)},
+)
+def cancel_evaluation(evaluation_id: str, owner: CurrentOwner, services: ServicesDep, response: Response) -> EvaluationPublic:
+    """Cancel: a queued job at once (200); a running one is stopped by its worker (202)."""
+    job = services.store.request_cancel(owner, evaluation_id) if well_formed(evaluation_id) else None
+    if job is None:
+        raise not_found("evaluation", evaluation_id)
+    if job.status in (JobStatus.SUCCEEDED, JobStatus.FAILED):
+        raise Problem(409, f"evaluation {job.id} has already {job.status.value}; there is nothing to cancel")
+    if job.status is JobStatus.RUNNING:
+        response.status_code = 202
+        _job_headers(response, job, services)
+    return EvaluationPublic.of(job)

@@ -1,0 +1,44 @@
+"""/healthz (the process answers), /readyz (the database answers; how many workers are alive),
+/metrics (Prometheus). Unauthenticated, outside /v1, and they reveal no one's data."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Response
+from sqlalchemy.exc import SQLAlchemyError
+
+from service import metrics
+from service.deps import ServicesDep
+from service.errors import Problem, problem_responses
+from service.schemas import Health, Readiness
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/healthz", name="healthz", response_model=Health)
+async def healthz() -> Health:
+    return Health(status="ok")
+
+
+@router.get("/readyz", name="readyz", response_model=Readiness, responses=problem_responses(503))
+def readyz(services: ServicesDep) -> Readiness:
+    try:
+        services.db.ping()
+        live = services.store.live_workers(within_seconds=services.settings.lease_seconds)
+    except SQLAlchemyError as exc:
+        raise Problem(503, f"database unreachable: {type(exc).__name__}") from None
+    return Readiness(status="ready", database="ok", live_workers=live)
+
+
+@router.get(
+    "/metrics",
+    name="metrics",
+    response_class=Response,
+    responses={200: {"content": {metrics.CONTENT_TYPE: {"schema": {"type": "string"}}}, "description": "Prometheus text format"}, **problem_responses(503)},
+)
+def prometheus_metrics(services: ServicesDep) -> Response:
+    try:
+        live = services.store.live_workers(within_seconds=services.settings.lease_seconds)
+        text = metrics.render(services.metrics, services.store, live)
+    except SQLAlchemyError as exc:
+        raise Problem(503, f"database unreachable: {type(exc).__name__}") from None
+    return Response(text, media_type=metrics.CONTENT_TYPE)

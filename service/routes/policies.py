@@ -1,0 +1,140 @@
+"""POST/GET /v1/policies: safetensors bundles, validated by harvest_core before they are
+accepted, stored content-addressed under HARVEST_DATA_DIR. Nothing uploaded is ever executed."""
+
+from __future__ import annotations
+
+import time
+
+from fastapi import APIRouter, Request, Response
+from fastapi.concurrency import run_in_threadpool
+from sqlalchemy import select
+from starlette.datastructures import UploadFile as StarletteUploadFile
+from starlette.formparsers import MultiPartException
+
+from harvest_core.bundle import PolicyManifest, read_bundle
+from service.db import session
+from service.deps import CurrentOwner, Services, ServicesDep
+from service.errors import Problem, field_error, problem_responses
+from service.models import PolicyRow
+from service.routes.common import Cursor, Limit, check_cursor, not_found, well_formed
+from service.schemas import Page, PolicyPublic, timestamp
+from workers.blobs import write_policy
+from workers.jobs import sortable_id
+
+router = APIRouter(prefix="/v1/policies", tags=["policies"], responses=problem_responses(401, 422))
+
+
+def _public(row: PolicyRow) -> PolicyPublic:
+    return PolicyPublic(
+        id=row.id,
+        sha256=row.sha256,
+        manifest=PolicyManifest.model_validate(row.manifest),
+        size_bytes=row.size_bytes,
+        filename=row.filename,
+        created_at=timestamp(row.created_at),
+    )
+
+
+def _accept(services: Services, owner: str, data: bytes, filename: str | None) -> PolicyRow:
+    """Validate (BundleError -> 422), store the blob, then the row: a row never names a blob
+    that is not on disk."""
+    bundle = read_bundle(data, max_bytes=services.settings.max_upload_bytes)
+    write_policy(services.settings.data_dir, bundle.sha256, data)
+    row = PolicyRow(
+        id=sortable_id("po_"),
+        owner=owner,
+        sha256=bundle.sha256,
+        size_bytes=len(data),
+        filename=_clean_filename(filename),
+        manifest=bundle.manifest.model_dump(mode="json"),
+        created_at=time.time(),
+    )
+    with session(services.db, write=True) as s:
+        s.add(row)
+    return row
+
+
+def _clean_filename(name: str | None) -> str | None:
+    if not name:
+        return None
+    name = "".join(ch for ch in name if ch.isprintable())[-255:]
+    return name or None
+
+
+# Declared by hand: the form is parsed in the handler, after the caller is authenticated, so
+# an anonymous client cannot make the server spool an upload.
+_MULTIPART = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["file"],
+                    "properties": {"file": {"type": "string", "format": "binary", "description": "a .safetensors bundle (SPEC §5)"}},
+                }
+            }
+        },
+    }
+}
+
+
+@router.post(
+    "",
+    status_code=201,
+    name="upload_policy",
+    response_model=PolicyPublic,
+    responses=problem_responses(400, 413, 415),
+    openapi_extra=_MULTIPART,
+)
+async def upload_policy(request: Request, owner: CurrentOwner, services: ServicesDep, response: Response) -> PolicyPublic:
+    """Upload a policy bundle (multipart/form-data, field `file`)."""
+    if not request.headers.get("content-type", "").lower().startswith("multipart/form-data"):
+        raise Problem(415, "send multipart/form-data with the bundle in the field `file`")
+    limit = services.settings.max_upload_bytes
+    try:
+        async with request.form(max_files=1, max_fields=8) as form:
+            upload = form.get("file")
+            if not isinstance(upload, StarletteUploadFile):
+                raise Problem(
+                    422,
+                    "the field `file` (a .safetensors bundle) is missing",
+                    errors=[field_error(["body", "file"], "Field required", "missing")],
+                )
+            data = await upload.read(limit + 1)
+            filename = upload.filename
+    except MultiPartException as exc:
+        raise Problem(400, f"malformed multipart body: {exc.message}") from None
+    if len(data) > limit:
+        raise Problem(413, f"policy file over the limit of {limit} bytes")
+    row = await run_in_threadpool(_accept, services, owner, data, filename)
+    response.headers["Location"] = f"/v1/policies/{row.id}"
+    return _public(row)
+
+
+@router.get("", name="list_policies", response_model=Page[PolicyPublic])
+def list_policies(owner: CurrentOwner, services: ServicesDep, limit: Limit = 50, cursor: Cursor = None) -> Page[PolicyPublic]:
+    """This key's policies, newest first."""
+    query = select(PolicyRow).where(PolicyRow.owner == owner)
+    if (before := check_cursor(cursor)) is not None:
+        query = query.where(PolicyRow.id < before)
+    with session(services.db) as s:
+        rows = list(s.scalars(query.order_by(PolicyRow.id.desc()).limit(limit + 1)))
+    more = len(rows) > limit
+    rows = rows[:limit]
+    return Page[PolicyPublic](items=[_public(r) for r in rows], next_cursor=rows[-1].id if more else None)
+
+
+@router.get("/{policy_id}", name="get_policy", response_model=PolicyPublic, responses=problem_responses(404))
+def get_policy(policy_id: str, owner: CurrentOwner, services: ServicesDep) -> PolicyPublic:
+    row = find_policy(services, owner, policy_id)
+    if row is None:
+        raise not_found("policy", policy_id)
+    return _public(row)
+
+
+def find_policy(services: Services, owner: str, policy_id: str) -> PolicyRow | None:
+    if not well_formed(policy_id):
+        return None
+    with session(services.db) as s:
+        return s.scalars(select(PolicyRow).where(PolicyRow.owner == owner, PolicyRow.id == policy_id)).first()

@@ -1,0 +1,83 @@
+"""POST/GET /v1/scenarios: scenarios validated by harvest_core, stored with their sha256."""
+
+from __future__ import annotations
+
+import time
+
+from fastapi import APIRouter, Response
+from sqlalchemy import select
+
+from harvest_core.scenario import Scenario, scenario_sha256
+from service.config import Settings
+from service.db import session
+from service.deps import CurrentOwner, ServicesDep
+from service.errors import Problem, field_error, problem_responses
+from service.models import ScenarioRow
+from service.routes.common import Cursor, Limit, check_cursor, not_found, well_formed
+from service.schemas import Page, ScenarioPublic, timestamp
+from workers.jobs import sortable_id
+
+router = APIRouter(prefix="/v1/scenarios", tags=["scenarios"], responses=problem_responses(401, 422))
+
+
+def check_limits(scenario: Scenario, settings: Settings, loc: list[str | int]) -> None:
+    """Size limits of this deployment (HARVEST_MAX_AGENTS, _TARGETS, _STEPS)."""
+    errors = []
+    for name, value, limit in (
+        ("agents", scenario.n_agents, settings.max_agents),
+        ("targets", scenario.n_targets, settings.max_targets),
+        ("max_steps", scenario.max_steps, settings.max_steps),
+    ):
+        if value > limit:
+            errors.append(field_error([*loc, name], f"{value} is over this server's limit of {limit}", "limit_exceeded"))
+    if errors:
+        raise Problem(422, "scenario too large: " + "; ".join(f"{e.field}: {e.msg}" for e in errors), errors=errors)
+
+
+def _public(row: ScenarioRow) -> ScenarioPublic:
+    return ScenarioPublic(id=row.id, sha256=row.sha256, scenario=Scenario.model_validate(row.body), created_at=timestamp(row.created_at))
+
+
+@router.post("", status_code=201, name="create_scenario", response_model=ScenarioPublic)
+def create_scenario(scenario: Scenario, owner: CurrentOwner, services: ServicesDep, response: Response) -> ScenarioPublic:
+    """Store a scenario (SPEC §1); the body is validated by harvest_core's Scenario model."""
+    check_limits(scenario, services.settings, ["body"])
+    row = ScenarioRow(
+        id=sortable_id("sc_"),
+        owner=owner,
+        sha256=scenario_sha256(scenario),
+        body=scenario.model_dump(mode="json"),
+        created_at=time.time(),
+    )
+    with session(services.db, write=True) as s:
+        s.add(row)
+    response.headers["Location"] = f"/v1/scenarios/{row.id}"
+    return _public(row)
+
+
+@router.get("", name="list_scenarios", response_model=Page[ScenarioPublic])
+def list_scenarios(owner: CurrentOwner, services: ServicesDep, limit: Limit = 50, cursor: Cursor = None) -> Page[ScenarioPublic]:
+    """This key's scenarios, newest first."""
+    query = select(ScenarioRow).where(ScenarioRow.owner == owner)
+    if (before := check_cursor(cursor)) is not None:
+        query = query.where(ScenarioRow.id < before)
+    with session(services.db) as s:
+        rows = list(s.scalars(query.order_by(ScenarioRow.id.desc()).limit(limit + 1)))
+    more = len(rows) > limit
+    rows = rows[:limit]
+    return Page[ScenarioPublic](items=[_public(r) for r in rows], next_cursor=rows[-1].id if more else None)
+
+
+@router.get("/{scenario_id}", name="get_scenario", response_model=ScenarioPublic, responses=problem_responses(404))
+def get_scenario(scenario_id: str, owner: CurrentOwner, services: ServicesDep) -> ScenarioPublic:
+    row = find_scenario(services, owner, scenario_id)
+    if row is None:
+        raise not_found("scenario", scenario_id)
+    return _public(row)
+
+
+def find_scenario(services: ServicesDep, owner: str, scenario_id: str) -> ScenarioRow | None:
+    if not well_formed(scenario_id):
+        return None
+    with session(services.db) as s:
+        return s.scalars(select(ScenarioRow).where(ScenarioRow.owner == owner, ScenarioRow.id == scenario_id)).first()

@@ -1,0 +1,149 @@
+"""Request and response bodies, one XCreate / XPublic pair per resource.
+
+Limits that depend on settings (max episodes...) are checked in the routes, not here, so that
+the OpenAPI document does not change with the environment it is exported in."""
+
+from __future__ import annotations
+
+import json
+import math
+from datetime import UTC, datetime
+from typing import Annotated, Any, Generic, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from harvest_core.bundle import PolicyManifest
+from harvest_core.scenario import Scenario
+from workers.jobs import Job, JobStatus
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+
+
+def timestamp(epoch: float | None) -> datetime | None:
+    return None if epoch is None else datetime.fromtimestamp(epoch, tz=UTC)
+
+
+def _strict_json(value: Any) -> Any:
+    # Python's json reads 1e999 as inf; it must not reach a report or PostgreSQL's json type.
+    if value is not None:
+        try:
+            json.dumps(value, allow_nan=False)
+        except ValueError:
+            raise ValueError("numbers must be finite") from None
+    return value
+
+
+class ScenarioPublic(BaseModel):
+    id: str
+    sha256: str = Field(description="sha256 of the scenario's canonical JSON (SPEC §7)")
+    scenario: Scenario
+    created_at: datetime
+
+
+class PresetPublic(BaseModel):
+    name: str
+    ref: str = Field(description="what to put in an evaluation's `scenario`: preset:NAME")
+    sha256: str
+    scenario: Scenario
+
+
+class PolicyPublic(BaseModel):
+    id: str
+    sha256: str = Field(description="sha256 of the uploaded file's bytes")
+    manifest: PolicyManifest
+    size_bytes: int
+    filename: str | None
+    created_at: datetime
+
+
+class EvaluationCreate(BaseModel):
+    """SPEC §9: the conditions are nominal plus every attack at every epsilon."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    scenario: str = Field(max_length=200, description="a scenario id, or preset:NAME")
+    policy: str = Field(max_length=200, description="a policy id")
+    attacks: list[str] = Field(default_factory=list, max_length=16)
+    epsilons: list[Annotated[float, Field(ge=0, allow_inf_nan=False)]] = Field(default_factory=list, max_length=256)
+    episodes: int = Field(default=100, ge=1)
+    seed: int = Field(default=0, ge=0, le=2**63 - 1)
+    gate: dict[str, Any] | None = None
+    attack_settings: dict[str, dict[str, Any]] | None = Field(
+        default=None, description="per attack name, that attack's settings (see its documentation)"
+    )
+
+    _finite = field_validator("gate", "attack_settings")(_strict_json)
+
+    @field_validator("attacks")
+    @classmethod
+    def _short_names(cls, names: list[str]) -> list[str]:
+        if any(len(n) > 64 for n in names):
+            raise ValueError("attack names are at most 64 characters")
+        return names
+
+
+class EvaluationPublic(BaseModel):
+    id: str
+    status: JobStatus
+    progress: float = Field(ge=0, le=1)
+    result: dict[str, Any] | None = Field(description="the SPEC §7 report once succeeded")
+    error: str | None = Field(description="why it failed, or why the last attempt did")
+    scenario: str
+    scenario_sha256: str
+    policy: str
+    policy_sha256: str
+    attacks: list[str]
+    epsilons: list[float]
+    episodes: int
+    seed: int
+    gate: dict[str, Any] | None
+    attempts: int
+    max_attempts: int
+    cancel_requested: bool
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+
+    @classmethod
+    def of(cls, job: Job) -> EvaluationPublic:
+        p = job.payload
+        return cls(
+            id=job.id,
+            status=job.status,
+            progress=min(1.0, max(0.0, job.progress)) if math.isfinite(job.progress) else 0.0,
+            result=job.result,
+            error=job.error,
+            scenario=p.scenario_ref,
+            scenario_sha256=p.scenario_sha256,
+            policy=p.policy_id,
+            policy_sha256=p.policy_sha256,
+            attacks=p.attacks,
+            epsilons=p.epsilons,
+            episodes=p.episodes,
+            seed=p.seed,
+            gate=p.gate,
+            attempts=job.attempts,
+            max_attempts=job.max_attempts,
+            cancel_requested=job.cancel_requested,
+            created_at=timestamp(job.created_at),
+            started_at=timestamp(job.started_at),
+            finished_at=timestamp(job.finished_at),
+        )
+
+
+T = TypeVar("T")
+
+
+class Page(BaseModel, Generic[T]):
+    items: list[T]
+    next_cursor: str | None = Field(description="pass as `cursor` for the next page; null on the last")
+
+
+class Health(BaseModel):
+    status: str
+
+
+class Readiness(BaseModel):
+    status: str
+    database: str
+    live_workers: int = Field(description="workers whose heartbeat is recent (within one lease)")

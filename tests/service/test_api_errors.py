@@ -1,0 +1,73 @@
+"""Errors are RFC 9457 problem documents, whatever produced them; limits give clear 4xx."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from api_helpers import TestClient, assert_problem, bearer, make_settings, upload
+
+from service.auth import create_key
+from service.main import create_app
+from workers.db import Database
+
+
+def test_unknown_route_and_method(client: Any) -> None:
+    assert assert_problem(client.get("/nowhere"), 404)["instance"] == "/nowhere"
+    assert_problem(client.get("/v1/nothing/here"), 404)
+    response = client.delete("/v1/evaluations")
+    assert_problem(response, 405)
+    assert set(response.headers["allow"].replace(" ", "").split(",")) == {"GET", "POST"}
+
+
+def test_malformed_json(client: Any, token: str) -> None:
+    response = client.post("/v1/scenarios", content=b'{"name": ', headers=bearer(token) | {"Content-Type": "application/json"})
+    body = assert_problem(response, 422)
+    assert body["errors"][0]["type"] == "json_invalid"
+    assert_problem(client.post("/v1/scenarios", content=b"[1, 2]", headers=bearer(token) | {"Content-Type": "application/json"}), 422)
+    assert_problem(client.post("/v1/evaluations", content=b"", headers=bearer(token) | {"Content-Type": "application/json"}), 422)
+
+
+@pytest.fixture
+def small_limits(tmp_path: Path) -> Iterator[tuple[TestClient, str]]:
+    settings = make_settings(tmp_path, max_upload_bytes=20_000, max_json_bytes=2_000)
+    with TestClient(create_app(settings)) as client:
+        yield client, create_key(Database(settings.database_url), "x")[1]
+
+
+def test_oversized_upload_is_413(small_limits: tuple[TestClient, str], tmp_path: Path, policy_bytes: bytes) -> None:
+    client, token = small_limits
+    assert len(policy_bytes) > 20_000
+    body = assert_problem(upload(client, token, policy_bytes), 413)
+    assert "20000" in body["detail"]
+    # Far over the limit: refused on its Content-Length, before the body is read.
+    assert_problem(upload(client, token, os.urandom(200_000)), 413)
+    assert not (tmp_path / "data" / "policies").exists()
+
+
+def test_oversized_json_is_413_with_or_without_content_length(small_limits: tuple[TestClient, str]) -> None:
+    client, token = small_limits
+    big = b'{"name": "' + b"x" * 5_000 + b'"}'
+    headers = bearer(token) | {"Content-Type": "application/json"}
+    assert_problem(client.post("/v1/scenarios", content=big, headers=headers), 413)
+
+    def chunks() -> Iterator[bytes]:  # chunked transfer: no Content-Length to check up front
+        for i in range(0, len(big), 500):
+            yield big[i : i + 500]
+
+    assert_problem(client.post("/v1/scenarios", content=chunks(), headers=headers), 413)
+
+
+def test_an_unexpected_error_is_a_problem_too(client: Any, token: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    from service.routes import presets
+
+    def boom(name: str) -> None:
+        raise RuntimeError("bug")
+
+    monkeypatch.setattr(presets, "_public", boom)
+    raising = TestClient(client.app, raise_server_exceptions=False)
+    body = assert_problem(raising.get("/v1/presets", headers=bearer(token)), 500)
+    assert "bug" not in body["detail"]  # internals stay in the log

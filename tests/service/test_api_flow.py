@@ -1,0 +1,133 @@
+"""A job's whole path in one process: submit through the API, a worker runs harvest_core's
+evaluate, the API returns the report, which is the command line's report, bit for bit."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from api_helpers import TestClient, bearer, make_settings, scenario_json, upload
+
+from service.auth import create_key
+from service.config import Settings
+from service.main import create_app
+from workers.config import WorkerSettings
+from workers.db import Database
+from workers.store import JobStore
+from workers.worker import Worker
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def flow_settings(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Settings]:
+    if request.param == "sqlite":
+        yield make_settings(tmp_path)
+    else:
+        from pg_schema import postgres_schema_url
+
+        for url in postgres_schema_url():
+            yield make_settings(tmp_path, database_url=url)
+
+
+@pytest.fixture
+def one_thread() -> Iterator[None]:
+    """What every worker process does (and the CLI): multi-threaded reductions may round
+    differently, and the report must be the same bits wherever it is computed."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture
+def stack(one_thread: None, flow_settings: Settings) -> Iterator[tuple[TestClient, str, Worker]]:
+    with TestClient(create_app(flow_settings)) as client:
+        db = Database(flow_settings.database_url)
+        token = create_key(db, "flow")[1]
+        worker_settings = WorkerSettings(database_url=flow_settings.database_url, data_dir=flow_settings.data_dir, lease_seconds=5, poll_seconds=0.05)
+        yield client, token, Worker(JobStore(db), worker_settings)
+        db.dispose()
+
+
+def _cli_report(tmp_path: Path, policy: bytes, *args: str) -> dict[str, Any]:
+    path = tmp_path / "cli-policy.safetensors"
+    path.write_bytes(policy)
+    out = subprocess.run(
+        [sys.executable, "-m", "harvest_cli.main", "evaluate", "--policy", str(path), "--quiet", *args],
+        cwd=REPO, capture_output=True, text=True, timeout=300, check=True,
+    )
+    return json.loads(out.stdout)
+
+
+def test_api_report_equals_cli_report(stack: tuple[TestClient, str, Worker], policy_bytes: bytes, tmp_path: Path) -> None:
+    client, token, worker = stack
+    scenario_id = client.post("/v1/scenarios", json=scenario_json(), headers=bearer(token)).json()["id"]
+    policy_id = upload(client, token, policy_bytes).json()["id"]
+    request = {"scenario": scenario_id, "policy": policy_id, "attacks": ["uniform"], "epsilons": [0.05], "episodes": 6, "seed": 3}
+    job = client.post("/v1/evaluations", json=request, headers=bearer(token)).json()
+    assert worker.run_once()
+    done = client.get(f"/v1/evaluations/{job['id']}", headers=bearer(token)).json()
+    assert done["status"] == "succeeded", done["error"]
+    assert done["progress"] == 1.0 and done["attempts"] == 1 and done["error"] is None
+    report = done["result"]
+    assert [(c["attack"], c["epsilon"]) for c in report["conditions"]] == [("none", 0.0), ("uniform", 0.05)]
+    assert report["policy_sha256"] == done["policy_sha256"] and report["scenario_sha256"] == done["scenario_sha256"]
+    cli = _cli_report(tmp_path, policy_bytes, "--scenario", "preset:paper-4-targets", "--attack", "uniform", "--epsilon", "0.05", "--episodes", "6", "--seed", "3")
+    assert report == cli
+
+
+def test_cancel_stops_a_real_evaluation(stack: tuple[TestClient, str, Worker], policy_bytes: bytes) -> None:
+    client, token, worker = stack
+    policy_id = upload(client, token, policy_bytes).json()["id"]
+    request = {"scenario": "preset:paper-4-targets", "policy": policy_id, "attacks": ["uniform"], "epsilons": [0.01, 0.02, 0.03, 0.04, 0.05], "episodes": 2000}
+    job_id = client.post("/v1/evaluations", json=request, headers=bearer(token)).json()["id"]
+    thread = threading.Thread(target=worker.run_once)
+    thread.start()
+    deadline = time.monotonic() + 60
+    while client.get(f"/v1/evaluations/{job_id}", headers=bearer(token)).json()["progress"] <= 0:
+        assert time.monotonic() < deadline, "the evaluation never reported progress"
+        time.sleep(0.1)
+    response = client.post(f"/v1/evaluations/{job_id}/cancel", headers=bearer(token))
+    assert response.status_code == 202
+    t0 = time.monotonic()
+    thread.join(timeout=60)
+    assert not thread.is_alive()
+    final = client.get(f"/v1/evaluations/{job_id}", headers=bearer(token)).json()
+    assert final["status"] == "cancelled" and final["result"] is None and final["progress"] < 1
+    assert time.monotonic() - t0 < 15
+
+
+def test_bad_attack_settings_are_refused_at_submission(stack: tuple[TestClient, str, Worker], policy_bytes: bytes) -> None:
+    client, token, _ = stack
+    policy_id = upload(client, token, policy_bytes).json()["id"]
+    request = {"scenario": "preset:paper-4-targets", "policy": policy_id, "attacks": ["uniform"], "epsilons": [0.05],
+               "episodes": 2, "attack_settings": {"uniform": {"no_such_setting": 1}}}
+    response = client.post("/v1/evaluations", json=request, headers=bearer(token))
+    assert response.status_code == 422
+    assert response.headers["content-type"].startswith("application/problem+json")
+    assert "no_such_setting" in response.json()["detail"]
+
+
+def test_a_job_failing_in_the_core_reports_its_message(stack: tuple[TestClient, str, Worker], policy_bytes: bytes) -> None:
+    client, token, worker = stack
+    policy_id = upload(client, token, policy_bytes).json()["id"]
+    # KL needs the bundle's log_std, which only the attack sees when it is built: accepted,
+    # then the job fails, once, with the core's message.
+    request = {"scenario": "preset:paper-4-targets", "policy": policy_id, "attacks": ["pgd"], "epsilons": [0.05],
+               "episodes": 2, "attack_settings": {"pgd": {"divergence": "kl"}}}
+    response = client.post("/v1/evaluations", json=request, headers=bearer(token))
+    assert response.status_code == 202
+    worker.run_once()
+    failed = client.get(f"/v1/evaluations/{response.json()['id']}", headers=bearer(token)).json()
+    assert failed["status"] == "failed" and failed["attempts"] == 1
+    assert "log_std" in failed["error"]

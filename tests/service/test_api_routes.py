@@ -1,0 +1,275 @@
+"""Each route: success, 401 without a valid token, 404 across owners, 4xx problem+json."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+from api_helpers import assert_problem, bearer, scenario_json, upload
+
+from workers.blobs import policy_path
+from workers.db import Database
+from workers.jobs import JobStatus
+from workers.store import JobStore
+
+V1_ROUTES = [
+    ("GET", "/v1/presets"),
+    ("GET", "/v1/presets/paper-4-targets"),
+    ("POST", "/v1/scenarios"),
+    ("GET", "/v1/scenarios"),
+    ("GET", "/v1/scenarios/sc_000000000000000000000000"),
+    ("POST", "/v1/policies"),
+    ("GET", "/v1/policies"),
+    ("GET", "/v1/policies/po_000000000000000000000000"),
+    ("POST", "/v1/evaluations"),
+    ("GET", "/v1/evaluations"),
+    ("GET", "/v1/evaluations/ev_000000000000000000000000"),
+    ("POST", "/v1/evaluations/ev_000000000000000000000000/cancel"),
+]
+
+
+@pytest.mark.parametrize(("method", "path"), V1_ROUTES)
+@pytest.mark.parametrize("auth", [None, "Bearer hvst_not-a-real-token", "Basic dXNlcjpwYXNz", "Bearer"])
+def test_every_v1_route_needs_a_valid_token(client: Any, method: str, path: str, auth: str | None) -> None:
+    headers = {} if auth is None else {"Authorization": auth}
+    response = client.request(method, path, headers=headers)
+    assert_problem(response, 401)
+    assert response.headers["www-authenticate"].startswith("Bearer")
+
+
+def test_a_revoked_key_stops_working_within_the_cache_time(tmp_path: Any) -> None:
+    import time
+
+    from api_helpers import TestClient, make_settings
+
+    from service.auth import create_key, revoke_key
+    from service.main import create_app
+
+    settings = make_settings(tmp_path, auth_cache_seconds=0.5)
+    with TestClient(create_app(settings)) as client:
+        db = Database(settings.database_url)
+        key, token = create_key(db, "soon revoked")
+        assert client.get("/v1/presets", headers=bearer(token)).status_code == 200  # now cached
+        assert revoke_key(db, key.id)
+        time.sleep(0.6)
+        response = client.get("/v1/presets", headers=bearer(token))
+        assert_problem(response, 401)
+        assert 'error="invalid_token"' in response.headers["www-authenticate"]
+        db.dispose()
+
+
+def test_health_ready_metrics(client: Any) -> None:
+    assert client.get("/healthz").json() == {"status": "ok"}
+    assert client.get("/readyz").json() == {"status": "ready", "database": "ok", "live_workers": 0}
+    text = client.get("/metrics").text
+    assert 'harvest_jobs{status="queued"} 0' in text
+    assert 'harvest_http_request_duration_seconds_count{method="GET",route="/readyz",status="200"} 1' in text
+
+
+def test_presets(client: Any, token: str) -> None:
+    listed = client.get("/v1/presets", headers=bearer(token)).json()
+    assert [p["name"] for p in listed] == ["paper-4-targets", "paper-5-targets"]
+    one = client.get("/v1/presets/paper-5-targets", headers=bearer(token)).json()
+    assert one["ref"] == "preset:paper-5-targets" and len(one["scenario"]["targets"]) == 5
+    assert "paper-4-targets" in assert_problem(client.get("/v1/presets/nope", headers=bearer(token)), 404)["detail"]
+
+
+def test_scenarios_create_get_list(client: Any, token: str, other_token: str) -> None:
+    from harvest_core.scenario import PRESETS, scenario_sha256
+
+    created = client.post("/v1/scenarios", json=scenario_json(), headers=bearer(token))
+    assert created.status_code == 201
+    body = created.json()
+    assert created.headers["location"] == f"/v1/scenarios/{body['id']}"
+    assert body["sha256"] == scenario_sha256(PRESETS["paper-4-targets"])
+    assert body["scenario"] == scenario_json()
+    assert client.get(f"/v1/scenarios/{body['id']}", headers=bearer(token)).json() == body
+    assert_problem(client.get(f"/v1/scenarios/{body['id']}", headers=bearer(other_token)), 404)
+    assert_problem(client.get("/v1/scenarios/../etc/passwd", headers=bearer(token)), 404)
+    assert client.get("/v1/scenarios", headers=bearer(other_token)).json() == {"items": [], "next_cursor": None}
+    second = client.post("/v1/scenarios", json=scenario_json("paper-5-targets"), headers=bearer(token)).json()
+    page1 = client.get("/v1/scenarios?limit=1", headers=bearer(token)).json()
+    assert [s["id"] for s in page1["items"]] == [second["id"]] and page1["next_cursor"]
+    page2 = client.get(f"/v1/scenarios?limit=1&cursor={page1['next_cursor']}", headers=bearer(token)).json()
+    assert [s["id"] for s in page2["items"]] == [body["id"]] and page2["next_cursor"] is None
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        ({"height": 0}, "body.height"),
+        ({"targets": [{"position": [1, 1], "data": 1, "bandwidth": -1, "k": 1}]}, "body.targets[0].bandwidth"),
+        ({"max_steps": 2.5}, "body.max_steps"),
+        ({"agents": []}, "body.agents"),
+        ({"colour": "red"}, "body.colour"),
+    ],
+)
+def test_invalid_scenarios_name_the_field(client: Any, token: str, change: dict[str, Any], field: str) -> None:
+    body = assert_problem(client.post("/v1/scenarios", json=scenario_json() | change, headers=bearer(token)), 422)
+    assert field in [e["field"] for e in body["errors"]]
+    assert field in body["detail"]
+
+
+def test_scenario_limits(tmp_path: Any) -> None:
+    from api_helpers import TestClient, make_settings
+
+    from service.auth import create_key
+    from service.main import create_app
+
+    settings = make_settings(tmp_path, max_agents=2, max_steps=50)
+    with TestClient(create_app(settings)) as client:
+        token = create_key(Database(settings.database_url), "x")[1]
+        body = assert_problem(client.post("/v1/scenarios", json=scenario_json(), headers=bearer(token)), 422)
+        assert {e["field"] for e in body["errors"]} == {"body.agents", "body.max_steps"}
+
+
+def test_policies_upload_get_list(client: Any, token: str, other_token: str, policy_bytes: bytes, settings: Any) -> None:
+    import hashlib
+
+    response = upload(client, token, policy_bytes)
+    assert response.status_code == 201, response.text
+    body = response.json()
+    sha = hashlib.sha256(policy_bytes).hexdigest()
+    assert body["sha256"] == sha and body["size_bytes"] == len(policy_bytes) and body["filename"] == "p.safetensors"
+    assert body["manifest"] == {"format_version": 1, "n_agents": 3, "n_targets": 4, "hidden": [64, 64], "activation": "tanh", "action_head": "polar_clip"}
+    assert policy_path(settings.data_dir, sha).read_bytes() == policy_bytes  # content-addressed
+    assert response.headers["location"] == f"/v1/policies/{body['id']}"
+    assert client.get(f"/v1/policies/{body['id']}", headers=bearer(token)).json() == body
+    assert_problem(client.get(f"/v1/policies/{body['id']}", headers=bearer(other_token)), 404)
+    assert [p["id"] for p in client.get("/v1/policies", headers=bearer(token)).json()["items"]] == [body["id"]]
+    assert client.get("/v1/policies", headers=bearer(other_token)).json()["items"] == []
+
+
+def test_invalid_policies_are_refused(client: Any, token: str, policy_bytes: bytes, settings: Any) -> None:
+    assert "safetensors" in assert_problem(upload(client, token, b"\x00" * 64), 422)["detail"]
+    # A valid container with a broken tensor: flip the last bytes into NaNs.
+    broken = policy_bytes[:-4] + b"\xff\xff\xff\x7f"
+    assert_problem(upload(client, token, broken), 422)
+    missing = client.post("/v1/policies", files={"other": ("x", b"abc")}, headers=bearer(token))
+    assert assert_problem(missing, 422)["errors"][0]["field"] == "body.file"
+    assert_problem(client.post("/v1/policies", json={"file": "x"}, headers=bearer(token)), 415)
+    bad_multipart = client.post(
+        "/v1/policies", content=b"--zz\r\nbroken", headers={**bearer(token), "Content-Type": "multipart/form-data; boundary=zz"}
+    )
+    assert bad_multipart.status_code in (400, 422)
+    assert_problem(bad_multipart, bad_multipart.status_code)
+    assert not (settings.data_dir / "policies").exists()  # nothing stored for refused uploads
+
+
+def _submit(client: Any, token: str, body: dict[str, Any], key: str | None = None) -> Any:
+    headers = bearer(token) | ({"Idempotency-Key": key} if key else {})
+    return client.post("/v1/evaluations", json=body, headers=headers)
+
+
+@pytest.fixture
+def policy_id(client: Any, token: str, policy_bytes: bytes) -> str:
+    return upload(client, token, policy_bytes).json()["id"]
+
+
+def test_evaluation_submit_get_list(client: Any, token: str, other_token: str, policy_id: str) -> None:
+    scenario_id = client.post("/v1/scenarios", json=scenario_json(), headers=bearer(token)).json()["id"]
+    request = {"scenario": scenario_id, "policy": policy_id, "attacks": ["uniform"], "epsilons": [0.025, 0.05], "episodes": 3, "seed": 4}
+    response = _submit(client, token, request)
+    assert response.status_code == 202
+    job = response.json()
+    assert response.headers["location"] == f"/v1/evaluations/{job['id']}"
+    assert response.headers["retry-after"] == "1"
+    assert job["status"] == "queued" and job["progress"] == 0 and job["result"] is None
+    assert (job["scenario"], job["policy"], job["attacks"], job["epsilons"], job["episodes"], job["seed"]) == (
+        scenario_id, policy_id, ["uniform"], [0.025, 0.05], 3, 4,
+    )
+    got = client.get(f"/v1/evaluations/{job['id']}", headers=bearer(token))
+    assert got.json() == job and got.headers["retry-after"] == "1"
+    assert_problem(client.get(f"/v1/evaluations/{job['id']}", headers=bearer(other_token)), 404)
+    preset = _submit(client, token, {"scenario": "preset:paper-4-targets", "policy": policy_id}).json()
+    listed = client.get("/v1/evaluations", headers=bearer(token)).json()
+    assert [j["id"] for j in listed["items"]] == [preset["id"], job["id"]]
+    assert client.get("/v1/evaluations", headers=bearer(other_token)).json()["items"] == []
+    by_policy = client.get(f"/v1/evaluations?policy={policy_id}&status=queued&limit=1", headers=bearer(token)).json()
+    assert [j["id"] for j in by_policy["items"]] == [preset["id"]] and by_policy["next_cursor"] == preset["id"]
+    rest = client.get(f"/v1/evaluations?policy={policy_id}&cursor={by_policy['next_cursor']}", headers=bearer(token)).json()
+    assert [j["id"] for j in rest["items"]] == [job["id"]]
+    assert client.get("/v1/evaluations?status=failed", headers=bearer(token)).json()["items"] == []
+    assert_problem(client.get("/v1/evaluations?status=bogus", headers=bearer(token)), 422)
+    assert_problem(client.get("/v1/evaluations?cursor=nope", headers=bearer(token)), 422)
+    assert_problem(client.get("/v1/evaluations?limit=0", headers=bearer(token)), 422)
+
+
+def test_evaluation_references_are_per_owner(client: Any, token: str, other_token: str, policy_id: str) -> None:
+    assert "policy" in assert_problem(_submit(client, other_token, {"scenario": "preset:paper-4-targets", "policy": policy_id}), 404)["detail"]
+    scenario_id = client.post("/v1/scenarios", json=scenario_json(), headers=bearer(token)).json()["id"]
+    assert_problem(_submit(client, other_token, {"scenario": scenario_id, "policy": policy_id}), 404)
+    assert_problem(_submit(client, token, {"scenario": "preset:nope", "policy": policy_id}), 404)
+    assert_problem(_submit(client, token, {"scenario": "sc_0", "policy": policy_id}), 404)
+
+
+@pytest.mark.parametrize(
+    ("change", "words"),
+    [
+        ({"attacks": ["telepathy"]}, "unknown attack"),
+        ({"attacks": ["uniform"]}, "epsilon"),
+        ({"scenario": "preset:paper-5-targets"}, "agents"),
+        ({"episodes": 0}, "body.episodes"),
+        ({"episodes": 10**6}, "limit"),
+        ({"epsilons": [5.0]}, "limit"),
+        ({"epsilons": [-0.1]}, "body.epsilons[0]"),
+        ({"seed": -1}, "body.seed"),
+        ({"gate": {"nonsense": 1}}, "gate"),
+        ({"surprise": True}, "body.surprise"),
+        ({"policy": None}, "body.policy"),
+    ],
+)
+def test_evaluation_bad_requests(client: Any, token: str, policy_id: str, change: dict[str, Any], words: str) -> None:
+    body = {"scenario": "preset:paper-4-targets", "policy": policy_id} | change
+    assert words in assert_problem(_submit(client, token, body), 422)["detail"]
+
+
+def test_non_finite_numbers_are_refused(client: Any, token: str, policy_id: str) -> None:
+    raw = '{"scenario": "preset:paper-4-targets", "policy": "POLICY", "epsilons": [1e999]}'.replace("POLICY", policy_id)
+    response = client.post("/v1/evaluations", content=raw, headers=bearer(token) | {"Content-Type": "application/json"})
+    assert_problem(response, 422)
+    raw = '{"scenario": "preset:paper-4-targets", "policy": "POLICY", "gate": {"x": NaN}}'.replace("POLICY", policy_id)
+    response = client.post("/v1/evaluations", content=raw, headers=bearer(token) | {"Content-Type": "application/json"})
+    assert_problem(response, 422)
+
+
+def test_idempotency_key(client: Any, token: str, other_token: str, policy_id: str, policy_bytes: bytes) -> None:
+    body = {"scenario": "preset:paper-4-targets", "policy": policy_id, "episodes": 5}
+    first = _submit(client, token, body, key="retry-1")
+    again = _submit(client, token, dict(reversed(list(body.items()))), key="retry-1")  # same body, other key order
+    assert first.status_code == again.status_code == 202
+    assert again.json()["id"] == first.json()["id"]
+    defaults_spelled_out = _submit(client, token, body | {"seed": 0, "attacks": []}, key="retry-1")
+    assert defaults_spelled_out.json()["id"] == first.json()["id"]
+    conflict = assert_problem(_submit(client, token, body | {"episodes": 6}, key="retry-1"), 422)
+    assert "Idempotency-Key" in conflict["detail"]
+    theirs = upload(client, other_token, policy_bytes).json()["id"]
+    other = _submit(client, other_token, body | {"policy": theirs}, key="retry-1")
+    assert other.status_code == 202 and other.json()["id"] != first.json()["id"]
+    assert _submit(client, token, body, key="retry-2").json()["id"] != first.json()["id"]
+    assert len(client.get("/v1/evaluations", headers=bearer(token)).json()["items"]) == 2
+    assert_problem(_submit(client, token, body, key="k" * 300), 422)
+
+
+def test_cancel(client: Any, token: str, other_token: str, policy_id: str, db: Database) -> None:
+    body = {"scenario": "preset:paper-4-targets", "policy": policy_id}
+    queued = _submit(client, token, body).json()
+    assert_problem(client.post(f"/v1/evaluations/{queued['id']}/cancel", headers=bearer(other_token)), 404)
+    cancelled = client.post(f"/v1/evaluations/{queued['id']}/cancel", headers=bearer(token))
+    assert cancelled.status_code == 200 and cancelled.json()["status"] == "cancelled"
+    assert "retry-after" not in cancelled.headers
+    assert client.post(f"/v1/evaluations/{queued['id']}/cancel", headers=bearer(token)).status_code == 200
+    running = _submit(client, token, body).json()
+    store = JobStore(db)
+    claim = store.claim("w", 30)
+    assert claim.job.id == running["id"]
+    pending = client.post(f"/v1/evaluations/{running['id']}/cancel", headers=bearer(token))
+    assert pending.status_code == 202 and pending.json()["cancel_requested"] and pending.json()["status"] == "running"
+    store.finish(running["id"], claim.lease_token, JobStatus.CANCELLED)
+    done = _submit(client, token, body).json()
+    claim = store.claim("w", 30)
+    store.finish(done["id"], claim.lease_token, JobStatus.SUCCEEDED, result={"ok": True})
+    finished = client.get(f"/v1/evaluations/{done['id']}", headers=bearer(token))
+    assert finished.json()["result"] == {"ok": True} and "retry-after" not in finished.headers
+    assert "already succeeded" in assert_problem(client.post(f"/v1/evaluations/{done['id']}/cancel", headers=bearer(token)), 409)["detail"]
+    assert_problem(client.post("/v1/evaluations/ev_nope/cancel", headers=bearer(token)), 404)

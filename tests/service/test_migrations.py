@@ -1,0 +1,52 @@
+"""The migrations create exactly the models' schema, on SQLite and PostgreSQL, also when several
+processes start at once."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from alembic import command
+from alembic.autogenerate import compare_metadata
+from alembic.runtime.migration import MigrationContext
+
+from service.migrate import alembic_config, current_revision, head_revision, upgrade
+from service.models import Base
+from workers.db import Database
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def empty_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
+    if request.param == "sqlite":
+        yield f"sqlite:///{tmp_path / 'state' / 'm.db'}"  # a folder that does not exist yet
+    else:
+        from pg_schema import postgres_schema_url
+
+        yield from postgres_schema_url()
+
+
+def test_migrations_match_the_models(empty_url: str) -> None:
+    upgrade(empty_url)
+    db = Database(empty_url)
+    with db.engine.connect() as conn:
+        diff = compare_metadata(MigrationContext.configure(conn, opts={"compare_type": True}), Base.metadata)
+    assert diff == []
+    assert current_revision(db) == head_revision()
+    command.downgrade(alembic_config(empty_url), "base")
+    assert current_revision(db) is None
+    db.dispose()
+
+
+def test_concurrent_upgrades(empty_url: str) -> None:
+    code = f"from service.migrate import upgrade; upgrade({empty_url!r})"
+    procs = [subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stderr=subprocess.PIPE) for _ in range(4)]
+    errors = [p.communicate(timeout=120)[1].decode() for p in procs]
+    assert [p.returncode for p in procs] == [0] * 4, errors
+    db = Database(empty_url)
+    assert current_revision(db) == head_revision()
+    db.dispose()

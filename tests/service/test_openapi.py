@@ -1,0 +1,62 @@
+"""The committed OpenAPI document is the app's; operationIds are stable; building the app
+touches nothing."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from service import export_openapi
+from service.main import create_app
+
+REPO = Path(__file__).resolve().parents[2]
+
+OPERATIONS = {
+    "healthz", "readyz", "metrics", "list_presets", "get_preset", "create_scenario", "list_scenarios",
+    "get_scenario", "upload_policy", "list_policies", "get_policy", "create_evaluation", "list_evaluations",
+    "get_evaluation", "cancel_evaluation",
+}
+
+
+def test_committed_document_matches_the_app() -> None:
+    committed = json.loads((REPO / "openapi" / "openapi.json").read_text())
+    assert committed == create_app().openapi(), "openapi/openapi.json has drifted: run `python -m service.export_openapi`"
+
+
+def test_operation_ids_are_the_route_names() -> None:
+    doc = create_app().openapi()
+    ids = [op["operationId"] for path in doc["paths"].values() for op in path.values()]
+    assert sorted(ids) == sorted(OPERATIONS)
+
+
+def test_errors_are_documented_as_problems() -> None:
+    doc = create_app().openapi()
+    for path, item in doc["paths"].items():
+        for method, op in item.items():
+            for status, response in op["responses"].items():
+                if status.startswith(("4", "5")):
+                    assert list(response["content"]) == ["application/problem+json"], (method, path, status)
+            if path.startswith("/v1"):
+                assert op.get("security") == [{"HTTPBearer": []}], (method, path)
+
+
+def test_create_app_without_arguments_touches_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    for name in [n for n in os.environ if n.startswith("HARVEST_")]:
+        monkeypatch.delenv(name)
+    create_app().openapi()
+    assert list(tmp_path.iterdir()) == []  # no harvest.db, no harvest-data
+
+
+def test_export_and_check(tmp_path: Path) -> None:
+    out = tmp_path / "openapi.json"
+    assert export_openapi.main(["--check", "--out", str(out)]) == 1  # missing
+    assert export_openapi.main(["--out", str(out)]) == 0
+    assert export_openapi.main(["--check", "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    doc["info"]["version"] = "0"
+    out.write_text(json.dumps(doc))
+    assert export_openapi.main(["--check", "--out", str(out)]) == 1
