@@ -17,6 +17,17 @@ if not REPLAY_DIR.is_dir():  # the layout of /work: main/ and shared/ side by si
     REPLAY_DIR = Path("/work/shared/data/replay")
 
 
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    # One thread, as the CLI and the workers use, so reports are bit-identical to theirs; and
+    # on 2 shared cores torch's intra-op threads make a tiny policy's forward pass ~100x slower
+    # under contention (20 ms against 0.12 ms measured).
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="session")
 def replay_dir() -> Path:
     """shared/data/replay: the paper authors' recorded trajectories."""
