@@ -68,9 +68,10 @@ def mean_log_gain(x0: Tensor, length: Tensor, r1_sq: Tensor, k: Tensor) -> Tenso
     x1 = x0 + length
     cross = x0 * x1
     safe_length = torch.where(length > 0, length, torch.ones_like(length))
+    gain_at_start = torch.log1p(k / (x0 * x0 + r1_sq))
     gain = (
         x1 * torch.log1p(k / (x1 * x1 + r1_sq))
-        - x0 * torch.log1p(k / (x0 * x0 + r1_sq))
+        - x0 * gain_at_start
         + 2.0 * r2 * torch.atan2(length * r2, r2_sq + cross)
         - 2.0 * r1 * torch.atan2(length * r1, r1_sq + cross)
     ) / safe_length
@@ -80,7 +81,7 @@ def mean_log_gain(x0: Tensor, length: Tensor, r1_sq: Tensor, k: Tensor) -> Tenso
     short = length <= SHORT_MOVE_RATIO * torch.sqrt(x0 * x0 + r1_sq)
     # Zero-length moves (hovering, or pushing against a bound) are common: the integrand is
     # then constant and needs no quadrature.
-    gain = torch.where(short, torch.log1p(k / (x0 * x0 + r1_sq)), gain)
+    gain = torch.where(short, gain_at_start, gain)
     tiny = short & (length > 0)
     if bool(tiny.any()):
         idx = tiny.nonzero(as_tuple=True)

@@ -133,12 +133,15 @@ def _run_condition(
     positions, collected = [state.positions[0].tolist()], [state.collected[0].tolist()]
     shift_sum, shift_count = 0.0, 0
     for step in range(env.max_steps):
-        live = env.live(state)
-        if not bool(live.any()):
+        live = env.live(state).nonzero().squeeze(1)
+        if live.numel() == 0:
             break
         if should_cancel():
             raise EvaluationCancelled("evaluation cancelled")
-        obs = env.observe(state)
+        # Only live episodes are simulated: finished ones would only be carried along frozen.
+        everyone = live.numel() == state.steps.shape[0]
+        current = state if everyone else EnvState(*(t[live] for t in state))
+        obs = env.observe(current)
         obs_hat = perturbation.perturb(obs, generator)
         _check_budget(obs, obs_hat, spec.epsilon, spec.attack, step + 1)
         with torch.no_grad():
@@ -146,13 +149,13 @@ def _run_condition(
             if spec.attack != "none":
                 taken = displacement(out, head, rho_max)
                 true = displacement(network.mean_output(obs), head, rho_max)
-                gap = torch.linalg.vector_norm(taken - true, dim=-1)[live]
+                gap = torch.linalg.vector_norm(taken - true, dim=-1)
                 shift_sum += float(gap.sum())
                 shift_count += gap.numel()
         rho, alpha = polar_action(out, head, rho_max)
-        was_live0 = bool(live[0])
-        state = env.step(state, rho, alpha).state
-        if was_live0:
+        moved = env.step(current, rho, alpha).state
+        state = moved if everyone else EnvState(*(t.index_copy(0, live, m) for t, m in zip(state, moved, strict=True)))
+        if int(live[0]) == 0:  # episode 0 is live: it is the sample trajectory
             positions.append(state.positions[0].tolist())
             collected.append(state.collected[0].tolist())
         progress(prep_share + (1 - prep_share) * (step + 1) / env.max_steps)
