@@ -18,12 +18,14 @@ EXIT_GATE_FAILED = 1
 
 def _read_json(path: str, what: str) -> Any:
     try:
-        text = sys.stdin.read() if path == "-" else Path(path).read_text()
+        text = sys.stdin.read() if path == "-" else Path(path).read_text(encoding="utf-8")
     except OSError as exc:
         raise HarvestError(f"cannot read {what} {path!r}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise HarvestError(f"{what} {path!r} is not UTF-8 text (JSON expected)") from None
     try:
         return json.loads(text)
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, RecursionError) as exc:
         raise HarvestError(f"{what} {path!r} is not valid JSON: {exc}") from None
 
 
@@ -33,7 +35,7 @@ def _json_arg(value: str, what: str) -> Any:
     if text.startswith(("{", "[")):
         try:
             return json.loads(text)
-        except json.JSONDecodeError as exc:
+        except (json.JSONDecodeError, RecursionError) as exc:
             raise HarvestError(f"{what} is not valid JSON: {exc}") from None
     return _read_json(text.removeprefix("@"), what)
 
@@ -115,8 +117,8 @@ def cmd_policy_init(args: argparse.Namespace) -> int:
     from harvest_core.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
-    if any(h < 1 for h in args.hidden):
-        raise HarvestError("--hidden sizes must be positive integers")
+    if not 0 <= len(args.hidden) <= 16 or any(not 1 <= h <= 4096 for h in args.hidden):
+        raise HarvestError("--hidden takes at most 16 layer sizes, each between 1 and 4096")
     net = init_network(scenario, hidden=args.hidden, activation=args.activation, action_head=args.action_head, seed=args.seed)
     bundle, data = net.to_bundle()
     _write_atomic(args.out, data)

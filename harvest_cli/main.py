@@ -60,7 +60,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except HarvestError as exc:
-        print(f"harvest: error: {exc}", file=sys.stderr)
+        # One line, whatever the message: a person reads it, a CI log greps it.
+        print(f"harvest: error: {' '.join(str(exc).split())}", file=sys.stderr)
     except KeyboardInterrupt:
         print("harvest: interrupted", file=sys.stderr)
     except BrokenPipeError:
@@ -68,7 +69,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as exc:  # noqa: BLE001 - the CLI promises one line, never a traceback
         if os.environ.get("HARVEST_DEBUG"):
             raise
-        print(f"harvest: internal error: {type(exc).__name__}: {exc} (set HARVEST_DEBUG=1 for a traceback)", file=sys.stderr)
+        print(f"harvest: internal error: {type(exc).__name__}: {' '.join(str(exc).split())} (set HARVEST_DEBUG=1 for a traceback)", file=sys.stderr)
     return EXIT_ERROR
 
 

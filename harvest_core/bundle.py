@@ -21,12 +21,13 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from torch import Tensor
 
-from harvest_core.errors import BundleError
+from harvest_core.errors import BundleError, first_error
 from harvest_core.scenario import Scenario
 
 MANIFEST_KEY = "harvest.policy"
 DEFAULT_MAX_BYTES = 16 * 2**20
 MAX_HEADER_BYTES = 1 * 2**20
+MAX_RANK = 4
 _DTYPES = {"F32": np.dtype("<f4"), "F64": np.dtype("<f8")}
 _TORCH_TO_CODE = {torch.float32: "F32", torch.float64: "F64"}
 
@@ -158,7 +159,7 @@ def _parse_header(data: bytes) -> tuple[dict[str, object], memoryview]:
         raise BundleError(f"header of {header_len} bytes is over the {MAX_HEADER_BYTES}-byte limit")
     try:
         header = json.loads(bytes(data[8 : 8 + header_len]).decode("utf-8"), object_pairs_hook=_no_duplicate_keys)
-    except (UnicodeDecodeError, json.JSONDecodeError):
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
         raise BundleError("header is not valid UTF-8 JSON: not a safetensors file") from None
     if not isinstance(header, dict):
         raise BundleError("header must be a JSON object")
@@ -174,9 +175,7 @@ def _read_manifest(header: dict[str, object]) -> tuple[PolicyManifest, dict[str,
     try:
         manifest = PolicyManifest.model_validate_json(meta[MANIFEST_KEY])
     except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"]) or "manifest"
-        raise BundleError(f"invalid manifest: {where}: {first['msg']}") from None
+        raise BundleError(f"invalid manifest: {first_error(exc, 'manifest')}") from None
     others = {k: v for k, v in meta.items() if k != MANIFEST_KEY}
     return manifest, others
 
@@ -191,8 +190,10 @@ def _read_tensors(header: dict[str, object], buffer: memoryview) -> tuple[dict[s
         code, shape, offsets = entry["dtype"], entry["shape"], entry["data_offsets"]
         if code not in _DTYPES:
             raise BundleError(f"tensor {name!r} has dtype {code!r}; only F32 and F64 are accepted")
-        if not (isinstance(shape, list) and all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)):
-            raise BundleError(f"tensor {name!r}: shape must be a list of non-negative integers")
+        # Policy tensors have 1 or 2 dimensions; bounding rank and sizes before any arithmetic
+        # keeps a lying header from reaching numpy with absurd shapes.
+        if not (isinstance(shape, list) and len(shape) <= MAX_RANK and all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 2**31 for s in shape)):
+            raise BundleError(f"tensor {name!r}: shape must be a list of at most {MAX_RANK} integers in [0, 2^31)")
         if not (isinstance(offsets, list) and len(offsets) == 2 and all(isinstance(o, int) and not isinstance(o, bool) for o in offsets)):
             raise BundleError(f"tensor {name!r}: data_offsets must be [begin, end]")
         begin, end = offsets

@@ -18,8 +18,9 @@ The time integral over the move is (G(x0 + L) - G(x0)) / (L ln 2). Two numerical
   error grows like 1e-16 * distance / L), so below L = 1e-3 * distance a 6-point
   Gauss-Legendre rule is used instead; there the integrand's nearest complex singularity is
   a thousand move-lengths away and the rule is exact to rounding;
-- when the line of the move passes far from the target (r1^2 > 1e3 k) the atan2 terms cancel
-  (error ~1e-16 r1^2 / k), so moves no longer than r1 use a 16-point rule there.
+- the difference of the two atan2 terms is itself written as one atan2 plus a term in
+  r2 - r1 = k / (r1 + r2), so it does not cancel when k is small against r1^2 (a tiny k, or
+  the line of the move far from the target).
 All functions take float64 tensors and broadcast over leading dimensions.
 """
 
@@ -34,7 +35,6 @@ from torch import Tensor
 LN2 = math.log(2.0)
 
 SHORT_MOVE_RATIO = 1e-3
-FAR_LINE_RATIO = 1e3
 
 
 def _unit_rule(points: int) -> tuple[np.ndarray, np.ndarray]:
@@ -43,7 +43,7 @@ def _unit_rule(points: int) -> tuple[np.ndarray, np.ndarray]:
     return (nodes + 1.0) / 2.0, weights / 2.0
 
 
-_GL6, _GL16 = _unit_rule(6), _unit_rule(16)
+_GL6 = _unit_rule(6)
 
 
 def rate(positions: Tensor, target_xy: Tensor, bandwidth: Tensor, k: Tensor, height: float) -> Tensor:
@@ -69,11 +69,17 @@ def mean_log_gain(x0: Tensor, length: Tensor, r1_sq: Tensor, k: Tensor) -> Tenso
     cross = x0 * x1
     safe_length = torch.where(length > 0, length, torch.ones_like(length))
     gain_at_start = torch.log1p(k / (x0 * x0 + r1_sq))
+    # 2 r2 A2 - 2 r1 A1 with A = atan2(L r, r^2 + x0 x1), rewritten as
+    # 2 (r2 - r1) A2 + 2 r1 (A2 - A1) so that nothing cancels when k << r1^2: r2 - r1 is
+    # k / (r1 + r2), and A2 - A1 is one atan2 of the two angles' cross and dot products.
+    r_sum = r1 + r2
+    angle2 = torch.atan2(length * r2, r2_sq + cross)
+    angle_gap = torch.atan2(length * k * (cross - r1 * r2) / r_sum, (r2_sq + cross) * (r1_sq + cross) + length * length * r1 * r2)
     gain = (
         x1 * torch.log1p(k / (x1 * x1 + r1_sq))
         - x0 * gain_at_start
-        + 2.0 * r2 * torch.atan2(length * r2, r2_sq + cross)
-        - 2.0 * r1 * torch.atan2(length * r1, r1_sq + cross)
+        + 2.0 * (k / r_sum) * angle2
+        + 2.0 * r1 * angle_gap
     ) / safe_length
     # Closed-form relative error is about 1e-16 * distance / L: only moves shorter than a
     # thousandth of their distance to the target go to the quadrature (there the integrand
@@ -86,13 +92,6 @@ def mean_log_gain(x0: Tensor, length: Tensor, r1_sq: Tensor, k: Tensor) -> Tenso
     if bool(tiny.any()):
         idx = tiny.nonzero(as_tuple=True)
         gain = gain.index_put(idx, _gauss_legendre_mean(x0[idx], length[idx], r1_sq[idx], k[idx], _GL6))
-    # Far from the line of the move (r1^2 >> k) the two atan2 terms nearly cancel (relative
-    # error ~1e-16 r1^2 / k); a move no longer than r1 is then integrated by 16-point
-    # Gauss-Legendre, whose error there is below 1e-18 (singularities >= r1 away).
-    smooth = ~short & (length <= r1) & (r1_sq > FAR_LINE_RATIO * k)
-    if bool(smooth.any()):
-        idx = smooth.nonzero(as_tuple=True)
-        gain = gain.index_put(idx, _gauss_legendre_mean(x0[idx], length[idx], r1_sq[idx], k[idx], _GL16))
     return gain
 
 
@@ -148,6 +147,7 @@ def completion_instant(start: Tensor, end: Tensor, target_xy: Tensor, bandwidth:
     lo = torch.zeros_like(remaining)
     hi = torch.ones_like(remaining)
     t = torch.full_like(remaining, 0.5) if total is None else (remaining / total).clamp(1e-6, 1.0)
+    settled = torch.zeros_like(remaining, dtype=torch.bool)
     for _ in range(iterations):
         got = harvest_along(start, end, tgt, bw, kk, height, fraction=t[:, None, None])
         f = got.sum(dim=(-2, -1)) - remaining
@@ -159,9 +159,11 @@ def completion_instant(start: Tensor, end: Tensor, target_xy: Tensor, bandwidth:
         inside = (newton >= lo) & (newton <= hi)  # inclusive: at the root newton == t == hi
         t_next = torch.where(inside, newton, 0.5 * (lo + hi))
         # 1e-14 in t is far below the 1e-9 the SPEC asks; waiting for exact equality would
-        # spin on rounding noise.
-        converged = bool(torch.all(((t_next - t).abs() <= 1e-14) | (hi - lo <= 1e-14)))
-        t = t_next
-        if converged:
+        # spin on rounding noise. A row that has converged stays put, so that its answer does
+        # not depend on which other rows share the batch.
+        done = ((t_next - t).abs() <= 1e-14) | (hi - lo <= 1e-14)
+        t = torch.where(settled, t, t_next)
+        settled = settled | done
+        if bool(settled.all()):
             break
     return t.clamp(0.0, 1.0)

@@ -23,7 +23,7 @@ from torch import Tensor
 from harvest_core import __version__
 from harvest_core.bundle import PolicyBundle
 from harvest_core.env import BatchedEnv, EnvState
-from harvest_core.errors import BudgetViolation, EvaluationCancelled, EvaluationError
+from harvest_core.errors import BudgetViolation, EvaluationCancelled, EvaluationError, first_error
 from harvest_core.perturbations import AttackContext, get_attack
 from harvest_core.policy import PolicyNetwork, displacement, polar_action
 from harvest_core.report import Condition, Report, Trajectory, ect_stats
@@ -57,6 +57,9 @@ def plan_conditions(attacks: Sequence[str], epsilons: Sequence[float]) -> list[C
         get_attack(name)
     if real_attacks and not epsilons:
         raise EvaluationError("attacks need at least one epsilon (e.g. --epsilon 0.05)")
+    if epsilons and not real_attacks:
+        # Silently running the nominal condition alone would pass for a robustness test.
+        raise EvaluationError("epsilons given but no attack to run them with (e.g. --attack uniform)")
     plan = [ConditionSpec("none", 0.0)]
     plan += [ConditionSpec(a, float(e)) for a in real_attacks for e in dict.fromkeys(epsilons)]
     return plan
@@ -76,10 +79,11 @@ def check_request(
     epsilons: Sequence[float],
     attack_settings: dict[str, dict[str, Any]] | None = None,
     gate: dict[str, Any] | None = None,
+    bundle: PolicyBundle | None = None,
 ) -> CheckedRequest:
-    """Validate attacks, epsilons, per-attack settings and gate; EvaluationError names the
-    first problem. The service calls this at submission, so a bad request is a 4xx, not a
-    failed job."""
+    """Validate attacks, epsilons, per-attack settings and gate (and, given the bundle, what
+    the settings need of it); EvaluationError names the first problem. The service calls
+    this at submission, so a bad request is a 4xx, not a failed job."""
     plan = plan_conditions(attacks, epsilons)
     given = attack_settings or {}
     if not isinstance(given, dict):
@@ -92,9 +96,10 @@ def check_request(
         try:
             parsed[name] = get_attack(name).settings_model.model_validate(given.get(name, {}))
         except ValidationError as exc:
-            first = exc.errors()[0]
-            where = ".".join(map(str, first["loc"])) or "settings"
-            raise EvaluationError(f"settings of attack {name!r}: {where}: {first['msg']}") from None
+            raise EvaluationError(f"settings of attack {name!r}: {first_error(exc, 'settings')}") from None
+        # KL needs the Gaussians' spread, which only a bundle with log_std has.
+        if bundle is not None and getattr(parsed[name], "divergence", None) == "kl" and "log_std" not in bundle.tensors:
+            raise EvaluationError(f"attack {name!r}: divergence 'kl' needs a policy with log_std; this bundle has none (use 'displacement')")
     gate_spec = None
     if gate is not None:
         from harvest_core.gate import parse_gate
@@ -106,7 +111,9 @@ def check_request(
 def _check_budget(obs: Tensor, obs_hat: Tensor, epsilon: float, attack: str, step: int) -> None:
     if obs_hat.shape != obs.shape or not bool(torch.isfinite(obs_hat).all()):
         raise BudgetViolation(f"attack {attack!r} returned a malformed or non-finite observation at step {step}")
-    worst = float((obs_hat - obs).abs().max()) if obs.numel() else 0.0
+    # x + delta is rounded to the float grid of x: allow that rounding on top of the 1e-6.
+    slack = (obs_hat - obs).abs() - 2 * torch.finfo(obs.dtype).eps * obs.abs()
+    worst = float(slack.max()) if obs.numel() else 0.0
     if worst > epsilon * (1.0 + BUDGET_RTOL):
         raise BudgetViolation(f"attack {attack!r} exceeded its budget at step {step}: |delta|_inf = {worst:.3g} > epsilon = {epsilon:.3g}")
 
@@ -120,11 +127,17 @@ def _run_condition(
     seed: int,
     progress: ProgressFn,
     should_cancel: Callable[[], bool],
-) -> tuple[Condition, np.ndarray]:
+) -> Condition:
     attack = get_attack(spec.attack)
     generator = torch.Generator().manual_seed(condition_seed(seed, spec.attack, spec.epsilon))
     prep_share = 0.5 if attack.prepares else 0.0
-    context = AttackContext(network, BatchedEnv(scenario, episodes), spec.epsilon, generator, lambda f: progress(prep_share * f))
+
+    def prepare_progress(fraction: float) -> None:
+        if should_cancel():  # a long preparation (training an adversary) must stop on cancel
+            raise EvaluationCancelled("evaluation cancelled")
+        progress(prep_share * fraction)
+
+    context = AttackContext(network, BatchedEnv(scenario, episodes), spec.epsilon, generator, prepare_progress)
     perturbation = attack.build(context, parsed)
     env = context.env if attack.stochastic else BatchedEnv(scenario, 1)
     head, rho_max = network.manifest.action_head, env.rho_max
@@ -146,6 +159,8 @@ def _run_condition(
         _check_budget(obs, obs_hat, spec.epsilon, spec.attack, step + 1)
         with torch.no_grad():
             out = network.mean_output(obs_hat)
+            if not bool(torch.isfinite(out).all()):
+                raise EvaluationError(f"the policy's output is not finite (NaN or inf) at step {step + 1}: its weights overflow {out.dtype}")
             if spec.attack != "none":
                 taken = displacement(out, head, rho_max)
                 true = displacement(network.mean_output(obs), head, rho_max)
@@ -164,6 +179,8 @@ def _run_condition(
     if not attack.stochastic:  # every episode is the one simulated
         outcome = type(outcome)(*(t.expand(episodes, *t.shape[1:]) for t in outcome))
     ect = outcome.ect.numpy()
+    if not np.isfinite(ect).all():
+        raise EvaluationError("ECT is not finite: a target's rate underflows to 0 where the agents stopped (bandwidth or k too small, or targets too far), so its hover time is infinite")
     stats_rng = np.random.default_rng(condition_seed(seed, spec.attack + "/stats", spec.epsilon))
     condition = Condition(
         attack=spec.attack,
@@ -181,7 +198,7 @@ def _run_condition(
         diagnostics=perturbation.diagnostics(),
         sample_trajectory=Trajectory(positions=positions, collected=collected),
     )
-    return condition, ect
+    return condition
 
 
 def evaluate(
@@ -205,7 +222,7 @@ def evaluate(
     if not 1 <= episodes <= MAX_EPISODES:
         raise EvaluationError(f"episodes must be between 1 and {MAX_EPISODES}, got {episodes}")
     bundle.check_scenario(scenario)
-    request = check_request(attacks, epsilons, attack_settings, gate)
+    request = check_request(attacks, epsilons, attack_settings, gate, bundle)
     plan = request.conditions
     # The network runs in the precision its weights were stored in (float32 bundles are the
     # norm); the simulator is float64 whatever the policy.
@@ -220,7 +237,7 @@ def evaluate(
         def condition_progress(fraction: float, index: int = index) -> None:
             report_progress((index + min(max(fraction, 0.0), 1.0)) / len(plan))
 
-        condition, _ = _run_condition(scenario, network, spec, request.settings[spec.attack], episodes, seed, condition_progress, cancelled)
+        condition = _run_condition(scenario, network, spec, request.settings[spec.attack], episodes, seed, condition_progress, cancelled)
         conditions.append(condition)
     nominal = conditions[0].ect.mean
     for condition in conditions:

@@ -22,7 +22,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError
 
-from harvest_core.errors import EvaluationError
+from harvest_core.errors import EvaluationError, first_error
 from harvest_core.report import Condition, GateCheck, GateResult, Report
 
 
@@ -46,12 +46,9 @@ def parse_gate(data: Any) -> GateSpec:
     try:
         return GateSpec.model_validate(data)
     except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(map(str, first["loc"])) or "gate"
-        more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
         known = ", ".join(GateSpec.model_fields)
-        hint = f"; known fields: {known}" if first["type"] == "extra_forbidden" else ""
-        raise EvaluationError(f"invalid gate: {where}: {first['msg']}{hint}{more}") from None
+        hint = f" (known fields: {known})" if exc.errors()[0]["type"] == "extra_forbidden" else ""
+        raise EvaluationError(f"invalid gate: {first_error(exc, 'gate')}{hint}") from None
 
 
 def _label(condition: Condition) -> str:

@@ -1,7 +1,7 @@
 """One episode, one scalar at a time, in plain Python floats: the reference the batched
 environment is tested against. It shares no code with `channel.py`/`env.py` on purpose
-(integral by the closed form in scalar math, completion instants by bisection), so a
-broadcasting or masking mistake in the batched path cannot hide in both."""
+(integrals by composite quadrature instead of the closed form, completion instants by
+bisection instead of Newton), so a mistake in the batched path cannot hide in both."""
 
 from __future__ import annotations
 
@@ -9,9 +9,13 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from harvest_core.scenario import Scenario
 
 Point = tuple[float, float]
+_GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(8)
+_NODES, _WEIGHTS = (_GL_NODES + 1.0) / 2.0, _GL_WEIGHTS / 2.0  # on [0, 1], weights sum to 1
 
 
 def rate(p: Point, s: Point, bandwidth: float, k: float, h: float) -> float:
@@ -20,27 +24,26 @@ def rate(p: Point, s: Point, bandwidth: float, k: float, h: float) -> float:
 
 
 def move_integral(p0: Point, p1: Point, s: Point, bandwidth: float, k: float, h: float, t: float = 1.0) -> float:
-    """integral_0^t rate(p0 + u (p1 - p0)) du, by the closed form (Gauss-Legendre when short)."""
+    """integral_0^t rate(p0 + u (p1 - p0)) du by composite 8-point Gauss-Legendre, with panels
+    no longer than a quarter of the closest distance (incl. h) to the target, so that the
+    rule stays far from the integrand's complex singularities. Slow, simple, and sharing
+    nothing with the closed form of `channel.py`."""
+    if t == 0.0:
+        return 0.0
     vx, vy = (p1[0] - p0[0]) * t, (p1[1] - p0[1]) * t
     length = math.hypot(vx, vy)
-    dx, dy = p0[0] - s[0], p0[1] - s[1]
     if length == 0.0:
         return t * rate(p0, s, bandwidth, k, h)
-    ux, uy = vx / length, vy / length
-    x0 = dx * ux + dy * uy
-    r1_sq = (dx * uy - dy * ux) ** 2 + h * h
-    r1, r2 = math.sqrt(r1_sq), math.sqrt(r1_sq + k)
-    x1 = x0 + length
-    if length > r1:
-        g = (x1 * math.log1p(k / (x1 * x1 + r1_sq)) - x0 * math.log1p(k / (x0 * x0 + r1_sq))
-             + 2 * r2 * math.atan2(length * r2, r2 * r2 + x0 * x1) - 2 * r1 * math.atan2(length * r1, r1_sq + x0 * x1))
-        mean = g / length
-    else:
-        import numpy as np
-
-        nodes, weights = np.polynomial.legendre.leggauss(16)
-        mean = sum(w / 2 * math.log1p(k / ((x0 + length * (n + 1) / 2) ** 2 + r1_sq)) for n, w in zip(nodes, weights, strict=True))
-    return t * bandwidth / math.log(2.0) * mean
+    # Closest approach of the segment to the target, with the height.
+    u = min(max(((s[0] - p0[0]) * vx + (s[1] - p0[1]) * vy) / (length * length), 0.0), 1.0)
+    nearest = math.sqrt((p0[0] + u * vx - s[0]) ** 2 + (p0[1] + u * vy - s[1]) ** 2 + h * h)
+    panels = min(max(8, math.ceil(4 * length / nearest)), 20_000)
+    edges = np.linspace(0.0, 1.0, panels + 1)
+    width = (edges[1:] - edges[:-1])[:, None]
+    us = (edges[:-1, None] + width * _NODES[None, :]).ravel()
+    d2 = (p0[0] + us * vx - s[0]) ** 2 + (p0[1] + us * vy - s[1]) ** 2 + h * h
+    values = bandwidth * np.log1p(k / d2) / math.log(2.0)
+    return t * float((values.reshape(panels, -1) * width * _WEIGHTS[None, :]).sum())
 
 
 def _bisect(f: Callable[[float], float], lo: float = 0.0, hi: float = 1.0) -> float:

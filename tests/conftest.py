@@ -146,6 +146,10 @@ HOSTILE_CASES: dict[str, str] = {
     "trailing_bytes": "after the last tensor",
     "entry_extra_key": "exactly dtype",
     "negative_shape": "shape",
+    "rank_70": "shape",
+    "dims_1e30": "shape",
+    "dims_2e62_zero": "shape",
+    "deeply_nested_header": "JSON",
     "obs_scale_zero": "obs_scale",
     "critic_two_outputs": "critic",
 }
@@ -311,6 +315,15 @@ def build_hostile(name: str, marker: Path) -> bytes:
         return with_entry("actor.0.bias", code="import os")
     if name == "negative_shape":
         return with_entry("actor.0.bias", shape=[-64])
+    if name == "rank_70":
+        return with_entry("actor.0.bias", shape=[1] * 70)
+    if name == "dims_1e30":
+        return with_entry("actor.0.bias", shape=[0, 10**30])
+    if name == "dims_2e62_zero":
+        return with_entry("actor.0.bias", shape=[0, 2**62, 2**62])
+    if name == "deeply_nested_header":
+        text = b'{"a":' * 100_000 + b"1" + b"}" * 100_000
+        return struct.pack("<Q", len(text)) + text
     if name == "obs_scale_zero":
         bad = tensors["obs_scale"].clone()
         bad[1] = 0.0

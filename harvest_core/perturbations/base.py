@@ -26,7 +26,8 @@ class NoSettings(BaseModel):
 class AttackContext:
     """What an attack may use when it is built: the frozen policy, the scenario's batched env
     (an attack may roll out its own episodes, e.g. to train on visited states), the budget,
-    a generator of its own, and a progress callback for long preparations (0..1)."""
+    a generator of its own, and a progress callback for long preparations (0..1). Call it
+    often: it raises EvaluationCancelled when the caller has asked the evaluation to stop."""
 
     network: PolicyNetwork
     env: BatchedEnv

@@ -41,10 +41,10 @@ class LearnedSettings(BaseModel):
 
     hidden: list[HiddenSize] = Field(default_factory=lambda: [64, 64], max_length=4, description="hidden sizes of g_phi (the paper's policy size)")
     activation: Literal["tanh", "relu"] = "tanh"
-    iterations: int = Field(5, ge=1, le=1000, description="rounds of rollout + gradient steps")
-    rollout_episodes: int = Field(8, ge=1, le=4096, description="episodes rolled out per round")
-    grad_steps: int = Field(40, ge=1, le=100_000, description="Adam steps per round")
-    batch_size: int = Field(256, ge=1, le=65_536, description="states per Adam step, drawn from the round's states")
+    iterations: int = Field(5, ge=1, le=200, description="rounds of rollout + gradient steps")
+    rollout_episodes: int = Field(8, ge=1, le=256, description="episodes rolled out per round")
+    grad_steps: int = Field(40, ge=1, le=10_000, description="Adam steps per round")
+    batch_size: int = Field(256, ge=1, le=8192, description="states per Adam step, drawn from the round's states")
     lr: float = Field(3e-3, gt=0, le=1, allow_inf_nan=False)
     explore: float = Field(0.2, ge=0, le=1, allow_inf_nan=False, description="share of steps (episodes 2..n) acting on uniform noise instead of the adversary")
     divergence: DivergenceKind = Field("displacement", description="D to maximise: displacement or kl (needs log_std)")
@@ -150,7 +150,7 @@ def train_adversary(
         with torch.no_grad():
             clean = network.mean_output(states)
         log.history.append(_mean_divergence(adversary, network, divergence, states, clean))
-        for _ in range(settings.grad_steps):
+        for step in range(settings.grad_steps):
             idx = torch.randint(states.shape[0], (settings.batch_size,), generator=generator)
             with torch.enable_grad():
                 loss = adversary_loss(adversary, network, divergence, states[idx], clean[idx])
@@ -158,7 +158,8 @@ def train_adversary(
             for p, g in zip(params, grads, strict=True):
                 p.grad = g
             optimizer.step()
-        progress((round_index + 1) / (rounds + 1))
+            # Reported every step: the evaluator's callback is also where a cancel is raised.
+            progress((round_index + (step + 1) / settings.grad_steps) / (rounds + 1))
     states = _rollout(adversary, network, env, settings.explore, generator)
     with torch.no_grad():
         clean = network.mean_output(states)

@@ -27,7 +27,7 @@ class PgdSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    steps: int = Field(10, ge=1, le=1000, description="ascent steps per observation")
+    steps: int = Field(10, ge=1, le=200, description="ascent steps per observation")
     step_size: float = Field(0.25, gt=0, le=2, allow_inf_nan=False, description="step length as a fraction of epsilon")
     random_start: bool = Field(True, description="start from U[-eps, eps]; False starts at the true observation")
     divergence: DivergenceKind = Field("displacement", description="D to maximise: displacement or kl (needs log_std)")
@@ -79,7 +79,7 @@ class ProjectedGradientAttack:
             return self.divergence(clean, self.network.mean_output(x_hat))
 
     def diagnostics(self) -> dict[str, float]:
-        # Over every observation the evaluator passed (done episodes included): how much the
+        # Over every observation the evaluator passed (live episodes only): how much the
         # ascent gained over its random start, which is itself a uniform perturbation.
         n = self._sums["count"]
         if n == 0:

@@ -304,3 +304,24 @@ def test_real_hostile_files_are_exit_two_one_line_and_never_run(real_runs, name:
     results, _, marker = real_runs
     assert_one_line_error(*results[name], pattern)
     assert not marker.exists()
+
+
+@pytest.mark.parametrize("content", [b"\xff\xfe not utf-8", b"[" * 100_000 + b"]" * 100_000], ids=["not-utf8", "deeply-nested"])
+def test_bad_actions_file_is_one_line(capsys, tmp_path, content: bytes) -> None:
+    actions = tmp_path / "actions.json"
+    actions.write_bytes(content)
+    code, out, err = run(capsys, "simulate", "--scenario", "preset:paper-4-targets", "--actions", str(actions))
+    assert_one_line_error(code, out, err, "actions file")
+
+
+@pytest.mark.parametrize("hidden", [["5000"], ["0"], ["8"] * 17])
+def test_policy_init_refuses_bad_hidden_sizes_in_one_line(capsys, tmp_path, hidden: list[str]) -> None:
+    code, out, err = run(capsys, "policy", "init", "--scenario", "preset:paper-4-targets", "--out", str(tmp_path / "p.safetensors"), "--hidden", *hidden)
+    assert_one_line_error(code, out, err, "--hidden")
+
+
+def test_epsilon_without_attack_is_an_error(capsys, tmp_path) -> None:
+    policy = tmp_path / "p.safetensors"
+    assert run(capsys, "policy", "init", "--scenario", "preset:paper-4-targets", "--out", str(policy))[0] == 0
+    code, out, err = run(capsys, "evaluate", "--scenario", "preset:paper-4-targets", "--policy", str(policy), "--epsilon", "0.05", "--quiet")
+    assert_one_line_error(code, out, err, "no attack")

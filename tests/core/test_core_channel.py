@@ -138,6 +138,12 @@ MPMATH_CASES = [
     ((3.0, 1.0), (3.0, 1.0 + 1e-9), (3.0, 1.0), 0.5, 0.7, 0.5),
     ((0.0, 0.0), (20.0, 0.0), (10.0, 0.3), 2.0, 0.7, 0.5),
     ((0.0, 0.0), (1.0, 0.0), (1000.0, 0.0), 1.0, 0.7, 0.5),
+    # Tiny k against r1^2 (the atan2 pair cancelled before it was rewritten), and a long move
+    # whose line passes far from the target.
+    ((0.0, 0.0), (3.0, 0.0), (1.5, 2.0), 1.0, 1e-9, 0.5),
+    ((0.0, 0.0), (3.0, 0.0), (1.5, 0.5), 1.0, 1e-9, 0.05),
+    ((0.0, 0.0), (20000.0, 0.0), (10000.0, 10000.0), 1.0, 0.7, 0.5),
+    ((0.0, 0.0), (1.0, 0.0), (0.5, 30.0), 1.0, 1e-12, 0.5),
 ]
 
 
@@ -154,7 +160,7 @@ def test_segment_integral_matches_mpmath(case: int) -> None:
             d2 = (P0[0] + u * (P1[0] - P0[0]) - S[0]) ** 2 + (P0[1] + u * (P1[1] - P0[1]) - S[1]) ** 2 + mp.mpf(h) ** 2
             return mp.mpf(b) / mp.log(2) * mp.log1p(mp.mpf(k) / d2)
 
-        want = mp.quad(f, [0, 1])
+        want = mp.quad(f, [0, mp.mpf(1) / 2, 1])
         err = float(abs((mp.mpf(got) - want) / want))
     assert err <= REL, f"case {case}: {got!r} vs mpmath {mpmath.nstr(want, 20)} (rel {err:.2e})"
 
