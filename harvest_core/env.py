@@ -68,9 +68,13 @@ def scenario_tensors(scenario: Scenario, device: torch.device | str = "cpu") -> 
 class BatchedEnv:
     """E parallel episodes of one scenario. Shapes: M agents, T targets, obs dim 2M + T."""
 
-    def __init__(self, scenario: Scenario, num_episodes: int, device: torch.device | str = "cpu"):
+    def __init__(self, scenario: Scenario, num_episodes: int, device: torch.device | str = "cpu", *, completion_times: bool = True):
+        """completion_times=False records a target completed during step n at n instead of
+        solving for tau_i inside the step: the trainer's choice, since rewards and ECT do not
+        use tau_i and the solve costs more than the rest of a step at training batch sizes."""
         if num_episodes < 1:
             raise ValueError("num_episodes must be at least 1")
+        self.completion_times = completion_times
         self.scenario = scenario
         self.num_episodes = num_episodes
         self.device = torch.device(device)
@@ -148,6 +152,9 @@ class BatchedEnv:
 
     def _record_completions(self, state: EnvState, start: Tensor, end: Tensor, harvest: Tensor, remaining: Tensor, newly: Tensor) -> Tensor:
         """tau_i = (n - 1) + t* for each target completed during this step (SPEC §3.5)."""
+        if not self.completion_times:
+            step_end = state.steps[:, None].to(DTYPE) + 1.0
+            return torch.where(newly, step_end, state.completion_time)
         st = self.tensors
         ep, tg = newly.nonzero(as_tuple=True)
         t_star = completion_instant(start[ep], end[ep], st.target_xy[tg], st.bandwidth[tg], st.k[tg], self.height, remaining[ep, tg], harvest[ep, tg])

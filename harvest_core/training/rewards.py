@@ -9,8 +9,9 @@ from typing import Literal
 import torch
 from torch import Tensor
 
+from harvest_core.training import PENALTIES
+
 PenaltyKind = Literal["lagrangian", "large", "none"]
-PENALTIES: tuple[str, ...] = ("lagrangian", "large", "none")
 
 
 @dataclass(frozen=True)

@@ -10,13 +10,13 @@ agents (SPEC §6's default divergence).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
+from harvest_core.perturbations.learned import Adversary
 from harvest_core.policy import PolicyNetwork, displacement
 
 
@@ -28,34 +28,16 @@ class SmoothingConfig:
     hidden: adversary MLP widths."""
 
     epsilon: float = 0.05
-    coef: float = 10.0
+    coef: float = 5.0
     adversary_lr: float = 1e-3
     adversary_steps: int = 1
     hidden: tuple[int, ...] = (64, 64)
 
 
-class Adversary(nn.Module):
-    """mu_phi(x) = x + eps * tanh(g_phi(z)), z the policy's normalised observation (so the MLP
-    sees inputs near [-1, 1] whatever the scenario's units)."""
-
-    def __init__(self, obs_shift: Tensor, obs_scale: Tensor, epsilon: float, hidden: Sequence[int], generator: torch.Generator):
-        super().__init__()
-        dim = obs_shift.shape[0]
-        self.epsilon = float(epsilon)
-        dims = [dim, *hidden, dim]
-        self.layers = nn.ModuleList(nn.Linear(a, b, dtype=torch.float32) for a, b in zip(dims[:-1], dims[1:], strict=True))
-        for i, layer in enumerate(self.layers):
-            # Last gain 1, not ~0: a zero output would start every perturbation at the centre.
-            nn.init.orthogonal_(layer.weight, gain=1.0 if i == len(self.layers) - 1 else math.sqrt(2), generator=generator)
-            nn.init.zeros_(layer.bias)
-        self.register_buffer("obs_shift", obs_shift.detach().to(torch.float32).clone())
-        self.register_buffer("obs_scale", obs_scale.detach().to(torch.float32).clone())
-
-    def forward(self, obs: Tensor) -> Tensor:
-        h = (obs.to(torch.float32) - self.obs_shift) / self.obs_scale
-        for layer in self.layers[:-1]:
-            h = torch.tanh(layer(h))
-        return obs.to(torch.float32) + self.epsilon * torch.tanh(self.layers[-1](h))
+def make_adversary(net: PolicyNetwork, epsilon: float, hidden: Sequence[int], generator: torch.Generator) -> Adversary:
+    """The evaluation's `learned` adversary (one definition of mu_phi), in float32 like the
+    trainer's networks, fed the policy's normalisation."""
+    return Adversary(net.manifest.obs_dim, hidden, "tanh", epsilon, net.obs_shift, net.obs_scale, generator, dtype=torch.float32)
 
 
 def action_divergence(net: PolicyNetwork, obs: Tensor, perturbed: Tensor, rho_max: float, *, detach_clean: bool) -> Tensor:

@@ -1,0 +1,365 @@
+"""PPO for the batched harvesting env (paper Sec. III-A), in the spirit of CleanRL's
+ppo_continuous_action.py: Gaussian policy on the network's mean output with a
+state-independent log std, orthogonal init, Adam with a linearly annealed learning rate,
+advantage normalisation per minibatch, clipped policy and value losses, global grad-norm
+clipping, fixed reward scaling; optionally the SR²L smoothing regulariser.
+
+Randomness comes from one explicit torch.Generator seeded in `_seeded_generators` (never the
+global RNG), so a run is bit-identical for a seed on the same machine and thread count.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from harvest_core.accounting import remaining_data, travel_time
+from harvest_core.env import BatchedEnv, EnvState
+from harvest_core.perturbations.learned import Adversary
+from harvest_core.policy import PolicyNetwork, init_network, polar_action
+from harvest_core.scenario import Scenario, scenario_sha256
+from harvest_core.training.checkpoint import load_checkpoint, save_checkpoint
+from harvest_core.training.gae import gae
+from harvest_core.training.losses import (
+    gaussian_entropy,
+    gaussian_log_prob,
+    normalize_advantages,
+    policy_loss,
+    value_loss,
+)
+from harvest_core.training.rewards import PenaltyConfig, step_rewards
+from harvest_core.training.smoothing import (
+    SmoothingConfig,
+    adversary_update,
+    make_adversary,
+    smoothing_loss,
+)
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """Every knob of a run, with the defaults used for the shipped policies.
+
+    total_steps: env steps (one episode step of one parallel episode counts 1).
+    num_envs x rollout_steps: samples per update (128 x 32 = 4096).
+    train_max_steps: training episode horizon; shorter than the scenario's (100) because the
+        paper gives agents "a rough estimate of the completion time". It matters a lot: the
+        terminal penalty only prices *where* the agents are at the horizon, so a loose horizon
+        lets them dawdle until the noise is small enough for episodes to end *done*. The
+        shipped policies use about the best known completion time + 1 (17 for
+        paper-4-targets, 15 for paper-5-targets); 20 and 18 gave 17.00 and 16.01 instead of
+        16.00 and 14.01 (docs/results.md). 30 is a safe default for a new scenario.
+    bootstrap_truncated: False treats the training horizon as the end of the MDP, since the
+        terminal penalty already prices what is left (the paper's Problem 1).
+    reward_scale: rewards are multiplied by this (fixed, not running, so value targets stay
+        comparable across the run while returns move from ~-400 to ~-16).
+    init_rho_bias: initial mean rho output; 0 would put half of polar_clip's samples at rho 0.
+    log_std_final: None learns the log std (CleanRL). A number anneals it linearly from
+        init_log_std to this value over the run instead: an episode is only *done* with every
+        agent within arrive_tol (0.05) of its destination, which sampled actions with std ~0.5
+        never achieve, so the -1 per step (finish sooner) only starts to matter once the
+        noise is small; a schedule gets there in a known budget.
+    eval_every: updates between deterministic nominal-ECT evaluations (exact simulator,
+        the scenario's own max_steps, mean action).
+    keep_best: write the evaluated parameters with the lowest nominal ECT, not the last ones.
+    """
+
+    total_steps: int = 4_500_000
+    seed: int = 0
+    num_envs: int = 128
+    rollout_steps: int = 32
+    train_max_steps: int = 30
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    lr: float = 1e-3
+    anneal_lr: bool = True
+    update_epochs: int = 5
+    num_minibatches: int = 2
+    clip_coef: float = 0.2
+    clip_vloss: bool = False
+    vf_coef: float = 0.5
+    ent_coef: float = 0.0
+    max_grad_norm: float = 0.5
+    norm_adv: bool = True
+    reward_scale: float = 0.02
+    bootstrap_truncated: bool = False
+    hidden: tuple[int, ...] = (64, 64)
+    critic_hidden: tuple[int, ...] = (64, 64)
+    activation: str = "tanh"
+    action_head: str = "polar_clip"
+    init_log_std: float = -0.5
+    log_std_final: float | None = -4.0
+    init_rho_bias: float = 0.75
+    penalty: PenaltyConfig = field(default_factory=PenaltyConfig)
+    smooth: SmoothingConfig | None = None
+    eval_every: int = 5
+    keep_best: bool = True
+    log_every: int = 10
+    checkpoint_every: int = 50
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.rollout_steps
+
+    @property
+    def num_updates(self) -> int:
+        return max(1, math.ceil(self.total_steps / self.batch_size))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PPOConfig:
+        data = dict(data)
+        data["penalty"] = PenaltyConfig(**data["penalty"])
+        if data.get("smooth") is not None:
+            data["smooth"] = SmoothingConfig(**{**data["smooth"], "hidden": tuple(data["smooth"]["hidden"])})
+        for key in ("hidden", "critic_hidden"):
+            data[key] = tuple(data[key])
+        return cls(**data)
+
+
+@dataclass
+class TrainResult:
+    net: PolicyNetwork  # float32; the best-evaluated parameters when keep_best
+    nominal_ect: float  # deterministic nominal ECT of `net`
+    final_ect: float  # of the last parameters
+    curve: list[dict[str, float]]
+    env_steps: int
+    wall_s: float
+
+    @property
+    def steps_per_s(self) -> float:
+        return self.env_steps / self.wall_s if self.wall_s > 0 else math.nan
+
+
+def _seeded_generators(seed: int) -> tuple[int, int, torch.Generator]:
+    """The one seeding block: seeds of the policy and adversary initialisations, and the
+    generator for every sample and shuffle of the run."""
+    return seed, seed + 1_000_003, torch.Generator().manual_seed(seed + 2_000_003)
+
+
+def make_network(scenario: Scenario, cfg: PPOConfig, seed: int | None = None) -> PolicyNetwork:
+    """A fresh float32 actor-critic with the config's log std and rho bias (seed: cfg.seed)."""
+    net = init_network(scenario, hidden=cfg.hidden, activation=cfg.activation, action_head=cfg.action_head, seed=cfg.seed if seed is None else seed, critic_hidden=cfg.critic_hidden, with_log_std=True)
+    net = net.to(torch.float32)  # float32 nets are ~2x faster on CPU; the env stays float64
+    with torch.no_grad():
+        assert net.log_std is not None
+        net.log_std.fill_(cfg.init_log_std)
+        if cfg.action_head == "polar_clip":
+            net.actor[-1].bias[0::2] = cfg.init_rho_bias
+    return net
+
+
+@torch.no_grad()
+def nominal_ect(scenario: Scenario, net: PolicyNetwork) -> float:
+    """ECT of one episode with the mean action on the exact simulator (SPEC §4-5)."""
+    env = BatchedEnv(scenario, 1)
+    state = env.initial_state()
+    while bool(env.live(state).any()):
+        rho, alpha = polar_action(net.mean_output(env.observe(state)), net.manifest.action_head, env.rho_max)
+        state = env.step(state, rho, alpha).state
+    return float(env.outcome(state).ect[0])
+
+
+class _Run:
+    """Mutable state of one run; `payload`/`restore` make it a checkpoint."""
+
+    def __init__(self, scenario: Scenario, cfg: PPOConfig):
+        self.scenario, self.cfg = scenario, cfg
+        net_seed, adv_seed, self.gen = _seeded_generators(cfg.seed)
+        self.net = make_network(scenario, cfg, seed=net_seed)
+        if cfg.log_std_final is not None and self.net.log_std is not None:
+            self.net.log_std.requires_grad_(False)  # scheduled, not learned
+        self.opt = torch.optim.Adam([p for p in self.net.parameters() if p.requires_grad], lr=cfg.lr, eps=1e-5)
+        self.adv: Adversary | None = None  # the `learned` attack's mu_phi, in float32
+        self.adv_opt: torch.optim.Optimizer | None = None
+        if cfg.smooth is not None:
+            g = torch.Generator().manual_seed(adv_seed)
+            self.adv = make_adversary(self.net, cfg.smooth.epsilon, cfg.smooth.hidden, g)
+            self.adv_opt = torch.optim.Adam(self.adv.parameters(), lr=cfg.smooth.adversary_lr)
+        # Completion instants tau_i are not used by rewards or ECT: skip their solve.
+        self.env = BatchedEnv(scenario.model_copy(update={"max_steps": cfg.train_max_steps}), cfg.num_envs, completion_times=False)
+        self.state: EnvState = self.env.initial_state()
+        self.update = 0
+        self.env_steps = 0
+        self.wall = 0.0
+        self.curve: list[dict[str, float]] = []
+        self.recent: deque[tuple[float, bool, float]] = deque(maxlen=256)  # ect, done, return
+        self.ep_return = torch.zeros(cfg.num_envs, dtype=torch.float64)
+        self.best_ect = math.inf
+        self.best_params: dict[str, Tensor] | None = None
+
+    def payload(self) -> dict[str, Any]:
+        return {
+            "scenario_sha256": scenario_sha256(self.scenario), "config": self.cfg.to_dict(),
+            "net": self.net.state_dict(), "opt": self.opt.state_dict(),
+            "adv": None if self.adv is None else self.adv.state_dict(),
+            "adv_opt": None if self.adv_opt is None else self.adv_opt.state_dict(),
+            "rng": self.gen.get_state(), "env_state": list(self.state), "ep_return": self.ep_return,
+            "update": self.update, "env_steps": self.env_steps, "wall": self.wall,
+            "curve": self.curve, "recent": list(self.recent),
+            "best_ect": self.best_ect, "best_params": self.best_params,
+        }
+
+    def restore(self, p: dict[str, Any]) -> None:
+        if p["scenario_sha256"] != scenario_sha256(self.scenario):
+            raise ValueError("checkpoint was made for a different scenario")
+        self.net.load_state_dict(p["net"])
+        self.opt.load_state_dict(p["opt"])
+        if (self.adv is None) != (p["adv"] is None):
+            raise ValueError("checkpoint and config disagree about --smooth")
+        if self.adv is not None and self.adv_opt is not None:
+            self.adv.load_state_dict(p["adv"])
+            self.adv_opt.load_state_dict(p["adv_opt"])
+        self.gen.set_state(p["rng"])
+        self.state = EnvState(*p["env_state"])
+        self.ep_return = p["ep_return"]
+        self.update, self.env_steps, self.wall = p["update"], p["env_steps"], p["wall"]
+        self.curve, self.recent = p["curve"], deque((tuple(r) for r in p["recent"]), maxlen=256)
+        self.best_ect, self.best_params = p["best_ect"], p["best_params"]
+
+
+def _rollout(run: _Run) -> dict[str, Tensor]:
+    """num_envs x rollout_steps transitions with sampled actions; episodes restart as they end."""
+    cfg, env, net = run.cfg, run.env, run.net
+    st = env.tensors
+    s, e = cfg.rollout_steps, cfg.num_envs
+    buf: dict[str, list[Tensor]] = {k: [] for k in ("obs", "act", "logp", "val", "next_val", "rew", "term", "ended")}
+    assert net.log_std is not None
+    std = net.log_std.detach().exp()
+    state = run.state
+    with torch.no_grad():
+        for _ in range(s):
+            obs = env.observe(state).to(torch.float32)
+            mean = net.mean_output(obs)
+            act = mean + std * torch.randn(mean.shape, generator=run.gen)
+            rho, alpha = polar_action(act, cfg.action_head, env.rho_max)
+            res = env.step(state, rho, alpha)
+            ended = res.terminated | res.truncated
+            nxt = res.state
+            travel = travel_time(nxt.positions, st.finals, env.rho_max)
+            left = remaining_data(st.data, nxt.collected).sum(-1)
+            raw = step_rewards(cfg.penalty, res.moved, ended, nxt.done, travel, left)
+            rew = raw * cfg.reward_scale
+            run.ep_return += raw
+            if bool(ended.any()):
+                out = env.outcome(nxt)
+                for i in ended.nonzero().flatten().tolist():
+                    run.recent.append((float(out.ect[i]), bool(out.completed[i]), float(run.ep_return[i])))
+                run.ep_return = torch.where(ended, 0.0, run.ep_return)
+            term = ended if not cfg.bootstrap_truncated else res.terminated
+            for k, v in (("obs", obs), ("act", act), ("logp", gaussian_log_prob(act, mean, net.log_std)), ("val", net.value(obs)),
+                         ("next_val", net.value(env.observe(nxt).to(torch.float32))), ("rew", rew.to(torch.float32)), ("term", term), ("ended", ended)):
+                buf[k].append(v)
+            state = env.reset_where(nxt, ended)
+    run.state = state
+    run.env_steps += s * e
+    return {k: torch.stack(v) for k, v in buf.items()}
+
+
+def _update(run: _Run, roll: dict[str, Tensor], lr: float) -> dict[str, float]:
+    cfg, net = run.cfg, run.net
+    adv, ret = gae(roll["rew"], roll["val"], roll["next_val"], roll["term"], roll["ended"], cfg.gamma, cfg.gae_lambda)
+    n = cfg.batch_size
+    b = {"obs": roll["obs"].reshape(n, -1), "act": roll["act"].reshape(n, -1), "logp": roll["logp"].reshape(n),
+         "val": roll["val"].reshape(n), "adv": adv.reshape(n), "ret": ret.reshape(n)}
+    for group in run.opt.param_groups:
+        group["lr"] = lr
+    mb = n // cfg.num_minibatches
+    stats: dict[str, list[float]] = {k: [] for k in ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_frac", "smooth_div")}
+    assert net.log_std is not None
+    for _ in range(cfg.update_epochs):
+        perm = torch.randperm(n, generator=run.gen)
+        for start in range(0, n - mb + 1, mb):
+            idx = perm[start:start + mb]
+            obs = b["obs"][idx]
+            mean = net.mean_output(obs)
+            new_logp = gaussian_log_prob(b["act"][idx], mean, net.log_std)
+            mb_adv = normalize_advantages(b["adv"][idx]) if cfg.norm_adv else b["adv"][idx]
+            pg, kl, clip_frac = policy_loss(new_logp, b["logp"][idx], mb_adv, cfg.clip_coef)
+            v_loss = value_loss(net.value(obs), b["val"][idx], b["ret"][idx], cfg.clip_coef if cfg.clip_vloss else None)
+            entropy = gaussian_entropy(net.log_std)
+            loss = pg - cfg.ent_coef * entropy + cfg.vf_coef * v_loss
+            if run.adv is not None and run.adv_opt is not None and cfg.smooth is not None:
+                adversary_update(run.adv, run.adv_opt, net, obs, run.env.rho_max, cfg.smooth.adversary_steps)
+                reg = smoothing_loss(run.adv, net, obs, run.env.rho_max)
+                loss = loss + cfg.smooth.coef * reg
+                stats["smooth_div"].append(float(reg.detach()))
+            run.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.max_grad_norm)
+            run.opt.step()
+            for k, v in (("policy_loss", pg), ("value_loss", v_loss), ("entropy", entropy), ("approx_kl", kl), ("clip_frac", clip_frac)):
+                stats[k].append(float(v.detach()))
+    return {k: (sum(v) / len(v) if v else math.nan) for k, v in stats.items()}
+
+
+def _evaluate(run: _Run) -> float:
+    ect = nominal_ect(run.scenario, run.net)
+    if ect < run.best_ect:
+        run.best_ect = ect
+        run.best_params = copy.deepcopy(run.net.state_dict())
+    return ect
+
+
+Logger = Callable[[str], None]
+
+
+def train(scenario: Scenario, cfg: PPOConfig, *, resume: Path | None = None, checkpoint: Path | None = None, log: Logger | None = None, stop_after: int | None = None) -> TrainResult:
+    """Train (or continue, from `resume`) to cfg.total_steps; checkpoints every
+    cfg.checkpoint_every updates and at the end when `checkpoint` is given. `stop_after`
+    interrupts the run after that many updates in all (the schedule stays the full run's),
+    checkpointing there, so that a later `resume` continues it bit for bit."""
+    run = _Run(scenario, cfg)
+    if resume is not None:
+        run.restore(load_checkpoint(resume))
+    total = cfg.num_updates
+    final_ect = math.nan
+    while run.update < total:
+        if stop_after is not None and run.update >= stop_after:
+            if checkpoint is not None:
+                save_checkpoint(checkpoint, run.payload())
+            break
+        t0 = time.perf_counter()
+        frac = run.update / total
+        lr = cfg.lr * (1.0 - frac) if cfg.anneal_lr else cfg.lr
+        if cfg.log_std_final is not None:
+            assert run.net.log_std is not None
+            with torch.no_grad():
+                run.net.log_std.fill_(cfg.init_log_std + frac * (cfg.log_std_final - cfg.init_log_std))
+        roll = _rollout(run)
+        stats = _update(run, roll, lr)
+        run.update += 1
+        is_last = run.update == total
+        eval_ect = _evaluate(run) if (run.update % cfg.eval_every == 0 or is_last) else math.nan
+        if is_last:
+            final_ect = eval_ect
+        dt = time.perf_counter() - t0
+        run.wall += dt
+        recent = list(run.recent)
+        train_ect = sum(r[0] for r in recent) / len(recent) if recent else math.nan
+        done_rate = sum(r[1] for r in recent) / len(recent) if recent else math.nan
+        train_return = sum(r[2] for r in recent) / len(recent) if recent else math.nan
+        run.curve.append({"update": run.update, "env_steps": run.env_steps, "wall_s": run.wall, "steps_per_s": cfg.batch_size / dt,
+                          "train_ect": train_ect, "train_completion": done_rate, "train_return": train_return, "eval_ect": eval_ect, "lr": lr, **stats})
+        if log is not None and (run.update % cfg.log_every == 0 or is_last or run.update == 1):
+            log(f"update {run.update}/{total} steps {run.env_steps} ({run.env_steps / run.wall:.0f} steps/s) "
+                f"train ECT {train_ect:.2f} return {train_return:.1f} done {done_rate:.0%} nominal ECT {eval_ect:.3f} best {run.best_ect:.3f}")
+        if checkpoint is not None and (run.update % cfg.checkpoint_every == 0 or is_last):
+            save_checkpoint(checkpoint, run.payload())
+    if math.isnan(final_ect):  # resumed from a finished run: nothing trained, evaluate as is
+        final_ect = nominal_ect(scenario, run.net)
+    if cfg.keep_best and run.best_params is not None and run.best_ect < final_ect:
+        run.net.load_state_dict(run.best_params)
+    return TrainResult(run.net, min(final_ect, run.best_ect) if cfg.keep_best else final_ect, final_ect, run.curve, run.env_steps, run.wall)
