@@ -7,6 +7,7 @@ the science commands do not pay for them. Errors are one line on stderr and exit
 from __future__ import annotations
 
 import argparse
+import signal
 import socket
 import sys
 from collections.abc import Callable
@@ -182,6 +183,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from service.main import create_app
     from service.migrate import upgrade
     from workers.config import WorkerSettings
+    from workers.db import redact_url
     from workers.supervisor import Supervisor
 
     settings = Settings()
@@ -193,20 +195,40 @@ def cmd_serve(args: argparse.Namespace) -> int:
     host = f"[{args.host}]" if ":" in args.host else args.host
     print(
         f"harvest: API on http://{host}:{args.port} (OpenAPI at /docs), {args.workers} worker(s), "
-        f"database {_redacted(settings.database_url)}\n"
+        f"database {redact_url(settings.database_url)}\n"
         f"harvest: create a token with `harvest apikey create --name NAME`, then send "
         f"`Authorization: Bearer TOKEN`; stop with Ctrl-C",
         flush=True,
     )
+    # uvicorn handles SIGINT/SIGTERM itself, then raises the signal again under the handler it
+    # found: SIGTERM's default would end this process there, before the workers are stopped.
+    previous = {sig: signal.signal(sig, _stop_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     supervisor.start()
     try:
         uvicorn.run(app, host=args.host, port=args.port, log_level="info", timeout_graceful_shutdown=10)
+    except _Stopped:
+        pass  # the API has shut down on that signal; now the workers
     except SystemExit as exc:  # uvicorn exits when it cannot start (e.g. the port was taken)
         if exc.code not in (0, None):
             raise _Fail(f"the API could not start on {args.host}:{args.port}") from None
     finally:
-        supervisor.stop()
+        # While the workers stop, another Ctrl-C (KeyboardInterrupt) makes them skip their grace.
+        for sig in previous:
+            signal.signal(sig, signal.default_int_handler)
+        try:
+            supervisor.stop()
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
     return 0
+
+
+class _Stopped(Exception):
+    """SIGINT or SIGTERM, raised again by uvicorn once it has shut the API down."""
+
+
+def _stop_signal(signum: int, _frame: Any) -> None:
+    raise _Stopped(signal.Signals(signum).name)
 
 
 def _check_port(host: str, port: int) -> None:
@@ -218,9 +240,3 @@ def _check_port(host: str, port: int) -> None:
             sock.bind((host, port))
         except OSError as exc:
             raise _Fail(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
-
-
-def _redacted(url: str) -> str:
-    from sqlalchemy.engine import make_url
-
-    return make_url(url).render_as_string(hide_password=True)

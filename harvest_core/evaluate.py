@@ -221,6 +221,8 @@ def evaluate(
     """
     if not 1 <= episodes <= MAX_EPISODES:
         raise EvaluationError(f"episodes must be between 1 and {MAX_EPISODES}, got {episodes}")
+    if not 0 <= seed < 2**63:  # the same range the service accepts
+        raise EvaluationError(f"seed must be an integer from 0 to 2^63 - 1, got {seed}")
     bundle.check_scenario(scenario)
     request = check_request(attacks, epsilons, attack_settings, gate, bundle)
     plan = request.conditions

@@ -21,6 +21,9 @@ class Settings(DatabaseSettings):
     max_episodes: int = Field(default=10_000, ge=1)
     max_epsilons: int = Field(default=16, ge=1)
     max_epsilon: float = Field(default=1.0, gt=0)
+    # A coarse bound on one evaluation's cost: conditions x episodes x the scenario's max_steps
+    # (simulated episode-steps). A float, so that HARVEST_MAX_WORK=2e8 reads as written.
+    max_work: float = Field(default=2e8, gt=0, description="largest conditions x episodes x max_steps of one evaluation")
     max_attempts: int = Field(default=3, ge=1)
     # Alembic upgrade when the app starts (`harvest db upgrade` does the same by hand).
     migrate_on_start: bool = True

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import logging
 from dataclasses import dataclass, field
 from typing import Annotated
 
@@ -19,6 +20,8 @@ from workers.blobs import read_policy
 from workers.db import Database
 from workers.store import JobStore
 
+log = logging.getLogger("harvest.service")
+
 
 @dataclass
 class Services:
@@ -34,7 +37,23 @@ class Services:
         self.bundle = functools.lru_cache(maxsize=4)(self._load_bundle)
 
     def _load_bundle(self, sha256: str) -> PolicyBundle:
-        return read_bundle(read_policy(self.settings.data_dir, sha256), max_bytes=self.settings.max_upload_bytes)
+        """The stored bundle of an accepted policy; a 503 when this process cannot read it."""
+        try:
+            data = read_policy(self.settings.data_dir, sha256)
+        except OSError as exc:
+            # The row exists, so the upload was stored, but not where this process looks: a
+            # deployment problem (several API processes, each with its own data dir, or a
+            # data dir lost or remounted), not the client's.
+            log.error("policy blob %s not readable under HARVEST_DATA_DIR=%s: %s", sha256, self.settings.data_dir, exc)
+            raise Problem(
+                503,
+                f"the stored file of this policy (sha256 {sha256}) is missing from this server's data directory; "
+                "the server is misconfigured (every API process and worker must share one HARVEST_DATA_DIR, "
+                "and the directory must persist): retry later, or tell its operator",
+                headers={"Retry-After": "60"},
+            ) from None
+        # Validated (size included) when it was uploaded: today's upload limit does not apply.
+        return read_bundle(data, max_bytes=len(data))
 
     @classmethod
     def open(cls, settings: Settings, metrics: RequestMetrics) -> Services:

@@ -4,14 +4,15 @@ route, so a client needs one error parser and a person always gets a `detail` to
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from http import HTTPStatus
 from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
@@ -62,6 +63,27 @@ def field_error(loc: Sequence[str | int], msg: str, type_: str = "value_error") 
     return FieldError(loc=list(loc), field=_dotted(loc), msg=msg, type=type_)
 
 
+def invalid_request(errors: Sequence[FieldError]) -> Problem:
+    """A 422 naming each offending field, the first three in the detail too."""
+    return Problem(422, f"invalid request: {_summary(errors)}", errors=errors)
+
+
+def pydantic_errors(exc: ValidationError, prefix: Sequence[str | int] = ()) -> list[FieldError]:
+    """A pydantic ValidationError's errors as FieldErrors, their paths under `prefix`."""
+    return [_from_pydantic(e, prefix) for e in exc.errors(include_url=False)]
+
+
+@contextmanager
+def core_errors_at(*loc: str | int) -> Iterator[None]:
+    """The core's input errors (HarvestError, one line) raised inside become a 422 whose
+    `errors` names the field at `loc`, e.g. core_errors_at("body", "gate")."""
+    try:
+        yield
+    except HarvestError as exc:
+        message = str(exc)
+        raise Problem(422, message, errors=[field_error(loc, message)]) from None
+
+
 def problem_response(
     request: Request,
     status: int,
@@ -81,6 +103,11 @@ def _title(status: int) -> str:
         return HTTPStatus(status).phrase
     except ValueError:
         return "Error"
+
+
+def _summary(errors: Sequence[FieldError]) -> str:
+    more = f" (and {len(errors) - 3} more)" if len(errors) > 3 else ""
+    return "; ".join(f"{e.field}: {e.msg}" for e in errors[:3]) + more
 
 
 def _dotted(loc: Sequence[str | int]) -> str:
@@ -104,6 +131,11 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         # Starlette's own 404 (unknown route), 405 (with its Allow header) and body-parse 400.
+        if exc.status_code == 400 and (unparsable := _UNPARSABLE.get(type(exc.__cause__))):
+            # A body json.loads could not read, though it is not malformed JSON as such (that
+            # is a RequestValidationError): say why, as for any other invalid body.
+            msg, type_ = unparsable
+            return problem_response(request, 422, f"invalid request: body: {msg}", errors=[field_error(["body"], msg, type_)])
         detail = exc.detail if isinstance(exc.detail, str) and exc.detail != _title(exc.status_code) else None
         headers = dict(exc.headers or {})
         if exc.status_code == 405:
@@ -115,13 +147,13 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
         errors = [_from_pydantic(e) for e in exc.errors()]
-        summary = "; ".join(f"{e.field}: {e.msg}" for e in errors[:3]) + (f" (and {len(errors) - 3} more)" if len(errors) > 3 else "")
-        return problem_response(request, 422, f"invalid request: {summary}", errors=errors)
+        return problem_response(request, 422, f"invalid request: {_summary(errors)}", errors=errors)
 
     @app.exception_handler(HarvestError)
     async def _harvest(request: Request, exc: HarvestError) -> JSONResponse:
         # The core's errors are about the input (a scenario, a bundle, an evaluation request).
-        return problem_response(request, 422, str(exc))
+        # Routes name the field (core_errors_at); one that reaches here is about the body.
+        return problem_response(request, 422, str(exc), errors=[field_error(["body"], str(exc))])
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
@@ -139,8 +171,14 @@ def _allowed_methods(request: Request) -> str:
     return ", ".join(allowed)
 
 
-def _from_pydantic(error: Mapping[str, Any]) -> FieldError:
-    loc = [p if isinstance(p, int) else str(p) for p in error.get("loc", ())]
+_UNPARSABLE: dict[type[BaseException], tuple[str, str]] = {
+    RecursionError: ("JSON nested too deeply to be read (a harvest request needs a few levels at most)", "json_too_deep"),
+    UnicodeDecodeError: ("not UTF-8 encoded JSON", "json_invalid"),
+}
+
+
+def _from_pydantic(error: Mapping[str, Any], prefix: Sequence[str | int] = ()) -> FieldError:
+    loc = [*prefix, *(p if isinstance(p, int) else str(p) for p in error.get("loc", ()))]
     msg = str(error.get("msg", "invalid value")).removeprefix("Value error, ")
     return field_error(loc, msg, str(error.get("type", "value_error")))
 

@@ -19,6 +19,7 @@ from service.deps import Services
 from service.metrics import MetricsMiddleware, RequestMetrics
 from service.migrate import upgrade
 from service.routes import evaluations, health, policies, presets, scenarios
+from workers.db import redact_url
 
 API_VERSION = "1.0.0"  # of the HTTP interface; fixed here so the exported document is stable
 
@@ -46,7 +47,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         services = Services.open(settings, request_metrics)
         app.state.services = services
-        log.info("harvest API ready (database %s)", services.db.engine.url.render_as_string(hide_password=True))
+        log.info("harvest API ready (database %s)", redact_url(services.db.url))
         try:
             yield
         finally:

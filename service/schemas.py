@@ -8,7 +8,7 @@ from __future__ import annotations
 import json
 import math
 from datetime import UTC, datetime
-from typing import Annotated, Any, Generic, TypeVar
+from typing import Annotated, Any, Generic, Self, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -23,9 +23,31 @@ def timestamp(epoch: float | None) -> datetime | None:
     return None if epoch is None else datetime.fromtimestamp(epoch, tz=UTC)
 
 
+# Free-form objects (gate, attack settings) are a few levels deep; deeper is refused before
+# anything walks them recursively.
+MAX_JSON_DEPTH = 16
+
+
+def _depth(value: Any) -> int:
+    """How deeply objects and arrays nest in `value` (0 for a scalar), counted without
+    recursion and only up to MAX_JSON_DEPTH + 1."""
+    deepest, stack = 0, [(value, 1)]
+    while stack:
+        item, depth = stack.pop()
+        if not isinstance(item, dict | list):
+            continue
+        deepest = max(deepest, depth)
+        if depth > MAX_JSON_DEPTH:
+            break
+        stack.extend((child, depth + 1) for child in (item.values() if isinstance(item, dict) else item))
+    return deepest
+
+
 def _strict_json(value: Any) -> Any:
-    # Python's json reads 1e999 as inf; it must not reach a report or PostgreSQL's json type.
     if value is not None:
+        if _depth(value) > MAX_JSON_DEPTH:
+            raise ValueError(f"nested more than {MAX_JSON_DEPTH} levels deep")
+        # Python's json reads 1e999 as inf; it must not reach a report or PostgreSQL's json type.
         try:
             json.dumps(value, allow_nan=False)
         except ValueError:
@@ -57,17 +79,23 @@ class PolicyPublic(BaseModel):
 
 
 class EvaluationCreate(BaseModel):
-    """SPEC §9: the conditions are nominal plus every attack at every epsilon."""
+    """SPEC §9: the conditions are nominal plus every attack at every epsilon.
 
-    model_config = ConfigDict(extra="forbid")
+    Strict JSON types: an integer where a number is expected is taken, but nothing else is
+    converted (`true` is not 1, `"5"` is not 5, `2.0` is not an integer). The same holds
+    inside `gate` and `attack_settings`."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
 
     scenario: str = Field(max_length=200, description="a scenario id, or preset:NAME")
     policy: str = Field(max_length=200, description="a policy id")
     attacks: list[str] = Field(default_factory=list, max_length=16)
     epsilons: list[Annotated[float, Field(ge=0, allow_inf_nan=False)]] = Field(default_factory=list, max_length=256)
     episodes: int = Field(default=100, ge=1)
-    seed: int = Field(default=0, ge=0, le=2**63 - 1)
-    gate: dict[str, Any] | None = None
+    seed: int = Field(default=0, ge=0, le=2**63 - 1, description="an integer from 0 to 2**63 - 1; same seed, same report")
+    gate: dict[str, Any] | None = Field(
+        default=None, description="thresholds for a pass/fail verdict in the report: max_degradation, min_completion_rate, max_ect, use_ci_bound"
+    )
     attack_settings: dict[str, dict[str, Any]] | None = Field(
         default=None, description="per attack name, that attack's settings (see its documentation)"
     )
@@ -82,11 +110,14 @@ class EvaluationCreate(BaseModel):
         return names
 
 
-class EvaluationPublic(BaseModel):
+class EvaluationSummary(BaseModel):
+    """An evaluation as lists show it: everything but the report, which can be large
+    (sample trajectories); GET /v1/evaluations/{id} returns it."""
+
     id: str
     status: JobStatus
     progress: float = Field(ge=0, le=1)
-    result: dict[str, Any] | None = Field(description="the SPEC §7 report once succeeded")
+    has_result: bool = Field(description="the report is ready (status succeeded): GET /v1/evaluations/{id} returns it in `result`")
     error: str | None = Field(description="why it failed, or why the last attempt did")
     scenario: str
     scenario_sha256: str
@@ -105,30 +136,44 @@ class EvaluationPublic(BaseModel):
     finished_at: datetime | None
 
     @classmethod
-    def of(cls, job: Job) -> EvaluationPublic:
-        p = job.payload
-        return cls(
-            id=job.id,
-            status=job.status,
-            progress=min(1.0, max(0.0, job.progress)) if math.isfinite(job.progress) else 0.0,
-            result=job.result,
-            error=job.error,
-            scenario=p.scenario_ref,
-            scenario_sha256=p.scenario_sha256,
-            policy=p.policy_id,
-            policy_sha256=p.policy_sha256,
-            attacks=p.attacks,
-            epsilons=p.epsilons,
-            episodes=p.episodes,
-            seed=p.seed,
-            gate=p.gate,
-            attempts=job.attempts,
-            max_attempts=job.max_attempts,
-            cancel_requested=job.cancel_requested,
-            created_at=timestamp(job.created_at),
-            started_at=timestamp(job.started_at),
-            finished_at=timestamp(job.finished_at),
-        )
+    def of(cls, job: Job) -> Self:
+        return cls(**_summary_fields(job))
+
+
+class EvaluationPublic(EvaluationSummary):
+    """An evaluation with its report."""
+
+    result: dict[str, Any] | None = Field(description="the SPEC §7 report once succeeded")
+
+    @classmethod
+    def of(cls, job: Job) -> Self:
+        return cls(**_summary_fields(job), result=job.result)
+
+
+def _summary_fields(job: Job) -> dict[str, Any]:
+    p = job.payload
+    return {
+        "id": job.id,
+        "status": job.status,
+        "progress": min(1.0, max(0.0, job.progress)) if math.isfinite(job.progress) else 0.0,
+        "has_result": job.status is JobStatus.SUCCEEDED,
+        "error": job.error,
+        "scenario": p.scenario_ref,
+        "scenario_sha256": p.scenario_sha256,
+        "policy": p.policy_id,
+        "policy_sha256": p.policy_sha256,
+        "attacks": p.attacks,
+        "epsilons": p.epsilons,
+        "episodes": p.episodes,
+        "seed": p.seed,
+        "gate": p.gate,
+        "attempts": job.attempts,
+        "max_attempts": job.max_attempts,
+        "cancel_requested": job.cancel_requested,
+        "created_at": timestamp(job.created_at),
+        "started_at": timestamp(job.started_at),
+        "finished_at": timestamp(job.finished_at),
+    }
 
 
 T = TypeVar("T")

@@ -25,5 +25,9 @@ class DatabaseSettings(BaseSettings):
 class WorkerSettings(DatabaseSettings):
     # How often an idle worker looks for work; also bounds the latency a job sees in the queue.
     poll_seconds: float = Field(default=0.25, gt=0)
-    # On SIGTERM a running job gets this long to finish before it is released to the queue.
+    # On SIGTERM a running job gets this long to finish; then it is asked to stop (through
+    # should_cancel) and released to the queue, for another worker to run from the start.
     grace_seconds: float = Field(default=20.0, ge=0)
+    # One attempt's wall-clock limit: past it the job is asked to stop and fails (a rerun
+    # would run over just the same).
+    job_timeout_seconds: float = Field(default=3600.0, gt=0)

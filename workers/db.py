@@ -25,6 +25,14 @@ class DatabaseConfigError(ValueError):
     """The database URL names a backend harvest does not support."""
 
 
+def redact_url(url: str) -> str:
+    """The database URL as it may be logged or printed: any password replaced by ***."""
+    try:
+        return make_url(url).render_as_string(hide_password=True)
+    except Exception:  # not a URL: show nothing of it, it may hold a secret
+        return "<unparsable database URL>"
+
+
 def make_engine(url: str, *, busy_timeout_s: float = 30.0, pool_size: int = 20) -> Engine:
     """An engine for `sqlite:///PATH` or `postgresql+psycopg://...`; connects lazily."""
     try:

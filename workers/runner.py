@@ -45,9 +45,13 @@ def run_evaluation(
             f"policy file {payload.policy_sha256} not readable under {data_dir} "
             f"(is HARVEST_DATA_DIR the API's?): {exc.strerror or exc}"
         ) from None
+    # The blob was validated (size included) when it was uploaded and is content-addressed, so
+    # the size limit in force now does not apply: a lowered or raised HARVEST_MAX_UPLOAD_BYTES
+    # must not fail the jobs of policies accepted before.
+    bundle = read_bundle(data, max_bytes=len(data))
     return evaluate(
         scenario,
-        read_bundle(data),
+        bundle,
         attacks=payload.attacks,
         epsilons=payload.epsilons,
         episodes=payload.episodes,

@@ -57,7 +57,7 @@ def _job(row: Row[Any]) -> Job:
         status=JobStatus(m["status"]),
         payload=JobPayload.model_validate(m["payload"]),
         progress=m["progress"],
-        result=m["result"],
+        result=m.get("result"),  # absent when a list left it out
         error=m["error"],
         attempts=m["attempts"],
         max_attempts=m["max_attempts"],
@@ -148,9 +148,12 @@ class JobStore:
         policy_id: str | None = None,
         before: str | None = None,
         limit: int = 50,
+        with_result: bool = True,
     ) -> list[Job]:
-        """Newest first; `before` is the last id of the previous page (ids sort by time)."""
-        query = select(jobs).where(jobs.c.owner == owner)
+        """Newest first; `before` is the last id of the previous page (ids sort by time).
+        with_result=False leaves the reports (large) in the database: every job's `result`
+        is then None, whatever its status."""
+        query = select(*(c for c in jobs.c if with_result or c is not jobs.c.result)).where(jobs.c.owner == owner)
         if status is not None:
             query = query.where(jobs.c.status == status.value)
         if policy_id is not None:

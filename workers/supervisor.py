@@ -23,6 +23,11 @@ log = logging.getLogger("harvest.supervisor")
 
 MIN_UPTIME_S = 5.0  # a worker that dies sooner than this is crash-looping: back off
 MAX_BACKOFF_S = 30.0
+# On stop, a worker gets its grace period (for its job to finish), then this long to stop the
+# job and release it (cooperative jobs stop within a step; a job that does not is released by
+# the worker's heartbeat thread within workers.worker.STOP_WAIT_S plus one heartbeat), before
+# it is killed.
+STOP_MARGIN_S = 10.0
 
 
 @dataclass
@@ -94,15 +99,30 @@ class Supervisor:
                     log.warning("worker %d exited with %s after %.1f s; restarting in %.0f s", slot.index, code, uptime, slot.backoff)
 
     def stop(self) -> None:
-        """SIGTERM every worker (they finish or give back their job), SIGKILL stragglers."""
+        """SIGTERM every worker (each lets its job finish within grace_seconds, or stops it and
+        gives it back to the queue), then SIGKILL those still there STOP_MARGIN_S later. A
+        Ctrl-C meanwhile is passed on as a second SIGTERM: the workers skip the rest of their
+        grace period."""
         self._stopping.set()
         if self._thread.is_alive():
             self._thread.join()
         procs = [s.proc for s in self.slots if s.proc is not None]
+        self._terminate(procs)
+        try:
+            self._reap(procs, time.monotonic() + self.grace_seconds + STOP_MARGIN_S)
+        except KeyboardInterrupt:
+            log.warning("stopping the workers now")
+            self._terminate(procs)
+            self._reap(procs, time.monotonic() + STOP_MARGIN_S)
+
+    @staticmethod
+    def _terminate(procs: list[subprocess.Popen[bytes]]) -> None:
         for proc in procs:
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + self.grace_seconds + 5.0
+
+    @staticmethod
+    def _reap(procs: list[subprocess.Popen[bytes]], deadline: float) -> None:
         for proc in procs:
             try:
                 proc.wait(timeout=max(0.0, deadline - time.monotonic()))

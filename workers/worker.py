@@ -2,8 +2,18 @@
 
 Threads: the main thread runs jobs; while one runs, a heartbeat thread renews its lease, reads
 its cancel flag and keeps this worker's row in worker_heartbeats fresh (the idle loop does the
-latter between jobs). SIGTERM/SIGINT stop claiming; the job in hand gets `grace_seconds` to
-finish and is otherwise given back.
+latter between jobs).
+
+A job is asked to stop through its `should_cancel` callback, which answers True when:
+- its cancel was requested (through the API): the job ends `cancelled`;
+- it has run for `job_timeout_seconds`: it ends `failed`, "ran over the N s time limit";
+- the worker is shutting down: SIGTERM/SIGINT stop claiming, the job in hand gets
+  `grace_seconds` to finish, then is asked to stop and is released back to `queued` (the
+  attempt does not count), for another worker to run from the start. A second signal skips
+  what is left of the grace period.
+A job that does not stop within STOP_WAIT_S of being asked (a phase that does not poll
+should_cancel) has that outcome written for it by the heartbeat thread, which then stops
+renewing the lease: nothing the job writes later can land.
 """
 
 from __future__ import annotations
@@ -19,13 +29,14 @@ import socket
 import threading
 import time
 from collections.abc import Callable
+from enum import StrEnum
 from typing import Any, TypeVar
 
 from sqlalchemy.exc import SQLAlchemyError
 
 from harvest_core.errors import EvaluationCancelled, HarvestError
 from workers.config import WorkerSettings
-from workers.db import Database
+from workers.db import Database, redact_url
 from workers.jobs import Claim, JobStatus
 from workers.runner import RunJob, run_evaluation
 from workers.store import JobStore
@@ -34,26 +45,70 @@ log = logging.getLogger("harvest.worker")
 T = TypeVar("T")
 
 PROGRESS_INTERVAL_S = 0.25  # progress writes are throttled; the last one (1.0) always goes
+# How long a job asked to stop (cancel, time limit, shutdown) may take to notice before the
+# heartbeat thread writes its outcome for it. With one heartbeat (<= 2 s) on top, well inside
+# the supervisor's STOP_MARGIN_S, so a shut-down worker's job is released, not lost.
+STOP_WAIT_S = 2.0
+
+
+class Stop(StrEnum):
+    """Why a job is being asked to stop, most binding first."""
+
+    LOST = "lost"  # another attempt holds the job now: write nothing more
+    CANCEL = "cancel"
+    TIMEOUT = "timeout"
+    SHUTDOWN = "shutdown"
 
 
 class _Attempt:
     """One attempt at one job, as the job's code and the heartbeat thread both see it."""
 
-    def __init__(self, claim: Claim, store: JobStore, stop_deadline: Callable[[], float | None]) -> None:
+    def __init__(self, claim: Claim, store: JobStore, stop_deadline: Callable[[], float | None], time_limit: float) -> None:
         self.claim = claim
         self.store = store
         self.lost = False  # another attempt holds the job now: write nothing more
         self.cancel_requested = claim.job.cancel_requested
+        self.time_limit = time_limit
+        self.started = time.monotonic()
+        self.asked_to_stop_at: float | None = None  # when should_cancel first had a reason
         self._stop_deadline = stop_deadline
         self._last_progress = 0.0
+        self._outcome_taken = False
+        self._outcome_lock = threading.Lock()
+
+    def take_outcome(self) -> bool:
+        """True for the first caller only: the job's thread and the heartbeat thread (for a job
+        that does not stop when asked) never both write an outcome."""
+        with self._outcome_lock:
+            taken, self._outcome_taken = self._outcome_taken, True
+            return not taken
 
     @property
     def shutting_down(self) -> bool:
         deadline = self._stop_deadline()
         return deadline is not None and time.monotonic() >= deadline
 
+    @property
+    def timed_out(self) -> bool:
+        return time.monotonic() - self.started >= self.time_limit
+
+    def stop_reason(self) -> Stop | None:
+        if self.lost:
+            return Stop.LOST
+        if self.cancel_requested:
+            return Stop.CANCEL
+        if self.timed_out:
+            return Stop.TIMEOUT
+        if self.shutting_down:
+            return Stop.SHUTDOWN
+        return None
+
     def should_cancel(self) -> bool:
-        return self.lost or self.cancel_requested or self.shutting_down
+        if self.stop_reason() is None:
+            return False
+        if self.asked_to_stop_at is None:
+            self.asked_to_stop_at = time.monotonic()
+        return True
 
     def progress(self, fraction: float) -> None:
         now = time.monotonic()
@@ -91,22 +146,25 @@ class Worker:
     # -- lifecycle -------------------------------------------------------------------------
 
     def request_stop(self, *_signal_args: Any) -> None:
+        """Stop claiming; the job in hand gets the grace period. Called again (a second
+        Ctrl-C), the job is asked to stop now."""
         if not self._stopping.is_set():
             self._deadline = time.monotonic() + self.settings.grace_seconds
             self._stopping.set()
             log.info("worker %s stopping (grace %.0f s)", self.worker_id, self.settings.grace_seconds)
+        elif self._deadline is not None and self._deadline > time.monotonic():
+            self._deadline = time.monotonic()
+            log.info("worker %s stopping now", self.worker_id)
 
     def run(self, *, max_jobs: int | None = None, install_signals: bool = True) -> int:
         if install_signals:
             signal.signal(signal.SIGTERM, self.request_stop)
             signal.signal(signal.SIGINT, self.request_stop)
-        log.info("worker %s polling %s", self.worker_id, _redact(self.store.db.url))
+        log.info("worker %s polling %s", self.worker_id, redact_url(self.store.db.url))
         done, backoff, last_beat = 0, self.settings.poll_seconds, 0.0
         try:
             while not self._stopping.is_set():
-                if self.parent_pid is not None and os.getppid() != self.parent_pid:
-                    log.warning("parent process %d is gone", self.parent_pid)
-                    self.request_stop()
+                if self._parent_gone():
                     break
                 try:
                     if time.monotonic() - last_beat >= self.beat_interval:
@@ -146,28 +204,31 @@ class Worker:
 
     def _execute(self, claim: Claim) -> None:
         job = claim.job
-        attempt = _Attempt(claim, self.store, lambda: self._deadline)
+        attempt = _Attempt(claim, self.store, lambda: self._deadline, self.settings.job_timeout_seconds)
         done = threading.Event()
         beat = threading.Thread(target=self._beat_job, args=(attempt, done), name="heartbeat", daemon=True)
         beat.start()
         log.info("job %s claimed (attempt %d/%d)", job.id, job.attempts, job.max_attempts)
         started = time.monotonic()
         try:
-            if attempt.should_cancel():  # cancelled between the claim and now
-                raise EvaluationCancelled("cancelled before it started")
+            if attempt.should_cancel():  # cancelled (or shutting down) between the claim and now
+                raise EvaluationCancelled("stopped before it started")
             result = self.run_job(
                 job.payload,
                 data_dir=self.settings.data_dir,
                 progress=attempt.progress,
                 should_cancel=attempt.should_cancel,
             )
-        except EvaluationCancelled:
-            self._after_cancel(attempt)
+        except EvaluationCancelled as exc:
+            reason = attempt.stop_reason()
+            if reason is None:  # not asked to stop: the job's own error, like any other below
+                self._fail(attempt, str(exc) or "the evaluation stopped by itself")
+            else:
+                self._write_stop(attempt, reason)
         except HarvestError as exc:
             # The request itself is wrong (bad gate, budget violation...): another attempt
             # would fail the same way, so fail now with the core's one-line message.
-            error = str(exc)
-            self._write(attempt, lambda: self.store.finish(job.id, claim.lease_token, JobStatus.FAILED, error=error))
+            self._fail(attempt, str(exc))
         except Exception as exc:
             log.exception("job %s attempt %d crashed", job.id, job.attempts)
             message = f"attempt {job.attempts} failed: {type(exc).__name__}: {exc}"
@@ -179,18 +240,30 @@ class Worker:
             beat.join()
         log.info("job %s attempt %d done in %.2f s", job.id, job.attempts, time.monotonic() - started)
 
-    def _after_cancel(self, attempt: _Attempt) -> None:
+    def _fail(self, attempt: _Attempt, error: str) -> None:
         job, token = attempt.claim.job, attempt.claim.lease_token
-        if attempt.lost:
+        self._write(attempt, lambda: self.store.finish(job.id, token, JobStatus.FAILED, error=error))
+
+    def _write_stop(self, attempt: _Attempt, reason: Stop) -> None:
+        """The outcome of a job stopped for `reason`."""
+        job, token = attempt.claim.job, attempt.claim.lease_token
+        if reason is Stop.LOST:
             log.warning("job %s: lease lost, stopped without writing", job.id)
-        elif attempt.cancel_requested:
+        elif reason is Stop.CANCEL:
             self._write(attempt, lambda: self.store.finish(job.id, token, JobStatus.CANCELLED, error="cancelled on request"))
+        elif reason is Stop.TIMEOUT:
+            log.warning("job %s ran over its %g s time limit", job.id, attempt.time_limit)
+            self._fail(attempt, f"ran over the {attempt.time_limit:g} s time limit (HARVEST_JOB_TIMEOUT_SECONDS)")
         else:  # shutting down: give it back; its next attempt starts afresh elsewhere
+            log.info("job %s released to the queue (worker shutting down)", job.id)
             self._write(attempt, lambda: self.store.release(job.id, token))
 
     def _write(self, attempt: _Attempt, write: Callable[[], bool]) -> None:
         """An outcome write, retried through brief database trouble. If it never lands, the
         lease lapses and another worker runs the job again: at-least-once, never lost."""
+        if not attempt.take_outcome():
+            log.info("job %s: its outcome was already written for it; this one is dropped", attempt.claim.job.id)
+            return
         for delay in (0.2, 0.5, 1.0, 2.0, 4.0, None):
             try:
                 if not write():
@@ -206,9 +279,11 @@ class Worker:
     # -- heartbeats ------------------------------------------------------------------------
 
     def _beat_job(self, attempt: _Attempt, done: threading.Event) -> None:
-        """While a job runs: renew its lease, pick up a cancel request, show the worker alive."""
+        """While a job runs: renew its lease, pick up a cancel request, show the worker alive,
+        and write the outcome of a job that does not stop when asked."""
         job, token = attempt.claim.job, attempt.claim.lease_token
         while not done.wait(self.beat_interval):
+            self._parent_gone()
             try:
                 lease = self.store.heartbeat(job.id, token, self.settings.lease_seconds)
                 attempt.lost = attempt.lost or not lease.held
@@ -218,6 +293,24 @@ class Worker:
                 log.warning("heartbeat of %s failed: %s", job.id, _first_line(exc))
             if attempt.lost:
                 return
+            attempt.should_cancel()  # starts the clock below when there is a reason to stop
+            asked = attempt.asked_to_stop_at
+            if asked is not None and time.monotonic() - asked >= STOP_WAIT_S and not done.is_set():
+                reason = attempt.stop_reason()
+                if reason is not None:
+                    log.warning("job %s has not stopped %.0f s after being asked (%s); writing its outcome", job.id, STOP_WAIT_S, reason)
+                    self._write_stop(attempt, reason)
+                    attempt.lost = True  # whatever the job returns now is not written
+                    return
+
+    def _parent_gone(self) -> bool:
+        """A supervised worker whose supervisor vanished stops (its job: as on SIGTERM)."""
+        if self.parent_pid is None or os.getppid() == self.parent_pid:
+            return False
+        if not self._stopping.is_set():
+            log.warning("parent process %d is gone", self.parent_pid)
+            self.request_stop()
+        return True
 
     def _worker_beat(self, current_job: str | None) -> None:
         self.store.worker_beat(self.worker_id, hostname=self._host, pid=os.getpid(), current_job=current_job)
@@ -225,12 +318,6 @@ class Worker:
 
 def _first_line(exc: BaseException) -> str:
     return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-
-
-def _redact(url: str) -> str:
-    from sqlalchemy.engine import make_url
-
-    return make_url(url).render_as_string(hide_password=True)
 
 
 def _load_callable(spec: str) -> RunJob:

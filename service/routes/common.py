@@ -1,18 +1,32 @@
-"""Small things several routers share: id checks, page sizes, Location headers."""
+"""Small things several routers share: id checks, page sizes and cursor pagination, how an id
+is quoted back in a message."""
 
 from __future__ import annotations
 
 import re
-from typing import Annotated
+from collections.abc import Callable, Sequence
+from typing import Annotated, Any, Protocol, TypeVar
 
 from fastapi import Query
+from sqlalchemy import select
 
+from service.db import session
 from service.errors import Problem, field_error
+from workers.db import Database
 
 _ID = re.compile(r"[a-z]{2,4}_[0-9a-f]{24}")
+SHOWN_CHARS = 64
 
 Limit = Annotated[int, Query(ge=1, le=200, description="page size")]
 Cursor = Annotated[str | None, Query(max_length=64, description="next_cursor of the previous page")]
+
+
+class _HasId(Protocol):
+    @property
+    def id(self) -> str: ...
+
+
+R = TypeVar("R", bound=_HasId)
 
 
 def well_formed(resource_id: str) -> bool:
@@ -21,12 +35,42 @@ def well_formed(resource_id: str) -> bool:
     return _ID.fullmatch(resource_id) is not None
 
 
+def shown(text: str) -> str:
+    """A client-supplied name or id as a message quotes it: repr'd, cut to SHOWN_CHARS."""
+    return repr(text if len(text) <= SHOWN_CHARS else text[: SHOWN_CHARS - 3] + "...")
+
+
 def not_found(kind: str, resource_id: str) -> Problem:
-    shown = resource_id if len(resource_id) <= 64 else resource_id[:61] + "..."
-    return Problem(404, f"no {kind} {shown!r} for this API key")
+    return Problem(404, f"no {kind} {shown(resource_id)} for this API key")
 
 
 def check_cursor(cursor: str | None) -> str | None:
     if cursor is not None and not well_formed(cursor):
         raise Problem(422, "cursor is not one this API returned", errors=[field_error(["query", "cursor"], "malformed cursor")])
     return cursor
+
+
+def paginate(fetch: Callable[[str | None, int], Sequence[R]], limit: int, cursor: str | None) -> tuple[list[R], str | None]:
+    """One page of a newest-first list, and the cursor of the next page (None on the last).
+
+    `fetch(before, n)` returns at most n rows, newest first, whose ids (time-sortable) are
+    below `before` (all rows when None). One row more than the page is asked for, to learn
+    whether another page follows without a count."""
+    before = check_cursor(cursor)
+    rows = list(fetch(before, limit + 1))
+    more = len(rows) > limit
+    rows = rows[:limit]
+    return rows, (rows[-1].id if more else None)
+
+
+def owned_rows(db: Database, model: Any, owner: str) -> Callable[[str | None, int], list[Any]]:
+    """A `paginate` fetch over an ORM model's rows of one owner (models with `id`, `owner`)."""
+
+    def fetch(before: str | None, n: int) -> list[Any]:
+        query = select(model).where(model.owner == owner)
+        if before is not None:
+            query = query.where(model.id < before)
+        with session(db) as s:
+            return list(s.scalars(query.order_by(model.id.desc()).limit(n)))
+
+    return fetch

@@ -1,25 +1,38 @@
 """/v1/evaluations (SPEC §9): submit (202 + Location), poll, list, cancel.
 
-A submission is checked here as far as it can be without running it (references, sizes, the
-policy against the scenario, attack names and epsilons, the gate) so that a bad request is a
-422 now rather than a failed job later; then it becomes a queued row in the job store."""
+A submission is checked here as far as it can be without running it (references, sizes and
+the work limit, attack names and epsilons, attack settings, the gate, the policy against the
+scenario and the request) so that a bad request is a 422 naming its field now rather than a
+failed job later; then it becomes a queued row in the job store."""
 
 from __future__ import annotations
 
 import hashlib
 import json
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Header, Query, Response
+from pydantic import BaseModel, ValidationError
 
-from harvest_core.evaluate import check_request
+from harvest_core.evaluate import CheckedRequest, check_request
+from harvest_core.gate import GateSpec
+from harvest_core.perturbations import get_attack
 from harvest_core.scenario import PRESET_PREFIX, PRESETS, Scenario, scenario_sha256
+from service.config import Settings
 from service.deps import CurrentOwner, Services, ServicesDep
-from service.errors import Problem, field_error, problem_responses
-from service.routes.common import Cursor, Limit, check_cursor, not_found, well_formed
+from service.errors import (
+    Problem,
+    core_errors_at,
+    field_error,
+    invalid_request,
+    problem_responses,
+    pydantic_errors,
+)
+from service.routes.common import Cursor, Limit, not_found, paginate, well_formed
 from service.routes.policies import find_policy
+from service.routes.presets import unknown_preset
 from service.routes.scenarios import check_limits, find_scenario
-from service.schemas import EvaluationCreate, EvaluationPublic, Page
+from service.schemas import EvaluationCreate, EvaluationPublic, EvaluationSummary, Page
 from workers.jobs import Job, JobPayload, JobStatus
 
 router = APIRouter(prefix="/v1/evaluations", tags=["evaluations"], responses=problem_responses(401, 422))
@@ -39,7 +52,7 @@ def _resolve_scenario(services: Services, owner: str, ref: str) -> tuple[Scenari
     if ref.startswith(PRESET_PREFIX):
         name = ref.removeprefix(PRESET_PREFIX)
         if name not in PRESETS:
-            raise Problem(404, f"no preset {name[:64]!r}; known: {', '.join(sorted(PRESETS))}")
+            raise unknown_preset(name)
         return PRESETS[name], ref
     row = find_scenario(services, owner, ref)
     if row is None:
@@ -47,8 +60,7 @@ def _resolve_scenario(services: Services, owner: str, ref: str) -> tuple[Scenari
     return Scenario.model_validate(row.body), row.id
 
 
-def _check_request(body: EvaluationCreate, services: Services) -> None:
-    s = services.settings
+def _check_limits(body: EvaluationCreate, s: Settings) -> None:
     errors = []
     if body.episodes > s.max_episodes:
         errors.append(field_error(["body", "episodes"], f"{body.episodes} is over this server's limit of {s.max_episodes}", "limit_exceeded"))
@@ -61,8 +73,46 @@ def _check_request(body: EvaluationCreate, services: Services) -> None:
     ]
     if errors:
         raise Problem(422, "request over this server's limits: " + "; ".join(f"{e.field}: {e.msg}" for e in errors), errors=errors)
-    # Attack names, epsilons, per-attack settings and gate: EvaluationError -> 422.
-    check_request(body.attacks, body.epsilons, body.attack_settings, body.gate)
+
+
+def _strictly(model: type[BaseModel], value: Any, *loc: str | int) -> None:
+    """`value` must be `model` in strict JSON terms: the core's own check converts ("5" to 5,
+    "yes" to True); the API converts nothing, as for the rest of the body."""
+    try:
+        model.model_validate_json(json.dumps(value), strict=True)
+    except ValidationError as exc:
+        raise invalid_request(pydantic_errors(exc, loc)) from None
+
+
+def _check_request(body: EvaluationCreate) -> CheckedRequest:
+    """The core's checks that need no stored resource, in order, so that each failure names
+    its field: attack names, epsilons, each attack's settings, the gate."""
+    for i, name in enumerate(body.attacks):
+        with core_errors_at("body", "attacks", i):
+            get_attack(name)
+    with core_errors_at("body", "epsilons"):
+        check_request(body.attacks, body.epsilons)
+    for name, given in (body.attack_settings or {}).items():
+        with core_errors_at("body", "attack_settings", name):
+            check_request(body.attacks, body.epsilons, {name: given})
+        _strictly(get_attack(name).settings_model, given, "body", "attack_settings", name)
+    with core_errors_at("body", "gate"):
+        checked = check_request(body.attacks, body.epsilons, body.attack_settings, body.gate)
+    if body.gate is not None:
+        _strictly(GateSpec, body.gate, "body", "gate")
+    return checked
+
+
+def _check_work(checked: CheckedRequest, body: EvaluationCreate, scenario: Scenario, s: Settings) -> None:
+    """HARVEST_MAX_WORK: a coarse bound on what one job may cost a worker."""
+    n = len(checked.conditions)
+    work = n * body.episodes * scenario.max_steps
+    if work > s.max_work:
+        msg = (
+            f"{n} condition(s) x {body.episodes} episodes x {scenario.max_steps} steps = {work:.3g} episode-steps, "
+            f"over this server's limit of {s.max_work:.3g}; ask for fewer episodes, attacks or epsilons"
+        )
+        raise Problem(422, f"evaluation too large: {msg}", errors=[field_error(["body"], msg, "limit_exceeded")])
 
 
 def _request_sha256(body: EvaluationCreate) -> str:
@@ -76,7 +126,7 @@ def _job_headers(response: Response, job: Job, services: Services) -> None:
         response.headers["Retry-After"] = str(services.settings.poll_after_seconds)
 
 
-@router.post("", status_code=202, name="create_evaluation", response_model=EvaluationPublic, responses=problem_responses(404, 413))
+@router.post("", status_code=202, name="create_evaluation", response_model=EvaluationPublic, responses=problem_responses(404, 413, 503))
 def create_evaluation(
     body: EvaluationCreate,
     owner: CurrentOwner,
@@ -85,13 +135,20 @@ def create_evaluation(
     idempotency_key: IdempotencyKey = None,
 ) -> EvaluationPublic:
     """Queue an evaluation; poll the Location it returns."""
-    _check_request(body, services)
+    _check_limits(body, services.settings)
+    checked = _check_request(body)
     scenario, scenario_ref = _resolve_scenario(services, owner, body.scenario)
     check_limits(scenario, services.settings, ["body", "scenario"])
+    _check_work(checked, body, scenario, services.settings)
     policy = find_policy(services, owner, body.policy)
     if policy is None:
         raise not_found("policy", body.policy)
-    services.bundle(policy.sha256).check_scenario(scenario)  # BundleError -> 422
+    bundle = services.bundle(policy.sha256)  # 503 when this server cannot read it
+    with core_errors_at("body", "policy"):
+        # What depends on the policy itself: its sizes against the scenario's, and what the
+        # request asks of it (divergence "kl" needs the bundle's log_std).
+        bundle.check_scenario(scenario)
+        check_request(body.attacks, body.epsilons, body.attack_settings, body.gate, bundle=bundle)
     payload = JobPayload(
         scenario=scenario.model_dump(mode="json"),
         scenario_ref=scenario_ref,
@@ -123,7 +180,7 @@ def create_evaluation(
     return EvaluationPublic.of(job)
 
 
-@router.get("", name="list_evaluations", response_model=Page[EvaluationPublic])
+@router.get("", name="list_evaluations", response_model=Page[EvaluationSummary])
 def list_evaluations(
     owner: CurrentOwner,
     services: ServicesDep,
@@ -131,20 +188,22 @@ def list_evaluations(
     policy: Annotated[str | None, Query(max_length=64, description="only jobs of this policy id")] = None,
     limit: Limit = 50,
     cursor: Cursor = None,
-) -> Page[EvaluationPublic]:
-    """This key's evaluations, newest first."""
-    before = check_cursor(cursor)
-    if policy is not None and not well_formed(policy):
-        return Page[EvaluationPublic](items=[], next_cursor=None)
-    jobs = services.store.list(owner, status=status, policy_id=policy, before=before, limit=limit + 1)
-    more = len(jobs) > limit
-    jobs = jobs[:limit]
-    return Page[EvaluationPublic](items=[EvaluationPublic.of(j) for j in jobs], next_cursor=jobs[-1].id if more else None)
+) -> Page[EvaluationSummary]:
+    """This key's evaluations, newest first, without their reports (`has_result` says which
+    have one: GET /v1/evaluations/{id} returns it)."""
+
+    def fetch(before: str | None, n: int) -> list[Job]:
+        if policy is not None and not well_formed(policy):
+            return []  # no such policy: nothing to list
+        return services.store.list(owner, status=status, policy_id=policy, before=before, limit=n, with_result=False)
+
+    jobs, next_cursor = paginate(fetch, limit, cursor)
+    return Page[EvaluationSummary](items=[EvaluationSummary.of(j) for j in jobs], next_cursor=next_cursor)
 
 
 @router.get("/{evaluation_id}", name="get_evaluation", response_model=EvaluationPublic, responses=problem_responses(404))
 def get_evaluation(evaluation_id: str, owner: CurrentOwner, services: ServicesDep, response: Response) -> EvaluationPublic:
-    """The job: status, progress, and the report once it has succeeded."""
+    """The job: status, progress, and the report (`result`) once it has succeeded."""
     job = services.store.get(owner, evaluation_id) if well_formed(evaluation_id) else None
     if job is None:
         raise not_found("evaluation", evaluation_id)

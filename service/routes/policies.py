@@ -14,9 +14,9 @@ from starlette.formparsers import MultiPartException
 from harvest_core.bundle import PolicyManifest, read_bundle
 from service.db import session
 from service.deps import CurrentOwner, Services, ServicesDep
-from service.errors import Problem, field_error, problem_responses
+from service.errors import Problem, core_errors_at, field_error, problem_responses
 from service.models import PolicyRow
-from service.routes.common import Cursor, Limit, check_cursor, not_found, well_formed
+from service.routes.common import Cursor, Limit, not_found, owned_rows, paginate, well_formed
 from service.schemas import Page, PolicyPublic, timestamp
 from workers.blobs import write_policy
 from workers.jobs import sortable_id
@@ -38,7 +38,8 @@ def _public(row: PolicyRow) -> PolicyPublic:
 def _accept(services: Services, owner: str, data: bytes, filename: str | None) -> PolicyRow:
     """Validate (BundleError -> 422), store the blob, then the row: a row never names a blob
     that is not on disk."""
-    bundle = read_bundle(data, max_bytes=services.settings.max_upload_bytes)
+    with core_errors_at("body", "file"):
+        bundle = read_bundle(data, max_bytes=services.settings.max_upload_bytes)
     write_policy(services.settings.data_dir, bundle.sha256, data)
     row = PolicyRow(
         id=sortable_id("po_"),
@@ -115,14 +116,8 @@ async def upload_policy(request: Request, owner: CurrentOwner, services: Service
 @router.get("", name="list_policies", response_model=Page[PolicyPublic])
 def list_policies(owner: CurrentOwner, services: ServicesDep, limit: Limit = 50, cursor: Cursor = None) -> Page[PolicyPublic]:
     """This key's policies, newest first."""
-    query = select(PolicyRow).where(PolicyRow.owner == owner)
-    if (before := check_cursor(cursor)) is not None:
-        query = query.where(PolicyRow.id < before)
-    with session(services.db) as s:
-        rows = list(s.scalars(query.order_by(PolicyRow.id.desc()).limit(limit + 1)))
-    more = len(rows) > limit
-    rows = rows[:limit]
-    return Page[PolicyPublic](items=[_public(r) for r in rows], next_cursor=rows[-1].id if more else None)
+    rows, next_cursor = paginate(owned_rows(services.db, PolicyRow, owner), limit, cursor)
+    return Page[PolicyPublic](items=[_public(r) for r in rows], next_cursor=next_cursor)
 
 
 @router.get("/{policy_id}", name="get_policy", response_model=PolicyPublic, responses=problem_responses(404))

@@ -7,9 +7,14 @@ from fastapi import APIRouter
 from harvest_core.scenario import PRESET_PREFIX, PRESETS, scenario_sha256
 from service.deps import CurrentOwner
 from service.errors import Problem, problem_responses
+from service.routes.common import shown
 from service.schemas import PresetPublic
 
 router = APIRouter(prefix="/v1/presets", tags=["presets"], responses=problem_responses(401, 422))
+
+
+def unknown_preset(name: str) -> Problem:
+    return Problem(404, f"no preset {shown(name)}; known: {', '.join(sorted(PRESETS))}")
 
 
 def _public(name: str) -> PresetPublic:
@@ -25,6 +30,5 @@ async def list_presets(_owner: CurrentOwner) -> list[PresetPublic]:
 @router.get("/{name}", name="get_preset", response_model=PresetPublic, responses=problem_responses(404))
 async def get_preset(name: str, _owner: CurrentOwner) -> PresetPublic:
     if name not in PRESETS:
-        shown = name if len(name) <= 64 else name[:61] + "..."
-        raise Problem(404, f"no preset {shown!r}; known: {', '.join(sorted(PRESETS))}")
+        raise unknown_preset(name)
     return _public(name)

@@ -13,7 +13,7 @@ from service.db import session
 from service.deps import CurrentOwner, ServicesDep
 from service.errors import Problem, field_error, problem_responses
 from service.models import ScenarioRow
-from service.routes.common import Cursor, Limit, check_cursor, not_found, well_formed
+from service.routes.common import Cursor, Limit, not_found, owned_rows, paginate, well_formed
 from service.schemas import Page, ScenarioPublic, timestamp
 from workers.jobs import sortable_id
 
@@ -58,14 +58,8 @@ def create_scenario(scenario: Scenario, owner: CurrentOwner, services: ServicesD
 @router.get("", name="list_scenarios", response_model=Page[ScenarioPublic])
 def list_scenarios(owner: CurrentOwner, services: ServicesDep, limit: Limit = 50, cursor: Cursor = None) -> Page[ScenarioPublic]:
     """This key's scenarios, newest first."""
-    query = select(ScenarioRow).where(ScenarioRow.owner == owner)
-    if (before := check_cursor(cursor)) is not None:
-        query = query.where(ScenarioRow.id < before)
-    with session(services.db) as s:
-        rows = list(s.scalars(query.order_by(ScenarioRow.id.desc()).limit(limit + 1)))
-    more = len(rows) > limit
-    rows = rows[:limit]
-    return Page[ScenarioPublic](items=[_public(r) for r in rows], next_cursor=rows[-1].id if more else None)
+    rows, next_cursor = paginate(owned_rows(services.db, ScenarioRow, owner), limit, cursor)
+    return Page[ScenarioPublic](items=[_public(r) for r in rows], next_cursor=next_cursor)
 
 
 @router.get("/{scenario_id}", name="get_scenario", response_model=ScenarioPublic, responses=problem_responses(404))

@@ -71,3 +71,31 @@ def test_an_unexpected_error_is_a_problem_too(client: Any, token: str, monkeypat
     raising = TestClient(client.app, raise_server_exceptions=False)
     body = assert_problem(raising.get("/v1/presets", headers=bearer(token)), 500)
     assert "bug" not in body["detail"]  # internals stay in the log
+
+
+@pytest.mark.parametrize("depth", [950, 954, 958, 1_000, 100_000])
+@pytest.mark.parametrize("path", ["/v1/scenarios", "/v1/evaluations"])
+def test_deeply_nested_json_is_a_422_never_a_500(client: Any, token: str, path: str, depth: int) -> None:
+    # Around Python's recursion limit the parser reads it and something after it would not;
+    # far beyond, the parser itself gives up. Either way: a 422 that says what is wrong.
+    nested = "[" * depth + "]" * depth
+    raw = f'{{"scenario": "preset:paper-4-targets", "policy": "po_000000000000000000000000", "gate": {{"x": {nested}}}}}'
+    raising = TestClient(client.app, raise_server_exceptions=False)
+    response = raising.post(path, content=raw, headers=bearer(token) | {"Content-Type": "application/json"})
+    body = assert_problem(response, 422)
+    assert "nested" in body["detail"] or "Extra inputs" in body["detail"] or "Field required" in body["detail"]
+
+
+def test_nesting_in_free_form_objects_is_bounded(client: Any, token: str) -> None:
+    raw = '{"scenario": "preset:paper-4-targets", "policy": "po_000000000000000000000000", "gate": {"x": ' + "[" * 20 + "]" * 20 + "}}"
+    body = assert_problem(client.post("/v1/evaluations", content=raw, headers=bearer(token) | {"Content-Type": "application/json"}), 422)
+    assert body["errors"][0]["field"] == "body.gate" and "nested more than 16 levels" in body["detail"]
+
+
+def test_too_deep_to_parse_and_not_utf8(client: Any, token: str) -> None:
+    headers = bearer(token) | {"Content-Type": "application/json"}
+    body = assert_problem(client.post("/v1/evaluations", content=b"[" * 100_000, headers=headers), 422)
+    assert body["errors"] == [{"loc": ["body"], "field": "body", "msg": body["detail"].removeprefix("invalid request: body: "), "type": "json_too_deep"}]
+    assert "nested too deeply" in body["detail"]
+    body = assert_problem(client.post("/v1/evaluations", content=b'{"scenario": "\xff\xfe"}', headers=headers), 422)
+    assert "UTF-8" in body["detail"]

@@ -118,16 +118,39 @@ def test_bad_attack_settings_are_refused_at_submission(stack: tuple[TestClient, 
     assert "no_such_setting" in response.json()["detail"]
 
 
-def test_a_job_failing_in_the_core_reports_its_message(stack: tuple[TestClient, str, Worker], policy_bytes: bytes) -> None:
+def test_kl_on_a_policy_without_log_std_is_refused_at_submission(stack: tuple[TestClient, str, Worker], policy_bytes: bytes) -> None:
     client, token, worker = stack
     policy_id = upload(client, token, policy_bytes).json()["id"]
-    # KL needs the bundle's log_std, which only the attack sees when it is built: accepted,
-    # then the job fails, once, with the core's message.
+    # KL needs the bundle's log_std, which this policy has not: the core says so once it is
+    # given the bundle, so the request is a 422 rather than a job that fails later.
     request = {"scenario": "preset:paper-4-targets", "policy": policy_id, "attacks": ["pgd"], "epsilons": [0.05],
                "episodes": 2, "attack_settings": {"pgd": {"divergence": "kl"}}}
     response = client.post("/v1/evaluations", json=request, headers=bearer(token))
-    assert response.status_code == 202
-    worker.run_once()
-    failed = client.get(f"/v1/evaluations/{response.json()['id']}", headers=bearer(token)).json()
-    assert failed["status"] == "failed" and failed["attempts"] == 1
-    assert "log_std" in failed["error"]
+    assert response.status_code == 422, response.text
+    body = response.json()
+    assert "log_std" in body["detail"] and [e["field"] for e in body["errors"]] == ["body.policy"]
+    assert client.get("/v1/evaluations", headers=bearer(token)).json()["items"] == []
+    assert not worker.run_once()  # nothing was queued
+
+
+def test_stopping_the_worker_releases_a_real_evaluation(stack: tuple[TestClient, str, Worker], policy_bytes: bytes) -> None:
+    """SIGTERM's path through harvest_core: the worker stops, should_cancel answers True, the
+    core stops the evaluation and the worker gives the job back to the queue."""
+    client, token, worker = stack
+    worker.settings = worker.settings.model_copy(update={"grace_seconds": 0.0})
+    policy_id = upload(client, token, policy_bytes).json()["id"]
+    request = {"scenario": "preset:paper-4-targets", "policy": policy_id, "attacks": ["uniform"], "epsilons": [0.01, 0.02, 0.03, 0.04, 0.05], "episodes": 2000}
+    job_id = client.post("/v1/evaluations", json=request, headers=bearer(token)).json()["id"]
+    thread = threading.Thread(target=worker.run, kwargs={"install_signals": False})
+    thread.start()
+    deadline = time.monotonic() + 60
+    while client.get(f"/v1/evaluations/{job_id}", headers=bearer(token)).json()["progress"] <= 0:
+        assert time.monotonic() < deadline, "the evaluation never reported progress"
+        time.sleep(0.1)
+    worker.request_stop()  # what SIGTERM does
+    t0 = time.monotonic()
+    thread.join(timeout=60)
+    assert not thread.is_alive()
+    assert time.monotonic() - t0 < 10
+    job = client.get(f"/v1/evaluations/{job_id}", headers=bearer(token)).json()
+    assert (job["status"], job["attempts"], job["result"], job["error"]) == ("queued", 0, None, None)

@@ -236,6 +236,38 @@ def test_harvest_serve_end_to_end(tmp_path: Path, policy_bytes: bytes) -> None:
     store.db.dispose()
 
 
+def test_harvest_serve_sigterm_gives_the_running_job_back(tmp_path: Path, policy_bytes: bytes) -> None:
+    """SIGTERM (systemd, docker stop): the API stops, then the supervisor stops its worker,
+    whose real evaluation is asked to stop after the grace period and released, not lost."""
+    stack = Stack(tmp_path, HARVEST_GRACE_SECONDS="1")
+    token = subprocess.run([sys.executable, "-m", "harvest_cli.main", "apikey", "create", "--name", "term"], env=stack.env, cwd=REPO,
+                           capture_output=True, text=True, check=True).stdout.strip()
+    serve = stack.spawn("serve", "-m", "harvest_cli.main", "serve", "--port", str(stack.port), "--workers", "1")
+    store = JobStore(Database(stack.url))
+    try:
+        _wait_for(lambda: httpx.get(f"{stack.base}/readyz", timeout=2).json()["live_workers"] == 1, 120, "serve and its worker", stack.logs)
+        policy = _upload(stack.base, token, policy_bytes)
+        request = {"scenario": "preset:paper-4-targets", "policy": policy, "attacks": ["uniform"], "epsilons": [0.01, 0.02, 0.03, 0.04, 0.05], "episodes": 10_000}
+        location = stack.base + httpx.post(f"{stack.base}/v1/evaluations", json=request, headers=bearer(token)).headers["location"]
+        _wait_for(lambda: httpx.get(location, headers=bearer(token)).json()["progress"] > 0, 120, "the evaluation to start", stack.logs)
+        worker_pids = store_pids(store)
+    finally:
+        serve.send_signal(signal.SIGTERM)
+        code = serve.wait(timeout=60)
+    assert code == 0, stack.logs()
+    assert not any(_alive(pid) for pid in worker_pids)
+    job = store.get(store_owner(store), location.rsplit("/", 1)[1])
+    assert (job.status.value, job.attempts, job.result) == ("queued", 0, None), stack.logs()
+    logs = stack.logs()
+    assert "released to the queue" in logs and "has not stopped" not in logs and "killing it" not in logs  # the core stopped it
+    store.db.dispose()
+
+
+def store_owner(store: JobStore) -> str:
+    with store.db.read() as conn:
+        return conn.exec_driver_sql("SELECT owner FROM jobs").scalar_one()
+
+
 def store_pids(store: JobStore) -> set[int]:
     with store.db.read() as conn:
         return {row[0] for row in conn.exec_driver_sql("SELECT pid FROM worker_heartbeats")}

@@ -217,11 +217,101 @@ def test_evaluation_references_are_per_owner(client: Any, token: str, other_toke
         ({"gate": {"nonsense": 1}}, "gate"),
         ({"surprise": True}, "body.surprise"),
         ({"policy": None}, "body.policy"),
+        # Strict JSON types: nothing is converted.
+        ({"episodes": True}, "body.episodes"),
+        ({"episodes": "5"}, "body.episodes"),
+        ({"episodes": 5.0}, "body.episodes"),
+        ({"seed": False}, "body.seed"),
+        ({"seed": "1"}, "body.seed"),
+        ({"seed": 2**63}, "body.seed"),
+        ({"attacks": ["uniform"], "epsilons": ["0.1"]}, "body.epsilons[0]"),
+        ({"attacks": ["uniform"], "epsilons": [True]}, "body.epsilons[0]"),
+        ({"attacks": "uniform", "epsilons": [0.1]}, "body.attacks"),
+        ({"gate": {"max_degradation": "0.1"}}, "body.gate.max_degradation"),
+        ({"gate": {"use_ci_bound": 1}}, "gate"),
+        ({"attacks": ["pgd"], "epsilons": [0.05], "attack_settings": {"pgd": {"steps": "5"}}}, "body.attack_settings.pgd.steps"),
+        ({"attacks": ["pgd"], "epsilons": [0.05], "attack_settings": {"pgd": {"random_start": "yes"}}}, "body.attack_settings.pgd.random_start"),
     ],
 )
 def test_evaluation_bad_requests(client: Any, token: str, policy_id: str, change: dict[str, Any], words: str) -> None:
     body = {"scenario": "preset:paper-4-targets", "policy": policy_id} | change
     assert words in assert_problem(_submit(client, token, body), 422)["detail"]
+
+
+def test_json_integers_are_numbers(client: Any, token: str, policy_id: str) -> None:
+    body = {"scenario": "preset:paper-4-targets", "policy": policy_id, "attacks": ["pgd"], "epsilons": [0, 1],
+            "gate": {"max_degradation": 1, "max_ect": 500}, "attack_settings": {"pgd": {"step_size": 1}}}
+    response = _submit(client, token, body)
+    assert response.status_code == 202, response.text
+    assert response.json()["epsilons"] == [0.0, 1.0]
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        ({"attacks": ["uniform", "telepathy"], "epsilons": [0.1]}, "body.attacks[1]"),
+        ({"attacks": ["uniform"]}, "body.epsilons"),
+        ({"epsilons": [0.1]}, "body.epsilons"),
+        ({"attacks": ["uniform"], "epsilons": [0.1], "attack_settings": {"pgd": {}}}, "body.attack_settings.pgd"),
+        ({"attacks": ["pgd"], "epsilons": [0.1], "attack_settings": {"pgd": {"steps": 0}}}, "body.attack_settings.pgd"),
+        ({"gate": {"nonsense": 1}}, "body.gate"),
+        ({"gate": {"min_completion_rate": 2}}, "body.gate"),
+        ({"scenario": "preset:paper-5-targets"}, "body.policy"),
+    ],
+)
+def test_the_cores_refusals_name_the_field(client: Any, token: str, policy_id: str, change: dict[str, Any], field: str) -> None:
+    body = assert_problem(_submit(client, token, {"scenario": "preset:paper-4-targets", "policy": policy_id} | change), 422)
+    assert [e["field"] for e in body["errors"]] == [field]
+    assert body["errors"][0]["msg"] == body["detail"]  # the core's one line, as it wrote it
+
+
+def test_a_policy_upload_the_core_refuses_names_the_file(client: Any, token: str) -> None:
+    body = assert_problem(upload(client, token, b"\x00" * 64), 422)
+    assert [e["field"] for e in body["errors"]] == ["body.file"]
+
+
+def test_the_work_limit(tmp_path: Any, policy_bytes: bytes) -> None:
+    from api_helpers import TestClient, make_settings
+
+    from service.auth import create_key
+    from service.main import create_app
+
+    # paper-4-targets has max_steps 100: 3 conditions x 10 episodes x 100 steps = 3000.
+    settings = make_settings(tmp_path, max_work=3000)
+    with TestClient(create_app(settings)) as client:
+        token = create_key(Database(settings.database_url), "x")[1]
+        policy = upload(client, token, policy_bytes).json()["id"]
+        body = {"scenario": "preset:paper-4-targets", "policy": policy, "attacks": ["uniform"], "epsilons": [0.01, 0.02], "episodes": 10}
+        assert _submit(client, token, body).status_code == 202
+        problem = assert_problem(_submit(client, token, body | {"episodes": 11}), 422)
+        assert "3 condition(s) x 11 episodes x 100 steps = 3.3e+03" in problem["detail"] and "limit of 3e+03" in problem["detail"]
+        assert problem["errors"][0]["type"] == "limit_exceeded"
+
+
+def test_a_policy_file_missing_from_the_data_dir_is_a_503(client: Any, token: str, policy_id: str, settings: Any) -> None:
+    sha = client.get(f"/v1/policies/{policy_id}", headers=bearer(token)).json()["sha256"]
+    policy_path(settings.data_dir, sha).unlink()  # e.g. a second API process with its own data dir
+    response = _submit(client, token, {"scenario": "preset:paper-4-targets", "policy": policy_id})
+    body = assert_problem(response, 503)
+    assert "HARVEST_DATA_DIR" in body["detail"] and sha in body["detail"]
+    assert str(settings.data_dir) not in body["detail"]  # the server's paths stay in its log
+    assert response.headers["retry-after"]
+    assert client.get("/v1/evaluations", headers=bearer(token)).json()["items"] == []
+
+
+def test_lists_leave_the_reports_out(client: Any, token: str, policy_id: str, db: Database) -> None:
+    body = {"scenario": "preset:paper-4-targets", "policy": policy_id}
+    done, waiting = _submit(client, token, body).json(), _submit(client, token, body).json()
+    store = JobStore(db)
+    claim = store.claim("w", 30)
+    assert claim.job.id == done["id"]
+    store.finish(done["id"], claim.lease_token, JobStatus.SUCCEEDED, result={"report": "large"})
+    items = client.get("/v1/evaluations", headers=bearer(token)).json()["items"]
+    assert [(j["id"], j["status"], j["has_result"]) for j in items] == [(waiting["id"], "queued", False), (done["id"], "succeeded", True)]
+    assert all("result" not in j for j in items)
+    one = client.get(f"/v1/evaluations/{done['id']}", headers=bearer(token)).json()
+    assert one["result"] == {"report": "large"} and one["has_result"]
+    assert {k: v for k, v in one.items() if k != "result"} == items[1]
 
 
 def test_non_finite_numbers_are_refused(client: Any, token: str, policy_id: str) -> None:

@@ -166,6 +166,23 @@ def test_owner_isolation_filters_and_pages(store: JobStore) -> None:
     assert [j.id for j in store.list(OWNER, status=JobStatus.CANCELLED)] == [mine[1]]
 
 
+def test_lists_can_leave_the_results_out(store: JobStore) -> None:
+    job, _ = store.enqueue(owner=OWNER, payload=make_payload())
+    claim = store.claim("w", 30)
+    store.finish(job.id, claim.lease_token, JobStatus.SUCCEEDED, result={"big": [1.0] * 100})
+    assert store.list(OWNER)[0].result == {"big": [1.0] * 100}
+    light = store.list(OWNER, with_result=False)[0]
+    assert (light.id, light.status, light.result, light.payload) == (job.id, JobStatus.SUCCEEDED, None, job.payload)
+
+
+def test_redact_url() -> None:
+    from workers.db import redact_url
+
+    assert redact_url("postgresql+psycopg://harvest:s3cret@db.example/harvest") == "postgresql+psycopg://harvest:***@db.example/harvest"
+    assert redact_url("sqlite:///./harvest.db") == "sqlite:///./harvest.db"
+    assert "s3cret" not in redact_url("::not a url with s3cret::")
+
+
 def test_worker_registry_and_metrics(store: JobStore) -> None:
     store.worker_beat("w1", hostname="h", pid=1, current_job=None)
     store.worker_beat("w1", hostname="h", pid=1, current_job="ev_x")

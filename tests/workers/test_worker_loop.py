@@ -182,3 +182,110 @@ def test_run_loop_drains_the_queue_and_beats(store: JobStore, tmp_path: Path, gr
         worker.request_stop()
         thread.join(timeout=10)
     assert [store.get(OWNER, i).result["seed"] for i in ids] == list(range(5))
+
+
+def test_a_job_over_its_time_limit_fails(store: JobStore, tmp_path: Path) -> None:
+    started = threading.Event()
+    worker = Worker(store, _settings(tmp_path, job_timeout_seconds=0.3), run_job=_cancellable(started))
+    jid = store.enqueue(owner=OWNER, payload=make_payload())[0].id
+    t0 = time.monotonic()
+    assert worker.run_once()
+    failed = store.get(OWNER, jid)
+    assert (failed.status, failed.error, failed.attempts) == (JobStatus.FAILED, "ran over the 0.3 s time limit (HARVEST_JOB_TIMEOUT_SECONDS)", 1)
+    assert time.monotonic() - t0 < 5
+
+
+def test_a_second_stop_skips_the_grace_period(store: JobStore, tmp_path: Path) -> None:
+    started = threading.Event()
+    worker = Worker(store, _settings(tmp_path, grace_seconds=60), run_job=_cancellable(started))
+    jid = store.enqueue(owner=OWNER, payload=make_payload())[0].id
+    thread = threading.Thread(target=worker.run, kwargs={"install_signals": False})
+    thread.start()
+    assert started.wait(10)
+    worker.request_stop()
+    time.sleep(0.3)
+    assert thread.is_alive() and _status(store, jid) is JobStatus.RUNNING  # in its grace period
+    worker.request_stop()  # a second Ctrl-C
+    thread.join(timeout=10)
+    assert not thread.is_alive()
+    assert (store.get(OWNER, jid).status, store.get(OWNER, jid).attempts) == (JobStatus.QUEUED, 0)
+
+
+@pytest.mark.parametrize(
+    ("changes", "status", "error"),
+    [
+        ({"grace_seconds": 0.0}, JobStatus.QUEUED, None),  # shutting down: released
+        ({"job_timeout_seconds": 0.2}, JobStatus.FAILED, "ran over the 0.2 s time limit (HARVEST_JOB_TIMEOUT_SECONDS)"),
+        ({}, JobStatus.CANCELLED, "cancelled on request"),
+    ],
+)
+def test_a_job_that_ignores_should_cancel_gets_its_outcome_anyway(
+    store: JobStore, tmp_path: Path, changes: dict[str, Any], status: JobStatus, error: str | None
+) -> None:
+    """A phase that never polls should_cancel: the heartbeat thread writes the outcome the job
+    would have had (a shut-down worker's job is back in the queue before the supervisor kills
+    the worker), and nothing the job returns afterwards is written."""
+    started, go_on = threading.Event(), threading.Event()
+
+    def stubborn(payload: JobPayload, **_: Any) -> dict[str, Any]:
+        started.set()
+        go_on.wait(30)
+        return {"too": "late"}
+
+    worker = Worker(store, _settings(tmp_path, lease_seconds=1.5, **changes), run_job=stubborn)
+    jid = store.enqueue(owner=OWNER, payload=make_payload())[0].id
+    thread = threading.Thread(target=worker.run, kwargs={"install_signals": False})
+    thread.start()
+    try:
+        assert started.wait(10)
+        t0 = time.monotonic()
+        if "grace_seconds" in changes:
+            worker.request_stop()
+        elif not changes:
+            store.request_cancel(OWNER, jid)
+        _wait_for(lambda: _status(store, jid) is status, timeout=10)
+        assert time.monotonic() - t0 < 5  # STOP_WAIT_S (2 s) and a heartbeat (0.5 s here)
+        assert thread.is_alive()  # the job itself is still at it
+    finally:
+        go_on.set()
+        worker.request_stop()
+        thread.join(timeout=10)
+    job = store.get(OWNER, jid)
+    assert (job.status, job.error, job.result) == (status, error, None)
+    assert job.attempts == (0 if status is JobStatus.QUEUED else 1)
+
+
+def test_a_job_that_stops_unasked_fails(store: JobStore, tmp_path: Path) -> None:
+    def job(payload: JobPayload, **_: Any) -> dict[str, Any]:
+        raise EvaluationCancelled("gave up")
+
+    jid = store.enqueue(owner=OWNER, payload=make_payload())[0].id
+    Worker(store, _settings(tmp_path), run_job=job).run_once()
+    failed = store.get(OWNER, jid)
+    assert (failed.status, failed.error, failed.attempts) == (JobStatus.FAILED, "gave up", 1)  # not released to loop forever
+
+
+def test_the_runner_reads_a_stored_bundle_whatever_the_upload_limit(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import hashlib
+
+    import harvest_core.bundle
+    from harvest_core.bundle import bundle_bytes
+    from harvest_core.policy import init_bundle
+    from harvest_core.scenario import PRESETS
+    from workers.blobs import write_policy
+    from workers.runner import run_evaluation
+
+    data = bundle_bytes(init_bundle(PRESETS["paper-4-targets"], seed=0))
+    sha = hashlib.sha256(data).hexdigest()
+    write_policy(tmp_path, sha, data)
+    limits: list[int] = []
+    real = harvest_core.bundle.read_bundle
+
+    def spy(blob: bytes, *, max_bytes: int) -> Any:
+        limits.append(max_bytes)
+        return real(blob, max_bytes=max_bytes)
+
+    monkeypatch.setattr(harvest_core.bundle, "read_bundle", spy)
+    payload = make_payload(scenario=PRESETS["paper-4-targets"].model_dump(mode="json"), policy_sha256=sha, episodes=1)
+    report = run_evaluation(payload, data_dir=tmp_path, progress=lambda f: None, should_cancel=lambda: False)
+    assert report["policy_sha256"] == sha and limits == [len(data)]
