@@ -74,3 +74,12 @@ def owned_rows(db: Database, model: Any, owner: str) -> Callable[[str | None, in
             return list(s.scalars(query.order_by(model.id.desc()).limit(n)))
 
     return fetch
+
+
+def find_owned(db: Database, model: Any, owner: str, row_id: str) -> Any | None:
+    """The row of `model` with this id if `owner` owns it; None otherwise (the caller's 404),
+    so that another owner's resource and a missing one look alike."""
+    if not well_formed(row_id):
+        return None
+    with session(db) as s:
+        return s.scalars(select(model).where(model.owner == owner, model.id == row_id)).first()

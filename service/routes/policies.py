@@ -7,7 +7,6 @@ import time
 
 from fastapi import APIRouter, Request, Response
 from fastapi.concurrency import run_in_threadpool
-from sqlalchemy import select
 from starlette.datastructures import UploadFile as StarletteUploadFile
 from starlette.formparsers import MultiPartException
 
@@ -16,7 +15,14 @@ from service.db import session
 from service.deps import CurrentOwner, Services, ServicesDep
 from service.errors import Problem, core_errors_at, field_error, problem_responses
 from service.models import PolicyRow
-from service.routes.common import Cursor, Limit, not_found, owned_rows, paginate, well_formed
+from service.routes.common import (
+    Cursor,
+    Limit,
+    find_owned,
+    not_found,
+    owned_rows,
+    paginate,
+)
 from service.schemas import Page, PolicyPublic, timestamp
 from workers.blobs import write_policy
 from workers.jobs import sortable_id
@@ -129,7 +135,4 @@ def get_policy(policy_id: str, owner: CurrentOwner, services: ServicesDep) -> Po
 
 
 def find_policy(services: Services, owner: str, policy_id: str) -> PolicyRow | None:
-    if not well_formed(policy_id):
-        return None
-    with session(services.db) as s:
-        return s.scalars(select(PolicyRow).where(PolicyRow.owner == owner, PolicyRow.id == policy_id)).first()
+    return find_owned(services.db, PolicyRow, owner, policy_id)

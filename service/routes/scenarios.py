@@ -5,7 +5,6 @@ from __future__ import annotations
 import time
 
 from fastapi import APIRouter, Response
-from sqlalchemy import select
 
 from harvest_core.scenario import Scenario, scenario_sha256
 from service.config import Settings
@@ -13,7 +12,14 @@ from service.db import session
 from service.deps import CurrentOwner, ServicesDep
 from service.errors import Problem, field_error, problem_responses
 from service.models import ScenarioRow
-from service.routes.common import Cursor, Limit, not_found, owned_rows, paginate, well_formed
+from service.routes.common import (
+    Cursor,
+    Limit,
+    find_owned,
+    not_found,
+    owned_rows,
+    paginate,
+)
 from service.schemas import Page, ScenarioPublic, timestamp
 from workers.jobs import sortable_id
 
@@ -71,7 +77,4 @@ def get_scenario(scenario_id: str, owner: CurrentOwner, services: ServicesDep) -
 
 
 def find_scenario(services: ServicesDep, owner: str, scenario_id: str) -> ScenarioRow | None:
-    if not well_formed(scenario_id):
-        return None
-    with session(services.db) as s:
-        return s.scalars(select(ScenarioRow).where(ScenarioRow.owner == owner, ScenarioRow.id == scenario_id)).first()
+    return find_owned(services.db, ScenarioRow, owner, scenario_id)

@@ -1,17 +1,7 @@
 import pytest
-import torch
 
 from harvest_core.scenario import parse_scenario
 from harvest_core.training.ppo import PPOConfig
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # Bit-identical runs need the same thread count; CI has 2 cores anyway.
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
 
 
 @pytest.fixture
