@@ -31,6 +31,7 @@ from harvest_core.perturbations.divergence import DivergenceFn, DivergenceKind, 
 from harvest_core.policy import PolicyNetwork, polar_action
 
 HiddenSize = Annotated[int, Field(ge=1, le=1024)]
+MAX_TRAINING_STATES = 200_000  # states kept per rollout round; the presets visit ~800
 
 
 class LearnedSettings(BaseModel):
@@ -117,6 +118,11 @@ def _rollout(adversary: Adversary, network: PolicyNetwork, env: BatchedEnv, expl
                 swap[0] = False  # episode 0 follows the trajectory the evaluation will see
                 obs_hat = torch.where(swap[:, None], noise, obs_hat)
             visited.append(obs[live])
+            if sum(v.shape[0] for v in visited) > 2 * MAX_TRAINING_STATES:
+                # Long episodes at large batch sizes would otherwise hold every state visited
+                # (GBs at the service's limits): keep a uniform sample, drawn from `generator`.
+                pool = torch.cat(visited, dim=0)
+                visited = [pool[torch.randperm(pool.shape[0], generator=generator)[:MAX_TRAINING_STATES]]]
             rho, alpha = polar_action(network.mean_output(obs_hat), head, rho_max)
             state = env.step(state, rho, alpha).state
     return torch.cat(visited, dim=0)

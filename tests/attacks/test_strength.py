@@ -157,3 +157,15 @@ def test_zero_epsilon_is_the_identity(paper4):
         # ~1e-10 (pgd, a stochastic attack, runs all episodes; the nominal runs one).
         assert c["ect"]["mean"] == pytest.approx(nominal["ect"]["mean"], rel=1e-8)
         assert c["diagnostics"].get("train_divergence_final", 0.0) == 0.0
+
+
+def test_learned_rollout_keeps_a_bounded_sample_of_states(paper4, monkeypatch):
+    import harvest_core.perturbations.learned as learned
+
+    monkeypatch.setattr(learned, "MAX_TRAINING_STATES", 50)
+    scenario = short(paper4, 40)
+    net = moving_network(scenario)
+    net.requires_grad_(False)
+    adversary = learned.Adversary(scenario.obs_dim, [8], "tanh", 0.05, net.obs_shift, net.obs_scale, torch.Generator().manual_seed(0), dtype=net.obs_shift.dtype)
+    states = learned._rollout(adversary, net, BatchedEnv(scenario, 8), 0.2, torch.Generator().manual_seed(1))
+    assert states.shape[0] <= 2 * 50 + 8  # 8 episodes x 40 steps = 320 visited, a sample kept
