@@ -13,7 +13,13 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from harvest_core.accounting import EpisodeOutcome, distance_to_final, episode_outcome, is_complete
+from harvest_core.accounting import (
+    EpisodeOutcome,
+    distance_to_final,
+    episode_outcome,
+    is_complete,
+    remaining_data,
+)
 from harvest_core.channel import completion_instant, harvest_along, rate
 from harvest_core.scenario import Scenario
 
@@ -130,7 +136,7 @@ class BatchedEnv:
         end = torch.where(live[:, None, None], self.endpoints(start, rho, alpha), start)
 
         harvest = harvest_along(start, end, st.target_xy, st.bandwidth, st.k, self.height).sum(dim=1)
-        remaining = (st.data - state.collected).clamp_min(0.0)
+        remaining = remaining_data(st.data, state.collected)
         was_complete = is_complete(st.data, state.collected)
         takes = live[:, None] & ~was_complete
         # Snap to D exactly when the step harvests at least what was left.
