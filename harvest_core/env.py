@@ -44,7 +44,7 @@ class EnvState(NamedTuple):
     positions: Tensor  # (E, M, 2)
     collected: Tensor  # (E, T)
     steps: Tensor  # (E,) int64: steps executed, N
-    done: Tensor  # (E,) bool: every target complete and every agent within arrive_tol
+    done: Tensor  # (E,) bool: every target complete (and, for 'arrival', every agent home)
     completion_time: Tensor  # (E, T): tau_i for complete targets, NaN otherwise
 
 
@@ -89,6 +89,7 @@ class BatchedEnv:
         self.rho_max = float(scenario.rho_max)
         self.max_steps = int(scenario.max_steps)
         self.arrive_tol = float(scenario.arrive_tol)
+        self.termination = scenario.termination
 
     def initial_state(self) -> EnvState:
         """Every episode at the start: agents at `start`, nothing collected."""
@@ -149,12 +150,20 @@ class BatchedEnv:
             completion = self._record_completions(state, start, end, harvest, remaining, newly)
 
         steps = state.steps + live.to(torch.int64)
-        arrived = distance_to_final(end, st.finals) <= self.arrive_tol
-        terminated = live & now_complete.all(dim=1) & arrived
+        terminated = live & self.is_done(end, now_complete)
         done = state.done | terminated
         truncated = live & ~terminated & (steps >= self.max_steps)
         new_state = EnvState(end, collected, steps, done, completion)
         return StepResult(new_state, live, terminated, truncated)
+
+    def is_done(self, positions: Tensor, complete: Tensor) -> Tensor:
+        """The scenario's termination rule (SPEC §4), the one place it is written: every target
+        complete and, only for "arrival", every agent within arrive_tol of its destination.
+        positions (E, M, 2), complete (E, T) -> (E,) bool"""
+        done = complete.all(dim=1)
+        if self.termination == "arrival":
+            done = done & (distance_to_final(positions, self.tensors.finals) <= self.arrive_tol)
+        return done
 
     def _record_completions(self, state: EnvState, start: Tensor, end: Tensor, harvest: Tensor, remaining: Tensor, newly: Tensor) -> Tensor:
         """tau_i = (n - 1) + t* for each target completed during this step (SPEC §3.5)."""

@@ -27,6 +27,7 @@ from harvest_core.errors import BudgetViolation, EvaluationCancelled, Evaluation
 from harvest_core.perturbations import AttackContext, get_attack
 from harvest_core.policy import PolicyNetwork, displacement, polar_action
 from harvest_core.report import Condition, Report, Trajectory, ect_stats
+from harvest_core.rollout import run_episodes
 from harvest_core.scenario import Scenario, scenario_sha256
 
 BUDGET_RTOL = 1e-6
@@ -118,6 +119,22 @@ def _check_budget(obs: Tensor, obs_hat: Tensor, epsilon: float, attack: str, ste
         raise BudgetViolation(f"attack {attack!r} exceeded its budget at step {step}: |delta|_inf = {worst:.3g} > epsilon = {epsilon:.3g}")
 
 
+class _ShiftMeter:
+    """Running mean of |displacement taken - displacement for the true state| per agent-step."""
+
+    def __init__(self) -> None:
+        self.total, self.count = 0.0, 0
+
+    def add(self, taken: Tensor, true: Tensor) -> None:
+        gap = torch.linalg.vector_norm(taken - true, dim=-1)
+        self.total += float(gap.sum())
+        self.count += gap.numel()
+
+    @property
+    def mean(self) -> float:
+        return self.total / self.count if self.count else 0.0
+
+
 def _run_condition(
     scenario: Scenario,
     network: PolicyNetwork,
@@ -141,39 +158,29 @@ def _run_condition(
     perturbation = attack.build(context, parsed)
     env = context.env if attack.stochastic else BatchedEnv(scenario, 1)
     head, rho_max = network.manifest.action_head, env.rho_max
+    shift = _ShiftMeter()
 
-    state: EnvState = env.initial_state()
-    positions, collected = [state.positions[0].tolist()], [state.collected[0].tolist()]
-    shift_sum, shift_count = 0.0, 0
-    for step in range(env.max_steps):
-        live = env.live(state).nonzero().squeeze(1)
-        if live.numel() == 0:
-            break
+    def act(obs: Tensor, episodes: Tensor, n: int) -> tuple[Tensor, Tensor]:
         if should_cancel():
             raise EvaluationCancelled("evaluation cancelled")
-        # Only live episodes are simulated: finished ones would only be carried along frozen.
-        everyone = live.numel() == state.steps.shape[0]
-        current = state if everyone else EnvState(*(t[live] for t in state))
-        obs = env.observe(current)
         obs_hat = perturbation.perturb(obs, generator)
-        _check_budget(obs, obs_hat, spec.epsilon, spec.attack, step + 1)
+        _check_budget(obs, obs_hat, spec.epsilon, spec.attack, n + 1)
         with torch.no_grad():
             out = network.mean_output(obs_hat)
             if not bool(torch.isfinite(out).all()):
-                raise EvaluationError(f"the policy's output is not finite (NaN or inf) at step {step + 1}: its weights overflow {out.dtype}")
+                raise EvaluationError(f"the policy's output is not finite (NaN or inf) at step {n + 1}: its weights overflow {out.dtype}")
             if spec.attack != "none":
-                taken = displacement(out, head, rho_max)
-                true = displacement(network.mean_output(obs), head, rho_max)
-                gap = torch.linalg.vector_norm(taken - true, dim=-1)
-                shift_sum += float(gap.sum())
-                shift_count += gap.numel()
-        rho, alpha = polar_action(out, head, rho_max)
-        moved = env.step(current, rho, alpha).state
-        state = moved if everyone else EnvState(*(t.index_copy(0, live, m) for t, m in zip(state, moved, strict=True)))
-        if int(live[0]) == 0:  # episode 0 is live: it is the sample trajectory
+                shift.add(displacement(out, head, rho_max), displacement(network.mean_output(obs), head, rho_max))
+        return polar_action(out, head, rho_max)
+
+    state: EnvState = env.initial_state()
+    positions, collected = [state.positions[0].tolist()], [state.collected[0].tolist()]
+    for transition in run_episodes(env, act, state):
+        state = transition.state
+        if int(transition.episodes[0]) == 0:  # episode 0 stepped: it is the sample trajectory
             positions.append(state.positions[0].tolist())
             collected.append(state.collected[0].tolist())
-        progress(prep_share + (1 - prep_share) * (step + 1) / env.max_steps)
+        progress(prep_share + (1 - prep_share) * (transition.step + 1) / env.max_steps)
 
     outcome = env.outcome(state)
     if not attack.stochastic:  # every episode is the one simulated
@@ -193,7 +200,7 @@ def _run_condition(
         travel_time_mean=float(outcome.travel_time.mean()),
         target_completion_time_mean=outcome.target_time.mean(dim=0).tolist(),
         degradation=0.0,
-        action_shift_mean=shift_sum / shift_count if shift_count else 0.0,
+        action_shift_mean=shift.mean,
         attack_settings=parsed.model_dump(mode="json"),
         diagnostics=perturbation.diagnostics(),
         sample_trajectory=Trajectory(positions=positions, collected=collected),
@@ -251,6 +258,7 @@ def evaluate(
         seed=seed,
         episodes=episodes,
         version=__version__,
+        termination=scenario.termination,
         conditions=conditions,
     )
     if request.gate is not None:

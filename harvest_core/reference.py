@@ -101,7 +101,8 @@ class ReferenceEpisode:
         self.positions = ends
         self.steps += 1
         far = max(math.dist(p, a.final) for p, a in zip(self.positions, sc.agents, strict=True))
-        self.done = all(c is not None for c in self.completion) and far <= sc.arrive_tol
+        home = sc.termination == "data" or far <= sc.arrive_tol
+        self.done = all(c is not None for c in self.completion) and home
 
     def outcome(self) -> dict[str, object]:
         sc = self.scenario

@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel, Field
 
+from harvest_core.scenario import Termination
+
 CI_METHOD = "percentile bootstrap of the mean ECT, 2000 resamples, seeded from the evaluation seed"
 BOOTSTRAP_RESAMPLES = 2000
 
@@ -62,6 +64,7 @@ class Report(BaseModel):
     seed: int
     episodes: int
     version: str
+    termination: Termination = Field(description="the scenario's termination rule (SPEC §4): data or arrival")
     ci_method: str = CI_METHOD
     conditions: list[Condition]
     gate: GateResult | None = None

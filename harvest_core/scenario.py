@@ -6,7 +6,7 @@ from __future__ import annotations
 import hashlib
 import json
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -18,6 +18,8 @@ PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False, strict=True)]
 NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False, strict=True)]
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False, strict=True)]
 FinitePoint = tuple[FiniteFloat, FiniteFloat]
+Termination = Literal["data", "arrival"]
+TERMINATIONS: tuple[Termination, ...] = ("data", "arrival")
 
 
 class _Strict(BaseModel):
@@ -50,6 +52,14 @@ class Scenario(_Strict):
     rho_max: PositiveFloat
     max_steps: int = Field(ge=1, strict=True)
     arrive_tol: NonNegFloat
+    termination: Termination = Field(
+        default="data",
+        description=(
+            "when an episode is done (SPEC §4): 'data' once every target is complete, the flight "
+            "home accounted as travel_time (the paper's protocol); 'arrival' also needs every "
+            "agent within arrive_tol of its destination"
+        ),
+    )
     bounds: tuple[tuple[FiniteFloat, FiniteFloat], tuple[FiniteFloat, FiniteFloat]] | None = None
 
     @field_validator("max_steps", mode="before")
@@ -125,6 +135,7 @@ def _paper_scenario(name: str, targets: list[tuple[Point, float, float]], agents
         rho_max=1.0,
         max_steps=100,
         arrive_tol=0.05,
+        termination="data",
         bounds=((0.0, 10.0), (0.0, 10.0)),
     )
 

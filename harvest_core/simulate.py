@@ -9,6 +9,7 @@ import torch
 
 from harvest_core.env import DTYPE, BatchedEnv
 from harvest_core.errors import EvaluationError
+from harvest_core.rollout import run_episodes
 from harvest_core.scenario import Scenario
 
 
@@ -37,10 +38,13 @@ def simulate(scenario: Scenario, actions: list[list[tuple[float, float]]]) -> di
     state = env.initial_state()
     positions, collected = [state.positions[0].tolist()], [state.collected[0].tolist()]
     hover = [(0.0, 0.0)] * scenario.n_agents
-    while bool(env.live(state)[0]):
-        n = int(state.steps[0])
+
+    def act(obs: torch.Tensor, episodes: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
         step = torch.tensor(actions[n] if n < len(actions) else hover, dtype=DTYPE)
-        state = env.step(state, step[None, :, 0], step[None, :, 1]).state
+        return step[None, :, 0], step[None, :, 1]
+
+    for transition in run_episodes(env, act, state):
+        state = transition.state
         positions.append(state.positions[0].tolist())
         collected.append(state.collected[0].tolist())
     outcome = env.outcome(state)

@@ -29,6 +29,7 @@ from harvest_core.env import BatchedEnv
 from harvest_core.perturbations.base import Attack, AttackContext
 from harvest_core.perturbations.divergence import DivergenceFn, DivergenceKind, make_divergence
 from harvest_core.policy import PolicyNetwork, polar_action
+from harvest_core.rollout import play
 
 HiddenSize = Annotated[int, Field(ge=1, le=1024)]
 MAX_TRAINING_STATES = 200_000  # states kept per rollout round; the presets visit ~800
@@ -104,27 +105,26 @@ class TrainingLog:
 def _rollout(adversary: Adversary, network: PolicyNetwork, env: BatchedEnv, explore: float, generator: torch.Generator) -> Tensor:
     """True states visited by env's episodes with the policy acting on mu_phi(x).  -> (n, 2M + T)"""
     head, rho_max, eps = network.manifest.action_head, env.rho_max, adversary.epsilon
-    state, visited = env.initial_state(), []
+    visited: list[Tensor] = []
+
+    def act(obs: Tensor, episodes: Tensor, n: int) -> tuple[Tensor, Tensor]:
+        nonlocal visited
+        obs_hat = adversary(obs)
+        if explore > 0 and env.num_episodes > 1:
+            noise = obs + eps * (2.0 * torch.rand(obs.shape, generator=generator, dtype=obs.dtype) - 1.0)
+            swap = torch.rand(obs.shape[0], generator=generator, dtype=obs.dtype) < explore
+            swap &= episodes != 0  # episode 0 follows the trajectory the evaluation will see
+            obs_hat = torch.where(swap[:, None], noise, obs_hat)
+        visited.append(obs)
+        if sum(v.shape[0] for v in visited) > 2 * MAX_TRAINING_STATES:
+            # Long episodes at large batch sizes would otherwise hold every state visited
+            # (GBs at the service's limits): keep a uniform sample, drawn from `generator`.
+            pool = torch.cat(visited, dim=0)
+            visited = [pool[torch.randperm(pool.shape[0], generator=generator)[:MAX_TRAINING_STATES]]]
+        return polar_action(network.mean_output(obs_hat), head, rho_max)
+
     with torch.no_grad():
-        for _ in range(env.max_steps):
-            live = env.live(state)
-            if not bool(live.any()):
-                break
-            obs = env.observe(state)
-            obs_hat = adversary(obs)
-            if explore > 0 and env.num_episodes > 1:
-                noise = obs + eps * (2.0 * torch.rand(obs.shape, generator=generator, dtype=obs.dtype) - 1.0)
-                swap = torch.rand(env.num_episodes, generator=generator, dtype=obs.dtype) < explore
-                swap[0] = False  # episode 0 follows the trajectory the evaluation will see
-                obs_hat = torch.where(swap[:, None], noise, obs_hat)
-            visited.append(obs[live])
-            if sum(v.shape[0] for v in visited) > 2 * MAX_TRAINING_STATES:
-                # Long episodes at large batch sizes would otherwise hold every state visited
-                # (GBs at the service's limits): keep a uniform sample, drawn from `generator`.
-                pool = torch.cat(visited, dim=0)
-                visited = [pool[torch.randperm(pool.shape[0], generator=generator)[:MAX_TRAINING_STATES]]]
-            rho, alpha = polar_action(network.mean_output(obs_hat), head, rho_max)
-            state = env.step(state, rho, alpha).state
+        play(env, act)
     return torch.cat(visited, dim=0)
 
 

@@ -1,22 +1,41 @@
-"""`uniform`: delta ~ U[-eps, eps] on every component, independently per step and episode."""
+"""`uniform`: independent noise in the L-inf ball on every component, step and episode.
+
+support "symmetric" (the default) draws delta ~ U[-eps, eps]; "positive" draws U[0, eps), the
+authors' noise, which the paper's Table II used (SPEC §6): it always over-reports positions
+and collected data, so it biases the policy instead of only blurring its input.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
-from pydantic import BaseModel
+from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor
 
-from harvest_core.perturbations.base import Attack, AttackContext, NoSettings
+from harvest_core.perturbations.base import Attack, AttackContext
+
+Support = Literal["symmetric", "positive"]
+
+
+class UniformSettings(BaseModel):
+    """Settings of `uniform`."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    support: Support = Field("symmetric", description="symmetric: U[-eps, eps]; positive: U[0, eps) (the authors' code)")
 
 
 @dataclass
 class UniformNoise:
     epsilon: float
+    support: Support = "symmetric"
 
     def perturb(self, obs: Tensor, generator: torch.Generator) -> Tensor:
         noise = torch.rand(obs.shape, generator=generator, dtype=obs.dtype, device=obs.device)
+        if self.support == "positive":
+            return obs + self.epsilon * noise
         return obs + self.epsilon * (2.0 * noise - 1.0)
 
     def diagnostics(self) -> dict[str, float]:
@@ -24,7 +43,8 @@ class UniformNoise:
 
 
 def build(context: AttackContext, settings: BaseModel) -> UniformNoise:
-    return UniformNoise(context.epsilon)
+    assert isinstance(settings, UniformSettings)
+    return UniformNoise(context.epsilon, settings.support)
 
 
-ATTACK = Attack("uniform", NoSettings, build, description="independent uniform noise in the L-inf ball")
+ATTACK = Attack("uniform", UniformSettings, build, description="independent uniform noise in the L-inf ball (support symmetric or positive)")

@@ -27,6 +27,7 @@ from harvest_core.accounting import remaining_data, travel_time
 from harvest_core.env import BatchedEnv, EnvState
 from harvest_core.perturbations.learned import Adversary
 from harvest_core.policy import PolicyNetwork, init_network, polar_action
+from harvest_core.rollout import play, run_autoreset
 from harvest_core.scenario import Scenario, scenario_sha256
 from harvest_core.training.checkpoint import load_checkpoint, save_checkpoint
 from harvest_core.training.gae import gae
@@ -165,10 +166,12 @@ def make_network(scenario: Scenario, cfg: PPOConfig, seed: int | None = None) ->
 def nominal_ect(scenario: Scenario, net: PolicyNetwork) -> float:
     """ECT of one episode with the mean action on the exact simulator (SPEC §4-5)."""
     env = BatchedEnv(scenario, 1)
-    state = env.initial_state()
-    while bool(env.live(state).any()):
-        rho, alpha = polar_action(net.mean_output(env.observe(state)), net.manifest.action_head, env.rho_max)
-        state = env.step(state, rho, alpha).state
+    head = net.manifest.action_head
+
+    def act(obs: Tensor, episodes: Tensor, n: int) -> tuple[Tensor, Tensor]:
+        return polar_action(net.mean_output(obs), head, env.rho_max)
+
+    state = play(env, act)
     return float(env.outcome(state).ect[0])
 
 
@@ -238,18 +241,23 @@ def _rollout(run: _Run) -> dict[str, Tensor]:
     buf: dict[str, list[Tensor]] = {k: [] for k in ("obs", "act", "logp", "val", "next_val", "rew", "term", "ended")}
     assert net.log_std is not None
     std = net.log_std.detach().exp()
+
+    def act(obs: Tensor, episodes: Tensor, n: int) -> tuple[Tensor, Tensor]:
+        obs32 = obs.to(torch.float32)
+        mean = net.mean_output(obs32)
+        sample = mean + std * torch.randn(mean.shape, generator=run.gen)
+        for k, v in (("obs", obs32), ("act", sample), ("logp", gaussian_log_prob(sample, mean, net.log_std)), ("val", net.value(obs32))):
+            buf[k].append(v)
+        return polar_action(sample, cfg.action_head, env.rho_max)
+
     state = run.state
     with torch.no_grad():
-        for _ in range(s):
-            obs = env.observe(state).to(torch.float32)
-            mean = net.mean_output(obs)
-            act = mean + std * torch.randn(mean.shape, generator=run.gen)
-            rho, alpha = polar_action(act, cfg.action_head, env.rho_max)
-            res = env.step(state, rho, alpha)
+        for tr in run_autoreset(env, act, run.state, s):
+            res, state = tr.result, tr.state
             ended = res.terminated | res.truncated
-            nxt = res.state
+            nxt = res.state  # before the reset: where the ended episodes ended
             travel = travel_time(nxt.positions, st.finals, env.rho_max)
-            left = remaining_data(st.data, nxt.collected).sum(-1)
+            left = torch.linalg.vector_norm(remaining_data(st.data, nxt.collected), dim=-1)
             raw = step_rewards(cfg.penalty, res.moved, ended, nxt.done, travel, left)
             rew = raw * cfg.reward_scale
             run.ep_return += raw
@@ -259,10 +267,8 @@ def _rollout(run: _Run) -> dict[str, Tensor]:
                     run.recent.append((float(out.ect[i]), bool(out.completed[i]), float(run.ep_return[i])))
                 run.ep_return = torch.where(ended, 0.0, run.ep_return)
             term = ended if not cfg.bootstrap_truncated else res.terminated
-            for k, v in (("obs", obs), ("act", act), ("logp", gaussian_log_prob(act, mean, net.log_std)), ("val", net.value(obs)),
-                         ("next_val", net.value(env.observe(nxt).to(torch.float32))), ("rew", rew.to(torch.float32)), ("term", term), ("ended", ended)):
+            for k, v in (("next_val", net.value(env.observe(nxt).to(torch.float32))), ("rew", rew.to(torch.float32)), ("term", term), ("ended", ended)):
                 buf[k].append(v)
-            state = env.reset_where(nxt, ended)
     run.state = state
     run.env_steps += s * e
     return {k: torch.stack(v) for k, v in buf.items()}

@@ -18,9 +18,9 @@ PenaltyKind = Literal["lagrangian", "large", "none"]
 class PenaltyConfig:
     """Terminal penalty of an episode that ends (done, or out of training steps).
 
-    lagrangian: lambda_travel * travel_time + lambda_data * ||D - d||_1. The authors' code uses
-        20 on the largest remaining distance (= travel_time with rho_max 1) and 10 on the data
-        left; both are large enough that finishing always beats failing (paper: "choosing the
+    lagrangian: lambda_travel * travel_time + lambda_data * ||D - d||_2 (SPEC §4). The authors'
+        code uses 20 on the largest remaining distance (= travel_time with rho_max 1) and 10 on
+        the L2 norm of the data left; both are large enough that finishing always beats failing (paper: "choosing the
         Lagrange multipliers sufficiently large").
     large: a constant `large_penalty` whenever the episode is not done (100 = the evaluation
         horizon, the paper's "large terminal penalty").
@@ -37,18 +37,18 @@ class PenaltyConfig:
             raise ValueError(f"unknown penalty {self.kind!r}; known: {', '.join(PENALTIES)}")
 
 
-def terminal_penalty(cfg: PenaltyConfig, travel_time: Tensor, remaining_l1: Tensor, done: Tensor) -> Tensor:
+def terminal_penalty(cfg: PenaltyConfig, travel_time: Tensor, remaining_norm: Tensor, done: Tensor) -> Tensor:
     """Penalty (>= 0, subtracted from the reward) at the end of each episode.  All (E,) -> (E,)"""
     if cfg.kind == "lagrangian":
-        return cfg.lambda_travel * travel_time + cfg.lambda_data * remaining_l1
+        return cfg.lambda_travel * travel_time + cfg.lambda_data * remaining_norm
     if cfg.kind == "large":
         return torch.where(done, torch.zeros_like(travel_time), torch.full_like(travel_time, cfg.large_penalty))
     return torch.zeros_like(travel_time)
 
 
-def step_rewards(cfg: PenaltyConfig, moved: Tensor, ended: Tensor, done: Tensor, travel_time: Tensor, remaining_l1: Tensor) -> Tensor:
+def step_rewards(cfg: PenaltyConfig, moved: Tensor, ended: Tensor, done: Tensor, travel_time: Tensor, remaining_norm: Tensor) -> Tensor:
     """Reward of one batched step: -1 for every episode that moved, minus the terminal penalty
     where the episode ended at this step (`ended` = terminated | truncated).  All (E,) -> (E,)"""
     reward = -moved.to(travel_time.dtype)
-    penalty = terminal_penalty(cfg, travel_time, remaining_l1, done)
+    penalty = terminal_penalty(cfg, travel_time, remaining_norm, done)
     return reward - torch.where(ended, penalty, torch.zeros_like(penalty))

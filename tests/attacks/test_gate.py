@@ -30,7 +30,7 @@ def report(*conditions: Condition) -> Report:
     nominal = conditions[0].ect.mean
     for c in conditions:
         c.degradation = c.ect.mean / nominal - 1
-    return Report(scenario_sha256="s" * 64, policy_sha256="p" * 64, seed=0, episodes=100, version="test", conditions=list(conditions))
+    return Report(scenario_sha256="s" * 64, policy_sha256="p" * 64, seed=0, episodes=100, version="test", termination="data", conditions=list(conditions))
 
 
 def checks_by(result):

@@ -64,9 +64,19 @@ def action_sequences(rng: np.random.Generator, episodes: int, steps: int, agents
     return out
 
 
+def rule_scenario(termination: str) -> dict:
+    """SCENARIO under a termination rule. Under "data" the targets hold 2.5 times more, so that the
+    mix still has episodes that end done and episodes that run out of steps."""
+    if termination == "arrival":
+        return {**SCENARIO, "termination": "arrival"}
+    more = [{**t, "data": 2.5 * t["data"]} for t in SCENARIO["targets"]]
+    return {**SCENARIO, "targets": more, "termination": "data"}
+
+
+@pytest.mark.parametrize("termination", ["data", "arrival"])
 @pytest.mark.parametrize("seed", [0, 1])
-def test_batched_env_matches_reference_episode_by_episode(seed: int) -> None:
-    scenario = parse_scenario(SCENARIO)
+def test_batched_env_matches_reference_episode_by_episode(seed: int, termination: str) -> None:
+    scenario = parse_scenario(rule_scenario(termination))
     episodes, steps = 18, scenario.max_steps + 3  # a few actions past max_steps: ignored
     actions = action_sequences(np.random.default_rng(seed), episodes, steps, scenario.n_agents)
 

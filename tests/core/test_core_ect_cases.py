@@ -60,10 +60,12 @@ def test_data_left_hover_time_is_remaining_over_sum_of_rates_at_final_positions(
 
 
 def test_away_from_destination_travel_is_max_distance_over_rho_max(make_scenario) -> None:
-    # Nothing to harvest (complete at time 0); agent 1 moves 2 east and then hovers, agent 2
-    # stays; after max_steps = 3 they are sqrt(17) and 1 from their destinations.
+    # "arrival": nothing to harvest (complete at time 0); agent 1 moves 2 east and then
+    # hovers, agent 2 stays; after max_steps = 3 they are sqrt(17) and 1 from their
+    # destinations, never within arrive_tol, so the episode runs to max_steps.
     sc = make_scenario(targets=[{"position": [5, 5], "data": 0, "bandwidth": 1, "k": 3}],
-                       agents=agents(((0, 0), (3, 4)), ((0, 0), (0, 1))), rho_max=2.0, max_steps=3)
+                       agents=agents(((0, 0), (3, 4)), ((0, 0), (0, 1))), rho_max=2.0, max_steps=3,
+                       termination="arrival")
     out = simulate(sc, [[[2.0, 0.0], HOVER]])
     assert out["steps"] == 3
     assert out["completed"] is False
@@ -73,6 +75,52 @@ def test_away_from_destination_travel_is_max_distance_over_rho_max(make_scenario
     assert out["ect"] == pytest.approx(3 + math.sqrt(17) / 2, rel=1e-14)
     assert out["target_completion_times"] == [0.0]
     assert out["target_estimated"] == [False]
+
+
+def test_data_rule_ends_after_the_first_step_when_all_data_is_in(make_scenario) -> None:
+    # The same moves under "data" (the default): every target is complete, so the episode is
+    # done after step 1 (SPEC §4: done is judged after a step), wherever the agents are; the
+    # flight home is the travel time, sqrt(1 + 16) / 2 for the slower agent.
+    sc = make_scenario(targets=[{"position": [5, 5], "data": 0, "bandwidth": 1, "k": 3}],
+                       agents=agents(((0, 0), (3, 4)), ((0, 0), (0, 1))), rho_max=2.0, max_steps=3)
+    out = simulate(sc, [[[2.0, 0.0], HOVER]])
+    assert out["steps"] == 1
+    assert out["completed"] is True
+    assert out["travel_time"] == pytest.approx(math.sqrt(17) / 2, rel=1e-14)
+    assert out["ect"] == pytest.approx(1 + math.sqrt(17) / 2, rel=1e-14)
+
+
+def test_data_rule_ends_at_the_last_data_far_from_home(make_scenario) -> None:
+    # Hovering over the target at the origin (rate 2), data 3: complete during step 2
+    # (tau = 1.5). The destination is 4 away, far beyond arrive_tol: "data" ends the episode
+    # after step 2 and adds the flight home at rho_max 2 (ECT 2 + 4/2 = 4); "arrival" makes the
+    # policy (here: hovering) fly home itself, so it runs to max_steps = 6 (ECT 6 + 2 = 8).
+    fields = {"targets": [{"position": [0, 0], "data": 3, "bandwidth": 1, "k": 3}],
+              "agents": agents(((0, 0), (0, 4))), "rho_max": 2.0, "max_steps": 6}
+    data = simulate(make_scenario(**fields), [])
+    assert (data["steps"], data["completed"]) == (2, True)
+    assert data["hover_time"] == 0.0
+    assert data["travel_time"] == pytest.approx(2.0, rel=1e-15)
+    assert data["ect"] == pytest.approx(4.0, rel=1e-15)
+    assert data["target_completion_times"] == [pytest.approx(1.5, abs=1e-9)]
+    arrival = simulate(make_scenario(**fields, termination="arrival"), [])
+    assert (arrival["steps"], arrival["completed"]) == (6, False)
+    assert arrival["ect"] == pytest.approx(8.0, rel=1e-15)
+    # Flying home after the data (two steps of 2 north): "arrival" is then done too, with the
+    # ECT that "data" accounted without the flight: 4 either way.
+    home = [[HOVER], [HOVER], [[2.0, math.pi / 2]], [[2.0, math.pi / 2]]]
+    flown = simulate(make_scenario(**fields, termination="arrival"), home)
+    assert (flown["steps"], flown["completed"]) == (4, True)
+    assert flown["ect"] == pytest.approx(data["ect"], abs=1e-12)
+
+
+def test_data_rule_needs_every_target(make_scenario) -> None:
+    # Two targets; the far one is never finished: no rule ends the episode before max_steps.
+    sc = make_scenario(targets=[{"position": [0, 0], "data": 1, "bandwidth": 1, "k": 3},
+                                {"position": [50, 0], "data": 1, "bandwidth": 1, "k": 3}], max_steps=4)
+    out = simulate(sc, [])
+    assert (out["steps"], out["completed"]) == (4, False)
+    assert out["target_estimated"] == [False, True]
 
 
 def test_data_left_and_away_both_add(make_scenario) -> None:

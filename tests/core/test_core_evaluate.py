@@ -23,7 +23,7 @@ from harvest_core.simulate import simulate
 PAPER4 = PRESETS["paper-4-targets"]
 EPISODES = 5
 
-SPEC_REPORT_KEYS = {"scenario_sha256", "policy_sha256", "seed", "episodes", "version", "conditions", "gate"}
+SPEC_REPORT_KEYS = {"scenario_sha256", "policy_sha256", "seed", "episodes", "version", "conditions", "gate", "termination"}
 SPEC_CONDITION_KEYS = {
     "attack", "epsilon", "episodes", "ect", "completion_rate", "steps_mean", "hover_time_mean",
     "travel_time_mean", "target_completion_time_mean", "degradation", "sample_trajectory",
@@ -78,6 +78,7 @@ def test_condition_does_not_depend_on_the_other_epsilons(moving_bundle, report) 
 def test_report_structure(report, moving_bundle, moving_bundle_bytes) -> None:
     assert set(report) >= SPEC_REPORT_KEYS
     assert set(report) - SPEC_REPORT_KEYS == EXTRA_REPORT_KEYS
+    assert report["termination"] == "data"
     assert report["scenario_sha256"] == scenario_sha256(PAPER4)
     assert report["policy_sha256"] == hashlib.sha256(moving_bundle_bytes).hexdigest() == moving_bundle.sha256
     assert report["seed"] == 3
@@ -112,8 +113,9 @@ def test_report_structure(report, moving_bundle, moving_bundle_bytes) -> None:
         assert all(len(row) == PAPER4.n_agents and all(len(p) == 2 for p in row) for row in traj["positions"])
         assert all(len(row) == PAPER4.n_targets for row in traj["collected"])
     assert report["conditions"][0]["degradation"] == 0.0
-    # The moving policy flies east into the bound: no episode completes, N = max_steps.
-    assert all(len(c["sample_trajectory"]["positions"]) == PAPER4.max_steps + 1 for c in report["conditions"])
+    # The sample trajectory is the first episode: N + 1 rows (nominal: every episode alike).
+    nominal = report["conditions"][0]
+    assert len(nominal["sample_trajectory"]["positions"]) == nominal["steps_mean"] + 1
 
 
 def test_identical_episodes_have_std_zero_and_mean_equal_to_them(report) -> None:

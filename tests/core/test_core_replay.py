@@ -30,8 +30,8 @@ def read_positions(path) -> list[list[tuple[float, float]]]:
     return rows
 
 
-def authors_scenario(name: str) -> Scenario:
-    data = PRESETS[name].model_dump()
+def authors_scenario(name: str, **fields: object) -> Scenario:
+    data = {**PRESETS[name].model_dump(), **fields}
     for target in data["targets"]:
         target["k"] = 2 / 3
     return Scenario.model_validate(data)
@@ -55,12 +55,15 @@ def clipped_path(scenario: Scenario, actions):
     return pos
 
 
+@pytest.mark.parametrize("termination", ["data", "arrival"])
 @pytest.mark.parametrize("name", list(CASES))
-def test_replay_completes_at_the_recorded_step_with_pinned_ect(name: str, replay_dir) -> None:
+def test_replay_completes_at_the_recorded_step_with_pinned_ect(name: str, termination: str, replay_dir) -> None:
+    # The recordings end when the last data is in, with every agent within 0.01 of home: both
+    # rules end them at the recorded step, with the same ECT.
     file, recorded_steps, pinned_ect = CASES[name]
     rows = read_positions(replay_dir / file)
     assert len(rows) == recorded_steps
-    scenario = authors_scenario(name)
+    scenario = authors_scenario(name, termination=termination)
     actions = polar_actions(scenario, rows)
     out = simulate(scenario, actions)
 
@@ -82,6 +85,21 @@ def test_replay_completes_at_the_recorded_step_with_pinned_ect(name: str, replay
     # The authors' 16.02 / 14.02 add the *sum* of remaining distances after a Riemann-sum
     # channel; SPEC's exact integral and *largest* distance give a little less.
     assert abs(out["ect"] - (recorded_steps + 0.02)) < 0.01
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_a_tolerance_tighter_than_the_last_gap_only_changes_arrival(name: str, replay_dir) -> None:
+    # arrive_tol 0.001, below the last ~0.01 left to fly: "data" still ends at the recorded
+    # step and accounts the gap as travel; "arrival" hovers on (rho = 0 past the recording)
+    # to max_steps, and its ECT measures the tolerance, not the flight (SPEC §4).
+    file, recorded_steps, pinned_ect = CASES[name]
+    actions = polar_actions(authors_scenario(name), read_positions(replay_dir / file))
+    data = simulate(authors_scenario(name, arrive_tol=0.001), actions)
+    assert (data["steps"], data["completed"]) == (recorded_steps, True)
+    assert data["ect"] == pytest.approx(pinned_ect, abs=1e-6)
+    arrival = simulate(authors_scenario(name, arrive_tol=0.001, termination="arrival"), actions)
+    assert (arrival["steps"], arrival["completed"]) == (100, False)
+    assert arrival["ect"] == pytest.approx(100 + data["travel_time"], abs=1e-9)
 
 
 def test_four_target_replay_clips_two_moves_and_ends_further_than_the_file(replay_dir) -> None:

@@ -53,6 +53,9 @@ def test_good_scenario_parses() -> None:
     # bounds are optional (null = unbounded), name too.
     assert parse_scenario(changed("bounds", None)).bounds is None
     assert parse_scenario(changed("name", _DELETE)).name
+    # termination: "data" when absent (SPEC §4), "arrival" on request.
+    assert sc.termination == "data"
+    assert parse_scenario(changed("termination", "arrival")).termination == "arrival"
 
 
 @pytest.mark.parametrize(
@@ -77,6 +80,9 @@ def test_good_scenario_parses() -> None:
         ("height", _DELETE, "height"),
         ("surprise", 1, "surprise"),
         ("targets.0.colour", "red", "targets[0].colour"),
+        ("termination", "home", "termination"),
+        ("termination", None, "termination"),
+        ("termination", 1, "termination"),
         ("agents.0.speed", 2, "agents[0].speed"),
         ("targets.0.position", [1, 2, 3], "targets[0].position"),
         ("agents.0.start", [1], "agents[0].start"),
@@ -165,6 +171,7 @@ def spec_preset(name: str) -> dict:
         "rho_max": 1.0,
         "max_steps": 100,
         "arrive_tol": 0.05,
+        "termination": "data",
         "bounds": [[0.0, 10.0], [0.0, 10.0]],
     }
 
@@ -203,8 +210,8 @@ def test_sha256_is_stable_and_pinned() -> None:
     assert scenario_sha256(PRESETS["paper-5-targets"]) == PAPER5_SHA256
 
 
-PAPER4_SHA256 = "4b2d0024ce90269803710c8b8ab44b8dedc31798ae9a87257a15e8ac5167475b"
-PAPER5_SHA256 = "dd6cc491fb37d18a88daf1c499bc29c830e1ca2e0381b2d5ace49b6b84e1b36d"
+PAPER4_SHA256 = "824466b4822c41b1e3db834f0859519182a42b81887c8cb05f33f29c96a55216"
+PAPER5_SHA256 = "42236038cc0de4968e64503c66ad729134ed8ffd2cca87e462324673eacb9136"
 
 
 def test_int_and_float_hash_alike_and_key_order_does_not_matter() -> None:

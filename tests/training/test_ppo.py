@@ -49,12 +49,18 @@ def test_resume_continues_bit_for_bit(tiny_scenario, tiny_config, tmp_path):
     assert [r["train_ect"] for r in resumed.curve] == [r["train_ect"] for r in whole.curve]
 
 
-def test_training_improves_nominal_ect(tiny_scenario, tiny_config):
+@pytest.mark.parametrize(("termination", "gain"), [("arrival", 3.0), ("data", 1.0)])
+def test_training_improves_nominal_ect(tiny_scenario, tiny_config, termination, gain):
+    scenario = tiny_scenario.model_copy(update={"termination": termination})
     cfg = dataclasses.replace(tiny_config, total_steps=16 * 16 * 40, lr=1e-2, eval_every=5)
-    before = nominal_ect(tiny_scenario, make_network(tiny_scenario, cfg))
-    result = train(tiny_scenario, cfg)
-    assert result.nominal_ect < before - 3.0, (before, result.nominal_ect)
-    assert result.nominal_ect == nominal_ect(tiny_scenario, result.net)
+    before = nominal_ect(scenario, make_network(scenario, cfg))
+    result = train(scenario, cfg)
+    assert result.nominal_ect < before - gain, (before, result.nominal_ect)
+    assert result.nominal_ect == nominal_ect(scenario, result.net)
+    if termination == "data":
+        # No plan beats flying straight home (2.5 at rho_max 1) while the data (1 at up to
+        # 3.85 per unit time) comes in on the way: training gets within 1% of that bound.
+        assert result.nominal_ect <= 2.5 * 1.01, result.nominal_ect
 
 
 def test_bundle_loads_back_and_evaluates(tiny_scenario, tiny_config, tmp_path):
