@@ -63,7 +63,8 @@ def authors_style_episode(scenario: Scenario, net: torch.nn.Module, epsilon: flo
             pos[j] = new
         steps += 1
         far = max(math.dist(p, a.final) for p, a in zip(pos, scenario.agents, strict=True))
-        if all(d - g <= 1e-9 * max(1, d) for d, g in zip(data, got, strict=True)) and far <= scenario.arrive_tol:
+        home = scenario.termination == "data" or far <= scenario.arrive_tol
+        if all(d - g <= 1e-9 * max(1, d) for d, g in zip(data, got, strict=True)) and home:
             break
     return steps + far / scenario.rho_max
 

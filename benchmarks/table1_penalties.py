@@ -1,15 +1,16 @@
-"""Table I of the paper: final performance of PPO with the Lagrangian, large, and no terminal
-penalty, over several seeds at a reduced budget.
+"""Table I of the paper: PPO with the Lagrangian, large, and no terminal penalty, several seeds
+each, scored by the paper's protocol (SPEC v2 §4, `termination: "data"`), and the learning-curve
+figure like the paper's Fig. 6 (mean ± std band over seeds per penalty).
 
-    .venv/bin/python benchmarks/table1_penalties.py --scenario preset:paper-4-targets \
-        --steps 600000 --seeds 0 1 2 --out docs/table1.json
+    .venv/bin/python benchmarks/table1_penalties.py --seeds 0 1 2 3 4 5 6 7 8 9 --jobs 2 \
+        --out docs/table1.json --figure docs/table1_curves.png
 
-Each run trains from scratch with `harvest_core.training.ppo.train` (the same code as
-`harvest train`) and reports the final policy's nominal ECT (deterministic mean action, exact
-simulator, the scenario's max_steps), the paper's metric (the steps to complete, or the
-scenario's max_steps when the mean-action episode does not complete), the best nominal ECT
-seen at the evaluation points, and the ECT of the last training episodes (sampled actions,
-training horizon). Prints a Markdown table (mean ± std over seeds, ddof 1).
+Each run trains from scratch with `harvest_core.training.ppo.train` (the code of `harvest
+train`) and reports its *final* parameters (no best-of selection): nominal ECT (deterministic
+mean action, exact simulator, the scenario's max_steps) and the authors' "final steps" (N plus
+the *sum* of the agents' distances home, which is what their code prints; SPEC's ECT adds the
+largest distance over rho_max instead). Runs are independent processes with one torch thread
+each; a run is bit-identical for a seed on the same machine, whatever --jobs is.
 """
 
 from __future__ import annotations
@@ -21,68 +22,124 @@ import math
 import statistics
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
+from contextlib import ExitStack
 from pathlib import Path
+from typing import Any
 
 import torch
 
 from harvest_core.env import BatchedEnv
 from harvest_core.policy import PolicyNetwork, polar_action
+from harvest_core.rollout import play
 from harvest_core.scenario import Scenario, load_scenario
 from harvest_core.training.ppo import PPOConfig, train
 from harvest_core.training.rewards import PENALTIES, PenaltyConfig
 
+PAPER = {"lagrangian": "18.08 ± 0.845", "large": "105.79 ± 33.8", "none": "27.84 ± 0.665"}
+
 
 @torch.no_grad()
-def steps_to_complete(scenario: Scenario, net: PolicyNetwork) -> tuple[int, bool]:
+def final_episode(scenario: Scenario, net: PolicyNetwork) -> dict[str, Any]:
+    """The mean-action episode of `net`: SPEC ECT and the authors' final steps."""
     env = BatchedEnv(scenario, 1)
-    state = env.initial_state()
-    while bool(env.live(state).any()):
-        rho, alpha = polar_action(net.mean_output(env.observe(state)), net.manifest.action_head, env.rho_max)
-        state = env.step(state, rho, alpha).state
-    done = bool(state.done[0])
-    return (int(state.steps[0]) if done else scenario.max_steps), done
+    head = net.manifest.action_head
+
+    def act(obs: torch.Tensor, episodes: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        return polar_action(net.mean_output(obs), head, env.rho_max)
+
+    state = play(env, act)
+    out = env.outcome(state)
+    home = torch.linalg.vector_norm(state.positions[0] - env.tensors.finals, dim=-1)
+    steps = int(out.steps[0])
+    return {"nominal_ect": float(out.ect[0]), "steps": steps, "completed": bool(out.completed[0]),
+            "authors_final_steps": steps + float(home.sum()) + float(out.hover_time[0])}
 
 
-def _sd(xs: list[float]) -> float:
-    return statistics.stdev(xs) if len(xs) > 1 else 0.0
+def one_run(scenario_ref: str, base: dict[str, Any], kind: str, seed: int) -> dict[str, Any]:
+    torch.set_num_threads(1)
+    scenario = load_scenario(scenario_ref)
+    cfg = dataclasses.replace(PPOConfig.from_dict(base), seed=seed, keep_best=False,
+                              penalty=PenaltyConfig(**{**base["penalty"], "kind": kind}))
+    t0 = time.perf_counter()
+    res = train(scenario, cfg)
+    curve = [(r["env_steps"], r["eval_ect"]) for r in res.curve if not math.isnan(r["eval_ect"])]
+    return {"penalty": kind, "seed": seed, **final_episode(scenario, res.net), "curve": curve,
+            "env_steps": res.env_steps, "wall_s": time.perf_counter() - t0}
+
+
+def _mean_sd(xs: list[float]) -> str:
+    return f"{statistics.mean(xs):.2f} ± {statistics.stdev(xs) if len(xs) > 1 else 0.0:.2f}"
+
+
+def table(rows: list[dict[str, Any]], kinds: list[str]) -> str:
+    lines = ["| penalty | runs | final nominal ECT (SPEC) | authors' final steps | completed | paper (30 runs) |",
+             "|---|---|---|---|---|---|"]
+    for kind in kinds:
+        sel = [r for r in rows if r["penalty"] == kind]
+        lines.append(f"| {kind} | {len(sel)} | {_mean_sd([r['nominal_ect'] for r in sel])} | {_mean_sd([r['authors_final_steps'] for r in sel])} "
+                     f"| {sum(r['completed'] for r in sel)}/{len(sel)} | {PAPER.get(kind, '')} |")
+    return "\n".join(lines)
+
+
+def figure(path: Path, rows: list[dict[str, Any]], kinds: list[str], title: str) -> None:
+    """Nominal ECT at the evaluation points against env steps: mean line, ± std band."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for kind in kinds:
+        curves = [r["curve"] for r in rows if r["penalty"] == kind]
+        length = min(len(c) for c in curves)
+        xs = np.array([x for x, _ in curves[0][:length]])
+        ys = np.array([[y for _, y in c[:length]] for c in curves])
+        mean, sd = ys.mean(axis=0), ys.std(axis=0, ddof=1) if len(curves) > 1 else np.zeros(length)
+        ax.plot(xs, mean, label=f"{kind} ({len(curves)} seeds)")
+        ax.fill_between(xs, mean - sd, mean + sd, alpha=0.25)
+    ax.set_yscale("log")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("nominal ECT (mean action, exact simulator)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenario", default="preset:paper-4-targets")
-    p.add_argument("--steps", type=int, default=600_000)
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--steps", type=int, default=2_000_000, help="env steps per run")
+    p.add_argument("--seeds", type=int, nargs="+", default=list(range(10)))
     p.add_argument("--penalties", nargs="+", choices=PENALTIES, default=list(PENALTIES))
-    p.add_argument("--config", default="{}", help="JSON of further PPOConfig fields (the same for every run)")
+    p.add_argument("--config", default="{}", help="JSON of further PPOConfig fields (the same for every run); "
+                   '"penalty" may set lambda_travel / lambda_data / large_penalty')
+    p.add_argument("--jobs", type=int, default=1, help="runs at a time (one process and one thread each)")
     p.add_argument("--out", type=Path, default=None, help="write the raw results as JSON")
+    p.add_argument("--figure", type=Path, default=None, help="write the learning-curve PNG")
     args = p.parse_args(argv)
-    torch.set_num_threads(1)
-    scenario = load_scenario(args.scenario)
-    base = PPOConfig(total_steps=args.steps, log_every=10**9, checkpoint_every=10**9, **json.loads(args.config))
-    rows = []
-    for kind in args.penalties:
-        for seed in args.seeds:
-            cfg = dataclasses.replace(base, seed=seed, penalty=PenaltyConfig(kind=kind))
-            t0 = time.perf_counter()
-            # keep_best is a model-selection choice; Table I compares the *final* policies.
-            res = train(scenario, dataclasses.replace(cfg, keep_best=False))
-            steps, done = steps_to_complete(scenario, res.net)
-            evals = [r["eval_ect"] for r in res.curve if not math.isnan(r["eval_ect"])]
-            rows.append({"penalty": kind, "seed": seed, "nominal_ect": res.final_ect, "steps_to_complete": steps, "completed": done,
-                         "best_nominal_ect": min(evals), "train_ect": res.curve[-1]["train_ect"],
-                         "env_steps": res.env_steps, "wall_s": time.perf_counter() - t0})
-            print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
-    print("| penalty | seeds | final nominal ECT | steps to complete (N_max if not) | completed | best nominal ECT during training | final training-episode ECT |\n|---|---|---|---|---|---|---|")
-    for kind in args.penalties:
-        sel = [r for r in rows if r["penalty"] == kind]
-        ect = [r["nominal_ect"] for r in sel]
-        stc = [r["steps_to_complete"] for r in sel]
-        best = [r["best_nominal_ect"] for r in sel]
-        tr = [r["train_ect"] for r in sel]
-        print(f"| {kind} | {len(sel)} | {statistics.mean(ect):.2f} ± {_sd(ect):.2f} | {statistics.mean(stc):.2f} ± {_sd(stc):.2f} | {sum(r['completed'] for r in sel)}/{len(sel)} "
-              f"| {statistics.mean(best):.2f} ± {_sd(best):.2f} | {statistics.mean(tr):.2f} ± {_sd(tr):.2f} |")
+    extra = json.loads(args.config)
+    penalty = extra.pop("penalty", {})
+    base = PPOConfig(total_steps=args.steps, log_every=10**9, checkpoint_every=10**9, **extra).to_dict()
+    base["penalty"] = {**base["penalty"], **penalty}
+    jobs = [(args.scenario, base, kind, seed) for kind in args.penalties for seed in args.seeds]
+    rows: list[dict[str, Any]] = []
+    with ExitStack() as stack:
+        # One run at a time stays in this process (and in a test's); more go to a pool.
+        mapper = stack.enter_context(ProcessPoolExecutor(max_workers=args.jobs)).map if args.jobs > 1 else map
+        for row in mapper(one_run, *zip(*jobs, strict=True)):
+            rows.append(row)
+            shown = {k: v for k, v in row.items() if k != "curve"}
+            print(f"[{len(rows)}/{len(jobs)}] {json.dumps(shown)}", file=sys.stderr, flush=True)
+    print(table(rows, args.penalties))
     if args.out is not None:
-        args.out.write_text(json.dumps({"scenario": args.scenario, "steps": args.steps, "config": base.to_dict(), "runs": rows}, indent=1))
+        args.out.write_text(json.dumps({"scenario": args.scenario, "steps": args.steps, "config": base, "runs": rows}, indent=1))
+    if args.figure is not None:
+        figure(args.figure, rows, args.penalties, f"{args.scenario.removeprefix('preset:')}: terminal penalties, {args.steps:.0e} steps per run")
     return 0
 
 

@@ -12,9 +12,8 @@ from typing import Any
 import pytest
 import torch
 
+# The shared folder is ../shared from the repository root (CI lays it out the same way).
 REPLAY_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "replay"
-if not REPLAY_DIR.is_dir():  # the layout of /work: main/ and shared/ side by side
-    REPLAY_DIR = Path("/work/shared/data/replay")
 
 
 @pytest.fixture(autouse=True)

@@ -1,0 +1,75 @@
+"""The paper-reproduction scripts under benchmarks/, run end to end on tiny cases: the tables
+of docs/results.md come from these, so a broken script must fail here, not in a study."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY = {
+    "name": "tiny",
+    "targets": [{"position": [1.0, 1.0], "data": 1.0, "bandwidth": 2.0, "k": 0.7}],
+    "agents": [{"start": [0.0, 0.0], "final": [0.0, 2.5]}],
+    "height": 0.5, "rho_max": 1.0, "max_steps": 12, "arrive_tol": 0.05,
+    "bounds": [[0.0, 3.0], [0.0, 3.0]],
+}
+TINY_PPO = {"num_envs": 8, "rollout_steps": 8, "train_max_steps": 8, "update_epochs": 1, "hidden": [8], "critic_hidden": [8], "eval_every": 1}
+
+
+def script(name: str) -> ModuleType:
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_table1_trains_every_penalty_and_seed_and_draws_the_curves(tmp_path, capsys) -> None:
+    scenario = tmp_path / "tiny.json"
+    scenario.write_text(json.dumps(TINY))
+    out, fig = tmp_path / "t1.json", tmp_path / "t1.png"
+    config = json.dumps({**TINY_PPO, "penalty": {"lambda_travel": 1.0}})
+    assert script("table1_penalties").main(["--scenario", str(scenario), "--steps", "192", "--seeds", "0", "1",
+                                            "--penalties", "lagrangian", "none", "--config", config,
+                                            "--out", str(out), "--figure", str(fig)]) == 0
+    table = capsys.readouterr().out
+    assert "| lagrangian | 2 |" in table and "| none | 2 |" in table and "18.08 ± 0.845" in table
+    runs = json.loads(out.read_text())["runs"]
+    assert sorted((r["penalty"], r["seed"]) for r in runs) == [("lagrangian", 0), ("lagrangian", 1), ("none", 0), ("none", 1)]
+    assert json.loads(out.read_text())["config"]["penalty"]["lambda_travel"] == 1.0
+    for run in runs:
+        assert len(run["curve"]) == 3  # one evaluation per update
+        # The authors' final steps add the sum of the distances home, SPEC's ECT the largest:
+        # equal for one agent (rho_max 1) with no hover time.
+        assert run["authors_final_steps"] == pytest.approx(run["nominal_ect"])
+    assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_table2_evaluates_positive_uniform_as_its_own_row(tmp_path, moving_policy_file, capsys) -> None:
+    out = tmp_path / "t2.json"
+    args = ["--group", "non-smooth", "preset:paper-4-targets", str(moving_policy_file), str(moving_policy_file),
+            "--attacks", "uniform", "--epsilons", "0.05", "--episodes", "2", "--out", str(out)]
+    assert script("table2_robustness").main(args) == 0
+    table = capsys.readouterr().out
+    rows = [line for line in table.splitlines() if line.startswith("| non-smooth")]
+    assert [row.split(" | ")[1] for row in rows] == ["none", "uniform", "uniform+"]
+    assert all(" | 2 | " in row for row in rows)  # two models per row
+    # The same file twice: the spread over models is exactly zero.
+    assert all("± 0.00" in row for row in rows)
+    saved = json.loads(out.read_text())["results"]["non-smooth"]
+    assert [c["attack_settings"].get("support") for c in saved[0][1:]] == ["symmetric", "positive"]
+
+
+def test_ect_vs_epsilon_writes_a_row_per_attack_and_the_figure(tmp_path, moving_policy_file, capsys) -> None:
+    fig = tmp_path / "eps.png"
+    args = ["--policy", "preset:paper-4-targets", str(moving_policy_file), "--attacks", "uniform", "uniform+",
+            "--epsilons", "0.025", "0.05", "--episodes", "2", "--figure", str(fig)]
+    assert script("ect_vs_epsilon").main(args) == 0
+    table = capsys.readouterr().out
+    assert "| moving | uniform |" in table and "| moving | uniform+ |" in table
+    assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
