@@ -32,7 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=_positive_int, default=None, help="total env steps (default: PPOConfig.total_steps)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--penalty", choices=PENALTIES, default="lagrangian", help="terminal penalty (SPEC §4)")
-    p.add_argument("--lambda-travel", type=float, default=None, help="Lagrangian weight on travel_time (default 20)")
+    p.add_argument("--lambda-travel", type=float, default=None, help="Lagrangian weight on travel_time (default 1: the return of a done episode is -ECT; the authors use 20)")
     p.add_argument("--lambda-data", type=float, default=None, help="Lagrangian weight on ||D - d||_2 (default 10)")
     p.add_argument("--large-penalty", type=float, default=None, help="constant of --penalty large (default 100)")
     p.add_argument("--smooth", action="store_true", help="SR²L policy smoothing")

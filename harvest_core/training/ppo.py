@@ -54,22 +54,20 @@ class PPOConfig:
     total_steps: env steps (one episode step of one parallel episode counts 1).
     num_envs x rollout_steps: samples per update (128 x 32 = 4096).
     train_max_steps: training episode horizon; shorter than the scenario's (100) because the
-        paper gives agents "a rough estimate of the completion time". It matters a lot: the
-        terminal penalty only prices *where* the agents are at the horizon, so a loose horizon
-        lets them dawdle until the noise is small enough for episodes to end *done*. The
-        shipped policies use about the best known completion time + 1 (17 for
-        paper-4-targets, 15 for paper-5-targets); 20 and 18 gave 17.00 and 16.01 instead of
-        16.00 and 14.01 (docs/results.md). 30 is a safe default for a new scenario.
+        paper gives agents "a rough estimate of the completion time": an episode that has not
+        harvested everything by then ends with the terminal penalty on what is left. Under
+        SPEC v2's "data" rule most training episodes end done well before it; the shipped
+        policies use 22 (paper-4-targets) and 25 (paper-5-targets), about twice the steps
+        their episodes take. Under "arrival" it mattered a lot (docs/results.md, SPEC v1).
     bootstrap_truncated: False treats the training horizon as the end of the MDP, since the
         terminal penalty already prices what is left (the paper's Problem 1).
     reward_scale: rewards are multiplied by this (fixed, not running, so value targets stay
         comparable across the run while returns move from ~-400 to ~-16).
     init_rho_bias: initial mean rho output; 0 would put half of polar_clip's samples at rho 0.
     log_std_final: None learns the log std (CleanRL). A number anneals it linearly from
-        init_log_std to this value over the run instead: an episode is only *done* with every
-        agent within arrive_tol (0.05) of its destination, which sampled actions with std ~0.5
-        never achieve, so the -1 per step (finish sooner) only starts to matter once the
-        noise is small; a schedule gets there in a known budget.
+        init_log_std to this value over the run instead, so that the sampled actions end the
+        run as precise as the mean action that is evaluated (with polar_clip, a wide
+        Gaussian also biases rho upwards near 0), in a known budget.
     eval_every: updates between deterministic nominal-ECT evaluations (exact simulator,
         the scenario's own max_steps, mean action).
     keep_best: write the evaluated parameters with the lowest nominal ECT, not the last ones.

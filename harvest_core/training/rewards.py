@@ -18,17 +18,22 @@ PenaltyKind = Literal["lagrangian", "large", "none"]
 class PenaltyConfig:
     """Terminal penalty of an episode that ends (done, or out of training steps).
 
-    lagrangian: lambda_travel * travel_time + lambda_data * ||D - d||_2 (SPEC §4). The authors'
-        code uses 20 on the largest remaining distance (= travel_time with rho_max 1) and 10 on
-        the L2 norm of the data left; both are large enough that finishing always beats failing (paper: "choosing the
-        Lagrange multipliers sufficiently large").
+    lagrangian: lambda_travel * travel_time + lambda_data * ||D - d||_2 (SPEC §4). Under the
+        default `termination: "data"` an episode that is done pays exactly its travel_time at
+        lambda_travel = 1 (the default), so its return is -ECT: training optimises the number
+        the evaluation reports. The authors use 20 (and 10 on the data left), which prices the
+        flight home at 20x what ECT charges for it; under "data" that buys policies that fly
+        home before they finish (16.00 against 14.04 on paper-4-targets at horizon 17,
+        docs/results.md).
+        Under "arrival" a large lambda_travel is what makes finishing beat failing (paper:
+        "choosing the Lagrange multipliers sufficiently large"); pass 20 there.
     large: a constant `large_penalty` whenever the episode is not done (100 = the evaluation
         horizon, the paper's "large terminal penalty").
     none: no terminal term, only -1 per step.
     """
 
     kind: PenaltyKind = "lagrangian"
-    lambda_travel: float = 20.0
+    lambda_travel: float = 1.0
     lambda_data: float = 10.0
     large_penalty: float = 100.0
 
