@@ -23,7 +23,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from harvest_core.accounting import remaining_data, travel_time
+from harvest_core.accounting import travel_time
 from harvest_core.env import BatchedEnv, EnvState
 from harvest_core.perturbations.learned import Adversary
 from harvest_core.policy import PolicyNetwork, init_network, polar_action
@@ -38,7 +38,7 @@ from harvest_core.training.losses import (
     policy_loss,
     value_loss,
 )
-from harvest_core.training.rewards import PenaltyConfig, step_rewards
+from harvest_core.training.rewards import PenaltyConfig, data_left_norm, step_rewards
 from harvest_core.training.smoothing import (
     SmoothingConfig,
     adversary_update,
@@ -255,7 +255,7 @@ def _rollout(run: _Run) -> dict[str, Tensor]:
             ended = res.terminated | res.truncated
             nxt = res.state  # before the reset: where the ended episodes ended
             travel = travel_time(nxt.positions, st.finals, env.rho_max)
-            left = torch.linalg.vector_norm(remaining_data(st.data, nxt.collected), dim=-1)
+            left = data_left_norm(st.data, nxt.collected)
             raw = step_rewards(cfg.penalty, res.moved, ended, nxt.done, travel, left)
             rew = raw * cfg.reward_scale
             run.ep_return += raw

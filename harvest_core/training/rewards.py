@@ -9,6 +9,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
+from harvest_core.accounting import remaining_data
 from harvest_core.training import PENALTIES
 
 PenaltyKind = Literal["lagrangian", "large", "none"]
@@ -40,6 +41,11 @@ class PenaltyConfig:
     def __post_init__(self) -> None:
         if self.kind not in PENALTIES:
             raise ValueError(f"unknown penalty {self.kind!r}; known: {', '.join(PENALTIES)}")
+
+
+def data_left_norm(data: Tensor, collected: Tensor) -> Tensor:
+    """||D - d||_2, the Lagrangian's measure of the data left (SPEC §4).  (T,), (E, T) -> (E,)"""
+    return torch.linalg.vector_norm(remaining_data(data, collected), dim=-1)
 
 
 def terminal_penalty(cfg: PenaltyConfig, travel_time: Tensor, remaining_norm: Tensor, done: Tensor) -> Tensor:

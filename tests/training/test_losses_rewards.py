@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from harvest_core.accounting import remaining_data, travel_time
+from harvest_core.accounting import travel_time
 from harvest_core.env import BatchedEnv
 from harvest_core.scenario import PRESETS
 from harvest_core.training.losses import (
@@ -14,7 +14,12 @@ from harvest_core.training.losses import (
     policy_loss,
     value_loss,
 )
-from harvest_core.training.rewards import PenaltyConfig, step_rewards, terminal_penalty
+from harvest_core.training.rewards import (
+    PenaltyConfig,
+    data_left_norm,
+    step_rewards,
+    terminal_penalty,
+)
 
 
 def test_gaussian_log_prob_matches_torch_distributions():
@@ -52,17 +57,17 @@ def _terminal_state():
     collected = torch.tensor([[1.0, 6.0, 2.5, 3.0]], dtype=torch.float64)
     s = s._replace(positions=positions, collected=collected)
     st = env.tensors
-    return s, travel_time(s.positions, st.finals, env.rho_max), remaining_data(st.data, s.collected).sum(-1)
+    return s, travel_time(s.positions, st.finals, env.rho_max), data_left_norm(st.data, s.collected)
 
 
 def test_lagrangian_penalty_on_constructed_state():
     _, travel, left = _terminal_state()
     assert travel.item() == pytest.approx(5.0)
-    assert left.item() == pytest.approx(4.0 + 0.5)
+    assert left.item() == pytest.approx(math.hypot(4.0, 0.5))  # the L2 norm of the data left
     pen = terminal_penalty(PenaltyConfig(), travel, left, torch.tensor([False]))
-    assert pen.item() == pytest.approx(20 * 5.0 + 10 * 4.5)
-    custom = terminal_penalty(PenaltyConfig(lambda_travel=1.0, lambda_data=2.0), travel, left, torch.tensor([False]))
-    assert custom.item() == pytest.approx(5.0 + 9.0)
+    assert pen.item() == pytest.approx(1 * 5.0 + 10 * math.hypot(4.0, 0.5))
+    authors = terminal_penalty(PenaltyConfig(lambda_travel=20.0, lambda_data=2.0), travel, left, torch.tensor([False]))
+    assert authors.item() == pytest.approx(100.0 + 2 * math.hypot(4.0, 0.5))
 
 
 def test_large_and_none_penalties():
@@ -83,5 +88,5 @@ def test_step_rewards_minus_one_per_step_and_penalty_only_at_the_end():
     travel = torch.tensor([3.0, 0.5, 9.0], dtype=torch.float64)
     left = torch.tensor([1.0, 0.25, 9.0], dtype=torch.float64)
     r = step_rewards(cfg, moved, ended, done, travel, left)
-    assert r.tolist() == pytest.approx([-1.0, -1.0 - (10.0 + 2.5), 0.0])
+    assert r.tolist() == pytest.approx([-1.0, -1.0 - (0.5 + 2.5), 0.0])
     assert not any(math.isnan(x) for x in r.tolist())

@@ -8,6 +8,7 @@ import torch
 from harvest_core.bundle import load_bundle
 from harvest_core.policy import PolicyNetwork
 from harvest_core.training.ppo import PPOConfig, make_network, nominal_ect, train
+from harvest_core.training.rewards import PenaltyConfig
 from harvest_core.training.smoothing import SmoothingConfig
 
 
@@ -52,7 +53,9 @@ def test_resume_continues_bit_for_bit(tiny_scenario, tiny_config, tmp_path):
 @pytest.mark.parametrize(("termination", "gain"), [("arrival", 3.0), ("data", 1.0)])
 def test_training_improves_nominal_ect(tiny_scenario, tiny_config, termination, gain):
     scenario = tiny_scenario.model_copy(update={"termination": termination})
-    cfg = dataclasses.replace(tiny_config, total_steps=16 * 16 * 40, lr=1e-2, eval_every=5)
+    # Under "arrival" finishing must beat failing: the authors' large weight on travel.
+    penalty = PenaltyConfig(lambda_travel=20.0 if termination == "arrival" else 1.0)
+    cfg = dataclasses.replace(tiny_config, total_steps=16 * 16 * 40, lr=1e-2, eval_every=5, penalty=penalty)
     before = nominal_ect(scenario, make_network(scenario, cfg))
     result = train(scenario, cfg)
     assert result.nominal_ect < before - gain, (before, result.nominal_ect)
