@@ -29,10 +29,13 @@ from harvest_core.evaluate import evaluate
 from harvest_core.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
-MODELS = ROOT / "policies" / "table2"
+POLICIES = ROOT / "policies"
+# Seed 0 of each recipe is the shipped policy; seeds 1-4 are kept in policies/table2/.
 DEFAULT_GROUPS = [
-    ("non-smooth", "preset:paper-4-targets", [MODELS / f"paper-4-targets-s{s}.safetensors" for s in range(5)]),
-    ("smooth", "preset:paper-4-targets", [MODELS / f"paper-4-targets-smooth-s{s}.safetensors" for s in range(5)]),
+    ("non-smooth", "preset:paper-4-targets",
+     [POLICIES / "paper-4-targets.safetensors"] + [POLICIES / "table2" / f"paper-4-targets-s{s}.safetensors" for s in range(1, 5)]),
+    ("smooth", "preset:paper-4-targets",
+     [POLICIES / "paper-4-targets-smooth.safetensors"] + [POLICIES / "table2" / f"paper-4-targets-smooth-s{s}.safetensors" for s in range(1, 5)]),
 ]
 # The paper's Table II (paper-4-targets, 5 models, 100 runs each): T mean ± std.
 PAPER: dict[tuple[str, str, float], str] = {
