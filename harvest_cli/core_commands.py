@@ -40,11 +40,19 @@ def _json_arg(value: str, what: str) -> Any:
     return _read_json(text.removeprefix("@"), what)
 
 
+def _umask() -> int:
+    current = os.umask(0o022)
+    os.umask(current)
+    return current
+
+
 def _write_atomic(path: str, data: bytes) -> None:
     target = Path(path)
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.")
+        # mkstemp creates 0600; reports and bundles are meant to be shared: 0666 & ~umask, as open() would.
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as handle:
             handle.write(data)
         os.replace(tmp, target)
@@ -113,9 +121,11 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_policy_init(args: argparse.Namespace) -> int:
+    from harvest_cli.policy_commands import refuse_overwrite
     from harvest_core.policy import init_network
     from harvest_core.scenario import load_scenario
 
+    refuse_overwrite(args.out, args.force)
     scenario = load_scenario(args.scenario)
     if not 0 <= len(args.hidden) <= 16 or any(not 1 <= h <= 4096 for h in args.hidden):
         raise HarvestError("--hidden takes at most 16 layer sizes, each between 1 and 4096")
@@ -175,7 +185,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--action-head", choices=["polar_clip", "unit_squash"], default="polar_clip")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="where to write the .safetensors file")
+    p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     p.set_defaults(func=cmd_policy_init)
     p = psub.add_parser("inspect", help="validate a bundle and print its manifest and tensor shapes")
     p.add_argument("policy", help="policy bundle (.safetensors)")
     p.set_defaults(func=cmd_policy_inspect)
+    from harvest_cli.policy_commands import register_import
+
+    register_import(psub)

@@ -1,0 +1,59 @@
+"""`harvest policy import`: an SB3 / CleanRL / plain state_dict actor as a SPEC §5 bundle."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from harvest_core.errors import HarvestError
+
+IMPORT_DESCRIPTION = """\
+Convert an MLP actor trained elsewhere into a SPEC §5 safetensors bundle (then `harvest
+evaluate` it, or upload it to the service, which accepts bundles only). Tensor files are read
+with torch.load(weights_only=True) and SB3 zips by their policy.pth and JSON only: nothing in
+the file is unpickled as an object, so importing cannot run its code.
+
+The actor must have been trained on harvest/DataHarvesting-v0 (or the same spaces): input the
+observation x = [positions, collected] (2M + T), output the mean (rho, alpha) per agent (2M).
+Observation normalisation kept outside the network (VecNormalize, NormalizeObservation) is
+not in these files and is not imported: train without it, or the bundle sees raw inputs.
+
+  --from sb3 model.zip        PPO/A2C MlpPolicy (activation read from the zip)
+  --from cleanrl agent.pt     torch.save(agent.state_dict()) of ppo_continuous_action.py
+  --from state_dict FILE      torch.save(nn.Sequential(...).state_dict()); --prefix if ambiguous"""
+
+
+def refuse_overwrite(path: str | Path, force: bool) -> None:
+    """Policies are results: never replace one silently."""
+    if not force and Path(path).exists():
+        raise HarvestError(f"{str(path)!r} exists; give --force to overwrite it")
+
+
+def cmd_policy_import(args: argparse.Namespace) -> int:
+    from harvest_cli.core_commands import _write_atomic
+    from harvest_core.policy_import import import_policy
+    from harvest_core.scenario import load_scenario
+
+    refuse_overwrite(args.out, args.force)
+    scenario = load_scenario(args.scenario) if args.scenario else None
+    bundle, data = import_policy(args.file, args.source, activation=args.activation, prefix=args.prefix, action_head=args.action_head, scenario=scenario)
+    _write_atomic(args.out, data)
+    print(json.dumps({"out": args.out, "sha256": bundle.sha256, "manifest": bundle.manifest.model_dump(), "tensors": sorted(bundle.tensors)}))
+    return 0
+
+
+def register_import(psub: argparse._SubParsersAction) -> None:
+    """Add `import` under `harvest policy`."""
+    from harvest_core.policy_import import SOURCES
+
+    p = psub.add_parser("import", help="convert an SB3 / CleanRL / state_dict actor into a bundle", description=IMPORT_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("file", help="model.zip (sb3) or a torch.save file (cleanrl, state_dict)")
+    p.add_argument("--from", dest="source", required=True, choices=SOURCES, help="what the file is")
+    p.add_argument("--out", required=True, help="where to write the .safetensors bundle")
+    p.add_argument("--scenario", help="check the actor's sizes against this scenario (file or preset:NAME)")
+    p.add_argument("--activation", choices=["tanh", "relu"], help="hidden activation (default: read from an SB3 zip, else tanh)")
+    p.add_argument("--prefix", help="state_dict: the actor's layer names before the index, e.g. 'actor.' or 'pi.'")
+    p.add_argument("--action-head", choices=["polar_clip", "unit_squash"], default="polar_clip", help="how outputs become (rho, alpha); SB3/CleanRL on the harvest env: polar_clip")
+    p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    p.set_defaults(func=cmd_policy_import)
