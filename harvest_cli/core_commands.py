@@ -136,6 +136,14 @@ def cmd_policy_init(args: argparse.Namespace) -> int:
     return 0
 
 
+def _json_or_text(value: str) -> Any:
+    try:
+        parsed = json.loads(value)
+    except (json.JSONDecodeError, RecursionError):
+        return value
+    return parsed if isinstance(parsed, dict | list) else value
+
+
 def cmd_policy_inspect(args: argparse.Namespace) -> int:
     from harvest_core.bundle import load_bundle
 
@@ -144,7 +152,9 @@ def cmd_policy_inspect(args: argparse.Namespace) -> int:
         "sha256": bundle.sha256,
         "manifest": bundle.manifest.model_dump(),
         "tensors": {name: {"shape": shape, "dtype": bundle.dtypes[name]} for name, shape in bundle.shapes().items()},
-        "metadata": bundle.metadata,
+        # Entries such as harvest.training are JSON inside a string (safetensors metadata is
+        # str -> str): print them as the objects they are.
+        "metadata": {key: _json_or_text(value) for key, value in bundle.metadata.items()},
     })
     return 0
 
@@ -152,8 +162,11 @@ def cmd_policy_inspect(args: argparse.Namespace) -> int:
 def register(subparsers: argparse._SubParsersAction) -> None:
     fmt = argparse.ArgumentDefaultsHelpFormatter
     p = subparsers.add_parser("presets", help="list the built-in scenarios", formatter_class=fmt)
-    p.add_argument("--json", action="store_true", help="print every preset's full scenario JSON")
+    p.add_argument("--json", action="store_true", help="print every preset's full scenario JSON, by name (for one scenario file: `presets show NAME`)")
     p.set_defaults(func=cmd_presets)
+    from harvest_cli.catalog_commands import register_presets_show
+
+    register_presets_show(p)
 
     p = subparsers.add_parser("simulate", help="replay fixed actions and print the ECT accounting", formatter_class=fmt,
                               description="Replay [[[rho, alpha] per agent] per step]; steps beyond the list hover (rho = 0); stops when done. Prints JSON: steps, completed, ect, hover_time, travel_time, target_completion_times, target_estimated, and per-step collected and positions (N+1 rows).")
@@ -165,7 +178,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                               description="Runs the deterministic mean-action policy on every episode under the nominal condition and under every --attack at every --epsilon (SPEC §6-7). The report JSON goes to stdout (and --out); progress goes to stderr. Exit status: 0 ok (gate passed), 1 gate failed, 2 error.")
     p.add_argument("--scenario", required=True, help=SCENARIO_HELP)
     p.add_argument("--policy", required=True, help="policy bundle (.safetensors, SPEC §5)")
-    p.add_argument("--attack", nargs="+", action="extend", default=[], metavar="NAME", help="attacks: uniform, learned, pgd (the nominal condition is always run)")
+    p.add_argument("--attack", nargs="+", action="extend", default=[], metavar="NAME", help="attacks: uniform, learned, pgd; settings and defaults: `harvest attacks` (the nominal condition is always run)")
     p.add_argument("--epsilon", nargs="+", action="extend", type=float, default=[], metavar="E", help="L-inf budgets, e.g. 0.025 0.05")
     p.add_argument("--episodes", type=int, default=100, help="episodes per condition")
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw (same seed, same report)")

@@ -19,15 +19,17 @@ harvest: robustness evaluation of multi-agent data-harvesting policies.
 
 Typical use:
   harvest presets                                   list the built-in scenarios
+  harvest presets show paper-4-targets --out s.json write one as a scenario file
+  harvest attacks                                   attacks, their settings and defaults
   harvest policy init --scenario preset:paper-4-targets --out p.safetensors
   harvest evaluate --scenario preset:paper-4-targets --policy p.safetensors \\
       --attack uniform pgd --epsilon 0.025 0.05 --episodes 100 --out report.json
   harvest serve                                     start the HTTP service (SQLite, 2 workers)
 
-Run `harvest COMMAND --help` for each command. Semantics: SPEC.md."""
+Run `harvest COMMAND --help` for each command. Semantics: docs/SPEC.md."""
 
 # Modules that add sub-commands: (module, why it may be absent from a partial install).
-COMMAND_MODULES = ("harvest_cli.core_commands", "harvest_cli.train_command", "harvest_cli.service_commands")
+COMMAND_MODULES = ("harvest_cli.core_commands", "harvest_cli.catalog_commands", "harvest_cli.train_command", "harvest_cli.service_commands")
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -38,7 +40,10 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from harvest_core import __version__
+
     parser = OneLineParser(prog="harvest", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"harvest {__version__}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         try:

@@ -7,6 +7,7 @@ Also runnable on its own: `python -m harvest_cli.train_command --scenario ... --
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -26,33 +27,40 @@ def _positive_int(text: str) -> int:
     return value
 
 
+# The shipped policies' training horizon (policies/README.md): the one setting of their recipe
+# that differs from PPOConfig's generic default, used when the scenario is that preset.
+SHIPPED_TRAIN_MAX_STEPS = {"paper-4-targets": 17, "paper-5-targets": 15}
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", required=True, help="scenario JSON file or preset:NAME")
-    p.add_argument("--out", required=True, type=Path, help="where to write the policy (.safetensors)")
-    p.add_argument("--steps", type=_positive_int, default=None, help="total env steps (default: PPOConfig.total_steps)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--penalty", choices=PENALTIES, default="lagrangian", help="terminal penalty (SPEC §4)")
+    p.add_argument("--out", required=True, type=Path, help="where to write the policy (.safetensors); missing folders are created")
+    p.add_argument("--steps", type=_positive_int, default=None, help="total env steps (default: PPOConfig.total_steps, 4.5e6)")
+    p.add_argument("--seed", type=int, default=None, help="seed (default 0)")
+    p.add_argument("--penalty", choices=PENALTIES, default=None, help="terminal penalty (SPEC §4; default lagrangian)")
     p.add_argument("--lambda-travel", type=float, default=None, help="Lagrangian weight on travel_time (default 20)")
     p.add_argument("--lambda-data", type=float, default=None, help="Lagrangian weight on ||D - d||_2 (default 10)")
     p.add_argument("--large-penalty", type=float, default=None, help="constant of --penalty large (default 100)")
     p.add_argument("--smooth", action="store_true", help="SR²L policy smoothing")
     p.add_argument("--smooth-epsilon", type=float, default=None, help="training perturbation radius (default 0.05)")
     p.add_argument("--smooth-coef", type=float, default=None, help="weight of the smoothing loss")
-    p.add_argument("--train-max-steps", type=_positive_int, default=None, help="training episode horizon (default 30)")
+    p.add_argument("--train-max-steps", type=_positive_int, default=None,
+                   help=f"training episode horizon (default: the shipped recipe's for the paper presets, {SHIPPED_TRAIN_MAX_STEPS}; else 30)")
     p.add_argument("--num-envs", type=_positive_int, default=None)
     p.add_argument("--lr", type=float, default=None)
     p.add_argument("--config", default=None, help='JSON object of further PPOConfig fields, e.g. \'{"update_epochs": 5}\'')
-    p.add_argument("--resume", type=Path, default=None, help="continue from this checkpoint")
+    p.add_argument("--resume", type=Path, default=None, help="continue from this checkpoint, with its own settings (no need to repeat the flags; only --steps may change)")
     p.add_argument("--checkpoint", type=Path, default=None, help="checkpoint path (default: OUT with .ckpt.pt)")
     p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
-def build_config(args: argparse.Namespace) -> Any:
+def build_config(args: argparse.Namespace, base: Any = None, preset: str | None = None) -> Any:
+    """PPOConfig from the flags given, over `base` (a checkpoint's config) or the defaults."""
     from harvest_core.training.ppo import PPOConfig
-    from harvest_core.training.rewards import PenaltyConfig
     from harvest_core.training.smoothing import SmoothingConfig
 
+    base = base or PPOConfig()
     extra: dict[str, Any] = {}
     if args.config:
         try:
@@ -68,15 +76,31 @@ def build_config(args: argparse.Namespace) -> Any:
     for key in ("hidden", "critic_hidden"):
         if key in extra:
             extra[key] = tuple(extra[key])
-    penalty_kw = {k: v for k, v in (("lambda_travel", args.lambda_travel), ("lambda_data", args.lambda_data), ("large_penalty", args.large_penalty)) if v is not None}
-    smooth = None
+    penalty_kw = {k: v for k, v in (("kind", args.penalty), ("lambda_travel", args.lambda_travel), ("lambda_data", args.lambda_data), ("large_penalty", args.large_penalty)) if v is not None}
+    smooth = base.smooth
     if args.smooth:
         smooth_kw = {k: v for k, v in (("epsilon", args.smooth_epsilon), ("coef", args.smooth_coef)) if v is not None}
-        smooth = SmoothingConfig(**smooth_kw)
+        smooth = dataclasses.replace(smooth or SmoothingConfig(), **smooth_kw)
     elif args.smooth_epsilon is not None or args.smooth_coef is not None:
         raise ValueError("--smooth-epsilon/--smooth-coef need --smooth")
-    fields = {k: v for k, v in (("total_steps", args.steps), ("train_max_steps", args.train_max_steps), ("num_envs", args.num_envs), ("lr", args.lr)) if v is not None}
-    return PPOConfig(seed=args.seed, penalty=PenaltyConfig(kind=args.penalty, **penalty_kw), smooth=smooth, **{**extra, **fields})
+    fields = {k: v for k, v in (("seed", args.seed), ("total_steps", args.steps), ("train_max_steps", args.train_max_steps), ("num_envs", args.num_envs), ("lr", args.lr)) if v is not None}
+    if preset in SHIPPED_TRAIN_MAX_STEPS and "train_max_steps" not in fields and "train_max_steps" not in extra and base == PPOConfig():
+        fields["train_max_steps"] = SHIPPED_TRAIN_MAX_STEPS[preset]
+    return dataclasses.replace(base, penalty=dataclasses.replace(base.penalty, **penalty_kw), smooth=smooth, **{**extra, **fields})
+
+
+def resume_config(args: argparse.Namespace) -> Any:
+    """The checkpoint's own config; flags that repeat it are fine, flags that change it other
+    than --steps are refused (the saved optimiser, env batch and schedule depend on them)."""
+    from harvest_core.training.checkpoint import load_checkpoint
+    from harvest_core.training.ppo import PPOConfig
+
+    saved = PPOConfig.from_dict(load_checkpoint(args.resume)["config"])
+    cfg = build_config(args, base=saved)
+    changed = sorted(k for k, v in cfg.to_dict().items() if k != "total_steps" and v != saved.to_dict()[k])
+    if changed:
+        raise ValueError(f"--resume continues the checkpoint's run with its own settings; these flags would change them: {', '.join(changed)} (only --steps may)")
+    return cfg
 
 
 def run(args: argparse.Namespace) -> int:
@@ -93,18 +117,23 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     import torch
 
-    from harvest_core.scenario import load_scenario
+    from harvest_core.scenario import PRESET_PREFIX, load_scenario
     from harvest_core.training import curves
     from harvest_core.training.ppo import train
 
     torch.set_num_threads(args.threads)
     scenario = load_scenario(args.scenario)
-    cfg = build_config(args)
+    preset = args.scenario.removeprefix(PRESET_PREFIX) if args.scenario.startswith(PRESET_PREFIX) else None
+    cfg = resume_config(args) if args.resume else build_config(args, preset=preset)
     out: Path = args.out
-    if out.parent and not out.parent.exists():
-        raise ValueError(f"output folder {str(out.parent)!r} does not exist")
+    if out.is_dir():
+        raise ValueError(f"--out {str(out)!r} is a folder; give a file name such as {str(out / 'policy.safetensors')!r}")
+    out.parent.mkdir(parents=True, exist_ok=True)  # as `evaluate --out` does
     checkpoint = args.checkpoint or out.with_name(out.stem + ".ckpt.pt")
     log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
+    if log is not None and not args.resume:
+        log(f"training {scenario.name}: {cfg.total_steps} env steps, {cfg.num_updates} updates of {cfg.batch_size}, horizon {cfg.train_max_steps}, "
+            f"penalty {cfg.penalty.kind}{', SR2L smoothing' if cfg.smooth else ''}, seed {cfg.seed}; nominal ECT every {cfg.eval_every} updates")
     started = time.perf_counter()
     result = train(scenario, cfg, resume=args.resume, checkpoint=checkpoint, log=log)
     metadata = {"harvest.training": json.dumps({"scenario": scenario.name, "config": cfg.to_dict(), "env_steps": result.env_steps, "nominal_ect": result.nominal_ect}, sort_keys=True)}

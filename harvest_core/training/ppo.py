@@ -322,6 +322,25 @@ def _evaluate(run: _Run) -> float:
 Logger = Callable[[str], None]
 
 
+def _duration(seconds: float) -> str:
+    seconds = max(0, round(seconds))
+    return f"{seconds // 3600}h{seconds // 60 % 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"
+
+
+def _progress_line(run: _Run, total: int, train_ect: float, train_return: float, done_rate: float, eval_ect: float) -> str:
+    """One log line. Numbers not measured yet are '-' rather than nan/inf (the nominal ECT is
+    evaluated every eval_every updates, episode statistics exist once an episode has ended);
+    the ETA extrapolates the mean wall time per update so far."""
+    def num(value: float, fmt: str) -> str:
+        return format(value, fmt) if math.isfinite(value) else "-"
+
+    eta = run.wall / run.update * (total - run.update) if run.update else math.nan
+    return (f"update {run.update}/{total} steps {run.env_steps} ({run.env_steps / run.wall:.0f} steps/s, "
+            f"{_duration(run.wall)} elapsed, eta {_duration(eta) if math.isfinite(eta) else '-'}) "
+            f"train ECT {num(train_ect, '.2f')} return {num(train_return, '.1f')} done {num(done_rate, '.0%')} "
+            f"nominal ECT {num(eval_ect, '.3f')} best {num(run.best_ect, '.3f')}")
+
+
 def train(scenario: Scenario, cfg: PPOConfig, *, resume: Path | None = None, checkpoint: Path | None = None, log: Logger | None = None, stop_after: int | None = None) -> TrainResult:
     """Train (or continue, from `resume`) to cfg.total_steps; checkpoints every
     cfg.checkpoint_every updates and at the end when `checkpoint` is given. `stop_after`
@@ -360,8 +379,7 @@ def train(scenario: Scenario, cfg: PPOConfig, *, resume: Path | None = None, che
         run.curve.append({"update": run.update, "env_steps": run.env_steps, "wall_s": run.wall, "steps_per_s": cfg.batch_size / dt,
                           "train_ect": train_ect, "train_completion": done_rate, "train_return": train_return, "eval_ect": eval_ect, "lr": lr, **stats})
         if log is not None and (run.update % cfg.log_every == 0 or is_last or run.update == 1):
-            log(f"update {run.update}/{total} steps {run.env_steps} ({run.env_steps / run.wall:.0f} steps/s) "
-                f"train ECT {train_ect:.2f} return {train_return:.1f} done {done_rate:.0%} nominal ECT {eval_ect:.3f} best {run.best_ect:.3f}")
+            log(_progress_line(run, total, train_ect, train_return, done_rate, eval_ect))
         if checkpoint is not None and (run.update % cfg.checkpoint_every == 0 or is_last):
             save_checkpoint(checkpoint, run.payload())
     if math.isnan(final_ect):  # resumed from a finished run: nothing trained, evaluate as is

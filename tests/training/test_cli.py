@@ -51,8 +51,8 @@ def test_errors_are_one_line_exit_2(tmp_path, capsys):
     assert "warp" in _one_error_line(capsys)
     assert main(["--scenario", "preset:paper-4-targets", "--out", out, "--resume", str(tmp_path / "none.pt")]) == 2
     assert "checkpoint" in _one_error_line(capsys)
-    assert main(["--scenario", "preset:paper-4-targets", "--out", str(tmp_path / "no" / "p.safetensors")]) == 2
-    _one_error_line(capsys)
+    assert main(["--scenario", "preset:paper-4-targets", "--out", str(tmp_path)]) == 2
+    assert "is a folder" in _one_error_line(capsys)
     try:
         main(["--scenario", "preset:paper-4-targets", "--out", out, "--penalty", "huge"])
     except SystemExit as exc:
