@@ -85,6 +85,24 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _labelled(bar: Any, attacks: list[str], epsilons: list[float]) -> Any:
+    """Progress whose label names the condition running (evaluate reports one fraction over
+    all conditions, in plan order, each an equal share)."""
+    from harvest_core.evaluate import plan_conditions
+
+    try:
+        plan = plan_conditions(attacks, epsilons)
+    except HarvestError:
+        return bar  # evaluate raises the same error with its own message
+
+    def progress(fraction: float) -> None:
+        i = min(int(fraction * len(plan)), len(plan) - 1)
+        bar.label = f"evaluate {plan[i].attack} eps {plan[i].epsilon:g} ({i + 1}/{len(plan)})"
+        bar(fraction)
+
+    return progress
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     import torch
 
@@ -105,7 +123,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if args.junit and gate is None:
         raise HarvestError("--junit writes the gate's checks: give --gate too")
     bar = ProgressBar("evaluate", enabled=not args.quiet)
-    report = evaluate(scenario, bundle, attacks=args.attack, epsilons=args.epsilon, episodes=args.episodes, seed=args.seed, gate=gate, attack_settings=settings, progress=bar)
+    report = evaluate(scenario, bundle, attacks=args.attack, epsilons=args.epsilon, episodes=args.episodes, seed=args.seed, gate=gate, attack_settings=settings, progress=_labelled(bar, args.attack, args.epsilon))
+    if args.no_trajectory:
+        for condition in report["conditions"]:
+            condition.pop("sample_trajectory", None)
     text = json.dumps(report, indent=2, allow_nan=False) + "\n"
     if args.out:
         _write_atomic(args.out, text.encode())
@@ -114,6 +135,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         from harvest_cli.junit import write_junit
 
         write_junit(report, args.junit)
+    if args.summary:
+        from harvest_cli.report_commands import summary_table
+
+        sys.stderr.write(summary_table(report))
     if report.get("gate") is not None and not report["gate"]["passed"]:
         print("harvest: gate failed: " + "; ".join(c["message"] for c in report["gate"]["checks"] if not c["passed"]), file=sys.stderr)
         return EXIT_GATE_FAILED
@@ -187,6 +212,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--junit", metavar="FILE", help="write the gate's checks as JUnit XML (needs --gate)")
     p.add_argument("--out", metavar="FILE", help="also write the report here")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument("--summary", action="store_true", help="also print the attack x epsilon table on stderr (also: `harvest report summary FILE`)")
+    p.add_argument("--no-trajectory", action="store_true", help="leave out each condition's sample_trajectory (smaller reports)")
     p.set_defaults(func=cmd_evaluate)
 
     policy = subparsers.add_parser("policy", help="create or inspect policy bundles")

@@ -1,0 +1,167 @@
+"""Reading a report without reading JSON: the attack x epsilon table (`evaluate --summary`,
+`report summary`) and PNG plots (`report plot`): ECT vs epsilon per attack, the sample
+trajectories over the map, and per-target completion times."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from harvest_core.errors import HarvestError
+
+VERDICT_HELP = ("verdict: the gate's pass/FAIL for the condition when the report has a gate; otherwise 'worse' "
+                "when its ECT CI95 lies entirely above the nominal one, 'better' entirely below, '~' when they overlap")
+
+
+def _verdict(report: dict[str, Any], condition: dict[str, Any]) -> str:
+    gate = report.get("gate")
+    if gate:
+        checks = [c for c in gate["checks"] if c["attack"] == condition["attack"] and c["epsilon"] == condition["epsilon"]]
+        if checks:
+            return "pass" if all(c["passed"] for c in checks) else "FAIL"
+    if condition["attack"] == "none":
+        return "nominal"
+    low, high = condition["ect"]["ci95"]
+    n_low, n_high = report["conditions"][0]["ect"]["ci95"]
+    return "worse" if low > n_high else "better" if high < n_low else "~"
+
+
+def summary_table(report: dict[str, Any]) -> str:
+    """One row per condition: attack, epsilon, ECT mean [CI95], completion, degradation, verdict."""
+    header = ("attack", "epsilon", "ECT mean", "CI95", "completed", "degradation", "verdict")
+    rows = [header]
+    for c in report["conditions"]:
+        low, high = c["ect"]["ci95"]
+        rows.append((c["attack"], f"{c['epsilon']:g}", f"{c['ect']['mean']:.3f}", f"[{low:.3f}, {high:.3f}]",
+                     f"{c['completion_rate']:.0%}", f"{c['degradation']:+.1%}", _verdict(report, c)))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(header))]
+    lines = ["  ".join(cell.ljust(w) if i == 0 else cell.rjust(w) for i, (cell, w) in enumerate(zip(r, widths, strict=True))) for r in rows]
+    lines.insert(1, "-" * len(lines[0]))
+    gate = report.get("gate")
+    tail = f"{report['episodes']} episodes per condition, seed {report['seed']}, termination {report.get('termination', 'data')}"
+    if gate:
+        tail += f"; gate {'passed' if gate['passed'] else 'FAILED'}"
+    return "\n".join([*lines, tail]) + "\n"
+
+
+def _read_report(path: str) -> dict[str, Any]:
+    try:
+        report = json.loads(Path(path).read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise HarvestError(f"cannot read report {path!r}: {exc.strerror or exc}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise HarvestError(f"report {path!r} is not JSON: {exc}") from None
+    if not isinstance(report, dict) or not isinstance(report.get("conditions"), list) or not report["conditions"]:
+        raise HarvestError(f"{path!r} is not a harvest evaluation report (no conditions)")
+    return report
+
+
+def plot_report(report: dict[str, Any], out: Path, scenario: Any = None) -> list[Path]:
+    """Write ect_vs_epsilon.png, targets.png and (when the report has them) trajectories.png
+    into `out`; the scenario, when given, adds targets and destinations to the map."""
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only, never a window
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    conditions = report["conditions"]
+    nominal = conditions[0]
+    written = []
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for attack in dict.fromkeys(c["attack"] for c in conditions[1:]):
+        rows = [nominal] + sorted((c for c in conditions if c["attack"] == attack), key=lambda c: c["epsilon"])
+        eps = [c["epsilon"] for c in rows]
+        mean = [c["ect"]["mean"] for c in rows]
+        err = [[m - c["ect"]["ci95"][0] for m, c in zip(mean, rows, strict=True)], [c["ect"]["ci95"][1] - m for m, c in zip(mean, rows, strict=True)]]
+        ax.errorbar(eps, mean, yerr=err, marker="o", capsize=3, label=attack)
+    ax.axhline(nominal["ect"]["mean"], color="grey", linestyle=":", label="nominal")
+    ax.set(xlabel="epsilon (L-inf budget)", ylabel="ECT (mean, CI95)", title="ECT under perturbation")
+    ax.legend()
+    fig.tight_layout()
+    written.append(out / "ect_vs_epsilon.png")
+    fig.savefig(written[-1], dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    n_targets = len(nominal["target_completion_time_mean"])
+    width = 0.8 / len(conditions)
+    for i, c in enumerate(conditions):
+        xs = [t + (i - (len(conditions) - 1) / 2) * width for t in range(n_targets)]
+        ax.bar(xs, c["target_completion_time_mean"], width, label=f"{c['attack']} {c['epsilon']:g}")
+    ax.set_xticks(range(n_targets), [f"target {t}" for t in range(n_targets)])
+    ax.set(ylabel="mean completion time", title="Per-target completion time")
+    ax.legend(fontsize="small")
+    fig.tight_layout()
+    written.append(out / "targets.png")
+    fig.savefig(written[-1], dpi=110)
+    plt.close(fig)
+
+    with_paths = [c for c in conditions if c.get("sample_trajectory")]
+    if with_paths:
+        cols = min(3, len(with_paths))
+        rows_n = -(-len(with_paths) // cols)
+        fig, axes = plt.subplots(rows_n, cols, figsize=(4 * cols, 4 * rows_n), squeeze=False)
+        for ax, c in zip(axes.flat, with_paths, strict=False):
+            positions = c["sample_trajectory"]["positions"]  # (N+1, M, 2)
+            for j in range(len(positions[0])):
+                xs, ys = [p[j][0] for p in positions], [p[j][1] for p in positions]
+                ax.plot(xs, ys, marker=".", markersize=3, label=f"agent {j}")
+                ax.plot(xs[0], ys[0], "k^", markersize=5)
+            if scenario is not None:
+                for t, target in enumerate(scenario.targets):
+                    ax.scatter(*target.position, s=40 + 20 * target.data, marker="s", color="tab:red", alpha=0.6)
+                    ax.annotate(str(t), target.position, textcoords="offset points", xytext=(4, 4), fontsize=8)
+                for agent in scenario.agents:
+                    ax.plot(*agent.final, "k*", markersize=9)
+                if scenario.bounds is not None:
+                    ax.set(xlim=scenario.bounds[0], ylim=scenario.bounds[1])
+            ax.set_aspect("equal")
+            ax.set_title(f"{c['attack']} eps {c['epsilon']:g}: {len(positions) - 1} steps", fontsize=9)
+        for ax in list(axes.flat)[len(with_paths):]:
+            ax.axis("off")
+        axes.flat[0].legend(fontsize="small")
+        fig.suptitle("Sample trajectory (episode 0); squares: targets, stars: destinations")
+        fig.tight_layout()
+        written.append(out / "trajectories.png")
+        fig.savefig(written[-1], dpi=110)
+        plt.close(fig)
+    return written
+
+
+def cmd_report_summary(args: argparse.Namespace) -> int:
+    sys.stdout.write(summary_table(_read_report(args.report)))
+    return 0
+
+
+def cmd_report_plot(args: argparse.Namespace) -> int:
+    from harvest_core.scenario import load_scenario
+
+    report = _read_report(args.report)
+    scenario = load_scenario(args.scenario) if args.scenario else None
+    if scenario is not None:
+        from harvest_core.scenario import scenario_sha256
+
+        if scenario_sha256(scenario) != report.get("scenario_sha256"):
+            raise HarvestError("--scenario is not the scenario this report was made with (scenario_sha256 differs)")
+    for path in plot_report(report, Path(args.out), scenario):
+        print(path)
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    report = subparsers.add_parser("report", help="read an evaluation report: a table or PNG plots")
+    rsub = report.add_subparsers(dest="report_command", metavar="SUBCOMMAND")
+    p = rsub.add_parser("summary", help="the attack x epsilon table", description=VERDICT_HELP)
+    p.add_argument("report", help="report JSON (from `harvest evaluate --out`)")
+    p.set_defaults(func=cmd_report_summary)
+    p = rsub.add_parser("plot", help="write PNGs: ECT vs epsilon, trajectories, per-target times",
+                        description="Writes ect_vs_epsilon.png, targets.png and trajectories.png (unless the report was made with --no-trajectory) into --out.")
+    p.add_argument("report", help="report JSON (from `harvest evaluate --out`)")
+    p.add_argument("--out", required=True, help="folder for the PNGs (created if missing)")
+    p.add_argument("--scenario", help="the report's scenario (file or preset:NAME): draws targets and destinations on the map")
+    p.set_defaults(func=cmd_report_plot)

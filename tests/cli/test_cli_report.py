@@ -1,0 +1,80 @@
+"""`evaluate --summary` / `--no-trajectory`, `report summary` and `report plot`."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from harvest_cli.main import main
+from harvest_cli.report_commands import summary_table
+from harvest_core.scenario import PRESETS
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def run(capsys, *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture
+def evaluated(capsys, tmp_path):
+    """A 6-step paper-4-targets, a fresh policy, nominal + uniform at two epsilons, 3 episodes."""
+    scenario = tmp_path / "s.json"
+    scenario.write_text(json.dumps({**PRESETS["paper-4-targets"].model_dump(mode="json"), "max_steps": 6}))
+    policy = tmp_path / "p.safetensors"
+    assert run(capsys, "policy", "init", "--scenario", str(scenario), "--out", str(policy), "--hidden", "8")[0] == 0
+    report = tmp_path / "report.json"
+    argv = ["evaluate", "--scenario", str(scenario), "--policy", str(policy), "--attack", "uniform", "--epsilon", "0.05", "0.1", "--episodes", "3", "--out", str(report)]
+    return scenario, policy, report, argv
+
+
+def test_summary_table_on_stderr_and_no_trajectory(capsys, evaluated) -> None:
+    _, _, report_path, argv = evaluated
+    code, out, err = run(capsys, *argv, "--summary", "--no-trajectory")
+    assert code == 0
+    report = json.loads(out)
+    assert all("sample_trajectory" not in c for c in report["conditions"])
+    assert json.loads(report_path.read_text()) == report
+    table = summary_table(report)
+    assert table in err  # after the progress lines
+    lines = table.splitlines()
+    assert lines[0].split() == ["attack", "epsilon", "ECT", "mean", "CI95", "completed", "degradation", "verdict"]
+    assert [line.split()[0] for line in lines[2:5]] == ["none", "uniform", "uniform"]
+    assert lines[2].split()[-1] == "nominal" and lines[3].split()[1] == "0.05"
+    assert "3 episodes per condition" in lines[-1]
+    # The same table from the file; per-condition progress labels on stderr.
+    assert run(capsys, "report", "summary", str(report_path))[1] == table
+    assert "evaluate uniform eps 0.1 (3/3)" in err
+
+
+def test_summary_verdict_follows_the_gate(capsys, evaluated) -> None:
+    _, _, _, argv = evaluated
+    code, out, _ = run(capsys, *argv, "--quiet", "--gate", '{"max_degradation": -1.0}')
+    assert code == 1  # an impossible gate: every condition it checks fails
+    report = json.loads(out)
+    checked = {(c["attack"], c["epsilon"]) for c in report["gate"]["checks"]}
+    table = summary_table(report)
+    rows = table.splitlines()[2:-1]
+    for row, condition in zip(rows, report["conditions"], strict=True):
+        key = (condition["attack"], condition["epsilon"])
+        assert row.split()[-1] == ("FAIL" if key in checked else "nominal"), row
+    assert len(checked) >= 2 and table.endswith("gate FAILED\n")
+
+
+def test_report_plot_writes_pngs(capsys, evaluated, tmp_path) -> None:
+    scenario, _, report_path, argv = evaluated
+    assert run(capsys, *argv, "--quiet")[0] == 0
+    out_dir = tmp_path / "plots" / "new"
+    code, out, err = run(capsys, "report", "plot", str(report_path), "--out", str(out_dir), "--scenario", str(scenario))
+    assert code == 0, err
+    names = sorted(p.rsplit("/", 1)[-1] for p in out.split())
+    assert names == ["ect_vs_epsilon.png", "targets.png", "trajectories.png"]
+    for name in names:
+        assert (out_dir / name).read_bytes()[:8] == PNG
+    code, _, err = run(capsys, "report", "plot", str(report_path), "--out", str(out_dir), "--scenario", "preset:paper-5-targets")
+    assert code == 2 and "scenario_sha256" in err
+    code, _, err = run(capsys, "report", "plot", str(scenario), "--out", str(out_dir))
+    assert code == 2 and "not a harvest evaluation report" in err
