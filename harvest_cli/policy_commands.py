@@ -43,10 +43,13 @@ def cmd_policy_import(args: argparse.Namespace) -> int:
     return 0
 
 
+# harvest_core.policy_import.SOURCES, repeated so that building the parser (every command,
+# `--version` included) does not import torch; a test checks they agree.
+SOURCES = ("sb3", "cleanrl", "state_dict")
+
+
 def register_import(psub: argparse._SubParsersAction) -> None:
     """Add `import` under `harvest policy`."""
-    from harvest_core.policy_import import SOURCES
-
     p = psub.add_parser("import", help="convert an SB3 / CleanRL / state_dict actor into a bundle", description=IMPORT_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("file", help="model.zip (sb3) or a torch.save file (cleanrl, state_dict)")
     p.add_argument("--from", dest="source", required=True, choices=SOURCES, help="what the file is")

@@ -145,3 +145,25 @@ def test_train_defaults_to_the_shipped_horizon_on_the_paper_presets() -> None:
     args = parser.parse_args(["--scenario", "preset:paper-5-targets", "--out", "x"])
     assert train_command.build_config(args, preset="paper-5-targets").train_max_steps == 15
     assert train_command.build_config(args).train_max_steps == 30
+
+
+def test_spec_is_in_docs_and_cited_by_help(capsys) -> None:
+    assert "## 5. Observation and policy bundle" in (REPO / "docs" / "SPEC.md").read_text()
+    code, out, _ = run(capsys, "--help")
+    assert code == 0 and "docs/SPEC.md" in out
+
+
+def test_light_commands_do_not_import_torch() -> None:
+    import subprocess
+    import sys
+
+    from harvest_cli.policy_commands import SOURCES
+    from harvest_core.policy_import import SOURCES as CORE_SOURCES
+
+    assert SOURCES == CORE_SOURCES
+    code = ("import sys; from harvest_cli.main import main\n"
+            "for argv in (['presets'], ['report', 'summary', sys.argv[1]]): main(argv)\n"
+            "assert 'torch' not in sys.modules, 'torch imported'")
+    report = REPO / "tests" / "cli" / "data" / "report.json"
+    result = subprocess.run([sys.executable, "-c", code, str(report)], capture_output=True, text=True, cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, timeout=120)
+    assert result.returncode == 0, result.stderr
