@@ -1,4 +1,8 @@
-"""A progress bar on stderr (stdout carries JSON and must stay clean)."""
+"""A progress bar on stderr (stdout carries JSON and must stay clean).
+
+Kept rather than tqdm or rich: on a pipe or a CI log it prints one plain line per 10% (tqdm
+would write carriage-return redraws into the log), it needs no dependency in the CLI install,
+and the evaluator only reports a fraction (no item counts for a library's rate column)."""
 
 from __future__ import annotations
 
@@ -39,5 +43,6 @@ class ProgressBar:
             if decile <= self._last_decile:
                 return
             self._last_decile = decile
-            self.stream.write(f"{self.label}: {10 * decile}% ({elapsed:.1f}s)\n")
+            eta = f", eta {elapsed / fraction - elapsed:.1f}s" if 0 < fraction < 1 else ""
+            self.stream.write(f"{self.label}: {10 * decile}% ({elapsed:.1f}s{eta})\n")
         self.stream.flush()

@@ -152,7 +152,8 @@ def _from_cleanrl(path: Path, data: bytes) -> tuple[Layers, Layers, Tensor | Non
     return actor, linear_chain(tensors, "critic."), None if log_std is None else log_std.reshape(-1)
 
 
-def _from_state_dict(path: Path, data: bytes, prefix: str | None, action_dim: int | None) -> tuple[Layers, Layers, Tensor | None]:
+def _from_state_dict(path: Path, data: bytes, prefix: str | None, action_dim: int | None) -> tuple[Layers, Layers, Tensor | None, dict[str, Tensor]]:
+    """Also returns obs_shift/obs_scale when present (a harvest PolicyNetwork's own state_dict)."""
     tensors = load_tensors(data, repr(str(path)))
     if prefix is None:
         prefixes = sorted({m.group(1) for n in tensors if (m := re.match(r"(.*?)\d+\.weight$", n))})
@@ -169,7 +170,7 @@ def _from_state_dict(path: Path, data: bytes, prefix: str | None, action_dim: in
         raise BundleError(f"no tensors named {prefix}K.weight in {str(path)!r}")
     log_std = tensors.get("log_std")
     critic = linear_chain(tensors, "critic.") if prefix == "actor." else []
-    return actor, critic, log_std
+    return actor, critic, log_std, {k: tensors[k] for k in ("obs_shift", "obs_scale") if k in tensors}
 
 
 def import_policy(path: str | Path, source: Source, *, activation: str | None = None, prefix: str | None = None, action_head: str = "polar_clip", scenario: Scenario | None = None) -> tuple[PolicyBundle, bytes]:
@@ -181,6 +182,7 @@ def import_policy(path: str | Path, source: Source, *, activation: str | None = 
         data = path.read_bytes()
     except OSError as exc:
         raise BundleError(f"cannot read {str(path)!r}: {exc.strerror or exc}") from None
+    normalization: dict[str, Tensor] = {}
     if source == "sb3":
         actor, critic, log_std, found = _from_sb3(path, data)
         if activation is not None and activation != found:
@@ -189,7 +191,7 @@ def import_policy(path: str | Path, source: Source, *, activation: str | None = 
     elif source == "cleanrl":
         actor, critic, log_std = _from_cleanrl(path, data)
     elif source == "state_dict":
-        actor, critic, log_std = _from_state_dict(path, data, prefix, None if scenario is None else 2 * scenario.n_agents)
+        actor, critic, log_std, normalization = _from_state_dict(path, data, prefix, None if scenario is None else 2 * scenario.n_agents)
     else:
         raise BundleError(f"unknown source {source!r}; known: {', '.join(SOURCES)}")
     activation = activation or "tanh"
@@ -208,6 +210,10 @@ def import_policy(path: str | Path, source: Source, *, activation: str | None = 
             tensors[f"critic.{k}.weight"], tensors[f"critic.{k}.bias"] = w, b
     if log_std is not None and log_std.shape == (out_dim,):
         tensors["log_std"] = log_std
+    for name, value in normalization.items():
+        if value.shape != (in_dim,):
+            raise BundleError(f"{name} has shape {list(value.shape)}, the actor takes {in_dim} inputs")
+        tensors[name] = value
     try:
         manifest = PolicyManifest(format_version=1, n_agents=n_agents, n_targets=n_targets, hidden=[w.shape[0] for w, _ in actor[:-1]], activation=activation, action_head=action_head)  # type: ignore[arg-type]
     except ValueError as exc:

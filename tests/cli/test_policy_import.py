@@ -150,6 +150,20 @@ def test_plain_sequential_state_dict_is_found_by_shape(tmp_path) -> None:
         torch.testing.assert_close(net.mean_output(x), seq(x))
 
 
+def test_a_harvest_network_state_dict_round_trips_with_its_normalisation(tmp_path) -> None:
+    from harvest_core.policy import init_network
+
+    net = init_network(PRESETS["paper-4-targets"], hidden=(8,), critic_hidden=(8,), with_log_std=True, seed=4)
+    path = tmp_path / "harvest.pt"
+    torch.save(net.state_dict(), path)
+    bundle, _ = import_policy(path, "state_dict")
+    assert {"obs_shift", "obs_scale", "log_std", "critic.1.weight"} <= set(bundle.tensors)
+    back = PolicyNetwork.from_bundle(bundle)
+    x = torch.rand(7, 10, dtype=torch.float64) * 5
+    with torch.no_grad():
+        torch.testing.assert_close(back.mean_output(x), net.mean_output(x), rtol=1e-5, atol=1e-6)  # float32 bundle
+
+
 class _Boom:
     def __init__(self, marker: str) -> None:
         self.marker = marker
