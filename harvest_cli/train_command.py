@@ -27,9 +27,23 @@ def _positive_int(text: str) -> int:
     return value
 
 
-# The shipped policies' training horizon (policies/README.md): the one setting of their recipe
-# that differs from PPOConfig's generic default, used when the scenario is that preset.
-SHIPPED_TRAIN_MAX_STEPS = {"paper-4-targets": 17, "paper-5-targets": 15}
+POLICIES_DIR = Path(__file__).resolve().parents[1] / "policies"
+
+
+def shipped_horizon(preset: str | None) -> int | None:
+    """train_max_steps of the shipped policy for a preset, read from its own harvest.training
+    metadata (policies/NAME.safetensors), so the default cannot drift from the recipe of the
+    files shipped; None outside a checkout or for other scenarios. The training horizon is the
+    one setting of the shipped recipe (policies/README.md) chosen per scenario."""
+    path = POLICIES_DIR / f"{preset}.safetensors"
+    if preset is None or not path.is_file():
+        return None
+    from harvest_core.bundle import load_bundle
+
+    try:
+        return int(json.loads(load_bundle(path).metadata["harvest.training"])["config"]["train_max_steps"])
+    except (KeyError, TypeError, ValueError):  # BundleError is a ValueError
+        return None
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -45,7 +59,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--smooth-epsilon", type=float, default=None, help="training perturbation radius (default 0.05)")
     p.add_argument("--smooth-coef", type=float, default=None, help="weight of the smoothing loss")
     p.add_argument("--train-max-steps", type=_positive_int, default=None,
-                   help=f"training episode horizon (default: the shipped recipe's for the paper presets, {SHIPPED_TRAIN_MAX_STEPS}; else 30)")
+                   help="training episode horizon (default: on a paper preset, the shipped policy's, read from policies/PRESET.safetensors; else 30)")
     p.add_argument("--num-envs", type=_positive_int, default=None)
     p.add_argument("--lr", type=float, default=None)
     p.add_argument("--config", default=None, help='JSON object of further PPOConfig fields, e.g. \'{"update_epochs": 5}\'')
@@ -84,8 +98,9 @@ def build_config(args: argparse.Namespace, base: Any = None, preset: str | None 
     elif args.smooth_epsilon is not None or args.smooth_coef is not None:
         raise ValueError("--smooth-epsilon/--smooth-coef need --smooth")
     fields = {k: v for k, v in (("seed", args.seed), ("total_steps", args.steps), ("train_max_steps", args.train_max_steps), ("num_envs", args.num_envs), ("lr", args.lr)) if v is not None}
-    if preset in SHIPPED_TRAIN_MAX_STEPS and "train_max_steps" not in fields and "train_max_steps" not in extra and base == PPOConfig():
-        fields["train_max_steps"] = SHIPPED_TRAIN_MAX_STEPS[preset]
+    horizon = shipped_horizon(preset) if base == PPOConfig() else None
+    if horizon is not None and "train_max_steps" not in fields and "train_max_steps" not in extra:
+        fields["train_max_steps"] = horizon
     return dataclasses.replace(base, penalty=dataclasses.replace(base.penalty, **penalty_kw), smooth=smooth, **{**extra, **fields})
 
 

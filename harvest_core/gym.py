@@ -49,6 +49,13 @@ def resolve_scenario(scenario: ScenarioArg, max_steps: int | None = None) -> Sce
     return sc if max_steps is None else sc.model_copy(update={"max_steps": int(max_steps)})
 
 
+def penalty_config(kind: str, lambda_travel: float | None, lambda_data: float | None, large_penalty: float | None) -> PenaltyConfig:
+    """The trainer's PenaltyConfig; weights left out keep its defaults, so the env's rewards
+    are `harvest train`'s unless asked otherwise."""
+    given = {"lambda_travel": lambda_travel, "lambda_data": lambda_data, "large_penalty": large_penalty}
+    return PenaltyConfig(kind=kind, **{k: float(v) for k, v in given.items() if v is not None})  # type: ignore[arg-type]
+
+
 def observation_space(scenario: Scenario, dtype: type = np.float32) -> spaces.Box:
     """Positions within the bounds (unbounded without them), collected data in [0, D_i]."""
     m = scenario.n_agents
@@ -117,9 +124,9 @@ class HarvestEnv(gymnasium.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, scenario: ScenarioArg = "preset:paper-4-targets", *, penalty: str = "lagrangian", lambda_travel: float = 20.0, lambda_data: float = 10.0, large_penalty: float = 100.0, max_steps: int | None = None, dtype: type = np.float32):
+    def __init__(self, scenario: ScenarioArg = "preset:paper-4-targets", *, penalty: str = "lagrangian", lambda_travel: float | None = None, lambda_data: float | None = None, large_penalty: float | None = None, max_steps: int | None = None, dtype: type = np.float32):
         self.scenario = resolve_scenario(scenario, max_steps)
-        self._stepper = _Stepper(self.scenario, 1, PenaltyConfig(penalty, lambda_travel, lambda_data, large_penalty))  # type: ignore[arg-type]
+        self._stepper = _Stepper(self.scenario, 1, penalty_config(penalty, lambda_travel, lambda_data, large_penalty))
         self.observation_space = observation_space(self.scenario, dtype)
         self.action_space = action_space(self.scenario, dtype)
         self._state: EnvState | None = None
@@ -155,11 +162,11 @@ class HarvestVectorEnv(VectorEnv):
 
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.SAME_STEP}
 
-    def __init__(self, num_envs: int = 1, scenario: ScenarioArg = "preset:paper-4-targets", *, penalty: str = "lagrangian", lambda_travel: float = 20.0, lambda_data: float = 10.0, large_penalty: float = 100.0, max_steps: int | None = None, dtype: type = np.float32, **_: Any):
+    def __init__(self, num_envs: int = 1, scenario: ScenarioArg = "preset:paper-4-targets", *, penalty: str = "lagrangian", lambda_travel: float | None = None, lambda_data: float | None = None, large_penalty: float | None = None, max_steps: int | None = None, dtype: type = np.float32, **_: Any):
         # **_ takes what make_vec passes on for every env (max_episode_steps, render_mode).
         self.scenario = resolve_scenario(scenario, max_steps)
         self.num_envs = int(num_envs)
-        self._stepper = _Stepper(self.scenario, self.num_envs, PenaltyConfig(penalty, lambda_travel, lambda_data, large_penalty))  # type: ignore[arg-type]
+        self._stepper = _Stepper(self.scenario, self.num_envs, penalty_config(penalty, lambda_travel, lambda_data, large_penalty))
         self.single_observation_space = observation_space(self.scenario, dtype)
         self.single_action_space = action_space(self.scenario, dtype)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)

@@ -93,7 +93,7 @@ def test_policy_init_refuses_to_overwrite_without_force(capsys, tmp_path) -> Non
 def test_inspect_prints_training_metadata_as_an_object(capsys) -> None:
     code, out, _ = run(capsys, "policy", "inspect", str(REPO / "policies" / "paper-4-targets.safetensors"))
     training = json.loads(out)["metadata"]["harvest.training"]
-    assert code == 0 and isinstance(training, dict) and training["config"]["train_max_steps"] == 17
+    assert code == 0 and isinstance(training, dict) and isinstance(training["config"]["train_max_steps"], int)
 
 
 TINY = ["--steps", "512", "--num-envs", "16", "--train-max-steps", "8",
@@ -143,8 +143,10 @@ def test_train_defaults_to_the_shipped_horizon_on_the_paper_presets() -> None:
     parser = train_command._Parser()
     train_command.add_arguments(parser)
     args = parser.parse_args(["--scenario", "preset:paper-5-targets", "--out", "x"])
-    assert train_command.build_config(args, preset="paper-5-targets").train_max_steps == 15
+    shipped = json.loads(load_bundle(REPO / "policies" / "paper-5-targets.safetensors").metadata["harvest.training"])
+    assert train_command.build_config(args, preset="paper-5-targets").train_max_steps == shipped["config"]["train_max_steps"] != 30
     assert train_command.build_config(args).train_max_steps == 30
+    assert train_command.shipped_horizon("not-a-preset") is None
 
 
 def test_spec_is_in_docs_and_cited_by_help(capsys) -> None:

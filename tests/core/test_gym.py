@@ -34,10 +34,13 @@ SCENARIO = {
 }
 
 
+WEIGHTS = {"lambda_travel": 20.0, "lambda_data": 10.0}  # explicit: the tests do not follow the defaults
+
+
 def reference_penalty(ref: ReferenceEpisode, outcome: dict) -> float:
     """SPEC §4 Lagrangian terminal penalty, from the reference's own numbers."""
     left = [t.data - d for t, d in zip(ref.scenario.targets, ref.collected, strict=True)]
-    return 20.0 * outcome["travel_time"] + 10.0 * math.sqrt(sum(x * x for x in left))
+    return WEIGHTS["lambda_travel"] * outcome["travel_time"] + WEIGHTS["lambda_data"] * math.sqrt(sum(x * x for x in left))
 
 
 def assert_accounting(info: dict, row: int | None, outcome: dict) -> None:
@@ -68,7 +71,7 @@ def test_single_env_matches_the_reference_and_reports_ect_at_the_last_step() -> 
     rng = np.random.default_rng(3)
     for termination in ("data", "arrival"):
         sc = scenario.model_copy(update={"termination": termination})
-        env, ref = HarvestEnv(sc), ReferenceEpisode(sc)
+        env, ref = HarvestEnv(sc, **WEIGHTS), ReferenceEpisode(sc)
         obs, info = env.reset(seed=1)
         assert info == {}
         total, ended = 0.0, False
@@ -92,7 +95,7 @@ def test_single_env_matches_the_reference_and_reports_ect_at_the_last_step() -> 
 
 def test_make_vec_uses_the_batched_env_and_matches_the_reference_episode_by_episode() -> None:
     num_envs, steps = 6, 40
-    envs = gymnasium.make_vec(ENV_ID, num_envs=num_envs, scenario=SCENARIO)
+    envs = gymnasium.make_vec(ENV_ID, num_envs=num_envs, scenario=SCENARIO, **WEIGHTS)
     assert isinstance(envs.unwrapped, HarvestVectorEnv)
     scenario = envs.unwrapped.scenario
     rng = np.random.default_rng(0)
@@ -126,6 +129,13 @@ def test_make_vec_uses_the_batched_env_and_matches_the_reference_episode_by_epis
             np.testing.assert_allclose(obs[e], expected, rtol=OBS_TOL, atol=OBS_TOL)
     assert checked >= num_envs  # every row ended at least once (14-step horizon, 40 steps)
     envs.close()
+
+
+def test_default_rewards_are_the_trainers() -> None:
+    from harvest_core.training.rewards import PenaltyConfig
+
+    assert HarvestEnv()._stepper.penalty == PenaltyConfig()
+    assert HarvestVectorEnv(2, penalty="large", large_penalty=7)._stepper.penalty == PenaltyConfig(kind="large", large_penalty=7.0)
 
 
 def test_bad_actions_and_kwargs() -> None:
