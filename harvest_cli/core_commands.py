@@ -40,11 +40,19 @@ def _json_arg(value: str, what: str) -> Any:
     return _read_json(text.removeprefix("@"), what)
 
 
+def _umask() -> int:
+    current = os.umask(0o022)
+    os.umask(current)
+    return current
+
+
 def _write_atomic(path: str, data: bytes) -> None:
     target = Path(path)
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.")
+        # mkstemp creates 0600; reports and bundles are meant to be shared: 0666 & ~umask, as open() would.
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as handle:
             handle.write(data)
         os.replace(tmp, target)
@@ -77,6 +85,24 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _labelled(bar: Any, attacks: list[str], epsilons: list[float]) -> Any:
+    """Progress whose label names the condition running (evaluate reports one fraction over
+    all conditions, in plan order, each an equal share)."""
+    from harvest_core.evaluate import plan_conditions
+
+    try:
+        plan = plan_conditions(attacks, epsilons)
+    except HarvestError:
+        return bar  # evaluate raises the same error with its own message
+
+    def progress(fraction: float) -> None:
+        i = min(int(fraction * len(plan)), len(plan) - 1)
+        bar.label = f"evaluate {plan[i].attack} eps {plan[i].epsilon:g} ({i + 1}/{len(plan)})"
+        bar(fraction)
+
+    return progress
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     import torch
 
@@ -97,7 +123,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if args.junit and gate is None:
         raise HarvestError("--junit writes the gate's checks: give --gate too")
     bar = ProgressBar("evaluate", enabled=not args.quiet)
-    report = evaluate(scenario, bundle, attacks=args.attack, epsilons=args.epsilon, episodes=args.episodes, seed=args.seed, gate=gate, attack_settings=settings, progress=bar)
+    report = evaluate(scenario, bundle, attacks=args.attack, epsilons=args.epsilon, episodes=args.episodes, seed=args.seed, gate=gate, attack_settings=settings, progress=_labelled(bar, args.attack, args.epsilon))
+    if args.no_trajectory:
+        for condition in report["conditions"]:
+            condition.pop("sample_trajectory", None)
     text = json.dumps(report, indent=2, allow_nan=False) + "\n"
     if args.out:
         _write_atomic(args.out, text.encode())
@@ -106,6 +135,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         from harvest_cli.junit import write_junit
 
         write_junit(report, args.junit)
+    if args.summary:
+        from harvest_cli.report_commands import summary_table
+
+        sys.stderr.write(summary_table(report))
     if report.get("gate") is not None and not report["gate"]["passed"]:
         print("harvest: gate failed: " + "; ".join(c["message"] for c in report["gate"]["checks"] if not c["passed"]), file=sys.stderr)
         return EXIT_GATE_FAILED
@@ -113,9 +146,11 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_policy_init(args: argparse.Namespace) -> int:
+    from harvest_cli.policy_commands import refuse_overwrite
     from harvest_core.policy import init_network
     from harvest_core.scenario import load_scenario
 
+    refuse_overwrite(args.out, args.force)
     scenario = load_scenario(args.scenario)
     if not 0 <= len(args.hidden) <= 16 or any(not 1 <= h <= 4096 for h in args.hidden):
         raise HarvestError("--hidden takes at most 16 layer sizes, each between 1 and 4096")
@@ -126,6 +161,14 @@ def cmd_policy_init(args: argparse.Namespace) -> int:
     return 0
 
 
+def _json_or_text(value: str) -> Any:
+    try:
+        parsed = json.loads(value)
+    except (json.JSONDecodeError, RecursionError):
+        return value
+    return parsed if isinstance(parsed, dict | list) else value
+
+
 def cmd_policy_inspect(args: argparse.Namespace) -> int:
     from harvest_core.bundle import load_bundle
 
@@ -134,7 +177,9 @@ def cmd_policy_inspect(args: argparse.Namespace) -> int:
         "sha256": bundle.sha256,
         "manifest": bundle.manifest.model_dump(),
         "tensors": {name: {"shape": shape, "dtype": bundle.dtypes[name]} for name, shape in bundle.shapes().items()},
-        "metadata": bundle.metadata,
+        # Entries such as harvest.training are JSON inside a string (safetensors metadata is
+        # str -> str): print them as the objects they are.
+        "metadata": {key: _json_or_text(value) for key, value in bundle.metadata.items()},
     })
     return 0
 
@@ -142,8 +187,11 @@ def cmd_policy_inspect(args: argparse.Namespace) -> int:
 def register(subparsers: argparse._SubParsersAction) -> None:
     fmt = argparse.ArgumentDefaultsHelpFormatter
     p = subparsers.add_parser("presets", help="list the built-in scenarios", formatter_class=fmt)
-    p.add_argument("--json", action="store_true", help="print every preset's full scenario JSON")
+    p.add_argument("--json", action="store_true", help="print every preset's full scenario JSON, by name (for one scenario file: `presets show NAME`)")
     p.set_defaults(func=cmd_presets)
+    from harvest_cli.catalog_commands import register_presets_show
+
+    register_presets_show(p)
 
     p = subparsers.add_parser("simulate", help="replay fixed actions and print the ECT accounting", formatter_class=fmt,
                               description="Replay [[[rho, alpha] per agent] per step]; steps beyond the list hover (rho = 0); stops when done. Prints JSON: steps, completed, ect, hover_time, travel_time, target_completion_times, target_estimated, and per-step collected and positions (N+1 rows).")
@@ -155,7 +203,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                               description="Runs the deterministic mean-action policy on every episode under the nominal condition and under every --attack at every --epsilon (SPEC §6-7). The report JSON goes to stdout (and --out); progress goes to stderr. Exit status: 0 ok (gate passed), 1 gate failed, 2 error.")
     p.add_argument("--scenario", required=True, help=SCENARIO_HELP)
     p.add_argument("--policy", required=True, help="policy bundle (.safetensors, SPEC §5)")
-    p.add_argument("--attack", nargs="+", action="extend", default=[], metavar="NAME", help="attacks: uniform, learned, pgd (the nominal condition is always run)")
+    p.add_argument("--attack", nargs="+", action="extend", default=[], metavar="NAME", help="attacks: uniform, learned, pgd; settings and defaults: `harvest attacks` (the nominal condition is always run)")
     p.add_argument("--epsilon", nargs="+", action="extend", type=float, default=[], metavar="E", help="L-inf budgets, e.g. 0.025 0.05")
     p.add_argument("--episodes", type=int, default=100, help="episodes per condition")
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw (same seed, same report)")
@@ -164,6 +212,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--junit", metavar="FILE", help="write the gate's checks as JUnit XML (needs --gate)")
     p.add_argument("--out", metavar="FILE", help="also write the report here")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument("--summary", action="store_true", help="also print the attack x epsilon table on stderr (also: `harvest report summary FILE`)")
+    p.add_argument("--no-trajectory", action="store_true", help="leave out each condition's sample_trajectory (smaller reports)")
     p.set_defaults(func=cmd_evaluate)
 
     policy = subparsers.add_parser("policy", help="create or inspect policy bundles")
@@ -175,7 +225,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--action-head", choices=["polar_clip", "unit_squash"], default="polar_clip")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="where to write the .safetensors file")
+    p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     p.set_defaults(func=cmd_policy_init)
     p = psub.add_parser("inspect", help="validate a bundle and print its manifest and tensor shapes")
     p.add_argument("policy", help="policy bundle (.safetensors)")
     p.set_defaults(func=cmd_policy_inspect)
+    from harvest_cli.policy_commands import register_import
+
+    register_import(psub)

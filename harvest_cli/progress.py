@@ -1,4 +1,8 @@
-"""A progress bar on stderr (stdout carries JSON and must stay clean)."""
+"""A progress bar on stderr (stdout carries JSON and must stay clean).
+
+Kept rather than tqdm or rich: on a pipe or a CI log it prints one plain line per 10% (tqdm
+would write carriage-return redraws into the log), it needs no dependency in the CLI install,
+and the evaluator only reports a fraction (no item counts for a library's rate column)."""
 
 from __future__ import annotations
 
@@ -31,7 +35,7 @@ class ProgressBar:
             self._last_draw = now
             filled = int(30 * fraction)
             eta = f" eta {elapsed / fraction - elapsed:5.1f}s" if 0 < fraction < 1 else ""
-            self.stream.write(f"\r{self.label} [{'#' * filled}{'.' * (30 - filled)}] {100 * fraction:5.1f}% {elapsed:6.1f}s{eta}")
+            self.stream.write(f"\r\033[K{self.label} [{'#' * filled}{'.' * (30 - filled)}] {100 * fraction:5.1f}% {elapsed:6.1f}s{eta}")
             if fraction >= 1.0:
                 self.stream.write("\n")
         else:
@@ -39,5 +43,6 @@ class ProgressBar:
             if decile <= self._last_decile:
                 return
             self._last_decile = decile
-            self.stream.write(f"{self.label}: {10 * decile}% ({elapsed:.1f}s)\n")
+            eta = f", eta {elapsed / fraction - elapsed:.1f}s" if 0 < fraction < 1 else ""
+            self.stream.write(f"{self.label}: {10 * decile}% ({elapsed:.1f}s{eta})\n")
         self.stream.flush()
