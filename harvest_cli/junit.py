@@ -4,6 +4,7 @@ did not pass. Built with xml.etree, which escapes every attribute and text for u
 
 from __future__ import annotations
 
+import io
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping
 from pathlib import Path
@@ -54,13 +55,22 @@ def junit_element(report: Mapping[str, Any]) -> ET.Element:
     return root
 
 
-def write_junit(report: Mapping[str, Any], path: str | Path) -> None:
-    """Write the gate checks of a report dict as a JUnit XML file at path (UTF-8)."""
+def junit_xml(report: Mapping[str, Any]) -> bytes:
+    """The JUnit XML document (UTF-8, with its declaration) of a report dict with a gate: what
+    `harvest evaluate --junit`, `harvest remote evaluate --junit` and the API's /junit return."""
     tree = ET.ElementTree(junit_element(report))
     ET.indent(tree)
+    out = io.BytesIO()
+    tree.write(out, encoding="utf-8", xml_declaration=True)
+    return out.getvalue()
+
+
+def write_junit(report: Mapping[str, Any], path: str | Path) -> None:
+    """Write the gate checks of a report dict as a JUnit XML file at path (UTF-8)."""
+    data = junit_xml(report)
     try:
         with open(path, "wb") as handle:
-            tree.write(handle, encoding="utf-8", xml_declaration=True)
+            handle.write(data)
     except OSError as exc:
         # One line for the CLI's exit-2 path, not a traceback.
         raise EvaluationError(f"cannot write JUnit file {str(path)!r}: {exc.strerror or exc}") from None

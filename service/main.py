@@ -18,7 +18,7 @@ from service.config import Settings
 from service.deps import Services
 from service.metrics import MetricsMiddleware, RequestMetrics
 from service.migrate import upgrade
-from service.routes import evaluations, health, policies, presets, scenarios
+from service.routes import evaluations, health, junit, policies, presets, scenarios
 from workers.db import redact_url
 
 API_VERSION = "1.0.0"  # of the HTTP interface; fixed here so the exported document is stable
@@ -69,7 +69,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]
-    for module in (health, presets, scenarios, policies, evaluations):
+    for module in (health, presets, scenarios, policies, evaluations, junit):
         app.include_router(module.router)
     # Outermost last: metrics time everything, including requests the body limit turns away.
     app.add_middleware(

@@ -8,11 +8,13 @@ from __future__ import annotations
 import json
 import math
 from datetime import UTC, datetime
-from typing import Annotated, Any, Generic, Self, TypeVar
+from typing import Annotated, Any, Generic, Literal, Self, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema, field_validator
 
 from harvest_core.bundle import PolicyManifest
+from harvest_core.gate import GateSpec
+from harvest_core.report import Report
 from harvest_core.scenario import Scenario
 from workers.jobs import Job, JobStatus
 
@@ -78,6 +80,21 @@ class PolicyPublic(BaseModel):
     created_at: datetime
 
 
+# GateSpec has no nested models, so its schema inlines without $defs; absent fields take the
+# defaults it shows.
+_GATE_SCHEMA: dict[str, Any] = {"anyOf": [GateSpec.model_json_schema(), {"type": "null"}]}
+
+Verdict = Literal["passed", "failed", "none"]
+
+
+def verdict_of(status: JobStatus, gate_passed: bool | None) -> Verdict:
+    """The job's verdict: the gate's, once the job has succeeded with a gate; "none" when no
+    gate was asked for or there is no report (queued, running, failed, cancelled)."""
+    if status is not JobStatus.SUCCEEDED or gate_passed is None:
+        return "none"
+    return "passed" if gate_passed else "failed"
+
+
 class EvaluationCreate(BaseModel):
     """SPEC §9: the conditions are nominal plus every attack at every epsilon.
 
@@ -93,7 +110,9 @@ class EvaluationCreate(BaseModel):
     epsilons: list[Annotated[float, Field(ge=0, allow_inf_nan=False)]] = Field(default_factory=list, max_length=256)
     episodes: int = Field(default=100, ge=1)
     seed: int = Field(default=0, ge=0, le=2**63 - 1, description="an integer from 0 to 2**63 - 1; same seed, same report")
-    gate: dict[str, Any] | None = Field(
+    # Checked strictly in the route (so that each bad field is named); documented as the
+    # GateSpec it must be, so that a generated client knows its fields.
+    gate: Annotated[dict[str, Any] | None, WithJsonSchema(_GATE_SCHEMA)] = Field(
         default=None, description="thresholds for a pass/fail verdict in the report: max_degradation, min_completion_rate, max_ect, use_ci_bound"
     )
     attack_settings: dict[str, dict[str, Any]] | None = Field(
@@ -118,6 +137,10 @@ class EvaluationSummary(BaseModel):
     status: JobStatus
     progress: float = Field(ge=0, le=1)
     has_result: bool = Field(description="the report is ready (status succeeded): GET /v1/evaluations/{id} returns it in `result`")
+    verdict: Verdict = Field(
+        description="the gate's verdict: passed or failed once succeeded with a gate; none without a gate or before success "
+        "(a failed gate is a succeeded job with verdict failed)"
+    )
     error: str | None = Field(description="why it failed, or why the last attempt did")
     scenario: str
     scenario_sha256: str
@@ -127,7 +150,7 @@ class EvaluationSummary(BaseModel):
     epsilons: list[float]
     episodes: int
     seed: int
-    gate: dict[str, Any] | None
+    gate: GateSpec | None = Field(description="the gate asked for, its defaults filled in")
     attempts: int
     max_attempts: int
     cancel_requested: bool
@@ -136,27 +159,32 @@ class EvaluationSummary(BaseModel):
     finished_at: datetime | None
 
     @classmethod
-    def of(cls, job: Job) -> Self:
-        return cls(**_summary_fields(job))
+    def of(cls, job: Job, gate_passed: bool | None = None) -> Self:
+        """`gate_passed`: the report's gate.passed, for a job listed without its report."""
+        return cls(**_summary_fields(job, gate_passed))
 
 
 class EvaluationPublic(EvaluationSummary):
     """An evaluation with its report."""
 
-    result: dict[str, Any] | None = Field(description="the SPEC §7 report once succeeded")
+    result: Report | None = Field(description="the SPEC §7 report once succeeded")
 
     @classmethod
-    def of(cls, job: Job) -> Self:
-        return cls(**_summary_fields(job), result=job.result)
+    def of(cls, job: Job, gate_passed: bool | None = None) -> Self:
+        result = Report.model_validate(job.result) if job.result is not None else None
+        if result is not None and result.gate is not None:
+            gate_passed = result.gate.passed
+        return cls(**_summary_fields(job, gate_passed), result=result)
 
 
-def _summary_fields(job: Job) -> dict[str, Any]:
+def _summary_fields(job: Job, gate_passed: bool | None) -> dict[str, Any]:
     p = job.payload
     return {
         "id": job.id,
         "status": job.status,
         "progress": min(1.0, max(0.0, job.progress)) if math.isfinite(job.progress) else 0.0,
         "has_result": job.status is JobStatus.SUCCEEDED,
+        "verdict": verdict_of(job.status, gate_passed),
         "error": job.error,
         "scenario": p.scenario_ref,
         "scenario_sha256": p.scenario_sha256,

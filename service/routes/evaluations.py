@@ -33,6 +33,7 @@ from service.routes.policies import find_policy
 from service.routes.presets import unknown_preset
 from service.routes.scenarios import check_limits, find_scenario
 from service.schemas import EvaluationCreate, EvaluationPublic, EvaluationSummary, Page
+from service.verdicts import gate_passed
 from workers.jobs import Job, JobPayload, JobStatus
 
 router = APIRouter(prefix="/v1/evaluations", tags=["evaluations"], responses=problem_responses(401, 422))
@@ -198,7 +199,8 @@ def list_evaluations(
         return services.store.list(owner, status=status, policy_id=policy, before=before, limit=n, with_result=False)
 
     jobs, next_cursor = paginate(fetch, limit, cursor)
-    return Page[EvaluationSummary](items=[EvaluationSummary.of(j) for j in jobs], next_cursor=next_cursor)
+    passed = gate_passed(services.db, owner, jobs)
+    return Page[EvaluationSummary](items=[EvaluationSummary.of(j, passed.get(j.id)) for j in jobs], next_cursor=next_cursor)
 
 
 @router.get("/{evaluation_id}", name="get_evaluation", response_model=EvaluationPublic, responses=problem_responses(404))

@@ -20,7 +20,7 @@ with warnings.catch_warnings():
     warnings.simplefilter("ignore")
     from fastapi.testclient import TestClient
 
-__all__ = ["TestClient", "assert_problem", "bearer", "make_settings", "scenario_json", "upload"]
+__all__ = ["MINIMAL_REPORT", "TestClient", "assert_problem", "bearer", "make_settings", "scenario_json", "upload"]
 
 
 def make_settings(tmp_path: Path, **changes: Any) -> Settings:
@@ -46,3 +46,19 @@ def assert_problem(response: Any, status: int) -> dict[str, Any]:
     body = response.json()
     assert body["status"] == status and body["title"] and body["detail"]
     return body
+
+
+# A valid SPEC §7 report (one nominal condition, no gate), for tests that finish a job by hand:
+# the API types `result` as the Report model.
+_ECT = {"mean": 10.0, "std": 0.0, "min": 10.0, "max": 10.0, "p50": 10.0, "p95": 10.0, "ci95": [10.0, 10.0]}
+MINIMAL_REPORT: dict[str, Any] = {
+    "scenario_sha256": "0" * 64, "policy_sha256": "1" * 64, "seed": 0, "episodes": 1, "version": "test",
+    "termination": "data", "ci_method": "test",
+    "conditions": [{
+        "attack": "none", "epsilon": 0.0, "episodes": 1, "ect": _ECT, "completion_rate": 1.0, "steps_mean": 10.0,
+        "hover_time_mean": 1.0, "travel_time_mean": 9.0, "target_completion_time_mean": [5.0], "degradation": 0.0,
+        "action_shift_mean": 0.0, "attack_settings": {}, "diagnostics": {},
+        "sample_trajectory": {"positions": [[[0.0, 0.0]]], "collected": [[0.0]]},
+    }],
+    "gate": None,
+}

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 import pytest
-from api_helpers import assert_problem, bearer, scenario_json, upload
+from api_helpers import MINIMAL_REPORT, assert_problem, bearer, scenario_json, upload
 
 from workers.blobs import policy_path
 from workers.db import Database
@@ -25,6 +25,7 @@ V1_ROUTES = [
     ("GET", "/v1/evaluations"),
     ("GET", "/v1/evaluations/ev_000000000000000000000000"),
     ("POST", "/v1/evaluations/ev_000000000000000000000000/cancel"),
+    ("GET", "/v1/evaluations/ev_000000000000000000000000/junit"),
 ]
 
 
@@ -305,12 +306,12 @@ def test_lists_leave_the_reports_out(client: Any, token: str, policy_id: str, db
     store = JobStore(db)
     claim = store.claim("w", 30)
     assert claim.job.id == done["id"]
-    store.finish(done["id"], claim.lease_token, JobStatus.SUCCEEDED, result={"report": "large"})
+    store.finish(done["id"], claim.lease_token, JobStatus.SUCCEEDED, result=MINIMAL_REPORT)
     items = client.get("/v1/evaluations", headers=bearer(token)).json()["items"]
     assert [(j["id"], j["status"], j["has_result"]) for j in items] == [(waiting["id"], "queued", False), (done["id"], "succeeded", True)]
     assert all("result" not in j for j in items)
     one = client.get(f"/v1/evaluations/{done['id']}", headers=bearer(token)).json()
-    assert one["result"] == {"report": "large"} and one["has_result"]
+    assert one["result"] == MINIMAL_REPORT and one["has_result"]
     assert {k: v for k, v in one.items() if k != "result"} == items[1]
 
 
@@ -358,8 +359,8 @@ def test_cancel(client: Any, token: str, other_token: str, policy_id: str, db: D
     store.finish(running["id"], claim.lease_token, JobStatus.CANCELLED)
     done = _submit(client, token, body).json()
     claim = store.claim("w", 30)
-    store.finish(done["id"], claim.lease_token, JobStatus.SUCCEEDED, result={"ok": True})
+    store.finish(done["id"], claim.lease_token, JobStatus.SUCCEEDED, result=MINIMAL_REPORT)
     finished = client.get(f"/v1/evaluations/{done['id']}", headers=bearer(token))
-    assert finished.json()["result"] == {"ok": True} and "retry-after" not in finished.headers
+    assert finished.json()["result"] == MINIMAL_REPORT and "retry-after" not in finished.headers
     assert "already succeeded" in assert_problem(client.post(f"/v1/evaluations/{done['id']}/cancel", headers=bearer(token)), 409)["detail"]
     assert_problem(client.post("/v1/evaluations/ev_nope/cancel", headers=bearer(token)), 404)

@@ -17,7 +17,7 @@ REPO = Path(__file__).resolve().parents[2]
 OPERATIONS = {
     "healthz", "readyz", "metrics", "list_presets", "get_preset", "create_scenario", "list_scenarios",
     "get_scenario", "upload_policy", "list_policies", "get_policy", "create_evaluation", "list_evaluations",
-    "get_evaluation", "cancel_evaluation",
+    "get_evaluation", "cancel_evaluation", "get_evaluation_junit",
 }
 
 
