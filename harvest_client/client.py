@@ -1,0 +1,282 @@
+"""HarvestClient: typed methods for every route of the harvest API (SPEC §9).
+
+- Results are the service's own pydantic models (EvaluationPublic with its Report, ...), so a
+  field renamed on the server is a validation error here, not a silent None.
+- Every error is a typed ApiError (harvest_client.errors) with the problem's detail and, for a
+  422, the offending fields' paths.
+- Reads, and submissions (which always carry an Idempotency-Key, so that a retry returns the
+  job the first attempt created), are retried on connection errors, 429 and 502/503/504,
+  honouring Retry-After; an upload is retried only on a connection error before any answer.
+- wait() polls at the server's Retry-After and returns on every terminal status: succeeded,
+  failed and cancelled (a failed gate is `succeeded` with verdict `failed`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+import uuid
+from collections.abc import Callable, Iterator, Mapping
+from pathlib import Path
+from typing import Any, TypeVar
+
+import httpx
+from pydantic import BaseModel, TypeAdapter
+
+from harvest_client.errors import TransportError, WaitTimeout, raise_for_problem
+from harvest_core.scenario import Scenario
+from service.schemas import (
+    EvaluationPublic,
+    EvaluationSummary,
+    Health,
+    Page,
+    PolicyPublic,
+    PresetPublic,
+    Readiness,
+    ScenarioPublic,
+)
+
+M = TypeVar("M", bound=BaseModel)
+
+RETRY_STATUSES = frozenset({429, 502, 503, 504})
+TERMINAL = frozenset({"succeeded", "failed", "cancelled"})
+
+ProgressCallback = Callable[[EvaluationPublic], None]
+
+
+class HarvestClient:
+    """A client for one server and one API key; use as a context manager (or call close()).
+
+    `http` may be any httpx.Client (FastAPI's TestClient is one): the app then runs in
+    process, which is how the tests drive it."""
+
+    def __init__(
+        self,
+        base_url: str = "http://127.0.0.1:8000",
+        token: str | None = None,
+        *,
+        timeout: float = 30.0,
+        retries: int = 4,
+        backoff: float = 0.5,
+        http: httpx.Client | None = None,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        self._own = http is None
+        self._http = http or httpx.Client(base_url=base_url.rstrip("/"), timeout=timeout)
+        self._headers = {"Authorization": f"Bearer {token}"} if token else {}
+        self.retries = retries
+        self.backoff = backoff
+        self._sleep = sleep
+
+    def __enter__(self) -> HarvestClient:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._own:
+            self._http.close()
+
+    # ------------------------------------------------------------------ transport
+
+    def _request(self, method: str, path: str, *, retry: bool = True, **kwargs: Any) -> httpx.Response:
+        """One call, retried (when `retry`) on what a later attempt may get past; typed
+        errors for every problem answer."""
+        headers = {**self._headers, **kwargs.pop("headers", {})}
+        attempt = 0
+        while True:
+            try:
+                response = self._http.request(method, path, headers=headers, **kwargs)
+            except httpx.TransportError as exc:
+                if not retry or attempt >= self.retries:
+                    raise TransportError(f"{method} {path}: {type(exc).__name__}: {exc}") from exc
+                self._sleep(self.backoff * 2**attempt)
+            else:
+                if not (retry and response.status_code in RETRY_STATUSES and attempt < self.retries):
+                    raise_for_problem(response)
+                    return response
+                self._sleep(retry_after(response, self.backoff * 2**attempt))
+            attempt += 1
+
+    def _get(self, path: str, model: type[M], **params: Any) -> M:
+        response = self._request("GET", path, params={k: v for k, v in params.items() if v is not None})
+        return _parse(model, response)
+
+    # ------------------------------------------------------------------ health
+
+    def healthz(self) -> Health:
+        return self._get("/healthz", Health)
+
+    def readyz(self) -> Readiness:
+        """Readiness; a 503 (database down) raises ServerError after the retries."""
+        return self._get("/readyz", Readiness)
+
+    def metrics(self) -> str:
+        """The Prometheus text exposition."""
+        return self._request("GET", "/metrics").text
+
+    # ------------------------------------------------------------------ scenarios
+
+    def list_presets(self) -> list[PresetPublic]:
+        return TypeAdapter(list[PresetPublic]).validate_python(self._request("GET", "/v1/presets").json())
+
+    def get_preset(self, name: str) -> PresetPublic:
+        return self._get(f"/v1/presets/{_segment(name)}", PresetPublic)
+
+    def create_scenario(self, scenario: Scenario | Mapping[str, Any]) -> ScenarioPublic:
+        body = scenario.model_dump(mode="json") if isinstance(scenario, Scenario) else dict(scenario)
+        # Creating a scenario twice makes two equal rows, harmless: safe to retry.
+        return _parse(ScenarioPublic, self._request("POST", "/v1/scenarios", json=body))
+
+    def list_scenarios(self, *, limit: int | None = None, cursor: str | None = None) -> Page[ScenarioPublic]:
+        return self._get("/v1/scenarios", Page[ScenarioPublic], limit=limit, cursor=cursor)
+
+    def iter_scenarios(self, page_size: int = 200) -> Iterator[ScenarioPublic]:
+        return _pages(lambda cursor: self.list_scenarios(limit=page_size, cursor=cursor))
+
+    def get_scenario(self, scenario_id: str) -> ScenarioPublic:
+        return self._get(f"/v1/scenarios/{_segment(scenario_id)}", ScenarioPublic)
+
+    def find_scenario(self, sha256: str) -> ScenarioPublic | None:
+        """This token's newest scenario with this content (sha256 of its canonical JSON)."""
+        return next((s for s in self.iter_scenarios() if s.sha256 == sha256), None)
+
+    # ------------------------------------------------------------------ policies
+
+    def upload_policy(self, file: str | Path | bytes, filename: str | None = None) -> PolicyPublic:
+        """Upload a bundle (a path or its bytes). Always a new row; see ensure_policy."""
+        data = Path(file).read_bytes() if isinstance(file, str | Path) else file
+        name = filename or (Path(file).name if isinstance(file, str | Path) else "policy.safetensors")
+        files = {"file": (name, data, "application/octet-stream")}
+        # Not retried on an answer: a 5xx may come after the row was written.
+        return _parse(PolicyPublic, self._request("POST", "/v1/policies", files=files, retry=False))
+
+    def list_policies(self, *, limit: int | None = None, cursor: str | None = None) -> Page[PolicyPublic]:
+        return self._get("/v1/policies", Page[PolicyPublic], limit=limit, cursor=cursor)
+
+    def iter_policies(self, page_size: int = 200) -> Iterator[PolicyPublic]:
+        return _pages(lambda cursor: self.list_policies(limit=page_size, cursor=cursor))
+
+    def get_policy(self, policy_id: str) -> PolicyPublic:
+        return self._get(f"/v1/policies/{_segment(policy_id)}", PolicyPublic)
+
+    def find_policy(self, sha256: str) -> PolicyPublic | None:
+        """This token's newest policy with these bytes (policies are content-addressed)."""
+        return next((p for p in self.iter_policies() if p.sha256 == sha256), None)
+
+    def ensure_policy(self, file: str | Path | bytes, filename: str | None = None) -> tuple[PolicyPublic, bool]:
+        """(policy, uploaded): the policy already uploaded with these exact bytes, or a new
+        upload; a CI job that re-runs on the same file then uploads nothing."""
+        data = Path(file).read_bytes() if isinstance(file, str | Path) else file
+        found = self.find_policy(hashlib.sha256(data).hexdigest())
+        if found is not None:
+            return found, False
+        name = filename or (Path(file).name if isinstance(file, str | Path) else None)
+        return self.upload_policy(data, name), True
+
+    # ------------------------------------------------------------------ evaluations
+
+    def create_evaluation(
+        self,
+        scenario: str,
+        policy: str,
+        *,
+        attacks: list[str] | None = None,
+        epsilons: list[float] | None = None,
+        episodes: int = 100,
+        seed: int = 0,
+        gate: Mapping[str, Any] | None = None,
+        attack_settings: Mapping[str, Mapping[str, Any]] | None = None,
+        idempotency_key: str | None = None,
+    ) -> EvaluationPublic:
+        """Queue an evaluation (`scenario`: an id or preset:NAME). Retries send the same
+        Idempotency-Key (a fresh one unless given), so they return the job already made."""
+        body: dict[str, Any] = {"scenario": scenario, "policy": policy, "attacks": list(attacks or []),
+                                "epsilons": list(epsilons or []), "episodes": episodes, "seed": seed}
+        if gate is not None:
+            body["gate"] = dict(gate)
+        if attack_settings is not None:
+            body["attack_settings"] = {k: dict(v) for k, v in attack_settings.items()}
+        key = idempotency_key or f"harvest-client-{uuid.uuid4()}"
+        response = self._request("POST", "/v1/evaluations", json=body, headers={"Idempotency-Key": key})
+        return _parse(EvaluationPublic, response)
+
+    def list_evaluations(
+        self, *, status: str | None = None, policy: str | None = None, limit: int | None = None, cursor: str | None = None
+    ) -> Page[EvaluationSummary]:
+        return self._get("/v1/evaluations", Page[EvaluationSummary], status=status, policy=policy, limit=limit, cursor=cursor)
+
+    def iter_evaluations(self, *, status: str | None = None, policy: str | None = None, page_size: int = 200) -> Iterator[EvaluationSummary]:
+        return _pages(lambda cursor: self.list_evaluations(status=status, policy=policy, limit=page_size, cursor=cursor))
+
+    def get_evaluation(self, evaluation_id: str) -> EvaluationPublic:
+        return self._get(f"/v1/evaluations/{_segment(evaluation_id)}", EvaluationPublic)
+
+    def cancel_evaluation(self, evaluation_id: str) -> EvaluationPublic:
+        """Cancel (idempotent on the server: retried like a read)."""
+        return _parse(EvaluationPublic, self._request("POST", f"/v1/evaluations/{_segment(evaluation_id)}/cancel"))
+
+    def get_junit(self, evaluation_id: str) -> bytes:
+        """The gate's checks as JUnit XML (Conflict until succeeded, or without a gate)."""
+        return self._request("GET", f"/v1/evaluations/{_segment(evaluation_id)}/junit").content
+
+    def wait(
+        self,
+        evaluation_id: str,
+        *,
+        timeout: float | None = None,
+        on_progress: ProgressCallback | None = None,
+        default_interval: float = 1.0,
+        max_interval: float = 30.0,
+    ) -> EvaluationPublic:
+        """Poll until the job is succeeded, failed or cancelled and return it (check its
+        `status` and `verdict`); WaitTimeout after `timeout` seconds (None: no limit)."""
+        start = time.monotonic()
+        path = f"/v1/evaluations/{_segment(evaluation_id)}"
+        while True:
+            response = self._request("GET", path)
+            job = _parse(EvaluationPublic, response)
+            if on_progress is not None:
+                on_progress(job)
+            if job.status.value in TERMINAL:
+                return job
+            pause = min(max_interval, retry_after(response, default_interval))
+            if timeout is not None and time.monotonic() - start + pause > timeout:
+                raise WaitTimeout(evaluation_id, job.status.value, timeout)
+            self._sleep(pause)
+
+
+def retry_after(response: httpx.Response, default: float) -> float:
+    """Seconds to wait from a Retry-After header (delta-seconds; the HTTP-date form and
+    anything unreadable fall back to `default`)."""
+    value = response.headers.get("Retry-After", "").strip()
+    try:
+        seconds = float(value)
+    except ValueError:
+        return default
+    return seconds if 0 <= seconds < 3600 else default
+
+
+def _segment(value: str) -> str:
+    # An id is one path segment: quote it, so "../x" cannot address another route.
+    from urllib.parse import quote
+
+    return quote(value, safe="")
+
+
+def _parse(model: type[M], response: httpx.Response) -> M:
+    try:
+        return model.model_validate_json(response.content)
+    except ValueError as exc:
+        raise TransportError(f"{response.request.method} {response.request.url.path}: unexpected answer: {exc}") from None
+
+
+def _pages(fetch: Callable[[str | None], Page[Any]]) -> Iterator[Any]:
+    cursor: str | None = None
+    while True:
+        page = fetch(cursor)
+        yield from page.items
+        if page.next_cursor is None:
+            return
+        cursor = page.next_cursor
