@@ -90,22 +90,36 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     scenario = load_scenario(args.scenario)
     bundle = load_bundle(args.policy)
+    gate, settings = evaluate_inputs(args)
+    bar = ProgressBar("evaluate", enabled=not args.quiet)
+    report = evaluate(scenario, bundle, attacks=args.attack, epsilons=args.epsilon, episodes=args.episodes, seed=args.seed, gate=gate, attack_settings=settings, progress=bar)
+    if args.junit:
+        from harvest_cli.junit import junit_xml
+
+        return emit_report(report, args.out, args.junit, junit_xml(report))
+    return emit_report(report, args.out)
+
+
+def evaluate_inputs(args: argparse.Namespace) -> tuple[Any, Any]:
+    """(gate, attack settings) of `evaluate` and `remote evaluate`, parsed and checked alike."""
     gate = _json_arg(args.gate, "gate") if args.gate else None
     settings = _json_arg(args.attack_settings, "attack settings") if args.attack_settings else None
     if settings is not None and not isinstance(settings, dict):
         raise HarvestError('attack settings must be a JSON object such as {"pgd": {"steps": 20}}')
     if args.junit and gate is None:
         raise HarvestError("--junit writes the gate's checks: give --gate too")
-    bar = ProgressBar("evaluate", enabled=not args.quiet)
-    report = evaluate(scenario, bundle, attacks=args.attack, epsilons=args.epsilon, episodes=args.episodes, seed=args.seed, gate=gate, attack_settings=settings, progress=bar)
-    text = json.dumps(report, indent=2, allow_nan=False) + "\n"
-    if args.out:
-        _write_atomic(args.out, text.encode())
-    sys.stdout.write(text)
-    if args.junit:
-        from harvest_cli.junit import write_junit
+    return gate, settings
 
-        write_junit(report, args.junit)
+
+def emit_report(report: dict[str, Any], out: str | None, junit_path: str | None = None, junit: bytes | None = None) -> int:
+    """What `evaluate` and `remote evaluate` do with a report: --out, stdout, --junit, and the
+    exit status (0, or 1 with the failed checks on stderr when the gate failed)."""
+    text = json.dumps(report, indent=2, allow_nan=False) + "\n"
+    if out:
+        _write_atomic(out, text.encode())
+    sys.stdout.write(text)
+    if junit_path and junit is not None:
+        _write_atomic(junit_path, junit)
     if report.get("gate") is not None and not report["gate"]["passed"]:
         print("harvest: gate failed: " + "; ".join(c["message"] for c in report["gate"]["checks"] if not c["passed"]), file=sys.stderr)
         return EXIT_GATE_FAILED
@@ -139,6 +153,21 @@ def cmd_policy_inspect(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_evaluate_arguments(p: argparse.ArgumentParser) -> None:
+    """The request and output options of `evaluate`, which `remote evaluate` shares."""
+    p.add_argument("--scenario", required=True, help=SCENARIO_HELP)
+    p.add_argument("--policy", required=True, help="policy bundle (.safetensors, SPEC §5)")
+    p.add_argument("--attack", nargs="+", action="extend", default=[], metavar="NAME", help="attacks: uniform, learned, pgd (the nominal condition is always run)")
+    p.add_argument("--epsilon", nargs="+", action="extend", type=float, default=[], metavar="E", help="L-inf budgets, e.g. 0.025 0.05")
+    p.add_argument("--episodes", type=int, default=100, help="episodes per condition")
+    p.add_argument("--seed", type=int, default=0, help="seed of every random draw (same seed, same report)")
+    p.add_argument("--attack-settings", metavar="JSON|FILE", help='per-attack settings, e.g. \'{"pgd": {"steps": 20}}\'')
+    p.add_argument("--gate", metavar="JSON|FILE", help='gate, e.g. \'{"max_degradation": 0.1, "min_completion_rate": 0.95}\'')
+    p.add_argument("--junit", metavar="FILE", help="write the gate's checks as JUnit XML (needs --gate)")
+    p.add_argument("--out", metavar="FILE", help="also write the report here")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     fmt = argparse.ArgumentDefaultsHelpFormatter
     p = subparsers.add_parser("presets", help="list the built-in scenarios", formatter_class=fmt)
@@ -153,17 +182,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser("evaluate", help="evaluate a policy under perturbations; prints the report JSON", formatter_class=fmt,
                               description="Runs the deterministic mean-action policy on every episode under the nominal condition and under every --attack at every --epsilon (SPEC §6-7). The report JSON goes to stdout (and --out); progress goes to stderr. Exit status: 0 ok (gate passed), 1 gate failed, 2 error.")
-    p.add_argument("--scenario", required=True, help=SCENARIO_HELP)
-    p.add_argument("--policy", required=True, help="policy bundle (.safetensors, SPEC §5)")
-    p.add_argument("--attack", nargs="+", action="extend", default=[], metavar="NAME", help="attacks: uniform, learned, pgd (the nominal condition is always run)")
-    p.add_argument("--epsilon", nargs="+", action="extend", type=float, default=[], metavar="E", help="L-inf budgets, e.g. 0.025 0.05")
-    p.add_argument("--episodes", type=int, default=100, help="episodes per condition")
-    p.add_argument("--seed", type=int, default=0, help="seed of every random draw (same seed, same report)")
-    p.add_argument("--attack-settings", metavar="JSON|FILE", help='per-attack settings, e.g. \'{"pgd": {"steps": 20}}\'')
-    p.add_argument("--gate", metavar="JSON|FILE", help='gate, e.g. \'{"max_degradation": 0.1, "min_completion_rate": 0.95}\'')
-    p.add_argument("--junit", metavar="FILE", help="write the gate's checks as JUnit XML (needs --gate)")
-    p.add_argument("--out", metavar="FILE", help="also write the report here")
-    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    add_evaluate_arguments(p)
     p.set_defaults(func=cmd_evaluate)
 
     policy = subparsers.add_parser("policy", help="create or inspect policy bundles")

@@ -23,11 +23,12 @@ Typical use:
   harvest evaluate --scenario preset:paper-4-targets --policy p.safetensors \\
       --attack uniform pgd --epsilon 0.025 0.05 --episodes 100 --out report.json
   harvest serve                                     start the HTTP service (SQLite, 2 workers)
+  HARVEST_TOKEN=... harvest remote evaluate --url http://127.0.0.1:8000 ...   the same, on a server
 
 Run `harvest COMMAND --help` for each command. Semantics: SPEC.md."""
 
 # Modules that add sub-commands: (module, why it may be absent from a partial install).
-COMMAND_MODULES = ("harvest_cli.core_commands", "harvest_cli.train_command", "harvest_cli.service_commands")
+COMMAND_MODULES = ("harvest_cli.core_commands", "harvest_cli.train_command", "harvest_cli.service_commands", "harvest_cli.remote_commands")
 
 
 class OneLineParser(argparse.ArgumentParser):
