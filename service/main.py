@@ -19,6 +19,7 @@ from service.deps import Services
 from service.metrics import MetricsMiddleware, RequestMetrics
 from service.migrate import upgrade
 from service.routes import evaluations, health, junit, policies, presets, scenarios
+from service.ui.routes import install as install_dashboard
 from workers.db import redact_url
 
 API_VERSION = "1.0.0"  # of the HTTP interface; fixed here so the exported document is stable
@@ -71,12 +72,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.openapi = openapi  # type: ignore[method-assign]
     for module in (health, presets, scenarios, policies, evaluations, junit):
         app.include_router(module.router)
+    install_dashboard(app)  # /ui: server-rendered pages, outside the OpenAPI document
     # Outermost last: metrics time everything, including requests the body limit turns away.
     app.add_middleware(
         BodyLimitMiddleware,
         json_limit=settings.max_json_bytes,
         upload_limit=settings.max_upload_bytes,
-        upload_paths=("/v1/policies",),
+        upload_paths=("/v1/policies", "/ui/policies"),
     )
     app.add_middleware(MetricsMiddleware, metrics=request_metrics)
     return app

@@ -1,0 +1,1 @@
+"""The dashboard (/ui): server-rendered pages, SVG charts, cookie sessions."""

@@ -1,0 +1,300 @@
+"""The dashboard under /ui: server-rendered pages over the same store, with the same per-owner
+isolation as the API (every lookup is by the signed-in key's id; another key's evaluation is a
+404 page). Actions (sign out, upload, start, cancel) are POSTs with a CSRF token, and each
+ends in a redirect, so a reload never repeats one. Submissions go through the API's own route
+functions, so a form is validated exactly like a JSON request."""
+
+from __future__ import annotations
+
+import json
+import secrets
+from pathlib import Path
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Form, Query, Request, Response
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import HTMLResponse, RedirectResponse
+from fastapi.templating import Jinja2Templates
+from pydantic import ValidationError
+from starlette.datastructures import UploadFile
+
+from harvest_cli.junit import junit_xml
+from harvest_core.perturbations import ATTACKS
+from harvest_core.report import Report
+from harvest_core.scenario import PRESET_PREFIX, PRESETS
+from service.auth import authenticate
+from service.deps import Services
+from service.errors import Problem, pydantic_errors
+from service.models import PolicyRow, ScenarioRow
+from service.routes.common import owned_rows, well_formed
+from service.routes.evaluations import create_evaluation
+from service.routes.policies import _accept as accept_upload  # the API's own checks and storage
+from service.schemas import EvaluationCreate, EvaluationPublic, EvaluationSummary
+from service.ui import session as sessions
+from service.ui.session import UiSession
+from service.ui.views import compare_charts, condition_label, evaluation_charts, paired_conditions
+from service.verdicts import gate_passed
+from workers.jobs import Job, JobStatus
+
+HERE = Path(__file__).parent
+templates = Jinja2Templates(directory=HERE / "templates")
+router = APIRouter(prefix="/ui", include_in_schema=False)
+
+FILTER_STATUSES = [s.value for s in JobStatus]
+
+
+def _page(request: Request, name: str, ui: UiSession | None, code: int = 200, **context: Any) -> HTMLResponse:
+    return templates.TemplateResponse(request, name, {"ui": ui, **context}, status_code=code)
+
+
+def _signin(request: Request) -> RedirectResponse:
+    return RedirectResponse(f"/ui/signin?next={request.url.path}", status_code=303)
+
+
+def _services(request: Request) -> Services:
+    return request.app.state.services
+
+
+def _owned_job(services: Services, ui: UiSession, evaluation_id: str) -> Job | None:
+    return services.store.get(ui.owner, evaluation_id) if well_formed(evaluation_id) else None
+
+
+def _not_found(request: Request, ui: UiSession, what: str) -> HTMLResponse:
+    return _page(request, "error.html", ui, 404, title="Not found", detail=f"No {what} for this API key.")
+
+
+# ------------------------------------------------------------------ sign in and out
+
+
+@router.get("", response_class=HTMLResponse)
+def home(request: Request) -> Response:
+    return RedirectResponse("/ui/evaluations", status_code=303)
+
+
+@router.get("/signin", response_class=HTMLResponse)
+def signin_page(request: Request, next: str = "/ui/evaluations") -> Response:
+    return _page(request, "signin.html", None, next=_local(next), error=None)
+
+
+@router.post("/signin", response_class=HTMLResponse)
+def signin(request: Request, api_key: Annotated[str, Form(max_length=200)] = "", next: Annotated[str, Form(max_length=300)] = "/ui/evaluations") -> Response:
+    services = _services(request)
+    origin = request.headers.get("origin")
+    if origin is not None and origin != sessions.same_origin(request):
+        return _page(request, "signin.html", None, 403, next=_local(next), error="Sign-in from another site refused.")
+    owner = authenticate(services.db, api_key.strip())
+    if owner is None:
+        return _page(request, "signin.html", None, 401, next=_local(next), error="Invalid or revoked API key.")
+    response = RedirectResponse(_local(next), status_code=303)
+    sessions.set_cookie(response, request, sessions.new_cookie(services.db, owner))
+    return response
+
+
+@router.post("/signout")
+def signout(request: Request, csrf: Annotated[str, Form()] = "") -> Response:
+    ui = sessions.read_session(_services(request).db, request)
+    if ui is not None and not sessions.csrf_ok(ui, csrf, request):
+        return _page(request, "error.html", ui, 403, title="Forbidden", detail="Missing or wrong CSRF token.")
+    response = RedirectResponse("/ui/signin", status_code=303)
+    sessions.clear_cookie(response)
+    return response
+
+
+def _local(path: str) -> str:
+    # Only this dashboard's own pages: no open redirect to another site after sign-in.
+    return path if path.startswith("/ui/") and not path.startswith("/ui//") and "\\" not in path else "/ui/evaluations"
+
+
+# ------------------------------------------------------------------ evaluations
+
+
+@router.get("/evaluations", response_class=HTMLResponse)
+def evaluations_page(
+    request: Request,
+    policy: Annotated[str, Query(max_length=64)] = "",
+    status: Annotated[str, Query(max_length=16)] = "",
+) -> Response:
+    services = _services(request)
+    ui = sessions.read_session(services.db, request)
+    if ui is None:
+        return _signin(request)
+    wanted = JobStatus(status) if status in FILTER_STATUSES else None
+    policy_id = policy.strip() or None
+    jobs = [] if policy_id is not None and not well_formed(policy_id) else services.store.list(
+        ui.owner, status=wanted, policy_id=policy_id, limit=200, with_result=False)
+    passed = gate_passed(services.db, ui.owner, jobs)
+    items = [EvaluationSummary.of(j, passed.get(j.id)) for j in jobs]
+    policies = owned_rows(services.db, PolicyRow, ui.owner)(None, 200)
+    live = any(not i.status.terminal for i in items)
+    return _page(request, "evaluations.html", ui, items=items, policies=policies, policy=policy_id or "",
+                 status=status, statuses=FILTER_STATUSES, live=live)
+
+
+@router.get("/evaluations/{evaluation_id}", response_class=HTMLResponse)
+def evaluation_page(request: Request, evaluation_id: str, attacked: int = -1) -> Response:
+    services = _services(request)
+    ui = sessions.read_session(services.db, request)
+    if ui is None:
+        return _signin(request)
+    job = _owned_job(services, ui, evaluation_id)
+    if job is None:
+        return _not_found(request, ui, f"evaluation {evaluation_id!r}")
+    evaluation = EvaluationPublic.of(job)
+    charts, conditions = None, []
+    if evaluation.result is not None:
+        conditions = evaluation.result.conditions
+        pick = attacked if 0 <= attacked < len(conditions) else len(conditions) - 1
+        charts = evaluation_charts(evaluation.result, job.payload.scenario, pick)
+        attacked = pick
+    return _page(request, "evaluation.html", ui, job=evaluation, charts=charts, conditions=conditions,
+                 attacked=attacked, label=condition_label, live=not job.status.terminal)
+
+
+@router.get("/evaluations/{evaluation_id}/report.json")
+def report_download(request: Request, evaluation_id: str) -> Response:
+    return _download(request, evaluation_id, "report")
+
+
+@router.get("/evaluations/{evaluation_id}/junit.xml")
+def junit_download(request: Request, evaluation_id: str) -> Response:
+    return _download(request, evaluation_id, "junit")
+
+
+def _download(request: Request, evaluation_id: str, kind: str) -> Response:
+    services = _services(request)
+    ui = sessions.read_session(services.db, request)
+    if ui is None:
+        return _signin(request)
+    job = _owned_job(services, ui, evaluation_id)
+    if job is None or job.result is None or (kind == "junit" and job.result.get("gate") is None):
+        return _not_found(request, ui, f"{kind} for {evaluation_id!r}")
+    if kind == "junit":
+        body, media, name = junit_xml(job.result), "application/xml", f"{job.id}-junit.xml"
+    else:
+        body, media, name = (json.dumps(job.result, indent=2) + "\n").encode(), "application/json", f"{job.id}-report.json"
+    return Response(body, media_type=media, headers={"Content-Disposition": f'attachment; filename="{name}"'})
+
+
+@router.post("/evaluations/{evaluation_id}/cancel")
+def cancel(request: Request, evaluation_id: str, csrf: Annotated[str, Form()] = "") -> Response:
+    services = _services(request)
+    ui = sessions.read_session(services.db, request)
+    if ui is None:
+        return _signin(request)
+    if not sessions.csrf_ok(ui, csrf, request):
+        return _page(request, "error.html", ui, 403, title="Forbidden", detail="Missing or wrong CSRF token.")
+    if _owned_job(services, ui, evaluation_id) is None:
+        return _not_found(request, ui, f"evaluation {evaluation_id!r}")
+    services.store.request_cancel(ui.owner, evaluation_id)
+    return RedirectResponse(f"/ui/evaluations/{evaluation_id}", status_code=303)
+
+
+@router.get("/compare", response_class=HTMLResponse)
+def compare_page(request: Request, a: Annotated[str, Query(max_length=64)] = "", b: Annotated[str, Query(max_length=64)] = "") -> Response:
+    services = _services(request)
+    ui = sessions.read_session(services.db, request)
+    if ui is None:
+        return _signin(request)
+    jobs = [_owned_job(services, ui, x) for x in (a, b)]
+    if any(j is None for j in jobs):
+        return _not_found(request, ui, "pair of evaluations with these ids")
+    shown = [EvaluationPublic.of(j) for j in jobs if j is not None]
+    reports: list[tuple[str, Report]] = [(f"{e.id[-6:]} ({e.policy[-6:]})", e.result) for e in shown if e.result is not None]
+    if len(reports) < 2:
+        return _page(request, "error.html", ui, 409, title="Not ready", detail="Both evaluations must have succeeded to be compared.")
+    return _page(request, "compare.html", ui, jobs=shown, names=[n for n, _ in reports], charts=compare_charts(reports),
+                 rows=paired_conditions(reports[0][1], reports[1][1]))
+
+
+# ------------------------------------------------------------------ upload and start
+
+
+@router.get("/new", response_class=HTMLResponse)
+def new_page(request: Request, uploaded: str = "") -> Response:
+    services = _services(request)
+    ui = sessions.read_session(services.db, request)
+    if ui is None:
+        return _signin(request)
+    return _new(request, services, ui, uploaded=uploaded)
+
+
+def _new(request: Request, services: Services, ui: UiSession, code: int = 200, **context: Any) -> HTMLResponse:
+    context.setdefault("form", {})
+    return _page(
+        request, "new.html", ui, code,
+        policies=owned_rows(services.db, PolicyRow, ui.owner)(None, 200),
+        scenarios=[PRESET_PREFIX + n for n in PRESETS] + [r.id for r in owned_rows(services.db, ScenarioRow, ui.owner)(None, 200)],
+        attacks=sorted(a for a in ATTACKS if a != "none"), idempotency_key=secrets.token_urlsafe(16), **context,
+    )
+
+
+@router.post("/policies", response_class=HTMLResponse)
+async def upload(request: Request) -> Response:
+    services = _services(request)
+    ui = await run_in_threadpool(sessions.read_session, services.db, request)
+    if ui is None:
+        return _signin(request)
+    limit = services.settings.max_upload_bytes
+    async with request.form(max_files=1, max_fields=4) as form:
+        if not sessions.csrf_ok(ui, str(form.get("csrf", "")), request):
+            return _page(request, "error.html", ui, 403, title="Forbidden", detail="Missing or wrong CSRF token.")
+        file = form.get("file")
+        if not isinstance(file, UploadFile):
+            return await run_in_threadpool(_new, request, services, ui, 422, upload_error="Choose a .safetensors file.")
+        data, filename = await file.read(limit + 1), file.filename
+    if len(data) > limit:
+        return await run_in_threadpool(_new, request, services, ui, 413, upload_error=f"Over the limit of {limit} bytes.")
+    try:
+        row = await run_in_threadpool(accept_upload, services, ui.owner, data, filename)
+    except Problem as exc:
+        return await run_in_threadpool(_new, request, services, ui, exc.status, upload_error=exc.detail)
+    return RedirectResponse(f"/ui/new?uploaded={row.id}", status_code=303)
+
+
+@router.post("/evaluations", response_class=HTMLResponse)
+async def start(request: Request) -> Response:
+    services = _services(request)
+    ui = await run_in_threadpool(sessions.read_session, services.db, request)
+    if ui is None:
+        return _signin(request)
+    form = await request.form(max_files=0, max_fields=32)
+    if not sessions.csrf_ok(ui, str(form.get("csrf", "")), request):
+        return _page(request, "error.html", ui, 403, title="Forbidden", detail="Missing or wrong CSRF token.")
+    fields = {k: str(v) for k, v in form.items() if k != "attacks"}
+    fields["attacks"] = [str(a) for a in form.getlist("attacks")]
+    try:
+        body = EvaluationCreate.model_validate(_request_body(fields))
+        job = await run_in_threadpool(create_evaluation, body, ui.owner, services, Response(), fields.get("idempotency_key") or None)
+    except ValidationError as exc:
+        errors = [f"{e.field}: {e.msg}" for e in pydantic_errors(exc, ["body"])]
+        return await run_in_threadpool(_new, request, services, ui, 422, form=fields, start_error="Invalid request.", field_errors=errors)
+    except (ValueError, Problem) as exc:
+        detail = exc.detail if isinstance(exc, Problem) else str(exc)
+        errors = [f"{e.field}: {e.msg}" for e in (exc.errors or [])] if isinstance(exc, Problem) else []
+        status = exc.status if isinstance(exc, Problem) else 422
+        return await run_in_threadpool(_new, request, services, ui, status, form=fields, start_error=detail, field_errors=errors)
+    return RedirectResponse(f"/ui/evaluations/{job.id}", status_code=303)
+
+
+def _request_body(fields: dict[str, Any]) -> dict[str, Any]:
+    """The form as the JSON body the API takes (ValueError for a number that is not one)."""
+    body: dict[str, Any] = {
+        "scenario": fields.get("scenario", ""), "policy": fields.get("policy", ""), "attacks": fields["attacks"],
+        "epsilons": [float(e) for e in fields.get("epsilons", "").replace(",", " ").split()],
+        "episodes": int(fields.get("episodes") or 100), "seed": int(fields.get("seed") or 0),
+    }
+    if fields.get("gate") == "on":
+        gate: dict[str, Any] = {"use_ci_bound": fields.get("use_ci_bound") == "on"}
+        for name in ("max_degradation", "min_completion_rate", "max_ect"):
+            text = fields.get(name, "").strip()
+            gate[name] = float(text) if text else None  # blank: that check is off
+        body["gate"] = gate
+    return body
+
+
+def install(app: Any) -> None:
+    """Mount the dashboard and its static files (a stylesheet; no script, no CDN)."""
+    from fastapi.staticfiles import StaticFiles
+
+    app.include_router(router)
+    app.mount("/ui/static", StaticFiles(directory=HERE / "static"), name="ui-static")

@@ -1,0 +1,81 @@
+"""What the dashboard's pages show of an evaluation, built from its SPEC §7 report: the
+paper's figures (ECT and completion against ε per attack, trajectories over the map as in
+Figs. 3-4, per-target completion times as in Fig. 5) as server-side SVG."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Sequence
+from typing import Any
+
+from markupsafe import Markup
+
+from harvest_core.report import Condition, Report
+from service.ui.charts import Series, bar_chart, color, line_chart, trajectory_map
+
+
+def by_attack(report: Report) -> dict[str, list[Condition]]:
+    """Attacked conditions per attack, by ε, each curve starting at the nominal (ε = 0)."""
+    nominal = report.conditions[0]
+    curves: dict[str, list[Condition]] = defaultdict(list)
+    for c in report.conditions[1:]:
+        curves[c.attack].append(c)
+    return {a: [nominal, *sorted(cs, key=lambda c: c.epsilon)] for a, cs in curves.items()} or {"none": [nominal]}
+
+
+def _ect_series(label: str, hue: str, conditions: Sequence[Condition], dashed: bool = False) -> Series:
+    return Series(label, hue, [(c.epsilon, c.ect.mean) for c in conditions],
+                  band=[(c.epsilon, c.ect.ci95[0], c.ect.ci95[1]) for c in conditions], dashed=dashed)
+
+
+def _completion_series(label: str, hue: str, conditions: Sequence[Condition], dashed: bool = False) -> Series:
+    return Series(label, hue, [(c.epsilon, c.completion_rate) for c in conditions], dashed=dashed)
+
+
+def condition_label(c: Condition) -> str:
+    return "nominal" if c.attack == "none" else f"{c.attack} ε={c.epsilon:g}"
+
+
+def evaluation_charts(report: Report, scenario: dict[str, Any], attacked: int) -> dict[str, Markup]:
+    """The evaluation page's four figures; `attacked` picks the condition whose sample path
+    is drawn against the nominal one (an index into report.conditions, 0 = nominal only)."""
+    curves = by_attack(report)
+    ect = [_ect_series(a, color(i), cs) for i, (a, cs) in enumerate(curves.items())]
+    done = [_completion_series(a, color(i), cs) for i, (a, cs) in enumerate(curves.items())]
+    nominal = report.conditions[0]
+    paths = [("nominal", False, nominal.sample_trajectory.positions)]
+    if 0 < attacked < len(report.conditions):
+        c = report.conditions[attacked]
+        paths.append((condition_label(c), True, c.sample_trajectory.positions))
+    # Fig. 5: nominal and, per attack, its largest ε (a bar per condition would be unreadable).
+    shown = [nominal] + [cs[-1] for a, cs in curves.items() if a != "none"]
+    groups = [(condition_label(c), color(i), c.target_completion_time_mean) for i, c in enumerate(shown)]
+    names = [f"T{i + 1}" for i in range(len(nominal.target_completion_time_mean))]
+    return {
+        "ect": line_chart(ect, title="mean ECT with its 95% interval against ε", x_label="ε (L∞ budget)", y_label="ECT (mean, 95% CI)"),
+        "completion": line_chart(done, title="completion rate against ε", x_label="ε (L∞ budget)", y_label="completion rate", y_range=(0.0, 1.05)),
+        "map": trajectory_map(scenario, paths, title="sample trajectories over the scenario map"),
+        "targets": bar_chart(names, groups, title="mean completion time per target", y_label="completion time"),
+    }
+
+
+def compare_charts(reports: Sequence[tuple[str, Report]]) -> dict[str, Markup]:
+    """Both evaluations on one chart: a colour per evaluation, a dash pattern per attack."""
+    ect: list[Series] = []
+    done: list[Series] = []
+    for i, (name, report) in enumerate(reports):
+        for j, (attack, cs) in enumerate(by_attack(report).items()):
+            ect.append(_ect_series(f"{name} · {attack}", color(i), cs, dashed=j % 2 == 1))
+            done.append(_completion_series(f"{name} · {attack}", color(i), cs, dashed=j % 2 == 1))
+    return {
+        "ect": line_chart(ect, title="mean ECT against ε, both evaluations", x_label="ε (L∞ budget)", y_label="ECT (mean, 95% CI)"),
+        "completion": line_chart(done, title="completion rate against ε, both evaluations", x_label="ε (L∞ budget)", y_label="completion rate", y_range=(0.0, 1.05)),
+    }
+
+
+def paired_conditions(a: Report, b: Report) -> list[tuple[str, Condition | None, Condition | None]]:
+    """Rows of the compare table: every (attack, ε) of either report, side by side."""
+    index_a = {(c.attack, c.epsilon): c for c in a.conditions}
+    index_b = {(c.attack, c.epsilon): c for c in b.conditions}
+    keys = list(dict.fromkeys([*index_a, *index_b]))
+    return [("nominal" if k[0] == "none" else f"{k[0]} ε={k[1]:g}", index_a.get(k), index_b.get(k)) for k in keys]

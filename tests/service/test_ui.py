@@ -1,0 +1,102 @@
+"""The dashboard without a browser: sign-in and its cookie, CSRF, per-owner isolation, and
+every page rendering its charts from a real report (jobs run in process)."""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterator
+
+import pytest
+from api_helpers import TestClient
+
+from service.auth import create_key, revoke_key
+from service.config import Settings
+from service.main import create_app
+from workers.config import WorkerSettings
+from workers.db import Database
+from workers.store import JobStore
+from workers.worker import Worker
+
+
+@pytest.fixture
+def app_stack(settings: Settings) -> Iterator[tuple[TestClient, Database, Worker]]:
+    with TestClient(create_app(settings), base_url="http://testserver") as client:
+        db = Database(settings.database_url)
+        ws = WorkerSettings(database_url=settings.database_url, data_dir=settings.data_dir, lease_seconds=5, poll_seconds=0.05)
+        yield client, db, Worker(JobStore(db), ws)
+        db.dispose()
+
+
+def _csrf(html: str) -> str:
+    return re.search(r'name="csrf" value="([^"]+)"', html).group(1)  # type: ignore[union-attr]
+
+
+def _sign_in(client: TestClient, token: str) -> None:
+    response = client.post("/ui/signin", data={"api_key": token, "next": "/ui/new"}, follow_redirects=False)
+    assert response.status_code == 303 and response.headers["location"] == "/ui/new"
+    cookie = response.headers["set-cookie"].lower()
+    assert "httponly" in cookie and "samesite=strict" in cookie and "path=/ui" in cookie
+    assert token.lower() not in cookie  # the token never goes to the browser
+
+
+def _start(client: TestClient, worker: Worker, policy_bytes: bytes, gate_max_ect: str) -> str:
+    page = client.get("/ui/new").text
+    uploaded = client.post("/ui/policies", data={"csrf": _csrf(page)}, files={"file": ("plain.safetensors", policy_bytes)}, follow_redirects=False)
+    assert uploaded.status_code == 303, uploaded.text
+    page = client.get(uploaded.headers["location"]).text
+    policy = re.search(r'Uploaded policy <code>(po_\w+)</code>', page).group(1)  # type: ignore[union-attr]
+    form = {"csrf": _csrf(page), "policy": policy, "scenario": "preset:paper-4-targets", "attacks": ["uniform"],
+            "epsilons": "0.025 0.05", "episodes": "2", "seed": "1", "gate": "on", "max_degradation": "10",
+            "min_completion_rate": "0", "max_ect": gate_max_ect, "use_ci_bound": "on", "idempotency_key": f"k-{gate_max_ect}"}
+    started = client.post("/ui/evaluations", data=form, follow_redirects=False)
+    assert started.status_code == 303, started.text
+    assert worker.run_once()
+    return started.headers["location"].rsplit("/", 1)[1]
+
+
+def test_dashboard_end_to_end(app_stack: tuple[TestClient, Database, Worker], policy_bytes: bytes) -> None:
+    client, db, worker = app_stack
+    assert client.get("/ui/evaluations", follow_redirects=False).headers["location"].startswith("/ui/signin")
+    assert client.post("/ui/signin", data={"api_key": "hvst_wrong"}).status_code == 401
+    alice = create_key(db, "alice")[1]
+    _sign_in(client, alice)
+    passed, failed = _start(client, worker, policy_bytes, "1000"), _start(client, worker, policy_bytes, "0.001")
+
+    listing = client.get("/ui/evaluations").text
+    assert listing.count("verdict-passed") == 1 and listing.count("verdict-failed") == 1 and passed in listing
+    page = client.get(f"/ui/evaluations/{failed}").text
+    for section in ("chart-ect", "chart-completion", "chart-map", "chart-targets", "gate-checks"):
+        assert f'id="{section}"' in page
+    assert page.count('class="band"') == 1 and page.count('class="range"') == 4 and page.count('class="bar"') == 8
+    assert page.count('class="path"') == 6  # 3 agents, nominal and attacked
+    assert client.get(f"/ui/evaluations/{failed}/junit.xml").content.startswith(b"<?xml")
+    assert client.get(f"/ui/evaluations/{failed}/report.json").json()["gate"]["passed"] is False
+    compare = client.get(f"/ui/compare?a={passed}&b={failed}").text
+    assert 'id="chart-ect"' in compare and compare.count('class="band"') == 2
+
+    # A bad form is shown again with the API's field errors; nothing is queued.
+    page = client.get("/ui/new").text
+    bad = client.post("/ui/evaluations", data={"csrf": _csrf(page), "policy": "po_nope", "scenario": "preset:paper-4-targets", "episodes": "0"})
+    assert bad.status_code == 422 and "body.episodes" in bad.text
+
+    # CSRF: a POST without the token, or from another origin, is refused.
+    assert client.post(f"/ui/evaluations/{passed}/cancel", data={}).status_code == 403
+    assert client.post(f"/ui/evaluations/{passed}/cancel", data={"csrf": _csrf(page)}, headers={"Origin": "http://evil.example"}).status_code == 403
+
+    # Isolation: another key sees none of it; a revoked key's session ends at once.
+    bob = create_key(db, "bob")
+    client.cookies.clear()
+    _sign_in(client, bob[1])
+    assert passed not in client.get("/ui/evaluations").text
+    for path in (f"/ui/evaluations/{passed}", f"/ui/evaluations/{passed}/report.json", f"/ui/compare?a={passed}&b={failed}"):
+        assert client.get(path).status_code == 404, path
+    revoke_key(db, bob[0].id)
+    assert client.get("/ui/evaluations", follow_redirects=False).status_code == 303
+
+
+def test_sign_in_redirects_only_to_the_dashboard(app_stack: tuple[TestClient, Database, Worker]) -> None:
+    client, db, _ = app_stack
+    token = create_key(db, "alice")[1]
+    for target in ("https://evil.example/", "//evil.example", "/ui//evil.example", "/v1/policies"):
+        response = client.post("/ui/signin", data={"api_key": token, "next": target}, follow_redirects=False)
+        assert response.headers["location"] == "/ui/evaluations", target
