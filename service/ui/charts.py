@@ -48,6 +48,15 @@ def _fmt(value: float) -> str:
     return f"{value:.4g}"
 
 
+def _tick_labels(ticks: Sequence[float]) -> list[str]:
+    """As many decimals as the step needs: ticks 31.50, 31.52 must not all read 31.5."""
+    if len(ticks) < 2:
+        return [_fmt(t) for t in ticks]
+    step = abs(ticks[1] - ticks[0])
+    decimals = max(0, -math.floor(math.log10(step))) if step > 0 else 0
+    return [f"{t:.{decimals}f}" for t in ticks]
+
+
 class _Frame:
     """Maps data coordinates onto a plot area with margins for the axes."""
 
@@ -66,16 +75,16 @@ class _Frame:
     def axes(self, x_label: str, y_label: str, x_ticks: Sequence[float], y_ticks: Sequence[float]) -> list[str]:
         out = [f'<rect x="{self.left}" y="{self.top}" width="{self.width - self.left - self.right}" '
                f'height="{self.height - self.top - self.bottom}" fill="#fff" stroke="#999"/>']
-        for t in x_ticks:
+        for t, text in zip(x_ticks, _tick_labels(x_ticks), strict=True):
             if self.x0 - 1e-12 <= t <= self.x1 + 1e-12:
                 x = self.px(t)
                 out.append(f'<line x1="{x:.1f}" y1="{self.height - self.bottom}" x2="{x:.1f}" y2="{self.height - self.bottom + 4}" stroke="#666"/>')
-                out.append(f'<text x="{x:.1f}" y="{self.height - self.bottom + 16}" text-anchor="middle">{_fmt(t)}</text>')
-        for t in y_ticks:
+                out.append(f'<text x="{x:.1f}" y="{self.height - self.bottom + 16}" text-anchor="middle">{text}</text>')
+        for t, text in zip(y_ticks, _tick_labels(y_ticks), strict=True):
             if self.y0 - 1e-12 <= t <= self.y1 + 1e-12:
                 y = self.py(t)
                 out.append(f'<line x1="{self.left}" y1="{y:.1f}" x2="{self.width - self.right}" y2="{y:.1f}" stroke="#eee"/>')
-                out.append(f'<text x="{self.left - 6}" y="{y + 4:.1f}" text-anchor="end">{_fmt(t)}</text>')
+                out.append(f'<text x="{self.left - 6}" y="{y + 4:.1f}" text-anchor="end">{text}</text>')
         out.append(f'<text x="{(self.left + self.width - self.right) / 2:.1f}" y="{self.height - 8}" text-anchor="middle">{escape(x_label)}</text>')
         out.append(f'<text transform="translate(14 {(self.top + self.height - self.bottom) / 2:.1f}) rotate(-90)" text-anchor="middle">{escape(y_label)}</text>')
         return out
@@ -165,7 +174,7 @@ def trajectory_map(scenario: dict, paths: Sequence[tuple[str, bool, list[list[li
     body.append(f'<clipPath id="{clip}"><rect x="{frame.left}" y="{frame.top}" width="{size - frame.left - frame.right}" height="{size - frame.top - frame.bottom}"/></clipPath><g clip-path="url(#{clip})">')
     for i, (t, r) in enumerate(zip(targets, radii, strict=True)):
         cx, cy = frame.px(t["position"][0]), frame.py(t["position"][1])
-        body.append(f'<circle class="range" cx="{cx:.1f}" cy="{cy:.1f}" r="{r * scale:.1f}" fill="#f5c518" fill-opacity="0.15" stroke="#c9a100" stroke-dasharray="3 3">'
+        body.append(f'<circle class="range" cx="{cx:.1f}" cy="{cy:.1f}" r="{r * scale:.1f}" fill="#f5c518" fill-opacity="0.08" stroke="#c9a100" stroke-dasharray="3 3">'
                     f'<title>target {i + 1}: rate ≥ {MIN_RATE} within {r:.3g}</title></circle>')
     for label, dashed, steps in paths:
         for j in range(len(agents)):
