@@ -194,7 +194,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     supervisor = Supervisor(args.workers, grace_seconds=WorkerSettings().grace_seconds)
     host = f"[{args.host}]" if ":" in args.host else args.host
     print(
-        f"harvest: API on http://{host}:{args.port} (OpenAPI at /docs), {args.workers} worker(s), "
+        f"harvest: API on http://{host}:{args.port} (OpenAPI at /docs, dashboard at /ui), {args.workers} worker(s), "
         f"database {redact_url(settings.database_url)}\n"
         f"harvest: create a token with `harvest apikey create --name NAME`, then send "
         f"`Authorization: Bearer TOKEN`; stop with Ctrl-C",
