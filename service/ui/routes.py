@@ -79,8 +79,7 @@ def signin_page(request: Request, next: str = "/ui/evaluations") -> Response:
 @router.post("/signin", response_class=HTMLResponse)
 def signin(request: Request, api_key: Annotated[str, Form(max_length=200)] = "", next: Annotated[str, Form(max_length=300)] = "/ui/evaluations") -> Response:
     services = _services(request)
-    origin = request.headers.get("origin")
-    if origin is not None and origin != sessions.same_origin(request):
+    if not sessions.same_origin(request):
         return _page(request, "signin.html", None, 403, next=_local(next), error="Sign-in from another site refused.")
     owner = authenticate(services.db, api_key.strip())
     if owner is None:
@@ -264,7 +263,8 @@ async def start(request: Request) -> Response:
     fields["attacks"] = [str(a) for a in form.getlist("attacks")]
     try:
         body = EvaluationCreate.model_validate(_request_body(fields))
-        job = await run_in_threadpool(create_evaluation, body, ui.owner, services, Response(), fields.get("idempotency_key") or None)
+        key = fields.get("idempotency_key", "")[:255] or None  # the API's header limit
+        job = await run_in_threadpool(create_evaluation, body, ui.owner, services, Response(), key)
     except ValidationError as exc:
         errors = [f"{e.field}: {e.msg}" for e in pydantic_errors(exc, ["body"])]
         return await run_in_threadpool(_new, request, services, ui, 422, form=fields, start_error="Invalid request.", field_errors=errors)

@@ -16,6 +16,7 @@ import hashlib
 import hmac
 import time
 from dataclasses import dataclass
+from urllib.parse import urlsplit
 
 from fastapi import Request, Response
 from sqlalchemy import select
@@ -69,14 +70,17 @@ def read_session(db: Database, request: Request) -> UiSession | None:
 def csrf_ok(ui: UiSession, token: str | None, request: Request) -> bool:
     """A POST is the dashboard's own: its form's CSRF token matches, and a browser that says
     where the request comes from (Origin) says this server."""
+    return same_origin(request) and token is not None and hmac.compare_digest(token, ui.csrf)
+
+
+def same_origin(request: Request) -> bool:
+    """No Origin header (an old browser, a script), or one naming the host this request was
+    sent to. The host, not the scheme: behind a TLS-terminating proxy the app sees http while
+    the browser says https."""
     origin = request.headers.get("origin")
-    if origin is not None and origin != same_origin(request):
-        return False
-    return token is not None and hmac.compare_digest(token, ui.csrf)
-
-
-def same_origin(request: Request) -> str:
-    return f"{request.url.scheme}://{request.headers.get('host', request.url.netloc)}"
+    if origin is None:
+        return True
+    return urlsplit(origin).netloc.lower() == request.headers.get("host", request.url.netloc).lower()
 
 
 def set_cookie(response: Response, request: Request, value: str) -> None:

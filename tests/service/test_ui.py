@@ -59,6 +59,8 @@ def test_dashboard_end_to_end(app_stack: tuple[TestClient, Database, Worker], po
     assert client.get("/ui/evaluations", follow_redirects=False).headers["location"].startswith("/ui/signin")
     assert client.post("/ui/signin", data={"api_key": "hvst_wrong"}).status_code == 401
     alice = create_key(db, "alice")[1]
+    # Login CSRF: another site cannot sign this browser in with the attacker's key.
+    assert client.post("/ui/signin", data={"api_key": alice}, headers={"Origin": "https://evil.example"}).status_code == 403
     _sign_in(client, alice)
     passed, failed = _start(client, worker, policy_bytes, "1000"), _start(client, worker, policy_bytes, "0.001")
 
