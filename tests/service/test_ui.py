@@ -67,6 +67,9 @@ def test_dashboard_end_to_end(app_stack: tuple[TestClient, Database, Worker], po
     listing = client.get("/ui/evaluations").text
     assert listing.count("verdict-passed") == 1 and listing.count("verdict-failed") == 1 and passed in listing
     page = client.get(f"/ui/evaluations/{failed}").text
+    policy = re.search(r"<dd><code>(po_\w+)</code>", page).group(1)  # type: ignore[union-attr]
+    filtered = client.get(f"/ui/evaluations?policy={policy}").text  # each run uploaded its own row
+    assert failed in filtered and passed not in filtered
     for section in ("chart-ect", "chart-completion", "chart-map", "chart-targets", "gate-checks"):
         assert f'id="{section}"' in page
     assert page.count('class="band"') == 1 and page.count('class="range"') == 4 and page.count('class="bar"') == 8
