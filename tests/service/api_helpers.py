@@ -15,6 +15,8 @@ WORKER_TESTS = Path(__file__).resolve().parents[1] / "workers"
 if str(WORKER_TESTS) not in sys.path:
     sys.path.insert(0, str(WORKER_TESTS))
 
+from fake_jobs import report_like  # noqa: E402 - needs WORKER_TESTS on sys.path
+
 with warnings.catch_warnings():
     # Starlette suggests httpx2 for its test client; httpx works and is what the venv has.
     warnings.simplefilter("ignore")
@@ -48,17 +50,5 @@ def assert_problem(response: Any, status: int) -> dict[str, Any]:
     return body
 
 
-# A valid SPEC §7 report (one nominal condition, no gate), for tests that finish a job by hand:
-# the API types `result` as the Report model.
-_ECT = {"mean": 10.0, "std": 0.0, "min": 10.0, "max": 10.0, "p50": 10.0, "p95": 10.0, "ci95": [10.0, 10.0]}
-MINIMAL_REPORT: dict[str, Any] = {
-    "scenario_sha256": "0" * 64, "policy_sha256": "1" * 64, "seed": 0, "episodes": 1, "version": "test",
-    "termination": "data", "ci_method": "test",
-    "conditions": [{
-        "attack": "none", "epsilon": 0.0, "episodes": 1, "ect": _ECT, "completion_rate": 1.0, "steps_mean": 10.0,
-        "hover_time_mean": 1.0, "travel_time_mean": 9.0, "target_completion_time_mean": [5.0], "degradation": 0.0,
-        "action_shift_mean": 0.0, "attack_settings": {}, "diagnostics": {},
-        "sample_trajectory": {"positions": [[[0.0, 0.0]]], "collected": [[0.0]]},
-    }],
-    "gate": None,
-}
+# A valid SPEC §7 report, for tests that finish a job by hand (the API types `result`).
+MINIMAL_REPORT: dict[str, Any] = report_like("test")
