@@ -15,12 +15,14 @@ WORKER_TESTS = Path(__file__).resolve().parents[1] / "workers"
 if str(WORKER_TESTS) not in sys.path:
     sys.path.insert(0, str(WORKER_TESTS))
 
+from fake_jobs import report_like  # noqa: E402 - needs WORKER_TESTS on sys.path
+
 with warnings.catch_warnings():
     # Starlette suggests httpx2 for its test client; httpx works and is what the venv has.
     warnings.simplefilter("ignore")
     from fastapi.testclient import TestClient
 
-__all__ = ["TestClient", "assert_problem", "bearer", "make_settings", "scenario_json", "upload"]
+__all__ = ["MINIMAL_REPORT", "TestClient", "assert_problem", "bearer", "make_settings", "scenario_json", "upload"]
 
 
 def make_settings(tmp_path: Path, **changes: Any) -> Settings:
@@ -46,3 +48,7 @@ def assert_problem(response: Any, status: int) -> dict[str, Any]:
     body = response.json()
     assert body["status"] == status and body["title"] and body["detail"]
     return body
+
+
+# A valid SPEC §7 report, for tests that finish a job by hand (the API types `result`).
+MINIMAL_REPORT: dict[str, Any] = report_like("test")
