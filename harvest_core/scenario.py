@@ -14,9 +14,20 @@ from harvest_core.errors import ScenarioError
 
 Point = tuple[float, float]
 # strict: JSON numbers only (ints are still taken as floats); true or "0.5" are errors.
-PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False, strict=True)]
-NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False, strict=True)]
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False, strict=True)]
+# Magnitudes are bounded so that every number is valid for the whole pipeline, not just finite:
+# a length above float32's range overflows a float32 policy's clamp to rho_max, and a rate
+# parameter near 5e-324 or a distance near 1e308 makes a rate underflow to 0 (an infinite
+# hover time). Within these bounds the ECT stays finite in float64 for any max_steps allowed
+# (tests/core/test_core_scenario_bounds.py evaluates the corners).
+MAX_LENGTH = 1e6  # coordinates, bounds, height, rho_max, arrive_tol
+MIN_LENGTH = 1e-6  # height and rho_max
+MAX_DATA = 1e12
+RATE_RANGE = (1e-9, 1e12)  # bandwidth and k
+MAX_STEPS = 1_000_000
+Length = Annotated[float, Field(ge=MIN_LENGTH, le=MAX_LENGTH, allow_inf_nan=False, strict=True)]
+NonNegLength = Annotated[float, Field(ge=0, le=MAX_LENGTH, allow_inf_nan=False, strict=True)]
+RateParameter = Annotated[float, Field(ge=RATE_RANGE[0], le=RATE_RANGE[1], allow_inf_nan=False, strict=True)]
+FiniteFloat = Annotated[float, Field(ge=-MAX_LENGTH, le=MAX_LENGTH, allow_inf_nan=False, strict=True)]
 FinitePoint = tuple[FiniteFloat, FiniteFloat]
 
 
@@ -28,9 +39,9 @@ class Target(_Strict):
     """A sensor node: where it is, how much data it holds, and its channel."""
 
     position: FinitePoint
-    data: NonNegFloat = Field(description="D_i, data to harvest")
-    bandwidth: PositiveFloat = Field(description="B_i of the Shannon-Hartley rate")
-    k: PositiveFloat = Field(description="K_i, the Friis constant")
+    data: float = Field(ge=0, le=MAX_DATA, allow_inf_nan=False, strict=True, description="D_i, data to harvest")
+    bandwidth: RateParameter = Field(description="B_i of the Shannon-Hartley rate")
+    k: RateParameter = Field(description="K_i, the Friis constant")
 
 
 class Agent(_Strict):
@@ -46,10 +57,10 @@ class Scenario(_Strict):
     name: str = Field(default="unnamed", max_length=200)
     targets: list[Target] = Field(min_length=1)
     agents: list[Agent] = Field(min_length=1)
-    height: PositiveFloat
-    rho_max: PositiveFloat
-    max_steps: int = Field(ge=1, strict=True)
-    arrive_tol: NonNegFloat
+    height: Length
+    rho_max: Length
+    max_steps: int = Field(ge=1, le=MAX_STEPS, strict=True)
+    arrive_tol: NonNegLength
     bounds: tuple[tuple[FiniteFloat, FiniteFloat], tuple[FiniteFloat, FiniteFloat]] | None = None
 
     @field_validator("max_steps", mode="before")
