@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import secrets
+import threading
 import time
 from dataclasses import dataclass
 from enum import StrEnum
@@ -75,10 +76,23 @@ class Claim:
     lease_token: str
 
 
+_last_micros = 0
+_id_lock = threading.Lock()
+
+
 def sortable_id(prefix: str) -> str:
-    """prefix + 12 hex digits of milliseconds + 12 random hex digits: ids sort by creation time,
-    so lists page by id, and no two API processes collide."""
-    return f"{prefix}{time.time_ns() // 1_000_000:012x}{secrets.token_hex(6)}"
+    """prefix + 14 hex digits of microseconds + 10 random hex digits.
+
+    Ids sort by creation, so lists page by id and claims (oldest id first) are first-in,
+    first-out. Within a process they strictly increase: the clock part is at least one more
+    than the last id's, so two ids made in the same tick (or after the clock stepped back)
+    still sort in the order they were made; a random tail keeps processes from colliding.
+    Ids of the earlier format (12 hex digits of milliseconds) sort before every one of these."""
+    global _last_micros
+    with _id_lock:
+        _last_micros = max(time.time_ns() // 1_000, _last_micros + 1)
+        micros = _last_micros
+    return f"{prefix}{micros:014x}{secrets.token_hex(5)}"
 
 
 def new_job_id() -> str:

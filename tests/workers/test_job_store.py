@@ -217,3 +217,21 @@ def test_unsupported_database_urls_are_refused(url: str) -> None:
 
     with pytest.raises(DatabaseConfigError):
         make_engine(url)
+
+
+def test_ids_sort_in_the_order_they_were_made(monkeypatch) -> None:
+    """Issue 12, defect 10: ids made within one millisecond (or one clock tick) used to carry
+    a random tail only, so they did not sort by creation and claims were not FIFO."""
+    from workers import jobs as jobs_module
+
+    monkeypatch.setattr(jobs_module.time, "time_ns", lambda: 1_700_000_000_000_000_000)  # a stopped clock
+    made = [jobs_module.sortable_id("ev_") for _ in range(200)]
+    assert made == sorted(made) and len(set(made)) == 200
+    assert all(len(i) == len("ev_") + 24 for i in made)
+    old_format = "ev_" + f"{1_700_000_000_000:012x}" + "f" * 12  # 12 hex digits of milliseconds
+    assert old_format < min(made)
+
+
+def test_claims_are_first_in_first_out(store: JobStore) -> None:
+    ids = [store.enqueue(owner=OWNER, payload=make_payload(i))[0].id for i in range(30)]
+    assert [store.claim("w", 30).job.id for _ in ids] == ids
