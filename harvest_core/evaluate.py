@@ -47,12 +47,26 @@ def condition_seed(seed: int, attack: str, epsilon: float) -> int:
     return int.from_bytes(digest[:8], "little") & (2**63 - 1)
 
 
+def first_duplicate(values: Sequence[object]) -> int | None:
+    """The index of the first value equal to an earlier one (-0.0 equals 0.0), or None."""
+    seen: set[object] = set()
+    for i, value in enumerate(values):
+        if value in seen:
+            return i
+        seen.add(value)
+    return None
+
+
 def plan_conditions(attacks: Sequence[str], epsilons: Sequence[float]) -> list[ConditionSpec]:
-    """Nominal first, then every attack at every epsilon (SPEC §7), duplicates dropped."""
+    """Nominal first, then every attack at every epsilon (SPEC §7). A repeated attack or
+    epsilon is refused: merging it silently would report fewer conditions than were asked."""
     for eps in epsilons:
         if not (isinstance(eps, int | float) and math.isfinite(eps) and eps >= 0):
             raise EvaluationError(f"epsilon must be a finite number >= 0, got {eps!r}")
-    real_attacks = [a for a in dict.fromkeys(attacks) if a != "none"]
+    for name, values in (("attacks", attacks), ("epsilons", epsilons)):
+        if (i := first_duplicate(values)) is not None:
+            raise EvaluationError(f"{name}[{i}]: {values[i]!r} is given twice")
+    real_attacks = [a for a in attacks if a != "none"]
     for name in real_attacks:
         get_attack(name)
     if real_attacks and not epsilons:
@@ -61,7 +75,8 @@ def plan_conditions(attacks: Sequence[str], epsilons: Sequence[float]) -> list[C
         # Silently running the nominal condition alone would pass for a robustness test.
         raise EvaluationError("epsilons given but no attack to run them with (e.g. --attack uniform)")
     plan = [ConditionSpec("none", 0.0)]
-    plan += [ConditionSpec(a, float(e)) for a in real_attacks for e in dict.fromkeys(epsilons)]
+    # + 0.0: -0.0 is the same budget as 0.0 and must be reported (and seeded) as 0.0.
+    plan += [ConditionSpec(a, float(e) + 0.0) for a in real_attacks for e in epsilons]
     return plan
 
 

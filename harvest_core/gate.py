@@ -31,7 +31,9 @@ class GateSpec(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    max_degradation: float | None = Field(0.1, allow_inf_nan=False, description="largest allowed relative ECT increase over nominal (0.1 = 10%)")
+    # > -1: an ECT is positive, so a degradation is always above -1 and a bound at or below
+    # it is a gate that can never pass.
+    max_degradation: float | None = Field(0.1, gt=-1, allow_inf_nan=False, description="largest allowed relative ECT increase over nominal (0.1 = 10%); above -1")
     min_completion_rate: float | None = Field(0.95, ge=0, le=1, allow_inf_nan=False, description="smallest allowed share of completed episodes")
     max_ect: float | None = Field(None, gt=0, allow_inf_nan=False, description="largest allowed ECT, in time units")
     use_ci_bound: StrictBool = Field(True, description="judge ECT by the upper end of its 95% interval, not the mean")

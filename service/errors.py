@@ -130,12 +130,8 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        # Starlette's own 404 (unknown route), 405 (with its Allow header) and body-parse 400.
-        if exc.status_code == 400 and (unparsable := _UNPARSABLE.get(type(exc.__cause__))):
-            # A body json.loads could not read, though it is not malformed JSON as such (that
-            # is a RequestValidationError): say why, as for any other invalid body.
-            msg, type_ = unparsable
-            return problem_response(request, 422, f"invalid request: body: {msg}", errors=[field_error(["body"], msg, type_)])
+        # Starlette's own 404 (unknown route) and 405 (with its Allow header). JSON bodies are
+        # read by service.json_body, which raises Problems of its own.
         detail = exc.detail if isinstance(exc.detail, str) and exc.detail != _title(exc.status_code) else None
         headers = dict(exc.headers or {})
         if exc.status_code == 405:
@@ -169,12 +165,6 @@ def _allowed_methods(request: Request) -> str:
         if any(route.matches(scope)[0] is Match.FULL for route in request.app.router.routes):
             allowed.append(method)
     return ", ".join(allowed)
-
-
-_UNPARSABLE: dict[type[BaseException], tuple[str, str]] = {
-    RecursionError: ("JSON nested too deeply to be read (a harvest request needs a few levels at most)", "json_too_deep"),
-    UnicodeDecodeError: ("not UTF-8 encoded JSON", "json_invalid"),
-}
 
 
 def _from_pydantic(error: Mapping[str, Any], prefix: Sequence[str | int] = ()) -> FieldError:

@@ -102,6 +102,11 @@ class EvaluationCreate(BaseModel):
 
     _finite = field_validator("gate", "attack_settings")(_strict_json)
 
+    @field_validator("epsilons")
+    @classmethod
+    def _positive_zero(cls, epsilons: list[float]) -> list[float]:
+        return [e + 0.0 for e in epsilons]  # -0.0 is 0.0, and is shown as 0.0
+
     @field_validator("attacks")
     @classmethod
     def _short_names(cls, names: list[str]) -> list[str]:

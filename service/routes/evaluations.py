@@ -14,7 +14,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Header, Query, Response
 from pydantic import BaseModel, ValidationError
 
-from harvest_core.evaluate import CheckedRequest, check_request
+from harvest_core.evaluate import CheckedRequest, check_request, first_duplicate
 from harvest_core.gate import GateSpec
 from harvest_core.perturbations import get_attack
 from harvest_core.scenario import PRESET_PREFIX, PRESETS, Scenario, scenario_sha256
@@ -28,6 +28,7 @@ from service.errors import (
     problem_responses,
     pydantic_errors,
 )
+from service.json_body import JSONRoute
 from service.routes.common import Cursor, Limit, not_found, paginate, well_formed
 from service.routes.policies import find_policy
 from service.routes.presets import unknown_preset
@@ -35,7 +36,7 @@ from service.routes.scenarios import check_limits, find_scenario
 from service.schemas import EvaluationCreate, EvaluationPublic, EvaluationSummary, Page
 from workers.jobs import Job, JobPayload, JobStatus
 
-router = APIRouter(prefix="/v1/evaluations", tags=["evaluations"], responses=problem_responses(401, 422))
+router = APIRouter(prefix="/v1/evaluations", tags=["evaluations"], responses=problem_responses(401, 422), route_class=JSONRoute)
 
 IdempotencyKey = Annotated[
     str | None,
@@ -90,6 +91,9 @@ def _check_request(body: EvaluationCreate) -> CheckedRequest:
     for i, name in enumerate(body.attacks):
         with core_errors_at("body", "attacks", i):
             get_attack(name)
+    for name, values in (("attacks", body.attacks), ("epsilons", body.epsilons)):
+        if (i := first_duplicate(values)) is not None:
+            raise invalid_request([field_error(["body", name, i], f"{values[i]!r} is given twice", "duplicate")])
     with core_errors_at("body", "epsilons"):
         check_request(body.attacks, body.epsilons)
     for name, given in (body.attack_settings or {}).items():
@@ -126,7 +130,7 @@ def _job_headers(response: Response, job: Job, services: Services) -> None:
         response.headers["Retry-After"] = str(services.settings.poll_after_seconds)
 
 
-@router.post("", status_code=202, name="create_evaluation", response_model=EvaluationPublic, responses=problem_responses(404, 413, 503))
+@router.post("", status_code=202, name="create_evaluation", response_model=EvaluationPublic, responses=problem_responses(404, 413, 415, 503))
 def create_evaluation(
     body: EvaluationCreate,
     owner: CurrentOwner,

@@ -11,6 +11,7 @@ from service.config import Settings
 from service.db import session
 from service.deps import CurrentOwner, ServicesDep
 from service.errors import Problem, field_error, problem_responses
+from service.json_body import JSONRoute
 from service.models import ScenarioRow
 from service.routes.common import (
     Cursor,
@@ -23,7 +24,7 @@ from service.routes.common import (
 from service.schemas import Page, ScenarioPublic, timestamp
 from workers.jobs import sortable_id
 
-router = APIRouter(prefix="/v1/scenarios", tags=["scenarios"], responses=problem_responses(401, 422))
+router = APIRouter(prefix="/v1/scenarios", tags=["scenarios"], responses=problem_responses(401, 422), route_class=JSONRoute)
 
 
 def check_limits(scenario: Scenario, settings: Settings, loc: list[str | int]) -> None:
@@ -44,7 +45,7 @@ def _public(row: ScenarioRow) -> ScenarioPublic:
     return ScenarioPublic(id=row.id, sha256=row.sha256, scenario=Scenario.model_validate(row.body), created_at=timestamp(row.created_at))
 
 
-@router.post("", status_code=201, name="create_scenario", response_model=ScenarioPublic)
+@router.post("", status_code=201, name="create_scenario", response_model=ScenarioPublic, responses=problem_responses(413, 415))
 def create_scenario(scenario: Scenario, owner: CurrentOwner, services: ServicesDep, response: Response) -> ScenarioPublic:
     """Store a scenario (SPEC §1); the body is validated by harvest_core's Scenario model."""
     check_limits(scenario, services.settings, ["body"])

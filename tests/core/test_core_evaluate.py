@@ -68,8 +68,11 @@ def test_condition_does_not_depend_on_the_other_epsilons(moving_bundle, report) 
     alone = evaluate(PAPER4, moving_bundle, attacks=["uniform"], epsilons=[0.1], episodes=EPISODES, seed=3)
     assert condition(alone, "uniform", 0.1) == condition(report, "uniform", 0.1)
     assert alone["conditions"][0] == report["conditions"][0]
-    # Order of the request does not matter either, nor duplicates.
-    swapped = evaluate(PAPER4, moving_bundle, attacks=["uniform", "uniform"], epsilons=[0.1, 0.05, 0.1], episodes=EPISODES, seed=3)
+    # Order of the request does not matter either; a repeated one is refused (issue 12).
+    for attacks, epsilons in ((["uniform", "uniform"], [0.1]), (["uniform"], [0.1, 0.05, 0.1]), (["uniform"], [0.0, -0.0])):
+        with pytest.raises(EvaluationError, match="given twice"):
+            evaluate(PAPER4, moving_bundle, attacks=attacks, epsilons=epsilons, episodes=EPISODES, seed=3)
+    swapped = evaluate(PAPER4, moving_bundle, attacks=["uniform"], epsilons=[0.1, 0.05], episodes=EPISODES, seed=3)
     assert [(c["attack"], c["epsilon"]) for c in swapped["conditions"]] == [("none", 0.0), ("uniform", 0.1), ("uniform", 0.05)]
     for eps in (0.05, 0.1):
         assert condition(swapped, "uniform", eps) == condition(report, "uniform", eps)
