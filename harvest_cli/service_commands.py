@@ -191,7 +191,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
     _check_port(args.host, args.port)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     app = create_app(settings.model_copy(update={"migrate_on_start": False}))
-    supervisor = Supervisor(args.workers, grace_seconds=WorkerSettings().grace_seconds)
+    from workers.db import Database
+    from workers.store import JobStore
+
+    # Its own small pool: the supervisor gives a dead worker's job back to the queue at once.
+    store = JobStore(Database(settings.database_url, busy_timeout_s=settings.sqlite_busy_timeout_seconds, pool_size=1))
+    supervisor = Supervisor(args.workers, grace_seconds=WorkerSettings().grace_seconds, store=store)
     host = f"[{args.host}]" if ":" in args.host else args.host
     print(
         f"harvest: API on http://{host}:{args.port} (OpenAPI at /docs), {args.workers} worker(s), "
@@ -220,6 +225,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         finally:
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
+            store.db.dispose()
     return 0
 
 

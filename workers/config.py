@@ -31,3 +31,6 @@ class WorkerSettings(DatabaseSettings):
     # One attempt's wall-clock limit: past it the job is asked to stop and fails (a rerun
     # would run over just the same).
     job_timeout_seconds: float = Field(default=3600.0, gt=0)
+    # Set by the supervisor (workers.supervisor), which then knows whose job to release when
+    # this process dies; a worker started by hand makes up its own.
+    worker_id: str | None = Field(default=None, max_length=128)

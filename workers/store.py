@@ -294,16 +294,27 @@ class JobStore:
         with self.db.read() as conn:
             if conn.execute(select(jobs.c.id).where(expired).limit(1)).first() is None:
                 return 0
+        return self._reclaim(expired, "lease expired")
+
+    def release_dead_worker(self, worker_id: str, why: str) -> int:
+        """The jobs of a worker known to be dead (its supervisor saw it exit), reclaimed at once
+        instead of a lease later. Fenced like a lease: only the attempts that worker holds
+        (worker ids are unique per process), so a job another worker has claimed since is
+        left alone."""
+        return self._reclaim(and_(jobs.c.status == R, jobs.c.worker_id == worker_id), why)
+
+    def _reclaim(self, lost_attempts: Any, why: str) -> int:
         exhausted = jobs.c.attempts >= jobs.c.max_attempts
-        lost = literal("attempt ") + cast(jobs.c.attempts, String) + literal(" lost its worker (lease expired)")
+        lost = literal("attempt ") + cast(jobs.c.attempts, String) + literal(f" lost its worker ({why})")
         with self.db.write() as conn:
             return conn.execute(
                 update(jobs)
-                .where(expired)
+                .where(lost_attempts)
                 .values(
                     status=case((jobs.c.cancel_requested, CXL), (exhausted, FAIL), else_=Q),
                     finished_at=case((jobs.c.cancel_requested | exhausted, epoch_now()), else_=None),
                     error=case((jobs.c.cancel_requested, jobs.c.error), else_=lost),
+                    reclaims=jobs.c.reclaims + 1,
                     worker_id=None,
                     **_RELEASE_LEASE,
                 )

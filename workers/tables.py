@@ -10,6 +10,7 @@ from sqlalchemy import (
     Float,
     Index,
     Integer,
+    LargeBinary,
     MetaData,
     String,
     Table,
@@ -42,6 +43,8 @@ jobs = Table(
     Column("result", JSON, nullable=True),
     Column("error", Text, nullable=True),
     Column("attempts", Integer, nullable=False, default=0),
+    # Attempts taken back from a worker that died or stalled (metrics: harvest_job_reclaims).
+    Column("reclaims", Integer, nullable=False, default=0, server_default="0"),
     Column("max_attempts", Integer, nullable=False),
     Column("cancel_requested", Boolean, nullable=False, default=False),
     # The fence: a fresh random token per attempt; only its holder may write progress or result.
@@ -67,4 +70,15 @@ worker_heartbeats = Table(
     Column("started_at", Float, nullable=False),
     Column("heartbeat_at", Float, nullable=False),
     Column("current_job", String(40), nullable=True),
+)
+
+# Uploaded policy files, by content (sha256 of the bytes): the default blob store
+# (workers.blobs.DatabaseBlobs), so that workers on other machines need only the database.
+policy_blobs = Table(
+    "policy_blobs",
+    metadata,
+    Column("sha256", String(64), primary_key=True),
+    Column("data", LargeBinary, nullable=False),  # BLOB on SQLite, bytea on PostgreSQL
+    Column("size_bytes", Integer, nullable=False),
+    Column("created_at", Float, nullable=False),
 )

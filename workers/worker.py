@@ -342,6 +342,6 @@ def main(argv: list[str] | None = None) -> int:
     store = JobStore(Database(settings.database_url, busy_timeout_s=settings.sqlite_busy_timeout_seconds, pool_size=2))
     run_job = _load_callable(args.run_job) if args.run_job else run_evaluation
     try:
-        return Worker(store, settings, run_job=run_job, parent_pid=args.parent_pid).run(max_jobs=args.max_jobs)
+        return Worker(store, settings, run_job=run_job, worker_id=settings.worker_id, parent_pid=args.parent_pid).run(max_jobs=args.max_jobs)
     finally:
         store.db.dispose()

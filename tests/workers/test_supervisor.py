@@ -6,8 +6,18 @@ import os
 import signal
 import sys
 import time
+from pathlib import Path
 
+import pytest
+from job_helpers import make_payload
+from sqlalchemy import select
+
+from service.migrate import upgrade
+from workers.db import Database
+from workers.jobs import JobStatus
+from workers.store import JobStore
 from workers.supervisor import Supervisor
+from workers.tables import jobs
 
 SLEEPER = [sys.executable, "-c", "import signal, sys, time; signal.signal(signal.SIGTERM, lambda *a: sys.exit(0)); time.sleep(120)"]
 
@@ -45,3 +55,76 @@ def test_a_crash_looping_worker_is_restarted_with_backoff() -> None:
         sup.stop()
     # Backoff 1 s, 2 s, ... : a handful of restarts in 4 s, not hundreds.
     assert 1 <= sup.slots[0].restarts <= 3
+
+
+# -- issue 12, defect 11: a dead worker's job is released at once, a frozen one by its lease --
+
+REPO = Path(__file__).resolve().parents[2]
+OWNER = "key_a"
+
+
+def _worker_env(url: str, tmp_path: Path, **extra: str) -> dict[str, str]:
+    return {
+        **os.environ,
+        "HARVEST_DATABASE_URL": url,
+        "HARVEST_DATA_DIR": str(tmp_path / "data"),
+        "HARVEST_POLL_SECONDS": "0.05",
+        "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), str(REPO)]),
+        **extra,
+    }
+
+
+def _reclaims(store: JobStore, job_id: str) -> int:
+    with store.db.read() as conn:
+        return conn.execute(select(jobs.c.reclaims).where(jobs.c.id == job_id)).scalar_one()
+
+
+@pytest.mark.slow
+def test_a_killed_workers_job_is_released_at_once_not_after_its_lease(db_url: str, tmp_path: Path) -> None:
+    store = JobStore(Database(db_url))
+    env = _worker_env(db_url, tmp_path, HARVEST_LEASE_SECONDS="120", FAKE_JOB_SECONDS="4")
+    sup = Supervisor(1, command=[sys.executable, "-m", "workers", "--run-job", "fake_jobs:slow"], env=env, check_interval=0.1, store=store)
+    job_id = store.enqueue(owner=OWNER, payload=make_payload(5))[0].id
+    sup.start()
+    try:
+        _wait(lambda: store.get(OWNER, job_id).progress > 0, 120)
+        first = store.get(OWNER, job_id)
+        os.kill(sup.pids[0], signal.SIGKILL)
+        killed_at = time.time()
+        _wait(lambda: store.get(OWNER, job_id).attempts == 2, 60)
+        # Claimed again by the replacement within seconds (its start included), not 120 s.
+        assert store.get(OWNER, job_id).started_at - killed_at < 30
+        _wait(lambda: store.get(OWNER, job_id).status.terminal, 60)
+    finally:
+        sup.stop()
+    job = store.get(OWNER, job_id)
+    assert (job.status, job.attempts, _reclaims(store, job_id)) == (JobStatus.SUCCEEDED, 2, 1)
+    assert job.worker_id != first.worker_id
+    store.db.dispose()
+
+
+@pytest.mark.slow
+def test_a_frozen_worker_is_still_caught_by_its_lease(tmp_path: Path) -> None:
+    url = f"sqlite:///{tmp_path / 'frozen.db'}"
+    upgrade(url)
+    store = JobStore(Database(url))
+    env = _worker_env(url, tmp_path, HARVEST_LEASE_SECONDS="2", FAKE_JOB_SECONDS="3")
+    sup = Supervisor(2, command=[sys.executable, "-m", "workers", "--run-job", "fake_jobs:slow"], env=env, check_interval=0.1, store=store)
+    sup.start()
+    frozen = None
+    try:
+        _wait(lambda: store.live_workers(within_seconds=30) == 2, 120)
+        job_id = store.enqueue(owner=OWNER, payload=make_payload(6))[0].id
+        _wait(lambda: store.get(OWNER, job_id).progress > 0, 60)
+        holder = store.get(OWNER, job_id).worker_id
+        frozen = next(s.proc for s in sup.slots if s.worker_id == holder)
+        os.kill(frozen.pid, signal.SIGSTOP)
+        _wait(lambda: store.get(OWNER, job_id).attempts == 2, 60)  # the other worker, after the lease
+        _wait(lambda: store.get(OWNER, job_id).status.terminal, 60)
+    finally:
+        if frozen is not None:
+            os.kill(frozen.pid, signal.SIGCONT)
+        sup.stop()
+    job = store.get(OWNER, job_id)
+    assert (job.status, job.attempts) == (JobStatus.SUCCEEDED, 2) and job.worker_id != holder
+    store.db.dispose()
