@@ -22,7 +22,8 @@ def register(subparsers: Any) -> None:
         help="run the HTTP API and N worker processes",
         description="Run the HTTP API (uvicorn) and supervise N worker processes, restarting any that die. "
         "Settings come from HARVEST_* variables: HARVEST_DATABASE_URL (default sqlite:///./harvest.db), "
-        "HARVEST_DATA_DIR (default ./harvest-data), HARVEST_LEASE_SECONDS (default 30).",
+        "HARVEST_BLOB_STORE (database, the default, or filesystem: files under HARVEST_DATA_DIR, default ./harvest-data), "
+        "HARVEST_LEASE_SECONDS (default 30).",
     )
     serve.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     serve.add_argument("--port", type=int, default=8000, help="port (default 8000)")

@@ -16,7 +16,7 @@ from service.auth import TokenCache, authenticate, hash_token
 from service.config import Settings
 from service.errors import Problem
 from service.metrics import RequestMetrics
-from workers.blobs import read_policy
+from workers.blobs import BlobMissing, BlobStore, open_blobs
 from workers.db import Database
 from workers.store import JobStore
 
@@ -31,6 +31,7 @@ class Services:
     metrics: RequestMetrics = field(default_factory=RequestMetrics)
 
     def __post_init__(self) -> None:
+        self.blobs: BlobStore = open_blobs(self.settings, self.db)
         self.tokens = TokenCache(self.settings.auth_cache_seconds)
         # Bundles are content-addressed, hence immutable: a parsed one can be reused by every
         # submission that names it. A handful, because a bundle may be 16 MiB.
@@ -39,17 +40,17 @@ class Services:
     def _load_bundle(self, sha256: str) -> PolicyBundle:
         """The stored bundle of an accepted policy; a 503 when this process cannot read it."""
         try:
-            data = read_policy(self.settings.data_dir, sha256)
-        except OSError as exc:
+            data = self.blobs.get(sha256)
+        except BlobMissing as exc:
             # The row exists, so the upload was stored, but not where this process looks: a
-            # deployment problem (several API processes, each with its own data dir, or a
+            # deployment problem (a filesystem store not shared by every API process, or a
             # data dir lost or remounted), not the client's.
-            log.error("policy blob %s not readable under HARVEST_DATA_DIR=%s: %s", sha256, self.settings.data_dir, exc)
+            log.error("policy blob %s missing: %s", sha256, exc)
             raise Problem(
                 503,
-                f"the stored file of this policy (sha256 {sha256}) is missing from this server's data directory; "
-                "the server is misconfigured (every API process and worker must share one HARVEST_DATA_DIR, "
-                "and the directory must persist): retry later, or tell its operator",
+                f"the stored file of this policy (sha256 {sha256}) is missing from this server's blob store; "
+                "the server is misconfigured (with HARVEST_BLOB_STORE=filesystem every API process and worker must "
+                "share one HARVEST_DATA_DIR, and it must persist): retry later, or tell its operator",
                 headers={"Retry-After": "60"},
             ) from None
         # Validated (size included) when it was uploaded: today's upload limit does not apply.

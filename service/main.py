@@ -44,7 +44,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         if settings.migrate_on_start:
             await run_in_threadpool(upgrade, settings.database_url)
-        settings.data_dir.mkdir(parents=True, exist_ok=True)
         services = Services.open(settings, request_metrics)
         app.state.services = services
         log.info("harvest API ready (database %s)", redact_url(services.db.url))

@@ -46,7 +46,7 @@ class PolicyRow(Base):
 
     id: Mapped[str] = mapped_column(String(40), primary_key=True)
     owner: Mapped[str] = mapped_column(String(40), ForeignKey("api_keys.id"))
-    sha256: Mapped[str] = mapped_column(String(64))  # also the blob's name under HARVEST_DATA_DIR
+    sha256: Mapped[str] = mapped_column(String(64))  # also the name of its blob (workers.blobs)
     size_bytes: Mapped[int] = mapped_column(Integer)
     filename: Mapped[str | None] = mapped_column(String(255), nullable=True)
     manifest: Mapped[dict[str, Any]] = mapped_column(JSON)

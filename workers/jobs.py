@@ -31,7 +31,7 @@ class JobPayload(BaseModel):
     """Everything a worker needs to run an evaluation, resolved when the job was accepted.
 
     The scenario is embedded (it is small and a preset may change between versions); the policy
-    is referenced by its sha256, the name of its blob under HARVEST_DATA_DIR."""
+    is referenced by its sha256, the name of its blob in the blob store (workers.blobs)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 

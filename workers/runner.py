@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any, Protocol
 
-from workers.blobs import read_policy
+from workers.blobs import BlobMissing, BlobStore
 from workers.jobs import JobPayload
 
 
@@ -17,7 +16,7 @@ class RunJob(Protocol):
         self,
         payload: JobPayload,
         *,
-        data_dir: Path,
+        blobs: BlobStore,
         progress: Callable[[float], None],
         should_cancel: Callable[[], bool],
     ) -> dict[str, Any]: ...
@@ -26,7 +25,7 @@ class RunJob(Protocol):
 def run_evaluation(
     payload: JobPayload,
     *,
-    data_dir: Path,
+    blobs: BlobStore,
     progress: Callable[[float], None],
     should_cancel: Callable[[], bool],
 ) -> dict[str, Any]:
@@ -37,14 +36,12 @@ def run_evaluation(
 
     scenario = parse_scenario(payload.scenario)
     try:
-        data = read_policy(data_dir, payload.policy_sha256)
-    except OSError as exc:
-        # Not a HarvestError on purpose: a worker on a machine without the API's data dir should
-        # let the job be retried (by a worker that has it) rather than fail it for good.
-        raise RuntimeError(
-            f"policy file {payload.policy_sha256} not readable under {data_dir} "
-            f"(is HARVEST_DATA_DIR the API's?): {exc.strerror or exc}"
-        ) from None
+        data = blobs.get(payload.policy_sha256)
+    except BlobMissing as exc:
+        # Not a HarvestError on purpose: a worker whose store lacks the file (a filesystem
+        # store not shared with the API) should let the job be retried by a worker that has
+        # it, rather than fail it for good.
+        raise RuntimeError(f"{exc} (do this worker's HARVEST_BLOB_STORE and HARVEST_DATA_DIR match the API's?)") from None
     # The blob was validated (size included) when it was uploaded and is content-addressed, so
     # the size limit in force now does not apply: a lowered or raised HARVEST_MAX_UPLOAD_BYTES
     # must not fail the jobs of policies accepted before.

@@ -35,6 +35,7 @@ from typing import Any, TypeVar
 from sqlalchemy.exc import SQLAlchemyError
 
 from harvest_core.errors import EvaluationCancelled, HarvestError
+from workers.blobs import open_blobs
 from workers.config import WorkerSettings
 from workers.db import Database, redact_url
 from workers.jobs import Claim, JobStatus
@@ -136,6 +137,7 @@ class Worker:
         self.parent_pid = parent_pid
         self.settings = settings
         self.run_job = run_job
+        self.blobs = open_blobs(settings, store.db)
         self.worker_id = worker_id or f"{socket.gethostname()}:{os.getpid()}:{secrets.token_hex(3)}"
         self._stopping = threading.Event()
         self._deadline: float | None = None
@@ -215,7 +217,7 @@ class Worker:
                 raise EvaluationCancelled("stopped before it started")
             result = self.run_job(
                 job.payload,
-                data_dir=self.settings.data_dir,
+                blobs=self.blobs,
                 progress=attempt.progress,
                 should_cancel=attempt.should_cancel,
             )

@@ -1,5 +1,5 @@
 """POST/GET /v1/policies: safetensors bundles, validated by harvest_core before they are
-accepted, stored content-addressed under HARVEST_DATA_DIR. Nothing uploaded is ever executed."""
+accepted, stored content-addressed in the blob store (workers.blobs: the database by default). Nothing uploaded is ever executed."""
 
 from __future__ import annotations
 
@@ -24,7 +24,6 @@ from service.routes.common import (
     paginate,
 )
 from service.schemas import Page, PolicyPublic, timestamp
-from workers.blobs import write_policy
 from workers.jobs import sortable_id
 
 router = APIRouter(prefix="/v1/policies", tags=["policies"], responses=problem_responses(401, 422))
@@ -46,7 +45,7 @@ def _accept(services: Services, owner: str, data: bytes, filename: str | None) -
     that is not on disk."""
     with core_errors_at("body", "file"):
         bundle = read_bundle(data, max_bytes=services.settings.max_upload_bytes)
-    write_policy(services.settings.data_dir, bundle.sha256, data)
+    services.blobs.put(bundle.sha256, data)
     row = PolicyRow(
         id=sortable_id("po_"),
         owner=owner,

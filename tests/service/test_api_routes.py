@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import pytest
-from api_helpers import assert_problem, bearer, scenario_json, upload
+from api_helpers import TestClient, assert_problem, bearer, make_settings, scenario_json, upload
+from sqlalchemy import func, select
 
+from service.auth import create_key
+from service.main import create_app
 from workers.blobs import policy_path
 from workers.db import Database
 from workers.jobs import JobStatus
 from workers.store import JobStore
+from workers.tables import policy_blobs
 
 V1_ROUTES = [
     ("GET", "/v1/presets"),
@@ -132,7 +137,7 @@ def test_policies_upload_get_list(client: Any, token: str, other_token: str, pol
     sha = hashlib.sha256(policy_bytes).hexdigest()
     assert body["sha256"] == sha and body["size_bytes"] == len(policy_bytes) and body["filename"] == "p.safetensors"
     assert body["manifest"] == {"format_version": 1, "n_agents": 3, "n_targets": 4, "hidden": [64, 64], "activation": "tanh", "action_head": "polar_clip"}
-    assert policy_path(settings.data_dir, sha).read_bytes() == policy_bytes  # content-addressed
+    assert client.app.state.services.blobs.get(sha) == policy_bytes  # content-addressed, in the database
     assert response.headers["location"] == f"/v1/policies/{body['id']}"
     assert client.get(f"/v1/policies/{body['id']}", headers=bearer(token)).json() == body
     assert_problem(client.get(f"/v1/policies/{body['id']}", headers=bearer(other_token)), 404)
@@ -153,7 +158,8 @@ def test_invalid_policies_are_refused(client: Any, token: str, policy_bytes: byt
     )
     assert bad_multipart.status_code in (400, 422)
     assert_problem(bad_multipart, bad_multipart.status_code)
-    assert not (settings.data_dir / "policies").exists()  # nothing stored for refused uploads
+    with client.app.state.services.db.read() as conn:  # nothing stored for refused uploads
+        assert conn.execute(select(func.count()).select_from(policy_blobs)).scalar_one() == 0
 
 
 def _submit(client: Any, token: str, body: dict[str, Any], key: str | None = None) -> Any:
@@ -288,15 +294,20 @@ def test_the_work_limit(tmp_path: Any, policy_bytes: bytes) -> None:
         assert problem["errors"][0]["type"] == "limit_exceeded"
 
 
-def test_a_policy_file_missing_from_the_data_dir_is_a_503(client: Any, token: str, policy_id: str, settings: Any) -> None:
-    sha = client.get(f"/v1/policies/{policy_id}", headers=bearer(token)).json()["sha256"]
-    policy_path(settings.data_dir, sha).unlink()  # e.g. a second API process with its own data dir
-    response = _submit(client, token, {"scenario": "preset:paper-4-targets", "policy": policy_id})
-    body = assert_problem(response, 503)
+def test_a_policy_file_missing_from_the_blob_store_is_a_503(tmp_path: Path, policy_bytes: bytes) -> None:
+    settings = make_settings(tmp_path, blob_store="filesystem")
+    with TestClient(create_app(settings)) as client:
+        token = create_key(client.app.state.services.db, "x")[1]
+        policy_id = upload(client, token, policy_bytes).json()["id"]
+        sha = client.get(f"/v1/policies/{policy_id}", headers=bearer(token)).json()["sha256"]
+        policy_path(settings.data_dir, sha).unlink()  # e.g. a second API process with its own data dir
+        response = _submit(client, token, {"scenario": "preset:paper-4-targets", "policy": policy_id})
+        body = assert_problem(response, 503)
+        listed = client.get("/v1/evaluations", headers=bearer(token)).json()["items"]
     assert "HARVEST_DATA_DIR" in body["detail"] and sha in body["detail"]
     assert str(settings.data_dir) not in body["detail"]  # the server's paths stay in its log
     assert response.headers["retry-after"]
-    assert client.get("/v1/evaluations", headers=bearer(token)).json()["items"] == []
+    assert listed == []
 
 
 def test_lists_leave_the_reports_out(client: Any, token: str, policy_id: str, db: Database) -> None:

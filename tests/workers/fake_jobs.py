@@ -8,10 +8,10 @@ import hashlib
 import os
 import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 from harvest_core.errors import EvaluationCancelled
+from workers.blobs import BlobStore
 from workers.jobs import JobPayload
 
 
@@ -20,7 +20,7 @@ def deterministic_result(payload: JobPayload) -> dict[str, Any]:
     return {"digest": digest, "episodes": payload.episodes, "seed": payload.seed}
 
 
-def record(payload: JobPayload, *, data_dir: Path, progress: Callable[[float], None], should_cancel: Callable[[], bool]) -> dict[str, Any]:
+def record(payload: JobPayload, *, blobs: BlobStore, progress: Callable[[float], None], should_cancel: Callable[[], bool]) -> dict[str, Any]:
     """Appends one line per execution to $FAKE_JOB_LOG: the test counts executions per job."""
     with open(os.environ["FAKE_JOB_LOG"], "a") as log:
         log.write(f"{payload.seed} {os.getpid()}\n")
@@ -29,7 +29,7 @@ def record(payload: JobPayload, *, data_dir: Path, progress: Callable[[float], N
     return deterministic_result(payload)
 
 
-def slow(payload: JobPayload, *, data_dir: Path, progress: Callable[[float], None], should_cancel: Callable[[], bool]) -> dict[str, Any]:
+def slow(payload: JobPayload, *, blobs: BlobStore, progress: Callable[[float], None], should_cancel: Callable[[], bool]) -> dict[str, Any]:
     """$FAKE_JOB_SECONDS (default 4) in 40 steps, reporting progress and honouring cancel."""
     steps = 40
     for i in range(steps):
@@ -40,7 +40,7 @@ def slow(payload: JobPayload, *, data_dir: Path, progress: Callable[[float], Non
     return deterministic_result(payload)
 
 
-def slow_real(payload: JobPayload, *, data_dir: Path, progress: Callable[[float], None], should_cancel: Callable[[], bool]) -> dict[str, Any]:
+def slow_real(payload: JobPayload, *, blobs: BlobStore, progress: Callable[[float], None], should_cancel: Callable[[], bool]) -> dict[str, Any]:
     """harvest_core's real evaluation, slowed down at each progress report so that a test can
     kill its worker halfway."""
     from workers.runner import run_evaluation
@@ -49,4 +49,4 @@ def slow_real(payload: JobPayload, *, data_dir: Path, progress: Callable[[float]
         time.sleep(float(os.environ.get("FAKE_JOB_DELAY", "0.05")))
         progress(fraction)
 
-    return run_evaluation(payload, data_dir=data_dir, progress=throttled, should_cancel=should_cancel)
+    return run_evaluation(payload, blobs=blobs, progress=throttled, should_cancel=should_cancel)

@@ -14,6 +14,7 @@ from job_helpers import make_payload
 from sqlalchemy import update
 
 from harvest_core.errors import EvaluationCancelled, EvaluationError
+from workers.blobs import DatabaseBlobs
 from workers.config import WorkerSettings
 from workers.jobs import JobPayload, JobStatus
 from workers.store import JobStore
@@ -42,8 +43,8 @@ def _status(store: JobStore, job_id: str) -> JobStatus:
 def test_success_writes_result_and_progress(store: JobStore, tmp_path: Path) -> None:
     seen: list[float] = []
 
-    def job(payload: JobPayload, *, data_dir: Path, progress: Callable[[float], None], should_cancel: Callable[[], bool]) -> dict[str, Any]:
-        assert data_dir == tmp_path
+    def job(payload: JobPayload, *, blobs: Any, progress: Callable[[float], None], should_cancel: Callable[[], bool]) -> dict[str, Any]:
+        assert isinstance(blobs, DatabaseBlobs) and blobs.db is store.db  # the default store
         progress(0.5)
         seen.append(store.get(OWNER, jid).progress)
         return {"episodes": payload.episodes}
@@ -272,12 +273,12 @@ def test_the_runner_reads_a_stored_bundle_whatever_the_upload_limit(tmp_path: Pa
     from harvest_core.bundle import bundle_bytes
     from harvest_core.policy import init_bundle
     from harvest_core.scenario import PRESETS
-    from workers.blobs import write_policy
+    from workers.blobs import FileBlobs
     from workers.runner import run_evaluation
 
     data = bundle_bytes(init_bundle(PRESETS["paper-4-targets"], seed=0))
     sha = hashlib.sha256(data).hexdigest()
-    write_policy(tmp_path, sha, data)
+    FileBlobs(tmp_path).put(sha, data)
     limits: list[int] = []
     real = harvest_core.bundle.read_bundle
 
@@ -287,5 +288,5 @@ def test_the_runner_reads_a_stored_bundle_whatever_the_upload_limit(tmp_path: Pa
 
     monkeypatch.setattr(harvest_core.bundle, "read_bundle", spy)
     payload = make_payload(scenario=PRESETS["paper-4-targets"].model_dump(mode="json"), policy_sha256=sha, episodes=1)
-    report = run_evaluation(payload, data_dir=tmp_path, progress=lambda f: None, should_cancel=lambda: False)
+    report = run_evaluation(payload, blobs=FileBlobs(tmp_path), progress=lambda f: None, should_cancel=lambda: False)
     assert report["policy_sha256"] == sha and limits == [len(data)]

@@ -138,7 +138,7 @@ def test_killed_worker_real_evaluation_matches_a_clean_run(tmp_path: Path, worke
     from harvest_core.policy import init_bundle
     from harvest_core.scenario import PRESETS, scenario_sha256
     from service.migrate import upgrade
-    from workers.blobs import write_policy
+    from workers.blobs import DatabaseBlobs
     from workers.runner import run_evaluation
 
     url = f"sqlite:///{tmp_path / 'real.db'}"
@@ -146,7 +146,8 @@ def test_killed_worker_real_evaluation_matches_a_clean_run(tmp_path: Path, worke
     scenario = PRESETS["paper-4-targets"]
     data = bundle_bytes(init_bundle(scenario, seed=3))
     bundle_sha = __import__("hashlib").sha256(data).hexdigest()
-    write_policy(tmp_path / "data", bundle_sha, data)
+    blobs = DatabaseBlobs(Database(url))
+    blobs.put(bundle_sha, data)
     payload = JobPayload(
         scenario=scenario.model_dump(mode="json"),
         scenario_ref="preset:paper-4-targets",
@@ -163,7 +164,7 @@ def test_killed_worker_real_evaluation_matches_a_clean_run(tmp_path: Path, worke
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as in every worker process: the same bits need the same reductions
     try:
-        clean = run_evaluation(payload, data_dir=tmp_path / "data", progress=lambda f: None, should_cancel=lambda: False)
+        clean = run_evaluation(payload, blobs=blobs, progress=lambda f: None, should_cancel=lambda: False)
     finally:
         torch.set_num_threads(threads)
     store = JobStore(Database(url))
