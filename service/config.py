@@ -3,7 +3,7 @@ ones: HARVEST_DATABASE_URL, HARVEST_DATA_DIR, HARVEST_LEASE_SECONDS)."""
 
 from __future__ import annotations
 
-from pydantic import Field
+from pydantic import Field, SecretStr
 
 from workers.config import DatabaseSettings
 
@@ -29,5 +29,7 @@ class Settings(DatabaseSettings):
     migrate_on_start: bool = True
     # How long a verified token is remembered (so revocation takes up to this long); 0 = off.
     auth_cache_seconds: float = Field(default=2.0, ge=0)
+    # The bearer token of /metrics (which shows every owner's job counts); unset, it is off.
+    metrics_token: SecretStr | None = Field(default=None, min_length=16)
     # Seconds a client is told to wait (Retry-After) before polling a job again.
     poll_after_seconds: int = Field(default=1, ge=1)

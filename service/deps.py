@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import hmac
 import logging
 from dataclasses import dataclass, field
 from typing import Annotated
@@ -59,7 +60,9 @@ class Services:
     @classmethod
     def open(cls, settings: Settings, metrics: RequestMetrics) -> Services:
         db = Database(settings.database_url, busy_timeout_s=settings.sqlite_busy_timeout_seconds)
-        return cls(settings=settings, db=db, store=JobStore(db), metrics=metrics)
+        store = JobStore(db)
+        metrics.watch_jobs(store, settings.lease_seconds)
+        return cls(settings=settings, db=db, store=store, metrics=metrics)
 
 
 async def get_services(request: Request) -> Services:  # async: no threadpool hop for a lookup
@@ -89,3 +92,20 @@ async def current_owner(
 
 
 CurrentOwner = Annotated[str, Depends(current_owner)]
+
+
+async def metrics_access(
+    services: ServicesDep, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
+) -> None:
+    """/metrics shows every owner's job counts: only for HARVEST_METRICS_TOKEN, and off (404)
+    while none is configured."""
+    expected = services.settings.metrics_token
+    if expected is None:
+        raise Problem(404, "metrics are off on this server: its operator sets HARVEST_METRICS_TOKEN to turn them on")
+    if credentials is None:
+        raise Problem(401, "missing bearer token: send Authorization: Bearer METRICS_TOKEN", headers=_CHALLENGE)
+    if not hmac.compare_digest(credentials.credentials.encode(), expected.get_secret_value().encode()):
+        raise Problem(401, "invalid metrics token", headers=_INVALID)
+
+
+MetricsAccess = Depends(metrics_access)

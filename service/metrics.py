@@ -1,15 +1,33 @@
-"""Prometheus text exposition, written by hand (format 0.0.4): request latencies measured in
-this process, and the queue's state read from the database, where every process writes it."""
+"""Prometheus metrics with prometheus_client, one registry per app.
+
+- measured in this process: HTTP request latencies (by route template, never the raw path, so
+  ids do not blow up the label space), the process's CPU, memory and file descriptors, and the
+  build;
+- read from the database at each scrape, where every API process and worker writes them: jobs
+  by status, run times of finished jobs, gate verdicts, attempts, reclaimed attempts, and
+  workers with a recent heartbeat.
+
+/metrics shows job counts and latencies across every owner, so it needs its own bearer token
+(HARVEST_METRICS_TOKEN); without one configured it is off (404).
+"""
 
 from __future__ import annotations
 
-import threading
+import platform
 import time
-from collections import defaultdict
-from collections.abc import Iterable
+from collections.abc import Iterator
 
+from prometheus_client import CollectorRegistry, Histogram, Info, ProcessCollector, generate_latest
+from prometheus_client.core import (
+    CounterMetricFamily,
+    GaugeMetricFamily,
+    HistogramMetricFamily,
+    Metric,
+)
+from prometheus_client.registry import Collector
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from harvest_core import __version__
 from workers.store import JobStore
 
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
@@ -17,46 +35,69 @@ JOB_BUCKETS = (0.1, 0.5, 1.0, 5.0, 10.0, 30.0, 60.0, 300.0, 900.0, 3600.0)
 CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
 
 
-class _Histogram:
-    __slots__ = ("buckets", "counts", "sum", "count")
-
-    def __init__(self, buckets: tuple[float, ...]) -> None:
-        self.buckets = buckets
-        self.counts = [0] * len(buckets)
-        self.sum = 0.0
-        self.count = 0
-
-    def observe(self, value: float) -> None:
-        for i, bound in enumerate(self.buckets):
-            if value <= bound:
-                self.counts[i] += 1
-        self.sum += value
-        self.count += 1
-
-
 class RequestMetrics:
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._by_key: dict[tuple[str, str, str], _Histogram] = defaultdict(lambda: _Histogram(LATENCY_BUCKETS))
+    """This app's registry, and what the request middleware observes into it."""
+
+    def __init__(self, api_version: str = "") -> None:
+        self.registry = CollectorRegistry(auto_describe=True)
+        self.requests = Histogram(
+            "harvest_http_request_duration_seconds",
+            "HTTP request latency, by route template and status.",
+            ["method", "route", "status"],
+            buckets=LATENCY_BUCKETS,
+            registry=self.registry,
+        )
+        ProcessCollector(registry=self.registry)
+        Info("harvest_build", "The running harvest.", registry=self.registry).info(
+            {"version": __version__, "api_version": api_version, "python": platform.python_version()}
+        )
+        self._jobs: JobCollector | None = None
 
     def observe(self, method: str, route: str, status: int, seconds: float) -> None:
-        with self._lock:
-            self._by_key[(method, route, str(status))].observe(seconds)
+        self.requests.labels(method, route, str(status)).observe(seconds)
 
-    def lines(self) -> Iterable[str]:
-        name = "harvest_http_request_duration_seconds"
-        yield f"# HELP {name} HTTP request latency, by route template and status."
-        yield f"# TYPE {name} histogram"
-        with self._lock:
-            items = sorted((k, (list(h.counts), h.sum, h.count)) for k, h in self._by_key.items())
-        for (method, route, status), (counts, total, count) in items:
-            labels = f'method="{method}",route="{_esc(route)}",status="{status}"'
-            yield from _histogram_lines(name, labels, LATENCY_BUCKETS, counts, total, count)
+    def watch_jobs(self, store: JobStore, lease_seconds: float) -> None:
+        """From now on, each scrape also reads the queue's state from `store`."""
+        if self._jobs is None:
+            self._jobs = JobCollector(store, lease_seconds)
+            self.registry.register(self._jobs)
+
+    def render(self) -> bytes:
+        return generate_latest(self.registry)
+
+
+class JobCollector(Collector):
+    def __init__(self, store: JobStore, lease_seconds: float) -> None:
+        self.store = store
+        self.lease_seconds = lease_seconds
+
+    def describe(self) -> list[Metric]:
+        return []  # read at scrape time only (and never at registration)
+
+    def collect(self) -> Iterator[Metric]:
+        jobs = GaugeMetricFamily("harvest_jobs", "Evaluation jobs by status.", labels=["status"])
+        for status, n in sorted(self.store.counts_by_status().items()):
+            jobs.add_metric([status], n)
+        yield jobs
+        durations = HistogramMetricFamily("harvest_job_duration_seconds", "Run time of finished jobs (last attempt), by final status.", labels=["status"])
+        for status, (counts, total, count) in sorted(self.store.duration_histogram(JOB_BUCKETS).items()):
+            buckets = [(str(b), c) for b, c in zip(JOB_BUCKETS, counts, strict=True)] + [("+Inf", count)]
+            durations.add_metric([status], buckets, total)
+        yield durations
+        totals = self.store.totals()
+        gate = CounterMetricFamily("harvest_gate_verdicts", "Succeeded evaluations by gate verdict (none: no gate asked).", labels=["verdict"])
+        for verdict, n in sorted(totals.gate_verdicts.items()):
+            gate.add_metric([verdict], n)
+        yield gate
+        yield CounterMetricFamily("harvest_job_attempts", "Attempts started, over all jobs.", value=totals.attempts)
+        yield CounterMetricFamily(
+            "harvest_job_reclaims", "Attempts taken back from a worker that died (supervisor) or stalled (lease).", value=totals.reclaims
+        )
+        yield GaugeMetricFamily("harvest_workers_live", "Workers with a recent heartbeat.", value=self.store.live_workers(within_seconds=self.lease_seconds))
 
 
 class MetricsMiddleware:
-    """Times every HTTP request; labels by the matched route's template, never the raw path,
-    so ids do not blow up the label space."""
+    """Times every HTTP request, labelled by the matched route's template."""
 
     def __init__(self, app: ASGIApp, metrics: RequestMetrics) -> None:
         self.app = app
@@ -81,28 +122,3 @@ class MetricsMiddleware:
             route = scope.get("route")
             template = getattr(route, "path", None) or "unmatched"
             self.metrics.observe(scope["method"], template, status, time.perf_counter() - start)
-
-
-def render(requests: RequestMetrics, store: JobStore, live_workers: int) -> str:
-    lines = ["# HELP harvest_jobs Evaluation jobs by status.", "# TYPE harvest_jobs gauge"]
-    lines += [f'harvest_jobs{{status="{s}"}} {n}' for s, n in sorted(store.counts_by_status().items())]
-    name = "harvest_job_duration_seconds"
-    lines += [f"# HELP {name} Run time of finished jobs (last attempt), by final status.", f"# TYPE {name} histogram"]
-    for status, (counts, total, count) in sorted(store.duration_histogram(JOB_BUCKETS).items()):
-        lines += _histogram_lines(name, f'status="{status}"', JOB_BUCKETS, counts, total, count)
-    lines += ["# HELP harvest_workers_live Workers with a recent heartbeat.", "# TYPE harvest_workers_live gauge"]
-    lines.append(f"harvest_workers_live {live_workers}")
-    lines += requests.lines()
-    return "\n".join(lines) + "\n"
-
-
-def _histogram_lines(name: str, labels: str, buckets: tuple[float, ...], counts: list[int], total: float, count: int) -> list[str]:
-    out = [f'{name}_bucket{{{labels},le="{b}"}} {c}' for b, c in zip(buckets, counts, strict=True)]
-    out.append(f'{name}_bucket{{{labels},le="+Inf"}} {count}')
-    out.append(f"{name}_sum{{{labels}}} {total}")
-    out.append(f"{name}_count{{{labels}}} {count}")
-    return out
-
-
-def _esc(value: str) -> str:
-    return value.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n")

@@ -49,6 +49,13 @@ class Lease:
     cancel_requested: bool
 
 
+@dataclass(frozen=True, slots=True)
+class JobTotals:
+    attempts: int
+    reclaims: int
+    gate_verdicts: dict[str, int]
+
+
 def _job(row: Row[Any]) -> Job:
     m = row._mapping
     return Job(
@@ -245,6 +252,8 @@ class JobStore:
         if not status.terminal:
             raise ValueError(f"finish needs a terminal status, not {status}")
         values: dict[str, Any] = {"status": status.value, "result": result, "error": error, "finished_at": epoch_now()}
+        gate = (result or {}).get("gate")
+        values["gate_passed"] = bool(gate["passed"]) if isinstance(gate, dict) and "passed" in gate else None
         if status is JobStatus.SUCCEEDED:
             values["progress"] = 1.0
         with self.db.write() as conn:
@@ -361,6 +370,18 @@ class JobStore:
         counts = {s.value: 0 for s in JobStatus}
         counts.update({status: n for status, n in rows})
         return counts
+
+    def totals(self) -> JobTotals:
+        """Attempts and reclaims over all jobs, and succeeded jobs by gate verdict."""
+        with self.db.read() as conn:
+            attempts, reclaims = conn.execute(
+                select(func.coalesce(func.sum(jobs.c.attempts), 0), func.coalesce(func.sum(jobs.c.reclaims), 0))
+            ).one()
+            rows = conn.execute(select(jobs.c.gate_passed, func.count()).where(jobs.c.status == OK).group_by(jobs.c.gate_passed)).all()
+        verdicts = {"passed": 0, "failed": 0, "none": 0}
+        for passed, n in rows:
+            verdicts["none" if passed is None else "passed" if passed else "failed"] += n
+        return JobTotals(int(attempts), int(reclaims), verdicts)
 
     def duration_histogram(self, buckets: tuple[float, ...]) -> dict[str, tuple[list[int], float, int]]:
         """Per final status: cumulative counts at each bucket bound, sum and count of the run

@@ -41,6 +41,8 @@ jobs = Table(
     Column("request_sha256", String(64), nullable=True),
     Column("progress", Float, nullable=False, default=0.0),
     Column("result", JSON, nullable=True),
+    # The report's gate verdict, copied out of `result` when a job succeeds (metrics).
+    Column("gate_passed", Boolean, nullable=True),
     Column("error", Text, nullable=True),
     Column("attempts", Integer, nullable=False, default=0),
     # Attempts taken back from a worker that died or stalled (metrics: harvest_job_reclaims).

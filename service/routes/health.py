@@ -1,5 +1,6 @@
 """/healthz (the process answers), /readyz (the database answers; how many workers are alive),
-/metrics (Prometheus). Unauthenticated, outside /v1, and they reveal no one's data."""
+/metrics (Prometheus, behind HARVEST_METRICS_TOKEN). Outside /v1; the first two need no token and
+reveal no one's data."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ from fastapi import APIRouter, Response
 from sqlalchemy.exc import SQLAlchemyError
 
 from service import metrics
-from service.deps import ServicesDep
+from service.deps import MetricsAccess, ServicesDep
 from service.errors import Problem, problem_responses
 from service.schemas import Health, Readiness
 
@@ -33,12 +34,16 @@ def readyz(services: ServicesDep) -> Readiness:
     "/metrics",
     name="metrics",
     response_class=Response,
-    responses={200: {"content": {metrics.CONTENT_TYPE: {"schema": {"type": "string"}}}, "description": "Prometheus text format"}, **problem_responses(503)},
+    dependencies=[MetricsAccess],
+    responses={
+        200: {"content": {metrics.CONTENT_TYPE: {"schema": {"type": "string"}}}, "description": "Prometheus text format"},
+        **problem_responses(401, 404, 503),
+    },
 )
 def prometheus_metrics(services: ServicesDep) -> Response:
+    """Prometheus metrics; needs `Authorization: Bearer HARVEST_METRICS_TOKEN` (off without one)."""
     try:
-        live = services.store.live_workers(within_seconds=services.settings.lease_seconds)
-        text = metrics.render(services.metrics, services.store, live)
+        text = services.metrics.render()
     except SQLAlchemyError as exc:
         raise Problem(503, f"database unreachable: {type(exc).__name__}") from None
     return Response(text, media_type=metrics.CONTENT_TYPE)

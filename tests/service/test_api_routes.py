@@ -66,9 +66,7 @@ def test_a_revoked_key_stops_working_within_the_cache_time(tmp_path: Any) -> Non
 def test_health_ready_metrics(client: Any) -> None:
     assert client.get("/healthz").json() == {"status": "ok"}
     assert client.get("/readyz").json() == {"status": "ready", "database": "ok", "live_workers": 0}
-    text = client.get("/metrics").text
-    assert 'harvest_jobs{status="queued"} 0' in text
-    assert 'harvest_http_request_duration_seconds_count{method="GET",route="/readyz",status="200"} 1' in text
+    assert_problem(client.get("/metrics"), 404)  # off without HARVEST_METRICS_TOKEN (test_metrics.py)
 
 
 def test_presets(client: Any, token: str) -> None:

@@ -1,4 +1,4 @@
-"""Policy files in the database (policy_blobs) and a count of reclaimed attempts per job.
+"""Policy files in the database (policy_blobs); per job, reclaimed attempts and gate verdict.
 
 Revision ID: 0002
 Revises: 0001
@@ -27,9 +27,11 @@ def upgrade() -> None:
     )
     with op.batch_alter_table("jobs") as batch:  # batch: SQLite alters by copying the table
         batch.add_column(sa.Column("reclaims", sa.Integer(), nullable=False, server_default="0"))
+        batch.add_column(sa.Column("gate_passed", sa.Boolean(), nullable=True))
 
 
 def downgrade() -> None:
     with op.batch_alter_table("jobs") as batch:
+        batch.drop_column("gate_passed")
         batch.drop_column("reclaims")
     op.drop_table("policy_blobs")
