@@ -14,6 +14,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field, ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
+from starlette.responses import Response
 from starlette.routing import Match
 
 from harvest_core.errors import HarvestError
@@ -21,6 +23,9 @@ from harvest_core.errors import HarvestError
 log = logging.getLogger("harvest.service")
 
 PROBLEM_JSON = "application/problem+json"
+# nginx's "client closed request": nobody reads this answer; it is for logs and metrics, which
+# must not count a client hanging up as a server error.
+CLIENT_CLOSED_REQUEST = 499
 
 
 class FieldError(BaseModel):
@@ -150,6 +155,13 @@ def install(app: FastAPI) -> None:
         # The core's errors are about the input (a scenario, a bundle, an evaluation request).
         # Routes name the field (core_errors_at); one that reaches here is about the body.
         return problem_response(request, 422, str(exc), errors=[field_error(["body"], str(exc))])
+
+    @app.exception_handler(ClientDisconnect)
+    async def _disconnect(request: Request, exc: ClientDisconnect) -> Response:
+        # The client hung up while its body was being read (an upload cancelled, a timeout on
+        # its side): nothing went wrong here, and there is nobody left to answer.
+        log.info("client hung up during %s %s", request.method, request.url.path)
+        return Response(status_code=CLIENT_CLOSED_REQUEST)
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
