@@ -183,6 +183,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from service.config import Settings
     from service.main import create_app
     from service.migrate import upgrade
+    from service.server import uvicorn_config
     from workers.config import WorkerSettings
     from workers.db import redact_url
     from workers.supervisor import Supervisor
@@ -211,7 +212,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
     previous = {sig: signal.signal(sig, _stop_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     supervisor.start()
     try:
-        uvicorn.run(app, host=args.host, port=args.port, log_level="info", timeout_graceful_shutdown=10)
+        server = uvicorn.Server(uvicorn_config(app, args.host, args.port, settings))
+        server.run()
+        if not server.started:
+            raise _Fail(f"the API could not start on {args.host}:{args.port}")
     except _Stopped:
         pass  # the API has shut down on that signal; now the workers
     except SystemExit as exc:  # uvicorn exits when it cannot start (e.g. the port was taken)

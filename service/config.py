@@ -13,6 +13,15 @@ MiB = 2**20
 class Settings(DatabaseSettings):
     max_upload_bytes: int = Field(default=16 * MiB, gt=0, description="largest policy file accepted")
     max_json_bytes: int = Field(default=1 * MiB, gt=0, description="largest JSON request body")
+    # A request's whole body must arrive within this long of its headers (408 otherwise), so a
+    # client that declares more than it sends cannot hold a connection. 16 MiB in 60 s is a
+    # client slower than 2.2 Mbit/s.
+    body_timeout_seconds: float = Field(default=60.0, gt=0)
+    # Headers must arrive within this long of a connection's first byte (service.server); the
+    # same bound belongs in the reverse proxy (docs/service.md).
+    header_timeout_seconds: float = Field(default=10.0, gt=0)
+    # Open connections `harvest serve` accepts before answering 503 (uvicorn's limit).
+    max_connections: int = Field(default=1000, ge=1)
     # What one scenario or evaluation may ask for; beyond these a request is a 422, because one
     # tenant's job must not occupy a worker for hours or exhaust its memory.
     max_agents: int = Field(default=16, ge=1)

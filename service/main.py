@@ -76,6 +76,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         json_limit=settings.max_json_bytes,
         upload_limit=settings.max_upload_bytes,
         upload_paths=("/v1/policies",),
+        body_timeout=settings.body_timeout_seconds,
     )
     app.add_middleware(MetricsMiddleware, metrics=request_metrics)
     return app

@@ -1,0 +1,82 @@
+"""uvicorn as `harvest serve` runs it: h11 with two changes at the protocol layer, below the
+app, and a bound on open connections.
+
+- Errors the HTTP parser finds before there is a request (a bad or conflicting Content-Length,
+  a malformed request line) are answered as application/problem+json like every other error,
+  not uvicorn's text/plain.
+- A request's headers must arrive within `header_timeout` seconds of its first byte (uvicorn
+  has no such timeout: a client sending headers a byte at a time held its connection for
+  ever). The body's own deadline is the app's (service.body_limit).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from typing import Any
+
+import h11
+import uvicorn
+from uvicorn.protocols.http.h11_impl import H11Protocol
+
+from service.config import Settings
+from service.errors import PROBLEM_JSON, ProblemDetail
+
+
+def _problem_bytes(status: int, title: str, detail: str) -> bytes:
+    return json.dumps(ProblemDetail(title=title, status=status, detail=detail).model_dump(exclude_none=True)).encode()
+
+
+class HarvestH11Protocol(H11Protocol):
+    header_timeout: float = 10.0
+
+    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+        self._header_timer: asyncio.TimerHandle | None = None
+        super().connection_made(transport)
+
+    def data_received(self, data: bytes) -> None:
+        super().data_received(data)
+        # Between requests h11 waits in IDLE; the clock starts with the request's first byte
+        # (an idle keep-alive connection is uvicorn's timeout_keep_alive) and is not reset.
+        if self.conn.their_state is h11.IDLE and not self.transport.is_closing():
+            if self._header_timer is None:
+                self._header_timer = self.loop.call_later(self.header_timeout, self._headers_too_slow)
+        elif self._header_timer is not None:
+            self._header_timer.cancel()
+            self._header_timer = None
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if self._header_timer is not None:
+            self._header_timer.cancel()
+        super().connection_lost(exc)
+
+    def _headers_too_slow(self) -> None:
+        self._header_timer = None
+        if self.conn.their_state is not h11.IDLE or self.transport.is_closing():
+            return
+        body = _problem_bytes(408, "Request Timeout", f"the request headers did not arrive within {self.header_timeout:g} s")
+        # Written raw: h11 sends no response before it has a request.
+        head = f"HTTP/1.1 408 Request Timeout\r\ncontent-type: {PROBLEM_JSON}\r\ncontent-length: {len(body)}\r\nconnection: close\r\n\r\n"
+        self.transport.write(head.encode() + body)
+        self.transport.close()
+
+    def send_400_response(self, msg: str) -> None:
+        body = _problem_bytes(400, "Bad Request", f"malformed HTTP request (for example a bad or conflicting Content-Length): {msg}")
+        headers = [(b"content-type", PROBLEM_JSON.encode()), (b"content-length", str(len(body)).encode()), (b"connection", b"close")]
+        for event in (h11.Response(status_code=400, headers=headers, reason=b"Bad Request"), h11.Data(data=body), h11.EndOfMessage()):
+            self.transport.write(self.conn.send(event))
+        self.transport.close()
+
+
+def uvicorn_config(app: Any, host: str, port: int, settings: Settings) -> uvicorn.Config:
+    protocol = type("HarvestH11", (HarvestH11Protocol,), {"header_timeout": settings.header_timeout_seconds})
+    return uvicorn.Config(
+        app,
+        host=host,
+        port=port,
+        http=protocol,
+        log_level="info",
+        timeout_graceful_shutdown=10,
+        timeout_keep_alive=5,
+        limit_concurrency=settings.max_connections,
+    )
