@@ -61,7 +61,9 @@ class Scenario(_Strict):
     rho_max: Length
     max_steps: int = Field(ge=1, le=MAX_STEPS, strict=True)
     arrive_tol: NonNegLength
-    bounds: tuple[tuple[FiniteFloat, FiniteFloat], tuple[FiniteFloat, FiniteFloat]] | None = None
+    bounds: tuple[tuple[FiniteFloat, FiniteFloat], tuple[FiniteFloat, FiniteFloat]] | None = Field(
+        default=None, description="[[x_min, x_max], [y_min, y_max]], each min < max, every start and final inside; null: unbounded"
+    )
 
     @field_validator("max_steps", mode="before")
     @classmethod

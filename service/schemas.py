@@ -89,15 +89,20 @@ class EvaluationCreate(BaseModel):
 
     scenario: str = Field(max_length=200, description="a scenario id, or preset:NAME")
     policy: str = Field(max_length=200, description="a policy id")
-    attacks: list[str] = Field(default_factory=list, max_length=16)
-    epsilons: list[Annotated[float, Field(ge=0, allow_inf_nan=False)]] = Field(default_factory=list, max_length=256)
+    attacks: list[str] = Field(default_factory=list, max_length=16, json_schema_extra={"uniqueItems": True}, description="each at most once")
+    epsilons: list[Annotated[float, Field(ge=0, allow_inf_nan=False)]] = Field(
+        default_factory=list, max_length=256, json_schema_extra={"uniqueItems": True}, description="each at most once (-0.0 is 0.0)"
+    )
     episodes: int = Field(default=100, ge=1)
     seed: int = Field(default=0, ge=0, le=2**63 - 1, description="an integer from 0 to 2**63 - 1; same seed, same report")
     gate: dict[str, Any] | None = Field(
-        default=None, description="thresholds for a pass/fail verdict in the report: max_degradation, min_completion_rate, max_ect, use_ci_bound"
+        default=None,
+        description="thresholds for a pass/fail verdict in the report: max_degradation (above -1), min_completion_rate (0 to 1), "
+        "max_ect (above 0), use_ci_bound (boolean); at most 16 levels deep",
     )
     attack_settings: dict[str, dict[str, Any]] | None = Field(
-        default=None, description="per attack name, that attack's settings (see its documentation)"
+        default=None,
+        description="per attack name, that attack's settings (see its documentation); only for attacks listed in `attacks`",
     )
 
     _finite = field_validator("gate", "attack_settings")(_strict_json)

@@ -11,14 +11,16 @@ from fastapi import Query
 from sqlalchemy import select
 
 from service.db import session
-from service.errors import Problem, field_error
+from service.errors import Problem
 from workers.db import Database
 
-_ID = re.compile(r"[a-z]{2,4}_[0-9a-f]{24}")
+ID_PATTERN = r"^[a-z]{2,4}_[0-9a-f]{24}$"
+_ID = re.compile(ID_PATTERN)
 SHOWN_CHARS = 64
 
 Limit = Annotated[int, Query(ge=1, le=200, description="page size")]
-Cursor = Annotated[str | None, Query(max_length=64, description="next_cursor of the previous page")]
+# The pattern is in the OpenAPI document, so a client can tell a malformed cursor up front.
+Cursor = Annotated[str | None, Query(max_length=64, pattern=ID_PATTERN, description="next_cursor of the previous page (an id)")]
 
 
 class _HasId(Protocol):
@@ -44,20 +46,13 @@ def not_found(kind: str, resource_id: str) -> Problem:
     return Problem(404, f"no {kind} {shown(resource_id)} for this API key")
 
 
-def check_cursor(cursor: str | None) -> str | None:
-    if cursor is not None and not well_formed(cursor):
-        raise Problem(422, "cursor is not one this API returned", errors=[field_error(["query", "cursor"], "malformed cursor")])
-    return cursor
-
-
 def paginate(fetch: Callable[[str | None, int], Sequence[R]], limit: int, cursor: str | None) -> tuple[list[R], str | None]:
     """One page of a newest-first list, and the cursor of the next page (None on the last).
 
     `fetch(before, n)` returns at most n rows, newest first, whose ids (time-sortable) are
     below `before` (all rows when None). One row more than the page is asked for, to learn
     whether another page follows without a count."""
-    before = check_cursor(cursor)
-    rows = list(fetch(before, limit + 1))
+    rows = list(fetch(cursor, limit + 1))  # the cursor's form was checked with the query (Cursor)
     more = len(rows) > limit
     rows = rows[:limit]
     return rows, (rows[-1].id if more else None)

@@ -76,6 +76,8 @@ _MULTIPART = {
             "multipart/form-data": {
                 "schema": {
                     "type": "object",
+                    "description": "one file, and at most 8 fields in all",
+                    "maxProperties": 8,
                     "required": ["file"],
                     "properties": {"file": {"type": "string", "format": "binary", "description": "a .safetensors bundle (SPEC §5)"}},
                 }
