@@ -1,0 +1,318 @@
+"""The hostile campaign of issue 12, rerun against `harvest serve` on loopback only, bounded in
+count and time, printing one JSON object of figures (docs/reliability.md has a run's output).
+
+    .venv/bin/python benchmarks/reliability.py                     # SQLite in a temp dir
+    .venv/bin/python benchmarks/reliability.py --database postgresql+psycopg://postgres@127.0.0.1:5432/test
+    .venv/bin/python benchmarks/reliability.py --phases fuzz,submit   # a subset
+
+Phases (each bounded; the whole run stops itself):
+- fuzz: schemathesis against the live server's OpenAPI document, --checks all, a fixed seed;
+- submit: N concurrent submissions; every one accepted, every job run to success exactly once;
+- kill-worker: a worker SIGKILLed mid-job; seconds until its job is claimed again (the
+  supervisor releases it; the lease would take HARVEST_LEASE_SECONDS);
+- kill-api: `harvest serve` SIGKILLed and restarted under a stream of submissions retried with
+  Idempotency-Key; none lost, none doubled;
+- slow-clients: connections that send half their headers or less body than declared; how long
+  until the server has closed every one, and a normal request's latency meanwhile.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+from sqlalchemy import text
+
+REPO = Path(__file__).resolve().parents[1]
+PHASES = ("fuzz", "submit", "kill-worker", "kill-api", "slow-clients")
+METRICS_TOKEN = "reliability-metrics-token-0123456789"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait(predicate: Any, timeout: float, what: str) -> float:
+    start = time.monotonic()
+    while True:
+        try:
+            if predicate():
+                return time.monotonic() - start
+        except (httpx.TransportError, KeyError, ValueError):
+            pass
+        if time.monotonic() - start > timeout:
+            raise SystemExit(f"timed out after {timeout:.0f} s waiting for {what}")
+        time.sleep(0.05)
+
+
+class Serve:
+    """`harvest serve` with its workers, in a temp dir; restartable."""
+
+    def __init__(self, workdir: Path, database: str | None, workers: int) -> None:
+        self.workdir = workdir
+        self.port = _free_port()
+        self.base = f"http://127.0.0.1:{self.port}"
+        self.workers = workers
+        self.env = {
+            **os.environ,
+            "HARVEST_DATABASE_URL": database or f"sqlite:///{workdir / 'harvest.db'}",
+            "HARVEST_DATA_DIR": str(workdir / "data"),
+            "HARVEST_METRICS_TOKEN": METRICS_TOKEN,
+            "HARVEST_POLL_SECONDS": "0.05",
+            "HARVEST_BODY_TIMEOUT_SECONDS": "5",
+            "HARVEST_HEADER_TIMEOUT_SECONDS": "5",
+            "PYTHONPATH": str(REPO),
+        }
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.restarts = 0
+
+    def cli(self, *args: str) -> str:
+        return subprocess.run([sys.executable, "-m", "harvest_cli.main", *args], env=self.env, cwd=self.workdir,
+                              capture_output=True, text=True, check=True).stdout
+
+    def start(self) -> None:
+        log = open(self.workdir / f"serve-{self.restarts}.log", "wb")  # noqa: SIM115 - lives with the process
+        self.restarts += 1
+        self.proc = subprocess.Popen([sys.executable, "-m", "harvest_cli.main", "serve", "--port", str(self.port), "--workers", str(self.workers)],
+                                     env=self.env, cwd=self.workdir, stdout=log, stderr=subprocess.STDOUT)
+        _wait(lambda: httpx.get(f"{self.base}/readyz", timeout=2).json()["live_workers"] >= self.workers, 180, "harvest serve")
+
+    def kill(self) -> None:
+        assert self.proc is not None
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait()
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+
+    def job_rows(self) -> list[dict[str, Any]]:
+        from sqlalchemy import select
+
+        from workers.db import Database
+        from workers.tables import jobs
+
+        db = Database(self.env["HARVEST_DATABASE_URL"], pool_size=1)
+        try:
+            with db.read() as conn:
+                return [dict(r._mapping) for r in conn.execute(select(jobs.c.id, jobs.c.status, jobs.c.attempts, jobs.c.reclaims, jobs.c.started_at, jobs.c.worker_id))]
+        finally:
+            db.dispose()
+
+    def worker_pids(self) -> list[int]:
+        from workers.db import Database
+
+        db = Database(self.env["HARVEST_DATABASE_URL"], pool_size=1)
+        try:
+            with db.read() as conn:
+                return [r[0] for r in conn.exec_driver_sql("SELECT pid FROM worker_heartbeats")]
+        finally:
+            db.dispose()
+
+
+def phase_fuzz(serve: Serve, token: str, examples: int, log: Path | None) -> dict[str, Any]:
+    report = serve.workdir / "schemathesis.json"
+    cmd = [sys.executable, "-m", "schemathesis.cli", "run", f"{serve.base}/openapi.json", "--checks", "all", "-H", f"Authorization: Bearer {token}",
+           "--max-examples", str(examples), "--seed", "12", "--exclude-path", "/metrics", "--request-timeout", "30", "--report", "ndjson", "--report-ndjson-path", str(report)]
+    started = time.monotonic()
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=1200, cwd=serve.workdir)
+    if log is not None:
+        log.write_text(run.stdout)  # schemathesis's own account of the run
+    statuses: dict[str, int] = {}
+    for line in report.read_text().splitlines() if report.exists() else []:
+        for body in json.loads(line).values():
+            for case in ((body.get("recorder") or {}).get("interactions") or {}).values() if isinstance(body, dict) else ():
+                status = str((case.get("response") or {}).get("status_code", "none"))
+                statuses[status] = statuses.get(status, 0) + 1
+    tail = run.stdout.split("SUMMARY", 1)[-1].strip().splitlines()
+    return {"seconds": round(time.monotonic() - started, 1), "exit_code": run.returncode, "responses_by_status": dict(sorted(statuses.items())),
+            "requests": sum(statuses.values()), "five_xx": sum(n for s, n in statuses.items() if s.startswith("5")),
+            "summary": [line.strip() for line in tail if line.strip()][:40]}
+
+
+def _upload(serve: Serve, token: str) -> str:
+    from harvest_core.bundle import bundle_bytes
+    from harvest_core.policy import init_bundle
+    from harvest_core.scenario import PRESETS
+
+    data = bundle_bytes(init_bundle(PRESETS["paper-4-targets"], seed=0))
+    r = httpx.post(f"{serve.base}/v1/policies", files={"file": ("p.safetensors", data)}, headers={"Authorization": f"Bearer {token}"}, timeout=60)
+    r.raise_for_status()
+    return r.json()["id"]
+
+
+def phase_submit(serve: Serve, token: str, policy: str, n: int) -> dict[str, Any]:
+    async def submit_all() -> list[httpx.Response]:
+        limits = httpx.Limits(max_connections=n, max_keepalive_connections=n)
+        async with httpx.AsyncClient(base_url=serve.base, headers={"Authorization": f"Bearer {token}"}, limits=limits, timeout=120) as client:
+            body = {"scenario": "preset:paper-4-targets", "policy": policy, "episodes": 1}
+            return await asyncio.gather(*(client.post("/v1/evaluations", json=body | {"seed": 1000 + i}) for i in range(n)))
+
+    started = time.monotonic()
+    responses = asyncio.run(submit_all())
+    accepted_s = time.monotonic() - started
+    ids = {r.json()["id"] for r in responses if r.status_code == 202}
+    _wait(lambda: sum(1 for j in serve.job_rows() if j["id"] in ids and j["status"] == "succeeded") == len(ids), 1200, "the jobs to finish")
+    rows = [j for j in serve.job_rows() if j["id"] in ids]
+    return {"submitted": n, "accepted_202": sum(r.status_code == 202 for r in responses), "distinct_jobs": len(ids),
+            "seconds_to_accept_all": round(accepted_s, 2), "seconds_to_finish_all": round(time.monotonic() - started, 1),
+            "succeeded": sum(j["status"] == "succeeded" for j in rows), "attempts_over_1": sum(j["attempts"] > 1 for j in rows)}
+
+
+def phase_kill_worker(serve: Serve, token: str, policy: str) -> dict[str, Any]:
+    headers = {"Authorization": f"Bearer {token}"}
+    body = {"scenario": "preset:paper-4-targets", "policy": policy, "attacks": ["uniform"], "epsilons": [0.01, 0.02, 0.03, 0.04, 0.05], "episodes": 3000}
+    job = httpx.post(f"{serve.base}/v1/evaluations", json=body, headers=headers, timeout=30).json()["id"]
+    _wait(lambda: httpx.get(f"{serve.base}/v1/evaluations/{job}", headers=headers, timeout=10).json()["progress"] > 0, 300, "the job to start")
+    from workers.db import Database
+
+    db = Database(serve.env["HARVEST_DATABASE_URL"], pool_size=1)
+    with db.read() as conn:
+        victim = conn.execute(text("SELECT pid FROM worker_heartbeats WHERE current_job = :j"), {"j": job}).scalar()
+    db.dispose()
+    os.kill(victim, signal.SIGKILL)
+    killed = time.time()
+    recovered = _wait(lambda: next(j for j in serve.job_rows() if j["id"] == job)["attempts"] == 2, 300, "the job to be claimed again")
+    row = next(j for j in serve.job_rows() if j["id"] == job)
+    httpx.post(f"{serve.base}/v1/evaluations/{job}/cancel", headers=headers, timeout=10)
+    return {"lease_seconds": 30, "seconds_until_claimed_again": round(recovered, 2), "second_attempt_started_after_kill_s": round(row["started_at"] - killed, 2),
+            "reclaims": row["reclaims"]}
+
+
+def phase_kill_api(serve: Serve, token: str, policy: str, n: int) -> dict[str, Any]:
+    import threading
+
+    accepted: dict[str, str] = {}
+    non_2xx: list[int] = []
+    transport_errors = 0
+
+    def submitter() -> None:
+        nonlocal transport_errors
+        with httpx.Client(base_url=serve.base, headers={"Authorization": f"Bearer {token}"}, timeout=10) as client:
+            for i in range(n):
+                deadline = time.monotonic() + 180
+                while time.monotonic() < deadline:
+                    try:
+                        r = client.post("/v1/evaluations", json={"scenario": "preset:paper-4-targets", "policy": policy, "seed": 5000 + i, "episodes": 1},
+                                        headers={"Idempotency-Key": f"kill-api-{i}"})
+                    except httpx.TransportError:
+                        transport_errors += 1
+                        time.sleep(0.05)
+                        continue
+                    if r.status_code != 202:
+                        non_2xx.append(r.status_code)
+                        time.sleep(0.05)
+                        continue
+                    accepted[f"kill-api-{i}"] = r.json()["id"]
+                    break
+
+    thread = threading.Thread(target=submitter)
+    thread.start()
+    _wait(lambda: len(accepted) >= n // 4, 120, "some submissions")
+    serve.kill()
+    down = time.monotonic()
+    serve.start()
+    restart_s = time.monotonic() - down
+    thread.join(timeout=600)
+    ids = set(accepted.values())
+    _wait(lambda: sum(1 for j in serve.job_rows() if j["id"] in ids and j["status"] == "succeeded") == len(ids), 1200, "the jobs to finish")
+    rows = [j for j in serve.job_rows() if j["id"] in ids]
+    return {"submitted": n, "accepted": len(accepted), "distinct_jobs": len(ids), "non_202_answers": sorted(set(non_2xx)),
+            "transport_errors_during_outage": transport_errors, "restart_seconds": round(restart_s, 1),
+            "succeeded": sum(j["status"] == "succeeded" for j in rows)}
+
+
+def phase_slow_clients(serve: Serve, token: str, n: int) -> dict[str, Any]:
+    socks = []
+    started = time.monotonic()
+    for i in range(n):
+        s = socket.create_connection(("127.0.0.1", serve.port), timeout=10)
+        if i % 2:  # headers that never finish
+            s.sendall(b"POST /v1/scenarios HTTP/1.1\r\nHost: x\r\n")
+        else:  # a body shorter than declared
+            s.sendall(f"POST /v1/scenarios HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {token}\r\nContent-Type: application/json\r\nContent-Length: 1000\r\n\r\n{{".encode())
+        socks.append(s)
+    t0 = time.monotonic()
+    ok = httpx.get(f"{serve.base}/healthz", timeout=30).status_code
+    healthz_latency = time.monotonic() - t0
+    open_socks = {s.fileno(): s for s in socks}
+    statuses: dict[str, int] = {}
+    deadline = time.monotonic() + 60
+    while open_socks and time.monotonic() < deadline:
+        readable, _, _ = select.select(list(open_socks.values()), [], [], 1.0)
+        for sock in readable:
+            try:
+                data = sock.recv(65536)
+            except OSError:
+                data = b""
+            if data.startswith(b"HTTP/1.1 "):
+                status = data.split()[1].decode()
+                statuses[status] = statuses.get(status, 0) + 1
+            if not data:  # closed by the server
+                del open_socks[sock.fileno()]
+    closed_after = time.monotonic() - started
+    for s in socks:
+        s.close()
+    return {"connections": n, "closed_by_server": n - len(open_socks), "seconds_until_all_closed": round(closed_after, 1),
+            "answers": statuses, "healthz_status_meanwhile": ok, "healthz_latency_s": round(healthz_latency, 3), "timeouts_s": 5}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--database", default=None, help="a postgresql+psycopg:// URL (default: SQLite in a temp dir)")
+    parser.add_argument("--phases", default=",".join(PHASES))
+    parser.add_argument("--submissions", type=int, default=200)
+    parser.add_argument("--fuzz-examples", type=int, default=20)
+    parser.add_argument("--slow-clients", type=int, default=200)
+    parser.add_argument("--fuzz-log", type=Path, default=None, help="write schemathesis's output here")
+    args = parser.parse_args()
+    phases = args.phases.split(",")
+    sys.path.insert(0, str(REPO))
+    with tempfile.TemporaryDirectory(prefix="harvest-reliability-") as tmp:
+        serve = Serve(Path(tmp), args.database, workers=2)
+        serve.cli("db", "upgrade")
+        token = serve.cli("apikey", "create", "--name", "reliability").strip()
+        serve.start()
+        figures: dict[str, Any] = {"database": "postgresql" if args.database else "sqlite", "cpus": os.cpu_count()}
+        try:
+            policy = _upload(serve, token)
+            if "fuzz" in phases:
+                figures["fuzz"] = phase_fuzz(serve, token, args.fuzz_examples, args.fuzz_log)
+            if "submit" in phases:
+                figures["submit"] = phase_submit(serve, token, policy, args.submissions)
+            if "kill-worker" in phases:
+                figures["kill_worker"] = phase_kill_worker(serve, token, policy)
+            if "kill-api" in phases:
+                figures["kill_api"] = phase_kill_api(serve, token, policy, 60)
+            if "slow-clients" in phases:
+                figures["slow_clients"] = phase_slow_clients(serve, token, args.slow_clients)
+            metrics = httpx.get(f"{serve.base}/metrics", headers={"Authorization": f"Bearer {METRICS_TOKEN}"}, timeout=30).text
+            figures["metrics_5xx_lines"] = [line for line in metrics.splitlines() if 'status="5' in line and "_count" in line]
+            logs = "".join(p.read_text(errors="replace") for p in Path(tmp).glob("serve-*.log"))
+            figures["tracebacks_in_logs"] = logs.count("Traceback")
+        finally:
+            serve.stop()
+    print(json.dumps(figures, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
