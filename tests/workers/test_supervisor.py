@@ -83,17 +83,18 @@ def _reclaims(store: JobStore, job_id: str) -> int:
 def test_a_killed_workers_job_is_released_at_once_not_after_its_lease(db_url: str, tmp_path: Path) -> None:
     store = JobStore(Database(db_url))
     env = _worker_env(db_url, tmp_path, HARVEST_LEASE_SECONDS="120", FAKE_JOB_SECONDS="4")
-    sup = Supervisor(1, command=[sys.executable, "-m", "workers", "--run-job", "fake_jobs:slow"], env=env, check_interval=0.1, store=store)
-    job_id = store.enqueue(owner=OWNER, payload=make_payload(5))[0].id
+    sup = Supervisor(2, command=[sys.executable, "-m", "workers", "--run-job", "fake_jobs:slow"], env=env, check_interval=0.1, store=store)
     sup.start()
     try:
+        _wait(lambda: store.live_workers(within_seconds=60) == 2, 120)
+        job_id = store.enqueue(owner=OWNER, payload=make_payload(5))[0].id
         _wait(lambda: store.get(OWNER, job_id).progress > 0, 120)
         first = store.get(OWNER, job_id)
-        os.kill(sup.pids[0], signal.SIGKILL)
+        os.kill(next(s.proc.pid for s in sup.slots if s.worker_id == first.worker_id), signal.SIGKILL)
         killed_at = time.time()
         _wait(lambda: store.get(OWNER, job_id).attempts == 2, 60)
-        # Claimed again by the replacement within seconds (its start included), not 120 s.
-        assert store.get(OWNER, job_id).started_at - killed_at < 30
+        # Claimed again by the other worker within seconds, not after the 120 s lease.
+        assert store.get(OWNER, job_id).started_at - killed_at < 15
         _wait(lambda: store.get(OWNER, job_id).status.terminal, 60)
     finally:
         sup.stop()
@@ -108,7 +109,7 @@ def test_a_frozen_worker_is_still_caught_by_its_lease(tmp_path: Path) -> None:
     url = f"sqlite:///{tmp_path / 'frozen.db'}"
     upgrade(url)
     store = JobStore(Database(url))
-    env = _worker_env(url, tmp_path, HARVEST_LEASE_SECONDS="2", FAKE_JOB_SECONDS="3")
+    env = _worker_env(url, tmp_path, HARVEST_LEASE_SECONDS="3", FAKE_JOB_SECONDS="3")
     sup = Supervisor(2, command=[sys.executable, "-m", "workers", "--run-job", "fake_jobs:slow"], env=env, check_interval=0.1, store=store)
     sup.start()
     frozen = None
