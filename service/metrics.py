@@ -61,6 +61,8 @@ class RequestMetrics:
         if self._jobs is None:
             self._jobs = JobCollector(store, lease_seconds)
             self.registry.register(self._jobs)
+        else:  # the app started again (a second lifespan): read through its new store
+            self._jobs.store, self._jobs.lease_seconds = store, lease_seconds
 
     def render(self) -> bytes:
         return generate_latest(self.registry)
