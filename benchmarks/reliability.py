@@ -185,9 +185,15 @@ def phase_kill_worker(serve: Serve, token: str, policy: str) -> dict[str, Any]:
     from workers.db import Database
 
     db = Database(serve.env["HARVEST_DATABASE_URL"], pool_size=1)
-    with db.read() as conn:
-        victim = conn.execute(text("SELECT pid FROM worker_heartbeats WHERE current_job = :j"), {"j": job}).scalar()
+
+    def holder() -> int | None:  # the job's worker, once its heartbeat has named the job
+        with db.read() as conn:
+            return conn.execute(text("SELECT pid FROM worker_heartbeats WHERE current_job = :j"), {"j": job}).scalar()
+
+    _wait(lambda: holder() is not None, 60, "the job's worker to show in its heartbeat")
+    victim = holder()
     db.dispose()
+    assert victim is not None
     os.kill(victim, signal.SIGKILL)
     killed = time.time()
     recovered = _wait(lambda: next(j for j in serve.job_rows() if j["id"] == job)["attempts"] == 2, 300, "the job to be claimed again")
@@ -294,16 +300,19 @@ def main() -> int:
         figures: dict[str, Any] = {"database": "postgresql" if args.database else "sqlite", "cpus": os.cpu_count()}
         try:
             policy = _upload(serve, token)
-            if "fuzz" in phases:
-                figures["fuzz"] = phase_fuzz(serve, token, args.fuzz_examples, args.fuzz_log)
-            if "submit" in phases:
-                figures["submit"] = phase_submit(serve, token, policy, args.submissions)
-            if "kill-worker" in phases:
-                figures["kill_worker"] = phase_kill_worker(serve, token, policy)
-            if "kill-api" in phases:
-                figures["kill_api"] = phase_kill_api(serve, token, policy, 60)
-            if "slow-clients" in phases:
-                figures["slow_clients"] = phase_slow_clients(serve, token, args.slow_clients)
+            runs = {
+                "fuzz": lambda: phase_fuzz(serve, token, args.fuzz_examples, args.fuzz_log),
+                "submit": lambda: phase_submit(serve, token, policy, args.submissions),
+                "kill-worker": lambda: phase_kill_worker(serve, token, policy),
+                "kill-api": lambda: phase_kill_api(serve, token, policy, 60),
+                "slow-clients": lambda: phase_slow_clients(serve, token, args.slow_clients),
+            }
+            for name in (p for p in PHASES if p in phases):
+                try:
+                    figures[name] = runs[name]()
+                except (Exception, SystemExit) as exc:  # one phase's failure is a figure too
+                    figures[name] = {"error": f"{type(exc).__name__}: {exc}"}
+                print(json.dumps({name: figures[name]}), file=sys.stderr, flush=True)
             metrics = httpx.get(f"{serve.base}/metrics", headers={"Authorization": f"Bearer {METRICS_TOKEN}"}, timeout=30).text
             figures["metrics_5xx_lines"] = [line for line in metrics.splitlines() if 'status="5' in line and "_count" in line]
             logs = "".join(p.read_text(errors="replace") for p in Path(tmp).glob("serve-*.log"))
