@@ -22,7 +22,8 @@ def register(subparsers: Any) -> None:
         help="run the HTTP API and N worker processes",
         description="Run the HTTP API (uvicorn) and supervise N worker processes, restarting any that die. "
         "Settings come from HARVEST_* variables: HARVEST_DATABASE_URL (default sqlite:///./harvest.db), "
-        "HARVEST_DATA_DIR (default ./harvest-data), HARVEST_LEASE_SECONDS (default 30).",
+        "HARVEST_BLOB_STORE (database, the default, or filesystem: files under HARVEST_DATA_DIR, default ./harvest-data), "
+        "HARVEST_LEASE_SECONDS (default 30).",
     )
     serve.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     serve.add_argument("--port", type=int, default=8000, help="port (default 8000)")
@@ -182,6 +183,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from service.config import Settings
     from service.main import create_app
     from service.migrate import upgrade
+    from service.server import uvicorn_config
     from workers.config import WorkerSettings
     from workers.db import redact_url
     from workers.supervisor import Supervisor
@@ -191,7 +193,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
     _check_port(args.host, args.port)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     app = create_app(settings.model_copy(update={"migrate_on_start": False}))
-    supervisor = Supervisor(args.workers, grace_seconds=WorkerSettings().grace_seconds)
+    from workers.db import Database
+    from workers.store import JobStore
+
+    # Its own small pool: the supervisor gives a dead worker's job back to the queue at once.
+    store = JobStore(Database(settings.database_url, busy_timeout_s=settings.sqlite_busy_timeout_seconds, pool_size=1))
+    supervisor = Supervisor(args.workers, grace_seconds=WorkerSettings().grace_seconds, store=store)
     host = f"[{args.host}]" if ":" in args.host else args.host
     print(
         f"harvest: API on http://{host}:{args.port} (OpenAPI at /docs, dashboard at /ui), {args.workers} worker(s), "
@@ -205,7 +212,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
     previous = {sig: signal.signal(sig, _stop_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     supervisor.start()
     try:
-        uvicorn.run(app, host=args.host, port=args.port, log_level="info", timeout_graceful_shutdown=10)
+        server = uvicorn.Server(uvicorn_config(app, args.host, args.port, settings))
+        server.run()
+        if not server.started:
+            raise _Fail(f"the API could not start on {args.host}:{args.port}")
     except _Stopped:
         pass  # the API has shut down on that signal; now the workers
     except SystemExit as exc:  # uvicorn exits when it cannot start (e.g. the port was taken)
@@ -220,6 +230,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         finally:
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
+            store.db.dispose()
     return 0
 
 

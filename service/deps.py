@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import hmac
 import logging
 from dataclasses import dataclass, field
 from typing import Annotated
@@ -16,7 +17,7 @@ from service.auth import TokenCache, authenticate, hash_token
 from service.config import Settings
 from service.errors import Problem
 from service.metrics import RequestMetrics
-from workers.blobs import read_policy
+from workers.blobs import BlobMissing, BlobStore, open_blobs
 from workers.db import Database
 from workers.store import JobStore
 
@@ -31,6 +32,7 @@ class Services:
     metrics: RequestMetrics = field(default_factory=RequestMetrics)
 
     def __post_init__(self) -> None:
+        self.blobs: BlobStore = open_blobs(self.settings, self.db)
         self.tokens = TokenCache(self.settings.auth_cache_seconds)
         # Bundles are content-addressed, hence immutable: a parsed one can be reused by every
         # submission that names it. A handful, because a bundle may be 16 MiB.
@@ -39,17 +41,17 @@ class Services:
     def _load_bundle(self, sha256: str) -> PolicyBundle:
         """The stored bundle of an accepted policy; a 503 when this process cannot read it."""
         try:
-            data = read_policy(self.settings.data_dir, sha256)
-        except OSError as exc:
+            data = self.blobs.get(sha256)
+        except BlobMissing as exc:
             # The row exists, so the upload was stored, but not where this process looks: a
-            # deployment problem (several API processes, each with its own data dir, or a
+            # deployment problem (a filesystem store not shared by every API process, or a
             # data dir lost or remounted), not the client's.
-            log.error("policy blob %s not readable under HARVEST_DATA_DIR=%s: %s", sha256, self.settings.data_dir, exc)
+            log.error("policy blob %s missing: %s", sha256, exc)
             raise Problem(
                 503,
-                f"the stored file of this policy (sha256 {sha256}) is missing from this server's data directory; "
-                "the server is misconfigured (every API process and worker must share one HARVEST_DATA_DIR, "
-                "and the directory must persist): retry later, or tell its operator",
+                f"the stored file of this policy (sha256 {sha256}) is missing from this server's blob store; "
+                "the server is misconfigured (with HARVEST_BLOB_STORE=filesystem every API process and worker must "
+                "share one HARVEST_DATA_DIR, and it must persist): retry later, or tell its operator",
                 headers={"Retry-After": "60"},
             ) from None
         # Validated (size included) when it was uploaded: today's upload limit does not apply.
@@ -58,7 +60,9 @@ class Services:
     @classmethod
     def open(cls, settings: Settings, metrics: RequestMetrics) -> Services:
         db = Database(settings.database_url, busy_timeout_s=settings.sqlite_busy_timeout_seconds)
-        return cls(settings=settings, db=db, store=JobStore(db), metrics=metrics)
+        store = JobStore(db)
+        metrics.watch_jobs(store, settings.lease_seconds)
+        return cls(settings=settings, db=db, store=store, metrics=metrics)
 
 
 async def get_services(request: Request) -> Services:  # async: no threadpool hop for a lookup
@@ -88,3 +92,20 @@ async def current_owner(
 
 
 CurrentOwner = Annotated[str, Depends(current_owner)]
+
+
+async def metrics_access(
+    services: ServicesDep, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
+) -> None:
+    """/metrics shows every owner's job counts: only for HARVEST_METRICS_TOKEN, and off (404)
+    while none is configured."""
+    expected = services.settings.metrics_token
+    if expected is None:
+        raise Problem(404, "metrics are off on this server: its operator sets HARVEST_METRICS_TOKEN to turn them on")
+    if credentials is None:
+        raise Problem(401, "missing bearer token: send Authorization: Bearer METRICS_TOKEN", headers=_CHALLENGE)
+    if not hmac.compare_digest(credentials.credentials.encode(), expected.get_secret_value().encode()):
+        raise Problem(401, "invalid metrics token", headers=_INVALID)
+
+
+MetricsAccess = Depends(metrics_access)

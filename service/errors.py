@@ -14,6 +14,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field, ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
+from starlette.responses import Response
 from starlette.routing import Match
 
 from harvest_core.errors import HarvestError
@@ -21,6 +23,9 @@ from harvest_core.errors import HarvestError
 log = logging.getLogger("harvest.service")
 
 PROBLEM_JSON = "application/problem+json"
+# nginx's "client closed request": nobody reads this answer; it is for logs and metrics, which
+# must not count a client hanging up as a server error.
+CLIENT_CLOSED_REQUEST = 499
 
 
 class FieldError(BaseModel):
@@ -130,12 +135,8 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        # Starlette's own 404 (unknown route), 405 (with its Allow header) and body-parse 400.
-        if exc.status_code == 400 and (unparsable := _UNPARSABLE.get(type(exc.__cause__))):
-            # A body json.loads could not read, though it is not malformed JSON as such (that
-            # is a RequestValidationError): say why, as for any other invalid body.
-            msg, type_ = unparsable
-            return problem_response(request, 422, f"invalid request: body: {msg}", errors=[field_error(["body"], msg, type_)])
+        # Starlette's own 404 (unknown route) and 405 (with its Allow header). JSON bodies are
+        # read by service.json_body, which raises Problems of its own.
         detail = exc.detail if isinstance(exc.detail, str) and exc.detail != _title(exc.status_code) else None
         headers = dict(exc.headers or {})
         if exc.status_code == 405:
@@ -155,6 +156,13 @@ def install(app: FastAPI) -> None:
         # Routes name the field (core_errors_at); one that reaches here is about the body.
         return problem_response(request, 422, str(exc), errors=[field_error(["body"], str(exc))])
 
+    @app.exception_handler(ClientDisconnect)
+    async def _disconnect(request: Request, exc: ClientDisconnect) -> Response:
+        # The client hung up while its body was being read (an upload cancelled, a timeout on
+        # its side): nothing went wrong here, and there is nobody left to answer.
+        log.info("client hung up during %s %s", request.method, request.url.path)
+        return Response(status_code=CLIENT_CLOSED_REQUEST)
+
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
         log.exception("unhandled error on %s %s", request.method, request.url.path)
@@ -169,12 +177,6 @@ def _allowed_methods(request: Request) -> str:
         if any(route.matches(scope)[0] is Match.FULL for route in request.app.router.routes):
             allowed.append(method)
     return ", ".join(allowed)
-
-
-_UNPARSABLE: dict[type[BaseException], tuple[str, str]] = {
-    RecursionError: ("JSON nested too deeply to be read (a harvest request needs a few levels at most)", "json_too_deep"),
-    UnicodeDecodeError: ("not UTF-8 encoded JSON", "json_invalid"),
-}
 
 
 def _from_pydantic(error: Mapping[str, Any], prefix: Sequence[str | int] = ()) -> FieldError:

@@ -39,13 +39,12 @@ def _operation_id(route: APIRoute) -> str:
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
-    request_metrics = RequestMetrics()
+    request_metrics = RequestMetrics(API_VERSION)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         if settings.migrate_on_start:
             await run_in_threadpool(upgrade, settings.database_url)
-        settings.data_dir.mkdir(parents=True, exist_ok=True)
         services = Services.open(settings, request_metrics)
         app.state.services = services
         log.info("harvest API ready (database %s)", redact_url(services.db.url))
@@ -79,6 +78,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         json_limit=settings.max_json_bytes,
         upload_limit=settings.max_upload_bytes,
         upload_paths=("/v1/policies", "/ui/policies"),
+        body_timeout=settings.body_timeout_seconds,
     )
     app.add_middleware(MetricsMiddleware, metrics=request_metrics)
     return app

@@ -1,8 +1,9 @@
 """The gate verdict of listed jobs, without loading their reports.
 
 A list leaves the reports (140-225 KB each) in the database; the verdict needs one boolean of
-each, `result.gate.passed`, which the database extracts itself (json_extract on SQLite, -> on
-PostgreSQL), so a page of 200 jobs still moves a few bytes per job."""
+each, which the job store copies out of `result.gate.passed` into the `gate_passed` column when
+a job succeeds (migration 0003 filled it for older jobs), so a page of 200 jobs still moves a
+few bytes per job."""
 
 from __future__ import annotations
 
@@ -21,7 +22,6 @@ def gate_passed(db: Database, owner: str, listed: Sequence[Job]) -> dict[str, bo
     ids = [j.id for j in listed if j.status is JobStatus.SUCCEEDED and j.payload.gate is not None]
     if not ids:
         return {}
-    passed = jobs.c.result["gate"]["passed"].as_boolean()
-    query = select(jobs.c.id, passed).where(jobs.c.owner == owner, jobs.c.id.in_(ids))
+    query = select(jobs.c.id, jobs.c.gate_passed).where(jobs.c.owner == owner, jobs.c.id.in_(ids))
     with db.read() as conn:
         return {row[0]: bool(row[1]) for row in conn.execute(query) if row[1] is not None}

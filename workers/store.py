@@ -49,6 +49,13 @@ class Lease:
     cancel_requested: bool
 
 
+@dataclass(frozen=True, slots=True)
+class JobTotals:
+    attempts: int
+    reclaims: int
+    gate_verdicts: dict[str, int]
+
+
 def _job(row: Row[Any]) -> Job:
     m = row._mapping
     return Job(
@@ -245,6 +252,8 @@ class JobStore:
         if not status.terminal:
             raise ValueError(f"finish needs a terminal status, not {status}")
         values: dict[str, Any] = {"status": status.value, "result": result, "error": error, "finished_at": epoch_now()}
+        gate = (result or {}).get("gate")
+        values["gate_passed"] = bool(gate["passed"]) if isinstance(gate, dict) and "passed" in gate else None
         if status is JobStatus.SUCCEEDED:
             values["progress"] = 1.0
         with self.db.write() as conn:
@@ -294,16 +303,27 @@ class JobStore:
         with self.db.read() as conn:
             if conn.execute(select(jobs.c.id).where(expired).limit(1)).first() is None:
                 return 0
+        return self._reclaim(expired, "lease expired")
+
+    def release_dead_worker(self, worker_id: str, why: str) -> int:
+        """The jobs of a worker known to be dead (its supervisor saw it exit), reclaimed at once
+        instead of a lease later. Fenced like a lease: only the attempts that worker holds
+        (worker ids are unique per process), so a job another worker has claimed since is
+        left alone."""
+        return self._reclaim(and_(jobs.c.status == R, jobs.c.worker_id == worker_id), why)
+
+    def _reclaim(self, lost_attempts: Any, why: str) -> int:
         exhausted = jobs.c.attempts >= jobs.c.max_attempts
-        lost = literal("attempt ") + cast(jobs.c.attempts, String) + literal(" lost its worker (lease expired)")
+        lost = literal("attempt ") + cast(jobs.c.attempts, String) + literal(f" lost its worker ({why})")
         with self.db.write() as conn:
             return conn.execute(
                 update(jobs)
-                .where(expired)
+                .where(lost_attempts)
                 .values(
                     status=case((jobs.c.cancel_requested, CXL), (exhausted, FAIL), else_=Q),
                     finished_at=case((jobs.c.cancel_requested | exhausted, epoch_now()), else_=None),
                     error=case((jobs.c.cancel_requested, jobs.c.error), else_=lost),
+                    reclaims=jobs.c.reclaims + 1,
                     worker_id=None,
                     **_RELEASE_LEASE,
                 )
@@ -350,6 +370,18 @@ class JobStore:
         counts = {s.value: 0 for s in JobStatus}
         counts.update({status: n for status, n in rows})
         return counts
+
+    def totals(self) -> JobTotals:
+        """Attempts and reclaims over all jobs, and succeeded jobs by gate verdict."""
+        with self.db.read() as conn:
+            attempts, reclaims = conn.execute(
+                select(func.coalesce(func.sum(jobs.c.attempts), 0), func.coalesce(func.sum(jobs.c.reclaims), 0))
+            ).one()
+            rows = conn.execute(select(jobs.c.gate_passed, func.count()).where(jobs.c.status == OK).group_by(jobs.c.gate_passed)).all()
+        verdicts = {"passed": 0, "failed": 0, "none": 0}
+        for passed, n in rows:
+            verdicts["none" if passed is None else "passed" if passed else "failed"] += n
+        return JobTotals(int(attempts), int(reclaims), verdicts)
 
     def duration_histogram(self, buckets: tuple[float, ...]) -> dict[str, tuple[list[int], float, int]]:
         """Per final status: cumulative counts at each bucket bound, sum and count of the run

@@ -50,3 +50,27 @@ def test_concurrent_upgrades(empty_url: str) -> None:
     db = Database(empty_url)
     assert current_revision(db) == head_revision()
     db.dispose()
+
+
+def test_reports_from_before_spec_v2_are_marked_arrival_and_their_verdict_copied(empty_url: str) -> None:
+    import sqlalchemy as sa
+
+    command.upgrade(alembic_config(empty_url), "0002")
+    db = Database(empty_url)
+    jobs = sa.table("jobs", *(sa.column(c) for c in ("id", "owner", "status", "policy_id", "progress", "attempts",
+                                                      "max_attempts", "cancel_requested", "created_at")),
+                    sa.column("payload", sa.JSON), sa.column("result", sa.JSON), sa.column("gate_passed", sa.Boolean))
+    common = {"owner": "o", "status": "succeeded", "payload": {}, "policy_id": "p", "progress": 1.0, "attempts": 1,
+              "max_attempts": 3, "cancel_requested": False, "created_at": 0.0}
+    old = {"conditions": [], "gate": {"passed": False, "checks": []}}
+    new = {"conditions": [], "gate": None, "termination": "data"}
+    with db.engine.begin() as conn:
+        conn.execute(sa.insert(jobs), [{**common, "id": "j1", "result": old}, {**common, "id": "j2", "result": new},
+                                       {**common, "id": "j3", "status": "queued", "result": None}])
+    upgrade(empty_url)
+    with db.engine.connect() as conn:
+        rows = {r.id: r for r in conn.execute(sa.select(jobs.c.id, jobs.c.result, jobs.c.gate_passed))}
+    assert rows["j1"].result == {**old, "termination": "arrival"} and rows["j1"].gate_passed is False
+    assert rows["j2"].result == new and rows["j2"].gate_passed is None
+    assert rows["j3"].result is None
+    db.dispose()
