@@ -8,7 +8,7 @@ import sys
 import pytest
 import torch
 
-from harvest_core.errors import EvaluationCancelled, EvaluationError
+from harvest_core.errors import EvaluationCancelled, EvaluationError, ScenarioError
 from harvest_core.evaluate import check_request, evaluate
 from harvest_core.policy import init_network
 from harvest_core.scenario import PRESETS, parse_scenario
@@ -46,9 +46,14 @@ def test_non_finite_policy_output_is_named_as_such():
 def test_underflowing_rate_is_an_error_not_a_null_ect():
     data = PRESETS["paper-4-targets"].model_dump(mode="json")
     data["targets"][0]["bandwidth"] = 1e-320
-    scenario = parse_scenario(data)
+    # Refused at validation now (issue 12: every number valid for the whole pipeline)...
+    with pytest.raises(ScenarioError, match=r"targets\[0\]\.bandwidth"):
+        parse_scenario(data)
+    # ...and a scenario built around the validation still fails with a clear error, not a null ECT.
+    preset = PRESETS["paper-4-targets"]
+    weak = preset.model_copy(update={"targets": [preset.targets[0].model_copy(update={"bandwidth": 1e-320}), *preset.targets[1:]]})
     with pytest.raises(EvaluationError, match="not finite"):
-        simulate(scenario, [])
+        simulate(weak, [])
 
 
 def test_cancel_stops_the_learned_adversary_while_it_trains(moving_bundle):
