@@ -52,7 +52,7 @@ def test_summary_table_on_stderr_and_no_trajectory(capsys, evaluated) -> None:
 
 def test_summary_verdict_follows_the_gate(capsys, evaluated) -> None:
     _, _, _, argv = evaluated
-    code, out, _ = run(capsys, *argv, "--quiet", "--gate", '{"max_degradation": -1.0}')
+    code, out, _ = run(capsys, *argv, "--quiet", "--gate", '{"max_degradation": -0.99}')
     assert code == 1  # an impossible gate: every condition it checks fails
     report = json.loads(out)
     checked = {(c["attack"], c["epsilon"]) for c in report["gate"]["checks"]}
