@@ -247,7 +247,10 @@ def test_harvest_serve_sigterm_gives_the_running_job_back(tmp_path: Path, policy
     try:
         _wait_for(lambda: httpx.get(f"{stack.base}/readyz", timeout=2).json()["live_workers"] == 1, 120, "serve and its worker", stack.logs)
         policy = _upload(stack.base, token, policy_bytes)
-        request = {"scenario": "preset:paper-4-targets", "policy": policy, "attacks": ["uniform"], "epsilons": [0.01, 0.02, 0.03, 0.04, 0.05], "episodes": 10_000}
+        # Long enough to outlast the 1 s grace (6 conditions x 100 steps), small enough per step
+        # and per condition's statistics (a bootstrap over the episodes, not interruptible) that
+        # the stop it is asked for lands within the supervisor's margin on a loaded machine too.
+        request = {"scenario": "preset:paper-4-targets", "policy": policy, "attacks": ["uniform"], "epsilons": [0.01, 0.02, 0.03, 0.04, 0.05], "episodes": 2_000}
         location = stack.base + httpx.post(f"{stack.base}/v1/evaluations", json=request, headers=bearer(token)).headers["location"]
         _wait_for(lambda: httpx.get(location, headers=bearer(token)).json()["progress"] > 0, 120, "the evaluation to start", stack.logs)
         worker_pids = store_pids(store)
