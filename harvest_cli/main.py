@@ -27,7 +27,7 @@ Typical use:
 Run `harvest COMMAND --help` for each command. Semantics: SPEC.md."""
 
 # Modules that add sub-commands: (module, why it may be absent from a partial install).
-COMMAND_MODULES = ("harvest_cli.core_commands", "harvest_cli.train_command", "harvest_cli.service_commands")
+COMMAND_MODULES = ("harvest_cli.core_commands", "harvest_cli.train_command", "harvest_cli.service_commands", "harvest_cli.plan_commands")
 
 
 class OneLineParser(argparse.ArgumentParser):

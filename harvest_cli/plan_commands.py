@@ -1,0 +1,118 @@
+"""`harvest plan` and `harvest baseline astar|ddqn` (SPEC v2 §8): plans for a scenario, each
+printed as JSON `{"ect", "steps", "lower_bound", "actions", ...}` whose `actions` replayed by
+`harvest simulate` give that `ect` (every number is the exact simulator's). Progress goes to
+stderr, one line per stage, so stdout stays clean JSON."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from typing import Any
+
+from harvest_cli.core_commands import SCENARIO_HELP, _print_json, _write_atomic
+from harvest_core.errors import HarvestError
+
+
+def _say(quiet: bool):
+    def say(message: str) -> None:
+        if not quiet:
+            print(message, file=sys.stderr, flush=True)
+
+    return say
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not 0 < value <= 86_400:
+        raise argparse.ArgumentTypeError("must be between 0 (excluded) and 86400 seconds")
+    return value
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if not 0 <= value < 2**63:
+        raise argparse.ArgumentTypeError("must be an integer from 0 to 2^63 - 1")
+    return value
+
+
+def _int_in(low: int, high: int):
+    """An argparse type for an integer in [low, high], with a one-line error."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"must be an integer from {low} to {high}")
+        return value
+
+    return parse
+
+
+def plan_output(scenario: Any, source: str, actions: list, result: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    """The JSON every planner prints: the simulator's numbers, the bound, the gap to it."""
+    from harvest_core.planning.bounds import lower_bound_terms
+
+    lb = lower_bound_terms(scenario)
+    return {
+        "source": source,
+        "ect": result["ect"],
+        "steps": result["steps"],
+        "completed": result["completed"],
+        "lower_bound": lb.value,
+        "lower_bound_terms": {"travel": lb.travel, "data": lb.data},
+        "gap_to_lower_bound": result["ect"] / lb.value - 1.0,
+        "termination": scenario.termination,
+        "target_completion_times": result["target_completion_times"],
+        **extra,
+        "actions": [[list(pair) for pair in row] for row in actions],
+    }
+
+
+def _emit(obj: dict[str, Any], out: str | None) -> None:
+    if out:
+        _write_atomic(out, (json.dumps(obj, indent=2, allow_nan=False) + "\n").encode())
+    _print_json(obj)
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    import torch
+
+    from harvest_core.planning.optimize import PlannerSettings, plan, rescore
+    from harvest_core.scenario import load_scenario
+
+    torch.set_num_threads(1)  # the targets are for one core; one thread also fixes the bits
+    scenario = load_scenario(args.scenario)
+    settings = PlannerSettings(restarts=args.restarts, iterations=args.iterations)
+    started = time.monotonic()
+    found = plan(scenario, seed=args.seed, time_limit=args.time_limit, settings=settings, progress=_say(args.quiet))
+    result, actions = rescore(scenario, found.actions)
+    if abs(result["ect"] - found.ect) > 1e-9:  # cannot happen unless replay is not deterministic
+        raise HarvestError(f"internal: the plan's ECT {found.ect} does not replay ({result['ect']})")
+    extra = {"seed": args.seed, "horizon": found.horizon, "horizons_searched": {str(h): v if v != float("inf") else None for h, v in found.searched.items()},
+             "stopped_by_time_limit": found.stopped_by_time_limit, "wall_s": round(time.monotonic() - started, 3)}
+    _emit(plan_output(scenario, "planner", actions, result, extra), args.out)
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    fmt = argparse.ArgumentDefaultsHelpFormatter
+    p = subparsers.add_parser("plan", help="open-loop trajectory planner; prints the best plan found as JSON", formatter_class=fmt,
+                              description="Gradient descent through the exact differentiable rollout, with random restarts and a search over the horizon; the plan is re-scored by the exact simulator. Deterministic for a seed unless --time-limit cuts the search (then stopped_by_time_limit is true). Progress on stderr.")
+    p.add_argument("--scenario", required=True, help=SCENARIO_HELP)
+    p.add_argument("--time-limit", type=_positive, default=60.0, metavar="SECONDS", help="stop searching after this long (the best plan so far is printed)")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the random restarts")
+    p.add_argument("--restarts", type=_int_in(1, 1024), default=48, metavar="R", help="restarts per horizon (batched)")
+    p.add_argument("--iterations", type=_int_in(1, 100_000), default=250, metavar="I", help="gradient steps per horizon")
+    p.add_argument("--out", metavar="FILE", help="also write the JSON here")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.set_defaults(func=cmd_plan)
