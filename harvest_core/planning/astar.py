@@ -56,7 +56,7 @@ class SearchResult(NamedTuple):
     expanded: int
     generated: int
     pruned: int  # children discarded as duplicates or dominated (improved only)
-    wall_s: float
+    cpu_s: float  # CPU seconds the search took
 
 
 class _Node(NamedTuple):
@@ -101,7 +101,8 @@ def astar(scenario: Scenario, *, time_limit: float = 60.0, improved: bool = Fals
           progress: Callable[[str], None] | None = None) -> SearchResult:
     """A* over the lattice (see the module docstring). Deterministic but for the time limit."""
     say = progress or (lambda message: None)
-    started = time.monotonic()
+    # CPU seconds of this process, as the planner's limit (see optimize.plan).
+    started = time.process_time()
     deadline = started + time_limit
     m = scenario.n_agents
     rho, alpha = joint_moves(m, scenario.rho_max)
@@ -134,7 +135,7 @@ def astar(scenario: Scenario, *, time_limit: float = 60.0, improved: bool = Fals
         if index in finished:  # popped before any cheaper open node: the lattice optimum
             goal = index
             break
-        if expanded and time.monotonic() > deadline:  # the root is always expanded
+        if expanded and time.process_time() > deadline:  # the root is always expanded
             break
         node = nodes[index]
         expanded += 1
@@ -179,4 +180,4 @@ def astar(scenario: Scenario, *, time_limit: float = 60.0, improved: bool = Fals
         walk = nodes[walk].parent
     actions.reverse()
     estimate = finished[goal] if goal >= 0 else incumbent
-    return SearchResult(actions, estimate, goal >= 0, expanded, len(nodes), pruned, time.monotonic() - started)
+    return SearchResult(actions, estimate, goal >= 0, expanded, len(nodes), pruned, time.process_time() - started)

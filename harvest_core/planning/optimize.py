@@ -168,7 +168,7 @@ def descend(scenario: Scenario, horizon: int, settings: PlannerSettings, generat
     w0, w1 = settings.penalty
     iters = settings.iterations
     for it in range(iters):
-        if time.monotonic() > deadline:
+        if time.process_time() > deadline:
             return best, best_actions, True
         frac = it / max(1, iters - 1)
         optimiser.lr = settings.final_lr + 0.5 * (settings.lr - settings.final_lr) * (1.0 + math.cos(math.pi * frac))
@@ -225,14 +225,16 @@ def default_horizons(scenario: Scenario) -> list[int]:
 def plan(scenario: Scenario, *, seed: int = 0, time_limit: float = 60.0, settings: PlannerSettings | None = None, progress: ProgressFn | None = None) -> PlanResult:
     """Search horizons and restarts for the open-loop plan of least exact ECT.
 
-    Deterministic for a seed when the time limit does not cut the search (then
-    `stopped_by_time_limit` says so). A horizon is skipped once it cannot beat the best ECT
+    `time_limit` is in CPU seconds of this process. Deterministic for a seed when the time
+    limit does not cut the search (then `stopped_by_time_limit` says so). A horizon is skipped once it cannot beat the best ECT
     found (ECT >= N). Falls back to the straight flight home with hovering at the end when no
     descent finds a feasible plan.
     """
     settings = settings or PlannerSettings()
     say = progress or (lambda message: None)
-    deadline = time.monotonic() + time_limit
+    # CPU seconds of this process (one torch thread: one core), not wall time: on a shared
+    # machine the same budget then buys the same search, and the same seed the same plan.
+    deadline = time.process_time() + time_limit
     generator = torch.Generator().manual_seed(seed)
     horizons = list(settings.horizons) if settings.horizons else default_horizons(scenario)
     best: tuple[float, int, Actions, int] | None = None

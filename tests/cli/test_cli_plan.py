@@ -1,0 +1,84 @@
+"""SPEC v2 §8: `harvest plan` and `harvest baseline astar|ddqn` print plans whose actions
+`harvest simulate` replays to the same ECT; errors are one line with exit status 2."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from harvest_cli.main import main
+
+DETOUR = {
+    "name": "detour",
+    "targets": [{"position": [2.0, 2.0], "data": 3.0, "bandwidth": 1.0, "k": 1.0}],
+    "agents": [{"start": [0.0, 0.0], "final": [4.0, 0.0]}],
+    "height": 0.5, "rho_max": 1.0, "max_steps": 30, "arrive_tol": 0.05,
+    "bounds": [[0.0, 5.0], [0.0, 5.0]],
+}
+PLAN_KEYS = {"ect", "steps", "lower_bound", "actions", "source"}
+
+
+def run(capsys, *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture
+def scenario_file(tmp_path):
+    path = tmp_path / "detour.json"
+    path.write_text(json.dumps(DETOUR))
+    return str(path)
+
+
+def replayed_ect(capsys, tmp_path, scenario: str, actions: list) -> float:
+    actions_file = tmp_path / "actions.json"
+    actions_file.write_text(json.dumps(actions))
+    code, out, _ = run(capsys, "simulate", "--scenario", scenario, "--actions", str(actions_file))
+    assert code == 0
+    return json.loads(out)["ect"]
+
+
+@pytest.mark.parametrize("command", [
+    ["plan", "--restarts", "4", "--iterations", "30"],
+    ["baseline", "astar", "--time-limit", "5"],
+    ["baseline", "astar", "--time-limit", "5", "--improved"],
+])
+def test_plans_replay_to_their_ect(capsys, tmp_path, scenario_file, command) -> None:
+    code, out, err = run(capsys, *command, "--scenario", scenario_file)
+    assert code == 0, err
+    plan = json.loads(out)
+    assert set(plan) >= PLAN_KEYS
+    assert plan["ect"] >= plan["lower_bound"]
+    assert abs(replayed_ect(capsys, tmp_path, scenario_file, plan["actions"]) - plan["ect"]) <= 1e-9
+    if command[0] == "plan":
+        assert "plan: horizon" in err  # progress on stderr, JSON alone on stdout
+
+
+def test_ddqn_trains_saves_and_replays(capsys, tmp_path, scenario_file) -> None:
+    q = tmp_path / "q.safetensors"
+    code, out, err = run(capsys, "baseline", "ddqn", "--scenario", scenario_file, "--transitions", "64", "--save", str(q), "--quiet")
+    assert code == 0, err
+    trained = json.loads(out)
+    code, out, err = run(capsys, "baseline", "ddqn", "--scenario", scenario_file, "--load", str(q), "--quiet")
+    assert code == 0, err
+    assert json.loads(out)["ect"] == trained["ect"]
+    assert abs(replayed_ect(capsys, tmp_path, scenario_file, trained["actions"]) - trained["ect"]) <= 1e-9
+
+
+@pytest.mark.parametrize(("argv", "pattern"), [
+    (["plan", "--scenario", "preset:nope"], "unknown preset"),
+    (["baseline", "ddqn", "--scenario", "preset:paper-4-targets", "--load", "/nonexistent.safetensors"], "cannot read DDQN network"),
+])
+def test_errors_are_one_line(capsys, argv, pattern) -> None:
+    code, out, err = run(capsys, *argv)
+    assert code == 2 and out == ""
+    assert len(err.splitlines()) == 1 and pattern in err, err
+
+
+def test_bad_time_limit_is_a_usage_error(capsys) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["plan", "--scenario", "preset:paper-4-targets", "--time-limit", "-1"])
+    assert exc.value.code == 2
+    assert len(capsys.readouterr().err.splitlines()) == 1
