@@ -97,7 +97,16 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if args.junit and gate is None:
         raise HarvestError("--junit writes the gate's checks: give --gate too")
     bar = ProgressBar("evaluate", enabled=not args.quiet)
-    report = evaluate(scenario, bundle, attacks=args.attack, epsilons=args.epsilon, episodes=args.episodes, seed=args.seed, gate=gate, attack_settings=settings, progress=bar)
+    reference = None
+    if not 0 < args.reference_time_limit <= 86_400:
+        raise HarvestError("--reference-time-limit must be between 0 (excluded) and 86400 CPU seconds")
+    if args.reference:
+        from harvest_core.planning.gap import plan_reference
+
+        def reference(scenario):  # planned after the conditions, once; seeded like the report
+            print(f"evaluate: planning the reference (up to {args.reference_time_limit:g} CPU s)", file=sys.stderr, flush=True)
+            return plan_reference(scenario, time_limit=args.reference_time_limit, seed=args.seed)
+    report = evaluate(scenario, bundle, attacks=args.attack, epsilons=args.epsilon, episodes=args.episodes, seed=args.seed, gate=gate, attack_settings=settings, progress=bar, reference=reference)
     text = json.dumps(report, indent=2, allow_nan=False) + "\n"
     if args.out:
         _write_atomic(args.out, text.encode())
@@ -162,6 +171,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--attack-settings", metavar="JSON|FILE", help='per-attack settings, e.g. \'{"pgd": {"steps": 20}}\'')
     p.add_argument("--gate", metavar="JSON|FILE", help='gate, e.g. \'{"max_degradation": 0.1, "min_completion_rate": 0.95}\'')
     p.add_argument("--junit", metavar="FILE", help="write the gate's checks as JUnit XML (needs --gate)")
+    p.add_argument("--reference", action="store_true", help="add the report's reference block: lower bound, best known ECT (a `harvest plan` run now), optimality gap")
+    p.add_argument("--reference-time-limit", type=float, default=60.0, metavar="SECONDS", help="CPU seconds for the reference plan")
     p.add_argument("--out", metavar="FILE", help="also write the report here")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(func=cmd_evaluate)

@@ -220,11 +220,14 @@ def evaluate(
     attack_settings: dict[str, dict[str, Any]] | None = None,
     progress: ProgressFn | None = None,
     should_cancel: Callable[[], bool] | None = None,
+    reference: Callable[[Scenario], Any] | None = None,
 ) -> dict[str, Any]:
     """Evaluate a policy bundle on a scenario; returns the SPEC §7 report as a JSON-able dict.
 
     attack_settings maps an attack name to its settings (see each attack's settings model).
     progress(fraction) is called with 0..1; should_cancel() is polled every step.
+    reference(scenario) -> planning.gap.BestKnown adds the report's `reference` block (SPEC
+    v2 §7); the caller decides how the best known plan is found (and cached).
     """
     if not 1 <= episodes <= MAX_EPISODES:
         raise EvaluationError(f"episodes must be between 1 and {MAX_EPISODES}, got {episodes}")
@@ -232,6 +235,8 @@ def evaluate(
         raise EvaluationError(f"seed must be an integer from 0 to 2^63 - 1, got {seed}")
     bundle.check_scenario(scenario)
     request = check_request(attacks, epsilons, attack_settings, gate, bundle)
+    if request.gate is not None and request.gate.max_optimality_gap is not None and reference is None:
+        raise EvaluationError("the gate's max_optimality_gap needs a reference: ask for one (harvest evaluate --reference)")
     plan = request.conditions
     # The network runs in the precision its weights were stored in (float32 bundles are the
     # norm); the simulator is float64 whatever the policy.
@@ -261,9 +266,15 @@ def evaluate(
         termination=scenario.termination,
         conditions=conditions,
     )
+    if reference is not None:
+        from harvest_core.planning.gap import reference_block
+        from harvest_core.report import Reference
+
+        report.reference = Reference(**reference_block(scenario, nominal, reference(scenario)))
     if request.gate is not None:
         from harvest_core.gate import apply_gate
 
         report.gate = apply_gate(report, request.gate)
     report_progress(1.0)
-    return report.model_dump(mode="json")
+    # SPEC §7: the `reference` block is there only when a reference was asked for.
+    return report.model_dump(mode="json", exclude={"reference"} if report.reference is None else None)

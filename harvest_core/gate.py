@@ -8,6 +8,9 @@
   max_steps >= min_completion_rate. The report has no interval for it, so it is always the
   observed rate.
 - `ect` (every condition, when max_ect is set): mean ECT <= max_ect.
+- `optimality_gap` (nominal, when max_optimality_gap is set; needs the report's `reference`):
+  nominal mean ECT / best known ECT - 1 <= max_optimality_gap. Judged on the mean: the
+  nominal episodes are deterministic, so there is no interval to take.
 
 With use_ci_bound (default) the ECT checks use the pessimistic end of the 95% interval of the
 mean: degradation_bound = ci95_upper / nominal_mean - 1, and ci95_upper <= max_ect. A policy
@@ -34,6 +37,7 @@ class GateSpec(BaseModel):
     max_degradation: float | None = Field(0.1, allow_inf_nan=False, description="largest allowed relative ECT increase over nominal (0.1 = 10%)")
     min_completion_rate: float | None = Field(0.95, ge=0, le=1, allow_inf_nan=False, description="smallest allowed share of completed episodes")
     max_ect: float | None = Field(None, gt=0, allow_inf_nan=False, description="largest allowed ECT, in time units")
+    max_optimality_gap: float | None = Field(None, ge=0, allow_inf_nan=False, description="largest allowed nominal mean ECT / best known ECT - 1 (needs a reference)")
     use_ci_bound: StrictBool = Field(True, description="judge ECT by the upper end of its 95% interval, not the mean")
 
 
@@ -107,6 +111,21 @@ def _max_ect_check(condition: Condition, spec: GateSpec, threshold: float) -> Ga
     return GateCheck(attack=condition.attack, epsilon=condition.epsilon, metric="ect", value=value, threshold=threshold, passed=passed, message=message)
 
 
+def _optimality_check(report: Report, nominal: Condition, threshold: float) -> GateCheck:
+    ref = report.reference
+    if ref is None:
+        return GateCheck(attack="none", epsilon=0.0, metric="optimality_gap", value=None, threshold=threshold, passed=False,
+                         message="nominal: max_optimality_gap is set but the report has no reference; evaluate with --reference")
+    value = ref.optimality_gap
+    passed = math.isfinite(value) and value <= threshold
+    verdict = "is within" if passed else "exceeds"
+    message = (f"nominal: optimality gap {value:+.2%} (mean ECT {nominal.ect.mean:.4g} vs best known {ref.best_known_ect:.4g}) "
+               f"{verdict} max_optimality_gap {threshold:.1%}")
+    if not passed:
+        message += "; the policy is far from the best known plan: train it longer or better, or relax max_optimality_gap"
+    return GateCheck(attack="none", epsilon=0.0, metric="optimality_gap", value=value, threshold=threshold, passed=passed, message=message)
+
+
 def apply_gate(report: Report, spec: GateSpec) -> GateResult:
     """One check per condition and active metric, in the report's condition order; the gate
     passes when every check does (and trivially when no metric is active)."""
@@ -122,6 +141,8 @@ def apply_gate(report: Report, spec: GateSpec) -> GateResult:
             checks.append(_completion_check(condition, spec.min_completion_rate))
         if spec.max_ect is not None:
             checks.append(_max_ect_check(condition, spec, spec.max_ect))
+        if not attacked and spec.max_optimality_gap is not None:
+            checks.append(_optimality_check(report, condition, spec.max_optimality_gap))
     return GateResult(passed=all(c.passed for c in checks), checks=checks)
 
 

@@ -58,6 +58,16 @@ class GateResult(BaseModel):
     checks: list[GateCheck]
 
 
+class Reference(BaseModel):
+    """How good the nominal ECT is (SPEC v2 §7): against the best plan known and a proved bound."""
+
+    lower_bound: float = Field(description="SPEC §4 lower bound: no policy or plan does better")
+    best_known_ect: float = Field(description="least ECT known for the scenario (a plan run now, or this policy)")
+    best_known_source: str
+    optimality_gap: float = Field(description="nominal mean ECT / best_known_ect - 1")
+    lower_bound_gap: float = Field(description="nominal mean ECT / lower_bound - 1: a proved upper bound on the true gap")
+
+
 class Report(BaseModel):
     scenario_sha256: str
     policy_sha256: str
@@ -67,6 +77,7 @@ class Report(BaseModel):
     termination: Termination = Field(description="the scenario's termination rule (SPEC §4): data or arrival")
     ci_method: str = CI_METHOD
     conditions: list[Condition]
+    reference: Reference | None = None
     gate: GateResult | None = None
 
 

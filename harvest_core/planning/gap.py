@@ -1,0 +1,54 @@
+"""The report's `reference` block (SPEC v2 §7): how far a policy's nominal ECT is from the
+best plan known for the scenario and from the proved lower bound.
+
+    optimality_gap  = nominal mean ECT / best_known_ect - 1   (>= 0 unless the policy is the best known)
+    lower_bound_gap = nominal mean ECT / lower_bound - 1      (a proved upper bound on the true gap)
+
+The best known ECT is the least of a plan computed now (`plan_reference`, a bounded budget of
+the planner, seeded) and the nominal ECT of the policy itself: a best *known* ECT that a policy
+in the same report beats would not be the best known.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+from harvest_core.planning.bounds import lower_bound
+from harvest_core.scenario import Scenario
+
+DEFAULT_REFERENCE_TIME_LIMIT = 60.0  # CPU seconds of planning per scenario
+
+
+class BestKnown(NamedTuple):
+    ect: float
+    source: str
+
+
+ReferenceFn = Callable[[Scenario], BestKnown]
+"""reference(scenario) -> the best known plan's ECT and where it came from."""
+
+
+def plan_reference(scenario: Scenario, *, time_limit: float = DEFAULT_REFERENCE_TIME_LIMIT, seed: int = 0) -> BestKnown:
+    """Run `harvest plan` with its default budget (cut at `time_limit` CPU seconds)."""
+    from harvest_core.planning.optimize import PlannerSettings, plan
+
+    settings = PlannerSettings()
+    found = plan(scenario, seed=seed, time_limit=time_limit, settings=settings)
+    cut = ", cut by the time limit" if found.stopped_by_time_limit else ""
+    return BestKnown(found.ect, f"planner: gradient descent through the exact rollout, seed {seed}, {settings.restarts} restarts x "
+                                f"{settings.iterations} iterations per horizon, horizon {found.horizon}, {time_limit:g} CPU s limit{cut}")
+
+
+def reference_block(scenario: Scenario, nominal_mean_ect: float, best: BestKnown) -> dict[str, float | str]:
+    """The SPEC §7 `reference` object for a report whose nominal mean ECT is given."""
+    lb = lower_bound(scenario)
+    if nominal_mean_ect < best.ect:
+        best = BestKnown(nominal_mean_ect, "this policy's nominal episodes (better than the planner's plan)")
+    return {
+        "lower_bound": lb,
+        "best_known_ect": best.ect,
+        "best_known_source": best.source,
+        "optimality_gap": nominal_mean_ect / best.ect - 1.0,
+        "lower_bound_gap": nominal_mean_ect / lb - 1.0,
+    }

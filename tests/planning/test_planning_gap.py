@@ -1,0 +1,54 @@
+"""The report's `reference` block (SPEC v2 §7) and the gate's max_optimality_gap."""
+
+from __future__ import annotations
+
+import pytest
+
+from harvest_core.errors import EvaluationError
+from harvest_core.evaluate import evaluate
+from harvest_core.planning.bounds import lower_bound
+from harvest_core.planning.gap import BestKnown, reference_block
+from harvest_core.scenario import PRESETS
+
+PAPER4 = PRESETS["paper-4-targets"]
+
+
+def test_block_has_the_spec_fields_and_gaps() -> None:
+    block = reference_block(PAPER4, 15.0, BestKnown(14.0, "a plan"))
+    assert block["best_known_ect"] == 14.0 and block["best_known_source"] == "a plan"
+    assert block["optimality_gap"] == pytest.approx(15.0 / 14.0 - 1)
+    assert block["lower_bound"] == lower_bound(PAPER4)
+    assert block["lower_bound_gap"] == pytest.approx(15.0 / lower_bound(PAPER4) - 1)
+
+
+def test_a_policy_better_than_the_plan_is_the_best_known() -> None:
+    block = reference_block(PAPER4, 13.0, BestKnown(14.0, "a plan"))
+    assert block["best_known_ect"] == 13.0 and block["optimality_gap"] == 0.0
+    assert "this policy" in block["best_known_source"]
+
+
+def run(bundle, reference, gate=None):
+    return evaluate(PAPER4, bundle, episodes=2, seed=0, reference=reference, gate=gate)
+
+
+def test_evaluate_adds_the_reference_only_when_asked(moving_bundle) -> None:
+    assert "reference" not in run(moving_bundle, None)
+    report = run(moving_bundle, lambda scenario: BestKnown(11.0, "fixed"))
+    nominal = report["conditions"][0]["ect"]["mean"]
+    assert report["reference"]["optimality_gap"] == pytest.approx(nominal / min(11.0, nominal) - 1)
+
+
+def test_gate_on_the_optimality_gap(moving_bundle) -> None:
+    report = run(moving_bundle, lambda scenario: BestKnown(11.0, "fixed"))
+    gap = report["reference"]["optimality_gap"]
+    assert gap > 0.01
+    tight = run(moving_bundle, lambda scenario: BestKnown(11.0, "fixed"), gate={"max_optimality_gap": gap / 2, "max_degradation": None})
+    loose = run(moving_bundle, lambda scenario: BestKnown(11.0, "fixed"), gate={"max_optimality_gap": gap * 2, "max_degradation": None})
+    (check,) = [c for c in tight["gate"]["checks"] if c["metric"] == "optimality_gap"]
+    assert not check["passed"] and "exceeds max_optimality_gap" in check["message"]
+    assert [c["passed"] for c in loose["gate"]["checks"] if c["metric"] == "optimality_gap"] == [True]
+
+
+def test_gap_threshold_without_a_reference_is_refused(moving_bundle) -> None:
+    with pytest.raises(EvaluationError, match="--reference"):
+        run(moving_bundle, None, gate={"max_optimality_gap": 0.1})
