@@ -58,6 +58,8 @@ class PlannerSettings(NamedTuple):
     final_lr: float = 0.002  # cosine decay to this, so the last iterates settle on the boundary
     penalty: tuple[float, float] = (1.0, 30.0)  # w at the first and the last iteration (geometric)
     horizons: tuple[int, ...] | None = None  # None: searched around the lower bound
+    polish_iterations: int | None = None  # a last descent from the best plan, smaller steps; None: 1.2 x iterations
+    polish_copies: int = 8
 
 
 class PlanResult(NamedTuple):
@@ -155,12 +157,14 @@ def rollout(env: BatchedEnv, rho: Tensor, alpha: Tensor, weight: float, best_rat
     return Rollout(surrogate, exact.detach(), final.steps)
 
 
-def descend(scenario: Scenario, horizon: int, settings: PlannerSettings, generator: torch.Generator, deadline: float) -> tuple[float, Actions, bool]:
+def descend(scenario: Scenario, horizon: int, settings: PlannerSettings, generator: torch.Generator, deadline: float,
+            start: tuple[Tensor, Tensor] | None = None) -> tuple[float, Actions, bool]:
     """Adam on every restart of one horizon; the best feasible iterate (by its exact
-    N + travel in the planning rollout) and whether the deadline cut the descent short."""
-    env = BatchedEnv(planning_scenario(scenario, horizon), settings.restarts, completion_times=False)
+    N + travel in the planning rollout) and whether the deadline cut the descent short.
+    `start` (rho_logit, alpha), each (R, H, M), replaces the random initial plans."""
+    rho_logit, alpha = start if start is not None else initial_actions(scenario, horizon, settings.restarts, generator)
+    env = BatchedEnv(planning_scenario(scenario, horizon), rho_logit.shape[0], completion_times=False)
     best_rates = torch.tensor([scenario.n_agents * max_rate(t.bandwidth, t.k, scenario.height) for t in scenario.targets], dtype=DTYPE)
-    rho_logit, alpha = initial_actions(scenario, horizon, settings.restarts, generator)
     rho_logit.requires_grad_(True)
     alpha.requires_grad_(True)
     optimiser = Adam([rho_logit, alpha], lr=settings.lr)
@@ -183,6 +187,16 @@ def descend(scenario: Scenario, horizon: int, settings: PlannerSettings, generat
         out.surrogate.sum().backward()
         optimiser.step()
     return best, best_actions, False
+
+
+def polish_start(scenario: Scenario, actions: Actions, copies: int, noise: float, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+    """`copies` restarts around one plan: the plan itself, and copies with angle noise."""
+    plan_t = torch.tensor(actions, dtype=DTYPE)  # (H, M, 2)
+    frac = (plan_t[..., 0] / scenario.rho_max).clamp(1e-6, 1.0 - 1e-6)
+    logit = torch.log(frac / (1.0 - frac)).expand(copies, -1, -1).clone()
+    alpha = plan_t[..., 1].expand(copies, -1, -1).clone()
+    alpha[1:] += noise * torch.randn(alpha[1:].shape, generator=generator, dtype=DTYPE)
+    return logit, alpha
 
 
 def home_actions(scenario: Scenario, positions: list[list[float]]) -> Actions:
@@ -259,6 +273,20 @@ def plan(scenario: Scenario, *, seed: int = 0, time_limit: float = 60.0, setting
         # Two horizons in a row that do not improve on the best: the optimum is behind us.
         if cut or (best is not None and misses >= 2):
             break
+    if best is not None and best[1] > 0 and not cut:
+        # Polish: the descent's last iterates still oscillate around the feasibility boundary
+        # by about the final step size; a short descent from the best plan with smaller steps
+        # and the final penalty settles it (it only ever replaces the plan by a better one).
+        polish_iters = settings.polish_iterations if settings.polish_iterations is not None else round(1.2 * settings.iterations)
+        polish = settings._replace(iterations=polish_iters, lr=settings.final_lr * 5, final_lr=settings.final_lr / 10,
+                                   penalty=(settings.penalty[1], settings.penalty[1]))
+        start = polish_start(scenario, best[2], settings.polish_copies, 0.003, generator)
+        found, actions, cut = descend(scenario, best[1], polish, generator, deadline, start)
+        if actions:
+            result, actions = rescore(scenario, actions)
+            if result["completed"] and result["ect"] < best[0]:
+                best = (result["ect"], result["steps"], actions, best[3])
+        say(f"plan: polish at horizon {best[1]}: best exact ECT {best[0]:.6f}")
     if best is None:
         fallback = home_actions(scenario, [list(a.start) for a in scenario.agents])
         result, actions = rescore(scenario, fallback)
