@@ -61,3 +61,23 @@ def test_astar_returns_the_best_seen_when_time_runs_out() -> None:
     found = astar(scenario, time_limit=1e-9)
     assert not found.optimal
     assert simulate(scenario, found.actions)["ect"] >= found.estimate - 1e-9
+
+
+def test_baseline_figures_script_draws_both_pngs(tmp_path) -> None:
+    import json
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+    import baselines_figures
+
+    scenario = parse_scenario(TINY)
+    found = astar(scenario, time_limit=30, improved=True)
+    run_file = tmp_path / "astar.json"
+    run_file.write_text(json.dumps({"actions": [[list(p) for p in row] for row in found.actions]}))
+    scenario_file = tmp_path / "tiny.json"
+    scenario_file.write_text(json.dumps(TINY))
+    out = str(tmp_path / "fig")
+    assert baselines_figures.main(["--scenario", str(scenario_file), "--run", f"A*={run_file}", "--out", out]) == 0
+    for suffix in ("-trajectories.png", "-completion.png"):
+        assert Path(out + suffix).read_bytes()[:4] == b"\x89PNG"
