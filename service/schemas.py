@@ -94,10 +94,14 @@ class EvaluationCreate(BaseModel):
     episodes: int = Field(default=100, ge=1)
     seed: int = Field(default=0, ge=0, le=2**63 - 1, description="an integer from 0 to 2**63 - 1; same seed, same report")
     gate: dict[str, Any] | None = Field(
-        default=None, description="thresholds for a pass/fail verdict in the report: max_degradation, min_completion_rate, max_ect, use_ci_bound"
+        default=None, description="thresholds for a pass/fail verdict in the report: max_degradation, min_completion_rate, max_ect, max_optimality_gap (needs reference), use_ci_bound"
     )
     attack_settings: dict[str, dict[str, Any]] | None = Field(
         default=None, description="per attack name, that attack's settings (see its documentation)"
+    )
+    reference: bool = Field(
+        default=False,
+        description="add the report's `reference` block (SPEC §7): lower bound, best known ECT (a plan computed once per scenario sha256 and cached), optimality gap; needed by the gate's max_optimality_gap",
     )
 
     _finite = field_validator("gate", "attack_settings")(_strict_json)
@@ -128,6 +132,7 @@ class EvaluationSummary(BaseModel):
     episodes: int
     seed: int
     gate: dict[str, Any] | None
+    reference: bool = Field(description="the report has a `reference` block")
     attempts: int
     max_attempts: int
     cancel_requested: bool
@@ -167,6 +172,7 @@ def _summary_fields(job: Job) -> dict[str, Any]:
         "episodes": p.episodes,
         "seed": p.seed,
         "gate": p.gate,
+        "reference": p.reference,
         "attempts": job.attempts,
         "max_attempts": job.max_attempts,
         "cancel_requested": job.cancel_requested,

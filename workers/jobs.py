@@ -45,6 +45,7 @@ class JobPayload(BaseModel):
     seed: int
     gate: dict[str, Any] | None = None
     attack_settings: dict[str, dict[str, Any]] | None = None
+    reference: bool = False  # add the report's reference block (planned once per scenario, cached)
 
 
 @dataclass(frozen=True, slots=True)

@@ -49,6 +49,13 @@ def run_evaluation(
     # the size limit in force now does not apply: a lowered or raised HARVEST_MAX_UPLOAD_BYTES
     # must not fail the jobs of policies accepted before.
     bundle = read_bundle(data, max_bytes=len(data))
+    reference = None
+    if payload.reference:
+        from workers.reference_cache import cached_reference
+
+        def reference(scenario: Any) -> Any:
+            return cached_reference(data_dir, scenario, payload.scenario_sha256)
+
     return evaluate(
         scenario,
         bundle,
@@ -60,4 +67,5 @@ def run_evaluation(
         attack_settings=payload.attack_settings,
         progress=progress,
         should_cancel=should_cancel,
+        reference=reference,
     )

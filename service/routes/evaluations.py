@@ -100,6 +100,9 @@ def _check_request(body: EvaluationCreate) -> CheckedRequest:
         checked = check_request(body.attacks, body.epsilons, body.attack_settings, body.gate)
     if body.gate is not None:
         _strictly(GateSpec, body.gate, "body", "gate")
+        if body.gate.get("max_optimality_gap") is not None and not body.reference:
+            msg = "max_optimality_gap needs the report's reference: set \"reference\": true"
+            raise Problem(422, f"invalid request: gate: {msg}", errors=[field_error(["body", "gate", "max_optimality_gap"], msg, "value_error")])
     return checked
 
 
@@ -116,7 +119,10 @@ def _check_work(checked: CheckedRequest, body: EvaluationCreate, scenario: Scena
 
 
 def _request_sha256(body: EvaluationCreate) -> str:
-    canonical = json.dumps(body.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+    fields = body.model_dump(mode="json")
+    if not fields["reference"]:  # so that requests from before the field keep their digest
+        del fields["reference"]
+    canonical = json.dumps(fields, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(canonical.encode()).hexdigest()
 
 
@@ -161,6 +167,7 @@ def create_evaluation(
         seed=body.seed,
         gate=body.gate,
         attack_settings=body.attack_settings,
+        reference=body.reference,
     )
     digest = _request_sha256(body)
     job, created = services.store.enqueue(
