@@ -51,7 +51,8 @@ def draw(scenario: Scenario, runs: list[tuple[str, dict[str, Any]]], out: str) -
     fig, axes = plt.subplots(1, len(parsed), figsize=(4.2 * len(parsed), 4.4), squeeze=False)
     for ax, (label, positions, _, ect) in zip(axes[0], parsed, strict=True):
         for t in scenario.targets:
-            ax.add_patch(plt.Circle(t.position, range_radius(t.bandwidth, t.k, scenario.height), color="tab:red", alpha=0.08))
+            # Outlines: with the presets' channel the rate >= 0.01 discs are wider than the map.
+            ax.add_patch(plt.Circle(t.position, range_radius(t.bandwidth, t.k, scenario.height), facecolor="tab:red", alpha=0.04, edgecolor="tab:red", linestyle="--"))
             ax.plot(*t.position, marker="*", color="tab:red", markersize=12)
         for j, agent in enumerate(scenario.agents):
             xs = [step[j][0] for step in positions]
