@@ -229,7 +229,7 @@ def default_horizons(scenario: Scenario) -> list[int]:
     a little longer than the straight flight home, so N is near the travel term of the lower
     bound; then outwards, one step either side at a time."""
     lb = lower_bound_terms(scenario)
-    centre = max(1, math.ceil(max(lb.travel, lb.data)))
+    centre = min(scenario.max_steps, max(1, math.ceil(max(lb.travel, lb.data))))
     order = [centre]
     for d in range(1, scenario.max_steps):
         order += [h for h in (centre + d, centre - d) if 1 <= h <= scenario.max_steps]
@@ -261,7 +261,8 @@ def plan(scenario: Scenario, *, seed: int = 0, time_limit: float = 60.0, setting
         found, actions, cut = descend(scenario, horizon, settings, generator, deadline)
         if actions:
             result, actions = rescore(scenario, actions)
-            found = result["ect"] if result["completed"] else math.inf
+            # The exact ECT even when max_steps cuts the plan short (it then includes the hover).
+            found = result["ect"]
             if best is None or found < best[0]:
                 best, misses = (found, result["steps"], actions, horizon), 0
             else:
@@ -284,7 +285,7 @@ def plan(scenario: Scenario, *, seed: int = 0, time_limit: float = 60.0, setting
         found, actions, cut = descend(scenario, best[1], polish, generator, deadline, start)
         if actions:
             result, actions = rescore(scenario, actions)
-            if result["completed"] and result["ect"] < best[0]:
+            if result["ect"] < best[0]:
                 best = (result["ect"], result["steps"], actions, best[3])
         say(f"plan: polish at horizon {best[1]}: best exact ECT {best[0]:.6f}")
     if best is None:

@@ -52,3 +52,12 @@ def test_home_actions_land_exactly_home() -> None:
     result = simulate(scenario, home_actions(scenario, [[0.0, 0.0]]))
     assert result["steps"] == 4 and result["ect"] == pytest.approx(4.0, abs=1e-12)
     assert math.isclose(result["positions"][-1][0][0], 4.0, abs_tol=1e-12)
+
+
+def test_a_horizon_too_short_to_finish_still_reports_the_exact_ect() -> None:
+    # max_steps 2: the data cannot be finished, the ECT then counts the hover time (SPEC §4).
+    scenario = parse_scenario({**DETOUR, "max_steps": 2})
+    found = plan(scenario, seed=0, time_limit=60, settings=PlannerSettings(restarts=4, iterations=20))
+    replay = simulate(scenario, found.actions)
+    assert not replay["completed"] and math.isfinite(found.ect)
+    assert replay["ect"] == found.ect
