@@ -104,7 +104,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         from harvest_core.planning.gap import plan_reference
 
         def reference(scenario):  # planned after the conditions, once; seeded like the report
-            print(f"evaluate: planning the reference (up to {args.reference_time_limit:g} CPU s)", file=sys.stderr, flush=True)
+            if not args.quiet:
+                print(f"evaluate: planning the reference (up to {args.reference_time_limit:g} CPU s)", file=sys.stderr, flush=True)
             return plan_reference(scenario, time_limit=args.reference_time_limit, seed=args.seed)
     report = evaluate(scenario, bundle, attacks=args.attack, epsilons=args.epsilon, episodes=args.episodes, seed=args.seed, gate=gate, attack_settings=settings, progress=bar, reference=reference)
     text = json.dumps(report, indent=2, allow_nan=False) + "\n"

@@ -87,7 +87,7 @@ def test_bad_time_limit_is_a_usage_error(capsys) -> None:
 def test_evaluate_reference_block(capsys, moving_policy_file) -> None:
     # A tiny planning budget keeps the test fast: the plan is then cut short (its source says so).
     code, out, err = run(capsys, "evaluate", "--scenario", "preset:paper-4-targets", "--policy", str(moving_policy_file),
-                         "--episodes", "1", "--reference", "--reference-time-limit", "0.3", "--quiet")
+                         "--episodes", "1", "--reference", "--reference-time-limit", "0.3")
     assert code == 0, err
     ref = json.loads(out)["reference"]
     assert set(ref) >= {"lower_bound", "best_known_ect", "best_known_source", "optimality_gap"}
