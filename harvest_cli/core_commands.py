@@ -118,7 +118,18 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     bundle = load_bundle(args.policy)
     gate, settings = evaluate_inputs(args)
     bar = ProgressBar("evaluate", enabled=not args.quiet)
-    report = evaluate(scenario, bundle, attacks=args.attack, epsilons=args.epsilon, episodes=args.episodes, seed=args.seed, gate=gate, attack_settings=settings, progress=_labelled(bar, args.attack, args.epsilon))
+    reference = None
+    if not 0 < args.reference_time_limit <= 86_400:
+        raise HarvestError("--reference-time-limit must be between 0 (excluded) and 86400 CPU seconds")
+    if args.reference:
+        from harvest_core.planning.gap import plan_reference
+
+        def reference(scenario):  # planned after the conditions, once; seeded like the report
+            if not args.quiet:
+                print(f"evaluate: planning the reference (up to {args.reference_time_limit:g} CPU s)", file=sys.stderr, flush=True)
+            return plan_reference(scenario, time_limit=args.reference_time_limit, seed=args.seed)
+    report = evaluate(scenario, bundle, attacks=args.attack, epsilons=args.epsilon, episodes=args.episodes, seed=args.seed, gate=gate,
+                      attack_settings=settings, progress=_labelled(bar, args.attack, args.epsilon), reference=reference)
     if args.junit:
         from harvest_cli.junit import junit_xml
 
@@ -235,6 +246,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("evaluate", help="evaluate a policy under perturbations; prints the report JSON", formatter_class=fmt,
                               description="Runs the deterministic mean-action policy on every episode under the nominal condition and under every --attack at every --epsilon (SPEC §6-7). The report JSON goes to stdout (and --out); progress goes to stderr. Exit status: 0 ok (gate passed), 1 gate failed, 2 error.")
     add_evaluate_arguments(p)
+    p.add_argument("--reference", action="store_true", help="add the report's reference block: lower bound, best known ECT (a `harvest plan` run now), optimality gap")
+    p.add_argument("--reference-time-limit", type=float, default=60.0, metavar="SECONDS", help="CPU seconds for the reference plan")
     p.set_defaults(func=cmd_evaluate)
 
     policy = subparsers.add_parser("policy", help="create or inspect policy bundles")

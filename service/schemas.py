@@ -117,11 +117,15 @@ class EvaluationCreate(BaseModel):
     gate: Annotated[dict[str, Any] | None, WithJsonSchema(_GATE_SCHEMA)] = Field(
         default=None,
         description="thresholds for a pass/fail verdict in the report: max_degradation (above -1), min_completion_rate (0 to 1), "
-        "max_ect (above 0), use_ci_bound (boolean); at most 16 levels deep",
+        "max_ect (above 0), max_optimality_gap (needs reference), use_ci_bound (boolean); at most 16 levels deep",
     )
     attack_settings: dict[str, dict[str, Any]] | None = Field(
         default=None,
         description="per attack name, that attack's settings (see its documentation); only for attacks listed in `attacks`",
+    )
+    reference: bool = Field(
+        default=False,
+        description="add the report's `reference` block (SPEC §7): lower bound, best known ECT (a plan computed once per scenario sha256 and cached), optimality gap; needed by the gate's max_optimality_gap",
     )
 
     _finite = field_validator("gate", "attack_settings")(_strict_json)
@@ -161,6 +165,7 @@ class EvaluationSummary(BaseModel):
     episodes: int
     seed: int
     gate: GateSpec | None = Field(description="the gate asked for, its defaults filled in")
+    reference: bool = Field(description="the report has a `reference` block")
     attempts: int
     max_attempts: int
     cancel_requested: bool
@@ -205,6 +210,7 @@ def _summary_fields(job: Job, gate_passed: bool | None) -> dict[str, Any]:
         "episodes": p.episodes,
         "seed": p.seed,
         "gate": p.gate,
+        "reference": p.reference,
         "attempts": job.attempts,
         "max_attempts": job.max_attempts,
         "cancel_requested": job.cancel_requested,

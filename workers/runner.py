@@ -46,6 +46,13 @@ def run_evaluation(
     # the size limit in force now does not apply: a lowered or raised HARVEST_MAX_UPLOAD_BYTES
     # must not fail the jobs of policies accepted before.
     bundle = read_bundle(data, max_bytes=len(data))
+    reference = None
+    if payload.reference:
+        from workers.reference_cache import cached_reference
+
+        def reference(scenario: Any) -> Any:
+            return cached_reference(blobs, scenario, payload.scenario_sha256)
+
     return evaluate(
         scenario,
         bundle,
@@ -57,4 +64,5 @@ def run_evaluation(
         attack_settings=payload.attack_settings,
         progress=progress,
         should_cancel=should_cancel,
+        reference=reference,
     )
