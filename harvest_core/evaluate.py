@@ -291,5 +291,4 @@ def evaluate(
 
         report.gate = apply_gate(report, request.gate)
     report_progress(1.0)
-    # SPEC §7: the `reference` block is there only when a reference was asked for.
-    return report.model_dump(mode="json", exclude={"reference"} if report.reference is None else None)
+    return report.model_dump(mode="json")

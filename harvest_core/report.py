@@ -77,7 +77,8 @@ class Report(BaseModel):
     termination: Termination = Field(description="the scenario's termination rule (SPEC §4): data or arrival")
     ci_method: str = CI_METHOD
     conditions: list[Condition]
-    reference: Reference | None = None
+    # SPEC §7: there only when a reference was asked for (the CLI and the API alike).
+    reference: Reference | None = Field(default=None, exclude_if=lambda value: value is None)
     gate: GateResult | None = None
 
 

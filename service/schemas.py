@@ -165,7 +165,7 @@ class EvaluationSummary(BaseModel):
     episodes: int
     seed: int
     gate: GateSpec | None = Field(description="the gate asked for, its defaults filled in")
-    reference: bool = Field(description="the report has a `reference` block")
+    reference: bool = Field(default=False, description="the report has a `reference` block")
     attempts: int
     max_attempts: int
     cancel_requested: bool
