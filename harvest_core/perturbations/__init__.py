@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 from harvest_core.errors import EvaluationError
-from harvest_core.perturbations import learned, none, pgd, uniform
+from harvest_core.perturbations import learned, none, optimal, pgd, uniform
 from harvest_core.perturbations.base import Attack, AttackContext, Perturbation
 
-ATTACKS: dict[str, Attack] = {module.ATTACK.name: module.ATTACK for module in (none, uniform, learned, pgd)}
+ATTACKS: dict[str, Attack] = {module.ATTACK.name: module.ATTACK for module in (none, uniform, learned, pgd, optimal)}
 ATTACK_NAMES: tuple[str, ...] = tuple(ATTACKS)
 
 

@@ -1,0 +1,99 @@
+"""`optimal` (SPEC §6) maximises the attacked ECT itself: on a small case it hurts more than
+the divergence adversary it starts from and than pgd, the search is what adds the damage,
+and the adversary it keeps is the one the evaluator flies."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+from attack_helpers import moving_network, short
+
+from harvest_core.bundle import load_bundle
+from harvest_core.env import BatchedEnv
+from harvest_core.evaluate import evaluate
+from harvest_core.perturbations import ATTACKS, AttackContext
+from harvest_core.perturbations.learned import LearnedSettings
+from harvest_core.perturbations.optimal import OptimalSettings
+from harvest_core.policy import polar_action
+from harvest_core.rollout import play
+from harvest_core.scenario import load_scenario
+
+EPS = 0.05
+# Small enough for a test; warm start = exactly the `learned` adversary with FAST_WARM.
+FAST_WARM = {"hidden": [16], "iterations": 2}
+FAST_OPTIMAL = {"hidden": [16], "warm_start_iterations": 2, "restarts": 1, "generations": 15, "population": 12}
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _fly(scenario, net, perturbation) -> float:
+    """Exact ECT of the one deterministic attacked episode."""
+    env = BatchedEnv(scenario, 1)
+    head = net.manifest.action_head
+
+    def act(obs, episodes, n):
+        return polar_action(net.mean_output(perturbation.perturb(obs, None)), head, env.rho_max)
+
+    with torch.no_grad():
+        return float(env.outcome(play(env, act)).ect[0])
+
+
+@pytest.fixture(scope="module")
+def small_case(paper4):
+    scenario = short(paper4, 40)
+    net = moving_network(scenario, seed=1)
+    net.requires_grad_(False)
+    return scenario, net
+
+
+def _build(name, scenario, net, settings, seed=7):
+    context = AttackContext(net, BatchedEnv(scenario, 8), EPS, torch.Generator().manual_seed(seed))
+    attack = ATTACKS[name]
+    return attack.build(context, attack.settings_model.model_validate(settings))
+
+
+def test_optimal_hurts_more_than_the_learned_adversary_it_starts_from(small_case):
+    scenario, net = small_case
+    # Same generator seed and the same warm-start settings: optimal's start IS this learned
+    # adversary (bit for bit), so any damage above it is the ES on the exact ECT.
+    learned = _build("learned", scenario, net, {**LearnedSettings().model_dump(), **FAST_WARM, "iterations": 2})
+    optimal = _build("optimal", scenario, net, FAST_OPTIMAL)
+    ect_learned, ect_optimal = _fly(scenario, net, learned), _fly(scenario, net, optimal)
+    d = optimal.diagnostics()
+    assert d["train_ect_start"] == pytest.approx(ect_learned, abs=1e-9)
+    # What the search reached is what the evaluator flies.
+    assert ect_optimal == pytest.approx(d["train_ect_best"], abs=1e-9)
+    # Measured 31.5466 -> 31.5473 on this case (the warm start is a local optimum of the
+    # step count here): strictly above fails a search that no longer climbs or keeps a worse phi.
+    assert ect_optimal > ect_learned + 2e-4, (ect_learned, ect_optimal)
+
+
+def test_optimal_beats_pgd_and_uniform_and_is_deterministic(small_case):
+    scenario, net = small_case
+    bundle, _ = net.to_bundle()
+    kwargs = {"attacks": ["uniform", "pgd", "optimal"], "epsilons": [EPS], "episodes": 8, "seed": 3, "attack_settings": {"optimal": FAST_OPTIMAL}}
+    report = evaluate(scenario, bundle, **kwargs)
+    ect = {c["attack"]: c["ect"]["mean"] for c in report["conditions"]}
+    assert ect["optimal"] >= ect["pgd"] and ect["optimal"] >= ect["uniform"], ect
+    assert ect["optimal"] > ect["none"], ect
+    assert evaluate(scenario, bundle, **kwargs) == report
+
+
+def test_zero_generations_is_the_warm_start(small_case):
+    scenario, net = small_case
+    lazy = _build("optimal", scenario, net, {**FAST_OPTIMAL, "generations": 0})
+    d = lazy.diagnostics()
+    assert d["train_ect_best"] == d["train_ect_start"] and d["train_generations"] == 0
+
+
+def test_optimal_on_a_shipped_plain_policy_hurts_at_least_as_much_as_learned_and_pgd():
+    """paper-5-targets, eps 0.05, the shipped plain policy, reduced optimal settings (the
+    full figures are in docs/attacks.md)."""
+    torch.set_num_threads(1)
+    scenario = load_scenario("preset:paper-5-targets")
+    bundle = load_bundle(ROOT / "policies/paper-5-targets.safetensors")
+    settings = OptimalSettings(restarts=1, generations=20).model_dump()
+    report = evaluate(scenario, bundle, attacks=["learned", "pgd", "optimal"], epsilons=[EPS], episodes=20, attack_settings={"optimal": settings})
+    ect = {c["attack"]: c["ect"]["mean"] for c in report["conditions"]}
+    assert ect["optimal"] >= max(ect["learned"], ect["pgd"]), ect
