@@ -22,6 +22,7 @@ from torch import Tensor
 
 from harvest_core import __version__
 from harvest_core.bundle import PolicyBundle
+from harvest_core.certify import certify_action_shift
 from harvest_core.env import BatchedEnv, EnvState
 from harvest_core.errors import BudgetViolation, EvaluationCancelled, EvaluationError, first_error
 from harvest_core.perturbations import AttackContext, get_attack
@@ -98,6 +99,10 @@ def check_request(
             parsed[name] = get_attack(name).settings_model.model_validate(given.get(name, {}))
         except ValidationError as exc:
             raise EvaluationError(f"settings of attack {name!r}: {first_error(exc, 'settings')}") from None
+        if bundle is not None and get_attack(name).needs_critic and not any(t.startswith("critic.") for t in bundle.tensors):
+            from harvest_core.perturbations.critic import NO_CRITIC
+
+            raise EvaluationError(NO_CRITIC)
         # KL needs the Gaussians' spread, which only a bundle with log_std has.
         if bundle is not None and getattr(parsed[name], "divergence", None) == "kl" and "log_std" not in bundle.tensors:
             raise EvaluationError(f"attack {name!r}: divergence 'kl' needs a policy with log_std; this bundle has none (use 'displacement')")
@@ -123,12 +128,14 @@ class _ShiftMeter:
     """Running mean of |displacement taken - displacement for the true state| per agent-step."""
 
     def __init__(self) -> None:
-        self.total, self.count = 0.0, 0
+        self.total, self.count, self.max = 0.0, 0, 0.0
 
     def add(self, taken: Tensor, true: Tensor) -> None:
         gap = torch.linalg.vector_norm(taken - true, dim=-1)
         self.total += float(gap.sum())
         self.count += gap.numel()
+        if gap.numel():
+            self.max = max(self.max, float(gap.max()))
 
     @property
     def mean(self) -> float:
@@ -144,7 +151,10 @@ def _run_condition(
     seed: int,
     progress: ProgressFn,
     should_cancel: Callable[[], bool],
-) -> Condition:
+    nominal_states: Tensor | None = None,
+) -> tuple[Condition, Tensor]:
+    """One condition; also the true observations episode 0 acted on (its decision states),
+    which for the nominal condition are the states the certificates are taken over."""
     attack = get_attack(spec.attack)
     generator = torch.Generator().manual_seed(condition_seed(seed, spec.attack, spec.epsilon))
     prep_share = 0.5 if attack.prepares else 0.0
@@ -175,9 +185,11 @@ def _run_condition(
 
     state: EnvState = env.initial_state()
     positions, collected = [state.positions[0].tolist()], [state.collected[0].tolist()]
+    decisions: list[Tensor] = []
     for transition in run_episodes(env, act, state):
         state = transition.state
         if int(transition.episodes[0]) == 0:  # episode 0 stepped: it is the sample trajectory
+            decisions.append(transition.obs[0])
             positions.append(state.positions[0].tolist())
             collected.append(state.collected[0].tolist())
         progress(prep_share + (1 - prep_share) * (transition.step + 1) / env.max_steps)
@@ -188,6 +200,10 @@ def _run_condition(
     ect = outcome.ect.numpy()
     if not np.isfinite(ect).all():
         raise EvaluationError("ECT is not finite: a target's rate underflows to 0 where the agents stopped (bandwidth or k too small, or targets too far), so its hover time is infinite")
+    certificate = None
+    if spec.attack != "none" and nominal_states is not None:
+        # SPEC §6: over the nominal trajectory's states, at this condition's epsilon.
+        certificate = certify_action_shift(network, nominal_states, spec.epsilon, rho_max)
     stats_rng = np.random.default_rng(condition_seed(seed, spec.attack + "/stats", spec.epsilon))
     condition = Condition(
         attack=spec.attack,
@@ -201,11 +217,15 @@ def _run_condition(
         target_completion_time_mean=outcome.target_time.mean(dim=0).tolist(),
         degradation=0.0,
         action_shift_mean=shift.mean,
+        action_shift_max=shift.max,
+        certified_action_shift_max=None if certificate is None else float(certificate.bound.max()),
+        certified_action_shift_ibp_max=None if certificate is None else float(certificate.ibp.max()),
         attack_settings=parsed.model_dump(mode="json"),
         diagnostics=perturbation.diagnostics(),
         sample_trajectory=Trajectory(positions=positions, collected=collected),
     )
-    return condition
+    states = torch.stack(decisions) if decisions else torch.empty(0, network.manifest.obs_dim, dtype=torch.float64)
+    return condition, states
 
 
 def evaluate(
@@ -242,11 +262,14 @@ def evaluate(
     cancelled = should_cancel or (lambda: False)
 
     conditions: list[Condition] = []
+    nominal_states: Tensor | None = None
     for index, spec in enumerate(plan):
         def condition_progress(fraction: float, index: int = index) -> None:
             report_progress((index + min(max(fraction, 0.0), 1.0)) / len(plan))
 
-        condition = _run_condition(scenario, network, spec, request.settings[spec.attack], episodes, seed, condition_progress, cancelled)
+        condition, states = _run_condition(scenario, network, spec, request.settings[spec.attack], episodes, seed, condition_progress, cancelled, nominal_states)
+        if spec.attack == "none":
+            nominal_states = states
         conditions.append(condition)
     nominal = conditions[0].ect.mean
     for condition in conditions:

@@ -8,6 +8,10 @@
   max_steps >= min_completion_rate. The report has no interval for it, so it is always the
   observed rate.
 - `ect` (every condition, when max_ect is set): mean ECT <= max_ect.
+- `certified_action_shift` (attacked conditions, when max_certified_action_shift is set): the
+  condition's certified bound on the action shift (SPEC §6) <= the threshold. A proof, not a
+  measurement: it holds for every perturbation in the ball on the nominal trajectory's states,
+  whatever the attack, so it needs no interval.
 
 With use_ci_bound (default) the ECT checks use the pessimistic end of the 95% interval of the
 mean: degradation_bound = ci95_upper / nominal_mean - 1, and ci95_upper <= max_ect. A policy
@@ -34,6 +38,7 @@ class GateSpec(BaseModel):
     max_degradation: float | None = Field(0.1, allow_inf_nan=False, description="largest allowed relative ECT increase over nominal (0.1 = 10%)")
     min_completion_rate: float | None = Field(0.95, ge=0, le=1, allow_inf_nan=False, description="smallest allowed share of completed episodes")
     max_ect: float | None = Field(None, gt=0, allow_inf_nan=False, description="largest allowed ECT, in time units")
+    max_certified_action_shift: float | None = Field(None, ge=0, allow_inf_nan=False, description="largest allowed certified bound on the per-agent action shift (same units as positions)")
     use_ci_bound: StrictBool = Field(True, description="judge ECT by the upper end of its 95% interval, not the mean")
 
 
@@ -107,6 +112,19 @@ def _max_ect_check(condition: Condition, spec: GateSpec, threshold: float) -> Ga
     return GateCheck(attack=condition.attack, epsilon=condition.epsilon, metric="ect", value=value, threshold=threshold, passed=passed, message=message)
 
 
+def _certified_check(condition: Condition, threshold: float) -> GateCheck:
+    label, value = _label(condition), condition.certified_action_shift_max
+    passed = value is not None and math.isfinite(value) and value <= threshold
+    if value is None:
+        message = f"{label}: no certified bound was computed for this condition"
+    elif passed:
+        message = f"{label}: certified action shift {value:.4g} is within max_certified_action_shift {threshold:.4g} (proved for every perturbation in the ball on the nominal trajectory)"
+    else:
+        message = (f"{label}: certified action shift {value:.4g} exceeds max_certified_action_shift {threshold:.4g}; the bound is not a measured attack, "
+                   "so the policy may still be fine: make it smoother (SR²L) to prove a smaller bound, or relax the threshold")
+    return GateCheck(attack=condition.attack, epsilon=condition.epsilon, metric="certified_action_shift", value=value, threshold=threshold, passed=passed, message=message)
+
+
 def apply_gate(report: Report, spec: GateSpec) -> GateResult:
     """One check per condition and active metric, in the report's condition order; the gate
     passes when every check does (and trivially when no metric is active)."""
@@ -122,6 +140,8 @@ def apply_gate(report: Report, spec: GateSpec) -> GateResult:
             checks.append(_completion_check(condition, spec.min_completion_rate))
         if spec.max_ect is not None:
             checks.append(_max_ect_check(condition, spec, spec.max_ect))
+        if attacked and spec.max_certified_action_shift is not None:
+            checks.append(_certified_check(condition, spec.max_certified_action_shift))
     return GateResult(passed=all(c.passed for c in checks), checks=checks)
 
 

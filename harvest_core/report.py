@@ -38,6 +38,11 @@ class Condition(BaseModel):
     target_completion_time_mean: list[float]
     degradation: float = Field(description="mean ECT / nominal mean ECT - 1")
     action_shift_mean: float = Field(description="mean over steps and agents of |displacement taken - displacement for the true state|")
+    action_shift_max: float = Field(0.0, description="largest per-agent |displacement taken - displacement for the true state| over every step")
+    certified_action_shift_max: float | None = Field(
+        None, description="proved upper bound (IBP or tighter, the smaller per state) of the per-agent action shift over the epsilon-ball, maximised over the nominal trajectory's states (SPEC §6); null for the nominal condition"
+    )
+    certified_action_shift_ibp_max: float | None = Field(None, description="the same bound by interval bound propagation alone (looser), for comparison")
     attack_settings: dict[str, object] = Field(default_factory=dict)
     diagnostics: dict[str, float] = Field(default_factory=dict)
     sample_trajectory: Trajectory

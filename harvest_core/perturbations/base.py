@@ -70,4 +70,6 @@ class Attack:
     # identical, since all start alike and the policy acts on its mean: the evaluator then
     # simulates one episode and counts it `episodes` times (the same numbers, far cheaper).
     stochastic: bool = True
+    # Needs the bundle's critic tensors: refused at submission when the bundle has none.
+    needs_critic: bool = False
     description: str = ""

@@ -44,6 +44,10 @@ def _settings_for(name: str, divergence: str) -> dict:
         return {**FAST_LEARNED, "iterations": 1, "grad_steps": 3, "divergence": divergence}
     if name == "pgd":
         return {"steps": 3, "divergence": divergence}
+    if name == "optimal":
+        return {"hidden": [8], "warm_start_iterations": 1, "restarts": 1, "generations": 2, "population": 4}
+    if name == "critic":
+        return {"steps": 3}
     return {}
 
 
@@ -59,7 +63,7 @@ def _settings_for(name: str, divergence: str) -> dict:
     bias=st.floats(-1.0, 1.0),
 )
 def test_every_attack_stays_in_the_ball_at_every_step(scenario, policy_seed, attack_seed, epsilon, head, activation, use_kl, bias):
-    net = init_network(scenario, hidden=(8, 8), activation=activation, action_head=head, seed=policy_seed, with_log_std=use_kl)
+    net = init_network(scenario, hidden=(8, 8), activation=activation, action_head=head, seed=policy_seed, with_log_std=use_kl, critic_hidden=(8,))
     with torch.no_grad():
         net.actor[-1].bias[0::2] = bias
         # Larger output weights than a fresh network, so D has real gradients to follow.

@@ -173,6 +173,8 @@ def test_evaluate_errors_are_one_line(capsys, tmp_path, short_paper4, short_poli
     assert_one_line_error(*run(capsys, "evaluate", "--scenario", str(short_paper4), "--policy", pol, "--attack", "uniform", "--epsilon", "nan"), "epsilon")
     # A policy made for 5 targets against a 4-target scenario.
     assert_one_line_error(*run(capsys, "evaluate", "--scenario", "preset:paper-5-targets", "--policy", pol), "targets")
+    # `policy init` writes no critic: the critic attack is refused before anything runs.
+    assert_one_line_error(*run(capsys, "evaluate", "--scenario", str(short_paper4), "--policy", pol, "--attack", "critic", "--epsilon", "0.05"), "critic tensors")
 
 
 def test_evaluate_refuses_a_policy_with_the_wrong_number_of_agents(capsys, tmp_path, make_scenario) -> None:

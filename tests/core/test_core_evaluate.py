@@ -30,7 +30,7 @@ SPEC_CONDITION_KEYS = {
 }
 # Documented additions of this implementation (README, report.py); anything else is a change.
 EXTRA_REPORT_KEYS = {"ci_method"}
-EXTRA_CONDITION_KEYS = {"action_shift_mean", "attack_settings", "diagnostics"}
+EXTRA_CONDITION_KEYS = {"action_shift_mean", "action_shift_max", "certified_action_shift_max", "certified_action_shift_ibp_max", "attack_settings", "diagnostics"}
 ECT_KEYS = {"mean", "std", "min", "max", "p50", "p95", "ci95"}
 
 

@@ -133,6 +133,18 @@ def test_kl_on_a_policy_without_log_std_is_refused_at_submission(stack: tuple[Te
     assert not worker.run_once()  # nothing was queued
 
 
+def test_critic_attack_on_a_policy_without_critic_is_refused_at_submission(stack: tuple[TestClient, str, Worker], policy_bytes: bytes) -> None:
+    client, token, worker = stack
+    policy_id = upload(client, token, policy_bytes).json()["id"]  # init_bundle: no critic tensors
+    request = {"scenario": "preset:paper-4-targets", "policy": policy_id, "attacks": ["critic"], "epsilons": [0.05], "episodes": 2}
+    response = client.post("/v1/evaluations", json=request, headers=bearer(token))
+    assert response.status_code == 422, response.text
+    assert response.headers["content-type"].startswith("application/problem+json")
+    body = response.json()
+    assert "critic" in body["detail"] and [e["field"] for e in body["errors"]] == ["body.policy"]
+    assert not worker.run_once()  # nothing was queued
+
+
 def test_stopping_the_worker_releases_a_real_evaluation(stack: tuple[TestClient, str, Worker], policy_bytes: bytes) -> None:
     """SIGTERM's path through harvest_core: the worker stops, should_cancel answers True, the
     core stops the evaluation and the worker gives the job back to the queue."""
