@@ -96,8 +96,15 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise HarvestError('attack settings must be a JSON object such as {"pgd": {"steps": 20}}')
     if args.junit and gate is None:
         raise HarvestError("--junit writes the gate's checks: give --gate too")
+    radius = None
+    if args.radius is not None:
+        radius = {"attack": args.radius, "max_epsilon": args.radius_max, "tolerance": args.radius_tol}
+        if args.radius_shift is not None:
+            radius["max_shift"] = args.radius_shift
+    elif args.radius_shift is not None:
+        raise HarvestError("--radius-shift is the bound of the certified radius: give --radius ATTACK too")
     bar = ProgressBar("evaluate", enabled=not args.quiet)
-    report = evaluate(scenario, bundle, attacks=args.attack, epsilons=args.epsilon, episodes=args.episodes, seed=args.seed, gate=gate, attack_settings=settings, progress=bar)
+    report = evaluate(scenario, bundle, attacks=args.attack, epsilons=args.epsilon, episodes=args.episodes, seed=args.seed, gate=gate, attack_settings=settings, radius=radius, progress=bar)
     text = json.dumps(report, indent=2, allow_nan=False) + "\n"
     if args.out:
         _write_atomic(args.out, text.encode())
@@ -155,12 +162,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                               description="Runs the deterministic mean-action policy on every episode under the nominal condition and under every --attack at every --epsilon (SPEC §6-7). The report JSON goes to stdout (and --out); progress goes to stderr. Exit status: 0 ok (gate passed), 1 gate failed, 2 error.")
     p.add_argument("--scenario", required=True, help=SCENARIO_HELP)
     p.add_argument("--policy", required=True, help="policy bundle (.safetensors, SPEC §5)")
-    p.add_argument("--attack", nargs="+", action="extend", default=[], metavar="NAME", help="attacks: uniform, learned, pgd (the nominal condition is always run)")
+    p.add_argument("--attack", nargs="+", action="extend", default=[], metavar="NAME", help="attacks: uniform, learned, pgd, optimal, critic (the nominal condition is always run)")
     p.add_argument("--epsilon", nargs="+", action="extend", type=float, default=[], metavar="E", help="L-inf budgets, e.g. 0.025 0.05")
     p.add_argument("--episodes", type=int, default=100, help="episodes per condition")
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw (same seed, same report)")
     p.add_argument("--attack-settings", metavar="JSON|FILE", help='per-attack settings, e.g. \'{"pgd": {"steps": 20}}\'')
     p.add_argument("--gate", metavar="JSON|FILE", help='gate, e.g. \'{"max_degradation": 0.1, "min_completion_rate": 0.95}\'')
+    p.add_argument("--radius", metavar="ATTACK", help="also bisect epsilon for the largest at which the gate (--gate, or the default) still passes under ATTACK: the report's robustness_radius")
+    p.add_argument("--radius-max", type=float, default=0.2, metavar="E", help="upper end of the radius search")
+    p.add_argument("--radius-tol", type=float, default=0.005, metavar="T", help="stop the bisection when the bracket is this narrow")
+    p.add_argument("--radius-shift", type=float, metavar="S", help="action-shift bound for the certified radius (default: the gate's max_certified_action_shift)")
     p.add_argument("--junit", metavar="FILE", help="write the gate's checks as JUnit XML (needs --gate)")
     p.add_argument("--out", metavar="FILE", help="also write the report here")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")

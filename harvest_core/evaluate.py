@@ -27,6 +27,7 @@ from harvest_core.env import BatchedEnv, EnvState
 from harvest_core.errors import BudgetViolation, EvaluationCancelled, EvaluationError, first_error
 from harvest_core.perturbations import AttackContext, get_attack
 from harvest_core.policy import PolicyNetwork, displacement, polar_action
+from harvest_core.radius import RadiusResult, RadiusSpec, bisect, expected_probes
 from harvest_core.report import Condition, Report, Trajectory, ect_stats
 from harvest_core.rollout import run_episodes
 from harvest_core.scenario import Scenario, scenario_sha256
@@ -74,6 +75,7 @@ class CheckedRequest:
     conditions: list[ConditionSpec]
     settings: dict[str, BaseModel]  # attack name -> its parsed settings
     gate: Any  # harvest_core.gate.GateSpec | None
+    radius: RadiusSpec | None = None
 
 
 def check_request(
@@ -82,19 +84,22 @@ def check_request(
     attack_settings: dict[str, dict[str, Any]] | None = None,
     gate: dict[str, Any] | None = None,
     bundle: PolicyBundle | None = None,
+    radius: dict[str, Any] | None = None,
 ) -> CheckedRequest:
     """Validate attacks, epsilons, per-attack settings and gate (and, given the bundle, what
     the settings need of it); EvaluationError names the first problem. The service calls
     this at submission, so a bad request is a 4xx, not a failed job."""
     plan = plan_conditions(attacks, epsilons)
+    radius_spec = _parse_radius(radius)
     given = attack_settings or {}
     if not isinstance(given, dict):
         raise EvaluationError("attack_settings must map attack names to objects")
-    unknown = sorted(set(given) - {c.attack for c in plan})
+    names = [c.attack for c in plan] + ([radius_spec.attack] if radius_spec is not None else [])
+    unknown = sorted(set(given) - set(names))
     if unknown:
         raise EvaluationError(f"settings given for attacks not evaluated: {', '.join(unknown)}")
     parsed: dict[str, BaseModel] = {}
-    for name in dict.fromkeys(c.attack for c in plan):
+    for name in dict.fromkeys(names):
         try:
             parsed[name] = get_attack(name).settings_model.model_validate(given.get(name, {}))
         except ValidationError as exc:
@@ -111,7 +116,26 @@ def check_request(
         from harvest_core.gate import parse_gate
 
         gate_spec = parse_gate(gate)
-    return CheckedRequest(plan, parsed, gate_spec)
+    return CheckedRequest(plan, parsed, gate_spec, radius_spec)
+
+
+def _parse_radius(radius: Any) -> RadiusSpec | None:
+    if radius is None:
+        return None
+    if isinstance(radius, RadiusSpec):
+        return radius
+    if not isinstance(radius, dict):
+        raise EvaluationError(f"radius must be a JSON object such as {{\"attack\": \"pgd\"}}, got {type(radius).__name__}")
+    try:
+        spec = RadiusSpec.model_validate(radius)
+    except ValidationError as exc:
+        raise EvaluationError(f"invalid radius: {first_error(exc, 'radius')}") from None
+    if spec.attack == "none":
+        raise EvaluationError("radius: attack 'none' has no radius; name a real attack (e.g. pgd)")
+    get_attack(spec.attack)
+    if spec.tolerance >= spec.max_epsilon:
+        raise EvaluationError(f"radius: tolerance {spec.tolerance:g} must be below max_epsilon {spec.max_epsilon:g}")
+    return spec
 
 
 def _check_budget(obs: Tensor, obs_hat: Tensor, epsilon: float, attack: str, step: int) -> None:
@@ -228,6 +252,56 @@ def _run_condition(
     return condition, states
 
 
+def _radius(
+    scenario: Scenario,
+    network: PolicyNetwork,
+    request: CheckedRequest,
+    episodes: int,
+    seed: int,
+    nominal: Condition,
+    nominal_states: Tensor,
+    progress: Callable[[int, float], None],
+    should_cancel: Callable[[], bool],
+) -> RadiusResult:
+    """Bisect epsilon for the gate under request.radius.attack, then for the certificate."""
+    from harvest_core.gate import GateSpec, apply_gate
+
+    spec = request.radius
+    assert spec is not None
+    gate = request.gate if request.gate is not None else GateSpec()
+    settings = request.settings[spec.attack]
+    done = 0
+
+    def report_of(conditions: list[Condition]) -> Report:
+        return Report(scenario_sha256="", policy_sha256="", seed=seed, episodes=episodes, version=__version__, termination=scenario.termination, conditions=conditions)
+
+    def gate_passes(eps: float) -> tuple[bool, float | None]:
+        nonlocal done
+        condition, _ = _run_condition(scenario, network, ConditionSpec(spec.attack, eps), settings, episodes, seed, lambda f: progress(done, f), should_cancel, nominal_states)
+        done += 1
+        condition.degradation = condition.ect.mean / nominal.ect.mean - 1.0 if nominal.ect.mean > 0 else 0.0
+        return apply_gate(report_of([nominal, condition]), gate).passed, None
+
+    nominal_ok = apply_gate(report_of([nominal]), gate).passed
+    radius, bracket, probes = bisect(gate_passes, spec, nominal_ok)
+    max_shift = spec.max_shift if spec.max_shift is not None else gate.max_certified_action_shift
+    certified = None
+    if max_shift is not None:
+        def proved(eps: float) -> tuple[bool, float | None]:
+            bound = float(certify_action_shift(network, nominal_states, eps, scenario.rho_max).bound.max())
+            return bound <= max_shift, bound
+
+        certified = bisect(proved, spec)
+    return RadiusResult(
+        attack=spec.attack, tolerance=spec.tolerance, max_epsilon=spec.max_epsilon,
+        robustness_radius=radius, bracket=bracket, probes=probes,
+        certified_max_shift=max_shift,
+        certified_radius=None if certified is None else certified[0],
+        certified_bracket=None if certified is None else certified[1],
+        certified_probes=[] if certified is None else certified[2],
+    )
+
+
 def evaluate(
     scenario: Scenario,
     bundle: PolicyBundle,
@@ -238,12 +312,15 @@ def evaluate(
     seed: int = 0,
     gate: dict[str, Any] | None = None,
     attack_settings: dict[str, dict[str, Any]] | None = None,
+    radius: dict[str, Any] | None = None,
     progress: ProgressFn | None = None,
     should_cancel: Callable[[], bool] | None = None,
 ) -> dict[str, Any]:
     """Evaluate a policy bundle on a scenario; returns the SPEC §7 report as a JSON-able dict.
 
     attack_settings maps an attack name to its settings (see each attack's settings model).
+    radius (a RadiusSpec as a dict) adds `robustness_radius`: bisection on epsilon for the
+    largest one at which the gate (the request's, or the default one) still passes.
     progress(fraction) is called with 0..1; should_cancel() is polled every step.
     """
     if not 1 <= episodes <= MAX_EPISODES:
@@ -251,7 +328,7 @@ def evaluate(
     if not 0 <= seed < 2**63:  # the same range the service accepts
         raise EvaluationError(f"seed must be an integer from 0 to 2^63 - 1, got {seed}")
     bundle.check_scenario(scenario)
-    request = check_request(attacks, epsilons, attack_settings, gate, bundle)
+    request = check_request(attacks, epsilons, attack_settings, gate, bundle, radius)
     plan = request.conditions
     # The network runs in the precision its weights were stored in (float32 bundles are the
     # norm); the simulator is float64 whatever the policy.
@@ -263,9 +340,11 @@ def evaluate(
 
     conditions: list[Condition] = []
     nominal_states: Tensor | None = None
+    # Progress units: one per condition, and one per bisection probe of the radius.
+    units = len(plan) + (expected_probes(request.radius) if request.radius is not None else 0)
     for index, spec in enumerate(plan):
         def condition_progress(fraction: float, index: int = index) -> None:
-            report_progress((index + min(max(fraction, 0.0), 1.0)) / len(plan))
+            report_progress((index + min(max(fraction, 0.0), 1.0)) / units)
 
         condition, states = _run_condition(scenario, network, spec, request.settings[spec.attack], episodes, seed, condition_progress, cancelled, nominal_states)
         if spec.attack == "none":
@@ -288,5 +367,12 @@ def evaluate(
         from harvest_core.gate import apply_gate
 
         report.gate = apply_gate(report, request.gate)
+    if request.radius is not None:
+        assert nominal_states is not None
+
+        def probe_progress(done: int, fraction: float) -> None:
+            report_progress(min(1.0, (len(plan) + done + min(max(fraction, 0.0), 1.0)) / units))
+
+        report.robustness_radius = _radius(scenario, network, request, episodes, seed, conditions[0], nominal_states, probe_progress, cancelled)
     report_progress(1.0)
     return report.model_dump(mode="json")

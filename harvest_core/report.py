@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel, Field
 
+from harvest_core.radius import RadiusResult
 from harvest_core.scenario import Termination
 
 CI_METHOD = "percentile bootstrap of the mean ECT, 2000 resamples, seeded from the evaluation seed"
@@ -73,6 +74,7 @@ class Report(BaseModel):
     ci_method: str = CI_METHOD
     conditions: list[Condition]
     gate: GateResult | None = None
+    robustness_radius: RadiusResult | None = Field(None, description="present when a radius was asked for: bisection on epsilon under one attack (see harvest_core.radius)")
 
 
 def ect_stats(ect: np.ndarray, rng: np.random.Generator) -> EctStats:

@@ -13,6 +13,7 @@ from typing import Annotated, Any, Generic, Self, TypeVar
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from harvest_core.bundle import PolicyManifest
+from harvest_core.radius import RadiusSpec
 from harvest_core.scenario import Scenario
 from workers.jobs import Job, JobStatus
 
@@ -98,6 +99,11 @@ class EvaluationCreate(BaseModel):
     )
     attack_settings: dict[str, dict[str, Any]] | None = Field(
         default=None, description="per attack name, that attack's settings (see its documentation)"
+    )
+
+    radius: RadiusSpec | None = Field(
+        default=None,
+        description="also bisect epsilon under radius.attack for the largest at which the gate (or the default gate) still passes; the report's robustness_radius, with the certified radius when a shift bound is known",
     )
 
     _finite = field_validator("gate", "attack_settings")(_strict_json)

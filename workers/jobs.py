@@ -45,6 +45,7 @@ class JobPayload(BaseModel):
     seed: int
     gate: dict[str, Any] | None = None
     attack_settings: dict[str, dict[str, Any]] | None = None
+    radius: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True, slots=True)

@@ -58,6 +58,7 @@ def run_evaluation(
         seed=payload.seed,
         gate=payload.gate,
         attack_settings=payload.attack_settings,
+        radius=payload.radius,
         progress=progress,
         should_cancel=should_cancel,
     )

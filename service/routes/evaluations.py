@@ -17,6 +17,7 @@ from pydantic import BaseModel, ValidationError
 from harvest_core.evaluate import CheckedRequest, check_request
 from harvest_core.gate import GateSpec
 from harvest_core.perturbations import get_attack
+from harvest_core.radius import expected_probes
 from harvest_core.scenario import PRESET_PREFIX, PRESETS, Scenario, scenario_sha256
 from service.config import Settings
 from service.deps import CurrentOwner, Services, ServicesDep
@@ -86,18 +87,22 @@ def _strictly(model: type[BaseModel], value: Any, *loc: str | int) -> None:
 
 def _check_request(body: EvaluationCreate) -> CheckedRequest:
     """The core's checks that need no stored resource, in order, so that each failure names
-    its field: attack names, epsilons, each attack's settings, the gate."""
+    its field: attack names, epsilons, the radius, each attack's settings, the gate."""
     for i, name in enumerate(body.attacks):
         with core_errors_at("body", "attacks", i):
             get_attack(name)
     with core_errors_at("body", "epsilons"):
         check_request(body.attacks, body.epsilons)
+    radius = None if body.radius is None else body.radius.model_dump()
+    if radius is not None:
+        with core_errors_at("body", "radius"):
+            check_request(body.attacks, body.epsilons, radius=radius)
     for name, given in (body.attack_settings or {}).items():
         with core_errors_at("body", "attack_settings", name):
-            check_request(body.attacks, body.epsilons, {name: given})
+            check_request(body.attacks, body.epsilons, {name: given}, radius=radius)
         _strictly(get_attack(name).settings_model, given, "body", "attack_settings", name)
     with core_errors_at("body", "gate"):
-        checked = check_request(body.attacks, body.epsilons, body.attack_settings, body.gate)
+        checked = check_request(body.attacks, body.epsilons, body.attack_settings, body.gate, radius=radius)
     if body.gate is not None:
         _strictly(GateSpec, body.gate, "body", "gate")
     return checked
@@ -105,7 +110,7 @@ def _check_request(body: EvaluationCreate) -> CheckedRequest:
 
 def _check_work(checked: CheckedRequest, body: EvaluationCreate, scenario: Scenario, s: Settings) -> None:
     """HARVEST_MAX_WORK: a coarse bound on what one job may cost a worker."""
-    n = len(checked.conditions)
+    n = len(checked.conditions) + (expected_probes(checked.radius) if checked.radius is not None else 0)
     work = n * body.episodes * scenario.max_steps
     if work > s.max_work:
         msg = (
@@ -144,11 +149,12 @@ def create_evaluation(
     if policy is None:
         raise not_found("policy", body.policy)
     bundle = services.bundle(policy.sha256)  # 503 when this server cannot read it
+    radius = None if body.radius is None else body.radius.model_dump()
     with core_errors_at("body", "policy"):
         # What depends on the policy itself: its sizes against the scenario's, and what the
         # request asks of it (divergence "kl" needs the bundle's log_std).
         bundle.check_scenario(scenario)
-        check_request(body.attacks, body.epsilons, body.attack_settings, body.gate, bundle=bundle)
+        check_request(body.attacks, body.epsilons, body.attack_settings, body.gate, bundle=bundle, radius=radius)
     payload = JobPayload(
         scenario=scenario.model_dump(mode="json"),
         scenario_ref=scenario_ref,
@@ -161,6 +167,7 @@ def create_evaluation(
         seed=body.seed,
         gate=body.gate,
         attack_settings=body.attack_settings,
+        radius=None if body.radius is None else body.radius.model_dump(mode="json"),
     )
     digest = _request_sha256(body)
     job, created = services.store.enqueue(

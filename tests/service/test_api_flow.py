@@ -145,6 +145,21 @@ def test_critic_attack_on_a_policy_without_critic_is_refused_at_submission(stack
     assert not worker.run_once()  # nothing was queued
 
 
+def test_radius_through_the_api(stack: tuple[TestClient, str, Worker], policy_bytes: bytes) -> None:
+    client, token, worker = stack
+    policy_id = upload(client, token, policy_bytes).json()["id"]
+    bad = {"scenario": "preset:paper-4-targets", "policy": policy_id, "episodes": 1, "radius": {"attack": "none"}}
+    response = client.post("/v1/evaluations", json=bad, headers=bearer(token))
+    assert response.status_code == 422 and [e["field"] for e in response.json()["errors"]] == ["body.radius"], response.text
+    request = {**bad, "radius": {"attack": "uniform", "max_epsilon": 0.1, "tolerance": 0.05, "max_shift": 0.01}}
+    response = client.post("/v1/evaluations", json=request, headers=bearer(token))
+    assert response.status_code == 202, response.text
+    assert worker.run_once()
+    result = client.get(response.headers["location"], headers=bearer(token)).json()["result"]
+    radius = result["robustness_radius"]
+    assert radius["attack"] == "uniform" and radius["certified_max_shift"] == 0.01 and len(radius["probes"]) >= 1
+
+
 def test_stopping_the_worker_releases_a_real_evaluation(stack: tuple[TestClient, str, Worker], policy_bytes: bytes) -> None:
     """SIGTERM's path through harvest_core: the worker stops, should_cancel answers True, the
     core stops the evaluation and the worker gives the job back to the queue."""

@@ -1,0 +1,89 @@
+"""Robustness radius: the largest epsilon at which the gate still passes under one attack,
+found by bisection, and the certified radius: the largest epsilon at which the certificate
+alone (SPEC §6) proves the action shift stays under a bound.
+
+Empirical radius. With G(eps) = "the gate passes on the nominal condition and on
+(attack, eps)", bisection keeps an interval [lo, hi] with G(lo) true and G(hi) false,
+starting from [0, max_epsilon], and halves it until hi - lo <= tolerance; the radius is lo.
+If G(max_epsilon) holds the radius is max_epsilon and the bracket is open above (hi null).
+Bisection finds *a* boundary point: if G is not monotone in eps (an attack may be luckier at
+a larger budget), a smaller eps outside the bracket may still fail; the evaluations it made
+are all listed, so nothing is hidden.
+
+Certified radius. The certified bound B(eps) is non-decreasing in eps for IBP (a larger box
+contains the smaller one); the reported bound is the minimum of IBP and the linear bounds,
+which in practice grows with eps too. The same bisection on B(eps) <= max_shift gives the
+certified radius: below it, no perturbation of that size can move any agent's action by
+more than max_shift on the nominal trajectory, whatever the attack.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class RadiusSpec(BaseModel):
+    """What to search: the attack, the largest epsilon worth trying, the bracket's width."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    attack: str = Field(max_length=64, description="the attack whose radius to find (not 'none')")
+    max_epsilon: float = Field(0.2, gt=0, le=10, allow_inf_nan=False, description="upper end of the search")
+    tolerance: float = Field(0.005, gt=0, le=10, allow_inf_nan=False, description="stop when the bracket is this narrow")
+    max_shift: float | None = Field(
+        None, gt=0, allow_inf_nan=False, description="action-shift bound for the certified radius (default: the gate's max_certified_action_shift; none: no certified radius)"
+    )
+
+
+class RadiusProbe(BaseModel):
+    epsilon: float
+    passed: bool
+    value: float | None = Field(None, description="certified bound at this epsilon (certified probes only)")
+
+
+class RadiusResult(BaseModel):
+    attack: str
+    tolerance: float
+    max_epsilon: float
+    robustness_radius: float = Field(description="largest epsilon found at which the gate passed under the attack")
+    bracket: tuple[float, float | None] = Field(description="[passed, failed]; failed is null when the gate passed at max_epsilon")
+    probes: list[RadiusProbe]
+    certified_max_shift: float | None = Field(description="the action-shift bound the certified radius is for")
+    certified_radius: float | None = Field(description="largest epsilon found at which the certificate proves every action shift <= certified_max_shift on the nominal trajectory")
+    certified_bracket: tuple[float, float | None] | None
+    certified_probes: list[RadiusProbe]
+
+
+def expected_probes(spec: RadiusSpec) -> int:
+    """Probes of one bisection: max_epsilon, then halvings down to the tolerance."""
+    return 1 + max(0, math.ceil(math.log2(spec.max_epsilon / spec.tolerance)))
+
+
+def bisect(passes: Callable[[float], tuple[bool, float | None]], spec: RadiusSpec, start_passes: bool = True) -> tuple[float, tuple[float, float | None], list[RadiusProbe]]:
+    """Largest eps in [0, max_epsilon] found with passes(eps), to spec.tolerance."""
+    probes: list[RadiusProbe] = []
+    if not start_passes:
+        # The nominal condition already fails: no epsilon is safe.
+        return 0.0, (0.0, 0.0), probes
+
+    def probe(eps: float) -> bool:
+        ok, value = passes(eps)
+        probes.append(RadiusProbe(epsilon=eps, passed=ok, value=value))
+        return ok
+
+    lo, hi = 0.0, spec.max_epsilon
+    if probe(hi):
+        return hi, (hi, None), probes
+    while hi - lo > spec.tolerance:
+        mid = (lo + hi) / 2
+        if probe(mid):
+            lo = mid
+        else:
+            hi = mid
+    return lo, (lo, hi), probes
+
+
+__all__ = ["RadiusProbe", "RadiusResult", "RadiusSpec", "bisect", "expected_probes"]

@@ -1,0 +1,69 @@
+"""Robustness radius: bisection brackets the boundary to the tolerance, the evaluator's
+radius is consistent with its own probes, and the certified radius with the certificate."""
+
+from __future__ import annotations
+
+import pytest
+
+from harvest_core.certify import certify_action_shift
+from harvest_core.errors import EvaluationError
+from harvest_core.evaluate import check_request, evaluate
+from harvest_core.policy import init_network
+from harvest_core.radius import RadiusSpec, bisect, expected_probes
+from harvest_core.scenario import Scenario, load_scenario
+
+
+@pytest.mark.parametrize("boundary", [0.0, 0.0001, 0.0731, 0.19999, 0.2, 0.5])
+def test_bisection_brackets_a_threshold_to_the_tolerance(boundary):
+    spec = RadiusSpec(attack="pgd", max_epsilon=0.2, tolerance=0.001)
+    radius, (lo, hi), probes = bisect(lambda e: (e <= boundary, None), spec)
+    assert radius == lo
+    if boundary >= 0.2:
+        assert (lo, hi) == (0.2, None)
+    else:
+        assert lo <= boundary < hi and hi - lo <= spec.tolerance
+    assert len(probes) <= expected_probes(spec)
+    assert all(p.passed == (p.epsilon <= boundary) for p in probes)
+
+
+def test_a_failing_nominal_condition_has_radius_zero():
+    spec = RadiusSpec(attack="pgd")
+    assert bisect(lambda e: (True, None), spec, start_passes=False)[:2] == (0.0, (0.0, 0.0))
+
+
+def test_bad_radius_requests_are_clear_errors():
+    for bad, pattern in (({"attack": "none"}, "none"), ({"attack": "nope"}, "unknown attack"), ({"attack": "pgd", "tolerance": 0.3}, "tolerance"),
+                         ({"attack": "pgd", "max_epsilon": -1}, "max_epsilon"), ("pgd", "JSON object")):
+        with pytest.raises(EvaluationError, match=pattern):
+            check_request([], [], radius=bad)
+    # Settings for the radius's attack are accepted although it is not in `attacks`.
+    assert check_request([], [], {"pgd": {"steps": 3}}, radius={"attack": "pgd"}).settings["pgd"].steps == 3
+
+
+def test_evaluate_reports_a_radius_consistent_with_its_probes_and_the_certificate():
+    base = load_scenario("preset:paper-4-targets")
+    scenario = Scenario.model_validate({**base.model_dump(), "max_steps": 15})
+    net = init_network(scenario, hidden=(16, 16), seed=2)
+    import torch
+
+    with torch.no_grad():
+        net.actor[-1].weight.mul_(300)
+        net.actor[-1].bias[0::2] = 0.6
+    bundle, _ = net.to_bundle()
+    gate = {"max_degradation": 0.05, "min_completion_rate": None, "max_certified_action_shift": 0.05}
+    report = evaluate(scenario, bundle, episodes=2, gate=gate, radius={"attack": "uniform", "max_epsilon": 0.4, "tolerance": 0.02})
+    r = report["robustness_radius"]
+    assert [c["attack"] for c in report["conditions"]] == ["none"]
+    lo, hi = r["bracket"]
+    assert r["robustness_radius"] == lo
+    passed = {p["epsilon"]: p["passed"] for p in r["probes"]}
+    assert hi is None or (passed[hi] is False and hi - lo <= 0.02)
+    assert lo == 0.0 or passed[lo]
+    # Certified radius: the certificate at its lower end is within the bound, at its upper end not.
+    c_lo, c_hi = r["certified_bracket"]
+    assert r["certified_max_shift"] == 0.05 and r["certified_radius"] == c_lo
+    states = torch.tensor([[*sum(p, []), *d] for p, d in zip(report["conditions"][0]["sample_trajectory"]["positions"][:-1],
+                                                              report["conditions"][0]["sample_trajectory"]["collected"][:-1], strict=True)], dtype=torch.float64)
+    assert float(certify_action_shift(net, states, c_lo, scenario.rho_max).bound.max()) <= 0.05
+    assert c_hi is not None and float(certify_action_shift(net, states, c_hi, scenario.rho_max).bound.max()) > 0.05
+    assert evaluate(scenario, bundle, episodes=2, gate=gate, radius={"attack": "uniform", "max_epsilon": 0.4, "tolerance": 0.02}) == report
