@@ -144,6 +144,7 @@ class SearchLog:
     ect_best: float = 0.0
     generations: int = 0
     improvements: int = 0
+    ect_warm_worst: float = 0.0  # the least damaging of the warm starts (the kept one is ect_start)
 
 
 def evolve(adversary: Adversary, network: PolicyNetwork, env_one: BatchedEnv, settings: OptimalSettings, generator: torch.Generator, progress) -> SearchLog:
@@ -199,6 +200,7 @@ class OptimalAdversary:
         # ect_start (the warm start) vs ect_best (what the search reached) shows what the
         # ES added over the divergence objective, on the evaluated episode itself.
         return {
+            "train_ect_warm_worst": self.log.ect_warm_worst,
             "train_ect_start": self.log.ect_start,
             "train_ect_best": self.log.ect_best,
             "train_generations": float(self.log.generations),
@@ -206,7 +208,7 @@ class OptimalAdversary:
         }
 
 
-def _warm_start(first: Adversary, context: AttackContext, settings: OptimalSettings, progress) -> Adversary:
+def _warm_start(first: Adversary, context: AttackContext, settings: OptimalSettings, progress) -> tuple[Adversary, float]:
     """Train `restarts` divergence adversaries (the `learned` objective, from independent
     initialisations) and keep the one whose exact attacked ECT is the largest: the divergence
     landscape has many optima, and which of them hurts the mission most is only known by
@@ -226,7 +228,7 @@ def _warm_start(first: Adversary, context: AttackContext, settings: OptimalSetti
     # Warm starts differ in every layer, so each is flown alone (a population shares the
     # hidden layers).
     ect = [float(attacked_ect(network, BatchedEnv(context.env.scenario, 1, device=context.env.device), _Population(a, flats[i][None]), context.epsilon)[0][0]) for i, a in enumerate(trained)]
-    return trained[max(range(len(ect)), key=ect.__getitem__)]
+    return trained[max(range(len(ect)), key=ect.__getitem__)], min(ect)
     return trained[int(ect.argmax())]
 
 
@@ -240,9 +242,11 @@ def build(context: AttackContext, settings: BaseModel) -> OptimalAdversary:
         context.progress(1.0)
         return OptimalAdversary(adversary, SearchLog())
     warm_share = 0.3 if settings.warm_start else 0.0
+    warm_worst = None
     if settings.warm_start:
-        adversary = _warm_start(adversary, context, settings, lambda f: context.progress(warm_share * f))
+        adversary, warm_worst = _warm_start(adversary, context, settings, lambda f: context.progress(warm_share * f))
     log = evolve(adversary, network, context.env, settings, context.generator, lambda f: context.progress(warm_share + (1 - warm_share) * f))
+    log.ect_warm_worst = log.ect_start if warm_worst is None else warm_worst
     context.progress(1.0)
     return OptimalAdversary(adversary, log)
 

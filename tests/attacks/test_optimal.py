@@ -80,11 +80,14 @@ def test_optimal_beats_pgd_and_uniform_and_is_deterministic(small_case):
     assert evaluate(scenario, bundle, **kwargs) == report
 
 
-def test_zero_generations_is_the_warm_start(small_case):
+def test_zero_generations_is_the_most_damaging_warm_start(small_case):
     scenario, net = small_case
-    lazy = _build("optimal", scenario, net, {**FAST_OPTIMAL, "generations": 0})
+    lazy = _build("optimal", scenario, net, {**FAST_OPTIMAL, "generations": 0, "restarts": 3})
     d = lazy.diagnostics()
     assert d["train_ect_best"] == d["train_ect_start"] and d["train_generations"] == 0
+    # The warm starts differ on this case; the kept one is the most damaging of them.
+    assert d["train_ect_start"] > d["train_ect_warm_worst"], d
+    assert _fly(scenario, net, lazy) == pytest.approx(d["train_ect_start"], abs=1e-9)
 
 
 def test_optimal_on_a_shipped_plain_policy_hurts_at_least_as_much_as_learned_and_pgd():
