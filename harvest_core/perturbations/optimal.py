@@ -36,8 +36,9 @@ from the context's generator.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Annotated, Literal
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field
@@ -50,7 +51,7 @@ from harvest_core.perturbations.learned import Adversary, LearnedSettings, train
 from harvest_core.policy import PolicyNetwork, polar_action
 from harvest_core.rollout import play
 
-HiddenSize = Field(ge=1, le=256)
+ProgressFn = Callable[[float], None]
 
 
 class OptimalSettings(BaseModel):
@@ -59,8 +60,8 @@ class OptimalSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    hidden: list[int] = Field(default_factory=lambda: [64, 64], max_length=4, description="hidden sizes of g_phi (the `learned` default)")
-    activation: str = Field("tanh", pattern="^(tanh|relu)$")
+    hidden: list[Annotated[int, Field(ge=1, le=1024)]] = Field(default_factory=lambda: [64, 64], max_length=4, description="hidden sizes of g_phi (the `learned` default)")
+    activation: Literal["tanh", "relu"] = "tanh"
     generations: int = Field(100, ge=0, le=2000, description="ES updates on the exact attacked ECT")
     population: int = Field(24, ge=2, le=512, description="candidates per generation (antithetic pairs; rounded up to even)")
     sigma: float = Field(0.05, gt=0, le=10, allow_inf_nan=False, description="parameter noise of the candidates")
@@ -147,7 +148,7 @@ class SearchLog:
     ect_warm_worst: float = 0.0  # the least damaging of the warm starts (the kept one is ect_start)
 
 
-def evolve(adversary: Adversary, network: PolicyNetwork, env_one: BatchedEnv, settings: OptimalSettings, generator: torch.Generator, progress) -> SearchLog:
+def evolve(adversary: Adversary, network: PolicyNetwork, env_one: BatchedEnv, settings: OptimalSettings, generator: torch.Generator, progress: ProgressFn) -> SearchLog:
     """Antithetic ES with Adam and elitism on the exact attacked ECT; loads the best phi."""
     eps = adversary.epsilon
     pairs = (settings.population + 1) // 2
@@ -208,7 +209,7 @@ class OptimalAdversary:
         }
 
 
-def _warm_start(first: Adversary, context: AttackContext, settings: OptimalSettings, progress) -> tuple[Adversary, float]:
+def _warm_start(first: Adversary, context: AttackContext, settings: OptimalSettings, progress: ProgressFn) -> tuple[Adversary, float]:
     """Train `restarts` divergence adversaries (the `learned` objective, from independent
     initialisations) and keep the one whose exact attacked ECT is the largest: the divergence
     landscape has many optima, and which of them hurts the mission most is only known by

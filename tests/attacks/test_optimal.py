@@ -12,6 +12,7 @@ from attack_helpers import moving_network, short
 
 from harvest_core.bundle import load_bundle
 from harvest_core.env import BatchedEnv
+from harvest_core.errors import EvaluationCancelled
 from harvest_core.evaluate import evaluate
 from harvest_core.perturbations import ATTACKS, AttackContext
 from harvest_core.perturbations.learned import LearnedSettings
@@ -88,6 +89,23 @@ def test_zero_generations_is_the_most_damaging_warm_start(small_case):
     # The warm starts differ on this case; the kept one is the most damaging of them.
     assert d["train_ect_start"] > d["train_ect_warm_worst"], d
     assert _fly(scenario, net, lazy) == pytest.approx(d["train_ect_start"], abs=1e-9)
+
+
+def test_optimal_reports_progress_and_stops_on_cancel(small_case):
+    scenario, net = small_case
+    seen: list[float] = []
+    context = AttackContext(net, BatchedEnv(scenario, 2), EPS, torch.Generator().manual_seed(0), seen.append)
+    ATTACKS["optimal"].build(context, OptimalSettings(**FAST_OPTIMAL))
+    assert seen == sorted(seen) and 0 < seen[0] < 1 and seen[-1] == 1.0
+    assert any(0.3 < f < 1 for f in seen)  # the search itself reports, not only the warm start
+
+    def cancel_in_search(fraction: float) -> None:
+        if fraction > 0.5:
+            raise EvaluationCancelled("stop")
+
+    context = AttackContext(net, BatchedEnv(scenario, 2), EPS, torch.Generator().manual_seed(0), cancel_in_search)
+    with pytest.raises(EvaluationCancelled):
+        ATTACKS["optimal"].build(context, OptimalSettings(**FAST_OPTIMAL))
 
 
 def test_optimal_on_a_shipped_plain_policy_hurts_at_least_as_much_as_learned_and_pgd():
