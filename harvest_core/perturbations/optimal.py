@@ -64,8 +64,8 @@ class OptimalSettings(BaseModel):
     activation: Literal["tanh", "relu"] = "tanh"
     generations: int = Field(100, ge=0, le=2000, description="ES updates on the exact attacked ECT")
     population: int = Field(24, ge=2, le=512, description="candidates per generation (antithetic pairs; rounded up to even)")
-    sigma: float = Field(0.05, gt=0, le=10, allow_inf_nan=False, description="parameter noise of the candidates")
-    lr: float = Field(0.02, gt=0, le=1, allow_inf_nan=False, description="Adam step on the ES gradient")
+    sigma: float = Field(0.3, gt=0, le=10, allow_inf_nan=False, description="parameter noise of the candidates")
+    lr: float = Field(0.05, gt=0, le=1, allow_inf_nan=False, description="Adam step on the ES gradient")
     shaping: float = Field(0.05, ge=0, le=10, allow_inf_nan=False, description="weight of the remaining-data area in the candidates' ranking (not in the kept best)")
     warm_start: bool = Field(True, description="start from a divergence-trained adversary (the `learned` objective)")
     warm_start_iterations: int = Field(5, ge=1, le=200, description="rounds of each divergence warm start (the `learned` default)")

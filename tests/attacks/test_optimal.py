@@ -65,7 +65,7 @@ def test_optimal_hurts_more_than_the_learned_adversary_it_starts_from(small_case
     assert d["train_ect_start"] == pytest.approx(ect_learned, abs=1e-9)
     # What the search reached is what the evaluator flies.
     assert ect_optimal == pytest.approx(d["train_ect_best"], abs=1e-9)
-    # Measured 31.5466 -> 31.5473 on this case (the warm start is a local optimum of the
+    # Measured 31.5466 -> 31.5483 on this case (the warm start is a local optimum of the
     # step count here): strictly above fails a search that no longer climbs or keeps a worse phi.
     assert ect_optimal > ect_learned + 2e-4, (ect_learned, ect_optimal)
 
