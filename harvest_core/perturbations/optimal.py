@@ -55,8 +55,8 @@ ProgressFn = Callable[[float], None]
 
 
 class OptimalSettings(BaseModel):
-    """Settings of `optimal`. The defaults take a few seconds per epsilon on one core for the
-    paper presets (a 1 s divergence warm start, then 40 generations of 24 candidates)."""
+    """Settings of `optimal`. The defaults (3 divergence warm starts, then 100 generations of
+    24 candidates) took 9 s of CPU for two epsilons on paper-4-targets (docs/attacks.md)."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -64,7 +64,8 @@ class OptimalSettings(BaseModel):
     activation: Literal["tanh", "relu"] = "tanh"
     generations: int = Field(100, ge=0, le=2000, description="ES updates on the exact attacked ECT")
     population: int = Field(24, ge=2, le=512, description="candidates per generation (antithetic pairs; rounded up to even)")
-    sigma: float = Field(0.3, gt=0, le=10, allow_inf_nan=False, description="parameter noise of the candidates")
+    sigma: float = Field(0.3, gt=0, le=10, allow_inf_nan=False, description="parameter noise of the candidates at the first generation")
+    sigma_final: float = Field(0.03, gt=0, le=10, allow_inf_nan=False, description="parameter noise at the last generation (geometric annealing)")
     lr: float = Field(0.05, gt=0, le=1, allow_inf_nan=False, description="Adam step on the ES gradient")
     shaping: float = Field(0.05, ge=0, le=10, allow_inf_nan=False, description="weight of the remaining-data area in the candidates' ranking (not in the kept best)")
     warm_start: bool = Field(True, description="start from a divergence-trained adversary (the `learned` objective)")
@@ -163,7 +164,10 @@ def evolve(adversary: Adversary, network: PolicyNetwork, env_one: BatchedEnv, se
     for g in range(settings.generations):
         noise = torch.randn((pairs, theta.numel()), generator=generator, dtype=theta.dtype)
         noise = torch.cat([noise, -noise])
-        candidates = theta + settings.sigma * noise
+        # Geometric annealing: large steps first (a candidate must move far to change N, the
+        # step count), small ones last (to refine the continuous part, the flight home).
+        sigma = settings.sigma * (settings.sigma_final / settings.sigma) ** (g / max(settings.generations - 1, 1))
+        candidates = theta + sigma * noise
         ect, area = attacked_ect(network, env, _Population(adversary, candidates), eps)
         top = int(ect.argmax())
         # Strictly larger only: ties keep the earlier phi, so the result does not flip on
@@ -176,7 +180,7 @@ def evolve(adversary: Adversary, network: PolicyNetwork, env_one: BatchedEnv, se
         # tells which of them leave more data for later, i.e. which are closer to the next
         # step of delay. Elitism above uses the exact ECT alone.
         fitness = ect + settings.shaping * area
-        grad = (centred_ranks(fitness).to(theta.dtype)[:, None] * noise).sum(0) / (noise.shape[0] * settings.sigma)
+        grad = (centred_ranks(fitness).to(theta.dtype)[:, None] * noise).sum(0) / (noise.shape[0] * sigma)
         # Ascent: Adam on -grad.
         m = beta1 * m + (1 - beta1) * grad
         v = beta2 * v + (1 - beta2) * grad * grad
