@@ -115,21 +115,20 @@ def _backward(layers: list[tuple[Tensor, Tensor]], relax: list[tuple[Tensor, Ten
     """Linear (CROWN) bounds of layer m's pre-activation y_{m+1} = W_m h_m + b_m over the input box,
     relax[k] enclosing the activation of y_{k+1} for k < m.  -> lower, upper (S, n)"""
     w, b = layers[m]
-    results = []
-    for sign in (1.0, -1.0):  # upper bound of +y, then upper bound of -y (= -lower)
-        lam = (sign * w).expand(lo.shape[0], *w.shape)  # (S, out, n_m)
-        const = (sign * b).expand(lo.shape[0], -1).clone()
-        for k in range(m - 1, -1, -1):
-            slope, b_low, b_up = relax[k]
-            pos, neg = lam.clamp(min=0), lam.clamp(max=0)
-            const = const + (pos @ b_up[..., None]).squeeze(-1) + (neg @ b_low[..., None]).squeeze(-1)
-            lam = lam * slope[:, None, :]  # both lines share the slope
-            wk, bk = layers[k]
-            const = const + lam @ bk
-            lam = lam @ wk
-        centre, radius = (hi + lo) / 2, (hi - lo) / 2
-        results.append(const + (lam @ centre[..., None]).squeeze(-1) + (lam.abs() @ radius[..., None]).squeeze(-1))
-    upper, neg_lower = results
+    # Upper bounds of +y and of -y (= -lower) in one pass: stack the rows of W and -W.
+    lam = torch.cat([w, -w]).expand(lo.shape[0], -1, -1)  # (S, 2 out, n_m)
+    const = torch.cat([b, -b]).expand(lo.shape[0], -1).clone()
+    for k in range(m - 1, -1, -1):
+        slope, b_low, b_up = relax[k]
+        pos, neg = lam.clamp(min=0), lam.clamp(max=0)
+        const = const + (pos @ b_up[..., None]).squeeze(-1) + (neg @ b_low[..., None]).squeeze(-1)
+        lam = lam * slope[:, None, :]  # both lines share the slope
+        wk, bk = layers[k]
+        const = const + lam @ bk
+        lam = lam @ wk
+    centre, radius = (hi + lo) / 2, (hi - lo) / 2
+    bound = const + (lam @ centre[..., None]).squeeze(-1) + (lam.abs() @ radius[..., None]).squeeze(-1)
+    upper, neg_lower = bound.split(w.shape[0], dim=1)
     return -neg_lower, upper
 
 

@@ -22,7 +22,7 @@ from torch import Tensor
 
 from harvest_core import __version__
 from harvest_core.bundle import PolicyBundle
-from harvest_core.certify import certify_action_shift
+from harvest_core.certify import ShiftCertificate, certify_action_shift
 from harvest_core.env import BatchedEnv, EnvState
 from harvest_core.errors import BudgetViolation, EvaluationCancelled, EvaluationError, first_error
 from harvest_core.perturbations import AttackContext, get_attack
@@ -175,7 +175,7 @@ def _run_condition(
     seed: int,
     progress: ProgressFn,
     should_cancel: Callable[[], bool],
-    nominal_states: Tensor | None = None,
+    certify: Callable[[float], ShiftCertificate] | None = None,
 ) -> tuple[Condition, Tensor]:
     """One condition; also the true observations episode 0 acted on (its decision states),
     which for the nominal condition are the states the certificates are taken over."""
@@ -225,9 +225,9 @@ def _run_condition(
     if not np.isfinite(ect).all():
         raise EvaluationError("ECT is not finite: a target's rate underflows to 0 where the agents stopped (bandwidth or k too small, or targets too far), so its hover time is infinite")
     certificate = None
-    if spec.attack != "none" and nominal_states is not None:
+    if spec.attack != "none" and certify is not None:
         # SPEC §6: over the nominal trajectory's states, at this condition's epsilon.
-        certificate = certify_action_shift(network, nominal_states, spec.epsilon, rho_max)
+        certificate = certify(spec.epsilon)
     stats_rng = np.random.default_rng(condition_seed(seed, spec.attack + "/stats", spec.epsilon))
     condition = Condition(
         attack=spec.attack,
@@ -259,7 +259,7 @@ def _radius(
     episodes: int,
     seed: int,
     nominal: Condition,
-    nominal_states: Tensor,
+    certify: Callable[[float], ShiftCertificate],
     progress: Callable[[int, float], None],
     should_cancel: Callable[[], bool],
 ) -> RadiusResult:
@@ -277,7 +277,7 @@ def _radius(
 
     def gate_passes(eps: float) -> tuple[bool, float | None]:
         nonlocal done
-        condition, _ = _run_condition(scenario, network, ConditionSpec(spec.attack, eps), settings, episodes, seed, lambda f: progress(done, f), should_cancel, nominal_states)
+        condition, _ = _run_condition(scenario, network, ConditionSpec(spec.attack, eps), settings, episodes, seed, lambda f: progress(done, f), should_cancel, certify)
         done += 1
         condition.degradation = condition.ect.mean / nominal.ect.mean - 1.0 if nominal.ect.mean > 0 else 0.0
         return apply_gate(report_of([nominal, condition]), gate).passed, None
@@ -288,7 +288,7 @@ def _radius(
     certified = None
     if max_shift is not None:
         def proved(eps: float) -> tuple[bool, float | None]:
-            bound = float(certify_action_shift(network, nominal_states, eps, scenario.rho_max).bound.max())
+            bound = float(certify(eps).bound.max())
             return bound <= max_shift, bound
 
         certified = bisect(proved, spec)
@@ -340,13 +340,22 @@ def evaluate(
 
     conditions: list[Condition] = []
     nominal_states: Tensor | None = None
+    certificates: dict[float, ShiftCertificate] = {}
+
+    def certify(eps: float) -> ShiftCertificate:
+        # The certificate depends on epsilon and the nominal states only: one per epsilon,
+        # shared by every attack at that epsilon (and by the radius probes).
+        assert nominal_states is not None
+        if eps not in certificates:
+            certificates[eps] = certify_action_shift(network, nominal_states, eps, scenario.rho_max)
+        return certificates[eps]
     # Progress units: one per condition, and one per bisection probe of the radius.
     units = len(plan) + (expected_probes(request.radius) if request.radius is not None else 0)
     for index, spec in enumerate(plan):
         def condition_progress(fraction: float, index: int = index) -> None:
             report_progress((index + min(max(fraction, 0.0), 1.0)) / units)
 
-        condition, states = _run_condition(scenario, network, spec, request.settings[spec.attack], episodes, seed, condition_progress, cancelled, nominal_states)
+        condition, states = _run_condition(scenario, network, spec, request.settings[spec.attack], episodes, seed, condition_progress, cancelled, certify if nominal_states is not None else None)
         if spec.attack == "none":
             nominal_states = states
         conditions.append(condition)
@@ -373,6 +382,6 @@ def evaluate(
         def probe_progress(done: int, fraction: float) -> None:
             report_progress(min(1.0, (len(plan) + done + min(max(fraction, 0.0), 1.0)) / units))
 
-        report.robustness_radius = _radius(scenario, network, request, episodes, seed, conditions[0], nominal_states, probe_progress, cancelled)
+        report.robustness_radius = _radius(scenario, network, request, episodes, seed, conditions[0], certify, probe_progress, cancelled)
     report_progress(1.0)
     return report.model_dump(mode="json")
