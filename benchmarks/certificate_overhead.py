@@ -44,6 +44,19 @@ def main(argv: list[str] | None = None) -> int:
             spent["cpu"] += time.process_time() - c
             spent["calls"] += 1
 
+    # The cheapest condition (uniform at 0.05): its CPU time with the certificate and with a
+    # trivial one (epsilon 0 returns zeros at once), min of 5, nominal-only run subtracted.
+    for label, fn in (("with certificate", original), ("without", lambda net, states, eps, rho_max: original(net, states, 0.0, rho_max))):
+        evaluate_module.certify_action_shift = fn
+        costs = []
+        for _ in range(5):
+            c = time.process_time()
+            evaluate_module.evaluate(scenario, bundle, episodes=100)
+            nominal = time.process_time() - c
+            c = time.process_time()
+            evaluate_module.evaluate(scenario, bundle, attacks=["uniform"], epsilons=[0.05], episodes=100)
+            costs.append(time.process_time() - c - nominal)
+        print(f"uniform 0.05 condition, {label}: {min(costs) * 1000:.1f} ms CPU (min of 5)", flush=True)
     evaluate_module.certify_action_shift = timed
     for _ in range(args.repeats):
         spent.update(wall=0.0, cpu=0.0, calls=0)

@@ -56,7 +56,7 @@ ProgressFn = Callable[[float], None]
 
 class OptimalSettings(BaseModel):
     """Settings of `optimal`. The defaults (3 divergence warm starts, then 100 generations of
-    24 candidates) took 9 s of CPU for two epsilons on paper-4-targets (docs/attacks.md)."""
+    24 candidates) took about 10 s of CPU for two epsilons on paper-4-targets (docs/attacks.md)."""
 
     model_config = ConfigDict(extra="forbid")
 
