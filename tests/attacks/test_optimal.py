@@ -118,3 +118,15 @@ def test_optimal_on_a_shipped_plain_policy_hurts_at_least_as_much_as_learned_and
     report = evaluate(scenario, bundle, attacks=["learned", "pgd", "optimal"], epsilons=[EPS], episodes=20, attack_settings={"optimal": settings})
     ect = {c["attack"]: c["ect"]["mean"] for c in report["conditions"]}
     assert ect["optimal"] >= max(ect["learned"], ect["pgd"]), ect
+
+
+def test_optimal_defaults_beat_learned_and_pgd_on_the_shipped_paper4_policy():
+    """paper-4-targets plain policy, eps 0.05, default settings: measured 17.232 (optimal)
+    against 16.224 (learned) and 15.614 (pgd, 100 episodes); without the ES the warm start
+    alone reaches 16.201, under learned, so this fails if the search is weakened."""
+    torch.set_num_threads(1)
+    scenario = load_scenario("preset:paper-4-targets")
+    bundle = load_bundle(ROOT / "policies/paper-4-targets.safetensors")
+    report = evaluate(scenario, bundle, attacks=["learned", "pgd", "optimal"], epsilons=[EPS], episodes=20)
+    ect = {c["attack"]: c["ect"]["mean"] for c in report["conditions"]}
+    assert ect["optimal"] > max(ect["learned"], ect["pgd"]) + 0.5, ect
