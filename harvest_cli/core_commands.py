@@ -118,6 +118,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     bundle = load_bundle(args.policy)
     gate, settings = evaluate_inputs(args)
     bar = ProgressBar("evaluate", enabled=not args.quiet)
+    radius = None
+    if args.radius is not None:
+        radius = {"attack": args.radius, "max_epsilon": args.radius_max, "tolerance": args.radius_tol}
+        if args.radius_shift is not None:
+            radius["max_shift"] = args.radius_shift
+    elif args.radius_shift is not None:
+        raise HarvestError("--radius-shift is the bound of the certified radius: give --radius ATTACK too")
     reference = None
     if not 0 < args.reference_time_limit <= 86_400:
         raise HarvestError("--reference-time-limit must be between 0 (excluded) and 86400 CPU seconds")
@@ -129,7 +136,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 print(f"evaluate: planning the reference (up to {args.reference_time_limit:g} CPU s)", file=sys.stderr, flush=True)
             return plan_reference(scenario, time_limit=args.reference_time_limit, seed=args.seed)
     report = evaluate(scenario, bundle, attacks=args.attack, epsilons=args.epsilon, episodes=args.episodes, seed=args.seed, gate=gate,
-                      attack_settings=settings, progress=_labelled(bar, args.attack, args.epsilon), reference=reference)
+                      attack_settings=settings, progress=_labelled(bar, args.attack, args.epsilon), reference=reference, radius=radius)
     if args.junit:
         from harvest_cli.junit import junit_xml
 
@@ -215,7 +222,7 @@ def add_evaluate_arguments(p: argparse.ArgumentParser) -> None:
     """The request and output options of `evaluate`, which `remote evaluate` shares."""
     p.add_argument("--scenario", required=True, help=SCENARIO_HELP)
     p.add_argument("--policy", required=True, help="policy bundle (.safetensors, SPEC §5)")
-    p.add_argument("--attack", nargs="+", action="extend", default=[], metavar="NAME", help="attacks: uniform, learned, pgd; settings and defaults: `harvest attacks` (the nominal condition is always run)")
+    p.add_argument("--attack", nargs="+", action="extend", default=[], metavar="NAME", help="attacks: uniform, learned, pgd, optimal, critic; settings and defaults: `harvest attacks` (the nominal condition is always run)")
     p.add_argument("--epsilon", nargs="+", action="extend", type=float, default=[], metavar="E", help="L-inf budgets, e.g. 0.025 0.05")
     p.add_argument("--episodes", type=int, default=100, help="episodes per condition")
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw (same seed, same report)")
@@ -248,6 +255,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_evaluate_arguments(p)
     p.add_argument("--reference", action="store_true", help="add the report's reference block: lower bound, best known ECT (a `harvest plan` run now), optimality gap")
     p.add_argument("--reference-time-limit", type=float, default=60.0, metavar="SECONDS", help="CPU seconds for the reference plan")
+    p.add_argument("--radius", metavar="ATTACK", help="also bisect epsilon for the largest at which the gate (--gate, or the default) still passes under ATTACK: the report's robustness_radius")
+    p.add_argument("--radius-max", type=float, default=0.2, metavar="E", help="upper end of the radius search")
+    p.add_argument("--radius-tol", type=float, default=0.005, metavar="T", help="stop the bisection when the bracket is this narrow")
+    p.add_argument("--radius-shift", type=float, metavar="S", help="action-shift bound for the certified radius (default: the gate's max_certified_action_shift)")
     p.set_defaults(func=cmd_evaluate)
 
     policy = subparsers.add_parser("policy", help="create or inspect policy bundles")

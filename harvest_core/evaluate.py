@@ -22,10 +22,12 @@ from torch import Tensor
 
 from harvest_core import __version__
 from harvest_core.bundle import PolicyBundle
+from harvest_core.certify import ShiftCertificate, certify_action_shift
 from harvest_core.env import BatchedEnv, EnvState
 from harvest_core.errors import BudgetViolation, EvaluationCancelled, EvaluationError, first_error
 from harvest_core.perturbations import AttackContext, get_attack
 from harvest_core.policy import PolicyNetwork, displacement, polar_action
+from harvest_core.radius import RadiusResult, RadiusSpec, bisect, expected_probes
 from harvest_core.report import Condition, Report, Trajectory, ect_stats
 from harvest_core.rollout import run_episodes
 from harvest_core.scenario import Scenario, scenario_sha256
@@ -88,6 +90,7 @@ class CheckedRequest:
     conditions: list[ConditionSpec]
     settings: dict[str, BaseModel]  # attack name -> its parsed settings
     gate: Any  # harvest_core.gate.GateSpec | None
+    radius: RadiusSpec | None = None
 
 
 def check_request(
@@ -96,23 +99,30 @@ def check_request(
     attack_settings: dict[str, dict[str, Any]] | None = None,
     gate: dict[str, Any] | None = None,
     bundle: PolicyBundle | None = None,
+    radius: dict[str, Any] | None = None,
 ) -> CheckedRequest:
     """Validate attacks, epsilons, per-attack settings and gate (and, given the bundle, what
     the settings need of it); EvaluationError names the first problem. The service calls
     this at submission, so a bad request is a 4xx, not a failed job."""
     plan = plan_conditions(attacks, epsilons)
+    radius_spec = _parse_radius(radius)
     given = attack_settings or {}
     if not isinstance(given, dict):
         raise EvaluationError("attack_settings must map attack names to objects")
-    unknown = sorted(set(given) - {c.attack for c in plan})
+    names = [c.attack for c in plan] + ([radius_spec.attack] if radius_spec is not None else [])
+    unknown = sorted(set(given) - set(names))
     if unknown:
         raise EvaluationError(f"settings given for attacks not evaluated: {', '.join(unknown)}")
     parsed: dict[str, BaseModel] = {}
-    for name in dict.fromkeys(c.attack for c in plan):
+    for name in dict.fromkeys(names):
         try:
             parsed[name] = get_attack(name).settings_model.model_validate(given.get(name, {}))
         except ValidationError as exc:
             raise EvaluationError(f"settings of attack {name!r}: {first_error(exc, 'settings')}") from None
+        if bundle is not None and get_attack(name).needs_critic and not any(t.startswith("critic.") for t in bundle.tensors):
+            from harvest_core.perturbations.critic import NO_CRITIC
+
+            raise EvaluationError(NO_CRITIC)
         # KL needs the Gaussians' spread, which only a bundle with log_std has.
         if bundle is not None and getattr(parsed[name], "divergence", None) == "kl" and "log_std" not in bundle.tensors:
             raise EvaluationError(f"attack {name!r}: divergence 'kl' needs a policy with log_std; this bundle has none (use 'displacement')")
@@ -121,7 +131,26 @@ def check_request(
         from harvest_core.gate import parse_gate
 
         gate_spec = parse_gate(gate)
-    return CheckedRequest(plan, parsed, gate_spec)
+    return CheckedRequest(plan, parsed, gate_spec, radius_spec)
+
+
+def _parse_radius(radius: Any) -> RadiusSpec | None:
+    if radius is None:
+        return None
+    if isinstance(radius, RadiusSpec):
+        return radius
+    if not isinstance(radius, dict):
+        raise EvaluationError(f"radius must be a JSON object such as {{\"attack\": \"pgd\"}}, got {type(radius).__name__}")
+    try:
+        spec = RadiusSpec.model_validate(radius)
+    except ValidationError as exc:
+        raise EvaluationError(f"invalid radius: {first_error(exc, 'radius')}") from None
+    if spec.attack == "none":
+        raise EvaluationError("radius: attack 'none' has no radius; name a real attack (e.g. pgd)")
+    get_attack(spec.attack)
+    if spec.tolerance >= spec.max_epsilon:
+        raise EvaluationError(f"radius: tolerance {spec.tolerance:g} must be below max_epsilon {spec.max_epsilon:g}")
+    return spec
 
 
 def _check_budget(obs: Tensor, obs_hat: Tensor, epsilon: float, attack: str, step: int) -> None:
@@ -138,12 +167,14 @@ class _ShiftMeter:
     """Running mean of |displacement taken - displacement for the true state| per agent-step."""
 
     def __init__(self) -> None:
-        self.total, self.count = 0.0, 0
+        self.total, self.count, self.max = 0.0, 0, 0.0
 
     def add(self, taken: Tensor, true: Tensor) -> None:
         gap = torch.linalg.vector_norm(taken - true, dim=-1)
         self.total += float(gap.sum())
         self.count += gap.numel()
+        if gap.numel():
+            self.max = max(self.max, float(gap.max()))
 
     @property
     def mean(self) -> float:
@@ -159,7 +190,10 @@ def _run_condition(
     seed: int,
     progress: ProgressFn,
     should_cancel: Callable[[], bool],
-) -> Condition:
+    certify: Callable[[float], ShiftCertificate] | None = None,
+) -> tuple[Condition, Tensor]:
+    """One condition; also the true observations episode 0 acted on (its decision states),
+    which for the nominal condition are the states the certificates are taken over."""
     attack = get_attack(spec.attack)
     generator = torch.Generator().manual_seed(condition_seed(seed, spec.attack, spec.epsilon))
     prep_share = 0.5 if attack.prepares else 0.0
@@ -190,9 +224,11 @@ def _run_condition(
 
     state: EnvState = env.initial_state()
     positions, collected = [state.positions[0].tolist()], [state.collected[0].tolist()]
+    decisions: list[Tensor] = []
     for transition in run_episodes(env, act, state):
         state = transition.state
         if int(transition.episodes[0]) == 0:  # episode 0 stepped: it is the sample trajectory
+            decisions.append(transition.obs[0])
             positions.append(state.positions[0].tolist())
             collected.append(state.collected[0].tolist())
         progress(prep_share + (1 - prep_share) * (transition.step + 1) / env.max_steps)
@@ -203,6 +239,10 @@ def _run_condition(
     ect = outcome.ect.numpy()
     if not np.isfinite(ect).all():
         raise EvaluationError("ECT is not finite: a target's rate underflows to 0 where the agents stopped (bandwidth or k too small, or targets too far), so its hover time is infinite")
+    certificate = None
+    if spec.attack != "none" and certify is not None:
+        # SPEC §6: over the nominal trajectory's states, at this condition's epsilon.
+        certificate = certify(spec.epsilon)
     stats_rng = np.random.default_rng(condition_seed(seed, spec.attack + "/stats", spec.epsilon))
     condition = Condition(
         attack=spec.attack,
@@ -216,11 +256,65 @@ def _run_condition(
         target_completion_time_mean=outcome.target_time.mean(dim=0).tolist(),
         degradation=0.0,
         action_shift_mean=shift.mean,
+        action_shift_max=shift.max,
+        certified_action_shift_max=None if certificate is None else float(certificate.bound.max()),
+        certified_action_shift_ibp_max=None if certificate is None else float(certificate.ibp.max()),
         attack_settings=parsed.model_dump(mode="json"),
         diagnostics=perturbation.diagnostics(),
         sample_trajectory=Trajectory(positions=positions, collected=collected),
     )
-    return condition
+    states = torch.stack(decisions) if decisions else torch.empty(0, network.manifest.obs_dim, dtype=torch.float64)
+    return condition, states
+
+
+def _radius(
+    scenario: Scenario,
+    network: PolicyNetwork,
+    request: CheckedRequest,
+    episodes: int,
+    seed: int,
+    nominal: Condition,
+    certify: Callable[[float], ShiftCertificate],
+    progress: Callable[[int, float], None],
+    should_cancel: Callable[[], bool],
+) -> RadiusResult:
+    """Bisect epsilon for the gate under request.radius.attack, then for the certificate."""
+    from harvest_core.gate import GateSpec, apply_gate
+
+    spec = request.radius
+    assert spec is not None
+    gate = request.gate if request.gate is not None else GateSpec()
+    settings = request.settings[spec.attack]
+    done = 0
+
+    def report_of(conditions: list[Condition]) -> Report:
+        return Report(scenario_sha256="", policy_sha256="", seed=seed, episodes=episodes, version=__version__, termination=scenario.termination, conditions=conditions)
+
+    def gate_passes(eps: float) -> tuple[bool, float | None]:
+        nonlocal done
+        condition, _ = _run_condition(scenario, network, ConditionSpec(spec.attack, eps), settings, episodes, seed, lambda f: progress(done, f), should_cancel, certify)
+        done += 1
+        condition.degradation = condition.ect.mean / nominal.ect.mean - 1.0 if nominal.ect.mean > 0 else 0.0
+        return apply_gate(report_of([nominal, condition]), gate).passed, None
+
+    nominal_ok = apply_gate(report_of([nominal]), gate).passed
+    radius, bracket, probes = bisect(gate_passes, spec, nominal_ok)
+    max_shift = spec.max_shift if spec.max_shift is not None else gate.max_certified_action_shift
+    certified = None
+    if max_shift is not None:
+        def proved(eps: float) -> tuple[bool, float | None]:
+            bound = float(certify(eps).bound.max())
+            return bound <= max_shift, bound
+
+        certified = bisect(proved, spec)
+    return RadiusResult(
+        attack=spec.attack, tolerance=spec.tolerance, max_epsilon=spec.max_epsilon,
+        robustness_radius=radius, bracket=bracket, probes=probes,
+        certified_max_shift=max_shift,
+        certified_radius=None if certified is None else certified[0],
+        certified_bracket=None if certified is None else certified[1],
+        certified_probes=[] if certified is None else certified[2],
+    )
 
 
 def evaluate(
@@ -233,6 +327,7 @@ def evaluate(
     seed: int = 0,
     gate: dict[str, Any] | None = None,
     attack_settings: dict[str, dict[str, Any]] | None = None,
+    radius: dict[str, Any] | None = None,
     progress: ProgressFn | None = None,
     should_cancel: Callable[[], bool] | None = None,
     reference: Callable[[Scenario], Any] | None = None,
@@ -240,6 +335,8 @@ def evaluate(
     """Evaluate a policy bundle on a scenario; returns the SPEC §7 report as a JSON-able dict.
 
     attack_settings maps an attack name to its settings (see each attack's settings model).
+    radius (a RadiusSpec as a dict) adds `robustness_radius`: bisection on epsilon for the
+    largest one at which the gate (the request's, or the default one) still passes.
     progress(fraction) is called with 0..1; should_cancel() is polled every step.
     reference(scenario) -> planning.gap.BestKnown adds the report's `reference` block (SPEC
     v2 §7); the caller decides how the best known plan is found (and cached).
@@ -249,7 +346,7 @@ def evaluate(
     if not 0 <= seed < 2**63:  # the same range the service accepts
         raise EvaluationError(f"seed must be an integer from 0 to 2^63 - 1, got {seed}")
     bundle.check_scenario(scenario)
-    request = check_request(attacks, epsilons, attack_settings, gate, bundle)
+    request = check_request(attacks, epsilons, attack_settings, gate, bundle, radius)
     if request.gate is not None and request.gate.max_optimality_gap is not None and reference is None:
         raise EvaluationError("the gate's max_optimality_gap needs a reference: ask for one (harvest evaluate --reference)")
     plan = request.conditions
@@ -262,11 +359,25 @@ def evaluate(
     cancelled = should_cancel or (lambda: False)
 
     conditions: list[Condition] = []
+    nominal_states: Tensor | None = None
+    certificates: dict[float, ShiftCertificate] = {}
+
+    def certify(eps: float) -> ShiftCertificate:
+        # The certificate depends on epsilon and the nominal states only: one per epsilon,
+        # shared by every attack at that epsilon (and by the radius probes).
+        assert nominal_states is not None
+        if eps not in certificates:
+            certificates[eps] = certify_action_shift(network, nominal_states, eps, scenario.rho_max)
+        return certificates[eps]
+    # Progress units: one per condition, and one per bisection probe of the radius.
+    units = len(plan) + (expected_probes(request.radius) if request.radius is not None else 0)
     for index, spec in enumerate(plan):
         def condition_progress(fraction: float, index: int = index) -> None:
-            report_progress((index + min(max(fraction, 0.0), 1.0)) / len(plan))
+            report_progress((index + min(max(fraction, 0.0), 1.0)) / units)
 
-        condition = _run_condition(scenario, network, spec, request.settings[spec.attack], episodes, seed, condition_progress, cancelled)
+        condition, states = _run_condition(scenario, network, spec, request.settings[spec.attack], episodes, seed, condition_progress, cancelled, certify if nominal_states is not None else None)
+        if spec.attack == "none":
+            nominal_states = states
         conditions.append(condition)
     nominal = conditions[0].ect.mean
     for condition in conditions:
@@ -290,5 +401,12 @@ def evaluate(
         from harvest_core.gate import apply_gate
 
         report.gate = apply_gate(report, request.gate)
+    if request.radius is not None:
+        assert nominal_states is not None
+
+        def probe_progress(done: int, fraction: float) -> None:
+            report_progress(min(1.0, (len(plan) + done + min(max(fraction, 0.0), 1.0)) / units))
+
+        report.robustness_radius = _radius(scenario, network, request, episodes, seed, conditions[0], certify, probe_progress, cancelled)
     report_progress(1.0)
     return report.model_dump(mode="json")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel, Field
 
+from harvest_core.radius import RadiusResult
 from harvest_core.scenario import Termination
 
 CI_METHOD = "percentile bootstrap of the mean ECT, 2000 resamples, seeded from the evaluation seed"
@@ -38,6 +39,11 @@ class Condition(BaseModel):
     target_completion_time_mean: list[float]
     degradation: float = Field(description="mean ECT / nominal mean ECT - 1")
     action_shift_mean: float = Field(description="mean over steps and agents of |displacement taken - displacement for the true state|")
+    action_shift_max: float = Field(0.0, description="largest per-agent |displacement taken - displacement for the true state| over every step")
+    certified_action_shift_max: float | None = Field(
+        None, description="proved upper bound (IBP or tighter, the smaller per state) of the per-agent action shift over the epsilon-ball, maximised over the nominal trajectory's states (SPEC §6); null for the nominal condition"
+    )
+    certified_action_shift_ibp_max: float | None = Field(None, description="the same bound by interval bound propagation alone (looser), for comparison")
     attack_settings: dict[str, object] = Field(default_factory=dict)
     diagnostics: dict[str, float] = Field(default_factory=dict)
     sample_trajectory: Trajectory
@@ -80,6 +86,7 @@ class Report(BaseModel):
     # SPEC §7: there only when a reference was asked for (the CLI and the API alike).
     reference: Reference | None = Field(default=None, exclude_if=lambda value: value is None)
     gate: GateResult | None = None
+    robustness_radius: RadiusResult | None = Field(None, description="present when a radius was asked for: bisection on epsilon under one attack (see harvest_core.radius)")
 
 
 def ect_stats(ect: np.ndarray, rng: np.random.Generator) -> EctStats:

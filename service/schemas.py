@@ -14,6 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema, field_validat
 
 from harvest_core.bundle import PolicyManifest
 from harvest_core.gate import GateSpec
+from harvest_core.radius import RadiusSpec
 from harvest_core.report import Report
 from harvest_core.scenario import Scenario
 from workers.jobs import Job, JobStatus
@@ -117,7 +118,7 @@ class EvaluationCreate(BaseModel):
     gate: Annotated[dict[str, Any] | None, WithJsonSchema(_GATE_SCHEMA)] = Field(
         default=None,
         description="thresholds for a pass/fail verdict in the report: max_degradation (above -1), min_completion_rate (0 to 1), "
-        "max_ect (above 0), max_optimality_gap (needs reference), use_ci_bound (boolean); at most 16 levels deep",
+        "max_ect (above 0), max_optimality_gap (needs reference), max_certified_action_shift, use_ci_bound (boolean); at most 16 levels deep",
     )
     attack_settings: dict[str, dict[str, Any]] | None = Field(
         default=None,
@@ -126,6 +127,11 @@ class EvaluationCreate(BaseModel):
     reference: bool = Field(
         default=False,
         description="add the report's `reference` block (SPEC §7): lower bound, best known ECT (a plan computed once per scenario sha256 and cached), optimality gap; needed by the gate's max_optimality_gap",
+    )
+
+    radius: RadiusSpec | None = Field(
+        default=None,
+        description="also bisect epsilon under radius.attack for the largest at which the gate (or the default gate) still passes; the report's robustness_radius, with the certified radius when a shift bound is known",
     )
 
     _finite = field_validator("gate", "attack_settings")(_strict_json)

@@ -47,6 +47,7 @@ class JobPayload(BaseModel):
     gate: dict[str, Any] | None = None
     attack_settings: dict[str, dict[str, Any]] | None = None
     reference: bool = False  # add the report's reference block (planned once per scenario, cached)
+    radius: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True, slots=True)
