@@ -86,7 +86,10 @@ class Report(BaseModel):
     # SPEC §7: there only when a reference was asked for (the CLI and the API alike).
     reference: Reference | None = Field(default=None, exclude_if=lambda value: value is None)
     gate: GateResult | None = None
-    robustness_radius: RadiusResult | None = Field(None, description="present when a radius was asked for: bisection on epsilon under one attack (see harvest_core.radius)")
+    robustness_radius: RadiusResult | None = Field(
+        None, exclude_if=lambda value: value is None,
+        description="present when a radius was asked for: bisection on epsilon under one attack (see harvest_core.radius)",
+    )
 
 
 def ect_stats(ect: np.ndarray, rng: np.random.Generator) -> EctStats:

@@ -29,7 +29,7 @@ SPEC_CONDITION_KEYS = {
     "travel_time_mean", "target_completion_time_mean", "degradation", "sample_trajectory",
 }
 # Documented additions of this implementation (README, report.py); anything else is a change.
-EXTRA_REPORT_KEYS = {"ci_method", "robustness_radius"}
+EXTRA_REPORT_KEYS = {"ci_method"}  # robustness_radius and reference only when asked for
 EXTRA_CONDITION_KEYS = {"action_shift_mean", "action_shift_max", "certified_action_shift_max", "certified_action_shift_ibp_max", "attack_settings", "diagnostics"}
 ECT_KEYS = {"mean", "std", "min", "max", "p50", "p95", "ci95"}
 

@@ -22,7 +22,8 @@ def report_like(version: str, *, scenario_sha256: str = "0" * 64, policy_sha256:
     nominal = {
         "attack": "none", "epsilon": 0.0, "episodes": episodes, "ect": ect, "completion_rate": 1.0, "steps_mean": 10.0,
         "hover_time_mean": 1.0, "travel_time_mean": 9.0, "target_completion_time_mean": [5.0], "degradation": 0.0,
-        "action_shift_mean": 0.0, "attack_settings": {}, "diagnostics": {},
+        "action_shift_mean": 0.0, "action_shift_max": 0.0, "certified_action_shift_max": None, "certified_action_shift_ibp_max": None,
+        "attack_settings": {}, "diagnostics": {},
         "sample_trajectory": {"positions": [[[0.0, 0.0]]], "collected": [[0.0]]},
     }
     return {"scenario_sha256": scenario_sha256, "policy_sha256": policy_sha256, "seed": seed, "episodes": episodes,
