@@ -214,6 +214,19 @@ def home_actions(scenario: Scenario, positions: list[list[float]]) -> Actions:
     return actions
 
 
+def snap_home(scenario: Scenario, actions: Actions, positions: list[list[list[float]]]) -> Actions:
+    """The plan with each agent's last move aimed exactly at its destination where one move
+    from the position before it reaches it. Descent leaves the final positions within about
+    its last step size of home (travel ~1e-4); the exact move removes that residue, at the
+    price of a slightly different harvest on the last segment, which `rescore` then judges.
+    positions: the simulator's N + 1 rows for `actions` (N = len(actions) >= 1)."""
+    before, last = positions[-2], []
+    for p, a, (rho, alpha) in zip(before, scenario.agents, actions[-1], strict=True):
+        d = math.dist(p, a.final)
+        last.append((d, math.atan2(a.final[1] - p[1], a.final[0] - p[0])) if d <= scenario.rho_max else (rho, alpha))
+    return [*actions[:-1], last]
+
+
 def rescore(scenario: Scenario, actions: Actions) -> tuple[dict, Actions]:
     """The exact simulator's verdict on a plan (for `arrival`, with the flight home appended),
     and the actions it was given, trimmed to the steps it ran."""
@@ -288,6 +301,12 @@ def plan(scenario: Scenario, *, seed: int = 0, time_limit: float = 60.0, setting
             if result["ect"] < best[0]:
                 best = (result["ect"], result["steps"], actions, best[3])
         say(f"plan: polish at horizon {best[1]}: best exact ECT {best[0]:.6f}")
+    if best is not None and best[1] > 0:
+        shown, _ = rescore(scenario, best[2])
+        result, actions = rescore(scenario, snap_home(scenario, best[2], shown["positions"]))
+        if result["ect"] < best[0]:
+            best = (result["ect"], result["steps"], actions, best[3])
+            say(f"plan: last moves snapped onto the destinations: best exact ECT {best[0]:.6f}")
     if best is None:
         fallback = home_actions(scenario, [list(a.start) for a in scenario.agents])
         result, actions = rescore(scenario, fallback)

@@ -61,3 +61,29 @@ def test_a_horizon_too_short_to_finish_still_reports_the_exact_ect() -> None:
     replay = simulate(scenario, found.actions)
     assert not replay["completed"] and math.isfinite(found.ect)
     assert replay["ect"] == found.ect
+
+
+def test_snap_home_aims_reachable_last_moves_exactly_and_keeps_the_others() -> None:
+    import math
+
+    from harvest_core.planning.optimize import snap_home
+    from harvest_core.scenario import parse_scenario
+    from harvest_core.simulate import simulate
+
+    scenario = parse_scenario({
+        "targets": [{"position": [5.0, 5.0], "data": 0.0, "bandwidth": 1.0, "k": 1.0}],
+        "agents": [{"start": [0.0, 0.0], "final": [0.0, 0.5]}, {"start": [3.0, 0.0], "final": [3.0, 2.5]}],
+        "height": 1.0, "rho_max": 1.0, "max_steps": 5, "arrive_tol": 0.05,
+    })
+    short = [[(0.499, math.pi / 2), (1.0, math.pi / 2)]]  # agent 0 stops 0.001 short; agent 1 cannot arrive
+    before = simulate(scenario, short)
+    snapped = snap_home(scenario, short, before["positions"])
+    assert snapped[0][0] == (0.5, math.atan2(0.5, 0.0)) and snapped[0][1] == short[0][1]
+    after = simulate(scenario, snapped)
+    assert after["positions"][-1][0] == [pytest.approx(0.0, abs=1e-15), pytest.approx(0.5, abs=1e-15)]
+    # Agent 1 (1.5 from home) sets the travel time either way; alone, agent 0's snap saves 0.001.
+    assert after["ect"] == pytest.approx(before["ect"]) == pytest.approx(1 + 1.5)
+    alone = scenario.model_copy(update={"agents": scenario.agents[:1]})
+    first = [[short[0][0]]]
+    gained = simulate(alone, snap_home(alone, first, simulate(alone, first)["positions"]))
+    assert simulate(alone, first)["ect"] == pytest.approx(1.001) and gained["ect"] == pytest.approx(1.0, abs=1e-12)
