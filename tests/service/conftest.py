@@ -18,6 +18,19 @@ from service.main import create_app
 from workers.db import Database
 
 
+@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def each_db_settings(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Settings]:
+    """Settings on SQLite, then on a fresh PostgreSQL schema: for tests whose SQL differs
+    between the two (JSON, locking)."""
+    if request.param == "sqlite":
+        yield make_settings(tmp_path)
+    else:
+        from pg_schema import postgres_schema_url
+
+        for url in postgres_schema_url():
+            yield make_settings(tmp_path, database_url=url)
+
+
 @pytest.fixture
 def settings(tmp_path: Path) -> Settings:
     return make_settings(tmp_path)

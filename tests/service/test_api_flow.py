@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from api_helpers import TestClient, bearer, make_settings, scenario_json, upload
+from api_helpers import TestClient, bearer, scenario_json, upload
 
 from service.auth import create_key
 from service.config import Settings
@@ -24,17 +24,6 @@ from workers.store import JobStore
 from workers.worker import Worker
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
-def flow_settings(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Settings]:
-    if request.param == "sqlite":
-        yield make_settings(tmp_path)
-    else:
-        from pg_schema import postgres_schema_url
-
-        for url in postgres_schema_url():
-            yield make_settings(tmp_path, database_url=url)
 
 
 @pytest.fixture
@@ -50,11 +39,11 @@ def one_thread() -> Iterator[None]:
 
 
 @pytest.fixture
-def stack(one_thread: None, flow_settings: Settings) -> Iterator[tuple[TestClient, str, Worker]]:
-    with TestClient(create_app(flow_settings)) as client:
-        db = Database(flow_settings.database_url)
+def stack(one_thread: None, each_db_settings: Settings) -> Iterator[tuple[TestClient, str, Worker]]:
+    with TestClient(create_app(each_db_settings)) as client:
+        db = Database(each_db_settings.database_url)
         token = create_key(db, "flow")[1]
-        worker_settings = WorkerSettings(database_url=flow_settings.database_url, data_dir=flow_settings.data_dir, lease_seconds=5, poll_seconds=0.05)
+        worker_settings = WorkerSettings(database_url=each_db_settings.database_url, data_dir=each_db_settings.data_dir, lease_seconds=5, poll_seconds=0.05)
         yield client, token, Worker(JobStore(db), worker_settings)
         db.dispose()
 

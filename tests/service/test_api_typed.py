@@ -10,7 +10,7 @@ from typing import Any
 
 import jsonschema_rs
 import pytest
-from api_helpers import TestClient, assert_problem, bearer, make_settings, upload
+from api_helpers import TestClient, assert_problem, bearer, upload
 
 from harvest_cli.junit import junit_xml
 from service.auth import create_key
@@ -26,22 +26,9 @@ LENIENT = {"max_degradation": 10.0, "min_completion_rate": 0.0}
 STRICT = {"max_ect": 0.001}  # no policy completes in a thousandth of a time unit
 
 
-@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
-def stack_settings(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Settings]:
-    """Both databases: the list's verdict is extracted from the JSON report in SQL, which
-    SQLite (json_extract) and PostgreSQL (->) do differently."""
-    if request.param == "sqlite":
-        yield make_settings(tmp_path)
-    else:
-        from pg_schema import postgres_schema_url
-
-        for url in postgres_schema_url():
-            yield make_settings(tmp_path, database_url=url)
-
-
 @pytest.fixture
-def stack(stack_settings: Settings) -> Iterator[tuple[TestClient, str, Worker]]:
-    settings = stack_settings
+def stack(each_db_settings: Settings) -> Iterator[tuple[TestClient, str, Worker]]:
+    settings = each_db_settings
     with TestClient(create_app(settings)) as client:
         db = Database(settings.database_url)
         token = create_key(db, "typed")[1]
