@@ -103,7 +103,7 @@ def _completion_check(condition: Condition, threshold: float) -> GateCheck:
         message = f"{label}: completion rate {value:.1%} ({done}/{condition.episodes} episodes) meets min_completion_rate {threshold:.1%}"
     else:
         message = (f"{label}: completion rate {value:.1%} ({done}/{condition.episodes} episodes) is below min_completion_rate {threshold:.1%}; "
-                   "episodes run out of max_steps before every target is complete and every agent home; inspect the sample trajectory of this condition")
+                   "episodes run out of max_steps before every target is complete (under termination \"arrival\", also before every agent is home); inspect the sample trajectory of this condition")
     return GateCheck(attack=condition.attack, epsilon=condition.epsilon, metric="completion_rate", value=value, threshold=threshold, passed=passed, message=message)
 
 
