@@ -64,6 +64,18 @@ def _by(kind: str) -> Any:
     return getattr(By, kind)
 
 
+def _submit(driver: Any, button_id: str) -> None:
+    """Clicks a form's submit button and waits until the page the form leads to has loaded: a
+    click may return before the POST's navigation has begun, and a find then sees the old page."""
+    from selenium.webdriver.support import expected_conditions
+    from selenium.webdriver.support.wait import WebDriverWait
+
+    old_page = driver.find_element(_by("TAG_NAME"), "html")
+    driver.find_element(_by("ID"), button_id).click()
+    WebDriverWait(driver, 60).until(expected_conditions.staleness_of(old_page))
+    WebDriverWait(driver, 60).until(lambda d: d.execute_script("return document.readyState") == "complete")
+
+
 def _check_page(driver: Any, shot: str) -> None:
     """No console errors (anything SEVERE: a failed load, a CSP or script error), then a
     screenshot of the whole page."""
@@ -76,7 +88,7 @@ def _sign_in(driver: Any, live: Live, token: str) -> None:
     driver.get(f"{live.url}/ui/evaluations")
     assert "/ui/signin" in driver.current_url  # no session: the sign-in page
     driver.find_element(_by("ID"), "api_key").send_keys(token)
-    driver.find_element(_by("ID"), "signin").click()
+    _submit(driver, "signin")
     assert driver.current_url.endswith("/ui/evaluations")
     cookie = driver.get_cookie("harvest_session")
     assert cookie["httpOnly"] and cookie["sameSite"] == "Strict"
@@ -87,14 +99,14 @@ def _evaluate(driver: Any, live: Live, policy: Path, max_ect: str) -> str:
     find = driver.find_element
     driver.get(f"{live.url}/ui/new")
     find(_by("ID"), "file").send_keys(str(policy))
-    find(_by("ID"), "upload").click()
+    _submit(driver, "upload")
     assert find(_by("ID"), "uploaded").is_displayed()
     find(_by("ID"), "attack-uniform").click()
     for field, value in (("epsilons", "0.025 0.05"), ("episodes", "2"), ("max_degradation", "10"), ("min_completion_rate", "0"), ("max_ect", max_ect)):
         find(_by("ID"), field).clear()
         find(_by("ID"), field).send_keys(value)
     find(_by("ID"), "gate").click()
-    find(_by("ID"), "start").click()
+    _submit(driver, "start")
     deadline = time.monotonic() + 120
     while (status := _status(driver)) != "succeeded":  # the page refreshes itself every 3 s
         assert status in ("queued", "running", None), status
@@ -136,7 +148,7 @@ def test_dashboard_in_chromium(browser: Any, live: Live, tmp_path: Path, policy_
     rows = driver.find_elements(_by("CSS_SELECTOR"), "#evaluations tbody tr")
     assert [r.get_attribute("data-id") for r in rows] == [second, first]
     _check_page(driver, "3-evaluations")
-    find(_by("ID"), "compare").click()  # the two newest are preselected as A and B
+    _submit(driver, "compare")  # the two newest are preselected as A and B
     assert "/ui/compare" in driver.current_url
     assert len(driver.find_elements(_by("CSS_SELECTOR"), "#chart-ect polyline.line")) == 2
     _check_page(driver, "4-compare")

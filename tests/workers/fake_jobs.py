@@ -46,6 +46,16 @@ def record(payload: JobPayload, *, blobs: BlobStore, progress: Callable[[float],
     return deterministic_result(payload)
 
 
+def _hold(fraction: float, progress: Callable[[float], None], should_cancel: Callable[[], bool]) -> None:
+    """Parks the job once it is a fifth done while the file $FAKE_JOB_HOLD exists, so that a test
+    kills its worker mid-job by construction, however slowly a loaded machine runs the test.
+    It keeps reporting its progress: the worker writes progress at most every so often."""
+    hold = os.environ.get("FAKE_JOB_HOLD")
+    while hold and fraction >= 0.2 and os.path.exists(hold) and not should_cancel():
+        progress(fraction)
+        time.sleep(0.02)
+
+
 def slow(payload: JobPayload, *, blobs: BlobStore, progress: Callable[[float], None], should_cancel: Callable[[], bool]) -> dict[str, Any]:
     """$FAKE_JOB_SECONDS (default 4) in 40 steps, reporting progress and honouring cancel."""
     steps = 40
@@ -54,6 +64,7 @@ def slow(payload: JobPayload, *, blobs: BlobStore, progress: Callable[[float], N
             raise EvaluationCancelled("stopped")
         time.sleep(float(os.environ.get("FAKE_JOB_SECONDS", "4")) / steps)
         progress((i + 1) / steps)
+        _hold((i + 1) / steps, progress, should_cancel)
     return deterministic_result(payload)
 
 
@@ -65,5 +76,6 @@ def slow_real(payload: JobPayload, *, blobs: BlobStore, progress: Callable[[floa
     def throttled(fraction: float) -> None:
         time.sleep(float(os.environ.get("FAKE_JOB_DELAY", "0.05")))
         progress(fraction)
+        _hold(fraction, progress, should_cancel)
 
     return run_evaluation(payload, blobs=blobs, progress=throttled, should_cancel=should_cancel)

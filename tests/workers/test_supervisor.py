@@ -82,19 +82,24 @@ def _reclaims(store: JobStore, job_id: str) -> int:
 @pytest.mark.slow
 def test_a_killed_workers_job_is_released_at_once_not_after_its_lease(db_url: str, tmp_path: Path) -> None:
     store = JobStore(Database(db_url))
-    env = _worker_env(db_url, tmp_path, HARVEST_LEASE_SECONDS="120", FAKE_JOB_SECONDS="4")
+    hold = tmp_path / "hold"  # parks the job a fifth of the way (fake_jobs._hold) until the kill
+    hold.touch()
+    env = _worker_env(db_url, tmp_path, HARVEST_LEASE_SECONDS="120", FAKE_JOB_SECONDS="4", FAKE_JOB_HOLD=str(hold))
     sup = Supervisor(2, command=[sys.executable, "-m", "workers", "--run-job", "fake_jobs:slow"], env=env, check_interval=0.1, store=store)
     sup.start()
     try:
         _wait(lambda: store.live_workers(within_seconds=60) == 2, 120)
         job_id = store.enqueue(owner=OWNER, payload=make_payload(5))[0].id
-        _wait(lambda: store.get(OWNER, job_id).progress > 0, 120)
+        _wait(lambda: store.get(OWNER, job_id).progress >= 0.2, 120)
         first = store.get(OWNER, job_id)
+        with store.db.read() as conn:
+            lease_lapses_at = conn.execute(select(jobs.c.lease_expires_at).where(jobs.c.id == job_id)).scalar_one()
         os.kill(next(s.proc.pid for s in sup.slots if s.worker_id == first.worker_id), signal.SIGKILL)
-        killed_at = time.time()
+        hold.unlink()
         _wait(lambda: store.get(OWNER, job_id).attempts == 2, 60)
-        # Claimed again by the other worker within seconds, not after the 120 s lease.
-        assert store.get(OWNER, job_id).started_at - killed_at < 15
+        # Claimed again by the other worker once the supervisor saw its child die, not after
+        # the dead worker's 120 s lease lapsed (database clock on both sides).
+        assert store.get(OWNER, job_id).started_at < lease_lapses_at
         _wait(lambda: store.get(OWNER, job_id).status.terminal, 60)
     finally:
         sup.stop()

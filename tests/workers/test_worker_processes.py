@@ -14,10 +14,12 @@ from pathlib import Path
 import pytest
 from fake_jobs import deterministic_result
 from job_helpers import make_payload
+from sqlalchemy import select
 
 from workers.db import Database
 from workers.jobs import JobPayload, JobStatus
 from workers.store import JobStore
+from workers.tables import jobs
 
 pytestmark = pytest.mark.slow
 OWNER = "key_a"
@@ -104,21 +106,33 @@ def test_many_workers_claim_each_job_exactly_once(db_url: str, tmp_path: Path, w
     store.db.dispose()
 
 
+def _lease_expires_at(store: JobStore, job_id: str) -> float:
+    with store.db.read() as conn:
+        return conn.execute(select(jobs.c.lease_expires_at).where(jobs.c.id == job_id)).scalar_one()
+
+
 def _kill_mid_job_then_recover(store: JobStore, pool: Workers, payload: JobPayload, run_job: str, timeout: float = 180) -> dict:
+    """Kills the worker while its job is parked a fifth of the way (fake_jobs._hold: no race
+    with the job finishing first), then lets a second worker take the job over."""
+    hold = pool.tmp_path / "hold"
+    hold.touch()
+    pool.env["FAKE_JOB_HOLD"] = str(hold)
     job_id = store.enqueue(owner=OWNER, payload=payload)[0].id
     first = pool.start(run_job)
     _wait_for(lambda: store.get(OWNER, job_id).progress >= 0.2, timeout, "the job to be under way", pool.logs)
     first.send_signal(signal.SIGKILL)
     first.wait()
-    killed_at = time.time()
     assert store.get(OWNER, job_id).status is JobStatus.RUNNING  # nobody has noticed yet
+    lapses_at = _lease_expires_at(store, job_id)  # final: nobody renews a dead worker's lease
+    hold.unlink()
     pool.start(run_job)
     _wait_for(lambda: store.get(OWNER, job_id).status.terminal, timeout, "the job to finish", pool.logs)
     job = store.get(OWNER, job_id)
     assert job.status is JobStatus.SUCCEEDED, job.error
     assert job.attempts == 2
-    # The second attempt could only start once the first one's 2 s lease had lapsed.
-    assert job.started_at >= killed_at + 0.5
+    # The second attempt could only start once the first one's lease had lapsed (both times
+    # by the database's clock).
+    assert job.started_at >= lapses_at
     return job.result
 
 
