@@ -8,7 +8,7 @@ import time
 
 import pytest
 from job_helpers import make_payload
-from sqlalchemy import update
+from sqlalchemy import select, update
 
 from workers.jobs import JobStatus
 from workers.store import JobStore
@@ -73,14 +73,25 @@ def test_stale_attempt_is_fenced_out(store: JobStore) -> None:
     assert not store.finish(job.id, second.lease_token, JobStatus.FAILED, error="twice")  # once only
 
 
+def _lease_end(store: JobStore, job_id: str) -> float:
+    with store.db.read() as conn:
+        return conn.execute(select(jobs.c.lease_expires_at).where(jobs.c.id == job_id)).scalar_one()
+
+
 def test_heartbeat_extends_the_lease(store: JobStore) -> None:
+    """Each heartbeat pushes the lease's end forward; only a lapsed lease is reclaimed. The
+    leases are long where the test needs them not to lapse, so a stalled test cannot fail it."""
     job, _ = store.enqueue(owner=OWNER, payload=make_payload())
-    claim = store.claim("w", lease_seconds=1)
-    for _ in range(3):
-        time.sleep(0.5)
-        assert store.heartbeat(job.id, claim.lease_token, 1).held
+    claim = store.claim("w", lease_seconds=60)
+    ends = [_lease_end(store, job.id)]
+    for _ in range(2):
+        time.sleep(0.05)
+        assert store.heartbeat(job.id, claim.lease_token, 60).held
+        ends.append(_lease_end(store, job.id))
         assert store.reclaim_expired() == 0
-    time.sleep(1.3)
+    assert ends == sorted(ends) and len(set(ends)) == 3
+    assert store.heartbeat(job.id, claim.lease_token, 0.2).held  # a short renewal, then silence
+    time.sleep(0.3)
     assert store.reclaim_expired() == 1
 
 

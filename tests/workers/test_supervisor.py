@@ -48,13 +48,17 @@ def test_dead_workers_are_replaced_and_stop_ends_them_all() -> None:
 
 def test_a_crash_looping_worker_is_restarted_with_backoff() -> None:
     sup = Supervisor(1, command=[sys.executable, "-c", "raise SystemExit(3)"], check_interval=0.05)
+    started = time.monotonic()
     sup.start()
     try:
-        time.sleep(4)
+        _wait(lambda: sup.slots[0].restarts >= 2, 60)
+        elapsed = time.monotonic() - started
     finally:
         sup.stop()
-    # Backoff 1 s, 2 s, ... : a handful of restarts in 4 s, not hundreds.
-    assert 1 <= sup.slots[0].restarts <= 3
+    # Backoff 1 s then 2 s: the second restart cannot come sooner than 3 s after the start
+    # (without backoff it would come within a fraction of a second). A lower bound on elapsed
+    # time holds however slowly a loaded machine runs.
+    assert elapsed >= 3.0
 
 
 # -- issue 12, defect 11: a dead worker's job is released at once, a frozen one by its lease --
