@@ -38,7 +38,9 @@ def _seed(text: str) -> int:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if not 0 <= value < 2**63:
+    from harvest_core.report import MAX_SEED
+
+    if not 0 <= value <= MAX_SEED:
         raise argparse.ArgumentTypeError("must be an integer from 0 to 2^63 - 1")
     return value
 

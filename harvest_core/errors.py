@@ -1,15 +1,37 @@
 """Errors the core raises for bad input. Each carries one line a person can act on, so the
-CLI prints it as is (exit 2) and the service maps it to a 4xx problem+json."""
+CLI prints it as is (exit 2) and the service maps it to a 4xx problem+json; and the path of
+the field it is about (`loc`), so the service names that field without re-checking it."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 
 from pydantic import ValidationError
 
+Loc = tuple[str | int, ...]
+SHOWN_CHARS = 64
+
 
 class HarvestError(Exception):
-    """Base of every error harvest_core raises on purpose."""
+    """Base of every error harvest_core raises on purpose.
+
+    `loc` is the path of the offending field within the input the raising function was given
+    (("gate", "max_ect"), ("attacks", 1)); () when the error is about the input as a whole.
+    `type` is a machine-readable kind, pydantic's where pydantic found the problem."""
+
+    def __init__(self, message: str, *, loc: Sequence[str | int] = (), type: str = "value_error") -> None:
+        super().__init__(message)
+        self.loc: Loc = tuple(loc)
+        self.type = type
 
 
 class ScenarioError(HarvestError):
     """A scenario is malformed or invalid (the message names the field)."""
+
+
+class UnknownPreset(ScenarioError):
+    """`preset:NAME` names no preset (the service answers 404: a missing resource)."""
 
 
 class BundleError(HarvestError):
@@ -28,10 +50,49 @@ class EvaluationCancelled(HarvestError):
     """The caller asked an evaluation in progress to stop."""
 
 
+def location(loc: Sequence[str | int]) -> str:
+    """A field path as one string, e.g. ("targets", 0, "k") -> "targets[0].k": the one
+    rendering every message (the core's, the CLI's, the service's) uses."""
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out
+
+
+def shown(text: str) -> str:
+    """A user-supplied name as a message quotes it: repr'd, cut to SHOWN_CHARS."""
+    return repr(text if len(text) <= SHOWN_CHARS else text[: SHOWN_CHARS - 3] + "...")
+
+
+def _problem(item: dict, default_location: str) -> str:
+    return f"{location(item['loc']) or default_location}: {item['msg'].removeprefix('Value error, ')}"
+
+
+def validation_message(exc: ValidationError, default_location: str, shown_errors: int = 1) -> str:
+    """`location: message` of a pydantic error's first problems, plus how many more there
+    are: the one line every harvest error message is made of."""
+    errors = exc.errors()
+    more = len(errors) - shown_errors
+    return "; ".join(_problem(e, default_location) for e in errors[:shown_errors]) + (f" (and {more} more)" if more > 0 else "")
+
+
 def first_error(exc: ValidationError, default_location: str) -> str:
-    """`location: message` of a pydantic error's first problem, plus how many more there are:
-    the one line every harvest error message is made of."""
+    """`location: message` of a pydantic error's first problem, plus how many more there are."""
+    return validation_message(exc, default_location)
+
+
+def invalid(exc: ValidationError, error: type[HarvestError], what: str, default_location: str) -> HarvestError:
+    """`error` for a pydantic ValidationError: "`what`: location: message" of its first
+    problem, and that problem's location and type."""
     first = exc.errors()[0]
-    where = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in first["loc"]).lstrip(".")
-    more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
-    return f"{where or default_location}: {first['msg'].removeprefix('Value error, ')}{more}"
+    return error(f"{what}: {first_error(exc, default_location)}", loc=first["loc"], type=first["type"])
+
+
+@contextmanager
+def errors_at(*loc: str | int) -> Iterator[None]:
+    """HarvestErrors raised inside are about the field at `loc` (their own `loc` below it)."""
+    try:
+        yield
+    except HarvestError as exc:
+        exc.loc = (*loc, *exc.loc)
+        raise

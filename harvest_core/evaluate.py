@@ -24,11 +24,18 @@ from harvest_core import __version__
 from harvest_core.bundle import PolicyBundle
 from harvest_core.certify import ShiftCertificate, certify_action_shift
 from harvest_core.env import BatchedEnv, EnvState
-from harvest_core.errors import BudgetViolation, EvaluationCancelled, EvaluationError, first_error
+from harvest_core.errors import (
+    BudgetViolation,
+    EvaluationCancelled,
+    EvaluationError,
+    errors_at,
+    invalid,
+)
+from harvest_core.gate import GateSpec, parse_gate
 from harvest_core.perturbations import AttackContext, get_attack
 from harvest_core.policy import PolicyNetwork, displacement, polar_action
 from harvest_core.radius import RadiusResult, RadiusSpec, bisect, expected_probes
-from harvest_core.report import Condition, Report, Trajectory, ect_stats
+from harvest_core.report import MAX_SEED, Condition, Report, Trajectory, ect_stats
 from harvest_core.rollout import run_episodes
 from harvest_core.scenario import Scenario, scenario_sha256
 
@@ -62,21 +69,24 @@ def first_duplicate(values: Sequence[object]) -> int | None:
 
 def plan_conditions(attacks: Sequence[str], epsilons: Sequence[float]) -> list[ConditionSpec]:
     """Nominal first, then every attack at every epsilon (SPEC §7). A repeated attack or
-    epsilon is refused: merging it silently would report fewer conditions than were asked."""
-    for eps in epsilons:
-        if not (isinstance(eps, int | float) and math.isfinite(eps) and eps >= 0):
-            raise EvaluationError(f"epsilon must be a finite number >= 0, got {eps!r}")
-    for name, values in (("attacks", attacks), ("epsilons", epsilons)):
+    epsilon is refused: merging it silently would report fewer conditions than were asked.
+    Errors carry the path of the bad item: ("attacks", 1), ("epsilons", 0), ("epsilons",)."""
+    for i, eps in enumerate(epsilons):
+        if not (isinstance(eps, int | float) and not isinstance(eps, bool) and math.isfinite(eps) and eps >= 0):
+            raise EvaluationError(f"epsilons[{i}]: epsilon must be a finite number >= 0, got {eps!r}", loc=("epsilons", i))
+    for i, name in enumerate(attacks):
+        if name != "none":
+            with errors_at("attacks", i):
+                get_attack(name)
+    for field, values in (("attacks", attacks), ("epsilons", epsilons)):
         if (i := first_duplicate(values)) is not None:
-            raise EvaluationError(f"{name}[{i}]: {values[i]!r} is given twice")
+            raise EvaluationError(f"{field}[{i}]: {values[i]!r} is given twice", loc=(field, i), type="duplicate")
     real_attacks = [a for a in attacks if a != "none"]
-    for name in real_attacks:
-        get_attack(name)
     if real_attacks and not epsilons:
-        raise EvaluationError("attacks need at least one epsilon (e.g. --epsilon 0.05)")
+        raise EvaluationError("attacks need at least one epsilon (e.g. --epsilon 0.05)", loc=("epsilons",))
     if epsilons and not real_attacks:
         # Silently running the nominal condition alone would pass for a robustness test.
-        raise EvaluationError("epsilons given but no attack to run them with (e.g. --attack uniform)")
+        raise EvaluationError("epsilons given but no attack to run them with (e.g. --attack uniform)", loc=("epsilons",))
     plan = [ConditionSpec("none", 0.0)]
     # + 0.0: -0.0 is the same budget as 0.0 and must be reported (and seeded) as 0.0.
     plan += [ConditionSpec(a, float(e) + 0.0) for a in real_attacks for e in epsilons]
@@ -89,8 +99,20 @@ class CheckedRequest:
 
     conditions: list[ConditionSpec]
     settings: dict[str, BaseModel]  # attack name -> its parsed settings
-    gate: Any  # harvest_core.gate.GateSpec | None
+    gate: GateSpec | None
     radius: RadiusSpec | None = None
+
+    def check_policy(self, bundle: PolicyBundle) -> None:
+        """What the request asks of the policy itself: a critic for attacks that use one,
+        log_std for divergence "kl". EvaluationError (about the policy: no `loc`)."""
+        for name, settings in self.settings.items():
+            if get_attack(name).needs_critic and not any(t.startswith("critic.") for t in bundle.tensors):
+                from harvest_core.perturbations.critic import NO_CRITIC
+
+                raise EvaluationError(NO_CRITIC)
+            # KL needs the Gaussians' spread, which only a bundle with log_std has.
+            if getattr(settings, "divergence", None) == "kl" and "log_std" not in bundle.tensors:
+                raise EvaluationError(f"attack {name!r}: divergence 'kl' needs a policy with log_std; this bundle has none (use 'displacement')")
 
 
 def check_request(
@@ -100,38 +122,44 @@ def check_request(
     gate: dict[str, Any] | None = None,
     bundle: PolicyBundle | None = None,
     radius: dict[str, Any] | None = None,
+    reference: bool | None = None,
 ) -> CheckedRequest:
-    """Validate attacks, epsilons, per-attack settings and gate (and, given the bundle, what
-    the settings need of it); EvaluationError names the first problem. The service calls
-    this at submission, so a bad request is a 4xx, not a failed job."""
+    """Validate attacks, epsilons, per-attack settings, radius and gate in one pass (and,
+    given the bundle, what they need of it; given `reference`, whether the report will have
+    the reference block the gate may need). Every model is strict (JSON types as given).
+    EvaluationError names the first problem; its `loc` is that field's path in the request,
+    e.g. ("gate", "max_ect"). The service calls this at submission, so a bad request is a
+    4xx naming the field, not a failed job."""
     plan = plan_conditions(attacks, epsilons)
-    radius_spec = _parse_radius(radius)
+    with errors_at("radius"):
+        radius_spec = _parse_radius(radius)
     given = attack_settings or {}
     if not isinstance(given, dict):
-        raise EvaluationError("attack_settings must map attack names to objects")
+        raise EvaluationError("attack_settings must map attack names to objects", loc=("attack_settings",), type="dict_type")
     names = [c.attack for c in plan] + ([radius_spec.attack] if radius_spec is not None else [])
-    unknown = sorted(set(given) - set(names))
+    unknown = sorted(set(given) - set(names), key=list(given).index)
     if unknown:
-        raise EvaluationError(f"settings given for attacks not evaluated: {', '.join(unknown)}")
+        raise EvaluationError(f"settings given for attacks not evaluated: {', '.join(unknown)}", loc=("attack_settings", unknown[0]))
     parsed: dict[str, BaseModel] = {}
     for name in dict.fromkeys(names):
-        try:
-            parsed[name] = get_attack(name).settings_model.model_validate(given.get(name, {}))
-        except ValidationError as exc:
-            raise EvaluationError(f"settings of attack {name!r}: {first_error(exc, 'settings')}") from None
-        if bundle is not None and get_attack(name).needs_critic and not any(t.startswith("critic.") for t in bundle.tensors):
-            from harvest_core.perturbations.critic import NO_CRITIC
-
-            raise EvaluationError(NO_CRITIC)
-        # KL needs the Gaussians' spread, which only a bundle with log_std has.
-        if bundle is not None and getattr(parsed[name], "divergence", None) == "kl" and "log_std" not in bundle.tensors:
-            raise EvaluationError(f"attack {name!r}: divergence 'kl' needs a policy with log_std; this bundle has none (use 'displacement')")
+        with errors_at("attack_settings", name):
+            try:
+                parsed[name] = get_attack(name).settings_model.model_validate(given.get(name, {}))
+            except ValidationError as exc:
+                raise invalid(exc, EvaluationError, f"settings of attack {name!r}", "settings") from None
     gate_spec = None
     if gate is not None:
-        from harvest_core.gate import parse_gate
-
-        gate_spec = parse_gate(gate)
-    return CheckedRequest(plan, parsed, gate_spec, radius_spec)
+        with errors_at("gate"):
+            gate_spec = parse_gate(gate)
+        if gate_spec.max_optimality_gap is not None and reference is False:
+            raise EvaluationError(
+                'gate.max_optimality_gap needs the report\'s reference: ask for one ("reference": true in the API, --reference on the CLI)',
+                loc=("gate", "max_optimality_gap"),
+            )
+    checked = CheckedRequest(plan, parsed, gate_spec, radius_spec)
+    if bundle is not None:
+        checked.check_policy(bundle)
+    return checked
 
 
 def _parse_radius(radius: Any) -> RadiusSpec | None:
@@ -140,16 +168,17 @@ def _parse_radius(radius: Any) -> RadiusSpec | None:
     if isinstance(radius, RadiusSpec):
         return radius
     if not isinstance(radius, dict):
-        raise EvaluationError(f"radius must be a JSON object such as {{\"attack\": \"pgd\"}}, got {type(radius).__name__}")
+        raise EvaluationError(f"radius must be a JSON object such as {{\"attack\": \"pgd\"}}, got {type(radius).__name__}", type="dict_type")
     try:
         spec = RadiusSpec.model_validate(radius)
     except ValidationError as exc:
-        raise EvaluationError(f"invalid radius: {first_error(exc, 'radius')}") from None
+        raise invalid(exc, EvaluationError, "invalid radius", "radius") from None
     if spec.attack == "none":
-        raise EvaluationError("radius: attack 'none' has no radius; name a real attack (e.g. pgd)")
-    get_attack(spec.attack)
+        raise EvaluationError("radius: attack 'none' has no radius; name a real attack (e.g. pgd)", loc=("attack",))
+    with errors_at("attack"):
+        get_attack(spec.attack)
     if spec.tolerance >= spec.max_epsilon:
-        raise EvaluationError(f"radius: tolerance {spec.tolerance:g} must be below max_epsilon {spec.max_epsilon:g}")
+        raise EvaluationError(f"radius: tolerance {spec.tolerance:g} must be below max_epsilon {spec.max_epsilon:g}", loc=("tolerance",))
     return spec
 
 
@@ -343,12 +372,10 @@ def evaluate(
     """
     if not 1 <= episodes <= MAX_EPISODES:
         raise EvaluationError(f"episodes must be between 1 and {MAX_EPISODES}, got {episodes}")
-    if not 0 <= seed < 2**63:  # the same range the service accepts
+    if not 0 <= seed <= MAX_SEED:
         raise EvaluationError(f"seed must be an integer from 0 to 2^63 - 1, got {seed}")
     bundle.check_scenario(scenario)
-    request = check_request(attacks, epsilons, attack_settings, gate, bundle, radius)
-    if request.gate is not None and request.gate.max_optimality_gap is not None and reference is None:
-        raise EvaluationError("the gate's max_optimality_gap needs a reference: ask for one (harvest evaluate --reference)")
+    request = check_request(attacks, epsilons, attack_settings, gate, bundle, radius, reference=reference is not None)
     plan = request.conditions
     # The network runs in the precision its weights were stored in (float32 bundles are the
     # norm); the simulator is float64 whatever the policy.

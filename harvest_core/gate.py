@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from harvest_core.errors import EvaluationError, first_error
 from harvest_core.report import Condition, GateCheck, GateResult, Report
@@ -36,7 +36,8 @@ from harvest_core.report import Condition, GateCheck, GateResult, Report
 class GateSpec(BaseModel):
     """Thresholds; a None threshold switches its metric off."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # strict: JSON types as given (an integer is a number; "0.1" and true are not).
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
     # > -1: an ECT is positive, so a degradation is always above -1 and a bound at or below
     # it is a gate that can never pass.
@@ -45,21 +46,22 @@ class GateSpec(BaseModel):
     max_ect: float | None = Field(None, gt=0, allow_inf_nan=False, description="largest allowed ECT, in time units")
     max_optimality_gap: float | None = Field(None, ge=0, allow_inf_nan=False, description="largest allowed nominal mean ECT / best known ECT - 1 (needs a reference)")
     max_certified_action_shift: float | None = Field(None, ge=0, allow_inf_nan=False, description="largest allowed certified bound on the per-agent action shift (same units as positions)")
-    use_ci_bound: StrictBool = Field(True, description="judge ECT by the upper end of its 95% interval, not the mean")
+    use_ci_bound: bool = Field(True, description="judge ECT by the upper end of its 95% interval, not the mean")
 
 
 def parse_gate(data: Any) -> GateSpec:
-    """Validate a gate given as a dict; EvaluationError with one line naming the field."""
+    """Validate a gate given as a dict; EvaluationError with one line, and `loc`, naming the
+    field."""
     if isinstance(data, GateSpec):
         return data
     if not isinstance(data, dict):
-        raise EvaluationError(f"gate must be a JSON object with thresholds, got {type(data).__name__}")
+        raise EvaluationError(f"gate must be a JSON object with thresholds, got {type(data).__name__}", type="dict_type")
     try:
         return GateSpec.model_validate(data)
     except ValidationError as exc:
-        known = ", ".join(GateSpec.model_fields)
-        hint = f" (known fields: {known})" if exc.errors()[0]["type"] == "extra_forbidden" else ""
-        raise EvaluationError(f"invalid gate: {first_error(exc, 'gate')}{hint}") from None
+        first = exc.errors()[0]
+        hint = f" (known fields: {', '.join(GateSpec.model_fields)})" if first["type"] == "extra_forbidden" else ""
+        raise EvaluationError(f"invalid gate: {first_error(exc, 'gate')}{hint}", loc=first["loc"], type=first["type"]) from None
 
 
 def _label(condition: Condition) -> str:

@@ -28,7 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field
 class RadiusSpec(BaseModel):
     """What to search: the attack, the largest epsilon worth trying, the bracket's width."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)  # JSON types as given
 
     attack: str = Field(max_length=64, description="the attack whose radius to find (not 'none')")
     max_epsilon: float = Field(0.2, gt=0, le=10, allow_inf_nan=False, description="upper end of the search")

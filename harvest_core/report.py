@@ -10,6 +10,9 @@ from harvest_core.scenario import Termination
 
 CI_METHOD = "percentile bootstrap of the mean ECT, 2000 resamples, seeded from the evaluation seed"
 BOOTSTRAP_RESAMPLES = 2000
+# A report's seed is 0..MAX_SEED wherever it is given (the CLI, the API, evaluate): it is
+# hashed into every condition's seed, and one range means one answer to "is this seed valid".
+MAX_SEED = 2**63 - 1
 
 
 class EctStats(BaseModel):

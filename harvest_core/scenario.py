@@ -10,7 +10,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from harvest_core.errors import ScenarioError
+from harvest_core.errors import ScenarioError, UnknownPreset, shown, validation_message
 
 Point = tuple[float, float]
 # strict: JSON numbers only (ints are still taken as floats); true or "0.5" are errors.
@@ -114,16 +114,6 @@ class Scenario(_Strict):
         return 2 * self.n_agents + self.n_targets
 
 
-def _format_validation_error(err: ValidationError) -> str:
-    parts = []
-    for item in err.errors()[:5]:
-        loc = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in item["loc"]).lstrip(".")
-        msg = item["msg"].removeprefix("Value error, ")
-        parts.append(f"{loc or 'scenario'}: {msg}")
-    more = len(err.errors()) - 5
-    return "invalid scenario: " + "; ".join(parts) + (f" (and {more} more)" if more > 0 else "")
-
-
 def parse_scenario(data: dict[str, Any] | str | bytes) -> Scenario:
     """Validate a scenario given as a dict or JSON text; ScenarioError names the bad field."""
     if isinstance(data, str | bytes):
@@ -136,7 +126,8 @@ def parse_scenario(data: dict[str, Any] | str | bytes) -> Scenario:
     try:
         return Scenario.model_validate(data)
     except ValidationError as exc:
-        raise ScenarioError(_format_validation_error(exc)) from None
+        first = exc.errors()[0]
+        raise ScenarioError(f"invalid scenario: {validation_message(exc, 'scenario', shown_errors=5)}", loc=first["loc"], type=first["type"]) from None
 
 
 def _paper_scenario(name: str, targets: list[tuple[Point, float, float]], agents: list[tuple[Point, Point]]) -> Scenario:
@@ -169,13 +160,21 @@ PRESETS: dict[str, Scenario] = {
 PRESET_PREFIX = "preset:"
 
 
+def find_preset(ref: str) -> Scenario | None:
+    """The preset a `preset:NAME` reference names; None when `ref` is no preset reference
+    (an id, a path); UnknownPreset when NAME is no preset."""
+    if not ref.startswith(PRESET_PREFIX):
+        return None
+    name = ref.removeprefix(PRESET_PREFIX)
+    if name not in PRESETS:
+        raise UnknownPreset(f"unknown preset {shown(name)}; known: {', '.join(sorted(PRESETS))}")
+    return PRESETS[name]
+
+
 def load_scenario(ref: str) -> Scenario:
     """`preset:NAME` or the path of a scenario JSON file."""
-    if ref.startswith(PRESET_PREFIX):
-        name = ref.removeprefix(PRESET_PREFIX)
-        if name not in PRESETS:
-            raise ScenarioError(f"unknown preset {name!r}; known: {', '.join(sorted(PRESETS))}")
-        return PRESETS[name]
+    if (preset := find_preset(ref)) is not None:
+        return preset
     path = Path(ref)
     try:
         text = path.read_bytes()

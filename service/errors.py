@@ -18,7 +18,7 @@ from starlette.requests import ClientDisconnect
 from starlette.responses import Response
 from starlette.routing import Match
 
-from harvest_core.errors import HarvestError
+from harvest_core.errors import HarvestError, location
 
 log = logging.getLogger("harvest.service")
 
@@ -65,7 +65,7 @@ class Problem(Exception):
 
 
 def field_error(loc: Sequence[str | int], msg: str, type_: str = "value_error") -> FieldError:
-    return FieldError(loc=list(loc), field=_dotted(loc), msg=msg, type=type_)
+    return FieldError(loc=list(loc), field=location(loc), msg=msg, type=type_)
 
 
 def invalid_request(errors: Sequence[FieldError]) -> Problem:
@@ -78,15 +78,21 @@ def pydantic_errors(exc: ValidationError, prefix: Sequence[str | int] = ()) -> l
     return [_from_pydantic(e, prefix) for e in exc.errors(include_url=False)]
 
 
+def core_problem(exc: HarvestError, *loc: str | int, status: int = 422) -> Problem:
+    """The core's input error (one line, and the path of its field below `loc`) as a
+    problem whose `errors` names that field, e.g. body.gate.max_ect."""
+    message = str(exc)
+    return Problem(status, message, errors=[field_error([*loc, *exc.loc], message, exc.type)])
+
+
 @contextmanager
 def core_errors_at(*loc: str | int) -> Iterator[None]:
-    """The core's input errors (HarvestError, one line) raised inside become a 422 whose
-    `errors` names the field at `loc`, e.g. core_errors_at("body", "gate")."""
+    """The core's input errors raised inside become a 422 naming their field under `loc`,
+    e.g. core_errors_at("body") around the core's check of the whole request."""
     try:
         yield
     except HarvestError as exc:
-        message = str(exc)
-        raise Problem(422, message, errors=[field_error(loc, message)]) from None
+        raise core_problem(exc, *loc) from None
 
 
 def problem_response(
@@ -113,13 +119,6 @@ def _title(status: int) -> str:
 def _summary(errors: Sequence[FieldError]) -> str:
     more = f" (and {len(errors) - 3} more)" if len(errors) > 3 else ""
     return "; ".join(f"{e.field}: {e.msg}" for e in errors[:3]) + more
-
-
-def _dotted(loc: Sequence[str | int]) -> str:
-    out = ""
-    for part in loc:
-        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
-    return out
 
 
 _STATUS_DETAIL = {
@@ -154,7 +153,8 @@ def install(app: FastAPI) -> None:
     async def _harvest(request: Request, exc: HarvestError) -> JSONResponse:
         # The core's errors are about the input (a scenario, a bundle, an evaluation request).
         # Routes name the field (core_errors_at); one that reaches here is about the body.
-        return problem_response(request, 422, str(exc), errors=[field_error(["body"], str(exc))])
+        problem = core_problem(exc, "body")
+        return problem_response(request, problem.status, problem.detail, errors=problem.errors)
 
     @app.exception_handler(ClientDisconnect)
     async def _disconnect(request: Request, exc: ClientDisconnect) -> Response:

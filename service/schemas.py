@@ -15,7 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema, field_validat
 from harvest_core.bundle import PolicyManifest
 from harvest_core.gate import GateSpec
 from harvest_core.radius import RadiusSpec
-from harvest_core.report import Report
+from harvest_core.report import MAX_SEED, Report
 from harvest_core.scenario import Scenario
 from workers.jobs import Job, JobStatus
 
@@ -112,7 +112,7 @@ class EvaluationCreate(BaseModel):
         default_factory=list, max_length=256, json_schema_extra={"uniqueItems": True}, description="each at most once (-0.0 is 0.0)"
     )
     episodes: int = Field(default=100, ge=1)
-    seed: int = Field(default=0, ge=0, le=2**63 - 1, description="an integer from 0 to 2**63 - 1; same seed, same report")
+    seed: int = Field(default=0, ge=0, le=MAX_SEED, description="an integer from 0 to 2**63 - 1; same seed, same report")
     # Checked strictly in the route (so that each bad field is named); documented as the
     # GateSpec it must be, so that a generated client knows its fields.
     gate: Annotated[dict[str, Any] | None, WithJsonSchema(_GATE_SCHEMA)] = Field(

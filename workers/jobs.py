@@ -80,6 +80,10 @@ class Claim:
 
 _last_micros = 0
 _id_lock = threading.Lock()
+_CLOCK_DIGITS, _RANDOM_BYTES = 14, 5
+# What sortable_id makes (prefixes are 2 to 4 lowercase letters and "_"): anything else is no
+# id of ours, so the service answers 404 without a query.
+ID_PATTERN = rf"^[a-z]{{2,4}}_[0-9a-f]{{{_CLOCK_DIGITS + 2 * _RANDOM_BYTES}}}$"
 
 
 def sortable_id(prefix: str) -> str:
@@ -94,7 +98,7 @@ def sortable_id(prefix: str) -> str:
     with _id_lock:
         _last_micros = max(time.time_ns() // 1_000, _last_micros + 1)
         micros = _last_micros
-    return f"{prefix}{micros:014x}{secrets.token_hex(5)}"
+    return f"{prefix}{micros:0{_CLOCK_DIGITS}x}{secrets.token_hex(_RANDOM_BYTES)}"
 
 
 def new_job_id() -> str:

@@ -19,7 +19,7 @@ from harvest_core.policy import PolicyNetwork
 class NoSettings(BaseModel):
     """An attack without settings."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)  # JSON types as given: "5" is not 5
 
 
 @dataclass(frozen=True)

@@ -36,7 +36,7 @@ NO_CRITIC = "attack 'critic' needs a policy bundle with critic tensors (critic.K
 class CriticSettings(BaseModel):
     """Settings of `critic` (the same step schedule as `pgd`)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)  # JSON types as given: "5" is not 5
 
     steps: int = Field(10, ge=1, le=200, description="descent steps per observation")
     step_size: float = Field(0.25, gt=0, le=2, allow_inf_nan=False, description="step length as a fraction of epsilon")

@@ -39,7 +39,7 @@ class LearnedSettings(BaseModel):
     """Settings of `learned`. The defaults train in a few seconds on one CPU core for the
     paper presets (5 rounds of 8 episodes of at most 100 steps, 40 Adam steps a round)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)  # JSON types as given: "5" is not 5
 
     hidden: list[HiddenSize] = Field(default_factory=lambda: [64, 64], max_length=4, description="hidden sizes of g_phi (the paper's policy size)")
     activation: Literal["tanh", "relu"] = "tanh"

@@ -58,7 +58,7 @@ class OptimalSettings(BaseModel):
     """Settings of `optimal`. The defaults (3 divergence warm starts, then 100 generations of
     24 candidates) took about 10 s of CPU for two epsilons on paper-4-targets (docs/attacks.md)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)  # JSON types as given: "5" is not 5
 
     hidden: list[Annotated[int, Field(ge=1, le=1024)]] = Field(default_factory=lambda: [64, 64], max_length=4, description="hidden sizes of g_phi (the `learned` default)")
     activation: Literal["tanh", "relu"] = "tanh"

@@ -25,7 +25,7 @@ from harvest_core.policy import PolicyNetwork
 class PgdSettings(BaseModel):
     """Settings of `pgd`; the defaults are SPEC §6's."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)  # JSON types as given: "5" is not 5
 
     steps: int = Field(10, ge=1, le=200, description="ascent steps per observation")
     step_size: float = Field(0.25, gt=0, le=2, allow_inf_nan=False, description="step length as a fraction of epsilon")

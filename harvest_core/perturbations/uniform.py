@@ -22,7 +22,7 @@ Support = Literal["symmetric", "positive"]
 class UniformSettings(BaseModel):
     """Settings of `uniform`."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)  # JSON types as given: "5" is not 5
 
     support: Support = Field("symmetric", description="symmetric: U[-eps, eps]; positive: U[0, eps) (the authors' code)")
 

@@ -4,15 +4,12 @@ terminal penalty that encodes the constraints the episode failed to meet."""
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
 
 import torch
 from torch import Tensor
 
 from harvest_core.accounting import remaining_data
-from harvest_core.training import PENALTIES
-
-PenaltyKind = Literal["lagrangian", "large", "none"]
+from harvest_core.training import PENALTIES, PenaltyKind
 
 
 @dataclass(frozen=True)

@@ -10,13 +10,13 @@ from typing import Annotated, Any, Protocol, TypeVar
 from fastapi import Query
 from sqlalchemy import select
 
+from harvest_core.errors import shown
 from service.db import session
 from service.errors import Problem
 from workers.db import Database
+from workers.jobs import ID_PATTERN
 
-ID_PATTERN = r"^[a-z]{2,4}_[0-9a-f]{24}$"
 _ID = re.compile(ID_PATTERN)
-SHOWN_CHARS = 64
 
 Limit = Annotated[int, Query(ge=1, le=200, description="page size")]
 # The pattern is in the OpenAPI document, so a client can tell a malformed cursor up front.
@@ -32,14 +32,9 @@ R = TypeVar("R", bound=_HasId)
 
 
 def well_formed(resource_id: str) -> bool:
-    """Ids are ours (prefix_ + 24 hex digits): anything else cannot exist, so it is a 404
+    """Ids are ours (workers.jobs.sortable_id): anything else cannot exist, so it is a 404
     without a query (and nothing odd, such as a NUL, ever reaches the database)."""
     return _ID.fullmatch(resource_id) is not None
-
-
-def shown(text: str) -> str:
-    """A client-supplied name or id as a message quotes it: repr'd, cut to SHOWN_CHARS."""
-    return repr(text if len(text) <= SHOWN_CHARS else text[: SHOWN_CHARS - 3] + "...")
 
 
 def not_found(kind: str, resource_id: str) -> Problem:

@@ -9,30 +9,20 @@ from __future__ import annotations
 
 import hashlib
 import json
-from typing import Annotated, Any
+from typing import Annotated
 
 from fastapi import APIRouter, Header, Query, Response
-from pydantic import BaseModel, ValidationError
 
-from harvest_core.evaluate import CheckedRequest, check_request, first_duplicate
-from harvest_core.gate import GateSpec
-from harvest_core.perturbations import get_attack
+from harvest_core.evaluate import CheckedRequest, check_request
 from harvest_core.radius import expected_probes
-from harvest_core.scenario import PRESET_PREFIX, PRESETS, Scenario, scenario_sha256
+from harvest_core.scenario import Scenario, scenario_sha256
 from service.config import Settings
 from service.deps import CurrentOwner, Services, ServicesDep
-from service.errors import (
-    Problem,
-    core_errors_at,
-    field_error,
-    invalid_request,
-    problem_responses,
-    pydantic_errors,
-)
+from service.errors import Problem, core_errors_at, field_error, problem_responses
 from service.json_body import JSONRoute
 from service.routes.common import Cursor, Limit, not_found, paginate, well_formed
 from service.routes.policies import find_policy
-from service.routes.presets import unknown_preset
+from service.routes.presets import preset_or_404
 from service.routes.scenarios import check_limits, find_scenario
 from service.schemas import EvaluationCreate, EvaluationPublic, EvaluationSummary, Page
 from service.verdicts import gate_passed
@@ -52,11 +42,9 @@ IdempotencyKey = Annotated[
 
 
 def _resolve_scenario(services: Services, owner: str, ref: str) -> tuple[Scenario, str]:
-    if ref.startswith(PRESET_PREFIX):
-        name = ref.removeprefix(PRESET_PREFIX)
-        if name not in PRESETS:
-            raise unknown_preset(name)
-        return PRESETS[name], ref
+    preset = preset_or_404(ref, "body", "scenario")
+    if preset is not None:
+        return preset, ref
     row = find_scenario(services, owner, ref)
     if row is None:
         raise not_found("scenario", ref)
@@ -76,44 +64,6 @@ def _check_limits(body: EvaluationCreate, s: Settings) -> None:
     ]
     if errors:
         raise Problem(422, "request over this server's limits: " + "; ".join(f"{e.field}: {e.msg}" for e in errors), errors=errors)
-
-
-def _strictly(model: type[BaseModel], value: Any, *loc: str | int) -> None:
-    """`value` must be `model` in strict JSON terms: the core's own check converts ("5" to 5,
-    "yes" to True); the API converts nothing, as for the rest of the body."""
-    try:
-        model.model_validate_json(json.dumps(value), strict=True)
-    except ValidationError as exc:
-        raise invalid_request(pydantic_errors(exc, loc)) from None
-
-
-def _check_request(body: EvaluationCreate) -> CheckedRequest:
-    """The core's checks that need no stored resource, in order, so that each failure names
-    its field: attack names, epsilons, the radius, each attack's settings, the gate."""
-    for i, name in enumerate(body.attacks):
-        with core_errors_at("body", "attacks", i):
-            get_attack(name)
-    for name, values in (("attacks", body.attacks), ("epsilons", body.epsilons)):
-        if (i := first_duplicate(values)) is not None:
-            raise invalid_request([field_error(["body", name, i], f"{values[i]!r} is given twice", "duplicate")])
-    with core_errors_at("body", "epsilons"):
-        check_request(body.attacks, body.epsilons)
-    radius = None if body.radius is None else body.radius.model_dump()
-    if radius is not None:
-        with core_errors_at("body", "radius"):
-            check_request(body.attacks, body.epsilons, radius=radius)
-    for name, given in (body.attack_settings or {}).items():
-        with core_errors_at("body", "attack_settings", name):
-            check_request(body.attacks, body.epsilons, {name: given}, radius=radius)
-        _strictly(get_attack(name).settings_model, given, "body", "attack_settings", name)
-    with core_errors_at("body", "gate"):
-        checked = check_request(body.attacks, body.epsilons, body.attack_settings, body.gate, radius=radius)
-    if body.gate is not None:
-        _strictly(GateSpec, body.gate, "body", "gate")
-        if body.gate.get("max_optimality_gap") is not None and not body.reference:
-            msg = "max_optimality_gap needs the report's reference: set \"reference\": true"
-            raise Problem(422, f"invalid request: gate: {msg}", errors=[field_error(["body", "gate", "max_optimality_gap"], msg, "value_error")])
-    return checked
 
 
 def _check_work(checked: CheckedRequest, body: EvaluationCreate, scenario: Scenario, s: Settings) -> None:
@@ -152,7 +102,11 @@ def create_evaluation(
 ) -> EvaluationPublic:
     """Queue an evaluation; poll the Location it returns."""
     _check_limits(body, services.settings)
-    checked = _check_request(body)
+    radius = None if body.radius is None else body.radius.model_dump()
+    with core_errors_at("body"):
+        # The core checks the whole request in one pass (its models are strict, as this
+        # API is) and names the field of the first problem.
+        checked = check_request(body.attacks, body.epsilons, body.attack_settings, body.gate, radius=radius, reference=body.reference)
     scenario, scenario_ref = _resolve_scenario(services, owner, body.scenario)
     check_limits(scenario, services.settings, ["body", "scenario"])
     _check_work(checked, body, scenario, services.settings)
@@ -160,12 +114,11 @@ def create_evaluation(
     if policy is None:
         raise not_found("policy", body.policy)
     bundle = services.bundle(policy.sha256)  # 503 when this server cannot read it
-    radius = None if body.radius is None else body.radius.model_dump()
     with core_errors_at("body", "policy"):
         # What depends on the policy itself: its sizes against the scenario's, and what the
         # request asks of it (divergence "kl" needs the bundle's log_std).
         bundle.check_scenario(scenario)
-        check_request(body.attacks, body.epsilons, body.attack_settings, body.gate, bundle=bundle, radius=radius)
+        checked.check_policy(bundle)
     payload = JobPayload(
         scenario=scenario.model_dump(mode="json"),
         scenario_ref=scenario_ref,

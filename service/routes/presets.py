@@ -4,17 +4,22 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from harvest_core.scenario import PRESET_PREFIX, PRESETS, scenario_sha256
+from harvest_core.errors import UnknownPreset
+from harvest_core.scenario import PRESET_PREFIX, PRESETS, Scenario, find_preset, scenario_sha256
 from service.deps import CurrentOwner
-from service.errors import Problem, problem_responses
-from service.routes.common import shown
+from service.errors import core_problem, problem_responses
 from service.schemas import PresetPublic
 
 router = APIRouter(prefix="/v1/presets", tags=["presets"], responses=problem_responses(401, 422))
 
 
-def unknown_preset(name: str) -> Problem:
-    return Problem(404, f"no preset {shown(name)}; known: {', '.join(sorted(PRESETS))}")
+def preset_or_404(ref: str, *loc: str | int) -> Scenario | None:
+    """The core's preset lookup (None when `ref` is no `preset:` reference); an unknown
+    preset is a missing resource: 404, naming the field at `loc`."""
+    try:
+        return find_preset(ref)
+    except UnknownPreset as exc:
+        raise core_problem(exc, *loc, status=404) from None
 
 
 def _public(name: str) -> PresetPublic:
@@ -29,6 +34,5 @@ async def list_presets(_owner: CurrentOwner) -> list[PresetPublic]:
 
 @router.get("/{name}", name="get_preset", response_model=PresetPublic, responses=problem_responses(404))
 async def get_preset(name: str, _owner: CurrentOwner) -> PresetPublic:
-    if name not in PRESETS:
-        raise unknown_preset(name)
+    preset_or_404(PRESET_PREFIX + name, "path", "name")
     return _public(name)

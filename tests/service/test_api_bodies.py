@@ -73,8 +73,8 @@ def test_nan_and_infinity_are_not_json(client: Any, token: str) -> None:
         ({"attacks": ["uniform", "uniform"], "epsilons": [0.05]}, "body.attacks[1]"),
         ({"attacks": ["uniform"], "epsilons": [0.05, 0.05]}, "body.epsilons[1]"),
         ({"attacks": ["uniform"], "epsilons": [0.0, -0.0]}, "body.epsilons[1]"),
-        ({"gate": {"max_degradation": -5}}, "body.gate"),
-        ({"gate": {"max_degradation": -1}}, "body.gate"),
+        ({"gate": {"max_degradation": -5}}, "body.gate.max_degradation"),
+        ({"gate": {"max_degradation": -1}}, "body.gate.max_degradation"),
     ],
 )
 def test_requests_that_cannot_mean_what_they_say_are_refused(client: Any, token: str, policy_id: str, changes: dict, field: str) -> None:

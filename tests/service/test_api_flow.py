@@ -139,7 +139,7 @@ def test_radius_through_the_api(stack: tuple[TestClient, str, Worker], policy_by
     policy_id = upload(client, token, policy_bytes).json()["id"]
     bad = {"scenario": "preset:paper-4-targets", "policy": policy_id, "episodes": 1, "radius": {"attack": "none"}}
     response = client.post("/v1/evaluations", json=bad, headers=bearer(token))
-    assert response.status_code == 422 and [e["field"] for e in response.json()["errors"]] == ["body.radius"], response.text
+    assert response.status_code == 422 and [e["field"] for e in response.json()["errors"]] == ["body.radius.attack"], response.text
     request = {**bad, "radius": {"attack": "uniform", "max_epsilon": 0.1, "tolerance": 0.05, "max_shift": 0.01}}
     response = client.post("/v1/evaluations", json=request, headers=bearer(token))
     assert response.status_code == 202, response.text

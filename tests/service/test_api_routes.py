@@ -240,10 +240,6 @@ def test_evaluation_references_are_per_owner(client: Any, token: str, other_toke
         ({"attacks": ["uniform"], "epsilons": ["0.1"]}, "body.epsilons[0]"),
         ({"attacks": ["uniform"], "epsilons": [True]}, "body.epsilons[0]"),
         ({"attacks": "uniform", "epsilons": [0.1]}, "body.attacks"),
-        ({"gate": {"max_degradation": "0.1"}}, "body.gate.max_degradation"),
-        ({"gate": {"use_ci_bound": 1}}, "gate"),
-        ({"attacks": ["pgd"], "epsilons": [0.05], "attack_settings": {"pgd": {"steps": "5"}}}, "body.attack_settings.pgd.steps"),
-        ({"attacks": ["pgd"], "epsilons": [0.05], "attack_settings": {"pgd": {"random_start": "yes"}}}, "body.attack_settings.pgd.random_start"),
     ],
 )
 def test_evaluation_bad_requests(client: Any, token: str, policy_id: str, change: dict[str, Any], words: str) -> None:
@@ -260,21 +256,35 @@ def test_json_integers_are_numbers(client: Any, token: str, policy_id: str) -> N
 
 
 @pytest.mark.parametrize(
-    ("change", "field"),
+    ("change", "field", "detail"),
     [
-        ({"attacks": ["uniform", "telepathy"], "epsilons": [0.1]}, "body.attacks[1]"),
-        ({"attacks": ["uniform"]}, "body.epsilons"),
-        ({"epsilons": [0.1]}, "body.epsilons"),
-        ({"attacks": ["uniform"], "epsilons": [0.1], "attack_settings": {"pgd": {}}}, "body.attack_settings.pgd"),
-        ({"attacks": ["pgd"], "epsilons": [0.1], "attack_settings": {"pgd": {"steps": 0}}}, "body.attack_settings.pgd"),
-        ({"gate": {"nonsense": 1}}, "body.gate"),
-        ({"gate": {"min_completion_rate": 2}}, "body.gate"),
-        ({"scenario": "preset:paper-5-targets"}, "body.policy"),
+        ({"attacks": ["uniform", "telepathy"], "epsilons": [0.1]}, "body.attacks[1]",
+         "unknown attack 'telepathy'; known: none, uniform, learned, pgd, optimal, critic"),
+        ({"attacks": ["uniform"]}, "body.epsilons", "attacks need at least one epsilon (e.g. --epsilon 0.05)"),
+        ({"epsilons": [0.1]}, "body.epsilons", "epsilons given but no attack to run them with (e.g. --attack uniform)"),
+        ({"attacks": ["uniform"], "epsilons": [0.1], "attack_settings": {"pgd": {}}}, "body.attack_settings.pgd",
+         "settings given for attacks not evaluated: pgd"),
+        ({"attacks": ["pgd"], "epsilons": [0.1], "attack_settings": {"pgd": {"steps": 0}}}, "body.attack_settings.pgd.steps",
+         "settings of attack 'pgd': steps: Input should be greater than or equal to 1"),
+        ({"gate": {"nonsense": 1}}, "body.gate.nonsense",
+         "invalid gate: nonsense: Extra inputs are not permitted (known fields: max_degradation, min_completion_rate, max_ect, "
+         "max_optimality_gap, max_certified_action_shift, use_ci_bound)"),
+        ({"gate": {"min_completion_rate": 2}}, "body.gate.min_completion_rate", "invalid gate: min_completion_rate: Input should be less than or equal to 1"),
+        ({"scenario": "preset:paper-5-targets"}, "body.policy",
+         "policy is for 3 agents and 4 targets, but scenario 'paper-5-targets' has 3 agents and 5 targets"),
+        # Strict JSON types inside the free-form objects too: the core's models convert nothing.
+        ({"gate": {"max_degradation": "0.1"}}, "body.gate.max_degradation", "invalid gate: max_degradation: Input should be a valid number"),
+        ({"gate": {"use_ci_bound": 1}}, "body.gate.use_ci_bound", "invalid gate: use_ci_bound: Input should be a valid boolean"),
+        ({"attacks": ["pgd"], "epsilons": [0.05], "attack_settings": {"pgd": {"steps": "5"}}}, "body.attack_settings.pgd.steps",
+         "settings of attack 'pgd': steps: Input should be a valid integer"),
+        ({"attacks": ["pgd"], "epsilons": [0.05], "attack_settings": {"pgd": {"random_start": "yes"}}}, "body.attack_settings.pgd.random_start",
+         "settings of attack 'pgd': random_start: Input should be a valid boolean"),
     ],
 )
-def test_the_cores_refusals_name_the_field(client: Any, token: str, policy_id: str, change: dict[str, Any], field: str) -> None:
+def test_the_cores_refusals_name_the_field(client: Any, token: str, policy_id: str, change: dict[str, Any], field: str, detail: str) -> None:
     body = assert_problem(_submit(client, token, {"scenario": "preset:paper-4-targets", "policy": policy_id} | change), 422)
     assert [e["field"] for e in body["errors"]] == [field]
+    assert body["detail"] == detail
     assert body["errors"][0]["msg"] == body["detail"]  # the core's one line, as it wrote it
 
 
