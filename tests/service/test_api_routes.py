@@ -212,8 +212,23 @@ def test_evaluation_references_are_per_owner(client: Any, token: str, other_toke
     assert "policy" in assert_problem(_submit(client, other_token, {"scenario": "preset:paper-4-targets", "policy": policy_id}), 404)["detail"]
     scenario_id = client.post("/v1/scenarios", json=scenario_json(), headers=bearer(token)).json()["id"]
     assert_problem(_submit(client, other_token, {"scenario": scenario_id, "policy": policy_id}), 404)
-    assert_problem(_submit(client, token, {"scenario": "preset:nope", "policy": policy_id}), 404)
+    unknown = assert_problem(_submit(client, token, {"scenario": "preset:nope", "policy": policy_id}), 404)
+    assert unknown["detail"] == "unknown preset 'nope'; known: paper-4-targets, paper-5-targets"
+    assert [e["field"] for e in unknown["errors"]] == ["body.scenario"]
+    assert assert_problem(client.get("/v1/presets/nope", headers=bearer(token)), 404)["detail"] == unknown["detail"]
     assert_problem(_submit(client, token, {"scenario": "sc_0", "policy": policy_id}), 404)
+
+
+def test_a_submission_is_checked_by_the_core_in_one_pass(client: Any, token: str, policy_id: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    from service.routes import evaluations
+
+    calls = []
+    real = evaluations.check_request
+    monkeypatch.setattr(evaluations, "check_request", lambda *a, **k: calls.append(a) or real(*a, **k))
+    body = {"scenario": "preset:paper-4-targets", "policy": policy_id, "attacks": ["pgd"], "epsilons": [0.05],
+            "attack_settings": {"pgd": {"steps": 3}}, "gate": {"max_ect": 500}, "radius": {"attack": "uniform"}}
+    assert _submit(client, token, body).status_code == 202
+    assert len(calls) == 1
 
 
 @pytest.mark.parametrize(
@@ -391,3 +406,13 @@ def test_cancel(client: Any, token: str, other_token: str, policy_id: str, db: D
     assert finished.json()["result"] == MINIMAL_REPORT and "retry-after" not in finished.headers
     assert "already succeeded" in assert_problem(client.post(f"/v1/evaluations/{done['id']}/cancel", headers=bearer(token)), 409)["detail"]
     assert_problem(client.post("/v1/evaluations/ev_nope/cancel", headers=bearer(token)), 404)
+
+
+def test_every_id_the_service_makes_is_well_formed() -> None:
+    # One definition of the id format (workers.jobs): what sortable_id makes, well_formed takes.
+    from service.routes.common import well_formed
+    from workers.jobs import new_job_id, sortable_id
+
+    made = [new_job_id(), sortable_id("sc_"), sortable_id("po_"), sortable_id("key_")]
+    assert all(well_formed(i) for i in made), made
+    assert not any(well_formed(i[:-1]) or well_formed(i + "0") for i in made)
