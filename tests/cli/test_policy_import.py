@@ -35,8 +35,7 @@ def short_scenario() -> dict:
 @pytest.fixture(scope="module")
 def sb3_model(tmp_path_factory, short_scenario):
     """A real SB3 PPO, trained 256 steps (a few seconds) on the registered env."""
-    pytest.importorskip("stable_baselines3")
-    import gymnasium
+    import gymnasium  # both are the `test` extra (pyproject): missing is an error, not a skip
     from stable_baselines3 import PPO
 
     import harvest_core.gym  # noqa: F401 - registers the id

@@ -10,6 +10,7 @@ import re
 import struct
 
 import pytest
+import safetensors.torch as safetensors_torch  # a dependency of harvest (pyproject): never skipped
 import torch
 
 from harvest_core.bundle import (
@@ -22,8 +23,6 @@ from harvest_core.bundle import (
 from harvest_core.errors import BundleError
 from harvest_core.policy import PolicyNetwork, init_network
 from harvest_core.scenario import PRESETS
-
-safetensors_torch = pytest.importorskip("safetensors.torch")
 
 
 def test_hostile_file_is_refused(hostile_case: str, hostile_bytes: bytes, hostile_pattern: str, pickle_marker) -> None:
@@ -179,8 +178,8 @@ def test_valid_file_whose_header_length_looks_like_a_pickle_opcode(moving_networ
         data = encode_bundle(moving_network.manifest, moving_network.bundle_tensors(), metadata={"note": "x" * pad})
         if _header_len(data) == header_len:
             break
-    else:  # pragma: no cover
-        pytest.skip(f"cannot make a header of {header_len} bytes")
+    else:
+        pytest.fail(f"no padding made a header of {header_len} bytes: the case was not tested")
     assert data[0] == 0x80 and data[1] in (2, 3, 4, 5)
     assert set(safetensors_torch.load(data)) == set(moving_network.bundle_tensors())
     bundle = read_bundle(data)

@@ -279,3 +279,17 @@ def test_completion_instant_short_of_remaining_gives_one() -> None:
     start = t64([[[0.0, 0.0]]])
     got = completion_instant(start, start.clone(), t64([[0.0, 0.0]]), t64([1.0]), t64([3.0]), 1.0, t64([5.0]))
     assert float(got[0]) == pytest.approx(1.0, abs=1e-9)
+
+
+def test_completion_instant_of_a_row_does_not_depend_on_its_batch():
+    gen = torch.Generator().manual_seed(0)
+    start = torch.rand(6, 3, 2, generator=gen, dtype=torch.float64) * 10
+    end = start + torch.rand(6, 3, 2, generator=gen, dtype=torch.float64) - 0.5
+    tgt = torch.rand(6, 2, generator=gen, dtype=torch.float64) * 10
+    bw = torch.full((6,), 1.0, dtype=torch.float64)
+    k = torch.full((6,), 0.7, dtype=torch.float64)
+    total = harvest_along(start, end, tgt[:, None, None, :], bw[:, None, None], k[:, None, None], 0.5).sum((-2, -1))
+    rem = total * torch.linspace(0.05, 0.95, 6, dtype=torch.float64)
+    together = completion_instant(start, end, tgt, bw, k, 0.5, rem, total)
+    alone = torch.cat([completion_instant(start[i:i + 1], end[i:i + 1], tgt[i:i + 1], bw[i:i + 1], k[i:i + 1], 0.5, rem[i:i + 1], total[i:i + 1]) for i in range(6)])
+    assert torch.equal(together, alone)

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from harvest_core import __version__
-from harvest_core.errors import BudgetViolation, BundleError, EvaluationError
+from harvest_core.errors import BudgetViolation, BundleError, EvaluationCancelled, EvaluationError
 from harvest_core.evaluate import evaluate
 from harvest_core.perturbations import ATTACKS
 from harvest_core.perturbations.base import Attack, NoSettings
@@ -237,3 +237,27 @@ def test_report_of_a_float64_bundle_is_also_deterministic(make_scenario) -> None
     a = evaluate(sc, bundle, attacks=["uniform"], epsilons=[0.05], episodes=3, seed=1)
     b = evaluate(sc, bundle, attacks=["uniform"], epsilons=[0.05], episodes=3, seed=1)
     assert a == b
+
+
+def test_non_finite_policy_output_is_named_as_such():
+    scenario = PRESETS["paper-4-targets"]
+    net = init_network(scenario, seed=0)
+    net.actor[-1].weight.data.fill_(1e38)
+    net.actor[-1].bias.data.fill_(1e38)
+    bundle, _ = net.to_bundle()
+    with pytest.raises(EvaluationError, match="policy's output is not finite"):
+        evaluate(scenario, bundle, episodes=1)
+
+
+def test_cancel_stops_the_learned_adversary_while_it_trains(moving_bundle):
+    polls = {"n": 0}
+
+    def should_cancel() -> bool:
+        polls["n"] += 1
+        return polls["n"] > 3  # the first polls pass; the first training step then cancels
+
+    settings = {"learned": {"iterations": 50, "grad_steps": 1000}}
+    with pytest.raises(EvaluationCancelled):
+        evaluate(PRESETS["paper-4-targets"], moving_bundle, attacks=["learned"], epsilons=[0.05], episodes=2,
+                 attack_settings=settings, should_cancel=should_cancel)
+    assert polls["n"] < 20  # it stopped at once, not after 50 x 1000 steps

@@ -12,7 +12,7 @@ import math
 
 import pytest
 
-from harvest_core.errors import ScenarioError
+from harvest_core.errors import EvaluationError, ScenarioError
 from harvest_core.evaluate import evaluate
 from harvest_core.policy import init_network
 from harvest_core.scenario import (
@@ -20,9 +20,11 @@ from harvest_core.scenario import (
     MAX_LENGTH,
     MAX_STEPS,
     MIN_LENGTH,
+    PRESETS,
     RATE_RANGE,
     parse_scenario,
 )
+from harvest_core.simulate import simulate
 
 BASE = {
     "targets": [{"position": [1.0, 1.0], "data": 2.0, "bandwidth": 1.0, "k": 1.0}],
@@ -109,3 +111,16 @@ def test_the_corners_of_the_valid_range_evaluate_to_a_finite_ect(changes: dict) 
 
 def test_max_steps_bound_is_the_one_documented() -> None:
     assert parse_scenario(_with(max_steps=MAX_STEPS)).max_steps == MAX_STEPS
+
+
+def test_underflowing_rate_is_an_error_not_a_null_ect():
+    data = PRESETS["paper-4-targets"].model_dump(mode="json")
+    data["targets"][0]["bandwidth"] = 1e-320
+    # Refused at validation (every number valid for the whole pipeline)...
+    with pytest.raises(ScenarioError, match=r"targets\[0\]\.bandwidth"):
+        parse_scenario(data)
+    # ...and a scenario built around the validation still fails with a clear error, not a null ECT.
+    preset = PRESETS["paper-4-targets"]
+    weak = preset.model_copy(update={"targets": [preset.targets[0].model_copy(update={"bandwidth": 1e-320}), *preset.targets[1:]]})
+    with pytest.raises(EvaluationError, match="not finite"):
+        simulate(weak, [])

@@ -7,16 +7,14 @@ from __future__ import annotations
 import math
 import warnings
 
+import gymnasium  # the `test` extra (pyproject): a missing one is an error, not a skip
 import numpy as np
 import pytest
+from gymnasium.utils.env_checker import check_env
 
-gymnasium = pytest.importorskip("gymnasium")
-
-from gymnasium.utils.env_checker import check_env  # noqa: E402
-
-from harvest_core.gym import ENV_ID, HarvestEnv, HarvestVectorEnv  # noqa: E402
-from harvest_core.reference import ReferenceEpisode  # noqa: E402
-from harvest_core.scenario import parse_scenario  # noqa: E402
+from harvest_core.gym import ENV_ID, HarvestEnv, HarvestVectorEnv
+from harvest_core.reference import ReferenceEpisode
+from harvest_core.scenario import parse_scenario
 
 TOL = 1e-9
 OBS_TOL = 1e-5  # observations are float32
