@@ -12,8 +12,10 @@ from typing import Any
 import pytest
 import torch
 
-# The shared folder is ../shared from the repository root (CI lays it out the same way).
-REPLAY_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "replay"
+# The shared folder sits next to the repository (repo_root/../shared; CI lays it out the same
+# way), wherever the checkout is.
+REPO_ROOT = Path(__file__).resolve().parents[1]
+REPLAY_DIR = REPO_ROOT.parent / "shared" / "data" / "replay"
 
 
 @pytest.fixture(autouse=True)

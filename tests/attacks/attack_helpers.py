@@ -1,4 +1,4 @@
-"""Helpers of the attack tests (a module name of its own: test folders share sys.modules)."""
+"""Helpers of the attack tests (`from tests.attacks.attack_helpers import ...`)."""
 
 from __future__ import annotations
 

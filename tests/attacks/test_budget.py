@@ -8,7 +8,6 @@ from dataclasses import dataclass
 
 import pytest
 import torch
-from attack_helpers import FAST_LEARNED
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from torch import Tensor
@@ -20,6 +19,7 @@ from harvest_core.perturbations import ATTACK_NAMES, ATTACKS, AttackContext
 from harvest_core.perturbations.base import Attack, NoSettings
 from harvest_core.policy import init_network, polar_action
 from harvest_core.scenario import Scenario
+from tests.attacks.attack_helpers import FAST_LEARNED
 
 coord = st.floats(0.0, 6.0, allow_nan=False)
 
@@ -125,7 +125,7 @@ class _Leaky:
 def _evaluate_with(monkeypatch, scenario, how: str) -> dict:
     attack = Attack("leaky", NoSettings, lambda context, _settings: _Leaky(context.epsilon, how))
     monkeypatch.setitem(ATTACKS, "leaky", attack)
-    from attack_helpers import moving_network
+    from tests.attacks.attack_helpers import moving_network
 
     bundle, _ = moving_network(scenario).to_bundle()
     return evaluate(scenario, bundle, attacks=["leaky"], epsilons=[0.05], episodes=4)

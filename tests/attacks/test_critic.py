@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import pytest
 import torch
-from attack_helpers import moving_network, short
 
 from harvest_core.env import BatchedEnv
 from harvest_core.errors import EvaluationError
 from harvest_core.evaluate import check_request, evaluate
 from harvest_core.perturbations import ATTACKS, AttackContext
 from harvest_core.perturbations.critic import CriticSettings
+from tests.attacks.attack_helpers import moving_network, short
 
 
 def test_a_bundle_without_critic_is_refused_before_anything_runs(paper4):

@@ -6,7 +6,6 @@ import math
 
 import pytest
 import torch
-from attack_helpers import moving_network
 
 from harvest_core.errors import EvaluationError
 from harvest_core.perturbations.divergence import (
@@ -14,6 +13,7 @@ from harvest_core.perturbations.divergence import (
     gaussian_kl,
     make_divergence,
 )
+from tests.attacks.attack_helpers import moving_network
 
 
 def test_displacement_divergence_is_the_squared_distance_of_displacements():

@@ -6,13 +6,13 @@ from __future__ import annotations
 import xml.etree.ElementTree as ET
 
 import pytest
-from attack_helpers import moving_network, short
 
 from harvest_cli.junit import write_junit
 from harvest_core.errors import EvaluationError
 from harvest_core.evaluate import evaluate
 from harvest_core.gate import GateSpec, apply_gate, parse_gate
 from harvest_core.report import Condition, EctStats, Report, Trajectory
+from tests.attacks.attack_helpers import moving_network, short
 
 
 def condition(attack: str, epsilon: float, mean: float, upper: float | None = None, completion: float = 1.0, episodes: int = 100) -> Condition:

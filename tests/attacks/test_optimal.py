@@ -8,7 +8,6 @@ from pathlib import Path
 
 import pytest
 import torch
-from attack_helpers import moving_network, short
 
 from harvest_core.bundle import load_bundle
 from harvest_core.env import BatchedEnv
@@ -20,6 +19,7 @@ from harvest_core.perturbations.optimal import OptimalSettings
 from harvest_core.policy import polar_action
 from harvest_core.rollout import play
 from harvest_core.scenario import load_scenario
+from tests.attacks.attack_helpers import moving_network, short
 
 EPS = 0.05
 # Small enough for a test; warm start = exactly the `learned` adversary with FAST_WARM.

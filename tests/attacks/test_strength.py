@@ -7,7 +7,6 @@ import dataclasses
 
 import pytest
 import torch
-from attack_helpers import FAST_LEARNED, moving_network, short
 
 from harvest_core.env import BatchedEnv
 from harvest_core.errors import EvaluationError
@@ -17,6 +16,7 @@ from harvest_core.perturbations.divergence import make_divergence
 from harvest_core.perturbations.learned import LearnedSettings
 from harvest_core.perturbations.pgd import PgdSettings
 from harvest_core.policy import polar_action
+from tests.attacks.attack_helpers import FAST_LEARNED, moving_network, short
 
 EPS = 0.05
 

@@ -65,11 +65,11 @@ def test_astar_returns_the_best_seen_when_time_runs_out() -> None:
 
 def test_baseline_figures_script_draws_both_pngs(tmp_path) -> None:
     import json
-    import sys
     from pathlib import Path
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
-    import baselines_figures
+    from tests.benchmarks.test_paper_scripts import script
+
+    baselines_figures = script("baselines_figures")
 
     scenario = parse_scenario(TINY)
     found = astar(scenario, time_limit=30, improved=True)

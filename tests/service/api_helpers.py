@@ -1,21 +1,14 @@
-"""Helpers for the API tests (imported by name: tests/service is on sys.path when they run)."""
+"""Helpers for the API tests (`from tests.service.api_helpers import ...`: tests is a package)."""
 
 from __future__ import annotations
 
-import sys
 import warnings
 from pathlib import Path
 from typing import Any
 
 from harvest_core.scenario import PRESETS
 from service.config import Settings
-
-# pg_schema (PostgreSQL schemas) and fake_jobs (worker stand-ins) live with the worker tests.
-WORKER_TESTS = Path(__file__).resolve().parents[1] / "workers"
-if str(WORKER_TESTS) not in sys.path:
-    sys.path.insert(0, str(WORKER_TESTS))
-
-from fake_jobs import report_like  # noqa: E402 - needs WORKER_TESTS on sys.path
+from tests.workers.fake_jobs import report_like
 
 with warnings.catch_warnings():
     # Starlette suggests httpx2 for its test client; httpx works and is what the venv has.

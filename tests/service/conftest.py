@@ -7,7 +7,6 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from api_helpers import TestClient, make_settings
 
 from harvest_core.bundle import bundle_bytes
 from harvest_core.policy import init_bundle
@@ -15,6 +14,7 @@ from harvest_core.scenario import PRESETS
 from service.auth import create_key
 from service.config import Settings
 from service.main import create_app
+from tests.service.api_helpers import TestClient, make_settings
 from workers.db import Database
 
 
@@ -25,7 +25,7 @@ def each_db_settings(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator
     if request.param == "sqlite":
         yield make_settings(tmp_path)
     else:
-        from pg_schema import postgres_schema_url
+        from tests.workers.pg_schema import postgres_schema_url
 
         for url in postgres_schema_url():
             yield make_settings(tmp_path, database_url=url)

@@ -8,7 +8,8 @@ import json
 from typing import Any
 
 import pytest
-from api_helpers import assert_problem, bearer, scenario_json, upload
+
+from tests.service.api_helpers import assert_problem, bearer, scenario_json, upload
 
 EVAL = "/v1/evaluations"
 

@@ -8,10 +8,10 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from api_helpers import TestClient, assert_problem, bearer, make_settings, upload
 
 from service.auth import create_key
 from service.main import create_app
+from tests.service.api_helpers import TestClient, assert_problem, bearer, make_settings, upload
 from workers.db import Database
 
 
@@ -73,17 +73,30 @@ def test_an_unexpected_error_is_a_problem_too(client: Any, token: str, monkeypat
     assert "bug" not in body["detail"]  # internals stay in the log
 
 
+TOO_DEEP = "invalid request: body: JSON nested too deeply to be read (a harvest request needs a few levels at most)"
+# What each route answers when the parser did read the nesting: the route's own refusal.
+READ_BUT_REFUSED = {
+    "/v1/scenarios": "invalid request: body.targets: Field required; body.agents: Field required; body.height: Field required (and 6 more)",
+    "/v1/evaluations": "invalid request: body.gate: nested more than 16 levels deep",
+}
+
+
 @pytest.mark.parametrize("depth", [950, 954, 958, 1_000, 100_000])
 @pytest.mark.parametrize("path", ["/v1/scenarios", "/v1/evaluations"])
 def test_deeply_nested_json_is_a_422_never_a_500(client: Any, token: str, path: str, depth: int) -> None:
-    # Around Python's recursion limit the parser reads it and something after it would not;
-    # far beyond, the parser itself gives up. Either way: a 422 that says what is wrong.
+    # Around Python's recursion limit (1000) the parser reads it or gives up, depending on how
+    # deep the stack already is; at and beyond the limit it always gives up. Either way: a 422
+    # that says what is wrong.
     nested = "[" * depth + "]" * depth
     raw = f'{{"scenario": "preset:paper-4-targets", "policy": "po_000000000000000000000000", "gate": {{"x": {nested}}}}}'
     raising = TestClient(client.app, raise_server_exceptions=False)
     response = raising.post(path, content=raw, headers=bearer(token) | {"Content-Type": "application/json"})
     body = assert_problem(response, 422)
-    assert "nested" in body["detail"] or "Extra inputs" in body["detail"] or "Field required" in body["detail"]
+    if depth >= 1_000 or body["errors"][0]["type"] == "json_too_deep":
+        assert body["detail"] == TOO_DEEP
+        assert body["errors"] == [{"loc": ["body"], "field": "body", "msg": TOO_DEEP.removeprefix("invalid request: body: "), "type": "json_too_deep"}]
+    else:
+        assert body["detail"] == READ_BUT_REFUSED[path]
 
 
 def test_nesting_in_free_form_objects_is_bounded(client: Any, token: str) -> None:

@@ -13,11 +13,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from api_helpers import TestClient, bearer, scenario_json, upload
 
 from service.auth import create_key
 from service.config import Settings
 from service.main import create_app
+from tests.service.api_helpers import TestClient, bearer, scenario_json, upload
 from workers.config import WorkerSettings
 from workers.db import Database
 from workers.store import JobStore

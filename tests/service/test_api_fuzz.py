@@ -16,13 +16,13 @@ from typing import Any
 
 import pytest
 import schemathesis
-from api_helpers import TestClient, bearer, make_settings, upload
 from hypothesis import HealthCheck, settings
-from pg_schema import new_schema_name, postgres_schema_url, schema_url
 
 from service.auth import create_key
 from service.main import create_app
 from service.migrate import upgrade
+from tests.service.api_helpers import TestClient, bearer, make_settings, upload
+from tests.workers.pg_schema import new_schema_name, postgres_schema_url, schema_url
 from workers.db import Database
 
 EXAMPLES = 25

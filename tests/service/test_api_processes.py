@@ -20,15 +20,14 @@ from pathlib import Path
 
 import httpx
 import pytest
-from api_helpers import bearer
 
 from service.auth import create_key
+from tests.service.api_helpers import bearer
 from workers.db import Database
 from workers.store import JobStore
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[2]
-FAKES = REPO / "tests" / "workers"
 
 
 def _free_port() -> int:
@@ -63,7 +62,7 @@ class Stack:
             "HARVEST_DATABASE_URL": self.url,
             "HARVEST_DATA_DIR": str(tmp_path / "data"),
             "HARVEST_POLL_SECONDS": "0.05",
-            "PYTHONPATH": os.pathsep.join([str(FAKES), str(REPO)]),
+            "PYTHONPATH": str(REPO),
             **env,
         }
         self.procs: list[subprocess.Popen[bytes]] = []
@@ -127,7 +126,7 @@ def test_200_concurrent_submissions(stack: Stack, policy_bytes: bytes, tmp_path:
     token = stack.token()
     policy = _upload(stack.base, token, policy_bytes)
     for _ in range(2):
-        stack.worker("fake_jobs:record")
+        stack.worker("tests.workers.fake_jobs:record")
 
     async def submit_all() -> list[httpx.Response]:
         limits = httpx.Limits(max_connections=200, max_keepalive_connections=200)
@@ -150,7 +149,7 @@ def test_nothing_accepted_is_lost_when_the_api_dies(stack: Stack, policy_bytes: 
     api = stack.api()
     token = stack.token()
     policy = _upload(stack.base, token, policy_bytes)
-    stack.worker("fake_jobs:record")
+    stack.worker("tests.workers.fake_jobs:record")
     n = 60
     accepted: dict[str, str] = {}
 

@@ -6,7 +6,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from api_helpers import (
+from sqlalchemy import func, select
+
+from service.auth import create_key
+from service.main import create_app
+from tests.service.api_helpers import (
     MINIMAL_REPORT,
     TestClient,
     assert_problem,
@@ -15,10 +19,6 @@ from api_helpers import (
     scenario_json,
     upload,
 )
-from sqlalchemy import func, select
-
-from service.auth import create_key
-from service.main import create_app
 from workers.blobs import policy_path
 from workers.db import Database
 from workers.jobs import JobStatus
@@ -54,10 +54,9 @@ def test_every_v1_route_needs_a_valid_token(client: Any, method: str, path: str,
 def test_a_revoked_key_stops_working_within_the_cache_time(tmp_path: Any) -> None:
     import time
 
-    from api_helpers import TestClient, make_settings
-
     from service.auth import create_key, revoke_key
     from service.main import create_app
+    from tests.service.api_helpers import TestClient, make_settings
 
     settings = make_settings(tmp_path, auth_cache_seconds=0.5)
     with TestClient(create_app(settings)) as client:
@@ -123,10 +122,9 @@ def test_invalid_scenarios_name_the_field(client: Any, token: str, change: dict[
 
 
 def test_scenario_limits(tmp_path: Any) -> None:
-    from api_helpers import TestClient, make_settings
-
     from service.auth import create_key
     from service.main import create_app
+    from tests.service.api_helpers import TestClient, make_settings
 
     settings = make_settings(tmp_path, max_agents=2, max_steps=50)
     with TestClient(create_app(settings)) as client:
@@ -309,10 +307,9 @@ def test_a_policy_upload_the_core_refuses_names_the_file(client: Any, token: str
 
 
 def test_the_work_limit(tmp_path: Any, policy_bytes: bytes) -> None:
-    from api_helpers import TestClient, make_settings
-
     from service.auth import create_key
     from service.main import create_app
+    from tests.service.api_helpers import TestClient, make_settings
 
     # paper-4-targets has max_steps 100: 3 conditions x 10 episodes x 100 steps = 3000.
     settings = make_settings(tmp_path, max_work=3000)

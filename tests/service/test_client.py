@@ -9,7 +9,6 @@ from typing import Any
 
 import httpx
 import pytest
-from api_helpers import TestClient, scenario_json
 
 from harvest_client import (
     Conflict,
@@ -20,6 +19,7 @@ from harvest_client import (
     Unauthorized,
     WaitTimeout,
 )
+from tests.service.api_helpers import TestClient, scenario_json
 
 # ------------------------------------------------------------------ against the app
 

@@ -7,11 +7,11 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from api_helpers import TestClient, assert_problem, bearer, make_settings
-from job_helpers import make_payload
 from prometheus_client.parser import text_string_to_metric_families
 
 from service.main import create_app
+from tests.service.api_helpers import TestClient, assert_problem, bearer, make_settings
+from tests.workers.job_helpers import make_payload
 from workers.jobs import JobStatus
 
 METRICS_TOKEN = "m" * 32

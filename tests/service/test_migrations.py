@@ -25,7 +25,7 @@ def empty_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
     if request.param == "sqlite":
         yield f"sqlite:///{tmp_path / 'state' / 'm.db'}"  # a folder that does not exist yet
     else:
-        from pg_schema import postgres_schema_url
+        from tests.workers.pg_schema import postgres_schema_url
 
         yield from postgres_schema_url()
 

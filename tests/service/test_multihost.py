@@ -14,17 +14,16 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from api_helpers import TestClient, bearer, make_settings, upload
-from pg_schema import postgres_schema_url
 
 from service.auth import create_key
 from service.main import create_app
+from tests.service.api_helpers import TestClient, bearer, make_settings, upload
+from tests.workers.pg_schema import postgres_schema_url
 from workers.db import Database
 from workers.store import JobStore
 
 pytestmark = [pytest.mark.postgres, pytest.mark.slow]
 REPO = Path(__file__).resolve().parents[2]
-FAKES = REPO / "tests" / "workers"
 
 
 def _wait_for(predicate, timeout: float, what: str, logs=lambda: "") -> None:
@@ -54,9 +53,9 @@ def test_two_workers_sharing_only_postgresql_run_uploaded_policies(pg_url: str, 
                 host.mkdir(parents=True)
                 env = {**os.environ, "HARVEST_DATABASE_URL": url, "HARVEST_DATA_DIR": str(host / "data"),
                        "HARVEST_POLL_SECONDS": "0.05", "FAKE_JOB_DELAY": "0.05",
-                       "PYTHONPATH": os.pathsep.join([str(FAKES), str(REPO)])}
+                       "PYTHONPATH": str(REPO)}
                 log = open(host / "worker.log", "wb")  # noqa: SIM115 - lives with the process
-                procs.append(subprocess.Popen([sys.executable, "-m", "workers", "--run-job", "fake_jobs:slow_real"],
+                procs.append(subprocess.Popen([sys.executable, "-m", "workers", "--run-job", "tests.workers.fake_jobs:slow_real"],
                                               env=env, cwd=host, stdout=log, stderr=subprocess.STDOUT))
 
             def logs() -> str:

@@ -8,10 +8,10 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from live_server import Live, live_server
 
 from harvest_cli.main import main
 from service.config import Settings
+from tests.service.live_server import Live, live_server
 
 REQUEST = ["--scenario", "preset:paper-4-targets", "--attack", "uniform", "--epsilon", "0.05", "--episodes", "3", "--seed", "4"]
 

@@ -7,11 +7,11 @@ import re
 from collections.abc import Iterator
 
 import pytest
-from api_helpers import TestClient
 
 from service.auth import create_key, revoke_key
 from service.config import Settings
 from service.main import create_app
+from tests.service.api_helpers import TestClient
 from workers.config import WorkerSettings
 from workers.db import Database
 from workers.store import JobStore

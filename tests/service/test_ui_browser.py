@@ -13,9 +13,9 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from live_server import Live, live_server
 
 from service.config import Settings
+from tests.service.live_server import Live, live_server
 
 REPO = Path(__file__).resolve().parents[2]
 SHOTS = Path(os.environ.get("HARVEST_SCREENSHOTS", REPO / "test-artifacts" / "ui"))

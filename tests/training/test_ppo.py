@@ -1,6 +1,7 @@
 """The training loop: determinism, resume, improvement on a tiny scenario, bundle output."""
 
 import dataclasses
+import math
 
 import pytest
 import torch
@@ -35,7 +36,10 @@ def test_smooth_run_is_deterministic_and_changes_training(tiny_scenario, tiny_co
     assert _same(_params(a.net), _params(b.net))
     plain = train(tiny_scenario, dataclasses.replace(cfg, smooth=None))
     assert not _same(_params(a.net), _params(plain.net))
-    assert all(r["smooth_div"] >= 0 for r in a.curve)
+    # The smoothing term was computed (and its adversary moved the observations) in every
+    # update of the smooth run, and in none of the plain one.
+    assert all(math.isfinite(r["smooth_div"]) and r["smooth_div"] > 0 for r in a.curve), [r["smooth_div"] for r in a.curve]
+    assert all(math.isnan(r["smooth_div"]) for r in plain.curve), [r["smooth_div"] for r in plain.curve]
 
 
 def test_resume_continues_bit_for_bit(tiny_scenario, tiny_config, tmp_path):

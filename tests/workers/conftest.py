@@ -6,9 +6,9 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 import pytest
-from pg_schema import postgres_schema_url
 
 from service.migrate import upgrade
+from tests.workers.pg_schema import postgres_schema_url
 from workers.db import Database
 from workers.store import JobStore
 

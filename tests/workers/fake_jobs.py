@@ -1,5 +1,5 @@
 """Stand-ins for harvest_core's evaluate, loaded by worker processes with --run-job
-fake_jobs:NAME (tests/workers on PYTHONPATH). Their results depend only on the payload, so a
+tests.workers.fake_jobs:NAME (the repository on PYTHONPATH). Their results depend only on the payload, so a
 rerun after a crash must reproduce a clean run's result exactly."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Helpers for the worker tests (imported by name: tests/workers is on sys.path)."""
+"""Helpers for the worker tests (`from tests.workers.job_helpers import ...`)."""
 
 from __future__ import annotations
 

@@ -7,9 +7,9 @@ import sys
 import time
 
 import pytest
-from job_helpers import make_payload
 from sqlalchemy import update
 
+from tests.workers.job_helpers import make_payload
 from workers.jobs import JobStatus
 from workers.store import JobStore
 from workers.tables import jobs

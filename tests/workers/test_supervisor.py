@@ -9,10 +9,10 @@ import time
 from pathlib import Path
 
 import pytest
-from job_helpers import make_payload
 from sqlalchemy import select
 
 from service.migrate import upgrade
+from tests.workers.job_helpers import make_payload
 from workers.db import Database
 from workers.jobs import JobStatus
 from workers.store import JobStore
@@ -69,7 +69,7 @@ def _worker_env(url: str, tmp_path: Path, **extra: str) -> dict[str, str]:
         "HARVEST_DATABASE_URL": url,
         "HARVEST_DATA_DIR": str(tmp_path / "data"),
         "HARVEST_POLL_SECONDS": "0.05",
-        "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), str(REPO)]),
+        "PYTHONPATH": str(REPO),
         **extra,
     }
 
@@ -83,7 +83,7 @@ def _reclaims(store: JobStore, job_id: str) -> int:
 def test_a_killed_workers_job_is_released_at_once_not_after_its_lease(db_url: str, tmp_path: Path) -> None:
     store = JobStore(Database(db_url))
     env = _worker_env(db_url, tmp_path, HARVEST_LEASE_SECONDS="120", FAKE_JOB_SECONDS="4")
-    sup = Supervisor(2, command=[sys.executable, "-m", "workers", "--run-job", "fake_jobs:slow"], env=env, check_interval=0.1, store=store)
+    sup = Supervisor(2, command=[sys.executable, "-m", "workers", "--run-job", "tests.workers.fake_jobs:slow"], env=env, check_interval=0.1, store=store)
     sup.start()
     try:
         _wait(lambda: store.live_workers(within_seconds=60) == 2, 120)
@@ -110,7 +110,7 @@ def test_a_frozen_worker_is_still_caught_by_its_lease(tmp_path: Path) -> None:
     upgrade(url)
     store = JobStore(Database(url))
     env = _worker_env(url, tmp_path, HARVEST_LEASE_SECONDS="3", FAKE_JOB_SECONDS="3")
-    sup = Supervisor(2, command=[sys.executable, "-m", "workers", "--run-job", "fake_jobs:slow"], env=env, check_interval=0.1, store=store)
+    sup = Supervisor(2, command=[sys.executable, "-m", "workers", "--run-job", "tests.workers.fake_jobs:slow"], env=env, check_interval=0.1, store=store)
     sup.start()
     frozen = None
     try:

@@ -12,9 +12,9 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-from fake_jobs import deterministic_result
-from job_helpers import make_payload
 
+from tests.workers.fake_jobs import deterministic_result
+from tests.workers.job_helpers import make_payload
 from workers.db import Database
 from workers.jobs import JobPayload, JobStatus
 from workers.store import JobStore
@@ -34,7 +34,7 @@ class Workers:
             "HARVEST_DATABASE_URL": url,
             "HARVEST_DATA_DIR": str(tmp_path / "data"),
             "HARVEST_POLL_SECONDS": "0.05",
-            "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), str(REPO)]),
+            "PYTHONPATH": str(REPO),
             **env,
         }
         self.procs: list[subprocess.Popen[bytes]] = []
@@ -88,7 +88,7 @@ def test_many_workers_claim_each_job_exactly_once(db_url: str, tmp_path: Path, w
     pool = workers_factory(db_url, FAKE_JOB_LOG=str(log), FAKE_JOB_SECONDS="0.01")
     n_workers, n_jobs = 4, 60
     for _ in range(n_workers):
-        pool.start("fake_jobs:record")
+        pool.start("tests.workers.fake_jobs:record")
     # All of them polling before the jobs appear, so that they race for the same rows.
     _wait_for(lambda: store.live_workers(within_seconds=30) == n_workers, 120, "workers to start", pool.logs)
     ids = [store.enqueue(owner=OWNER, payload=make_payload(i))[0].id for i in range(n_jobs)]
@@ -126,7 +126,7 @@ def test_killed_worker_job_is_finished_by_another(db_url: str, tmp_path: Path, w
     store = JobStore(Database(db_url))
     pool = workers_factory(db_url, HARVEST_LEASE_SECONDS="2", FAKE_JOB_SECONDS="4")
     payload = make_payload(7)
-    result = _kill_mid_job_then_recover(store, pool, payload, "fake_jobs:slow")
+    result = _kill_mid_job_then_recover(store, pool, payload, "tests.workers.fake_jobs:slow")
     assert result == deterministic_result(payload)
     store.db.dispose()
 
@@ -169,7 +169,7 @@ def test_killed_worker_real_evaluation_matches_a_clean_run(tmp_path: Path, worke
         torch.set_num_threads(threads)
     store = JobStore(Database(url))
     pool = workers_factory(url, HARVEST_LEASE_SECONDS="2", FAKE_JOB_DELAY="0.03")
-    assert _kill_mid_job_then_recover(store, pool, payload, "fake_jobs:slow_real") == clean
+    assert _kill_mid_job_then_recover(store, pool, payload, "tests.workers.fake_jobs:slow_real") == clean
     store.db.dispose()
 
 
@@ -181,7 +181,7 @@ def test_sigterm_gives_the_job_back(tmp_path: Path, workers_factory: Callable[..
     store = JobStore(Database(url))
     pool = workers_factory(url, HARVEST_GRACE_SECONDS="0", FAKE_JOB_SECONDS="30")
     job_id = store.enqueue(owner=OWNER, payload=make_payload())[0].id
-    proc = pool.start("fake_jobs:slow")
+    proc = pool.start("tests.workers.fake_jobs:slow")
     _wait_for(lambda: store.get(OWNER, job_id).progress > 0, 120, "the job to start", pool.logs)
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=20) == 0
