@@ -1,4 +1,4 @@
-"""The friction a new user met (issue 13), one test each: --version, presets show, attacks,
+"""What a new user meets first, one test each: --version, presets show, attacks,
 the README's actions file, file modes, policy init --force, inspect's metadata, and train's
 --out folders, first log line, ETA, shipped horizon and --resume without repeating flags."""
 
