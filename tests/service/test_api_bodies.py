@@ -38,13 +38,21 @@ def test_a_long_integer_inside_the_gate_names_the_gate(client: Any, token: str, 
     assert body["errors"][0]["field"].startswith("body.gate")
 
 
-@pytest.mark.parametrize("content_type", [None, "text/plain", "application/x-www-form-urlencoded", "application/json; charset=latin-1"])
+@pytest.mark.parametrize(
+    ("content_type", "detail"),
+    [
+        (None, "a JSON body needs Content-Type: application/json"),
+        ("text/plain", "this operation takes application/json, not text/plain"),
+        ("application/x-www-form-urlencoded", "this operation takes application/json, not application/x-www-form-urlencoded"),
+        ("application/json; charset=latin-1", "JSON must be UTF-8 (RFC 8259), not charset=latin-1"),
+    ],
+)
 @pytest.mark.parametrize("path", [EVAL, "/v1/scenarios"])
-def test_json_under_another_media_type_is_a_415(client: Any, token: str, path: str, content_type: str | None) -> None:
+def test_json_under_another_media_type_is_a_415(client: Any, token: str, path: str, content_type: str | None, detail: str) -> None:
     headers = bearer(token) | ({"Content-Type": content_type} if content_type else {})
     raw = json.dumps(scenario_json() if path.endswith("scenarios") else {"scenario": "preset:paper-4-targets", "policy": "po_" + "0" * 24})
     body = assert_problem(client.post(path, content=raw.encode(), headers=headers), 415)
-    assert "application/json" in body["detail"] or "UTF-8" in body["detail"]
+    assert body["detail"] == detail
 
 
 def test_json_with_a_json_suffix_or_utf8_charset_is_accepted(client: Any, token: str) -> None:
