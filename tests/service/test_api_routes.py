@@ -6,7 +6,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from api_helpers import (
+from sqlalchemy import func, select
+
+from service.auth import create_key
+from service.main import create_app
+from tests.service.api_helpers import (
     MINIMAL_REPORT,
     TestClient,
     assert_problem,
@@ -15,10 +19,6 @@ from api_helpers import (
     scenario_json,
     upload,
 )
-from sqlalchemy import func, select
-
-from service.auth import create_key
-from service.main import create_app
 from workers.blobs import policy_path
 from workers.db import Database
 from workers.jobs import JobStatus
@@ -54,10 +54,9 @@ def test_every_v1_route_needs_a_valid_token(client: Any, method: str, path: str,
 def test_a_revoked_key_stops_working_within_the_cache_time(tmp_path: Any) -> None:
     import time
 
-    from api_helpers import TestClient, make_settings
-
     from service.auth import create_key, revoke_key
     from service.main import create_app
+    from tests.service.api_helpers import TestClient, make_settings
 
     settings = make_settings(tmp_path, auth_cache_seconds=0.5)
     with TestClient(create_app(settings)) as client:
@@ -123,10 +122,9 @@ def test_invalid_scenarios_name_the_field(client: Any, token: str, change: dict[
 
 
 def test_scenario_limits(tmp_path: Any) -> None:
-    from api_helpers import TestClient, make_settings
-
     from service.auth import create_key
     from service.main import create_app
+    from tests.service.api_helpers import TestClient, make_settings
 
     settings = make_settings(tmp_path, max_agents=2, max_steps=50)
     with TestClient(create_app(settings)) as client:
@@ -212,8 +210,23 @@ def test_evaluation_references_are_per_owner(client: Any, token: str, other_toke
     assert "policy" in assert_problem(_submit(client, other_token, {"scenario": "preset:paper-4-targets", "policy": policy_id}), 404)["detail"]
     scenario_id = client.post("/v1/scenarios", json=scenario_json(), headers=bearer(token)).json()["id"]
     assert_problem(_submit(client, other_token, {"scenario": scenario_id, "policy": policy_id}), 404)
-    assert_problem(_submit(client, token, {"scenario": "preset:nope", "policy": policy_id}), 404)
+    unknown = assert_problem(_submit(client, token, {"scenario": "preset:nope", "policy": policy_id}), 404)
+    assert unknown["detail"] == "unknown preset 'nope'; known: paper-4-targets, paper-5-targets"
+    assert [e["field"] for e in unknown["errors"]] == ["body.scenario"]
+    assert assert_problem(client.get("/v1/presets/nope", headers=bearer(token)), 404)["detail"] == unknown["detail"]
     assert_problem(_submit(client, token, {"scenario": "sc_0", "policy": policy_id}), 404)
+
+
+def test_a_submission_is_checked_by_the_core_in_one_pass(client: Any, token: str, policy_id: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    from service.routes import evaluations
+
+    calls = []
+    real = evaluations.check_request
+    monkeypatch.setattr(evaluations, "check_request", lambda *a, **k: calls.append(a) or real(*a, **k))
+    body = {"scenario": "preset:paper-4-targets", "policy": policy_id, "attacks": ["pgd"], "epsilons": [0.05],
+            "attack_settings": {"pgd": {"steps": 3}}, "gate": {"max_ect": 500}, "radius": {"attack": "uniform"}}
+    assert _submit(client, token, body).status_code == 202
+    assert len(calls) == 1
 
 
 @pytest.mark.parametrize(
@@ -240,10 +253,6 @@ def test_evaluation_references_are_per_owner(client: Any, token: str, other_toke
         ({"attacks": ["uniform"], "epsilons": ["0.1"]}, "body.epsilons[0]"),
         ({"attacks": ["uniform"], "epsilons": [True]}, "body.epsilons[0]"),
         ({"attacks": "uniform", "epsilons": [0.1]}, "body.attacks"),
-        ({"gate": {"max_degradation": "0.1"}}, "body.gate.max_degradation"),
-        ({"gate": {"use_ci_bound": 1}}, "gate"),
-        ({"attacks": ["pgd"], "epsilons": [0.05], "attack_settings": {"pgd": {"steps": "5"}}}, "body.attack_settings.pgd.steps"),
-        ({"attacks": ["pgd"], "epsilons": [0.05], "attack_settings": {"pgd": {"random_start": "yes"}}}, "body.attack_settings.pgd.random_start"),
     ],
 )
 def test_evaluation_bad_requests(client: Any, token: str, policy_id: str, change: dict[str, Any], words: str) -> None:
@@ -260,21 +269,35 @@ def test_json_integers_are_numbers(client: Any, token: str, policy_id: str) -> N
 
 
 @pytest.mark.parametrize(
-    ("change", "field"),
+    ("change", "field", "detail"),
     [
-        ({"attacks": ["uniform", "telepathy"], "epsilons": [0.1]}, "body.attacks[1]"),
-        ({"attacks": ["uniform"]}, "body.epsilons"),
-        ({"epsilons": [0.1]}, "body.epsilons"),
-        ({"attacks": ["uniform"], "epsilons": [0.1], "attack_settings": {"pgd": {}}}, "body.attack_settings.pgd"),
-        ({"attacks": ["pgd"], "epsilons": [0.1], "attack_settings": {"pgd": {"steps": 0}}}, "body.attack_settings.pgd"),
-        ({"gate": {"nonsense": 1}}, "body.gate"),
-        ({"gate": {"min_completion_rate": 2}}, "body.gate"),
-        ({"scenario": "preset:paper-5-targets"}, "body.policy"),
+        ({"attacks": ["uniform", "telepathy"], "epsilons": [0.1]}, "body.attacks[1]",
+         "unknown attack 'telepathy'; known: none, uniform, learned, pgd, optimal, critic"),
+        ({"attacks": ["uniform"]}, "body.epsilons", "attacks need at least one epsilon (e.g. --epsilon 0.05)"),
+        ({"epsilons": [0.1]}, "body.epsilons", "epsilons given but no attack to run them with (e.g. --attack uniform)"),
+        ({"attacks": ["uniform"], "epsilons": [0.1], "attack_settings": {"pgd": {}}}, "body.attack_settings.pgd",
+         "settings given for attacks not evaluated: pgd"),
+        ({"attacks": ["pgd"], "epsilons": [0.1], "attack_settings": {"pgd": {"steps": 0}}}, "body.attack_settings.pgd.steps",
+         "settings of attack 'pgd': steps: Input should be greater than or equal to 1"),
+        ({"gate": {"nonsense": 1}}, "body.gate.nonsense",
+         "invalid gate: nonsense: Extra inputs are not permitted (known fields: max_degradation, min_completion_rate, max_ect, "
+         "max_optimality_gap, max_certified_action_shift, use_ci_bound)"),
+        ({"gate": {"min_completion_rate": 2}}, "body.gate.min_completion_rate", "invalid gate: min_completion_rate: Input should be less than or equal to 1"),
+        ({"scenario": "preset:paper-5-targets"}, "body.policy",
+         "policy is for 3 agents and 4 targets, but scenario 'paper-5-targets' has 3 agents and 5 targets"),
+        # Strict JSON types inside the free-form objects too: the core's models convert nothing.
+        ({"gate": {"max_degradation": "0.1"}}, "body.gate.max_degradation", "invalid gate: max_degradation: Input should be a valid number"),
+        ({"gate": {"use_ci_bound": 1}}, "body.gate.use_ci_bound", "invalid gate: use_ci_bound: Input should be a valid boolean"),
+        ({"attacks": ["pgd"], "epsilons": [0.05], "attack_settings": {"pgd": {"steps": "5"}}}, "body.attack_settings.pgd.steps",
+         "settings of attack 'pgd': steps: Input should be a valid integer"),
+        ({"attacks": ["pgd"], "epsilons": [0.05], "attack_settings": {"pgd": {"random_start": "yes"}}}, "body.attack_settings.pgd.random_start",
+         "settings of attack 'pgd': random_start: Input should be a valid boolean"),
     ],
 )
-def test_the_cores_refusals_name_the_field(client: Any, token: str, policy_id: str, change: dict[str, Any], field: str) -> None:
+def test_the_cores_refusals_name_the_field(client: Any, token: str, policy_id: str, change: dict[str, Any], field: str, detail: str) -> None:
     body = assert_problem(_submit(client, token, {"scenario": "preset:paper-4-targets", "policy": policy_id} | change), 422)
     assert [e["field"] for e in body["errors"]] == [field]
+    assert body["detail"] == detail
     assert body["errors"][0]["msg"] == body["detail"]  # the core's one line, as it wrote it
 
 
@@ -284,10 +307,9 @@ def test_a_policy_upload_the_core_refuses_names_the_file(client: Any, token: str
 
 
 def test_the_work_limit(tmp_path: Any, policy_bytes: bytes) -> None:
-    from api_helpers import TestClient, make_settings
-
     from service.auth import create_key
     from service.main import create_app
+    from tests.service.api_helpers import TestClient, make_settings
 
     # paper-4-targets has max_steps 100: 3 conditions x 10 episodes x 100 steps = 3000.
     settings = make_settings(tmp_path, max_work=3000)
@@ -381,3 +403,13 @@ def test_cancel(client: Any, token: str, other_token: str, policy_id: str, db: D
     assert finished.json()["result"] == MINIMAL_REPORT and "retry-after" not in finished.headers
     assert "already succeeded" in assert_problem(client.post(f"/v1/evaluations/{done['id']}/cancel", headers=bearer(token)), 409)["detail"]
     assert_problem(client.post("/v1/evaluations/ev_nope/cancel", headers=bearer(token)), 404)
+
+
+def test_every_id_the_service_makes_is_well_formed() -> None:
+    # One definition of the id format (workers.jobs): what sortable_id makes, well_formed takes.
+    from service.routes.common import well_formed
+    from workers.jobs import new_job_id, sortable_id
+
+    made = [new_job_id(), sortable_id("sc_"), sortable_id("po_"), sortable_id("key_")]
+    assert all(well_formed(i) for i in made), made
+    assert not any(well_formed(i[:-1]) or well_formed(i + "0") for i in made)
