@@ -30,7 +30,7 @@ Typical use:
 Run `harvest COMMAND --help` for each command. Semantics: docs/SPEC.md."""
 
 # Modules that add sub-commands: (module, why it may be absent from a partial install).
-COMMAND_MODULES = ("harvest_cli.core_commands", "harvest_cli.catalog_commands", "harvest_cli.report_commands", "harvest_cli.train_command", "harvest_cli.service_commands", "harvest_cli.remote_commands", "harvest_cli.plan_commands")
+COMMAND_MODULES = ("harvest_cli.core_commands", "harvest_cli.catalog_commands", "harvest_cli.report_commands", "harvest_cli.train_command", "harvest_cli.service_commands", "harvest_cli.remote_commands", "harvest_cli.plan_commands", "harvest_cli.scenario_commands")
 
 
 class OneLineParser(argparse.ArgumentParser):

@@ -11,6 +11,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from harvest_core.errors import ScenarioError
+from harvest_core.scenario_families import FAMILY_PRESETS, family_scenario
 
 Point = tuple[float, float]
 # strict: JSON numbers only (ints are still taken as floats); true or "0.5" are errors.
@@ -164,6 +165,8 @@ PRESETS: dict[str, Scenario] = {
         [((3, 1), 5, 0.5), ((6, 7), 6, 1.0), ((8, 2), 3, 1.5), ((1, 6), 4, 2.0), ((3, 9), 4, 2.5)],
         [((0, 0), (9, 6)), ((0, 0), (5, 5)), ((0, 0), (7, 8))],
     ),
+    # Larger sensor networks (issue 15), generated from a seed: harvest_core.scenario_families.
+    **{name: Scenario.model_validate(family_scenario(*args, name=name)) for name, args in FAMILY_PRESETS.items()},
 }
 
 PRESET_PREFIX = "preset:"

@@ -61,5 +61,6 @@ def test_no_random_plan_beats_the_bound(name) -> None:
     rng = np.random.default_rng(0)
     bound = lower_bound(scenario)
     for _ in range(5):
-        actions = np.stack([rng.uniform(0, 1, (30, 3)), rng.uniform(-math.pi, math.pi, (30, 3))], axis=-1).tolist()
+        m = scenario.n_agents
+        actions = np.stack([rng.uniform(0, 1, (30, m)), rng.uniform(-math.pi, math.pi, (30, m))], axis=-1).tolist()
         assert simulate(scenario, actions)["ect"] >= bound

@@ -17,6 +17,7 @@ from api_helpers import (
 )
 from sqlalchemy import func, select
 
+from harvest_core.scenario import PRESETS
 from service.auth import create_key
 from service.main import create_app
 from workers.blobs import policy_path
@@ -80,7 +81,7 @@ def test_health_ready_metrics(client: Any) -> None:
 
 def test_presets(client: Any, token: str) -> None:
     listed = client.get("/v1/presets", headers=bearer(token)).json()
-    assert [p["name"] for p in listed] == ["paper-4-targets", "paper-5-targets"]
+    assert [p["name"] for p in listed] == sorted(PRESETS) and {"paper-4-targets", "paper-5-targets"} <= set(PRESETS)
     one = client.get("/v1/presets/paper-5-targets", headers=bearer(token)).json()
     assert one["ref"] == "preset:paper-5-targets" and len(one["scenario"]["targets"]) == 5
     assert "paper-4-targets" in assert_problem(client.get("/v1/presets/nope", headers=bearer(token)), 404)["detail"]
