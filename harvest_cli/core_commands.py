@@ -125,6 +125,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             radius["max_shift"] = args.radius_shift
     elif args.radius_shift is not None:
         raise HarvestError("--radius-shift is the bound of the certified radius: give --radius ATTACK too")
+    if args.estimate:
+        return _print_estimate(scenario, bundle, args, gate, settings, radius)
     reference = None
     if not 0 < args.reference_time_limit <= 86_400:
         raise HarvestError("--reference-time-limit must be between 0 (excluded) and 86400 CPU seconds")
@@ -142,6 +144,21 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
         return emit_report(report, args, junit_xml(report))
     return emit_report(report, args)
+
+
+def _print_estimate(scenario: Any, bundle: Any, args: argparse.Namespace, gate: Any, settings: Any, radius: Any) -> int:
+    """`evaluate --estimate`: the cost model's estimate of the run (harvest_core.cost), not the run."""
+    from harvest_core.cost import estimate_request
+    from harvest_core.evaluate import MAX_EPISODES, check_request
+
+    if not 1 <= args.episodes <= MAX_EPISODES:
+        raise HarvestError(f"episodes must be between 1 and {MAX_EPISODES}, got {args.episodes}")
+    bundle.check_scenario(scenario)
+    checked = check_request(args.attack, args.epsilon, settings, gate, bundle, radius)
+    shift = checked.gate.max_certified_action_shift if checked.gate is not None else None
+    found, _ = estimate_request(scenario, checked, bundle, args.episodes, reference=args.reference, gate_max_shift=shift)
+    _print_json({"estimated_seconds": found.seconds, "parts": found.parts})
+    return 0
 
 
 def evaluate_inputs(args: argparse.Namespace) -> tuple[Any, Any]:
@@ -259,6 +276,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--radius-max", type=float, default=0.2, metavar="E", help="upper end of the radius search")
     p.add_argument("--radius-tol", type=float, default=0.005, metavar="T", help="stop the bisection when the bracket is this narrow")
     p.add_argument("--radius-shift", type=float, metavar="S", help="action-shift bound for the certified radius (default: the gate's max_certified_action_shift)")
+    p.add_argument("--estimate", action="store_true", help="print the cost model's estimate of this run (CPU seconds, by part) as JSON instead of running it")
     p.set_defaults(func=cmd_evaluate)
 
     policy = subparsers.add_parser("policy", help="create or inspect policy bundles")

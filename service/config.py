@@ -30,9 +30,12 @@ class Settings(DatabaseSettings):
     max_episodes: int = Field(default=10_000, ge=1)
     max_epsilons: int = Field(default=16, ge=1)
     max_epsilon: float = Field(default=1.0, gt=0)
-    # A coarse bound on one evaluation's cost: conditions x episodes x the scenario's max_steps
-    # (simulated episode-steps). A float, so that HARVEST_MAX_WORK=2e8 reads as written.
-    max_work: float = Field(default=2e8, gt=0, description="largest conditions x episodes x max_steps of one evaluation")
+    # The one bound on what an evaluation may cost: the cost model's estimate (harvest_core.cost,
+    # CPU seconds on the machine it was calibrated on) of everything it asks for (conditions,
+    # episodes, steps, agents, targets, the policy's size, attack training, certificates,
+    # radius, reference). Half the workers' default HARVEST_JOB_TIMEOUT_SECONDS (3600): room
+    # for the estimate's error (within 30 % on the calibration machine) and a busier worker.
+    max_estimated_seconds: float = Field(default=1800.0, gt=0, description="largest estimated CPU seconds of one evaluation")
     max_attempts: int = Field(default=3, ge=1)
     # Alembic upgrade when the app starts (`harvest db upgrade` does the same by hand).
     migrate_on_start: bool = True

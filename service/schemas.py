@@ -7,12 +7,14 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from datetime import UTC, datetime
 from typing import Annotated, Any, Generic, Literal, Self, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema, field_validator
 
 from harvest_core.bundle import PolicyManifest
+from harvest_core.cost import eta_seconds
 from harvest_core.gate import GateSpec
 from harvest_core.radius import RadiusSpec
 from harvest_core.report import Report
@@ -178,6 +180,16 @@ class EvaluationSummary(BaseModel):
     created_at: datetime
     started_at: datetime | None
     finished_at: datetime | None
+    estimated_seconds: float | None = Field(
+        default=None,
+        description="the cost model's estimate at submission, CPU seconds of one worker (every episode running to max_steps: "
+        "an upper bound for policies that finish earlier); null for jobs submitted before the cost model",
+    )
+    eta_seconds: float | None = Field(
+        default=None,
+        description="seconds still to run: the estimate while queued; while running, from progress and the time since it "
+        "started (the estimate minus that time before any progress); 0 once succeeded; null once failed or cancelled",
+    )
 
     @classmethod
     def of(cls, job: Job, gate_passed: bool | None = None) -> Self:
@@ -223,7 +235,20 @@ def _summary_fields(job: Job, gate_passed: bool | None) -> dict[str, Any]:
         "created_at": timestamp(job.created_at),
         "started_at": timestamp(job.started_at),
         "finished_at": timestamp(job.finished_at),
+        "estimated_seconds": job.estimated_seconds,
+        "eta_seconds": _eta(job),
     }
+
+
+def _eta(job: Job) -> float | None:
+    if job.status is JobStatus.SUCCEEDED:
+        return 0.0
+    if job.status.terminal:
+        return None
+    # Elapsed by this process's clock against the database's started_at: the same clock on
+    # one host; across hosts, off by their skew (seconds), which an ETA can bear.
+    elapsed = None if job.status is JobStatus.QUEUED or job.started_at is None else max(0.0, time.time() - job.started_at)
+    return eta_seconds(job.estimated_seconds, job.progress if math.isfinite(job.progress) else 0.0, elapsed)
 
 
 T = TypeVar("T")

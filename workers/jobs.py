@@ -68,6 +68,7 @@ class Job:
     created_at: float
     started_at: float | None
     finished_at: float | None
+    estimated_seconds: float | None = None  # the cost model's estimate at submission
 
 
 @dataclass(frozen=True, slots=True)

@@ -75,6 +75,7 @@ def _job(row: Row[Any]) -> Job:
         created_at=m["created_at"],
         started_at=m["started_at"],
         finished_at=m["finished_at"],
+        estimated_seconds=m.get("estimated_seconds"),
     )
 
 
@@ -103,6 +104,7 @@ class JobStore:
         max_attempts: int = 3,
         idempotency_key: str | None = None,
         request_sha256: str | None = None,
+        estimated_seconds: float | None = None,
     ) -> tuple[Job, bool]:
         """Insert a queued job; with an idempotency key, return (the existing job, False) when
         this owner already used the key. The caller compares request_sha256 to tell a retry
@@ -131,6 +133,7 @@ class JobStore:
                             max_attempts=max_attempts,
                             cancel_requested=False,
                             created_at=epoch_now(),
+                            estimated_seconds=estimated_seconds,
                         )
                         .returning(*jobs.c)
                     ).one()

@@ -56,6 +56,8 @@ jobs = Table(
     Column("created_at", Float, nullable=False),
     Column("started_at", Float, nullable=True),
     Column("finished_at", Float, nullable=True),
+    # The cost model's estimate at submission (harvest_core.cost), CPU seconds: the job's ETA.
+    Column("estimated_seconds", Float, nullable=True),
     UniqueConstraint("owner", "idempotency_key"),
     Index(None, "status", "id"),  # claim: oldest queued first
     Index(None, "owner", "id"),  # list and get, always by owner

@@ -1,7 +1,7 @@
 """/v1/evaluations (SPEC §9): submit (202 + Location), poll, list, cancel.
 
 A submission is checked here as far as it can be without running it (references, sizes and
-the work limit, attack names and epsilons, attack settings, the gate, the policy against the
+the cost model's estimate, attack names and epsilons, attack settings, the gate, the policy against the
 scenario and the request) so that a bad request is a 422 naming its field now rather than a
 failed job later; then it becomes a queued row in the job store."""
 
@@ -14,10 +14,11 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Header, Query, Response
 from pydantic import BaseModel, ValidationError
 
+from harvest_core.bundle import PolicyBundle
+from harvest_core.cost import describe, estimate_request
 from harvest_core.evaluate import CheckedRequest, check_request, first_duplicate
 from harvest_core.gate import GateSpec
 from harvest_core.perturbations import get_attack
-from harvest_core.radius import expected_probes
 from harvest_core.scenario import PRESET_PREFIX, PRESETS, Scenario, scenario_sha256
 from service.config import Settings
 from service.deps import CurrentOwner, Services, ServicesDep
@@ -36,7 +37,9 @@ from service.routes.presets import unknown_preset
 from service.routes.scenarios import check_limits, find_scenario
 from service.schemas import EvaluationCreate, EvaluationPublic, EvaluationSummary, Page
 from service.verdicts import gate_passed
+from workers.blobs import BlobMissing
 from workers.jobs import Job, JobPayload, JobStatus
+from workers.reference_cache import reference_key
 
 router = APIRouter(prefix="/v1/evaluations", tags=["evaluations"], responses=problem_responses(401, 422), route_class=JSONRoute)
 
@@ -116,16 +119,26 @@ def _check_request(body: EvaluationCreate) -> CheckedRequest:
     return checked
 
 
-def _check_work(checked: CheckedRequest, body: EvaluationCreate, scenario: Scenario, s: Settings) -> None:
-    """HARVEST_MAX_WORK: a coarse bound on what one job may cost a worker."""
-    n = len(checked.conditions) + (expected_probes(checked.radius) if checked.radius is not None else 0)
-    work = n * body.episodes * scenario.max_steps
-    if work > s.max_work:
-        msg = (
-            f"{n} condition(s) x {body.episodes} episodes x {scenario.max_steps} steps = {work:.3g} episode-steps, "
-            f"over this server's limit of {s.max_work:.3g}; ask for fewer episodes, attacks or epsilons"
-        )
-        raise Problem(422, f"evaluation too large: {msg}", errors=[field_error(["body"], msg, "limit_exceeded")])
+def _estimate(checked: CheckedRequest, body: EvaluationCreate, scenario: Scenario, bundle: PolicyBundle, services: Services) -> float:
+    """The cost model's estimate (harvest_core.cost) of the request; over
+    HARVEST_MAX_ESTIMATED_SECONDS it is a 422 naming the estimate and what to reduce."""
+    limit = services.settings.max_estimated_seconds
+    gate_shift = checked.gate.max_certified_action_shift if checked.gate is not None else None
+    found, parts = estimate_request(scenario, checked, bundle, body.episodes, reference=body.reference,
+                                    reference_cached=body.reference and _reference_cached(services, scenario), gate_max_shift=gate_shift)
+    if found.seconds > limit:
+        msg, where = describe(found, limit, parts)
+        raise Problem(422, f"evaluation too large: {msg}", errors=[field_error(where, msg, "limit_exceeded")])
+    return found.seconds
+
+
+def _reference_cached(services: Services, scenario: Scenario) -> bool:
+    """Whether the reference plan is in the cache already (then it costs nothing)."""
+    try:
+        services.blobs.get(reference_key(scenario_sha256(scenario)))
+    except BlobMissing:
+        return False
+    return True
 
 
 def _request_sha256(body: EvaluationCreate) -> str:
@@ -155,7 +168,6 @@ def create_evaluation(
     checked = _check_request(body)
     scenario, scenario_ref = _resolve_scenario(services, owner, body.scenario)
     check_limits(scenario, services.settings, ["body", "scenario"])
-    _check_work(checked, body, scenario, services.settings)
     policy = find_policy(services, owner, body.policy)
     if policy is None:
         raise not_found("policy", body.policy)
@@ -166,6 +178,7 @@ def create_evaluation(
         # request asks of it (divergence "kl" needs the bundle's log_std).
         bundle.check_scenario(scenario)
         check_request(body.attacks, body.epsilons, body.attack_settings, body.gate, bundle=bundle, radius=radius)
+    estimated = _estimate(checked, body, scenario, bundle, services)
     payload = JobPayload(
         scenario=scenario.model_dump(mode="json"),
         scenario_ref=scenario_ref,
@@ -188,6 +201,7 @@ def create_evaluation(
         max_attempts=services.settings.max_attempts,
         idempotency_key=idempotency_key,
         request_sha256=digest,
+        estimated_seconds=estimated,
     )
     if not created and job.request_sha256 != digest:
         raise Problem(
