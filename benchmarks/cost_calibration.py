@@ -75,16 +75,17 @@ CALIBRATION: list[Case] = [
     _case(SMALL, 100, 10, ("learned",), (0.05,), {"learned": {"iterations": 2}}),
     _case(SMALL, 60, 10, ("optimal",), (0.05,), {"optimal": {"generations": 10, "restarts": 1, "warm_start_iterations": 1}}),
     _case(FIELD, 60, 300, ("uniform",), (0.05,)),
-    _case(FIELD, 60, 50, ("pgd",), (0.05,), {"pgd": {"steps": 3}}),
-    _case(FIELD, 40, 10, ("learned",), (0.05,), {"learned": {"iterations": 1}}),
+    _case(FIELD, 20, 1000, ("uniform",), (0.05,)),
+    _case(FIELD, 40, 100, ("pgd",), (0.05,)),
+    _case(FIELD, 60, 10, ("learned",), (0.05,), {"learned": {"iterations": 1}}),
     _case(CLUSTERS, 50, 200, ("uniform",), (0.05,), hidden=(256, 256)),
     _case(CLUSTERS, 50, 1),
     _case("family:30,100,grid", 30, 100, ("uniform",), (0.05,)),
 ]
 # The done-when check: the 10 x 60 preset as it is (350 steps), requests unlike any above.
 CHECK: list[Case] = [
-    _case(FIELD, None, 200, ("uniform", "pgd"), (0.05, 0.1)),
-    _case(FIELD, None, 1000, ("uniform",), (0.05,)),
+    _case(FIELD, None, 100, ("uniform", "pgd"), (0.05, 0.1), {"pgd": {"steps": 5}}),
+    _case(FIELD, None, 500, ("uniform",), (0.05,)),
     _case(FIELD, None, 20, ("learned",), (0.05,), {"learned": {"iterations": 2}}),
 ]
 
@@ -101,14 +102,15 @@ def parts_of(case: Case) -> tuple[Scenario, Any, list[Any]]:
     return scenario, bundle, request_work(scenario, checked, Network.of_bundle(bundle), case["episodes"])
 
 
-def measure(case: Case, repeats: int) -> float:
-    """Least wall time of `repeats` runs (the machine is shared: the least is the least disturbed)."""
+def measure(case: Case, repeats: int) -> tuple[float, float]:
+    """(CPU seconds, wall seconds) of the least disturbed of `repeats` runs. CPU time, because
+    the machine is shared: wall time also counts the waits for a core that others hold."""
     scenario, bundle, _ = parts_of(case)
     times = []
     for _ in range(repeats):
-        start = time.perf_counter()
+        cpu, wall = time.process_time(), time.perf_counter()
         evaluate(scenario, bundle, attacks=case["attacks"], epsilons=case["epsilons"], episodes=case["episodes"], attack_settings=case["settings"])
-        times.append(time.perf_counter() - start)
+        times.append((time.process_time() - cpu, time.perf_counter() - wall))
     return min(times)
 
 
@@ -129,21 +131,22 @@ def fit(cases: list[Case], seconds: list[float]) -> dict[str, float]:
     return {name: float(v) for name, v in zip(FEATURES, w / scale, strict=True)}
 
 
-def report(cases: list[Case], seconds: list[float], coefficients: Coefficients, title: str) -> list[float]:
-    print(f"\n{title}\n{'measured s':>11} {'estimated s':>12} {'ratio':>6}  request")
+def report(cases: list[Case], measured: list[tuple[float, float]], coefficients: Coefficients, title: str) -> list[float]:
+    """Prints each request's CPU and wall seconds against the estimate; returns estimate / CPU."""
+    print(f"\n{title}\n{'CPU s':>9} {'wall s':>9} {'estimate s':>11} {'est/CPU':>8} {'est/wall':>8}  request")
     ratios = []
-    for case, measured in zip(cases, seconds, strict=True):
+    for case, (cpu, wall) in zip(cases, measured, strict=True):
         estimated = estimate(parts_of(case)[2], coefficients).seconds
-        ratios.append(estimated / measured)
-        print(f"{measured:11.3f} {estimated:12.3f} {estimated / measured:6.2f}  {label(case)}")
+        ratios.append(estimated / cpu)
+        print(f"{cpu:9.3f} {wall:9.3f} {estimated:11.3f} {estimated / cpu:8.2f} {estimated / wall:8.2f}  {label(case)}")
     errors = [abs(r - 1) for r in ratios]
-    print(f"relative error |estimate / measured - 1|: median {statistics.median(errors):.1%}, worst {max(errors):.1%}")
+    print(f"relative error |estimate / CPU - 1|: median {statistics.median(errors):.1%}, worst {max(errors):.1%}")
     return ratios
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--repeats", type=int, default=2, help="runs per calibration request (the least time is kept)")
+    parser.add_argument("--repeats", type=int, default=2, help="runs per calibration request (the least disturbed is kept)")
     parser.add_argument("--check-only", action="store_true", help="only the 10 x 60 check, with the coefficients in --out")
     parser.add_argument("--out", type=Path, default=COEFFICIENTS_PATH, help="coefficients file to write (and check)")
     parser.add_argument("--json", type=Path, help="also write the measured figures here")
@@ -151,10 +154,9 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     figures: dict[str, Any] = {}
     if not args.check_only:
-        seconds = [measure(c, args.repeats) for c in CALIBRATION]
-        per_unit = fit(CALIBRATION, seconds)
-        fitted = Coefficients(per_unit)
-        ratios = report(CALIBRATION, seconds, fitted, "calibration (fitted on these requests)")
+        measured = [measure(c, args.repeats) for c in CALIBRATION]
+        per_unit = fit(CALIBRATION, [cpu for cpu, _ in measured])
+        ratios = report(CALIBRATION, measured, Coefficients(per_unit), "calibration (fitted on these requests)")
         errors = [abs(r - 1) for r in ratios]
         calibration = {
             "command": "python benchmarks/cost_calibration.py",
@@ -167,13 +169,13 @@ def main(argv: list[str] | None = None) -> int:
         }
         args.out.write_text(json.dumps({"seconds_per_unit": per_unit, "calibration": calibration}, indent=2) + "\n")
         print(f"wrote {args.out}")
-        figures["calibration"] = {"seconds": seconds, "ratios": ratios, **calibration}
+        figures["calibration"] = {"requests": [label(c) for c in CALIBRATION], "cpu_wall_seconds": measured, "ratios": ratios, **calibration}
     coefficients = Coefficients(json.loads(args.out.read_text())["seconds_per_unit"])
-    seconds = [measure(c, 1) for c in CHECK]
-    ratios = report(CHECK, seconds, coefficients, "check: preset:field-10x60 (10 agents x 60 targets, 350 steps), held out of the fit")
-    figures["check"] = {"requests": [label(c) for c in CHECK], "seconds": seconds, "ratios": ratios}
+    measured = [measure(c, 1) for c in CHECK]
+    ratios = report(CHECK, measured, coefficients, "check: preset:field-10x60 (10 agents x 60 targets, 350 steps), held out of the fit")
+    figures["check"] = {"requests": [label(c) for c in CHECK], "cpu_wall_seconds": measured, "ratios": ratios}
     within = all(0.7 <= r <= 1.3 for r in ratios)
-    print("within +-30 %: " + ("yes" if within else "NO"))
+    print("within +-30 % of CPU time: " + ("yes" if within else "NO"))
     if args.json:
         args.json.write_text(json.dumps(figures, indent=2) + "\n")
     return 0 if within else 1

@@ -36,6 +36,7 @@ from harvest_core.errors import HarvestError
 
 COEFFICIENTS_PATH = Path(__file__).with_name("cost_coefficients.json")
 CALIBRATE_COMMAND = "python benchmarks/cost_calibration.py"
+SPILL_PAIRS = 4096  # batches of up to this many agent-target pairs stay in cache
 
 
 @dataclass(frozen=True)
@@ -47,6 +48,9 @@ class Work:
     inner: float = 0.0  # iterations inside a step (attack gradient steps) and Adam steps
     obs: float = 0.0  # observation components touched, over every simulated row and step
     pair: float = 0.0  # agent-target pairs through the channel, over every row and step
+    # The same pairs weighted by log2 of the batch's size over 4096 pairs: past the caches a
+    # pair costs more (issue 15 measured 0.26 ms an episode at 4k episodes, 0.45 at 16k+).
+    spill: float = 0.0
     mac: float = 0.0  # multiply-adds of network passes (a backward pass counts as two)
     cert: float = 0.0  # multiply-adds of the certificate's back-substitution
 
@@ -103,10 +107,12 @@ def _cert_macs(widths: Sequence[int]) -> float:
 def _rollout(rows: float, steps: int, net: Network, forwards: float, extra_macs: float = 0.0) -> Work:
     """`rows` episodes for `steps` steps, `forwards` policy passes a row-step."""
     row_steps = rows * steps
+    pairs = net.n_agents * net.n_targets
     return Work(
         step=steps,
         obs=row_steps * net.obs_dim,
-        pair=row_steps * net.n_agents * net.n_targets,
+        pair=row_steps * pairs,
+        spill=row_steps * pairs * max(0.0, math.log2(rows * pairs / SPILL_PAIRS)),
         mac=row_steps * (forwards * macs(net.actor) + extra_macs),
     )
 
@@ -160,8 +166,10 @@ def condition_work(name: str, net: Network, steps: int, episodes: int, settings:
     elif name == "critic":
         # next_value (policy, critic, the exact step's channel) for clean and start, then per
         # iteration forward + backward (3) and the iterate's value (1).
+        # Each evaluation of next_value is a whole exact step (dozens of dispatches, and as many
+        # again backward): an inner iteration per pass, not per ascent step as for pgd.
         passes = 2 + 4 * k
-        work += Work(inner=steps * k, obs=rows * steps * net.obs_dim * k,
+        work += Work(inner=steps * passes, obs=rows * steps * net.obs_dim * k,
                      pair=rows * steps * net.n_agents * net.n_targets * passes,
                      mac=rows * steps * (macs(net.actor) + macs(net.critic)) * passes)
     return work

@@ -25,11 +25,12 @@ arguments give the same scenario, bit for bit.
 from __future__ import annotations
 
 import math
-from typing import Any, Literal
-
-import numpy as np
+from typing import TYPE_CHECKING, Any, Literal
 
 from harvest_core.errors import ScenarioError
+
+if TYPE_CHECKING:  # numpy is imported when a scenario is made, not by `harvest --help`
+    import numpy as np
 
 Layout = Literal["uniform", "clustered", "grid", "corridor"]
 LAYOUTS: tuple[Layout, ...] = ("uniform", "clustered", "grid", "corridor")
@@ -55,6 +56,8 @@ def _field(layout: Layout, targets: int) -> tuple[float, float]:
 
 
 def _positions(layout: Layout, n: int, width: float, height: float, rng: np.random.Generator) -> np.ndarray:
+    import numpy as np
+
     # A margin of 5 % keeps targets off the boundary the agents start and end on.
     lo = np.array([0.05 * width, 0.05 * height])
     hi = np.array([0.95 * width, 0.95 * height])
@@ -84,6 +87,8 @@ def _positions(layout: Layout, n: int, width: float, height: float, rng: np.rand
 
 def _edge(n: int, height: float, rng: np.random.Generator, shuffle: bool) -> np.ndarray:
     """n ordinates spread evenly over an edge of length `height` (in a random order)."""
+    import numpy as np
+
     ys = (np.arange(n) + 0.5) / n * height
     return rng.permutation(ys) if shuffle else ys
 
@@ -101,6 +106,8 @@ def check_family_arguments(agents: Any, targets: Any, layout: Any, seed: Any) ->
 
 def family_scenario(agents: int, targets: int, layout: Layout = "uniform", seed: int = 0, name: str | None = None) -> dict[str, Any]:
     """A SPEC §1 scenario (as a dict) of `agents` drones and `targets` sensors."""
+    import numpy as np
+
     check_family_arguments(agents, targets, layout, seed)
     rng = np.random.default_rng(seed)
     width, height = _field(layout, targets)

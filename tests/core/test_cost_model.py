@@ -119,3 +119,19 @@ def test_a_bundle_gives_its_sizes_critic_included() -> None:
 )
 def test_eta_from_progress_else_from_the_estimate(estimated, progress, elapsed, eta) -> None:
     assert eta_seconds(estimated, progress, elapsed) == eta
+
+
+def test_cli_estimate_prints_the_estimate_without_running(capsys, tmp_path) -> None:
+    from harvest_cli.main import main
+
+    policy = tmp_path / "p.safetensors"
+    policy.write_bytes(init_network(SMALL, seed=0).to_bundle()[1])
+    argv = ["evaluate", "--scenario", "preset:paper-4-targets", "--policy", str(policy), "--attack", "uniform", "--epsilon", "0.05", "--episodes", "300", "--estimate"]
+    assert main(argv) == 0
+    out, err = capsys.readouterr()
+    printed = json.loads(out)
+    expected, _ = estimate_request(SMALL, check_request(["uniform"], [0.05]), init_network(SMALL, seed=0).to_bundle()[0], 300)
+    assert printed["estimated_seconds"] == pytest.approx(expected.seconds) and set(printed["parts"]) == set(expected.parts)
+    assert "conditions" not in err  # no report, no progress: nothing ran
+    assert main([*argv[:-3], "--episodes", "0", "--estimate"]) == 2
+    assert "episodes must be" in capsys.readouterr().err

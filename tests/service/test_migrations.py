@@ -74,3 +74,22 @@ def test_reports_from_before_spec_v2_are_marked_arrival_and_their_verdict_copied
     assert rows["j2"].result == new and rows["j2"].gate_passed is None
     assert rows["j3"].result is None
     db.dispose()
+
+
+def test_jobs_from_before_the_cost_model_keep_no_estimate(empty_url: str) -> None:
+    import sqlalchemy as sa
+
+    command.upgrade(alembic_config(empty_url), "0003")
+    db = Database(empty_url)
+    jobs = sa.table("jobs", *(sa.column(c) for c in ("id", "owner", "status", "policy_id", "progress", "attempts",
+                                                      "max_attempts", "cancel_requested", "created_at")), sa.column("payload", sa.JSON))
+    with db.engine.begin() as conn:
+        conn.execute(sa.insert(jobs), [{"id": "j1", "owner": "o", "status": "queued", "payload": {}, "policy_id": "p", "progress": 0.0,
+                                        "attempts": 0, "max_attempts": 3, "cancel_requested": False, "created_at": 0.0}])
+    upgrade(empty_url)
+    with db.engine.connect() as conn:
+        assert conn.execute(sa.text("SELECT estimated_seconds FROM jobs WHERE id = 'j1'")).scalar_one() is None
+    command.downgrade(alembic_config(empty_url), "0003")
+    with db.engine.connect() as conn:
+        assert "estimated_seconds" not in {c["name"] for c in sa.inspect(conn).get_columns("jobs")}
+    db.dispose()
