@@ -177,7 +177,13 @@ def spec_preset(name: str) -> dict:
 
 
 def test_presets_are_exactly_the_spec() -> None:
-    assert set(PRESETS) == set(SPEC_PRESETS)
+    # The SPEC's two, exactly; beyond them only the scenario families' larger presets (issue
+    # 15), each what its family gives for its arguments.
+    from harvest_core.scenario_families import FAMILY_PRESETS, family_scenario
+
+    assert set(PRESETS) == set(SPEC_PRESETS) | set(FAMILY_PRESETS) and not set(SPEC_PRESETS) & set(FAMILY_PRESETS)
+    for name, args in FAMILY_PRESETS.items():
+        assert PRESETS[name].model_dump(mode="json") == parse_scenario(family_scenario(*args, name=name)).model_dump(mode="json")
     for name in SPEC_PRESETS:
         assert PRESETS[name].model_dump(mode="json") == spec_preset(name)
         assert load_scenario(f"preset:{name}") == PRESETS[name]
