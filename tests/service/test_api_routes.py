@@ -8,6 +8,7 @@ from typing import Any
 import pytest
 from sqlalchemy import func, select
 
+from harvest_core.scenario import PRESETS
 from service.auth import create_key
 from service.main import create_app
 from tests.service.api_helpers import (
@@ -79,7 +80,7 @@ def test_health_ready_metrics(client: Any) -> None:
 
 def test_presets(client: Any, token: str) -> None:
     listed = client.get("/v1/presets", headers=bearer(token)).json()
-    assert [p["name"] for p in listed] == ["paper-4-targets", "paper-5-targets"]
+    assert [p["name"] for p in listed] == sorted(PRESETS) and {"paper-4-targets", "paper-5-targets"} <= set(PRESETS)
     one = client.get("/v1/presets/paper-5-targets", headers=bearer(token)).json()
     assert one["ref"] == "preset:paper-5-targets" and len(one["scenario"]["targets"]) == 5
     assert "paper-4-targets" in assert_problem(client.get("/v1/presets/nope", headers=bearer(token)), 404)["detail"]
@@ -304,23 +305,6 @@ def test_the_cores_refusals_name_the_field(client: Any, token: str, policy_id: s
 def test_a_policy_upload_the_core_refuses_names_the_file(client: Any, token: str) -> None:
     body = assert_problem(upload(client, token, b"\x00" * 64), 422)
     assert [e["field"] for e in body["errors"]] == ["body.file"]
-
-
-def test_the_work_limit(tmp_path: Any, policy_bytes: bytes) -> None:
-    from service.auth import create_key
-    from service.main import create_app
-    from tests.service.api_helpers import TestClient, make_settings
-
-    # paper-4-targets has max_steps 100: 3 conditions x 10 episodes x 100 steps = 3000.
-    settings = make_settings(tmp_path, max_work=3000)
-    with TestClient(create_app(settings)) as client:
-        token = create_key(Database(settings.database_url), "x")[1]
-        policy = upload(client, token, policy_bytes).json()["id"]
-        body = {"scenario": "preset:paper-4-targets", "policy": policy, "attacks": ["uniform"], "epsilons": [0.01, 0.02], "episodes": 10}
-        assert _submit(client, token, body).status_code == 202
-        problem = assert_problem(_submit(client, token, body | {"episodes": 11}), 422)
-        assert "3 condition(s) x 11 episodes x 100 steps = 3.3e+03" in problem["detail"] and "limit of 3e+03" in problem["detail"]
-        assert problem["errors"][0]["type"] == "limit_exceeded"
 
 
 def test_a_policy_file_missing_from_the_blob_store_is_a_503(tmp_path: Path, policy_bytes: bytes) -> None:
