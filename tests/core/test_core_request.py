@@ -121,4 +121,4 @@ def test_the_preset_lookup() -> None:
     assert find_preset("sc_0662a5efb83b45840d258a74") is None and find_preset("scenario.json") is None
     with pytest.raises(UnknownPreset) as info:
         find_preset("preset:" + "x" * 100)
-    assert str(info.value) == f"unknown preset '{'x' * 61}...'; known: paper-4-targets, paper-5-targets"
+    assert str(info.value) == f"unknown preset '{'x' * 61}...'; known: {', '.join(sorted(PRESETS))}"

@@ -6,7 +6,6 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from api_helpers import TestClient, assert_problem, bearer, make_settings, upload
 
 from harvest_core.bundle import read_bundle
 from harvest_core.cost import estimate_request
@@ -14,6 +13,7 @@ from harvest_core.evaluate import check_request
 from harvest_core.scenario import PRESETS
 from service.auth import create_key
 from service.main import create_app
+from tests.service.api_helpers import TestClient, assert_problem, bearer, make_settings, upload
 from workers.db import Database
 from workers.jobs import JobStatus
 

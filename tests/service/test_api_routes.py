@@ -212,7 +212,7 @@ def test_evaluation_references_are_per_owner(client: Any, token: str, other_toke
     scenario_id = client.post("/v1/scenarios", json=scenario_json(), headers=bearer(token)).json()["id"]
     assert_problem(_submit(client, other_token, {"scenario": scenario_id, "policy": policy_id}), 404)
     unknown = assert_problem(_submit(client, token, {"scenario": "preset:nope", "policy": policy_id}), 404)
-    assert unknown["detail"] == "unknown preset 'nope'; known: paper-4-targets, paper-5-targets"
+    assert unknown["detail"] == "unknown preset 'nope'; known: " + ", ".join(sorted(PRESETS))
     assert [e["field"] for e in unknown["errors"]] == ["body.scenario"]
     assert assert_problem(client.get("/v1/presets/nope", headers=bearer(token)), 404)["detail"] == unknown["detail"]
     assert_problem(_submit(client, token, {"scenario": "sc_0", "policy": policy_id}), 404)
