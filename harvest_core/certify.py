@@ -88,59 +88,77 @@ def interval_bounds(layers: list[tuple[Tensor, Tensor]], activation: str, lo: Te
 
 
 def relaxation(activation: str, lower: Tensor, upper: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Slope k and offsets b_L <= b_U with k t + b_L <= act(t) <= k t + b_U on [lower, upper]."""
+    """Slope k and offsets b_L <= b_U with k t + b_L <= act(t) <= k t + b_U on [lower, upper].
+
+    Sound for *any* slope k, as long as b_L, b_U are the min and max of act(t) - k t over the
+    interval: those are attained at the end points or where act'(t) = k, and every such point
+    is a candidate below. So k only decides how tight the lines are: the chord's slope, with
+    the width floored at 1e-12 so that a (near-)flat interval gives a finite k (there the
+    lines are a pair of constants act(l), act(u) up to 1e-12 of slope times the width).
+    """
     f_l, f_u = _act(activation, lower), _act(activation, upper)
-    width = upper - lower
-    flat = width <= 1e-12
-    k = torch.where(flat, torch.zeros_like(width), (f_u - f_l) / torch.where(flat, torch.ones_like(width), width))
-    candidates = [lower, upper]
+    k = (f_u - f_l) / (upper - lower).clamp_min(1e-12)
     if activation == "tanh":
-        # act'(t) = 1 - tanh(t)^2 = k at t = +-atanh(sqrt(1 - k)); k is in (0, 1].
+        # act'(t) = 1 - tanh(t)^2 = k at t = +-atanh(sqrt(1 - k)) for k in (0, 1] (none for
+        # k <= 0; the clamp then gives a harmless far-out point).
         root = torch.atanh(torch.sqrt((1 - k).clamp(0.0, 1.0 - 1e-16)))
-        candidates += [root, -root]
+        t = torch.stack([lower, upper, root, -root])
     else:
-        candidates.append(torch.zeros_like(lower))
-    # Candidates outside [lower, upper] are moved onto it (to `lower`, already a candidate).
-    gaps = [_act(activation, torch.where((t >= lower) & (t <= upper), t, lower)) - k * torch.where((t >= lower) & (t <= upper), t, lower) for t in candidates]
-    stacked = torch.stack(gaps)
-    b_low, b_up = stacked.amin(0), stacked.amax(0)
-    # Flat intervals: constant bounds act(l) <= act(t) <= act(u) (monotone activation).
-    b_low = torch.where(flat, f_l, b_low)
-    b_up = torch.where(flat, f_u, b_up)
+        t = torch.stack([lower, upper, torch.zeros_like(lower)])  # relu's kink
+    # A critical point outside the interval is clamped onto it: still a point of [l, u], so
+    # its value lies between the true min and max and changes neither. One stacked pass:
+    # this runs on a few hundred numbers, where the cost is per operation, not per number.
+    t = torch.clamp(t, min=lower, max=upper)
+    gaps = _act(activation, t) - k * t
+    b_low, b_up = gaps.amin(0), gaps.amax(0)
     slack = 1e-12 * (1 + b_up.abs() + b_low.abs())
     return k, b_low - slack, b_up + slack
 
 
-def _backward(layers: list[tuple[Tensor, Tensor]], relax: list[tuple[Tensor, Tensor, Tensor]], m: int, lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor]:
-    """Linear (CROWN) bounds of layer m's pre-activation y_{m+1} = W_m h_m + b_m over the input box,
-    relax[k] enclosing the activation of y_{k+1} for k < m.  -> lower, upper (S, n)"""
-    w, b = layers[m]
-    # Upper bounds of +y and of -y (= -lower) in one pass: stack the rows of W and -W.
-    lam = torch.cat([w, -w]).expand(lo.shape[0], -1, -1)  # (S, 2 out, n_m)
-    const = torch.cat([b, -b]).expand(lo.shape[0], -1).clone()
+def _backward(layers: list[tuple[Tensor, Tensor]], relax: list[tuple[Tensor, Tensor, Tensor]], m: int, centre: Tensor, radius: Tensor) -> tuple[Tensor, Tensor]:
+    """Linear (CROWN) bounds of layer m's pre-activation y_{m+1} = W_m h_m + b_m over the input
+    box (centre, radius), relax[k] = (slope, mid, half) enclosing the activation of y_{k+1} for
+    k < m as slope t + mid +- half.  -> lower, upper (S, n)
+
+    Both relaxation lines share the slope, so the upper bound of y and the upper bound of -y
+    (minus the lower bound of y) carry the same coefficients Lambda back to the input and
+    differ only in the sign of the offset and radius terms: one pass gives both,
+        y in Lambda.c + const_c +- (|Lambda|.r + const_r),
+    const_c collecting Lambda.(mid, b) and const_r collecting |Lambda|.half layer by layer.
+    """
+    lam, const_c = layers[m]  # W_m is the same for every state until the first slope
+    const_r: Tensor | float = 0.0
     for k in range(m - 1, -1, -1):
-        slope, b_low, b_up = relax[k]
-        pos, neg = lam.clamp(min=0), lam.clamp(max=0)
-        const = const + (pos @ b_up[..., None]).squeeze(-1) + (neg @ b_low[..., None]).squeeze(-1)
-        lam = lam * slope[:, None, :]  # both lines share the slope
+        slope, mid, half = relax[k]
         wk, bk = layers[k]
-        const = const + lam @ bk
-        lam = lam @ wk
-    centre, radius = (hi + lo) / 2, (hi - lo) / 2
-    bound = const + (lam @ centre[..., None]).squeeze(-1) + (lam.abs() @ radius[..., None]).squeeze(-1)
-    upper, neg_lower = bound.split(w.shape[0], dim=1)
-    return -neg_lower, upper
+        if lam.dim() == 2:
+            # Lambda diag(slope) W_k as Lambda (diag(slope) W_k): the state-dependent factor
+            # is the small (S, n_k+1, n_k) one, not (S, n, n_k+1).
+            const_c = const_c + (mid + slope * bk) @ lam.T
+            const_r = const_r + half @ lam.abs().T
+            lam = lam @ (slope[..., None] * wk)
+        else:
+            const_c = const_c + (lam @ (mid + slope * bk)[..., None]).squeeze(-1)
+            const_r = const_r + (lam.abs() @ half[..., None]).squeeze(-1)
+            lam = (lam * slope[:, None, :]) @ wk
+    if lam.dim() == 2:  # m == 0: the affine layer itself, exact
+        lam = lam.expand(centre.shape[0], -1, -1)
+    mid_out = const_c + (lam @ centre[..., None]).squeeze(-1)
+    rad_out = const_r + (lam.abs() @ radius[..., None]).squeeze(-1)
+    return mid_out - rad_out, mid_out + rad_out
 
 
 def linear_bounds(layers: list[tuple[Tensor, Tensor]], activation: str, lo: Tensor, hi: Tensor, ibp: list[tuple[Tensor, Tensor]]) -> tuple[Tensor, Tensor]:
     """CROWN-style bounds of the output, layer by layer (each intersected with IBP's)."""
+    centre, radius = (hi + lo) / 2, (hi - lo) / 2
     relax: list[tuple[Tensor, Tensor, Tensor]] = []
     for m in range(len(layers)):
-        lower, upper = _backward(layers, relax, m, lo, hi) if m > 0 else ibp[0]
+        lower, upper = _backward(layers, relax, m, centre, radius) if m > 0 else ibp[0]
         lower, upper = torch.maximum(lower, ibp[m][0]), torch.minimum(upper, ibp[m][1])
         if m == len(layers) - 1:
             return lower, upper
-        relax.append(relaxation(activation, lower, upper))
+        slope, b_low, b_up = relaxation(activation, lower, upper)
+        relax.append((slope, (b_up + b_low) / 2, (b_up - b_low) / 2))
     raise AssertionError("unreachable")
 
 
@@ -176,14 +194,15 @@ def certify_action_shift(network: PolicyNetwork, states: Tensor, epsilon: float,
         clean = network.mean_output(states.to(network.obs_shift.dtype)).double()
         head = network.manifest.action_head
 
-        def gap(bounds: tuple[Tensor, Tensor]) -> Tensor:
-            low, up = bounds
-            slack = ROUNDING_SLACK * (1 + torch.maximum(low.abs(), up.abs()))
-            # The clean output is itself rounded: the box must hold it and the perturbed ones.
-            low, up = torch.minimum(low - slack, clean), torch.maximum(up + slack, clean)
-            return max_displacement_gap(low, up, clean, head, rho_max)
-
-        return ShiftCertificate(gap(ibp[-1]), gap(crown))
+        # IBP's and CROWN's boxes in one pass through the heads (rows 0..S-1 and S..2S-1).
+        low = torch.cat([ibp[-1][0], crown[0]])
+        up = torch.cat([ibp[-1][1], crown[1]])
+        both = torch.cat([clean, clean])
+        slack = ROUNDING_SLACK * (1 + torch.maximum(low.abs(), up.abs()))
+        # The clean output is itself rounded: the box must hold it and the perturbed ones.
+        low, up = torch.minimum(low - slack, both), torch.maximum(up + slack, both)
+        gap_ibp, gap_crown = max_displacement_gap(low, up, both, head, rho_max).split(x.shape[0])
+        return ShiftCertificate(gap_ibp, gap_crown)
 
 
 __all__ = ["ShiftCertificate", "affine_layers", "certify_action_shift", "interval_bounds", "linear_bounds", "max_displacement_gap", "relaxation"]

@@ -90,6 +90,46 @@ def test_relaxation_encloses_the_activation(activation):
     assert bool((k * t + lo <= f + 1e-12).all()) and bool((f <= k * t + hi + 1e-12).all())
 
 
+@pytest.mark.parametrize("activation", ["tanh", "relu"])
+def test_relaxation_encloses_the_activation_on_flat_and_saturated_intervals(activation):
+    # The slope's width is floored (no special case for flat intervals) and critical points
+    # are clamped onto the interval: both must stay sound where the interval is a point,
+    # narrower than the floor, or deep in tanh's saturation.
+    g = torch.Generator().manual_seed(1)
+    centre = torch.cat([torch.randn(300, generator=g, dtype=torch.float64) * 3, torch.tensor([-40.0, -20.0, 0.0, 20.0, 40.0], dtype=torch.float64)])
+    for width in (0.0, 1e-16, 1e-13, 1e-12, 1e-11, 1e-6, 60.0):
+        a, b = centre - width / 2, centre + width / 2
+        k, lo, hi = relaxation(activation, a, b)
+        assert bool(torch.isfinite(k).all() & torch.isfinite(lo).all() & torch.isfinite(hi).all())
+        t = torch.cat([a[None], b[None], a + (b - a) * torch.rand((200, a.numel()), generator=g, dtype=torch.float64)])
+        f = torch.tanh(t) if activation == "tanh" else torch.relu(t)
+        assert bool((k * t + lo <= f + 1e-12).all()) and bool((f <= k * t + hi + 1e-12).all()), width
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**16), depth=st.integers(1, 3), activation=st.sampled_from(["tanh", "relu"]), eps=st.sampled_from([0.01, 0.1, 0.5]))
+def test_linear_bounds_hold_for_one_to_three_hidden_layers(seed, depth, activation, eps):
+    # The back-substitution takes the first step (state-independent W) and the later ones
+    # (per-state Lambda) on different code paths; depth 1..3 runs none, one and two later steps.
+    scenario = _scenario()
+    net = init_network(scenario, hidden=(12,) * depth, activation=activation, seed=seed)
+    with torch.no_grad():
+        for layer in net.actor:
+            layer.weight.mul_(2.0)
+        net.actor[-1].weight.mul_(50)
+    g = torch.Generator().manual_seed(seed)
+    states = torch.rand((5, net.manifest.obs_dim), generator=g, dtype=torch.float64) * 8
+    x_hat = _samples(states, eps, 200, g)
+    layers = affine_layers(net)
+    ibp = interval_bounds(layers, activation, states - eps, states + eps)
+    low, up = linear_bounds(layers, activation, states - eps, states + eps, ibp)
+    out = net.mean_output(x_hat)
+    tol = 1e-9 * (1 + out.abs())
+    assert bool((out >= low - tol).all()) and bool((out <= up + tol).all())
+    # Tighter than IBP somewhere (else the linear bounds would be pointless).
+    assert float((up - low).sum()) < float((ibp[-1][1] - ibp[-1][0]).sum())
+
+
 def _nominal_states(scenario, net):
     env, seen = BatchedEnv(scenario, 1), []
     head = net.manifest.action_head
