@@ -37,7 +37,7 @@ from the context's generator.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Annotated, Literal
 
 import torch
@@ -45,7 +45,9 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor
 
 from harvest_core.env import BatchedEnv
+from harvest_core.perturbations import critic, pgd
 from harvest_core.perturbations.base import Attack, AttackContext
+from harvest_core.perturbations.distill import features, fit_directions, most_damaging_episode
 from harvest_core.perturbations.divergence import make_divergence
 from harvest_core.perturbations.learned import Adversary, LearnedSettings, train_adversary
 from harvest_core.policy import PolicyNetwork, polar_action
@@ -71,6 +73,9 @@ class OptimalSettings(BaseModel):
     warm_start: bool = Field(True, description="start from a divergence-trained adversary (the `learned` objective)")
     warm_start_iterations: int = Field(5, ge=1, le=200, description="rounds of each divergence warm start (the `learned` default)")
     restarts: int = Field(3, ge=1, le=32, description="divergence warm starts trained; the most damaging one is kept")
+    distill_from: list[Literal["pgd", "critic"]] = Field(default_factory=lambda: ["pgd", "critic"], max_length=2, description="per-observation attacks (default settings) whose most damaging training episode is fitted by g_phi as a further warm start; critic only where the bundle has one")
+    distill_episodes: int = Field(16, ge=1, le=256, description="training episodes rolled out under each attack in distill_from")
+    distill_steps: int = Field(1000, ge=1, le=20_000, description="Adam steps fitting g_phi to that episode's perturbations")
 
 
 class _Population:
@@ -88,10 +93,7 @@ class _Population:
         self.flat = flat  # (P, out * in + out): output weight then bias
 
     def direction(self, obs: Tensor, owner: Tensor) -> Tensor:
-        adv = self.adversary
-        h = (obs.to(adv.obs_shift.dtype) - adv.obs_shift) / adv.obs_scale
-        for layer in adv.layers[:-1]:
-            h = adv.activation(layer(h))
+        h = features(self.adversary, obs)
         params = self.flat[owner]
         n_w = self.out_shape.numel()
         w = params[:, :n_w].view(-1, *self.out_shape)
@@ -146,7 +148,9 @@ class SearchLog:
     ect_best: float = 0.0
     generations: int = 0
     improvements: int = 0
-    ect_warm_worst: float = 0.0  # the least damaging of the warm starts (the kept one is ect_start)
+    # ECT of the best warm start of each kind, and of the least damaging one (the kept one is
+    # ect_start): which source the search started from, and how much the choice mattered.
+    warm: dict[str, float] = field(default_factory=dict)
 
 
 def evolve(adversary: Adversary, network: PolicyNetwork, env_one: BatchedEnv, settings: OptimalSettings, generator: torch.Generator, progress: ProgressFn) -> SearchLog:
@@ -205,7 +209,8 @@ class OptimalAdversary:
         # ect_start (the warm start) vs ect_best (what the search reached) shows what the
         # ES added over the divergence objective, on the evaluated episode itself.
         return {
-            "train_ect_warm_worst": self.log.ect_warm_worst,
+            "train_ect_warm_worst": 0.0,
+            **self.log.warm,
             "train_ect_start": self.log.ect_start,
             "train_ect_best": self.log.ect_best,
             "train_generations": float(self.log.generations),
@@ -213,28 +218,55 @@ class OptimalAdversary:
         }
 
 
-def _warm_start(first: Adversary, context: AttackContext, settings: OptimalSettings, progress: ProgressFn) -> tuple[Adversary, float]:
-    """Train `restarts` divergence adversaries (the `learned` objective, from independent
-    initialisations) and keep the one whose exact attacked ECT is the largest: the divergence
-    landscape has many optima, and which of them hurts the mission most is only known by
-    flying it."""
+def _warm_start(first: Adversary, context: AttackContext, settings: OptimalSettings, progress: ProgressFn) -> tuple[Adversary, dict[str, float]]:
+    """The ES's starting point: the most damaging, by exact attacked ECT, of
+    - `restarts` divergence adversaries (the `learned` objective from independent
+      initialisations: the divergence landscape has many optima, and which of them hurts the
+      mission most is only known by flying it), and
+    - one adversary fitted to each `distill_from` attack's most damaging training episode
+      (distill.py): per-observation attacks sometimes find delays that no divergence optimum
+      does (critic on paper-5-targets at 0.05, pgd on paper-4-targets at 0.025).
+    Every candidate is flown on one episode of its own (the attacker's rollouts, not the
+    evaluator's). -> the kept adversary, and the ECT of each kind of candidate (the best of
+    the divergence restarts, and of each fitted one) and of the least damaging one."""
     network = context.network
     warm = LearnedSettings(hidden=list(settings.hidden), activation=settings.activation, iterations=settings.warm_start_iterations)  # type: ignore[arg-type]
     divergence = make_divergence(network, "displacement", context.rho_max)
+    sources = [name for name in settings.distill_from if name != "critic" or network.critic is not None]
+    units = settings.restarts + 2 * len(sources)
     env = BatchedEnv(context.env.scenario, warm.rollout_episodes, device=context.env.device)
-    trained: list[Adversary] = []
+
+    def fresh() -> Adversary:
+        return Adversary(network.manifest.obs_dim, settings.hidden, settings.activation, context.epsilon, network.obs_shift, network.obs_scale, context.generator, dtype=network.obs_shift.dtype)
+
+    def fly(adversary: Adversary) -> float:
+        # Warm starts differ in every layer, so each is flown alone (a population shares the
+        # hidden layers).
+        one = BatchedEnv(context.env.scenario, 1, device=context.env.device)
+        return float(attacked_ect(network, one, _Population(adversary, flat_parameters(adversary)[None]), context.epsilon)[0][0])
+
+    candidates: list[tuple[str, Adversary, float]] = []
     for r in range(settings.restarts):
-        adversary = first if r == 0 else Adversary(network.manifest.obs_dim, settings.hidden, settings.activation, context.epsilon, network.obs_shift, network.obs_scale, context.generator, dtype=network.obs_shift.dtype)
+        adversary = first if r == 0 else fresh()
         adversary.requires_grad_(True)
-        train_adversary(adversary, network, env, divergence, warm, context.generator, lambda f, r=r: progress((r + f) / settings.restarts))
+        train_adversary(adversary, network, env, divergence, warm, context.generator, lambda f, r=r: progress((r + f) / units))
         adversary.requires_grad_(False)
-        trained.append(adversary)
-    flats = torch.stack([flat_parameters(a) for a in trained])
-    # Warm starts differ in every layer, so each is flown alone (a population shares the
-    # hidden layers).
-    ect = [float(attacked_ect(network, BatchedEnv(context.env.scenario, 1, device=context.env.device), _Population(a, flats[i][None]), context.epsilon)[0][0]) for i, a in enumerate(trained)]
-    return trained[max(range(len(ect)), key=ect.__getitem__)], min(ect)
-    return trained[int(ect.argmax())]
+        candidates.append(("divergence", adversary, fly(adversary)))
+    attacks = {"pgd": pgd.ATTACK, "critic": critic.ATTACK}
+    for i, name in enumerate(sources):
+        done = settings.restarts + 2 * i
+        obs, directions, _ = most_damaging_episode(attacks[name], context, settings.distill_episodes, lambda f, d=done: progress((d + f) / units))
+        adversary = fresh()
+        adversary.requires_grad_(True)
+        fit_directions(adversary, obs, directions, settings.distill_steps, lambda f, d=done: progress((d + 1 + f) / units))
+        adversary.requires_grad_(False)
+        candidates.append((name, adversary, fly(adversary)))
+    # The first of equally damaging candidates (max keeps the first), so the order above
+    # decides ties: a divergence adversary, then the fitted ones.
+    kept = max(candidates, key=lambda c: c[2])
+    ects = {f"train_ect_warm_{label}": max(e for lab, _, e in candidates if lab == label) for label in dict.fromkeys(c[0] for c in candidates)}
+    ects["train_ect_warm_worst"] = min(c[2] for c in candidates)
+    return kept[1], ects
 
 
 def build(context: AttackContext, settings: BaseModel) -> OptimalAdversary:
@@ -246,12 +278,12 @@ def build(context: AttackContext, settings: BaseModel) -> OptimalAdversary:
     if context.epsilon == 0.0:
         context.progress(1.0)
         return OptimalAdversary(adversary, SearchLog())
-    warm_share = 0.3 if settings.warm_start else 0.0
-    warm_worst = None
+    warm_share = 0.4 if settings.warm_start else 0.0
+    warm: dict[str, float] = {}
     if settings.warm_start:
-        adversary, warm_worst = _warm_start(adversary, context, settings, lambda f: context.progress(warm_share * f))
+        adversary, warm = _warm_start(adversary, context, settings, lambda f: context.progress(warm_share * f))
     log = evolve(adversary, network, context.env, settings, context.generator, lambda f: context.progress(warm_share + (1 - warm_share) * f))
-    log.ect_warm_worst = log.ect_start if warm_worst is None else warm_worst
+    log.warm = warm or {"train_ect_warm_worst": log.ect_start}
     context.progress(1.0)
     return OptimalAdversary(adversary, log)
 
