@@ -45,7 +45,7 @@ def _settings_for(name: str, divergence: str) -> dict:
     if name == "pgd":
         return {"steps": 3, "divergence": divergence}
     if name == "optimal":
-        return {"hidden": [8], "warm_start_iterations": 1, "restarts": 1, "generations": 2, "population": 4}
+        return {"hidden": [8], "warm_start_iterations": 1, "restarts": 1, "generations": 2, "population": 4, "distill_episodes": 2, "distill_steps": 3}
     if name == "critic":
         return {"steps": 3}
     return {}

@@ -24,7 +24,7 @@ from harvest_core.scenario import load_scenario
 EPS = 0.05
 # Small enough for a test; warm start = exactly the `learned` adversary with FAST_WARM.
 FAST_WARM = {"hidden": [16], "iterations": 2}
-FAST_OPTIMAL = {"hidden": [16], "warm_start_iterations": 2, "restarts": 1, "generations": 15, "population": 12}
+FAST_OPTIMAL = {"hidden": [16], "warm_start_iterations": 2, "restarts": 1, "generations": 15, "population": 12, "distill_episodes": 4, "distill_steps": 300}
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -59,7 +59,8 @@ def test_optimal_hurts_more_than_the_learned_adversary_it_starts_from(small_case
     # Same generator seed and the same warm-start settings: optimal's start IS this learned
     # adversary (bit for bit), so any damage above it is the ES on the exact ECT.
     learned = _build("learned", scenario, net, {**LearnedSettings().model_dump(), **FAST_WARM, "iterations": 2})
-    optimal = _build("optimal", scenario, net, FAST_OPTIMAL)
+    # No fitted warm starts: the divergence one is then the only start.
+    optimal = _build("optimal", scenario, net, {**FAST_OPTIMAL, "distill_from": []})
     ect_learned, ect_optimal = _fly(scenario, net, learned), _fly(scenario, net, optimal)
     d = optimal.diagnostics()
     assert d["train_ect_start"] == pytest.approx(ect_learned, abs=1e-9)
@@ -97,7 +98,8 @@ def test_optimal_reports_progress_and_stops_on_cancel(small_case):
     context = AttackContext(net, BatchedEnv(scenario, 2), EPS, torch.Generator().manual_seed(0), seen.append)
     ATTACKS["optimal"].build(context, OptimalSettings(**FAST_OPTIMAL))
     assert seen == sorted(seen) and 0 < seen[0] < 1 and seen[-1] == 1.0
-    assert any(0.3 < f < 1 for f in seen)  # the search itself reports, not only the warm start
+    assert any(0.4 < f < 1 for f in seen)  # the search itself reports, not only the warm start
+    assert sum(0 < f < 0.4 for f in seen) > 50  # and so does the warm start's distillation (300 steps)
 
     def cancel_in_search(fraction: float) -> None:
         if fraction > 0.5:
@@ -130,3 +132,35 @@ def test_optimal_defaults_beat_learned_and_pgd_on_the_shipped_paper4_policy():
     report = evaluate(scenario, bundle, attacks=["learned", "pgd", "optimal"], epsilons=[EPS], episodes=20)
     ect = {c["attack"]: c["ect"]["mean"] for c in report["conditions"]}
     assert ect["optimal"] > max(ect["learned"], ect["pgd"]) + 0.5, ect
+
+
+def test_a_fitted_warm_start_replays_the_attacks_most_damaging_episode(small_case):
+    """distill.py: g_phi fitted to pgd's most damaging training episode flies that episode
+    again (same ECT), so the ES can start from what a per-observation attack found."""
+    from harvest_core.perturbations.distill import fit_directions, most_damaging_episode
+    from harvest_core.perturbations.learned import Adversary
+    from harvest_core.perturbations.optimal import OptimalAdversary, SearchLog
+
+    scenario, net = small_case
+    context = AttackContext(net, BatchedEnv(scenario, 8), EPS, torch.Generator().manual_seed(5))
+    obs, directions, ect_episode = most_damaging_episode(ATTACKS["pgd"], context, 8, lambda f: None)
+    assert obs.shape == directions.shape and bool((directions.abs() <= 1 + 1e-9).all())
+    adversary = Adversary(net.manifest.obs_dim, [64, 64], "tanh", EPS, net.obs_shift, net.obs_scale, context.generator, dtype=net.obs_shift.dtype)
+    error = fit_directions(adversary, obs, directions, 1000, lambda f: None)
+    adversary.requires_grad_(False)
+    assert error < 1e-3, error
+    assert _fly(scenario, net, OptimalAdversary(adversary, SearchLog())) == pytest.approx(ect_episode, abs=1e-3)
+
+
+@pytest.mark.parametrize("policy,eps,rival", [("paper-4-targets", 0.025, "learned"), ("paper-5-targets", 0.05, "critic")])
+def test_optimal_defaults_beat_the_attack_that_used_to_win_a_cell(policy, eps, rival):
+    """The two cells of docs/attacks.md's ranking where optimal was not the strongest before
+    the fitted warm starts: learned on paper-4-targets at 0.025 (18.351 against 14.056) and
+    critic on paper-5-targets at 0.05 (16.864 against 13.930). Without distill_from both fail
+    (the divergence warm starts reach 14.05 and 13.78 there)."""
+    torch.set_num_threads(1)
+    scenario = load_scenario(f"preset:{policy}")
+    bundle = load_bundle(ROOT / f"policies/{policy}.safetensors")
+    report = evaluate(scenario, bundle, attacks=[rival, "optimal"], epsilons=[eps], episodes=20)
+    ect = {c["attack"]: c["ect"]["mean"] for c in report["conditions"]}
+    assert ect["optimal"] > ect[rival], ect

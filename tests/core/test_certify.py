@@ -144,7 +144,7 @@ def _nominal_states(scenario, net):
 
 
 FAST = {"learned": {"iterations": 2, "rollout_episodes": 4, "grad_steps": 20, "hidden": [16]},
-        "optimal": {"hidden": [16], "warm_start_iterations": 2, "restarts": 1, "generations": 5, "population": 8},
+        "optimal": {"hidden": [16], "warm_start_iterations": 2, "restarts": 1, "generations": 5, "population": 8, "distill_episodes": 4, "distill_steps": 100},
         "pgd": {"steps": 40, "step_size": 0.1}, "critic": {"steps": 20}}
 
 
