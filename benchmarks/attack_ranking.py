@@ -4,9 +4,10 @@ shift measured.
 
     PYTHONPATH=$PWD .venv/bin/python benchmarks/attack_ranking.py --out /tmp/ranking.json
 
-For each policy: one `evaluate` per attack with both epsilons (100 episodes), timed; the
-nominal-only evaluation is timed too and subtracted, so "seconds" is the attack's own cost
-for its two conditions. The certificate's own time (it is inside every condition) is timed
+For each policy: one `evaluate` per attack with both epsilons (100 episodes), timed (wall
+and this process's CPU time; the table shows CPU, which a loaded shared machine inflates far
+less than wall time); the nominal-only evaluation is timed too and subtracted, so the
+seconds are the attack's own cost for its two conditions. The certificate's own time (it is inside every condition) is timed
 separately on the nominal trajectory. "pgd-50 on nominal" is a strong pgd (50 steps of 0.05
 eps) run on the nominal trajectory's states, the states the certificate is about. Also times
 the Table II protocol (nominal, uniform and learned at both epsilons, 100 episodes). One
@@ -74,36 +75,36 @@ def main(argv: list[str] | None = None) -> int:
         scenario, bundle = load_scenario(scenario_ref), load_bundle(ROOT / path)
         network = PolicyNetwork.from_bundle(bundle, dtype=torch.float32)
         network.requires_grad_(False)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         nominal = evaluate(scenario, bundle, episodes=args.episodes)
-        t_nominal = time.perf_counter() - t0
-        t0 = time.perf_counter()
+        t_nominal, c_nominal = time.perf_counter() - t0, time.process_time() - c0
+        t0, c0 = time.perf_counter(), time.process_time()
         evaluate(scenario, bundle, attacks=["uniform", "learned"], epsilons=args.epsilons, episodes=args.episodes)
-        t_table2 = time.perf_counter() - t0
+        t_table2, c_table2 = time.perf_counter() - t0, time.process_time() - c0
         states = _nominal_states(nominal)
         cert_s = {}
         for eps in args.epsilons:
             t0 = time.perf_counter()
             certify_action_shift(network, states, eps, scenario.rho_max)
             cert_s[eps] = time.perf_counter() - t0
-        timings.append({"policy": Path(path).stem, "nominal_s": t_nominal, "table2_protocol_s": t_table2, "certificate_s": cert_s})
-        print(f"{Path(path).stem}: nominal {t_nominal:.2f} s, Table II protocol {t_table2:.2f} s, certificate {', '.join(f'{v * 1000:.0f} ms' for v in cert_s.values())}", flush=True)
+        timings.append({"policy": Path(path).stem, "nominal_s": t_nominal, "table2_protocol_s": t_table2, "table2_protocol_cpu_s": c_table2, "certificate_s": cert_s})
+        print(f"{Path(path).stem}: nominal {t_nominal:.2f} s, Table II protocol {t_table2:.2f} s wall, {c_table2:.2f} s CPU, certificate {', '.join(f'{v * 1000:.1f} ms' for v in cert_s.values())}", flush=True)
         pgd_nominal = {eps: _pgd_on_nominal(network, scenario, states, eps) for eps in args.epsilons}
         for attack in args.attacks:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             report = evaluate(scenario, bundle, attacks=[attack], epsilons=args.epsilons, episodes=args.episodes)
-            seconds = time.perf_counter() - t0 - t_nominal
+            seconds, cpu = time.perf_counter() - t0 - t_nominal, time.process_time() - c0 - c_nominal
             for c in report["conditions"][1:]:
                 row = {"policy": Path(path).stem, "attack": attack, "epsilon": c["epsilon"], "ect_mean": c["ect"]["mean"], "ect_std": c["ect"]["std"],
-                       "degradation": c["degradation"], "completion_rate": c["completion_rate"], "seconds_both_eps": seconds,
+                       "degradation": c["degradation"], "completion_rate": c["completion_rate"], "seconds_both_eps": seconds, "cpu_s_both_eps": cpu,
                        "action_shift_max": c["action_shift_max"], "certified": c["certified_action_shift_max"], "certified_ibp": c["certified_action_shift_ibp_max"],
                        "pgd50_on_nominal": pgd_nominal[c["epsilon"]], "nominal_ect": report["conditions"][0]["ect"]["mean"]}
                 rows.append(row)
                 print(json.dumps(row), flush=True)
-    print("\n| policy | ε | attack | ECT mean ± std | degradation | s (both ε) | worst shift (attacked run) | certified (CROWN / IBP) | pgd-50 on nominal |")
+    print("\n| policy | ε | attack | ECT mean ± std | degradation | CPU s (both ε) | worst shift (attacked run) | certified (CROWN / IBP) | pgd-50 on nominal |")
     print("|---|---|---|---|---|---|---|---|---|")
     for r in sorted(rows, key=lambda r: (r["policy"], r["epsilon"], -r["ect_mean"])):
-        print(f"| {r['policy']} | {r['epsilon']:g} | {r['attack']} | {r['ect_mean']:.3f} ± {r['ect_std']:.3f} | {r['degradation']:+.2%} | {r['seconds_both_eps']:.1f} | "
+        print(f"| {r['policy']} | {r['epsilon']:g} | {r['attack']} | {r['ect_mean']:.3f} ± {r['ect_std']:.3f} | {r['degradation']:+.2%} | {r['cpu_s_both_eps']:.1f} | "
               f"{r['action_shift_max']:.3f} | {r['certified']:.3f} / {r['certified_ibp']:.2f} | {r['pgd50_on_nominal']:.3f} |")
     if args.out is not None:
         args.out.write_text(json.dumps({"rows": rows, "timings": timings}, indent=1))
