@@ -28,10 +28,14 @@ centred-rank fitness shaping,
 is followed with Adam. Because J is deterministic, the best candidate ever evaluated is kept
 (elitism): the returned adversary is the one with the largest exact attacked ECT seen.
 
-The search starts from a divergence-trained (`learned`) adversary, a strong point that is
-cheap to reach, and whose ECT is the first one recorded: the result can only be at least as
-damaging as that start on the evaluated episode. Deterministic for a seed: every draw comes
-from the context's generator.
+The search starts from the most damaging of several cheap candidates (`_warm_start`):
+divergence-trained (`learned`) adversaries, and adversaries fitted to the most damaging
+training episode of `pgd` and `critic` (distill.py). The ES moves by small steps and does not
+cross between the basins of N these reach (docs/attacks.md: the cells where `learned` or
+`critic` beat a divergence-only start), so the start decides the basin. The kept start's ECT
+is the first one recorded: the result can only be at least as damaging as every candidate
+on the evaluated episode. Deterministic for a seed: every draw comes from the context's
+generator.
 """
 
 from __future__ import annotations
@@ -57,8 +61,9 @@ ProgressFn = Callable[[float], None]
 
 
 class OptimalSettings(BaseModel):
-    """Settings of `optimal`. The defaults (3 divergence warm starts, then 100 generations of
-    24 candidates) took about 10 s of CPU for two epsilons on paper-4-targets (docs/attacks.md)."""
+    """Settings of `optimal`. The defaults (3 divergence warm starts and 2 fitted ones, then 100
+    generations of 24 candidates) took 7.6-9.1 s of CPU for two epsilons on the shipped
+    policies (docs/attacks.md)."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -295,5 +300,5 @@ ATTACK = Attack(
     prepares=True,
     # A fixed function once trained, like `learned`: one simulated episode stands for all.
     stochastic=False,
-    description="adversary x + eps tanh(g_phi(x)) trained by evolution strategies to maximise the exact attacked ECT (warm-started from the divergence adversary)",
+    description="adversary x + eps tanh(g_phi(x)) trained by evolution strategies to maximise the exact attacked ECT (warm-started from divergence adversaries and from pgd's and critic's most damaging episodes)",
 )
