@@ -38,7 +38,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
+from numpy.typing import NDArray
 from torch import Tensor
 
 from harvest_core.policy import PolicyNetwork, polar_action
@@ -46,6 +48,10 @@ from harvest_core.policy import PolicyNetwork, polar_action
 # |float32 network output - exact output| is a few ulps of the layer magnitudes; 1e-5
 # relative plus absolute is far above that and far below any shift worth reporting.
 ROUNDING_SLACK = 1e-5
+
+
+def _array(t: Tensor) -> NDArray[np.float64]:
+    return t.detach().to(torch.float64).cpu().numpy()
 
 
 @dataclass(frozen=True)
@@ -60,31 +66,69 @@ class ShiftCertificate:
         return torch.minimum(self.ibp, self.crown)
 
 
-def affine_layers(network: PolicyNetwork) -> list[tuple[Tensor, Tensor]]:
-    """(W, b) of every actor layer in float64, the normalisation folded into the first:
-    W0 (x - s) / c + b0 = (W0 / c) x + (b0 - (W0 / c) s)."""
-    layers = [(layer.weight.detach().double(), layer.bias.detach().double()) for layer in network.actor]
+def _folded_layers(network: PolicyNetwork) -> list[tuple[NDArray[np.float64], NDArray[np.float64]]]:
+    layers = [(_array(layer.weight), _array(layer.bias)) for layer in network.actor]
     w0, b0 = layers[0]
-    scale, shift = network.obs_scale.double(), network.obs_shift.double()
-    w0 = w0 / scale
-    layers[0] = (w0, b0 - w0 @ shift)
+    w0 = w0 / _array(network.obs_scale)
+    layers[0] = (w0, b0 - w0 @ _array(network.obs_shift))
     return layers
 
 
-def _act(name: str, t: Tensor) -> Tensor:
-    return torch.tanh(t) if name == "tanh" else torch.relu(t)
+def affine_layers(network: PolicyNetwork) -> list[tuple[Tensor, Tensor]]:
+    """(W, b) of every actor layer in float64, the normalisation folded into the first:
+    W0 (x - s) / c + b0 = (W0 / c) x + (b0 - (W0 / c) s)."""
+    return [(torch.from_numpy(w), torch.from_numpy(b)) for w, b in _folded_layers(network)]
 
 
-def interval_bounds(layers: list[tuple[Tensor, Tensor]], activation: str, lo: Tensor, hi: Tensor) -> list[tuple[Tensor, Tensor]]:
-    """IBP: (lower, upper) of every pre-activation y_1..y_L and of the output, (S, n_k) each."""
+# The bound rules below run in numpy, float64: they act on a few hundred numbers, where the
+# cost is per operation, and a numpy operation costs a third of a torch one (measured: 0.34
+# against 0.57 ms for IBP and CROWN on a nominal trajectory). The public functions take and
+# return torch tensors; the heads (polar_action, one definition in policy.py) stay in torch.
+Array = NDArray[np.float64]
+Layers = list[tuple[Array, Array]]
+
+
+def _np_layers(layers: list[tuple[Tensor, Tensor]]) -> Layers:
+    return [(_array(w), _array(b)) for w, b in layers]
+
+
+def _act(name: str, t: Array) -> Array:
+    return np.tanh(t) if name == "tanh" else np.maximum(t, 0.0)
+
+
+def _interval(layers: Layers, activation: str, lo: Array, hi: Array) -> list[tuple[Array, Array]]:
     bounds = []
     for k, (w, b) in enumerate(layers):
         centre, radius = (hi + lo) / 2, (hi - lo) / 2
-        mid, rad = centre @ w.T + b, radius @ w.abs().T
+        mid, rad = centre @ w.T + b, radius @ np.abs(w).T
         bounds.append((mid - rad, mid + rad))
         if k < len(layers) - 1:
             lo, hi = _act(activation, mid - rad), _act(activation, mid + rad)
     return bounds
+
+
+def interval_bounds(layers: list[tuple[Tensor, Tensor]], activation: str, lo: Tensor, hi: Tensor) -> list[tuple[Tensor, Tensor]]:
+    """IBP: (lower, upper) of every pre-activation y_1..y_L and of the output, (S, n_k) each."""
+    return [(torch.from_numpy(a), torch.from_numpy(b)) for a, b in _interval(_np_layers(layers), activation, _array(lo), _array(hi))]
+
+
+def _relaxation(activation: str, lower: Array, upper: Array) -> tuple[Array, Array, Array]:
+    f_l, f_u = _act(activation, lower), _act(activation, upper)
+    k = (f_u - f_l) / np.maximum(upper - lower, 1e-12)
+    if activation == "tanh":
+        # act'(t) = 1 - tanh(t)^2 = k at t = +-atanh(sqrt(1 - k)) for k in (0, 1] (none for
+        # k <= 0; the clip then gives a harmless far-out point).
+        root = np.arctanh(np.sqrt(np.clip(1 - k, 0.0, 1.0 - 1e-16)))
+        t = np.stack([lower, upper, root, -root])
+    else:
+        t = np.stack([lower, upper, np.zeros_like(lower)])  # relu's kink
+    # A critical point outside the interval is clipped onto it: still a point of [l, u], so
+    # its value lies between the true min and max and changes neither. One stacked pass.
+    t = np.clip(t, lower, upper)
+    gaps = _act(activation, t) - k * t
+    b_low, b_up = gaps.min(axis=0), gaps.max(axis=0)
+    slack = 1e-12 * (1 + np.abs(b_up) + np.abs(b_low))
+    return k, b_low - slack, b_up + slack
 
 
 def relaxation(activation: str, lower: Tensor, upper: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -92,30 +136,15 @@ def relaxation(activation: str, lower: Tensor, upper: Tensor) -> tuple[Tensor, T
 
     Sound for *any* slope k, as long as b_L, b_U are the min and max of act(t) - k t over the
     interval: those are attained at the end points or where act'(t) = k, and every such point
-    is a candidate below. So k only decides how tight the lines are: the chord's slope, with
-    the width floored at 1e-12 so that a (near-)flat interval gives a finite k (there the
-    lines are a pair of constants act(l), act(u) up to 1e-12 of slope times the width).
+    is a candidate. So k only decides how tight the lines are: the chord's slope, with the
+    width floored at 1e-12 so that a (near-)flat interval gives a finite k (there the lines
+    are a pair of constants act(l), act(u) up to 1e-12 of slope times the width).
     """
-    f_l, f_u = _act(activation, lower), _act(activation, upper)
-    k = (f_u - f_l) / (upper - lower).clamp_min(1e-12)
-    if activation == "tanh":
-        # act'(t) = 1 - tanh(t)^2 = k at t = +-atanh(sqrt(1 - k)) for k in (0, 1] (none for
-        # k <= 0; the clamp then gives a harmless far-out point).
-        root = torch.atanh(torch.sqrt((1 - k).clamp(0.0, 1.0 - 1e-16)))
-        t = torch.stack([lower, upper, root, -root])
-    else:
-        t = torch.stack([lower, upper, torch.zeros_like(lower)])  # relu's kink
-    # A critical point outside the interval is clamped onto it: still a point of [l, u], so
-    # its value lies between the true min and max and changes neither. One stacked pass:
-    # this runs on a few hundred numbers, where the cost is per operation, not per number.
-    t = torch.clamp(t, min=lower, max=upper)
-    gaps = _act(activation, t) - k * t
-    b_low, b_up = gaps.amin(0), gaps.amax(0)
-    slack = 1e-12 * (1 + b_up.abs() + b_low.abs())
-    return k, b_low - slack, b_up + slack
+    k, b_low, b_up = _relaxation(activation, _array(lower), _array(upper))
+    return torch.from_numpy(k), torch.from_numpy(b_low), torch.from_numpy(b_up)
 
 
-def _backward(layers: list[tuple[Tensor, Tensor]], relax: list[tuple[Tensor, Tensor, Tensor]], m: int, centre: Tensor, radius: Tensor) -> tuple[Tensor, Tensor]:
+def _backward(layers: Layers, relax: list[tuple[Array, Array, Array]], m: int, centre: Array, radius: Array) -> tuple[Array, Array]:
     """Linear (CROWN) bounds of layer m's pre-activation y_{m+1} = W_m h_m + b_m over the input
     box (centre, radius), relax[k] = (slope, mid, half) enclosing the activation of y_{k+1} for
     k < m as slope t + mid +- half.  -> lower, upper (S, n)
@@ -127,56 +156,61 @@ def _backward(layers: list[tuple[Tensor, Tensor]], relax: list[tuple[Tensor, Ten
     const_c collecting Lambda.(mid, b) and const_r collecting |Lambda|.half layer by layer.
     """
     lam, const_c = layers[m]  # W_m is the same for every state until the first slope
-    const_r: Tensor | float = 0.0
+    const_r: Array | float = 0.0
     for k in range(m - 1, -1, -1):
         slope, mid, half = relax[k]
         wk, bk = layers[k]
-        if lam.dim() == 2:
+        if lam.ndim == 2:
             # Lambda diag(slope) W_k as Lambda (diag(slope) W_k): the state-dependent factor
             # is the small (S, n_k+1, n_k) one, not (S, n, n_k+1).
             const_c = const_c + (mid + slope * bk) @ lam.T
-            const_r = const_r + half @ lam.abs().T
+            const_r = const_r + half @ np.abs(lam).T
             lam = lam @ (slope[..., None] * wk)
         else:
-            const_c = const_c + (lam @ (mid + slope * bk)[..., None]).squeeze(-1)
-            const_r = const_r + (lam.abs() @ half[..., None]).squeeze(-1)
+            const_c = const_c + (lam @ (mid + slope * bk)[..., None])[..., 0]
+            const_r = const_r + (np.abs(lam) @ half[..., None])[..., 0]
             lam = (lam * slope[:, None, :]) @ wk
-    if lam.dim() == 2:  # m == 0: the affine layer itself, exact
-        lam = lam.expand(centre.shape[0], -1, -1)
-    mid_out = const_c + (lam @ centre[..., None]).squeeze(-1)
-    rad_out = const_r + (lam.abs() @ radius[..., None]).squeeze(-1)
+    if lam.ndim == 2:  # m == 0: the affine layer itself, exact
+        lam = np.broadcast_to(lam, (centre.shape[0], *lam.shape))
+    mid_out = const_c + (lam @ centre[..., None])[..., 0]
+    rad_out = const_r + (np.abs(lam) @ radius[..., None])[..., 0]
     return mid_out - rad_out, mid_out + rad_out
 
 
-def linear_bounds(layers: list[tuple[Tensor, Tensor]], activation: str, lo: Tensor, hi: Tensor, ibp: list[tuple[Tensor, Tensor]]) -> tuple[Tensor, Tensor]:
-    """CROWN-style bounds of the output, layer by layer (each intersected with IBP's)."""
+def _linear(layers: Layers, activation: str, lo: Array, hi: Array, ibp: list[tuple[Array, Array]]) -> tuple[Array, Array]:
     centre, radius = (hi + lo) / 2, (hi - lo) / 2
-    relax: list[tuple[Tensor, Tensor, Tensor]] = []
+    relax: list[tuple[Array, Array, Array]] = []
     for m in range(len(layers)):
         lower, upper = _backward(layers, relax, m, centre, radius) if m > 0 else ibp[0]
-        lower, upper = torch.maximum(lower, ibp[m][0]), torch.minimum(upper, ibp[m][1])
+        lower, upper = np.maximum(lower, ibp[m][0]), np.minimum(upper, ibp[m][1])
         if m == len(layers) - 1:
             return lower, upper
-        slope, b_low, b_up = relaxation(activation, lower, upper)
+        slope, b_low, b_up = _relaxation(activation, lower, upper)
         relax.append((slope, (b_up + b_low) / 2, (b_up - b_low) / 2))
     raise AssertionError("unreachable")
 
 
-def _min_cos(lo: Tensor, hi: Tensor) -> Tensor:
+def linear_bounds(layers: list[tuple[Tensor, Tensor]], activation: str, lo: Tensor, hi: Tensor, ibp: list[tuple[Tensor, Tensor]]) -> tuple[Tensor, Tensor]:
+    """CROWN-style bounds of the output, layer by layer (each intersected with IBP's)."""
+    lower, upper = _linear(_np_layers(layers), activation, _array(lo), _array(hi), [(_array(a), _array(b)) for a, b in ibp])
+    return torch.from_numpy(lower), torch.from_numpy(upper)
+
+
+def _min_cos(lo: Array, hi: Array) -> Array:
     """min of cos on [lo, hi] (elementwise): -1 when an odd multiple of pi lies inside."""
-    k = torch.ceil((lo - math.pi) / (2 * math.pi))
+    k = np.ceil((lo - math.pi) / (2 * math.pi))
     holds_pi = (math.pi + 2 * math.pi * k <= hi) | (hi - lo >= 2 * math.pi)
-    return torch.where(holds_pi, -torch.ones_like(lo), torch.minimum(torch.cos(lo), torch.cos(hi)))
+    return np.where(holds_pi, -1.0, np.minimum(np.cos(lo), np.cos(hi)))
 
 
 def max_displacement_gap(out_lo: Tensor, out_hi: Tensor, clean_out: Tensor, action_head: str, rho_max: float) -> Tensor:
     """Exact max over the output box of max_j |a_j - a_j(clean)|.  (S, 2M) x3 -> (S,)"""
-    rho_l, alpha_l = polar_action(out_lo, action_head, rho_max)
-    rho_u, alpha_u = polar_action(out_hi, action_head, rho_max)
-    rho0, alpha0 = polar_action(clean_out, action_head, rho_max)
-    c_min = _min_cos(alpha_l - alpha0, alpha_u - alpha0)
-    gaps = [(r * r + rho0 * rho0 - 2 * r * rho0 * c_min).clamp_min(0.0).sqrt() for r in (rho_l, rho_u)]
-    return torch.maximum(*gaps).amax(dim=-1)
+    # The head is policy.py's (one definition), applied to the three at once.
+    rho, alpha = (_array(t) for t in polar_action(torch.stack([out_lo, out_hi, clean_out]), action_head, rho_max))
+    rho0, alpha0 = rho[2], alpha[2]
+    c_min = _min_cos(alpha[0] - alpha0, alpha[1] - alpha0)
+    gaps = [np.sqrt(np.maximum(r * r + rho0 * rho0 - 2 * r * rho0 * c_min, 0.0)) for r in (rho[0], rho[1])]
+    return torch.from_numpy(np.maximum(*gaps).max(axis=-1))
 
 
 def certify_action_shift(network: PolicyNetwork, states: Tensor, epsilon: float, rho_max: float) -> ShiftCertificate:
@@ -185,24 +219,23 @@ def certify_action_shift(network: PolicyNetwork, states: Tensor, epsilon: float,
     if epsilon == 0.0 or x.shape[0] == 0:
         zero = torch.zeros(x.shape[0], dtype=torch.float64)
         return ShiftCertificate(zero, zero)
-    layers = affine_layers(network)
+    layers = _folded_layers(network)
     activation = network.manifest.activation
-    lo, hi = x - epsilon, x + epsilon
+    centre = _array(x)
+    lo, hi = centre - epsilon, centre + epsilon
+    ibp = _interval(layers, activation, lo, hi)
+    crown = _linear(layers, activation, lo, hi, ibp)
     with torch.no_grad():
-        ibp = interval_bounds(layers, activation, lo, hi)
-        crown = linear_bounds(layers, activation, lo, hi, ibp)
-        clean = network.mean_output(states.to(network.obs_shift.dtype)).double()
-        head = network.manifest.action_head
-
-        # IBP's and CROWN's boxes in one pass through the heads (rows 0..S-1 and S..2S-1).
-        low = torch.cat([ibp[-1][0], crown[0]])
-        up = torch.cat([ibp[-1][1], crown[1]])
-        both = torch.cat([clean, clean])
-        slack = ROUNDING_SLACK * (1 + torch.maximum(low.abs(), up.abs()))
-        # The clean output is itself rounded: the box must hold it and the perturbed ones.
-        low, up = torch.minimum(low - slack, both), torch.maximum(up + slack, both)
-        gap_ibp, gap_crown = max_displacement_gap(low, up, both, head, rho_max).split(x.shape[0])
-        return ShiftCertificate(gap_ibp, gap_crown)
+        clean = _array(network.mean_output(states.to(network.obs_shift.dtype)))
+    # IBP's and CROWN's boxes in one pass through the heads (rows 0..S-1 and S..2S-1).
+    low, up = np.concatenate([ibp[-1][0], crown[0]]), np.concatenate([ibp[-1][1], crown[1]])
+    both = np.concatenate([clean, clean])
+    slack = ROUNDING_SLACK * (1 + np.maximum(np.abs(low), np.abs(up)))
+    # The clean output is itself rounded: the box must hold it and the perturbed ones.
+    low, up = np.minimum(low - slack, both), np.maximum(up + slack, both)
+    gap = max_displacement_gap(torch.from_numpy(low), torch.from_numpy(up), torch.from_numpy(both), network.manifest.action_head, rho_max)
+    gap_ibp, gap_crown = gap.split(x.shape[0])
+    return ShiftCertificate(gap_ibp, gap_crown)
 
 
 __all__ = ["ShiftCertificate", "affine_layers", "certify_action_shift", "interval_bounds", "linear_bounds", "max_displacement_gap", "relaxation"]
