@@ -123,9 +123,11 @@ def test_optimal_on_a_shipped_plain_policy_hurts_at_least_as_much_as_learned_and
 
 
 def test_optimal_defaults_beat_learned_and_pgd_on_the_shipped_paper4_policy():
-    """paper-4-targets plain policy, eps 0.05, default settings: measured 17.232 (optimal)
-    against 16.224 (learned) and 15.614 (pgd, 100 episodes); without the ES the warm start
-    alone reaches 16.201, under learned, so this fails if the search is weakened."""
+    """paper-4-targets plain policy, eps 0.05, default settings: measured 23.031 (optimal)
+    against 14.138 (learned) and 17.378 (pgd, 100 episodes; docs/attacks.md). With the
+    retrained policies the best divergence warm start alone reaches 22.846 here, so this
+    checks the warm starts and the selection by exact ECT; the ES's own gain is checked by
+    test_optimal_hurts_more_than_the_learned_adversary_it_starts_from."""
     torch.set_num_threads(1)
     scenario = load_scenario("preset:paper-4-targets")
     bundle = load_bundle(ROOT / "policies/paper-4-targets.safetensors")
