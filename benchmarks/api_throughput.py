@@ -1,18 +1,22 @@
-"""Polling throughput: GET /v1/evaluations/{id} from N concurrent clients.
+"""Polling cost: GET /v1/evaluations/{id} from N concurrent clients, against a bare FastAPI
+route returning the same JSON, on the same server stack, in one run.
 
-    .venv/bin/python benchmarks/api_throughput.py                    # own server, SQLite
-    .venv/bin/python benchmarks/api_throughput.py --concurrency 32 --seconds 10
+    .venv/bin/python benchmarks/api_throughput.py                    # queued + succeeded job, h11
+    .venv/bin/python benchmarks/api_throughput.py --http httptools --loop uvloop   # needs uvicorn[standard]
+    .venv/bin/python benchmarks/api_throughput.py --job succeeded --rounds 3 --seconds 10
     .venv/bin/python benchmarks/api_throughput.py --database-url postgresql+psycopg://...
 
-Starts uvicorn (one process, as `harvest serve` does) on a fresh database in a temporary
-folder, creates a key and one queued job, then has N asyncio clients (httpx, keep-alive) poll
-that job for the given time after a warm-up. Prints requests per second and latency
-percentiles as JSON. Goal (issue 4): >= 1000 req/s with p99 <= 25 ms at 32 clients.
+Starts two uvicorn processes: harvest's API as `harvest serve` runs it (its h11 protocol and
+settings, on a fresh database in a temporary folder, with a key and the jobs written straight
+to the database), and a bare FastAPI app whose one route returns, as a plain dict, the very
+JSON harvest returns for that job. Then, in alternating rounds, N asyncio clients (httpx,
+keep-alive) poll each for the given time after a warm-up. The succeeded job carries a real
+report (paper-4-targets' shipped policy, uniform + pgd at two epsilons, 20 episodes: 35 kB).
 
-The clients share the machine with the server, so on a small machine they take CPU from it:
-the figures are a floor, not the server's ceiling. `server_cpu_ms_per_request` (the server
-process's CPU time over the requests it answered) does not depend on that: 1000 divided by it
-is what one free core sustains.
+The clients share the machine with the servers, so on a small machine requests per second are
+a floor. `server_cpu_ms_per_request` (the server's CPU time over the requests it answered)
+does not depend on that, and `ratio` (harvest over bare, from it) is the figure of issue 14
+(goal: <= 1.3).
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import logging
 import os
 import platform
 import socket
@@ -28,20 +33,25 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import httpx
 
 ROOT = Path(__file__).resolve().parent.parent
+JOB_KINDS = ("queued", "succeeded")
 
 
 def _cpu_seconds(pid: int) -> float | None:
-    """User + system CPU time of a process (Linux /proc), to report CPU per request: on a
-    shared machine that is the figure that does not depend on what else is running."""
+    """User + system CPU time of a process and its children (uvicorn workers: Linux /proc), to
+    report CPU per request: on a shared machine that is the figure that does not depend on
+    what else is running."""
     try:
         fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
     except OSError:
         return None
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    own = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return own + sum(_cpu_seconds(int(c)) or 0.0 for c in children)
 
 
 def _free_port() -> int:
@@ -50,26 +60,101 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _prepare(database_url: str) -> tuple[str, str]:
-    """A key and a queued job, written straight to the database (no worker runs it)."""
+def _report() -> dict[str, Any]:
+    """A real report, as a worker would store it."""
+    from harvest_core.bundle import load_bundle
+    from harvest_core.evaluate import evaluate
+    from harvest_core.scenario import load_scenario
+
+    scenario = load_scenario("preset:paper-4-targets")
+    bundle = load_bundle(ROOT / "policies" / "paper-4-targets.safetensors")
+    return evaluate(scenario, bundle, attacks=["uniform", "pgd"], epsilons=[0.025, 0.05], episodes=20, seed=0)
+
+
+def _prepare(database_url: str, kinds: list[str]) -> tuple[str, dict[str, str]]:
+    """A key and one job of each kind, written straight to the database (no worker runs)."""
     sys.path.insert(0, str(ROOT))
     from service.auth import create_key
     from service.migrate import upgrade
     from workers.db import Database
-    from workers.jobs import JobPayload
+    from workers.jobs import JobPayload, JobStatus
     from workers.store import JobStore
 
     upgrade(database_url)
     db = Database(database_url)
+    store = JobStore(db)
     key, token = create_key(db, "benchmark")  # the key's id is the owner of what it creates
-    payload = JobPayload(
-        scenario={}, scenario_ref="preset:paper-4-targets", scenario_sha256="0" * 64,
-        policy_id="po_" + "0" * 24, policy_sha256="0" * 64, episodes=100, seed=0,
-    )
-    job, _ = JobStore(db).enqueue(owner=key.id, payload=payload)
+    ids: dict[str, str] = {}
+    for kind in sorted(kinds, key=lambda k: k != "succeeded"):  # the claim takes the oldest queued job
+        payload = JobPayload(
+            scenario={}, scenario_ref="preset:paper-4-targets", scenario_sha256="0" * 64, policy_id="po_" + "0" * 24,
+            policy_sha256="0" * 64, attacks=["uniform", "pgd"], epsilons=[0.025, 0.05], episodes=20, seed=0,
+        )
+        job, _ = store.enqueue(owner=key.id, payload=payload)
+        if kind == "succeeded":
+            claim = store.claim("benchmark", lease_seconds=3600)
+            assert claim is not None and claim.job.id == job.id
+            store.finish(job.id, claim.lease_token, JobStatus.SUCCEEDED, result=_report())
+        ids[kind] = job.id
     db.dispose()
-    return token, job.id
+    return token, ids
 
+
+# -- the servers -----------------------------------------------------------------------------
+
+def _serve(kind: str, port: int, http: str, loop: str, body_file: str | None) -> None:
+    """Run one server in this process (the benchmark starts each with --serve)."""
+    import uvicorn
+
+    if kind == "harvest":
+        from service.config import Settings
+        from service.main import create_app
+        from service.server import uvicorn_config
+
+        # h11: harvest's own protocol on it, as `harvest serve` runs; httptools: uvicorn's.
+        protocol = "harvest" if http == "h11" else http
+        config = uvicorn_config(create_app(Settings()), "127.0.0.1", port, Settings(), loop=loop, http=protocol)
+        # As --log-level warning --no-access-log: the access log costs CPU per request.
+        access = logging.getLogger("uvicorn.access")
+        access.handlers, access.propagate = [], False
+        logging.getLogger("uvicorn.error").setLevel(logging.WARNING)
+        uvicorn.Server(config).run()
+        return
+    from fastapi import FastAPI
+
+    bodies = json.loads(Path(body_file or "").read_text())  # job id -> the JSON harvest returns
+    app = FastAPI()
+
+    @app.get("/v1/evaluations/{evaluation_id}")
+    def get_evaluation(evaluation_id: str) -> Any:  # a plain route: FastAPI encodes the dict
+        return bodies[evaluation_id]
+
+    @app.get("/readyz")
+    def ready() -> dict[str, str]:
+        return {"status": "ready"}
+
+    uvicorn.run(app, host="127.0.0.1", port=port, http=http, loop=loop, log_level="warning", access_log=False)
+
+
+def _start(kind: str, args: argparse.Namespace, env: dict[str, str], body_file: str | None = None) -> tuple[subprocess.Popen[bytes], str]:
+    port = _free_port()
+    command = [sys.executable, __file__, "--serve", kind, "--port", str(port), "--http", args.http, "--loop", args.loop]
+    server = subprocess.Popen(command + (["--body-file", body_file] if body_file else []), cwd=ROOT, env=env)
+    base = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 120
+    while True:
+        try:
+            if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
+                return server, base
+        except httpx.TransportError:
+            pass
+        if time.monotonic() > deadline or server.poll() is not None:
+            server.terminate()
+            raise SystemExit(f"the {kind} server did not start")
+        time.sleep(0.2)
+
+
+# -- the clients -----------------------------------------------------------------------------
 
 async def _client(client: httpx.AsyncClient, path: str, until: float, warm_until: float, latencies: list[float], errors: list[int]) -> None:
     while (now := time.perf_counter()) < until:
@@ -81,7 +166,7 @@ async def _client(client: httpx.AsyncClient, path: str, until: float, warm_until
             latencies.append(done - now)
 
 
-async def _run(base: str, token: str, job_id: str, concurrency: int, seconds: float, warmup: float, server_pid: int) -> dict[str, object]:
+async def _run(base: str, token: str, path: str, concurrency: int, seconds: float, warmup: float, server_pid: int) -> dict[str, Any]:
     limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
     async with httpx.AsyncClient(base_url=base, headers={"Authorization": f"Bearer {token}"}, limits=limits, timeout=30) as client:
         start = time.perf_counter()
@@ -89,11 +174,12 @@ async def _run(base: str, token: str, job_id: str, concurrency: int, seconds: fl
         until = warm_until + seconds
         latencies: list[float] = []
         errors: list[int] = []
+
         async def cpu_after_warmup() -> float | None:
             await asyncio.sleep(warmup)
             return _cpu_seconds(server_pid)
 
-        clients = [_client(client, f"/v1/evaluations/{job_id}", until, warm_until, latencies, errors) for _ in range(concurrency)]
+        clients = [_client(client, path, until, warm_until, latencies, errors) for _ in range(concurrency)]
         cpu_start, *_ = await asyncio.gather(cpu_after_warmup(), *clients)
         cpu_end = _cpu_seconds(server_pid)
     latencies.sort()
@@ -103,54 +189,75 @@ async def _run(base: str, token: str, job_id: str, concurrency: int, seconds: fl
         return round(1000 * latencies[min(len(latencies) - 1, int(q * len(latencies)))], 2)
 
     return {
-        "concurrency": concurrency,
-        "seconds": seconds,
         "requests": len(latencies),
         "requests_per_second": round(len(latencies) / seconds, 1),
         "p50_ms": pct(0.50),
-        "p90_ms": pct(0.90),
         "p99_ms": pct(0.99),
-        "max_ms": round(1000 * latencies[-1], 2),
         "non_200": len(errors),
+        "server_cpu_s": None if server_cpu is None else round(server_cpu, 3),
         "server_cpu_ms_per_request": None if server_cpu is None else round(1000 * server_cpu / max(1, len(latencies)), 3),
-        "server_cpu_share": None if server_cpu is None else round(server_cpu / seconds, 2),
     }
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--concurrency", type=int, default=32)
-    p.add_argument("--seconds", type=float, default=10.0)
-    p.add_argument("--warmup", type=float, default=2.0)
+    p.add_argument("--seconds", type=float, default=5.0, help="measured seconds per server and round")
+    p.add_argument("--warmup", type=float, default=1.0)
+    p.add_argument("--rounds", type=int, default=2, help="harvest, bare, harvest, bare...: drift on a shared machine hits both")
+    p.add_argument("--job", choices=[*JOB_KINDS, "both"], default="both")
+    p.add_argument("--http", choices=["h11", "httptools"], default="h11", help="both servers (httptools: uvicorn[standard])")
+    p.add_argument("--loop", choices=["asyncio", "uvloop"], default="asyncio", help="both servers (uvloop: uvicorn[standard])")
     p.add_argument("--database-url", default=None, help="default: SQLite in a temporary folder")
+    p.add_argument("--serve", choices=["harvest", "bare"], help=argparse.SUPPRESS)
+    p.add_argument("--port", type=int, help=argparse.SUPPRESS)
+    p.add_argument("--body-file", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    if args.serve:
+        sys.path.insert(0, str(ROOT))
+        _serve(args.serve, args.port, args.http, args.loop, args.body_file)
+        return 0
+    kinds = list(JOB_KINDS) if args.job == "both" else [args.job]
+    results: dict[str, Any] = {}
     with tempfile.TemporaryDirectory(prefix="harvest-bench-") as tmp:
         url = args.database_url or f"sqlite:///{Path(tmp) / 'bench.db'}"
-        token, job_id = _prepare(url)
-        port = _free_port()
-        env = {**os.environ, "HARVEST_DATABASE_URL": url, "HARVEST_DATA_DIR": str(Path(tmp) / "data")}
-        server = subprocess.Popen(
-            [sys.executable, "-m", "uvicorn", "--factory", "service.main:create_app", "--port", str(port), "--log-level", "warning", "--no-access-log"],
-            cwd=ROOT, env=env,
-        )
-        base = f"http://127.0.0.1:{port}"
+        token, ids = _prepare(url, kinds)
+        env = {**os.environ, "HARVEST_DATABASE_URL": url, "HARVEST_DATA_DIR": str(Path(tmp) / "data"), "HARVEST_MIGRATE_ON_START": "false"}
+        harvest, harvest_base = _start("harvest", args, env)
         try:
-            deadline = time.monotonic() + 120
-            while True:
-                try:
-                    if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
-                        break
-                except httpx.TransportError:
-                    pass
-                if time.monotonic() > deadline or server.poll() is not None:
-                    raise SystemExit("the server did not start")
-                time.sleep(0.2)
-            result = asyncio.run(_run(base, token, job_id, args.concurrency, args.seconds, args.warmup, server.pid))
+            headers = {"Authorization": f"Bearer {token}"}
+            bodies = {i: httpx.get(f"{harvest_base}/v1/evaluations/{i}", headers=headers).json() for i in ids.values()}
+            body_file = Path(tmp) / "bodies.json"
+            body_file.write_text(json.dumps(bodies))
+            bare, bare_base = _start("bare", args, env, str(body_file))
+            try:
+                for kind, job_id in ids.items():
+                    path = f"/v1/evaluations/{job_id}"
+                    size = len(httpx.get(f"{harvest_base}{path}", headers=headers).content)
+                    rounds: dict[str, list[dict[str, Any]]] = {"harvest": [], "bare": []}
+                    for _ in range(args.rounds):
+                        for name, server, base in (("harvest", harvest, harvest_base), ("bare", bare, bare_base)):
+                            rounds[name].append(asyncio.run(_run(base, token, path, args.concurrency, args.seconds, args.warmup, server.pid)))
+                    cpu = {name: sum(r["server_cpu_s"] or 0 for r in rs) / max(1, sum(r["requests"] for r in rs)) for name, rs in rounds.items()}
+                    results[kind] = {
+                        "body_bytes": size,
+                        "harvest_cpu_ms_per_request": round(1000 * cpu["harvest"], 3),
+                        "bare_cpu_ms_per_request": round(1000 * cpu["bare"], 3),
+                        "ratio": round(cpu["harvest"] / cpu["bare"], 2) if cpu["bare"] else None,
+                        "rounds": rounds,
+                    }
+            finally:
+                bare.terminate()
+                bare.wait(timeout=30)
         finally:
-            server.terminate()
-            server.wait(timeout=30)
-    result.update(database=url.split(":", 1)[0], cpus=os.cpu_count(), python=platform.python_version(), machine=platform.machine())
-    print(json.dumps(result, indent=2))
+            harvest.terminate()
+            harvest.wait(timeout=30)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    results.update(
+        server_stack=f"uvicorn {args.http}/{args.loop}", concurrency=args.concurrency, seconds=args.seconds, rounds=args.rounds,
+        database=url.split(":", 1)[0], cpus=os.cpu_count(), load_avg_1m=load, python=platform.python_version(), machine=platform.machine(),
+    )
+    print(json.dumps(results, indent=2))
     return 0
 
 

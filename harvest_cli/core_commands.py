@@ -10,10 +10,10 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from harvest_cli.errors import EXIT_GATE_FAILED
 from harvest_core.errors import HarvestError
 
 SCENARIO_HELP = "a scenario JSON file, or preset:NAME (see `harvest presets`)"
-EXIT_GATE_FAILED = 1
 
 
 def _read_json(path: str, what: str) -> Any:

@@ -1,18 +1,14 @@
-"""`harvest`: entry point. Sub-commands are registered by the modules that own them; every
-error is one line on stderr and exit status 2 (1 is kept for a failed gate)."""
+"""`harvest`: entry point. Sub-commands are registered by the modules that own them; errors
+and exit statuses follow harvest_cli.errors (one line on stderr, exit 2; 1 is a failed gate)."""
 
 from __future__ import annotations
 
 import argparse
 import importlib
-import os
 import sys
 from collections.abc import Sequence
-from typing import NoReturn
 
-from harvest_core.errors import HarvestError
-
-EXIT_ERROR = 2
+from harvest_cli.errors import EXIT_ERROR, OneLineParser, run_command
 
 DESCRIPTION = """\
 harvest: robustness evaluation of multi-agent data-harvesting policies.
@@ -31,13 +27,6 @@ Run `harvest COMMAND --help` for each command. Semantics: docs/SPEC.md."""
 
 # Modules that add sub-commands: (module, why it may be absent from a partial install).
 COMMAND_MODULES = ("harvest_cli.core_commands", "harvest_cli.catalog_commands", "harvest_cli.report_commands", "harvest_cli.train_command", "harvest_cli.service_commands", "harvest_cli.remote_commands", "harvest_cli.plan_commands")
-
-
-class OneLineParser(argparse.ArgumentParser):
-    """Usage errors as one line (SPEC §8), pointing at the help; sub-parsers inherit it."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(EXIT_ERROR, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -63,20 +52,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help(sys.stderr)
         return EXIT_ERROR
-    try:
-        return int(args.func(args) or 0)
-    except HarvestError as exc:
-        # One line, whatever the message: a person reads it, a CI log greps it.
-        print(f"harvest: error: {' '.join(str(exc).split())}", file=sys.stderr)
-    except KeyboardInterrupt:
-        print("harvest: interrupted", file=sys.stderr)
-    except BrokenPipeError:
-        pass
-    except Exception as exc:  # noqa: BLE001 - the CLI promises one line, never a traceback
-        if os.environ.get("HARVEST_DEBUG"):
-            raise
-        print(f"harvest: internal error: {type(exc).__name__}: {' '.join(str(exc).split())} (set HARVEST_DEBUG=1 for a traceback)", file=sys.stderr)
-    return EXIT_ERROR
+    return run_command(args.func, args)
 
 
 if __name__ == "__main__":

@@ -1,5 +1,5 @@
 """uvicorn as `harvest serve` runs it: h11 with two changes at the protocol layer, below the
-app, and a bound on open connections.
+app, a bound on open connections, and optionally several API processes (`--api-workers`).
 
 - Errors the HTTP parser finds before there is a request (a bad or conflicting Content-Length,
   a malformed request line) are answered as application/problem+json like every other error,
@@ -12,6 +12,7 @@ app, and a bound on open connections.
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 from typing import Any
 
@@ -28,7 +29,9 @@ def _problem_bytes(status: int, title: str, detail: str) -> bytes:
 
 
 class HarvestH11Protocol(H11Protocol):
-    header_timeout: float = 10.0
+    def __init__(self, *args: Any, header_timeout: float = 10.0, **kwargs: Any) -> None:
+        self.header_timeout = header_timeout
+        super().__init__(*args, **kwargs)
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         self._header_timer: asyncio.TimerHandle | None = None
@@ -68,13 +71,33 @@ class HarvestH11Protocol(H11Protocol):
         self.transport.close()
 
 
-def uvicorn_config(app: Any, host: str, port: int, settings: Settings) -> uvicorn.Config:
-    protocol = type("HarvestH11", (HarvestH11Protocol,), {"header_timeout": settings.header_timeout_seconds})
+APP_FACTORY = "service.server:api_app"
+
+
+def api_app() -> Any:
+    """The app of one of several API processes: uvicorn imports it by name in each process it
+    spawns, where Settings come from the same HARVEST_* environment. `harvest serve` has
+    migrated the database before it starts them."""
+    from service.main import create_app
+
+    return create_app(Settings().model_copy(update={"migrate_on_start": False}))
+
+
+def uvicorn_config(app: Any, host: str, port: int, settings: Settings, *, workers: int = 1, loop: str = "auto", http: str = "harvest") -> uvicorn.Config:
+    """`app` serves in this process when workers is 1; with more, uvicorn spawns that many
+    processes on one socket, each building its own app (APP_FACTORY), since an app object
+    cannot be sent to another process. http "harvest" is HarvestH11Protocol; "h11" and
+    "httptools" are uvicorn's own, for the benchmark's comparison (benchmarks/api_throughput.py)."""
+    # A partial of a module-level class, not a subclass made here: spawned processes unpickle it.
+    protocol: Any = functools.partial(HarvestH11Protocol, header_timeout=settings.header_timeout_seconds) if http == "harvest" else http
     return uvicorn.Config(
-        app,
+        app if workers == 1 else APP_FACTORY,
+        factory=workers > 1,
+        workers=workers,
         host=host,
         port=port,
         http=protocol,
+        loop=loop,
         log_level="info",
         timeout_graceful_shutdown=10,
         timeout_keep_alive=5,

@@ -1,5 +1,6 @@
 """The divergence D(pi(x), pi(x_hat)) that the adversarial attacks maximise (SPEC §6) and
-that SR²L smoothing later minimises, so both sides share one definition.
+that SR²L smoothing (training/smoothing.py) minimises in training: both call `make_divergence`,
+so the two sides share one definition.
 
 - `displacement` (default): squared Euclidean distance between the mean displacement
   vectors rho (cos alpha, sin alpha) of all agents. It lives in the space where the agents

@@ -10,8 +10,10 @@ the first therefore swaps, at a random share `explore` of its steps, the adversa
 for uniform noise, which spreads the training states around the attacked trajectory. The
 first episode stays on the exact trajectory the evaluation will follow.
 
-`Adversary`, `adversary_loss` and `train_adversary` are public so that the trainer's SR²L
-smoothing can reuse them with its own states and policy (one definition of mu_phi and D).
+`Adversary` and `adversary_loss` are public because the trainer's SR²L smoothing
+(training/smoothing.py) uses them too, with its own states and policy: one definition of mu_phi
+and of its loss. It does not use `train_adversary`, whose rounds of rollouts against a frozen
+policy are this attack's schedule; smoothing takes one ascent step per PPO minibatch.
 """
 
 from __future__ import annotations

@@ -11,12 +11,11 @@ global RNG), so a run is bit-identical for a seed on the same machine and thread
 from __future__ import annotations
 
 import copy
-import dataclasses
 import math
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +29,7 @@ from harvest_core.policy import PolicyNetwork, init_network, polar_action
 from harvest_core.rollout import play, run_autoreset
 from harvest_core.scenario import Scenario, scenario_sha256
 from harvest_core.training.checkpoint import load_checkpoint, save_checkpoint
+from harvest_core.training.config import PPOConfig
 from harvest_core.training.gae import gae
 from harvest_core.training.losses import (
     gaussian_entropy,
@@ -38,94 +38,10 @@ from harvest_core.training.losses import (
     policy_loss,
     value_loss,
 )
-from harvest_core.training.rewards import PenaltyConfig, data_left_norm, step_rewards
-from harvest_core.training.smoothing import (
-    SmoothingConfig,
-    adversary_update,
-    make_adversary,
-    smoothing_loss,
-)
+from harvest_core.training.rewards import data_left_norm, step_rewards
+from harvest_core.training.smoothing import adversary_update, make_adversary, smoothing_loss
 
-
-@dataclass(frozen=True)
-class PPOConfig:
-    """Every knob of a run, with the defaults used for the shipped policies.
-
-    total_steps: env steps (one episode step of one parallel episode counts 1).
-    num_envs x rollout_steps: samples per update (128 x 32 = 4096).
-    train_max_steps: training episode horizon; shorter than the scenario's (100) because the
-        paper gives agents "a rough estimate of the completion time": an episode that has not
-        harvested everything by then ends with the terminal penalty on what is left. Under
-        SPEC v2's "data" rule most training episodes end done well before it; the shipped
-        policies use 22 (paper-4-targets) and 25 (paper-5-targets), about twice the steps
-        their episodes take. Under "arrival" it mattered a lot (docs/results.md, SPEC v1).
-    bootstrap_truncated: False treats the training horizon as the end of the MDP, since the
-        terminal penalty already prices what is left (the paper's Problem 1).
-    reward_scale: rewards are multiplied by this (fixed, not running, so value targets stay
-        comparable across the run while returns move from ~-400 to ~-16).
-    init_rho_bias: initial mean rho output; 0 would put half of polar_clip's samples at rho 0.
-    log_std_final: None learns the log std (CleanRL). A number anneals it linearly from
-        init_log_std to this value over the run instead, so that the sampled actions end the
-        run as precise as the mean action that is evaluated (with polar_clip, a wide
-        Gaussian also biases rho upwards near 0), in a known budget.
-    eval_every: updates between deterministic nominal-ECT evaluations (exact simulator,
-        the scenario's own max_steps, mean action).
-    keep_best: write the evaluated parameters with the lowest nominal ECT, not the last ones.
-    """
-
-    total_steps: int = 4_500_000
-    seed: int = 0
-    num_envs: int = 128
-    rollout_steps: int = 32
-    train_max_steps: int = 30
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    lr: float = 1e-3
-    anneal_lr: bool = True
-    update_epochs: int = 5
-    num_minibatches: int = 2
-    clip_coef: float = 0.2
-    clip_vloss: bool = False
-    vf_coef: float = 0.5
-    ent_coef: float = 0.0
-    max_grad_norm: float = 0.5
-    norm_adv: bool = True
-    reward_scale: float = 0.02
-    bootstrap_truncated: bool = False
-    hidden: tuple[int, ...] = (64, 64)
-    critic_hidden: tuple[int, ...] = (64, 64)
-    activation: str = "tanh"
-    action_head: str = "polar_clip"
-    init_log_std: float = -0.5
-    log_std_final: float | None = -4.0
-    init_rho_bias: float = 0.75
-    penalty: PenaltyConfig = field(default_factory=PenaltyConfig)
-    smooth: SmoothingConfig | None = None
-    eval_every: int = 5
-    keep_best: bool = True
-    log_every: int = 10
-    checkpoint_every: int = 50
-
-    @property
-    def batch_size(self) -> int:
-        return self.num_envs * self.rollout_steps
-
-    @property
-    def num_updates(self) -> int:
-        return max(1, math.ceil(self.total_steps / self.batch_size))
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> PPOConfig:
-        data = dict(data)
-        data["penalty"] = PenaltyConfig(**data["penalty"])
-        if data.get("smooth") is not None:
-            data["smooth"] = SmoothingConfig(**{**data["smooth"], "hidden": tuple(data["smooth"]["hidden"])})
-        for key in ("hidden", "critic_hidden"):
-            data[key] = tuple(data[key])
-        return cls(**data)
+__all__ = ["PPOConfig", "TrainResult", "make_network", "nominal_ect", "train"]
 
 
 @dataclass

@@ -4,34 +4,24 @@ An adversary mu_phi(x) = x + eps * tanh(g_phi(x)) proposes, for each visited sta
 observation inside the L-inf ball of radius eps (raw observation units, as SPEC §6). It is
 trained to maximise D(pi(x), pi(mu_phi(x))) against the current actor, and the actor then adds
 w * D(pi(x), pi(mu_phi(x))) to its loss, so it learns to act alike on nearby observations.
-D is the squared distance between mean displacement vectors rho (cos a, sin a), summed over
-agents (SPEC §6's default divergence).
+D is the `displacement` divergence of the attacks (perturbations/divergence.py: the squared
+distance between mean displacement vectors rho (cos a, sin a), summed over agents, SPEC §6's
+default), and mu_phi the `learned` attack's Adversary, trained on its adversary_loss.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-from harvest_core.perturbations.learned import Adversary
-from harvest_core.policy import PolicyNetwork, displacement
+from harvest_core.perturbations.divergence import DivergenceFn, make_divergence
+from harvest_core.perturbations.learned import Adversary, adversary_loss
+from harvest_core.policy import PolicyNetwork
+from harvest_core.training.config import SmoothingConfig
 
-
-@dataclass(frozen=True)
-class SmoothingConfig:
-    """epsilon: radius of the perturbation ball used in training (paper: 0.05).
-    coef: weight of the divergence in the actor loss.
-    adversary_lr / adversary_steps: Adam step size and ascent steps per PPO minibatch.
-    hidden: adversary MLP widths."""
-
-    epsilon: float = 0.05
-    coef: float = 5.0
-    adversary_lr: float = 1e-3
-    adversary_steps: int = 1
-    hidden: tuple[int, ...] = (64, 64)
+__all__ = ["SmoothingConfig", "action_divergence", "adversary_update", "make_adversary", "smoothing_loss"]
 
 
 def make_adversary(net: PolicyNetwork, epsilon: float, hidden: Sequence[int], generator: torch.Generator) -> Adversary:
@@ -40,29 +30,35 @@ def make_adversary(net: PolicyNetwork, epsilon: float, hidden: Sequence[int], ge
     return Adversary(net.manifest.obs_dim, hidden, "tanh", epsilon, net.obs_shift, net.obs_scale, generator, dtype=torch.float32)
 
 
+def _divergence(net: PolicyNetwork, rho_max: float) -> DivergenceFn:
+    return make_divergence(net, "displacement", rho_max)
+
+
 def action_divergence(net: PolicyNetwork, obs: Tensor, perturbed: Tensor, rho_max: float, *, detach_clean: bool) -> Tensor:
-    """Mean over the batch of sum_j ||disp_j(x) - disp_j(x_hat)||^2.  obs, perturbed (B, n) -> ()"""
-    head = net.manifest.action_head
-    clean = displacement(net.mean_output(obs), head, rho_max)
+    """Mean over the batch of D(pi(x), pi(x_hat)), D the attacks' `displacement` divergence
+    (perturbations/divergence.py).  obs, perturbed (B, n) -> ()"""
+    clean = net.mean_output(obs)
     if detach_clean:
         clean = clean.detach()
-    moved = displacement(net.mean_output(perturbed), head, rho_max)
-    return ((clean - moved) ** 2).sum(dim=(-2, -1)).mean()
+    return _divergence(net, rho_max)(clean, net.mean_output(perturbed)).mean()
 
 
 def adversary_update(adversary: Adversary, optimizer: torch.optim.Optimizer, net: PolicyNetwork, obs: Tensor, rho_max: float, steps: int) -> float:
-    """Gradient ascent of the adversary on D against the current (frozen here) actor.
+    """Gradient ascent of the adversary on D against the current (frozen here) actor, on the
+    `learned` attack's loss (adversary_loss). Its schedule is not train_adversary's: one
+    ascent step per PPO minibatch, on PPO's states, rather than rounds of its own rollouts.
 
     Gradients go into the adversary's parameters only (`backward(inputs=...)`), so the actor's
     .grad is left untouched. Returns the divergence after the last step's forward pass."""
     params = list(adversary.parameters())
+    divergence = _divergence(net, rho_max)
     last = 0.0
     for _ in range(steps):
-        div = action_divergence(net, obs, adversary(obs), rho_max, detach_clean=True)
+        loss = adversary_loss(adversary, net, divergence, obs)
         optimizer.zero_grad(set_to_none=True)
-        (-div).backward(inputs=params)
+        loss.backward(inputs=params)
         optimizer.step()
-        last = float(div.detach())
+        last = -float(loss.detach())
     return last
 
 

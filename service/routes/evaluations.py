@@ -222,14 +222,21 @@ def list_evaluations(
 
 
 @router.get("/{evaluation_id}", name="get_evaluation", response_model=EvaluationPublic, responses=problem_responses(404))
-def get_evaluation(evaluation_id: str, owner: CurrentOwner, services: ServicesDep, response: Response) -> EvaluationPublic:
+def get_evaluation(evaluation_id: str, owner: CurrentOwner, services: ServicesDep) -> Response:
     """The job: status, progress, and the report (`result`) once it has succeeded."""
     job = services.store.get(owner, evaluation_id) if well_formed(evaluation_id) else None
     if job is None:
         raise not_found("evaluation", evaluation_id)
-    if not job.status.terminal:
-        response.headers["Retry-After"] = str(services.settings.poll_after_seconds)
-    return EvaluationPublic.of(job)
+    headers = None if job.status.terminal else {"Retry-After": str(services.settings.poll_after_seconds)}
+    return public_json(EvaluationPublic.of(job), headers)
+
+
+def public_json(body: BaseModel, headers: dict[str, str] | None = None) -> Response:
+    """`body` as JSON, serialised once by pydantic. Returned as a Response, FastAPI skips its
+    response_model pass (validate the model again, dump it to Python, json.dumps that), which
+    on the most polled route cost more than the rest of the request (docs/benchmarks.md, API);
+    the route keeps response_model for the OpenAPI document, and the body is the same JSON."""
+    return Response(body.model_dump_json(), media_type="application/json", headers=headers)
 
 
 @router.post(

@@ -55,3 +55,26 @@ def test_smoothing_loss_is_squared_displacement_gap(tiny_scenario):
     reg.backward()
     assert net.actor[0].weight.grad is not None
     assert all(p.grad is None for p in adv.parameters())
+
+
+def test_smoothing_and_the_attacks_share_one_divergence(tiny_scenario):
+    """Smoothing's D is the attacks' `displacement` divergence, bit for bit the squared
+    displacement gap the shipped policies were trained with, and its adversary step is a step
+    on the `learned` attack's loss."""
+    from harvest_core.perturbations.divergence import make_divergence
+    from harvest_core.perturbations.learned import adversary_loss
+
+    net, adv, obs = _setup(tiny_scenario)
+    with torch.no_grad():
+        x_hat = adv(obs)
+        attack_d = make_divergence(net, "displacement", 1.0)(net.mean_output(obs), net.mean_output(x_hat)).mean()
+        head = net.manifest.action_head
+        before = ((displacement(net.mean_output(obs), head, 1.0) - displacement(net.mean_output(x_hat), head, 1.0)) ** 2).sum((-2, -1)).mean()
+    assert torch.equal(action_divergence(net, obs, x_hat, 1.0, detach_clean=True), attack_d)
+    assert torch.equal(attack_d, before)
+    twin = make_adversary(net, 0.05, (16,), torch.Generator().manual_seed(0))
+    opt, twin_opt = torch.optim.Adam(adv.parameters(), lr=1e-2), torch.optim.Adam(twin.parameters(), lr=1e-2)
+    adversary_update(adv, opt, net, obs, 1.0, steps=1)
+    adversary_loss(twin, net, make_divergence(net, "displacement", 1.0), obs).backward(inputs=list(twin.parameters()))
+    twin_opt.step()
+    assert all(torch.equal(a, b) for a, b in zip(adv.parameters(), twin.parameters(), strict=True))

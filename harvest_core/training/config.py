@@ -1,0 +1,186 @@
+"""The settings of a training run: PPOConfig and the two it holds (PenaltyConfig,
+SmoothingConfig), with the defaults used for the shipped policies.
+
+Each field is documented by the string under it (as in CleanRL's `Args`); `field_docs` reads
+those strings, and `harvest train` builds its options and their help from the fields and their
+docs, so a knob is defined and described once. Without torch: `harvest --help` imports this.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import functools
+import inspect
+import math
+import textwrap
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from harvest_core.training import PENALTIES
+
+PenaltyKind = Literal["lagrangian", "large", "none"]
+
+
+@dataclass(frozen=True)
+class PenaltyConfig:
+    """Terminal penalty of an episode that ends (done, or out of training steps).
+
+    lagrangian: lambda_travel * travel_time + lambda_data * ||D - d||_2 (SPEC §4). Under the
+        default `termination: "data"` an episode that is done pays exactly its travel_time at
+        lambda_travel = 1 (the default), so its return is -ECT: training optimises the number
+        the evaluation reports. The authors use 20 (and 10 on the data left), which prices the
+        flight home at 20x what ECT charges for it; under "data" that buys policies that fly
+        home before they finish (16.00 against 14.04 on paper-4-targets at horizon 17,
+        docs/results.md).
+        Under "arrival" a large lambda_travel is what makes finishing beat failing (paper:
+        "choosing the Lagrange multipliers sufficiently large"); pass 20 there.
+    large: a constant `large_penalty` whenever the episode is not done (100 = the evaluation
+        horizon, the paper's "large terminal penalty").
+    none: no terminal term, only -1 per step.
+    """
+
+    kind: PenaltyKind = "lagrangian"
+    """terminal penalty (SPEC §4): lagrangian, large or none"""
+    lambda_travel: float = 1.0
+    """Lagrangian weight on travel_time (1: the return of a done episode is -ECT; the authors use 20)"""
+    lambda_data: float = 10.0
+    """Lagrangian weight on ||D - d||_2, the data left"""
+    large_penalty: float = 100.0
+    """the constant of the `large` penalty"""
+
+    def __post_init__(self) -> None:
+        if self.kind not in PENALTIES:
+            raise ValueError(f"unknown penalty {self.kind!r}; known: {', '.join(PENALTIES)}")
+
+
+@dataclass(frozen=True)
+class SmoothingConfig:
+    """SR²L smoothing (training/smoothing.py): an adversary inside the L-inf ball of radius
+    epsilon, trained against the actor, whose divergence the actor then pays coef times."""
+
+    epsilon: float = 0.05
+    """radius of the training perturbation ball, in raw observation units (paper: 0.05)"""
+    coef: float = 5.0
+    """weight of the divergence in the actor loss"""
+    adversary_lr: float = 1e-3
+    """Adam step size of the adversary"""
+    adversary_steps: int = 1
+    """gradient-ascent steps of the adversary per PPO minibatch"""
+    hidden: tuple[int, ...] = (64, 64)
+    """hidden layer widths of the adversary's MLP"""
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """Every knob of a run, with the defaults used for the shipped policies; samples per update
+    are num_envs x rollout_steps (128 x 32 = 4096)."""
+
+    total_steps: int = 4_500_000
+    """env steps in all (one step of one parallel episode counts 1)"""
+    seed: int = 0
+    """seeds the networks' initialisation and every sample and shuffle of the run"""
+    num_envs: int = 128
+    """parallel training episodes"""
+    rollout_steps: int = 32
+    """steps of each parallel episode per update"""
+    train_max_steps: int = 30
+    """training episode horizon, shorter than the scenario's (100) because the paper gives the
+    agents "a rough estimate of the completion time": an episode that has not harvested
+    everything by then ends with the terminal penalty on what is left. Under SPEC v2's "data"
+    rule most training episodes end done well before it; the shipped policies use 22
+    (paper-4-targets) and 25 (paper-5-targets), about twice the steps their episodes take.
+    Under "arrival" it mattered a lot (docs/results.md, SPEC v1)"""
+    gamma: float = 0.99
+    """discount factor"""
+    gae_lambda: float = 0.95
+    """lambda of generalised advantage estimation"""
+    lr: float = 1e-3
+    """Adam learning rate (of the first update, when annealed)"""
+    anneal_lr: bool = True
+    """anneal the learning rate linearly to 0 over the run"""
+    update_epochs: int = 5
+    """passes over each rollout per update"""
+    num_minibatches: int = 2
+    """minibatches each pass splits the rollout into"""
+    clip_coef: float = 0.2
+    """PPO's clipping range of the probability ratio (and of the value, with clip_vloss)"""
+    clip_vloss: bool = False
+    """clip the value loss as PPO's reference implementation does"""
+    vf_coef: float = 0.5
+    """weight of the value loss"""
+    ent_coef: float = 0.0
+    """weight of the entropy bonus"""
+    max_grad_norm: float = 0.5
+    """global gradient-norm clipping"""
+    norm_adv: bool = True
+    """normalise advantages per minibatch"""
+    reward_scale: float = 0.02
+    """rewards are multiplied by this: fixed, not running, so value targets stay comparable
+    across the run while returns move from about -400 to -16"""
+    bootstrap_truncated: bool = False
+    """bootstrap the value at the training horizon; False treats the horizon as the end of the
+    MDP, since the terminal penalty already prices what is left (the paper's Problem 1)"""
+    hidden: tuple[int, ...] = (64, 64)
+    """hidden layer widths of the actor (the bundle's network)"""
+    critic_hidden: tuple[int, ...] = (64, 64)
+    """hidden layer widths of the critic"""
+    activation: str = "tanh"
+    """activation of both networks: tanh or relu"""
+    action_head: str = "polar_clip"
+    """how the actor's output becomes (rho, alpha) per agent (SPEC §5)"""
+    init_log_std: float = -0.5
+    """initial log std of the Gaussian policy"""
+    log_std_final: float | None = -4.0
+    """none learns the log std (CleanRL); a number anneals it linearly from init_log_std to this
+    value over the run instead, so that the sampled actions end the run as precise as the mean
+    action that is evaluated (with polar_clip, a wide Gaussian also biases rho upwards near 0)"""
+    init_rho_bias: float = 0.75
+    """initial mean rho output; 0 would put half of polar_clip's samples at rho 0"""
+    penalty: PenaltyConfig = field(default_factory=PenaltyConfig)
+    """the terminal penalty (PenaltyConfig)"""
+    smooth: SmoothingConfig | None = None
+    """SR²L smoothing (SmoothingConfig), or none"""
+    eval_every: int = 5
+    """updates between deterministic nominal-ECT evaluations (exact simulator, the scenario's
+    own max_steps, mean action)"""
+    keep_best: bool = True
+    """write the evaluated parameters with the lowest nominal ECT, not the last ones"""
+    log_every: int = 10
+    """updates between progress lines"""
+    checkpoint_every: int = 50
+    """updates between checkpoints"""
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.rollout_steps
+
+    @property
+    def num_updates(self) -> int:
+        return max(1, math.ceil(self.total_steps / self.batch_size))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PPOConfig:
+        data = dict(data)
+        data["penalty"] = PenaltyConfig(**data["penalty"])
+        if data.get("smooth") is not None:
+            data["smooth"] = SmoothingConfig(**{**data["smooth"], "hidden": tuple(data["smooth"]["hidden"])})
+        for key in ("hidden", "critic_hidden"):
+            data[key] = tuple(data[key])
+        return cls(**data)
+
+
+@functools.cache
+def field_docs(cls: type) -> dict[str, str]:
+    """Field name -> the string under it in the class body, on one line."""
+    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0]
+    assert isinstance(body, ast.ClassDef)
+    docs: dict[str, str] = {}
+    for node, after in zip(body.body, body.body[1:], strict=False):
+        is_field = isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
+        if is_field and isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str):
+            docs[node.target.id] = " ".join(after.value.value.split())  # type: ignore[union-attr]
+    return docs
