@@ -1,7 +1,8 @@
 """`harvest serve | worker | apikey | db`: the service's commands.
 
 Imports of the service and of uvicorn happen inside the commands, so that `harvest --help` and
-the science commands do not pay for them. Errors are one line on stderr and exit status 2.
+the science commands do not pay for them. Errors follow harvest_cli.errors: what a person can
+fix (a bad setting, the database down, the port taken) is a HarvestError, one line and exit 2.
 """
 
 from __future__ import annotations
@@ -9,11 +10,10 @@ from __future__ import annotations
 import argparse
 import signal
 import socket
-import sys
 from collections.abc import Callable
 from typing import Any
 
-EXIT_ERROR = 2
+from harvest_core.errors import HarvestError
 
 
 def register(subparsers: Any) -> None:
@@ -28,6 +28,8 @@ def register(subparsers: Any) -> None:
     serve.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     serve.add_argument("--port", type=int, default=8000, help="port (default 8000)")
     serve.add_argument("--workers", type=_non_negative, default=2, help="worker processes to run beside the API (default 2)")
+    serve.add_argument("--api-workers", type=_positive, default=1, metavar="N",
+                       help="API processes on the one port, to use more cores (uvicorn workers; default 1)")
     serve.set_defaults(func=_guard(cmd_serve))
 
     worker = subparsers.add_parser(
@@ -55,19 +57,26 @@ def register(subparsers: Any) -> None:
     up.set_defaults(func=_guard(cmd_db_upgrade))
 
 
-def _non_negative(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError("must be >= 0")
+def _at_least(text: str, low: int) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < low:
+        raise argparse.ArgumentTypeError(f"must be >= {low}")
     return value
 
 
-class _Fail(Exception):
-    """One line for stderr."""
+def _non_negative(text: str) -> int:
+    return _at_least(text, 0)
+
+
+def _positive(text: str) -> int:
+    return _at_least(text, 1)
 
 
 def _guard(command: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
-    """Turn the errors a person can fix (bad URL, database down, port taken) into one line."""
+    """Name the service's errors a person can fix (bad URL, database down) as HarvestErrors."""
 
     def run(args: argparse.Namespace) -> int:
         from pydantic import ValidationError
@@ -77,18 +86,14 @@ def _guard(command: Callable[[argparse.Namespace], int]) -> Callable[[argparse.N
 
         try:
             return command(args)
-        except _Fail as exc:
-            message = str(exc)
         except DatabaseConfigError as exc:
-            message = str(exc)
+            raise HarvestError(str(exc)) from None
         except ValidationError as exc:
             first = exc.errors()[0]
-            message = f"invalid setting HARVEST_{str(first['loc'][0]).upper()}: {first['msg']}"
+            raise HarvestError(f"invalid setting HARVEST_{str(first['loc'][0]).upper()}: {first['msg']}") from None
         except SQLAlchemyError as exc:
             detail = str(getattr(exc, "orig", None) or exc).strip().splitlines()
-            message = f"database error: {detail[0] if detail else type(exc).__name__}"
-        print(f"harvest: error: {message}", file=sys.stderr)
-        return EXIT_ERROR
+            raise HarvestError(f"database error: {detail[0] if detail else type(exc).__name__}") from None
 
     return run
 
@@ -125,7 +130,7 @@ def cmd_apikey_create(args: argparse.Namespace) -> int:
     try:
         _, token = create_key(db, args.name)
     except ValueError as exc:
-        raise _Fail(str(exc)) from None
+        raise HarvestError(str(exc)) from None
     finally:
         db.dispose()
     print(token)  # alone on its line, so that `TOKEN=$(harvest apikey create --name x)` works
@@ -159,7 +164,7 @@ def cmd_apikey_revoke(args: argparse.Namespace) -> int:
     finally:
         db.dispose()
     if not found:
-        raise _Fail(f"no API key {args.id!r} (see `harvest apikey list`)")
+        raise HarvestError(f"no API key {args.id!r} (see `harvest apikey list`)")
     print(f"revoked {args.id}")
     return 0
 
@@ -178,8 +183,6 @@ def cmd_worker(_args: argparse.Namespace) -> int:
 def cmd_serve(args: argparse.Namespace) -> int:
     import logging
 
-    import uvicorn
-
     from service.config import Settings
     from service.main import create_app
     from service.migrate import upgrade
@@ -192,7 +195,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     upgrade(settings.database_url)  # before the workers start, so they find the tables
     _check_port(args.host, args.port)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    app = create_app(settings.model_copy(update={"migrate_on_start": False}))
+    # One API process serves this app; several build their own (service.server.api_app).
+    app = create_app(settings.model_copy(update={"migrate_on_start": False})) if args.api_workers == 1 else None
     from workers.db import Database
     from workers.store import JobStore
 
@@ -201,7 +205,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     supervisor = Supervisor(args.workers, grace_seconds=WorkerSettings().grace_seconds, store=store)
     host = f"[{args.host}]" if ":" in args.host else args.host
     print(
-        f"harvest: API on http://{host}:{args.port} (OpenAPI at /docs, dashboard at /ui), {args.workers} worker(s), "
+        f"harvest: API on http://{host}:{args.port} (OpenAPI at /docs, dashboard at /ui), {args.api_workers} API process(es), {args.workers} worker(s), "
         f"database {redact_url(settings.database_url)}\n"
         f"harvest: create a token with `harvest apikey create --name NAME`, then send "
         f"`Authorization: Bearer TOKEN`; stop with Ctrl-C",
@@ -212,15 +216,15 @@ def cmd_serve(args: argparse.Namespace) -> int:
     previous = {sig: signal.signal(sig, _stop_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     supervisor.start()
     try:
-        server = uvicorn.Server(uvicorn_config(app, args.host, args.port, settings))
-        server.run()
-        if not server.started:
-            raise _Fail(f"the API could not start on {args.host}:{args.port}")
+        config = uvicorn_config(app, args.host, args.port, settings, workers=args.api_workers)
+        started = _run_api(config)
+        if not started:
+            raise HarvestError(f"the API could not start on {args.host}:{args.port}")
     except _Stopped:
         pass  # the API has shut down on that signal; now the workers
     except SystemExit as exc:  # uvicorn exits when it cannot start (e.g. the port was taken)
         if exc.code not in (0, None):
-            raise _Fail(f"the API could not start on {args.host}:{args.port}") from None
+            raise HarvestError(f"the API could not start on {args.host}:{args.port}") from None
     finally:
         # While the workers stop, another Ctrl-C (KeyboardInterrupt) makes them skip their grace.
         for sig in previous:
@@ -232,6 +236,28 @@ def cmd_serve(args: argparse.Namespace) -> int:
                 signal.signal(sig, handler)
             store.db.dispose()
     return 0
+
+
+def _run_api(config: Any) -> bool:
+    """Serve until stopped; False when the API could not start. Several processes run under
+    uvicorn's supervisor (one socket, restarted when they die), which takes SIGINT and SIGTERM
+    itself and returns once it has stopped them."""
+    import uvicorn
+
+    if config.workers == 1:
+        server = uvicorn.Server(config)
+        server.run()
+        return server.started
+    from uvicorn.config import STARTUP_FAILURE
+    from uvicorn.supervisors import Multiprocess
+
+    sock = config.bind_socket()
+    try:
+        processes = Multiprocess(config, sockets=[sock])
+        processes.run()
+    finally:
+        sock.close()
+    return not any(p.process.exitcode == STARTUP_FAILURE for p in processes.processes)
 
 
 class _Stopped(Exception):
@@ -250,4 +276,4 @@ def _check_port(host: str, port: int) -> None:
         try:
             sock.bind((host, port))
         except OSError as exc:
-            raise _Fail(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
+            raise HarvestError(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None

@@ -8,24 +8,16 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import sys
 import time
+import typing
 from pathlib import Path
 from typing import Any
 
-from harvest_core.training import PENALTIES
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(float(text))  # accept 3e6
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if value < 1 or value != float(text):
-        raise argparse.ArgumentTypeError(f"must be a positive integer: {text!r}")
-    return value
-
+from harvest_cli.errors import OneLineParser, run_command
+from harvest_core.errors import HarvestError
 
 POLICIES_DIR = Path(__file__).resolve().parents[1] / "policies"
 
@@ -46,33 +38,90 @@ def shipped_horizon(preset: str | None) -> int | None:
         return None
 
 
+def _integer(text: str, low: int) -> int:
+    try:
+        value = int(float(text))  # accept 3e6
+    except (ValueError, OverflowError):
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if value < low or value != float(text):
+        raise argparse.ArgumentTypeError(f"must be an integer >= {low}: {text!r}")
+    return value
+
+
+def _float_or_none(text: str) -> float | None:
+    if text.lower() == "none":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number or none: {text!r}") from None
+
+
+# Fields whose option is not --FIELD-NAME: the shorter names the command has always had.
+FLAGS = {("PPOConfig", "total_steps"): ("--steps", "--total-steps"), ("PenaltyConfig", "kind"): ("--penalty",)}
+# Fields with a flag of their own in add_arguments, or no flag (penalty, smooth: groups below).
+NO_FLAG = {"penalty", "smooth"}
+
+
+def _add_fields(group: argparse._ArgumentGroup, cls: type, prefix: str = "") -> None:
+    """One option per field of the config dataclass `cls`, with its type and its doc as help
+    (harvest_core.training.config: one definition). An option not given leaves no attribute
+    (None is a value: --log-std-final none); the help shows the dataclass's default. Each
+    lands on args as PREFIX + field name."""
+    from harvest_core.training.config import field_docs
+
+    hints, docs = typing.get_type_hints(cls), field_docs(cls)
+    for f in dataclasses.fields(cls):
+        if f.name in NO_FLAG:
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        flags = FLAGS.get((cls.__name__, f.name), (f"--{prefix.replace('_', '-')}{f.name.replace('_', '-')}",))
+        kind, shown = hints[f.name], "none" if default is None else " ".join(map(str, default)) if isinstance(default, tuple) else default
+        options: dict[str, Any] = {"dest": prefix + f.name, "default": argparse.SUPPRESS, "help": f"{docs[f.name]} (default: {shown})"}
+        if kind is bool:
+            options["action"] = argparse.BooleanOptionalAction
+        elif kind is int:
+            options["type"] = functools.partial(_integer, low=0 if f.name == "seed" else 1)
+        elif kind is float:
+            options["type"] = float
+        elif kind == float | None:
+            options.update(type=_float_or_none, metavar="FLOAT|none")
+        elif kind == tuple[int, ...]:
+            options.update(type=functools.partial(_integer, low=1), nargs="+", metavar="WIDTH")
+        elif typing.get_origin(kind) is typing.Literal:
+            options["choices"] = typing.get_args(kind)
+        p_type = options.get("type")
+        if isinstance(p_type, functools.partial):
+            p_type.__name__ = "integer"  # type: ignore[attr-defined]  # argparse names it in errors
+        group.add_argument(*flags, **options)
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from harvest_core.training.config import PenaltyConfig, PPOConfig, SmoothingConfig
+
     p.add_argument("--scenario", required=True, help="scenario JSON file or preset:NAME")
     p.add_argument("--out", required=True, type=Path, help="where to write the policy (.safetensors); missing folders are created")
-    p.add_argument("--steps", type=_positive_int, default=None, help="total env steps (default: PPOConfig.total_steps, 4.5e6)")
-    p.add_argument("--seed", type=int, default=None, help="seed (default 0)")
-    p.add_argument("--penalty", choices=PENALTIES, default=None, help="terminal penalty (SPEC §4; default lagrangian)")
-    p.add_argument("--lambda-travel", type=float, default=None, help="Lagrangian weight on travel_time (default 1: the return of a done episode is -ECT; the authors use 20)")
-    p.add_argument("--lambda-data", type=float, default=None, help="Lagrangian weight on ||D - d||_2 (default 10)")
-    p.add_argument("--large-penalty", type=float, default=None, help="constant of --penalty large (default 100)")
-    p.add_argument("--smooth", action="store_true", help="SR²L policy smoothing")
-    p.add_argument("--smooth-epsilon", type=float, default=None, help="training perturbation radius (default 0.05)")
-    p.add_argument("--smooth-coef", type=float, default=None, help="weight of the smoothing loss")
-    p.add_argument("--train-max-steps", type=_positive_int, default=None,
-                   help="training episode horizon (default: on a paper preset, the shipped policy's, read from policies/PRESET.safetensors; else 30)")
-    p.add_argument("--num-envs", type=_positive_int, default=None)
-    p.add_argument("--lr", type=float, default=None)
-    p.add_argument("--config", default=None, help='JSON object of further PPOConfig fields, e.g. \'{"update_epochs": 5}\'')
+    p.add_argument("--config", default=None, help='JSON object of PPOConfig fields, e.g. \'{"update_epochs": 5}\' (the options below win)')
     p.add_argument("--resume", type=Path, default=None, help="continue from this checkpoint, with its own settings (no need to repeat the flags; only --steps may change)")
     p.add_argument("--checkpoint", type=Path, default=None, help="checkpoint path (default: OUT with .ckpt.pt)")
-    p.add_argument("--threads", type=_positive_int, default=1, help="torch threads (default 1)")
+    p.add_argument("--threads", type=functools.partial(_integer, low=1), default=1, help="torch threads (default 1)")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    _add_fields(p.add_argument_group("PPO (PPOConfig; --train-max-steps defaults, on a paper preset, to the shipped policy's)"), PPOConfig)
+    _add_fields(p.add_argument_group("terminal penalty (PenaltyConfig)"), PenaltyConfig)
+    smooth = p.add_argument_group("SR²L smoothing (SmoothingConfig; the --smooth-* options need --smooth)")
+    smooth.add_argument("--smooth", action="store_true", help="train with SR²L policy smoothing")
+    _add_fields(smooth, SmoothingConfig, prefix="smooth_")
+
+
+def _given(args: argparse.Namespace, cls: type, prefix: str = "") -> dict[str, Any]:
+    """The fields of `cls` given on the command line."""
+    values = {f.name: getattr(args, prefix + f.name) for f in dataclasses.fields(cls) if f.name not in NO_FLAG and hasattr(args, prefix + f.name)}
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
 
 
 def build_config(args: argparse.Namespace, base: Any = None, preset: str | None = None) -> Any:
     """PPOConfig from the flags given, over `base` (a checkpoint's config) or the defaults."""
-    from harvest_core.training.ppo import PPOConfig
-    from harvest_core.training.smoothing import SmoothingConfig
+    from harvest_core.training.config import PenaltyConfig, PPOConfig, SmoothingConfig
 
     base = base or PPOConfig()
     extra: dict[str, Any] = {}
@@ -80,53 +129,58 @@ def build_config(args: argparse.Namespace, base: Any = None, preset: str | None 
         try:
             extra = json.loads(args.config)
         except json.JSONDecodeError as exc:
-            raise ValueError(f"--config is not valid JSON: {exc}") from None
+            raise HarvestError(f"--config is not valid JSON: {exc}") from None
         if not isinstance(extra, dict):
-            raise ValueError("--config must be a JSON object")
-    known = set(PPOConfig.__dataclass_fields__) - {"penalty", "smooth"}
+            raise HarvestError("--config must be a JSON object")
+    known = set(PPOConfig.__dataclass_fields__) - NO_FLAG
     unknown = sorted(set(extra) - known)
     if unknown:
-        raise ValueError(f"--config: unknown field(s) {', '.join(unknown)}")
-    for key in ("hidden", "critic_hidden"):
-        if key in extra:
-            extra[key] = tuple(extra[key])
-    penalty_kw = {k: v for k, v in (("kind", args.penalty), ("lambda_travel", args.lambda_travel), ("lambda_data", args.lambda_data), ("large_penalty", args.large_penalty)) if v is not None}
+        raise HarvestError(f"--config: unknown field(s) {', '.join(unknown)}")
+    hints = typing.get_type_hints(PPOConfig)
+    for key, value in extra.items():
+        extra[key] = _json_value(key, hints[key], value)
     smooth = base.smooth
+    smooth_kw = _given(args, SmoothingConfig, prefix="smooth_")
     if args.smooth:
-        smooth_kw = {k: v for k, v in (("epsilon", args.smooth_epsilon), ("coef", args.smooth_coef)) if v is not None}
         smooth = dataclasses.replace(smooth or SmoothingConfig(), **smooth_kw)
-    elif args.smooth_epsilon is not None or args.smooth_coef is not None:
-        raise ValueError("--smooth-epsilon/--smooth-coef need --smooth")
-    fields = {k: v for k, v in (("seed", args.seed), ("total_steps", args.steps), ("train_max_steps", args.train_max_steps), ("num_envs", args.num_envs), ("lr", args.lr)) if v is not None}
+    elif smooth_kw:
+        raise HarvestError(f"--smooth-{next(iter(smooth_kw)).replace('_', '-')} needs --smooth")
+    fields = _given(args, PPOConfig)
     horizon = shipped_horizon(preset) if base == PPOConfig() else None
     if horizon is not None and "train_max_steps" not in fields and "train_max_steps" not in extra:
         fields["train_max_steps"] = horizon
-    return dataclasses.replace(base, penalty=dataclasses.replace(base.penalty, **penalty_kw), smooth=smooth, **{**extra, **fields})
+    penalty = dataclasses.replace(base.penalty, **_given(args, PenaltyConfig))
+    return dataclasses.replace(base, penalty=penalty, smooth=smooth, **{**extra, **fields})
+
+
+def _json_value(name: str, kind: Any, value: Any) -> Any:
+    """A --config value checked against its field's type, as the options are by argparse."""
+    number = isinstance(value, int | float) and not isinstance(value, bool)
+    if kind == tuple[int, ...] and isinstance(value, list) and all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in value):
+        return tuple(value)
+    ok = {bool: isinstance(value, bool), int: number and value == int(value) and value >= (0 if name == "seed" else 1),
+          float: number}.get(kind, kind == float | None and (value is None or number) or value in typing.get_args(kind))
+    if not ok:
+        raise HarvestError(f"--config: {name} must be {getattr(kind, '__name__', str(kind))}, not {json.dumps(value)}")
+    return int(value) if kind is int else value
 
 
 def resume_config(args: argparse.Namespace) -> Any:
     """The checkpoint's own config; flags that repeat it are fine, flags that change it other
     than --steps are refused (the saved optimiser, env batch and schedule depend on them)."""
     from harvest_core.training.checkpoint import load_checkpoint
-    from harvest_core.training.ppo import PPOConfig
+    from harvest_core.training.config import PPOConfig
 
     saved = PPOConfig.from_dict(load_checkpoint(args.resume)["config"])
     cfg = build_config(args, base=saved)
     changed = sorted(k for k, v in cfg.to_dict().items() if k != "total_steps" and v != saved.to_dict()[k])
     if changed:
-        raise ValueError(f"--resume continues the checkpoint's run with its own settings; these flags would change them: {', '.join(changed)} (only --steps may)")
+        raise HarvestError(f"--resume continues the checkpoint's run with its own settings; these flags would change them: {', '.join(changed)} (only --steps may)")
     return cfg
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        return _run(args)
-    except KeyboardInterrupt:
-        print("harvest: interrupted", file=sys.stderr)
-        return 2
-    except Exception as exc:  # noqa: BLE001 - the contract is one line on stderr, never a traceback
-        print(f"harvest: error: {exc}", file=sys.stderr)
-        return 2
+    return run_command(_run, args)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -142,8 +196,11 @@ def _run(args: argparse.Namespace) -> int:
     cfg = resume_config(args) if args.resume else build_config(args, preset=preset)
     out: Path = args.out
     if out.is_dir():
-        raise ValueError(f"--out {str(out)!r} is a folder; give a file name such as {str(out / 'policy.safetensors')!r}")
-    out.parent.mkdir(parents=True, exist_ok=True)  # as `evaluate --out` does
+        raise HarvestError(f"--out {str(out)!r} is a folder; give a file name such as {str(out / 'policy.safetensors')!r}")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)  # as `evaluate --out` does
+    except OSError as exc:
+        raise HarvestError(f"cannot create the folder of --out {str(out)!r}: {exc.strerror or exc}") from None
     checkpoint = args.checkpoint or out.with_name(out.stem + ".ckpt.pt")
     log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     if log is not None and not args.resume:
@@ -172,15 +229,8 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     return p
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # type: ignore[override]
-        # One line, exit 2 (argparse's default prints the whole usage first).
-        print(f"harvest train: error: {message}", file=sys.stderr)
-        raise SystemExit(2)
-
-
 def main(argv: list[str] | None = None) -> int:
-    parser = _Parser(prog="harvest train", description=__doc__)
+    parser = OneLineParser(prog="harvest train", description=__doc__)
     add_arguments(parser)
     return run(parser.parse_args(argv))
 

@@ -14,7 +14,13 @@ from typing import Any
 
 import torch
 
+from harvest_core.errors import HarvestError
+
 CHECKPOINT_VERSION = 1
+
+
+class CheckpointError(HarvestError, ValueError):
+    """A checkpoint that cannot be read or continued (the message says why)."""
 
 
 def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
@@ -28,9 +34,9 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
-        raise ValueError(f"checkpoint {str(path)!r} does not exist") from None
+        raise CheckpointError(f"checkpoint {str(path)!r} does not exist") from None
     except Exception as exc:  # noqa: BLE001 - any unreadable file is the same user error
-        raise ValueError(f"cannot read checkpoint {str(path)!r}: {exc}") from None
+        raise CheckpointError(f"cannot read checkpoint {str(path)!r}: {exc}") from None
     if not isinstance(payload, dict) or payload.get("version") != CHECKPOINT_VERSION:
-        raise ValueError(f"{str(path)!r} is not a harvest training checkpoint (version {CHECKPOINT_VERSION})")
+        raise CheckpointError(f"{str(path)!r} is not a harvest training checkpoint (version {CHECKPOINT_VERSION})")
     return payload

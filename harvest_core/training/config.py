@@ -125,9 +125,9 @@ class PPOConfig:
     """hidden layer widths of the actor (the bundle's network)"""
     critic_hidden: tuple[int, ...] = (64, 64)
     """hidden layer widths of the critic"""
-    activation: str = "tanh"
+    activation: Literal["tanh", "relu"] = "tanh"
     """activation of both networks: tanh or relu"""
-    action_head: str = "polar_clip"
+    action_head: Literal["polar_clip", "unit_squash"] = "polar_clip"
     """how the actor's output becomes (rho, alpha) per agent (SPEC §5)"""
     init_log_std: float = -0.5
     """initial log std of the Gaussian policy"""

@@ -28,7 +28,7 @@ from harvest_core.perturbations.learned import Adversary
 from harvest_core.policy import PolicyNetwork, init_network, polar_action
 from harvest_core.rollout import play, run_autoreset
 from harvest_core.scenario import Scenario, scenario_sha256
-from harvest_core.training.checkpoint import load_checkpoint, save_checkpoint
+from harvest_core.training.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from harvest_core.training.config import PPOConfig
 from harvest_core.training.gae import gae
 from harvest_core.training.losses import (
@@ -131,11 +131,11 @@ class _Run:
 
     def restore(self, p: dict[str, Any]) -> None:
         if p["scenario_sha256"] != scenario_sha256(self.scenario):
-            raise ValueError("checkpoint was made for a different scenario")
+            raise CheckpointError("checkpoint was made for a different scenario")
         self.net.load_state_dict(p["net"])
         self.opt.load_state_dict(p["opt"])
         if (self.adv is None) != (p["adv"] is None):
-            raise ValueError("checkpoint and config disagree about --smooth")
+            raise CheckpointError("checkpoint and config disagree about --smooth")
         if self.adv is not None and self.adv_opt is not None:
             self.adv.load_state_dict(p["adv"])
             self.adv_opt.load_state_dict(p["adv_opt"])

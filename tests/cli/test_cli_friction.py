@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from harvest_cli import train_command
+from harvest_cli.errors import OneLineParser
 from harvest_cli.main import main
 from harvest_core import __version__
 from harvest_core.bundle import load_bundle
@@ -140,7 +141,7 @@ def test_resume_needs_no_repeated_flags_and_refuses_changes(capsys, tmp_path, ti
 
 
 def test_train_defaults_to_the_shipped_horizon_on_the_paper_presets() -> None:
-    parser = train_command._Parser()
+    parser = OneLineParser()
     train_command.add_arguments(parser)
     args = parser.parse_args(["--scenario", "preset:paper-5-targets", "--out", "x"])
     shipped = json.loads(load_bundle(REPO / "policies" / "paper-5-targets.safetensors").metadata["harvest.training"])

@@ -282,3 +282,38 @@ def test_serve_refuses_an_unsupported_database(tmp_path: Path) -> None:
     assert run.returncode == 2
     assert run.stderr.strip().count("\n") == 0 and "unsupported database" in run.stderr
 
+
+
+def _api_processes(pid: int) -> list[int]:
+    """The uvicorn processes `harvest serve --api-workers N` spawned (Linux /proc)."""
+    found = []
+    for child in Path(f"/proc/{pid}/task/{pid}/children").read_text().split():
+        try:
+            if b"spawn_main" in Path(f"/proc/{child}/cmdline").read_bytes():
+                found.append(int(child))
+        except OSError:  # it has just exited
+            continue
+    return found
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="counts processes through Linux /proc")
+def test_harvest_serve_api_workers_runs_several_api_processes(tmp_path: Path) -> None:
+    """--api-workers 2: two API processes on the one port, one replaced when it dies, all
+    stopped by SIGTERM with the serve process."""
+    stack = Stack(tmp_path)
+    serve = stack.spawn("serve", "-m", "harvest_cli.main", "serve", "--port", str(stack.port), "--workers", "0", "--api-workers", "2")
+    try:
+        _wait_for(lambda: len(_api_processes(serve.pid)) == 2 and httpx.get(f"{stack.base}/readyz", timeout=2).status_code == 200,
+                  120, "serve and 2 API processes", stack.logs)
+        token = stack.token()  # serve has migrated the database
+        first = _api_processes(serve.pid)
+        os.kill(first[0], signal.SIGKILL)
+        _wait_for(lambda: len(set(_api_processes(serve.pid)) - {first[0]}) == 2, 120, "uvicorn to replace the API process", stack.logs)
+        for _ in range(8):  # fresh connections, spread over the processes by the kernel
+            assert httpx.get(f"{stack.base}/v1/evaluations", headers=bearer(token)).status_code == 200
+        api = _api_processes(serve.pid)
+    finally:
+        serve.send_signal(signal.SIGTERM)
+        code = serve.wait(timeout=60)
+    assert code == 0, stack.logs()
+    assert not any(_alive(pid) for pid in api)

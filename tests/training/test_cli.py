@@ -1,10 +1,17 @@
 """`harvest train` as a command: outputs beside --out, and errors as one line with exit 2."""
 
 import argparse
+import dataclasses
 import json
 
+import pytest
+
+from harvest_cli import train_command
+from harvest_cli.errors import OneLineParser
 from harvest_cli.train_command import main, register
 from harvest_core.bundle import load_bundle
+from harvest_core.training import ppo
+from harvest_core.training.config import PenaltyConfig, PPOConfig, SmoothingConfig, field_docs
 
 
 def _scenario_file(tmp_path, scenario):
@@ -64,4 +71,66 @@ def test_register_adds_train_subcommand():
     parser = argparse.ArgumentParser(prog="harvest")
     register(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["train", "--scenario", "preset:paper-4-targets", "--out", "x.safetensors", "--smooth", "--steps", "3e6"])
-    assert args.smooth and args.steps == 3_000_000 and callable(args.func)
+    assert args.smooth and args.total_steps == 3_000_000 and callable(args.func)
+
+
+def _parser():
+    parser = OneLineParser(prog="harvest train")
+    train_command.add_arguments(parser)
+    return parser
+
+
+def test_every_config_field_is_documented_and_has_an_option():
+    """One definition: each field's doc string is its --help text."""
+    helptext = " ".join(_parser().format_help().split())
+    for cls, prefix in ((PPOConfig, ""), (PenaltyConfig, ""), (SmoothingConfig, "smooth-")):
+        docs = field_docs(cls)
+        for f in dataclasses.fields(cls):
+            if f.name in train_command.NO_FLAG:
+                continue
+            assert len(docs.get(f.name, "")) > 10, f"{cls.__name__}.{f.name} has no doc"
+            flag = train_command.FLAGS.get((cls.__name__, f.name), (f"--{prefix}{f.name.replace('_', '-')}",))[0]
+            assert f"{flag} " in helptext and docs[f.name] in helptext, (flag, docs[f.name])
+
+
+def test_options_land_on_the_config():
+    args = _parser().parse_args(["--scenario", "s.json", "--out", "p", "--update-epochs", "3", "--no-anneal-lr", "--hidden", "8", "8",
+                                 "--log-std-final", "none", "--activation", "relu", "--penalty", "large", "--smooth", "--smooth-hidden", "4",
+                                 "--steps", "2e3", "--config", '{"gamma": 0.9, "num_minibatches": 4}'])
+    cfg = train_command.build_config(args)
+    assert (cfg.update_epochs, cfg.anneal_lr, cfg.hidden, cfg.log_std_final, cfg.activation) == (3, False, (8, 8), None, "relu")
+    assert (cfg.penalty.kind, cfg.smooth.hidden, cfg.total_steps, cfg.gamma, cfg.num_minibatches) == ("large", (4,), 2000, 0.9, 4)
+    assert cfg.clip_coef == PPOConfig().clip_coef  # not given: the default
+
+
+@pytest.mark.parametrize("config, field", [('{"update_epochs": "5"}', "update_epochs"), ('{"hidden": [8, 0]}', "hidden"),
+                                           ('{"activation": "gelu"}', "activation"), ('{"anneal_lr": 1}', "anneal_lr")])
+def test_config_values_of_the_wrong_kind_are_user_errors(tmp_path, capsys, config, field):
+    assert main(["--scenario", "preset:paper-4-targets", "--out", str(tmp_path / "p.safetensors"), "--config", config]) == 2
+    line = _one_error_line(capsys)
+    assert line.startswith("harvest: error: --config") and field in line
+
+
+def _crash(*args, **kwargs):
+    raise RuntimeError("a bug in the trainer")
+
+
+def test_a_bug_is_an_internal_error_not_a_user_error(tmp_path, capsys, monkeypatch):
+    """train used to print every exception as `harvest: error:`, and ignored HARVEST_DEBUG."""
+    monkeypatch.delenv("HARVEST_DEBUG", raising=False)
+    monkeypatch.setattr(ppo, "train", _crash)
+    argv = ["--scenario", "preset:paper-4-targets", "--out", str(tmp_path / "p.safetensors"), "--quiet"]
+    assert main(argv) == 2
+    line = _one_error_line(capsys)
+    assert line.startswith("harvest: internal error: RuntimeError: a bug in the trainer") and "HARVEST_DEBUG" in line
+    monkeypatch.setenv("HARVEST_DEBUG", "1")
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" in err and "_crash" in err and err.strip().endswith("a bug in the trainer")
+
+
+def test_user_errors_stay_one_line_under_harvest_debug(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("HARVEST_DEBUG", "1")
+    assert main(["--scenario", "preset:nope", "--out", str(tmp_path / "p.safetensors")]) == 2
+    line = _one_error_line(capsys)
+    assert line.startswith("harvest: error:") and "unknown preset" in line
