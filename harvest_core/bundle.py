@@ -77,7 +77,8 @@ class PolicyBundle:
 
 
 def expected_shapes(manifest: PolicyManifest) -> dict[str, tuple[int, ...]]:
-    """Shapes of the required actor tensors and of the optional non-critic tensors."""
+    """Shapes of the required actor tensors (actor.K.weight/bias), nothing else: the optional
+    obs_shift, obs_scale and log_std are sized by OPTIONAL_SHAPES, the critic by _check_critic."""
     dims = [manifest.obs_dim, *manifest.hidden, manifest.action_dim]
     shapes: dict[str, tuple[int, ...]] = {}
     for k in range(len(dims) - 1):

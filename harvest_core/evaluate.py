@@ -25,6 +25,7 @@ from harvest_core.bundle import PolicyBundle
 from harvest_core.certify import ShiftCertificate, certify_action_shift
 from harvest_core.env import BatchedEnv, EnvState
 from harvest_core.errors import BudgetViolation, EvaluationCancelled, EvaluationError, first_error
+from harvest_core.gate import GateSpec
 from harvest_core.perturbations import AttackContext, get_attack
 from harvest_core.policy import PolicyNetwork, displacement, polar_action
 from harvest_core.radius import RadiusResult, RadiusSpec, bisect, expected_probes
@@ -89,7 +90,7 @@ class CheckedRequest:
 
     conditions: list[ConditionSpec]
     settings: dict[str, BaseModel]  # attack name -> its parsed settings
-    gate: Any  # harvest_core.gate.GateSpec | None
+    gate: GateSpec | None
     radius: RadiusSpec | None = None
 
 

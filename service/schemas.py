@@ -1,4 +1,7 @@
-"""Request and response bodies, one XCreate / XPublic pair per resource.
+"""Request and response bodies. A resource's response is XPublic (ScenarioPublic, PresetPublic,
+PolicyPublic, EvaluationPublic, and EvaluationSummary, as lists show evaluations); the only
+request body defined here is EvaluationCreate, since a scenario is posted as the core's Scenario
+itself and a policy as a multipart file. Page wraps a list; Health and Readiness are the probes'.
 
 Limits that depend on settings (max episodes...) are checked in the routes, not here, so that
 the OpenAPI document does not change with the environment it is exported in."""

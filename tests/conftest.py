@@ -3,7 +3,9 @@ factory, the replay data folder, and the catalogue of hostile policy files."""
 
 from __future__ import annotations
 
+import io
 import json
+import pickle
 import struct
 from collections.abc import Callable
 from pathlib import Path
@@ -107,56 +109,10 @@ def make_scenario() -> Callable[..., Any]:
 # Built on demand from the moving policy; each must be refused by read_bundle, by
 # `harvest policy inspect` and by `harvest evaluate` with one clear line. A test that asks for
 # the fixture `hostile_case` is parametrised over every name below (see pytest_generate_tests);
-# `hostile_bytes` then gives the file. The value is a regex the error message must match.
+# `hostile_bytes` then gives the file. HOSTILE below is the one table: name -> (a regex the
+# error message must match, how the file is built).
 
 MARKER_NAME = "PWNED-by-pickle"
-
-HOSTILE_CASES: dict[str, str] = {
-    "pickle_dict": "pickle",
-    "pickle_protocol0": "header|safetensors|truncated",
-    "pickle_reduce_marker": "pickle",
-    "torch_save_zip": "zip|\\.pt",
-    "torch_save_legacy": "pickle",
-    "nan_weights": "non-finite",
-    "inf_weights": "non-finite",
-    "nan_obs_shift": "non-finite",
-    "wrong_shape": "shape",
-    "wrong_output_width": "shape",
-    "unknown_tensor": "unknown tensor",
-    "missing_tensor": "missing",
-    "no_metadata": "__metadata__",
-    "metadata_without_manifest": "manifest|harvest.policy",
-    "manifest_not_json": "manifest",
-    "manifest_bad_version": "manifest.*format_version",
-    "manifest_unknown_activation": "manifest.*activation",
-    "header_len_too_big": "header",
-    "header_len_huge": "header",
-    "header_over_limit": "header.*limit",
-    "truncated": "truncated",
-    "truncated_in_header": "header|truncated",
-    "empty": "truncated",
-    "seven_bytes": "truncated",
-    "non_json_header": "JSON",
-    "header_is_array": "JSON object",
-    "dtype_i32": "dtype",
-    "dtype_bf16": "dtype",
-    "overlapping_offsets": "overlap",
-    "offsets_past_end": "data_offsets|truncated",
-    "trailing_bytes": "after the last tensor",
-    "entry_extra_key": "exactly dtype",
-    "negative_shape": "shape",
-    "rank_70": "shape",
-    "dims_1e30": "shape",
-    "dims_2e62_zero": "shape",
-    "deeply_nested_header": "JSON",
-    "obs_scale_zero": "obs_scale",
-    "critic_two_outputs": "critic",
-}
-
-
-def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
-    if "hostile_case" in metafunc.fixturenames:
-        metafunc.parametrize("hostile_case", list(HOSTILE_CASES))
 
 
 def raw_safetensors(header: dict[str, Any], buffer: bytes, *, header_len: int | None = None) -> bytes:
@@ -188,154 +144,127 @@ class _WritesMarker:
         return (exec, (f"open({self.path!r}, 'w').write('executed')",))
 
 
-def build_hostile(name: str, marker: Path) -> bytes:
-    """The bytes of hostile policy file `name` (see HOSTILE_CASES)."""
-    import io
-    import pickle
+class _Parts:
+    """A valid bundle of the moving policy, taken apart, and the ways to spoil one part of it."""
 
-    net = _moving_network()
-    tensors = net.bundle_tensors()
-    manifest_json = net.manifest.model_dump_json()
-    header, buffer = valid_parts(tensors, manifest_json)
-    good = raw_safetensors(header, buffer)
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+        self.net = _moving_network()
+        self.tensors = self.net.bundle_tensors()
+        self.manifest_json = self.net.manifest.model_dump_json()
+        self.header, self.buffer = valid_parts(self.tensors, self.manifest_json)
+        self.good = raw_safetensors(self.header, self.buffer)
 
-    def with_tensor(tname: str, value: torch.Tensor) -> bytes:
-        t = dict(tensors)
-        t[tname] = value
-        return raw_safetensors(*valid_parts(t, manifest_json))
+    def with_tensors(self, **changes: torch.Tensor | None) -> bytes:
+        """Tensors replaced, added, or (None) left out."""
+        t = {**self.tensors, **changes}
+        return raw_safetensors(*valid_parts({k: v for k, v in t.items() if v is not None}, self.manifest_json))
 
-    def with_manifest(**changes: Any) -> bytes:
-        m = json.loads(manifest_json)
-        m.update(changes)
-        h = dict(header)
-        h["__metadata__"] = {"harvest.policy": json.dumps(m)}
-        return raw_safetensors(h, buffer)
+    def with_value(self, tname: str, index: tuple[int, ...], value: float) -> bytes:
+        bad = self.tensors[tname].clone()
+        bad[index] = value
+        return self.with_tensors(**{tname: bad})
 
-    def with_entry(tname: str, **changes: Any) -> bytes:
-        h = json.loads(json.dumps(header))
+    def with_manifest(self, **changes: Any) -> bytes:
+        return self.with_metadata({"harvest.policy": json.dumps({**json.loads(self.manifest_json), **changes})})
+
+    def with_metadata(self, metadata: dict[str, str] | None) -> bytes:
+        h = {k: v for k, v in self.header.items() if k != "__metadata__"}
+        return raw_safetensors(h if metadata is None else {"__metadata__": metadata, **h}, self.buffer)
+
+    def with_entry(self, tname: str, **changes: Any) -> bytes:
+        h = json.loads(json.dumps(self.header))
         h[tname].update(changes)
-        return raw_safetensors(h, buffer)
+        return raw_safetensors(h, self.buffer)
 
-    w0 = tensors["actor.0.weight"]
-    if name == "pickle_dict":
-        return pickle.dumps({k: v.tolist() for k, v in tensors.items()})
-    if name == "pickle_protocol0":
-        return pickle.dumps({"actor.0.weight": [[1.0]]}, protocol=0)
-    if name == "pickle_reduce_marker":
-        return pickle.dumps({"state": _WritesMarker(marker)})
-    if name == "torch_save_zip":
+    def with_offsets(self, tname: str, offsets: Callable[[dict[str, Any]], list[int]]) -> bytes:
+        h = json.loads(json.dumps(self.header))
+        h[tname]["data_offsets"] = offsets(h)
+        return raw_safetensors(h, self.buffer)
+
+    def torch_save(self, **kwargs: Any) -> bytes:
         out = io.BytesIO()
-        torch.save({"state_dict": tensors, "evil": _WritesMarker(marker)}, out)
+        torch.save({"state_dict": self.tensors, "evil": _WritesMarker(self.marker)}, out, **kwargs)
         return out.getvalue()
-    if name == "torch_save_legacy":
-        out = io.BytesIO()
-        torch.save({"state_dict": tensors, "evil": _WritesMarker(marker)}, out, _use_new_zipfile_serialization=False)
-        return out.getvalue()
-    if name in ("nan_weights", "inf_weights"):
-        bad = w0.clone()
-        bad[3, 2] = float("nan") if name == "nan_weights" else float("inf")
-        return with_tensor("actor.0.weight", bad)
-    if name == "nan_obs_shift":
-        bad = tensors["obs_shift"].clone()
-        bad[0] = float("nan")
-        return with_tensor("obs_shift", bad)
-    if name == "wrong_shape":
-        return with_tensor("actor.0.weight", w0.T.contiguous())
-    if name == "wrong_output_width":
-        t = dict(tensors)
-        t["actor.2.weight"] = t["actor.2.weight"][:5]
-        t["actor.2.bias"] = t["actor.2.bias"][:5]
-        return raw_safetensors(*valid_parts(t, manifest_json))
-    if name == "unknown_tensor":
-        return with_tensor("evil.payload", torch.zeros(3))
-    if name == "missing_tensor":
-        t = {k: v for k, v in tensors.items() if k != "actor.2.bias"}
-        return raw_safetensors(*valid_parts(t, manifest_json))
-    if name == "no_metadata":
-        h = {k: v for k, v in header.items() if k != "__metadata__"}
-        return raw_safetensors(h, buffer)
-    if name == "metadata_without_manifest":
-        h = dict(header)
-        h["__metadata__"] = {"format": "pt"}
-        return raw_safetensors(h, buffer)
-    if name == "manifest_not_json":
-        h = dict(header)
-        h["__metadata__"] = {"harvest.policy": "{not json"}
-        return raw_safetensors(h, buffer)
-    if name == "manifest_bad_version":
-        return with_manifest(format_version=2)
-    if name == "manifest_unknown_activation":
-        return with_manifest(activation="sigmoid")
-    if name == "header_len_too_big":
-        (real_len,) = struct.unpack("<Q", good[:8])
-        return struct.pack("<Q", real_len + len(buffer) + 1) + good[8:]
-    if name == "header_len_huge":
-        return struct.pack("<Q", 2**64 - 1) + good[8:]
-    if name == "header_over_limit":
-        big = 2**20 + 64
-        text = b'{"__metadata__":{"harvest.policy":"x"}}'
-        return struct.pack("<Q", big) + text + b" " * (big - len(text))
-    if name == "truncated":
-        return good[:-10]
-    if name == "truncated_in_header":
-        return good[:40]
-    if name == "empty":
-        return b""
-    if name == "seven_bytes":
-        return good[:7]
-    if name == "non_json_header":
-        text = b"this is not json at all!"
-        return struct.pack("<Q", len(text)) + text
-    if name == "header_is_array":
-        text = b"[1, 2, 3]       "
-        return struct.pack("<Q", len(text)) + text
-    if name == "dtype_i32":
-        return with_entry("actor.0.bias", dtype="I32")
-    if name == "dtype_bf16":
-        # Same byte count as the F32 tensor it replaces: only the dtype is wrong.
-        n = tensors["actor.0.bias"].numel()
-        return with_entry("actor.0.bias", dtype="BF16", shape=[2 * n])
-    if name == "overlapping_offsets":
-        h = json.loads(json.dumps(header))
-        # actor.1.bias points at actor.0.bias's bytes (same size): two tensors on one span.
-        first, second = "actor.0.bias", "actor.1.bias"
-        assert h[first]["data_offsets"][1] - h[first]["data_offsets"][0] == h[second]["data_offsets"][1] - h[second]["data_offsets"][0]
-        h[second]["data_offsets"] = list(h[first]["data_offsets"])
-        return raw_safetensors(h, buffer)
-    if name == "offsets_past_end":
-        h = json.loads(json.dumps(header))
-        last = max((k for k in h if k != "__metadata__"), key=lambda k: h[k]["data_offsets"][1])
-        b, e = h[last]["data_offsets"]
-        h[last]["data_offsets"] = [b + 4, e + 4]
-        return raw_safetensors(h, buffer)
-    if name == "trailing_bytes":
-        return good + b"\0" * 16
-    if name == "entry_extra_key":
-        return with_entry("actor.0.bias", code="import os")
-    if name == "negative_shape":
-        return with_entry("actor.0.bias", shape=[-64])
-    if name == "rank_70":
-        return with_entry("actor.0.bias", shape=[1] * 70)
-    if name == "dims_1e30":
-        return with_entry("actor.0.bias", shape=[0, 10**30])
-    if name == "dims_2e62_zero":
-        return with_entry("actor.0.bias", shape=[0, 2**62, 2**62])
-    if name == "deeply_nested_header":
-        text = b'{"a":' * 100_000 + b"1" + b"}" * 100_000
-        return struct.pack("<Q", len(text)) + text
-    if name == "obs_scale_zero":
-        bad = tensors["obs_scale"].clone()
-        bad[1] = 0.0
-        return with_tensor("obs_scale", bad)
-    if name == "critic_two_outputs":
-        t = dict(tensors)
-        obs_dim = net.manifest.obs_dim
-        t["critic.0.weight"] = torch.zeros(8, obs_dim)
-        t["critic.0.bias"] = torch.zeros(8)
-        t["critic.1.weight"] = torch.zeros(2, 8)
-        t["critic.1.bias"] = torch.zeros(2)
-        return raw_safetensors(*valid_parts(t, manifest_json))
-    raise KeyError(name)
+
+
+def _raw_header(text: bytes, length: int | None = None) -> bytes:
+    return struct.pack("<Q", len(text) if length is None else length) + text
+
+
+def _last_entry(h: dict[str, Any]) -> str:
+    return max((k for k in h if k != "__metadata__"), key=lambda k: h[k]["data_offsets"][1])
+
+
+def _same_size(h: dict[str, Any], first: str, second: str) -> list[int]:
+    """first's offsets, for second: two tensors of one size on one span."""
+    assert h[first]["data_offsets"][1] - h[first]["data_offsets"][0] == h[second]["data_offsets"][1] - h[second]["data_offsets"][0]
+    return list(h[first]["data_offsets"])
+
+
+def _critic_two_outputs(p: _Parts) -> bytes:
+    obs_dim = p.net.manifest.obs_dim
+    return p.with_tensors(**{"critic.0.weight": torch.zeros(8, obs_dim), "critic.0.bias": torch.zeros(8),
+                             "critic.1.weight": torch.zeros(2, 8), "critic.1.bias": torch.zeros(2)})
+
+
+_HEADER_LIMIT_TEXT = b'{"__metadata__":{"harvest.policy":"x"}}'
+
+# name -> (regex the refusal must match, case-insensitive; how to build the file).
+HOSTILE: dict[str, tuple[str, Callable[[_Parts], bytes]]] = {
+    "pickle_dict": ("pickle", lambda p: pickle.dumps({k: v.tolist() for k, v in p.tensors.items()})),
+    "pickle_protocol0": ("header|safetensors|truncated", lambda p: pickle.dumps({"actor.0.weight": [[1.0]]}, protocol=0)),
+    "pickle_reduce_marker": ("pickle", lambda p: pickle.dumps({"state": _WritesMarker(p.marker)})),
+    "torch_save_zip": ("zip|\\.pt", lambda p: p.torch_save()),
+    "torch_save_legacy": ("pickle", lambda p: p.torch_save(_use_new_zipfile_serialization=False)),
+    "nan_weights": ("non-finite", lambda p: p.with_value("actor.0.weight", (3, 2), float("nan"))),
+    "inf_weights": ("non-finite", lambda p: p.with_value("actor.0.weight", (3, 2), float("inf"))),
+    "nan_obs_shift": ("non-finite", lambda p: p.with_value("obs_shift", (0,), float("nan"))),
+    "wrong_shape": ("shape", lambda p: p.with_tensors(**{"actor.0.weight": p.tensors["actor.0.weight"].T.contiguous()})),
+    "wrong_output_width": ("shape", lambda p: p.with_tensors(**{"actor.2.weight": p.tensors["actor.2.weight"][:5],
+                                                               "actor.2.bias": p.tensors["actor.2.bias"][:5]})),
+    "unknown_tensor": ("unknown tensor", lambda p: p.with_tensors(**{"evil.payload": torch.zeros(3)})),
+    "missing_tensor": ("missing", lambda p: p.with_tensors(**{"actor.2.bias": None})),
+    "no_metadata": ("__metadata__", lambda p: p.with_metadata(None)),
+    "metadata_without_manifest": ("manifest|harvest.policy", lambda p: p.with_metadata({"format": "pt"})),
+    "manifest_not_json": ("manifest", lambda p: p.with_metadata({"harvest.policy": "{not json"})),
+    "manifest_bad_version": ("manifest.*format_version", lambda p: p.with_manifest(format_version=2)),
+    "manifest_unknown_activation": ("manifest.*activation", lambda p: p.with_manifest(activation="sigmoid")),
+    "header_len_too_big": ("header", lambda p: _raw_header(p.good[8:], struct.unpack("<Q", p.good[:8])[0] + len(p.buffer) + 1)),
+    "header_len_huge": ("header", lambda p: _raw_header(p.good[8:], 2**64 - 1)),
+    "header_over_limit": ("header.*limit", lambda p: _raw_header(_HEADER_LIMIT_TEXT + b" " * (2**20 + 64 - len(_HEADER_LIMIT_TEXT)))),
+    "truncated": ("truncated", lambda p: p.good[:-10]),
+    "truncated_in_header": ("header|truncated", lambda p: p.good[:40]),
+    "empty": ("truncated", lambda p: b""),
+    "seven_bytes": ("truncated", lambda p: p.good[:7]),
+    "non_json_header": ("JSON", lambda p: _raw_header(b"this is not json at all!")),
+    "header_is_array": ("JSON object", lambda p: _raw_header(b"[1, 2, 3]       ")),
+    "dtype_i32": ("dtype", lambda p: p.with_entry("actor.0.bias", dtype="I32")),
+    # Same byte count as the F32 tensor it replaces: only the dtype is wrong.
+    "dtype_bf16": ("dtype", lambda p: p.with_entry("actor.0.bias", dtype="BF16", shape=[2 * p.tensors["actor.0.bias"].numel()])),
+    "overlapping_offsets": ("overlap", lambda p: p.with_offsets("actor.1.bias", lambda h: _same_size(h, "actor.0.bias", "actor.1.bias"))),
+    "offsets_past_end": ("data_offsets|truncated", lambda p: p.with_offsets(_last_entry(p.header), lambda h: [o + 4 for o in h[_last_entry(h)]["data_offsets"]])),
+    "trailing_bytes": ("after the last tensor", lambda p: p.good + b"\0" * 16),
+    "entry_extra_key": ("exactly dtype", lambda p: p.with_entry("actor.0.bias", code="import os")),
+    "negative_shape": ("shape", lambda p: p.with_entry("actor.0.bias", shape=[-64])),
+    "rank_70": ("shape", lambda p: p.with_entry("actor.0.bias", shape=[1] * 70)),
+    "dims_1e30": ("shape", lambda p: p.with_entry("actor.0.bias", shape=[0, 10**30])),
+    "dims_2e62_zero": ("shape", lambda p: p.with_entry("actor.0.bias", shape=[0, 2**62, 2**62])),
+    "deeply_nested_header": ("JSON", lambda p: _raw_header(b'{"a":' * 100_000 + b"1" + b"}" * 100_000)),
+    "obs_scale_zero": ("obs_scale", lambda p: p.with_value("obs_scale", (1,), 0.0)),
+    "critic_two_outputs": ("critic", _critic_two_outputs),
+}
+HOSTILE_CASES: dict[str, str] = {name: pattern for name, (pattern, _) in HOSTILE.items()}
+
+
+def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
+    if "hostile_case" in metafunc.fixturenames:
+        metafunc.parametrize("hostile_case", list(HOSTILE_CASES))
+
+
+def build_hostile(name: str, marker: Path) -> bytes:
+    """The bytes of hostile policy file `name` (see HOSTILE)."""
+    return HOSTILE[name][1](_Parts(marker))
 
 
 @pytest.fixture
