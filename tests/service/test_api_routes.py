@@ -381,3 +381,33 @@ def test_cancel(client: Any, token: str, other_token: str, policy_id: str, db: D
     assert finished.json()["result"] == MINIMAL_REPORT and "retry-after" not in finished.headers
     assert "already succeeded" in assert_problem(client.post(f"/v1/evaluations/{done['id']}/cancel", headers=bearer(token)), 409)["detail"]
     assert_problem(client.post("/v1/evaluations/ev_nope/cancel", headers=bearer(token)), 404)
+
+
+def test_get_evaluation_serialises_the_job_once(client: Any, token: str, policy_id: str, db: Database, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The most polled route skips FastAPI's response_model pass (validate the model again,
+    dump it, json.dumps that: most of its cost, docs/benchmarks.md); the body is the JSON that
+    pass would have produced, and the route's OpenAPI schema is unchanged."""
+    import fastapi.routing
+
+    from service.auth import authenticate
+    from service.schemas import EvaluationPublic
+
+    body = {"scenario": "preset:paper-4-targets", "policy": policy_id}
+    done, queued = _submit(client, token, body).json()["id"], _submit(client, token, body).json()["id"]
+    store = JobStore(db)
+    claim = store.claim("w", 30)  # the oldest queued job
+    assert claim.job.id == done
+    store.finish(done, claim.lease_token, JobStatus.SUCCEEDED, result=MINIMAL_REPORT)
+
+    def refuse(*args: Any, **kwargs: Any) -> None:
+        raise AssertionError("serialised by FastAPI's response_model pass")
+
+    monkeypatch.setattr(fastapi.routing, "serialize_response", refuse)
+    owner = authenticate(db, token)
+    for job_id in (queued, done):
+        got = client.get(f"/v1/evaluations/{job_id}", headers=bearer(token))
+        assert got.status_code == 200 and got.headers["content-type"] == "application/json"
+        assert got.json() == EvaluationPublic.of(store.get(owner, job_id)).model_dump(mode="json", by_alias=True)
+        assert ("retry-after" in got.headers) == (job_id == queued)
+    schema = client.get("/openapi.json").json()["paths"]["/v1/evaluations/{evaluation_id}"]["get"]["responses"]["200"]
+    assert schema["content"]["application/json"]["schema"] == {"$ref": "#/components/schemas/EvaluationPublic"}
