@@ -4,6 +4,7 @@ route returning the same JSON, on the same server stack, in one run.
     .venv/bin/python benchmarks/api_throughput.py                    # queued + succeeded job, h11
     .venv/bin/python benchmarks/api_throughput.py --http httptools --loop uvloop   # needs uvicorn[standard]
     .venv/bin/python benchmarks/api_throughput.py --job succeeded --rounds 3 --seconds 10
+    .venv/bin/python benchmarks/api_throughput.py --api-workers 2      # harvest serve --api-workers 2
     .venv/bin/python benchmarks/api_throughput.py --database-url postgresql+psycopg://...
 
 Starts two uvicorn processes: harvest's API as `harvest serve` runs it (its h11 protocol and
@@ -102,7 +103,7 @@ def _prepare(database_url: str, kinds: list[str]) -> tuple[str, dict[str, str]]:
 
 # -- the servers -----------------------------------------------------------------------------
 
-def _serve(kind: str, port: int, http: str, loop: str, body_file: str | None) -> None:
+def _serve(kind: str, port: int, http: str, loop: str, body_file: str | None, api_workers: int = 1) -> None:
     """Run one server in this process (the benchmark starts each with --serve)."""
     import uvicorn
 
@@ -113,12 +114,14 @@ def _serve(kind: str, port: int, http: str, loop: str, body_file: str | None) ->
 
         # h11: harvest's own protocol on it, as `harvest serve` runs; httptools: uvicorn's.
         protocol = "harvest" if http == "h11" else http
-        config = uvicorn_config(create_app(Settings()), "127.0.0.1", port, Settings(), loop=loop, http=protocol)
-        # As --log-level warning --no-access-log: the access log costs CPU per request.
-        access = logging.getLogger("uvicorn.access")
-        access.handlers, access.propagate = [], False
-        logging.getLogger("uvicorn.error").setLevel(logging.WARNING)
-        uvicorn.Server(config).run()
+        app = create_app(Settings()) if api_workers == 1 else None
+        config = uvicorn_config(app, "127.0.0.1", port, Settings(), workers=api_workers, loop=loop, http=protocol)
+        # As --log-level warning --no-access-log (the bare server's): the access log costs CPU.
+        config.log_level, config.access_log = logging.WARNING, False
+        config.configure_logging()
+        from harvest_cli.service_commands import _run_api
+
+        _run_api(config)  # what `harvest serve --api-workers N` runs
         return
     from fastapi import FastAPI
 
@@ -138,7 +141,7 @@ def _serve(kind: str, port: int, http: str, loop: str, body_file: str | None) ->
 
 def _start(kind: str, args: argparse.Namespace, env: dict[str, str], body_file: str | None = None) -> tuple[subprocess.Popen[bytes], str]:
     port = _free_port()
-    command = [sys.executable, __file__, "--serve", kind, "--port", str(port), "--http", args.http, "--loop", args.loop]
+    command = [sys.executable, __file__, "--serve", kind, "--port", str(port), "--http", args.http, "--loop", args.loop, "--api-workers", str(args.api_workers)]
     server = subprocess.Popen(command + (["--body-file", body_file] if body_file else []), cwd=ROOT, env=env)
     base = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 120
@@ -208,6 +211,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--job", choices=[*JOB_KINDS, "both"], default="both")
     p.add_argument("--http", choices=["h11", "httptools"], default="h11", help="both servers (httptools: uvicorn[standard])")
     p.add_argument("--loop", choices=["asyncio", "uvloop"], default="asyncio", help="both servers (uvloop: uvicorn[standard])")
+    p.add_argument("--api-workers", type=int, default=1, help="harvest's API processes (harvest serve --api-workers); CPU is summed over them")
     p.add_argument("--database-url", default=None, help="default: SQLite in a temporary folder")
     p.add_argument("--serve", choices=["harvest", "bare"], help=argparse.SUPPRESS)
     p.add_argument("--port", type=int, help=argparse.SUPPRESS)
@@ -215,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.serve:
         sys.path.insert(0, str(ROOT))
-        _serve(args.serve, args.port, args.http, args.loop, args.body_file)
+        _serve(args.serve, args.port, args.http, args.loop, args.body_file, args.api_workers if args.serve == "harvest" else 1)
         return 0
     kinds = list(JOB_KINDS) if args.job == "both" else [args.job]
     results: dict[str, Any] = {}
@@ -254,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
             harvest.wait(timeout=30)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     results.update(
-        server_stack=f"uvicorn {args.http}/{args.loop}", concurrency=args.concurrency, seconds=args.seconds, rounds=args.rounds,
+        server_stack=f"uvicorn {args.http}/{args.loop}", api_workers=args.api_workers, concurrency=args.concurrency, seconds=args.seconds, rounds=args.rounds,
         database=url.split(":", 1)[0], cpus=os.cpu_count(), load_avg_1m=load, python=platform.python_version(), machine=platform.machine(),
     )
     print(json.dumps(results, indent=2))
