@@ -119,9 +119,9 @@ def _serve(kind: str, port: int, http: str, loop: str, body_file: str | None, ap
         # As --log-level warning --no-access-log (the bare server's): the access log costs CPU.
         config.log_level, config.access_log = logging.WARNING, False
         config.configure_logging()
-        from harvest_cli.service_commands import _run_api
+        from harvest_cli.service_commands import run_api
 
-        _run_api(config)  # what `harvest serve --api-workers N` runs
+        run_api(config)  # what `harvest serve --api-workers N` runs
         return
     from fastapi import FastAPI
 

@@ -217,7 +217,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     supervisor.start()
     try:
         config = uvicorn_config(app, args.host, args.port, settings, workers=args.api_workers)
-        started = _run_api(config)
+        started = run_api(config)
         if not started:
             raise HarvestError(f"the API could not start on {args.host}:{args.port}")
     except _Stopped:
@@ -238,7 +238,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_api(config: Any) -> bool:
+def run_api(config: Any) -> bool:
     """Serve until stopped; False when the API could not start. Several processes run under
     uvicorn's supervisor (one socket, restarted when they die), which takes SIGINT and SIGTERM
     itself and returns once it has stopped them."""

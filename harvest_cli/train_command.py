@@ -77,7 +77,7 @@ def _add_fields(group: argparse._ArgumentGroup, cls: type, prefix: str = "") -> 
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
         flags = FLAGS.get((cls.__name__, f.name), (f"--{prefix.replace('_', '-')}{f.name.replace('_', '-')}",))
         kind, shown = hints[f.name], "none" if default is None else " ".join(map(str, default)) if isinstance(default, tuple) else default
-        options: dict[str, Any] = {"dest": prefix + f.name, "default": argparse.SUPPRESS, "help": f"{docs[f.name]} (default: {shown})"}
+        options: dict[str, Any] = {"dest": prefix + f.name, "default": argparse.SUPPRESS, "help": f"{docs.get(f.name, f.name)} (default: {shown})"}
         if kind is bool:
             options["action"] = argparse.BooleanOptionalAction
         elif kind is int:
@@ -180,10 +180,6 @@ def resume_config(args: argparse.Namespace) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
-    return run_command(_run, args)
-
-
-def _run(args: argparse.Namespace) -> int:
     import torch
 
     from harvest_core.scenario import PRESET_PREFIX, load_scenario
@@ -232,7 +228,7 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = OneLineParser(prog="harvest train", description=__doc__)
     add_arguments(parser)
-    return run(parser.parse_args(argv))
+    return run_command(run, parser.parse_args(argv))  # what `harvest train` gets from main
 
 
 if __name__ == "__main__":

@@ -175,8 +175,13 @@ class PPOConfig:
 
 @functools.cache
 def field_docs(cls: type) -> dict[str, str]:
-    """Field name -> the string under it in the class body, on one line."""
-    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0]
+    """Field name -> the string under it in the class body, on one line; {} where the source
+    is not installed (the options then go without help rather than fail)."""
+    try:
+        source = inspect.getsource(cls)
+    except (OSError, TypeError):
+        return {}
+    body = ast.parse(textwrap.dedent(source)).body[0]
     assert isinstance(body, ast.ClassDef)
     docs: dict[str, str] = {}
     for node, after in zip(body.body, body.body[1:], strict=False):
