@@ -32,6 +32,9 @@ Every `/v1` call needs `Authorization: Bearer TOKEN` (from `harvest apikey creat
 a token sees only what was created with it. Errors are `application/problem+json` (RFC 9457)."""
 
 
+DOCUMENT_ORDER = (health, presets, scenarios, policies, evaluations, junit)
+
+
 def _operation_id(route: APIRoute) -> str:
     # Stable, readable operationIds (create_evaluation, ...) instead of path-derived ones.
     return route.name
@@ -65,11 +68,18 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:
-            errors.add_problem_schemas(generate_openapi())  # caches in app.openapi_schema
+            schema = generate_openapi()  # caches in app.openapi_schema
+            errors.add_problem_schemas(schema)
+            # The document lists the resources in the order a reader meets them, not the
+            # order of matching below.
+            order = [route.path for module in DOCUMENT_ORDER for route in module.router.routes]
+            schema["paths"] = {path: schema["paths"][path] for path in sorted(schema["paths"], key=order.index)}
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]
-    for module in (health, presets, scenarios, policies, evaluations, junit):
+    # Routes are tried in order, and FastAPI matches every included router's routes on the way
+    # (and the chosen router's twice): the most polled routes first (docs/benchmarks.md, API).
+    for module in (evaluations, *(m for m in DOCUMENT_ORDER if m is not evaluations)):
         app.include_router(module.router)
     install_dashboard(app)  # /ui: server-rendered pages, outside the OpenAPI document
     # Outermost last: metrics time everything, including requests the body limit turns away.
