@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 import json
 import sys
 import time
@@ -18,6 +17,7 @@ from typing import Any
 
 from harvest_cli.errors import OneLineParser, run_command
 from harvest_core.errors import HarvestError
+from harvest_core.training.config import PenaltyConfig, PPOConfig, SmoothingConfig, field_docs
 
 POLICIES_DIR = Path(__file__).resolve().parents[1] / "policies"
 
@@ -48,6 +48,14 @@ def _integer(text: str, low: int) -> int:
     return value
 
 
+def _count(text: str) -> int:
+    return _integer(text, 1)
+
+
+def _seed(text: str) -> int:
+    return _integer(text, 0)
+
+
 def _float_or_none(text: str) -> float | None:
     if text.lower() == "none":
         return None
@@ -59,7 +67,7 @@ def _float_or_none(text: str) -> float | None:
 
 # Fields whose option is not --FIELD-NAME: the shorter names the command has always had.
 FLAGS = {("PPOConfig", "total_steps"): ("--steps", "--total-steps"), ("PenaltyConfig", "kind"): ("--penalty",)}
-# Fields with a flag of their own in add_arguments, or no flag (penalty, smooth: groups below).
+# PPOConfig's nested configs: their own fields get the options (the groups in add_arguments).
 NO_FLAG = {"penalty", "smooth"}
 
 
@@ -68,43 +76,37 @@ def _add_fields(group: argparse._ArgumentGroup, cls: type, prefix: str = "") -> 
     (harvest_core.training.config: one definition). An option not given leaves no attribute
     (None is a value: --log-std-final none); the help shows the dataclass's default. Each
     lands on args as PREFIX + field name."""
-    from harvest_core.training.config import field_docs
-
     hints, docs = typing.get_type_hints(cls), field_docs(cls)
     for f in dataclasses.fields(cls):
         if f.name in NO_FLAG:
             continue
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
         flags = FLAGS.get((cls.__name__, f.name), (f"--{prefix.replace('_', '-')}{f.name.replace('_', '-')}",))
-        kind, shown = hints[f.name], "none" if default is None else " ".join(map(str, default)) if isinstance(default, tuple) else default
+        kind = hints[f.name]
+        shown = "none" if default is None else " ".join(map(str, default)) if isinstance(default, tuple) else default
         options: dict[str, Any] = {"dest": prefix + f.name, "default": argparse.SUPPRESS, "help": f"{docs.get(f.name, f.name)} (default: {shown})"}
         if kind is bool:
             options["action"] = argparse.BooleanOptionalAction
         elif kind is int:
-            options["type"] = functools.partial(_integer, low=0 if f.name == "seed" else 1)
+            options["type"] = _seed if f.name == "seed" else _count
         elif kind is float:
             options["type"] = float
         elif kind == float | None:
             options.update(type=_float_or_none, metavar="FLOAT|none")
         elif kind == tuple[int, ...]:
-            options.update(type=functools.partial(_integer, low=1), nargs="+", metavar="WIDTH")
+            options.update(type=_count, nargs="+", metavar="WIDTH")
         elif typing.get_origin(kind) is typing.Literal:
             options["choices"] = typing.get_args(kind)
-        p_type = options.get("type")
-        if isinstance(p_type, functools.partial):
-            p_type.__name__ = "integer"  # type: ignore[attr-defined]  # argparse names it in errors
         group.add_argument(*flags, **options)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from harvest_core.training.config import PenaltyConfig, PPOConfig, SmoothingConfig
-
     p.add_argument("--scenario", required=True, help="scenario JSON file or preset:NAME")
     p.add_argument("--out", required=True, type=Path, help="where to write the policy (.safetensors); missing folders are created")
     p.add_argument("--config", default=None, help='JSON object of PPOConfig fields, e.g. \'{"update_epochs": 5}\' (the options below win)')
     p.add_argument("--resume", type=Path, default=None, help="continue from this checkpoint, with its own settings (no need to repeat the flags; only --steps may change)")
     p.add_argument("--checkpoint", type=Path, default=None, help="checkpoint path (default: OUT with .ckpt.pt)")
-    p.add_argument("--threads", type=functools.partial(_integer, low=1), default=1, help="torch threads (default 1)")
+    p.add_argument("--threads", type=_count, default=1, help="torch threads (default 1)")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     _add_fields(p.add_argument_group("PPO (PPOConfig; --train-max-steps defaults, on a paper preset, to the shipped policy's)"), PPOConfig)
     _add_fields(p.add_argument_group("terminal penalty (PenaltyConfig)"), PenaltyConfig)
@@ -121,8 +123,6 @@ def _given(args: argparse.Namespace, cls: type, prefix: str = "") -> dict[str, A
 
 def build_config(args: argparse.Namespace, base: Any = None, preset: str | None = None) -> Any:
     """PPOConfig from the flags given, over `base` (a checkpoint's config) or the defaults."""
-    from harvest_core.training.config import PenaltyConfig, PPOConfig, SmoothingConfig
-
     base = base or PPOConfig()
     extra: dict[str, Any] = {}
     if args.config:
@@ -169,7 +169,6 @@ def resume_config(args: argparse.Namespace) -> Any:
     """The checkpoint's own config; flags that repeat it are fine, flags that change it other
     than --steps are refused (the saved optimiser, env batch and schedule depend on them)."""
     from harvest_core.training.checkpoint import load_checkpoint
-    from harvest_core.training.config import PPOConfig
 
     saved = PPOConfig.from_dict(load_checkpoint(args.resume)["config"])
     cfg = build_config(args, base=saved)
