@@ -236,7 +236,7 @@ def public_json(body: BaseModel, headers: dict[str, str] | None = None) -> Respo
     response_model pass (validate the model again, dump it to Python, json.dumps that), which
     on the most polled route cost more than the rest of the request (docs/benchmarks.md, API);
     the route keeps response_model for the OpenAPI document, and the body is the same JSON."""
-    return Response(body.model_dump_json(), media_type="application/json", headers=headers)
+    return Response(body.model_dump_json(by_alias=True), media_type="application/json", headers=headers)  # as FastAPI dumps
 
 
 @router.post(
