@@ -95,10 +95,6 @@ class Database:
         # Same pool; the option only changes how SQLite begins (BEGIN IMMEDIATE).
         self._write_engine = self.engine.execution_options(**{_WRITE: True})
 
-    @property
-    def dialect(self) -> str:
-        return self.engine.dialect.name
-
     @contextmanager
     def write(self) -> Iterator[Connection]:
         """A transaction that may write: takes SQLite's write lock at BEGIN; commits on exit."""

@@ -52,6 +52,10 @@ class JobPayload(BaseModel):
 
 @dataclass(frozen=True, slots=True)
 class Job:
+    """A row of workers.tables.jobs as the store returns it: each field is the column of that
+    name (the store's mapper is derived from these fields, and a test holds them to the table);
+    columns only the store reads (the lease, the copied-out verdict) are left out."""
+
     id: str
     owner: str
     status: JobStatus
@@ -68,6 +72,8 @@ class Job:
     created_at: float
     started_at: float | None
     finished_at: float | None
+    parent_id: str | None = None  # set on a sweep's child task: its evaluation's id
+    tasks: int | None = None  # set on an evaluation split into that many child tasks
 
 
 @dataclass(frozen=True, slots=True)

@@ -5,26 +5,39 @@ worker disappears or gives it back. Every write a worker makes for a running job
 lease token it got when it claimed the job; a worker that lost its lease (it stalled, the job
 was reclaimed and handed to another) therefore cannot overwrite the new holder's work.
 
-SQLite and PostgreSQL share every statement but one difference: the claim's inner SELECT is
+Claims are fair across owners: the next job is the oldest queued one of the owner served least
+recently (the owner whose latest claim came first in the order of claims, `claim_seq`;
+never-served owners first), so one owner's
+flood of jobs takes turns with everyone else's instead of running ahead of them.
+
+A sweep (an evaluation of many conditions) may be split into child tasks (`fan_out`), which
+are jobs like any other (claimed, leased, fenced, reclaimed); the evaluation waits, running
+and unleased, until the last task settles it (`_settle`): queued again to be assembled when all
+succeeded, failed when one failed, cancelled when they were cancelled.
+
+SQLite and PostgreSQL share every statement but two differences: the claim's inner SELECT is
 `FOR UPDATE SKIP LOCKED` on PostgreSQL (concurrent claimers pass over each other's rows), while
 SQLite, which has no row locks, serialises claimers through BEGIN IMMEDIATE (Database.write);
-SQLAlchemy drops the FOR UPDATE clause when compiling for SQLite.
+SQLAlchemy drops the FOR UPDATE clause when compiling for SQLite. And the per-owner quota
+takes a transaction-scoped advisory lock on PostgreSQL, so that concurrent submissions of one
+owner are counted one after another (SQLite's write lock does that already).
 """
 
 from __future__ import annotations
 
 import secrets
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, fields
 from typing import Any
 
 from sqlalchemy import (
+    Connection,
     Row,
     String,
     and_,
     bindparam,
     case,
     cast,
-    delete,
     func,
     insert,
     literal,
@@ -35,10 +48,15 @@ from sqlalchemy.exc import IntegrityError
 
 from workers.db import Database, epoch_now
 from workers.jobs import Claim, Job, JobPayload, JobStatus, new_job_id
-from workers.tables import jobs, worker_heartbeats
+from workers.observations import JobTotals, StoreObservations
+from workers.tables import jobs
 
-Q, R = JobStatus.QUEUED.value, JobStatus.RUNNING.value
-OK, FAIL, CXL = JobStatus.SUCCEEDED.value, JobStatus.FAILED.value, JobStatus.CANCELLED.value
+__all__ = ["JobStore", "JobTotals", "Lease", "QuotaExceeded"]
+
+# The status column's values, as the SQL compares them.
+QUEUED, RUNNING = JobStatus.QUEUED.value, JobStatus.RUNNING.value
+SUCCEEDED, FAILED, CANCELLED = JobStatus.SUCCEEDED.value, JobStatus.FAILED.value, JobStatus.CANCELLED.value
+UNFINISHED = (QUEUED, RUNNING)
 
 
 @dataclass(frozen=True, slots=True)
@@ -49,47 +67,107 @@ class Lease:
     cancel_requested: bool
 
 
-@dataclass(frozen=True, slots=True)
-class JobTotals:
-    attempts: int
-    reclaims: int
-    gate_verdicts: dict[str, int]
+class QuotaExceeded(Exception):
+    """An owner already has `limit` unfinished evaluations (HARVEST_MAX_PENDING_JOBS_PER_OWNER)."""
+
+    def __init__(self, pending: int, limit: int) -> None:
+        super().__init__(f"{pending} evaluations of this API key are queued or running, the most this server allows")
+        self.pending = pending
+        self.limit = limit
+
+
+# The mapper, derived from Job's fields: a column is taken as it is unless it needs decoding.
+_DECODE: dict[str, Callable[[Any], Any]] = {
+    "status": JobStatus,
+    "payload": JobPayload.model_validate,
+    "cancel_requested": bool,
+}
+_JOB_FIELDS = tuple(f.name for f in fields(Job))
 
 
 def _job(row: Row[Any]) -> Job:
     m = row._mapping
-    return Job(
-        id=m["id"],
-        owner=m["owner"],
-        status=JobStatus(m["status"]),
-        payload=JobPayload.model_validate(m["payload"]),
-        progress=m["progress"],
-        result=m.get("result"),  # absent when a list left it out
-        error=m["error"],
-        attempts=m["attempts"],
-        max_attempts=m["max_attempts"],
-        cancel_requested=bool(m["cancel_requested"]),
-        idempotency_key=m["idempotency_key"],
-        request_sha256=m["request_sha256"],
-        worker_id=m["worker_id"],
-        created_at=m["created_at"],
-        started_at=m["started_at"],
-        finished_at=m["finished_at"],
+    # A column a query left out (a list without the reports) reads as None.
+    return Job(**{name: _DECODE.get(name, _as_is)(m[name]) if name in m else None for name in _JOB_FIELDS})
+
+
+def _as_is(value: Any) -> Any:
+    return value
+
+
+def _new_row(owner: str, payload: JobPayload, max_attempts: int) -> dict[str, Any]:
+    return {
+        "id": new_job_id(),
+        "owner": owner,
+        "status": QUEUED,
+        "payload": payload.model_dump(mode="json"),
+        "policy_id": payload.policy_id,  # copied out of payload for the list filter
+        "progress": 0.0,
+        "attempts": 0,
+        "max_attempts": max_attempts,
+        "cancel_requested": False,
+        "created_at": epoch_now(),
+    }
+
+
+def _cancel(which: Any) -> Any:
+    """Cancel the jobs `which` selects: queued ones at once, running ones flagged for their
+    worker; finished ones stay as they are. (Right-hand sides see each row as it was.)"""
+    queued = jobs.c.status == QUEUED
+    return (
+        update(jobs)
+        .where(which)
+        .values(
+            status=case((queued, CANCELLED), else_=jobs.c.status),
+            cancel_requested=case((jobs.c.status.in_(UNFINISHED), True), else_=jobs.c.cancel_requested),
+            finished_at=case((queued, epoch_now()), else_=jobs.c.finished_at),
+        )
+    )
+
+
+def _sum_progress(conn: Connection, parent_id: str) -> None:
+    """A waiting sweep's progress: the mean of its tasks'."""
+    total = select(func.coalesce(func.sum(_children.c.progress), 0.0)).where(_children.c.parent_id == jobs.c.id).scalar_subquery()
+    conn.execute(
+        update(jobs)
+        .where(jobs.c.id == parent_id, jobs.c.status == RUNNING, jobs.c.lease_token.is_(None))
+        .values(progress=total / jobs.c.tasks)
     )
 
 
 def _held(job_id: str, token: str) -> Any:
     """The fence: this attempt's token on a job that is still running."""
-    return and_(jobs.c.id == job_id, jobs.c.lease_token == token, jobs.c.status == R)
+    return and_(jobs.c.id == job_id, jobs.c.lease_token == token, jobs.c.status == RUNNING)
 
 
 _RELEASE_LEASE = {"lease_token": None, "lease_expires_at": None}
+_TOP_LEVEL = jobs.c.parent_id.is_(None)  # evaluations, as the API shows them (not their tasks)
 # Built once: polling a job is the hottest query, and building a statement costs more than
 # SQLite takes to answer it.
-_GET = select(jobs).where(jobs.c.owner == bindparam("owner"), jobs.c.id == bindparam("id"))
+_GET = select(jobs).where(jobs.c.owner == bindparam("owner"), jobs.c.id == bindparam("id"), _TOP_LEVEL)
+
+_history = jobs.alias("served")
+_children = jobs.alias("child")
 
 
-class JobStore:
+def _next_queued() -> Any:
+    """The id of the job to claim next: of the owners with queued jobs, the one whose latest
+    claim is oldest (never served: first); of its jobs, the oldest (a sweep's tasks at their
+    evaluation's place). Ties between owners go to the oldest job."""
+    last_served = (
+        select(func.max(_history.c.claim_seq)).where(_history.c.owner == jobs.c.owner).scalar_subquery()
+    )
+    return (
+        select(jobs.c.id)
+        .where(jobs.c.status == QUEUED)
+        .order_by(func.coalesce(last_served, 0), func.coalesce(jobs.c.parent_id, jobs.c.id), jobs.c.id)
+        .limit(1)
+        .with_for_update(skip_locked=True)
+        .scalar_subquery()
+    )
+
+
+class JobStore(StoreObservations):
     def __init__(self, db: Database) -> None:
         self.db = db
 
@@ -103,37 +181,26 @@ class JobStore:
         max_attempts: int = 3,
         idempotency_key: str | None = None,
         request_sha256: str | None = None,
+        max_pending: int | None = None,
     ) -> tuple[Job, bool]:
         """Insert a queued job; with an idempotency key, return (the existing job, False) when
         this owner already used the key. The caller compares request_sha256 to tell a retry
-        from a conflicting reuse."""
+        from a conflicting reuse. With max_pending, QuotaExceeded when the owner already has
+        that many evaluations queued or running (a retry of an accepted one is not refused)."""
         for _ in range(2):
             try:
                 with self.db.write() as conn:
                     if idempotency_key is not None:
                         found = conn.execute(
-                            select(jobs).where(jobs.c.owner == owner, jobs.c.idempotency_key == idempotency_key)
+                            select(jobs).where(jobs.c.owner == owner, jobs.c.idempotency_key == idempotency_key, _TOP_LEVEL)
                         ).first()
                         if found is not None:
                             return _job(found), False
-                    row = conn.execute(
-                        insert(jobs)
-                        .values(
-                            id=new_job_id(),
-                            owner=owner,
-                            status=Q,
-                            payload=payload.model_dump(mode="json"),
-                            policy_id=payload.policy_id,
-                            idempotency_key=idempotency_key,
-                            request_sha256=request_sha256,
-                            progress=0.0,
-                            attempts=0,
-                            max_attempts=max_attempts,
-                            cancel_requested=False,
-                            created_at=epoch_now(),
-                        )
-                        .returning(*jobs.c)
-                    ).one()
+                    if max_pending is not None:
+                        self._check_pending(conn, owner, max_pending)
+                    row = conn.execute(insert(jobs).values(**_new_row(owner, payload, max_attempts)).values(
+                        idempotency_key=idempotency_key, request_sha256=request_sha256
+                    ).returning(*jobs.c)).one()
                     return _job(row), True
             except IntegrityError:
                 # PostgreSQL: a concurrent request with the same key won the insert; the loop's
@@ -141,6 +208,18 @@ class JobStore:
                 if idempotency_key is None:
                     raise
         raise RuntimeError("idempotency key conflict did not resolve")  # pragma: no cover
+
+    @staticmethod
+    def _check_pending(conn: Connection, owner: str, limit: int) -> None:
+        if conn.dialect.name == "postgresql":
+            # Held to the end of this transaction: the owner's next submission counts after
+            # this one's insert, so concurrent requests cannot all slip under the limit.
+            conn.execute(select(func.pg_advisory_xact_lock(func.hashtext("harvest.quota:" + owner))))
+        pending = conn.execute(
+            select(func.count()).select_from(jobs).where(jobs.c.owner == owner, jobs.c.status.in_(UNFINISHED), _TOP_LEVEL)
+        ).scalar_one()
+        if pending >= limit:
+            raise QuotaExceeded(pending, limit)
 
     def get(self, owner: str, job_id: str) -> Job | None:
         with self.db.read() as conn:
@@ -159,8 +238,8 @@ class JobStore:
     ) -> list[Job]:
         """Newest first; `before` is the last id of the previous page (ids sort by time).
         with_result=False leaves the reports (large) in the database: every job's `result`
-        is then None, whatever its status."""
-        query = select(*(c for c in jobs.c if with_result or c is not jobs.c.result)).where(jobs.c.owner == owner)
+        is then None, whatever its status. A sweep's tasks are not listed (its evaluation is)."""
+        query = select(*(c for c in jobs.c if with_result or c is not jobs.c.result)).where(jobs.c.owner == owner, _TOP_LEVEL)
         if status is not None:
             query = query.where(jobs.c.status == status.value)
         if policy_id is not None:
@@ -173,51 +252,44 @@ class JobStore:
 
     def request_cancel(self, owner: str, job_id: str) -> Job | None:
         """A queued job is cancelled at once; a running one is flagged, and its worker, which
-        polls the flag through its heartbeat, stops it. Finished jobs are left as they are."""
-        queued = jobs.c.status == Q
+        polls the flag through its heartbeat, stops it. Finished jobs are left as they are. A
+        sweep's tasks are cancelled with it: queued ones at once, running ones by their workers;
+        the sweep is cancelled when the last has stopped."""
         with self.db.write() as conn:
             row = conn.execute(
-                update(jobs)
-                .where(jobs.c.owner == owner, jobs.c.id == job_id)
-                .values(
-                    # Right-hand sides all see the row as it was before this UPDATE.
-                    status=case((queued, CXL), else_=jobs.c.status),
-                    cancel_requested=case((jobs.c.status.in_([Q, R]), True), else_=jobs.c.cancel_requested),
-                    finished_at=case((queued, epoch_now()), else_=jobs.c.finished_at),
-                )
-                .returning(*jobs.c)
+                _cancel(and_(jobs.c.owner == owner, jobs.c.id == job_id, _TOP_LEVEL)).returning(*jobs.c)
             ).first()
-        return None if row is None else _job(row)
+            if row is None:
+                return None
+            if row.tasks is not None and row.status == RUNNING and row.lease_token is None:
+                conn.execute(_cancel(jobs.c.parent_id == job_id))
+                self._settle(conn, [job_id])
+                row = conn.execute(select(jobs).where(jobs.c.id == job_id)).one()
+        return _job(row)
 
     # -- the worker side -------------------------------------------------------------------
 
     def claim(self, worker_id: str, lease_seconds: float) -> Claim | None:
-        """Atomically take the oldest queued job, or None when there is none."""
+        """Atomically take the next queued job (fair across owners: _next_queued), or None."""
         # A cheap read first: idle workers polling must not queue up on SQLite's write lock.
         with self.db.read() as conn:
-            if conn.execute(select(jobs.c.id).where(jobs.c.status == Q).limit(1)).first() is None:
+            if conn.execute(select(jobs.c.id).where(jobs.c.status == QUEUED).limit(1)).first() is None:
                 return None
         token = secrets.token_hex(16)
-        oldest = (
-            select(jobs.c.id)
-            .where(jobs.c.status == Q)
-            .order_by(jobs.c.id)
-            .limit(1)
-            .with_for_update(skip_locked=True)
-            .scalar_subquery()
-        )
+        split = jobs.c.tasks.is_not(None)  # a split sweep, claimed to be assembled: keep its run
         with self.db.write() as conn:
             row = conn.execute(
                 update(jobs)
-                .where(jobs.c.id == oldest, jobs.c.status == Q)
+                .where(jobs.c.id == _next_queued(), jobs.c.status == QUEUED)
                 .values(
-                    status=R,
+                    status=RUNNING,
                     attempts=jobs.c.attempts + 1,
                     lease_token=token,
                     lease_expires_at=epoch_now() + lease_seconds,
                     worker_id=worker_id,
-                    started_at=epoch_now(),
-                    progress=0.0,
+                    claim_seq=select(func.coalesce(func.max(_history.c.claim_seq), 0) + 1).scalar_subquery(),
+                    started_at=case((split, jobs.c.started_at), else_=epoch_now()),
+                    progress=case((split, jobs.c.progress), else_=0.0),
                 )
                 .returning(*jobs.c)
             ).first()
@@ -235,9 +307,15 @@ class JobStore:
         return Lease(held=False, cancel_requested=False) if row is None else Lease(True, bool(row[0]))
 
     def set_progress(self, job_id: str, token: str, fraction: float) -> bool:
+        """A task's progress also moves its sweep's: the mean over the sweep's tasks."""
         fraction = min(1.0, max(0.0, float(fraction)))
         with self.db.write() as conn:
-            return conn.execute(update(jobs).where(_held(job_id, token)).values(progress=fraction)).rowcount == 1
+            row = conn.execute(
+                update(jobs).where(_held(job_id, token)).values(progress=fraction).returning(jobs.c.parent_id)
+            ).first()
+            if row is not None and row.parent_id is not None:
+                _sum_progress(conn, row.parent_id)
+            return row is not None
 
     def finish(
         self,
@@ -257,7 +335,11 @@ class JobStore:
         if status is JobStatus.SUCCEEDED:
             values["progress"] = 1.0
         with self.db.write() as conn:
-            return conn.execute(update(jobs).where(_held(job_id, token)).values(**values, **_RELEASE_LEASE)).rowcount == 1
+            rows = conn.execute(
+                update(jobs).where(_held(job_id, token)).values(**values, **_RELEASE_LEASE).returning(jobs.c.parent_id)
+            ).all()
+            self._settle(conn, (r.parent_id for r in rows))
+            return len(rows) == 1
 
     def retry_or_fail(self, job_id: str, token: str, error: str) -> JobStatus | None:
         """An attempt failed for a reason that may not recur: queue it again, or fail it once it
@@ -268,38 +350,40 @@ class JobStore:
                 update(jobs)
                 .where(_held(job_id, token))
                 .values(
-                    status=case((jobs.c.cancel_requested, CXL), (exhausted, FAIL), else_=Q),
+                    status=case((jobs.c.cancel_requested, CANCELLED), (exhausted, FAILED), else_=QUEUED),
                     finished_at=case((jobs.c.cancel_requested | exhausted, epoch_now()), else_=None),
                     error=error,
                     worker_id=None,
                     **_RELEASE_LEASE,
                 )
-                .returning(jobs.c.status)
+                .returning(jobs.c.status, jobs.c.parent_id)
             ).first()
-        return None if row is None else JobStatus(row[0])
+            if row is not None:
+                self._settle(conn, [row.parent_id])
+        return None if row is None else JobStatus(row.status)
 
     def release(self, job_id: str, token: str) -> bool:
         """Give a job back unfinished (the worker is shutting down): the attempt does not count."""
         with self.db.write() as conn:
-            return (
-                conn.execute(
-                    update(jobs)
-                    .where(_held(job_id, token))
-                    .values(
-                        status=case((jobs.c.cancel_requested, CXL), else_=Q),
-                        finished_at=case((jobs.c.cancel_requested, epoch_now()), else_=None),
-                        attempts=jobs.c.attempts - 1,
-                        worker_id=None,
-                        **_RELEASE_LEASE,
-                    )
-                ).rowcount
-                == 1
-            )
+            rows = conn.execute(
+                update(jobs)
+                .where(_held(job_id, token))
+                .values(
+                    status=case((jobs.c.cancel_requested, CANCELLED), else_=QUEUED),
+                    finished_at=case((jobs.c.cancel_requested, epoch_now()), else_=None),
+                    attempts=jobs.c.attempts - 1,
+                    worker_id=None,
+                    **_RELEASE_LEASE,
+                )
+                .returning(jobs.c.parent_id)
+            ).all()
+            self._settle(conn, (r.parent_id for r in rows))
+            return len(rows) == 1
 
     def reclaim_expired(self) -> int:
         """Running jobs whose lease lapsed (their worker died or hung): queue them again, or
         fail them when that was their last attempt, or cancel them when that was asked."""
-        expired = and_(jobs.c.status == R, jobs.c.lease_expires_at < epoch_now())
+        expired = and_(jobs.c.status == RUNNING, jobs.c.lease_expires_at < epoch_now())
         with self.db.read() as conn:
             if conn.execute(select(jobs.c.id).where(expired).limit(1)).first() is None:
                 return 0
@@ -310,89 +394,78 @@ class JobStore:
         instead of a lease later. Fenced like a lease: only the attempts that worker holds
         (worker ids are unique per process), so a job another worker has claimed since is
         left alone."""
-        return self._reclaim(and_(jobs.c.status == R, jobs.c.worker_id == worker_id), why)
+        return self._reclaim(and_(jobs.c.status == RUNNING, jobs.c.worker_id == worker_id), why)
 
     def _reclaim(self, lost_attempts: Any, why: str) -> int:
         exhausted = jobs.c.attempts >= jobs.c.max_attempts
         lost = literal("attempt ") + cast(jobs.c.attempts, String) + literal(f" lost its worker ({why})")
         with self.db.write() as conn:
-            return conn.execute(
+            rows = conn.execute(
                 update(jobs)
                 .where(lost_attempts)
                 .values(
-                    status=case((jobs.c.cancel_requested, CXL), (exhausted, FAIL), else_=Q),
+                    status=case((jobs.c.cancel_requested, CANCELLED), (exhausted, FAILED), else_=QUEUED),
                     finished_at=case((jobs.c.cancel_requested | exhausted, epoch_now()), else_=None),
                     error=case((jobs.c.cancel_requested, jobs.c.error), else_=lost),
                     reclaims=jobs.c.reclaims + 1,
                     worker_id=None,
                     **_RELEASE_LEASE,
                 )
-            ).rowcount
+                .returning(jobs.c.parent_id)
+            ).all()
+            self._settle(conn, (r.parent_id for r in rows))
+            return len(rows)
 
-    # -- the worker registry (for /readyz) ------------------------------------------------
+    # -- sweeps split into tasks ---------------------------------------------------------
 
-    def worker_beat(self, worker_id: str, *, hostname: str, pid: int, current_job: str | None) -> None:
+    def fan_out(self, job_id: str, token: str, parts: list[JobPayload]) -> bool:
+        """Split a claimed evaluation into child tasks, one per payload, queued in this order;
+        the evaluation gives up its lease and waits for them (running, unleased: nothing
+        reclaims it). The attempt does not count: it is the assembly's claim that does."""
         with self.db.write() as conn:
-            updated = conn.execute(
-                update(worker_heartbeats)
-                .where(worker_heartbeats.c.id == worker_id)
-                .values(heartbeat_at=epoch_now(), current_job=current_job)
-            ).rowcount
-            if not updated:  # the write lock (SQLite) or the unique id (PostgreSQL) makes this safe
-                conn.execute(
-                    insert(worker_heartbeats).values(
-                        id=worker_id,
-                        hostname=hostname,
-                        pid=pid,
-                        started_at=epoch_now(),
-                        heartbeat_at=epoch_now(),
-                        current_job=current_job,
-                    )
-                )
+            parent = conn.execute(
+                update(jobs)
+                .where(_held(job_id, token))
+                .values(tasks=len(parts), attempts=jobs.c.attempts - 1, worker_id=None, progress=0.0, **_RELEASE_LEASE)
+                .returning(jobs.c.owner, jobs.c.max_attempts, jobs.c.policy_id)
+            ).first()
+            if parent is None:
+                return False
+            conn.execute(
+                insert(jobs),
+                [_new_row(parent.owner, part, parent.max_attempts) | {"parent_id": job_id} for part in parts],
+            )
+        return True
 
-    def worker_gone(self, worker_id: str) -> None:
-        with self.db.write() as conn:
-            conn.execute(delete(worker_heartbeats).where(worker_heartbeats.c.id == worker_id))
-
-    def live_workers(self, within_seconds: float) -> int:
+    def tasks_of(self, job_id: str) -> list[Job]:
+        """A sweep's tasks in the order fan_out queued them (ids sort by creation)."""
         with self.db.read() as conn:
-            return conn.execute(
-                select(func.count())
-                .select_from(worker_heartbeats)
-                .where(worker_heartbeats.c.heartbeat_at >= epoch_now() - within_seconds)
-            ).scalar_one()
+            rows = conn.execute(select(jobs).where(jobs.c.parent_id == job_id).order_by(jobs.c.id)).all()
+        return [_job(r) for r in rows]
 
-    # -- metrics -------------------------------------------------------------------------
-
-    def counts_by_status(self) -> dict[str, int]:
-        with self.db.read() as conn:
-            rows = conn.execute(select(jobs.c.status, func.count()).group_by(jobs.c.status)).all()
-        counts = {s.value: 0 for s in JobStatus}
-        counts.update({status: n for status, n in rows})
-        return counts
-
-    def totals(self) -> JobTotals:
-        """Attempts and reclaims over all jobs, and succeeded jobs by gate verdict."""
-        with self.db.read() as conn:
-            attempts, reclaims = conn.execute(
-                select(func.coalesce(func.sum(jobs.c.attempts), 0), func.coalesce(func.sum(jobs.c.reclaims), 0))
-            ).one()
-            rows = conn.execute(select(jobs.c.gate_passed, func.count()).where(jobs.c.status == OK).group_by(jobs.c.gate_passed)).all()
-        verdicts = {"passed": 0, "failed": 0, "none": 0}
-        for passed, n in rows:
-            verdicts["none" if passed is None else "passed" if passed else "failed"] += n
-        return JobTotals(int(attempts), int(reclaims), verdicts)
-
-    def duration_histogram(self, buckets: tuple[float, ...]) -> dict[str, tuple[list[int], float, int]]:
-        """Per final status: cumulative counts at each bucket bound, sum and count of the run
-        time (finished_at - started_at, the last attempt) of finished jobs."""
-        duration = jobs.c.finished_at - jobs.c.started_at
-        columns = [func.sum(case((duration <= b, 1), else_=0)) for b in buckets]
-        query = (
-            select(jobs.c.status, func.count(), func.coalesce(func.sum(duration), 0.0), *columns)
-            .where(jobs.c.finished_at.is_not(None), jobs.c.started_at.is_not(None))
-            .group_by(jobs.c.status)
-        )
-        with self.db.read() as conn:
-            rows = conn.execute(query).all()
-        return {r[0]: ([int(c or 0) for c in r[3:]], float(r[2]), int(r[1])) for r in rows}
+    @staticmethod
+    def _settle(conn: Connection, parent_ids: Iterable[str | None]) -> None:
+        """After tasks changed status: each waiting sweep whose tasks are all done is queued
+        again (to be assembled), failed when a task failed (its other tasks are stopped), or
+        cancelled when its tasks were."""
+        for parent_id in {p for p in parent_ids if p is not None}:
+            _sum_progress(conn, parent_id)
+            counts = dict(
+                conn.execute(select(jobs.c.status, func.count()).where(jobs.c.parent_id == parent_id).group_by(jobs.c.status)).all()
+            )
+            waiting = and_(jobs.c.id == parent_id, jobs.c.status == RUNNING, jobs.c.lease_token.is_(None))
+            if counts.get(FAILED):
+                why = conn.execute(
+                    select(jobs.c.error).where(jobs.c.parent_id == parent_id, jobs.c.status == FAILED).order_by(jobs.c.id).limit(1)
+                ).scalar()
+                failed = conn.execute(
+                    update(jobs).where(waiting).values(status=FAILED, error=f"a task of this sweep failed: {why}", finished_at=epoch_now())
+                ).rowcount
+                if failed:
+                    conn.execute(_cancel(jobs.c.parent_id == parent_id))
+            elif counts.get(QUEUED) or counts.get(RUNNING):
+                continue
+            elif counts.get(CANCELLED):
+                conn.execute(update(jobs).where(waiting).values(status=CANCELLED, error="cancelled on request", finished_at=epoch_now()))
+            else:
+                conn.execute(update(jobs).where(waiting).values(status=QUEUED))

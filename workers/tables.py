@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from sqlalchemy import (
     JSON,
+    BigInteger,
     Boolean,
     Column,
     Float,
@@ -56,10 +57,21 @@ jobs = Table(
     Column("created_at", Float, nullable=False),
     Column("started_at", Float, nullable=True),
     Column("finished_at", Float, nullable=True),
+    # A sweep split into child tasks (workers.sweep): each child names its evaluation here, and
+    # the evaluation holds the number of its children in `tasks` (NULL: an ordinary job).
+    Column("parent_id", String(40), nullable=True),
+    Column("tasks", Integer, nullable=True),
+    # The claim's place in the order of all claims (1, 2, ...; concurrent claims on PostgreSQL
+    # may share one): fair claims serve first the owner whose latest claim is oldest.
+    Column("claim_seq", BigInteger, nullable=True),
     UniqueConstraint("owner", "idempotency_key"),
-    Index(None, "status", "id"),  # claim: oldest queued first
+    Index(None, "status", "id"),  # claim: the queued jobs
     Index(None, "owner", "id"),  # list and get, always by owner
+    Index(None, "owner", "status"),  # the per-owner quota on unfinished jobs
+    Index(None, "owner", "claim_seq"),  # fair claims: when each owner was last served
+    Index(None, "claim_seq"),  # the latest claim
     Index(None, "status", "lease_expires_at"),  # reclaim
+    Index(None, "parent_id"),  # a sweep's tasks
 )
 
 # One row per live worker process, renewed by its heartbeat; /readyz counts recent ones.

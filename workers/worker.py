@@ -30,7 +30,7 @@ import threading
 import time
 from collections.abc import Callable
 from enum import StrEnum
-from typing import Any, TypeVar
+from typing import Any
 
 from sqlalchemy.exc import SQLAlchemyError
 
@@ -43,7 +43,6 @@ from workers.runner import RunJob, run_evaluation
 from workers.store import JobStore
 
 log = logging.getLogger("harvest.worker")
-T = TypeVar("T")
 
 PROGRESS_INTERVAL_S = 0.25  # progress writes are throttled; the last one (1.0) always goes
 # How long a job asked to stop (cancel, time limit, shutdown) may take to notice before the

@@ -1,0 +1,94 @@
+"""What the job store tells about itself rather than about one job: the worker registry
+(/readyz) and the queue's metrics. A base of JobStore (workers.store), apart only to keep each
+module short; a sweep's tasks are counted with the jobs that ran, not as evaluations."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from sqlalchemy import case, delete, func, insert, select, update
+
+from workers.db import Database, epoch_now
+from workers.jobs import JobStatus
+from workers.tables import jobs, worker_heartbeats
+
+_TOP_LEVEL = jobs.c.parent_id.is_(None)
+
+
+@dataclass(frozen=True, slots=True)
+class JobTotals:
+    attempts: int
+    reclaims: int
+    gate_verdicts: dict[str, int]
+
+
+class StoreObservations:
+    db: Database
+
+    # -- the worker registry (for /readyz) ------------------------------------------------
+
+    def worker_beat(self, worker_id: str, *, hostname: str, pid: int, current_job: str | None) -> None:
+        with self.db.write() as conn:
+            updated = conn.execute(
+                update(worker_heartbeats)
+                .where(worker_heartbeats.c.id == worker_id)
+                .values(heartbeat_at=epoch_now(), current_job=current_job)
+            ).rowcount
+            if not updated:  # the write lock (SQLite) or the unique id (PostgreSQL) makes this safe
+                conn.execute(
+                    insert(worker_heartbeats).values(
+                        id=worker_id,
+                        hostname=hostname,
+                        pid=pid,
+                        started_at=epoch_now(),
+                        heartbeat_at=epoch_now(),
+                        current_job=current_job,
+                    )
+                )
+
+    def worker_gone(self, worker_id: str) -> None:
+        with self.db.write() as conn:
+            conn.execute(delete(worker_heartbeats).where(worker_heartbeats.c.id == worker_id))
+
+    def live_workers(self, within_seconds: float) -> int:
+        with self.db.read() as conn:
+            return conn.execute(
+                select(func.count())
+                .select_from(worker_heartbeats)
+                .where(worker_heartbeats.c.heartbeat_at >= epoch_now() - within_seconds)
+            ).scalar_one()
+
+    # -- metrics -------------------------------------------------------------------------
+
+    def counts_by_status(self) -> dict[str, int]:
+        with self.db.read() as conn:
+            rows = conn.execute(select(jobs.c.status, func.count()).where(_TOP_LEVEL).group_by(jobs.c.status)).all()
+        counts = {s.value: 0 for s in JobStatus}
+        counts.update({status: n for status, n in rows})
+        return counts
+
+    def totals(self) -> JobTotals:
+        """Attempts and reclaims over all jobs, and succeeded jobs by gate verdict."""
+        with self.db.read() as conn:
+            attempts, reclaims = conn.execute(
+                select(func.coalesce(func.sum(jobs.c.attempts), 0), func.coalesce(func.sum(jobs.c.reclaims), 0))
+            ).one()
+            rows = conn.execute(select(jobs.c.gate_passed, func.count()).where(jobs.c.status == JobStatus.SUCCEEDED.value, _TOP_LEVEL).group_by(jobs.c.gate_passed)).all()
+        verdicts = {"passed": 0, "failed": 0, "none": 0}
+        for passed, n in rows:
+            verdicts["none" if passed is None else "passed" if passed else "failed"] += n
+        return JobTotals(int(attempts), int(reclaims), verdicts)
+
+    def duration_histogram(self, buckets: tuple[float, ...]) -> dict[str, tuple[list[int], float, int]]:
+        """Per final status: cumulative counts at each bucket bound, sum and count of the run
+        time (finished_at - started_at, the last attempt) of finished jobs."""
+        duration = jobs.c.finished_at - jobs.c.started_at
+        columns = [func.sum(case((duration <= b, 1), else_=0)) for b in buckets]
+        query = (
+            select(jobs.c.status, func.count(), func.coalesce(func.sum(duration), 0.0), *columns)
+            .where(jobs.c.finished_at.is_not(None), jobs.c.started_at.is_not(None), _TOP_LEVEL)
+            .group_by(jobs.c.status)
+        )
+        with self.db.read() as conn:
+            rows = conn.execute(query).all()
+        return {r[0]: ([int(c or 0) for c in r[3:]], float(r[2]), int(r[1])) for r in rows}
