@@ -34,6 +34,14 @@ class Settings(DatabaseSettings):
     # (simulated episode-steps). A float, so that HARVEST_MAX_WORK=2e8 reads as written.
     max_work: float = Field(default=2e8, gt=0, description="largest conditions x episodes x max_steps of one evaluation")
     max_attempts: int = Field(default=3, ge=1)
+    # Fair sharing between API keys (docs/service.md): claims already take turns across owners;
+    # these bound what one owner may hold. Over either, a 429 with Retry-After.
+    max_pending_jobs_per_owner: int = Field(default=1000, ge=1, description="evaluations one API key may have queued or running")
+    max_stored_bytes_per_owner: int = Field(
+        default=1024 * MiB, ge=1, description="bytes of uploaded policies and stored scenarios one API key may keep"
+    )
+    # What a 429 over a quota tells the client to wait before trying again.
+    quota_retry_after_seconds: int = Field(default=60, ge=1)
     # Alembic upgrade when the app starts (`harvest db upgrade` does the same by hand).
     migrate_on_start: bool = True
     # How long a verified token is remembered (so revocation takes up to this long); 0 = off.

@@ -5,6 +5,7 @@ the OpenAPI document does not change with the environment it is exported in."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from datetime import UTC, datetime
@@ -198,32 +199,30 @@ class EvaluationPublic(EvaluationSummary):
         return cls(**_summary_fields(job, gate_passed), result=result)
 
 
+# EvaluationSummary's fields are taken, by name, from the job (id, status, attempts...; times
+# become datetimes) or else from its payload (episodes, seed...); these are named otherwise
+# there, and those below _summary_fields are computed. A field added to the summary under a
+# job's or payload's name therefore needs no code here.
+_PAYLOAD_NAMES = {"scenario": "scenario_ref", "policy": "policy_id"}
+_JOB_NAMES = frozenset(f.name for f in dataclasses.fields(Job))
+
+
 def _summary_fields(job: Job, gate_passed: bool | None) -> dict[str, Any]:
-    p = job.payload
-    return {
-        "id": job.id,
-        "status": job.status,
+    computed = {
         "progress": min(1.0, max(0.0, job.progress)) if math.isfinite(job.progress) else 0.0,
         "has_result": job.status is JobStatus.SUCCEEDED,
         "verdict": verdict_of(job.status, gate_passed),
-        "error": job.error,
-        "scenario": p.scenario_ref,
-        "scenario_sha256": p.scenario_sha256,
-        "policy": p.policy_id,
-        "policy_sha256": p.policy_sha256,
-        "attacks": p.attacks,
-        "epsilons": p.epsilons,
-        "episodes": p.episodes,
-        "seed": p.seed,
-        "gate": p.gate,
-        "reference": p.reference,
-        "attempts": job.attempts,
-        "max_attempts": job.max_attempts,
-        "cancel_requested": job.cancel_requested,
-        "created_at": timestamp(job.created_at),
-        "started_at": timestamp(job.started_at),
-        "finished_at": timestamp(job.finished_at),
     }
+    fields: dict[str, Any] = {}
+    for name, info in EvaluationSummary.model_fields.items():
+        if name in computed:
+            fields[name] = computed[name]
+        elif name in _JOB_NAMES and name not in _PAYLOAD_NAMES:
+            value = getattr(job, name)
+            fields[name] = timestamp(value) if info.annotation in (datetime, datetime | None) else value
+        else:
+            fields[name] = getattr(job.payload, _PAYLOAD_NAMES.get(name, name))
+    return fields
 
 
 T = TypeVar("T")

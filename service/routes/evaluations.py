@@ -30,6 +30,7 @@ from service.errors import (
     pydantic_errors,
 )
 from service.json_body import JSONRoute
+from service.quotas import pending_jobs_problem
 from service.routes.common import Cursor, Limit, not_found, paginate, well_formed
 from service.routes.policies import find_policy
 from service.routes.presets import unknown_preset
@@ -37,6 +38,7 @@ from service.routes.scenarios import check_limits, find_scenario
 from service.schemas import EvaluationCreate, EvaluationPublic, EvaluationSummary, Page
 from service.verdicts import gate_passed
 from workers.jobs import Job, JobPayload, JobStatus
+from workers.store import QuotaExceeded
 
 router = APIRouter(prefix="/v1/evaluations", tags=["evaluations"], responses=problem_responses(401, 422), route_class=JSONRoute)
 
@@ -142,7 +144,9 @@ def _job_headers(response: Response, job: Job, services: Services) -> None:
         response.headers["Retry-After"] = str(services.settings.poll_after_seconds)
 
 
-@router.post("", status_code=202, name="create_evaluation", response_model=EvaluationPublic, responses=problem_responses(404, 413, 415, 503))
+@router.post(
+    "", status_code=202, name="create_evaluation", response_model=EvaluationPublic, responses=problem_responses(404, 413, 415, 429, 503)
+)
 def create_evaluation(
     body: EvaluationCreate,
     owner: CurrentOwner,
@@ -182,13 +186,17 @@ def create_evaluation(
         radius=None if body.radius is None else body.radius.model_dump(mode="json"),
     )
     digest = _request_sha256(body)
-    job, created = services.store.enqueue(
-        owner=owner,
-        payload=payload,
-        max_attempts=services.settings.max_attempts,
-        idempotency_key=idempotency_key,
-        request_sha256=digest,
-    )
+    try:
+        job, created = services.store.enqueue(
+            owner=owner,
+            payload=payload,
+            max_attempts=services.settings.max_attempts,
+            idempotency_key=idempotency_key,
+            request_sha256=digest,
+            max_pending=services.settings.max_pending_jobs_per_owner,
+        )
+    except QuotaExceeded as exc:
+        raise pending_jobs_problem(exc, services) from None
     if not created and job.request_sha256 != digest:
         raise Problem(
             422,

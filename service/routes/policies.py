@@ -15,6 +15,7 @@ from service.db import session
 from service.deps import CurrentOwner, Services, ServicesDep
 from service.errors import Problem, core_errors_at, field_error, problem_responses
 from service.models import PolicyRow
+from service.quotas import check_storage
 from service.routes.common import (
     Cursor,
     Limit,
@@ -45,6 +46,7 @@ def _accept(services: Services, owner: str, data: bytes, filename: str | None) -
     that is not on disk."""
     with core_errors_at("body", "file"):
         bundle = read_bundle(data, max_bytes=services.settings.max_upload_bytes)
+    check_storage(services, owner, len(data))
     services.blobs.put(bundle.sha256, data)
     row = PolicyRow(
         id=sortable_id("po_"),
@@ -92,7 +94,7 @@ _MULTIPART = {
     status_code=201,
     name="upload_policy",
     response_model=PolicyPublic,
-    responses=problem_responses(400, 413, 415),
+    responses=problem_responses(400, 413, 415, 429),
     openapi_extra=_MULTIPART,
 )
 async def upload_policy(request: Request, owner: CurrentOwner, services: ServicesDep, response: Response) -> PolicyPublic:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 
 from fastapi import APIRouter, Response
@@ -13,6 +14,7 @@ from service.deps import CurrentOwner, ServicesDep
 from service.errors import Problem, field_error, problem_responses
 from service.json_body import JSONRoute
 from service.models import ScenarioRow
+from service.quotas import check_storage
 from service.routes.common import (
     Cursor,
     Limit,
@@ -45,17 +47,13 @@ def _public(row: ScenarioRow) -> ScenarioPublic:
     return ScenarioPublic(id=row.id, sha256=row.sha256, scenario=Scenario.model_validate(row.body), created_at=timestamp(row.created_at))
 
 
-@router.post("", status_code=201, name="create_scenario", response_model=ScenarioPublic, responses=problem_responses(413, 415))
+@router.post("", status_code=201, name="create_scenario", response_model=ScenarioPublic, responses=problem_responses(413, 415, 429))
 def create_scenario(scenario: Scenario, owner: CurrentOwner, services: ServicesDep, response: Response) -> ScenarioPublic:
     """Store a scenario (SPEC §1); the body is validated by harvest_core's Scenario model."""
     check_limits(scenario, services.settings, ["body"])
-    row = ScenarioRow(
-        id=sortable_id("sc_"),
-        owner=owner,
-        sha256=scenario_sha256(scenario),
-        body=scenario.model_dump(mode="json"),
-        created_at=time.time(),
-    )
+    body = scenario.model_dump(mode="json")
+    check_storage(services, owner, len(json.dumps(body)))  # as the JSON column stores it
+    row = ScenarioRow(id=sortable_id("sc_"), owner=owner, sha256=scenario_sha256(scenario), body=body, created_at=time.time())
     with session(services.db, write=True) as s:
         s.add(row)
     response.headers["Location"] = f"/v1/scenarios/{row.id}"

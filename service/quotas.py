@@ -1,0 +1,52 @@
+"""Per-owner quotas (fair sharing between API keys): unfinished evaluations, counted by the job
+store when it accepts one (workers.store.QuotaExceeded), and stored bytes, the uploaded policy
+files and stored scenarios of one owner, counted here. Over either: 429 Too Many Requests with
+Retry-After and an RFC 9457 problem.
+
+Stored bytes are counted before a write and not under a lock, so concurrent uploads of one
+owner may overshoot the quota by what they carry; the job quota is exact (see workers.store)."""
+
+from __future__ import annotations
+
+from sqlalchemy import Text, cast, func, select
+
+from service.db import session
+from service.deps import Services
+from service.errors import Problem
+from service.models import PolicyRow, ScenarioRow
+from workers.store import QuotaExceeded
+
+
+def stored_bytes(services: Services, owner: str) -> int:
+    """The owner's policy files (their sizes) and scenarios (their stored JSON's length: ASCII,
+    so characters are bytes)."""
+    with session(services.db) as s:
+        policies = s.scalar(select(func.coalesce(func.sum(PolicyRow.size_bytes), 0)).where(PolicyRow.owner == owner))
+        scenarios = s.scalar(
+            select(func.coalesce(func.sum(func.length(cast(ScenarioRow.body, Text))), 0)).where(ScenarioRow.owner == owner)
+        )
+    return int(policies or 0) + int(scenarios or 0)
+
+
+def check_storage(services: Services, owner: str, adding: int) -> None:
+    """429 when storing `adding` more bytes would put the owner over HARVEST_MAX_STORED_BYTES_PER_OWNER."""
+    limit = services.settings.max_stored_bytes_per_owner
+    used = stored_bytes(services, owner)
+    if used + adding > limit:
+        raise _over_quota(
+            f"storing {adding} more bytes would put this API key over its quota of {limit} stored bytes "
+            f"(policies and scenarios; {used} used): ask this server's operator for more (HARVEST_MAX_STORED_BYTES_PER_OWNER)",
+            services,
+        )
+
+
+def pending_jobs_problem(exc: QuotaExceeded, services: Services) -> Problem:
+    return _over_quota(
+        f"this API key has {exc.pending} evaluations queued or running, its quota is {exc.limit} "
+        "(HARVEST_MAX_PENDING_JOBS_PER_OWNER): wait for some to finish, or cancel some",
+        services,
+    )
+
+
+def _over_quota(detail: str, services: Services) -> Problem:
+    return Problem(429, detail, headers={"Retry-After": str(services.settings.quota_retry_after_seconds)})
