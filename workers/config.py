@@ -39,3 +39,7 @@ class WorkerSettings(DatabaseSettings):
     # Set by the supervisor (workers.supervisor), which then knows whose job to release when
     # this process dies; a worker started by hand makes up its own.
     worker_id: str | None = Field(default=None, max_length=128)
+    # Split an evaluation of at least this many conditions into child tasks that any worker
+    # may run (workers.sweep): one sweep shared by N workers. 0 (the default) runs every
+    # evaluation whole on one worker, which is faster when there is only one.
+    fanout_min_conditions: int = Field(default=0, ge=0)

@@ -46,13 +46,6 @@ def run_evaluation(
     # the size limit in force now does not apply: a lowered or raised HARVEST_MAX_UPLOAD_BYTES
     # must not fail the jobs of policies accepted before.
     bundle = read_bundle(data, max_bytes=len(data))
-    reference = None
-    if payload.reference:
-        from workers.reference_cache import cached_reference
-
-        def reference(scenario: Any) -> Any:
-            return cached_reference(blobs, scenario, payload.scenario_sha256)
-
     return evaluate(
         scenario,
         bundle,
@@ -65,5 +58,17 @@ def run_evaluation(
         radius=payload.radius,
         progress=progress,
         should_cancel=should_cancel,
-        reference=reference,
+        reference=reference_of(payload, blobs),
     )
+
+
+def reference_of(payload: JobPayload, blobs: BlobStore) -> Callable[[Any], Any] | None:
+    """What evaluate's `reference` argument is for this payload: the cached best known plan."""
+    if not payload.reference:
+        return None
+    from workers.reference_cache import cached_reference
+
+    def reference(scenario: Any) -> Any:
+        return cached_reference(blobs, scenario, payload.scenario_sha256)
+
+    return reference

@@ -431,10 +431,8 @@ class JobStore(StoreObservations):
             ).first()
             if parent is None:
                 return False
-            conn.execute(
-                insert(jobs),
-                [_new_row(parent.owner, part, parent.max_attempts) | {"parent_id": job_id} for part in parts],
-            )
+            for part in parts:  # one by one: created_at is the database's clock, not a value
+                conn.execute(insert(jobs).values(**_new_row(parent.owner, part, parent.max_attempts), parent_id=job_id))
         return True
 
     def tasks_of(self, job_id: str) -> list[Job]:

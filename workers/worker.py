@@ -41,6 +41,7 @@ from workers.db import Database, redact_url
 from workers.jobs import Claim, JobStatus
 from workers.runner import RunJob, run_evaluation
 from workers.store import JobStore
+from workers.sweep import assemble_report, parts_of
 
 log = logging.getLogger("harvest.worker")
 
@@ -214,12 +215,7 @@ class Worker:
         try:
             if attempt.should_cancel():  # cancelled (or shutting down) between the claim and now
                 raise EvaluationCancelled("stopped before it started")
-            result = self.run_job(
-                job.payload,
-                blobs=self.blobs,
-                progress=attempt.progress,
-                should_cancel=attempt.should_cancel,
-            )
+            result = self._run(attempt)
         except EvaluationCancelled as exc:
             reason = attempt.stop_reason()
             if reason is None:  # not asked to stop: the job's own error, like any other below
@@ -235,11 +231,24 @@ class Worker:
             message = f"attempt {job.attempts} failed: {type(exc).__name__}: {exc}"
             self._write(attempt, lambda: self.store.retry_or_fail(job.id, claim.lease_token, message) is not None)
         else:
-            self._write(attempt, lambda: self.store.finish(job.id, claim.lease_token, JobStatus.SUCCEEDED, result=result))
+            if result is not None:
+                self._write(attempt, lambda: self.store.finish(job.id, claim.lease_token, JobStatus.SUCCEEDED, result=result))
         finally:
             done.set()
             beat.join()
         log.info("job %s attempt %d done in %.2f s", job.id, job.attempts, time.monotonic() - started)
+
+    def _run(self, attempt: _Attempt) -> dict[str, Any] | None:
+        """The job's report; None when the job was split into tasks instead (workers.sweep)."""
+        job, token = attempt.claim.job, attempt.claim.lease_token
+        if job.tasks is not None:  # a split sweep whose tasks have all succeeded
+            return assemble_report(job.payload, self.store.tasks_of(job.id), self.blobs)
+        parts = parts_of(job.payload, self.settings.fanout_min_conditions)
+        if parts is None:
+            return self.run_job(job.payload, blobs=self.blobs, progress=attempt.progress, should_cancel=attempt.should_cancel)
+        self._write(attempt, lambda: self.store.fan_out(job.id, token, parts))
+        log.info("job %s split into %d tasks", job.id, len(parts))
+        return None
 
     def _fail(self, attempt: _Attempt, error: str) -> None:
         job, token = attempt.claim.job, attempt.claim.lease_token
