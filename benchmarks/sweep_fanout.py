@@ -1,0 +1,120 @@
+"""One sweep across workers (issue 15 item 5): a 16-condition sweep (nominal + uniform at 15
+epsilons) run by worker processes on one database, three ways, each timed from submission to
+the report, printing one JSON object of figures (docs/benchmarks.md has a run's output):
+
+- whole: 1 worker, the sweep not split (HARVEST_FANOUT_MIN_CONDITIONS=0, the default);
+- fanout-1: 1 worker, the sweep split into 15 tasks and assembled;
+- fanout-2: 2 workers sharing the 15 tasks.
+
+It exits 1 unless the three reports are byte-identical.
+
+    .venv/bin/python benchmarks/sweep_fanout.py                  # SQLite in a temp dir
+    .venv/bin/python benchmarks/sweep_fanout.py --episodes 2000 --database postgresql+psycopg://postgres@127.0.0.1:5432/test
+
+Wall times depend on free cores: 2 workers need 2 idle ones to approach 2x.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+POLICY = REPO / "policies" / "paper-4-targets.safetensors"
+OWNER = "bench"
+
+
+def _run(url: str, payload: Any, workers: int, fanout: int, timeout: float) -> tuple[float, dict[str, Any]]:
+    from workers.db import Database
+    from workers.jobs import JobStatus
+    from workers.store import JobStore
+
+    store = JobStore(Database(url))
+    env = {**os.environ, "HARVEST_DATABASE_URL": url, "HARVEST_FANOUT_MIN_CONDITIONS": str(fanout), "HARVEST_POLL_SECONDS": "0.05",
+           "PYTHONPATH": str(REPO)}
+    procs = [subprocess.Popen([sys.executable, "-m", "workers"], env=env, cwd=REPO, stderr=subprocess.DEVNULL) for _ in range(workers)]
+    try:
+        deadline = time.monotonic() + 120
+        while store.live_workers(within_seconds=30) < workers:  # started (torch imported) before the clock
+            if time.monotonic() > deadline:
+                raise SystemExit("the workers did not start")
+            time.sleep(0.05)
+        start = time.perf_counter()
+        job, _ = store.enqueue(owner=OWNER, payload=payload)
+        while (done := store.get(OWNER, job.id)) is not None and not done.status.terminal:
+            if time.perf_counter() - start > timeout:
+                raise SystemExit(f"the sweep took over {timeout:.0f} s")
+            time.sleep(0.02)
+        wall = time.perf_counter() - start
+    finally:
+        for proc in procs:
+            proc.send_signal(signal.SIGTERM)
+        for proc in procs:
+            proc.wait(timeout=60)
+    assert done is not None
+    if done.status is not JobStatus.SUCCEEDED:
+        raise SystemExit(f"the sweep ended {done.status.value}: {done.error}")
+    store.db.dispose()
+    return wall, done.result or {}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--database", default=None, help="a database URL (default: SQLite in a temp dir); its jobs are left there")
+    parser.add_argument("--episodes", type=int, default=1000)
+    parser.add_argument("--epsilons", type=int, default=15, help="uniform at this many epsilons, plus nominal")
+    parser.add_argument("--timeout", type=float, default=600.0)
+    args = parser.parse_args()
+    sys.path.insert(0, str(REPO))
+    from harvest_core.scenario import PRESETS, scenario_sha256
+    from service.migrate import upgrade
+    from workers.blobs import DatabaseBlobs
+    from workers.db import Database
+    from workers.jobs import JobPayload
+
+    with tempfile.TemporaryDirectory() as tmp:
+        url = args.database or f"sqlite:///{Path(tmp) / 'sweep.db'}"
+        upgrade(url)
+        data = POLICY.read_bytes()
+        sha = hashlib.sha256(data).hexdigest()
+        db = Database(url)
+        DatabaseBlobs(db).put(sha, data)
+        db.dispose()
+        scenario = PRESETS["paper-4-targets"]
+        payload = JobPayload(
+            scenario=scenario.model_dump(mode="json"), scenario_ref="preset:paper-4-targets", scenario_sha256=scenario_sha256(scenario),
+            policy_id="po_" + "0" * 24, policy_sha256=sha, attacks=["uniform"],
+            epsilons=[round(0.01 * (i + 1), 2) for i in range(args.epsilons)], episodes=args.episodes, seed=7,
+        )
+        runs = {name: _run(url, payload, workers, fanout, args.timeout) for name, workers, fanout in
+                (("whole", 1, 0), ("fanout-1", 1, 2), ("fanout-2", 2, 2))}
+    reports = {name: json.dumps(report) for name, (_, report) in runs.items()}
+    identical = len(set(reports.values())) == 1
+    wall = {name: round(seconds, 2) for name, (seconds, _) in runs.items()}
+    print(json.dumps({
+        "conditions": 1 + args.epsilons,
+        "episodes": args.episodes,
+        "database": "sqlite" if args.database is None else "given",
+        "cpu_count": os.cpu_count(),
+        "wall_s": wall,
+        "ratio_whole_1_worker_over_fanout_2_workers": round(wall["whole"] / wall["fanout-2"], 2),
+        "ratio_fanout_1_worker_over_fanout_2_workers": round(wall["fanout-1"] / wall["fanout-2"], 2),
+        "ratio_fanout_1_worker_over_whole_1_worker": round(wall["fanout-1"] / wall["whole"], 2),
+        "reports_byte_identical": identical,
+        "report_sha256": hashlib.sha256(reports["whole"].encode()).hexdigest(),
+    }, indent=2))
+    if not identical:
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()
