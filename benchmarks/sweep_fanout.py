@@ -1,6 +1,6 @@
 """One sweep across workers (issue 15 item 5): a 16-condition sweep (nominal + uniform at 15
 epsilons) run by worker processes on one database, three ways, each timed from submission to
-the report, printing one JSON object of figures (docs/benchmarks.md has a run's output):
+the report (the fastest of --repeat interleaved runs), printing one JSON object of figures (docs/benchmarks.md has a run's output):
 
 - whole: 1 worker, the sweep not split (HARVEST_FANOUT_MIN_CONDITIONS=0, the default);
 - fanout-1: 1 worker, the sweep split into 15 tasks and assembled;
@@ -72,6 +72,7 @@ def main() -> None:
     parser.add_argument("--database", default=None, help="a database URL (default: SQLite in a temp dir); its jobs are left there")
     parser.add_argument("--episodes", type=int, default=1000)
     parser.add_argument("--epsilons", type=int, default=15, help="uniform at this many epsilons, plus nominal")
+    parser.add_argument("--repeat", type=int, default=3, help="runs of each way, interleaved; the fastest is reported")
     parser.add_argument("--timeout", type=float, default=600.0)
     args = parser.parse_args()
     sys.path.insert(0, str(REPO))
@@ -95,11 +96,16 @@ def main() -> None:
             policy_id="po_" + "0" * 24, policy_sha256=sha, attacks=["uniform"],
             epsilons=[round(0.01 * (i + 1), 2) for i in range(args.epsilons)], episodes=args.episodes, seed=7,
         )
-        runs = {name: _run(url, payload, workers, fanout, args.timeout) for name, workers, fanout in
-                (("whole", 1, 0), ("fanout-1", 1, 2), ("fanout-2", 2, 2))}
-    reports = {name: json.dumps(report) for name, (_, report) in runs.items()}
-    identical = len(set(reports.values())) == 1
-    wall = {name: round(seconds, 2) for name, (seconds, _) in runs.items()}
+        ways = (("whole", 1, 0), ("fanout-1", 1, 2), ("fanout-2", 2, 2))
+        times: dict[str, list[float]] = {name: [] for name, _, _ in ways}
+        reports: dict[str, set[str]] = {name: set() for name, _, _ in ways}
+        for _ in range(args.repeat):  # interleaved, so that a busy spell of the machine hits every way alike
+            for name, workers, fanout in ways:
+                seconds, report = _run(url, payload, workers, fanout, args.timeout)
+                times[name].append(seconds)
+                reports[name].add(json.dumps(report))
+    identical = len(set().union(*reports.values())) == 1
+    wall = {name: round(min(seconds), 2) for name, seconds in times.items()}
     print(json.dumps({
         "conditions": 1 + args.epsilons,
         "episodes": args.episodes,
@@ -110,7 +116,8 @@ def main() -> None:
         "ratio_fanout_1_worker_over_fanout_2_workers": round(wall["fanout-1"] / wall["fanout-2"], 2),
         "ratio_fanout_1_worker_over_whole_1_worker": round(wall["fanout-1"] / wall["whole"], 2),
         "reports_byte_identical": identical,
-        "report_sha256": hashlib.sha256(reports["whole"].encode()).hexdigest(),
+        "all_wall_s": {name: [round(t, 2) for t in seconds] for name, seconds in times.items()},
+        "report_sha256": hashlib.sha256(min(reports["whole"]).encode()).hexdigest(),
     }, indent=2))
     if not identical:
         sys.exit(1)
