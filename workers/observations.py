@@ -10,9 +10,8 @@ from sqlalchemy import case, delete, func, insert, select, update
 
 from workers.db import Database, epoch_now
 from workers.jobs import JobStatus
+from workers.rows import TOP_LEVEL
 from workers.tables import jobs, worker_heartbeats
-
-_TOP_LEVEL = jobs.c.parent_id.is_(None)
 
 
 @dataclass(frozen=True, slots=True)
@@ -62,7 +61,7 @@ class StoreObservations:
 
     def counts_by_status(self) -> dict[str, int]:
         with self.db.read() as conn:
-            rows = conn.execute(select(jobs.c.status, func.count()).where(_TOP_LEVEL).group_by(jobs.c.status)).all()
+            rows = conn.execute(select(jobs.c.status, func.count()).where(TOP_LEVEL).group_by(jobs.c.status)).all()
         counts = {s.value: 0 for s in JobStatus}
         counts.update({status: n for status, n in rows})
         return counts
@@ -73,7 +72,7 @@ class StoreObservations:
             attempts, reclaims = conn.execute(
                 select(func.coalesce(func.sum(jobs.c.attempts), 0), func.coalesce(func.sum(jobs.c.reclaims), 0))
             ).one()
-            rows = conn.execute(select(jobs.c.gate_passed, func.count()).where(jobs.c.status == JobStatus.SUCCEEDED.value, _TOP_LEVEL).group_by(jobs.c.gate_passed)).all()
+            rows = conn.execute(select(jobs.c.gate_passed, func.count()).where(jobs.c.status == JobStatus.SUCCEEDED.value, TOP_LEVEL).group_by(jobs.c.gate_passed)).all()
         verdicts = {"passed": 0, "failed": 0, "none": 0}
         for passed, n in rows:
             verdicts["none" if passed is None else "passed" if passed else "failed"] += n
@@ -86,7 +85,7 @@ class StoreObservations:
         columns = [func.sum(case((duration <= b, 1), else_=0)) for b in buckets]
         query = (
             select(jobs.c.status, func.count(), func.coalesce(func.sum(duration), 0.0), *columns)
-            .where(jobs.c.finished_at.is_not(None), jobs.c.started_at.is_not(None), _TOP_LEVEL)
+            .where(jobs.c.finished_at.is_not(None), jobs.c.started_at.is_not(None), TOP_LEVEL)
             .group_by(jobs.c.status)
         )
         with self.db.read() as conn:

@@ -1,4 +1,5 @@
-"""All of the queue's SQL, in one place.
+"""The queue's SQL: the job's life here; the row's mapper and shared statements in workers.rows,
+sweep tasks in workers.sweep_store, the worker registry and metrics in workers.observations.
 
 A job moves queued -> running -> succeeded | failed | cancelled, or back to queued when its
 worker disappears or gives it back. Every write a worker makes for a running job names the
@@ -26,13 +27,11 @@ owner are counted one after another (SQLite's write lock does that already).
 from __future__ import annotations
 
 import secrets
-from collections.abc import Callable, Iterable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 from sqlalchemy import (
     Connection,
-    Row,
     String,
     and_,
     bindparam,
@@ -47,16 +46,26 @@ from sqlalchemy import (
 from sqlalchemy.exc import IntegrityError
 
 from workers.db import Database, epoch_now
-from workers.jobs import Claim, Job, JobPayload, JobStatus, new_job_id
+from workers.jobs import Claim, Job, JobPayload, JobStatus
 from workers.observations import JobTotals, StoreObservations
+from workers.rows import (
+    CANCELLED,
+    FAILED,
+    QUEUED,
+    RELEASE_LEASE,
+    RUNNING,
+    TOP_LEVEL,
+    UNFINISHED,
+    cancel_where,
+    held,
+    job_of,
+    new_row,
+    sum_progress,
+)
+from workers.sweep_store import SweepTasks
 from workers.tables import jobs
 
 __all__ = ["JobStore", "JobTotals", "Lease", "QuotaExceeded"]
-
-# The status column's values, as the SQL compares them.
-QUEUED, RUNNING = JobStatus.QUEUED.value, JobStatus.RUNNING.value
-SUCCEEDED, FAILED, CANCELLED = JobStatus.SUCCEEDED.value, JobStatus.FAILED.value, JobStatus.CANCELLED.value
-UNFINISHED = (QUEUED, RUNNING)
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,76 +85,9 @@ class QuotaExceeded(Exception):
         self.limit = limit
 
 
-# The mapper, derived from Job's fields: a column is taken as it is unless it needs decoding.
-_DECODE: dict[str, Callable[[Any], Any]] = {
-    "status": JobStatus,
-    "payload": JobPayload.model_validate,
-    "cancel_requested": bool,
-}
-_JOB_FIELDS = tuple(f.name for f in fields(Job))
-
-
-def _job(row: Row[Any]) -> Job:
-    m = row._mapping
-    # A column a query left out (a list without the reports) reads as None.
-    return Job(**{name: _DECODE.get(name, _as_is)(m[name]) if name in m else None for name in _JOB_FIELDS})
-
-
-def _as_is(value: Any) -> Any:
-    return value
-
-
-def _new_row(owner: str, payload: JobPayload, max_attempts: int) -> dict[str, Any]:
-    return {
-        "id": new_job_id(),
-        "owner": owner,
-        "status": QUEUED,
-        "payload": payload.model_dump(mode="json"),
-        "policy_id": payload.policy_id,  # copied out of payload for the list filter
-        "progress": 0.0,
-        "attempts": 0,
-        "max_attempts": max_attempts,
-        "cancel_requested": False,
-        "created_at": epoch_now(),
-    }
-
-
-def _cancel(which: Any) -> Any:
-    """Cancel the jobs `which` selects: queued ones at once, running ones flagged for their
-    worker; finished ones stay as they are. (Right-hand sides see each row as it was.)"""
-    queued = jobs.c.status == QUEUED
-    return (
-        update(jobs)
-        .where(which)
-        .values(
-            status=case((queued, CANCELLED), else_=jobs.c.status),
-            cancel_requested=case((jobs.c.status.in_(UNFINISHED), True), else_=jobs.c.cancel_requested),
-            finished_at=case((queued, epoch_now()), else_=jobs.c.finished_at),
-        )
-    )
-
-
-def _sum_progress(conn: Connection, parent_id: str) -> None:
-    """A waiting sweep's progress: the mean of its tasks'."""
-    total = select(func.coalesce(func.sum(_children.c.progress), 0.0)).where(_children.c.parent_id == jobs.c.id).scalar_subquery()
-    conn.execute(
-        update(jobs)
-        .where(jobs.c.id == parent_id, jobs.c.status == RUNNING, jobs.c.lease_token.is_(None))
-        .values(progress=total / jobs.c.tasks)
-    )
-
-
-def _held(job_id: str, token: str) -> Any:
-    """The fence: this attempt's token on a job that is still running."""
-    return and_(jobs.c.id == job_id, jobs.c.lease_token == token, jobs.c.status == RUNNING)
-
-
-_RELEASE_LEASE = {"lease_token": None, "lease_expires_at": None}
-_TOP_LEVEL = jobs.c.parent_id.is_(None)  # evaluations, as the API shows them (not their tasks)
 # Built once: polling a job is the hottest query, and building a statement costs more than
 # SQLite takes to answer it.
-_GET = select(jobs).where(jobs.c.owner == bindparam("owner"), jobs.c.id == bindparam("id"), _TOP_LEVEL)
-
+_GET = select(jobs).where(jobs.c.owner == bindparam("owner"), jobs.c.id == bindparam("id"), TOP_LEVEL)
 _history = jobs.alias("served")
 _children = jobs.alias("child")
 
@@ -166,8 +108,7 @@ def _next_queued() -> Any:
         .scalar_subquery()
     )
 
-
-class JobStore(StoreObservations):
+class JobStore(StoreObservations, SweepTasks):
     def __init__(self, db: Database) -> None:
         self.db = db
 
@@ -192,16 +133,16 @@ class JobStore(StoreObservations):
                 with self.db.write() as conn:
                     if idempotency_key is not None:
                         found = conn.execute(
-                            select(jobs).where(jobs.c.owner == owner, jobs.c.idempotency_key == idempotency_key, _TOP_LEVEL)
+                            select(jobs).where(jobs.c.owner == owner, jobs.c.idempotency_key == idempotency_key, TOP_LEVEL)
                         ).first()
                         if found is not None:
-                            return _job(found), False
+                            return job_of(found), False
                     if max_pending is not None:
                         self._check_pending(conn, owner, max_pending)
-                    row = conn.execute(insert(jobs).values(**_new_row(owner, payload, max_attempts)).values(
+                    row = conn.execute(insert(jobs).values(**new_row(owner, payload, max_attempts)).values(
                         idempotency_key=idempotency_key, request_sha256=request_sha256
                     ).returning(*jobs.c)).one()
-                    return _job(row), True
+                    return job_of(row), True
             except IntegrityError:
                 # PostgreSQL: a concurrent request with the same key won the insert; the loop's
                 # second pass finds its row. (SQLite serialises writers, so cannot get here.)
@@ -216,7 +157,7 @@ class JobStore(StoreObservations):
             # this one's insert, so concurrent requests cannot all slip under the limit.
             conn.execute(select(func.pg_advisory_xact_lock(func.hashtext("harvest.quota:" + owner))))
         pending = conn.execute(
-            select(func.count()).select_from(jobs).where(jobs.c.owner == owner, jobs.c.status.in_(UNFINISHED), _TOP_LEVEL)
+            select(func.count()).select_from(jobs).where(jobs.c.owner == owner, jobs.c.status.in_(UNFINISHED), TOP_LEVEL)
         ).scalar_one()
         if pending >= limit:
             raise QuotaExceeded(pending, limit)
@@ -224,7 +165,7 @@ class JobStore(StoreObservations):
     def get(self, owner: str, job_id: str) -> Job | None:
         with self.db.read() as conn:
             row = conn.execute(_GET, {"owner": owner, "id": job_id}).first()
-        return None if row is None else _job(row)
+        return None if row is None else job_of(row)
 
     def list(
         self,
@@ -239,7 +180,7 @@ class JobStore(StoreObservations):
         """Newest first; `before` is the last id of the previous page (ids sort by time).
         with_result=False leaves the reports (large) in the database: every job's `result`
         is then None, whatever its status. A sweep's tasks are not listed (its evaluation is)."""
-        query = select(*(c for c in jobs.c if with_result or c is not jobs.c.result)).where(jobs.c.owner == owner, _TOP_LEVEL)
+        query = select(*(c for c in jobs.c if with_result or c is not jobs.c.result)).where(jobs.c.owner == owner, TOP_LEVEL)
         if status is not None:
             query = query.where(jobs.c.status == status.value)
         if policy_id is not None:
@@ -248,7 +189,7 @@ class JobStore(StoreObservations):
             query = query.where(jobs.c.id < before)
         with self.db.read() as conn:
             rows = conn.execute(query.order_by(jobs.c.id.desc()).limit(limit)).all()
-        return [_job(r) for r in rows]
+        return [job_of(r) for r in rows]
 
     def request_cancel(self, owner: str, job_id: str) -> Job | None:
         """A queued job is cancelled at once; a running one is flagged, and its worker, which
@@ -257,15 +198,15 @@ class JobStore(StoreObservations):
         the sweep is cancelled when the last has stopped."""
         with self.db.write() as conn:
             row = conn.execute(
-                _cancel(and_(jobs.c.owner == owner, jobs.c.id == job_id, _TOP_LEVEL)).returning(*jobs.c)
+                cancel_where(and_(jobs.c.owner == owner, jobs.c.id == job_id, TOP_LEVEL)).returning(*jobs.c)
             ).first()
             if row is None:
                 return None
             if row.tasks is not None and row.status == RUNNING and row.lease_token is None:
-                conn.execute(_cancel(jobs.c.parent_id == job_id))
+                conn.execute(cancel_where(jobs.c.parent_id == job_id))
                 self._settle(conn, [job_id])
                 row = conn.execute(select(jobs).where(jobs.c.id == job_id)).one()
-        return _job(row)
+        return job_of(row)
 
     # -- the worker side -------------------------------------------------------------------
 
@@ -293,14 +234,14 @@ class JobStore(StoreObservations):
                 )
                 .returning(*jobs.c)
             ).first()
-        return None if row is None else Claim(job=_job(row), lease_token=token)
+        return None if row is None else Claim(job=job_of(row), lease_token=token)
 
     def heartbeat(self, job_id: str, token: str, lease_seconds: float) -> Lease:
         """Renew the lease; a lost lease means another attempt owns the job now."""
         with self.db.write() as conn:
             row = conn.execute(
                 update(jobs)
-                .where(_held(job_id, token))
+                .where(held(job_id, token))
                 .values(lease_expires_at=epoch_now() + lease_seconds)
                 .returning(jobs.c.cancel_requested)
             ).first()
@@ -311,10 +252,10 @@ class JobStore(StoreObservations):
         fraction = min(1.0, max(0.0, float(fraction)))
         with self.db.write() as conn:
             row = conn.execute(
-                update(jobs).where(_held(job_id, token)).values(progress=fraction).returning(jobs.c.parent_id)
+                update(jobs).where(held(job_id, token)).values(progress=fraction).returning(jobs.c.parent_id)
             ).first()
             if row is not None and row.parent_id is not None:
-                _sum_progress(conn, row.parent_id)
+                sum_progress(conn, row.parent_id)
             return row is not None
 
     def finish(
@@ -336,7 +277,7 @@ class JobStore(StoreObservations):
             values["progress"] = 1.0
         with self.db.write() as conn:
             rows = conn.execute(
-                update(jobs).where(_held(job_id, token)).values(**values, **_RELEASE_LEASE).returning(jobs.c.parent_id)
+                update(jobs).where(held(job_id, token)).values(**values, **RELEASE_LEASE).returning(jobs.c.parent_id)
             ).all()
             self._settle(conn, (r.parent_id for r in rows))
             return len(rows) == 1
@@ -348,13 +289,13 @@ class JobStore(StoreObservations):
         with self.db.write() as conn:
             row = conn.execute(
                 update(jobs)
-                .where(_held(job_id, token))
+                .where(held(job_id, token))
                 .values(
                     status=case((jobs.c.cancel_requested, CANCELLED), (exhausted, FAILED), else_=QUEUED),
                     finished_at=case((jobs.c.cancel_requested | exhausted, epoch_now()), else_=None),
                     error=error,
                     worker_id=None,
-                    **_RELEASE_LEASE,
+                    **RELEASE_LEASE,
                 )
                 .returning(jobs.c.status, jobs.c.parent_id)
             ).first()
@@ -367,13 +308,13 @@ class JobStore(StoreObservations):
         with self.db.write() as conn:
             rows = conn.execute(
                 update(jobs)
-                .where(_held(job_id, token))
+                .where(held(job_id, token))
                 .values(
                     status=case((jobs.c.cancel_requested, CANCELLED), else_=QUEUED),
                     finished_at=case((jobs.c.cancel_requested, epoch_now()), else_=None),
                     attempts=jobs.c.attempts - 1,
                     worker_id=None,
-                    **_RELEASE_LEASE,
+                    **RELEASE_LEASE,
                 )
                 .returning(jobs.c.parent_id)
             ).all()
@@ -409,61 +350,9 @@ class JobStore(StoreObservations):
                     error=case((jobs.c.cancel_requested, jobs.c.error), else_=lost),
                     reclaims=jobs.c.reclaims + 1,
                     worker_id=None,
-                    **_RELEASE_LEASE,
+                    **RELEASE_LEASE,
                 )
                 .returning(jobs.c.parent_id)
             ).all()
             self._settle(conn, (r.parent_id for r in rows))
             return len(rows)
-
-    # -- sweeps split into tasks ---------------------------------------------------------
-
-    def fan_out(self, job_id: str, token: str, parts: list[JobPayload]) -> bool:
-        """Split a claimed evaluation into child tasks, one per payload, queued in this order;
-        the evaluation gives up its lease and waits for them (running, unleased: nothing
-        reclaims it). The attempt does not count: it is the assembly's claim that does."""
-        with self.db.write() as conn:
-            parent = conn.execute(
-                update(jobs)
-                .where(_held(job_id, token))
-                .values(tasks=len(parts), attempts=jobs.c.attempts - 1, worker_id=None, progress=0.0, **_RELEASE_LEASE)
-                .returning(jobs.c.owner, jobs.c.max_attempts, jobs.c.policy_id)
-            ).first()
-            if parent is None:
-                return False
-            for part in parts:  # one by one: created_at is the database's clock, not a value
-                conn.execute(insert(jobs).values(**_new_row(parent.owner, part, parent.max_attempts), parent_id=job_id))
-        return True
-
-    def tasks_of(self, job_id: str) -> list[Job]:
-        """A sweep's tasks in the order fan_out queued them (ids sort by creation)."""
-        with self.db.read() as conn:
-            rows = conn.execute(select(jobs).where(jobs.c.parent_id == job_id).order_by(jobs.c.id)).all()
-        return [_job(r) for r in rows]
-
-    @staticmethod
-    def _settle(conn: Connection, parent_ids: Iterable[str | None]) -> None:
-        """After tasks changed status: each waiting sweep whose tasks are all done is queued
-        again (to be assembled), failed when a task failed (its other tasks are stopped), or
-        cancelled when its tasks were."""
-        for parent_id in {p for p in parent_ids if p is not None}:
-            _sum_progress(conn, parent_id)
-            counts = dict(
-                conn.execute(select(jobs.c.status, func.count()).where(jobs.c.parent_id == parent_id).group_by(jobs.c.status)).all()
-            )
-            waiting = and_(jobs.c.id == parent_id, jobs.c.status == RUNNING, jobs.c.lease_token.is_(None))
-            if counts.get(FAILED):
-                why = conn.execute(
-                    select(jobs.c.error).where(jobs.c.parent_id == parent_id, jobs.c.status == FAILED).order_by(jobs.c.id).limit(1)
-                ).scalar()
-                failed = conn.execute(
-                    update(jobs).where(waiting).values(status=FAILED, error=f"a task of this sweep failed: {why}", finished_at=epoch_now())
-                ).rowcount
-                if failed:
-                    conn.execute(_cancel(jobs.c.parent_id == parent_id))
-            elif counts.get(QUEUED) or counts.get(RUNNING):
-                continue
-            elif counts.get(CANCELLED):
-                conn.execute(update(jobs).where(waiting).values(status=CANCELLED, error="cancelled on request", finished_at=epoch_now()))
-            else:
-                conn.execute(update(jobs).where(waiting).values(status=QUEUED))

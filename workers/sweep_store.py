@@ -1,0 +1,80 @@
+"""The job store's side of a sweep split into child tasks (workers.sweep): splitting a claimed
+evaluation, reading its tasks, and settling it when its tasks change status. A base of
+JobStore (workers.store), whose transitions call `_settle` in the same transaction."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+from sqlalchemy import Connection, and_, func, insert, select, update
+
+from workers.db import Database, epoch_now
+from workers.jobs import Job, JobPayload
+from workers.rows import (
+    CANCELLED,
+    FAILED,
+    QUEUED,
+    RELEASE_LEASE,
+    RUNNING,
+    cancel_where,
+    held,
+    job_of,
+    new_row,
+    sum_progress,
+)
+from workers.tables import jobs
+
+
+class SweepTasks:
+    db: Database
+
+    def fan_out(self, job_id: str, token: str, parts: list[JobPayload]) -> bool:
+        """Split a claimed evaluation into child tasks, one per payload, queued in this order;
+        the evaluation gives up its lease and waits for them (running, unleased: nothing
+        reclaims it). The attempt does not count: it is the assembly's claim that does."""
+        with self.db.write() as conn:
+            parent = conn.execute(
+                update(jobs)
+                .where(held(job_id, token))
+                .values(tasks=len(parts), attempts=jobs.c.attempts - 1, worker_id=None, progress=0.0, **RELEASE_LEASE)
+                .returning(jobs.c.owner, jobs.c.max_attempts, jobs.c.policy_id)
+            ).first()
+            if parent is None:
+                return False
+            for part in parts:  # one by one: created_at is the database's clock, not a value
+                conn.execute(insert(jobs).values(**new_row(parent.owner, part, parent.max_attempts), parent_id=job_id))
+        return True
+
+    def tasks_of(self, job_id: str) -> list[Job]:
+        """A sweep's tasks in the order fan_out queued them (ids sort by creation)."""
+        with self.db.read() as conn:
+            rows = conn.execute(select(jobs).where(jobs.c.parent_id == job_id).order_by(jobs.c.id)).all()
+        return [job_of(r) for r in rows]
+
+    @staticmethod
+    def _settle(conn: Connection, parent_ids: Iterable[str | None]) -> None:
+        """After tasks changed status: each waiting sweep whose tasks are all done is queued
+        again (to be assembled), failed when a task failed (its other tasks are stopped), or
+        cancelled when its tasks were."""
+        for parent_id in {p for p in parent_ids if p is not None}:
+            sum_progress(conn, parent_id)
+            counts = dict(
+                conn.execute(select(jobs.c.status, func.count()).where(jobs.c.parent_id == parent_id).group_by(jobs.c.status)).all()
+            )
+            waiting = and_(jobs.c.id == parent_id, jobs.c.status == RUNNING, jobs.c.lease_token.is_(None))
+            if counts.get(FAILED):
+                why = conn.execute(
+                    select(jobs.c.error).where(jobs.c.parent_id == parent_id, jobs.c.status == FAILED).order_by(jobs.c.id).limit(1)
+                ).scalar()
+                failed = conn.execute(
+                    update(jobs).where(waiting).values(status=FAILED, error=f"a task of this sweep failed: {why}", finished_at=epoch_now())
+                ).rowcount
+                if failed:
+                    conn.execute(cancel_where(jobs.c.parent_id == parent_id))
+            elif counts.get(QUEUED) or counts.get(RUNNING):
+                continue
+            elif counts.get(CANCELLED):
+                conn.execute(update(jobs).where(waiting).values(status=CANCELLED, error="cancelled on request", finished_at=epoch_now()))
+            else:
+                conn.execute(update(jobs).where(waiting).values(status=QUEUED))
+
