@@ -40,6 +40,7 @@ from sqlalchemy import (
     func,
     insert,
     literal,
+    or_,
     select,
     update,
 )
@@ -89,7 +90,6 @@ class QuotaExceeded(Exception):
 # SQLite takes to answer it.
 _GET = select(jobs).where(jobs.c.owner == bindparam("owner"), jobs.c.id == bindparam("id"), TOP_LEVEL)
 _history = jobs.alias("served")
-_children = jobs.alias("child")
 
 
 def _next_queued() -> Any:
@@ -203,8 +203,7 @@ class JobStore(StoreObservations, SweepTasks):
             if row is None:
                 return None
             if row.tasks is not None and row.status == RUNNING and row.lease_token is None:
-                conn.execute(cancel_where(jobs.c.parent_id == job_id))
-                self._settle(conn, [job_id])
+                self._settle(conn, [job_id])  # cancels its queued tasks; the running ones stop by heartbeat
                 row = conn.execute(select(jobs).where(jobs.c.id == job_id)).one()
         return job_of(row)
 
@@ -237,15 +236,25 @@ class JobStore(StoreObservations, SweepTasks):
         return None if row is None else Claim(job=job_of(row), lease_token=token)
 
     def heartbeat(self, job_id: str, token: str, lease_seconds: float) -> Lease:
-        """Renew the lease; a lost lease means another attempt owns the job now."""
+        """Renew the lease; a lost lease means another attempt owns the job now. A sweep's task
+        is asked to stop when its sweep was asked to, or failed."""
         with self.db.write() as conn:
             row = conn.execute(
                 update(jobs)
                 .where(held(job_id, token))
                 .values(lease_expires_at=epoch_now() + lease_seconds)
-                .returning(jobs.c.cancel_requested)
+                .returning(jobs.c.cancel_requested, jobs.c.parent_id)
             ).first()
-        return Lease(held=False, cancel_requested=False) if row is None else Lease(True, bool(row[0]))
+            if row is None:
+                return Lease(held=False, cancel_requested=False)
+            stop = bool(row.cancel_requested)
+            if row.parent_id is not None and not stop:
+                stop = conn.execute(
+                    select(jobs.c.id).where(
+                        jobs.c.id == row.parent_id, or_(jobs.c.cancel_requested, jobs.c.status.in_((FAILED, CANCELLED)))
+                    )
+                ).first() is not None
+        return Lease(True, stop)
 
     def set_progress(self, job_id: str, token: str, fraction: float) -> bool:
         """A task's progress also moves its sweep's: the mean over the sweep's tasks."""

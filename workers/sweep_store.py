@@ -54,27 +54,37 @@ class SweepTasks:
     @staticmethod
     def _settle(conn: Connection, parent_ids: Iterable[str | None]) -> None:
         """After tasks changed status: each waiting sweep whose tasks are all done is queued
-        again (to be assembled), failed when a task failed (its other tasks are stopped), or
-        cancelled when its tasks were."""
-        for parent_id in {p for p in parent_ids if p is not None}:
+        again (to be assembled), failed when a task failed, or cancelled when its tasks were.
+        A sweep failed or asked to cancel has its queued tasks cancelled; its running ones
+        learn it through their heartbeat (JobStore.heartbeat), so that no transaction here
+        waits on a running task's row.
+
+        Locks, on PostgreSQL: a task's row, then its sweep's (FOR UPDATE below), never the other
+        way round, so settles cannot deadlock; and the sweep's lock orders concurrent settles,
+        so the last task to finish always sees every other one finished."""
+        for parent_id in sorted({p for p in parent_ids if p is not None}):
+            parent = conn.execute(
+                select(jobs.c.status, jobs.c.cancel_requested, jobs.c.lease_token).where(jobs.c.id == parent_id).with_for_update()
+            ).one()
+            queued_tasks = and_(jobs.c.parent_id == parent_id, jobs.c.status == QUEUED)
+            if parent.cancel_requested or parent.status == FAILED:
+                conn.execute(cancel_where(queued_tasks))
+            if parent.status != RUNNING or parent.lease_token is not None:
+                continue  # finished already, or being assembled: nothing waits
             sum_progress(conn, parent_id)
             counts = dict(
                 conn.execute(select(jobs.c.status, func.count()).where(jobs.c.parent_id == parent_id).group_by(jobs.c.status)).all()
             )
-            waiting = and_(jobs.c.id == parent_id, jobs.c.status == RUNNING, jobs.c.lease_token.is_(None))
+            this = jobs.c.id == parent_id
             if counts.get(FAILED):
                 why = conn.execute(
                     select(jobs.c.error).where(jobs.c.parent_id == parent_id, jobs.c.status == FAILED).order_by(jobs.c.id).limit(1)
                 ).scalar()
-                failed = conn.execute(
-                    update(jobs).where(waiting).values(status=FAILED, error=f"a task of this sweep failed: {why}", finished_at=epoch_now())
-                ).rowcount
-                if failed:
-                    conn.execute(cancel_where(jobs.c.parent_id == parent_id))
+                conn.execute(update(jobs).where(this).values(status=FAILED, error=f"a task of this sweep failed: {why}", finished_at=epoch_now()))
+                conn.execute(cancel_where(queued_tasks))
             elif counts.get(QUEUED) or counts.get(RUNNING):
                 continue
             elif counts.get(CANCELLED):
-                conn.execute(update(jobs).where(waiting).values(status=CANCELLED, error="cancelled on request", finished_at=epoch_now()))
+                conn.execute(update(jobs).where(this).values(status=CANCELLED, error="cancelled on request", finished_at=epoch_now()))
             else:
-                conn.execute(update(jobs).where(waiting).values(status=QUEUED))
-
+                conn.execute(update(jobs).where(this).values(status=QUEUED))

@@ -65,7 +65,7 @@ def test_a_failed_task_fails_the_sweep_and_stops_the_others(store: JobStore) -> 
     assert failed.status is JobStatus.FAILED and failed.error == "a task of this sweep failed: budget exceeded"
     tasks = {t.id: t for t in store.tasks_of(parent_id)}
     assert tasks[task_ids[2]].status is JobStatus.CANCELLED  # was queued
-    assert tasks[second.job.id].cancel_requested and store.heartbeat(second.job.id, second.lease_token, 30).cancel_requested
+    assert store.heartbeat(second.job.id, second.lease_token, 30).cancel_requested  # through its sweep's failure
     store.finish(second.job.id, second.lease_token, JobStatus.CANCELLED, error="cancelled on request")
     assert store.get(OWNER, parent_id).status is JobStatus.FAILED  # settled once
 
