@@ -98,3 +98,30 @@ def test_a_small_or_unsplit_request_runs_whole(sweep: JobPayload) -> None:
     assert parts_of(sweep, 5) is None  # 4 conditions
     assert len(parts_of(sweep, 4) or []) == 3
     assert parts_of(sweep.model_copy(update={"attacks": [], "epsilons": []}), 2) is None  # nominal alone
+
+
+def test_cancelling_a_split_sweep_stops_its_running_task(store: JobStore, sweep: JobPayload, tmp_path: Path) -> None:
+    import threading
+
+    from harvest_core.errors import EvaluationCancelled
+
+    started = threading.Event()
+
+    def until_cancelled(payload: JobPayload, *, should_cancel: Any, **_: Any) -> dict[str, Any]:
+        started.set()
+        while not should_cancel():  # learnt through the task's heartbeat: its sweep was cancelled
+            started.wait(0.05)
+        raise EvaluationCancelled("evaluation cancelled")
+
+    job, _ = store.enqueue(owner=OWNER, payload=sweep)
+    settings = WorkerSettings(data_dir=tmp_path, lease_seconds=3, poll_seconds=0.05, fanout_min_conditions=2)
+    worker = Worker(store, settings, run_job=until_cancelled)
+    assert worker.run_once()  # splits it
+    thread = threading.Thread(target=worker.run_once)
+    thread.start()
+    assert started.wait(30)
+    assert store.request_cancel(OWNER, job.id).status is JobStatus.RUNNING  # one task still runs
+    thread.join(timeout=30)
+    assert not thread.is_alive()
+    assert [t.status for t in store.tasks_of(job.id)] == [JobStatus.CANCELLED] * 3
+    assert store.get(OWNER, job.id).status is JobStatus.CANCELLED
