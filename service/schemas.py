@@ -199,10 +199,10 @@ class EvaluationPublic(EvaluationSummary):
         return cls(**_summary_fields(job, gate_passed), result=result)
 
 
-# EvaluationSummary's fields are taken, by name, from the job (id, status, attempts...; times
-# become datetimes) or else from its payload (episodes, seed...); these are named otherwise
-# there, and those below _summary_fields are computed. A field added to the summary under a
-# job's or payload's name therefore needs no code here.
+# EvaluationSummary's fields are filled by name: from the Job field of that name (times as
+# datetimes), else from the payload field of that name, except the two the payload names
+# otherwise (below) and the three _summary_fields computes. A field added to the summary under
+# a job's or payload's name therefore needs no code here.
 _PAYLOAD_NAMES = {"scenario": "scenario_ref", "policy": "policy_id"}
 _JOB_NAMES = frozenset(f.name for f in dataclasses.fields(Job))
 
