@@ -1,6 +1,7 @@
-"""One sweep across workers (issue 15 item 5): a 16-condition sweep (nominal + uniform at 15
-epsilons) run by worker processes on one database, three ways, each timed from submission to
-the report (the fastest of --repeat interleaved runs), printing one JSON object of figures (docs/benchmarks.md has a run's output):
+"""One sweep across workers (issue 15 item 5): a 16-condition sweep (nominal + an attack, uniform
+by default, at 15 epsilons) run by worker processes on one database, three ways, each timed
+from submission to the report (the median of --repeat interleaved runs), printing one JSON
+object of figures (docs/benchmarks.md has a run's output):
 
 - whole: 1 worker, the sweep not split (HARVEST_FANOUT_MIN_CONDITIONS=0, the default);
 - fanout-1: 1 worker, the sweep split into 15 tasks and assembled;
@@ -21,6 +22,7 @@ import hashlib
 import json
 import os
 import signal
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -71,8 +73,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--database", default=None, help="a database URL (default: SQLite in a temp dir); its jobs are left there")
     parser.add_argument("--episodes", type=int, default=1000)
-    parser.add_argument("--epsilons", type=int, default=15, help="uniform at this many epsilons, plus nominal")
-    parser.add_argument("--repeat", type=int, default=3, help="runs of each way, interleaved; the fastest is reported")
+    parser.add_argument("--attack", default="uniform", help="the attack swept (uniform: cheap per step; pgd: ~10x dearer)")
+    parser.add_argument("--epsilons", type=int, default=15, help="the attack at this many epsilons, plus nominal")
+    parser.add_argument("--repeat", type=int, default=3, help="runs of each way, interleaved; the median is reported")
     parser.add_argument("--timeout", type=float, default=600.0)
     args = parser.parse_args()
     sys.path.insert(0, str(REPO))
@@ -93,7 +96,7 @@ def main() -> None:
         scenario = PRESETS["paper-4-targets"]
         payload = JobPayload(
             scenario=scenario.model_dump(mode="json"), scenario_ref="preset:paper-4-targets", scenario_sha256=scenario_sha256(scenario),
-            policy_id="po_" + "0" * 24, policy_sha256=sha, attacks=["uniform"],
+            policy_id="po_" + "0" * 24, policy_sha256=sha, attacks=[args.attack],
             epsilons=[round(0.01 * (i + 1), 2) for i in range(args.epsilons)], episodes=args.episodes, seed=7,
         )
         ways = (("whole", 1, 0), ("fanout-1", 1, 2), ("fanout-2", 2, 2))
@@ -105,9 +108,10 @@ def main() -> None:
                 times[name].append(seconds)
                 reports[name].add(json.dumps(report))
     identical = len(set().union(*reports.values())) == 1
-    wall = {name: round(min(seconds), 2) for name, seconds in times.items()}
+    wall = {name: round(statistics.median(seconds), 2) for name, seconds in times.items()}
     print(json.dumps({
         "conditions": 1 + args.epsilons,
+        "attack": args.attack,
         "episodes": args.episodes,
         "database": "sqlite" if args.database is None else "given",
         "cpu_count": os.cpu_count(),
