@@ -94,19 +94,31 @@ _history = jobs.alias("served")
 
 def _next_queued() -> Any:
     """The id of the job to claim next: of the owners with queued jobs, the one whose latest
-    claim is oldest (never served: first); of its jobs, the oldest (a sweep's tasks at their
-    evaluation's place). Ties between owners go to the oldest job."""
-    last_served = (
-        select(func.max(_history.c.claim_seq)).where(_history.c.owner == jobs.c.owner).scalar_subquery()
+    claim is oldest (never served: first; ties to the owner of the oldest queued job); of its
+    jobs, the oldest (a sweep's tasks at their evaluation's place).
+
+    The owner is chosen over groups, so the last-served lookup runs once per owner with queued
+    jobs, not once per queued job. On PostgreSQL two claimers may choose the same owner; each
+    then takes another of its jobs (SKIP LOCKED), or finds none and polls again."""
+    fifo = func.coalesce(jobs.c.parent_id, jobs.c.id)
+    last_served = select(func.max(_history.c.claim_seq)).where(_history.c.owner == jobs.c.owner).scalar_subquery()
+    owner = (
+        select(jobs.c.owner)
+        .where(jobs.c.status == QUEUED)
+        .group_by(jobs.c.owner)
+        .order_by(func.coalesce(last_served, 0), func.min(fifo))
+        .limit(1)
+        .scalar_subquery()
     )
     return (
         select(jobs.c.id)
-        .where(jobs.c.status == QUEUED)
-        .order_by(func.coalesce(last_served, 0), func.coalesce(jobs.c.parent_id, jobs.c.id), jobs.c.id)
+        .where(jobs.c.status == QUEUED, jobs.c.owner == owner)
+        .order_by(fifo, jobs.c.id)
         .limit(1)
         .with_for_update(skip_locked=True)
         .scalar_subquery()
     )
+
 
 class JobStore(StoreObservations, SweepTasks):
     def __init__(self, db: Database) -> None:
