@@ -8,8 +8,8 @@ was reclaimed and handed to another) therefore cannot overwrite the new holder's
 
 Claims are fair across owners: the next job is the oldest queued one of the owner served least
 recently (the owner whose latest claim came first in the order of claims, `claim_seq`;
-never-served owners first), so one owner's
-flood of jobs takes turns with everyone else's instead of running ahead of them.
+never-served owners first), so one owner's flood of jobs takes turns with everyone else's
+instead of running ahead of them.
 
 A sweep (an evaluation of many conditions) may be split into child tasks (`fan_out`), which
 are jobs like any other (claimed, leased, fenced, reclaimed); the evaluation waits, running

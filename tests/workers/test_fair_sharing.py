@@ -72,3 +72,18 @@ def test_a_retry_of_an_accepted_job_is_not_refused_by_the_quota(store: JobStore)
     job, created = store.enqueue(owner=FLOOD, payload=make_payload(), idempotency_key="k", max_pending=1)
     again, created_again = store.enqueue(owner=FLOOD, payload=make_payload(), idempotency_key="k", max_pending=1)
     assert created and not created_again and again.id == job.id
+
+
+def test_concurrent_submissions_do_not_overshoot_the_quota(store: JobStore) -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    def submit(i: int) -> bool:
+        try:
+            store.enqueue(owner=FLOOD, payload=make_payload(i), max_pending=3)
+        except QuotaExceeded:
+            return False
+        return True
+
+    with ThreadPoolExecutor(8) as pool:
+        accepted = list(pool.map(submit, range(16)))
+    assert sum(accepted) == 3 and len(store.list(FLOOD)) == 3
