@@ -3,7 +3,7 @@
 Nullable: jobs submitted before the cost model have no estimate, and show none.
 
 Revision ID: 0005
-Revises: 0003
+Revises: 0004
 Create Date: 2026-12-15
 """
 
@@ -13,7 +13,7 @@ import sqlalchemy as sa
 from alembic import op
 
 revision = "0005"
-down_revision = "0003"  # 0004 is being added from 0003 too; the merge re-chains one after the other
+down_revision = "0004"
 branch_labels = None
 depends_on = None
 
