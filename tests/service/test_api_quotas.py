@@ -9,12 +9,12 @@ from collections.abc import Iterator
 from typing import Any
 
 import pytest
-from api_helpers import TestClient, assert_problem, bearer, scenario_json, upload
 
 from harvest_core.scenario import PRESETS
 from service.auth import create_key
 from service.config import Settings
 from service.main import create_app
+from tests.service.api_helpers import TestClient, assert_problem, bearer, scenario_json, upload
 from workers.db import Database
 
 

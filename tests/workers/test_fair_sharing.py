@@ -4,8 +4,8 @@ PostgreSQL: one owner's flood of jobs does not keep another owner's job waiting.
 from __future__ import annotations
 
 import pytest
-from job_helpers import make_payload
 
+from tests.workers.job_helpers import make_payload
 from workers.jobs import JobStatus
 from workers.store import JobStore, QuotaExceeded
 

@@ -8,8 +8,7 @@ import dataclasses
 import types
 import typing
 
-from job_helpers import make_payload
-
+from tests.workers.job_helpers import make_payload
 from workers.jobs import Job
 from workers.store import JobStore
 from workers.tables import jobs

@@ -10,10 +10,10 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from job_helpers import make_payload
 
 from harvest_core.evaluate import evaluate
 from harvest_core.scenario import PRESETS, scenario_sha256
+from tests.workers.job_helpers import make_payload
 from workers.blobs import DatabaseBlobs
 from workers.config import WorkerSettings
 from workers.jobs import JobPayload, JobStatus

@@ -4,9 +4,9 @@ is cancelled with them, shows their summed progress, and hides them from the API
 
 from __future__ import annotations
 
-from job_helpers import make_payload
 from sqlalchemy import update
 
+from tests.workers.job_helpers import make_payload
 from workers.jobs import Claim, JobStatus
 from workers.store import JobStore
 from workers.tables import jobs
