@@ -23,26 +23,24 @@ from torch import Tensor
 from harvest_core import __version__
 from harvest_core.bundle import PolicyBundle
 from harvest_core.certify import ShiftCertificate, certify_action_shift
-from harvest_core.env import BatchedEnv, EnvState
-from harvest_core.errors import BudgetViolation, EvaluationCancelled, EvaluationError, first_error
-from harvest_core.perturbations import AttackContext, get_attack
-from harvest_core.policy import PolicyNetwork, displacement, polar_action
+from harvest_core.condition import BUDGET_RTOL as BUDGET_RTOL  # re-exported: the budget rule
+from harvest_core.condition import (
+    ConditionSpec,
+    ProgressFn,
+    ShiftMeter,
+    acting,
+    build_perturbation,
+    roll_out,
+    score,
+)
+from harvest_core.errors import EvaluationError, first_error
+from harvest_core.perturbations import get_attack
+from harvest_core.policy import PolicyNetwork
 from harvest_core.radius import RadiusResult, RadiusSpec, bisect, expected_probes
-from harvest_core.report import Condition, Report, Trajectory, ect_stats
-from harvest_core.rollout import run_episodes
+from harvest_core.report import Condition, Report
 from harvest_core.scenario import Scenario, scenario_sha256
 
-BUDGET_RTOL = 1e-6
 MAX_EPISODES = 1_000_000
-
-ProgressFn = Callable[[float], None]
-
-
-@dataclass(frozen=True)
-class ConditionSpec:
-    attack: str
-    epsilon: float
-
 
 def condition_seed(seed: int, attack: str, epsilon: float) -> int:
     """A 63-bit seed per condition, stable across processes and machines."""
@@ -153,34 +151,6 @@ def _parse_radius(radius: Any) -> RadiusSpec | None:
     return spec
 
 
-def _check_budget(obs: Tensor, obs_hat: Tensor, epsilon: float, attack: str, step: int) -> None:
-    if obs_hat.shape != obs.shape or not bool(torch.isfinite(obs_hat).all()):
-        raise BudgetViolation(f"attack {attack!r} returned a malformed or non-finite observation at step {step}")
-    # x + delta is rounded to the float grid of x: allow that rounding on top of the 1e-6.
-    slack = (obs_hat - obs).abs() - 2 * torch.finfo(obs.dtype).eps * obs.abs()
-    worst = float(slack.max()) if obs.numel() else 0.0
-    if worst > epsilon * (1.0 + BUDGET_RTOL):
-        raise BudgetViolation(f"attack {attack!r} exceeded its budget at step {step}: |delta|_inf = {worst:.3g} > epsilon = {epsilon:.3g}")
-
-
-class _ShiftMeter:
-    """Running mean of |displacement taken - displacement for the true state| per agent-step."""
-
-    def __init__(self) -> None:
-        self.total, self.count, self.max = 0.0, 0, 0.0
-
-    def add(self, taken: Tensor, true: Tensor) -> None:
-        gap = torch.linalg.vector_norm(taken - true, dim=-1)
-        self.total += float(gap.sum())
-        self.count += gap.numel()
-        if gap.numel():
-            self.max = max(self.max, float(gap.max()))
-
-    @property
-    def mean(self) -> float:
-        return self.total / self.count if self.count else 0.0
-
-
 def _run_condition(
     scenario: Scenario,
     network: PolicyNetwork,
@@ -193,78 +163,27 @@ def _run_condition(
     certify: Callable[[float], ShiftCertificate] | None = None,
 ) -> tuple[Condition, Tensor]:
     """One condition; also the true observations episode 0 acted on (its decision states),
-    which for the nominal condition are the states the certificates are taken over."""
+    which for the nominal condition are the states the certificates are taken over.
+
+    Four steps, one function each: build the attack, act (perturb, check, run the policy),
+    roll the episodes out keeping episode 0's path, and score them into a `Condition`."""
     attack = get_attack(spec.attack)
     generator = torch.Generator().manual_seed(condition_seed(seed, spec.attack, spec.epsilon))
     prep_share = 0.5 if attack.prepares else 0.0
-
-    def prepare_progress(fraction: float) -> None:
-        if should_cancel():  # a long preparation (training an adversary) must stop on cancel
-            raise EvaluationCancelled("evaluation cancelled")
-        progress(prep_share * fraction)
-
-    context = AttackContext(network, BatchedEnv(scenario, episodes), spec.epsilon, generator, prepare_progress)
-    perturbation = attack.build(context, parsed)
-    env = context.env if attack.stochastic else BatchedEnv(scenario, 1)
-    head, rho_max = network.manifest.action_head, env.rho_max
-    shift = _ShiftMeter()
-
-    def act(obs: Tensor, episodes: Tensor, n: int) -> tuple[Tensor, Tensor]:
-        if should_cancel():
-            raise EvaluationCancelled("evaluation cancelled")
-        obs_hat = perturbation.perturb(obs, generator)
-        _check_budget(obs, obs_hat, spec.epsilon, spec.attack, n + 1)
-        with torch.no_grad():
-            out = network.mean_output(obs_hat)
-            if not bool(torch.isfinite(out).all()):
-                raise EvaluationError(f"the policy's output is not finite (NaN or inf) at step {n + 1}: its weights overflow {out.dtype}")
-            if spec.attack != "none":
-                shift.add(displacement(out, head, rho_max), displacement(network.mean_output(obs), head, rho_max))
-        return polar_action(out, head, rho_max)
-
-    state: EnvState = env.initial_state()
-    positions, collected = [state.positions[0].tolist()], [state.collected[0].tolist()]
-    decisions: list[Tensor] = []
-    for transition in run_episodes(env, act, state):
-        state = transition.state
-        if int(transition.episodes[0]) == 0:  # episode 0 stepped: it is the sample trajectory
-            decisions.append(transition.obs[0])
-            positions.append(state.positions[0].tolist())
-            collected.append(state.collected[0].tolist())
-        progress(prep_share + (1 - prep_share) * (transition.step + 1) / env.max_steps)
-
+    perturbation, env = build_perturbation(scenario, network, spec, parsed, episodes, generator, lambda f: progress(prep_share * f), should_cancel)
+    shift = ShiftMeter()
+    act = acting(network, spec, perturbation, generator, env.rho_max, shift, should_cancel)
+    state, sample = roll_out(env, act, lambda f: progress(prep_share + (1 - prep_share) * f))
     outcome = env.outcome(state)
     if not attack.stochastic:  # every episode is the one simulated
         outcome = type(outcome)(*(t.expand(episodes, *t.shape[1:]) for t in outcome))
-    ect = outcome.ect.numpy()
-    if not np.isfinite(ect).all():
-        raise EvaluationError("ECT is not finite: a target's rate underflows to 0 where the agents stopped (bandwidth or k too small, or targets too far), so its hover time is infinite")
     certificate = None
     if spec.attack != "none" and certify is not None:
         # SPEC §6: over the nominal trajectory's states, at this condition's epsilon.
         certificate = certify(spec.epsilon)
     stats_rng = np.random.default_rng(condition_seed(seed, spec.attack + "/stats", spec.epsilon))
-    condition = Condition(
-        attack=spec.attack,
-        epsilon=spec.epsilon,
-        episodes=episodes,
-        ect=ect_stats(ect, stats_rng),
-        completion_rate=float(outcome.completed.double().mean()),
-        steps_mean=float(outcome.steps.double().mean()),
-        hover_time_mean=float(outcome.hover_time.mean()),
-        travel_time_mean=float(outcome.travel_time.mean()),
-        target_completion_time_mean=outcome.target_time.mean(dim=0).tolist(),
-        degradation=0.0,
-        action_shift_mean=shift.mean,
-        action_shift_max=shift.max,
-        certified_action_shift_max=None if certificate is None else float(certificate.bound.max()),
-        certified_action_shift_ibp_max=None if certificate is None else float(certificate.ibp.max()),
-        attack_settings=parsed.model_dump(mode="json"),
-        diagnostics=perturbation.diagnostics(),
-        sample_trajectory=Trajectory(positions=positions, collected=collected),
-    )
-    states = torch.stack(decisions) if decisions else torch.empty(0, network.manifest.obs_dim, dtype=torch.float64)
-    return condition, states
+    condition = score(spec, parsed, episodes, outcome, stats_rng, shift, certificate, perturbation.diagnostics(), sample.trajectory)
+    return condition, sample.decision_states(network.manifest.obs_dim)
 
 
 def _radius(
