@@ -204,17 +204,13 @@ def _json_or_text(value: str) -> Any:
 
 
 def cmd_policy_inspect(args: argparse.Namespace) -> int:
-    from harvest_core.bundle import load_bundle
+    from harvest_core.bundle import inspect_bundle
 
-    bundle = load_bundle(args.policy)
-    _print_json({
-        "sha256": bundle.sha256,
-        "manifest": bundle.manifest.model_dump(),
-        "tensors": {name: {"shape": shape, "dtype": bundle.dtypes[name]} for name, shape in bundle.shapes().items()},
-        # Entries such as harvest.training are JSON inside a string (safetensors metadata is
-        # str -> str): print them as the objects they are.
-        "metadata": {key: _json_or_text(value) for key, value in bundle.metadata.items()},
-    })
+    info = inspect_bundle(args.policy)  # validates the whole file, without importing torch
+    # Entries such as harvest.training are JSON inside a string (safetensors metadata is
+    # str -> str): print them as the objects they are.
+    info["metadata"] = {key: _json_or_text(value) for key, value in info["metadata"].items()}
+    _print_json(info)
     return 0
 
 

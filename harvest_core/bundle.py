@@ -4,6 +4,9 @@ Uploaded bytes are parsed here and nowhere else, by hand, so that nothing in the
 the 8-byte header length is checked against the file size before the header is read, the
 header is plain JSON, and tensors are copied out of the byte buffer with numpy.frombuffer.
 No pickle, no torch.load, no TorchScript.
+
+Validation runs on numpy arrays and torch is imported only to hand the tensors over
+(`read_bundle`), so `inspect_bundle` (`harvest policy inspect`) starts without torch.
 """
 
 from __future__ import annotations
@@ -14,22 +17,23 @@ import math
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
-import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
-from torch import Tensor
 
 from harvest_core.errors import BundleError, first_error
 from harvest_core.scenario import Scenario
+
+if TYPE_CHECKING:
+    import torch
+    from torch import Tensor
 
 MANIFEST_KEY = "harvest.policy"
 DEFAULT_MAX_BYTES = 16 * 2**20
 MAX_HEADER_BYTES = 1 * 2**20
 MAX_RANK = 4
 _DTYPES = {"F32": np.dtype("<f4"), "F64": np.dtype("<f8")}
-_TORCH_TO_CODE = {torch.float32: "F32", torch.float64: "F64"}
 
 
 class PolicyManifest(BaseModel):
@@ -89,7 +93,9 @@ def expected_shapes(manifest: PolicyManifest) -> dict[str, tuple[int, ...]]:
 OPTIONAL_SHAPES = {"obs_shift": "obs", "obs_scale": "obs", "log_std": "action"}
 
 
-def _check_critic(tensors: dict[str, Tensor], obs_dim: int) -> None:
+# The checks below run on the numpy arrays read from the file (before torch is involved);
+# they use only what numpy arrays and torch tensors share (.shape, .ndim).
+def _check_critic(tensors: dict[str, np.ndarray], obs_dim: int) -> None:
     names = sorted(n for n in tensors if n.startswith("critic."))
     if not names:
         return
@@ -100,14 +106,14 @@ def _check_critic(tensors: dict[str, Tensor], obs_dim: int) -> None:
     width = obs_dim
     for k in range(depth):
         w, b = tensors[f"critic.{k}.weight"], tensors[f"critic.{k}.bias"]
-        if w.dim() != 2 or w.shape[1] != width or b.shape != (w.shape[0],):
+        if w.ndim != 2 or w.shape[1] != width or b.shape != (w.shape[0],):
             raise BundleError(f"critic.{k}: weight {list(w.shape)} / bias {list(b.shape)} do not chain from input width {width}")
         width = w.shape[0]
     if width != 1:
         raise BundleError(f"critic's last layer must have 1 output, has {width}")
 
 
-def _check_tensors(manifest: PolicyManifest, tensors: dict[str, Tensor]) -> None:
+def _check_tensors(manifest: PolicyManifest, tensors: dict[str, np.ndarray]) -> None:
     required = expected_shapes(manifest)
     missing = sorted(set(required) - set(tensors))
     if missing:
@@ -126,7 +132,7 @@ def _check_tensors(manifest: PolicyManifest, tensors: dict[str, Tensor]) -> None
             raise BundleError(f"tensor {name!r} has shape {list(tensor.shape)}, expected {list(want)}")
     _check_critic(tensors, manifest.obs_dim)
     for name, tensor in tensors.items():
-        if not bool(torch.isfinite(tensor).all()):
+        if not bool(np.isfinite(tensor).all()):
             raise BundleError(f"tensor {name!r} has non-finite values (NaN or inf)")
     if "obs_scale" in tensors and bool((tensors["obs_scale"] == 0).any()):
         raise BundleError("tensor 'obs_scale' has zeros (the input is divided by it)")
@@ -180,8 +186,8 @@ def _read_manifest(header: dict[str, object]) -> tuple[PolicyManifest, dict[str,
     return manifest, others
 
 
-def _read_tensors(header: dict[str, object], buffer: memoryview) -> tuple[dict[str, Tensor], dict[str, str]]:
-    tensors: dict[str, Tensor] = {}
+def _read_tensors(header: dict[str, object], buffer: memoryview) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    tensors: dict[str, np.ndarray] = {}
     dtypes: dict[str, str] = {}
     spans: list[tuple[int, int, str]] = []
     for name, entry in header.items():
@@ -201,7 +207,7 @@ def _read_tensors(header: dict[str, object], buffer: memoryview) -> tuple[dict[s
         if not 0 <= begin <= end <= len(buffer) or end - begin != nbytes:
             raise BundleError(f"tensor {name!r}: data_offsets {offsets} do not fit its shape or the file (truncated?)")
         array = np.frombuffer(buffer[begin:end], dtype=_DTYPES[code]).reshape(shape)
-        tensors[name] = torch.from_numpy(array.astype(np.float64))
+        tensors[name] = array.astype(np.float64)
         dtypes[name] = code
         spans.append((begin, end, name))
     position = 0
@@ -214,33 +220,62 @@ def _read_tensors(header: dict[str, object], buffer: memoryview) -> tuple[dict[s
     return tensors, dtypes
 
 
-def read_bundle(data: bytes, *, max_bytes: int = DEFAULT_MAX_BYTES) -> PolicyBundle:
-    """Validate a policy file completely (SPEC §5) or raise BundleError with one clear line."""
+def _validated(data: bytes, max_bytes: int) -> tuple[PolicyManifest, dict[str, np.ndarray], dict[str, str], dict[str, str]]:
+    """The one validation of a policy file: manifest, float64 arrays, other metadata, dtypes."""
     if len(data) > max_bytes:
         raise BundleError(f"policy file is {len(data)} bytes, over the limit of {max_bytes}")
     _sniff(data)
     header, buffer = _parse_header(data)
     manifest, others = _read_manifest(header)
-    tensors, dtypes = _read_tensors(header, buffer)
-    _check_tensors(manifest, tensors)
+    arrays, dtypes = _read_tensors(header, buffer)
+    _check_tensors(manifest, arrays)
+    return manifest, arrays, others, dtypes
+
+
+def read_bundle(data: bytes, *, max_bytes: int = DEFAULT_MAX_BYTES) -> PolicyBundle:
+    """Validate a policy file completely (SPEC §5) or raise BundleError with one clear line."""
+    import torch
+
+    manifest, arrays, others, dtypes = _validated(data, max_bytes)
+    tensors = {name: torch.from_numpy(array) for name, array in arrays.items()}
     return PolicyBundle(manifest, tensors, hashlib.sha256(data).hexdigest(), others, dtypes)
 
 
-def load_bundle(path: str | Path, *, max_bytes: int = DEFAULT_MAX_BYTES) -> PolicyBundle:
+def inspect_bundle(path: str | Path, *, max_bytes: int = DEFAULT_MAX_BYTES) -> dict[str, Any]:
+    """What `harvest policy inspect` prints: sha256, manifest, each tensor's shape and stored
+    dtype, other metadata. The file is validated as fully as by `load_bundle`, without torch."""
+    data = _read_file(path, max_bytes)
+    manifest, arrays, others, dtypes = _validated(data, max_bytes)
+    return {
+        "sha256": hashlib.sha256(data).hexdigest(),
+        "manifest": manifest.model_dump(),
+        "tensors": {name: {"shape": list(arrays[name].shape), "dtype": dtypes[name]} for name in sorted(arrays)},
+        "metadata": others,
+    }
+
+
+def _read_file(path: str | Path, max_bytes: int) -> bytes:
     path = Path(path)
     try:
         size = path.stat().st_size
         if size > max_bytes:
             raise BundleError(f"policy file is {size} bytes, over the limit of {max_bytes}")
-        data = path.read_bytes()
+        return path.read_bytes()
     except OSError as exc:
         raise BundleError(f"cannot read policy file {str(path)!r}: {exc.strerror or exc}") from None
-    return read_bundle(data, max_bytes=max_bytes)
 
 
-def encode_bundle(manifest: PolicyManifest, tensors: dict[str, Tensor], *, dtype: torch.dtype = torch.float32, metadata: dict[str, str] | None = None) -> bytes:
-    """Serialise tensors + manifest as safetensors bytes (names sorted, header 8-byte aligned)."""
-    code = _TORCH_TO_CODE[dtype]
+def load_bundle(path: str | Path, *, max_bytes: int = DEFAULT_MAX_BYTES) -> PolicyBundle:
+    return read_bundle(_read_file(path, max_bytes), max_bytes=max_bytes)
+
+
+def encode_bundle(manifest: PolicyManifest, tensors: dict[str, Tensor], *, dtype: torch.dtype | None = None, metadata: dict[str, str] | None = None) -> bytes:
+    """Serialise tensors + manifest as safetensors bytes (names sorted, header 8-byte aligned);
+    dtype float32 (the default) or float64."""
+    import torch
+
+    dtype = torch.float32 if dtype is None else dtype
+    code = {torch.float32: "F32", torch.float64: "F64"}[dtype]
     meta = {**(metadata or {}), MANIFEST_KEY: manifest.model_dump_json()}
     header: dict[str, object] = {"__metadata__": meta}
     chunks, offset = [], 0
@@ -254,5 +289,5 @@ def encode_bundle(manifest: PolicyManifest, tensors: dict[str, Tensor], *, dtype
     return struct.pack("<Q", len(text)) + text + b"".join(chunks)
 
 
-def bundle_bytes(bundle: PolicyBundle, *, dtype: torch.dtype = torch.float32) -> bytes:
+def bundle_bytes(bundle: PolicyBundle, *, dtype: torch.dtype | None = None) -> bytes:
     return encode_bundle(bundle.manifest, bundle.tensors, dtype=dtype, metadata=bundle.metadata)
