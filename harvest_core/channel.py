@@ -22,6 +22,16 @@ The time integral over the move is (G(x0 + L) - G(x0)) / (L ln 2). Two numerical
   r2 - r1 = k / (r1 + r2), so it does not cancel when k is small against r1^2 (a tiny k, or
   the line of the move far from the target).
 All functions take float64 tensors and broadcast over leading dimensions.
+
+Speed. Each of the few dozen operations above is one pass of torch over E x M x T numbers;
+at 2000 episodes x 30 agents x 100 targets each temporary is 48 MB, and the passes are then
+bound by memory (and by the allocator's fresh pages), not by the arithmetic. `harvest_by_target`,
+what a simulator step calls, therefore runs the same operations on chunks of episodes of about
+CHUNK_PAIRS agent-target pairs (a few hundred KiB per temporary, so they stay in cache), and
+sums over the agents inside the chunk: memory and cost per episode stay flat in E. A chunk's
+length is a multiple of 64 numbers, so that torch's vectorised loops split every chunk as they
+split the whole batch: the results are the same to the bit as without chunks (except for the
+rare short moves given to the quadrature, whose subset is taken per chunk).
 """
 
 from __future__ import annotations
@@ -35,6 +45,11 @@ from torch import Tensor
 LN2 = math.log(2.0)
 
 SHORT_MOVE_RATIO = 1e-3
+
+# Agent-target pairs per chunk of episodes in `harvest_by_target`: 2^14 float64 are 128 KiB
+# per temporary; measured on the benchmark machine (benchmarks/kernel_scaling.py), 2^13 to
+# 2^15 were alike and 2^18 or unchunked about twice as slow per pair.
+CHUNK_PAIRS = 2**14
 
 
 def _unit_rule(points: int) -> tuple[np.ndarray, np.ndarray]:
@@ -61,20 +76,23 @@ def mean_log_gain(x0: Tensor, length: Tensor, r1_sq: Tensor, k: Tensor) -> Tenso
 
     L = 0 gives the integrand at x0. All arguments broadcast together.
     """
-    x0, length, r1_sq, k = torch.broadcast_tensors(x0, length, r1_sq, k)
+    # Materialised, so that each operation below is one flat loop over contiguous numbers
+    # rather than a loop per row of T (the values, and so the results, are the same).
+    x0, length, r1_sq, k = (t.contiguous() for t in torch.broadcast_tensors(x0, length, r1_sq, k))
     r1 = torch.sqrt(r1_sq)
     r2_sq = r1_sq + k
     r2 = torch.sqrt(r2_sq)
     x1 = x0 + length
     cross = x0 * x1
-    safe_length = torch.where(length > 0, length, torch.ones_like(length))
+    safe_length = torch.where(length > 0, length, 1.0)
     gain_at_start = torch.log1p(k / (x0 * x0 + r1_sq))
     # 2 r2 A2 - 2 r1 A1 with A = atan2(L r, r^2 + x0 x1), rewritten as
     # 2 (r2 - r1) A2 + 2 r1 (A2 - A1) so that nothing cancels when k << r1^2: r2 - r1 is
     # k / (r1 + r2), and A2 - A1 is one atan2 of the two angles' cross and dot products.
     r_sum = r1 + r2
-    angle2 = torch.atan2(length * r2, r2_sq + cross)
-    angle_gap = torch.atan2(length * k * (cross - r1 * r2) / r_sum, (r2_sq + cross) * (r1_sq + cross) + length * length * r1 * r2)
+    r2_cross = r2_sq + cross
+    angle2 = torch.atan2(length * r2, r2_cross)
+    angle_gap = torch.atan2(length * k * (cross - r1 * r2) / r_sum, r2_cross * (r1_sq + cross) + length * length * r1 * r2)
     gain = (
         x1 * torch.log1p(k / (x1 * x1 + r1_sq))
         - x0 * gain_at_start
@@ -112,8 +130,10 @@ def move_geometry(start: Tensor, end: Tensor, target_xy: Tensor, height: float) 
     # A zero move has no direction; any unit vector gives the right (constant) integrand.
     unit_x = torch.where(length > 0, move[..., :1] / torch.where(length > 0, length, 1.0), 1.0)
     unit_y = torch.where(length > 0, move[..., 1:] / torch.where(length > 0, length, 1.0), 0.0)
-    diff = start[..., :, None, :] - target_xy
-    dx, dy = diff[..., 0], diff[..., 1]
+    # x and y apart (not one (..., T, 2) difference sliced): contiguous, so the products
+    # below run as flat loops.
+    dx = start[..., :, None, 0] - target_xy[..., 0]
+    dy = start[..., :, None, 1] - target_xy[..., 1]
     x0 = dx * unit_x + dy * unit_y
     cross = dx * unit_y - dy * unit_x
     return x0, length, cross * cross + height * height
@@ -133,6 +153,25 @@ def harvest_along(start: Tensor, end: Tensor, target_xy: Tensor, bandwidth: Tens
     return duration * bandwidth / LN2 * gain
 
 
+def harvest_by_target(start: Tensor, end: Tensor, target_xy: Tensor, bandwidth: Tensor, k: Tensor, height: float) -> Tensor:
+    """Data all agents together harvest from each target over one step: `harvest_along`
+    summed over the agents, computed on chunks of episodes (see the module's note on speed).
+
+    start, end (E, M, 2); target_xy (T, 2); bandwidth, k (T,) -> (E, T)
+    """
+    episodes, pairs = start.shape[0], start.shape[1] * target_xy.shape[0]
+    # Rows per chunk: about CHUNK_PAIRS pairs, and rows * pairs a multiple of 64.
+    step = 64 // math.gcd(64, pairs)
+    rows = max(step, CHUNK_PAIRS // pairs // step * step)
+    if episodes <= rows:
+        return harvest_along(start, end, target_xy, bandwidth, k, height).sum(dim=1)
+    # torch.cat, not writes into one buffer: the critic attack differentiates through this.
+    return torch.cat([
+        harvest_along(start[i : i + rows], end[i : i + rows], target_xy, bandwidth, k, height).sum(dim=1)
+        for i in range(0, episodes, rows)
+    ])
+
+
 def completion_instant(start: Tensor, end: Tensor, target_xy: Tensor, bandwidth: Tensor, k: Tensor, height: float, remaining: Tensor, total: Tensor | None = None, iterations: int = 50) -> Tensor:
     """Smallest t in (0, 1] at which the harvest of the step reaches `remaining`.
 
@@ -148,8 +187,12 @@ def completion_instant(start: Tensor, end: Tensor, target_xy: Tensor, bandwidth:
     hi = torch.ones_like(remaining)
     t = torch.full_like(remaining, 0.5) if total is None else (remaining / total).clamp(1e-6, 1.0)
     settled = torch.zeros_like(remaining, dtype=torch.bool)
+    # The geometry of the move does not depend on t: only its length is scaled (as in
+    # `harvest_along` with a fraction, which this loop computes, without redoing the geometry).
+    x0, full_length, r1_sq = move_geometry(start, end, tgt, height)
     for _ in range(iterations):
-        got = harvest_along(start, end, tgt, bw, kk, height, fraction=t[:, None, None])
+        fraction = t[:, None, None]
+        got = fraction * bw / LN2 * mean_log_gain(x0, full_length * fraction, r1_sq, kk)
         f = got.sum(dim=(-2, -1)) - remaining
         lo = torch.where(f < 0, t, lo)
         hi = torch.where(f >= 0, t, hi)

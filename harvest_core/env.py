@@ -20,7 +20,7 @@ from harvest_core.accounting import (
     is_complete,
     remaining_data,
 )
-from harvest_core.channel import completion_instant, harvest_along, rate
+from harvest_core.channel import completion_instant, harvest_by_target, rate
 from harvest_core.scenario import Scenario
 
 DTYPE = torch.float64
@@ -136,7 +136,7 @@ class BatchedEnv:
         start = state.positions
         end = torch.where(live[:, None, None], self.endpoints(start, rho, alpha), start)
 
-        harvest = harvest_along(start, end, st.target_xy, st.bandwidth, st.k, self.height).sum(dim=1)
+        harvest = harvest_by_target(start, end, st.target_xy, st.bandwidth, st.k, self.height)
         remaining = remaining_data(st.data, state.collected)
         was_complete = is_complete(st.data, state.collected)
         takes = live[:, None] & ~was_complete

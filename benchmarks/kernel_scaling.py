@@ -1,0 +1,144 @@
+"""Cost per agent-target pair per episode-step at large M x T (issue 15 item 2), as ratios in one run.
+
+For each size M x T a scenario is built here (targets uniform in a square that grows with
+sqrt(T), agents starting on its left edge; 50 steps), and a random 64x64 tanh policy that
+moves (rho bias 0.8) is evaluated nominal + uniform at eps 0.05. The whole cost of the
+uniform condition per pair-step (integral, completion instants, policy, noise, budget check,
+scoring) is the marginal (time(E2) - time(E1)) / (pair-steps(E2) - pair-steps(E1)), so fixed
+costs cancel; pair-steps = episodes x mean steps x M x T. The nominal condition is
+deterministic and simulated once, so it is a fixed cost.
+
+Beside it, in the same run: a naive numpy evaluation of the rate at six Gauss-Legendre points
+per move over the same batch (E2 episodes x M x T, one step), per pair. The goal: the whole
+cost at least 2x below the naive one (4x aimed at).
+
+Then the cost per episode of one size at several numbers of episodes, and the peak memory of
+the process, to show both flat in the number of episodes.
+
+Usage: PYTHONPATH=$PWD .venv/bin/python benchmarks/kernel_scaling.py [--sizes 3x4,10x30,30x100] [--episodes 2000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import resource
+import time
+
+import numpy as np
+import torch
+
+from harvest_core.evaluate import evaluate
+from harvest_core.policy import init_network
+from harvest_core.scenario import Scenario, parse_scenario
+
+
+def scenario_of(agents: int, targets: int, steps: int = 50, seed: int = 0) -> Scenario:
+    """Targets uniform in a square of side 5 sqrt(T) (about the preset's density); agents
+    spread along the left edge, each to fly to the right edge."""
+    rng = np.random.default_rng(seed)
+    side = 5.0 * math.sqrt(targets)
+    ys = np.linspace(0.0, side, agents + 2)[1:-1]
+    return parse_scenario({
+        "name": f"bench-{agents}x{targets}",
+        "targets": [{"position": [float(x), float(y)], "data": float(d), "bandwidth": float(b), "k": 0.7}
+                    for (x, y), d, b in zip(rng.uniform(0, side, (targets, 2)), rng.uniform(1, 6, targets), rng.uniform(0.5, 2, targets), strict=True)],
+        "agents": [{"start": [0.0, float(y)], "final": [side, float(y)]} for y in ys],
+        "height": 0.5, "rho_max": 1.0, "max_steps": steps, "arrive_tol": 0.05, "termination": "data",
+        "bounds": [[0.0, side], [0.0, side]],
+    })
+
+
+def moving_bundle(scenario: Scenario):
+    net = init_network(scenario, hidden=(64, 64), seed=0)
+    net.actor[-1].bias.data[0::2] = 0.8  # rho: the agents move, so every step integrates a real move
+    bundle, _ = net.to_bundle()
+    return bundle
+
+
+def run(scenario: Scenario, bundle, episodes: int) -> tuple[float, float]:
+    """Wall seconds of one evaluation (nominal + uniform 0.05) and the uniform condition's pair-steps."""
+    start = time.perf_counter()
+    report = evaluate(scenario, bundle, attacks=["uniform"], epsilons=[0.05], episodes=episodes, seed=1)
+    wall = time.perf_counter() - start
+    steps = report["conditions"][1]["steps_mean"] * episodes
+    return wall, steps * scenario.n_agents * scenario.n_targets
+
+
+def naive_six_point(start: np.ndarray, end: np.ndarray, target_xy: np.ndarray, bandwidth: np.ndarray, k: np.ndarray, height: float) -> np.ndarray:
+    """Data harvested per (episode, target) over one move, the rate at 6 Gauss points: (E, T)."""
+    nodes, weights = np.polynomial.legendre.leggauss(6)
+    total = np.zeros(start.shape[:2] + target_xy.shape[:1])
+    for t, w in zip((nodes + 1) / 2, weights / 2, strict=True):
+        p = start + t * (end - start)
+        d2 = ((p[:, :, None, :] - target_xy) ** 2).sum(-1) + height * height
+        total += w * bandwidth * np.log2(1.0 + k / d2)
+    return total.sum(axis=1)
+
+
+def naive_ns_per_pair(scenario: Scenario, episodes: int, repeats: int) -> float:
+    rng = np.random.default_rng(0)
+    side = scenario.bounds[0][1] if scenario.bounds else 10.0
+    m, t = scenario.n_agents, scenario.n_targets
+    start = rng.uniform(0, side, (episodes, m, 2))
+    angle = rng.uniform(0, 2 * np.pi, (episodes, m))
+    end = start + np.stack([np.cos(angle), np.sin(angle)], -1)
+    s = np.array([tg.position for tg in scenario.targets])
+    bw, k = np.array([tg.bandwidth for tg in scenario.targets]), np.array([tg.k for tg in scenario.targets])
+    best = float("inf")
+    for _ in range(repeats):
+        begin = time.perf_counter()
+        naive_six_point(start, end, s, bw, k, scenario.height)
+        best = min(best, time.perf_counter() - begin)
+    return 1e9 * best / (episodes * m * t)
+
+
+def marginal_ns_per_pair_step(scenario: Scenario, bundle, e1: int, e2: int, repeats: int) -> float:
+    run(scenario, bundle, min(e1, 8))  # warm-up: first-call costs out of the way
+    w1 = min(run(scenario, bundle, e1)[0] for _ in range(repeats))
+    p1 = run(scenario, bundle, e1)[1]
+    w2, p2 = run(scenario, bundle, e2)
+    for _ in range(repeats - 1):
+        w2 = min(w2, run(scenario, bundle, e2)[0])
+    return 1e9 * (w2 - w1) / (p2 - p1)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--sizes", default="3x4,10x30,30x100", help="M x T, comma-separated")
+    parser.add_argument("--episodes", type=int, default=2000, help="E2 of the marginal (E1 = E2 / 4) and the naive batch; fewer for big sizes (E2 * M * T <= 6e6)")
+    parser.add_argument("--steps", type=int, default=50)
+    parser.add_argument("--flat", default="30x100:100,400,1600", help="SIZE:E,E,...: cost per episode at these numbers of episodes ('' to skip)")
+    parser.add_argument("--repeats", type=int, default=2)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    rows = []
+    for size in args.sizes.split(","):
+        m, t = (int(x) for x in size.split("x"))
+        scenario = scenario_of(m, t, args.steps)
+        bundle = moving_bundle(scenario)
+        e2 = max(8, min(args.episodes, int(6e6 // (m * t))))
+        e1 = max(2, e2 // 4)
+        whole = marginal_ns_per_pair_step(scenario, bundle, e1, e2, args.repeats)
+        naive = naive_ns_per_pair(scenario, e2, args.repeats)
+        rows.append({"size": size, "episodes": [e1, e2], "whole_ns_per_pair_step": round(whole, 1), "naive_six_point_ns_per_pair": round(naive, 1), "ratio": round(naive / whole, 2)})
+        print(json.dumps(rows[-1]), flush=True)
+    flat = []
+    if args.flat:
+        size, counts = args.flat.split(":")
+        m, t = (int(x) for x in size.split("x"))
+        scenario = scenario_of(m, t, args.steps)
+        bundle = moving_bundle(scenario)
+        run(scenario, bundle, 4)
+        for e in (int(c) for c in counts.split(",")):
+            wall, pairs = run(scenario, bundle, e)
+            flat.append({"size": size, "episodes": e, "ms_per_episode": round(1e3 * wall / e, 3), "ns_per_pair_step": round(1e9 * wall / pairs, 1),
+                         "max_rss_mib_so_far": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)})
+            print(json.dumps(flat[-1]), flush=True)
+    print(json.dumps({"sizes": rows, "flat": flat}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
