@@ -3,11 +3,16 @@
 1. Marginal cost per episode of the batched evaluator (nominal + uniform at eps 0.05) against
    a one-episode-at-a-time loop in the style of the authors' code: a Python loop over agents
    and targets, a 10-point right Riemann sum per move, one forward pass per observation.
-   Marginal = (time(n2) - time(n1)) / (n2 - n1), so fixed costs cancel out.
+   Marginal = (time(n2) - time(n1)) / (n2 - n1) in CPU time of this process (one torch
+   thread), so fixed costs cancel out and the load of a shared machine matters less.
 2. Start-up: wall time of `harvest evaluate --episodes 1` as a subprocess.
 3. Peak memory (max RSS) of `harvest evaluate --episodes 100000` as a subprocess.
 
-Usage: .venv/bin/python benchmarks/evaluate_speed.py [--policy P] [--skip-memory]
+Usage: .venv/bin/python benchmarks/evaluate_speed.py [--policy P|random|random-moving] [--skip-memory]
+
+--policy random: a fresh random 64x64 tanh policy (orthogonal init, output gain 0.01), which
+barely moves, so that both conditions run (nearly) all 100 steps: the issue's independent
+check. random-moving: the same with a rho bias of 0.8 (episodes of about 20 steps).
 """
 
 from __future__ import annotations
@@ -90,53 +95,71 @@ def float32_actor(net: PolicyNetwork) -> torch.nn.Module:
 
 
 def timed(fn) -> float:
+    """Wall seconds of fn() (for subprocesses)."""
     start = time.perf_counter()
     fn()
     return time.perf_counter() - start
 
 
-def main() -> None:
+def cpu(fn) -> float:
+    """CPU seconds of fn() in this process: on a shared machine, load inflates wall time far
+    more than CPU time, and both sides of the ratio run here on one torch thread."""
+    start = time.process_time()
+    fn()
+    return time.process_time() - start
+
+
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policy", default=str(ROOT / "policies" / "paper-4-targets.safetensors"))
     parser.add_argument("--skip-memory", action="store_true")
-    args = parser.parse_args()
+    parser.add_argument("--repeats", type=int, default=2, help="batched runs per size (min CPU time)")
+    parser.add_argument("--skip-startup", action="store_true")
+    parser.add_argument("--episodes", type=int, default=5000, help="n2 of the batched marginal (n1 = n2 / 5)")
+    parser.add_argument("--loop-episodes", type=int, default=30, help="a2 of the loop's marginal (a1 = a2 / 3)")
+    args = parser.parse_args(argv)
     torch.set_num_threads(1)
     scenario = PRESETS["paper-4-targets"]
     policy_path = Path(args.policy)
-    if policy_path.exists():
-        bundle, label = load_bundle(policy_path), policy_path.name
-    else:  # a random policy that moves; every episode then runs all 100 steps
+    if args.policy in ("random", "random-moving"):
         net = init_network(scenario, hidden=(64, 64), seed=0)
-        net.actor[-1].bias.data[0::2] = 0.8
+        label = "random 64x64 tanh policy"
+        if args.policy == "random-moving":
+            net.actor[-1].bias.data[0::2] = 0.8
+            label += " (rho bias 0.8)"
         bundle, data = net.to_bundle()
-        policy_path = Path(tempfile.mkdtemp()) / "random-moving.safetensors"
+        policy_path = Path(tempfile.mkdtemp()) / f"{args.policy}.safetensors"
         policy_path.write_bytes(data)
-        label = "random 64x64 tanh policy (rho bias 0.8)"
+    else:
+        bundle, label = load_bundle(policy_path), policy_path.name
     actor = float32_actor(PolicyNetwork.from_bundle(bundle))
     conditions = {"attacks": ["uniform"], "epsilons": [0.05]}
 
-    n1, n2 = 1000, 5000
-    t1 = timed(lambda: evaluate(scenario, bundle, episodes=n1, **conditions))
-    t2 = timed(lambda: evaluate(scenario, bundle, episodes=n2, **conditions))
+    n1, n2 = args.episodes // 5, args.episodes
+    evaluate(scenario, bundle, episodes=10, **conditions)  # warm-up
+    t1 = min(cpu(lambda: evaluate(scenario, bundle, episodes=n1, **conditions)) for _ in range(args.repeats))
+    t2 = min(cpu(lambda: evaluate(scenario, bundle, episodes=n2, **conditions)) for _ in range(args.repeats))
     batched = (t2 - t1) / (n2 - n1)
     rng = np.random.default_rng(0)
-    a1, a2 = 10, 30
+    a1, a2 = args.loop_episodes // 3, args.loop_episodes
 
     def authors(n: int) -> None:
         for _ in range(n):
             authors_style_episode(scenario, actor, 0.0, rng)  # nominal
             authors_style_episode(scenario, actor, 0.05, rng)  # uniform
 
-    s1, s2 = timed(lambda: authors(a1)), timed(lambda: authors(a2))
+    s1, s2 = cpu(lambda: authors(a1)), cpu(lambda: authors(a2))
     loop = (s2 - s1) / (a2 - a1)
     steps = evaluate(scenario, bundle, episodes=1)["conditions"][0]["steps_mean"]
+    uniform_steps = evaluate(scenario, bundle, episodes=200, **conditions)["conditions"][1]["steps_mean"]
 
     cmd = [HARVEST, "evaluate", "--scenario", "preset:paper-4-targets", "--policy", str(policy_path), "--episodes", "1", "--quiet"]
-    startup = min(timed(lambda: subprocess.run(cmd, check=True, capture_output=True)) for _ in range(3))
+    startup = None if args.skip_startup else min(timed(lambda: subprocess.run(cmd, check=True, capture_output=True)) for _ in range(3))
 
     result = {
         "policy": label,
         "nominal_steps": steps,
+        "uniform_steps_mean": uniform_steps,
         "batched_marginal_ms_per_episode": 1e3 * batched,
         "authors_loop_marginal_ms_per_episode": 1e3 * loop,
         "speedup": loop / batched,
@@ -148,7 +171,8 @@ def main() -> None:
         result["episodes_100k_wall_s"] = wall
         result["episodes_100k_max_rss_mib"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     print(json.dumps(result, indent=2))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -4,7 +4,8 @@ For each size M x T a scenario is built here (targets uniform in a square that g
 sqrt(T), agents starting on its left edge; 50 steps), and a random 64x64 tanh policy that
 moves (rho bias 0.8) is evaluated nominal + uniform at eps 0.05. The whole cost of the
 uniform condition per pair-step (integral, completion instants, policy, noise, budget check,
-scoring) is the marginal (time(E2) - time(E1)) / (pair-steps(E2) - pair-steps(E1)), so fixed
+scoring) is the marginal CPU time (this process's; a shared machine's load inflates wall time
+much more than CPU time) (time(E2) - time(E1)) / (pair-steps(E2) - pair-steps(E1)), so fixed
 costs cancel; pair-steps = episodes x mean steps x M x T. The nominal condition is
 deterministic and simulated once, so it is a fixed cost.
 
@@ -58,12 +59,12 @@ def moving_bundle(scenario: Scenario):
 
 
 def run(scenario: Scenario, bundle, episodes: int) -> tuple[float, float]:
-    """Wall seconds of one evaluation (nominal + uniform 0.05) and the uniform condition's pair-steps."""
-    start = time.perf_counter()
+    """CPU seconds of one evaluation (nominal + uniform 0.05) and the uniform condition's pair-steps."""
+    start = time.process_time()
     report = evaluate(scenario, bundle, attacks=["uniform"], epsilons=[0.05], episodes=episodes, seed=1)
-    wall = time.perf_counter() - start
+    cpu = time.process_time() - start
     steps = report["conditions"][1]["steps_mean"] * episodes
-    return wall, steps * scenario.n_agents * scenario.n_targets
+    return cpu, steps * scenario.n_agents * scenario.n_targets
 
 
 def naive_six_point(start: np.ndarray, end: np.ndarray, target_xy: np.ndarray, bandwidth: np.ndarray, k: np.ndarray, height: float) -> np.ndarray:
@@ -88,9 +89,9 @@ def naive_ns_per_pair(scenario: Scenario, episodes: int, repeats: int) -> float:
     bw, k = np.array([tg.bandwidth for tg in scenario.targets]), np.array([tg.k for tg in scenario.targets])
     best = float("inf")
     for _ in range(repeats):
-        begin = time.perf_counter()
+        begin = time.process_time()
         naive_six_point(start, end, s, bw, k, scenario.height)
-        best = min(best, time.perf_counter() - begin)
+        best = min(best, time.process_time() - begin)
     return 1e9 * best / (episodes * m * t)
 
 
@@ -107,9 +108,9 @@ def marginal_ns_per_pair_step(scenario: Scenario, bundle, e1: int, e2: int, repe
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", default="3x4,10x30,30x100", help="M x T, comma-separated")
-    parser.add_argument("--episodes", type=int, default=2000, help="E2 of the marginal (E1 = E2 / 4) and the naive batch; fewer for big sizes (E2 * M * T <= 6e6)")
+    parser.add_argument("--episodes", type=int, default=2000, help="E2 of the marginal (E1 = E2 / 4), at most 1.5e6 / (M * T); the naive batch is always this many episodes")
     parser.add_argument("--steps", type=int, default=50)
-    parser.add_argument("--flat", default="30x100:100,400,1600", help="SIZE:E,E,...: cost per episode at these numbers of episodes ('' to skip)")
+    parser.add_argument("--flat", default="3x4:4000,16000,32000;30x100:100,400,1600", help="SIZE:E,E,...[;...]: cost per episode at these numbers of episodes ('' to skip)")
     parser.add_argument("--repeats", type=int, default=2)
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -118,22 +119,22 @@ def main(argv: list[str] | None = None) -> int:
         m, t = (int(x) for x in size.split("x"))
         scenario = scenario_of(m, t, args.steps)
         bundle = moving_bundle(scenario)
-        e2 = max(8, min(args.episodes, int(6e6 // (m * t))))
+        e2 = max(8, min(args.episodes, int(1.5e6 // (m * t))))
         e1 = max(2, e2 // 4)
         whole = marginal_ns_per_pair_step(scenario, bundle, e1, e2, args.repeats)
-        naive = naive_ns_per_pair(scenario, e2, args.repeats)
+        naive = naive_ns_per_pair(scenario, args.episodes, args.repeats)
         rows.append({"size": size, "episodes": [e1, e2], "whole_ns_per_pair_step": round(whole, 1), "naive_six_point_ns_per_pair": round(naive, 1), "ratio": round(naive / whole, 2)})
         print(json.dumps(rows[-1]), flush=True)
     flat = []
-    if args.flat:
-        size, counts = args.flat.split(":")
+    for spec in filter(None, args.flat.split(";")):
+        size, counts = spec.split(":")
         m, t = (int(x) for x in size.split("x"))
         scenario = scenario_of(m, t, args.steps)
         bundle = moving_bundle(scenario)
         run(scenario, bundle, 4)
         for e in (int(c) for c in counts.split(",")):
-            wall, pairs = run(scenario, bundle, e)
-            flat.append({"size": size, "episodes": e, "ms_per_episode": round(1e3 * wall / e, 3), "ns_per_pair_step": round(1e9 * wall / pairs, 1),
+            cpu, pairs = run(scenario, bundle, e)
+            flat.append({"size": size, "episodes": e, "ms_per_episode": round(1e3 * cpu / e, 3), "ns_per_pair_step": round(1e9 * cpu / pairs, 1),
                          "max_rss_mib_so_far": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)})
             print(json.dumps(flat[-1]), flush=True)
     print(json.dumps({"sizes": rows, "flat": flat}, indent=2))

@@ -84,8 +84,10 @@ def mean_log_gain(x0: Tensor, length: Tensor, r1_sq: Tensor, k: Tensor) -> Tenso
     r2 = torch.sqrt(r2_sq)
     x1 = x0 + length
     cross = x0 * x1
-    safe_length = torch.where(length > 0, length, 1.0)
-    gain_at_start = torch.log1p(k / (x0 * x0 + r1_sq))
+    moving = length > 0
+    safe_length = torch.where(moving, length, 1.0)
+    start_sq = x0 * x0 + r1_sq  # |p0 - s|^2 + h^2
+    gain_at_start = torch.log1p(k / start_sq)
     # 2 r2 A2 - 2 r1 A1 with A = atan2(L r, r^2 + x0 x1), rewritten as
     # 2 (r2 - r1) A2 + 2 r1 (A2 - A1) so that nothing cancels when k << r1^2: r2 - r1 is
     # k / (r1 + r2), and A2 - A1 is one atan2 of the two angles' cross and dot products.
@@ -102,11 +104,11 @@ def mean_log_gain(x0: Tensor, length: Tensor, r1_sq: Tensor, k: Tensor) -> Tenso
     # Closed-form relative error is about 1e-16 * distance / L: only moves shorter than a
     # thousandth of their distance to the target go to the quadrature (there the integrand
     # varies by under 0.1% and a 6-point Gauss-Legendre rule is exact to rounding).
-    short = length <= SHORT_MOVE_RATIO * torch.sqrt(x0 * x0 + r1_sq)
+    short = length <= SHORT_MOVE_RATIO * torch.sqrt(start_sq)
     # Zero-length moves (hovering, or pushing against a bound) are common: the integrand is
     # then constant and needs no quadrature.
     gain = torch.where(short, gain_at_start, gain)
-    tiny = short & (length > 0)
+    tiny = short & moving
     if bool(tiny.any()):
         idx = tiny.nonzero(as_tuple=True)
         gain = gain.index_put(idx, _gauss_legendre_mean(x0[idx], length[idx], r1_sq[idx], k[idx], _GL6))

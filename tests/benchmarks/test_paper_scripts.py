@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 from types import ModuleType
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -73,3 +74,50 @@ def test_ect_vs_epsilon_writes_a_row_per_attack_and_the_figure(tmp_path, moving_
     table = capsys.readouterr().out
     assert "| moving | uniform |" in table and "| moving | uniform+ |" in table
     assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+
+def test_kernel_scaling_prints_the_ratio_for_each_size(capsys) -> None:
+    argv = ["--sizes", "2x3,3x4", "--episodes", "16", "--steps", "3", "--flat", "2x3:4,8", "--repeats", "1"]
+    assert script("kernel_scaling").main(argv) == 0
+    out = capsys.readouterr().out
+    result = json.loads(out[out.index('{\n  "sizes"'):])
+    assert [row["size"] for row in result["sizes"]] == ["2x3", "3x4"]
+    for row in result["sizes"]:
+        assert row["ratio"] == pytest.approx(row["naive_six_point_ns_per_pair"] / row["whole_ns_per_pair_step"], rel=0.01)
+    assert [row["episodes"] for row in result["flat"]] == [4, 8]
+
+
+def test_kernel_scaling_scenario_is_valid_and_sized() -> None:
+    scenario = script("kernel_scaling").scenario_of(7, 11, steps=5)
+    assert (scenario.n_agents, scenario.n_targets, scenario.max_steps) == (7, 11, 5)
+
+
+def test_naive_six_point_matches_the_exact_harvest() -> None:
+    import torch
+
+    from harvest_core.channel import harvest_by_target
+
+    module = script("kernel_scaling")
+    rng = np.random.default_rng(0)
+    start = rng.uniform(0, 5, (4, 3, 2))
+    end = start + rng.uniform(-1, 1, (4, 3, 2))
+    s, bw, k = rng.uniform(0, 5, (2, 2)), np.array([1.0, 2.0]), np.array([0.7, 0.3])
+    exact = harvest_by_target(*(torch.from_numpy(a) for a in (start, end, s, bw, k)), 0.5).numpy()
+    # Six Gauss points on a smooth integrand: close to the closed form, not equal to it.
+    np.testing.assert_allclose(module.naive_six_point(start, end, s, bw, k, 0.5), exact, rtol=1e-4)
+
+
+def test_startup_script_reports_each_command(capsys) -> None:
+    assert script("startup").main(["--repeats", "1"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    inspect = next(row for row in result["commands"] if "inspect" in row["command"])
+    assert inspect["imports_torch"] is False and inspect["wall_s"] > 0
+
+
+def test_evaluate_speed_prints_the_speedup(capsys) -> None:
+    argv = ["--policy", "random", "--episodes", "10", "--loop-episodes", "3", "--repeats", "1", "--skip-memory", "--skip-startup"]
+    assert script("evaluate_speed").main(argv) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["policy"] == "random 64x64 tanh policy" and result["nominal_steps"] > 50
+    assert result["speedup"] == pytest.approx(result["authors_loop_marginal_ms_per_episode"] / result["batched_marginal_ms_per_episode"])

@@ -279,3 +279,36 @@ def test_completion_instant_short_of_remaining_gives_one() -> None:
     start = t64([[[0.0, 0.0]]])
     got = completion_instant(start, start.clone(), t64([[0.0, 0.0]]), t64([1.0]), t64([3.0]), 1.0, t64([5.0]))
     assert float(got[0]) == pytest.approx(1.0, abs=1e-9)
+
+
+def _moves(episodes: int, agents: int, targets: int, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    start = torch.rand(episodes, agents, 2, generator=g, dtype=F64) * 10
+    end = start + torch.rand(episodes, agents, 2, generator=g, dtype=F64) * 2 - 1
+    end[::3] = start[::3]  # hovering
+    end[1::5] = start[1::5] + 1e-6  # short moves: the quadrature
+    tgt = torch.rand(targets, 2, generator=g, dtype=F64) * 10
+    return start, end, tgt, torch.rand(targets, generator=g, dtype=F64) + 0.5, torch.full((targets,), 0.7, dtype=F64)
+
+
+@pytest.mark.parametrize(("episodes", "agents", "targets", "chunk"), [(37, 3, 4, 64), (100, 5, 7, 300), (9, 30, 100, 2**14), (2, 1, 1, 1)])
+def test_harvest_by_target_on_chunks_is_the_sum_over_agents_to_the_bit(monkeypatch, episodes, agents, targets, chunk) -> None:
+    import harvest_core.channel as channel
+
+    start, end, tgt, bw, k = _moves(episodes, agents, targets)
+    whole = harvest_along(start, end, tgt, bw, k, 0.5).sum(dim=1)
+    monkeypatch.setattr(channel, "CHUNK_PAIRS", chunk)
+    got = channel.harvest_by_target(start, end, tgt, bw, k, 0.5)
+    assert got.shape == (episodes, targets)
+    assert torch.equal(got, whole)
+
+
+def test_harvest_by_target_on_chunks_passes_gradients(monkeypatch) -> None:
+    import harvest_core.channel as channel
+
+    monkeypatch.setattr(channel, "CHUNK_PAIRS", 8)  # many chunks
+    start, end, tgt, bw, k = _moves(20, 2, 3)
+    end = end.clone().requires_grad_(True)
+    (grad,) = torch.autograd.grad(channel.harvest_by_target(start, end, tgt, bw, k, 0.5).sum(), end)
+    (want,) = torch.autograd.grad(harvest_along(start, end, tgt, bw, k, 0.5).sum(), end)
+    torch.testing.assert_close(grad, want, rtol=1e-12, atol=0)
