@@ -13,8 +13,9 @@ Beside it, in the same run: a naive numpy evaluation of the rate at six Gauss-Le
 per move over the same batch (E2 episodes x M x T, one step), per pair. The goal: the whole
 cost at least 2x below the naive one (4x aimed at).
 
-Then the cost per episode of one size at several numbers of episodes, and the peak memory of
-the process, to show both flat in the number of episodes.
+Then the cost per episode of one size at several numbers of episodes, each in a fresh process,
+with that process's peak RSS (and its growth over a 4-episode warm-up run): both should be
+flat per episode.
 
 Usage: PYTHONPATH=$PWD .venv/bin/python benchmarks/kernel_scaling.py [--sizes 3x4,10x30,30x100] [--episodes 2000]
 """
@@ -24,8 +25,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import resource
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -105,6 +108,19 @@ def marginal_ns_per_pair_step(scenario: Scenario, bundle, e1: int, e2: int, repe
     return 1e9 * (w2 - w1) / (p2 - p1)
 
 
+def one_run(size: str, episodes: int, steps: int) -> dict[str, float]:
+    """One evaluation in a fresh process: its CPU time, pair-steps and peak RSS."""
+    code = (f"import json, resource, sys, torch; sys.path.insert(0, {str(Path(__file__).parent)!r}); torch.set_num_threads(1)\n"
+            f"from kernel_scaling import scenario_of, moving_bundle, run\n"
+            f"s = scenario_of({size.replace('x', ', ')}, {steps}); b = moving_bundle(s); run(s, b, 4)\n"
+            f"base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+            f"cpu, pairs = run(s, b, {episodes})\n"
+            f"print(json.dumps([cpu, pairs, base, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss]))")
+    done = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
+    cpu, pairs, base, peak = json.loads(done.stdout.splitlines()[-1])
+    return {"cpu": cpu, "pairs": pairs, "rss_mib": peak / 1024, "rss_over_warm_mib": (peak - base) / 1024}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", default="3x4,10x30,30x100", help="M x T, comma-separated")
@@ -128,14 +144,10 @@ def main(argv: list[str] | None = None) -> int:
     flat = []
     for spec in filter(None, args.flat.split(";")):
         size, counts = spec.split(":")
-        m, t = (int(x) for x in size.split("x"))
-        scenario = scenario_of(m, t, args.steps)
-        bundle = moving_bundle(scenario)
-        run(scenario, bundle, 4)
         for e in (int(c) for c in counts.split(",")):
-            cpu, pairs = run(scenario, bundle, e)
-            flat.append({"size": size, "episodes": e, "ms_per_episode": round(1e3 * cpu / e, 3), "ns_per_pair_step": round(1e9 * cpu / pairs, 1),
-                         "max_rss_mib_so_far": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)})
+            got = one_run(size, e, args.steps)
+            flat.append({"size": size, "episodes": e, "ms_per_episode": round(1e3 * got["cpu"] / e, 3), "ns_per_pair_step": round(1e9 * got["cpu"] / got["pairs"], 1),
+                         "peak_rss_mib": round(got["rss_mib"]), "peak_rss_over_warm_up_mib": round(got["rss_over_warm_mib"])})
             print(json.dumps(flat[-1]), flush=True)
     print(json.dumps({"sizes": rows, "flat": flat}, indent=2))
     return 0
