@@ -30,8 +30,10 @@ what a simulator step calls, therefore runs the same operations on chunks of epi
 CHUNK_PAIRS agent-target pairs (a few hundred KiB per temporary, so they stay in cache), and
 sums over the agents inside the chunk: memory and cost per episode stay flat in E. A chunk's
 length is a multiple of 64 numbers, so that torch's vectorised loops split every chunk as they
-split the whole batch: the results are the same to the bit as without chunks (except for the
-rare short moves given to the quadrature, whose subset is taken per chunk).
+split the whole batch (their last few numbers take a scalar path, whose log1p and atan2 may
+differ from the vector path's in the last bit): the results are the same to the bit as without
+chunks. Only the short moves given to the quadrature are gathered per chunk, not per batch;
+no difference from that was seen in the tests or the benchmarks' reports.
 """
 
 from __future__ import annotations
@@ -47,8 +49,8 @@ LN2 = math.log(2.0)
 SHORT_MOVE_RATIO = 1e-3
 
 # Agent-target pairs per chunk of episodes in `harvest_by_target`: 2^14 float64 are 128 KiB
-# per temporary; measured on the benchmark machine (benchmarks/kernel_scaling.py), 2^13 to
-# 2^15 were alike and 2^18 or unchunked about twice as slow per pair.
+# per temporary. Measured on the benchmark machine: 2^13 to 2^15 alike; 2^16 and more, or no
+# chunks, up to twice as slow per pair at 2000 x 30 x 100.
 CHUNK_PAIRS = 2**14
 
 

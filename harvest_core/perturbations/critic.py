@@ -24,7 +24,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor
 
-from harvest_core.channel import harvest_along
+from harvest_core.channel import harvest_by_target
 from harvest_core.env import BatchedEnv
 from harvest_core.errors import EvaluationError
 from harvest_core.perturbations.base import Attack, AttackContext
@@ -59,7 +59,7 @@ class CriticAttack:
         collected = obs[:, 2 * m:]
         rho, alpha = polar_action(self.network.mean_output(obs_hat), self.network.manifest.action_head, self.env.rho_max)
         end = self.env.endpoints(positions, rho, alpha)
-        harvest = harvest_along(positions, end, st.target_xy, st.bandwidth, st.k, self.env.height).sum(dim=1)
+        harvest = harvest_by_target(positions, end, st.target_xy, st.bandwidth, st.k, self.env.height)
         following = torch.cat([end.flatten(1), torch.minimum(collected + harvest, st.data)], dim=1)
         return self.network.value(following).to(torch.float64)
 
