@@ -112,8 +112,11 @@ def mean_log_gain(x0: Tensor, length: Tensor, r1_sq: Tensor, k: Tensor) -> Tenso
     gain = torch.where(short, gain_at_start, gain)
     tiny = short & moving
     if bool(tiny.any()):
-        idx = tiny.nonzero(as_tuple=True)
-        gain = gain.index_put(idx, _gauss_legendre_mean(x0[idx], length[idx], r1_sq[idx], k[idx], _GL6))
+        # Flat positions (every operand is contiguous and of one shape): index_select and one
+        # index, cheaper than indexing with one index tensor per dimension; the same numbers.
+        flat = tiny.view(-1).nonzero().squeeze(1)
+        picked = [t.view(-1).index_select(0, flat) for t in (x0, length, r1_sq, k)]
+        gain = gain.view(-1).index_put((flat,), _gauss_legendre_mean(*picked, _GL6)).view_as(gain)
     return gain
 
 
