@@ -145,15 +145,15 @@ def test_rounding_within_the_tolerance_is_accepted(monkeypatch, paper4):
 def test_one_ulp_of_rounding_is_not_a_budget_violation() -> None:
     # x + delta is rounded to the float grid of x: one ulp of x exceeds a 1e-16 budget, and the
     # check allows it (a real perturbation of that budget is refused all the same).
-    from harvest_core.evaluate import _check_budget
+    from harvest_core.condition import check_budget
 
     obs = torch.tensor([[3.0, 7.0, 0.25]])
     one_ulp = torch.nextafter(obs, torch.full_like(obs, math.inf))
     assert bool((one_ulp - obs > 1e-16).all())
-    _check_budget(obs, one_ulp, 1e-16, "uniform", 0)
+    check_budget(obs, one_ulp, 1e-16, "uniform", 0)
     with pytest.raises(BudgetViolation, match="exceeded its budget at step 4"):
-        _check_budget(obs, obs + 1e-3, 1e-16, "uniform", 4)
-    _check_budget(obs, obs + 1e-3, 2e-3, "uniform", 4)
+        check_budget(obs, obs + 1e-3, 1e-16, "uniform", 4)
+    check_budget(obs, obs + 1e-3, 2e-3, "uniform", 4)
 
 
 def test_tiny_epsilon_evaluates(paper4, moving_bundle) -> None:
