@@ -66,14 +66,18 @@ def _by(kind: str) -> Any:
 
 def _submit(driver: Any, button_id: str) -> None:
     """Clicks a form's submit button and waits until the page the form leads to has loaded: a
-    click may return before the POST's navigation has begun, and a find then sees the old page."""
-    from selenium.webdriver.support import expected_conditions
+    click may return before the POST's navigation has begun, and a find then sees the old page.
+
+    The old page is marked with a window property, which a new document does not have. While
+    the navigation is under way chromedriver may answer a script with an error (an execution
+    context that is going away); the wait polls through those until the new page answers."""
+    from selenium.common.exceptions import WebDriverException
     from selenium.webdriver.support.wait import WebDriverWait
 
-    old_page = driver.find_element(_by("TAG_NAME"), "html")
+    driver.execute_script("window.harvestOldPage = true")
     driver.find_element(_by("ID"), button_id).click()
-    WebDriverWait(driver, 60).until(expected_conditions.staleness_of(old_page))
-    WebDriverWait(driver, 60).until(lambda d: d.execute_script("return document.readyState") == "complete")
+    loaded = "return window.harvestOldPage === undefined && document.readyState === 'complete'"
+    WebDriverWait(driver, 60, ignored_exceptions=(WebDriverException,)).until(lambda d: d.execute_script(loaded))
 
 
 def _check_page(driver: Any, shot: str) -> None:
@@ -116,12 +120,14 @@ def _evaluate(driver: Any, live: Live, policy: Path, max_ect: str) -> str:
 
 
 def _status(driver: Any) -> str | None:
-    """The status badge's text; None while the page is being replaced by its refresh."""
-    from selenium.common.exceptions import NoSuchElementException, StaleElementReferenceException
+    """The status badge's text; None while the page is being replaced by its refresh (then
+    chromedriver answers with no element, a stale one, or an error about a node that left the
+    document: the caller polls again, up to its deadline)."""
+    from selenium.common.exceptions import WebDriverException
 
     try:
         return driver.find_element(_by("ID"), "status").text
-    except (NoSuchElementException, StaleElementReferenceException):
+    except WebDriverException:
         return None
 
 
