@@ -146,6 +146,16 @@ def _preparation(name: str, net: Network, steps: int, settings: Any, epsilon: fl
         if settings.warm_start:
             warm = LearnedSettings(hidden=list(settings.hidden), activation=settings.activation, iterations=settings.warm_start_iterations)
             work += settings.restarts * (_training(net, steps, warm) + one)
+        from harvest_core.perturbations import get_attack
+
+        for source in settings.distill_from:
+            if source == "critic" and not net.critic:
+                continue  # optimal skips critic for a bundle without one
+            # distill.py: distill_episodes under the source attack (its default settings), then
+            # distill_steps full-batch Adam steps of g_phi on that episode's states, then a flight.
+            default = get_attack(source).settings_model()
+            fit = Work(inner=settings.distill_steps, mac=settings.distill_steps * steps * 3 * adv)
+            work += _attack_rollout(source, net, steps, settings.distill_episodes, default) + fit + one
         population = 2 * ((settings.population + 1) // 2)
         return work + one + settings.generations * _rollout(population, steps, net, forwards=1.0, extra_macs=adv)
     return Work()
@@ -155,7 +165,11 @@ def condition_work(name: str, net: Network, steps: int, episodes: int, settings:
     """One condition's rollout (harvest_core.evaluate._run_condition), preparation excluded."""
     from harvest_core.perturbations import get_attack
 
-    rows = episodes if get_attack(name).stochastic else 1
+    return _attack_rollout(name, net, steps, episodes if get_attack(name).stochastic else 1, settings)
+
+
+def _attack_rollout(name: str, net: Network, steps: int, rows: int, settings: Any) -> Work:
+    """`rows` episodes under attack `name` with `settings`: the passes of each step."""
     # The evaluator's own passes: the action, and for an attack the unperturbed action too
     # (action_shift); every row-step also touches the observation for the budget check.
     work = _rollout(rows, steps, net, forwards=1.0 if name == "none" else 2.0) + Work(fixed=1)

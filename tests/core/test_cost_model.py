@@ -81,6 +81,22 @@ def test_training_the_adversaries_is_counted_with_their_settings_and_not_at_epsi
     assert training("optimal", {"optimal": {"restarts": 6}}) > training("optimal")
 
 
+def test_the_optimal_attacks_fitted_warm_starts_are_counted() -> None:
+    """distill.py's rollouts under pgd and critic and its Adam steps (the critic only for a
+    bundle that has one, as the attack itself does)."""
+    def training(settings, net=NET) -> float:
+        checked = check_request(["optimal"], [0.05], {"optimal": settings})
+        return estimate(request_work(SMALL, checked, net, 100), ONES).parts["attack training"]
+
+    with_critic = Network(3, 4, [10, 64, 64, 6], [10, 64, 64, 1])
+    none = training({"distill_from": []})
+    assert training({"distill_from": ["pgd"]}) > none
+    assert training({"distill_from": ["pgd"], "distill_steps": 4000}) > training({"distill_from": ["pgd"]})
+    assert training({"distill_from": ["pgd"], "distill_episodes": 64}) > training({"distill_from": ["pgd"]})
+    assert training({"distill_from": ["critic"]}) == none  # NET has no critic: nothing to fit
+    assert training({"distill_from": ["critic"]}, with_critic) > training({"distill_from": []}, with_critic)
+
+
 def test_radius_certificates_and_reference_are_parts_of_their_own() -> None:
     parts = estimate(request_work(SMALL, check_request(["pgd"], [0.05], radius={"attack": "pgd"}), NET, 100, reference=True), ONES).parts
     assert parts["radius"] > parts["conditions"] > 0 and parts["certificates"] > 0
