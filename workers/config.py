@@ -39,7 +39,14 @@ class WorkerSettings(DatabaseSettings):
     # Set by the supervisor (workers.supervisor), which then knows whose job to release when
     # this process dies; a worker started by hand makes up its own.
     worker_id: str | None = Field(default=None, max_length=128)
-    # Split an evaluation of at least this many conditions into child tasks that any worker
-    # may run (workers.sweep): one sweep shared by N workers. 0 (the default) runs every
-    # evaluation whole on one worker, which is faster when there is only one.
+    # When an evaluation is split into child tasks that any worker may run (workers.sweep, one
+    # rule; docs/service.md "One sweep across many workers"). Automatically, when more than one
+    # worker is live and the cost model's estimate is at least this many seconds per task: each
+    # task adds ~0.06 s (SQLite) to 0.12 s (PostgreSQL) of claim, policy read and nominal rerun,
+    # so at 2 s the overhead stays within ~3-6 % of the work. inf: never automatically.
+    fanout_min_task_seconds: float = Field(default=2.0, ge=0)
+    # An explicit override of that rule: N >= 1 splits every evaluation of at least
+    # max(N, 2) conditions, whatever its estimate and however many workers are live (also the
+    # only rule for jobs with no estimate, from before the cost model). 0 (the default): the
+    # automatic rule alone.
     fanout_min_conditions: int = Field(default=0, ge=0)

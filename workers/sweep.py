@@ -5,28 +5,48 @@ report from the tasks' reports (harvest_core.sweep: the single-worker report, by
 
 A task is an ordinary evaluation payload narrowed to one attack at one epsilon (or to the
 radius), so it runs through the same runner as any job, under the same lease, fencing, retry,
-cancel and reclaim. Splitting is off unless HARVEST_FANOUT_MIN_CONDITIONS is set: with one
-worker it only adds each task's nominal condition (one deterministic episode) and a claim.
+cancel and reclaim. Each task adds its nominal condition (one deterministic episode) and a
+claim, so `parts_of` splits only where that pays: see its rule.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 from harvest_core.sweep import Part, assemble, condition_count, split
 from workers.blobs import BlobStore
+from workers.config import WorkerSettings
 from workers.jobs import Job, JobPayload, JobStatus
 from workers.runner import reference_of
 
 
-def parts_of(payload: JobPayload, min_conditions: int) -> list[JobPayload] | None:
-    """The task payloads of a sweep worth splitting (at least `min_conditions` conditions, or a
-    radius beside other conditions); None to run it whole. 0 turns splitting off."""
-    conditions = condition_count(payload.attacks, payload.epsilons)
-    if min_conditions <= 0 or conditions + (payload.radius is not None) < max(2, min_conditions):
+def parts_of(
+    payload: JobPayload, estimated_seconds: float | None, settings: WorkerSettings, live_workers: Callable[[], int]
+) -> list[JobPayload] | None:
+    """The task payloads of an evaluation to split, or None to run it whole. The one rule:
+
+    - it has two parts at least (two attack conditions, or a radius beside one), else whole;
+    - HARVEST_FANOUT_MIN_CONDITIONS=N (N >= 1), an explicit override, decides alone: split at
+      max(N, 2) conditions or more (nominal + each attack at each epsilon; a radius counts one);
+    - otherwise split when the cost model's estimate at submission is at least
+      HARVEST_FANOUT_MIN_TASK_SECONDS per task, so that the tasks' overhead is a small part of
+      the work, and more than one worker is live, since with one, splitting only adds that
+      overhead. A job with no estimate (from before the cost model) runs whole.
+
+    `live_workers` (a query) is asked last, only for a sweep that passes the rest."""
+    conditions = condition_count(payload.attacks, payload.epsilons) + (payload.radius is not None)
+    forced = settings.fanout_min_conditions > 0
+    if conditions < (max(2, settings.fanout_min_conditions) if forced else 2):
+        return None
+    if not forced and estimated_seconds is None:
         return None
     parts = split(payload.attacks, payload.epsilons, payload.attack_settings, payload.gate, payload.radius, payload.reference)
-    return [_task_payload(payload, part) for part in parts] if len(parts) > 1 else None
+    if len(parts) < 2:
+        return None
+    if not forced and (estimated_seconds is None or estimated_seconds < len(parts) * settings.fanout_min_task_seconds or live_workers() < 2):
+        return None
+    return [_task_payload(payload, part) for part in parts]
 
 
 def _task_payload(payload: JobPayload, part: Part) -> JobPayload:

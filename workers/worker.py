@@ -243,7 +243,7 @@ class Worker:
         job, token = attempt.claim.job, attempt.claim.lease_token
         if job.tasks is not None:  # a split sweep whose tasks have all succeeded
             return assemble_report(job.payload, self.store.tasks_of(job.id), self.blobs)
-        parts = parts_of(job.payload, self.settings.fanout_min_conditions)
+        parts = parts_of(job.payload, job.estimated_seconds, self.settings, lambda: self.store.live_workers(self.settings.lease_seconds))
         if parts is None:
             return self.run_job(job.payload, blobs=self.blobs, progress=attempt.progress, should_cancel=attempt.should_cancel)
         self._write(attempt, lambda: self.store.fan_out(job.id, token, parts))

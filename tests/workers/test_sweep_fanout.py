@@ -1,6 +1,8 @@
 """One sweep across workers, with the real evaluation on a tiny case, on SQLite and PostgreSQL:
-the report assembled from child tasks (run by several workers, one of them crashing) is the
-single-worker report byte for byte, the gate and the robustness radius included."""
+the report assembled from child tasks (run by several workers, one of them crashing; split by
+the automatic rule or by the HARVEST_FANOUT_MIN_CONDITIONS override) is the single-worker
+report byte for byte, the gate and the robustness radius included. When a sweep is split:
+test_sweep_rule.py."""
 
 from __future__ import annotations
 
@@ -39,8 +41,8 @@ def sweep(store: JobStore, moving_bundle: Any, moving_bundle_bytes: bytes) -> Jo
     return make_payload(scenario=scenario.model_dump(mode="json"), scenario_sha256=scenario_sha256(scenario), policy_sha256=sha, **REQUEST)
 
 
-def _worker(store: JobStore, tmp_path: Path, name: str) -> Worker:
-    settings = WorkerSettings(data_dir=tmp_path, lease_seconds=30, poll_seconds=0.05, fanout_min_conditions=2)
+def _worker(store: JobStore, tmp_path: Path, name: str, fanout_min_conditions: int = 2) -> Worker:
+    settings = WorkerSettings(data_dir=tmp_path, lease_seconds=30, poll_seconds=0.05, fanout_min_conditions=fanout_min_conditions)
     return Worker(store, settings, worker_id=name)
 
 
@@ -55,8 +57,11 @@ def _single_report(payload: JobPayload, bundle: Any) -> str:
 
 
 def test_fan_out_report_equals_the_single_worker_report(store: JobStore, sweep: JobPayload, moving_bundle: Any, tmp_path: Path) -> None:
-    job, _ = store.enqueue(owner=OWNER, payload=sweep)
-    workers = [_worker(store, tmp_path, f"w{i}") for i in range(2)]
+    # The default settings' rule: an estimate far over 2 s a task, and two live workers.
+    job, _ = store.enqueue(owner=OWNER, payload=sweep, estimated_seconds=1000.0)
+    workers = [_worker(store, tmp_path, f"w{i}", fanout_min_conditions=0) for i in range(2)]
+    for w in workers:
+        store.worker_beat(w.worker_id, hostname="h", pid=1, current_job=None)
     assert workers[0].run_once()  # splits it
     tasks = store.tasks_of(job.id)
     assert [(t.payload.attacks, t.payload.epsilons, t.payload.gate) for t in tasks] == [(["uniform"], [e], None) for e in REQUEST["epsilons"]]
@@ -94,10 +99,17 @@ def test_a_crashed_task_is_recovered_and_the_report_is_unchanged(
 def test_a_small_or_unsplit_request_runs_whole(sweep: JobPayload) -> None:
     from workers.sweep import parts_of
 
-    assert parts_of(sweep, 0) is None  # off
-    assert parts_of(sweep, 5) is None  # 4 conditions
-    assert len(parts_of(sweep, 4) or []) == 3
-    assert parts_of(sweep.model_copy(update={"attacks": [], "epsilons": []}), 2) is None  # nominal alone
+    def forced(n: int) -> WorkerSettings:
+        return WorkerSettings(fanout_min_conditions=n)
+
+    def two() -> int:
+        return 2
+
+    assert parts_of(sweep, None, WorkerSettings(), two) is None  # no estimate, no override
+    assert parts_of(sweep, None, forced(5), two) is None  # 4 conditions
+    assert len(parts_of(sweep, None, forced(4), two) or []) == 3
+    nominal = sweep.model_copy(update={"attacks": [], "epsilons": []})
+    assert parts_of(nominal, None, forced(2), two) is None and parts_of(nominal, 1e6, WorkerSettings(), two) is None
 
 
 def test_cancelling_a_split_sweep_stops_its_running_task(store: JobStore, sweep: JobPayload, tmp_path: Path) -> None:
