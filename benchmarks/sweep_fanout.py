@@ -3,11 +3,16 @@ by default, at 15 epsilons) run by worker processes on one database, three ways,
 from submission to the report (the median of --repeat interleaved runs), printing one JSON
 object of figures (docs/benchmarks.md has a run's output):
 
-- whole: 1 worker, the sweep not split (HARVEST_FANOUT_MIN_CONDITIONS=0, the default);
-- fanout-1: 1 worker, the sweep split into 15 tasks and assembled;
-- fanout-2: 2 workers sharing the 15 tasks.
+- whole: 1 worker, the default settings: the automatic rule (workers.sweep.parts_of) runs the
+  sweep whole, since only one worker is live;
+- fanout-1: 1 worker, the sweep split into 15 tasks and assembled (HARVEST_FANOUT_MIN_CONDITIONS=2);
+- fanout-2: 2 workers sharing the 15 tasks (the same override);
+- auto-2: 2 workers, the default settings: split only if the cost model's estimate (given to
+  the job as the service does) is at least HARVEST_FANOUT_MIN_TASK_SECONDS (2) a task.
 
-It exits 1 unless the three reports are byte-identical.
+Each job is submitted with the cost model's estimate; "split" tells which ways were split.
+It exits 1 unless the four reports are byte-identical, or a way was split otherwise than its
+settings say.
 
     .venv/bin/python benchmarks/sweep_fanout.py                  # SQLite in a temp dir
     .venv/bin/python benchmarks/sweep_fanout.py --episodes 2000 --database postgresql+psycopg://postgres@127.0.0.1:5432/test
@@ -35,7 +40,8 @@ POLICY = REPO / "policies" / "paper-4-targets.safetensors"
 OWNER = "bench"
 
 
-def _run(url: str, payload: Any, workers: int, fanout: int, timeout: float) -> tuple[float, dict[str, Any]]:
+def _run(url: str, payload: Any, estimate: float, workers: int, fanout: int, timeout: float) -> tuple[float, dict[str, Any], bool]:
+    """(wall seconds, the report, whether the sweep was split) of one way."""
     from workers.db import Database
     from workers.jobs import JobStatus
     from workers.store import JobStore
@@ -51,7 +57,7 @@ def _run(url: str, payload: Any, workers: int, fanout: int, timeout: float) -> t
                 raise SystemExit("the workers did not start")
             time.sleep(0.05)
         start = time.perf_counter()
-        job, _ = store.enqueue(owner=OWNER, payload=payload)
+        job, _ = store.enqueue(owner=OWNER, payload=payload, estimated_seconds=estimate)
         while (done := store.get(OWNER, job.id)) is not None and not done.status.terminal:
             if time.perf_counter() - start > timeout:
                 raise SystemExit(f"the sweep took over {timeout:.0f} s")
@@ -66,7 +72,7 @@ def _run(url: str, payload: Any, workers: int, fanout: int, timeout: float) -> t
     if done.status is not JobStatus.SUCCEEDED:
         raise SystemExit(f"the sweep ended {done.status.value}: {done.error}")
     store.db.dispose()
-    return wall, done.result or {}
+    return wall, done.result or {}, done.tasks is not None
 
 
 def main() -> None:
@@ -79,9 +85,13 @@ def main() -> None:
     parser.add_argument("--timeout", type=float, default=600.0)
     args = parser.parse_args()
     sys.path.insert(0, str(REPO))
+    from harvest_core.bundle import read_bundle
+    from harvest_core.cost import estimate_request
+    from harvest_core.evaluate import check_request
     from harvest_core.scenario import PRESETS, scenario_sha256
     from service.migrate import upgrade
     from workers.blobs import DatabaseBlobs
+    from workers.config import WorkerSettings
     from workers.db import Database
     from workers.jobs import JobPayload
 
@@ -99,15 +109,23 @@ def main() -> None:
             policy_id="po_" + "0" * 24, policy_sha256=sha, attacks=[args.attack],
             epsilons=[round(0.01 * (i + 1), 2) for i in range(args.epsilons)], episodes=args.episodes, seed=7,
         )
-        ways = (("whole", 1, 0), ("fanout-1", 1, 2), ("fanout-2", 2, 2))
-        times: dict[str, list[float]] = {name: [] for name, _, _ in ways}
-        reports: dict[str, set[str]] = {name: set() for name, _, _ in ways}
+        bundle = read_bundle(data)
+        checked = check_request(payload.attacks, payload.epsilons, None, None, bundle, None)
+        estimate = estimate_request(scenario, checked, bundle, payload.episodes)[0].seconds  # as the service does
+        min_task_seconds = WorkerSettings().fanout_min_task_seconds
+        auto_splits = estimate >= args.epsilons * min_task_seconds  # the rule, 2 workers live
+        ways = (("whole", 1, 0, False), ("fanout-1", 1, 2, True), ("fanout-2", 2, 2, True), ("auto-2", 2, 0, auto_splits))
+        times: dict[str, list[float]] = {name: [] for name, *_ in ways}
+        reports: dict[str, set[str]] = {name: set() for name, *_ in ways}
+        split: dict[str, set[bool]] = {name: set() for name, *_ in ways}
         for _ in range(args.repeat):  # interleaved, so that a busy spell of the machine hits every way alike
-            for name, workers, fanout in ways:
-                seconds, report = _run(url, payload, workers, fanout, args.timeout)
+            for name, workers, fanout, _expected in ways:
+                seconds, report, was_split = _run(url, payload, estimate, workers, fanout, args.timeout)
                 times[name].append(seconds)
                 reports[name].add(json.dumps(report))
+                split[name].add(was_split)
     identical = len(set().union(*reports.values())) == 1
+    split_as_expected = all(split[name] == {expected} for name, _, _, expected in ways)
     wall = {name: round(statistics.median(seconds), 2) for name, seconds in times.items()}
     print(json.dumps({
         "conditions": 1 + args.epsilons,
@@ -115,15 +133,20 @@ def main() -> None:
         "episodes": args.episodes,
         "database": "sqlite" if args.database is None else "given",
         "cpu_count": os.cpu_count(),
+        "estimated_seconds": round(estimate, 2),
+        "fanout_min_task_seconds": min_task_seconds,
+        "split": {name: sorted(found) for name, found in split.items()},
         "wall_s": wall,
         "ratio_whole_1_worker_over_fanout_2_workers": round(wall["whole"] / wall["fanout-2"], 2),
         "ratio_fanout_1_worker_over_fanout_2_workers": round(wall["fanout-1"] / wall["fanout-2"], 2),
         "ratio_fanout_1_worker_over_whole_1_worker": round(wall["fanout-1"] / wall["whole"], 2),
+        "ratio_whole_1_worker_over_auto_2_workers": round(wall["whole"] / wall["auto-2"], 2),
         "reports_byte_identical": identical,
+        "split_as_the_rule_says": split_as_expected,
         "all_wall_s": {name: [round(t, 2) for t in seconds] for name, seconds in times.items()},
         "report_sha256": hashlib.sha256(min(reports["whole"]).encode()).hexdigest(),
     }, indent=2))
-    if not identical:
+    if not identical or not split_as_expected:
         sys.exit(1)
 
 
