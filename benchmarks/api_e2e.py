@@ -51,18 +51,54 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
 
     with tempfile.TemporaryDirectory(prefix="harvest-e2e-") as tmp:
-        env = {**os.environ, "HARVEST_DATABASE_URL": f"sqlite:///{Path(tmp) / 'e2e.db'}", "HARVEST_DATA_DIR": str(Path(tmp) / "data")}
+        env = {
+            **os.environ,
+            "HARVEST_DATABASE_URL": f"sqlite:///{Path(tmp) / 'e2e.db'}",
+            "HARVEST_DATA_DIR": str(Path(tmp) / "data"),
+        }
         t0 = time.perf_counter()
         cli = subprocess.run(
-            [*HARVEST, "evaluate", "--scenario", args.scenario, "--policy", str(args.policy), "--attack", *args.attacks,
-             "--epsilon", *map(str, args.epsilons), "--episodes", str(args.episodes), "--seed", str(args.seed), "--quiet"],
-            cwd=ROOT, env=env, capture_output=True, text=True, check=True,
+            [
+                *HARVEST,
+                "evaluate",
+                "--scenario",
+                args.scenario,
+                "--policy",
+                str(args.policy),
+                "--attack",
+                *args.attacks,
+                "--epsilon",
+                *map(str, args.epsilons),
+                "--episodes",
+                str(args.episodes),
+                "--seed",
+                str(args.seed),
+                "--quiet",
+            ],
+            cwd=ROOT,
+            env=env,
+            capture_output=True,
+            text=True,
+            check=True,
         )
         cli_wall = time.perf_counter() - t0
-        token = subprocess.run([*HARVEST, "apikey", "create", "--name", "bench"], cwd=ROOT, env=env, capture_output=True, text=True, check=True).stdout.strip()
+        token = subprocess.run(
+            [*HARVEST, "apikey", "create", "--name", "bench"],
+            cwd=ROOT,
+            env=env,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
         port = _free_port()
         base = f"http://127.0.0.1:{port}"
-        serve = subprocess.Popen([*HARVEST, "serve", "--port", str(port), "--workers", "1"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        serve = subprocess.Popen(
+            [*HARVEST, "serve", "--port", str(port), "--workers", "1"],
+            cwd=ROOT,
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         try:
             with httpx.Client(base_url=base, headers={"Authorization": f"Bearer {token}"}, timeout=30) as client:
                 deadline = time.monotonic() + 120
@@ -76,8 +112,17 @@ def main(argv: list[str] | None = None) -> int:
                         raise SystemExit("the service did not start")
                     time.sleep(0.2)
                 t0 = time.perf_counter()
-                policy = client.post("/v1/policies", files={"file": (args.policy.name, args.policy.read_bytes())}).json()["id"]
-                request = {"scenario": args.scenario, "policy": policy, "attacks": args.attacks, "epsilons": args.epsilons, "episodes": args.episodes, "seed": args.seed}
+                policy = client.post(
+                    "/v1/policies", files={"file": (args.policy.name, args.policy.read_bytes())}
+                ).json()["id"]
+                request = {
+                    "scenario": args.scenario,
+                    "policy": policy,
+                    "attacks": args.attacks,
+                    "epsilons": args.epsilons,
+                    "episodes": args.episodes,
+                    "seed": args.seed,
+                }
                 location = client.post("/v1/evaluations", json=request).headers["location"]
                 while (job := client.get(location).json())["status"] in ("queued", "running"):
                     time.sleep(0.1)
@@ -88,14 +133,25 @@ def main(argv: list[str] | None = None) -> int:
     if job["status"] != "succeeded":
         raise SystemExit(f"the evaluation {job['status']}: {job['error']}")
     run = _seconds(job["started_at"], job["finished_at"])
-    print(json.dumps({
-        "protocol": {"scenario": args.scenario, "policy": args.policy.name, "attacks": args.attacks, "epsilons": args.epsilons, "episodes": args.episodes},
-        "cli_wall_s": round(cli_wall, 2),
-        "api_wall_s": round(api_wall, 2),
-        "worker_run_s": round(run, 2),
-        "api_overhead_s": round(api_wall - run, 2),
-        "reports_identical": job["result"] == json.loads(cli.stdout),
-    }, indent=2))
+    print(
+        json.dumps(
+            {
+                "protocol": {
+                    "scenario": args.scenario,
+                    "policy": args.policy.name,
+                    "attacks": args.attacks,
+                    "epsilons": args.epsilons,
+                    "episodes": args.episodes,
+                },
+                "cli_wall_s": round(cli_wall, 2),
+                "api_wall_s": round(api_wall, 2),
+                "worker_run_s": round(run, 2),
+                "api_overhead_s": round(api_wall - run, 2),
+                "reports_identical": job["result"] == json.loads(cli.stdout),
+            },
+            indent=2,
+        )
+    )
     return 0
 
 

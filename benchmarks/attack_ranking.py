@@ -42,14 +42,19 @@ POLICIES = [
 
 def _nominal_states(report: dict) -> torch.Tensor:
     traj = report["conditions"][0]["sample_trajectory"]
-    rows = [[*(c for p in pos for c in p), *col] for pos, col in zip(traj["positions"][:-1], traj["collected"][:-1], strict=True)]
+    rows = [
+        [*(c for p in pos for c in p), *col]
+        for pos, col in zip(traj["positions"][:-1], traj["collected"][:-1], strict=True)
+    ]
     return torch.tensor(rows, dtype=torch.float64)
 
 
 def _pgd_on_nominal(network: PolicyNetwork, scenario, states: torch.Tensor, eps: float) -> float:
     attack = ATTACKS["pgd"]
     generator = torch.Generator().manual_seed(0)
-    pert = attack.build(AttackContext(network, BatchedEnv(scenario, 1), eps, generator), attack.settings_model(steps=50, step_size=0.05))
+    pert = attack.build(
+        AttackContext(network, BatchedEnv(scenario, 1), eps, generator), attack.settings_model(steps=50, step_size=0.05)
+    )
     head = network.manifest.action_head
     with torch.no_grad():
         clean = displacement(network.mean_output(states), head, scenario.rho_max)
@@ -62,7 +67,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--attacks", nargs="+", default=["uniform", "learned", "pgd", "critic", "optimal"])
     p.add_argument("--epsilons", nargs="+", type=float, default=[0.025, 0.05])
     p.add_argument("--episodes", type=int, default=100)
-    p.add_argument("--policies", nargs="+", type=int, default=list(range(len(POLICIES))), help="indices into the shipped list")
+    p.add_argument(
+        "--policies", nargs="+", type=int, default=list(range(len(POLICIES))), help="indices into the shipped list"
+    )
     p.add_argument("--out", type=Path)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -87,25 +94,52 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             certify_action_shift(network, states, eps, scenario.rho_max)
             cert_s[eps] = time.perf_counter() - t0
-        timings.append({"policy": Path(path).stem, "nominal_s": t_nominal, "table2_protocol_s": t_table2, "table2_protocol_cpu_s": c_table2, "certificate_s": cert_s})
-        print(f"{Path(path).stem}: nominal {t_nominal:.2f} s, Table II protocol {t_table2:.2f} s wall, {c_table2:.2f} s CPU, certificate {', '.join(f'{v * 1000:.1f} ms' for v in cert_s.values())}", flush=True)
+        timings.append(
+            {
+                "policy": Path(path).stem,
+                "nominal_s": t_nominal,
+                "table2_protocol_s": t_table2,
+                "table2_protocol_cpu_s": c_table2,
+                "certificate_s": cert_s,
+            }
+        )
+        print(
+            f"{Path(path).stem}: nominal {t_nominal:.2f} s, Table II protocol {t_table2:.2f} s wall, {c_table2:.2f} s CPU, certificate {', '.join(f'{v * 1000:.1f} ms' for v in cert_s.values())}",
+            flush=True,
+        )
         pgd_nominal = {eps: _pgd_on_nominal(network, scenario, states, eps) for eps in args.epsilons}
         for attack in args.attacks:
             t0, c0 = time.perf_counter(), time.process_time()
             report = evaluate(scenario, bundle, attacks=[attack], epsilons=args.epsilons, episodes=args.episodes)
             seconds, cpu = time.perf_counter() - t0 - t_nominal, time.process_time() - c0 - c_nominal
             for c in report["conditions"][1:]:
-                row = {"policy": Path(path).stem, "attack": attack, "epsilon": c["epsilon"], "ect_mean": c["ect"]["mean"], "ect_std": c["ect"]["std"],
-                       "degradation": c["degradation"], "completion_rate": c["completion_rate"], "seconds_both_eps": seconds, "cpu_s_both_eps": cpu,
-                       "action_shift_max": c["action_shift_max"], "certified": c["certified_action_shift_max"], "certified_ibp": c["certified_action_shift_ibp_max"],
-                       "pgd50_on_nominal": pgd_nominal[c["epsilon"]], "nominal_ect": report["conditions"][0]["ect"]["mean"]}
+                row = {
+                    "policy": Path(path).stem,
+                    "attack": attack,
+                    "epsilon": c["epsilon"],
+                    "ect_mean": c["ect"]["mean"],
+                    "ect_std": c["ect"]["std"],
+                    "degradation": c["degradation"],
+                    "completion_rate": c["completion_rate"],
+                    "seconds_both_eps": seconds,
+                    "cpu_s_both_eps": cpu,
+                    "action_shift_max": c["action_shift_max"],
+                    "certified": c["certified_action_shift_max"],
+                    "certified_ibp": c["certified_action_shift_ibp_max"],
+                    "pgd50_on_nominal": pgd_nominal[c["epsilon"]],
+                    "nominal_ect": report["conditions"][0]["ect"]["mean"],
+                }
                 rows.append(row)
                 print(json.dumps(row), flush=True)
-    print("\n| policy | ε | attack | ECT mean ± std | degradation | CPU s (both ε) | worst shift (attacked run) | certified (CROWN / IBP) | pgd-50 on nominal |")
+    print(
+        "\n| policy | ε | attack | ECT mean ± std | degradation | CPU s (both ε) | worst shift (attacked run) | certified (CROWN / IBP) | pgd-50 on nominal |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
     for r in sorted(rows, key=lambda r: (r["policy"], r["epsilon"], -r["ect_mean"])):
-        print(f"| {r['policy']} | {r['epsilon']:g} | {r['attack']} | {r['ect_mean']:.3f} ± {r['ect_std']:.3f} | {r['degradation']:+.2%} | {r['cpu_s_both_eps']:.1f} | "
-              f"{r['action_shift_max']:.3f} | {r['certified']:.3f} / {r['certified_ibp']:.2f} | {r['pgd50_on_nominal']:.3f} |")
+        print(
+            f"| {r['policy']} | {r['epsilon']:g} | {r['attack']} | {r['ect_mean']:.3f} ± {r['ect_std']:.3f} | {r['degradation']:+.2%} | {r['cpu_s_both_eps']:.1f} | "
+            f"{r['action_shift_max']:.3f} | {r['certified']:.3f} / {r['certified_ibp']:.2f} | {r['pgd50_on_nominal']:.3f} |"
+        )
     if args.out is not None:
         args.out.write_text(json.dumps({"rows": rows, "timings": timings}, indent=1))
     return 0

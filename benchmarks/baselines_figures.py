@@ -52,7 +52,16 @@ def draw(scenario: Scenario, runs: list[tuple[str, dict[str, Any]]], out: str) -
     for ax, (label, positions, _, ect) in zip(axes[0], parsed, strict=True):
         for t in scenario.targets:
             # Outlines: with the presets' channel the rate >= 0.01 discs are wider than the map.
-            ax.add_patch(plt.Circle(t.position, range_radius(t.bandwidth, t.k, scenario.height), facecolor="tab:red", alpha=0.04, edgecolor="tab:red", linestyle="--"))
+            ax.add_patch(
+                plt.Circle(
+                    t.position,
+                    range_radius(t.bandwidth, t.k, scenario.height),
+                    facecolor="tab:red",
+                    alpha=0.04,
+                    edgecolor="tab:red",
+                    linestyle="--",
+                )
+            )
             ax.plot(*t.position, marker="*", color="tab:red", markersize=12)
         for j, agent in enumerate(scenario.agents):
             xs = [step[j][0] for step in positions]

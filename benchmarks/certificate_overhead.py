@@ -87,19 +87,30 @@ def main(argv: list[str] | None = None) -> int:
             paired.append((with_cert - no_cert) / no_cert)
     finally:
         evaluate_module.certify_action_shift = original
-    print(f"uniform 0.05 condition ({args.rounds} rounds): {_spread(without, 1000)} ms CPU without the certificate; "
-          f"certificate {_spread(cert, 1000, '.2f')} ms CPU", flush=True)
-    print(f"certificate's share of the condition: direct {_spread(direct, 100)} %, paired difference {_spread(paired, 100)} %", flush=True)
+    print(
+        f"uniform 0.05 condition ({args.rounds} rounds): {_spread(without, 1000)} ms CPU without the certificate; "
+        f"certificate {_spread(cert, 1000, '.2f')} ms CPU",
+        flush=True,
+    )
+    print(
+        f"certificate's share of the condition: direct {_spread(direct, 100)} %, paired difference {_spread(paired, 100)} %",
+        flush=True,
+    )
 
     evaluate_module.certify_action_shift = timed
     try:
         for _ in range(args.repeats):
             spent.update(cpu=0.0, calls=0)
             w, c = time.perf_counter(), time.process_time()
-            evaluate_module.evaluate(scenario, bundle, attacks=["uniform", "learned"], epsilons=[0.025, 0.05], episodes=100)
+            evaluate_module.evaluate(
+                scenario, bundle, attacks=["uniform", "learned"], epsilons=[0.025, 0.05], episodes=100
+            )
             wall, cpu = time.perf_counter() - w, time.process_time() - c
-            print(f"Table II protocol: {wall:.2f} s wall, {cpu:.2f} s CPU; certificates: {spent['calls']} calls, "
-                  f"{spent['cpu']:.4f} s CPU ({spent['cpu'] / cpu:.2%} of the CPU; {spent['cpu'] / spent['calls'] * 1000:.2f} ms CPU each)", flush=True)
+            print(
+                f"Table II protocol: {wall:.2f} s wall, {cpu:.2f} s CPU; certificates: {spent['calls']} calls, "
+                f"{spent['cpu']:.4f} s CPU ({spent['cpu'] / cpu:.2%} of the CPU; {spent['cpu'] / spent['calls'] * 1000:.2f} ms CPU each)",
+                flush=True,
+            )
     finally:
         evaluate_module.certify_action_shift = original
     return 0

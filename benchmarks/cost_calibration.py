@@ -58,10 +58,26 @@ def _scenario(ref: str, steps: int | None) -> Scenario:
     return scenario if steps is None else scenario.model_copy(update={"max_steps": steps})
 
 
-def _case(scenario: str, steps: int | None, episodes: int, attacks: tuple[str, ...] = (), epsilons: tuple[float, ...] = (),
-          settings: dict[str, Any] | None = None, hidden: tuple[int, ...] = (64, 64), critic: bool = False) -> Case:
-    return {"scenario": scenario, "steps": steps, "episodes": episodes, "attacks": list(attacks), "epsilons": list(epsilons),
-            "settings": settings, "hidden": list(hidden), "critic": critic}
+def _case(
+    scenario: str,
+    steps: int | None,
+    episodes: int,
+    attacks: tuple[str, ...] = (),
+    epsilons: tuple[float, ...] = (),
+    settings: dict[str, Any] | None = None,
+    hidden: tuple[int, ...] = (64, 64),
+    critic: bool = False,
+) -> Case:
+    return {
+        "scenario": scenario,
+        "steps": steps,
+        "episodes": episodes,
+        "attacks": list(attacks),
+        "epsilons": list(epsilons),
+        "settings": settings,
+        "hidden": list(hidden),
+        "critic": critic,
+    }
 
 
 SMALL, FIELD, CLUSTERS = "paper-4-targets", "field-10x60", "clusters-16x64"
@@ -73,7 +89,14 @@ CALIBRATION: list[Case] = [
     _case(SMALL, 100, 200, ("pgd",), (0.05,), {"pgd": {"steps": 5}}),
     _case(SMALL, 60, 100, ("critic",), (0.05,), {"critic": {"steps": 3}}, critic=True),
     _case(SMALL, 100, 10, ("learned",), (0.05,), {"learned": {"iterations": 2}}),
-    _case(SMALL, 60, 10, ("optimal",), (0.05,), {"optimal": {"generations": 10, "restarts": 1, "warm_start_iterations": 1}}),
+    _case(
+        SMALL,
+        60,
+        10,
+        ("optimal",),
+        (0.05,),
+        {"optimal": {"generations": 10, "restarts": 1, "warm_start_iterations": 1}},
+    ),
     _case(FIELD, 60, 300, ("uniform",), (0.05,)),
     _case(FIELD, 20, 1000, ("uniform",), (0.05,)),
     _case(FIELD, 40, 100, ("pgd",), (0.05,)),
@@ -109,7 +132,14 @@ def measure(case: Case, repeats: int) -> tuple[float, float]:
     times = []
     for _ in range(repeats):
         cpu, wall = time.process_time(), time.perf_counter()
-        evaluate(scenario, bundle, attacks=case["attacks"], epsilons=case["epsilons"], episodes=case["episodes"], attack_settings=case["settings"])
+        evaluate(
+            scenario,
+            bundle,
+            attacks=case["attacks"],
+            epsilons=case["epsilons"],
+            episodes=case["episodes"],
+            attack_settings=case["settings"],
+        )
         times.append((time.process_time() - cpu, time.perf_counter() - wall))
     return min(times)
 
@@ -131,7 +161,9 @@ def fit(cases: list[Case], seconds: list[float]) -> dict[str, float]:
     return {name: float(v) for name, v in zip(FEATURES, w / scale, strict=True)}
 
 
-def report(cases: list[Case], measured: list[tuple[float, float]], coefficients: Coefficients, title: str) -> list[float]:
+def report(
+    cases: list[Case], measured: list[tuple[float, float]], coefficients: Coefficients, title: str
+) -> list[float]:
     """Prints each request's CPU and wall seconds against the estimate; returns estimate / CPU."""
     print(f"\n{title}\n{'CPU s':>9} {'wall s':>9} {'estimate s':>11} {'est/CPU':>8} {'est/wall':>8}  request")
     ratios = []
@@ -146,8 +178,12 @@ def report(cases: list[Case], measured: list[tuple[float, float]], coefficients:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--repeats", type=int, default=2, help="runs per calibration request (the least disturbed is kept)")
-    parser.add_argument("--check-only", action="store_true", help="only the 10 x 60 check, with the coefficients in --out")
+    parser.add_argument(
+        "--repeats", type=int, default=2, help="runs per calibration request (the least disturbed is kept)"
+    )
+    parser.add_argument(
+        "--check-only", action="store_true", help="only the 10 x 60 check, with the coefficients in --out"
+    )
     parser.add_argument("--out", type=Path, default=COEFFICIENTS_PATH, help="coefficients file to write (and check)")
     parser.add_argument("--json", type=Path, help="also write the measured figures here")
     args = parser.parse_args(argv)
@@ -169,10 +205,20 @@ def main(argv: list[str] | None = None) -> int:
         }
         args.out.write_text(json.dumps({"seconds_per_unit": per_unit, "calibration": calibration}, indent=2) + "\n")
         print(f"wrote {args.out}")
-        figures["calibration"] = {"requests": [label(c) for c in CALIBRATION], "cpu_wall_seconds": measured, "ratios": ratios, **calibration}
+        figures["calibration"] = {
+            "requests": [label(c) for c in CALIBRATION],
+            "cpu_wall_seconds": measured,
+            "ratios": ratios,
+            **calibration,
+        }
     coefficients = Coefficients(json.loads(args.out.read_text())["seconds_per_unit"])
     measured = [measure(c, 1) for c in CHECK]
-    ratios = report(CHECK, measured, coefficients, "check: preset:field-10x60 (10 agents x 60 targets, 350 steps), held out of the fit")
+    ratios = report(
+        CHECK,
+        measured,
+        coefficients,
+        "check: preset:field-10x60 (10 agents x 60 targets, 350 steps), held out of the fit",
+    )
     figures["check"] = {"requests": [label(c) for c in CHECK], "cpu_wall_seconds": measured, "ratios": ratios}
     within = all(0.7 <= r <= 1.3 for r in ratios)
     print("within +-30 % of CPU time: " + ("yes" if within else "NO"))

@@ -33,13 +33,17 @@ SHIPPED = [
 EPSILONS = [0.0125 * i for i in range(1, 9)]
 
 
-def curves(scenario_ref: str, bundle_path: str, attacks: list[str], epsilons: list[float], episodes: int, seed: int) -> list[dict[str, Any]]:
+def curves(
+    scenario_ref: str, bundle_path: str, attacks: list[str], epsilons: list[float], episodes: int, seed: int
+) -> list[dict[str, Any]]:
     scenario, bundle = load_scenario(scenario_ref), load_bundle(ROOT / bundle_path)
     common = {"epsilons": epsilons, "episodes": episodes, "seed": seed}
     report = evaluate(scenario, bundle, attacks=[a for a in attacks if a != "uniform+"], **common)
     conditions = report["conditions"]
     if "uniform+" in attacks:
-        positive = evaluate(scenario, bundle, attacks=["uniform"], attack_settings={"uniform": {"support": "positive"}}, **common)
+        positive = evaluate(
+            scenario, bundle, attacks=["uniform"], attack_settings={"uniform": {"support": "positive"}}, **common
+        )
         conditions += [{**c, "attack": "uniform+"} for c in positive["conditions"][1:]]
     keep = ("attack", "epsilon", "ect", "completion_rate", "degradation", "action_shift_mean")
     return [{k: c[k] for k in keep} for c in conditions]
@@ -73,7 +77,9 @@ def figure(path: Path, results: dict[str, list[dict[str, Any]]], attacks: list[s
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--policy", nargs=2, action="append", metavar=("SCENARIO", "BUNDLE"), help="default: the four shipped policies")
+    p.add_argument(
+        "--policy", nargs=2, action="append", metavar=("SCENARIO", "BUNDLE"), help="default: the four shipped policies"
+    )
     p.add_argument("--attacks", nargs="+", default=["uniform", "uniform+", "learned", "pgd"])
     p.add_argument("--epsilons", nargs="+", type=float, default=EPSILONS)
     p.add_argument("--episodes", type=int, default=100)
@@ -85,7 +91,9 @@ def main(argv: list[str] | None = None) -> int:
     results: dict[str, list[dict[str, Any]]] = {}
     for scenario_ref, bundle_path in args.policy or SHIPPED:
         t0 = time.perf_counter()
-        results[Path(bundle_path).stem] = curves(scenario_ref, bundle_path, args.attacks, args.epsilons, args.episodes, args.seed)
+        results[Path(bundle_path).stem] = curves(
+            scenario_ref, bundle_path, args.attacks, args.epsilons, args.episodes, args.seed
+        )
         print(f"{bundle_path}: {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
     print("| policy | attack | " + " | ".join(f"{e:g}" for e in args.epsilons) + " |")
     print("|---|---|" + "---|" * len(args.epsilons))

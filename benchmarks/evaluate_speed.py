@@ -56,7 +56,10 @@ def authors_style_episode(scenario: Scenario, net: torch.nn.Module, epsilon: flo
         for j in range(len(pos)):
             rho = min(max(out[2 * j], 0.0), scenario.rho_max)
             alpha = out[2 * j + 1]
-            new = [min(max(pos[j][0] + rho * math.cos(alpha), x_lo), x_hi), min(max(pos[j][1] + rho * math.sin(alpha), y_lo), y_hi)]
+            new = [
+                min(max(pos[j][0] + rho * math.cos(alpha), x_lo), x_hi),
+                min(max(pos[j][1] + rho * math.sin(alpha), y_lo), y_hi),
+            ]
             for i, tg in enumerate(scenario.targets):
                 acc = 0.0
                 for m in range(1, 11):
@@ -153,8 +156,22 @@ def main(argv: list[str] | None = None) -> int:
     steps = evaluate(scenario, bundle, episodes=1)["conditions"][0]["steps_mean"]
     uniform_steps = evaluate(scenario, bundle, episodes=200, **conditions)["conditions"][1]["steps_mean"]
 
-    cmd = [HARVEST, "evaluate", "--scenario", "preset:paper-4-targets", "--policy", str(policy_path), "--episodes", "1", "--quiet"]
-    startup = None if args.skip_startup else min(timed(lambda: subprocess.run(cmd, check=True, capture_output=True)) for _ in range(3))
+    cmd = [
+        HARVEST,
+        "evaluate",
+        "--scenario",
+        "preset:paper-4-targets",
+        "--policy",
+        str(policy_path),
+        "--episodes",
+        "1",
+        "--quiet",
+    ]
+    startup = (
+        None
+        if args.skip_startup
+        else min(timed(lambda: subprocess.run(cmd, check=True, capture_output=True)) for _ in range(3))
+    )
 
     result = {
         "policy": label,
@@ -166,7 +183,21 @@ def main(argv: list[str] | None = None) -> int:
         "startup_s": startup,
     }
     if not args.skip_memory:
-        cmd = [HARVEST, "evaluate", "--scenario", "preset:paper-4-targets", "--policy", str(policy_path), "--episodes", "100000", "--attack", "uniform", "--epsilon", "0.05", "--quiet"]
+        cmd = [
+            HARVEST,
+            "evaluate",
+            "--scenario",
+            "preset:paper-4-targets",
+            "--policy",
+            str(policy_path),
+            "--episodes",
+            "100000",
+            "--attack",
+            "uniform",
+            "--epsilon",
+            "0.05",
+            "--quiet",
+        ]
         wall = timed(lambda: subprocess.run(cmd, check=True, capture_output=True))
         result["episodes_100k_wall_s"] = wall
         result["episodes_100k_max_rss_mib"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024

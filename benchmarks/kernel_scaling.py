@@ -44,14 +44,27 @@ def scenario_of(agents: int, targets: int, steps: int = 50, seed: int = 0) -> Sc
     rng = np.random.default_rng(seed)
     side = 5.0 * math.sqrt(targets)
     ys = np.linspace(0.0, side, agents + 2)[1:-1]
-    return parse_scenario({
-        "name": f"bench-{agents}x{targets}",
-        "targets": [{"position": [float(x), float(y)], "data": float(d), "bandwidth": float(b), "k": 0.7}
-                    for (x, y), d, b in zip(rng.uniform(0, side, (targets, 2)), rng.uniform(1, 6, targets), rng.uniform(0.5, 2, targets), strict=True)],
-        "agents": [{"start": [0.0, float(y)], "final": [side, float(y)]} for y in ys],
-        "height": 0.5, "rho_max": 1.0, "max_steps": steps, "arrive_tol": 0.05, "termination": "data",
-        "bounds": [[0.0, side], [0.0, side]],
-    })
+    return parse_scenario(
+        {
+            "name": f"bench-{agents}x{targets}",
+            "targets": [
+                {"position": [float(x), float(y)], "data": float(d), "bandwidth": float(b), "k": 0.7}
+                for (x, y), d, b in zip(
+                    rng.uniform(0, side, (targets, 2)),
+                    rng.uniform(1, 6, targets),
+                    rng.uniform(0.5, 2, targets),
+                    strict=True,
+                )
+            ],
+            "agents": [{"start": [0.0, float(y)], "final": [side, float(y)]} for y in ys],
+            "height": 0.5,
+            "rho_max": 1.0,
+            "max_steps": steps,
+            "arrive_tol": 0.05,
+            "termination": "data",
+            "bounds": [[0.0, side], [0.0, side]],
+        }
+    )
 
 
 def moving_bundle(scenario: Scenario):
@@ -70,7 +83,9 @@ def run(scenario: Scenario, bundle, episodes: int) -> tuple[float, float]:
     return cpu, steps * scenario.n_agents * scenario.n_targets
 
 
-def naive_six_point(start: np.ndarray, end: np.ndarray, target_xy: np.ndarray, bandwidth: np.ndarray, k: np.ndarray, height: float) -> np.ndarray:
+def naive_six_point(
+    start: np.ndarray, end: np.ndarray, target_xy: np.ndarray, bandwidth: np.ndarray, k: np.ndarray, height: float
+) -> np.ndarray:
     """Data harvested per (episode, target) over one move, the rate at 6 Gauss points: (E, T)."""
     nodes, weights = np.polynomial.legendre.leggauss(6)
     total = np.zeros(start.shape[:2] + target_xy.shape[:1])
@@ -110,12 +125,14 @@ def marginal_ns_per_pair_step(scenario: Scenario, bundle, e1: int, e2: int, repe
 
 def one_run(size: str, episodes: int, steps: int) -> dict[str, float]:
     """One evaluation in a fresh process: its CPU time, pair-steps and peak RSS."""
-    code = (f"import json, resource, sys, torch; sys.path.insert(0, {str(Path(__file__).parent)!r}); torch.set_num_threads(1)\n"
-            f"from kernel_scaling import scenario_of, moving_bundle, run\n"
-            f"s = scenario_of({size.replace('x', ', ')}, {steps}); b = moving_bundle(s); run(s, b, 4)\n"
-            f"base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
-            f"cpu, pairs = run(s, b, {episodes})\n"
-            f"print(json.dumps([cpu, pairs, base, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss]))")
+    code = (
+        f"import json, resource, sys, torch; sys.path.insert(0, {str(Path(__file__).parent)!r}); torch.set_num_threads(1)\n"
+        f"from kernel_scaling import scenario_of, moving_bundle, run\n"
+        f"s = scenario_of({size.replace('x', ', ')}, {steps}); b = moving_bundle(s); run(s, b, 4)\n"
+        f"base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+        f"cpu, pairs = run(s, b, {episodes})\n"
+        f"print(json.dumps([cpu, pairs, base, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss]))"
+    )
     done = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
     cpu, pairs, base, peak = json.loads(done.stdout.splitlines()[-1])
     return {"cpu": cpu, "pairs": pairs, "rss_mib": peak / 1024, "rss_over_warm_mib": (peak - base) / 1024}
@@ -124,9 +141,18 @@ def one_run(size: str, episodes: int, steps: int) -> dict[str, float]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", default="3x4,10x30,30x100", help="M x T, comma-separated")
-    parser.add_argument("--episodes", type=int, default=2000, help="E2 of the marginal (E1 = E2 / 4), at most 1.5e6 / (M * T); the naive batch is always this many episodes")
+    parser.add_argument(
+        "--episodes",
+        type=int,
+        default=2000,
+        help="E2 of the marginal (E1 = E2 / 4), at most 1.5e6 / (M * T); the naive batch is always this many episodes",
+    )
     parser.add_argument("--steps", type=int, default=50)
-    parser.add_argument("--flat", default="3x4:4000,16000,32000;30x100:100,400,1600", help="SIZE:E,E,...[;...]: cost per episode at these numbers of episodes ('' to skip)")
+    parser.add_argument(
+        "--flat",
+        default="3x4:4000,16000,32000;30x100:100,400,1600",
+        help="SIZE:E,E,...[;...]: cost per episode at these numbers of episodes ('' to skip)",
+    )
     parser.add_argument("--repeats", type=int, default=2)
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -139,15 +165,31 @@ def main(argv: list[str] | None = None) -> int:
         e1 = max(2, e2 // 4)
         whole = marginal_ns_per_pair_step(scenario, bundle, e1, e2, args.repeats)
         naive = naive_ns_per_pair(scenario, args.episodes, args.repeats)
-        rows.append({"size": size, "episodes": [e1, e2], "whole_ns_per_pair_step": round(whole, 1), "naive_six_point_ns_per_pair": round(naive, 1), "ratio": round(naive / whole, 2)})
+        rows.append(
+            {
+                "size": size,
+                "episodes": [e1, e2],
+                "whole_ns_per_pair_step": round(whole, 1),
+                "naive_six_point_ns_per_pair": round(naive, 1),
+                "ratio": round(naive / whole, 2),
+            }
+        )
         print(json.dumps(rows[-1]), flush=True)
     flat = []
     for spec in filter(None, args.flat.split(";")):
         size, counts = spec.split(":")
         for e in (int(c) for c in counts.split(",")):
             got = one_run(size, e, args.steps)
-            flat.append({"size": size, "episodes": e, "ms_per_episode": round(1e3 * got["cpu"] / e, 3), "ns_per_pair_step": round(1e9 * got["cpu"] / got["pairs"], 1),
-                         "peak_rss_mib": round(got["rss_mib"]), "peak_rss_over_warm_up_mib": round(got["rss_over_warm_mib"])})
+            flat.append(
+                {
+                    "size": size,
+                    "episodes": e,
+                    "ms_per_episode": round(1e3 * got["cpu"] / e, 3),
+                    "ns_per_pair_step": round(1e9 * got["cpu"] / got["pairs"], 1),
+                    "peak_rss_mib": round(got["rss_mib"]),
+                    "peak_rss_over_warm_up_mib": round(got["rss_over_warm_mib"]),
+                }
+            )
             print(json.dumps(flat[-1]), flush=True)
     print(json.dumps({"sizes": rows, "flat": flat}, indent=2))
     return 0

@@ -81,15 +81,39 @@ class Serve:
         self.restarts = 0
 
     def cli(self, *args: str) -> str:
-        return subprocess.run([sys.executable, "-m", "harvest_cli.main", *args], env=self.env, cwd=self.workdir,
-                              capture_output=True, text=True, check=True).stdout
+        return subprocess.run(
+            [sys.executable, "-m", "harvest_cli.main", *args],
+            env=self.env,
+            cwd=self.workdir,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
 
     def start(self) -> None:
         log = open(self.workdir / f"serve-{self.restarts}.log", "wb")  # noqa: SIM115 - lives with the process
         self.restarts += 1
-        self.proc = subprocess.Popen([sys.executable, "-m", "harvest_cli.main", "serve", "--port", str(self.port), "--workers", str(self.workers)],
-                                     env=self.env, cwd=self.workdir, stdout=log, stderr=subprocess.STDOUT)
-        _wait(lambda: httpx.get(f"{self.base}/readyz", timeout=2).json()["live_workers"] >= self.workers, 180, "harvest serve")
+        self.proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "harvest_cli.main",
+                "serve",
+                "--port",
+                str(self.port),
+                "--workers",
+                str(self.workers),
+            ],
+            env=self.env,
+            cwd=self.workdir,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
+        _wait(
+            lambda: httpx.get(f"{self.base}/readyz", timeout=2).json()["live_workers"] >= self.workers,
+            180,
+            "harvest serve",
+        )
 
     def kill(self) -> None:
         assert self.proc is not None
@@ -113,7 +137,19 @@ class Serve:
         db = Database(self.env["HARVEST_DATABASE_URL"], pool_size=1)
         try:
             with db.read() as conn:
-                return [dict(r._mapping) for r in conn.execute(select(jobs.c.id, jobs.c.status, jobs.c.attempts, jobs.c.reclaims, jobs.c.started_at, jobs.c.worker_id))]
+                return [
+                    dict(r._mapping)
+                    for r in conn.execute(
+                        select(
+                            jobs.c.id,
+                            jobs.c.status,
+                            jobs.c.attempts,
+                            jobs.c.reclaims,
+                            jobs.c.started_at,
+                            jobs.c.worker_id,
+                        )
+                    )
+                ]
         finally:
             db.dispose()
 
@@ -130,8 +166,29 @@ class Serve:
 
 def phase_fuzz(serve: Serve, token: str, examples: int, log: Path | None) -> dict[str, Any]:
     report = serve.workdir / "schemathesis.json"
-    cmd = [sys.executable, "-m", "schemathesis.cli", "run", f"{serve.base}/openapi.json", "--checks", "all", "-H", f"Authorization: Bearer {token}",
-           "--max-examples", str(examples), "--seed", "12", "--exclude-path", "/metrics", "--request-timeout", "30", "--report", "ndjson", "--report-ndjson-path", str(report)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "schemathesis.cli",
+        "run",
+        f"{serve.base}/openapi.json",
+        "--checks",
+        "all",
+        "-H",
+        f"Authorization: Bearer {token}",
+        "--max-examples",
+        str(examples),
+        "--seed",
+        "12",
+        "--exclude-path",
+        "/metrics",
+        "--request-timeout",
+        "30",
+        "--report",
+        "ndjson",
+        "--report-ndjson-path",
+        str(report),
+    ]
     started = time.monotonic()
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=1200, cwd=serve.workdir)
     if log is not None:
@@ -139,13 +196,20 @@ def phase_fuzz(serve: Serve, token: str, examples: int, log: Path | None) -> dic
     statuses: dict[str, int] = {}
     for line in report.read_text().splitlines() if report.exists() else []:
         for body in json.loads(line).values():
-            for case in ((body.get("recorder") or {}).get("interactions") or {}).values() if isinstance(body, dict) else ():
+            for case in (
+                ((body.get("recorder") or {}).get("interactions") or {}).values() if isinstance(body, dict) else ()
+            ):
                 status = str((case.get("response") or {}).get("status_code", "none"))
                 statuses[status] = statuses.get(status, 0) + 1
     tail = run.stdout.split("SUMMARY", 1)[-1].strip().splitlines()
-    return {"seconds": round(time.monotonic() - started, 1), "exit_code": run.returncode, "responses_by_status": dict(sorted(statuses.items())),
-            "requests": sum(statuses.values()), "five_xx": sum(n for s, n in statuses.items() if s.startswith("5")),
-            "summary": [line.strip() for line in tail if line.strip()][:40]}
+    return {
+        "seconds": round(time.monotonic() - started, 1),
+        "exit_code": run.returncode,
+        "responses_by_status": dict(sorted(statuses.items())),
+        "requests": sum(statuses.values()),
+        "five_xx": sum(n for s, n in statuses.items() if s.startswith("5")),
+        "summary": [line.strip() for line in tail if line.strip()][:40],
+    }
 
 
 def _upload(serve: Serve, token: str) -> str:
@@ -154,7 +218,12 @@ def _upload(serve: Serve, token: str) -> str:
     from harvest_core.scenario import PRESETS
 
     data = bundle_bytes(init_bundle(PRESETS["paper-4-targets"], seed=0))
-    r = httpx.post(f"{serve.base}/v1/policies", files={"file": ("p.safetensors", data)}, headers={"Authorization": f"Bearer {token}"}, timeout=60)
+    r = httpx.post(
+        f"{serve.base}/v1/policies",
+        files={"file": ("p.safetensors", data)},
+        headers={"Authorization": f"Bearer {token}"},
+        timeout=60,
+    )
     r.raise_for_status()
     return r.json()["id"]
 
@@ -162,26 +231,50 @@ def _upload(serve: Serve, token: str) -> str:
 def phase_submit(serve: Serve, token: str, policy: str, n: int) -> dict[str, Any]:
     async def submit_all() -> list[httpx.Response]:
         limits = httpx.Limits(max_connections=n, max_keepalive_connections=n)
-        async with httpx.AsyncClient(base_url=serve.base, headers={"Authorization": f"Bearer {token}"}, limits=limits, timeout=120) as client:
+        async with httpx.AsyncClient(
+            base_url=serve.base, headers={"Authorization": f"Bearer {token}"}, limits=limits, timeout=120
+        ) as client:
             body = {"scenario": "preset:paper-4-targets", "policy": policy, "episodes": 1}
-            return await asyncio.gather(*(client.post("/v1/evaluations", json=body | {"seed": 1000 + i}) for i in range(n)))
+            return await asyncio.gather(
+                *(client.post("/v1/evaluations", json=body | {"seed": 1000 + i}) for i in range(n))
+            )
 
     started = time.monotonic()
     responses = asyncio.run(submit_all())
     accepted_s = time.monotonic() - started
     ids = {r.json()["id"] for r in responses if r.status_code == 202}
-    _wait(lambda: sum(1 for j in serve.job_rows() if j["id"] in ids and j["status"] == "succeeded") == len(ids), 1200, "the jobs to finish")
+    _wait(
+        lambda: sum(1 for j in serve.job_rows() if j["id"] in ids and j["status"] == "succeeded") == len(ids),
+        1200,
+        "the jobs to finish",
+    )
     rows = [j for j in serve.job_rows() if j["id"] in ids]
-    return {"submitted": n, "accepted_202": sum(r.status_code == 202 for r in responses), "distinct_jobs": len(ids),
-            "seconds_to_accept_all": round(accepted_s, 2), "seconds_to_finish_all": round(time.monotonic() - started, 1),
-            "succeeded": sum(j["status"] == "succeeded" for j in rows), "attempts_over_1": sum(j["attempts"] > 1 for j in rows)}
+    return {
+        "submitted": n,
+        "accepted_202": sum(r.status_code == 202 for r in responses),
+        "distinct_jobs": len(ids),
+        "seconds_to_accept_all": round(accepted_s, 2),
+        "seconds_to_finish_all": round(time.monotonic() - started, 1),
+        "succeeded": sum(j["status"] == "succeeded" for j in rows),
+        "attempts_over_1": sum(j["attempts"] > 1 for j in rows),
+    }
 
 
 def phase_kill_worker(serve: Serve, token: str, policy: str) -> dict[str, Any]:
     headers = {"Authorization": f"Bearer {token}"}
-    body = {"scenario": "preset:paper-4-targets", "policy": policy, "attacks": ["uniform"], "epsilons": [0.01, 0.02, 0.03, 0.04, 0.05], "episodes": 3000}
+    body = {
+        "scenario": "preset:paper-4-targets",
+        "policy": policy,
+        "attacks": ["uniform"],
+        "epsilons": [0.01, 0.02, 0.03, 0.04, 0.05],
+        "episodes": 3000,
+    }
     job = httpx.post(f"{serve.base}/v1/evaluations", json=body, headers=headers, timeout=30).json()["id"]
-    _wait(lambda: httpx.get(f"{serve.base}/v1/evaluations/{job}", headers=headers, timeout=10).json()["progress"] > 0, 300, "the job to start")
+    _wait(
+        lambda: httpx.get(f"{serve.base}/v1/evaluations/{job}", headers=headers, timeout=10).json()["progress"] > 0,
+        300,
+        "the job to start",
+    )
     from workers.db import Database
 
     db = Database(serve.env["HARVEST_DATABASE_URL"], pool_size=1)
@@ -196,11 +289,17 @@ def phase_kill_worker(serve: Serve, token: str, policy: str) -> dict[str, Any]:
     assert victim is not None
     os.kill(victim, signal.SIGKILL)
     killed = time.time()
-    recovered = _wait(lambda: next(j for j in serve.job_rows() if j["id"] == job)["attempts"] == 2, 300, "the job to be claimed again")
+    recovered = _wait(
+        lambda: next(j for j in serve.job_rows() if j["id"] == job)["attempts"] == 2, 300, "the job to be claimed again"
+    )
     row = next(j for j in serve.job_rows() if j["id"] == job)
     httpx.post(f"{serve.base}/v1/evaluations/{job}/cancel", headers=headers, timeout=10)
-    return {"lease_seconds": 30, "seconds_until_claimed_again": round(recovered, 2), "second_attempt_started_after_kill_s": round(row["started_at"] - killed, 2),
-            "reclaims": row["reclaims"]}
+    return {
+        "lease_seconds": 30,
+        "seconds_until_claimed_again": round(recovered, 2),
+        "second_attempt_started_after_kill_s": round(row["started_at"] - killed, 2),
+        "reclaims": row["reclaims"],
+    }
 
 
 def phase_kill_api(serve: Serve, token: str, policy: str, n: int) -> dict[str, Any]:
@@ -217,8 +316,16 @@ def phase_kill_api(serve: Serve, token: str, policy: str, n: int) -> dict[str, A
                 deadline = time.monotonic() + 180
                 while time.monotonic() < deadline:
                     try:
-                        r = client.post("/v1/evaluations", json={"scenario": "preset:paper-4-targets", "policy": policy, "seed": 5000 + i, "episodes": 1},
-                                        headers={"Idempotency-Key": f"kill-api-{i}"})
+                        r = client.post(
+                            "/v1/evaluations",
+                            json={
+                                "scenario": "preset:paper-4-targets",
+                                "policy": policy,
+                                "seed": 5000 + i,
+                                "episodes": 1,
+                            },
+                            headers={"Idempotency-Key": f"kill-api-{i}"},
+                        )
                     except httpx.TransportError:
                         transport_errors += 1
                         time.sleep(0.05)
@@ -239,11 +346,21 @@ def phase_kill_api(serve: Serve, token: str, policy: str, n: int) -> dict[str, A
     restart_s = time.monotonic() - down
     thread.join(timeout=600)
     ids = set(accepted.values())
-    _wait(lambda: sum(1 for j in serve.job_rows() if j["id"] in ids and j["status"] == "succeeded") == len(ids), 1200, "the jobs to finish")
+    _wait(
+        lambda: sum(1 for j in serve.job_rows() if j["id"] in ids and j["status"] == "succeeded") == len(ids),
+        1200,
+        "the jobs to finish",
+    )
     rows = [j for j in serve.job_rows() if j["id"] in ids]
-    return {"submitted": n, "accepted": len(accepted), "distinct_jobs": len(ids), "non_202_answers": sorted(set(non_2xx)),
-            "transport_errors_during_outage": transport_errors, "restart_seconds": round(restart_s, 1),
-            "succeeded": sum(j["status"] == "succeeded" for j in rows)}
+    return {
+        "submitted": n,
+        "accepted": len(accepted),
+        "distinct_jobs": len(ids),
+        "non_202_answers": sorted(set(non_2xx)),
+        "transport_errors_during_outage": transport_errors,
+        "restart_seconds": round(restart_s, 1),
+        "succeeded": sum(j["status"] == "succeeded" for j in rows),
+    }
 
 
 def phase_slow_clients(serve: Serve, token: str, n: int) -> dict[str, Any]:
@@ -254,7 +371,9 @@ def phase_slow_clients(serve: Serve, token: str, n: int) -> dict[str, Any]:
         if i % 2:  # headers that never finish
             s.sendall(b"POST /v1/scenarios HTTP/1.1\r\nHost: x\r\n")
         else:  # a body shorter than declared
-            s.sendall(f"POST /v1/scenarios HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {token}\r\nContent-Type: application/json\r\nContent-Length: 1000\r\n\r\n{{".encode())
+            s.sendall(
+                f"POST /v1/scenarios HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {token}\r\nContent-Type: application/json\r\nContent-Length: 1000\r\n\r\n{{".encode()
+            )
         socks.append(s)
     t0 = time.monotonic()
     ok = httpx.get(f"{serve.base}/healthz", timeout=30).status_code
@@ -277,8 +396,15 @@ def phase_slow_clients(serve: Serve, token: str, n: int) -> dict[str, Any]:
     closed_after = time.monotonic() - started
     for s in socks:
         s.close()
-    return {"connections": n, "closed_by_server": n - len(open_socks), "seconds_until_all_closed": round(closed_after, 1),
-            "answers": statuses, "healthz_status_meanwhile": ok, "healthz_latency_s": round(healthz_latency, 3), "timeouts_s": 5}
+    return {
+        "connections": n,
+        "closed_by_server": n - len(open_socks),
+        "seconds_until_all_closed": round(closed_after, 1),
+        "answers": statuses,
+        "healthz_status_meanwhile": ok,
+        "healthz_latency_s": round(healthz_latency, 3),
+        "timeouts_s": 5,
+    }
 
 
 def main() -> int:
@@ -313,8 +439,12 @@ def main() -> int:
                 except (Exception, SystemExit) as exc:  # one phase's failure is a figure too
                     figures[name] = {"error": f"{type(exc).__name__}: {exc}"}
                 print(json.dumps({name: figures[name]}), file=sys.stderr, flush=True)
-            metrics = httpx.get(f"{serve.base}/metrics", headers={"Authorization": f"Bearer {METRICS_TOKEN}"}, timeout=30).text
-            figures["metrics_5xx_lines"] = [line for line in metrics.splitlines() if 'status="5' in line and "_count" in line]
+            metrics = httpx.get(
+                f"{serve.base}/metrics", headers={"Authorization": f"Bearer {METRICS_TOKEN}"}, timeout=30
+            ).text
+            figures["metrics_5xx_lines"] = [
+                line for line in metrics.splitlines() if 'status="5' in line and "_count" in line
+            ]
             logs = "".join(p.read_text(errors="replace") for p in Path(tmp).glob("serve-*.log"))
             figures["tracebacks_in_logs"] = logs.count("Traceback")
         finally:

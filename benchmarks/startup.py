@@ -38,12 +38,27 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     rows = []
     for command in COMMANDS:
-        imports = subprocess.run([sys.executable, "-c", PROBE, *command], capture_output=True, text=True, cwd=ROOT).stderr.strip().splitlines()[-1]
+        imports = (
+            subprocess.run([sys.executable, "-c", PROBE, *command], capture_output=True, text=True, cwd=ROOT)
+            .stderr.strip()
+            .splitlines()[-1]
+        )
         bare = wall(RUN.format(pre=""), command, args.repeats)
         with_torch = wall(RUN.format(pre="import torch; "), command, args.repeats)
-        rows.append({"command": "harvest " + " ".join(Path(a).name if a == POLICY else a for a in command), "imports_torch": imports == "True",
-                     "wall_s": round(bare, 3), "wall_s_if_it_imported_torch": round(with_torch, 3), "ratio": round(with_torch / bare, 2)})
-    print(json.dumps({"python_import_torch_s": round(wall("import torch", [], args.repeats), 3), "commands": rows}, indent=2))
+        rows.append(
+            {
+                "command": "harvest " + " ".join(Path(a).name if a == POLICY else a for a in command),
+                "imports_torch": imports == "True",
+                "wall_s": round(bare, 3),
+                "wall_s_if_it_imported_torch": round(with_torch, 3),
+                "ratio": round(with_torch / bare, 2),
+            }
+        )
+    print(
+        json.dumps(
+            {"python_import_torch_s": round(wall("import torch", [], args.repeats), 3), "commands": rows}, indent=2
+        )
+    )
     return 0
 
 

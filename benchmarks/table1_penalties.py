@@ -52,20 +52,34 @@ def final_episode(scenario: Scenario, net: PolicyNetwork) -> dict[str, Any]:
     out = env.outcome(state)
     home = torch.linalg.vector_norm(state.positions[0] - env.tensors.finals, dim=-1)
     steps = int(out.steps[0])
-    return {"nominal_ect": float(out.ect[0]), "steps": steps, "completed": bool(out.completed[0]),
-            "authors_final_steps": steps + float(home.sum()) + float(out.hover_time[0])}
+    return {
+        "nominal_ect": float(out.ect[0]),
+        "steps": steps,
+        "completed": bool(out.completed[0]),
+        "authors_final_steps": steps + float(home.sum()) + float(out.hover_time[0]),
+    }
 
 
 def one_run(scenario_ref: str, base: dict[str, Any], kind: str, seed: int) -> dict[str, Any]:
     torch.set_num_threads(1)
     scenario = load_scenario(scenario_ref)
-    cfg = dataclasses.replace(PPOConfig.from_dict(base), seed=seed, keep_best=False,
-                              penalty=PenaltyConfig(**{**base["penalty"], "kind": kind}))
+    cfg = dataclasses.replace(
+        PPOConfig.from_dict(base),
+        seed=seed,
+        keep_best=False,
+        penalty=PenaltyConfig(**{**base["penalty"], "kind": kind}),
+    )
     t0 = time.perf_counter()
     res = train(scenario, cfg)
     curve = [(r["env_steps"], r["eval_ect"]) for r in res.curve if not math.isnan(r["eval_ect"])]
-    return {"penalty": kind, "seed": seed, **final_episode(scenario, res.net), "curve": curve,
-            "env_steps": res.env_steps, "wall_s": time.perf_counter() - t0}
+    return {
+        "penalty": kind,
+        "seed": seed,
+        **final_episode(scenario, res.net),
+        "curve": curve,
+        "env_steps": res.env_steps,
+        "wall_s": time.perf_counter() - t0,
+    }
 
 
 def _mean_sd(xs: list[float]) -> str:
@@ -73,12 +87,16 @@ def _mean_sd(xs: list[float]) -> str:
 
 
 def table(rows: list[dict[str, Any]], kinds: list[str]) -> str:
-    lines = ["| penalty | runs | final nominal ECT (SPEC) | authors' final steps | completed | paper (30 runs) |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        "| penalty | runs | final nominal ECT (SPEC) | authors' final steps | completed | paper (30 runs) |",
+        "|---|---|---|---|---|---|",
+    ]
     for kind in kinds:
         sel = [r for r in rows if r["penalty"] == kind]
-        lines.append(f"| {kind} | {len(sel)} | {_mean_sd([r['nominal_ect'] for r in sel])} | {_mean_sd([r['authors_final_steps'] for r in sel])} "
-                     f"| {sum(r['completed'] for r in sel)}/{len(sel)} | {PAPER.get(kind, '')} |")
+        lines.append(
+            f"| {kind} | {len(sel)} | {_mean_sd([r['nominal_ect'] for r in sel])} | {_mean_sd([r['authors_final_steps'] for r in sel])} "
+            f"| {sum(r['completed'] for r in sel)}/{len(sel)} | {PAPER.get(kind, '')} |"
+        )
     return "\n".join(lines)
 
 
@@ -116,8 +134,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=2_000_000, help="env steps per run")
     p.add_argument("--seeds", type=int, nargs="+", default=list(range(10)))
     p.add_argument("--penalties", nargs="+", choices=PENALTIES, default=list(PENALTIES))
-    p.add_argument("--config", default="{}", help="JSON of further PPOConfig fields (the same for every run); "
-                   '"penalty" may set lambda_travel / lambda_data / large_penalty')
+    p.add_argument(
+        "--config",
+        default="{}",
+        help="JSON of further PPOConfig fields (the same for every run); "
+        '"penalty" may set lambda_travel / lambda_data / large_penalty',
+    )
     p.add_argument("--jobs", type=int, default=1, help="runs at a time (one process and one thread each)")
     p.add_argument("--out", type=Path, default=None, help="write the raw results as JSON")
     p.add_argument("--figure", type=Path, default=None, help="write the learning-curve PNG")
@@ -137,9 +159,16 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[{len(rows)}/{len(jobs)}] {json.dumps(shown)}", file=sys.stderr, flush=True)
     print(table(rows, args.penalties))
     if args.out is not None:
-        args.out.write_text(json.dumps({"scenario": args.scenario, "steps": args.steps, "config": base, "runs": rows}, indent=1))
+        args.out.write_text(
+            json.dumps({"scenario": args.scenario, "steps": args.steps, "config": base, "runs": rows}, indent=1)
+        )
     if args.figure is not None:
-        figure(args.figure, rows, args.penalties, f"{args.scenario.removeprefix('preset:')}: terminal penalties, {args.steps:.0e} steps per run")
+        figure(
+            args.figure,
+            rows,
+            args.penalties,
+            f"{args.scenario.removeprefix('preset:')}: terminal penalties, {args.steps:.0e} steps per run",
+        )
     return 0
 
 

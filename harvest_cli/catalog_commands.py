@@ -33,7 +33,20 @@ def attack_catalog() -> list[dict[str, Any]]:
         schema = attack.settings_model.model_json_schema()
         settings = {}
         for field, spec in schema.get("properties", {}).items():
-            entry = {k: spec[k] for k in ("default", "type", "enum", "minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum", "description") if k in spec}
+            entry = {
+                k: spec[k]
+                for k in (
+                    "default",
+                    "type",
+                    "enum",
+                    "minimum",
+                    "maximum",
+                    "exclusiveMinimum",
+                    "exclusiveMaximum",
+                    "description",
+                )
+                if k in spec
+            }
             if "$ref" in spec or "anyOf" in spec or "allOf" in spec:  # Literal aliases etc.
                 ref = (spec.get("$ref") or (spec.get("allOf") or [{}])[0].get("$ref", "")).split("/")[-1]
                 entry.update({k: v for k, v in schema.get("$defs", {}).get(ref, {}).items() if k in ("enum", "type")})
@@ -41,7 +54,14 @@ def attack_catalog() -> list[dict[str, Any]]:
                 default = attack.settings_model.model_fields[field].get_default(call_default_factory=True)
                 entry["default"] = default
             settings[field] = entry
-        catalog.append({"name": attack.name, "description": attack.description, "stochastic": attack.stochastic, "settings": settings})
+        catalog.append(
+            {
+                "name": attack.name,
+                "description": attack.description,
+                "stochastic": attack.stochastic,
+                "settings": settings,
+            }
+        )
     return catalog
 
 
@@ -53,11 +73,22 @@ def cmd_attacks(args: argparse.Namespace) -> int:
     for attack in catalog:
         print(f"{attack['name']}: {attack['description']}")
         for field, spec in attack["settings"].items():
-            bounds = [f"{op} {spec[key]}" for key, op in (("minimum", ">="), ("exclusiveMinimum", ">"), ("maximum", "<="), ("exclusiveMaximum", "<")) if key in spec]
+            bounds = [
+                f"{op} {spec[key]}"
+                for key, op in (
+                    ("minimum", ">="),
+                    ("exclusiveMinimum", ">"),
+                    ("maximum", "<="),
+                    ("exclusiveMaximum", "<"),
+                )
+                if key in spec
+            ]
             choices = f" one of {', '.join(map(str, spec['enum']))}" if "enum" in spec else ""
             extra = f" ({', '.join(bounds)})" if bounds else ""
             print(f"  {field} = {json.dumps(spec['default'])}{choices}{extra}  {spec.get('description', '')}".rstrip())
-    print('\nSet them with --attack-settings \'{"pgd": {"steps": 20}}\' (JSON or a file); --json for this list as JSON.')
+    print(
+        '\nSet them with --attack-settings \'{"pgd": {"steps": 20}}\' (JSON or a file); --json for this list as JSON.'
+    )
     return 0
 
 
@@ -71,7 +102,10 @@ def register_presets_show(presets: argparse.ArgumentParser) -> None:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("attacks", help="list the attacks, their settings and defaults",
-                              description="Every attack that --attack accepts, with each setting's default, bounds and meaning (SPEC §6).")
+    p = subparsers.add_parser(
+        "attacks",
+        help="list the attacks, their settings and defaults",
+        description="Every attack that --attack accepts, with each setting's default, bounds and meaning (SPEC §6).",
+    )
     p.add_argument("--json", action="store_true", help="as JSON")
     p.set_defaults(func=cmd_attacks)

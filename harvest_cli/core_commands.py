@@ -71,7 +71,9 @@ def cmd_presets(args: argparse.Namespace) -> int:
         _print_json({name: s.model_dump(mode="json") for name, s in PRESETS.items()})
         return 0
     for name, s in PRESETS.items():
-        print(f"preset:{name:18s} {s.n_agents} agents, {s.n_targets} targets, max_steps {s.max_steps}, height {s.height}")
+        print(
+            f"preset:{name:18s} {s.n_agents} agents, {s.n_targets} targets, max_steps {s.max_steps}, height {s.height}"
+        )
     return 0
 
 
@@ -135,10 +137,26 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
         def reference(scenario):  # planned after the conditions, once; seeded like the report
             if not args.quiet:
-                print(f"evaluate: planning the reference (up to {args.reference_time_limit:g} CPU s)", file=sys.stderr, flush=True)
+                print(
+                    f"evaluate: planning the reference (up to {args.reference_time_limit:g} CPU s)",
+                    file=sys.stderr,
+                    flush=True,
+                )
             return plan_reference(scenario, time_limit=args.reference_time_limit, seed=args.seed)
-    report = evaluate(scenario, bundle, attacks=args.attack, epsilons=args.epsilon, episodes=args.episodes, seed=args.seed, gate=gate,
-                      attack_settings=settings, progress=_labelled(bar, args.attack, args.epsilon), reference=reference, radius=radius)
+
+    report = evaluate(
+        scenario,
+        bundle,
+        attacks=args.attack,
+        epsilons=args.epsilon,
+        episodes=args.episodes,
+        seed=args.seed,
+        gate=gate,
+        attack_settings=settings,
+        progress=_labelled(bar, args.attack, args.epsilon),
+        reference=reference,
+        radius=radius,
+    )
     if args.junit:
         from harvest_cli.junit import junit_xml
 
@@ -156,7 +174,9 @@ def _print_estimate(scenario: Any, bundle: Any, args: argparse.Namespace, gate: 
     bundle.check_scenario(scenario)
     checked = check_request(args.attack, args.epsilon, settings, gate, bundle, radius)
     shift = checked.gate.max_certified_action_shift if checked.gate is not None else None
-    found, _ = estimate_request(scenario, checked, bundle, args.episodes, reference=args.reference, gate_max_shift=shift)
+    found, _ = estimate_request(
+        scenario, checked, bundle, args.episodes, reference=args.reference, gate_max_shift=shift
+    )
     _print_json({"estimated_seconds": found.seconds, "parts": found.parts})
     return 0
 
@@ -191,7 +211,10 @@ def emit_report(report: dict[str, Any], args: argparse.Namespace, junit: bytes |
 
         sys.stderr.write(summary_table(report))
     if report.get("gate") is not None and not report["gate"]["passed"]:
-        print("harvest: gate failed: " + "; ".join(c["message"] for c in report["gate"]["checks"] if not c["passed"]), file=sys.stderr)
+        print(
+            "harvest: gate failed: " + "; ".join(c["message"] for c in report["gate"]["checks"] if not c["passed"]),
+            file=sys.stderr,
+        )
         return EXIT_GATE_FAILED
     return 0
 
@@ -205,7 +228,9 @@ def cmd_policy_init(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     if not 0 <= len(args.hidden) <= 16 or any(not 1 <= h <= 4096 for h in args.hidden):
         raise HarvestError("--hidden takes at most 16 layer sizes, each between 1 and 4096")
-    net = init_network(scenario, hidden=args.hidden, activation=args.activation, action_head=args.action_head, seed=args.seed)
+    net = init_network(
+        scenario, hidden=args.hidden, activation=args.activation, action_head=args.action_head, seed=args.seed
+    )
     bundle, data = net.to_bundle()
     _write_atomic(args.out, data)
     print(json.dumps({"out": args.out, "sha256": bundle.sha256, "manifest": bundle.manifest.model_dump()}))
@@ -235,44 +260,106 @@ def add_evaluate_arguments(p: argparse.ArgumentParser) -> None:
     """The request and output options of `evaluate`, which `remote evaluate` shares."""
     p.add_argument("--scenario", required=True, help=SCENARIO_HELP)
     p.add_argument("--policy", required=True, help="policy bundle (.safetensors, SPEC §5)")
-    p.add_argument("--attack", nargs="+", action="extend", default=[], metavar="NAME", help="attacks: uniform, learned, pgd, optimal, critic; settings and defaults: `harvest attacks` (the nominal condition is always run)")
-    p.add_argument("--epsilon", nargs="+", action="extend", type=float, default=[], metavar="E", help="L-inf budgets, e.g. 0.025 0.05")
+    p.add_argument(
+        "--attack",
+        nargs="+",
+        action="extend",
+        default=[],
+        metavar="NAME",
+        help="attacks: uniform, learned, pgd, optimal, critic; settings and defaults: `harvest attacks` (the nominal condition is always run)",
+    )
+    p.add_argument(
+        "--epsilon",
+        nargs="+",
+        action="extend",
+        type=float,
+        default=[],
+        metavar="E",
+        help="L-inf budgets, e.g. 0.025 0.05",
+    )
     p.add_argument("--episodes", type=int, default=100, help="episodes per condition")
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw (same seed, same report)")
-    p.add_argument("--attack-settings", metavar="JSON|FILE", help='per-attack settings, e.g. \'{"pgd": {"steps": 20}}\'')
-    p.add_argument("--gate", metavar="JSON|FILE", help='gate, e.g. \'{"max_degradation": 0.1, "min_completion_rate": 0.95}\'')
+    p.add_argument(
+        "--attack-settings", metavar="JSON|FILE", help='per-attack settings, e.g. \'{"pgd": {"steps": 20}}\''
+    )
+    p.add_argument(
+        "--gate", metavar="JSON|FILE", help='gate, e.g. \'{"max_degradation": 0.1, "min_completion_rate": 0.95}\''
+    )
     p.add_argument("--junit", metavar="FILE", help="write the gate's checks as JUnit XML (needs --gate)")
     p.add_argument("--out", metavar="FILE", help="also write the report here")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
-    p.add_argument("--summary", action="store_true", help="also print the attack x epsilon table on stderr (also: `harvest report summary FILE`)")
-    p.add_argument("--no-trajectory", action="store_true", help="leave out each condition's sample_trajectory (smaller reports)")
+    p.add_argument(
+        "--summary",
+        action="store_true",
+        help="also print the attack x epsilon table on stderr (also: `harvest report summary FILE`)",
+    )
+    p.add_argument(
+        "--no-trajectory", action="store_true", help="leave out each condition's sample_trajectory (smaller reports)"
+    )
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     fmt = argparse.ArgumentDefaultsHelpFormatter
     p = subparsers.add_parser("presets", help="list the built-in scenarios", formatter_class=fmt)
-    p.add_argument("--json", action="store_true", help="print every preset's full scenario JSON, by name (for one scenario file: `presets show NAME`)")
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print every preset's full scenario JSON, by name (for one scenario file: `presets show NAME`)",
+    )
     p.set_defaults(func=cmd_presets)
     from harvest_cli.catalog_commands import register_presets_show
 
     register_presets_show(p)
 
-    p = subparsers.add_parser("simulate", help="replay fixed actions and print the ECT accounting", formatter_class=fmt,
-                              description="Replay [[[rho, alpha] per agent] per step]; steps beyond the list hover (rho = 0); stops when done. Prints JSON: steps, completed, ect, hover_time, travel_time, target_completion_times, target_estimated, and per-step collected and positions (N+1 rows).")
+    p = subparsers.add_parser(
+        "simulate",
+        help="replay fixed actions and print the ECT accounting",
+        formatter_class=fmt,
+        description="Replay [[[rho, alpha] per agent] per step]; steps beyond the list hover (rho = 0); stops when done. Prints JSON: steps, completed, ect, hover_time, travel_time, target_completion_times, target_estimated, and per-step collected and positions (N+1 rows).",
+    )
     p.add_argument("--scenario", required=True, help=SCENARIO_HELP)
     p.add_argument("--actions", required=True, help="JSON file of actions (- for stdin)")
     p.set_defaults(func=cmd_simulate)
 
-    p = subparsers.add_parser("evaluate", help="evaluate a policy under perturbations; prints the report JSON", formatter_class=fmt,
-                              description="Runs the deterministic mean-action policy on every episode under the nominal condition and under every --attack at every --epsilon (SPEC §6-7). The report JSON goes to stdout (and --out); progress goes to stderr. Exit status: 0 ok (gate passed), 1 gate failed, 2 error.")
+    p = subparsers.add_parser(
+        "evaluate",
+        help="evaluate a policy under perturbations; prints the report JSON",
+        formatter_class=fmt,
+        description="Runs the deterministic mean-action policy on every episode under the nominal condition and under every --attack at every --epsilon (SPEC §6-7). The report JSON goes to stdout (and --out); progress goes to stderr. Exit status: 0 ok (gate passed), 1 gate failed, 2 error.",
+    )
     add_evaluate_arguments(p)
-    p.add_argument("--reference", action="store_true", help="add the report's reference block: lower bound, best known ECT (a `harvest plan` run now), optimality gap")
-    p.add_argument("--reference-time-limit", type=float, default=60.0, metavar="SECONDS", help="CPU seconds for the reference plan")
-    p.add_argument("--radius", metavar="ATTACK", help="also bisect epsilon for the largest at which the gate (--gate, or the default) still passes under ATTACK: the report's robustness_radius")
+    p.add_argument(
+        "--reference",
+        action="store_true",
+        help="add the report's reference block: lower bound, best known ECT (a `harvest plan` run now), optimality gap",
+    )
+    p.add_argument(
+        "--reference-time-limit", type=float, default=60.0, metavar="SECONDS", help="CPU seconds for the reference plan"
+    )
+    p.add_argument(
+        "--radius",
+        metavar="ATTACK",
+        help="also bisect epsilon for the largest at which the gate (--gate, or the default) still passes under ATTACK: the report's robustness_radius",
+    )
     p.add_argument("--radius-max", type=float, default=0.2, metavar="E", help="upper end of the radius search")
-    p.add_argument("--radius-tol", type=float, default=0.005, metavar="T", help="stop the bisection when the bracket is this narrow")
-    p.add_argument("--radius-shift", type=float, metavar="S", help="action-shift bound for the certified radius (default: the gate's max_certified_action_shift)")
-    p.add_argument("--estimate", action="store_true", help="print the cost model's estimate of this run (CPU seconds, by part) as JSON instead of running it")
+    p.add_argument(
+        "--radius-tol",
+        type=float,
+        default=0.005,
+        metavar="T",
+        help="stop the bisection when the bracket is this narrow",
+    )
+    p.add_argument(
+        "--radius-shift",
+        type=float,
+        metavar="S",
+        help="action-shift bound for the certified radius (default: the gate's max_certified_action_shift)",
+    )
+    p.add_argument(
+        "--estimate",
+        action="store_true",
+        help="print the cost model's estimate of this run (CPU seconds, by part) as JSON instead of running it",
+    )
     p.set_defaults(func=cmd_evaluate)
 
     policy = subparsers.add_parser("policy", help="create or inspect policy bundles")

@@ -39,11 +39,15 @@ def junit_element(report: Mapping[str, Any]) -> ET.Element:
             ET.SubElement(properties, "property", {"name": key, "value": str(report[key])})
     ET.SubElement(properties, "property", {"name": "gate_passed", "value": str(bool(gate["passed"])).lower()})
     for check in checks:
-        case = ET.SubElement(suite, "testcase", {
-            "classname": f"{SUITE_NAME}.{check['attack']}",
-            "name": _case_name(check),
-            "time": "0",
-        })
+        case = ET.SubElement(
+            suite,
+            "testcase",
+            {
+                "classname": f"{SUITE_NAME}.{check['attack']}",
+                "name": _case_name(check),
+                "time": "0",
+            },
+        )
         if not check["passed"]:
             failure = ET.SubElement(case, "failure", {"message": check["message"], "type": "GateCheckFailed"})
             failure.text = (

@@ -26,13 +26,24 @@ Typical use:
 Run `harvest COMMAND --help` for each command. Semantics: docs/SPEC.md."""
 
 # Modules that add sub-commands: (module, why it may be absent from a partial install).
-COMMAND_MODULES = ("harvest_cli.core_commands", "harvest_cli.catalog_commands", "harvest_cli.report_commands", "harvest_cli.train_command", "harvest_cli.service_commands", "harvest_cli.remote_commands", "harvest_cli.plan_commands", "harvest_cli.scenario_commands")
+COMMAND_MODULES = (
+    "harvest_cli.core_commands",
+    "harvest_cli.catalog_commands",
+    "harvest_cli.report_commands",
+    "harvest_cli.train_command",
+    "harvest_cli.service_commands",
+    "harvest_cli.remote_commands",
+    "harvest_cli.plan_commands",
+    "harvest_cli.scenario_commands",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
     from harvest_core import __version__
 
-    parser = OneLineParser(prog="harvest", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = OneLineParser(
+        prog="harvest", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--version", action="version", version=f"harvest {__version__}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:

@@ -60,7 +60,9 @@ def _int_in(low: int, high: int):
     return parse
 
 
-def plan_output(scenario: Any, source: str, actions: list, result: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+def plan_output(
+    scenario: Any, source: str, actions: list, result: dict[str, Any], extra: dict[str, Any]
+) -> dict[str, Any]:
     """The JSON every planner prints: the simulator's numbers, the bound, the gap to it."""
     from harvest_core.planning.bounds import lower_bound_terms
 
@@ -100,8 +102,14 @@ def cmd_plan(args: argparse.Namespace) -> int:
     result, actions = rescore(scenario, found.actions)
     if abs(result["ect"] - found.ect) > 1e-9:  # cannot happen unless replay is not deterministic
         raise HarvestError(f"internal: the plan's ECT {found.ect} does not replay ({result['ect']})")
-    extra = {"seed": args.seed, "horizon": found.horizon, "horizons_searched": {str(h): v if v != float("inf") else None for h, v in found.searched.items()},
-             "stopped_by_time_limit": found.stopped_by_time_limit, "cpu_s": round(time.process_time() - cpu, 3), "wall_s": round(time.monotonic() - started, 3)}
+    extra = {
+        "seed": args.seed,
+        "horizon": found.horizon,
+        "horizons_searched": {str(h): v if v != float("inf") else None for h, v in found.searched.items()},
+        "stopped_by_time_limit": found.stopped_by_time_limit,
+        "cpu_s": round(time.process_time() - cpu, 3),
+        "wall_s": round(time.monotonic() - started, 3),
+    }
     _emit(plan_output(scenario, "planner", actions, result, extra), args.out)
     return 0
 
@@ -115,11 +123,29 @@ def cmd_baseline_astar(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(1)
     scenario = load_scenario(args.scenario)
-    found = astar(scenario, time_limit=args.time_limit, improved=args.improved, max_nodes=args.max_nodes, progress=_say(args.quiet))
+    found = astar(
+        scenario,
+        time_limit=args.time_limit,
+        improved=args.improved,
+        max_nodes=args.max_nodes,
+        progress=_say(args.quiet),
+    )
     result = simulate(scenario, found.actions)
-    extra = {"variant": "improved" if args.improved else "paper", "optimal_on_lattice": found.optimal, "search_estimate": found.estimate,
-             "expanded": found.expanded, "generated": found.generated, "pruned": found.pruned, "cpu_s": round(found.cpu_s, 3)}
-    _emit(plan_output(scenario, "astar-improved" if args.improved else "astar", found.actions[: result["steps"]], result, extra), args.out)
+    extra = {
+        "variant": "improved" if args.improved else "paper",
+        "optimal_on_lattice": found.optimal,
+        "search_estimate": found.estimate,
+        "expanded": found.expanded,
+        "generated": found.generated,
+        "pruned": found.pruned,
+        "cpu_s": round(found.cpu_s, 3),
+    }
+    _emit(
+        plan_output(
+            scenario, "astar-improved" if args.improved else "astar", found.actions[: result["steps"]], result, extra
+        ),
+        args.out,
+    )
     return 0
 
 
@@ -137,14 +163,21 @@ def cmd_baseline_ddqn(args: argparse.Namespace) -> int:
     if args.load:
         params, manifest = load_q(args.load)
         if (manifest.get("n_agents"), manifest.get("n_targets")) != (scenario.n_agents, scenario.n_targets):
-            raise HarvestError(f"{args.load} was trained for {manifest.get('n_agents')} agents and {manifest.get('n_targets')} targets, the scenario has {scenario.n_agents} and {scenario.n_targets}")
+            raise HarvestError(
+                f"{args.load} was trained for {manifest.get('n_agents')} agents and {manifest.get('n_targets')} targets, the scenario has {scenario.n_agents} and {scenario.n_targets}"
+            )
         info: dict[str, Any] = {"loaded": args.load}
     else:
         cfg = DDQNConfig(transitions=args.transitions, seed=args.seed, max_steps=args.train_max_steps)
         params, log = train_ddqn(scenario, cfg, progress=lambda fraction, message: say(message))
         recent = log.returns[-100:]
-        info = {"seed": args.seed, "transitions": cfg.transitions, "episodes": log.episodes,
-                "train_return_last100": sum(recent) / len(recent) if recent else None, "train_wall_s": round(log.wall_s, 3)}
+        info = {
+            "seed": args.seed,
+            "transitions": cfg.transitions,
+            "episodes": log.episodes,
+            "train_return_last100": sum(recent) / len(recent) if recent else None,
+            "train_wall_s": round(log.wall_s, 3),
+        }
         if args.save:
             save_q(args.save, params, scenario, cfg)
             info["saved"] = args.save
@@ -157,34 +190,74 @@ def cmd_baseline_ddqn(args: argparse.Namespace) -> int:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     fmt = argparse.ArgumentDefaultsHelpFormatter
-    p = subparsers.add_parser("plan", help="open-loop trajectory planner; prints the best plan found as JSON", formatter_class=fmt,
-                              description="Gradient descent through the exact differentiable rollout, with random restarts and a search over the horizon; the plan is re-scored by the exact simulator. Deterministic for a seed unless --time-limit cuts the search (then stopped_by_time_limit is true). Progress on stderr.")
+    p = subparsers.add_parser(
+        "plan",
+        help="open-loop trajectory planner; prints the best plan found as JSON",
+        formatter_class=fmt,
+        description="Gradient descent through the exact differentiable rollout, with random restarts and a search over the horizon; the plan is re-scored by the exact simulator. Deterministic for a seed unless --time-limit cuts the search (then stopped_by_time_limit is true). Progress on stderr.",
+    )
     p.add_argument("--scenario", required=True, help=SCENARIO_HELP)
-    p.add_argument("--time-limit", type=_positive, default=60.0, metavar="SECONDS", help="CPU seconds of search (one thread, so one core; wall time on a busy machine is longer); the best plan so far is printed")
+    p.add_argument(
+        "--time-limit",
+        type=_positive,
+        default=60.0,
+        metavar="SECONDS",
+        help="CPU seconds of search (one thread, so one core; wall time on a busy machine is longer); the best plan so far is printed",
+    )
     p.add_argument("--seed", type=_seed, default=0, help="seed of the random restarts")
     p.add_argument("--restarts", type=_int_in(1, 1024), default=48, metavar="R", help="restarts per horizon (batched)")
-    p.add_argument("--iterations", type=_int_in(1, 100_000), default=250, metavar="I", help="gradient steps per horizon")
+    p.add_argument(
+        "--iterations", type=_int_in(1, 100_000), default=250, metavar="I", help="gradient steps per horizon"
+    )
     p.add_argument("--out", metavar="FILE", help="also write the JSON here")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(func=cmd_plan)
 
     baseline = subparsers.add_parser("baseline", help="the paper's baselines on the lattice of moves: astar, ddqn")
     bsub = baseline.add_subparsers(dest="baseline_command", metavar="BASELINE")
-    p = bsub.add_parser("astar", help="A* over {north, east, south, west, hover} moves of rho_max per agent", formatter_class=fmt,
-                        description="The paper's A* with its admissible heuristic (max of the straight flight home and the data at the maximal rate). When --time-limit runs out it prints the best plan seen (least N + hover + travel), as the paper did; optimal_on_lattice says whether the search finished. --improved adds duplicate detection and dominance pruning.")
+    p = bsub.add_parser(
+        "astar",
+        help="A* over {north, east, south, west, hover} moves of rho_max per agent",
+        formatter_class=fmt,
+        description="The paper's A* with its admissible heuristic (max of the straight flight home and the data at the maximal rate). When --time-limit runs out it prints the best plan seen (least N + hover + travel), as the paper did; optimal_on_lattice says whether the search finished. --improved adds duplicate detection and dominance pruning.",
+    )
     p.add_argument("--scenario", required=True, help=SCENARIO_HELP)
-    p.add_argument("--time-limit", type=_positive, default=60.0, metavar="SECONDS", help="CPU seconds of search (one thread)")
+    p.add_argument(
+        "--time-limit", type=_positive, default=60.0, metavar="SECONDS", help="CPU seconds of search (one thread)"
+    )
     p.add_argument("--improved", action="store_true", help="duplicate detection and dominance pruning")
-    p.add_argument("--max-nodes", type=_int_in(1, 50_000_000), default=2_000_000, metavar="N", help="stop when this many nodes are stored (memory)")
+    p.add_argument(
+        "--max-nodes",
+        type=_int_in(1, 50_000_000),
+        default=2_000_000,
+        metavar="N",
+        help="stop when this many nodes are stored (memory)",
+    )
     p.add_argument("--out", metavar="FILE", help="also write the JSON here")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(func=cmd_baseline_astar)
 
-    p = bsub.add_parser("ddqn", help="Double DQN on the 5^M joint moves; prints its greedy trajectory", formatter_class=fmt,
-                        description="Trains Double DQN with the Lagrangian reward (SPEC §4) on the joint moves {north, east, south, west, hover}^M of step rho_max, then prints the greedy episode as the same JSON as `harvest plan`. --save writes the Q-network as safetensors (manifest key harvest.ddqn; not a policy bundle); --load replays one.")
+    p = bsub.add_parser(
+        "ddqn",
+        help="Double DQN on the 5^M joint moves; prints its greedy trajectory",
+        formatter_class=fmt,
+        description="Trains Double DQN with the Lagrangian reward (SPEC §4) on the joint moves {north, east, south, west, hover}^M of step rho_max, then prints the greedy episode as the same JSON as `harvest plan`. --save writes the Q-network as safetensors (manifest key harvest.ddqn; not a policy bundle); --load replays one.",
+    )
     p.add_argument("--scenario", required=True, help=SCENARIO_HELP)
-    p.add_argument("--transitions", type=_int_in(1, 100_000_000), default=300_000, metavar="N", help="environment transitions to train on")
-    p.add_argument("--train-max-steps", type=_int_in(1, 10_000), default=200, metavar="N", help="training episode horizon (authors: 200)")
+    p.add_argument(
+        "--transitions",
+        type=_int_in(1, 100_000_000),
+        default=300_000,
+        metavar="N",
+        help="environment transitions to train on",
+    )
+    p.add_argument(
+        "--train-max-steps",
+        type=_int_in(1, 10_000),
+        default=200,
+        metavar="N",
+        help="training episode horizon (authors: 200)",
+    )
     p.add_argument("--seed", type=_seed, default=0, help="seed of initialisation, exploration and replay")
     p.add_argument("--save", metavar="FILE", help="write the trained Q-network (.safetensors)")
     p.add_argument("--load", metavar="FILE", help="skip training: replay this Q-network")

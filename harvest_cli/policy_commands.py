@@ -37,9 +37,25 @@ def cmd_policy_import(args: argparse.Namespace) -> int:
 
     refuse_overwrite(args.out, args.force)
     scenario = load_scenario(args.scenario) if args.scenario else None
-    bundle, data = import_policy(args.file, args.source, activation=args.activation, prefix=args.prefix, action_head=args.action_head, scenario=scenario)
+    bundle, data = import_policy(
+        args.file,
+        args.source,
+        activation=args.activation,
+        prefix=args.prefix,
+        action_head=args.action_head,
+        scenario=scenario,
+    )
     _write_atomic(args.out, data)
-    print(json.dumps({"out": args.out, "sha256": bundle.sha256, "manifest": bundle.manifest.model_dump(), "tensors": sorted(bundle.tensors)}))
+    print(
+        json.dumps(
+            {
+                "out": args.out,
+                "sha256": bundle.sha256,
+                "manifest": bundle.manifest.model_dump(),
+                "tensors": sorted(bundle.tensors),
+            }
+        )
+    )
     return 0
 
 
@@ -50,13 +66,25 @@ SOURCES = ("sb3", "cleanrl", "state_dict")
 
 def register_import(psub: argparse._SubParsersAction) -> None:
     """Add `import` under `harvest policy`."""
-    p = psub.add_parser("import", help="convert an SB3 / CleanRL / state_dict actor into a bundle", description=IMPORT_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = psub.add_parser(
+        "import",
+        help="convert an SB3 / CleanRL / state_dict actor into a bundle",
+        description=IMPORT_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("file", help="model.zip (sb3) or a torch.save file (cleanrl, state_dict)")
     p.add_argument("--from", dest="source", required=True, choices=SOURCES, help="what the file is")
     p.add_argument("--out", required=True, help="where to write the .safetensors bundle")
     p.add_argument("--scenario", help="check the actor's sizes against this scenario (file or preset:NAME)")
-    p.add_argument("--activation", choices=["tanh", "relu"], help="hidden activation (default: read from an SB3 zip, else tanh)")
+    p.add_argument(
+        "--activation", choices=["tanh", "relu"], help="hidden activation (default: read from an SB3 zip, else tanh)"
+    )
     p.add_argument("--prefix", help="state_dict: the actor's layer names before the index, e.g. 'actor.' or 'pi.'")
-    p.add_argument("--action-head", choices=["polar_clip", "unit_squash"], default="polar_clip", help="how outputs become (rho, alpha); SB3/CleanRL on the harvest env: polar_clip")
+    p.add_argument(
+        "--action-head",
+        choices=["polar_clip", "unit_squash"],
+        default="polar_clip",
+        help="how outputs become (rho, alpha); SB3/CleanRL on the harvest env: polar_clip",
+    )
     p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     p.set_defaults(func=cmd_policy_import)

@@ -33,8 +33,14 @@ def register(subparsers: Any) -> None:
         f"JSON and write --out/--junit exactly as `harvest evaluate` does. The token comes from ${TOKEN_VARIABLE}. "
         "Exit status: 0 ok (gate passed), 1 gate failed, 2 error (including a failed or cancelled job).",
     )
-    p.add_argument("--url", default=os.environ.get("HARVEST_URL", "http://127.0.0.1:8000"), help="the server (default $HARVEST_URL)")
-    p.add_argument("--timeout", type=float, default=3600.0, help="seconds to wait for the job before giving up (the job goes on)")
+    p.add_argument(
+        "--url",
+        default=os.environ.get("HARVEST_URL", "http://127.0.0.1:8000"),
+        help="the server (default $HARVEST_URL)",
+    )
+    p.add_argument(
+        "--timeout", type=float, default=3600.0, help="seconds to wait for the job before giving up (the job goes on)"
+    )
     p.add_argument("--idempotency-key", help="reuse a key to pick up the job of an earlier, interrupted run")
     add_evaluate_arguments(p)
     p.set_defaults(func=cmd_remote_evaluate)
@@ -55,8 +61,15 @@ def cmd_remote_evaluate(args: argparse.Namespace) -> int:
             policy, uploaded = api.ensure_policy(policy_bytes, Path(args.policy).name)
             _note(args, f"policy {policy.id} ({'uploaded' if uploaded else 're-used'}, sha256 {policy.sha256[:12]})")
             job = api.create_evaluation(
-                scenario, policy.id, attacks=args.attack, epsilons=args.epsilon, episodes=args.episodes,
-                seed=args.seed, gate=gate, attack_settings=settings, idempotency_key=args.idempotency_key,
+                scenario,
+                policy.id,
+                attacks=args.attack,
+                epsilons=args.epsilon,
+                episodes=args.episodes,
+                seed=args.seed,
+                gate=gate,
+                attack_settings=settings,
+                idempotency_key=args.idempotency_key,
             )
             _note(args, f"evaluation {job.id} {job.status.value}")
             done = api.wait(job.id, timeout=args.timeout, on_progress=_progress(args))

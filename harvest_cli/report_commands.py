@@ -12,14 +12,18 @@ from typing import Any
 
 from harvest_core.errors import HarvestError
 
-VERDICT_HELP = ("verdict: the gate's pass/FAIL for the condition when the report has a gate; otherwise 'worse' "
-                "when its ECT CI95 lies entirely above the nominal one, 'better' entirely below, '~' when they overlap")
+VERDICT_HELP = (
+    "verdict: the gate's pass/FAIL for the condition when the report has a gate; otherwise 'worse' "
+    "when its ECT CI95 lies entirely above the nominal one, 'better' entirely below, '~' when they overlap"
+)
 
 
 def _verdict(report: dict[str, Any], condition: dict[str, Any]) -> str:
     gate = report.get("gate")
     if gate:
-        checks = [c for c in gate["checks"] if c["attack"] == condition["attack"] and c["epsilon"] == condition["epsilon"]]
+        checks = [
+            c for c in gate["checks"] if c["attack"] == condition["attack"] and c["epsilon"] == condition["epsilon"]
+        ]
         if checks:
             return "pass" if all(c["passed"] for c in checks) else "FAIL"
     if condition["attack"] == "none":
@@ -35,10 +39,22 @@ def summary_table(report: dict[str, Any]) -> str:
     rows = [header]
     for c in report["conditions"]:
         low, high = c["ect"]["ci95"]
-        rows.append((c["attack"], f"{c['epsilon']:g}", f"{c['ect']['mean']:.3f}", f"[{low:.3f}, {high:.3f}]",
-                     f"{c['completion_rate']:.0%}", f"{c['degradation']:+.1%}", _verdict(report, c)))
+        rows.append(
+            (
+                c["attack"],
+                f"{c['epsilon']:g}",
+                f"{c['ect']['mean']:.3f}",
+                f"[{low:.3f}, {high:.3f}]",
+                f"{c['completion_rate']:.0%}",
+                f"{c['degradation']:+.1%}",
+                _verdict(report, c),
+            )
+        )
     widths = [max(len(r[i]) for r in rows) for i in range(len(header))]
-    lines = ["  ".join(cell.ljust(w) if i == 0 else cell.rjust(w) for i, (cell, w) in enumerate(zip(r, widths, strict=True))) for r in rows]
+    lines = [
+        "  ".join(cell.ljust(w) if i == 0 else cell.rjust(w) for i, (cell, w) in enumerate(zip(r, widths, strict=True)))
+        for r in rows
+    ]
     lines.insert(1, "-" * len(lines[0]))
     gate = report.get("gate")
     tail = f"{report['episodes']} episodes per condition, seed {report['seed']}, termination {report.get('termination', 'data')}"
@@ -77,7 +93,10 @@ def plot_report(report: dict[str, Any], out: Path, scenario: Any = None) -> list
         rows = [nominal] + sorted((c for c in conditions if c["attack"] == attack), key=lambda c: c["epsilon"])
         eps = [c["epsilon"] for c in rows]
         mean = [c["ect"]["mean"] for c in rows]
-        err = [[m - c["ect"]["ci95"][0] for m, c in zip(mean, rows, strict=True)], [c["ect"]["ci95"][1] - m for m, c in zip(mean, rows, strict=True)]]
+        err = [
+            [m - c["ect"]["ci95"][0] for m, c in zip(mean, rows, strict=True)],
+            [c["ect"]["ci95"][1] - m for m, c in zip(mean, rows, strict=True)],
+        ]
         ax.errorbar(eps, mean, yerr=err, marker="o", capsize=3, label=attack)
     ax.axhline(nominal["ect"]["mean"], color="grey", linestyle=":", label="nominal")
     ax.set(xlabel="epsilon (L-inf budget)", ylabel="ECT (mean, CI95)", title="ECT under perturbation")
@@ -122,7 +141,7 @@ def plot_report(report: dict[str, Any], out: Path, scenario: Any = None) -> list
                     ax.set(xlim=scenario.bounds[0], ylim=scenario.bounds[1])
             ax.set_aspect("equal")
             ax.set_title(f"{c['attack']} eps {c['epsilon']:g}: {len(positions) - 1} steps", fontsize=9)
-        for ax in list(axes.flat)[len(with_paths):]:
+        for ax in list(axes.flat)[len(with_paths) :]:
             ax.axis("off")
         axes.flat[0].legend(fontsize="small")
         fig.suptitle("Sample trajectory (episode 0); squares: targets, stars: destinations")
@@ -159,9 +178,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = rsub.add_parser("summary", help="the attack x epsilon table", description=VERDICT_HELP)
     p.add_argument("report", help="report JSON (from `harvest evaluate --out`)")
     p.set_defaults(func=cmd_report_summary)
-    p = rsub.add_parser("plot", help="write PNGs: ECT vs epsilon, trajectories, per-target times",
-                        description="Writes ect_vs_epsilon.png, targets.png and trajectories.png (unless the report was made with --no-trajectory) into --out.")
+    p = rsub.add_parser(
+        "plot",
+        help="write PNGs: ECT vs epsilon, trajectories, per-target times",
+        description="Writes ect_vs_epsilon.png, targets.png and trajectories.png (unless the report was made with --no-trajectory) into --out.",
+    )
     p.add_argument("report", help="report JSON (from `harvest evaluate --out`)")
     p.add_argument("--out", required=True, help="folder for the PNGs (created if missing)")
-    p.add_argument("--scenario", help="the report's scenario (file or preset:NAME): draws targets and destinations on the map")
+    p.add_argument(
+        "--scenario", help="the report's scenario (file or preset:NAME): draws targets and destinations on the map"
+    )
     p.set_defaults(func=cmd_report_plot)

@@ -35,8 +35,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "the field west to east. The same arguments give the same scenario. Layouts: uniform, clustered (around a few "
         "centres), grid (regular), corridor (a 4 x 1 strip).",
     )
-    p.add_argument("--agents", type=int, required=True, metavar="M", help=f"number of agents (1 to {MAX_FAMILY_AGENTS})")
-    p.add_argument("--targets", type=int, required=True, metavar="T", help=f"number of targets (1 to {MAX_FAMILY_TARGETS})")
+    p.add_argument(
+        "--agents", type=int, required=True, metavar="M", help=f"number of agents (1 to {MAX_FAMILY_AGENTS})"
+    )
+    p.add_argument(
+        "--targets", type=int, required=True, metavar="T", help=f"number of targets (1 to {MAX_FAMILY_TARGETS})"
+    )
     p.add_argument("--layout", choices=LAYOUTS, default="uniform", help="where the targets are")
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw")
     p.add_argument("--name", help="the scenario's name (default: LAYOUT-MxT-seedK)")

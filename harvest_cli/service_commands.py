@@ -27,9 +27,16 @@ def register(subparsers: Any) -> None:
     )
     serve.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     serve.add_argument("--port", type=int, default=8000, help="port (default 8000)")
-    serve.add_argument("--workers", type=_non_negative, default=2, help="worker processes to run beside the API (default 2)")
-    serve.add_argument("--api-workers", type=_positive, default=1, metavar="N",
-                       help="API processes on the one port, to use more cores (uvicorn workers; default 1)")
+    serve.add_argument(
+        "--workers", type=_non_negative, default=2, help="worker processes to run beside the API (default 2)"
+    )
+    serve.add_argument(
+        "--api-workers",
+        type=_positive,
+        default=1,
+        metavar="N",
+        help="API processes on the one port, to use more cores (uvicorn workers; default 1)",
+    )
     serve.set_defaults(func=_guard(cmd_serve))
 
     worker = subparsers.add_parser(
@@ -46,7 +53,9 @@ def register(subparsers: Any) -> None:
     create.set_defaults(func=_guard(cmd_apikey_create))
     listing = keys.add_parser("list", help="list keys (never their tokens)")
     listing.set_defaults(func=_guard(cmd_apikey_list))
-    revoke = keys.add_parser("revoke", help="revoke a key: its token stops working within HARVEST_AUTH_CACHE_SECONDS (default 2 s)")
+    revoke = keys.add_parser(
+        "revoke", help="revoke a key: its token stops working within HARVEST_AUTH_CACHE_SECONDS (default 2 s)"
+    )
     revoke.add_argument("id", help="the key's id, as `harvest apikey list` shows it")
     revoke.set_defaults(func=_guard(cmd_apikey_revoke))
 

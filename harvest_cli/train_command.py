@@ -84,7 +84,11 @@ def _add_fields(group: argparse._ArgumentGroup, cls: type, prefix: str = "") -> 
         flags = FLAGS.get((cls.__name__, f.name), (f"--{prefix.replace('_', '-')}{f.name.replace('_', '-')}",))
         kind = hints[f.name]
         shown = "none" if default is None else " ".join(map(str, default)) if isinstance(default, tuple) else default
-        options: dict[str, Any] = {"dest": prefix + f.name, "default": argparse.SUPPRESS, "help": f"{docs.get(f.name, f.name)} (default: {shown})"}
+        options: dict[str, Any] = {
+            "dest": prefix + f.name,
+            "default": argparse.SUPPRESS,
+            "help": f"{docs.get(f.name, f.name)} (default: {shown})",
+        }
         if kind is bool:
             options["action"] = argparse.BooleanOptionalAction
         elif kind is int:
@@ -102,13 +106,27 @@ def _add_fields(group: argparse._ArgumentGroup, cls: type, prefix: str = "") -> 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", required=True, help="scenario JSON file or preset:NAME")
-    p.add_argument("--out", required=True, type=Path, help="where to write the policy (.safetensors); missing folders are created")
-    p.add_argument("--config", default=None, help='JSON object of PPOConfig fields, e.g. \'{"update_epochs": 5}\' (the options below win)')
-    p.add_argument("--resume", type=Path, default=None, help="continue from this checkpoint, with its own settings (no need to repeat the flags; only --steps may change)")
+    p.add_argument(
+        "--out", required=True, type=Path, help="where to write the policy (.safetensors); missing folders are created"
+    )
+    p.add_argument(
+        "--config",
+        default=None,
+        help="JSON object of PPOConfig fields, e.g. '{\"update_epochs\": 5}' (the options below win)",
+    )
+    p.add_argument(
+        "--resume",
+        type=Path,
+        default=None,
+        help="continue from this checkpoint, with its own settings (no need to repeat the flags; only --steps may change)",
+    )
     p.add_argument("--checkpoint", type=Path, default=None, help="checkpoint path (default: OUT with .ckpt.pt)")
     p.add_argument("--threads", type=_count, default=1, help="torch threads (default 1)")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
-    _add_fields(p.add_argument_group("PPO (PPOConfig; --train-max-steps defaults, on a paper preset, to the shipped policy's)"), PPOConfig)
+    _add_fields(
+        p.add_argument_group("PPO (PPOConfig; --train-max-steps defaults, on a paper preset, to the shipped policy's)"),
+        PPOConfig,
+    )
     _add_fields(p.add_argument_group("terminal penalty (PenaltyConfig)"), PenaltyConfig)
     smooth = p.add_argument_group("SR²L smoothing (SmoothingConfig; the --smooth-* options need --smooth)")
     smooth.add_argument("--smooth", action="store_true", help="train with SR²L policy smoothing")
@@ -117,7 +135,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _given(args: argparse.Namespace, cls: type, prefix: str = "") -> dict[str, Any]:
     """The fields of `cls` given on the command line."""
-    values = {f.name: getattr(args, prefix + f.name) for f in dataclasses.fields(cls) if f.name not in NO_FLAG and hasattr(args, prefix + f.name)}
+    values = {
+        f.name: getattr(args, prefix + f.name)
+        for f in dataclasses.fields(cls)
+        if f.name not in NO_FLAG and hasattr(args, prefix + f.name)
+    }
     return {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
 
 
@@ -156,10 +178,17 @@ def build_config(args: argparse.Namespace, base: Any = None, preset: str | None 
 def _json_value(name: str, kind: Any, value: Any) -> Any:
     """A --config value checked against its field's type, as the options are by argparse."""
     number = isinstance(value, int | float) and not isinstance(value, bool)
-    if kind == tuple[int, ...] and isinstance(value, list) and all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in value):
+    if (
+        kind == tuple[int, ...]
+        and isinstance(value, list)
+        and all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in value)
+    ):
         return tuple(value)
-    ok = {bool: isinstance(value, bool), int: number and value == int(value) and value >= (0 if name == "seed" else 1),
-          float: number}.get(kind, kind == float | None and (value is None or number) or value in typing.get_args(kind))
+    ok = {
+        bool: isinstance(value, bool),
+        int: number and value == int(value) and value >= (0 if name == "seed" else 1),
+        float: number,
+    }.get(kind, kind == float | None and (value is None or number) or value in typing.get_args(kind))
     if not ok:
         raise HarvestError(f"--config: {name} must be {getattr(kind, '__name__', str(kind))}, not {json.dumps(value)}")
     return int(value) if kind is int else value
@@ -174,7 +203,9 @@ def resume_config(args: argparse.Namespace) -> Any:
     cfg = build_config(args, base=saved)
     changed = sorted(k for k, v in cfg.to_dict().items() if k != "total_steps" and v != saved.to_dict()[k])
     if changed:
-        raise HarvestError(f"--resume continues the checkpoint's run with its own settings; these flags would change them: {', '.join(changed)} (only --steps may)")
+        raise HarvestError(
+            f"--resume continues the checkpoint's run with its own settings; these flags would change them: {', '.join(changed)} (only --steps may)"
+        )
     return cfg
 
 
@@ -191,7 +222,9 @@ def run(args: argparse.Namespace) -> int:
     cfg = resume_config(args) if args.resume else build_config(args, preset=preset)
     out: Path = args.out
     if out.is_dir():
-        raise HarvestError(f"--out {str(out)!r} is a folder; give a file name such as {str(out / 'policy.safetensors')!r}")
+        raise HarvestError(
+            f"--out {str(out)!r} is a folder; give a file name such as {str(out / 'policy.safetensors')!r}"
+        )
     try:
         out.parent.mkdir(parents=True, exist_ok=True)  # as `evaluate --out` does
     except OSError as exc:
@@ -199,20 +232,38 @@ def run(args: argparse.Namespace) -> int:
     checkpoint = args.checkpoint or out.with_name(out.stem + ".ckpt.pt")
     log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     if log is not None and not args.resume:
-        log(f"training {scenario.name}: {cfg.total_steps} env steps, {cfg.num_updates} updates of {cfg.batch_size}, horizon {cfg.train_max_steps}, "
-            f"penalty {cfg.penalty.kind}{', SR2L smoothing' if cfg.smooth else ''}, seed {cfg.seed}; nominal ECT every {cfg.eval_every} updates")
+        log(
+            f"training {scenario.name}: {cfg.total_steps} env steps, {cfg.num_updates} updates of {cfg.batch_size}, horizon {cfg.train_max_steps}, "
+            f"penalty {cfg.penalty.kind}{', SR2L smoothing' if cfg.smooth else ''}, seed {cfg.seed}; nominal ECT every {cfg.eval_every} updates"
+        )
     started = time.perf_counter()
     result = train(scenario, cfg, resume=args.resume, checkpoint=checkpoint, log=log)
-    metadata = {"harvest.training": json.dumps({"scenario": scenario.name, "config": cfg.to_dict(), "env_steps": result.env_steps, "nominal_ect": result.nominal_ect}, sort_keys=True)}
+    metadata = {
+        "harvest.training": json.dumps(
+            {
+                "scenario": scenario.name,
+                "config": cfg.to_dict(),
+                "env_steps": result.env_steps,
+                "nominal_ect": result.nominal_ect,
+            },
+            sort_keys=True,
+        )
+    }
     _, data = result.net.to_bundle(metadata=metadata)
     out.write_bytes(data)
     curve_csv = out.with_suffix(".curve.csv")
     curves.write_csv(curve_csv, result.curve)
-    curves.plot_png(out.with_suffix(".curve.png"), result.curve, f"{scenario.name} ({cfg.penalty.kind}{', smooth' if cfg.smooth else ''}, seed {cfg.seed})")
+    curves.plot_png(
+        out.with_suffix(".curve.png"),
+        result.curve,
+        f"{scenario.name} ({cfg.penalty.kind}{', smooth' if cfg.smooth else ''}, seed {cfg.seed})",
+    )
     if log is not None:
-        log(f"wrote {out} (nominal ECT {result.nominal_ect:.3f}, last {result.final_ect:.3f}); {result.env_steps} env steps "
+        log(
+            f"wrote {out} (nominal ECT {result.nominal_ect:.3f}, last {result.final_ect:.3f}); {result.env_steps} env steps "
             f"in {result.wall_s:.0f} s of training ({result.steps_per_s:.0f} steps/s), {time.perf_counter() - started:.0f} s in all; "
-            f"curve {curve_csv}; checkpoint {checkpoint}")
+            f"curve {curve_csv}; checkpoint {checkpoint}"
+        )
     return 0
 
 

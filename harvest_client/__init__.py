@@ -17,7 +17,19 @@ from harvest_client.errors import (
 )
 
 __all__ = [
-    "TERMINAL", "ApiError", "BadRequest", "Conflict", "HarvestClient", "HarvestClientError", "InvalidRequest",
-    "NotFound", "PayloadTooLarge", "ServerError", "TransportError", "Unauthorized", "UnsupportedMediaType",
-    "WaitTimeout", "retry_after",
+    "TERMINAL",
+    "ApiError",
+    "BadRequest",
+    "Conflict",
+    "HarvestClient",
+    "HarvestClientError",
+    "InvalidRequest",
+    "NotFound",
+    "PayloadTooLarge",
+    "ServerError",
+    "TransportError",
+    "Unauthorized",
+    "UnsupportedMediaType",
+    "WaitTimeout",
+    "retry_after",
 ]

@@ -192,8 +192,14 @@ class HarvestClient:
     ) -> EvaluationPublic:
         """Queue an evaluation (`scenario`: an id or preset:NAME). Retries send the same
         Idempotency-Key (a fresh one unless given), so they return the job already made."""
-        body: dict[str, Any] = {"scenario": scenario, "policy": policy, "attacks": list(attacks or []),
-                                "epsilons": list(epsilons or []), "episodes": episodes, "seed": seed}
+        body: dict[str, Any] = {
+            "scenario": scenario,
+            "policy": policy,
+            "attacks": list(attacks or []),
+            "epsilons": list(epsilons or []),
+            "episodes": episodes,
+            "seed": seed,
+        }
         if gate is not None:
             body["gate"] = dict(gate)
         if attack_settings is not None:
@@ -203,12 +209,23 @@ class HarvestClient:
         return _parse(EvaluationPublic, response)
 
     def list_evaluations(
-        self, *, status: str | None = None, policy: str | None = None, limit: int | None = None, cursor: str | None = None
+        self,
+        *,
+        status: str | None = None,
+        policy: str | None = None,
+        limit: int | None = None,
+        cursor: str | None = None,
     ) -> Page[EvaluationSummary]:
-        return self._get("/v1/evaluations", Page[EvaluationSummary], status=status, policy=policy, limit=limit, cursor=cursor)
+        return self._get(
+            "/v1/evaluations", Page[EvaluationSummary], status=status, policy=policy, limit=limit, cursor=cursor
+        )
 
-    def iter_evaluations(self, *, status: str | None = None, policy: str | None = None, page_size: int = 200) -> Iterator[EvaluationSummary]:
-        return _pages(lambda cursor: self.list_evaluations(status=status, policy=policy, limit=page_size, cursor=cursor))
+    def iter_evaluations(
+        self, *, status: str | None = None, policy: str | None = None, page_size: int = 200
+    ) -> Iterator[EvaluationSummary]:
+        return _pages(
+            lambda cursor: self.list_evaluations(status=status, policy=policy, limit=page_size, cursor=cursor)
+        )
 
     def get_evaluation(self, evaluation_id: str) -> EvaluationPublic:
         return self._get(f"/v1/evaluations/{_segment(evaluation_id)}", EvaluationPublic)
@@ -269,7 +286,9 @@ def _parse(model: type[M], response: httpx.Response) -> M:
     try:
         return model.model_validate_json(response.content)
     except ValueError as exc:
-        raise TransportError(f"{response.request.method} {response.request.url.path}: unexpected answer: {exc}") from None
+        raise TransportError(
+            f"{response.request.method} {response.request.url.path}: unexpected answer: {exc}"
+        ) from None
 
 
 def _pages(fetch: Callable[[str | None], Page[Any]]) -> Iterator[Any]:

@@ -108,7 +108,9 @@ def _check_critic(tensors: dict[str, np.ndarray], obs_dim: int) -> None:
     for k in range(depth):
         w, b = tensors[f"critic.{k}.weight"], tensors[f"critic.{k}.bias"]
         if w.ndim != 2 or w.shape[1] != width or b.shape != (w.shape[0],):
-            raise BundleError(f"critic.{k}: weight {list(w.shape)} / bias {list(b.shape)} do not chain from input width {width}")
+            raise BundleError(
+                f"critic.{k}: weight {list(w.shape)} / bias {list(b.shape)} do not chain from input width {width}"
+            )
         width = w.shape[0]
     if width != 1:
         raise BundleError(f"critic's last layer must have 1 output, has {width}")
@@ -128,7 +130,9 @@ def _check_tensors(manifest: PolicyManifest, tensors: dict[str, np.ndarray]) -> 
         elif name.startswith("critic."):
             continue
         else:
-            raise BundleError(f"unknown tensor {name!r} (allowed: actor.K.weight/bias, obs_shift, obs_scale, log_std, critic.K.weight/bias)")
+            raise BundleError(
+                f"unknown tensor {name!r} (allowed: actor.K.weight/bias, obs_shift, obs_scale, log_std, critic.K.weight/bias)"
+            )
         if tuple(tensor.shape) != want:
             raise BundleError(f"tensor {name!r} has shape {list(tensor.shape)}, expected {list(want)}")
     _check_critic(tensors, manifest.obs_dim)
@@ -145,7 +149,9 @@ def _sniff(data: bytes) -> None:
         raise BundleError("this is a zip archive (a PyTorch .pt checkpoint?); only safetensors bundles are accepted")
     # A safetensors header length can start with the same bytes; its JSON then starts at 8.
     if data[:1] == b"\x80" and len(data) > 1 and data[1] in range(2, 6) and data[8:9] != b"{":
-        raise BundleError("this is a Python pickle; only safetensors bundles are accepted, and pickles are never loaded")
+        raise BundleError(
+            "this is a Python pickle; only safetensors bundles are accepted, and pickles are never loaded"
+        )
 
 
 def _no_duplicate_keys(pairs: list[tuple[str, object]]) -> dict[str, object]:
@@ -161,7 +167,9 @@ def _parse_header(data: bytes) -> tuple[dict[str, object], memoryview]:
         raise BundleError(f"file is truncated: {len(data)} bytes, a safetensors file has at least 8")
     (header_len,) = struct.unpack("<Q", data[:8])
     if header_len > len(data) - 8:
-        raise BundleError(f"header claims {header_len} bytes but only {len(data) - 8} follow: truncated or not a safetensors file")
+        raise BundleError(
+            f"header claims {header_len} bytes but only {len(data) - 8} follow: truncated or not a safetensors file"
+        )
     if header_len > MAX_HEADER_BYTES:
         raise BundleError(f"header of {header_len} bytes is over the {MAX_HEADER_BYTES}-byte limit")
     try:
@@ -199,9 +207,17 @@ def _read_tensors(header: dict[str, object], buffer: memoryview) -> tuple[dict[s
             raise BundleError(f"tensor {name!r} has dtype {code!r}; only F32 and F64 are accepted")
         # Policy tensors have 1 or 2 dimensions; bounding rank and sizes before any arithmetic
         # keeps a lying header from reaching numpy with absurd shapes.
-        if not (isinstance(shape, list) and len(shape) <= MAX_RANK and all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 2**31 for s in shape)):
+        if not (
+            isinstance(shape, list)
+            and len(shape) <= MAX_RANK
+            and all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 2**31 for s in shape)
+        ):
             raise BundleError(f"tensor {name!r}: shape must be a list of at most {MAX_RANK} integers in [0, 2^31)")
-        if not (isinstance(offsets, list) and len(offsets) == 2 and all(isinstance(o, int) and not isinstance(o, bool) for o in offsets)):
+        if not (
+            isinstance(offsets, list)
+            and len(offsets) == 2
+            and all(isinstance(o, int) and not isinstance(o, bool) for o in offsets)
+        ):
             raise BundleError(f"tensor {name!r}: data_offsets must be [begin, end]")
         begin, end = offsets
         nbytes = math.prod(shape) * _DTYPES[code].itemsize
@@ -221,7 +237,9 @@ def _read_tensors(header: dict[str, object], buffer: memoryview) -> tuple[dict[s
     return tensors, dtypes
 
 
-def _validated(data: bytes, max_bytes: int) -> tuple[PolicyManifest, dict[str, np.ndarray], dict[str, str], dict[str, str]]:
+def _validated(
+    data: bytes, max_bytes: int
+) -> tuple[PolicyManifest, dict[str, np.ndarray], dict[str, str], dict[str, str]]:
     """The one validation of a policy file: manifest, float64 arrays, other metadata, dtypes."""
     if len(data) > max_bytes:
         raise BundleError(f"policy file is {len(data)} bytes, over the limit of {max_bytes}")
@@ -270,7 +288,13 @@ def load_bundle(path: str | Path, *, max_bytes: int = DEFAULT_MAX_BYTES) -> Poli
     return read_bundle(_read_file(path, max_bytes), max_bytes=max_bytes)
 
 
-def encode_bundle(manifest: PolicyManifest, tensors: dict[str, Tensor], *, dtype: torch.dtype | None = None, metadata: dict[str, str] | None = None) -> bytes:
+def encode_bundle(
+    manifest: PolicyManifest,
+    tensors: dict[str, Tensor],
+    *,
+    dtype: torch.dtype | None = None,
+    metadata: dict[str, str] | None = None,
+) -> bytes:
     """Serialise tensors + manifest as safetensors bytes (names sorted, header 8-byte aligned);
     dtype float32 (the default) or float64."""
     import torch

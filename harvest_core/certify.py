@@ -107,9 +107,14 @@ def _interval(layers: Layers, activation: str, lo: Array, hi: Array) -> list[tup
     return bounds
 
 
-def interval_bounds(layers: list[tuple[Tensor, Tensor]], activation: str, lo: Tensor, hi: Tensor) -> list[tuple[Tensor, Tensor]]:
+def interval_bounds(
+    layers: list[tuple[Tensor, Tensor]], activation: str, lo: Tensor, hi: Tensor
+) -> list[tuple[Tensor, Tensor]]:
     """IBP: (lower, upper) of every pre-activation y_1..y_L and of the output, (S, n_k) each."""
-    return [(torch.from_numpy(a), torch.from_numpy(b)) for a, b in _interval(_np_layers(layers), activation, _array(lo), _array(hi))]
+    return [
+        (torch.from_numpy(a), torch.from_numpy(b))
+        for a, b in _interval(_np_layers(layers), activation, _array(lo), _array(hi))
+    ]
 
 
 def _relaxation(activation: str, lower: Array, upper: Array) -> tuple[Array, Array, Array]:
@@ -144,7 +149,9 @@ def relaxation(activation: str, lower: Tensor, upper: Tensor) -> tuple[Tensor, T
     return torch.from_numpy(k), torch.from_numpy(b_low), torch.from_numpy(b_up)
 
 
-def _backward(layers: Layers, relax: list[tuple[Array, Array, Array]], m: int, centre: Array, radius: Array) -> tuple[Array, Array]:
+def _backward(
+    layers: Layers, relax: list[tuple[Array, Array, Array]], m: int, centre: Array, radius: Array
+) -> tuple[Array, Array]:
     """Linear (CROWN) bounds of layer m's pre-activation y_{m+1} = W_m h_m + b_m over the input
     box (centre, radius), relax[k] = (slope, mid, half) enclosing the activation of y_{k+1} for
     k < m as slope t + mid +- half.  -> lower, upper (S, n)
@@ -177,7 +184,9 @@ def _backward(layers: Layers, relax: list[tuple[Array, Array, Array]], m: int, c
     return mid_out - rad_out, mid_out + rad_out
 
 
-def _linear(layers: Layers, activation: str, lo: Array, hi: Array, ibp: list[tuple[Array, Array]]) -> tuple[Array, Array]:
+def _linear(
+    layers: Layers, activation: str, lo: Array, hi: Array, ibp: list[tuple[Array, Array]]
+) -> tuple[Array, Array]:
     centre, radius = (hi + lo) / 2, (hi - lo) / 2
     relax: list[tuple[Array, Array, Array]] = []
     for m in range(len(layers)):
@@ -190,9 +199,13 @@ def _linear(layers: Layers, activation: str, lo: Array, hi: Array, ibp: list[tup
     raise AssertionError("unreachable")
 
 
-def linear_bounds(layers: list[tuple[Tensor, Tensor]], activation: str, lo: Tensor, hi: Tensor, ibp: list[tuple[Tensor, Tensor]]) -> tuple[Tensor, Tensor]:
+def linear_bounds(
+    layers: list[tuple[Tensor, Tensor]], activation: str, lo: Tensor, hi: Tensor, ibp: list[tuple[Tensor, Tensor]]
+) -> tuple[Tensor, Tensor]:
     """CROWN-style bounds of the output, layer by layer (each intersected with IBP's)."""
-    lower, upper = _linear(_np_layers(layers), activation, _array(lo), _array(hi), [(_array(a), _array(b)) for a, b in ibp])
+    lower, upper = _linear(
+        _np_layers(layers), activation, _array(lo), _array(hi), [(_array(a), _array(b)) for a, b in ibp]
+    )
     return torch.from_numpy(lower), torch.from_numpy(upper)
 
 
@@ -233,9 +246,19 @@ def certify_action_shift(network: PolicyNetwork, states: Tensor, epsilon: float,
     slack = ROUNDING_SLACK * (1 + np.maximum(np.abs(low), np.abs(up)))
     # The clean output is itself rounded: the box must hold it and the perturbed ones.
     low, up = np.minimum(low - slack, both), np.maximum(up + slack, both)
-    gap = max_displacement_gap(torch.from_numpy(low), torch.from_numpy(up), torch.from_numpy(both), network.manifest.action_head, rho_max)
+    gap = max_displacement_gap(
+        torch.from_numpy(low), torch.from_numpy(up), torch.from_numpy(both), network.manifest.action_head, rho_max
+    )
     gap_ibp, gap_crown = gap.split(x.shape[0])
     return ShiftCertificate(gap_ibp, gap_crown)
 
 
-__all__ = ["ShiftCertificate", "affine_layers", "certify_action_shift", "interval_bounds", "linear_bounds", "max_displacement_gap", "relaxation"]
+__all__ = [
+    "ShiftCertificate",
+    "affine_layers",
+    "certify_action_shift",
+    "interval_bounds",
+    "linear_bounds",
+    "max_displacement_gap",
+    "relaxation",
+]

@@ -96,12 +96,11 @@ def mean_log_gain(x0: Tensor, length: Tensor, r1_sq: Tensor, k: Tensor) -> Tenso
     r_sum = r1 + r2
     r2_cross = r2_sq + cross
     angle2 = torch.atan2(length * r2, r2_cross)
-    angle_gap = torch.atan2(length * k * (cross - r1 * r2) / r_sum, r2_cross * (r1_sq + cross) + length * length * r1 * r2)
+    angle_gap = torch.atan2(
+        length * k * (cross - r1 * r2) / r_sum, r2_cross * (r1_sq + cross) + length * length * r1 * r2
+    )
     gain = (
-        x1 * torch.log1p(k / (x1 * x1 + r1_sq))
-        - x0 * gain_at_start
-        + 2.0 * (k / r_sum) * angle2
-        + 2.0 * r1 * angle_gap
+        x1 * torch.log1p(k / (x1 * x1 + r1_sq)) - x0 * gain_at_start + 2.0 * (k / r_sum) * angle2 + 2.0 * r1 * angle_gap
     ) / safe_length
     # Closed-form relative error is about 1e-16 * distance / L: only moves shorter than a
     # thousandth of their distance to the target go to the quadrature (there the integrand
@@ -120,7 +119,9 @@ def mean_log_gain(x0: Tensor, length: Tensor, r1_sq: Tensor, k: Tensor) -> Tenso
     return gain
 
 
-def _gauss_legendre_mean(x0: Tensor, length: Tensor, r1_sq: Tensor, k: Tensor, rule: tuple[np.ndarray, np.ndarray]) -> Tensor:
+def _gauss_legendre_mean(
+    x0: Tensor, length: Tensor, r1_sq: Tensor, k: Tensor, rule: tuple[np.ndarray, np.ndarray]
+) -> Tensor:
     t = torch.as_tensor(rule[0], dtype=x0.dtype, device=x0.device)
     w = torch.as_tensor(rule[1], dtype=x0.dtype, device=x0.device)
     xs = x0[..., None] + length[..., None] * t
@@ -146,7 +147,15 @@ def move_geometry(start: Tensor, end: Tensor, target_xy: Tensor, height: float) 
     return x0, length, cross * cross + height * height
 
 
-def harvest_along(start: Tensor, end: Tensor, target_xy: Tensor, bandwidth: Tensor, k: Tensor, height: float, fraction: Tensor | None = None) -> Tensor:
+def harvest_along(
+    start: Tensor,
+    end: Tensor,
+    target_xy: Tensor,
+    bandwidth: Tensor,
+    k: Tensor,
+    height: float,
+    fraction: Tensor | None = None,
+) -> Tensor:
     """Data each agent harvests from each target while moving start -> end in one time unit.
 
     With `fraction` (broadcastable to (..., 1, 1)), only the first `fraction` of the unit step.
@@ -160,7 +169,9 @@ def harvest_along(start: Tensor, end: Tensor, target_xy: Tensor, bandwidth: Tens
     return duration * bandwidth / LN2 * gain
 
 
-def harvest_by_target(start: Tensor, end: Tensor, target_xy: Tensor, bandwidth: Tensor, k: Tensor, height: float) -> Tensor:
+def harvest_by_target(
+    start: Tensor, end: Tensor, target_xy: Tensor, bandwidth: Tensor, k: Tensor, height: float
+) -> Tensor:
     """Data all agents together harvest from each target over one step: `harvest_along`
     summed over the agents, computed on chunks of episodes (see the module's note on speed).
 
@@ -173,13 +184,25 @@ def harvest_by_target(start: Tensor, end: Tensor, target_xy: Tensor, bandwidth: 
     if episodes <= rows:
         return harvest_along(start, end, target_xy, bandwidth, k, height).sum(dim=1)
     # torch.cat, not writes into one buffer: the critic attack differentiates through this.
-    return torch.cat([
-        harvest_along(start[i : i + rows], end[i : i + rows], target_xy, bandwidth, k, height).sum(dim=1)
-        for i in range(0, episodes, rows)
-    ])
+    return torch.cat(
+        [
+            harvest_along(start[i : i + rows], end[i : i + rows], target_xy, bandwidth, k, height).sum(dim=1)
+            for i in range(0, episodes, rows)
+        ]
+    )
 
 
-def completion_instant(start: Tensor, end: Tensor, target_xy: Tensor, bandwidth: Tensor, k: Tensor, height: float, remaining: Tensor, total: Tensor | None = None, iterations: int = 50) -> Tensor:
+def completion_instant(
+    start: Tensor,
+    end: Tensor,
+    target_xy: Tensor,
+    bandwidth: Tensor,
+    k: Tensor,
+    height: float,
+    remaining: Tensor,
+    total: Tensor | None = None,
+    iterations: int = 50,
+) -> Tensor:
     """Smallest t in (0, 1] at which the harvest of the step reaches `remaining`.
 
     Safeguarded Newton on F(t) = sum_j harvest_j(t) - remaining (F is increasing, F' = the rates

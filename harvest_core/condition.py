@@ -40,7 +40,9 @@ def check_budget(obs: Tensor, obs_hat: Tensor, epsilon: float, attack: str, step
     slack = (obs_hat - obs).abs() - 2 * torch.finfo(obs.dtype).eps * obs.abs()
     worst = float(slack.max()) if obs.numel() else 0.0
     if worst > epsilon * (1.0 + BUDGET_RTOL):
-        raise BudgetViolation(f"attack {attack!r} exceeded its budget at step {step}: |delta|_inf = {worst:.3g} > epsilon = {epsilon:.3g}")
+        raise BudgetViolation(
+            f"attack {attack!r} exceeded its budget at step {step}: |delta|_inf = {worst:.3g} > epsilon = {epsilon:.3g}"
+        )
 
 
 class ShiftMeter:
@@ -106,7 +108,9 @@ def acting(
         with torch.no_grad():
             out = network.mean_output(obs_hat)
             if not bool(torch.isfinite(out).all()):
-                raise EvaluationError(f"the policy's output is not finite (NaN or inf) at step {n + 1}: its weights overflow {out.dtype}")
+                raise EvaluationError(
+                    f"the policy's output is not finite (NaN or inf) at step {n + 1}: its weights overflow {out.dtype}"
+                )
             if spec.attack != "none":
                 shift.add(displacement(out, head, rho_max), displacement(network.mean_output(obs), head, rho_max))
         return polar_action(out, head, rho_max)
@@ -161,7 +165,9 @@ def score(
     """The report's numbers for one condition (degradation is filled in against nominal later)."""
     ect = outcome.ect.numpy()
     if not np.isfinite(ect).all():
-        raise EvaluationError("ECT is not finite: a target's rate underflows to 0 where the agents stopped (bandwidth or k too small, or targets too far), so its hover time is infinite")
+        raise EvaluationError(
+            "ECT is not finite: a target's rate underflows to 0 where the agents stopped (bandwidth or k too small, or targets too far), so its hover time is infinite"
+        )
     return Condition(
         attack=spec.attack,
         epsilon=spec.epsilon,

@@ -86,7 +86,11 @@ class Network:
     def of_bundle(cls, bundle: Any) -> Network:
         """From a harvest_core.bundle.PolicyBundle (its manifest and its critic's shapes)."""
         m = bundle.manifest
-        critic = [int(bundle.tensors[f"critic.{k}.weight"].shape[1]) for k in range(64) if f"critic.{k}.weight" in bundle.tensors]
+        critic = [
+            int(bundle.tensors[f"critic.{k}.weight"].shape[1])
+            for k in range(64)
+            if f"critic.{k}.weight" in bundle.tensors
+        ]
         if critic:
             critic.append(1)
         return cls(m.n_agents, m.n_targets, [m.obs_dim, *m.hidden, m.action_dim], critic or None)
@@ -144,7 +148,9 @@ def _preparation(name: str, net: Network, steps: int, settings: Any, epsilon: fl
         one = _rollout(1, steps, net, forwards=1.0, extra_macs=adv)
         work = Work(fixed=1)
         if settings.warm_start:
-            warm = LearnedSettings(hidden=list(settings.hidden), activation=settings.activation, iterations=settings.warm_start_iterations)
+            warm = LearnedSettings(
+                hidden=list(settings.hidden), activation=settings.activation, iterations=settings.warm_start_iterations
+            )
             work += settings.restarts * (_training(net, steps, warm) + one)
         population = 2 * ((settings.population + 1) // 2)
         return work + one + settings.generations * _rollout(population, steps, net, forwards=1.0, extra_macs=adv)
@@ -162,16 +168,21 @@ def condition_work(name: str, net: Network, steps: int, episodes: int, settings:
     k = getattr(settings, "steps", 0)
     if name == "pgd":
         # clean + start, then per iteration forward + backward (3) and the iterate's D (1).
-        work += Work(inner=steps * k, obs=rows * steps * net.obs_dim * k, mac=rows * steps * macs(net.actor) * (2 + 4 * k))
+        work += Work(
+            inner=steps * k, obs=rows * steps * net.obs_dim * k, mac=rows * steps * macs(net.actor) * (2 + 4 * k)
+        )
     elif name == "critic":
         # next_value (policy, critic, the exact step's channel) for clean and start, then per
         # iteration forward + backward (3) and the iterate's value (1).
         # Each evaluation of next_value is a whole exact step (dozens of dispatches, and as many
         # again backward): an inner iteration per pass, not per ascent step as for pgd.
         passes = 2 + 4 * k
-        work += Work(inner=steps * passes, obs=rows * steps * net.obs_dim * k,
-                     pair=rows * steps * net.n_agents * net.n_targets * passes,
-                     mac=rows * steps * (macs(net.actor) + macs(net.critic)) * passes)
+        work += Work(
+            inner=steps * passes,
+            obs=rows * steps * net.obs_dim * k,
+            pair=rows * steps * net.n_agents * net.n_targets * passes,
+            mac=rows * steps * (macs(net.actor) + macs(net.critic)) * passes,
+        )
     return work
 
 
@@ -252,7 +263,12 @@ def request_work(
     certificates += len(attacked_epsilons) * certificate_work(net, steps)
     parts = [
         Part("conditions", ["body", "episodes"], "ask for fewer episodes, attacks or epsilons", conditions),
-        Part("attack training", ["body", "attack_settings"], "train the learned/optimal adversaries less (iterations, generations, population, restarts) or drop them", training),
+        Part(
+            "attack training",
+            ["body", "attack_settings"],
+            "train the learned/optimal adversaries less (iterations, generations, population, restarts) or drop them",
+            training,
+        ),
         Part("certificates", ["body", "epsilons"], "ask for fewer epsilons", certificates),
     ]
     spec = request.radius
@@ -260,13 +276,28 @@ def request_work(
         probes = expected_probes(spec)
         settings = request.settings.get(spec.attack)
         # Each probe: one condition at a new epsilon (with its preparation and certificate).
-        probe = condition_work(spec.attack, net, steps, episodes, settings) + _preparation(spec.attack, net, steps, settings, spec.max_epsilon) + certificate_work(net, steps)
+        probe = (
+            condition_work(spec.attack, net, steps, episodes, settings)
+            + _preparation(spec.attack, net, steps, settings, spec.max_epsilon)
+            + certificate_work(net, steps)
+        )
         work = probes * probe
         if (spec.max_shift if spec.max_shift is not None else gate_max_shift) is not None:
             work += probes * certificate_work(net, steps)  # the certified radius's bisection
-        parts.append(Part("radius", ["body", "radius"], "widen radius.tolerance or lower radius.max_epsilon (fewer probes)", work))
+        parts.append(
+            Part(
+                "radius", ["body", "radius"], "widen radius.tolerance or lower radius.max_epsilon (fewer probes)", work
+            )
+        )
     if reference and not reference_cached:
-        parts.append(Part("reference", ["body", "reference"], "ask without the reference (planned once per scenario, then cached)", seconds=DEFAULT_REFERENCE_TIME_LIMIT))
+        parts.append(
+            Part(
+                "reference",
+                ["body", "reference"],
+                "ask without the reference (planned once per scenario, then cached)",
+                seconds=DEFAULT_REFERENCE_TIME_LIMIT,
+            )
+        )
     return parts
 
 
@@ -276,7 +307,9 @@ def estimate(parts: Iterable[Part], coefficients: Coefficients | None = None) ->
     return Estimate(sum(priced.values()), priced)
 
 
-def estimate_request(scenario: Any, request: Any, bundle: Any, episodes: int, **kwargs: Any) -> tuple[Estimate, list[Part]]:
+def estimate_request(
+    scenario: Any, request: Any, bundle: Any, episodes: int, **kwargs: Any
+) -> tuple[Estimate, list[Part]]:
     """`estimate` of `request_work` for a policy bundle: what the service and the CLI call."""
     parts = request_work(scenario, request, Network.of_bundle(bundle), episodes, **kwargs)
     return estimate(parts), parts
@@ -297,8 +330,12 @@ def eta_seconds(estimated: float | None, progress: float, elapsed: float | None)
 
 def describe(estimate_: Estimate, limit: float, parts: Sequence[Part]) -> tuple[str, list[str | int]]:
     """The 422's detail and the field to name: the estimate, its parts, what to reduce."""
-    shares = ", ".join(f"{name} {s:.3g} s" for name, s in sorted(estimate_.parts.items(), key=lambda kv: -kv[1]) if s > 0)
+    shares = ", ".join(
+        f"{name} {s:.3g} s" for name, s in sorted(estimate_.parts.items(), key=lambda kv: -kv[1]) if s > 0
+    )
     top = next(p for p in parts if p.name == estimate_.largest)
-    msg = (f"estimated {estimate_.seconds:.3g} s of CPU ({shares}), over this server's limit of {limit:.3g} s; "
-           f"most of it is {top.name}: {top.advice}")
+    msg = (
+        f"estimated {estimate_.seconds:.3g} s of CPU ({shares}), over this server's limit of {limit:.3g} s; "
+        f"most of it is {top.name}: {top.advice}"
+    )
     return msg, top.field

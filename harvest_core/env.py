@@ -74,7 +74,14 @@ def scenario_tensors(scenario: Scenario, device: torch.device | str = "cpu") -> 
 class BatchedEnv:
     """E parallel episodes of one scenario. Shapes: M agents, T targets, obs dim 2M + T."""
 
-    def __init__(self, scenario: Scenario, num_episodes: int, device: torch.device | str = "cpu", *, completion_times: bool = True):
+    def __init__(
+        self,
+        scenario: Scenario,
+        num_episodes: int,
+        device: torch.device | str = "cpu",
+        *,
+        completion_times: bool = True,
+    ):
         """completion_times=False records a target completed during step n at n instead of
         solving for tau_i inside the step: the trainer's choice, since rewards and ECT do not
         use tau_i and the solve costs more than the rest of a step at training batch sizes."""
@@ -96,7 +103,9 @@ class BatchedEnv:
         e, st = self.num_episodes, self.tensors
         collected = torch.zeros(e, st.data.shape[0], dtype=DTYPE, device=self.device)
         # Targets with no data are complete before the first step, at time 0.
-        completion = torch.where(is_complete(st.data, collected), torch.zeros_like(collected), torch.full_like(collected, torch.nan))
+        completion = torch.where(
+            is_complete(st.data, collected), torch.zeros_like(collected), torch.full_like(collected, torch.nan)
+        )
         return EnvState(
             positions=st.starts.expand(e, -1, -1).clone(),
             collected=collected,
@@ -141,7 +150,9 @@ class BatchedEnv:
         was_complete = is_complete(st.data, state.collected)
         takes = live[:, None] & ~was_complete
         # Snap to D exactly when the step harvests at least what was left.
-        collected = torch.where(takes & (harvest >= remaining), st.data, state.collected + torch.where(takes, harvest, 0.0))
+        collected = torch.where(
+            takes & (harvest >= remaining), st.data, state.collected + torch.where(takes, harvest, 0.0)
+        )
         now_complete = is_complete(st.data, collected)
         newly = now_complete & ~was_complete
 
@@ -165,14 +176,25 @@ class BatchedEnv:
             done = done & (distance_to_final(positions, self.tensors.finals) <= self.arrive_tol)
         return done
 
-    def _record_completions(self, state: EnvState, start: Tensor, end: Tensor, harvest: Tensor, remaining: Tensor, newly: Tensor) -> Tensor:
+    def _record_completions(
+        self, state: EnvState, start: Tensor, end: Tensor, harvest: Tensor, remaining: Tensor, newly: Tensor
+    ) -> Tensor:
         """tau_i = (n - 1) + t* for each target completed during this step (SPEC §3.5)."""
         if not self.completion_times:
             step_end = state.steps[:, None].to(DTYPE) + 1.0
             return torch.where(newly, step_end, state.completion_time)
         st = self.tensors
         ep, tg = newly.nonzero(as_tuple=True)
-        t_star = completion_instant(start[ep], end[ep], st.target_xy[tg], st.bandwidth[tg], st.k[tg], self.height, remaining[ep, tg], harvest[ep, tg])
+        t_star = completion_instant(
+            start[ep],
+            end[ep],
+            st.target_xy[tg],
+            st.bandwidth[tg],
+            st.k[tg],
+            self.height,
+            remaining[ep, tg],
+            harvest[ep, tg],
+        )
         # Completed within tolerance without the integral reaching what was left: the end of the step.
         t_star = torch.where(harvest[ep, tg] >= remaining[ep, tg], t_star, torch.ones_like(t_star))
         completion = state.completion_time.clone()
@@ -183,4 +205,14 @@ class BatchedEnv:
         """SPEC §4 accounting of every episode from its current state."""
         st = self.tensors
         rates_now = rate(state.positions, st.target_xy, st.bandwidth, st.k, self.height)
-        return episode_outcome(state.steps, state.done, state.positions, st.finals, self.rho_max, st.data, state.collected, state.completion_time, rates_now)
+        return episode_outcome(
+            state.steps,
+            state.done,
+            state.positions,
+            st.finals,
+            self.rho_max,
+            st.data,
+            state.collected,
+            state.completion_time,
+            rates_now,
+        )

@@ -73,7 +73,9 @@ def validation_message(exc: ValidationError, default_location: str, shown_errors
     are: the one line every harvest error message is made of."""
     errors = exc.errors()
     more = len(errors) - shown_errors
-    return "; ".join(_problem(e, default_location) for e in errors[:shown_errors]) + (f" (and {more} more)" if more > 0 else "")
+    return "; ".join(_problem(e, default_location) for e in errors[:shown_errors]) + (
+        f" (and {more} more)" if more > 0 else ""
+    )
 
 
 def first_error(exc: ValidationError, default_location: str) -> str:

@@ -47,6 +47,7 @@ from harvest_core.scenario import Scenario, scenario_sha256
 
 MAX_EPISODES = 1_000_000
 
+
 def condition_seed(seed: int, attack: str, epsilon: float) -> int:
     """A 63-bit seed per condition, stable across processes and machines."""
     digest = hashlib.sha256(f"{seed}|{attack}|{float(epsilon)!r}".encode()).digest()
@@ -69,7 +70,9 @@ def plan_conditions(attacks: Sequence[str], epsilons: Sequence[float]) -> list[C
     Errors carry the path of the bad item: ("attacks", 1), ("epsilons", 0), ("epsilons",)."""
     for i, eps in enumerate(epsilons):
         if not (isinstance(eps, int | float) and not isinstance(eps, bool) and math.isfinite(eps) and eps >= 0):
-            raise EvaluationError(f"epsilons[{i}]: epsilon must be a finite number >= 0, got {eps!r}", loc=("epsilons", i))
+            raise EvaluationError(
+                f"epsilons[{i}]: epsilon must be a finite number >= 0, got {eps!r}", loc=("epsilons", i)
+            )
     for i, name in enumerate(attacks):
         if name != "none":
             with errors_at("attacks", i):
@@ -82,7 +85,9 @@ def plan_conditions(attacks: Sequence[str], epsilons: Sequence[float]) -> list[C
         raise EvaluationError("attacks need at least one epsilon (e.g. --epsilon 0.05)", loc=("epsilons",))
     if epsilons and not real_attacks:
         # Silently running the nominal condition alone would pass for a robustness test.
-        raise EvaluationError("epsilons given but no attack to run them with (e.g. --attack uniform)", loc=("epsilons",))
+        raise EvaluationError(
+            "epsilons given but no attack to run them with (e.g. --attack uniform)", loc=("epsilons",)
+        )
     plan = [ConditionSpec("none", 0.0)]
     # + 0.0: -0.0 is the same budget as 0.0 and must be reported (and seeded) as 0.0.
     plan += [ConditionSpec(a, float(e) + 0.0) for a in real_attacks for e in epsilons]
@@ -108,7 +113,9 @@ class CheckedRequest:
                 raise EvaluationError(NO_CRITIC)
             # KL needs the Gaussians' spread, which only a bundle with log_std has.
             if getattr(settings, "divergence", None) == "kl" and "log_std" not in bundle.tensors:
-                raise EvaluationError(f"attack {name!r}: divergence 'kl' needs a policy with log_std; this bundle has none (use 'displacement')")
+                raise EvaluationError(
+                    f"attack {name!r}: divergence 'kl' needs a policy with log_std; this bundle has none (use 'displacement')"
+                )
 
 
 def check_request(
@@ -131,11 +138,15 @@ def check_request(
         radius_spec = _parse_radius(radius)
     given = attack_settings or {}
     if not isinstance(given, dict):
-        raise EvaluationError("attack_settings must map attack names to objects", loc=("attack_settings",), type="dict_type")
+        raise EvaluationError(
+            "attack_settings must map attack names to objects", loc=("attack_settings",), type="dict_type"
+        )
     names = [c.attack for c in plan] + ([radius_spec.attack] if radius_spec is not None else [])
     unknown = sorted(set(given) - set(names), key=list(given).index)
     if unknown:
-        raise EvaluationError(f"settings given for attacks not evaluated: {', '.join(unknown)}", loc=("attack_settings", unknown[0]))
+        raise EvaluationError(
+            f"settings given for attacks not evaluated: {', '.join(unknown)}", loc=("attack_settings", unknown[0])
+        )
     parsed: dict[str, BaseModel] = {}
     for name in dict.fromkeys(names):
         with errors_at("attack_settings", name):
@@ -164,7 +175,9 @@ def _parse_radius(radius: Any) -> RadiusSpec | None:
     if isinstance(radius, RadiusSpec):
         return radius
     if not isinstance(radius, dict):
-        raise EvaluationError(f"radius must be a JSON object such as {{\"attack\": \"pgd\"}}, got {type(radius).__name__}", type="dict_type")
+        raise EvaluationError(
+            f'radius must be a JSON object such as {{"attack": "pgd"}}, got {type(radius).__name__}', type="dict_type"
+        )
     try:
         spec = RadiusSpec.model_validate(radius)
     except ValidationError as exc:
@@ -174,7 +187,9 @@ def _parse_radius(radius: Any) -> RadiusSpec | None:
     with errors_at("attack"):
         get_attack(spec.attack)
     if spec.tolerance >= spec.max_epsilon:
-        raise EvaluationError(f"radius: tolerance {spec.tolerance:g} must be below max_epsilon {spec.max_epsilon:g}", loc=("tolerance",))
+        raise EvaluationError(
+            f"radius: tolerance {spec.tolerance:g} must be below max_epsilon {spec.max_epsilon:g}", loc=("tolerance",)
+        )
     return spec
 
 
@@ -197,7 +212,9 @@ def _run_condition(
     attack = get_attack(spec.attack)
     generator = torch.Generator().manual_seed(condition_seed(seed, spec.attack, spec.epsilon))
     prep_share = 0.5 if attack.prepares else 0.0
-    perturbation, env = build_perturbation(scenario, network, spec, parsed, episodes, generator, lambda f: progress(prep_share * f), should_cancel)
+    perturbation, env = build_perturbation(
+        scenario, network, spec, parsed, episodes, generator, lambda f: progress(prep_share * f), should_cancel
+    )
     shift = ShiftMeter()
     act = acting(network, spec, perturbation, generator, env.rho_max, shift, should_cancel)
     state, sample = roll_out(env, act, lambda f: progress(prep_share + (1 - prep_share) * f))
@@ -209,7 +226,9 @@ def _run_condition(
         # SPEC §6: over the nominal trajectory's states, at this condition's epsilon.
         certificate = certify(spec.epsilon)
     stats_rng = np.random.default_rng(condition_seed(seed, spec.attack + "/stats", spec.epsilon))
-    condition = score(spec, parsed, episodes, outcome, stats_rng, shift, certificate, perturbation.diagnostics(), sample.trajectory)
+    condition = score(
+        spec, parsed, episodes, outcome, stats_rng, shift, certificate, perturbation.diagnostics(), sample.trajectory
+    )
     return condition, sample.decision_states(network.manifest.obs_dim)
 
 
@@ -234,11 +253,29 @@ def _radius(
     done = 0
 
     def report_of(conditions: list[Condition]) -> Report:
-        return Report(scenario_sha256="", policy_sha256="", seed=seed, episodes=episodes, version=__version__, termination=scenario.termination, conditions=conditions)
+        return Report(
+            scenario_sha256="",
+            policy_sha256="",
+            seed=seed,
+            episodes=episodes,
+            version=__version__,
+            termination=scenario.termination,
+            conditions=conditions,
+        )
 
     def gate_passes(eps: float) -> tuple[bool, float | None]:
         nonlocal done
-        condition, _ = _run_condition(scenario, network, ConditionSpec(spec.attack, eps), settings, episodes, seed, lambda f: progress(done, f), should_cancel, certify)
+        condition, _ = _run_condition(
+            scenario,
+            network,
+            ConditionSpec(spec.attack, eps),
+            settings,
+            episodes,
+            seed,
+            lambda f: progress(done, f),
+            should_cancel,
+            certify,
+        )
         done += 1
         condition.degradation = condition.ect.mean / nominal.ect.mean - 1.0 if nominal.ect.mean > 0 else 0.0
         return apply_gate(report_of([nominal, condition]), gate).passed, None
@@ -248,14 +285,19 @@ def _radius(
     max_shift = spec.max_shift if spec.max_shift is not None else gate.max_certified_action_shift
     certified = None
     if max_shift is not None:
+
         def proved(eps: float) -> tuple[bool, float | None]:
             bound = float(certify(eps).bound.max())
             return bound <= max_shift, bound
 
         certified = bisect(proved, spec)
     return RadiusResult(
-        attack=spec.attack, tolerance=spec.tolerance, max_epsilon=spec.max_epsilon,
-        robustness_radius=radius, bracket=bracket, probes=probes,
+        attack=spec.attack,
+        tolerance=spec.tolerance,
+        max_epsilon=spec.max_epsilon,
+        robustness_radius=radius,
+        bracket=bracket,
+        probes=probes,
         certified_max_shift=max_shift,
         certified_radius=None if certified is None else certified[0],
         certified_bracket=None if certified is None else certified[1],
@@ -313,13 +355,25 @@ def evaluate(
         if eps not in certificates:
             certificates[eps] = certify_action_shift(network, nominal_states, eps, scenario.rho_max)
         return certificates[eps]
+
     # Progress units: one per condition, and one per bisection probe of the radius.
     units = len(plan) + (expected_probes(request.radius) if request.radius is not None else 0)
     for index, spec in enumerate(plan):
+
         def condition_progress(fraction: float, index: int = index) -> None:
             report_progress((index + min(max(fraction, 0.0), 1.0)) / units)
 
-        condition, states = _run_condition(scenario, network, spec, request.settings[spec.attack], episodes, seed, condition_progress, cancelled, certify if nominal_states is not None else None)
+        condition, states = _run_condition(
+            scenario,
+            network,
+            spec,
+            request.settings[spec.attack],
+            episodes,
+            seed,
+            condition_progress,
+            cancelled,
+            certify if nominal_states is not None else None,
+        )
         if spec.attack == "none":
             nominal_states = states
         conditions.append(condition)
@@ -351,6 +405,8 @@ def evaluate(
         def probe_progress(done: int, fraction: float) -> None:
             report_progress(min(1.0, (len(plan) + done + min(max(fraction, 0.0), 1.0)) / units))
 
-        report.robustness_radius = _radius(scenario, network, request, episodes, seed, conditions[0], certify, probe_progress, cancelled)
+        report.robustness_radius = _radius(
+            scenario, network, request, episodes, seed, conditions[0], certify, probe_progress, cancelled
+        )
     report_progress(1.0)
     return report.model_dump(mode="json")

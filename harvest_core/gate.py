@@ -41,11 +41,28 @@ class GateSpec(BaseModel):
 
     # > -1: an ECT is positive, so a degradation is always above -1 and a bound at or below
     # it is a gate that can never pass.
-    max_degradation: float | None = Field(0.1, gt=-1, allow_inf_nan=False, description="largest allowed relative ECT increase over nominal (0.1 = 10%); above -1")
-    min_completion_rate: float | None = Field(0.95, ge=0, le=1, allow_inf_nan=False, description="smallest allowed share of completed episodes")
+    max_degradation: float | None = Field(
+        0.1,
+        gt=-1,
+        allow_inf_nan=False,
+        description="largest allowed relative ECT increase over nominal (0.1 = 10%); above -1",
+    )
+    min_completion_rate: float | None = Field(
+        0.95, ge=0, le=1, allow_inf_nan=False, description="smallest allowed share of completed episodes"
+    )
     max_ect: float | None = Field(None, gt=0, allow_inf_nan=False, description="largest allowed ECT, in time units")
-    max_optimality_gap: float | None = Field(None, ge=0, allow_inf_nan=False, description="largest allowed nominal mean ECT / best known ECT - 1 (needs a reference)")
-    max_certified_action_shift: float | None = Field(None, ge=0, allow_inf_nan=False, description="largest allowed certified bound on the per-agent action shift (same units as positions)")
+    max_optimality_gap: float | None = Field(
+        None,
+        ge=0,
+        allow_inf_nan=False,
+        description="largest allowed nominal mean ECT / best known ECT - 1 (needs a reference)",
+    )
+    max_certified_action_shift: float | None = Field(
+        None,
+        ge=0,
+        allow_inf_nan=False,
+        description="largest allowed certified bound on the per-agent action shift (same units as positions)",
+    )
     use_ci_bound: bool = Field(True, description="judge ECT by the upper end of its 95% interval, not the mean")
 
 
@@ -55,13 +72,17 @@ def parse_gate(data: Any) -> GateSpec:
     if isinstance(data, GateSpec):
         return data
     if not isinstance(data, dict):
-        raise EvaluationError(f"gate must be a JSON object with thresholds, got {type(data).__name__}", type="dict_type")
+        raise EvaluationError(
+            f"gate must be a JSON object with thresholds, got {type(data).__name__}", type="dict_type"
+        )
     try:
         return GateSpec.model_validate(data)
     except ValidationError as exc:
         first = exc.errors()[0]
         hint = f" (known fields: {', '.join(GateSpec.model_fields)})" if first["type"] == "extra_forbidden" else ""
-        raise EvaluationError(f"invalid gate: {first_error(exc, 'gate')}{hint}", loc=first["loc"], type=first["type"]) from None
+        raise EvaluationError(
+            f"invalid gate: {first_error(exc, 'gate')}{hint}", loc=first["loc"], type=first["type"]
+        ) from None
 
 
 def _label(condition: Condition) -> str:
@@ -73,7 +94,10 @@ def _label(condition: Condition) -> str:
 def _ect_value(condition: Condition, spec: GateSpec) -> tuple[float, str]:
     """The ECT the checks judge, and how to name it in a message."""
     if spec.use_ci_bound:
-        return condition.ect.ci95[1], f"upper 95% bound of mean ECT {condition.ect.ci95[1]:.4g} (mean {condition.ect.mean:.4g}, {condition.episodes} episodes)"
+        return (
+            condition.ect.ci95[1],
+            f"upper 95% bound of mean ECT {condition.ect.ci95[1]:.4g} (mean {condition.ect.mean:.4g}, {condition.episodes} episodes)",
+        )
     return condition.ect.mean, f"mean ECT {condition.ect.mean:.4g}"
 
 
@@ -81,20 +105,39 @@ def _degradation_check(condition: Condition, nominal: Condition, spec: GateSpec,
     label = _label(condition)
     base = nominal.ect.mean
     if not (math.isfinite(base) and base > 0):
-        return GateCheck(attack=condition.attack, epsilon=condition.epsilon, metric="degradation", value=None, threshold=threshold, passed=False,
-                         message=f"{label}: degradation is undefined because the nominal mean ECT is {base:.4g}; check the nominal condition")
+        return GateCheck(
+            attack=condition.attack,
+            epsilon=condition.epsilon,
+            metric="degradation",
+            value=None,
+            threshold=threshold,
+            passed=False,
+            message=f"{label}: degradation is undefined because the nominal mean ECT is {base:.4g}; check the nominal condition",
+        )
     ect, named = _ect_value(condition, spec)
     value = ect / base - 1.0
     kind = "degradation bound" if spec.use_ci_bound else "degradation"
     passed = math.isfinite(value) and value <= threshold
     if passed:
-        message = f"{label}: {kind} {value:+.2%} is within max_degradation {threshold:.1%} ({named} vs nominal {base:.4g})"
+        message = (
+            f"{label}: {kind} {value:+.2%} is within max_degradation {threshold:.1%} ({named} vs nominal {base:.4g})"
+        )
     else:
         advice = "make the policy robust at this epsilon (e.g. SR²L smoothing), or relax max_degradation"
         if spec.use_ci_bound and condition.ect.mean / base - 1.0 <= threshold:
-            advice = "the mean is within the limit but the interval is not: run more episodes to narrow it, or " + advice
+            advice = (
+                "the mean is within the limit but the interval is not: run more episodes to narrow it, or " + advice
+            )
         message = f"{label}: {kind} {value:+.2%} exceeds max_degradation {threshold:.1%} ({named} vs nominal {base:.4g}); {advice}"
-    return GateCheck(attack=condition.attack, epsilon=condition.epsilon, metric="degradation", value=value, threshold=threshold, passed=passed, message=message)
+    return GateCheck(
+        attack=condition.attack,
+        epsilon=condition.epsilon,
+        metric="degradation",
+        value=value,
+        threshold=threshold,
+        passed=passed,
+        message=message,
+    )
 
 
 def _completion_check(condition: Condition, threshold: float) -> GateCheck:
@@ -104,9 +147,19 @@ def _completion_check(condition: Condition, threshold: float) -> GateCheck:
     if passed:
         message = f"{label}: completion rate {value:.1%} ({done}/{condition.episodes} episodes) meets min_completion_rate {threshold:.1%}"
     else:
-        message = (f"{label}: completion rate {value:.1%} ({done}/{condition.episodes} episodes) is below min_completion_rate {threshold:.1%}; "
-                   "episodes run out of max_steps before every target is complete (under termination \"arrival\", also before every agent is home); inspect the sample trajectory of this condition")
-    return GateCheck(attack=condition.attack, epsilon=condition.epsilon, metric="completion_rate", value=value, threshold=threshold, passed=passed, message=message)
+        message = (
+            f"{label}: completion rate {value:.1%} ({done}/{condition.episodes} episodes) is below min_completion_rate {threshold:.1%}; "
+            'episodes run out of max_steps before every target is complete (under termination "arrival", also before every agent is home); inspect the sample trajectory of this condition'
+        )
+    return GateCheck(
+        attack=condition.attack,
+        epsilon=condition.epsilon,
+        metric="completion_rate",
+        value=value,
+        threshold=threshold,
+        passed=passed,
+        message=message,
+    )
 
 
 def _max_ect_check(condition: Condition, spec: GateSpec, threshold: float) -> GateCheck:
@@ -117,22 +170,49 @@ def _max_ect_check(condition: Condition, spec: GateSpec, threshold: float) -> Ga
     message = f"{label}: {named} {verdict} max_ect {threshold:.4g}"
     if not passed:
         message += "; the mission takes too long under this condition: improve the policy or raise max_ect"
-    return GateCheck(attack=condition.attack, epsilon=condition.epsilon, metric="ect", value=value, threshold=threshold, passed=passed, message=message)
+    return GateCheck(
+        attack=condition.attack,
+        epsilon=condition.epsilon,
+        metric="ect",
+        value=value,
+        threshold=threshold,
+        passed=passed,
+        message=message,
+    )
 
 
 def _optimality_check(report: Report, nominal: Condition, threshold: float) -> GateCheck:
     ref = report.reference
     if ref is None:
-        return GateCheck(attack="none", epsilon=0.0, metric="optimality_gap", value=None, threshold=threshold, passed=False,
-                         message="nominal: max_optimality_gap is set but the report has no reference; evaluate with --reference")
+        return GateCheck(
+            attack="none",
+            epsilon=0.0,
+            metric="optimality_gap",
+            value=None,
+            threshold=threshold,
+            passed=False,
+            message="nominal: max_optimality_gap is set but the report has no reference; evaluate with --reference",
+        )
     value = ref.optimality_gap
     passed = math.isfinite(value) and value <= threshold
     verdict = "is within" if passed else "exceeds"
-    message = (f"nominal: optimality gap {value:+.2%} (mean ECT {nominal.ect.mean:.4g} vs best known {ref.best_known_ect:.4g}) "
-               f"{verdict} max_optimality_gap {threshold:.1%}")
+    message = (
+        f"nominal: optimality gap {value:+.2%} (mean ECT {nominal.ect.mean:.4g} vs best known {ref.best_known_ect:.4g}) "
+        f"{verdict} max_optimality_gap {threshold:.1%}"
+    )
     if not passed:
-        message += "; the policy is far from the best known plan: train it longer or better, or relax max_optimality_gap"
-    return GateCheck(attack="none", epsilon=0.0, metric="optimality_gap", value=value, threshold=threshold, passed=passed, message=message)
+        message += (
+            "; the policy is far from the best known plan: train it longer or better, or relax max_optimality_gap"
+        )
+    return GateCheck(
+        attack="none",
+        epsilon=0.0,
+        metric="optimality_gap",
+        value=value,
+        threshold=threshold,
+        passed=passed,
+        message=message,
+    )
 
 
 def _certified_check(condition: Condition, threshold: float) -> GateCheck:
@@ -143,9 +223,19 @@ def _certified_check(condition: Condition, threshold: float) -> GateCheck:
     elif passed:
         message = f"{label}: certified action shift {value:.4g} is within max_certified_action_shift {threshold:.4g} (proved for every perturbation in the ball on the nominal trajectory)"
     else:
-        message = (f"{label}: certified action shift {value:.4g} exceeds max_certified_action_shift {threshold:.4g}; the bound is not a measured attack, "
-                   "so the policy may still be fine: make it smoother (SR²L) to prove a smaller bound, or relax the threshold")
-    return GateCheck(attack=condition.attack, epsilon=condition.epsilon, metric="certified_action_shift", value=value, threshold=threshold, passed=passed, message=message)
+        message = (
+            f"{label}: certified action shift {value:.4g} exceeds max_certified_action_shift {threshold:.4g}; the bound is not a measured attack, "
+            "so the policy may still be fine: make it smoother (SR²L) to prove a smaller bound, or relax the threshold"
+        )
+    return GateCheck(
+        attack=condition.attack,
+        epsilon=condition.epsilon,
+        metric="certified_action_shift",
+        value=value,
+        threshold=threshold,
+        passed=passed,
+        message=message,
+    )
 
 
 def apply_gate(report: Report, spec: GateSpec) -> GateResult:
@@ -153,7 +243,9 @@ def apply_gate(report: Report, spec: GateSpec) -> GateResult:
     passes when every check does (and trivially when no metric is active)."""
     nominal = next((c for c in report.conditions if c.attack == "none"), None)
     if nominal is None:
-        raise EvaluationError("the report has no nominal condition ('none', epsilon 0); the gate needs it as the baseline")
+        raise EvaluationError(
+            "the report has no nominal condition ('none', epsilon 0); the gate needs it as the baseline"
+        )
     checks: list[GateCheck] = []
     for condition in report.conditions:
         attacked = condition is not nominal

@@ -48,7 +48,9 @@ def resolve_scenario(scenario: ScenarioArg, max_steps: int | None = None) -> Sce
     return sc if max_steps is None else sc.model_copy(update={"max_steps": int(max_steps)})
 
 
-def penalty_config(kind: str, lambda_travel: float | None, lambda_data: float | None, large_penalty: float | None) -> PenaltyConfig:
+def penalty_config(
+    kind: str, lambda_travel: float | None, lambda_data: float | None, large_penalty: float | None
+) -> PenaltyConfig:
     """The trainer's PenaltyConfig; weights left out keep its defaults, so the env's rewards
     are `harvest train`'s unless asked otherwise."""
     given = {"lambda_travel": lambda_travel, "lambda_data": lambda_data, "large_penalty": large_penalty}
@@ -110,9 +112,13 @@ class _Stepper:
         (each (L,)), target_completion_times and target_estimated (each (L, T))."""
         o = self.env.outcome(EnvState(*(t[rows] for t in state)))
         return {
-            "ect": o.ect.numpy(), "steps": o.steps.numpy(), "completed": o.completed.numpy(),
-            "hover_time": o.hover_time.numpy(), "travel_time": o.travel_time.numpy(),
-            "target_completion_times": o.target_time.numpy(), "target_estimated": o.target_estimated.numpy(),
+            "ect": o.ect.numpy(),
+            "steps": o.steps.numpy(),
+            "completed": o.completed.numpy(),
+            "hover_time": o.hover_time.numpy(),
+            "travel_time": o.travel_time.numpy(),
+            "target_completion_times": o.target_time.numpy(),
+            "target_estimated": o.target_estimated.numpy(),
         }
 
 
@@ -123,7 +129,17 @@ class HarvestEnv(gymnasium.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, scenario: ScenarioArg = "preset:paper-4-targets", *, penalty: str = "lagrangian", lambda_travel: float | None = None, lambda_data: float | None = None, large_penalty: float | None = None, max_steps: int | None = None, dtype: type = np.float32):
+    def __init__(
+        self,
+        scenario: ScenarioArg = "preset:paper-4-targets",
+        *,
+        penalty: str = "lagrangian",
+        lambda_travel: float | None = None,
+        lambda_data: float | None = None,
+        large_penalty: float | None = None,
+        max_steps: int | None = None,
+        dtype: type = np.float32,
+    ):
         self.scenario = resolve_scenario(scenario, max_steps)
         self._stepper = _Stepper(self.scenario, 1, penalty_config(penalty, lambda_travel, lambda_data, large_penalty))
         self.observation_space = observation_space(self.scenario, dtype)
@@ -134,7 +150,9 @@ class HarvestEnv(gymnasium.Env):
         assert self._state is not None
         return self._stepper.env.observe(self._state)[0].numpy().astype(self.observation_space.dtype)
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         self._state = self._stepper.env.initial_state()
         return self._obs(), {}
@@ -149,7 +167,10 @@ class HarvestEnv(gymnasium.Env):
         terminated, truncated = bool(result.terminated[0]), bool(result.truncated[0])
         info: dict[str, Any] = {}
         if terminated or truncated:
-            info = {k: v[0].item() if v.ndim == 1 else v[0].tolist() for k, v in self._stepper.final_info(self._state, torch.tensor([0])).items()}
+            info = {
+                k: v[0].item() if v.ndim == 1 else v[0].tolist()
+                for k, v in self._stepper.final_info(self._state, torch.tensor([0])).items()
+            }
         return self._obs(), float(reward[0]), terminated, truncated, info
 
 
@@ -161,11 +182,25 @@ class HarvestVectorEnv(VectorEnv):
 
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.SAME_STEP}
 
-    def __init__(self, num_envs: int = 1, scenario: ScenarioArg = "preset:paper-4-targets", *, penalty: str = "lagrangian", lambda_travel: float | None = None, lambda_data: float | None = None, large_penalty: float | None = None, max_steps: int | None = None, dtype: type = np.float32, **_: Any):
+    def __init__(
+        self,
+        num_envs: int = 1,
+        scenario: ScenarioArg = "preset:paper-4-targets",
+        *,
+        penalty: str = "lagrangian",
+        lambda_travel: float | None = None,
+        lambda_data: float | None = None,
+        large_penalty: float | None = None,
+        max_steps: int | None = None,
+        dtype: type = np.float32,
+        **_: Any,
+    ):
         # **_ takes what make_vec passes on for every env (max_episode_steps, render_mode).
         self.scenario = resolve_scenario(scenario, max_steps)
         self.num_envs = int(num_envs)
-        self._stepper = _Stepper(self.scenario, self.num_envs, penalty_config(penalty, lambda_travel, lambda_data, large_penalty))
+        self._stepper = _Stepper(
+            self.scenario, self.num_envs, penalty_config(penalty, lambda_travel, lambda_data, large_penalty)
+        )
         self.single_observation_space = observation_space(self.scenario, dtype)
         self.single_action_space = action_space(self.scenario, dtype)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
@@ -175,7 +210,9 @@ class HarvestVectorEnv(VectorEnv):
     def _obs(self, state: EnvState) -> np.ndarray:
         return self._stepper.env.observe(state).numpy().astype(self.single_observation_space.dtype)
 
-    def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(
+        self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         if seed is not None:
             first = seed if isinstance(seed, int) else seed[0]
             self._np_random, self._np_random_seed = gymnasium.utils.seeding.np_random(first)
@@ -202,7 +239,9 @@ class HarvestVectorEnv(VectorEnv):
 def register_envs() -> None:
     """Register `harvest/DataHarvesting-v0` (idempotent)."""
     if ENV_ID not in gymnasium.registry:
-        gymnasium.register(ENV_ID, entry_point=HarvestEnv, vector_entry_point=HarvestVectorEnv, disable_env_checker=False)
+        gymnasium.register(
+            ENV_ID, entry_point=HarvestEnv, vector_entry_point=HarvestVectorEnv, disable_env_checker=False
+        )
 
 
 register_envs()

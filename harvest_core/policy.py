@@ -26,7 +26,14 @@ def _mlp(dims: Sequence[int], dtype: torch.dtype) -> nn.ModuleList:
 class PolicyNetwork(nn.Module):
     """Actor MLP (and optional critic) of one bundle; all inputs are raw observations x."""
 
-    def __init__(self, manifest: PolicyManifest, *, critic_hidden: Sequence[int] | None = None, with_log_std: bool = False, dtype: torch.dtype = torch.float64):
+    def __init__(
+        self,
+        manifest: PolicyManifest,
+        *,
+        critic_hidden: Sequence[int] | None = None,
+        with_log_std: bool = False,
+        dtype: torch.dtype = torch.float64,
+    ):
         super().__init__()
         self.manifest = manifest
         self.activation = _ACTIVATIONS[manifest.activation]
@@ -67,7 +74,9 @@ class PolicyNetwork(nn.Module):
         """Tensors under their SPEC §5 names."""
         return {name: value.detach() for name, value in self.state_dict().items()}
 
-    def to_bundle(self, *, dtype: torch.dtype = torch.float32, metadata: dict[str, str] | None = None) -> tuple[PolicyBundle, bytes]:
+    def to_bundle(
+        self, *, dtype: torch.dtype = torch.float32, metadata: dict[str, str] | None = None
+    ) -> tuple[PolicyBundle, bytes]:
         """Encode as a safetensors file, read back through the validator (so it is valid)."""
         data = encode_bundle(self.manifest, self.bundle_tensors(), dtype=dtype, metadata=metadata)
         return read_bundle(data, max_bytes=max(len(data), 1)), data
@@ -102,10 +111,26 @@ def default_obs_normalization(scenario: Scenario) -> tuple[Tensor, Tensor]:
     return torch.tensor(shift, dtype=torch.float64), torch.tensor(scale, dtype=torch.float64)
 
 
-def init_network(scenario: Scenario, *, hidden: Sequence[int] = (64, 64), activation: str = "tanh", action_head: str = "polar_clip", seed: int = 0, critic_hidden: Sequence[int] | None = None, with_log_std: bool = False) -> PolicyNetwork:
+def init_network(
+    scenario: Scenario,
+    *,
+    hidden: Sequence[int] = (64, 64),
+    activation: str = "tanh",
+    action_head: str = "polar_clip",
+    seed: int = 0,
+    critic_hidden: Sequence[int] | None = None,
+    with_log_std: bool = False,
+) -> PolicyNetwork:
     """A randomly initialised network for a scenario: orthogonal weights (gain sqrt 2 for hidden
     layers, 0.01 for the output, as in CleanRL's PPO), zero biases, default normalisation."""
-    manifest = PolicyManifest(format_version=1, n_agents=scenario.n_agents, n_targets=scenario.n_targets, hidden=list(hidden), activation=activation, action_head=action_head)
+    manifest = PolicyManifest(
+        format_version=1,
+        n_agents=scenario.n_agents,
+        n_targets=scenario.n_targets,
+        hidden=list(hidden),
+        activation=activation,
+        action_head=action_head,
+    )
     net = PolicyNetwork(manifest, critic_hidden=critic_hidden, with_log_std=with_log_std)
     generator = torch.Generator().manual_seed(seed)
     for layers, last_gain in ((net.actor, 0.01), (net.critic, 1.0)):
@@ -125,4 +150,3 @@ def init_bundle(scenario: Scenario, hidden: Sequence[int] = (64, 64), seed: int 
     """A valid, randomly initialised bundle (the format's living example)."""
     bundle, _ = init_network(scenario, hidden=hidden, seed=seed, **kwargs).to_bundle()  # type: ignore[arg-type]
     return bundle
-

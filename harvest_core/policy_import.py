@@ -55,7 +55,9 @@ def load_tensors(data: bytes, what: str) -> dict[str, Tensor]:
             f"(a whole pickled model?); save `model.state_dict()` with torch.save instead ({' '.join(str(exc).split())[:160]})"
         ) from None
     except Exception as exc:  # noqa: BLE001 - any unreadable file is the same user error
-        raise BundleError(f"{what} is not a torch.save file: {type(exc).__name__}: {' '.join(str(exc).split())[:200]}") from None
+        raise BundleError(
+            f"{what} is not a torch.save file: {type(exc).__name__}: {' '.join(str(exc).split())[:200]}"
+        ) from None
     if not isinstance(obj, dict):
         raise BundleError(f"{what} holds a {type(obj).__name__}, not a state_dict (a mapping of names to tensors)")
     return dict(_flatten(obj))
@@ -84,9 +86,13 @@ def linear_chain(tensors: dict[str, Tensor], prefix: str) -> Layers:
         w, b = parts.get("weight"), parts.get("bias")
         if w is None or b is None or w.dim() != 2 or b.shape != (w.shape[0],):
             shape = None if w is None else list(w.shape)
-            raise BundleError(f"layer {prefix}{k} is not a Linear layer with a bias (weight shape {shape}): only MLPs of Linear layers and one activation can be imported")
+            raise BundleError(
+                f"layer {prefix}{k} is not a Linear layer with a bias (weight shape {shape}): only MLPs of Linear layers and one activation can be imported"
+            )
         if layers and layers[-1][0].shape[0] != w.shape[1]:
-            raise BundleError(f"layer {prefix}{k} takes {w.shape[1]} inputs but the layer before gives {layers[-1][0].shape[0]}")
+            raise BundleError(
+                f"layer {prefix}{k} takes {w.shape[1]} inputs but the layer before gives {layers[-1][0].shape[0]}"
+            )
         layers.append((w, b))
     return layers
 
@@ -120,7 +126,9 @@ def _from_sb3(path: Path, data: bytes) -> tuple[Layers, Layers, Tensor | None, s
     try:
         archive = zipfile.ZipFile(io.BytesIO(data))
     except zipfile.BadZipFile:
-        raise BundleError(f"{str(path)!r} is not a zip file: not a Stable-Baselines3 model (use --from cleanrl or state_dict for torch.save files)") from None
+        raise BundleError(
+            f"{str(path)!r} is not a zip file: not a Stable-Baselines3 model (use --from cleanrl or state_dict for torch.save files)"
+        ) from None
     with archive:
         try:
             data_json = json.loads(_read_zip_member(archive, "data", path))
@@ -130,16 +138,28 @@ def _from_sb3(path: Path, data: bytes) -> tuple[Layers, Layers, Tensor | None, s
     activation = _sb3_activation(data_json)
     if "action_net.weight" not in tensors:
         policy = str((data_json.get("policy_class") or {}).get("__module__", "?"))
-        raise BundleError(f"no action_net in policy.pth (policy from {policy}): only PPO/A2C MlpPolicy actors can be imported")
+        raise BundleError(
+            f"no action_net in policy.pth (policy from {policy}): only PPO/A2C MlpPolicy actors can be imported"
+        )
     extra = sorted(n for n in tensors if "features_extractor" in n)
     if extra:
-        raise BundleError(f"the policy has a features extractor with parameters ({extra[0]}, ...): only MLP policies can be imported")
+        raise BundleError(
+            f"the policy has a features extractor with parameters ({extra[0]}, ...): only MLP policies can be imported"
+        )
     # Old SB3 versions had a shared trunk before the policy/value branches.
     shared = linear_chain(tensors, "mlp_extractor.shared_net.")
-    actor = shared + linear_chain(tensors, "mlp_extractor.policy_net.") + [(tensors["action_net.weight"], tensors["action_net.bias"])]
+    actor = (
+        shared
+        + linear_chain(tensors, "mlp_extractor.policy_net.")
+        + [(tensors["action_net.weight"], tensors["action_net.bias"])]
+    )
     critic: Layers = []
     if "value_net.weight" in tensors:
-        critic = shared + linear_chain(tensors, "mlp_extractor.value_net.") + [(tensors["value_net.weight"], tensors["value_net.bias"])]
+        critic = (
+            shared
+            + linear_chain(tensors, "mlp_extractor.value_net.")
+            + [(tensors["value_net.weight"], tensors["value_net.bias"])]
+        )
     return actor, critic, tensors.get("log_std"), activation
 
 
@@ -147,23 +167,33 @@ def _from_cleanrl(path: Path, data: bytes) -> tuple[Layers, Layers, Tensor | Non
     tensors = load_tensors(data, repr(str(path)))
     actor = linear_chain(tensors, "actor_mean.")
     if not actor:
-        raise BundleError(f"{str(path)!r} has no actor_mean.K.weight tensors: not a CleanRL ppo_continuous_action agent (try --from state_dict --prefix)")
+        raise BundleError(
+            f"{str(path)!r} has no actor_mean.K.weight tensors: not a CleanRL ppo_continuous_action agent (try --from state_dict --prefix)"
+        )
     log_std = tensors.get("actor_logstd")
     return actor, linear_chain(tensors, "critic."), None if log_std is None else log_std.reshape(-1)
 
 
-def _from_state_dict(path: Path, data: bytes, prefix: str | None, action_dim: int | None) -> tuple[Layers, Layers, Tensor | None, dict[str, Tensor]]:
+def _from_state_dict(
+    path: Path, data: bytes, prefix: str | None, action_dim: int | None
+) -> tuple[Layers, Layers, Tensor | None, dict[str, Tensor]]:
     """Also returns obs_shift/obs_scale when present (a harvest PolicyNetwork's own state_dict)."""
     tensors = load_tensors(data, repr(str(path)))
     if prefix is None:
         prefixes = sorted({m.group(1) for n in tensors if (m := re.match(r"(.*?)\d+\.weight$", n))})
         # A SPEC §5 name set is unambiguous; otherwise the one chain whose output is an action.
         chains = {p: linear_chain(tensors, p) for p in prefixes}
-        fits = [p for p, c in chains.items() if c and (c[-1][0].shape[0] == action_dim if action_dim else c[-1][0].shape[0] % 2 == 0)]
+        fits = [
+            p
+            for p, c in chains.items()
+            if c and (c[-1][0].shape[0] == action_dim if action_dim else c[-1][0].shape[0] % 2 == 0)
+        ]
         if "actor." in fits:
             fits = ["actor."]
         if len(fits) != 1:
-            raise BundleError(f"cannot tell which layers are the actor (candidates: {', '.join(repr(p) for p in fits) or 'none'}): give --prefix")
+            raise BundleError(
+                f"cannot tell which layers are the actor (candidates: {', '.join(repr(p) for p in fits) or 'none'}): give --prefix"
+            )
         prefix = fits[0]
     actor = linear_chain(tensors, prefix)
     if not actor:
@@ -173,7 +203,15 @@ def _from_state_dict(path: Path, data: bytes, prefix: str | None, action_dim: in
     return actor, critic, log_std, {k: tensors[k] for k in ("obs_shift", "obs_scale") if k in tensors}
 
 
-def import_policy(path: str | Path, source: Source, *, activation: str | None = None, prefix: str | None = None, action_head: str = "polar_clip", scenario: Scenario | None = None) -> tuple[PolicyBundle, bytes]:
+def import_policy(
+    path: str | Path,
+    source: Source,
+    *,
+    activation: str | None = None,
+    prefix: str | None = None,
+    action_head: str = "polar_clip",
+    scenario: Scenario | None = None,
+) -> tuple[PolicyBundle, bytes]:
     """Read `path` as `source`, check the architecture, and encode a validated SPEC §5 bundle
     (float32). n_agents M = outputs / 2 and n_targets T = inputs - 2M, checked against
     `scenario` when given. activation: for sb3 read from the zip; otherwise default tanh."""
@@ -191,16 +229,22 @@ def import_policy(path: str | Path, source: Source, *, activation: str | None = 
     elif source == "cleanrl":
         actor, critic, log_std = _from_cleanrl(path, data)
     elif source == "state_dict":
-        actor, critic, log_std, normalization = _from_state_dict(path, data, prefix, None if scenario is None else 2 * scenario.n_agents)
+        actor, critic, log_std, normalization = _from_state_dict(
+            path, data, prefix, None if scenario is None else 2 * scenario.n_agents
+        )
     else:
         raise BundleError(f"unknown source {source!r}; known: {', '.join(SOURCES)}")
     activation = activation or "tanh"
     in_dim, out_dim = actor[0][0].shape[1], actor[-1][0].shape[0]
     if out_dim % 2 or in_dim <= out_dim:
-        raise BundleError(f"the actor maps {in_dim} inputs to {out_dim} outputs: a harvest actor maps 2M + T observations to 2M outputs (rho, alpha per agent)")
+        raise BundleError(
+            f"the actor maps {in_dim} inputs to {out_dim} outputs: a harvest actor maps 2M + T observations to 2M outputs (rho, alpha per agent)"
+        )
     n_agents, n_targets = out_dim // 2, in_dim - out_dim
     if scenario is not None and (scenario.n_agents, scenario.n_targets) != (n_agents, n_targets):
-        raise BundleError(f"the actor is for {n_agents} agents and {n_targets} targets, the scenario has {scenario.n_agents} and {scenario.n_targets}")
+        raise BundleError(
+            f"the actor is for {n_agents} agents and {n_targets} targets, the scenario has {scenario.n_agents} and {scenario.n_targets}"
+        )
     tensors = {}
     for k, (w, b) in enumerate(actor):
         tensors[f"actor.{k}.weight"], tensors[f"actor.{k}.bias"] = w, b
@@ -215,9 +259,20 @@ def import_policy(path: str | Path, source: Source, *, activation: str | None = 
             raise BundleError(f"{name} has shape {list(value.shape)}, the actor takes {in_dim} inputs")
         tensors[name] = value
     try:
-        manifest = PolicyManifest(format_version=1, n_agents=n_agents, n_targets=n_targets, hidden=[w.shape[0] for w, _ in actor[:-1]], activation=activation, action_head=action_head)  # type: ignore[arg-type]
+        manifest = PolicyManifest(
+            format_version=1,
+            n_agents=n_agents,
+            n_targets=n_targets,
+            hidden=[w.shape[0] for w, _ in actor[:-1]],
+            activation=activation,
+            action_head=action_head,
+        )  # type: ignore[arg-type]
     except ValueError as exc:
-        raise BundleError(f"cannot express this actor as a SPEC §5 bundle: {' '.join(str(exc).split())[:200]}") from None
+        raise BundleError(
+            f"cannot express this actor as a SPEC §5 bundle: {' '.join(str(exc).split())[:200]}"
+        ) from None
     origin = {"from": source, "file": path.name, "file_sha256": hashlib.sha256(data).hexdigest()}
-    encoded = encode_bundle(manifest, tensors, dtype=torch.float32, metadata={"harvest.import": json.dumps(origin, sort_keys=True)})
+    encoded = encode_bundle(
+        manifest, tensors, dtype=torch.float32, metadata={"harvest.import": json.dumps(origin, sort_keys=True)}
+    )
     return read_bundle(encoded, max_bytes=max(len(encoded), 1)), encoded

@@ -32,9 +32,14 @@ class RadiusSpec(BaseModel):
 
     attack: str = Field(max_length=64, description="the attack whose radius to find (not 'none')")
     max_epsilon: float = Field(0.2, gt=0, le=10, allow_inf_nan=False, description="upper end of the search")
-    tolerance: float = Field(0.005, gt=0, le=10, allow_inf_nan=False, description="stop when the bracket is this narrow")
+    tolerance: float = Field(
+        0.005, gt=0, le=10, allow_inf_nan=False, description="stop when the bracket is this narrow"
+    )
     max_shift: float | None = Field(
-        None, gt=0, allow_inf_nan=False, description="action-shift bound for the certified radius (default: the gate's max_certified_action_shift; none: no certified radius)"
+        None,
+        gt=0,
+        allow_inf_nan=False,
+        description="action-shift bound for the certified radius (default: the gate's max_certified_action_shift; none: no certified radius)",
     )
 
 
@@ -49,10 +54,14 @@ class RadiusResult(BaseModel):
     tolerance: float
     max_epsilon: float
     robustness_radius: float = Field(description="largest epsilon found at which the gate passed under the attack")
-    bracket: tuple[float, float | None] = Field(description="[passed, failed]; failed is null when the gate passed at max_epsilon")
+    bracket: tuple[float, float | None] = Field(
+        description="[passed, failed]; failed is null when the gate passed at max_epsilon"
+    )
     probes: list[RadiusProbe]
     certified_max_shift: float | None = Field(description="the action-shift bound the certified radius is for")
-    certified_radius: float | None = Field(description="largest epsilon found at which the certificate proves every action shift <= certified_max_shift on the nominal trajectory")
+    certified_radius: float | None = Field(
+        description="largest epsilon found at which the certificate proves every action shift <= certified_max_shift on the nominal trajectory"
+    )
     certified_bracket: tuple[float, float | None] | None
     certified_probes: list[RadiusProbe]
 
@@ -62,7 +71,9 @@ def expected_probes(spec: RadiusSpec) -> int:
     return 1 + max(0, math.ceil(math.log2(spec.max_epsilon / spec.tolerance)))
 
 
-def bisect(passes: Callable[[float], tuple[bool, float | None]], spec: RadiusSpec, start_passes: bool = True) -> tuple[float, tuple[float, float | None], list[RadiusProbe]]:
+def bisect(
+    passes: Callable[[float], tuple[bool, float | None]], spec: RadiusSpec, start_passes: bool = True
+) -> tuple[float, tuple[float, float | None], list[RadiusProbe]]:
     """Largest eps in [0, max_epsilon] found with passes(eps), to spec.tolerance."""
     probes: list[RadiusProbe] = []
     if not start_passes:

@@ -91,12 +91,17 @@ class ReferenceEpisode:
             left = tg.data - self.collected[i]
 
             def harvested(t: float, tg: object = tg) -> float:
-                return sum(move_integral(p, q, tg.position, tg.bandwidth, tg.k, sc.height, t) for p, q in zip(self.positions, ends, strict=True))
+                return sum(
+                    move_integral(p, q, tg.position, tg.bandwidth, tg.k, sc.height, t)
+                    for p, q in zip(self.positions, ends, strict=True)
+                )
 
             total = harvested(1.0)
             self.collected[i] = tg.data if total >= left else self.collected[i] + total
             if self._complete(i):
-                t_star = _bisect(lambda t, left=left, harvested=harvested: harvested(t) - left) if total >= left else 1.0
+                t_star = (
+                    _bisect(lambda t, left=left, harvested=harvested: harvested(t) - left) if total >= left else 1.0
+                )
                 self.completion[i] = self.steps + t_star
         self.positions = ends
         self.steps += 1
@@ -116,5 +121,12 @@ class ReferenceEpisode:
         hover = max(finish)
         travel = max(math.dist(p, a.final) for p, a in zip(self.positions, sc.agents, strict=True)) / sc.rho_max
         times = [c if c is not None else self.steps + f for c, f in zip(self.completion, finish, strict=True)]
-        return {"steps": self.steps, "completed": self.done, "ect": self.steps + hover + travel, "hover_time": hover,
-                "travel_time": travel, "target_time": times, "target_estimated": [c is None for c in self.completion]}
+        return {
+            "steps": self.steps,
+            "completed": self.done,
+            "ect": self.steps + hover + travel,
+            "hover_time": hover,
+            "travel_time": travel,
+            "target_time": times,
+            "target_estimated": [c is None for c in self.completion],
+        }

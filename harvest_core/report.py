@@ -41,12 +41,19 @@ class Condition(BaseModel):
     travel_time_mean: float
     target_completion_time_mean: list[float]
     degradation: float = Field(description="mean ECT / nominal mean ECT - 1")
-    action_shift_mean: float = Field(description="mean over steps and agents of |displacement taken - displacement for the true state|")
-    action_shift_max: float = Field(0.0, description="largest per-agent |displacement taken - displacement for the true state| over every step")
-    certified_action_shift_max: float | None = Field(
-        None, description="proved upper bound (IBP or tighter, the smaller per state) of the per-agent action shift over the epsilon-ball, maximised over the nominal trajectory's states (SPEC §6); null for the nominal condition"
+    action_shift_mean: float = Field(
+        description="mean over steps and agents of |displacement taken - displacement for the true state|"
     )
-    certified_action_shift_ibp_max: float | None = Field(None, description="the same bound by interval bound propagation alone (looser), for comparison")
+    action_shift_max: float = Field(
+        0.0, description="largest per-agent |displacement taken - displacement for the true state| over every step"
+    )
+    certified_action_shift_max: float | None = Field(
+        None,
+        description="proved upper bound (IBP or tighter, the smaller per state) of the per-agent action shift over the epsilon-ball, maximised over the nominal trajectory's states (SPEC §6); null for the nominal condition",
+    )
+    certified_action_shift_ibp_max: float | None = Field(
+        None, description="the same bound by interval bound propagation alone (looser), for comparison"
+    )
     attack_settings: dict[str, object] = Field(default_factory=dict)
     diagnostics: dict[str, float] = Field(default_factory=dict)
     sample_trajectory: Trajectory
@@ -74,7 +81,9 @@ class Reference(BaseModel):
     best_known_ect: float = Field(description="least ECT known for the scenario (a plan run now, or this policy)")
     best_known_source: str
     optimality_gap: float = Field(description="nominal mean ECT / best_known_ect - 1")
-    lower_bound_gap: float = Field(description="nominal mean ECT / lower_bound - 1: a proved upper bound on the true gap")
+    lower_bound_gap: float = Field(
+        description="nominal mean ECT / lower_bound - 1: a proved upper bound on the true gap"
+    )
 
 
 class Report(BaseModel):
@@ -90,7 +99,8 @@ class Report(BaseModel):
     reference: Reference | None = Field(default=None, exclude_if=lambda value: value is None)
     gate: GateResult | None = None
     robustness_radius: RadiusResult | None = Field(
-        None, exclude_if=lambda value: value is None,
+        None,
+        exclude_if=lambda value: value is None,
         description="present when a radius was asked for: bisection on epsilon under one attack (see harvest_core.radius)",
     )
 

@@ -73,7 +73,8 @@ class Scenario(_Strict):
         ),
     )
     bounds: tuple[tuple[FiniteFloat, FiniteFloat], tuple[FiniteFloat, FiniteFloat]] | None = Field(
-        default=None, description="[[x_min, x_max], [y_min, y_max]], each min < max, every start and final inside; null: unbounded"
+        default=None,
+        description="[[x_min, x_max], [y_min, y_max]], each min < max, every start and final inside; null: unbounded",
     )
 
     @field_validator("max_steps", mode="before")
@@ -128,10 +129,16 @@ def parse_scenario(data: dict[str, Any] | str | bytes) -> Scenario:
         return Scenario.model_validate(data)
     except ValidationError as exc:
         first = exc.errors()[0]
-        raise ScenarioError(f"invalid scenario: {validation_message(exc, 'scenario', shown_errors=5)}", loc=first["loc"], type=first["type"]) from None
+        raise ScenarioError(
+            f"invalid scenario: {validation_message(exc, 'scenario', shown_errors=5)}",
+            loc=first["loc"],
+            type=first["type"],
+        ) from None
 
 
-def _paper_scenario(name: str, targets: list[tuple[Point, float, float]], agents: list[tuple[Point, Point]]) -> Scenario:
+def _paper_scenario(
+    name: str, targets: list[tuple[Point, float, float]], agents: list[tuple[Point, Point]]
+) -> Scenario:
     return Scenario(
         name=name,
         targets=[Target(position=p, data=d, bandwidth=b, k=0.7) for p, d, b in targets],
@@ -193,4 +200,3 @@ def canonical_json(scenario: Scenario) -> str:
 
 def scenario_sha256(scenario: Scenario) -> str:
     return hashlib.sha256(canonical_json(scenario).encode()).hexdigest()
-

@@ -104,7 +104,9 @@ def check_family_arguments(agents: Any, targets: Any, layout: Any, seed: Any) ->
         raise ScenarioError(f"seed must be an integer from 0 to 2^63 - 1, got {seed!r}")
 
 
-def family_scenario(agents: int, targets: int, layout: Layout = "uniform", seed: int = 0, name: str | None = None) -> dict[str, Any]:
+def family_scenario(
+    agents: int, targets: int, layout: Layout = "uniform", seed: int = 0, name: str | None = None
+) -> dict[str, Any]:
     """A SPEC §1 scenario (as a dict) of `agents` drones and `targets` sensors."""
     import numpy as np
 
@@ -122,8 +124,12 @@ def family_scenario(agents: int, targets: int, layout: Layout = "uniform", seed:
     return {
         "name": name or f"{layout}-{agents}x{targets}-seed{seed}",
         "targets": [
-            {"position": [round(float(x), DECIMALS), round(float(y), DECIMALS)], "data": round(float(d), DECIMALS),
-             "bandwidth": round(float(b), DECIMALS), "k": K}
+            {
+                "position": [round(float(x), DECIMALS), round(float(y), DECIMALS)],
+                "data": round(float(d), DECIMALS),
+                "bandwidth": round(float(b), DECIMALS),
+                "k": K,
+            }
             for (x, y), d, b in zip(xy, data, bandwidth, strict=True)
         ],
         "agents": [

@@ -23,7 +23,11 @@ def parse_actions(raw: Any, n_agents: int) -> list[list[tuple[float, float]]]:
             raise EvaluationError(f"actions[{n}] must list one [rho, alpha] for each of the {n_agents} agents")
         row = []
         for j, pair in enumerate(step):
-            ok = isinstance(pair, list) and len(pair) == 2 and all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in pair)
+            ok = (
+                isinstance(pair, list)
+                and len(pair) == 2
+                and all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in pair)
+            )
             if not ok:
                 raise EvaluationError(f"actions[{n}][{j}] must be [rho, alpha], two finite numbers")
             row.append((float(pair[0]), float(pair[1])))
@@ -49,7 +53,9 @@ def simulate(scenario: Scenario, actions: list[list[tuple[float, float]]]) -> di
         collected.append(state.collected[0].tolist())
     outcome = env.outcome(state)
     if not bool(torch.isfinite(outcome.ect).all()):
-        raise EvaluationError("ECT is not finite: a target's rate underflows to 0 where the agents stopped (bandwidth or k too small, or targets too far)")
+        raise EvaluationError(
+            "ECT is not finite: a target's rate underflows to 0 where the agents stopped (bandwidth or k too small, or targets too far)"
+        )
     return {
         "steps": int(outcome.steps[0]),
         "completed": bool(outcome.completed[0]),

@@ -27,7 +27,15 @@ MULTIPART_SLACK = 64 * 1024
 
 
 class BodyLimitMiddleware:
-    def __init__(self, app: ASGIApp, *, json_limit: int, upload_limit: int, upload_paths: tuple[str, ...], body_timeout: float = 60.0) -> None:
+    def __init__(
+        self,
+        app: ASGIApp,
+        *,
+        json_limit: int,
+        upload_limit: int,
+        upload_paths: tuple[str, ...],
+        body_timeout: float = 60.0,
+    ) -> None:
         self.app = app
         self.json_limit = json_limit
         self.upload_limit = upload_limit + MULTIPART_SLACK
@@ -48,7 +56,9 @@ class BodyLimitMiddleware:
 
         lengths = headers.getlist("content-length")
         if len(lengths) > 1 or (lengths and "transfer-encoding" in headers):
-            await problem_response(Request(scope), 400, "ambiguous framing: send Content-Length once, or Transfer-Encoding, not both")(scope, receive, closing_send)
+            await problem_response(
+                Request(scope), 400, "ambiguous framing: send Content-Length once, or Transfer-Encoding, not both"
+            )(scope, receive, closing_send)
             return
         limit = self.upload_limit if scope["path"] in self.upload_paths else self.json_limit
         declared = lengths[0] if lengths else ""

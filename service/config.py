@@ -35,11 +35,15 @@ class Settings(DatabaseSettings):
     # episodes, steps, agents, targets, the policy's size, attack training, certificates,
     # radius, reference). Half the workers' default HARVEST_JOB_TIMEOUT_SECONDS (3600): room
     # for the estimate's error (within 30 % on the calibration machine) and a busier worker.
-    max_estimated_seconds: float = Field(default=1800.0, gt=0, description="largest estimated CPU seconds of one evaluation")
+    max_estimated_seconds: float = Field(
+        default=1800.0, gt=0, description="largest estimated CPU seconds of one evaluation"
+    )
     max_attempts: int = Field(default=3, ge=1)
     # Fair sharing between API keys (docs/service.md): claims already take turns across owners;
     # these bound what one owner may hold. Over either, a 429 with Retry-After.
-    max_pending_jobs_per_owner: int = Field(default=1000, ge=1, description="evaluations one API key may have queued or running")
+    max_pending_jobs_per_owner: int = Field(
+        default=1000, ge=1, description="evaluations one API key may have queued or running"
+    )
     max_stored_bytes_per_owner: int = Field(
         default=1024 * MiB, ge=1, description="bytes of uploaded policies and stored scenarios one API key may keep"
     )

@@ -141,7 +141,10 @@ def install(app: FastAPI) -> None:
         if exc.status_code == 405:
             headers["Allow"] = _allowed_methods(request)
         return problem_response(
-            request, exc.status_code, detail or _STATUS_DETAIL.get(exc.status_code, _title(exc.status_code)), headers=headers
+            request,
+            exc.status_code,
+            detail or _STATUS_DETAIL.get(exc.status_code, _title(exc.status_code)),
+            headers=headers,
         )
 
     @app.exception_handler(RequestValidationError)

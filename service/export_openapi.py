@@ -1,7 +1,7 @@
 """Write the app's OpenAPI document to openapi/openapi.json, or check that it is current.
 
-    python -m service.export_openapi           # regenerate
-    python -m service.export_openapi --check   # exit 1 when the committed file has drifted
+python -m service.export_openapi           # regenerate
+python -m service.export_openapi --check   # exit 1 when the committed file has drifted
 """
 
 from __future__ import annotations
@@ -26,7 +26,11 @@ def render(doc: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m service.export_openapi", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m service.export_openapi",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--out", type=Path, default=DEFAULT_PATH)
     parser.add_argument("--check", action="store_true", help="compare instead of writing")
     args = parser.parse_args(argv)

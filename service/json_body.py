@@ -64,9 +64,13 @@ def parse_json(body: bytes) -> Any:
         return json.loads(text, parse_int=_int, parse_constant=_no_constant)
     except json.JSONDecodeError as exc:
         msg = f"JSON decode error: {exc.msg} at line {exc.lineno} column {exc.colno}"
-        raise Problem(422, f"invalid request: body: {msg}", errors=[field_error(["body", exc.pos], msg, "json_invalid")]) from None
+        raise Problem(
+            422, f"invalid request: body: {msg}", errors=[field_error(["body", exc.pos], msg, "json_invalid")]
+        ) from None
     except RecursionError:
-        raise _unreadable("JSON nested too deeply to be read (a harvest request needs a few levels at most)", "json_too_deep") from None
+        raise _unreadable(
+            "JSON nested too deeply to be read (a harvest request needs a few levels at most)", "json_too_deep"
+        ) from None
     except ValueError as exc:  # NaN / Infinity (see _no_constant)
         raise _unreadable(str(exc), "json_invalid") from None
 

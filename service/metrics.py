@@ -81,21 +81,33 @@ class JobCollector(Collector):
         for status, n in sorted(self.store.counts_by_status().items()):
             jobs.add_metric([status], n)
         yield jobs
-        durations = HistogramMetricFamily("harvest_job_duration_seconds", "Run time of finished jobs (last attempt), by final status.", labels=["status"])
+        durations = HistogramMetricFamily(
+            "harvest_job_duration_seconds",
+            "Run time of finished jobs (last attempt), by final status.",
+            labels=["status"],
+        )
         for status, (counts, total, count) in sorted(self.store.duration_histogram(JOB_BUCKETS).items()):
             buckets = [(str(b), c) for b, c in zip(JOB_BUCKETS, counts, strict=True)] + [("+Inf", count)]
             durations.add_metric([status], buckets, total)
         yield durations
         totals = self.store.totals()
-        gate = CounterMetricFamily("harvest_gate_verdicts", "Succeeded evaluations by gate verdict (none: no gate asked).", labels=["verdict"])
+        gate = CounterMetricFamily(
+            "harvest_gate_verdicts", "Succeeded evaluations by gate verdict (none: no gate asked).", labels=["verdict"]
+        )
         for verdict, n in sorted(totals.gate_verdicts.items()):
             gate.add_metric([verdict], n)
         yield gate
         yield CounterMetricFamily("harvest_job_attempts", "Attempts started, over all jobs.", value=totals.attempts)
         yield CounterMetricFamily(
-            "harvest_job_reclaims", "Attempts taken back from a worker that died (supervisor) or stalled (lease).", value=totals.reclaims
+            "harvest_job_reclaims",
+            "Attempts taken back from a worker that died (supervisor) or stalled (lease).",
+            value=totals.reclaims,
         )
-        yield GaugeMetricFamily("harvest_workers_live", "Workers with a recent heartbeat.", value=self.store.live_workers(within_seconds=self.lease_seconds))
+        yield GaugeMetricFamily(
+            "harvest_workers_live",
+            "Workers with a recent heartbeat.",
+            value=self.store.live_workers(within_seconds=self.lease_seconds),
+        )
 
 
 class MetricsMiddleware:

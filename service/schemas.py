@@ -113,12 +113,19 @@ class EvaluationCreate(BaseModel):
 
     scenario: str = Field(max_length=200, description="a scenario id, or preset:NAME")
     policy: str = Field(max_length=200, description="a policy id")
-    attacks: list[str] = Field(default_factory=list, max_length=16, json_schema_extra={"uniqueItems": True}, description="each at most once")
+    attacks: list[str] = Field(
+        default_factory=list, max_length=16, json_schema_extra={"uniqueItems": True}, description="each at most once"
+    )
     epsilons: list[Annotated[float, Field(ge=0, allow_inf_nan=False)]] = Field(
-        default_factory=list, max_length=256, json_schema_extra={"uniqueItems": True}, description="each at most once (-0.0 is 0.0)"
+        default_factory=list,
+        max_length=256,
+        json_schema_extra={"uniqueItems": True},
+        description="each at most once (-0.0 is 0.0)",
     )
     episodes: int = Field(default=100, ge=1)
-    seed: int = Field(default=0, ge=0, le=MAX_SEED, description="an integer from 0 to 2**63 - 1; same seed, same report")
+    seed: int = Field(
+        default=0, ge=0, le=MAX_SEED, description="an integer from 0 to 2**63 - 1; same seed, same report"
+    )
     # Checked strictly in the route (so that each bad field is named); documented as the
     # GateSpec it must be, so that a generated client knows its fields.
     gate: Annotated[dict[str, Any] | None, WithJsonSchema(_GATE_SCHEMA)] = Field(
@@ -162,7 +169,9 @@ class EvaluationSummary(BaseModel):
     id: str
     status: JobStatus
     progress: float = Field(ge=0, le=1)
-    has_result: bool = Field(description="the report is ready (status succeeded): GET /v1/evaluations/{id} returns it in `result`")
+    has_result: bool = Field(
+        description="the report is ready (status succeeded): GET /v1/evaluations/{id} returns it in `result`"
+    )
     verdict: Verdict = Field(
         description="the gate's verdict: passed or failed once succeeded with a gate; none without a gate or before success "
         "(a failed gate is a succeeded job with verdict failed)"
@@ -248,7 +257,9 @@ def _eta(job: Job) -> float | None:
         return None
     # Elapsed by this process's clock against the database's started_at: the same clock on
     # one host; across hosts, off by their skew (seconds), which an ETA can bear.
-    elapsed = None if job.status is JobStatus.QUEUED or job.started_at is None else max(0.0, time.time() - job.started_at)
+    elapsed = (
+        None if job.status is JobStatus.QUEUED or job.started_at is None else max(0.0, time.time() - job.started_at)
+    )
     return eta_seconds(job.estimated_seconds, job.progress if math.isfinite(job.progress) else 0.0, elapsed)
 
 

@@ -200,14 +200,23 @@ def _last_entry(h: dict[str, Any]) -> str:
 
 def _same_size(h: dict[str, Any], first: str, second: str) -> list[int]:
     """first's offsets, for second: two tensors of one size on one span."""
-    assert h[first]["data_offsets"][1] - h[first]["data_offsets"][0] == h[second]["data_offsets"][1] - h[second]["data_offsets"][0]
+    assert (
+        h[first]["data_offsets"][1] - h[first]["data_offsets"][0]
+        == h[second]["data_offsets"][1] - h[second]["data_offsets"][0]
+    )
     return list(h[first]["data_offsets"])
 
 
 def _critic_two_outputs(p: _Parts) -> bytes:
     obs_dim = p.net.manifest.obs_dim
-    return p.with_tensors(**{"critic.0.weight": torch.zeros(8, obs_dim), "critic.0.bias": torch.zeros(8),
-                             "critic.1.weight": torch.zeros(2, 8), "critic.1.bias": torch.zeros(2)})
+    return p.with_tensors(
+        **{
+            "critic.0.weight": torch.zeros(8, obs_dim),
+            "critic.0.bias": torch.zeros(8),
+            "critic.1.weight": torch.zeros(2, 8),
+            "critic.1.bias": torch.zeros(2),
+        }
+    )
 
 
 _HEADER_LIMIT_TEXT = b'{"__metadata__":{"harvest.policy":"x"}}'
@@ -215,16 +224,26 @@ _HEADER_LIMIT_TEXT = b'{"__metadata__":{"harvest.policy":"x"}}'
 # name -> (regex the refusal must match, case-insensitive; how to build the file).
 HOSTILE: dict[str, tuple[str, Callable[[_Parts], bytes]]] = {
     "pickle_dict": ("pickle", lambda p: pickle.dumps({k: v.tolist() for k, v in p.tensors.items()})),
-    "pickle_protocol0": ("header|safetensors|truncated", lambda p: pickle.dumps({"actor.0.weight": [[1.0]]}, protocol=0)),
+    "pickle_protocol0": (
+        "header|safetensors|truncated",
+        lambda p: pickle.dumps({"actor.0.weight": [[1.0]]}, protocol=0),
+    ),
     "pickle_reduce_marker": ("pickle", lambda p: pickle.dumps({"state": _WritesMarker(p.marker)})),
     "torch_save_zip": ("zip|\\.pt", lambda p: p.torch_save()),
     "torch_save_legacy": ("pickle", lambda p: p.torch_save(_use_new_zipfile_serialization=False)),
     "nan_weights": ("non-finite", lambda p: p.with_value("actor.0.weight", (3, 2), float("nan"))),
     "inf_weights": ("non-finite", lambda p: p.with_value("actor.0.weight", (3, 2), float("inf"))),
     "nan_obs_shift": ("non-finite", lambda p: p.with_value("obs_shift", (0,), float("nan"))),
-    "wrong_shape": ("shape", lambda p: p.with_tensors(**{"actor.0.weight": p.tensors["actor.0.weight"].T.contiguous()})),
-    "wrong_output_width": ("shape", lambda p: p.with_tensors(**{"actor.2.weight": p.tensors["actor.2.weight"][:5],
-                                                               "actor.2.bias": p.tensors["actor.2.bias"][:5]})),
+    "wrong_shape": (
+        "shape",
+        lambda p: p.with_tensors(**{"actor.0.weight": p.tensors["actor.0.weight"].T.contiguous()}),
+    ),
+    "wrong_output_width": (
+        "shape",
+        lambda p: p.with_tensors(
+            **{"actor.2.weight": p.tensors["actor.2.weight"][:5], "actor.2.bias": p.tensors["actor.2.bias"][:5]}
+        ),
+    ),
     "unknown_tensor": ("unknown tensor", lambda p: p.with_tensors(**{"evil.payload": torch.zeros(3)})),
     "missing_tensor": ("missing", lambda p: p.with_tensors(**{"actor.2.bias": None})),
     "no_metadata": ("__metadata__", lambda p: p.with_metadata(None)),
@@ -232,9 +251,15 @@ HOSTILE: dict[str, tuple[str, Callable[[_Parts], bytes]]] = {
     "manifest_not_json": ("manifest", lambda p: p.with_metadata({"harvest.policy": "{not json"})),
     "manifest_bad_version": ("manifest.*format_version", lambda p: p.with_manifest(format_version=2)),
     "manifest_unknown_activation": ("manifest.*activation", lambda p: p.with_manifest(activation="sigmoid")),
-    "header_len_too_big": ("header", lambda p: _raw_header(p.good[8:], struct.unpack("<Q", p.good[:8])[0] + len(p.buffer) + 1)),
+    "header_len_too_big": (
+        "header",
+        lambda p: _raw_header(p.good[8:], struct.unpack("<Q", p.good[:8])[0] + len(p.buffer) + 1),
+    ),
     "header_len_huge": ("header", lambda p: _raw_header(p.good[8:], 2**64 - 1)),
-    "header_over_limit": ("header.*limit", lambda p: _raw_header(_HEADER_LIMIT_TEXT + b" " * (2**20 + 64 - len(_HEADER_LIMIT_TEXT)))),
+    "header_over_limit": (
+        "header.*limit",
+        lambda p: _raw_header(_HEADER_LIMIT_TEXT + b" " * (2**20 + 64 - len(_HEADER_LIMIT_TEXT))),
+    ),
     "truncated": ("truncated", lambda p: p.good[:-10]),
     "truncated_in_header": ("header|truncated", lambda p: p.good[:40]),
     "empty": ("truncated", lambda p: b""),
@@ -243,9 +268,18 @@ HOSTILE: dict[str, tuple[str, Callable[[_Parts], bytes]]] = {
     "header_is_array": ("JSON object", lambda p: _raw_header(b"[1, 2, 3]       ")),
     "dtype_i32": ("dtype", lambda p: p.with_entry("actor.0.bias", dtype="I32")),
     # Same byte count as the F32 tensor it replaces: only the dtype is wrong.
-    "dtype_bf16": ("dtype", lambda p: p.with_entry("actor.0.bias", dtype="BF16", shape=[2 * p.tensors["actor.0.bias"].numel()])),
-    "overlapping_offsets": ("overlap", lambda p: p.with_offsets("actor.1.bias", lambda h: _same_size(h, "actor.0.bias", "actor.1.bias"))),
-    "offsets_past_end": ("data_offsets|truncated", lambda p: p.with_offsets(_last_entry(p.header), lambda h: [o + 4 for o in h[_last_entry(h)]["data_offsets"]])),
+    "dtype_bf16": (
+        "dtype",
+        lambda p: p.with_entry("actor.0.bias", dtype="BF16", shape=[2 * p.tensors["actor.0.bias"].numel()]),
+    ),
+    "overlapping_offsets": (
+        "overlap",
+        lambda p: p.with_offsets("actor.1.bias", lambda h: _same_size(h, "actor.0.bias", "actor.1.bias")),
+    ),
+    "offsets_past_end": (
+        "data_offsets|truncated",
+        lambda p: p.with_offsets(_last_entry(p.header), lambda h: [o + 4 for o in h[_last_entry(h)]["data_offsets"]]),
+    ),
     "trailing_bytes": ("after the last tensor", lambda p: p.good + b"\0" * 16),
     "entry_extra_key": ("exactly dtype", lambda p: p.with_entry("actor.0.bias", code="import os")),
     "negative_shape": ("shape", lambda p: p.with_entry("actor.0.bias", shape=[-64])),

@@ -6,7 +6,9 @@ from harvest_core.errors import EvaluationError
 from harvest_core.perturbations import critic, learned, none, optimal, pgd, uniform
 from harvest_core.perturbations.base import Attack, AttackContext, Perturbation
 
-ATTACKS: dict[str, Attack] = {module.ATTACK.name: module.ATTACK for module in (none, uniform, learned, pgd, optimal, critic)}
+ATTACKS: dict[str, Attack] = {
+    module.ATTACK.name: module.ATTACK for module in (none, uniform, learned, pgd, optimal, critic)
+}
 ATTACK_NAMES: tuple[str, ...] = tuple(ATTACKS)
 
 

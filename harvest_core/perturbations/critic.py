@@ -56,8 +56,10 @@ class CriticAttack:
         m = self.network.manifest.n_agents
         st = self.env.tensors
         positions = obs[:, : 2 * m].reshape(-1, m, 2)
-        collected = obs[:, 2 * m:]
-        rho, alpha = polar_action(self.network.mean_output(obs_hat), self.network.manifest.action_head, self.env.rho_max)
+        collected = obs[:, 2 * m :]
+        rho, alpha = polar_action(
+            self.network.mean_output(obs_hat), self.network.manifest.action_head, self.env.rho_max
+        )
         end = self.env.endpoints(positions, rho, alpha)
         harvest = harvest_by_target(positions, end, st.target_xy, st.bandwidth, st.k, self.env.height)
         following = torch.cat([end.flatten(1), torch.minimum(collected + harvest, st.data)], dim=1)

@@ -46,7 +46,9 @@ def pre_activation(adversary: Adversary, obs: Tensor) -> Tensor:
     return adversary.layers[-1](features(adversary, obs))
 
 
-def most_damaging_episode(attack: Attack, context: AttackContext, episodes: int, progress: Callable[[float], None]) -> tuple[Tensor, Tensor, float]:
+def most_damaging_episode(
+    attack: Attack, context: AttackContext, episodes: int, progress: Callable[[float], None]
+) -> tuple[Tensor, Tensor, float]:
     """Roll out `episodes` episodes under `attack` (its default settings); the true states and
     the perturbation directions delta / eps of the one with the largest exact ECT (the first
     of equal ones), and that ECT.  -> (n, 2M + T), (n, 2M + T), float"""
@@ -73,7 +75,14 @@ def most_damaging_episode(attack: Attack, context: AttackContext, episodes: int,
     return obs[keep], directions[keep], float(ect[best])
 
 
-def fit_directions(adversary: Adversary, obs: Tensor, directions: Tensor, steps: int, progress: Callable[[float], None], lr: float = 0.01) -> float:
+def fit_directions(
+    adversary: Adversary,
+    obs: Tensor,
+    directions: Tensor,
+    steps: int,
+    progress: Callable[[float], None],
+    lr: float = 0.01,
+) -> float:
     """Adam on the squared error of g_phi(obs) to atanh(clip(directions)), full batch; the
     final mean squared error of tanh(g_phi) to the directions."""
     target = torch.atanh(directions.clamp(-TARGET_CLIP, TARGET_CLIP)).to(adversary.obs_shift.dtype)

@@ -52,7 +52,9 @@ def make_divergence(network: PolicyNetwork, kind: str, rho_max: float) -> Diverg
         return lambda clean, adv: displacement_divergence(clean, adv, head, float(rho_max))
     if kind == "kl":
         if network.log_std is None:
-            raise EvaluationError("divergence 'kl' needs a policy bundle with a log_std tensor; this one has none (use divergence 'displacement')")
+            raise EvaluationError(
+                "divergence 'kl' needs a policy bundle with a log_std tensor; this one has none (use divergence 'displacement')"
+            )
         # Detached: the attacks treat the policy as frozen, and a smoothing term should not
         # move the exploration std through the regulariser either.
         log_std = network.log_std.detach()

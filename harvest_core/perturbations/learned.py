@@ -43,14 +43,22 @@ class LearnedSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid", strict=True)  # JSON types as given: "5" is not 5
 
-    hidden: list[HiddenSize] = Field(default_factory=lambda: [64, 64], max_length=4, description="hidden sizes of g_phi (the paper's policy size)")
+    hidden: list[HiddenSize] = Field(
+        default_factory=lambda: [64, 64], max_length=4, description="hidden sizes of g_phi (the paper's policy size)"
+    )
     activation: Literal["tanh", "relu"] = "tanh"
     iterations: int = Field(5, ge=1, le=200, description="rounds of rollout + gradient steps")
     rollout_episodes: int = Field(8, ge=1, le=256, description="episodes rolled out per round")
     grad_steps: int = Field(40, ge=1, le=10_000, description="Adam steps per round")
     batch_size: int = Field(256, ge=1, le=8192, description="states per Adam step, drawn from the round's states")
     lr: float = Field(3e-3, gt=0, le=1, allow_inf_nan=False)
-    explore: float = Field(0.2, ge=0, le=1, allow_inf_nan=False, description="share of steps (episodes 2..n) acting on uniform noise instead of the adversary")
+    explore: float = Field(
+        0.2,
+        ge=0,
+        le=1,
+        allow_inf_nan=False,
+        description="share of steps (episodes 2..n) acting on uniform noise instead of the adversary",
+    )
     divergence: DivergenceKind = Field("displacement", description="D to maximise: displacement or kl (needs log_std)")
 
 
@@ -58,7 +66,17 @@ class Adversary(nn.Module):
     """mu_phi(x) = x + eps tanh(g_phi(z)), z the policy's normalised input. |delta|_inf <= eps
     holds by construction (|tanh| <= 1), whatever phi is."""
 
-    def __init__(self, obs_dim: int, hidden: Sequence[int], activation: str, epsilon: float, obs_shift: Tensor, obs_scale: Tensor, generator: torch.Generator, dtype: torch.dtype = torch.float64):
+    def __init__(
+        self,
+        obs_dim: int,
+        hidden: Sequence[int],
+        activation: str,
+        epsilon: float,
+        obs_shift: Tensor,
+        obs_scale: Tensor,
+        generator: torch.Generator,
+        dtype: torch.dtype = torch.float64,
+    ):
         super().__init__()
         dims = [obs_dim, *hidden, obs_dim]
         self.layers = nn.ModuleList(nn.Linear(a, b, dtype=dtype) for a, b in zip(dims[:-1], dims[1:], strict=True))
@@ -86,7 +104,13 @@ class Adversary(nn.Module):
         return obs + self.epsilon * self.direction(obs)
 
 
-def adversary_loss(adversary: Adversary, network: PolicyNetwork, divergence: DivergenceFn, states: Tensor, clean_out: Tensor | None = None) -> Tensor:
+def adversary_loss(
+    adversary: Adversary,
+    network: PolicyNetwork,
+    divergence: DivergenceFn,
+    states: Tensor,
+    clean_out: Tensor | None = None,
+) -> Tensor:
     """-mean D(pi(x), pi(mu_phi(x))) over states (n, 2M + T): minimise it to train phi."""
     if clean_out is None:
         with torch.no_grad():
@@ -104,7 +128,9 @@ class TrainingLog:
     states: int = 0
 
 
-def _rollout(adversary: Adversary, network: PolicyNetwork, env: BatchedEnv, explore: float, generator: torch.Generator) -> Tensor:
+def _rollout(
+    adversary: Adversary, network: PolicyNetwork, env: BatchedEnv, explore: float, generator: torch.Generator
+) -> Tensor:
     """True states visited by env's episodes with the policy acting on mu_phi(x).  -> (n, 2M + T)"""
     head, rho_max, eps = network.manifest.action_head, env.rho_max, adversary.epsilon
     visited: list[Tensor] = []
@@ -130,7 +156,9 @@ def _rollout(adversary: Adversary, network: PolicyNetwork, env: BatchedEnv, expl
     return torch.cat(visited, dim=0)
 
 
-def _mean_divergence(adversary: Adversary, network: PolicyNetwork, divergence: DivergenceFn, states: Tensor, clean_out: Tensor) -> float:
+def _mean_divergence(
+    adversary: Adversary, network: PolicyNetwork, divergence: DivergenceFn, states: Tensor, clean_out: Tensor
+) -> float:
     with torch.no_grad():
         return float(divergence(clean_out, network.mean_output(adversary(states))).mean())
 
@@ -203,7 +231,16 @@ def build(context: AttackContext, settings: BaseModel) -> LearnedAdversary:
     obs_dim = network.manifest.obs_dim
     # Only context.generator: the same seed gives the same phi, the same rollouts, the same
     # minibatches, hence the same report.
-    adversary = Adversary(obs_dim, settings.hidden, settings.activation, context.epsilon, network.obs_shift, network.obs_scale, context.generator, dtype=network.obs_shift.dtype)
+    adversary = Adversary(
+        obs_dim,
+        settings.hidden,
+        settings.activation,
+        context.epsilon,
+        network.obs_shift,
+        network.obs_scale,
+        context.generator,
+        dtype=network.obs_shift.dtype,
+    )
     if context.epsilon == 0.0:
         # Nothing to learn: every mu_phi is the identity. Skip the rollouts.
         context.progress(1.0)

@@ -67,20 +67,48 @@ class OptimalSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid", strict=True)  # JSON types as given: "5" is not 5
 
-    hidden: list[Annotated[int, Field(ge=1, le=1024)]] = Field(default_factory=lambda: [64, 64], max_length=4, description="hidden sizes of g_phi (the `learned` default)")
+    hidden: list[Annotated[int, Field(ge=1, le=1024)]] = Field(
+        default_factory=lambda: [64, 64], max_length=4, description="hidden sizes of g_phi (the `learned` default)"
+    )
     activation: Literal["tanh", "relu"] = "tanh"
     generations: int = Field(100, ge=0, le=2000, description="ES updates on the exact attacked ECT")
-    population: int = Field(24, ge=2, le=512, description="candidates per generation (antithetic pairs; rounded up to even)")
-    sigma: float = Field(0.3, gt=0, le=10, allow_inf_nan=False, description="parameter noise of the candidates at the first generation")
-    sigma_final: float = Field(0.03, gt=0, le=10, allow_inf_nan=False, description="parameter noise at the last generation (geometric annealing)")
+    population: int = Field(
+        24, ge=2, le=512, description="candidates per generation (antithetic pairs; rounded up to even)"
+    )
+    sigma: float = Field(
+        0.3, gt=0, le=10, allow_inf_nan=False, description="parameter noise of the candidates at the first generation"
+    )
+    sigma_final: float = Field(
+        0.03,
+        gt=0,
+        le=10,
+        allow_inf_nan=False,
+        description="parameter noise at the last generation (geometric annealing)",
+    )
     lr: float = Field(0.05, gt=0, le=1, allow_inf_nan=False, description="Adam step on the ES gradient")
-    shaping: float = Field(0.05, ge=0, le=10, allow_inf_nan=False, description="weight of the remaining-data area in the candidates' ranking (not in the kept best)")
+    shaping: float = Field(
+        0.05,
+        ge=0,
+        le=10,
+        allow_inf_nan=False,
+        description="weight of the remaining-data area in the candidates' ranking (not in the kept best)",
+    )
     warm_start: bool = Field(True, description="start from a divergence-trained adversary (the `learned` objective)")
-    warm_start_iterations: int = Field(5, ge=1, le=200, description="rounds of each divergence warm start (the `learned` default)")
+    warm_start_iterations: int = Field(
+        5, ge=1, le=200, description="rounds of each divergence warm start (the `learned` default)"
+    )
     restarts: int = Field(3, ge=1, le=32, description="divergence warm starts trained; the most damaging one is kept")
-    distill_from: list[Literal["pgd", "critic"]] = Field(default_factory=lambda: ["pgd", "critic"], max_length=2, description="per-observation attacks (default settings) whose most damaging training episode is fitted by g_phi as a further warm start; critic only where the bundle has one")
-    distill_episodes: int = Field(16, ge=1, le=256, description="training episodes rolled out under each attack in distill_from")
-    distill_steps: int = Field(1000, ge=1, le=20_000, description="Adam steps fitting g_phi to that episode's perturbations")
+    distill_from: list[Literal["pgd", "critic"]] = Field(
+        default_factory=lambda: ["pgd", "critic"],
+        max_length=2,
+        description="per-observation attacks (default settings) whose most damaging training episode is fitted by g_phi as a further warm start; critic only where the bundle has one",
+    )
+    distill_episodes: int = Field(
+        16, ge=1, le=256, description="training episodes rolled out under each attack in distill_from"
+    )
+    distill_steps: int = Field(
+        1000, ge=1, le=20_000, description="Adam steps fitting g_phi to that episode's perturbations"
+    )
 
 
 class _Population:
@@ -119,7 +147,9 @@ def load_flat(adversary: Adversary, flat: Tensor) -> None:
         last.bias.copy_(flat[n_w:])
 
 
-def attacked_ect(network: PolicyNetwork, env: BatchedEnv, population: _Population, epsilon: float) -> tuple[Tensor, Tensor]:
+def attacked_ect(
+    network: PolicyNetwork, env: BatchedEnv, population: _Population, epsilon: float
+) -> tuple[Tensor, Tensor]:
     """Exact ECT (SPEC §4) of one episode per candidate, env having one row per candidate,
     through the one closed-loop rollout; and the area under each episode's remaining-data
     curve, sum over steps and targets of (D_i - d_i) / D_i.  -> (P,), (P,)"""
@@ -158,13 +188,22 @@ class SearchLog:
     warm: dict[str, float] = field(default_factory=dict)
 
 
-def evolve(adversary: Adversary, network: PolicyNetwork, env_one: BatchedEnv, settings: OptimalSettings, generator: torch.Generator, progress: ProgressFn) -> SearchLog:
+def evolve(
+    adversary: Adversary,
+    network: PolicyNetwork,
+    env_one: BatchedEnv,
+    settings: OptimalSettings,
+    generator: torch.Generator,
+    progress: ProgressFn,
+) -> SearchLog:
     """Antithetic ES with Adam and elitism on the exact attacked ECT; loads the best phi."""
     eps = adversary.epsilon
     pairs = (settings.population + 1) // 2
     env = BatchedEnv(env_one.scenario, 2 * pairs, device=env_one.device, completion_times=False)
     theta = flat_parameters(adversary)
-    start, _ = attacked_ect(network, BatchedEnv(env_one.scenario, 1, device=env_one.device), _Population(adversary, theta[None]), eps)
+    start, _ = attacked_ect(
+        network, BatchedEnv(env_one.scenario, 1, device=env_one.device), _Population(adversary, theta[None]), eps
+    )
     log = SearchLog(ect_start=float(start[0]), ect_best=float(start[0]))
     best = theta.clone()
     # Adam state by hand: the parameters are one flat vector, not a module.
@@ -223,7 +262,9 @@ class OptimalAdversary:
         }
 
 
-def _warm_start(first: Adversary, context: AttackContext, settings: OptimalSettings, progress: ProgressFn) -> tuple[Adversary, dict[str, float]]:
+def _warm_start(
+    first: Adversary, context: AttackContext, settings: OptimalSettings, progress: ProgressFn
+) -> tuple[Adversary, dict[str, float]]:
     """The ES's starting point: the most damaging, by exact attacked ECT, of
     - `restarts` divergence adversaries (the `learned` objective from independent
       initialisations: the divergence landscape has many optima, and which of them hurts the
@@ -235,41 +276,63 @@ def _warm_start(first: Adversary, context: AttackContext, settings: OptimalSetti
     evaluator's). -> the kept adversary, and the ECT of each kind of candidate (the best of
     the divergence restarts, and of each fitted one) and of the least damaging one."""
     network = context.network
-    warm = LearnedSettings(hidden=list(settings.hidden), activation=settings.activation, iterations=settings.warm_start_iterations)  # type: ignore[arg-type]
+    warm = LearnedSettings(
+        hidden=list(settings.hidden), activation=settings.activation, iterations=settings.warm_start_iterations
+    )  # type: ignore[arg-type]
     divergence = make_divergence(network, "displacement", context.rho_max)
     sources = [name for name in settings.distill_from if name != "critic" or network.critic is not None]
     units = settings.restarts + 2 * len(sources)
     env = BatchedEnv(context.env.scenario, warm.rollout_episodes, device=context.env.device)
 
     def fresh() -> Adversary:
-        return Adversary(network.manifest.obs_dim, settings.hidden, settings.activation, context.epsilon, network.obs_shift, network.obs_scale, context.generator, dtype=network.obs_shift.dtype)
+        return Adversary(
+            network.manifest.obs_dim,
+            settings.hidden,
+            settings.activation,
+            context.epsilon,
+            network.obs_shift,
+            network.obs_scale,
+            context.generator,
+            dtype=network.obs_shift.dtype,
+        )
 
     def fly(adversary: Adversary) -> float:
         # Warm starts differ in every layer, so each is flown alone (a population shares the
         # hidden layers).
         one = BatchedEnv(context.env.scenario, 1, device=context.env.device)
-        return float(attacked_ect(network, one, _Population(adversary, flat_parameters(adversary)[None]), context.epsilon)[0][0])
+        return float(
+            attacked_ect(network, one, _Population(adversary, flat_parameters(adversary)[None]), context.epsilon)[0][0]
+        )
 
     candidates: list[tuple[str, Adversary, float]] = []
     for r in range(settings.restarts):
         adversary = first if r == 0 else fresh()
         adversary.requires_grad_(True)
-        train_adversary(adversary, network, env, divergence, warm, context.generator, lambda f, r=r: progress((r + f) / units))
+        train_adversary(
+            adversary, network, env, divergence, warm, context.generator, lambda f, r=r: progress((r + f) / units)
+        )
         adversary.requires_grad_(False)
         candidates.append(("divergence", adversary, fly(adversary)))
     attacks = {"pgd": pgd.ATTACK, "critic": critic.ATTACK}
     for i, name in enumerate(sources):
         done = settings.restarts + 2 * i
-        obs, directions, _ = most_damaging_episode(attacks[name], context, settings.distill_episodes, lambda f, d=done: progress((d + f) / units))
+        obs, directions, _ = most_damaging_episode(
+            attacks[name], context, settings.distill_episodes, lambda f, d=done: progress((d + f) / units)
+        )
         adversary = fresh()
         adversary.requires_grad_(True)
-        fit_directions(adversary, obs, directions, settings.distill_steps, lambda f, d=done: progress((d + 1 + f) / units))
+        fit_directions(
+            adversary, obs, directions, settings.distill_steps, lambda f, d=done: progress((d + 1 + f) / units)
+        )
         adversary.requires_grad_(False)
         candidates.append((name, adversary, fly(adversary)))
     # The first of equally damaging candidates (max keeps the first), so the order above
     # decides ties: a divergence adversary, then the fitted ones.
     kept = max(candidates, key=lambda c: c[2])
-    ects = {f"train_ect_warm_{label}": max(e for lab, _, e in candidates if lab == label) for label in dict.fromkeys(c[0] for c in candidates)}
+    ects = {
+        f"train_ect_warm_{label}": max(e for lab, _, e in candidates if lab == label)
+        for label in dict.fromkeys(c[0] for c in candidates)
+    }
     ects["train_ect_warm_worst"] = min(c[2] for c in candidates)
     return kept[1], ects
 
@@ -278,7 +341,16 @@ def build(context: AttackContext, settings: BaseModel) -> OptimalAdversary:
     assert isinstance(settings, OptimalSettings)
     network = context.network
     hidden: Sequence[int] = settings.hidden
-    adversary = Adversary(network.manifest.obs_dim, hidden, settings.activation, context.epsilon, network.obs_shift, network.obs_scale, context.generator, dtype=network.obs_shift.dtype)
+    adversary = Adversary(
+        network.manifest.obs_dim,
+        hidden,
+        settings.activation,
+        context.epsilon,
+        network.obs_shift,
+        network.obs_scale,
+        context.generator,
+        dtype=network.obs_shift.dtype,
+    )
     adversary.requires_grad_(False)
     if context.epsilon == 0.0:
         context.progress(1.0)
@@ -287,7 +359,14 @@ def build(context: AttackContext, settings: BaseModel) -> OptimalAdversary:
     warm: dict[str, float] = {}
     if settings.warm_start:
         adversary, warm = _warm_start(adversary, context, settings, lambda f: context.progress(warm_share * f))
-    log = evolve(adversary, network, context.env, settings, context.generator, lambda f: context.progress(warm_share + (1 - warm_share) * f))
+    log = evolve(
+        adversary,
+        network,
+        context.env,
+        settings,
+        context.generator,
+        lambda f: context.progress(warm_share + (1 - warm_share) * f),
+    )
     log.warm = warm or {"train_ect_warm_worst": log.ect_start}
     context.progress(1.0)
     return OptimalAdversary(adversary, log)

@@ -24,7 +24,9 @@ class UniformSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid", strict=True)  # JSON types as given: "5" is not 5
 
-    support: Support = Field("symmetric", description="symmetric: U[-eps, eps]; positive: U[0, eps) (the authors' code)")
+    support: Support = Field(
+        "symmetric", description="symmetric: U[-eps, eps]; positive: U[0, eps) (the authors' code)"
+    )
 
 
 @dataclass
@@ -47,4 +49,9 @@ def build(context: AttackContext, settings: BaseModel) -> UniformNoise:
     return UniformNoise(context.epsilon, settings.support)
 
 
-ATTACK = Attack("uniform", UniformSettings, build, description="independent uniform noise in the L-inf ball (support symmetric or positive)")
+ATTACK = Attack(
+    "uniform",
+    UniformSettings,
+    build,
+    description="independent uniform noise in the L-inf ball (support symmetric or positive)",
+)

@@ -45,7 +45,13 @@ from harvest_core.planning.bounds import max_rate
 from harvest_core.scenario import Scenario
 
 # Per agent: (rho, alpha) of north, east, south, west, hover, with rho = rho_max (0 for hover).
-MOVES: tuple[tuple[float, float], ...] = ((1.0, math.pi / 2), (1.0, 0.0), (1.0, -math.pi / 2), (1.0, math.pi), (0.0, 0.0))
+MOVES: tuple[tuple[float, float], ...] = (
+    (1.0, math.pi / 2),
+    (1.0, 0.0),
+    (1.0, -math.pi / 2),
+    (1.0, math.pi),
+    (0.0, 0.0),
+)
 MOVE_NAMES = ("north", "east", "south", "west", "hover")
 
 
@@ -97,8 +103,14 @@ class _Dominance:
         return True
 
 
-def astar(scenario: Scenario, *, time_limit: float = 60.0, improved: bool = False, max_nodes: int = 2_000_000,
-          progress: Callable[[str], None] | None = None) -> SearchResult:
+def astar(
+    scenario: Scenario,
+    *,
+    time_limit: float = 60.0,
+    improved: bool = False,
+    max_nodes: int = 2_000_000,
+    progress: Callable[[str], None] | None = None,
+) -> SearchResult:
     """A* over the lattice (see the module docstring). Deterministic but for the time limit."""
     say = progress or (lambda message: None)
     # CPU seconds of this process, as the planner's limit (see optimize.plan).
@@ -121,7 +133,9 @@ def astar(scenario: Scenario, *, time_limit: float = 60.0, improved: bool = Fals
 
     root = env.initial_state()
     nodes: list[_Node] = [_Node(root.positions[0].numpy(), root.collected[0].numpy(), 0, -1, -1)]
-    open_heap: list[tuple[float, int, int]] = [(float(heuristic(nodes[0].positions[None], nodes[0].collected[None])[0]), 0, 0)]
+    open_heap: list[tuple[float, int, int]] = [
+        (float(heuristic(nodes[0].positions[None], nodes[0].collected[None])[0]), 0, 0)
+    ]
     dominance = _Dominance() if improved else None
     if dominance is not None:
         dominance.admit(nodes[0].positions.tobytes(), 0, nodes[0].collected)
@@ -170,7 +184,9 @@ def astar(scenario: Scenario, *, time_limit: float = 60.0, improved: bool = Fals
             # Ties: deeper first, a standard A* tie-break that reaches finished nodes sooner.
             heapq.heappush(open_heap, (priority, -steps, child_index))
         if expanded % 2000 == 0:
-            say(f"astar{' (improved)' if improved else ''}: {expanded} expanded, {len(nodes)} nodes, best ECT seen {incumbent:.4f}, open f {priority:.4f}")
+            say(
+                f"astar{' (improved)' if improved else ''}: {expanded} expanded, {len(nodes)} nodes, best ECT seen {incumbent:.4f}, open f {priority:.4f}"
+            )
     chosen = goal if goal >= 0 else incumbent_node
     actions = []
     walk = chosen

@@ -109,7 +109,9 @@ def q_values(params: QParams, obs: Tensor) -> Tensor:
     return z
 
 
-def train_ddqn(scenario: Scenario, cfg: DDQNConfig, progress: Callable[[float, str], None] | None = None) -> tuple[QParams, TrainLog]:
+def train_ddqn(
+    scenario: Scenario, cfg: DDQNConfig, progress: Callable[[float, str], None] | None = None
+) -> tuple[QParams, TrainLog]:
     """Train a Q-network on `scenario`; returns its tensors (with obs_shift/obs_scale)."""
     say = progress or (lambda fraction, message: None)
     started = time.monotonic()
@@ -141,7 +143,9 @@ def train_ddqn(scenario: Scenario, cfg: DDQNConfig, progress: Callable[[float, s
     total_steps = max(1, cfg.transitions // cfg.envs)
 
     def act(obs: Tensor, rows: Tensor, n: int) -> tuple[Tensor, Tensor]:
-        eps = max(cfg.eps_end, cfg.eps_start - (cfg.eps_start - cfg.eps_end) * n / max(1.0, cfg.eps_fraction * total_steps))
+        eps = max(
+            cfg.eps_end, cfg.eps_start - (cfg.eps_start - cfg.eps_end) * n / max(1.0, cfg.eps_fraction * total_steps)
+        )
         with torch.no_grad():
             greedy = q_values(online, obs).argmax(dim=1)
         explore = torch.rand(obs.shape[0], generator=gen) < eps
@@ -182,7 +186,10 @@ def train_ddqn(scenario: Scenario, cfg: DDQNConfig, progress: Callable[[float, s
         if tr.step % 500 == 0:
             recent = log.returns[-50:]
             mean = sum(recent) / len(recent) if recent else math.nan
-            say(tr.step / total_steps, f"ddqn: {tr.step * cfg.envs} transitions, {log.episodes} episodes, mean return (last 50) {mean:.2f}")
+            say(
+                tr.step / total_steps,
+                f"ddqn: {tr.step * cfg.envs} transitions, {log.episodes} episodes, mean return (last 50) {mean:.2f}",
+            )
     log.wall_s = time.monotonic() - started
     return {k: v.detach() for k, v in online.items()}, log
 
@@ -207,9 +214,18 @@ def save_q(path: str | Path, params: QParams, scenario: Scenario, cfg: DDQNConfi
     """safetensors file; `__metadata__["harvest.ddqn"]` is the manifest (its own kind)."""
     from safetensors.torch import save_file
 
-    manifest = {"format_version": 1, "kind": "ddqn-q-network", "n_agents": scenario.n_agents, "n_targets": scenario.n_targets,
-                "hidden": list(cfg.hidden), "activation": "relu", "moves": list(MOVE_NAMES), "rho_max": scenario.rho_max,
-                "n_actions": len(MOVE_NAMES) ** scenario.n_agents, "config": asdict(cfg)}
+    manifest = {
+        "format_version": 1,
+        "kind": "ddqn-q-network",
+        "n_agents": scenario.n_agents,
+        "n_targets": scenario.n_targets,
+        "hidden": list(cfg.hidden),
+        "activation": "relu",
+        "moves": list(MOVE_NAMES),
+        "rho_max": scenario.rho_max,
+        "n_actions": len(MOVE_NAMES) ** scenario.n_agents,
+        "config": asdict(cfg),
+    }
     tensors = {k: v.detach().to(torch.float32).contiguous() for k, v in params.items()}
     save_file(tensors, str(path), metadata={MANIFEST_KEY: json.dumps(manifest)})
 

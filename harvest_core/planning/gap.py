@@ -36,8 +36,11 @@ def plan_reference(scenario: Scenario, *, time_limit: float = DEFAULT_REFERENCE_
     settings = PlannerSettings()
     found = plan(scenario, seed=seed, time_limit=time_limit, settings=settings)
     cut = ", cut by the time limit" if found.stopped_by_time_limit else ""
-    return BestKnown(found.ect, f"planner: gradient descent through the exact rollout, seed {seed}, {settings.restarts} restarts x "
-                                f"{settings.iterations} iterations per horizon, horizon {found.horizon}, {time_limit:g} CPU s limit{cut}")
+    return BestKnown(
+        found.ect,
+        f"planner: gradient descent through the exact rollout, seed {seed}, {settings.restarts} restarts x "
+        f"{settings.iterations} iterations per horizon, horizon {found.horizon}, {time_limit:g} CPU s limit{cut}",
+    )
 
 
 def reference_block(scenario: Scenario, nominal_mean_ect: float, best: BestKnown) -> dict[str, float | str]:

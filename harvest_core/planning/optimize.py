@@ -79,7 +79,9 @@ def planning_scenario(scenario: Scenario, horizon: int) -> Scenario:
     return scenario.model_copy(update={"max_steps": horizon, "termination": "data", "targets": targets})
 
 
-def initial_actions(scenario: Scenario, horizon: int, restarts: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+def initial_actions(
+    scenario: Scenario, horizon: int, restarts: int, generator: torch.Generator
+) -> tuple[Tensor, Tensor]:
     """Random starting plans: each agent flies a polyline start -> 0 to 2 random targets ->
     final, at the constant speed that ends it at step H (capped at rho_max), plus angle noise.
 
@@ -95,7 +97,9 @@ def initial_actions(scenario: Scenario, horizon: int, restarts: int, generator: 
         for j, agent in enumerate(scenario.agents):
             visits = int(torch.randint(0, min(2, n_t) + 1, (1,), generator=generator))
             order = torch.randperm(n_t, generator=generator)[:visits]
-            points = torch.cat([torch.tensor([agent.start], dtype=DTYPE), targets[order], torch.tensor([agent.final], dtype=DTYPE)])
+            points = torch.cat(
+                [torch.tensor([agent.start], dtype=DTYPE), targets[order], torch.tensor([agent.final], dtype=DTYPE)]
+            )
             legs = points[1:] - points[:-1]
             lengths = torch.linalg.vector_norm(legs, dim=-1)
             total = float(lengths.sum())
@@ -157,14 +161,22 @@ def rollout(env: BatchedEnv, rho: Tensor, alpha: Tensor, weight: float, best_rat
     return Rollout(surrogate, exact.detach(), final.steps)
 
 
-def descend(scenario: Scenario, horizon: int, settings: PlannerSettings, generator: torch.Generator, deadline: float,
-            start: tuple[Tensor, Tensor] | None = None) -> tuple[float, Actions, bool]:
+def descend(
+    scenario: Scenario,
+    horizon: int,
+    settings: PlannerSettings,
+    generator: torch.Generator,
+    deadline: float,
+    start: tuple[Tensor, Tensor] | None = None,
+) -> tuple[float, Actions, bool]:
     """Adam on every restart of one horizon; the best feasible iterate (by its exact
     N + travel in the planning rollout) and whether the deadline cut the descent short.
     `start` (rho_logit, alpha), each (R, H, M), replaces the random initial plans."""
     rho_logit, alpha = start if start is not None else initial_actions(scenario, horizon, settings.restarts, generator)
     env = BatchedEnv(planning_scenario(scenario, horizon), rho_logit.shape[0], completion_times=False)
-    best_rates = torch.tensor([scenario.n_agents * max_rate(t.bandwidth, t.k, scenario.height) for t in scenario.targets], dtype=DTYPE)
+    best_rates = torch.tensor(
+        [scenario.n_agents * max_rate(t.bandwidth, t.k, scenario.height) for t in scenario.targets], dtype=DTYPE
+    )
     rho_logit.requires_grad_(True)
     alpha.requires_grad_(True)
     optimiser = Adam([rho_logit, alpha], lr=settings.lr)
@@ -183,13 +195,18 @@ def descend(scenario: Scenario, horizon: int, settings: PlannerSettings, generat
         if float(out.exact[row]) < best:
             best = float(out.exact[row])
             n = int(out.steps[row])
-            best_actions = [[(float(rho[row, s, j].detach()), float(alpha[row, s, j].detach())) for j in range(scenario.n_agents)] for s in range(n)]
+            best_actions = [
+                [(float(rho[row, s, j].detach()), float(alpha[row, s, j].detach())) for j in range(scenario.n_agents)]
+                for s in range(n)
+            ]
         out.surrogate.sum().backward()
         optimiser.step()
     return best, best_actions, False
 
 
-def polish_start(scenario: Scenario, actions: Actions, copies: int, noise: float, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+def polish_start(
+    scenario: Scenario, actions: Actions, copies: int, noise: float, generator: torch.Generator
+) -> tuple[Tensor, Tensor]:
     """`copies` restarts around one plan: the plan itself, and copies with angle noise."""
     plan_t = torch.tensor(actions, dtype=DTYPE)  # (H, M, 2)
     frac = (plan_t[..., 0] / scenario.rho_max).clamp(1e-6, 1.0 - 1e-6)
@@ -249,7 +266,14 @@ def default_horizons(scenario: Scenario) -> list[int]:
     return order
 
 
-def plan(scenario: Scenario, *, seed: int = 0, time_limit: float = 60.0, settings: PlannerSettings | None = None, progress: ProgressFn | None = None) -> PlanResult:
+def plan(
+    scenario: Scenario,
+    *,
+    seed: int = 0,
+    time_limit: float = 60.0,
+    settings: PlannerSettings | None = None,
+    progress: ProgressFn | None = None,
+) -> PlanResult:
     """Search horizons and restarts for the open-loop plan of least exact ECT.
 
     `time_limit` is in CPU seconds of this process. Deterministic for a seed when the time
@@ -291,9 +315,15 @@ def plan(scenario: Scenario, *, seed: int = 0, time_limit: float = 60.0, setting
         # Polish: the descent's last iterates still oscillate around the feasibility boundary
         # by about the final step size; a short descent from the best plan with smaller steps
         # and the final penalty settles it (it only ever replaces the plan by a better one).
-        polish_iters = settings.polish_iterations if settings.polish_iterations is not None else round(1.2 * settings.iterations)
-        polish = settings._replace(iterations=polish_iters, lr=settings.final_lr * 5, final_lr=settings.final_lr / 10,
-                                   penalty=(settings.penalty[1], settings.penalty[1]))
+        polish_iters = (
+            settings.polish_iterations if settings.polish_iterations is not None else round(1.2 * settings.iterations)
+        )
+        polish = settings._replace(
+            iterations=polish_iters,
+            lr=settings.final_lr * 5,
+            final_lr=settings.final_lr / 10,
+            penalty=(settings.penalty[1], settings.penalty[1]),
+        )
         start = polish_start(scenario, best[2], settings.polish_copies, 0.003, generator)
         found, actions, cut = descend(scenario, best[1], polish, generator, deadline, start)
         if actions:

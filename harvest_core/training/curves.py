@@ -8,9 +8,21 @@ from collections.abc import Sequence
 from pathlib import Path
 
 CURVE_FIELDS: tuple[str, ...] = (
-    "update", "env_steps", "wall_s", "steps_per_s", "train_ect", "train_completion", "train_return",
-    "eval_ect", "policy_loss", "value_loss", "entropy", "approx_kl", "clip_frac",
-    "smooth_div", "lr",
+    "update",
+    "env_steps",
+    "wall_s",
+    "steps_per_s",
+    "train_ect",
+    "train_completion",
+    "train_return",
+    "eval_ect",
+    "policy_loss",
+    "value_loss",
+    "entropy",
+    "approx_kl",
+    "clip_frac",
+    "smooth_div",
+    "lr",
 )
 
 

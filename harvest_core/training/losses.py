@@ -29,7 +29,9 @@ def normalize_advantages(adv: Tensor, eps: float = 1e-8) -> Tensor:
     return (adv - adv.mean()) / (adv.std() + eps)
 
 
-def policy_loss(new_log_prob: Tensor, old_log_prob: Tensor, advantages: Tensor, clip_coef: float) -> tuple[Tensor, Tensor, Tensor]:
+def policy_loss(
+    new_log_prob: Tensor, old_log_prob: Tensor, advantages: Tensor, clip_coef: float
+) -> tuple[Tensor, Tensor, Tensor]:
     """Clipped surrogate, to minimise: mean(max(-A r, -A clip(r, 1-c, 1+c))).
 
     Returns (loss, approx_kl, clip_fraction); approx_kl is the low-variance estimator

@@ -66,7 +66,15 @@ def _seeded_generators(seed: int) -> tuple[int, int, torch.Generator]:
 
 def make_network(scenario: Scenario, cfg: PPOConfig, seed: int | None = None) -> PolicyNetwork:
     """A fresh float32 actor-critic with the config's log std and rho bias (seed: cfg.seed)."""
-    net = init_network(scenario, hidden=cfg.hidden, activation=cfg.activation, action_head=cfg.action_head, seed=cfg.seed if seed is None else seed, critic_hidden=cfg.critic_hidden, with_log_std=True)
+    net = init_network(
+        scenario,
+        hidden=cfg.hidden,
+        activation=cfg.activation,
+        action_head=cfg.action_head,
+        seed=cfg.seed if seed is None else seed,
+        critic_hidden=cfg.critic_hidden,
+        with_log_std=True,
+    )
     net = net.to(torch.float32)  # float32 nets are ~2x faster on CPU; the env stays float64
     with torch.no_grad():
         assert net.log_std is not None
@@ -106,7 +114,9 @@ class _Run:
             self.adv = make_adversary(self.net, cfg.smooth.epsilon, cfg.smooth.hidden, g)
             self.adv_opt = torch.optim.Adam(self.adv.parameters(), lr=cfg.smooth.adversary_lr)
         # Completion instants tau_i are not used by rewards or ECT: skip their solve.
-        self.env = BatchedEnv(scenario.model_copy(update={"max_steps": cfg.train_max_steps}), cfg.num_envs, completion_times=False)
+        self.env = BatchedEnv(
+            scenario.model_copy(update={"max_steps": cfg.train_max_steps}), cfg.num_envs, completion_times=False
+        )
         self.state: EnvState = self.env.initial_state()
         self.update = 0
         self.env_steps = 0
@@ -119,14 +129,22 @@ class _Run:
 
     def payload(self) -> dict[str, Any]:
         return {
-            "scenario_sha256": scenario_sha256(self.scenario), "config": self.cfg.to_dict(),
-            "net": self.net.state_dict(), "opt": self.opt.state_dict(),
+            "scenario_sha256": scenario_sha256(self.scenario),
+            "config": self.cfg.to_dict(),
+            "net": self.net.state_dict(),
+            "opt": self.opt.state_dict(),
             "adv": None if self.adv is None else self.adv.state_dict(),
             "adv_opt": None if self.adv_opt is None else self.adv_opt.state_dict(),
-            "rng": self.gen.get_state(), "env_state": list(self.state), "ep_return": self.ep_return,
-            "update": self.update, "env_steps": self.env_steps, "wall": self.wall,
-            "curve": self.curve, "recent": list(self.recent),
-            "best_ect": self.best_ect, "best_params": self.best_params,
+            "rng": self.gen.get_state(),
+            "env_state": list(self.state),
+            "ep_return": self.ep_return,
+            "update": self.update,
+            "env_steps": self.env_steps,
+            "wall": self.wall,
+            "curve": self.curve,
+            "recent": list(self.recent),
+            "best_ect": self.best_ect,
+            "best_params": self.best_params,
         }
 
     def restore(self, p: dict[str, Any]) -> None:
@@ -160,7 +178,12 @@ def _rollout(run: _Run) -> dict[str, Tensor]:
         obs32 = obs.to(torch.float32)
         mean = net.mean_output(obs32)
         sample = mean + std * torch.randn(mean.shape, generator=run.gen)
-        for k, v in (("obs", obs32), ("act", sample), ("logp", gaussian_log_prob(sample, mean, net.log_std)), ("val", net.value(obs32))):
+        for k, v in (
+            ("obs", obs32),
+            ("act", sample),
+            ("logp", gaussian_log_prob(sample, mean, net.log_std)),
+            ("val", net.value(obs32)),
+        ):
             buf[k].append(v)
         return polar_action(sample, cfg.action_head, env.rho_max)
 
@@ -181,7 +204,12 @@ def _rollout(run: _Run) -> dict[str, Tensor]:
                     run.recent.append((float(out.ect[i]), bool(out.completed[i]), float(run.ep_return[i])))
                 run.ep_return = torch.where(ended, 0.0, run.ep_return)
             term = ended if not cfg.bootstrap_truncated else res.terminated
-            for k, v in (("next_val", net.value(env.observe(nxt).to(torch.float32))), ("rew", rew.to(torch.float32)), ("term", term), ("ended", ended)):
+            for k, v in (
+                ("next_val", net.value(env.observe(nxt).to(torch.float32))),
+                ("rew", rew.to(torch.float32)),
+                ("term", term),
+                ("ended", ended),
+            ):
                 buf[k].append(v)
     run.state = state
     run.env_steps += s * e
@@ -192,17 +220,25 @@ def _update(run: _Run, roll: dict[str, Tensor], lr: float) -> dict[str, float]:
     cfg, net = run.cfg, run.net
     adv, ret = gae(roll["rew"], roll["val"], roll["next_val"], roll["term"], roll["ended"], cfg.gamma, cfg.gae_lambda)
     n = cfg.batch_size
-    b = {"obs": roll["obs"].reshape(n, -1), "act": roll["act"].reshape(n, -1), "logp": roll["logp"].reshape(n),
-         "val": roll["val"].reshape(n), "adv": adv.reshape(n), "ret": ret.reshape(n)}
+    b = {
+        "obs": roll["obs"].reshape(n, -1),
+        "act": roll["act"].reshape(n, -1),
+        "logp": roll["logp"].reshape(n),
+        "val": roll["val"].reshape(n),
+        "adv": adv.reshape(n),
+        "ret": ret.reshape(n),
+    }
     for group in run.opt.param_groups:
         group["lr"] = lr
     mb = n // cfg.num_minibatches
-    stats: dict[str, list[float]] = {k: [] for k in ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_frac", "smooth_div")}
+    stats: dict[str, list[float]] = {
+        k: [] for k in ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_frac", "smooth_div")
+    }
     assert net.log_std is not None
     for _ in range(cfg.update_epochs):
         perm = torch.randperm(n, generator=run.gen)
         for start in range(0, n - mb + 1, mb):
-            idx = perm[start:start + mb]
+            idx = perm[start : start + mb]
             obs = b["obs"][idx]
             mean = net.mean_output(obs)
             new_logp = gaussian_log_prob(b["act"][idx], mean, net.log_std)
@@ -220,7 +256,13 @@ def _update(run: _Run, roll: dict[str, Tensor], lr: float) -> dict[str, float]:
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.max_grad_norm)
             run.opt.step()
-            for k, v in (("policy_loss", pg), ("value_loss", v_loss), ("entropy", entropy), ("approx_kl", kl), ("clip_frac", clip_frac)):
+            for k, v in (
+                ("policy_loss", pg),
+                ("value_loss", v_loss),
+                ("entropy", entropy),
+                ("approx_kl", kl),
+                ("clip_frac", clip_frac),
+            ):
                 stats[k].append(float(v.detach()))
     return {k: (sum(v) / len(v) if v else math.nan) for k, v in stats.items()}
 
@@ -241,21 +283,34 @@ def _duration(seconds: float) -> str:
     return f"{seconds // 3600}h{seconds // 60 % 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"
 
 
-def _progress_line(run: _Run, total: int, train_ect: float, train_return: float, done_rate: float, eval_ect: float) -> str:
+def _progress_line(
+    run: _Run, total: int, train_ect: float, train_return: float, done_rate: float, eval_ect: float
+) -> str:
     """One log line. Numbers not measured yet are '-' rather than nan/inf (the nominal ECT is
     evaluated every eval_every updates, episode statistics exist once an episode has ended);
     the ETA extrapolates the mean wall time per update so far."""
+
     def num(value: float, fmt: str) -> str:
         return format(value, fmt) if math.isfinite(value) else "-"
 
     eta = run.wall / run.update * (total - run.update) if run.update else math.nan
-    return (f"update {run.update}/{total} steps {run.env_steps} ({run.env_steps / run.wall:.0f} steps/s, "
-            f"{_duration(run.wall)} elapsed, eta {_duration(eta) if math.isfinite(eta) else '-'}) "
-            f"train ECT {num(train_ect, '.2f')} return {num(train_return, '.1f')} done {num(done_rate, '.0%')} "
-            f"nominal ECT {num(eval_ect, '.3f')} best {num(run.best_ect, '.3f')}")
+    return (
+        f"update {run.update}/{total} steps {run.env_steps} ({run.env_steps / run.wall:.0f} steps/s, "
+        f"{_duration(run.wall)} elapsed, eta {_duration(eta) if math.isfinite(eta) else '-'}) "
+        f"train ECT {num(train_ect, '.2f')} return {num(train_return, '.1f')} done {num(done_rate, '.0%')} "
+        f"nominal ECT {num(eval_ect, '.3f')} best {num(run.best_ect, '.3f')}"
+    )
 
 
-def train(scenario: Scenario, cfg: PPOConfig, *, resume: Path | None = None, checkpoint: Path | None = None, log: Logger | None = None, stop_after: int | None = None) -> TrainResult:
+def train(
+    scenario: Scenario,
+    cfg: PPOConfig,
+    *,
+    resume: Path | None = None,
+    checkpoint: Path | None = None,
+    log: Logger | None = None,
+    stop_after: int | None = None,
+) -> TrainResult:
     """Train (or continue, from `resume`) to cfg.total_steps; checkpoints every
     cfg.checkpoint_every updates and at the end when `checkpoint` is given. `stop_after`
     interrupts the run after that many updates in all (the schedule stays the full run's),
@@ -290,8 +345,20 @@ def train(scenario: Scenario, cfg: PPOConfig, *, resume: Path | None = None, che
         train_ect = sum(r[0] for r in recent) / len(recent) if recent else math.nan
         done_rate = sum(r[1] for r in recent) / len(recent) if recent else math.nan
         train_return = sum(r[2] for r in recent) / len(recent) if recent else math.nan
-        run.curve.append({"update": run.update, "env_steps": run.env_steps, "wall_s": run.wall, "steps_per_s": cfg.batch_size / dt,
-                          "train_ect": train_ect, "train_completion": done_rate, "train_return": train_return, "eval_ect": eval_ect, "lr": lr, **stats})
+        run.curve.append(
+            {
+                "update": run.update,
+                "env_steps": run.env_steps,
+                "wall_s": run.wall,
+                "steps_per_s": cfg.batch_size / dt,
+                "train_ect": train_ect,
+                "train_completion": done_rate,
+                "train_return": train_return,
+                "eval_ect": eval_ect,
+                "lr": lr,
+                **stats,
+            }
+        )
         if log is not None and (run.update % cfg.log_every == 0 or is_last or run.update == 1):
             log(_progress_line(run, total, train_ect, train_return, done_rate, eval_ect))
         if checkpoint is not None and (run.update % cfg.checkpoint_every == 0 or is_last):
@@ -300,4 +367,11 @@ def train(scenario: Scenario, cfg: PPOConfig, *, resume: Path | None = None, che
         final_ect = nominal_ect(scenario, run.net)
     if cfg.keep_best and run.best_params is not None and run.best_ect < final_ect:
         run.net.load_state_dict(run.best_params)
-    return TrainResult(run.net, min(final_ect, run.best_ect) if cfg.keep_best else final_ect, final_ect, run.curve, run.env_steps, run.wall)
+    return TrainResult(
+        run.net,
+        min(final_ect, run.best_ect) if cfg.keep_best else final_ect,
+        final_ect,
+        run.curve,
+        run.env_steps,
+        run.wall,
+    )

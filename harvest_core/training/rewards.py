@@ -12,6 +12,7 @@ from harvest_core.training.config import PenaltyConfig
 
 __all__ = ["PENALTIES", "PenaltyConfig", "PenaltyKind", "data_left_norm", "step_rewards", "terminal_penalty"]
 
+
 def data_left_norm(data: Tensor, collected: Tensor) -> Tensor:
     """||D - d||_2, the Lagrangian's measure of the data left (SPEC §4).  (T,), (E, T) -> (E,)"""
     return torch.linalg.vector_norm(remaining_data(data, collected), dim=-1)
@@ -26,7 +27,9 @@ def terminal_penalty(cfg: PenaltyConfig, travel_time: Tensor, remaining_norm: Te
     return torch.zeros_like(travel_time)
 
 
-def step_rewards(cfg: PenaltyConfig, moved: Tensor, ended: Tensor, done: Tensor, travel_time: Tensor, remaining_norm: Tensor) -> Tensor:
+def step_rewards(
+    cfg: PenaltyConfig, moved: Tensor, ended: Tensor, done: Tensor, travel_time: Tensor, remaining_norm: Tensor
+) -> Tensor:
     """Reward of one batched step: -1 for every episode that moved, minus the terminal penalty
     where the episode ended at this step (`ended` = terminated | truncated).  All (E,) -> (E,)"""
     reward = -moved.to(travel_time.dtype)

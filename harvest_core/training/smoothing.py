@@ -27,14 +27,18 @@ __all__ = ["SmoothingConfig", "action_divergence", "adversary_update", "make_adv
 def make_adversary(net: PolicyNetwork, epsilon: float, hidden: Sequence[int], generator: torch.Generator) -> Adversary:
     """The evaluation's `learned` adversary (one definition of mu_phi), in float32 like the
     trainer's networks, fed the policy's normalisation."""
-    return Adversary(net.manifest.obs_dim, hidden, "tanh", epsilon, net.obs_shift, net.obs_scale, generator, dtype=torch.float32)
+    return Adversary(
+        net.manifest.obs_dim, hidden, "tanh", epsilon, net.obs_shift, net.obs_scale, generator, dtype=torch.float32
+    )
 
 
 def _divergence(net: PolicyNetwork, rho_max: float) -> DivergenceFn:
     return make_divergence(net, "displacement", rho_max)
 
 
-def action_divergence(net: PolicyNetwork, obs: Tensor, perturbed: Tensor, rho_max: float, *, detach_clean: bool) -> Tensor:
+def action_divergence(
+    net: PolicyNetwork, obs: Tensor, perturbed: Tensor, rho_max: float, *, detach_clean: bool
+) -> Tensor:
     """Mean over the batch of D(pi(x), pi(x_hat)), D the attacks' `displacement` divergence
     (perturbations/divergence.py).  obs, perturbed (B, n) -> ()"""
     clean = net.mean_output(obs)
@@ -43,7 +47,9 @@ def action_divergence(net: PolicyNetwork, obs: Tensor, perturbed: Tensor, rho_ma
     return _divergence(net, rho_max)(clean, net.mean_output(perturbed)).mean()
 
 
-def adversary_update(adversary: Adversary, optimizer: torch.optim.Optimizer, net: PolicyNetwork, obs: Tensor, rho_max: float, steps: int) -> float:
+def adversary_update(
+    adversary: Adversary, optimizer: torch.optim.Optimizer, net: PolicyNetwork, obs: Tensor, rho_max: float, steps: int
+) -> float:
     """Gradient ascent of the adversary on D against the current (frozen here) actor, on the
     `learned` attack's loss (adversary_loss). Its schedule is not train_adversary's: one
     ascent step per PPO minibatch, on PPO's states, rather than rounds of its own rollouts.

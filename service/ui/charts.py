@@ -60,7 +60,14 @@ def _tick_labels(ticks: Sequence[float]) -> list[str]:
 class _Frame:
     """Maps data coordinates onto a plot area with margins for the axes."""
 
-    def __init__(self, width: int, height: int, x: tuple[float, float], y: tuple[float, float], margin: tuple[int, int, int, int] = (16, 16, 44, 56)) -> None:
+    def __init__(
+        self,
+        width: int,
+        height: int,
+        x: tuple[float, float],
+        y: tuple[float, float],
+        margin: tuple[int, int, int, int] = (16, 16, 44, 56),
+    ) -> None:
         self.width, self.height = width, height
         self.top, self.right, self.bottom, self.left = margin
         self.x0, self.x1 = x if x[1] > x[0] else (x[0] - 0.5, x[0] + 0.5)
@@ -73,20 +80,30 @@ class _Frame:
         return self.height - self.bottom - (y - self.y0) / (self.y1 - self.y0) * (self.height - self.top - self.bottom)
 
     def axes(self, x_label: str, y_label: str, x_ticks: Sequence[float], y_ticks: Sequence[float]) -> list[str]:
-        out = [f'<rect x="{self.left}" y="{self.top}" width="{self.width - self.left - self.right}" '
-               f'height="{self.height - self.top - self.bottom}" fill="#fff" stroke="#999"/>']
+        out = [
+            f'<rect x="{self.left}" y="{self.top}" width="{self.width - self.left - self.right}" '
+            f'height="{self.height - self.top - self.bottom}" fill="#fff" stroke="#999"/>'
+        ]
         for t, text in zip(x_ticks, _tick_labels(x_ticks), strict=True):
             if self.x0 - 1e-12 <= t <= self.x1 + 1e-12:
                 x = self.px(t)
-                out.append(f'<line x1="{x:.1f}" y1="{self.height - self.bottom}" x2="{x:.1f}" y2="{self.height - self.bottom + 4}" stroke="#666"/>')
+                out.append(
+                    f'<line x1="{x:.1f}" y1="{self.height - self.bottom}" x2="{x:.1f}" y2="{self.height - self.bottom + 4}" stroke="#666"/>'
+                )
                 out.append(f'<text x="{x:.1f}" y="{self.height - self.bottom + 16}" text-anchor="middle">{text}</text>')
         for t, text in zip(y_ticks, _tick_labels(y_ticks), strict=True):
             if self.y0 - 1e-12 <= t <= self.y1 + 1e-12:
                 y = self.py(t)
-                out.append(f'<line x1="{self.left}" y1="{y:.1f}" x2="{self.width - self.right}" y2="{y:.1f}" stroke="#eee"/>')
+                out.append(
+                    f'<line x1="{self.left}" y1="{y:.1f}" x2="{self.width - self.right}" y2="{y:.1f}" stroke="#eee"/>'
+                )
                 out.append(f'<text x="{self.left - 6}" y="{y + 4:.1f}" text-anchor="end">{text}</text>')
-        out.append(f'<text x="{(self.left + self.width - self.right) / 2:.1f}" y="{self.height - 8}" text-anchor="middle">{escape(x_label)}</text>')
-        out.append(f'<text transform="translate(14 {(self.top + self.height - self.bottom) / 2:.1f}) rotate(-90)" text-anchor="middle">{escape(y_label)}</text>')
+        out.append(
+            f'<text x="{(self.left + self.width - self.right) / 2:.1f}" y="{self.height - 8}" text-anchor="middle">{escape(x_label)}</text>'
+        )
+        out.append(
+            f'<text transform="translate(14 {(self.top + self.height - self.bottom) / 2:.1f}) rotate(-90)" text-anchor="middle">{escape(y_label)}</text>'
+        )
         return out
 
 
@@ -97,13 +114,23 @@ def _svg(width: int, height: int, title: str, body: list[str], legend: list[tupl
         f'stroke-width="3"{dash if dashed else ""}/></svg>{escape(label)}</span>'
         for label, c, dashed in legend
     )
-    svg = (f'<svg class="chart" role="img" viewBox="0 0 {width} {height}" width="{width}" height="{height}" '
-           f'xmlns="http://www.w3.org/2000/svg"><title>{escape(title)}</title>{"".join(body)}</svg>')
+    svg = (
+        f'<svg class="chart" role="img" viewBox="0 0 {width} {height}" width="{width}" height="{height}" '
+        f'xmlns="http://www.w3.org/2000/svg"><title>{escape(title)}</title>{"".join(body)}</svg>'
+    )
     return Markup(f'<figure class="figure">{svg}<figcaption>{items}</figcaption></figure>')
 
 
-def line_chart(series: Sequence[Series], *, title: str, x_label: str, y_label: str,
-               y_range: tuple[float, float] | None = None, width: int = 520, height: int = 300) -> Markup:
+def line_chart(
+    series: Sequence[Series],
+    *,
+    title: str,
+    x_label: str,
+    y_label: str,
+    y_range: tuple[float, float] | None = None,
+    width: int = 520,
+    height: int = 300,
+) -> Markup:
     """Lines with markers, each with an optional shaded band (a confidence interval)."""
     xs = [x for s in series for x, _ in s.points] or [0.0]
     ys = [y for s in series for _, y in s.points] + [v for s in series for _, lo, hi in s.band for v in (lo, hi)]
@@ -119,18 +146,29 @@ def line_chart(series: Sequence[Series], *, title: str, x_label: str, y_label: s
         if s.band:
             upper = " ".join(f"{frame.px(x):.1f},{frame.py(hi):.1f}" for x, _, hi in s.band)
             lower = " ".join(f"{frame.px(x):.1f},{frame.py(lo):.1f}" for x, lo, _ in reversed(s.band))
-            body.append(f'<polygon class="band" points="{upper} {lower}" fill="{s.color}" fill-opacity="0.18" stroke="none"/>')
+            body.append(
+                f'<polygon class="band" points="{upper} {lower}" fill="{s.color}" fill-opacity="0.18" stroke="none"/>'
+            )
         pts = " ".join(f"{frame.px(x):.1f},{frame.py(y):.1f}" for x, y in s.points)
         dash = ' stroke-dasharray="6 4"' if s.dashed else ""
         body.append(f'<polyline class="line" points="{pts}" fill="none" stroke="{s.color}" stroke-width="2"{dash}/>')
         for x, y in s.points:
-            body.append(f'<circle cx="{frame.px(x):.1f}" cy="{frame.py(y):.1f}" r="3" fill="{s.color}">'
-                        f'<title>{escape(s.label)}: ε={_fmt(x)}, {_fmt(y)}</title></circle>')
+            body.append(
+                f'<circle cx="{frame.px(x):.1f}" cy="{frame.py(y):.1f}" r="3" fill="{s.color}">'
+                f"<title>{escape(s.label)}: ε={_fmt(x)}, {_fmt(y)}</title></circle>"
+            )
     return _svg(width, height, title, body, [(s.label, s.color, s.dashed) for s in series])
 
 
-def bar_chart(categories: Sequence[str], groups: Sequence[tuple[str, str, Sequence[float]]], *, title: str,
-              y_label: str, width: int = 520, height: int = 300) -> Markup:
+def bar_chart(
+    categories: Sequence[str],
+    groups: Sequence[tuple[str, str, Sequence[float]]],
+    *,
+    title: str,
+    y_label: str,
+    width: int = 520,
+    height: int = 300,
+) -> Markup:
     """Grouped bars: one group per category, one bar per (label, color, values)."""
     values = [v for _, _, vs in groups for v in vs if math.isfinite(v)] or [0.0]
     frame = _Frame(width, height, (0.0, float(max(1, len(categories)))), (0.0, max(values) * 1.1 or 1.0))
@@ -138,12 +176,16 @@ def bar_chart(categories: Sequence[str], groups: Sequence[tuple[str, str, Sequen
     slot = (frame.px(1.0) - frame.px(0.0)) * 0.8 / max(1, len(groups))
     for i, name in enumerate(categories):
         base = frame.px(float(i)) + (frame.px(1.0) - frame.px(0.0)) * 0.1
-        body.append(f'<text x="{frame.px(i + 0.5):.1f}" y="{height - frame.bottom + 16}" text-anchor="middle">{escape(name)}</text>')
+        body.append(
+            f'<text x="{frame.px(i + 0.5):.1f}" y="{height - frame.bottom + 16}" text-anchor="middle">{escape(name)}</text>'
+        )
         for g, (label, c, vs) in enumerate(groups):
             v = vs[i] if i < len(vs) and math.isfinite(vs[i]) else 0.0
             top = frame.py(v)
-            body.append(f'<rect class="bar" x="{base + g * slot:.1f}" y="{top:.1f}" width="{max(1.0, slot - 2):.1f}" '
-                        f'height="{frame.py(0.0) - top:.1f}" fill="{c}"><title>{escape(label)} {escape(name)}: {_fmt(v)}</title></rect>')
+            body.append(
+                f'<rect class="bar" x="{base + g * slot:.1f}" y="{top:.1f}" width="{max(1.0, slot - 2):.1f}" '
+                f'height="{frame.py(0.0) - top:.1f}" fill="{c}"><title>{escape(label)} {escape(name)}: {_fmt(v)}</title></rect>'
+            )
     return _svg(width, height, title, body, [(label, c, False) for label, c, _ in groups])
 
 
@@ -154,7 +196,9 @@ def coverage_radius(bandwidth: float, k: float, height: float, min_rate: float =
     return math.sqrt(d_sq) if d_sq > 0 else 0.0
 
 
-def trajectory_map(scenario: dict, paths: Sequence[tuple[str, bool, list[list[list[float]]]]], *, title: str, size: int = 420) -> Markup:
+def trajectory_map(
+    scenario: dict, paths: Sequence[tuple[str, bool, list[list[list[float]]]]], *, title: str, size: int = 420
+) -> Markup:
     """The scenario's map: targets with their range (rate >= MIN_RATE), agents' start and
     final points, and each (label, dashed, positions[step][agent]) path, one colour per agent."""
     targets, agents = scenario["targets"], scenario["agents"]
@@ -171,27 +215,38 @@ def trajectory_map(scenario: dict, paths: Sequence[tuple[str, bool, list[list[li
     scale = frame.px(x0 + 1.0) - frame.px(x0)
     body = frame.axes("x", "y", nice_ticks(x0, x0 + span), nice_ticks(y0, y0 + span))
     clip = f"plot-{secrets.token_hex(4)}"  # unique: a compare page has two maps
-    body.append(f'<clipPath id="{clip}"><rect x="{frame.left}" y="{frame.top}" width="{size - frame.left - frame.right}" height="{size - frame.top - frame.bottom}"/></clipPath><g clip-path="url(#{clip})">')
+    body.append(
+        f'<clipPath id="{clip}"><rect x="{frame.left}" y="{frame.top}" width="{size - frame.left - frame.right}" height="{size - frame.top - frame.bottom}"/></clipPath><g clip-path="url(#{clip})">'
+    )
     for i, (t, r) in enumerate(zip(targets, radii, strict=True)):
         cx, cy = frame.px(t["position"][0]), frame.py(t["position"][1])
-        body.append(f'<circle class="range" cx="{cx:.1f}" cy="{cy:.1f}" r="{r * scale:.1f}" fill="#f5c518" fill-opacity="0.08" stroke="#c9a100" stroke-dasharray="3 3">'
-                    f'<title>target {i + 1}: rate ≥ {MIN_RATE} within {r:.3g}</title></circle>')
+        body.append(
+            f'<circle class="range" cx="{cx:.1f}" cy="{cy:.1f}" r="{r * scale:.1f}" fill="#f5c518" fill-opacity="0.08" stroke="#c9a100" stroke-dasharray="3 3">'
+            f"<title>target {i + 1}: rate ≥ {MIN_RATE} within {r:.3g}</title></circle>"
+        )
     for label, dashed, steps in paths:
         for j in range(len(agents)):
             pts = " ".join(f"{frame.px(row[j][0]):.1f},{frame.py(row[j][1]):.1f}" for row in steps if j < len(row))
             dash = ' stroke-dasharray="6 4"' if dashed else ""
-            body.append(f'<polyline class="path" points="{pts}" fill="none" stroke="{color(j)}" stroke-width="2"{dash}>'
-                        f'<title>{escape(label)}, agent {j + 1}</title></polyline>')
+            body.append(
+                f'<polyline class="path" points="{pts}" fill="none" stroke="{color(j)}" stroke-width="2"{dash}>'
+                f"<title>{escape(label)}, agent {j + 1}</title></polyline>"
+            )
     body.append("</g>")
     for i, t in enumerate(targets):
         cx, cy = frame.px(t["position"][0]), frame.py(t["position"][1])
-        body.append(f'<rect x="{cx - 5:.1f}" y="{cy - 5:.1f}" width="10" height="10" fill="#333"><title>target {i + 1}: data {_fmt(t["data"])}</title></rect>'
-                    f'<text x="{cx + 8:.1f}" y="{cy - 6:.1f}">T{i + 1}</text>')
+        body.append(
+            f'<rect x="{cx - 5:.1f}" y="{cy - 5:.1f}" width="10" height="10" fill="#333"><title>target {i + 1}: data {_fmt(t["data"])}</title></rect>'
+            f'<text x="{cx + 8:.1f}" y="{cy - 6:.1f}">T{i + 1}</text>'
+        )
     for j, a in enumerate(agents):
         for key, shape in (("start", "circle"), ("final", "star")):
             px, py = frame.px(a[key][0]), frame.py(a[key][1])
-            mark = (f'<circle cx="{px:.1f}" cy="{py:.1f}" r="5" fill="{color(j)}"/>' if shape == "circle"
-                    else f'<path d="M{px:.1f} {py - 6:.1f} L{px + 6:.1f} {py + 5:.1f} L{px - 6:.1f} {py + 5:.1f} Z" fill="{color(j)}"/>')
+            mark = (
+                f'<circle cx="{px:.1f}" cy="{py:.1f}" r="5" fill="{color(j)}"/>'
+                if shape == "circle"
+                else f'<path d="M{px:.1f} {py - 6:.1f} L{px + 6:.1f} {py + 5:.1f} L{px - 6:.1f} {py + 5:.1f} Z" fill="{color(j)}"/>'
+            )
             body.append(f"<g><title>agent {j + 1} {key}</title>{mark}</g>")
     legend = [(label, "#444", dashed) for label, dashed, _ in paths]
     legend += [(f"agent {j + 1}", color(j), False) for j in range(len(agents))]

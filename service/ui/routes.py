@@ -77,7 +77,11 @@ def signin_page(request: Request, next: str = "/ui/evaluations") -> Response:
 
 
 @router.post("/signin", response_class=HTMLResponse)
-def signin(request: Request, api_key: Annotated[str, Form(max_length=200)] = "", next: Annotated[str, Form(max_length=300)] = "/ui/evaluations") -> Response:
+def signin(
+    request: Request,
+    api_key: Annotated[str, Form(max_length=200)] = "",
+    next: Annotated[str, Form(max_length=300)] = "/ui/evaluations",
+) -> Response:
     services = _services(request)
     if not sessions.same_origin(request):
         return _page(request, "signin.html", None, 403, next=_local(next), error="Sign-in from another site refused.")
@@ -119,14 +123,26 @@ def evaluations_page(
         return _signin(request)
     wanted = JobStatus(status) if status in FILTER_STATUSES else None
     policy_id = policy.strip() or None
-    jobs = [] if policy_id is not None and not well_formed(policy_id) else services.store.list(
-        ui.owner, status=wanted, policy_id=policy_id, limit=200, with_result=False)
+    jobs = (
+        []
+        if policy_id is not None and not well_formed(policy_id)
+        else services.store.list(ui.owner, status=wanted, policy_id=policy_id, limit=200, with_result=False)
+    )
     passed = gate_passed(services.db, ui.owner, jobs)
     items = [EvaluationSummary.of(j, passed.get(j.id)) for j in jobs]
     policies = owned_rows(services.db, PolicyRow, ui.owner)(None, 200)
     live = any(not i.status.terminal for i in items)
-    return _page(request, "evaluations.html", ui, items=items, policies=policies, policy=policy_id or "",
-                 status=status, statuses=FILTER_STATUSES, live=live)
+    return _page(
+        request,
+        "evaluations.html",
+        ui,
+        items=items,
+        policies=policies,
+        policy=policy_id or "",
+        status=status,
+        statuses=FILTER_STATUSES,
+        live=live,
+    )
 
 
 @router.get("/evaluations/{evaluation_id}", response_class=HTMLResponse)
@@ -145,8 +161,17 @@ def evaluation_page(request: Request, evaluation_id: str, attacked: int = -1) ->
         pick = attacked if 0 <= attacked < len(conditions) else len(conditions) - 1
         charts = evaluation_charts(evaluation.result, job.payload.scenario, pick)
         attacked = pick
-    return _page(request, "evaluation.html", ui, job=evaluation, charts=charts, conditions=conditions,
-                 attacked=attacked, label=condition_label, live=not job.status.terminal)
+    return _page(
+        request,
+        "evaluation.html",
+        ui,
+        job=evaluation,
+        charts=charts,
+        conditions=conditions,
+        attacked=attacked,
+        label=condition_label,
+        live=not job.status.terminal,
+    )
 
 
 @router.get("/evaluations/{evaluation_id}/report.json")
@@ -170,7 +195,11 @@ def _download(request: Request, evaluation_id: str, kind: str) -> Response:
     if kind == "junit":
         body, media, name = junit_xml(job.result), "application/xml", f"{job.id}-junit.xml"
     else:
-        body, media, name = (json.dumps(job.result, indent=2) + "\n").encode(), "application/json", f"{job.id}-report.json"
+        body, media, name = (
+            (json.dumps(job.result, indent=2) + "\n").encode(),
+            "application/json",
+            f"{job.id}-report.json",
+        )
     return Response(body, media_type=media, headers={"Content-Disposition": f'attachment; filename="{name}"'})
 
 
@@ -189,7 +218,9 @@ def cancel(request: Request, evaluation_id: str, csrf: Annotated[str, Form()] = 
 
 
 @router.get("/compare", response_class=HTMLResponse)
-def compare_page(request: Request, a: Annotated[str, Query(max_length=64)] = "", b: Annotated[str, Query(max_length=64)] = "") -> Response:
+def compare_page(
+    request: Request, a: Annotated[str, Query(max_length=64)] = "", b: Annotated[str, Query(max_length=64)] = ""
+) -> Response:
     services = _services(request)
     ui = sessions.read_session(services.db, request)
     if ui is None:
@@ -198,11 +229,27 @@ def compare_page(request: Request, a: Annotated[str, Query(max_length=64)] = "",
     if any(j is None for j in jobs):
         return _not_found(request, ui, "pair of evaluations with these ids")
     shown = [EvaluationPublic.of(j) for j in jobs if j is not None]
-    reports: list[tuple[str, Report]] = [(f"{e.id[-6:]} ({e.policy[-6:]})", e.result) for e in shown if e.result is not None]
+    reports: list[tuple[str, Report]] = [
+        (f"{e.id[-6:]} ({e.policy[-6:]})", e.result) for e in shown if e.result is not None
+    ]
     if len(reports) < 2:
-        return _page(request, "error.html", ui, 409, title="Not ready", detail="Both evaluations must have succeeded to be compared.")
-    return _page(request, "compare.html", ui, jobs=shown, names=[n for n, _ in reports], charts=compare_charts(reports),
-                 rows=paired_conditions(reports[0][1], reports[1][1]))
+        return _page(
+            request,
+            "error.html",
+            ui,
+            409,
+            title="Not ready",
+            detail="Both evaluations must have succeeded to be compared.",
+        )
+    return _page(
+        request,
+        "compare.html",
+        ui,
+        jobs=shown,
+        names=[n for n, _ in reports],
+        charts=compare_charts(reports),
+        rows=paired_conditions(reports[0][1], reports[1][1]),
+    )
 
 
 # ------------------------------------------------------------------ upload and start
@@ -220,10 +267,16 @@ def new_page(request: Request, uploaded: str = "") -> Response:
 def _new(request: Request, services: Services, ui: UiSession, code: int = 200, **context: Any) -> HTMLResponse:
     context.setdefault("form", {})
     return _page(
-        request, "new.html", ui, code,
+        request,
+        "new.html",
+        ui,
+        code,
         policies=owned_rows(services.db, PolicyRow, ui.owner)(None, 200),
-        scenarios=[PRESET_PREFIX + n for n in PRESETS] + [r.id for r in owned_rows(services.db, ScenarioRow, ui.owner)(None, 200)],
-        attacks=sorted(a for a in ATTACKS if a != "none"), idempotency_key=secrets.token_urlsafe(16), **context,
+        scenarios=[PRESET_PREFIX + n for n in PRESETS]
+        + [r.id for r in owned_rows(services.db, ScenarioRow, ui.owner)(None, 200)],
+        attacks=sorted(a for a in ATTACKS if a != "none"),
+        idempotency_key=secrets.token_urlsafe(16),
+        **context,
     )
 
 
@@ -242,7 +295,9 @@ async def upload(request: Request) -> Response:
             return await run_in_threadpool(_new, request, services, ui, 422, upload_error="Choose a .safetensors file.")
         data, filename = await file.read(limit + 1), file.filename
     if len(data) > limit:
-        return await run_in_threadpool(_new, request, services, ui, 413, upload_error=f"Over the limit of {limit} bytes.")
+        return await run_in_threadpool(
+            _new, request, services, ui, 413, upload_error=f"Over the limit of {limit} bytes."
+        )
     try:
         row = await run_in_threadpool(accept_upload, services, ui.owner, data, filename)
     except Problem as exc:
@@ -267,21 +322,28 @@ async def start(request: Request) -> Response:
         job = await run_in_threadpool(create_evaluation, body, ui.owner, services, Response(), key)
     except ValidationError as exc:
         errors = [f"{e.field}: {e.msg}" for e in pydantic_errors(exc, ["body"])]
-        return await run_in_threadpool(_new, request, services, ui, 422, form=fields, start_error="Invalid request.", field_errors=errors)
+        return await run_in_threadpool(
+            _new, request, services, ui, 422, form=fields, start_error="Invalid request.", field_errors=errors
+        )
     except (ValueError, Problem) as exc:
         detail = exc.detail if isinstance(exc, Problem) else str(exc)
         errors = [f"{e.field}: {e.msg}" for e in (exc.errors or [])] if isinstance(exc, Problem) else []
         status = exc.status if isinstance(exc, Problem) else 422
-        return await run_in_threadpool(_new, request, services, ui, status, form=fields, start_error=detail, field_errors=errors)
+        return await run_in_threadpool(
+            _new, request, services, ui, status, form=fields, start_error=detail, field_errors=errors
+        )
     return RedirectResponse(f"/ui/evaluations/{job.id}", status_code=303)
 
 
 def _request_body(fields: dict[str, Any]) -> dict[str, Any]:
     """The form as the JSON body the API takes (ValueError for a number that is not one)."""
     body: dict[str, Any] = {
-        "scenario": fields.get("scenario", ""), "policy": fields.get("policy", ""), "attacks": fields["attacks"],
+        "scenario": fields.get("scenario", ""),
+        "policy": fields.get("policy", ""),
+        "attacks": fields["attacks"],
         "epsilons": [float(e) for e in fields.get("epsilons", "").replace(",", " ").split()],
-        "episodes": int(fields.get("episodes") or 100), "seed": int(fields.get("seed") or 0),
+        "episodes": int(fields.get("episodes") or 100),
+        "seed": int(fields.get("seed") or 0),
     }
     if fields.get("gate") == "on":
         gate: dict[str, Any] = {"use_ci_bound": fields.get("use_ci_bound") == "on"}

@@ -85,7 +85,12 @@ def same_origin(request: Request) -> bool:
 
 def set_cookie(response: Response, request: Request, value: str) -> None:
     response.set_cookie(
-        COOKIE, value, max_age=SESSION_SECONDS, path="/ui", httponly=True, samesite="strict",
+        COOKIE,
+        value,
+        max_age=SESSION_SECONDS,
+        path="/ui",
+        httponly=True,
+        samesite="strict",
         secure=request.url.scheme == "https",  # http on loopback must still work for `make run`
     )
 

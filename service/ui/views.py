@@ -24,8 +24,13 @@ def by_attack(report: Report) -> dict[str, list[Condition]]:
 
 
 def _ect_series(label: str, hue: str, conditions: Sequence[Condition], dashed: bool = False) -> Series:
-    return Series(label, hue, [(c.epsilon, c.ect.mean) for c in conditions],
-                  band=[(c.epsilon, c.ect.ci95[0], c.ect.ci95[1]) for c in conditions], dashed=dashed)
+    return Series(
+        label,
+        hue,
+        [(c.epsilon, c.ect.mean) for c in conditions],
+        band=[(c.epsilon, c.ect.ci95[0], c.ect.ci95[1]) for c in conditions],
+        dashed=dashed,
+    )
 
 
 def _completion_series(label: str, hue: str, conditions: Sequence[Condition], dashed: bool = False) -> Series:
@@ -52,8 +57,16 @@ def evaluation_charts(report: Report, scenario: dict[str, Any], attacked: int) -
     groups = [(condition_label(c), color(i), c.target_completion_time_mean) for i, c in enumerate(shown)]
     names = [f"T{i + 1}" for i in range(len(nominal.target_completion_time_mean))]
     return {
-        "ect": line_chart(ect, title="mean ECT with its 95% interval against ε", x_label="ε (L∞ budget)", y_label="ECT (mean, 95% CI)"),
-        "completion": line_chart(done, title="completion rate against ε", x_label="ε (L∞ budget)", y_label="completion rate", y_range=(0.0, 1.05)),
+        "ect": line_chart(
+            ect, title="mean ECT with its 95% interval against ε", x_label="ε (L∞ budget)", y_label="ECT (mean, 95% CI)"
+        ),
+        "completion": line_chart(
+            done,
+            title="completion rate against ε",
+            x_label="ε (L∞ budget)",
+            y_label="completion rate",
+            y_range=(0.0, 1.05),
+        ),
         "map": trajectory_map(scenario, paths, title="sample trajectories over the scenario map"),
         "targets": bar_chart(names, groups, title="mean completion time per target", y_label="completion time"),
     }
@@ -68,8 +81,16 @@ def compare_charts(reports: Sequence[tuple[str, Report]]) -> dict[str, Markup]:
             ect.append(_ect_series(f"{name} · {attack}", color(i), cs, dashed=j % 2 == 1))
             done.append(_completion_series(f"{name} · {attack}", color(i), cs, dashed=j % 2 == 1))
     return {
-        "ect": line_chart(ect, title="mean ECT against ε, both evaluations", x_label="ε (L∞ budget)", y_label="ECT (mean, 95% CI)"),
-        "completion": line_chart(done, title="completion rate against ε, both evaluations", x_label="ε (L∞ budget)", y_label="completion rate", y_range=(0.0, 1.05)),
+        "ect": line_chart(
+            ect, title="mean ECT against ε, both evaluations", x_label="ε (L∞ budget)", y_label="ECT (mean, 95% CI)"
+        ),
+        "completion": line_chart(
+            done,
+            title="completion rate against ε, both evaluations",
+            x_label="ε (L∞ budget)",
+            y_label="completion rate",
+            y_range=(0.0, 1.05),
+        ),
     }
 
 

@@ -29,7 +29,15 @@ def scenarios(draw: st.DrawFn) -> Scenario:
     n_agents, n_targets = draw(st.integers(1, 2)), draw(st.integers(1, 3))
     point = st.tuples(coord, coord)
     return Scenario(
-        targets=[{"position": draw(point), "data": draw(st.floats(0.0, 5.0)), "bandwidth": draw(st.floats(0.2, 2.0)), "k": 0.7} for _ in range(n_targets)],
+        targets=[
+            {
+                "position": draw(point),
+                "data": draw(st.floats(0.0, 5.0)),
+                "bandwidth": draw(st.floats(0.2, 2.0)),
+                "k": 0.7,
+            }
+            for _ in range(n_targets)
+        ],
         agents=[{"start": draw(point), "final": draw(point)} for _ in range(n_agents)],
         height=0.5,
         rho_max=draw(st.sampled_from([0.5, 1.0, 2.0])),
@@ -45,7 +53,15 @@ def _settings_for(name: str, divergence: str) -> dict:
     if name == "pgd":
         return {"steps": 3, "divergence": divergence}
     if name == "optimal":
-        return {"hidden": [8], "warm_start_iterations": 1, "restarts": 1, "generations": 2, "population": 4, "distill_episodes": 2, "distill_steps": 3}
+        return {
+            "hidden": [8],
+            "warm_start_iterations": 1,
+            "restarts": 1,
+            "generations": 2,
+            "population": 4,
+            "distill_episodes": 2,
+            "distill_steps": 3,
+        }
     if name == "critic":
         return {"steps": 3}
     return {}
@@ -62,8 +78,18 @@ def _settings_for(name: str, divergence: str) -> dict:
     use_kl=st.booleans(),
     bias=st.floats(-1.0, 1.0),
 )
-def test_every_attack_stays_in_the_ball_at_every_step(scenario, policy_seed, attack_seed, epsilon, head, activation, use_kl, bias):
-    net = init_network(scenario, hidden=(8, 8), activation=activation, action_head=head, seed=policy_seed, with_log_std=use_kl, critic_hidden=(8,))
+def test_every_attack_stays_in_the_ball_at_every_step(
+    scenario, policy_seed, attack_seed, epsilon, head, activation, use_kl, bias
+):
+    net = init_network(
+        scenario,
+        hidden=(8, 8),
+        activation=activation,
+        action_head=head,
+        seed=policy_seed,
+        with_log_std=use_kl,
+        critic_hidden=(8,),
+    )
     with torch.no_grad():
         net.actor[-1].bias[0::2] = bias
         # Larger output weights than a fresh network, so D has real gradients to follow.

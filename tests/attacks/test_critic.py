@@ -33,7 +33,9 @@ def test_critic_attack_lowers_the_next_state_value_and_stays_in_budget(paper4):
     env = BatchedEnv(scenario, 4)
     generator = torch.Generator().manual_seed(0)
     attack = ATTACKS["critic"].build(AttackContext(net, env, 0.05, generator), CriticSettings())
-    obs = env.observe(env.initial_state()) + torch.rand((4, net.manifest.obs_dim), generator=generator, dtype=torch.float64)
+    obs = env.observe(env.initial_state()) + torch.rand(
+        (4, net.manifest.obs_dim), generator=generator, dtype=torch.float64
+    )
     x_hat = attack.perturb(obs, generator)
     assert float((x_hat - obs).abs().max()) <= 0.05 * (1 + 1e-9)
     assert bool((attack.next_value(obs, x_hat) <= attack.next_value(obs, obs)).all())

@@ -15,13 +15,24 @@ from harvest_core.report import Condition, EctStats, Report, Trajectory
 from tests.attacks.attack_helpers import moving_network, short
 
 
-def condition(attack: str, epsilon: float, mean: float, upper: float | None = None, completion: float = 1.0, episodes: int = 100) -> Condition:
+def condition(
+    attack: str, epsilon: float, mean: float, upper: float | None = None, completion: float = 1.0, episodes: int = 100
+) -> Condition:
     upper = mean if upper is None else upper
     return Condition(
-        attack=attack, epsilon=epsilon, episodes=episodes,
-        ect=EctStats(mean=mean, std=0.5, min=mean - 1, max=upper + 1, p50=mean, p95=upper, ci95=(2 * mean - upper, upper)),
-        completion_rate=completion, steps_mean=mean, hover_time_mean=0.0, travel_time_mean=0.0,
-        target_completion_time_mean=[mean], degradation=0.0, action_shift_mean=0.0,
+        attack=attack,
+        epsilon=epsilon,
+        episodes=episodes,
+        ect=EctStats(
+            mean=mean, std=0.5, min=mean - 1, max=upper + 1, p50=mean, p95=upper, ci95=(2 * mean - upper, upper)
+        ),
+        completion_rate=completion,
+        steps_mean=mean,
+        hover_time_mean=0.0,
+        travel_time_mean=0.0,
+        target_completion_time_mean=[mean],
+        degradation=0.0,
+        action_shift_mean=0.0,
         sample_trajectory=Trajectory(positions=[[[0.0, 0.0]]], collected=[[0.0]]),
     )
 
@@ -30,7 +41,15 @@ def report(*conditions: Condition) -> Report:
     nominal = conditions[0].ect.mean
     for c in conditions:
         c.degradation = c.ect.mean / nominal - 1
-    return Report(scenario_sha256="s" * 64, policy_sha256="p" * 64, seed=0, episodes=100, version="test", termination="data", conditions=list(conditions))
+    return Report(
+        scenario_sha256="s" * 64,
+        policy_sha256="p" * 64,
+        seed=0,
+        episodes=100,
+        version="test",
+        termination="data",
+        conditions=list(conditions),
+    )
 
 
 def checks_by(result):
@@ -38,15 +57,23 @@ def checks_by(result):
 
 
 def test_a_robust_policy_passes_with_one_check_per_condition_and_metric():
-    r = report(condition("none", 0.0, 20.0, 20.4), condition("uniform", 0.05, 20.5, 21.0), condition("learned", 0.05, 21.0, 21.8))
+    r = report(
+        condition("none", 0.0, 20.0, 20.4),
+        condition("uniform", 0.05, 20.5, 21.0),
+        condition("learned", 0.05, 21.0, 21.8),
+    )
     result = apply_gate(r, parse_gate({}))
     assert result.passed
     # nominal: completion_rate; each attacked condition: degradation and completion_rate.
-    assert sorted(checks_by(result)) == sorted([
-        ("none", 0.0, "completion_rate"),
-        ("uniform", 0.05, "degradation"), ("uniform", 0.05, "completion_rate"),
-        ("learned", 0.05, "degradation"), ("learned", 0.05, "completion_rate"),
-    ])
+    assert sorted(checks_by(result)) == sorted(
+        [
+            ("none", 0.0, "completion_rate"),
+            ("uniform", 0.05, "degradation"),
+            ("uniform", 0.05, "completion_rate"),
+            ("learned", 0.05, "degradation"),
+            ("learned", 0.05, "completion_rate"),
+        ]
+    )
     learned = checks_by(result)[("learned", 0.05, "degradation")]
     assert learned.value == pytest.approx(21.8 / 20.0 - 1)  # upper CI bound, not the mean
     assert learned.threshold == 0.1
@@ -70,7 +97,12 @@ def test_completion_rate_fails_for_attacked_and_nominal_conditions():
     result = apply_gate(r, parse_gate({}))
     assert not result.passed
     nominal = checks_by(result)[("none", 0.0, "completion_rate")]
-    assert not nominal.passed and nominal.value == 0.9 and "90/100" in nominal.message and nominal.message.startswith("nominal")
+    assert (
+        not nominal.passed
+        and nominal.value == 0.9
+        and "90/100" in nominal.message
+        and nominal.message.startswith("nominal")
+    )
     assert checks_by(result)[("pgd", 0.1, "completion_rate")].passed
 
 
@@ -94,15 +126,18 @@ def test_gate_needs_a_nominal_condition():
         apply_gate(report(condition("uniform", 0.05, 20.0)), GateSpec())
 
 
-@pytest.mark.parametrize(("gate", "needle"), [
-    ({"max_degradation": "lots"}, "max_degradation"),
-    ({"min_completion_rate": 1.5}, "min_completion_rate"),
-    ({"max_ect": -1}, "max_ect"),
-    ({"max_degradation": float("nan")}, "max_degradation"),
-    ({"use_ci_bound": "yes"}, "use_ci_bound"),
-    ({"max_degredation": 0.2}, "max_degredation"),
-    ([0.1], "JSON object"),
-])
+@pytest.mark.parametrize(
+    ("gate", "needle"),
+    [
+        ({"max_degradation": "lots"}, "max_degradation"),
+        ({"min_completion_rate": 1.5}, "min_completion_rate"),
+        ({"max_ect": -1}, "max_ect"),
+        ({"max_degradation": float("nan")}, "max_degradation"),
+        ({"use_ci_bound": "yes"}, "use_ci_bound"),
+        ({"max_degredation": 0.2}, "max_degredation"),
+        ([0.1], "JSON object"),
+    ],
+)
 def test_bad_gates_are_one_clear_line(gate, needle):
     with pytest.raises(EvaluationError, match=needle) as info:
         parse_gate(gate)

@@ -24,7 +24,15 @@ from tests.attacks.attack_helpers import moving_network, short
 EPS = 0.05
 # Small enough for a test; warm start = exactly the `learned` adversary with FAST_WARM.
 FAST_WARM = {"hidden": [16], "iterations": 2}
-FAST_OPTIMAL = {"hidden": [16], "warm_start_iterations": 2, "restarts": 1, "generations": 15, "population": 12, "distill_episodes": 4, "distill_steps": 300}
+FAST_OPTIMAL = {
+    "hidden": [16],
+    "warm_start_iterations": 2,
+    "restarts": 1,
+    "generations": 15,
+    "population": 12,
+    "distill_episodes": 4,
+    "distill_steps": 300,
+}
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -74,7 +82,13 @@ def test_optimal_hurts_more_than_the_learned_adversary_it_starts_from(small_case
 def test_optimal_beats_pgd_and_uniform_and_is_deterministic(small_case):
     scenario, net = small_case
     bundle, _ = net.to_bundle()
-    kwargs = {"attacks": ["uniform", "pgd", "optimal"], "epsilons": [EPS], "episodes": 8, "seed": 3, "attack_settings": {"optimal": FAST_OPTIMAL}}
+    kwargs = {
+        "attacks": ["uniform", "pgd", "optimal"],
+        "epsilons": [EPS],
+        "episodes": 8,
+        "seed": 3,
+        "attack_settings": {"optimal": FAST_OPTIMAL},
+    }
     report = evaluate(scenario, bundle, **kwargs)
     ect = {c["attack"]: c["ect"]["mean"] for c in report["conditions"]}
     assert ect["optimal"] >= ect["pgd"] and ect["optimal"] >= ect["uniform"], ect
@@ -117,7 +131,14 @@ def test_optimal_on_a_shipped_plain_policy_hurts_at_least_as_much_as_learned_and
     scenario = load_scenario("preset:paper-5-targets")
     bundle = load_bundle(ROOT / "policies/paper-5-targets.safetensors")
     settings = OptimalSettings(restarts=1, generations=20).model_dump()
-    report = evaluate(scenario, bundle, attacks=["learned", "pgd", "optimal"], epsilons=[EPS], episodes=20, attack_settings={"optimal": settings})
+    report = evaluate(
+        scenario,
+        bundle,
+        attacks=["learned", "pgd", "optimal"],
+        epsilons=[EPS],
+        episodes=20,
+        attack_settings={"optimal": settings},
+    )
     ect = {c["attack"]: c["ect"]["mean"] for c in report["conditions"]}
     assert ect["optimal"] >= max(ect["learned"], ect["pgd"]), ect
 
@@ -147,14 +168,25 @@ def test_a_fitted_warm_start_replays_the_attacks_most_damaging_episode(small_cas
     context = AttackContext(net, BatchedEnv(scenario, 8), EPS, torch.Generator().manual_seed(5))
     obs, directions, ect_episode = most_damaging_episode(ATTACKS["pgd"], context, 8, lambda f: None)
     assert obs.shape == directions.shape and bool((directions.abs() <= 1 + 1e-9).all())
-    adversary = Adversary(net.manifest.obs_dim, [64, 64], "tanh", EPS, net.obs_shift, net.obs_scale, context.generator, dtype=net.obs_shift.dtype)
+    adversary = Adversary(
+        net.manifest.obs_dim,
+        [64, 64],
+        "tanh",
+        EPS,
+        net.obs_shift,
+        net.obs_scale,
+        context.generator,
+        dtype=net.obs_shift.dtype,
+    )
     error = fit_directions(adversary, obs, directions, 1000, lambda f: None)
     adversary.requires_grad_(False)
     assert error < 1e-3, error
     assert _fly(scenario, net, OptimalAdversary(adversary, SearchLog())) == pytest.approx(ect_episode, abs=1e-3)
 
 
-@pytest.mark.parametrize("policy,eps,rival", [("paper-4-targets", 0.025, "learned"), ("paper-5-targets", 0.05, "critic")])
+@pytest.mark.parametrize(
+    "policy,eps,rival", [("paper-4-targets", 0.025, "learned"), ("paper-5-targets", 0.05, "critic")]
+)
 def test_optimal_defaults_beat_the_attack_that_used_to_win_a_cell(policy, eps, rival):
     """The two cells of docs/attacks.md's ranking where optimal was not the strongest before
     the fitted warm starts: learned on paper-4-targets at 0.025 (18.351 against 14.056) and

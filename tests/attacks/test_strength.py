@@ -76,7 +76,11 @@ def test_pgd_and_learned_reach_a_larger_divergence_than_uniform(paper4, divergen
     d = make_divergence(net, divergence, scenario.rho_max)
     clean = net.mean_output(states)
     reached = {}
-    for name, settings in (("uniform", {}), ("pgd", {"divergence": divergence}), ("learned", {**FAST_LEARNED, "iterations": 3, "divergence": divergence})):
+    for name, settings in (
+        ("uniform", {}),
+        ("pgd", {"divergence": divergence}),
+        ("learned", {**FAST_LEARNED, "iterations": 3, "divergence": divergence}),
+    ):
         generator = torch.Generator().manual_seed(11)
         context = AttackContext(net, BatchedEnv(scenario, 4), EPS, generator)
         attack = ATTACKS[name]
@@ -89,8 +93,12 @@ def test_pgd_and_learned_reach_a_larger_divergence_than_uniform(paper4, divergen
 def test_same_seed_same_report_and_the_seed_matters(paper4):
     scenario = short(paper4, 15)
     bundle, _ = moving_network(scenario, seed=3).to_bundle()
-    kwargs = {"attacks": ["uniform", "pgd", "learned"], "epsilons": [0.05, 0.1], "episodes": 4,
-              "attack_settings": {"learned": FAST_LEARNED, "pgd": {"steps": 4}}}
+    kwargs = {
+        "attacks": ["uniform", "pgd", "learned"],
+        "epsilons": [0.05, 0.1],
+        "episodes": 4,
+        "attack_settings": {"learned": FAST_LEARNED, "pgd": {"steps": 4}},
+    }
     first = evaluate(scenario, bundle, seed=5, **kwargs)
     again = evaluate(scenario, bundle, seed=5, **kwargs)
     assert first == again
@@ -115,8 +123,15 @@ def test_learned_reports_training_progress_and_is_built_once_per_condition(paper
 
     monkeypatch.setitem(ATTACKS, "learned", dataclasses.replace(learned, build=counting_build))
     fractions: list[float] = []
-    evaluate(scenario, bundle, attacks=["learned"], epsilons=[0.05, 0.1], episodes=6, progress=fractions.append,
-             attack_settings={"learned": FAST_LEARNED})
+    evaluate(
+        scenario,
+        bundle,
+        attacks=["learned"],
+        epsilons=[0.05, 0.1],
+        episodes=6,
+        progress=fractions.append,
+        attack_settings={"learned": FAST_LEARNED},
+    )
     assert builds == [0.05, 0.1]
     assert fractions == sorted(fractions) and fractions[-1] == 1.0
     # Training reports progress inside the first attacked condition's share (1/3 .. 2/3,
@@ -138,18 +153,39 @@ def test_bad_settings_and_kl_without_log_std_are_clear_errors(paper4):
     scenario = short(paper4, 5)
     bundle, _ = moving_network(scenario).to_bundle()
     with pytest.raises(EvaluationError, match="learned.*bogus"):
-        evaluate(scenario, bundle, attacks=["learned"], epsilons=[0.05], episodes=2, attack_settings={"learned": {"bogus": 1}})
+        evaluate(
+            scenario,
+            bundle,
+            attacks=["learned"],
+            epsilons=[0.05],
+            episodes=2,
+            attack_settings={"learned": {"bogus": 1}},
+        )
     with pytest.raises(EvaluationError, match="pgd.*steps"):
         evaluate(scenario, bundle, attacks=["pgd"], epsilons=[0.05], episodes=2, attack_settings={"pgd": {"steps": 0}})
     for name in ("pgd", "learned"):
         with pytest.raises(EvaluationError, match="log_std"):
-            evaluate(scenario, bundle, attacks=[name], epsilons=[0.05], episodes=2, attack_settings={name: {"divergence": "kl"}})
+            evaluate(
+                scenario,
+                bundle,
+                attacks=[name],
+                epsilons=[0.05],
+                episodes=2,
+                attack_settings={name: {"divergence": "kl"}},
+            )
 
 
 def test_zero_epsilon_is_the_identity(paper4):
     scenario = short(paper4, 8)
     bundle, _ = moving_network(scenario).to_bundle()
-    report = evaluate(scenario, bundle, attacks=["pgd", "learned"], epsilons=[0.0], episodes=2, attack_settings={"learned": FAST_LEARNED})
+    report = evaluate(
+        scenario,
+        bundle,
+        attacks=["pgd", "learned"],
+        epsilons=[0.0],
+        episodes=2,
+        attack_settings={"learned": FAST_LEARNED},
+    )
     nominal = report["conditions"][0]
     for c in report["conditions"][1:]:
         assert c["action_shift_mean"] == 0.0
@@ -166,6 +202,15 @@ def test_learned_rollout_keeps_a_bounded_sample_of_states(paper4, monkeypatch):
     scenario = short(paper4, 40)
     net = moving_network(scenario)
     net.requires_grad_(False)
-    adversary = learned.Adversary(scenario.obs_dim, [8], "tanh", 0.05, net.obs_shift, net.obs_scale, torch.Generator().manual_seed(0), dtype=net.obs_shift.dtype)
+    adversary = learned.Adversary(
+        scenario.obs_dim,
+        [8],
+        "tanh",
+        0.05,
+        net.obs_shift,
+        net.obs_scale,
+        torch.Generator().manual_seed(0),
+        dtype=net.obs_shift.dtype,
+    )
     states = learned._rollout(adversary, net, BatchedEnv(scenario, 8), 0.2, torch.Generator().manual_seed(1))
     assert states.shape[0] <= 2 * 50 + 8  # 8 episodes x 40 steps = 320 visited, a sample kept

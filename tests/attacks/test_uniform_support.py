@@ -40,8 +40,21 @@ def test_support_is_a_setting_of_the_evaluation(moving_bundle) -> None:
 
 
 def test_cli_takes_the_support(moving_policy_file, capsys) -> None:
-    args = ["evaluate", "--scenario", "preset:paper-4-targets", "--policy", str(moving_policy_file),
-            "--attack", "uniform", "--epsilon", "0.025", "--episodes", "2", "--attack-settings", '{"uniform": {"support": "positive"}}']
+    args = [
+        "evaluate",
+        "--scenario",
+        "preset:paper-4-targets",
+        "--policy",
+        str(moving_policy_file),
+        "--attack",
+        "uniform",
+        "--epsilon",
+        "0.025",
+        "--episodes",
+        "2",
+        "--attack-settings",
+        '{"uniform": {"support": "positive"}}',
+    ]
     assert main(args) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["conditions"][1]["attack_settings"] == {"support": "positive"}

@@ -16,10 +16,21 @@ TINY = {
     "name": "tiny",
     "targets": [{"position": [1.0, 1.0], "data": 1.0, "bandwidth": 2.0, "k": 0.7}],
     "agents": [{"start": [0.0, 0.0], "final": [0.0, 2.5]}],
-    "height": 0.5, "rho_max": 1.0, "max_steps": 12, "arrive_tol": 0.05,
+    "height": 0.5,
+    "rho_max": 1.0,
+    "max_steps": 12,
+    "arrive_tol": 0.05,
     "bounds": [[0.0, 3.0], [0.0, 3.0]],
 }
-TINY_PPO = {"num_envs": 8, "rollout_steps": 8, "train_max_steps": 8, "update_epochs": 1, "hidden": [8], "critic_hidden": [8], "eval_every": 1}
+TINY_PPO = {
+    "num_envs": 8,
+    "rollout_steps": 8,
+    "train_max_steps": 8,
+    "update_epochs": 1,
+    "hidden": [8],
+    "critic_hidden": [8],
+    "eval_every": 1,
+}
 
 
 def script(name: str) -> ModuleType:
@@ -35,13 +46,38 @@ def test_table1_trains_every_penalty_and_seed_and_draws_the_curves(tmp_path, cap
     scenario.write_text(json.dumps(TINY))
     out, fig = tmp_path / "t1.json", tmp_path / "t1.png"
     config = json.dumps({**TINY_PPO, "penalty": {"lambda_travel": 1.0}})
-    assert script("table1_penalties").main(["--scenario", str(scenario), "--steps", "192", "--seeds", "0", "1",
-                                            "--penalties", "lagrangian", "none", "--config", config,
-                                            "--out", str(out), "--figure", str(fig)]) == 0
+    assert (
+        script("table1_penalties").main(
+            [
+                "--scenario",
+                str(scenario),
+                "--steps",
+                "192",
+                "--seeds",
+                "0",
+                "1",
+                "--penalties",
+                "lagrangian",
+                "none",
+                "--config",
+                config,
+                "--out",
+                str(out),
+                "--figure",
+                str(fig),
+            ]
+        )
+        == 0
+    )
     table = capsys.readouterr().out
     assert "| lagrangian | 2 |" in table and "| none | 2 |" in table and "18.08 ± 0.845" in table
     runs = json.loads(out.read_text())["runs"]
-    assert sorted((r["penalty"], r["seed"]) for r in runs) == [("lagrangian", 0), ("lagrangian", 1), ("none", 0), ("none", 1)]
+    assert sorted((r["penalty"], r["seed"]) for r in runs) == [
+        ("lagrangian", 0),
+        ("lagrangian", 1),
+        ("none", 0),
+        ("none", 1),
+    ]
     assert json.loads(out.read_text())["config"]["penalty"]["lambda_travel"] == 1.0
     for run in runs:
         assert len(run["curve"]) == 3  # one evaluation per update
@@ -53,8 +89,21 @@ def test_table1_trains_every_penalty_and_seed_and_draws_the_curves(tmp_path, cap
 
 def test_table2_evaluates_positive_uniform_as_its_own_row(tmp_path, moving_policy_file, capsys) -> None:
     out = tmp_path / "t2.json"
-    args = ["--group", "non-smooth", "preset:paper-4-targets", str(moving_policy_file), str(moving_policy_file),
-            "--attacks", "uniform", "--epsilons", "0.05", "--episodes", "2", "--out", str(out)]
+    args = [
+        "--group",
+        "non-smooth",
+        "preset:paper-4-targets",
+        str(moving_policy_file),
+        str(moving_policy_file),
+        "--attacks",
+        "uniform",
+        "--epsilons",
+        "0.05",
+        "--episodes",
+        "2",
+        "--out",
+        str(out),
+    ]
     assert script("table2_robustness").main(args) == 0
     table = capsys.readouterr().out
     rows = [line for line in table.splitlines() if line.startswith("| non-smooth")]
@@ -68,23 +117,37 @@ def test_table2_evaluates_positive_uniform_as_its_own_row(tmp_path, moving_polic
 
 def test_ect_vs_epsilon_writes_a_row_per_attack_and_the_figure(tmp_path, moving_policy_file, capsys) -> None:
     fig = tmp_path / "eps.png"
-    args = ["--policy", "preset:paper-4-targets", str(moving_policy_file), "--attacks", "uniform", "uniform+",
-            "--epsilons", "0.025", "0.05", "--episodes", "2", "--figure", str(fig)]
+    args = [
+        "--policy",
+        "preset:paper-4-targets",
+        str(moving_policy_file),
+        "--attacks",
+        "uniform",
+        "uniform+",
+        "--epsilons",
+        "0.025",
+        "0.05",
+        "--episodes",
+        "2",
+        "--figure",
+        str(fig),
+    ]
     assert script("ect_vs_epsilon").main(args) == 0
     table = capsys.readouterr().out
     assert "| moving | uniform |" in table and "| moving | uniform+ |" in table
     assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-
 def test_kernel_scaling_prints_the_ratio_for_each_size(capsys) -> None:
     argv = ["--sizes", "2x3,3x4", "--episodes", "16", "--steps", "3", "--flat", "2x3:4,8", "--repeats", "1"]
     assert script("kernel_scaling").main(argv) == 0
     out = capsys.readouterr().out
-    result = json.loads(out[out.index('{\n  "sizes"'):])
+    result = json.loads(out[out.index('{\n  "sizes"') :])
     assert [row["size"] for row in result["sizes"]] == ["2x3", "3x4"]
     for row in result["sizes"]:
-        assert row["ratio"] == pytest.approx(row["naive_six_point_ns_per_pair"] / row["whole_ns_per_pair_step"], rel=0.01)
+        assert row["ratio"] == pytest.approx(
+            row["naive_six_point_ns_per_pair"] / row["whole_ns_per_pair_step"], rel=0.01
+        )
     assert [row["episodes"] for row in result["flat"]] == [4, 8]
 
 
@@ -116,8 +179,21 @@ def test_startup_script_reports_each_command(capsys) -> None:
 
 
 def test_evaluate_speed_prints_the_speedup(capsys) -> None:
-    argv = ["--policy", "random", "--episodes", "10", "--loop-episodes", "3", "--repeats", "1", "--skip-memory", "--skip-startup"]
+    argv = [
+        "--policy",
+        "random",
+        "--episodes",
+        "10",
+        "--loop-episodes",
+        "3",
+        "--repeats",
+        "1",
+        "--skip-memory",
+        "--skip-startup",
+    ]
     assert script("evaluate_speed").main(argv) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["policy"] == "random 64x64 tanh policy" and result["nominal_steps"] > 50
-    assert result["speedup"] == pytest.approx(result["authors_loop_marginal_ms_per_episode"] / result["batched_marginal_ms_per_episode"])
+    assert result["speedup"] == pytest.approx(
+        result["authors_loop_marginal_ms_per_episode"] / result["batched_marginal_ms_per_episode"]
+    )

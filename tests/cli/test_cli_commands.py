@@ -17,7 +17,17 @@ from harvest_core.bundle import load_bundle
 from harvest_core.evaluate import evaluate
 from harvest_core.scenario import PRESETS, load_scenario
 
-SIMULATE_KEYS = {"steps", "completed", "ect", "hover_time", "travel_time", "target_completion_times", "target_estimated", "collected", "positions"}
+SIMULATE_KEYS = {
+    "steps",
+    "completed",
+    "ect",
+    "hover_time",
+    "travel_time",
+    "target_completion_times",
+    "target_estimated",
+    "collected",
+    "positions",
+}
 HARVEST = [sys.executable, "-m", "harvest_cli.main"]
 
 
@@ -42,7 +52,9 @@ def assert_one_line_error(code: int, out: str, err: str, pattern: str = "") -> N
 def short_paper4(tmp_path) -> Path:
     """paper-4-targets with max_steps 12 (fast), as a scenario file."""
     path = tmp_path / "short4.json"
-    path.write_text(json.dumps({**PRESETS["paper-4-targets"].model_dump(mode="json"), "name": "short4", "max_steps": 12}))
+    path.write_text(
+        json.dumps({**PRESETS["paper-4-targets"].model_dump(mode="json"), "name": "short4", "max_steps": 12})
+    )
     return path
 
 
@@ -51,11 +63,18 @@ def tiny_file(tmp_path) -> Path:
     """One target at the origin (data 5, rate 2 when hovering over it), one agent 1 west of
     it whose destination is the target."""
     path = tmp_path / "tiny.json"
-    path.write_text(json.dumps({
-        "targets": [{"position": [0, 0], "data": 5, "bandwidth": 1, "k": 3}],
-        "agents": [{"start": [-1, 0], "final": [0, 0]}],
-        "height": 1, "rho_max": 1, "max_steps": 30, "arrive_tol": 0.05,
-    }))
+    path.write_text(
+        json.dumps(
+            {
+                "targets": [{"position": [0, 0], "data": 5, "bandwidth": 1, "k": 3}],
+                "agents": [{"start": [-1, 0], "final": [0, 0]}],
+                "height": 1,
+                "rho_max": 1,
+                "max_steps": 30,
+                "arrive_tol": 0.05,
+            }
+        )
+    )
     return path
 
 
@@ -126,7 +145,9 @@ def test_simulate_bad_actions_is_one_line(capsys, tiny_file, tmp_path, actions: 
 
 
 def test_simulate_missing_actions_file(capsys, tiny_file, tmp_path) -> None:
-    assert_one_line_error(*run(capsys, "simulate", "--scenario", str(tiny_file), "--actions", str(tmp_path / "none.json")), "cannot read")
+    assert_one_line_error(
+        *run(capsys, "simulate", "--scenario", str(tiny_file), "--actions", str(tmp_path / "none.json")), "cannot read"
+    )
 
 
 # --------------------------------------------------------------------------- evaluate
@@ -140,41 +161,124 @@ def short_policy(tmp_path, short_paper4, capsys) -> Path:
     return path
 
 
-def test_evaluate_stdout_is_the_report_and_progress_goes_to_stderr(capsys, tmp_path, short_paper4, short_policy) -> None:
+def test_evaluate_stdout_is_the_report_and_progress_goes_to_stderr(
+    capsys, tmp_path, short_paper4, short_policy
+) -> None:
     out_file = tmp_path / "reports" / "r.json"
-    code, out, err = run(capsys, "evaluate", "--scenario", str(short_paper4), "--policy", str(short_policy), "--attack", "uniform",
-                         "--epsilon", "0.05", "0.1", "--episodes", "3", "--seed", "7", "--out", str(out_file))
+    code, out, err = run(
+        capsys,
+        "evaluate",
+        "--scenario",
+        str(short_paper4),
+        "--policy",
+        str(short_policy),
+        "--attack",
+        "uniform",
+        "--epsilon",
+        "0.05",
+        "0.1",
+        "--episodes",
+        "3",
+        "--seed",
+        "7",
+        "--out",
+        str(out_file),
+    )
     assert code == 0
     report = json.loads(out)  # nothing but JSON on stdout
     assert out_file.read_text() == out
     assert err.strip(), "progress is expected on stderr"
     assert "{" not in err
-    assert [(c["attack"], c["epsilon"]) for c in report["conditions"]] == [("none", 0.0), ("uniform", 0.05), ("uniform", 0.1)]
+    assert [(c["attack"], c["epsilon"]) for c in report["conditions"]] == [
+        ("none", 0.0),
+        ("uniform", 0.05),
+        ("uniform", 0.1),
+    ]
     assert report["seed"] == 7 and report["episodes"] == 3
     # The same numbers as the library call.
-    lib = evaluate(load_scenario(str(short_paper4)), load_bundle(short_policy), attacks=["uniform"], epsilons=[0.05, 0.1], episodes=3, seed=7)
+    lib = evaluate(
+        load_scenario(str(short_paper4)),
+        load_bundle(short_policy),
+        attacks=["uniform"],
+        epsilons=[0.05, 0.1],
+        episodes=3,
+        seed=7,
+    )
     assert report == json.loads(json.dumps(lib))
 
 
 def test_evaluate_quiet_has_empty_stderr(capsys, short_paper4, short_policy) -> None:
-    code, out, err = run(capsys, "evaluate", "--scenario", str(short_paper4), "--policy", str(short_policy), "--episodes", "2", "--quiet")
+    code, out, err = run(
+        capsys, "evaluate", "--scenario", str(short_paper4), "--policy", str(short_policy), "--episodes", "2", "--quiet"
+    )
     assert code == 0 and err == ""
     assert [c["attack"] for c in json.loads(out)["conditions"]] == ["none"]
 
 
 def test_evaluate_errors_are_one_line(capsys, tmp_path, short_paper4, short_policy) -> None:
     pol = str(short_policy)
-    assert_one_line_error(*run(capsys, "evaluate", "--scenario", str(tmp_path / "missing.json"), "--policy", pol), "cannot read scenario")
+    assert_one_line_error(
+        *run(capsys, "evaluate", "--scenario", str(tmp_path / "missing.json"), "--policy", pol), "cannot read scenario"
+    )
     assert_one_line_error(*run(capsys, "evaluate", "--scenario", "preset:nope", "--policy", pol), "unknown preset")
-    assert_one_line_error(*run(capsys, "evaluate", "--scenario", str(short_paper4), "--policy", str(tmp_path / "none.safetensors")), "cannot read policy")
-    assert_one_line_error(*run(capsys, "evaluate", "--scenario", str(short_paper4), "--policy", pol, "--episodes", "0"), "episodes")
-    assert_one_line_error(*run(capsys, "evaluate", "--scenario", str(short_paper4), "--policy", pol, "--attack", "nonsense", "--epsilon", "0.1"), "unknown attack")
-    assert_one_line_error(*run(capsys, "evaluate", "--scenario", str(short_paper4), "--policy", pol, "--attack", "uniform"), "epsilon")
-    assert_one_line_error(*run(capsys, "evaluate", "--scenario", str(short_paper4), "--policy", pol, "--attack", "uniform", "--epsilon", "nan"), "epsilon")
+    assert_one_line_error(
+        *run(capsys, "evaluate", "--scenario", str(short_paper4), "--policy", str(tmp_path / "none.safetensors")),
+        "cannot read policy",
+    )
+    assert_one_line_error(
+        *run(capsys, "evaluate", "--scenario", str(short_paper4), "--policy", pol, "--episodes", "0"), "episodes"
+    )
+    assert_one_line_error(
+        *run(
+            capsys,
+            "evaluate",
+            "--scenario",
+            str(short_paper4),
+            "--policy",
+            pol,
+            "--attack",
+            "nonsense",
+            "--epsilon",
+            "0.1",
+        ),
+        "unknown attack",
+    )
+    assert_one_line_error(
+        *run(capsys, "evaluate", "--scenario", str(short_paper4), "--policy", pol, "--attack", "uniform"), "epsilon"
+    )
+    assert_one_line_error(
+        *run(
+            capsys,
+            "evaluate",
+            "--scenario",
+            str(short_paper4),
+            "--policy",
+            pol,
+            "--attack",
+            "uniform",
+            "--epsilon",
+            "nan",
+        ),
+        "epsilon",
+    )
     # A policy made for 5 targets against a 4-target scenario.
     assert_one_line_error(*run(capsys, "evaluate", "--scenario", "preset:paper-5-targets", "--policy", pol), "targets")
     # `policy init` writes no critic: the critic attack is refused before anything runs.
-    assert_one_line_error(*run(capsys, "evaluate", "--scenario", str(short_paper4), "--policy", pol, "--attack", "critic", "--epsilon", "0.05"), "critic tensors")
+    assert_one_line_error(
+        *run(
+            capsys,
+            "evaluate",
+            "--scenario",
+            str(short_paper4),
+            "--policy",
+            pol,
+            "--attack",
+            "critic",
+            "--epsilon",
+            "0.05",
+        ),
+        "critic tensors",
+    )
 
 
 def test_evaluate_refuses_a_policy_with_the_wrong_number_of_agents(capsys, tmp_path, make_scenario) -> None:
@@ -185,17 +289,27 @@ def test_evaluate_refuses_a_policy_with_the_wrong_number_of_agents(capsys, tmp_p
     scenario.write_text(json.dumps(two))
     policy = tmp_path / "two.safetensors"
     assert run(capsys, "policy", "init", "--scenario", str(scenario), "--out", str(policy))[0] == 0
-    assert_one_line_error(*run(capsys, "evaluate", "--scenario", "preset:paper-4-targets", "--policy", str(policy), "--episodes", "1"), "2 agents")
+    assert_one_line_error(
+        *run(capsys, "evaluate", "--scenario", "preset:paper-4-targets", "--policy", str(policy), "--episodes", "1"),
+        "2 agents",
+    )
 
 
 @pytest.mark.parametrize(
     ("content", "pattern"),
-    [("{nope", "JSON"), ('{"targets": []}', "targets"), (json.dumps({**PRESETS["paper-4-targets"].model_dump(mode="json"), "height": 0}), "height")],
+    [
+        ("{nope", "JSON"),
+        ('{"targets": []}', "targets"),
+        (json.dumps({**PRESETS["paper-4-targets"].model_dump(mode="json"), "height": 0}), "height"),
+    ],
 )
 def test_bad_scenario_file_is_one_line(capsys, tmp_path, content: str, pattern: str) -> None:
     path = tmp_path / "bad.json"
     path.write_text(content)
-    for argv in (["simulate", "--scenario", str(path), "--actions", str(path)], ["policy", "init", "--scenario", str(path), "--out", str(tmp_path / "p")]):
+    for argv in (
+        ["simulate", "--scenario", str(path), "--actions", str(path)],
+        ["policy", "init", "--scenario", str(path), "--out", str(tmp_path / "p")],
+    ):
         assert_one_line_error(*run(capsys, *argv), pattern)
 
 
@@ -204,8 +318,24 @@ def test_bad_scenario_file_is_one_line(capsys, tmp_path, content: str, pattern: 
 
 def test_policy_init_then_inspect(capsys, tmp_path) -> None:
     path = tmp_path / "sub" / "p.safetensors"
-    code, out, err = run(capsys, "policy", "init", "--scenario", "preset:paper-5-targets", "--out", str(path),
-                         "--hidden", "32", "16", "--activation", "relu", "--action-head", "unit_squash", "--seed", "5")
+    code, out, err = run(
+        capsys,
+        "policy",
+        "init",
+        "--scenario",
+        "preset:paper-5-targets",
+        "--out",
+        str(path),
+        "--hidden",
+        "32",
+        "16",
+        "--activation",
+        "relu",
+        "--action-head",
+        "unit_squash",
+        "--seed",
+        "5",
+    )
     assert code == 0 and err == ""
     made = json.loads(out)
     assert made["out"] == str(path)
@@ -213,7 +343,18 @@ def test_policy_init_then_inspect(capsys, tmp_path) -> None:
     assert code == 0 and err == ""
     info = json.loads(out)
     assert info["sha256"] == made["sha256"] == load_bundle(path).sha256
-    assert info["manifest"] == made["manifest"] == {"format_version": 1, "n_agents": 3, "n_targets": 5, "hidden": [32, 16], "activation": "relu", "action_head": "unit_squash"}
+    assert (
+        info["manifest"]
+        == made["manifest"]
+        == {
+            "format_version": 1,
+            "n_agents": 3,
+            "n_targets": 5,
+            "hidden": [32, 16],
+            "activation": "relu",
+            "action_head": "unit_squash",
+        }
+    )
     assert info["tensors"]["actor.0.weight"] == {"shape": [32, 11], "dtype": "F32"}
     assert info["tensors"]["actor.2.weight"] == {"shape": [6, 16], "dtype": "F32"}
     assert info["tensors"]["obs_scale"]["shape"] == [11]
@@ -222,13 +363,32 @@ def test_policy_init_then_inspect(capsys, tmp_path) -> None:
 def test_policy_init_is_deterministic_per_seed(capsys, tmp_path) -> None:
     a, b, c = (tmp_path / f"{n}.safetensors" for n in "abc")
     for path, seed in ((a, "1"), (b, "1"), (c, "2")):
-        assert run(capsys, "policy", "init", "--scenario", "preset:paper-4-targets", "--out", str(path), "--seed", seed)[0] == 0
+        assert (
+            run(capsys, "policy", "init", "--scenario", "preset:paper-4-targets", "--out", str(path), "--seed", seed)[0]
+            == 0
+        )
     assert a.read_bytes() == b.read_bytes() != c.read_bytes()
 
 
 def test_policy_init_unknown_preset_and_bad_hidden(capsys, tmp_path) -> None:
-    assert_one_line_error(*run(capsys, "policy", "init", "--scenario", "preset:paper-6-targets", "--out", str(tmp_path / "p")), "unknown preset")
-    assert_one_line_error(*run(capsys, "policy", "init", "--scenario", "preset:paper-4-targets", "--out", str(tmp_path / "p"), "--hidden", "0"), "hidden")
+    assert_one_line_error(
+        *run(capsys, "policy", "init", "--scenario", "preset:paper-6-targets", "--out", str(tmp_path / "p")),
+        "unknown preset",
+    )
+    assert_one_line_error(
+        *run(
+            capsys,
+            "policy",
+            "init",
+            "--scenario",
+            "preset:paper-4-targets",
+            "--out",
+            str(tmp_path / "p"),
+            "--hidden",
+            "0",
+        ),
+        "hidden",
+    )
 
 
 # ------------------------------------------------------------------------------- help
@@ -274,15 +434,32 @@ def real_runs(tmp_path_factory, hostile_builder):
     evil_pt.write_bytes(hostile_builder("torch_save_zip", marker))
     report = tmp / "r.json"
     commands = {
-        "evaluate": ["evaluate", "--scenario", str(scenario), "--policy", str(policy), "--attack", "uniform", "--epsilon", "0.05",
-                     "--episodes", "2", "--out", str(report)],
+        "evaluate": [
+            "evaluate",
+            "--scenario",
+            str(scenario),
+            "--policy",
+            str(policy),
+            "--attack",
+            "uniform",
+            "--epsilon",
+            "0.05",
+            "--episodes",
+            "2",
+            "--out",
+            str(report),
+        ],
         "inspect_pickle": ["policy", "inspect", str(evil)],
         "evaluate_torch_save": ["evaluate", "--scenario", "preset:paper-4-targets", "--policy", str(evil_pt)],
     }
     env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1"}
     env.pop("HARVEST_DEBUG", None)
-    procs = {name: subprocess.Popen([*HARVEST, *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp)
-             for name, argv in commands.items()}
+    procs = {
+        name: subprocess.Popen(
+            [*HARVEST, *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp
+        )
+        for name, argv in commands.items()
+    }
     results = {}
     for name, proc in procs.items():
         out, err = proc.communicate(timeout=120)
@@ -308,7 +485,9 @@ def test_real_hostile_files_are_exit_two_one_line_and_never_run(real_runs, name:
     assert not marker.exists()
 
 
-@pytest.mark.parametrize("content", [b"\xff\xfe not utf-8", b"[" * 100_000 + b"]" * 100_000], ids=["not-utf8", "deeply-nested"])
+@pytest.mark.parametrize(
+    "content", [b"\xff\xfe not utf-8", b"[" * 100_000 + b"]" * 100_000], ids=["not-utf8", "deeply-nested"]
+)
 def test_bad_actions_file_is_one_line(capsys, tmp_path, content: bytes) -> None:
     actions = tmp_path / "actions.json"
     actions.write_bytes(content)
@@ -318,12 +497,32 @@ def test_bad_actions_file_is_one_line(capsys, tmp_path, content: bytes) -> None:
 
 @pytest.mark.parametrize("hidden", [["5000"], ["0"], ["8"] * 17])
 def test_policy_init_refuses_bad_hidden_sizes_in_one_line(capsys, tmp_path, hidden: list[str]) -> None:
-    code, out, err = run(capsys, "policy", "init", "--scenario", "preset:paper-4-targets", "--out", str(tmp_path / "p.safetensors"), "--hidden", *hidden)
+    code, out, err = run(
+        capsys,
+        "policy",
+        "init",
+        "--scenario",
+        "preset:paper-4-targets",
+        "--out",
+        str(tmp_path / "p.safetensors"),
+        "--hidden",
+        *hidden,
+    )
     assert_one_line_error(code, out, err, "--hidden")
 
 
 def test_epsilon_without_attack_is_an_error(capsys, tmp_path) -> None:
     policy = tmp_path / "p.safetensors"
     assert run(capsys, "policy", "init", "--scenario", "preset:paper-4-targets", "--out", str(policy))[0] == 0
-    code, out, err = run(capsys, "evaluate", "--scenario", "preset:paper-4-targets", "--policy", str(policy), "--epsilon", "0.05", "--quiet")
+    code, out, err = run(
+        capsys,
+        "evaluate",
+        "--scenario",
+        "preset:paper-4-targets",
+        "--policy",
+        str(policy),
+        "--epsilon",
+        "0.05",
+        "--quiet",
+    )
     assert_one_line_error(code, out, err, "no attack")

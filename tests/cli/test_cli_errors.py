@@ -17,7 +17,9 @@ def _fails_with(exc: BaseException):
     return command
 
 
-def test_user_error_internal_error_and_debug(capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
+def test_user_error_internal_error_and_debug(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.delenv(errors.DEBUG_VARIABLE, raising=False)
     assert errors.run_command(_fails_with(HarvestError("bad\n  input")), None) == errors.EXIT_ERROR
     assert capsys.readouterr().err == "harvest: error: bad input\n"
@@ -34,7 +36,9 @@ def test_user_error_internal_error_and_debug(capsys: pytest.CaptureFixture[str],
     assert errors.run_command(lambda _args: None, None) == errors.EXIT_OK
 
 
-def test_service_commands_share_it(tmp_path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
+def test_service_commands_share_it(
+    tmp_path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     """A bug in a service command is an internal error like anywhere else; a setting the user
     got wrong is a user error."""
     import service.auth

@@ -43,7 +43,9 @@ def test_file_over_the_size_limit(capsys, tmp_path) -> None:
     with big.open("wb") as handle:
         handle.truncate(DEFAULT_MAX_BYTES + 1)
     _assert_refused(*_run(capsys, ["policy", "inspect", str(big)]), "over the limit")
-    _assert_refused(*_run(capsys, ["evaluate", "--scenario", "preset:paper-4-targets", "--policy", str(big)]), "over the limit")
+    _assert_refused(
+        *_run(capsys, ["evaluate", "--scenario", "preset:paper-4-targets", "--policy", str(big)]), "over the limit"
+    )
 
 
 def test_a_file_written_by_the_safetensors_library_is_inspected(capsys, tmp_path, moving_network) -> None:

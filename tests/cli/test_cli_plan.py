@@ -13,7 +13,10 @@ DETOUR = {
     "name": "detour",
     "targets": [{"position": [2.0, 2.0], "data": 3.0, "bandwidth": 1.0, "k": 1.0}],
     "agents": [{"start": [0.0, 0.0], "final": [4.0, 0.0]}],
-    "height": 0.5, "rho_max": 1.0, "max_steps": 30, "arrive_tol": 0.05,
+    "height": 0.5,
+    "rho_max": 1.0,
+    "max_steps": 30,
+    "arrive_tol": 0.05,
     "bounds": [[0.0, 5.0], [0.0, 5.0]],
 }
 PLAN_KEYS = {"ect", "steps", "lower_bound", "actions", "source"}
@@ -40,11 +43,14 @@ def replayed_ect(capsys, tmp_path, scenario: str, actions: list) -> float:
     return json.loads(out)["ect"]
 
 
-@pytest.mark.parametrize("command", [
-    ["plan", "--restarts", "4", "--iterations", "30"],
-    ["baseline", "astar", "--time-limit", "5"],
-    ["baseline", "astar", "--time-limit", "5", "--improved"],
-])
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["plan", "--restarts", "4", "--iterations", "30"],
+        ["baseline", "astar", "--time-limit", "5"],
+        ["baseline", "astar", "--time-limit", "5", "--improved"],
+    ],
+)
 def test_plans_replay_to_their_ect(capsys, tmp_path, scenario_file, command) -> None:
     code, out, err = run(capsys, *command, "--scenario", scenario_file)
     assert code == 0, err
@@ -58,7 +64,9 @@ def test_plans_replay_to_their_ect(capsys, tmp_path, scenario_file, command) -> 
 
 def test_ddqn_trains_saves_and_replays(capsys, tmp_path, scenario_file) -> None:
     q = tmp_path / "q.safetensors"
-    code, out, err = run(capsys, "baseline", "ddqn", "--scenario", scenario_file, "--transitions", "64", "--save", str(q), "--quiet")
+    code, out, err = run(
+        capsys, "baseline", "ddqn", "--scenario", scenario_file, "--transitions", "64", "--save", str(q), "--quiet"
+    )
     assert code == 0, err
     trained = json.loads(out)
     code, out, err = run(capsys, "baseline", "ddqn", "--scenario", scenario_file, "--load", str(q), "--quiet")
@@ -67,10 +75,16 @@ def test_ddqn_trains_saves_and_replays(capsys, tmp_path, scenario_file) -> None:
     assert abs(replayed_ect(capsys, tmp_path, scenario_file, trained["actions"]) - trained["ect"]) <= 1e-9
 
 
-@pytest.mark.parametrize(("argv", "pattern"), [
-    (["plan", "--scenario", "preset:nope"], "unknown preset"),
-    (["baseline", "ddqn", "--scenario", "preset:paper-4-targets", "--load", "/nonexistent.safetensors"], "cannot read DDQN network"),
-])
+@pytest.mark.parametrize(
+    ("argv", "pattern"),
+    [
+        (["plan", "--scenario", "preset:nope"], "unknown preset"),
+        (
+            ["baseline", "ddqn", "--scenario", "preset:paper-4-targets", "--load", "/nonexistent.safetensors"],
+            "cannot read DDQN network",
+        ),
+    ],
+)
 def test_errors_are_one_line(capsys, argv, pattern) -> None:
     code, out, err = run(capsys, *argv)
     assert code == 2 and out == ""
@@ -86,8 +100,19 @@ def test_bad_time_limit_is_a_usage_error(capsys) -> None:
 
 def test_evaluate_reference_block(capsys, moving_policy_file) -> None:
     # A tiny planning budget keeps the test fast: the plan is then cut short (its source says so).
-    code, out, err = run(capsys, "evaluate", "--scenario", "preset:paper-4-targets", "--policy", str(moving_policy_file),
-                         "--episodes", "1", "--reference", "--reference-time-limit", "0.3")
+    code, out, err = run(
+        capsys,
+        "evaluate",
+        "--scenario",
+        "preset:paper-4-targets",
+        "--policy",
+        str(moving_policy_file),
+        "--episodes",
+        "1",
+        "--reference",
+        "--reference-time-limit",
+        "0.3",
+    )
     assert code == 0, err
     ref = json.loads(out)["reference"]
     assert set(ref) >= {"lower_bound", "best_known_ect", "best_known_source", "optimality_gap"}

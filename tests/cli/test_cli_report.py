@@ -27,7 +27,22 @@ def evaluated(capsys, tmp_path):
     policy = tmp_path / "p.safetensors"
     assert run(capsys, "policy", "init", "--scenario", str(scenario), "--out", str(policy), "--hidden", "8")[0] == 0
     report = tmp_path / "report.json"
-    argv = ["evaluate", "--scenario", str(scenario), "--policy", str(policy), "--attack", "uniform", "--epsilon", "0.05", "0.1", "--episodes", "3", "--out", str(report)]
+    argv = [
+        "evaluate",
+        "--scenario",
+        str(scenario),
+        "--policy",
+        str(policy),
+        "--attack",
+        "uniform",
+        "--epsilon",
+        "0.05",
+        "0.1",
+        "--episodes",
+        "3",
+        "--out",
+        str(report),
+    ]
     return scenario, policy, report, argv
 
 
@@ -74,7 +89,9 @@ def test_report_plot_writes_pngs(capsys, evaluated, tmp_path) -> None:
     assert names == ["ect_vs_epsilon.png", "targets.png", "trajectories.png"]
     for name in names:
         assert (out_dir / name).read_bytes()[:8] == PNG
-    code, _, err = run(capsys, "report", "plot", str(report_path), "--out", str(out_dir), "--scenario", "preset:paper-5-targets")
+    code, _, err = run(
+        capsys, "report", "plot", str(report_path), "--out", str(out_dir), "--scenario", "preset:paper-5-targets"
+    )
     assert code == 2 and "scenario_sha256" in err
     code, _, err = run(capsys, "report", "plot", str(scenario), "--out", str(out_dir))
     assert code == 2 and "not a harvest evaluation report" in err

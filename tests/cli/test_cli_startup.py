@@ -30,19 +30,24 @@ print(json.dumps({"code": code, "torch": "torch" in sys.modules, "out": out.getv
 
 
 def probe(*argv: str, env: dict[str, str] | None = None) -> dict:
-    done = subprocess.run([sys.executable, "-c", PROBE, *argv], capture_output=True, text=True, timeout=120, cwd=REPO, env=env)
+    done = subprocess.run(
+        [sys.executable, "-c", PROBE, *argv], capture_output=True, text=True, timeout=120, cwd=REPO, env=env
+    )
     assert done.returncode == 0, done.stderr[-500:]
     return json.loads(done.stdout.splitlines()[-1])
 
 
-@pytest.mark.parametrize("argv", [
-    ["--help"],
-    ["--version"],
-    ["presets"],
-    ["policy", "inspect", POLICY],
-    ["report", "summary", REPORT],
-    ["evaluate", "--help"],
-])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--help"],
+        ["--version"],
+        ["presets"],
+        ["policy", "inspect", POLICY],
+        ["report", "summary", REPORT],
+        ["evaluate", "--help"],
+    ],
+)
 def test_command_does_not_import_torch(argv: list[str]) -> None:
     result = probe(*argv)
     assert result["code"] == 0
@@ -52,14 +57,27 @@ def test_command_does_not_import_torch(argv: list[str]) -> None:
 def test_remote_evaluate_does_not_import_torch() -> None:
     # The server evaluates; the client only uploads files. Port 9 (discard) refuses at once.
     env = {**os.environ, "HARVEST_TOKEN": "not-a-key"}
-    result = probe("remote", "evaluate", "--url", "http://127.0.0.1:9", "--scenario", "preset:paper-4-targets", "--policy", POLICY, env=env)
+    result = probe(
+        "remote",
+        "evaluate",
+        "--url",
+        "http://127.0.0.1:9",
+        "--scenario",
+        "preset:paper-4-targets",
+        "--policy",
+        POLICY,
+        env=env,
+    )
     assert result["code"] == 2 and not result["torch"]
 
 
 def test_policy_inspect_without_torch_prints_the_validated_bundle() -> None:
     result = probe("policy", "inspect", POLICY)
     info = json.loads(result["out"])
-    assert info["manifest"]["n_agents"] == 3 and info["tensors"]["actor.0.weight"] == {"shape": [64, 10], "dtype": "F32"}
+    assert info["manifest"]["n_agents"] == 3 and info["tensors"]["actor.0.weight"] == {
+        "shape": [64, 10],
+        "dtype": "F32",
+    }
     assert isinstance(info["metadata"]["harvest.training"], dict)
 
 

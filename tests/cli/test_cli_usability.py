@@ -73,10 +73,28 @@ def test_the_readme_actions_file_exists_and_simulates(capsys) -> None:
 
 def test_reports_and_bundles_are_written_readable(capsys, tmp_path) -> None:
     policy, report = tmp_path / "p.safetensors", tmp_path / "r" / "report.json"
-    assert run(capsys, "policy", "init", "--scenario", "preset:paper-4-targets", "--out", str(policy), "--hidden", "4")[0] == 0
+    assert (
+        run(capsys, "policy", "init", "--scenario", "preset:paper-4-targets", "--out", str(policy), "--hidden", "4")[0]
+        == 0
+    )
     scenario = tmp_path / "s.json"
     scenario.write_text(json.dumps({**PRESETS["paper-4-targets"].model_dump(mode="json"), "max_steps": 3}))
-    assert run(capsys, "evaluate", "--scenario", str(scenario), "--policy", str(policy), "--episodes", "1", "--quiet", "--out", str(report))[0] == 0
+    assert (
+        run(
+            capsys,
+            "evaluate",
+            "--scenario",
+            str(scenario),
+            "--policy",
+            str(policy),
+            "--episodes",
+            "1",
+            "--quiet",
+            "--out",
+            str(report),
+        )[0]
+        == 0
+    )
     for path in (policy, report):
         assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask(), path
 
@@ -97,21 +115,36 @@ def test_inspect_prints_training_metadata_as_an_object(capsys) -> None:
     assert code == 0 and isinstance(training, dict) and isinstance(training["config"]["train_max_steps"], int)
 
 
-TINY = ["--steps", "512", "--num-envs", "16", "--train-max-steps", "8",
-        "--config", '{"rollout_steps": 16, "hidden": [8, 8], "critic_hidden": [8, 8], "update_epochs": 1, "eval_every": 3, "log_every": 1}']
+TINY = [
+    "--steps",
+    "512",
+    "--num-envs",
+    "16",
+    "--train-max-steps",
+    "8",
+    "--config",
+    '{"rollout_steps": 16, "hidden": [8, 8], "critic_hidden": [8, 8], "update_epochs": 1, "eval_every": 3, "log_every": 1}',
+]
 
 
 @pytest.fixture
 def tiny_file(tmp_path) -> Path:
     """One agent, one target (as tests/training's tiny_scenario)."""
     path = tmp_path / "tiny.json"
-    path.write_text(json.dumps({
-        "name": "tiny",
-        "targets": [{"position": [1.0, 1.0], "data": 1.0, "bandwidth": 2.0, "k": 0.7}],
-        "agents": [{"start": [0.0, 0.0], "final": [0.0, 2.5]}],
-        "height": 0.5, "rho_max": 1.0, "max_steps": 12, "arrive_tol": 0.05,
-        "bounds": [[0.0, 3.0], [0.0, 3.0]],
-    }))
+    path.write_text(
+        json.dumps(
+            {
+                "name": "tiny",
+                "targets": [{"position": [1.0, 1.0], "data": 1.0, "bandwidth": 2.0, "k": 0.7}],
+                "agents": [{"start": [0.0, 0.0], "final": [0.0, 2.5]}],
+                "height": 0.5,
+                "rho_max": 1.0,
+                "max_steps": 12,
+                "arrive_tol": 0.05,
+                "bounds": [[0.0, 3.0], [0.0, 3.0]],
+            }
+        )
+    )
     return path
 
 
@@ -131,12 +164,18 @@ def test_resume_needs_no_repeated_flags_and_refuses_changes(capsys, tmp_path, ti
     assert train_command.main(["--scenario", str(tiny_file), "--out", str(out), "--quiet", *TINY]) == 0
     ckpt = tmp_path / "p.ckpt.pt"
     # Only the scenario, the output and the checkpoint: the run's settings come from it; more steps continue it.
-    assert train_command.main(["--scenario", str(tiny_file), "--out", str(out), "--resume", str(ckpt), "--steps", "768"]) == 0
+    assert (
+        train_command.main(["--scenario", str(tiny_file), "--out", str(out), "--resume", str(ckpt), "--steps", "768"])
+        == 0
+    )
     err = capsys.readouterr().err
     assert "update 3/3" in err, err
     training = json.loads(load_bundle(out).metadata["harvest.training"])
     assert training["config"]["num_envs"] == 16 and training["env_steps"] == 768
-    assert train_command.main(["--scenario", str(tiny_file), "--out", str(out), "--resume", str(ckpt), "--num-envs", "32"]) == 2
+    assert (
+        train_command.main(["--scenario", str(tiny_file), "--out", str(out), "--resume", str(ckpt), "--num-envs", "32"])
+        == 2
+    )
     assert "num_envs" in capsys.readouterr().err
 
 
@@ -145,7 +184,11 @@ def test_train_defaults_to_the_shipped_horizon_on_the_paper_presets() -> None:
     train_command.add_arguments(parser)
     args = parser.parse_args(["--scenario", "preset:paper-5-targets", "--out", "x"])
     shipped = json.loads(load_bundle(REPO / "policies" / "paper-5-targets.safetensors").metadata["harvest.training"])
-    assert train_command.build_config(args, preset="paper-5-targets").train_max_steps == shipped["config"]["train_max_steps"] != 30
+    assert (
+        train_command.build_config(args, preset="paper-5-targets").train_max_steps
+        == shipped["config"]["train_max_steps"]
+        != 30
+    )
     assert train_command.build_config(args).train_max_steps == 30
     assert train_command.shipped_horizon("not-a-preset") is None
 
@@ -164,9 +207,18 @@ def test_light_commands_do_not_import_torch() -> None:
     from harvest_core.policy_import import SOURCES as CORE_SOURCES
 
     assert SOURCES == CORE_SOURCES
-    code = ("import sys; from harvest_cli.main import main\n"
-            "for argv in (['presets'], ['report', 'summary', sys.argv[1]]): main(argv)\n"
-            "assert 'torch' not in sys.modules, 'torch imported'")
+    code = (
+        "import sys; from harvest_cli.main import main\n"
+        "for argv in (['presets'], ['report', 'summary', sys.argv[1]]): main(argv)\n"
+        "assert 'torch' not in sys.modules, 'torch imported'"
+    )
     report = REPO / "tests" / "cli" / "data" / "report.json"
-    result = subprocess.run([sys.executable, "-c", code, str(report)], capture_output=True, text=True, cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, timeout=120)
+    result = subprocess.run(
+        [sys.executable, "-c", code, str(report)],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        timeout=120,
+    )
     assert result.returncode == 0, result.stderr

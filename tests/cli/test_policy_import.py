@@ -41,8 +41,16 @@ def sb3_model(tmp_path_factory, short_scenario):
     import harvest_core.gym  # noqa: F401 - registers the id
 
     env = gymnasium.make("harvest/DataHarvesting-v0", scenario=short_scenario)
-    model = PPO("MlpPolicy", env, n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu",
-                policy_kwargs={"net_arch": [16, 16], "activation_fn": nn.ReLU})
+    model = PPO(
+        "MlpPolicy",
+        env,
+        n_steps=64,
+        batch_size=64,
+        n_epochs=1,
+        seed=0,
+        device="cpu",
+        policy_kwargs={"net_arch": [16, 16], "activation_fn": nn.ReLU},
+    )
     model.learn(256)
     path = tmp_path_factory.mktemp("sb3") / "model.zip"
     model.save(path)
@@ -60,10 +68,28 @@ def test_sb3_ppo_trained_on_the_env_imports_and_evaluates(capsys, tmp_path, sb3_
     scenario_file = tmp_path / "short4.json"
     scenario_file.write_text(json.dumps(short_scenario))
     bundle_path = tmp_path / "sb3.safetensors"
-    code, out, err = run(capsys, "policy", "import", "--from", "sb3", str(zip_path), "--out", str(bundle_path), "--scenario", str(scenario_file))
+    code, out, err = run(
+        capsys,
+        "policy",
+        "import",
+        "--from",
+        "sb3",
+        str(zip_path),
+        "--out",
+        str(bundle_path),
+        "--scenario",
+        str(scenario_file),
+    )
     assert code == 0, err
     info = json.loads(out)
-    assert info["manifest"] == {"format_version": 1, "n_agents": 3, "n_targets": 4, "hidden": [16, 16], "activation": "relu", "action_head": "polar_clip"}
+    assert info["manifest"] == {
+        "format_version": 1,
+        "n_agents": 3,
+        "n_targets": 4,
+        "hidden": [16, 16],
+        "activation": "relu",
+        "action_head": "polar_clip",
+    }
     assert {"log_std", "critic.2.weight"} <= set(info["tensors"])
     assert stat.S_IMODE(os.stat(bundle_path).st_mode) == 0o666 & ~_umask()
 
@@ -80,7 +106,9 @@ def test_sb3_ppo_trained_on_the_env_imports_and_evaluates(capsys, tmp_path, sb3_
 
     # `harvest evaluate` on the imported bundle gives the ECT of SB3's own deterministic
     # episode on the gym env (the mean alpha stays inside [-pi, pi], where SB3's clip is moot).
-    code, out, err = run(capsys, "evaluate", "--scenario", str(scenario_file), "--policy", str(bundle_path), "--episodes", "1", "--quiet")
+    code, out, err = run(
+        capsys, "evaluate", "--scenario", str(scenario_file), "--policy", str(bundle_path), "--episodes", "1", "--quiet"
+    )
     assert code == 0, err
     report = json.loads(out)
     import gymnasium
@@ -105,8 +133,12 @@ def cleanrl_agent(obs_dim: int, act_dim: int) -> nn.Module:
     class Agent(nn.Module):
         def __init__(self) -> None:
             super().__init__()
-            self.critic = nn.Sequential(nn.Linear(obs_dim, 64), nn.Tanh(), nn.Linear(64, 64), nn.Tanh(), nn.Linear(64, 1))
-            self.actor_mean = nn.Sequential(nn.Linear(obs_dim, 64), nn.Tanh(), nn.Linear(64, 64), nn.Tanh(), nn.Linear(64, act_dim))
+            self.critic = nn.Sequential(
+                nn.Linear(obs_dim, 64), nn.Tanh(), nn.Linear(64, 64), nn.Tanh(), nn.Linear(64, 1)
+            )
+            self.actor_mean = nn.Sequential(
+                nn.Linear(obs_dim, 64), nn.Tanh(), nn.Linear(64, 64), nn.Tanh(), nn.Linear(64, act_dim)
+            )
             self.actor_logstd = nn.Parameter(torch.full((1, act_dim), -0.7))
 
     torch.manual_seed(0)
@@ -118,7 +150,18 @@ def test_cleanrl_agent_pt_imports_with_critic_and_log_std(capsys, tmp_path) -> N
     path = tmp_path / "agent.pt"
     torch.save(agent.state_dict(), path)
     out = tmp_path / "cleanrl.safetensors"
-    code, stdout, err = run(capsys, "policy", "import", "--from", "cleanrl", str(path), "--out", str(out), "--scenario", "preset:paper-5-targets")
+    code, stdout, err = run(
+        capsys,
+        "policy",
+        "import",
+        "--from",
+        "cleanrl",
+        str(path),
+        "--out",
+        str(out),
+        "--scenario",
+        "preset:paper-5-targets",
+    )
     assert code == 0, err
     bundle = load_bundle(out)
     assert bundle.manifest.hidden == [64, 64] and bundle.manifest.activation == "tanh"
@@ -176,12 +219,16 @@ def test_pickled_objects_are_refused_and_never_run(capsys, tmp_path, source: str
     marker = tmp_path / "ran"
     path = tmp_path / "evil.pt"
     torch.save({"actor_mean.0.weight": torch.zeros(6, 10), "x": _Boom(str(marker))}, path)
-    code, out, err = run(capsys, "policy", "import", "--from", source, str(path), "--out", str(tmp_path / "p.safetensors"))
+    code, out, err = run(
+        capsys, "policy", "import", "--from", source, str(path), "--out", str(tmp_path / "p.safetensors")
+    )
     assert code == 2 and "never unpickled" in err and len(err.splitlines()) == 1, err
     assert not marker.exists()
     whole = tmp_path / "module.pt"
     torch.save(nn.Sequential(nn.Linear(10, 6)), whole)  # a whole module, not a state_dict
-    code, _, err = run(capsys, "policy", "import", "--from", source, str(whole), "--out", str(tmp_path / "p.safetensors"))
+    code, _, err = run(
+        capsys, "policy", "import", "--from", source, str(whole), "--out", str(tmp_path / "p.safetensors")
+    )
     assert code == 2 and "state_dict" in err
 
 
@@ -193,9 +240,13 @@ def test_architectures_it_cannot_express_are_clear_errors(capsys, tmp_path) -> N
     for name, (module, pattern) in cases.items():
         path = tmp_path / name
         torch.save(module.state_dict(), path)
-        code, _, err = run(capsys, "policy", "import", "--from", "state_dict", str(path), "--prefix", "", "--out", str(tmp_path / "p"))
+        code, _, err = run(
+            capsys, "policy", "import", "--from", "state_dict", str(path), "--prefix", "", "--out", str(tmp_path / "p")
+        )
         assert code == 2 and pattern in err, err
-    code, _, err = run(capsys, "policy", "import", "--from", "sb3", str(tmp_path / "norm.pt"), "--out", str(tmp_path / "p"))
+    code, _, err = run(
+        capsys, "policy", "import", "--from", "sb3", str(tmp_path / "norm.pt"), "--out", str(tmp_path / "p")
+    )
     assert code == 2 and "Stable-Baselines3" in err, err
 
 

@@ -32,7 +32,9 @@ def _scenario(max_steps: int = 20) -> Scenario:
 
 
 def _network(scenario, seed, activation="tanh", head="polar_clip", gain=3.0, bias=0.6):
-    net = init_network(scenario, hidden=(16, 16), activation=activation, action_head=head, seed=seed, critic_hidden=(16,))
+    net = init_network(
+        scenario, hidden=(16, 16), activation=activation, action_head=head, seed=seed, critic_hidden=(16,)
+    )
     with torch.no_grad():
         # Larger output weights than a fresh network: real shifts, tight cases for the bound.
         net.actor[-1].weight.mul_(gain * 100)
@@ -56,8 +58,13 @@ def _shift(net, x_hat, states, rho_max):
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(seed=st.integers(0, 2**16), activation=st.sampled_from(["tanh", "relu"]), head=st.sampled_from(["polar_clip", "unit_squash"]),
-       eps=st.sampled_from([1e-3, 0.01, 0.05, 0.2, 1.0]), bias=st.floats(-0.5, 1.5))
+@given(
+    seed=st.integers(0, 2**16),
+    activation=st.sampled_from(["tanh", "relu"]),
+    head=st.sampled_from(["polar_clip", "unit_squash"]),
+    eps=st.sampled_from([1e-3, 0.01, 0.05, 0.2, 1.0]),
+    bias=st.floats(-0.5, 1.5),
+)
 def test_bounds_hold_on_dense_samples_of_the_ball(seed, activation, head, eps, bias):
     scenario = _scenario()
     net = _network(scenario, seed, activation, head, bias=bias)
@@ -96,7 +103,12 @@ def test_relaxation_encloses_the_activation_on_flat_and_saturated_intervals(acti
     # are clamped onto the interval: both must stay sound where the interval is a point,
     # narrower than the floor, or deep in tanh's saturation.
     g = torch.Generator().manual_seed(1)
-    centre = torch.cat([torch.randn(300, generator=g, dtype=torch.float64) * 3, torch.tensor([-40.0, -20.0, 0.0, 20.0, 40.0], dtype=torch.float64)])
+    centre = torch.cat(
+        [
+            torch.randn(300, generator=g, dtype=torch.float64) * 3,
+            torch.tensor([-40.0, -20.0, 0.0, 20.0, 40.0], dtype=torch.float64),
+        ]
+    )
     for width in (0.0, 1e-16, 1e-13, 1e-12, 1e-11, 1e-6, 60.0):
         a, b = centre - width / 2, centre + width / 2
         k, lo, hi = relaxation(activation, a, b)
@@ -107,7 +119,12 @@ def test_relaxation_encloses_the_activation_on_flat_and_saturated_intervals(acti
 
 
 @settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(seed=st.integers(0, 2**16), depth=st.integers(1, 3), activation=st.sampled_from(["tanh", "relu"]), eps=st.sampled_from([0.01, 0.1, 0.5]))
+@given(
+    seed=st.integers(0, 2**16),
+    depth=st.integers(1, 3),
+    activation=st.sampled_from(["tanh", "relu"]),
+    eps=st.sampled_from([0.01, 0.1, 0.5]),
+)
 def test_linear_bounds_hold_for_one_to_three_hidden_layers(seed, depth, activation, eps):
     # The back-substitution takes the first step (state-independent W) and the later ones
     # (per-state Lambda) on different code paths; depth 1..3 runs none, one and two later steps.
@@ -143,9 +160,20 @@ def _nominal_states(scenario, net):
     return torch.cat(seen)
 
 
-FAST = {"learned": {"iterations": 2, "rollout_episodes": 4, "grad_steps": 20, "hidden": [16]},
-        "optimal": {"hidden": [16], "warm_start_iterations": 2, "restarts": 1, "generations": 5, "population": 8, "distill_episodes": 4, "distill_steps": 100},
-        "pgd": {"steps": 40, "step_size": 0.1}, "critic": {"steps": 20}}
+FAST = {
+    "learned": {"iterations": 2, "rollout_episodes": 4, "grad_steps": 20, "hidden": [16]},
+    "optimal": {
+        "hidden": [16],
+        "warm_start_iterations": 2,
+        "restarts": 1,
+        "generations": 5,
+        "population": 8,
+        "distill_episodes": 4,
+        "distill_steps": 100,
+    },
+    "pgd": {"steps": 40, "step_size": 0.1},
+    "critic": {"steps": 20},
+}
 
 
 @pytest.mark.parametrize("activation,head", [("tanh", "polar_clip"), ("relu", "unit_squash")])
@@ -174,8 +202,14 @@ def test_report_has_the_certificate_and_the_gate_checks_it():
     scenario = _scenario(15)
     net = _network(scenario, 2)
     bundle, _ = net.to_bundle()
-    report = evaluate(scenario, bundle, attacks=["uniform"], epsilons=[0.0, 0.02], episodes=3,
-                      gate={"max_certified_action_shift": 1e-6, "max_degradation": None, "min_completion_rate": None})
+    report = evaluate(
+        scenario,
+        bundle,
+        attacks=["uniform"],
+        epsilons=[0.0, 0.02],
+        episodes=3,
+        gate={"max_certified_action_shift": 1e-6, "max_degradation": None, "min_completion_rate": None},
+    )
     nominal, zero, attacked = report["conditions"]
     assert nominal["certified_action_shift_max"] is None
     assert zero["certified_action_shift_max"] == 0.0

@@ -88,7 +88,9 @@ def test_batched_env_matches_reference_episode_by_episode(seed: int, termination
         state = env.step(state, act[..., 0], act[..., 1]).state
         for e, ref in enumerate(refs):
             ref.step([(float(a[0]), float(a[1])) for a in actions[e, n]])
-            assert state.positions[e].flatten().tolist() == pytest.approx([c for p in ref.positions for c in p], abs=TOL), (e, n)
+            assert state.positions[e].flatten().tolist() == pytest.approx(
+                [c for p in ref.positions for c in p], abs=TOL
+            ), (e, n)
             assert state.collected[e].tolist() == pytest.approx(ref.collected, abs=TOL), (e, n)
             assert int(state.steps[e]) == ref.steps, (e, n)
             assert bool(state.done[e]) == ref.done, (e, n)

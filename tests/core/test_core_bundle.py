@@ -85,7 +85,14 @@ def test_float64_bundle_keeps_its_precision(moving_network) -> None:
 
 
 def test_optional_tensors_are_accepted() -> None:
-    net = init_network(PRESETS["paper-5-targets"], hidden=(8,), activation="relu", action_head="unit_squash", critic_hidden=(6, 4), with_log_std=True)
+    net = init_network(
+        PRESETS["paper-5-targets"],
+        hidden=(8,),
+        activation="relu",
+        action_head="unit_squash",
+        critic_hidden=(6, 4),
+        with_log_std=True,
+    )
     bundle, data = net.to_bundle()
     assert {"log_std", "obs_shift", "obs_scale", "critic.0.weight", "critic.2.bias"} <= set(bundle.tensors)
     assert read_bundle(data).manifest.action_head == "unit_squash"
@@ -129,7 +136,9 @@ def test_wrong_n_agents_for_the_scenario(make_scenario, moving_bundle) -> None:
 def test_file_written_by_the_safetensors_library_is_accepted(moving_network, tmp_path) -> None:
     tensors = {k: v.to(torch.float32).contiguous() for k, v in moving_network.bundle_tensors().items()}
     path = tmp_path / "lib.safetensors"
-    safetensors_torch.save_file(tensors, str(path), metadata={MANIFEST_KEY: moving_network.manifest.model_dump_json(), "trained_by": "someone"})
+    safetensors_torch.save_file(
+        tensors, str(path), metadata={MANIFEST_KEY: moving_network.manifest.model_dump_json(), "trained_by": "someone"}
+    )
     bundle = load_bundle(path)
     assert bundle.manifest == moving_network.manifest
     assert bundle.metadata == {"trained_by": "someone"}
@@ -189,7 +198,14 @@ def test_valid_file_whose_header_length_looks_like_a_pickle_opcode(moving_networ
 def test_manifest_must_match_the_tensors(moving_network) -> None:
     tensors = moving_network.bundle_tensors()
     m = json.loads(moving_network.manifest.model_dump_json())
-    for change, pattern in (({"n_agents": 2}, "shape|missing"), ({"hidden": [64]}, "unknown tensor|shape|missing"), ({"n_targets": 5}, "shape")):
-        data = safetensors_torch.save({k: v.to(torch.float32).contiguous() for k, v in tensors.items()}, metadata={MANIFEST_KEY: json.dumps({**m, **change})})
+    for change, pattern in (
+        ({"n_agents": 2}, "shape|missing"),
+        ({"hidden": [64]}, "unknown tensor|shape|missing"),
+        ({"n_targets": 5}, "shape"),
+    ):
+        data = safetensors_torch.save(
+            {k: v.to(torch.float32).contiguous() for k, v in tensors.items()},
+            metadata={MANIFEST_KEY: json.dumps({**m, **change})},
+        )
         with pytest.raises(BundleError, match=pattern):
             read_bundle(data)

@@ -102,14 +102,23 @@ def test_segment_integral_matches_quadrature(kind: str) -> None:
         p0, p1, s, b, k = random_segments(rng, n, kind)
         # One vectorised call: segment i is one batch row, with its own target (as
         # completion_instant calls it): start (n, 1, 2), target (n, 1, 1, 2) -> (n, 1, 1).
-        got = harvest_along(t64(p0)[:, None, :], t64(p1)[:, None, :], t64(s)[:, None, None, :], t64(b)[:, None, None], t64(k)[:, None, None], h)
+        got = harvest_along(
+            t64(p0)[:, None, :],
+            t64(p1)[:, None, :],
+            t64(s)[:, None, None, :],
+            t64(b)[:, None, None],
+            t64(k)[:, None, None],
+            h,
+        )
         assert got.shape == (n, 1, 1)
         got = got.reshape(n).numpy()
         for i in range(n):
             want = quad_harvest(p0[i], p1[i], s[i], b[i], k[i], h)
             err = abs(got[i] - want) / want
             worst = max(worst, err)
-            assert err <= REL, f"{kind} h={h} segment {i}: p0={p0[i].tolist()} p1={p1[i].tolist()} s={s[i].tolist()} b={b[i]} k={k[i]}: {got[i]!r} vs quad {want!r} (rel {err:.2e})"
+            assert err <= REL, (
+                f"{kind} h={h} segment {i}: p0={p0[i].tolist()} p1={p1[i].tolist()} s={s[i].tolist()} b={b[i]} k={k[i]}: {got[i]!r} vs quad {want!r} (rel {err:.2e})"
+            )
     assert worst < REL
 
 
@@ -131,7 +140,14 @@ def test_segment_integral_h005_straight_over_target_closed_form_cases() -> None:
 # target (~700 away, k = 0.116) with a 1.19-long move: the atan2 pair of the closed form cancels
 # there (its terms are ~2L each, their difference ~2Lk/d^2), which a quadrature does not.
 MPMATH_CASES = [
-    ((-6.583811133758268, -9.225745301395488), (-5.596302846781798, -9.890333288188433), (-268.17297604535815, -672.26749965561), 2.77671402243745, 0.11619659197645055, 0.5),
+    (
+        (-6.583811133758268, -9.225745301395488),
+        (-5.596302846781798, -9.890333288188433),
+        (-268.17297604535815, -672.26749965561),
+        2.77671402243745,
+        0.11619659197645055,
+        0.5,
+    ),
     ((0.0, 0.0), (0.12, 0.0), (70.0, 70.0), 1.0, 0.1, 0.5),
     ((0.0, 0.0), (1.0, 0.0), (0.5, 0.0), 1.0, 0.7, 0.05),
     ((0.0, 0.0), (0.05, 0.0), (0.025, 0.0), 1.0, 0.7, 0.05),
@@ -193,7 +209,15 @@ def test_fraction_is_the_integral_over_the_first_part_of_the_step() -> None:
     p1 = p0 + rng.uniform(-1, 1, (n, 2))
     s = p0 + rng.uniform(-1, 1, (n, 2))
     frac = rng.uniform(0, 1, n)
-    got = harvest_along(t64(p0)[:, None], t64(p1)[:, None], t64(s)[:, None, None], t64(np.ones(n))[:, None, None], t64(np.full(n, 0.7))[:, None, None], h, fraction=t64(frac)[:, None, None])
+    got = harvest_along(
+        t64(p0)[:, None],
+        t64(p1)[:, None],
+        t64(s)[:, None, None],
+        t64(np.ones(n))[:, None, None],
+        t64(np.full(n, 0.7))[:, None, None],
+        h,
+        fraction=t64(frac)[:, None, None],
+    )
     for i in range(n):
         want = quad_harvest(p0[i], p1[i], s[i], 1.0, 0.7, h, t_end=frac[i])
         assert float(got[i, 0, 0]) == pytest.approx(want, rel=REL, abs=1e-300)
@@ -271,7 +295,9 @@ def test_completion_instant_hovering_is_remaining_over_rate() -> None:
     """Hovering at constant rate r: t* = remaining / r exactly (closed form)."""
     h, b, k = 1.0, 1.0, 3.0  # rate over the target: log2(4) = 2
     start = t64([[[0.0, 0.0]], [[0.0, 0.0]], [[0.0, 0.0]]])
-    got = completion_instant(start, start.clone(), t64([[0.0, 0.0]] * 3), t64([b] * 3), t64([k] * 3), h, t64([0.2, 1.0, 1.999999]))
+    got = completion_instant(
+        start, start.clone(), t64([[0.0, 0.0]] * 3), t64([b] * 3), t64([k] * 3), h, t64([0.2, 1.0, 1.999999])
+    )
     torch.testing.assert_close(got, t64([0.1, 0.5, 0.9999995]), rtol=0, atol=1e-12)
 
 
@@ -291,7 +317,21 @@ def test_completion_instant_of_a_row_does_not_depend_on_its_batch():
     total = harvest_along(start, end, tgt[:, None, None, :], bw[:, None, None], k[:, None, None], 0.5).sum((-2, -1))
     rem = total * torch.linspace(0.05, 0.95, 6, dtype=torch.float64)
     together = completion_instant(start, end, tgt, bw, k, 0.5, rem, total)
-    alone = torch.cat([completion_instant(start[i:i + 1], end[i:i + 1], tgt[i:i + 1], bw[i:i + 1], k[i:i + 1], 0.5, rem[i:i + 1], total[i:i + 1]) for i in range(6)])
+    alone = torch.cat(
+        [
+            completion_instant(
+                start[i : i + 1],
+                end[i : i + 1],
+                tgt[i : i + 1],
+                bw[i : i + 1],
+                k[i : i + 1],
+                0.5,
+                rem[i : i + 1],
+                total[i : i + 1],
+            )
+            for i in range(6)
+        ]
+    )
     assert torch.equal(together, alone)
 
 
@@ -305,8 +345,12 @@ def _moves(episodes: int, agents: int, targets: int, seed: int = 0):
     return start, end, tgt, torch.rand(targets, generator=g, dtype=F64) + 0.5, torch.full((targets,), 0.7, dtype=F64)
 
 
-@pytest.mark.parametrize(("episodes", "agents", "targets", "chunk"), [(37, 3, 4, 64), (100, 5, 7, 300), (9, 30, 100, 2**14), (2, 1, 1, 1)])
-def test_harvest_by_target_on_chunks_is_the_sum_over_agents_to_the_bit(monkeypatch, episodes, agents, targets, chunk) -> None:
+@pytest.mark.parametrize(
+    ("episodes", "agents", "targets", "chunk"), [(37, 3, 4, 64), (100, 5, 7, 300), (9, 30, 100, 2**14), (2, 1, 1, 1)]
+)
+def test_harvest_by_target_on_chunks_is_the_sum_over_agents_to_the_bit(
+    monkeypatch, episodes, agents, targets, chunk
+) -> None:
     import harvest_core.channel as channel
 
     start, end, tgt, bw, k = _moves(episodes, agents, targets)

@@ -29,8 +29,12 @@ def agents(*pairs):
 def test_completed_ect_is_steps_plus_travel_residual(make_scenario) -> None:
     # data 3 at rate 2: 2 after step 1, done half-way through step 2 (tau = 1.5); the agent
     # is 0.05 from its destination (within arrive_tol 0.1), so the episode ends after step 2.
-    sc = make_scenario(targets=[{"position": [0, 0], "data": 3, "bandwidth": 1, "k": 3}],
-                       agents=agents(((0, 0), (0.03, 0.04))), arrive_tol=0.1, rho_max=0.5)
+    sc = make_scenario(
+        targets=[{"position": [0, 0], "data": 3, "bandwidth": 1, "k": 3}],
+        agents=agents(((0, 0), (0.03, 0.04))),
+        arrive_tol=0.1,
+        rho_max=0.5,
+    )
     out = simulate(sc, [])
     assert out["steps"] == 2
     assert out["completed"] is True
@@ -44,8 +48,11 @@ def test_completed_ect_is_steps_plus_travel_residual(make_scenario) -> None:
 
 def test_data_left_hover_time_is_remaining_over_sum_of_rates_at_final_positions(make_scenario) -> None:
     # Two agents hover, at distance 0 and 1 from the target: rates 2 and log2(2.5) add.
-    sc = make_scenario(targets=[{"position": [0, 0], "data": 10, "bandwidth": 1, "k": 3}],
-                       agents=agents(((0, 0), (0, 0)), ((1, 0), (1, 0))), max_steps=2)
+    sc = make_scenario(
+        targets=[{"position": [0, 0], "data": 10, "bandwidth": 1, "k": 3}],
+        agents=agents(((0, 0), (0, 0)), ((1, 0), (1, 0))),
+        max_steps=2,
+    )
     total = r(0) + r(1)
     out = simulate(sc, [])
     assert out["steps"] == 2
@@ -63,9 +70,13 @@ def test_away_from_destination_travel_is_max_distance_over_rho_max(make_scenario
     # "arrival": nothing to harvest (complete at time 0); agent 1 moves 2 east and then
     # hovers, agent 2 stays; after max_steps = 3 they are sqrt(17) and 1 from their
     # destinations, never within arrive_tol, so the episode runs to max_steps.
-    sc = make_scenario(targets=[{"position": [5, 5], "data": 0, "bandwidth": 1, "k": 3}],
-                       agents=agents(((0, 0), (3, 4)), ((0, 0), (0, 1))), rho_max=2.0, max_steps=3,
-                       termination="arrival")
+    sc = make_scenario(
+        targets=[{"position": [5, 5], "data": 0, "bandwidth": 1, "k": 3}],
+        agents=agents(((0, 0), (3, 4)), ((0, 0), (0, 1))),
+        rho_max=2.0,
+        max_steps=3,
+        termination="arrival",
+    )
     out = simulate(sc, [[[2.0, 0.0], HOVER]])
     assert out["steps"] == 3
     assert out["completed"] is False
@@ -81,8 +92,12 @@ def test_data_rule_ends_after_the_first_step_when_all_data_is_in(make_scenario) 
     # The same moves under "data" (the default): every target is complete, so the episode is
     # done after step 1 (SPEC §4: done is judged after a step), wherever the agents are; the
     # flight home is the travel time, sqrt(1 + 16) / 2 for the slower agent.
-    sc = make_scenario(targets=[{"position": [5, 5], "data": 0, "bandwidth": 1, "k": 3}],
-                       agents=agents(((0, 0), (3, 4)), ((0, 0), (0, 1))), rho_max=2.0, max_steps=3)
+    sc = make_scenario(
+        targets=[{"position": [5, 5], "data": 0, "bandwidth": 1, "k": 3}],
+        agents=agents(((0, 0), (3, 4)), ((0, 0), (0, 1))),
+        rho_max=2.0,
+        max_steps=3,
+    )
     out = simulate(sc, [[[2.0, 0.0], HOVER]])
     assert out["steps"] == 1
     assert out["completed"] is True
@@ -95,8 +110,12 @@ def test_data_rule_ends_at_the_last_data_far_from_home(make_scenario) -> None:
     # (tau = 1.5). The destination is 4 away, far beyond arrive_tol: "data" ends the episode
     # after step 2 and adds the flight home at rho_max 2 (ECT 2 + 4/2 = 4); "arrival" makes the
     # policy (here: hovering) fly home itself, so it runs to max_steps = 6 (ECT 6 + 2 = 8).
-    fields = {"targets": [{"position": [0, 0], "data": 3, "bandwidth": 1, "k": 3}],
-              "agents": agents(((0, 0), (0, 4))), "rho_max": 2.0, "max_steps": 6}
+    fields = {
+        "targets": [{"position": [0, 0], "data": 3, "bandwidth": 1, "k": 3}],
+        "agents": agents(((0, 0), (0, 4))),
+        "rho_max": 2.0,
+        "max_steps": 6,
+    }
     data = simulate(make_scenario(**fields), [])
     assert (data["steps"], data["completed"]) == (2, True)
     assert data["hover_time"] == 0.0
@@ -116,8 +135,13 @@ def test_data_rule_ends_at_the_last_data_far_from_home(make_scenario) -> None:
 
 def test_data_rule_needs_every_target(make_scenario) -> None:
     # Two targets; the far one is never finished: no rule ends the episode before max_steps.
-    sc = make_scenario(targets=[{"position": [0, 0], "data": 1, "bandwidth": 1, "k": 3},
-                                {"position": [50, 0], "data": 1, "bandwidth": 1, "k": 3}], max_steps=4)
+    sc = make_scenario(
+        targets=[
+            {"position": [0, 0], "data": 1, "bandwidth": 1, "k": 3},
+            {"position": [50, 0], "data": 1, "bandwidth": 1, "k": 3},
+        ],
+        max_steps=4,
+    )
     out = simulate(sc, [])
     assert (out["steps"], out["completed"]) == (4, False)
     assert out["target_estimated"] == [False, True]
@@ -126,8 +150,9 @@ def test_data_rule_needs_every_target(make_scenario) -> None:
 def test_data_left_and_away_both_add(make_scenario) -> None:
     # Hovering at the start over the target, 5 from the destination: after 2 steps 4 of 10
     # collected, hover 6 / 2 = 3, travel 5 / 1: ECT = 2 + 3 + 5.
-    sc = make_scenario(targets=[{"position": [0, 0], "data": 10, "bandwidth": 1, "k": 3}],
-                       agents=agents(((0, 0), (3, 4))), max_steps=2)
+    sc = make_scenario(
+        targets=[{"position": [0, 0], "data": 10, "bandwidth": 1, "k": 3}], agents=agents(((0, 0), (3, 4))), max_steps=2
+    )
     out = simulate(sc, [])
     assert out["completed"] is False
     assert out["hover_time"] == pytest.approx(3.0, rel=1e-13)
@@ -164,8 +189,12 @@ def test_per_target_times_mix_exact_and_estimated(make_scenario) -> None:
 def test_completion_during_a_move_uses_the_integral(make_scenario) -> None:
     # One agent flies east at speed 1 from (-0.5, 0) over the target at the origin; data is
     # half of what the move harvests, so tau is where the integral reaches it (scipy here).
-    sc = make_scenario(agents=agents(((-0.5, 0), (0.5, 0))), arrive_tol=1e-6, max_steps=1,
-                       targets=[{"position": [0, 0], "data": 1.0, "bandwidth": 1, "k": 3}])
+    sc = make_scenario(
+        agents=agents(((-0.5, 0), (0.5, 0))),
+        arrive_tol=1e-6,
+        max_steps=1,
+        targets=[{"position": [0, 0], "data": 1.0, "bandwidth": 1, "k": 3}],
+    )
 
     def harvested(t: float) -> float:
         return quad(lambda u: r((-0.5 + u) ** 2), 0, t, epsabs=0, epsrel=1e-13)[0]
@@ -219,13 +248,23 @@ def test_max_steps_reached(make_scenario) -> None:
     ],
 )
 def test_bounds_clamp_the_endpoint(make_scenario, start, action, end) -> None:
-    sc = make_scenario(agents=agents((start, (5, 5))), bounds=[[0, 10], [0, 10]], max_steps=1,
-                       targets=[{"position": [5, 5], "data": 100, "bandwidth": 1, "k": 3}])
+    sc = make_scenario(
+        agents=agents((start, (5, 5))),
+        bounds=[[0, 10], [0, 10]],
+        max_steps=1,
+        targets=[{"position": [5, 5], "data": 100, "bandwidth": 1, "k": 3}],
+    )
     out = simulate(sc, [[list(action)]])
     got = out["positions"][1][0]
     assert got == [pytest.approx(end[0], abs=1e-12), pytest.approx(end[1], abs=1e-12)]
     # The harvest is along the clamped segment start -> end (constant speed over the step).
-    want = quad(lambda u: r((start[0] + u * (got[0] - start[0]) - 5) ** 2 + (start[1] + u * (got[1] - start[1]) - 5) ** 2), 0, 1, epsabs=0, epsrel=1e-13)[0]
+    want = quad(
+        lambda u: r((start[0] + u * (got[0] - start[0]) - 5) ** 2 + (start[1] + u * (got[1] - start[1]) - 5) ** 2),
+        0,
+        1,
+        epsabs=0,
+        epsrel=1e-13,
+    )[0]
     assert out["collected"][1][0] == pytest.approx(want, rel=1e-9)
 
 
@@ -234,8 +273,11 @@ def test_bounds_clamp_the_endpoint(make_scenario, start, action, end) -> None:
     [(5.0, 1.0), (1.0, 1.0), (0.25, 0.25), (0.0, 0.0), (-1.0, 0.0), (-1e-12, 0.0)],
 )
 def test_rho_is_clipped_to_zero_and_rho_max(make_scenario, rho, moved) -> None:
-    sc = make_scenario(agents=agents(((0, 0), (9, 9))), max_steps=1,
-                       targets=[{"position": [0, 0], "data": 100, "bandwidth": 1, "k": 3}])
+    sc = make_scenario(
+        agents=agents(((0, 0), (9, 9))),
+        max_steps=1,
+        targets=[{"position": [0, 0], "data": 100, "bandwidth": 1, "k": 3}],
+    )
     alpha = 0.3 + 6 * math.pi  # any real angle
     out = simulate(sc, [[[rho, alpha]]])
     x, y = out["positions"][1][0]
@@ -248,7 +290,9 @@ def test_rho_is_clipped_to_zero_and_rho_max(make_scenario, rho, moved) -> None:
 
 def test_steps_beyond_the_action_list_hover_and_run_stops_when_done(make_scenario) -> None:
     # Fly 1 east onto a target 1 away, then hover there (no more actions) until data 5 is in.
-    sc = make_scenario(agents=agents(((0, 0), (1, 0))), targets=[{"position": [1, 0], "data": 5, "bandwidth": 1, "k": 3}])
+    sc = make_scenario(
+        agents=agents(((0, 0), (1, 0))), targets=[{"position": [1, 0], "data": 5, "bandwidth": 1, "k": 3}]
+    )
     out = simulate(sc, [[[1.0, 0.0]]])
     assert out["completed"] is True
     assert all(p == [[1.0, 0.0]] for p in out["positions"][1:])

@@ -23,14 +23,39 @@ from harvest_core.simulate import simulate
 PAPER4 = PRESETS["paper-4-targets"]
 EPISODES = 5
 
-SPEC_REPORT_KEYS = {"scenario_sha256", "policy_sha256", "seed", "episodes", "version", "conditions", "gate", "termination"}
+SPEC_REPORT_KEYS = {
+    "scenario_sha256",
+    "policy_sha256",
+    "seed",
+    "episodes",
+    "version",
+    "conditions",
+    "gate",
+    "termination",
+}
 SPEC_CONDITION_KEYS = {
-    "attack", "epsilon", "episodes", "ect", "completion_rate", "steps_mean", "hover_time_mean",
-    "travel_time_mean", "target_completion_time_mean", "degradation", "sample_trajectory",
+    "attack",
+    "epsilon",
+    "episodes",
+    "ect",
+    "completion_rate",
+    "steps_mean",
+    "hover_time_mean",
+    "travel_time_mean",
+    "target_completion_time_mean",
+    "degradation",
+    "sample_trajectory",
 }
 # Documented additions of this implementation (README, report.py); anything else is a change.
 EXTRA_REPORT_KEYS = {"ci_method"}  # robustness_radius and reference only when asked for
-EXTRA_CONDITION_KEYS = {"action_shift_mean", "action_shift_max", "certified_action_shift_max", "certified_action_shift_ibp_max", "attack_settings", "diagnostics"}
+EXTRA_CONDITION_KEYS = {
+    "action_shift_mean",
+    "action_shift_max",
+    "certified_action_shift_max",
+    "certified_action_shift_ibp_max",
+    "attack_settings",
+    "diagnostics",
+}
 ECT_KEYS = {"mean", "std", "min", "max", "p50", "p95", "ci95"}
 
 
@@ -69,11 +94,19 @@ def test_condition_does_not_depend_on_the_other_epsilons(moving_bundle, report) 
     assert condition(alone, "uniform", 0.1) == condition(report, "uniform", 0.1)
     assert alone["conditions"][0] == report["conditions"][0]
     # Order of the request does not matter either; a repeated one is refused (issue 12).
-    for attacks, epsilons in ((["uniform", "uniform"], [0.1]), (["uniform"], [0.1, 0.05, 0.1]), (["uniform"], [0.0, -0.0])):
+    for attacks, epsilons in (
+        (["uniform", "uniform"], [0.1]),
+        (["uniform"], [0.1, 0.05, 0.1]),
+        (["uniform"], [0.0, -0.0]),
+    ):
         with pytest.raises(EvaluationError, match="given twice"):
             evaluate(PAPER4, moving_bundle, attacks=attacks, epsilons=epsilons, episodes=EPISODES, seed=3)
     swapped = evaluate(PAPER4, moving_bundle, attacks=["uniform"], epsilons=[0.1, 0.05], episodes=EPISODES, seed=3)
-    assert [(c["attack"], c["epsilon"]) for c in swapped["conditions"]] == [("none", 0.0), ("uniform", 0.1), ("uniform", 0.05)]
+    assert [(c["attack"], c["epsilon"]) for c in swapped["conditions"]] == [
+        ("none", 0.0),
+        ("uniform", 0.1),
+        ("uniform", 0.05),
+    ]
     for eps in (0.05, 0.1):
         assert condition(swapped, "uniform", eps) == condition(report, "uniform", eps)
 
@@ -104,7 +137,9 @@ def test_report_structure(report, moving_bundle, moving_bundle_bytes) -> None:
         assert ect["ci95"][0] <= ect["mean"] <= ect["ci95"][1]
         assert ect["min"] <= ect["ci95"][0] and ect["ci95"][1] <= ect["max"]
         # ECT = N + hover + travel per episode, so the means add up as well.
-        assert ect["mean"] == pytest.approx(cond["steps_mean"] + cond["hover_time_mean"] + cond["travel_time_mean"], rel=1e-12)
+        assert ect["mean"] == pytest.approx(
+            cond["steps_mean"] + cond["hover_time_mean"] + cond["travel_time_mean"], rel=1e-12
+        )
         assert 0.0 <= cond["completion_rate"] <= 1.0
         assert len(cond["target_completion_time_mean"]) == PAPER4.n_targets
         assert cond["degradation"] == pytest.approx(ect["mean"] / nominal - 1.0, rel=1e-12, abs=1e-15)
@@ -162,7 +197,12 @@ def test_nominal_numbers_are_the_accounting_of_its_own_trajectory(report) -> Non
     positions = nominal["sample_trajectory"]["positions"]
     actions = []
     for before, after in zip(positions[:-1], positions[1:], strict=True):
-        actions.append([(math.hypot(q[0] - p[0], q[1] - p[1]), math.atan2(q[1] - p[1], q[0] - p[0])) for p, q in zip(before, after, strict=True)])
+        actions.append(
+            [
+                (math.hypot(q[0] - p[0], q[1] - p[1]), math.atan2(q[1] - p[1], q[0] - p[0]))
+                for p, q in zip(before, after, strict=True)
+            ]
+        )
     out = simulate(PAPER4, actions)
     assert out["steps"] == len(positions) - 1 == nominal["steps_mean"]
     assert out["ect"] == pytest.approx(nominal["ect"]["mean"], rel=1e-9)
@@ -170,7 +210,9 @@ def test_nominal_numbers_are_the_accounting_of_its_own_trajectory(report) -> Non
     assert out["travel_time"] == pytest.approx(nominal["travel_time_mean"], rel=1e-9)
     assert out["target_completion_times"] == pytest.approx(nominal["target_completion_time_mean"], rel=1e-9)
     flat = [c for row in out["collected"] for c in row]
-    assert flat == pytest.approx([c for row in nominal["sample_trajectory"]["collected"] for c in row], rel=1e-9, abs=1e-12)
+    assert flat == pytest.approx(
+        [c for row in nominal["sample_trajectory"]["collected"] for c in row], rel=1e-9, abs=1e-12
+    )
     assert nominal["completion_rate"] == float(out["completed"])
 
 
@@ -221,7 +263,9 @@ def test_every_step_is_checked_against_the_budget(monkeypatch, make_scenario, fa
     sc = make_scenario(max_steps=3)
     bundle, _ = init_network(sc, seed=0).to_bundle()
     eps = 0.05
-    monkeypatch.setitem(ATTACKS, "overshoot", Attack("overshoot", NoSettings, lambda ctx, s: _Overshoot(factor * ctx.epsilon)))
+    monkeypatch.setitem(
+        ATTACKS, "overshoot", Attack("overshoot", NoSettings, lambda ctx, s: _Overshoot(factor * ctx.epsilon))
+    )
     if ok:
         evaluate(sc, bundle, attacks=["overshoot"], epsilons=[eps], episodes=2)
     else:
@@ -258,6 +302,13 @@ def test_cancel_stops_the_learned_adversary_while_it_trains(moving_bundle):
 
     settings = {"learned": {"iterations": 50, "grad_steps": 1000}}
     with pytest.raises(EvaluationCancelled):
-        evaluate(PRESETS["paper-4-targets"], moving_bundle, attacks=["learned"], epsilons=[0.05], episodes=2,
-                 attack_settings=settings, should_cancel=should_cancel)
+        evaluate(
+            PRESETS["paper-4-targets"],
+            moving_bundle,
+            attacks=["learned"],
+            epsilons=[0.05],
+            episodes=2,
+            attack_settings=settings,
+            should_cancel=should_cancel,
+        )
     assert polls["n"] < 20  # it stopped at once, not after 50 x 1000 steps

@@ -61,6 +61,15 @@ def test_fresh_network_manifest_and_normalisation() -> None:
     m = net.manifest
     assert (m.n_agents, m.n_targets, m.hidden, m.activation, m.action_head) == (3, 4, [64, 64], "tanh", "polar_clip")
     bundle, _ = net.to_bundle()
-    assert set(bundle.tensors) == {"actor.0.weight", "actor.0.bias", "actor.1.weight", "actor.1.bias", "actor.2.weight", "actor.2.bias", "obs_shift", "obs_scale"}
+    assert set(bundle.tensors) == {
+        "actor.0.weight",
+        "actor.0.bias",
+        "actor.1.weight",
+        "actor.1.bias",
+        "actor.2.weight",
+        "actor.2.bias",
+        "obs_shift",
+        "obs_scale",
+    }
     assert bundle.tensors["actor.0.weight"].shape == (64, 10)
     assert bundle.tensors["actor.2.weight"].shape == (6, 64)

@@ -41,7 +41,12 @@ def polar_actions(scenario: Scenario, rows):
     prev = [tuple(a.start) for a in scenario.agents]
     actions = []
     for row in rows:
-        actions.append([(math.hypot(q[0] - p[0], q[1] - p[1]), math.atan2(q[1] - p[1], q[0] - p[0])) for p, q in zip(prev, row, strict=True)])
+        actions.append(
+            [
+                (math.hypot(q[0] - p[0], q[1] - p[1]), math.atan2(q[1] - p[1], q[0] - p[0]))
+                for p, q in zip(prev, row, strict=True)
+            ]
+        )
         prev = row
     return actions
 
@@ -50,7 +55,10 @@ def clipped_path(scenario: Scenario, actions):
     """Positions after each step with rho clipped to rho_max (the bounds never bind here)."""
     pos = [tuple(map(float, a.start)) for a in scenario.agents]
     for step in actions:
-        pos = [(x + min(rho, scenario.rho_max) * math.cos(al), y + min(rho, scenario.rho_max) * math.sin(al)) for (x, y), (rho, al) in zip(pos, step, strict=True)]
+        pos = [
+            (x + min(rho, scenario.rho_max) * math.cos(al), y + min(rho, scenario.rho_max) * math.sin(al))
+            for (x, y), (rho, al) in zip(pos, step, strict=True)
+        ]
         assert all(0 <= c <= 10 for p in pos for c in p)
     return pos
 

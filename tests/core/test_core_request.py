@@ -13,34 +13,95 @@ from harvest_core.scenario import PRESETS, find_preset, parse_scenario
 @pytest.mark.parametrize(
     ("request_", "loc", "type_", "message"),
     [
-        ({"attacks": ["uniform", "telepathy"], "epsilons": [0.1]}, ("attacks", 1), "value_error", "unknown attack 'telepathy'"),
-        ({"attacks": ["uniform", "uniform"], "epsilons": [0.1]}, ("attacks", 1), "duplicate", "attacks[1]: 'uniform' is given twice"),
-        ({"attacks": ["uniform"], "epsilons": [0.1, 0.1]}, ("epsilons", 1), "duplicate", "epsilons[1]: 0.1 is given twice"),
-        ({"attacks": ["uniform"], "epsilons": [0.1, float("nan")]}, ("epsilons", 1), "value_error", "epsilons[1]: epsilon must be a finite number >= 0, got nan"),
-        ({"attacks": ["uniform"], "epsilons": [True]}, ("epsilons", 0), "value_error", "epsilons[0]: epsilon must be a finite number >= 0, got True"),
+        (
+            {"attacks": ["uniform", "telepathy"], "epsilons": [0.1]},
+            ("attacks", 1),
+            "value_error",
+            "unknown attack 'telepathy'",
+        ),
+        (
+            {"attacks": ["uniform", "uniform"], "epsilons": [0.1]},
+            ("attacks", 1),
+            "duplicate",
+            "attacks[1]: 'uniform' is given twice",
+        ),
+        (
+            {"attacks": ["uniform"], "epsilons": [0.1, 0.1]},
+            ("epsilons", 1),
+            "duplicate",
+            "epsilons[1]: 0.1 is given twice",
+        ),
+        (
+            {"attacks": ["uniform"], "epsilons": [0.1, float("nan")]},
+            ("epsilons", 1),
+            "value_error",
+            "epsilons[1]: epsilon must be a finite number >= 0, got nan",
+        ),
+        (
+            {"attacks": ["uniform"], "epsilons": [True]},
+            ("epsilons", 0),
+            "value_error",
+            "epsilons[0]: epsilon must be a finite number >= 0, got True",
+        ),
         ({"attacks": ["uniform"], "epsilons": []}, ("epsilons",), "value_error", "attacks need at least one epsilon"),
         ({"attacks": [], "epsilons": [0.1]}, ("epsilons",), "value_error", "epsilons given but no attack"),
-        ({"attacks": ["uniform"], "epsilons": [0.1], "attack_settings": {"pgd": {}}}, ("attack_settings", "pgd"), "value_error",
-         "settings given for attacks not evaluated: pgd"),
-        ({"attacks": ["pgd"], "epsilons": [0.1], "attack_settings": {"pgd": {"steps": 0}}}, ("attack_settings", "pgd", "steps"),
-         "greater_than_equal", "settings of attack 'pgd': steps: Input should be greater than or equal to 1"),
-        ({"attacks": ["pgd"], "epsilons": [0.1], "attack_settings": {"pgd": 3}}, ("attack_settings", "pgd"), "model_type",
-         "settings of attack 'pgd': settings: Input should be a valid dictionary or instance of PgdSettings"),
-        ({"gate": {"min_completion_rate": 2}}, ("gate", "min_completion_rate"), "less_than_equal",
-         "invalid gate: min_completion_rate: Input should be less than or equal to 1"),
-        ({"gate": {"nonsense": 1}}, ("gate", "nonsense"), "extra_forbidden", "invalid gate: nonsense: Extra inputs are not permitted (known fields: "),
+        (
+            {"attacks": ["uniform"], "epsilons": [0.1], "attack_settings": {"pgd": {}}},
+            ("attack_settings", "pgd"),
+            "value_error",
+            "settings given for attacks not evaluated: pgd",
+        ),
+        (
+            {"attacks": ["pgd"], "epsilons": [0.1], "attack_settings": {"pgd": {"steps": 0}}},
+            ("attack_settings", "pgd", "steps"),
+            "greater_than_equal",
+            "settings of attack 'pgd': steps: Input should be greater than or equal to 1",
+        ),
+        (
+            {"attacks": ["pgd"], "epsilons": [0.1], "attack_settings": {"pgd": 3}},
+            ("attack_settings", "pgd"),
+            "model_type",
+            "settings of attack 'pgd': settings: Input should be a valid dictionary or instance of PgdSettings",
+        ),
+        (
+            {"gate": {"min_completion_rate": 2}},
+            ("gate", "min_completion_rate"),
+            "less_than_equal",
+            "invalid gate: min_completion_rate: Input should be less than or equal to 1",
+        ),
+        (
+            {"gate": {"nonsense": 1}},
+            ("gate", "nonsense"),
+            "extra_forbidden",
+            "invalid gate: nonsense: Extra inputs are not permitted (known fields: ",
+        ),
         ({"gate": [1]}, ("gate",), "dict_type", "gate must be a JSON object with thresholds, got list"),
         ({"radius": {"attack": "none"}}, ("radius", "attack"), "value_error", "radius: attack 'none' has no radius"),
         ({"radius": {"attack": "telepathy"}}, ("radius", "attack"), "value_error", "unknown attack 'telepathy'"),
-        ({"radius": {"attack": "pgd", "tolerance": 0.5, "max_epsilon": 0.1}}, ("radius", "tolerance"), "value_error",
-         "radius: tolerance 0.5 must be below max_epsilon 0.1"),
-        ({"radius": {"attack": "pgd", "max_epsilon": -1}}, ("radius", "max_epsilon"), "greater_than", "invalid radius: max_epsilon: Input should be greater than 0"),
+        (
+            {"radius": {"attack": "pgd", "tolerance": 0.5, "max_epsilon": 0.1}},
+            ("radius", "tolerance"),
+            "value_error",
+            "radius: tolerance 0.5 must be below max_epsilon 0.1",
+        ),
+        (
+            {"radius": {"attack": "pgd", "max_epsilon": -1}},
+            ("radius", "max_epsilon"),
+            "greater_than",
+            "invalid radius: max_epsilon: Input should be greater than 0",
+        ),
     ],
 )
 def test_each_refusal_carries_the_path_of_its_field(request_: dict, loc: tuple, type_: str, message: str) -> None:
     fields = {"attacks": [], "epsilons": []} | request_
     with pytest.raises(EvaluationError) as info:
-        check_request(fields["attacks"], fields["epsilons"], fields.get("attack_settings"), fields.get("gate"), radius=fields.get("radius"))
+        check_request(
+            fields["attacks"],
+            fields["epsilons"],
+            fields.get("attack_settings"),
+            fields.get("gate"),
+            radius=fields.get("radius"),
+        )
     assert (info.value.loc, info.value.type) == (loc, type_)
     assert str(info.value).startswith(message) and "\n" not in str(info.value)
 
@@ -101,7 +162,13 @@ def test_kl_without_log_std_is_refused_before_running(moving_bundle) -> None:
 
 @pytest.mark.parametrize(
     ("loc", "text"),
-    [(("targets", 0, "k"), "targets[0].k"), (("body",), "body"), ((), ""), ((0, "x"), "[0].x"), (("a", "b", 2, 3), "a.b[2][3]")],
+    [
+        (("targets", 0, "k"), "targets[0].k"),
+        (("body",), "body"),
+        ((), ""),
+        ((0, "x"), "[0].x"),
+        (("a", "b", 2, 3), "a.b[2][3]"),
+    ],
 )
 def test_one_rendering_of_a_location(loc: tuple, text: str) -> None:
     assert location(loc) == text

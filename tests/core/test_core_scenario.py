@@ -18,7 +18,10 @@ from harvest_core.scenario import (
 
 GOOD = {
     "name": "ok",
-    "targets": [{"position": [3, 1], "data": 5, "bandwidth": 0.5, "k": 0.7}, {"position": [7, 1], "data": 6, "bandwidth": 1.0, "k": 0.7}],
+    "targets": [
+        {"position": [3, 1], "data": 5, "bandwidth": 0.5, "k": 0.7},
+        {"position": [7, 1], "data": 6, "bandwidth": 1.0, "k": 0.7},
+    ],
     "agents": [{"start": [0, 1], "final": [7, 9]}],
     "height": 0.5,
     "rho_max": 1.0,
@@ -104,9 +107,17 @@ def test_bad_field_is_named(path: str, value, field: str) -> None:
 
 @pytest.mark.parametrize(
     ("path", "field"),
-    [("height", "height"), ("targets.0.data", "targets[0].data"), ("targets.1.position.0", "targets[1].position[0]"),
-     ("agents.0.final.1", "agents[0].final"), ("bounds.0.1", "bounds[0]"), ("rho_max", "rho_max"), ("arrive_tol", "arrive_tol"),
-     ("targets.0.k", "targets[0].k"), ("targets.0.bandwidth", "targets[0].bandwidth")],
+    [
+        ("height", "height"),
+        ("targets.0.data", "targets[0].data"),
+        ("targets.1.position.0", "targets[1].position[0]"),
+        ("agents.0.final.1", "agents[0].final"),
+        ("bounds.0.1", "bounds[0]"),
+        ("rho_max", "rho_max"),
+        ("arrive_tol", "arrive_tol"),
+        ("targets.0.k", "targets[0].k"),
+        ("targets.0.bandwidth", "targets[0].bandwidth"),
+    ],
 )
 @pytest.mark.parametrize("literal", ["1e999", "-1e999", "NaN", "Infinity"])
 def test_non_finite_numbers_in_json_are_refused(path: str, field: str, literal: str) -> None:
@@ -118,8 +129,12 @@ def test_non_finite_numbers_in_json_are_refused(path: str, field: str, literal: 
 
 @pytest.mark.parametrize(
     ("path", "value", "field"),
-    [("targets.0.data", True, "targets[0].data"), ("height", "0.5", "height"), ("max_steps", "100", "max_steps"),
-     ("targets.0.position", ["3", 1], "targets[0].position")],
+    [
+        ("targets.0.data", True, "targets[0].data"),
+        ("height", "0.5", "height"),
+        ("max_steps", "100", "max_steps"),
+        ("targets.0.position", ["3", 1], "targets[0].position"),
+    ],
 )
 def test_non_numbers_are_refused(path: str, value, field: str) -> None:
     """SPEC §1: numbers. A JSON true or a string is not a number, so it is a validation error
@@ -165,8 +180,13 @@ def spec_preset(name: str) -> dict:
     spec = SPEC_PRESETS[name]
     return {
         "name": name,
-        "targets": [{"position": [float(p[0]), float(p[1])], "data": float(d), "bandwidth": float(b), "k": 0.7} for p, d, b in spec["targets"]],
-        "agents": [{"start": [float(s[0]), float(s[1])], "final": [float(f[0]), float(f[1])]} for s, f in spec["agents"]],
+        "targets": [
+            {"position": [float(p[0]), float(p[1])], "data": float(d), "bandwidth": float(b), "k": 0.7}
+            for p, d, b in spec["targets"]
+        ],
+        "agents": [
+            {"start": [float(s[0]), float(s[1])], "final": [float(f[0]), float(f[1])]} for s, f in spec["agents"]
+        ],
         "height": 0.5,
         "rho_max": 1.0,
         "max_steps": 100,
@@ -183,7 +203,9 @@ def test_presets_are_exactly_the_spec() -> None:
 
     assert set(PRESETS) == set(SPEC_PRESETS) | set(FAMILY_PRESETS) and not set(SPEC_PRESETS) & set(FAMILY_PRESETS)
     for name, args in FAMILY_PRESETS.items():
-        assert PRESETS[name].model_dump(mode="json") == parse_scenario(family_scenario(*args, name=name)).model_dump(mode="json")
+        assert PRESETS[name].model_dump(mode="json") == parse_scenario(family_scenario(*args, name=name)).model_dump(
+            mode="json"
+        )
     for name in SPEC_PRESETS:
         assert PRESETS[name].model_dump(mode="json") == spec_preset(name)
         assert load_scenario(f"preset:{name}") == PRESETS[name]

@@ -90,15 +90,34 @@ FAR = [-MAX_LENGTH, MAX_LENGTH]
     "changes",
     [
         # The weakest channel at the largest distances, the most data, the slowest agents.
-        {"targets__0__k": LOW_RATE, "targets__0__bandwidth": LOW_RATE, "targets__0__data": MAX_DATA, "height": MAX_LENGTH,
-         "targets__0__position": [MAX_LENGTH, MAX_LENGTH], "agents__0__start": [-MAX_LENGTH, -MAX_LENGTH],
-         "agents__0__final": [MAX_LENGTH, -MAX_LENGTH], "rho_max": MIN_LENGTH},
+        {
+            "targets__0__k": LOW_RATE,
+            "targets__0__bandwidth": LOW_RATE,
+            "targets__0__data": MAX_DATA,
+            "height": MAX_LENGTH,
+            "targets__0__position": [MAX_LENGTH, MAX_LENGTH],
+            "agents__0__start": [-MAX_LENGTH, -MAX_LENGTH],
+            "agents__0__final": [MAX_LENGTH, -MAX_LENGTH],
+            "rho_max": MIN_LENGTH,
+        },
         # The fastest agents flying away from everything for every step.
-        {"rho_max": MAX_LENGTH, "targets__0__k": LOW_RATE, "targets__0__bandwidth": LOW_RATE, "targets__0__data": MAX_DATA,
-         "agents__0__start": FAR, "agents__0__final": [-MAX_LENGTH, -MAX_LENGTH]},
+        {
+            "rho_max": MAX_LENGTH,
+            "targets__0__k": LOW_RATE,
+            "targets__0__bandwidth": LOW_RATE,
+            "targets__0__data": MAX_DATA,
+            "agents__0__start": FAR,
+            "agents__0__final": [-MAX_LENGTH, -MAX_LENGTH],
+        },
         # The strongest channel, the lowest drone, at the largest bounds.
-        {"targets__0__k": HIGH_RATE, "targets__0__bandwidth": HIGH_RATE, "height": MIN_LENGTH, "arrive_tol": MAX_LENGTH,
-         "bounds": [FAR, FAR], "rho_max": MAX_LENGTH},
+        {
+            "targets__0__k": HIGH_RATE,
+            "targets__0__bandwidth": HIGH_RATE,
+            "height": MIN_LENGTH,
+            "arrive_tol": MAX_LENGTH,
+            "bounds": [FAR, FAR],
+            "rho_max": MAX_LENGTH,
+        },
         {"targets__0__data": 0.0, "targets__0__k": LOW_RATE},
     ],
     ids=["weakest", "fastest-away", "strongest", "no-data"],
@@ -121,6 +140,8 @@ def test_underflowing_rate_is_an_error_not_a_null_ect():
         parse_scenario(data)
     # ...and a scenario built around the validation still fails with a clear error, not a null ECT.
     preset = PRESETS["paper-4-targets"]
-    weak = preset.model_copy(update={"targets": [preset.targets[0].model_copy(update={"bandwidth": 1e-320}), *preset.targets[1:]]})
+    weak = preset.model_copy(
+        update={"targets": [preset.targets[0].model_copy(update={"bandwidth": 1e-320}), *preset.targets[1:]]}
+    )
     with pytest.raises(EvaluationError, match="not finite"):
         simulate(weak, [])

@@ -29,8 +29,12 @@ NET = Network(3, 4, [10, 64, 64, 6])
 ONES = Coefficients({name: 1.0 for name in FEATURES})
 
 
-def seconds(scenario=SMALL, attacks=(), epsilons=(), settings=None, episodes=100, net=NET, coefficients=ONES, **kwargs) -> float:
-    checked = check_request(list(attacks), list(epsilons), settings, kwargs.pop("gate", None), radius=kwargs.pop("radius", None))
+def seconds(
+    scenario=SMALL, attacks=(), epsilons=(), settings=None, episodes=100, net=NET, coefficients=ONES, **kwargs
+) -> float:
+    checked = check_request(
+        list(attacks), list(epsilons), settings, kwargs.pop("gate", None), radius=kwargs.pop("radius", None)
+    )
     return estimate(request_work(scenario, checked, net, episodes, **kwargs), coefficients).seconds
 
 
@@ -51,11 +55,15 @@ def test_an_unreadable_coefficients_file_names_the_command_that_remakes_it(tmp_p
 
 
 def test_stochastic_conditions_scale_with_episodes_and_deterministic_ones_do_not() -> None:
-    assert seconds(attacks=["uniform"], epsilons=[0.05], episodes=1000) > 5 * seconds(attacks=["uniform"], epsilons=[0.05], episodes=100)
+    assert seconds(attacks=["uniform"], epsilons=[0.05], episodes=1000) > 5 * seconds(
+        attacks=["uniform"], epsilons=[0.05], episodes=100
+    )
     # none, learned and optimal simulate one episode for all of them (harvest_core.evaluate).
     assert seconds(episodes=1000) == seconds(episodes=10)
     learned = {"learned": {"iterations": 1}}
-    assert seconds(attacks=["learned"], epsilons=[0.05], settings=learned, episodes=1000) == seconds(attacks=["learned"], epsilons=[0.05], settings=learned, episodes=10)
+    assert seconds(attacks=["learned"], epsilons=[0.05], settings=learned, episodes=1000) == seconds(
+        attacks=["learned"], epsilons=[0.05], settings=learned, episodes=10
+    )
 
 
 def test_every_dimension_of_the_request_costs_more() -> None:
@@ -65,9 +73,13 @@ def test_every_dimension_of_the_request_costs_more() -> None:
     big = PRESETS["field-10x60"].model_copy(update={"max_steps": SMALL.max_steps})
     assert seconds(scenario=big, net=Network(10, 60, [80, 64, 64, 20]), attacks=["uniform"], epsilons=[0.05]) > base
     pairs = Coefficients({"pair": 1.0})  # the channel's work alone: 600 pairs against 12
-    assert seconds(scenario=big, net=Network(10, 60, [80, 64, 64, 20]), coefficients=pairs, attacks=["uniform"], epsilons=[0.05]) == 50 * seconds(coefficients=pairs, attacks=["uniform"], epsilons=[0.05])
+    assert seconds(
+        scenario=big, net=Network(10, 60, [80, 64, 64, 20]), coefficients=pairs, attacks=["uniform"], epsilons=[0.05]
+    ) == 50 * seconds(coefficients=pairs, attacks=["uniform"], epsilons=[0.05])
     assert seconds(net=Network(3, 4, [10, 512, 512, 6]), attacks=["uniform"], epsilons=[0.05]) > base
-    assert seconds(attacks=["pgd"], epsilons=[0.05], settings={"pgd": {"steps": 20}}) > seconds(attacks=["pgd"], epsilons=[0.05])
+    assert seconds(attacks=["pgd"], epsilons=[0.05], settings={"pgd": {"steps": 20}}) > seconds(
+        attacks=["pgd"], epsilons=[0.05]
+    )
 
 
 def test_training_the_adversaries_is_counted_with_their_settings_and_not_at_epsilon_zero() -> None:
@@ -76,16 +88,22 @@ def test_training_the_adversaries_is_counted_with_their_settings_and_not_at_epsi
         return estimate(request_work(SMALL, checked, NET, 100), ONES).parts["attack training"]
 
     assert training("uniform") == 0.0 and training("learned", eps=0.0) == 0.0
-    assert training("learned", {"learned": {"iterations": 10}}) > 1.5 * training("learned", {"learned": {"iterations": 5}})
+    assert training("learned", {"learned": {"iterations": 10}}) > 1.5 * training(
+        "learned", {"learned": {"iterations": 5}}
+    )
     assert training("optimal", {"optimal": {"generations": 200}}) > training("optimal") > training("learned")
     assert training("optimal", {"optimal": {"restarts": 6}}) > training("optimal")
 
 
 def test_radius_certificates_and_reference_are_parts_of_their_own() -> None:
-    parts = estimate(request_work(SMALL, check_request(["pgd"], [0.05], radius={"attack": "pgd"}), NET, 100, reference=True), ONES).parts
+    parts = estimate(
+        request_work(SMALL, check_request(["pgd"], [0.05], radius={"attack": "pgd"}), NET, 100, reference=True), ONES
+    ).parts
     assert parts["radius"] > parts["conditions"] > 0 and parts["certificates"] > 0
     assert parts["reference"] == DEFAULT_REFERENCE_TIME_LIMIT
-    cached = estimate(request_work(SMALL, check_request([], []), NET, 100, reference=True, reference_cached=True), ONES).parts
+    cached = estimate(
+        request_work(SMALL, check_request([], []), NET, 100, reference=True, reference_cached=True), ONES
+    ).parts
     assert "reference" not in cached
     # The certified radius bisects too when a shift bound is asked for.
     with_shift = check_request(["pgd"], [0.05], radius={"attack": "pgd", "max_shift": 0.1})
@@ -114,8 +132,15 @@ def test_a_bundle_gives_its_sizes_critic_included() -> None:
 
 @pytest.mark.parametrize(
     ("estimated", "progress", "elapsed", "eta"),
-    [(100.0, 0.0, None, 100.0), (100.0, 0.0, 30.0, 70.0), (100.0, 0.0, 130.0, 0.0), (100.0, 0.25, 30.0, 90.0),
-     (None, 0.5, 10.0, 10.0), (None, 0.0, 10.0, None), (100.0, 1.0, 50.0, 0.0)],
+    [
+        (100.0, 0.0, None, 100.0),
+        (100.0, 0.0, 30.0, 70.0),
+        (100.0, 0.0, 130.0, 0.0),
+        (100.0, 0.25, 30.0, 90.0),
+        (None, 0.5, 10.0, 10.0),
+        (None, 0.0, 10.0, None),
+        (100.0, 1.0, 50.0, 0.0),
+    ],
 )
 def test_eta_from_progress_else_from_the_estimate(estimated, progress, elapsed, eta) -> None:
     assert eta_seconds(estimated, progress, elapsed) == eta
@@ -126,12 +151,29 @@ def test_cli_estimate_prints_the_estimate_without_running(capsys, tmp_path) -> N
 
     policy = tmp_path / "p.safetensors"
     policy.write_bytes(init_network(SMALL, seed=0).to_bundle()[1])
-    argv = ["evaluate", "--scenario", "preset:paper-4-targets", "--policy", str(policy), "--attack", "uniform", "--epsilon", "0.05", "--episodes", "300", "--estimate"]
+    argv = [
+        "evaluate",
+        "--scenario",
+        "preset:paper-4-targets",
+        "--policy",
+        str(policy),
+        "--attack",
+        "uniform",
+        "--epsilon",
+        "0.05",
+        "--episodes",
+        "300",
+        "--estimate",
+    ]
     assert main(argv) == 0
     out, err = capsys.readouterr()
     printed = json.loads(out)
-    expected, _ = estimate_request(SMALL, check_request(["uniform"], [0.05]), init_network(SMALL, seed=0).to_bundle()[0], 300)
-    assert printed["estimated_seconds"] == pytest.approx(expected.seconds) and set(printed["parts"]) == set(expected.parts)
+    expected, _ = estimate_request(
+        SMALL, check_request(["uniform"], [0.05]), init_network(SMALL, seed=0).to_bundle()[0], 300
+    )
+    assert printed["estimated_seconds"] == pytest.approx(expected.seconds) and set(printed["parts"]) == set(
+        expected.parts
+    )
     assert "conditions" not in err  # no report, no progress: nothing ran
     assert main([*argv[:-3], "--episodes", "0", "--estimate"]) == 2
     assert "episodes must be" in capsys.readouterr().err

@@ -27,7 +27,10 @@ SCENARIO = {
         {"position": [0.5, 3.5], "data": 0.8, "bandwidth": 0.5, "k": 0.9},
     ],
     "agents": [{"start": [0.0, 0.0], "final": [0.5, 0.5]}, {"start": [4.0, 4.0], "final": [3.5, 3.5]}],
-    "height": 0.5, "rho_max": 0.8, "max_steps": 14, "arrive_tol": 1.0,
+    "height": 0.5,
+    "rho_max": 0.8,
+    "max_steps": 14,
+    "arrive_tol": 1.0,
     "bounds": [[0.0, 4.0], [0.0, 4.0]],
 }
 
@@ -38,7 +41,9 @@ WEIGHTS = {"lambda_travel": 20.0, "lambda_data": 10.0}  # explicit: the tests do
 def reference_penalty(ref: ReferenceEpisode, outcome: dict) -> float:
     """SPEC §4 Lagrangian terminal penalty, from the reference's own numbers."""
     left = [t.data - d for t, d in zip(ref.scenario.targets, ref.collected, strict=True)]
-    return WEIGHTS["lambda_travel"] * outcome["travel_time"] + WEIGHTS["lambda_data"] * math.sqrt(sum(x * x for x in left))
+    return WEIGHTS["lambda_travel"] * outcome["travel_time"] + WEIGHTS["lambda_data"] * math.sqrt(
+        sum(x * x for x in left)
+    )
 
 
 def assert_accounting(info: dict, row: int | None, outcome: dict) -> None:
@@ -49,7 +54,9 @@ def assert_accounting(info: dict, row: int | None, outcome: dict) -> None:
     assert bool(pick("completed")) == outcome["completed"]
     for key in ("ect", "hover_time", "travel_time"):
         assert math.isclose(float(pick(key)), outcome[key], rel_tol=TOL, abs_tol=TOL), key
-    np.testing.assert_allclose(np.asarray(pick("target_completion_times"), dtype=float), outcome["target_time"], rtol=1e-7, atol=1e-7)
+    np.testing.assert_allclose(
+        np.asarray(pick("target_completion_times"), dtype=float), outcome["target_time"], rtol=1e-7, atol=1e-7
+    )
     assert list(map(bool, pick("target_estimated"))) == outcome["target_estimated"]
 
 
@@ -74,7 +81,9 @@ def test_single_env_matches_the_reference_and_reports_ect_at_the_last_step() -> 
         assert info == {}
         total, ended = 0.0, False
         while not ended:
-            action = np.concatenate([[rng.uniform(0, 0.8), rng.uniform(-math.pi, math.pi)] for _ in range(2)]).astype(np.float32)
+            action = np.concatenate([[rng.uniform(0, 0.8), rng.uniform(-math.pi, math.pi)] for _ in range(2)]).astype(
+                np.float32
+            )
             obs, reward, terminated, truncated, info = env.step(action)
             ref.step([(float(action[0]), float(action[1])), (float(action[2]), float(action[3]))])
             ended = terminated or truncated
@@ -101,10 +110,12 @@ def test_make_vec_uses_the_batched_env_and_matches_the_reference_episode_by_epis
     refs = [ReferenceEpisode(scenario) for _ in range(num_envs)]
     returns, checked = np.zeros(num_envs), 0
     for _ in range(steps):
-        actions = np.stack([
-            np.concatenate([[rng.uniform(-0.2, 1.2) if e % 3 else 0.8, rng.uniform(-4, 4)] for _ in range(2)])
-            for e in range(num_envs)
-        ]).astype(np.float32)
+        actions = np.stack(
+            [
+                np.concatenate([[rng.uniform(-0.2, 1.2) if e % 3 else 0.8, rng.uniform(-4, 4)] for _ in range(2)])
+                for e in range(num_envs)
+            ]
+        ).astype(np.float32)
         obs, reward, terminated, truncated, info = envs.step(actions)
         returns += reward
         for e, ref in enumerate(refs):
@@ -133,7 +144,9 @@ def test_default_rewards_are_the_trainers() -> None:
     from harvest_core.training.rewards import PenaltyConfig
 
     assert HarvestEnv()._stepper.penalty == PenaltyConfig()
-    assert HarvestVectorEnv(2, penalty="large", large_penalty=7)._stepper.penalty == PenaltyConfig(kind="large", large_penalty=7.0)
+    assert HarvestVectorEnv(2, penalty="large", large_penalty=7)._stepper.penalty == PenaltyConfig(
+        kind="large", large_penalty=7.0
+    )
 
 
 def test_bad_actions_and_kwargs() -> None:

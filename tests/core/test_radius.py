@@ -32,8 +32,13 @@ def test_a_failing_nominal_condition_has_radius_zero():
 
 
 def test_bad_radius_requests_are_clear_errors():
-    for bad, pattern in (({"attack": "none"}, "none"), ({"attack": "nope"}, "unknown attack"), ({"attack": "pgd", "tolerance": 0.3}, "tolerance"),
-                         ({"attack": "pgd", "max_epsilon": -1}, "max_epsilon"), ("pgd", "JSON object")):
+    for bad, pattern in (
+        ({"attack": "none"}, "none"),
+        ({"attack": "nope"}, "unknown attack"),
+        ({"attack": "pgd", "tolerance": 0.3}, "tolerance"),
+        ({"attack": "pgd", "max_epsilon": -1}, "max_epsilon"),
+        ("pgd", "JSON object"),
+    ):
         with pytest.raises(EvaluationError, match=pattern):
             check_request([], [], radius=bad)
     # Settings for the radius's attack are accepted although it is not in `attacks`.
@@ -51,7 +56,9 @@ def test_evaluate_reports_a_radius_consistent_with_its_probes_and_the_certificat
         net.actor[-1].bias[0::2] = 0.6
     bundle, _ = net.to_bundle()
     gate = {"max_degradation": 0.05, "min_completion_rate": None, "max_certified_action_shift": 0.05}
-    report = evaluate(scenario, bundle, episodes=2, gate=gate, radius={"attack": "uniform", "max_epsilon": 0.4, "tolerance": 0.02})
+    report = evaluate(
+        scenario, bundle, episodes=2, gate=gate, radius={"attack": "uniform", "max_epsilon": 0.4, "tolerance": 0.02}
+    )
     r = report["robustness_radius"]
     assert [c["attack"] for c in report["conditions"]] == ["none"]
     lo, hi = r["bracket"]
@@ -62,8 +69,22 @@ def test_evaluate_reports_a_radius_consistent_with_its_probes_and_the_certificat
     # Certified radius: the certificate at its lower end is within the bound, at its upper end not.
     c_lo, c_hi = r["certified_bracket"]
     assert r["certified_max_shift"] == 0.05 and r["certified_radius"] == c_lo
-    states = torch.tensor([[*sum(p, []), *d] for p, d in zip(report["conditions"][0]["sample_trajectory"]["positions"][:-1],
-                                                              report["conditions"][0]["sample_trajectory"]["collected"][:-1], strict=True)], dtype=torch.float64)
+    states = torch.tensor(
+        [
+            [*sum(p, []), *d]
+            for p, d in zip(
+                report["conditions"][0]["sample_trajectory"]["positions"][:-1],
+                report["conditions"][0]["sample_trajectory"]["collected"][:-1],
+                strict=True,
+            )
+        ],
+        dtype=torch.float64,
+    )
     assert float(certify_action_shift(net, states, c_lo, scenario.rho_max).bound.max()) <= 0.05
     assert c_hi is not None and float(certify_action_shift(net, states, c_hi, scenario.rho_max).bound.max()) > 0.05
-    assert evaluate(scenario, bundle, episodes=2, gate=gate, radius={"attack": "uniform", "max_epsilon": 0.4, "tolerance": 0.02}) == report
+    assert (
+        evaluate(
+            scenario, bundle, episodes=2, gate=gate, radius={"attack": "uniform", "max_epsilon": 0.4, "tolerance": 0.02}
+        )
+        == report
+    )

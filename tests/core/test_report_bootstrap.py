@@ -12,10 +12,12 @@ from harvest_core.report import BOOTSTRAP_RESAMPLES, ect_stats
 def plain_interval(ect: np.ndarray, seed: int) -> tuple[float, float]:
     rng, n = np.random.default_rng(seed), ect.shape[0]
     chunk = max(1, min(BOOTSTRAP_RESAMPLES, 2_000_000 // n))
-    means = np.concatenate([
-        ect[rng.integers(0, n, size=(min(chunk, BOOTSTRAP_RESAMPLES - s), n))].mean(axis=1)
-        for s in range(0, BOOTSTRAP_RESAMPLES, chunk)
-    ])
+    means = np.concatenate(
+        [
+            ect[rng.integers(0, n, size=(min(chunk, BOOTSTRAP_RESAMPLES - s), n))].mean(axis=1)
+            for s in range(0, BOOTSTRAP_RESAMPLES, chunk)
+        ]
+    )
     low, high = np.percentile(means, [2.5, 97.5])
     mean = float(ect.mean())
     return min(float(low), mean), max(float(high), mean)

@@ -61,8 +61,14 @@ def test_the_same_seed_gives_the_same_scenario_and_another_seed_another() -> Non
 
 @pytest.mark.parametrize(
     ("args", "message"),
-    [((0, 5, "uniform", 0), "agents"), ((2, 0, "uniform", 0), "targets"), ((2, 5, "hexagonal", 0), "layout"),
-     ((2, 5, "uniform", -1), "seed"), ((2.5, 5, "uniform", 0), "agents"), ((True, 5, "uniform", 0), "agents")],
+    [
+        ((0, 5, "uniform", 0), "agents"),
+        ((2, 0, "uniform", 0), "targets"),
+        ((2, 5, "hexagonal", 0), "layout"),
+        ((2, 5, "uniform", -1), "seed"),
+        ((2.5, 5, "uniform", 0), "agents"),
+        ((True, 5, "uniform", 0), "agents"),
+    ],
 )
 def test_bad_arguments_name_themselves(args, message) -> None:
     with pytest.raises(ScenarioError, match=message):
@@ -75,7 +81,9 @@ def test_the_larger_presets_are_presets_and_a_policy_of_their_shape_evaluates() 
         assert scenario is PRESETS[name] and scenario.name == name
         assert (scenario.n_agents, scenario.n_targets) == (agents, targets)
     short = PRESETS["field-10x60"].model_copy(update={"max_steps": 3})
-    report = evaluate(short, init_network(short, seed=0).to_bundle()[0], attacks=["uniform"], epsilons=[0.05], episodes=4)
+    report = evaluate(
+        short, init_network(short, seed=0).to_bundle()[0], attacks=["uniform"], epsilons=[0.05], episodes=4
+    )
     assert [c["attack"] for c in report["conditions"]] == ["none", "uniform"]
 
 
@@ -83,22 +91,47 @@ def test_the_larger_presets_are_presets_and_a_policy_of_their_shape_evaluates() 
 
 
 def test_cli_prints_the_scenario_and_writes_it_with_o(capsys, tmp_path) -> None:
-    assert main(["scenario", "generate", "--agents", "10", "--targets", "60", "--layout", "clustered", "--seed", "5"]) == 0
+    assert (
+        main(["scenario", "generate", "--agents", "10", "--targets", "60", "--layout", "clustered", "--seed", "5"]) == 0
+    )
     printed, err = capsys.readouterr()
     assert err == ""
     scenario = parse_scenario(printed)
     assert scenario == parse_scenario(family_scenario(10, 60, "clustered", 5))
     out = tmp_path / "s.json"
-    assert main(["scenario", "generate", "--agents", "10", "--targets", "60", "--layout", "clustered", "--seed", "5", "-o", str(out)]) == 0
+    assert (
+        main(
+            [
+                "scenario",
+                "generate",
+                "--agents",
+                "10",
+                "--targets",
+                "60",
+                "--layout",
+                "clustered",
+                "--seed",
+                "5",
+                "-o",
+                str(out),
+            ]
+        )
+        == 0
+    )
     assert capsys.readouterr().out == ""
     assert scenario_sha256(load_scenario(str(out))) == scenario_sha256(scenario)
 
 
 @pytest.mark.parametrize(
     ("argv", "message"),
-    [(["--agents", "0", "--targets", "4"], "agents must be"), (["--agents", "2", "--targets", "5000"], "targets must be"),
-     (["--agents", "2", "--targets", "4", "--seed", "-3"], "seed must be"), (["--agents", "2", "--targets", "4", "--layout", "ring"], "invalid choice"),
-     (["--agents", "two", "--targets", "4"], "invalid int"), (["--targets", "4"], "--agents")],
+    [
+        (["--agents", "0", "--targets", "4"], "agents must be"),
+        (["--agents", "2", "--targets", "5000"], "targets must be"),
+        (["--agents", "2", "--targets", "4", "--seed", "-3"], "seed must be"),
+        (["--agents", "2", "--targets", "4", "--layout", "ring"], "invalid choice"),
+        (["--agents", "two", "--targets", "4"], "invalid int"),
+        (["--targets", "4"], "--agents"),
+    ],
 )
 def test_cli_bad_arguments_exit_2_with_one_line(capsys, argv, message) -> None:
     with pytest.raises(SystemExit) as raised:

@@ -16,10 +16,15 @@ from harvest_core.simulate import simulate
 
 TINY = {
     "name": "tiny-lattice",
-    "targets": [{"position": [1.0, 1.0], "data": 1.2, "bandwidth": 1.0, "k": 1.0},
-                {"position": [0.0, 2.0], "data": 0.8, "bandwidth": 1.0, "k": 1.0}],
+    "targets": [
+        {"position": [1.0, 1.0], "data": 1.2, "bandwidth": 1.0, "k": 1.0},
+        {"position": [0.0, 2.0], "data": 0.8, "bandwidth": 1.0, "k": 1.0},
+    ],
     "agents": [{"start": [0.0, 0.0], "final": [2.0, 0.0]}],
-    "height": 0.5, "rho_max": 1.0, "max_steps": 6, "arrive_tol": 0.05,
+    "height": 0.5,
+    "rho_max": 1.0,
+    "max_steps": 6,
+    "arrive_tol": 0.05,
     "bounds": [[0.0, 3.0], [0.0, 3.0]],
 }
 

@@ -43,15 +43,21 @@ def test_tight_on_data_through_the_hover_time_at_max_steps(make_scenario) -> Non
 @pytest.mark.parametrize(("termination", "rho_max"), [("data", 1.0), ("data", 2.0), ("arrival", 1.0)])
 def test_tight_on_travel_for_a_straight_flight_home(make_scenario, termination, rho_max) -> None:
     # No data: only the flight (0, 0) -> (3, 4) of length 5 counts.
-    scenario = make_scenario(targets=[{**TARGET, "data": 0.0}], agents=[{"start": [0.0, 0.0], "final": [3.0, 4.0]}],
-                             termination=termination, rho_max=rho_max)
+    scenario = make_scenario(
+        targets=[{**TARGET, "data": 0.0}],
+        agents=[{"start": [0.0, 0.0], "final": [3.0, 4.0]}],
+        termination=termination,
+        rho_max=rho_max,
+    )
     straight = [[(rho_max, math.atan2(4.0, 3.0))]] * 5
     assert lower_bound(scenario) == pytest.approx(5.0 / rho_max)
     assert simulate(scenario, straight)["ect"] == pytest.approx(5.0 / rho_max, abs=1e-9)
 
 
 def test_the_slowest_agent_binds(make_scenario) -> None:
-    scenario = make_scenario(agents=[{"start": [0.0, 0.0], "final": [1.0, 0.0]}, {"start": [0.0, 0.0], "final": [0.0, 7.0]}])
+    scenario = make_scenario(
+        agents=[{"start": [0.0, 0.0], "final": [1.0, 0.0]}, {"start": [0.0, 0.0], "final": [0.0, 7.0]}]
+    )
     assert lower_bound_terms(scenario).travel == pytest.approx(7.0)
 
 

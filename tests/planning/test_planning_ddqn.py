@@ -15,16 +15,31 @@ LINE = {
     "name": "line",
     "targets": [{"position": [3.0, 0.0], "data": 1.0, "bandwidth": 1.0, "k": 1.0}],
     "agents": [{"start": [0.0, 0.0], "final": [3.0, 0.0]}],
-    "height": 0.5, "rho_max": 1.0, "max_steps": 30, "arrive_tol": 0.05,
+    "height": 0.5,
+    "rho_max": 1.0,
+    "max_steps": 30,
+    "arrive_tol": 0.05,
     "bounds": [[0.0, 3.0], [0.0, 3.0]],
 }
-FAST = DDQNConfig(transitions=6_000, envs=16, hidden=(32,), batch=64, learning_starts=256, target_every=10, updates_per_step=2,
-                  eps_fraction=0.4, max_steps=20, lr=3e-3)
+FAST = DDQNConfig(
+    transitions=6_000,
+    envs=16,
+    hidden=(32,),
+    batch=64,
+    learning_starts=256,
+    target_every=10,
+    updates_per_step=2,
+    eps_fraction=0.4,
+    max_steps=20,
+    lr=3e-3,
+)
 
 
 def test_ddqn_learns_the_straight_line(tmp_path) -> None:
     scenario = parse_scenario(LINE)
-    untrained = simulate(scenario, greedy_actions(scenario, train_ddqn(scenario, DDQNConfig(transitions=16, envs=16, hidden=(32,)))[0]))["ect"]
+    untrained = simulate(
+        scenario, greedy_actions(scenario, train_ddqn(scenario, DDQNConfig(transitions=16, envs=16, hidden=(32,)))[0])
+    )["ect"]
     params, log = train_ddqn(scenario, FAST)
     ect = simulate(scenario, greedy_actions(scenario, params))["ect"]
     assert ect == pytest.approx(3.0, abs=1e-9), (untrained, ect)

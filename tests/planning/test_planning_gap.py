@@ -42,8 +42,16 @@ def test_gate_on_the_optimality_gap(moving_bundle) -> None:
     report = run(moving_bundle, lambda scenario: BestKnown(11.0, "fixed"))
     gap = report["reference"]["optimality_gap"]
     assert gap > 0.01
-    tight = run(moving_bundle, lambda scenario: BestKnown(11.0, "fixed"), gate={"max_optimality_gap": gap / 2, "max_degradation": None})
-    loose = run(moving_bundle, lambda scenario: BestKnown(11.0, "fixed"), gate={"max_optimality_gap": gap * 2, "max_degradation": None})
+    tight = run(
+        moving_bundle,
+        lambda scenario: BestKnown(11.0, "fixed"),
+        gate={"max_optimality_gap": gap / 2, "max_degradation": None},
+    )
+    loose = run(
+        moving_bundle,
+        lambda scenario: BestKnown(11.0, "fixed"),
+        gate={"max_optimality_gap": gap * 2, "max_degradation": None},
+    )
     (check,) = [c for c in tight["gate"]["checks"] if c["metric"] == "optimality_gap"]
     assert not check["passed"] and "exceeds max_optimality_gap" in check["message"]
     assert [c["passed"] for c in loose["gate"]["checks"] if c["metric"] == "optimality_gap"] == [True]

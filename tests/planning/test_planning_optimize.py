@@ -18,7 +18,10 @@ DETOUR = {
     "name": "detour",
     "targets": [{"position": [2.0, 2.0], "data": 3.0, "bandwidth": 1.0, "k": 1.0}],
     "agents": [{"start": [0.0, 0.0], "final": [4.0, 0.0]}],
-    "height": 0.5, "rho_max": 1.0, "max_steps": 30, "arrive_tol": 0.05,
+    "height": 0.5,
+    "rho_max": 1.0,
+    "max_steps": 30,
+    "arrive_tol": 0.05,
     "bounds": [[0.0, 5.0], [0.0, 5.0]],
 }
 SMALL = PlannerSettings(restarts=6, iterations=40, horizons=(5,))
@@ -70,11 +73,16 @@ def test_snap_home_aims_reachable_last_moves_exactly_and_keeps_the_others() -> N
     from harvest_core.scenario import parse_scenario
     from harvest_core.simulate import simulate
 
-    scenario = parse_scenario({
-        "targets": [{"position": [5.0, 5.0], "data": 0.0, "bandwidth": 1.0, "k": 1.0}],
-        "agents": [{"start": [0.0, 0.0], "final": [0.0, 0.5]}, {"start": [3.0, 0.0], "final": [3.0, 2.5]}],
-        "height": 1.0, "rho_max": 1.0, "max_steps": 5, "arrive_tol": 0.05,
-    })
+    scenario = parse_scenario(
+        {
+            "targets": [{"position": [5.0, 5.0], "data": 0.0, "bandwidth": 1.0, "k": 1.0}],
+            "agents": [{"start": [0.0, 0.0], "final": [0.0, 0.5]}, {"start": [3.0, 0.0], "final": [3.0, 2.5]}],
+            "height": 1.0,
+            "rho_max": 1.0,
+            "max_steps": 5,
+            "arrive_tol": 0.05,
+        }
+    )
     short = [[(0.499, math.pi / 2), (1.0, math.pi / 2)]]  # agent 0 stops 0.001 short; agent 1 cannot arrive
     before = simulate(scenario, short)
     snapped = snap_home(scenario, short, before["positions"])

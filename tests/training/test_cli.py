@@ -22,8 +22,22 @@ def _scenario_file(tmp_path, scenario):
 
 def test_train_writes_bundle_curve_and_checkpoint(tmp_path, tiny_scenario, capsys):
     out = tmp_path / "p.safetensors"
-    rc = main(["--scenario", str(_scenario_file(tmp_path, tiny_scenario)), "--out", str(out), "--steps", "512",
-               "--num-envs", "16", "--train-max-steps", "8", "--config", '{"rollout_steps": 16, "hidden": [8, 8], "critic_hidden": [8, 8], "update_epochs": 1}'])
+    rc = main(
+        [
+            "--scenario",
+            str(_scenario_file(tmp_path, tiny_scenario)),
+            "--out",
+            str(out),
+            "--steps",
+            "512",
+            "--num-envs",
+            "16",
+            "--train-max-steps",
+            "8",
+            "--config",
+            '{"rollout_steps": 16, "hidden": [8, 8], "critic_hidden": [8, 8], "update_epochs": 1}',
+        ]
+    )
     assert rc == 0
     bundle = load_bundle(out)
     assert bundle.manifest.hidden == [8, 8]
@@ -35,9 +49,28 @@ def test_train_writes_bundle_curve_and_checkpoint(tmp_path, tiny_scenario, capsy
     assert "steps/s" in capsys.readouterr().err
     # Resuming a finished run trains nothing more and writes the same policy.
     first = out.read_bytes()
-    assert main(["--scenario", str(_scenario_file(tmp_path, tiny_scenario)), "--out", str(out), "--steps", "512", "--num-envs", "16",
-                 "--train-max-steps", "8", "--quiet", "--resume", str(tmp_path / "p.ckpt.pt"),
-                 "--config", '{"rollout_steps": 16, "hidden": [8, 8], "critic_hidden": [8, 8], "update_epochs": 1}']) == 0
+    assert (
+        main(
+            [
+                "--scenario",
+                str(_scenario_file(tmp_path, tiny_scenario)),
+                "--out",
+                str(out),
+                "--steps",
+                "512",
+                "--num-envs",
+                "16",
+                "--train-max-steps",
+                "8",
+                "--quiet",
+                "--resume",
+                str(tmp_path / "p.ckpt.pt"),
+                "--config",
+                '{"rollout_steps": 16, "hidden": [8, 8], "critic_hidden": [8, 8], "update_epochs": 1}',
+            ]
+        )
+        == 0
+    )
     assert load_bundle(out).tensors.keys() == load_bundle(first and out).tensors.keys()
 
 
@@ -70,7 +103,9 @@ def test_errors_are_one_line_exit_2(tmp_path, capsys):
 def test_register_adds_train_subcommand():
     parser = argparse.ArgumentParser(prog="harvest")
     register(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["train", "--scenario", "preset:paper-4-targets", "--out", "x.safetensors", "--smooth", "--steps", "3e6"])
+    args = parser.parse_args(
+        ["train", "--scenario", "preset:paper-4-targets", "--out", "x.safetensors", "--smooth", "--steps", "3e6"]
+    )
     assert args.smooth and args.total_steps == 3_000_000 and callable(args.func)
 
 
@@ -94,19 +129,65 @@ def test_every_config_field_is_documented_and_has_an_option():
 
 
 def test_options_land_on_the_config():
-    args = _parser().parse_args(["--scenario", "s.json", "--out", "p", "--update-epochs", "3", "--no-anneal-lr", "--hidden", "8", "8",
-                                 "--log-std-final", "none", "--activation", "relu", "--penalty", "large", "--smooth", "--smooth-hidden", "4",
-                                 "--steps", "2e3", "--config", '{"gamma": 0.9, "num_minibatches": 4}'])
+    args = _parser().parse_args(
+        [
+            "--scenario",
+            "s.json",
+            "--out",
+            "p",
+            "--update-epochs",
+            "3",
+            "--no-anneal-lr",
+            "--hidden",
+            "8",
+            "8",
+            "--log-std-final",
+            "none",
+            "--activation",
+            "relu",
+            "--penalty",
+            "large",
+            "--smooth",
+            "--smooth-hidden",
+            "4",
+            "--steps",
+            "2e3",
+            "--config",
+            '{"gamma": 0.9, "num_minibatches": 4}',
+        ]
+    )
     cfg = train_command.build_config(args)
-    assert (cfg.update_epochs, cfg.anneal_lr, cfg.hidden, cfg.log_std_final, cfg.activation) == (3, False, (8, 8), None, "relu")
-    assert (cfg.penalty.kind, cfg.smooth.hidden, cfg.total_steps, cfg.gamma, cfg.num_minibatches) == ("large", (4,), 2000, 0.9, 4)
+    assert (cfg.update_epochs, cfg.anneal_lr, cfg.hidden, cfg.log_std_final, cfg.activation) == (
+        3,
+        False,
+        (8, 8),
+        None,
+        "relu",
+    )
+    assert (cfg.penalty.kind, cfg.smooth.hidden, cfg.total_steps, cfg.gamma, cfg.num_minibatches) == (
+        "large",
+        (4,),
+        2000,
+        0.9,
+        4,
+    )
     assert cfg.clip_coef == PPOConfig().clip_coef  # not given: the default
 
 
-@pytest.mark.parametrize("config, field", [('{"update_epochs": "5"}', "update_epochs"), ('{"hidden": [8, 0]}', "hidden"),
-                                           ('{"activation": "gelu"}', "activation"), ('{"anneal_lr": 1}', "anneal_lr")])
+@pytest.mark.parametrize(
+    "config, field",
+    [
+        ('{"update_epochs": "5"}', "update_epochs"),
+        ('{"hidden": [8, 0]}', "hidden"),
+        ('{"activation": "gelu"}', "activation"),
+        ('{"anneal_lr": 1}', "anneal_lr"),
+    ],
+)
 def test_config_values_of_the_wrong_kind_are_user_errors(tmp_path, capsys, config, field):
-    assert main(["--scenario", "preset:paper-4-targets", "--out", str(tmp_path / "p.safetensors"), "--config", config]) == 2
+    assert (
+        main(["--scenario", "preset:paper-4-targets", "--out", str(tmp_path / "p.safetensors"), "--config", config])
+        == 2
+    )
     line = _one_error_line(capsys)
     assert line.startswith("harvest: error: --config") and field in line
 

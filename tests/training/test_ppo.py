@@ -38,7 +38,9 @@ def test_smooth_run_is_deterministic_and_changes_training(tiny_scenario, tiny_co
     assert not _same(_params(a.net), _params(plain.net))
     # The smoothing term was computed (and its adversary moved the observations) in every
     # update of the smooth run, and in none of the plain one.
-    assert all(math.isfinite(r["smooth_div"]) and r["smooth_div"] > 0 for r in a.curve), [r["smooth_div"] for r in a.curve]
+    assert all(math.isfinite(r["smooth_div"]) and r["smooth_div"] > 0 for r in a.curve), [
+        r["smooth_div"] for r in a.curve
+    ]
     assert all(math.isnan(r["smooth_div"]) for r in plain.curve), [r["smooth_div"] for r in plain.curve]
 
 

@@ -50,7 +50,17 @@ def test_smoothing_loss_is_squared_displacement_gap(tiny_scenario):
     net, adv, obs = _setup(tiny_scenario)
     reg = smoothing_loss(adv, net, obs, 1.0)
     head = net.manifest.action_head
-    ref = ((displacement(net.mean_output(obs), head, 1.0) - displacement(net.mean_output(adv(obs).detach()), head, 1.0)) ** 2).sum((-2, -1)).mean()
+    ref = (
+        (
+            (
+                displacement(net.mean_output(obs), head, 1.0)
+                - displacement(net.mean_output(adv(obs).detach()), head, 1.0)
+            )
+            ** 2
+        )
+        .sum((-2, -1))
+        .mean()
+    )
     assert torch.allclose(reg, ref)
     reg.backward()
     assert net.actor[0].weight.grad is not None
@@ -69,7 +79,11 @@ def test_smoothing_and_the_attacks_share_one_divergence(tiny_scenario):
         x_hat = adv(obs)
         attack_d = make_divergence(net, "displacement", 1.0)(net.mean_output(obs), net.mean_output(x_hat)).mean()
         head = net.manifest.action_head
-        before = ((displacement(net.mean_output(obs), head, 1.0) - displacement(net.mean_output(x_hat), head, 1.0)) ** 2).sum((-2, -1)).mean()
+        before = (
+            ((displacement(net.mean_output(obs), head, 1.0) - displacement(net.mean_output(x_hat), head, 1.0)) ** 2)
+            .sum((-2, -1))
+            .mean()
+        )
     assert torch.equal(action_divergence(net, obs, x_hat, 1.0, detach_clean=True), attack_d)
     assert torch.equal(attack_d, before)
     twin = make_adversary(net, 0.05, (16,), torch.Generator().manual_seed(0))
