@@ -7,11 +7,11 @@ shift measured.
 For each policy: one `evaluate` per attack with both epsilons (100 episodes), timed (wall
 and this process's CPU time; the table shows CPU, which a loaded shared machine inflates far
 less than wall time); the nominal-only evaluation is timed too and subtracted, so the
-seconds are the attack's own cost for its two conditions. The certificate's own time (it is inside every condition) is timed
-separately on the nominal trajectory. "pgd-50 on nominal" is a strong pgd (50 steps of 0.05
-eps) run on the nominal trajectory's states, the states the certificate is about. Also times
-the Table II protocol (nominal, uniform and learned at both epsilons, 100 episodes). One
-torch thread, like the CLI and the workers.
+seconds are the attack's own cost for its two conditions. The certificate's own time (it is
+inside every condition) is timed separately on the nominal trajectory. "pgd-50 on nominal"
+is a strong pgd (50 steps of 0.05 eps) run on the nominal trajectory's states, the states
+the certificate is about. Also times the Table II protocol (nominal, uniform and learned at
+both epsilons, 100 episodes). One torch thread, like the CLI and the workers.
 """
 
 from __future__ import annotations
@@ -104,7 +104,8 @@ def main(argv: list[str] | None = None) -> int:
             }
         )
         print(
-            f"{Path(path).stem}: nominal {t_nominal:.2f} s, Table II protocol {t_table2:.2f} s wall, {c_table2:.2f} s CPU, certificate {', '.join(f'{v * 1000:.1f} ms' for v in cert_s.values())}",
+            f"{Path(path).stem}: nominal {t_nominal:.2f} s, Table II protocol {t_table2:.2f} s wall, "
+            f"{c_table2:.2f} s CPU, certificate {', '.join(f'{v * 1000:.1f} ms' for v in cert_s.values())}",
             flush=True,
         )
         pgd_nominal = {eps: _pgd_on_nominal(network, scenario, states, eps) for eps in args.epsilons}
@@ -132,13 +133,16 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append(row)
                 print(json.dumps(row), flush=True)
     print(
-        "\n| policy | ε | attack | ECT mean ± std | degradation | CPU s (both ε) | worst shift (attacked run) | certified (CROWN / IBP) | pgd-50 on nominal |"
+        "\n| policy | ε | attack | ECT mean ± std | degradation | CPU s (both ε) | worst shift (attacked run) "
+        "| certified (CROWN / IBP) | pgd-50 on nominal |"
     )
     print("|---|---|---|---|---|---|---|---|---|")
     for r in sorted(rows, key=lambda r: (r["policy"], r["epsilon"], -r["ect_mean"])):
         print(
-            f"| {r['policy']} | {r['epsilon']:g} | {r['attack']} | {r['ect_mean']:.3f} ± {r['ect_std']:.3f} | {r['degradation']:+.2%} | {r['cpu_s_both_eps']:.1f} | "
-            f"{r['action_shift_max']:.3f} | {r['certified']:.3f} / {r['certified_ibp']:.2f} | {r['pgd50_on_nominal']:.3f} |"
+            f"| {r['policy']} | {r['epsilon']:g} | {r['attack']} | {r['ect_mean']:.3f} ± {r['ect_std']:.3f} | "
+            f"{r['degradation']:+.2%} | {r['cpu_s_both_eps']:.1f} | "
+            f"{r['action_shift_max']:.3f} | {r['certified']:.3f} / {r['certified_ibp']:.2f} | "
+            f"{r['pgd50_on_nominal']:.3f} |"
         )
     if args.out is not None:
         args.out.write_text(json.dumps({"rows": rows, "timings": timings}, indent=1))

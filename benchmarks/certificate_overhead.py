@@ -1,7 +1,8 @@
 """Speed of the Table II protocol (nominal, uniform and learned at 0.025 and 0.05, 100
 episodes) on one shipped policy, and the share of a condition's time the certificate takes.
 
-    PYTHONPATH=$PWD .venv/bin/python benchmarks/certificate_overhead.py [--policy policies/paper-4-targets.safetensors] [--rounds 15]
+    PYTHONPATH=$PWD .venv/bin/python benchmarks/certificate_overhead.py \
+        [--policy policies/paper-4-targets.safetensors] [--rounds 15]
 
 The condition measured is the cheapest one, uniform at 0.05 (100 episodes), where the
 certificate's share is largest (a trained or iterative attack costs 10-300 times more). In
@@ -93,7 +94,8 @@ def main(argv: list[str] | None = None) -> int:
         flush=True,
     )
     print(
-        f"certificate's share of the condition: direct {_spread(direct, 100)} %, paired difference {_spread(paired, 100)} %",
+        f"certificate's share of the condition: direct {_spread(direct, 100)} %, paired difference "
+        f"{_spread(paired, 100)} %",
         flush=True,
     )
 
@@ -108,7 +110,8 @@ def main(argv: list[str] | None = None) -> int:
             wall, cpu = time.perf_counter() - w, time.process_time() - c
             print(
                 f"Table II protocol: {wall:.2f} s wall, {cpu:.2f} s CPU; certificates: {spent['calls']} calls, "
-                f"{spent['cpu']:.4f} s CPU ({spent['cpu'] / cpu:.2%} of the CPU; {spent['cpu'] / spent['calls'] * 1000:.2f} ms CPU each)",
+                f"{spent['cpu']:.4f} s CPU ({spent['cpu'] / cpu:.2%} of the CPU; "
+                f"{spent['cpu'] / spent['calls'] * 1000:.2f} ms CPU each)",
                 flush=True,
             )
     finally:

@@ -147,7 +147,10 @@ def measure(case: Case, repeats: int) -> tuple[float, float]:
 def label(case: Case) -> str:
     steps = case["steps"] if case["steps"] is not None else "all"
     settings = json.dumps(case["settings"], separators=(",", ":")) if case["settings"] else ""
-    return f"{case['scenario']} steps={steps} E={case['episodes']} {'+'.join(case['attacks']) or 'none'} eps={case['epsilons']} h={case['hidden']} {settings}"
+    return (
+        f"{case['scenario']} steps={steps} E={case['episodes']} {'+'.join(case['attacks']) or 'none'} "
+        f"eps={case['epsilons']} h={case['hidden']} {settings}"
+    )
 
 
 def fit(cases: list[Case], seconds: list[float]) -> dict[str, float]:
@@ -197,7 +200,8 @@ def main(argv: list[str] | None = None) -> int:
         calibration = {
             "command": "python benchmarks/cost_calibration.py",
             "date": datetime.now(UTC).strftime("%Y-%m-%d"),
-            "machine": f"{platform.machine()} {platform.processor() or platform.system()}, torch {torch.__version__}, 1 thread",
+            "machine": f"{platform.machine()} {platform.processor() or platform.system()}, "
+            f"torch {torch.__version__}, 1 thread",
             "harvest_version": __version__,
             "requests": len(CALIBRATION),
             "median_relative_error": round(statistics.median(errors), 4),

@@ -126,7 +126,8 @@ def marginal_ns_per_pair_step(scenario: Scenario, bundle, e1: int, e2: int, repe
 def one_run(size: str, episodes: int, steps: int) -> dict[str, float]:
     """One evaluation in a fresh process: its CPU time, pair-steps and peak RSS."""
     code = (
-        f"import json, resource, sys, torch; sys.path.insert(0, {str(Path(__file__).parent)!r}); torch.set_num_threads(1)\n"
+        f"import json, resource, sys, torch; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
+        "torch.set_num_threads(1)\n"
         f"from kernel_scaling import scenario_of, moving_bundle, run\n"
         f"s = scenario_of({size.replace('x', ', ')}, {steps}); b = moving_bundle(s); run(s, b, 4)\n"
         f"base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"

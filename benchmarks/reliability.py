@@ -372,7 +372,10 @@ def phase_slow_clients(serve: Serve, token: str, n: int) -> dict[str, Any]:
             s.sendall(b"POST /v1/scenarios HTTP/1.1\r\nHost: x\r\n")
         else:  # a body shorter than declared
             s.sendall(
-                f"POST /v1/scenarios HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {token}\r\nContent-Type: application/json\r\nContent-Length: 1000\r\n\r\n{{".encode()
+                (
+                    f"POST /v1/scenarios HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {token}\r\nContent-Type: "
+                    f"application/json\r\nContent-Length: 1000\r\n\r\n{{"
+                ).encode()
             )
         socks.append(s)
     t0 = time.monotonic()

@@ -19,8 +19,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 POLICY = str(ROOT / "policies" / "paper-4-targets.safetensors")
 COMMANDS = [["--help"], ["policy", "inspect", POLICY], ["presets"]]
-RUN = "import sys, runpy; {pre}sys.argv = ['harvest', *sys.argv[1:]]; runpy.run_module('harvest_cli.main', run_name='__main__')"
-PROBE = "import sys, runpy; sys.argv = ['harvest', *sys.argv[1:]]\ntry:\n    runpy.run_module('harvest_cli.main', run_name='__main__')\nexcept SystemExit:\n    pass\nsys.stderr.write(str('torch' in sys.modules))"
+RUN = (
+    "import sys, runpy; {pre}sys.argv = ['harvest', *sys.argv[1:]]; runpy.run_module('harvest_cli.main', "
+    "run_name='__main__')"
+)
+PROBE = (
+    "import sys, runpy; sys.argv = ['harvest', *sys.argv[1:]]\ntry:\n    runpy.run_module('harvest_cli.main', "
+    "run_name='__main__')\nexcept SystemExit:\n    pass\nsys.stderr.write(str('torch' in sys.modules))"
+)
 
 
 def wall(code: str, argv: list[str], repeats: int) -> float:

@@ -94,7 +94,8 @@ def table(rows: list[dict[str, Any]], kinds: list[str]) -> str:
     for kind in kinds:
         sel = [r for r in rows if r["penalty"] == kind]
         lines.append(
-            f"| {kind} | {len(sel)} | {_mean_sd([r['nominal_ect'] for r in sel])} | {_mean_sd([r['authors_final_steps'] for r in sel])} "
+            f"| {kind} | {len(sel)} | {_mean_sd([r['nominal_ect'] for r in sel])} | "
+            f"{_mean_sd([r['authors_final_steps'] for r in sel])} "
             f"| {sum(r['completed'] for r in sel)}/{len(sel)} | {PAPER.get(kind, '')} |"
         )
     return "\n".join(lines)

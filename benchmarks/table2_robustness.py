@@ -88,7 +88,8 @@ def _mean_sd(xs: list[float]) -> tuple[float, float]:
 
 def table(results: dict[str, list[list[dict[str, Any]]]]) -> str:
     lines = [
-        "| policy | attack | epsilon | models | T = mean ECT (mean ± std over models) | completed | degradation | paper T |",
+        "| policy | attack | epsilon | models | T = mean ECT (mean ± std over models) | completed | "
+        "degradation | paper T |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for group, per_model in results.items():
@@ -100,7 +101,8 @@ def table(results: dict[str, list[list[dict[str, Any]]]]) -> str:
             deg = statistics.mean(c["degradation"] for c in cells)
             paper = PAPER.get((group, attack, eps), "")
             lines.append(
-                f"| {group} | {attack} | {eps:g} | {len(cells)} | {ect:.2f} ± {sd:.2f} | {done:.0%} | {deg:+.1%} | {paper} |"
+                f"| {group} | {attack} | {eps:g} | {len(cells)} | {ect:.2f} ± {sd:.2f} | {done:.0%} | "
+                f"{deg:+.1%} | {paper} |"
             )
     return "\n".join(lines)
 

@@ -266,7 +266,8 @@ def add_evaluate_arguments(p: argparse.ArgumentParser) -> None:
         action="extend",
         default=[],
         metavar="NAME",
-        help="attacks: uniform, learned, pgd, optimal, critic; settings and defaults: `harvest attacks` (the nominal condition is always run)",
+        help="attacks: uniform, learned, pgd, optimal, critic; settings and defaults: `harvest attacks` (the "
+        "nominal condition is always run)",
     )
     p.add_argument(
         "--epsilon",
@@ -315,7 +316,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "simulate",
         help="replay fixed actions and print the ECT accounting",
         formatter_class=fmt,
-        description="Replay [[[rho, alpha] per agent] per step]; steps beyond the list hover (rho = 0); stops when done. Prints JSON: steps, completed, ect, hover_time, travel_time, target_completion_times, target_estimated, and per-step collected and positions (N+1 rows).",
+        description="Replay [[[rho, alpha] per agent] per step]; steps beyond the list hover (rho = 0); "
+        "stops when done. Prints JSON: steps, completed, ect, hover_time, travel_time, target_completion_times, "
+        "target_estimated, and per-step collected and positions (N+1 rows).",
     )
     p.add_argument("--scenario", required=True, help=SCENARIO_HELP)
     p.add_argument("--actions", required=True, help="JSON file of actions (- for stdin)")
@@ -325,7 +328,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "evaluate",
         help="evaluate a policy under perturbations; prints the report JSON",
         formatter_class=fmt,
-        description="Runs the deterministic mean-action policy on every episode under the nominal condition and under every --attack at every --epsilon (SPEC §6-7). The report JSON goes to stdout (and --out); progress goes to stderr. Exit status: 0 ok (gate passed), 1 gate failed, 2 error.",
+        description="Runs the deterministic mean-action policy on every episode under the nominal condition and under "
+        "every --attack at every --epsilon (SPEC §6-7). The report JSON goes to stdout (and --out); progress "
+        "goes to stderr. Exit status: 0 ok (gate passed), 1 gate failed, 2 error.",
     )
     add_evaluate_arguments(p)
     p.add_argument(
@@ -339,7 +344,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--radius",
         metavar="ATTACK",
-        help="also bisect epsilon for the largest at which the gate (--gate, or the default) still passes under ATTACK: the report's robustness_radius",
+        help="also bisect epsilon for the largest at which the gate (--gate, or the default) still passes under "
+        "ATTACK: the report's robustness_radius",
     )
     p.add_argument("--radius-max", type=float, default=0.2, metavar="E", help="upper end of the radius search")
     p.add_argument(

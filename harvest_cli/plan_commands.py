@@ -164,7 +164,9 @@ def cmd_baseline_ddqn(args: argparse.Namespace) -> int:
         params, manifest = load_q(args.load)
         if (manifest.get("n_agents"), manifest.get("n_targets")) != (scenario.n_agents, scenario.n_targets):
             raise HarvestError(
-                f"{args.load} was trained for {manifest.get('n_agents')} agents and {manifest.get('n_targets')} targets, the scenario has {scenario.n_agents} and {scenario.n_targets}"
+                f"{args.load} was trained for {manifest.get('n_agents')} agents and "
+                f"{manifest.get('n_targets')} targets, the scenario has {scenario.n_agents} and "
+                f"{scenario.n_targets}"
             )
         info: dict[str, Any] = {"loaded": args.load}
     else:
@@ -194,7 +196,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "plan",
         help="open-loop trajectory planner; prints the best plan found as JSON",
         formatter_class=fmt,
-        description="Gradient descent through the exact differentiable rollout, with random restarts and a search over the horizon; the plan is re-scored by the exact simulator. Deterministic for a seed unless --time-limit cuts the search (then stopped_by_time_limit is true). Progress on stderr.",
+        description="Gradient descent through the exact differentiable rollout, with random restarts and a search over "
+        "the horizon; the plan is re-scored by the exact simulator. Deterministic for a seed unless "
+        "--time-limit cuts the search (then stopped_by_time_limit is true). Progress on stderr.",
     )
     p.add_argument("--scenario", required=True, help=SCENARIO_HELP)
     p.add_argument(
@@ -202,7 +206,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=_positive,
         default=60.0,
         metavar="SECONDS",
-        help="CPU seconds of search (one thread, so one core; wall time on a busy machine is longer); the best plan so far is printed",
+        help="CPU seconds of search (one thread, so one core; wall time on a busy machine is longer); the best "
+        "plan so far is printed",
     )
     p.add_argument("--seed", type=_seed, default=0, help="seed of the random restarts")
     p.add_argument("--restarts", type=_int_in(1, 1024), default=48, metavar="R", help="restarts per horizon (batched)")
@@ -219,7 +224,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "astar",
         help="A* over {north, east, south, west, hover} moves of rho_max per agent",
         formatter_class=fmt,
-        description="The paper's A* with its admissible heuristic (max of the straight flight home and the data at the maximal rate). When --time-limit runs out it prints the best plan seen (least N + hover + travel), as the paper did; optimal_on_lattice says whether the search finished. --improved adds duplicate detection and dominance pruning.",
+        description="The paper's A* with its admissible heuristic (max of the straight flight home and the data at the "
+        "maximal rate). When --time-limit runs out it prints the best plan seen (least N + hover + travel), "
+        "as the paper did; optimal_on_lattice says whether the search finished. --improved adds duplicate "
+        "detection and dominance pruning.",
     )
     p.add_argument("--scenario", required=True, help=SCENARIO_HELP)
     p.add_argument(
@@ -241,7 +249,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "ddqn",
         help="Double DQN on the 5^M joint moves; prints its greedy trajectory",
         formatter_class=fmt,
-        description="Trains Double DQN with the Lagrangian reward (SPEC §4) on the joint moves {north, east, south, west, hover}^M of step rho_max, then prints the greedy episode as the same JSON as `harvest plan`. --save writes the Q-network as safetensors (manifest key harvest.ddqn; not a policy bundle); --load replays one.",
+        description="Trains Double DQN with the Lagrangian reward (SPEC §4) on the joint moves "
+        "{north, east, south, west, hover}^M of step rho_max, then prints the greedy episode as the same JSON as "
+        "`harvest plan`. --save writes the Q-network as safetensors (manifest key harvest.ddqn; not a policy "
+        "bundle); --load replays one.",
     )
     p.add_argument("--scenario", required=True, help=SCENARIO_HELP)
     p.add_argument(

@@ -36,7 +36,8 @@ class ProgressBar:
             filled = int(30 * fraction)
             eta = f" eta {elapsed / fraction - elapsed:5.1f}s" if 0 < fraction < 1 else ""
             self.stream.write(
-                f"\r\033[K{self.label} [{'#' * filled}{'.' * (30 - filled)}] {100 * fraction:5.1f}% {elapsed:6.1f}s{eta}"
+                f"\r\033[K{self.label} [{'#' * filled}{'.' * (30 - filled)}] {100 * fraction:5.1f}% "
+                f"{elapsed:6.1f}s{eta}"
             )
             if fraction >= 1.0:
                 self.stream.write("\n")

@@ -29,9 +29,10 @@ def register(subparsers: Any) -> None:
         "evaluate",
         help="evaluate on a server: the local `evaluate`'s report, JUnit and exit status",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-        description=f"Upload the policy (once per content), submit, wait with progress on stderr, then print the report "
-        f"JSON and write --out/--junit exactly as `harvest evaluate` does. The token comes from ${TOKEN_VARIABLE}. "
-        "Exit status: 0 ok (gate passed), 1 gate failed, 2 error (including a failed or cancelled job).",
+        description="Upload the policy (once per content), submit, wait with progress on stderr, then print "
+        "the report JSON and write --out/--junit exactly as `harvest evaluate` does. The token comes from "
+        f"${TOKEN_VARIABLE}. Exit status: 0 ok (gate passed), 1 gate failed, 2 error (including a failed or "
+        "cancelled job).",
     )
     p.add_argument(
         "--url",

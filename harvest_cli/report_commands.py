@@ -57,7 +57,10 @@ def summary_table(report: dict[str, Any]) -> str:
     ]
     lines.insert(1, "-" * len(lines[0]))
     gate = report.get("gate")
-    tail = f"{report['episodes']} episodes per condition, seed {report['seed']}, termination {report.get('termination', 'data')}"
+    tail = (
+        f"{report['episodes']} episodes per condition, seed {report['seed']}, termination "
+        f"{report.get('termination', 'data')}"
+    )
     if gate:
         tail += f"; gate {'passed' if gate['passed'] else 'FAILED'}"
     return "\n".join([*lines, tail]) + "\n"
@@ -181,7 +184,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = rsub.add_parser(
         "plot",
         help="write PNGs: ECT vs epsilon, trajectories, per-target times",
-        description="Writes ect_vs_epsilon.png, targets.png and trajectories.png (unless the report was made with --no-trajectory) into --out.",
+        description="Writes ect_vs_epsilon.png, targets.png and trajectories.png (unless the report was made with "
+        "--no-trajectory) into --out.",
     )
     p.add_argument("report", help="report JSON (from `harvest evaluate --out`)")
     p.add_argument("--out", required=True, help="folder for the PNGs (created if missing)")

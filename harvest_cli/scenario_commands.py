@@ -31,9 +31,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "generate",
         help="a scenario of M agents and T targets laid out as a family; prints SPEC §1 JSON",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-        description="The paper's data, bandwidths and heights, on a field scaled to keep its target density; agents cross "
-        "the field west to east. The same arguments give the same scenario. Layouts: uniform, clustered (around a few "
-        "centres), grid (regular), corridor (a 4 x 1 strip).",
+        description="The paper's data, bandwidths and heights, on a field scaled to keep its target density; "
+        "agents cross the field west to east. The same arguments give the same scenario. Layouts: uniform, "
+        "clustered (around a few centres), grid (regular), corridor (a 4 x 1 strip).",
     )
     p.add_argument(
         "--agents", type=int, required=True, metavar="M", help=f"number of agents (1 to {MAX_FAMILY_AGENTS})"

@@ -22,7 +22,8 @@ def register(subparsers: Any) -> None:
         help="run the HTTP API and N worker processes",
         description="Run the HTTP API (uvicorn) and supervise N worker processes, restarting any that die. "
         "Settings come from HARVEST_* variables: HARVEST_DATABASE_URL (default sqlite:///./harvest.db), "
-        "HARVEST_BLOB_STORE (database, the default, or filesystem: files under HARVEST_DATA_DIR, default ./harvest-data), "
+        "HARVEST_BLOB_STORE (database, the default, or filesystem: files under HARVEST_DATA_DIR, default "
+        "./harvest-data), "
         "HARVEST_LEASE_SECONDS (default 30).",
     )
     serve.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
@@ -214,7 +215,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     supervisor = Supervisor(args.workers, grace_seconds=WorkerSettings().grace_seconds, store=store)
     host = f"[{args.host}]" if ":" in args.host else args.host
     print(
-        f"harvest: API on http://{host}:{args.port} (OpenAPI at /docs, dashboard at /ui), {args.api_workers} API process(es), {args.workers} worker(s), "
+        f"harvest: API on http://{host}:{args.port} (OpenAPI at /docs, dashboard at /ui), {args.api_workers} "
+        f"API process(es), {args.workers} worker(s), "
         f"database {redact_url(settings.database_url)}\n"
         f"harvest: create a token with `harvest apikey create --name NAME`, then send "
         f"`Authorization: Bearer TOKEN`; stop with Ctrl-C",

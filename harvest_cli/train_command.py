@@ -118,7 +118,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--resume",
         type=Path,
         default=None,
-        help="continue from this checkpoint, with its own settings (no need to repeat the flags; only --steps may change)",
+        help="continue from this checkpoint, with its own settings (no need to repeat the flags; only --steps may "
+        "change)",
     )
     p.add_argument("--checkpoint", type=Path, default=None, help="checkpoint path (default: OUT with .ckpt.pt)")
     p.add_argument("--threads", type=_count, default=1, help="torch threads (default 1)")
@@ -204,7 +205,8 @@ def resume_config(args: argparse.Namespace) -> Any:
     changed = sorted(k for k, v in cfg.to_dict().items() if k != "total_steps" and v != saved.to_dict()[k])
     if changed:
         raise HarvestError(
-            f"--resume continues the checkpoint's run with its own settings; these flags would change them: {', '.join(changed)} (only --steps may)"
+            "--resume continues the checkpoint's run with its own settings; these flags would change them: "
+            f"{', '.join(changed)} (only --steps may)"
         )
     return cfg
 
@@ -233,8 +235,10 @@ def run(args: argparse.Namespace) -> int:
     log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     if log is not None and not args.resume:
         log(
-            f"training {scenario.name}: {cfg.total_steps} env steps, {cfg.num_updates} updates of {cfg.batch_size}, horizon {cfg.train_max_steps}, "
-            f"penalty {cfg.penalty.kind}{', SR2L smoothing' if cfg.smooth else ''}, seed {cfg.seed}; nominal ECT every {cfg.eval_every} updates"
+            f"training {scenario.name}: {cfg.total_steps} env steps, {cfg.num_updates} updates of "
+            f"{cfg.batch_size}, horizon {cfg.train_max_steps}, "
+            f"penalty {cfg.penalty.kind}{', SR2L smoothing' if cfg.smooth else ''}, seed {cfg.seed}; nominal "
+            f"ECT every {cfg.eval_every} updates"
         )
     started = time.perf_counter()
     result = train(scenario, cfg, resume=args.resume, checkpoint=checkpoint, log=log)
@@ -260,8 +264,10 @@ def run(args: argparse.Namespace) -> int:
     )
     if log is not None:
         log(
-            f"wrote {out} (nominal ECT {result.nominal_ect:.3f}, last {result.final_ect:.3f}); {result.env_steps} env steps "
-            f"in {result.wall_s:.0f} s of training ({result.steps_per_s:.0f} steps/s), {time.perf_counter() - started:.0f} s in all; "
+            f"wrote {out} (nominal ECT {result.nominal_ect:.3f}, last {result.final_ect:.3f}); "
+            f"{result.env_steps} env steps "
+            f"in {result.wall_s:.0f} s of training ({result.steps_per_s:.0f} steps/s), "
+            f"{time.perf_counter() - started:.0f} s in all; "
             f"curve {curve_csv}; checkpoint {checkpoint}"
         )
     return 0

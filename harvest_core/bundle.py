@@ -131,7 +131,8 @@ def _check_tensors(manifest: PolicyManifest, tensors: dict[str, np.ndarray]) -> 
             continue
         else:
             raise BundleError(
-                f"unknown tensor {name!r} (allowed: actor.K.weight/bias, obs_shift, obs_scale, log_std, critic.K.weight/bias)"
+                f"unknown tensor {name!r} (allowed: actor.K.weight/bias, obs_shift, obs_scale, log_std, "
+                "critic.K.weight/bias)"
             )
         if tuple(tensor.shape) != want:
             raise BundleError(f"tensor {name!r} has shape {list(tensor.shape)}, expected {list(want)}")

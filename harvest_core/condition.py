@@ -166,7 +166,8 @@ def score(
     ect = outcome.ect.numpy()
     if not np.isfinite(ect).all():
         raise EvaluationError(
-            "ECT is not finite: a target's rate underflows to 0 where the agents stopped (bandwidth or k too small, or targets too far), so its hover time is infinite"
+            "ECT is not finite: a target's rate underflows to 0 where the agents stopped (bandwidth or k too "
+            "small, or targets too far), so its hover time is infinite"
         )
     return Condition(
         attack=spec.attack,

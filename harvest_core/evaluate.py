@@ -114,7 +114,8 @@ class CheckedRequest:
             # KL needs the Gaussians' spread, which only a bundle with log_std has.
             if getattr(settings, "divergence", None) == "kl" and "log_std" not in bundle.tensors:
                 raise EvaluationError(
-                    f"attack {name!r}: divergence 'kl' needs a policy with log_std; this bundle has none (use 'displacement')"
+                    f"attack {name!r}: divergence 'kl' needs a policy with log_std; this bundle has none (use "
+                    "'displacement')"
                 )
 
 
@@ -160,7 +161,8 @@ def check_request(
             gate_spec = parse_gate(gate)
         if gate_spec.max_optimality_gap is not None and reference is False:
             raise EvaluationError(
-                'gate.max_optimality_gap needs the report\'s reference: ask for one ("reference": true in the API, --reference on the CLI)',
+                'gate.max_optimality_gap needs the report\'s reference: ask for one ("reference": true in the '
+                "API, --reference on the CLI)",
                 loc=("gate", "max_optimality_gap"),
             )
     checked = CheckedRequest(plan, parsed, gate_spec, radius_spec)

@@ -96,7 +96,8 @@ def _ect_value(condition: Condition, spec: GateSpec) -> tuple[float, str]:
     if spec.use_ci_bound:
         return (
             condition.ect.ci95[1],
-            f"upper 95% bound of mean ECT {condition.ect.ci95[1]:.4g} (mean {condition.ect.mean:.4g}, {condition.episodes} episodes)",
+            f"upper 95% bound of mean ECT {condition.ect.ci95[1]:.4g} (mean {condition.ect.mean:.4g}, "
+            f"{condition.episodes} episodes)",
         )
     return condition.ect.mean, f"mean ECT {condition.ect.mean:.4g}"
 
@@ -112,7 +113,8 @@ def _degradation_check(condition: Condition, nominal: Condition, spec: GateSpec,
             value=None,
             threshold=threshold,
             passed=False,
-            message=f"{label}: degradation is undefined because the nominal mean ECT is {base:.4g}; check the nominal condition",
+            message=f"{label}: degradation is undefined because the nominal mean ECT is {base:.4g}; check the nominal "
+            "condition",
         )
     ect, named = _ect_value(condition, spec)
     value = ect / base - 1.0
@@ -128,7 +130,10 @@ def _degradation_check(condition: Condition, nominal: Condition, spec: GateSpec,
             advice = (
                 "the mean is within the limit but the interval is not: run more episodes to narrow it, or " + advice
             )
-        message = f"{label}: {kind} {value:+.2%} exceeds max_degradation {threshold:.1%} ({named} vs nominal {base:.4g}); {advice}"
+        message = (
+            f"{label}: {kind} {value:+.2%} exceeds max_degradation {threshold:.1%} ({named} vs nominal "
+            f"{base:.4g}); {advice}"
+        )
     return GateCheck(
         attack=condition.attack,
         epsilon=condition.epsilon,
@@ -145,11 +150,16 @@ def _completion_check(condition: Condition, threshold: float) -> GateCheck:
     done = round(value * condition.episodes)
     passed = math.isfinite(value) and value >= threshold
     if passed:
-        message = f"{label}: completion rate {value:.1%} ({done}/{condition.episodes} episodes) meets min_completion_rate {threshold:.1%}"
+        message = (
+            f"{label}: completion rate {value:.1%} ({done}/{condition.episodes} episodes) meets "
+            f"min_completion_rate {threshold:.1%}"
+        )
     else:
         message = (
-            f"{label}: completion rate {value:.1%} ({done}/{condition.episodes} episodes) is below min_completion_rate {threshold:.1%}; "
-            'episodes run out of max_steps before every target is complete (under termination "arrival", also before every agent is home); inspect the sample trajectory of this condition'
+            f"{label}: completion rate {value:.1%} ({done}/{condition.episodes} episodes) is below "
+            f"min_completion_rate {threshold:.1%}; "
+            'episodes run out of max_steps before every target is complete (under termination "arrival", also '
+            "before every agent is home); inspect the sample trajectory of this condition"
         )
     return GateCheck(
         attack=condition.attack,
@@ -197,7 +207,8 @@ def _optimality_check(report: Report, nominal: Condition, threshold: float) -> G
     passed = math.isfinite(value) and value <= threshold
     verdict = "is within" if passed else "exceeds"
     message = (
-        f"nominal: optimality gap {value:+.2%} (mean ECT {nominal.ect.mean:.4g} vs best known {ref.best_known_ect:.4g}) "
+        f"nominal: optimality gap {value:+.2%} (mean ECT {nominal.ect.mean:.4g} vs best known "
+        f"{ref.best_known_ect:.4g}) "
         f"{verdict} max_optimality_gap {threshold:.1%}"
     )
     if not passed:
@@ -221,10 +232,14 @@ def _certified_check(condition: Condition, threshold: float) -> GateCheck:
     if value is None:
         message = f"{label}: no certified bound was computed for this condition"
     elif passed:
-        message = f"{label}: certified action shift {value:.4g} is within max_certified_action_shift {threshold:.4g} (proved for every perturbation in the ball on the nominal trajectory)"
+        message = (
+            f"{label}: certified action shift {value:.4g} is within max_certified_action_shift {threshold:.4g} "
+            "(proved for every perturbation in the ball on the nominal trajectory)"
+        )
     else:
         message = (
-            f"{label}: certified action shift {value:.4g} exceeds max_certified_action_shift {threshold:.4g}; the bound is not a measured attack, "
+            f"{label}: certified action shift {value:.4g} exceeds max_certified_action_shift {threshold:.4g}; "
+            "the bound is not a measured attack, "
             "so the policy may still be fine: make it smoother (SR²L) to prove a smaller bound, or relax the threshold"
         )
     return GateCheck(

@@ -52,7 +52,8 @@ def load_tensors(data: bytes, what: str) -> dict[str, Tensor]:
     except pickle.UnpicklingError as exc:
         raise BundleError(
             f"{what} holds Python objects other than tensors, which are never unpickled here "
-            f"(a whole pickled model?); save `model.state_dict()` with torch.save instead ({' '.join(str(exc).split())[:160]})"
+            "(a whole pickled model?); save `model.state_dict()` with torch.save instead "
+            f"({' '.join(str(exc).split())[:160]})"
         ) from None
     except Exception as exc:  # noqa: BLE001 - any unreadable file is the same user error
         raise BundleError(
@@ -87,7 +88,8 @@ def linear_chain(tensors: dict[str, Tensor], prefix: str) -> Layers:
         if w is None or b is None or w.dim() != 2 or b.shape != (w.shape[0],):
             shape = None if w is None else list(w.shape)
             raise BundleError(
-                f"layer {prefix}{k} is not a Linear layer with a bias (weight shape {shape}): only MLPs of Linear layers and one activation can be imported"
+                f"layer {prefix}{k} is not a Linear layer with a bias (weight shape {shape}): only MLPs of "
+                "Linear layers and one activation can be imported"
             )
         if layers and layers[-1][0].shape[0] != w.shape[1]:
             raise BundleError(
@@ -127,7 +129,8 @@ def _from_sb3(path: Path, data: bytes) -> tuple[Layers, Layers, Tensor | None, s
         archive = zipfile.ZipFile(io.BytesIO(data))
     except zipfile.BadZipFile:
         raise BundleError(
-            f"{str(path)!r} is not a zip file: not a Stable-Baselines3 model (use --from cleanrl or state_dict for torch.save files)"
+            f"{str(path)!r} is not a zip file: not a Stable-Baselines3 model (use --from cleanrl or "
+            "state_dict for torch.save files)"
         ) from None
     with archive:
         try:
@@ -168,7 +171,8 @@ def _from_cleanrl(path: Path, data: bytes) -> tuple[Layers, Layers, Tensor | Non
     actor = linear_chain(tensors, "actor_mean.")
     if not actor:
         raise BundleError(
-            f"{str(path)!r} has no actor_mean.K.weight tensors: not a CleanRL ppo_continuous_action agent (try --from state_dict --prefix)"
+            f"{str(path)!r} has no actor_mean.K.weight tensors: not a CleanRL ppo_continuous_action agent "
+            "(try --from state_dict --prefix)"
         )
     log_std = tensors.get("actor_logstd")
     return actor, linear_chain(tensors, "critic."), None if log_std is None else log_std.reshape(-1)
@@ -192,7 +196,8 @@ def _from_state_dict(
             fits = ["actor."]
         if len(fits) != 1:
             raise BundleError(
-                f"cannot tell which layers are the actor (candidates: {', '.join(repr(p) for p in fits) or 'none'}): give --prefix"
+                "cannot tell which layers are the actor (candidates: "
+                f"{', '.join(repr(p) for p in fits) or 'none'}): give --prefix"
             )
         prefix = fits[0]
     actor = linear_chain(tensors, prefix)
@@ -238,12 +243,14 @@ def import_policy(
     in_dim, out_dim = actor[0][0].shape[1], actor[-1][0].shape[0]
     if out_dim % 2 or in_dim <= out_dim:
         raise BundleError(
-            f"the actor maps {in_dim} inputs to {out_dim} outputs: a harvest actor maps 2M + T observations to 2M outputs (rho, alpha per agent)"
+            f"the actor maps {in_dim} inputs to {out_dim} outputs: a harvest actor maps 2M + T observations "
+            "to 2M outputs (rho, alpha per agent)"
         )
     n_agents, n_targets = out_dim // 2, in_dim - out_dim
     if scenario is not None and (scenario.n_agents, scenario.n_targets) != (n_agents, n_targets):
         raise BundleError(
-            f"the actor is for {n_agents} agents and {n_targets} targets, the scenario has {scenario.n_agents} and {scenario.n_targets}"
+            f"the actor is for {n_agents} agents and {n_targets} targets, the scenario has "
+            f"{scenario.n_agents} and {scenario.n_targets}"
         )
     tensors = {}
     for k, (w, b) in enumerate(actor):

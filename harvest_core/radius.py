@@ -39,7 +39,8 @@ class RadiusSpec(BaseModel):
         None,
         gt=0,
         allow_inf_nan=False,
-        description="action-shift bound for the certified radius (default: the gate's max_certified_action_shift; none: no certified radius)",
+        description="action-shift bound for the certified radius (default: the gate's max_certified_action_shift; "
+        "none: no certified radius)",
     )
 
 
@@ -60,7 +61,8 @@ class RadiusResult(BaseModel):
     probes: list[RadiusProbe]
     certified_max_shift: float | None = Field(description="the action-shift bound the certified radius is for")
     certified_radius: float | None = Field(
-        description="largest epsilon found at which the certificate proves every action shift <= certified_max_shift on the nominal trajectory"
+        description="largest epsilon found at which the certificate proves every action shift <= certified_max_shift "
+        "on the nominal trajectory"
     )
     certified_bracket: tuple[float, float | None] | None
     certified_probes: list[RadiusProbe]

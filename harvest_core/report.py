@@ -49,7 +49,9 @@ class Condition(BaseModel):
     )
     certified_action_shift_max: float | None = Field(
         None,
-        description="proved upper bound (IBP or tighter, the smaller per state) of the per-agent action shift over the epsilon-ball, maximised over the nominal trajectory's states (SPEC §6); null for the nominal condition",
+        description="proved upper bound (IBP or tighter, the smaller per state) of the per-agent action shift over the "
+        "epsilon-ball, maximised over the nominal trajectory's states (SPEC §6); null for the nominal "
+        "condition",
     )
     certified_action_shift_ibp_max: float | None = Field(
         None, description="the same bound by interval bound propagation alone (looser), for comparison"
@@ -101,7 +103,8 @@ class Report(BaseModel):
     robustness_radius: RadiusResult | None = Field(
         None,
         exclude_if=lambda value: value is None,
-        description="present when a radius was asked for: bisection on epsilon under one attack (see harvest_core.radius)",
+        description="present when a radius was asked for: bisection on epsilon under one attack "
+        "(see harvest_core.radius)",
     )
 
 

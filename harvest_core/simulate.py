@@ -54,7 +54,8 @@ def simulate(scenario: Scenario, actions: list[list[tuple[float, float]]]) -> di
     outcome = env.outcome(state)
     if not bool(torch.isfinite(outcome.ect).all()):
         raise EvaluationError(
-            "ECT is not finite: a target's rate underflows to 0 where the agents stopped (bandwidth or k too small, or targets too far)"
+            "ECT is not finite: a target's rate underflows to 0 where the agents stopped (bandwidth or k too "
+            "small, or targets too far)"
         )
     return {
         "steps": int(outcome.steps[0]),

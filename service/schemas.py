@@ -130,21 +130,25 @@ class EvaluationCreate(BaseModel):
     # GateSpec it must be, so that a generated client knows its fields.
     gate: Annotated[dict[str, Any] | None, WithJsonSchema(_GATE_SCHEMA)] = Field(
         default=None,
-        description="thresholds for a pass/fail verdict in the report: max_degradation (above -1), min_completion_rate (0 to 1), "
-        "max_ect (above 0), max_optimality_gap (needs reference), max_certified_action_shift, use_ci_bound (boolean); at most 16 levels deep",
+        description="thresholds for a pass/fail verdict in the report: max_degradation (above -1), min_completion_rate "
+        "(0 to 1), max_ect (above 0), max_optimality_gap (needs reference), max_certified_action_shift, use_ci_bound "
+        "(boolean); at most 16 levels deep",
     )
     attack_settings: dict[str, dict[str, Any]] | None = Field(
         default=None,
-        description="per attack name, that attack's settings (see its documentation); only for attacks listed in `attacks`",
+        description="per attack name, that attack's settings (see its documentation); "
+        "only for attacks listed in `attacks`",
     )
     reference: bool = Field(
         default=False,
-        description="add the report's `reference` block (SPEC §7): lower bound, best known ECT (a plan computed once per scenario sha256 and cached), optimality gap; needed by the gate's max_optimality_gap",
+        description="add the report's `reference` block (SPEC §7): lower bound, best known ECT (a plan computed once "
+        "per scenario sha256 and cached), optimality gap; needed by the gate's max_optimality_gap",
     )
 
     radius: RadiusSpec | None = Field(
         default=None,
-        description="also bisect epsilon under radius.attack for the largest at which the gate (or the default gate) still passes; the report's robustness_radius, with the certified radius when a shift bound is known",
+        description="also bisect epsilon under radius.attack for the largest at which the gate (or the default gate) "
+        "still passes; the report's robustness_radius, with the certified radius when a shift bound is known",
     )
 
     _finite = field_validator("gate", "attack_settings")(_strict_json)
@@ -173,7 +177,8 @@ class EvaluationSummary(BaseModel):
         description="the report is ready (status succeeded): GET /v1/evaluations/{id} returns it in `result`"
     )
     verdict: Verdict = Field(
-        description="the gate's verdict: passed or failed once succeeded with a gate; none without a gate or before success "
+        description="the gate's verdict: passed or failed once succeeded with a gate; none without a gate or before "
+        "success "
         "(a failed gate is a succeeded job with verdict failed)"
     )
     error: str | None = Field(description="why it failed, or why the last attempt did")
@@ -195,13 +200,15 @@ class EvaluationSummary(BaseModel):
     finished_at: datetime | None
     estimated_seconds: float | None = Field(
         default=None,
-        description="the cost model's estimate at submission, CPU seconds of one worker (every episode running to max_steps: "
+        description="the cost model's estimate at submission, CPU seconds of one worker (every episode running to "
+        "max_steps: "
         "an upper bound for policies that finish earlier); null for jobs submitted before the cost model",
     )
     eta_seconds: float | None = Field(
         default=None,
-        description="seconds still to run: the estimate while queued; while running, from progress and the time since it "
-        "started (the estimate minus that time before any progress); 0 once succeeded; null once failed or cancelled",
+        description="seconds still to run: the estimate while queued; while running, from progress and the time since "
+        "it started (the estimate minus that time before any progress); 0 once succeeded; null once failed or "
+        "cancelled",
     )
 
     @classmethod

@@ -30,7 +30,10 @@ from harvest_core.errors import EvaluationError
 from harvest_core.perturbations.base import Attack, AttackContext
 from harvest_core.policy import PolicyNetwork, polar_action
 
-NO_CRITIC = "attack 'critic' needs a policy bundle with critic tensors (critic.K.weight/bias); this bundle has none (use 'optimal' or 'pgd')"
+NO_CRITIC = (
+    "attack 'critic' needs a policy bundle with critic tensors (critic.K.weight/bias); this bundle has none (use "
+    "'optimal' or 'pgd')"
+)
 
 
 class CriticSettings(BaseModel):
@@ -114,5 +117,6 @@ ATTACK = Attack(
     CriticSettings,
     build,
     needs_critic=True,
-    description="per-observation projected gradient descent on the critic's value of the next state, through the exact step",
+    description="per-observation projected gradient descent on the critic's value of the next state, through the exact "
+    "step",
 )

@@ -53,7 +53,8 @@ def make_divergence(network: PolicyNetwork, kind: str, rho_max: float) -> Diverg
     if kind == "kl":
         if network.log_std is None:
             raise EvaluationError(
-                "divergence 'kl' needs a policy bundle with a log_std tensor; this one has none (use divergence 'displacement')"
+                "divergence 'kl' needs a policy bundle with a log_std tensor; this one has none (use "
+                "divergence 'displacement')"
             )
         # Detached: the attacks treat the policy as frozen, and a smoothing term should not
         # move the exploration std through the regulariser either.

@@ -259,5 +259,6 @@ ATTACK = Attack(
     # mu_phi is a fixed function once trained: every episode of the condition is the same,
     # so the evaluator may simulate one and count it `episodes` times.
     stochastic=False,
-    description="SR²L adversary mu_phi(x) = x + eps tanh(g_phi(x)), trained against the frozen policy on the states it visits",
+    description="SR²L adversary mu_phi(x) = x + eps tanh(g_phi(x)), trained against the frozen policy on the states it "
+    "visits",
 )

@@ -101,7 +101,8 @@ class OptimalSettings(BaseModel):
     distill_from: list[Literal["pgd", "critic"]] = Field(
         default_factory=lambda: ["pgd", "critic"],
         max_length=2,
-        description="per-observation attacks (default settings) whose most damaging training episode is fitted by g_phi as a further warm start; critic only where the bundle has one",
+        description="per-observation attacks (default settings) whose most damaging training episode is fitted by "
+        "g_phi as a further warm start; critic only where the bundle has one",
     )
     distill_episodes: int = Field(
         16, ge=1, le=256, description="training episodes rolled out under each attack in distill_from"
@@ -379,5 +380,6 @@ ATTACK = Attack(
     prepares=True,
     # A fixed function once trained, like `learned`: one simulated episode stands for all.
     stochastic=False,
-    description="adversary x + eps tanh(g_phi(x)) trained by evolution strategies to maximise the exact attacked ECT (warm-started from divergence adversaries and from pgd's and critic's most damaging episodes)",
+    description="adversary x + eps tanh(g_phi(x)) trained by evolution strategies to maximise the exact attacked ECT "
+    "(warm-started from divergence adversaries and from pgd's and critic's most damaging episodes)",
 )

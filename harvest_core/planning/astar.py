@@ -185,7 +185,8 @@ def astar(
             heapq.heappush(open_heap, (priority, -steps, child_index))
         if expanded % 2000 == 0:
             say(
-                f"astar{' (improved)' if improved else ''}: {expanded} expanded, {len(nodes)} nodes, best ECT seen {incumbent:.4f}, open f {priority:.4f}"
+                f"astar{' (improved)' if improved else ''}: {expanded} expanded, {len(nodes)} nodes, best ECT "
+                f"seen {incumbent:.4f}, open f {priority:.4f}"
             )
     chosen = goal if goal >= 0 else incumbent_node
     actions = []

@@ -277,9 +277,9 @@ def plan(
     """Search horizons and restarts for the open-loop plan of least exact ECT.
 
     `time_limit` is in CPU seconds of this process. Deterministic for a seed when the time
-    limit does not cut the search (then `stopped_by_time_limit` says so). A horizon is skipped once it cannot beat the best ECT
-    found (ECT >= N). Falls back to the straight flight home with hovering at the end when no
-    descent finds a feasible plan.
+    limit does not cut the search (then `stopped_by_time_limit` says so). A horizon is skipped
+    once it cannot beat the best ECT found (ECT >= N). Falls back to the straight flight home
+    with hovering at the end when no descent finds a feasible plan.
     """
     settings = settings or PlannerSettings()
     say = progress or (lambda message: None)

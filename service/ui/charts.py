@@ -88,7 +88,8 @@ class _Frame:
             if self.x0 - 1e-12 <= t <= self.x1 + 1e-12:
                 x = self.px(t)
                 out.append(
-                    f'<line x1="{x:.1f}" y1="{self.height - self.bottom}" x2="{x:.1f}" y2="{self.height - self.bottom + 4}" stroke="#666"/>'
+                    f'<line x1="{x:.1f}" y1="{self.height - self.bottom}" x2="{x:.1f}" '
+                    f'y2="{self.height - self.bottom + 4}" stroke="#666"/>'
                 )
                 out.append(f'<text x="{x:.1f}" y="{self.height - self.bottom + 16}" text-anchor="middle">{text}</text>')
         for t, text in zip(y_ticks, _tick_labels(y_ticks), strict=True):
@@ -99,10 +100,12 @@ class _Frame:
                 )
                 out.append(f'<text x="{self.left - 6}" y="{y + 4:.1f}" text-anchor="end">{text}</text>')
         out.append(
-            f'<text x="{(self.left + self.width - self.right) / 2:.1f}" y="{self.height - 8}" text-anchor="middle">{escape(x_label)}</text>'
+            f'<text x="{(self.left + self.width - self.right) / 2:.1f}" y="{self.height - 8}" '
+            f'text-anchor="middle">{escape(x_label)}</text>'
         )
         out.append(
-            f'<text transform="translate(14 {(self.top + self.height - self.bottom) / 2:.1f}) rotate(-90)" text-anchor="middle">{escape(y_label)}</text>'
+            f'<text transform="translate(14 {(self.top + self.height - self.bottom) / 2:.1f}) rotate(-90)" '
+            f'text-anchor="middle">{escape(y_label)}</text>'
         )
         return out
 
@@ -110,7 +113,8 @@ class _Frame:
 def _svg(width: int, height: int, title: str, body: list[str], legend: list[tuple[str, str, bool]]) -> Markup:
     dash = ' stroke-dasharray="5 3"'
     items = "".join(
-        f'<span class="key"><svg width="22" height="10" aria-hidden="true"><line x1="0" y1="5" x2="22" y2="5" stroke="{c}" '
+        '<span class="key"><svg width="22" height="10" aria-hidden="true"><line x1="0" y1="5" x2="22" y2="5" '
+        f'stroke="{c}" '
         f'stroke-width="3"{dash if dashed else ""}/></svg>{escape(label)}</span>'
         for label, c, dashed in legend
     )
@@ -177,14 +181,16 @@ def bar_chart(
     for i, name in enumerate(categories):
         base = frame.px(float(i)) + (frame.px(1.0) - frame.px(0.0)) * 0.1
         body.append(
-            f'<text x="{frame.px(i + 0.5):.1f}" y="{height - frame.bottom + 16}" text-anchor="middle">{escape(name)}</text>'
+            f'<text x="{frame.px(i + 0.5):.1f}" y="{height - frame.bottom + 16}" '
+            f'text-anchor="middle">{escape(name)}</text>'
         )
         for g, (label, c, vs) in enumerate(groups):
             v = vs[i] if i < len(vs) and math.isfinite(vs[i]) else 0.0
             top = frame.py(v)
             body.append(
                 f'<rect class="bar" x="{base + g * slot:.1f}" y="{top:.1f}" width="{max(1.0, slot - 2):.1f}" '
-                f'height="{frame.py(0.0) - top:.1f}" fill="{c}"><title>{escape(label)} {escape(name)}: {_fmt(v)}</title></rect>'
+                f'height="{frame.py(0.0) - top:.1f}" fill="{c}"><title>{escape(label)} {escape(name)}: '
+                f"{_fmt(v)}</title></rect>"
             )
     return _svg(width, height, title, body, [(label, c, False) for label, c, _ in groups])
 
@@ -216,12 +222,15 @@ def trajectory_map(
     body = frame.axes("x", "y", nice_ticks(x0, x0 + span), nice_ticks(y0, y0 + span))
     clip = f"plot-{secrets.token_hex(4)}"  # unique: a compare page has two maps
     body.append(
-        f'<clipPath id="{clip}"><rect x="{frame.left}" y="{frame.top}" width="{size - frame.left - frame.right}" height="{size - frame.top - frame.bottom}"/></clipPath><g clip-path="url(#{clip})">'
+        f'<clipPath id="{clip}"><rect x="{frame.left}" y="{frame.top}" '
+        f'width="{size - frame.left - frame.right}" height="{size - frame.top - frame.bottom}"/></clipPath><g '
+        f'clip-path="url(#{clip})">'
     )
     for i, (t, r) in enumerate(zip(targets, radii, strict=True)):
         cx, cy = frame.px(t["position"][0]), frame.py(t["position"][1])
         body.append(
-            f'<circle class="range" cx="{cx:.1f}" cy="{cy:.1f}" r="{r * scale:.1f}" fill="#f5c518" fill-opacity="0.08" stroke="#c9a100" stroke-dasharray="3 3">'
+            f'<circle class="range" cx="{cx:.1f}" cy="{cy:.1f}" r="{r * scale:.1f}" fill="#f5c518" '
+            'fill-opacity="0.08" stroke="#c9a100" stroke-dasharray="3 3">'
             f"<title>target {i + 1}: rate ≥ {MIN_RATE} within {r:.3g}</title></circle>"
         )
     for label, dashed, steps in paths:
@@ -236,7 +245,8 @@ def trajectory_map(
     for i, t in enumerate(targets):
         cx, cy = frame.px(t["position"][0]), frame.py(t["position"][1])
         body.append(
-            f'<rect x="{cx - 5:.1f}" y="{cy - 5:.1f}" width="10" height="10" fill="#333"><title>target {i + 1}: data {_fmt(t["data"])}</title></rect>'
+            f'<rect x="{cx - 5:.1f}" y="{cy - 5:.1f}" width="10" height="10" fill="#333"><title>target '
+            f"{i + 1}: data {_fmt(t['data'])}</title></rect>"
             f'<text x="{cx + 8:.1f}" y="{cy - 6:.1f}">T{i + 1}</text>'
         )
     for j, a in enumerate(agents):
@@ -245,7 +255,8 @@ def trajectory_map(
             mark = (
                 f'<circle cx="{px:.1f}" cy="{py:.1f}" r="5" fill="{color(j)}"/>'
                 if shape == "circle"
-                else f'<path d="M{px:.1f} {py - 6:.1f} L{px + 6:.1f} {py + 5:.1f} L{px - 6:.1f} {py + 5:.1f} Z" fill="{color(j)}"/>'
+                else f'<path d="M{px:.1f} {py - 6:.1f} L{px + 6:.1f} {py + 5:.1f} L{px - 6:.1f} {py + 5:.1f} Z" '
+                f'fill="{color(j)}"/>'
             )
             body.append(f"<g><title>agent {j + 1} {key}</title>{mark}</g>")
     legend = [(label, "#444", dashed) for label, dashed, _ in paths]

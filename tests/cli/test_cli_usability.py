@@ -123,7 +123,8 @@ TINY = [
     "--train-max-steps",
     "8",
     "--config",
-    '{"rollout_steps": 16, "hidden": [8, 8], "critic_hidden": [8, 8], "update_epochs": 1, "eval_every": 3, "log_every": 1}',
+    '{"rollout_steps": 16, "hidden": [8, 8], "critic_hidden": [8, 8], "update_epochs": 1, "eval_every": 3, '
+    '"log_every": 1}',
 ]
 
 

@@ -117,7 +117,8 @@ def test_segment_integral_matches_quadrature(kind: str) -> None:
             err = abs(got[i] - want) / want
             worst = max(worst, err)
             assert err <= REL, (
-                f"{kind} h={h} segment {i}: p0={p0[i].tolist()} p1={p1[i].tolist()} s={s[i].tolist()} b={b[i]} k={k[i]}: {got[i]!r} vs quad {want!r} (rel {err:.2e})"
+                f"{kind} h={h} segment {i}: p0={p0[i].tolist()} p1={p1[i].tolist()} s={s[i].tolist()} "
+                f"b={b[i]} k={k[i]}: {got[i]!r} vs quad {want!r} (rel {err:.2e})"
             )
     assert worst < REL
 

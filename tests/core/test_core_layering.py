@@ -11,7 +11,8 @@ def test_harvest_core_imports_no_web_sql_or_queue_code():
     code = (
         "import sys, harvest_core.evaluate, harvest_core.perturbations, harvest_core.simulate, "
         "harvest_core.reference, harvest_core.gate\n"
-        "bad = [m for m in sys.modules if m.split('.')[0] in {'fastapi', 'sqlalchemy', 'starlette', 'uvicorn', 'workers', 'service', 'alembic', 'psycopg'}]\n"
+        "bad = [m for m in sys.modules if m.split('.')[0] in {'fastapi', 'sqlalchemy', 'starlette', "
+        "'uvicorn', 'workers', 'service', 'alembic', 'psycopg'}]\n"
         "print(','.join(bad)); sys.exit(1 if bad else 0)"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
