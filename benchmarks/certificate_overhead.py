@@ -1,7 +1,7 @@
 """Speed of the Table II protocol (nominal, uniform and learned at 0.025 and 0.05, 100
 episodes) on one shipped policy, and the share of a condition's time the certificate takes.
 
-    PYTHONPATH=$PWD .venv/bin/python benchmarks/certificate_overhead.py \
+    PYTHONPATH=$PWD .venv/bin/python benchmarks/certificate_overhead.py \\
         [--policy policies/paper-4-targets.safetensors] [--rounds 15]
 
 The condition measured is the cheapest one, uniform at 0.05 (100 episodes), where the
