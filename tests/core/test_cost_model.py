@@ -98,6 +98,7 @@ def test_training_the_adversaries_is_counted_with_their_settings_and_not_at_epsi
 def test_the_optimal_attacks_fitted_warm_starts_are_counted() -> None:
     """distill.py's rollouts under pgd and critic and its Adam steps (the critic only for a
     bundle that has one, as the attack itself does)."""
+
     def training(settings, net=NET) -> float:
         checked = check_request(["optimal"], [0.05], {"optimal": settings})
         return estimate(request_work(SMALL, checked, net, 100), ONES).parts["attack training"]
