@@ -22,14 +22,22 @@ def register(subparsers: Any) -> None:
         help="run the HTTP API and N worker processes",
         description="Run the HTTP API (uvicorn) and supervise N worker processes, restarting any that die. "
         "Settings come from HARVEST_* variables: HARVEST_DATABASE_URL (default sqlite:///./harvest.db), "
-        "HARVEST_BLOB_STORE (database, the default, or filesystem: files under HARVEST_DATA_DIR, default ./harvest-data), "
+        "HARVEST_BLOB_STORE (database, the default, or filesystem: files under HARVEST_DATA_DIR, default "
+        "./harvest-data), "
         "HARVEST_LEASE_SECONDS (default 30).",
     )
     serve.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     serve.add_argument("--port", type=int, default=8000, help="port (default 8000)")
-    serve.add_argument("--workers", type=_non_negative, default=2, help="worker processes to run beside the API (default 2)")
-    serve.add_argument("--api-workers", type=_positive, default=1, metavar="N",
-                       help="API processes on the one port, to use more cores (uvicorn workers; default 1)")
+    serve.add_argument(
+        "--workers", type=_non_negative, default=2, help="worker processes to run beside the API (default 2)"
+    )
+    serve.add_argument(
+        "--api-workers",
+        type=_positive,
+        default=1,
+        metavar="N",
+        help="API processes on the one port, to use more cores (uvicorn workers; default 1)",
+    )
     serve.set_defaults(func=_guard(cmd_serve))
 
     worker = subparsers.add_parser(
@@ -46,7 +54,9 @@ def register(subparsers: Any) -> None:
     create.set_defaults(func=_guard(cmd_apikey_create))
     listing = keys.add_parser("list", help="list keys (never their tokens)")
     listing.set_defaults(func=_guard(cmd_apikey_list))
-    revoke = keys.add_parser("revoke", help="revoke a key: its token stops working within HARVEST_AUTH_CACHE_SECONDS (default 2 s)")
+    revoke = keys.add_parser(
+        "revoke", help="revoke a key: its token stops working within HARVEST_AUTH_CACHE_SECONDS (default 2 s)"
+    )
     revoke.add_argument("id", help="the key's id, as `harvest apikey list` shows it")
     revoke.set_defaults(func=_guard(cmd_apikey_revoke))
 
@@ -205,7 +215,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     supervisor = Supervisor(args.workers, grace_seconds=WorkerSettings().grace_seconds, store=store)
     host = f"[{args.host}]" if ":" in args.host else args.host
     print(
-        f"harvest: API on http://{host}:{args.port} (OpenAPI at /docs, dashboard at /ui), {args.api_workers} API process(es), {args.workers} worker(s), "
+        f"harvest: API on http://{host}:{args.port} (OpenAPI at /docs, dashboard at /ui), {args.api_workers} "
+        f"API process(es), {args.workers} worker(s), "
         f"database {redact_url(settings.database_url)}\n"
         f"harvest: create a token with `harvest apikey create --name NAME`, then send "
         f"`Authorization: Bearer TOKEN`; stop with Ctrl-C",

@@ -113,31 +113,42 @@ class EvaluationCreate(BaseModel):
 
     scenario: str = Field(max_length=200, description="a scenario id, or preset:NAME")
     policy: str = Field(max_length=200, description="a policy id")
-    attacks: list[str] = Field(default_factory=list, max_length=16, json_schema_extra={"uniqueItems": True}, description="each at most once")
+    attacks: list[str] = Field(
+        default_factory=list, max_length=16, json_schema_extra={"uniqueItems": True}, description="each at most once"
+    )
     epsilons: list[Annotated[float, Field(ge=0, allow_inf_nan=False)]] = Field(
-        default_factory=list, max_length=256, json_schema_extra={"uniqueItems": True}, description="each at most once (-0.0 is 0.0)"
+        default_factory=list,
+        max_length=256,
+        json_schema_extra={"uniqueItems": True},
+        description="each at most once (-0.0 is 0.0)",
     )
     episodes: int = Field(default=100, ge=1)
-    seed: int = Field(default=0, ge=0, le=MAX_SEED, description="an integer from 0 to 2**63 - 1; same seed, same report")
+    seed: int = Field(
+        default=0, ge=0, le=MAX_SEED, description="an integer from 0 to 2**63 - 1; same seed, same report"
+    )
     # Checked strictly in the route (so that each bad field is named); documented as the
     # GateSpec it must be, so that a generated client knows its fields.
     gate: Annotated[dict[str, Any] | None, WithJsonSchema(_GATE_SCHEMA)] = Field(
         default=None,
-        description="thresholds for a pass/fail verdict in the report: max_degradation (above -1), min_completion_rate (0 to 1), "
-        "max_ect (above 0), max_optimality_gap (needs reference), max_certified_action_shift, use_ci_bound (boolean); at most 16 levels deep",
+        description="thresholds for a pass/fail verdict in the report: max_degradation (above -1), min_completion_rate "
+        "(0 to 1), max_ect (above 0), max_optimality_gap (needs reference), max_certified_action_shift, use_ci_bound "
+        "(boolean); at most 16 levels deep",
     )
     attack_settings: dict[str, dict[str, Any]] | None = Field(
         default=None,
-        description="per attack name, that attack's settings (see its documentation); only for attacks listed in `attacks`",
+        description="per attack name, that attack's settings (see its documentation); "
+        "only for attacks listed in `attacks`",
     )
     reference: bool = Field(
         default=False,
-        description="add the report's `reference` block (SPEC §7): lower bound, best known ECT (a plan computed once per scenario sha256 and cached), optimality gap; needed by the gate's max_optimality_gap",
+        description="add the report's `reference` block (SPEC §7): lower bound, best known ECT (a plan computed once "
+        "per scenario sha256 and cached), optimality gap; needed by the gate's max_optimality_gap",
     )
 
     radius: RadiusSpec | None = Field(
         default=None,
-        description="also bisect epsilon under radius.attack for the largest at which the gate (or the default gate) still passes; the report's robustness_radius, with the certified radius when a shift bound is known",
+        description="also bisect epsilon under radius.attack for the largest at which the gate (or the default gate) "
+        "still passes; the report's robustness_radius, with the certified radius when a shift bound is known",
     )
 
     _finite = field_validator("gate", "attack_settings")(_strict_json)
@@ -162,9 +173,12 @@ class EvaluationSummary(BaseModel):
     id: str
     status: JobStatus
     progress: float = Field(ge=0, le=1)
-    has_result: bool = Field(description="the report is ready (status succeeded): GET /v1/evaluations/{id} returns it in `result`")
+    has_result: bool = Field(
+        description="the report is ready (status succeeded): GET /v1/evaluations/{id} returns it in `result`"
+    )
     verdict: Verdict = Field(
-        description="the gate's verdict: passed or failed once succeeded with a gate; none without a gate or before success "
+        description="the gate's verdict: passed or failed once succeeded with a gate; none without a gate or before "
+        "success "
         "(a failed gate is a succeeded job with verdict failed)"
     )
     error: str | None = Field(description="why it failed, or why the last attempt did")
@@ -186,13 +200,15 @@ class EvaluationSummary(BaseModel):
     finished_at: datetime | None
     estimated_seconds: float | None = Field(
         default=None,
-        description="the cost model's estimate at submission, CPU seconds of one worker (every episode running to max_steps: "
+        description="the cost model's estimate at submission, CPU seconds of one worker (every episode running to "
+        "max_steps: "
         "an upper bound for policies that finish earlier); null for jobs submitted before the cost model",
     )
     eta_seconds: float | None = Field(
         default=None,
-        description="seconds still to run: the estimate while queued; while running, from progress and the time since it "
-        "started (the estimate minus that time before any progress); 0 once succeeded; null once failed or cancelled",
+        description="seconds still to run: the estimate while queued; while running, from progress and the time since "
+        "it started (the estimate minus that time before any progress); 0 once succeeded; null once failed or "
+        "cancelled",
     )
 
     @classmethod
@@ -248,7 +264,9 @@ def _eta(job: Job) -> float | None:
         return None
     # Elapsed by this process's clock against the database's started_at: the same clock on
     # one host; across hosts, off by their skew (seconds), which an ETA can bear.
-    elapsed = None if job.status is JobStatus.QUEUED or job.started_at is None else max(0.0, time.time() - job.started_at)
+    elapsed = (
+        None if job.status is JobStatus.QUEUED or job.started_at is None else max(0.0, time.time() - job.started_at)
+    )
     return eta_seconds(job.estimated_seconds, job.progress if math.isfinite(job.progress) else 0.0, elapsed)
 
 

@@ -30,7 +30,10 @@ from harvest_core.errors import EvaluationError
 from harvest_core.perturbations.base import Attack, AttackContext
 from harvest_core.policy import PolicyNetwork, polar_action
 
-NO_CRITIC = "attack 'critic' needs a policy bundle with critic tensors (critic.K.weight/bias); this bundle has none (use 'optimal' or 'pgd')"
+NO_CRITIC = (
+    "attack 'critic' needs a policy bundle with critic tensors (critic.K.weight/bias); this bundle has none (use "
+    "'optimal' or 'pgd')"
+)
 
 
 class CriticSettings(BaseModel):
@@ -56,8 +59,10 @@ class CriticAttack:
         m = self.network.manifest.n_agents
         st = self.env.tensors
         positions = obs[:, : 2 * m].reshape(-1, m, 2)
-        collected = obs[:, 2 * m:]
-        rho, alpha = polar_action(self.network.mean_output(obs_hat), self.network.manifest.action_head, self.env.rho_max)
+        collected = obs[:, 2 * m :]
+        rho, alpha = polar_action(
+            self.network.mean_output(obs_hat), self.network.manifest.action_head, self.env.rho_max
+        )
         end = self.env.endpoints(positions, rho, alpha)
         harvest = harvest_by_target(positions, end, st.target_xy, st.bandwidth, st.k, self.env.height)
         following = torch.cat([end.flatten(1), torch.minimum(collected + harvest, st.data)], dim=1)
@@ -112,5 +117,6 @@ ATTACK = Attack(
     CriticSettings,
     build,
     needs_critic=True,
-    description="per-observation projected gradient descent on the critic's value of the next state, through the exact step",
+    description="per-observation projected gradient descent on the critic's value of the next state, through the exact "
+    "step",
 )
