@@ -207,8 +207,14 @@ class EvaluationPublic(EvaluationSummary):
     result: Report | None = Field(description="the SPEC §7 report once succeeded")
 
     @classmethod
-    def of(cls, job: Job, gate_passed: bool | None = None) -> Self:
-        result = Report.model_validate(job.result) if job.result is not None else None
+    def of(cls, job: Job, gate_passed: bool | None = None, *, result_json: str | None = None) -> Self:
+        """`result_json`: the report as stored text, for a job read without its decoded `result`
+        (JobStore.get_with_result_json): pydantic validates it from text, a third of the cost
+        of json.loads and then validating the Python (docs/benchmarks.md, API)."""
+        if result_json is not None:
+            result = Report.model_validate_json(result_json)
+        else:
+            result = Report.model_validate(job.result) if job.result is not None else None
         if result is not None and result.gate is not None:
             gate_passed = result.gate.passed
         return cls(**_summary_fields(job, gate_passed), result=result)

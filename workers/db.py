@@ -94,6 +94,7 @@ class Database:
         self.engine = make_engine(url, busy_timeout_s=busy_timeout_s, pool_size=pool_size)
         # Same pool; the option only changes how SQLite begins (BEGIN IMMEDIATE).
         self._write_engine = self.engine.execution_options(**{_WRITE: True})
+        self._compiled_queries: dict[int, tuple[Any, tuple[str, list[str], tuple[str, ...] | None]]] = {}
 
     @contextmanager
     def write(self) -> Iterator[Connection]:
@@ -107,6 +108,34 @@ class Database:
         PostgreSQL a READ COMMITTED transaction: keep each read to one statement."""
         with self.engine.connect() as conn, conn.begin():
             yield conn
+
+    def fetch_one(self, query: Any, params: dict[str, Any]) -> dict[str, Any] | None:
+        """One row of a one-statement read, as {column name: the driver's value}, through the
+        DB-API cursor: a sixth of what the same read costs through Connection.execute (result
+        processing, the transaction's events), for the most polled query (JobStore.get). The
+        values are the driver's own (sqlite3 gives 0/1 for booleans, text for JSON): the caller
+        decodes; `query` is compiled once per dialect and cached on this object."""
+        sql, names, order = self._compiled(query)
+        conn = self.engine.raw_connection()  # from the pool: its reset on return ends the transaction
+        try:
+            cursor = conn.cursor()
+            try:
+                cursor.execute(sql, tuple(params[k] for k in order) if order is not None else params)
+                row = cursor.fetchone()
+            finally:
+                cursor.close()
+        finally:
+            conn.close()
+        return None if row is None else dict(zip(names, row, strict=True))
+
+    def _compiled(self, query: Any) -> tuple[str, list[str], tuple[str, ...] | None]:
+        found = self._compiled_queries.get(id(query))
+        if found is None or found[0] is not query:
+            compiled = query.compile(dialect=self.engine.dialect)
+            order = tuple(compiled.positiontup) if compiled.positional else None
+            found = (query, (compiled.string, [c.name for c in query.selected_columns], order))
+            self._compiled_queries[id(query)] = found
+        return found[1]
 
     def ping(self) -> None:
         with self.read() as conn:

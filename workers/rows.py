@@ -4,11 +4,12 @@ workers.sweep_store)."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import json
+from collections.abc import Callable, Mapping
 from dataclasses import fields
 from typing import Any
 
-from sqlalchemy import Connection, Row, and_, case, func, select, update
+from sqlalchemy import JSON, Connection, Row, Select, Text, and_, case, cast, func, select, update
 
 from workers.db import epoch_now
 from workers.jobs import Job, JobPayload, JobStatus, new_job_id
@@ -30,9 +31,30 @@ _JOB_FIELDS = tuple(f.name for f in fields(Job))
 
 
 def job_of(row: Row[Any]) -> Job:
-    m = row._mapping
+    return job_from(row._mapping)
+
+
+def job_from(m: Mapping[str, Any], decode: Mapping[str, Callable[[Any], Any]] = _DECODE) -> Job:
     # A column a query left out (a list without the reports) reads as None.
-    return Job(**{name: _DECODE.get(name, _as_is)(m[name]) if name in m else None for name in _JOB_FIELDS})
+    return Job(**{name: decode.get(name, _as_is)(m[name]) if name in m else None for name in _JOB_FIELDS})
+
+
+# The same row read through the driver's cursor (JobStore.get, the most polled read), where
+# SQLAlchemy's types do not decode: the JSON columns are selected as text (`as_text`; psycopg
+# would otherwise decode them its own way, sqlite3 not at all), so both drivers give a str.
+JSON_COLUMNS = frozenset(c.name for c in jobs.c if isinstance(c.type, JSON))
+TEXT_DECODE: dict[str, Callable[[Any], Any]] = {
+    **_DECODE,
+    "payload": JobPayload.model_validate_json,
+    "result": lambda text: None if text is None else json.loads(text),
+}
+
+
+def as_text(query: Select[Any]) -> Select[Any]:
+    """`query` with its JSON columns selected as their text (under their own names)."""
+    return query.with_only_columns(
+        *(cast(c, Text).label(c.name) if c.name in JSON_COLUMNS else c for c in query.selected_columns)
+    )
 
 
 def _as_is(value: Any) -> Any:

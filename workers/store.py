@@ -55,10 +55,13 @@ from workers.rows import (
     QUEUED,
     RELEASE_LEASE,
     RUNNING,
+    TEXT_DECODE,
     TOP_LEVEL,
     UNFINISHED,
+    as_text,
     cancel_where,
     held,
+    job_from,
     job_of,
     new_row,
     sum_progress,
@@ -88,7 +91,7 @@ class QuotaExceeded(Exception):
 
 # Built once: polling a job is the hottest query, and building a statement costs more than
 # SQLite takes to answer it.
-_GET = select(jobs).where(jobs.c.owner == bindparam("owner"), jobs.c.id == bindparam("id"), TOP_LEVEL)
+_GET = as_text(select(jobs).where(jobs.c.owner == bindparam("owner"), jobs.c.id == bindparam("id"), TOP_LEVEL))
 _history = jobs.alias("served")
 
 
@@ -176,9 +179,18 @@ class JobStore(StoreObservations, SweepTasks):
             raise QuotaExceeded(pending, limit)
 
     def get(self, owner: str, job_id: str) -> Job | None:
-        with self.db.read() as conn:
-            row = conn.execute(_GET, {"owner": owner, "id": job_id}).first()
-        return None if row is None else job_of(row)
+        row = self.db.fetch_one(_GET, {"owner": owner, "id": job_id})  # the driver's cursor: the hottest read
+        return None if row is None else job_from(row, TEXT_DECODE)
+
+    def get_with_result_json(self, owner: str, job_id: str) -> tuple[Job, str | None] | None:
+        """The job (its `result` None) and its report as the JSON text stored (None if none), for a reader
+        that validates it from text (the API's GET: cheaper than decoding it to Python first)."""
+        row = self.db.fetch_one(_GET, {"owner": owner, "id": job_id})
+        if row is None:
+            return None
+        result = row.pop("result")
+        # None is stored as JSON null (the column's type writes it so), not as SQL NULL.
+        return job_from(row, TEXT_DECODE), None if result is None or result == "null" else result
 
     def list(
         self,

@@ -200,11 +200,12 @@ def list_evaluations(
 @router.get("/{evaluation_id}", name="get_evaluation", response_model=EvaluationPublic, responses=problem_responses(404))
 def get_evaluation(evaluation_id: str, owner: CurrentOwner, services: ServicesDep) -> Response:
     """The job: status, progress, and the report (`result`) once it has succeeded."""
-    job = services.store.get(owner, evaluation_id) if well_formed(evaluation_id) else None
-    if job is None:
+    found = services.store.get_with_result_json(owner, evaluation_id) if well_formed(evaluation_id) else None
+    if found is None:
         raise not_found("evaluation", evaluation_id)
+    job, result_json = found
     headers = None if job.status.terminal else {"Retry-After": str(services.settings.poll_after_seconds)}
-    return public_json(EvaluationPublic.of(job), headers)
+    return public_json(EvaluationPublic.of(job, result_json=result_json), headers)
 
 
 def public_json(body: BaseModel, headers: dict[str, str] | None = None) -> Response:

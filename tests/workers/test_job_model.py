@@ -29,3 +29,49 @@ def test_the_mapper_reads_every_field(store: JobStore) -> None:
     assert read == job
     assert (read.idempotency_key, read.request_sha256, read.payload, read.max_attempts) == ("k", "d" * 64, make_payload(2), 3)
     assert read.parent_id is None and read.tasks is None and read.cancel_requested is False
+
+
+def _core_read(store: JobStore, owner: str, job_id: str) -> Job | None:
+    """The same read through SQLAlchemy Core and its types: what JobStore.get's driver-cursor
+    read must agree with."""
+    from sqlalchemy import select
+
+    from workers.rows import job_of
+
+    with store.db.read() as conn:
+        row = conn.execute(select(jobs).where(jobs.c.owner == owner, jobs.c.id == job_id, jobs.c.parent_id.is_(None))).first()
+    return None if row is None else job_of(row)
+
+
+def test_the_driver_cursor_read_is_the_core_read(store: JobStore) -> None:
+    """JobStore.get goes through the DB-API cursor (the JSON columns as text, decoded by the
+    mapper): on either database it returns the Job that Core's typed read returns, at every
+    stage of a job's life, and nothing of another owner."""
+    report = {"conditions": [{"name": "nominal", "mean": 0.25, "n": 3}], "gate": {"passed": True}, "note": "é ✓"}
+    queued, _ = store.enqueue(owner="key_a", payload=make_payload(3), idempotency_key="k", request_sha256="e" * 64, estimated_seconds=1.5)
+    done, _ = store.enqueue(owner="key_a", payload=make_payload(4))
+    assert store.get("key_a", queued.id) == _core_read(store, "key_a", queued.id) == queued
+    claim = store.claim("w1", 30)
+    assert claim is not None and claim.job.id == queued.id
+    store.request_cancel("key_a", queued.id)  # running: flagged, a boolean column set
+    running = store.get("key_a", queued.id)
+    assert running is not None and running.cancel_requested is True and running.status.value == "running"
+    assert running == _core_read(store, "key_a", queued.id)
+    from workers.jobs import JobStatus
+
+    assert store.finish(queued.id, claim.lease_token, JobStatus.CANCELLED, error="cancelled on request")  # result: JSON null
+    cancelled = store.get_with_result_json("key_a", queued.id)
+    assert cancelled is not None and cancelled[1] is None and cancelled[0] == _core_read(store, "key_a", queued.id)
+    claim = store.claim("w1", 30)
+    assert claim is not None and claim.job.id == done.id
+    assert store.finish(done.id, claim.lease_token, JobStatus.SUCCEEDED, result=report)
+    read = store.get("key_a", done.id)
+    assert read is not None and read.result == report and read.finished_at is not None
+    assert read == _core_read(store, "key_a", done.id)
+    with_text = store.get_with_result_json("key_a", done.id)
+    assert with_text is not None
+    import json
+
+    assert with_text[0] == dataclasses.replace(read, result=None) and json.loads(with_text[1] or "") == report
+    assert store.get("key_b", done.id) is None and store.get_with_result_json("key_b", done.id) is None  # per owner
+    assert store.get("key_a", "ev_" + "0" * 24) is None
