@@ -427,3 +427,32 @@ def test_get_evaluation_serialises_the_job_once(client: Any, token: str, policy_
         assert ("retry-after" in got.headers) == (job_id == queued)
     schema = client.get("/openapi.json").json()["paths"]["/v1/evaluations/{evaluation_id}"]["get"]["responses"]["200"]
     assert schema["content"]["application/json"]["schema"] == {"$ref": "#/components/schemas/EvaluationPublic"}
+
+
+def test_get_evaluation_validates_the_report_from_its_stored_text(
+    client: Any, token: str, policy_id: str, db: Database, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The route reads the report as the JSON text stored (JobStore.get_with_result_json) and
+    validates it from text: never decoded to Python and validated again, the cost that
+    dominated a finished job's poll (docs/benchmarks.md, API). The body is that of the Job read."""
+    from harvest_core.report import Report
+    from service.auth import authenticate
+    from service.schemas import EvaluationPublic
+
+    body = {"scenario": "preset:paper-4-targets", "policy": policy_id}
+    done = _submit(client, token, body).json()["id"]
+    store = JobStore(db)
+    claim = store.claim("w", 30)
+    assert claim is not None and claim.job.id == done
+    store.finish(done, claim.lease_token, JobStatus.SUCCEEDED, result=MINIMAL_REPORT)
+    owner = authenticate(db, token)
+    expected = EvaluationPublic.of(store.get(owner, done)).model_dump(mode="json", by_alias=True)
+
+    def refuse(*args: Any, **kwargs: Any) -> None:
+        raise AssertionError("the report was decoded to Python and validated from that")
+
+    monkeypatch.setattr(Report, "model_validate", refuse)
+    got = client.get(f"/v1/evaluations/{done}", headers=bearer(token))
+    assert got.status_code == 200 and got.json() == expected and got.json()["result"] is not None
+    other = create_key(db, "other")[1]  # another owner still sees nothing of it
+    assert client.get(f"/v1/evaluations/{done}", headers=bearer(other)).status_code == 404
