@@ -15,6 +15,7 @@ from typing import Any
 
 from sqlalchemy import Connection, Engine, Float, create_engine, event
 from sqlalchemy.engine import make_url
+from sqlalchemy.exc import DBAPIError
 from sqlalchemy.ext.compiler import compiles
 from sqlalchemy.sql.functions import FunctionElement
 
@@ -111,17 +112,25 @@ class Database:
 
     def fetch_one(self, query: Any, params: dict[str, Any]) -> dict[str, Any] | None:
         """One row of a one-statement read, as {column name: the driver's value}, through the
-        DB-API cursor: a sixth of what the same read costs through Connection.execute (result
-        processing, the transaction's events), for the most polled query (JobStore.get). The
+        DB-API cursor: under a third of what the same read costs through Connection.execute
+        (result processing, the transaction's events), for the most polled query (JobStore.get). The
         values are the driver's own (sqlite3 gives 0/1 for booleans, text for JSON): the caller
         decodes; `query` is compiled once per dialect and cached on this object."""
         sql, names, order = self._compiled(query)
+        dialect = self.engine.dialect
         conn = self.engine.raw_connection()  # from the pool: its reset on return ends the transaction
         try:
             cursor = conn.cursor()
             try:
-                cursor.execute(sql, tuple(params[k] for k in order) if order is not None else params)
+                bound = tuple(params[k] for k in order) if order is not None else params
+                cursor.execute(sql, bound)
                 row = cursor.fetchone()
+            except dialect.loaded_dbapi.Error as exc:
+                # As Connection.execute would: a lost connection leaves the pool, and callers see
+                # SQLAlchemy's exceptions (the worker and the service catch those), not the driver's.
+                if dialect.is_disconnect(exc, conn.dbapi_connection, cursor):
+                    conn.invalidate(exc)
+                raise DBAPIError.instance(sql, bound, exc, dialect.loaded_dbapi.Error) from exc
             finally:
                 cursor.close()
         finally:

@@ -89,8 +89,8 @@ class QuotaExceeded(Exception):
         self.limit = limit
 
 
-# Built once: polling a job is the hottest query, and building a statement costs more than
-# SQLite takes to answer it.
+# Built once (and compiled once, Database.fetch_one): polling a job is the hottest query, and
+# building a statement costs more than SQLite takes to answer it. Its JSON columns come as text.
 _GET = as_text(select(jobs).where(jobs.c.owner == bindparam("owner"), jobs.c.id == bindparam("id"), TOP_LEVEL))
 _history = jobs.alias("served")
 
@@ -183,8 +183,9 @@ class JobStore(StoreObservations, SweepTasks):
         return None if row is None else job_from(row, TEXT_DECODE)
 
     def get_with_result_json(self, owner: str, job_id: str) -> tuple[Job, str | None] | None:
-        """The job (its `result` None) and its report as the JSON text stored (None if none), for a reader
-        that validates it from text (the API's GET: cheaper than decoding it to Python first)."""
+        """The job (its `result` None) and its report as the JSON text stored (None if none),
+        for a reader that validates it from text (the API's GET: cheaper than decoding it to
+        Python first)."""
         row = self.db.fetch_one(_GET, {"owner": owner, "id": job_id})
         if row is None:
             return None

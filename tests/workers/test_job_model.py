@@ -75,3 +75,22 @@ def test_the_driver_cursor_read_is_the_core_read(store: JobStore) -> None:
     assert with_text[0] == dataclasses.replace(read, result=None) and json.loads(with_text[1] or "") == report
     assert store.get("key_b", done.id) is None and store.get_with_result_json("key_b", done.id) is None  # per owner
     assert store.get("key_a", "ev_" + "0" * 24) is None
+
+
+def test_the_driver_cursor_read_raises_sqlalchemy_errors(store: JobStore) -> None:
+    """A failing read through the driver's cursor raises SQLAlchemy's exception, as every other
+    read does (the worker and the service catch those), and the pool stays usable."""
+    import pytest
+    from sqlalchemy import column, select, table
+    from sqlalchemy.exc import DBAPIError
+
+    with store.db.write() as conn:
+        conn.exec_driver_sql("CREATE TABLE fetch_probe (x INTEGER)")
+    query = select(table("fetch_probe", column("x")).c.x)
+    assert store.db.fetch_one(query, {}) is None
+    with store.db.write() as conn:
+        conn.exec_driver_sql("DROP TABLE fetch_probe")
+    with pytest.raises(DBAPIError):
+        store.db.fetch_one(query, {})
+    job, _ = store.enqueue(owner="key_a", payload=make_payload(1))
+    assert store.get("key_a", job.id) == job
