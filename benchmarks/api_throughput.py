@@ -88,8 +88,15 @@ def _prepare(database_url: str, kinds: list[str]) -> tuple[str, dict[str, str]]:
     ids: dict[str, str] = {}
     for kind in sorted(kinds, key=lambda k: k != "succeeded"):  # the claim takes the oldest queued job
         payload = JobPayload(
-            scenario={}, scenario_ref="preset:paper-4-targets", scenario_sha256="0" * 64, policy_id="po_" + "0" * 24,
-            policy_sha256="0" * 64, attacks=["uniform", "pgd"], epsilons=[0.025, 0.05], episodes=20, seed=0,
+            scenario={},
+            scenario_ref="preset:paper-4-targets",
+            scenario_sha256="0" * 64,
+            policy_id="po_" + "0" * 24,
+            policy_sha256="0" * 64,
+            attacks=["uniform", "pgd"],
+            epsilons=[0.025, 0.05],
+            episodes=20,
+            seed=0,
         )
         job, _ = store.enqueue(owner=key.id, payload=payload)
         if kind == "succeeded":
@@ -102,6 +109,7 @@ def _prepare(database_url: str, kinds: list[str]) -> tuple[str, dict[str, str]]:
 
 
 # -- the servers -----------------------------------------------------------------------------
+
 
 def _serve(kind: str, port: int, http: str, loop: str, body_file: str | None, api_workers: int = 1) -> None:
     """Run one server in this process (the benchmark starts each with --serve)."""
@@ -139,9 +147,24 @@ def _serve(kind: str, port: int, http: str, loop: str, body_file: str | None, ap
     uvicorn.run(app, host="127.0.0.1", port=port, http=http, loop=loop, log_level="warning", access_log=False)
 
 
-def _start(kind: str, args: argparse.Namespace, env: dict[str, str], body_file: str | None = None) -> tuple[subprocess.Popen[bytes], str]:
+def _start(
+    kind: str, args: argparse.Namespace, env: dict[str, str], body_file: str | None = None
+) -> tuple[subprocess.Popen[bytes], str]:
     port = _free_port()
-    command = [sys.executable, __file__, "--serve", kind, "--port", str(port), "--http", args.http, "--loop", args.loop, "--api-workers", str(args.api_workers)]
+    command = [
+        sys.executable,
+        __file__,
+        "--serve",
+        kind,
+        "--port",
+        str(port),
+        "--http",
+        args.http,
+        "--loop",
+        args.loop,
+        "--api-workers",
+        str(args.api_workers),
+    ]
     server = subprocess.Popen(command + (["--body-file", body_file] if body_file else []), cwd=ROOT, env=env)
     base = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 120
@@ -159,7 +182,10 @@ def _start(kind: str, args: argparse.Namespace, env: dict[str, str], body_file: 
 
 # -- the clients -----------------------------------------------------------------------------
 
-async def _client(client: httpx.AsyncClient, path: str, until: float, warm_until: float, latencies: list[float], errors: list[int]) -> None:
+
+async def _client(
+    client: httpx.AsyncClient, path: str, until: float, warm_until: float, latencies: list[float], errors: list[int]
+) -> None:
     while (now := time.perf_counter()) < until:
         response = await client.get(path)
         done = time.perf_counter()
@@ -169,9 +195,13 @@ async def _client(client: httpx.AsyncClient, path: str, until: float, warm_until
             latencies.append(done - now)
 
 
-async def _run(base: str, token: str, path: str, concurrency: int, seconds: float, warmup: float, server_pid: int) -> dict[str, Any]:
+async def _run(
+    base: str, token: str, path: str, concurrency: int, seconds: float, warmup: float, server_pid: int
+) -> dict[str, Any]:
     limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
-    async with httpx.AsyncClient(base_url=base, headers={"Authorization": f"Bearer {token}"}, limits=limits, timeout=30) as client:
+    async with httpx.AsyncClient(
+        base_url=base, headers={"Authorization": f"Bearer {token}"}, limits=limits, timeout=30
+    ) as client:
         start = time.perf_counter()
         warm_until = start + warmup
         until = warm_until + seconds
@@ -198,7 +228,9 @@ async def _run(base: str, token: str, path: str, concurrency: int, seconds: floa
         "p99_ms": pct(0.99),
         "non_200": len(errors),
         "server_cpu_s": None if server_cpu is None else round(server_cpu, 3),
-        "server_cpu_ms_per_request": None if server_cpu is None else round(1000 * server_cpu / max(1, len(latencies)), 3),
+        "server_cpu_ms_per_request": None
+        if server_cpu is None
+        else round(1000 * server_cpu / max(1, len(latencies)), 3),
     }
 
 
@@ -207,11 +239,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--concurrency", type=int, default=32)
     p.add_argument("--seconds", type=float, default=5.0, help="measured seconds per server and round")
     p.add_argument("--warmup", type=float, default=1.0)
-    p.add_argument("--rounds", type=int, default=2, help="harvest, bare, harvest, bare...: drift on a shared machine hits both")
+    p.add_argument(
+        "--rounds", type=int, default=2, help="harvest, bare, harvest, bare...: drift on a shared machine hits both"
+    )
     p.add_argument("--job", choices=[*JOB_KINDS, "both"], default="both")
-    p.add_argument("--http", choices=["h11", "httptools"], default="h11", help="both servers (httptools: uvicorn[standard])")
-    p.add_argument("--loop", choices=["asyncio", "uvloop"], default="asyncio", help="both servers (uvloop: uvicorn[standard])")
-    p.add_argument("--api-workers", type=int, default=1, help="harvest's API processes (harvest serve --api-workers); CPU is summed over them")
+    p.add_argument(
+        "--http", choices=["h11", "httptools"], default="h11", help="both servers (httptools: uvicorn[standard])"
+    )
+    p.add_argument(
+        "--loop", choices=["asyncio", "uvloop"], default="asyncio", help="both servers (uvloop: uvicorn[standard])"
+    )
+    p.add_argument(
+        "--api-workers",
+        type=int,
+        default=1,
+        help="harvest's API processes (harvest serve --api-workers); CPU is summed over them",
+    )
     p.add_argument("--database-url", default=None, help="default: SQLite in a temporary folder")
     p.add_argument("--serve", choices=["harvest", "bare"], help=argparse.SUPPRESS)
     p.add_argument("--port", type=int, help=argparse.SUPPRESS)
@@ -219,14 +262,26 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.serve:
         sys.path.insert(0, str(ROOT))
-        _serve(args.serve, args.port, args.http, args.loop, args.body_file, args.api_workers if args.serve == "harvest" else 1)
+        _serve(
+            args.serve,
+            args.port,
+            args.http,
+            args.loop,
+            args.body_file,
+            args.api_workers if args.serve == "harvest" else 1,
+        )
         return 0
     kinds = list(JOB_KINDS) if args.job == "both" else [args.job]
     results: dict[str, Any] = {}
     with tempfile.TemporaryDirectory(prefix="harvest-bench-") as tmp:
         url = args.database_url or f"sqlite:///{Path(tmp) / 'bench.db'}"
         token, ids = _prepare(url, kinds)
-        env = {**os.environ, "HARVEST_DATABASE_URL": url, "HARVEST_DATA_DIR": str(Path(tmp) / "data"), "HARVEST_MIGRATE_ON_START": "false"}
+        env = {
+            **os.environ,
+            "HARVEST_DATABASE_URL": url,
+            "HARVEST_DATA_DIR": str(Path(tmp) / "data"),
+            "HARVEST_MIGRATE_ON_START": "false",
+        }
         harvest, harvest_base = _start("harvest", args, env)
         try:
             headers = {"Authorization": f"Bearer {token}"}
@@ -241,8 +296,15 @@ def main(argv: list[str] | None = None) -> int:
                     rounds: dict[str, list[dict[str, Any]]] = {"harvest": [], "bare": []}
                     for _ in range(args.rounds):
                         for name, server, base in (("harvest", harvest, harvest_base), ("bare", bare, bare_base)):
-                            rounds[name].append(asyncio.run(_run(base, token, path, args.concurrency, args.seconds, args.warmup, server.pid)))
-                    cpu = {name: sum(r["server_cpu_s"] or 0 for r in rs) / max(1, sum(r["requests"] for r in rs)) for name, rs in rounds.items()}
+                            rounds[name].append(
+                                asyncio.run(
+                                    _run(base, token, path, args.concurrency, args.seconds, args.warmup, server.pid)
+                                )
+                            )
+                    cpu = {
+                        name: sum(r["server_cpu_s"] or 0 for r in rs) / max(1, sum(r["requests"] for r in rs))
+                        for name, rs in rounds.items()
+                    }
                     results[kind] = {
                         "body_bytes": size,
                         "harvest_cpu_ms_per_request": round(1000 * cpu["harvest"], 3),
@@ -258,8 +320,16 @@ def main(argv: list[str] | None = None) -> int:
             harvest.wait(timeout=30)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     results.update(
-        server_stack=f"uvicorn {args.http}/{args.loop}", api_workers=args.api_workers, concurrency=args.concurrency, seconds=args.seconds, rounds=args.rounds,
-        database=url.split(":", 1)[0], cpus=os.cpu_count(), load_avg_1m=load, python=platform.python_version(), machine=platform.machine(),
+        server_stack=f"uvicorn {args.http}/{args.loop}",
+        api_workers=args.api_workers,
+        concurrency=args.concurrency,
+        seconds=args.seconds,
+        rounds=args.rounds,
+        database=url.split(":", 1)[0],
+        cpus=os.cpu_count(),
+        load_avg_1m=load,
+        python=platform.python_version(),
+        machine=platform.machine(),
     )
     print(json.dumps(results, indent=2))
     return 0

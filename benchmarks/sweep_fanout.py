@@ -40,16 +40,26 @@ POLICY = REPO / "policies" / "paper-4-targets.safetensors"
 OWNER = "bench"
 
 
-def _run(url: str, payload: Any, estimate: float, workers: int, fanout: int, timeout: float) -> tuple[float, dict[str, Any], bool]:
+def _run(
+    url: str, payload: Any, estimate: float, workers: int, fanout: int, timeout: float
+) -> tuple[float, dict[str, Any], bool]:
     """(wall seconds, the report, whether the sweep was split) of one way."""
     from workers.db import Database
     from workers.jobs import JobStatus
     from workers.store import JobStore
 
     store = JobStore(Database(url))
-    env = {**os.environ, "HARVEST_DATABASE_URL": url, "HARVEST_FANOUT_MIN_CONDITIONS": str(fanout), "HARVEST_POLL_SECONDS": "0.05",
-           "PYTHONPATH": str(REPO)}
-    procs = [subprocess.Popen([sys.executable, "-m", "workers"], env=env, cwd=REPO, stderr=subprocess.DEVNULL) for _ in range(workers)]
+    env = {
+        **os.environ,
+        "HARVEST_DATABASE_URL": url,
+        "HARVEST_FANOUT_MIN_CONDITIONS": str(fanout),
+        "HARVEST_POLL_SECONDS": "0.05",
+        "PYTHONPATH": str(REPO),
+    }
+    procs = [
+        subprocess.Popen([sys.executable, "-m", "workers"], env=env, cwd=REPO, stderr=subprocess.DEVNULL)
+        for _ in range(workers)
+    ]
     try:
         deadline = time.monotonic() + 120
         while store.live_workers(within_seconds=30) < workers:  # started (torch imported) before the clock
@@ -77,9 +87,13 @@ def _run(url: str, payload: Any, estimate: float, workers: int, fanout: int, tim
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--database", default=None, help="a database URL (default: SQLite in a temp dir); its jobs are left there")
+    parser.add_argument(
+        "--database", default=None, help="a database URL (default: SQLite in a temp dir); its jobs are left there"
+    )
     parser.add_argument("--episodes", type=int, default=1000)
-    parser.add_argument("--attack", default="uniform", help="the attack swept (uniform: cheap per step; pgd: ~10x dearer)")
+    parser.add_argument(
+        "--attack", default="uniform", help="the attack swept (uniform: cheap per step; pgd: ~10x dearer)"
+    )
     parser.add_argument("--epsilons", type=int, default=15, help="the attack at this many epsilons, plus nominal")
     parser.add_argument("--repeat", type=int, default=3, help="runs of each way, interleaved; the median is reported")
     parser.add_argument("--timeout", type=float, default=600.0)
@@ -105,16 +119,27 @@ def main() -> None:
         db.dispose()
         scenario = PRESETS["paper-4-targets"]
         payload = JobPayload(
-            scenario=scenario.model_dump(mode="json"), scenario_ref="preset:paper-4-targets", scenario_sha256=scenario_sha256(scenario),
-            policy_id="po_" + "0" * 24, policy_sha256=sha, attacks=[args.attack],
-            epsilons=[round(0.01 * (i + 1), 2) for i in range(args.epsilons)], episodes=args.episodes, seed=7,
+            scenario=scenario.model_dump(mode="json"),
+            scenario_ref="preset:paper-4-targets",
+            scenario_sha256=scenario_sha256(scenario),
+            policy_id="po_" + "0" * 24,
+            policy_sha256=sha,
+            attacks=[args.attack],
+            epsilons=[round(0.01 * (i + 1), 2) for i in range(args.epsilons)],
+            episodes=args.episodes,
+            seed=7,
         )
         bundle = read_bundle(data)
         checked = check_request(payload.attacks, payload.epsilons, None, None, bundle, None)
         estimate = estimate_request(scenario, checked, bundle, payload.episodes)[0].seconds  # as the service does
         min_task_seconds = WorkerSettings().fanout_min_task_seconds
         auto_splits = estimate >= args.epsilons * min_task_seconds  # the rule, 2 workers live
-        ways = (("whole", 1, 0, False), ("fanout-1", 1, 2, True), ("fanout-2", 2, 2, True), ("auto-2", 2, 0, auto_splits))
+        ways = (
+            ("whole", 1, 0, False),
+            ("fanout-1", 1, 2, True),
+            ("fanout-2", 2, 2, True),
+            ("auto-2", 2, 0, auto_splits),
+        )
         times: dict[str, list[float]] = {name: [] for name, *_ in ways}
         reports: dict[str, set[str]] = {name: set() for name, *_ in ways}
         split: dict[str, set[bool]] = {name: set() for name, *_ in ways}
@@ -127,25 +152,30 @@ def main() -> None:
     identical = len(set().union(*reports.values())) == 1
     split_as_expected = all(split[name] == {expected} for name, _, _, expected in ways)
     wall = {name: round(statistics.median(seconds), 2) for name, seconds in times.items()}
-    print(json.dumps({
-        "conditions": 1 + args.epsilons,
-        "attack": args.attack,
-        "episodes": args.episodes,
-        "database": "sqlite" if args.database is None else "given",
-        "cpu_count": os.cpu_count(),
-        "estimated_seconds": round(estimate, 2),
-        "fanout_min_task_seconds": min_task_seconds,
-        "split": {name: sorted(found) for name, found in split.items()},
-        "wall_s": wall,
-        "ratio_whole_1_worker_over_fanout_2_workers": round(wall["whole"] / wall["fanout-2"], 2),
-        "ratio_fanout_1_worker_over_fanout_2_workers": round(wall["fanout-1"] / wall["fanout-2"], 2),
-        "ratio_fanout_1_worker_over_whole_1_worker": round(wall["fanout-1"] / wall["whole"], 2),
-        "ratio_whole_1_worker_over_auto_2_workers": round(wall["whole"] / wall["auto-2"], 2),
-        "reports_byte_identical": identical,
-        "split_as_the_rule_says": split_as_expected,
-        "all_wall_s": {name: [round(t, 2) for t in seconds] for name, seconds in times.items()},
-        "report_sha256": hashlib.sha256(min(reports["whole"]).encode()).hexdigest(),
-    }, indent=2))
+    print(
+        json.dumps(
+            {
+                "conditions": 1 + args.epsilons,
+                "attack": args.attack,
+                "episodes": args.episodes,
+                "database": "sqlite" if args.database is None else "given",
+                "cpu_count": os.cpu_count(),
+                "estimated_seconds": round(estimate, 2),
+                "fanout_min_task_seconds": min_task_seconds,
+                "split": {name: sorted(found) for name, found in split.items()},
+                "wall_s": wall,
+                "ratio_whole_1_worker_over_fanout_2_workers": round(wall["whole"] / wall["fanout-2"], 2),
+                "ratio_fanout_1_worker_over_fanout_2_workers": round(wall["fanout-1"] / wall["fanout-2"], 2),
+                "ratio_fanout_1_worker_over_whole_1_worker": round(wall["fanout-1"] / wall["whole"], 2),
+                "ratio_whole_1_worker_over_auto_2_workers": round(wall["whole"] / wall["auto-2"], 2),
+                "reports_byte_identical": identical,
+                "split_as_the_rule_says": split_as_expected,
+                "all_wall_s": {name: [round(t, 2) for t in seconds] for name, seconds in times.items()},
+                "report_sha256": hashlib.sha256(min(reports["whole"]).encode()).hexdigest(),
+            },
+            indent=2,
+        )
+    )
     if not identical or not split_as_expected:
         sys.exit(1)
 

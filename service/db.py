@@ -14,6 +14,6 @@ from workers.db import Database
 @contextmanager
 def session(db: Database, *, write: bool = False) -> Iterator[Session]:
     """Commits on a clean exit (through the enclosing transaction), rolls back on an error."""
-    with (db.write() if write else db.read()) as conn, Session(bind=conn, expire_on_commit=False) as s:
+    with db.write() if write else db.read() as conn, Session(bind=conn, expire_on_commit=False) as s:
         yield s
         s.flush()

@@ -23,7 +23,9 @@ def stored_bytes(services: Services, owner: str) -> int:
     with session(services.db) as s:
         policies = s.scalar(select(func.coalesce(func.sum(PolicyRow.size_bytes), 0)).where(PolicyRow.owner == owner))
         scenarios = s.scalar(
-            select(func.coalesce(func.sum(func.length(cast(ScenarioRow.body, Text))), 0)).where(ScenarioRow.owner == owner)
+            select(func.coalesce(func.sum(func.length(cast(ScenarioRow.body, Text))), 0)).where(
+                ScenarioRow.owner == owner
+            )
         )
     return int(policies or 0) + int(scenarios or 0)
 
@@ -35,7 +37,8 @@ def check_storage(services: Services, owner: str, adding: int) -> None:
     if used + adding > limit:
         raise _over_quota(
             f"storing {adding} more bytes would put this API key over its quota of {limit} stored bytes "
-            f"(policies and scenarios; {used} used): ask this server's operator for more (HARVEST_MAX_STORED_BYTES_PER_OWNER)",
+            f"(policies and scenarios; {used} used): ask this server's operator for more "
+            "(HARVEST_MAX_STORED_BYTES_PER_OWNER)",
             services,
         )
 

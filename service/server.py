@@ -57,16 +57,31 @@ class HarvestH11Protocol(H11Protocol):
         self._header_timer = None
         if self.conn.their_state is not h11.IDLE or self.transport.is_closing():
             return
-        body = _problem_bytes(408, "Request Timeout", f"the request headers did not arrive within {self.header_timeout:g} s")
+        body = _problem_bytes(
+            408, "Request Timeout", f"the request headers did not arrive within {self.header_timeout:g} s"
+        )
         # Written raw: h11 sends no response before it has a request.
-        head = f"HTTP/1.1 408 Request Timeout\r\ncontent-type: {PROBLEM_JSON}\r\ncontent-length: {len(body)}\r\nconnection: close\r\n\r\n"
+        head = (
+            f"HTTP/1.1 408 Request Timeout\r\ncontent-type: {PROBLEM_JSON}\r\n"
+            f"content-length: {len(body)}\r\nconnection: close\r\n\r\n"
+        )
         self.transport.write(head.encode() + body)
         self.transport.close()
 
     def send_400_response(self, msg: str) -> None:
-        body = _problem_bytes(400, "Bad Request", f"malformed HTTP request (for example a bad or conflicting Content-Length): {msg}")
-        headers = [(b"content-type", PROBLEM_JSON.encode()), (b"content-length", str(len(body)).encode()), (b"connection", b"close")]
-        for event in (h11.Response(status_code=400, headers=headers, reason=b"Bad Request"), h11.Data(data=body), h11.EndOfMessage()):
+        body = _problem_bytes(
+            400, "Bad Request", f"malformed HTTP request (for example a bad or conflicting Content-Length): {msg}"
+        )
+        headers = [
+            (b"content-type", PROBLEM_JSON.encode()),
+            (b"content-length", str(len(body)).encode()),
+            (b"connection", b"close"),
+        ]
+        for event in (
+            h11.Response(status_code=400, headers=headers, reason=b"Bad Request"),
+            h11.Data(data=body),
+            h11.EndOfMessage(),
+        ):
             self.transport.write(self.conn.send(event))
         self.transport.close()
 
@@ -83,13 +98,19 @@ def api_app() -> Any:
     return create_app(Settings().model_copy(update={"migrate_on_start": False}))
 
 
-def uvicorn_config(app: Any, host: str, port: int, settings: Settings, *, workers: int = 1, loop: str = "auto", http: str = "harvest") -> uvicorn.Config:
+def uvicorn_config(
+    app: Any, host: str, port: int, settings: Settings, *, workers: int = 1, loop: str = "auto", http: str = "harvest"
+) -> uvicorn.Config:
     """`app` serves in this process when workers is 1; with more, uvicorn spawns that many
     processes on one socket, each building its own app (APP_FACTORY), since an app object
     cannot be sent to another process. http "harvest" is HarvestH11Protocol; "h11" and
     "httptools" are uvicorn's own, for the benchmark's comparison (benchmarks/api_throughput.py)."""
     # A partial of a module-level class, not a subclass made here: spawned processes unpickle it.
-    protocol: Any = functools.partial(HarvestH11Protocol, header_timeout=settings.header_timeout_seconds) if http == "harvest" else http
+    protocol: Any = (
+        functools.partial(HarvestH11Protocol, header_timeout=settings.header_timeout_seconds)
+        if http == "harvest"
+        else http
+    )
     return uvicorn.Config(
         app if workers == 1 else APP_FACTORY,
         factory=workers > 1,

@@ -71,7 +71,9 @@ class FileBlobs:
         try:
             return policy_path(self.data_dir, sha256).read_bytes()
         except OSError as exc:
-            raise BlobMissing(f"policy file {sha256} not readable under HARVEST_DATA_DIR={self.data_dir}: {exc.strerror or exc}") from None
+            raise BlobMissing(
+                f"policy file {sha256} not readable under HARVEST_DATA_DIR={self.data_dir}: {exc.strerror or exc}"
+            ) from None
 
 
 class DatabaseBlobs:
@@ -86,7 +88,9 @@ class DatabaseBlobs:
                 return
         try:
             with self.db.write() as conn:
-                conn.execute(insert(policy_blobs).values(sha256=sha256, data=data, size_bytes=len(data), created_at=time.time()))
+                conn.execute(
+                    insert(policy_blobs).values(sha256=sha256, data=data, size_bytes=len(data), created_at=time.time())
+                )
         except IntegrityError:
             pass  # a concurrent upload of the same file stored it first: the same bytes
 

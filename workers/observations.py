@@ -72,7 +72,11 @@ class StoreObservations:
             attempts, reclaims = conn.execute(
                 select(func.coalesce(func.sum(jobs.c.attempts), 0), func.coalesce(func.sum(jobs.c.reclaims), 0))
             ).one()
-            rows = conn.execute(select(jobs.c.gate_passed, func.count()).where(jobs.c.status == JobStatus.SUCCEEDED.value, TOP_LEVEL).group_by(jobs.c.gate_passed)).all()
+            rows = conn.execute(
+                select(jobs.c.gate_passed, func.count())
+                .where(jobs.c.status == JobStatus.SUCCEEDED.value, TOP_LEVEL)
+                .group_by(jobs.c.gate_passed)
+            ).all()
         verdicts = {"passed": 0, "failed": 0, "none": 0}
         for passed, n in rows:
             verdicts["none" if passed is None else "passed" if passed else "failed"] += n

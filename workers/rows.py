@@ -96,7 +96,9 @@ CHILD = jobs.alias("child")
 
 def sum_progress(conn: Connection, parent_id: str) -> None:
     """A waiting sweep's progress: the mean of its tasks'."""
-    total = select(func.coalesce(func.sum(CHILD.c.progress), 0.0)).where(CHILD.c.parent_id == jobs.c.id).scalar_subquery()
+    total = (
+        select(func.coalesce(func.sum(CHILD.c.progress), 0.0)).where(CHILD.c.parent_id == jobs.c.id).scalar_subquery()
+    )
     conn.execute(
         update(jobs)
         .where(jobs.c.id == parent_id, jobs.c.status == RUNNING, jobs.c.lease_token.is_(None))

@@ -41,7 +41,9 @@ def run_evaluation(
         # Not a HarvestError on purpose: a worker whose store lacks the file (a filesystem
         # store not shared with the API) should let the job be retried by a worker that has
         # it, rather than fail it for good.
-        raise RuntimeError(f"{exc} (do this worker's HARVEST_BLOB_STORE and HARVEST_DATA_DIR match the API's?)") from None
+        raise RuntimeError(
+            f"{exc} (do this worker's HARVEST_BLOB_STORE and HARVEST_DATA_DIR match the API's?)"
+        ) from None
     # The blob was validated (size included) when it was uploaded and is content-addressed, so
     # the size limit in force now does not apply: a lowered or raised HARVEST_MAX_UPLOAD_BYTES
     # must not fail the jobs of policies accepted before.

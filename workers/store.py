@@ -149,15 +149,24 @@ class JobStore(StoreObservations, SweepTasks):
                 with self.db.write() as conn:
                     if idempotency_key is not None:
                         found = conn.execute(
-                            select(jobs).where(jobs.c.owner == owner, jobs.c.idempotency_key == idempotency_key, TOP_LEVEL)
+                            select(jobs).where(
+                                jobs.c.owner == owner, jobs.c.idempotency_key == idempotency_key, TOP_LEVEL
+                            )
                         ).first()
                         if found is not None:
                             return job_of(found), False
                     if max_pending is not None:
                         self._check_pending(conn, owner, max_pending)
-                    row = conn.execute(insert(jobs).values(**new_row(owner, payload, max_attempts)).values(
-                        idempotency_key=idempotency_key, request_sha256=request_sha256, estimated_seconds=estimated_seconds
-                    ).returning(*jobs.c)).one()
+                    row = conn.execute(
+                        insert(jobs)
+                        .values(**new_row(owner, payload, max_attempts))
+                        .values(
+                            idempotency_key=idempotency_key,
+                            request_sha256=request_sha256,
+                            estimated_seconds=estimated_seconds,
+                        )
+                        .returning(*jobs.c)
+                    ).one()
                     return job_of(row), True
             except IntegrityError:
                 # PostgreSQL: a concurrent request with the same key won the insert; the loop's
@@ -173,7 +182,9 @@ class JobStore(StoreObservations, SweepTasks):
             # this one's insert, so concurrent requests cannot all slip under the limit.
             conn.execute(select(func.pg_advisory_xact_lock(func.hashtext("harvest.quota:" + owner))))
         pending = conn.execute(
-            select(func.count()).select_from(jobs).where(jobs.c.owner == owner, jobs.c.status.in_(UNFINISHED), TOP_LEVEL)
+            select(func.count())
+            .select_from(jobs)
+            .where(jobs.c.owner == owner, jobs.c.status.in_(UNFINISHED), TOP_LEVEL)
         ).scalar_one()
         if pending >= limit:
             raise QuotaExceeded(pending, limit)
@@ -206,7 +217,9 @@ class JobStore(StoreObservations, SweepTasks):
         """Newest first; `before` is the last id of the previous page (ids sort by time).
         with_result=False leaves the reports (large) in the database: every job's `result`
         is then None, whatever its status. A sweep's tasks are not listed (its evaluation is)."""
-        query = select(*(c for c in jobs.c if with_result or c is not jobs.c.result)).where(jobs.c.owner == owner, TOP_LEVEL)
+        query = select(*(c for c in jobs.c if with_result or c is not jobs.c.result)).where(
+            jobs.c.owner == owner, TOP_LEVEL
+        )
         if status is not None:
             query = query.where(jobs.c.status == status.value)
         if policy_id is not None:
@@ -275,11 +288,15 @@ class JobStore(StoreObservations, SweepTasks):
                 return Lease(held=False, cancel_requested=False)
             stop = bool(row.cancel_requested)
             if row.parent_id is not None and not stop:
-                stop = conn.execute(
-                    select(jobs.c.id).where(
-                        jobs.c.id == row.parent_id, or_(jobs.c.cancel_requested, jobs.c.status.in_((FAILED, CANCELLED)))
-                    )
-                ).first() is not None
+                stop = (
+                    conn.execute(
+                        select(jobs.c.id).where(
+                            jobs.c.id == row.parent_id,
+                            or_(jobs.c.cancel_requested, jobs.c.status.in_((FAILED, CANCELLED))),
+                        )
+                    ).first()
+                    is not None
+                )
         return Lease(True, stop)
 
     def set_progress(self, job_id: str, token: str, fraction: float) -> bool:

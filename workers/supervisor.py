@@ -129,7 +129,13 @@ class Supervisor:
                     slot.restart_at = now + slot.backoff
                     slot.proc = None
                     dead.append((slot.worker_id, code))
-                    log.warning("worker %d exited with %s after %.1f s; restarting in %.0f s", slot.index, code, uptime, slot.backoff)
+                    log.warning(
+                        "worker %d exited with %s after %.1f s; restarting in %.0f s",
+                        slot.index,
+                        code,
+                        uptime,
+                        slot.backoff,
+                    )
             for worker_id, code in dead:  # outside the lock: a database call
                 self._release(worker_id, code)
 

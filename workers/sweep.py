@@ -41,10 +41,16 @@ def parts_of(
         return None
     if not forced and estimated_seconds is None:
         return None
-    parts = split(payload.attacks, payload.epsilons, payload.attack_settings, payload.gate, payload.radius, payload.reference)
+    parts = split(
+        payload.attacks, payload.epsilons, payload.attack_settings, payload.gate, payload.radius, payload.reference
+    )
     if len(parts) < 2:
         return None
-    if not forced and (estimated_seconds is None or estimated_seconds < len(parts) * settings.fanout_min_task_seconds or live_workers() < 2):
+    if not forced and (
+        estimated_seconds is None
+        or estimated_seconds < len(parts) * settings.fanout_min_task_seconds
+        or live_workers() < 2
+    ):
         return None
     return [_task_payload(payload, part) for part in parts]
 

@@ -64,7 +64,9 @@ class SweepTasks:
         so the last task to finish always sees every other one finished."""
         for parent_id in sorted({p for p in parent_ids if p is not None}):
             parent = conn.execute(
-                select(jobs.c.status, jobs.c.cancel_requested, jobs.c.lease_token).where(jobs.c.id == parent_id).with_for_update()
+                select(jobs.c.status, jobs.c.cancel_requested, jobs.c.lease_token)
+                .where(jobs.c.id == parent_id)
+                .with_for_update()
             ).one()
             queued_tasks = and_(jobs.c.parent_id == parent_id, jobs.c.status == QUEUED)
             if parent.cancel_requested or parent.status == FAILED:
@@ -73,18 +75,31 @@ class SweepTasks:
                 continue  # finished already, or being assembled: nothing waits
             sum_progress(conn, parent_id)
             counts = dict(
-                conn.execute(select(jobs.c.status, func.count()).where(jobs.c.parent_id == parent_id).group_by(jobs.c.status)).all()
+                conn.execute(
+                    select(jobs.c.status, func.count()).where(jobs.c.parent_id == parent_id).group_by(jobs.c.status)
+                ).all()
             )
             this = jobs.c.id == parent_id
             if counts.get(FAILED):
                 why = conn.execute(
-                    select(jobs.c.error).where(jobs.c.parent_id == parent_id, jobs.c.status == FAILED).order_by(jobs.c.id).limit(1)
+                    select(jobs.c.error)
+                    .where(jobs.c.parent_id == parent_id, jobs.c.status == FAILED)
+                    .order_by(jobs.c.id)
+                    .limit(1)
                 ).scalar()
-                conn.execute(update(jobs).where(this).values(status=FAILED, error=f"a task of this sweep failed: {why}", finished_at=epoch_now()))
+                conn.execute(
+                    update(jobs)
+                    .where(this)
+                    .values(status=FAILED, error=f"a task of this sweep failed: {why}", finished_at=epoch_now())
+                )
                 conn.execute(cancel_where(queued_tasks))
             elif counts.get(QUEUED) or counts.get(RUNNING):
                 continue
             elif counts.get(CANCELLED):
-                conn.execute(update(jobs).where(this).values(status=CANCELLED, error="cancelled on request", finished_at=epoch_now()))
+                conn.execute(
+                    update(jobs)
+                    .where(this)
+                    .values(status=CANCELLED, error="cancelled on request", finished_at=epoch_now())
+                )
             else:
                 conn.execute(update(jobs).where(this).values(status=QUEUED))

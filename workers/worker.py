@@ -64,7 +64,9 @@ class Stop(StrEnum):
 class _Attempt:
     """One attempt at one job, as the job's code and the heartbeat thread both see it."""
 
-    def __init__(self, claim: Claim, store: JobStore, stop_deadline: Callable[[], float | None], time_limit: float) -> None:
+    def __init__(
+        self, claim: Claim, store: JobStore, stop_deadline: Callable[[], float | None], time_limit: float
+    ) -> None:
         self.claim = claim
         self.store = store
         self.lost = False  # another attempt holds the job now: write nothing more
@@ -232,7 +234,9 @@ class Worker:
             self._write(attempt, lambda: self.store.retry_or_fail(job.id, claim.lease_token, message) is not None)
         else:
             if result is not None:
-                self._write(attempt, lambda: self.store.finish(job.id, claim.lease_token, JobStatus.SUCCEEDED, result=result))
+                self._write(
+                    attempt, lambda: self.store.finish(job.id, claim.lease_token, JobStatus.SUCCEEDED, result=result)
+                )
         finally:
             done.set()
             beat.join()
@@ -243,9 +247,16 @@ class Worker:
         job, token = attempt.claim.job, attempt.claim.lease_token
         if job.tasks is not None:  # a split sweep whose tasks have all succeeded
             return assemble_report(job.payload, self.store.tasks_of(job.id), self.blobs)
-        parts = parts_of(job.payload, job.estimated_seconds, self.settings, lambda: self.store.live_workers(self.settings.lease_seconds))
+        parts = parts_of(
+            job.payload,
+            job.estimated_seconds,
+            self.settings,
+            lambda: self.store.live_workers(self.settings.lease_seconds),
+        )
         if parts is None:
-            return self.run_job(job.payload, blobs=self.blobs, progress=attempt.progress, should_cancel=attempt.should_cancel)
+            return self.run_job(
+                job.payload, blobs=self.blobs, progress=attempt.progress, should_cancel=attempt.should_cancel
+            )
         self._write(attempt, lambda: self.store.fan_out(job.id, token, parts))
         log.info("job %s split into %d tasks", job.id, len(parts))
         return None
@@ -260,7 +271,9 @@ class Worker:
         if reason is Stop.LOST:
             log.warning("job %s: lease lost, stopped without writing", job.id)
         elif reason is Stop.CANCEL:
-            self._write(attempt, lambda: self.store.finish(job.id, token, JobStatus.CANCELLED, error="cancelled on request"))
+            self._write(
+                attempt, lambda: self.store.finish(job.id, token, JobStatus.CANCELLED, error="cancelled on request")
+            )
         elif reason is Stop.TIMEOUT:
             log.warning("job %s ran over its %g s time limit", job.id, attempt.time_limit)
             self._fail(attempt, f"ran over the {attempt.time_limit:g} s time limit (HARVEST_JOB_TIMEOUT_SECONDS)")
@@ -282,7 +295,9 @@ class Worker:
                 return
             except SQLAlchemyError as exc:
                 if delay is None:
-                    log.error("job %s: outcome not written (%s); its lease will lapse", attempt.claim.job.id, _first_line(exc))
+                    log.error(
+                        "job %s: outcome not written (%s); its lease will lapse", attempt.claim.job.id, _first_line(exc)
+                    )
                     return
                 time.sleep(delay)
 
@@ -308,7 +323,12 @@ class Worker:
             if asked is not None and time.monotonic() - asked >= STOP_WAIT_S and not done.is_set():
                 reason = attempt.stop_reason()
                 if reason is not None:
-                    log.warning("job %s has not stopped %.0f s after being asked (%s); writing its outcome", job.id, STOP_WAIT_S, reason)
+                    log.warning(
+                        "job %s has not stopped %.0f s after being asked (%s); writing its outcome",
+                        job.id,
+                        STOP_WAIT_S,
+                        reason,
+                    )
                     self._write_stop(attempt, reason)
                     attempt.lost = True  # whatever the job returns now is not written
                     return
@@ -352,6 +372,8 @@ def main(argv: list[str] | None = None) -> int:
     store = JobStore(Database(settings.database_url, busy_timeout_s=settings.sqlite_busy_timeout_seconds, pool_size=2))
     run_job = _load_callable(args.run_job) if args.run_job else run_evaluation
     try:
-        return Worker(store, settings, run_job=run_job, worker_id=settings.worker_id, parent_pid=args.parent_pid).run(max_jobs=args.max_jobs)
+        return Worker(store, settings, run_job=run_job, worker_id=settings.worker_id, parent_pid=args.parent_pid).run(
+            max_jobs=args.max_jobs
+        )
     finally:
         store.db.dispose()

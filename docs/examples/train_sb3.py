@@ -1,9 +1,9 @@
 """Train SB3 PPO on harvest/DataHarvesting-v0 for a few thousand steps, save model.zip.
 
-    pip install -c constraints.txt -e '.[sb3]'
-    python docs/examples/train_sb3.py --steps 4096 --out model.zip
-    harvest policy import --from sb3 model.zip --out sb3.safetensors --scenario preset:paper-4-targets
-    harvest evaluate --scenario preset:paper-4-targets --policy sb3.safetensors --attack uniform --epsilon 0.05 --summary
+pip install -c constraints.txt -e '.[sb3]'
+python docs/examples/train_sb3.py --steps 4096 --out model.zip
+harvest policy import --from sb3 model.zip --out sb3.safetensors --scenario preset:paper-4-targets
+harvest evaluate --scenario preset:paper-4-targets --policy sb3.safetensors --attack uniform --epsilon 0.05 --summary
 """
 
 import argparse

@@ -20,7 +20,9 @@ _ID = re.compile(ID_PATTERN)
 
 Limit = Annotated[int, Query(ge=1, le=200, description="page size")]
 # The pattern is in the OpenAPI document, so a client can tell a malformed cursor up front.
-Cursor = Annotated[str | None, Query(max_length=64, pattern=ID_PATTERN, description="next_cursor of the previous page (an id)")]
+Cursor = Annotated[
+    str | None, Query(max_length=64, pattern=ID_PATTERN, description="next_cursor of the previous page (an id)")
+]
 
 
 class _HasId(Protocol):
@@ -41,7 +43,9 @@ def not_found(kind: str, resource_id: str) -> Problem:
     return Problem(404, f"no {kind} {shown(resource_id)} for this API key")
 
 
-def paginate(fetch: Callable[[str | None, int], Sequence[R]], limit: int, cursor: str | None) -> tuple[list[R], str | None]:
+def paginate(
+    fetch: Callable[[str | None, int], Sequence[R]], limit: int, cursor: str | None
+) -> tuple[list[R], str | None]:
     """One page of a newest-first list, and the cursor of the next page (None on the last).
 
     `fetch(before, n)` returns at most n rows, newest first, whose ids (time-sortable) are

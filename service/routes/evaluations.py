@@ -34,7 +34,9 @@ from workers.jobs import Job, JobPayload, JobStatus
 from workers.reference_cache import reference_key
 from workers.store import QuotaExceeded
 
-router = APIRouter(prefix="/v1/evaluations", tags=["evaluations"], responses=problem_responses(401, 422), route_class=JSONRoute)
+router = APIRouter(
+    prefix="/v1/evaluations", tags=["evaluations"], responses=problem_responses(401, 422), route_class=JSONRoute
+)
 
 IdempotencyKey = Annotated[
     str | None,
@@ -60,25 +62,48 @@ def _resolve_scenario(services: Services, owner: str, ref: str) -> tuple[Scenari
 def _check_limits(body: EvaluationCreate, s: Settings) -> None:
     errors = []
     if body.episodes > s.max_episodes:
-        errors.append(field_error(["body", "episodes"], f"{body.episodes} is over this server's limit of {s.max_episodes}", "limit_exceeded"))
+        errors.append(
+            field_error(
+                ["body", "episodes"],
+                f"{body.episodes} is over this server's limit of {s.max_episodes}",
+                "limit_exceeded",
+            )
+        )
     if len(body.epsilons) > s.max_epsilons:
-        errors.append(field_error(["body", "epsilons"], f"{len(body.epsilons)} epsilons is over this server's limit of {s.max_epsilons}", "limit_exceeded"))
+        errors.append(
+            field_error(
+                ["body", "epsilons"],
+                f"{len(body.epsilons)} epsilons is over this server's limit of {s.max_epsilons}",
+                "limit_exceeded",
+            )
+        )
     errors += [
         field_error(["body", "epsilons", i], f"{e} is over this server's limit of {s.max_epsilon}", "limit_exceeded")
         for i, e in enumerate(body.epsilons)
         if e > s.max_epsilon
     ]
     if errors:
-        raise Problem(422, "request over this server's limits: " + "; ".join(f"{e.field}: {e.msg}" for e in errors), errors=errors)
+        raise Problem(
+            422, "request over this server's limits: " + "; ".join(f"{e.field}: {e.msg}" for e in errors), errors=errors
+        )
 
 
-def _estimate(checked: CheckedRequest, body: EvaluationCreate, scenario: Scenario, bundle: PolicyBundle, services: Services) -> float:
+def _estimate(
+    checked: CheckedRequest, body: EvaluationCreate, scenario: Scenario, bundle: PolicyBundle, services: Services
+) -> float:
     """The cost model's estimate (harvest_core.cost) of the request; over
     HARVEST_MAX_ESTIMATED_SECONDS it is a 422 naming the estimate and what to reduce."""
     limit = services.settings.max_estimated_seconds
     gate_shift = checked.gate.max_certified_action_shift if checked.gate is not None else None
-    found, parts = estimate_request(scenario, checked, bundle, body.episodes, reference=body.reference,
-                                    reference_cached=body.reference and _reference_cached(services, scenario), gate_max_shift=gate_shift)
+    found, parts = estimate_request(
+        scenario,
+        checked,
+        bundle,
+        body.episodes,
+        reference=body.reference,
+        reference_cached=body.reference and _reference_cached(services, scenario),
+        gate_max_shift=gate_shift,
+    )
     if found.seconds > limit:
         msg, where = describe(found, limit, parts)
         raise Problem(422, f"evaluation too large: {msg}", errors=[field_error(where, msg, "limit_exceeded")])
@@ -109,7 +134,11 @@ def _job_headers(response: Response, job: Job, services: Services) -> None:
 
 
 @router.post(
-    "", status_code=202, name="create_evaluation", response_model=EvaluationPublic, responses=problem_responses(404, 413, 415, 429, 503)
+    "",
+    status_code=202,
+    name="create_evaluation",
+    response_model=EvaluationPublic,
+    responses=problem_responses(404, 413, 415, 429, 503),
 )
 def create_evaluation(
     body: EvaluationCreate,
@@ -124,7 +153,9 @@ def create_evaluation(
     with core_errors_at("body"):
         # The core checks the whole request in one pass (its models are strict, as this
         # API is) and names the field of the first problem.
-        checked = check_request(body.attacks, body.epsilons, body.attack_settings, body.gate, radius=radius, reference=body.reference)
+        checked = check_request(
+            body.attacks, body.epsilons, body.attack_settings, body.gate, radius=radius, reference=body.reference
+        )
     scenario, scenario_ref = _resolve_scenario(services, owner, body.scenario)
     check_limits(scenario, services.settings, ["body", "scenario"])
     policy = find_policy(services, owner, body.policy)
@@ -168,7 +199,8 @@ def create_evaluation(
     if not created and job.request_sha256 != digest:
         raise Problem(
             422,
-            f"Idempotency-Key {idempotency_key!r} was used for another request body ({job.id}); use a new key for a new request",
+            f"Idempotency-Key {idempotency_key!r} was used for another request body ({job.id}); "
+            "use a new key for a new request",
             errors=[field_error(["header", "Idempotency-Key"], "reused with a different body", "idempotency_conflict")],
         )
     _job_headers(response, job, services)
@@ -194,10 +226,14 @@ def list_evaluations(
 
     jobs, next_cursor = paginate(fetch, limit, cursor)
     passed = gate_passed(services.db, owner, jobs)
-    return Page[EvaluationSummary](items=[EvaluationSummary.of(j, passed.get(j.id)) for j in jobs], next_cursor=next_cursor)
+    return Page[EvaluationSummary](
+        items=[EvaluationSummary.of(j, passed.get(j.id)) for j in jobs], next_cursor=next_cursor
+    )
 
 
-@router.get("/{evaluation_id}", name="get_evaluation", response_model=EvaluationPublic, responses=problem_responses(404))
+@router.get(
+    "/{evaluation_id}", name="get_evaluation", response_model=EvaluationPublic, responses=problem_responses(404)
+)
 def get_evaluation(evaluation_id: str, owner: CurrentOwner, services: ServicesDep) -> Response:
     """The job: status, progress, and the report (`result`) once it has succeeded."""
     found = services.store.get_with_result_json(owner, evaluation_id) if well_formed(evaluation_id) else None
@@ -213,16 +249,23 @@ def public_json(body: BaseModel, headers: dict[str, str] | None = None) -> Respo
     response_model pass (validate the model again, dump it to Python, json.dumps that), which
     on the most polled route cost more than the rest of the request (docs/benchmarks.md, API);
     the route keeps response_model for the OpenAPI document, and the body is the same JSON."""
-    return Response(body.model_dump_json(by_alias=True), media_type="application/json", headers=headers)  # as FastAPI dumps
+    return Response(
+        body.model_dump_json(by_alias=True), media_type="application/json", headers=headers
+    )  # as FastAPI dumps
 
 
 @router.post(
     "/{evaluation_id}/cancel",
     name="cancel_evaluation",
     response_model=EvaluationPublic,
-    responses={202: {"description": "running: its worker has been asked to stop", "model": EvaluationPublic}, **problem_responses(404, 409)},
+    responses={
+        202: {"description": "running: its worker has been asked to stop", "model": EvaluationPublic},
+        **problem_responses(404, 409),
+    },
 )
-def cancel_evaluation(evaluation_id: str, owner: CurrentOwner, services: ServicesDep, response: Response) -> EvaluationPublic:
+def cancel_evaluation(
+    evaluation_id: str, owner: CurrentOwner, services: ServicesDep, response: Response
+) -> EvaluationPublic:
     """Cancel: a queued job at once (200); a running one is stopped by its worker (202)."""
     job = services.store.request_cancel(owner, evaluation_id) if well_formed(evaluation_id) else None
     if job is None:

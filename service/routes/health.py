@@ -36,7 +36,10 @@ def readyz(services: ServicesDep) -> Readiness:
     response_class=Response,
     dependencies=[MetricsAccess],
     responses={
-        200: {"content": {metrics.CONTENT_TYPE: {"schema": {"type": "string"}}}, "description": "Prometheus text format"},
+        200: {
+            "content": {metrics.CONTENT_TYPE: {"schema": {"type": "string"}}},
+            "description": "Prometheus text format",
+        },
         **problem_responses(401, 404, 503),
     },
 )

@@ -20,8 +20,12 @@ JUNIT_MEDIA_TYPE = "application/xml"
     "/{evaluation_id}/junit",
     name="get_evaluation_junit",
     response_class=Response,
-    responses={200: {"description": "JUnit XML: one testcase per gate check, a failure for each that did not pass",
-                     "content": {JUNIT_MEDIA_TYPE: {"schema": {"type": "string"}}}}},
+    responses={
+        200: {
+            "description": "JUnit XML: one testcase per gate check, a failure for each that did not pass",
+            "content": {JUNIT_MEDIA_TYPE: {"schema": {"type": "string"}}},
+        }
+    },
 )
 def get_evaluation_junit(evaluation_id: str, owner: CurrentOwner, services: ServicesDep) -> Response:
     """The gate verdict as JUnit XML; 409 until the job has succeeded, or when it has no gate."""

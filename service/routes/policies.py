@@ -1,5 +1,6 @@
 """POST/GET /v1/policies: safetensors bundles, validated by harvest_core before they are
-accepted, stored content-addressed in the blob store (workers.blobs: the database by default). Nothing uploaded is ever executed."""
+accepted, stored content-addressed in the blob store (workers.blobs: the database by default).
+Nothing uploaded is ever executed."""
 
 from __future__ import annotations
 
@@ -81,7 +82,9 @@ _MULTIPART = {
                     "description": "one file, and at most 8 fields in all",
                     "maxProperties": 8,
                     "required": ["file"],
-                    "properties": {"file": {"type": "string", "format": "binary", "description": "a .safetensors bundle (SPEC §5)"}},
+                    "properties": {
+                        "file": {"type": "string", "format": "binary", "description": "a .safetensors bundle (SPEC §5)"}
+                    },
                 }
             }
         },
@@ -97,7 +100,9 @@ _MULTIPART = {
     responses=problem_responses(400, 413, 415, 429),
     openapi_extra=_MULTIPART,
 )
-async def upload_policy(request: Request, owner: CurrentOwner, services: ServicesDep, response: Response) -> PolicyPublic:
+async def upload_policy(
+    request: Request, owner: CurrentOwner, services: ServicesDep, response: Response
+) -> PolicyPublic:
     """Upload a policy bundle (multipart/form-data, field `file`)."""
     if not request.headers.get("content-type", "").lower().startswith("multipart/form-data"):
         raise Problem(415, "send multipart/form-data with the bundle in the field `file`")
@@ -123,7 +128,9 @@ async def upload_policy(request: Request, owner: CurrentOwner, services: Service
 
 
 @router.get("", name="list_policies", response_model=Page[PolicyPublic])
-def list_policies(owner: CurrentOwner, services: ServicesDep, limit: Limit = 50, cursor: Cursor = None) -> Page[PolicyPublic]:
+def list_policies(
+    owner: CurrentOwner, services: ServicesDep, limit: Limit = 50, cursor: Cursor = None
+) -> Page[PolicyPublic]:
     """This key's policies, newest first."""
     rows, next_cursor = paginate(owned_rows(services.db, PolicyRow, owner), limit, cursor)
     return Page[PolicyPublic](items=[_public(r) for r in rows], next_cursor=next_cursor)

@@ -26,7 +26,9 @@ from service.routes.common import (
 from service.schemas import Page, ScenarioPublic, timestamp
 from workers.jobs import sortable_id
 
-router = APIRouter(prefix="/v1/scenarios", tags=["scenarios"], responses=problem_responses(401, 422), route_class=JSONRoute)
+router = APIRouter(
+    prefix="/v1/scenarios", tags=["scenarios"], responses=problem_responses(401, 422), route_class=JSONRoute
+)
 
 
 def check_limits(scenario: Scenario, settings: Settings, loc: list[str | int]) -> None:
@@ -38,22 +40,36 @@ def check_limits(scenario: Scenario, settings: Settings, loc: list[str | int]) -
         ("max_steps", scenario.max_steps, settings.max_steps),
     ):
         if value > limit:
-            errors.append(field_error([*loc, name], f"{value} is over this server's limit of {limit}", "limit_exceeded"))
+            errors.append(
+                field_error([*loc, name], f"{value} is over this server's limit of {limit}", "limit_exceeded")
+            )
     if errors:
         raise Problem(422, "scenario too large: " + "; ".join(f"{e.field}: {e.msg}" for e in errors), errors=errors)
 
 
 def _public(row: ScenarioRow) -> ScenarioPublic:
-    return ScenarioPublic(id=row.id, sha256=row.sha256, scenario=Scenario.model_validate(row.body), created_at=timestamp(row.created_at))
+    return ScenarioPublic(
+        id=row.id, sha256=row.sha256, scenario=Scenario.model_validate(row.body), created_at=timestamp(row.created_at)
+    )
 
 
-@router.post("", status_code=201, name="create_scenario", response_model=ScenarioPublic, responses=problem_responses(413, 415, 429))
-def create_scenario(scenario: Scenario, owner: CurrentOwner, services: ServicesDep, response: Response) -> ScenarioPublic:
+@router.post(
+    "",
+    status_code=201,
+    name="create_scenario",
+    response_model=ScenarioPublic,
+    responses=problem_responses(413, 415, 429),
+)
+def create_scenario(
+    scenario: Scenario, owner: CurrentOwner, services: ServicesDep, response: Response
+) -> ScenarioPublic:
     """Store a scenario (SPEC §1); the body is validated by harvest_core's Scenario model."""
     check_limits(scenario, services.settings, ["body"])
     body = scenario.model_dump(mode="json")
     check_storage(services, owner, len(json.dumps(body)))  # as the JSON column stores it
-    row = ScenarioRow(id=sortable_id("sc_"), owner=owner, sha256=scenario_sha256(scenario), body=body, created_at=time.time())
+    row = ScenarioRow(
+        id=sortable_id("sc_"), owner=owner, sha256=scenario_sha256(scenario), body=body, created_at=time.time()
+    )
     with session(services.db, write=True) as s:
         s.add(row)
     response.headers["Location"] = f"/v1/scenarios/{row.id}"
@@ -61,7 +77,9 @@ def create_scenario(scenario: Scenario, owner: CurrentOwner, services: ServicesD
 
 
 @router.get("", name="list_scenarios", response_model=Page[ScenarioPublic])
-def list_scenarios(owner: CurrentOwner, services: ServicesDep, limit: Limit = 50, cursor: Cursor = None) -> Page[ScenarioPublic]:
+def list_scenarios(
+    owner: CurrentOwner, services: ServicesDep, limit: Limit = 50, cursor: Cursor = None
+) -> Page[ScenarioPublic]:
     """This key's scenarios, newest first."""
     rows, next_cursor = paginate(owned_rows(services.db, ScenarioRow, owner), limit, cursor)
     return Page[ScenarioPublic](items=[_public(r) for r in rows], next_cursor=next_cursor)

@@ -285,10 +285,7 @@ def test_completion_instant_matches_brentq(h: float, with_total: bool) -> None:
         def excess(t: float, i: int = i) -> float:
             return sum(quad_harvest(p0[i, j], p1[i, j], s[i], b[i], k[i], h, t_end=t) for j in range(m)) - remaining[i]
 
-        if frac[i] == 1.0:
-            want = 1.0
-        else:
-            want = brentq(excess, 0.0, 1.0, xtol=1e-14, rtol=1e-14, maxiter=200)
+        want = 1.0 if frac[i] == 1.0 else brentq(excess, 0.0, 1.0, xtol=1e-14, rtol=1e-14, maxiter=200)
         assert abs(got[i] - want) <= 1e-9, f"row {i} (frac {frac[i]}): t*={got[i]!r}, brentq {want!r}"
 
 

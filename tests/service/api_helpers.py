@@ -32,7 +32,9 @@ def scenario_json(name: str = "paper-4-targets") -> dict[str, Any]:
 
 
 def upload(client: Any, token: str, data: bytes, filename: str = "p.safetensors") -> Any:
-    return client.post("/v1/policies", files={"file": (filename, data, "application/octet-stream")}, headers=bearer(token))
+    return client.post(
+        "/v1/policies", files={"file": (filename, data, "application/octet-stream")}, headers=bearer(token)
+    )
 
 
 def assert_problem(response: Any, status: int) -> dict[str, Any]:

@@ -41,7 +41,9 @@ def free_port() -> int:
 @contextmanager
 def live_server(settings: Settings, *, workers: int = 1) -> Iterator[Live]:
     port = free_port()
-    server = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=port, log_level="warning", lifespan="on"))
+    server = uvicorn.Server(
+        uvicorn.Config(create_app(settings), host="127.0.0.1", port=port, log_level="warning", lifespan="on")
+    )
     api = threading.Thread(target=server.run, daemon=True)
     api.start()
     url = f"http://127.0.0.1:{port}"
@@ -56,7 +58,13 @@ def live_server(settings: Settings, *, workers: int = 1) -> Iterator[Live]:
             raise RuntimeError("the test server did not start")
         time.sleep(0.05)
     db = Database(settings.database_url)
-    ws = WorkerSettings(database_url=settings.database_url, data_dir=settings.data_dir, lease_seconds=5, poll_seconds=0.05, grace_seconds=0.0)
+    ws = WorkerSettings(
+        database_url=settings.database_url,
+        data_dir=settings.data_dir,
+        lease_seconds=5,
+        poll_seconds=0.05,
+        grace_seconds=0.0,
+    )
     running = [Worker(JobStore(db), ws) for _ in range(workers)]
     threads = [threading.Thread(target=w.run, kwargs={"install_signals": False}, daemon=True) for w in running]
     for t in threads:

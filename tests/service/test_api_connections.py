@@ -34,14 +34,25 @@ def app_and_token(tmp_path: Path) -> Iterator[tuple[Any, str]]:
         yield client, create_key(client.app.state.services.db, "conn")[1]
 
 
-def _call(app: Any, method: str, path: str, headers: dict[str, str], chunks: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def _call(
+    app: Any, method: str, path: str, headers: dict[str, str], chunks: list[dict[str, Any]]
+) -> list[dict[str, Any]]:
     """Run one request through the ASGI app: `chunks` are what receive() returns, in order
     (then it waits for ever); returns what the app sent."""
     scope = {
-        "type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": method, "scheme": "http",
-        "path": path, "raw_path": path.encode(), "query_string": b"", "root_path": "",
+        "type": "http",
+        "asgi": {"version": "3.0"},
+        "http_version": "1.1",
+        "method": method,
+        "scheme": "http",
+        "path": path,
+        "raw_path": path.encode(),
+        "query_string": b"",
+        "root_path": "",
         "headers": [(k.lower().encode(), v.encode()) for k, v in headers.items()],
-        "client": ("127.0.0.1", 50000), "server": ("127.0.0.1", 8000), "state": {},
+        "client": ("127.0.0.1", 50000),
+        "server": ("127.0.0.1", 8000),
+        "state": {},
     }
     pending, sent = list(chunks), []
 
@@ -71,16 +82,24 @@ def _statuses(client: TestClient) -> dict[str, float]:
     }
 
 
-def test_a_client_hanging_up_during_an_upload_is_not_a_server_error(app_and_token: tuple[Any, str], caplog: pytest.LogCaptureFixture) -> None:
+def test_a_client_hanging_up_during_an_upload_is_not_a_server_error(
+    app_and_token: tuple[Any, str], caplog: pytest.LogCaptureFixture
+) -> None:
     client, token = app_and_token
     boundary = "xyz"
     head = f'--{boundary}\r\nContent-Disposition: form-data; name="file"; filename="p.safetensors"\r\n\r\n'.encode()
     headers = bearer(token) | {"Content-Type": f"multipart/form-data; boundary={boundary}", "Content-Length": "100000"}
     with caplog.at_level(logging.INFO):
-        sent = _call(client.app, "POST", "/v1/policies", headers, [
-            {"type": "http.request", "body": head + b"\x00" * 1000, "more_body": True},
-            {"type": "http.disconnect"},
-        ])
+        sent = _call(
+            client.app,
+            "POST",
+            "/v1/policies",
+            headers,
+            [
+                {"type": "http.request", "body": head + b"\x00" * 1000, "more_body": True},
+                {"type": "http.disconnect"},
+            ],
+        )
     assert "unhandled error" not in caplog.text and "Traceback" not in caplog.text
     assert "client hung up" in caplog.text
     assert sent[0]["status"] == 499
@@ -154,17 +173,25 @@ def test_headers_that_never_finish_are_a_408_and_the_connection_closes(live: tup
 
 def test_a_body_shorter_than_its_content_length_is_a_408_and_the_connection_closes(live: tuple[int, str]) -> None:
     port, token = live
-    head = f"POST /v1/scenarios HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {token}\r\nContent-Type: application/json\r\nContent-Length: 100\r\n\r\n"
+    head = (
+        f"POST /v1/scenarios HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {token}\r\n"
+        "Content-Type: application/json\r\nContent-Length: 100\r\n\r\n"
+    )
     raw, closed = _exchange(port, head.encode() + b'{"name": ')
     assert closed
     assert _status_and_type(raw) == (408, "application/problem+json")
 
 
 @pytest.mark.parametrize("authorised", [True, False])
-def test_an_early_answer_closes_the_connection_while_the_client_goes_on_sending(live: tuple[int, str], authorised: bool) -> None:
+def test_an_early_answer_closes_the_connection_while_the_client_goes_on_sending(
+    live: tuple[int, str], authorised: bool
+) -> None:
     port, token = live
     auth = f"Authorization: Bearer {token}\r\n" if authorised else ""
-    head = f"POST /v1/policies HTTP/1.1\r\nHost: x\r\n{auth}Content-Type: multipart/form-data; boundary=b\r\nContent-Length: {10**9}\r\n\r\n"
+    head = (
+        f"POST /v1/policies HTTP/1.1\r\nHost: x\r\n{auth}Content-Type: multipart/form-data; boundary=b\r\n"
+        f"Content-Length: {10**9}\r\n\r\n"
+    )
     raw, closed = _exchange(port, head.encode() + b"x" * 1000, keep_sending=True)
     assert closed
     assert _status_and_type(raw)[0] == 413  # the size is checked first, with or without a token
@@ -173,7 +200,10 @@ def test_an_early_answer_closes_the_connection_while_the_client_goes_on_sending(
 
 def test_an_early_401_closes_the_connection_too(live: tuple[int, str]) -> None:
     port, _ = live  # an upload is authenticated before its body is read
-    head = "POST /v1/policies HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=b\r\nContent-Length: 50000\r\n\r\n"
+    head = (
+        "POST /v1/policies HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=b\r\n"
+        "Content-Length: 50000\r\n\r\n"
+    )
     raw, closed = _exchange(port, head.encode() + b"{" * 10, keep_sending=True)
     assert closed
     assert _status_and_type(raw) == (401, "application/problem+json")
@@ -192,7 +222,10 @@ def test_an_early_401_closes_the_connection_too(live: tuple[int, str]) -> None:
 )
 def test_bad_or_ambiguous_framing_is_a_400_problem(live: tuple[int, str], framing: str) -> None:
     port, token = live
-    head = f"POST /v1/scenarios HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {token}\r\nContent-Type: application/json\r\n{framing}\r\n"
+    head = (
+        f"POST /v1/scenarios HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {token}\r\n"
+        f"Content-Type: application/json\r\n{framing}\r\n"
+    )
     raw, closed = _exchange(port, head.encode() + b"0\r\n\r\n")
     assert closed
     status, content_type = _status_and_type(raw)

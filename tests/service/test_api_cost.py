@@ -22,9 +22,13 @@ def _submit(client: Any, token: str, body: dict[str, Any]) -> Any:
     return client.post("/v1/evaluations", json=body, headers=bearer(token))
 
 
-def test_the_cost_limit_refuses_what_the_cost_model_prices_over_it_and_the_job_shows_the_estimate(tmp_path: Path, policy_bytes: bytes) -> None:
+def test_the_cost_limit_refuses_what_the_cost_model_prices_over_it_and_the_job_shows_the_estimate(
+    tmp_path: Path, policy_bytes: bytes
+) -> None:
     body = {"scenario": "preset:paper-4-targets", "attacks": ["uniform"], "epsilons": [0.01, 0.02], "episodes": 10}
-    expected, _ = estimate_request(PRESETS["paper-4-targets"], check_request(["uniform"], [0.01, 0.02]), read_bundle(policy_bytes), 10)
+    expected, _ = estimate_request(
+        PRESETS["paper-4-targets"], check_request(["uniform"], [0.01, 0.02]), read_bundle(policy_bytes), 10
+    )
     # The limit just above the estimate: accepted; 20 times the episodes: over it.
     settings = make_settings(tmp_path, max_estimated_seconds=expected.seconds * 1.0001)
     with TestClient(create_app(settings)) as client:
@@ -33,15 +37,26 @@ def test_the_cost_limit_refuses_what_the_cost_model_prices_over_it_and_the_job_s
         accepted = _submit(client, token, body | {"policy": policy})
         assert accepted.status_code == 202
         job = accepted.json()
-        assert job["estimated_seconds"] == pytest.approx(expected.seconds) and job["eta_seconds"] == pytest.approx(expected.seconds)
+        assert job["estimated_seconds"] == pytest.approx(expected.seconds) and job["eta_seconds"] == pytest.approx(
+            expected.seconds
+        )
         shown = client.get(f"/v1/evaluations/{job['id']}", headers=bearer(token)).json()
         listed = client.get("/v1/evaluations", headers=bearer(token)).json()["items"][0]
         assert shown["estimated_seconds"] == listed["estimated_seconds"] == job["estimated_seconds"]
         assert listed["eta_seconds"] == pytest.approx(expected.seconds)  # queued: all of it is still to run
         problem = assert_problem(_submit(client, token, body | {"policy": policy, "episodes": 200}), 422)
-        assert "estimated" in problem["detail"] and "over this server's limit of" in problem["detail"] and "fewer episodes" in problem["detail"]
+        assert (
+            "estimated" in problem["detail"]
+            and "over this server's limit of" in problem["detail"]
+            and "fewer episodes" in problem["detail"]
+        )
         assert problem["errors"][0]["type"] == "limit_exceeded" and problem["errors"][0]["field"] == "body.episodes"
-        heavy = body | {"policy": policy, "attacks": ["optimal"], "epsilons": [0.05], "attack_settings": {"optimal": {"generations": 2000, "population": 512}}}
+        heavy = body | {
+            "policy": policy,
+            "attacks": ["optimal"],
+            "epsilons": [0.05],
+            "attack_settings": {"optimal": {"generations": 2000, "population": 512}},
+        }
         problem = assert_problem(_submit(client, token, heavy), 422)
         assert problem["errors"][0]["field"] == "body.attack_settings" and "generations" in problem["detail"]
 

@@ -24,11 +24,18 @@ def test_unknown_route_and_method(client: Any) -> None:
 
 
 def test_malformed_json(client: Any, token: str) -> None:
-    response = client.post("/v1/scenarios", content=b'{"name": ', headers=bearer(token) | {"Content-Type": "application/json"})
+    response = client.post(
+        "/v1/scenarios", content=b'{"name": ', headers=bearer(token) | {"Content-Type": "application/json"}
+    )
     body = assert_problem(response, 422)
     assert body["errors"][0]["type"] == "json_invalid"
-    assert_problem(client.post("/v1/scenarios", content=b"[1, 2]", headers=bearer(token) | {"Content-Type": "application/json"}), 422)
-    assert_problem(client.post("/v1/evaluations", content=b"", headers=bearer(token) | {"Content-Type": "application/json"}), 422)
+    assert_problem(
+        client.post("/v1/scenarios", content=b"[1, 2]", headers=bearer(token) | {"Content-Type": "application/json"}),
+        422,
+    )
+    assert_problem(
+        client.post("/v1/evaluations", content=b"", headers=bearer(token) | {"Content-Type": "application/json"}), 422
+    )
 
 
 @pytest.fixture
@@ -76,7 +83,10 @@ def test_an_unexpected_error_is_a_problem_too(client: Any, token: str, monkeypat
 TOO_DEEP = "invalid request: body: JSON nested too deeply to be read (a harvest request needs a few levels at most)"
 # What each route answers when the parser did read the nesting: the route's own refusal.
 READ_BUT_REFUSED = {
-    "/v1/scenarios": "invalid request: body.targets: Field required; body.agents: Field required; body.height: Field required (and 6 more)",
+    "/v1/scenarios": (
+        "invalid request: body.targets: Field required; body.agents: Field required; "
+        "body.height: Field required (and 6 more)"
+    ),
     "/v1/evaluations": "invalid request: body.gate: nested more than 16 levels deep",
 }
 
@@ -88,27 +98,50 @@ def test_deeply_nested_json_is_a_422_never_a_500(client: Any, token: str, path: 
     # deep the stack already is; at and beyond the limit it always gives up. Either way: a 422
     # that says what is wrong.
     nested = "[" * depth + "]" * depth
-    raw = f'{{"scenario": "preset:paper-4-targets", "policy": "po_000000000000000000000000", "gate": {{"x": {nested}}}}}'
+    raw = (
+        f'{{"scenario": "preset:paper-4-targets", "policy": "po_000000000000000000000000", "gate": {{"x": {nested}}}}}'
+    )
     raising = TestClient(client.app, raise_server_exceptions=False)
     response = raising.post(path, content=raw, headers=bearer(token) | {"Content-Type": "application/json"})
     body = assert_problem(response, 422)
     if depth >= 1_000 or body["errors"][0]["type"] == "json_too_deep":
         assert body["detail"] == TOO_DEEP
-        assert body["errors"] == [{"loc": ["body"], "field": "body", "msg": TOO_DEEP.removeprefix("invalid request: body: "), "type": "json_too_deep"}]
+        assert body["errors"] == [
+            {
+                "loc": ["body"],
+                "field": "body",
+                "msg": TOO_DEEP.removeprefix("invalid request: body: "),
+                "type": "json_too_deep",
+            }
+        ]
     else:
         assert body["detail"] == READ_BUT_REFUSED[path]
 
 
 def test_nesting_in_free_form_objects_is_bounded(client: Any, token: str) -> None:
-    raw = '{"scenario": "preset:paper-4-targets", "policy": "po_000000000000000000000000", "gate": {"x": ' + "[" * 20 + "]" * 20 + "}}"
-    body = assert_problem(client.post("/v1/evaluations", content=raw, headers=bearer(token) | {"Content-Type": "application/json"}), 422)
+    raw = (
+        '{"scenario": "preset:paper-4-targets", "policy": "po_000000000000000000000000", "gate": {"x": '
+        + "[" * 20
+        + "]" * 20
+        + "}}"
+    )
+    body = assert_problem(
+        client.post("/v1/evaluations", content=raw, headers=bearer(token) | {"Content-Type": "application/json"}), 422
+    )
     assert body["errors"][0]["field"] == "body.gate" and "nested more than 16 levels" in body["detail"]
 
 
 def test_too_deep_to_parse_and_not_utf8(client: Any, token: str) -> None:
     headers = bearer(token) | {"Content-Type": "application/json"}
     body = assert_problem(client.post("/v1/evaluations", content=b"[" * 100_000, headers=headers), 422)
-    assert body["errors"] == [{"loc": ["body"], "field": "body", "msg": body["detail"].removeprefix("invalid request: body: "), "type": "json_too_deep"}]
+    assert body["errors"] == [
+        {
+            "loc": ["body"],
+            "field": "body",
+            "msg": body["detail"].removeprefix("invalid request: body: "),
+            "type": "json_too_deep",
+        }
+    ]
     assert "nested too deeply" in body["detail"]
     body = assert_problem(client.post("/v1/evaluations", content=b'{"scenario": "\xff\xfe"}', headers=headers), 422)
     assert "UTF-8" in body["detail"]

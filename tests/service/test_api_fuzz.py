@@ -79,10 +79,14 @@ def pg_token(policy_bytes: bytes) -> Iterator[str]:
 
 def _check(case: Any, token: str) -> None:
     response = case.call(headers=bearer(token))
-    assert response.status_code < 500, f"{case.method} {case.formatted_path} -> {response.status_code}: {response.text[:500]}"
+    assert response.status_code < 500, (
+        f"{case.method} {case.formatted_path} -> {response.status_code}: {response.text[:500]}"
+    )
     if response.status_code >= 400:
         content_type = {k.lower(): v for k, v in response.headers.items()}.get("content-type", [""])[0]
-        assert content_type.startswith("application/problem+json"), f"{response.status_code} {content_type}: {response.text[:300]}"
+        assert content_type.startswith("application/problem+json"), (
+            f"{response.status_code} {content_type}: {response.text[:300]}"
+        )
         problem = response.json()
         assert problem["status"] == response.status_code and problem["detail"]
 

@@ -74,7 +74,17 @@ class Stack:
         return proc
 
     def api(self) -> subprocess.Popen[bytes]:
-        proc = self.spawn("api", "-m", "uvicorn", "--factory", "service.main:create_app", "--port", str(self.port), "--log-level", "warning")
+        proc = self.spawn(
+            "api",
+            "-m",
+            "uvicorn",
+            "--factory",
+            "service.main:create_app",
+            "--port",
+            str(self.port),
+            "--log-level",
+            "warning",
+        )
         _wait_for(lambda: httpx.get(f"{self.base}/readyz", timeout=2).status_code == 200, 120, "the API", self.logs)
         return proc
 
@@ -112,7 +122,9 @@ def stack(tmp_path: Path) -> Iterator[Stack]:
 
 
 def _upload(base: str, token: str, data: bytes) -> str:
-    response = httpx.post(f"{base}/v1/policies", files={"file": ("p.safetensors", data)}, headers=bearer(token), timeout=30)
+    response = httpx.post(
+        f"{base}/v1/policies", files={"file": ("p.safetensors", data)}, headers=bearer(token), timeout=30
+    )
     assert response.status_code == 201, response.text
     return response.json()["id"]
 
@@ -135,7 +147,9 @@ def test_200_concurrent_submissions(stack: Stack, policy_bytes: bytes, tmp_path:
             return await asyncio.gather(*(client.post("/v1/evaluations", json=body | {"seed": i}) for i in range(200)))
 
     responses = asyncio.run(submit_all())
-    assert Counter(r.status_code for r in responses) == {202: 200}, [r.text for r in responses if r.status_code != 202][:3]
+    assert Counter(r.status_code for r in responses) == {202: 200}, [r.text for r in responses if r.status_code != 202][
+        :3
+    ]
     ids = {r.json()["id"] for r in responses}
     assert len(ids) == 200
     store = JobStore(Database(stack.url))
@@ -159,7 +173,11 @@ def test_nothing_accepted_is_lost_when_the_api_dies(stack: Stack, policy_bytes: 
                 deadline = time.monotonic() + 120
                 while time.monotonic() < deadline:  # retry through the outage, same key
                     try:
-                        r = client.post("/v1/evaluations", json={"scenario": "preset:paper-4-targets", "policy": policy, "seed": i, "episodes": 1}, headers={"Idempotency-Key": f"sub-{i}"})
+                        r = client.post(
+                            "/v1/evaluations",
+                            json={"scenario": "preset:paper-4-targets", "policy": policy, "seed": i, "episodes": 1},
+                            headers={"Idempotency-Key": f"sub-{i}"},
+                        )
                     except httpx.TransportError:
                         time.sleep(0.05)
                         continue
@@ -198,31 +216,78 @@ def _alive(pid: int) -> bool:
 def test_harvest_serve_end_to_end(tmp_path: Path, policy_bytes: bytes) -> None:
     """What the README walks through, with the real harvest_core, and a worker killed midway."""
     stack = Stack(tmp_path, HARVEST_LEASE_SECONDS="3")
-    created = subprocess.run([sys.executable, "-m", "harvest_cli.main", "apikey", "create", "--name", "e2e"], env=stack.env, cwd=REPO, capture_output=True, text=True, check=True)
+    created = subprocess.run(
+        [sys.executable, "-m", "harvest_cli.main", "apikey", "create", "--name", "e2e"],
+        env=stack.env,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     token = created.stdout.strip()
     assert created.stdout == token + "\n" and token.startswith("hvst_")
     serve = stack.spawn("serve", "-m", "harvest_cli.main", "serve", "--port", str(stack.port), "--workers", "2")
     store = JobStore(Database(stack.url))
     try:
-        _wait_for(lambda: httpx.get(f"{stack.base}/readyz", timeout=2).json()["live_workers"] == 2, 120, "serve and 2 workers", stack.logs)
+        _wait_for(
+            lambda: httpx.get(f"{stack.base}/readyz", timeout=2).json()["live_workers"] == 2,
+            120,
+            "serve and 2 workers",
+            stack.logs,
+        )
         assert f"http://127.0.0.1:{stack.port}" in stack.logs()
         with store.db.read() as conn:
             pids = [row[0] for row in conn.exec_driver_sql("SELECT pid FROM worker_heartbeats")]
         os.kill(pids[0], signal.SIGKILL)
-        _wait_for(lambda: len({*store_pids(store)} - {pids[0]}) == 2, 60, "the supervisor to replace the worker", stack.logs)
+        _wait_for(
+            lambda: len({*store_pids(store)} - {pids[0]}) == 2, 60, "the supervisor to replace the worker", stack.logs
+        )
 
         policy = _upload(stack.base, token, policy_bytes)
-        request = {"scenario": "preset:paper-4-targets", "policy": policy, "attacks": ["uniform"], "epsilons": [0.05], "episodes": 4, "seed": 1}
+        request = {
+            "scenario": "preset:paper-4-targets",
+            "policy": policy,
+            "attacks": ["uniform"],
+            "epsilons": [0.05],
+            "episodes": 4,
+            "seed": 1,
+        }
         response = httpx.post(f"{stack.base}/v1/evaluations", json=request, headers=bearer(token))
         assert response.status_code == 202
         location = stack.base + response.headers["location"]
-        _wait_for(lambda: httpx.get(location, headers=bearer(token)).json()["status"] == "succeeded", 120, "the evaluation", stack.logs)
+        _wait_for(
+            lambda: httpx.get(location, headers=bearer(token)).json()["status"] == "succeeded",
+            120,
+            "the evaluation",
+            stack.logs,
+        )
         report = httpx.get(location, headers=bearer(token)).json()["result"]
         (tmp_path / "p.safetensors").write_bytes(policy_bytes)
         cli = subprocess.run(
-            [sys.executable, "-m", "harvest_cli.main", "evaluate", "--scenario", "preset:paper-4-targets", "--policy", str(tmp_path / "p.safetensors"),
-             "--attack", "uniform", "--epsilon", "0.05", "--episodes", "4", "--seed", "1", "--quiet"],
-            env=stack.env, cwd=REPO, capture_output=True, text=True, check=True,
+            [
+                sys.executable,
+                "-m",
+                "harvest_cli.main",
+                "evaluate",
+                "--scenario",
+                "preset:paper-4-targets",
+                "--policy",
+                str(tmp_path / "p.safetensors"),
+                "--attack",
+                "uniform",
+                "--epsilon",
+                "0.05",
+                "--episodes",
+                "4",
+                "--seed",
+                "1",
+                "--quiet",
+            ],
+            env=stack.env,
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            check=True,
         )
         assert report == json.loads(cli.stdout)
         live = store_pids(store) - {pids[0]}
@@ -239,19 +304,44 @@ def test_harvest_serve_sigterm_gives_the_running_job_back(tmp_path: Path, policy
     """SIGTERM (systemd, docker stop): the API stops, then the supervisor stops its worker,
     whose real evaluation is asked to stop after the grace period and released, not lost."""
     stack = Stack(tmp_path, HARVEST_GRACE_SECONDS="1")
-    token = subprocess.run([sys.executable, "-m", "harvest_cli.main", "apikey", "create", "--name", "term"], env=stack.env, cwd=REPO,
-                           capture_output=True, text=True, check=True).stdout.strip()
+    token = subprocess.run(
+        [sys.executable, "-m", "harvest_cli.main", "apikey", "create", "--name", "term"],
+        env=stack.env,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.strip()
     serve = stack.spawn("serve", "-m", "harvest_cli.main", "serve", "--port", str(stack.port), "--workers", "1")
     store = JobStore(Database(stack.url))
     try:
-        _wait_for(lambda: httpx.get(f"{stack.base}/readyz", timeout=2).json()["live_workers"] == 1, 120, "serve and its worker", stack.logs)
+        _wait_for(
+            lambda: httpx.get(f"{stack.base}/readyz", timeout=2).json()["live_workers"] == 1,
+            120,
+            "serve and its worker",
+            stack.logs,
+        )
         policy = _upload(stack.base, token, policy_bytes)
         # Long enough to outlast the 1 s grace (6 conditions x 100 steps), small enough per step
         # and per condition's statistics (a bootstrap over the episodes, not interruptible) that
         # the stop it is asked for lands within the supervisor's margin on a loaded machine too.
-        request = {"scenario": "preset:paper-4-targets", "policy": policy, "attacks": ["uniform"], "epsilons": [0.01, 0.02, 0.03, 0.04, 0.05], "episodes": 2_000}
-        location = stack.base + httpx.post(f"{stack.base}/v1/evaluations", json=request, headers=bearer(token)).headers["location"]
-        _wait_for(lambda: httpx.get(location, headers=bearer(token)).json()["progress"] > 0, 120, "the evaluation to start", stack.logs)
+        request = {
+            "scenario": "preset:paper-4-targets",
+            "policy": policy,
+            "attacks": ["uniform"],
+            "epsilons": [0.01, 0.02, 0.03, 0.04, 0.05],
+            "episodes": 2_000,
+        }
+        location = (
+            stack.base
+            + httpx.post(f"{stack.base}/v1/evaluations", json=request, headers=bearer(token)).headers["location"]
+        )
+        _wait_for(
+            lambda: httpx.get(location, headers=bearer(token)).json()["progress"] > 0,
+            120,
+            "the evaluation to start",
+            stack.logs,
+        )
         worker_pids = store_pids(store)
     finally:
         serve.send_signal(signal.SIGTERM)
@@ -261,7 +351,9 @@ def test_harvest_serve_sigterm_gives_the_running_job_back(tmp_path: Path, policy
     job = store.get(store_owner(store), location.rsplit("/", 1)[1])
     assert (job.status.value, job.attempts, job.result) == ("queued", 0, None), stack.logs()
     logs = stack.logs()
-    assert "released to the queue" in logs and "has not stopped" not in logs and "killing it" not in logs  # the core stopped it
+    assert (
+        "released to the queue" in logs and "has not stopped" not in logs and "killing it" not in logs
+    )  # the core stopped it
     store.db.dispose()
 
 
@@ -277,10 +369,16 @@ def store_pids(store: JobStore) -> set[int]:
 
 def test_serve_refuses_an_unsupported_database(tmp_path: Path) -> None:
     env = {**os.environ, "HARVEST_DATABASE_URL": "mysql://nope", "HARVEST_DATA_DIR": str(tmp_path)}
-    run = subprocess.run([sys.executable, "-m", "harvest_cli.main", "serve", "--port", str(_free_port())], env=env, cwd=REPO, capture_output=True, text=True, timeout=60)
+    run = subprocess.run(
+        [sys.executable, "-m", "harvest_cli.main", "serve", "--port", str(_free_port())],
+        env=env,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert run.returncode == 2
     assert run.stderr.strip().count("\n") == 0 and "unsupported database" in run.stderr
-
 
 
 def _api_processes(pid: int) -> list[int]:
@@ -300,14 +398,27 @@ def test_harvest_serve_api_workers_runs_several_api_processes(tmp_path: Path) ->
     """--api-workers 2: two API processes on the one port, one replaced when it dies, all
     stopped by SIGTERM with the serve process."""
     stack = Stack(tmp_path)
-    serve = stack.spawn("serve", "-m", "harvest_cli.main", "serve", "--port", str(stack.port), "--workers", "0", "--api-workers", "2")
+    serve = stack.spawn(
+        "serve", "-m", "harvest_cli.main", "serve", "--port", str(stack.port), "--workers", "0", "--api-workers", "2"
+    )
     try:
-        _wait_for(lambda: len(_api_processes(serve.pid)) == 2 and httpx.get(f"{stack.base}/readyz", timeout=2).status_code == 200,
-                  120, "serve and 2 API processes", stack.logs)
+        _wait_for(
+            lambda: (
+                len(_api_processes(serve.pid)) == 2 and httpx.get(f"{stack.base}/readyz", timeout=2).status_code == 200
+            ),
+            120,
+            "serve and 2 API processes",
+            stack.logs,
+        )
         token = stack.token()  # serve has migrated the database
         first = _api_processes(serve.pid)
         os.kill(first[0], signal.SIGKILL)
-        _wait_for(lambda: len(set(_api_processes(serve.pid)) - {first[0]}) == 2, 120, "uvicorn to replace the API process", stack.logs)
+        _wait_for(
+            lambda: len(set(_api_processes(serve.pid)) - {first[0]}) == 2,
+            120,
+            "uvicorn to replace the API process",
+            stack.logs,
+        )
         for _ in range(8):  # fresh connections, spread over the processes by the kernel
             assert httpx.get(f"{stack.base}/v1/evaluations", headers=bearer(token)).status_code == 200
         api = _api_processes(serve.pid)

@@ -52,7 +52,10 @@ def test_over_the_pending_jobs_quota_is_429(open_app: Any, policy_bytes: bytes) 
     refused = _submit(client, alice, policies[alice], 2)
     problem = assert_problem(refused, 429)
     assert refused.headers["Retry-After"] == "7"
-    assert "2 evaluations queued or running" in problem["detail"] and "HARVEST_MAX_PENDING_JOBS_PER_OWNER" in problem["detail"]
+    assert (
+        "2 evaluations queued or running" in problem["detail"]
+        and "HARVEST_MAX_PENDING_JOBS_PER_OWNER" in problem["detail"]
+    )
     assert _submit(client, bob, policies[bob], 0).status_code == 202  # another key's quota
     first = client.get("/v1/evaluations", headers=bearer(alice)).json()["items"][-1]["id"]
     assert client.post(f"/v1/evaluations/{first}/cancel", headers=bearer(alice)).status_code == 200
@@ -61,7 +64,9 @@ def test_over_the_pending_jobs_quota_is_429(open_app: Any, policy_bytes: bytes) 
 
 def test_over_the_stored_bytes_quota_is_429(open_app: Any, policy_bytes: bytes) -> None:
     scenario_bytes = len(json.dumps(PRESETS["paper-4-targets"].model_dump(mode="json")))  # as stored
-    client, alice, bob = open_app(max_stored_bytes_per_owner=len(policy_bytes) + scenario_bytes + 10, quota_retry_after_seconds=9)
+    client, alice, bob = open_app(
+        max_stored_bytes_per_owner=len(policy_bytes) + scenario_bytes + 10, quota_retry_after_seconds=9
+    )
     assert upload(client, alice, policy_bytes).status_code == 201
     refused = upload(client, alice, policy_bytes)
     assert assert_problem(refused, 429)["detail"].startswith(f"storing {len(policy_bytes)} more bytes")

@@ -22,7 +22,9 @@ def test_reference_is_accepted_and_a_gap_gate_needs_it(client: Any, token: str, 
     body = {"scenario": "preset:paper-4-targets", "policy": policy, "episodes": 1}
     response = client.post("/v1/evaluations", json={**body, "reference": True}, headers=bearer(token))
     assert response.status_code == 202 and response.json()["reference"] is True
-    problem = assert_problem(client.post("/v1/evaluations", json={**body, "gate": {"max_optimality_gap": 0.1}}, headers=bearer(token)), 422)
+    problem = assert_problem(
+        client.post("/v1/evaluations", json={**body, "gate": {"max_optimality_gap": 0.1}}, headers=bearer(token)), 422
+    )
     assert problem["errors"][0]["field"] == "body.gate.max_optimality_gap"
     assert_problem(client.post("/v1/evaluations", json={**body, "reference": "yes"}, headers=bearer(token)), 422)
 
@@ -39,9 +41,20 @@ def test_worker_plans_once_per_scenario(tmp_path, policy_bytes: bytes, monkeypat
     sha = read_bundle(policy_bytes).sha256
     blobs = FileBlobs(tmp_path)
     blobs.put(sha, policy_bytes)
-    payload = JobPayload(scenario=scenario.model_dump(mode="json"), scenario_ref="preset:paper-4-targets", scenario_sha256=scenario_sha256(scenario),
-                         policy_id="po_x", policy_sha256=sha, episodes=1, seed=0, reference=True, gate={"max_optimality_gap": 10.0})
-    reports = [run_evaluation(payload, blobs=blobs, progress=lambda f: None, should_cancel=lambda: False) for _ in range(2)]
+    payload = JobPayload(
+        scenario=scenario.model_dump(mode="json"),
+        scenario_ref="preset:paper-4-targets",
+        scenario_sha256=scenario_sha256(scenario),
+        policy_id="po_x",
+        policy_sha256=sha,
+        episodes=1,
+        seed=0,
+        reference=True,
+        gate={"max_optimality_gap": 10.0},
+    )
+    reports = [
+        run_evaluation(payload, blobs=blobs, progress=lambda f: None, should_cancel=lambda: False) for _ in range(2)
+    ]
     assert calls == ["paper-4-targets"]  # the second job read the cache
     assert reports[0]["reference"] == reports[1]["reference"]
     nominal = reports[0]["conditions"][0]["ect"]["mean"]

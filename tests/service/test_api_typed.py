@@ -32,13 +32,22 @@ def stack(each_db_settings: Settings) -> Iterator[tuple[TestClient, str, Worker]
     with TestClient(create_app(settings)) as client:
         db = Database(settings.database_url)
         token = create_key(db, "typed")[1]
-        ws = WorkerSettings(database_url=settings.database_url, data_dir=settings.data_dir, lease_seconds=5, poll_seconds=0.05)
+        ws = WorkerSettings(
+            database_url=settings.database_url, data_dir=settings.data_dir, lease_seconds=5, poll_seconds=0.05
+        )
         yield client, token, Worker(JobStore(db), ws)
         db.dispose()
 
 
 def _run(client: TestClient, token: str, worker: Worker, policy: str, gate: dict[str, Any] | None) -> dict[str, Any]:
-    body = {"scenario": "preset:paper-4-targets", "policy": policy, "attacks": ["uniform"], "epsilons": [0.05], "episodes": 2, "gate": gate}
+    body = {
+        "scenario": "preset:paper-4-targets",
+        "policy": policy,
+        "attacks": ["uniform"],
+        "epsilons": [0.05],
+        "episodes": 2,
+        "gate": gate,
+    }
     job = client.post("/v1/evaluations", json=body, headers=bearer(token)).json()
     assert job["verdict"] == "none"  # queued: no report yet
     assert worker.run_once()
@@ -59,7 +68,14 @@ def test_verdict_junit_and_typed_result(stack: tuple[TestClient, str, Worker], p
     assert [j["status"] for j in (passed, failed, ungated)] == ["succeeded"] * 3
     assert (passed["verdict"], failed["verdict"], ungated["verdict"]) == ("passed", "failed", "none")
     # The job's gate is the GateSpec with its defaults filled in.
-    assert failed["gate"] == {"max_degradation": 0.1, "min_completion_rate": 0.95, "max_ect": 0.001, "max_optimality_gap": None, "max_certified_action_shift": None, "use_ci_bound": True}
+    assert failed["gate"] == {
+        "max_degradation": 0.1,
+        "min_completion_rate": 0.95,
+        "max_ect": 0.001,
+        "max_optimality_gap": None,
+        "max_certified_action_shift": None,
+        "use_ci_bound": True,
+    }
 
     # The list has the same verdicts, without loading the reports.
     listed = client.get("/v1/evaluations", headers=bearer(token)).json()
@@ -78,14 +94,22 @@ def test_verdict_junit_and_typed_result(stack: tuple[TestClient, str, Worker], p
     assert response.content == junit_xml(failed["result"])
     assert b"<failure" in response.content
     assert b"<failure" not in client.get(f"/v1/evaluations/{passed['id']}/junit", headers=bearer(token)).content
-    assert "without a gate" in assert_problem(client.get(f"/v1/evaluations/{ungated['id']}/junit", headers=bearer(token)), 409)["detail"]
+    assert (
+        "without a gate"
+        in assert_problem(client.get(f"/v1/evaluations/{ungated['id']}/junit", headers=bearer(token)), 409)["detail"]
+    )
 
 
-def test_junit_before_success_and_across_owners(client: TestClient, token: str, other_token: str, policy_bytes: bytes) -> None:
+def test_junit_before_success_and_across_owners(
+    client: TestClient, token: str, other_token: str, policy_bytes: bytes
+) -> None:
     policy = upload(client, token, policy_bytes).json()["id"]
     body = {"scenario": "preset:paper-4-targets", "policy": policy, "episodes": 2, "gate": LENIENT}
     job = client.post("/v1/evaluations", json=body, headers=bearer(token)).json()
-    assert "queued" in assert_problem(client.get(f"/v1/evaluations/{job['id']}/junit", headers=bearer(token)), 409)["detail"]
+    assert (
+        "queued"
+        in assert_problem(client.get(f"/v1/evaluations/{job['id']}/junit", headers=bearer(token)), 409)["detail"]
+    )
     assert_problem(client.get(f"/v1/evaluations/{job['id']}/junit", headers=bearer(other_token)), 404)
     assert_problem(client.get("/v1/evaluations/nope/junit", headers=bearer(token)), 404)
     assert_problem(client.get(f"/v1/evaluations/{job['id']}/junit"), 401)

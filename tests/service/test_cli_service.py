@@ -37,7 +37,9 @@ def test_apikey_lifecycle(env: str, capsys: pytest.CaptureFixture[str]) -> None:
     db.dispose()
 
 
-def test_errors_are_one_line_and_exit_2(env: str, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
+def test_errors_are_one_line_and_exit_2(
+    env: str, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     assert main(["apikey", "revoke", "key_nope"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "no API key 'key_nope'" in err

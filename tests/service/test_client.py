@@ -34,7 +34,10 @@ def test_typed_methods_against_the_app(client: TestClient, token: str, other_tok
     again, uploaded_again = api.ensure_policy(policy_bytes)  # content-addressed: re-used
     assert uploaded and not uploaded_again and again.id == policy.id
     job = api.create_evaluation(scenario.id, policy.id, episodes=2, gate={"max_ect": 50.0}, idempotency_key="k-1")
-    assert api.create_evaluation(scenario.id, policy.id, episodes=2, gate={"max_ect": 50.0}, idempotency_key="k-1").id == job.id
+    assert (
+        api.create_evaluation(scenario.id, policy.id, episodes=2, gate={"max_ect": 50.0}, idempotency_key="k-1").id
+        == job.id
+    )
     assert job.status.value == "queued" and job.verdict == "none" and job.gate is not None and job.gate.max_ect == 50.0
     assert [e.id for e in api.iter_evaluations(policy=policy.id, page_size=1)] == [job.id]
     with pytest.raises(Conflict):
@@ -54,11 +57,27 @@ def test_typed_methods_against_the_app(client: TestClient, token: str, other_tok
 # ------------------------------------------------------------------ scripted answers
 
 JOB_FIELDS: dict[str, Any] = {
-    "id": "ev_000000000000000000000001", "progress": 0.0, "has_result": False, "verdict": "none", "error": None,
-    "scenario": "preset:paper-4-targets", "scenario_sha256": "s", "policy": "po_000000000000000000000001",
-    "policy_sha256": "p", "attacks": [], "epsilons": [], "episodes": 2, "seed": 0, "gate": None, "attempts": 0,
-    "max_attempts": 3, "cancel_requested": False, "created_at": "2026-01-01T00:00:00Z", "started_at": None,
-    "finished_at": None, "result": None,
+    "id": "ev_000000000000000000000001",
+    "progress": 0.0,
+    "has_result": False,
+    "verdict": "none",
+    "error": None,
+    "scenario": "preset:paper-4-targets",
+    "scenario_sha256": "s",
+    "policy": "po_000000000000000000000001",
+    "policy_sha256": "p",
+    "attacks": [],
+    "epsilons": [],
+    "episodes": 2,
+    "seed": 0,
+    "gate": None,
+    "attempts": 0,
+    "max_attempts": 3,
+    "cancel_requested": False,
+    "created_at": "2026-01-01T00:00:00Z",
+    "started_at": None,
+    "finished_at": None,
+    "result": None,
 }
 
 
@@ -66,7 +85,9 @@ def _job(status: str, **changes: Any) -> httpx.Response:
     return httpx.Response(200, json={**JOB_FIELDS, "status": status, **changes}, headers={"Retry-After": "3"})
 
 
-def _scripted(answers: list[Callable[[httpx.Request], httpx.Response]]) -> tuple[HarvestClient, list[httpx.Request], list[float]]:
+def _scripted(
+    answers: list[Callable[[httpx.Request], httpx.Response]],
+) -> tuple[HarvestClient, list[httpx.Request], list[float]]:
     seen: list[httpx.Request] = []
     slept: list[float] = []
 
@@ -83,7 +104,9 @@ def _drop(request: httpx.Request) -> httpx.Response:
 
 
 def test_submission_retries_with_one_idempotency_key() -> None:
-    busy = httpx.Response(503, json={"title": "Service Unavailable", "status": 503, "detail": "busy"}, headers={"Retry-After": "7"})
+    busy = httpx.Response(
+        503, json={"title": "Service Unavailable", "status": 503, "detail": "busy"}, headers={"Retry-After": "7"}
+    )
     api, seen, slept = _scripted([_drop, lambda r: busy, lambda r: _job("queued")])
     job = api.create_evaluation("preset:paper-4-targets", "po_000000000000000000000001", episodes=2)
     assert job.status.value == "queued"
@@ -106,7 +129,9 @@ def test_retries_end_and_uploads_are_not_repeated() -> None:
 
 @pytest.mark.parametrize("final", ["succeeded", "failed", "cancelled"])
 def test_wait_honours_retry_after_and_ends_on_every_terminal_status(final: str) -> None:
-    api, seen, slept = _scripted([lambda r: _job("queued"), lambda r: _job("running", progress=0.5), lambda r: _job(final)])
+    api, seen, slept = _scripted(
+        [lambda r: _job("queued"), lambda r: _job("running", progress=0.5), lambda r: _job(final)]
+    )
     progress: list[float] = []
     job = api.wait("ev_000000000000000000000001", on_progress=lambda j: progress.append(j.progress))
     assert job.status.value == final and slept == [3.0, 3.0] and progress == [0.0, 0.5, 0.0]

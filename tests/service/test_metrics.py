@@ -40,7 +40,9 @@ def test_metrics_need_their_token(metrics_client: TestClient, token: str) -> Non
 
 
 def test_metrics_are_off_without_a_token(client: TestClient) -> None:
-    assert "HARVEST_METRICS_TOKEN" in assert_problem(client.get("/metrics", headers=bearer(METRICS_TOKEN)), 404)["detail"]
+    assert (
+        "HARVEST_METRICS_TOKEN" in assert_problem(client.get("/metrics", headers=bearer(METRICS_TOKEN)), 404)["detail"]
+    )
 
 
 def test_what_the_metrics_show(metrics_client: TestClient) -> None:
@@ -63,7 +65,15 @@ def test_what_the_metrics_show(metrics_client: TestClient) -> None:
     assert verdicts == {"passed": 1, "failed": 1, "none": 0}
     assert samples[("harvest_job_attempts_total", ())] == 3
     assert samples[("harvest_job_reclaims_total", ())] == 1
-    assert samples[("harvest_http_request_duration_seconds_count", (("method", "GET"), ("route", "/readyz"), ("status", "200")))] == 1
+    assert (
+        samples[
+            (
+                "harvest_http_request_duration_seconds_count",
+                (("method", "GET"), ("route", "/readyz"), ("status", "200")),
+            )
+        ]
+        == 1
+    )
     assert ("harvest_workers_live", ()) in samples
     assert any(name == "harvest_build_info" for name, _ in samples)
     assert ("process_cpu_seconds_total", ()) in samples  # process metrics (Linux)

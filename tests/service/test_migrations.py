@@ -57,16 +57,48 @@ def test_reports_from_before_spec_v2_are_marked_arrival_and_their_verdict_copied
 
     command.upgrade(alembic_config(empty_url), "0002")
     db = Database(empty_url)
-    jobs = sa.table("jobs", *(sa.column(c) for c in ("id", "owner", "status", "policy_id", "progress", "attempts",
-                                                      "max_attempts", "cancel_requested", "created_at")),
-                    sa.column("payload", sa.JSON), sa.column("result", sa.JSON), sa.column("gate_passed", sa.Boolean))
-    common = {"owner": "o", "status": "succeeded", "payload": {}, "policy_id": "p", "progress": 1.0, "attempts": 1,
-              "max_attempts": 3, "cancel_requested": False, "created_at": 0.0}
+    jobs = sa.table(
+        "jobs",
+        *(
+            sa.column(c)
+            for c in (
+                "id",
+                "owner",
+                "status",
+                "policy_id",
+                "progress",
+                "attempts",
+                "max_attempts",
+                "cancel_requested",
+                "created_at",
+            )
+        ),
+        sa.column("payload", sa.JSON),
+        sa.column("result", sa.JSON),
+        sa.column("gate_passed", sa.Boolean),
+    )
+    common = {
+        "owner": "o",
+        "status": "succeeded",
+        "payload": {},
+        "policy_id": "p",
+        "progress": 1.0,
+        "attempts": 1,
+        "max_attempts": 3,
+        "cancel_requested": False,
+        "created_at": 0.0,
+    }
     old = {"conditions": [], "gate": {"passed": False, "checks": []}}
     new = {"conditions": [], "gate": None, "termination": "data"}
     with db.engine.begin() as conn:
-        conn.execute(sa.insert(jobs), [{**common, "id": "j1", "result": old}, {**common, "id": "j2", "result": new},
-                                       {**common, "id": "j3", "status": "queued", "result": None}])
+        conn.execute(
+            sa.insert(jobs),
+            [
+                {**common, "id": "j1", "result": old},
+                {**common, "id": "j2", "result": new},
+                {**common, "id": "j3", "status": "queued", "result": None},
+            ],
+        )
     upgrade(empty_url)
     with db.engine.connect() as conn:
         rows = {r.id: r for r in conn.execute(sa.select(jobs.c.id, jobs.c.result, jobs.c.gate_passed))}
@@ -81,11 +113,42 @@ def test_jobs_from_before_the_cost_model_keep_no_estimate(empty_url: str) -> Non
 
     command.upgrade(alembic_config(empty_url), "0003")
     db = Database(empty_url)
-    jobs = sa.table("jobs", *(sa.column(c) for c in ("id", "owner", "status", "policy_id", "progress", "attempts",
-                                                      "max_attempts", "cancel_requested", "created_at")), sa.column("payload", sa.JSON))
+    jobs = sa.table(
+        "jobs",
+        *(
+            sa.column(c)
+            for c in (
+                "id",
+                "owner",
+                "status",
+                "policy_id",
+                "progress",
+                "attempts",
+                "max_attempts",
+                "cancel_requested",
+                "created_at",
+            )
+        ),
+        sa.column("payload", sa.JSON),
+    )
     with db.engine.begin() as conn:
-        conn.execute(sa.insert(jobs), [{"id": "j1", "owner": "o", "status": "queued", "payload": {}, "policy_id": "p", "progress": 0.0,
-                                        "attempts": 0, "max_attempts": 3, "cancel_requested": False, "created_at": 0.0}])
+        conn.execute(
+            sa.insert(jobs),
+            [
+                {
+                    "id": "j1",
+                    "owner": "o",
+                    "status": "queued",
+                    "payload": {},
+                    "policy_id": "p",
+                    "progress": 0.0,
+                    "attempts": 0,
+                    "max_attempts": 3,
+                    "cancel_requested": False,
+                    "created_at": 0.0,
+                }
+            ],
+        )
     upgrade(empty_url)
     with db.engine.connect() as conn:
         assert conn.execute(sa.text("SELECT estimated_seconds FROM jobs WHERE id = 'j1'")).scalar_one() is None

@@ -39,7 +39,9 @@ def pg_url() -> Iterator[str]:
     yield from postgres_schema_url()
 
 
-def test_two_workers_sharing_only_postgresql_run_uploaded_policies(pg_url: str, tmp_path: Path, policy_bytes: bytes) -> None:
+def test_two_workers_sharing_only_postgresql_run_uploaded_policies(
+    pg_url: str, tmp_path: Path, policy_bytes: bytes
+) -> None:
     url = pg_url
     settings = make_settings(tmp_path / "api-host", database_url=url)
     hosts = [tmp_path / f"worker-host-{i}" for i in range(2)]
@@ -51,21 +53,49 @@ def test_two_workers_sharing_only_postgresql_run_uploaded_policies(pg_url: str, 
         try:
             for host in hosts:
                 host.mkdir(parents=True)
-                env = {**os.environ, "HARVEST_DATABASE_URL": url, "HARVEST_DATA_DIR": str(host / "data"),
-                       "HARVEST_POLL_SECONDS": "0.05", "FAKE_JOB_DELAY": "0.05",
-                       "PYTHONPATH": str(REPO)}
+                env = {
+                    **os.environ,
+                    "HARVEST_DATABASE_URL": url,
+                    "HARVEST_DATA_DIR": str(host / "data"),
+                    "HARVEST_POLL_SECONDS": "0.05",
+                    "FAKE_JOB_DELAY": "0.05",
+                    "PYTHONPATH": str(REPO),
+                }
                 log = open(host / "worker.log", "wb")  # noqa: SIM115 - lives with the process
-                procs.append(subprocess.Popen([sys.executable, "-m", "workers", "--run-job", "tests.workers.fake_jobs:slow_real"],
-                                              env=env, cwd=host, stdout=log, stderr=subprocess.STDOUT))
+                procs.append(
+                    subprocess.Popen(
+                        [sys.executable, "-m", "workers", "--run-job", "tests.workers.fake_jobs:slow_real"],
+                        env=env,
+                        cwd=host,
+                        stdout=log,
+                        stderr=subprocess.STDOUT,
+                    )
+                )
 
             def logs() -> str:
                 return "".join((h / "worker.log").read_text(errors="replace") for h in hosts)
 
             _wait_for(lambda: store.live_workers(within_seconds=30) == 2, 120, "two workers", logs)
-            request = {"scenario": "preset:paper-4-targets", "policy": policy, "attacks": ["uniform"], "epsilons": [0.05], "episodes": 2}
-            ids = [client.post("/v1/evaluations", json=request | {"seed": i}, headers=bearer(token)).json()["id"] for i in range(4)]
-            _wait_for(lambda: all(client.get(f"/v1/evaluations/{i}", headers=bearer(token)).json()["status"] == "succeeded" for i in ids),
-                      180, "four evaluations", logs)
+            request = {
+                "scenario": "preset:paper-4-targets",
+                "policy": policy,
+                "attacks": ["uniform"],
+                "epsilons": [0.05],
+                "episodes": 2,
+            }
+            ids = [
+                client.post("/v1/evaluations", json=request | {"seed": i}, headers=bearer(token)).json()["id"]
+                for i in range(4)
+            ]
+            _wait_for(
+                lambda: all(
+                    client.get(f"/v1/evaluations/{i}", headers=bearer(token)).json()["status"] == "succeeded"
+                    for i in ids
+                ),
+                180,
+                "four evaluations",
+                logs,
+            )
             jobs = [client.get(f"/v1/evaluations/{i}", headers=bearer(token)).json() for i in ids]
             workers_used = {store.get(key.id, i).worker_id for i in ids}
         finally:

@@ -15,15 +15,30 @@ from service.main import create_app
 REPO = Path(__file__).resolve().parents[2]
 
 OPERATIONS = {
-    "healthz", "readyz", "metrics", "list_presets", "get_preset", "create_scenario", "list_scenarios",
-    "get_scenario", "upload_policy", "list_policies", "get_policy", "create_evaluation", "list_evaluations",
-    "get_evaluation", "cancel_evaluation", "get_evaluation_junit",
+    "healthz",
+    "readyz",
+    "metrics",
+    "list_presets",
+    "get_preset",
+    "create_scenario",
+    "list_scenarios",
+    "get_scenario",
+    "upload_policy",
+    "list_policies",
+    "get_policy",
+    "create_evaluation",
+    "list_evaluations",
+    "get_evaluation",
+    "cancel_evaluation",
+    "get_evaluation_junit",
 }
 
 
 def test_committed_document_matches_the_app() -> None:
     committed = json.loads((REPO / "openapi" / "openapi.json").read_text())
-    assert committed == create_app().openapi(), "openapi/openapi.json has drifted: run `python -m service.export_openapi`"
+    assert committed == create_app().openapi(), (
+        "openapi/openapi.json has drifted: run `python -m service.export_openapi`"
+    )
 
 
 def test_operation_ids_are_the_route_names() -> None:

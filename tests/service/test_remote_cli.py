@@ -13,7 +13,18 @@ from harvest_cli.main import main
 from service.config import Settings
 from tests.service.live_server import Live, live_server
 
-REQUEST = ["--scenario", "preset:paper-4-targets", "--attack", "uniform", "--epsilon", "0.05", "--episodes", "3", "--seed", "4"]
+REQUEST = [
+    "--scenario",
+    "preset:paper-4-targets",
+    "--attack",
+    "uniform",
+    "--epsilon",
+    "0.05",
+    "--episodes",
+    "3",
+    "--seed",
+    "4",
+]
 
 
 @pytest.fixture
@@ -28,15 +39,34 @@ def _run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]
     return code, out, err
 
 
-@pytest.mark.parametrize(("gate", "expected"), [('{"max_degradation": 10, "min_completion_rate": 0}', 0), ('{"max_ect": 0.001}', 1)])
+@pytest.mark.parametrize(
+    ("gate", "expected"), [('{"max_degradation": 10, "min_completion_rate": 0}', 0), ('{"max_ect": 0.001}', 1)]
+)
 def test_remote_matches_local(
-    live: Live, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
-    moving_policy_file: Path, gate: str, expected: int,
+    live: Live,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+    tmp_path: Path,
+    moving_policy_file: Path,
+    gate: str,
+    expected: int,
 ) -> None:
     common = [*REQUEST, "--policy", str(moving_policy_file), "--gate", gate, "--quiet"]
-    local = _run(capsys, "evaluate", *common, "--junit", str(tmp_path / "local.xml"), "--out", str(tmp_path / "local.json"))
+    local = _run(
+        capsys, "evaluate", *common, "--junit", str(tmp_path / "local.xml"), "--out", str(tmp_path / "local.json")
+    )
     monkeypatch.setenv("HARVEST_TOKEN", live.token())
-    remote_args = ["remote", "evaluate", "--url", live.url, *common, "--junit", str(tmp_path / "remote.xml"), "--out", str(tmp_path / "remote.json")]
+    remote_args = [
+        "remote",
+        "evaluate",
+        "--url",
+        live.url,
+        *common,
+        "--junit",
+        str(tmp_path / "remote.xml"),
+        "--out",
+        str(tmp_path / "remote.json"),
+    ]
     remote = _run(capsys, *remote_args)
     assert local[0] == remote[0] == expected, (local[2], remote[2])
     assert remote[1] == local[1]  # the report, byte for byte on stdout
@@ -51,7 +81,13 @@ def test_remote_matches_local(
     assert "re-used" in again[2] and "evaluate: 100%" in again[2]
 
 
-def test_remote_scenario_file_is_uploaded_once(live: Live, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, tmp_path: Path, moving_policy_file: Path) -> None:
+def test_remote_scenario_file_is_uploaded_once(
+    live: Live,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+    tmp_path: Path,
+    moving_policy_file: Path,
+) -> None:
     from harvest_client import HarvestClient
     from harvest_core.scenario import PRESETS
 
@@ -59,7 +95,19 @@ def test_remote_scenario_file_is_uploaded_once(live: Live, capsys: pytest.Captur
     scenario.write_text(PRESETS["paper-4-targets"].model_dump_json())
     token = live.token()
     monkeypatch.setenv("HARVEST_TOKEN", token)
-    argv = ["remote", "evaluate", "--url", live.url, "--scenario", str(scenario), "--policy", str(moving_policy_file), "--episodes", "1", "--quiet"]
+    argv = [
+        "remote",
+        "evaluate",
+        "--url",
+        live.url,
+        "--scenario",
+        str(scenario),
+        "--policy",
+        str(moving_policy_file),
+        "--episodes",
+        "1",
+        "--quiet",
+    ]
     assert _run(capsys, *argv)[0] == 0
     assert _run(capsys, *argv)[0] == 0
     with HarvestClient(live.url, token) as api:
@@ -67,8 +115,20 @@ def test_remote_scenario_file_is_uploaded_once(live: Live, capsys: pytest.Captur
         assert len(list(api.iter_evaluations())) == 2
 
 
-def test_remote_errors_are_one_line_and_exit_2(live: Live, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, moving_policy_file: Path) -> None:
-    argv = ["remote", "evaluate", "--url", live.url, "--scenario", "preset:paper-4-targets", "--policy", str(moving_policy_file), "--quiet"]
+def test_remote_errors_are_one_line_and_exit_2(
+    live: Live, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, moving_policy_file: Path
+) -> None:
+    argv = [
+        "remote",
+        "evaluate",
+        "--url",
+        live.url,
+        "--scenario",
+        "preset:paper-4-targets",
+        "--policy",
+        str(moving_policy_file),
+        "--quiet",
+    ]
     monkeypatch.delenv("HARVEST_TOKEN", raising=False)
     code, out, err = _run(capsys, *argv)
     assert code == 2 and out == "" and "HARVEST_TOKEN" in err and len(err.splitlines()) == 1

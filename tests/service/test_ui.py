@@ -22,7 +22,9 @@ from workers.worker import Worker
 def app_stack(settings: Settings) -> Iterator[tuple[TestClient, Database, Worker]]:
     with TestClient(create_app(settings), base_url="http://testserver") as client:
         db = Database(settings.database_url)
-        ws = WorkerSettings(database_url=settings.database_url, data_dir=settings.data_dir, lease_seconds=5, poll_seconds=0.05)
+        ws = WorkerSettings(
+            database_url=settings.database_url, data_dir=settings.data_dir, lease_seconds=5, poll_seconds=0.05
+        )
         yield client, db, Worker(JobStore(db), ws)
         db.dispose()
 
@@ -41,13 +43,30 @@ def _sign_in(client: TestClient, token: str) -> None:
 
 def _start(client: TestClient, worker: Worker, policy_bytes: bytes, gate_max_ect: str) -> str:
     page = client.get("/ui/new").text
-    uploaded = client.post("/ui/policies", data={"csrf": _csrf(page)}, files={"file": ("plain.safetensors", policy_bytes)}, follow_redirects=False)
+    uploaded = client.post(
+        "/ui/policies",
+        data={"csrf": _csrf(page)},
+        files={"file": ("plain.safetensors", policy_bytes)},
+        follow_redirects=False,
+    )
     assert uploaded.status_code == 303, uploaded.text
     page = client.get(uploaded.headers["location"]).text
-    policy = re.search(r'Uploaded policy <code>(po_\w+)</code>', page).group(1)  # type: ignore[union-attr]
-    form = {"csrf": _csrf(page), "policy": policy, "scenario": "preset:paper-4-targets", "attacks": ["uniform"],
-            "epsilons": "0.025 0.05", "episodes": "2", "seed": "1", "gate": "on", "max_degradation": "10",
-            "min_completion_rate": "0", "max_ect": gate_max_ect, "use_ci_bound": "on", "idempotency_key": f"k-{gate_max_ect}"}
+    policy = re.search(r"Uploaded policy <code>(po_\w+)</code>", page).group(1)  # type: ignore[union-attr]
+    form = {
+        "csrf": _csrf(page),
+        "policy": policy,
+        "scenario": "preset:paper-4-targets",
+        "attacks": ["uniform"],
+        "epsilons": "0.025 0.05",
+        "episodes": "2",
+        "seed": "1",
+        "gate": "on",
+        "max_degradation": "10",
+        "min_completion_rate": "0",
+        "max_ect": gate_max_ect,
+        "use_ci_bound": "on",
+        "idempotency_key": f"k-{gate_max_ect}",
+    }
     started = client.post("/ui/evaluations", data=form, follow_redirects=False)
     assert started.status_code == 303, started.text
     assert worker.run_once()
@@ -60,7 +79,10 @@ def test_dashboard_end_to_end(app_stack: tuple[TestClient, Database, Worker], po
     assert client.post("/ui/signin", data={"api_key": "hvst_wrong"}).status_code == 401
     alice = create_key(db, "alice")[1]
     # Login CSRF: another site cannot sign this browser in with the attacker's key.
-    assert client.post("/ui/signin", data={"api_key": alice}, headers={"Origin": "https://evil.example"}).status_code == 403
+    assert (
+        client.post("/ui/signin", data={"api_key": alice}, headers={"Origin": "https://evil.example"}).status_code
+        == 403
+    )
     _sign_in(client, alice)
     passed, failed = _start(client, worker, policy_bytes, "1000"), _start(client, worker, policy_bytes, "0.001")
 
@@ -81,19 +103,31 @@ def test_dashboard_end_to_end(app_stack: tuple[TestClient, Database, Worker], po
 
     # A bad form is shown again with the API's field errors; nothing is queued.
     page = client.get("/ui/new").text
-    bad = client.post("/ui/evaluations", data={"csrf": _csrf(page), "policy": "po_nope", "scenario": "preset:paper-4-targets", "episodes": "0"})
+    bad = client.post(
+        "/ui/evaluations",
+        data={"csrf": _csrf(page), "policy": "po_nope", "scenario": "preset:paper-4-targets", "episodes": "0"},
+    )
     assert bad.status_code == 422 and "body.episodes" in bad.text
 
     # CSRF: a POST without the token, or from another origin, is refused.
     assert client.post(f"/ui/evaluations/{passed}/cancel", data={}).status_code == 403
-    assert client.post(f"/ui/evaluations/{passed}/cancel", data={"csrf": _csrf(page)}, headers={"Origin": "http://evil.example"}).status_code == 403
+    assert (
+        client.post(
+            f"/ui/evaluations/{passed}/cancel", data={"csrf": _csrf(page)}, headers={"Origin": "http://evil.example"}
+        ).status_code
+        == 403
+    )
 
     # Isolation: another key sees none of it; a revoked key's session ends at once.
     bob = create_key(db, "bob")
     client.cookies.clear()
     _sign_in(client, bob[1])
     assert passed not in client.get("/ui/evaluations").text
-    for path in (f"/ui/evaluations/{passed}", f"/ui/evaluations/{passed}/report.json", f"/ui/compare?a={passed}&b={failed}"):
+    for path in (
+        f"/ui/evaluations/{passed}",
+        f"/ui/evaluations/{passed}/report.json",
+        f"/ui/compare?a={passed}&b={failed}",
+    ):
         assert client.get(path).status_code == 404, path
     revoke_key(db, bob[0].id)
     assert client.get("/ui/evaluations", follow_redirects=False).status_code == 303

@@ -40,7 +40,13 @@ def browser() -> Iterator[Any]:
         pytest.skip(why)
     options = webdriver.ChromeOptions()
     options.binary_location = CHROMIUM
-    for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--window-size=1400,2200"):
+    for flag in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-dev-shm-usage",
+        "--window-size=1400,2200",
+    ):
         options.add_argument(flag)
     options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
     driver = webdriver.Chrome(service=Service(DRIVER), options=options)
@@ -106,7 +112,13 @@ def _evaluate(driver: Any, live: Live, policy: Path, max_ect: str) -> str:
     _submit(driver, "upload")
     assert find(_by("ID"), "uploaded").is_displayed()
     find(_by("ID"), "attack-uniform").click()
-    for field, value in (("epsilons", "0.025 0.05"), ("episodes", "2"), ("max_degradation", "10"), ("min_completion_rate", "0"), ("max_ect", max_ect)):
+    for field, value in (
+        ("epsilons", "0.025 0.05"),
+        ("episodes", "2"),
+        ("max_degradation", "10"),
+        ("min_completion_rate", "0"),
+        ("max_ect", max_ect),
+    ):
         find(_by("ID"), field).clear()
         find(_by("ID"), field).send_keys(value)
     find(_by("ID"), "gate").click()
@@ -131,7 +143,9 @@ def _status(driver: Any) -> str | None:
         return None
 
 
-def test_dashboard_in_chromium(browser: Any, live: Live, tmp_path: Path, policy_bytes: bytes, moving_bundle_bytes: bytes) -> None:
+def test_dashboard_in_chromium(
+    browser: Any, live: Live, tmp_path: Path, policy_bytes: bytes, moving_bundle_bytes: bytes
+) -> None:
     driver, find = browser, browser.find_element
     plain, moving = tmp_path / "plain.safetensors", tmp_path / "moving.safetensors"
     plain.write_bytes(policy_bytes)

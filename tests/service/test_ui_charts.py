@@ -25,8 +25,13 @@ def test_range_ring_is_where_the_rate_is_min_rate(target) -> None:
     height = PRESETS["paper-5-targets"].height
     r = coverage_radius(target.bandwidth, target.k, height)
     at = torch.tensor([[target.position[0] + r, target.position[1]]], dtype=torch.float64)
-    value = rate(at, torch.tensor([target.position], dtype=torch.float64), torch.tensor([target.bandwidth], dtype=torch.float64),
-                 torch.tensor([target.k], dtype=torch.float64), height)
+    value = rate(
+        at,
+        torch.tensor([target.position], dtype=torch.float64),
+        torch.tensor([target.bandwidth], dtype=torch.float64),
+        torch.tensor([target.k], dtype=torch.float64),
+        height,
+    )
     assert math.isclose(float(value), MIN_RATE, rel_tol=1e-9)
     assert coverage_radius(1.0, 1e-6, 10.0) == 0.0  # never reaches the rate: no ring
 
@@ -38,5 +43,9 @@ def test_ticks() -> None:
 
 
 def test_labels_are_escaped() -> None:
-    svg = str(line_chart([Series("<script>x</script>", "#000", [(0.0, 1.0), (0.1, 2.0)])], title="t", x_label="ε", y_label="y"))
+    svg = str(
+        line_chart(
+            [Series("<script>x</script>", "#000", [(0.0, 1.0), (0.1, 2.0)])], title="t", x_label="ε", y_label="y"
+        )
+    )
     assert "<script>" not in svg and "&lt;script&gt;" in svg

@@ -15,29 +15,59 @@ from workers.blobs import BlobStore
 from workers.jobs import JobPayload
 
 
-def report_like(version: str, *, scenario_sha256: str = "0" * 64, policy_sha256: str = "1" * 64, seed: int = 0, episodes: int = 1) -> dict[str, Any]:
+def report_like(
+    version: str, *, scenario_sha256: str = "0" * 64, policy_sha256: str = "1" * 64, seed: int = 0, episodes: int = 1
+) -> dict[str, Any]:
     """A valid SPEC §7 report (one nominal condition, no gate): the API types `result` as the
     Report model, so a stand-in must return one too."""
     ect = {"mean": 10.0, "std": 0.0, "min": 10.0, "max": 10.0, "p50": 10.0, "p95": 10.0, "ci95": [10.0, 10.0]}
     nominal = {
-        "attack": "none", "epsilon": 0.0, "episodes": episodes, "ect": ect, "completion_rate": 1.0, "steps_mean": 10.0,
-        "hover_time_mean": 1.0, "travel_time_mean": 9.0, "target_completion_time_mean": [5.0], "degradation": 0.0,
-        "action_shift_mean": 0.0, "action_shift_max": 0.0, "certified_action_shift_max": None, "certified_action_shift_ibp_max": None,
-        "attack_settings": {}, "diagnostics": {},
+        "attack": "none",
+        "epsilon": 0.0,
+        "episodes": episodes,
+        "ect": ect,
+        "completion_rate": 1.0,
+        "steps_mean": 10.0,
+        "hover_time_mean": 1.0,
+        "travel_time_mean": 9.0,
+        "target_completion_time_mean": [5.0],
+        "degradation": 0.0,
+        "action_shift_mean": 0.0,
+        "action_shift_max": 0.0,
+        "certified_action_shift_max": None,
+        "certified_action_shift_ibp_max": None,
+        "attack_settings": {},
+        "diagnostics": {},
         "sample_trajectory": {"positions": [[[0.0, 0.0]]], "collected": [[0.0]]},
     }
-    return {"scenario_sha256": scenario_sha256, "policy_sha256": policy_sha256, "seed": seed, "episodes": episodes,
-            "version": version, "termination": "data", "ci_method": "fake", "conditions": [nominal], "gate": None}
+    return {
+        "scenario_sha256": scenario_sha256,
+        "policy_sha256": policy_sha256,
+        "seed": seed,
+        "episodes": episodes,
+        "version": version,
+        "termination": "data",
+        "ci_method": "fake",
+        "conditions": [nominal],
+        "gate": None,
+    }
 
 
 def deterministic_result(payload: JobPayload) -> dict[str, Any]:
     # The payload's digest as the version: a rerun must reproduce exactly this.
     digest = hashlib.sha256(payload.model_dump_json().encode()).hexdigest()
-    return report_like(f"fake-{digest}", scenario_sha256=payload.scenario_sha256, policy_sha256=payload.policy_sha256,
-                       seed=payload.seed, episodes=payload.episodes)
+    return report_like(
+        f"fake-{digest}",
+        scenario_sha256=payload.scenario_sha256,
+        policy_sha256=payload.policy_sha256,
+        seed=payload.seed,
+        episodes=payload.episodes,
+    )
 
 
-def record(payload: JobPayload, *, blobs: BlobStore, progress: Callable[[float], None], should_cancel: Callable[[], bool]) -> dict[str, Any]:
+def record(
+    payload: JobPayload, *, blobs: BlobStore, progress: Callable[[float], None], should_cancel: Callable[[], bool]
+) -> dict[str, Any]:
     """Appends one line per execution to $FAKE_JOB_LOG: the test counts executions per job."""
     with open(os.environ["FAKE_JOB_LOG"], "a") as log:
         log.write(f"{payload.seed} {os.getpid()}\n")
@@ -56,7 +86,9 @@ def _hold(fraction: float, progress: Callable[[float], None], should_cancel: Cal
         time.sleep(0.02)
 
 
-def slow(payload: JobPayload, *, blobs: BlobStore, progress: Callable[[float], None], should_cancel: Callable[[], bool]) -> dict[str, Any]:
+def slow(
+    payload: JobPayload, *, blobs: BlobStore, progress: Callable[[float], None], should_cancel: Callable[[], bool]
+) -> dict[str, Any]:
     """$FAKE_JOB_SECONDS (default 4) in 40 steps, reporting progress and honouring cancel."""
     steps = 40
     for i in range(steps):
@@ -68,7 +100,9 @@ def slow(payload: JobPayload, *, blobs: BlobStore, progress: Callable[[float], N
     return deterministic_result(payload)
 
 
-def slow_real(payload: JobPayload, *, blobs: BlobStore, progress: Callable[[float], None], should_cancel: Callable[[], bool]) -> dict[str, Any]:
+def slow_real(
+    payload: JobPayload, *, blobs: BlobStore, progress: Callable[[float], None], should_cancel: Callable[[], bool]
+) -> dict[str, Any]:
     """harvest_core's real evaluation, slowed down at each progress report so that a test can
     kill its worker halfway."""
     from workers.runner import run_evaluation

@@ -31,7 +31,10 @@ def test_a_flood_does_not_delay_another_owners_job(store: JobStore) -> None:
 
 
 def test_claims_rotate_across_owners_fifo_within_each(store: JobStore) -> None:
-    ids = {owner: [store.enqueue(owner=owner, payload=make_payload(i))[0].id for i in range(3)] for owner in (FLOOD, OTHER, THIRD)}
+    ids = {
+        owner: [store.enqueue(owner=owner, payload=make_payload(i))[0].id for i in range(3)]
+        for owner in (FLOOD, OTHER, THIRD)
+    }
     order = []
     for _ in range(9):
         claim = store.claim("w", 30)

@@ -27,7 +27,12 @@ def test_the_mapper_reads_every_field(store: JobStore) -> None:
     job, _ = store.enqueue(owner="key_a", payload=make_payload(2), idempotency_key="k", request_sha256="d" * 64)
     read = store.get("key_a", job.id)
     assert read == job
-    assert (read.idempotency_key, read.request_sha256, read.payload, read.max_attempts) == ("k", "d" * 64, make_payload(2), 3)
+    assert (read.idempotency_key, read.request_sha256, read.payload, read.max_attempts) == (
+        "k",
+        "d" * 64,
+        make_payload(2),
+        3,
+    )
     assert read.parent_id is None and read.tasks is None and read.cancel_requested is False
 
 
@@ -39,7 +44,9 @@ def _core_read(store: JobStore, owner: str, job_id: str) -> Job | None:
     from workers.rows import job_of
 
     with store.db.read() as conn:
-        row = conn.execute(select(jobs).where(jobs.c.owner == owner, jobs.c.id == job_id, jobs.c.parent_id.is_(None))).first()
+        row = conn.execute(
+            select(jobs).where(jobs.c.owner == owner, jobs.c.id == job_id, jobs.c.parent_id.is_(None))
+        ).first()
     return None if row is None else job_of(row)
 
 
@@ -48,7 +55,9 @@ def test_the_driver_cursor_read_is_the_core_read(store: JobStore) -> None:
     mapper): on either database it returns the Job that Core's typed read returns, at every
     stage of a job's life, and nothing of another owner."""
     report = {"conditions": [{"name": "nominal", "mean": 0.25, "n": 3}], "gate": {"passed": True}, "note": "é ✓"}
-    queued, _ = store.enqueue(owner="key_a", payload=make_payload(3), idempotency_key="k", request_sha256="e" * 64, estimated_seconds=1.5)
+    queued, _ = store.enqueue(
+        owner="key_a", payload=make_payload(3), idempotency_key="k", request_sha256="e" * 64, estimated_seconds=1.5
+    )
     done, _ = store.enqueue(owner="key_a", payload=make_payload(4))
     assert store.get("key_a", queued.id) == _core_read(store, "key_a", queued.id) == queued
     claim = store.claim("w1", 30)
@@ -59,7 +68,9 @@ def test_the_driver_cursor_read_is_the_core_read(store: JobStore) -> None:
     assert running == _core_read(store, "key_a", queued.id)
     from workers.jobs import JobStatus
 
-    assert store.finish(queued.id, claim.lease_token, JobStatus.CANCELLED, error="cancelled on request")  # result: JSON null
+    assert store.finish(
+        queued.id, claim.lease_token, JobStatus.CANCELLED, error="cancelled on request"
+    )  # result: JSON null
     cancelled = store.get_with_result_json("key_a", queued.id)
     assert cancelled is not None and cancelled[1] is None and cancelled[0] == _core_read(store, "key_a", queued.id)
     claim = store.claim("w1", 30)

@@ -189,7 +189,10 @@ def test_lists_can_leave_the_results_out(store: JobStore) -> None:
 def test_redact_url() -> None:
     from workers.db import redact_url
 
-    assert redact_url("postgresql+psycopg://harvest:s3cret@db.example/harvest") == "postgresql+psycopg://harvest:***@db.example/harvest"
+    assert (
+        redact_url("postgresql+psycopg://harvest:s3cret@db.example/harvest")
+        == "postgresql+psycopg://harvest:***@db.example/harvest"
+    )
     assert redact_url("sqlite:///./harvest.db") == "sqlite:///./harvest.db"
     assert "s3cret" not in redact_url("::not a url with s3cret::")
 

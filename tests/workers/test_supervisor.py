@@ -19,7 +19,11 @@ from workers.store import JobStore
 from workers.supervisor import Supervisor
 from workers.tables import jobs
 
-SLEEPER = [sys.executable, "-c", "import signal, sys, time; signal.signal(signal.SIGTERM, lambda *a: sys.exit(0)); time.sleep(120)"]
+SLEEPER = [
+    sys.executable,
+    "-c",
+    "import signal, sys, time; signal.signal(signal.SIGTERM, lambda *a: sys.exit(0)); time.sleep(120)",
+]
 
 
 def _wait(predicate, timeout: float = 20.0) -> None:
@@ -89,7 +93,13 @@ def test_a_killed_workers_job_is_released_at_once_not_after_its_lease(db_url: st
     hold = tmp_path / "hold"  # parks the job a fifth of the way (fake_jobs._hold) until the kill
     hold.touch()
     env = _worker_env(db_url, tmp_path, HARVEST_LEASE_SECONDS="120", FAKE_JOB_SECONDS="4", FAKE_JOB_HOLD=str(hold))
-    sup = Supervisor(2, command=[sys.executable, "-m", "workers", "--run-job", "tests.workers.fake_jobs:slow"], env=env, check_interval=0.1, store=store)
+    sup = Supervisor(
+        2,
+        command=[sys.executable, "-m", "workers", "--run-job", "tests.workers.fake_jobs:slow"],
+        env=env,
+        check_interval=0.1,
+        store=store,
+    )
     sup.start()
     try:
         _wait(lambda: store.live_workers(within_seconds=60) == 2, 120)
@@ -119,7 +129,13 @@ def test_a_frozen_worker_is_still_caught_by_its_lease(tmp_path: Path) -> None:
     upgrade(url)
     store = JobStore(Database(url))
     env = _worker_env(url, tmp_path, HARVEST_LEASE_SECONDS="3", FAKE_JOB_SECONDS="3")
-    sup = Supervisor(2, command=[sys.executable, "-m", "workers", "--run-job", "tests.workers.fake_jobs:slow"], env=env, check_interval=0.1, store=store)
+    sup = Supervisor(
+        2,
+        command=[sys.executable, "-m", "workers", "--run-job", "tests.workers.fake_jobs:slow"],
+        env=env,
+        check_interval=0.1,
+        store=store,
+    )
     sup.start()
     frozen = None
     try:

@@ -38,11 +38,18 @@ def sweep(store: JobStore, moving_bundle: Any, moving_bundle_bytes: bytes) -> Jo
     sha = hashlib.sha256(moving_bundle_bytes).hexdigest()
     DatabaseBlobs(store.db).put(sha, moving_bundle_bytes)
     scenario = PRESETS["paper-4-targets"]
-    return make_payload(scenario=scenario.model_dump(mode="json"), scenario_sha256=scenario_sha256(scenario), policy_sha256=sha, **REQUEST)
+    return make_payload(
+        scenario=scenario.model_dump(mode="json"),
+        scenario_sha256=scenario_sha256(scenario),
+        policy_sha256=sha,
+        **REQUEST,
+    )
 
 
 def _worker(store: JobStore, tmp_path: Path, name: str, fanout_min_conditions: int = 2) -> Worker:
-    settings = WorkerSettings(data_dir=tmp_path, lease_seconds=30, poll_seconds=0.05, fanout_min_conditions=fanout_min_conditions)
+    settings = WorkerSettings(
+        data_dir=tmp_path, lease_seconds=30, poll_seconds=0.05, fanout_min_conditions=fanout_min_conditions
+    )
     return Worker(store, settings, worker_id=name)
 
 
@@ -50,13 +57,22 @@ def _single_report(payload: JobPayload, bundle: Any) -> str:
     from harvest_core.scenario import parse_scenario
 
     report = evaluate(
-        parse_scenario(payload.scenario), bundle, attacks=payload.attacks, epsilons=payload.epsilons, episodes=payload.episodes,
-        seed=payload.seed, gate=payload.gate, attack_settings=payload.attack_settings, radius=payload.radius,
+        parse_scenario(payload.scenario),
+        bundle,
+        attacks=payload.attacks,
+        epsilons=payload.epsilons,
+        episodes=payload.episodes,
+        seed=payload.seed,
+        gate=payload.gate,
+        attack_settings=payload.attack_settings,
+        radius=payload.radius,
     )
     return json.dumps(report)
 
 
-def test_fan_out_report_equals_the_single_worker_report(store: JobStore, sweep: JobPayload, moving_bundle: Any, tmp_path: Path) -> None:
+def test_fan_out_report_equals_the_single_worker_report(
+    store: JobStore, sweep: JobPayload, moving_bundle: Any, tmp_path: Path
+) -> None:
     # The default settings' rule: an estimate far over 2 s a task, and two live workers.
     job, _ = store.enqueue(owner=OWNER, payload=sweep, estimated_seconds=1000.0)
     workers = [_worker(store, tmp_path, f"w{i}", fanout_min_conditions=0) for i in range(2)]
@@ -64,7 +80,9 @@ def test_fan_out_report_equals_the_single_worker_report(store: JobStore, sweep: 
         store.worker_beat(w.worker_id, hostname="h", pid=1, current_job=None)
     assert workers[0].run_once()  # splits it
     tasks = store.tasks_of(job.id)
-    assert [(t.payload.attacks, t.payload.epsilons, t.payload.gate) for t in tasks] == [(["uniform"], [e], None) for e in REQUEST["epsilons"]]
+    assert [(t.payload.attacks, t.payload.epsilons, t.payload.gate) for t in tasks] == [
+        (["uniform"], [e], None) for e in REQUEST["epsilons"]
+    ]
     turn = 0
     while store.get(OWNER, job.id).status is not JobStatus.SUCCEEDED:  # the workers take turns
         assert workers[turn % 2].run_once(), "a worker found nothing to do before the sweep finished"

@@ -35,7 +35,9 @@ def _after_one_claim(store: JobStore, tmp_path: Path, estimate: float | None, li
     job, _ = store.enqueue(owner=OWNER, payload=make_payload(0, **SWEEP), estimated_seconds=estimate)
     for i in range(live):
         store.worker_beat(f"w{i}", hostname="h", pid=i, current_job=None)
-    worker = Worker(store, WorkerSettings(data_dir=tmp_path, lease_seconds=30, **settings), run_job=_whole, worker_id="w0")
+    worker = Worker(
+        store, WorkerSettings(data_dir=tmp_path, lease_seconds=30, **settings), run_job=_whole, worker_id="w0"
+    )
     assert worker.run_once()
     after = store.get(OWNER, job.id)
     assert after is not None
@@ -63,7 +65,13 @@ def _split(job: Job, store: JobStore) -> bool:
         pytest.param(0.0, 2, {"fanout_min_task_seconds": 0.0}, True, id="0 s a task: any sweep with 2 workers"),
         pytest.param(None, 1, {"fanout_min_conditions": 2}, True, id="override: split on 1 worker, no estimate"),
         pytest.param(0.0, 1, {"fanout_min_conditions": 4}, True, id="override at 4 of 4 conditions: split"),
-        pytest.param(1000.0, 2, {"fanout_min_conditions": 5}, False, id="override over 4 conditions: whole, whatever the estimate"),
+        pytest.param(
+            1000.0,
+            2,
+            {"fanout_min_conditions": 5},
+            False,
+            id="override over 4 conditions: whole, whatever the estimate",
+        ),
     ],
 )
 def test_when_a_sweep_is_split(
@@ -75,7 +83,11 @@ def test_when_a_sweep_is_split(
 def test_a_worker_whose_heartbeat_is_stale_is_not_counted(store: JobStore, tmp_path: Path) -> None:
     store.worker_beat("gone", hostname="h", pid=9, current_job=None)
     with store.db.write() as conn:  # its last beat, two leases ago
-        conn.execute(update(worker_heartbeats).where(worker_heartbeats.c.id == "gone").values(heartbeat_at=worker_heartbeats.c.heartbeat_at - 60))
+        conn.execute(
+            update(worker_heartbeats)
+            .where(worker_heartbeats.c.id == "gone")
+            .values(heartbeat_at=worker_heartbeats.c.heartbeat_at - 60)
+        )
     assert not _split(_after_one_claim(store, tmp_path, 1000.0, 1), store)
 
 

@@ -25,7 +25,9 @@ OWNER = "key_a"
 
 
 def _settings(tmp_path: Path, **changes: Any) -> WorkerSettings:
-    return WorkerSettings(data_dir=tmp_path, lease_seconds=changes.pop("lease_seconds", 3), poll_seconds=0.05, **changes)
+    return WorkerSettings(
+        data_dir=tmp_path, lease_seconds=changes.pop("lease_seconds", 3), poll_seconds=0.05, **changes
+    )
 
 
 def _wait_for(predicate: Callable[[], bool], timeout: float = 15.0) -> None:
@@ -43,7 +45,9 @@ def _status(store: JobStore, job_id: str) -> JobStatus:
 def test_success_writes_result_and_progress(store: JobStore, tmp_path: Path) -> None:
     seen: list[float] = []
 
-    def job(payload: JobPayload, *, blobs: Any, progress: Callable[[float], None], should_cancel: Callable[[], bool]) -> dict[str, Any]:
+    def job(
+        payload: JobPayload, *, blobs: Any, progress: Callable[[float], None], should_cancel: Callable[[], bool]
+    ) -> dict[str, Any]:
         assert isinstance(blobs, DatabaseBlobs) and blobs.db is store.db  # the default store
         progress(0.5)
         seen.append(store.get(OWNER, jid).progress)
@@ -192,7 +196,11 @@ def test_a_job_over_its_time_limit_fails(store: JobStore, tmp_path: Path) -> Non
     t0 = time.monotonic()
     assert worker.run_once()
     failed = store.get(OWNER, jid)
-    assert (failed.status, failed.error, failed.attempts) == (JobStatus.FAILED, "ran over the 0.3 s time limit (HARVEST_JOB_TIMEOUT_SECONDS)", 1)
+    assert (failed.status, failed.error, failed.attempts) == (
+        JobStatus.FAILED,
+        "ran over the 0.3 s time limit (HARVEST_JOB_TIMEOUT_SECONDS)",
+        1,
+    )
     assert time.monotonic() - t0 < 5
 
 
@@ -263,10 +271,16 @@ def test_a_job_that_stops_unasked_fails(store: JobStore, tmp_path: Path) -> None
     jid = store.enqueue(owner=OWNER, payload=make_payload())[0].id
     Worker(store, _settings(tmp_path), run_job=job).run_once()
     failed = store.get(OWNER, jid)
-    assert (failed.status, failed.error, failed.attempts) == (JobStatus.FAILED, "gave up", 1)  # not released to loop forever
+    assert (failed.status, failed.error, failed.attempts) == (
+        JobStatus.FAILED,
+        "gave up",
+        1,
+    )  # not released to loop forever
 
 
-def test_the_runner_reads_a_stored_bundle_whatever_the_upload_limit(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_the_runner_reads_a_stored_bundle_whatever_the_upload_limit(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import hashlib
 
     import harvest_core.bundle

@@ -43,7 +43,13 @@ class Workers:
 
     def start(self, run_job: str) -> subprocess.Popen[bytes]:
         log = open(self.tmp_path / f"worker-{len(self.procs)}.log", "wb")  # noqa: SIM115 - closed with the process
-        proc = subprocess.Popen([sys.executable, "-m", "workers", "--run-job", run_job], env=self.env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "workers", "--run-job", run_job],
+            env=self.env,
+            cwd=REPO,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
         self.procs.append(proc)
         return proc
 
@@ -83,7 +89,9 @@ def _wait_for(predicate: Callable[[], bool], timeout: float, what: str, logs: Ca
         time.sleep(0.1)
 
 
-def test_many_workers_claim_each_job_exactly_once(db_url: str, tmp_path: Path, workers_factory: Callable[..., Workers]) -> None:
+def test_many_workers_claim_each_job_exactly_once(
+    db_url: str, tmp_path: Path, workers_factory: Callable[..., Workers]
+) -> None:
     store = JobStore(Database(db_url))
     log = tmp_path / "executions.log"
     log.touch()
@@ -111,7 +119,9 @@ def _lease_expires_at(store: JobStore, job_id: str) -> float:
         return conn.execute(select(jobs.c.lease_expires_at).where(jobs.c.id == job_id)).scalar_one()
 
 
-def _kill_mid_job_then_recover(store: JobStore, pool: Workers, payload: JobPayload, run_job: str, timeout: float = 180) -> dict:
+def _kill_mid_job_then_recover(
+    store: JobStore, pool: Workers, payload: JobPayload, run_job: str, timeout: float = 180
+) -> dict:
     """Kills the worker while its job is parked a fifth of the way (fake_jobs._hold: no race
     with the job finishing first), then lets a second worker take the job over."""
     hold = pool.tmp_path / "hold"
@@ -136,7 +146,9 @@ def _kill_mid_job_then_recover(store: JobStore, pool: Workers, payload: JobPaylo
     return job.result
 
 
-def test_killed_worker_job_is_finished_by_another(db_url: str, tmp_path: Path, workers_factory: Callable[..., Workers]) -> None:
+def test_killed_worker_job_is_finished_by_another(
+    db_url: str, tmp_path: Path, workers_factory: Callable[..., Workers]
+) -> None:
     store = JobStore(Database(db_url))
     pool = workers_factory(db_url, HARVEST_LEASE_SECONDS="2", FAKE_JOB_SECONDS="4")
     payload = make_payload(7)
@@ -145,7 +157,9 @@ def test_killed_worker_job_is_finished_by_another(db_url: str, tmp_path: Path, w
     store.db.dispose()
 
 
-def test_killed_worker_real_evaluation_matches_a_clean_run(tmp_path: Path, workers_factory: Callable[..., Workers]) -> None:
+def test_killed_worker_real_evaluation_matches_a_clean_run(
+    tmp_path: Path, workers_factory: Callable[..., Workers]
+) -> None:
     """The same, through harvest_core's real evaluate: the report after the crash and the
     retry is identical to one from an uninterrupted run."""
     from harvest_core.bundle import bundle_bytes
