@@ -102,18 +102,32 @@ def _ect_value(condition: Condition, spec: GateSpec) -> tuple[float, str]:
     return condition.ect.mean, f"mean ECT {condition.ect.mean:.4g}"
 
 
+def _check(
+    condition: Condition, metric: str, value: float | None, threshold: float, passed: bool, message: str
+) -> GateCheck:
+    """One check of one condition (the nominal one for the report-wide checks)."""
+    return GateCheck(
+        attack=condition.attack,
+        epsilon=condition.epsilon,
+        metric=metric,
+        value=value,
+        threshold=threshold,
+        passed=passed,
+        message=message,
+    )
+
+
 def _degradation_check(condition: Condition, nominal: Condition, spec: GateSpec, threshold: float) -> GateCheck:
     label = _label(condition)
     base = nominal.ect.mean
     if not (math.isfinite(base) and base > 0):
-        return GateCheck(
-            attack=condition.attack,
-            epsilon=condition.epsilon,
-            metric="degradation",
-            value=None,
-            threshold=threshold,
-            passed=False,
-            message=f"{label}: degradation is undefined because the nominal mean ECT is {base:.4g}; check the nominal "
+        return _check(
+            condition,
+            "degradation",
+            None,
+            threshold,
+            False,
+            f"{label}: degradation is undefined because the nominal mean ECT is {base:.4g}; check the nominal "
             "condition",
         )
     ect, named = _ect_value(condition, spec)
@@ -134,14 +148,13 @@ def _degradation_check(condition: Condition, nominal: Condition, spec: GateSpec,
             f"{label}: {kind} {value:+.2%} exceeds max_degradation {threshold:.1%} ({named} vs nominal "
             f"{base:.4g}); {advice}"
         )
-    return GateCheck(
-        attack=condition.attack,
-        epsilon=condition.epsilon,
-        metric="degradation",
-        value=value,
-        threshold=threshold,
-        passed=passed,
-        message=message,
+    return _check(
+        condition,
+        "degradation",
+        value,
+        threshold,
+        passed,
+        message,
     )
 
 
@@ -161,14 +174,13 @@ def _completion_check(condition: Condition, threshold: float) -> GateCheck:
             'episodes run out of max_steps before every target is complete (under termination "arrival", also '
             "before every agent is home); inspect the sample trajectory of this condition"
         )
-    return GateCheck(
-        attack=condition.attack,
-        epsilon=condition.epsilon,
-        metric="completion_rate",
-        value=value,
-        threshold=threshold,
-        passed=passed,
-        message=message,
+    return _check(
+        condition,
+        "completion_rate",
+        value,
+        threshold,
+        passed,
+        message,
     )
 
 
@@ -180,28 +192,26 @@ def _max_ect_check(condition: Condition, spec: GateSpec, threshold: float) -> Ga
     message = f"{label}: {named} {verdict} max_ect {threshold:.4g}"
     if not passed:
         message += "; the mission takes too long under this condition: improve the policy or raise max_ect"
-    return GateCheck(
-        attack=condition.attack,
-        epsilon=condition.epsilon,
-        metric="ect",
-        value=value,
-        threshold=threshold,
-        passed=passed,
-        message=message,
+    return _check(
+        condition,
+        "ect",
+        value,
+        threshold,
+        passed,
+        message,
     )
 
 
 def _optimality_check(report: Report, nominal: Condition, threshold: float) -> GateCheck:
     ref = report.reference
     if ref is None:
-        return GateCheck(
-            attack="none",
-            epsilon=0.0,
-            metric="optimality_gap",
-            value=None,
-            threshold=threshold,
-            passed=False,
-            message="nominal: max_optimality_gap is set but the report has no reference; evaluate with --reference",
+        return _check(
+            nominal,
+            "optimality_gap",
+            None,
+            threshold,
+            False,
+            "nominal: max_optimality_gap is set but the report has no reference; evaluate with --reference",
         )
     value = ref.optimality_gap
     passed = math.isfinite(value) and value <= threshold
@@ -215,14 +225,13 @@ def _optimality_check(report: Report, nominal: Condition, threshold: float) -> G
         message += (
             "; the policy is far from the best known plan: train it longer or better, or relax max_optimality_gap"
         )
-    return GateCheck(
-        attack="none",
-        epsilon=0.0,
-        metric="optimality_gap",
-        value=value,
-        threshold=threshold,
-        passed=passed,
-        message=message,
+    return _check(
+        nominal,
+        "optimality_gap",
+        value,
+        threshold,
+        passed,
+        message,
     )
 
 
@@ -242,14 +251,13 @@ def _certified_check(condition: Condition, threshold: float) -> GateCheck:
             "the bound is not a measured attack, "
             "so the policy may still be fine: make it smoother (SR²L) to prove a smaller bound, or relax the threshold"
         )
-    return GateCheck(
-        attack=condition.attack,
-        epsilon=condition.epsilon,
-        metric="certified_action_shift",
-        value=value,
-        threshold=threshold,
-        passed=passed,
-        message=message,
+    return _check(
+        condition,
+        "certified_action_shift",
+        value,
+        threshold,
+        passed,
+        message,
     )
 
 
