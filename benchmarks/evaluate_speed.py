@@ -116,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policy", default=str(ROOT / "policies" / "paper-4-targets.safetensors"))
     parser.add_argument("--skip-memory", action="store_true")
-    parser.add_argument("--repeats", type=int, default=2, help="batched runs per size (min CPU time)")
+    parser.add_argument("--repeats", type=int, default=3, help="interleaved rounds (min CPU time of each figure)")
     parser.add_argument("--skip-startup", action="store_true")
     parser.add_argument("--episodes", type=int, default=5000, help="n2 of the batched marginal (n1 = n2 / 5)")
     parser.add_argument("--loop-episodes", type=int, default=30, help="a2 of the loop's marginal (a1 = a2 / 3)")
@@ -139,10 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     conditions = {"attacks": ["uniform"], "epsilons": [0.05]}
 
     n1, n2 = args.episodes // 5, args.episodes
-    evaluate(scenario, bundle, episodes=10, **conditions)  # warm-up
-    t1 = min(cpu(lambda: evaluate(scenario, bundle, episodes=n1, **conditions)) for _ in range(args.repeats))
-    t2 = min(cpu(lambda: evaluate(scenario, bundle, episodes=n2, **conditions)) for _ in range(args.repeats))
-    batched = (t2 - t1) / (n2 - n1)
+    evaluate(scenario, bundle, episodes=10, **conditions)  # warm-up (and numba's compiled loops loaded)
     rng = np.random.default_rng(0)
     a1, a2 = args.loop_episodes // 3, args.loop_episodes
 
@@ -151,7 +148,16 @@ def main(argv: list[str] | None = None) -> int:
             authors_style_episode(scenario, actor, 0.0, rng)  # nominal
             authors_style_episode(scenario, actor, 0.05, rng)  # uniform
 
-    s1, s2 = cpu(lambda: authors(a1)), cpu(lambda: authors(a2))
+    # Interleaved rounds, the minimum of each of the four figures: on a shared machine a burst
+    # of load then hits both sides of the ratio alike, and the minimum is the least disturbed.
+    figures: dict[str, list[float]] = {"t1": [], "t2": [], "s1": [], "s2": []}
+    for _ in range(args.repeats):
+        figures["t1"].append(cpu(lambda: evaluate(scenario, bundle, episodes=n1, **conditions)))
+        figures["t2"].append(cpu(lambda: evaluate(scenario, bundle, episodes=n2, **conditions)))
+        figures["s1"].append(cpu(lambda: authors(a1)))
+        figures["s2"].append(cpu(lambda: authors(a2)))
+    t1, t2, s1, s2 = (min(figures[key]) for key in ("t1", "t2", "s1", "s2"))
+    batched = (t2 - t1) / (n2 - n1)
     loop = (s2 - s1) / (a2 - a1)
     steps = evaluate(scenario, bundle, episodes=1)["conditions"][0]["steps_mean"]
     uniform_steps = evaluate(scenario, bundle, episodes=200, **conditions)["conditions"][1]["steps_mean"]

@@ -23,10 +23,18 @@ The time integral over the move is (G(x0 + L) - G(x0)) / (L ln 2). Two numerical
   the line of the move far from the target).
 All functions take float64 tensors and broadcast over leading dimensions.
 
-Speed. Each of the few dozen operations above is one pass of torch over E x M x T numbers;
-at 2000 episodes x 30 agents x 100 targets each temporary is 48 MB, and the passes are then
-bound by memory (and by the allocator's fresh pages), not by the arithmetic. `harvest_by_target`,
-what a simulator step calls, therefore runs the same operations on chunks of episodes of about
+Speed. Evaluated op by op in torch, each of the few dozen operations above is one pass over
+E x M x T numbers. Where no gradient is needed and the tensors are on the CPU (evaluation,
+training rollouts, the Gymnasium env), `harvest_by_target` and `completion_instant` therefore
+run compiled loops instead (`channel_kernels`, numba): each pair is computed in registers,
+taking only the branch it needs (hover, quadrature or closed form), and summed over agents as it
+goes. They mirror the functions here, which stay the definition (and the path wherever a
+gradient flows: the critic attack differentiates through the step); tests hold the two to
+1e-12 of each other and both to adaptive quadrature.
+
+On the torch path, at 2000 episodes x 30 agents x 100 targets each temporary is 48 MB, and the
+passes are then bound by memory (and by the allocator's fresh pages), not by the arithmetic.
+`harvest_by_target_in_chunks` therefore runs the same operations on chunks of episodes of about
 CHUNK_PAIRS agent-target pairs (a few hundred KiB per temporary, so they stay in cache), and
 sums over the agents inside the chunk: memory and cost per episode stay flat in E. A chunk's
 length is a multiple of 64 numbers, so that torch's vectorised loops split every chunk as they
@@ -38,7 +46,9 @@ no difference from that was seen in the tests or the benchmarks' reports.
 
 from __future__ import annotations
 
+import functools
 import math
+from types import ModuleType
 
 import numpy as np
 import torch
@@ -48,7 +58,7 @@ LN2 = math.log(2.0)
 
 SHORT_MOVE_RATIO = 1e-3
 
-# Agent-target pairs per chunk of episodes in `harvest_by_target`: 2^14 float64 are 128 KiB
+# Agent-target pairs per chunk of episodes in `harvest_by_target_in_chunks`: 2^14 float64 are 128 KiB
 # per temporary. Measured on the benchmark machine: 2^13 to 2^15 alike; 2^16 and more, or no
 # chunks, up to twice as slow per pair at 2000 x 30 x 100.
 CHUNK_PAIRS = 2**14
@@ -60,7 +70,7 @@ def _unit_rule(points: int) -> tuple[np.ndarray, np.ndarray]:
     return (nodes + 1.0) / 2.0, weights / 2.0
 
 
-_GL6 = _unit_rule(6)
+GAUSS_LEGENDRE_6 = _unit_rule(6)
 
 
 def rate(positions: Tensor, target_xy: Tensor, bandwidth: Tensor, k: Tensor, height: float) -> Tensor:
@@ -115,7 +125,7 @@ def mean_log_gain(x0: Tensor, length: Tensor, r1_sq: Tensor, k: Tensor) -> Tenso
         # index, cheaper than indexing with one index tensor per dimension; the same numbers.
         flat = tiny.view(-1).nonzero().squeeze(1)
         picked = [t.view(-1).index_select(0, flat) for t in (x0, length, r1_sq, k)]
-        gain = gain.view(-1).index_put((flat,), _gauss_legendre_mean(*picked, _GL6)).view_as(gain)
+        gain = gain.view(-1).index_put((flat,), _gauss_legendre_mean(*picked, GAUSS_LEGENDRE_6)).view_as(gain)
     return gain
 
 
@@ -169,14 +179,48 @@ def harvest_along(
     return duration * bandwidth / LN2 * gain
 
 
+@functools.cache
+def _compiled() -> ModuleType:
+    """The numba kernels (`channel_kernels`), imported on first use: importing numba costs a
+    few tenths of a second that commands which never step the simulator should not pay."""
+    import harvest_core.channel_kernels as kernels
+
+    return kernels
+
+
+def _compiled_applies(*tensors: Tensor) -> bool:
+    """The compiled loops compute values only: on the CPU, with no gradient to carry."""
+    if any(t.device.type != "cpu" or t.dtype != torch.float64 for t in tensors):
+        return False
+    return not (torch.is_grad_enabled() and any(t.requires_grad for t in tensors))
+
+
+def _array(t: Tensor) -> np.ndarray:
+    return np.ascontiguousarray(t.detach().numpy())
+
+
 def harvest_by_target(
     start: Tensor, end: Tensor, target_xy: Tensor, bandwidth: Tensor, k: Tensor, height: float
 ) -> Tensor:
     """Data all agents together harvest from each target over one step: `harvest_along`
-    summed over the agents, computed on chunks of episodes (see the module's note on speed).
+    summed over the agents, by the compiled loop where it applies, else on chunks of episodes
+    (see the module's note on speed).
 
     start, end (E, M, 2); target_xy (T, 2); bandwidth, k (T,) -> (E, T)
     """
+    if _compiled_applies(start, end, target_xy, bandwidth, k):
+        kernels = _compiled()
+        out = np.empty((start.shape[0], target_xy.shape[0]))
+        arrays = (_array(t) for t in (start, end, target_xy, bandwidth, k))
+        kernels.harvest_by_target(*arrays, float(height), out)
+        return torch.from_numpy(out)
+    return harvest_by_target_in_chunks(start, end, target_xy, bandwidth, k, height)
+
+
+def harvest_by_target_in_chunks(
+    start: Tensor, end: Tensor, target_xy: Tensor, bandwidth: Tensor, k: Tensor, height: float
+) -> Tensor:
+    """`harvest_by_target` by torch operations on chunks of episodes (differentiable)."""
     episodes, pairs = start.shape[0], start.shape[1] * target_xy.shape[0]
     # Rows per chunk: about CHUNK_PAIRS pairs, and rows * pairs a multiple of 64.
     step = 64 // math.gcd(64, pairs)
@@ -210,12 +254,35 @@ def completion_instant(
     harvest of the whole step; it converges in a handful of iterations.
     start, end (B, M, 2); target_xy (B, 2); bandwidth, k, remaining, total (B,) -> t (B,).
     Rows whose total harvest falls short of `remaining` (within the completion tolerance) get 1.
+    Computed row by row by the compiled loop where it applies (the same iterations and stops).
     """
+    guess = torch.full_like(remaining, 0.5) if total is None else (remaining / total).clamp(1e-6, 1.0)
+    if _compiled_applies(start, end, target_xy, bandwidth, k, remaining, guess):
+        kernels = _compiled()
+        out = np.empty(remaining.shape[0])
+        arrays = [_array(t) for t in (start, end, target_xy, bandwidth, k)]
+        kernels.completion_instant(*arrays, float(height), _array(remaining), _array(guess), iterations, out)
+        return torch.from_numpy(out)
+    return completion_instant_by_torch(start, end, target_xy, bandwidth, k, height, remaining, guess, iterations)
+
+
+def completion_instant_by_torch(
+    start: Tensor,
+    end: Tensor,
+    target_xy: Tensor,
+    bandwidth: Tensor,
+    k: Tensor,
+    height: float,
+    remaining: Tensor,
+    guess: Tensor,
+    iterations: int = 50,
+) -> Tensor:
+    """`completion_instant` by torch operations on all rows at once, from the first guess t (B,)."""
     # One target per row: (B, 1, 1, 2) broadcasts against the (B, M, 1, 2) agent offsets.
     tgt, bw, kk = target_xy[:, None, None, :], bandwidth[:, None, None], k[:, None, None]
     lo = torch.zeros_like(remaining)
     hi = torch.ones_like(remaining)
-    t = torch.full_like(remaining, 0.5) if total is None else (remaining / total).clamp(1e-6, 1.0)
+    t = guess
     settled = torch.zeros_like(remaining, dtype=torch.bool)
     # The geometry of the move does not depend on t: only its length is scaled (as in
     # `harvest_along` with a fraction, which this loop computes, without redoing the geometry).

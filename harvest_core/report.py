@@ -8,7 +8,10 @@ from pydantic import BaseModel, Field
 from harvest_core.radius import RadiusResult
 from harvest_core.scenario import Termination
 
-CI_METHOD = "percentile bootstrap of the mean ECT, 2000 resamples, seeded from the evaluation seed"
+CI_METHOD = (
+    "percentile bootstrap of the mean ECT, 2000 resamples, indices from a SplitMix64 stream seeded from the"
+    " evaluation seed"
+)
 BOOTSTRAP_RESAMPLES = 2000
 # A report's seed is 0..MAX_SEED wherever it is given (the CLI, the API, evaluate): it is
 # hashed into every condition's seed, and one range means one answer to "is this seed valid".
@@ -115,19 +118,11 @@ def ect_stats(ect: np.ndarray, rng: np.random.Generator) -> EctStats:
     # Summation rounding can put the mean of equal values one ulp outside them; clamp it.
     mean = float(ect[0]) if alike else min(max(float(ect.mean()), float(ect.min())), float(ect.max()))
     if n > 1 and not alike:
-        # Indices drawn in chunks, so that memory stays linear in n (100,000 episodes fit
-        # easily); the chunks' sizes fix the random stream, so they stay as they are. Each
-        # chunk's resamples are averaged a block of ~2^16 numbers at a time, so the gathered
-        # values are still in cache when summed (a third less time at 1000-5000 episodes,
-        # the same means to the bit: each row's mean is the same sum).
-        chunk = max(1, min(BOOTSTRAP_RESAMPLES, 2_000_000 // n))
-        block = max(1, 2**16 // n)
-        resampled = np.empty(BOOTSTRAP_RESAMPLES)
-        for start in range(0, BOOTSTRAP_RESAMPLES, chunk):
-            indices = rng.integers(0, n, size=(min(chunk, BOOTSTRAP_RESAMPLES - start), n))
-            for row in range(0, indices.shape[0], block):
-                rows = indices[row : row + block]
-                resampled[start + row : start + row + rows.shape[0]] = ect[rows].mean(axis=1)
+        # Imported here: numba, which compiles the resampling loop, is for the processes that
+        # evaluate, not for every importer of the report's models (the API).
+        from harvest_core.bootstrap import resampled_means
+
+        resampled = resampled_means(ect, BOOTSTRAP_RESAMPLES, rng)
         low, high = np.percentile(resampled, [2.5, 97.5])
         ci = (min(float(low), mean), max(float(high), mean))
     else:

@@ -354,7 +354,7 @@ def test_harvest_by_target_on_chunks_is_the_sum_over_agents_to_the_bit(
     start, end, tgt, bw, k = _moves(episodes, agents, targets)
     whole = harvest_along(start, end, tgt, bw, k, 0.5).sum(dim=1)
     monkeypatch.setattr(channel, "CHUNK_PAIRS", chunk)
-    got = channel.harvest_by_target(start, end, tgt, bw, k, 0.5)
+    got = channel.harvest_by_target_in_chunks(start, end, tgt, bw, k, 0.5)
     assert got.shape == (episodes, targets)
     assert torch.equal(got, whole)
 
