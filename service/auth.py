@@ -13,11 +13,11 @@ import hmac
 import secrets
 import time
 from dataclasses import dataclass
+from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import Row, func, select, update
 
-from service.db import session
-from service.models import ApiKey
+from service.tables import api_keys, insert_row
 from workers.db import Database
 from workers.jobs import sortable_id
 
@@ -43,32 +43,28 @@ def create_key(db: Database, name: str) -> tuple[KeyInfo, str]:
     if not name or len(name) > 200 or "\x00" in name:
         raise ValueError("a key name must be 1 to 200 characters")
     token = TOKEN_PREFIX + secrets.token_urlsafe(32)
-    row = ApiKey(
-        id=sortable_id("key_"),
-        name=name,
-        token_sha256=hash_token(token),
-        prefix=token[: len(TOKEN_PREFIX) + 6],
-        created_at=time.time(),
-    )
-    with session(db, write=True) as s:
-        s.add(row)
+    values = {
+        "id": sortable_id("key_"),
+        "name": name,
+        "token_sha256": hash_token(token),
+        "prefix": token[: len(TOKEN_PREFIX) + 6],
+        "created_at": time.time(),
+    }
+    row = insert_row(db, api_keys, values)
     return _info(row), token
 
 
 def list_keys(db: Database) -> list[KeyInfo]:
-    with session(db) as s:
-        return [_info(k) for k in s.scalars(select(ApiKey).order_by(ApiKey.id))]
+    with db.read() as conn:
+        return [_info(k) for k in conn.execute(select(api_keys).order_by(api_keys.c.id))]
 
 
 def revoke_key(db: Database, key_id: str) -> bool:
     """False when there is no such key (revoking twice is fine: the first time counts)."""
-    with session(db, write=True) as s:
-        key = s.get(ApiKey, key_id)
-        if key is None:
-            return False
-        if key.revoked_at is None:
-            key.revoked_at = time.time()
-    return True
+    first_time = func.coalesce(api_keys.c.revoked_at, time.time())  # a revoked key keeps its time
+    with db.write() as conn:
+        matched = conn.execute(update(api_keys).where(api_keys.c.id == key_id).values(revoked_at=first_time)).rowcount
+    return matched == 1
 
 
 class TokenCache:
@@ -102,9 +98,11 @@ def authenticate(db: Database, token: str, cache: TokenCache | None = None) -> s
     digest = hash_token(token)
     if cache is not None and (owner := cache.get(digest)) is not None:
         return owner
-    with session(db) as s:
-        row = s.execute(
-            select(ApiKey.id, ApiKey.token_sha256, ApiKey.revoked_at).where(ApiKey.token_sha256 == digest)
+    with db.read() as conn:
+        row = conn.execute(
+            select(api_keys.c.id, api_keys.c.token_sha256, api_keys.c.revoked_at).where(
+                api_keys.c.token_sha256 == digest
+            )
         ).first()
     if row is None or row.revoked_at is not None or not hmac.compare_digest(row.token_sha256, digest):
         return None
@@ -113,5 +111,5 @@ def authenticate(db: Database, token: str, cache: TokenCache | None = None) -> s
     return row.id
 
 
-def _info(row: ApiKey) -> KeyInfo:
+def _info(row: Row[Any]) -> KeyInfo:
     return KeyInfo(row.id, row.name, row.prefix, row.created_at, row.revoked_at)

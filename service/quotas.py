@@ -10,24 +10,23 @@ from __future__ import annotations
 
 from sqlalchemy import Text, cast, func, select
 
-from service.db import session
 from service.deps import Services
 from service.errors import Problem
-from service.models import PolicyRow, ScenarioRow
+from service.tables import policies, scenarios
 from workers.store import QuotaExceeded
 
 
 def stored_bytes(services: Services, owner: str) -> int:
     """The owner's policy files (their sizes) and scenarios (their stored JSON's length: ASCII,
     so characters are bytes)."""
-    with session(services.db) as s:
-        policies = s.scalar(select(func.coalesce(func.sum(PolicyRow.size_bytes), 0)).where(PolicyRow.owner == owner))
-        scenarios = s.scalar(
-            select(func.coalesce(func.sum(func.length(cast(ScenarioRow.body, Text))), 0)).where(
-                ScenarioRow.owner == owner
+    with services.db.read() as conn:
+        files = conn.scalar(select(func.coalesce(func.sum(policies.c.size_bytes), 0)).where(policies.c.owner == owner))
+        bodies = conn.scalar(
+            select(func.coalesce(func.sum(func.length(cast(scenarios.c.body, Text))), 0)).where(
+                scenarios.c.owner == owner
             )
         )
-    return int(policies or 0) + int(scenarios or 0)
+    return int(files or 0) + int(bodies or 0)
 
 
 def check_storage(services: Services, owner: str, adding: int) -> None:

@@ -1,5 +1,6 @@
-"""The queue's tables. The service's ORM models share this MetaData, so one Alembic history
-(service/migrations) creates everything, while the workers never import the service."""
+"""The queue's tables, in SQLAlchemy Core, the one style of the codebase's tables. The service's
+own tables (service.tables) share this MetaData, so one Alembic history (service/migrations)
+creates everything, while the workers never import the service."""
 
 from __future__ import annotations
 

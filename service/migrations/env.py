@@ -5,7 +5,7 @@ from __future__ import annotations
 from alembic import context
 from sqlalchemy import text
 
-from service.models import Base
+from service.tables import metadata
 from workers.db import Database
 
 # Migrations of different processes must not interleave (serve, a worker and `harvest db
@@ -23,7 +23,7 @@ def run_migrations_online() -> None:
                 conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": _PG_LOCK_KEY})
             context.configure(
                 connection=conn,
-                target_metadata=Base.metadata,
+                target_metadata=metadata,
                 transactional_ddl=True,
                 render_as_batch=conn.dialect.name == "sqlite",
                 compare_type=True,

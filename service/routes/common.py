@@ -8,10 +8,9 @@ from collections.abc import Callable, Sequence
 from typing import Annotated, Any, Protocol, TypeVar
 
 from fastapi import Query
-from sqlalchemy import select
+from sqlalchemy import Row, Table, select
 
 from harvest_core.errors import shown
-from service.db import session
 from service.errors import Problem
 from workers.db import Database
 from workers.jobs import ID_PATTERN
@@ -57,23 +56,23 @@ def paginate(
     return rows, (rows[-1].id if more else None)
 
 
-def owned_rows(db: Database, model: Any, owner: str) -> Callable[[str | None, int], list[Any]]:
-    """A `paginate` fetch over an ORM model's rows of one owner (models with `id`, `owner`)."""
+def owned_rows(db: Database, table: Table, owner: str) -> Callable[[str | None, int], list[Row[Any]]]:
+    """A `paginate` fetch over the rows of one owner in `table` (service.tables: columns `id`, `owner`)."""
 
-    def fetch(before: str | None, n: int) -> list[Any]:
-        query = select(model).where(model.owner == owner)
+    def fetch(before: str | None, n: int) -> list[Row[Any]]:
+        query = select(table).where(table.c.owner == owner)
         if before is not None:
-            query = query.where(model.id < before)
-        with session(db) as s:
-            return list(s.scalars(query.order_by(model.id.desc()).limit(n)))
+            query = query.where(table.c.id < before)
+        with db.read() as conn:
+            return list(conn.execute(query.order_by(table.c.id.desc()).limit(n)))
 
     return fetch
 
 
-def find_owned(db: Database, model: Any, owner: str, row_id: str) -> Any | None:
-    """The row of `model` with this id if `owner` owns it; None otherwise (the caller's 404),
+def find_owned(db: Database, table: Table, owner: str, row_id: str) -> Row[Any] | None:
+    """The row of `table` with this id if `owner` owns it; None otherwise (the caller's 404),
     so that another owner's resource and a missing one look alike."""
     if not well_formed(row_id):
         return None
-    with session(db) as s:
-        return s.scalars(select(model).where(model.owner == owner, model.id == row_id)).first()
+    with db.read() as conn:
+        return conn.execute(select(table).where(table.c.owner == owner, table.c.id == row_id)).first()

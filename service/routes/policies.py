@@ -5,17 +5,17 @@ Nothing uploaded is ever executed."""
 from __future__ import annotations
 
 import time
+from typing import Any
 
 from fastapi import APIRouter, Request, Response
 from fastapi.concurrency import run_in_threadpool
+from sqlalchemy import Row
 from starlette.datastructures import UploadFile as StarletteUploadFile
 from starlette.formparsers import MultiPartException
 
 from harvest_core.bundle import PolicyManifest, read_bundle
-from service.db import session
 from service.deps import CurrentOwner, Services, ServicesDep
 from service.errors import Problem, core_errors_at, field_error, problem_responses
-from service.models import PolicyRow
 from service.quotas import check_storage
 from service.routes.common import (
     Cursor,
@@ -26,12 +26,13 @@ from service.routes.common import (
     paginate,
 )
 from service.schemas import Page, PolicyPublic, timestamp
+from service.tables import insert_row, policies
 from workers.jobs import sortable_id
 
 router = APIRouter(prefix="/v1/policies", tags=["policies"], responses=problem_responses(401, 422))
 
 
-def _public(row: PolicyRow) -> PolicyPublic:
+def _public(row: Row[Any]) -> PolicyPublic:
     return PolicyPublic(
         id=row.id,
         sha256=row.sha256,
@@ -42,25 +43,23 @@ def _public(row: PolicyRow) -> PolicyPublic:
     )
 
 
-def _accept(services: Services, owner: str, data: bytes, filename: str | None) -> PolicyRow:
+def _accept(services: Services, owner: str, data: bytes, filename: str | None) -> Row[Any]:
     """Validate (BundleError -> 422), store the blob, then the row: a row never names a blob
     that is not on disk."""
     with core_errors_at("body", "file"):
         bundle = read_bundle(data, max_bytes=services.settings.max_upload_bytes)
     check_storage(services, owner, len(data))
     services.blobs.put(bundle.sha256, data)
-    row = PolicyRow(
-        id=sortable_id("po_"),
-        owner=owner,
-        sha256=bundle.sha256,
-        size_bytes=len(data),
-        filename=_clean_filename(filename),
-        manifest=bundle.manifest.model_dump(mode="json"),
-        created_at=time.time(),
-    )
-    with session(services.db, write=True) as s:
-        s.add(row)
-    return row
+    values = {
+        "id": sortable_id("po_"),
+        "owner": owner,
+        "sha256": bundle.sha256,
+        "size_bytes": len(data),
+        "filename": _clean_filename(filename),
+        "manifest": bundle.manifest.model_dump(mode="json"),
+        "created_at": time.time(),
+    }
+    return insert_row(services.db, policies, values)
 
 
 def _clean_filename(name: str | None) -> str | None:
@@ -132,7 +131,7 @@ def list_policies(
     owner: CurrentOwner, services: ServicesDep, limit: Limit = 50, cursor: Cursor = None
 ) -> Page[PolicyPublic]:
     """This key's policies, newest first."""
-    rows, next_cursor = paginate(owned_rows(services.db, PolicyRow, owner), limit, cursor)
+    rows, next_cursor = paginate(owned_rows(services.db, policies, owner), limit, cursor)
     return Page[PolicyPublic](items=[_public(r) for r in rows], next_cursor=next_cursor)
 
 
@@ -144,5 +143,5 @@ def get_policy(policy_id: str, owner: CurrentOwner, services: ServicesDep) -> Po
     return _public(row)
 
 
-def find_policy(services: Services, owner: str, policy_id: str) -> PolicyRow | None:
-    return find_owned(services.db, PolicyRow, owner, policy_id)
+def find_policy(services: Services, owner: str, policy_id: str) -> Row[Any] | None:
+    return find_owned(services.db, policies, owner, policy_id)

@@ -4,16 +4,16 @@ from __future__ import annotations
 
 import json
 import time
+from typing import Any
 
 from fastapi import APIRouter, Response
+from sqlalchemy import Row
 
 from harvest_core.scenario import Scenario, scenario_sha256
 from service.config import Settings
-from service.db import session
 from service.deps import CurrentOwner, ServicesDep
 from service.errors import Problem, field_error, problem_responses
 from service.json_body import JSONRoute
-from service.models import ScenarioRow
 from service.quotas import check_storage
 from service.routes.common import (
     Cursor,
@@ -24,6 +24,7 @@ from service.routes.common import (
     paginate,
 )
 from service.schemas import Page, ScenarioPublic, timestamp
+from service.tables import insert_row, scenarios
 from workers.jobs import sortable_id
 
 router = APIRouter(
@@ -47,7 +48,7 @@ def check_limits(scenario: Scenario, settings: Settings, loc: list[str | int]) -
         raise Problem(422, "scenario too large: " + "; ".join(f"{e.field}: {e.msg}" for e in errors), errors=errors)
 
 
-def _public(row: ScenarioRow) -> ScenarioPublic:
+def _public(row: Row[Any]) -> ScenarioPublic:
     return ScenarioPublic(
         id=row.id, sha256=row.sha256, scenario=Scenario.model_validate(row.body), created_at=timestamp(row.created_at)
     )
@@ -67,11 +68,14 @@ def create_scenario(
     check_limits(scenario, services.settings, ["body"])
     body = scenario.model_dump(mode="json")
     check_storage(services, owner, len(json.dumps(body)))  # as the JSON column stores it
-    row = ScenarioRow(
-        id=sortable_id("sc_"), owner=owner, sha256=scenario_sha256(scenario), body=body, created_at=time.time()
-    )
-    with session(services.db, write=True) as s:
-        s.add(row)
+    values = {
+        "id": sortable_id("sc_"),
+        "owner": owner,
+        "sha256": scenario_sha256(scenario),
+        "body": body,
+        "created_at": time.time(),
+    }
+    row = insert_row(services.db, scenarios, values)
     response.headers["Location"] = f"/v1/scenarios/{row.id}"
     return _public(row)
 
@@ -81,7 +85,7 @@ def list_scenarios(
     owner: CurrentOwner, services: ServicesDep, limit: Limit = 50, cursor: Cursor = None
 ) -> Page[ScenarioPublic]:
     """This key's scenarios, newest first."""
-    rows, next_cursor = paginate(owned_rows(services.db, ScenarioRow, owner), limit, cursor)
+    rows, next_cursor = paginate(owned_rows(services.db, scenarios, owner), limit, cursor)
     return Page[ScenarioPublic](items=[_public(r) for r in rows], next_cursor=next_cursor)
 
 
@@ -93,5 +97,5 @@ def get_scenario(scenario_id: str, owner: CurrentOwner, services: ServicesDep) -
     return _public(row)
 
 
-def find_scenario(services: ServicesDep, owner: str, scenario_id: str) -> ScenarioRow | None:
-    return find_owned(services.db, ScenarioRow, owner, scenario_id)
+def find_scenario(services: ServicesDep, owner: str, scenario_id: str) -> Row[Any] | None:
+    return find_owned(services.db, scenarios, owner, scenario_id)

@@ -22,10 +22,10 @@ from harvest_cli.junit import junit_xml
 from harvest_core.perturbations import ATTACKS
 from harvest_core.report import Report
 from harvest_core.scenario import PRESET_PREFIX, PRESETS
+from service import tables
 from service.auth import authenticate
 from service.deps import Services
 from service.errors import Problem, pydantic_errors
-from service.models import PolicyRow, ScenarioRow
 from service.routes.common import owned_rows, well_formed
 from service.routes.evaluations import create_evaluation
 from service.routes.policies import _accept as accept_upload  # the API's own checks and storage
@@ -130,7 +130,7 @@ def evaluations_page(
     )
     passed = gate_passed(services.db, ui.owner, jobs)
     items = [EvaluationSummary.of(j, passed.get(j.id)) for j in jobs]
-    policies = owned_rows(services.db, PolicyRow, ui.owner)(None, 200)
+    policies = owned_rows(services.db, tables.policies, ui.owner)(None, 200)
     live = any(not i.status.terminal for i in items)
     return _page(
         request,
@@ -271,9 +271,9 @@ def _new(request: Request, services: Services, ui: UiSession, code: int = 200, *
         "new.html",
         ui,
         code,
-        policies=owned_rows(services.db, PolicyRow, ui.owner)(None, 200),
+        policies=owned_rows(services.db, tables.policies, ui.owner)(None, 200),
         scenarios=[PRESET_PREFIX + n for n in PRESETS]
-        + [r.id for r in owned_rows(services.db, ScenarioRow, ui.owner)(None, 200)],
+        + [r.id for r in owned_rows(services.db, tables.scenarios, ui.owner)(None, 200)],
         attacks=sorted(a for a in ATTACKS if a != "none"),
         idempotency_key=secrets.token_urlsafe(16),
         **context,

@@ -16,13 +16,13 @@ import hashlib
 import hmac
 import time
 from dataclasses import dataclass
+from typing import Any
 from urllib.parse import urlsplit
 
 from fastapi import Request, Response
-from sqlalchemy import select
+from sqlalchemy import Row, select
 
-from service.db import session as db_session
-from service.models import ApiKey
+from service.tables import api_keys
 from workers.db import Database
 
 COOKIE = "harvest_session"
@@ -41,9 +41,9 @@ def _mac(secret: str, message: str) -> str:
     return hmac.new(secret.encode(), message.encode(), hashlib.sha256).hexdigest()
 
 
-def _key(db: Database, key_id: str) -> ApiKey | None:
-    with db_session(db) as s:
-        return s.scalars(select(ApiKey).where(ApiKey.id == key_id, ApiKey.revoked_at.is_(None))).first()
+def _key(db: Database, key_id: str) -> Row[Any] | None:
+    with db.read() as conn:
+        return conn.execute(select(api_keys).where(api_keys.c.id == key_id, api_keys.c.revoked_at.is_(None))).first()
 
 
 def new_cookie(db: Database, owner: str, now: float | None = None) -> str:

@@ -1,5 +1,5 @@
-"""The migrations create exactly the models' schema, on SQLite and PostgreSQL, also when several
-processes start at once."""
+"""The migrations create exactly the tables' schema (workers.tables and service.tables), on SQLite
+and PostgreSQL, also when several processes start at once."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
 
 from service.migrate import alembic_config, current_revision, head_revision, upgrade
-from service.models import Base
+from service.tables import metadata
 from workers.db import Database
 
 REPO = Path(__file__).resolve().parents[2]
@@ -30,11 +30,11 @@ def empty_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
         yield from postgres_schema_url()
 
 
-def test_migrations_match_the_models(empty_url: str) -> None:
+def test_migrations_match_the_tables(empty_url: str) -> None:
     upgrade(empty_url)
     db = Database(empty_url)
     with db.engine.connect() as conn:
-        diff = compare_metadata(MigrationContext.configure(conn, opts={"compare_type": True}), Base.metadata)
+        diff = compare_metadata(MigrationContext.configure(conn, opts={"compare_type": True}), metadata)
     assert diff == []
     assert current_revision(db) == head_revision()
     command.downgrade(alembic_config(empty_url), "base")
