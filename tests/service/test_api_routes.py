@@ -9,6 +9,7 @@ from sqlalchemy import func, select
 
 from harvest_core.scenario import PRESETS
 from service.auth import create_key
+from service.config import Settings
 from service.main import create_app
 from tests.service.api_helpers import (
     TestClient,
@@ -63,6 +64,22 @@ def test_a_revoked_key_stops_working_within_the_cache_time(tmp_path: Any) -> Non
         assert_problem(response, 401)
         assert 'error="invalid_token"' in response.headers["www-authenticate"]
         db.dispose()
+
+
+def test_revoking_twice_keeps_the_first_time_and_an_unknown_key_is_false(each_db_settings: Settings) -> None:
+    from service.auth import list_keys, revoke_key
+    from service.migrate import upgrade
+
+    upgrade(each_db_settings.database_url)
+    db = Database(each_db_settings.database_url)
+    key, _ = create_key(db, "twice")
+    assert revoke_key(db, key.id)
+    first = next(k.revoked_at for k in list_keys(db) if k.id == key.id)
+    assert first is not None
+    assert revoke_key(db, key.id)  # still True: the key exists
+    assert next(k.revoked_at for k in list_keys(db) if k.id == key.id) == first
+    assert not revoke_key(db, "key_nope")
+    db.dispose()
 
 
 def test_health_ready_metrics(client: Any) -> None:
