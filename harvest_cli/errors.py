@@ -33,6 +33,26 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(EXIT_ERROR, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
 
 
+def integer_at_least(low: int) -> Callable[[str], int]:
+    """An argparse `type`: a whole number >= low, also written as 3e6 (a step count reads better
+    so); anything else is a usage error that names the value."""
+
+    def parse(text: str) -> int:
+        number: int | float
+        try:
+            number = int(text)  # exact, however large
+        except ValueError:
+            try:
+                number = float(text)
+            except ValueError:
+                raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if (isinstance(number, float) and not number.is_integer()) or number < low:  # 2.5, inf, nan
+            raise argparse.ArgumentTypeError(f"must be an integer >= {low}: {text!r}")
+        return int(number)
+
+    return parse
+
+
 def one_line(message: object) -> str:
     """A message on one line, whatever it holds: a person reads it, a CI log greps it."""
     return " ".join(str(message).split())

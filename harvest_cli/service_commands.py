@@ -13,6 +13,7 @@ import socket
 from collections.abc import Callable
 from typing import Any
 
+from harvest_cli.errors import integer_at_least
 from harvest_core.errors import HarvestError
 
 
@@ -29,11 +30,11 @@ def register(subparsers: Any) -> None:
     serve.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     serve.add_argument("--port", type=int, default=8000, help="port (default 8000)")
     serve.add_argument(
-        "--workers", type=_non_negative, default=2, help="worker processes to run beside the API (default 2)"
+        "--workers", type=integer_at_least(0), default=2, help="worker processes to run beside the API (default 2)"
     )
     serve.add_argument(
         "--api-workers",
-        type=_positive,
+        type=integer_at_least(1),
         default=1,
         metavar="N",
         help="API processes on the one port, to use more cores (uvicorn workers; default 1)",
@@ -65,24 +66,6 @@ def register(subparsers: Any) -> None:
     up = actions.add_parser("upgrade", help="apply the schema migrations (the API also does on start)")
     up.add_argument("--revision", default="head", help=argparse.SUPPRESS)
     up.set_defaults(func=_guard(cmd_db_upgrade))
-
-
-def _at_least(text: str, low: int) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < low:
-        raise argparse.ArgumentTypeError(f"must be >= {low}")
-    return value
-
-
-def _non_negative(text: str) -> int:
-    return _at_least(text, 0)
-
-
-def _positive(text: str) -> int:
-    return _at_least(text, 1)
 
 
 def _guard(command: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:

@@ -15,7 +15,7 @@ import typing
 from pathlib import Path
 from typing import Any
 
-from harvest_cli.errors import OneLineParser, run_command
+from harvest_cli.errors import OneLineParser, integer_at_least, run_command
 from harvest_core.errors import HarvestError
 from harvest_core.training.config import PenaltyConfig, PPOConfig, SmoothingConfig, field_docs
 
@@ -36,24 +36,6 @@ def shipped_horizon(preset: str | None) -> int | None:
         return int(json.loads(load_bundle(path).metadata["harvest.training"])["config"]["train_max_steps"])
     except (KeyError, TypeError, ValueError):  # BundleError is a ValueError
         return None
-
-
-def _integer(text: str, low: int) -> int:
-    try:
-        value = int(float(text))  # accept 3e6
-    except (ValueError, OverflowError):
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if value < low or value != float(text):
-        raise argparse.ArgumentTypeError(f"must be an integer >= {low}: {text!r}")
-    return value
-
-
-def _count(text: str) -> int:
-    return _integer(text, 1)
-
-
-def _seed(text: str) -> int:
-    return _integer(text, 0)
 
 
 def _float_or_none(text: str) -> float | None:
@@ -92,13 +74,13 @@ def _add_fields(group: argparse._ArgumentGroup, cls: type, prefix: str = "") -> 
         if kind is bool:
             options["action"] = argparse.BooleanOptionalAction
         elif kind is int:
-            options["type"] = _seed if f.name == "seed" else _count
+            options["type"] = integer_at_least(0 if f.name == "seed" else 1)
         elif kind is float:
             options["type"] = float
         elif kind == float | None:
             options.update(type=_float_or_none, metavar="FLOAT|none")
         elif kind == tuple[int, ...]:
-            options.update(type=_count, nargs="+", metavar="WIDTH")
+            options.update(type=integer_at_least(1), nargs="+", metavar="WIDTH")
         elif typing.get_origin(kind) is typing.Literal:
             options["choices"] = typing.get_args(kind)
         group.add_argument(*flags, **options)
@@ -122,7 +104,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "change)",
     )
     p.add_argument("--checkpoint", type=Path, default=None, help="checkpoint path (default: OUT with .ckpt.pt)")
-    p.add_argument("--threads", type=_count, default=1, help="torch threads (default 1)")
+    p.add_argument("--threads", type=integer_at_least(1), default=1, help="torch threads (default 1)")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     _add_fields(
         p.add_argument_group("PPO (PPOConfig; --train-max-steps defaults, on a paper preset, to the shipped policy's)"),

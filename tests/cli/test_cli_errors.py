@@ -3,6 +3,9 @@ says `error:`, a bug says `internal error:`, with a traceback only under HARVEST
 
 from __future__ import annotations
 
+import argparse
+import re
+
 import pytest
 
 from harvest_cli import errors
@@ -63,3 +66,30 @@ def test_one_exit_status_table() -> None:
     for module in (harvest_cli.core_commands, harvest_cli.service_commands, harvest_cli.train_command):
         assert getattr(module, "EXIT_ERROR", errors.EXIT_ERROR) is errors.EXIT_ERROR
     assert not hasattr(harvest_cli.train_command, "_Parser")
+
+
+@pytest.mark.parametrize(("text", "value"), [("3", 3), ("3e6", 3_000_000), ("0", 0), ("9007199254740993", 2**53 + 1)])
+def test_integer_at_least_takes_whole_numbers_exactly(text: str, value: int) -> None:
+    assert errors.integer_at_least(0)(text) == value
+
+
+@pytest.mark.parametrize("text", ["-1", "2.5", "x", "", "inf", "nan", "1e400"])
+def test_integer_at_least_names_what_it_refuses(text: str) -> None:
+    with pytest.raises(argparse.ArgumentTypeError, match=re.escape(repr(text))):
+        errors.integer_at_least(0)(text)
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["serve", "--workers", "-1"],
+        ["serve", "--api-workers", "0"],
+        ["train", "--scenario", "preset:paper-4-targets", "--out", "x.safetensors", "--steps", "2.5"],
+    ],
+)
+def test_serve_and_train_share_one_integer_option_type(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_:
+        main(argv)
+    assert exit_.value.code == errors.EXIT_ERROR
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "must be an integer >= " in err
