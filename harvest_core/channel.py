@@ -200,21 +200,31 @@ def _array(t: Tensor) -> np.ndarray:
 
 
 def harvest_by_target(
-    start: Tensor, end: Tensor, target_xy: Tensor, bandwidth: Tensor, k: Tensor, height: float
+    start: Tensor,
+    end: Tensor,
+    target_xy: Tensor,
+    bandwidth: Tensor,
+    k: Tensor,
+    height: float,
+    needed: Tensor | None = None,
 ) -> Tensor:
     """Data all agents together harvest from each target over one step: `harvest_along`
     summed over the agents, by the compiled loop where it applies, else on chunks of episodes
-    (see the module's note on speed).
+    (see the module's note on speed). With `needed` (E, T) bool, the pairs not needed (a
+    target already complete: its harvest is dropped) are 0 and, in the compiled loop, not
+    computed at all.
 
     start, end (E, M, 2); target_xy (T, 2); bandwidth, k (T,) -> (E, T)
     """
+    episodes, targets = start.shape[0], target_xy.shape[0]
     if _compiled_applies(start, end, target_xy, bandwidth, k):
-        kernels = _compiled()
-        out = np.empty((start.shape[0], target_xy.shape[0]))
+        out = np.empty((episodes, targets))
+        wanted = np.ones((episodes, targets), dtype=np.bool_) if needed is None else _array(needed)
         arrays = (_array(t) for t in (start, end, target_xy, bandwidth, k))
-        kernels.harvest_by_target(*arrays, float(height), out)
+        _compiled().harvest_by_target(*arrays, float(height), wanted, out)
         return torch.from_numpy(out)
-    return harvest_by_target_in_chunks(start, end, target_xy, bandwidth, k, height)
+    harvest = harvest_by_target_in_chunks(start, end, target_xy, bandwidth, k, height)
+    return harvest if needed is None else torch.where(needed, harvest, 0.0)
 
 
 def harvest_by_target_in_chunks(

@@ -90,11 +90,13 @@ def harvest_by_target(
     bandwidth: np.ndarray,
     k: np.ndarray,
     height: float,
+    needed: np.ndarray,
     out: np.ndarray,
 ) -> None:
-    """out[e, i] = data all agents harvest from target i over the step start -> end.
+    """out[e, i] = data all agents harvest from target i over the step start -> end where
+    needed[e, i], else 0 (not computed).
 
-    start, end (E, M, 2); target_xy (T, 2); bandwidth, k (T,); out (E, T), overwritten.
+    start, end (E, M, 2); target_xy (T, 2); bandwidth, k (T,); needed (E, T) bool; out (E, T), overwritten.
     """
     episodes, agents, targets = start.shape[0], start.shape[1], target_xy.shape[0]
     h_sq = height * height
@@ -105,6 +107,8 @@ def harvest_by_target(
             sx, sy = start[e, j, 0], start[e, j, 1]
             length, ux, uy = _direction(end[e, j, 0] - sx, end[e, j, 1] - sy)
             for i in range(targets):
+                if not needed[e, i]:
+                    continue
                 x0, r1_sq = _along_track(sx - target_xy[i, 0], sy - target_xy[i, 1], ux, uy, h_sq)
                 out[e, i] += bandwidth[i] / LN2 * _mean_log_gain(x0, length, r1_sq, k[i])
 

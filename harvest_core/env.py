@@ -145,10 +145,11 @@ class BatchedEnv:
         start = state.positions
         end = torch.where(live[:, None, None], self.endpoints(start, rho, alpha), start)
 
-        harvest = harvest_by_target(start, end, st.target_xy, st.bandwidth, st.k, self.height)
         remaining = remaining_data(st.data, state.collected)
         was_complete = is_complete(st.data, state.collected)
         takes = live[:, None] & ~was_complete
+        # What a complete target or a frozen episode would harvest is dropped: not computed.
+        harvest = harvest_by_target(start, end, st.target_xy, st.bandwidth, st.k, self.height, takes)
         # Snap to D exactly when the step harvests at least what was left.
         collected = torch.where(
             takes & (harvest >= remaining), st.data, state.collected + torch.where(takes, harvest, 0.0)

@@ -80,3 +80,13 @@ def test_compiled_completion_instant_matches_brentq_and_torch(h: float) -> None:
 
         want = brentq(excess, 0.0, 1.0, xtol=1e-14, rtol=1e-14, maxiter=200)
         assert abs(compiled[i] - want) <= 1e-9, (i, compiled[i], want)
+
+
+def test_pairs_not_needed_are_zero_and_the_others_unchanged() -> None:
+    start, end, tgt, bw, k = _moves(50, 3, 5, seed=3)
+    needed = torch.rand(50, 5, generator=torch.Generator().manual_seed(4)) < 0.6
+    full = channel.harvest_by_target(start, end, tgt, bw, k, 0.5)
+    got = channel.harvest_by_target(start, end, tgt, bw, k, 0.5, needed)
+    assert torch.equal(got, torch.where(needed, full, 0.0))
+    by_torch = channel.harvest_by_target(start, end.clone().requires_grad_(True), tgt, bw, k, 0.5, needed)
+    assert torch.equal(by_torch.detach() == 0, ~needed | (full == 0))
