@@ -185,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
         "uniform_steps_mean": uniform_steps,
         "batched_marginal_ms_per_episode": 1e3 * batched,
         "authors_loop_marginal_ms_per_episode": 1e3 * loop,
-        "speedup": loop / batched,
+        "speedup": loop / batched if batched > 0 else None,  # None: a tiny run's marginal lost in the noise
         "startup_s": startup,
     }
     if not args.skip_memory:

@@ -96,31 +96,36 @@ def naive_six_point(
     return total.sum(axis=1)
 
 
-def naive_ns_per_pair(scenario: Scenario, episodes: int, repeats: int) -> float:
+def naive_batch(scenario: Scenario, episodes: int) -> tuple[np.ndarray, ...]:
+    """One step's moves of `episodes` episodes, and the targets' numbers, for the naive rule."""
     rng = np.random.default_rng(0)
     side = scenario.bounds[0][1] if scenario.bounds else 10.0
-    m, t = scenario.n_agents, scenario.n_targets
+    m = scenario.n_agents
     start = rng.uniform(0, side, (episodes, m, 2))
     angle = rng.uniform(0, 2 * np.pi, (episodes, m))
     end = start + np.stack([np.cos(angle), np.sin(angle)], -1)
     s = np.array([tg.position for tg in scenario.targets])
     bw, k = np.array([tg.bandwidth for tg in scenario.targets]), np.array([tg.k for tg in scenario.targets])
-    best = float("inf")
-    for _ in range(repeats):
+    return start, end, s, bw, k
+
+
+def ratio_in_rounds(
+    scenario: Scenario, bundle, e1: int, e2: int, naive_episodes: int, rounds: int
+) -> tuple[float, float]:
+    """(whole ns per pair-step, naive ns per pair), each the minimum over interleaved rounds:
+    a burst of load on a shared machine then hits both sides of the ratio alike."""
+    run(scenario, bundle, min(e1, 8))  # warm-up: first-call costs (numba's cached code) out of the way
+    batch = naive_batch(scenario, naive_episodes)
+    pairs = naive_episodes * scenario.n_agents * scenario.n_targets
+    small, large, naive = [], [], []
+    for _ in range(rounds):
+        small.append(run(scenario, bundle, e1))
+        large.append(run(scenario, bundle, e2))
         begin = time.process_time()
-        naive_six_point(start, end, s, bw, k, scenario.height)
-        best = min(best, time.process_time() - begin)
-    return 1e9 * best / (episodes * m * t)
-
-
-def marginal_ns_per_pair_step(scenario: Scenario, bundle, e1: int, e2: int, repeats: int) -> float:
-    run(scenario, bundle, min(e1, 8))  # warm-up: first-call costs out of the way
-    w1 = min(run(scenario, bundle, e1)[0] for _ in range(repeats))
-    p1 = run(scenario, bundle, e1)[1]
-    w2, p2 = run(scenario, bundle, e2)
-    for _ in range(repeats - 1):
-        w2 = min(w2, run(scenario, bundle, e2)[0])
-    return 1e9 * (w2 - w1) / (p2 - p1)
+        naive_six_point(*batch, scenario.height)
+        naive.append(time.process_time() - begin)
+    (w1, p1), (w2, p2) = min(small), min(large)
+    return 1e9 * (w2 - w1) / (p2 - p1), 1e9 * min(naive) / pairs
 
 
 def one_run(size: str, episodes: int, steps: int) -> dict[str, float]:
@@ -154,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
         default="3x4:4000,16000,32000;30x100:100,400,1600",
         help="SIZE:E,E,...[;...]: cost per episode at these numbers of episodes ('' to skip)",
     )
-    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3, help="interleaved rounds (min of each figure)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     rows = []
@@ -164,15 +169,17 @@ def main(argv: list[str] | None = None) -> int:
         bundle = moving_bundle(scenario)
         e2 = max(8, min(args.episodes, int(1.5e6 // (m * t))))
         e1 = max(2, e2 // 4)
-        whole = marginal_ns_per_pair_step(scenario, bundle, e1, e2, args.repeats)
-        naive = naive_ns_per_pair(scenario, args.episodes, args.repeats)
+        whole, naive = ratio_in_rounds(scenario, bundle, e1, e2, args.episodes, args.repeats)
+        whole_ns, naive_ns = round(whole, 1), round(naive, 1)
         rows.append(
             {
                 "size": size,
                 "episodes": [e1, e2],
-                "whole_ns_per_pair_step": round(whole, 1),
-                "naive_six_point_ns_per_pair": round(naive, 1),
-                "ratio": round(naive / whole, 2),
+                "whole_ns_per_pair_step": whole_ns,
+                "naive_six_point_ns_per_pair": naive_ns,
+                # Of the printed figures, so that the line reads consistently; None when a tiny
+                # run's marginal is lost in the noise (0 or below).
+                "ratio": round(naive_ns / whole_ns, 2) if whole_ns > 0 else None,
             }
         )
         print(json.dumps(rows[-1]), flush=True)

@@ -145,9 +145,13 @@ def test_kernel_scaling_prints_the_ratio_for_each_size(capsys) -> None:
     result = json.loads(out[out.index('{\n  "sizes"') :])
     assert [row["size"] for row in result["sizes"]] == ["2x3", "3x4"]
     for row in result["sizes"]:
-        assert row["ratio"] == pytest.approx(
-            row["naive_six_point_ns_per_pair"] / row["whole_ns_per_pair_step"], rel=0.01
-        )
+        # Timings of a tiny run: only the arithmetic between the printed figures is checked.
+        assert row["naive_six_point_ns_per_pair"] > 0
+        if row["whole_ns_per_pair_step"] > 0:
+            ratio = row["naive_six_point_ns_per_pair"] / row["whole_ns_per_pair_step"]
+            assert row["ratio"] == pytest.approx(ratio, abs=0.006)
+        else:
+            assert row["ratio"] is None
     assert [row["episodes"] for row in result["flat"]] == [4, 8]
 
 
@@ -194,6 +198,9 @@ def test_evaluate_speed_prints_the_speedup(capsys) -> None:
     assert script("evaluate_speed").main(argv) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["policy"] == "random 64x64 tanh policy" and result["nominal_steps"] > 50
-    assert result["speedup"] == pytest.approx(
-        result["authors_loop_marginal_ms_per_episode"] / result["batched_marginal_ms_per_episode"]
-    )
+    if result["batched_marginal_ms_per_episode"] > 0:  # a tiny run: only the arithmetic is checked
+        assert result["speedup"] == pytest.approx(
+            result["authors_loop_marginal_ms_per_episode"] / result["batched_marginal_ms_per_episode"]
+        )
+    else:
+        assert result["speedup"] is None
