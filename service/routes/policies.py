@@ -17,15 +17,8 @@ from harvest_core.bundle import PolicyManifest, read_bundle
 from service.deps import CurrentOwner, Services, ServicesDep
 from service.errors import Problem, core_errors_at, field_error, problem_responses
 from service.quotas import check_storage
-from service.routes.common import (
-    Cursor,
-    Limit,
-    find_owned,
-    not_found,
-    owned_rows,
-    paginate,
-)
-from service.schemas import Page, PolicyPublic, timestamp
+from service.routes.owned import add_list_and_get
+from service.schemas import PolicyPublic, timestamp
 from service.tables import insert_row, policies
 from workers.jobs import sortable_id
 
@@ -126,22 +119,4 @@ async def upload_policy(
     return _public(row)
 
 
-@router.get("", name="list_policies", response_model=Page[PolicyPublic])
-def list_policies(
-    owner: CurrentOwner, services: ServicesDep, limit: Limit = 50, cursor: Cursor = None
-) -> Page[PolicyPublic]:
-    """This key's policies, newest first."""
-    rows, next_cursor = paginate(owned_rows(services.db, policies, owner), limit, cursor)
-    return Page[PolicyPublic](items=[_public(r) for r in rows], next_cursor=next_cursor)
-
-
-@router.get("/{policy_id}", name="get_policy", response_model=PolicyPublic, responses=problem_responses(404))
-def get_policy(policy_id: str, owner: CurrentOwner, services: ServicesDep) -> PolicyPublic:
-    row = find_policy(services, owner, policy_id)
-    if row is None:
-        raise not_found("policy", policy_id)
-    return _public(row)
-
-
-def find_policy(services: Services, owner: str, policy_id: str) -> Row[Any] | None:
-    return find_owned(services.db, policies, owner, policy_id)
+find_policy = add_list_and_get(router, policies, "policy", "policies", _public, PolicyPublic)

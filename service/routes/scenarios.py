@@ -15,15 +15,8 @@ from service.deps import CurrentOwner, ServicesDep
 from service.errors import Problem, field_error, problem_responses
 from service.json_body import JSONRoute
 from service.quotas import check_storage
-from service.routes.common import (
-    Cursor,
-    Limit,
-    find_owned,
-    not_found,
-    owned_rows,
-    paginate,
-)
-from service.schemas import Page, ScenarioPublic, timestamp
+from service.routes.owned import add_list_and_get
+from service.schemas import ScenarioPublic, timestamp
 from service.tables import insert_row, scenarios
 from workers.jobs import sortable_id
 
@@ -80,22 +73,4 @@ def create_scenario(
     return _public(row)
 
 
-@router.get("", name="list_scenarios", response_model=Page[ScenarioPublic])
-def list_scenarios(
-    owner: CurrentOwner, services: ServicesDep, limit: Limit = 50, cursor: Cursor = None
-) -> Page[ScenarioPublic]:
-    """This key's scenarios, newest first."""
-    rows, next_cursor = paginate(owned_rows(services.db, scenarios, owner), limit, cursor)
-    return Page[ScenarioPublic](items=[_public(r) for r in rows], next_cursor=next_cursor)
-
-
-@router.get("/{scenario_id}", name="get_scenario", response_model=ScenarioPublic, responses=problem_responses(404))
-def get_scenario(scenario_id: str, owner: CurrentOwner, services: ServicesDep) -> ScenarioPublic:
-    row = find_scenario(services, owner, scenario_id)
-    if row is None:
-        raise not_found("scenario", scenario_id)
-    return _public(row)
-
-
-def find_scenario(services: ServicesDep, owner: str, scenario_id: str) -> Row[Any] | None:
-    return find_owned(services.db, scenarios, owner, scenario_id)
+find_scenario = add_list_and_get(router, scenarios, "scenario", "scenarios", _public, ScenarioPublic)
