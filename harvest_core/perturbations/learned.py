@@ -93,6 +93,29 @@ class Adversary(nn.Module):
             nn.init.orthogonal_(layer.weight, gain=gain, generator=generator)
             nn.init.zeros_(layer.bias)
 
+    @classmethod
+    def against(
+        cls,
+        network: PolicyNetwork,
+        hidden: Sequence[int],
+        activation: str,
+        epsilon: float,
+        generator: torch.Generator,
+        dtype: torch.dtype | None = None,
+    ) -> Adversary:
+        """An adversary of `network`'s observations, fed its normalisation, in its dtype
+        unless `dtype` says otherwise."""
+        return cls(
+            network.manifest.obs_dim,
+            hidden,
+            activation,
+            epsilon,
+            network.obs_shift,
+            network.obs_scale,
+            generator,
+            dtype=network.obs_shift.dtype if dtype is None else dtype,
+        )
+
     def direction(self, obs: Tensor) -> Tensor:
         """tanh(g_phi(z)) in [-1, 1].  (..., 2M + T) -> (..., 2M + T)"""
         h = (obs.to(self.obs_shift.dtype) - self.obs_shift) / self.obs_scale
@@ -206,13 +229,20 @@ def train_adversary(
 
 
 @dataclass
-class LearnedAdversary:
+class TrainedAdversary:
+    """A trained mu_phi as an attack's perturbation (`learned`, `optimal`): a fixed function,
+    applied without gradients."""
+
     adversary: Adversary
-    log: TrainingLog
 
     def perturb(self, obs: Tensor, generator: torch.Generator) -> Tensor:
         with torch.no_grad():
             return self.adversary(obs)
+
+
+@dataclass
+class LearnedAdversary(TrainedAdversary):
+    log: TrainingLog
 
     def diagnostics(self) -> dict[str, float]:
         # Initial vs final shows the training worked (final > initial); both are means over
@@ -228,19 +258,9 @@ def build(context: AttackContext, settings: BaseModel) -> LearnedAdversary:
     assert isinstance(settings, LearnedSettings)
     network = context.network
     divergence = make_divergence(network, settings.divergence, context.rho_max)
-    obs_dim = network.manifest.obs_dim
     # Only context.generator: the same seed gives the same phi, the same rollouts, the same
     # minibatches, hence the same report.
-    adversary = Adversary(
-        obs_dim,
-        settings.hidden,
-        settings.activation,
-        context.epsilon,
-        network.obs_shift,
-        network.obs_scale,
-        context.generator,
-        dtype=network.obs_shift.dtype,
-    )
+    adversary = Adversary.against(network, settings.hidden, settings.activation, context.epsilon, context.generator)
     if context.epsilon == 0.0:
         # Nothing to learn: every mu_phi is the identity. Skip the rollouts.
         context.progress(1.0)

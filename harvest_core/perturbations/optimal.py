@@ -40,7 +40,7 @@ generator.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Annotated, Literal
 
@@ -53,7 +53,7 @@ from harvest_core.perturbations import critic, pgd
 from harvest_core.perturbations.base import Attack, AttackContext
 from harvest_core.perturbations.distill import features, fit_directions, most_damaging_episode
 from harvest_core.perturbations.divergence import make_divergence
-from harvest_core.perturbations.learned import Adversary, LearnedSettings, train_adversary
+from harvest_core.perturbations.learned import Adversary, LearnedSettings, TrainedAdversary, train_adversary
 from harvest_core.policy import PolicyNetwork, polar_action
 from harvest_core.rollout import play
 
@@ -242,13 +242,8 @@ def evolve(
 
 
 @dataclass
-class OptimalAdversary:
-    adversary: Adversary
+class OptimalAdversary(TrainedAdversary):
     log: SearchLog
-
-    def perturb(self, obs: Tensor, generator: torch.Generator) -> Tensor:
-        with torch.no_grad():
-            return self.adversary(obs)
 
     def diagnostics(self) -> dict[str, float]:
         # ect_start (the warm start) vs ect_best (what the search reached) shows what the
@@ -286,16 +281,7 @@ def _warm_start(
     env = BatchedEnv(context.env.scenario, warm.rollout_episodes, device=context.env.device)
 
     def fresh() -> Adversary:
-        return Adversary(
-            network.manifest.obs_dim,
-            settings.hidden,
-            settings.activation,
-            context.epsilon,
-            network.obs_shift,
-            network.obs_scale,
-            context.generator,
-            dtype=network.obs_shift.dtype,
-        )
+        return Adversary.against(network, settings.hidden, settings.activation, context.epsilon, context.generator)
 
     def fly(adversary: Adversary) -> float:
         # Warm starts differ in every layer, so each is flown alone (a population shares the
@@ -341,17 +327,7 @@ def _warm_start(
 def build(context: AttackContext, settings: BaseModel) -> OptimalAdversary:
     assert isinstance(settings, OptimalSettings)
     network = context.network
-    hidden: Sequence[int] = settings.hidden
-    adversary = Adversary(
-        network.manifest.obs_dim,
-        hidden,
-        settings.activation,
-        context.epsilon,
-        network.obs_shift,
-        network.obs_scale,
-        context.generator,
-        dtype=network.obs_shift.dtype,
-    )
+    adversary = Adversary.against(network, settings.hidden, settings.activation, context.epsilon, context.generator)
     adversary.requires_grad_(False)
     if context.epsilon == 0.0:
         context.progress(1.0)

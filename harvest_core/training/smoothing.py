@@ -27,9 +27,7 @@ __all__ = ["SmoothingConfig", "action_divergence", "adversary_update", "make_adv
 def make_adversary(net: PolicyNetwork, epsilon: float, hidden: Sequence[int], generator: torch.Generator) -> Adversary:
     """The evaluation's `learned` adversary (one definition of mu_phi), in float32 like the
     trainer's networks, fed the policy's normalisation."""
-    return Adversary(
-        net.manifest.obs_dim, hidden, "tanh", epsilon, net.obs_shift, net.obs_scale, generator, dtype=torch.float32
-    )
+    return Adversary.against(net, hidden, "tanh", epsilon, generator, dtype=torch.float32)
 
 
 def _divergence(net: PolicyNetwork, rho_max: float) -> DivergenceFn:
