@@ -9,18 +9,24 @@ import sys
 from typing import Any
 
 
-def cmd_presets_show(args: argparse.Namespace) -> int:
+def emit_scenario(scenario: Any, out: str | None) -> int:
+    """A scenario file (SPEC §1 JSON) written to `out`, or to stdout when there is none; the
+    exit status of the command that made it (`presets show`, `scenario generate`)."""
     from harvest_cli.core_commands import _write_atomic
-    from harvest_core.scenario import load_scenario
 
-    # Through load_scenario, so an unknown name gets the same message as everywhere else.
-    scenario = load_scenario(f"preset:{args.name.removeprefix('preset:')}")
     text = json.dumps(scenario.model_dump(mode="json"), indent=2) + "\n"
-    if args.out:
-        _write_atomic(args.out, text.encode())
+    if out:
+        _write_atomic(out, text.encode())
     else:
         sys.stdout.write(text)
     return 0
+
+
+def cmd_presets_show(args: argparse.Namespace) -> int:
+    from harvest_core.scenario import load_scenario
+
+    # Through load_scenario, so an unknown name gets the same message as everywhere else.
+    return emit_scenario(load_scenario(f"preset:{args.name.removeprefix('preset:')}"), args.out)
 
 
 def attack_catalog() -> list[dict[str, Any]]:

@@ -3,23 +3,16 @@
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 
 
 def cmd_scenario_generate(args: argparse.Namespace) -> int:
-    from harvest_cli.core_commands import _write_atomic
+    from harvest_cli.catalog_commands import emit_scenario
     from harvest_core.scenario import parse_scenario
     from harvest_core.scenario_families import family_scenario
 
     # Validated as any uploaded scenario would be: what is printed is what `--scenario` reads.
     scenario = parse_scenario(family_scenario(args.agents, args.targets, args.layout, args.seed, name=args.name))
-    text = json.dumps(scenario.model_dump(mode="json"), indent=2) + "\n"
-    if args.out:
-        _write_atomic(args.out, text.encode())
-    else:
-        sys.stdout.write(text)
-    return 0
+    return emit_scenario(scenario, args.out)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
