@@ -9,10 +9,13 @@ import argparse
 import json
 import sys
 import time
-from typing import Any
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 from harvest_cli.core_commands import SCENARIO_HELP, _print_json, _write_atomic
 from harvest_core.errors import HarvestError
+
+Number = TypeVar("Number", int, float)
 
 
 def _say(quiet: bool):
@@ -23,41 +26,36 @@ def _say(quiet: bool):
     return say
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
-    if not 0 < value <= 86_400:
-        raise argparse.ArgumentTypeError("must be between 0 (excluded) and 86400 seconds")
-    return value
+def _bounded(
+    convert: Callable[[str], Number], expected: str, accept: Callable[[Number], bool], bounds: str
+) -> Callable[[str], Number]:
+    """An argparse type: `convert` the text, then `accept` the value; a one-line error for
+    either ("expected {expected}, got ...", "must be {bounds}")."""
 
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    from harvest_core.report import MAX_SEED
-
-    if not 0 <= value <= MAX_SEED:
-        raise argparse.ArgumentTypeError("must be an integer from 0 to 2^63 - 1")
-    return value
-
-
-def _int_in(low: int, high: int):
-    """An argparse type for an integer in [low, high], with a one-line error."""
-
-    def parse(text: str) -> int:
+    def parse(text: str) -> Number:
         try:
-            value = int(text)
+            value = convert(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if not low <= value <= high:
-            raise argparse.ArgumentTypeError(f"must be an integer from {low} to {high}")
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+        if not accept(value):
+            raise argparse.ArgumentTypeError(f"must be {bounds}")
         return value
 
     return parse
+
+
+_positive = _bounded(float, "a number of seconds", lambda v: 0 < v <= 86_400, "between 0 (excluded) and 86400 seconds")
+
+
+def _seed(text: str) -> int:
+    from harvest_core.report import MAX_SEED  # only when a seed is parsed, so that start-up stays light
+
+    return _bounded(int, "an integer", lambda v: 0 <= v <= MAX_SEED, "an integer from 0 to 2^63 - 1")(text)
+
+
+def _int_in(low: int, high: int) -> Callable[[str], int]:
+    """An argparse type for an integer in [low, high], with a one-line error."""
+    return _bounded(int, "an integer", lambda v: low <= v <= high, f"an integer from {low} to {high}")
 
 
 def plan_output(
