@@ -118,7 +118,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     scenario = load_scenario(args.scenario)
     bundle = load_bundle(args.policy)
-    gate, settings = evaluate_inputs(args)
+    request = evaluate_request(args)
     bar = ProgressBar("evaluate", enabled=not args.quiet)
     radius = None
     if args.radius is not None:
@@ -128,7 +128,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     elif args.radius_shift is not None:
         raise HarvestError("--radius-shift is the bound of the certified radius: give --radius ATTACK too")
     if args.estimate:
-        return _print_estimate(scenario, bundle, args, gate, settings, radius)
+        return _print_estimate(scenario, bundle, args, request["gate"], request["attack_settings"], radius)
     reference = None
     if not 0 < args.reference_time_limit <= 86_400:
         raise HarvestError("--reference-time-limit must be between 0 (excluded) and 86400 CPU seconds")
@@ -147,12 +147,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     report = evaluate(
         scenario,
         bundle,
-        attacks=args.attack,
-        epsilons=args.epsilon,
-        episodes=args.episodes,
-        seed=args.seed,
-        gate=gate,
-        attack_settings=settings,
+        **request,
         progress=_labelled(bar, args.attack, args.epsilon),
         reference=reference,
         radius=radius,
@@ -181,15 +176,24 @@ def _print_estimate(scenario: Any, bundle: Any, args: argparse.Namespace, gate: 
     return 0
 
 
-def evaluate_inputs(args: argparse.Namespace) -> tuple[Any, Any]:
-    """(gate, attack settings) of `evaluate` and `remote evaluate`, parsed and checked alike."""
+def evaluate_request(args: argparse.Namespace) -> dict[str, Any]:
+    """The request that `evaluate` and `remote evaluate` make of their arguments, parsed and
+    checked alike: the keyword arguments of harvest_core's evaluate and of the client's
+    create_evaluation (attacks, epsilons, episodes, seed, gate, attack_settings)."""
     gate = _json_arg(args.gate, "gate") if args.gate else None
     settings = _json_arg(args.attack_settings, "attack settings") if args.attack_settings else None
     if settings is not None and not isinstance(settings, dict):
         raise HarvestError('attack settings must be a JSON object such as {"pgd": {"steps": 20}}')
     if args.junit and gate is None:
         raise HarvestError("--junit writes the gate's checks: give --gate too")
-    return gate, settings
+    return {
+        "attacks": args.attack,
+        "epsilons": args.epsilon,
+        "episodes": args.episodes,
+        "seed": args.seed,
+        "gate": gate,
+        "attack_settings": settings,
+    }
 
 
 def emit_report(report: dict[str, Any], args: argparse.Namespace, junit: bytes | None = None) -> int:

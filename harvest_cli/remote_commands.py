@@ -48,30 +48,20 @@ def register(subparsers: Any) -> None:
 
 
 def cmd_remote_evaluate(args: argparse.Namespace) -> int:
-    from harvest_cli.core_commands import emit_report, evaluate_inputs
+    from harvest_cli.core_commands import emit_report, evaluate_request
     from harvest_client import HarvestClient, HarvestClientError
 
     token = os.environ.get(TOKEN_VARIABLE, "").strip()
     if not token:
         raise HarvestError(f"set {TOKEN_VARIABLE} to an API key (from `harvest apikey create --name NAME`)")
-    gate, settings = evaluate_inputs(args)
+    request = evaluate_request(args)
     policy_bytes = _read(args.policy, "policy bundle")
     try:
         with HarvestClient(args.url, token) as api:
             scenario = _scenario_ref(api, args.scenario)
             policy, uploaded = api.ensure_policy(policy_bytes, Path(args.policy).name)
             _note(args, f"policy {policy.id} ({'uploaded' if uploaded else 're-used'}, sha256 {policy.sha256[:12]})")
-            job = api.create_evaluation(
-                scenario,
-                policy.id,
-                attacks=args.attack,
-                epsilons=args.epsilon,
-                episodes=args.episodes,
-                seed=args.seed,
-                gate=gate,
-                attack_settings=settings,
-                idempotency_key=args.idempotency_key,
-            )
+            job = api.create_evaluation(scenario, policy.id, **request, idempotency_key=args.idempotency_key)
             _note(args, f"evaluation {job.id} {job.status.value}")
             done = api.wait(job.id, timeout=args.timeout, on_progress=_progress(args))
             if done.status.value != "succeeded" or done.result is None:
