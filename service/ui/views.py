@@ -57,16 +57,7 @@ def evaluation_charts(report: Report, scenario: dict[str, Any], attacked: int) -
     groups = [(condition_label(c), color(i), c.target_completion_time_mean) for i, c in enumerate(shown)]
     names = [f"T{i + 1}" for i in range(len(nominal.target_completion_time_mean))]
     return {
-        "ect": line_chart(
-            ect, title="mean ECT with its 95% interval against ε", x_label="ε (L∞ budget)", y_label="ECT (mean, 95% CI)"
-        ),
-        "completion": line_chart(
-            done,
-            title="completion rate against ε",
-            x_label="ε (L∞ budget)",
-            y_label="completion rate",
-            y_range=(0.0, 1.05),
-        ),
+        **_curves(ect, done, "mean ECT with its 95% interval against ε", "completion rate against ε"),
         "map": trajectory_map(scenario, paths, title="sample trajectories over the scenario map"),
         "targets": bar_chart(names, groups, title="mean completion time per target", y_label="completion time"),
     }
@@ -80,16 +71,15 @@ def compare_charts(reports: Sequence[tuple[str, Report]]) -> dict[str, Markup]:
         for j, (attack, cs) in enumerate(by_attack(report).items()):
             ect.append(_ect_series(f"{name} · {attack}", color(i), cs, dashed=j % 2 == 1))
             done.append(_completion_series(f"{name} · {attack}", color(i), cs, dashed=j % 2 == 1))
+    return _curves(ect, done, "mean ECT against ε, both evaluations", "completion rate against ε, both evaluations")
+
+
+def _curves(ect: list[Series], done: list[Series], ect_title: str, completion_title: str) -> dict[str, Markup]:
+    """The two charts against ε of the evaluation and compare pages: mean ECT, completion rate."""
     return {
-        "ect": line_chart(
-            ect, title="mean ECT against ε, both evaluations", x_label="ε (L∞ budget)", y_label="ECT (mean, 95% CI)"
-        ),
+        "ect": line_chart(ect, title=ect_title, x_label="ε (L∞ budget)", y_label="ECT (mean, 95% CI)"),
         "completion": line_chart(
-            done,
-            title="completion rate against ε, both evaluations",
-            x_label="ε (L∞ budget)",
-            y_label="completion rate",
-            y_range=(0.0, 1.05),
+            done, title=completion_title, x_label="ε (L∞ budget)", y_label="completion rate", y_range=(0.0, 1.05)
         ),
     }
 
