@@ -148,14 +148,7 @@ def _degradation_check(condition: Condition, nominal: Condition, spec: GateSpec,
             f"{label}: {kind} {value:+.2%} exceeds max_degradation {threshold:.1%} ({named} vs nominal "
             f"{base:.4g}); {advice}"
         )
-    return _check(
-        condition,
-        "degradation",
-        value,
-        threshold,
-        passed,
-        message,
-    )
+    return _check(condition, "degradation", value, threshold, passed, message)
 
 
 def _completion_check(condition: Condition, threshold: float) -> GateCheck:
@@ -174,14 +167,7 @@ def _completion_check(condition: Condition, threshold: float) -> GateCheck:
             'episodes run out of max_steps before every target is complete (under termination "arrival", also '
             "before every agent is home); inspect the sample trajectory of this condition"
         )
-    return _check(
-        condition,
-        "completion_rate",
-        value,
-        threshold,
-        passed,
-        message,
-    )
+    return _check(condition, "completion_rate", value, threshold, passed, message)
 
 
 def _max_ect_check(condition: Condition, spec: GateSpec, threshold: float) -> GateCheck:
@@ -192,14 +178,7 @@ def _max_ect_check(condition: Condition, spec: GateSpec, threshold: float) -> Ga
     message = f"{label}: {named} {verdict} max_ect {threshold:.4g}"
     if not passed:
         message += "; the mission takes too long under this condition: improve the policy or raise max_ect"
-    return _check(
-        condition,
-        "ect",
-        value,
-        threshold,
-        passed,
-        message,
-    )
+    return _check(condition, "ect", value, threshold, passed, message)
 
 
 def _optimality_check(report: Report, nominal: Condition, threshold: float) -> GateCheck:
@@ -225,14 +204,7 @@ def _optimality_check(report: Report, nominal: Condition, threshold: float) -> G
         message += (
             "; the policy is far from the best known plan: train it longer or better, or relax max_optimality_gap"
         )
-    return _check(
-        nominal,
-        "optimality_gap",
-        value,
-        threshold,
-        passed,
-        message,
-    )
+    return _check(nominal, "optimality_gap", value, threshold, passed, message)
 
 
 def _certified_check(condition: Condition, threshold: float) -> GateCheck:
@@ -251,14 +223,7 @@ def _certified_check(condition: Condition, threshold: float) -> GateCheck:
             "the bound is not a measured attack, "
             "so the policy may still be fine: make it smoother (SR²L) to prove a smaller bound, or relax the threshold"
         )
-    return _check(
-        condition,
-        "certified_action_shift",
-        value,
-        threshold,
-        passed,
-        message,
-    )
+    return _check(condition, "certified_action_shift", value, threshold, passed, message)
 
 
 def apply_gate(report: Report, spec: GateSpec) -> GateResult:
