@@ -63,6 +63,10 @@ def _not_found(request: Request, ui: UiSession, what: str) -> HTMLResponse:
     return _page(request, "error.html", ui, 404, title="Not found", detail=f"No {what} for this API key.")
 
 
+def _bad_csrf(request: Request, ui: UiSession) -> HTMLResponse:
+    return _page(request, "error.html", ui, 403, title="Forbidden", detail="Missing or wrong CSRF token.")
+
+
 # ------------------------------------------------------------------ sign in and out
 
 
@@ -97,7 +101,7 @@ def signin(
 def signout(request: Request, csrf: Annotated[str, Form()] = "") -> Response:
     ui = sessions.read_session(_services(request).db, request)
     if ui is not None and not sessions.csrf_ok(ui, csrf, request):
-        return _page(request, "error.html", ui, 403, title="Forbidden", detail="Missing or wrong CSRF token.")
+        return _bad_csrf(request, ui)
     response = RedirectResponse("/ui/signin", status_code=303)
     sessions.clear_cookie(response)
     return response
@@ -210,7 +214,7 @@ def cancel(request: Request, evaluation_id: str, csrf: Annotated[str, Form()] = 
     if ui is None:
         return _signin(request)
     if not sessions.csrf_ok(ui, csrf, request):
-        return _page(request, "error.html", ui, 403, title="Forbidden", detail="Missing or wrong CSRF token.")
+        return _bad_csrf(request, ui)
     if _owned_job(services, ui, evaluation_id) is None:
         return _not_found(request, ui, f"evaluation {evaluation_id!r}")
     services.store.request_cancel(ui.owner, evaluation_id)
@@ -289,7 +293,7 @@ async def upload(request: Request) -> Response:
     limit = services.settings.max_upload_bytes
     async with request.form(max_files=1, max_fields=4) as form:
         if not sessions.csrf_ok(ui, str(form.get("csrf", "")), request):
-            return _page(request, "error.html", ui, 403, title="Forbidden", detail="Missing or wrong CSRF token.")
+            return _bad_csrf(request, ui)
         file = form.get("file")
         if not isinstance(file, UploadFile):
             return await run_in_threadpool(_new, request, services, ui, 422, upload_error="Choose a .safetensors file.")
@@ -313,7 +317,7 @@ async def start(request: Request) -> Response:
         return _signin(request)
     form = await request.form(max_files=0, max_fields=32)
     if not sessions.csrf_ok(ui, str(form.get("csrf", "")), request):
-        return _page(request, "error.html", ui, 403, title="Forbidden", detail="Missing or wrong CSRF token.")
+        return _bad_csrf(request, ui)
     fields = {k: str(v) for k, v in form.items() if k != "attacks"}
     fields["attacks"] = [str(a) for a in form.getlist("attacks")]
     try:
