@@ -42,7 +42,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Annotated, Literal
+from typing import Literal
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field
@@ -53,7 +53,7 @@ from harvest_core.perturbations import critic, pgd
 from harvest_core.perturbations.base import Attack, AttackContext
 from harvest_core.perturbations.distill import features, fit_directions, most_damaging_episode
 from harvest_core.perturbations.divergence import make_divergence
-from harvest_core.perturbations.learned import Adversary, LearnedSettings, TrainedAdversary, train_adversary
+from harvest_core.perturbations.learned import Adversary, HiddenSize, LearnedSettings, TrainedAdversary, train_adversary
 from harvest_core.policy import PolicyNetwork, polar_action
 from harvest_core.rollout import play
 
@@ -67,7 +67,7 @@ class OptimalSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid", strict=True)  # JSON types as given: "5" is not 5
 
-    hidden: list[Annotated[int, Field(ge=1, le=1024)]] = Field(
+    hidden: list[HiddenSize] = Field(
         default_factory=lambda: [64, 64], max_length=4, description="hidden sizes of g_phi (the `learned` default)"
     )
     activation: Literal["tanh", "relu"] = "tanh"
