@@ -15,7 +15,16 @@ with warnings.catch_warnings():
     warnings.simplefilter("ignore")
     from fastapi.testclient import TestClient
 
-__all__ = ["MINIMAL_REPORT", "TestClient", "assert_problem", "bearer", "make_settings", "scenario_json", "upload"]
+__all__ = [
+    "MINIMAL_REPORT",
+    "TestClient",
+    "assert_problem",
+    "bearer",
+    "long_evaluation",
+    "make_settings",
+    "scenario_json",
+    "upload",
+]
 
 
 def make_settings(tmp_path: Path, **changes: Any) -> Settings:
@@ -29,6 +38,22 @@ def bearer(token: str) -> dict[str, str]:
 
 def scenario_json(name: str = "paper-4-targets") -> dict[str, Any]:
     return PRESETS[name].model_dump(mode="json")
+
+
+def long_evaluation(policy: str) -> dict[str, Any]:
+    """A real evaluation for the tests that stop or cancel one while it runs: it must still be
+    running when they act, whatever the evaluator's speed, and stop within a step when asked.
+    paper-4-targets' shared random policy never finishes, so 16 conditions (the server's
+    epsilon limit) x 100 steps of 10,000 episodes (its episode limit): about 25 CPU seconds
+    today, several even for a 10x faster evaluator, while one step (the stop's latency) is
+    about 15 ms and a condition's bootstrap about 30 ms."""
+    return {
+        "scenario": "preset:paper-4-targets",
+        "policy": policy,
+        "attacks": ["uniform"],
+        "epsilons": [round(0.005 * (i + 1), 3) for i in range(16)],
+        "episodes": 10_000,
+    }
 
 
 def upload(client: Any, token: str, data: bytes, filename: str = "p.safetensors") -> Any:

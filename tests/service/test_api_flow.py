@@ -17,7 +17,7 @@ import pytest
 from service.auth import create_key
 from service.config import Settings
 from service.main import create_app
-from tests.service.api_helpers import TestClient, bearer, scenario_json, upload
+from tests.service.api_helpers import TestClient, bearer, long_evaluation, scenario_json, upload
 from workers.config import WorkerSettings
 from workers.db import Database
 from workers.store import JobStore
@@ -109,13 +109,7 @@ def test_api_report_equals_cli_report(
 def test_cancel_stops_a_real_evaluation(stack: tuple[TestClient, str, Worker], policy_bytes: bytes) -> None:
     client, token, worker = stack
     policy_id = upload(client, token, policy_bytes).json()["id"]
-    request = {
-        "scenario": "preset:paper-4-targets",
-        "policy": policy_id,
-        "attacks": ["uniform"],
-        "epsilons": [0.01, 0.02, 0.03, 0.04, 0.05],
-        "episodes": 2000,
-    }
+    request = long_evaluation(policy_id)
     job_id = client.post("/v1/evaluations", json=request, headers=bearer(token)).json()["id"]
     thread = threading.Thread(target=worker.run_once)
     thread.start()
@@ -220,13 +214,7 @@ def test_stopping_the_worker_releases_a_real_evaluation(
     client, token, worker = stack
     worker.settings = worker.settings.model_copy(update={"grace_seconds": 0.0})
     policy_id = upload(client, token, policy_bytes).json()["id"]
-    request = {
-        "scenario": "preset:paper-4-targets",
-        "policy": policy_id,
-        "attacks": ["uniform"],
-        "epsilons": [0.01, 0.02, 0.03, 0.04, 0.05],
-        "episodes": 2000,
-    }
+    request = long_evaluation(policy_id)
     job_id = client.post("/v1/evaluations", json=request, headers=bearer(token)).json()["id"]
     thread = threading.Thread(target=worker.run, kwargs={"install_signals": False})
     thread.start()

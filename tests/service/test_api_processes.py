@@ -22,7 +22,7 @@ import httpx
 import pytest
 
 from service.auth import create_key
-from tests.service.api_helpers import bearer
+from tests.service.api_helpers import bearer, long_evaluation
 from workers.db import Database
 from workers.store import JobStore
 
@@ -322,16 +322,8 @@ def test_harvest_serve_sigterm_gives_the_running_job_back(tmp_path: Path, policy
             stack.logs,
         )
         policy = _upload(stack.base, token, policy_bytes)
-        # Long enough to outlast the 1 s grace (6 conditions x 100 steps), small enough per step
-        # and per condition's statistics (a bootstrap over the episodes, not interruptible) that
-        # the stop it is asked for lands within the supervisor's margin on a loaded machine too.
-        request = {
-            "scenario": "preset:paper-4-targets",
-            "policy": policy,
-            "attacks": ["uniform"],
-            "epsilons": [0.01, 0.02, 0.03, 0.04, 0.05],
-            "episodes": 2_000,
-        }
+        # Far longer than the 1 s grace, and stopped within a step (see long_evaluation).
+        request = long_evaluation(policy)
         location = (
             stack.base
             + httpx.post(f"{stack.base}/v1/evaluations", json=request, headers=bearer(token)).headers["location"]
