@@ -10,7 +10,10 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 from fastapi.concurrency import run_in_threadpool
+from fastapi.openapi.models import HTTPBearer as HTTPBearerModel
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.security.base import SecurityBase
+from fastapi.security.utils import get_authorization_scheme_param
 
 from harvest_core.bundle import PolicyBundle, read_bundle
 from service.auth import TokenCache, authenticate, hash_token
@@ -71,24 +74,51 @@ async def get_services(request: Request) -> Services:  # async: no threadpool ho
 
 ServicesDep = Annotated[Services, Depends(get_services)]
 
-_bearer = HTTPBearer(auto_error=False, description="a token from `harvest apikey create --name NAME`")
+_BEARER_DESCRIPTION = "a token from `harvest apikey create --name NAME`"
+_bearer = HTTPBearer(auto_error=False, description=_BEARER_DESCRIPTION)
 _CHALLENGE = {"WWW-Authenticate": 'Bearer realm="harvest"'}
 _INVALID = {"WWW-Authenticate": 'Bearer realm="harvest", error="invalid_token"'}
 
 
-async def current_owner(
-    services: ServicesDep, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
-) -> str:
-    """The id of the API key presenting the request; 401 (with a Bearer challenge) otherwise."""
-    if credentials is None:
-        raise Problem(401, "missing bearer token: send Authorization: Bearer TOKEN", headers=_CHALLENGE)
-    token = credentials.credentials
-    owner = services.tokens.get(hash_token(token))  # in memory: no thread hop, no query
-    if owner is None:
-        owner = await run_in_threadpool(authenticate, services.db, token, services.tokens)
-    if owner is None:
-        raise Problem(401, "invalid or revoked API key", headers=_INVALID)
-    return owner
+@dataclass(frozen=True, slots=True)
+class Caller:
+    """Who presents the request (the id of its API key), and the app's services."""
+
+    owner: str
+    services: Services
+
+
+class BearerCaller(SecurityBase):
+    """`Authorization: Bearer TOKEN` resolved to its caller in one dependency that reads only the
+    request: FastAPI solves each dependency of a request anew (its cache key, its parameters),
+    and on the most polled route three of them (services, bearer, owner) cost more than the
+    route's own work (docs/benchmarks.md, API). A SecurityBase with HTTPBearer's model and name,
+    so the OpenAPI document describes the same scheme as `_bearer` does."""
+
+    def __init__(self) -> None:
+        self.model = HTTPBearerModel(description=_BEARER_DESCRIPTION)
+        self.scheme_name = "HTTPBearer"
+
+    async def __call__(self, request: Request) -> Caller:
+        """The caller; 401 (with a Bearer challenge) without a valid, unrevoked token."""
+        services: Services = request.app.state.services
+        scheme, token = get_authorization_scheme_param(request.headers.get("authorization"))
+        if not token or scheme.lower() != "bearer":
+            raise Problem(401, "missing bearer token: send Authorization: Bearer TOKEN", headers=_CHALLENGE)
+        owner = services.tokens.get(hash_token(token))  # in memory: no thread hop, no query
+        if owner is None:
+            owner = await run_in_threadpool(authenticate, services.db, token, services.tokens)
+        if owner is None:
+            raise Problem(401, "invalid or revoked API key", headers=_INVALID)
+        return Caller(owner, services)
+
+
+AuthenticatedCaller = Annotated[Caller, Depends(BearerCaller())]
+
+
+async def current_owner(caller: AuthenticatedCaller) -> str:
+    """The id of the API key presenting the request (AuthenticatedCaller)."""
+    return caller.owner
 
 
 CurrentOwner = Annotated[str, Depends(current_owner)]

@@ -8,6 +8,7 @@ can only refuse (with "database is locked", whatever the busy timeout). PostgreS
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -20,6 +21,14 @@ from sqlalchemy.ext.compiler import compiles
 from sqlalchemy.sql.functions import FunctionElement
 
 _WRITE = "harvest_write"
+# fetch_one(inline=True) waits at most this long for SQLite's lock (in WAL mode a reader meets one
+# only while a connection recovers or resets the WAL), then hands the read to a thread.
+INLINE_BUSY_MS = 20
+SQLITE_BUSY, SQLITE_LOCKED = 5, 6  # primary result codes (the low byte of extended ones)
+
+
+class WouldWait(Exception):
+    """Database.fetch_one(inline=True) could not read without waiting: read in a thread."""
 
 
 class DatabaseConfigError(ValueError):
@@ -96,6 +105,8 @@ class Database:
         # Same pool; the option only changes how SQLite begins (BEGIN IMMEDIATE).
         self._write_engine = self.engine.execution_options(**{_WRITE: True})
         self._compiled_queries: dict[int, tuple[Any, tuple[str, list[str], tuple[str, ...] | None]]] = {}
+        self._inline_lock = threading.Lock()
+        self._inline_conn: Any = None  # fetch_one(inline=True)'s connection, opened at its first use
 
     @contextmanager
     def write(self) -> Iterator[Connection]:
@@ -110,31 +121,59 @@ class Database:
         with self.engine.connect() as conn, conn.begin():
             yield conn
 
-    def fetch_one(self, query: Any, params: dict[str, Any]) -> dict[str, Any] | None:
+    def fetch_one(self, query: Any, params: dict[str, Any], *, inline: bool = False) -> dict[str, Any] | None:
         """One row of a one-statement read, as {column name: the driver's value}, through the
         DB-API cursor: under a third of what the same read costs through Connection.execute
         (result processing, the transaction's events), for the most polled query (JobStore.get). The
         values are the driver's own (sqlite3 gives 0/1 for booleans, text for JSON): the caller
-        decodes; `query` is compiled once per dialect and cached on this object."""
+        decodes; `query` is compiled once per dialect and cached on this object.
+
+        `inline`: for a caller on an event loop's thread, which must never wait (every other
+        request on the loop would wait with it). SQLite only: a read of a local file, on the one
+        connection kept for such reads (no pool checkout after the first), whose busy timeout is
+        INLINE_BUSY_MS instead of the writers' seconds. Raises WouldWait where it cannot read so
+        (another backend, the connection in use by another thread, the database busy): the
+        caller then reads through the pool in a thread."""
+        if not inline:
+            conn = self.engine.raw_connection()  # from the pool: its reset on return ends the transaction
+            try:
+                return self._fetch_one_on(conn, query, params)
+            finally:
+                conn.close()
+        if self.engine.dialect.name != "sqlite" or not self._inline_lock.acquire(blocking=False):
+            raise WouldWait
+        try:
+            if self._inline_conn is None:
+                conn = self.engine.raw_connection()  # kept checked out (the pool has 2 x pool_size)
+                conn.cursor().execute(f"PRAGMA busy_timeout={INLINE_BUSY_MS}")
+                self._inline_conn = conn
+            try:
+                return self._fetch_one_on(self._inline_conn, query, params)
+            except DBAPIError as exc:
+                if getattr(exc.orig, "sqlite_errorcode", 0) & 0xFF in (SQLITE_BUSY, SQLITE_LOCKED):
+                    raise WouldWait from exc
+                self._inline_conn.close()  # whatever went wrong, the next inline read starts afresh
+                self._inline_conn = None
+                raise
+        finally:
+            self._inline_lock.release()
+
+    def _fetch_one_on(self, conn: Any, query: Any, params: dict[str, Any]) -> dict[str, Any] | None:
         sql, names, order = self._compiled(query)
         dialect = self.engine.dialect
-        conn = self.engine.raw_connection()  # from the pool: its reset on return ends the transaction
+        cursor = conn.cursor()
         try:
-            cursor = conn.cursor()
-            try:
-                bound = tuple(params[k] for k in order) if order is not None else params
-                cursor.execute(sql, bound)
-                row = cursor.fetchone()
-            except dialect.loaded_dbapi.Error as exc:
-                # As Connection.execute would: a lost connection leaves the pool, and callers see
-                # SQLAlchemy's exceptions (the worker and the service catch those), not the driver's.
-                if dialect.is_disconnect(exc, conn.dbapi_connection, cursor):
-                    conn.invalidate(exc)
-                raise DBAPIError.instance(sql, bound, exc, dialect.loaded_dbapi.Error) from exc
-            finally:
-                cursor.close()
+            bound = tuple(params[k] for k in order) if order is not None else params
+            cursor.execute(sql, bound)
+            row = cursor.fetchone()
+        except dialect.loaded_dbapi.Error as exc:
+            # As Connection.execute would: a lost connection leaves the pool, and callers see
+            # SQLAlchemy's exceptions (the worker and the service catch those), not the driver's.
+            if dialect.is_disconnect(exc, conn.dbapi_connection, cursor):
+                conn.invalidate(exc)
+            raise DBAPIError.instance(sql, bound, exc, dialect.loaded_dbapi.Error) from exc
         finally:
-            conn.close()
+            cursor.close()  # also ends the statement's read snapshot (autocommit: no transaction)
         return None if row is None else dict(zip(names, row, strict=True))
 
     def _compiled(self, query: Any) -> tuple[str, list[str], tuple[str, ...] | None]:
@@ -151,6 +190,10 @@ class Database:
             conn.exec_driver_sql("SELECT 1")
 
     def dispose(self) -> None:
+        with self._inline_lock:
+            if self._inline_conn is not None:
+                self._inline_conn.close()
+                self._inline_conn = None
         self.engine.dispose()
 
 

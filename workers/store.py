@@ -193,11 +193,11 @@ class JobStore(StoreObservations, SweepTasks):
         row = self.db.fetch_one(_GET, {"owner": owner, "id": job_id})  # the driver's cursor: the hottest read
         return None if row is None else job_from(row, TEXT_DECODE)
 
-    def get_with_result_json(self, owner: str, job_id: str) -> tuple[Job, str | None] | None:
+    def get_with_result_json(self, owner: str, job_id: str, *, inline: bool = False) -> tuple[Job, str | None] | None:
         """The job (its `result` None) and its report as the JSON text stored (None if none),
         for a reader that validates it from text (the API's GET: cheaper than decoding it to
-        Python first)."""
-        row = self.db.fetch_one(_GET, {"owner": owner, "id": job_id})
+        Python first). `inline`: read on the caller's thread or raise WouldWait (Database.fetch_one)."""
+        row = self.db.fetch_one(_GET, {"owner": owner, "id": job_id}, inline=inline)
         if row is None:
             return None
         result = row.pop("result")

@@ -12,6 +12,7 @@ import json
 from typing import Annotated
 
 from fastapi import APIRouter, Header, Query, Response
+from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel
 
 from harvest_core.bundle import PolicyBundle
@@ -19,7 +20,7 @@ from harvest_core.cost import describe, estimate_request
 from harvest_core.evaluate import CheckedRequest, check_request
 from harvest_core.scenario import Scenario, scenario_sha256
 from service.config import Settings
-from service.deps import CurrentOwner, Services, ServicesDep
+from service.deps import AuthenticatedCaller, CurrentOwner, Services, ServicesDep
 from service.errors import Problem, core_errors_at, field_error, problem_responses
 from service.json_body import JSONRoute
 from service.quotas import pending_jobs_problem
@@ -30,6 +31,7 @@ from service.routes.scenarios import check_limits, find_scenario
 from service.schemas import EvaluationCreate, EvaluationPublic, EvaluationSummary, Page
 from service.verdicts import gate_passed
 from workers.blobs import BlobMissing
+from workers.db import WouldWait
 from workers.jobs import Job, JobPayload, JobStatus
 from workers.reference_cache import reference_key
 from workers.store import QuotaExceeded
@@ -234,9 +236,19 @@ def list_evaluations(
 @router.get(
     "/{evaluation_id}", name="get_evaluation", response_model=EvaluationPublic, responses=problem_responses(404)
 )
-def get_evaluation(evaluation_id: str, owner: CurrentOwner, services: ServicesDep) -> Response:
+async def get_evaluation(evaluation_id: str, caller: AuthenticatedCaller) -> Response:
     """The job: status, progress, and the report (`result`) once it has succeeded."""
-    found = services.store.get_with_result_json(owner, evaluation_id) if well_formed(evaluation_id) else None
+    # Async, to spare the most polled route the threadpool hop (the largest part of its cost
+    # over a bare route, docs/benchmarks.md, API): the read runs on the event loop only where it
+    # cannot wait (SQLite, one indexed row, its own connection: Database.fetch_one(inline=True)),
+    # and in a thread otherwise (PostgreSQL's network round trip, the connection busy).
+    if not well_formed(evaluation_id):
+        raise not_found("evaluation", evaluation_id)
+    services, owner = caller.services, caller.owner
+    try:
+        found = services.store.get_with_result_json(owner, evaluation_id, inline=True)
+    except WouldWait:
+        found = await run_in_threadpool(services.store.get_with_result_json, owner, evaluation_id)
     if found is None:
         raise not_found("evaluation", evaluation_id)
     job, result_json = found
