@@ -5,6 +5,7 @@ route returning the same JSON, on the same server stack, in one run.
     .venv/bin/python benchmarks/api_throughput.py --http httptools --loop uvloop   # needs uvicorn[standard]
     .venv/bin/python benchmarks/api_throughput.py --job succeeded --rounds 3 --seconds 10
     .venv/bin/python benchmarks/api_throughput.py --api-workers 2      # harvest serve --api-workers 2
+    .venv/bin/python benchmarks/api_throughput.py --bare-route async   # the bare route `async def`
     .venv/bin/python benchmarks/api_throughput.py --database-url postgresql+psycopg://...
 
 Starts two uvicorn processes: harvest's API as `harvest serve` runs it (its h11 protocol and
@@ -12,7 +13,10 @@ settings, on a fresh database in a temporary folder, with a key and the jobs wri
 to the database), and a bare FastAPI app whose one route returns, as a plain dict, the very
 JSON harvest returns for that job. Then, in alternating rounds, N asyncio clients (httpx,
 keep-alive) poll each for the given time after a warm-up. The succeeded job carries a real
-report (paper-4-targets' shipped policy, uniform + pgd at two epsilons, 20 episodes: 35 kB).
+report (paper-4-targets' shipped policy, uniform + pgd at two epsilons, 20 episodes: 16 kB),
+stored as a worker stores it (workers.worker.report_text). The bare route is a plain `def` (run
+in FastAPI's threadpool), as most FastAPI apps write it; `--bare-route async` makes it `async
+def`, the cheapest FastAPI route there is (harvest's GET is async).
 
 The clients share the machine with the servers, so on a small machine requests per second are
 a floor. `server_cpu_ms_per_request` (the server's CPU time over the requests it answered)
@@ -72,7 +76,7 @@ def _report() -> dict[str, Any]:
     return evaluate(scenario, bundle, attacks=["uniform", "pgd"], epsilons=[0.025, 0.05], episodes=20, seed=0)
 
 
-def _prepare(database_url: str, kinds: list[str]) -> tuple[str, dict[str, str]]:
+def prepare(database_url: str, kinds: list[str]) -> tuple[str, dict[str, str]]:
     """A key and one job of each kind, written straight to the database (no worker runs)."""
     sys.path.insert(0, str(ROOT))
     from service.auth import create_key
@@ -80,6 +84,7 @@ def _prepare(database_url: str, kinds: list[str]) -> tuple[str, dict[str, str]]:
     from workers.db import Database
     from workers.jobs import JobPayload, JobStatus
     from workers.store import JobStore
+    from workers.worker import report_text
 
     upgrade(database_url)
     db = Database(database_url)
@@ -102,7 +107,8 @@ def _prepare(database_url: str, kinds: list[str]) -> tuple[str, dict[str, str]]:
         if kind == "succeeded":
             claim = store.claim("benchmark", lease_seconds=3600)
             assert claim is not None and claim.job.id == job.id
-            store.finish(job.id, claim.lease_token, JobStatus.SUCCEEDED, result=_report())
+            # As the worker stores it: as Report serialises it (workers.worker.report_text).
+            store.finish(job.id, claim.lease_token, JobStatus.SUCCEEDED, result=report_text(_report()))
         ids[kind] = job.id
     db.dispose()
     return token, ids
@@ -111,7 +117,9 @@ def _prepare(database_url: str, kinds: list[str]) -> tuple[str, dict[str, str]]:
 # -- the servers -----------------------------------------------------------------------------
 
 
-def _serve(kind: str, port: int, http: str, loop: str, body_file: str | None, api_workers: int = 1) -> None:
+def _serve(
+    kind: str, port: int, http: str, loop: str, body_file: str | None, api_workers: int = 1, bare_route: str = "sync"
+) -> None:
     """Run one server in this process (the benchmark starts each with --serve)."""
     import uvicorn
 
@@ -131,20 +139,31 @@ def _serve(kind: str, port: int, http: str, loop: str, body_file: str | None, ap
 
         run_api(config)  # what `harvest serve --api-workers N` runs
         return
+    bodies = json.loads(Path(body_file or "").read_text())  # job id -> the JSON harvest returns
+    app = bare_app(bodies, bare_route)
+    uvicorn.run(app, host="127.0.0.1", port=port, http=http, loop=loop, log_level="warning", access_log=False)
+
+
+def bare_app(bodies: dict[str, Any], bare_route: str = "sync") -> Any:
+    """The bare FastAPI app: its one route returns, as a plain dict, the JSON harvest returns."""
     from fastapi import FastAPI
 
-    bodies = json.loads(Path(body_file or "").read_text())  # job id -> the JSON harvest returns
     app = FastAPI()
 
-    @app.get("/v1/evaluations/{evaluation_id}")
     def get_evaluation(evaluation_id: str) -> Any:  # a plain route: FastAPI encodes the dict
         return bodies[evaluation_id]
+
+    async def get_evaluation_async(evaluation_id: str) -> Any:
+        return bodies[evaluation_id]
+
+    route = get_evaluation if bare_route == "sync" else get_evaluation_async
+    app.get("/v1/evaluations/{evaluation_id}")(route)
 
     @app.get("/readyz")
     def ready() -> dict[str, str]:
         return {"status": "ready"}
 
-    uvicorn.run(app, host="127.0.0.1", port=port, http=http, loop=loop, log_level="warning", access_log=False)
+    return app
 
 
 def _start(
@@ -164,6 +183,8 @@ def _start(
         args.loop,
         "--api-workers",
         str(args.api_workers),
+        "--bare-route",
+        args.bare_route,
     ]
     server = subprocess.Popen(command + (["--body-file", body_file] if body_file else []), cwd=ROOT, env=env)
     base = f"http://127.0.0.1:{port}"
@@ -255,6 +276,9 @@ def main(argv: list[str] | None = None) -> int:
         default=1,
         help="harvest's API processes (harvest serve --api-workers); CPU is summed over them",
     )
+    p.add_argument(
+        "--bare-route", choices=["sync", "async"], default="sync", help="the bare route: def (threadpool) or async def"
+    )
     p.add_argument("--database-url", default=None, help="default: SQLite in a temporary folder")
     p.add_argument("--serve", choices=["harvest", "bare"], help=argparse.SUPPRESS)
     p.add_argument("--port", type=int, help=argparse.SUPPRESS)
@@ -269,13 +293,14 @@ def main(argv: list[str] | None = None) -> int:
             args.loop,
             args.body_file,
             args.api_workers if args.serve == "harvest" else 1,
+            args.bare_route,
         )
         return 0
     kinds = list(JOB_KINDS) if args.job == "both" else [args.job]
     results: dict[str, Any] = {}
     with tempfile.TemporaryDirectory(prefix="harvest-bench-") as tmp:
         url = args.database_url or f"sqlite:///{Path(tmp) / 'bench.db'}"
-        token, ids = _prepare(url, kinds)
+        token, ids = prepare(url, kinds)
         env = {
             **os.environ,
             "HARVEST_DATABASE_URL": url,
@@ -322,6 +347,7 @@ def main(argv: list[str] | None = None) -> int:
     results.update(
         server_stack=f"uvicorn {args.http}/{args.loop}",
         api_workers=args.api_workers,
+        bare_route=args.bare_route,
         concurrency=args.concurrency,
         seconds=args.seconds,
         rounds=args.rounds,

@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import json
+
 import numpy as np
+import pydantic_core
 from pydantic import BaseModel, Field
 
+from harvest_core import __version__
 from harvest_core.radius import RadiusResult
 from harvest_core.scenario import Termination
 
@@ -106,6 +112,20 @@ class Report(BaseModel):
         description="present when a radius was asked for: bisection on epsilon under one attack "
         "(see harvest_core.radius)",
     )
+
+
+@functools.cache
+def report_format() -> str:
+    """The tag of the JSON `Report` serialises here and now: a report stored as its text with this
+    tag (workers: jobs.result_format) is those bytes, and the API returns it without validating it
+    again; any other tag (none: rows from before; another harvest's) is validated as before.
+    Computed at first use (the schema takes milliseconds), once per process."""
+    # What decides the bytes: Report's fields (the schema, defaults included), the code around
+    # them (harvest's version: an exclude_if or a serializer changes no schema) and the
+    # serialiser (pydantic-core's version: float spelling).
+    schema = json.dumps(Report.model_json_schema(mode="serialization"), sort_keys=True)
+    digest = hashlib.sha256(f"{schema}|{__version__}|{pydantic_core.__version__}".encode()).hexdigest()
+    return "report-" + digest[:16]
 
 
 def ect_stats(ect: np.ndarray, rng: np.random.Generator) -> EctStats:

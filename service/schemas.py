@@ -21,7 +21,7 @@ from harvest_core.bundle import PolicyManifest
 from harvest_core.cost import eta_seconds
 from harvest_core.gate import GateSpec
 from harvest_core.radius import RadiusSpec
-from harvest_core.report import MAX_SEED, Report
+from harvest_core.report import MAX_SEED, Report, report_format
 from harvest_core.scenario import Scenario
 from workers.jobs import Job, JobStatus
 
@@ -234,6 +234,24 @@ class EvaluationPublic(EvaluationSummary):
         if result is not None and result.gate is not None:
             gate_passed = result.gate.passed
         return cls(**_summary_fields(job, gate_passed), result=result)
+
+    @classmethod
+    def json_of(cls, job: Job, result_json: str | None) -> str:
+        """`of(job, result_json=...)` as JSON (by alias, as FastAPI dumps). A report the worker
+        stored as `Report` serialises it here and now (job.result_format, report_format()) is
+        those bytes: it goes into the JSON as it is, neither validated nor serialised again (on
+        the most polled route, most of a finished job's cost: docs/benchmarks.md, API). Any other
+        (stored before, or by a harvest whose Report differs) is validated as before."""
+        if result_json is None or job.result_format != report_format():
+            return cls.of(job, result_json=result_json).model_dump_json(by_alias=True)
+        # `result` is the last field: the rest serialised as ever, the stored text in its place.
+        head = cls(**_summary_fields(job, job.gate_passed), result=None).model_dump_json(by_alias=True)
+        if not head.endswith(_NO_RESULT):
+            raise AssertionError(f"EvaluationPublic's JSON no longer ends with {_NO_RESULT!r}")
+        return f'{head[: -len(_NO_RESULT)]},"result":{result_json}}}'
+
+
+_NO_RESULT = ',"result":null}'
 
 
 # EvaluationSummary's fields are filled by name: from the Job field of that name (times as

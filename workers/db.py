@@ -8,6 +8,7 @@ can only refuse (with "database is locked", whatever the busy timeout). PostgreS
 
 from __future__ import annotations
 
+import json
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -35,6 +36,16 @@ class DatabaseConfigError(ValueError):
     """The database URL names a backend harvest does not support."""
 
 
+class JSONText(str):
+    """Text that is JSON already: a JSON column stores it as it is (the engines' json_serializer,
+    `_json_dumps`) instead of as a JSON string, so a reader of the column's text gets these
+    bytes back (a report as `Report` serialised it: workers.store.JobStore.finish)."""
+
+
+def _json_dumps(value: Any) -> str:
+    return str(value) if isinstance(value, JSONText) else json.dumps(value)
+
+
 def redact_url(url: str) -> str:
     """The database URL as it may be logged or printed: any password replaced by ***."""
     try:
@@ -58,7 +69,9 @@ def make_engine(url: str, *, busy_timeout_s: float = 30.0, pool_size: int = 20) 
     if backend == "postgresql":
         if parsed.get_driver_name() != "psycopg":
             raise DatabaseConfigError("use a postgresql+psycopg:// URL (psycopg 3) for PostgreSQL")
-        return create_engine(url, pool_size=pool_size, max_overflow=pool_size, pool_pre_ping=True)
+        return create_engine(
+            url, pool_size=pool_size, max_overflow=pool_size, pool_pre_ping=True, json_serializer=_json_dumps
+        )
     raise DatabaseConfigError(f"unsupported database {backend!r}: use sqlite:/// or postgresql+psycopg://")
 
 
@@ -68,6 +81,7 @@ def _sqlite_engine(url: str, busy_timeout_s: float, pool_size: int) -> Engine:
         connect_args={"check_same_thread": False, "timeout": busy_timeout_s},
         pool_size=pool_size,
         max_overflow=pool_size,
+        json_serializer=_json_dumps,
     )
     busy_ms = int(busy_timeout_s * 1000)
 
@@ -105,7 +119,9 @@ class Database:
         # Same pool; the option only changes how SQLite begins (BEGIN IMMEDIATE).
         self._write_engine = self.engine.execution_options(**{_WRITE: True})
         self._compiled_queries: dict[int, tuple[Any, tuple[str, list[str], tuple[str, ...] | None]]] = {}
-        self._inline_lock = threading.Lock()
+        # Reentrant: dispose() may run on a thread whose inline read it interrupts (a lifespan's
+        # cleanup run by the garbage collector mid-read), and must not wait for itself there.
+        self._inline_lock = threading.RLock()
         self._inline_conn: Any = None  # fetch_one(inline=True)'s connection, opened at its first use
 
     @contextmanager
@@ -143,20 +159,28 @@ class Database:
         if self.engine.dialect.name != "sqlite" or not self._inline_lock.acquire(blocking=False):
             raise WouldWait
         try:
-            if self._inline_conn is None:
+            conn = self._inline_conn
+            if conn is None:
                 conn = self.engine.raw_connection()  # kept checked out (the pool has 2 x pool_size)
-                conn.cursor().execute(f"PRAGMA busy_timeout={INLINE_BUSY_MS}")
+                cursor = conn.cursor()
+                cursor.execute(f"PRAGMA busy_timeout={INLINE_BUSY_MS}")
+                cursor.close()
                 self._inline_conn = conn
             try:
-                return self._fetch_one_on(self._inline_conn, query, params)
+                return self._fetch_one_on(conn, query, params)
             except DBAPIError as exc:
                 if getattr(exc.orig, "sqlite_errorcode", 0) & 0xFF in (SQLITE_BUSY, SQLITE_LOCKED):
                     raise WouldWait from exc
-                self._inline_conn.close()  # whatever went wrong, the next inline read starts afresh
-                self._inline_conn = None
+                self._drop_inline(conn)  # whatever went wrong, the next inline read starts afresh
                 raise
         finally:
             self._inline_lock.release()
+
+    def _drop_inline(self, conn: Any) -> None:
+        if self._inline_conn is conn:
+            self._inline_conn = None
+        conn.invalidate()  # closed, not returned: its busy timeout is not the pool's
+        conn.close()
 
     def _fetch_one_on(self, conn: Any, query: Any, params: dict[str, Any]) -> dict[str, Any] | None:
         sql, names, order = self._compiled(query)
@@ -192,8 +216,7 @@ class Database:
     def dispose(self) -> None:
         with self._inline_lock:
             if self._inline_conn is not None:
-                self._inline_conn.close()
-                self._inline_conn = None
+                self._drop_inline(self._inline_conn)
         self.engine.dispose()
 
 

@@ -54,7 +54,7 @@ class JobPayload(BaseModel):
 class Job:
     """A row of workers.tables.jobs as the store returns it: each field is the column of that
     name (the store's mapper is derived from these fields, and a test holds them to the table);
-    columns only the store reads (the lease, the copied-out verdict) are left out."""
+    columns only the store reads (the lease, the claim's order) are left out."""
 
     id: str
     owner: str
@@ -75,6 +75,9 @@ class Job:
     estimated_seconds: float | None = None  # the cost model's estimate at submission
     parent_id: str | None = None  # set on a sweep's child task: its evaluation's id
     tasks: int | None = None  # set on an evaluation split into that many child tasks
+    gate_passed: bool | None = None  # the report's gate verdict, copied out of `result`
+    # harvest_core.report.report_format() when `result` is stored as Report serialises it
+    result_format: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -110,3 +113,14 @@ def sortable_id(prefix: str) -> str:
 
 def new_job_id() -> str:
     return sortable_id("ev_")
+
+
+@dataclass(frozen=True, slots=True)
+class ReportText:
+    """A report as `harvest_core.report.Report` serialised it, for JobStore.finish to store as it
+    is, tagged with `format` (report_format()): the worker builds it (workers.worker.report_text),
+    so that the store need not import the core's models."""
+
+    text: str
+    format: str
+    gate_passed: bool | None

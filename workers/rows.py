@@ -26,6 +26,7 @@ _DECODE: dict[str, Callable[[Any], Any]] = {
     "status": JobStatus,
     "payload": JobPayload.model_validate,
     "cancel_requested": bool,
+    "gate_passed": lambda value: None if value is None else bool(value),  # sqlite3: 0 or 1
 }
 _JOB_FIELDS = tuple(f.name for f in fields(Job))
 

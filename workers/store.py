@@ -46,8 +46,8 @@ from sqlalchemy import (
 )
 from sqlalchemy.exc import IntegrityError
 
-from workers.db import Database, epoch_now
-from workers.jobs import Claim, Job, JobPayload, JobStatus
+from workers.db import Database, JSONText, epoch_now
+from workers.jobs import Claim, Job, JobPayload, JobStatus, ReportText
 from workers.observations import JobTotals, StoreObservations
 from workers.rows import (
     CANCELLED,
@@ -316,15 +316,23 @@ class JobStore(StoreObservations, SweepTasks):
         token: str,
         status: JobStatus,
         *,
-        result: dict[str, Any] | None = None,
+        result: ReportText | dict[str, Any] | None = None,
         error: str | None = None,
     ) -> bool:
-        """Write the outcome if this attempt still holds the lease; False when it lost it."""
+        """Write the outcome if this attempt still holds the lease; False when it lost it.
+
+        A ReportText is stored as its text, tagged with its format (the API then returns it
+        without validating it again); a dict (a sweep's task, a test's stand-in) as JSON."""
         if not status.terminal:
             raise ValueError(f"finish needs a terminal status, not {status}")
-        values: dict[str, Any] = {"status": status.value, "result": result, "error": error, "finished_at": epoch_now()}
-        gate = (result or {}).get("gate")
-        values["gate_passed"] = bool(gate["passed"]) if isinstance(gate, dict) and "passed" in gate else None
+        values: dict[str, Any] = {"status": status.value, "error": error, "finished_at": epoch_now()}
+        if isinstance(result, ReportText):
+            values["result"], values["result_format"] = JSONText(result.text), result.format
+            values["gate_passed"] = result.gate_passed
+        else:
+            gate = (result or {}).get("gate")
+            values["result"], values["result_format"] = result, None
+            values["gate_passed"] = bool(gate["passed"]) if isinstance(gate, dict) and "passed" in gate else None
         if status is JobStatus.SUCCEEDED:
             values["progress"] = 1.0
         with self.db.write() as conn:

@@ -42,6 +42,9 @@ jobs = Table(
     Column("request_sha256", String(64), nullable=True),
     Column("progress", Float, nullable=False, default=0.0),
     Column("result", JSON, nullable=True),
+    # harvest_core.report.report_format() when `result` is the text `Report` serialised (the API
+    # returns it as it is); NULL for results stored otherwise (before it, a sweep's tasks).
+    Column("result_format", String(64), nullable=True),
     # The report's gate verdict, copied out of `result` when a job succeeds (metrics).
     Column("gate_passed", Boolean, nullable=True),
     Column("error", Text, nullable=True),

@@ -38,7 +38,7 @@ from harvest_core.errors import EvaluationCancelled, HarvestError
 from workers.blobs import open_blobs
 from workers.config import WorkerSettings
 from workers.db import Database, redact_url
-from workers.jobs import Claim, JobStatus
+from workers.jobs import Claim, JobStatus, ReportText
 from workers.runner import RunJob, run_evaluation
 from workers.store import JobStore
 from workers.sweep import assemble_report, parts_of
@@ -123,6 +123,28 @@ class _Attempt:
                 self.lost = True
         except SQLAlchemyError as exc:  # progress is advisory: the job goes on without it
             log.warning("progress of %s not recorded: %s", self.claim.job.id, exc)
+
+
+def report_text(result: dict[str, Any]) -> ReportText | dict[str, Any]:
+    """An evaluation's report as `Report` serialises it, which JobStore.finish stores as it is and
+    the API's GET returns without validating it again (docs/benchmarks.md, API): only if the text
+    reads back to itself, so that it is what validating it would give (a NaN or an infinity,
+    serialised as null, would not validate again). Anything else (a stand-in --run-job's result)
+    is stored as it was, and validated when read, as before."""
+    from pydantic import ValidationError
+
+    from harvest_core.report import Report, report_format
+
+    try:
+        report = Report.model_validate(result)
+        text = report.model_dump_json(by_alias=True)
+        same = Report.model_validate_json(text).model_dump_json(by_alias=True) == text
+    except ValidationError as exc:
+        log.warning("the job's result is not a SPEC §7 report (stored as it is): %s", exc)
+        return result
+    if not same:
+        return result
+    return ReportText(text, report_format(), None if report.gate is None else report.gate.passed)
 
 
 class Worker:
@@ -234,8 +256,11 @@ class Worker:
             self._write(attempt, lambda: self.store.retry_or_fail(job.id, claim.lease_token, message) is not None)
         else:
             if result is not None:
+                # An evaluation's report is stored as the API serialises it; a sweep's task's
+                # part-report is the sweep's own business (workers.sweep assembles them).
+                stored = report_text(result) if job.parent_id is None else result
                 self._write(
-                    attempt, lambda: self.store.finish(job.id, claim.lease_token, JobStatus.SUCCEEDED, result=result)
+                    attempt, lambda: self.store.finish(job.id, claim.lease_token, JobStatus.SUCCEEDED, result=stored)
                 )
         finally:
             done.set()

@@ -13,7 +13,6 @@ from typing import Annotated
 
 from fastapi import APIRouter, Header, Query, Response
 from fastapi.concurrency import run_in_threadpool
-from pydantic import BaseModel
 
 from harvest_core.bundle import PolicyBundle
 from harvest_core.cost import describe, estimate_request
@@ -253,17 +252,16 @@ async def get_evaluation(evaluation_id: str, caller: AuthenticatedCaller) -> Res
         raise not_found("evaluation", evaluation_id)
     job, result_json = found
     headers = None if job.status.terminal else {"Retry-After": str(services.settings.poll_after_seconds)}
-    return public_json(EvaluationPublic.of(job, result_json=result_json), headers)
+    return public_json(EvaluationPublic.json_of(job, result_json), headers)
 
 
-def public_json(body: BaseModel, headers: dict[str, str] | None = None) -> Response:
-    """`body` as JSON, serialised once by pydantic. Returned as a Response, FastAPI skips its
-    response_model pass (validate the model again, dump it to Python, json.dumps that), which
-    on the most polled route cost more than the rest of the request (docs/benchmarks.md, API);
-    the route keeps response_model for the OpenAPI document, and the body is the same JSON."""
-    return Response(
-        body.model_dump_json(by_alias=True), media_type="application/json", headers=headers
-    )  # as FastAPI dumps
+def public_json(body: str, headers: dict[str, str] | None = None) -> Response:
+    """`body`, JSON serialised once by pydantic (EvaluationPublic.json_of). Returned as a
+    Response, FastAPI skips its response_model pass (validate the model again, dump it to
+    Python, json.dumps that), which on the most polled route cost more than the rest of the
+    request (docs/benchmarks.md, API); the route keeps response_model for the OpenAPI document,
+    and the body is the same JSON."""
+    return Response(body, media_type="application/json", headers=headers)
 
 
 @router.post(

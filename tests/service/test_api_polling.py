@@ -1,19 +1,28 @@
 """GET /v1/evaluations/{id}, the most polled route: one dependency resolves its caller (with the
-same 401s and 404s as every /v1 route), and its read runs on the event loop where it cannot wait,
-in a thread otherwise (docs/benchmarks.md, API)."""
+same 401s and 404s as every /v1 route), its read runs on the event loop where it cannot wait, in
+a thread otherwise, and a report stored as Report serialises it is returned as it is
+(docs/benchmarks.md, API)."""
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import pytest
+from sqlalchemy import update
 
 import service.routes.evaluations as evaluations
+from harvest_core.report import CI_METHOD, Report, report_format
 from service.auth import authenticate
+from service.schemas import EvaluationPublic
 from tests.service.api_helpers import TestClient, assert_problem, bearer
+from tests.workers.fake_jobs import gated_report
 from tests.workers.job_helpers import make_payload
 from workers.db import Database
+from workers.jobs import JobStatus, ReportText
 from workers.store import JobStore
+from workers.tables import jobs
+from workers.worker import report_text
 
 
 @pytest.fixture
@@ -86,3 +95,69 @@ def test_polling_on_postgresql_reads_in_a_thread(each_db_settings: Any, monkeypa
         job = JobStore(db).enqueue(owner=key.id, payload=make_payload(1))[0]
         assert client.get(f"/v1/evaluations/{job.id}", headers=bearer(token)).status_code == 200
     assert len(hops) == (db.engine.dialect.name != "sqlite")
+
+
+def _succeed(db: Database, job_id: str, result: Any) -> None:
+    store = JobStore(db)
+    claim = store.claim("w", 30)
+    assert claim is not None and claim.job.id == job_id
+    assert store.finish(job_id, claim.lease_token, JobStatus.SUCCEEDED, result=result)
+
+
+@pytest.mark.parametrize("passed", [None, True, False])
+def test_a_report_stored_as_report_serialises_it_is_returned_as_it_is(
+    client: TestClient, token: str, db: Database, job_id: str, monkeypatch: pytest.MonkeyPatch, passed: bool | None
+) -> None:
+    """The worker stored the report as Report serialises it (workers.worker.report_text): the
+    body is, byte for byte, what validating and serialising it would give, and neither is done."""
+    stored = report_text(gated_report(passed))
+    assert isinstance(stored, ReportText)
+    _succeed(db, job_id, stored)
+    owner = authenticate(db, token)
+    job, text = JobStore(db).get_with_result_json(owner or "", job_id) or (None, None)
+    assert job is not None and job.result_format == report_format()
+    untagged = dataclasses.replace(job, result_format=None, gate_passed=None)
+    expected = EvaluationPublic.of(untagged, result_json=text).model_dump_json(by_alias=True)
+
+    def refuse(*args: Any, **kwargs: Any) -> None:
+        raise AssertionError("the stored report was validated again")
+
+    monkeypatch.setattr(Report, "model_validate_json", refuse)
+    monkeypatch.setattr(Report, "model_validate", refuse)
+    got = client.get(f"/v1/evaluations/{job_id}", headers=bearer(token))
+    assert got.status_code == 200 and got.headers["content-type"] == "application/json"
+    assert got.text == expected and "retry-after" not in got.headers
+    assert got.json()["verdict"] == {None: "none", True: "passed", False: "failed"}[passed]
+
+
+@pytest.mark.parametrize("result_format", [None, "report-from-another-harvest"])
+def test_a_report_stored_otherwise_is_validated(
+    client: TestClient,
+    token: str,
+    db: Database,
+    job_id: str,
+    monkeypatch: pytest.MonkeyPatch,
+    result_format: str | None,
+) -> None:
+    """Rows from before (no tag; the worker's dict as json.dumps wrote it) and rows tagged by a
+    harvest whose Report differs: validated from their text and serialised anew, as before."""
+    report = gated_report(True)
+    _succeed(db, job_id, report if result_format is None else report_text(report))
+    if result_format is not None:
+        with db.write() as conn:
+            conn.execute(update(jobs).where(jobs.c.id == job_id).values(result_format=result_format))
+    owner = authenticate(db, token)
+    done = JobStore(db).get(owner or "", job_id)
+    assert done is not None and done.result_format == result_format
+    expected = EvaluationPublic.of(done).model_dump_json(by_alias=True)
+    validated: list[str] = []
+    real = Report.model_validate_json
+
+    def spy(text: str) -> Report:
+        validated.append(text)
+        return real(text)
+
+    monkeypatch.setattr(Report, "model_validate_json", spy)
+    got = client.get(f"/v1/evaluations/{job_id}", headers=bearer(token))
+    assert got.status_code == 200 and got.text == expected and len(validated) == 1
+    assert got.json()["result"]["ci_method"] == CI_METHOD and "extra" not in got.json()["result"]  # as Report says

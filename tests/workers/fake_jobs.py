@@ -53,6 +53,21 @@ def report_like(
     }
 
 
+def gated_report(passed: bool | None) -> dict[str, Any]:
+    """report_like with a gate (or none), and floats whose spelling differs between json.dumps
+    and pydantic (1e-07 / 1e-7), extra keys Report drops, and defaults it fills in."""
+    report = report_like("test")
+    report["conditions"][0]["degradation"] = 1e-7
+    report["conditions"][0]["diagnostics"] = {"kl": 0.1 + 0.2}
+    report["extra"] = "dropped"
+    del report["ci_method"]
+    if passed is not None:
+        check = {"attack": "uniform", "epsilon": 0.05, "metric": "degradation", "value": 0.01}
+        check |= {"threshold": 0.1, "passed": passed, "message": "ok" if passed else "too slow"}
+        report["gate"] = {"passed": passed, "checks": [check]}
+    return report
+
+
 def deterministic_result(payload: JobPayload) -> dict[str, Any]:
     # The payload's digest as the version: a rerun must reproduce exactly this.
     digest = hashlib.sha256(payload.model_dump_json().encode()).hexdigest()

@@ -79,3 +79,28 @@ def test_an_inline_read_hands_a_busy_database_to_a_thread(store: JobStore, monke
     assert store.db._inline_conn is None
     monkeypatch.setattr(store.db, "_fetch_one_on", real)
     assert store.get_with_result_json("key_a", job.id, inline=True) is not None
+
+
+def test_dispose_during_an_inline_read_on_its_thread_does_not_wait_for_itself(store: JobStore) -> None:
+    """The garbage collector may run an app's cleanup (Database.dispose) on the thread of an
+    inline read in flight: dispose does not wait for the read (a deadlock), and a later read
+    opens a fresh connection."""
+    if store.db.engine.dialect.name != "sqlite":
+        pytest.skip("inline reads are SQLite's")
+    job, _ = store.enqueue(owner="key_a", payload=make_payload(2))
+    db = store.db
+    real = db._fetch_one_on
+
+    def disposing(conn: Any, query: Any, params: dict[str, Any]) -> Any:
+        db.dispose()
+        return real(conn, query, params)
+
+    db._fetch_one_on = disposing  # type: ignore[method-assign]
+    try:
+        store.get_with_result_json("key_a", job.id, inline=True)
+    except Exception:  # noqa: S110 - the read's connection was closed under it: an error, not a hang
+        pass
+    finally:
+        del db._fetch_one_on
+    assert db._inline_conn is None
+    assert store.get_with_result_json("key_a", job.id, inline=True) is not None
