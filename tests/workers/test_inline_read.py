@@ -6,15 +6,27 @@ from __future__ import annotations
 
 import sqlite3
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
 from sqlalchemy.exc import DBAPIError
 
+from service.migrate import upgrade
 from tests.workers.job_helpers import make_payload
-from workers.db import WouldWait
+from workers.db import Database, WouldWait
 from workers.store import JobStore
+
+
+@pytest.fixture
+def sqlite_store(tmp_path: Path) -> Iterator[JobStore]:
+    """Inline reads are SQLite's (on PostgreSQL they raise WouldWait: the first test)."""
+    url = f"sqlite:///{tmp_path / 'jobs.db'}"
+    upgrade(url)
+    db = Database(url)
+    yield JobStore(db)
+    db.dispose()
 
 
 def test_an_inline_read_is_the_pooled_read(store: JobStore) -> None:
@@ -27,10 +39,9 @@ def test_an_inline_read_is_the_pooled_read(store: JobStore) -> None:
     assert store.get_with_result_json("key_b", job.id, inline=True) is None  # per owner, as ever
 
 
-def test_an_inline_read_does_not_wait_for_its_connection(store: JobStore) -> None:
+def test_an_inline_read_does_not_wait_for_its_connection(sqlite_store: JobStore) -> None:
     """Its one connection in use by another thread: WouldWait at once, not a wait for it."""
-    if store.db.engine.dialect.name != "sqlite":
-        pytest.skip("inline reads are SQLite's")
+    store = sqlite_store
     job, _ = store.enqueue(owner="key_a", payload=make_payload(2))
     held, release = threading.Event(), threading.Event()
 
@@ -51,13 +62,14 @@ def test_an_inline_read_does_not_wait_for_its_connection(store: JobStore) -> Non
     assert store.get_with_result_json("key_a", job.id, inline=True) is not None
 
 
-def test_an_inline_read_hands_a_busy_database_to_a_thread(store: JobStore, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_an_inline_read_hands_a_busy_database_to_a_thread(
+    sqlite_store: JobStore, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """SQLite busy or locked past INLINE_BUSY_MS (in WAL mode a reader meets that only while a
     connection recovers or resets the WAL, which a test cannot stage reliably: the driver's error
     is raised here): WouldWait; any other error is raised as it is, and the next read starts on a
     fresh connection."""
-    if store.db.engine.dialect.name != "sqlite":
-        pytest.skip("inline reads are SQLite's")
+    store = sqlite_store
     job, _ = store.enqueue(owner="key_a", payload=make_payload(2))
     real = store.db._fetch_one_on
 
@@ -81,12 +93,11 @@ def test_an_inline_read_hands_a_busy_database_to_a_thread(store: JobStore, monke
     assert store.get_with_result_json("key_a", job.id, inline=True) is not None
 
 
-def test_dispose_during_an_inline_read_on_its_thread_does_not_wait_for_itself(store: JobStore) -> None:
+def test_dispose_during_an_inline_read_on_its_thread_does_not_wait_for_itself(sqlite_store: JobStore) -> None:
     """The garbage collector may run an app's cleanup (Database.dispose) on the thread of an
     inline read in flight: dispose does not wait for the read (a deadlock), and a later read
     opens a fresh connection."""
-    if store.db.engine.dialect.name != "sqlite":
-        pytest.skip("inline reads are SQLite's")
+    store = sqlite_store
     job, _ = store.enqueue(owner="key_a", payload=make_payload(2))
     db = store.db
     real = db._fetch_one_on
