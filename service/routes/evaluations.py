@@ -12,14 +12,14 @@ import json
 from typing import Annotated
 
 from fastapi import APIRouter, Header, Query, Response
-from pydantic import BaseModel
+from fastapi.concurrency import run_in_threadpool
 
 from harvest_core.bundle import PolicyBundle
 from harvest_core.cost import describe, estimate_request
 from harvest_core.evaluate import CheckedRequest, check_request
 from harvest_core.scenario import Scenario, scenario_sha256
 from service.config import Settings
-from service.deps import CurrentOwner, Services, ServicesDep
+from service.deps import AuthenticatedCaller, CurrentOwner, Services, ServicesDep
 from service.errors import Problem, core_errors_at, field_error, problem_responses
 from service.json_body import JSONRoute
 from service.quotas import pending_jobs_problem
@@ -30,6 +30,7 @@ from service.routes.scenarios import check_limits, find_scenario
 from service.schemas import EvaluationCreate, EvaluationPublic, EvaluationSummary, Page
 from service.verdicts import gate_passed
 from workers.blobs import BlobMissing
+from workers.db import WouldWait
 from workers.jobs import Job, JobPayload, JobStatus
 from workers.reference_cache import reference_key
 from workers.store import QuotaExceeded
@@ -234,24 +235,33 @@ def list_evaluations(
 @router.get(
     "/{evaluation_id}", name="get_evaluation", response_model=EvaluationPublic, responses=problem_responses(404)
 )
-def get_evaluation(evaluation_id: str, owner: CurrentOwner, services: ServicesDep) -> Response:
+async def get_evaluation(evaluation_id: str, caller: AuthenticatedCaller) -> Response:
     """The job: status, progress, and the report (`result`) once it has succeeded."""
-    found = services.store.get_with_result_json(owner, evaluation_id) if well_formed(evaluation_id) else None
+    # Async, to spare the most polled route the threadpool hop (the largest part of its cost
+    # over a bare route, docs/benchmarks.md, API): the read runs on the event loop only where it
+    # cannot wait (SQLite, one indexed row, its own connection: Database.fetch_one(inline=True)),
+    # and in a thread otherwise (PostgreSQL's network round trip, the connection busy).
+    if not well_formed(evaluation_id):
+        raise not_found("evaluation", evaluation_id)
+    services, owner = caller.services, caller.owner
+    try:
+        found = services.store.get_with_result_json(owner, evaluation_id, inline=True)
+    except WouldWait:
+        found = await run_in_threadpool(services.store.get_with_result_json, owner, evaluation_id)
     if found is None:
         raise not_found("evaluation", evaluation_id)
     job, result_json = found
     headers = None if job.status.terminal else {"Retry-After": str(services.settings.poll_after_seconds)}
-    return public_json(EvaluationPublic.of(job, result_json=result_json), headers)
+    return public_json(EvaluationPublic.json_of(job, result_json), headers)
 
 
-def public_json(body: BaseModel, headers: dict[str, str] | None = None) -> Response:
-    """`body` as JSON, serialised once by pydantic. Returned as a Response, FastAPI skips its
-    response_model pass (validate the model again, dump it to Python, json.dumps that), which
-    on the most polled route cost more than the rest of the request (docs/benchmarks.md, API);
-    the route keeps response_model for the OpenAPI document, and the body is the same JSON."""
-    return Response(
-        body.model_dump_json(by_alias=True), media_type="application/json", headers=headers
-    )  # as FastAPI dumps
+def public_json(body: str, headers: dict[str, str] | None = None) -> Response:
+    """`body`, JSON serialised once by pydantic (EvaluationPublic.json_of). Returned as a
+    Response, FastAPI skips its response_model pass (validate the model again, dump it to
+    Python, json.dumps that), which on the most polled route cost more than the rest of the
+    request (docs/benchmarks.md, API); the route keeps response_model for the OpenAPI document,
+    and the body is the same JSON."""
+    return Response(body, media_type="application/json", headers=headers)
 
 
 @router.post(
