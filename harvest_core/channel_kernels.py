@@ -1,23 +1,29 @@
 """The channel's two hot loops (`channel.harvest_by_target`, `channel.completion_instant`)
-compiled by numba, one agent-target pair at a time.
+compiled by numba.
 
 Why a second implementation of `channel.mean_log_gain`: evaluated op by op, even in chunks of
 episodes that stay in cache, the closed form costs one pass over memory per operation (about
-forty of them, and the 6-point quadrature's six log1p on every short move); the loop below
-computes each pair in registers, takes only the branch the pair needs (hover, quadrature or
-closed form), and sums over agents as it goes. Measured by `benchmarks/kernel_scaling.py`.
+forty of them, and the 6-point quadrature's six log1p on every short move). Here:
+- `harvest_by_target` makes two compiled passes over a chunk of pairs: the first computes each
+  pair's geometry, takes only the branch the pair needs (hover, quadrature or closed form) and
+  writes the arguments of its log1p and atan2; numpy then evaluates those with its vectorised
+  log1p and arctan2 (1-3 ns a number here, where the C library's scalar atan2 takes 20-25 ns
+  and log1p 13); the second pass puts each pair's value together and sums over agents;
+- `completion_instant` runs the safeguarded Newton row by row, in registers (a few rows per
+  step, so scalar calls are cheap there).
 The formulas, the thresholds and the order of the cases are `channel.mean_log_gain`'s; the
 maths is explained there. Both are tested against adaptive quadrature to 1e-9 and against each
 other (tests/core/test_core_channel_kernels.py). They agree to rounding of the closed form
-(whose own relative error is about 1e-16 * distance / L), not bit for bit: numba calls the C
-library's log1p and atan2, torch its vectorised ones.
+(whose own relative error is about 1e-16 * distance / L), not bit for bit: numpy, the C
+library and torch each have their own log1p and atan2. Measured by `benchmarks/kernel_scaling.py`.
 
 The torch functions stay the definition wherever a gradient flows (the critic attack
 differentiates through the step) and off the CPU; `channel` picks.
 
 Compiled on first use and cached on disk (numba's `cache=True`, beside this file or in the
-user's cache directory), so a process pays the compilation once per machine and then only the
-load of the cached code (~0.1 s). Arguments are C-contiguous float64 arrays.
+user's cache directory, NUMBA_CACHE_DIR to choose), so a process pays the compilation once per
+machine and then only numba's import and the load of the cached code (about 0.7 s here).
+Arguments are C-contiguous float64 arrays.
 """
 
 from __future__ import annotations
@@ -82,7 +88,121 @@ def _along_track(dx: float, dy: float, ux: float, uy: float, h_sq: float) -> tup
     return dx * ux + dy * uy, cross * cross + h_sq
 
 
+# What `_classify` found a pair to be; the order of the tests is mean_log_gain's.
+_SKIP, _HOVER, _SHORT, _CLOSED = 0, 1, 2, 3
+# Rows of `closed`: the log1p argument at the end of the move, the two atan2 pairs (y, x), then
+# what `_combine` needs to put the closed form together.
+_END_ARG, _A2_Y, _A2_X, _GAP_Y, _GAP_X, _X0, _X1, _K_OVER_RSUM, _R1, _LENGTH = range(10)
+
+
 @njit(**_JIT)
+def _classify(
+    start: np.ndarray,
+    end: np.ndarray,
+    target_xy: np.ndarray,
+    k: np.ndarray,
+    height: float,
+    needed: np.ndarray,
+    first: int,
+    last: int,
+    kind: np.ndarray,
+    start_arg: np.ndarray,
+    short_args: np.ndarray,
+    closed: np.ndarray,
+) -> tuple[int, int]:
+    """Pass 1 over the pairs of episodes [first, last), in (episode, agent, target) order: each
+    pair's case, and the arguments of its log1p and atan2 (evaluated next, vectorised, by numpy).
+    Returns the numbers of short and of closed-form pairs (stored in pair order: `_combine`
+    finds each pair's by counting)."""
+    h_sq = height * height
+    pair, shorts, closeds = 0, 0, 0
+    for e in range(first, last):
+        for j in range(start.shape[1]):
+            sx, sy = start[e, j, 0], start[e, j, 1]
+            length, ux, uy = _direction(end[e, j, 0] - sx, end[e, j, 1] - sy)
+            for i in range(target_xy.shape[0]):
+                start_arg[pair] = 0.0
+                if not needed[e, i]:
+                    kind[pair] = _SKIP
+                    pair += 1
+                    continue
+                x0, r1_sq = _along_track(sx - target_xy[i, 0], sy - target_xy[i, 1], ux, uy, h_sq)
+                start_sq = x0 * x0 + r1_sq
+                if length <= SHORT_MOVE_RATIO * math.sqrt(start_sq):
+                    if length > 0.0:
+                        kind[pair] = _SHORT
+                        for q in range(GL6_NODES.shape[0]):
+                            x = x0 + length * GL6_NODES[q]
+                            short_args[GL6_NODES.shape[0] * shorts + q] = k[i] / (x * x + r1_sq)
+                        shorts += 1
+                    else:
+                        kind[pair] = _HOVER
+                        start_arg[pair] = k[i] / start_sq
+                    pair += 1
+                    continue
+                kind[pair] = _CLOSED
+                start_arg[pair] = k[i] / start_sq
+                r1 = math.sqrt(r1_sq)
+                r2_sq = r1_sq + k[i]
+                r2 = math.sqrt(r2_sq)
+                x1 = x0 + length
+                cross = x0 * x1
+                r_sum = r1 + r2
+                r2_cross = r2_sq + cross
+                c = closeds
+                closed[_END_ARG, c] = k[i] / (x1 * x1 + r1_sq)
+                closed[_A2_Y, c], closed[_A2_X, c] = length * r2, r2_cross
+                closed[_GAP_Y, c] = length * k[i] * (cross - r1 * r2) / r_sum
+                closed[_GAP_X, c] = r2_cross * (r1_sq + cross) + length * length * r1 * r2
+                closed[_X0, c], closed[_X1, c], closed[_K_OVER_RSUM, c] = x0, x1, k[i] / r_sum
+                closed[_R1, c], closed[_LENGTH, c] = r1, length
+                closeds += 1
+                pair += 1
+    return shorts, closeds
+
+
+@njit(**_JIT)
+def _combine(
+    first: int,
+    last: int,
+    agents: int,
+    bandwidth: np.ndarray,
+    kind: np.ndarray,
+    start_log: np.ndarray,
+    short_logs: np.ndarray,
+    closed: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """Pass 2: each pair's mean log gain from the evaluated logs and angles, summed over agents."""
+    pair, short, c, points = 0, 0, 0, GL6_NODES.shape[0]
+    for e in range(first, last):
+        for i in range(out.shape[1]):
+            out[e, i] = 0.0
+        for _ in range(agents):
+            for i in range(out.shape[1]):
+                case = kind[pair]
+                if case == _HOVER:
+                    gain = start_log[pair]
+                elif case == _SHORT:
+                    gain = 0.0
+                    for q in range(points):
+                        gain += GL6_WEIGHTS[q] * short_logs[points * short + q]
+                    short += 1
+                elif case == _CLOSED:
+                    gain = (
+                        closed[_X1, c] * closed[_END_ARG, c]
+                        - closed[_X0, c] * start_log[pair]
+                        + 2.0 * closed[_K_OVER_RSUM, c] * closed[_A2_Y, c]
+                        + 2.0 * closed[_R1, c] * closed[_GAP_Y, c]
+                    ) / closed[_LENGTH, c]
+                    c += 1
+                else:
+                    pair += 1
+                    continue
+                out[e, i] += bandwidth[i] / LN2 * gain
+                pair += 1
+
+
 def harvest_by_target(
     start: np.ndarray,
     end: np.ndarray,
@@ -92,25 +212,38 @@ def harvest_by_target(
     height: float,
     needed: np.ndarray,
     out: np.ndarray,
+    chunk_pairs: int = 2**13,
 ) -> None:
     """out[e, i] = data all agents harvest from target i over the step start -> end where
     needed[e, i], else 0 (not computed).
 
+    In chunks of episodes of about `chunk_pairs` pairs (their buffers stay in cache), two
+    compiled passes around numpy's vectorised log1p and arctan2: a scalar loop calling the C
+    library's (20-25 ns an atan2, 13 a log1p here) spent most of its time in them, numpy's
+    take 1-3 ns a number.
     start, end (E, M, 2); target_xy (T, 2); bandwidth, k (T,); needed (E, T) bool; out (E, T), overwritten.
     """
     episodes, agents, targets = start.shape[0], start.shape[1], target_xy.shape[0]
-    h_sq = height * height
-    for e in range(episodes):
-        for i in range(targets):
-            out[e, i] = 0.0
-        for j in range(agents):
-            sx, sy = start[e, j, 0], start[e, j, 1]
-            length, ux, uy = _direction(end[e, j, 0] - sx, end[e, j, 1] - sy)
-            for i in range(targets):
-                if not needed[e, i]:
-                    continue
-                x0, r1_sq = _along_track(sx - target_xy[i, 0], sy - target_xy[i, 1], ux, uy, h_sq)
-                out[e, i] += bandwidth[i] / LN2 * _mean_log_gain(x0, length, r1_sq, k[i])
+    rows = max(1, chunk_pairs // max(1, agents * targets))
+    capacity = min(rows, episodes) * agents * targets
+    kind = np.empty(capacity, dtype=np.int8)
+    start_arg = np.empty(capacity)
+    short_args = np.empty(GL6_NODES.shape[0] * capacity)
+    closed = np.empty((10, capacity))
+    for first in range(0, episodes, rows):
+        last = min(episodes, first + rows)
+        pairs = (last - first) * agents * targets
+        args = (start, end, target_xy, k, height, needed, first, last, kind, start_arg, short_args, closed)
+        shorts, closeds = _classify(*args)
+        np.log1p(start_arg[:pairs], out=start_arg[:pairs])
+        if shorts:
+            points = GL6_NODES.shape[0] * shorts
+            np.log1p(short_args[:points], out=short_args[:points])
+        if closeds:
+            np.log1p(closed[_END_ARG, :closeds], out=closed[_END_ARG, :closeds])
+            np.arctan2(closed[_A2_Y, :closeds], closed[_A2_X, :closeds], out=closed[_A2_Y, :closeds])
+            np.arctan2(closed[_GAP_Y, :closeds], closed[_GAP_X, :closeds], out=closed[_GAP_Y, :closeds])
+        _combine(first, last, agents, bandwidth, kind, start_arg, short_args, closed, out)
 
 
 @njit(**_JIT)
