@@ -103,6 +103,9 @@ CALIBRATION: list[Case] = [
     _case(FIELD, 60, 10, ("learned",), (0.05,), {"learned": {"iterations": 1}}),
     _case(CLUSTERS, 50, 200, ("uniform",), (0.05,), hidden=(256, 256)),
     _case(CLUSTERS, 50, 1),
+    # Long episodes of a few rows on a large network: per-step overheads, not per-pair work,
+    # dominate there (the learned adversary's 8-episode rollouts, its 1-episode evaluation).
+    _case(CLUSTERS, 200, 8, ("learned",), (0.05,), {"learned": {"iterations": 1}}),
     _case("family:30,100,grid", 30, 100, ("uniform",), (0.05,)),
 ]
 # The done-when check: the 10 x 60 preset as it is (350 steps), requests unlike any above.

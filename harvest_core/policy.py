@@ -46,9 +46,12 @@ class PolicyNetwork(nn.Module):
 
     def _run(self, layers: nn.ModuleList, obs: Tensor) -> Tensor:
         h = (obs.to(self.obs_shift.dtype) - self.obs_shift) / self.obs_scale
-        for layer in layers[:-1]:
-            h = self.activation(layer(h))
-        return layers[-1](h)
+        # By index, not layers[:-1]: slicing a ModuleList builds a new module on every call
+        # (tens of microseconds, most of a forward pass on a few rows).
+        last = len(layers) - 1
+        for k in range(last):
+            h = self.activation(layers[k](h))
+        return layers[last](h)
 
     def mean_output(self, obs: Tensor) -> Tensor:
         """o = W_L h_L + b_L.  obs (..., 2M + T) -> (..., 2M)"""

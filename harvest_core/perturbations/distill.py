@@ -36,8 +36,8 @@ def features(adversary: Adversary, obs: Tensor) -> Tensor:
     """The last hidden layer of g_phi (what its output layer acts on: the part `optimal`'s
     ES searches).  (n, 2M + T) -> (n, hidden[-1])"""
     h = (obs.to(adversary.obs_shift.dtype) - adversary.obs_shift) / adversary.obs_scale
-    for layer in adversary.layers[:-1]:
-        h = adversary.activation(layer(h))
+    for k in range(len(adversary.layers) - 1):  # by index: a ModuleList slice is a new module
+        h = adversary.activation(adversary.layers[k](h))
     return h
 
 

@@ -119,9 +119,10 @@ class Adversary(nn.Module):
     def direction(self, obs: Tensor) -> Tensor:
         """tanh(g_phi(z)) in [-1, 1].  (..., 2M + T) -> (..., 2M + T)"""
         h = (obs.to(self.obs_shift.dtype) - self.obs_shift) / self.obs_scale
-        for layer in self.layers[:-1]:
-            h = self.activation(layer(h))
-        return torch.tanh(self.layers[-1](h))
+        last = len(self.layers) - 1  # by index: a ModuleList slice is a new module each call
+        for k in range(last):
+            h = self.activation(self.layers[k](h))
+        return torch.tanh(self.layers[last](h))
 
     def forward(self, obs: Tensor) -> Tensor:
         return obs + self.epsilon * self.direction(obs)
@@ -157,9 +158,10 @@ def _rollout(
     """True states visited by env's episodes with the policy acting on mu_phi(x).  -> (n, 2M + T)"""
     head, rho_max, eps = network.manifest.action_head, env.rho_max, adversary.epsilon
     visited: list[Tensor] = []
+    kept = 0  # rows in `visited` (a running count: summing the list every step is quadratic)
 
     def act(obs: Tensor, episodes: Tensor, n: int) -> tuple[Tensor, Tensor]:
-        nonlocal visited
+        nonlocal visited, kept
         obs_hat = adversary(obs)
         if explore > 0 and env.num_episodes > 1:
             noise = obs + eps * (2.0 * torch.rand(obs.shape, generator=generator, dtype=obs.dtype) - 1.0)
@@ -167,11 +169,13 @@ def _rollout(
             swap &= episodes != 0  # episode 0 follows the trajectory the evaluation will see
             obs_hat = torch.where(swap[:, None], noise, obs_hat)
         visited.append(obs)
-        if sum(v.shape[0] for v in visited) > 2 * MAX_TRAINING_STATES:
+        kept += obs.shape[0]
+        if kept > 2 * MAX_TRAINING_STATES:
             # Long episodes at large batch sizes would otherwise hold every state visited
             # (GBs at the service's limits): keep a uniform sample, drawn from `generator`.
             pool = torch.cat(visited, dim=0)
             visited = [pool[torch.randperm(pool.shape[0], generator=generator)[:MAX_TRAINING_STATES]]]
+            kept = visited[0].shape[0]
         return polar_action(network.mean_output(obs_hat), head, rho_max)
 
     with torch.no_grad():
