@@ -162,17 +162,10 @@ def main(argv: list[str] | None = None) -> int:
     steps = evaluate(scenario, bundle, episodes=1)["conditions"][0]["steps_mean"]
     uniform_steps = evaluate(scenario, bundle, episodes=200, **conditions)["conditions"][1]["steps_mean"]
 
-    cmd = [
-        HARVEST,
-        "evaluate",
-        "--scenario",
-        "preset:paper-4-targets",
-        "--policy",
-        str(policy_path),
-        "--episodes",
-        "1",
-        "--quiet",
-    ]
+    def harvest_evaluate(*extra: str) -> list[str]:
+        return [HARVEST, "evaluate", "--scenario", "preset:paper-4-targets", "--policy", str(policy_path), *extra]
+
+    cmd = harvest_evaluate("--episodes", "1", "--quiet")
     startup = (
         None
         if args.skip_startup
@@ -189,21 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         "startup_s": startup,
     }
     if not args.skip_memory:
-        cmd = [
-            HARVEST,
-            "evaluate",
-            "--scenario",
-            "preset:paper-4-targets",
-            "--policy",
-            str(policy_path),
-            "--episodes",
-            "100000",
-            "--attack",
-            "uniform",
-            "--epsilon",
-            "0.05",
-            "--quiet",
-        ]
+        cmd = harvest_evaluate("--episodes", "100000", "--attack", "uniform", "--epsilon", "0.05", "--quiet")
         wall = timed(lambda: subprocess.run(cmd, check=True, capture_output=True))
         result["episodes_100k_wall_s"] = wall
         result["episodes_100k_max_rss_mib"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
