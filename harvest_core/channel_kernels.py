@@ -42,19 +42,32 @@ GL6_NODES, GL6_WEIGHTS = GAUSS_LEGENDRE_6
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
 
+# A pair's case; the order of the tests is mean_log_gain's (_SKIP: not needed, not computed).
+_SKIP, _HOVER, _SHORT, _CLOSED = 0, 1, 2, 3
+
+
 @njit(**_JIT)
-def _mean_log_gain(x0: float, length: float, r1_sq: float, k: float) -> float:
-    """(1/L) * integral_{x0}^{x0+L} ln(1 + k/(x^2 + r1^2)) dx: `channel.mean_log_gain` for one pair."""
-    start_sq = x0 * x0 + r1_sq
-    gain_at_start = math.log1p(k / start_sq)
+def _case(length: float, start_sq: float) -> int:
+    """Hover (the integrand at the start), the 6-point rule (a move under 1e-3 of its distance
+    to the target), or the closed form: `channel.mean_log_gain`'s thresholds."""
     if length <= SHORT_MOVE_RATIO * math.sqrt(start_sq):
-        if length > 0.0:
-            total = 0.0
-            for q in range(GL6_NODES.shape[0]):
-                x = x0 + length * GL6_NODES[q]
-                total += GL6_WEIGHTS[q] * math.log1p(k / (x * x + r1_sq))
-            return total
-        return gain_at_start
+        return _SHORT if length > 0.0 else _HOVER
+    return _CLOSED
+
+
+@njit(**_JIT)
+def _short_argument(x0: float, length: float, r1_sq: float, k: float, q: int) -> float:
+    """k / (x^2 + r1^2) at the rule's q-th node: its log1p is the integrand there."""
+    x = x0 + length * GL6_NODES[q]
+    return k / (x * x + r1_sq)
+
+
+@njit(**_JIT)
+def _closed_form_arguments(
+    x0: float, length: float, r1_sq: float, k: float
+) -> tuple[float, float, float, float, float, float, float, float]:
+    """What the closed form needs besides log1p(k / start_sq): the log1p argument at the end of
+    the move, the (y, x) of its two atan2, then x1, k / (r1 + r2) and r1."""
     r1 = math.sqrt(r1_sq)
     r2_sq = r1_sq + k
     r2 = math.sqrt(r2_sq)
@@ -62,13 +75,50 @@ def _mean_log_gain(x0: float, length: float, r1_sq: float, k: float) -> float:
     cross = x0 * x1
     r_sum = r1 + r2
     r2_cross = r2_sq + cross
-    angle2 = math.atan2(length * r2, r2_cross)
-    angle_gap = math.atan2(
-        length * k * (cross - r1 * r2) / r_sum, r2_cross * (r1_sq + cross) + length * length * r1 * r2
-    )
     return (
-        x1 * math.log1p(k / (x1 * x1 + r1_sq)) - x0 * gain_at_start + 2.0 * (k / r_sum) * angle2 + 2.0 * r1 * angle_gap
-    ) / length
+        k / (x1 * x1 + r1_sq),
+        length * r2,
+        r2_cross,
+        length * k * (cross - r1 * r2) / r_sum,
+        r2_cross * (r1_sq + cross) + length * length * r1 * r2,
+        x1,
+        k / r_sum,
+        r1,
+    )
+
+
+@njit(**_JIT)
+def _closed_form(
+    x0: float,
+    x1: float,
+    length: float,
+    log_start: float,
+    log_end: float,
+    angle2: float,
+    angle_gap: float,
+    k_over_rsum: float,
+    r1: float,
+) -> float:
+    """The closed form's mean log gain from its evaluated logs and angles (channel.mean_log_gain)."""
+    return (x1 * log_end - x0 * log_start + 2.0 * k_over_rsum * angle2 + 2.0 * r1 * angle_gap) / length
+
+
+@njit(**_JIT)
+def _mean_log_gain(x0: float, length: float, r1_sq: float, k: float) -> float:
+    """(1/L) * integral_{x0}^{x0+L} ln(1 + k/(x^2 + r1^2)) dx: `channel.mean_log_gain` for one pair."""
+    start_sq = x0 * x0 + r1_sq
+    case = _case(length, start_sq)
+    if case == _SHORT:
+        total = 0.0
+        for q in range(GL6_NODES.shape[0]):
+            total += GL6_WEIGHTS[q] * math.log1p(_short_argument(x0, length, r1_sq, k, q))
+        return total
+    gain_at_start = math.log1p(k / start_sq)
+    if case == _HOVER:
+        return gain_at_start
+    end_arg, a2_y, a2_x, gap_y, gap_x, x1, k_over_rsum, r1 = _closed_form_arguments(x0, length, r1_sq, k)
+    angle2, angle_gap = math.atan2(a2_y, a2_x), math.atan2(gap_y, gap_x)
+    return _closed_form(x0, x1, length, gain_at_start, math.log1p(end_arg), angle2, angle_gap, k_over_rsum, r1)
 
 
 @njit(**_JIT)
@@ -88,8 +138,6 @@ def _along_track(dx: float, dy: float, ux: float, uy: float, h_sq: float) -> tup
     return dx * ux + dy * uy, cross * cross + h_sq
 
 
-# What `_classify` found a pair to be; the order of the tests is mean_log_gain's.
-_SKIP, _HOVER, _SHORT, _CLOSED = 0, 1, 2, 3
 # Rows of `closed`: the log1p argument at the end of the move, the two atan2 pairs (y, x), then
 # what `_combine` needs to put the closed form together.
 _END_ARG, _A2_Y, _A2_X, _GAP_Y, _GAP_X, _X0, _X1, _K_OVER_RSUM, _R1, _LENGTH = range(10)
@@ -128,35 +176,29 @@ def _classify(
                     continue
                 x0, r1_sq = _along_track(sx - target_xy[i, 0], sy - target_xy[i, 1], ux, uy, h_sq)
                 start_sq = x0 * x0 + r1_sq
-                if length <= SHORT_MOVE_RATIO * math.sqrt(start_sq):
-                    if length > 0.0:
-                        kind[pair] = _SHORT
-                        for q in range(GL6_NODES.shape[0]):
-                            x = x0 + length * GL6_NODES[q]
-                            short_args[GL6_NODES.shape[0] * shorts + q] = k[i] / (x * x + r1_sq)
-                        shorts += 1
-                    else:
-                        kind[pair] = _HOVER
-                        start_arg[pair] = k[i] / start_sq
+                case = _case(length, start_sq)
+                kind[pair] = case
+                if case == _SHORT:
+                    for q in range(GL6_NODES.shape[0]):
+                        short_args[GL6_NODES.shape[0] * shorts + q] = _short_argument(x0, length, r1_sq, k[i], q)
+                    shorts += 1
                     pair += 1
                     continue
-                kind[pair] = _CLOSED
                 start_arg[pair] = k[i] / start_sq
-                r1 = math.sqrt(r1_sq)
-                r2_sq = r1_sq + k[i]
-                r2 = math.sqrt(r2_sq)
-                x1 = x0 + length
-                cross = x0 * x1
-                r_sum = r1 + r2
-                r2_cross = r2_sq + cross
-                c = closeds
-                closed[_END_ARG, c] = k[i] / (x1 * x1 + r1_sq)
-                closed[_A2_Y, c], closed[_A2_X, c] = length * r2, r2_cross
-                closed[_GAP_Y, c] = length * k[i] * (cross - r1 * r2) / r_sum
-                closed[_GAP_X, c] = r2_cross * (r1_sq + cross) + length * length * r1 * r2
-                closed[_X0, c], closed[_X1, c], closed[_K_OVER_RSUM, c] = x0, x1, k[i] / r_sum
-                closed[_R1, c], closed[_LENGTH, c] = r1, length
-                closeds += 1
+                if case == _CLOSED:
+                    c = closeds
+                    (
+                        closed[_END_ARG, c],
+                        closed[_A2_Y, c],
+                        closed[_A2_X, c],
+                        closed[_GAP_Y, c],
+                        closed[_GAP_X, c],
+                        closed[_X1, c],
+                        closed[_K_OVER_RSUM, c],
+                        closed[_R1, c],
+                    ) = _closed_form_arguments(x0, length, r1_sq, k[i])
+                    closed[_X0, c], closed[_LENGTH, c] = x0, length
+                    closeds += 1
                 pair += 1
     return shorts, closeds
 
@@ -189,12 +231,17 @@ def _combine(
                         gain += GL6_WEIGHTS[q] * short_logs[points * short + q]
                     short += 1
                 elif case == _CLOSED:
-                    gain = (
-                        closed[_X1, c] * closed[_END_ARG, c]
-                        - closed[_X0, c] * start_log[pair]
-                        + 2.0 * closed[_K_OVER_RSUM, c] * closed[_A2_Y, c]
-                        + 2.0 * closed[_R1, c] * closed[_GAP_Y, c]
-                    ) / closed[_LENGTH, c]
+                    gain = _closed_form(
+                        closed[_X0, c],
+                        closed[_X1, c],
+                        closed[_LENGTH, c],
+                        start_log[pair],
+                        closed[_END_ARG, c],
+                        closed[_A2_Y, c],
+                        closed[_GAP_Y, c],
+                        closed[_K_OVER_RSUM, c],
+                        closed[_R1, c],
+                    )
                     c += 1
                 else:
                     pair += 1
