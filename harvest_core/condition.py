@@ -4,6 +4,7 @@ the scores of the episodes (SPEC §6-7). `evaluate._run_condition` strings them 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -17,7 +18,7 @@ from harvest_core.certify import ShiftCertificate
 from harvest_core.env import BatchedEnv, EnvState
 from harvest_core.errors import BudgetViolation, EvaluationCancelled, EvaluationError
 from harvest_core.perturbations import AttackContext, Perturbation, get_attack
-from harvest_core.policy import PolicyNetwork, displacement, polar_action
+from harvest_core.policy import PolicyNetwork, displacement, polar_action, polar_displacement
 from harvest_core.report import Condition, Trajectory, ect_stats
 from harvest_core.rollout import ActFn, run_episodes
 from harvest_core.scenario import Scenario
@@ -34,11 +35,17 @@ class ConditionSpec:
 
 
 def check_budget(obs: Tensor, obs_hat: Tensor, epsilon: float, attack: str, step: int) -> None:
-    if obs_hat.shape != obs.shape or not bool(torch.isfinite(obs_hat).all()):
-        raise BudgetViolation(f"attack {attack!r} returned a malformed or non-finite observation at step {step}")
+    malformed = f"attack {attack!r} returned a malformed or non-finite observation at step {step}"
+    if obs_hat.shape != obs.shape:
+        raise BudgetViolation(malformed)
     # x + delta is rounded to the float grid of x: allow that rounding on top of the 1e-6.
-    slack = (obs_hat - obs).abs() - 2 * torch.finfo(obs.dtype).eps * obs.abs()
+    # In place on the two fresh buffers (the check runs on every row of every step).
+    slack = (obs_hat - obs).abs_().sub_(obs.abs().mul_(2 * torch.finfo(obs.dtype).eps))
+    # max propagates NaN, and an infinite x_hat leaves an infinite slack: one reduction
+    # finds both a non-finite observation and the largest delta.
     worst = float(slack.max()) if obs.numel() else 0.0
+    if not math.isfinite(worst):
+        raise BudgetViolation(malformed)
     if worst > epsilon * (1.0 + BUDGET_RTOL):
         raise BudgetViolation(
             f"attack {attack!r} exceeded its budget at step {step}: |delta|_inf = {worst:.3g} > epsilon = {epsilon:.3g}"
@@ -111,9 +118,10 @@ def acting(
                 raise EvaluationError(
                     f"the policy's output is not finite (NaN or inf) at step {n + 1}: its weights overflow {out.dtype}"
                 )
+            rho, alpha = polar_action(out, head, rho_max)
             if spec.attack != "none":
-                shift.add(displacement(out, head, rho_max), displacement(network.mean_output(obs), head, rho_max))
-        return polar_action(out, head, rho_max)
+                shift.add(polar_displacement(rho, alpha), displacement(network.mean_output(obs), head, rho_max))
+        return rho, alpha
 
     return act
 

@@ -21,6 +21,7 @@ from pydantic import BaseModel, ValidationError
 from torch import Tensor
 
 from harvest_core import __version__
+from harvest_core.allocation import buffers_kept
 from harvest_core.bundle import PolicyBundle
 from harvest_core.certify import ShiftCertificate, certify_action_shift
 from harvest_core.condition import BUDGET_RTOL as BUDGET_RTOL  # re-exported: the budget rule
@@ -307,6 +308,8 @@ def _radius(
     )
 
 
+# Freed buffers reused from step to step instead of faulted back in (harvest_core.allocation).
+@buffers_kept()
 def evaluate(
     scenario: Scenario,
     bundle: PolicyBundle,

@@ -96,7 +96,11 @@ def polar_action(output: Tensor, action_head: str, rho_max: float) -> tuple[Tens
 
 def displacement(output: Tensor, action_head: str, rho_max: float) -> Tensor:
     """Mean displacement rho (cos alpha, sin alpha).  output (..., 2M) -> (..., M, 2)"""
-    rho, alpha = polar_action(output, action_head, rho_max)
+    return polar_displacement(*polar_action(output, action_head, rho_max))
+
+
+def polar_displacement(rho: Tensor, alpha: Tensor) -> Tensor:
+    """rho (cos alpha, sin alpha) of polar actions.  rho, alpha (..., M) -> (..., M, 2)"""
     return torch.stack([rho * torch.cos(alpha), rho * torch.sin(alpha)], dim=-1)
 
 

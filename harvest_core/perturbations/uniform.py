@@ -36,9 +36,11 @@ class UniformNoise:
 
     def perturb(self, obs: Tensor, generator: torch.Generator) -> Tensor:
         noise = torch.rand(obs.shape, generator=generator, dtype=obs.dtype, device=obs.device)
-        if self.support == "positive":
-            return obs + self.epsilon * noise
-        return obs + self.epsilon * (2.0 * noise - 1.0)
+        # In place on the fresh draw: obs + eps * (2 u - 1), the same roundings in the same
+        # order, without a buffer per operation (the evaluator's step is memory-bound).
+        if self.support == "symmetric":
+            noise.mul_(2.0).sub_(1.0)
+        return noise.mul_(self.epsilon).add_(obs)
 
     def diagnostics(self) -> dict[str, float]:
         return {}

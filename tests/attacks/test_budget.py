@@ -182,6 +182,32 @@ def test_one_ulp_of_rounding_is_not_a_budget_violation() -> None:
     check_budget(obs, obs + 1e-3, 2e-3, "uniform", 4)
 
 
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_a_non_finite_observation_is_refused_wherever_it_is(bad: float) -> None:
+    # One reduction finds both the largest delta and a non-finite component (max propagates NaN):
+    # a single bad component among many finite ones, and a budget it would otherwise be within.
+    from harvest_core.condition import check_budget
+
+    obs = torch.rand(50, 11, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    for row, col in ((0, 0), (17, 5), (49, 10)):
+        obs_hat = obs + 0.01
+        obs_hat[row, col] = bad
+        with pytest.raises(BudgetViolation, match="malformed or non-finite observation at step 2"):
+            check_budget(obs, obs_hat, 1.0, "uniform", 2)
+
+
+def test_a_malformed_observation_is_refused_and_the_inputs_are_left_as_they_were() -> None:
+    from harvest_core.condition import check_budget
+
+    obs = torch.rand(4, 11, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    with pytest.raises(BudgetViolation, match="malformed or non-finite observation at step 1"):
+        check_budget(obs, obs[:, :10], 1.0, "uniform", 1)
+    obs_hat = obs + 0.01
+    kept, kept_hat = obs.clone(), obs_hat.clone()
+    check_budget(obs, obs_hat, 0.02, "uniform", 1)  # computed in place, on buffers of its own
+    assert torch.equal(obs, kept) and torch.equal(obs_hat, kept_hat)
+
+
 def test_tiny_epsilon_evaluates(paper4, moving_bundle) -> None:
     # Raised BudgetViolation before the check allowed for rounding to the float grid.
     report = evaluate(paper4, moving_bundle, attacks=["uniform"], epsilons=[1e-16], episodes=2)

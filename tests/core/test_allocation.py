@@ -1,0 +1,132 @@
+"""`harvest_core.allocation.buffers_kept`: what it asks of glibc, that it nests and restores, and
+that inside it freed buffers really are reused (page faults counted in a fresh process)."""
+
+from __future__ import annotations
+
+import json
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from harvest_core import allocation
+from harvest_core.allocation import (
+    AFTER_TRIM_THRESHOLD,
+    KEPT_MMAP_THRESHOLD,
+    KEPT_TRIM_THRESHOLD,
+    M_MMAP_THRESHOLD,
+    M_TRIM_THRESHOLD,
+    _Keeper,
+    buffers_kept,
+)
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+class FakeLibc:
+    def __init__(self, accepts: bool = True) -> None:
+        self.calls: list[tuple[str, int, int] | tuple[str, int]] = []
+        self.accepts = accepts
+
+    def mallopt(self, param: int, value: int) -> int:
+        self.calls.append(("mallopt", param, value))
+        return 1 if self.accepts else 0
+
+    def malloc_trim(self, pad: int) -> int:
+        self.calls.append(("malloc_trim", pad))
+        return 1
+
+
+KEEP = [("mallopt", M_MMAP_THRESHOLD, KEPT_MMAP_THRESHOLD), ("mallopt", M_TRIM_THRESHOLD, KEPT_TRIM_THRESHOLD)]
+RESTORE = [("mallopt", M_TRIM_THRESHOLD, AFTER_TRIM_THRESHOLD), ("malloc_trim", 0)]
+
+
+def test_raises_the_thresholds_inside_and_trims_on_leaving() -> None:
+    libc = FakeLibc()
+    keeper = _Keeper(libc)
+    with buffers_kept(keeper) as took:
+        assert took is True
+        assert libc.calls == KEEP
+    assert libc.calls == KEEP + RESTORE
+    assert keeper.inside == 0
+
+
+def test_nested_and_concurrent_evaluations_set_it_once_and_the_last_restores() -> None:
+    libc = FakeLibc()
+    keeper = _Keeper(libc)
+    with buffers_kept(keeper):
+        with buffers_kept(keeper) as inner:
+            assert inner is True
+        assert libc.calls == KEEP  # the outer evaluation still runs: nothing restored yet
+    assert libc.calls == KEEP + RESTORE
+
+
+def test_restores_when_the_evaluation_raises() -> None:
+    libc = FakeLibc()
+    keeper = _Keeper(libc)
+    with pytest.raises(RuntimeError), buffers_kept(keeper):
+        raise RuntimeError("an evaluation error")
+    assert libc.calls == KEEP + RESTORE
+    assert keeper.inside == 0
+
+
+def test_without_glibc_it_does_nothing_and_says_so() -> None:
+    keeper = _Keeper(None)
+    with buffers_kept(keeper) as took:
+        assert took is False
+    assert keeper.inside == 0
+
+
+def test_a_refused_setting_is_reported() -> None:
+    with buffers_kept(_Keeper(FakeLibc(accepts=False))) as took:
+        assert took is False
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="the C library here is not glibc")
+def test_glibc_is_found_and_takes_the_settings() -> None:
+    assert allocation._KEEPER.libc is not None
+    with buffers_kept() as took:
+        assert took is True
+
+
+# Forward passes of a 64x64 tanh MLP over 5000 rows, the evaluator's largest buffers (1.25 MiB
+# activations): glibc, left to itself, keeps unmapping them and faulting them back in.
+FAULTS = """
+import json, resource, torch
+from harvest_core.allocation import buffers_kept
+
+torch.set_num_threads(1)
+generator = torch.Generator().manual_seed(0)
+net = torch.nn.Sequential(
+    torch.nn.Linear(10, 64), torch.nn.Tanh(), torch.nn.Linear(64, 64), torch.nn.Tanh(), torch.nn.Linear(64, 6)
+).requires_grad_(False)
+x = torch.rand(5000, 10, generator=generator)
+
+def faults():
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(20):
+        net(x)
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+
+faults()
+outside = faults()
+with buffers_kept():
+    faults()
+    inside = faults()
+faults()
+print(json.dumps({"outside": outside, "inside": inside, "after": faults()}))
+"""
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="the C library here is not glibc")
+def test_inside_freed_buffers_are_reused_instead_of_faulted_in_again() -> None:
+    run = subprocess.run([sys.executable, "-c", FAULTS], cwd=ROOT, capture_output=True, text=True, check=True)
+    counts = json.loads(run.stdout)
+    # Outside: hundreds of pages faulted in again per pass; inside: none once warm. Page faults
+    # count pages, not time: the figures do not depend on the machine's load.
+    assert counts["outside"] > 20 * 100, counts
+    assert counts["inside"] < counts["outside"] / 20, counts
+    # After leaving, the process is no worse off than before it entered.
+    assert counts["after"] <= counts["outside"], counts
