@@ -6,8 +6,9 @@ from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
+from typing import Any, TypeVar
 
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
 Loc = tuple[str | int, ...]
 SHOWN_CHARS = 64
@@ -88,6 +89,28 @@ def invalid(exc: ValidationError, error: type[HarvestError], what: str, default_
     problem, and that problem's location and type."""
     first = exc.errors()[0]
     return error(f"{what}: {first_error(exc, default_location)}", loc=first["loc"], type=first["type"])
+
+
+Settings = TypeVar("Settings", bound=BaseModel)
+
+
+def settings_object(data: Any, model: type[Settings], name: str, shape: str) -> Settings:
+    """`data`, a request's JSON object (a gate, a radius), validated as `model`; else an
+    EvaluationError: "`name` must be a JSON object `shape`" for anything but an object, and
+    "invalid `name`: location: message" naming the field (and, for an unknown one, the known
+    fields) otherwise. A `model` instance is taken as it is."""
+    if isinstance(data, model):
+        return data
+    if not isinstance(data, dict):
+        raise EvaluationError(f"{name} must be a JSON object {shape}, got {type(data).__name__}", type="dict_type")
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        hint = f" (known fields: {', '.join(model.model_fields)})" if first["type"] == "extra_forbidden" else ""
+        raise EvaluationError(
+            f"invalid {name}: {first_error(exc, name)}{hint}", loc=first["loc"], type=first["type"]
+        ) from None
 
 
 @contextmanager

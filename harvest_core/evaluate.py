@@ -38,6 +38,7 @@ from harvest_core.errors import (
     EvaluationError,
     errors_at,
     invalid,
+    settings_object,
 )
 from harvest_core.gate import GateSpec, parse_gate
 from harvest_core.perturbations import get_attack
@@ -175,16 +176,7 @@ def check_request(
 def _parse_radius(radius: Any) -> RadiusSpec | None:
     if radius is None:
         return None
-    if isinstance(radius, RadiusSpec):
-        return radius
-    if not isinstance(radius, dict):
-        raise EvaluationError(
-            f'radius must be a JSON object such as {{"attack": "pgd"}}, got {type(radius).__name__}', type="dict_type"
-        )
-    try:
-        spec = RadiusSpec.model_validate(radius)
-    except ValidationError as exc:
-        raise invalid(exc, EvaluationError, "invalid radius", "radius") from None
+    spec = settings_object(radius, RadiusSpec, "radius", 'such as {"attack": "pgd"}')
     if spec.attack == "none":
         raise EvaluationError("radius: attack 'none' has no radius; name a real attack (e.g. pgd)", loc=("attack",))
     with errors_at("attack"):

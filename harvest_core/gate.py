@@ -27,9 +27,9 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
 
-from harvest_core.errors import EvaluationError, first_error
+from harvest_core.errors import EvaluationError, settings_object
 from harvest_core.report import Condition, GateCheck, GateResult, Report
 
 
@@ -69,20 +69,7 @@ class GateSpec(BaseModel):
 def parse_gate(data: Any) -> GateSpec:
     """Validate a gate given as a dict; EvaluationError with one line, and `loc`, naming the
     field."""
-    if isinstance(data, GateSpec):
-        return data
-    if not isinstance(data, dict):
-        raise EvaluationError(
-            f"gate must be a JSON object with thresholds, got {type(data).__name__}", type="dict_type"
-        )
-    try:
-        return GateSpec.model_validate(data)
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        hint = f" (known fields: {', '.join(GateSpec.model_fields)})" if first["type"] == "extra_forbidden" else ""
-        raise EvaluationError(
-            f"invalid gate: {first_error(exc, 'gate')}{hint}", loc=first["loc"], type=first["type"]
-        ) from None
+    return settings_object(data, GateSpec, "gate", "with thresholds")
 
 
 def _label(condition: Condition) -> str:

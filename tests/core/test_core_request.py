@@ -90,6 +90,20 @@ from harvest_core.scenario import PRESETS, find_preset, parse_scenario
             "greater_than",
             "invalid radius: max_epsilon: Input should be greater than 0",
         ),
+        # The gate's rules, from the same function (errors.settings_object): an unknown field
+        # lists the known ones, anything but an object is refused as such.
+        (
+            {"radius": {"attack": "pgd", "tolerence": 0.01}},
+            ("radius", "tolerence"),
+            "extra_forbidden",
+            "invalid radius: tolerence: Extra inputs are not permitted (known fields: attack, ",
+        ),
+        (
+            {"radius": "pgd"},
+            ("radius",),
+            "dict_type",
+            'radius must be a JSON object such as {"attack": "pgd"}, got str',
+        ),
     ],
 )
 def test_each_refusal_carries_the_path_of_its_field(request_: dict, loc: tuple, type_: str, message: str) -> None:

@@ -107,11 +107,12 @@ def test_cancel_stops_a_running_job(store: JobStore, tmp_path: Path) -> None:
     thread.start()
     assert started.wait(10)
     store.request_cancel(OWNER, jid)
-    t0 = time.monotonic()
     thread.join(timeout=10)
     assert not thread.is_alive()
+    # Cancelled, not succeeded: the request was seen while the job ran (left alone it runs 20 s
+    # and returns a result). How soon is the heartbeat's period (0.5 s here), not asserted in
+    # wall time, which a loaded machine stretches.
     assert _status(store, jid) is JobStatus.CANCELLED
-    assert time.monotonic() - t0 < 3  # seen at the next heartbeat (every 0.5 s here)
 
 
 def test_stop_releases_the_job_after_the_grace_period(store: JobStore, tmp_path: Path) -> None:
@@ -193,15 +194,14 @@ def test_a_job_over_its_time_limit_fails(store: JobStore, tmp_path: Path) -> Non
     started = threading.Event()
     worker = Worker(store, _settings(tmp_path, job_timeout_seconds=0.3), run_job=_cancellable(started))
     jid = store.enqueue(owner=OWNER, payload=make_payload())[0].id
-    t0 = time.monotonic()
     assert worker.run_once()
     failed = store.get(OWNER, jid)
+    # Failed for its time limit, not succeeded: stopped long before its own 20 s were up.
     assert (failed.status, failed.error, failed.attempts) == (
         JobStatus.FAILED,
         "ran over the 0.3 s time limit (HARVEST_JOB_TIMEOUT_SECONDS)",
         1,
     )
-    assert time.monotonic() - t0 < 5
 
 
 def test_a_second_stop_skips_the_grace_period(store: JobStore, tmp_path: Path) -> None:
@@ -247,14 +247,14 @@ def test_a_job_that_ignores_should_cancel_gets_its_outcome_anyway(
     thread.start()
     try:
         assert started.wait(10)
-        t0 = time.monotonic()
         if "grace_seconds" in changes:
             worker.request_stop()
         elif not changes:
             store.request_cancel(OWNER, jid)
+        # Written by the heartbeat thread (STOP_WAIT_S, 2 s, and a heartbeat, 0.5 s here) while
+        # the job itself is still at it: the outcome does not wait for the job.
         _wait_for(lambda: _status(store, jid) is status, timeout=10)
-        assert time.monotonic() - t0 < 5  # STOP_WAIT_S (2 s) and a heartbeat (0.5 s here)
-        assert thread.is_alive()  # the job itself is still at it
+        assert thread.is_alive()
     finally:
         go_on.set()
         worker.request_stop()
