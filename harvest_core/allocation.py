@@ -23,7 +23,6 @@ the last to leave restores it.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -39,15 +38,14 @@ AFTER_TRIM_THRESHOLD = 2 * KEPT_MMAP_THRESHOLD  # glibc's dynamic rule: twice th
 
 def _glibc() -> Any | None:
     """The C library when it is glibc (it has mallopt and malloc_trim), else None."""
-    path = ctypes.util.find_library("c")
-    if path is None:
-        return None
     try:
-        libc = ctypes.CDLL(path)
+        # The symbols already loaded into this process, the C library's among them (not
+        # ctypes.util.find_library, which runs a subprocess: 25 ms of every command's start).
+        libc = ctypes.CDLL(None)
         libc.gnu_get_libc_version  # noqa: B018 - glibc's own symbol: musl and macOS lack it
         libc.mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
         libc.malloc_trim.argtypes = [ctypes.c_size_t]
-    except (OSError, AttributeError):
+    except (OSError, AttributeError, TypeError):  # TypeError: Windows has no CDLL(None)
         return None
     return libc
 
