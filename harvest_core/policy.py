@@ -16,7 +16,10 @@ from torch import Tensor, nn
 from harvest_core.bundle import PolicyBundle, PolicyManifest, encode_bundle, read_bundle
 from harvest_core.scenario import Scenario
 
-_ACTIVATIONS = {"tanh": torch.tanh, "relu": torch.relu}
+# In place, on the fresh output of the layer before: autograd allows it (a linear layer's backward
+# needs its input, not its output), and a forward pass over thousands of rows saves a buffer per
+# layer (6 % of the pass: docs/benchmarks.md).
+_ACTIVATIONS = {"tanh": torch.tanh_, "relu": torch.relu_}
 
 
 def _mlp(dims: Sequence[int], dtype: torch.dtype) -> nn.ModuleList:
@@ -45,7 +48,7 @@ class PolicyNetwork(nn.Module):
         self.register_buffer("obs_scale", torch.ones(obs_dim, dtype=dtype))
 
     def _run(self, layers: nn.ModuleList, obs: Tensor) -> Tensor:
-        h = (obs.to(self.obs_shift.dtype) - self.obs_shift) / self.obs_scale
+        h = (obs.to(self.obs_shift.dtype) - self.obs_shift).div_(self.obs_scale)
         # By index, not layers[:-1]: slicing a ModuleList builds a new module on every call
         # (tens of microseconds, most of a forward pass on a few rows).
         last = len(layers) - 1
