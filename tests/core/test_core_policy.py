@@ -33,6 +33,36 @@ def test_mean_output_is_the_spec_mlp(activation: str) -> None:
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("activation", ["tanh", "relu"])
+def test_gradients_through_the_in_place_forward_are_the_out_of_place_ones(activation: str) -> None:
+    # The forward pass applies its activations and input scaling in place (policy._ACTIVATIONS):
+    # the attacks differentiate through it with respect to the observation, training with
+    # respect to the weights. Both gradients must be those of the same network written out of place.
+    scenario = PRESETS["paper-5-targets"]
+    net = init_network(scenario, hidden=(7, 5), activation=activation, seed=4)
+    with torch.no_grad():
+        for layer in net.actor:
+            layer.bias.uniform_(-0.5, 0.5)
+            layer.weight.mul_(3.0)
+    act = torch.tanh if activation == "tanh" else torch.relu
+    x = torch.rand(6, scenario.obs_dim, dtype=torch.float64, generator=torch.Generator().manual_seed(1)) * 10
+
+    def out_of_place(obs: torch.Tensor) -> torch.Tensor:
+        h = (obs - net.obs_shift) / net.obs_scale
+        for k in range(2):
+            h = act(net.actor[k](h))
+        return net.actor[2](h)
+
+    grads = []
+    for forward in (net.mean_output, out_of_place):
+        obs = x.clone().requires_grad_(True)
+        net.zero_grad()
+        (forward(obs) ** 2).sum().backward()
+        grads.append([obs.grad.clone(), *(p.grad.clone() for p in net.actor.parameters())])
+    for got, want in zip(*grads, strict=True):
+        assert torch.equal(got, want)
+
+
 def test_polar_clip_head() -> None:
     out = torch.tensor([[-0.5, 7.0, 0.3, -2.0, 4.0, 0.1]], dtype=torch.float64)
     rho, alpha = polar_action(out, "polar_clip", 1.5)
