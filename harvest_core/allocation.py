@@ -56,16 +56,17 @@ class _Keeper:
     def __init__(self, libc: Any | None) -> None:
         self.libc = libc
         self.inside = 0
+        self.took = False  # whether the first of the evaluations inside got the settings
         self.lock = threading.Lock()
 
     def enter(self) -> bool:
         with self.lock:
             self.inside += 1
-            if self.libc is None or self.inside > 1:
-                return self.libc is not None
-            mmap_set = self.libc.mallopt(M_MMAP_THRESHOLD, KEPT_MMAP_THRESHOLD)
-            trim_set = self.libc.mallopt(M_TRIM_THRESHOLD, KEPT_TRIM_THRESHOLD)
-            return bool(mmap_set and trim_set)
+            if self.libc is not None and self.inside == 1:
+                mmap_set = self.libc.mallopt(M_MMAP_THRESHOLD, KEPT_MMAP_THRESHOLD)
+                trim_set = self.libc.mallopt(M_TRIM_THRESHOLD, KEPT_TRIM_THRESHOLD)
+                self.took = bool(mmap_set and trim_set)
+            return self.took
 
     def leave(self) -> None:
         with self.lock:

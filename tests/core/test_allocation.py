@@ -79,9 +79,10 @@ def test_without_glibc_it_does_nothing_and_says_so() -> None:
     assert keeper.inside == 0
 
 
-def test_a_refused_setting_is_reported() -> None:
-    with buffers_kept(_Keeper(FakeLibc(accepts=False))) as took:
-        assert took is False
+def test_a_refused_setting_is_reported_to_every_evaluation_inside() -> None:
+    keeper = _Keeper(FakeLibc(accepts=False))
+    with buffers_kept(keeper) as took, buffers_kept(keeper) as inner:
+        assert took is False and inner is False
 
 
 @pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="the C library here is not glibc")

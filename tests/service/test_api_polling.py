@@ -50,12 +50,8 @@ def test_polling_needs_the_owners_bearer_token(client: TestClient, token: str, o
     assert got.status_code == 200 and got.json()["id"] == job_id and got.headers["retry-after"]
 
 
-def test_polling_reads_in_a_thread_when_the_inline_read_would_wait(
-    client: TestClient, token: str, job_id: str, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """On SQLite the read runs on the event loop (Database.fetch_one(inline=True)); with its
-    connection in use it goes to a thread, and the answer is the same; on PostgreSQL it always
-    goes to a thread."""
+def _count_thread_hops(monkeypatch: pytest.MonkeyPatch) -> list[Any]:
+    """The functions the GET route hands to its threadpool, in order, from now on."""
     hops: list[Any] = []
     real = evaluations.run_in_threadpool
 
@@ -64,6 +60,16 @@ def test_polling_reads_in_a_thread_when_the_inline_read_would_wait(
         return await real(func, *args)
 
     monkeypatch.setattr(evaluations, "run_in_threadpool", counted)
+    return hops
+
+
+def test_polling_reads_in_a_thread_when_the_inline_read_would_wait(
+    client: TestClient, token: str, job_id: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """On SQLite the read runs on the event loop (Database.fetch_one(inline=True)); with its
+    connection in use it goes to a thread, and the answer is the same; on PostgreSQL it always
+    goes to a thread."""
+    hops = _count_thread_hops(monkeypatch)
     path = f"/v1/evaluations/{job_id}"
     inline = client.get(path, headers=bearer(token))
     assert inline.status_code == 200 and hops == []
@@ -81,14 +87,7 @@ def test_polling_on_postgresql_reads_in_a_thread(each_db_settings: Any, monkeypa
     from service.auth import create_key
     from service.main import create_app
 
-    hops: list[Any] = []
-    real = evaluations.run_in_threadpool
-
-    async def counted(func: Any, *args: Any) -> Any:
-        hops.append(func)
-        return await real(func, *args)
-
-    monkeypatch.setattr(evaluations, "run_in_threadpool", counted)
+    hops = _count_thread_hops(monkeypatch)
     with TestClient(create_app(each_db_settings)) as client:
         db: Database = client.app.state.services.db
         key, token = create_key(db, "alice")
