@@ -67,9 +67,9 @@ def _free_port() -> int:
 
 def _report() -> dict[str, Any]:
     """A real report, as a worker would store it."""
-    from harvest_core.bundle import load_bundle
-    from harvest_core.evaluate import evaluate
-    from harvest_core.scenario import load_scenario
+    from harvest_core.evaluation.evaluate import evaluate
+    from harvest_core.policies.bundle import load_bundle
+    from harvest_core.sim.scenario import load_scenario
 
     scenario = load_scenario("preset:paper-4-targets")
     bundle = load_bundle(ROOT / "policies" / "paper-4-targets.safetensors")

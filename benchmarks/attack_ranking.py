@@ -23,13 +23,13 @@ from pathlib import Path
 
 import torch
 
-from harvest_core.bundle import load_bundle
-from harvest_core.certify import certify_action_shift
-from harvest_core.env import BatchedEnv
-from harvest_core.evaluate import evaluate
-from harvest_core.perturbations import ATTACKS, AttackContext
-from harvest_core.policy import PolicyNetwork, displacement
-from harvest_core.scenario import load_scenario
+from harvest_core.attacks import ATTACKS, AttackContext
+from harvest_core.evaluation.evaluate import evaluate
+from harvest_core.policies.bundle import load_bundle
+from harvest_core.policies.network import PolicyNetwork, displacement
+from harvest_core.sim.env import BatchedEnv
+from harvest_core.sim.scenario import load_scenario
+from harvest_core.verify.certify import certify_action_shift
 
 ROOT = Path(__file__).resolve().parent.parent
 POLICIES = [

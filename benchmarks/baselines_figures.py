@@ -24,8 +24,8 @@ import matplotlib
 matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402
 
-from harvest_core.scenario import Scenario, load_scenario  # noqa: E402
-from harvest_core.simulate import simulate  # noqa: E402
+from harvest_core.sim.scenario import Scenario, load_scenario  # noqa: E402
+from harvest_core.sim.simulate import simulate  # noqa: E402
 
 RATE_FLOOR = 0.01  # the paper's "effective communication range"
 

@@ -30,9 +30,9 @@ from pathlib import Path
 
 import torch
 
-import harvest_core.evaluate as evaluate_module
-from harvest_core.bundle import load_bundle
-from harvest_core.scenario import load_scenario
+import harvest_core.evaluation.evaluate as evaluate_module
+from harvest_core.policies.bundle import load_bundle
+from harvest_core.sim.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 

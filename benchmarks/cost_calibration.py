@@ -1,10 +1,10 @@
-"""Calibrate the cost model (harvest_core.cost) on this machine, then check it on a 10 x 60 network.
+"""Calibrate the cost model (harvest_core.evaluation.cost) on this machine, then check it on a 10 x 60 network.
 
 1. Calibration: times `evaluate` on a set of requests that vary each kind of work the model
    counts (conditions, episodes, max_steps, agents, targets, layer sizes, every attack and its
-   settings, certificates), counts each request's units with `harvest_core.cost.request_work`,
+   settings, certificates), counts each request's units with `harvest_core.evaluation.cost.request_work`,
    and fits seconds per unit by non-negative least squares on relative errors. Writes the
-   coefficients to harvest_core/cost_coefficients.json (--out) and prints the fit: measured,
+   coefficients to harvest_core/evaluation/cost_coefficients.json (--out) and prints the fit: measured,
    estimated and their ratio per request, and the median and worst relative error.
 2. Check (issue 15, "a 10 x 60 scenario evaluates within the cost model's estimate, +-30 %"):
    requests on preset:field-10x60 at its full max_steps, none of them among the calibration
@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from harvest_core import __version__
-from harvest_core.cost import (
+from harvest_core.evaluation.cost import (
     COEFFICIENTS_PATH,
     FEATURES,
     Coefficients,
@@ -41,10 +41,10 @@ from harvest_core.cost import (
     estimate,
     request_work,
 )
-from harvest_core.evaluate import check_request, evaluate
-from harvest_core.policy import init_network
-from harvest_core.scenario import PRESETS, Scenario, parse_scenario
-from harvest_core.scenario_families import family_scenario
+from harvest_core.evaluation.evaluate import check_request, evaluate
+from harvest_core.policies.network import init_network
+from harvest_core.sim.scenario import PRESETS, Scenario, parse_scenario
+from harvest_core.sim.scenario_families import family_scenario
 
 Case = dict[str, Any]
 

@@ -4,7 +4,7 @@ the figure of docs/results.md.
     .venv/bin/python benchmarks/ect_vs_epsilon.py --out docs/ect_vs_epsilon.json \
         --figure docs/ect_vs_epsilon.png
 
-One `harvest_core.evaluate.evaluate` per policy (and one more for positive uniform noise,
+One `harvest_core.evaluation.evaluate.evaluate` per policy (and one more for positive uniform noise,
 `uniform+`), 100 episodes per condition, the 95% interval of the mean as a band.
 """
 
@@ -19,9 +19,9 @@ from typing import Any
 
 import torch
 
-from harvest_core.bundle import load_bundle
-from harvest_core.evaluate import evaluate
-from harvest_core.scenario import load_scenario
+from harvest_core.evaluation.evaluate import evaluate
+from harvest_core.policies.bundle import load_bundle
+from harvest_core.sim.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 SHIPPED = [

@@ -30,10 +30,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from harvest_core.bundle import load_bundle
-from harvest_core.evaluate import evaluate
-from harvest_core.policy import PolicyNetwork, init_network
-from harvest_core.scenario import PRESETS, Scenario
+from harvest_core.evaluation.evaluate import evaluate
+from harvest_core.policies.bundle import load_bundle
+from harvest_core.policies.network import PolicyNetwork, init_network
+from harvest_core.sim.scenario import PRESETS, Scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 HARVEST = str(Path(sys.executable).with_name("harvest"))

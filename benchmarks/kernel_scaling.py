@@ -33,9 +33,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from harvest_core.evaluate import evaluate
-from harvest_core.policy import init_network
-from harvest_core.scenario import Scenario, parse_scenario
+from harvest_core.evaluation.evaluate import evaluate
+from harvest_core.policies.network import init_network
+from harvest_core.sim.scenario import Scenario, parse_scenario
 
 
 def scenario_of(agents: int, targets: int, steps: int = 50, seed: int = 0) -> Scenario:

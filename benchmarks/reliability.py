@@ -213,9 +213,9 @@ def phase_fuzz(serve: Serve, token: str, examples: int, log: Path | None) -> dic
 
 
 def _upload(serve: Serve, token: str) -> str:
-    from harvest_core.bundle import bundle_bytes
-    from harvest_core.policy import init_bundle
-    from harvest_core.scenario import PRESETS
+    from harvest_core.policies.bundle import bundle_bytes
+    from harvest_core.policies.network import init_bundle
+    from harvest_core.sim.scenario import PRESETS
 
     data = bundle_bytes(init_bundle(PRESETS["paper-4-targets"], seed=0))
     r = httpx.post(

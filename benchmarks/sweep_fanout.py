@@ -99,10 +99,10 @@ def main() -> None:
     parser.add_argument("--timeout", type=float, default=600.0)
     args = parser.parse_args()
     sys.path.insert(0, str(REPO))
-    from harvest_core.bundle import read_bundle
-    from harvest_core.cost import estimate_request
-    from harvest_core.evaluate import check_request
-    from harvest_core.scenario import PRESETS, scenario_sha256
+    from harvest_core.evaluation.cost import estimate_request
+    from harvest_core.evaluation.evaluate import check_request
+    from harvest_core.policies.bundle import read_bundle
+    from harvest_core.sim.scenario import PRESETS, scenario_sha256
     from service.migrate import upgrade
     from workers.blobs import DatabaseBlobs
     from workers.config import WorkerSettings

@@ -29,10 +29,10 @@ from typing import Any
 
 import torch
 
-from harvest_core.env import BatchedEnv
-from harvest_core.policy import PolicyNetwork, polar_action
-from harvest_core.rollout import play
-from harvest_core.scenario import Scenario, load_scenario
+from harvest_core.policies.network import PolicyNetwork, polar_action
+from harvest_core.sim.env import BatchedEnv
+from harvest_core.sim.rollout import play
+from harvest_core.sim.scenario import Scenario, load_scenario
 from harvest_core.training.ppo import PPOConfig, train
 from harvest_core.training.rewards import PENALTIES, PenaltyConfig
 

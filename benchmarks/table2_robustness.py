@@ -7,7 +7,7 @@ Rows (SPEC v2 §6): nominal; `uniform` symmetric (U[-eps, eps], the SPEC default
 (U[0, eps), the authors' noise, shown as `uniform+`); `learned` (the SR²L adversary, the
 paper's "adv"); `pgd`; at eps 0.025 and 0.05. Each cell is the mean ± std (ddof 1) over the
 models of a group of each model's mean ECT over its episodes (the paper's T), with the mean
-completion rate and degradation. Every evaluation is `harvest_core.evaluate.evaluate`, the
+completion rate and degradation. Every evaluation is `harvest_core.evaluation.evaluate.evaluate`, the
 code of `harvest evaluate` (one evaluation per model for symmetric uniform, learned and pgd,
 and one more for positive uniform, since a report holds one condition per attack and epsilon).
 """
@@ -24,9 +24,9 @@ from typing import Any
 
 import torch
 
-from harvest_core.bundle import load_bundle
-from harvest_core.evaluate import evaluate
-from harvest_core.scenario import load_scenario
+from harvest_core.evaluation.evaluate import evaluate
+from harvest_core.policies.bundle import load_bundle
+from harvest_core.sim.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 POLICIES = ROOT / "policies"

@@ -23,7 +23,7 @@ def emit_scenario(scenario: Any, out: str | None) -> int:
 
 
 def cmd_presets_show(args: argparse.Namespace) -> int:
-    from harvest_core.scenario import load_scenario
+    from harvest_core.sim.scenario import load_scenario
 
     # Through load_scenario, so an unknown name gets the same message as everywhere else.
     return emit_scenario(load_scenario(f"preset:{args.name.removeprefix('preset:')}"), args.out)
@@ -32,7 +32,7 @@ def cmd_presets_show(args: argparse.Namespace) -> int:
 def attack_catalog() -> list[dict[str, Any]]:
     """[{name, description, stochastic, settings: {field: {default, type, description, bounds}}}]
     read off each attack's pydantic settings model, so it cannot drift from what is accepted."""
-    from harvest_core.perturbations import ATTACKS
+    from harvest_core.attacks import ATTACKS
 
     catalog = []
     for attack in ATTACKS.values():

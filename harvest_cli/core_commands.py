@@ -65,7 +65,7 @@ def _print_json(obj: Any) -> None:
 
 
 def cmd_presets(args: argparse.Namespace) -> int:
-    from harvest_core.scenario import PRESETS
+    from harvest_core.sim.scenario import PRESETS
 
     if args.json:
         _print_json({name: s.model_dump(mode="json") for name, s in PRESETS.items()})
@@ -78,8 +78,8 @@ def cmd_presets(args: argparse.Namespace) -> int:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from harvest_core.scenario import load_scenario
-    from harvest_core.simulate import parse_actions, simulate
+    from harvest_core.sim.scenario import load_scenario
+    from harvest_core.sim.simulate import parse_actions, simulate
 
     scenario = load_scenario(args.scenario)
     actions = parse_actions(_read_json(args.actions, "actions file"), scenario.n_agents)
@@ -90,7 +90,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def _labelled(bar: Any, attacks: list[str], epsilons: list[float]) -> Any:
     """Progress whose label names the condition running (evaluate reports one fraction over
     all conditions, in plan order, each an equal share)."""
-    from harvest_core.evaluate import plan_conditions
+    from harvest_core.evaluation.evaluate import plan_conditions
 
     try:
         plan = plan_conditions(attacks, epsilons)
@@ -109,9 +109,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     import torch
 
     from harvest_cli.progress import ProgressBar
-    from harvest_core.bundle import load_bundle
-    from harvest_core.evaluate import evaluate
-    from harvest_core.scenario import load_scenario
+    from harvest_core.evaluation.evaluate import evaluate
+    from harvest_core.policies.bundle import load_bundle
+    from harvest_core.sim.scenario import load_scenario
 
     # One thread, as the workers use: the same request then gives the same bits from the CLI
     # and from the service (multi-threaded reductions may round differently).
@@ -160,9 +160,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _print_estimate(scenario: Any, bundle: Any, args: argparse.Namespace, gate: Any, settings: Any, radius: Any) -> int:
-    """`evaluate --estimate`: the cost model's estimate of the run (harvest_core.cost), not the run."""
-    from harvest_core.cost import estimate_request
-    from harvest_core.evaluate import MAX_EPISODES, check_request
+    """`evaluate --estimate`: the cost model's estimate of the run (harvest_core.evaluation.cost), not the run."""
+    from harvest_core.evaluation.cost import estimate_request
+    from harvest_core.evaluation.evaluate import MAX_EPISODES, check_request
 
     if not 1 <= args.episodes <= MAX_EPISODES:
         raise HarvestError(f"episodes must be between 1 and {MAX_EPISODES}, got {args.episodes}")
@@ -225,8 +225,8 @@ def emit_report(report: dict[str, Any], args: argparse.Namespace, junit: bytes |
 
 def cmd_policy_init(args: argparse.Namespace) -> int:
     from harvest_cli.policy_commands import refuse_overwrite
-    from harvest_core.policy import init_network
-    from harvest_core.scenario import load_scenario
+    from harvest_core.policies.network import init_network
+    from harvest_core.sim.scenario import load_scenario
 
     refuse_overwrite(args.out, args.force)
     scenario = load_scenario(args.scenario)
@@ -250,7 +250,7 @@ def _json_or_text(value: str) -> Any:
 
 
 def cmd_policy_inspect(args: argparse.Namespace) -> int:
-    from harvest_core.bundle import inspect_bundle
+    from harvest_core.policies.bundle import inspect_bundle
 
     info = inspect_bundle(args.policy)  # validates the whole file, without importing torch
     # Entries such as harvest.training are JSON inside a string (safetensors metadata is

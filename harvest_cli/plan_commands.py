@@ -48,7 +48,7 @@ _positive = _bounded(float, "a number of seconds", lambda v: 0 < v <= 86_400, "b
 
 
 def _seed(text: str) -> int:
-    from harvest_core.report import MAX_SEED  # only when a seed is parsed, so that start-up stays light
+    from harvest_core.evaluation.report import MAX_SEED  # only when a seed is parsed, so that start-up stays light
 
     return _bounded(int, "an integer", lambda v: 0 <= v <= MAX_SEED, "an integer from 0 to 2^63 - 1")(text)
 
@@ -90,7 +90,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
     import torch
 
     from harvest_core.planning.optimize import PlannerSettings, plan, rescore
-    from harvest_core.scenario import load_scenario
+    from harvest_core.sim.scenario import load_scenario
 
     torch.set_num_threads(1)  # the targets are for one core; one thread also fixes the bits
     scenario = load_scenario(args.scenario)
@@ -116,8 +116,8 @@ def cmd_baseline_astar(args: argparse.Namespace) -> int:
     import torch
 
     from harvest_core.planning.astar import astar
-    from harvest_core.scenario import load_scenario
-    from harvest_core.simulate import simulate
+    from harvest_core.sim.scenario import load_scenario
+    from harvest_core.sim.simulate import simulate
 
     torch.set_num_threads(1)
     scenario = load_scenario(args.scenario)
@@ -151,8 +151,8 @@ def cmd_baseline_ddqn(args: argparse.Namespace) -> int:
     import torch
 
     from harvest_core.planning.ddqn import DDQNConfig, greedy_actions, load_q, save_q, train_ddqn
-    from harvest_core.scenario import load_scenario
-    from harvest_core.simulate import simulate
+    from harvest_core.sim.scenario import load_scenario
+    from harvest_core.sim.simulate import simulate
 
     torch.set_num_threads(1)
     scenario = load_scenario(args.scenario)

@@ -32,8 +32,8 @@ def refuse_overwrite(path: str | Path, force: bool) -> None:
 
 def cmd_policy_import(args: argparse.Namespace) -> int:
     from harvest_cli.core_commands import _write_atomic
-    from harvest_core.policy_import import import_policy
-    from harvest_core.scenario import load_scenario
+    from harvest_core.policies.imports import import_policy
+    from harvest_core.sim.scenario import load_scenario
 
     refuse_overwrite(args.out, args.force)
     scenario = load_scenario(args.scenario) if args.scenario else None
@@ -59,7 +59,7 @@ def cmd_policy_import(args: argparse.Namespace) -> int:
     return 0
 
 
-# harvest_core.policy_import.SOURCES, repeated so that building the parser (every command,
+# harvest_core.policies.imports.SOURCES, repeated so that building the parser (every command,
 # `--version` included) does not import torch; a test checks they agree.
 SOURCES = ("sb3", "cleanrl", "state_dict")
 

@@ -77,7 +77,7 @@ def cmd_remote_evaluate(args: argparse.Namespace) -> int:
 def _scenario_ref(api: Any, scenario: str) -> str:
     """preset:NAME as it is; a file becomes this token's scenario with the same content (the
     server's sha256 is over the validated scenario's canonical JSON), uploaded if new."""
-    from harvest_core.scenario import PRESET_PREFIX, load_scenario, scenario_sha256
+    from harvest_core.sim.scenario import PRESET_PREFIX, load_scenario, scenario_sha256
 
     if scenario.startswith(PRESET_PREFIX):
         return scenario

@@ -161,12 +161,12 @@ def cmd_report_summary(args: argparse.Namespace) -> int:
 
 
 def cmd_report_plot(args: argparse.Namespace) -> int:
-    from harvest_core.scenario import load_scenario
+    from harvest_core.sim.scenario import load_scenario
 
     report = _read_report(args.report)
     scenario = load_scenario(args.scenario) if args.scenario else None
     if scenario is not None:
-        from harvest_core.scenario import scenario_sha256
+        from harvest_core.sim.scenario import scenario_sha256
 
         if scenario_sha256(scenario) != report.get("scenario_sha256"):
             raise HarvestError("--scenario is not the scenario this report was made with (scenario_sha256 differs)")

@@ -1,4 +1,4 @@
-"""`harvest scenario generate`: a scenario of any size from a family (harvest_core.scenario_families)."""
+"""`harvest scenario generate`: a scenario of any size from a family (harvest_core.sim.scenario_families)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import argparse
 
 def cmd_scenario_generate(args: argparse.Namespace) -> int:
     from harvest_cli.catalog_commands import emit_scenario
-    from harvest_core.scenario import parse_scenario
-    from harvest_core.scenario_families import family_scenario
+    from harvest_core.sim.scenario import parse_scenario
+    from harvest_core.sim.scenario_families import family_scenario
 
     # Validated as any uploaded scenario would be: what is printed is what `--scenario` reads.
     scenario = parse_scenario(family_scenario(args.agents, args.targets, args.layout, args.seed, name=args.name))
@@ -16,7 +16,7 @@ def cmd_scenario_generate(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from harvest_core.scenario_families import LAYOUTS, MAX_FAMILY_AGENTS, MAX_FAMILY_TARGETS
+    from harvest_core.sim.scenario_families import LAYOUTS, MAX_FAMILY_AGENTS, MAX_FAMILY_TARGETS
 
     scenario = subparsers.add_parser("scenario", help="generate scenario files (sensor networks of any size)")
     sub = scenario.add_subparsers(dest="scenario_command", metavar="SUBCOMMAND")

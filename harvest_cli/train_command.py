@@ -30,7 +30,7 @@ def shipped_horizon(preset: str | None) -> int | None:
     path = POLICIES_DIR / f"{preset}.safetensors"
     if preset is None or not path.is_file():
         return None
-    from harvest_core.bundle import load_bundle
+    from harvest_core.policies.bundle import load_bundle
 
     try:
         return int(json.loads(load_bundle(path).metadata["harvest.training"])["config"]["train_max_steps"])
@@ -196,7 +196,7 @@ def resume_config(args: argparse.Namespace) -> Any:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from harvest_core.scenario import PRESET_PREFIX, load_scenario
+    from harvest_core.sim.scenario import PRESET_PREFIX, load_scenario
     from harvest_core.training import curves
     from harvest_core.training.ppo import train
 

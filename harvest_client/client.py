@@ -24,7 +24,7 @@ import httpx
 from pydantic import BaseModel, TypeAdapter
 
 from harvest_client.errors import TransportError, WaitTimeout, raise_for_problem
-from harvest_core.scenario import Scenario
+from harvest_core.sim.scenario import Scenario
 from service.schemas import (
     EvaluationPublic,
     EvaluationSummary,

@@ -28,8 +28,8 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from harvest_core.env import DTYPE, BatchedEnv, EnvState, StepResult
-from harvest_core.scenario import Scenario, load_scenario, parse_scenario
+from harvest_core.sim.env import DTYPE, BatchedEnv, EnvState, StepResult
+from harvest_core.sim.scenario import Scenario, load_scenario, parse_scenario
 from harvest_core.training.rewards import PenaltyConfig, data_left_norm, step_rewards
 
 ENV_ID = "harvest/DataHarvesting-v0"

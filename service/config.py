@@ -30,7 +30,7 @@ class Settings(DatabaseSettings):
     max_episodes: int = Field(default=10_000, ge=1)
     max_epsilons: int = Field(default=16, ge=1)
     max_epsilon: float = Field(default=1.0, gt=0)
-    # The one bound on what an evaluation may cost: the cost model's estimate (harvest_core.cost,
+    # The one bound on what an evaluation may cost: the cost model's estimate (harvest_core.evaluation.cost,
     # CPU seconds on the machine it was calibrated on) of everything it asks for (conditions,
     # episodes, steps, agents, targets, the policy's size, attack training, certificates,
     # radius, reference). Half the workers' default HARVEST_JOB_TIMEOUT_SECONDS (3600): room

@@ -15,7 +15,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.security.base import SecurityBase
 from fastapi.security.utils import get_authorization_scheme_param
 
-from harvest_core.bundle import PolicyBundle, read_bundle
+from harvest_core.policies.bundle import PolicyBundle, read_bundle
 from service.auth import TokenCache, authenticate, hash_token
 from service.config import Settings
 from service.errors import Problem

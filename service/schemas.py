@@ -17,12 +17,12 @@ from typing import Annotated, Any, Generic, Literal, Self, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema, field_validator
 
-from harvest_core.bundle import PolicyManifest
-from harvest_core.cost import eta_seconds
-from harvest_core.gate import GateSpec
-from harvest_core.radius import RadiusSpec
-from harvest_core.report import MAX_SEED, Report, report_format
-from harvest_core.scenario import Scenario
+from harvest_core.evaluation.cost import eta_seconds
+from harvest_core.evaluation.gate import GateSpec
+from harvest_core.evaluation.radius import RadiusSpec
+from harvest_core.evaluation.report import MAX_SEED, Report, report_format
+from harvest_core.policies.bundle import PolicyManifest
+from harvest_core.sim.scenario import Scenario
 from workers.jobs import Job, JobStatus
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]

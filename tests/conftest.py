@@ -40,8 +40,8 @@ def replay_dir() -> Path:
 
 
 def _moving_network():
-    from harvest_core.policy import init_network
-    from harvest_core.scenario import PRESETS
+    from harvest_core.policies.network import init_network
+    from harvest_core.sim.scenario import PRESETS
 
     net = init_network(PRESETS["paper-4-targets"], seed=0)
     # The output layer is initialised with gain 0.01, so a fresh policy barely moves; a rho
@@ -97,7 +97,7 @@ def make_scenario() -> Callable[..., Any]:
     """make_scenario(**fields) -> a validated Scenario: one target at the origin (data 1,
     bandwidth 1, k 3), one agent hovering on it, h = 1 (so the rate there is log2(4) = 2),
     rho_max 1, max_steps 10, arrive_tol 0.05, unbounded; keyword arguments replace fields."""
-    from harvest_core.scenario import parse_scenario
+    from harvest_core.sim.scenario import parse_scenario
 
     def make(**fields: Any):
         data = json.loads(json.dumps(BASE_SCENARIO))

@@ -76,7 +76,7 @@ class Job:
     parent_id: str | None = None  # set on a sweep's child task: its evaluation's id
     tasks: int | None = None  # set on an evaluation split into that many child tasks
     gate_passed: bool | None = None  # the report's gate verdict, copied out of `result`
-    # harvest_core.report.report_format() when `result` is stored as Report serialises it
+    # harvest_core.evaluation.report.report_format() when `result` is stored as Report serialises it
     result_format: str | None = None
 
 
@@ -117,7 +117,7 @@ def new_job_id() -> str:
 
 @dataclass(frozen=True, slots=True)
 class ReportText:
-    """A report as `harvest_core.report.Report` serialised it, for JobStore.finish to store as it
+    """A report as `harvest_core.evaluation.report.Report` serialised it, for JobStore.finish to store as it
     is, tagged with `format` (report_format()): the worker builds it (workers.worker.report_text),
     so that the store need not import the core's models."""
 

@@ -30,9 +30,9 @@ def run_evaluation(
     should_cancel: Callable[[], bool],
 ) -> dict[str, Any]:
     # Imported here so that the queue machinery (and its tests) does not pay for torch.
-    from harvest_core.bundle import read_bundle
-    from harvest_core.evaluate import evaluate
-    from harvest_core.scenario import parse_scenario
+    from harvest_core.evaluation.evaluate import evaluate
+    from harvest_core.policies.bundle import read_bundle
+    from harvest_core.sim.scenario import parse_scenario
 
     scenario = parse_scenario(payload.scenario)
     try:

@@ -1,7 +1,7 @@
 """One sweep across many workers: an evaluation of many conditions is split into child tasks
 in the job store (JobStore.fan_out), which any worker on any host claims like a job; the last
 one to finish queues the evaluation again, and whichever worker claims it then assembles the
-report from the tasks' reports (harvest_core.sweep: the single-worker report, byte for byte).
+report from the tasks' reports (harvest_core.evaluation.sweep: the single-worker report, byte for byte).
 
 A task is an ordinary evaluation payload narrowed to one attack at one epsilon (or to the
 radius), so it runs through the same runner as any job, under the same lease, fencing, retry,
@@ -14,7 +14,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from harvest_core.sweep import Part, assemble, condition_count, split
+from harvest_core.evaluation.sweep import Part, assemble, condition_count, split
 from workers.blobs import BlobStore
 from workers.config import WorkerSettings
 from workers.jobs import Job, JobPayload, JobStatus
@@ -70,7 +70,7 @@ def _task_payload(payload: JobPayload, part: Part) -> JobPayload:
 
 def assemble_report(payload: JobPayload, tasks: list[Job], blobs: BlobStore) -> dict[str, Any]:
     """The evaluation's report from its tasks' (all succeeded: the store queues it only then)."""
-    from harvest_core.scenario import parse_scenario
+    from harvest_core.sim.scenario import parse_scenario
 
     if not tasks or any(t.status is not JobStatus.SUCCEEDED or t.result is None for t in tasks):
         raise RuntimeError("a sweep was queued for assembly before all its tasks succeeded")

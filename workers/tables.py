@@ -43,7 +43,7 @@ jobs = Table(
     Column("request_sha256", String(64), nullable=True),
     Column("progress", Float, nullable=False, default=0.0),
     Column("result", JSON, nullable=True),
-    # harvest_core.report.report_format() when `result` is the text `Report` serialised (the API
+    # harvest_core.evaluation.report.report_format() when `result` is the text `Report` serialised (the API
     # returns it as it is); NULL for results stored otherwise (before it, a sweep's tasks).
     Column("result_format", String(64), nullable=True),
     # The report's gate verdict, copied out of `result` when a job succeeds (metrics).
@@ -61,7 +61,7 @@ jobs = Table(
     Column("created_at", Float, nullable=False),
     Column("started_at", Float, nullable=True),
     Column("finished_at", Float, nullable=True),
-    # The cost model's estimate at submission (harvest_core.cost), CPU seconds: the job's ETA.
+    # The cost model's estimate at submission (harvest_core.evaluation.cost), CPU seconds: the job's ETA.
     Column("estimated_seconds", Float, nullable=True),
     # A sweep split into child tasks (workers.sweep): each child names its evaluation here, and
     # the evaluation holds the number of its children in `tasks` (NULL: an ordinary job).

@@ -133,7 +133,7 @@ def report_text(result: dict[str, Any]) -> ReportText | dict[str, Any]:
     is stored as it was, and validated when read, as before."""
     from pydantic import ValidationError
 
-    from harvest_core.report import Report, report_format
+    from harvest_core.evaluation.report import Report, report_format
 
     try:
         report = Report.model_validate(result)

@@ -40,9 +40,9 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from harvest_core.env import DTYPE, BatchedEnv, EnvState
 from harvest_core.planning.bounds import max_rate
-from harvest_core.scenario import Scenario
+from harvest_core.sim.env import DTYPE, BatchedEnv, EnvState
+from harvest_core.sim.scenario import Scenario
 
 # Per agent: (rho, alpha) of north, east, south, west, hover, with rho = rho_max (0 for hover).
 MOVES: tuple[tuple[float, float], ...] = (

@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-from harvest_core.scenario import Scenario
+from harvest_core.sim.scenario import Scenario
 
 
 class LowerBound(NamedTuple):

@@ -29,12 +29,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from harvest_core.env import BatchedEnv
 from harvest_core.errors import HarvestError
 from harvest_core.planning.astar import MOVE_NAMES, joint_moves
 from harvest_core.planning.optimize import Adam
-from harvest_core.rollout import play, run_autoreset
-from harvest_core.scenario import Scenario
+from harvest_core.sim.env import BatchedEnv
+from harvest_core.sim.rollout import play, run_autoreset
+from harvest_core.sim.scenario import Scenario
 from harvest_core.training.rewards import PenaltyConfig, step_rewards
 
 MANIFEST_KEY = "harvest.ddqn"

@@ -15,7 +15,7 @@ from collections.abc import Callable
 from typing import NamedTuple
 
 from harvest_core.planning.bounds import lower_bound
-from harvest_core.scenario import Scenario
+from harvest_core.sim.scenario import Scenario
 
 DEFAULT_REFERENCE_TIME_LIMIT = 60.0  # CPU seconds of planning per scenario
 

@@ -13,7 +13,7 @@ and end as close to home as possible? It minimises, over restarts in one batch,
 where the last term (r_i = the best joint rate of target i, so the term is a time) is zero
 exactly when the plan is feasible and the weight w grows during the descent (a penalty
 continuation: early on the restarts may trade data for shorter paths, in the end they may
-not). The rollout is `harvest_core.rollout.play` on a `BatchedEnv` whose max_steps is H: the
+not). The rollout is `harvest_core.sim.rollout.play` on a `BatchedEnv` whose max_steps is H: the
 closed-form channel integral (`channel.py`) is differentiable, so autograd gives the exact
 gradient of the surrogate with respect to every (rho, alpha). Its rows that finish early stop
 there, as in any evaluation, so a plan that completes before H is scored as such.
@@ -37,11 +37,11 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from harvest_core.env import DTYPE, BatchedEnv
 from harvest_core.planning.bounds import lower_bound_terms, max_rate
-from harvest_core.rollout import play
-from harvest_core.scenario import Scenario
-from harvest_core.simulate import simulate
+from harvest_core.sim.env import DTYPE, BatchedEnv
+from harvest_core.sim.rollout import play
+from harvest_core.sim.scenario import Scenario
+from harvest_core.sim.simulate import simulate
 
 Actions = list[list[tuple[float, float]]]
 ProgressFn = Callable[[str], None]

@@ -22,12 +22,12 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from harvest_core.accounting import travel_time
-from harvest_core.env import BatchedEnv, EnvState
-from harvest_core.perturbations.learned import Adversary
-from harvest_core.policy import PolicyNetwork, init_network, polar_action
-from harvest_core.rollout import play, run_autoreset
-from harvest_core.scenario import Scenario, scenario_sha256
+from harvest_core.attacks.learned import Adversary
+from harvest_core.policies.network import PolicyNetwork, init_network, polar_action
+from harvest_core.sim.accounting import travel_time
+from harvest_core.sim.env import BatchedEnv, EnvState
+from harvest_core.sim.rollout import play, run_autoreset
+from harvest_core.sim.scenario import Scenario, scenario_sha256
 from harvest_core.training.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from harvest_core.training.config import PPOConfig
 from harvest_core.training.gae import gae

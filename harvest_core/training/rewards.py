@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from harvest_core.accounting import remaining_data
+from harvest_core.sim.accounting import remaining_data
 from harvest_core.training import PENALTIES, PenaltyKind
 from harvest_core.training.config import PenaltyConfig
 

@@ -4,7 +4,7 @@ An adversary mu_phi(x) = x + eps * tanh(g_phi(x)) proposes, for each visited sta
 observation inside the L-inf ball of radius eps (raw observation units, as SPEC §6). It is
 trained to maximise D(pi(x), pi(mu_phi(x))) against the current actor, and the actor then adds
 w * D(pi(x), pi(mu_phi(x))) to its loss, so it learns to act alike on nearby observations.
-D is the `displacement` divergence of the attacks (perturbations/divergence.py: the squared
+D is the `displacement` divergence of the attacks (attacks/divergence.py: the squared
 distance between mean displacement vectors rho (cos a, sin a), summed over agents, SPEC §6's
 default), and mu_phi the `learned` attack's Adversary, trained on its adversary_loss.
 """
@@ -16,9 +16,9 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from harvest_core.perturbations.divergence import DivergenceFn, make_divergence
-from harvest_core.perturbations.learned import Adversary, adversary_loss
-from harvest_core.policy import PolicyNetwork
+from harvest_core.attacks.divergence import DivergenceFn, make_divergence
+from harvest_core.attacks.learned import Adversary, adversary_loss
+from harvest_core.policies.network import PolicyNetwork
 from harvest_core.training.config import SmoothingConfig
 
 __all__ = ["SmoothingConfig", "action_divergence", "adversary_update", "make_adversary", "smoothing_loss"]
@@ -38,7 +38,7 @@ def action_divergence(
     net: PolicyNetwork, obs: Tensor, perturbed: Tensor, rho_max: float, *, detach_clean: bool
 ) -> Tensor:
     """Mean over the batch of D(pi(x), pi(x_hat)), D the attacks' `displacement` divergence
-    (perturbations/divergence.py).  obs, perturbed (B, n) -> ()"""
+    (attacks/divergence.py).  obs, perturbed (B, n) -> ()"""
     clean = net.mean_output(obs)
     if detach_clean:
         clean = clean.detach()

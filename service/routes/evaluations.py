@@ -14,10 +14,10 @@ from typing import Annotated
 from fastapi import APIRouter, Header, Query, Response
 from fastapi.concurrency import run_in_threadpool
 
-from harvest_core.bundle import PolicyBundle
-from harvest_core.cost import describe, estimate_request
-from harvest_core.evaluate import CheckedRequest, check_request
-from harvest_core.scenario import Scenario, scenario_sha256
+from harvest_core.evaluation.cost import describe, estimate_request
+from harvest_core.evaluation.evaluate import CheckedRequest, check_request
+from harvest_core.policies.bundle import PolicyBundle
+from harvest_core.sim.scenario import Scenario, scenario_sha256
 from service.config import Settings
 from service.deps import AuthenticatedCaller, CurrentOwner, Services, ServicesDep
 from service.errors import Problem, core_errors_at, field_error, problem_responses
@@ -92,7 +92,7 @@ def _check_limits(body: EvaluationCreate, s: Settings) -> None:
 def _estimate(
     checked: CheckedRequest, body: EvaluationCreate, scenario: Scenario, bundle: PolicyBundle, services: Services
 ) -> float:
-    """The cost model's estimate (harvest_core.cost) of the request; over
+    """The cost model's estimate (harvest_core.evaluation.cost) of the request; over
     HARVEST_MAX_ESTIMATED_SECONDS it is a 422 naming the estimate and what to reduce."""
     limit = services.settings.max_estimated_seconds
     gate_shift = checked.gate.max_certified_action_shift if checked.gate is not None else None

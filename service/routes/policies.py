@@ -13,7 +13,7 @@ from sqlalchemy import Row
 from starlette.datastructures import UploadFile as StarletteUploadFile
 from starlette.formparsers import MultiPartException
 
-from harvest_core.bundle import PolicyManifest, read_bundle
+from harvest_core.policies.bundle import PolicyManifest, read_bundle
 from service.deps import CurrentOwner, Services, ServicesDep
 from service.errors import Problem, core_errors_at, field_error, problem_responses
 from service.quotas import check_storage

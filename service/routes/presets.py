@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from harvest_core.errors import UnknownPreset
-from harvest_core.scenario import PRESET_PREFIX, PRESETS, Scenario, find_preset, scenario_sha256
+from harvest_core.sim.scenario import PRESET_PREFIX, PRESETS, Scenario, find_preset, scenario_sha256
 from service.deps import CurrentOwner
 from service.errors import core_problem, problem_responses
 from service.schemas import PresetPublic

@@ -9,7 +9,7 @@ from typing import Any
 from fastapi import APIRouter, Response
 from sqlalchemy import Row
 
-from harvest_core.scenario import Scenario, scenario_sha256
+from harvest_core.sim.scenario import Scenario, scenario_sha256
 from service.config import Settings
 from service.deps import CurrentOwner, ServicesDep
 from service.errors import Problem, field_error, problem_responses

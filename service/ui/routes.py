@@ -19,9 +19,9 @@ from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 
 from harvest_cli.junit import junit_xml
-from harvest_core.perturbations import ATTACKS
-from harvest_core.report import Report
-from harvest_core.scenario import PRESET_PREFIX, PRESETS
+from harvest_core.attacks import ATTACKS
+from harvest_core.evaluation.report import Report
+from harvest_core.sim.scenario import PRESET_PREFIX, PRESETS
 from service import tables
 from service.auth import authenticate
 from service.deps import Services

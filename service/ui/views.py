@@ -10,7 +10,7 @@ from typing import Any
 
 from markupsafe import Markup
 
-from harvest_core.report import Condition, Report
+from harvest_core.evaluation.report import Condition, Report
 from service.ui.charts import Series, bar_chart, color, line_chart, trajectory_map
 
 

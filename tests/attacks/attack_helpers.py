@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import torch
 
-from harvest_core.policy import PolicyNetwork, init_network
-from harvest_core.scenario import Scenario
+from harvest_core.policies.network import PolicyNetwork, init_network
+from harvest_core.sim.scenario import Scenario
 
 # Small settings so the learned attack trains in a fraction of a second in tests.
 FAST_LEARNED = {"iterations": 2, "rollout_episodes": 4, "grad_steps": 10, "batch_size": 64, "hidden": [16]}

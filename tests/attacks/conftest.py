@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from harvest_core.scenario import Scenario, load_scenario
+from harvest_core.sim.scenario import Scenario, load_scenario
 
 
 @pytest.fixture(scope="session")

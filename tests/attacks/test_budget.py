@@ -12,13 +12,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from torch import Tensor
 
-from harvest_core.env import BatchedEnv
+from harvest_core.attacks import ATTACK_NAMES, ATTACKS, AttackContext
+from harvest_core.attacks.base import Attack, NoSettings
 from harvest_core.errors import BudgetViolation
-from harvest_core.evaluate import BUDGET_RTOL, evaluate
-from harvest_core.perturbations import ATTACK_NAMES, ATTACKS, AttackContext
-from harvest_core.perturbations.base import Attack, NoSettings
-from harvest_core.policy import init_network, polar_action
-from harvest_core.scenario import Scenario
+from harvest_core.evaluation.evaluate import BUDGET_RTOL, evaluate
+from harvest_core.policies.network import init_network, polar_action
+from harvest_core.sim.env import BatchedEnv
+from harvest_core.sim.scenario import Scenario
 from tests.attacks.attack_helpers import FAST_LEARNED
 
 coord = st.floats(0.0, 6.0, allow_nan=False)
@@ -171,7 +171,7 @@ def test_rounding_within_the_tolerance_is_accepted(monkeypatch, paper4):
 def test_one_ulp_of_rounding_is_not_a_budget_violation() -> None:
     # x + delta is rounded to the float grid of x: one ulp of x exceeds a 1e-16 budget, and the
     # check allows it (a real perturbation of that budget is refused all the same).
-    from harvest_core.condition import check_budget
+    from harvest_core.evaluation.condition import check_budget
 
     obs = torch.tensor([[3.0, 7.0, 0.25]])
     one_ulp = torch.nextafter(obs, torch.full_like(obs, math.inf))
@@ -186,7 +186,7 @@ def test_one_ulp_of_rounding_is_not_a_budget_violation() -> None:
 def test_a_non_finite_observation_is_refused_wherever_it_is(bad: float) -> None:
     # One reduction finds both the largest delta and a non-finite component (max propagates NaN):
     # a single bad component among many finite ones, and a budget it would otherwise be within.
-    from harvest_core.condition import check_budget
+    from harvest_core.evaluation.condition import check_budget
 
     obs = torch.rand(50, 11, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
     for row, col in ((0, 0), (17, 5), (49, 10)):
@@ -197,7 +197,7 @@ def test_a_non_finite_observation_is_refused_wherever_it_is(bad: float) -> None:
 
 
 def test_a_malformed_observation_is_refused_and_the_inputs_are_left_as_they_were() -> None:
-    from harvest_core.condition import check_budget
+    from harvest_core.evaluation.condition import check_budget
 
     obs = torch.rand(4, 11, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
     with pytest.raises(BudgetViolation, match="malformed or non-finite observation at step 1"):

@@ -6,11 +6,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from harvest_core.env import BatchedEnv
+from harvest_core.attacks import ATTACKS, AttackContext
+from harvest_core.attacks.critic import CriticSettings
 from harvest_core.errors import EvaluationError
-from harvest_core.evaluate import check_request, evaluate
-from harvest_core.perturbations import ATTACKS, AttackContext
-from harvest_core.perturbations.critic import CriticSettings
+from harvest_core.evaluation.evaluate import check_request, evaluate
+from harvest_core.sim.env import BatchedEnv
 from tests.attacks.attack_helpers import moving_network, short
 
 

@@ -7,12 +7,12 @@ import math
 import pytest
 import torch
 
-from harvest_core.errors import EvaluationError
-from harvest_core.perturbations.divergence import (
+from harvest_core.attacks.divergence import (
     displacement_divergence,
     gaussian_kl,
     make_divergence,
 )
+from harvest_core.errors import EvaluationError
 from tests.attacks.attack_helpers import moving_network
 
 

@@ -9,9 +9,9 @@ import pytest
 
 from harvest_cli.junit import write_junit
 from harvest_core.errors import EvaluationError
-from harvest_core.evaluate import evaluate
-from harvest_core.gate import GateSpec, apply_gate, parse_gate
-from harvest_core.report import Condition, EctStats, Report, Trajectory
+from harvest_core.evaluation.evaluate import evaluate
+from harvest_core.evaluation.gate import GateSpec, apply_gate, parse_gate
+from harvest_core.evaluation.report import Condition, EctStats, Report, Trajectory
 from tests.attacks.attack_helpers import moving_network, short
 
 
@@ -150,7 +150,7 @@ def test_parse_gate_defaults():
 
 @pytest.fixture(scope="module")
 def gated_report():
-    from harvest_core.scenario import load_scenario
+    from harvest_core.sim.scenario import load_scenario
 
     scenario = short(load_scenario("preset:paper-4-targets"), 12)
     bundle, _ = moving_network(scenario).to_bundle()
@@ -168,8 +168,8 @@ def test_the_evaluator_attaches_the_verdict(gated_report):
 
 
 def test_the_evaluator_rejects_a_bad_gate_before_running():
-    from harvest_core.policy import init_bundle
-    from harvest_core.scenario import load_scenario
+    from harvest_core.policies.network import init_bundle
+    from harvest_core.sim.scenario import load_scenario
 
     scenario = load_scenario("preset:paper-4-targets")
     with pytest.raises(EvaluationError, match="invalid gate"):

@@ -9,16 +9,16 @@ from pathlib import Path
 import pytest
 import torch
 
-from harvest_core.bundle import load_bundle
-from harvest_core.env import BatchedEnv
+from harvest_core.attacks import ATTACKS, AttackContext
+from harvest_core.attacks.learned import LearnedSettings
+from harvest_core.attacks.optimal import OptimalSettings
 from harvest_core.errors import EvaluationCancelled
-from harvest_core.evaluate import evaluate
-from harvest_core.perturbations import ATTACKS, AttackContext
-from harvest_core.perturbations.learned import LearnedSettings
-from harvest_core.perturbations.optimal import OptimalSettings
-from harvest_core.policy import polar_action
-from harvest_core.rollout import play
-from harvest_core.scenario import load_scenario
+from harvest_core.evaluation.evaluate import evaluate
+from harvest_core.policies.bundle import load_bundle
+from harvest_core.policies.network import polar_action
+from harvest_core.sim.env import BatchedEnv
+from harvest_core.sim.rollout import play
+from harvest_core.sim.scenario import load_scenario
 from tests.attacks.attack_helpers import moving_network, short
 
 EPS = 0.05
@@ -160,9 +160,9 @@ def test_optimal_defaults_beat_learned_and_pgd_on_the_shipped_paper4_policy():
 def test_a_fitted_warm_start_replays_the_attacks_most_damaging_episode(small_case):
     """distill.py: g_phi fitted to pgd's most damaging training episode flies that episode
     again (same ECT), so the ES can start from what a per-observation attack found."""
-    from harvest_core.perturbations.distill import fit_directions, most_damaging_episode
-    from harvest_core.perturbations.learned import Adversary
-    from harvest_core.perturbations.optimal import OptimalAdversary, SearchLog
+    from harvest_core.attacks.distill import fit_directions, most_damaging_episode
+    from harvest_core.attacks.learned import Adversary
+    from harvest_core.attacks.optimal import OptimalAdversary, SearchLog
 
     scenario, net = small_case
     context = AttackContext(net, BatchedEnv(scenario, 8), EPS, torch.Generator().manual_seed(5))

@@ -8,14 +8,14 @@ import dataclasses
 import pytest
 import torch
 
-from harvest_core.env import BatchedEnv
+from harvest_core.attacks import ATTACKS, AttackContext
+from harvest_core.attacks.divergence import make_divergence
+from harvest_core.attacks.learned import LearnedSettings
+from harvest_core.attacks.pgd import PgdSettings
 from harvest_core.errors import EvaluationError
-from harvest_core.evaluate import evaluate
-from harvest_core.perturbations import ATTACKS, AttackContext
-from harvest_core.perturbations.divergence import make_divergence
-from harvest_core.perturbations.learned import LearnedSettings
-from harvest_core.perturbations.pgd import PgdSettings
-from harvest_core.policy import polar_action
+from harvest_core.evaluation.evaluate import evaluate
+from harvest_core.policies.network import polar_action
+from harvest_core.sim.env import BatchedEnv
 from tests.attacks.attack_helpers import FAST_LEARNED, moving_network, short
 
 EPS = 0.05
@@ -196,7 +196,7 @@ def test_zero_epsilon_is_the_identity(paper4):
 
 
 def test_learned_rollout_keeps_a_bounded_sample_of_states(paper4, monkeypatch):
-    import harvest_core.perturbations.learned as learned
+    import harvest_core.attacks.learned as learned
 
     monkeypatch.setattr(learned, "MAX_TRAINING_STATES", 50)
     scenario = short(paper4, 40)

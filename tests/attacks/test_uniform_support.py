@@ -8,10 +8,10 @@ import pytest
 import torch
 
 from harvest_cli.main import main
+from harvest_core.attacks.uniform import UniformNoise
 from harvest_core.errors import EvaluationError
-from harvest_core.evaluate import evaluate
-from harvest_core.perturbations.uniform import UniformNoise
-from harvest_core.scenario import PRESETS
+from harvest_core.evaluation.evaluate import evaluate
+from harvest_core.sim.scenario import PRESETS
 
 
 def draws(support: str, n: int = 20_000) -> torch.Tensor:

@@ -163,7 +163,7 @@ def test_kernel_scaling_scenario_is_valid_and_sized() -> None:
 def test_naive_six_point_matches_the_exact_harvest() -> None:
     import torch
 
-    from harvest_core.channel import harvest_by_target
+    from harvest_core.sim.channel import harvest_by_target
 
     module = script("kernel_scaling")
     rng = np.random.default_rng(0)

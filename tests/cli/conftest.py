@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from harvest_core.scenario import PRESETS
+from harvest_core.sim.scenario import PRESETS
 
 
 @pytest.fixture

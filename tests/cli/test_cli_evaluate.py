@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from harvest_core.bundle import load_bundle
-from harvest_core.evaluate import evaluate
-from harvest_core.scenario import PRESETS, load_scenario
+from harvest_core.evaluation.evaluate import evaluate
+from harvest_core.policies.bundle import load_bundle
+from harvest_core.sim.scenario import PRESETS, load_scenario
 from tests.cli.cli_calls import assert_one_line_error, run
 
 # --------------------------------------------------------------------------- evaluate

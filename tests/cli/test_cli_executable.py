@@ -9,7 +9,7 @@ import subprocess
 import pytest
 
 from harvest_cli.main import main
-from harvest_core.scenario import PRESETS
+from harvest_core.sim.scenario import PRESETS
 from tests.cli.cli_calls import HARVEST, assert_one_line_error
 
 # ------------------------------------------------------------------------------- help
@@ -45,7 +45,7 @@ def real_runs(tmp_path_factory, hostile_builder):
     scenario = tmp / "s.json"
     scenario.write_text(json.dumps({**PRESETS["paper-4-targets"].model_dump(mode="json"), "max_steps": 6}))
     policy = tmp / "p.safetensors"
-    from harvest_core.policy import init_network
+    from harvest_core.policies.network import init_network
 
     policy.write_bytes(init_network(PRESETS["paper-4-targets"], seed=0).to_bundle()[1])
     marker = tmp / "PWNED"

@@ -37,7 +37,7 @@ def test_evaluate_refuses(capsys, hostile_case, hostile_file, hostile_pattern, p
 
 
 def test_file_over_the_size_limit(capsys, tmp_path) -> None:
-    from harvest_core.bundle import DEFAULT_MAX_BYTES
+    from harvest_core.policies.bundle import DEFAULT_MAX_BYTES
 
     big = tmp_path / "big.safetensors"
     with big.open("wb") as handle:

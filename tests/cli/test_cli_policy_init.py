@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from harvest_core.bundle import load_bundle
+from harvest_core.policies.bundle import load_bundle
 from tests.cli.cli_calls import assert_one_line_error, run
 
 # ---------------------------------------------------------------------- policy init/inspect

@@ -8,7 +8,7 @@ import pytest
 
 from harvest_cli.main import main
 from harvest_cli.report_commands import summary_table
-from harvest_core.scenario import PRESETS
+from harvest_core.sim.scenario import PRESETS
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

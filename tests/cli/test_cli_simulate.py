@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from harvest_core.scenario import PRESETS
+from harvest_core.sim.scenario import PRESETS
 from tests.cli.cli_calls import assert_one_line_error, run
 
 SIMULATE_KEYS = {

@@ -15,8 +15,8 @@ from harvest_cli import train_command
 from harvest_cli.errors import OneLineParser
 from harvest_cli.main import main
 from harvest_core import __version__
-from harvest_core.bundle import load_bundle
-from harvest_core.scenario import PRESETS, load_scenario
+from harvest_core.policies.bundle import load_bundle
+from harvest_core.sim.scenario import PRESETS, load_scenario
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -205,7 +205,7 @@ def test_light_commands_do_not_import_torch() -> None:
     import sys
 
     from harvest_cli.policy_commands import SOURCES
-    from harvest_core.policy_import import SOURCES as CORE_SOURCES
+    from harvest_core.policies.imports import SOURCES as CORE_SOURCES
 
     assert SOURCES == CORE_SOURCES
     code = (

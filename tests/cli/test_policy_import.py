@@ -15,10 +15,10 @@ import torch
 from torch import nn
 
 from harvest_cli.main import main
-from harvest_core.bundle import load_bundle
-from harvest_core.policy import PolicyNetwork, polar_action
-from harvest_core.policy_import import import_policy
-from harvest_core.scenario import PRESETS
+from harvest_core.policies.bundle import load_bundle
+from harvest_core.policies.imports import import_policy
+from harvest_core.policies.network import PolicyNetwork, polar_action
+from harvest_core.sim.scenario import PRESETS
 
 
 def run(capsys, *argv: str) -> tuple[int, str, str]:
@@ -193,7 +193,7 @@ def test_plain_sequential_state_dict_is_found_by_shape(tmp_path) -> None:
 
 
 def test_a_harvest_network_state_dict_round_trips_with_its_normalisation(tmp_path) -> None:
-    from harvest_core.policy import init_network
+    from harvest_core.policies.network import init_network
 
     net = init_network(PRESETS["paper-4-targets"], hidden=(8,), critic_hidden=(8,), with_log_std=True, seed=4)
     path = tmp_path / "harvest.pt"

@@ -11,19 +11,19 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from harvest_core.certify import (
+from harvest_core.attacks import ATTACK_NAMES, ATTACKS, AttackContext
+from harvest_core.evaluation.evaluate import evaluate
+from harvest_core.policies.network import displacement, init_network, polar_action
+from harvest_core.sim.env import BatchedEnv
+from harvest_core.sim.rollout import play
+from harvest_core.sim.scenario import Scenario, load_scenario
+from harvest_core.verify.certify import (
     affine_layers,
     certify_action_shift,
     interval_bounds,
     linear_bounds,
     relaxation,
 )
-from harvest_core.env import BatchedEnv
-from harvest_core.evaluate import evaluate
-from harvest_core.perturbations import ATTACK_NAMES, ATTACKS, AttackContext
-from harvest_core.policy import displacement, init_network, polar_action
-from harvest_core.rollout import play
-from harvest_core.scenario import Scenario, load_scenario
 
 
 def _scenario(max_steps: int = 20) -> Scenario:

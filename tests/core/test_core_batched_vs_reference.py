@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from harvest_core.env import BatchedEnv
-from harvest_core.reference import ReferenceEpisode
-from harvest_core.scenario import parse_scenario
+from harvest_core.evaluation.reference import ReferenceEpisode
+from harvest_core.sim.env import BatchedEnv
+from harvest_core.sim.scenario import parse_scenario
 
 TOL = 1e-9
 

@@ -13,16 +13,16 @@ import pytest
 import safetensors.torch as safetensors_torch  # a dependency of harvest (pyproject): never skipped
 import torch
 
-from harvest_core.bundle import (
+from harvest_core.errors import BundleError
+from harvest_core.policies.bundle import (
     DEFAULT_MAX_BYTES,
     MANIFEST_KEY,
     encode_bundle,
     load_bundle,
     read_bundle,
 )
-from harvest_core.errors import BundleError
-from harvest_core.policy import PolicyNetwork, init_network
-from harvest_core.scenario import PRESETS
+from harvest_core.policies.network import PolicyNetwork, init_network
+from harvest_core.sim.scenario import PRESETS
 
 
 def test_hostile_file_is_refused(hostile_case: str, hostile_bytes: bytes, hostile_pattern: str, pickle_marker) -> None:

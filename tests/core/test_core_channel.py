@@ -14,7 +14,7 @@ import torch
 from scipy.integrate import quad
 from scipy.optimize import brentq
 
-from harvest_core.channel import completion_instant, harvest_along, mean_log_gain, rate
+from harvest_core.sim.channel import completion_instant, harvest_along, mean_log_gain, rate
 
 F64 = torch.float64
 REL = 1e-9
@@ -349,7 +349,7 @@ def _moves(episodes: int, agents: int, targets: int, seed: int = 0):
 def test_harvest_by_target_on_chunks_is_the_sum_over_agents_to_the_bit(
     monkeypatch, episodes, agents, targets, chunk
 ) -> None:
-    import harvest_core.channel as channel
+    import harvest_core.sim.channel as channel
 
     start, end, tgt, bw, k = _moves(episodes, agents, targets)
     whole = harvest_along(start, end, tgt, bw, k, 0.5).sum(dim=1)
@@ -360,7 +360,7 @@ def test_harvest_by_target_on_chunks_is_the_sum_over_agents_to_the_bit(
 
 
 def test_harvest_by_target_on_chunks_passes_gradients(monkeypatch) -> None:
-    import harvest_core.channel as channel
+    import harvest_core.sim.channel as channel
 
     monkeypatch.setattr(channel, "CHUNK_PAIRS", 8)  # many chunks
     start, end, tgt, bw, k = _moves(20, 2, 3)

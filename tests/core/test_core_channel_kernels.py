@@ -1,5 +1,5 @@
-"""The compiled channel loops (harvest_core/channel_kernels.py) against adaptive quadrature,
-brentq and the torch definitions they mirror (harvest_core/channel.py)."""
+"""The compiled channel loops (harvest_core/sim/channel_kernels.py) against adaptive quadrature,
+brentq and the torch definitions they mirror (harvest_core/sim/channel.py)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 import torch
 from scipy.optimize import brentq
 
-import harvest_core.channel as channel
+import harvest_core.sim.channel as channel
 from tests.core.test_core_channel import FAMILIES, REL, _completion_cases, _moves, quad_harvest, random_segments, t64
 
 # The closed form's own relative error is about 1e-16 * distance / L, so up to 1e-13 where a

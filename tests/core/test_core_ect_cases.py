@@ -12,7 +12,7 @@ import math
 import pytest
 from scipy.integrate import quad
 
-from harvest_core.simulate import parse_actions, simulate
+from harvest_core.sim.simulate import parse_actions, simulate
 
 HOVER = [0.0, 0.0]
 

@@ -12,13 +12,13 @@ import pytest
 import torch
 
 from harvest_core import __version__
+from harvest_core.attacks import ATTACKS
+from harvest_core.attacks.base import Attack, NoSettings
 from harvest_core.errors import BudgetViolation, BundleError, EvaluationCancelled, EvaluationError
-from harvest_core.evaluate import evaluate
-from harvest_core.perturbations import ATTACKS
-from harvest_core.perturbations.base import Attack, NoSettings
-from harvest_core.policy import init_network
-from harvest_core.scenario import PRESETS, parse_scenario, scenario_sha256
-from harvest_core.simulate import simulate
+from harvest_core.evaluation.evaluate import evaluate
+from harvest_core.policies.network import init_network
+from harvest_core.sim.scenario import PRESETS, parse_scenario, scenario_sha256
+from harvest_core.sim.simulate import simulate
 
 PAPER4 = PRESETS["paper-4-targets"]
 EPISODES = 5

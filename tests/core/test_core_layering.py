@@ -9,8 +9,8 @@ import sys
 
 def test_harvest_core_imports_no_web_sql_or_queue_code():
     code = (
-        "import sys, harvest_core.evaluate, harvest_core.perturbations, harvest_core.simulate, "
-        "harvest_core.reference, harvest_core.gate\n"
+        "import sys, harvest_core.evaluation.evaluate, harvest_core.attacks, harvest_core.sim.simulate, "
+        "harvest_core.evaluation.reference, harvest_core.evaluation.gate\n"
         "bad = [m for m in sys.modules if m.split('.')[0] in {'fastapi', 'sqlalchemy', 'starlette', "
         "'uvicorn', 'workers', 'service', 'alembic', 'psycopg'}]\n"
         "print(','.join(bad)); sys.exit(1 if bad else 0)"

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from harvest_core.bundle import read_bundle
-from harvest_core.policy import PolicyNetwork, displacement, init_network, polar_action
-from harvest_core.scenario import PRESETS
+from harvest_core.policies.bundle import read_bundle
+from harvest_core.policies.network import PolicyNetwork, displacement, init_network, polar_action
+from harvest_core.sim.scenario import PRESETS
 
 
 @pytest.mark.parametrize("activation", ["tanh", "relu"])

@@ -8,9 +8,9 @@ import math
 
 import pytest
 
-from harvest_core.reference import ReferenceEpisode
-from harvest_core.scenario import PRESETS, Scenario
-from harvest_core.simulate import simulate
+from harvest_core.evaluation.reference import ReferenceEpisode
+from harvest_core.sim.scenario import PRESETS, Scenario
+from harvest_core.sim.simulate import simulate
 
 CASES = {
     # preset: (file, recorded steps, ECT pinned here)

@@ -6,8 +6,8 @@ from __future__ import annotations
 import pytest
 
 from harvest_core.errors import EvaluationError, ScenarioError, UnknownPreset, location
-from harvest_core.evaluate import check_request, evaluate
-from harvest_core.scenario import PRESETS, find_preset, parse_scenario
+from harvest_core.evaluation.evaluate import check_request, evaluate
+from harvest_core.sim.scenario import PRESETS, find_preset, parse_scenario
 
 
 @pytest.mark.parametrize(

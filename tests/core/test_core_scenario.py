@@ -8,7 +8,7 @@ import json
 import pytest
 
 from harvest_core.errors import ScenarioError
-from harvest_core.scenario import (
+from harvest_core.sim.scenario import (
     PRESETS,
     canonical_json,
     load_scenario,
@@ -199,7 +199,7 @@ def spec_preset(name: str) -> dict:
 def test_presets_are_exactly_the_spec() -> None:
     # The SPEC's two, exactly; beyond them only the scenario families' larger presets (issue
     # 15), each what its family gives for its arguments.
-    from harvest_core.scenario_families import FAMILY_PRESETS, family_scenario
+    from harvest_core.sim.scenario_families import FAMILY_PRESETS, family_scenario
 
     assert set(PRESETS) == set(SPEC_PRESETS) | set(FAMILY_PRESETS) and not set(SPEC_PRESETS) & set(FAMILY_PRESETS)
     for name, args in FAMILY_PRESETS.items():

@@ -13,9 +13,9 @@ import math
 import pytest
 
 from harvest_core.errors import EvaluationError, ScenarioError
-from harvest_core.evaluate import evaluate
-from harvest_core.policy import init_network
-from harvest_core.scenario import (
+from harvest_core.evaluation.evaluate import evaluate
+from harvest_core.policies.network import init_network
+from harvest_core.sim.scenario import (
     MAX_DATA,
     MAX_LENGTH,
     MAX_STEPS,
@@ -24,7 +24,7 @@ from harvest_core.scenario import (
     RATE_RANGE,
     parse_scenario,
 )
-from harvest_core.simulate import simulate
+from harvest_core.sim.simulate import simulate
 
 BASE = {
     "targets": [{"position": [1.0, 1.0], "data": 2.0, "bandwidth": 1.0, "k": 1.0}],

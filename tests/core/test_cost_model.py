@@ -1,4 +1,4 @@
-"""Issue 15 item 3: the cost model counts what a request asks for (harvest_core.cost)."""
+"""Issue 15 item 3: the cost model counts what a request asks for (harvest_core.evaluation.cost)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,8 @@ import json
 
 import pytest
 
-from harvest_core.cost import (
+from harvest_core.errors import HarvestError
+from harvest_core.evaluation.cost import (
     CALIBRATE_COMMAND,
     FEATURES,
     Coefficients,
@@ -18,11 +19,10 @@ from harvest_core.cost import (
     load_coefficients,
     request_work,
 )
-from harvest_core.errors import HarvestError
-from harvest_core.evaluate import check_request
+from harvest_core.evaluation.evaluate import check_request
 from harvest_core.planning.gap import DEFAULT_REFERENCE_TIME_LIMIT
-from harvest_core.policy import init_network
-from harvest_core.scenario import PRESETS
+from harvest_core.policies.network import init_network
+from harvest_core.sim.scenario import PRESETS
 
 SMALL = PRESETS["paper-4-targets"]
 NET = Network(3, 4, [10, 64, 64, 6])
@@ -58,7 +58,7 @@ def test_stochastic_conditions_scale_with_episodes_and_deterministic_ones_do_not
     assert seconds(attacks=["uniform"], epsilons=[0.05], episodes=1000) > 5 * seconds(
         attacks=["uniform"], epsilons=[0.05], episodes=100
     )
-    # none, learned and optimal simulate one episode for all of them (harvest_core.evaluate).
+    # none, learned and optimal simulate one episode for all of them (harvest_core.evaluation.evaluate).
     assert seconds(episodes=1000) == seconds(episodes=10)
     learned = {"learned": {"iterations": 1}}
     assert seconds(attacks=["learned"], epsilons=[0.05], settings=learned, episodes=1000) == seconds(

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
+from harvest_core.evaluation.reference import ReferenceEpisode
 from harvest_core.gym import ENV_ID, HarvestEnv, HarvestVectorEnv
-from harvest_core.reference import ReferenceEpisode
-from harvest_core.scenario import parse_scenario
+from harvest_core.sim.scenario import parse_scenario
 
 TOL = 1e-9
 OBS_TOL = 1e-5  # observations are float32

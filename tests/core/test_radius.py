@@ -5,12 +5,12 @@ from __future__ import annotations
 
 import pytest
 
-from harvest_core.certify import certify_action_shift
 from harvest_core.errors import EvaluationError
-from harvest_core.evaluate import check_request, evaluate
-from harvest_core.policy import init_network
-from harvest_core.radius import RadiusSpec, bisect, expected_probes
-from harvest_core.scenario import Scenario, load_scenario
+from harvest_core.evaluation.evaluate import check_request, evaluate
+from harvest_core.evaluation.radius import RadiusSpec, bisect, expected_probes
+from harvest_core.policies.network import init_network
+from harvest_core.sim.scenario import Scenario, load_scenario
+from harvest_core.verify.certify import certify_action_shift
 
 
 @pytest.mark.parametrize("boundary", [0.0, 0.0001, 0.0731, 0.19999, 0.2, 0.5])

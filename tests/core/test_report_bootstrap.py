@@ -1,4 +1,4 @@
-"""The bootstrap interval of `ect_stats` (harvest_core/bootstrap.py): the compiled stream is
+"""The bootstrap interval of `ect_stats` (harvest_core/evaluation/bootstrap.py): the compiled stream is
 SplitMix64 with multiply-high indices, to the bit, and the interval covers the mean as a 95 %
 interval should."""
 
@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from harvest_core.bootstrap import index_below, resampled_means
-from harvest_core.report import BOOTSTRAP_RESAMPLES, ect_stats
+from harvest_core.evaluation.bootstrap import index_below, resampled_means
+from harvest_core.evaluation.report import BOOTSTRAP_RESAMPLES, ect_stats
 
 MASK = 2**64 - 1
 

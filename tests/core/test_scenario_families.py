@@ -8,10 +8,10 @@ import pytest
 
 from harvest_cli.main import main
 from harvest_core.errors import ScenarioError
-from harvest_core.evaluate import evaluate
-from harvest_core.policy import init_network
-from harvest_core.scenario import PRESETS, load_scenario, parse_scenario, scenario_sha256
-from harvest_core.scenario_families import FAMILY_PRESETS, LAYOUTS, family_scenario
+from harvest_core.evaluation.evaluate import evaluate
+from harvest_core.policies.network import init_network
+from harvest_core.sim.scenario import PRESETS, load_scenario, parse_scenario, scenario_sha256
+from harvest_core.sim.scenario_families import FAMILY_PRESETS, LAYOUTS, family_scenario
 
 
 @pytest.mark.parametrize("layout", LAYOUTS)

@@ -8,11 +8,11 @@ import itertools
 import pytest
 import torch
 
-from harvest_core.env import BatchedEnv
 from harvest_core.planning.astar import MOVES, astar
-from harvest_core.rollout import play
-from harvest_core.scenario import parse_scenario
-from harvest_core.simulate import simulate
+from harvest_core.sim.env import BatchedEnv
+from harvest_core.sim.rollout import play
+from harvest_core.sim.scenario import parse_scenario
+from harvest_core.sim.simulate import simulate
 
 TINY = {
     "name": "tiny-lattice",

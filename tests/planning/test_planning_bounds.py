@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from harvest_core.planning.bounds import lower_bound, lower_bound_terms
-from harvest_core.scenario import PRESETS
-from harvest_core.simulate import simulate
+from harvest_core.sim.scenario import PRESETS
+from harvest_core.sim.simulate import simulate
 
 HOVER = (0.0, 0.0)
 TARGET = {"position": [0.0, 0.0], "bandwidth": 1.0, "k": 3.0}  # with h = 1: best rate log2(4) = 2

@@ -6,8 +6,8 @@ from __future__ import annotations
 import pytest
 
 from harvest_core.planning.ddqn import DDQNConfig, greedy_actions, load_q, save_q, train_ddqn
-from harvest_core.scenario import parse_scenario
-from harvest_core.simulate import simulate
+from harvest_core.sim.scenario import parse_scenario
+from harvest_core.sim.simulate import simulate
 
 # Fly (0, 0) -> (3, 0) on a 4 x 4 grid; the target sits at the destination and its data is
 # finished on the way, so the optimum is east, east, east: ECT 3. A random walk takes tens.

@@ -5,10 +5,10 @@ from __future__ import annotations
 import pytest
 
 from harvest_core.errors import EvaluationError
-from harvest_core.evaluate import evaluate
+from harvest_core.evaluation.evaluate import evaluate
 from harvest_core.planning.bounds import lower_bound
 from harvest_core.planning.gap import BestKnown, reference_block
-from harvest_core.scenario import PRESETS
+from harvest_core.sim.scenario import PRESETS
 
 PAPER4 = PRESETS["paper-4-targets"]
 

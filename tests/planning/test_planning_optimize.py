@@ -9,8 +9,8 @@ import pytest
 
 from harvest_core.planning.bounds import lower_bound
 from harvest_core.planning.optimize import PlannerSettings, home_actions, plan
-from harvest_core.scenario import parse_scenario
-from harvest_core.simulate import simulate
+from harvest_core.sim.scenario import parse_scenario
+from harvest_core.sim.simulate import simulate
 
 # One agent flies (0, 0) -> (4, 0); the target at (2, 2) is too far from that line to finish
 # its data on the way, so the straight plan ends hovering at home for a long while.
@@ -70,8 +70,8 @@ def test_snap_home_aims_reachable_last_moves_exactly_and_keeps_the_others() -> N
     import math
 
     from harvest_core.planning.optimize import snap_home
-    from harvest_core.scenario import parse_scenario
-    from harvest_core.simulate import simulate
+    from harvest_core.sim.scenario import parse_scenario
+    from harvest_core.sim.simulate import simulate
 
     scenario = parse_scenario(
         {

@@ -6,7 +6,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-from harvest_core.scenario import PRESETS
+from harvest_core.sim.scenario import PRESETS
 from service.config import Settings
 from tests.workers.fake_jobs import report_like
 

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from harvest_core.bundle import bundle_bytes
-from harvest_core.policy import init_bundle
-from harvest_core.scenario import PRESETS
+from harvest_core.policies.bundle import bundle_bytes
+from harvest_core.policies.network import init_bundle
+from harvest_core.sim.scenario import PRESETS
 from service.auth import create_key
 from service.config import Settings
 from service.main import create_app

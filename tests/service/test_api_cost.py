@@ -7,10 +7,10 @@ from typing import Any
 
 import pytest
 
-from harvest_core.bundle import read_bundle
-from harvest_core.cost import estimate_request
-from harvest_core.evaluate import check_request
-from harvest_core.scenario import PRESETS
+from harvest_core.evaluation.cost import estimate_request
+from harvest_core.evaluation.evaluate import check_request
+from harvest_core.policies.bundle import read_bundle
+from harvest_core.sim.scenario import PRESETS
 from service.auth import create_key
 from service.main import create_app
 from tests.service.api_helpers import TestClient, assert_problem, bearer, make_settings, upload

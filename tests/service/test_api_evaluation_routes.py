@@ -7,7 +7,7 @@ from typing import Any
 
 import pytest
 
-from harvest_core.scenario import PRESETS
+from harvest_core.sim.scenario import PRESETS
 from service.auth import create_key
 from service.main import create_app
 from tests.service.api_helpers import (
@@ -372,7 +372,7 @@ def test_get_evaluation_validates_the_report_from_its_stored_text(
     """The route reads the report as the JSON text stored (JobStore.get_with_result_json) and
     validates it from text: never decoded to Python and validated again, the cost that
     dominated a finished job's poll (docs/benchmarks.md, API). The body is that of the Job read."""
-    from harvest_core.report import Report
+    from harvest_core.evaluation.report import Report
     from service.auth import authenticate
     from service.schemas import EvaluationPublic
 

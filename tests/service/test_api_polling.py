@@ -12,7 +12,7 @@ import pytest
 from sqlalchemy import update
 
 import service.routes.evaluations as evaluations
-from harvest_core.report import CI_METHOD, Report, report_format
+from harvest_core.evaluation.report import CI_METHOD, Report, report_format
 from service.auth import authenticate
 from service.schemas import EvaluationPublic
 from tests.service.api_helpers import TestClient, assert_problem, bearer

@@ -10,7 +10,7 @@ from typing import Any
 
 import pytest
 
-from harvest_core.scenario import PRESETS
+from harvest_core.sim.scenario import PRESETS
 from service.auth import create_key
 from service.config import Settings
 from service.main import create_app

@@ -7,9 +7,9 @@ from __future__ import annotations
 import json
 from typing import Any
 
-from harvest_core.bundle import read_bundle
 from harvest_core.planning.gap import BestKnown
-from harvest_core.scenario import PRESETS, scenario_sha256
+from harvest_core.policies.bundle import read_bundle
+from harvest_core.sim.scenario import PRESETS, scenario_sha256
 from tests.service.api_helpers import assert_problem, bearer, upload
 from workers import reference_cache
 from workers.blobs import FileBlobs

@@ -7,7 +7,7 @@ from typing import Any
 import pytest
 from sqlalchemy import func, select
 
-from harvest_core.scenario import PRESETS
+from harvest_core.sim.scenario import PRESETS
 from service.auth import create_key
 from service.config import Settings
 from service.main import create_app
@@ -97,7 +97,7 @@ def test_presets(client: Any, token: str) -> None:
 
 
 def test_scenarios_create_get_list(client: Any, token: str, other_token: str) -> None:
-    from harvest_core.scenario import PRESETS, scenario_sha256
+    from harvest_core.sim.scenario import PRESETS, scenario_sha256
 
     created = client.post("/v1/scenarios", json=scenario_json(), headers=bearer(token))
     assert created.status_code == 201

@@ -89,7 +89,7 @@ def test_remote_scenario_file_is_uploaded_once(
     moving_policy_file: Path,
 ) -> None:
     from harvest_client import HarvestClient
-    from harvest_core.scenario import PRESETS
+    from harvest_core.sim.scenario import PRESETS
 
     scenario = tmp_path / "s.json"
     scenario.write_text(PRESETS["paper-4-targets"].model_dump_json())

@@ -8,8 +8,8 @@ import math
 import pytest
 import torch
 
-from harvest_core.channel import rate
-from harvest_core.scenario import PRESETS
+from harvest_core.sim.channel import rate
+from harvest_core.sim.scenario import PRESETS
 from service.ui.charts import (
     MIN_RATE,
     Series,

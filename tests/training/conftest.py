@@ -1,6 +1,6 @@
 import pytest
 
-from harvest_core.scenario import parse_scenario
+from harvest_core.sim.scenario import parse_scenario
 from harvest_core.training.ppo import PPOConfig
 
 

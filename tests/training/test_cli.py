@@ -9,7 +9,7 @@ import pytest
 from harvest_cli import train_command
 from harvest_cli.errors import OneLineParser
 from harvest_cli.train_command import main, register
-from harvest_core.bundle import load_bundle
+from harvest_core.policies.bundle import load_bundle
 from harvest_core.training import ppo
 from harvest_core.training.config import PenaltyConfig, PPOConfig, SmoothingConfig, field_docs
 

@@ -5,9 +5,9 @@ import math
 import pytest
 import torch
 
-from harvest_core.accounting import travel_time
-from harvest_core.env import BatchedEnv
-from harvest_core.scenario import PRESETS
+from harvest_core.sim.accounting import travel_time
+from harvest_core.sim.env import BatchedEnv
+from harvest_core.sim.scenario import PRESETS
 from harvest_core.training.losses import (
     gaussian_entropy,
     gaussian_log_prob,

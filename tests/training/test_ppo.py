@@ -6,8 +6,8 @@ import math
 import pytest
 import torch
 
-from harvest_core.bundle import load_bundle
-from harvest_core.policy import PolicyNetwork
+from harvest_core.policies.bundle import load_bundle
+from harvest_core.policies.network import PolicyNetwork
 from harvest_core.training.ppo import PPOConfig, make_network, nominal_ect, train
 from harvest_core.training.rewards import PenaltyConfig
 from harvest_core.training.smoothing import SmoothingConfig
@@ -84,7 +84,7 @@ def test_bundle_loads_back_and_evaluates(tiny_scenario, tiny_config, tmp_path):
     net = PolicyNetwork.from_bundle(bundle)
     assert abs(nominal_ect(tiny_scenario, net) - result.nominal_ect) < 1e-4
     # The project's evaluator runs float32 bundles in float32, as the trainer does.
-    from harvest_core.evaluate import evaluate
+    from harvest_core.evaluation.evaluate import evaluate
 
     report = evaluate(tiny_scenario, bundle, episodes=1, seed=0)
     assert report["conditions"][0]["ect"]["mean"] == pytest.approx(result.nominal_ect, abs=1e-9)

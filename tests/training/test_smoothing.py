@@ -3,7 +3,7 @@ alone, and the regulariser is the divergence with gradients for the actor only."
 
 import torch
 
-from harvest_core.policy import displacement
+from harvest_core.policies.network import displacement
 from harvest_core.training.ppo import PPOConfig, make_network
 from harvest_core.training.smoothing import (
     action_divergence,
@@ -71,8 +71,8 @@ def test_smoothing_and_the_attacks_share_one_divergence(tiny_scenario):
     """Smoothing's D is the attacks' `displacement` divergence, bit for bit the squared
     displacement gap the shipped policies were trained with, and its adversary step is a step
     on the `learned` attack's loss."""
-    from harvest_core.perturbations.divergence import make_divergence
-    from harvest_core.perturbations.learned import adversary_loss
+    from harvest_core.attacks.divergence import make_divergence
+    from harvest_core.attacks.learned import adversary_loss
 
     net, adv, obs = _setup(tiny_scenario)
     with torch.no_grad():

@@ -8,7 +8,7 @@ import math
 
 import pytest
 
-from harvest_core.report import Report, report_format
+from harvest_core.evaluation.report import Report, report_format
 from tests.workers.fake_jobs import gated_report
 from tests.workers.job_helpers import make_payload
 from workers.jobs import JobStatus, ReportText

@@ -13,8 +13,8 @@ from typing import Any
 
 import pytest
 
-from harvest_core.evaluate import evaluate
-from harvest_core.scenario import PRESETS, scenario_sha256
+from harvest_core.evaluation.evaluate import evaluate
+from harvest_core.sim.scenario import PRESETS, scenario_sha256
 from tests.workers.job_helpers import make_payload
 from workers.blobs import DatabaseBlobs
 from workers.config import WorkerSettings
@@ -54,7 +54,7 @@ def _worker(store: JobStore, tmp_path: Path, name: str, fanout_min_conditions: i
 
 
 def _single_report(payload: JobPayload, bundle: Any) -> str:
-    from harvest_core.scenario import parse_scenario
+    from harvest_core.sim.scenario import parse_scenario
 
     report = evaluate(
         parse_scenario(payload.scenario),

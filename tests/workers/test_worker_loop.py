@@ -283,10 +283,10 @@ def test_the_runner_reads_a_stored_bundle_whatever_the_upload_limit(
 ) -> None:
     import hashlib
 
-    import harvest_core.bundle
-    from harvest_core.bundle import bundle_bytes
-    from harvest_core.policy import init_bundle
-    from harvest_core.scenario import PRESETS
+    import harvest_core.policies.bundle
+    from harvest_core.policies.bundle import bundle_bytes
+    from harvest_core.policies.network import init_bundle
+    from harvest_core.sim.scenario import PRESETS
     from workers.blobs import FileBlobs
     from workers.runner import run_evaluation
 
@@ -294,13 +294,13 @@ def test_the_runner_reads_a_stored_bundle_whatever_the_upload_limit(
     sha = hashlib.sha256(data).hexdigest()
     FileBlobs(tmp_path).put(sha, data)
     limits: list[int] = []
-    real = harvest_core.bundle.read_bundle
+    real = harvest_core.policies.bundle.read_bundle
 
     def spy(blob: bytes, *, max_bytes: int) -> Any:
         limits.append(max_bytes)
         return real(blob, max_bytes=max_bytes)
 
-    monkeypatch.setattr(harvest_core.bundle, "read_bundle", spy)
+    monkeypatch.setattr(harvest_core.policies.bundle, "read_bundle", spy)
     payload = make_payload(scenario=PRESETS["paper-4-targets"].model_dump(mode="json"), policy_sha256=sha, episodes=1)
     report = run_evaluation(payload, blobs=FileBlobs(tmp_path), progress=lambda f: None, should_cancel=lambda: False)
     assert report["policy_sha256"] == sha and limits == [len(data)]

@@ -162,9 +162,9 @@ def test_killed_worker_real_evaluation_matches_a_clean_run(
 ) -> None:
     """The same, through harvest_core's real evaluate: the report after the crash and the
     retry is identical to one from an uninterrupted run."""
-    from harvest_core.bundle import bundle_bytes
-    from harvest_core.policy import init_bundle
-    from harvest_core.scenario import PRESETS, scenario_sha256
+    from harvest_core.policies.bundle import bundle_bytes
+    from harvest_core.policies.network import init_bundle
+    from harvest_core.sim.scenario import PRESETS, scenario_sha256
     from service.migrate import upgrade
     from workers.blobs import DatabaseBlobs
     from workers.runner import run_evaluation

@@ -1,5 +1,5 @@
 """Per job, how its report is stored (result_format): the tag of the JSON `Report` serialised
-(harvest_core.report.report_format), which the API then returns as it is.
+(harvest_core.evaluation.report.report_format), which the API then returns as it is.
 
 Nullable: reports stored before, and results stored otherwise (a sweep's tasks), have none and
 are validated when read, as before.

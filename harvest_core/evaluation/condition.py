@@ -1,0 +1,198 @@
+"""One condition's episodes, step by step: the attack built, the act function the rollout
+calls (perturb, check the budget, run the policy), the rollout keeping episode 0's path, and
+the scores of the episodes (SPEC §6-7). `evaluate._run_condition` strings them together."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from pydantic import BaseModel
+from torch import Tensor
+
+from harvest_core.attacks import AttackContext, Perturbation, get_attack
+from harvest_core.errors import BudgetViolation, EvaluationCancelled, EvaluationError
+from harvest_core.evaluation.report import Condition, Trajectory, ect_stats
+from harvest_core.policies.network import PolicyNetwork, displacement, polar_action, polar_displacement
+from harvest_core.sim.accounting import EpisodeOutcome
+from harvest_core.sim.env import BatchedEnv, EnvState
+from harvest_core.sim.rollout import ActFn, run_episodes
+from harvest_core.sim.scenario import Scenario
+from harvest_core.verify.certify import ShiftCertificate
+
+BUDGET_RTOL = 1e-6
+
+ProgressFn = Callable[[float], None]
+
+
+@dataclass(frozen=True)
+class ConditionSpec:
+    attack: str
+    epsilon: float
+
+
+def check_budget(obs: Tensor, obs_hat: Tensor, epsilon: float, attack: str, step: int) -> None:
+    malformed = f"attack {attack!r} returned a malformed or non-finite observation at step {step}"
+    if obs_hat.shape != obs.shape:
+        raise BudgetViolation(malformed)
+    # x + delta is rounded to the float grid of x: allow that rounding on top of the 1e-6.
+    # In place on the two fresh buffers (the check runs on every row of every step).
+    slack = (obs_hat - obs).abs_().sub_(obs.abs().mul_(2 * torch.finfo(obs.dtype).eps))
+    # max propagates NaN, and an infinite x_hat leaves an infinite slack: one reduction
+    # finds both a non-finite observation and the largest delta.
+    worst = float(slack.max()) if obs.numel() else 0.0
+    if not math.isfinite(worst):
+        raise BudgetViolation(malformed)
+    if worst > epsilon * (1.0 + BUDGET_RTOL):
+        raise BudgetViolation(
+            f"attack {attack!r} exceeded its budget at step {step}: |delta|_inf = {worst:.3g} > epsilon = {epsilon:.3g}"
+        )
+
+
+class ShiftMeter:
+    """Running mean of |displacement taken - displacement for the true state| per agent-step."""
+
+    def __init__(self) -> None:
+        self.total, self.count, self.max = 0.0, 0, 0.0
+
+    def add(self, taken: Tensor, true: Tensor) -> None:
+        gap = torch.linalg.vector_norm(taken - true, dim=-1)
+        self.total += float(gap.sum())
+        self.count += gap.numel()
+        if gap.numel():
+            self.max = max(self.max, float(gap.max()))
+
+    @property
+    def mean(self) -> float:
+        return self.total / self.count if self.count else 0.0
+
+
+def build_perturbation(
+    scenario: Scenario,
+    network: PolicyNetwork,
+    spec: ConditionSpec,
+    parsed: BaseModel,
+    episodes: int,
+    generator: torch.Generator,
+    progress: ProgressFn,
+    should_cancel: Callable[[], bool],
+) -> tuple[Perturbation, BatchedEnv]:
+    """The condition's attack, built (an adversary trained, if it prepares), and the env its
+    episodes run in: all of them for a stochastic attack, one for a deterministic one."""
+    attack = get_attack(spec.attack)
+
+    def prepare_progress(fraction: float) -> None:
+        if should_cancel():  # a long preparation (training an adversary) must stop on cancel
+            raise EvaluationCancelled("evaluation cancelled")
+        progress(fraction)
+
+    context = AttackContext(network, BatchedEnv(scenario, episodes), spec.epsilon, generator, prepare_progress)
+    perturbation = attack.build(context, parsed)
+    return perturbation, (context.env if attack.stochastic else BatchedEnv(scenario, 1))
+
+
+def acting(
+    network: PolicyNetwork,
+    spec: ConditionSpec,
+    perturbation: Perturbation,
+    generator: torch.Generator,
+    rho_max: float,
+    shift: ShiftMeter,
+    should_cancel: Callable[[], bool],
+) -> ActFn:
+    """The rollout's act function: the mean action on the perturbed observation, after the
+    budget check; under an attack, the shift from the action for the true state is metered."""
+    head = network.manifest.action_head
+
+    def act(obs: Tensor, episodes: Tensor, n: int) -> tuple[Tensor, Tensor]:
+        if should_cancel():
+            raise EvaluationCancelled("evaluation cancelled")
+        obs_hat = perturbation.perturb(obs, generator)
+        check_budget(obs, obs_hat, spec.epsilon, spec.attack, n + 1)
+        with torch.no_grad():
+            out = network.mean_output(obs_hat)
+            if not bool(torch.isfinite(out).all()):
+                raise EvaluationError(
+                    f"the policy's output is not finite (NaN or inf) at step {n + 1}: its weights overflow {out.dtype}"
+                )
+            rho, alpha = polar_action(out, head, rho_max)
+            if spec.attack != "none":
+                shift.add(polar_displacement(rho, alpha), displacement(network.mean_output(obs), head, rho_max))
+        return rho, alpha
+
+    return act
+
+
+@dataclass
+class SamplePath:
+    """Episode 0's path: its positions and collected data after every step, and the true
+    observations it acted on."""
+
+    positions: list[list[list[float]]]
+    collected: list[list[float]]
+    decisions: list[Tensor]
+
+    @property
+    def trajectory(self) -> Trajectory:
+        return Trajectory(positions=self.positions, collected=self.collected)
+
+    def decision_states(self, obs_dim: int) -> Tensor:
+        if not self.decisions:
+            return torch.empty(0, obs_dim, dtype=torch.float64)
+        return torch.stack(self.decisions)
+
+
+def roll_out(env: BatchedEnv, act: ActFn, progress: ProgressFn) -> tuple[EnvState, SamplePath]:
+    """Every episode to its end; the final state and episode 0's path."""
+    state: EnvState = env.initial_state()
+    sample = SamplePath([state.positions[0].tolist()], [state.collected[0].tolist()], [])
+    for transition in run_episodes(env, act, state):
+        state = transition.state
+        if int(transition.episodes[0]) == 0:  # episode 0 stepped: it is the sample trajectory
+            sample.decisions.append(transition.obs[0])
+            sample.positions.append(state.positions[0].tolist())
+            sample.collected.append(state.collected[0].tolist())
+        progress((transition.step + 1) / env.max_steps)
+    return state, sample
+
+
+def score(
+    spec: ConditionSpec,
+    parsed: BaseModel,
+    episodes: int,
+    outcome: EpisodeOutcome,
+    stats_rng: np.random.Generator,
+    shift: ShiftMeter,
+    certificate: ShiftCertificate | None,
+    diagnostics: dict[str, float],
+    trajectory: Trajectory,
+) -> Condition:
+    """The report's numbers for one condition (degradation is filled in against nominal later)."""
+    ect = outcome.ect.numpy()
+    if not np.isfinite(ect).all():
+        raise EvaluationError(
+            "ECT is not finite: a target's rate underflows to 0 where the agents stopped (bandwidth or k too "
+            "small, or targets too far), so its hover time is infinite"
+        )
+    return Condition(
+        attack=spec.attack,
+        epsilon=spec.epsilon,
+        episodes=episodes,
+        ect=ect_stats(ect, stats_rng),
+        completion_rate=float(outcome.completed.double().mean()),
+        steps_mean=float(outcome.steps.double().mean()),
+        hover_time_mean=float(outcome.hover_time.mean()),
+        travel_time_mean=float(outcome.travel_time.mean()),
+        target_completion_time_mean=outcome.target_time.mean(dim=0).tolist(),
+        degradation=0.0,
+        action_shift_mean=shift.mean,
+        action_shift_max=shift.max,
+        certified_action_shift_max=None if certificate is None else float(certificate.bound.max()),
+        certified_action_shift_ibp_max=None if certificate is None else float(certificate.ibp.max()),
+        attack_settings=parsed.model_dump(mode="json"),
+        diagnostics=diagnostics,
+        sample_trajectory=trajectory,
+    )

@@ -1,0 +1,240 @@
+"""The gate verdict: thresholds a report must meet for a CI pipeline to pass a policy.
+
+`parse_gate(dict) -> GateSpec` validates the thresholds; `apply_gate(report, spec)` makes one
+`GateCheck` per condition and active metric:
+
+- `degradation` (attacked conditions): mean ECT / nominal mean ECT - 1 <= max_degradation.
+- `completion_rate` (every condition, nominal included): share of episodes done within
+  max_steps >= min_completion_rate. The report has no interval for it, so it is always the
+  observed rate.
+- `ect` (every condition, when max_ect is set): mean ECT <= max_ect.
+- `optimality_gap` (nominal, when max_optimality_gap is set; needs the report's `reference`):
+  nominal mean ECT / best known ECT - 1 <= max_optimality_gap. Judged on the mean: the
+  nominal episodes are deterministic, so there is no interval to take.
+- `certified_action_shift` (attacked conditions, when max_certified_action_shift is set): the
+  condition's certified bound on the action shift (SPEC §6) <= the threshold. A proof, not a
+  measurement: it holds for every perturbation in the ball on the nominal trajectory's states,
+  whatever the attack, so it needs no interval.
+
+With use_ci_bound (default) the ECT checks use the pessimistic end of the 95% interval of the
+mean: degradation_bound = ci95_upper / nominal_mean - 1, and ci95_upper <= max_ect. A policy
+then passes only if the evidence says it is good enough, so a gate cannot be passed by luck
+with few episodes; more episodes narrow the interval.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from harvest_core.errors import EvaluationError, settings_object
+from harvest_core.evaluation.report import Condition, GateCheck, GateResult, Report
+
+
+class GateSpec(BaseModel):
+    """Thresholds; a None threshold switches its metric off."""
+
+    # strict: JSON types as given (an integer is a number; "0.1" and true are not).
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
+
+    # > -1: an ECT is positive, so a degradation is always above -1 and a bound at or below
+    # it is a gate that can never pass.
+    max_degradation: float | None = Field(
+        0.1,
+        gt=-1,
+        allow_inf_nan=False,
+        description="largest allowed relative ECT increase over nominal (0.1 = 10%); above -1",
+    )
+    min_completion_rate: float | None = Field(
+        0.95, ge=0, le=1, allow_inf_nan=False, description="smallest allowed share of completed episodes"
+    )
+    max_ect: float | None = Field(None, gt=0, allow_inf_nan=False, description="largest allowed ECT, in time units")
+    max_optimality_gap: float | None = Field(
+        None,
+        ge=0,
+        allow_inf_nan=False,
+        description="largest allowed nominal mean ECT / best known ECT - 1 (needs a reference)",
+    )
+    max_certified_action_shift: float | None = Field(
+        None,
+        ge=0,
+        allow_inf_nan=False,
+        description="largest allowed certified bound on the per-agent action shift (same units as positions)",
+    )
+    use_ci_bound: bool = Field(True, description="judge ECT by the upper end of its 95% interval, not the mean")
+
+
+def parse_gate(data: Any) -> GateSpec:
+    """Validate a gate given as a dict; EvaluationError with one line, and `loc`, naming the
+    field."""
+    return settings_object(data, GateSpec, "gate", "with thresholds")
+
+
+def _label(condition: Condition) -> str:
+    if condition.attack == "none":
+        return "nominal"
+    return f"{condition.attack} at epsilon {condition.epsilon:g}"
+
+
+def _ect_value(condition: Condition, spec: GateSpec) -> tuple[float, str]:
+    """The ECT the checks judge, and how to name it in a message."""
+    if spec.use_ci_bound:
+        return (
+            condition.ect.ci95[1],
+            f"upper 95% bound of mean ECT {condition.ect.ci95[1]:.4g} (mean {condition.ect.mean:.4g}, "
+            f"{condition.episodes} episodes)",
+        )
+    return condition.ect.mean, f"mean ECT {condition.ect.mean:.4g}"
+
+
+def _check(
+    condition: Condition, metric: str, value: float | None, threshold: float, passed: bool, message: str
+) -> GateCheck:
+    """One check of one condition (the nominal one for the report-wide checks)."""
+    return GateCheck(
+        attack=condition.attack,
+        epsilon=condition.epsilon,
+        metric=metric,
+        value=value,
+        threshold=threshold,
+        passed=passed,
+        message=message,
+    )
+
+
+def _degradation_check(condition: Condition, nominal: Condition, spec: GateSpec, threshold: float) -> GateCheck:
+    label = _label(condition)
+    base = nominal.ect.mean
+    if not (math.isfinite(base) and base > 0):
+        return _check(
+            condition,
+            "degradation",
+            None,
+            threshold,
+            False,
+            f"{label}: degradation is undefined because the nominal mean ECT is {base:.4g}; check the nominal "
+            "condition",
+        )
+    ect, named = _ect_value(condition, spec)
+    value = ect / base - 1.0
+    kind = "degradation bound" if spec.use_ci_bound else "degradation"
+    passed = math.isfinite(value) and value <= threshold
+    if passed:
+        message = (
+            f"{label}: {kind} {value:+.2%} is within max_degradation {threshold:.1%} ({named} vs nominal {base:.4g})"
+        )
+    else:
+        advice = "make the policy robust at this epsilon (e.g. SR²L smoothing), or relax max_degradation"
+        if spec.use_ci_bound and condition.ect.mean / base - 1.0 <= threshold:
+            advice = (
+                "the mean is within the limit but the interval is not: run more episodes to narrow it, or " + advice
+            )
+        message = (
+            f"{label}: {kind} {value:+.2%} exceeds max_degradation {threshold:.1%} ({named} vs nominal "
+            f"{base:.4g}); {advice}"
+        )
+    return _check(condition, "degradation", value, threshold, passed, message)
+
+
+def _completion_check(condition: Condition, threshold: float) -> GateCheck:
+    label, value = _label(condition), condition.completion_rate
+    done = round(value * condition.episodes)
+    passed = math.isfinite(value) and value >= threshold
+    if passed:
+        message = (
+            f"{label}: completion rate {value:.1%} ({done}/{condition.episodes} episodes) meets "
+            f"min_completion_rate {threshold:.1%}"
+        )
+    else:
+        message = (
+            f"{label}: completion rate {value:.1%} ({done}/{condition.episodes} episodes) is below "
+            f"min_completion_rate {threshold:.1%}; "
+            'episodes run out of max_steps before every target is complete (under termination "arrival", also '
+            "before every agent is home); inspect the sample trajectory of this condition"
+        )
+    return _check(condition, "completion_rate", value, threshold, passed, message)
+
+
+def _max_ect_check(condition: Condition, spec: GateSpec, threshold: float) -> GateCheck:
+    label = _label(condition)
+    value, named = _ect_value(condition, spec)
+    passed = math.isfinite(value) and value <= threshold
+    verdict = "is within" if passed else "exceeds"
+    message = f"{label}: {named} {verdict} max_ect {threshold:.4g}"
+    if not passed:
+        message += "; the mission takes too long under this condition: improve the policy or raise max_ect"
+    return _check(condition, "ect", value, threshold, passed, message)
+
+
+def _optimality_check(report: Report, nominal: Condition, threshold: float) -> GateCheck:
+    ref = report.reference
+    if ref is None:
+        return _check(
+            nominal,
+            "optimality_gap",
+            None,
+            threshold,
+            False,
+            "nominal: max_optimality_gap is set but the report has no reference; evaluate with --reference",
+        )
+    value = ref.optimality_gap
+    passed = math.isfinite(value) and value <= threshold
+    verdict = "is within" if passed else "exceeds"
+    message = (
+        f"nominal: optimality gap {value:+.2%} (mean ECT {nominal.ect.mean:.4g} vs best known "
+        f"{ref.best_known_ect:.4g}) "
+        f"{verdict} max_optimality_gap {threshold:.1%}"
+    )
+    if not passed:
+        message += (
+            "; the policy is far from the best known plan: train it longer or better, or relax max_optimality_gap"
+        )
+    return _check(nominal, "optimality_gap", value, threshold, passed, message)
+
+
+def _certified_check(condition: Condition, threshold: float) -> GateCheck:
+    label, value = _label(condition), condition.certified_action_shift_max
+    passed = value is not None and math.isfinite(value) and value <= threshold
+    if value is None:
+        message = f"{label}: no certified bound was computed for this condition"
+    elif passed:
+        message = (
+            f"{label}: certified action shift {value:.4g} is within max_certified_action_shift {threshold:.4g} "
+            "(proved for every perturbation in the ball on the nominal trajectory)"
+        )
+    else:
+        message = (
+            f"{label}: certified action shift {value:.4g} exceeds max_certified_action_shift {threshold:.4g}; "
+            "the bound is not a measured attack, "
+            "so the policy may still be fine: make it smoother (SR²L) to prove a smaller bound, or relax the threshold"
+        )
+    return _check(condition, "certified_action_shift", value, threshold, passed, message)
+
+
+def apply_gate(report: Report, spec: GateSpec) -> GateResult:
+    """One check per condition and active metric, in the report's condition order; the gate
+    passes when every check does (and trivially when no metric is active)."""
+    nominal = next((c for c in report.conditions if c.attack == "none"), None)
+    if nominal is None:
+        raise EvaluationError(
+            "the report has no nominal condition ('none', epsilon 0); the gate needs it as the baseline"
+        )
+    checks: list[GateCheck] = []
+    for condition in report.conditions:
+        attacked = condition is not nominal
+        if attacked and spec.max_degradation is not None:
+            checks.append(_degradation_check(condition, nominal, spec, spec.max_degradation))
+        if spec.min_completion_rate is not None:
+            checks.append(_completion_check(condition, spec.min_completion_rate))
+        if spec.max_ect is not None:
+            checks.append(_max_ect_check(condition, spec, spec.max_ect))
+        if not attacked and spec.max_optimality_gap is not None:
+            checks.append(_optimality_check(report, condition, spec.max_optimality_gap))
+        if attacked and spec.max_certified_action_shift is not None:
+            checks.append(_certified_check(condition, spec.max_certified_action_shift))
+    return GateResult(passed=all(c.passed for c in checks), checks=checks)
+
+
+__all__ = ["GateSpec", "apply_gate", "parse_gate"]

@@ -1,0 +1,285 @@
+"""Convert an MLP actor trained elsewhere into a SPEC §5 bundle, on the user's own machine.
+
+Sources:
+- `sb3`: a Stable-Baselines3 PPO/A2C `model.zip` (MlpPolicy). Only two members are read: the
+  `data` JSON (for the activation; its pickled `:serialized:` blobs are never decoded) and
+  `policy.pth`, a state_dict of tensors.
+- `cleanrl`: the `agent.pt`/`.cleanrl_model` of CleanRL's ppo_continuous_action.py, i.e.
+  `torch.save(agent.state_dict())` with `actor_mean.{0,2,4}`, `actor_logstd`, `critic.*`.
+- `state_dict`: any `torch.save(module.state_dict())` of an `nn.Sequential` of Linear layers and
+  one elementwise activation (names `PREFIX{k}.weight`/`.bias`); the chain is found by shape.
+
+Every tensor file goes through `torch.load(weights_only=True)`, which only rebuilds tensors and
+plain containers and refuses any other object, so importing cannot run code from the file. The
+service never imports: it keeps accepting safetensors bundles only (SPEC §5).
+
+The action must be what `harvest/DataHarvesting-v0` takes: (rho_j, alpha_j) per agent,
+flattened, the actor's mean output used as is (`polar_clip`: rho clipped to [0, rho_max]).
+SB3 clips alpha to the env's [-pi, pi] as well, a bundle does not (SPEC §3: any real), so the
+two agree wherever the mean alpha is inside [-pi, pi]; CleanRL's ClipAction wrapper alike.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import pickle
+import re
+import zipfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from torch import Tensor
+
+from harvest_core.errors import BundleError
+from harvest_core.policies.bundle import PolicyBundle, PolicyManifest, encode_bundle, read_bundle
+from harvest_core.sim.scenario import Scenario
+
+Source = Literal["sb3", "cleanrl", "state_dict"]
+SOURCES: tuple[str, ...] = ("sb3", "cleanrl", "state_dict")
+MAX_MEMBER_BYTES = 256 * 2**20  # a zip member is inflated in memory: bound it (zip bombs)
+_SB3_ACTIVATIONS = {"Tanh": "tanh", "ReLU": "relu"}
+Layers = list[tuple[Tensor, Tensor]]  # (weight [out, in], bias [out]) per Linear layer
+
+
+def load_tensors(data: bytes, what: str) -> dict[str, Tensor]:
+    """torch.load(weights_only=True) of a state_dict; nested dicts are flattened with dots."""
+    try:
+        obj = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        raise BundleError(
+            f"{what} holds Python objects other than tensors, which are never unpickled here "
+            "(a whole pickled model?); save `model.state_dict()` with torch.save instead "
+            f"({' '.join(str(exc).split())[:160]})"
+        ) from None
+    except Exception as exc:  # noqa: BLE001 - any unreadable file is the same user error
+        raise BundleError(
+            f"{what} is not a torch.save file: {type(exc).__name__}: {' '.join(str(exc).split())[:200]}"
+        ) from None
+    if not isinstance(obj, dict):
+        raise BundleError(f"{what} holds a {type(obj).__name__}, not a state_dict (a mapping of names to tensors)")
+    return dict(_flatten(obj))
+
+
+def _flatten(obj: dict[Any, Any], prefix: str = "") -> Iterator[tuple[str, Tensor]]:
+    for key, value in obj.items():
+        if isinstance(value, Tensor):
+            yield f"{prefix}{key}", value.detach().to(torch.float64)
+        elif isinstance(value, dict):
+            yield from _flatten(value, f"{prefix}{key}.")
+
+
+def linear_chain(tensors: dict[str, Tensor], prefix: str) -> Layers:
+    """The Linear layers `PREFIX{k}.weight/bias`, by increasing k, checked to chain.  Anything
+    else numbered under the prefix (a LayerNorm's 1-D weight, a conv) cannot be expressed."""
+    pattern = re.compile(re.escape(prefix) + r"(\d+)\.(weight|bias)$")
+    found: dict[int, dict[str, Tensor]] = {}
+    for name, tensor in tensors.items():
+        match = pattern.match(name)
+        if match:
+            found.setdefault(int(match.group(1)), {})[match.group(2)] = tensor
+    layers: Layers = []
+    for k in sorted(found):
+        parts = found[k]
+        w, b = parts.get("weight"), parts.get("bias")
+        if w is None or b is None or w.dim() != 2 or b.shape != (w.shape[0],):
+            shape = None if w is None else list(w.shape)
+            raise BundleError(
+                f"layer {prefix}{k} is not a Linear layer with a bias (weight shape {shape}): only MLPs of "
+                "Linear layers and one activation can be imported"
+            )
+        if layers and layers[-1][0].shape[0] != w.shape[1]:
+            raise BundleError(
+                f"layer {prefix}{k} takes {w.shape[1]} inputs but the layer before gives {layers[-1][0].shape[0]}"
+            )
+        layers.append((w, b))
+    return layers
+
+
+def _read_zip_member(archive: zipfile.ZipFile, name: str, path: Path) -> bytes:
+    try:
+        info = archive.getinfo(name)
+    except KeyError:
+        raise BundleError(f"{str(path)!r} has no {name!r}: not a Stable-Baselines3 model zip") from None
+    if info.file_size > MAX_MEMBER_BYTES:
+        raise BundleError(f"{name!r} in {str(path)!r} inflates to {info.file_size} bytes, over {MAX_MEMBER_BYTES}")
+    return archive.read(info)
+
+
+def _sb3_activation(data_json: dict[str, Any]) -> str:
+    """From the repr SB3 writes next to its pickled blob ("<class '...activation.ReLU'>")."""
+    kwargs = data_json.get("policy_kwargs") or {}
+    for key in ("features_extractor_class", "squash_output"):
+        if kwargs.get(key) not in (None, False) and "FlattenExtractor" not in str(kwargs.get(key)):
+            raise BundleError(f"SB3 policy_kwargs {key}={kwargs[key]!r} cannot be expressed as a SPEC §5 MLP bundle")
+    if data_json.get("use_sde"):
+        raise BundleError("SB3 models trained with use_sde (gSDE) are not supported: train with use_sde=False")
+    text = str(kwargs.get("activation_fn", "Tanh"))  # absent: SB3's PPO/A2C default, Tanh
+    for name, activation in _SB3_ACTIVATIONS.items():
+        if text.endswith(f".{name}'>") or text == name:
+            return activation
+    raise BundleError(f"SB3 activation {text!r} is not supported (tanh or relu)")
+
+
+def _from_sb3(path: Path, data: bytes) -> tuple[Layers, Layers, Tensor | None, str]:
+    try:
+        archive = zipfile.ZipFile(io.BytesIO(data))
+    except zipfile.BadZipFile:
+        raise BundleError(
+            f"{str(path)!r} is not a zip file: not a Stable-Baselines3 model (use --from cleanrl or "
+            "state_dict for torch.save files)"
+        ) from None
+    with archive:
+        try:
+            data_json = json.loads(_read_zip_member(archive, "data", path))
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            raise BundleError(f"'data' in {str(path)!r} is not JSON: not a Stable-Baselines3 model zip") from None
+        tensors = load_tensors(_read_zip_member(archive, "policy.pth", path), f"policy.pth in {str(path)!r}")
+    activation = _sb3_activation(data_json)
+    if "action_net.weight" not in tensors:
+        policy = str((data_json.get("policy_class") or {}).get("__module__", "?"))
+        raise BundleError(
+            f"no action_net in policy.pth (policy from {policy}): only PPO/A2C MlpPolicy actors can be imported"
+        )
+    extra = sorted(n for n in tensors if "features_extractor" in n)
+    if extra:
+        raise BundleError(
+            f"the policy has a features extractor with parameters ({extra[0]}, ...): only MLP policies can be imported"
+        )
+    # Old SB3 versions had a shared trunk before the policy/value branches.
+    shared = linear_chain(tensors, "mlp_extractor.shared_net.")
+    actor = (
+        shared
+        + linear_chain(tensors, "mlp_extractor.policy_net.")
+        + [(tensors["action_net.weight"], tensors["action_net.bias"])]
+    )
+    critic: Layers = []
+    if "value_net.weight" in tensors:
+        critic = (
+            shared
+            + linear_chain(tensors, "mlp_extractor.value_net.")
+            + [(tensors["value_net.weight"], tensors["value_net.bias"])]
+        )
+    return actor, critic, tensors.get("log_std"), activation
+
+
+def _from_cleanrl(path: Path, data: bytes) -> tuple[Layers, Layers, Tensor | None]:
+    tensors = load_tensors(data, repr(str(path)))
+    actor = linear_chain(tensors, "actor_mean.")
+    if not actor:
+        raise BundleError(
+            f"{str(path)!r} has no actor_mean.K.weight tensors: not a CleanRL ppo_continuous_action agent "
+            "(try --from state_dict --prefix)"
+        )
+    log_std = tensors.get("actor_logstd")
+    return actor, linear_chain(tensors, "critic."), None if log_std is None else log_std.reshape(-1)
+
+
+def _from_state_dict(
+    path: Path, data: bytes, prefix: str | None, action_dim: int | None
+) -> tuple[Layers, Layers, Tensor | None, dict[str, Tensor]]:
+    """Also returns obs_shift/obs_scale when present (a harvest PolicyNetwork's own state_dict)."""
+    tensors = load_tensors(data, repr(str(path)))
+    if prefix is None:
+        prefixes = sorted({m.group(1) for n in tensors if (m := re.match(r"(.*?)\d+\.weight$", n))})
+        # A SPEC §5 name set is unambiguous; otherwise the one chain whose output is an action.
+        chains = {p: linear_chain(tensors, p) for p in prefixes}
+        fits = [
+            p
+            for p, c in chains.items()
+            if c and (c[-1][0].shape[0] == action_dim if action_dim else c[-1][0].shape[0] % 2 == 0)
+        ]
+        if "actor." in fits:
+            fits = ["actor."]
+        if len(fits) != 1:
+            raise BundleError(
+                "cannot tell which layers are the actor (candidates: "
+                f"{', '.join(repr(p) for p in fits) or 'none'}): give --prefix"
+            )
+        prefix = fits[0]
+    actor = linear_chain(tensors, prefix)
+    if not actor:
+        raise BundleError(f"no tensors named {prefix}K.weight in {str(path)!r}")
+    log_std = tensors.get("log_std")
+    critic = linear_chain(tensors, "critic.") if prefix == "actor." else []
+    return actor, critic, log_std, {k: tensors[k] for k in ("obs_shift", "obs_scale") if k in tensors}
+
+
+def import_policy(
+    path: str | Path,
+    source: Source,
+    *,
+    activation: str | None = None,
+    prefix: str | None = None,
+    action_head: str = "polar_clip",
+    scenario: Scenario | None = None,
+) -> tuple[PolicyBundle, bytes]:
+    """Read `path` as `source`, check the architecture, and encode a validated SPEC §5 bundle
+    (float32). n_agents M = outputs / 2 and n_targets T = inputs - 2M, checked against
+    `scenario` when given. activation: for sb3 read from the zip; otherwise default tanh."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise BundleError(f"cannot read {str(path)!r}: {exc.strerror or exc}") from None
+    normalization: dict[str, Tensor] = {}
+    if source == "sb3":
+        actor, critic, log_std, found = _from_sb3(path, data)
+        if activation is not None and activation != found:
+            raise BundleError(f"--activation {activation} disagrees with the SB3 model's {found}")
+        activation = found
+    elif source == "cleanrl":
+        actor, critic, log_std = _from_cleanrl(path, data)
+    elif source == "state_dict":
+        actor, critic, log_std, normalization = _from_state_dict(
+            path, data, prefix, None if scenario is None else 2 * scenario.n_agents
+        )
+    else:
+        raise BundleError(f"unknown source {source!r}; known: {', '.join(SOURCES)}")
+    activation = activation or "tanh"
+    in_dim, out_dim = actor[0][0].shape[1], actor[-1][0].shape[0]
+    if out_dim % 2 or in_dim <= out_dim:
+        raise BundleError(
+            f"the actor maps {in_dim} inputs to {out_dim} outputs: a harvest actor maps 2M + T observations "
+            "to 2M outputs (rho, alpha per agent)"
+        )
+    n_agents, n_targets = out_dim // 2, in_dim - out_dim
+    if scenario is not None and (scenario.n_agents, scenario.n_targets) != (n_agents, n_targets):
+        raise BundleError(
+            f"the actor is for {n_agents} agents and {n_targets} targets, the scenario has "
+            f"{scenario.n_agents} and {scenario.n_targets}"
+        )
+    tensors = {}
+    for k, (w, b) in enumerate(actor):
+        tensors[f"actor.{k}.weight"], tensors[f"actor.{k}.bias"] = w, b
+    # The critic and log_std are optional in a bundle: keep them only when they fit exactly.
+    if critic and critic[0][0].shape[1] == in_dim and critic[-1][0].shape[0] == 1:
+        for k, (w, b) in enumerate(critic):
+            tensors[f"critic.{k}.weight"], tensors[f"critic.{k}.bias"] = w, b
+    if log_std is not None and log_std.shape == (out_dim,):
+        tensors["log_std"] = log_std
+    for name, value in normalization.items():
+        if value.shape != (in_dim,):
+            raise BundleError(f"{name} has shape {list(value.shape)}, the actor takes {in_dim} inputs")
+        tensors[name] = value
+    try:
+        manifest = PolicyManifest(
+            format_version=1,
+            n_agents=n_agents,
+            n_targets=n_targets,
+            hidden=[w.shape[0] for w, _ in actor[:-1]],
+            activation=activation,
+            action_head=action_head,
+        )  # type: ignore[arg-type]
+    except ValueError as exc:
+        raise BundleError(
+            f"cannot express this actor as a SPEC §5 bundle: {' '.join(str(exc).split())[:200]}"
+        ) from None
+    origin = {"from": source, "file": path.name, "file_sha256": hashlib.sha256(data).hexdigest()}
+    encoded = encode_bundle(
+        manifest, tensors, dtype=torch.float32, metadata={"harvest.import": json.dumps(origin, sort_keys=True)}
+    )
+    return read_bundle(encoded, max_bytes=max(len(encoded), 1)), encoded

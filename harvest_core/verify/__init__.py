@@ -1,0 +1,1 @@
+"""Proofs: bound propagation through the network (`certify`)."""
