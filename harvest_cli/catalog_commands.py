@@ -29,9 +29,11 @@ def cmd_presets_show(args: argparse.Namespace) -> int:
     return emit_scenario(load_scenario(f"preset:{args.name.removeprefix('preset:')}"), args.out)
 
 
-def attack_catalog() -> list[dict[str, Any]]:
-    """[{name, description, stochastic, settings: {field: {default, type, description, bounds}}}]
-    read off each attack's pydantic settings model, so it cannot drift from what is accepted."""
+def attack_catalog(policy: Any = None) -> list[dict[str, Any]]:
+    """[{name, description, stochastic, applies_to, settings: {field: {default, type, description,
+    bounds}}}] read off each attack's pydantic settings model, so it cannot drift from what is
+    accepted. Given a policy bundle, each entry also says whether the attack, with its default
+    settings, applies to it (`applies`) and, where not, why (`refused`): the attack's own check."""
     from harvest_core.attacks import ATTACKS
 
     catalog = []
@@ -60,24 +62,38 @@ def attack_catalog() -> list[dict[str, Any]]:
                 default = attack.settings_model.model_fields[field].get_default(call_default_factory=True)
                 entry["default"] = default
             settings[field] = entry
-        catalog.append(
-            {
-                "name": attack.name,
-                "description": attack.description,
-                "stochastic": attack.stochastic,
-                "settings": settings,
-            }
-        )
+        entry = {
+            "name": attack.name,
+            "description": attack.description,
+            "stochastic": attack.stochastic,
+            "applies_to": attack.applies_to,
+            "settings": settings,
+        }
+        if policy is not None:
+            refusal = attack.check_bundle(policy.manifest, frozenset(policy.tensors), attack.settings_model())
+            entry["applies"] = refusal is None
+            if refusal is not None:
+                entry["refused"] = refusal
+        catalog.append(entry)
     return catalog
 
 
 def cmd_attacks(args: argparse.Namespace) -> int:
-    catalog = attack_catalog()
+    policy = None
+    if args.policy:
+        from harvest_core.policies.bundle import load_bundle
+
+        policy = load_bundle(args.policy)
+    catalog = attack_catalog(policy)
     if args.json:
         sys.stdout.write(json.dumps(catalog, indent=2) + "\n")
         return 0
     for attack in catalog:
         print(f"{attack['name']}: {attack['description']}")
+        if policy is None:
+            print(f"  applies to: {attack['applies_to']}")
+        else:
+            print(f"  applies to {args.policy}: yes" if attack["applies"] else f"  REFUSED: {attack['refused']}")
         for field, spec in attack["settings"].items():
             bounds = [
                 f"{op} {spec[key]}"
@@ -114,4 +130,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Every attack that --attack accepts, with each setting's default, bounds and meaning (SPEC §6).",
     )
     p.add_argument("--json", action="store_true", help="as JSON")
+    p.add_argument(
+        "--policy",
+        metavar="P.safetensors",
+        help="also say which attacks apply to this bundle and why others are refused",
+    )
     p.set_defaults(func=cmd_attacks)

@@ -378,7 +378,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", required=True, help=SCENARIO_HELP)
     p.add_argument("--hidden", nargs="+", type=int, default=[64, 64], help="hidden layer sizes")
     p.add_argument("--activation", choices=["tanh", "relu"], default="tanh")
-    p.add_argument("--action-head", choices=["polar_clip", "unit_squash"], default="polar_clip")
+    p.add_argument("--action-head", choices=["polar_clip", "unit_squash", "lattice"], default="polar_clip")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="where to write the .safetensors file")
     p.add_argument("--force", action="store_true", help="overwrite --out if it exists")

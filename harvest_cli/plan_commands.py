@@ -160,11 +160,10 @@ def cmd_baseline_ddqn(args: argparse.Namespace) -> int:
     started, cpu = time.monotonic(), time.process_time()
     if args.load:
         params, manifest = load_q(args.load)
-        if (manifest.get("n_agents"), manifest.get("n_targets")) != (scenario.n_agents, scenario.n_targets):
+        if (manifest.n_agents, manifest.n_targets) != (scenario.n_agents, scenario.n_targets):
             raise HarvestError(
-                f"{args.load} was trained for {manifest.get('n_agents')} agents and "
-                f"{manifest.get('n_targets')} targets, the scenario has {scenario.n_agents} and "
-                f"{scenario.n_targets}"
+                f"{args.load} was trained for {manifest.n_agents} agents and {manifest.n_targets} targets, the "
+                f"scenario has {scenario.n_agents} and {scenario.n_targets}"
             )
         info: dict[str, Any] = {"loaded": args.load}
     else:
@@ -248,9 +247,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="Double DQN on the 5^M joint moves; prints its greedy trajectory",
         formatter_class=fmt,
         description="Trains Double DQN with the Lagrangian reward (SPEC §4) on the joint moves "
-        "{north, east, south, west, hover}^M of step rho_max, then prints the greedy episode as the same JSON as "
-        "`harvest plan`. --save writes the Q-network as safetensors (manifest key harvest.ddqn; not a policy "
-        "bundle); --load replays one.",
+        "{north, south, east, west, hover}^M of step rho_max, then prints the greedy episode as the same JSON as "
+        "`harvest plan`. --save writes the Q-network as a policy bundle with action_head lattice (SPEC §5), which "
+        "`harvest evaluate` scores under attack; --load replays one (any lattice bundle with ReLU).",
     )
     p.add_argument("--scenario", required=True, help=SCENARIO_HELP)
     p.add_argument(

@@ -14,12 +14,16 @@ Spaces (SPEC §5): observation x = [p_1x, p_1y, ..., p_Mx, p_My, d_1, ..., d_T] 
 action = (rho_1, alpha_1, ..., rho_M, alpha_M) (2M,), rho in [0, rho_max], alpha in [-pi, pi].
 A policy's mean output in this order is exactly a `polar_clip` bundle's output, which is why
 `harvest policy import` can convert an actor trained here without any remapping.
+
+`actions="lattice"` makes the action space Discrete(5^M): action n is the joint move of the
+`lattice` head (SPEC §5: agent j takes digit j of n in base 5, north/south/east/west/hover at
+rho_max), so a Q-network trained here (SB3's DQN) is a lattice bundle as it stands.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, Literal
 
 import gymnasium
 import numpy as np
@@ -28,12 +32,14 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from harvest_core.policies.network import lattice_action
 from harvest_core.sim.env import DTYPE, BatchedEnv, EnvState, StepResult
 from harvest_core.sim.scenario import Scenario, load_scenario, parse_scenario
 from harvest_core.training.rewards import PenaltyConfig, data_left_norm, step_rewards
 
 ENV_ID = "harvest/DataHarvesting-v0"
 ScenarioArg = str | Scenario | dict[str, Any]
+ActionKind = Literal["polar", "lattice"]
 
 
 def resolve_scenario(scenario: ScenarioArg, max_steps: int | None = None) -> Scenario:
@@ -79,6 +85,32 @@ def action_space(scenario: Scenario, dtype: type = np.float32) -> spaces.Box:
     return spaces.Box(low, high, dtype=dtype)
 
 
+def lattice_action_space(scenario: Scenario) -> spaces.Discrete:
+    """One action per joint move of the lattice head (5^M)."""
+    return spaces.Discrete(5**scenario.n_agents)
+
+
+def single_action_space(scenario: Scenario, actions: ActionKind, dtype: type) -> spaces.Space:
+    if actions == "lattice":
+        return lattice_action_space(scenario)
+    if actions != "polar":
+        raise ValueError(f"actions must be 'polar' or 'lattice', got {actions!r}")
+    return action_space(scenario, dtype)
+
+
+def lattice_actions(actions: np.ndarray, scenario: Scenario) -> tuple[torch.Tensor, torch.Tensor]:
+    """(E,) joint move indices -> rho, alpha (E, M) float64; an index outside [0, 5^M) is refused."""
+    index = torch.as_tensor(np.asarray(actions)).reshape(-1)
+    if index.is_floating_point() or index.dtype == torch.bool:
+        if not bool((index == index.round()).all()):
+            raise ValueError("lattice actions must be integers")
+        index = index.to(torch.int64)
+    n = 5**scenario.n_agents
+    if bool(((index < 0) | (index >= n)).any()):
+        raise ValueError(f"lattice actions must be in [0, {n})")
+    return lattice_action(index.to(torch.int64), scenario.n_agents, scenario.rho_max)
+
+
 def split_actions(actions: np.ndarray, n_agents: int) -> tuple[torch.Tensor, torch.Tensor]:
     """(E, 2M) flattened polar actions -> rho, alpha (E, M) float64; non-finite is refused,
     since a NaN would silently freeze an agent (clamp passes NaN on)."""
@@ -91,14 +123,18 @@ def split_actions(actions: np.ndarray, n_agents: int) -> tuple[torch.Tensor, tor
 class _Stepper:
     """What both envs share: a BatchedEnv, its rewards and the SPEC §4 info of ended episodes."""
 
-    def __init__(self, scenario: Scenario, num_envs: int, penalty: PenaltyConfig):
+    def __init__(self, scenario: Scenario, num_envs: int, penalty: PenaltyConfig, actions: ActionKind = "polar"):
         self.scenario = scenario
         self.env = BatchedEnv(scenario, num_envs)
         self.penalty = penalty
+        self.actions = actions
 
     def step(self, state: EnvState, actions: np.ndarray) -> tuple[StepResult, np.ndarray]:
         """One step of every row; rewards (E,) float64 as in `harvest train` (unscaled)."""
-        rho, alpha = split_actions(actions, self.scenario.n_agents)
+        if self.actions == "lattice":
+            rho, alpha = lattice_actions(actions, self.scenario)
+        else:
+            rho, alpha = split_actions(actions, self.scenario.n_agents)
         result = self.env.step(state, rho, alpha)
         after, st = result.state, self.env.tensors
         ended = result.terminated | result.truncated
@@ -139,11 +175,14 @@ class HarvestEnv(gymnasium.Env):
         large_penalty: float | None = None,
         max_steps: int | None = None,
         dtype: type = np.float32,
+        actions: ActionKind = "polar",
     ):
         self.scenario = resolve_scenario(scenario, max_steps)
-        self._stepper = _Stepper(self.scenario, 1, penalty_config(penalty, lambda_travel, lambda_data, large_penalty))
+        self.action_space = single_action_space(self.scenario, actions, dtype)
+        self._stepper = _Stepper(
+            self.scenario, 1, penalty_config(penalty, lambda_travel, lambda_data, large_penalty), actions
+        )
         self.observation_space = observation_space(self.scenario, dtype)
-        self.action_space = action_space(self.scenario, dtype)
         self._state: EnvState | None = None
 
     def _obs(self) -> np.ndarray:
@@ -162,7 +201,7 @@ class HarvestEnv(gymnasium.Env):
             raise RuntimeError("call reset() before step()")
         if not bool(self._stepper.env.live(self._state)[0]):
             raise RuntimeError("the episode has ended: call reset()")
-        result, reward = self._stepper.step(self._state, np.asarray(action)[None])
+        result, reward = self._stepper.step(self._state, np.asarray(action)[None])  # a batch of one
         self._state = result.state
         terminated, truncated = bool(result.terminated[0]), bool(result.truncated[0])
         info: dict[str, Any] = {}
@@ -193,16 +232,17 @@ class HarvestVectorEnv(VectorEnv):
         large_penalty: float | None = None,
         max_steps: int | None = None,
         dtype: type = np.float32,
+        actions: ActionKind = "polar",
         **_: Any,
     ):
         # **_ takes what make_vec passes on for every env (max_episode_steps, render_mode).
         self.scenario = resolve_scenario(scenario, max_steps)
         self.num_envs = int(num_envs)
+        self.single_action_space = single_action_space(self.scenario, actions, dtype)
         self._stepper = _Stepper(
-            self.scenario, self.num_envs, penalty_config(penalty, lambda_travel, lambda_data, large_penalty)
+            self.scenario, self.num_envs, penalty_config(penalty, lambda_travel, lambda_data, large_penalty), actions
         )
         self.single_observation_space = observation_space(self.scenario, dtype)
-        self.single_action_space = action_space(self.scenario, dtype)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._state = self._stepper.env.initial_state()

@@ -12,6 +12,7 @@ import torch
 from pydantic import BaseModel, ConfigDict
 from torch import Tensor
 
+from harvest_core.policies.bundle import PolicyManifest
 from harvest_core.policies.network import PolicyNetwork
 from harvest_core.sim.env import BatchedEnv
 
@@ -57,6 +58,16 @@ class Perturbation(Protocol):
         ...
 
 
+# (the bundle's manifest, the names of its tensors, the attack's parsed settings) -> why the
+# attack cannot run against that bundle, in one line, or None when it can.
+BundleCheck = Callable[[PolicyManifest, frozenset[str], BaseModel], "str | None"]
+
+
+def any_bundle(manifest: PolicyManifest, tensors: frozenset[str], settings: BaseModel) -> str | None:
+    """The check of an attack that runs against every bundle (it only perturbs observations)."""
+    return None
+
+
 @dataclass(frozen=True)
 class Attack:
     """A registered attack: `build(context, settings)` makes its Perturbation."""
@@ -70,6 +81,8 @@ class Attack:
     # identical, since all start alike and the policy acts on its mean: the evaluator then
     # simulates one episode and counts it `episodes` times (the same numbers, far cheaper).
     stochastic: bool = True
-    # Needs the bundle's critic tensors: refused at submission when the bundle has none.
-    needs_critic: bool = False
     description: str = ""
+    # Which bundles it can attack: the evaluator (and the service, at submission) asks this
+    # before anything runs, so an attack that does not apply is refused with its own reason.
+    check_bundle: BundleCheck = any_bundle
+    applies_to: str = "every policy bundle"

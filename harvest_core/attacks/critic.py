@@ -14,6 +14,11 @@ is differentiable in x_hat (the harvest integral is the channel's closed form), 
 descend on V(s'), keeping per observation the best iterate (the random start included).
 This is one step of look-ahead with the critic as the cost-to-go: the "critic attack" of
 Pattanaik et al. (2018), made exact by differentiating through the simulator's own step.
+
+A `lattice` head acts on argmax(o), whose gradient is zero: there the descent follows the
+expected value sum_n softmax(o_hat)_n V(step(s, move n)) over the 5^M joint moves (each
+V(step(s, move n)) computed once per observation), and the iterates are still kept by the
+exact V(step(s, argmax)).
 """
 
 from __future__ import annotations
@@ -26,7 +31,8 @@ from torch import Tensor
 
 from harvest_core.attacks.base import Attack, AttackContext
 from harvest_core.errors import EvaluationError
-from harvest_core.policies.network import PolicyNetwork, polar_action
+from harvest_core.policies.bundle import PolicyManifest
+from harvest_core.policies.network import PolicyNetwork, lattice_moves, polar_action
 from harvest_core.sim.channel import harvest_by_target
 from harvest_core.sim.env import BatchedEnv
 
@@ -54,19 +60,39 @@ class CriticAttack:
     settings: CriticSettings
     _sums: dict[str, float] = field(default_factory=lambda: {"clean": 0.0, "final": 0.0, "count": 0.0})
 
-    def next_value(self, obs: Tensor, obs_hat: Tensor) -> Tensor:
-        """V(step(s, a(x_hat))) for the true states s read off obs.  (E, 2M + T) -> (E,)"""
+    def value_after(self, obs: Tensor, rho: Tensor, alpha: Tensor) -> Tensor:
+        """V(step(s, (rho, alpha))) for the true states s read off obs.  (E, 2M + T), (E, M) x2 -> (E,)"""
         m = self.network.manifest.n_agents
         st = self.env.tensors
         positions = obs[:, : 2 * m].reshape(-1, m, 2)
         collected = obs[:, 2 * m :]
-        rho, alpha = polar_action(
-            self.network.mean_output(obs_hat), self.network.manifest.action_head, self.env.rho_max
-        )
         end = self.env.endpoints(positions, rho, alpha)
         harvest = harvest_by_target(positions, end, st.target_xy, st.bandwidth, st.k, self.env.height)
         following = torch.cat([end.flatten(1), torch.minimum(collected + harvest, st.data)], dim=1)
         return self.network.value(following).to(torch.float64)
+
+    def next_value(self, obs: Tensor, obs_hat: Tensor) -> Tensor:
+        """V(step(s, a(x_hat))) for the true states s read off obs.  (E, 2M + T) -> (E,)"""
+        rho, alpha = polar_action(
+            self.network.mean_output(obs_hat), self.network.manifest.action_head, self.env.rho_max
+        )
+        return self.value_after(obs, rho, alpha)
+
+    def move_values(self, obs: Tensor) -> Tensor:
+        """V(step(s, move n)) for every joint move of the lattice head.  (E, 2M + T) -> (E, 5^M)"""
+        rho, alpha = lattice_moves(self.network.manifest.n_agents, torch.float64, obs.device)
+        moves = rho.shape[0]
+        rows = obs.repeat_interleave(moves, dim=0)
+        values = self.value_after(rows, self.env.rho_max * rho.repeat(obs.shape[0], 1), alpha.repeat(obs.shape[0], 1))
+        return values.view(obs.shape[0], moves)
+
+    def objective(self, obs: Tensor, obs_hat: Tensor, values: Tensor | None) -> Tensor:
+        """What the descent follows: next_value, or for a lattice head (values = move_values)
+        its softmax expectation.  -> (E,)"""
+        if values is None:
+            return self.next_value(obs, obs_hat)
+        weights = torch.softmax(self.network.mean_output(obs_hat).to(torch.float64), dim=-1)
+        return (weights * values).sum(dim=-1)
 
     def perturb(self, obs: Tensor, generator: torch.Generator) -> Tensor:
         if self.epsilon == 0.0 or obs.numel() == 0:
@@ -80,10 +106,11 @@ class CriticAttack:
         with torch.no_grad():
             clean_v = self.next_value(obs, obs)
             best, best_v = x_adv, self.next_value(obs, x_adv)
+            values = self.move_values(obs) if self.network.manifest.action_head == "lattice" else None
         for _ in range(self.settings.steps):
             with torch.enable_grad():
                 x_var = x_adv.detach().requires_grad_(True)
-                (grad,) = torch.autograd.grad(self.next_value(obs, x_var).sum(), x_var)
+                (grad,) = torch.autograd.grad(self.objective(obs, x_var, values).sum(), x_var)
             # Descent on V, projected onto the L-inf ball around the true observation.
             x_adv = obs + (x_adv - step * grad.sign() - obs).clamp(-eps, eps)
             with torch.no_grad():
@@ -112,11 +139,16 @@ def build(context: AttackContext, settings: BaseModel) -> CriticAttack:
     return CriticAttack(context.network, context.env, float(context.epsilon), settings)
 
 
+def check_bundle(manifest: PolicyManifest, tensors: frozenset[str], settings: BaseModel) -> str | None:
+    return None if any(name.startswith("critic.") for name in tensors) else NO_CRITIC
+
+
 ATTACK = Attack(
     "critic",
     CriticSettings,
     build,
-    needs_critic=True,
+    check_bundle=check_bundle,
+    applies_to="bundles with critic tensors (critic.K.weight/bias), any action head",
     description="per-observation projected gradient descent on the critic's value of the next state, through the exact "
     "step",
 )

@@ -28,7 +28,13 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor, nn
 
 from harvest_core.attacks.base import Attack, AttackContext
-from harvest_core.attacks.divergence import DivergenceFn, DivergenceKind, make_divergence
+from harvest_core.attacks.divergence import (
+    DIVERGENCE_APPLIES,
+    DivergenceFn,
+    DivergenceKind,
+    divergence_check,
+    make_divergence,
+)
 from harvest_core.policies.network import PolicyNetwork, polar_action
 from harvest_core.sim.env import BatchedEnv
 from harvest_core.sim.rollout import play
@@ -59,7 +65,9 @@ class LearnedSettings(BaseModel):
         allow_inf_nan=False,
         description="share of steps (episodes 2..n) acting on uniform noise instead of the adversary",
     )
-    divergence: DivergenceKind = Field("displacement", description="D to maximise: displacement or kl (needs log_std)")
+    divergence: DivergenceKind = Field(
+        "displacement", description="D to maximise: displacement, kl (needs log_std) or softmax (lattice heads)"
+    )
 
 
 class Adversary(nn.Module):
@@ -285,4 +293,6 @@ ATTACK = Attack(
     stochastic=False,
     description="SR²L adversary mu_phi(x) = x + eps tanh(g_phi(x)), trained against the frozen policy on the states it "
     "visits",
+    check_bundle=divergence_check("learned"),
+    applies_to=DIVERGENCE_APPLIES,
 )

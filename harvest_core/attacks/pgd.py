@@ -18,7 +18,13 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor
 
 from harvest_core.attacks.base import Attack, AttackContext
-from harvest_core.attacks.divergence import DivergenceFn, DivergenceKind, make_divergence
+from harvest_core.attacks.divergence import (
+    DIVERGENCE_APPLIES,
+    DivergenceFn,
+    DivergenceKind,
+    divergence_check,
+    make_divergence,
+)
 from harvest_core.policies.network import PolicyNetwork
 
 
@@ -30,7 +36,9 @@ class PgdSettings(BaseModel):
     steps: int = Field(10, ge=1, le=200, description="ascent steps per observation")
     step_size: float = Field(0.25, gt=0, le=2, allow_inf_nan=False, description="step length as a fraction of epsilon")
     random_start: bool = Field(True, description="start from U[-eps, eps]; False starts at the true observation")
-    divergence: DivergenceKind = Field("displacement", description="D to maximise: displacement or kl (needs log_std)")
+    divergence: DivergenceKind = Field(
+        "displacement", description="D to maximise: displacement, kl (needs log_std) or softmax (lattice heads)"
+    )
 
 
 @dataclass
@@ -98,4 +106,6 @@ ATTACK = Attack(
     PgdSettings,
     build,
     description="per-observation projected signed-gradient ascent on the action divergence (maximal action difference)",
+    check_bundle=divergence_check("pgd"),
+    applies_to=DIVERGENCE_APPLIES,
 )

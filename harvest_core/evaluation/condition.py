@@ -16,7 +16,13 @@ from torch import Tensor
 from harvest_core.attacks import AttackContext, Perturbation, get_attack
 from harvest_core.errors import BudgetViolation, EvaluationCancelled, EvaluationError
 from harvest_core.evaluation.report import Condition, Trajectory, ect_stats
-from harvest_core.policies.network import PolicyNetwork, displacement, polar_action, polar_displacement
+from harvest_core.policies.network import (
+    PolicyNetwork,
+    displacement,
+    lattice_index,
+    polar_action,
+    polar_displacement,
+)
 from harvest_core.sim.accounting import EpisodeOutcome
 from harvest_core.sim.env import BatchedEnv, EnvState
 from harvest_core.sim.rollout import ActFn, run_episodes
@@ -53,10 +59,20 @@ def check_budget(obs: Tensor, obs_hat: Tensor, epsilon: float, attack: str, step
 
 
 class ShiftMeter:
-    """Running mean of |displacement taken - displacement for the true state| per agent-step."""
+    """Running mean of |displacement taken - displacement for the true state| per agent-step;
+    for a lattice head also the share of steps whose argmax (the joint move) flipped."""
 
     def __init__(self) -> None:
         self.total, self.count, self.max = 0.0, 0, 0.0
+        self.flips, self.decisions = 0, 0
+
+    def add_flips(self, taken: Tensor, true: Tensor) -> None:
+        self.flips += int((taken != true).sum())
+        self.decisions += taken.numel()
+
+    @property
+    def flip_rate(self) -> float | None:
+        return self.flips / self.decisions if self.decisions else None
 
     def add(self, taken: Tensor, true: Tensor) -> None:
         gap = torch.linalg.vector_norm(taken - true, dim=-1)
@@ -120,7 +136,10 @@ def acting(
                 )
             rho, alpha = polar_action(out, head, rho_max)
             if spec.attack != "none":
-                shift.add(polar_displacement(rho, alpha), displacement(network.mean_output(obs), head, rho_max))
+                clean = network.mean_output(obs)
+                shift.add(polar_displacement(rho, alpha), displacement(clean, head, rho_max))
+                if head == "lattice":
+                    shift.add_flips(lattice_index(out), lattice_index(clean))
         return rho, alpha
 
     return act
@@ -190,6 +209,7 @@ def score(
         degradation=0.0,
         action_shift_mean=shift.mean,
         action_shift_max=shift.max,
+        argmax_flip_rate=shift.flip_rate,
         certified_action_shift_max=None if certificate is None else float(certificate.bound.max()),
         certified_action_shift_ibp_max=None if certificate is None else float(certificate.ibp.max()),
         attack_settings=parsed.model_dump(mode="json"),

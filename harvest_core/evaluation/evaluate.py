@@ -106,19 +106,14 @@ class CheckedRequest:
     radius: RadiusSpec | None = None
 
     def check_policy(self, bundle: PolicyBundle) -> None:
-        """What the request asks of the policy itself: a critic for attacks that use one,
-        log_std for divergence "kl". EvaluationError (about the policy: no `loc`)."""
+        """What the request asks of the policy itself, as each attack's own bundle check says
+        (a critic for `critic`, log_std for divergence "kl", ...). EvaluationError (about the
+        policy: no `loc`)."""
+        tensors = frozenset(bundle.tensors)
         for name, settings in self.settings.items():
-            if get_attack(name).needs_critic and not any(t.startswith("critic.") for t in bundle.tensors):
-                from harvest_core.attacks.critic import NO_CRITIC
-
-                raise EvaluationError(NO_CRITIC)
-            # KL needs the Gaussians' spread, which only a bundle with log_std has.
-            if getattr(settings, "divergence", None) == "kl" and "log_std" not in bundle.tensors:
-                raise EvaluationError(
-                    f"attack {name!r}: divergence 'kl' needs a policy with log_std; this bundle has none (use "
-                    "'displacement')"
-                )
+            refusal = get_attack(name).check_bundle(bundle.manifest, tensors, settings)
+            if refusal is not None:
+                raise EvaluationError(refusal)
 
 
 def check_request(
@@ -387,6 +382,10 @@ def evaluate(
         termination=scenario.termination,
         conditions=conditions,
     )
+    if network.manifest.action_head == "lattice" and nominal_states is not None and nominal_states.shape[0]:
+        from harvest_core.verify.argmax import certified_argmax_margin
+
+        report.certified_argmax_margin = float(certified_argmax_margin(network, nominal_states).min())
     if reference is not None:
         from harvest_core.evaluation.report import Reference
         from harvest_core.planning.gap import reference_block

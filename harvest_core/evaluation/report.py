@@ -56,6 +56,12 @@ class Condition(BaseModel):
     action_shift_max: float = Field(
         0.0, description="largest per-agent |displacement taken - displacement for the true state| over every step"
     )
+    argmax_flip_rate: float | None = Field(
+        None,
+        exclude_if=lambda value: value is None,
+        description="lattice head, attacked conditions: share of steps at which the argmax (the joint move) on the "
+        "perturbed observation differs from the one on the true state",
+    )
     certified_action_shift_max: float | None = Field(
         None,
         description="proved upper bound (IBP or tighter, the smaller per state) of the per-agent action shift over the "
@@ -109,6 +115,13 @@ class Report(BaseModel):
     # SPEC §7: there only when a reference was asked for (the CLI and the API alike).
     reference: Reference | None = Field(default=None, exclude_if=lambda value: value is None)
     gate: GateResult | None = None
+    certified_argmax_margin: float | None = Field(
+        None,
+        exclude_if=lambda value: value is None,
+        description="lattice head only: an epsilon (bisection on [0, 10], to 6e-7) at which the chosen joint move "
+        "provably cannot change anywhere in the ball, at every state of the nominal trajectory (CROWN on the "
+        "output differences); 0 when a state is a near tie",
+    )
     robustness_radius: RadiusResult | None = Field(
         None,
         exclude_if=lambda value: value is None,

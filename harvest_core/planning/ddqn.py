@@ -1,7 +1,8 @@
 """Double DQN on the lattice of joint moves (the paper's DDQN baseline, Sec. IV).
 
 Actions: every agent picks one of {north, east, south, west, hover} with step rho_max (the
-same moves as `astar.MOVES`), so there are 5^M joint actions (125 for the presets), one
+same moves as `astar.MOVES`, agent 0 the most significant digit of the joint index, as
+`astar.joint_moves` numbers them), so there are 5^M joint actions (125 for the presets), one
 output of the Q-network each. Rewards are the training rewards of SPEC §4: -1 per step and,
 when the episode ends (the scenario's termination rule, or the training horizon), the
 Lagrangian penalty lambda_1 travel_time + lambda_2 ||D - d||_2 (20 and 10 by default).
@@ -12,8 +13,15 @@ Huber loss, a replay buffer, epsilon-greedy exploration decayed linearly, and a 
 update every `target_every` gradient steps. Episodes are run by `rollout.run_autoreset`, the
 trainer's one rollout, on E environments at once.
 
-The trained network is saved as safetensors with its own manifest (`harvest.ddqn`), never as
-a pickle; it is not a SPEC §5 policy bundle (its outputs are Q-values, not actions).
+The trained network is saved as a SPEC §5 policy bundle with action_head `lattice` (its
+Q-values are the outputs the head takes the argmax of), never as a pickle, so `harvest
+evaluate` scores it under every attack; the training configuration rides along in the
+bundle's metadata (`harvest.ddqn`). The lattice head numbers the joint moves its own way
+(north, south, east, west, hover; agent 0 the least significant digit), so the output layer's
+rows are permuted on the way (`bundle_order`); the network normalises its input in float32,
+as a float32 bundle's network does, so the bundle computes the same Q-values as the greedy
+policy trained here (an exact tie between two Q-values, which the two numberings would break
+differently, aside).
 """
 
 from __future__ import annotations
@@ -32,13 +40,27 @@ from torch import Tensor
 from harvest_core.errors import HarvestError
 from harvest_core.planning.astar import MOVE_NAMES, joint_moves
 from harvest_core.planning.optimize import Adam
+from harvest_core.policies.bundle import PolicyBundle, PolicyManifest, encode_bundle, load_bundle, read_bundle
+from harvest_core.policies.network import LATTICE_DIGIT_NAMES
 from harvest_core.sim.env import BatchedEnv
 from harvest_core.sim.rollout import play, run_autoreset
 from harvest_core.sim.scenario import Scenario
 from harvest_core.training.rewards import PenaltyConfig, step_rewards
 
-MANIFEST_KEY = "harvest.ddqn"
+MANIFEST_KEY = "harvest.ddqn"  # the training configuration, in the bundle's metadata
 QParams = dict[str, Tensor]
+
+
+def bundle_order(n_agents: int) -> Tensor:
+    """For each lattice-head index n, the DDQN's index of the same joint move.  -> (5^M,) int64"""
+    order = []
+    for n in range(5**n_agents):
+        ddqn = 0
+        for j in range(n_agents):  # the DDQN's agent 0 is its most significant digit
+            move = LATTICE_DIGIT_NAMES[(n // 5**j) % 5]
+            ddqn = ddqn * 5 + MOVE_NAMES.index(move)
+        order.append(ddqn)
+    return torch.tensor(order)
 
 
 @dataclass(frozen=True)
@@ -99,8 +121,9 @@ def init_q(dims: list[int], generator: torch.Generator) -> QParams:
 
 
 def q_values(params: QParams, obs: Tensor) -> Tensor:
-    """Q(s, .) for raw observations (B, 2M + T) -> (B, 5^M); ReLU hidden layers."""
-    z = ((obs - params["obs_shift"]) / params["obs_scale"]).to(torch.float32)
+    """Q(s, .) for raw observations (B, 2M + T) -> (B, 5^M); ReLU hidden layers. The input is
+    normalised in float32, in PolicyNetwork's order, so the saved bundle computes the same."""
+    z = (obs.to(torch.float32) - params["obs_shift"].to(torch.float32)) / params["obs_scale"].to(torch.float32)
     layers = sum(1 for name in params if name.endswith(".weight"))
     for k in range(layers):
         z = F.linear(z, params[f"q.{k}.weight"], params[f"q.{k}.bias"])
@@ -210,38 +233,56 @@ def greedy_actions(scenario: Scenario, params: QParams) -> list[list[tuple[float
     return taken
 
 
+def q_bundle(params: QParams, scenario: Scenario, cfg: DDQNConfig) -> tuple[PolicyBundle, bytes]:
+    """The Q-network as a float32 lattice bundle (SPEC §5), its training configuration in the
+    metadata."""
+    layers = sum(1 for name in params if name.startswith("q.") and name.endswith(".weight"))
+    hidden = [params[f"q.{k}.weight"].shape[0] for k in range(layers - 1)]
+    manifest = PolicyManifest(
+        format_version=1,
+        n_agents=scenario.n_agents,
+        n_targets=scenario.n_targets,
+        hidden=hidden,
+        activation="relu",
+        action_head="lattice",
+    )
+    tensors = {name.replace("q.", "actor.", 1): value for name, value in params.items() if name.startswith("q.")}
+    last = layers - 1
+    order = bundle_order(scenario.n_agents)
+    tensors[f"actor.{last}.weight"] = tensors[f"actor.{last}.weight"][order]
+    tensors[f"actor.{last}.bias"] = tensors[f"actor.{last}.bias"][order]
+    tensors |= {"obs_shift": params["obs_shift"], "obs_scale": params["obs_scale"]}
+    info = {"kind": "ddqn", "rho_max": scenario.rho_max, "config": asdict(cfg)}
+    data = encode_bundle(manifest, tensors, dtype=torch.float32, metadata={MANIFEST_KEY: json.dumps(info)})
+    return read_bundle(data, max_bytes=max(len(data), 1)), data
+
+
 def save_q(path: str | Path, params: QParams, scenario: Scenario, cfg: DDQNConfig) -> None:
-    """safetensors file; `__metadata__["harvest.ddqn"]` is the manifest (its own kind)."""
-    from safetensors.torch import save_file
-
-    manifest = {
-        "format_version": 1,
-        "kind": "ddqn-q-network",
-        "n_agents": scenario.n_agents,
-        "n_targets": scenario.n_targets,
-        "hidden": list(cfg.hidden),
-        "activation": "relu",
-        "moves": list(MOVE_NAMES),
-        "rho_max": scenario.rho_max,
-        "n_actions": len(MOVE_NAMES) ** scenario.n_agents,
-        "config": asdict(cfg),
-    }
-    tensors = {k: v.detach().to(torch.float32).contiguous() for k, v in params.items()}
-    save_file(tensors, str(path), metadata={MANIFEST_KEY: json.dumps(manifest)})
+    """Write `q_bundle` to path."""
+    Path(path).write_bytes(q_bundle(params, scenario, cfg)[1])
 
 
-def load_q(path: str | Path) -> tuple[QParams, dict]:
-    """Read a file written by `save_q` (safetensors only: no pickle is ever loaded)."""
-    from safetensors import SafetensorError, safe_open
+def load_q(path: str | Path) -> tuple[QParams, PolicyManifest]:
+    """A lattice bundle's network as Q-parameters (any lattice bundle with ReLU: the DDQN's, an
+    imported one); read through the bundle validator, so nothing is ever unpickled."""
+    bundle = load_bundle(path)
+    if bundle.manifest.action_head != "lattice" or bundle.manifest.activation != "relu":
+        raise HarvestError(
+            f"{path}: a DDQN network is a lattice bundle with ReLU; this one has action_head "
+            f"{bundle.manifest.action_head!r} and activation {bundle.manifest.activation!r}"
+        )
+    t = bundle.tensors
+    params = {name.replace("actor.", "q.", 1): t[name].to(torch.float32) for name in t if name.startswith("actor.")}
+    last = len(bundle.manifest.hidden)
+    inverse = torch.argsort(bundle_order(bundle.manifest.n_agents))  # DDQN index -> lattice index
+    params[f"q.{last}.weight"] = params[f"q.{last}.weight"][inverse]
+    params[f"q.{last}.bias"] = params[f"q.{last}.bias"][inverse]
+    shift, scale = default_identity(bundle.manifest.obs_dim)
+    params["obs_shift"] = t.get("obs_shift", shift).double()
+    params["obs_scale"] = t.get("obs_scale", scale).double()
+    return params, bundle.manifest
 
-    try:
-        with safe_open(str(path), framework="pt") as handle:
-            meta = handle.metadata() or {}
-            if MANIFEST_KEY not in meta:
-                raise HarvestError(f"{path}: no {MANIFEST_KEY!r} manifest; not a harvest DDQN network")
-            manifest = json.loads(meta[MANIFEST_KEY])
-            params = {name: handle.get_tensor(name) for name in handle.keys()}  # noqa: SIM118 - safe_open has no iterator
-    except (SafetensorError, OSError) as exc:
-        raise HarvestError(f"cannot read DDQN network {str(path)!r}: {exc}") from None
-    params["obs_shift"], params["obs_scale"] = params["obs_shift"].double(), params["obs_scale"].double()
-    return params, manifest
+
+def default_identity(obs_dim: int) -> tuple[Tensor, Tensor]:
+    """The normalisation of a bundle without obs_shift/obs_scale: none."""
+    return torch.zeros(obs_dim, dtype=torch.float64), torch.ones(obs_dim, dtype=torch.float64)

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from harvest_core.errors import BundleError, first_error
 from harvest_core.sim.scenario import Scenario
@@ -34,6 +34,12 @@ DEFAULT_MAX_BYTES = 16 * 2**20
 MAX_HEADER_BYTES = 1 * 2**20
 MAX_RANK = 4
 _DTYPES = {"F32": np.dtype("<f4"), "F64": np.dtype("<f8")}
+ActionHead = Literal["polar_clip", "unit_squash", "lattice"]
+ACTION_HEADS: tuple[str, ...] = ("polar_clip", "unit_squash", "lattice")
+# The lattice head has one output per joint move, 5^M: 5^6 = 15625 outputs already take 4 MB of
+# float32 weights behind a hidden layer of 64, a quarter of the default upload limit.
+LATTICE_MOVES = 5
+MAX_LATTICE_AGENTS = 6
 
 
 class PolicyManifest(BaseModel):
@@ -46,7 +52,15 @@ class PolicyManifest(BaseModel):
     n_targets: int = Field(ge=1, le=1024)
     hidden: list[Annotated[int, Field(ge=1, le=4096)]] = Field(max_length=16)
     activation: Literal["tanh", "relu"]
-    action_head: Literal["polar_clip", "unit_squash"]
+    action_head: ActionHead
+
+    @model_validator(mode="after")
+    def _lattice_size(self) -> PolicyManifest:
+        if self.action_head == "lattice" and self.n_agents > MAX_LATTICE_AGENTS:
+            raise ValueError(
+                f"action_head 'lattice' has 5^M outputs; at most {MAX_LATTICE_AGENTS} agents, got {self.n_agents}"
+            )
+        return self
 
     @property
     def obs_dim(self) -> int:
@@ -54,7 +68,13 @@ class PolicyManifest(BaseModel):
 
     @property
     def action_dim(self) -> int:
+        """(rho, alpha) per agent: what the head turns the outputs into."""
         return 2 * self.n_agents
+
+    @property
+    def output_dim(self) -> int:
+        """Outputs of the actor's last layer: 2M, or one per joint move (5^M) for `lattice`."""
+        return LATTICE_MOVES**self.n_agents if self.action_head == "lattice" else self.action_dim
 
 
 @dataclass(frozen=True)
@@ -83,7 +103,7 @@ class PolicyBundle:
 def expected_shapes(manifest: PolicyManifest) -> dict[str, tuple[int, ...]]:
     """Shapes of the required actor tensors (actor.K.weight/bias), nothing else: the optional
     obs_shift, obs_scale and log_std are sized by OPTIONAL_SHAPES, the critic by _check_critic."""
-    dims = [manifest.obs_dim, *manifest.hidden, manifest.action_dim]
+    dims = [manifest.obs_dim, *manifest.hidden, manifest.output_dim]
     shapes: dict[str, tuple[int, ...]] = {}
     for k in range(len(dims) - 1):
         shapes[f"actor.{k}.weight"] = (dims[k + 1], dims[k])
@@ -125,6 +145,8 @@ def _check_tensors(manifest: PolicyManifest, tensors: dict[str, np.ndarray]) -> 
     for name, tensor in tensors.items():
         if name in required:
             want = required[name]
+        elif name == "log_std" and manifest.action_head == "lattice":
+            raise BundleError("tensor 'log_std' in a lattice bundle: its argmax over joint moves has no Gaussian")
         elif name in OPTIONAL_SHAPES:
             want = (sizes[OPTIONAL_SHAPES[name]],)
         elif name.startswith("critic."):

@@ -4,6 +4,9 @@ Sources:
 - `sb3`: a Stable-Baselines3 PPO/A2C `model.zip` (MlpPolicy). Only two members are read: the
   `data` JSON (for the activation; its pickled `:serialized:` blobs are never decoded) and
   `policy.pth`, a state_dict of tensors.
+- `sb3-dqn`: a Stable-Baselines3 DQN `model.zip` (MlpPolicy), read the same way; its online
+  Q-network `q_net.q_net.*` becomes a `lattice` bundle (trained on the env's
+  `actions="lattice"` variant, action n is the lattice head's joint move n).
 - `cleanrl`: the `agent.pt`/`.cleanrl_model` of CleanRL's ppo_continuous_action.py, i.e.
   `torch.save(agent.state_dict())` with `actor_mean.{0,2,4}`, `actor_logstd`, `critic.*`.
 - `state_dict`: any `torch.save(module.state_dict())` of an `nn.Sequential` of Linear layers and
@@ -35,11 +38,11 @@ import torch
 from torch import Tensor
 
 from harvest_core.errors import BundleError
-from harvest_core.policies.bundle import PolicyBundle, PolicyManifest, encode_bundle, read_bundle
+from harvest_core.policies.bundle import LATTICE_MOVES, PolicyBundle, PolicyManifest, encode_bundle, read_bundle
 from harvest_core.sim.scenario import Scenario
 
-Source = Literal["sb3", "cleanrl", "state_dict"]
-SOURCES: tuple[str, ...] = ("sb3", "cleanrl", "state_dict")
+Source = Literal["sb3", "sb3-dqn", "cleanrl", "state_dict"]
+SOURCES: tuple[str, ...] = ("sb3", "sb3-dqn", "cleanrl", "state_dict")
 MAX_MEMBER_BYTES = 256 * 2**20  # a zip member is inflated in memory: bound it (zip bombs)
 _SB3_ACTIVATIONS = {"Tanh": "tanh", "ReLU": "relu"}
 Layers = list[tuple[Tensor, Tensor]]  # (weight [out, in], bias [out]) per Linear layer
@@ -109,22 +112,24 @@ def _read_zip_member(archive: zipfile.ZipFile, name: str, path: Path) -> bytes:
     return archive.read(info)
 
 
-def _sb3_activation(data_json: dict[str, Any]) -> str:
-    """From the repr SB3 writes next to its pickled blob ("<class '...activation.ReLU'>")."""
+def _sb3_activation(data_json: dict[str, Any], default: str = "Tanh") -> str:
+    """From the repr SB3 writes next to its pickled blob ("<class '...activation.ReLU'>");
+    absent, the algorithm's default (PPO/A2C: Tanh, DQN: ReLU)."""
     kwargs = data_json.get("policy_kwargs") or {}
     for key in ("features_extractor_class", "squash_output"):
         if kwargs.get(key) not in (None, False) and "FlattenExtractor" not in str(kwargs.get(key)):
             raise BundleError(f"SB3 policy_kwargs {key}={kwargs[key]!r} cannot be expressed as a SPEC §5 MLP bundle")
     if data_json.get("use_sde"):
         raise BundleError("SB3 models trained with use_sde (gSDE) are not supported: train with use_sde=False")
-    text = str(kwargs.get("activation_fn", "Tanh"))  # absent: SB3's PPO/A2C default, Tanh
+    text = str(kwargs.get("activation_fn", default))
     for name, activation in _SB3_ACTIVATIONS.items():
         if text.endswith(f".{name}'>") or text == name:
             return activation
     raise BundleError(f"SB3 activation {text!r} is not supported (tanh or relu)")
 
 
-def _from_sb3(path: Path, data: bytes) -> tuple[Layers, Layers, Tensor | None, str]:
+def _sb3_members(path: Path, data: bytes) -> tuple[dict[str, Any], dict[str, Tensor]]:
+    """An SB3 zip's `data` JSON and `policy.pth` tensors (nothing else is read)."""
     try:
         archive = zipfile.ZipFile(io.BytesIO(data))
     except zipfile.BadZipFile:
@@ -138,16 +143,35 @@ def _from_sb3(path: Path, data: bytes) -> tuple[Layers, Layers, Tensor | None, s
         except (json.JSONDecodeError, UnicodeDecodeError):
             raise BundleError(f"'data' in {str(path)!r} is not JSON: not a Stable-Baselines3 model zip") from None
         tensors = load_tensors(_read_zip_member(archive, "policy.pth", path), f"policy.pth in {str(path)!r}")
-    activation = _sb3_activation(data_json)
-    if "action_net.weight" not in tensors:
-        policy = str((data_json.get("policy_class") or {}).get("__module__", "?"))
-        raise BundleError(
-            f"no action_net in policy.pth (policy from {policy}): only PPO/A2C MlpPolicy actors can be imported"
-        )
     extra = sorted(n for n in tensors if "features_extractor" in n)
     if extra:
         raise BundleError(
             f"the policy has a features extractor with parameters ({extra[0]}, ...): only MLP policies can be imported"
+        )
+    return data_json, tensors
+
+
+def _from_sb3_dqn(path: Path, data: bytes) -> tuple[Layers, str]:
+    """The online Q-network of an SB3 DQN (q_net.q_net.K; the target copy is left out)."""
+    data_json, tensors = _sb3_members(path, data)
+    q_net = linear_chain(tensors, "q_net.q_net.")
+    if not q_net:
+        policy = str((data_json.get("policy_class") or {}).get("__module__", "?"))
+        raise BundleError(
+            f"no q_net.q_net.K tensors in policy.pth (policy from {policy}): not an SB3 DQN MlpPolicy (PPO/A2C: "
+            "--from sb3)"
+        )
+    return q_net, _sb3_activation(data_json, default="ReLU")
+
+
+def _from_sb3(path: Path, data: bytes) -> tuple[Layers, Layers, Tensor | None, str]:
+    data_json, tensors = _sb3_members(path, data)
+    activation = _sb3_activation(data_json)
+    if "action_net.weight" not in tensors:
+        policy = str((data_json.get("policy_class") or {}).get("__module__", "?"))
+        hint = " (a DQN: --from sb3-dqn)" if any(n.startswith("q_net.") for n in tensors) else ""
+        raise BundleError(
+            f"no action_net in policy.pth (policy from {policy}): only PPO/A2C MlpPolicy actors can be imported{hint}"
         )
     # Old SB3 versions had a shared trunk before the policy/value branches.
     shared = linear_chain(tensors, "mlp_extractor.shared_net.")
@@ -208,25 +232,69 @@ def _from_state_dict(
     return actor, critic, log_std, {k: tensors[k] for k in ("obs_shift", "obs_scale") if k in tensors}
 
 
+def network_sizes(in_dim: int, out_dim: int, action_head: str, scenario: Scenario | None) -> tuple[int, int]:
+    """(M, T) of a network mapping in_dim observations to out_dim outputs under the head (2M
+    outputs, or 5^M for `lattice`; 2M + T inputs), checked against `scenario` when given."""
+    if action_head == "lattice":
+        n_agents = next((m for m in range(1, 32) if LATTICE_MOVES**m >= out_dim), 0)
+        if LATTICE_MOVES**n_agents != out_dim:
+            raise BundleError(
+                f"the network maps {in_dim} inputs to {out_dim} outputs: the lattice head needs 5^M outputs "
+                "(5, 25, 125, ...), one per joint move"
+            )
+    elif out_dim % 2 == 0:
+        n_agents = out_dim // 2
+    else:
+        raise BundleError(
+            f"the actor maps {in_dim} inputs to {out_dim} outputs: a harvest actor maps 2M + T observations "
+            "to 2M outputs (rho, alpha per agent)"
+        )
+    n_targets = in_dim - 2 * n_agents
+    if n_targets < 1:
+        raise BundleError(
+            f"the network maps {in_dim} inputs to {out_dim} outputs: too few inputs for {n_agents} agents' positions "
+            "(2M) and at least one target"
+        )
+    if scenario is not None and (scenario.n_agents, scenario.n_targets) != (n_agents, n_targets):
+        width = LATTICE_MOVES**scenario.n_agents if action_head == "lattice" else 2 * scenario.n_agents
+        raise BundleError(
+            f"the network is for {n_agents} agents and {n_targets} targets ({in_dim} inputs, {out_dim} outputs), "
+            f"scenario {scenario.name!r} has {scenario.n_agents} and {scenario.n_targets} ({scenario.obs_dim} inputs, "
+            f"{width} outputs with action_head {action_head!r})"
+        )
+    return n_agents, n_targets
+
+
 def import_policy(
     path: str | Path,
     source: Source,
     *,
     activation: str | None = None,
     prefix: str | None = None,
-    action_head: str = "polar_clip",
+    action_head: str | None = None,
     scenario: Scenario | None = None,
 ) -> tuple[PolicyBundle, bytes]:
     """Read `path` as `source`, check the architecture, and encode a validated SPEC §5 bundle
     (float32). n_agents M = outputs / 2 and n_targets T = inputs - 2M, checked against
-    `scenario` when given. activation: for sb3 read from the zip; otherwise default tanh."""
+    `scenario` when given. activation: for sb3 read from the zip; otherwise default tanh.
+    action_head: default `lattice` for sb3-dqn, `polar_clip` otherwise."""
+    action_head = action_head or ("lattice" if source == "sb3-dqn" else "polar_clip")
     path = Path(path)
     try:
         data = path.read_bytes()
     except OSError as exc:
         raise BundleError(f"cannot read {str(path)!r}: {exc.strerror or exc}") from None
     normalization: dict[str, Tensor] = {}
-    if source == "sb3":
+    critic: Layers = []
+    log_std: Tensor | None = None
+    if source == "sb3-dqn":
+        if action_head != "lattice":
+            raise BundleError(f"an SB3 DQN's Q-values take the lattice head; --action-head {action_head} cannot")
+        actor, found = _from_sb3_dqn(path, data)
+        if activation is not None and activation != found:
+            raise BundleError(f"--activation {activation} disagrees with the SB3 model's {found}")
+        activation = found
+    elif source == "sb3":
         actor, critic, log_std, found = _from_sb3(path, data)
         if activation is not None and activation != found:
             raise BundleError(f"--activation {activation} disagrees with the SB3 model's {found}")
@@ -235,23 +303,18 @@ def import_policy(
         actor, critic, log_std = _from_cleanrl(path, data)
     elif source == "state_dict":
         actor, critic, log_std, normalization = _from_state_dict(
-            path, data, prefix, None if scenario is None else 2 * scenario.n_agents
+            path,
+            data,
+            prefix,
+            None
+            if scenario is None
+            else (LATTICE_MOVES**scenario.n_agents if action_head == "lattice" else 2 * scenario.n_agents),
         )
     else:
         raise BundleError(f"unknown source {source!r}; known: {', '.join(SOURCES)}")
     activation = activation or "tanh"
     in_dim, out_dim = actor[0][0].shape[1], actor[-1][0].shape[0]
-    if out_dim % 2 or in_dim <= out_dim:
-        raise BundleError(
-            f"the actor maps {in_dim} inputs to {out_dim} outputs: a harvest actor maps 2M + T observations "
-            "to 2M outputs (rho, alpha per agent)"
-        )
-    n_agents, n_targets = out_dim // 2, in_dim - out_dim
-    if scenario is not None and (scenario.n_agents, scenario.n_targets) != (n_agents, n_targets):
-        raise BundleError(
-            f"the actor is for {n_agents} agents and {n_targets} targets, the scenario has "
-            f"{scenario.n_agents} and {scenario.n_targets}"
-        )
+    n_agents, n_targets = network_sizes(in_dim, out_dim, action_head, scenario)
     tensors = {}
     for k, (w, b) in enumerate(actor):
         tensors[f"actor.{k}.weight"], tensors[f"actor.{k}.bias"] = w, b
@@ -259,7 +322,7 @@ def import_policy(
     if critic and critic[0][0].shape[1] == in_dim and critic[-1][0].shape[0] == 1:
         for k, (w, b) in enumerate(critic):
             tensors[f"critic.{k}.weight"], tensors[f"critic.{k}.bias"] = w, b
-    if log_std is not None and log_std.shape == (out_dim,):
+    if log_std is not None and log_std.shape == (out_dim,) and action_head != "lattice":
         tensors["log_std"] = log_std
     for name, value in normalization.items():
         if value.shape != (in_dim,):

@@ -1,5 +1,5 @@
-"""The policy network of a bundle (SPEC §5): an MLP with a mean output, its two action
-heads, and a way to create a fresh, valid bundle.
+"""The policy network of a bundle (SPEC §5): an MLP with a mean output, its action heads
+(polar_clip, unit_squash, lattice), and a way to create a fresh, valid bundle.
 
 `PolicyNetwork` is an ordinary torch module, so the evaluator runs it, the attacks
 differentiate through it, and the trainer optimises it; `to_bundle` writes it back.
@@ -13,7 +13,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from harvest_core.policies.bundle import PolicyBundle, PolicyManifest, encode_bundle, read_bundle
+from harvest_core.policies.bundle import LATTICE_MOVES, PolicyBundle, PolicyManifest, encode_bundle, read_bundle
 from harvest_core.sim.scenario import Scenario
 
 # In place, on the fresh output of the layer before: autograd allows it (a linear layer's backward
@@ -41,7 +41,7 @@ class PolicyNetwork(nn.Module):
         self.manifest = manifest
         self.activation = _ACTIVATIONS[manifest.activation]
         obs_dim, act_dim = manifest.obs_dim, manifest.action_dim
-        self.actor = _mlp([obs_dim, *manifest.hidden, act_dim], dtype)
+        self.actor = _mlp([obs_dim, *manifest.hidden, manifest.output_dim], dtype)
         self.critic = None if critic_hidden is None else _mlp([obs_dim, *critic_hidden, 1], dtype)
         self.log_std = nn.Parameter(torch.zeros(act_dim, dtype=dtype)) if with_log_std else None
         self.register_buffer("obs_shift", torch.zeros(obs_dim, dtype=dtype))
@@ -57,7 +57,7 @@ class PolicyNetwork(nn.Module):
         return layers[last](h)
 
     def mean_output(self, obs: Tensor) -> Tensor:
-        """o = W_L h_L + b_L.  obs (..., 2M + T) -> (..., 2M)"""
+        """o = W_L h_L + b_L.  obs (..., 2M + T) -> (..., 2M), or (..., 5^M) for `lattice`"""
         return self._run(self.actor, obs)
 
     def value(self, obs: Tensor) -> Tensor:
@@ -88,8 +88,54 @@ class PolicyNetwork(nn.Module):
         return read_bundle(data, max_bytes=max(len(data), 1)), data
 
 
+# SPEC §5 lattice digits 0..4: north, south, east, west, hover, as (rho / rho_max, alpha).
+LATTICE_DIGITS: tuple[tuple[float, float], ...] = (
+    (1.0, math.pi / 2),
+    (1.0, -math.pi / 2),
+    (1.0, 0.0),
+    (1.0, math.pi),
+    (0.0, 0.0),
+)
+LATTICE_DIGIT_NAMES = ("north", "south", "east", "west", "hover")
+_LATTICE_TABLES: dict[tuple[int, torch.dtype, torch.device], tuple[Tensor, Tensor]] = {}
+
+
+def lattice_moves(
+    n_agents: int, dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu"
+) -> tuple[Tensor, Tensor]:
+    """Every joint move of the lattice head, by its index n: agent j takes digit j of n in base 5
+    (agent 0 the least significant), scaled by rho_max = 1.  -> rho, alpha (5^M, M)"""
+    key = (n_agents, dtype, torch.device(device))
+    if key not in _LATTICE_TABLES:
+        n = torch.arange(LATTICE_MOVES**n_agents)
+        digits = torch.stack([(n // LATTICE_MOVES**j) % LATTICE_MOVES for j in range(n_agents)], dim=-1)
+        table = torch.tensor(LATTICE_DIGITS, dtype=dtype)
+        _LATTICE_TABLES[key] = (table[digits, 0].to(device), table[digits, 1].to(device))
+    return _LATTICE_TABLES[key]
+
+
+def lattice_index(output: Tensor) -> Tensor:
+    """The chosen joint move: argmax over the 5^M outputs, the lowest index on ties (torch's
+    argmax returns the first maximal value).  output (..., 5^M) -> (...,) int64"""
+    return output.argmax(dim=-1)
+
+
+def lattice_action(index: Tensor, n_agents: int, rho_max: float) -> tuple[Tensor, Tensor]:
+    """Joint move indices as polar actions, float64 whatever the network's precision (the moves
+    are constants, not outputs).  index (...,) -> rho, alpha (..., M)"""
+    rho, alpha = lattice_moves(n_agents, torch.float64, index.device)
+    return rho_max * rho[index], alpha[index]
+
+
+def lattice_agents(output: Tensor) -> int:
+    """M from a lattice output's width 5^M (checked by the bundle's validation)."""
+    return round(math.log(output.shape[-1], LATTICE_MOVES))
+
+
 def polar_action(output: Tensor, action_head: str, rho_max: float) -> tuple[Tensor, Tensor]:
-    """SPEC §5 action heads.  output (..., 2M) -> rho, alpha (..., M)"""
+    """SPEC §5 action heads.  output (..., 2M) (or (..., 5^M) for `lattice`) -> rho, alpha (..., M)"""
+    if action_head == "lattice":
+        return lattice_action(lattice_index(output), lattice_agents(output), rho_max)
     first, second = output[..., 0::2], output[..., 1::2]
     if action_head == "polar_clip":
         return first.clamp(0.0, rho_max), second

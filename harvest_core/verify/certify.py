@@ -184,19 +184,28 @@ def _backward(
     return mid_out - rad_out, mid_out + rad_out
 
 
+def _relaxations(
+    layers: Layers, activation: str, centre: Array, radius: Array, ibp: list[tuple[Array, Array]]
+) -> list[tuple[Array, Array, Array]]:
+    """The linear enclosure (slope, mid, half) of every hidden activation, layer by layer, each
+    from CROWN bounds of its pre-activation intersected with IBP's."""
+    relax: list[tuple[Array, Array, Array]] = []
+    for m in range(len(layers) - 1):
+        lower, upper = _backward(layers, relax, m, centre, radius) if m > 0 else ibp[0]
+        lower, upper = np.maximum(lower, ibp[m][0]), np.minimum(upper, ibp[m][1])
+        slope, b_low, b_up = _relaxation(activation, lower, upper)
+        relax.append((slope, (b_up + b_low) / 2, (b_up - b_low) / 2))
+    return relax
+
+
 def _linear(
     layers: Layers, activation: str, lo: Array, hi: Array, ibp: list[tuple[Array, Array]]
 ) -> tuple[Array, Array]:
     centre, radius = (hi + lo) / 2, (hi - lo) / 2
-    relax: list[tuple[Array, Array, Array]] = []
-    for m in range(len(layers)):
-        lower, upper = _backward(layers, relax, m, centre, radius) if m > 0 else ibp[0]
-        lower, upper = np.maximum(lower, ibp[m][0]), np.minimum(upper, ibp[m][1])
-        if m == len(layers) - 1:
-            return lower, upper
-        slope, b_low, b_up = _relaxation(activation, lower, upper)
-        relax.append((slope, (b_up + b_low) / 2, (b_up - b_low) / 2))
-    raise AssertionError("unreachable")
+    relax = _relaxations(layers, activation, centre, radius, ibp)
+    m = len(layers) - 1
+    lower, upper = _backward(layers, relax, m, centre, radius) if m > 0 else ibp[0]
+    return np.maximum(lower, ibp[m][0]), np.minimum(upper, ibp[m][1])
 
 
 def linear_bounds(
@@ -227,11 +236,16 @@ def max_displacement_gap(out_lo: Tensor, out_hi: Tensor, clean_out: Tensor, acti
 
 
 def certify_action_shift(network: PolicyNetwork, states: Tensor, epsilon: float, rho_max: float) -> ShiftCertificate:
-    """IBP and CROWN-style certificates of the action shift at each state (S, 2M + T)."""
+    """IBP and CROWN-style certificates of the action shift at each state (S, 2M + T); for a
+    lattice head, through the moves its argmax can reach (verify/argmax.py)."""
     x = states.double()
     if epsilon == 0.0 or x.shape[0] == 0:
         zero = torch.zeros(x.shape[0], dtype=torch.float64)
         return ShiftCertificate(zero, zero)
+    if network.manifest.action_head == "lattice":
+        from harvest_core.verify.argmax import lattice_shift_certificate
+
+        return lattice_shift_certificate(network, states, epsilon, rho_max)
     layers = _folded_layers(network)
     activation = network.manifest.activation
     centre = _array(x)

@@ -21,6 +21,7 @@ from starlette.datastructures import UploadFile
 from harvest_cli.junit import junit_xml
 from harvest_core.attacks import ATTACKS
 from harvest_core.evaluation.report import Report
+from harvest_core.policies.bundle import ACTION_HEADS
 from harvest_core.sim.scenario import PRESET_PREFIX, PRESETS
 from service import tables
 from service.auth import authenticate
@@ -29,6 +30,7 @@ from service.errors import Problem, pydantic_errors
 from service.routes.common import owned_rows, well_formed
 from service.routes.evaluations import create_evaluation
 from service.routes.policies import _accept as accept_upload  # the API's own checks and storage
+from service.routes.policies import _default_format as default_format
 from service.schemas import EvaluationCreate, EvaluationPublic, EvaluationSummary
 from service.ui import session as sessions
 from service.ui.session import UiSession
@@ -175,6 +177,8 @@ def evaluation_page(request: Request, evaluation_id: str, attacked: int = -1) ->
         attacked=attacked,
         label=condition_label,
         live=not job.status.terminal,
+        # A lattice policy's report carries its certified argmax margin (and flip rates).
+        lattice=evaluation.result is not None and evaluation.result.certified_argmax_margin is not None,
     )
 
 
@@ -296,14 +300,20 @@ async def upload(request: Request) -> Response:
             return _bad_csrf(request, ui)
         file = form.get("file")
         if not isinstance(file, UploadFile):
-            return await run_in_threadpool(_new, request, services, ui, 422, upload_error="Choose a .safetensors file.")
+            return await run_in_threadpool(
+                _new, request, services, ui, 422, upload_error="Choose a .safetensors or .onnx file."
+            )
         data, filename = await file.read(limit + 1), file.filename
+        head = form.get("action_head")
+        upload_format = default_format(filename)
+        # The form offers the head for ONNX files; a bundle names its own head.
+        action_head = head if upload_format == "onnx" and head in ACTION_HEADS else "polar_clip"
     if len(data) > limit:
         return await run_in_threadpool(
             _new, request, services, ui, 413, upload_error=f"Over the limit of {limit} bytes."
         )
     try:
-        row = await run_in_threadpool(accept_upload, services, ui.owner, data, filename)
+        row = await run_in_threadpool(accept_upload, services, ui.owner, data, filename, upload_format, action_head)
     except Problem as exc:
         return await run_in_threadpool(_new, request, services, ui, exc.status, upload_error=exc.detail)
     return RedirectResponse(f"/ui/new?uploaded={row.id}", status_code=303)

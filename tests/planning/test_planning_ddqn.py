@@ -1,5 +1,5 @@
-"""DDQN learns a 1-agent, 1-target lattice case, and its network round-trips through
-safetensors with its own manifest."""
+"""DDQN learns a 1-agent, 1-target lattice case, and its network round-trips through a
+lattice policy bundle."""
 
 from __future__ import annotations
 
@@ -47,6 +47,6 @@ def test_ddqn_learns_the_straight_line(tmp_path) -> None:
     path = tmp_path / "q.safetensors"
     save_q(path, params, scenario, FAST)
     loaded, manifest = load_q(path)
-    assert manifest["kind"] == "ddqn-q-network" and manifest["n_actions"] == 5
+    assert manifest.action_head == "lattice" and manifest.output_dim == 5
     assert simulate(scenario, greedy_actions(scenario, loaded))["ect"] == pytest.approx(3.0, abs=1e-9)
     assert path.read_bytes()[:1] != b"\x80"  # not a pickle
