@@ -11,7 +11,7 @@ from sqlalchemy import JSON, Column, Float, ForeignKey, Index, Integer, Row, Str
 from workers.db import Database
 from workers.tables import metadata
 
-__all__ = ["api_keys", "insert_row", "metadata", "policies", "scenarios"]
+__all__ = ["api_keys", "insert_row", "metadata", "policies", "scenarios", "ui_sessions"]
 
 # A bearer token, stored as its sha256 only (service.auth). The key's id is the owner of what it creates.
 api_keys = Table(
@@ -47,6 +47,18 @@ policies = Table(
     Column("manifest", JSON, nullable=False),
     Column("created_at", Float, nullable=False),
     Index(None, "owner", "id"),
+)
+
+# A dashboard sign-in (service.ui.session): the sha256 of the cookie's random token, never the
+# token. Deleted at sign-out; rows past expires_at are dead and deleted at the next sign-in.
+ui_sessions = Table(
+    "ui_sessions",
+    metadata,
+    Column("id", String(64), primary_key=True),
+    Column("owner", String(40), ForeignKey("api_keys.id"), nullable=False),
+    Column("created_at", Float, nullable=False),
+    Column("expires_at", Float, nullable=False),
+    Index(None, "expires_at"),
 )
 
 

@@ -8,8 +8,11 @@ from __future__ import annotations
 
 import json
 import secrets
+from collections.abc import Mapping
+from http import HTTPStatus
 from pathlib import Path
 from typing import Annotated, Any
+from urllib.parse import quote
 
 from fastapi import APIRouter, Form, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
@@ -41,14 +44,30 @@ templates = Jinja2Templates(directory=HERE / "templates")
 router = APIRouter(prefix="/ui", include_in_schema=False)
 
 FILTER_STATUSES = [s.value for s in JobStatus]
+MAX_KEY_CHARS = 200  # an API key is far shorter (service.auth); longer is not one
+MAX_NEXT_CHARS = 300
 
 
 def _page(request: Request, name: str, ui: UiSession | None, code: int = 200, **context: Any) -> HTMLResponse:
     return templates.TemplateResponse(request, name, {"ui": ui, **context}, status_code=code)
 
 
-def _signin(request: Request) -> RedirectResponse:
-    return RedirectResponse(f"/ui/signin?next={request.url.path}", status_code=303)
+def _signin(request: Request, back: str | None = None) -> RedirectResponse:
+    """To the sign-in page, which then leads to `back` (a page: the action of a POST cannot be
+    repeated by a redirect), by default the page asked for."""
+    return RedirectResponse(f"/ui/signin?next={quote(back or request.url.path, safe='/')}", status_code=303)
+
+
+def error_page(request: Request, status: int, detail: str, headers: Mapping[str, str]) -> Response:
+    """Any error under /ui (a malformed form or query, an unknown page, the database away) as a
+    page of the dashboard, not as the API's problem document (service.errors.install)."""
+    try:
+        title = HTTPStatus(status).phrase
+    except ValueError:
+        title = "Error"
+    return templates.TemplateResponse(
+        request, "error.html", {"ui": None, "title": title, "detail": detail}, status_code=status, headers=dict(headers)
+    )
 
 
 def _services(request: Request) -> Services:
@@ -83,25 +102,30 @@ def signin_page(request: Request, next: str = "/ui/evaluations") -> Response:
 @router.post("/signin", response_class=HTMLResponse)
 def signin(
     request: Request,
-    api_key: Annotated[str, Form(max_length=200)] = "",
-    next: Annotated[str, Form(max_length=300)] = "/ui/evaluations",
+    api_key: Annotated[str, Form()] = "",
+    next: Annotated[str, Form()] = "/ui/evaluations",
 ) -> Response:
     services = _services(request)
     if not sessions.same_origin(request):
         return _page(request, "signin.html", None, 403, next=_local(next), error="Sign-in from another site refused.")
+    if len(api_key) > MAX_KEY_CHARS:  # no key is this long: refused before any lookup
+        return _page(request, "signin.html", None, 401, next=_local(next), error="Invalid or revoked API key.")
     owner = authenticate(services.db, api_key.strip())
     if owner is None:
         return _page(request, "signin.html", None, 401, next=_local(next), error="Invalid or revoked API key.")
     response = RedirectResponse(_local(next), status_code=303)
-    sessions.set_cookie(response, request, sessions.new_cookie(services.db, owner))
+    sessions.set_cookie(response, request, sessions.new_session(services.db, owner))
     return response
 
 
 @router.post("/signout")
 def signout(request: Request, csrf: Annotated[str, Form()] = "") -> Response:
-    ui = sessions.read_session(_services(request).db, request)
-    if ui is not None and not sessions.csrf_ok(ui, csrf, request):
-        return _bad_csrf(request, ui)
+    db = _services(request).db
+    ui = sessions.read_session(db, request)
+    if ui is not None:
+        if not sessions.csrf_ok(ui, csrf, request):
+            return _bad_csrf(request, ui)
+        sessions.end_session(db, ui.cookie)
     response = RedirectResponse("/ui/signin", status_code=303)
     sessions.clear_cookie(response)
     return response
@@ -109,7 +133,8 @@ def signout(request: Request, csrf: Annotated[str, Form()] = "") -> Response:
 
 def _local(path: str) -> str:
     # Only this dashboard's own pages: no open redirect to another site after sign-in.
-    return path if path.startswith("/ui/") and not path.startswith("/ui//") and "\\" not in path else "/ui/evaluations"
+    ok = path.startswith("/ui/") and not path.startswith("/ui//") and "\\" not in path and len(path) <= MAX_NEXT_CHARS
+    return path if ok else "/ui/evaluations"
 
 
 # ------------------------------------------------------------------ evaluations
@@ -212,7 +237,7 @@ def cancel(request: Request, evaluation_id: str, csrf: Annotated[str, Form()] = 
     services = _services(request)
     ui = sessions.read_session(services.db, request)
     if ui is None:
-        return _signin(request)
+        return _signin(request, f"/ui/evaluations/{evaluation_id}")
     if not sessions.csrf_ok(ui, csrf, request):
         return _bad_csrf(request, ui)
     if _owned_job(services, ui, evaluation_id) is None:
@@ -289,7 +314,7 @@ async def upload(request: Request) -> Response:
     services = _services(request)
     ui = await run_in_threadpool(sessions.read_session, services.db, request)
     if ui is None:
-        return _signin(request)
+        return _signin(request, "/ui/new")
     limit = services.settings.max_upload_bytes
     async with request.form(max_files=1, max_fields=4) as form:
         if not sessions.csrf_ok(ui, str(form.get("csrf", "")), request):
@@ -314,7 +339,7 @@ async def start(request: Request) -> Response:
     services = _services(request)
     ui = await run_in_threadpool(sessions.read_session, services.db, request)
     if ui is None:
-        return _signin(request)
+        return _signin(request, "/ui/new")
     form = await request.form(max_files=0, max_fields=32)
     if not sessions.csrf_ok(ui, str(form.get("csrf", "")), request):
         return _bad_csrf(request, ui)
