@@ -110,6 +110,17 @@ class JobCollector(Collector):
         )
 
 
+# Every label value comes from a fixed set, so that no request can add series: a method
+# outside the standard ones is "other", a path no route matches is "unmatched".
+KNOWN_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"})
+OTHER_METHOD = "other"
+UNMATCHED_ROUTE = "unmatched"
+
+
+def method_label(method: str) -> str:
+    return method if method in KNOWN_METHODS else OTHER_METHOD
+
+
 class MetricsMiddleware:
     """Times every HTTP request, labelled by the matched route's template."""
 
@@ -134,5 +145,5 @@ class MetricsMiddleware:
             await self.app(scope, receive, send_wrapper)
         finally:
             route = scope.get("route")
-            template = getattr(route, "path", None) or "unmatched"
-            self.metrics.observe(scope["method"], template, status, time.perf_counter() - start)
+            template = getattr(route, "path", None) or UNMATCHED_ROUTE
+            self.metrics.observe(method_label(scope["method"]), template, status, time.perf_counter() - start)

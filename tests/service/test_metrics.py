@@ -78,3 +78,23 @@ def test_what_the_metrics_show(metrics_client: TestClient) -> None:
     assert any(name == "harvest_build_info" for name, _ in samples)
     assert ("process_cpu_seconds_total", ()) in samples  # process metrics (Linux)
     assert store.get("key_a", lost.id).status is JobStatus.QUEUED
+
+
+def _request_series(client: TestClient) -> set[tuple[tuple[str, str], ...]]:
+    return {
+        labels
+        for name, labels in _samples(client)
+        if name == "harvest_http_request_duration_seconds_count" and ("route", "/metrics") not in labels
+    }
+
+
+def test_unknown_methods_and_paths_add_no_series(metrics_client: TestClient) -> None:
+    """Issue 28, D3: label values come from fixed sets, whatever the requests say."""
+    for n in range(20):
+        metrics_client.request(f"FOO{n}", "/v1/policies")
+        metrics_client.request(f"BAR{n}", f"/nowhere/{n}")
+        metrics_client.get(f"/nowhere/{n}")
+    series = _request_series(metrics_client)
+    assert {dict(labels)["method"] for labels in series} == {"other", "GET"}
+    assert {dict(labels)["route"] for labels in series} <= {"/v1/policies", "unmatched"}
+    assert len(series) <= 4, series
