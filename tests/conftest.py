@@ -167,6 +167,17 @@ class _Parts:
         bad[index] = value
         return self.with_tensors(**{tname: bad})
 
+    def with_f64(self, **changes: torch.Tensor) -> bytes:
+        """Every tensor stored as F64 (so that values beyond float32 survive), some replaced."""
+        from harvest_core.policies.bundle import encode_bundle
+
+        return encode_bundle(self.net.manifest, {**self.tensors, **changes}, dtype=torch.float64)
+
+    def with_f64_value(self, tname: str, index: tuple[int, ...], value: float) -> bytes:
+        bad = self.tensors[tname].to(torch.float64).clone()
+        bad[index] = value
+        return self.with_f64(**{tname: bad})
+
     def with_manifest(self, **changes: Any) -> bytes:
         return self.with_metadata({"harvest.policy": json.dumps({**json.loads(self.manifest_json), **changes})})
 
@@ -288,6 +299,16 @@ HOSTILE: dict[str, tuple[str, Callable[[_Parts], bytes]]] = {
     "dims_2e62_zero": ("shape", lambda p: p.with_entry("actor.0.bias", shape=[0, 2**62, 2**62])),
     "deeply_nested_header": ("JSON", lambda p: _raw_header(b'{"a":' * 100_000 + b"1" + b"}" * 100_000)),
     "obs_scale_zero": ("obs_scale", lambda p: p.with_value("obs_scale", (1,), 0.0)),
+    # Finite, but beyond what float32 evaluation and the attacks can carry (issue 28, D4).
+    "weight_1.7e308": ("actor.0.weight.*magnitude", lambda p: p.with_f64_value("actor.0.weight", (3, 2), 1.7e308)),
+    "bias_minus_1.7e308": ("actor.1.bias.*magnitude", lambda p: p.with_f64_value("actor.1.bias", (0,), -1.7e308)),
+    "weight_1e7": ("actor.0.weight.*magnitude", lambda p: p.with_value("actor.0.weight", (0, 0), 1e7)),
+    "obs_scale_denormal_f64": ("obs_scale.*under", lambda p: p.with_f64_value("obs_scale", (1,), 5e-324)),
+    "obs_scale_denormal_f32": ("obs_scale.*under", lambda p: p.with_value("obs_scale", (1,), 1e-40)),
+    "log_std_minus_1e300": (
+        "log_std.*outside",
+        lambda p: p.with_f64(log_std=torch.full((p.net.manifest.action_dim,), -1e300, dtype=torch.float64)),
+    ),
     "critic_two_outputs": ("critic", _critic_two_outputs),
 }
 HOSTILE_CASES: dict[str, str] = {name: pattern for name, (pattern, _) in HOSTILE.items()}

@@ -125,25 +125,32 @@ class _Attempt:
             log.warning("progress of %s not recorded: %s", self.claim.job.id, exc)
 
 
-def report_text(result: dict[str, Any]) -> ReportText | dict[str, Any]:
+class InvalidReport(HarvestError):
+    """An evaluation's result that is not a SPEC §7 report: the job fails with this reason
+    (another attempt would compute the same), and nothing is stored."""
+
+
+def report_text(result: dict[str, Any]) -> ReportText:
     """An evaluation's report as `Report` serialises it, which JobStore.finish stores as it is and
-    the API's GET returns without validating it again (docs/benchmarks.md, API): only if the text
-    reads back to itself, so that it is what validating it would give (a NaN or an infinity,
-    serialised as null, would not validate again). Anything else (a stand-in --run-job's result)
-    is stored as it was, and validated when read, as before."""
+    the API's GET returns without validating it again (docs/benchmarks.md, API). Only a result
+    that validates as the report and whose text reads back to itself (no NaN or infinity, which
+    would be serialised as null) is stored; anything else raises InvalidReport naming why."""
     from pydantic import ValidationError
 
-    from harvest_core.evaluation.report import Report, report_format
+    from harvest_core.errors import first_error
+    from harvest_core.evaluation.report import Report, first_non_finite, report_format
 
+    where = first_non_finite(result)
+    if where is not None:
+        raise InvalidReport(f"the evaluation's result is not a SPEC §7 report: {where} is not a finite number")
     try:
         report = Report.model_validate(result)
         text = report.model_dump_json(by_alias=True)
         same = Report.model_validate_json(text).model_dump_json(by_alias=True) == text
     except ValidationError as exc:
-        log.warning("the job's result is not a SPEC §7 report (stored as it is): %s", exc)
-        return result
+        raise InvalidReport(f"the evaluation's result is not a SPEC §7 report: {first_error(exc, 'report')}") from None
     if not same:
-        return result
+        raise InvalidReport("the evaluation's result is not a SPEC §7 report: it does not read back as itself")
     return ReportText(text, report_format(), None if report.gate is None else report.gate.passed)
 
 
@@ -240,6 +247,9 @@ class Worker:
             if attempt.should_cancel():  # cancelled (or shutting down) between the claim and now
                 raise EvaluationCancelled("stopped before it started")
             result = self._run(attempt)
+            # An evaluation's report is stored as the API serialises it, and only if it is one; a
+            # sweep's task's part-report is the sweep's own business (workers.sweep assembles them).
+            stored = None if result is None else report_text(result) if job.parent_id is None else result
         except EvaluationCancelled as exc:
             reason = attempt.stop_reason()
             if reason is None:  # not asked to stop: the job's own error, like any other below
@@ -255,10 +265,7 @@ class Worker:
             message = f"attempt {job.attempts} failed: {type(exc).__name__}: {exc}"
             self._write(attempt, lambda: self.store.retry_or_fail(job.id, claim.lease_token, message) is not None)
         else:
-            if result is not None:
-                # An evaluation's report is stored as the API serialises it; a sweep's task's
-                # part-report is the sweep's own business (workers.sweep assembles them).
-                stored = report_text(result) if job.parent_id is None else result
+            if stored is not None:
                 self._write(
                     attempt, lambda: self.store.finish(job.id, claim.lease_token, JobStatus.SUCCEEDED, result=stored)
                 )

@@ -41,7 +41,7 @@ from harvest_core.evaluation.condition import (
 )
 from harvest_core.evaluation.gate import GateSpec, parse_gate
 from harvest_core.evaluation.radius import RadiusResult, RadiusSpec, bisect, expected_probes
-from harvest_core.evaluation.report import MAX_SEED, Condition, Report
+from harvest_core.evaluation.report import MAX_SEED, Condition, Report, first_non_finite
 from harvest_core.policies.bundle import PolicyBundle
 from harvest_core.policies.network import PolicyNetwork
 from harvest_core.sim.scenario import Scenario, scenario_sha256
@@ -405,5 +405,14 @@ def evaluate(
         report.robustness_radius = _radius(
             scenario, network, request, episodes, seed, conditions[0], certify, probe_progress, cancelled
         )
+    result = report.model_dump(mode="json")
+    where = first_non_finite(result)
+    if where is not None:
+        # The bundle's values are bounded at upload (harvest_core.policies.bundle), so this is an
+        # evaluation whose arithmetic still overflowed: no report is better than a wrong one.
+        raise EvaluationError(
+            f"the evaluation produced a non-finite number at {where}: the policy's outputs overflow under this "
+            "request (no report written)"
+        )
     report_progress(1.0)
-    return report.model_dump(mode="json")
+    return result

@@ -5,6 +5,8 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import math
+from typing import Any
 
 import numpy as np
 import pydantic_core
@@ -115,6 +117,23 @@ class Report(BaseModel):
         description="present when a radius was asked for: bisection on epsilon under one attack "
         "(see harvest_core.evaluation.radius)",
     )
+
+
+def first_non_finite(value: Any, path: str = "report") -> str | None:
+    """Where the first NaN or infinity in a report (as model_dump(mode="json") gives it) is, e.g.
+    "report.conditions[1].diagnostics.kl", or None: JSON has no such numbers, and the schema
+    says every number is one."""
+    stack: list[tuple[Any, str]] = [(value, path)]
+    while stack:
+        item, where = stack.pop()
+        if isinstance(item, float):
+            if not math.isfinite(item):
+                return where
+        elif isinstance(item, dict):
+            stack.extend((v, f"{where}.{k}") for k, v in reversed(item.items()))
+        elif isinstance(item, list | tuple):
+            stack.extend((v, f"{where}[{i}]") for i, v in reversed(list(enumerate(item))))
+    return None
 
 
 @functools.cache

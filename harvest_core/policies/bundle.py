@@ -142,6 +142,44 @@ def _check_tensors(manifest: PolicyManifest, tensors: dict[str, np.ndarray]) -> 
             raise BundleError(f"tensor {name!r} has non-finite values (NaN or inf)")
     if "obs_scale" in tensors and bool((tensors["obs_scale"] == 0).any()):
         raise BundleError("tensor 'obs_scale' has zeros (the input is divided by it)")
+    for name, tensor in tensors.items():
+        _check_range(name, tensor)
+
+
+# What evaluation can carry. It runs in float32 (largest 3.4e38, smallest normal 1.2e-38), and
+# the attacks square, exponentiate and divide by what they are given: a KL divergence divides
+# by exp(2 log_std), a gradient step multiplies through every layer. Far beyond any trained
+# network's values, far inside float32's range: a finite 1e300 or a denormal divisor is a file
+# that would fail (or yield inf) at its first step, refused here naming the tensor instead.
+MAX_PARAMETER = 1e6  # |weight|, |bias|, |obs_shift|, and |obs_scale|
+MIN_OBS_SCALE = 1e-6  # |obs_scale|: the observation is divided by it
+LOG_STD_RANGE = (-20.0, 20.0)  # std from 2e-9 to 5e8; its square and inverse stay in float32
+
+
+def _check_range(name: str, tensor: np.ndarray) -> None:
+    if tensor.size == 0:
+        return
+    if name == "log_std":
+        low, high = LOG_STD_RANGE
+        if float(tensor.min()) < low or float(tensor.max()) > high:
+            raise BundleError(
+                f"tensor 'log_std' has values from {float(tensor.min()):.3g} to {float(tensor.max()):.3g}, outside "
+                f"[{low:g}, {high:g}] (its exp, squared and inverted by the attacks, must stay within float32)"
+            )
+        return
+    largest = float(np.abs(tensor).max())
+    if largest > MAX_PARAMETER:
+        raise BundleError(
+            f"tensor {name!r} has a value of magnitude {largest:.3g}, over {MAX_PARAMETER:g} (float32 evaluation and "
+            "the attacks' arithmetic must carry every value)"
+        )
+    if name == "obs_scale":
+        smallest = float(np.abs(tensor).min())
+        if smallest < MIN_OBS_SCALE:
+            raise BundleError(
+                f"tensor 'obs_scale' has a value of magnitude {smallest:.3g}, under {MIN_OBS_SCALE:g} (the input is "
+                "divided by it: a denormal or tiny scale overflows float32)"
+            )
 
 
 def _sniff(data: bytes) -> None:

@@ -13,6 +13,7 @@ from typing import Any
 import pytest
 from sqlalchemy import update
 
+from tests.workers.fake_jobs import report_like
 from tests.workers.job_helpers import make_payload
 from workers.config import WorkerSettings
 from workers.jobs import Job, JobStatus
@@ -27,7 +28,7 @@ THRESHOLD = 6.0
 
 
 def _whole(payload: Any, **_: Any) -> dict[str, Any]:
-    return {"whole": True}
+    return report_like("whole")
 
 
 def _after_one_claim(store: JobStore, tmp_path: Path, estimate: float | None, live: int, **settings: Any) -> Job:
@@ -47,7 +48,7 @@ def _after_one_claim(store: JobStore, tmp_path: Path, estimate: float | None, li
 def _split(job: Job, store: JobStore) -> bool:
     tasks = store.tasks_of(job.id)
     if job.tasks is None:
-        assert (job.status, job.result, tasks) == (JobStatus.SUCCEEDED, {"whole": True}, [])
+        assert (job.status, job.result["version"], tasks) == (JobStatus.SUCCEEDED, "whole", [])
         return False
     assert job.status is JobStatus.RUNNING and job.tasks == len(tasks) == 3
     return True

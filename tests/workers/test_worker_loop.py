@@ -13,6 +13,7 @@ import pytest
 from sqlalchemy import update
 
 from harvest_core.errors import EvaluationCancelled, EvaluationError
+from tests.workers.fake_jobs import report_like
 from tests.workers.job_helpers import make_payload
 from workers.blobs import DatabaseBlobs
 from workers.config import WorkerSettings
@@ -51,12 +52,12 @@ def test_success_writes_result_and_progress(store: JobStore, tmp_path: Path) -> 
         assert isinstance(blobs, DatabaseBlobs) and blobs.db is store.db  # the default store
         progress(0.5)
         seen.append(store.get(OWNER, jid).progress)
-        return {"episodes": payload.episodes}
+        return report_like("test", episodes=payload.episodes)
 
     jid = store.enqueue(owner=OWNER, payload=make_payload(3))[0].id
     assert Worker(store, _settings(tmp_path), run_job=job).run_once()
     done = store.get(OWNER, jid)
-    assert (done.status, done.result, done.progress, seen) == (JobStatus.SUCCEEDED, {"episodes": 4}, 1.0, [0.5])
+    assert (done.status, done.result["episodes"], done.progress, seen) == (JobStatus.SUCCEEDED, 4, 1.0, [0.5])
 
 
 def test_bad_request_fails_at_once(store: JobStore, tmp_path: Path) -> None:
@@ -94,7 +95,7 @@ def _cancellable(started: threading.Event) -> Callable[..., dict[str, Any]]:
             if should_cancel():
                 raise EvaluationCancelled("stopped")
             time.sleep(0.02)
-        return {"ran": "to the end"}
+        return report_like("test")
 
     return job
 
@@ -136,7 +137,7 @@ def test_stop_lets_a_short_job_finish(store: JobStore, tmp_path: Path) -> None:
     def job(payload: JobPayload, **_: Any) -> dict[str, Any]:
         started.set()
         time.sleep(0.5)
-        return {"done": True}
+        return report_like("test")
 
     worker = Worker(store, _settings(tmp_path, grace_seconds=10), run_job=job)
     jid = store.enqueue(owner=OWNER, payload=make_payload())[0].id
@@ -156,7 +157,7 @@ def test_a_worker_that_lost_its_lease_writes_nothing(store: JobStore, tmp_path: 
     def job(payload: JobPayload, **_: Any) -> dict[str, Any]:
         started.set()
         go_on.wait(10)
-        return {"stale": True}
+        return report_like("test")
 
     worker = Worker(store, _settings(tmp_path), run_job=job)
     jid = store.enqueue(owner=OWNER, payload=make_payload())[0].id
@@ -175,7 +176,7 @@ def test_a_worker_that_lost_its_lease_writes_nothing(store: JobStore, tmp_path: 
 @pytest.mark.parametrize("grace", [0.0])
 def test_run_loop_drains_the_queue_and_beats(store: JobStore, tmp_path: Path, grace: float) -> None:
     def job(payload: JobPayload, **_: Any) -> dict[str, Any]:
-        return {"seed": payload.seed}
+        return report_like("test", seed=payload.seed)
 
     ids = [store.enqueue(owner=OWNER, payload=make_payload(i))[0].id for i in range(5)]
     worker = Worker(store, _settings(tmp_path, grace_seconds=grace), run_job=job)
@@ -239,7 +240,7 @@ def test_a_job_that_ignores_should_cancel_gets_its_outcome_anyway(
     def stubborn(payload: JobPayload, **_: Any) -> dict[str, Any]:
         started.set()
         go_on.wait(30)
-        return {"too": "late"}
+        return report_like("test")
 
     worker = Worker(store, _settings(tmp_path, lease_seconds=1.5, **changes), run_job=stubborn)
     jid = store.enqueue(owner=OWNER, payload=make_payload())[0].id
@@ -304,3 +305,27 @@ def test_the_runner_reads_a_stored_bundle_whatever_the_upload_limit(
     payload = make_payload(scenario=PRESETS["paper-4-targets"].model_dump(mode="json"), policy_sha256=sha, episodes=1)
     report = run_evaluation(payload, blobs=FileBlobs(tmp_path), progress=lambda f: None, should_cancel=lambda: False)
     assert report["policy_sha256"] == sha and limits == [len(data)]
+
+
+@pytest.mark.parametrize(
+    "result",
+    [
+        {"episodes": 4},  # not a report at all
+        report_like("test") | {"seed": "zero"},  # a report with a field of the wrong type
+        {**report_like("test"), "conditions": [{**report_like("test")["conditions"][0], "degradation": float("inf")}]},
+    ],
+    ids=["not_a_report", "wrong_type", "infinite_number"],
+)
+def test_a_result_that_is_not_a_report_fails_the_job_and_is_never_stored(
+    store: JobStore, tmp_path: Path, result: dict[str, Any]
+) -> None:
+    """Issue 28, D4: never a `succeeded` job whose result breaks the schema."""
+
+    def job(payload: JobPayload, **_: Any) -> dict[str, Any]:
+        return result
+
+    jid = store.enqueue(owner=OWNER, payload=make_payload())[0].id
+    assert Worker(store, _settings(tmp_path), run_job=job).run_once()
+    failed = store.get(OWNER, jid)
+    assert (failed.status, failed.result, failed.attempts) == (JobStatus.FAILED, None, 1)
+    assert "not a SPEC §7 report" in (failed.error or "")
