@@ -24,9 +24,12 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import lzma
 import pickle
 import re
+import warnings
 import zipfile
+import zlib
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Literal
@@ -41,6 +44,12 @@ from harvest_core.sim.scenario import Scenario
 Source = Literal["sb3", "cleanrl", "state_dict"]
 SOURCES: tuple[str, ...] = ("sb3", "cleanrl", "state_dict")
 MAX_MEMBER_BYTES = 256 * 2**20  # a zip member is inflated in memory: bound it (zip bombs)
+_CHUNK_BYTES = 1 * 2**20
+_TORCH_PICKLE_PROTOCOL = 2  # what torch.save writes, and all its weights_only loader reads
+# The compressions Python's zipfile inflates; another (Deflate64, PPMd...) is named in the error.
+_COMPRESSIONS = {zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED, zipfile.ZIP_BZIP2, zipfile.ZIP_LZMA}
+# What inflating a damaged member raises: a bad CRC, a truncated or garbled stream.
+_CORRUPT = (zipfile.BadZipFile, zlib.error, lzma.LZMAError, EOFError, OSError, ValueError)
 _SB3_ACTIVATIONS = {"Tanh": "tanh", "ReLU": "relu"}
 Layers = list[tuple[Tensor, Tensor]]  # (weight [out, in], bias [out]) per Linear layer
 
@@ -48,8 +57,19 @@ Layers = list[tuple[Tensor, Tensor]]  # (weight [out, in], bias [out]) per Linea
 def load_tensors(data: bytes, what: str) -> dict[str, Tensor]:
     """torch.load(weights_only=True) of a state_dict; nested dicts are flattened with dots."""
     try:
-        obj = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+        # torch warns about some valid files (a protocol-4 pickle...): the caller gets the
+        # tensors or one error line, never a warning it cannot act on.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            obj = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
+        protocol = _pickle_protocol(data)
+        if protocol is not None and protocol > _TORCH_PICKLE_PROTOCOL:
+            raise BundleError(
+                f"{what} was saved with pickle protocol {protocol}, which the safe loader (torch.load with "
+                f"weights_only=True) cannot read: save it again with torch.save's default protocol "
+                f"({_TORCH_PICKLE_PROTOCOL})"
+            ) from None
         raise BundleError(
             f"{what} holds Python objects other than tensors, which are never unpickled here "
             "(a whole pickled model?); save `model.state_dict()` with torch.save instead "
@@ -62,6 +82,20 @@ def load_tensors(data: bytes, what: str) -> dict[str, Tensor]:
     if not isinstance(obj, dict):
         raise BundleError(f"{what} holds a {type(obj).__name__}, not a state_dict (a mapping of names to tensors)")
     return dict(_flatten(obj))
+
+
+def _pickle_protocol(data: bytes) -> int | None:
+    """The pickle protocol of a torch.save file (its data.pkl when a zip), or None: a pickle of
+    protocol 2 or more starts with PROTO (0x80) and the number."""
+    head = data[:2]
+    if data[:4] == b"PK\x03\x04":
+        try:
+            with zipfile.ZipFile(io.BytesIO(data)) as archive:
+                name = next((n for n in archive.namelist() if n.endswith("data.pkl")), None)
+                head = b"" if name is None else archive.open(name).read(2)
+        except (zipfile.BadZipFile, *_CORRUPT):
+            return None
+    return head[1] if len(head) == 2 and head[0] == 0x80 else None
 
 
 def _flatten(obj: dict[Any, Any], prefix: str = "") -> Iterator[tuple[str, Tensor]]:
@@ -100,13 +134,50 @@ def linear_chain(tensors: dict[str, Tensor], prefix: str) -> Layers:
 
 
 def _read_zip_member(archive: zipfile.ZipFile, name: str, path: Path) -> bytes:
+    """The member inflated, at most MAX_MEMBER_BYTES of it whatever the zip declares (a zip bomb
+    declares a small size and inflates to gigabytes); BundleError naming the file otherwise."""
+    where = f"{name!r} in {str(path)!r}"
     try:
         info = archive.getinfo(name)
     except KeyError:
         raise BundleError(f"{str(path)!r} has no {name!r}: not a Stable-Baselines3 model zip") from None
+    if info.flag_bits & 0x1:
+        raise BundleError(f"{where} is encrypted: save the model without a password")
+    if info.compress_type not in _COMPRESSIONS:
+        raise BundleError(
+            f"{where} uses zip compression method {info.compress_type} (Deflate64 is 9), which cannot be read: "
+            "re-save it with Deflate"
+        )
     if info.file_size > MAX_MEMBER_BYTES:
-        raise BundleError(f"{name!r} in {str(path)!r} inflates to {info.file_size} bytes, over {MAX_MEMBER_BYTES}")
-    return archive.read(info)
+        raise BundleError(f"{where} inflates to {info.file_size} bytes, over {MAX_MEMBER_BYTES}")
+    chunks, total = [], 0
+    try:
+        with archive.open(info) as member:
+            while chunk := member.read(_CHUNK_BYTES):
+                total += len(chunk)
+                if total > MAX_MEMBER_BYTES:
+                    raise BundleError(
+                        f"{where} inflates to more than {MAX_MEMBER_BYTES} bytes (it declares {info.file_size}): "
+                        "not a Stable-Baselines3 model"
+                    )
+                chunks.append(chunk)
+    except (NotImplementedError, RuntimeError) as exc:  # zipfile's "not supported", "encrypted"
+        raise BundleError(f"{where} cannot be read: {' '.join(str(exc).split())[:160]}") from None
+    except _CORRUPT as exc:
+        raise BundleError(f"{where} is corrupt: {type(exc).__name__}: {' '.join(str(exc).split())[:160]}") from None
+    return b"".join(chunks)
+
+
+def _read_data_json(archive: zipfile.ZipFile, path: Path) -> dict[str, Any]:
+    try:
+        data_json = json.loads(_read_zip_member(archive, "data", path))
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise BundleError(f"'data' in {str(path)!r} is not JSON: not a Stable-Baselines3 model zip") from None
+    except RecursionError:
+        raise BundleError(f"'data' in {str(path)!r} is JSON nested too deeply: not a Stable-Baselines3 model") from None
+    if not isinstance(data_json, dict):
+        raise BundleError(f"'data' in {str(path)!r} is not a JSON object: not a Stable-Baselines3 model zip")
+    return data_json
 
 
 def _sb3_activation(data_json: dict[str, Any]) -> str:
@@ -127,16 +198,13 @@ def _sb3_activation(data_json: dict[str, Any]) -> str:
 def _from_sb3(path: Path, data: bytes) -> tuple[Layers, Layers, Tensor | None, str]:
     try:
         archive = zipfile.ZipFile(io.BytesIO(data))
-    except zipfile.BadZipFile:
+    except (zipfile.BadZipFile, ValueError, EOFError):  # ValueError: a central directory that lies
         raise BundleError(
             f"{str(path)!r} is not a zip file: not a Stable-Baselines3 model (use --from cleanrl or "
             "state_dict for torch.save files)"
         ) from None
     with archive:
-        try:
-            data_json = json.loads(_read_zip_member(archive, "data", path))
-        except (json.JSONDecodeError, UnicodeDecodeError):
-            raise BundleError(f"'data' in {str(path)!r} is not JSON: not a Stable-Baselines3 model zip") from None
+        data_json = _read_data_json(archive, path)
         tensors = load_tensors(_read_zip_member(archive, "policy.pth", path), f"policy.pth in {str(path)!r}")
     activation = _sb3_activation(data_json)
     if "action_net.weight" not in tensors:
