@@ -20,8 +20,11 @@ class Settings(DatabaseSettings):
     # Headers must arrive within this long of a connection's first byte (service.server); the
     # same bound belongs in the reverse proxy (docs/service.md).
     header_timeout_seconds: float = Field(default=10.0, gt=0)
-    # Open connections `harvest serve` accepts before answering 503 (uvicorn's limit).
+    # Open connections `harvest serve` keeps; one more closes the longest-idle (service.server).
     max_connections: int = Field(default=1000, ge=1)
+    # /readyz says 503 while a filesystem this process writes (SQLite's, the blob folder) has
+    # less free than this: writes there are about to fail with "storage full" (507).
+    min_free_bytes: int = Field(default=64 * MiB, ge=0)
     # What one scenario or evaluation may ask for; beyond these a request is a 422, because one
     # tenant's job must not occupy a worker for hours or exhaust its memory.
     max_agents: int = Field(default=16, ge=1)

@@ -3,8 +3,9 @@ route, so a client needs one error parser and a person always gets a `detail` to
 
 from __future__ import annotations
 
+import errno
 import logging
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from http import HTTPStatus
 from typing import Any
@@ -13,6 +14,8 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field, ValidationError
+from sqlalchemy.exc import DBAPIError, SQLAlchemyError
+from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 from starlette.responses import Response
@@ -127,20 +130,80 @@ _STATUS_DETAIL = {
 }
 
 
-def install(app: FastAPI) -> None:
+# What a client is told to wait before retrying when the database is away (a restart takes
+# about a second; a failover, longer) or the storage is full (until an operator frees some).
+DATABASE_RETRY_AFTER_S = 5
+STORAGE_RETRY_AFTER_S = 60
+SQLITE_FULL = 13  # primary result code (the low byte of extended ones)
+PG_DISK_FULL = "53100"  # PostgreSQL's SQLSTATE disk_full
+_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
+
+
+def storage_full(exc: BaseException) -> bool:
+    """The write failed because the disk (or the quota) is full: SQLite's SQLITE_FULL, or an
+    OSError ENOSPC/EDQUOT from a file (a blob, a spooled upload)."""
+    if isinstance(exc, DBAPIError):
+        code = getattr(exc.orig, "sqlite_errorcode", None)
+        if (code is not None and code & 0xFF == SQLITE_FULL) or getattr(exc.orig, "sqlstate", None) == PG_DISK_FULL:
+            return True
+        return isinstance(exc.orig, OSError) and exc.orig.errno in _FULL_ERRNOS
+    return isinstance(exc, OSError) and exc.errno in _FULL_ERRNOS
+
+
+def unavailable(exc: BaseException) -> Problem | None:
+    """The problem that a failure of the server's storage is (507 full, 503 database away), or
+    None for an error that is a bug (a constraint violated, bad SQL): those stay 500s."""
+    if storage_full(exc):
+        return Problem(
+            507,
+            "the server's storage is full: nothing was saved; retry later (its operator has to free space)",
+            headers={"Retry-After": str(STORAGE_RETRY_AFTER_S)},
+        )
+    away = isinstance(exc, PoolTimeout) or (
+        isinstance(exc, DBAPIError)
+        and (exc.connection_invalidated or type(exc).__name__ in ("OperationalError", "InterfaceError"))
+    )
+    if away:
+        return Problem(
+            503,
+            f"the database is unavailable (restarting or unreachable): retry in {DATABASE_RETRY_AFTER_S} s",
+            headers={"Retry-After": str(DATABASE_RETRY_AFTER_S)},
+        )
+    return None
+
+
+# How a path outside the API (the dashboard) shows an error: a page, not a problem document.
+ErrorPage = Callable[[Request, int, str, Mapping[str, str]], Response]
+
+
+def install(app: FastAPI, *, pages: tuple[str, ErrorPage] | None = None) -> None:
+    """Problem documents for every error; under `pages`' path prefix (the dashboard) its
+    renderer's page instead, with the same status and detail."""
+
+    def answer(
+        request: Request,
+        status: int,
+        detail: str,
+        errors: Sequence[FieldError] | None = None,
+        headers: Mapping[str, str] | None = None,
+    ) -> Response:
+        if pages is not None and request.url.path.startswith(pages[0]):
+            return pages[1](request, status, detail, dict(headers or {}))
+        return problem_response(request, status, detail, errors=errors, headers=headers)
+
     @app.exception_handler(Problem)
-    async def _problem(request: Request, exc: Problem) -> JSONResponse:
-        return problem_response(request, exc.status, exc.detail, errors=exc.errors, headers=exc.headers)
+    async def _problem(request: Request, exc: Problem) -> Response:
+        return answer(request, exc.status, exc.detail, exc.errors, exc.headers)
 
     @app.exception_handler(StarletteHTTPException)
-    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+    async def _http(request: Request, exc: StarletteHTTPException) -> Response:
         # Starlette's own 404 (unknown route) and 405 (with its Allow header). JSON bodies are
         # read by service.json_body, which raises Problems of its own.
         detail = exc.detail if isinstance(exc.detail, str) and exc.detail != _title(exc.status_code) else None
         headers = dict(exc.headers or {})
         if exc.status_code == 405:
             headers["Allow"] = _allowed_methods(request)
-        return problem_response(
+        return answer(
             request,
             exc.status_code,
             detail or _STATUS_DETAIL.get(exc.status_code, _title(exc.status_code)),
@@ -148,16 +211,16 @@ def install(app: FastAPI) -> None:
         )
 
     @app.exception_handler(RequestValidationError)
-    async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+    async def _validation(request: Request, exc: RequestValidationError) -> Response:
         errors = [_from_pydantic(e) for e in exc.errors()]
-        return problem_response(request, 422, f"invalid request: {_summary(errors)}", errors=errors)
+        return answer(request, 422, f"invalid request: {_summary(errors)}", errors)
 
     @app.exception_handler(HarvestError)
-    async def _harvest(request: Request, exc: HarvestError) -> JSONResponse:
+    async def _harvest(request: Request, exc: HarvestError) -> Response:
         # The core's errors are about the input (a scenario, a bundle, an evaluation request).
         # Routes name the field (core_errors_at); one that reaches here is about the body.
         problem = core_problem(exc, "body")
-        return problem_response(request, problem.status, problem.detail, errors=problem.errors)
+        return answer(request, problem.status, problem.detail, problem.errors)
 
     @app.exception_handler(ClientDisconnect)
     async def _disconnect(request: Request, exc: ClientDisconnect) -> Response:
@@ -166,10 +229,29 @@ def install(app: FastAPI) -> None:
         log.info("client hung up during %s %s", request.method, request.url.path)
         return Response(status_code=CLIENT_CLOSED_REQUEST)
 
+    # The storage failing (a database restart, a full disk) is answered here, below Starlette's
+    # last-resort handler, which would answer and then re-raise: the server then logs
+    # "Exception in ASGI application" and closes the connection under a client that did
+    # nothing wrong. What is not storage trouble is still a logged 500, on a connection kept.
+    async def _storage(request: Request, exc: Exception) -> Response:
+        problem = unavailable(exc)
+        if problem is None:
+            log.exception("unhandled error on %s %s", request.method, request.url.path)
+            return answer(request, 500, "internal error; it has been logged")
+        log.warning("%s %s: %d: %s", request.method, request.url.path, problem.status, _first_line(exc))
+        return answer(request, problem.status, problem.detail, headers=problem.headers)
+
+    app.add_exception_handler(SQLAlchemyError, _storage)
+    app.add_exception_handler(OSError, _storage)
+
     @app.exception_handler(Exception)
-    async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+    async def _unexpected(request: Request, exc: Exception) -> Response:
         log.exception("unhandled error on %s %s", request.method, request.url.path)
-        return problem_response(request, 500, "internal error; it has been logged")
+        return answer(request, 500, "internal error; it has been logged")
+
+
+def _first_line(exc: BaseException) -> str:
+    return (str(exc).splitlines() or [type(exc).__name__])[0]
 
 
 def _allowed_methods(request: Request) -> str:
