@@ -61,7 +61,7 @@ def parse_json(body: bytes) -> Any:
     except UnicodeDecodeError:
         raise _unreadable("not UTF-8 encoded JSON", "json_invalid") from None
     try:
-        return json.loads(text, parse_int=_int, parse_constant=_no_constant)
+        return json.loads(text, parse_int=_int, parse_constant=_no_constant, object_pairs_hook=_no_duplicate_keys)
     except json.JSONDecodeError as exc:
         msg = f"JSON decode error: {exc.msg} at line {exc.lineno} column {exc.colno}"
         raise Problem(
@@ -71,8 +71,19 @@ def parse_json(body: bytes) -> Any:
         raise _unreadable(
             "JSON nested too deeply to be read (a harvest request needs a few levels at most)", "json_too_deep"
         ) from None
-    except ValueError as exc:  # NaN / Infinity (see _no_constant)
+    except ValueError as exc:  # NaN / Infinity (_no_constant), a repeated key (_no_duplicate_keys)
         raise _unreadable(str(exc), "json_invalid") from None
+
+
+def _no_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    # RFC 8259 leaves a repeated name's meaning open: parsers differ (first wins, last wins), so
+    # a proxy and this server could read one body two ways. Refused, naming the key.
+    found: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in found:
+            raise ValueError(f"the key {key!r} appears twice in one object")
+        found[key] = value
+    return found
 
 
 def _no_constant(name: str) -> Any:

@@ -18,7 +18,10 @@ from service.config import Settings
 from service.deps import Services
 from service.metrics import MetricsMiddleware, RequestMetrics
 from service.migrate import upgrade
+from service.openapi_limits import state_limits
 from service.routes import evaluations, health, junit, policies, presets, scenarios
+from service.security_headers import SecurityHeadersMiddleware
+from service.ui.routes import error_page
 from service.ui.routes import install as install_dashboard
 from workers.db import redact_url
 
@@ -63,13 +66,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
         generate_unique_id_function=_operation_id,
     )
-    errors.install(app)
+    errors.install(app, pages=("/ui", error_page))  # the dashboard's errors are its pages
     generate_openapi = app.openapi
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:
             schema = generate_openapi()  # caches in app.openapi_schema
             errors.add_problem_schemas(schema)
+            state_limits(schema)
             # The document lists the resources in the order a reader meets them, not the
             # order of matching below.
             order = [route.path for module in DOCUMENT_ORDER for route in module.router.routes]
@@ -90,5 +94,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         upload_paths=("/v1/policies", "/ui/policies"),
         body_timeout=settings.body_timeout_seconds,
     )
+    app.add_middleware(SecurityHeadersMiddleware)
     app.add_middleware(MetricsMiddleware, metrics=request_metrics)
     return app

@@ -71,12 +71,15 @@ _MULTIPART = {
             "multipart/form-data": {
                 "schema": {
                     "type": "object",
-                    "description": "one file, and at most 8 fields in all",
+                    "description": "one file, and at most 8 parts in all (each other field one part)",
                     "maxProperties": 8,
                     "required": ["file"],
                     "properties": {
                         "file": {"type": "string", "format": "binary", "description": "a .safetensors bundle (SPEC §5)"}
                     },
+                    # One part per field: a field sent as several parts (an array) would make
+                    # more parts than the object has properties, and the parser counts parts.
+                    "additionalProperties": {"type": "string"},
                 }
             }
         },
