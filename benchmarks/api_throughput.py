@@ -79,9 +79,9 @@ def _report() -> dict[str, Any]:
 def prepare(database_url: str, kinds: list[str]) -> tuple[str, dict[str, str]]:
     """A key and one job of each kind, written straight to the database (no worker runs)."""
     sys.path.insert(0, str(ROOT))
+    from harvest_store.db import Database
     from service.auth import create_key
     from service.migrate import upgrade
-    from workers.db import Database
     from workers.jobs import JobPayload, JobStatus
     from workers.store import JobStore
     from workers.worker import report_text

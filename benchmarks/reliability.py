@@ -131,8 +131,8 @@ class Serve:
     def job_rows(self) -> list[dict[str, Any]]:
         from sqlalchemy import select
 
-        from workers.db import Database
-        from workers.tables import jobs
+        from harvest_store.db import Database
+        from harvest_store.tables import jobs
 
         db = Database(self.env["HARVEST_DATABASE_URL"], pool_size=1)
         try:
@@ -154,7 +154,7 @@ class Serve:
             db.dispose()
 
     def worker_pids(self) -> list[int]:
-        from workers.db import Database
+        from harvest_store.db import Database
 
         db = Database(self.env["HARVEST_DATABASE_URL"], pool_size=1)
         try:
@@ -275,7 +275,7 @@ def phase_kill_worker(serve: Serve, token: str, policy: str) -> dict[str, Any]:
         300,
         "the job to start",
     )
-    from workers.db import Database
+    from harvest_store.db import Database
 
     db = Database(serve.env["HARVEST_DATABASE_URL"], pool_size=1)
 

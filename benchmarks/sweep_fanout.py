@@ -44,7 +44,7 @@ def _run(
     url: str, payload: Any, estimate: float, workers: int, fanout: int, timeout: float
 ) -> tuple[float, dict[str, Any], bool]:
     """(wall seconds, the report, whether the sweep was split) of one way."""
-    from workers.db import Database
+    from harvest_store.db import Database
     from workers.jobs import JobStatus
     from workers.store import JobStore
 
@@ -103,10 +103,10 @@ def main() -> None:
     from harvest_core.evaluation.evaluate import check_request
     from harvest_core.policies.bundle import read_bundle
     from harvest_core.sim.scenario import PRESETS, scenario_sha256
+    from harvest_store.blobs import DatabaseBlobs
+    from harvest_store.db import Database
     from service.migrate import upgrade
-    from workers.blobs import DatabaseBlobs
     from workers.config import WorkerSettings
-    from workers.db import Database
     from workers.jobs import JobPayload
 
     with tempfile.TemporaryDirectory() as tmp:

@@ -12,11 +12,11 @@ from typing import Any
 def emit_scenario(scenario: Any, out: str | None) -> int:
     """A scenario file (SPEC §1 JSON) written to `out`, or to stdout when there is none; the
     exit status of the command that made it (`presets show`, `scenario generate`)."""
-    from harvest_cli.core_commands import _write_atomic
+    from harvest_cli.output import write_atomic
 
     text = json.dumps(scenario.model_dump(mode="json"), indent=2) + "\n"
     if out:
-        _write_atomic(out, text.encode())
+        write_atomic(out, text.encode())
     else:
         sys.stdout.write(text)
     return 0

@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
 
 from harvest_cli.errors import EXIT_GATE_FAILED
+from harvest_cli.output import print_json, write_atomic
 from harvest_core.errors import HarvestError
 
 SCENARIO_HELP = "a scenario JSON file, or preset:NAME (see `harvest presets`)"
@@ -40,35 +39,11 @@ def _json_arg(value: str, what: str) -> Any:
     return _read_json(text.removeprefix("@"), what)
 
 
-def _umask() -> int:
-    current = os.umask(0o022)
-    os.umask(current)
-    return current
-
-
-def _write_atomic(path: str, data: bytes) -> None:
-    target = Path(path)
-    try:
-        target.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.")
-        # mkstemp creates 0600; reports and bundles are meant to be shared: 0666 & ~umask, as open() would.
-        os.fchmod(fd, 0o666 & ~_umask())
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-        os.replace(tmp, target)
-    except OSError as exc:
-        raise HarvestError(f"cannot write {path!r}: {exc.strerror or exc}") from None
-
-
-def _print_json(obj: Any) -> None:
-    sys.stdout.write(json.dumps(obj, indent=2, allow_nan=False) + "\n")
-
-
 def cmd_presets(args: argparse.Namespace) -> int:
     from harvest_core.sim.scenario import PRESETS
 
     if args.json:
-        _print_json({name: s.model_dump(mode="json") for name, s in PRESETS.items()})
+        print_json({name: s.model_dump(mode="json") for name, s in PRESETS.items()})
         return 0
     for name, s in PRESETS.items():
         print(
@@ -83,7 +58,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(args.scenario)
     actions = parse_actions(_read_json(args.actions, "actions file"), scenario.n_agents)
-    _print_json(simulate(scenario, actions))
+    print_json(simulate(scenario, actions))
     return 0
 
 
@@ -153,7 +128,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         radius=radius,
     )
     if args.junit:
-        from harvest_cli.junit import junit_xml
+        from harvest_core.evaluation.junit import junit_xml
 
         return emit_report(report, args, junit_xml(report))
     return emit_report(report, args)
@@ -172,7 +147,7 @@ def _print_estimate(scenario: Any, bundle: Any, args: argparse.Namespace, gate: 
     found, _ = estimate_request(
         scenario, checked, bundle, args.episodes, reference=args.reference, gate_max_shift=shift
     )
-    _print_json({"estimated_seconds": found.seconds, "parts": found.parts})
+    print_json({"estimated_seconds": found.seconds, "parts": found.parts})
     return 0
 
 
@@ -206,10 +181,10 @@ def emit_report(report: dict[str, Any], args: argparse.Namespace, junit: bytes |
     out, junit_path = args.out, args.junit
     text = json.dumps(report, indent=2, allow_nan=False) + "\n"
     if out:
-        _write_atomic(out, text.encode())
+        write_atomic(out, text.encode())
     sys.stdout.write(text)
     if junit_path and junit is not None:
-        _write_atomic(junit_path, junit)
+        write_atomic(junit_path, junit)
     if args.summary:
         from harvest_cli.report_commands import summary_table
 
@@ -236,7 +211,7 @@ def cmd_policy_init(args: argparse.Namespace) -> int:
         scenario, hidden=args.hidden, activation=args.activation, action_head=args.action_head, seed=args.seed
     )
     bundle, data = net.to_bundle()
-    _write_atomic(args.out, data)
+    write_atomic(args.out, data)
     print(json.dumps({"out": args.out, "sha256": bundle.sha256, "manifest": bundle.manifest.model_dump()}))
     return 0
 
@@ -256,7 +231,7 @@ def cmd_policy_inspect(args: argparse.Namespace) -> int:
     # Entries such as harvest.training are JSON inside a string (safetensors metadata is
     # str -> str): print them as the objects they are.
     info["metadata"] = {key: _json_or_text(value) for key, value in info["metadata"].items()}
-    _print_json(info)
+    print_json(info)
     return 0
 
 

@@ -12,7 +12,8 @@ import time
 from collections.abc import Callable
 from typing import Any, TypeVar
 
-from harvest_cli.core_commands import SCENARIO_HELP, _print_json, _write_atomic
+from harvest_cli.core_commands import SCENARIO_HELP
+from harvest_cli.output import print_json, write_atomic
 from harvest_core.errors import HarvestError
 
 Number = TypeVar("Number", int, float)
@@ -82,8 +83,8 @@ def plan_output(
 
 def _emit(obj: dict[str, Any], out: str | None) -> None:
     if out:
-        _write_atomic(out, (json.dumps(obj, indent=2, allow_nan=False) + "\n").encode())
-    _print_json(obj)
+        write_atomic(out, (json.dumps(obj, indent=2, allow_nan=False) + "\n").encode())
+    print_json(obj)
 
 
 def cmd_plan(args: argparse.Namespace) -> int:

@@ -31,7 +31,7 @@ def refuse_overwrite(path: str | Path, force: bool) -> None:
 
 
 def cmd_policy_import(args: argparse.Namespace) -> int:
-    from harvest_cli.core_commands import _write_atomic
+    from harvest_cli.output import write_atomic
     from harvest_core.policies.imports import import_policy
     from harvest_core.sim.scenario import load_scenario
 
@@ -45,7 +45,7 @@ def cmd_policy_import(args: argparse.Namespace) -> int:
         action_head=args.action_head,
         scenario=scenario,
     )
-    _write_atomic(args.out, data)
+    write_atomic(args.out, data)
     print(
         json.dumps(
             {

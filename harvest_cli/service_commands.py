@@ -75,7 +75,7 @@ def _guard(command: Callable[[argparse.Namespace], int]) -> Callable[[argparse.N
         from pydantic import ValidationError
         from sqlalchemy.exc import SQLAlchemyError
 
-        from workers.db import DatabaseConfigError
+        from harvest_store.db import DatabaseConfigError
 
         try:
             return command(args)
@@ -92,9 +92,9 @@ def _guard(command: Callable[[argparse.Namespace], int]) -> Callable[[argparse.N
 
 
 def _database() -> Any:
+    from harvest_store.db import Database
     from service.config import Settings
     from service.migrate import upgrade
-    from workers.db import Database
 
     settings = Settings()
     upgrade(settings.database_url)
@@ -102,9 +102,9 @@ def _database() -> Any:
 
 
 def cmd_db_upgrade(args: argparse.Namespace) -> int:
+    from harvest_store.db import Database
     from service.config import Settings
     from service.migrate import current_revision, upgrade
-    from workers.db import Database
 
     settings = Settings()
     upgrade(settings.database_url, args.revision)
@@ -176,12 +176,12 @@ def cmd_worker(_args: argparse.Namespace) -> int:
 def cmd_serve(args: argparse.Namespace) -> int:
     import logging
 
+    from harvest_store.db import redact_url
     from service.config import Settings
     from service.main import create_app
     from service.migrate import upgrade
     from service.server import uvicorn_config
     from workers.config import WorkerSettings
-    from workers.db import redact_url
     from workers.supervisor import Supervisor
 
     settings = Settings()
@@ -190,7 +190,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     # One API process serves this app; several build their own (service.server.api_app).
     app = create_app(settings.model_copy(update={"migrate_on_start": False})) if args.api_workers == 1 else None
-    from workers.db import Database
+    from harvest_store.db import Database
     from workers.store import JobStore
 
     # Its own small pool: the supervisor gives a dead worker's job back to the queue at once.

@@ -1,6 +1,6 @@
 """HarvestClient: typed methods for every route of the harvest API (SPEC §9).
 
-- Results are the service's own pydantic models (EvaluationPublic with its Report, ...), so a
+- Results are the models the service sends (harvest_wire: EvaluationPublic with its Report, ...), so a
   field renamed on the server is a validation error here, not a silent None.
 - Every error is a typed ApiError (harvest_client.errors) with the problem's detail and, for a
   422, the offending fields' paths.
@@ -24,8 +24,8 @@ import httpx
 from pydantic import BaseModel, TypeAdapter
 
 from harvest_client.errors import TransportError, WaitTimeout, raise_for_problem
-from harvest_core.sim.scenario import Scenario
-from service.schemas import (
+from harvest_wire.scenario import Scenario
+from harvest_wire.schemas import (
     EvaluationPublic,
     EvaluationSummary,
     Health,

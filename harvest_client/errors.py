@@ -8,7 +8,7 @@ from typing import Any
 import httpx
 from pydantic import ValidationError
 
-from service.errors import FieldError, ProblemDetail
+from harvest_wire.problems import FieldError, ProblemDetail
 
 
 class HarvestClientError(Exception):

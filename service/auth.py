@@ -17,9 +17,9 @@ from typing import Any
 
 from sqlalchemy import Row, func, select, update
 
+from harvest_store.db import Database
+from harvest_store.ids import sortable_id
 from service.tables import api_keys, insert_row
-from workers.db import Database
-from workers.jobs import sortable_id
 
 TOKEN_PREFIX = "hvst_"
 

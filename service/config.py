@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pydantic import Field, SecretStr
 
-from workers.config import DatabaseSettings
+from harvest_store.config import DatabaseSettings
 
 MiB = 2**20
 

@@ -16,12 +16,12 @@ from fastapi.security.base import SecurityBase
 from fastapi.security.utils import get_authorization_scheme_param
 
 from harvest_core.policies.bundle import PolicyBundle, read_bundle
+from harvest_store.blobs import BlobMissing, BlobStore, open_blobs
+from harvest_store.db import Database
 from service.auth import TokenCache, authenticate, hash_token
 from service.config import Settings
 from service.errors import Problem
 from service.metrics import RequestMetrics
-from workers.blobs import BlobMissing, BlobStore, open_blobs
-from workers.db import Database
 from workers.store import JobStore
 
 log = logging.getLogger("harvest.service")

@@ -12,38 +12,22 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel, Field, ValidationError
+from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 from starlette.responses import Response
 from starlette.routing import Match
 
 from harvest_core.errors import HarvestError, location
+from harvest_wire.problems import PROBLEM_JSON as PROBLEM_JSON
+from harvest_wire.problems import FieldError as FieldError
+from harvest_wire.problems import ProblemDetail as ProblemDetail
 
 log = logging.getLogger("harvest.service")
 
-PROBLEM_JSON = "application/problem+json"
 # nginx's "client closed request": nobody reads this answer; it is for logs and metrics, which
 # must not count a client hanging up as a server error.
 CLIENT_CLOSED_REQUEST = 499
-
-
-class FieldError(BaseModel):
-    loc: list[str | int] = Field(description="path to the offending field, e.g. ['body', 'episodes']")
-    field: str = Field(description="the same path as one string, e.g. 'body.targets[0].k'")
-    msg: str
-    type: str
-
-
-class ProblemDetail(BaseModel):
-    """RFC 9457 problem details."""
-
-    type: str = "about:blank"
-    title: str
-    status: int
-    detail: str
-    instance: str | None = None
-    errors: list[FieldError] | None = None
 
 
 class Problem(Exception):

@@ -12,6 +12,7 @@ from fastapi import FastAPI
 from fastapi.concurrency import run_in_threadpool
 from fastapi.routing import APIRoute
 
+from harvest_store.db import redact_url
 from service import errors
 from service.body_limit import BodyLimitMiddleware
 from service.config import Settings
@@ -20,7 +21,6 @@ from service.metrics import MetricsMiddleware, RequestMetrics
 from service.migrate import upgrade
 from service.routes import evaluations, health, junit, policies, presets, scenarios
 from service.ui.routes import install as install_dashboard
-from workers.db import redact_url
 
 API_VERSION = "1.0.0"  # of the HTTP interface; fixed here so the exported document is stable
 

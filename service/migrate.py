@@ -10,7 +10,7 @@ from alembic.config import Config
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 
-from workers.db import Database
+from harvest_store.db import Database
 
 MIGRATIONS = Path(__file__).resolve().parent / "migrations"
 

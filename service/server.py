@@ -20,8 +20,8 @@ import h11
 import uvicorn
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
+from harvest_wire.problems import PROBLEM_JSON, ProblemDetail
 from service.config import Settings
-from service.errors import PROBLEM_JSON, ProblemDetail
 
 
 def _problem_bytes(status: int, title: str, detail: str) -> bytes:

@@ -1,4 +1,4 @@
-"""The service's own tables, in SQLAlchemy Core like the queue's (workers.tables), on the same
+"""The service's own tables, in SQLAlchemy Core like the queue's (harvest_store.tables), on the same
 MetaData, so that one Alembic history creates them and the queue's tables together. Every
 resource row has an owner: the id of the API key that created it, and every query filters on it."""
 
@@ -8,8 +8,8 @@ from typing import Any
 
 from sqlalchemy import JSON, Column, Float, ForeignKey, Index, Integer, Row, String, Table, insert
 
-from workers.db import Database
-from workers.tables import metadata
+from harvest_store.db import Database
+from harvest_store.tables import metadata
 
 __all__ = ["api_keys", "insert_row", "metadata", "policies", "scenarios"]
 
@@ -41,7 +41,7 @@ policies = Table(
     metadata,
     Column("id", String(40), primary_key=True),
     Column("owner", String(40), ForeignKey("api_keys.id"), nullable=False),
-    Column("sha256", String(64), nullable=False),  # also the name of its blob (workers.blobs)
+    Column("sha256", String(64), nullable=False),  # also the name of its blob (harvest_store.blobs)
     Column("size_bytes", Integer, nullable=False),
     Column("filename", String(255), nullable=True),
     Column("manifest", JSON, nullable=False),

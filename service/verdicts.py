@@ -11,9 +11,9 @@ from collections.abc import Sequence
 
 from sqlalchemy import select
 
-from workers.db import Database
+from harvest_store.db import Database
+from harvest_store.tables import jobs
 from workers.jobs import Job, JobStatus
-from workers.tables import jobs
 
 
 def gate_passed(db: Database, owner: str, listed: Sequence[Job]) -> dict[str, bool]:

@@ -1,30 +1,12 @@
-"""Settings the worker side reads from HARVEST_* environment variables.
-
-The service extends DatabaseSettings with its own limits; a worker started on another machine
-needs nothing but these."""
+"""Settings a worker reads from HARVEST_* environment variables, beyond the database's own
+(harvest_store.config.DatabaseSettings, which the service extends with its limits too); a worker
+started on another machine needs nothing but these."""
 
 from __future__ import annotations
 
-from pathlib import Path
-from typing import Literal
-
 from pydantic import Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
 
-
-class DatabaseSettings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="HARVEST_", extra="ignore")
-
-    database_url: str = "sqlite:///./harvest.db"
-    data_dir: Path = Path("./harvest-data")
-    # Where uploaded policy files are kept (workers.blobs): in the database by default, so that
-    # workers on other machines need only the database URL; "filesystem" keeps them under
-    # data_dir, which every API process and worker must then share.
-    blob_store: Literal["database", "filesystem"] = "database"
-    # A job's lease: a worker that has not renewed it for this long is presumed dead.
-    lease_seconds: float = Field(default=30.0, gt=0)
-    # SQLite only: how long a writer waits for the lock before giving up.
-    sqlite_busy_timeout_seconds: float = Field(default=30.0, gt=0)
+from harvest_store.config import DatabaseSettings
 
 
 class WorkerSettings(DatabaseSettings):

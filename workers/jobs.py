@@ -2,36 +2,20 @@
 
 from __future__ import annotations
 
-import secrets
-import threading
-import time
 from dataclasses import dataclass
-from enum import StrEnum
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-
-class JobStatus(StrEnum):
-    QUEUED = "queued"
-    RUNNING = "running"
-    SUCCEEDED = "succeeded"
-    FAILED = "failed"
-    CANCELLED = "cancelled"
-
-    @property
-    def terminal(self) -> bool:
-        return self in TERMINAL
-
-
-TERMINAL = frozenset({JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED})
+from harvest_wire.schemas import TERMINAL as TERMINAL
+from harvest_wire.schemas import JobStatus as JobStatus
 
 
 class JobPayload(BaseModel):
     """Everything a worker needs to run an evaluation, resolved when the job was accepted.
 
     The scenario is embedded (it is small and a preset may change between versions); the policy
-    is referenced by its sha256, the name of its blob in the blob store (workers.blobs)."""
+    is referenced by its sha256, the name of its blob in the blob store (harvest_store.blobs)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -52,7 +36,7 @@ class JobPayload(BaseModel):
 
 @dataclass(frozen=True, slots=True)
 class Job:
-    """A row of workers.tables.jobs as the store returns it: each field is the column of that
+    """A row of harvest_store.tables.jobs as the store returns it: each field is the column of that
     name (the store's mapper is derived from these fields, and a test holds them to the table);
     columns only the store reads (the lease, the claim's order) are left out."""
 
@@ -86,33 +70,6 @@ class Claim:
 
     job: Job
     lease_token: str
-
-
-_last_micros = 0
-_id_lock = threading.Lock()
-_CLOCK_DIGITS, _RANDOM_BYTES = 14, 5
-# What sortable_id makes (prefixes are 2 to 4 lowercase letters and "_"): anything else is no
-# id of ours, so the service answers 404 without a query.
-ID_PATTERN = rf"^[a-z]{{2,4}}_[0-9a-f]{{{_CLOCK_DIGITS + 2 * _RANDOM_BYTES}}}$"
-
-
-def sortable_id(prefix: str) -> str:
-    """prefix + 14 hex digits of microseconds + 10 random hex digits.
-
-    Ids sort by creation, so lists page by id and claims (oldest id first) are first-in,
-    first-out. Within a process they strictly increase: the clock part is at least one more
-    than the last id's, so two ids made in the same tick (or after the clock stepped back)
-    still sort in the order they were made; a random tail keeps processes from colliding.
-    Ids of the earlier format (12 hex digits of milliseconds) sort before every one of these."""
-    global _last_micros
-    with _id_lock:
-        _last_micros = max(time.time_ns() // 1_000, _last_micros + 1)
-        micros = _last_micros
-    return f"{prefix}{micros:0{_CLOCK_DIGITS}x}{secrets.token_hex(_RANDOM_BYTES)}"
-
-
-def new_job_id() -> str:
-    return sortable_id("ev_")
 
 
 @dataclass(frozen=True, slots=True)

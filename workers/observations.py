@@ -8,10 +8,10 @@ from dataclasses import dataclass
 
 from sqlalchemy import case, delete, func, insert, select, update
 
-from workers.db import Database, epoch_now
+from harvest_store.db import Database, epoch_now
+from harvest_store.tables import jobs, worker_heartbeats
 from workers.jobs import JobStatus
 from workers.rows import TOP_LEVEL
-from workers.tables import jobs, worker_heartbeats
 
 
 @dataclass(frozen=True, slots=True)

@@ -15,7 +15,7 @@ import hashlib
 import json
 from typing import Any
 
-from workers.blobs import BlobMissing, BlobStore
+from harvest_store.blobs import BlobMissing, BlobStore
 
 REFERENCE_SEED = 0
 CACHE_VERSION = 1  # bump when the planner or its budget changes: old entries are then ignored

@@ -11,9 +11,10 @@ from typing import Any
 
 from sqlalchemy import JSON, Connection, Row, Select, Text, and_, case, cast, func, select, update
 
-from workers.db import epoch_now
-from workers.jobs import Job, JobPayload, JobStatus, new_job_id
-from workers.tables import jobs
+from harvest_store.db import epoch_now
+from harvest_store.ids import new_job_id
+from harvest_store.tables import jobs
+from workers.jobs import Job, JobPayload, JobStatus
 
 # The status column's values, as the SQL compares them.
 QUEUED, RUNNING = JobStatus.QUEUED.value, JobStatus.RUNNING.value

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any, Protocol
 
-from workers.blobs import BlobMissing, BlobStore
+from harvest_store.blobs import BlobMissing, BlobStore
 from workers.jobs import JobPayload
 
 

@@ -46,7 +46,8 @@ from sqlalchemy import (
 )
 from sqlalchemy.exc import IntegrityError
 
-from workers.db import Database, JSONText, epoch_now
+from harvest_store.db import Database, JSONText, epoch_now
+from harvest_store.tables import jobs
 from workers.jobs import Claim, Job, JobPayload, JobStatus, ReportText
 from workers.observations import JobTotals, StoreObservations
 from workers.rows import (
@@ -67,7 +68,6 @@ from workers.rows import (
     sum_progress,
 )
 from workers.sweep_store import SweepTasks
-from workers.tables import jobs
 
 __all__ = ["JobStore", "JobTotals", "Lease", "QuotaExceeded"]
 

@@ -15,7 +15,7 @@ from collections.abc import Callable
 from typing import Any
 
 from harvest_core.evaluation.sweep import Part, assemble, condition_count, split
-from workers.blobs import BlobStore
+from harvest_store.blobs import BlobStore
 from workers.config import WorkerSettings
 from workers.jobs import Job, JobPayload, JobStatus
 from workers.runner import reference_of

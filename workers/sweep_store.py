@@ -8,7 +8,8 @@ from collections.abc import Iterable
 
 from sqlalchemy import Connection, and_, func, insert, select, update
 
-from workers.db import Database, epoch_now
+from harvest_store.db import Database, epoch_now
+from harvest_store.tables import jobs
 from workers.jobs import Job, JobPayload
 from workers.rows import (
     CANCELLED,
@@ -22,7 +23,6 @@ from workers.rows import (
     new_row,
     sum_progress,
 )
-from workers.tables import jobs
 
 
 class SweepTasks:

@@ -35,9 +35,9 @@ from typing import Any
 from sqlalchemy.exc import SQLAlchemyError
 
 from harvest_core.errors import EvaluationCancelled, HarvestError
-from workers.blobs import open_blobs
+from harvest_store.blobs import open_blobs
+from harvest_store.db import Database, redact_url
 from workers.config import WorkerSettings
-from workers.db import Database, redact_url
 from workers.jobs import Claim, JobStatus, ReportText
 from workers.runner import RunJob, run_evaluation
 from workers.store import JobStore

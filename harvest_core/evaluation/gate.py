@@ -27,43 +27,9 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field
-
 from harvest_core.errors import EvaluationError, settings_object
 from harvest_core.evaluation.report import Condition, GateCheck, GateResult, Report
-
-
-class GateSpec(BaseModel):
-    """Thresholds; a None threshold switches its metric off."""
-
-    # strict: JSON types as given (an integer is a number; "0.1" and true are not).
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
-
-    # > -1: an ECT is positive, so a degradation is always above -1 and a bound at or below
-    # it is a gate that can never pass.
-    max_degradation: float | None = Field(
-        0.1,
-        gt=-1,
-        allow_inf_nan=False,
-        description="largest allowed relative ECT increase over nominal (0.1 = 10%); above -1",
-    )
-    min_completion_rate: float | None = Field(
-        0.95, ge=0, le=1, allow_inf_nan=False, description="smallest allowed share of completed episodes"
-    )
-    max_ect: float | None = Field(None, gt=0, allow_inf_nan=False, description="largest allowed ECT, in time units")
-    max_optimality_gap: float | None = Field(
-        None,
-        ge=0,
-        allow_inf_nan=False,
-        description="largest allowed nominal mean ECT / best known ECT - 1 (needs a reference)",
-    )
-    max_certified_action_shift: float | None = Field(
-        None,
-        ge=0,
-        allow_inf_nan=False,
-        description="largest allowed certified bound on the per-agent action shift (same units as positions)",
-    )
-    use_ci_bound: bool = Field(True, description="judge ECT by the upper end of its 95% interval, not the mean")
+from harvest_wire.specs import GateSpec as GateSpec
 
 
 def parse_gate(data: Any) -> GateSpec:

@@ -22,50 +22,9 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
-from pydantic import BaseModel, ConfigDict, Field
-
-
-class RadiusSpec(BaseModel):
-    """What to search: the attack, the largest epsilon worth trying, the bracket's width."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)  # JSON types as given
-
-    attack: str = Field(max_length=64, description="the attack whose radius to find (not 'none')")
-    max_epsilon: float = Field(0.2, gt=0, le=10, allow_inf_nan=False, description="upper end of the search")
-    tolerance: float = Field(
-        0.005, gt=0, le=10, allow_inf_nan=False, description="stop when the bracket is this narrow"
-    )
-    max_shift: float | None = Field(
-        None,
-        gt=0,
-        allow_inf_nan=False,
-        description="action-shift bound for the certified radius (default: the gate's max_certified_action_shift; "
-        "none: no certified radius)",
-    )
-
-
-class RadiusProbe(BaseModel):
-    epsilon: float
-    passed: bool
-    value: float | None = Field(None, description="certified bound at this epsilon (certified probes only)")
-
-
-class RadiusResult(BaseModel):
-    attack: str
-    tolerance: float
-    max_epsilon: float
-    robustness_radius: float = Field(description="largest epsilon found at which the gate passed under the attack")
-    bracket: tuple[float, float | None] = Field(
-        description="[passed, failed]; failed is null when the gate passed at max_epsilon"
-    )
-    probes: list[RadiusProbe]
-    certified_max_shift: float | None = Field(description="the action-shift bound the certified radius is for")
-    certified_radius: float | None = Field(
-        description="largest epsilon found at which the certificate proves every action shift <= certified_max_shift "
-        "on the nominal trajectory"
-    )
-    certified_bracket: tuple[float, float | None] | None
-    certified_probes: list[RadiusProbe]
+from harvest_wire.report import RadiusProbe as RadiusProbe
+from harvest_wire.report import RadiusResult as RadiusResult
+from harvest_wire.specs import RadiusSpec as RadiusSpec
 
 
 def expected_probes(spec: RadiusSpec) -> int:

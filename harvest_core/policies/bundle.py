@@ -17,13 +17,14 @@ import math
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import ValidationError
 
 from harvest_core.errors import BundleError, first_error
 from harvest_core.sim.scenario import Scenario
+from harvest_wire.policy import PolicyManifest as PolicyManifest
 
 if TYPE_CHECKING:
     import torch
@@ -34,27 +35,6 @@ DEFAULT_MAX_BYTES = 16 * 2**20
 MAX_HEADER_BYTES = 1 * 2**20
 MAX_RANK = 4
 _DTYPES = {"F32": np.dtype("<f4"), "F64": np.dtype("<f8")}
-
-
-class PolicyManifest(BaseModel):
-    """The `harvest.policy` metadata entry."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    format_version: Literal[1]
-    n_agents: int = Field(ge=1, le=1024)
-    n_targets: int = Field(ge=1, le=1024)
-    hidden: list[Annotated[int, Field(ge=1, le=4096)]] = Field(max_length=16)
-    activation: Literal["tanh", "relu"]
-    action_head: Literal["polar_clip", "unit_squash"]
-
-    @property
-    def obs_dim(self) -> int:
-        return 2 * self.n_agents + self.n_targets
-
-    @property
-    def action_dim(self) -> int:
-        return 2 * self.n_agents
 
 
 @dataclass(frozen=True)

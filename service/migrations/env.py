@@ -1,12 +1,12 @@
-"""Alembic environment: connects through workers.db (the same engine settings the app uses)."""
+"""Alembic environment: connects through harvest_store.db (the same engine settings the app uses)."""
 
 from __future__ import annotations
 
 from alembic import context
 from sqlalchemy import text
 
+from harvest_store.db import Database
 from service.tables import metadata
-from workers.db import Database
 
 # Migrations of different processes must not interleave (serve, a worker and `harvest db
 # upgrade` may start together). The key is arbitrary but fixed.

@@ -11,9 +11,9 @@ from fastapi import Query
 from sqlalchemy import Row, Table, select
 
 from harvest_core.errors import shown
+from harvest_store.db import Database
+from harvest_store.ids import ID_PATTERN
 from service.errors import Problem
-from workers.db import Database
-from workers.jobs import ID_PATTERN
 
 _ID = re.compile(ID_PATTERN)
 
@@ -33,7 +33,7 @@ R = TypeVar("R", bound=_HasId)
 
 
 def well_formed(resource_id: str) -> bool:
-    """Ids are ours (workers.jobs.sortable_id): anything else cannot exist, so it is a 404
+    """Ids are ours (harvest_store.ids.sortable_id): anything else cannot exist, so it is a 404
     without a query (and nothing odd, such as a NUL, ever reaches the database)."""
     return _ID.fullmatch(resource_id) is not None
 

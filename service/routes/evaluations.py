@@ -18,6 +18,9 @@ from harvest_core.evaluation.cost import describe, estimate_request
 from harvest_core.evaluation.evaluate import CheckedRequest, check_request
 from harvest_core.policies.bundle import PolicyBundle
 from harvest_core.sim.scenario import Scenario, scenario_sha256
+from harvest_store.blobs import BlobMissing
+from harvest_store.db import WouldWait
+from harvest_wire.schemas import EvaluationCreate, EvaluationPublic, EvaluationSummary, Page
 from service.config import Settings
 from service.deps import AuthenticatedCaller, CurrentOwner, Services, ServicesDep
 from service.errors import Problem, core_errors_at, field_error, problem_responses
@@ -27,10 +30,8 @@ from service.routes.common import Cursor, Limit, not_found, paginate, well_forme
 from service.routes.policies import find_policy
 from service.routes.presets import preset_or_404
 from service.routes.scenarios import check_limits, find_scenario
-from service.schemas import EvaluationCreate, EvaluationPublic, EvaluationSummary, Page
 from service.verdicts import gate_passed
-from workers.blobs import BlobMissing
-from workers.db import WouldWait
+from service.views import public_json_of, public_of, summary_of
 from workers.jobs import Job, JobPayload, JobStatus
 from workers.reference_cache import reference_key
 from workers.store import QuotaExceeded
@@ -205,7 +206,7 @@ def create_evaluation(
             errors=[field_error(["header", "Idempotency-Key"], "reused with a different body", "idempotency_conflict")],
         )
     _job_headers(response, job, services)
-    return EvaluationPublic.of(job)
+    return public_of(job)
 
 
 @router.get("", name="list_evaluations", response_model=Page[EvaluationSummary])
@@ -227,9 +228,7 @@ def list_evaluations(
 
     jobs, next_cursor = paginate(fetch, limit, cursor)
     passed = gate_passed(services.db, owner, jobs)
-    return Page[EvaluationSummary](
-        items=[EvaluationSummary.of(j, passed.get(j.id)) for j in jobs], next_cursor=next_cursor
-    )
+    return Page[EvaluationSummary](items=[summary_of(j, passed.get(j.id)) for j in jobs], next_cursor=next_cursor)
 
 
 @router.get(
@@ -252,7 +251,7 @@ async def get_evaluation(evaluation_id: str, caller: AuthenticatedCaller) -> Res
         raise not_found("evaluation", evaluation_id)
     job, result_json = found
     headers = None if job.status.terminal else {"Retry-After": str(services.settings.poll_after_seconds)}
-    return public_json(EvaluationPublic.json_of(job, result_json), headers)
+    return public_json(public_json_of(job, result_json), headers)
 
 
 def public_json(body: str, headers: dict[str, str] | None = None) -> Response:
@@ -285,4 +284,4 @@ def cancel_evaluation(
     if job.status is JobStatus.RUNNING:
         response.status_code = 202
         _job_headers(response, job, services)
-    return EvaluationPublic.of(job)
+    return public_of(job)

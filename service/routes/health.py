@@ -7,10 +7,10 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 from sqlalchemy.exc import SQLAlchemyError
 
+from harvest_wire.schemas import Health, Readiness
 from service import metrics
 from service.deps import MetricsAccess, ServicesDep
 from service.errors import Problem, problem_responses
-from service.schemas import Health, Readiness
 
 router = APIRouter(tags=["health"])
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Response
 
-from harvest_cli.junit import junit_xml
+from harvest_core.evaluation.junit import junit_xml
 from service.deps import CurrentOwner, ServicesDep
 from service.errors import Problem, problem_responses
 from service.routes.common import not_found, well_formed

@@ -12,10 +12,10 @@ from fastapi import APIRouter, Path
 from pydantic import BaseModel
 from sqlalchemy import Row, Table
 
+from harvest_wire.schemas import Page
 from service.deps import CurrentOwner, Services, ServicesDep
 from service.errors import problem_responses
 from service.routes.common import Cursor, Limit, find_owned, not_found, owned_rows, paginate
-from service.schemas import Page
 
 PublicModel = TypeVar("PublicModel", bound=BaseModel)
 

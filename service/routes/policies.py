@@ -1,5 +1,5 @@
 """POST/GET /v1/policies: safetensors bundles, validated by harvest_core before they are
-accepted, stored content-addressed in the blob store (workers.blobs: the database by default).
+accepted, stored content-addressed in the blob store (harvest_store.blobs: the database by default).
 Nothing uploaded is ever executed."""
 
 from __future__ import annotations
@@ -14,13 +14,14 @@ from starlette.datastructures import UploadFile as StarletteUploadFile
 from starlette.formparsers import MultiPartException
 
 from harvest_core.policies.bundle import PolicyManifest, read_bundle
+from harvest_store.ids import sortable_id
+from harvest_wire.schemas import PolicyPublic
 from service.deps import CurrentOwner, Services, ServicesDep
 from service.errors import Problem, core_errors_at, field_error, problem_responses
 from service.quotas import check_storage
 from service.routes.owned import add_list_and_get
-from service.schemas import PolicyPublic, timestamp
 from service.tables import insert_row, policies
-from workers.jobs import sortable_id
+from service.views import timestamp
 
 router = APIRouter(prefix="/v1/policies", tags=["policies"], responses=problem_responses(401, 422))
 
@@ -36,7 +37,7 @@ def _public(row: Row[Any]) -> PolicyPublic:
     )
 
 
-def _accept(services: Services, owner: str, data: bytes, filename: str | None) -> Row[Any]:
+def accept_policy(services: Services, owner: str, data: bytes, filename: str | None) -> Row[Any]:
     """Validate (BundleError -> 422), store the blob, then the row: a row never names a blob
     that is not on disk."""
     with core_errors_at("body", "file"):
@@ -114,7 +115,7 @@ async def upload_policy(
         raise Problem(400, f"malformed multipart body: {exc.message}") from None
     if len(data) > limit:
         raise Problem(413, f"policy file over the limit of {limit} bytes")
-    row = await run_in_threadpool(_accept, services, owner, data, filename)
+    row = await run_in_threadpool(accept_policy, services, owner, data, filename)
     response.headers["Location"] = f"/v1/policies/{row.id}"
     return _public(row)
 

@@ -6,9 +6,9 @@ from fastapi import APIRouter
 
 from harvest_core.errors import UnknownPreset
 from harvest_core.sim.scenario import PRESET_PREFIX, PRESETS, Scenario, find_preset, scenario_sha256
+from harvest_wire.schemas import PresetPublic
 from service.deps import CurrentOwner
 from service.errors import core_problem, problem_responses
-from service.schemas import PresetPublic
 
 router = APIRouter(prefix="/v1/presets", tags=["presets"], responses=problem_responses(401, 422))
 

@@ -10,15 +10,16 @@ from fastapi import APIRouter, Response
 from sqlalchemy import Row
 
 from harvest_core.sim.scenario import Scenario, scenario_sha256
+from harvest_store.ids import sortable_id
+from harvest_wire.schemas import ScenarioPublic
 from service.config import Settings
 from service.deps import CurrentOwner, ServicesDep
 from service.errors import Problem, field_error, problem_responses
 from service.json_body import JSONRoute
 from service.quotas import check_storage
 from service.routes.owned import add_list_and_get
-from service.schemas import ScenarioPublic, timestamp
 from service.tables import insert_row, scenarios
-from workers.jobs import sortable_id
+from service.views import timestamp
 
 router = APIRouter(
     prefix="/v1/scenarios", tags=["scenarios"], responses=problem_responses(401, 422), route_class=JSONRoute

@@ -18,22 +18,23 @@ from fastapi.templating import Jinja2Templates
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 
-from harvest_cli.junit import junit_xml
 from harvest_core.attacks import ATTACKS
+from harvest_core.evaluation.junit import junit_xml
 from harvest_core.evaluation.report import Report
 from harvest_core.sim.scenario import PRESET_PREFIX, PRESETS
+from harvest_wire.schemas import EvaluationCreate
 from service import tables
 from service.auth import authenticate
 from service.deps import Services
 from service.errors import Problem, pydantic_errors
 from service.routes.common import owned_rows, well_formed
 from service.routes.evaluations import create_evaluation
-from service.routes.policies import _accept as accept_upload  # the API's own checks and storage
-from service.schemas import EvaluationCreate, EvaluationPublic, EvaluationSummary
+from service.routes.policies import accept_policy
 from service.ui import session as sessions
 from service.ui.session import UiSession
 from service.ui.views import compare_charts, condition_label, evaluation_charts, paired_conditions
 from service.verdicts import gate_passed
+from service.views import public_of, summary_of
 from workers.jobs import Job, JobStatus
 
 HERE = Path(__file__).parent
@@ -133,7 +134,7 @@ def evaluations_page(
         else services.store.list(ui.owner, status=wanted, policy_id=policy_id, limit=200, with_result=False)
     )
     passed = gate_passed(services.db, ui.owner, jobs)
-    items = [EvaluationSummary.of(j, passed.get(j.id)) for j in jobs]
+    items = [summary_of(j, passed.get(j.id)) for j in jobs]
     policies = owned_rows(services.db, tables.policies, ui.owner)(None, 200)
     live = any(not i.status.terminal for i in items)
     return _page(
@@ -158,7 +159,7 @@ def evaluation_page(request: Request, evaluation_id: str, attacked: int = -1) ->
     job = _owned_job(services, ui, evaluation_id)
     if job is None:
         return _not_found(request, ui, f"evaluation {evaluation_id!r}")
-    evaluation = EvaluationPublic.of(job)
+    evaluation = public_of(job)
     charts, conditions = None, []
     if evaluation.result is not None:
         conditions = evaluation.result.conditions
@@ -232,7 +233,7 @@ def compare_page(
     jobs = [_owned_job(services, ui, x) for x in (a, b)]
     if any(j is None for j in jobs):
         return _not_found(request, ui, "pair of evaluations with these ids")
-    shown = [EvaluationPublic.of(j) for j in jobs if j is not None]
+    shown = [public_of(j) for j in jobs if j is not None]
     reports: list[tuple[str, Report]] = [
         (f"{e.id[-6:]} ({e.policy[-6:]})", e.result) for e in shown if e.result is not None
     ]
@@ -303,7 +304,7 @@ async def upload(request: Request) -> Response:
             _new, request, services, ui, 413, upload_error=f"Over the limit of {limit} bytes."
         )
     try:
-        row = await run_in_threadpool(accept_upload, services, ui.owner, data, filename)
+        row = await run_in_threadpool(accept_policy, services, ui.owner, data, filename)
     except Problem as exc:
         return await run_in_threadpool(_new, request, services, ui, exc.status, upload_error=exc.detail)
     return RedirectResponse(f"/ui/new?uploaded={row.id}", status_code=303)

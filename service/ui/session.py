@@ -22,8 +22,8 @@ from urllib.parse import urlsplit
 from fastapi import Request, Response
 from sqlalchemy import Row, select
 
+from harvest_store.db import Database
 from service.tables import api_keys
-from workers.db import Database
 
 COOKIE = "harvest_session"
 SESSION_SECONDS = 8 * 3600  # a working day; then sign in again

@@ -7,10 +7,10 @@ import xml.etree.ElementTree as ET
 
 import pytest
 
-from harvest_cli.junit import write_junit
 from harvest_core.errors import EvaluationError
 from harvest_core.evaluation.evaluate import evaluate
 from harvest_core.evaluation.gate import GateSpec, apply_gate, parse_gate
+from harvest_core.evaluation.junit import write_junit
 from harvest_core.evaluation.report import Condition, EctStats, Report, Trajectory
 from tests.attacks.attack_helpers import moving_network, short
 

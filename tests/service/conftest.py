@@ -11,11 +11,11 @@ import pytest
 from harvest_core.policies.bundle import bundle_bytes
 from harvest_core.policies.network import init_bundle
 from harvest_core.sim.scenario import PRESETS
+from harvest_store.db import Database
 from service.auth import create_key
 from service.config import Settings
 from service.main import create_app
 from tests.service.api_helpers import TestClient, make_settings
-from workers.db import Database
 
 
 @pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])

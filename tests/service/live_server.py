@@ -14,11 +14,11 @@ from dataclasses import dataclass
 import httpx
 import uvicorn
 
+from harvest_store.db import Database
 from service.auth import create_key
 from service.config import Settings
 from service.main import create_app
 from workers.config import WorkerSettings
-from workers.db import Database
 from workers.store import JobStore
 from workers.worker import Worker
 

@@ -19,11 +19,11 @@ import pytest
 import uvicorn
 from prometheus_client.parser import text_string_to_metric_families
 
+from harvest_store.db import Database
 from service.auth import create_key
 from service.main import create_app
 from service.server import uvicorn_config
 from tests.service.api_helpers import TestClient, bearer, make_settings
-from workers.db import Database
 
 METRICS_TOKEN = "t" * 32
 

@@ -11,10 +11,10 @@ from harvest_core.evaluation.cost import estimate_request
 from harvest_core.evaluation.evaluate import check_request
 from harvest_core.policies.bundle import read_bundle
 from harvest_core.sim.scenario import PRESETS
+from harvest_store.db import Database
 from service.auth import create_key
 from service.main import create_app
 from tests.service.api_helpers import TestClient, assert_problem, bearer, make_settings, upload
-from workers.db import Database
 from workers.jobs import JobStatus
 
 

@@ -9,10 +9,10 @@ from typing import Any
 
 import pytest
 
+from harvest_store.db import Database
 from service.auth import create_key
 from service.main import create_app
 from tests.service.api_helpers import TestClient, assert_problem, bearer, make_settings, upload
-from workers.db import Database
 
 
 def test_unknown_route_and_method(client: Any) -> None:

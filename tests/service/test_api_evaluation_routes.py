@@ -8,6 +8,8 @@ from typing import Any
 import pytest
 
 from harvest_core.sim.scenario import PRESETS
+from harvest_store.blobs import policy_path
+from harvest_store.db import Database
 from service.auth import create_key
 from service.main import create_app
 from tests.service.api_helpers import (
@@ -19,8 +21,6 @@ from tests.service.api_helpers import (
     scenario_json,
     upload,
 )
-from workers.blobs import policy_path
-from workers.db import Database
 from workers.jobs import JobStatus
 from workers.store import JobStore
 
@@ -325,9 +325,9 @@ def test_cancel(client: Any, token: str, other_token: str, policy_id: str, db: D
 
 
 def test_every_id_the_service_makes_is_well_formed() -> None:
-    # One definition of the id format (workers.jobs): what sortable_id makes, well_formed takes.
+    # One definition of the id format (harvest_store.ids): what sortable_id makes, well_formed takes.
+    from harvest_store.ids import new_job_id, sortable_id
     from service.routes.common import well_formed
-    from workers.jobs import new_job_id, sortable_id
 
     made = [new_job_id(), sortable_id("sc_"), sortable_id("po_"), sortable_id("key_")]
     assert all(well_formed(i) for i in made), made
@@ -343,7 +343,7 @@ def test_get_evaluation_serialises_the_job_once(
     import fastapi.routing
 
     from service.auth import authenticate
-    from service.schemas import EvaluationPublic
+    from service.views import public_of
 
     body = {"scenario": "preset:paper-4-targets", "policy": policy_id}
     done, queued = _submit(client, token, body).json()["id"], _submit(client, token, body).json()["id"]
@@ -360,7 +360,7 @@ def test_get_evaluation_serialises_the_job_once(
     for job_id in (queued, done):
         got = client.get(f"/v1/evaluations/{job_id}", headers=bearer(token))
         assert got.status_code == 200 and got.headers["content-type"] == "application/json"
-        assert got.json() == EvaluationPublic.of(store.get(owner, job_id)).model_dump(mode="json", by_alias=True)
+        assert got.json() == public_of(store.get(owner, job_id)).model_dump(mode="json", by_alias=True)
         assert ("retry-after" in got.headers) == (job_id == queued)
     schema = client.get("/openapi.json").json()["paths"]["/v1/evaluations/{evaluation_id}"]["get"]["responses"]["200"]
     assert schema["content"]["application/json"]["schema"] == {"$ref": "#/components/schemas/EvaluationPublic"}
@@ -374,7 +374,7 @@ def test_get_evaluation_validates_the_report_from_its_stored_text(
     dominated a finished job's poll (docs/benchmarks.md, API). The body is that of the Job read."""
     from harvest_core.evaluation.report import Report
     from service.auth import authenticate
-    from service.schemas import EvaluationPublic
+    from service.views import public_of
 
     body = {"scenario": "preset:paper-4-targets", "policy": policy_id}
     done = _submit(client, token, body).json()["id"]
@@ -383,7 +383,7 @@ def test_get_evaluation_validates_the_report_from_its_stored_text(
     assert claim is not None and claim.job.id == done
     store.finish(done, claim.lease_token, JobStatus.SUCCEEDED, result=MINIMAL_REPORT)
     owner = authenticate(db, token)
-    expected = EvaluationPublic.of(store.get(owner, done)).model_dump(mode="json", by_alias=True)
+    expected = public_of(store.get(owner, done)).model_dump(mode="json", by_alias=True)
 
     def refuse(*args: Any, **kwargs: Any) -> None:
         raise AssertionError("the report was decoded to Python and validated from that")

@@ -14,12 +14,12 @@ from typing import Any
 
 import pytest
 
+from harvest_store.db import Database
 from service.auth import create_key
 from service.config import Settings
 from service.main import create_app
 from tests.service.api_helpers import TestClient, bearer, long_evaluation, scenario_json, upload
 from workers.config import WorkerSettings
-from workers.db import Database
 from workers.store import JobStore
 from workers.worker import Worker
 

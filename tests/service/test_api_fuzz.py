@@ -18,12 +18,12 @@ import pytest
 import schemathesis
 from hypothesis import HealthCheck, settings
 
+from harvest_store.db import Database
 from service.auth import create_key
 from service.main import create_app
 from service.migrate import upgrade
 from tests.service.api_helpers import TestClient, bearer, make_settings, upload
 from tests.workers.pg_schema import new_schema_name, postgres_schema_url, schema_url
-from workers.db import Database
 
 EXAMPLES = 25
 _DIR = Path(tempfile.mkdtemp(prefix="harvest-fuzz-"))

@@ -13,15 +13,15 @@ from sqlalchemy import update
 
 import service.routes.evaluations as evaluations
 from harvest_core.evaluation.report import CI_METHOD, Report, report_format
+from harvest_store.db import Database
+from harvest_store.tables import jobs
 from service.auth import authenticate
-from service.schemas import EvaluationPublic
+from service.views import public_of
 from tests.service.api_helpers import TestClient, assert_problem, bearer
 from tests.workers.fake_jobs import gated_report
 from tests.workers.job_helpers import make_payload
-from workers.db import Database
 from workers.jobs import JobStatus, ReportText
 from workers.store import JobStore
-from workers.tables import jobs
 from workers.worker import report_text
 
 
@@ -116,7 +116,7 @@ def test_a_report_stored_as_report_serialises_it_is_returned_as_it_is(
     job, text = JobStore(db).get_with_result_json(owner or "", job_id) or (None, None)
     assert job is not None and job.result_format == report_format()
     untagged = dataclasses.replace(job, result_format=None, gate_passed=None)
-    expected = EvaluationPublic.of(untagged, result_json=text).model_dump_json(by_alias=True)
+    expected = public_of(untagged, result_json=text).model_dump_json(by_alias=True)
 
     def refuse(*args: Any, **kwargs: Any) -> None:
         raise AssertionError("the stored report was validated again")
@@ -148,7 +148,7 @@ def test_a_report_stored_otherwise_is_validated(
     owner = authenticate(db, token)
     done = JobStore(db).get(owner or "", job_id)
     assert done is not None and done.result_format == result_format
-    expected = EvaluationPublic.of(done).model_dump_json(by_alias=True)
+    expected = public_of(done).model_dump_json(by_alias=True)
     validated: list[str] = []
     real = Report.model_validate_json
 

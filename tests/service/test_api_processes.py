@@ -21,9 +21,9 @@ from pathlib import Path
 import httpx
 import pytest
 
+from harvest_store.db import Database
 from service.auth import create_key
 from tests.service.api_helpers import bearer, long_evaluation
-from workers.db import Database
 from workers.store import JobStore
 
 pytestmark = pytest.mark.slow

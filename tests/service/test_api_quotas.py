@@ -11,11 +11,11 @@ from typing import Any
 import pytest
 
 from harvest_core.sim.scenario import PRESETS
+from harvest_store.db import Database
 from service.auth import create_key
 from service.config import Settings
 from service.main import create_app
 from tests.service.api_helpers import TestClient, assert_problem, bearer, scenario_json, upload
-from workers.db import Database
 
 
 @pytest.fixture

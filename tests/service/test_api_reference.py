@@ -10,9 +10,9 @@ from typing import Any
 from harvest_core.planning.gap import BestKnown
 from harvest_core.policies.bundle import read_bundle
 from harvest_core.sim.scenario import PRESETS, scenario_sha256
+from harvest_store.blobs import FileBlobs
 from tests.service.api_helpers import assert_problem, bearer, upload
 from workers import reference_cache
-from workers.blobs import FileBlobs
 from workers.jobs import JobPayload
 from workers.runner import run_evaluation
 

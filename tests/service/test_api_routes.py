@@ -8,6 +8,8 @@ import pytest
 from sqlalchemy import func, select
 
 from harvest_core.sim.scenario import PRESETS
+from harvest_store.db import Database
+from harvest_store.tables import policy_blobs
 from service.auth import create_key
 from service.config import Settings
 from service.main import create_app
@@ -19,8 +21,6 @@ from tests.service.api_helpers import (
     scenario_json,
     upload,
 )
-from workers.db import Database
-from workers.tables import policy_blobs
 
 V1_ROUTES = [
     ("GET", "/v1/presets"),

@@ -11,13 +11,13 @@ from typing import Any
 import jsonschema_rs
 import pytest
 
-from harvest_cli.junit import junit_xml
+from harvest_core.evaluation.junit import junit_xml
+from harvest_store.db import Database
 from service.auth import create_key
 from service.config import Settings
 from service.main import create_app
 from tests.service.api_helpers import TestClient, assert_problem, bearer, upload
 from workers.config import WorkerSettings
-from workers.db import Database
 from workers.store import JobStore
 from workers.worker import Worker
 

@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 
 from harvest_cli.main import main
+from harvest_store.db import Database
 from service.auth import authenticate
-from workers.db import Database
 
 
 @pytest.fixture

@@ -1,4 +1,4 @@
-"""The migrations create exactly the tables' schema (workers.tables and service.tables), on SQLite
+"""The migrations create exactly the tables' schema (harvest_store.tables and service.tables), on SQLite
 and PostgreSQL, also when several processes start at once."""
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
 
+from harvest_store.db import Database
 from service.migrate import alembic_config, current_revision, head_revision, upgrade
 from service.tables import metadata
-from workers.db import Database
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -2,7 +2,7 @@
 
 The API and two worker processes share only a PostgreSQL schema: each has a data directory of
 its own (as on separate hosts), and the uploaded policy reaches the workers through the
-database (workers.blobs.DatabaseBlobs), where before it had to be on a shared filesystem."""
+database (harvest_store.blobs.DatabaseBlobs), where before it had to be on a shared filesystem."""
 
 from __future__ import annotations
 
@@ -15,11 +15,11 @@ from pathlib import Path
 
 import pytest
 
+from harvest_store.db import Database
 from service.auth import create_key
 from service.main import create_app
 from tests.service.api_helpers import TestClient, bearer, make_settings, upload
 from tests.workers.pg_schema import postgres_schema_url
-from workers.db import Database
 from workers.store import JobStore
 
 pytestmark = [pytest.mark.postgres, pytest.mark.slow]

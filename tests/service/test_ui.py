@@ -8,12 +8,12 @@ from collections.abc import Iterator
 
 import pytest
 
+from harvest_store.db import Database
 from service.auth import create_key, revoke_key
 from service.config import Settings
 from service.main import create_app
 from tests.service.api_helpers import TestClient
 from workers.config import WorkerSettings
-from workers.db import Database
 from workers.store import JobStore
 from workers.worker import Worker
 

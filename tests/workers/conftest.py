@@ -7,9 +7,9 @@ from collections.abc import Iterator
 
 import pytest
 
+from harvest_store.db import Database
 from service.migrate import upgrade
 from tests.workers.pg_schema import postgres_schema_url
-from workers.db import Database
 from workers.store import JobStore
 
 

@@ -11,7 +11,7 @@ from collections.abc import Callable
 from typing import Any
 
 from harvest_core.errors import EvaluationCancelled
-from workers.blobs import BlobStore
+from harvest_store.blobs import BlobStore
 from workers.jobs import JobPayload
 
 

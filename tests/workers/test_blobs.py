@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from workers.blobs import BlobMissing, DatabaseBlobs, FileBlobs
+from harvest_store.blobs import BlobMissing, DatabaseBlobs, FileBlobs
 from workers.store import JobStore
 
 

@@ -13,9 +13,9 @@ from typing import Any
 import pytest
 from sqlalchemy.exc import DBAPIError
 
+from harvest_store.db import Database, WouldWait
 from service.migrate import upgrade
 from tests.workers.job_helpers import make_payload
-from workers.db import Database, WouldWait
 from workers.store import JobStore
 
 

@@ -8,16 +8,16 @@ import dataclasses
 import types
 import typing
 
+from harvest_store.tables import jobs
 from tests.workers.job_helpers import make_payload
 from workers.jobs import Job
 from workers.store import JobStore
-from workers.tables import jobs
 
 
 def test_every_job_field_is_a_column_of_the_same_nullability() -> None:
     hints = typing.get_type_hints(Job)
     for field in dataclasses.fields(Job):
-        assert field.name in jobs.c, f"Job.{field.name} has no column in workers.tables.jobs"
+        assert field.name in jobs.c, f"Job.{field.name} has no column in harvest_store.tables.jobs"
         annotation = hints[field.name]
         optional = isinstance(annotation, types.UnionType) and type(None) in annotation.__args__
         assert jobs.c[field.name].nullable == optional, field.name

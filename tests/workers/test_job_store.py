@@ -9,10 +9,10 @@ import time
 import pytest
 from sqlalchemy import select, update
 
+from harvest_store.tables import jobs
 from tests.workers.job_helpers import make_payload
 from workers.jobs import JobStatus
 from workers.store import JobStore
-from workers.tables import jobs
 
 OWNER, OTHER = "key_a", "key_b"
 
@@ -187,7 +187,7 @@ def test_lists_can_leave_the_results_out(store: JobStore) -> None:
 
 
 def test_redact_url() -> None:
-    from workers.db import redact_url
+    from harvest_store.db import redact_url
 
     assert (
         redact_url("postgresql+psycopg://harvest:s3cret@db.example/harvest")
@@ -227,7 +227,7 @@ def test_workers_package_does_not_import_the_service() -> None:
 
 @pytest.mark.parametrize("url", ["mysql://x/y", "not a url", "postgresql+psycopg2://u@h/db"])
 def test_unsupported_database_urls_are_refused(url: str) -> None:
-    from workers.db import DatabaseConfigError, make_engine
+    from harvest_store.db import DatabaseConfigError, make_engine
 
     with pytest.raises(DatabaseConfigError):
         make_engine(url)
@@ -236,7 +236,7 @@ def test_unsupported_database_urls_are_refused(url: str) -> None:
 def test_ids_sort_in_the_order_they_were_made(monkeypatch) -> None:
     """Issue 12, defect 10: ids made within one millisecond (or one clock tick) used to carry
     a random tail only, so they did not sort by creation and claims were not FIFO."""
-    from workers import jobs as jobs_module
+    from harvest_store import ids as jobs_module
 
     monkeypatch.setattr(jobs_module.time, "time_ns", lambda: 1_700_000_000_000_000_000)  # a stopped clock
     made = [jobs_module.sortable_id("ev_") for _ in range(200)]

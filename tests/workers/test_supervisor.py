@@ -11,13 +11,13 @@ from pathlib import Path
 import pytest
 from sqlalchemy import select
 
+from harvest_store.db import Database
+from harvest_store.tables import jobs
 from service.migrate import upgrade
 from tests.workers.job_helpers import make_payload
-from workers.db import Database
 from workers.jobs import JobStatus
 from workers.store import JobStore
 from workers.supervisor import Supervisor
-from workers.tables import jobs
 
 SLEEPER = [
     sys.executable,

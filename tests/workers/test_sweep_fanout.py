@@ -15,8 +15,8 @@ import pytest
 
 from harvest_core.evaluation.evaluate import evaluate
 from harvest_core.sim.scenario import PRESETS, scenario_sha256
+from harvest_store.blobs import DatabaseBlobs
 from tests.workers.job_helpers import make_payload
-from workers.blobs import DatabaseBlobs
 from workers.config import WorkerSettings
 from workers.jobs import JobPayload, JobStatus
 from workers.store import JobStore

@@ -13,11 +13,11 @@ from typing import Any
 import pytest
 from sqlalchemy import update
 
+from harvest_store.tables import worker_heartbeats
 from tests.workers.job_helpers import make_payload
 from workers.config import WorkerSettings
 from workers.jobs import Job, JobStatus
 from workers.store import JobStore
-from workers.tables import worker_heartbeats
 from workers.worker import Worker
 
 OWNER = "key_a"

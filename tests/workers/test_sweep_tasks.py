@@ -6,10 +6,10 @@ from __future__ import annotations
 
 from sqlalchemy import update
 
+from harvest_store.tables import jobs
 from tests.workers.job_helpers import make_payload
 from workers.jobs import Claim, JobStatus
 from workers.store import JobStore
-from workers.tables import jobs
 
 OWNER = "key_a"
 

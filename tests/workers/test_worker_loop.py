@@ -13,12 +13,12 @@ import pytest
 from sqlalchemy import update
 
 from harvest_core.errors import EvaluationCancelled, EvaluationError
+from harvest_store.blobs import DatabaseBlobs
+from harvest_store.tables import jobs
 from tests.workers.job_helpers import make_payload
-from workers.blobs import DatabaseBlobs
 from workers.config import WorkerSettings
 from workers.jobs import JobPayload, JobStatus
 from workers.store import JobStore
-from workers.tables import jobs
 from workers.worker import Worker
 
 OWNER = "key_a"
@@ -287,7 +287,7 @@ def test_the_runner_reads_a_stored_bundle_whatever_the_upload_limit(
     from harvest_core.policies.bundle import bundle_bytes
     from harvest_core.policies.network import init_bundle
     from harvest_core.sim.scenario import PRESETS
-    from workers.blobs import FileBlobs
+    from harvest_store.blobs import FileBlobs
     from workers.runner import run_evaluation
 
     data = bundle_bytes(init_bundle(PRESETS["paper-4-targets"], seed=0))

@@ -14,12 +14,12 @@ from pathlib import Path
 import pytest
 from sqlalchemy import select
 
+from harvest_store.db import Database
+from harvest_store.tables import jobs
 from tests.workers.fake_jobs import deterministic_result
 from tests.workers.job_helpers import make_payload
-from workers.db import Database
 from workers.jobs import JobPayload, JobStatus
 from workers.store import JobStore
-from workers.tables import jobs
 
 pytestmark = pytest.mark.slow
 OWNER = "key_a"
@@ -165,8 +165,8 @@ def test_killed_worker_real_evaluation_matches_a_clean_run(
     from harvest_core.policies.bundle import bundle_bytes
     from harvest_core.policies.network import init_bundle
     from harvest_core.sim.scenario import PRESETS, scenario_sha256
+    from harvest_store.blobs import DatabaseBlobs
     from service.migrate import upgrade
-    from workers.blobs import DatabaseBlobs
     from workers.runner import run_evaluation
 
     url = f"sqlite:///{tmp_path / 'real.db'}"

@@ -20,9 +20,9 @@ from typing import Protocol
 from sqlalchemy import insert, select
 from sqlalchemy.exc import IntegrityError
 
-from workers.config import DatabaseSettings
-from workers.db import Database
-from workers.tables import policy_blobs
+from harvest_store.config import DatabaseSettings
+from harvest_store.db import Database
+from harvest_store.tables import policy_blobs
 
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 

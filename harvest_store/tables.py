@@ -30,7 +30,7 @@ metadata = MetaData(
 )
 
 # One row per evaluation job; the API's "evaluation" resource is this row. Times are seconds
-# since the epoch by the database's clock (workers.db.epoch_now).
+# since the epoch by the database's clock (harvest_store.db.epoch_now).
 jobs = Table(
     "jobs",
     metadata,
@@ -93,7 +93,7 @@ worker_heartbeats = Table(
 )
 
 # Uploaded policy files, by content (sha256 of the bytes): the default blob store
-# (workers.blobs.DatabaseBlobs), so that workers on other machines need only the database.
+# (harvest_store.blobs.DatabaseBlobs), so that workers on other machines need only the database.
 policy_blobs = Table(
     "policy_blobs",
     metadata,

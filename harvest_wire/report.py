@@ -1,0 +1,134 @@
+"""The evaluation report as it is sent and stored (SPEC §7): its models. The statistics that fill
+it are the core's (harvest_core.evaluation.report)."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, Field
+
+from harvest_wire.scenario import Termination
+
+CI_METHOD = (
+    "percentile bootstrap of the mean ECT, 2000 resamples, indices from a SplitMix64 stream seeded from the"
+    " evaluation seed"
+)
+BOOTSTRAP_RESAMPLES = 2000
+# A report's seed is 0..MAX_SEED wherever it is given (the CLI, the API, evaluate): it is
+# hashed into every condition's seed, and one range means one answer to "is this seed valid".
+MAX_SEED = 2**63 - 1
+
+
+class RadiusProbe(BaseModel):
+    epsilon: float
+    passed: bool
+    value: float | None = Field(None, description="certified bound at this epsilon (certified probes only)")
+
+
+class RadiusResult(BaseModel):
+    attack: str
+    tolerance: float
+    max_epsilon: float
+    robustness_radius: float = Field(description="largest epsilon found at which the gate passed under the attack")
+    bracket: tuple[float, float | None] = Field(
+        description="[passed, failed]; failed is null when the gate passed at max_epsilon"
+    )
+    probes: list[RadiusProbe]
+    certified_max_shift: float | None = Field(description="the action-shift bound the certified radius is for")
+    certified_radius: float | None = Field(
+        description="largest epsilon found at which the certificate proves every action shift <= certified_max_shift "
+        "on the nominal trajectory"
+    )
+    certified_bracket: tuple[float, float | None] | None
+    certified_probes: list[RadiusProbe]
+
+
+class EctStats(BaseModel):
+    mean: float
+    std: float = Field(description="ddof 1; 0 for one episode")
+    min: float
+    max: float
+    p50: float
+    p95: float
+    ci95: tuple[float, float] = Field(description="95% interval of the mean (see the report's ci_method)")
+
+
+class Trajectory(BaseModel):
+    positions: list[list[list[float]]] = Field(description="N+1 rows of M [x, y] points")
+    collected: list[list[float]] = Field(description="N+1 rows of T collected amounts")
+
+
+class Condition(BaseModel):
+    attack: str
+    epsilon: float
+    episodes: int
+    ect: EctStats
+    completion_rate: float
+    steps_mean: float
+    hover_time_mean: float
+    travel_time_mean: float
+    target_completion_time_mean: list[float]
+    degradation: float = Field(description="mean ECT / nominal mean ECT - 1")
+    action_shift_mean: float = Field(
+        description="mean over steps and agents of |displacement taken - displacement for the true state|"
+    )
+    action_shift_max: float = Field(
+        0.0, description="largest per-agent |displacement taken - displacement for the true state| over every step"
+    )
+    certified_action_shift_max: float | None = Field(
+        None,
+        description="proved upper bound (IBP or tighter, the smaller per state) of the per-agent action shift over the "
+        "epsilon-ball, maximised over the nominal trajectory's states (SPEC §6); null for the nominal "
+        "condition",
+    )
+    certified_action_shift_ibp_max: float | None = Field(
+        None, description="the same bound by interval bound propagation alone (looser), for comparison"
+    )
+    attack_settings: dict[str, object] = Field(default_factory=dict)
+    diagnostics: dict[str, float] = Field(default_factory=dict)
+    sample_trajectory: Trajectory
+
+
+class GateCheck(BaseModel):
+    attack: str
+    epsilon: float
+    metric: str
+    value: float | None
+    threshold: float
+    passed: bool
+    message: str
+
+
+class GateResult(BaseModel):
+    passed: bool
+    checks: list[GateCheck]
+
+
+class Reference(BaseModel):
+    """How good the nominal ECT is (SPEC v2 §7): against the best plan known and a proved bound."""
+
+    lower_bound: float = Field(description="SPEC §4 lower bound: no policy or plan does better")
+    best_known_ect: float = Field(description="least ECT known for the scenario (a plan run now, or this policy)")
+    best_known_source: str
+    optimality_gap: float = Field(description="nominal mean ECT / best_known_ect - 1")
+    lower_bound_gap: float = Field(
+        description="nominal mean ECT / lower_bound - 1: a proved upper bound on the true gap"
+    )
+
+
+class Report(BaseModel):
+    scenario_sha256: str
+    policy_sha256: str
+    seed: int
+    episodes: int
+    version: str
+    termination: Termination = Field(description="the scenario's termination rule (SPEC §4): data or arrival")
+    ci_method: str = CI_METHOD
+    conditions: list[Condition]
+    # SPEC §7: there only when a reference was asked for (the CLI and the API alike).
+    reference: Reference | None = Field(default=None, exclude_if=lambda value: value is None)
+    gate: GateResult | None = None
+    robustness_radius: RadiusResult | None = Field(
+        None,
+        exclude_if=lambda value: value is None,
+        description="present when a radius was asked for: bisection on epsilon under one attack "
+        "(see harvest_core.evaluation.radius)",
+    )

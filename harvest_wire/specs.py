@@ -1,0 +1,59 @@
+"""What a request asks the evaluation for beyond its conditions: a gate's thresholds (GateSpec,
+applied by harvest_core.evaluation.gate) and a radius search (RadiusSpec, run by
+harvest_core.evaluation.radius)."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class GateSpec(BaseModel):
+    """Thresholds; a None threshold switches its metric off."""
+
+    # strict: JSON types as given (an integer is a number; "0.1" and true are not).
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
+
+    # > -1: an ECT is positive, so a degradation is always above -1 and a bound at or below
+    # it is a gate that can never pass.
+    max_degradation: float | None = Field(
+        0.1,
+        gt=-1,
+        allow_inf_nan=False,
+        description="largest allowed relative ECT increase over nominal (0.1 = 10%); above -1",
+    )
+    min_completion_rate: float | None = Field(
+        0.95, ge=0, le=1, allow_inf_nan=False, description="smallest allowed share of completed episodes"
+    )
+    max_ect: float | None = Field(None, gt=0, allow_inf_nan=False, description="largest allowed ECT, in time units")
+    max_optimality_gap: float | None = Field(
+        None,
+        ge=0,
+        allow_inf_nan=False,
+        description="largest allowed nominal mean ECT / best known ECT - 1 (needs a reference)",
+    )
+    max_certified_action_shift: float | None = Field(
+        None,
+        ge=0,
+        allow_inf_nan=False,
+        description="largest allowed certified bound on the per-agent action shift (same units as positions)",
+    )
+    use_ci_bound: bool = Field(True, description="judge ECT by the upper end of its 95% interval, not the mean")
+
+
+class RadiusSpec(BaseModel):
+    """What to search: the attack, the largest epsilon worth trying, the bracket's width."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)  # JSON types as given
+
+    attack: str = Field(max_length=64, description="the attack whose radius to find (not 'none')")
+    max_epsilon: float = Field(0.2, gt=0, le=10, allow_inf_nan=False, description="upper end of the search")
+    tolerance: float = Field(
+        0.005, gt=0, le=10, allow_inf_nan=False, description="stop when the bracket is this narrow"
+    )
+    max_shift: float | None = Field(
+        None,
+        gt=0,
+        allow_inf_nan=False,
+        description="action-shift bound for the certified radius (default: the gate's max_certified_action_shift; "
+        "none: no certified radius)",
+    )

@@ -1,0 +1,97 @@
+"""The wire's views of a stored job (harvest_wire.schemas): an evaluation as lists show it, with
+its report, and as the most polled route sends it."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from datetime import UTC, datetime
+from typing import Any
+
+from harvest_core.evaluation.cost import eta_seconds
+from harvest_core.evaluation.report import report_format
+from harvest_wire.report import Report
+from harvest_wire.schemas import EvaluationPublic, EvaluationSummary, JobStatus, verdict_of
+from workers.jobs import Job
+
+
+def timestamp(epoch: float | None) -> datetime | None:
+    return None if epoch is None else datetime.fromtimestamp(epoch, tz=UTC)
+
+
+def summary_of(job: Job, gate_passed: bool | None = None) -> EvaluationSummary:
+    """The job as lists show it. `gate_passed`: the report's gate.passed, for a job listed
+    without its report."""
+    return EvaluationSummary(**_summary_fields(job, gate_passed))
+
+
+def public_of(job: Job, gate_passed: bool | None = None, *, result_json: str | None = None) -> EvaluationPublic:
+    """The job with its report. `result_json`: the report as stored text, for a job read without
+    its decoded `result` (JobStore.get_with_result_json): pydantic validates it from text, a third
+    of the cost of json.loads and then validating the Python (docs/benchmarks.md, API)."""
+    if result_json is not None:
+        result = Report.model_validate_json(result_json)
+    else:
+        result = Report.model_validate(job.result) if job.result is not None else None
+    if result is not None and result.gate is not None:
+        gate_passed = result.gate.passed
+    return EvaluationPublic(**_summary_fields(job, gate_passed), result=result)
+
+
+def public_json_of(job: Job, result_json: str | None) -> str:
+    """`public_of(job, result_json=...)` as JSON (by alias, as FastAPI dumps). A report the worker
+    stored as `Report` serialises it here and now (job.result_format, report_format()) is those
+    bytes: it goes into the JSON as it is, neither validated nor serialised again (on the most
+    polled route, most of a finished job's cost: docs/benchmarks.md, API). Any other (stored by a
+    harvest whose Report differs, or untagged) is validated."""
+    if result_json is None or job.result_format != report_format():
+        return public_of(job, result_json=result_json).model_dump_json(by_alias=True)
+    # `result` is the last field: the rest serialised as ever, the stored text in its place.
+    head = EvaluationPublic(**_summary_fields(job, job.gate_passed), result=None).model_dump_json(by_alias=True)
+    if not head.endswith(_NO_RESULT):
+        raise AssertionError(f"EvaluationPublic's JSON no longer ends with {_NO_RESULT!r}")
+    return f'{head[: -len(_NO_RESULT)]},"result":{result_json}}}'
+
+
+_NO_RESULT = ',"result":null}'
+
+
+# EvaluationSummary's fields are filled by name: from the Job field of that name (times as
+# datetimes), else from the payload field of that name, except the two the payload names
+# otherwise (below) and the three _summary_fields computes. A field added to the summary under
+# a job's or payload's name therefore needs no code here.
+_PAYLOAD_NAMES = {"scenario": "scenario_ref", "policy": "policy_id"}
+_JOB_NAMES = frozenset(f.name for f in dataclasses.fields(Job))
+
+
+def _summary_fields(job: Job, gate_passed: bool | None) -> dict[str, Any]:
+    computed = {
+        "progress": min(1.0, max(0.0, job.progress)) if math.isfinite(job.progress) else 0.0,
+        "has_result": job.status is JobStatus.SUCCEEDED,
+        "verdict": verdict_of(job.status, gate_passed),
+        "eta_seconds": _eta(job),
+    }
+    fields: dict[str, Any] = {}
+    for name, info in EvaluationSummary.model_fields.items():
+        if name in computed:
+            fields[name] = computed[name]
+        elif name in _JOB_NAMES and name not in _PAYLOAD_NAMES:
+            value = getattr(job, name)
+            fields[name] = timestamp(value) if info.annotation in (datetime, datetime | None) else value
+        else:
+            fields[name] = getattr(job.payload, _PAYLOAD_NAMES.get(name, name))
+    return fields
+
+
+def _eta(job: Job) -> float | None:
+    if job.status is JobStatus.SUCCEEDED:
+        return 0.0
+    if job.status.terminal:
+        return None
+    # Elapsed by this process's clock against the database's started_at: the same clock on
+    # one host; across hosts, off by their skew (seconds), which an ETA can bear.
+    elapsed = (
+        None if job.status is JobStatus.QUEUED or job.started_at is None else max(0.0, time.time() - job.started_at)
+    )
+    return eta_seconds(job.estimated_seconds, job.progress if math.isfinite(job.progress) else 0.0, elapsed)
