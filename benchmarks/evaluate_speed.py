@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from harvest_core.allocation import buffers_kept
 from harvest_core.evaluation.evaluate import evaluate
 from harvest_core.policies.bundle import load_bundle
 from harvest_core.policies.network import PolicyNetwork, init_network
@@ -152,8 +153,10 @@ def main(argv: list[str] | None = None) -> int:
     # of load then hits both sides of the ratio alike, and the minimum is the least disturbed.
     figures: dict[str, list[float]] = {"t1": [], "t2": [], "s1": [], "s2": []}
     for _ in range(args.repeats):
-        figures["t1"].append(cpu(lambda: evaluate(scenario, bundle, episodes=n1, **conditions)))
-        figures["t2"].append(cpu(lambda: evaluate(scenario, bundle, episodes=n2, **conditions)))
+        # As `harvest evaluate` and a worker run it: inside buffers_kept (harvest_core.allocation).
+        with buffers_kept():
+            figures["t1"].append(cpu(lambda: evaluate(scenario, bundle, episodes=n1, **conditions)))
+            figures["t2"].append(cpu(lambda: evaluate(scenario, bundle, episodes=n2, **conditions)))
         figures["s1"].append(cpu(lambda: authors(a1)))
         figures["s2"].append(cpu(lambda: authors(a2)))
     t1, t2, s1, s2 = (min(figures[key]) for key in ("t1", "t2", "s1", "s2"))

@@ -100,7 +100,7 @@ def main() -> None:
     args = parser.parse_args()
     sys.path.insert(0, str(REPO))
     from harvest_core.evaluation.cost import estimate_request
-    from harvest_core.evaluation.evaluate import check_request
+    from harvest_core.evaluation.request import check_request
     from harvest_core.policies.bundle import read_bundle
     from harvest_core.sim.scenario import PRESETS, scenario_sha256
     from harvest_store.blobs import DatabaseBlobs

@@ -65,7 +65,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def _labelled(bar: Any, attacks: list[str], epsilons: list[float]) -> Any:
     """Progress whose label names the condition running (evaluate reports one fraction over
     all conditions, in plan order, each an equal share)."""
-    from harvest_core.evaluation.evaluate import plan_conditions
+    from harvest_core.evaluation.request import plan_conditions
 
     try:
         plan = plan_conditions(attacks, epsilons)
@@ -84,6 +84,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     import torch
 
     from harvest_cli.progress import ProgressBar
+    from harvest_core.allocation import buffers_kept
     from harvest_core.evaluation.evaluate import evaluate
     from harvest_core.policies.bundle import load_bundle
     from harvest_core.sim.scenario import load_scenario
@@ -119,14 +120,15 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 )
             return plan_reference(scenario, time_limit=args.reference_time_limit, seed=args.seed)
 
-    report = evaluate(
-        scenario,
-        bundle,
-        **request,
-        progress=_labelled(bar, args.attack, args.epsilon),
-        reference=reference,
-        radius=radius,
-    )
+    with buffers_kept():  # this process is ours: freed buffers kept for reuse (harvest_core.allocation)
+        report = evaluate(
+            scenario,
+            bundle,
+            **request,
+            progress=_labelled(bar, args.attack, args.epsilon),
+            reference=reference,
+            radius=radius,
+        )
     if args.junit:
         from harvest_core.evaluation.junit import junit_xml
 
@@ -137,7 +139,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 def _print_estimate(scenario: Any, bundle: Any, args: argparse.Namespace, gate: Any, settings: Any, radius: Any) -> int:
     """`evaluate --estimate`: the cost model's estimate of the run (harvest_core.evaluation.cost), not the run."""
     from harvest_core.evaluation.cost import estimate_request
-    from harvest_core.evaluation.evaluate import MAX_EPISODES, check_request
+    from harvest_core.evaluation.request import MAX_EPISODES, check_request
 
     if not 1 <= args.episodes <= MAX_EPISODES:
         raise HarvestError(f"episodes must be between 1 and {MAX_EPISODES}, got {args.episodes}")

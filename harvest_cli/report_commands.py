@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from harvest_core.errors import HarvestError
+from harvest_wire.report import NOMINAL
 
 VERDICT_HELP = (
     "verdict: the gate's pass/FAIL for the condition when the report has a gate; otherwise 'worse' "
@@ -26,7 +27,7 @@ def _verdict(report: dict[str, Any], condition: dict[str, Any]) -> str:
         ]
         if checks:
             return "pass" if all(c["passed"] for c in checks) else "FAIL"
-    if condition["attack"] == "none":
+    if condition["attack"] == NOMINAL:
         return "nominal"
     low, high = condition["ect"]["ci95"]
     n_low, n_high = report["conditions"][0]["ect"]["ci95"]

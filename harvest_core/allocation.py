@@ -10,11 +10,16 @@ the kernel. Measured on the shipped 64x64 policy (docs/benchmarks.md): about 600
 forward pass of 5000 rows, and the pass 1.8x slower than with its buffers reused.
 
 `buffers_kept()` raises both thresholds for the length of an evaluation, so freed blocks stay in
-the heap where the next step finds them. On leaving, both go where glibc's own dynamic rule takes
-them once blocks that large have been freed (the mmap threshold at its maximum, trimming beyond
-twice that) and the heap is trimmed (`malloc_trim`), so a worker between jobs holds no more
-than before.
+the heap where the next step finds them. On leaving, both are set back to the values glibc starts
+a process with (128 KiB each) and the heap is trimmed (`malloc_trim`), so a worker between jobs
+holds no more than before. mallopt has no getter: a threshold glibc's dynamic rule had moved
+before is not known, so "back" means glibc's starting values, and, as after any mallopt of
+these parameters, the dynamic rule stays off in that process.
 Nothing is computed differently: which addresses the buffers get does not change a number.
+
+Opt-in: the allocator is the whole process's, so only harvest's own entry points enter it (the
+`harvest evaluate` command, a worker running a job); `evaluate` called as a library (a
+notebook, an SB3 script) leaves the caller's allocator as it was.
 
 Process-wide, like malloc itself: evaluations in several threads share one setting, counted, and
 the last to leave restores it.
@@ -33,7 +38,7 @@ M_TRIM_THRESHOLD = -1
 M_MMAP_THRESHOLD = -3
 KEPT_MMAP_THRESHOLD = 32 * 2**20  # glibc's largest on 64 bits: blocks above stay mappings of their own
 KEPT_TRIM_THRESHOLD = 2**31 - 1  # mallopt's largest (an int): the heap's top is then never trimmed
-AFTER_TRIM_THRESHOLD = 2 * KEPT_MMAP_THRESHOLD  # glibc's dynamic rule: twice the mmap threshold
+GLIBC_START_THRESHOLD = 128 * 2**10  # both thresholds when a process starts (DEFAULT_MMAP_THRESHOLD_MIN)
 
 
 def _glibc() -> Any | None:
@@ -73,11 +78,10 @@ class _Keeper:
             self.inside -= 1
             if self.libc is None or self.inside > 0:
                 return
-            # Where glibc's own rule takes both once blocks this large have been freed: the mmap
-            # threshold stays up (put back to 128 KiB it would no longer move: every large block
-            # after would be a fresh mapping) and the top is trimmed beyond twice that. The heap
-            # is trimmed now, so the memory the evaluation used goes back at once.
-            self.libc.mallopt(M_TRIM_THRESHOLD, AFTER_TRIM_THRESHOLD)
+            # Both back to glibc's starting values, and the heap trimmed now, so the memory the
+            # evaluation used goes back at once.
+            self.libc.mallopt(M_MMAP_THRESHOLD, GLIBC_START_THRESHOLD)
+            self.libc.mallopt(M_TRIM_THRESHOLD, GLIBC_START_THRESHOLD)
             self.libc.malloc_trim(0)
 
 

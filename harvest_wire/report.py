@@ -15,6 +15,15 @@ BOOTSTRAP_RESAMPLES = 2000
 # A report's seed is 0..MAX_SEED wherever it is given (the CLI, the API, evaluate): it is
 # hashed into every condition's seed, and one range means one answer to "is this seed valid".
 MAX_SEED = 2**63 - 1
+# The attack name of the nominal condition (no perturbation, epsilon 0), first in every report.
+NOMINAL = "none"
+
+
+def condition_label(attack: str, epsilon: float, *, short: bool = False) -> str:
+    """ "nominal" for the nominal condition, else "pgd at epsilon 0.05" ("pgd ε=0.05" short)."""
+    if attack == NOMINAL:
+        return "nominal"
+    return f"{attack} ε={epsilon:g}" if short else f"{attack} at epsilon {epsilon:g}"
 
 
 class RadiusProbe(BaseModel):
@@ -85,6 +94,20 @@ class Condition(BaseModel):
     attack_settings: dict[str, object] = Field(default_factory=dict)
     diagnostics: dict[str, float] = Field(default_factory=dict)
     sample_trajectory: Trajectory
+
+    @property
+    def is_nominal(self) -> bool:
+        return self.attack == NOMINAL
+
+    @property
+    def label(self) -> str:
+        """How messages name the condition: "nominal", or "pgd at epsilon 0.05"."""
+        return condition_label(self.attack, self.epsilon)
+
+    @property
+    def short_label(self) -> str:
+        """How a chart's legend or a table's row names it: "nominal", or "pgd ε=0.05"."""
+        return condition_label(self.attack, self.epsilon, short=True)
 
 
 class GateCheck(BaseModel):

@@ -30,6 +30,7 @@ def run_evaluation(
     should_cancel: Callable[[], bool],
 ) -> dict[str, Any]:
     # Imported here so that the queue machinery (and its tests) does not pay for torch.
+    from harvest_core.allocation import buffers_kept
     from harvest_core.evaluation.evaluate import evaluate
     from harvest_core.policies.bundle import read_bundle
     from harvest_core.sim.scenario import parse_scenario
@@ -48,20 +49,21 @@ def run_evaluation(
     # the size limit in force now does not apply: a lowered or raised HARVEST_MAX_UPLOAD_BYTES
     # must not fail the jobs of policies accepted before.
     bundle = read_bundle(data, max_bytes=len(data))
-    return evaluate(
-        scenario,
-        bundle,
-        attacks=payload.attacks,
-        epsilons=payload.epsilons,
-        episodes=payload.episodes,
-        seed=payload.seed,
-        gate=payload.gate,
-        attack_settings=payload.attack_settings,
-        radius=payload.radius,
-        progress=progress,
-        should_cancel=should_cancel,
-        reference=reference_of(payload, blobs),
-    )
+    with buffers_kept():  # a worker's process is ours: freed buffers kept for reuse (harvest_core.allocation)
+        return evaluate(
+            scenario,
+            bundle,
+            attacks=payload.attacks,
+            epsilons=payload.epsilons,
+            episodes=payload.episodes,
+            seed=payload.seed,
+            gate=payload.gate,
+            attack_settings=payload.attack_settings,
+            radius=payload.radius,
+            progress=progress,
+            should_cancel=should_cancel,
+            reference=reference_of(payload, blobs),
+        )
 
 
 def reference_of(payload: JobPayload, blobs: BlobStore) -> Callable[[Any], Any] | None:

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import torch
 from pydantic import BaseModel, ConfigDict
@@ -14,6 +14,9 @@ from torch import Tensor
 
 from harvest_core.policies.network import PolicyNetwork
 from harvest_core.sim.env import BatchedEnv
+
+if TYPE_CHECKING:
+    from harvest_core.policies.bundle import PolicyBundle
 
 
 class NoSettings(BaseModel):
@@ -57,9 +60,14 @@ class Perturbation(Protocol):
         ...
 
 
+def needs_nothing_more(bundle: PolicyBundle, settings: BaseModel) -> None:
+    """The check of an attack that needs nothing of the policy file beyond its network."""
+
+
 @dataclass(frozen=True)
 class Attack:
-    """A registered attack: `build(context, settings)` makes its Perturbation."""
+    """A registered attack: `build(context, settings)` makes its Perturbation;
+    `check_bundle(bundle, settings)` refuses a policy file it cannot run on."""
 
     name: str
     settings_model: type[BaseModel]
@@ -70,6 +78,8 @@ class Attack:
     # identical, since all start alike and the policy acts on its mean: the evaluator then
     # simulates one episode and counts it `episodes` times (the same numbers, far cheaper).
     stochastic: bool = True
-    # Needs the bundle's critic tensors: refused at submission when the bundle has none.
-    needs_critic: bool = False
+    # What the attack, with these settings, needs of the policy file beyond its network (a
+    # critic, log_std): EvaluationError (about the policy, no `loc`) when the file lacks it.
+    # Called at submission, so such a request is refused before it is queued.
+    check_bundle: Callable[[PolicyBundle, BaseModel], None] = needs_nothing_more
     description: str = ""

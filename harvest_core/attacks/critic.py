@@ -26,6 +26,7 @@ from torch import Tensor
 
 from harvest_core.attacks.base import Attack, AttackContext
 from harvest_core.errors import EvaluationError
+from harvest_core.policies.bundle import PolicyBundle
 from harvest_core.policies.network import PolicyNetwork, polar_action
 from harvest_core.sim.channel import harvest_by_target
 from harvest_core.sim.env import BatchedEnv
@@ -105,6 +106,12 @@ class CriticAttack:
         return {"next_value_clean_mean": self._sums["clean"] / n, "next_value_mean": self._sums["final"] / n}
 
 
+def check_bundle(bundle: PolicyBundle, settings: BaseModel) -> None:
+    """The critic's tensors (critic.K.weight/bias) must be in the file."""
+    if not any(name.startswith("critic.") for name in bundle.tensors):
+        raise EvaluationError(NO_CRITIC)
+
+
 def build(context: AttackContext, settings: BaseModel) -> CriticAttack:
     assert isinstance(settings, CriticSettings)
     if context.network.critic is None:
@@ -116,7 +123,7 @@ ATTACK = Attack(
     "critic",
     CriticSettings,
     build,
-    needs_critic=True,
+    check_bundle=check_bundle,
     description="per-observation projected gradient descent on the critic's value of the next state, through the exact "
     "step",
 )

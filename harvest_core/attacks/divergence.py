@@ -21,9 +21,11 @@ from collections.abc import Callable
 from typing import Literal
 
 import torch
+from pydantic import BaseModel
 from torch import Tensor
 
 from harvest_core.errors import EvaluationError
+from harvest_core.policies.bundle import PolicyBundle
 from harvest_core.policies.network import PolicyNetwork, displacement
 
 DivergenceKind = Literal["displacement", "kl"]
@@ -61,3 +63,17 @@ def make_divergence(network: PolicyNetwork, kind: str, rho_max: float) -> Diverg
         log_std = network.log_std.detach()
         return lambda clean, adv: gaussian_kl(clean, adv, log_std)
     raise EvaluationError(f"unknown divergence {kind!r}; known: displacement, kl")
+
+
+def kl_needs_log_std(attack: str) -> Callable[[PolicyBundle, BaseModel], None]:
+    """The check_bundle of an attack with a `divergence` setting: "kl" needs the Gaussians'
+    spread, which only a policy file with log_std has."""
+
+    def check_bundle(bundle: PolicyBundle, settings: BaseModel) -> None:
+        if getattr(settings, "divergence", None) == "kl" and "log_std" not in bundle.tensors:
+            raise EvaluationError(
+                f"attack {attack!r}: divergence 'kl' needs a policy with log_std; this bundle has none (use "
+                "'displacement')"
+            )
+
+    return check_bundle

@@ -28,7 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor, nn
 
 from harvest_core.attacks.base import Attack, AttackContext
-from harvest_core.attacks.divergence import DivergenceFn, DivergenceKind, make_divergence
+from harvest_core.attacks.divergence import DivergenceFn, DivergenceKind, kl_needs_log_std, make_divergence
 from harvest_core.policies.network import PolicyNetwork, polar_action
 from harvest_core.sim.env import BatchedEnv
 from harvest_core.sim.rollout import play
@@ -283,6 +283,7 @@ ATTACK = Attack(
     # mu_phi is a fixed function once trained: every episode of the condition is the same,
     # so the evaluator may simulate one and count it `episodes` times.
     stochastic=False,
+    check_bundle=kl_needs_log_std("learned"),
     description="SR²L adversary mu_phi(x) = x + eps tanh(g_phi(x)), trained against the frozen policy on the states it "
     "visits",
 )

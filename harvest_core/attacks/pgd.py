@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor
 
 from harvest_core.attacks.base import Attack, AttackContext
-from harvest_core.attacks.divergence import DivergenceFn, DivergenceKind, make_divergence
+from harvest_core.attacks.divergence import DivergenceFn, DivergenceKind, kl_needs_log_std, make_divergence
 from harvest_core.policies.network import PolicyNetwork
 
 
@@ -97,5 +97,6 @@ ATTACK = Attack(
     "pgd",
     PgdSettings,
     build,
+    check_bundle=kl_needs_log_std("pgd"),
     description="per-observation projected signed-gradient ascent on the action divergence (maximal action difference)",
 )

@@ -1,6 +1,6 @@
 """One condition's episodes, step by step: the attack built, the act function the rollout
 calls (perturb, check the budget, run the policy), the rollout keeping episode 0's path, and
-the scores of the episodes (SPEC §6-7). `evaluate._run_condition` strings them together."""
+the scores of the episodes (SPEC §6-7). `evaluate.run_condition` strings them together."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from torch import Tensor
 
 from harvest_core.attacks import AttackContext, Perturbation, get_attack
 from harvest_core.errors import BudgetViolation, EvaluationCancelled, EvaluationError
-from harvest_core.evaluation.report import Condition, Trajectory, ect_stats
+from harvest_core.evaluation.report import NOMINAL, Condition, Trajectory, degradation, ect_stats
 from harvest_core.policies.network import PolicyNetwork, displacement, polar_action, polar_displacement
 from harvest_core.sim.accounting import EpisodeOutcome
 from harvest_core.sim.env import BatchedEnv, EnvState
@@ -30,8 +30,14 @@ ProgressFn = Callable[[float], None]
 
 @dataclass(frozen=True)
 class ConditionSpec:
+    """One condition asked for: an attack at a budget (NOMINAL at 0 for the nominal one)."""
+
     attack: str
     epsilon: float
+
+    @property
+    def is_nominal(self) -> bool:
+        return self.attack == NOMINAL
 
 
 def check_budget(obs: Tensor, obs_hat: Tensor, epsilon: float, attack: str, step: int) -> None:
@@ -119,7 +125,7 @@ def acting(
                     f"the policy's output is not finite (NaN or inf) at step {n + 1}: its weights overflow {out.dtype}"
                 )
             rho, alpha = polar_action(out, head, rho_max)
-            if spec.attack != "none":
+            if not spec.is_nominal:
                 shift.add(polar_displacement(rho, alpha), displacement(network.mean_output(obs), head, rho_max))
         return rho, alpha
 
@@ -169,25 +175,34 @@ def score(
     certificate: ShiftCertificate | None,
     diagnostics: dict[str, float],
     trajectory: Trajectory,
+    nominal_mean: float | None,
 ) -> Condition:
-    """The report's numbers for one condition (degradation is filled in against nominal later)."""
+    """The report's numbers for one condition; `nominal_mean` is the nominal condition's mean
+    ECT, which the degradation is measured against (None: this is the nominal condition)."""
     ect = outcome.ect.numpy()
     if not np.isfinite(ect).all():
         raise EvaluationError(
             "ECT is not finite: a target's rate underflows to 0 where the agents stopped (bandwidth or k too "
             "small, or targets too far), so its hover time is infinite"
         )
+    stats = ect_stats(ect, stats_rng)
+    relative = degradation(stats.mean, stats.mean if nominal_mean is None else nominal_mean)
+    if relative is None:
+        raise EvaluationError(
+            f"the degradation of {spec.attack} at epsilon {spec.epsilon:g} is undefined: its mean ECT is "
+            f"{stats.mean:.4g} against a nominal mean ECT of {nominal_mean:.4g}"
+        )
     return Condition(
         attack=spec.attack,
         epsilon=spec.epsilon,
         episodes=episodes,
-        ect=ect_stats(ect, stats_rng),
+        ect=stats,
         completion_rate=float(outcome.completed.double().mean()),
         steps_mean=float(outcome.steps.double().mean()),
         hover_time_mean=float(outcome.hover_time.mean()),
         travel_time_mean=float(outcome.travel_time.mean()),
         target_completion_time_mean=outcome.target_time.mean(dim=0).tolist(),
-        degradation=0.0,
+        degradation=relative,
         action_shift_mean=shift.mean,
         action_shift_max=shift.max,
         certified_action_shift_max=None if certificate is None else float(certificate.bound.max()),

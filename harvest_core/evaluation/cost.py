@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from harvest_core.errors import HarvestError
+from harvest_wire.report import NOMINAL
 
 COEFFICIENTS_PATH = Path(__file__).with_name("cost_coefficients.json")
 CALIBRATE_COMMAND = "python benchmarks/cost_calibration.py"
@@ -178,7 +179,7 @@ def _attack_rollout(name: str, net: Network, steps: int, rows: int, settings: An
     """`rows` episodes under attack `name` with `settings`: the passes of each step."""
     # The evaluator's own passes: the action, and for an attack the unperturbed action too
     # (action_shift); every row-step also touches the observation for the budget check.
-    work = _rollout(rows, steps, net, forwards=1.0 if name == "none" else 2.0) + Work(fixed=1)
+    work = _rollout(rows, steps, net, forwards=1.0 if name == NOMINAL else 2.0) + Work(fixed=1)
     k = getattr(settings, "steps", 0)
     if name == "pgd":
         # clean + start, then per iteration forward + backward (3) and the iterate's D (1).
@@ -271,7 +272,7 @@ def request_work(
         settings = request.settings.get(spec.attack)
         conditions += condition_work(spec.attack, net, steps, episodes, settings)
         training += _preparation(spec.attack, net, steps, settings, spec.epsilon)
-        if spec.attack != "none":
+        if not spec.is_nominal:
             attacked_epsilons.add(spec.epsilon)
     # One certificate per distinct epsilon of an attacked condition (evaluate's `certify`).
     certificates += len(attacked_epsilons) * certificate_work(net, steps)

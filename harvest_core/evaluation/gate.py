@@ -1,9 +1,12 @@
 """The gate verdict: thresholds a report must meet for a CI pipeline to pass a policy.
 
-`parse_gate(dict) -> GateSpec` validates the thresholds; `apply_gate(report, spec)` makes one
-`GateCheck` per condition and active metric:
+`parse_gate(dict) -> GateSpec` validates the thresholds; `judge(conditions, spec, reference)`
+(and `apply_gate(report, spec)` on a whole report) makes one `GateCheck` per condition and
+active metric:
 
-- `degradation` (attacked conditions): mean ECT / nominal mean ECT - 1 <= max_degradation.
+- `degradation` (attacked conditions): mean ECT / nominal mean ECT - 1 <= max_degradation
+  (report.degradation, the rule the report's own field follows; undefined, and failed, where
+  the nominal mean ECT is 0 and the condition's is not).
 - `completion_rate` (every condition, nominal included): share of episodes done within
   max_steps >= min_completion_rate. The report has no interval for it, so it is always the
   observed rate.
@@ -25,10 +28,11 @@ with few episodes; more episodes narrow the interval.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 from harvest_core.errors import EvaluationError, settings_object
-from harvest_core.evaluation.report import Condition, GateCheck, GateResult, Report
+from harvest_core.evaluation.report import Condition, GateCheck, GateResult, Reference, Report, degradation
 from harvest_wire.specs import GateSpec as GateSpec
 
 
@@ -36,12 +40,6 @@ def parse_gate(data: Any) -> GateSpec:
     """Validate a gate given as a dict; EvaluationError with one line, and `loc`, naming the
     field."""
     return settings_object(data, GateSpec, "gate", "with thresholds")
-
-
-def _label(condition: Condition) -> str:
-    if condition.attack == "none":
-        return "nominal"
-    return f"{condition.attack} at epsilon {condition.epsilon:g}"
 
 
 def _ect_value(condition: Condition, spec: GateSpec) -> tuple[float, str]:
@@ -71,9 +69,11 @@ def _check(
 
 
 def _degradation_check(condition: Condition, nominal: Condition, spec: GateSpec, threshold: float) -> GateCheck:
-    label = _label(condition)
+    label = condition.label
     base = nominal.ect.mean
-    if not (math.isfinite(base) and base > 0):
+    ect, named = _ect_value(condition, spec)
+    value = degradation(ect, base)
+    if value is None:
         return _check(
             condition,
             "degradation",
@@ -83,17 +83,16 @@ def _degradation_check(condition: Condition, nominal: Condition, spec: GateSpec,
             f"{label}: degradation is undefined because the nominal mean ECT is {base:.4g}; check the nominal "
             "condition",
         )
-    ect, named = _ect_value(condition, spec)
-    value = ect / base - 1.0
     kind = "degradation bound" if spec.use_ci_bound else "degradation"
-    passed = math.isfinite(value) and value <= threshold
+    passed = value <= threshold
     if passed:
         message = (
             f"{label}: {kind} {value:+.2%} is within max_degradation {threshold:.1%} ({named} vs nominal {base:.4g})"
         )
     else:
         advice = "make the policy robust at this epsilon (e.g. SR²L smoothing), or relax max_degradation"
-        if spec.use_ci_bound and condition.ect.mean / base - 1.0 <= threshold:
+        mean_degradation = degradation(condition.ect.mean, base)
+        if spec.use_ci_bound and mean_degradation is not None and mean_degradation <= threshold:
             advice = (
                 "the mean is within the limit but the interval is not: run more episodes to narrow it, or " + advice
             )
@@ -105,7 +104,7 @@ def _degradation_check(condition: Condition, nominal: Condition, spec: GateSpec,
 
 
 def _completion_check(condition: Condition, threshold: float) -> GateCheck:
-    label, value = _label(condition), condition.completion_rate
+    label, value = condition.label, condition.completion_rate
     done = round(value * condition.episodes)
     passed = math.isfinite(value) and value >= threshold
     if passed:
@@ -124,7 +123,7 @@ def _completion_check(condition: Condition, threshold: float) -> GateCheck:
 
 
 def _max_ect_check(condition: Condition, spec: GateSpec, threshold: float) -> GateCheck:
-    label = _label(condition)
+    label = condition.label
     value, named = _ect_value(condition, spec)
     passed = math.isfinite(value) and value <= threshold
     verdict = "is within" if passed else "exceeds"
@@ -134,8 +133,7 @@ def _max_ect_check(condition: Condition, spec: GateSpec, threshold: float) -> Ga
     return _check(condition, "ect", value, threshold, passed, message)
 
 
-def _optimality_check(report: Report, nominal: Condition, threshold: float) -> GateCheck:
-    ref = report.reference
+def _optimality_check(ref: Reference | None, nominal: Condition, threshold: float) -> GateCheck:
     if ref is None:
         return _check(
             nominal,
@@ -161,7 +159,7 @@ def _optimality_check(report: Report, nominal: Condition, threshold: float) -> G
 
 
 def _certified_check(condition: Condition, threshold: float) -> GateCheck:
-    label, value = _label(condition), condition.certified_action_shift_max
+    label, value = condition.label, condition.certified_action_shift_max
     passed = value is not None and math.isfinite(value) and value <= threshold
     if value is None:
         message = f"{label}: no certified bound was computed for this condition"
@@ -180,15 +178,22 @@ def _certified_check(condition: Condition, threshold: float) -> GateCheck:
 
 
 def apply_gate(report: Report, spec: GateSpec) -> GateResult:
-    """One check per condition and active metric, in the report's condition order; the gate
-    passes when every check does (and trivially when no metric is active)."""
-    nominal = next((c for c in report.conditions if c.attack == "none"), None)
+    """The gate's verdict on a report: `judge` on its conditions and reference."""
+    return judge(report.conditions, spec, report.reference)
+
+
+def judge(conditions: Sequence[Condition], spec: GateSpec, reference: Reference | None = None) -> GateResult:
+    """One check per condition and active metric, in the conditions' order; the gate passes
+    when every check does (and trivially when no metric is active). `reference`: the report's
+    reference block, which max_optimality_gap needs. EvaluationError without a nominal
+    condition, the baseline of the degradation."""
+    nominal = next((c for c in conditions if c.is_nominal), None)
     if nominal is None:
         raise EvaluationError(
             "the report has no nominal condition ('none', epsilon 0); the gate needs it as the baseline"
         )
     checks: list[GateCheck] = []
-    for condition in report.conditions:
+    for condition in conditions:
         attacked = condition is not nominal
         if attacked and spec.max_degradation is not None:
             checks.append(_degradation_check(condition, nominal, spec, spec.max_degradation))
@@ -197,10 +202,10 @@ def apply_gate(report: Report, spec: GateSpec) -> GateResult:
         if spec.max_ect is not None:
             checks.append(_max_ect_check(condition, spec, spec.max_ect))
         if not attacked and spec.max_optimality_gap is not None:
-            checks.append(_optimality_check(report, condition, spec.max_optimality_gap))
+            checks.append(_optimality_check(reference, condition, spec.max_optimality_gap))
         if attacked and spec.max_certified_action_shift is not None:
             checks.append(_certified_check(condition, spec.max_certified_action_shift))
     return GateResult(passed=all(c.passed for c in checks), checks=checks)
 
 
-__all__ = ["GateSpec", "apply_gate", "parse_gate"]
+__all__ = ["GateSpec", "apply_gate", "judge", "parse_gate"]

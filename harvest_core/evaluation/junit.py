@@ -11,13 +11,14 @@ from pathlib import Path
 from typing import Any
 
 from harvest_core.errors import EvaluationError
+from harvest_wire.report import NOMINAL
 
 SUITE_NAME = "harvest.gate"
 
 
 def _case_name(check: Mapping[str, Any]) -> str:
     # Unique within a report: one check per (condition, metric).
-    if check["attack"] == "none":
+    if check["attack"] == NOMINAL:
         return f"nominal: {check['metric']}"
     return f"{check['attack']} eps={float(check['epsilon']):g}: {check['metric']}"
 

@@ -22,6 +22,8 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
+from harvest_core.evaluation.gate import GateSpec, judge
+from harvest_core.evaluation.report import Condition, Reference
 from harvest_wire.report import RadiusProbe as RadiusProbe
 from harvest_wire.report import RadiusResult as RadiusResult
 from harvest_wire.specs import RadiusSpec as RadiusSpec
@@ -58,4 +60,56 @@ def bisect(
     return lo, (lo, hi), probes
 
 
-__all__ = ["RadiusProbe", "RadiusResult", "RadiusSpec", "bisect", "expected_probes"]
+def search_radius(
+    spec: RadiusSpec,
+    gate: GateSpec,
+    nominal: Condition,
+    reference: Reference | None,
+    run_at: Callable[[float], Condition],
+    certified_bound: Callable[[float], float],
+) -> RadiusResult:
+    """Both radii of spec.attack: bisection for the largest epsilon at which `gate` passes on the
+    nominal condition and on the attack at that epsilon (`run_at(eps)` runs that condition),
+    then, when a shift bound is known (spec.max_shift, else the gate's
+    max_certified_action_shift), for the largest at which `certified_bound(eps)` stays under it.
+
+    Args:
+        spec: the attack, the largest epsilon worth trying, the bracket's width.
+        gate: the thresholds judged at every probe (the request's, or GateSpec()).
+        nominal: the report's nominal condition, the baseline of every probe.
+        reference: the report's reference block, for the gate's max_optimality_gap.
+        run_at: the attacked condition at an epsilon, scored against `nominal`.
+        certified_bound: the certified action-shift bound at an epsilon (SPEC §6).
+
+    Returns:
+        The report's robustness_radius, every probe listed."""
+
+    def gate_passes(eps: float) -> tuple[bool, float | None]:
+        return judge([nominal, run_at(eps)], gate, reference).passed, None
+
+    nominal_passes = judge([nominal], gate, reference).passed
+    radius, bracket, probes = bisect(gate_passes, spec, nominal_passes)
+    max_shift = spec.max_shift if spec.max_shift is not None else gate.max_certified_action_shift
+    certified = None
+    if max_shift is not None:
+
+        def proved(eps: float) -> tuple[bool, float | None]:
+            bound = certified_bound(eps)
+            return bound <= max_shift, bound
+
+        certified = bisect(proved, spec)
+    return RadiusResult(
+        attack=spec.attack,
+        tolerance=spec.tolerance,
+        max_epsilon=spec.max_epsilon,
+        robustness_radius=radius,
+        bracket=bracket,
+        probes=probes,
+        certified_max_shift=max_shift,
+        certified_radius=None if certified is None else certified[0],
+        certified_bracket=None if certified is None else certified[1],
+        certified_probes=[] if certified is None else certified[2],
+    )
+
+
+__all__ = ["RadiusProbe", "RadiusResult", "RadiusSpec", "bisect", "expected_probes", "search_radius"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import math
 
 import numpy as np
 import pydantic_core
@@ -14,6 +15,7 @@ from harvest_wire.report import (
     BOOTSTRAP_RESAMPLES,
     CI_METHOD,
     MAX_SEED,
+    NOMINAL,
     Condition,
     EctStats,
     GateCheck,
@@ -28,6 +30,7 @@ __all__ = [
     "BOOTSTRAP_RESAMPLES",
     "CI_METHOD",
     "MAX_SEED",
+    "NOMINAL",
     "Condition",
     "EctStats",
     "GateCheck",
@@ -36,6 +39,7 @@ __all__ = [
     "Reference",
     "Report",
     "Trajectory",
+    "degradation",
     "ect_stats",
     "report_format",
 ]
@@ -53,6 +57,18 @@ def report_format() -> str:
     schema = json.dumps(Report.model_json_schema(mode="serialization"), sort_keys=True)
     digest = hashlib.sha256(f"{schema}|{__version__}|{pydantic_core.__version__}".encode()).hexdigest()
     return "report-" + digest[:16]
+
+
+def degradation(ect: float, nominal_mean: float) -> float | None:
+    """How much longer the mission takes than nominally: ect / nominal_mean - 1 (SPEC §7), the
+    one rule the report's `degradation` and the gate's check share. 0.0 when both are 0 (a
+    scenario with nothing to do takes no longer under attack); None where it is undefined: a
+    nominal mean ECT of 0 against a positive ECT, or either not finite."""
+    if not (math.isfinite(ect) and math.isfinite(nominal_mean)):
+        return None
+    if nominal_mean > 0:
+        return ect / nominal_mean - 1.0
+    return 0.0 if ect == nominal_mean == 0 else None
 
 
 def ect_stats(ect: np.ndarray, rng: np.random.Generator) -> EctStats:

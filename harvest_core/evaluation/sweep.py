@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from harvest_core.sim.scenario import Scenario
+from harvest_wire.report import NOMINAL
 
 
 @dataclass(frozen=True)
@@ -36,7 +37,7 @@ class Part:
 def condition_count(attacks: Sequence[str], epsilons: Sequence[float]) -> int:
     """How many conditions a request has (nominal + every attack at every epsilon), without
     validating it: what decides whether splitting it is worth it."""
-    return 1 + sum(1 for a in attacks if a != "none") * len(epsilons)
+    return 1 + sum(1 for a in attacks if a != NOMINAL) * len(epsilons)
 
 
 def split(
@@ -50,7 +51,7 @@ def split(
     """The parts of a request (validated as evaluate validates it): one per attack condition,
     in the plan's order, then one for the radius if asked for; a request of the nominal
     condition alone is one part."""
-    from harvest_core.evaluation.evaluate import plan_conditions
+    from harvest_core.evaluation.request import plan_conditions
 
     settings = attack_settings or {}
 
@@ -74,8 +75,10 @@ def assemble(
 ) -> dict[str, Any]:
     """The whole request's report from its parts' reports (any order), as `evaluate` returns
     it: conditions in the plan's order, then the reference block, the gate, the radius."""
-    from harvest_core.evaluation.evaluate import plan_conditions
-    from harvest_core.evaluation.report import Reference, Report
+    from harvest_core.evaluation.evaluate import add_verdicts
+    from harvest_core.evaluation.gate import parse_gate
+    from harvest_core.evaluation.report import Report
+    from harvest_core.evaluation.request import plan_conditions
 
     parsed = [Report.model_validate(r) for r in reports]
     if not parsed:
@@ -91,13 +94,6 @@ def assemble(
         termination=first.termination,
         conditions=[found[(c.attack, c.epsilon)] for c in plan_conditions(attacks, epsilons)],
     )
-    if reference is not None:
-        from harvest_core.planning.gap import reference_block
-
-        report.reference = Reference(**reference_block(scenario, report.conditions[0].ect.mean, reference(scenario)))
-    if gate is not None:
-        from harvest_core.evaluation.gate import apply_gate, parse_gate
-
-        report.gate = apply_gate(report, parse_gate(gate))
+    add_verdicts(report, scenario, None if gate is None else parse_gate(gate), reference)
     report.robustness_radius = next((r.robustness_radius for r in parsed if r.robustness_radius is not None), None)
     return report.model_dump(mode="json")

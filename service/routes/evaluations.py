@@ -15,7 +15,7 @@ from fastapi import APIRouter, Header, Query, Response
 from fastapi.concurrency import run_in_threadpool
 
 from harvest_core.evaluation.cost import describe, estimate_request
-from harvest_core.evaluation.evaluate import CheckedRequest, check_request
+from harvest_core.evaluation.request import CheckedRequest, check_request
 from harvest_core.policies.bundle import PolicyBundle
 from harvest_core.sim.scenario import Scenario, scenario_sha256
 from harvest_store.blobs import BlobMissing

@@ -22,6 +22,7 @@ from harvest_core.attacks import ATTACKS
 from harvest_core.evaluation.junit import junit_xml
 from harvest_core.evaluation.report import Report
 from harvest_core.sim.scenario import PRESET_PREFIX, PRESETS
+from harvest_wire.report import NOMINAL
 from harvest_wire.schemas import EvaluationCreate
 from service import tables
 from service.auth import authenticate
@@ -32,7 +33,7 @@ from service.routes.evaluations import create_evaluation
 from service.routes.policies import accept_policy
 from service.ui import session as sessions
 from service.ui.session import UiSession
-from service.ui.views import compare_charts, condition_label, evaluation_charts, paired_conditions
+from service.ui.views import compare_charts, evaluation_charts, paired_conditions
 from service.verdicts import gate_passed
 from service.views import public_of, summary_of
 from workers.jobs import Job, JobStatus
@@ -174,7 +175,7 @@ def evaluation_page(request: Request, evaluation_id: str, attacked: int = -1) ->
         charts=charts,
         conditions=conditions,
         attacked=attacked,
-        label=condition_label,
+        label=lambda condition: condition.short_label,
         live=not job.status.terminal,
     )
 
@@ -279,7 +280,7 @@ def _new(request: Request, services: Services, ui: UiSession, code: int = 200, *
         policies=owned_rows(services.db, tables.policies, ui.owner)(None, 200),
         scenarios=[PRESET_PREFIX + n for n in PRESETS]
         + [r.id for r in owned_rows(services.db, tables.scenarios, ui.owner)(None, 200)],
-        attacks=sorted(a for a in ATTACKS if a != "none"),
+        attacks=sorted(a for a in ATTACKS if a != NOMINAL),
         idempotency_key=secrets.token_urlsafe(16),
         **context,
     )

@@ -11,6 +11,7 @@ from typing import Any
 from markupsafe import Markup
 
 from harvest_core.evaluation.report import Condition, Report
+from harvest_wire.report import NOMINAL, condition_label
 from service.ui.charts import Series, bar_chart, color, line_chart, trajectory_map
 
 
@@ -20,7 +21,7 @@ def by_attack(report: Report) -> dict[str, list[Condition]]:
     curves: dict[str, list[Condition]] = defaultdict(list)
     for c in report.conditions[1:]:
         curves[c.attack].append(c)
-    return {a: [nominal, *sorted(cs, key=lambda c: c.epsilon)] for a, cs in curves.items()} or {"none": [nominal]}
+    return {a: [nominal, *sorted(cs, key=lambda c: c.epsilon)] for a, cs in curves.items()} or {NOMINAL: [nominal]}
 
 
 def _ect_series(label: str, hue: str, conditions: Sequence[Condition], dashed: bool = False) -> Series:
@@ -37,10 +38,6 @@ def _completion_series(label: str, hue: str, conditions: Sequence[Condition], da
     return Series(label, hue, [(c.epsilon, c.completion_rate) for c in conditions], dashed=dashed)
 
 
-def condition_label(c: Condition) -> str:
-    return "nominal" if c.attack == "none" else f"{c.attack} ε={c.epsilon:g}"
-
-
 def evaluation_charts(report: Report, scenario: dict[str, Any], attacked: int) -> dict[str, Markup]:
     """The evaluation page's four figures; `attacked` picks the condition whose sample path
     is drawn against the nominal one (an index into report.conditions, 0 = nominal only)."""
@@ -51,10 +48,10 @@ def evaluation_charts(report: Report, scenario: dict[str, Any], attacked: int) -
     paths = [("nominal", False, nominal.sample_trajectory.positions)]
     if 0 < attacked < len(report.conditions):
         c = report.conditions[attacked]
-        paths.append((condition_label(c), True, c.sample_trajectory.positions))
+        paths.append((c.short_label, True, c.sample_trajectory.positions))
     # Fig. 5: nominal and, per attack, its largest ε (a bar per condition would be unreadable).
-    shown = [nominal] + [cs[-1] for a, cs in curves.items() if a != "none"]
-    groups = [(condition_label(c), color(i), c.target_completion_time_mean) for i, c in enumerate(shown)]
+    shown = [nominal] + [cs[-1] for a, cs in curves.items() if a != NOMINAL]
+    groups = [(c.short_label, color(i), c.target_completion_time_mean) for i, c in enumerate(shown)]
     names = [f"T{i + 1}" for i in range(len(nominal.target_completion_time_mean))]
     return {
         **_curves(ect, done, "mean ECT with its 95% interval against ε", "completion rate against ε"),
@@ -89,4 +86,4 @@ def paired_conditions(a: Report, b: Report) -> list[tuple[str, Condition | None,
     index_a = {(c.attack, c.epsilon): c for c in a.conditions}
     index_b = {(c.attack, c.epsilon): c for c in b.conditions}
     keys = list(dict.fromkeys([*index_a, *index_b]))
-    return [("nominal" if k[0] == "none" else f"{k[0]} ε={k[1]:g}", index_a.get(k), index_b.get(k)) for k in keys]
+    return [(condition_label(*k, short=True), index_a.get(k), index_b.get(k)) for k in keys]

@@ -13,7 +13,7 @@ import pytest
 
 from harvest_core import allocation
 from harvest_core.allocation import (
-    AFTER_TRIM_THRESHOLD,
+    GLIBC_START_THRESHOLD,
     KEPT_MMAP_THRESHOLD,
     KEPT_TRIM_THRESHOLD,
     M_MMAP_THRESHOLD,
@@ -40,7 +40,11 @@ class FakeLibc:
 
 
 KEEP = [("mallopt", M_MMAP_THRESHOLD, KEPT_MMAP_THRESHOLD), ("mallopt", M_TRIM_THRESHOLD, KEPT_TRIM_THRESHOLD)]
-RESTORE = [("mallopt", M_TRIM_THRESHOLD, AFTER_TRIM_THRESHOLD), ("malloc_trim", 0)]
+RESTORE = [
+    ("mallopt", M_MMAP_THRESHOLD, GLIBC_START_THRESHOLD),
+    ("mallopt", M_TRIM_THRESHOLD, GLIBC_START_THRESHOLD),
+    ("malloc_trim", 0),
+]
 
 
 def test_raises_the_thresholds_inside_and_trims_on_leaving() -> None:
@@ -129,5 +133,26 @@ def test_inside_freed_buffers_are_reused_instead_of_faulted_in_again() -> None:
     # count pages, not time: the figures do not depend on the machine's load.
     assert counts["outside"] > 20 * 100, counts
     assert counts["inside"] < counts["outside"] / 20, counts
-    # After leaving, the process is no worse off than before it entered.
-    assert counts["after"] <= counts["outside"], counts
+    # After leaving, glibc's starting thresholds are back: freed buffers are given back again
+    # (and faulted in again), as in a process that never entered.
+    assert counts["after"] > 20 * 100, counts
+
+
+def test_evaluate_as_a_library_leaves_the_allocator_alone_and_the_cli_opts_in(
+    monkeypatch, tmp_path, moving_policy_file
+) -> None:
+    """`evaluate` called from someone's script sets nothing; `harvest evaluate` keeps the
+    buffers for its run and restores glibc's starting values on leaving."""
+    from harvest_cli.main import main
+    from harvest_core import allocation
+    from harvest_core.evaluation.evaluate import evaluate
+    from harvest_core.policies.bundle import load_bundle
+    from harvest_core.sim.scenario import load_scenario
+
+    libc = FakeLibc()
+    monkeypatch.setattr(allocation._KEEPER, "libc", libc)
+    evaluate(load_scenario("preset:paper-4-targets"), load_bundle(moving_policy_file), episodes=1)
+    assert libc.calls == []
+    argv = ["evaluate", "--scenario", "preset:paper-4-targets", "--policy", str(moving_policy_file)]
+    assert main([*argv, "--episodes", "1", "--quiet", "--out", str(tmp_path / "report.json")]) == 0
+    assert libc.calls == KEEP + RESTORE

@@ -1,0 +1,158 @@
+"""An evaluation request checked before anything runs: the conditions it plans (nominal first,
+then every attack at every epsilon), each attack's settings, the gate and the radius, and the
+run's own limits (episodes, seed). The CLI, the service and `evaluate` call the same checks, so
+a bad request is refused alike everywhere, naming the field."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from pydantic import BaseModel, ValidationError
+
+from harvest_core.attacks import get_attack
+from harvest_core.errors import EvaluationError, errors_at, invalid, settings_object
+from harvest_core.evaluation.condition import ConditionSpec
+from harvest_core.evaluation.gate import GateSpec, parse_gate
+from harvest_core.evaluation.radius import RadiusSpec
+from harvest_core.evaluation.report import MAX_SEED, NOMINAL
+from harvest_core.policies.bundle import PolicyBundle
+
+MAX_EPISODES = 1_000_000
+
+
+def check_run(episodes: int, seed: int) -> None:
+    """The run's own limits: 1..MAX_EPISODES episodes, a seed of 0..MAX_SEED; EvaluationError
+    naming the field."""
+    if not 1 <= episodes <= MAX_EPISODES:
+        raise EvaluationError(f"episodes must be between 1 and {MAX_EPISODES}, got {episodes}", loc=("episodes",))
+    if not 0 <= seed <= MAX_SEED:
+        raise EvaluationError(f"seed must be an integer from 0 to 2^63 - 1, got {seed}", loc=("seed",))
+
+
+def first_duplicate(values: Sequence[object]) -> int | None:
+    """The index of the first value equal to an earlier one (-0.0 equals 0.0), or None."""
+    seen: set[object] = set()
+    for i, value in enumerate(values):
+        if value in seen:
+            return i
+        seen.add(value)
+    return None
+
+
+def plan_conditions(attacks: Sequence[str], epsilons: Sequence[float]) -> list[ConditionSpec]:
+    """Nominal first, then every attack at every epsilon (SPEC §7). A repeated attack or
+    epsilon is refused: merging it silently would report fewer conditions than were asked.
+    Errors carry the path of the bad item: ("attacks", 1), ("epsilons", 0), ("epsilons",)."""
+    for i, eps in enumerate(epsilons):
+        if not (isinstance(eps, int | float) and not isinstance(eps, bool) and math.isfinite(eps) and eps >= 0):
+            raise EvaluationError(
+                f"epsilons[{i}]: epsilon must be a finite number >= 0, got {eps!r}", loc=("epsilons", i)
+            )
+    for i, name in enumerate(attacks):
+        if name != NOMINAL:
+            with errors_at("attacks", i):
+                get_attack(name)
+    for field, values in (("attacks", attacks), ("epsilons", epsilons)):
+        if (i := first_duplicate(values)) is not None:
+            raise EvaluationError(f"{field}[{i}]: {values[i]!r} is given twice", loc=(field, i), type="duplicate")
+    real_attacks = [a for a in attacks if a != NOMINAL]
+    if real_attacks and not epsilons:
+        raise EvaluationError("attacks need at least one epsilon (e.g. --epsilon 0.05)", loc=("epsilons",))
+    if epsilons and not real_attacks:
+        # Silently running the nominal condition alone would pass for a robustness test.
+        raise EvaluationError(
+            "epsilons given but no attack to run them with (e.g. --attack uniform)", loc=("epsilons",)
+        )
+    plan = [ConditionSpec(NOMINAL, 0.0)]
+    # + 0.0: -0.0 is the same budget as 0.0 and must be reported (and seeded) as 0.0.
+    plan += [ConditionSpec(a, float(e) + 0.0) for a in real_attacks for e in epsilons]
+    return plan
+
+
+@dataclass(frozen=True)
+class CheckedRequest:
+    """An evaluation request whose every part has been validated, before anything runs."""
+
+    conditions: list[ConditionSpec]
+    settings: dict[str, BaseModel]  # attack name -> its parsed settings
+    gate: GateSpec | None
+    radius: RadiusSpec | None = None
+
+    def check_policy(self, bundle: PolicyBundle) -> None:
+        """What the request's attacks need of the policy itself (each attack's check_bundle:
+        critic tensors, log_std for divergence "kl"). EvaluationError (about the policy: no
+        `loc`)."""
+        for name, settings in self.settings.items():
+            get_attack(name).check_bundle(bundle, settings)
+
+
+def check_request(
+    attacks: Sequence[str],
+    epsilons: Sequence[float],
+    attack_settings: dict[str, dict[str, Any]] | None = None,
+    gate: dict[str, Any] | None = None,
+    bundle: PolicyBundle | None = None,
+    radius: dict[str, Any] | None = None,
+    reference: bool | None = None,
+) -> CheckedRequest:
+    """Validate attacks, epsilons, per-attack settings, radius and gate in one pass (and,
+    given the bundle, what they need of it; given `reference`, whether the report will have
+    the reference block the gate may need). Every model is strict (JSON types as given).
+    EvaluationError names the first problem; its `loc` is that field's path in the request,
+    e.g. ("gate", "max_ect"). The service calls this at submission, so a bad request is a
+    4xx naming the field, not a failed job."""
+    plan = plan_conditions(attacks, epsilons)
+    with errors_at("radius"):
+        radius_spec = parse_radius(radius)
+    given = attack_settings or {}
+    if not isinstance(given, dict):
+        raise EvaluationError(
+            "attack_settings must map attack names to objects", loc=("attack_settings",), type="dict_type"
+        )
+    names = [c.attack for c in plan] + ([radius_spec.attack] if radius_spec is not None else [])
+    unknown = sorted(set(given) - set(names), key=list(given).index)
+    if unknown:
+        raise EvaluationError(
+            f"settings given for attacks not evaluated: {', '.join(unknown)}", loc=("attack_settings", unknown[0])
+        )
+    parsed: dict[str, BaseModel] = {}
+    for name in dict.fromkeys(names):
+        with errors_at("attack_settings", name):
+            try:
+                parsed[name] = get_attack(name).settings_model.model_validate(given.get(name, {}))
+            except ValidationError as exc:
+                raise invalid(exc, EvaluationError, f"settings of attack {name!r}", "settings") from None
+    gate_spec = None
+    if gate is not None:
+        with errors_at("gate"):
+            gate_spec = parse_gate(gate)
+        if gate_spec.max_optimality_gap is not None and reference is False:
+            raise EvaluationError(
+                'gate.max_optimality_gap needs the report\'s reference: ask for one ("reference": true in the '
+                "API, --reference on the CLI)",
+                loc=("gate", "max_optimality_gap"),
+            )
+    checked = CheckedRequest(plan, parsed, gate_spec, radius_spec)
+    if bundle is not None:
+        checked.check_policy(bundle)
+    return checked
+
+
+def parse_radius(radius: Any) -> RadiusSpec | None:
+    """Validate a radius search given as a dict (None: none asked for); EvaluationError with the
+    field's `loc` within it."""
+    if radius is None:
+        return None
+    spec = settings_object(radius, RadiusSpec, "radius", 'such as {"attack": "pgd"}')
+    if spec.attack == NOMINAL:
+        raise EvaluationError("radius: attack 'none' has no radius; name a real attack (e.g. pgd)", loc=("attack",))
+    with errors_at("attack"):
+        get_attack(spec.attack)
+    if spec.tolerance >= spec.max_epsilon:
+        raise EvaluationError(
+            f"radius: tolerance {spec.tolerance:g} must be below max_epsilon {spec.max_epsilon:g}", loc=("tolerance",)
+        )
+    return spec
