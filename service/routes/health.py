@@ -11,10 +11,10 @@ from fastapi import APIRouter, Response
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import SQLAlchemyError
 
+from harvest_wire.schemas import Health, Readiness
 from service import metrics
 from service.deps import MetricsAccess, Services, ServicesDep
 from service.errors import Problem, problem_responses
-from service.schemas import Health, Readiness
 
 router = APIRouter(tags=["health"])
 

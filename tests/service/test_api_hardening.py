@@ -8,12 +8,12 @@ from __future__ import annotations
 import pytest
 
 from harvest_core.attacks import ATTACK_NAMES
+from harvest_store.db import Database
 from service.auth import create_key
 from service.config import Settings
 from service.security_headers import SECURITY_HEADERS
 from tests.conftest import HOSTILE, _Parts
 from tests.service.api_helpers import TestClient, assert_problem, bearer, upload
-from workers.db import Database
 
 
 def _signed_in(client: TestClient, db: Database) -> None:

@@ -21,12 +21,12 @@ from urllib.parse import urlsplit, urlunsplit
 import pytest
 import uvicorn
 
+from harvest_store.db import Database
 from service.auth import create_key
 from service.config import Settings
 from service.main import create_app
 from service.server import uvicorn_config
 from tests.service.api_helpers import TestClient, bearer, make_settings, scenario_json
-from workers.db import Database
 
 SCENARIO = scenario_json()
 

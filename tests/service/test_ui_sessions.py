@@ -10,10 +10,10 @@ import anyio
 import httpx
 import pytest
 
+from harvest_store.db import Database
 from service.auth import create_key
 from service.ui.session import COOKIE
 from tests.service.api_helpers import TestClient
-from workers.db import Database
 
 
 def _sign_in(client: TestClient, token: str) -> str:
