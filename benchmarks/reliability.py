@@ -13,7 +13,11 @@ Phases (each bounded; the whole run stops itself):
 - kill-api: `harvest serve` SIGKILLed and restarted under a stream of submissions retried with
   Idempotency-Key; none lost, none doubled;
 - slow-clients: connections that send half their headers or less body than declared; how long
-  until the server has closed every one, and a normal request's latency meanwhile.
+  until the server has closed every one, and a normal request's latency meanwhile;
+- the nine cases of issue 28 (benchmarks/hostile_cases.py): silent-sockets, db-restart
+  (PostgreSQL, only with --restart-postgres: it restarts the server), full-disk (root: a tmpfs),
+  metrics-cardinality, cookie-fuzz, session-after-signout, zip-bomb, bad-zips,
+  overflowing-policy.
 """
 
 from __future__ import annotations
@@ -36,7 +40,22 @@ import httpx
 from sqlalchemy import text
 
 REPO = Path(__file__).resolve().parents[1]
-PHASES = ("fuzz", "submit", "kill-worker", "kill-api", "slow-clients")
+PHASES = (
+    "fuzz",
+    "submit",
+    "kill-worker",
+    "kill-api",
+    "slow-clients",
+    "silent-sockets",
+    "db-restart",
+    "full-disk",
+    "metrics-cardinality",
+    "cookie-fuzz",
+    "session-after-signout",
+    "zip-bomb",
+    "bad-zips",
+    "overflowing-policy",
+)
 METRICS_TOKEN = "reliability-metrics-token-0123456789"
 
 
@@ -410,6 +429,38 @@ def phase_slow_clients(serve: Serve, token: str, n: int) -> dict[str, Any]:
     }
 
 
+def hostile_phases(serve: Serve, token: str, args: argparse.Namespace) -> dict[str, Any]:
+    """Issue 28's cases (benchmarks/hostile_cases.py), as phases; each skipped with its reason
+    where this run cannot have it."""
+    import hostile_cases as cases
+
+    def db_restart() -> dict[str, Any]:
+        if args.database is None:
+            return {"skipped": "SQLite: no server to restart (run with --database postgresql+psycopg://...)"}
+        if not args.restart_postgres:
+            return {"skipped": "restarts PostgreSQL: pass --restart-postgres"}
+        return cases.db_restart(serve.base, serve.port, token)
+
+    def full_disk() -> dict[str, Any]:
+        from harvest_core.policies.bundle import bundle_bytes
+        from harvest_core.policies.network import init_bundle
+        from harvest_core.sim.scenario import PRESETS
+
+        return cases.full_disk(REPO, bundle_bytes(init_bundle(PRESETS["paper-4-targets"], seed=0)))
+
+    return {
+        "silent-sockets": lambda: cases.silent_sockets(serve.base, serve.port, args.silent_sockets),
+        "db-restart": db_restart,
+        "full-disk": full_disk,
+        "metrics-cardinality": lambda: cases.metrics_cardinality(serve.base, METRICS_TOKEN, args.metrics_requests),
+        "cookie-fuzz": lambda: cases.cookie_fuzz(serve.port, args.cookie_requests),
+        "session-after-signout": lambda: cases.session_after_signout(serve.base, token),
+        "zip-bomb": lambda: cases.zip_bomb(REPO, int(args.bomb_gib * 2**30)),
+        "bad-zips": lambda: cases.bad_zips(REPO),
+        "overflowing-policy": lambda: cases.overflowing_policy(serve.base, token),
+    }
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--database", default=None, help="a postgresql+psycopg:// URL (default: SQLite in a temp dir)")
@@ -418,9 +469,17 @@ def main() -> int:
     parser.add_argument("--fuzz-examples", type=int, default=20)
     parser.add_argument("--slow-clients", type=int, default=200)
     parser.add_argument("--fuzz-log", type=Path, default=None, help="write schemathesis's output here")
+    parser.add_argument("--silent-sockets", type=int, default=1000)
+    parser.add_argument("--metrics-requests", type=int, default=2000)
+    parser.add_argument("--cookie-requests", type=int, default=400)
+    parser.add_argument("--bomb-gib", type=float, default=2.0, help="what the zip bomb inflates to")
+    parser.add_argument(
+        "--restart-postgres", action="store_true", help="db-restart: really restart PostgreSQL (pg_ctlcluster)"
+    )
     args = parser.parse_args()
     phases = args.phases.split(",")
     sys.path.insert(0, str(REPO))
+    sys.path.insert(0, str(REPO / "benchmarks"))
     with tempfile.TemporaryDirectory(prefix="harvest-reliability-") as tmp:
         serve = Serve(Path(tmp), args.database, workers=2)
         serve.cli("db", "upgrade")
@@ -435,6 +494,7 @@ def main() -> int:
                 "kill-worker": lambda: phase_kill_worker(serve, token, policy),
                 "kill-api": lambda: phase_kill_api(serve, token, policy, 60),
                 "slow-clients": lambda: phase_slow_clients(serve, token, args.slow_clients),
+                **hostile_phases(serve, token, args),
             }
             for name in (p for p in PHASES if p in phases):
                 try:
