@@ -1,0 +1,407 @@
+"""The proved lower bound on the ECT (`harvest bound`, SPEC v3 §4): a number H such that no
+plan and no policy has an episode with ECT < H, with a certificate that `verify_certificate`
+re-checks.
+
+Why one infeasibility proves ECT >= H (H <= max_steps). Let an episode have ECT < H. It is then
+done after some N steps (an episode not done by max_steps has ECT >= max_steps >= H), so
+N + travel_time < H and N <= M = ceil(H) - 1. Extend it to exactly M steps by flying every
+agent straight home at full speed (and then staying): the data stays complete, and after every
+step n <= M each agent is within (H - n) rho_max of its destination (before N because it still
+reaches the point of step N and flies home in time; after N because it flies home at full
+speed). Under the `arrival` rule the episode is no shorter than the `data` rule's on the same
+moves, and its travel time falls by at most one per extra step, so the same holds. Hence
+ECT < H implies a schedule S(H) of M moves of length <= rho_max per agent (inside `bounds`
+where set; positions are clamped there, so the moves stay that short) that
+
+    (1) harvests sum_j sum_n I_ij(move n of agent j) >= D_i (minus the completion tolerance and
+        the simulator's 1e-9) for every target i, and
+    (2) keeps every agent j within n rho_max of its start and (H - n) rho_max of its
+        destination after every step n.
+
+S(H) grows with H, so its infeasibility at H is infeasibility below H too: one proof suffices.
+
+How infeasibility is proved (Lagrangian duality, decoupled over agents). For any multipliers
+lambda >= 0 with sum_i lambda_i D_i = 1, a schedule meeting (1) has
+sum_j V_j(lambda) >= 1, where V_j(lambda) = max over agent j's moves meeting (2) of its
+lambda-weighted harvest. The rates of the agents add and (2) is per agent, so each V_j is a
+one-agent problem. It is bounded above by a dynamic programme over cell paths: the plane is cut
+in squares of side delta, a path is one cell per step, consecutive cells at least as close as
+rho_max, every cell meeting (2), and each move is credited with a sound upper bound of the
+harvest of every move between the two cells (`bound_kernels.move_bound`). Every real schedule
+maps to a cell path credited at least its harvest, so the programme's value bounds V_j. A
+certificate is lambda with sum_j (programme value of agent j) < 1.
+
+The multipliers are found by column generation: a linear programme over the cell paths found
+so far (max t such that convex combinations per agent harvest t D_i of every target) gives
+lambda by duality; each agent's programme under lambda gives a new path; this stops when the
+bound proves or when the programme is exact for the relaxation (which then cannot prove H; the
+relaxation is the convex hull over each agent's paths, so it is looser where one agent would
+have to be in two places at once in different paths).
+
+Around it, a search: integers H first (the ECT of an episode is N + travel), then bisection in
+the first interval that fails, on a sequence of grids that get finer while the time lasts.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from harvest_core.planning.bounds import lower_bound
+from harvest_core.sim.scenario import Scenario
+from harvest_core.verify import bound_kernels
+
+SLACK = 1e-12  # relative widening of every distance test: rounding never excludes a reachable cell
+COMPLETE_TOL = 1e-9  # SPEC §3: complete when D - d <= 1e-9 max(1, D)
+SIMULATOR_TOL = 1e-8  # the simulator's integral is accurate to 1e-9 relative; ten times that
+PROOF_MARGIN = 1e-9  # a proof needs sum_j V_j <= 1 - PROOF_MARGIN (rounding of the programme's sums)
+MAX_TABLE_ENTRIES = 60_000_000  # float32 move bounds (240 MB): finer grids are skipped
+RESOLUTIONS = (0.25, 0.14, 0.1, 0.075)  # cell sides, in units of rho_max, tried in turn
+BISECTIONS = 7  # halvings of the first unproved unit interval (1/128 of a step)
+METHOD = (
+    "Lagrangian relaxation of the data constraints (multipliers by column generation), each "
+    "agent's weighted harvest bounded by a dynamic programme over cell paths with sound per-move "
+    "bounds; search over the horizon H (integers, then bisection)"
+)
+
+
+@dataclass(frozen=True)
+class Grid:
+    """Squares of side `delta`, cell (ix, iy) = [x0 + ix delta, x0 + (ix+1) delta] x [...]."""
+
+    x0: float
+    y0: float
+    delta: float
+    nx: int
+    ny: int
+
+    def centres(self) -> np.ndarray:
+        ix, iy = np.meshgrid(np.arange(self.nx), np.arange(self.ny), indexing="ij")
+        return np.stack([self.x0 + (ix.ravel() + 0.5) * self.delta, self.y0 + (iy.ravel() + 0.5) * self.delta], 1)
+
+    def distance_to(self, point: tuple[float, float]) -> np.ndarray:
+        """(nx * ny,) distance from `point` to each closed cell (0 inside)."""
+        c = self.centres()
+        half = self.delta / 2
+        dx = np.maximum(np.abs(c[:, 0] - point[0]) - half, 0.0)
+        dy = np.maximum(np.abs(c[:, 1] - point[1]) - half, 0.0)
+        return np.hypot(dx, dy)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"origin": [self.x0, self.y0], "cell": self.delta, "shape": [self.nx, self.ny]}
+
+
+def reachable_box(scenario: Scenario, horizon: float) -> tuple[float, float, float, float]:
+    """A box holding every position that (2) allows for some agent at `horizon` (the bounds
+    where set: positions never leave them)."""
+    if scenario.bounds is not None:
+        (xl, xh), (yl, yh) = scenario.bounds
+        return xl, yl, xh, yh
+    reach = horizon * scenario.rho_max * (1 + SLACK)
+    lows = [np.maximum(np.subtract(a.start, reach), np.subtract(a.final, reach)) for a in scenario.agents]
+    highs = [np.minimum(np.add(a.start, reach), np.add(a.final, reach)) for a in scenario.agents]
+    (xl, yl), (xh, yh) = np.min(lows, 0), np.max(highs, 0)
+    return float(xl), float(yl), float(xh), float(yh)
+
+
+def make_grid(scenario: Scenario, delta: float, horizon: float) -> Grid:
+    xl, yl, xh, yh = reachable_box(scenario, horizon)
+    return Grid(xl, yl, delta, max(1, math.ceil((xh - xl) / delta)), max(1, math.ceil((yh - yl) / delta)))
+
+
+def covers(grid: Grid, scenario: Scenario, horizon: float) -> bool:
+    xl, yl, xh, yh = reachable_box(scenario, horizon)
+    return (
+        grid.x0 <= xl
+        and grid.y0 <= yl
+        and grid.x0 + grid.nx * grid.delta >= xh
+        and grid.y0 + grid.ny * grid.delta >= yh
+    )
+
+
+def cell_offsets(delta: float, rho: float) -> np.ndarray:
+    """(O, 2) integer offsets between cells whose closest points are within rho."""
+    r = math.ceil(rho / delta) + 1
+    out = [
+        (dx, dy)
+        for dx in range(-r, r + 1)
+        for dy in range(-r, r + 1)
+        if delta * math.hypot(max(abs(dx) - 1, 0), max(abs(dy) - 1, 0)) <= rho * (1 + SLACK)
+    ]
+    return np.array(out, dtype=np.int64)
+
+
+def required_data(scenario: Scenario) -> np.ndarray:
+    """(T,) what the sum of a target's exact move integrals must reach for it to complete:
+    D_i less the completion tolerance, less the simulator's own error on the integrals."""
+    d = np.array([t.data for t in scenario.targets], dtype=np.float64)
+    return (d - COMPLETE_TOL * np.maximum(1.0, d)) / (1.0 + SIMULATOR_TOL)
+
+
+def allowed_cells(scenario: Scenario, grid: Grid, agent: int, horizon: float) -> np.ndarray:
+    """(M, nx * ny) bool: the cells where constraint (2) lets `agent` be after steps 1..M."""
+    a, rho = scenario.agents[agent], scenario.rho_max
+    steps = math.ceil(horizon) - 1
+    n = np.arange(1, steps + 1)[:, None]
+    from_start, to_final = grid.distance_to(a.start)[None], grid.distance_to(a.final)[None]
+    return (from_start <= n * rho * (1 + SLACK) + SLACK) & (to_final <= (horizon - n) * rho * (1 + SLACK) + SLACK)
+
+
+class Relaxation:
+    """The cell-path relaxation of S(H) for every H <= horizon_max on one grid: the move
+    bounds (C, O, T) from every cell that some agent may hold, and each agent's first moves."""
+
+    def __init__(self, scenario: Scenario, grid: Grid, horizon_max: float):
+        self.scenario, self.grid = scenario, grid
+        self.offsets = cell_offsets(grid.delta, scenario.rho_max)
+        self.targets = np.array(
+            [[*t.position, t.bandwidth / bound_kernels.LN2, t.k] for t in scenario.targets], dtype=np.float64
+        )
+        n = grid.nx * grid.ny
+        held = np.zeros(n, dtype=bool)
+        for j in range(scenario.n_agents):
+            held |= allowed_cells(scenario, grid, j, horizon_max).any(0)
+        self.cells = np.nonzero(held)[0].astype(np.int64)
+        self.row_of = np.full(n, -1, dtype=np.int64)
+        self.row_of[self.cells] = np.arange(len(self.cells))
+        centres = grid.centres()
+        eps = grid.delta / math.sqrt(2.0)  # every point of a cell is within eps of its centre
+        h_sq = scenario.height**2
+        self.table = bound_kernels.move_table(
+            centres, grid.nx, grid.ny, self.offsets, self.cells, self.targets, h_sq, eps
+        )
+        # First moves from the start itself: the point at time t is within t eps <= eps of the
+        # centre path. reach[j]: the cells agent j's first move can end in.
+        self.first, self.reach = [], []
+        for a in scenario.agents:
+            first = np.zeros((n, len(self.targets)))
+            reach = grid.distance_to(a.start) <= scenario.rho_max * (1 + SLACK)
+            for b in np.nonzero(reach)[0]:
+                first[b] = [
+                    t[2] * bound_kernels.move_bound(*a.start, *centres[b], eps, t[0], t[1], h_sq, t[3])
+                    for t in self.targets
+                ]
+            self.first.append(first)
+            self.reach.append(reach)
+
+    @staticmethod
+    def entries(scenario: Scenario, grid: Grid) -> int:
+        """An upper bound of the table's size, to refuse grids too fine for memory."""
+        return grid.nx * grid.ny * len(cell_offsets(grid.delta, scenario.rho_max)) * scenario.n_targets
+
+    def agent_bound(self, agent: int, lam: np.ndarray, masks: np.ndarray) -> tuple[float, np.ndarray]:
+        """(the programme's value, per-target bounds along its best path) for multipliers lam."""
+        weights = bound_kernels.weigh(self.table, lam)
+        return self._best(agent, lam, masks, weights)
+
+    def _best(self, agent: int, lam: np.ndarray, masks: np.ndarray, weights: np.ndarray) -> tuple[float, np.ndarray]:
+        first = np.where(self.reach[agent], self.first[agent] @ lam, -np.inf)
+        value, path = bound_kernels.best_path(
+            first, weights, self.row_of, masks, self.offsets, self.grid.nx, self.grid.ny
+        )
+        if value == -np.inf:
+            return value, np.zeros(len(lam))
+        harvest = self.first[agent][path[0]].copy()
+        ny = self.grid.ny
+        for a, b in zip(path[:-1], path[1:], strict=True):
+            o = np.nonzero((self.offsets[:, 0] == b // ny - a // ny) & (self.offsets[:, 1] == b % ny - a % ny))[0][0]
+            harvest += self.table[self.row_of[a], o]
+        return float(value), harvest
+
+    def all_bounds(self, lam: np.ndarray, masks: list[np.ndarray]) -> list[tuple[float, np.ndarray]]:
+        weights = bound_kernels.weigh(self.table, lam)
+        return [self._best(j, lam, masks[j], weights) for j in range(self.scenario.n_agents)]
+
+
+@dataclass
+class Attempt:
+    """The outcome of trying to prove S(H) infeasible."""
+
+    proved: bool
+    certificate: dict[str, Any] | None = None
+    relaxed_fraction: float = math.nan  # best Lagrangian bound on the fraction of the data S(H) can reach
+    iterations: int = 0
+
+
+def _lp_multipliers(columns: list[list[np.ndarray]], req: np.ndarray, active: np.ndarray) -> tuple[float, np.ndarray]:
+    """max t s.t. sum_j sum_c mu_jc h_jc >= t req on active targets, sum_c mu_jc = 1, mu >= 0;
+    its value and the duals of the data rows, scaled to lam . req = 1."""
+    from scipy.optimize import linprog
+
+    act = np.nonzero(active)[0]
+    sizes = [len(c) for c in columns]
+    nv = sum(sizes) + 1
+    a_ub = np.zeros((len(act), nv))
+    a_ub[:, :-1] = -np.concatenate([np.array(c) for c in columns])[:, act].T
+    a_ub[:, -1] = req[act]
+    a_eq = np.zeros((len(columns), nv))
+    start = 0
+    for j, size in enumerate(sizes):
+        a_eq[j, start : start + size] = 1.0
+        start += size
+    objective = np.zeros(nv)
+    objective[-1] = -1.0
+    res = linprog(
+        objective,
+        A_ub=a_ub,
+        b_ub=np.zeros(len(act)),
+        A_eq=a_eq,
+        b_eq=np.ones(len(columns)),
+        bounds=[(0, None)] * (nv - 1) + [(None, None)],
+        method="highs",
+    )
+    lam = np.zeros(len(req))
+    lam[act] = np.maximum(-res.ineqlin.marginals, 0.0)
+    scale = float(lam @ req)
+    if not scale > 0:  # degenerate duals: weigh the targets by their data
+        lam[act] = 1.0 / (len(act) * req[act])
+        scale = 1.0
+    return -float(res.fun), lam / scale
+
+
+def prove_horizon(relaxation: Relaxation, horizon: float, *, deadline: float, max_iterations: int = 60) -> Attempt:
+    """Try to prove that no schedule reaches ECT < horizon (module docstring)."""
+    sc, grid = relaxation.scenario, relaxation.grid
+    steps = math.ceil(horizon) - 1
+    if steps < 1:
+        return Attempt(True, {"kind": "one-step", "horizon": horizon})
+    masks = [allowed_cells(sc, grid, j, horizon) for j in range(sc.n_agents)]
+    req = required_data(sc)
+    active = req > 0
+    base = {"horizon": horizon, "steps": steps, "grid": grid.as_dict()}
+    if not active.any():
+        for j, (value, _) in enumerate(relaxation.all_bounds(np.zeros(len(req)), masks)):
+            if value == -np.inf:
+                return Attempt(True, {"kind": "unreachable", "agent": j, **base})
+        return Attempt(False, relaxed_fraction=math.inf)
+    columns: list[list[np.ndarray]] = [[] for _ in range(sc.n_agents)]
+    for i in np.nonzero(active)[0]:
+        lam = np.zeros(len(req))
+        lam[i] = 1.0 / req[i]
+        for j, (value, harvest) in enumerate(relaxation.all_bounds(lam, masks)):
+            if value == -np.inf:
+                return Attempt(True, {"kind": "unreachable", "agent": j, **base})
+            columns[j].append(harvest)
+    best = math.inf
+    for it in range(1, max_iterations + 1):
+        lp_value, lam = _lp_multipliers(columns, req, active)
+        bounds = relaxation.all_bounds(lam, masks)
+        total = sum(value for value, _ in bounds)
+        best = min(best, total)
+        if total <= 1.0 - PROOF_MARGIN:
+            certificate = {
+                "kind": "lagrangian",
+                **base,
+                "required_data": req.tolist(),
+                "multipliers": lam.tolist(),
+                "agent_bounds": [value for value, _ in bounds],
+                "weighted_requirement": float(lam @ req),
+            }
+            return Attempt(True, certificate, total, it)
+        if total - lp_value <= 1e-7 or time.process_time() > deadline:
+            return Attempt(False, relaxed_fraction=best, iterations=it)
+        for j, (_, harvest) in enumerate(bounds):
+            columns[j].append(harvest)
+    return Attempt(False, relaxed_fraction=best, iterations=max_iterations)
+
+
+@dataclass
+class ProvedBound:
+    lower_bound: float
+    simple_lower_bound: float
+    method: str
+    certificate: dict[str, Any] | None
+    attempts: list[dict[str, Any]] = field(default_factory=list)
+    stopped_by_time_limit: bool = False
+    cpu_s: float = 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "lower_bound": self.lower_bound,
+            "simple_lower_bound": self.simple_lower_bound,
+            "method": self.method,
+            "certificate": self.certificate,
+            "attempts": self.attempts,
+            "stopped_by_time_limit": self.stopped_by_time_limit,
+            "cpu_s": round(self.cpu_s, 3),
+        }
+
+
+def proved_lower_bound(
+    scenario: Scenario,
+    *,
+    time_limit: float = 600.0,
+    upper: float | None = None,
+    resolutions: tuple[float, ...] = RESOLUTIONS,
+    progress: Any = None,
+) -> ProvedBound:
+    """The largest H this method proves within `time_limit` CPU seconds, and its certificate.
+
+    `upper` (e.g. the best plan's ECT) stops the search there: no bound can exceed an achieved
+    ECT. The result is never below the simple bound of SPEC §4 (`planning.bounds`)."""
+    say = progress or (lambda message: None)
+    started = time.process_time()
+    deadline = started + time_limit
+    simple = lower_bound(scenario)
+    ceiling = float(scenario.max_steps) if upper is None else min(float(scenario.max_steps), upper)
+    proved, certificate = 1.0, {"kind": "one-step", "horizon": 1.0}  # every episode runs a step
+    attempts: list[dict[str, Any]] = []
+
+    def attempt(relaxation: Relaxation, horizon: float) -> bool:
+        nonlocal proved, certificate
+        outcome = prove_horizon(relaxation, horizon, deadline=deadline)
+        attempts.append(
+            {
+                "cell": relaxation.grid.delta,
+                "horizon": horizon,
+                "proved": outcome.proved,
+                "relaxed_fraction": outcome.relaxed_fraction,
+                "iterations": outcome.iterations,
+            }
+        )
+        say(
+            f"bound: cell {relaxation.grid.delta:g}, H {horizon:.6g}: "
+            f"{'proved' if outcome.proved else 'not proved'} (fraction {outcome.relaxed_fraction:.4f})"
+        )
+        if outcome.proved and horizon > proved:
+            proved, certificate = horizon, outcome.certificate
+        return outcome.proved
+
+    # Integers first, on grids that get finer: each grid is built for horizons up to two above
+    # the last proved integer, and climbs while it proves.
+    failed: float | None = None  # the least integer horizon the finest grid so far failed
+    finest: Relaxation | None = None
+    for resolution in resolutions:
+        top = min(ceiling, math.floor(max(proved, simple)) + 2.0)
+        grid = make_grid(scenario, resolution * scenario.rho_max, top)
+        if Relaxation.entries(scenario, grid) > MAX_TABLE_ENTRIES or time.process_time() > deadline:
+            break
+        finest = Relaxation(scenario, grid, top)
+        candidate = min(ceiling, math.floor(max(proved, simple)) + 1.0)
+        failed = None
+        while candidate <= top and candidate > proved and time.process_time() <= deadline:
+            if not attempt(finest, candidate):
+                failed = candidate
+                break
+            candidate = min(ceiling, candidate + 1.0)
+        if proved >= ceiling:
+            break
+    # Then bisection on the finest grid, between the best proved and the failed integer.
+    if finest is not None and failed is not None:
+        hi = failed
+        for _ in range(BISECTIONS):
+            if time.process_time() > deadline:
+                break
+            mid = 0.5 * (max(proved, simple) + hi)
+            if not attempt(finest, mid):
+                hi = mid
+    cut = time.process_time() > deadline
+    cpu = time.process_time() - started
+    if simple >= proved:
+        return ProvedBound(simple, simple, "simple bound of SPEC §4 (the relaxation proved no more)", None,
+                           attempts, cut, cpu)  # fmt: skip
+    return ProvedBound(proved, simple, METHOD, certificate, attempts, cut, cpu)
