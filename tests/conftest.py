@@ -184,6 +184,27 @@ class _Parts:
         h[tname]["data_offsets"] = offsets(h)
         return raw_safetensors(h, self.buffer)
 
+    def with_gap(self, after: int, size: int = 8) -> bytes:
+        """`size` hidden bytes in the data buffer after its first `after` bytes (0: between the
+        header and the first tensor); every tensor from there on moves along, so each still
+        reads its own bytes."""
+        h = json.loads(json.dumps(self.header))
+        for name, entry in h.items():
+            begin, end = entry["data_offsets"] if name != "__metadata__" else (-1, -1)
+            if begin >= after:
+                entry["data_offsets"] = [begin + size, end + size]
+        return raw_safetensors(h, self.buffer[:after] + b"\x7f" * size + self.buffer[after:])
+
+    def first_end(self) -> int:
+        """Where the data buffer's first tensor ends (another one starts there)."""
+        return min(e["data_offsets"][1] for k, e in self.header.items() if k != "__metadata__")
+
+    def consistent_rank(self, tname: str, rank: int) -> bytes:
+        """`tname` with `rank` dimensions (its length, then ones): the same number of values,
+        so the header agrees with its data offsets."""
+        length = self.tensors[tname].numel()
+        return self.with_entry(tname, shape=[length] + [1] * (rank - 1))
+
     def torch_save(self, **kwargs: Any) -> bytes:
         out = io.BytesIO()
         torch.save({"state_dict": self.tensors, "evil": _WritesMarker(self.marker)}, out, **kwargs)
@@ -221,74 +242,103 @@ def _critic_two_outputs(p: _Parts) -> bytes:
 
 _HEADER_LIMIT_TEXT = b'{"__metadata__":{"harvest.policy":"x"}}'
 
+# One pattern per check of harvest_core.policies.bundle, matching that check's message and no
+# other's (tests/core/test_core_bundle.py holds them to it): a case refused by the wrong check
+# fails.
+PICKLE = "this is a Python pickle"
+HEADER_LENGTH = "header claims \\d+ bytes but only \\d+ follow"
+SHORT_FILE = "file is truncated: \\d+ bytes"
+NOT_JSON = "header is not valid UTF-8 JSON"
+NON_FINITE = "tensor .[a-z0-9_.]+. has non-finite values"
+WRONG_SHAPE = "has shape \\[[0-9, ]*\\], expected"
+DTYPE = "has dtype .[A-Z0-9]+.; only F32 and F64"
+OFFSETS = "data_offsets \\[\\d+, \\d+\\] do not fit its shape or the file"
+DIMENSION = "every dimension must be an integer in"
+RANK = "has \\d+ dimensions; a policy tensor has at most"
+GAP = "unused bytes before tensor"
+
 # name -> (regex the refusal must match, case-insensitive; how to build the file).
 HOSTILE: dict[str, tuple[str, Callable[[_Parts], bytes]]] = {
-    "pickle_dict": ("pickle", lambda p: pickle.dumps({k: v.tolist() for k, v in p.tensors.items()})),
+    "pickle_dict": (PICKLE, lambda p: pickle.dumps({k: v.tolist() for k, v in p.tensors.items()})),
     "pickle_protocol0": (
-        "header|safetensors|truncated",
+        HEADER_LENGTH,
         lambda p: pickle.dumps({"actor.0.weight": [[1.0]]}, protocol=0),
     ),
-    "pickle_reduce_marker": ("pickle", lambda p: pickle.dumps({"state": _WritesMarker(p.marker)})),
-    "torch_save_zip": ("zip|\\.pt", lambda p: p.torch_save()),
-    "torch_save_legacy": ("pickle", lambda p: p.torch_save(_use_new_zipfile_serialization=False)),
-    "nan_weights": ("non-finite", lambda p: p.with_value("actor.0.weight", (3, 2), float("nan"))),
-    "inf_weights": ("non-finite", lambda p: p.with_value("actor.0.weight", (3, 2), float("inf"))),
-    "nan_obs_shift": ("non-finite", lambda p: p.with_value("obs_shift", (0,), float("nan"))),
+    "pickle_reduce_marker": (PICKLE, lambda p: pickle.dumps({"state": _WritesMarker(p.marker)})),
+    "torch_save_zip": ("this is a zip archive", lambda p: p.torch_save()),
+    "torch_save_legacy": (PICKLE, lambda p: p.torch_save(_use_new_zipfile_serialization=False)),
+    "nan_weights": (NON_FINITE, lambda p: p.with_value("actor.0.weight", (3, 2), float("nan"))),
+    "inf_weights": (NON_FINITE, lambda p: p.with_value("actor.0.weight", (3, 2), float("inf"))),
+    "nan_obs_shift": (NON_FINITE, lambda p: p.with_value("obs_shift", (0,), float("nan"))),
     "wrong_shape": (
-        "shape",
+        WRONG_SHAPE,
         lambda p: p.with_tensors(**{"actor.0.weight": p.tensors["actor.0.weight"].T.contiguous()}),
     ),
     "wrong_output_width": (
-        "shape",
+        WRONG_SHAPE,
         lambda p: p.with_tensors(
             **{"actor.2.weight": p.tensors["actor.2.weight"][:5], "actor.2.bias": p.tensors["actor.2.bias"][:5]}
         ),
     ),
-    "unknown_tensor": ("unknown tensor", lambda p: p.with_tensors(**{"evil.payload": torch.zeros(3)})),
-    "missing_tensor": ("missing", lambda p: p.with_tensors(**{"actor.2.bias": None})),
-    "no_metadata": ("__metadata__", lambda p: p.with_metadata(None)),
-    "metadata_without_manifest": ("manifest|harvest.policy", lambda p: p.with_metadata({"format": "pt"})),
-    "manifest_not_json": ("manifest", lambda p: p.with_metadata({"harvest.policy": "{not json"})),
-    "manifest_bad_version": ("manifest.*format_version", lambda p: p.with_manifest(format_version=2)),
-    "manifest_unknown_activation": ("manifest.*activation", lambda p: p.with_manifest(activation="sigmoid")),
+    "unknown_tensor": ("unknown tensor .evil.payload.", lambda p: p.with_tensors(**{"evil.payload": torch.zeros(3)})),
+    "missing_tensor": ("missing tensors: ", lambda p: p.with_tensors(**{"actor.2.bias": None})),
+    "no_metadata": ("no __metadata__ with a .harvest.policy. entry", lambda p: p.with_metadata(None)),
+    "metadata_without_manifest": (
+        "__metadata__ has no .harvest.policy. manifest",
+        lambda p: p.with_metadata({"format": "pt"}),
+    ),
+    "manifest_not_json": (
+        "invalid manifest: manifest: invalid JSON",
+        lambda p: p.with_metadata({"harvest.policy": "{not json"}),
+    ),
+    "manifest_bad_version": ("invalid manifest: format_version", lambda p: p.with_manifest(format_version=2)),
+    "manifest_unknown_activation": ("invalid manifest: activation", lambda p: p.with_manifest(activation="sigmoid")),
     "header_len_too_big": (
-        "header",
+        HEADER_LENGTH,
         lambda p: _raw_header(p.good[8:], struct.unpack("<Q", p.good[:8])[0] + len(p.buffer) + 1),
     ),
-    "header_len_huge": ("header", lambda p: _raw_header(p.good[8:], 2**64 - 1)),
+    "header_len_huge": (HEADER_LENGTH, lambda p: _raw_header(p.good[8:], 2**64 - 1)),
     "header_over_limit": (
-        "header.*limit",
+        "header of \\d+ bytes is over the \\d+-byte limit",
         lambda p: _raw_header(_HEADER_LIMIT_TEXT + b" " * (2**20 + 64 - len(_HEADER_LIMIT_TEXT))),
     ),
-    "truncated": ("truncated", lambda p: p.good[:-10]),
-    "truncated_in_header": ("header|truncated", lambda p: p.good[:40]),
-    "empty": ("truncated", lambda p: b""),
-    "seven_bytes": ("truncated", lambda p: p.good[:7]),
-    "non_json_header": ("JSON", lambda p: _raw_header(b"this is not json at all!")),
-    "header_is_array": ("JSON object", lambda p: _raw_header(b"[1, 2, 3]       ")),
-    "dtype_i32": ("dtype", lambda p: p.with_entry("actor.0.bias", dtype="I32")),
+    "truncated": (OFFSETS, lambda p: p.good[:-10]),
+    "truncated_in_header": (HEADER_LENGTH, lambda p: p.good[:40]),
+    "empty": (SHORT_FILE, lambda p: b""),
+    "seven_bytes": (SHORT_FILE, lambda p: p.good[:7]),
+    "non_json_header": (NOT_JSON, lambda p: _raw_header(b"this is not json at all!")),
+    "header_is_array": ("header must be a JSON object", lambda p: _raw_header(b"[1, 2, 3]       ")),
+    "dtype_i32": (DTYPE, lambda p: p.with_entry("actor.0.bias", dtype="I32")),
     # Same byte count as the F32 tensor it replaces: only the dtype is wrong.
     "dtype_bf16": (
-        "dtype",
+        DTYPE,
         lambda p: p.with_entry("actor.0.bias", dtype="BF16", shape=[2 * p.tensors["actor.0.bias"].numel()]),
     ),
     "overlapping_offsets": (
-        "overlap",
+        "overlaps another tensor",
         lambda p: p.with_offsets("actor.1.bias", lambda h: _same_size(h, "actor.0.bias", "actor.1.bias")),
     ),
     "offsets_past_end": (
-        "data_offsets|truncated",
+        OFFSETS,
         lambda p: p.with_offsets(_last_entry(p.header), lambda h: [o + 4 for o in h[_last_entry(h)]["data_offsets"]]),
     ),
-    "trailing_bytes": ("after the last tensor", lambda p: p.good + b"\0" * 16),
-    "entry_extra_key": ("exactly dtype", lambda p: p.with_entry("actor.0.bias", code="import os")),
-    "negative_shape": ("shape", lambda p: p.with_entry("actor.0.bias", shape=[-64])),
-    "rank_70": ("shape", lambda p: p.with_entry("actor.0.bias", shape=[1] * 70)),
-    "dims_1e30": ("shape", lambda p: p.with_entry("actor.0.bias", shape=[0, 10**30])),
-    "dims_2e62_zero": ("shape", lambda p: p.with_entry("actor.0.bias", shape=[0, 2**62, 2**62])),
-    "deeply_nested_header": ("JSON", lambda p: _raw_header(b'{"a":' * 100_000 + b"1" + b"}" * 100_000)),
-    "obs_scale_zero": ("obs_scale", lambda p: p.with_value("obs_scale", (1,), 0.0)),
-    "critic_two_outputs": ("critic", _critic_two_outputs),
+    "trailing_bytes": ("\\d+ bytes after the last tensor", lambda p: p.good + b"\0" * 16),
+    "entry_extra_key": (
+        "entry must have exactly dtype, shape, data_offsets",
+        lambda p: p.with_entry("actor.0.bias", code="import os"),
+    ),
+    "negative_shape": (DIMENSION, lambda p: p.with_entry("actor.0.bias", shape=[-64])),
+    "rank_70": (RANK, lambda p: p.with_entry("actor.0.bias", shape=[1] * 70)),
+    "dims_1e30": (DIMENSION, lambda p: p.with_entry("actor.0.bias", shape=[0, 10**30])),
+    "dims_2e62_zero": (DIMENSION, lambda p: p.with_entry("actor.0.bias", shape=[0, 2**62, 2**62])),
+    "deeply_nested_header": (NOT_JSON, lambda p: _raw_header(b'{"a":' * 100_000 + b"1" + b"}" * 100_000)),
+    "obs_scale_zero": ("tensor .obs_scale. has zeros", lambda p: p.with_value("obs_scale", (1,), 0.0)),
+    "critic_two_outputs": ("critic.s last layer must have 1 output", _critic_two_outputs),
+    "gap_before_first_tensor": (GAP, lambda p: p.with_gap(0)),
+    "gap_between_tensors": (GAP, lambda p: p.with_gap(p.first_end())),
+    # Shape and offsets agree (the same number of values): only the rank limit refuses it,
+    # before numpy (at most 64 dimensions) would raise on the reshape.
+    "rank_70_consistent": (RANK, lambda p: p.consistent_rank("actor.0.bias", 70)),
 }
 HOSTILE_CASES: dict[str, str] = {name: pattern for name, (pattern, _) in HOSTILE.items()}
 

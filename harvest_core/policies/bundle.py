@@ -188,12 +188,12 @@ def _read_tensors(header: dict[str, object], buffer: memoryview) -> tuple[dict[s
             raise BundleError(f"tensor {name!r} has dtype {code!r}; only F32 and F64 are accepted")
         # Policy tensors have 1 or 2 dimensions; bounding rank and sizes before any arithmetic
         # keeps a lying header from reaching numpy with absurd shapes.
-        if not (
-            isinstance(shape, list)
-            and len(shape) <= MAX_RANK
-            and all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 2**31 for s in shape)
-        ):
-            raise BundleError(f"tensor {name!r}: shape must be a list of at most {MAX_RANK} integers in [0, 2^31)")
+        if not isinstance(shape, list):
+            raise BundleError(f"tensor {name!r}: shape must be a list of integers")
+        if len(shape) > MAX_RANK:
+            raise BundleError(f"tensor {name!r} has {len(shape)} dimensions; a policy tensor has at most {MAX_RANK}")
+        if not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 2**31 for s in shape):
+            raise BundleError(f"tensor {name!r}: every dimension must be an integer in [0, 2^31)")
         if not (
             isinstance(offsets, list)
             and len(offsets) == 2
@@ -210,8 +210,10 @@ def _read_tensors(header: dict[str, object], buffer: memoryview) -> tuple[dict[s
         spans.append((begin, end, name))
     position = 0
     for begin, end, name in sorted(spans):
-        if begin != position:
-            raise BundleError(f"tensor {name!r} overlaps another or leaves a gap in the data buffer")
+        if begin < position:
+            raise BundleError(f"tensor {name!r} overlaps another tensor in the data buffer")
+        if begin > position:
+            raise BundleError(f"{begin - position} unused bytes before tensor {name!r}: not a valid safetensors file")
         position = end
     if position != len(buffer):
         raise BundleError(f"{len(buffer) - position} bytes after the last tensor: not a valid safetensors file")

@@ -106,6 +106,40 @@ def test_completion_rate_fails_for_attacked_and_nominal_conditions():
     assert checks_by(result)[("pgd", 0.1, "completion_rate")].passed
 
 
+@pytest.mark.parametrize("rate", [1.0, 0.95, 0.0])
+def test_a_completion_rate_equal_to_the_threshold_passes(rate):
+    # min_completion_rate is a minimum: exactly at it passes (else min_completion_rate 1.0
+    # could never pass), one episode below it fails.
+    episodes = 20
+    at = report(condition("none", 0.0, 10.0, completion=rate, episodes=episodes))
+    checks = checks_by(apply_gate(at, GateSpec(max_degradation=None, min_completion_rate=rate)))
+    assert checks["none", 0.0, "completion_rate"].passed
+    if rate > 0:
+        below = report(condition("none", 0.0, 10.0, completion=rate - 1 / episodes, episodes=episodes))
+        checks = checks_by(apply_gate(below, GateSpec(max_degradation=None, min_completion_rate=rate)))
+        assert not checks["none", 0.0, "completion_rate"].passed
+
+
+def test_report_and_gate_share_one_degradation_rule():
+    """One rule (report.degradation): a nominal mean ECT of 0 with an attacked one of 0 is no
+    degradation for both; against a positive ECT it is undefined, and the gate fails it."""
+    from harvest_core.evaluation.report import degradation
+
+    assert degradation(12.0, 10.0) == pytest.approx(0.2)
+    assert degradation(0.0, 0.0) == 0.0
+    assert degradation(1.0, 0.0) is None
+    assert degradation(float("inf"), 10.0) is None
+    nothing_to_do = report(condition("none", 0.0, 1.0), condition("pgd", 0.1, 1.0))
+    for c in nothing_to_do.conditions:
+        c.ect = c.ect.model_copy(update={"mean": 0.0, "ci95": (0.0, 0.0)})
+    check = checks_by(apply_gate(nothing_to_do, GateSpec()))["pgd", 0.1, "degradation"]
+    assert check.passed and check.value == 0.0
+    worse = nothing_to_do.model_copy(deep=True)
+    worse.conditions[1].ect = worse.conditions[1].ect.model_copy(update={"mean": 1.0, "ci95": (1.0, 1.0)})
+    check = checks_by(apply_gate(worse, GateSpec()))["pgd", 0.1, "degradation"]
+    assert not check.passed and check.value is None and "undefined" in check.message
+
+
 def test_max_ect_checks_every_condition_with_the_upper_bound():
     r = report(condition("none", 0.0, 20.0, 20.5), condition("uniform", 0.05, 20.2, 21.5))
     result = apply_gate(r, parse_gate({"max_ect": 21.0, "max_degradation": None, "min_completion_rate": None}))

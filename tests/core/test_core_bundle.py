@@ -34,6 +34,25 @@ def test_hostile_file_is_refused(hostile_case: str, hostile_bytes: bytes, hostil
     assert not pickle_marker.exists()
 
 
+def test_each_hostile_pattern_names_its_own_check_only(hostile_builder, tmp_path) -> None:
+    """A case's pattern matches no message of a case refused by another check (cases of one
+    check share its pattern): a file refused for the wrong reason would pass otherwise."""
+    from tests.conftest import HOSTILE_CASES
+
+    messages = {}
+    for case in HOSTILE_CASES:
+        with pytest.raises(BundleError) as info:
+            read_bundle(hostile_builder(case, tmp_path / "marker"))
+        messages[case] = str(info.value)
+    for case, pattern in HOSTILE_CASES.items():
+        wrong = [
+            other
+            for other, message in messages.items()
+            if HOSTILE_CASES[other] != pattern and re.search(pattern, message, re.IGNORECASE)
+        ]
+        assert not wrong, f"{case}'s pattern {pattern!r} also matches the messages of {wrong}"
+
+
 def test_hostile_file_is_refused_from_disk(hostile_case: str, hostile_file, pickle_marker) -> None:
     with pytest.raises(BundleError):
         load_bundle(hostile_file)

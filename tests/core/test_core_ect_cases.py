@@ -186,6 +186,27 @@ def test_per_target_times_mix_exact_and_estimated(make_scenario) -> None:
     assert [row[0] for row in out["collected"]] == [0.0, pytest.approx(2.0, rel=1e-14), 3.0, 3.0, 3.0]
 
 
+def test_hover_time_is_the_slowest_incomplete_target_not_their_sum(make_scenario) -> None:
+    # Two targets left incomplete after 2 steps, each finished by hovering in parallel: the
+    # mission waits for the slower one (SPEC §4: max over targets), not for both in turn.
+    targets = [
+        {"position": [0, 0], "data": 10, "bandwidth": 1, "k": 3},
+        {"position": [3, 0], "data": 20, "bandwidth": 1, "k": 3},
+    ]
+    sc = make_scenario(targets=targets, max_steps=2)
+    out = simulate(sc, [])
+    rate_a, rate_b = r(0.0), r(9.0)
+    left_a, left_b = (10 - 2 * rate_a) / rate_a, (20 - 2 * rate_b) / rate_b
+    assert out["target_estimated"] == [True, True]
+    assert min(left_a, left_b) > 0.5  # both contribute: a sum would differ by more than rounding
+    assert out["hover_time"] == pytest.approx(max(left_a, left_b), rel=1e-12)
+    assert out["ect"] == pytest.approx(2 + max(left_a, left_b), rel=1e-12)
+    assert out["target_completion_times"] == [
+        pytest.approx(2 + left_a, rel=1e-12),
+        pytest.approx(2 + left_b, rel=1e-12),
+    ]
+
+
 def test_completion_during_a_move_uses_the_integral(make_scenario) -> None:
     # One agent flies east at speed 1 from (-0.5, 0) over the target at the origin; data is
     # half of what the move harvests, so tau is where the integral reaches it (scipy here).
