@@ -28,7 +28,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from harvest_core.sim.env import DTYPE, BatchedEnv, EnvState, StepResult
+from harvest_core.sim.env import DTYPE, BatchedEnv, EnvState, StepResult, select_rows
 from harvest_core.sim.scenario import Scenario, load_scenario, parse_scenario
 from harvest_core.training.rewards import PenaltyConfig, data_left_norm, step_rewards
 
@@ -110,7 +110,7 @@ class _Stepper:
     def final_info(self, state: EnvState, rows: torch.Tensor) -> dict[str, np.ndarray]:
         """SPEC §4 accounting of the given rows: ect, steps, completed, hover_time, travel_time
         (each (L,)), target_completion_times and target_estimated (each (L, T))."""
-        o = self.env.outcome(EnvState(*(t[rows] for t in state)))
+        o = self.env.outcome(select_rows(state, rows))
         return {
             "ect": o.ect.numpy(),
             "steps": o.steps.numpy(),

@@ -2,12 +2,42 @@
 
 from __future__ import annotations
 
-from harvest_core.attacks import critic, learned, none, optimal, pgd, uniform
-from harvest_core.attacks.base import Attack, AttackContext, Perturbation
+from harvest_core.attacks import (
+    action_optimal,
+    action_uniform,
+    critic,
+    delay,
+    dropout,
+    environment_uniform,
+    environment_worst,
+    failure,
+    learned,
+    none,
+    optimal,
+    pgd,
+    uniform,
+)
+from harvest_core.attacks.base import Attack, AttackContext, Disruption, Perturbation, disruption_of
 from harvest_core.errors import EvaluationError
 
+# Observation attacks (SPEC §6), then the disruptions of SPEC §6b.
 ATTACKS: dict[str, Attack] = {
-    module.ATTACK.name: module.ATTACK for module in (none, uniform, learned, pgd, optimal, critic)
+    module.ATTACK.name: module.ATTACK
+    for module in (
+        none,
+        uniform,
+        learned,
+        pgd,
+        optimal,
+        critic,
+        action_uniform,
+        action_optimal,
+        delay,
+        dropout,
+        environment_uniform,
+        environment_worst,
+        failure,
+    )
 }
 ATTACK_NAMES: tuple[str, ...] = tuple(ATTACKS)
 
@@ -18,4 +48,13 @@ def get_attack(name: str) -> Attack:
     return ATTACKS[name]
 
 
-__all__ = ["ATTACKS", "ATTACK_NAMES", "Attack", "AttackContext", "Perturbation", "get_attack"]
+__all__ = [
+    "ATTACKS",
+    "ATTACK_NAMES",
+    "Attack",
+    "AttackContext",
+    "Disruption",
+    "Perturbation",
+    "disruption_of",
+    "get_attack",
+]

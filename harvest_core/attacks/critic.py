@@ -24,7 +24,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor
 
-from harvest_core.attacks.base import Attack, AttackContext
+from harvest_core.attacks.base import Attack, AttackContext, components_field
 from harvest_core.errors import EvaluationError
 from harvest_core.policies.network import PolicyNetwork, polar_action
 from harvest_core.sim.channel import harvest_by_target
@@ -44,6 +44,7 @@ class CriticSettings(BaseModel):
     steps: int = Field(10, ge=1, le=200, description="descent steps per observation")
     step_size: float = Field(0.25, gt=0, le=2, allow_inf_nan=False, description="step length as a fraction of epsilon")
     random_start: bool = Field(True, description="start from U[-eps, eps]; False starts at the true observation")
+    components: str = components_field()
 
 
 @dataclass
@@ -52,6 +53,7 @@ class CriticAttack:
     env: BatchedEnv
     epsilon: float
     settings: CriticSettings
+    mask: Tensor | None = None  # (2M + T,) the components delta may change; None: all
     _sums: dict[str, float] = field(default_factory=lambda: {"clean": 0.0, "final": 0.0, "count": 0.0})
 
     def next_value(self, obs: Tensor, obs_hat: Tensor) -> Tensor:
@@ -74,7 +76,7 @@ class CriticAttack:
         eps, step = self.epsilon, self.settings.step_size * self.epsilon
         if self.settings.random_start:
             noise = torch.rand(obs.shape, generator=generator, dtype=obs.dtype, device=obs.device)
-            x_adv = obs + eps * (2.0 * noise - 1.0)
+            x_adv = obs + self._masked(eps * (2.0 * noise - 1.0))
         else:
             x_adv = obs.clone()
         with torch.no_grad():
@@ -85,7 +87,7 @@ class CriticAttack:
                 x_var = x_adv.detach().requires_grad_(True)
                 (grad,) = torch.autograd.grad(self.next_value(obs, x_var).sum(), x_var)
             # Descent on V, projected onto the L-inf ball around the true observation.
-            x_adv = obs + (x_adv - step * grad.sign() - obs).clamp(-eps, eps)
+            x_adv = obs + (x_adv - step * self._masked(grad.sign()) - obs).clamp(-eps, eps)
             with torch.no_grad():
                 v = self.next_value(obs, x_adv)
             lower = v < best_v
@@ -95,6 +97,9 @@ class CriticAttack:
         self._sums["final"] += float(best_v.sum())
         self._sums["count"] += float(best_v.numel())
         return best.detach()
+
+    def _masked(self, delta: Tensor) -> Tensor:
+        return delta if self.mask is None else delta * self.mask
 
     def diagnostics(self) -> dict[str, float]:
         # How far the attack pushed the critic's value of the next state below the value
@@ -109,7 +114,7 @@ def build(context: AttackContext, settings: BaseModel) -> CriticAttack:
     assert isinstance(settings, CriticSettings)
     if context.network.critic is None:
         raise EvaluationError(NO_CRITIC)
-    return CriticAttack(context.network, context.env, float(context.epsilon), settings)
+    return CriticAttack(context.network, context.env, float(context.epsilon), settings, context.components)
 
 
 ATTACK = Attack(

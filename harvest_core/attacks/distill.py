@@ -54,7 +54,9 @@ def most_damaging_episode(
     of equal ones), and that ECT.  -> (n, 2M + T), (n, 2M + T), float"""
     network, eps = context.network, context.epsilon
     env = BatchedEnv(context.env.scenario, episodes, device=context.env.device)
-    perturbation = attack.build(AttackContext(network, env, eps, context.generator), attack.settings_model())
+    perturbation = attack.build(
+        AttackContext(network, env, eps, context.generator, components=context.components), attack.settings_model()
+    )
     head = network.manifest.action_head
     seen: list[tuple[Tensor, Tensor, Tensor]] = []
 

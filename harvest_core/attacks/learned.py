@@ -27,7 +27,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor, nn
 
-from harvest_core.attacks.base import Attack, AttackContext
+from harvest_core.attacks.base import Attack, AttackContext, components_field
 from harvest_core.attacks.divergence import DivergenceFn, DivergenceKind, make_divergence
 from harvest_core.policies.network import PolicyNetwork, polar_action
 from harvest_core.sim.env import BatchedEnv
@@ -60,6 +60,7 @@ class LearnedSettings(BaseModel):
         description="share of steps (episodes 2..n) acting on uniform noise instead of the adversary",
     )
     divergence: DivergenceKind = Field("displacement", description="D to maximise: displacement or kl (needs log_std)")
+    components: str = components_field()
 
 
 class Adversary(nn.Module):
@@ -85,6 +86,8 @@ class Adversary(nn.Module):
         # The policy's normalisation keeps g_phi's inputs near [-1, 1] (raw positions reach 10).
         self.register_buffer("obs_shift", obs_shift.detach().to(dtype).clone())
         self.register_buffer("obs_scale", obs_scale.detach().to(dtype).clone())
+        # 1 on the components delta may change (SPEC §6 `components`): all, unless restricted.
+        self.register_buffer("components", torch.ones(obs_dim, dtype=dtype))
         for i, layer in enumerate(self.layers):
             # Output gain 1, not the policy's 0.01: D is a squared distance, so at delta = 0
             # its gradient vanishes and an adversary starting near zero output would barely
@@ -125,7 +128,13 @@ class Adversary(nn.Module):
         return torch.tanh(self.layers[last](h))
 
     def forward(self, obs: Tensor) -> Tensor:
-        return obs + self.epsilon * self.direction(obs)
+        return obs + self.epsilon * self.components * self.direction(obs)
+
+    def restricted_to(self, components: Tensor | None) -> Adversary:
+        """This adversary with delta 0 off `components` ((2M + T,) 0/1; None: all)."""
+        if components is not None:
+            self.components.copy_(components.to(self.components.dtype))
+        return self
 
 
 def adversary_loss(
@@ -264,7 +273,9 @@ def build(context: AttackContext, settings: BaseModel) -> LearnedAdversary:
     divergence = make_divergence(network, settings.divergence, context.rho_max)
     # Only context.generator: the same seed gives the same phi, the same rollouts, the same
     # minibatches, hence the same report.
-    adversary = Adversary.against(network, settings.hidden, settings.activation, context.epsilon, context.generator)
+    adversary = Adversary.against(
+        network, settings.hidden, settings.activation, context.epsilon, context.generator
+    ).restricted_to(context.components)
     if context.epsilon == 0.0:
         # Nothing to learn: every mu_phi is the identity. Skip the rollouts.
         context.progress(1.0)

@@ -49,7 +49,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor
 
 from harvest_core.attacks import critic, pgd
-from harvest_core.attacks.base import Attack, AttackContext
+from harvest_core.attacks.base import Attack, AttackContext, components_field
 from harvest_core.attacks.distill import features, fit_directions, most_damaging_episode
 from harvest_core.attacks.divergence import make_divergence
 from harvest_core.attacks.learned import Adversary, HiddenSize, LearnedSettings, TrainedAdversary, train_adversary
@@ -110,6 +110,7 @@ class OptimalSettings(BaseModel):
     distill_steps: int = Field(
         1000, ge=1, le=20_000, description="Adam steps fitting g_phi to that episode's perturbations"
     )
+    components: str = components_field()
 
 
 class _Population:
@@ -162,7 +163,7 @@ def attacked_ect(
     def act(obs: Tensor, episodes: Tensor, n: int) -> tuple[Tensor, Tensor]:
         left = ((data - obs[:, first_data:]).clamp_min(0.0) / data.clamp_min(1e-12)).sum(dim=1)
         area.index_add_(0, episodes, left.to(area.dtype))
-        obs_hat = obs + epsilon * population.direction(obs, episodes)
+        obs_hat = obs + epsilon * population.adversary.components * population.direction(obs, episodes)
         return polar_action(network.mean_output(obs_hat), head, rho_max)
 
     with torch.no_grad():
@@ -281,7 +282,9 @@ def _warm_start(
     env = BatchedEnv(context.env.scenario, warm.rollout_episodes, device=context.env.device)
 
     def fresh() -> Adversary:
-        return Adversary.against(network, settings.hidden, settings.activation, context.epsilon, context.generator)
+        return Adversary.against(
+            network, settings.hidden, settings.activation, context.epsilon, context.generator
+        ).restricted_to(context.components)
 
     def fly(adversary: Adversary) -> float:
         # Warm starts differ in every layer, so each is flown alone (a population shares the
@@ -327,7 +330,9 @@ def _warm_start(
 def build(context: AttackContext, settings: BaseModel) -> OptimalAdversary:
     assert isinstance(settings, OptimalSettings)
     network = context.network
-    adversary = Adversary.against(network, settings.hidden, settings.activation, context.epsilon, context.generator)
+    adversary = Adversary.against(
+        network, settings.hidden, settings.activation, context.epsilon, context.generator
+    ).restricted_to(context.components)
     adversary.requires_grad_(False)
     if context.epsilon == 0.0:
         context.progress(1.0)

@@ -17,7 +17,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor
 
-from harvest_core.attacks.base import Attack, AttackContext
+from harvest_core.attacks.base import Attack, AttackContext, components_field
 from harvest_core.attacks.divergence import DivergenceFn, DivergenceKind, make_divergence
 from harvest_core.policies.network import PolicyNetwork
 
@@ -31,6 +31,7 @@ class PgdSettings(BaseModel):
     step_size: float = Field(0.25, gt=0, le=2, allow_inf_nan=False, description="step length as a fraction of epsilon")
     random_start: bool = Field(True, description="start from U[-eps, eps]; False starts at the true observation")
     divergence: DivergenceKind = Field("displacement", description="D to maximise: displacement or kl (needs log_std)")
+    components: str = components_field()
 
 
 @dataclass
@@ -39,6 +40,7 @@ class ProjectedGradientAttack:
     divergence: DivergenceFn
     epsilon: float
     settings: PgdSettings
+    mask: Tensor | None = None  # (2M + T,) the components delta may change; None: all
     # Running sums over every observation perturbed, for diagnostics().
     _sums: dict[str, float] = field(default_factory=lambda: {"start": 0.0, "final": 0.0, "count": 0.0})
 
@@ -50,7 +52,7 @@ class ProjectedGradientAttack:
             clean = self.network.mean_output(obs)
         if self.settings.random_start:
             noise = torch.rand(obs.shape, generator=generator, dtype=obs.dtype, device=obs.device)
-            x_adv = obs + eps * (2.0 * noise - 1.0)
+            x_adv = obs + self._masked(eps * (2.0 * noise - 1.0))
         else:
             # At delta = 0, D is at its minimum and its gradient is 0 (D is a squared
             # distance): sign ascent would not move. Only useful with a smooth non-zero
@@ -64,7 +66,7 @@ class ProjectedGradientAttack:
                 d = self.divergence(clean, self.network.mean_output(x_var))
                 (grad,) = torch.autograd.grad(d.sum(), x_var)
             # Project onto the ball around the true observation (L-inf: clamp each component).
-            x_adv = obs + (x_adv + alpha * grad.sign() - obs).clamp(-eps, eps)
+            x_adv = obs + (x_adv + alpha * self._masked(grad.sign()) - obs).clamp(-eps, eps)
             d_new = self._divergence(clean, x_adv)
             better = d_new > best_d
             best = torch.where(better[..., None], x_adv, best)
@@ -73,6 +75,9 @@ class ProjectedGradientAttack:
         self._sums["final"] += float(best_d.sum())
         self._sums["count"] += float(best_d.numel())
         return best.detach()
+
+    def _masked(self, delta: Tensor) -> Tensor:
+        return delta if self.mask is None else delta * self.mask
 
     def _divergence(self, clean: Tensor, x_hat: Tensor) -> Tensor:
         with torch.no_grad():
@@ -90,7 +95,7 @@ class ProjectedGradientAttack:
 def build(context: AttackContext, settings: BaseModel) -> ProjectedGradientAttack:
     assert isinstance(settings, PgdSettings)
     divergence = make_divergence(context.network, settings.divergence, context.rho_max)
-    return ProjectedGradientAttack(context.network, divergence, float(context.epsilon), settings)
+    return ProjectedGradientAttack(context.network, divergence, float(context.epsilon), settings, context.components)
 
 
 ATTACK = Attack(

@@ -14,7 +14,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor
 
-from harvest_core.attacks.base import Attack, AttackContext
+from harvest_core.attacks.base import Attack, AttackContext, components_field
 
 Support = Literal["symmetric", "positive"]
 
@@ -27,12 +27,14 @@ class UniformSettings(BaseModel):
     support: Support = Field(
         "symmetric", description="symmetric: U[-eps, eps]; positive: U[0, eps) (the authors' code)"
     )
+    components: str = components_field()
 
 
 @dataclass
 class UniformNoise:
     epsilon: float
     support: Support = "symmetric"
+    mask: Tensor | None = None  # (2M + T,) the components noise may change; None: all
 
     def perturb(self, obs: Tensor, generator: torch.Generator) -> Tensor:
         noise = torch.rand(obs.shape, generator=generator, dtype=obs.dtype, device=obs.device)
@@ -40,7 +42,10 @@ class UniformNoise:
         # order, without a buffer per operation (the evaluator's step is memory-bound).
         if self.support == "symmetric":
             noise.mul_(2.0).sub_(1.0)
-        return noise.mul_(self.epsilon).add_(obs)
+        noise.mul_(self.epsilon)
+        if self.mask is not None:
+            noise.mul_(self.mask)
+        return noise.add_(obs)
 
     def diagnostics(self) -> dict[str, float]:
         return {}
@@ -48,7 +53,7 @@ class UniformNoise:
 
 def build(context: AttackContext, settings: BaseModel) -> UniformNoise:
     assert isinstance(settings, UniformSettings)
-    return UniformNoise(context.epsilon, settings.support)
+    return UniformNoise(context.epsilon, settings.support, context.components)
 
 
 ATTACK = Attack(

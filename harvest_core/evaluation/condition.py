@@ -13,9 +13,10 @@ import torch
 from pydantic import BaseModel
 from torch import Tensor
 
-from harvest_core.attacks import AttackContext, Perturbation, get_attack
+from harvest_core.attacks import AttackContext, Disruption, Perturbation, disruption_of, get_attack
+from harvest_core.attacks.base import component_mask
 from harvest_core.errors import BudgetViolation, EvaluationCancelled, EvaluationError
-from harvest_core.evaluation.report import Condition, Trajectory, ect_stats
+from harvest_core.evaluation.report import Condition, Trajectory, WorstCase, ect_stats
 from harvest_core.policies.network import PolicyNetwork, displacement, polar_action, polar_displacement
 from harvest_core.sim.accounting import EpisodeOutcome
 from harvest_core.sim.env import BatchedEnv, EnvState
@@ -81,7 +82,8 @@ def build_perturbation(
     should_cancel: Callable[[], bool],
 ) -> tuple[Perturbation, BatchedEnv]:
     """The condition's attack, built (an adversary trained, if it prepares), and the env its
-    episodes run in: all of them for a stochastic attack, one for a deterministic one."""
+    episodes run in: all of them for a stochastic attack, one for a deterministic one, the
+    disruption's own number where it has one (failure: one per agent)."""
     attack = get_attack(spec.attack)
 
     def prepare_progress(fraction: float) -> None:
@@ -89,8 +91,15 @@ def build_perturbation(
             raise EvaluationCancelled("evaluation cancelled")
         progress(fraction)
 
-    context = AttackContext(network, BatchedEnv(scenario, episodes), spec.epsilon, generator, prepare_progress)
+    components = getattr(parsed, "components", "all")
+    mask = None if components == "all" else component_mask(components, scenario.n_agents, len(scenario.targets))
+    context = AttackContext(
+        network, BatchedEnv(scenario, episodes), spec.epsilon, generator, prepare_progress, components=mask
+    )
     perturbation = attack.build(context, parsed)
+    rows = disruption_of(perturbation).rows()
+    if rows is not None:
+        return perturbation, BatchedEnv(scenario, rows)
     return perturbation, (context.env if attack.stochastic else BatchedEnv(scenario, 1))
 
 
@@ -104,14 +113,19 @@ def acting(
     should_cancel: Callable[[], bool],
 ) -> ActFn:
     """The rollout's act function: the mean action on the perturbed observation, after the
-    budget check; under an attack, the shift from the action for the true state is metered."""
+    budget check (observation attacks: a disruption's epsilon is no distance in the
+    observation), and the disruption's own action noise where it has one; under an attack,
+    the shift from the action for the observation given is metered."""
     head = network.manifest.action_head
+    observation_attack = get_attack(spec.attack).target == "observation"
+    disruption: Disruption = disruption_of(perturbation)
 
-    def act(obs: Tensor, episodes: Tensor, n: int) -> tuple[Tensor, Tensor]:
+    def act(obs: Tensor, episodes: Tensor, n: int) -> tuple[Tensor, ...]:
         if should_cancel():
             raise EvaluationCancelled("evaluation cancelled")
         obs_hat = perturbation.perturb(obs, generator)
-        check_budget(obs, obs_hat, spec.epsilon, spec.attack, n + 1)
+        if observation_attack:
+            check_budget(obs, obs_hat, spec.epsilon, spec.attack, n + 1)
         with torch.no_grad():
             out = network.mean_output(obs_hat)
             if not bool(torch.isfinite(out).all()):
@@ -119,25 +133,31 @@ def acting(
                     f"the policy's output is not finite (NaN or inf) at step {n + 1}: its weights overflow {out.dtype}"
                 )
             rho, alpha = polar_action(out, head, rho_max)
-            if spec.attack != "none":
+            if spec.attack != "none" and observation_attack:
                 shift.add(polar_displacement(rho, alpha), displacement(network.mean_output(obs), head, rho_max))
-        return rho, alpha
+        eta = disruption.action_noise(obs)
+        return (rho, alpha) if eta is None else (rho, alpha, eta)
 
     return act
 
 
 @dataclass
 class SamplePath:
-    """Episode 0's path: its positions and collected data after every step, and the true
-    observations it acted on."""
+    """The paths of the first `kept` episodes (episode 0, or each of a failure condition's
+    episodes, one of which is its worst case): positions and collected data after every step,
+    and the true observations episode 0 acted on."""
 
-    positions: list[list[list[float]]]
-    collected: list[list[float]]
+    positions: list[Tensor]  # per step, (kept, M, 2)
+    collected: list[Tensor]  # per step, (kept, T)
     decisions: list[Tensor]
 
-    @property
-    def trajectory(self) -> Trajectory:
-        return Trajectory(positions=self.positions, collected=self.collected)
+    def trajectory(self, row: int = 0, steps: int | None = None) -> Trajectory:
+        """The path of kept episode `row`, its first `steps` + 1 states (default: all)."""
+        last = len(self.positions) if steps is None else steps + 1
+        return Trajectory(
+            positions=[p[row].tolist() for p in self.positions[:last]],
+            collected=[c[row].tolist() for c in self.collected[:last]],
+        )
 
     def decision_states(self, obs_dim: int) -> Tensor:
         if not self.decisions:
@@ -145,16 +165,25 @@ class SamplePath:
         return torch.stack(self.decisions)
 
 
-def roll_out(env: BatchedEnv, act: ActFn, progress: ProgressFn) -> tuple[EnvState, SamplePath]:
-    """Every episode to its end; the final state and episode 0's path."""
-    state: EnvState = env.initial_state()
-    sample = SamplePath([state.positions[0].tolist()], [state.collected[0].tolist()], [])
-    for transition in run_episodes(env, act, state):
+def roll_out(
+    env: BatchedEnv,
+    act: ActFn,
+    progress: ProgressFn,
+    state: EnvState | None = None,
+    generator: torch.Generator | None = None,
+    kept: int = 1,
+) -> tuple[EnvState, SamplePath]:
+    """Every episode to its end (from `state`, default the start; `generator` draws the
+    disrupted rows' dropout and action noise); the final state and the first `kept` paths."""
+    state = env.initial_state() if state is None else state
+    sample = SamplePath([state.positions[:kept].clone()], [state.collected[:kept].clone()], [])
+    for transition in run_episodes(env, act, state, generator):
         state = transition.state
-        if int(transition.episodes[0]) == 0:  # episode 0 stepped: it is the sample trajectory
-            sample.decisions.append(transition.obs[0])
-            sample.positions.append(state.positions[0].tolist())
-            sample.collected.append(state.collected[0].tolist())
+        if int(transition.episodes[0]) < kept:  # a kept episode stepped (rows stop in any order)
+            if int(transition.episodes[0]) == 0:
+                sample.decisions.append(transition.obs[0])
+            sample.positions.append(state.positions[:kept].clone())
+            sample.collected.append(state.collected[:kept].clone())
         progress((transition.step + 1) / env.max_steps)
     return state, sample
 
@@ -169,6 +198,7 @@ def score(
     certificate: ShiftCertificate | None,
     diagnostics: dict[str, float],
     trajectory: Trajectory,
+    worst_case: dict[str, object] | None = None,
 ) -> Condition:
     """The report's numbers for one condition (degradation is filled in against nominal later)."""
     ect = outcome.ect.numpy()
@@ -195,4 +225,5 @@ def score(
         attack_settings=parsed.model_dump(mode="json"),
         diagnostics=diagnostics,
         sample_trajectory=trajectory,
+        worst_case=None if worst_case is None else WorstCase.model_validate(worst_case),
     )

@@ -22,7 +22,7 @@ from torch import Tensor
 
 from harvest_core import __version__
 from harvest_core.allocation import buffers_kept
-from harvest_core.attacks import get_attack
+from harvest_core.attacks import disruption_of, get_attack
 from harvest_core.errors import (
     EvaluationError,
     errors_at,
@@ -66,33 +66,64 @@ def first_duplicate(values: Sequence[object]) -> int | None:
     return None
 
 
-def plan_conditions(attacks: Sequence[str], epsilons: Sequence[float]) -> list[ConditionSpec]:
-    """Nominal first, then every attack at every epsilon (SPEC §7). A repeated attack or
-    epsilon is refused: merging it silently would report fewer conditions than were asked.
-    Errors carry the path of the bad item: ("attacks", 1), ("epsilons", 0), ("epsilons",)."""
-    for i, eps in enumerate(epsilons):
+def _check_epsilons(values: Sequence[float], loc: tuple[str, ...]) -> None:
+    where = ".".join(loc)
+    if not isinstance(values, list | tuple):
+        raise EvaluationError(f"{where} must be a list of numbers", loc=loc, type="list_type")
+    for i, eps in enumerate(values):
         if not (isinstance(eps, int | float) and not isinstance(eps, bool) and math.isfinite(eps) and eps >= 0):
-            raise EvaluationError(
-                f"epsilons[{i}]: epsilon must be a finite number >= 0, got {eps!r}", loc=("epsilons", i)
-            )
+            raise EvaluationError(f"{where}[{i}]: epsilon must be a finite number >= 0, got {eps!r}", loc=(*loc, i))
+    if (i := first_duplicate(values)) is not None:
+        raise EvaluationError(f"{where}[{i}]: {values[i]!r} is given twice", loc=(*loc, i), type="duplicate")
+
+
+def plan_conditions(
+    attacks: Sequence[str], epsilons: Sequence[float], attack_epsilons: dict[str, Sequence[float]] | None = None
+) -> list[ConditionSpec]:
+    """Nominal first, then every attack at every epsilon (SPEC §7): `epsilons`, or the
+    attack's own list in `attack_epsilons` (a delay counts steps where uniform counts
+    distance, so one list rarely fits both). Each epsilon must mean something for its attack
+    (SPEC §6b: delay 1.5 does not). A repeated attack or epsilon is refused: merging it
+    silently would report fewer conditions than were asked. Errors carry the path of the bad
+    item: ("attacks", 1), ("epsilons", 0), ("epsilons",), ("attack_epsilons", "delay", 0)."""
+    _check_epsilons(epsilons, ("epsilons",))
     for i, name in enumerate(attacks):
         if name != "none":
             with errors_at("attacks", i):
                 get_attack(name)
-    for field, values in (("attacks", attacks), ("epsilons", epsilons)):
-        if (i := first_duplicate(values)) is not None:
-            raise EvaluationError(f"{field}[{i}]: {values[i]!r} is given twice", loc=(field, i), type="duplicate")
+    if (i := first_duplicate(attacks)) is not None:
+        raise EvaluationError(f"attacks[{i}]: {attacks[i]!r} is given twice", loc=("attacks", i), type="duplicate")
+    own = attack_epsilons or {}
+    if not isinstance(own, dict):
+        raise EvaluationError("attack_epsilons must map attack names to lists of epsilons", loc=("attack_epsilons",))
+    for name, values in own.items():
+        if name not in attacks or name == "none":
+            raise EvaluationError(
+                f"attack_epsilons.{name}: {name!r} is not among the attacks evaluated", loc=("attack_epsilons", name)
+            )
+        _check_epsilons(values, ("attack_epsilons", name))
     real_attacks = [a for a in attacks if a != "none"]
-    if real_attacks and not epsilons:
+    if any(not own.get(a, epsilons) for a in real_attacks):
         raise EvaluationError("attacks need at least one epsilon (e.g. --epsilon 0.05)", loc=("epsilons",))
-    if epsilons and not real_attacks:
+    if epsilons and not [a for a in real_attacks if a not in own]:
         # Silently running the nominal condition alone would pass for a robustness test.
         raise EvaluationError(
             "epsilons given but no attack to run them with (e.g. --attack uniform)", loc=("epsilons",)
         )
     plan = [ConditionSpec("none", 0.0)]
-    # + 0.0: -0.0 is the same budget as 0.0 and must be reported (and seeded) as 0.0.
-    plan += [ConditionSpec(a, float(e) + 0.0) for a in real_attacks for e in epsilons]
+    for a in real_attacks:
+        values, loc = (own[a], ("attack_epsilons", a)) if a in own else (epsilons, ("epsilons",))
+        check = get_attack(a).check_epsilon
+        for i, e in enumerate(values):
+            if (why := check(float(e))) is not None:
+                where = ".".join(loc)
+                meaning = get_attack(a).epsilon_means
+                raise EvaluationError(
+                    f"{where}[{i}]: epsilon {e!r} of attack {a!r} {why} (its epsilon is the {meaning})",
+                    loc=(*loc, i),
+                )
+        # + 0.0: -0.0 is the same budget as 0.0 and must be reported (and seeded) as 0.0.
+        plan += [ConditionSpec(a, float(e) + 0.0) for e in values]
     return plan
 
 
@@ -129,14 +160,18 @@ def check_request(
     bundle: PolicyBundle | None = None,
     radius: dict[str, Any] | None = None,
     reference: bool | None = None,
+    attack_epsilons: dict[str, Sequence[float]] | None = None,
+    n_agents: int | None = None,
 ) -> CheckedRequest:
     """Validate attacks, epsilons, per-attack settings, radius and gate in one pass (and,
     given the bundle, what they need of it; given `reference`, whether the report will have
     the reference block the gate may need). Every model is strict (JSON types as given).
     EvaluationError names the first problem; its `loc` is that field's path in the request,
     e.g. ("gate", "max_ect"). The service calls this at submission, so a bad request is a
-    4xx naming the field, not a failed job."""
-    plan = plan_conditions(attacks, epsilons)
+    4xx naming the field, not a failed job. `n_agents` (else the bundle's) bounds `agent:J`
+    in an attack's `components`."""
+    plan = plan_conditions(attacks, epsilons, attack_epsilons)
+    agents = n_agents if n_agents is not None else (bundle.manifest.n_agents if bundle is not None else None)
     with errors_at("radius"):
         radius_spec = _parse_radius(radius)
     given = attack_settings or {}
@@ -153,6 +188,7 @@ def check_request(
     parsed: dict[str, BaseModel] = {}
     for name in dict.fromkeys(names):
         with errors_at("attack_settings", name):
+            _check_components(name, given.get(name, {}), agents)
             try:
                 parsed[name] = get_attack(name).settings_model.model_validate(given.get(name, {}))
             except ValidationError as exc:
@@ -171,6 +207,27 @@ def check_request(
     if bundle is not None:
         checked.check_policy(bundle)
     return checked
+
+
+def _check_components(name: str, settings: Any, n_agents: int | None) -> None:
+    """SPEC §6 `components`: only on an observation attack, and agent:J only for J < M."""
+    if not isinstance(settings, dict) or "components" not in settings:
+        return
+    attack = get_attack(name)
+    if not attack.has_components:
+        raise EvaluationError(
+            f"attack_settings.{name}.components: attack {name!r} has no components (it disrupts the {attack.target}, "
+            "not the observation); components apply to uniform, learned, pgd, optimal and critic",
+            loc=("components",),
+        )
+    value = settings["components"]
+    named = isinstance(value, str) and value.startswith("agent:") and value[6:].isdigit()
+    if n_agents is not None and named and int(value[6:]) >= n_agents:
+        raise EvaluationError(
+            f"attack_settings.{name}.components: {value!r} names no agent: this policy flies {n_agents} "
+            f"(agent:0 to agent:{n_agents - 1})",
+            loc=("components",),
+        )
 
 
 def _parse_radius(radius: Any) -> RadiusSpec | None:
@@ -210,19 +267,40 @@ def _run_condition(
     perturbation, env = build_perturbation(
         scenario, network, spec, parsed, episodes, generator, lambda f: progress(prep_share * f), should_cancel
     )
+    disruption = disruption_of(perturbation)
+    fixed_rows = disruption.rows()  # a disruption's own episodes (failure: one per agent), reported as such
     shift = ShiftMeter()
     act = acting(network, spec, perturbation, generator, env.rho_max, shift, should_cancel)
-    state, sample = roll_out(env, act, lambda f: progress(prep_share + (1 - prep_share) * f))
+    start = disruption.disrupt(env, env.initial_state(), generator)
+    state, sample = roll_out(
+        env, act, lambda f: progress(prep_share + (1 - prep_share) * f), start, generator, kept=fixed_rows or 1
+    )
     outcome = env.outcome(state)
-    if not attack.stochastic:  # every episode is the one simulated
+    worst_case = disruption.worst_case(outcome)
+    if fixed_rows is not None:
+        episodes = fixed_rows
+        if worst_case is not None and worst_case.get("agent", 0) != 0:
+            row = int(worst_case["agent"])
+            worst_case["trajectory"] = sample.trajectory(row, int(outcome.steps[row]))
+    elif not attack.stochastic:  # every episode is the one simulated
         outcome = type(outcome)(*(t.expand(episodes, *t.shape[1:]) for t in outcome))
     certificate = None
     if spec.attack != "none" and certify is not None:
         # SPEC §6: over the nominal trajectory's states, at this condition's epsilon.
         certificate = certify(spec.epsilon)
     stats_rng = np.random.default_rng(condition_seed(seed, spec.attack + "/stats", spec.epsilon))
+    trajectory = sample.trajectory(0, int(outcome.steps[0]))
     condition = score(
-        spec, parsed, episodes, outcome, stats_rng, shift, certificate, perturbation.diagnostics(), sample.trajectory
+        spec,
+        parsed,
+        episodes,
+        outcome,
+        stats_rng,
+        shift,
+        certificate,
+        perturbation.diagnostics(),
+        trajectory,
+        worst_case,
     )
     return condition, sample.decision_states(network.manifest.obs_dim)
 
@@ -316,6 +394,7 @@ def evaluate(
     progress: ProgressFn | None = None,
     should_cancel: Callable[[], bool] | None = None,
     reference: Callable[[Scenario], Any] | None = None,
+    attack_epsilons: dict[str, Sequence[float]] | None = None,
 ) -> dict[str, Any]:
     """Evaluate a policy bundle on a scenario; returns the SPEC §7 report as a JSON-able dict.
 
@@ -331,7 +410,17 @@ def evaluate(
     if not 0 <= seed <= MAX_SEED:
         raise EvaluationError(f"seed must be an integer from 0 to 2^63 - 1, got {seed}")
     bundle.check_scenario(scenario)
-    request = check_request(attacks, epsilons, attack_settings, gate, bundle, radius, reference=reference is not None)
+    request = check_request(
+        attacks,
+        epsilons,
+        attack_settings,
+        gate,
+        bundle,
+        radius,
+        reference=reference is not None,
+        attack_epsilons=attack_epsilons,
+        n_agents=scenario.n_agents,
+    )
     plan = request.conditions
     # The network runs in the precision its weights were stored in (float32 bundles are the
     # norm); the simulator is float64 whatever the policy.

@@ -39,6 +39,30 @@ class Trajectory(BaseModel):
     collected: list[list[float]] = Field(description="N+1 rows of T collected amounts")
 
 
+class WorstCase(BaseModel):
+    """What produced a deterministic disruption's worst case (SPEC §6b), so a reader can replay it."""
+
+    ect: float = Field(description="the worst case's ECT")
+    agent: int | None = Field(
+        None, exclude_if=lambda v: v is None, description="failure: the agent that stops (0-based)"
+    )
+    step: int | None = Field(
+        None, exclude_if=lambda v: v is None, description="failure: the step at whose start it stops (1-based)"
+    )
+    delay: int | None = Field(None, exclude_if=lambda v: v is None, description="delay: the steps of latency")
+    factors: dict[str, list[float] | float] | None = Field(
+        None,
+        exclude_if=lambda v: v is None,
+        description="environment-worst: the factors of the chosen parameters, one per target for k, bandwidth and "
+        "data, one for height; the scenario with them applied, evaluated nominally, gives `ect`",
+    )
+    trajectory: Trajectory | None = Field(
+        None,
+        exclude_if=lambda v: v is None,
+        description="the worst episode's path when it is not the sample trajectory (failure)",
+    )
+
+
 class Condition(BaseModel):
     attack: str
     epsilon: float
@@ -68,6 +92,12 @@ class Condition(BaseModel):
     attack_settings: dict[str, object] = Field(default_factory=dict)
     diagnostics: dict[str, float] = Field(default_factory=dict)
     sample_trajectory: Trajectory
+    worst_case: WorstCase | None = Field(
+        None,
+        exclude_if=lambda value: value is None,
+        description="deterministic disruptions (SPEC §6b: action-optimal, delay, environment-worst, failure): the "
+        "worst case and what produced it",
+    )
 
 
 class GateCheck(BaseModel):

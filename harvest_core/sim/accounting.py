@@ -20,14 +20,19 @@ def is_complete(data: Tensor, collected: Tensor) -> Tensor:
     return (data - collected) <= COMPLETE_RTOL * data.clamp_min(1.0)
 
 
-def distance_to_final(positions: Tensor, finals: Tensor) -> Tensor:
-    """Largest distance of any agent to its destination.  positions (E, M, 2) -> (E,)"""
-    return torch.linalg.vector_norm(positions - finals, dim=-1).amax(dim=-1)
+def distance_to_final(positions: Tensor, finals: Tensor, running: Tensor | None = None) -> Tensor:
+    """Largest distance of any agent to its destination; with `running` (E, M) bool, of the
+    agents running only (a stopped one, SPEC §6b, is left out; none running: 0).
+    positions (E, M, 2) -> (E,)"""
+    gap = torch.linalg.vector_norm(positions - finals, dim=-1)
+    if running is not None:
+        gap = torch.where(running, gap, 0.0)
+    return gap.amax(dim=-1)
 
 
-def travel_time(positions: Tensor, finals: Tensor, rho_max: float) -> Tensor:
-    """Straight to the destination at full speed, the slowest agent.  -> (E,)"""
-    return distance_to_final(positions, finals) / rho_max
+def travel_time(positions: Tensor, finals: Tensor, rho_max: float, running: Tensor | None = None) -> Tensor:
+    """Straight to the destination at full speed, the slowest (running) agent.  -> (E,)"""
+    return distance_to_final(positions, finals, running) / rho_max
 
 
 def hover_finish_times(remaining: Tensor, complete: Tensor, rates_now: Tensor) -> Tensor:
@@ -61,12 +66,15 @@ def episode_outcome(
     collected: Tensor,
     completion_time: Tensor,
     rates_now: Tensor,
+    running: Tensor | None = None,
 ) -> EpisodeOutcome:
-    """Score episodes from their state after N steps (see SPEC §4 for every term)."""
+    """Score episodes from their state after N steps (see SPEC §4 for every term). data (T,)
+    or (E, T); `running` (E, M) bool, when agents may have stopped (SPEC §6b): rates_now must
+    then be 0 for the stopped ones, and they are left out of travel_time."""
     complete = is_complete(data, collected)
     finish = hover_finish_times(remaining_data(data, collected), complete, rates_now)
     hover = finish.amax(dim=-1)
-    travel = travel_time(positions, finals, rho_max)
+    travel = travel_time(positions, finals, rho_max, running)
     n = steps.to(positions.dtype)
     target_time = torch.where(complete, completion_time, n[:, None] + finish)
     return EpisodeOutcome(

@@ -73,10 +73,11 @@ def _unit_rule(points: int) -> tuple[np.ndarray, np.ndarray]:
 GAUSS_LEGENDRE_6 = _unit_rule(6)
 
 
-def rate(positions: Tensor, target_xy: Tensor, bandwidth: Tensor, k: Tensor, height: float) -> Tensor:
+def rate(positions: Tensor, target_xy: Tensor, bandwidth: Tensor, k: Tensor, height: float | Tensor) -> Tensor:
     """Rate psi_ij of every target to every agent.
 
-    positions (..., M, 2); target_xy (T, 2); bandwidth, k (T,)  ->  (..., M, T)
+    positions (..., M, 2); target_xy (T, 2); bandwidth, k (T,) or, per episode, (..., 1, T);
+    height a number or (..., 1, 1)  ->  (..., M, T)
     """
     diff = positions[..., :, None, :] - target_xy
     dist_sq = (diff * diff).sum(-1) + height * height
@@ -138,10 +139,13 @@ def _gauss_legendre_mean(
     return (w * torch.log1p(k[..., None] / (xs * xs + r1_sq[..., None]))).sum(-1)
 
 
-def move_geometry(start: Tensor, end: Tensor, target_xy: Tensor, height: float) -> tuple[Tensor, Tensor, Tensor]:
+def move_geometry(
+    start: Tensor, end: Tensor, target_xy: Tensor, height: float | Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
     """Along-track start x0, move length L and r1^2 for every (agent, target) pair.
 
-    start, end (..., M, 2); target_xy (T, 2)  ->  x0 (..., M, T), L (..., M, 1), r1_sq (..., M, T)
+    start, end (..., M, 2); target_xy (T, 2); height a number or (..., 1, 1)
+    ->  x0 (..., M, T), L (..., M, 1), r1_sq (..., M, T)
     """
     move = end - start
     length = torch.linalg.vector_norm(move, dim=-1, keepdim=True)
@@ -163,13 +167,13 @@ def harvest_along(
     target_xy: Tensor,
     bandwidth: Tensor,
     k: Tensor,
-    height: float,
+    height: float | Tensor,
     fraction: Tensor | None = None,
 ) -> Tensor:
     """Data each agent harvests from each target while moving start -> end in one time unit.
 
     With `fraction` (broadcastable to (..., 1, 1)), only the first `fraction` of the unit step.
-    start, end (..., M, 2) -> (..., M, T)
+    start, end (..., M, 2); bandwidth, k (T,) or (..., 1, T); height a number or (..., 1, 1) -> (..., M, T)
     """
     x0, length, r1_sq = move_geometry(start, end, target_xy, height)
     if fraction is not None:
@@ -205,45 +209,69 @@ def harvest_by_target(
     target_xy: Tensor,
     bandwidth: Tensor,
     k: Tensor,
-    height: float,
+    height: float | Tensor,
     needed: Tensor | None = None,
+    active: Tensor | None = None,
 ) -> Tensor:
     """Data all agents together harvest from each target over one step: `harvest_along`
     summed over the agents, by the compiled loop where it applies, else on chunks of episodes
     (see the module's note on speed). With `needed` (E, T) bool, the pairs not needed (a
     target already complete: its harvest is dropped) are 0 and, in the compiled loop, not
-    computed at all.
+    computed at all. Each episode may have a world of its own (a disruption of the environment:
+    bandwidth, k (E, T), height (E,)), and with `active` (E, M) bool an agent that is not active
+    (stopped) harvests nothing.
 
-    start, end (E, M, 2); target_xy (T, 2); bandwidth, k (T,) -> (E, T)
+    start, end (E, M, 2); target_xy (T, 2); bandwidth, k (T,) or (E, T); height a number or (E,) -> (E, T)
     """
-    episodes, targets = start.shape[0], target_xy.shape[0]
-    if _compiled_applies(start, end, target_xy, bandwidth, k):
+    episodes, targets, agents = start.shape[0], target_xy.shape[0], start.shape[1]
+    per_row = _per_row(episodes, targets, bandwidth, k, height)
+    if _compiled_applies(start, end, target_xy, *per_row):
         out = np.empty((episodes, targets))
         wanted = np.ones((episodes, targets), dtype=np.bool_) if needed is None else _array(needed)
-        arrays = (_array(t) for t in (start, end, target_xy, bandwidth, k))
-        _compiled().harvest_by_target(*arrays, float(height), wanted, out)
+        on = np.ones((episodes, agents), dtype=np.bool_) if active is None else _array(active)
+        bw, kk, h = (_array(t) for t in per_row)
+        _compiled().harvest_by_target(_array(start), _array(end), _array(target_xy), bw, kk, h, wanted, on, out)
         return torch.from_numpy(out)
-    harvest = harvest_by_target_in_chunks(start, end, target_xy, bandwidth, k, height)
+    harvest = harvest_by_target_in_chunks(start, end, target_xy, *per_row, active)
     return harvest if needed is None else torch.where(needed, harvest, 0.0)
 
 
+def _per_row(episodes: int, targets: int, bandwidth: Tensor, k: Tensor, height: float | Tensor) -> tuple[Tensor, ...]:
+    """bandwidth, k as (E, T) and height as (E,): one world per episode, the scenario's shared
+    ones repeated (a view: no copy is made until the compiled loop asks for contiguous numbers)."""
+    h = torch.as_tensor(height, dtype=bandwidth.dtype, device=bandwidth.device)
+    return (bandwidth.expand(episodes, targets), k.expand(episodes, targets), h.expand(episodes))
+
+
 def harvest_by_target_in_chunks(
-    start: Tensor, end: Tensor, target_xy: Tensor, bandwidth: Tensor, k: Tensor, height: float
+    start: Tensor,
+    end: Tensor,
+    target_xy: Tensor,
+    bandwidth: Tensor,
+    k: Tensor,
+    height: float | Tensor,
+    active: Tensor | None = None,
 ) -> Tensor:
-    """`harvest_by_target` by torch operations on chunks of episodes (differentiable)."""
+    """`harvest_by_target` by torch operations on chunks of episodes (differentiable).
+    bandwidth, k (T,) or (E, T); height a number or (E,); active (E, M) bool or None."""
     episodes, pairs = start.shape[0], start.shape[1] * target_xy.shape[0]
+    bandwidth, k, height = _per_row(episodes, target_xy.shape[0], bandwidth, k, height)
     # Rows per chunk: about CHUNK_PAIRS pairs, and rows * pairs a multiple of 64.
     step = 64 // math.gcd(64, pairs)
     rows = max(step, CHUNK_PAIRS // pairs // step * step)
+
+    def chunk(i: int, j: int) -> Tensor:
+        along = harvest_along(
+            start[i:j], end[i:j], target_xy, bandwidth[i:j, None, :], k[i:j, None, :], height[i:j, None, None]
+        )
+        if active is not None:
+            along = along * active[i:j, :, None]
+        return along.sum(dim=1)
+
     if episodes <= rows:
-        return harvest_along(start, end, target_xy, bandwidth, k, height).sum(dim=1)
+        return chunk(0, episodes)
     # torch.cat, not writes into one buffer: the critic attack differentiates through this.
-    return torch.cat(
-        [
-            harvest_along(start[i : i + rows], end[i : i + rows], target_xy, bandwidth, k, height).sum(dim=1)
-            for i in range(0, episodes, rows)
-        ]
-    )
+    return torch.cat([chunk(i, min(i + rows, episodes)) for i in range(0, episodes, rows)])
 
 
 def completion_instant(
@@ -252,28 +280,33 @@ def completion_instant(
     target_xy: Tensor,
     bandwidth: Tensor,
     k: Tensor,
-    height: float,
+    height: float | Tensor,
     remaining: Tensor,
     total: Tensor | None = None,
     iterations: int = 50,
+    active: Tensor | None = None,
 ) -> Tensor:
     """Smallest t in (0, 1] at which the harvest of the step reaches `remaining`.
 
     Safeguarded Newton on F(t) = sum_j harvest_j(t) - remaining (F is increasing, F' = the rates
     at time t), started from the constant-rate guess remaining / total, where `total` is the
     harvest of the whole step; it converges in a handful of iterations.
-    start, end (B, M, 2); target_xy (B, 2); bandwidth, k, remaining, total (B,) -> t (B,).
+    start, end (B, M, 2); target_xy (B, 2); bandwidth, k, remaining, total (B,); height a number or
+    (B,); active (B, M) bool or None (a stopped agent harvests nothing) -> t (B,).
     Rows whose total harvest falls short of `remaining` (within the completion tolerance) get 1.
     Computed row by row by the compiled loop where it applies (the same iterations and stops).
     """
     guess = torch.full_like(remaining, 0.5) if total is None else (remaining / total).clamp(1e-6, 1.0)
+    rows, agents = start.shape[0], start.shape[1]
+    h = torch.as_tensor(height, dtype=remaining.dtype, device=remaining.device).expand(rows)
+    on = torch.ones(rows, agents, dtype=torch.bool, device=start.device) if active is None else active
     if _compiled_applies(start, end, target_xy, bandwidth, k, remaining, guess):
         kernels = _compiled()
-        out = np.empty(remaining.shape[0])
-        arrays = [_array(t) for t in (start, end, target_xy, bandwidth, k)]
-        kernels.completion_instant(*arrays, float(height), _array(remaining), _array(guess), iterations, out)
+        out = np.empty(rows)
+        arrays = [_array(t) for t in (start, end, target_xy, bandwidth, k, h)]
+        kernels.completion_instant(*arrays, _array(on), _array(remaining), _array(guess), iterations, out)
         return torch.from_numpy(out)
-    return completion_instant_by_torch(start, end, target_xy, bandwidth, k, height, remaining, guess, iterations)
+    return completion_instant_by_torch(start, end, target_xy, bandwidth, k, h, remaining, guess, iterations, on)
 
 
 def completion_instant_by_torch(
@@ -282,14 +315,19 @@ def completion_instant_by_torch(
     target_xy: Tensor,
     bandwidth: Tensor,
     k: Tensor,
-    height: float,
+    height: float | Tensor,
     remaining: Tensor,
     guess: Tensor,
     iterations: int = 50,
+    active: Tensor | None = None,
 ) -> Tensor:
-    """`completion_instant` by torch operations on all rows at once, from the first guess t (B,)."""
+    """`completion_instant` by torch operations on all rows at once, from the first guess t (B,).
+    height a number or (B,); active (B, M) bool or None."""
     # One target per row: (B, 1, 1, 2) broadcasts against the (B, M, 1, 2) agent offsets.
     tgt, bw, kk = target_xy[:, None, None, :], bandwidth[:, None, None], k[:, None, None]
+    on = 1.0 if active is None else active[:, :, None].to(remaining.dtype)
+    height = torch.as_tensor(height, dtype=remaining.dtype, device=remaining.device).expand(remaining.shape[0])
+    height = height[:, None, None]
     lo = torch.zeros_like(remaining)
     hi = torch.ones_like(remaining)
     t = guess
@@ -299,12 +337,12 @@ def completion_instant_by_torch(
     x0, full_length, r1_sq = move_geometry(start, end, tgt, height)
     for _ in range(iterations):
         fraction = t[:, None, None]
-        got = fraction * bw / LN2 * mean_log_gain(x0, full_length * fraction, r1_sq, kk)
+        got = fraction * bw / LN2 * mean_log_gain(x0, full_length * fraction, r1_sq, kk) * on
         f = got.sum(dim=(-2, -1)) - remaining
         lo = torch.where(f < 0, t, lo)
         hi = torch.where(f >= 0, t, hi)
         here = start + t[:, None, None] * (end - start)
-        slope = rate(here, tgt, bw, kk, height).sum(dim=(-2, -1))
+        slope = (rate(here, tgt, bw, kk, height) * on).sum(dim=(-2, -1))
         newton = t - f / slope
         inside = (newton >= lo) & (newton <= hi)  # inclusive: at the root newton == t == hi
         t_next = torch.where(inside, newton, 0.5 * (lo + hi))

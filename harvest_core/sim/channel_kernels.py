@@ -149,8 +149,9 @@ def _classify(
     end: np.ndarray,
     target_xy: np.ndarray,
     k: np.ndarray,
-    height: float,
+    height: np.ndarray,
     needed: np.ndarray,
+    active: np.ndarray,
     first: int,
     last: int,
     kind: np.ndarray,
@@ -161,16 +162,17 @@ def _classify(
     """Pass 1 over the pairs of episodes [first, last), in (episode, agent, target) order: each
     pair's case, and the arguments of its log1p and atan2 (evaluated next, vectorised, by numpy).
     Returns the numbers of short and of closed-form pairs (stored in pair order: `_combine`
-    finds each pair's by counting)."""
-    h_sq = height * height
+    finds each pair's by counting). k (E, T) and height (E,) are each episode's own (a
+    disrupted world); an agent that is not `active` (stopped) harvests nothing."""
     pair, shorts, closeds = 0, 0, 0
     for e in range(first, last):
+        h_sq = height[e] * height[e]
         for j in range(start.shape[1]):
             sx, sy = start[e, j, 0], start[e, j, 1]
             length, ux, uy = _direction(end[e, j, 0] - sx, end[e, j, 1] - sy)
             for i in range(target_xy.shape[0]):
                 start_arg[pair] = 0.0
-                if not needed[e, i]:
+                if not needed[e, i] or not active[e, j]:
                     kind[pair] = _SKIP
                     pair += 1
                     continue
@@ -180,11 +182,11 @@ def _classify(
                 kind[pair] = case
                 if case == _SHORT:
                     for q in range(GL6_NODES.shape[0]):
-                        short_args[GL6_NODES.shape[0] * shorts + q] = _short_argument(x0, length, r1_sq, k[i], q)
+                        short_args[GL6_NODES.shape[0] * shorts + q] = _short_argument(x0, length, r1_sq, k[e, i], q)
                     shorts += 1
                     pair += 1
                     continue
-                start_arg[pair] = k[i] / start_sq
+                start_arg[pair] = k[e, i] / start_sq
                 if case == _CLOSED:
                     c = closeds
                     (
@@ -196,7 +198,7 @@ def _classify(
                         closed[_X1, c],
                         closed[_K_OVER_RSUM, c],
                         closed[_R1, c],
-                    ) = _closed_form_arguments(x0, length, r1_sq, k[i])
+                    ) = _closed_form_arguments(x0, length, r1_sq, k[e, i])
                     closed[_X0, c], closed[_LENGTH, c] = x0, length
                     closeds += 1
                 pair += 1
@@ -246,7 +248,7 @@ def _combine(
                 else:
                     pair += 1
                     continue
-                out[e, i] += bandwidth[i] / LN2 * gain
+                out[e, i] += bandwidth[e, i] / LN2 * gain
                 pair += 1
 
 
@@ -256,19 +258,21 @@ def harvest_by_target(
     target_xy: np.ndarray,
     bandwidth: np.ndarray,
     k: np.ndarray,
-    height: float,
+    height: np.ndarray,
     needed: np.ndarray,
+    active: np.ndarray,
     out: np.ndarray,
     chunk_pairs: int = 2**13,
 ) -> None:
     """out[e, i] = data all agents harvest from target i over the step start -> end where
-    needed[e, i], else 0 (not computed).
+    needed[e, i], else 0 (not computed); agents not `active` (stopped) are left out.
 
     In chunks of episodes of about `chunk_pairs` pairs (their buffers stay in cache), two
     compiled passes around numpy's vectorised log1p and arctan2: a scalar loop calling the C
     library's (20-25 ns an atan2, 13 a log1p here) spent most of its time in them, numpy's
     take 1-3 ns a number.
-    start, end (E, M, 2); target_xy (T, 2); bandwidth, k (T,); needed (E, T) bool; out (E, T), overwritten.
+    start, end (E, M, 2); target_xy (T, 2); bandwidth, k (E, T) (each episode's world); height (E,);
+    needed (E, T) bool; active (E, M) bool; out (E, T), overwritten.
     """
     episodes, agents, targets = start.shape[0], start.shape[1], target_xy.shape[0]
     rows = max(1, chunk_pairs // max(1, agents * targets))
@@ -280,7 +284,7 @@ def harvest_by_target(
     for first in range(0, episodes, rows):
         last = min(episodes, first + rows)
         pairs = (last - first) * agents * targets
-        args = (start, end, target_xy, k, height, needed, first, last, kind, start_arg, short_args, closed)
+        args = (start, end, target_xy, k, height, needed, active, first, last, kind, start_arg, short_args, closed)
         shorts, closeds = _classify(*args)
         np.log1p(start_arg[:pairs], out=start_arg[:pairs])
         if shorts:
@@ -294,11 +298,13 @@ def harvest_by_target(
 
 
 @njit(**_JIT)
-def _harvest_until(t: float, geometry: np.ndarray, bandwidth: float, k: float) -> float:
-    """Data harvested from one target over the first t of the step, summed over the agents
-    (geometry (M, 3): each agent's x0, L and r1^2 against the target)."""
+def _harvest_until(t: float, geometry: np.ndarray, bandwidth: float, k: float, active: np.ndarray) -> float:
+    """Data harvested from one target over the first t of the step, summed over the active
+    agents (geometry (M, 3): each agent's x0, L and r1^2 against the target)."""
     total = 0.0
     for j in range(geometry.shape[0]):
+        if not active[j]:
+            continue
         x0, length, r1_sq = geometry[j, 0], geometry[j, 1], geometry[j, 2]
         total += t * bandwidth / LN2 * _mean_log_gain(x0, length * t, r1_sq, k)
     return total
@@ -311,7 +317,8 @@ def completion_instant(
     target_xy: np.ndarray,
     bandwidth: np.ndarray,
     k: np.ndarray,
-    height: float,
+    height: np.ndarray,
+    active: np.ndarray,
     remaining: np.ndarray,
     guess: np.ndarray,
     iterations: int,
@@ -319,14 +326,15 @@ def completion_instant(
 ) -> None:
     """`channel.completion_instant` row by row: the same safeguarded Newton, the same stops.
 
-    start, end (B, M, 2); target_xy (B, 2); bandwidth, k, remaining, guess (B,); out (B,).
+    start, end (B, M, 2); target_xy (B, 2); bandwidth, k, height, remaining, guess (B,); active (B, M)
+    bool (a stopped agent harvests nothing: its rate and harvest count 0); out (B,).
     """
     agents = start.shape[1]
-    h_sq = height * height
     geometry = np.empty((agents, 3))
     move = np.empty((agents, 2))
     for b in range(start.shape[0]):
         tx, ty, bw, kk = target_xy[b, 0], target_xy[b, 1], bandwidth[b], k[b]
+        h_sq = height[b] * height[b]
         for j in range(agents):
             sx, sy = start[b, j, 0], start[b, j, 1]
             move[j, 0], move[j, 1] = end[b, j, 0] - sx, end[b, j, 1] - sy
@@ -335,13 +343,15 @@ def completion_instant(
             geometry[j, 0], geometry[j, 1], geometry[j, 2] = x0, length, r1_sq
         lo, hi, t = 0.0, 1.0, guess[b]
         for _ in range(iterations):
-            f = _harvest_until(t, geometry, bw, kk) - remaining[b]
+            f = _harvest_until(t, geometry, bw, kk, active[b]) - remaining[b]
             if f < 0.0:
                 lo = t
             else:
                 hi = t
             slope = 0.0
             for j in range(agents):
+                if not active[b, j]:
+                    continue
                 px = start[b, j, 0] + t * move[j, 0] - tx
                 py = start[b, j, 1] + t * move[j, 1] - ty
                 slope += bw / LN2 * math.log1p(kk / (px * px + py * py + h_sq))

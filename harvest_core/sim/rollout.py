@@ -7,6 +7,12 @@ What differs between the callers is only how they act on an observation (the mea
 a perturbed observation, a sampled action, a recorded action) and what they keep of each
 step; both are theirs, in the `act` function they pass and in the loop over the transitions.
 
+Disrupted rows (SPEC §6b, `EnvState.disruption`) need nothing of the caller: the controller
+is given what the row's delay and dropout leave it (`BatchedEnv.controller_view`), and the
+row's action noise is drawn and added to its endpoints, from the `generator` passed here.
+An act function may also return its own action noise (rho, alpha, eta): an adversary on the
+actuators.
+
 Two ways to run:
 - `run_episodes`: every episode from its current state until none is live (evaluation,
   attacks, simulate). Only the live rows are simulated: finished ones would only be carried
@@ -23,12 +29,13 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from harvest_core.sim.env import BatchedEnv, EnvState, StepResult
+from harvest_core.sim.env import BatchedEnv, EnvState, StepResult, put_rows, select_rows
 
-ActFn = Callable[[Tensor, Tensor, int], tuple[Tensor, Tensor]]
-"""act(obs, episodes, n) -> (rho, alpha): obs (L, 2M + T) the true observations of the L rows
-`episodes` (L,) int64 that step now, n the 0-based index of the step in this rollout;
-rho and alpha (L, M)."""
+ActFn = Callable[[Tensor, Tensor, int], tuple[Tensor, ...]]
+"""act(obs, episodes, n) -> (rho, alpha) or (rho, alpha, eta): obs (L, 2M + T) what the
+controller of the L rows `episodes` (L,) int64 that step now receives (the true observations,
+unless a disruption delays or drops them), n the 0-based index of the step in this rollout;
+rho and alpha (L, M); eta (L, M, 2) action noise added to the endpoints (SPEC §6b)."""
 
 
 class Transition(NamedTuple):
@@ -36,13 +43,28 @@ class Transition(NamedTuple):
 
     step: int  # 0-based index of the step in this rollout
     episodes: Tensor  # (L,) int64: the batch rows that stepped
-    obs: Tensor  # (L, 2M + T): their true observations before the step
+    obs: Tensor  # (L, 2M + T): their true observations before the step (not what a delay showed)
     result: StepResult  # of those L rows; result.state is their state after it, before any reset
     state: EnvState  # the whole batch after the step (after the resets, in autoreset mode)
 
 
-def run_episodes(env: BatchedEnv, act: ActFn, state: EnvState | None = None) -> Iterator[Transition]:
-    """Step every live episode of `state` (default: the initial state) until none is live."""
+def _step(
+    env: BatchedEnv, act: ActFn, state: EnvState, rows: Tensor, n: int, generator: torch.Generator | None
+) -> tuple[Tensor, StepResult]:
+    """One step of the rows `state` holds: the controller's view, its action, the action
+    noise of disrupted rows, the env's step. -> (true observations, result)"""
+    obs = env.observe(state)
+    seen, state = env.controller_view(state, generator) if state.disruption is not None else (obs, state)
+    rho, alpha, *given = act(seen, rows, n)
+    eta = given[0] if given else env.action_noise(state, generator)
+    return obs, env.step(state, rho, alpha, eta)
+
+
+def run_episodes(
+    env: BatchedEnv, act: ActFn, state: EnvState | None = None, generator: torch.Generator | None = None
+) -> Iterator[Transition]:
+    """Step every live episode of `state` (default: the initial state) until none is live.
+    `generator` draws the disrupted rows' dropout and action noise (needed only for those)."""
     state = env.initial_state() if state is None else state
     batch = int(state.steps.shape[0])
     for n in range(env.max_steps):
@@ -50,31 +72,29 @@ def run_episodes(env: BatchedEnv, act: ActFn, state: EnvState | None = None) -> 
         if live.numel() == 0:
             return
         everyone = live.numel() == batch
-        current = state if everyone else EnvState(*(t[live] for t in state))
-        obs = env.observe(current)
-        rho, alpha = act(obs, live, n)
-        result = env.step(current, rho, alpha)
-        if everyone:
-            state = result.state
-        else:
-            state = EnvState(*(t.index_copy(0, live, m) for t, m in zip(state, result.state, strict=True)))
+        current = state if everyone else select_rows(state, live)
+        obs, result = _step(env, act, current, live, n, generator)
+        state = result.state if everyone else put_rows(state, live, result.state)
         yield Transition(n, live, obs, result, state)
 
 
-def run_autoreset(env: BatchedEnv, act: ActFn, state: EnvState, steps: int) -> Iterator[Transition]:
-    """Step the whole batch `steps` times; an episode that ends starts again at once."""
+def run_autoreset(
+    env: BatchedEnv, act: ActFn, state: EnvState, steps: int, generator: torch.Generator | None = None
+) -> Iterator[Transition]:
+    """Step the whole batch `steps` times; an episode that ends starts again at once (a
+    disrupted row keeps its disruption: see `BatchedEnv.reset_where`)."""
     rows = torch.arange(int(state.steps.shape[0]))
     for n in range(steps):
-        obs = env.observe(state)
-        rho, alpha = act(obs, rows, n)
-        result = env.step(state, rho, alpha)
+        obs, result = _step(env, act, state, rows, n, generator)
         state = env.reset_where(result.state, result.terminated | result.truncated)
         yield Transition(n, rows, obs, result, state)
 
 
-def play(env: BatchedEnv, act: ActFn, state: EnvState | None = None) -> EnvState:
+def play(
+    env: BatchedEnv, act: ActFn, state: EnvState | None = None, generator: torch.Generator | None = None
+) -> EnvState:
     """`run_episodes` to the end; the final state of every episode."""
     final = env.initial_state() if state is None else state
-    for transition in run_episodes(env, act, final):
+    for transition in run_episodes(env, act, final, generator):
         final = transition.state
     return final

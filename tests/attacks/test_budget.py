@@ -98,6 +98,8 @@ def test_every_attack_stays_in_the_ball_at_every_step(
     divergence = "kl" if use_kl else "displacement"
     for name in ATTACK_NAMES:
         attack = ATTACKS[name]
+        if attack.target != "observation":
+            continue  # a disruption's epsilon is no distance in the observation (SPEC §6b)
         env = BatchedEnv(scenario, 3)
         generator = torch.Generator().manual_seed(attack_seed)
         context = AttackContext(net, env, epsilon, generator)

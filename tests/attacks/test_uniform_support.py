@@ -32,8 +32,8 @@ def test_support_is_a_setting_of_the_evaluation(moving_bundle) -> None:
     common = {"attacks": ["uniform"], "epsilons": [0.05], "episodes": 4, "seed": 1}
     default = evaluate(scenario, moving_bundle, **common)
     positive = evaluate(scenario, moving_bundle, **common, attack_settings={"uniform": {"support": "positive"}})
-    assert default["conditions"][1]["attack_settings"] == {"support": "symmetric"}
-    assert positive["conditions"][1]["attack_settings"] == {"support": "positive"}
+    assert default["conditions"][1]["attack_settings"] == {"support": "symmetric", "components": "all"}
+    assert positive["conditions"][1]["attack_settings"] == {"support": "positive", "components": "all"}
     assert default["conditions"][1]["ect"] != positive["conditions"][1]["ect"]
     with pytest.raises(EvaluationError, match="support"):
         evaluate(scenario, moving_bundle, **common, attack_settings={"uniform": {"support": "both"}})
@@ -57,6 +57,6 @@ def test_cli_takes_the_support(moving_policy_file, capsys) -> None:
     ]
     assert main(args) == 0
     report = json.loads(capsys.readouterr().out)
-    assert report["conditions"][1]["attack_settings"] == {"support": "positive"}
+    assert report["conditions"][1]["attack_settings"] == {"support": "positive", "components": "all"}
     assert main([*args[:-1], '{"uniform": {"support": "up"}}']) == 2
     assert "support" in capsys.readouterr().err

@@ -142,7 +142,8 @@ def test_reset_where_restarts_only_the_masked_episodes() -> None:
     state = env.step(state, rho, torch.ones_like(rho)).state
     fresh = env.initial_state()
     reset = env.reset_where(state, torch.tensor([False, True, False]))
-    for field_reset, field_state, field_fresh in zip(reset, state, fresh, strict=True):
+    assert reset.disruption is None  # an undisrupted batch stays so
+    for field_reset, field_state, field_fresh in zip(reset[:-1], state[:-1], fresh[:-1], strict=True):
         torch.testing.assert_close(field_reset[[0, 2]], field_state[[0, 2]], equal_nan=True, rtol=0, atol=0)
         torch.testing.assert_close(field_reset[1], field_fresh[1], equal_nan=True, rtol=0, atol=0)
 
