@@ -79,14 +79,23 @@ def run_episodes(
 
 
 def run_autoreset(
-    env: BatchedEnv, act: ActFn, state: EnvState, steps: int, generator: torch.Generator | None = None
+    env: BatchedEnv,
+    act: ActFn,
+    state: EnvState,
+    steps: int,
+    generator: torch.Generator | None = None,
+    on_reset: Callable[[EnvState, Tensor], EnvState] | None = None,
 ) -> Iterator[Transition]:
-    """Step the whole batch `steps` times; an episode that ends starts again at once (a
-    disrupted row keeps its disruption: see `BatchedEnv.reset_where`)."""
+    """Step the whole batch `steps` times; an episode that ends starts again at once. A
+    disrupted row keeps its disruption (`BatchedEnv.reset_where`) unless `on_reset(state,
+    rows)` gives the restarted rows (L,) int64 new ones (e.g. `disruption_mix.draw_mixture`)."""
     rows = torch.arange(int(state.steps.shape[0]))
     for n in range(steps):
         obs, result = _step(env, act, state, rows, n, generator)
-        state = env.reset_where(result.state, result.terminated | result.truncated)
+        ended = result.terminated | result.truncated
+        state = env.reset_where(result.state, ended)
+        if on_reset is not None and bool(ended.any()):
+            state = on_reset(state, ended.nonzero().squeeze(1))
         yield Transition(n, rows, obs, result, state)
 
 
