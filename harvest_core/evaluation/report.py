@@ -5,146 +5,46 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import math
 
 import numpy as np
 import pydantic_core
-from pydantic import BaseModel, Field
 
 from harvest_core import __version__
-from harvest_core.evaluation.radius import RadiusResult
-from harvest_core.sim.scenario import Termination
-
-CI_METHOD = (
-    "percentile bootstrap of the mean ECT, 2000 resamples, indices from a SplitMix64 stream seeded from the"
-    " evaluation seed"
+from harvest_wire.report import (
+    BOOTSTRAP_RESAMPLES,
+    CI_METHOD,
+    MAX_SEED,
+    NOMINAL,
+    Condition,
+    EctStats,
+    GateCheck,
+    GateResult,
+    RadiusResult,
+    Reference,
+    Report,
+    Trajectory,
+    WorstCase,
 )
-BOOTSTRAP_RESAMPLES = 2000
-# A report's seed is 0..MAX_SEED wherever it is given (the CLI, the API, evaluate): it is
-# hashed into every condition's seed, and one range means one answer to "is this seed valid".
-MAX_SEED = 2**63 - 1
 
-
-class EctStats(BaseModel):
-    mean: float
-    std: float = Field(description="ddof 1; 0 for one episode")
-    min: float
-    max: float
-    p50: float
-    p95: float
-    ci95: tuple[float, float] = Field(description="95% interval of the mean (see the report's ci_method)")
-
-
-class Trajectory(BaseModel):
-    positions: list[list[list[float]]] = Field(description="N+1 rows of M [x, y] points")
-    collected: list[list[float]] = Field(description="N+1 rows of T collected amounts")
-
-
-class WorstCase(BaseModel):
-    """What produced a deterministic disruption's worst case (SPEC §6b), so a reader can replay it."""
-
-    ect: float = Field(description="the worst case's ECT")
-    agent: int | None = Field(
-        None, exclude_if=lambda v: v is None, description="failure: the agent that stops (0-based)"
-    )
-    step: int | None = Field(
-        None, exclude_if=lambda v: v is None, description="failure: the step at whose start it stops (1-based)"
-    )
-    delay: int | None = Field(None, exclude_if=lambda v: v is None, description="delay: the steps of latency")
-    factors: dict[str, list[float] | float] | None = Field(
-        None,
-        exclude_if=lambda v: v is None,
-        description="environment-worst: the factors of the chosen parameters, one per target for k, bandwidth and "
-        "data, one for height; the scenario with them applied, evaluated nominally, gives `ect`",
-    )
-    trajectory: Trajectory | None = Field(
-        None,
-        exclude_if=lambda v: v is None,
-        description="the worst episode's path when it is not the sample trajectory (failure)",
-    )
-
-
-class Condition(BaseModel):
-    attack: str
-    epsilon: float
-    episodes: int
-    ect: EctStats
-    completion_rate: float
-    steps_mean: float
-    hover_time_mean: float
-    travel_time_mean: float
-    target_completion_time_mean: list[float]
-    degradation: float = Field(description="mean ECT / nominal mean ECT - 1")
-    action_shift_mean: float = Field(
-        description="mean over steps and agents of |displacement taken - displacement for the true state|"
-    )
-    action_shift_max: float = Field(
-        0.0, description="largest per-agent |displacement taken - displacement for the true state| over every step"
-    )
-    certified_action_shift_max: float | None = Field(
-        None,
-        description="proved upper bound (IBP or tighter, the smaller per state) of the per-agent action shift over the "
-        "epsilon-ball, maximised over the nominal trajectory's states (SPEC §6); null for the nominal "
-        "condition",
-    )
-    certified_action_shift_ibp_max: float | None = Field(
-        None, description="the same bound by interval bound propagation alone (looser), for comparison"
-    )
-    attack_settings: dict[str, object] = Field(default_factory=dict)
-    diagnostics: dict[str, float] = Field(default_factory=dict)
-    sample_trajectory: Trajectory
-    worst_case: WorstCase | None = Field(
-        None,
-        exclude_if=lambda value: value is None,
-        description="deterministic disruptions (SPEC §6b: action-optimal, delay, environment-worst, failure): the "
-        "worst case and what produced it",
-    )
-
-
-class GateCheck(BaseModel):
-    attack: str
-    epsilon: float
-    metric: str
-    value: float | None
-    threshold: float
-    passed: bool
-    message: str
-
-
-class GateResult(BaseModel):
-    passed: bool
-    checks: list[GateCheck]
-
-
-class Reference(BaseModel):
-    """How good the nominal ECT is (SPEC v2 §7): against the best plan known and a proved bound."""
-
-    lower_bound: float = Field(description="SPEC §4 lower bound: no policy or plan does better")
-    best_known_ect: float = Field(description="least ECT known for the scenario (a plan run now, or this policy)")
-    best_known_source: str
-    optimality_gap: float = Field(description="nominal mean ECT / best_known_ect - 1")
-    lower_bound_gap: float = Field(
-        description="nominal mean ECT / lower_bound - 1: a proved upper bound on the true gap"
-    )
-
-
-class Report(BaseModel):
-    scenario_sha256: str
-    policy_sha256: str
-    seed: int
-    episodes: int
-    version: str
-    termination: Termination = Field(description="the scenario's termination rule (SPEC §4): data or arrival")
-    ci_method: str = CI_METHOD
-    conditions: list[Condition]
-    # SPEC §7: there only when a reference was asked for (the CLI and the API alike).
-    reference: Reference | None = Field(default=None, exclude_if=lambda value: value is None)
-    gate: GateResult | None = None
-    robustness_radius: RadiusResult | None = Field(
-        None,
-        exclude_if=lambda value: value is None,
-        description="present when a radius was asked for: bisection on epsilon under one attack "
-        "(see harvest_core.evaluation.radius)",
-    )
+__all__ = [
+    "BOOTSTRAP_RESAMPLES",
+    "CI_METHOD",
+    "MAX_SEED",
+    "NOMINAL",
+    "Condition",
+    "EctStats",
+    "GateCheck",
+    "GateResult",
+    "RadiusResult",
+    "Reference",
+    "Report",
+    "Trajectory",
+    "WorstCase",
+    "degradation",
+    "ect_stats",
+    "report_format",
+]
 
 
 @functools.cache
@@ -159,6 +59,18 @@ def report_format() -> str:
     schema = json.dumps(Report.model_json_schema(mode="serialization"), sort_keys=True)
     digest = hashlib.sha256(f"{schema}|{__version__}|{pydantic_core.__version__}".encode()).hexdigest()
     return "report-" + digest[:16]
+
+
+def degradation(ect: float, nominal_mean: float) -> float | None:
+    """How much longer the mission takes than nominally: ect / nominal_mean - 1 (SPEC §7), the
+    one rule the report's `degradation` and the gate's check share. 0.0 when both are 0 (a
+    scenario with nothing to do takes no longer under attack); None where it is undefined: a
+    nominal mean ECT of 0 against a positive ECT, or either not finite."""
+    if not (math.isfinite(ect) and math.isfinite(nominal_mean)):
+        return None
+    if nominal_mean > 0:
+        return ect / nominal_mean - 1.0
+    return 0.0 if ect == nominal_mean == 0 else None
 
 
 def ect_stats(ect: np.ndarray, rng: np.random.Generator) -> EctStats:
