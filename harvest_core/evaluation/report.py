@@ -25,6 +25,7 @@ from harvest_wire.report import (
     Reference,
     Report,
     Trajectory,
+    WorstCase,
 )
 
 __all__ = [
@@ -40,6 +41,7 @@ __all__ = [
     "Reference",
     "Report",
     "Trajectory",
+    "WorstCase",
     "degradation",
     "ect_stats",
     "first_non_finite",
