@@ -283,13 +283,15 @@ def test_report_of_a_float64_bundle_is_also_deterministic(make_scenario) -> None
     assert a == b
 
 
-def test_non_finite_policy_output_is_named_as_such():
+def test_weights_that_would_overflow_float32_are_refused_naming_the_tensor():
+    # A last layer of 1e38 once made the policy's output infinite at step 1; such a bundle is
+    # now refused when it is read, before any episode runs (issue 28, D4).
     scenario = PRESETS["paper-4-targets"]
     net = init_network(scenario, seed=0)
     net.actor[-1].weight.data.fill_(1e38)
     net.actor[-1].bias.data.fill_(1e38)
     bundle, _ = net.to_bundle()
-    with pytest.raises(EvaluationError, match="policy's output is not finite"):
+    with pytest.raises(BundleError, match=r"tensor 'actor\.\d+\.(weight|bias)' has a value of magnitude"):
         evaluate(scenario, bundle, episodes=1)
 
 
