@@ -334,11 +334,20 @@ def _import(repo: Path, path: Path, out: Path) -> dict[str, Any]:
 
 
 def zip_bomb(repo: Path, inflated: int = 2**31) -> dict[str, Any]:
+    """The bomb, and for comparison a zip of the same members inflating to 1 MiB (the peak
+    memory of a process that imports torch is mostly torch's)."""
     with tempfile.TemporaryDirectory(prefix="harvest-bomb-") as tmp:
-        path = Path(tmp) / "bomb.zip"
+        path, small = Path(tmp) / "bomb.zip", Path(tmp) / "small.zip"
         _zip_with_declared_size(path, inflated, declared=1000)
+        _zip_with_declared_size(small, 2**20, declared=1000)
         figures = _import(repo, path, Path(tmp) / "p.safetensors")
-        return {"zip_bytes": path.stat().st_size, "inflates_to": inflated, **figures}
+        baseline = _import(repo, small, Path(tmp) / "p.safetensors")
+        return {
+            "zip_bytes": path.stat().st_size,
+            "inflates_to": inflated,
+            **figures,
+            "peak_rss_mb_of_a_1_mib_member": baseline["peak_rss_mb"],
+        }
 
 
 def bad_zips(repo: Path) -> dict[str, Any]:

@@ -118,7 +118,7 @@ _STATUS_DETAIL = {
 # about a second; a failover, longer) or the storage is full (until an operator frees some).
 DATABASE_RETRY_AFTER_S = 5
 STORAGE_RETRY_AFTER_S = 60
-SQLITE_FULL = 13  # primary result code (the low byte of extended ones)
+SQLITE_IOERR, SQLITE_FULL = 10, 13  # primary result codes (the low byte of extended ones)
 PG_DISK_FULL = "53100"  # PostgreSQL's SQLSTATE disk_full
 _FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
 
@@ -134,10 +134,15 @@ def storage_full(exc: BaseException) -> bool:
     return isinstance(exc, OSError) and exc.errno in _FULL_ERRNOS
 
 
-def unavailable(exc: BaseException) -> Problem | None:
+def unavailable(exc: BaseException, disk_full: bool = False) -> Problem | None:
     """The problem that a failure of the server's storage is (507 full, 503 database away), or
-    None for an error that is a bug (a constraint violated, bad SQL): those stay 500s."""
-    if storage_full(exc):
+    None for an error that is a bug (a constraint violated, bad SQL): those stay 500s.
+    `disk_full`: a filesystem the server writes is full now (SQLite reports a write that found
+    no room as SQLITE_FULL or, depending on which file it was writing, as a disk I/O error)."""
+    io_error = isinstance(exc, OSError) or (
+        isinstance(exc, DBAPIError) and (getattr(exc.orig, "sqlite_errorcode", 0) or 0) & 0xFF == SQLITE_IOERR
+    )
+    if storage_full(exc) or (disk_full and io_error):
         return Problem(
             507,
             "the server's storage is full: nothing was saved; retry later (its operator has to free space)",
@@ -160,9 +165,15 @@ def unavailable(exc: BaseException) -> Problem | None:
 ErrorPage = Callable[[Request, int, str, Mapping[str, str]], Response]
 
 
-def install(app: FastAPI, *, pages: tuple[str, ErrorPage] | None = None) -> None:
+def install(
+    app: FastAPI,
+    *,
+    pages: tuple[str, ErrorPage] | None = None,
+    disk_full: Callable[[Request], bool] = lambda request: False,
+) -> None:
     """Problem documents for every error; under `pages`' path prefix (the dashboard) its
-    renderer's page instead, with the same status and detail."""
+    renderer's page instead, with the same status and detail. `disk_full(request)`: whether a
+    filesystem the server writes is full now (what /readyz checks)."""
 
     def answer(
         request: Request,
@@ -218,7 +229,7 @@ def install(app: FastAPI, *, pages: tuple[str, ErrorPage] | None = None) -> None
     # "Exception in ASGI application" and closes the connection under a client that did
     # nothing wrong. What is not storage trouble is still a logged 500, on a connection kept.
     async def _storage(request: Request, exc: Exception) -> Response:
-        problem = unavailable(exc)
+        problem = unavailable(exc, disk_full(request))
         if problem is None:
             log.exception("unhandled error on %s %s", request.method, request.url.path)
             return answer(request, 500, "internal error; it has been logged")

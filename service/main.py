@@ -8,7 +8,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
 
-from fastapi import FastAPI
+from fastapi import FastAPI, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.routing import APIRoute
 
@@ -43,6 +43,11 @@ def _operation_id(route: APIRoute) -> str:
     return route.name
 
 
+def _disk_full(request: Request) -> bool:
+    services = getattr(request.app.state, "services", None)  # None before the lifespan ran
+    return services is not None and health.storage_short_of_space(services) is not None
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
     request_metrics = RequestMetrics(API_VERSION)
@@ -66,7 +71,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
         generate_unique_id_function=_operation_id,
     )
-    errors.install(app, pages=("/ui", error_page))  # the dashboard's errors are its pages
+    errors.install(
+        app,
+        pages=("/ui", error_page),  # the dashboard's errors are its pages
+        disk_full=_disk_full,
+    )
     generate_openapi = app.openapi
 
     def openapi() -> dict[str, Any]:
