@@ -163,6 +163,14 @@ def _read_zip_member(archive: zipfile.ZipFile, name: str, path: Path) -> bytes:
                 chunks.append(chunk)
     except (NotImplementedError, RuntimeError) as exc:  # zipfile's "not supported", "encrypted"
         raise BundleError(f"{where} cannot be read: {' '.join(str(exc).split())[:160]}") from None
+    except zipfile.BadZipFile as exc:
+        if "CRC" not in str(exc):
+            raise BundleError(f"{where} is corrupt: {' '.join(str(exc).split())[:160]}") from None
+        # zipfile stops at the declared size: a member inflating to more fails its CRC there.
+        raise BundleError(
+            f"{where} is corrupt: its CRC does not match (damaged, or it inflates to more than the "
+            f"{info.file_size} bytes it declares)"
+        ) from None
     except _CORRUPT as exc:
         raise BundleError(f"{where} is corrupt: {type(exc).__name__}: {' '.join(str(exc).split())[:160]}") from None
     return b"".join(chunks)
