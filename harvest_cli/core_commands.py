@@ -320,7 +320,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="add the report's reference block: lower bound, best known ECT (a `harvest plan` run now), optimality gap",
     )
     p.add_argument(
-        "--reference-time-limit", type=float, default=60.0, metavar="SECONDS", help="CPU seconds for the reference plan"
+        "--reference-time-limit",
+        type=float,
+        default=60.0,
+        metavar="SECONDS",
+        help="CPU seconds for the reference plan, and again for its proved bound",
     )
     p.add_argument(
         "--radius",

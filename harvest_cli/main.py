@@ -34,7 +34,6 @@ COMMAND_MODULES = (
     "harvest_cli.service_commands",
     "harvest_cli.remote_commands",
     "harvest_cli.plan_commands",
-    "harvest_cli.bound_command",
     "harvest_cli.scenario_commands",
 )
 

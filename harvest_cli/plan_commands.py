@@ -1,6 +1,8 @@
 """`harvest plan` and `harvest baseline astar|ddqn` (SPEC v2 §8): plans for a scenario, each
 printed as JSON `{"ect", "steps", "lower_bound", "actions", ...}` whose `actions` replayed by
-`harvest simulate` give that `ect` (every number is the exact simulator's). Progress goes to
+`harvest simulate` give that `ect` (every number is the exact simulator's). `harvest bound`
+(SPEC v3 §4): the proved lower bound no plan beats, `{"lower_bound", "simple_lower_bound",
+"method", "certificate", ...}`, its certificate re-checked before it is printed. Progress goes to
 stderr, one line per stage, so stdout stays clean JSON."""
 
 from __future__ import annotations
@@ -46,6 +48,7 @@ def _bounded(
 
 
 _positive = _bounded(float, "a number of seconds", lambda v: 0 < v <= 86_400, "between 0 (excluded) and 86400 seconds")
+_ect = _bounded(float, "a number", lambda v: 0 < v < 1e12, "a positive ECT")
 
 
 def _seed(text: str) -> int:
@@ -189,6 +192,25 @@ def cmd_baseline_ddqn(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bound(args: argparse.Namespace) -> int:
+    from harvest_core.sim.scenario import load_scenario
+    from harvest_core.verify.bound_certificate import CertificateError, verify_certificate
+    from harvest_core.verify.lower_bound import proved_lower_bound
+
+    scenario = load_scenario(args.scenario)
+    started = time.monotonic()
+    found = proved_lower_bound(scenario, time_limit=args.time_limit, upper=args.upper, progress=_say(args.quiet))
+    if found.certificate is not None:
+        try:
+            verify_certificate(scenario, found.certificate)
+        except CertificateError as exc:  # cannot happen unless the prover and the check disagree
+            raise HarvestError(f"internal: the certificate does not re-verify ({exc})") from None
+    out = found.as_dict()
+    out["wall_s"] = round(time.monotonic() - started, 3)
+    _emit(out, args.out)
+    return 0
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     fmt = argparse.ArgumentDefaultsHelpFormatter
     p = subparsers.add_parser(
@@ -274,3 +296,32 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", metavar="FILE", help="also write the JSON here")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(func=cmd_baseline_ddqn)
+
+    p = subparsers.add_parser(
+        "bound",
+        help="a proved lower bound on the ECT of any plan or policy, with its certificate",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        description="Proves that no schedule of moves (continuous actions, rho <= rho_max, the exact integral) "
+        "finishes before lower_bound: a Lagrangian relaxation of the data constraints, each agent bounded by a "
+        "dynamic programme over grid cells with sound per-move harvest bounds, searched over the horizon. The "
+        "certificate (multipliers, grid, per-agent bounds) is re-checked before it is printed. Never below the "
+        "simple bound of SPEC §4. Progress on stderr.",
+    )
+    p.add_argument("--scenario", required=True, help=SCENARIO_HELP)
+    p.add_argument(
+        "--time-limit",
+        type=_positive,
+        default=600.0,
+        metavar="SECONDS",
+        help="CPU seconds of search; the best bound proved so far is printed",
+    )
+    p.add_argument(
+        "--upper",
+        type=_ect,
+        default=None,
+        metavar="ECT",
+        help="an ECT known to be achievable (e.g. the best plan's): the search stops there",
+    )
+    p.add_argument("--out", metavar="FILE", help="also write the JSON here")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.set_defaults(func=cmd_bound)

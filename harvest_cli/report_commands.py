@@ -64,7 +64,22 @@ def summary_table(report: dict[str, Any]) -> str:
     )
     if gate:
         tail += f"; gate {'passed' if gate['passed'] else 'FAILED'}"
-    return "\n".join([*lines, tail]) + "\n"
+    reference = report.get("reference")
+    return "\n".join([*lines, tail, *([reference_line(reference)] if reference else [])]) + "\n"
+
+
+def reference_line(reference: dict[str, Any]) -> str:
+    """The nominal ECT against the best known plan and the proved bounds (both gaps)."""
+    line = (
+        f"reference: best known ECT {reference['best_known_ect']:.3f} (gap {reference['optimality_gap']:+.2%}); "
+        f"simple lower bound {reference['lower_bound']:.3f} (gap <= {reference['lower_bound_gap']:+.2%})"
+    )
+    if reference.get("proved_lower_bound") is not None:
+        line += (
+            f"; proved lower bound {reference['proved_lower_bound']:.3f} "
+            f"(gap <= {reference['proved_optimality_gap']:+.2%})"
+        )
+    return line
 
 
 def _read_report(path: str) -> dict[str, Any]:

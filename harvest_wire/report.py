@@ -135,6 +135,17 @@ class Reference(BaseModel):
     lower_bound_gap: float = Field(
         description="nominal mean ECT / lower_bound - 1: a proved upper bound on the true gap"
     )
+    # SPEC v3 §4: `harvest bound`'s proved bound, where the reference computed it.
+    proved_lower_bound: float | None = Field(
+        default=None,
+        exclude_if=lambda value: value is None,
+        description="`harvest bound`'s proved lower bound (>= lower_bound): no policy or plan does better",
+    )
+    proved_optimality_gap: float | None = Field(
+        default=None,
+        exclude_if=lambda value: value is None,
+        description="nominal mean ECT / proved_lower_bound - 1: a proved upper bound on the true gap, tighter",
+    )
 
 
 class Report(BaseModel):

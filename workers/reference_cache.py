@@ -1,4 +1,5 @@
-"""Best known plans for `"reference": true` evaluations, cached per scenario sha256 in the blob
+"""Best known plans (and their proved lower bounds, `harvest bound`) for `"reference": true`
+evaluations, cached per scenario sha256 in the blob
 store that every worker shares with the API (the database by default, so workers on several
 hosts share it too): a scenario is planned once, whichever worker gets its first such job, and
 every later report reuses it.
@@ -18,7 +19,9 @@ from typing import Any
 from harvest_store.blobs import BlobMissing, BlobStore
 
 REFERENCE_SEED = 0
-CACHE_VERSION = 1  # bump when the planner or its budget changes: old entries are then ignored
+# Bump when the planner, the bound or their budgets change: old entries are then ignored.
+# 2: the proved lower bound beside the plan.
+CACHE_VERSION = 2
 
 
 def reference_key(scenario_sha256: str) -> str:
@@ -32,10 +35,17 @@ def cached_reference(blobs: BlobStore, scenario: Any, scenario_sha256: str) -> A
     key = reference_key(scenario_sha256)
     try:
         stored = json.loads(blobs.get(key))
-        return BestKnown(float(stored["ect"]), str(stored["source"]))
+        proved = stored.get("proved_lower_bound")
+        return BestKnown(float(stored["ect"]), str(stored["source"]), None if proved is None else float(proved))
     except (BlobMissing, ValueError, KeyError, TypeError):
         pass  # absent or unreadable: plan it
     best = plan_reference(scenario, seed=REFERENCE_SEED)
     source = best.source + " (cached per scenario sha256)"
-    blobs.put(key, json.dumps({"ect": best.ect, "source": source, "scenario_sha256": scenario_sha256}).encode())
-    return BestKnown(best.ect, source)
+    entry = {
+        "ect": best.ect,
+        "source": source,
+        "proved_lower_bound": best.proved_lower_bound,
+        "scenario_sha256": scenario_sha256,
+    }
+    blobs.put(key, json.dumps(entry).encode())
+    return BestKnown(best.ect, source, best.proved_lower_bound)

@@ -1,8 +1,9 @@
 """The report's `reference` block (SPEC v2 §7): how far a policy's nominal ECT is from the
 best plan known for the scenario and from the proved lower bound.
 
-    optimality_gap  = nominal mean ECT / best_known_ect - 1   (>= 0 unless the policy is the best known)
-    lower_bound_gap = nominal mean ECT / lower_bound - 1      (a proved upper bound on the true gap)
+    optimality_gap        = nominal mean ECT / best_known_ect - 1      (>= 0 unless the policy is the best known)
+    lower_bound_gap       = nominal mean ECT / lower_bound - 1         (the simple bound's upper bound on the true gap)
+    proved_optimality_gap = nominal mean ECT / proved_lower_bound - 1  (`harvest bound`'s, tighter: SPEC v3 §4)
 
 The best known ECT is the least of a plan computed now (`plan_reference`, a bounded budget of
 the planner, seeded) and the nominal ECT of the policy itself: a best *known* ECT that a policy
@@ -23,6 +24,7 @@ DEFAULT_REFERENCE_TIME_LIMIT = 60.0  # CPU seconds of planning per scenario
 class BestKnown(NamedTuple):
     ect: float
     source: str
+    proved_lower_bound: float | None = None  # `harvest bound`'s, when it was computed
 
 
 ReferenceFn = Callable[[Scenario], BestKnown]
@@ -30,28 +32,40 @@ ReferenceFn = Callable[[Scenario], BestKnown]
 
 
 def plan_reference(scenario: Scenario, *, time_limit: float = DEFAULT_REFERENCE_TIME_LIMIT, seed: int = 0) -> BestKnown:
-    """Run `harvest plan` with its default budget (cut at `time_limit` CPU seconds)."""
+    """Run `harvest plan` with its default budget (cut at `time_limit` CPU seconds), then
+    `harvest bound` up to the plan's ECT (again at most `time_limit` CPU seconds; the presets
+    need 6 to 25)."""
     from harvest_core.planning.optimize import PlannerSettings, plan
+    from harvest_core.verify.lower_bound import proved_lower_bound
 
     settings = PlannerSettings()
     found = plan(scenario, seed=seed, time_limit=time_limit, settings=settings)
     cut = ", cut by the time limit" if found.stopped_by_time_limit else ""
+    # Deterministic (CPU-second limits, fixed resolutions): the same scenario, the same bound.
+    proved = proved_lower_bound(scenario, time_limit=time_limit, upper=found.ect)
     return BestKnown(
         found.ect,
         f"planner: gradient descent through the exact rollout, seed {seed}, {settings.restarts} restarts x "
         f"{settings.iterations} iterations per horizon, horizon {found.horizon}, {time_limit:g} CPU s limit{cut}",
+        proved.lower_bound,
     )
 
 
 def reference_block(scenario: Scenario, nominal_mean_ect: float, best: BestKnown) -> dict[str, float | str]:
     """The SPEC §7 `reference` object for a report whose nominal mean ECT is given."""
     lb = lower_bound(scenario)
+    proved = best.proved_lower_bound
     if nominal_mean_ect < best.ect:
-        best = BestKnown(nominal_mean_ect, "this policy's nominal episodes (better than the planner's plan)")
-    return {
+        best = BestKnown(nominal_mean_ect, "this policy's nominal episodes (better than the planner's plan)", proved)
+    block: dict[str, float | str] = {
         "lower_bound": lb,
         "best_known_ect": best.ect,
         "best_known_source": best.source,
         "optimality_gap": nominal_mean_ect / best.ect - 1.0,
         "lower_bound_gap": nominal_mean_ect / lb - 1.0,
     }
+    if proved is not None:
+        proved = max(proved, lb)  # the proved bound is never below the simple one
+        block["proved_lower_bound"] = proved
+        block["proved_optimality_gap"] = nominal_mean_ect / proved - 1.0
+    return block

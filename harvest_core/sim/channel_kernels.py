@@ -121,6 +121,11 @@ def _mean_log_gain(x0: float, length: float, r1_sq: float, k: float) -> float:
     return _closed_form(x0, x1, length, gain_at_start, math.log1p(end_arg), angle2, angle_gap, k_over_rsum, r1)
 
 
+# The scalar kernel under a public name, for compiled callers elsewhere (the proved bound's
+# per-move bounds, harvest_core.verify.bound_kernels).
+mean_log_gain = _mean_log_gain
+
+
 @njit(**_JIT)
 def _direction(mx: float, my: float) -> tuple[float, float, float]:
     """Length and unit vector of a move; a zero move has no direction, and any unit vector

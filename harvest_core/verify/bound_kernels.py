@@ -31,7 +31,7 @@ import math
 import numpy as np
 from numba import njit
 
-from harvest_core.sim.channel_kernels import _mean_log_gain
+from harvest_core.sim.channel_kernels import mean_log_gain
 
 LN2 = math.log(2.0)
 ROUND_UP = 1.0 + 1e-12  # the closed form is exact to ~1e-15 relative; the bound is widened far above that
@@ -64,7 +64,7 @@ def move_bound(
     near = max(0.0, r_near - eps)
     best = math.log1p(k / (near * near + h_sq))  # the largest g on the path: always valid
     if eps == 0.0:
-        return ROUND_UP * min(best, _mean_log_gain(x0, length, perp_sq + h_sq, k))
+        return ROUND_UP * min(best, mean_log_gain(x0, length, perp_sq + h_sq, k))
     eps_sq = eps * eps
     for scale in THETA_SCALES:
         theta = eps / (max(r_near, eps) * scale)
@@ -73,7 +73,7 @@ def move_bound(
         h2 = (h_sq - (1.0 / theta - 1.0) * eps_sq) / (1.0 - theta)
         if h2 <= 0.0:
             continue
-        value = _mean_log_gain(x0, length, perp_sq + h2, k / (1.0 - theta))
+        value = mean_log_gain(x0, length, perp_sq + h2, k / (1.0 - theta))
         best = min(best, value)
     return ROUND_UP * best
 

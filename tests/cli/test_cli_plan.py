@@ -117,4 +117,38 @@ def test_evaluate_reference_block(capsys, moving_policy_file) -> None:
     ref = json.loads(out)["reference"]
     assert set(ref) >= {"lower_bound", "best_known_ect", "best_known_source", "optimality_gap"}
     assert ref["best_known_ect"] >= ref["lower_bound"]
+    # The proved bound, cut by the same tiny limit, still never falls below the simple one.
+    assert ref["best_known_ect"] >= ref["proved_lower_bound"] >= ref["lower_bound"]
     assert "planning the reference" in err
+
+
+def test_bound_prints_a_certified_bound_no_plan_beats(capsys, tmp_path, scenario_file) -> None:
+    code, out, err = run(capsys, "plan", "--scenario", scenario_file, "--quiet", "--time-limit", "20")
+    assert code == 0, err
+    planned = json.loads(out)["ect"]
+    code, out, err = run(
+        capsys, "bound", "--scenario", scenario_file, "--time-limit", "60", "--out", str(tmp_path / "b")
+    )
+    assert code == 0, err
+    bound = json.loads(out)
+    assert {"lower_bound", "simple_lower_bound", "method", "certificate"} <= set(bound)
+    assert json.loads((tmp_path / "b").read_text()) == bound
+    # The detour to the target costs more than the straight flight the simple bound knows of.
+    assert bound["simple_lower_bound"] == 4.0 < bound["lower_bound"] <= planned
+    assert bound["certificate"]["kind"] == "lagrangian" and bound["certificate"]["horizon"] == bound["lower_bound"]
+    assert "bound: cell" in err  # progress on stderr
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--time-limit", "0"], "--time-limit: must be between 0 (excluded) and 86400 seconds"),
+        (["--upper", "-3"], "--upper: must be a positive ECT"),
+        (["--upper", "x"], "--upper: expected a number, got 'x'"),
+    ],
+)
+def test_bound_refuses_bad_arguments_in_one_line(capsys, scenario_file, argv, message) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["bound", "--scenario", scenario_file, *argv])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and message in err and len(err.strip().splitlines()) == 1

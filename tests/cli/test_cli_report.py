@@ -95,3 +95,24 @@ def test_report_plot_writes_pngs(capsys, evaluated, tmp_path) -> None:
     assert code == 2 and "scenario_sha256" in err
     code, _, err = run(capsys, "report", "plot", str(scenario), "--out", str(out_dir))
     assert code == 2 and "not a harvest evaluation report" in err
+
+
+def test_summary_shows_both_gaps_when_the_report_has_a_reference(capsys, evaluated) -> None:
+    _, _, report_path, argv = evaluated
+    assert run(capsys, *argv, "--quiet")[0] == 0
+    report = json.loads(report_path.read_text())
+    report["reference"] = {
+        "lower_bound": 10.63,
+        "best_known_ect": 13.961,
+        "best_known_source": "planner",
+        "optimality_gap": 0.0006,
+        "lower_bound_gap": 0.314,
+        "proved_lower_bound": 13.698,
+        "proved_optimality_gap": 0.0198,
+    }
+    last = summary_table(report).splitlines()[-1]
+    assert last.startswith("reference: best known ECT 13.961 (gap +0.06%)")
+    assert "simple lower bound 10.630 (gap <= +31.40%)" in last
+    assert last.endswith("proved lower bound 13.698 (gap <= +1.98%)")
+    del report["reference"]["proved_lower_bound"], report["reference"]["proved_optimality_gap"]
+    assert "proved" not in summary_table(report).splitlines()[-1]

@@ -21,6 +21,16 @@ def test_block_has_the_spec_fields_and_gaps() -> None:
     assert block["lower_bound_gap"] == pytest.approx(15.0 / lower_bound(PAPER4) - 1)
 
 
+def test_block_has_the_proved_bound_and_its_gap_when_the_reference_has_one() -> None:
+    assert "proved_lower_bound" not in reference_block(PAPER4, 15.0, BestKnown(14.0, "a plan"))
+    block = reference_block(PAPER4, 15.0, BestKnown(14.0, "a plan", 13.5))
+    assert block["proved_lower_bound"] == 13.5
+    assert block["proved_optimality_gap"] == pytest.approx(15.0 / 13.5 - 1)
+    # Never below the simple bound, and kept when the policy beats the plan.
+    assert reference_block(PAPER4, 15.0, BestKnown(14.0, "a plan", 1.0))["proved_lower_bound"] == lower_bound(PAPER4)
+    assert reference_block(PAPER4, 13.8, BestKnown(14.0, "a plan", 13.5))["proved_lower_bound"] == 13.5
+
+
 def test_a_policy_better_than_the_plan_is_the_best_known() -> None:
     block = reference_block(PAPER4, 13.0, BestKnown(14.0, "a plan"))
     assert block["best_known_ect"] == 13.0 and block["optimality_gap"] == 0.0

@@ -34,7 +34,7 @@ def test_worker_plans_once_per_scenario(tmp_path, policy_bytes: bytes, monkeypat
 
     def fake_plan(scenario, *, seed=0, time_limit=60.0):
         calls.append(scenario.name)
-        return BestKnown(12.5, "fake planner")
+        return BestKnown(12.5, "fake planner", 11.25)
 
     monkeypatch.setattr("harvest_core.planning.gap.plan_reference", fake_plan)
     scenario = PRESETS["paper-4-targets"]
@@ -59,5 +59,9 @@ def test_worker_plans_once_per_scenario(tmp_path, policy_bytes: bytes, monkeypat
     assert reports[0]["reference"] == reports[1]["reference"]
     nominal = reports[0]["conditions"][0]["ect"]["mean"]
     assert reports[0]["reference"]["best_known_ect"] == min(12.5, nominal)
-    assert json.loads(blobs.get(reference_cache.reference_key(payload.scenario_sha256)))["ect"] == 12.5
+    stored = json.loads(blobs.get(reference_cache.reference_key(payload.scenario_sha256)))
+    assert stored["ect"] == 12.5 and stored["proved_lower_bound"] == 11.25
+    # The proved bound travels with the cached plan: both jobs report it and its gap.
+    assert reports[1]["reference"]["proved_lower_bound"] == 11.25
+    assert reports[1]["reference"]["proved_optimality_gap"] == nominal / 11.25 - 1
     assert [c["passed"] for c in reports[0]["gate"]["checks"] if c["metric"] == "optimality_gap"] == [True]

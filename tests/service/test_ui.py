@@ -139,3 +139,27 @@ def test_sign_in_redirects_only_to_the_dashboard(app_stack: tuple[TestClient, Da
     for target in ("https://evil.example/", "//evil.example", "/ui//evil.example", "/v1/policies"):
         response = client.post("/ui/signin", data={"api_key": token, "next": target}, follow_redirects=False)
         assert response.headers["location"] == "/ui/evaluations", target
+
+
+def test_evaluation_page_shows_both_gaps_of_the_reference(
+    app_stack: tuple[TestClient, Database, Worker], policy_bytes: bytes, monkeypatch
+) -> None:
+    from harvest_core.planning.gap import BestKnown
+    from tests.service.api_helpers import bearer, upload
+
+    monkeypatch.setattr(
+        "harvest_core.planning.gap.plan_reference", lambda scenario, **_: BestKnown(13.5, "fake planner", 12.5)
+    )
+    client, db, worker = app_stack
+    key = create_key(db, "carol")[1]
+    policy = upload(client, key, policy_bytes).json()["id"]
+    body = {"scenario": "preset:paper-4-targets", "policy": policy, "episodes": 1, "reference": True}
+    job = client.post("/v1/evaluations", json=body, headers=bearer(key)).json()["id"]
+    assert worker.run_once()
+    _sign_in(client, key)
+    page = client.get(f"/ui/evaluations/{job}").text
+    reference = client.get(f"/ui/evaluations/{job}/report.json").json()["reference"]
+    assert 'id="reference"' in page and "fake planner" in page
+    assert f"proved lower bound {reference['proved_lower_bound']:.3f}" in page
+    assert f"proved gap at most {100 * reference['proved_optimality_gap']:+.2f} %" in page
+    assert f"gap at most {100 * reference['lower_bound_gap']:+.2f} %" in page
