@@ -30,8 +30,9 @@ def cmd_presets_show(args: argparse.Namespace) -> int:
 
 
 def attack_catalog() -> list[dict[str, Any]]:
-    """[{name, description, stochastic, settings: {field: {default, type, description, bounds}}}]
-    read off each attack's pydantic settings model, so it cannot drift from what is accepted."""
+    """[{name, description, stochastic, disrupts, epsilon_means, components, settings: {field:
+    {default, type, description, bounds}}}] read off each attack's registration and pydantic
+    settings model, so it cannot drift from what is accepted."""
     from harvest_core.attacks import ATTACKS
 
     catalog = []
@@ -65,6 +66,9 @@ def attack_catalog() -> list[dict[str, Any]]:
                 "name": attack.name,
                 "description": attack.description,
                 "stochastic": attack.stochastic,
+                "disrupts": attack.target,
+                "epsilon_means": attack.epsilon_means,
+                "components": attack.has_components,
                 "settings": settings,
             }
         )
@@ -78,6 +82,7 @@ def cmd_attacks(args: argparse.Namespace) -> int:
         return 0
     for attack in catalog:
         print(f"{attack['name']}: {attack['description']}")
+        print(f"  disrupts the {attack['disrupts']}; epsilon: {attack['epsilon_means']}")
         for field, spec in attack["settings"].items():
             bounds = [
                 f"{op} {spec[key]}"
@@ -93,7 +98,8 @@ def cmd_attacks(args: argparse.Namespace) -> int:
             extra = f" ({', '.join(bounds)})" if bounds else ""
             print(f"  {field} = {json.dumps(spec['default'])}{choices}{extra}  {spec.get('description', '')}".rstrip())
     print(
-        '\nSet them with --attack-settings \'{"pgd": {"steps": 20}}\' (JSON or a file); --json for this list as JSON.'
+        '\nSet them with --attack-settings \'{"pgd": {"steps": 20}}\' (JSON or a file); give an attack its own '
+        "epsilons with --attack-epsilons '{\"delay\": [1, 2]}'; --json for this list as JSON."
     )
     return 0
 

@@ -62,13 +62,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _labelled(bar: Any, attacks: list[str], epsilons: list[float]) -> Any:
+def _labelled(bar: Any, attacks: list[str], epsilons: list[float], own: dict[str, Any] | None = None) -> Any:
     """Progress whose label names the condition running (evaluate reports one fraction over
     all conditions, in plan order, each an equal share)."""
     from harvest_core.evaluation.request import plan_conditions
 
     try:
-        plan = plan_conditions(attacks, epsilons)
+        plan = plan_conditions(attacks, epsilons, own)
     except HarvestError:
         return bar  # evaluate raises the same error with its own message
 
@@ -125,7 +125,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             scenario,
             bundle,
             **request,
-            progress=_labelled(bar, args.attack, args.epsilon),
+            progress=_labelled(bar, args.attack, args.epsilon, request["attack_epsilons"]),
             reference=reference,
             radius=radius,
         )
@@ -144,7 +144,8 @@ def _print_estimate(scenario: Any, bundle: Any, args: argparse.Namespace, gate: 
     if not 1 <= args.episodes <= MAX_EPISODES:
         raise HarvestError(f"episodes must be between 1 and {MAX_EPISODES}, got {args.episodes}")
     bundle.check_scenario(scenario)
-    checked = check_request(args.attack, args.epsilon, settings, gate, bundle, radius)
+    own = _attack_epsilons(args)
+    checked = check_request(args.attack, args.epsilon, settings, gate, bundle, radius, attack_epsilons=own)
     shift = checked.gate.max_certified_action_shift if checked.gate is not None else None
     found, _ = estimate_request(
         scenario, checked, bundle, args.episodes, reference=args.reference, gate_max_shift=shift
@@ -170,7 +171,18 @@ def evaluate_request(args: argparse.Namespace) -> dict[str, Any]:
         "seed": args.seed,
         "gate": gate,
         "attack_settings": settings,
+        "attack_epsilons": _attack_epsilons(args),
     }
+
+
+def _attack_epsilons(args: argparse.Namespace) -> dict[str, Any] | None:
+    """--attack-epsilons: each attack's own epsilons, a JSON object of lists (or a file of one)."""
+    if not args.attack_epsilons:
+        return None
+    own = _json_arg(args.attack_epsilons, "attack epsilons")
+    if not isinstance(own, dict) or not all(isinstance(v, list) for v in own.values()):
+        raise HarvestError('attack epsilons must be a JSON object of lists such as {"delay": [1, 2]}')
+    return own
 
 
 def emit_report(report: dict[str, Any], args: argparse.Namespace, junit: bytes | None = None) -> int:
@@ -247,8 +259,9 @@ def add_evaluate_arguments(p: argparse.ArgumentParser) -> None:
         action="extend",
         default=[],
         metavar="NAME",
-        help="attacks: uniform, learned, pgd, optimal, critic; settings and defaults: `harvest attacks` (the "
-        "nominal condition is always run)",
+        help="attacks on the observation (uniform, learned, pgd, optimal, critic) and disruptions (action-uniform, "
+        "action-optimal, delay, dropout, environment-uniform, environment-worst, failure); settings, defaults and "
+        "what each epsilon means: `harvest attacks` (the nominal condition is always run)",
     )
     p.add_argument(
         "--epsilon",
@@ -257,7 +270,12 @@ def add_evaluate_arguments(p: argparse.ArgumentParser) -> None:
         type=float,
         default=[],
         metavar="E",
-        help="L-inf budgets, e.g. 0.025 0.05",
+        help="budgets, e.g. 0.025 0.05 (each attack's meaning: an L-inf radius, steps of delay, a probability...)",
+    )
+    p.add_argument(
+        "--attack-epsilons",
+        metavar="JSON|FILE",
+        help='an attack\'s own epsilons instead of --epsilon, e.g. \'{"delay": [1, 2], "failure": [0.5]}\'',
     )
     p.add_argument("--episodes", type=int, default=100, help="episodes per condition")
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw (same seed, same report)")

@@ -135,5 +135,5 @@ ATTACK = Attack(
     target="action",
     epsilon_means="largest push added to each drone's endpoint (distance, per axis)",
     check_epsilon=at_least_zero,
-    field_words="a worst-case actuation error or steady crosswind pushing each drone off its commanded move",
+    field_words="a worst-case push of up to {eps:g} per axis on each drone's move: steady crosswind, actuator bias",
 )

@@ -31,5 +31,6 @@ ATTACK = Attack(
     description="each drone's executed move pushed by uniform noise U[-eps, eps]^2 per step (wind, actuation error)",
     target="action",
     epsilon_means="half-width of the push added to each drone's endpoint (distance, per axis)",
-    field_words="wind gusts or actuation error pushing each drone off its commanded move",
+    field_words="wind gusts or actuation error pushing each drone up to {eps:g} off its commanded move, per axis "
+    "and step",
 )

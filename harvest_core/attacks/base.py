@@ -183,8 +183,13 @@ class Attack:
     target: Target = "observation"
     epsilon_means: str = "L-inf radius of delta on the observation"
     check_epsilon: Callable[[float], str | None] = at_least_zero
-    # For a drone operator: what a failed gate check under this attack means in the field.
-    field_words: str = "noisy or spoofed sensor readings"
+    # For a drone operator: what the condition means in the field, a format string of `eps`
+    # and `pct` (epsilon as a percentage); `in_the_field` fills it in.
+    field_words: str = "position and data readings off by up to {eps:g}: sensor noise, GPS spoofing"
+
+    def in_the_field(self, epsilon: float) -> str:
+        """The condition at `epsilon` in a drone operator's words."""
+        return self.field_words.format(eps=epsilon, pct=f"{epsilon:.0%}", steps="step" if epsilon == 1 else "steps")
 
     @property
     def has_components(self) -> bool:

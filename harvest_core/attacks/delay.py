@@ -39,5 +39,5 @@ ATTACK = Attack(
     target="timing",
     epsilon_means="whole steps k >= 1 of latency",
     check_epsilon=whole_steps,
-    field_words="telemetry arriving late (the controller acts on an old position and data reading)",
+    field_words="telemetry arriving {eps:g} {steps} late: the controller acts on old positions and data readings",
 )

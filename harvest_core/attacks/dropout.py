@@ -32,5 +32,5 @@ ATTACK = Attack(
     target="timing",
     epsilon_means="probability p in [0, 1) that a step's observation is lost",
     check_epsilon=probability_below_one,
-    field_words="lost telemetry packets (the controller reuses its last reading)",
+    field_words="{pct} of telemetry packets lost: the controller reuses its last reading",
 )

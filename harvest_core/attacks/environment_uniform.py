@@ -111,5 +111,5 @@ ATTACK = Attack(
     target="environment",
     epsilon_means="relative half-width r in [0, 1) of each parameter's factor",
     check_epsilon=relative_half_width,
-    field_words="a radio channel and data volumes that differ from the model (antenna gain, bandwidth, data estimate)",
+    field_words="radio channel and data volumes off the model by up to ±{pct}: antenna gain, bandwidth, data estimate",
 )

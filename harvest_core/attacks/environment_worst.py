@@ -160,5 +160,6 @@ ATTACK = Attack(
     target="environment",
     epsilon_means="relative half-width r in [0, 1) of the box of each parameter's factor",
     check_epsilon=relative_half_width,
-    field_words="the worst radio channel and data volumes within the stated error of the model",
+    field_words="the worst radio channel and data volumes within ±{pct} of the model: antenna gain, bandwidth, data "
+    "estimate",
 )

@@ -63,5 +63,5 @@ ATTACK = Attack(
     target="agents",
     epsilon_means="fraction f in (0, 1] of the nominal mission after which one drone stops",
     check_epsilon=fraction_of_episode,
-    field_words="a drone lost part-way through the mission (battery, crash, link loss)",
+    field_words="a drone lost {pct} of the way through the mission: battery, crash, link loss",
 )

@@ -282,7 +282,8 @@ def run_condition(
     elif not attack.stochastic:  # every episode is the one simulated
         outcome = type(outcome)(*(t.expand(episodes, *t.shape[1:]) for t in outcome))
     # SPEC §6: over the nominal trajectory's states, at this condition's epsilon.
-    certificate = certify(spec.epsilon) if not spec.is_nominal and certify is not None else None
+    observed = attack.target == "observation"  # a disruption's epsilon is no ball to certify over
+    certificate = certify(spec.epsilon) if not spec.is_nominal and observed and certify is not None else None
     stats_rng = np.random.default_rng(condition_seed(seed, spec.attack + "/stats", spec.epsilon))
     condition = score(
         spec,

@@ -17,7 +17,12 @@ active metric:
 - `certified_action_shift` (attacked conditions, when max_certified_action_shift is set): the
   condition's certified bound on the action shift (SPEC §6) <= the threshold. A proof, not a
   measurement: it holds for every perturbation in the ball on the nominal trajectory's states,
-  whatever the attack, so it needs no interval.
+  whatever the attack, so it needs no interval. Only observation attacks have one: a
+  disruption (SPEC §6b) moves no observation within a ball, so it gets no such check.
+
+Under a disruption, every message names it as a drone operator meets it in the field
+("telemetry arriving 2 steps late", "a drone lost 50% of the way through the mission"):
+the attack's `in_the_field` words.
 
 With use_ci_bound (default) the ECT checks use the pessimistic end of the 95% interval of the
 mean: degradation_bound = ci95_upper / nominal_mean - 1, and ci95_upper <= max_ect. A policy
@@ -31,6 +36,7 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
+from harvest_core.attacks import ATTACKS
 from harvest_core.errors import EvaluationError, settings_object
 from harvest_core.evaluation.report import Condition, GateCheck, GateResult, Reference, Report, degradation
 from harvest_wire.specs import GateSpec as GateSpec
@@ -68,8 +74,16 @@ def _check(
     )
 
 
+def _named(condition: Condition) -> str:
+    """How a check names its condition: its label, and for a disruption what it means in the field."""
+    attack = ATTACKS.get(condition.attack)
+    if attack is None or attack.target == "observation":
+        return condition.label
+    return f"{condition.label} (in the field: {attack.in_the_field(condition.epsilon)})"
+
+
 def _degradation_check(condition: Condition, nominal: Condition, spec: GateSpec, threshold: float) -> GateCheck:
-    label = condition.label
+    label = _named(condition)
     base = nominal.ect.mean
     ect, named = _ect_value(condition, spec)
     value = degradation(ect, base)
@@ -104,7 +118,7 @@ def _degradation_check(condition: Condition, nominal: Condition, spec: GateSpec,
 
 
 def _completion_check(condition: Condition, threshold: float) -> GateCheck:
-    label, value = condition.label, condition.completion_rate
+    label, value = _named(condition), condition.completion_rate
     done = round(value * condition.episodes)
     passed = math.isfinite(value) and value >= threshold
     if passed:
@@ -123,7 +137,7 @@ def _completion_check(condition: Condition, threshold: float) -> GateCheck:
 
 
 def _max_ect_check(condition: Condition, spec: GateSpec, threshold: float) -> GateCheck:
-    label = condition.label
+    label = _named(condition)
     value, named = _ect_value(condition, spec)
     passed = math.isfinite(value) and value <= threshold
     verdict = "is within" if passed else "exceeds"
@@ -203,7 +217,8 @@ def judge(conditions: Sequence[Condition], spec: GateSpec, reference: Reference 
             checks.append(_max_ect_check(condition, spec, spec.max_ect))
         if not attacked and spec.max_optimality_gap is not None:
             checks.append(_optimality_check(reference, condition, spec.max_optimality_gap))
-        if attacked and spec.max_certified_action_shift is not None:
+        observed = condition.attack in ATTACKS and ATTACKS[condition.attack].target == "observation"
+        if attacked and observed and spec.max_certified_action_shift is not None:
             checks.append(_certified_check(condition, spec.max_certified_action_shift))
     return GateResult(passed=all(c.passed for c in checks), checks=checks)
 

@@ -10,6 +10,17 @@ Bisection finds *a* boundary point: if G is not monotone in eps (an attack may b
 a larger budget), a smaller eps outside the bracket may still fail; the evaluations it made
 are all listed, so nothing is hidden.
 
+Disruptions (SPEC §6b) whose epsilon counts whole things are searched on whole numbers:
+- `delay`: bisection on k in 1..floor(max_epsilon) steps; the radius is the largest delay at
+  which the gate passes (0: one step late already fails);
+- `failure`: bisection on the stop step s in 1..N0 (N0 the nominal episode's steps; losing a
+  drone later hurts less), epsilon s / N0; the radius is the earliest fraction of the mission
+  at which a drone can be lost with the gate passing, and the bracket's failed end is the
+  earliest failing fraction's boundary: the latest loss that still fails the gate. A radius of 1
+  with a failed end of ~1 means even a loss at the last step fails.
+Their tolerance is one step (1, or 1 / N0). No certified radius there: a disruption moves no
+observation within a ball.
+
 Certified radius. The certified bound B(eps) is non-decreasing in eps for IBP (a larger box
 contains the smaller one); the reported bound is the minimum of IBP and the linear bounds,
 which in practice grows with eps too. The same bisection on B(eps) <= max_shift gives the
@@ -22,6 +33,8 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
+from harvest_core.attacks import get_attack
+from harvest_core.attacks.failure import stop_step
 from harvest_core.evaluation.gate import GateSpec, judge
 from harvest_core.evaluation.report import Condition, Reference
 from harvest_wire.report import RadiusProbe as RadiusProbe
@@ -30,8 +43,77 @@ from harvest_wire.specs import RadiusSpec as RadiusSpec
 
 
 def expected_probes(spec: RadiusSpec) -> int:
-    """Probes of one bisection: max_epsilon, then halvings down to the tolerance."""
+    """Probes of one bisection: max_epsilon, then halvings down to the tolerance (for a search
+    on whole steps, a bound: the nominal episode's length is not known beforehand)."""
+    if spec.attack == "delay":
+        return 1 + math.ceil(math.log2(max(2, math.floor(spec.max_epsilon))))
+    if spec.attack == "failure":
+        return 8
     return 1 + max(0, math.ceil(math.log2(spec.max_epsilon / spec.tolerance)))
+
+
+def bisect_whole(passes: Callable[[int], bool], safe: int, far: int) -> tuple[int, int | None, list[tuple[int, bool]]]:
+    """The whole number nearest `far` found passing, between `safe` (known to pass) and `far`,
+    with passes monotone from safe to far. -> (found, first failing beyond it or None, probes)"""
+    probes: list[tuple[int, bool]] = []
+
+    def probe(n: int) -> bool:
+        ok = passes(n)
+        probes.append((n, ok))
+        return ok
+
+    if far == safe or probe(far):
+        return far, None, probes
+    ok, bad = safe, far
+    while abs(bad - ok) > 1:
+        mid = (ok + bad) // 2
+        if probe(mid):
+            ok = mid
+        else:
+            bad = mid
+    return ok, bad, probes
+
+
+def failure_fraction(step: int, nominal_steps: int) -> float:
+    """The largest fraction f whose stop step max(1, ceil(f * N0)) is `step` (s / N0, nudged
+    down where rounding would move it a step later)."""
+    f = step / nominal_steps
+    while stop_step(f, nominal_steps) > step:
+        f = math.nextafter(f, 0.0)
+    return f
+
+
+def _whole_radius(
+    spec: RadiusSpec, nominal: Condition, gate_passes: Callable[[float], bool], nominal_passes: bool
+) -> RadiusResult:
+    """The radius of `delay` (whole steps) or `failure` (stop steps), see the module's note."""
+    if spec.attack == "delay":
+        to_eps: Callable[[int], float] = float
+        safe, far, step = 0, max(1, math.floor(spec.max_epsilon)), 1.0
+    else:
+        n0 = max(1, round(nominal.steps_mean))
+
+        def to_eps(s: int) -> float:
+            return failure_fraction(s, n0) if s <= n0 else 1.0
+
+        safe, far, step = n0 + 1, 1, 1.0 / n0
+    if not nominal_passes:
+        found, failed, probes = safe, safe, []
+    else:
+        found, failed, probes = bisect_whole(lambda n: gate_passes(to_eps(n)), safe, far)
+    radius = 0.0 if found == safe and spec.attack == "delay" else to_eps(found)
+    return RadiusResult(
+        attack=spec.attack,
+        tolerance=step,
+        max_epsilon=to_eps(far),
+        robustness_radius=radius,
+        bracket=(radius, None if failed is None else to_eps(failed)),
+        probes=[RadiusProbe(epsilon=to_eps(n), passed=ok) for n, ok in probes],
+        certified_max_shift=None,
+        certified_radius=None,
+        certified_bracket=None,
+        certified_probes=[],
+    )
 
 
 def bisect(
@@ -88,8 +170,12 @@ def search_radius(
         return judge([nominal, run_at(eps)], gate, reference).passed, None
 
     nominal_passes = judge([nominal], gate, reference).passed
+    if spec.attack in ("delay", "failure"):
+        return _whole_radius(spec, nominal, lambda eps: gate_passes(eps)[0], nominal_passes)
     radius, bracket, probes = bisect(gate_passes, spec, nominal_passes)
     max_shift = spec.max_shift if spec.max_shift is not None else gate.max_certified_action_shift
+    if get_attack(spec.attack).target != "observation":
+        max_shift = None  # no ball, no certificate (SPEC §6b)
     certified = None
     if max_shift is not None:
 

@@ -207,7 +207,19 @@ def parse_radius(radius: Any) -> RadiusSpec | None:
     if spec.attack == NOMINAL:
         raise EvaluationError("radius: attack 'none' has no radius; name a real attack (e.g. pgd)", loc=("attack",))
     with errors_at("attack"):
-        get_attack(spec.attack)
+        attack = get_attack(spec.attack)
+    if spec.attack == "delay" and spec.max_epsilon < 1:
+        raise EvaluationError(
+            f"radius: for delay, max_epsilon is the longest delay tried in whole steps (at least 1), got "
+            f"{spec.max_epsilon:g}",
+            loc=("max_epsilon",),
+        )
+    if spec.attack not in ("delay", "failure") and (why := attack.check_epsilon(spec.max_epsilon)) is not None:
+        raise EvaluationError(
+            f"radius: max_epsilon {spec.max_epsilon:g} of attack {spec.attack!r} {why} (its epsilon is the "
+            f"{attack.epsilon_means})",
+            loc=("max_epsilon",),
+        )
     if spec.tolerance >= spec.max_epsilon:
         raise EvaluationError(
             f"radius: tolerance {spec.tolerance:g} must be below max_epsilon {spec.max_epsilon:g}", loc=("tolerance",)
