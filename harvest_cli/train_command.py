@@ -17,7 +17,14 @@ from typing import Any
 
 from harvest_cli.errors import OneLineParser, integer_at_least, run_command
 from harvest_core.errors import HarvestError
-from harvest_core.training.config import PenaltyConfig, PPOConfig, SmoothingConfig, field_docs
+from harvest_core.training.config import (
+    DisruptionConfig,
+    PenaltyConfig,
+    PPOConfig,
+    SmoothingConfig,
+    field_docs,
+    parse_component,
+)
 
 POLICIES_DIR = Path(__file__).resolve().parents[1] / "policies"
 
@@ -47,10 +54,24 @@ def _float_or_none(text: str) -> float | None:
         raise argparse.ArgumentTypeError(f"not a number or none: {text!r}") from None
 
 
+def _component(text: str) -> str:
+    try:
+        parse_component(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
 # Fields whose option is not --FIELD-NAME: the shorter names the command has always had.
-FLAGS = {("PPOConfig", "total_steps"): ("--steps", "--total-steps"), ("PenaltyConfig", "kind"): ("--penalty",)}
+FLAGS = {
+    ("PPOConfig", "total_steps"): ("--steps", "--total-steps"),
+    ("PenaltyConfig", "kind"): ("--penalty",),
+    ("DisruptionConfig", "components"): ("--disrupt",),
+}
 # PPOConfig's nested configs: their own fields get the options (the groups in add_arguments).
-NO_FLAG = {"penalty", "smooth"}
+NO_FLAG = {"penalty", "smooth", "disrupt"}
+# Whole-number fields for which 0 means something (a seed; off).
+ZERO_ALLOWED = {"seed", "adversarial_every"}
 
 
 def _add_fields(group: argparse._ArgumentGroup, cls: type, prefix: str = "") -> None:
@@ -65,7 +86,9 @@ def _add_fields(group: argparse._ArgumentGroup, cls: type, prefix: str = "") -> 
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
         flags = FLAGS.get((cls.__name__, f.name), (f"--{prefix.replace('_', '-')}{f.name.replace('_', '-')}",))
         kind = hints[f.name]
-        shown = "none" if default is None else " ".join(map(str, default)) if isinstance(default, tuple) else default
+        shown = (
+            "none" if default in (None, ()) else " ".join(map(str, default)) if isinstance(default, tuple) else default
+        )
         options: dict[str, Any] = {
             "dest": prefix + f.name,
             "default": argparse.SUPPRESS,
@@ -74,13 +97,17 @@ def _add_fields(group: argparse._ArgumentGroup, cls: type, prefix: str = "") -> 
         if kind is bool:
             options["action"] = argparse.BooleanOptionalAction
         elif kind is int:
-            options["type"] = integer_at_least(0 if f.name == "seed" else 1)
+            options["type"] = integer_at_least(0 if f.name in ZERO_ALLOWED else 1)
         elif kind is float:
             options["type"] = float
         elif kind == float | None:
             options.update(type=_float_or_none, metavar="FLOAT|none")
         elif kind == tuple[int, ...]:
             options.update(type=integer_at_least(1), nargs="+", metavar="WIDTH")
+        elif kind == tuple[str, ...]:
+            options.update(type=_component, nargs="+", metavar="NAME:EPS")
+        elif kind == str | None:
+            options.update(type=str, metavar="FILE")
         elif typing.get_origin(kind) is typing.Literal:
             options["choices"] = typing.get_args(kind)
         group.add_argument(*flags, **options)
@@ -114,6 +141,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     smooth = p.add_argument_group("SR²L smoothing (SmoothingConfig; the --smooth-* options need --smooth)")
     smooth.add_argument("--smooth", action="store_true", help="train with SR²L policy smoothing")
     _add_fields(smooth, SmoothingConfig, prefix="smooth_")
+    disrupt = p.add_argument_group(
+        "training under SPEC §6b disruptions (DisruptionConfig; the --disrupt-* options need --disrupt)"
+    )
+    _add_fields(disrupt, DisruptionConfig, prefix="disrupt_")
 
 
 def _given(args: argparse.Namespace, cls: type, prefix: str = "") -> dict[str, Any]:
@@ -150,17 +181,28 @@ def build_config(args: argparse.Namespace, base: Any = None, preset: str | None 
         smooth = dataclasses.replace(smooth or SmoothingConfig(), **smooth_kw)
     elif smooth_kw:
         raise HarvestError(f"--smooth-{next(iter(smooth_kw)).replace('_', '-')} needs --smooth")
+    disrupt = base.disrupt
+    disrupt_kw = _given(args, DisruptionConfig, prefix="disrupt_")
+    if "components" in disrupt_kw or (disrupt is not None and disrupt_kw):
+        try:
+            disrupt = DisruptionConfig(**disrupt_kw) if disrupt is None else dataclasses.replace(disrupt, **disrupt_kw)
+        except ValueError as exc:
+            raise HarvestError(f"--disrupt: {exc}") from None
+    elif disrupt_kw:
+        raise HarvestError(f"--disrupt-{next(iter(disrupt_kw)).replace('_', '-')} needs --disrupt")
     fields = _given(args, PPOConfig)
     horizon = shipped_horizon(preset) if base == PPOConfig() else None
     if horizon is not None and "train_max_steps" not in fields and "train_max_steps" not in extra:
         fields["train_max_steps"] = horizon
     penalty = dataclasses.replace(base.penalty, **_given(args, PenaltyConfig))
-    return dataclasses.replace(base, penalty=penalty, smooth=smooth, **{**extra, **fields})
+    return dataclasses.replace(base, penalty=penalty, smooth=smooth, disrupt=disrupt, **{**extra, **fields})
 
 
 def _json_value(name: str, kind: Any, value: Any) -> Any:
     """A --config value checked against its field's type, as the options are by argparse."""
     number = isinstance(value, int | float) and not isinstance(value, bool)
+    if kind == str | None and (value is None or isinstance(value, str)):
+        return value
     if (
         kind == tuple[int, ...]
         and isinstance(value, list)
@@ -193,6 +235,23 @@ def resume_config(args: argparse.Namespace) -> Any:
     return cfg
 
 
+def _disrupt_words(cfg: PPOConfig) -> str:
+    d = cfg.disrupt
+    if d is None:
+        return ""
+    adversarial = f", worst cases every {d.adversarial_every} updates" if d.adversarial_every else ""
+    return f", disruptions {' '.join(d.components)} (nominal share {d.nominal_share:g}{adversarial})"
+
+
+def _sha256(path: str | None) -> str | None:
+    """sha256 of the starting bundle's bytes (recorded in the trained bundle's metadata)."""
+    if path is None:
+        return None
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
 def run(args: argparse.Namespace) -> int:
     import torch
 
@@ -219,7 +278,8 @@ def run(args: argparse.Namespace) -> int:
         log(
             f"training {scenario.name}: {cfg.total_steps} env steps, {cfg.num_updates} updates of "
             f"{cfg.batch_size}, horizon {cfg.train_max_steps}, "
-            f"penalty {cfg.penalty.kind}{', SR2L smoothing' if cfg.smooth else ''}, seed {cfg.seed}; nominal "
+            f"penalty {cfg.penalty.kind}{', SR2L smoothing' if cfg.smooth else ''}{_disrupt_words(cfg)}, "
+            f"seed {cfg.seed}{f', from {cfg.init_from}' if cfg.init_from else ''}; nominal "
             f"ECT every {cfg.eval_every} updates"
         )
     started = time.perf_counter()
@@ -231,6 +291,7 @@ def run(args: argparse.Namespace) -> int:
                 "config": cfg.to_dict(),
                 "env_steps": result.env_steps,
                 "nominal_ect": result.nominal_ect,
+                "init_from_sha256": _sha256(cfg.init_from),
             },
             sort_keys=True,
         )
@@ -242,7 +303,8 @@ def run(args: argparse.Namespace) -> int:
     curves.plot_png(
         out.with_suffix(".curve.png"),
         result.curve,
-        f"{scenario.name} ({cfg.penalty.kind}{', smooth' if cfg.smooth else ''}, seed {cfg.seed})",
+        f"{scenario.name} ({cfg.penalty.kind}{', smooth' if cfg.smooth else ''}"
+        f"{', disrupted' if cfg.disrupt else ''}, seed {cfg.seed})",
     )
     if log is not None:
         log(

@@ -1,5 +1,5 @@
-"""The settings of a training run: PPOConfig and the two it holds (PenaltyConfig,
-SmoothingConfig), with the defaults used for the shipped policies.
+"""The settings of a training run: PPOConfig and the three it holds (PenaltyConfig,
+SmoothingConfig, DisruptionConfig), with the defaults used for the shipped policies.
 
 Each field is documented by the string under it (as in CleanRL's `Args`); `field_docs` reads
 those strings, and `harvest train` builds its options and their help from the fields and their
@@ -67,6 +67,97 @@ class SmoothingConfig:
     """gradient-ascent steps of the adversary per PPO minibatch"""
     hidden: tuple[int, ...] = (64, 64)
     """hidden layer widths of the adversary's MLP"""
+
+
+# The disruptions a training mixture can hold, with the meaning of epsilon SPEC §6b gives each:
+# (what it is, the check of a value). The worst-case ones (environment-worst, failure's worst
+# agent, action-optimal) are the adversarial option's business, not components.
+TRAINABLE_DISRUPTIONS: dict[str, tuple[str, Any]] = {
+    "action-uniform": ("a distance >= 0", lambda e: e >= 0),
+    "delay": ("a whole number of steps >= 1", lambda e: e >= 1 and float(e).is_integer()),
+    "dropout": ("a probability in [0, 1)", lambda e: 0 <= e < 1),
+    "environment-uniform": ("a relative half-width in [0, 1)", lambda e: 0 <= e < 1),
+    "failure": ("a fraction in (0, 1]", lambda e: 0 < e <= 1),
+    "uniform": ("a distance >= 0", lambda e: e >= 0),
+}
+
+
+def parse_component(text: str) -> tuple[str, float]:
+    """NAME:EPS -> (name, epsilon), with SPEC §6b's meaning of epsilon checked.
+
+    Raises:
+        ValueError: an unknown name, no ':', or an epsilon outside its meaning (one line)."""
+    name, sep, value = text.partition(":")
+    if not sep:
+        raise ValueError(f"{text!r}: a disruption is NAME:EPS, e.g. environment-uniform:0.15")
+    if name not in TRAINABLE_DISRUPTIONS:
+        raise ValueError(
+            f"{text!r}: cannot train under {name!r}; known: {', '.join(TRAINABLE_DISRUPTIONS)} "
+            "(worst cases: --disrupt-adversarial-every; observation attacks: --smooth)"
+        )
+    try:
+        epsilon = float(value)
+    except ValueError:
+        raise ValueError(f"{text!r}: epsilon {value!r} is not a number") from None
+    meaning, check = TRAINABLE_DISRUPTIONS[name]
+    if not (math.isfinite(epsilon) and check(epsilon)):
+        raise ValueError(f"{text!r}: epsilon of {name} is {meaning}")
+    return name, epsilon
+
+
+@dataclass(frozen=True)
+class DisruptionConfig:
+    """Training under the disruptions of SPEC §6b (training/disruption_mixture.py): a mixture
+    drawn per episode row, at its first start and again at every autoreset. A row runs
+    undisrupted with probability nominal_share; otherwise it runs one component of the
+    mixture, picked uniformly, with that component's own draw (environment factors, the
+    failing agent, ...). The policy still observes only SPEC §5's observation.
+
+    The adversarial option (RARL / RRLS's worst case over the uncertainty set): every
+    adversarial_every updates the current deterministic policy is evaluated on vertices of
+    each environment component's box and on every failure case (agent x the component's
+    step); afterwards adversarial_share of those components' episodes replay the worst cases
+    found (the adversarial_keep highest ECTs), the rest keep the component's own draw.
+    """
+
+    components: tuple[str, ...] = ()
+    """the mixture's components, NAME:EPS with evaluation's names and meanings of epsilon (SPEC
+    §6b): action-uniform:DIST, delay:STEPS, dropout:P, environment-uniform:R, failure:F,
+    uniform:EPS (observation noise); e.g. environment-uniform:0.15 failure:0.3 delay:1
+    action-uniform:0.05"""
+    nominal_share: float = 0.25
+    """probability that an episode row runs undisrupted (drawn at every start of the row)"""
+    adversarial_every: int = 0
+    """updates between worst-case searches over the environment boxes and failure cases (0: off)"""
+    adversarial_share: float = 0.5
+    """share of the environment and failure components' episodes that replay the worst cases found"""
+    adversarial_keep: int = 16
+    """worst cases kept per component (the highest ECTs of the last search)"""
+    adversarial_vertices: int = 512
+    """environment-box vertices evaluated per search: all of them when the box has at most this many, else
+    this many drawn at random plus the worst kept from the last search"""
+    best_nominal_max: float | None = None
+    """keep_best considers only the evaluations whose nominal ECT is at most this (none: all), so that
+    robustness is not bought with more than a chosen nominal cost"""
+    eval_episodes: int = 64
+    """episodes of the fixed disrupted evaluation set (drawn once from the mixture, replayed at each
+    nominal evaluation with the mean action); its mean ECT is logged as eval_disrupted_ect"""
+
+    def __post_init__(self) -> None:
+        if not self.components:
+            raise ValueError("--disrupt needs at least one NAME:EPS")
+        for text in self.components:
+            parse_component(text)
+        for name in ("nominal_share", "adversarial_share"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"{name} must be in [0, 1], not {getattr(self, name)}")
+        if self.nominal_share == 1:
+            raise ValueError("nominal_share 1 never disrupts: drop --disrupt instead")
+
+    @property
+    def parsed(self) -> tuple[tuple[str, float], ...]:
+        """(name, epsilon) of each component, in the order given."""
+        return tuple(parse_component(text) for text in self.components)
 
 
 @dataclass(frozen=True)
@@ -139,11 +230,17 @@ class PPOConfig:
     """the terminal penalty (PenaltyConfig)"""
     smooth: SmoothingConfig | None = None
     """SR²L smoothing (SmoothingConfig), or none"""
+    disrupt: DisruptionConfig | None = None
+    """training under SPEC §6b disruptions (DisruptionConfig), or none"""
+    init_from: str | None = None
+    """a policy bundle (.safetensors) to start from instead of a fresh network: its actor, critic and
+    normalisation (fine-tuning; the log std follows init_log_std); needs the same architecture"""
     eval_every: int = 5
     """updates between deterministic nominal-ECT evaluations (exact simulator, the scenario's
     own max_steps, mean action)"""
     keep_best: bool = True
-    """write the evaluated parameters with the lowest nominal ECT, not the last ones"""
+    """write the evaluated parameters with the lowest nominal ECT (with --disrupt: the lowest mean ECT of
+    the nominal episode and the disrupted evaluation set, weighted by nominal_share), not the last ones"""
     log_every: int = 10
     """updates between progress lines"""
     checkpoint_every: int = 50
@@ -166,6 +263,10 @@ class PPOConfig:
         data["penalty"] = PenaltyConfig(**data["penalty"])
         if data.get("smooth") is not None:
             data["smooth"] = SmoothingConfig(**{**data["smooth"], "hidden": tuple(data["smooth"]["hidden"])})
+        if data.get("disrupt") is not None:
+            data["disrupt"] = DisruptionConfig(
+                **{**data["disrupt"], "components": tuple(data["disrupt"]["components"])}
+            )
         for key in ("hidden", "critic_hidden"):
             data[key] = tuple(data[key])
         return cls(**data)

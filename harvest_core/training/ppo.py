@@ -23,13 +23,17 @@ import torch
 from torch import Tensor
 
 from harvest_core.attacks.learned import Adversary
+from harvest_core.errors import HarvestError
+from harvest_core.policies.bundle import load_bundle
 from harvest_core.policies.network import PolicyNetwork, init_network, polar_action
 from harvest_core.sim.accounting import travel_time
+from harvest_core.sim.disruption import RowDisruption, agents_running
 from harvest_core.sim.env import BatchedEnv, EnvState
 from harvest_core.sim.rollout import play, run_autoreset
 from harvest_core.sim.scenario import Scenario, scenario_sha256
 from harvest_core.training.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from harvest_core.training.config import PPOConfig
+from harvest_core.training.disrupted import DisruptedTraining, observation_noise
 from harvest_core.training.gae import gae
 from harvest_core.training.losses import (
     gaussian_entropy,
@@ -84,9 +88,40 @@ def make_network(scenario: Scenario, cfg: PPOConfig, seed: int | None = None) ->
     return net
 
 
+def initial_network(scenario: Scenario, cfg: PPOConfig, seed: int) -> PolicyNetwork:
+    """The run's starting network: fresh (make_network), or cfg.init_from's weights (actor,
+    critic, normalisation) in float32, with the config's initial log std.
+
+    Raises:
+        HarvestError: the bundle cannot be read, is for another scenario shape, or its
+            architecture (hidden, activation, head, critic) differs from the config's."""
+    net = make_network(scenario, cfg, seed=seed)
+    if cfg.init_from is None:
+        return net
+    bundle = load_bundle(cfg.init_from)
+    bundle.check_scenario(scenario)
+    start = PolicyNetwork.from_bundle(bundle, dtype=torch.float32)
+    theirs = (list(bundle.manifest.hidden), bundle.manifest.activation, bundle.manifest.action_head)
+    ours = (list(cfg.hidden), cfg.activation, cfg.action_head)
+    if (
+        theirs != ours
+        or start.critic is None
+        or [layer.out_features for layer in start.critic[:-1]] != list(cfg.critic_hidden)
+    ):
+        raise HarvestError(
+            f"--init-from {cfg.init_from!r}: its network (hidden, activation, head {theirs}, critic "
+            f"{'none' if start.critic is None else [layer.out_features for layer in start.critic[:-1]]}) is not the "
+            f"config's ({ours}, critic {list(cfg.critic_hidden)})"
+        )
+    with torch.no_grad():
+        state = {k: v for k, v in start.state_dict().items() if k != "log_std"}
+        net.load_state_dict(state, strict=False)
+    return net
+
+
 @torch.no_grad()
-def nominal_ect(scenario: Scenario, net: PolicyNetwork) -> float:
-    """ECT of one episode with the mean action on the exact simulator (SPEC §4-5)."""
+def nominal_episode(scenario: Scenario, net: PolicyNetwork) -> tuple[float, int]:
+    """ECT and steps N of one episode with the mean action on the exact simulator (SPEC §4-5)."""
     env = BatchedEnv(scenario, 1)
     head = net.manifest.action_head
 
@@ -94,7 +129,12 @@ def nominal_ect(scenario: Scenario, net: PolicyNetwork) -> float:
         return polar_action(net.mean_output(obs), head, env.rho_max)
 
     state = play(env, act)
-    return float(env.outcome(state).ect[0])
+    return float(env.outcome(state).ect[0]), int(state.steps[0])
+
+
+def nominal_ect(scenario: Scenario, net: PolicyNetwork) -> float:
+    """ECT of one episode with the mean action on the exact simulator (SPEC §4-5)."""
+    return nominal_episode(scenario, net)[0]
 
 
 class _Run:
@@ -103,7 +143,7 @@ class _Run:
     def __init__(self, scenario: Scenario, cfg: PPOConfig):
         self.scenario, self.cfg = scenario, cfg
         net_seed, adv_seed, self.gen = _seeded_generators(cfg.seed)
-        self.net = make_network(scenario, cfg, seed=net_seed)
+        self.net = initial_network(scenario, cfg, seed=net_seed)
         if cfg.log_std_final is not None and self.net.log_std is not None:
             self.net.log_std.requires_grad_(False)  # scheduled, not learned
         self.opt = torch.optim.Adam([p for p in self.net.parameters() if p.requires_grad], lr=cfg.lr, eps=1e-5)
@@ -118,6 +158,11 @@ class _Run:
             scenario.model_copy(update={"max_steps": cfg.train_max_steps}), cfg.num_envs, completion_times=False
         )
         self.state: EnvState = self.env.initial_state()
+        self.disrupted: DisruptedTraining | None = None
+        if cfg.disrupt is not None:
+            _, steps = nominal_episode(scenario, self.net)
+            self.disrupted = DisruptedTraining(scenario, cfg.disrupt, cfg.num_envs, cfg.seed, steps)
+            self.state = self.disrupted.start(self.env, self.state, self.gen)
         self.update = 0
         self.env_steps = 0
         self.wall = 0.0
@@ -126,6 +171,7 @@ class _Run:
         self.ep_return = torch.zeros(cfg.num_envs, dtype=torch.float64)
         self.best_ect = math.inf
         self.best_params: dict[str, Tensor] | None = None
+        self.last_eligible = True  # the last evaluation met DisruptionConfig.best_nominal_max
 
     def payload(self) -> dict[str, Any]:
         return {
@@ -136,7 +182,9 @@ class _Run:
             "adv": None if self.adv is None else self.adv.state_dict(),
             "adv_opt": None if self.adv_opt is None else self.adv_opt.state_dict(),
             "rng": self.gen.get_state(),
-            "env_state": list(self.state),
+            # Plain containers only (the checkpoint is read with weights_only).
+            "env_state": list(self.state[:-1]),
+            "env_disruption": None if self.state.disruption is None else list(self.state.disruption),
             "ep_return": self.ep_return,
             "update": self.update,
             "env_steps": self.env_steps,
@@ -145,6 +193,7 @@ class _Run:
             "recent": list(self.recent),
             "best_ect": self.best_ect,
             "best_params": self.best_params,
+            "disrupted": None if self.disrupted is None else self.disrupted.payload(),
         }
 
     def restore(self, p: dict[str, Any]) -> None:
@@ -158,11 +207,16 @@ class _Run:
             self.adv.load_state_dict(p["adv"])
             self.adv_opt.load_state_dict(p["adv_opt"])
         self.gen.set_state(p["rng"])
-        self.state = EnvState(*p["env_state"])
+        saved = p.get("env_disruption")
+        self.state = EnvState(*p["env_state"][: len(EnvState._fields) - 1], None if saved is None else RowDisruption(*saved))
         self.ep_return = p["ep_return"]
         self.update, self.env_steps, self.wall = p["update"], p["env_steps"], p["wall"]
         self.curve, self.recent = p["curve"], deque((tuple(r) for r in p["recent"]), maxlen=256)
         self.best_ect, self.best_params = p["best_ect"], p["best_params"]
+        if (self.disrupted is None) != (p.get("disrupted") is None):
+            raise CheckpointError("checkpoint and config disagree about --disrupt")
+        if self.disrupted is not None:
+            self.disrupted.restore(p["disrupted"])
 
 
 def _rollout(run: _Run) -> dict[str, Tensor]:
@@ -174,27 +228,41 @@ def _rollout(run: _Run) -> dict[str, Tensor]:
     assert net.log_std is not None
     std = net.log_std.detach().exp()
 
-    def act(obs: Tensor, episodes: Tensor, n: int) -> tuple[Tensor, Tensor]:
-        obs32 = obs.to(torch.float32)
+    disrupted = run.disrupted
+
+    def act(seen: Tensor, episodes: Tensor, n: int) -> tuple[Tensor, Tensor]:
+        # What the controller receives: the env's view (delay, dropout) and the `uniform` noise.
+        if disrupted is not None and disrupted.rows is not None:
+            seen = observation_noise(seen, disrupted.rows.obs_noise, run.gen)
+        obs32 = seen.to(torch.float32)
         mean = net.mean_output(obs32)
         sample = mean + std * torch.randn(mean.shape, generator=run.gen)
         for k, v in (
             ("obs", obs32),
             ("act", sample),
             ("logp", gaussian_log_prob(sample, mean, net.log_std)),
-            ("val", net.value(obs32)),
         ):
             buf[k].append(v)
         return polar_action(sample, cfg.action_head, env.rho_max)
 
+    def restart(state: EnvState, mask: Tensor) -> EnvState:
+        assert disrupted is not None
+        return disrupted.restart(env, state, mask, run.gen)
+
     state = run.state
     with torch.no_grad():
-        for tr in run_autoreset(env, act, run.state, s):
+        for tr in run_autoreset(env, act, run.state, s, run.gen, restart=None if disrupted is None else restart):
             res, state = tr.result, tr.state
+            # The critic judges the true state (an asymmetric critic: it is not the policy, and a
+            # delayed row's value depends on where the agents are, not on what they were shown).
+            buf["val"].append(net.value(tr.obs.to(torch.float32)))
             ended = res.terminated | res.truncated
             nxt = res.state  # before the reset: where the ended episodes ended
-            travel = travel_time(nxt.positions, st.finals, env.rho_max)
-            left = data_left_norm(st.data, nxt.collected)
+            # In the row's own world: its data, and its stopped agents out of travel (SPEC §6b).
+            d = nxt.disruption
+            running = None if d is None else agents_running(d, nxt.steps)
+            travel = travel_time(nxt.positions, st.finals, env.rho_max, running)
+            left = data_left_norm(st.data if d is None else d.data, nxt.collected)
             raw = step_rewards(cfg.penalty, res.moved, ended, nxt.done, travel, left)
             rew = raw * cfg.reward_scale
             run.ep_return += raw
@@ -267,12 +335,24 @@ def _update(run: _Run, roll: dict[str, Tensor], lr: float) -> dict[str, float]:
     return {k: (sum(v) / len(v) if v else math.nan) for k, v in stats.items()}
 
 
-def _evaluate(run: _Run) -> float:
-    ect = nominal_ect(run.scenario, run.net)
-    if ect < run.best_ect:
-        run.best_ect = ect
+def _evaluate(run: _Run) -> tuple[float, dict[str, float]]:
+    """Nominal ECT and, with --disrupt, the disrupted evaluation set's figures; keeps the
+    best parameters by the nominal ECT, or with --disrupt by the score (config: keep_best)."""
+    ect, steps = nominal_episode(run.scenario, run.net)
+    score, extra, eligible = ect, {}, True
+    if run.disrupted is not None:
+        cap = run.disrupted.cfg.best_nominal_max
+        eligible = cap is None or ect <= cap
+        run.disrupted.nominal_steps = steps  # N0 of the failure components follows the policy
+        extra = run.disrupted.evaluate(run.net)
+        share = run.disrupted.cfg.nominal_share
+        score = share * ect + (1 - share) * extra["eval_disrupted_ect"]
+        extra["eval_score"] = score
+    run.last_eligible = eligible
+    if eligible and score < run.best_ect:
+        run.best_ect = score
         run.best_params = copy.deepcopy(run.net.state_dict())
-    return ect
+    return ect, extra
 
 
 Logger = Callable[[str], None]
@@ -284,7 +364,7 @@ def _duration(seconds: float) -> str:
 
 
 def _progress_line(
-    run: _Run, total: int, train_ect: float, train_return: float, done_rate: float, eval_ect: float
+    run: _Run, total: int, train_ect: float, train_return: float, done_rate: float, eval_ect: float, disrupted: float
 ) -> str:
     """One log line. Numbers not measured yet are '-' rather than nan/inf (the nominal ECT is
     evaluated every eval_every updates, episode statistics exist once an episode has ended);
@@ -298,7 +378,9 @@ def _progress_line(
         f"update {run.update}/{total} steps {run.env_steps} ({run.env_steps / run.wall:.0f} steps/s, "
         f"{_duration(run.wall)} elapsed, eta {_duration(eta) if math.isfinite(eta) else '-'}) "
         f"train ECT {num(train_ect, '.2f')} return {num(train_return, '.1f')} done {num(done_rate, '.0%')} "
-        f"nominal ECT {num(eval_ect, '.3f')} best {num(run.best_ect, '.3f')}"
+        f"nominal ECT {num(eval_ect, '.3f')}"
+        + ("" if run.disrupted is None else f" disrupted ECT {num(disrupted, '.3f')}")
+        + f" best {num(run.best_ect, '.3f')}"
     )
 
 
@@ -319,7 +401,7 @@ def train(
     if resume is not None:
         run.restore(load_checkpoint(resume))
     total = cfg.num_updates
-    final_ect = math.nan
+    final_ect = final_score = math.nan
     while run.update < total:
         if stop_after is not None and run.update >= stop_after:
             if checkpoint is not None:
@@ -336,9 +418,13 @@ def train(
         stats = _update(run, roll, lr)
         run.update += 1
         is_last = run.update == total
-        eval_ect = _evaluate(run) if (run.update % cfg.eval_every == 0 or is_last) else math.nan
+        evaluated = _evaluate(run) if (run.update % cfg.eval_every == 0 or is_last) else (math.nan, {})
+        eval_ect, extra = evaluated
         if is_last:
-            final_ect = eval_ect
+            final_ect, final_score = eval_ect, extra.get("eval_score", eval_ect)
+        every = cfg.disrupt.adversarial_every if cfg.disrupt is not None else 0
+        if run.disrupted is not None and every and run.update % every == 0 and not is_last:
+            extra = {**extra, **run.disrupted.search(run.net)}
         dt = time.perf_counter() - t0
         run.wall += dt
         recent = list(run.recent)
@@ -357,19 +443,25 @@ def train(
                 "eval_ect": eval_ect,
                 "lr": lr,
                 **stats,
+                **extra,
             }
         )
         if log is not None and (run.update % cfg.log_every == 0 or is_last or run.update == 1):
-            log(_progress_line(run, total, train_ect, train_return, done_rate, eval_ect))
+            disrupted = extra.get("eval_disrupted_ect", math.nan)
+            log(_progress_line(run, total, train_ect, train_return, done_rate, eval_ect, disrupted))
         if checkpoint is not None and (run.update % cfg.checkpoint_every == 0 or is_last):
             save_checkpoint(checkpoint, run.payload())
     if math.isnan(final_ect):  # resumed from a finished run: nothing trained, evaluate as is
-        final_ect = nominal_ect(scenario, run.net)
-    if cfg.keep_best and run.best_params is not None and run.best_ect < final_ect:
+        final_ect, evaluated = _evaluate(run)
+        final_score = evaluated.get("eval_score", final_ect)
+    better = run.best_ect < final_score or not run.last_eligible
+    kept = cfg.keep_best and run.best_params is not None and better
+    if kept:
+        assert run.best_params is not None
         run.net.load_state_dict(run.best_params)
     return TrainResult(
         run.net,
-        min(final_ect, run.best_ect) if cfg.keep_best else final_ect,
+        nominal_ect(scenario, run.net) if kept else final_ect,
         final_ect,
         run.curve,
         run.env_steps,

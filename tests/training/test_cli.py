@@ -11,7 +11,7 @@ from harvest_cli.errors import OneLineParser
 from harvest_cli.train_command import main, register
 from harvest_core.policies.bundle import load_bundle
 from harvest_core.training import ppo
-from harvest_core.training.config import PenaltyConfig, PPOConfig, SmoothingConfig, field_docs
+from harvest_core.training.config import DisruptionConfig, PenaltyConfig, PPOConfig, SmoothingConfig, field_docs
 
 
 def _scenario_file(tmp_path, scenario):
@@ -117,15 +117,21 @@ def _parser():
 
 def test_every_config_field_is_documented_and_has_an_option():
     """One definition: each field's doc string is its --help text."""
-    helptext = " ".join(_parser().format_help().split())
-    for cls, prefix in ((PPOConfig, ""), (PenaltyConfig, ""), (SmoothingConfig, "smooth-")):
+    # argparse wraps lines at hyphens too ("action-\nuniform"): compare with those joined back.
+    helptext = " ".join(_parser().format_help().split()).replace("- ", "-")
+    for cls, prefix in (
+        (PPOConfig, ""),
+        (PenaltyConfig, ""),
+        (SmoothingConfig, "smooth-"),
+        (DisruptionConfig, "disrupt-"),
+    ):
         docs = field_docs(cls)
         for f in dataclasses.fields(cls):
             if f.name in train_command.NO_FLAG:
                 continue
             assert len(docs.get(f.name, "")) > 10, f"{cls.__name__}.{f.name} has no doc"
             flag = train_command.FLAGS.get((cls.__name__, f.name), (f"--{prefix}{f.name.replace('_', '-')}",))[0]
-            assert f"{flag} " in helptext and docs[f.name] in helptext, (flag, docs[f.name])
+            assert f"{flag} " in helptext and docs[f.name].replace("- ", "-") in helptext, (flag, docs[f.name])
 
 
 def test_options_land_on_the_config():
@@ -215,3 +221,48 @@ def test_user_errors_stay_one_line_under_harvest_debug(tmp_path, capsys, monkeyp
     assert main(["--scenario", "preset:nope", "--out", str(tmp_path / "p.safetensors")]) == 2
     line = _one_error_line(capsys)
     assert line.startswith("harvest: error:") and "unknown preset" in line
+
+
+def test_disrupt_options_land_on_the_config():
+    argv = ["--scenario", "s.json", "--out", "p", "--disrupt", "environment-uniform:0.15", "failure:0.3", "delay:1"]
+    argv += ["action-uniform:0.05", "--disrupt-nominal-share", "0.4", "--disrupt-adversarial-every", "10"]
+    argv += ["--init-from", "policies/paper-4-targets.safetensors"]
+    cfg = train_command.build_config(_parser().parse_args(argv))
+    assert cfg.disrupt.components == ("environment-uniform:0.15", "failure:0.3", "delay:1", "action-uniform:0.05")
+    assert cfg.disrupt.parsed[1] == ("failure", 0.3)
+    assert (cfg.disrupt.nominal_share, cfg.disrupt.adversarial_every) == (0.4, 10)
+    assert cfg.init_from == "policies/paper-4-targets.safetensors"
+    assert PPOConfig.from_dict(cfg.to_dict()) == cfg  # what a checkpoint and the bundle's metadata keep
+    plain = train_command.build_config(_parser().parse_args(["--scenario", "s.json", "--out", "p"]))
+    assert plain.disrupt is None and plain.init_from is None
+
+
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["--disrupt", "delay:1.5"], "whole number"),
+        (["--disrupt", "failure:0"], "(0, 1]"),
+        (["--disrupt", "environment-uniform:1"], "[0, 1)"),
+        (["--disrupt", "dropout:1"], "[0, 1)"),
+        (["--disrupt", "warp:1"], "cannot train under"),
+        (["--disrupt-nominal-share", "0.5"], "needs --disrupt"),
+        (["--disrupt", "delay:1", "--disrupt-nominal-share", "1.5"], "nominal_share"),
+    ],
+)
+def test_bad_disruptions_are_one_line_exit_2(tmp_path, capsys, argv, words):
+    out = str(tmp_path / "p.safetensors")
+    try:
+        rc = main(["--scenario", "preset:paper-4-targets", "--out", out, "--quiet", *argv])
+    except SystemExit as exc:  # argparse's own usage errors
+        rc = exc.code
+    assert rc == 2
+    assert words in _one_error_line(capsys)
+
+
+def test_init_from_another_architecture_is_a_user_error(tmp_path, capsys):
+    out = str(tmp_path / "p.safetensors")
+    argv = ["--scenario", "preset:paper-4-targets", "--out", out, "--quiet", "--hidden", "8", "8"]
+    assert main([*argv, "--init-from", "policies/paper-4-targets.safetensors"]) == 2
+    assert "--init-from" in _one_error_line(capsys)
+    assert main([*argv, "--init-from", str(tmp_path / "missing.safetensors")]) == 2
+    _one_error_line(capsys)

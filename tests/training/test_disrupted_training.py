@@ -1,0 +1,135 @@
+"""Training under SPEC §6b disruptions: the rows' worlds in the env are the mixture's draws,
+rows draw again when they restart (and only then), runs are deterministic and resumable, and
+on a tiny case training under a disruption beats training without it on the disrupted ECT."""
+
+import dataclasses
+import math
+
+import pytest
+import torch
+from harvest_core.sim.disruption import NEVER
+
+from harvest_core.sim.env import BatchedEnv
+from harvest_core.training import ppo
+from harvest_core.training.config import DisruptionConfig
+from harvest_core.training.disrupted import DisruptedTraining, apply_rows, evaluate_rows
+from harvest_core.training.disruption_mixture import Mixture
+from harvest_core.training.ppo import make_network, train
+
+
+def _rows_world(env, state):
+    d = state.disruption
+    st = env.tensors
+    return d.k / st.k, d.bandwidth / st.bandwidth, d.data / st.data
+
+
+def test_the_env_runs_each_rows_draw(tiny_scenario):
+    cfg = DisruptionConfig(("environment-uniform:0.3", "failure:0.5", "delay:2", "action-uniform:0.1"))
+    mix = Mixture(cfg, tiny_scenario.n_agents, tiny_scenario.n_targets)
+    rows = mix.draw(64, torch.Generator().manual_seed(0), nominal_steps=4)
+    env = BatchedEnv(tiny_scenario, 64)
+    state = apply_rows(env, env.initial_state(), None, rows)
+    k, bandwidth, data = _rows_world(env, state)
+    torch.testing.assert_close(torch.stack([k, bandwidth, data], dim=1), rows.factors, rtol=1e-12, atol=0)
+    d = state.disruption
+    failing = rows.failure_agent >= 0
+    assert torch.equal(d.stop_step[failing, 0], rows.failure_step[failing])  # one agent: agent 0
+    assert torch.all(d.stop_step[~failing] == NEVER)
+    assert torch.equal(d.delay, rows.delay) and torch.equal(d.action_noise, rows.action_noise)
+
+
+def test_only_restarting_rows_draw_again(tiny_scenario):
+    cfg = DisruptionConfig(("environment-uniform:0.3",), nominal_share=0.0)
+    env = BatchedEnv(tiny_scenario, 8)
+    training = DisruptedTraining(tiny_scenario, cfg, 8, seed=0, nominal_steps=4)
+    gen = torch.Generator().manual_seed(1)
+    state = training.start(env, env.initial_state(), gen)
+    before = torch.stack(_rows_world(env, state), dim=1)
+    mask = torch.tensor([False, True, False, False, True, False, False, True])
+    after_state = training.restart(env, env.reset_where(state, mask), mask, gen)
+    after = torch.stack(_rows_world(env, after_state), dim=1)
+    assert torch.equal(after[~mask], before[~mask])
+    assert bool((after[mask] != before[mask]).all())
+    torch.testing.assert_close(after, training.rows.factors, rtol=1e-12, atol=0)
+
+
+def test_autoreset_redraws_during_training(tiny_scenario, tiny_config):
+    """Every row that ended during a rollout runs a new draw afterwards; none that did not."""
+    # Wide factors (data 0.1 to 1.9 times) and 3 steps: some rows end, some do not.
+    disrupt = DisruptionConfig(("environment-uniform:0.9",), nominal_share=0.0)
+    cfg = dataclasses.replace(tiny_config, disrupt=disrupt, total_steps=256, rollout_steps=3)
+    run = ppo._Run(tiny_scenario, cfg)
+    first = run.disrupted.rows.factors.clone()
+    roll = ppo._rollout(run)
+    ended = roll["ended"].any(dim=0)
+    assert bool(ended.any()) and not bool(ended.all())
+    now = run.disrupted.rows.factors
+    assert torch.equal(now[~ended], first[~ended])
+    assert bool((now[ended] != first[ended]).any(dim=(1, 2)).all())
+    k, bandwidth, data = _rows_world(run.env, run.state)
+    torch.testing.assert_close(torch.stack([k, bandwidth, data], dim=1), now, rtol=1e-12, atol=0)
+
+
+def test_disrupted_run_is_deterministic_and_resumes_bit_for_bit(tiny_scenario, tiny_config, tmp_path):
+    disrupt = DisruptionConfig(
+        ("environment-uniform:0.3", "delay:1", "dropout:0.2", "action-uniform:0.05", "uniform:0.05"),
+        adversarial_every=2,
+        adversarial_vertices=8,
+        eval_episodes=8,
+    )
+    cfg = dataclasses.replace(tiny_config, total_steps=16 * 16 * 4, disrupt=disrupt, eval_every=2, keep_best=False)
+    a, b = train(tiny_scenario, cfg), train(tiny_scenario, cfg)
+    assert all(torch.equal(x, y) for x, y in zip(a.net.state_dict().values(), b.net.state_dict().values(), strict=True))
+    half = tmp_path / "half.ckpt.pt"
+    train(tiny_scenario, cfg, checkpoint=half, stop_after=2)
+    resumed = train(tiny_scenario, cfg, resume=half)
+    assert all(
+        torch.equal(x, y) for x, y in zip(a.net.state_dict().values(), resumed.net.state_dict().values(), strict=True)
+    )
+    assert [r["train_ect"] for r in resumed.curve] == [r["train_ect"] for r in a.curve]
+    evaluated = [r for r in a.curve if "eval_disrupted_ect" in r]
+    assert evaluated and all(math.isfinite(r["eval_disrupted_ect"]) for r in evaluated)
+    assert any("worst_environment-uniform" in r for r in a.curve)
+
+
+def test_evaluate_rows_matches_the_env_outcome_of_each_row_alone(tiny_scenario):
+    """The batched evaluation of different rows equals each row run alone in its own world."""
+    cfg = DisruptionConfig(("environment-uniform:0.4", "delay:1"), nominal_share=0.0)
+    rows = Mixture(cfg, 1, 1).draw(6, torch.Generator().manual_seed(4), nominal_steps=4)
+    net = make_network(tiny_scenario, ppo.PPOConfig(hidden=(8,), critic_hidden=(8,)))
+    together = evaluate_rows(tiny_scenario, net, rows, torch.Generator().manual_seed(0))
+    for i in range(6):
+        one = rows.rows(torch.tensor([i]))
+        factors = one.factors[0]
+        world = tiny_scenario.model_copy(
+            update={
+                "targets": [
+                    t.model_copy(
+                        update={
+                            "k": t.k * float(factors[0, j]),
+                            "bandwidth": t.bandwidth * float(factors[1, j]),
+                            "data": t.data * float(factors[2, j]),
+                        }
+                    )
+                    for j, t in enumerate(tiny_scenario.targets)
+                ]
+            }
+        )
+        alone = evaluate_rows(world, net, one._replace(factors=torch.ones_like(one.factors)), torch.Generator())
+        assert float(together[i]) == pytest.approx(float(alone[0]), rel=1e-9)
+
+
+def test_training_under_disruption_improves_the_disrupted_ect(tiny_scenario, tiny_config):
+    """Fixed seed, same budget: the policy trained under environment-uniform 0.8 has a lower
+    mean ECT on disrupted worlds than the one trained without (the plain one flies straight
+    home and, in a world with less rate and more data, finishes far from the target)."""
+    base = dataclasses.replace(tiny_config, total_steps=16 * 16 * 40, lr=1e-2, eval_every=5)
+    disrupt = DisruptionConfig(("environment-uniform:0.8",), nominal_share=0.25, eval_episodes=32)
+    plain = train(tiny_scenario, base)
+    robust = train(tiny_scenario, dataclasses.replace(base, disrupt=disrupt))
+    test_rows = Mixture(dataclasses.replace(disrupt, nominal_share=0.0), 1, 1).draw(
+        256, torch.Generator().manual_seed(99), nominal_steps=4
+    )
+    plain_ect = evaluate_rows(tiny_scenario, plain.net, test_rows, torch.Generator()).mean().item()
+    robust_ect = evaluate_rows(tiny_scenario, robust.net, test_rows, torch.Generator()).mean().item()
+    assert robust_ect < 0.85 * plain_ect, (plain_ect, robust_ect)
