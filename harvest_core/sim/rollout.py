@@ -79,14 +79,24 @@ def run_episodes(
 
 
 def run_autoreset(
-    env: BatchedEnv, act: ActFn, state: EnvState, steps: int, generator: torch.Generator | None = None
+    env: BatchedEnv,
+    act: ActFn,
+    state: EnvState,
+    steps: int,
+    generator: torch.Generator | None = None,
+    restart: Callable[[EnvState, Tensor], EnvState] | None = None,
 ) -> Iterator[Transition]:
     """Step the whole batch `steps` times; an episode that ends starts again at once (a
-    disrupted row keeps its disruption: see `BatchedEnv.reset_where`)."""
+    disrupted row keeps its disruption: see `BatchedEnv.reset_where`). `restart(state, mask)`,
+    when given, is applied to the batch after the rows in mask (E,) bool were reset, before
+    the next step: training under disruptions draws those rows' new disruptions there."""
     rows = torch.arange(int(state.steps.shape[0]))
     for n in range(steps):
         obs, result = _step(env, act, state, rows, n, generator)
-        state = env.reset_where(result.state, result.terminated | result.truncated)
+        ended = result.terminated | result.truncated
+        state = env.reset_where(result.state, ended)
+        if restart is not None and bool(ended.any()):
+            state = restart(state, ended)
         yield Transition(n, rows, obs, result, state)
 
 
