@@ -15,7 +15,7 @@ import math
 import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Literal, Protocol
+from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field
@@ -60,6 +60,10 @@ def component_mask(components: str, n_agents: int, n_targets: int) -> Tensor:
             raise ValueError(f"components {components!r}: agent {j} does not exist (agents 0 to {n_agents - 1})")
         mask[2 * j : 2 * j + 2] = 1.0
     return mask
+
+
+if TYPE_CHECKING:
+    from harvest_core.policies.bundle import PolicyBundle
 
 
 class NoSettings(BaseModel):
@@ -151,9 +155,14 @@ def at_least_zero(epsilon: float) -> str | None:
     return None if math.isfinite(epsilon) and epsilon >= 0 else "must be a finite number >= 0"
 
 
+def needs_nothing_more(bundle: PolicyBundle, settings: BaseModel) -> None:
+    """The check of an attack that needs nothing of the policy file beyond its network."""
+
+
 @dataclass(frozen=True)
 class Attack:
-    """A registered attack: `build(context, settings)` makes its Perturbation."""
+    """A registered attack: `build(context, settings)` makes its Perturbation;
+    `check_bundle(bundle, settings)` refuses a policy file it cannot run on."""
 
     name: str
     settings_model: type[BaseModel]
@@ -164,8 +173,10 @@ class Attack:
     # identical, since all start alike and the policy acts on its mean: the evaluator then
     # simulates one episode and counts it `episodes` times (the same numbers, far cheaper).
     stochastic: bool = True
-    # Needs the bundle's critic tensors: refused at submission when the bundle has none.
-    needs_critic: bool = False
+    # What the attack, with these settings, needs of the policy file beyond its network (a
+    # critic, log_std): EvaluationError (about the policy, no `loc`) when the file lacks it.
+    # Called at submission, so such a request is refused before it is queued.
+    check_bundle: Callable[[PolicyBundle, BaseModel], None] = needs_nothing_more
     description: str = ""
     # SPEC §6b: what the attack disrupts, what its epsilon means, and the check of an epsilon
     # (None if it is valid, else why not, in words that complete "epsilon E ...").

@@ -84,19 +84,18 @@ def run_autoreset(
     state: EnvState,
     steps: int,
     generator: torch.Generator | None = None,
-    restart: Callable[[EnvState, Tensor], EnvState] | None = None,
+    on_reset: Callable[[EnvState, Tensor], EnvState] | None = None,
 ) -> Iterator[Transition]:
-    """Step the whole batch `steps` times; an episode that ends starts again at once (a
-    disrupted row keeps its disruption: see `BatchedEnv.reset_where`). `restart(state, mask)`,
-    when given, is applied to the batch after the rows in mask (E,) bool were reset, before
-    the next step: training under disruptions draws those rows' new disruptions there."""
+    """Step the whole batch `steps` times; an episode that ends starts again at once. A
+    disrupted row keeps its disruption (`BatchedEnv.reset_where`) unless `on_reset(state,
+    rows)` gives the restarted rows (L,) int64 new ones (e.g. `disruption_mix.draw_mixture`)."""
     rows = torch.arange(int(state.steps.shape[0]))
     for n in range(steps):
         obs, result = _step(env, act, state, rows, n, generator)
         ended = result.terminated | result.truncated
         state = env.reset_where(result.state, ended)
-        if restart is not None and bool(ended.any()):
-            state = restart(state, ended)
+        if on_reset is not None and bool(ended.any()):
+            state = on_reset(state, ended.nonzero().squeeze(1))
         yield Transition(n, rows, obs, result, state)
 
 

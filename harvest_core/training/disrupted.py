@@ -88,12 +88,14 @@ class DisruptedTraining:
         self.rows = self.mixture.draw(self.batch, generator, self.nominal_steps)
         return apply_rows(env, state, None, self.rows)
 
-    def restart(self, env: BatchedEnv, state: EnvState, mask: Tensor, generator: torch.Generator) -> EnvState:
-        """The rows where mask (E,) is set (they have just been reset) draw again."""
+    def restart(self, env: BatchedEnv, state: EnvState, index: Tensor, generator: torch.Generator) -> EnvState:
+        """The rows `index` (L,) int64 (they have just been reset) draw again. The draw is made
+        for the whole batch, so that a row's draw does not depend on which others restart."""
         assert self.rows is not None
         fresh = self.mixture.draw(self.batch, generator, self.nominal_steps)
+        mask = torch.zeros(self.batch, dtype=torch.bool)
+        mask[index] = True
         self.rows = self.rows.where(mask, fresh)
-        index = mask.nonzero().squeeze(1)
         return apply_rows(env, state, index, self.rows.rows(index))
 
     def evaluation_set(self) -> RowDisruptions:

@@ -208,7 +208,9 @@ class _Run:
             self.adv_opt.load_state_dict(p["adv_opt"])
         self.gen.set_state(p["rng"])
         saved = p.get("env_disruption")
-        self.state = EnvState(*p["env_state"][: len(EnvState._fields) - 1], None if saved is None else RowDisruption(*saved))
+        self.state = EnvState(
+            *p["env_state"][: len(EnvState._fields) - 1], None if saved is None else RowDisruption(*saved)
+        )
         self.ep_return = p["ep_return"]
         self.update, self.env_steps, self.wall = p["update"], p["env_steps"], p["wall"]
         self.curve, self.recent = p["curve"], deque((tuple(r) for r in p["recent"]), maxlen=256)
@@ -245,13 +247,13 @@ def _rollout(run: _Run) -> dict[str, Tensor]:
             buf[k].append(v)
         return polar_action(sample, cfg.action_head, env.rho_max)
 
-    def restart(state: EnvState, mask: Tensor) -> EnvState:
+    def restart(state: EnvState, rows: Tensor) -> EnvState:
         assert disrupted is not None
-        return disrupted.restart(env, state, mask, run.gen)
+        return disrupted.restart(env, state, rows, run.gen)
 
     state = run.state
     with torch.no_grad():
-        for tr in run_autoreset(env, act, run.state, s, run.gen, restart=None if disrupted is None else restart):
+        for tr in run_autoreset(env, act, run.state, s, run.gen, on_reset=None if disrupted is None else restart):
             res, state = tr.result, tr.state
             # The critic judges the true state (an asymmetric critic: it is not the policy, and a
             # delayed row's value depends on where the agents are, not on what they were shown).

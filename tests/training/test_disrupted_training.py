@@ -7,8 +7,8 @@ import math
 
 import pytest
 import torch
-from harvest_core.sim.disruption import NEVER
 
+from harvest_core.sim.disruption import NEVER
 from harvest_core.sim.env import BatchedEnv
 from harvest_core.training import ppo
 from harvest_core.training.config import DisruptionConfig
@@ -46,7 +46,7 @@ def test_only_restarting_rows_draw_again(tiny_scenario):
     state = training.start(env, env.initial_state(), gen)
     before = torch.stack(_rows_world(env, state), dim=1)
     mask = torch.tensor([False, True, False, False, True, False, False, True])
-    after_state = training.restart(env, env.reset_where(state, mask), mask, gen)
+    after_state = training.restart(env, env.reset_where(state, mask), mask.nonzero().squeeze(1), gen)
     after = torch.stack(_rows_world(env, after_state), dim=1)
     assert torch.equal(after[~mask], before[~mask])
     assert bool((after[mask] != before[mask]).all())
