@@ -8,15 +8,17 @@ import json
 import sys
 from typing import Any
 
+from harvest_core.errors import HarvestError
+
 
 def emit_scenario(scenario: Any, out: str | None) -> int:
     """A scenario file (SPEC §1 JSON) written to `out`, or to stdout when there is none; the
     exit status of the command that made it (`presets show`, `scenario generate`)."""
-    from harvest_cli.core_commands import _write_atomic
+    from harvest_cli.output import write_atomic
 
     text = json.dumps(scenario.model_dump(mode="json"), indent=2) + "\n"
     if out:
-        _write_atomic(out, text.encode())
+        write_atomic(out, text.encode())
     else:
         sys.stdout.write(text)
     return 0
@@ -30,10 +32,11 @@ def cmd_presets_show(args: argparse.Namespace) -> int:
 
 
 def attack_catalog(policy: Any = None) -> list[dict[str, Any]]:
-    """[{name, description, stochastic, applies_to, settings: {field: {default, type, description,
-    bounds}}}] read off each attack's pydantic settings model, so it cannot drift from what is
-    accepted. Given a policy bundle, each entry also says whether the attack, with its default
-    settings, applies to it (`applies`) and, where not, why (`refused`): the attack's own check."""
+    """[{name, description, stochastic, disrupts, epsilon_means, components, applies_to, settings:
+    {field: {default, type, description, bounds}}}] read off each attack's registration and
+    pydantic settings model, so it cannot drift from what is accepted. Given a policy bundle,
+    each entry also says whether the attack, with its default settings, applies to it
+    (`applies`) and, where not, why (`refused`): the attack's own check_bundle."""
     from harvest_core.attacks import ATTACKS
 
     catalog = []
@@ -66,14 +69,18 @@ def attack_catalog(policy: Any = None) -> list[dict[str, Any]]:
             "name": attack.name,
             "description": attack.description,
             "stochastic": attack.stochastic,
+            "disrupts": attack.target,
+            "epsilon_means": attack.epsilon_means,
+            "components": attack.has_components,
             "applies_to": attack.applies_to,
             "settings": settings,
         }
         if policy is not None:
-            refusal = attack.check_bundle(policy.manifest, frozenset(policy.tensors), attack.settings_model())
-            entry["applies"] = refusal is None
-            if refusal is not None:
-                entry["refused"] = refusal
+            try:
+                attack.check_bundle(policy, attack.settings_model())
+                entry["applies"] = True
+            except HarvestError as exc:
+                entry["applies"], entry["refused"] = False, str(exc)
         catalog.append(entry)
     return catalog
 
@@ -90,6 +97,7 @@ def cmd_attacks(args: argparse.Namespace) -> int:
         return 0
     for attack in catalog:
         print(f"{attack['name']}: {attack['description']}")
+        print(f"  disrupts the {attack['disrupts']}; epsilon: {attack['epsilon_means']}")
         if policy is None:
             print(f"  applies to: {attack['applies_to']}")
         else:
@@ -109,7 +117,8 @@ def cmd_attacks(args: argparse.Namespace) -> int:
             extra = f" ({', '.join(bounds)})" if bounds else ""
             print(f"  {field} = {json.dumps(spec['default'])}{choices}{extra}  {spec.get('description', '')}".rstrip())
     print(
-        '\nSet them with --attack-settings \'{"pgd": {"steps": 20}}\' (JSON or a file); --json for this list as JSON.'
+        '\nSet them with --attack-settings \'{"pgd": {"steps": 20}}\' (JSON or a file); give an attack its own '
+        "epsilons with --attack-epsilons '{\"delay\": [1, 2]}'; --json for this list as JSON."
     )
     return 0
 

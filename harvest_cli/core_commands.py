@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
 
 from harvest_cli.errors import EXIT_GATE_FAILED
+from harvest_cli.output import print_json, write_atomic
 from harvest_core.errors import HarvestError
 
 SCENARIO_HELP = "a scenario JSON file, or preset:NAME (see `harvest presets`)"
@@ -40,35 +39,11 @@ def _json_arg(value: str, what: str) -> Any:
     return _read_json(text.removeprefix("@"), what)
 
 
-def _umask() -> int:
-    current = os.umask(0o022)
-    os.umask(current)
-    return current
-
-
-def _write_atomic(path: str, data: bytes) -> None:
-    target = Path(path)
-    try:
-        target.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.")
-        # mkstemp creates 0600; reports and bundles are meant to be shared: 0666 & ~umask, as open() would.
-        os.fchmod(fd, 0o666 & ~_umask())
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-        os.replace(tmp, target)
-    except OSError as exc:
-        raise HarvestError(f"cannot write {path!r}: {exc.strerror or exc}") from None
-
-
-def _print_json(obj: Any) -> None:
-    sys.stdout.write(json.dumps(obj, indent=2, allow_nan=False) + "\n")
-
-
 def cmd_presets(args: argparse.Namespace) -> int:
     from harvest_core.sim.scenario import PRESETS
 
     if args.json:
-        _print_json({name: s.model_dump(mode="json") for name, s in PRESETS.items()})
+        print_json({name: s.model_dump(mode="json") for name, s in PRESETS.items()})
         return 0
     for name, s in PRESETS.items():
         print(
@@ -83,17 +58,17 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(args.scenario)
     actions = parse_actions(_read_json(args.actions, "actions file"), scenario.n_agents)
-    _print_json(simulate(scenario, actions))
+    print_json(simulate(scenario, actions))
     return 0
 
 
-def _labelled(bar: Any, attacks: list[str], epsilons: list[float]) -> Any:
+def _labelled(bar: Any, attacks: list[str], epsilons: list[float], own: dict[str, Any] | None = None) -> Any:
     """Progress whose label names the condition running (evaluate reports one fraction over
     all conditions, in plan order, each an equal share)."""
-    from harvest_core.evaluation.evaluate import plan_conditions
+    from harvest_core.evaluation.request import plan_conditions
 
     try:
-        plan = plan_conditions(attacks, epsilons)
+        plan = plan_conditions(attacks, epsilons, own)
     except HarvestError:
         return bar  # evaluate raises the same error with its own message
 
@@ -109,6 +84,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     import torch
 
     from harvest_cli.progress import ProgressBar
+    from harvest_core.allocation import buffers_kept
     from harvest_core.evaluation.evaluate import evaluate
     from harvest_core.policies.bundle import load_bundle
     from harvest_core.sim.scenario import load_scenario
@@ -144,16 +120,17 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 )
             return plan_reference(scenario, time_limit=args.reference_time_limit, seed=args.seed)
 
-    report = evaluate(
-        scenario,
-        bundle,
-        **request,
-        progress=_labelled(bar, args.attack, args.epsilon),
-        reference=reference,
-        radius=radius,
-    )
+    with buffers_kept():  # this process is ours: freed buffers kept for reuse (harvest_core.allocation)
+        report = evaluate(
+            scenario,
+            bundle,
+            **request,
+            progress=_labelled(bar, args.attack, args.epsilon, request["attack_epsilons"]),
+            reference=reference,
+            radius=radius,
+        )
     if args.junit:
-        from harvest_cli.junit import junit_xml
+        from harvest_core.evaluation.junit import junit_xml
 
         return emit_report(report, args, junit_xml(report))
     return emit_report(report, args)
@@ -162,17 +139,18 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 def _print_estimate(scenario: Any, bundle: Any, args: argparse.Namespace, gate: Any, settings: Any, radius: Any) -> int:
     """`evaluate --estimate`: the cost model's estimate of the run (harvest_core.evaluation.cost), not the run."""
     from harvest_core.evaluation.cost import estimate_request
-    from harvest_core.evaluation.evaluate import MAX_EPISODES, check_request
+    from harvest_core.evaluation.request import MAX_EPISODES, check_request
 
     if not 1 <= args.episodes <= MAX_EPISODES:
         raise HarvestError(f"episodes must be between 1 and {MAX_EPISODES}, got {args.episodes}")
     bundle.check_scenario(scenario)
-    checked = check_request(args.attack, args.epsilon, settings, gate, bundle, radius)
+    own = _attack_epsilons(args)
+    checked = check_request(args.attack, args.epsilon, settings, gate, bundle, radius, attack_epsilons=own)
     shift = checked.gate.max_certified_action_shift if checked.gate is not None else None
     found, _ = estimate_request(
         scenario, checked, bundle, args.episodes, reference=args.reference, gate_max_shift=shift
     )
-    _print_json({"estimated_seconds": found.seconds, "parts": found.parts})
+    print_json({"estimated_seconds": found.seconds, "parts": found.parts})
     return 0
 
 
@@ -193,7 +171,18 @@ def evaluate_request(args: argparse.Namespace) -> dict[str, Any]:
         "seed": args.seed,
         "gate": gate,
         "attack_settings": settings,
+        "attack_epsilons": _attack_epsilons(args),
     }
+
+
+def _attack_epsilons(args: argparse.Namespace) -> dict[str, Any] | None:
+    """--attack-epsilons: each attack's own epsilons, a JSON object of lists (or a file of one)."""
+    if not args.attack_epsilons:
+        return None
+    own = _json_arg(args.attack_epsilons, "attack epsilons")
+    if not isinstance(own, dict) or not all(isinstance(v, list) for v in own.values()):
+        raise HarvestError('attack epsilons must be a JSON object of lists such as {"delay": [1, 2]}')
+    return own
 
 
 def emit_report(report: dict[str, Any], args: argparse.Namespace, junit: bytes | None = None) -> int:
@@ -206,10 +195,10 @@ def emit_report(report: dict[str, Any], args: argparse.Namespace, junit: bytes |
     out, junit_path = args.out, args.junit
     text = json.dumps(report, indent=2, allow_nan=False) + "\n"
     if out:
-        _write_atomic(out, text.encode())
+        write_atomic(out, text.encode())
     sys.stdout.write(text)
     if junit_path and junit is not None:
-        _write_atomic(junit_path, junit)
+        write_atomic(junit_path, junit)
     if args.summary:
         from harvest_cli.report_commands import summary_table
 
@@ -236,7 +225,7 @@ def cmd_policy_init(args: argparse.Namespace) -> int:
         scenario, hidden=args.hidden, activation=args.activation, action_head=args.action_head, seed=args.seed
     )
     bundle, data = net.to_bundle()
-    _write_atomic(args.out, data)
+    write_atomic(args.out, data)
     print(json.dumps({"out": args.out, "sha256": bundle.sha256, "manifest": bundle.manifest.model_dump()}))
     return 0
 
@@ -256,7 +245,7 @@ def cmd_policy_inspect(args: argparse.Namespace) -> int:
     # Entries such as harvest.training are JSON inside a string (safetensors metadata is
     # str -> str): print them as the objects they are.
     info["metadata"] = {key: _json_or_text(value) for key, value in info["metadata"].items()}
-    _print_json(info)
+    print_json(info)
     return 0
 
 
@@ -270,8 +259,9 @@ def add_evaluate_arguments(p: argparse.ArgumentParser) -> None:
         action="extend",
         default=[],
         metavar="NAME",
-        help="attacks: uniform, learned, pgd, optimal, critic; settings and defaults: `harvest attacks` (the "
-        "nominal condition is always run)",
+        help="attacks on the observation (uniform, learned, pgd, optimal, critic) and disruptions (action-uniform, "
+        "action-optimal, delay, dropout, environment-uniform, environment-worst, failure); settings, defaults and "
+        "what each epsilon means: `harvest attacks` (the nominal condition is always run)",
     )
     p.add_argument(
         "--epsilon",
@@ -280,7 +270,12 @@ def add_evaluate_arguments(p: argparse.ArgumentParser) -> None:
         type=float,
         default=[],
         metavar="E",
-        help="L-inf budgets, e.g. 0.025 0.05",
+        help="budgets, e.g. 0.025 0.05 (each attack's meaning: an L-inf radius, steps of delay, a probability...)",
+    )
+    p.add_argument(
+        "--attack-epsilons",
+        metavar="JSON|FILE",
+        help='an attack\'s own epsilons instead of --epsilon, e.g. \'{"delay": [1, 2], "failure": [0.5]}\'',
     )
     p.add_argument("--episodes", type=int, default=100, help="episodes per condition")
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw (same seed, same report)")
@@ -343,7 +338,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="add the report's reference block: lower bound, best known ECT (a `harvest plan` run now), optimality gap",
     )
     p.add_argument(
-        "--reference-time-limit", type=float, default=60.0, metavar="SECONDS", help="CPU seconds for the reference plan"
+        "--reference-time-limit",
+        type=float,
+        default=60.0,
+        metavar="SECONDS",
+        help="CPU seconds for the reference plan, and again for its proved bound",
     )
     p.add_argument(
         "--radius",

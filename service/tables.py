@@ -1,4 +1,4 @@
-"""The service's own tables, in SQLAlchemy Core like the queue's (workers.tables), on the same
+"""The service's own tables, in SQLAlchemy Core like the queue's (harvest_store.tables), on the same
 MetaData, so that one Alembic history creates them and the queue's tables together. Every
 resource row has an owner: the id of the API key that created it, and every query filters on it."""
 
@@ -8,10 +8,10 @@ from typing import Any
 
 from sqlalchemy import JSON, Column, Float, ForeignKey, Index, Integer, Row, String, Table, insert
 
-from workers.db import Database
-from workers.tables import metadata
+from harvest_store.db import Database
+from harvest_store.tables import metadata
 
-__all__ = ["api_keys", "insert_row", "metadata", "policies", "scenarios"]
+__all__ = ["api_keys", "insert_row", "metadata", "policies", "scenarios", "ui_sessions"]
 
 # A bearer token, stored as its sha256 only (service.auth). The key's id is the owner of what it creates.
 api_keys = Table(
@@ -41,12 +41,24 @@ policies = Table(
     metadata,
     Column("id", String(40), primary_key=True),
     Column("owner", String(40), ForeignKey("api_keys.id"), nullable=False),
-    Column("sha256", String(64), nullable=False),  # also the name of its blob (workers.blobs)
+    Column("sha256", String(64), nullable=False),  # also the name of its blob (harvest_store.blobs)
     Column("size_bytes", Integer, nullable=False),
     Column("filename", String(255), nullable=True),
     Column("manifest", JSON, nullable=False),
     Column("created_at", Float, nullable=False),
     Index(None, "owner", "id"),
+)
+
+# A dashboard sign-in (service.ui.session): the sha256 of the cookie's random token, never the
+# token. Deleted at sign-out; rows past expires_at are dead and deleted at the next sign-in.
+ui_sessions = Table(
+    "ui_sessions",
+    metadata,
+    Column("id", String(64), primary_key=True),
+    Column("owner", String(40), ForeignKey("api_keys.id"), nullable=False),
+    Column("created_at", Float, nullable=False),
+    Column("expires_at", Float, nullable=False),
+    Index(None, "expires_at"),
 )
 
 

@@ -29,9 +29,9 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor
 
-from harvest_core.attacks.base import Attack, AttackContext
+from harvest_core.attacks.base import Attack, AttackContext, components_field
 from harvest_core.errors import EvaluationError
-from harvest_core.policies.bundle import PolicyManifest
+from harvest_core.policies.bundle import PolicyBundle
 from harvest_core.policies.network import PolicyNetwork, lattice_moves, polar_action
 from harvest_core.sim.channel import harvest_by_target
 from harvest_core.sim.env import BatchedEnv
@@ -50,6 +50,7 @@ class CriticSettings(BaseModel):
     steps: int = Field(10, ge=1, le=200, description="descent steps per observation")
     step_size: float = Field(0.25, gt=0, le=2, allow_inf_nan=False, description="step length as a fraction of epsilon")
     random_start: bool = Field(True, description="start from U[-eps, eps]; False starts at the true observation")
+    components: str = components_field()
 
 
 @dataclass
@@ -58,6 +59,7 @@ class CriticAttack:
     env: BatchedEnv
     epsilon: float
     settings: CriticSettings
+    mask: Tensor | None = None  # (2M + T,) the components delta may change; None: all
     _sums: dict[str, float] = field(default_factory=lambda: {"clean": 0.0, "final": 0.0, "count": 0.0})
 
     def value_after(self, obs: Tensor, rho: Tensor, alpha: Tensor) -> Tensor:
@@ -100,7 +102,7 @@ class CriticAttack:
         eps, step = self.epsilon, self.settings.step_size * self.epsilon
         if self.settings.random_start:
             noise = torch.rand(obs.shape, generator=generator, dtype=obs.dtype, device=obs.device)
-            x_adv = obs + eps * (2.0 * noise - 1.0)
+            x_adv = obs + self._masked(eps * (2.0 * noise - 1.0))
         else:
             x_adv = obs.clone()
         with torch.no_grad():
@@ -112,7 +114,7 @@ class CriticAttack:
                 x_var = x_adv.detach().requires_grad_(True)
                 (grad,) = torch.autograd.grad(self.objective(obs, x_var, values).sum(), x_var)
             # Descent on V, projected onto the L-inf ball around the true observation.
-            x_adv = obs + (x_adv - step * grad.sign() - obs).clamp(-eps, eps)
+            x_adv = obs + (x_adv - step * self._masked(grad.sign()) - obs).clamp(-eps, eps)
             with torch.no_grad():
                 v = self.next_value(obs, x_adv)
             lower = v < best_v
@@ -123,6 +125,9 @@ class CriticAttack:
         self._sums["count"] += float(best_v.numel())
         return best.detach()
 
+    def _masked(self, delta: Tensor) -> Tensor:
+        return delta if self.mask is None else delta * self.mask
+
     def diagnostics(self) -> dict[str, float]:
         # How far the attack pushed the critic's value of the next state below the value
         # the unperturbed action leads to (means over every observation perturbed).
@@ -132,15 +137,17 @@ class CriticAttack:
         return {"next_value_clean_mean": self._sums["clean"] / n, "next_value_mean": self._sums["final"] / n}
 
 
+def check_bundle(bundle: PolicyBundle, settings: BaseModel) -> None:
+    """The critic's tensors (critic.K.weight/bias) must be in the file."""
+    if not any(name.startswith("critic.") for name in bundle.tensors):
+        raise EvaluationError(NO_CRITIC)
+
+
 def build(context: AttackContext, settings: BaseModel) -> CriticAttack:
     assert isinstance(settings, CriticSettings)
     if context.network.critic is None:
         raise EvaluationError(NO_CRITIC)
-    return CriticAttack(context.network, context.env, float(context.epsilon), settings)
-
-
-def check_bundle(manifest: PolicyManifest, tensors: frozenset[str], settings: BaseModel) -> str | None:
-    return None if any(name.startswith("critic.") for name in tensors) else NO_CRITIC
+    return CriticAttack(context.network, context.env, float(context.epsilon), settings, context.components)
 
 
 ATTACK = Attack(
@@ -148,7 +155,7 @@ ATTACK = Attack(
     CriticSettings,
     build,
     check_bundle=check_bundle,
-    applies_to="bundles with critic tensors (critic.K.weight/bias), any action head",
     description="per-observation projected gradient descent on the critic's value of the next state, through the exact "
     "step",
+    applies_to="bundles with critic tensors (critic.K.weight/bias), any action head",
 )

@@ -34,7 +34,7 @@ from pydantic import BaseModel
 from torch import Tensor
 
 from harvest_core.errors import EvaluationError
-from harvest_core.policies.bundle import PolicyManifest
+from harvest_core.policies.bundle import PolicyBundle
 from harvest_core.policies.network import PolicyNetwork, displacement, lattice_agents, lattice_moves, polar_displacement
 
 DivergenceKind = Literal["displacement", "kl", "softmax"]
@@ -83,17 +83,6 @@ def gaussian_kl(clean_out: Tensor, adv_out: Tensor, log_std: Tensor) -> Tensor:
     return 0.5 * ((adv_out - clean_out).square() * inv_var).sum(dim=-1)
 
 
-def divergence_check(attack: str) -> Callable[[PolicyManifest, frozenset[str], BaseModel], str | None]:
-    """The bundle check of an attack that maximises a divergence (pgd, learned): its
-    `divergence` setting must have what it compares in this bundle."""
-
-    def check(manifest: PolicyManifest, tensors: frozenset[str], settings: BaseModel) -> str | None:
-        refusal = divergence_refusal(manifest.action_head, "log_std" in tensors, settings.divergence)
-        return None if refusal is None else f"attack {attack!r}: {refusal}"
-
-    return check
-
-
 DIVERGENCE_APPLIES = (
     "every policy bundle (divergence 'kl': bundles with log_std; 'softmax': lattice bundles; 'displacement' on a "
     "lattice head: between the softmax-expected moves)"
@@ -119,3 +108,16 @@ def make_divergence(network: PolicyNetwork, kind: str, rho_max: float) -> Diverg
         log_std = network.log_std.detach()
         return lambda clean, adv: gaussian_kl(clean, adv, log_std)
     raise EvaluationError(f"unknown divergence {kind!r}; known: displacement, kl, softmax")
+
+
+def divergence_check(attack: str) -> Callable[[PolicyBundle, BaseModel], None]:
+    """The check_bundle of an attack with a `divergence` setting: "kl" needs the Gaussians'
+    spread, which only a policy file with log_std has; "softmax" a lattice head's outputs."""
+
+    def check_bundle(bundle: PolicyBundle, settings: BaseModel) -> None:
+        kind = getattr(settings, "divergence", "displacement")
+        refusal = divergence_refusal(bundle.manifest.action_head, "log_std" in bundle.tensors, kind)
+        if refusal is not None:
+            raise EvaluationError(f"attack {attack!r}: {refusal}")
+
+    return check_bundle

@@ -1,9 +1,12 @@
 """The gate verdict: thresholds a report must meet for a CI pipeline to pass a policy.
 
-`parse_gate(dict) -> GateSpec` validates the thresholds; `apply_gate(report, spec)` makes one
-`GateCheck` per condition and active metric:
+`parse_gate(dict) -> GateSpec` validates the thresholds; `judge(conditions, spec, reference)`
+(and `apply_gate(report, spec)` on a whole report) makes one `GateCheck` per condition and
+active metric:
 
-- `degradation` (attacked conditions): mean ECT / nominal mean ECT - 1 <= max_degradation.
+- `degradation` (attacked conditions): mean ECT / nominal mean ECT - 1 <= max_degradation
+  (report.degradation, the rule the report's own field follows; undefined, and failed, where
+  the nominal mean ECT is 0 and the condition's is not).
 - `completion_rate` (every condition, nominal included): share of episodes done within
   max_steps >= min_completion_rate. The report has no interval for it, so it is always the
   observed rate.
@@ -14,7 +17,12 @@
 - `certified_action_shift` (attacked conditions, when max_certified_action_shift is set): the
   condition's certified bound on the action shift (SPEC §6) <= the threshold. A proof, not a
   measurement: it holds for every perturbation in the ball on the nominal trajectory's states,
-  whatever the attack, so it needs no interval.
+  whatever the attack, so it needs no interval. Only observation attacks have one: a
+  disruption (SPEC §6b) moves no observation within a ball, so it gets no such check.
+
+Under a disruption, every message names it as a drone operator meets it in the field
+("telemetry arriving 2 steps late", "a drone lost 50% of the way through the mission"):
+the attack's `in_the_field` words.
 
 With use_ci_bound (default) the ECT checks use the pessimistic end of the 95% interval of the
 mean: degradation_bound = ci95_upper / nominal_mean - 1, and ci95_upper <= max_ect. A policy
@@ -25,57 +33,19 @@ with few episodes; more episodes narrow the interval.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field
-
+from harvest_core.attacks import ATTACKS
 from harvest_core.errors import EvaluationError, settings_object
-from harvest_core.evaluation.report import Condition, GateCheck, GateResult, Report
-
-
-class GateSpec(BaseModel):
-    """Thresholds; a None threshold switches its metric off."""
-
-    # strict: JSON types as given (an integer is a number; "0.1" and true are not).
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
-
-    # > -1: an ECT is positive, so a degradation is always above -1 and a bound at or below
-    # it is a gate that can never pass.
-    max_degradation: float | None = Field(
-        0.1,
-        gt=-1,
-        allow_inf_nan=False,
-        description="largest allowed relative ECT increase over nominal (0.1 = 10%); above -1",
-    )
-    min_completion_rate: float | None = Field(
-        0.95, ge=0, le=1, allow_inf_nan=False, description="smallest allowed share of completed episodes"
-    )
-    max_ect: float | None = Field(None, gt=0, allow_inf_nan=False, description="largest allowed ECT, in time units")
-    max_optimality_gap: float | None = Field(
-        None,
-        ge=0,
-        allow_inf_nan=False,
-        description="largest allowed nominal mean ECT / best known ECT - 1 (needs a reference)",
-    )
-    max_certified_action_shift: float | None = Field(
-        None,
-        ge=0,
-        allow_inf_nan=False,
-        description="largest allowed certified bound on the per-agent action shift (same units as positions)",
-    )
-    use_ci_bound: bool = Field(True, description="judge ECT by the upper end of its 95% interval, not the mean")
+from harvest_core.evaluation.report import Condition, GateCheck, GateResult, Reference, Report, degradation
+from harvest_wire.specs import GateSpec as GateSpec
 
 
 def parse_gate(data: Any) -> GateSpec:
     """Validate a gate given as a dict; EvaluationError with one line, and `loc`, naming the
     field."""
     return settings_object(data, GateSpec, "gate", "with thresholds")
-
-
-def _label(condition: Condition) -> str:
-    if condition.attack == "none":
-        return "nominal"
-    return f"{condition.attack} at epsilon {condition.epsilon:g}"
 
 
 def _ect_value(condition: Condition, spec: GateSpec) -> tuple[float, str]:
@@ -104,10 +74,20 @@ def _check(
     )
 
 
+def _named(condition: Condition) -> str:
+    """How a check names its condition: its label, and for a disruption what it means in the field."""
+    attack = ATTACKS.get(condition.attack)
+    if attack is None or attack.target == "observation":
+        return condition.label
+    return f"{condition.label} (in the field: {attack.in_the_field(condition.epsilon)})"
+
+
 def _degradation_check(condition: Condition, nominal: Condition, spec: GateSpec, threshold: float) -> GateCheck:
-    label = _label(condition)
+    label = _named(condition)
     base = nominal.ect.mean
-    if not (math.isfinite(base) and base > 0):
+    ect, named = _ect_value(condition, spec)
+    value = degradation(ect, base)
+    if value is None:
         return _check(
             condition,
             "degradation",
@@ -117,17 +97,16 @@ def _degradation_check(condition: Condition, nominal: Condition, spec: GateSpec,
             f"{label}: degradation is undefined because the nominal mean ECT is {base:.4g}; check the nominal "
             "condition",
         )
-    ect, named = _ect_value(condition, spec)
-    value = ect / base - 1.0
     kind = "degradation bound" if spec.use_ci_bound else "degradation"
-    passed = math.isfinite(value) and value <= threshold
+    passed = value <= threshold
     if passed:
         message = (
             f"{label}: {kind} {value:+.2%} is within max_degradation {threshold:.1%} ({named} vs nominal {base:.4g})"
         )
     else:
         advice = "make the policy robust at this epsilon (e.g. SR²L smoothing), or relax max_degradation"
-        if spec.use_ci_bound and condition.ect.mean / base - 1.0 <= threshold:
+        mean_degradation = degradation(condition.ect.mean, base)
+        if spec.use_ci_bound and mean_degradation is not None and mean_degradation <= threshold:
             advice = (
                 "the mean is within the limit but the interval is not: run more episodes to narrow it, or " + advice
             )
@@ -139,7 +118,7 @@ def _degradation_check(condition: Condition, nominal: Condition, spec: GateSpec,
 
 
 def _completion_check(condition: Condition, threshold: float) -> GateCheck:
-    label, value = _label(condition), condition.completion_rate
+    label, value = _named(condition), condition.completion_rate
     done = round(value * condition.episodes)
     passed = math.isfinite(value) and value >= threshold
     if passed:
@@ -158,7 +137,7 @@ def _completion_check(condition: Condition, threshold: float) -> GateCheck:
 
 
 def _max_ect_check(condition: Condition, spec: GateSpec, threshold: float) -> GateCheck:
-    label = _label(condition)
+    label = _named(condition)
     value, named = _ect_value(condition, spec)
     passed = math.isfinite(value) and value <= threshold
     verdict = "is within" if passed else "exceeds"
@@ -168,8 +147,7 @@ def _max_ect_check(condition: Condition, spec: GateSpec, threshold: float) -> Ga
     return _check(condition, "ect", value, threshold, passed, message)
 
 
-def _optimality_check(report: Report, nominal: Condition, threshold: float) -> GateCheck:
-    ref = report.reference
+def _optimality_check(ref: Reference | None, nominal: Condition, threshold: float) -> GateCheck:
     if ref is None:
         return _check(
             nominal,
@@ -195,7 +173,7 @@ def _optimality_check(report: Report, nominal: Condition, threshold: float) -> G
 
 
 def _certified_check(condition: Condition, threshold: float) -> GateCheck:
-    label, value = _label(condition), condition.certified_action_shift_max
+    label, value = condition.label, condition.certified_action_shift_max
     passed = value is not None and math.isfinite(value) and value <= threshold
     if value is None:
         message = f"{label}: no certified bound was computed for this condition"
@@ -214,15 +192,22 @@ def _certified_check(condition: Condition, threshold: float) -> GateCheck:
 
 
 def apply_gate(report: Report, spec: GateSpec) -> GateResult:
-    """One check per condition and active metric, in the report's condition order; the gate
-    passes when every check does (and trivially when no metric is active)."""
-    nominal = next((c for c in report.conditions if c.attack == "none"), None)
+    """The gate's verdict on a report: `judge` on its conditions and reference."""
+    return judge(report.conditions, spec, report.reference)
+
+
+def judge(conditions: Sequence[Condition], spec: GateSpec, reference: Reference | None = None) -> GateResult:
+    """One check per condition and active metric, in the conditions' order; the gate passes
+    when every check does (and trivially when no metric is active). `reference`: the report's
+    reference block, which max_optimality_gap needs. EvaluationError without a nominal
+    condition, the baseline of the degradation."""
+    nominal = next((c for c in conditions if c.is_nominal), None)
     if nominal is None:
         raise EvaluationError(
             "the report has no nominal condition ('none', epsilon 0); the gate needs it as the baseline"
         )
     checks: list[GateCheck] = []
-    for condition in report.conditions:
+    for condition in conditions:
         attacked = condition is not nominal
         if attacked and spec.max_degradation is not None:
             checks.append(_degradation_check(condition, nominal, spec, spec.max_degradation))
@@ -231,10 +216,11 @@ def apply_gate(report: Report, spec: GateSpec) -> GateResult:
         if spec.max_ect is not None:
             checks.append(_max_ect_check(condition, spec, spec.max_ect))
         if not attacked and spec.max_optimality_gap is not None:
-            checks.append(_optimality_check(report, condition, spec.max_optimality_gap))
-        if attacked and spec.max_certified_action_shift is not None:
+            checks.append(_optimality_check(reference, condition, spec.max_optimality_gap))
+        observed = condition.attack in ATTACKS and ATTACKS[condition.attack].target == "observation"
+        if attacked and observed and spec.max_certified_action_shift is not None:
             checks.append(_certified_check(condition, spec.max_certified_action_shift))
     return GateResult(passed=all(c.passed for c in checks), checks=checks)
 
 
-__all__ = ["GateSpec", "apply_gate", "parse_gate"]
+__all__ = ["GateSpec", "apply_gate", "judge", "parse_gate"]

@@ -1,5 +1,5 @@
 """POST/GET /v1/policies: safetensors bundles, validated by harvest_core before they are
-accepted, stored content-addressed in the blob store (workers.blobs: the database by default).
+accepted, stored content-addressed in the blob store (harvest_store.blobs: the database by default).
 An ONNX graph (field `format=onnx`, or a filename ending in .onnx) is converted into the bundle
 it computes by the CLI's own converter (harvest_core.policies.onnx_import) and stored as that
 bundle. Nothing uploaded is ever executed."""
@@ -16,13 +16,14 @@ from starlette.datastructures import UploadFile as StarletteUploadFile
 from starlette.formparsers import MultiPartException
 
 from harvest_core.policies.bundle import ACTION_HEADS, PolicyManifest, read_bundle
+from harvest_store.ids import sortable_id
+from harvest_wire.schemas import PolicyPublic
 from service.deps import CurrentOwner, Services, ServicesDep
 from service.errors import Problem, core_errors_at, field_error, problem_responses
 from service.quotas import check_storage
 from service.routes.owned import add_list_and_get
-from service.schemas import PolicyPublic, timestamp
 from service.tables import insert_row, policies
-from workers.jobs import sortable_id
+from service.views import timestamp
 
 router = APIRouter(prefix="/v1/policies", tags=["policies"], responses=problem_responses(401, 422))
 
@@ -41,8 +42,13 @@ def _public(row: Row[Any]) -> PolicyPublic:
 UPLOAD_FORMATS = ("safetensors", "onnx")
 
 
-def _accept(
-    services: Services, owner: str, data: bytes, filename: str | None, upload_format: str, action_head: str
+def accept_policy(
+    services: Services,
+    owner: str,
+    data: bytes,
+    filename: str | None,
+    upload_format: str = "safetensors",
+    action_head: str = "polar_clip",
 ) -> Row[Any]:
     """Validate or convert (BundleError -> 422), store the blob, then the row: a row never
     names a blob that is not on disk."""
@@ -86,7 +92,7 @@ _MULTIPART = {
             "multipart/form-data": {
                 "schema": {
                     "type": "object",
-                    "description": "one file, and at most 8 fields in all",
+                    "description": "one file, and at most 8 parts in all (each other field one part)",
                     "maxProperties": 8,
                     "required": ["file"],
                     "properties": {
@@ -108,6 +114,9 @@ _MULTIPART = {
                             "description": "ONNX only: the head of the bundle it becomes (SPEC §5)",
                         },
                     },
+                    # One part per field: a field sent as several parts (an array) would make
+                    # more parts than the object has properties, and the parser counts parts.
+                    "additionalProperties": {"type": "string"},
                 }
             }
         },
@@ -142,7 +151,7 @@ async def upload_policy(
                 )
             data = await upload.read(limit + 1)
             filename = upload.filename
-            upload_format = _text_field(form, "format", UPLOAD_FORMATS, _default_format(filename))
+            upload_format = _text_field(form, "format", UPLOAD_FORMATS, upload_format_of(filename))
             action_head = _text_field(form, "action_head", ACTION_HEADS, "polar_clip")
     except MultiPartException as exc:
         raise Problem(400, f"malformed multipart body: {exc.message}") from None
@@ -154,12 +163,12 @@ async def upload_policy(
             "action_head is for ONNX uploads: a safetensors bundle names its head in its manifest",
             errors=[field_error(["body", "action_head"], "only with format onnx", "value_error")],
         )
-    row = await run_in_threadpool(_accept, services, owner, data, filename, upload_format, action_head)
+    row = await run_in_threadpool(accept_policy, services, owner, data, filename, upload_format, action_head)
     response.headers["Location"] = f"/v1/policies/{row.id}"
     return _public(row)
 
 
-def _default_format(filename: str | None) -> str:
+def upload_format_of(filename: str | None) -> str:
     return "onnx" if (filename or "").lower().endswith(".onnx") else "safetensors"
 
 

@@ -8,8 +8,11 @@ from __future__ import annotations
 
 import json
 import secrets
+from collections.abc import Mapping
+from http import HTTPStatus
 from pathlib import Path
 from typing import Annotated, Any
+from urllib.parse import quote
 
 from fastapi import APIRouter, Form, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
@@ -18,24 +21,25 @@ from fastapi.templating import Jinja2Templates
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 
-from harvest_cli.junit import junit_xml
 from harvest_core.attacks import ATTACKS
+from harvest_core.evaluation.junit import junit_xml
 from harvest_core.evaluation.report import Report
 from harvest_core.policies.bundle import ACTION_HEADS
 from harvest_core.sim.scenario import PRESET_PREFIX, PRESETS
+from harvest_wire.report import NOMINAL
+from harvest_wire.schemas import EvaluationCreate
 from service import tables
 from service.auth import authenticate
 from service.deps import Services
 from service.errors import Problem, pydantic_errors
 from service.routes.common import owned_rows, well_formed
 from service.routes.evaluations import create_evaluation
-from service.routes.policies import _accept as accept_upload  # the API's own checks and storage
-from service.routes.policies import _default_format as default_format
-from service.schemas import EvaluationCreate, EvaluationPublic, EvaluationSummary
+from service.routes.policies import accept_policy, upload_format_of
 from service.ui import session as sessions
 from service.ui.session import UiSession
-from service.ui.views import compare_charts, condition_label, evaluation_charts, paired_conditions
+from service.ui.views import compare_charts, evaluation_charts, paired_conditions
 from service.verdicts import gate_passed
+from service.views import public_of, summary_of
 from workers.jobs import Job, JobStatus
 
 HERE = Path(__file__).parent
@@ -43,14 +47,30 @@ templates = Jinja2Templates(directory=HERE / "templates")
 router = APIRouter(prefix="/ui", include_in_schema=False)
 
 FILTER_STATUSES = [s.value for s in JobStatus]
+MAX_KEY_CHARS = 200  # an API key is far shorter (service.auth); longer is not one
+MAX_NEXT_CHARS = 300
 
 
 def _page(request: Request, name: str, ui: UiSession | None, code: int = 200, **context: Any) -> HTMLResponse:
     return templates.TemplateResponse(request, name, {"ui": ui, **context}, status_code=code)
 
 
-def _signin(request: Request) -> RedirectResponse:
-    return RedirectResponse(f"/ui/signin?next={request.url.path}", status_code=303)
+def _signin(request: Request, back: str | None = None) -> RedirectResponse:
+    """To the sign-in page, which then leads to `back` (a page: the action of a POST cannot be
+    repeated by a redirect), by default the page asked for."""
+    return RedirectResponse(f"/ui/signin?next={quote(back or request.url.path, safe='/')}", status_code=303)
+
+
+def error_page(request: Request, status: int, detail: str, headers: Mapping[str, str]) -> Response:
+    """Any error under /ui (a malformed form or query, an unknown page, the database away) as a
+    page of the dashboard, not as the API's problem document (service.errors.install)."""
+    try:
+        title = HTTPStatus(status).phrase
+    except ValueError:
+        title = "Error"
+    return templates.TemplateResponse(
+        request, "error.html", {"ui": None, "title": title, "detail": detail}, status_code=status, headers=dict(headers)
+    )
 
 
 def _services(request: Request) -> Services:
@@ -85,25 +105,30 @@ def signin_page(request: Request, next: str = "/ui/evaluations") -> Response:
 @router.post("/signin", response_class=HTMLResponse)
 def signin(
     request: Request,
-    api_key: Annotated[str, Form(max_length=200)] = "",
-    next: Annotated[str, Form(max_length=300)] = "/ui/evaluations",
+    api_key: Annotated[str, Form()] = "",
+    next: Annotated[str, Form()] = "/ui/evaluations",
 ) -> Response:
     services = _services(request)
     if not sessions.same_origin(request):
         return _page(request, "signin.html", None, 403, next=_local(next), error="Sign-in from another site refused.")
+    if len(api_key) > MAX_KEY_CHARS:  # no key is this long: refused before any lookup
+        return _page(request, "signin.html", None, 401, next=_local(next), error="Invalid or revoked API key.")
     owner = authenticate(services.db, api_key.strip())
     if owner is None:
         return _page(request, "signin.html", None, 401, next=_local(next), error="Invalid or revoked API key.")
     response = RedirectResponse(_local(next), status_code=303)
-    sessions.set_cookie(response, request, sessions.new_cookie(services.db, owner))
+    sessions.set_cookie(response, request, sessions.new_session(services.db, owner))
     return response
 
 
 @router.post("/signout")
 def signout(request: Request, csrf: Annotated[str, Form()] = "") -> Response:
-    ui = sessions.read_session(_services(request).db, request)
-    if ui is not None and not sessions.csrf_ok(ui, csrf, request):
-        return _bad_csrf(request, ui)
+    db = _services(request).db
+    ui = sessions.read_session(db, request)
+    if ui is not None:
+        if not sessions.csrf_ok(ui, csrf, request):
+            return _bad_csrf(request, ui)
+        sessions.end_session(db, ui.cookie)
     response = RedirectResponse("/ui/signin", status_code=303)
     sessions.clear_cookie(response)
     return response
@@ -111,7 +136,8 @@ def signout(request: Request, csrf: Annotated[str, Form()] = "") -> Response:
 
 def _local(path: str) -> str:
     # Only this dashboard's own pages: no open redirect to another site after sign-in.
-    return path if path.startswith("/ui/") and not path.startswith("/ui//") and "\\" not in path else "/ui/evaluations"
+    ok = path.startswith("/ui/") and not path.startswith("/ui//") and "\\" not in path and len(path) <= MAX_NEXT_CHARS
+    return path if ok else "/ui/evaluations"
 
 
 # ------------------------------------------------------------------ evaluations
@@ -135,7 +161,7 @@ def evaluations_page(
         else services.store.list(ui.owner, status=wanted, policy_id=policy_id, limit=200, with_result=False)
     )
     passed = gate_passed(services.db, ui.owner, jobs)
-    items = [EvaluationSummary.of(j, passed.get(j.id)) for j in jobs]
+    items = [summary_of(j, passed.get(j.id)) for j in jobs]
     policies = owned_rows(services.db, tables.policies, ui.owner)(None, 200)
     live = any(not i.status.terminal for i in items)
     return _page(
@@ -160,7 +186,7 @@ def evaluation_page(request: Request, evaluation_id: str, attacked: int = -1) ->
     job = _owned_job(services, ui, evaluation_id)
     if job is None:
         return _not_found(request, ui, f"evaluation {evaluation_id!r}")
-    evaluation = EvaluationPublic.of(job)
+    evaluation = public_of(job)
     charts, conditions = None, []
     if evaluation.result is not None:
         conditions = evaluation.result.conditions
@@ -175,7 +201,7 @@ def evaluation_page(request: Request, evaluation_id: str, attacked: int = -1) ->
         charts=charts,
         conditions=conditions,
         attacked=attacked,
-        label=condition_label,
+        label=lambda condition: condition.short_label,
         live=not job.status.terminal,
         # A lattice policy's report carries its certified argmax margin (and flip rates).
         lattice=evaluation.result is not None and evaluation.result.certified_argmax_margin is not None,
@@ -216,7 +242,7 @@ def cancel(request: Request, evaluation_id: str, csrf: Annotated[str, Form()] = 
     services = _services(request)
     ui = sessions.read_session(services.db, request)
     if ui is None:
-        return _signin(request)
+        return _signin(request, f"/ui/evaluations/{evaluation_id}")
     if not sessions.csrf_ok(ui, csrf, request):
         return _bad_csrf(request, ui)
     if _owned_job(services, ui, evaluation_id) is None:
@@ -236,7 +262,7 @@ def compare_page(
     jobs = [_owned_job(services, ui, x) for x in (a, b)]
     if any(j is None for j in jobs):
         return _not_found(request, ui, "pair of evaluations with these ids")
-    shown = [EvaluationPublic.of(j) for j in jobs if j is not None]
+    shown = [public_of(j) for j in jobs if j is not None]
     reports: list[tuple[str, Report]] = [
         (f"{e.id[-6:]} ({e.policy[-6:]})", e.result) for e in shown if e.result is not None
     ]
@@ -282,7 +308,7 @@ def _new(request: Request, services: Services, ui: UiSession, code: int = 200, *
         policies=owned_rows(services.db, tables.policies, ui.owner)(None, 200),
         scenarios=[PRESET_PREFIX + n for n in PRESETS]
         + [r.id for r in owned_rows(services.db, tables.scenarios, ui.owner)(None, 200)],
-        attacks=sorted(a for a in ATTACKS if a != "none"),
+        attacks=sorted(a for a in ATTACKS if a != NOMINAL),
         idempotency_key=secrets.token_urlsafe(16),
         **context,
     )
@@ -293,7 +319,7 @@ async def upload(request: Request) -> Response:
     services = _services(request)
     ui = await run_in_threadpool(sessions.read_session, services.db, request)
     if ui is None:
-        return _signin(request)
+        return _signin(request, "/ui/new")
     limit = services.settings.max_upload_bytes
     async with request.form(max_files=1, max_fields=4) as form:
         if not sessions.csrf_ok(ui, str(form.get("csrf", "")), request):
@@ -305,7 +331,7 @@ async def upload(request: Request) -> Response:
             )
         data, filename = await file.read(limit + 1), file.filename
         head = form.get("action_head")
-        upload_format = default_format(filename)
+        upload_format = upload_format_of(filename)
         # The form offers the head for ONNX files; a bundle names its own head.
         action_head = head if upload_format == "onnx" and head in ACTION_HEADS else "polar_clip"
     if len(data) > limit:
@@ -313,7 +339,7 @@ async def upload(request: Request) -> Response:
             _new, request, services, ui, 413, upload_error=f"Over the limit of {limit} bytes."
         )
     try:
-        row = await run_in_threadpool(accept_upload, services, ui.owner, data, filename, upload_format, action_head)
+        row = await run_in_threadpool(accept_policy, services, ui.owner, data, filename, upload_format, action_head)
     except Problem as exc:
         return await run_in_threadpool(_new, request, services, ui, exc.status, upload_error=exc.detail)
     return RedirectResponse(f"/ui/new?uploaded={row.id}", status_code=303)
@@ -324,7 +350,7 @@ async def start(request: Request) -> Response:
     services = _services(request)
     ui = await run_in_threadpool(sessions.read_session, services.db, request)
     if ui is None:
-        return _signin(request)
+        return _signin(request, "/ui/new")
     form = await request.form(max_files=0, max_fields=32)
     if not sessions.csrf_ok(ui, str(form.get("csrf", "")), request):
         return _bad_csrf(request, ui)

@@ -222,11 +222,13 @@ def test_attacks_that_do_not_apply_are_refused_by_their_own_check(paper4) -> Non
             episodes=1,
             attack_settings={"learned": {"divergence": "softmax"}},
         )
-    tensors = frozenset(lattice.tensors)
-    applies = {
-        name for name, a in ATTACKS.items() if a.check_bundle(lattice.manifest, tensors, a.settings_model()) is None
-    }
-    assert applies == set(ATTACKS) - {"critic"}
+    refused = set()
+    for name, attack in ATTACKS.items():
+        try:
+            attack.check_bundle(lattice, attack.settings_model())
+        except EvaluationError:
+            refused.add(name)
+    assert refused == {"critic"}
 
 
 def test_certificates_are_sound_against_sampling_the_ball(moving_lattice, paper4) -> None:
