@@ -11,7 +11,9 @@ from its one input to its one output. Accepted nodes: Gemm (transA 0, any transB
 beta), MatMul by a constant followed by an optional Add of a constant, Tanh or Relu (one kind
 for every hidden layer), Sub and Div of the input by constants before the first layer (folded
 into obs_shift / obs_scale), Identity, and the exporters' Flatten (axis 1) / Reshape to
-[batch, n] of a [batch, n] tensor. Constants are initializers or Constant nodes. Anything else
+[batch, n] of a [batch, n] tensor and Cast to float or double (torch's `x.to(dtype)`).
+Constants are initializers, Constant nodes, and Identity or Cast of a constant (torch's
+exporter shares equal initializers through Identity). Anything else
 is refused with one line naming it, and so is any tensor kept in an external file: its path
 is never opened (an uploaded path is an attack on the server's files).
 """
@@ -34,7 +36,7 @@ from harvest_core.sim.scenario import Scenario
 if TYPE_CHECKING:
     import onnx
 
-ACCEPTED = "Gemm, MatMul, Add, Sub, Div, Tanh, Relu, Identity, Flatten, Reshape"
+ACCEPTED = "Gemm, MatMul, Add, Sub, Div, Tanh, Relu, Identity, Flatten, Reshape, Cast to float"
 _ACTIVATIONS = {"Tanh": "tanh", "Relu": "relu"}
 _FLOAT_TYPES = (1, 11)  # TensorProto.FLOAT, DOUBLE
 _SHAPE_TYPES = (6, 7)  # INT32, INT64 (Reshape's target shape)
@@ -113,6 +115,7 @@ class _Graph:
     """The model's graph as a chain: constants by name, and each tensor's consumers."""
 
     def __init__(self, model: onnx.ModelProto):
+        import onnx
         from onnx import helper
 
         graph = model.graph
@@ -124,6 +127,14 @@ class _Graph:
                 if "value" not in attrs or len(node.output) != 1:
                     raise BundleError(f"Constant node {node.name!r} without a tensor 'value': not accepted")
                 tensor = helper.get_attribute_value(attrs["value"])
+                tensor.name = node.output[0]
+                self.constants[node.output[0]] = tensor
+            elif node.op_type in ("Identity", "Cast") and len(node.input) == 1 and node.input[0] in self.constants:
+                # An alias of a constant (the exporter shares equal initializers this way), or
+                # a float cast of one: still a constant.
+                _check_cast(node)
+                tensor = onnx.TensorProto()
+                tensor.CopyFrom(self.constants[node.input[0]])
                 tensor.name = node.output[0]
                 self.constants[node.output[0]] = tensor
             else:
@@ -164,6 +175,12 @@ class _Graph:
         return _array(self.constants[name], types) if name in self.constants else None
 
 
+def _check_cast(node: Any) -> None:
+    """A Cast is accepted to float or double only: a change of precision, not of value."""
+    if node.op_type == "Cast" and _attrs(node).get("to") not in _FLOAT_TYPES:
+        raise BundleError(f"Cast {node.name or node.op_type!r} to ONNX type {_attrs(node).get('to')}: only float casts")
+
+
 def _declared_width(value_info: Any) -> int | None:
     """n of a declared [batch, n] (or [n]) input; None when not static. Other ranks are refused."""
     dims = value_info.type.tensor_type.shape.dim
@@ -184,7 +201,7 @@ def _attrs(node: Any) -> dict[str, Any]:
 def _operands(graph: _Graph, node: Any, current: str) -> tuple[np.ndarray | None, ...]:
     """The node's inputs other than the chain's tensor, as constants (None where absent)."""
     others = [name for name in node.input if name != current]
-    if node.input and node.input.count(current) != 1:
+    if list(node.input).count(current) != 1:
         raise BundleError(f"node {node.name or node.op_type!r} ({node.op_type}) uses the chain's tensor twice")
     values = []
     for name in others:
@@ -226,7 +243,8 @@ def _linear(net: _Network, weight: np.ndarray, bias: np.ndarray, node: Any) -> N
 def _match(graph: _Graph, node: Any, current: str, net: _Network) -> None:
     """Fold one node into the network, or refuse it."""
     op, label = node.op_type, repr(node.name or node.op_type)
-    if op == "Identity":
+    if op in ("Identity", "Cast"):  # a float Cast: the exporters' x.to(dtype) of the network's input
+        _check_cast(node)
         return
     if op in ("Flatten", "Reshape"):
         _no_op_reshape(graph, node, current, net)
