@@ -254,3 +254,49 @@ def _umask() -> int:
     current = os.umask(0o022)
     os.umask(current)
     return current
+
+
+def test_sb3_dqn_trained_on_the_lattice_env_imports_as_a_lattice_bundle(capsys, tmp_path, short_scenario) -> None:
+    """A real SB3 DQN (a few hundred steps) on the Discrete variant: its q_net, read without
+    unpickling, is a lattice bundle whose outputs are the DQN's Q-values and whose argmax
+    is the DQN's own greedy action."""
+    import gymnasium
+    from stable_baselines3 import DQN
+
+    import harvest_core.gym  # noqa: F401 - registers the id
+
+    env = gymnasium.make("harvest/DataHarvesting-v0", scenario=short_scenario, actions="lattice")
+    model = DQN(
+        "MlpPolicy", env, learning_starts=50, buffer_size=500, seed=0, device="cpu", policy_kwargs={"net_arch": [16]}
+    )
+    model.learn(200)
+    path = tmp_path / "dqn.zip"
+    model.save(path)
+    out = tmp_path / "dqn.safetensors"
+    code, stdout, err = run(
+        capsys,
+        "policy",
+        "import",
+        "--from",
+        "sb3-dqn",
+        str(path),
+        "--out",
+        str(out),
+        "--scenario",
+        "preset:paper-4-targets",
+    )
+    assert code == 0, err
+    bundle = load_bundle(out)
+    assert bundle.manifest.action_head == "lattice" and bundle.manifest.activation == "relu"
+    net = PolicyNetwork.from_bundle(bundle)
+    obs = np.random.default_rng(0).uniform(0, 5, size=(32, 10)).astype(np.float32)
+    with torch.no_grad():
+        q = model.q_net(torch.as_tensor(obs)).numpy()
+        ours = net.mean_output(torch.as_tensor(obs, dtype=torch.float64)).numpy()
+    np.testing.assert_allclose(ours, q, rtol=1e-5, atol=1e-5)
+    assert (ours.argmax(1) == model.predict(obs, deterministic=True)[0]).all()
+    # A PPO zip is not a DQN: one line says so.
+    code, _, err = run(
+        capsys, "policy", "import", "--from", "sb3-dqn", str(tmp_path / "missing.zip"), "--out", str(tmp_path / "x")
+    )
+    assert code == 2 and len(err.strip().splitlines()) == 1

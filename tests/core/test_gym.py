@@ -156,3 +156,35 @@ def test_bad_actions_and_kwargs() -> None:
         env.step(np.full(6, np.nan, dtype=np.float32))
     rewards = [env.step(np.zeros(6, dtype=np.float32))[1] for _ in range(3)]
     assert rewards == [-1.0, -1.0, -1.0]  # penalty none: only -1 per step, horizon 3
+
+
+# The lattice variant's decoding, written here: digit j of the action is agent j's move (agent 0
+# the least significant), 0..4 = north, south, east, west, hover.
+_UNIT = [(0.0, 1.0), (0.0, -1.0), (1.0, 0.0), (-1.0, 0.0), (0.0, 0.0)]
+
+
+def test_lattice_variant_passes_check_env_and_matches_the_reference() -> None:
+    env = gymnasium.make(ENV_ID, scenario="preset:paper-4-targets", actions="lattice")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env.unwrapped)
+    assert env.action_space == gymnasium.spaces.Discrete(125)
+    scenario = parse_scenario(SCENARIO)
+    single, ref = HarvestEnv(scenario, actions="lattice", **WEIGHTS), ReferenceEpisode(scenario)
+    single.reset(seed=0)
+    rng = np.random.default_rng(5)
+    ended = False
+    while not ended:
+        n = int(rng.integers(25))
+        moves = [_UNIT[n % 5], _UNIT[n // 5]]
+        obs, _, terminated, truncated, _ = single.step(n)
+        ref.step([(scenario.rho_max * math.hypot(dx, dy), math.atan2(dy, dx)) for dx, dy in moves])
+        np.testing.assert_allclose(
+            obs, [c for p in ref.positions for c in p] + ref.collected, rtol=OBS_TOL, atol=OBS_TOL
+        )
+        ended = terminated or truncated
+    vector = HarvestVectorEnv(3, scenario, actions="lattice")
+    vector.reset(seed=0)
+    vector.step(np.array([0, 7, 24]))
+    with pytest.raises(ValueError, match=r"in \[0, 25\)"):
+        vector.step(np.array([0, 25, 1]))
