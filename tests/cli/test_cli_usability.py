@@ -223,3 +223,17 @@ def test_light_commands_do_not_import_torch() -> None:
         timeout=120,
     )
     assert result.returncode == 0, result.stderr
+
+
+def test_attacks_says_which_apply_to_a_policy(capsys, tmp_path) -> None:
+    path = tmp_path / "lattice.safetensors"
+    code, _, err = run(
+        capsys, "policy", "init", "--scenario", "preset:paper-4-targets", "--action-head", "lattice", "--out", str(path)
+    )
+    assert code == 0, err
+    code, out, _ = run(capsys, "attacks", "--json", "--policy", str(path))
+    catalog = {a["name"]: a for a in json.loads(out)}
+    assert code == 0 and catalog["pgd"]["applies"] and catalog["uniform"]["applies"]
+    assert not catalog["critic"]["applies"] and "critic tensors" in catalog["critic"]["refused"]
+    code, out, _ = run(capsys, "attacks", "--policy", str(path))
+    assert code == 0 and "REFUSED: attack 'critic' needs" in out
