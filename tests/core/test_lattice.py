@@ -265,3 +265,24 @@ def test_certificates_are_sound_against_sampling_the_ball(moving_lattice, paper4
     rho0, alpha0 = polar_action(net.mean_output(states.float()), "lattice", paper4.rho_max)
     shift = torch.hypot(rho * alpha.cos() - rho0 * alpha0.cos(), rho * alpha.sin() - rho0 * alpha0.sin()).amax(-1)
     assert bool((shift.amax(0) <= cert.bound + 1e-9).all())
+
+
+def test_gate_radius_and_reference_work_with_a_lattice_bundle(moving_lattice, paper4) -> None:
+    from harvest_core.planning.gap import BestKnown
+
+    gate = {"max_degradation": 0.5, "min_completion_rate": None, "max_certified_action_shift": 1.0}
+    report = evaluate(
+        paper4,
+        moving_lattice,
+        attacks=["uniform"],
+        epsilons=[0.1],
+        episodes=2,
+        gate=gate,
+        radius={"attack": "uniform", "max_epsilon": 0.4, "tolerance": 0.05},
+        reference=lambda scenario: BestKnown(ect=10.0, source="test"),
+    )
+    checks = {c["metric"] for c in report["gate"]["checks"]}
+    assert "certified_action_shift_max" in checks or any("certified" in m for m in checks)
+    radius = report["robustness_radius"]
+    assert radius["attack"] == "uniform" and radius["certified_max_shift"] == 1.0
+    assert report["reference"]["best_known_ect"] == 10.0
