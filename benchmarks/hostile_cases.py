@@ -295,7 +295,7 @@ def _zip_with_declared_size(path: Path, inflated: int, declared: int) -> None:
     data_json = json.dumps({"policy_kwargs": {}}).encode()
     with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as archive:
         archive.writestr("data", data_json)
-        with archive.open("policy.pth", "w") as member:
+        with archive.open("policy.pth", "w", force_zip64=inflated >= 2**31) as member:
             chunk = b"\0" * 2**20
             for _ in range(inflated // len(chunk)):
                 member.write(chunk)
