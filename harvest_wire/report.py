@@ -65,6 +65,30 @@ class Trajectory(BaseModel):
     collected: list[list[float]] = Field(description="N+1 rows of T collected amounts")
 
 
+class WorstCase(BaseModel):
+    """What produced a deterministic disruption's worst case (SPEC §6b), so a reader can replay it."""
+
+    ect: float = Field(description="the worst case's ECT")
+    agent: int | None = Field(
+        None, exclude_if=lambda v: v is None, description="failure: the agent that stops (0-based)"
+    )
+    step: int | None = Field(
+        None, exclude_if=lambda v: v is None, description="failure: the step at whose start it stops (1-based)"
+    )
+    delay: int | None = Field(None, exclude_if=lambda v: v is None, description="delay: the steps of latency")
+    factors: dict[str, list[float] | float] | None = Field(
+        None,
+        exclude_if=lambda v: v is None,
+        description="environment-worst: the factors of the chosen parameters, one per target for k, bandwidth and "
+        "data, one for height; the scenario with them applied, evaluated nominally, gives `ect`",
+    )
+    trajectory: Trajectory | None = Field(
+        None,
+        exclude_if=lambda v: v is None,
+        description="the worst episode's path when it is not the sample trajectory (failure)",
+    )
+
+
 class Condition(BaseModel):
     attack: str
     epsilon: float
@@ -94,6 +118,12 @@ class Condition(BaseModel):
     attack_settings: dict[str, object] = Field(default_factory=dict)
     diagnostics: dict[str, float] = Field(default_factory=dict)
     sample_trajectory: Trajectory
+    worst_case: WorstCase | None = Field(
+        None,
+        exclude_if=lambda value: value is None,
+        description="deterministic disruptions (SPEC §6b: action-optimal, delay, environment-worst, failure): the "
+        "worst case and what produced it",
+    )
 
     @property
     def is_nominal(self) -> bool:
@@ -134,6 +164,17 @@ class Reference(BaseModel):
     optimality_gap: float = Field(description="nominal mean ECT / best_known_ect - 1")
     lower_bound_gap: float = Field(
         description="nominal mean ECT / lower_bound - 1: a proved upper bound on the true gap"
+    )
+    # SPEC v3 §4: `harvest bound`'s proved bound, where the reference computed it.
+    proved_lower_bound: float | None = Field(
+        default=None,
+        exclude_if=lambda value: value is None,
+        description="`harvest bound`'s proved lower bound (>= lower_bound): no policy or plan does better",
+    )
+    proved_optimality_gap: float | None = Field(
+        default=None,
+        exclude_if=lambda value: value is None,
+        description="nominal mean ECT / proved_lower_bound - 1: a proved upper bound on the true gap, tighter",
     )
 
 
