@@ -106,8 +106,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if args.estimate:
         return _print_estimate(scenario, bundle, args, request["gate"], request["attack_settings"], radius)
     reference = None
-    if not 0 < args.reference_time_limit <= 86_400:
-        raise HarvestError("--reference-time-limit must be between 0 (excluded) and 86400 CPU seconds")
+    from harvest_core.planning import check_time_limit
+
+    check_time_limit(args.reference_time_limit, "--reference-time-limit")
     if args.reference:
         from harvest_core.planning.gap import plan_reference
 
@@ -139,16 +140,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 def _print_estimate(scenario: Any, bundle: Any, args: argparse.Namespace, gate: Any, settings: Any, radius: Any) -> int:
     """`evaluate --estimate`: the cost model's estimate of the run (harvest_core.evaluation.cost), not the run."""
     from harvest_core.evaluation.cost import estimate_request
-    from harvest_core.evaluation.request import MAX_EPISODES, check_request
+    from harvest_core.evaluation.request import check_request, check_run
 
-    if not 1 <= args.episodes <= MAX_EPISODES:
-        raise HarvestError(f"episodes must be between 1 and {MAX_EPISODES}, got {args.episodes}")
+    check_run(args.episodes, args.seed)
     bundle.check_scenario(scenario)
-    checked = check_request(args.attack, args.epsilon, settings, gate, bundle, radius)
-    shift = checked.gate.max_certified_action_shift if checked.gate is not None else None
-    found, _ = estimate_request(
-        scenario, checked, bundle, args.episodes, reference=args.reference, gate_max_shift=shift
-    )
+    checked = check_request(args.attack, args.epsilon, settings, gate, bundle, radius, reference=args.reference)
+    found, _ = estimate_request(scenario, checked, bundle, args.episodes, reference=args.reference)
     print_json({"estimated_seconds": found.seconds, "parts": found.parts})
     return 0
 
@@ -207,8 +204,12 @@ def cmd_policy_init(args: argparse.Namespace) -> int:
 
     refuse_overwrite(args.out, args.force)
     scenario = load_scenario(args.scenario)
-    if not 0 <= len(args.hidden) <= 16 or any(not 1 <= h <= 4096 for h in args.hidden):
-        raise HarvestError("--hidden takes at most 16 layer sizes, each between 1 and 4096")
+    from harvest_wire.policy import MAX_HIDDEN_LAYERS, MAX_HIDDEN_WIDTH
+
+    if not len(args.hidden) <= MAX_HIDDEN_LAYERS or any(not 1 <= h <= MAX_HIDDEN_WIDTH for h in args.hidden):
+        raise HarvestError(
+            f"--hidden takes at most {MAX_HIDDEN_LAYERS} layer sizes, each between 1 and {MAX_HIDDEN_WIDTH}"
+        )
     net = init_network(
         scenario, hidden=args.hidden, activation=args.activation, action_head=args.action_head, seed=args.seed
     )

@@ -15,6 +15,7 @@ from typing import Any, TypeVar
 from harvest_cli.core_commands import SCENARIO_HELP
 from harvest_cli.output import print_json, write_atomic
 from harvest_core.errors import HarvestError
+from harvest_core.planning import MAX_TIME_LIMIT
 
 Number = TypeVar("Number", int, float)
 
@@ -45,7 +46,12 @@ def _bounded(
     return parse
 
 
-_positive = _bounded(float, "a number of seconds", lambda v: 0 < v <= 86_400, "between 0 (excluded) and 86400 seconds")
+_positive = _bounded(
+    float,
+    "a number of seconds",
+    lambda v: 0 < v <= MAX_TIME_LIMIT,
+    f"between 0 (excluded) and {MAX_TIME_LIMIT:.0f} seconds",
+)
 
 
 def _seed(text: str) -> int:

@@ -47,8 +47,38 @@ ProgressCallback = Callable[[EvaluationPublic], None]
 class HarvestClient:
     """A client for one server and one API key; use as a context manager (or call close()).
 
-    `http` may be any httpx.Client (FastAPI's TestClient is one): the app then runs in
-    process, which is how the tests drive it."""
+    Args:
+        base_url: the server, e.g. http://127.0.0.1:8000 (`harvest serve`).
+        token: an API key (`harvest apikey create --name NAME`); None for the probes only.
+        timeout: seconds per HTTP request.
+        retries: further attempts of a read or a submission on a connection error, 429 or
+            502/503/504 (honouring Retry-After; `backoff` seconds, doubling, otherwise).
+        http: any httpx.Client to send through instead of one of our own (FastAPI's
+            TestClient is one: the app then runs in process, which is how the tests drive it).
+        sleep: how to wait between attempts (tests pass a recorder).
+
+    Every method returns the wire's model of the answer (harvest_wire.schemas) and raises an
+    ApiError subclass (harvest_client.errors) for a problem answer, TransportError when the
+    server cannot be reached.
+
+    Example:
+        >>> import httpx
+        >>> from harvest_client import HarvestClient, NotFound
+        >>> def api(request: httpx.Request) -> httpx.Response:  # a stand-in for the server
+        ...     if request.url.path == "/healthz":
+        ...         return httpx.Response(200, json={"status": "ok"})
+        ...     problem = {"title": "Not Found", "status": 404, "detail": "no such evaluation"}
+        ...     return httpx.Response(404, json=problem, headers={"Content-Type": "application/problem+json"})
+        >>> http = httpx.Client(base_url="http://harvest.test", transport=httpx.MockTransport(api))
+        >>> with HarvestClient(token="hvst_example", http=http) as client:
+        ...     print(client.healthz().status)
+        ...     try:
+        ...         client.get_evaluation("ev_00000000000000000000000000")
+        ...     except NotFound as exc:
+        ...         print(exc.status, exc.detail)
+        ok
+        404 no such evaluation
+    """
 
     def __init__(
         self,

@@ -7,6 +7,11 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+# A policy's hidden layers: at most this many, each at most this wide (the CLI's --hidden reads
+# these).
+MAX_HIDDEN_LAYERS = 16
+MAX_HIDDEN_WIDTH = 4096
+
 
 class PolicyManifest(BaseModel):
     """The `harvest.policy` metadata entry."""
@@ -16,7 +21,7 @@ class PolicyManifest(BaseModel):
     format_version: Literal[1]
     n_agents: int = Field(ge=1, le=1024)
     n_targets: int = Field(ge=1, le=1024)
-    hidden: list[Annotated[int, Field(ge=1, le=4096)]] = Field(max_length=16)
+    hidden: list[Annotated[int, Field(ge=1, le=MAX_HIDDEN_WIDTH)]] = Field(max_length=MAX_HIDDEN_LAYERS)
     activation: Literal["tanh", "relu"]
     action_head: Literal["polar_clip", "unit_squash"]
 

@@ -15,13 +15,14 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.security.base import SecurityBase
 from fastapi.security.utils import get_authorization_scheme_param
 
-from harvest_core.policies.bundle import PolicyBundle, read_bundle
+from harvest_core.policies.bundle import PolicyBundle
 from harvest_store.blobs import BlobMissing, BlobStore, open_blobs
 from harvest_store.db import Database
 from service.auth import TokenCache, authenticate, hash_token
 from service.config import Settings
 from service.errors import Problem
 from service.metrics import RequestMetrics
+from workers.runner import StoredPolicyUnreadable, read_stored_bundle
 from workers.store import JobStore
 
 log = logging.getLogger("harvest.service")
@@ -42,9 +43,17 @@ class Services:
         self.bundle = functools.lru_cache(maxsize=4)(self._load_bundle)
 
     def _load_bundle(self, sha256: str) -> PolicyBundle:
-        """The stored bundle of an accepted policy; a 503 when this process cannot read it."""
+        """The stored bundle of an accepted policy; a 503 when this process cannot find its
+        file, a 500 when the file is damaged: both logged, both the server's fault."""
         try:
-            data = self.blobs.get(sha256)
+            return read_stored_bundle(self.blobs, sha256)
+        except StoredPolicyUnreadable as exc:
+            log.error("policy blob %s unreadable: %s", sha256, exc)
+            raise Problem(
+                500,
+                f"the stored file of this policy (sha256 {sha256}) is damaged on this server; nothing is wrong with "
+                "the request: tell the server's operator",
+            ) from None
         except BlobMissing as exc:
             # The row exists, so the upload was stored, but not where this process looks: a
             # deployment problem (a filesystem store not shared by every API process, or a
@@ -57,8 +66,6 @@ class Services:
                 "share one HARVEST_DATA_DIR, and it must persist): retry later, or tell its operator",
                 headers={"Retry-After": "60"},
             ) from None
-        # Validated (size included) when it was uploaded: today's upload limit does not apply.
-        return read_bundle(data, max_bytes=len(data))
 
     @classmethod
     def open(cls, settings: Settings, metrics: RequestMetrics) -> Services:

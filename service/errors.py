@@ -138,10 +138,11 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(HarvestError)
     async def _harvest(request: Request, exc: HarvestError) -> JSONResponse:
-        # The core's errors are about the input (a scenario, a bundle, an evaluation request).
-        # Routes name the field (core_errors_at); one that reaches here is about the body.
-        problem = core_problem(exc, "body")
-        return problem_response(request, problem.status, problem.detail, errors=problem.errors)
+        # A core error is the caller's only where the route said its input was being checked
+        # (core_errors_at, which answers 4xx naming the field); one that reaches here came from
+        # data the server holds, so it is the server's fault.
+        log.error("core error outside any caller-input check on %s %s: %s", request.method, request.url.path, exc)
+        return problem_response(request, 500, "internal error; it has been logged")
 
     @app.exception_handler(ClientDisconnect)
     async def _disconnect(request: Request, exc: ClientDisconnect) -> Response:

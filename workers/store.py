@@ -37,6 +37,7 @@ from sqlalchemy import (
     bindparam,
     case,
     cast,
+    false,
     func,
     insert,
     literal,
@@ -123,7 +124,55 @@ def _next_queued() -> Any:
     )
 
 
+def attempt_ended(*, counted: bool) -> dict[str, Any]:
+    """The columns of a running job whose attempt ended without an outcome of its own (it
+    crashed, its worker vanished, or gave it back): the one transition, composed of three
+    rules, in this order: cancelled when a cancel was asked; failed when the attempt `counted`
+    and was its last; else queued again. Unleased, with no worker, either way."""
+    cancel = jobs.c.cancel_requested
+    exhausted = (jobs.c.attempts >= jobs.c.max_attempts) if counted else false()
+    return {
+        "status": case((cancel, CANCELLED), (exhausted, FAILED), else_=QUEUED),
+        "finished_at": case((cancel | exhausted, epoch_now()), else_=None),
+        "worker_id": None,
+        **RELEASE_LEASE,
+    }
+
+
 class JobStore(StoreObservations, SweepTasks):
+    """The job queue on one database: the API enqueues, reads and cancels jobs; workers claim
+    them under a lease, renew it, and finish, retry or release them (see the module's
+    docstring for the rules).
+
+    Args:
+        db: the shared database (harvest_store.db.Database), migrated (`harvest migrate`).
+
+    Example:
+        >>> import tempfile
+        >>> from harvest_store.db import Database
+        >>> from harvest_store.tables import metadata
+        >>> from workers.jobs import JobPayload, JobStatus
+        >>> from workers.store import JobStore
+        >>> db = Database(f"sqlite:///{tempfile.mkdtemp()}/jobs.db")
+        >>> metadata.create_all(db.engine)  # what `harvest migrate` does, without Alembic
+        >>> store = JobStore(db)
+        >>> payload = JobPayload(
+        ...     scenario={}, scenario_ref="preset:paper-4-targets", scenario_sha256="0" * 64,
+        ...     policy_id="po_example", policy_sha256="0" * 64, episodes=10, seed=0,
+        ... )
+        >>> job, created = store.enqueue(owner="key_a", payload=payload)
+        >>> job.status, created
+        (<JobStatus.QUEUED: 'queued'>, True)
+        >>> claim = store.claim("worker-1", lease_seconds=30)
+        >>> claim.job.id == job.id, store.get("key_a", job.id).status
+        (True, <JobStatus.RUNNING: 'running'>)
+        >>> store.finish(job.id, claim.lease_token, JobStatus.SUCCEEDED, result={"conditions": []})
+        True
+        >>> store.get("key_a", job.id).status, store.get("key_b", job.id)  # another owner sees nothing
+        (<JobStatus.SUCCEEDED: 'succeeded'>, None)
+        >>> db.dispose()
+    """
+
     def __init__(self, db: Database) -> None:
         self.db = db
 
@@ -345,18 +394,11 @@ class JobStore(StoreObservations, SweepTasks):
     def retry_or_fail(self, job_id: str, token: str, error: str) -> JobStatus | None:
         """An attempt failed for a reason that may not recur: queue it again, or fail it once it
         has used max_attempts. None when the lease was already lost."""
-        exhausted = jobs.c.attempts >= jobs.c.max_attempts
         with self.db.write() as conn:
             row = conn.execute(
                 update(jobs)
                 .where(held(job_id, token))
-                .values(
-                    status=case((jobs.c.cancel_requested, CANCELLED), (exhausted, FAILED), else_=QUEUED),
-                    finished_at=case((jobs.c.cancel_requested | exhausted, epoch_now()), else_=None),
-                    error=error,
-                    worker_id=None,
-                    **RELEASE_LEASE,
-                )
+                .values(**attempt_ended(counted=True), error=error)
                 .returning(jobs.c.status, jobs.c.parent_id)
             ).first()
             if row is not None:
@@ -369,13 +411,7 @@ class JobStore(StoreObservations, SweepTasks):
             rows = conn.execute(
                 update(jobs)
                 .where(held(job_id, token))
-                .values(
-                    status=case((jobs.c.cancel_requested, CANCELLED), else_=QUEUED),
-                    finished_at=case((jobs.c.cancel_requested, epoch_now()), else_=None),
-                    attempts=jobs.c.attempts - 1,
-                    worker_id=None,
-                    **RELEASE_LEASE,
-                )
+                .values(**attempt_ended(counted=False), attempts=jobs.c.attempts - 1)
                 .returning(jobs.c.parent_id)
             ).all()
             self._settle(conn, (r.parent_id for r in rows))
@@ -398,19 +434,15 @@ class JobStore(StoreObservations, SweepTasks):
         return self._reclaim(and_(jobs.c.status == RUNNING, jobs.c.worker_id == worker_id), why)
 
     def _reclaim(self, lost_attempts: Any, why: str) -> int:
-        exhausted = jobs.c.attempts >= jobs.c.max_attempts
         lost = literal("attempt ") + cast(jobs.c.attempts, String) + literal(f" lost its worker ({why})")
         with self.db.write() as conn:
             rows = conn.execute(
                 update(jobs)
                 .where(lost_attempts)
                 .values(
-                    status=case((jobs.c.cancel_requested, CANCELLED), (exhausted, FAILED), else_=QUEUED),
-                    finished_at=case((jobs.c.cancel_requested | exhausted, epoch_now()), else_=None),
+                    **attempt_ended(counted=True),
                     error=case((jobs.c.cancel_requested, jobs.c.error), else_=lost),
                     reclaims=jobs.c.reclaims + 1,
-                    worker_id=None,
-                    **RELEASE_LEASE,
                 )
                 .returning(jobs.c.parent_id)
             ).all()

@@ -323,10 +323,22 @@ def estimate(parts: Iterable[Part], coefficients: Coefficients | None = None) ->
 
 
 def estimate_request(
-    scenario: Any, request: Any, bundle: Any, episodes: int, **kwargs: Any
+    scenario: Any, request: Any, bundle: Any, episodes: int, *, reference: bool = False, reference_cached: bool = False
 ) -> tuple[Estimate, list[Part]]:
-    """`estimate` of `request_work` for a policy bundle: what the service and the CLI call."""
-    parts = request_work(scenario, request, Network.of_bundle(bundle), episodes, **kwargs)
+    """The estimate of a checked request (harvest_core.evaluation.request.CheckedRequest) for a
+    policy bundle, and its parts: the one estimate path, which the service's submission and
+    `harvest evaluate --estimate` both take. `reference_cached`: the reference plan is known
+    already (it then costs nothing)."""
+    shift = request.gate.max_certified_action_shift if request.gate is not None else None
+    parts = request_work(
+        scenario,
+        request,
+        Network.of_bundle(bundle),
+        episodes,
+        reference=reference,
+        reference_cached=reference_cached,
+        gate_max_shift=shift,
+    )
     return estimate(parts), parts
 
 

@@ -37,6 +37,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from harvest_core.planning import check_time_limit
 from harvest_core.planning.bounds import lower_bound_terms, max_rate
 from harvest_core.sim.env import DTYPE, BatchedEnv
 from harvest_core.sim.rollout import play
@@ -281,6 +282,7 @@ def plan(
     once it cannot beat the best ECT found (ECT >= N). Falls back to the straight flight home
     with hovering at the end when no descent finds a feasible plan.
     """
+    check_time_limit(time_limit)
     settings = settings or PlannerSettings()
     say = progress or (lambda message: None)
     # CPU seconds of this process (one torch thread: one core), not wall time: on a shared

@@ -139,7 +139,31 @@ class BatchedEnv:
         return end
 
     def step(self, state: EnvState, rho: Tensor, alpha: Tensor) -> StepResult:
-        """Advance every live episode by one time unit with polar actions rho, alpha (E, M)."""
+        """Advance every live episode by one time unit (SPEC §3); finished episodes stay frozen.
+
+        Args:
+            state: the E episodes now (initial_state() at the start).
+            rho: (E, M) step lengths, clipped to [0, rho_max].
+            alpha: (E, M) headings in radians.
+
+        Returns:
+            StepResult: the new state, which episodes moved (were live), and which terminated
+            (became done: every target complete, and for 'arrival' every agent home) or were
+            truncated (reached max_steps without being done) at this step.
+
+        Example:
+            >>> import torch
+            >>> from harvest_core.sim.env import BatchedEnv
+            >>> from harvest_core.sim.scenario import load_scenario
+            >>> env = BatchedEnv(load_scenario("preset:paper-4-targets"), num_episodes=2)
+            >>> state = env.initial_state()
+            >>> rho = torch.full((2, 3), 0.5, dtype=torch.float64)
+            >>> result = env.step(state, rho, torch.zeros(2, 3, dtype=torch.float64))
+            >>> result.state.positions[0, 0].tolist()  # agent 0 from (0, 1), half a unit east
+            [0.5, 1.0]
+            >>> result.moved.tolist(), result.terminated.tolist(), result.state.steps.tolist()
+            ([True, True], [False, False], [1, 1])
+        """
         st = self.tensors
         live = self.live(state)
         start = state.positions

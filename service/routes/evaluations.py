@@ -96,7 +96,6 @@ def _estimate(
     """The cost model's estimate (harvest_core.evaluation.cost) of the request; over
     HARVEST_MAX_ESTIMATED_SECONDS it is a 422 naming the estimate and what to reduce."""
     limit = services.settings.max_estimated_seconds
-    gate_shift = checked.gate.max_certified_action_shift if checked.gate is not None else None
     found, parts = estimate_request(
         scenario,
         checked,
@@ -104,7 +103,6 @@ def _estimate(
         body.episodes,
         reference=body.reference,
         reference_cached=body.reference and _reference_cached(services, scenario),
-        gate_max_shift=gate_shift,
     )
     if found.seconds > limit:
         msg, where = describe(found, limit, parts)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -250,6 +251,50 @@ def test_a_policy_file_missing_from_the_blob_store_is_a_503(tmp_path: Path, poli
     assert str(settings.data_dir) not in body["detail"]  # the server's paths stay in its log
     assert response.headers["retry-after"]
     assert listed == []
+
+
+@pytest.mark.parametrize(
+    "damage",
+    [lambda data: data[:-10], lambda data: data[:-4] + b"\x7f\x7f\x7f\x7f"],
+    ids=["truncated", "bytes changed"],
+)
+def test_a_damaged_stored_policy_file_is_a_logged_500_not_the_callers_422(
+    tmp_path: Path, policy_bytes: bytes, damage: Any, caplog: pytest.LogCaptureFixture
+) -> None:
+    settings = make_settings(tmp_path, blob_store="filesystem")
+    with TestClient(create_app(settings), raise_server_exceptions=False) as client:
+        token = create_key(client.app.state.services.db, "x")[1]
+        policy_id = upload(client, token, policy_bytes).json()["id"]
+        sha = client.get(f"/v1/policies/{policy_id}", headers=bearer(token)).json()["sha256"]
+        path = policy_path(settings.data_dir, sha)
+        path.write_bytes(damage(path.read_bytes()))  # a disk fault, an operator's mistake
+        with caplog.at_level(logging.ERROR, logger="harvest.service"):
+            response = _submit(client, token, {"scenario": "preset:paper-4-targets", "policy": policy_id})
+    body = assert_problem(response, 500)
+    assert "errors" not in body and "damaged" in body["detail"] and sha in body["detail"]
+    assert any(r.levelno == logging.ERROR and sha in r.getMessage() for r in caplog.records)
+
+
+def test_a_core_error_outside_a_caller_input_check_is_a_logged_500(
+    tmp_path: Path, policy_bytes: bytes, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Only a route's core_errors_at makes a core error the caller's (4xx naming the field);
+    one raised anywhere else is the server's."""
+    from harvest_core.errors import EvaluationError
+    from service.routes import evaluations
+
+    def broken(*args: Any, **kwargs: Any) -> Any:
+        raise EvaluationError("the cost model's coefficients do not load")
+
+    monkeypatch.setattr(evaluations, "_estimate", broken)
+    with TestClient(create_app(make_settings(tmp_path)), raise_server_exceptions=False) as client:
+        token = create_key(client.app.state.services.db, "x")[1]
+        policy_id = upload(client, token, policy_bytes).json()["id"]
+        with caplog.at_level(logging.ERROR, logger="harvest.service"):
+            response = _submit(client, token, {"scenario": "preset:paper-4-targets", "policy": policy_id})
+    body = assert_problem(response, 500)
+    assert "coefficients" not in body["detail"] and "errors" not in body
+    assert any("coefficients" in r.getMessage() for r in caplog.records if r.levelno == logging.ERROR)
 
 
 def test_lists_leave_the_reports_out(client: Any, token: str, policy_id: str, db: Database) -> None:
