@@ -14,6 +14,11 @@ ACTION_HEADS: tuple[str, ...] = ("polar_clip", "unit_squash", "lattice")
 LATTICE_MOVES = 5
 MAX_LATTICE_AGENTS = 6
 
+# A policy's hidden layers: at most this many, each at most this wide (the CLI's --hidden reads
+# these).
+MAX_HIDDEN_LAYERS = 16
+MAX_HIDDEN_WIDTH = 4096
+
 
 class PolicyManifest(BaseModel):
     """The `harvest.policy` metadata entry."""
@@ -23,7 +28,7 @@ class PolicyManifest(BaseModel):
     format_version: Literal[1]
     n_agents: int = Field(ge=1, le=1024)
     n_targets: int = Field(ge=1, le=1024)
-    hidden: list[Annotated[int, Field(ge=1, le=4096)]] = Field(max_length=16)
+    hidden: list[Annotated[int, Field(ge=1, le=MAX_HIDDEN_WIDTH)]] = Field(max_length=MAX_HIDDEN_LAYERS)
     activation: Literal["tanh", "relu"]
     action_head: ActionHead
 
