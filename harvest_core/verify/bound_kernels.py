@@ -14,7 +14,7 @@ at most g(r) = psi at distance max(0, r - eps), r = |c(t) - s|. For any theta in
 
 so g(r) <= B log2(1 + K' / (r^2 + h'^2)), K' = K / (1 - theta), h'^2 = (h^2 - (1/theta - 1)
 eps^2) / (1 - theta), whenever h'^2 > 0: a rate of the same family as the channel's, whose
-mean along the straight centre path c(t) is the closed form of `channel_kernels._mean_log_gain`
+mean along the straight centre path c(t) is the closed form of `channel_kernels.mean_log_gain`
 (exact to about 1e-15). Each theta gives a valid bound; theta = eps / r is exact to first order
 at distance r, so a few thetas around the centre path's closest approach are tried and the least
 is kept, together with theta = 1 (the rate right above the target) and the largest g on the
@@ -164,6 +164,8 @@ def best_path(
             if va == -np.inf:
                 continue
             r = row_of[a]
+            if r < 0:  # a reachable cell must have its moves tabled: never guess a bound
+                raise ValueError("a cell some path reaches has no row in the move table")
             ix, iy = a // ny, a % ny
             for o in range(offsets.shape[0]):
                 jx, jy = ix + offsets[o, 0], iy + offsets[o, 1]

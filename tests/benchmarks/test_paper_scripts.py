@@ -204,3 +204,15 @@ def test_evaluate_speed_prints_the_speedup(capsys) -> None:
         )
     else:
         assert result["speedup"] is None
+
+
+def test_proved_bound_figures_on_a_tiny_case(tmp_path) -> None:
+    scenario = tmp_path / "tiny.json"
+    scenario.write_text(json.dumps(TINY))
+    figures = script("proved_bound")
+    argv = ["--scenario", str(scenario), "--plan-time-limit", "5", "--bound-time-limit", "30", "--quiet"]
+    assert figures.main([*argv, "--out", str(tmp_path / "out")]) == 0
+    (row,) = json.loads((tmp_path / "out" / "results.json").read_text())
+    assert row["simple_lower_bound"] <= row["proved_lower_bound"] <= row["best_plan"]
+    assert row["ratio"] == row["proved_lower_bound"] / row["best_plan"] and row["shipped"] == {}
+    assert "| tiny |" in (tmp_path / "out" / "table.md").read_text()
