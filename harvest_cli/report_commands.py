@@ -1,6 +1,8 @@
 """Reading a report without reading JSON: the attack x epsilon table (`evaluate --summary`,
-`report summary`) and PNG plots (`report plot`): ECT vs epsilon per attack, the sample
-trajectories over the map, and per-target completion times."""
+`report summary`, with each deterministic disruption's worst case) and PNG plots (`report
+plot`): ECT vs epsilon per observation attack, the degradation under each disruption (SPEC
+§6b: their epsilons mean steps, probabilities, fractions, not one axis), the sample (or worst
+case) trajectories over the map, and per-target completion times."""
 
 from __future__ import annotations
 
@@ -34,9 +36,28 @@ def _verdict(report: dict[str, Any], condition: dict[str, Any]) -> str:
     return "worse" if low > n_high else "better" if high < n_low else "~"
 
 
+def worst_case_words(condition: dict[str, Any]) -> str:
+    """A deterministic disruption's worst case in a few words (SPEC §6b), "" for the others."""
+    worst = condition.get("worst_case")
+    if not worst:
+        return ""
+    if "agent" in worst:
+        return f"agent {worst['agent']} stops at step {worst['step']}"
+    if "delay" in worst:
+        return f"{worst['delay']} steps late"
+    if "factors" in worst:
+        parts = []
+        for name, f in worst["factors"].items():
+            values = f if isinstance(f, list) else [f]
+            parts.append(f"{name} x{'/'.join(f'{v:.3g}' for v in values)}")
+        return ", ".join(parts)
+    return f"ECT {worst['ect']:.3f}"
+
+
 def summary_table(report: dict[str, Any]) -> str:
-    """One row per condition: attack, epsilon, ECT mean [CI95], completion, degradation, verdict."""
-    header = ("attack", "epsilon", "ECT mean", "CI95", "completed", "degradation", "verdict")
+    """One row per condition: attack, epsilon, ECT mean [CI95], completion, degradation, verdict,
+    and the worst case of a deterministic disruption."""
+    header = ("attack", "epsilon", "ECT mean", "CI95", "completed", "degradation", "verdict", "worst case")
     rows = [header]
     for c in report["conditions"]:
         low, high = c["ect"]["ci95"]
@@ -49,11 +70,15 @@ def summary_table(report: dict[str, Any]) -> str:
                 f"{c['completion_rate']:.0%}",
                 f"{c['degradation']:+.1%}",
                 _verdict(report, c),
+                worst_case_words(c),
             )
         )
     widths = [max(len(r[i]) for r in rows) for i in range(len(header))]
     lines = [
-        "  ".join(cell.ljust(w) if i == 0 else cell.rjust(w) for i, (cell, w) in enumerate(zip(r, widths, strict=True)))
+        "  ".join(
+            cell.ljust(w) if i in (0, len(header) - 1) else cell.rjust(w)
+            for i, (cell, w) in enumerate(zip(r, widths, strict=True))
+        ).rstrip()
         for r in rows
     ]
     lines.insert(1, "-" * len(lines[0]))
@@ -92,8 +117,14 @@ def plot_report(report: dict[str, Any], out: Path, scenario: Any = None) -> list
     nominal = conditions[0]
     written = []
 
+    from harvest_core.attacks import ATTACKS
+
+    def observed(c: dict[str, Any]) -> bool:
+        return c["attack"] not in ATTACKS or ATTACKS[c["attack"]].target == "observation"
+
+    disrupted = [c for c in conditions[1:] if not observed(c)]
     fig, ax = plt.subplots(figsize=(6, 4))
-    for attack in dict.fromkeys(c["attack"] for c in conditions[1:]):
+    for attack in dict.fromkeys(c["attack"] for c in conditions[1:] if observed(c)):
         rows = [nominal] + sorted((c for c in conditions if c["attack"] == attack), key=lambda c: c["epsilon"])
         eps = [c["epsilon"] for c in rows]
         mean = [c["ect"]["mean"] for c in rows]
@@ -109,6 +140,19 @@ def plot_report(report: dict[str, Any], out: Path, scenario: Any = None) -> list
     written.append(out / "ect_vs_epsilon.png")
     fig.savefig(written[-1], dpi=110)
     plt.close(fig)
+
+    if disrupted:
+        fig, ax = plt.subplots(figsize=(7, 0.8 + 0.4 * len(disrupted)))
+        labels = [f"{c['attack']} {c['epsilon']:g}" for c in disrupted]
+        values = [100 * c["degradation"] for c in disrupted]
+        ax.barh(labels, values, color=["tab:red" if v > 0 else "tab:green" for v in values])
+        ax.invert_yaxis()
+        ax.axvline(0, color="grey", linewidth=0.8)
+        ax.set(xlabel="degradation of mean ECT (%)", title="Disruptions (SPEC §6b)")
+        fig.tight_layout()
+        written.append(out / "disruptions.png")
+        fig.savefig(written[-1], dpi=110)
+        plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(7, 4))
     n_targets = len(nominal["target_completion_time_mean"])
@@ -130,7 +174,10 @@ def plot_report(report: dict[str, Any], out: Path, scenario: Any = None) -> list
         rows_n = -(-len(with_paths) // cols)
         fig, axes = plt.subplots(rows_n, cols, figsize=(4 * cols, 4 * rows_n), squeeze=False)
         for ax, c in zip(axes.flat, with_paths, strict=False):
-            positions = c["sample_trajectory"]["positions"]  # (N+1, M, 2)
+            # A failure's worst episode has its own path; elsewhere the sample is the worst case.
+            worst = c.get("worst_case") or {}
+            path = worst.get("trajectory") or c["sample_trajectory"]
+            positions = path["positions"]  # (N+1, M, 2)
             for j in range(len(positions[0])):
                 xs, ys = [p[j][0] for p in positions], [p[j][1] for p in positions]
                 ax.plot(xs, ys, marker=".", markersize=3, label=f"agent {j}")
@@ -144,11 +191,21 @@ def plot_report(report: dict[str, Any], out: Path, scenario: Any = None) -> list
                 if scenario.bounds is not None:
                     ax.set(xlim=scenario.bounds[0], ylim=scenario.bounds[1])
             ax.set_aspect("equal")
-            ax.set_title(f"{c['attack']} eps {c['epsilon']:g}: {len(positions) - 1} steps", fontsize=9)
+            title = f"{c['attack']} eps {c['epsilon']:g}: {len(positions) - 1} steps"
+            if worst:
+                title += f"\nworst case: {worst_case_words(c)}"
+                if "agent" in worst and worst["step"] - 1 < len(positions):
+                    stop = positions[worst["step"] - 1][worst["agent"]]
+                    ax.plot(*stop, "rx", markersize=10, markeredgewidth=2)
+            ax.set_title(title, fontsize=9)
         for ax in list(axes.flat)[len(with_paths) :]:
             ax.axis("off")
         axes.flat[0].legend(fontsize="small")
-        fig.suptitle("Sample trajectory (episode 0); squares: targets, stars: destinations")
+        fig.suptitle(
+            "Sample trajectory (episode 0; a disruption's worst case); squares: targets, stars: destinations, "
+            "x: where a drone stopped",
+            fontsize=9,
+        )
         fig.tight_layout()
         written.append(out / "trajectories.png")
         fig.savefig(written[-1], dpi=110)

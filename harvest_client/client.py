@@ -189,9 +189,11 @@ class HarvestClient:
         gate: Mapping[str, Any] | None = None,
         attack_settings: Mapping[str, Mapping[str, Any]] | None = None,
         idempotency_key: str | None = None,
+        attack_epsilons: Mapping[str, list[float]] | None = None,
     ) -> EvaluationPublic:
         """Queue an evaluation (`scenario`: an id or preset:NAME). Retries send the same
-        Idempotency-Key (a fresh one unless given), so they return the job already made."""
+        Idempotency-Key (a fresh one unless given), so they return the job already made.
+        `attack_epsilons` gives an attack its own epsilons (e.g. {"delay": [1, 2]}, SPEC §6b)."""
         body: dict[str, Any] = {
             "scenario": scenario,
             "policy": policy,
@@ -204,6 +206,8 @@ class HarvestClient:
             body["gate"] = dict(gate)
         if attack_settings is not None:
             body["attack_settings"] = {k: dict(v) for k, v in attack_settings.items()}
+        if attack_epsilons is not None:
+            body["attack_epsilons"] = {k: list(v) for k, v in attack_epsilons.items()}
         key = idempotency_key or f"harvest-client-{uuid.uuid4()}"
         response = self._request("POST", "/v1/evaluations", json=body, headers={"Idempotency-Key": key})
         return _parse(EvaluationPublic, response)

@@ -130,6 +130,12 @@ class EvaluationCreate(BaseModel):
         json_schema_extra={"uniqueItems": True},
         description="each at most once (-0.0 is 0.0)",
     )
+    attack_epsilons: dict[str, list[Annotated[float, Field(ge=0, allow_inf_nan=False)]]] | None = Field(
+        default=None,
+        description="per attack name, its own epsilons instead of `epsilons` (each must mean something for it: "
+        "delay counts whole steps >= 1, dropout a probability below 1, environment-* a relative half-width below 1, "
+        "failure a fraction in (0, 1]); only for attacks listed in `attacks`",
+    )
     episodes: int = Field(default=100, ge=1)
     seed: int = Field(
         default=0, ge=0, le=MAX_SEED, description="an integer from 0 to 2**63 - 1; same seed, same report"

@@ -70,6 +70,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if app.openapi_schema is None:
             schema = generate_openapi()  # caches in app.openapi_schema
             errors.add_problem_schemas(schema)
+            _name_the_attacks(schema)
             # The document lists the resources in the order a reader meets them, not the
             # order of matching below.
             order = [route.path for module in DOCUMENT_ORDER for route in module.router.routes]
@@ -92,3 +93,22 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.add_middleware(MetricsMiddleware, metrics=request_metrics)
     return app
+
+
+def _name_the_attacks(schema: dict[str, Any]) -> None:
+    """The attack names a request may give, from the registry (harvest_core.attacks): a new
+    attack or disruption appears in the document without anyone listing it."""
+    from harvest_core.attacks import ATTACK_NAMES
+
+    names = list(ATTACK_NAMES)
+    models = schema.get("components", {}).get("schemas", {})
+    create = models.get("EvaluationCreate", {}).get("properties", {})
+    if "attacks" in create:
+        create["attacks"]["items"] = {**create["attacks"].get("items", {}), "enum": names}
+    if "attack_epsilons" in create:
+        for option in create["attack_epsilons"].get("anyOf", []):
+            if option.get("type") == "object":
+                option["propertyNames"] = {"enum": names}
+    radius = models.get("RadiusSpec", {}).get("properties", {})
+    if "attack" in radius:
+        radius["attack"]["enum"] = names

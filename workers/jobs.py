@@ -30,6 +30,7 @@ class JobPayload(BaseModel):
     seed: int
     gate: dict[str, Any] | None = None
     attack_settings: dict[str, dict[str, Any]] | None = None
+    attack_epsilons: dict[str, list[float]] | None = None  # an attack's own epsilons (SPEC §6b meanings)
     reference: bool = False  # add the report's reference block (planned once per scenario, cached)
     radius: dict[str, Any] | None = None
 

@@ -59,6 +59,7 @@ def run_evaluation(
             seed=payload.seed,
             gate=payload.gate,
             attack_settings=payload.attack_settings,
+            attack_epsilons=payload.attack_epsilons,
             radius=payload.radius,
             progress=progress,
             should_cancel=should_cancel,

@@ -35,14 +35,22 @@ def parts_of(
       overhead. A job with no estimate (from before the cost model) runs whole.
 
     `live_workers` (a query) is asked last, only for a sweep that passes the rest."""
-    conditions = condition_count(payload.attacks, payload.epsilons) + (payload.radius is not None)
+    conditions = condition_count(payload.attacks, payload.epsilons, payload.attack_epsilons) + (
+        payload.radius is not None
+    )
     forced = settings.fanout_min_conditions > 0
     if conditions < (max(2, settings.fanout_min_conditions) if forced else 2):
         return None
     if not forced and estimated_seconds is None:
         return None
     parts = split(
-        payload.attacks, payload.epsilons, payload.attack_settings, payload.gate, payload.radius, payload.reference
+        payload.attacks,
+        payload.epsilons,
+        payload.attack_settings,
+        payload.gate,
+        payload.radius,
+        payload.reference,
+        payload.attack_epsilons,
     )
     if len(parts) < 2:
         return None
@@ -60,6 +68,7 @@ def _task_payload(payload: JobPayload, part: Part) -> JobPayload:
         update={
             "attacks": part.attacks,
             "epsilons": part.epsilons,
+            "attack_epsilons": None,  # a part is one condition, its epsilon in `epsilons`
             "attack_settings": part.attack_settings,
             "gate": part.gate,
             "radius": part.radius,
@@ -81,4 +90,5 @@ def assemble_report(payload: JobPayload, tasks: list[Job], blobs: BlobStore) -> 
         epsilons=payload.epsilons,
         gate=payload.gate,
         reference=reference_of(payload, blobs),
+        attack_epsilons=payload.attack_epsilons,
     )

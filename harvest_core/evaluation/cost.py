@@ -165,6 +165,24 @@ def _preparation(name: str, net: Network, steps: int, settings: Any, epsilon: fl
             work += _attack_rollout(source, net, steps, settings.distill_episodes, default) + fit + one
         population = 2 * ((settings.population + 1) // 2)
         return work + one + settings.generations * _rollout(population, steps, net, forwards=1.0, extra_macs=adv)
+    return _disruption_preparation(name, net, steps, settings)
+
+
+def _disruption_preparation(name: str, net: Network, steps: int, settings: Any) -> Work:
+    """What a disruption (SPEC §6b) flies before its condition: failure the nominal episode (for
+    N0), environment-worst its vertices (every one, or the local search's at most restarts x
+    (1 + dims x max_rounds)), action-optimal its ES generations of candidates."""
+    if name == "failure":
+        return _rollout(1, steps, net, forwards=1.0) + Work(fixed=1)
+    if name == "environment-worst":
+        dims = sum(1 if p == "height" else net.n_targets for p in settings.parameters)
+        vertices = 2**dims if 2**dims <= settings.max_vertices else settings.restarts * (1 + dims * settings.max_rounds)
+        return _rollout(vertices, steps, net, forwards=1.0) + Work(fixed=1)
+    if name == "action-optimal":
+        push = float(settings.hidden * (net.obs_dim + 2 * net.n_agents))
+        population = 2 * ((settings.population + 1) // 2)
+        one = _rollout(1, steps, net, forwards=1.0, extra_macs=push)
+        return one + settings.generations * _rollout(population, steps, net, forwards=1.0, extra_macs=push)
     return Work()
 
 
@@ -172,7 +190,9 @@ def condition_work(name: str, net: Network, steps: int, episodes: int, settings:
     """One condition's rollout (harvest_core.evaluation.evaluate._run_condition), preparation excluded."""
     from harvest_core.attacks import get_attack
 
-    return _attack_rollout(name, net, steps, episodes if get_attack(name).stochastic else 1, settings)
+    # failure: one episode per agent (SPEC §6b); a deterministic attack: one for all.
+    rows = net.n_agents if name == "failure" else episodes if get_attack(name).stochastic else 1
+    return _attack_rollout(name, net, steps, rows, settings)
 
 
 def _attack_rollout(name: str, net: Network, steps: int, rows: int, settings: Any) -> Work:
@@ -199,6 +219,13 @@ def _attack_rollout(name: str, net: Network, steps: int, rows: int, settings: An
             mac=rows * steps * (macs(net.actor) + macs(net.critic)) * passes,
         )
     return work
+
+
+def _certified(name: str) -> bool:
+    """Only an observation attack's condition gets a certificate (a disruption has no ball)."""
+    from harvest_core.attacks import get_attack
+
+    return get_attack(name).target == "observation"
 
 
 def certificate_work(net: Network, steps: int) -> Work:
@@ -272,7 +299,7 @@ def request_work(
         settings = request.settings.get(spec.attack)
         conditions += condition_work(spec.attack, net, steps, episodes, settings)
         training += _preparation(spec.attack, net, steps, settings, spec.epsilon)
-        if not spec.is_nominal:
+        if not spec.is_nominal and _certified(spec.attack):
             attacked_epsilons.add(spec.epsilon)
     # One certificate per distinct epsilon of an attacked condition (evaluate's `certify`).
     certificates += len(attacked_epsilons) * certificate_work(net, steps)
@@ -291,13 +318,14 @@ def request_work(
         probes = expected_probes(spec)
         settings = request.settings.get(spec.attack)
         # Each probe: one condition at a new epsilon (with its preparation and certificate).
-        probe = (
-            condition_work(spec.attack, net, steps, episodes, settings)
-            + _preparation(spec.attack, net, steps, settings, spec.max_epsilon)
-            + certificate_work(net, steps)
+        probe = condition_work(spec.attack, net, steps, episodes, settings) + _preparation(
+            spec.attack, net, steps, settings, spec.max_epsilon
         )
+        if _certified(spec.attack):
+            probe += certificate_work(net, steps)
         work = probes * probe
-        if (spec.max_shift if spec.max_shift is not None else gate_max_shift) is not None:
+        shift = spec.max_shift if spec.max_shift is not None else gate_max_shift
+        if shift is not None and _certified(spec.attack):
             work += probes * certificate_work(net, steps)  # the certified radius's bisection
         parts.append(
             Part(

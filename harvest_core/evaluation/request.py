@@ -177,6 +177,14 @@ def check_request(
     return checked
 
 
+def check_components(attack_settings: dict[str, Any] | None, n_agents: int) -> None:
+    """Every attack's `components` against the scenario's agents (once they are known: the
+    service resolves the scenario after checking the request). EvaluationError naming the field."""
+    for name, settings in (attack_settings or {}).items():
+        with errors_at("attack_settings", name):
+            _check_components(name, settings, n_agents)
+
+
 def _check_components(name: str, settings: Any, n_agents: int | None) -> None:
     """SPEC §6 `components`: only on an observation attack, and agent:J only for J < M."""
     if not isinstance(settings, dict) or "components" not in settings:

@@ -34,10 +34,13 @@ class Part:
     reference: bool = False  # the radius part's gate may need it (max_optimality_gap)
 
 
-def condition_count(attacks: Sequence[str], epsilons: Sequence[float]) -> int:
-    """How many conditions a request has (nominal + every attack at every epsilon), without
-    validating it: what decides whether splitting it is worth it."""
-    return 1 + sum(1 for a in attacks if a != NOMINAL) * len(epsilons)
+def condition_count(
+    attacks: Sequence[str], epsilons: Sequence[float], attack_epsilons: dict[str, Sequence[float]] | None = None
+) -> int:
+    """How many conditions a request has (nominal + every attack at every epsilon, or at its
+    own ones), without validating it: what decides whether splitting it is worth it."""
+    own = attack_epsilons or {}
+    return 1 + sum(len(own.get(a, epsilons)) for a in attacks if a != NOMINAL)
 
 
 def split(
@@ -47,6 +50,7 @@ def split(
     gate: dict[str, Any] | None = None,
     radius: dict[str, Any] | None = None,
     reference: bool = False,
+    attack_epsilons: dict[str, Sequence[float]] | None = None,
 ) -> list[Part]:
     """The parts of a request (validated as evaluate validates it): one per attack condition,
     in the plan's order, then one for the radius if asked for; a request of the nominal
@@ -58,7 +62,8 @@ def split(
     def only(name: str) -> dict[str, dict[str, Any]] | None:
         return {name: settings[name]} if name in settings else None
 
-    parts = [Part([c.attack], [c.epsilon], only(c.attack)) for c in plan_conditions(attacks, epsilons)[1:]]
+    plan = plan_conditions(attacks, epsilons, attack_epsilons)
+    parts = [Part([c.attack], [c.epsilon], only(c.attack)) for c in plan[1:]]
     if radius is not None:
         parts.append(Part([], [], only(str(radius.get("attack"))), gate=gate, radius=radius, reference=reference))
     return parts or [Part([], [], None)]
@@ -72,6 +77,7 @@ def assemble(
     epsilons: Sequence[float],
     gate: dict[str, Any] | None = None,
     reference: Callable[[Scenario], Any] | None = None,
+    attack_epsilons: dict[str, Sequence[float]] | None = None,
 ) -> dict[str, Any]:
     """The whole request's report from its parts' reports (any order), as `evaluate` returns
     it: conditions in the plan's order, then the reference block, the gate, the radius."""
@@ -92,7 +98,7 @@ def assemble(
         episodes=first.episodes,
         version=first.version,
         termination=first.termination,
-        conditions=[found[(c.attack, c.epsilon)] for c in plan_conditions(attacks, epsilons)],
+        conditions=[found[(c.attack, c.epsilon)] for c in plan_conditions(attacks, epsilons, attack_epsilons)],
     )
     add_verdicts(report, scenario, None if gate is None else parse_gate(gate), reference)
     report.robustness_radius = next((r.robustness_radius for r in parsed if r.robustness_radius is not None), None)

@@ -15,7 +15,7 @@ from fastapi import APIRouter, Header, Query, Response
 from fastapi.concurrency import run_in_threadpool
 
 from harvest_core.evaluation.cost import describe, estimate_request
-from harvest_core.evaluation.request import CheckedRequest, check_request
+from harvest_core.evaluation.request import CheckedRequest, check_components, check_request
 from harvest_core.policies.bundle import PolicyBundle
 from harvest_core.sim.scenario import Scenario, scenario_sha256
 from harvest_store.blobs import BlobMissing
@@ -84,6 +84,25 @@ def _check_limits(body: EvaluationCreate, s: Settings) -> None:
         for i, e in enumerate(body.epsilons)
         if e > s.max_epsilon
     ]
+    for name, own in (body.attack_epsilons or {}).items():
+        if len(own) > s.max_epsilons:
+            errors.append(
+                field_error(
+                    ["body", "attack_epsilons", name],
+                    f"{len(own)} epsilons is over this server's limit of {s.max_epsilons}",
+                    "limit_exceeded",
+                )
+            )
+        # A delay counts whole steps (bounded by its own check), not a distance.
+        errors += [
+            field_error(
+                ["body", "attack_epsilons", name, i],
+                f"{e} is over this server's limit of {s.max_epsilon}",
+                "limit_exceeded",
+            )
+            for i, e in enumerate(own)
+            if name != "delay" and e > s.max_epsilon
+        ]
     if errors:
         raise Problem(
             422, "request over this server's limits: " + "; ".join(f"{e.field}: {e.msg}" for e in errors), errors=errors
@@ -156,9 +175,18 @@ def create_evaluation(
         # The core checks the whole request in one pass (its models are strict, as this
         # API is) and names the field of the first problem.
         checked = check_request(
-            body.attacks, body.epsilons, body.attack_settings, body.gate, radius=radius, reference=body.reference
+            body.attacks,
+            body.epsilons,
+            body.attack_settings,
+            body.gate,
+            radius=radius,
+            reference=body.reference,
+            attack_epsilons=body.attack_epsilons,
         )
     scenario, scenario_ref = _resolve_scenario(services, owner, body.scenario)
+    with core_errors_at("body"):
+        # `components` "agent:J" names an agent of this scenario (J < M).
+        check_components(body.attack_settings, scenario.n_agents)
     check_limits(scenario, services.settings, ["body", "scenario"])
     policy = find_policy(services, owner, body.policy)
     if policy is None:
@@ -182,6 +210,7 @@ def create_evaluation(
         seed=body.seed,
         gate=body.gate,
         attack_settings=body.attack_settings,
+        attack_epsilons=body.attack_epsilons,
         reference=body.reference,
         radius=None if body.radius is None else body.radius.model_dump(mode="json"),
     )

@@ -172,11 +172,12 @@ def bar_chart(
     y_label: str,
     width: int = 520,
     height: int = 300,
+    x_label: str = "target",
 ) -> Markup:
     """Grouped bars: one group per category, one bar per (label, color, values)."""
     values = [v for _, _, vs in groups for v in vs if math.isfinite(v)] or [0.0]
     frame = _Frame(width, height, (0.0, float(max(1, len(categories)))), (0.0, max(values) * 1.1 or 1.0))
-    body = frame.axes("target", y_label, [], nice_ticks(0.0, max(values) * 1.1 or 1.0))
+    body = frame.axes(x_label, y_label, [], nice_ticks(0.0, max(values) * 1.1 or 1.0))
     slot = (frame.px(1.0) - frame.px(0.0)) * 0.8 / max(1, len(groups))
     for i, name in enumerate(categories):
         base = frame.px(float(i)) + (frame.px(1.0) - frame.px(0.0)) * 0.1

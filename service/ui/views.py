@@ -1,6 +1,9 @@
 """What the dashboard's pages show of an evaluation, built from its SPEC §7 report: the
-paper's figures (ECT and completion against ε per attack, trajectories over the map as in
-Figs. 3-4, per-target completion times as in Fig. 5) as server-side SVG."""
+paper's figures (ECT and completion against ε per observation attack, trajectories over the
+map as in Figs. 3-4, per-target completion times as in Fig. 5) and the mean ECT under each
+disruption (SPEC §6b: a delay's ε counts steps, a failure's a fraction of the mission, so they
+get bars, not a shared ε axis) as server-side SVG. A deterministic disruption's map shows its
+worst case."""
 
 from __future__ import annotations
 
@@ -10,17 +13,25 @@ from typing import Any
 
 from markupsafe import Markup
 
+from harvest_core.attacks import ATTACKS
 from harvest_core.evaluation.report import Condition, Report
 from harvest_wire.report import NOMINAL, condition_label
 from service.ui.charts import Series, bar_chart, color, line_chart, trajectory_map
 
 
+def disrupts(condition: Condition) -> bool:
+    """A condition of a disruption (SPEC §6b), whose ε is no L∞ budget on the observation."""
+    attack = ATTACKS.get(condition.attack)
+    return attack is not None and attack.target != "observation"
+
+
 def by_attack(report: Report) -> dict[str, list[Condition]]:
-    """Attacked conditions per attack, by ε, each curve starting at the nominal (ε = 0)."""
+    """Observation attacks' conditions per attack, by ε, each curve starting at the nominal (ε = 0)."""
     nominal = report.conditions[0]
     curves: dict[str, list[Condition]] = defaultdict(list)
     for c in report.conditions[1:]:
-        curves[c.attack].append(c)
+        if not disrupts(c):
+            curves[c.attack].append(c)
     return {a: [nominal, *sorted(cs, key=lambda c: c.epsilon)] for a, cs in curves.items()} or {NOMINAL: [nominal]}
 
 
@@ -48,16 +59,31 @@ def evaluation_charts(report: Report, scenario: dict[str, Any], attacked: int) -
     paths = [("nominal", False, nominal.sample_trajectory.positions)]
     if 0 < attacked < len(report.conditions):
         c = report.conditions[attacked]
-        paths.append((c.short_label, True, c.sample_trajectory.positions))
+        worst = c.worst_case.trajectory if c.worst_case is not None else None
+        if worst is not None:  # a failure's worst episode (elsewhere the sample is the worst case)
+            paths.append((f"{c.short_label} (worst case)", True, worst.positions))
+        else:
+            paths.append((c.short_label, True, c.sample_trajectory.positions))
     # Fig. 5: nominal and, per attack, its largest ε (a bar per condition would be unreadable).
     shown = [nominal] + [cs[-1] for a, cs in curves.items() if a != NOMINAL]
     groups = [(c.short_label, color(i), c.target_completion_time_mean) for i, c in enumerate(shown)]
     names = [f"T{i + 1}" for i in range(len(nominal.target_completion_time_mean))]
-    return {
+    charts = {
         **_curves(ect, done, "mean ECT with its 95% interval against ε", "completion rate against ε"),
         "map": trajectory_map(scenario, paths, title="sample trajectories over the scenario map"),
         "targets": bar_chart(names, groups, title="mean completion time per target", y_label="completion time"),
     }
+    disrupted = [c for c in report.conditions[1:] if disrupts(c)]
+    if disrupted:
+        charts["disruptions"] = bar_chart(
+            [c.short_label for c in [nominal, *disrupted]],
+            [("mean ECT", color(0), [c.ect.mean for c in [nominal, *disrupted]])],
+            title="mean ECT under each disruption",
+            y_label="ECT (mean)",
+            x_label="condition",
+            width=max(520, 90 * (len(disrupted) + 1)),
+        )
+    return charts
 
 
 def compare_charts(reports: Sequence[tuple[str, Report]]) -> dict[str, Markup]:

@@ -166,7 +166,8 @@ def test_json_integers_are_numbers(client: Any, token: str, policy_id: str) -> N
         (
             {"attacks": ["uniform", "telepathy"], "epsilons": [0.1]},
             "body.attacks[1]",
-            "unknown attack 'telepathy'; known: none, uniform, learned, pgd, optimal, critic",
+            "unknown attack 'telepathy'; known: none, uniform, learned, pgd, optimal, critic, action-uniform, "
+            "action-optimal, delay, dropout, environment-uniform, environment-worst, failure",
         ),
         ({"attacks": ["uniform"]}, "body.epsilons", "attacks need at least one epsilon (e.g. --epsilon 0.05)"),
         ({"epsilons": [0.1]}, "body.epsilons", "epsilons given but no attack to run them with (e.g. --attack uniform)"),

@@ -1,0 +1,57 @@
+"""Disruptions (SPEC §6b) on the command line: bad input exits 2 with one line naming the field."""
+
+from __future__ import annotations
+
+import pytest
+
+from harvest_cli.main import main
+
+BASE = ["evaluate", "--scenario", "preset:paper-4-targets", "--policy", "policies/paper-4-targets.safetensors"]
+
+
+@pytest.mark.parametrize(
+    ("extra", "words"),
+    [
+        (["--attack", "delay", "--epsilon", "1.5"], "epsilons[0]"),
+        (["--attack", "delay", "--attack-epsilons", '{"delay": [0]}'], "attack_epsilons.delay[0]"),
+        (["--attack", "dropout", "--epsilon", "1"], "probability"),
+        (["--attack", "environment-worst", "--epsilon", "1"], "half-width"),
+        (["--attack", "failure", "--epsilon", "0"], "fraction"),
+        (["--attack", "failure", "--epsilon", "1.2"], "fraction"),
+        (
+            [
+                "--attack",
+                "environment-uniform",
+                "--epsilon",
+                "0.1",
+                "--attack-settings",
+                '{"environment-uniform": {"parameters": ["wind"]}}',
+            ],
+            "parameters",
+        ),
+        (
+            ["--attack", "uniform", "--epsilon", "0.1", "--attack-settings", '{"uniform": {"components": "agent:3"}}'],
+            "agent:3",
+        ),
+        (
+            ["--attack", "failure", "--epsilon", "0.5", "--attack-settings", '{"failure": {"components": "data"}}'],
+            "no components",
+        ),
+    ],
+)
+def test_bad_disruption_input_exits_2_with_one_line(capsys, extra, words) -> None:
+    code = main([*BASE, *extra, "--episodes", "1", "--quiet"])
+    out, err = capsys.readouterr()
+    assert code == 2 and out == ""
+    lines = err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("harvest: error: "), err
+    assert words in lines[0], lines[0]
+
+
+def test_summary_names_the_worst_case(capsys) -> None:
+    code = main(
+        [*BASE, "--attack", "failure", "--epsilon", "0.5", "--episodes", "2", "--quiet", "--summary", "--no-trajectory"]
+    )
+    _, err = capsys.readouterr()
+    assert code == 0
+    assert "worst case" in err and "stops at step" in err
