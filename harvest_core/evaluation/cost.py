@@ -94,7 +94,7 @@ class Network:
         ]
         if critic:
             critic.append(1)
-        return cls(m.n_agents, m.n_targets, [m.obs_dim, *m.hidden, m.action_dim], critic or None)
+        return cls(m.n_agents, m.n_targets, [m.obs_dim, *m.hidden, m.output_dim], critic or None)
 
 
 def macs(widths: Sequence[int] | None) -> float:
