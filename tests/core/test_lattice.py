@@ -96,14 +96,16 @@ def bundle_weights(bundle) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndar
 
 @pytest.mark.parametrize("preset", ["paper-4-targets", "paper-5-targets"])
 def test_authors_shaped_network_scores_the_independent_loop(preset: str) -> None:
-    scenario = authors_scenario(preset, max_steps=40)
+    scenario = authors_scenario(preset, max_steps=25)
     bundle = lattice_bundle(authors_network(scenario, seed=3), scenario)
     assert bundle.manifest.output_dim == 125 and bundle.manifest.obs_dim == scenario.obs_dim
-    report = evaluate(scenario, bundle, episodes=1)
-    assert report["conditions"][0]["ect"]["mean"] == pytest.approx(
-        independent_ect(scenario, *bundle_weights(bundle)), abs=1e-6
-    )
-    assert report["conditions"][0]["steps_mean"] > 1  # the argmax moved the agents, not only hovered
+    report = evaluate(scenario, bundle, attacks=["uniform", "pgd"], epsilons=[0.05], episodes=2)
+    nominal = report["conditions"][0]
+    assert nominal["ect"]["mean"] == pytest.approx(independent_ect(scenario, *bundle_weights(bundle)), abs=1e-6)
+    assert nominal["steps_mean"] > 1  # the argmax moved the agents, not only hovered
+    for attacked in report["conditions"][1:]:
+        assert attacked["episodes"] == 2 and attacked["argmax_flip_rate"] is not None
+        assert attacked["certified_action_shift_max"] is not None
 
 
 def test_project_ddqn_bundle_scores_the_independent_loop_and_its_own_greedy_plan() -> None:
