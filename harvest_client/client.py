@@ -174,13 +174,18 @@ class HarvestClient:
 
     # ------------------------------------------------------------------ policies
 
-    def upload_policy(self, file: str | Path | bytes, filename: str | None = None) -> PolicyPublic:
-        """Upload a bundle (a path or its bytes). Always a new row; see ensure_policy."""
+    def upload_policy(
+        self, file: str | Path | bytes, filename: str | None = None, *, action_head: str | None = None
+    ) -> PolicyPublic:
+        """Upload a bundle, or an ONNX graph (a filename ending in .onnx) that the service converts
+        with `action_head` (default polar_clip); a path or its bytes. Always a new row; see
+        ensure_policy."""
         data = Path(file).read_bytes() if isinstance(file, str | Path) else file
         name = filename or (Path(file).name if isinstance(file, str | Path) else "policy.safetensors")
         files = {"file": (name, data, "application/octet-stream")}
+        fields = {} if action_head is None else {"action_head": action_head}
         # Not retried on an answer: a 5xx may come after the row was written.
-        return _parse(PolicyPublic, self._request("POST", "/v1/policies", files=files, retry=False))
+        return _parse(PolicyPublic, self._request("POST", "/v1/policies", files=files, data=fields, retry=False))
 
     def list_policies(self, *, limit: int | None = None, cursor: str | None = None) -> Page[PolicyPublic]:
         return self._get("/v1/policies", Page[PolicyPublic], limit=limit, cursor=cursor)

@@ -140,3 +140,11 @@ def test_dashboard_uploads_onnx_and_shows_the_margin_and_flips(stack, lattice_on
     assert worker.run_once()
     page = client.get(started.headers["location"]).text
     assert 'id="argmax-margin"' in page and "Argmax flips" in page
+
+
+def test_the_client_uploads_onnx_with_a_head(stack, lattice_onnx) -> None:
+    from harvest_client import HarvestClient
+
+    client, token, _, _ = stack
+    policy = HarvestClient(token=token, http=client).upload_policy(lattice_onnx, "q.onnx", action_head="lattice")
+    assert policy.manifest.action_head == "lattice" and policy.manifest.n_agents == 3
