@@ -129,10 +129,12 @@ def check_request(
     bundle: PolicyBundle | None = None,
     radius: dict[str, Any] | None = None,
     reference: bool | None = None,
+    certify_ect: bool | None = None,
 ) -> CheckedRequest:
     """Validate attacks, epsilons, per-attack settings, radius and gate in one pass (and,
     given the bundle, what they need of it; given `reference`, whether the report will have
-    the reference block the gate may need). Every model is strict (JSON types as given).
+    the reference block the gate may need; given `certify_ect`, whether it will have the
+    certified ECT the gate may need). Every model is strict (JSON types as given).
     EvaluationError names the first problem; its `loc` is that field's path in the request,
     e.g. ("gate", "max_ect"). The service calls this at submission, so a bad request is a
     4xx naming the field, not a failed job."""
@@ -166,6 +168,12 @@ def check_request(
                 'gate.max_optimality_gap needs the report\'s reference: ask for one ("reference": true in the '
                 "API, --reference on the CLI)",
                 loc=("gate", "max_optimality_gap"),
+            )
+        if gate_spec.max_certified_ect is not None and certify_ect is False:
+            raise EvaluationError(
+                'gate.max_certified_ect needs the certified ECT: ask for it ("certify_ect": true in the API, '
+                "--certify-ect on the CLI)",
+                loc=("gate", "max_certified_ect"),
             )
     checked = CheckedRequest(plan, parsed, gate_spec, radius_spec)
     if bundle is not None:
@@ -300,6 +308,24 @@ def _radius(
     )
 
 
+def _certified_ect(
+    scenario: Scenario, network: PolicyNetwork, request: CheckedRequest, conditions: list[Condition]
+) -> Any:
+    """SPEC §6c: the certified ECT of every condition, one bound per (epsilon, components)."""
+    from harvest_core.evaluation.certified import certified_ect
+    from harvest_core.verify.reachability import certify_ect
+
+    bounds: dict[tuple[float, str], tuple[float | None, str | None]] = {}
+
+    def bound(eps: float, components: str) -> tuple[float | None, str | None]:
+        if (eps, components) not in bounds:
+            found = certify_ect(scenario, network, eps, components)
+            bounds[eps, components] = (found.bound, found.reason)
+        return bounds[eps, components]
+
+    return certified_ect(conditions, request.settings, bound)
+
+
 # Freed buffers reused from step to step instead of faulted back in (harvest_core.allocation).
 @buffers_kept()
 def evaluate(
@@ -316,6 +342,7 @@ def evaluate(
     progress: ProgressFn | None = None,
     should_cancel: Callable[[], bool] | None = None,
     reference: Callable[[Scenario], Any] | None = None,
+    certify_ect: bool = False,
 ) -> dict[str, Any]:
     """Evaluate a policy bundle on a scenario; returns the SPEC §7 report as a JSON-able dict.
 
@@ -325,13 +352,24 @@ def evaluate(
     progress(fraction) is called with 0..1; should_cancel() is polled every step.
     reference(scenario) -> planning.gap.BestKnown adds the report's `reference` block (SPEC
     v2 §7); the caller decides how the best known plan is found (and cached).
+    certify_ect adds SPEC §6c's certified worst-case ECT to every observation condition and the
+    report's `certified_ect` block (brackets and certified completion radius).
     """
     if not 1 <= episodes <= MAX_EPISODES:
         raise EvaluationError(f"episodes must be between 1 and {MAX_EPISODES}, got {episodes}")
     if not 0 <= seed <= MAX_SEED:
         raise EvaluationError(f"seed must be an integer from 0 to 2^63 - 1, got {seed}")
     bundle.check_scenario(scenario)
-    request = check_request(attacks, epsilons, attack_settings, gate, bundle, radius, reference=reference is not None)
+    request = check_request(
+        attacks,
+        epsilons,
+        attack_settings,
+        gate,
+        bundle,
+        radius,
+        reference=reference is not None,
+        certify_ect=certify_ect,
+    )
     plan = request.conditions
     # The network runs in the precision its weights were stored in (float32 bundles are the
     # norm); the simulator is float64 whatever the policy.
@@ -392,6 +430,8 @@ def evaluate(
         from harvest_core.planning.gap import reference_block
 
         report.reference = Reference(**reference_block(scenario, nominal, reference(scenario)))
+    if certify_ect:
+        report.certified_ect = _certified_ect(scenario, network, request, conditions)
     if request.gate is not None:
         from harvest_core.evaluation.gate import apply_gate
 

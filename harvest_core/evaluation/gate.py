@@ -15,6 +15,8 @@
   condition's certified bound on the action shift (SPEC §6) <= the threshold. A proof, not a
   measurement: it holds for every perturbation in the ball on the nominal trajectory's states,
   whatever the attack, so it needs no interval.
+- `certified_ect` (every condition, when max_certified_ect is set; needs certify_ect): the
+  condition's certified worst-case ECT (SPEC §6c) <= the threshold; null (not proved) fails.
 
 With use_ci_bound (default) the ECT checks use the pessimistic end of the 95% interval of the
 mean: degradation_bound = ci95_upper / nominal_mean - 1, and ci95_upper <= max_ect. A policy
@@ -62,6 +64,13 @@ class GateSpec(BaseModel):
         ge=0,
         allow_inf_nan=False,
         description="largest allowed certified bound on the per-agent action shift (same units as positions)",
+    )
+    max_certified_ect: float | None = Field(
+        None,
+        gt=0,
+        allow_inf_nan=False,
+        description="largest allowed certified worst-case ECT (SPEC §6c; needs certify_ect): a proof over every "
+        "perturbation sequence, not a measurement",
     )
     use_ci_bound: bool = Field(True, description="judge ECT by the upper end of its 95% interval, not the mean")
 
@@ -213,6 +222,30 @@ def _certified_check(condition: Condition, threshold: float) -> GateCheck:
     return _check(condition, "certified_action_shift", value, threshold, passed, message)
 
 
+def _certified_ect_check(condition: Condition, threshold: float) -> GateCheck:
+    label, value = _label(condition), condition.certified_ect_max
+    passed = value is not None and math.isfinite(value) and value <= threshold
+    if "certified_ect_max" not in condition.model_fields_set:
+        message = f"{label}: no certified ECT was computed; evaluate with --certify-ect"
+    elif value is None:
+        message = (
+            f"{label}: the certified ECT is not proved ({condition.certified_ect_reason}); max_certified_ect "
+            f"{threshold:.4g} cannot be shown: lower epsilon or make the policy smoother"
+        )
+    elif passed:
+        message = (
+            f"{label}: certified ECT {value:.4g} is within max_certified_ect {threshold:.4g} (proved for every "
+            "perturbation sequence within epsilon)"
+        )
+    else:
+        message = (
+            f"{label}: certified ECT {value:.4g} exceeds max_certified_ect {threshold:.4g}; the bound is an upper "
+            "bound, not an attack, so the true worst case may be lower: make the policy smoother, or relax the "
+            "threshold"
+        )
+    return _check(condition, "certified_ect", value, threshold, passed, message)
+
+
 def apply_gate(report: Report, spec: GateSpec) -> GateResult:
     """One check per condition and active metric, in the report's condition order; the gate
     passes when every check does (and trivially when no metric is active)."""
@@ -234,6 +267,8 @@ def apply_gate(report: Report, spec: GateSpec) -> GateResult:
             checks.append(_optimality_check(report, condition, spec.max_optimality_gap))
         if attacked and spec.max_certified_action_shift is not None:
             checks.append(_certified_check(condition, spec.max_certified_action_shift))
+        if spec.max_certified_ect is not None:
+            checks.append(_certified_ect_check(condition, spec.max_certified_ect))
     return GateResult(passed=all(c.passed for c in checks), checks=checks)
 
 

@@ -8,9 +8,10 @@ import json
 
 import numpy as np
 import pydantic_core
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, SerializerFunctionWrapHandler, model_serializer
 
 from harvest_core import __version__
+from harvest_core.evaluation.certified import CertifiedEctSummary
 from harvest_core.evaluation.radius import RadiusResult
 from harvest_core.sim.scenario import Termination
 
@@ -65,9 +66,24 @@ class Condition(BaseModel):
     certified_action_shift_ibp_max: float | None = Field(
         None, description="the same bound by interval bound propagation alone (looser), for comparison"
     )
+    certified_ect_max: float | None = Field(
+        None,
+        description="SPEC §6c, only when certify_ect was asked: proved upper bound on the ECT over every perturbation "
+        "sequence within epsilon on the attack's components; null when completion was not proved",
+    )
+    certified_ect_reason: str | None = Field(None, description="why certified_ect_max is null")
     attack_settings: dict[str, object] = Field(default_factory=dict)
     diagnostics: dict[str, float] = Field(default_factory=dict)
     sample_trajectory: Trajectory
+
+    @model_serializer(mode="wrap")
+    def _only_when_asked(self, handler: SerializerFunctionWrapHandler) -> dict[str, object]:
+        # The certified ECT is there when it was asked for (set, even to null), as SPEC §6c has it.
+        data = handler(self)
+        if "certified_ect_max" not in self.model_fields_set:
+            data.pop("certified_ect_max", None)
+            data.pop("certified_ect_reason", None)
+        return data
 
 
 class GateCheck(BaseModel):
@@ -114,6 +130,12 @@ class Report(BaseModel):
         exclude_if=lambda value: value is None,
         description="present when a radius was asked for: bisection on epsilon under one attack "
         "(see harvest_core.evaluation.radius)",
+    )
+    certified_ect: CertifiedEctSummary | None = Field(
+        None,
+        exclude_if=lambda value: value is None,
+        description="present when certify_ect was asked for (SPEC §6c): the worst-case brackets per epsilon and the "
+        "certified completion radius",
     )
 
 

@@ -199,7 +199,7 @@ def certify_ect(
     components: str = "all",
     *,
     split_width: float | None = None,
-    max_pieces: int = 64,
+    max_pieces: int = 16,
 ) -> EctCertificate:
     """Upper bound on the deterministic policy's ECT over every perturbation sequence within
     epsilon on `components` (SPEC §6c).
