@@ -151,6 +151,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         progress=_labelled(bar, args.attack, args.epsilon),
         reference=reference,
         radius=radius,
+        certify_ect=args.certify_ect,
     )
     if args.junit:
         from harvest_cli.junit import junit_xml
@@ -341,6 +342,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--reference",
         action="store_true",
         help="add the report's reference block: lower bound, best known ECT (a `harvest plan` run now), optimality gap",
+    )
+    p.add_argument(
+        "--certify-ect",
+        action="store_true",
+        help="add the certified worst-case ECT (SPEC §6c): a proved upper bound per condition, the brackets "
+        "[strongest attack, certified] per epsilon and the certified completion radius",
     )
     p.add_argument(
         "--reference-time-limit", type=float, default=60.0, metavar="SECONDS", help="CPU seconds for the reference plan"

@@ -144,6 +144,12 @@ class EvaluationCreate(BaseModel):
         description="add the report's `reference` block (SPEC §7): lower bound, best known ECT (a plan computed once "
         "per scenario sha256 and cached), optimality gap; needed by the gate's max_optimality_gap",
     )
+    certify_ect: bool = Field(
+        default=False,
+        description="add SPEC §6c's certified worst-case ECT: certified_ect_max on every observation condition and "
+        "the report's `certified_ect` block (brackets per epsilon, certified completion radius); needed by the gate's "
+        "max_certified_ect",
+    )
 
     radius: RadiusSpec | None = Field(
         default=None,

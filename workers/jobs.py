@@ -47,6 +47,7 @@ class JobPayload(BaseModel):
     gate: dict[str, Any] | None = None
     attack_settings: dict[str, dict[str, Any]] | None = None
     reference: bool = False  # add the report's reference block (planned once per scenario, cached)
+    certify_ect: bool = False  # add SPEC §6c's certified worst-case ECT
     radius: dict[str, Any] | None = None
 
 

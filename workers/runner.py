@@ -61,6 +61,7 @@ def run_evaluation(
         progress=progress,
         should_cancel=should_cancel,
         reference=reference_of(payload, blobs),
+        certify_ect=payload.certify_ect,
     )
 
 

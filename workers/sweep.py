@@ -35,6 +35,9 @@ def parts_of(
       overhead. A job with no estimate (from before the cost model) runs whole.
 
     `live_workers` (a query) is asked last, only for a sweep that passes the rest."""
+    if payload.certify_ect:
+        # The certified block spans every condition (brackets per epsilon, one radius): whole.
+        return None
     conditions = condition_count(payload.attacks, payload.epsilons) + (payload.radius is not None)
     forced = settings.fanout_min_conditions > 0
     if conditions < (max(2, settings.fanout_min_conditions) if forced else 2):

@@ -122,8 +122,9 @@ def _reference_cached(services: Services, scenario: Scenario) -> bool:
 
 def _request_sha256(body: EvaluationCreate) -> str:
     fields = body.model_dump(mode="json")
-    if not fields["reference"]:  # so that requests from before the field keep their digest
-        del fields["reference"]
+    for flag in ("reference", "certify_ect"):
+        if not fields[flag]:  # so that requests from before the field keep their digest
+            del fields[flag]
     canonical = json.dumps(fields, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(canonical.encode()).hexdigest()
 
@@ -155,7 +156,13 @@ def create_evaluation(
         # The core checks the whole request in one pass (its models are strict, as this
         # API is) and names the field of the first problem.
         checked = check_request(
-            body.attacks, body.epsilons, body.attack_settings, body.gate, radius=radius, reference=body.reference
+            body.attacks,
+            body.epsilons,
+            body.attack_settings,
+            body.gate,
+            radius=radius,
+            reference=body.reference,
+            certify_ect=body.certify_ect,
         )
     scenario, scenario_ref = _resolve_scenario(services, owner, body.scenario)
     check_limits(scenario, services.settings, ["body", "scenario"])
@@ -182,6 +189,7 @@ def create_evaluation(
         gate=body.gate,
         attack_settings=body.attack_settings,
         reference=body.reference,
+        certify_ect=body.certify_ect,
         radius=None if body.radius is None else body.radius.model_dump(mode="json"),
     )
     digest = _request_sha256(body)
