@@ -65,10 +65,11 @@ def _network(scenario: Scenario, seed: int, head: str = "polar_clip", activation
 
 
 def _attacked_ects(
-    scenario: Scenario, net: PolicyNetwork, deltas: torch.Tensor, completed: bool = False
+    scenario: Scenario, net: PolicyNetwork, deltas: torch.Tensor, completed: bool = False, steps: bool = False
 ) -> torch.Tensor:
     """ECT of each perturbation sequence deltas (E, steps, 2M + T), the last step's delta
-    repeated beyond its end, through the project's own rollout (what the evaluator runs)."""
+    repeated beyond its end, through the project's own rollout (what the evaluator runs); or
+    whether each completed, or its steps N."""
     env = BatchedEnv(scenario, deltas.shape[0])
     head, last = net.manifest.action_head, deltas.shape[1] - 1
 
@@ -78,7 +79,7 @@ def _attacked_ects(
         return polar_action(out, head, scenario.rho_max)
 
     outcome = env.outcome(play(env, act))
-    return outcome.completed if completed else outcome.ect
+    return outcome.completed if completed else outcome.steps if steps else outcome.ect
 
 
 def _dense_deltas(eps: float, steps: int, dim: int, mask: np.ndarray, seed: int) -> torch.Tensor:
@@ -119,15 +120,15 @@ def test_brute_force_over_a_discretised_ball_lies_under_the_bound():
     """1 agent, 1 target, 3 steps: every sequence of deltas in {-eps, 0, eps}^3 per step."""
     base = _scenario(11, max_steps=3, data=1.0)
     net = _network(base, 11)
-    # Data a little below what the nominal run harvests in two steps: it completes at step 2,
-    # and the perturbed runs at step 2 or 3.
+    # Data just below what the nominal run harvests in two steps: it completes at step 2, and
+    # the perturbed runs at step 2 or 3 (so the bound's choice of the completion step is tried).
     env = BatchedEnv(base, 1)
     state = env.initial_state()
     for _ in range(2):
         with torch.no_grad():
             rho, alpha = polar_action(net.mean_output(env.observe(state)), "polar_clip", 1.0)
         state = env.step(state, rho, alpha).state
-    data = 0.97 * float(state.collected[0, 0])
+    data = 0.999 * float(state.collected[0, 0])
     scenario = Scenario.model_validate(
         {**base.model_dump(), "targets": [{**base.targets[0].model_dump(), "data": data}]}
     )
@@ -136,6 +137,7 @@ def test_brute_force_over_a_discretised_ball_lies_under_the_bound():
     index = torch.tensor(list(itertools.product(range(27), repeat=3)))  # (19683, 3)
     deltas = levels[index]  # (19683, 3 steps, 3)
     ect = _attacked_ects(scenario, net, deltas)
+    assert set(_attacked_ects(scenario, net, deltas, steps=True).tolist()) == {2, 3}
     found = certify_ect(scenario, net, eps)
     assert found.bound is not None
     assert float(ect.max()) <= found.bound <= float(ect.max()) + 0.5
