@@ -41,11 +41,35 @@ def condition_label(c: Condition) -> str:
     return "nominal" if c.attack == "none" else f"{c.attack} ε={c.epsilon:g}"
 
 
+def _bracket_series(report: Report, hue: str) -> list[Series]:
+    """SPEC §6c's bracket as a band over ε: from the strongest attack's worst episode up to the
+    certified worst-case ECT, where it was proved (components "all"; nominal at ε = 0)."""
+    summary = report.certified_ect
+    nominal = report.conditions[0]
+    if summary is None or nominal.certified_ect_max is None:
+        return []
+    band = [(0.0, nominal.ect.max, nominal.certified_ect_max)]
+    for b in sorted(summary.worst_case_bracket, key=lambda b: b.epsilon):
+        low, high = b.bracket
+        if b.components == "all" and low is not None and high is not None:
+            band.append((b.epsilon, low, high))
+    return [
+        Series(
+            "certified worst case (band: strongest attack to bound)",
+            hue,
+            [(x, hi) for x, _, hi in band],
+            band=band,
+            dashed=True,
+        )
+    ]
+
+
 def evaluation_charts(report: Report, scenario: dict[str, Any], attacked: int) -> dict[str, Markup]:
     """The evaluation page's four figures; `attacked` picks the condition whose sample path
     is drawn against the nominal one (an index into report.conditions, 0 = nominal only)."""
     curves = by_attack(report)
     ect = [_ect_series(a, color(i), cs) for i, (a, cs) in enumerate(curves.items())]
+    ect += _bracket_series(report, color(len(curves)))
     done = [_completion_series(a, color(i), cs) for i, (a, cs) in enumerate(curves.items())]
     nominal = report.conditions[0]
     paths = [("nominal", False, nominal.sample_trajectory.positions)]
