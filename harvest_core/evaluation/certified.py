@@ -16,9 +16,12 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel
 
-from harvest_core.evaluation.radius import RadiusProbe, RadiusSpec, bisect
+from harvest_core.evaluation.radius import RadiusSpec, bisect
+from harvest_core.policies.network import PolicyNetwork
+from harvest_core.sim.scenario import Scenario
+from harvest_wire.report import CertifiedEctSummary, WorstCaseBracket
 
 RADIUS_MAX_EPSILON = 0.05
 RADIUS_TOLERANCE = 0.0005
@@ -27,26 +30,6 @@ METHOD = (
     "network and head, linearised endpoint and harvest with proved remainders, float rounding outward), split along "
     "the largest symbol where the positions spread"
 )
-
-
-class WorstCaseBracket(BaseModel):
-    epsilon: float
-    components: str = Field(description="the observation components perturbed (SPEC §6)")
-    attack: str | None = Field(description="the attack whose worst episode is the lower end (null: none at this eps)")
-    bracket: tuple[float | None, float | None] = Field(
-        description="[strongest attack's ECT (its worst episode), certified upper bound (null: not proved)]"
-    )
-    reason: str | None = Field(None, description="why the upper end is null")
-
-
-class CertifiedEctSummary(BaseModel):
-    method: str = METHOD
-    worst_case_bracket: list[WorstCaseBracket]
-    certified_completion_radius: float = Field(
-        description="largest epsilon found (on components 'all') at which completion within max_steps is proved"
-    )
-    radius_bracket: tuple[float, float | None] = Field(description="[proved, not proved]; null when proved at the max")
-    radius_probes: list[RadiusProbe]
 
 
 def components_of(settings: BaseModel | None) -> str:
@@ -100,8 +83,34 @@ def certified_ect(
     spec = RadiusSpec(attack="certified-ect", max_epsilon=RADIUS_MAX_EPSILON, tolerance=RADIUS_TOLERANCE)
     radius, bracket, probes = bisect(proved, spec, bound(0.0, "all")[0] is not None)
     return CertifiedEctSummary(
-        worst_case_bracket=brackets, certified_completion_radius=radius, radius_bracket=bracket, radius_probes=probes
+        method=METHOD,
+        worst_case_bracket=brackets,
+        certified_completion_radius=radius,
+        radius_bracket=bracket,
+        radius_probes=probes,
     )
 
 
-__all__ = ["CertifiedEctSummary", "WorstCaseBracket", "certified_ect", "components_of"]
+def certify_report(
+    scenario: Scenario, network: PolicyNetwork, settings: dict[str, BaseModel], conditions: Sequence[Any]
+) -> CertifiedEctSummary:
+    """`certified_ect` with the closed-loop bound, one per (epsilon, components), on the
+    conditions of the observation attacks (SPEC §6; the §6b disruptions are not bounded)."""
+    from harvest_core.attacks import get_attack
+    from harvest_core.verify.reachability import certify_ect
+
+    bounds: dict[tuple[float, str], tuple[float | None, str | None]] = {}
+
+    def bound(eps: float, components: str) -> tuple[float | None, str | None]:
+        if (eps, components) not in bounds:
+            found = certify_ect(scenario, network, eps, components)
+            bounds[eps, components] = (found.bound, found.reason)
+        return bounds[eps, components]
+
+    def observes(attack: str) -> bool:
+        return attack == "none" or get_attack(attack).target == "observation"
+
+    return certified_ect(conditions, settings, bound, observes)
+
+
+__all__ = ["METHOD", "certified_ect", "certify_report", "components_of"]
