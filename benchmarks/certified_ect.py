@@ -4,9 +4,10 @@
 
 For each policy and epsilon: the certified bound (`verify.reachability.certify_ect`, components
 "all") and its CPU time (this process, one torch thread); the strongest attack found, the worst
-episode over `pgd` (20 episodes, SPEC defaults) and `optimal` (its defaults: the strongest
-attack of the list), from one `evaluate --certify-ect`, which also gives the brackets and the
-certified completion radius (bisection on [0, 0.05] to 0.0005). The table's width is
+episode over `pgd` (10 episodes, SPEC defaults) and `optimal` (its defaults: the strongest
+attack of the list), from one `evaluate`; then the brackets and the certified completion radius
+(bisection on [0, 0.05] to 0.0005) as `evaluate --certify-ect` computes them
+(`evaluation.certified.certified_ect`), with each bound computed once. The table's width is
 certified / attack - 1. Writes certified_ect.json and certified_ect.md into --out.
 """
 
@@ -20,7 +21,9 @@ from pathlib import Path
 
 import torch
 
+from harvest_core.evaluation.certified import certified_ect
 from harvest_core.evaluation.evaluate import evaluate
+from harvest_core.evaluation.report import Report
 from harvest_core.policies.bundle import load_bundle
 from harvest_core.policies.network import PolicyNetwork
 from harvest_core.sim.scenario import load_scenario
@@ -41,41 +44,50 @@ def measure(scenario_ref: str, policy: str, epsilons: list[float], attacks: list
     bundle = load_bundle(str(ROOT / policy))
     network = PolicyNetwork.from_bundle(bundle, dtype=torch.float32)  # as evaluate runs it
     network.requires_grad_(False)
-    rows = []
-    for eps in epsilons:
-        start = time.process_time()
-        found = certify_ect(scenario, network, eps)
-        rows.append(
-            {
-                "epsilon": eps,
-                "certified": found.bound,
-                "reason": found.reason,
-                "pieces": found.pieces,
-                "proved_step": found.proved_step,
-                "blowup_step": found.blowup_step,
-                "position_width": found.position_width,
-                "cpu_seconds": time.process_time() - start,
-            }
-        )
+    rows, bounds = [], {}
+
+    def bound(eps: float, components: str) -> tuple[float | None, str | None]:
+        # Each bound once, timed: the table's rows, then the radius's probes reuse them.
+        if (eps, components) not in bounds:
+            start = time.process_time()
+            found = certify_ect(scenario, network, eps, components)
+            bounds[eps, components] = (found.bound, found.reason)
+            rows.append(
+                {
+                    "epsilon": eps,
+                    "certified": found.bound,
+                    "reason": found.reason,
+                    "pieces": found.pieces,
+                    "proved_step": found.proved_step,
+                    "blowup_step": found.blowup_step,
+                    "position_width": found.position_width,
+                    "cpu_seconds": time.process_time() - start,
+                }
+            )
+        return bounds[eps, components]
+
     start = time.process_time()
-    report = evaluate(scenario, bundle, attacks=attacks, epsilons=epsilons, episodes=episodes, certify_ect=True)
-    evaluate_seconds = time.process_time() - start
-    brackets = {b["epsilon"]: b for b in report["certified_ect"]["worst_case_bracket"]}
-    for row in rows:
+    report = Report.model_validate(evaluate(scenario, bundle, attacks=attacks, epsilons=epsilons, episodes=episodes))
+    attack_seconds = time.process_time() - start
+    # What `evaluate --certify-ect` adds, with the bounds above (the same function, cached).
+    summary = certified_ect(report.conditions, {}, bound)
+    brackets = {b.epsilon: b for b in summary.worst_case_bracket}
+    table_rows = [r for r in rows if r["epsilon"] in brackets]
+    for row in table_rows:
         b = brackets[row["epsilon"]]
-        row["attack"], row["attack_ect"] = b["attack"], b["bracket"][0]
-        assert b["bracket"][1] == row["certified"]  # one bound, whichever way it is asked for
+        row["attack"], row["attack_ect"] = b.attack, b.bracket[0]
         if row["certified"] is not None:
             assert row["attack_ect"] <= row["certified"], (policy, row)
     return {
         "policy": policy,
         "scenario": scenario_ref,
-        "nominal_ect": report["conditions"][0]["ect"]["mean"],
-        "nominal_certified": report["conditions"][0]["certified_ect_max"],
-        "certified_completion_radius": report["certified_ect"]["certified_completion_radius"],
-        "radius_bracket": report["certified_ect"]["radius_bracket"],
-        "evaluate_cpu_seconds": evaluate_seconds,
-        "rows": rows,
+        "nominal_ect": report.conditions[0].ect.mean,
+        "nominal_certified": report.conditions[0].certified_ect_max,
+        "certified_completion_radius": summary.certified_completion_radius,
+        "radius_bracket": summary.radius_bracket,
+        "radius_probes": [p.model_dump() for p in summary.radius_probes],
+        "attack_cpu_seconds": attack_seconds,
+        "rows": sorted(table_rows, key=lambda r: r["epsilon"]),
     }
 
 
@@ -110,7 +122,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None, help="folder for the JSON and table (default: a temp dir)")
     parser.add_argument("--epsilon", type=float, nargs="+", default=EPSILONS)
     parser.add_argument("--attack", nargs="+", default=["pgd", "optimal"])
-    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--policy", nargs="*", default=None, help="policy files (default: the four shipped ones)")
     args = parser.parse_args()
     torch.set_num_threads(1)
