@@ -41,7 +41,7 @@ EPSILONS = [0.001, 0.0025, 0.005, 0.01, 0.025]
 
 def measure(scenario_ref: str, policy: str, epsilons: list[float], attacks: list[str], episodes: int) -> dict:
     scenario = load_scenario(scenario_ref)
-    bundle = load_bundle(str(ROOT / policy))
+    bundle = load_bundle(str(ROOT / policy))  # an absolute path stays itself
     network = PolicyNetwork.from_bundle(bundle, dtype=torch.float32)  # as evaluate runs it
     network.requires_grad_(False)
     rows, bounds = [], {}
@@ -117,25 +117,30 @@ def table(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=None, help="folder for the JSON and table (default: a temp dir)")
     parser.add_argument("--epsilon", type=float, nargs="+", default=EPSILONS)
     parser.add_argument("--attack", nargs="+", default=["pgd", "optimal"])
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--policy", nargs="*", default=None, help="policy files (default: the four shipped ones)")
-    args = parser.parse_args()
+    parser.add_argument("--scenario", default=None, help="the scenario of every --policy (default: their presets)")
+    args = parser.parse_args(argv)
     torch.set_num_threads(1)
     out = args.out or Path(tempfile.mkdtemp(prefix="certified-ect-"))
     out.mkdir(parents=True, exist_ok=True)
-    chosen = [p for p in POLICIES if args.policy is None or p[1] in args.policy]
+    if args.scenario is not None:
+        chosen = [(args.scenario, p) for p in args.policy or []]
+    else:
+        chosen = [p for p in POLICIES if args.policy is None or p[1] in args.policy]
     results = [measure(s, p, args.epsilon, args.attack, args.episodes) for s, p in chosen]
     (out / "certified_ect.json").write_text(json.dumps(results, indent=1))
     text = table(results)
     (out / "certified_ect.md").write_text(text + "\n")
     print(text)
     print(f"written to {out}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

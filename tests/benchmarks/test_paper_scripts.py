@@ -204,3 +204,26 @@ def test_evaluate_speed_prints_the_speedup(capsys) -> None:
         )
     else:
         assert result["speedup"] is None
+
+
+def test_certified_ect_writes_the_bracket_and_the_radius(tmp_path, capsys) -> None:
+    import torch
+
+    from harvest_core.policies.network import init_network
+    from harvest_core.sim.scenario import Scenario
+
+    scenario_file = tmp_path / "tiny.json"
+    scenario_file.write_text(json.dumps(TINY))
+    net = init_network(Scenario.model_validate(TINY), hidden=(8, 8), seed=2)
+    with torch.no_grad():
+        net.actor[-1].bias[0::2] = 0.6  # it moves
+    _, data = net.to_bundle()
+    policy = tmp_path / "p.safetensors"
+    policy.write_bytes(data)
+    args = ["--scenario", str(scenario_file), "--policy", str(policy), "--epsilon", "0.01"]
+    assert script("certified_ect").main([*args, "--attack", "pgd", "--episodes", "1", "--out", str(tmp_path)]) == 0
+    (result,) = json.loads((tmp_path / "certified_ect.json").read_text())
+    (row,) = result["rows"]
+    assert row["certified"] is None or row["attack_ect"] <= row["certified"]
+    assert result["nominal_certified"] >= result["nominal_ect"]
+    assert "| p | 0.01 |" in capsys.readouterr().out
