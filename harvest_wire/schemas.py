@@ -206,6 +206,7 @@ class EvaluationSummary(BaseModel):
     seed: int
     gate: GateSpec | None = Field(description="the gate asked for, its defaults filled in")
     reference: bool = Field(default=False, description="the report has a `reference` block")
+    certify_ect: bool = Field(default=False, description="the report has the certified worst-case ECT (SPEC §6c)")
     attempts: int
     max_attempts: int
     cancel_requested: bool
