@@ -51,6 +51,7 @@ from harvest_core.verify.reach_step import (
 from harvest_core.verify.zonotope import UNIT_ROUNDOFF, Array, Zonotope, split, stack, with_noise
 
 NOT_PROVED = "completion not proved within max_steps"
+BOUNDED_HEADS = ("polar_clip", "unit_squash")
 # The attack's budget check allows 1e-6 relative over epsilon plus two float ulps of x.
 BUDGET_RTOL = 1e-6
 
@@ -79,7 +80,7 @@ def network_model(network: PolicyNetwork) -> NetworkModel:
     first = network.actor[0]
     as_array = lambda t: t.detach().to(torch.float64).numpy()  # noqa: E731
     unit = 2.0**-24 if first.weight.dtype == torch.float32 else UNIT_ROUNDOFF
-    if network.manifest.action_head not in ("polar_clip", "unit_squash"):
+    if network.manifest.action_head not in BOUNDED_HEADS:
         head = network.manifest.action_head
         raise ValueError(f"no closed-loop bound for the {head!r} head (its argmax is not continuous)")
     return NetworkModel(
@@ -211,12 +212,17 @@ def certify_ect(
         split_width: split a piece when a position's interval is wider than this (default:
             rho_max / 4); max_pieces: the most pieces in all (then no more splits).
     Returns:
-        EctCertificate; `bound` None with `reason` when completion was not proved.
+        EctCertificate; `bound` None with `reason` when completion was not proved, or for a
+        head with no bound (`lattice`: its argmax jumps, no linear relaxation encloses it).
     Raises:
-        ValueError: a bad components setting, a negative epsilon, or a head with no bound.
+        ValueError: a bad components setting or a negative epsilon.
     """
     if not epsilon >= 0:
         raise ValueError(f"epsilon must be >= 0, got {epsilon!r}")
+    head = network.manifest.action_head
+    if head not in BOUNDED_HEADS:
+        reason = f"no closed-loop bound for the {head!r} head (its argmax is not continuous in the observation)"
+        return EctCertificate(epsilon, components, None, reason, None, 0)
     loop = _Loop(scenario, network, float(epsilon), components)
     width = loop.rho_max / 4 if split_width is None else split_width
     blowup = max(loop.rho_max * 4, 1.0)
