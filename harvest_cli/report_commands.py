@@ -67,6 +67,39 @@ def summary_table(report: dict[str, Any]) -> str:
     return "\n".join([*lines, tail]) + "\n"
 
 
+def compare_table(reports: list[dict[str, Any]], labels: list[str]) -> str:
+    """Several policies' reports on one scenario side by side (issue 22: plain, smooth and
+    robust): one row per (attack, epsilon) that any report has, one column per report, each cell
+    the condition's mean ECT, its ratio to that report's own nominal mean, and the completion
+    rate when it is below 100 %; '-' where a report lacks the condition.
+
+    Raises:
+        HarvestError: the reports are of different scenarios (scenario_sha256)."""
+    if len({r.get("scenario_sha256") for r in reports}) > 1:
+        raise HarvestError("the reports are of different scenarios (scenario_sha256 differs): nothing to compare")
+    keys: list[tuple[str, float]] = []
+    for report in reports:
+        keys.extend(k for k in ((c["attack"], c["epsilon"]) for c in report["conditions"]) if k not in keys)
+
+    def cell(report: dict[str, Any], key: tuple[str, float]) -> str:
+        found = [c for c in report["conditions"] if (c["attack"], c["epsilon"]) == key]
+        if not found:
+            return "-"
+        c, nominal = found[0], report["conditions"][0]["ect"]["mean"]
+        done = "" if c["completion_rate"] >= 1 else f", {c['completion_rate']:.0%} done"
+        return f"{c['ect']['mean']:.3f} ({c['ect']['mean'] / nominal:.2f}x{done})"
+
+    rows = [("attack", "epsilon", *labels)]
+    rows += [(attack, f"{eps:g}", *(cell(r, (attack, eps)) for r in reports)) for attack, eps in keys]
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = [
+        "  ".join(cell.ljust(w) if i == 0 else cell.rjust(w) for i, (cell, w) in enumerate(zip(r, widths, strict=True)))
+        for r in rows
+    ]
+    lines.insert(1, "-" * len(lines[0]))
+    return "\n".join([*lines, "mean ECT of each condition (its ratio to the report's own nominal ECT)"]) + "\n"
+
+
 def _read_report(path: str) -> dict[str, Any]:
     try:
         report = json.loads(Path(path).read_text(encoding="utf-8"))
@@ -157,7 +190,11 @@ def plot_report(report: dict[str, Any], out: Path, scenario: Any = None) -> list
 
 
 def cmd_report_summary(args: argparse.Namespace) -> int:
-    sys.stdout.write(summary_table(_read_report(args.report)))
+    reports = [_read_report(path) for path in args.report]
+    if len(reports) == 1:
+        sys.stdout.write(summary_table(reports[0]))
+    else:
+        sys.stdout.write(compare_table(reports, [Path(path).stem for path in args.report]))
     return 0
 
 
@@ -179,8 +216,13 @@ def cmd_report_plot(args: argparse.Namespace) -> int:
 def register(subparsers: argparse._SubParsersAction) -> None:
     report = subparsers.add_parser("report", help="read an evaluation report: a table or PNG plots")
     rsub = report.add_subparsers(dest="report_command", metavar="SUBCOMMAND")
-    p = rsub.add_parser("summary", help="the attack x epsilon table", description=VERDICT_HELP)
-    p.add_argument("report", help="report JSON (from `harvest evaluate --out`)")
+    p = rsub.add_parser(
+        "summary",
+        help="the attack x epsilon table; of several reports, side by side",
+        description=VERDICT_HELP + ". With several reports (policies evaluated on one scenario, e.g. plain, smooth "
+        "and robust), one column per report: each condition's mean ECT and its ratio to that report's nominal.",
+    )
+    p.add_argument("report", nargs="+", help="report JSON (from `harvest evaluate --out`); several to compare")
     p.set_defaults(func=cmd_report_summary)
     p = rsub.add_parser(
         "plot",

@@ -95,3 +95,31 @@ def test_report_plot_writes_pngs(capsys, evaluated, tmp_path) -> None:
     assert code == 2 and "scenario_sha256" in err
     code, _, err = run(capsys, "report", "plot", str(scenario), "--out", str(out_dir))
     assert code == 2 and "not a harvest evaluation report" in err
+
+
+def test_summary_of_several_reports_puts_them_side_by_side(capsys, evaluated, tmp_path) -> None:
+    """`report summary A B`: one column per report, each cell its own mean and ratio to its nominal."""
+    _, _, report_path, argv = evaluated
+    assert run(capsys, *argv)[0] == 0
+    report = json.loads(report_path.read_text())
+    other = json.loads(json.dumps(report))
+    other["conditions"] = other["conditions"][:2]  # no uniform 0.1: '-' there
+    for c in other["conditions"]:
+        c["ect"]["mean"] *= 2
+    second = tmp_path / "robust.json"
+    second.write_text(json.dumps(other))
+    code, out, _ = run(capsys, "report", "summary", str(report_path), str(second))
+    assert code == 0
+    lines = out.splitlines()
+    assert lines[0].split() == ["attack", "epsilon", "report", "robust"]
+    cells = {tuple(line.split()[:2]): line for line in lines[2:-1]}
+    uniform = report["conditions"][1]
+    ratio = uniform["ect"]["mean"] / report["conditions"][0]["ect"]["mean"]
+    mean = f"{uniform['ect']['mean']:.3f} ({ratio:.2f}x"
+    assert mean in cells[("uniform", "0.05")]
+    assert f"{2 * uniform['ect']['mean']:.3f} ({ratio:.2f}x" in cells[("uniform", "0.05")]  # its own nominal
+    assert cells[("uniform", "0.1")].rstrip().endswith("-")
+    other["scenario_sha256"] = "0" * 64
+    second.write_text(json.dumps(other))
+    code, _, err = run(capsys, "report", "summary", str(report_path), str(second))
+    assert code == 2 and "different scenarios" in err
