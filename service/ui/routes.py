@@ -36,7 +36,7 @@ from service.routes.evaluations import create_evaluation
 from service.routes.policies import accept_policy
 from service.ui import session as sessions
 from service.ui.session import UiSession
-from service.ui.views import compare_charts, evaluation_charts, paired_conditions
+from service.ui.views import compare_charts, evaluation_charts, side_by_side
 from service.verdicts import gate_passed
 from service.views import public_of, summary_of
 from workers.jobs import Job, JobStatus
@@ -250,27 +250,31 @@ def cancel(request: Request, evaluation_id: str, csrf: Annotated[str, Form()] = 
 
 @router.get("/compare", response_class=HTMLResponse)
 def compare_page(
-    request: Request, a: Annotated[str, Query(max_length=64)] = "", b: Annotated[str, Query(max_length=64)] = ""
+    request: Request,
+    a: Annotated[str, Query(max_length=64)] = "",
+    b: Annotated[str, Query(max_length=64)] = "",
+    c: Annotated[str, Query(max_length=64)] = "",
 ) -> Response:
+    """Two evaluations side by side, or three with `c` (e.g. a plain, a smooth and a robust policy)."""
     services = _services(request)
     ui = sessions.read_session(services.db, request)
     if ui is None:
         return _signin(request)
-    jobs = [_owned_job(services, ui, x) for x in (a, b)]
+    jobs = [_owned_job(services, ui, x) for x in ((a, b, c) if c else (a, b))]
     if any(j is None for j in jobs):
-        return _not_found(request, ui, "pair of evaluations with these ids")
+        return _not_found(request, ui, "evaluations with these ids")
     shown = [public_of(j) for j in jobs if j is not None]
     reports: list[tuple[str, Report]] = [
         (f"{e.id[-6:]} ({e.policy[-6:]})", e.result) for e in shown if e.result is not None
     ]
-    if len(reports) < 2:
+    if len(reports) < len(jobs):
         return _page(
             request,
             "error.html",
             ui,
             409,
             title="Not ready",
-            detail="Both evaluations must have succeeded to be compared.",
+            detail="Every evaluation must have succeeded to be compared.",
         )
     return _page(
         request,
@@ -279,7 +283,7 @@ def compare_page(
         jobs=shown,
         names=[n for n, _ in reports],
         charts=compare_charts(reports),
-        rows=paired_conditions(reports[0][1], reports[1][1]),
+        rows=side_by_side([r for _, r in reports]),
     )
 
 

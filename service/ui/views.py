@@ -61,14 +61,14 @@ def evaluation_charts(report: Report, scenario: dict[str, Any], attacked: int) -
 
 
 def compare_charts(reports: Sequence[tuple[str, Report]]) -> dict[str, Markup]:
-    """Both evaluations on one chart: a colour per evaluation, a dash pattern per attack."""
+    """The evaluations on one chart: a colour per evaluation, a dash pattern per attack."""
     ect: list[Series] = []
     done: list[Series] = []
     for i, (name, report) in enumerate(reports):
         for j, (attack, cs) in enumerate(by_attack(report).items()):
             ect.append(_ect_series(f"{name} · {attack}", color(i), cs, dashed=j % 2 == 1))
             done.append(_completion_series(f"{name} · {attack}", color(i), cs, dashed=j % 2 == 1))
-    return _curves(ect, done, "mean ECT against ε, both evaluations", "completion rate against ε, both evaluations")
+    return _curves(ect, done, "mean ECT against ε, all evaluations", "completion rate against ε, all evaluations")
 
 
 def _curves(ect: list[Series], done: list[Series], ect_title: str, completion_title: str) -> dict[str, Markup]:
@@ -81,9 +81,9 @@ def _curves(ect: list[Series], done: list[Series], ect_title: str, completion_ti
     }
 
 
-def paired_conditions(a: Report, b: Report) -> list[tuple[str, Condition | None, Condition | None]]:
-    """Rows of the compare table: every (attack, ε) of either report, side by side."""
-    index_a = {(c.attack, c.epsilon): c for c in a.conditions}
-    index_b = {(c.attack, c.epsilon): c for c in b.conditions}
-    keys = list(dict.fromkeys([*index_a, *index_b]))
-    return [(condition_label(*k, short=True), index_a.get(k), index_b.get(k)) for k in keys]
+def side_by_side(reports: Sequence[Report]) -> list[tuple[str, list[Condition | None]]]:
+    """Rows of the compare table: every (attack, ε) of any report, with each report's condition
+    (None where it has none), e.g. a plain, a smooth and a robust policy on one scenario."""
+    indexes = [{(c.attack, c.epsilon): c for c in report.conditions} for report in reports]
+    keys = list(dict.fromkeys(k for index in indexes for k in index))
+    return [(condition_label(*k, short=True), [index.get(k) for index in indexes]) for k in keys]

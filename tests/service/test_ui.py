@@ -100,6 +100,10 @@ def test_dashboard_end_to_end(app_stack: tuple[TestClient, Database, Worker], po
     assert client.get(f"/ui/evaluations/{failed}/report.json").json()["gate"]["passed"] is False
     compare = client.get(f"/ui/compare?a={passed}&b={failed}").text
     assert 'id="chart-ect"' in compare and compare.count('class="band"') == 2
+    # Three side by side (plain, smooth, robust: issue 22): a column of each per condition.
+    three = client.get(f"/ui/compare?a={passed}&b={failed}&c={passed}").text
+    assert three.count('class="band"') == 3 and three.count(" completion</th>") == 3
+    assert client.get(f"/ui/compare?a={passed}&b={failed}&c=ev_nope").status_code == 404
 
     # A bad form is shown again with the API's field errors; nothing is queued.
     page = client.get("/ui/new").text
