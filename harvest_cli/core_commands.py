@@ -62,13 +62,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _labelled(bar: Any, attacks: list[str], epsilons: list[float]) -> Any:
+def _labelled(bar: Any, attacks: list[str], epsilons: list[float], own: dict[str, Any] | None = None) -> Any:
     """Progress whose label names the condition running (evaluate reports one fraction over
     all conditions, in plan order, each an equal share)."""
     from harvest_core.evaluation.request import plan_conditions
 
     try:
-        plan = plan_conditions(attacks, epsilons)
+        plan = plan_conditions(attacks, epsilons, own)
     except HarvestError:
         return bar  # evaluate raises the same error with its own message
 
@@ -106,8 +106,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if args.estimate:
         return _print_estimate(scenario, bundle, args, request["gate"], request["attack_settings"], radius)
     reference = None
-    if not 0 < args.reference_time_limit <= 86_400:
-        raise HarvestError("--reference-time-limit must be between 0 (excluded) and 86400 CPU seconds")
+    from harvest_core.planning import check_time_limit
+
+    check_time_limit(args.reference_time_limit, "--reference-time-limit")
     if args.reference:
         from harvest_core.planning.gap import plan_reference
 
@@ -125,7 +126,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             scenario,
             bundle,
             **request,
-            progress=_labelled(bar, args.attack, args.epsilon),
+            progress=_labelled(bar, args.attack, args.epsilon, request["attack_epsilons"]),
             reference=reference,
             radius=radius,
             certify_ect=args.certify_ect,
@@ -140,16 +141,15 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 def _print_estimate(scenario: Any, bundle: Any, args: argparse.Namespace, gate: Any, settings: Any, radius: Any) -> int:
     """`evaluate --estimate`: the cost model's estimate of the run (harvest_core.evaluation.cost), not the run."""
     from harvest_core.evaluation.cost import estimate_request
-    from harvest_core.evaluation.request import MAX_EPISODES, check_request
+    from harvest_core.evaluation.request import check_request, check_run
 
-    if not 1 <= args.episodes <= MAX_EPISODES:
-        raise HarvestError(f"episodes must be between 1 and {MAX_EPISODES}, got {args.episodes}")
+    check_run(args.episodes, args.seed)
     bundle.check_scenario(scenario)
-    checked = check_request(args.attack, args.epsilon, settings, gate, bundle, radius)
-    shift = checked.gate.max_certified_action_shift if checked.gate is not None else None
-    found, _ = estimate_request(
-        scenario, checked, bundle, args.episodes, reference=args.reference, gate_max_shift=shift
+    own = _attack_epsilons(args)
+    checked = check_request(
+        args.attack, args.epsilon, settings, gate, bundle, radius, reference=args.reference, attack_epsilons=own
     )
+    found, _ = estimate_request(scenario, checked, bundle, args.episodes, reference=args.reference)
     print_json({"estimated_seconds": found.seconds, "parts": found.parts})
     return 0
 
@@ -171,7 +171,18 @@ def evaluate_request(args: argparse.Namespace) -> dict[str, Any]:
         "seed": args.seed,
         "gate": gate,
         "attack_settings": settings,
+        "attack_epsilons": _attack_epsilons(args),
     }
+
+
+def _attack_epsilons(args: argparse.Namespace) -> dict[str, Any] | None:
+    """--attack-epsilons: each attack's own epsilons, a JSON object of lists (or a file of one)."""
+    if not args.attack_epsilons:
+        return None
+    own = _json_arg(args.attack_epsilons, "attack epsilons")
+    if not isinstance(own, dict) or not all(isinstance(v, list) for v in own.values()):
+        raise HarvestError('attack epsilons must be a JSON object of lists such as {"delay": [1, 2]}')
+    return own
 
 
 def emit_report(report: dict[str, Any], args: argparse.Namespace, junit: bytes | None = None) -> int:
@@ -208,8 +219,12 @@ def cmd_policy_init(args: argparse.Namespace) -> int:
 
     refuse_overwrite(args.out, args.force)
     scenario = load_scenario(args.scenario)
-    if not 0 <= len(args.hidden) <= 16 or any(not 1 <= h <= 4096 for h in args.hidden):
-        raise HarvestError("--hidden takes at most 16 layer sizes, each between 1 and 4096")
+    from harvest_wire.policy import MAX_HIDDEN_LAYERS, MAX_HIDDEN_WIDTH
+
+    if not len(args.hidden) <= MAX_HIDDEN_LAYERS or any(not 1 <= h <= MAX_HIDDEN_WIDTH for h in args.hidden):
+        raise HarvestError(
+            f"--hidden takes at most {MAX_HIDDEN_LAYERS} layer sizes, each between 1 and {MAX_HIDDEN_WIDTH}"
+        )
     net = init_network(
         scenario, hidden=args.hidden, activation=args.activation, action_head=args.action_head, seed=args.seed
     )
@@ -248,8 +263,9 @@ def add_evaluate_arguments(p: argparse.ArgumentParser) -> None:
         action="extend",
         default=[],
         metavar="NAME",
-        help="attacks: uniform, learned, pgd, optimal, critic; settings and defaults: `harvest attacks` (the "
-        "nominal condition is always run)",
+        help="attacks on the observation (uniform, learned, pgd, optimal, critic) and disruptions (action-uniform, "
+        "action-optimal, delay, dropout, environment-uniform, environment-worst, failure); settings, defaults and "
+        "what each epsilon means: `harvest attacks` (the nominal condition is always run)",
     )
     p.add_argument(
         "--epsilon",
@@ -258,7 +274,12 @@ def add_evaluate_arguments(p: argparse.ArgumentParser) -> None:
         type=float,
         default=[],
         metavar="E",
-        help="L-inf budgets, e.g. 0.025 0.05",
+        help="budgets, e.g. 0.025 0.05 (each attack's meaning: an L-inf radius, steps of delay, a probability...)",
+    )
+    p.add_argument(
+        "--attack-epsilons",
+        metavar="JSON|FILE",
+        help='an attack\'s own epsilons instead of --epsilon, e.g. \'{"delay": [1, 2], "failure": [0.5]}\'',
     )
     p.add_argument("--episodes", type=int, default=100, help="episodes per condition")
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw (same seed, same report)")
@@ -327,7 +348,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "[strongest attack, certified] per epsilon and the certified completion radius",
     )
     p.add_argument(
-        "--reference-time-limit", type=float, default=60.0, metavar="SECONDS", help="CPU seconds for the reference plan"
+        "--reference-time-limit",
+        type=float,
+        default=60.0,
+        metavar="SECONDS",
+        help="CPU seconds for the reference plan, and again for its proved bound",
     )
     p.add_argument(
         "--radius",
@@ -362,7 +387,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", required=True, help=SCENARIO_HELP)
     p.add_argument("--hidden", nargs="+", type=int, default=[64, 64], help="hidden layer sizes")
     p.add_argument("--activation", choices=["tanh", "relu"], default="tanh")
-    p.add_argument("--action-head", choices=["polar_clip", "unit_squash"], default="polar_clip")
+    p.add_argument("--action-head", choices=["polar_clip", "unit_squash", "lattice"], default="polar_clip")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="where to write the .safetensors file")
     p.add_argument("--force", action="store_true", help="overwrite --out if it exists")

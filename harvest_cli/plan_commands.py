@@ -1,6 +1,8 @@
 """`harvest plan` and `harvest baseline astar|ddqn` (SPEC v2 §8): plans for a scenario, each
 printed as JSON `{"ect", "steps", "lower_bound", "actions", ...}` whose `actions` replayed by
-`harvest simulate` give that `ect` (every number is the exact simulator's). Progress goes to
+`harvest simulate` give that `ect` (every number is the exact simulator's). `harvest bound`
+(SPEC v3 §4): the proved lower bound no plan beats, `{"lower_bound", "simple_lower_bound",
+"method", "certificate", ...}`, its certificate re-checked before it is printed. Progress goes to
 stderr, one line per stage, so stdout stays clean JSON."""
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from typing import Any, TypeVar
 from harvest_cli.core_commands import SCENARIO_HELP
 from harvest_cli.output import print_json, write_atomic
 from harvest_core.errors import HarvestError
+from harvest_core.planning import MAX_TIME_LIMIT
 
 Number = TypeVar("Number", int, float)
 
@@ -45,7 +48,13 @@ def _bounded(
     return parse
 
 
-_positive = _bounded(float, "a number of seconds", lambda v: 0 < v <= 86_400, "between 0 (excluded) and 86400 seconds")
+_positive = _bounded(
+    float,
+    "a number of seconds",
+    lambda v: 0 < v <= MAX_TIME_LIMIT,
+    f"between 0 (excluded) and {MAX_TIME_LIMIT:.0f} seconds",
+)
+_ect = _bounded(float, "a number", lambda v: 0 < v < 1e12, "a positive ECT")
 
 
 def _seed(text: str) -> int:
@@ -161,11 +170,10 @@ def cmd_baseline_ddqn(args: argparse.Namespace) -> int:
     started, cpu = time.monotonic(), time.process_time()
     if args.load:
         params, manifest = load_q(args.load)
-        if (manifest.get("n_agents"), manifest.get("n_targets")) != (scenario.n_agents, scenario.n_targets):
+        if (manifest.n_agents, manifest.n_targets) != (scenario.n_agents, scenario.n_targets):
             raise HarvestError(
-                f"{args.load} was trained for {manifest.get('n_agents')} agents and "
-                f"{manifest.get('n_targets')} targets, the scenario has {scenario.n_agents} and "
-                f"{scenario.n_targets}"
+                f"{args.load} was trained for {manifest.n_agents} agents and {manifest.n_targets} targets, the "
+                f"scenario has {scenario.n_agents} and {scenario.n_targets}"
             )
         info: dict[str, Any] = {"loaded": args.load}
     else:
@@ -186,6 +194,25 @@ def cmd_baseline_ddqn(args: argparse.Namespace) -> int:
     result = simulate(scenario, actions)
     info["cpu_s"], info["wall_s"] = round(time.process_time() - cpu, 3), round(time.monotonic() - started, 3)
     _emit(plan_output(scenario, "ddqn", actions[: result["steps"]], result, info), args.out)
+    return 0
+
+
+def cmd_bound(args: argparse.Namespace) -> int:
+    from harvest_core.sim.scenario import load_scenario
+    from harvest_core.verify.bound_certificate import CertificateError, verify_certificate
+    from harvest_core.verify.lower_bound import proved_lower_bound
+
+    scenario = load_scenario(args.scenario)
+    started = time.monotonic()
+    found = proved_lower_bound(scenario, time_limit=args.time_limit, upper=args.upper, progress=_say(args.quiet))
+    if found.certificate is not None:
+        try:
+            verify_certificate(scenario, found.certificate)
+        except CertificateError as exc:  # cannot happen unless the prover and the check disagree
+            raise HarvestError(f"internal: the certificate does not re-verify ({exc})") from None
+    out = found.as_dict()
+    out["wall_s"] = round(time.monotonic() - started, 3)
+    _emit(out, args.out)
     return 0
 
 
@@ -249,9 +276,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="Double DQN on the 5^M joint moves; prints its greedy trajectory",
         formatter_class=fmt,
         description="Trains Double DQN with the Lagrangian reward (SPEC §4) on the joint moves "
-        "{north, east, south, west, hover}^M of step rho_max, then prints the greedy episode as the same JSON as "
-        "`harvest plan`. --save writes the Q-network as safetensors (manifest key harvest.ddqn; not a policy "
-        "bundle); --load replays one.",
+        "{north, south, east, west, hover}^M of step rho_max, then prints the greedy episode as the same JSON as "
+        "`harvest plan`. --save writes the Q-network as a policy bundle with action_head lattice (SPEC §5), which "
+        "`harvest evaluate` scores under attack; --load replays one (any lattice bundle with ReLU).",
     )
     p.add_argument("--scenario", required=True, help=SCENARIO_HELP)
     p.add_argument(
@@ -274,3 +301,32 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", metavar="FILE", help="also write the JSON here")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(func=cmd_baseline_ddqn)
+
+    p = subparsers.add_parser(
+        "bound",
+        help="a proved lower bound on the ECT of any plan or policy, with its certificate",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        description="Proves that no schedule of moves (continuous actions, rho <= rho_max, the exact integral) "
+        "finishes before lower_bound: a Lagrangian relaxation of the data constraints, each agent bounded by a "
+        "dynamic programme over grid cells with sound per-move harvest bounds, searched over the horizon. The "
+        "certificate (multipliers, grid, per-agent bounds) is re-checked before it is printed. Never below the "
+        "simple bound of SPEC §4. Progress on stderr.",
+    )
+    p.add_argument("--scenario", required=True, help=SCENARIO_HELP)
+    p.add_argument(
+        "--time-limit",
+        type=_positive,
+        default=600.0,
+        metavar="SECONDS",
+        help="CPU seconds of search; the best bound proved so far is printed",
+    )
+    p.add_argument(
+        "--upper",
+        type=_ect,
+        default=None,
+        metavar="ECT",
+        help="an ECT known to be achievable (e.g. the best plan's): the search stops there",
+    )
+    p.add_argument("--out", metavar="FILE", help="also write the JSON here")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.set_defaults(func=cmd_bound)

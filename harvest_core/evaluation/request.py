@@ -185,6 +185,14 @@ def check_request(
     return checked
 
 
+def check_components(attack_settings: dict[str, Any] | None, n_agents: int) -> None:
+    """Every attack's `components` against the scenario's agents (once they are known: the
+    service resolves the scenario after checking the request). EvaluationError naming the field."""
+    for name, settings in (attack_settings or {}).items():
+        with errors_at("attack_settings", name):
+            _check_components(name, settings, n_agents)
+
+
 def _check_components(name: str, settings: Any, n_agents: int | None) -> None:
     """SPEC §6 `components`: only on an observation attack, and agent:J only for J < M."""
     if not isinstance(settings, dict) or "components" not in settings:
@@ -215,7 +223,19 @@ def parse_radius(radius: Any) -> RadiusSpec | None:
     if spec.attack == NOMINAL:
         raise EvaluationError("radius: attack 'none' has no radius; name a real attack (e.g. pgd)", loc=("attack",))
     with errors_at("attack"):
-        get_attack(spec.attack)
+        attack = get_attack(spec.attack)
+    if spec.attack == "delay" and spec.max_epsilon < 1:
+        raise EvaluationError(
+            f"radius: for delay, max_epsilon is the longest delay tried in whole steps (at least 1), got "
+            f"{spec.max_epsilon:g}",
+            loc=("max_epsilon",),
+        )
+    if spec.attack not in ("delay", "failure") and (why := attack.check_epsilon(spec.max_epsilon)) is not None:
+        raise EvaluationError(
+            f"radius: max_epsilon {spec.max_epsilon:g} of attack {spec.attack!r} {why} (its epsilon is the "
+            f"{attack.epsilon_means})",
+            loc=("max_epsilon",),
+        )
     if spec.tolerance >= spec.max_epsilon:
         raise EvaluationError(
             f"radius: tolerance {spec.tolerance:g} must be below max_epsilon {spec.max_epsilon:g}", loc=("tolerance",)
