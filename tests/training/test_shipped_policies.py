@@ -31,3 +31,39 @@ def test_shipped_plain_and_smooth_policies_meet_their_bounds(preset: str, capsys
     assert plain["ect"]["mean"] <= bound
     assert plain["ect"]["mean"] == pytest.approx(measured, abs=1e-4)  # the figure in policies/README.md
     assert abs(smooth["ect"]["mean"] - plain["ect"]["mean"]) <= 0.3
+
+
+# The robust policies (issue 22), as measured when shipped (policies/README.md,
+# docs/robust-training.md): nominal ECT, delay 1, and failure 0.5's worst agent.
+ROBUST = {
+    "paper-4-targets": {"nominal": 14.5066, "delay": 15.6981, "failure_worst": 15.3098},
+    "paper-5-targets": {"nominal": 12.4209, "delay": 15.2808, "failure_worst": 29.1523},
+}
+
+
+def evaluated(capsys: pytest.CaptureFixture[str], preset: str, path: Path, attack: str, epsilon: str) -> dict:
+    argv = ["evaluate", "--scenario", f"preset:{preset}", "--policy", str(path), "--episodes", "1"]
+    assert main([*argv, "--attack", attack, "--epsilon", epsilon]) == 0
+    return json.loads(capsys.readouterr().out)["conditions"][1]
+
+
+@pytest.mark.parametrize("preset", list(ROBUST))
+def test_shipped_robust_policies_keep_their_figures(preset: str, capsys) -> None:
+    pinned, (_, plain) = ROBUST[preset], BOUNDS[preset]
+    path = POLICIES / f"{preset}-robust.safetensors"
+    nom = nominal(capsys, preset, path)
+    assert nom["completion_rate"] == 1.0
+    assert nom["ect"]["mean"] == pytest.approx(pinned["nominal"], abs=1e-4)
+    assert nom["ect"]["mean"] <= 1.05 * plain  # issue 22: nominal within 5 % of the plain policy
+    delay = evaluated(capsys, preset, path, "delay", "1")
+    assert delay["ect"]["mean"] == pytest.approx(pinned["delay"], abs=1e-4)
+    failure = evaluated(capsys, preset, path, "failure", "0.5")
+    assert failure["completion_rate"] == 1.0
+    assert failure["worst_case"]["ect"] == pytest.approx(pinned["failure_worst"], abs=1e-4)
+    assert failure["worst_case"]["ect"] <= 2.5 * nom["ect"]["mean"]  # issue 22: met on both presets
+    # Trained without seeing the world: its metadata records the fine-tuning and the mixture.
+    from harvest_core.policies.bundle import load_bundle
+
+    training = json.loads(load_bundle(path).metadata["harvest.training"])
+    assert training["config"]["init_from"] == f"policies/{preset}-smooth.safetensors"
+    assert "failure:0.5" in training["config"]["disrupt"]["components"]
