@@ -166,6 +166,10 @@ def evaluate(
         termination=scenario.termination,
         conditions=conditions,
     )
+    if network.manifest.action_head == "lattice" and certificates.states is not None and len(certificates.states):
+        from harvest_core.verify.argmax import certified_argmax_margin
+
+        report.certified_argmax_margin = float(certified_argmax_margin(network, certificates.states).min())
     add_verdicts(report, scenario, request.gate, reference)
     if request.radius is not None:
         spec, probe_settings = request.radius, request.settings[request.radius.attack]

@@ -14,7 +14,7 @@ at most g(r) = psi at distance max(0, r - eps), r = |c(t) - s|. For any theta in
 
 so g(r) <= B log2(1 + K' / (r^2 + h'^2)), K' = K / (1 - theta), h'^2 = (h^2 - (1/theta - 1)
 eps^2) / (1 - theta), whenever h'^2 > 0: a rate of the same family as the channel's, whose
-mean along the straight centre path c(t) is the closed form of `channel_kernels._mean_log_gain`
+mean along the straight centre path c(t) is the closed form of `channel_kernels.mean_log_gain`
 (exact to about 1e-15). Each theta gives a valid bound; theta = eps / r is exact to first order
 at distance r, so a few thetas around the centre path's closest approach are tried and the least
 is kept, together with theta = 1 (the rate right above the target) and the largest g on the
@@ -31,7 +31,7 @@ import math
 import numpy as np
 from numba import njit
 
-from harvest_core.sim.channel_kernels import _mean_log_gain
+from harvest_core.sim.channel_kernels import mean_log_gain
 
 LN2 = math.log(2.0)
 ROUND_UP = 1.0 + 1e-12  # the closed form is exact to ~1e-15 relative; the bound is widened far above that
@@ -64,7 +64,7 @@ def move_bound(
     near = max(0.0, r_near - eps)
     best = math.log1p(k / (near * near + h_sq))  # the largest g on the path: always valid
     if eps == 0.0:
-        return ROUND_UP * min(best, _mean_log_gain(x0, length, perp_sq + h_sq, k))
+        return ROUND_UP * min(best, mean_log_gain(x0, length, perp_sq + h_sq, k))
     eps_sq = eps * eps
     for scale in THETA_SCALES:
         theta = eps / (max(r_near, eps) * scale)
@@ -73,7 +73,7 @@ def move_bound(
         h2 = (h_sq - (1.0 / theta - 1.0) * eps_sq) / (1.0 - theta)
         if h2 <= 0.0:
             continue
-        value = _mean_log_gain(x0, length, perp_sq + h2, k / (1.0 - theta))
+        value = mean_log_gain(x0, length, perp_sq + h2, k / (1.0 - theta))
         best = min(best, value)
     return ROUND_UP * best
 
@@ -164,6 +164,8 @@ def best_path(
             if va == -np.inf:
                 continue
             r = row_of[a]
+            if r < 0:  # a reachable cell must have its moves tabled: never guess a bound
+                raise ValueError("a cell some path reaches has no row in the move table")
             ix, iy = a // ny, a % ny
             for o in range(offsets.shape[0]):
                 jx, jy = ix + offsets[o, 0], iy + offsets[o, 1]
