@@ -56,8 +56,10 @@ def worst_case_words(condition: dict[str, Any]) -> str:
 
 def summary_table(report: dict[str, Any]) -> str:
     """One row per condition: attack, epsilon, ECT mean [CI95], completion, degradation, verdict,
-    and the worst case of a deterministic disruption."""
-    header = ("attack", "epsilon", "ECT mean", "CI95", "completed", "degradation", "verdict", "worst case")
+    and, when a deterministic disruption ran, its worst case."""
+    with_worst = any(c.get("worst_case") for c in report["conditions"])
+    header = ("attack", "epsilon", "ECT mean", "CI95", "completed", "degradation", "verdict")
+    header += ("worst case",) if with_worst else ()
     rows = [header]
     for c in report["conditions"]:
         low, high = c["ect"]["ci95"]
@@ -70,7 +72,7 @@ def summary_table(report: dict[str, Any]) -> str:
                 f"{c['completion_rate']:.0%}",
                 f"{c['degradation']:+.1%}",
                 _verdict(report, c),
-                worst_case_words(c),
+                *((worst_case_words(c),) if with_worst else ()),
             )
         )
     widths = [max(len(r[i]) for r in rows) for i in range(len(header))]

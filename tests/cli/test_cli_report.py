@@ -97,6 +97,27 @@ def test_report_plot_writes_pngs(capsys, evaluated, tmp_path) -> None:
     assert code == 2 and "not a harvest evaluation report" in err
 
 
+def test_summary_shows_both_gaps_when_the_report_has_a_reference(capsys, evaluated) -> None:
+    _, _, report_path, argv = evaluated
+    assert run(capsys, *argv, "--quiet")[0] == 0
+    report = json.loads(report_path.read_text())
+    report["reference"] = {
+        "lower_bound": 10.63,
+        "best_known_ect": 13.961,
+        "best_known_source": "planner",
+        "optimality_gap": 0.0006,
+        "lower_bound_gap": 0.314,
+        "proved_lower_bound": 13.698,
+        "proved_optimality_gap": 0.0198,
+    }
+    last = summary_table(report).splitlines()[-1]
+    assert last.startswith("reference: best known ECT 13.961 (gap +0.06%)")
+    assert "simple lower bound 10.630 (gap <= +31.40%)" in last
+    assert last.endswith("proved lower bound 13.698 (gap <= +1.98%)")
+    del report["reference"]["proved_lower_bound"], report["reference"]["proved_optimality_gap"]
+    assert "proved" not in summary_table(report).splitlines()[-1]
+
+
 def test_summary_of_several_reports_puts_them_side_by_side(capsys, evaluated, tmp_path) -> None:
     """`report summary A B`: one column per report, each cell its own mean and ratio to its nominal."""
     _, _, report_path, argv = evaluated
@@ -123,24 +144,3 @@ def test_summary_of_several_reports_puts_them_side_by_side(capsys, evaluated, tm
     second.write_text(json.dumps(other))
     code, _, err = run(capsys, "report", "summary", str(report_path), str(second))
     assert code == 2 and "different scenarios" in err
-
-
-def test_summary_shows_both_gaps_when_the_report_has_a_reference(capsys, evaluated) -> None:
-    _, _, report_path, argv = evaluated
-    assert run(capsys, *argv, "--quiet")[0] == 0
-    report = json.loads(report_path.read_text())
-    report["reference"] = {
-        "lower_bound": 10.63,
-        "best_known_ect": 13.961,
-        "best_known_source": "planner",
-        "optimality_gap": 0.0006,
-        "lower_bound_gap": 0.314,
-        "proved_lower_bound": 13.698,
-        "proved_optimality_gap": 0.0198,
-    }
-    last = summary_table(report).splitlines()[-1]
-    assert last.startswith("reference: best known ECT 13.961 (gap +0.06%)")
-    assert "simple lower bound 10.630 (gap <= +31.40%)" in last
-    assert last.endswith("proved lower bound 13.698 (gap <= +1.98%)")
-    del report["reference"]["proved_lower_bound"], report["reference"]["proved_optimality_gap"]
-    assert "proved" not in summary_table(report).splitlines()[-1]
