@@ -24,6 +24,10 @@ from pydantic import ValidationError
 
 from harvest_core.errors import BundleError, first_error
 from harvest_core.sim.scenario import Scenario
+from harvest_wire.policy import ACTION_HEADS as ACTION_HEADS
+from harvest_wire.policy import LATTICE_MOVES as LATTICE_MOVES
+from harvest_wire.policy import MAX_LATTICE_AGENTS as MAX_LATTICE_AGENTS
+from harvest_wire.policy import ActionHead as ActionHead
 from harvest_wire.policy import PolicyManifest as PolicyManifest
 
 if TYPE_CHECKING:
@@ -63,7 +67,7 @@ class PolicyBundle:
 def expected_shapes(manifest: PolicyManifest) -> dict[str, tuple[int, ...]]:
     """Shapes of the required actor tensors (actor.K.weight/bias), nothing else: the optional
     obs_shift, obs_scale and log_std are sized by OPTIONAL_SHAPES, the critic by _check_critic."""
-    dims = [manifest.obs_dim, *manifest.hidden, manifest.action_dim]
+    dims = [manifest.obs_dim, *manifest.hidden, manifest.output_dim]
     shapes: dict[str, tuple[int, ...]] = {}
     for k in range(len(dims) - 1):
         shapes[f"actor.{k}.weight"] = (dims[k + 1], dims[k])
@@ -105,6 +109,8 @@ def _check_tensors(manifest: PolicyManifest, tensors: dict[str, np.ndarray]) -> 
     for name, tensor in tensors.items():
         if name in required:
             want = required[name]
+        elif name == "log_std" and manifest.action_head == "lattice":
+            raise BundleError("tensor 'log_std' in a lattice bundle: its argmax over joint moves has no Gaussian")
         elif name in OPTIONAL_SHAPES:
             want = (sizes[OPTIONAL_SHAPES[name]],)
         elif name.startswith("critic."):
