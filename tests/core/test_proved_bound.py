@@ -172,3 +172,13 @@ def test_a_tampered_certificate_is_refused() -> None:
     easier = sc.model_copy(update={"targets": [sc.targets[0].model_copy(update={"data": 1.5 * best})]})
     with pytest.raises(CertificateError):
         verify_certificate(easier, cert)
+
+
+def test_same_scenario_same_bound_and_certificate() -> None:
+    """The service caches the bound per scenario as a pure function of it: two runs agree."""
+    sc, _ = straight_flight_scenario()
+    sc = sc.model_copy(update={"targets": [sc.targets[0].model_copy(update={"data": 2 * sc.targets[0].data})]})
+    runs = [proved_lower_bound(sc, time_limit=30, resolutions=COARSE).as_dict() for _ in range(2)]
+    for run in runs:
+        del run["cpu_s"]
+    assert runs[0] == runs[1] and runs[0]["lower_bound"] > runs[0]["simple_lower_bound"]
