@@ -33,15 +33,16 @@ ReferenceFn = Callable[[Scenario], BestKnown]
 
 def plan_reference(scenario: Scenario, *, time_limit: float = DEFAULT_REFERENCE_TIME_LIMIT, seed: int = 0) -> BestKnown:
     """Run `harvest plan` with its default budget (cut at `time_limit` CPU seconds), then
-    `harvest bound` up to the plan's ECT (again at most `time_limit` CPU seconds; the presets
-    need 6 to 25)."""
+    `harvest bound` up to the plan's ECT (again at most `time_limit` CPU seconds; each preset
+    needs about 15)."""
     from harvest_core.planning.optimize import PlannerSettings, plan
     from harvest_core.verify.lower_bound import proved_lower_bound
 
     settings = PlannerSettings()
     found = plan(scenario, seed=seed, time_limit=time_limit, settings=settings)
     cut = ", cut by the time limit" if found.stopped_by_time_limit else ""
-    # Deterministic (CPU-second limits, fixed resolutions): the same scenario, the same bound.
+    # Deterministic unless the CPU limit cuts it (fixed grids, no randomness): the same
+    # scenario, the same bound, as the worker's cache assumes.
     proved = proved_lower_bound(scenario, time_limit=time_limit, upper=found.ect)
     return BestKnown(
         found.ect,
