@@ -204,7 +204,13 @@ def cmd_bound(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(args.scenario)
     started = time.monotonic()
-    found = proved_lower_bound(scenario, time_limit=args.time_limit, upper=args.upper, progress=_say(args.quiet))
+    found = proved_lower_bound(
+        scenario,
+        time_limit=args.time_limit,
+        upper=args.upper,
+        max_table_mb=args.max_table_mb,
+        progress=_say(args.quiet),
+    )
     if found.certificate is not None:
         try:
             verify_certificate(scenario, found.certificate)
@@ -326,6 +332,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         metavar="ECT",
         help="an ECT known to be achievable (e.g. the best plan's): the search stops there",
+    )
+    p.add_argument(
+        "--max-table-mb",
+        type=_bounded(float, "a number of MB", lambda v: 1 <= v <= 100_000, "between 1 and 100000 MB"),
+        default=240.0,
+        metavar="MB",
+        help="memory for the finest grid's move table: finer grids (more memory) prove tighter bounds",
     )
     p.add_argument("--out", metavar="FILE", help="also write the JSON here")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")

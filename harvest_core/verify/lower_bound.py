@@ -59,8 +59,10 @@ SLACK = 1e-12  # relative widening of every distance test: rounding never exclud
 COMPLETE_TOL = 1e-9  # SPEC §3: complete when D - d <= 1e-9 max(1, D)
 SIMULATOR_TOL = 1e-8  # the simulator's integral is accurate to 1e-9 relative; ten times that
 PROOF_MARGIN = 1e-9  # a proof needs sum_j V_j <= 1 - PROOF_MARGIN (rounding of the programme's sums)
-MAX_TABLE_ENTRIES = 60_000_000  # float32 move bounds (240 MB): finer grids are skipped
-RESOLUTIONS = (0.25, 0.14, 0.1, 0.075)  # cell sides, in units of rho_max, tried in turn
+DEFAULT_TABLE_MB = 240.0  # float32 move bounds (60 M of them): finer grids are skipped
+# Cell sides, in units of rho_max, tried in turn while the table fits: on the presets 0.075 is
+# the finest within the default memory (0.06 needs about 520 MB and proves more on paper-5).
+RESOLUTIONS = (0.25, 0.14, 0.1, 0.075, 0.06, 0.05)
 BISECTIONS = 7  # halvings of the first unproved unit interval (1/128 of a step)
 METHOD = (
     "Lagrangian relaxation of the data constraints (multipliers by column generation), each "
@@ -337,12 +339,15 @@ def proved_lower_bound(
     time_limit: float = 600.0,
     upper: float | None = None,
     resolutions: tuple[float, ...] = RESOLUTIONS,
+    max_table_mb: float = DEFAULT_TABLE_MB,
     progress: Any = None,
 ) -> ProvedBound:
     """The largest H this method proves within `time_limit` CPU seconds, and its certificate.
 
     `upper` (e.g. the best plan's ECT) stops the search there: no bound can exceed an achieved
-    ECT. The result is never below the simple bound of SPEC §4 (`planning.bounds`)."""
+    ECT. Grids whose move table would exceed `max_table_mb` are not built (the bound gets
+    tighter with finer grids; memory grows about as 1 / cell^4). The result is never below the
+    simple bound of SPEC §4 (`planning.bounds`)."""
     say = progress or (lambda message: None)
     started = time.process_time()
     deadline = started + time_limit
@@ -378,7 +383,8 @@ def proved_lower_bound(
     for resolution in resolutions:
         top = min(ceiling, math.floor(max(proved, simple)) + 2.0)
         grid = make_grid(scenario, resolution * scenario.rho_max, top)
-        if Relaxation.entries(scenario, grid) > MAX_TABLE_ENTRIES or time.process_time() > deadline:
+        too_big = 4 * Relaxation.entries(scenario, grid) > max_table_mb * 1e6
+        if too_big or time.process_time() > deadline:
             break
         finest = Relaxation(scenario, grid, top)
         candidate = min(ceiling, math.floor(max(proved, simple)) + 1.0)

@@ -145,6 +145,7 @@ def test_bound_prints_a_certified_bound_no_plan_beats(capsys, tmp_path, scenario
         (["--time-limit", "0"], "--time-limit: must be between 0 (excluded) and 86400 seconds"),
         (["--upper", "-3"], "--upper: must be a positive ECT"),
         (["--upper", "x"], "--upper: expected a number, got 'x'"),
+        (["--max-table-mb", "0.5"], "--max-table-mb: must be between 1 and 100000 MB"),
     ],
 )
 def test_bound_refuses_bad_arguments_in_one_line(capsys, scenario_file, argv, message) -> None:
