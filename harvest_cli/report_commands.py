@@ -1,6 +1,8 @@
 """Reading a report without reading JSON: the attack x epsilon table (`evaluate --summary`,
-`report summary`) and PNG plots (`report plot`): ECT vs epsilon per attack, the sample
-trajectories over the map, and per-target completion times."""
+`report summary`, with each deterministic disruption's worst case) and PNG plots (`report
+plot`): ECT vs epsilon per observation attack, the degradation under each disruption (SPEC
+§6b: their epsilons mean steps, probabilities, fractions, not one axis), the sample (or worst
+case) trajectories over the map, and per-target completion times."""
 
 from __future__ import annotations
 
@@ -34,9 +36,30 @@ def _verdict(report: dict[str, Any], condition: dict[str, Any]) -> str:
     return "worse" if low > n_high else "better" if high < n_low else "~"
 
 
+def worst_case_words(condition: dict[str, Any]) -> str:
+    """A deterministic disruption's worst case in a few words (SPEC §6b), "" for the others."""
+    worst = condition.get("worst_case")
+    if not worst:
+        return ""
+    if "agent" in worst:
+        return f"agent {worst['agent']} stops at step {worst['step']}"
+    if "delay" in worst:
+        return f"{worst['delay']} steps late"
+    if "factors" in worst:
+        parts = []
+        for name, f in worst["factors"].items():
+            values = f if isinstance(f, list) else [f]
+            parts.append(f"{name} x{'/'.join(f'{v:.3g}' for v in values)}")
+        return ", ".join(parts)
+    return f"ECT {worst['ect']:.3f}"
+
+
 def summary_table(report: dict[str, Any]) -> str:
-    """One row per condition: attack, epsilon, ECT mean [CI95], completion, degradation, verdict."""
+    """One row per condition: attack, epsilon, ECT mean [CI95], completion, degradation, verdict,
+    and, when a deterministic disruption ran, its worst case."""
+    with_worst = any(c.get("worst_case") for c in report["conditions"])
     header = ("attack", "epsilon", "ECT mean", "CI95", "completed", "degradation", "verdict")
+    header += ("worst case",) if with_worst else ()
     rows = [header]
     for c in report["conditions"]:
         low, high = c["ect"]["ci95"]
@@ -49,11 +72,15 @@ def summary_table(report: dict[str, Any]) -> str:
                 f"{c['completion_rate']:.0%}",
                 f"{c['degradation']:+.1%}",
                 _verdict(report, c),
+                *((worst_case_words(c),) if with_worst else ()),
             )
         )
     widths = [max(len(r[i]) for r in rows) for i in range(len(header))]
     lines = [
-        "  ".join(cell.ljust(w) if i == 0 else cell.rjust(w) for i, (cell, w) in enumerate(zip(r, widths, strict=True)))
+        "  ".join(
+            cell.ljust(w) if i in (0, len(header) - 1) else cell.rjust(w)
+            for i, (cell, w) in enumerate(zip(r, widths, strict=True))
+        ).rstrip()
         for r in rows
     ]
     lines.insert(1, "-" * len(lines[0]))
@@ -82,6 +109,39 @@ def reference_line(reference: dict[str, Any]) -> str:
     return line
 
 
+def compare_table(reports: list[dict[str, Any]], labels: list[str]) -> str:
+    """Several policies' reports on one scenario side by side (issue 22: plain, smooth and
+    robust): one row per (attack, epsilon) that any report has, one column per report, each cell
+    the condition's mean ECT, its ratio to that report's own nominal mean, and the completion
+    rate when it is below 100 %; '-' where a report lacks the condition.
+
+    Raises:
+        HarvestError: the reports are of different scenarios (scenario_sha256)."""
+    if len({r.get("scenario_sha256") for r in reports}) > 1:
+        raise HarvestError("the reports are of different scenarios (scenario_sha256 differs): nothing to compare")
+    keys: list[tuple[str, float]] = []
+    for report in reports:
+        keys.extend(k for k in ((c["attack"], c["epsilon"]) for c in report["conditions"]) if k not in keys)
+
+    def cell(report: dict[str, Any], key: tuple[str, float]) -> str:
+        found = [c for c in report["conditions"] if (c["attack"], c["epsilon"]) == key]
+        if not found:
+            return "-"
+        c, nominal = found[0], report["conditions"][0]["ect"]["mean"]
+        done = "" if c["completion_rate"] >= 1 else f", {c['completion_rate']:.0%} done"
+        return f"{c['ect']['mean']:.3f} ({c['ect']['mean'] / nominal:.2f}x{done})"
+
+    rows = [("attack", "epsilon", *labels)]
+    rows += [(attack, f"{eps:g}", *(cell(r, (attack, eps)) for r in reports)) for attack, eps in keys]
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = [
+        "  ".join(cell.ljust(w) if i == 0 else cell.rjust(w) for i, (cell, w) in enumerate(zip(r, widths, strict=True)))
+        for r in rows
+    ]
+    lines.insert(1, "-" * len(lines[0]))
+    return "\n".join([*lines, "mean ECT of each condition (its ratio to the report's own nominal ECT)"]) + "\n"
+
+
 def _read_report(path: str) -> dict[str, Any]:
     try:
         report = json.loads(Path(path).read_text(encoding="utf-8"))
@@ -107,8 +167,14 @@ def plot_report(report: dict[str, Any], out: Path, scenario: Any = None) -> list
     nominal = conditions[0]
     written = []
 
+    from harvest_core.attacks import ATTACKS
+
+    def observed(c: dict[str, Any]) -> bool:
+        return c["attack"] not in ATTACKS or ATTACKS[c["attack"]].target == "observation"
+
+    disrupted = [c for c in conditions[1:] if not observed(c)]
     fig, ax = plt.subplots(figsize=(6, 4))
-    for attack in dict.fromkeys(c["attack"] for c in conditions[1:]):
+    for attack in dict.fromkeys(c["attack"] for c in conditions[1:] if observed(c)):
         rows = [nominal] + sorted((c for c in conditions if c["attack"] == attack), key=lambda c: c["epsilon"])
         eps = [c["epsilon"] for c in rows]
         mean = [c["ect"]["mean"] for c in rows]
@@ -124,6 +190,19 @@ def plot_report(report: dict[str, Any], out: Path, scenario: Any = None) -> list
     written.append(out / "ect_vs_epsilon.png")
     fig.savefig(written[-1], dpi=110)
     plt.close(fig)
+
+    if disrupted:
+        fig, ax = plt.subplots(figsize=(7, 0.8 + 0.4 * len(disrupted)))
+        labels = [f"{c['attack']} {c['epsilon']:g}" for c in disrupted]
+        values = [100 * c["degradation"] for c in disrupted]
+        ax.barh(labels, values, color=["tab:red" if v > 0 else "tab:green" for v in values])
+        ax.invert_yaxis()
+        ax.axvline(0, color="grey", linewidth=0.8)
+        ax.set(xlabel="degradation of mean ECT (%)", title="Disruptions (SPEC §6b)")
+        fig.tight_layout()
+        written.append(out / "disruptions.png")
+        fig.savefig(written[-1], dpi=110)
+        plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(7, 4))
     n_targets = len(nominal["target_completion_time_mean"])
@@ -145,7 +224,10 @@ def plot_report(report: dict[str, Any], out: Path, scenario: Any = None) -> list
         rows_n = -(-len(with_paths) // cols)
         fig, axes = plt.subplots(rows_n, cols, figsize=(4 * cols, 4 * rows_n), squeeze=False)
         for ax, c in zip(axes.flat, with_paths, strict=False):
-            positions = c["sample_trajectory"]["positions"]  # (N+1, M, 2)
+            # A failure's worst episode has its own path; elsewhere the sample is the worst case.
+            worst = c.get("worst_case") or {}
+            path = worst.get("trajectory") or c["sample_trajectory"]
+            positions = path["positions"]  # (N+1, M, 2)
             for j in range(len(positions[0])):
                 xs, ys = [p[j][0] for p in positions], [p[j][1] for p in positions]
                 ax.plot(xs, ys, marker=".", markersize=3, label=f"agent {j}")
@@ -159,11 +241,21 @@ def plot_report(report: dict[str, Any], out: Path, scenario: Any = None) -> list
                 if scenario.bounds is not None:
                     ax.set(xlim=scenario.bounds[0], ylim=scenario.bounds[1])
             ax.set_aspect("equal")
-            ax.set_title(f"{c['attack']} eps {c['epsilon']:g}: {len(positions) - 1} steps", fontsize=9)
+            title = f"{c['attack']} eps {c['epsilon']:g}: {len(positions) - 1} steps"
+            if worst:
+                title += f"\nworst case: {worst_case_words(c)}"
+                if "agent" in worst and worst["step"] - 1 < len(positions):
+                    stop = positions[worst["step"] - 1][worst["agent"]]
+                    ax.plot(*stop, "rx", markersize=10, markeredgewidth=2)
+            ax.set_title(title, fontsize=9)
         for ax in list(axes.flat)[len(with_paths) :]:
             ax.axis("off")
         axes.flat[0].legend(fontsize="small")
-        fig.suptitle("Sample trajectory (episode 0); squares: targets, stars: destinations")
+        fig.suptitle(
+            "Sample trajectory (episode 0; a disruption's worst case); squares: targets, stars: destinations, "
+            "x: where a drone stopped",
+            fontsize=9,
+        )
         fig.tight_layout()
         written.append(out / "trajectories.png")
         fig.savefig(written[-1], dpi=110)
@@ -172,7 +264,11 @@ def plot_report(report: dict[str, Any], out: Path, scenario: Any = None) -> list
 
 
 def cmd_report_summary(args: argparse.Namespace) -> int:
-    sys.stdout.write(summary_table(_read_report(args.report)))
+    reports = [_read_report(path) for path in args.report]
+    if len(reports) == 1:
+        sys.stdout.write(summary_table(reports[0]))
+    else:
+        sys.stdout.write(compare_table(reports, [Path(path).stem for path in args.report]))
     return 0
 
 
@@ -194,8 +290,13 @@ def cmd_report_plot(args: argparse.Namespace) -> int:
 def register(subparsers: argparse._SubParsersAction) -> None:
     report = subparsers.add_parser("report", help="read an evaluation report: a table or PNG plots")
     rsub = report.add_subparsers(dest="report_command", metavar="SUBCOMMAND")
-    p = rsub.add_parser("summary", help="the attack x epsilon table", description=VERDICT_HELP)
-    p.add_argument("report", help="report JSON (from `harvest evaluate --out`)")
+    p = rsub.add_parser(
+        "summary",
+        help="the attack x epsilon table; of several reports, side by side",
+        description=VERDICT_HELP + ". With several reports (policies evaluated on one scenario, e.g. plain, smooth "
+        "and robust), one column per report: each condition's mean ECT and its ratio to that report's nominal.",
+    )
+    p.add_argument("report", nargs="+", help="report JSON (from `harvest evaluate --out`); several to compare")
     p.set_defaults(func=cmd_report_summary)
     p = rsub.add_parser(
         "plot",
