@@ -24,6 +24,7 @@ from starlette.datastructures import UploadFile
 from harvest_core.attacks import ATTACKS
 from harvest_core.evaluation.junit import junit_xml
 from harvest_core.evaluation.report import Report
+from harvest_core.policies.bundle import ACTION_HEADS
 from harvest_core.sim.scenario import PRESET_PREFIX, PRESETS
 from harvest_wire.report import NOMINAL
 from harvest_wire.schemas import EvaluationCreate
@@ -33,10 +34,10 @@ from service.deps import Services
 from service.errors import Problem, pydantic_errors
 from service.routes.common import owned_rows, well_formed
 from service.routes.evaluations import create_evaluation
-from service.routes.policies import accept_policy
+from service.routes.policies import accept_policy, upload_format_of
 from service.ui import session as sessions
 from service.ui.session import UiSession
-from service.ui.views import compare_charts, evaluation_charts, paired_conditions
+from service.ui.views import compare_charts, evaluation_charts, side_by_side
 from service.verdicts import gate_passed
 from service.views import public_of, summary_of
 from workers.jobs import Job, JobStatus
@@ -202,6 +203,8 @@ def evaluation_page(request: Request, evaluation_id: str, attacked: int = -1) ->
         attacked=attacked,
         label=lambda condition: condition.short_label,
         live=not job.status.terminal,
+        # A lattice policy's report carries its certified argmax margin (and flip rates).
+        lattice=evaluation.result is not None and evaluation.result.certified_argmax_margin is not None,
     )
 
 
@@ -250,27 +253,31 @@ def cancel(request: Request, evaluation_id: str, csrf: Annotated[str, Form()] = 
 
 @router.get("/compare", response_class=HTMLResponse)
 def compare_page(
-    request: Request, a: Annotated[str, Query(max_length=64)] = "", b: Annotated[str, Query(max_length=64)] = ""
+    request: Request,
+    a: Annotated[str, Query(max_length=64)] = "",
+    b: Annotated[str, Query(max_length=64)] = "",
+    c: Annotated[str, Query(max_length=64)] = "",
 ) -> Response:
+    """Two evaluations side by side, or three with `c` (e.g. a plain, a smooth and a robust policy)."""
     services = _services(request)
     ui = sessions.read_session(services.db, request)
     if ui is None:
         return _signin(request)
-    jobs = [_owned_job(services, ui, x) for x in (a, b)]
+    jobs = [_owned_job(services, ui, x) for x in ((a, b, c) if c else (a, b))]
     if any(j is None for j in jobs):
-        return _not_found(request, ui, "pair of evaluations with these ids")
+        return _not_found(request, ui, "evaluations with these ids")
     shown = [public_of(j) for j in jobs if j is not None]
     reports: list[tuple[str, Report]] = [
         (f"{e.id[-6:]} ({e.policy[-6:]})", e.result) for e in shown if e.result is not None
     ]
-    if len(reports) < 2:
+    if len(reports) < len(jobs):
         return _page(
             request,
             "error.html",
             ui,
             409,
             title="Not ready",
-            detail="Both evaluations must have succeeded to be compared.",
+            detail="Every evaluation must have succeeded to be compared.",
         )
     return _page(
         request,
@@ -279,7 +286,7 @@ def compare_page(
         jobs=shown,
         names=[n for n, _ in reports],
         charts=compare_charts(reports),
-        rows=paired_conditions(reports[0][1], reports[1][1]),
+        rows=side_by_side([r for _, r in reports]),
     )
 
 
@@ -323,14 +330,20 @@ async def upload(request: Request) -> Response:
             return _bad_csrf(request, ui)
         file = form.get("file")
         if not isinstance(file, UploadFile):
-            return await run_in_threadpool(_new, request, services, ui, 422, upload_error="Choose a .safetensors file.")
+            return await run_in_threadpool(
+                _new, request, services, ui, 422, upload_error="Choose a .safetensors or .onnx file."
+            )
         data, filename = await file.read(limit + 1), file.filename
+        head = form.get("action_head")
+        upload_format = upload_format_of(filename)
+        # The form offers the head for ONNX files; a bundle names its own head.
+        action_head = head if upload_format == "onnx" and head in ACTION_HEADS else "polar_clip"
     if len(data) > limit:
         return await run_in_threadpool(
             _new, request, services, ui, 413, upload_error=f"Over the limit of {limit} bytes."
         )
     try:
-        row = await run_in_threadpool(accept_policy, services, ui.owner, data, filename)
+        row = await run_in_threadpool(accept_policy, services, ui.owner, data, filename, upload_format, action_head)
     except Problem as exc:
         return await run_in_threadpool(_new, request, services, ui, exc.status, upload_error=exc.detail)
     return RedirectResponse(f"/ui/new?uploaded={row.id}", status_code=303)
