@@ -96,14 +96,16 @@ def bundle_weights(bundle) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndar
 
 @pytest.mark.parametrize("preset", ["paper-4-targets", "paper-5-targets"])
 def test_authors_shaped_network_scores_the_independent_loop(preset: str) -> None:
-    scenario = authors_scenario(preset, max_steps=40)
+    scenario = authors_scenario(preset, max_steps=25)
     bundle = lattice_bundle(authors_network(scenario, seed=3), scenario)
     assert bundle.manifest.output_dim == 125 and bundle.manifest.obs_dim == scenario.obs_dim
-    report = evaluate(scenario, bundle, episodes=1)
-    assert report["conditions"][0]["ect"]["mean"] == pytest.approx(
-        independent_ect(scenario, *bundle_weights(bundle)), abs=1e-6
-    )
-    assert report["conditions"][0]["steps_mean"] > 1  # the argmax moved the agents, not only hovered
+    report = evaluate(scenario, bundle, attacks=["uniform", "pgd"], epsilons=[0.05], episodes=2)
+    nominal = report["conditions"][0]
+    assert nominal["ect"]["mean"] == pytest.approx(independent_ect(scenario, *bundle_weights(bundle)), abs=1e-6)
+    assert nominal["steps_mean"] > 1  # the argmax moved the agents, not only hovered
+    for attacked in report["conditions"][1:]:
+        assert attacked["episodes"] == 2 and attacked["argmax_flip_rate"] is not None
+        assert attacked["certified_action_shift_max"] is not None
 
 
 def test_project_ddqn_bundle_scores_the_independent_loop_and_its_own_greedy_plan() -> None:
@@ -265,3 +267,24 @@ def test_certificates_are_sound_against_sampling_the_ball(moving_lattice, paper4
     rho0, alpha0 = polar_action(net.mean_output(states.float()), "lattice", paper4.rho_max)
     shift = torch.hypot(rho * alpha.cos() - rho0 * alpha0.cos(), rho * alpha.sin() - rho0 * alpha0.sin()).amax(-1)
     assert bool((shift.amax(0) <= cert.bound + 1e-9).all())
+
+
+def test_gate_radius_and_reference_work_with_a_lattice_bundle(moving_lattice, paper4) -> None:
+    from harvest_core.planning.gap import BestKnown
+
+    gate = {"max_degradation": 0.5, "min_completion_rate": None, "max_certified_action_shift": 1.0}
+    report = evaluate(
+        paper4,
+        moving_lattice,
+        attacks=["uniform"],
+        epsilons=[0.1],
+        episodes=2,
+        gate=gate,
+        radius={"attack": "uniform", "max_epsilon": 0.4, "tolerance": 0.05},
+        reference=lambda scenario: BestKnown(ect=10.0, source="test"),
+    )
+    checks = {c["metric"] for c in report["gate"]["checks"]}
+    assert "certified_action_shift_max" in checks or any("certified" in m for m in checks)
+    radius = report["robustness_radius"]
+    assert radius["attack"] == "uniform" and radius["certified_max_shift"] == 1.0
+    assert report["reference"]["best_known_ect"] == 10.0
