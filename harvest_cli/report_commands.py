@@ -44,12 +44,12 @@ def worst_case_words(condition: dict[str, Any]) -> str:
     if "agent" in worst:
         return f"agent {worst['agent']} stops at step {worst['step']}"
     if "delay" in worst:
-        return f"{worst['delay']} steps late"
+        return f"{worst['delay']} step{'' if worst['delay'] == 1 else 's'} late"
     if "factors" in worst:
         parts = []
         for name, f in worst["factors"].items():
             values = f if isinstance(f, list) else [f]
-            parts.append(f"{name} x{'/'.join(f'{v:.3g}' for v in values)}")
+            parts.append(f"{name} x{'/'.join(f'{v:.4g}' for v in values)}")
         return ", ".join(parts)
     return f"ECT {worst['ect']:.3f}"
 

@@ -189,7 +189,8 @@ class Attack:
 
     def in_the_field(self, epsilon: float) -> str:
         """The condition at `epsilon` in a drone operator's words."""
-        return self.field_words.format(eps=epsilon, pct=f"{epsilon:.0%}", steps="step" if epsilon == 1 else "steps")
+        pct = f"{100 * epsilon:.3g}%"
+        return self.field_words.format(eps=epsilon, pct=pct, steps="step" if epsilon == 1 else "steps")
 
     @property
     def has_components(self) -> bool:

@@ -105,6 +105,8 @@ def _degradation_check(condition: Condition, nominal: Condition, spec: GateSpec,
         )
     else:
         advice = "make the policy robust at this epsilon (e.g. SR²L smoothing), or relax max_degradation"
+        if label != condition.label:  # a disruption: smoothing the observation does not address it
+            advice = "train the policy under this disruption (or a mixture of them), or relax max_degradation"
         mean_degradation = degradation(condition.ect.mean, base)
         if spec.use_ci_bound and mean_degradation is not None and mean_degradation <= threshold:
             advice = (

@@ -74,8 +74,19 @@ def select_rows(state: EnvState, rows: Tensor) -> EnvState:
 
 
 def put_rows(state: EnvState, rows: Tensor, part: EnvState) -> EnvState:
-    """`state` with its rows (L,) replaced by the L episodes of `part`."""
-    return map_state(lambda whole, some: whole.index_copy(0, rows, some), state, part)
+    """`state` with its rows (L,) replaced by the L episodes of `part`, a step of those rows:
+    of a disruption only what a step changes (the history, the observation acted on) is
+    written back, as `BatchedEnv.step` never changes a row's parameters."""
+    plain = [whole.index_copy(0, rows, some) for whole, some in zip(state[:_PLAIN], part[:_PLAIN], strict=True)]
+    d, stepped = state.disruption, part.disruption
+    if d is None or stepped is None:
+        return EnvState(*plain)
+    return EnvState(
+        *plain,
+        d._replace(
+            history=d.history.index_copy(0, rows, stepped.history), seen=d.seen.index_copy(0, rows, stepped.seen)
+        ),
+    )
 
 
 class StepResult(NamedTuple):
