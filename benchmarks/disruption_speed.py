@@ -104,13 +104,17 @@ def local_vs_random(seed: int) -> dict:
 def cost_check(repeats: int) -> list[dict]:
     rows = []
     for ref, attack, eps, episodes, settings in (
-        ("preset:paper-5-targets", "environment-worst", 0.1, 100, {"parameters": ["k", "data"]}),
-        ("preset:paper-5-targets", "failure", 0.5, 100, None),
-        ("preset:paper-5-targets", "delay", 2, 100, None),
-        ("preset:paper-5-targets", "dropout", 0.3, 300, None),
-        ("preset:paper-5-targets", "action-uniform", 0.1, 300, None),
+        # uniform: the calibrated attack, measured in the same run (how far this machine is now from the fit)
+        ("preset:paper-5-targets", "uniform", 0.05, 3000, None),
+        ("preset:field-10x60", "uniform", 0.05, 30, None),
+        ("preset:paper-4-targets", "environment-worst", 0.1, 100, None),
+        ("preset:field-10x60", "failure", 0.5, 100, None),
+        ("preset:field-10x60", "delay", 2, 100, None),
+        ("preset:paper-5-targets", "dropout", 0.3, 3000, None),
+        ("preset:paper-5-targets", "action-uniform", 0.1, 3000, None),
+        ("preset:paper-5-targets", "environment-uniform", 0.1, 3000, None),
     ):
-        scenario = load_scenario(ref).model_copy(update={"max_steps": 60})
+        scenario = load_scenario(ref)
         net = init_network(scenario, seed=1)
         bundle, _ = net.to_bundle()
         given = {attack: settings} if settings else None

@@ -199,7 +199,9 @@ def _attack_rollout(name: str, net: Network, steps: int, rows: int, settings: An
     """`rows` episodes under attack `name` with `settings`: the passes of each step."""
     # The evaluator's own passes: the action, and for an attack the unperturbed action too
     # (action_shift); every row-step also touches the observation for the budget check.
-    work = _rollout(rows, steps, net, forwards=1.0 if name == NOMINAL else 2.0) + Work(fixed=1)
+    # A disruption (SPEC §6b) meters no action shift: one pass, as the nominal condition.
+    forwards = 1.0 if name == NOMINAL or not _certified(name) else 2.0
+    work = _rollout(rows, steps, net, forwards=forwards) + Work(fixed=1)
     k = getattr(settings, "steps", 0)
     if name == "pgd":
         # clean + start, then per iteration forward + backward (3) and the iterate's D (1).
