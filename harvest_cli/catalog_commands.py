@@ -8,6 +8,8 @@ import json
 import sys
 from typing import Any
 
+from harvest_core.errors import HarvestError
+
 
 def emit_scenario(scenario: Any, out: str | None) -> int:
     """A scenario file (SPEC §1 JSON) written to `out`, or to stdout when there is none; the
@@ -29,10 +31,12 @@ def cmd_presets_show(args: argparse.Namespace) -> int:
     return emit_scenario(load_scenario(f"preset:{args.name.removeprefix('preset:')}"), args.out)
 
 
-def attack_catalog() -> list[dict[str, Any]]:
-    """[{name, description, stochastic, disrupts, epsilon_means, components, settings: {field:
-    {default, type, description, bounds}}}] read off each attack's registration and pydantic
-    settings model, so it cannot drift from what is accepted."""
+def attack_catalog(policy: Any = None) -> list[dict[str, Any]]:
+    """[{name, description, stochastic, disrupts, epsilon_means, components, applies_to, settings:
+    {field: {default, type, description, bounds}}}] read off each attack's registration and
+    pydantic settings model, so it cannot drift from what is accepted. Given a policy bundle,
+    each entry also says whether the attack, with its default settings, applies to it
+    (`applies`) and, where not, why (`refused`): the attack's own check_bundle."""
     from harvest_core.attacks import ATTACKS
 
     catalog = []
@@ -61,28 +65,43 @@ def attack_catalog() -> list[dict[str, Any]]:
                 default = attack.settings_model.model_fields[field].get_default(call_default_factory=True)
                 entry["default"] = default
             settings[field] = entry
-        catalog.append(
-            {
-                "name": attack.name,
-                "description": attack.description,
-                "stochastic": attack.stochastic,
-                "disrupts": attack.target,
-                "epsilon_means": attack.epsilon_means,
-                "components": attack.has_components,
-                "settings": settings,
-            }
-        )
+        entry = {
+            "name": attack.name,
+            "description": attack.description,
+            "stochastic": attack.stochastic,
+            "disrupts": attack.target,
+            "epsilon_means": attack.epsilon_means,
+            "components": attack.has_components,
+            "applies_to": attack.applies_to,
+            "settings": settings,
+        }
+        if policy is not None:
+            try:
+                attack.check_bundle(policy, attack.settings_model())
+                entry["applies"] = True
+            except HarvestError as exc:
+                entry["applies"], entry["refused"] = False, str(exc)
+        catalog.append(entry)
     return catalog
 
 
 def cmd_attacks(args: argparse.Namespace) -> int:
-    catalog = attack_catalog()
+    policy = None
+    if args.policy:
+        from harvest_core.policies.bundle import load_bundle
+
+        policy = load_bundle(args.policy)
+    catalog = attack_catalog(policy)
     if args.json:
         sys.stdout.write(json.dumps(catalog, indent=2) + "\n")
         return 0
     for attack in catalog:
         print(f"{attack['name']}: {attack['description']}")
         print(f"  disrupts the {attack['disrupts']}; epsilon: {attack['epsilon_means']}")
+        if policy is None:
+            print(f"  applies to: {attack['applies_to']}")
+        else:
+            print(f"  applies to {args.policy}: yes" if attack["applies"] else f"  REFUSED: {attack['refused']}")
         for field, spec in attack["settings"].items():
             bounds = [
                 f"{op} {spec[key]}"
@@ -120,4 +139,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Every attack that --attack accepts, with each setting's default, bounds and meaning (SPEC §6).",
     )
     p.add_argument("--json", action="store_true", help="as JSON")
+    p.add_argument(
+        "--policy",
+        metavar="P.safetensors",
+        help="also say which attacks apply to this bundle and why others are refused",
+    )
     p.set_defaults(func=cmd_attacks)

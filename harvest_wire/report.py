@@ -106,6 +106,12 @@ class Condition(BaseModel):
     action_shift_max: float = Field(
         0.0, description="largest per-agent |displacement taken - displacement for the true state| over every step"
     )
+    argmax_flip_rate: float | None = Field(
+        None,
+        exclude_if=lambda value: value is None,
+        description="lattice head, attacked conditions: share of steps at which the argmax (the joint move) on the "
+        "perturbed observation differs from the one on the true state",
+    )
     certified_action_shift_max: float | None = Field(
         None,
         description="proved upper bound (IBP or tighter, the smaller per state) of the per-agent action shift over the "
@@ -165,6 +171,17 @@ class Reference(BaseModel):
     lower_bound_gap: float = Field(
         description="nominal mean ECT / lower_bound - 1: a proved upper bound on the true gap"
     )
+    # SPEC v3 §4: `harvest bound`'s proved bound, where the reference computed it.
+    proved_lower_bound: float | None = Field(
+        default=None,
+        exclude_if=lambda value: value is None,
+        description="`harvest bound`'s proved lower bound (>= lower_bound): no policy or plan does better",
+    )
+    proved_optimality_gap: float | None = Field(
+        default=None,
+        exclude_if=lambda value: value is None,
+        description="nominal mean ECT / proved_lower_bound - 1: a proved upper bound on the true gap, tighter",
+    )
 
 
 class Report(BaseModel):
@@ -179,6 +196,13 @@ class Report(BaseModel):
     # SPEC §7: there only when a reference was asked for (the CLI and the API alike).
     reference: Reference | None = Field(default=None, exclude_if=lambda value: value is None)
     gate: GateResult | None = None
+    certified_argmax_margin: float | None = Field(
+        None,
+        exclude_if=lambda value: value is None,
+        description="lattice head only: an epsilon (bisection of log eps on [1e-6, 10]) at which the chosen joint move "
+        "provably cannot change anywhere in the ball, at every state of the nominal trajectory (CROWN on the output "
+        "differences); 0 when a state is a near tie",
+    )
     robustness_radius: RadiusResult | None = Field(
         None,
         exclude_if=lambda value: value is None,

@@ -25,6 +25,7 @@ from torch import Tensor
 
 from harvest_core import __version__
 from harvest_core.attacks import disruption_of, get_attack
+from harvest_core.errors import EvaluationError
 from harvest_core.evaluation.condition import BUDGET_RTOL as BUDGET_RTOL  # re-exported: the budget rule
 from harvest_core.evaluation.condition import (
     ConditionSpec,
@@ -37,7 +38,7 @@ from harvest_core.evaluation.condition import (
 )
 from harvest_core.evaluation.gate import GateSpec, judge
 from harvest_core.evaluation.radius import expected_probes, search_radius
-from harvest_core.evaluation.report import Condition, Reference, Report
+from harvest_core.evaluation.report import Condition, Reference, Report, first_non_finite
 from harvest_core.evaluation.request import MAX_EPISODES as MAX_EPISODES
 from harvest_core.evaluation.request import CheckedRequest as CheckedRequest
 from harvest_core.evaluation.request import check_request as check_request
@@ -165,6 +166,10 @@ def evaluate(
         termination=scenario.termination,
         conditions=conditions,
     )
+    if network.manifest.action_head == "lattice" and certificates.states is not None and len(certificates.states):
+        from harvest_core.verify.argmax import certified_argmax_margin
+
+        report.certified_argmax_margin = float(certified_argmax_margin(network, certificates.states).min())
     add_verdicts(report, scenario, request.gate, reference)
     if request.radius is not None:
         spec, probe_settings = request.radius, request.settings[request.radius.attack]
@@ -188,8 +193,17 @@ def evaluate(
         report.robustness_radius = search_radius(
             spec, gate_spec, conditions[0], report.reference, run_at, certificates.bound_at
         )
+    result = report.model_dump(mode="json")
+    where = first_non_finite(result)
+    if where is not None:
+        # The bundle's values are bounded at upload (harvest_core.policies.bundle), so this is an
+        # evaluation whose arithmetic still overflowed: no report is better than a wrong one.
+        raise EvaluationError(
+            f"the evaluation produced a non-finite number at {where}: the policy's outputs overflow under this "
+            "request (no report written)"
+        )
     report_progress(1.0)
-    return report.model_dump(mode="json")
+    return result
 
 
 def condition_seed(seed: int, attack: str, epsilon: float) -> int:
