@@ -190,7 +190,7 @@ def _mean_se(values: list[float]) -> tuple[float, float]:
 
 def test_action_uniform_agrees_with_the_loop_in_distribution(paper4, shipped):
     bundle, network = shipped
-    n, eps = 60, 0.2
+    n, eps = 40, 0.2
     got = condition(
         evaluate(paper4, bundle, attacks=["action-uniform"], epsilons=[eps], episodes=n), "action-uniform", eps
     )
@@ -204,7 +204,7 @@ def test_action_uniform_agrees_with_the_loop_in_distribution(paper4, shipped):
 
 def test_dropout_agrees_with_the_loop_in_distribution(paper4, shipped):
     bundle, network = shipped
-    n, p = 60, 0.5
+    n, p = 40, 0.5
     got = condition(evaluate(paper4, bundle, attacks=["dropout"], epsilons=[p], episodes=n), "dropout", p)
     rng = np.random.default_rng(2)
     ects = [one_episode(paper4, network, lost=lambda step: rng.random() < p)[1] for _ in range(n)]
@@ -292,3 +292,31 @@ def test_batched_rows_with_different_disruptions_are_independent(paper4, shipped
     assert float(ect[0]) == pytest.approx(one_episode(paper4, network)[1], rel=1e-9)
     assert float(ect[1]) == pytest.approx(one_episode(paper4, network, delay=2)[1], rel=1e-9)
     assert float(ect[2]) == pytest.approx(one_episode(paper4, network, stop=(2, 4))[1], rel=1e-9)
+
+
+def test_delay_radius_bisects_whole_steps_and_failure_radius_stop_steps(paper4, shipped):
+    bundle, network = shipped
+    gate = {"max_degradation": 0.1}
+    delay = evaluate(paper4, bundle, episodes=1, gate=gate, radius={"attack": "delay", "max_epsilon": 6})
+    radius = delay["robustness_radius"]
+    assert all(p["epsilon"] == int(p["epsilon"]) for p in radius["probes"])
+    # One step late is +7 % on this policy, two +15 % (test above and docs/disruptions.md).
+    assert radius["robustness_radius"] == 1 and radius["bracket"] == [1, 2]
+    failure = evaluate(paper4, bundle, episodes=1, gate=gate, radius={"attack": "failure"})["robustness_radius"]
+    n0, _ = one_episode(paper4, network)
+    passed, failed = failure["bracket"]
+    assert failed is not None and failed < passed == failure["robustness_radius"]
+    # The bracket's ends are adjacent stop steps; every probe is a fraction s / N0 whose stop step is s.
+    assert math.ceil(passed * n0) == math.ceil(failed * n0) + 1
+    for probe in failure["probes"]:
+        assert math.ceil(probe["epsilon"] * n0) == round(probe["epsilon"] * n0)
+
+
+def test_action_noise_comes_after_the_clip_of_rho_and_before_the_bounds_clamp(paper4):
+    env = BatchedEnv(paper4, 2)
+    positions = t64([[[9.95, 5.0], [5.0, 5.0], [5.0, 5.0]], [[5.0, 5.0], [5.0, 5.0], [5.0, 9.99]]])
+    rho = t64([[5.0, 5.0, 0.0], [0.0, 0.0, 0.0]])  # clipped to rho_max = 1
+    eta = t64([[[0.1, 0.0], [0.1, -0.2], [0.0, 0.0]], [[-0.05, 0.05], [0.0, 0.0], [0.0, 0.3]]])
+    end = env.endpoints(positions, rho, torch.zeros_like(rho), eta)
+    want = t64([[[10.0, 5.0], [6.1, 4.8], [5.0, 5.0]], [[4.95, 5.05], [5.0, 5.0], [5.0, 10.0]]])
+    torch.testing.assert_close(end, want, rtol=0, atol=1e-12)

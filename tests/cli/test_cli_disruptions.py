@@ -55,3 +55,20 @@ def test_summary_names_the_worst_case(capsys) -> None:
     _, err = capsys.readouterr()
     assert code == 0
     assert "worst case" in err and "stops at step" in err
+
+
+def test_report_plot_draws_the_disruptions_and_the_worst_case(capsys, tmp_path) -> None:
+    report = tmp_path / "r.json"
+    argv = [*BASE, "--attack", "uniform", "failure", "--epsilon", "0.05", "--attack-epsilons", '{"failure": [0.5]}']
+    assert main([*argv, "--episodes", "2", "--quiet", "--out", str(report)]) == 0
+    capsys.readouterr()
+    assert (
+        main(["report", "plot", str(report), "--out", str(tmp_path / "png"), "--scenario", "preset:paper-4-targets"])
+        == 0
+    )
+    written = capsys.readouterr().out.split()
+    assert any(w.endswith("disruptions.png") for w in written)
+    assert all(
+        (tmp_path / "png" / name).read_bytes().startswith(b"\x89PNG")
+        for name in ("disruptions.png", "trajectories.png")
+    )
