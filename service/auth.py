@@ -12,6 +12,7 @@ import hashlib
 import hmac
 import secrets
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -72,14 +73,16 @@ class TokenCache:
     costs one query, not two. Only successes are kept, so a new key works at once; a revoked
     one stops working within `ttl` (0 turns the cache off)."""
 
-    def __init__(self, ttl: float, maxsize: int = 4096) -> None:
+    def __init__(self, ttl: float, maxsize: int = 4096, clock: Callable[[], float] = time.monotonic) -> None:
+        """`clock`: seconds on a clock that never steps back (tests pass one they move)."""
         self.ttl = ttl
         self.maxsize = maxsize
+        self.clock = clock
         self._owners: dict[str, tuple[str, float]] = {}
 
     def get(self, digest: str) -> str | None:
         hit = self._owners.get(digest)
-        if hit is None or time.monotonic() - hit[1] > self.ttl:
+        if hit is None or self.clock() - hit[1] > self.ttl:
             return None
         return hit[0]
 
@@ -88,7 +91,7 @@ class TokenCache:
             return
         if len(self._owners) >= self.maxsize:
             self._owners.clear()  # crude, but bounded; a refill is one query per key
-        self._owners[digest] = (owner, time.monotonic())
+        self._owners[digest] = (owner, self.clock())
 
 
 def authenticate(db: Database, token: str, cache: TokenCache | None = None) -> str | None:

@@ -29,6 +29,6 @@ class WorkerSettings(DatabaseSettings):
     fanout_min_task_seconds: float = Field(default=2.0, ge=0)
     # An explicit override of that rule: N >= 1 splits every evaluation of at least
     # max(N, 2) conditions, whatever its estimate and however many workers are live (also the
-    # only rule for jobs with no estimate, from before the cost model). 0 (the default): the
+    # only rule for jobs that carry no estimate). 0 (the default): the
     # automatic rule alone.
     fanout_min_conditions: int = Field(default=0, ge=0)

@@ -70,7 +70,7 @@ def first_non_finite(value: Any, path: str = "report") -> str | None:
 def report_format() -> str:
     """The tag of the JSON `Report` serialises here and now: a report stored as its text with this
     tag (workers: jobs.result_format) is those bytes, and the API returns it without validating it
-    again; any other tag (none: rows from before; another harvest's) is validated as before.
+    again; any other tag (none, or another harvest's) is validated.
     Computed at first use (the schema takes milliseconds), once per process."""
     # What decides the bytes: Report's fields (the schema, defaults included), the code around
     # them (harvest's version: an exclude_if or a serializer changes no schema) and the

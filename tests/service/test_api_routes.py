@@ -49,17 +49,19 @@ def test_every_v1_route_needs_a_valid_token(client: Any, method: str, path: str,
 
 
 def test_a_revoked_key_stops_working_within_the_cache_time(tmp_path: Any) -> None:
-    import time
-
     from service.auth import revoke_key
 
-    settings = make_settings(tmp_path, auth_cache_seconds=0.5)
+    now = [1000.0]
+    settings = make_settings(tmp_path, auth_cache_seconds=30)
     with TestClient(create_app(settings)) as client:
+        client.app.state.services.tokens.clock = lambda: now[0]  # the cache's clock, moved by hand
         db = Database(settings.database_url)
         key, token = create_key(db, "soon revoked")
         assert client.get("/v1/presets", headers=bearer(token)).status_code == 200  # now cached
         assert revoke_key(db, key.id)
-        time.sleep(0.6)
+        now[0] += 29.9
+        assert client.get("/v1/presets", headers=bearer(token)).status_code == 200  # still cached: the bound
+        now[0] += 0.2
         response = client.get("/v1/presets", headers=bearer(token))
         assert_problem(response, 401)
         assert 'error="invalid_token"' in response.headers["www-authenticate"]

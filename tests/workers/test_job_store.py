@@ -78,6 +78,13 @@ def _lease_end(store: JobStore, job_id: str) -> float:
         return conn.execute(select(jobs.c.lease_expires_at).where(jobs.c.id == job_id)).scalar_one()
 
 
+def _lapse(store: JobStore, job_id: str) -> None:
+    """The lease's end moved an hour into the past: the job's worker fell silent that long ago,
+    without the test waiting for it."""
+    with store.db.write() as conn:
+        conn.execute(update(jobs).where(jobs.c.id == job_id).values(lease_expires_at=jobs.c.lease_expires_at - 3600))
+
+
 def test_heartbeat_extends_the_lease(store: JobStore) -> None:
     """Each heartbeat pushes the lease's end forward; only a lapsed lease is reclaimed. The
     leases are long where the test needs them not to lapse, so a stalled test cannot fail it."""
@@ -90,8 +97,8 @@ def test_heartbeat_extends_the_lease(store: JobStore) -> None:
         ends.append(_lease_end(store, job.id))
         assert store.reclaim_expired() == 0
     assert ends == sorted(ends) and len(set(ends)) == 3
-    assert store.heartbeat(job.id, claim.lease_token, 0.2).held  # a short renewal, then silence
-    time.sleep(0.3)
+    assert store.heartbeat(job.id, claim.lease_token, 60).held  # a last renewal, then silence
+    _lapse(store, job.id)
     assert store.reclaim_expired() == 1
 
 
