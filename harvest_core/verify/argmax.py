@@ -32,11 +32,11 @@ from harvest_core.verify.certify import (
     Array,
     Layers,
     ShiftCertificate,
-    _array,
-    _backward,
-    _folded_layers,
-    _interval,
-    _relaxations,
+    as_array,
+    backward_bounds,
+    folded_layers,
+    interval_of_layers,
+    relaxations,
 )
 
 MARGIN_MAX_EPSILON = 10.0  # observation units: positions span the area (10 on the presets)
@@ -55,7 +55,7 @@ def _gap_bounds(
     per state): near a margin they are a few of the 5^M, and the difference layer's backward
     pass costs in proportion to them."""
     lo, hi = centre - radius, centre + radius
-    ibp = _interval(layers, activation, lo, hi)
+    ibp = interval_of_layers(layers, activation, lo, hi)
     rows = np.arange(centre.shape[0])
     out_lo, out_hi = ibp[-1]
     ibp_gap = out_hi - out_lo[rows, chosen][:, None]
@@ -70,8 +70,8 @@ def _gap_bounds(
     picked = np.argsort(~open_moves, axis=1, kind="stable")[:, :count]
     w, b = layers[-1]
     spec = (w[picked] - w[chosen][:, None, :], b[picked] - b[chosen][:, None])
-    relax = _relaxations(layers, activation, centre, radius, ibp)
-    _, upper = _backward([*layers[:-1], spec], relax, len(layers) - 1, centre, radius)
+    relax = relaxations(layers, activation, centre, radius, ibp)
+    _, upper = backward_bounds([*layers[:-1], spec], relax, len(layers) - 1, centre, radius)
     crown_gap[rows[:, None], picked] = np.minimum(upper, ibp_gap[rows[:, None], picked])
     return ibp_gap, crown_gap
 
@@ -84,14 +84,14 @@ class _Lattice:
     """One network and its nominal states: the chosen moves and the bounds at any radii."""
 
     def __init__(self, network: PolicyNetwork, states: Tensor):
-        self.layers = _folded_layers(network)
+        self.layers = folded_layers(network)
         self.activation = network.manifest.activation
         self.n_agents = network.manifest.n_agents
-        self.centre = _array(states.double())
+        self.centre = as_array(states.double())
         with torch.no_grad():
             clean = network.mean_output(states.to(network.obs_shift.dtype))
         self.chosen = lattice_index(clean).cpu().numpy()
-        self.slack = _slack(_array(clean))
+        self.slack = _slack(as_array(clean))
 
     @threadpool_limits.wrap(limits=1, user_api="blas")
     def reachable(self, radius: Array) -> tuple[Array, Array]:

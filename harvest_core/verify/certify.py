@@ -50,7 +50,7 @@ from harvest_core.policies.network import PolicyNetwork, polar_action
 ROUNDING_SLACK = 1e-5
 
 
-def _array(t: Tensor) -> NDArray[np.float64]:
+def as_array(t: Tensor) -> NDArray[np.float64]:
     return t.detach().to(torch.float64).cpu().numpy()
 
 
@@ -66,18 +66,18 @@ class ShiftCertificate:
         return torch.minimum(self.ibp, self.crown)
 
 
-def _folded_layers(network: PolicyNetwork) -> list[tuple[NDArray[np.float64], NDArray[np.float64]]]:
-    layers = [(_array(layer.weight), _array(layer.bias)) for layer in network.actor]
+def folded_layers(network: PolicyNetwork) -> list[tuple[NDArray[np.float64], NDArray[np.float64]]]:
+    layers = [(as_array(layer.weight), as_array(layer.bias)) for layer in network.actor]
     w0, b0 = layers[0]
-    w0 = w0 / _array(network.obs_scale)
-    layers[0] = (w0, b0 - w0 @ _array(network.obs_shift))
+    w0 = w0 / as_array(network.obs_scale)
+    layers[0] = (w0, b0 - w0 @ as_array(network.obs_shift))
     return layers
 
 
 def affine_layers(network: PolicyNetwork) -> list[tuple[Tensor, Tensor]]:
     """(W, b) of every actor layer in float64, the normalisation folded into the first:
     W0 (x - s) / c + b0 = (W0 / c) x + (b0 - (W0 / c) s)."""
-    return [(torch.from_numpy(w), torch.from_numpy(b)) for w, b in _folded_layers(network)]
+    return [(torch.from_numpy(w), torch.from_numpy(b)) for w, b in folded_layers(network)]
 
 
 # The bound rules below run in numpy, float64: they act on a few hundred numbers, where the
@@ -89,14 +89,14 @@ Layers = list[tuple[Array, Array]]
 
 
 def _np_layers(layers: list[tuple[Tensor, Tensor]]) -> Layers:
-    return [(_array(w), _array(b)) for w, b in layers]
+    return [(as_array(w), as_array(b)) for w, b in layers]
 
 
 def _act(name: str, t: Array) -> Array:
     return np.tanh(t) if name == "tanh" else np.maximum(t, 0.0)
 
 
-def _interval(layers: Layers, activation: str, lo: Array, hi: Array) -> list[tuple[Array, Array]]:
+def interval_of_layers(layers: Layers, activation: str, lo: Array, hi: Array) -> list[tuple[Array, Array]]:
     bounds = []
     for k, (w, b) in enumerate(layers):
         centre, radius = (hi + lo) / 2, (hi - lo) / 2
@@ -113,7 +113,7 @@ def interval_bounds(
     """IBP: (lower, upper) of every pre-activation y_1..y_L and of the output, (S, n_k) each."""
     return [
         (torch.from_numpy(a), torch.from_numpy(b))
-        for a, b in _interval(_np_layers(layers), activation, _array(lo), _array(hi))
+        for a, b in interval_of_layers(_np_layers(layers), activation, as_array(lo), as_array(hi))
     ]
 
 
@@ -145,11 +145,11 @@ def relaxation(activation: str, lower: Tensor, upper: Tensor) -> tuple[Tensor, T
     width floored at 1e-12 so that a (near-)flat interval gives a finite k (there the lines
     are a pair of constants act(l), act(u) up to 1e-12 of slope times the width).
     """
-    k, b_low, b_up = _relaxation(activation, _array(lower), _array(upper))
+    k, b_low, b_up = _relaxation(activation, as_array(lower), as_array(upper))
     return torch.from_numpy(k), torch.from_numpy(b_low), torch.from_numpy(b_up)
 
 
-def _backward(
+def backward_bounds(
     layers: Layers, relax: list[tuple[Array, Array, Array]], m: int, centre: Array, radius: Array
 ) -> tuple[Array, Array]:
     """Linear (CROWN) bounds of layer m's pre-activation y_{m+1} = W_m h_m + b_m over the input
@@ -184,14 +184,14 @@ def _backward(
     return mid_out - rad_out, mid_out + rad_out
 
 
-def _relaxations(
+def relaxations(
     layers: Layers, activation: str, centre: Array, radius: Array, ibp: list[tuple[Array, Array]]
 ) -> list[tuple[Array, Array, Array]]:
     """The linear enclosure (slope, mid, half) of every hidden activation, layer by layer, each
     from CROWN bounds of its pre-activation intersected with IBP's."""
     relax: list[tuple[Array, Array, Array]] = []
     for m in range(len(layers) - 1):
-        lower, upper = _backward(layers, relax, m, centre, radius) if m > 0 else ibp[0]
+        lower, upper = backward_bounds(layers, relax, m, centre, radius) if m > 0 else ibp[0]
         lower, upper = np.maximum(lower, ibp[m][0]), np.minimum(upper, ibp[m][1])
         slope, b_low, b_up = _relaxation(activation, lower, upper)
         relax.append((slope, (b_up + b_low) / 2, (b_up - b_low) / 2))
@@ -202,9 +202,9 @@ def _linear(
     layers: Layers, activation: str, lo: Array, hi: Array, ibp: list[tuple[Array, Array]]
 ) -> tuple[Array, Array]:
     centre, radius = (hi + lo) / 2, (hi - lo) / 2
-    relax = _relaxations(layers, activation, centre, radius, ibp)
+    relax = relaxations(layers, activation, centre, radius, ibp)
     m = len(layers) - 1
-    lower, upper = _backward(layers, relax, m, centre, radius) if m > 0 else ibp[0]
+    lower, upper = backward_bounds(layers, relax, m, centre, radius) if m > 0 else ibp[0]
     return np.maximum(lower, ibp[m][0]), np.minimum(upper, ibp[m][1])
 
 
@@ -213,7 +213,7 @@ def linear_bounds(
 ) -> tuple[Tensor, Tensor]:
     """CROWN-style bounds of the output, layer by layer (each intersected with IBP's)."""
     lower, upper = _linear(
-        _np_layers(layers), activation, _array(lo), _array(hi), [(_array(a), _array(b)) for a, b in ibp]
+        _np_layers(layers), activation, as_array(lo), as_array(hi), [(as_array(a), as_array(b)) for a, b in ibp]
     )
     return torch.from_numpy(lower), torch.from_numpy(upper)
 
@@ -228,7 +228,7 @@ def _min_cos(lo: Array, hi: Array) -> Array:
 def max_displacement_gap(out_lo: Tensor, out_hi: Tensor, clean_out: Tensor, action_head: str, rho_max: float) -> Tensor:
     """Exact max over the output box of max_j |a_j - a_j(clean)|.  (S, 2M) x3 -> (S,)"""
     # The head is policy.py's (one definition), applied to the three at once.
-    rho, alpha = (_array(t) for t in polar_action(torch.stack([out_lo, out_hi, clean_out]), action_head, rho_max))
+    rho, alpha = (as_array(t) for t in polar_action(torch.stack([out_lo, out_hi, clean_out]), action_head, rho_max))
     rho0, alpha0 = rho[2], alpha[2]
     c_min = _min_cos(alpha[0] - alpha0, alpha[1] - alpha0)
     gaps = [np.sqrt(np.maximum(r * r + rho0 * rho0 - 2 * r * rho0 * c_min, 0.0)) for r in (rho[0], rho[1])]
@@ -246,14 +246,14 @@ def certify_action_shift(network: PolicyNetwork, states: Tensor, epsilon: float,
         from harvest_core.verify.argmax import lattice_shift_certificate
 
         return lattice_shift_certificate(network, states, epsilon, rho_max)
-    layers = _folded_layers(network)
+    layers = folded_layers(network)
     activation = network.manifest.activation
-    centre = _array(x)
+    centre = as_array(x)
     lo, hi = centre - epsilon, centre + epsilon
-    ibp = _interval(layers, activation, lo, hi)
+    ibp = interval_of_layers(layers, activation, lo, hi)
     crown = _linear(layers, activation, lo, hi, ibp)
     with torch.no_grad():
-        clean = _array(network.mean_output(states.to(network.obs_shift.dtype)))
+        clean = as_array(network.mean_output(states.to(network.obs_shift.dtype)))
     # IBP's and CROWN's boxes in one pass through the heads (rows 0..S-1 and S..2S-1).
     low, up = np.concatenate([ibp[-1][0], crown[0]]), np.concatenate([ibp[-1][1], crown[1]])
     both = np.concatenate([clean, clean])
