@@ -117,7 +117,7 @@ def interval_bounds(
     ]
 
 
-def _relaxation(activation: str, lower: Array, upper: Array) -> tuple[Array, Array, Array]:
+def activation_relaxation(activation: str, lower: Array, upper: Array) -> tuple[Array, Array, Array]:
     f_l, f_u = _act(activation, lower), _act(activation, upper)
     k = (f_u - f_l) / np.maximum(upper - lower, 1e-12)
     if activation == "tanh":
@@ -145,7 +145,7 @@ def relaxation(activation: str, lower: Tensor, upper: Tensor) -> tuple[Tensor, T
     width floored at 1e-12 so that a (near-)flat interval gives a finite k (there the lines
     are a pair of constants act(l), act(u) up to 1e-12 of slope times the width).
     """
-    k, b_low, b_up = _relaxation(activation, as_array(lower), as_array(upper))
+    k, b_low, b_up = activation_relaxation(activation, as_array(lower), as_array(upper))
     return torch.from_numpy(k), torch.from_numpy(b_low), torch.from_numpy(b_up)
 
 
@@ -193,7 +193,7 @@ def relaxations(
     for m in range(len(layers) - 1):
         lower, upper = backward_bounds(layers, relax, m, centre, radius) if m > 0 else ibp[0]
         lower, upper = np.maximum(lower, ibp[m][0]), np.minimum(upper, ibp[m][1])
-        slope, b_low, b_up = _relaxation(activation, lower, upper)
+        slope, b_low, b_up = activation_relaxation(activation, lower, upper)
         relax.append((slope, (b_up + b_low) / 2, (b_up - b_low) / 2))
     return relax
 
@@ -269,6 +269,7 @@ def certify_action_shift(network: PolicyNetwork, states: Tensor, epsilon: float,
 
 __all__ = [
     "ShiftCertificate",
+    "activation_relaxation",
     "affine_layers",
     "certify_action_shift",
     "interval_bounds",

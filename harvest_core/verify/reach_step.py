@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from harvest_core.sim.channel import GAUSS_LEGENDRE_6, LN2, SHORT_MOVE_RATIO, harvest_along
-from harvest_core.verify.certify import _relaxation
+from harvest_core.verify.certify import activation_relaxation
 from harvest_core.verify.zonotope import Array, Zonotope, affine, clip_relaxation, gamma, relaxed, stack, with_noise
 
 HARVEST_RTOL = 1e-8
@@ -61,7 +61,7 @@ class NetworkModel:
 
 def _activation(z: Zonotope, activation: str, unit: float) -> Zonotope:
     lower, upper = z.bounds()
-    slope, low, high = _relaxation(activation, lower, upper)
+    slope, low, high = activation_relaxation(activation, lower, upper)
     out = relaxed(z, slope, low, high)
     if activation == "tanh":
         out = with_noise(out, np.full(out.centre.shape, 4 * unit))

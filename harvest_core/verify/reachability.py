@@ -38,7 +38,7 @@ import torch
 from harvest_core.policies.network import PolicyNetwork
 from harvest_core.sim.accounting import COMPLETE_RTOL
 from harvest_core.sim.scenario import Scenario
-from harvest_core.verify.certify import _folded_layers
+from harvest_core.verify.certify import folded_layers
 from harvest_core.verify.reach_step import (
     NetworkModel,
     Targets,
@@ -84,7 +84,7 @@ def network_model(network: PolicyNetwork) -> NetworkModel:
         head = network.manifest.action_head
         raise ValueError(f"no closed-loop bound for the {head!r} head (its argmax is not continuous)")
     return NetworkModel(
-        layers=_folded_layers(network),
+        layers=folded_layers(network),
         first_weight=as_array(first.weight),
         first_bias=as_array(first.bias),
         shift=as_array(network.obs_shift),
