@@ -269,6 +269,7 @@ def certify_action_shift(network: PolicyNetwork, states: Tensor, epsilon: float,
 
 __all__ = [
     "ShiftCertificate",
+    "activation_relaxation",
     "affine_layers",
     "certify_action_shift",
     "interval_bounds",
