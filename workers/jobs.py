@@ -32,6 +32,7 @@ class JobPayload(BaseModel):
     attack_settings: dict[str, dict[str, Any]] | None = None
     attack_epsilons: dict[str, list[float]] | None = None  # an attack's own epsilons (SPEC §6b meanings)
     reference: bool = False  # add the report's reference block (planned once per scenario, cached)
+    certify_ect: bool = False  # add SPEC §6c's certified worst-case ECT
     radius: dict[str, Any] | None = None
 
 

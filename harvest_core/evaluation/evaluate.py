@@ -65,6 +65,7 @@ def evaluate(
     should_cancel: Callable[[], bool] | None = None,
     reference: Callable[[Scenario], Any] | None = None,
     attack_epsilons: dict[str, Sequence[float]] | None = None,
+    certify_ect: bool = False,
 ) -> dict[str, Any]:
     """Evaluate a policy bundle on a scenario: the nominal condition, then every attack at every
     epsilon, each over `episodes` episodes; the SPEC §7 report.
@@ -92,6 +93,8 @@ def evaluate(
             is found (and cached).
         attack_epsilons: per attack name, its own epsilons instead of `epsilons` (a delay
             counts steps where uniform counts distance).
+        certify_ect: add SPEC §6c's certified worst-case ECT to every observation condition
+            and the report's `certified_ect` block (harvest_core.evaluation.certified).
 
     Returns:
         The report as a JSON-able dict (harvest_wire.report.Report's fields).
@@ -130,6 +133,7 @@ def evaluate(
         reference=reference is not None,
         attack_epsilons=attack_epsilons,
         n_agents=scenario.n_agents,
+        certify_ect=certify_ect,
     )
     network = policy_network(bundle)
     cancelled = should_cancel or (lambda: False)
@@ -170,6 +174,10 @@ def evaluate(
         from harvest_core.verify.argmax import certified_argmax_margin
 
         report.certified_argmax_margin = float(certified_argmax_margin(network, certificates.states).min())
+    if certify_ect:
+        from harvest_core.evaluation.certified import certify_report
+
+        report.certified_ect = certify_report(scenario, network, request.settings, conditions)
     add_verdicts(report, scenario, request.gate, reference)
     if request.radius is not None:
         spec, probe_settings = request.radius, request.settings[request.radius.attack]
