@@ -18,10 +18,10 @@ Q-values are the outputs the head takes the argmax of), never as a pickle, so `h
 evaluate` scores it under every attack; the training configuration rides along in the
 bundle's metadata (`harvest.ddqn`). The lattice head numbers the joint moves its own way
 (north, south, east, west, hover; agent 0 the least significant digit), so the output layer's
-rows are permuted on the way (`bundle_order`); the network normalises its input in float32,
-as a float32 bundle's network does, so the bundle computes the same Q-values as the greedy
-policy trained here (an exact tie between two Q-values, which the two numberings would break
-differently, aside).
+rows are permuted on the way (`bundle_order`). The trainer normalises its input in float64
+and a float32 bundle's network in float32, so their Q-values agree to float32 rounding and
+their argmax wherever two Q-values are not within that rounding of each other (a test checks
+the bundle's ECT against the greedy replay's).
 """
 
 from __future__ import annotations
@@ -121,9 +121,8 @@ def init_q(dims: list[int], generator: torch.Generator) -> QParams:
 
 
 def q_values(params: QParams, obs: Tensor) -> Tensor:
-    """Q(s, .) for raw observations (B, 2M + T) -> (B, 5^M); ReLU hidden layers. The input is
-    normalised in float32, in PolicyNetwork's order, so the saved bundle computes the same."""
-    z = (obs.to(torch.float32) - params["obs_shift"].to(torch.float32)) / params["obs_scale"].to(torch.float32)
+    """Q(s, .) for raw observations (B, 2M + T) -> (B, 5^M); ReLU hidden layers."""
+    z = ((obs - params["obs_shift"]) / params["obs_scale"]).to(torch.float32)
     layers = sum(1 for name in params if name.endswith(".weight"))
     for k in range(layers):
         z = F.linear(z, params[f"q.{k}.weight"], params[f"q.{k}.bias"])
