@@ -81,7 +81,7 @@ def test_ddqn_trains_saves_and_replays(capsys, tmp_path, scenario_file) -> None:
         (["plan", "--scenario", "preset:nope"], "unknown preset"),
         (
             ["baseline", "ddqn", "--scenario", "preset:paper-4-targets", "--load", "/nonexistent.safetensors"],
-            "cannot read DDQN network",
+            "cannot read policy file '/nonexistent.safetensors': No such file",
         ),
     ],
 )

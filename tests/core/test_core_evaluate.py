@@ -290,8 +290,8 @@ def test_weights_that_would_overflow_float32_are_refused_naming_the_tensor():
     net = init_network(scenario, seed=0)
     net.actor[-1].weight.data.fill_(1e38)
     net.actor[-1].bias.data.fill_(1e38)
-    bundle, _ = net.to_bundle()
     with pytest.raises(BundleError, match=r"tensor 'actor\.\d+\.(weight|bias)' has a value of magnitude"):
+        bundle, _ = net.to_bundle()  # written through the same check that reading applies
         evaluate(scenario, bundle, episodes=1)
 
 

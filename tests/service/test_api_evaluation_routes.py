@@ -9,6 +9,7 @@ from typing import Any
 import pytest
 
 from harvest_core.sim.scenario import PRESETS
+from harvest_wire.specs import GateSpec
 from harvest_store.blobs import policy_path
 from harvest_store.db import Database
 from service.auth import create_key
@@ -185,9 +186,10 @@ def test_json_integers_are_numbers(client: Any, token: str, policy_id: str) -> N
         (
             {"gate": {"nonsense": 1}},
             "body.gate.nonsense",
-            "invalid gate: nonsense: Extra inputs are not permitted (known fields: max_degradation, "
-            "min_completion_rate, max_ect, "
-            "max_optimality_gap, max_certified_action_shift, use_ci_bound)",
+            # Every threshold the gate knows, in its model's order: a new one is listed at once.
+            "invalid gate: nonsense: Extra inputs are not permitted (known fields: "
+            + ", ".join(GateSpec.model_fields)
+            + ")",
         ),
         (
             {"gate": {"min_completion_rate": 2}},
