@@ -9,9 +9,9 @@ from typing import Any
 import pytest
 
 from harvest_core.sim.scenario import PRESETS
-from harvest_wire.specs import GateSpec
 from harvest_store.blobs import policy_path
 from harvest_store.db import Database
+from harvest_wire.specs import GateSpec
 from service.auth import create_key
 from service.main import create_app
 from tests.service.api_helpers import (
