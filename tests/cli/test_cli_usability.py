@@ -55,7 +55,10 @@ def test_presets_show_writes_a_scenario_file(capsys, tmp_path) -> None:
 def test_attacks_lists_settings_with_defaults(capsys) -> None:
     code, out, _ = run(capsys, "attacks", "--json")
     catalog = {a["name"]: a for a in json.loads(out)}
-    assert code == 0 and set(catalog) == {"none", "uniform", "learned", "pgd", "optimal", "critic"}
+    from harvest_core.attacks import ATTACK_NAMES
+
+    assert code == 0 and set(catalog) == set(ATTACK_NAMES)
+    assert {"none", "uniform", "learned", "pgd", "optimal", "critic"} <= set(catalog)
     assert catalog["pgd"]["settings"]["steps"]["default"] == 10
     assert catalog["pgd"]["settings"]["step_size"]["default"] == 0.25
     assert catalog["uniform"]["settings"]["support"]["enum"] == ["symmetric", "positive"]
