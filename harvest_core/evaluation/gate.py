@@ -19,6 +19,8 @@ active metric:
   measurement: it holds for every perturbation in the ball on the nominal trajectory's states,
   whatever the attack, so it needs no interval. Only observation attacks have one: a
   disruption (SPEC §6b) moves no observation within a ball, so it gets no such check.
+- `certified_ect` (every condition, when max_certified_ect is set; needs certify_ect): the
+  condition's certified worst-case ECT (SPEC §6c) <= the threshold; null (not proved) fails.
 
 Under a disruption, every message names it as a drone operator meets it in the field
 ("telemetry arriving 2 steps late", "a drone lost 50% of the way through the mission"):
@@ -105,6 +107,8 @@ def _degradation_check(condition: Condition, nominal: Condition, spec: GateSpec,
         )
     else:
         advice = "make the policy robust at this epsilon (e.g. SR²L smoothing), or relax max_degradation"
+        if label != condition.label:  # a disruption: smoothing the observation does not address it
+            advice = "train the policy under this disruption (or a mixture of them), or relax max_degradation"
         mean_degradation = degradation(condition.ect.mean, base)
         if spec.use_ci_bound and mean_degradation is not None and mean_degradation <= threshold:
             advice = (
@@ -191,6 +195,30 @@ def _certified_check(condition: Condition, threshold: float) -> GateCheck:
     return _check(condition, "certified_action_shift", value, threshold, passed, message)
 
 
+def _certified_ect_check(condition: Condition, threshold: float) -> GateCheck:
+    label, value = condition.label, condition.certified_ect_max
+    passed = value is not None and math.isfinite(value) and value <= threshold
+    if "certified_ect_max" not in condition.model_fields_set:
+        message = f"{label}: no certified ECT was computed; evaluate with --certify-ect"
+    elif value is None:
+        message = (
+            f"{label}: the certified ECT is not proved ({condition.certified_ect_reason}); max_certified_ect "
+            f"{threshold:.4g} cannot be shown: lower epsilon or make the policy smoother"
+        )
+    elif passed:
+        message = (
+            f"{label}: certified ECT {value:.4g} is within max_certified_ect {threshold:.4g} (proved for every "
+            "perturbation sequence within epsilon)"
+        )
+    else:
+        message = (
+            f"{label}: certified ECT {value:.4g} exceeds max_certified_ect {threshold:.4g}; the bound is an upper "
+            "bound, not an attack, so the true worst case may be lower: make the policy smoother, or relax the "
+            "threshold"
+        )
+    return _check(condition, "certified_ect", value, threshold, passed, message)
+
+
 def apply_gate(report: Report, spec: GateSpec) -> GateResult:
     """The gate's verdict on a report: `judge` on its conditions and reference."""
     return judge(report.conditions, spec, report.reference)
@@ -220,6 +248,8 @@ def judge(conditions: Sequence[Condition], spec: GateSpec, reference: Reference 
         observed = condition.attack in ATTACKS and ATTACKS[condition.attack].target == "observation"
         if attacked and observed and spec.max_certified_action_shift is not None:
             checks.append(_certified_check(condition, spec.max_certified_action_shift))
+        if spec.max_certified_ect is not None:
+            checks.append(_certified_ect_check(condition, spec.max_certified_ect))
     return GateResult(passed=all(c.passed for c in checks), checks=checks)
 
 

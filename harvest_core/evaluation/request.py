@@ -130,6 +130,7 @@ def check_request(
     reference: bool | None = None,
     attack_epsilons: dict[str, Sequence[float]] | None = None,
     n_agents: int | None = None,
+    certify_ect: bool | None = None,
 ) -> CheckedRequest:
     """Validate attacks, epsilons, per-attack settings, radius and gate in one pass (and,
     given the bundle, what they need of it; given `reference`, whether the report will have
@@ -137,7 +138,8 @@ def check_request(
     EvaluationError names the first problem; its `loc` is that field's path in the request,
     e.g. ("gate", "max_ect"). The service calls this at submission, so a bad request is a
     4xx naming the field, not a failed job. `n_agents` (else the bundle's) bounds `agent:J`
-    in an attack's `components`; `attack_epsilons` gives attacks their own epsilons."""
+    in an attack's `components`; `attack_epsilons` gives attacks their own epsilons; given
+    `certify_ect`, whether the report will have the certified ECT the gate may need."""
     plan = plan_conditions(attacks, epsilons, attack_epsilons)
     agents = n_agents if n_agents is not None else (bundle.manifest.n_agents if bundle is not None else None)
     with errors_at("radius"):
@@ -170,6 +172,12 @@ def check_request(
                 'gate.max_optimality_gap needs the report\'s reference: ask for one ("reference": true in the '
                 "API, --reference on the CLI)",
                 loc=("gate", "max_optimality_gap"),
+            )
+        if gate_spec.max_certified_ect is not None and certify_ect is False:
+            raise EvaluationError(
+                'gate.max_certified_ect needs the certified ECT: ask for it ("certify_ect": true in the API, '
+                "--certify-ect on the CLI)",
+                loc=("gate", "max_certified_ect"),
             )
     checked = CheckedRequest(plan, parsed, gate_spec, radius_spec)
     if bundle is not None:

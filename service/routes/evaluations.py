@@ -140,8 +140,9 @@ def _reference_cached(services: Services, scenario: Scenario) -> bool:
 
 def _request_sha256(body: EvaluationCreate) -> str:
     fields = body.model_dump(mode="json")
-    if not fields["reference"]:  # so that requests from before the field keep their digest
-        del fields["reference"]
+    for flag in ("reference", "certify_ect"):
+        if not fields[flag]:  # so that requests from before the field keep their digest
+            del fields[flag]
     canonical = json.dumps(fields, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(canonical.encode()).hexdigest()
 
@@ -180,6 +181,7 @@ def create_evaluation(
             radius=radius,
             reference=body.reference,
             attack_epsilons=body.attack_epsilons,
+            certify_ect=body.certify_ect,
         )
     scenario, scenario_ref = _resolve_scenario(services, owner, body.scenario)
     with core_errors_at("body"):
@@ -210,6 +212,7 @@ def create_evaluation(
         attack_settings=body.attack_settings,
         attack_epsilons=body.attack_epsilons,
         reference=body.reference,
+        certify_ect=body.certify_ect,
         radius=None if body.radius is None else body.radius.model_dump(mode="json"),
     )
     digest = _request_sha256(body)
