@@ -21,9 +21,12 @@ install: $(STAMP)
 run: $(STAMP)
 	$(BIN)/harvest serve --host $(HOST) --port $(PORT) --workers $(WORKERS)
 
+# The summary table on the terminal; the full report JSON in a temporary folder, not the checkout.
 demo: $(STAMP)
+	@out=$$(mktemp -d)/report.json; \
 	$(BIN)/harvest evaluate --scenario preset:paper-4-targets --policy policies/paper-4-targets.safetensors \
-	  --attack uniform pgd --epsilon 0.025 0.05 --episodes 100
+	  --attack uniform pgd --epsilon 0.025 0.05 --episodes 100 --out $$out --summary > /dev/null && \
+	echo "report JSON: $$out"
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

@@ -14,6 +14,7 @@ from harvest_cli.errors import EXIT_GATE_FAILED
 from harvest_core.errors import HarvestError
 
 SCENARIO_HELP = "a scenario JSON file, or preset:NAME (see `harvest presets`)"
+DEFAULT_EPISODES = 100
 
 
 def _read_json(path: str, what: str) -> Any:
@@ -37,7 +38,12 @@ def _json_arg(value: str, what: str) -> Any:
             return json.loads(text)
         except (json.JSONDecodeError, RecursionError) as exc:
             raise HarvestError(f"{what} is not valid JSON: {exc}") from None
-    return _read_json(text.removeprefix("@"), what)
+    path = text.removeprefix("@")
+    if path != "-" and not Path(path).is_file():
+        raise HarvestError(
+            f"{what} {value!r} is neither inline JSON (an object starts with '{{') nor a file that exists"
+        )
+    return _read_json(path, what)
 
 
 def _umask() -> int:
@@ -106,29 +112,28 @@ def _labelled(bar: Any, attacks: list[str], epsilons: list[float]) -> Any:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    from harvest_core.policies.bundle import load_bundle
+    from harvest_core.sim.scenario import load_scenario
+
+    # What needs no torch first (files, presets, the gate, epsilons): a typo is reported in
+    # a fraction of the seconds importing torch and the evaluator takes.
+    scenario = load_scenario(args.scenario)
+    bundle = load_bundle(args.policy)
+    request = evaluate_request(args)
+    baseline = baseline_request(args, request, scenario) if args.baseline else None
+
     import torch
 
     from harvest_cli.progress import ProgressBar
     from harvest_core.evaluation.evaluate import evaluate
-    from harvest_core.policies.bundle import load_bundle
-    from harvest_core.sim.scenario import load_scenario
 
     # One thread, as the workers use: the same request then gives the same bits from the CLI
     # and from the service (multi-threaded reductions may round differently).
     torch.set_num_threads(1)
-    scenario = load_scenario(args.scenario)
-    bundle = load_bundle(args.policy)
-    request = evaluate_request(args)
     bar = ProgressBar("evaluate", enabled=not args.quiet)
-    radius = None
-    if args.radius is not None:
-        radius = {"attack": args.radius, "max_epsilon": args.radius_max, "tolerance": args.radius_tol}
-        if args.radius_shift is not None:
-            radius["max_shift"] = args.radius_shift
-    elif args.radius_shift is not None:
-        raise HarvestError("--radius-shift is the bound of the certified radius: give --radius ATTACK too")
+    radius = radius_request(args)
     if args.estimate:
-        return _print_estimate(scenario, bundle, args, request["gate"], request["attack_settings"], radius)
+        return print_estimate(scenario, bundle, args, request, radius)
     reference = None
     if not 0 < args.reference_time_limit <= 86_400:
         raise HarvestError("--reference-time-limit must be between 0 (excluded) and 86400 CPU seconds")
@@ -142,15 +147,16 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                     file=sys.stderr,
                     flush=True,
                 )
-            return plan_reference(scenario, time_limit=args.reference_time_limit, seed=args.seed)
+            return plan_reference(scenario, time_limit=args.reference_time_limit, seed=request["seed"])
 
     report = evaluate(
         scenario,
         bundle,
         **request,
-        progress=_labelled(bar, args.attack, args.epsilon),
+        progress=_labelled(bar, request["attacks"], request["epsilons"]),
         reference=reference,
         radius=radius,
+        baseline=baseline,
     )
     if args.junit:
         from harvest_cli.junit import junit_xml
@@ -159,19 +165,27 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return emit_report(report, args)
 
 
-def _print_estimate(scenario: Any, bundle: Any, args: argparse.Namespace, gate: Any, settings: Any, radius: Any) -> int:
+def print_estimate(scenario: Any, bundle: Any, args: argparse.Namespace, request: dict[str, Any], radius: Any) -> int:
     """`evaluate --estimate`: the cost model's estimate of the run (harvest_core.evaluation.cost), not the run."""
     from harvest_core.evaluation.cost import estimate_request
     from harvest_core.evaluation.evaluate import MAX_EPISODES, check_request
 
-    if not 1 <= args.episodes <= MAX_EPISODES:
-        raise HarvestError(f"episodes must be between 1 and {MAX_EPISODES}, got {args.episodes}")
+    episodes = request["episodes"]
+    if not 1 <= episodes <= MAX_EPISODES:
+        raise HarvestError(f"episodes must be between 1 and {MAX_EPISODES}, got {episodes}")
     bundle.check_scenario(scenario)
-    checked = check_request(args.attack, args.epsilon, settings, gate, bundle, radius)
-    shift = checked.gate.max_certified_action_shift if checked.gate is not None else None
-    found, _ = estimate_request(
-        scenario, checked, bundle, args.episodes, reference=args.reference, gate_max_shift=shift
+    checked = check_request(
+        request["attacks"],
+        request["epsilons"],
+        request["attack_settings"],
+        request["gate"],
+        bundle,
+        radius,
+        reference=args.reference,
+        baseline=bool(args.baseline),
     )
+    shift = checked.gate.max_certified_action_shift if checked.gate is not None else None
+    found, _ = estimate_request(scenario, checked, bundle, episodes, reference=args.reference, gate_max_shift=shift)
     _print_json({"estimated_seconds": found.seconds, "parts": found.parts})
     return 0
 
@@ -186,14 +200,53 @@ def evaluate_request(args: argparse.Namespace) -> dict[str, Any]:
         raise HarvestError('attack settings must be a JSON object such as {"pgd": {"steps": 20}}')
     if args.junit and gate is None:
         raise HarvestError("--junit writes the gate's checks: give --gate too")
+    from harvest_core.evaluation.gate import parse_gate
+    from harvest_core.evaluation.limits import check_epsilon_limits
+
+    check_epsilon_limits(args.epsilon)
+    if gate is not None:
+        parse_gate(gate)  # evaluate checks it again; here, before torch is imported
     return {
         "attacks": args.attack,
         "epsilons": args.epsilon,
-        "episodes": args.episodes,
-        "seed": args.seed,
+        "episodes": DEFAULT_EPISODES if args.episodes is None else args.episodes,
+        "seed": 0 if args.seed is None else args.seed,
         "gate": gate,
         "attack_settings": settings,
     }
+
+
+def radius_request(args: argparse.Namespace) -> dict[str, Any] | None:
+    """The radius request (RadiusSpec as a dict) of --radius, --radius-max, --radius-tol, --radius-shift."""
+    if args.radius is None:
+        if args.radius_shift is not None:
+            raise HarvestError("--radius-shift is the bound of the certified radius: give --radius ATTACK too")
+        return None
+    radius = {"attack": args.radius, "max_epsilon": args.radius_max, "tolerance": args.radius_tol}
+    if args.radius_shift is not None:
+        radius["max_shift"] = args.radius_shift
+    return radius
+
+
+def baseline_request(args: argparse.Namespace, request: dict[str, Any], scenario: Any) -> Any:
+    """`evaluate --baseline REPORT.json`: the Baseline, and `request` made the baseline's
+    (its seed, episodes, conditions and settings; anything given that differs is an error)."""
+    from harvest_core.evaluation.baseline import baseline_of_report, request_of
+    from harvest_core.sim.scenario import scenario_sha256
+
+    base = baseline_of_report(_read_json(args.baseline, "baseline report"), args.baseline)
+    request.update(
+        request_of(
+            base,
+            scenario_sha256(scenario),
+            attacks=args.attack,
+            epsilons=args.epsilon,
+            seed=args.seed,
+            episodes=args.episodes,
+            attack_settings=request["attack_settings"],
+        )
+    )
+    return base
 
 
 def emit_report(report: dict[str, Any], args: argparse.Namespace, junit: bytes | None = None) -> int:
@@ -282,13 +335,19 @@ def add_evaluate_arguments(p: argparse.ArgumentParser) -> None:
         metavar="E",
         help="L-inf budgets, e.g. 0.025 0.05",
     )
-    p.add_argument("--episodes", type=int, default=100, help="episodes per condition")
-    p.add_argument("--seed", type=int, default=0, help="seed of every random draw (same seed, same report)")
+    # None: not given (100 and 0, or the baseline's with --baseline).
+    p.add_argument("--episodes", type=int, default=None, help="episodes per condition (default 100)")
+    p.add_argument(
+        "--seed", type=int, default=None, help="seed of every random draw, same seed, same report (default 0)"
+    )
     p.add_argument(
         "--attack-settings", metavar="JSON|FILE", help='per-attack settings, e.g. \'{"pgd": {"steps": 20}}\''
     )
     p.add_argument(
-        "--gate", metavar="JSON|FILE", help='gate, e.g. \'{"max_degradation": 0.1, "min_completion_rate": 0.95}\''
+        "--gate",
+        metavar="JSON|FILE",
+        help='gate: only the thresholds given apply, e.g. \'{"max_degradation": 0.1}\'; \'{"preset": "default"}\' is '
+        "max_degradation 0.1 and min_completion_rate 0.95",
     )
     p.add_argument("--junit", metavar="FILE", help="write the gate's checks as JUnit XML (needs --gate)")
     p.add_argument("--out", metavar="FILE", help="also write the report here")
@@ -300,6 +359,32 @@ def add_evaluate_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--no-trajectory", action="store_true", help="leave out each condition's sample_trajectory (smaller reports)"
+    )
+    p.add_argument(
+        "--reference",
+        action="store_true",
+        help="add the report's reference block: lower bound, best known ECT (a `harvest plan` run; a server plans once "
+        "per scenario and caches it), optimality gap",
+    )
+    p.add_argument(
+        "--radius",
+        metavar="ATTACK",
+        help="also bisect epsilon for the largest at which the gate (--gate, or preset default) still passes under "
+        "ATTACK: the report's robustness_radius",
+    )
+    p.add_argument("--radius-max", type=float, default=0.2, metavar="E", help="upper end of the radius search")
+    p.add_argument(
+        "--radius-tol",
+        type=float,
+        default=0.005,
+        metavar="T",
+        help="stop the bisection when the bracket is this narrow",
+    )
+    p.add_argument(
+        "--radius-shift",
+        type=float,
+        metavar="S",
+        help="action-shift bound for the certified radius (default: the gate's max_certified_action_shift)",
     )
 
 
@@ -338,32 +423,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     add_evaluate_arguments(p)
     p.add_argument(
-        "--reference",
-        action="store_true",
-        help="add the report's reference block: lower bound, best known ECT (a `harvest plan` run now), optimality gap",
-    )
-    p.add_argument(
         "--reference-time-limit", type=float, default=60.0, metavar="SECONDS", help="CPU seconds for the reference plan"
     )
     p.add_argument(
-        "--radius",
-        metavar="ATTACK",
-        help="also bisect epsilon for the largest at which the gate (--gate, or the default) still passes under "
-        "ATTACK: the report's robustness_radius",
-    )
-    p.add_argument("--radius-max", type=float, default=0.2, metavar="E", help="upper end of the radius search")
-    p.add_argument(
-        "--radius-tol",
-        type=float,
-        default=0.005,
-        metavar="T",
-        help="stop the bisection when the bracket is this narrow",
-    )
-    p.add_argument(
-        "--radius-shift",
-        type=float,
-        metavar="S",
-        help="action-shift bound for the certified radius (default: the gate's max_certified_action_shift)",
+        "--baseline",
+        metavar="REPORT.json",
+        help="champion against challenger: evaluate on this earlier report's scenario, seed, episodes and "
+        "conditions, and add the report's baseline block (both columns, the deltas) for the gate's "
+        "max_relative_increase and max_worse_conditions",
     )
     p.add_argument(
         "--estimate",

@@ -38,6 +38,10 @@ def junit_element(report: Mapping[str, Any]) -> ET.Element:
         if key in report:
             ET.SubElement(properties, "property", {"name": key, "value": str(report[key])})
     ET.SubElement(properties, "property", {"name": "gate_passed", "value": str(bool(gate["passed"])).lower()})
+    # The gate that applied, threshold by threshold, so a CI page says what was checked.
+    for key, value in (gate.get("thresholds") or {}).items():
+        text = str(value).lower() if isinstance(value, bool) else str(value)
+        ET.SubElement(properties, "property", {"name": f"gate.{key}", "value": text})
     for check in checks:
         case = ET.SubElement(
             suite,

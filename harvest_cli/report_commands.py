@@ -28,28 +28,33 @@ def _verdict(report: dict[str, Any], condition: dict[str, Any]) -> str:
             return "pass" if all(c["passed"] for c in checks) else "FAIL"
     if condition["attack"] == "none":
         return "nominal"
-    low, high = condition["ect"]["ci95"]
-    n_low, n_high = report["conditions"][0]["ect"]["ci95"]
-    return "worse" if low > n_high else "better" if high < n_low else "~"
+    from harvest_core.evaluation.baseline import worse_than
+
+    return worse_than(condition["ect"]["ci95"], report["conditions"][0]["ect"]["ci95"])
 
 
 def summary_table(report: dict[str, Any]) -> str:
     """One row per condition: attack, epsilon, ECT mean [CI95], completion, degradation, verdict."""
-    header = ("attack", "epsilon", "ECT mean", "CI95", "completed", "degradation", "verdict")
+    baseline = {(b["attack"], b["epsilon"]): b for b in (report.get("baseline") or {}).get("conditions", [])}
+    header: tuple[str, ...] = ("attack", "epsilon", "ECT mean", "CI95", "completed", "degradation", "verdict")
+    if baseline:
+        header += ("baseline ECT", "vs baseline", "")
     rows = [header]
     for c in report["conditions"]:
         low, high = c["ect"]["ci95"]
-        rows.append(
-            (
-                c["attack"],
-                f"{c['epsilon']:g}",
-                f"{c['ect']['mean']:.3f}",
-                f"[{low:.3f}, {high:.3f}]",
-                f"{c['completion_rate']:.0%}",
-                f"{c['degradation']:+.1%}",
-                _verdict(report, c),
-            )
+        row: tuple[str, ...] = (
+            c["attack"],
+            f"{c['epsilon']:g}",
+            f"{c['ect']['mean']:.3f}",
+            f"[{low:.3f}, {high:.3f}]",
+            f"{c['completion_rate']:.0%}",
+            f"{c['degradation']:+.1%}",
+            _verdict(report, c),
         )
+        if baseline:
+            b = baseline[(c["attack"], c["epsilon"])]
+            row += (f"{b['baseline_ect_mean']:.3f}", f"{b['relative_delta']:+.1%}", b["verdict"])
+        rows.append(row)
     widths = [max(len(r[i]) for r in rows) for i in range(len(header))]
     lines = [
         "  ".join(cell.ljust(w) if i == 0 else cell.rjust(w) for i, (cell, w) in enumerate(zip(r, widths, strict=True)))
@@ -61,9 +66,19 @@ def summary_table(report: dict[str, Any]) -> str:
         f"{report['episodes']} episodes per condition, seed {report['seed']}, termination "
         f"{report.get('termination', 'data')}"
     )
+    notes = []
+    if baseline:
+        tail += f"; baseline {report['baseline']['source']} (policy {report['baseline']['policy_sha256'][:12]})"
     if gate:
-        tail += f"; gate {'passed' if gate['passed'] else 'FAILED'}"
-    return "\n".join([*lines, tail]) + "\n"
+        from harvest_core.evaluation.gate import describe_thresholds
+
+        failed = sum(not c["passed"] for c in gate["checks"])
+        tail += "; gate " + ("passed" if gate["passed"] else f"FAILED ({failed} of {len(gate['checks'])} checks)")
+        notes.append(f"gate: {describe_thresholds(gate.get('thresholds') or {})}")
+    warning = (report.get("reference") or {}).get("warning")
+    if warning:
+        notes.append(f"reference warning: {warning}")
+    return "\n".join([*lines, tail, *notes]) + "\n"
 
 
 def _read_report(path: str) -> dict[str, Any]:

@@ -10,7 +10,9 @@ from __future__ import annotations
 import argparse
 import signal
 import socket
+import sys
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from harvest_cli.errors import integer_at_least
@@ -52,6 +54,11 @@ def register(subparsers: Any) -> None:
     keys = apikey.add_subparsers(dest="apikey_command", metavar="ACTION", required=True)
     create = keys.add_parser("create", help="create a key and print its token (alone on one line)")
     create.add_argument("--name", required=True, help="what the key is for")
+    create.add_argument(
+        "--create-database",
+        action="store_true",
+        help="create the SQLite database if it does not exist (by default a missing one is an error)",
+    )
     create.set_defaults(func=_guard(cmd_apikey_create))
     listing = keys.add_parser("list", help="list keys (never their tokens)")
     listing.set_defaults(func=_guard(cmd_apikey_list))
@@ -116,9 +123,29 @@ def cmd_db_upgrade(args: argparse.Namespace) -> int:
     return 0
 
 
+def _database_named(url: str, create: bool) -> str:
+    """The database `url` names, for a person (a SQLite file as its absolute path, a server's
+    URL without its password); HarvestError for a SQLite file that does not exist unless
+    `create`: a key in a fresh ./harvest.db is a token the server (reading another) rejects."""
+    from sqlalchemy.engine import make_url
+
+    parsed = make_url(url)
+    if not parsed.drivername.startswith("sqlite"):
+        return parsed.render_as_string(hide_password=True)
+    path = Path(parsed.database or "").resolve()
+    if not create and not path.exists():
+        raise HarvestError(
+            f"no database at {path} (HARVEST_DATABASE_URL {url}, a path relative to this directory): run where "
+            "`harvest serve` runs, set HARVEST_DATABASE_URL to the server's database, or pass --create-database"
+        )
+    return f"SQLite {path}"
+
+
 def cmd_apikey_create(args: argparse.Namespace) -> int:
     from service.auth import create_key
+    from service.config import Settings
 
+    named = _database_named(Settings().database_url, args.create_database)
     db = _database()
     try:
         _, token = create_key(db, args.name)
@@ -127,6 +154,7 @@ def cmd_apikey_create(args: argparse.Namespace) -> int:
     finally:
         db.dispose()
     print(token)  # alone on its line, so that `TOKEN=$(harvest apikey create --name x)` works
+    print(f"harvest: key {args.name!r} written to {named}", file=sys.stderr)
     return 0
 
 

@@ -26,6 +26,7 @@ from pydantic import BaseModel, TypeAdapter
 from harvest_client.errors import TransportError, WaitTimeout, raise_for_problem
 from harvest_core.sim.scenario import Scenario
 from service.schemas import (
+    EvaluationCheck,
     EvaluationPublic,
     EvaluationSummary,
     Health,
@@ -182,31 +183,23 @@ class HarvestClient:
         scenario: str,
         policy: str,
         *,
-        attacks: list[str] | None = None,
-        epsilons: list[float] | None = None,
-        episodes: int = 100,
-        seed: int = 0,
-        gate: Mapping[str, Any] | None = None,
-        attack_settings: Mapping[str, Mapping[str, Any]] | None = None,
         idempotency_key: str | None = None,
+        **request: Any,
     ) -> EvaluationPublic:
-        """Queue an evaluation (`scenario`: an id or preset:NAME). Retries send the same
-        Idempotency-Key (a fresh one unless given), so they return the job already made."""
-        body: dict[str, Any] = {
-            "scenario": scenario,
-            "policy": policy,
-            "attacks": list(attacks or []),
-            "epsilons": list(epsilons or []),
-            "episodes": episodes,
-            "seed": seed,
-        }
-        if gate is not None:
-            body["gate"] = dict(gate)
-        if attack_settings is not None:
-            body["attack_settings"] = {k: dict(v) for k, v in attack_settings.items()}
+        """Queue an evaluation (`scenario`: an id or preset:NAME; `request`: the keywords of
+        evaluation_body). Retries send the same Idempotency-Key (a fresh one unless given), so
+        they return the job already made."""
+        body = evaluation_body(scenario, policy, **request)
         key = idempotency_key or f"harvest-client-{uuid.uuid4()}"
         response = self._request("POST", "/v1/evaluations", json=body, headers={"Idempotency-Key": key})
         return _parse(EvaluationPublic, response)
+
+    def check_evaluation(self, scenario: str, policy: str = "", **request: Any) -> EvaluationCheck:
+        """Every check the submission would pass, nothing queued: the request as it would run
+        and the cost model's estimate (`policy` empty: the checks that need no policy, so one
+        can check before uploading it; no estimate)."""
+        body = evaluation_body(scenario, policy, **request)
+        return _parse(EvaluationCheck, self._request("POST", "/v1/evaluations/check", json=body))
 
     def list_evaluations(
         self,
@@ -262,6 +255,41 @@ class HarvestClient:
             if timeout is not None and time.monotonic() - start + pause > timeout:
                 raise WaitTimeout(evaluation_id, job.status.value, timeout)
             self._sleep(pause)
+
+
+def evaluation_body(
+    scenario: str,
+    policy: str,
+    *,
+    attacks: list[str] | None = None,
+    epsilons: list[float] | None = None,
+    episodes: int | None = 100,
+    seed: int | None = 0,
+    gate: Mapping[str, Any] | None = None,
+    attack_settings: Mapping[str, Mapping[str, Any]] | None = None,
+    reference: bool = False,
+    radius: Mapping[str, Any] | None = None,
+    baseline: str | None = None,
+) -> dict[str, Any]:
+    """The EvaluationCreate body. `episodes` or `seed` None: not sent (the server's default,
+    or the baseline's); `baseline`: an evaluation id to compare against."""
+    body: dict[str, Any] = {
+        "scenario": scenario,
+        "policy": policy,
+        "attacks": list(attacks or []),
+        "epsilons": list(epsilons or []),
+    }
+    optional = {"episodes": episodes, "seed": seed, "baseline": baseline}
+    body.update({name: value for name, value in optional.items() if value is not None})
+    if gate is not None:
+        body["gate"] = dict(gate)
+    if attack_settings is not None:
+        body["attack_settings"] = {k: dict(v) for k, v in attack_settings.items()}
+    if reference:
+        body["reference"] = True
+    if radius is not None:
+        body["radius"] = dict(radius)
+    return body
 
 
 def retry_after(response: httpx.Response, default: float) -> float:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pydantic import Field, SecretStr
 
+from harvest_core.evaluation.limits import MAX_EPSILON, MAX_EPSILONS
 from workers.config import DatabaseSettings
 
 MiB = 2**20
@@ -28,8 +29,8 @@ class Settings(DatabaseSettings):
     max_targets: int = Field(default=64, ge=1)
     max_steps: int = Field(default=10_000, ge=1)
     max_episodes: int = Field(default=10_000, ge=1)
-    max_epsilons: int = Field(default=16, ge=1)
-    max_epsilon: float = Field(default=1.0, gt=0)
+    max_epsilons: int = Field(default=MAX_EPSILONS, ge=1)  # the CLI's too (harvest_core.evaluation.limits)
+    max_epsilon: float = Field(default=MAX_EPSILON, gt=0)
     # The one bound on what an evaluation may cost: the cost model's estimate (harvest_core.evaluation.cost,
     # CPU seconds on the machine it was calibrated on) of everything it asks for (conditions,
     # episodes, steps, agents, targets, the policy's size, attack training, certificates,

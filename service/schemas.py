@@ -151,6 +151,15 @@ class EvaluationCreate(BaseModel):
         "still passes; the report's robustness_radius, with the certified radius when a shift bound is known",
     )
 
+    baseline: str | None = Field(
+        default=None,
+        max_length=200,
+        description="champion against challenger: a succeeded evaluation id of this key; the policy is evaluated on "
+        "its scenario, seed, episodes, conditions and attack settings (any given must equal them; leave them out to "
+        "take them), and the report gains a `baseline` block (both columns, the deltas) for the gate's "
+        "max_relative_increase and max_worse_conditions",
+    )
+
     _finite = field_validator("gate", "attack_settings")(_strict_json)
 
     @field_validator("epsilons")
@@ -164,6 +173,16 @@ class EvaluationCreate(BaseModel):
         if any(len(n) > 64 for n in names):
             raise ValueError("attack names are at most 64 characters")
         return names
+
+
+class EvaluationCheck(BaseModel):
+    """POST /v1/evaluations/check: the request passed every check a submission passes."""
+
+    request: EvaluationCreate = Field(description="the request as it would run (a baseline's conditions filled in)")
+    estimated_seconds: float | None = Field(
+        description="the cost model's estimate, CPU seconds of one worker; null when checked without a policy"
+    )
+    parts: dict[str, float] | None = Field(description="the estimate by part, seconds; null without a policy")
 
 
 class EvaluationSummary(BaseModel):

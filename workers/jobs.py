@@ -48,6 +48,9 @@ class JobPayload(BaseModel):
     attack_settings: dict[str, dict[str, Any]] | None = None
     reference: bool = False  # add the report's reference block (planned once per scenario, cached)
     radius: dict[str, Any] | None = None
+    # harvest_core.evaluation.baseline.Baseline as JSON: resolved at submission, so the worker
+    # needs no other job.
+    baseline: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True, slots=True)

@@ -48,6 +48,11 @@ def run_evaluation(
     # the size limit in force now does not apply: a lowered or raised HARVEST_MAX_UPLOAD_BYTES
     # must not fail the jobs of policies accepted before.
     bundle = read_bundle(data, max_bytes=len(data))
+    baseline = None
+    if payload.baseline is not None:
+        from harvest_core.evaluation.baseline import Baseline
+
+        baseline = Baseline.model_validate(payload.baseline)
     return evaluate(
         scenario,
         bundle,
@@ -61,6 +66,7 @@ def run_evaluation(
         progress=progress,
         should_cancel=should_cancel,
         reference=reference_of(payload, blobs),
+        baseline=baseline,
     )
 
 

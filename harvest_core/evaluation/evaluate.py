@@ -29,6 +29,7 @@ from harvest_core.errors import (
     invalid,
     settings_object,
 )
+from harvest_core.evaluation.baseline import Baseline, compare, request_of
 from harvest_core.evaluation.condition import BUDGET_RTOL as BUDGET_RTOL  # re-exported: the budget rule
 from harvest_core.evaluation.condition import (
     ConditionSpec,
@@ -41,7 +42,7 @@ from harvest_core.evaluation.condition import (
 )
 from harvest_core.evaluation.gate import GateSpec, parse_gate
 from harvest_core.evaluation.radius import RadiusResult, RadiusSpec, bisect, expected_probes
-from harvest_core.evaluation.report import MAX_SEED, Condition, Report
+from harvest_core.evaluation.report import MAX_SEED, Condition, Reference, Report
 from harvest_core.policies.bundle import PolicyBundle
 from harvest_core.policies.network import PolicyNetwork
 from harvest_core.sim.scenario import Scenario, scenario_sha256
@@ -129,13 +130,15 @@ def check_request(
     bundle: PolicyBundle | None = None,
     radius: dict[str, Any] | None = None,
     reference: bool | None = None,
+    baseline: bool | None = None,
 ) -> CheckedRequest:
     """Validate attacks, epsilons, per-attack settings, radius and gate in one pass (and,
     given the bundle, what they need of it; given `reference`, whether the report will have
     the reference block the gate may need). Every model is strict (JSON types as given).
     EvaluationError names the first problem; its `loc` is that field's path in the request,
     e.g. ("gate", "max_ect"). The service calls this at submission, so a bad request is a
-    4xx naming the field, not a failed job."""
+    4xx naming the field, not a failed job. `baseline`, like `reference`: whether the report
+    will have the baseline block the gate's relative thresholds need."""
     plan = plan_conditions(attacks, epsilons)
     with errors_at("radius"):
         radius_spec = _parse_radius(radius)
@@ -156,7 +159,11 @@ def check_request(
             try:
                 parsed[name] = get_attack(name).settings_model.model_validate(given.get(name, {}))
             except ValidationError as exc:
-                raise invalid(exc, EvaluationError, f"settings of attack {name!r}", "settings") from None
+                error = invalid(exc, EvaluationError, f"settings of attack {name!r}", "settings")
+                if error.type == "extra_forbidden":  # a typo: say what is spelt right
+                    known = ", ".join(get_attack(name).settings_model.model_fields) or "none"
+                    error = EvaluationError(f"{error} (known fields: {known})", loc=error.loc, type=error.type)
+                raise error from None
     gate_spec = None
     if gate is not None:
         with errors_at("gate"):
@@ -167,6 +174,13 @@ def check_request(
                 "API, --reference on the CLI)",
                 loc=("gate", "max_optimality_gap"),
             )
+        for field in ("max_relative_increase", "max_worse_conditions"):
+            if getattr(gate_spec, field) is not None and baseline is False:
+                raise EvaluationError(
+                    f"gate.{field} is relative to a baseline: give one (--baseline REPORT.json on the CLI, "
+                    '"baseline": EVALUATION_ID in the API)',
+                    loc=("gate", field),
+                )
     checked = CheckedRequest(plan, parsed, gate_spec, radius_spec)
     if bundle is not None:
         checked.check_policy(bundle)
@@ -237,13 +251,17 @@ def _radius(
     certify: Callable[[float], ShiftCertificate],
     progress: Callable[[int, float], None],
     should_cancel: Callable[[], bool],
+    reference: Reference | None,
 ) -> RadiusResult:
-    """Bisect epsilon for the gate under request.radius.attack, then for the certificate."""
-    from harvest_core.evaluation.gate import GateSpec, apply_gate
+    """Bisect epsilon for the gate under request.radius.attack, then for the certificate.
+    `reference`: the report's, which the gate's max_optimality_gap judges the nominal on."""
+    from harvest_core.evaluation.gate import apply_gate
 
     spec = request.radius
     assert spec is not None
-    gate = request.gate if request.gate is not None else GateSpec()
+    gate = request.gate if request.gate is not None else parse_gate({"preset": "default"})
+    # A probe's epsilon is in no baseline: the radius is the gate's absolute thresholds only.
+    gate = gate.model_copy(update={"max_relative_increase": None, "max_worse_conditions": None})
     settings = request.settings[spec.attack]
     done = 0
 
@@ -256,6 +274,7 @@ def _radius(
             version=__version__,
             termination=scenario.termination,
             conditions=conditions,
+            reference=reference,
         )
 
     def gate_passes(eps: float) -> tuple[bool, float | None]:
@@ -316,6 +335,7 @@ def evaluate(
     progress: ProgressFn | None = None,
     should_cancel: Callable[[], bool] | None = None,
     reference: Callable[[Scenario], Any] | None = None,
+    baseline: Baseline | None = None,
 ) -> dict[str, Any]:
     """Evaluate a policy bundle on a scenario; returns the SPEC §7 report as a JSON-able dict.
 
@@ -325,13 +345,35 @@ def evaluate(
     progress(fraction) is called with 0..1; should_cancel() is polled every step.
     reference(scenario) -> planning.gap.BestKnown adds the report's `reference` block (SPEC
     v2 §7); the caller decides how the best known plan is found (and cached).
+    baseline (harvest_core.evaluation.baseline) adds the report's `baseline` block, champion
+    against challenger; the request must be the baseline's (its seed, episodes, conditions and
+    attack settings: baseline.request_of makes it), or EvaluationError.
     """
     if not 1 <= episodes <= MAX_EPISODES:
         raise EvaluationError(f"episodes must be between 1 and {MAX_EPISODES}, got {episodes}")
     if not 0 <= seed <= MAX_SEED:
         raise EvaluationError(f"seed must be an integer from 0 to 2^63 - 1, got {seed}")
     bundle.check_scenario(scenario)
-    request = check_request(attacks, epsilons, attack_settings, gate, bundle, radius, reference=reference is not None)
+    if baseline is not None:
+        request_of(
+            baseline,
+            scenario_sha256(scenario),
+            attacks=attacks,
+            epsilons=epsilons,
+            seed=seed,
+            episodes=episodes,
+            attack_settings=attack_settings,
+        )
+    request = check_request(
+        attacks,
+        epsilons,
+        attack_settings,
+        gate,
+        bundle,
+        radius,
+        reference=reference is not None,
+        baseline=baseline is not None,
+    )
     plan = request.conditions
     # The network runs in the precision its weights were stored in (float32 bundles are the
     # norm); the simulator is float64 whatever the policy.
@@ -388,10 +430,11 @@ def evaluate(
         conditions=conditions,
     )
     if reference is not None:
-        from harvest_core.evaluation.report import Reference
         from harvest_core.planning.gap import reference_block
 
         report.reference = Reference(**reference_block(scenario, nominal, reference(scenario)))
+    if baseline is not None:
+        report.baseline = compare(conditions, baseline)
     if request.gate is not None:
         from harvest_core.evaluation.gate import apply_gate
 
@@ -403,7 +446,16 @@ def evaluate(
             report_progress(min(1.0, (len(plan) + done + min(max(fraction, 0.0), 1.0)) / units))
 
         report.robustness_radius = _radius(
-            scenario, network, request, episodes, seed, conditions[0], certify, probe_progress, cancelled
+            scenario,
+            network,
+            request,
+            episodes,
+            seed,
+            conditions[0],
+            certify,
+            probe_progress,
+            cancelled,
+            report.reference,
         )
     report_progress(1.0)
     return report.model_dump(mode="json")

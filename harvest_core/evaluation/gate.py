@@ -1,7 +1,11 @@
 """The gate verdict: thresholds a report must meet for a CI pipeline to pass a policy.
 
 `parse_gate(dict) -> GateSpec` validates the thresholds; `apply_gate(report, spec)` makes one
-`GateCheck` per condition and active metric:
+`GateCheck` per condition and active metric. Only the thresholds given apply: a gate is what it
+says, so a CI pipeline never fails on a threshold nobody wrote down. `"preset": "default"` asks
+for the usual pair (DEFAULT_THRESHOLDS: max_degradation 0.1, min_completion_rate 0.95); a
+threshold given beside it wins (null switches one off). A gate with no threshold at all is
+refused: it would pass every policy. The report's `gate.thresholds` is the gate that applied.
 
 - `degradation` (attacked conditions): mean ECT / nominal mean ECT - 1 <= max_degradation.
 - `completion_rate` (every condition, nominal included): share of episodes done within
@@ -11,6 +15,12 @@
 - `optimality_gap` (nominal, when max_optimality_gap is set; needs the report's `reference`):
   nominal mean ECT / best known ECT - 1 <= max_optimality_gap. Judged on the mean: the
   nominal episodes are deterministic, so there is no interval to take.
+- `relative_increase` (every condition, when max_relative_increase is set; needs the report's
+  `baseline`): ECT / baseline mean ECT - 1 <= max_relative_increase, the challenger against
+  the champion on the same condition.
+- `worse_conditions` (one check, on the nominal condition, when max_worse_conditions is set;
+  needs the `baseline`): how many conditions are worse than the baseline's (their 95% interval
+  entirely above it: harvest_core.evaluation.baseline.worse_than) <= max_worse_conditions.
 - `certified_action_shift` (attacked conditions, when max_certified_action_shift is set): the
   condition's certified bound on the action shift (SPEC §6) <= the threshold. A proof, not a
   measurement: it holds for every perturbation in the ball on the nominal trajectory's states,
@@ -25,30 +35,39 @@ with few episodes; more episodes narrow the interval.
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from harvest_core.errors import EvaluationError, settings_object
 from harvest_core.evaluation.report import Condition, GateCheck, GateResult, Report
 
+# What `"preset": "default"` stands for (before the gate said only what it was given, every gate
+# had these two).
+DEFAULT_THRESHOLDS: dict[str, float] = {"max_degradation": 0.1, "min_completion_rate": 0.95}
+PRESETS: dict[str, dict[str, float]] = {"default": DEFAULT_THRESHOLDS}
+
 
 class GateSpec(BaseModel):
-    """Thresholds; a None threshold switches its metric off."""
+    """Thresholds; an absent (None) threshold switches its metric off."""
 
     # strict: JSON types as given (an integer is a number; "0.1" and true are not).
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
+    preset: Literal["default"] | None = Field(
+        None,
+        description='"default": max_degradation 0.1 and min_completion_rate 0.95, unless given otherwise here',
+    )
     # > -1: an ECT is positive, so a degradation is always above -1 and a bound at or below
     # it is a gate that can never pass.
     max_degradation: float | None = Field(
-        0.1,
+        None,
         gt=-1,
         allow_inf_nan=False,
         description="largest allowed relative ECT increase over nominal (0.1 = 10%); above -1",
     )
     min_completion_rate: float | None = Field(
-        0.95, ge=0, le=1, allow_inf_nan=False, description="smallest allowed share of completed episodes"
+        None, ge=0, le=1, allow_inf_nan=False, description="smallest allowed share of completed episodes"
     )
     max_ect: float | None = Field(None, gt=0, allow_inf_nan=False, description="largest allowed ECT, in time units")
     max_optimality_gap: float | None = Field(
@@ -63,13 +82,64 @@ class GateSpec(BaseModel):
         allow_inf_nan=False,
         description="largest allowed certified bound on the per-agent action shift (same units as positions)",
     )
+    max_relative_increase: float | None = Field(
+        None,
+        gt=-1,
+        allow_inf_nan=False,
+        description="largest allowed ECT / baseline mean ECT - 1 per condition (needs a baseline)",
+    )
+    max_worse_conditions: int | None = Field(
+        None,
+        ge=0,
+        description="largest allowed number of conditions whose ECT interval lies entirely above the baseline's "
+        "(needs a baseline)",
+    )
     use_ci_bound: bool = Field(True, description="judge ECT by the upper end of its 95% interval, not the mean")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _expand_preset(cls, data: Any) -> Any:
+        # The preset's thresholds under the ones given (an explicit null still switches one off).
+        if isinstance(data, dict) and data.get("preset") in PRESETS:
+            return {**PRESETS[data["preset"]], **data}
+        return data
+
+    def thresholds(self) -> dict[str, Any]:
+        """The gate that applies: every threshold set, use_ci_bound, and the preset if one was named."""
+        return self.model_dump(exclude_none=True)
+
+    def active(self) -> list[str]:
+        """Names of the thresholds set."""
+        return [name for name, value in self.thresholds().items() if name not in ("preset", "use_ci_bound")]
+
+
+def describe_thresholds(thresholds: dict[str, Any]) -> str:
+    """One line naming the gate that applied (a report's gate.thresholds), for the summary
+    table, the JUnit file and the dashboard: "max_degradation 0.1, min_completion_rate 0.95
+    (preset default; ECT judged by the upper 95% bound)"."""
+    if not thresholds:
+        return "thresholds not recorded (a report from before they were)"
+    named = [f"{k} {v:g}" for k, v in thresholds.items() if k not in ("preset", "use_ci_bound")]
+    notes = [f"preset {thresholds['preset']}"] if "preset" in thresholds else []
+    notes.append(
+        "ECT judged by the upper 95% bound" if thresholds.get("use_ci_bound", True) else "ECT judged by the mean"
+    )
+    return f"{', '.join(named)} ({'; '.join(notes)})"
 
 
 def parse_gate(data: Any) -> GateSpec:
     """Validate a gate given as a dict; EvaluationError with one line, and `loc`, naming the
-    field."""
-    return settings_object(data, GateSpec, "gate", "with thresholds")
+    field. A gate without any threshold is refused: it would pass whatever the report says."""
+    spec = settings_object(data, GateSpec, "gate", "with thresholds")
+    if not spec.active():
+        names = ", ".join(n for n in GateSpec.model_fields if n not in ("preset", "use_ci_bound"))
+        raise EvaluationError(
+            f'invalid gate: no threshold given; set at least one of {names}, or "preset": "default" '
+            "(max_degradation 0.1, min_completion_rate 0.95)",
+            loc=(),
+            type="missing",
+        )
+    return spec
 
 
 def _label(condition: Condition) -> str:
@@ -191,7 +261,51 @@ def _optimality_check(report: Report, nominal: Condition, threshold: float) -> G
         message += (
             "; the policy is far from the best known plan: train it longer or better, or relax max_optimality_gap"
         )
+    if ref.warning:
+        message += f"; warning: {ref.warning}"
     return _check(nominal, "optimality_gap", value, threshold, passed, message)
+
+
+def _no_baseline(condition: Condition, metric: str, field: str, threshold: float) -> GateCheck:
+    return _check(
+        condition,
+        metric,
+        None,
+        threshold,
+        False,
+        f"{_label(condition)}: {field} is set but the report has no baseline; evaluate with --baseline",
+    )
+
+
+def _relative_check(report: Report, condition: Condition, spec: GateSpec, threshold: float) -> GateCheck:
+    if report.baseline is None:
+        return _no_baseline(condition, "relative_increase", "max_relative_increase", threshold)
+    label = _label(condition)
+    base = next(b for b in report.baseline.conditions if (b.attack, b.epsilon) == (condition.attack, condition.epsilon))
+    ect, named = _ect_value(condition, spec)
+    value = ect / base.baseline_ect_mean - 1.0
+    passed = math.isfinite(value) and value <= threshold
+    verdict = "is within" if passed else "exceeds"
+    message = (
+        f"{label}: increase over the baseline {value:+.2%} {verdict} max_relative_increase {threshold:.1%} ({named} "
+        f"vs baseline mean {base.baseline_ect_mean:.4g})"
+    )
+    if not passed:
+        message += "; the challenger is slower than the baseline here: keep the baseline, or relax the threshold"
+    return _check(condition, "relative_increase", value, threshold, passed, message)
+
+
+def _worse_check(report: Report, nominal: Condition, threshold: int) -> GateCheck:
+    if report.baseline is None:
+        return _no_baseline(nominal, "worse_conditions", "max_worse_conditions", threshold)
+    worse = [c for c in report.baseline.conditions if c.verdict == "worse"]
+    passed = len(worse) <= threshold
+    names = ", ".join("nominal" if c.attack == "none" else f"{c.attack} at epsilon {c.epsilon:g}" for c in worse)
+    message = (
+        f"{len(worse)} of {len(report.baseline.conditions)} conditions worse than the baseline (95% interval entirely "
+        f"above it){': ' + names if names else ''}; max_worse_conditions {threshold}"
+    )
+    return _check(nominal, "worse_conditions", float(len(worse)), threshold, passed, message)
 
 
 def _certified_check(condition: Condition, threshold: float) -> GateCheck:
@@ -234,7 +348,11 @@ def apply_gate(report: Report, spec: GateSpec) -> GateResult:
             checks.append(_optimality_check(report, condition, spec.max_optimality_gap))
         if attacked and spec.max_certified_action_shift is not None:
             checks.append(_certified_check(condition, spec.max_certified_action_shift))
-    return GateResult(passed=all(c.passed for c in checks), checks=checks)
+        if spec.max_relative_increase is not None:
+            checks.append(_relative_check(report, condition, spec, spec.max_relative_increase))
+        if not attacked and spec.max_worse_conditions is not None:
+            checks.append(_worse_check(report, condition, spec.max_worse_conditions))
+    return GateResult(passed=all(c.passed for c in checks), checks=checks, thresholds=spec.thresholds())
 
 
-__all__ = ["GateSpec", "apply_gate", "parse_gate"]
+__all__ = ["DEFAULT_THRESHOLDS", "GateSpec", "apply_gate", "describe_thresholds", "parse_gate"]

@@ -11,6 +11,7 @@ import pydantic_core
 from pydantic import BaseModel, Field
 
 from harvest_core import __version__
+from harvest_core.evaluation.baseline import BaselineComparison
 from harvest_core.evaluation.radius import RadiusResult
 from harvest_core.sim.scenario import Termination
 
@@ -83,6 +84,11 @@ class GateCheck(BaseModel):
 class GateResult(BaseModel):
     passed: bool
     checks: list[GateCheck]
+    thresholds: dict[str, float | int | bool | str] = Field(
+        default_factory=dict,
+        description="the gate that applied: every threshold set (a preset expanded), use_ci_bound, and the preset "
+        "named, if any; empty in reports from before it was recorded",
+    )
 
 
 class Reference(BaseModel):
@@ -94,6 +100,12 @@ class Reference(BaseModel):
     optimality_gap: float = Field(description="nominal mean ECT / best_known_ect - 1")
     lower_bound_gap: float = Field(
         description="nominal mean ECT / lower_bound - 1: a proved upper bound on the true gap"
+    )
+    warning: str | None = Field(
+        default=None,
+        exclude_if=lambda value: value is None,
+        description="there when the reference plan was no better than the policy itself (the gap is then 0 by "
+        "construction)",
     )
 
 
@@ -109,6 +121,12 @@ class Report(BaseModel):
     # SPEC §7: there only when a reference was asked for (the CLI and the API alike).
     reference: Reference | None = Field(default=None, exclude_if=lambda value: value is None)
     gate: GateResult | None = None
+    baseline: BaselineComparison | None = Field(
+        None,
+        exclude_if=lambda value: value is None,
+        description="present when evaluated against a baseline (champion against challenger): both columns and the "
+        "deltas per condition",
+    )
     robustness_radius: RadiusResult | None = Field(
         None,
         exclude_if=lambda value: value is None,

@@ -46,12 +46,21 @@ def plan_reference(scenario: Scenario, *, time_limit: float = DEFAULT_REFERENCE_
 def reference_block(scenario: Scenario, nominal_mean_ect: float, best: BestKnown) -> dict[str, float | str]:
     """The SPEC §7 `reference` object for a report whose nominal mean ECT is given."""
     lb = lower_bound(scenario)
-    if nominal_mean_ect < best.ect:
-        best = BestKnown(nominal_mean_ect, "this policy's nominal episodes (better than the planner's plan)")
+    block: dict[str, float | str] = {}
+    if nominal_mean_ect <= best.ect:
+        # The gap is then 0 by construction, which says nothing about the policy: say so, so a
+        # max_optimality_gap gate passing on it is not read as evidence.
+        block["warning"] = (
+            f"the reference plan (ECT {best.ect:.4g}, {best.source}) is no better than this policy's nominal mean "
+            f"ECT {nominal_mean_ect:.4g}, so the optimality gap is 0 by construction: give the planner more time "
+            "(--reference-time-limit) for a reference that can tell"
+        )
+        best = BestKnown(nominal_mean_ect, "this policy's nominal episodes (no worse than the planner's plan)")
     return {
         "lower_bound": lb,
         "best_known_ect": best.ect,
         "best_known_source": best.source,
         "optimality_gap": nominal_mean_ect / best.ect - 1.0,
         "lower_bound_gap": nominal_mean_ect / lb - 1.0,
+        **block,
     }

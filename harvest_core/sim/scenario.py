@@ -189,7 +189,8 @@ def load_scenario(ref: str) -> Scenario:
     try:
         text = path.read_bytes()
     except OSError as exc:
-        raise ScenarioError(f"cannot read scenario file {ref!r}: {exc.strerror or exc}") from None
+        hint = f" (the preset is preset:{ref})" if ref in PRESETS and not path.exists() else ""
+        raise ScenarioError(f"cannot read scenario file {ref!r}: {exc.strerror or exc}{hint}") from None
     return parse_scenario(text)
 
 

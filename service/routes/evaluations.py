@@ -9,13 +9,16 @@ from __future__ import annotations
 
 import hashlib
 import json
-from typing import Annotated
+from typing import Annotated, Any, NamedTuple
 
 from fastapi import APIRouter, Header, Query, Response
 from fastapi.concurrency import run_in_threadpool
+from sqlalchemy import Row
 
-from harvest_core.evaluation.cost import describe, estimate_request
+from harvest_core.evaluation.baseline import Baseline, baseline_of_report, request_of
+from harvest_core.evaluation.cost import Estimate, describe, estimate_request
 from harvest_core.evaluation.evaluate import CheckedRequest, check_request
+from harvest_core.evaluation.limits import limit_problems
 from harvest_core.policies.bundle import PolicyBundle
 from harvest_core.sim.scenario import Scenario, scenario_sha256
 from service.config import Settings
@@ -27,7 +30,7 @@ from service.routes.common import Cursor, Limit, not_found, paginate, well_forme
 from service.routes.policies import find_policy
 from service.routes.presets import preset_or_404
 from service.routes.scenarios import check_limits, find_scenario
-from service.schemas import EvaluationCreate, EvaluationPublic, EvaluationSummary, Page
+from service.schemas import EvaluationCheck, EvaluationCreate, EvaluationPublic, EvaluationSummary, Page
 from service.verdicts import gate_passed
 from workers.blobs import BlobMissing
 from workers.db import WouldWait
@@ -70,19 +73,10 @@ def _check_limits(body: EvaluationCreate, s: Settings) -> None:
                 "limit_exceeded",
             )
         )
-    if len(body.epsilons) > s.max_epsilons:
-        errors.append(
-            field_error(
-                ["body", "epsilons"],
-                f"{len(body.epsilons)} epsilons is over this server's limit of {s.max_epsilons}",
-                "limit_exceeded",
-            )
-        )
-    errors += [
-        field_error(["body", "epsilons", i], f"{e} is over this server's limit of {s.max_epsilon}", "limit_exceeded")
-        for i, e in enumerate(body.epsilons)
-        if e > s.max_epsilon
-    ]
+    problems = limit_problems(
+        body.epsilons, max_epsilon=s.max_epsilon, max_epsilons=s.max_epsilons, whose="this server's"
+    )
+    errors += [field_error(["body", *loc], msg, "limit_exceeded") for loc, msg in problems]
     if errors:
         raise Problem(
             422, "request over this server's limits: " + "; ".join(f"{e.field}: {e.msg}" for e in errors), errors=errors
@@ -91,7 +85,7 @@ def _check_limits(body: EvaluationCreate, s: Settings) -> None:
 
 def _estimate(
     checked: CheckedRequest, body: EvaluationCreate, scenario: Scenario, bundle: PolicyBundle, services: Services
-) -> float:
+) -> Estimate:
     """The cost model's estimate (harvest_core.evaluation.cost) of the request; over
     HARVEST_MAX_ESTIMATED_SECONDS it is a 422 naming the estimate and what to reduce."""
     limit = services.settings.max_estimated_seconds
@@ -108,7 +102,7 @@ def _estimate(
     if found.seconds > limit:
         msg, where = describe(found, limit, parts)
         raise Problem(422, f"evaluation too large: {msg}", errors=[field_error(where, msg, "limit_exceeded")])
-    return found.seconds
+    return found
 
 
 def _reference_cached(services: Services, scenario: Scenario) -> bool:
@@ -122,16 +116,114 @@ def _reference_cached(services: Services, scenario: Scenario) -> bool:
 
 def _request_sha256(body: EvaluationCreate) -> str:
     fields = body.model_dump(mode="json")
-    if not fields["reference"]:  # so that requests from before the field keep their digest
-        del fields["reference"]
+    for name in ("reference", "baseline"):  # so that requests from before the field keep their digest
+        if not fields[name]:
+            del fields[name]
     canonical = json.dumps(fields, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(canonical.encode()).hexdigest()
+
+
+def _against_baseline(
+    services: Services, owner: str, body: EvaluationCreate, scenario: Scenario
+) -> tuple[Baseline, EvaluationCreate]:
+    """The baseline evaluation's Baseline, and the body made its request (its seed, episodes,
+    conditions and settings; a field given that differs is a 422 naming it)."""
+    ref = body.baseline or ""
+    job = services.store.get(owner, ref) if well_formed(ref) else None
+    if job is None:
+        raise not_found("evaluation", ref)
+    if job.status is not JobStatus.SUCCEEDED or job.result is None:
+        msg = f"evaluation {ref} is {job.status.value}: a baseline must have succeeded"
+        raise Problem(422, msg, errors=[field_error(["body", "baseline"], msg, "value_error")])
+    given = body.model_fields_set
+    with core_errors_at("body"):
+        baseline = baseline_of_report(job.result, f"evaluation {ref}")
+        request = request_of(
+            baseline,
+            scenario_sha256(scenario),
+            attacks=body.attacks,
+            epsilons=body.epsilons,
+            seed=body.seed if "seed" in given else None,
+            episodes=body.episodes if "episodes" in given else None,
+            attack_settings=body.attack_settings,
+        )
+    return baseline, body.model_copy(update=request)
 
 
 def _job_headers(response: Response, job: Job, services: Services) -> None:
     response.headers["Location"] = f"/v1/evaluations/{job.id}"
     if not job.status.terminal:
         response.headers["Retry-After"] = str(services.settings.poll_after_seconds)
+
+
+class Accepted(NamedTuple):
+    """A request checked as far as it can be without running it, and what it resolved to."""
+
+    body: EvaluationCreate  # with a baseline: the baseline's seed, episodes, conditions and settings
+    scenario: Scenario
+    scenario_ref: str
+    baseline: Baseline | None
+    policy: Row[Any] | None  # the policies row; None: the check was asked without a policy
+    estimate: Estimate | None
+
+
+def _accept(body: EvaluationCreate, owner: str, services: Services, *, policy_needed: bool = True) -> Accepted:
+    """Every check a submission passes before it is queued (422/404 naming the field); the
+    check route asks it with no policy (body.policy empty), then the policy's checks and the
+    estimate are left out."""
+    baseline = None
+    if body.baseline is not None:  # first: it decides the rest of the request
+        baseline, body = _against_baseline(services, owner, body, _resolve_scenario(services, owner, body.scenario)[0])
+    _check_limits(body, services.settings)
+    radius = None if body.radius is None else body.radius.model_dump()
+    with core_errors_at("body"):
+        # The core checks the whole request in one pass (its models are strict, as this
+        # API is) and names the field of the first problem.
+        checked = check_request(
+            body.attacks,
+            body.epsilons,
+            body.attack_settings,
+            body.gate,
+            radius=radius,
+            reference=body.reference,
+            baseline=baseline is not None,
+        )
+    scenario, scenario_ref = _resolve_scenario(services, owner, body.scenario)
+    check_limits(scenario, services.settings, ["body", "scenario"])
+    if not policy_needed and not body.policy:
+        return Accepted(body, scenario, scenario_ref, baseline, None, None)
+    policy = find_policy(services, owner, body.policy)
+    if policy is None:
+        raise not_found("policy", body.policy)
+    bundle = services.bundle(policy.sha256)  # 503 when this server cannot read it
+    with core_errors_at("body", "policy"):
+        # What depends on the policy itself: its sizes against the scenario's, and what the
+        # request asks of it (divergence "kl" needs the bundle's log_std).
+        bundle.check_scenario(scenario)
+        checked.check_policy(bundle)
+    return Accepted(
+        body, scenario, scenario_ref, baseline, policy, _estimate(checked, body, scenario, bundle, services)
+    )
+
+
+@router.post(
+    "/check",
+    name="check_evaluation",
+    response_model=EvaluationCheck,
+    responses=problem_responses(404, 413, 415, 503),
+)
+def check_evaluation(body: EvaluationCreate, owner: CurrentOwner, services: ServicesDep) -> EvaluationCheck:
+    """Every check of a submission, nothing queued: 200 with the request as it would run (a
+    baseline's conditions filled in) and the cost model's estimate, or the 4xx the submission
+    would get. With `policy` empty, the checks that need no policy (so a client can check before
+    it uploads one) and no estimate."""
+    accepted = _accept(body, owner, services, policy_needed=False)
+    found = accepted.estimate
+    return EvaluationCheck(
+        request=accepted.body,
+        estimated_seconds=None if found is None else found.seconds,
+        parts=None if found is None else found.parts,
+    )
 
 
 @router.post(
@@ -149,26 +241,9 @@ def create_evaluation(
     idempotency_key: IdempotencyKey = None,
 ) -> EvaluationPublic:
     """Queue an evaluation; poll the Location it returns."""
-    _check_limits(body, services.settings)
-    radius = None if body.radius is None else body.radius.model_dump()
-    with core_errors_at("body"):
-        # The core checks the whole request in one pass (its models are strict, as this
-        # API is) and names the field of the first problem.
-        checked = check_request(
-            body.attacks, body.epsilons, body.attack_settings, body.gate, radius=radius, reference=body.reference
-        )
-    scenario, scenario_ref = _resolve_scenario(services, owner, body.scenario)
-    check_limits(scenario, services.settings, ["body", "scenario"])
-    policy = find_policy(services, owner, body.policy)
-    if policy is None:
-        raise not_found("policy", body.policy)
-    bundle = services.bundle(policy.sha256)  # 503 when this server cannot read it
-    with core_errors_at("body", "policy"):
-        # What depends on the policy itself: its sizes against the scenario's, and what the
-        # request asks of it (divergence "kl" needs the bundle's log_std).
-        bundle.check_scenario(scenario)
-        checked.check_policy(bundle)
-    estimated = _estimate(checked, body, scenario, bundle, services)
+    body, scenario, scenario_ref, baseline, policy, found = _accept(body, owner, services)
+    assert policy is not None and found is not None
+    estimated = found.seconds
     payload = JobPayload(
         scenario=scenario.model_dump(mode="json"),
         scenario_ref=scenario_ref,
@@ -183,6 +258,7 @@ def create_evaluation(
         attack_settings=body.attack_settings,
         reference=body.reference,
         radius=None if body.radius is None else body.radius.model_dump(mode="json"),
+        baseline=None if baseline is None else baseline.model_dump(mode="json"),
     )
     digest = _request_sha256(body)
     try:

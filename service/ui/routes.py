@@ -20,6 +20,7 @@ from starlette.datastructures import UploadFile
 
 from harvest_cli.junit import junit_xml
 from harvest_core.attacks import ATTACKS
+from harvest_core.evaluation.gate import describe_thresholds
 from harvest_core.evaluation.report import Report
 from harvest_core.sim.scenario import PRESET_PREFIX, PRESETS
 from service import tables
@@ -162,7 +163,9 @@ def evaluation_page(request: Request, evaluation_id: str, attacked: int = -1) ->
     charts, conditions = None, []
     if evaluation.result is not None:
         conditions = evaluation.result.conditions
-        pick = attacked if 0 <= attacked < len(conditions) else len(conditions) - 1
+        # By default the strongest attack: the condition with the largest mean ECT.
+        strongest = max(range(len(conditions)), key=lambda i: (conditions[i].ect.mean, i))
+        pick = attacked if 0 <= attacked < len(conditions) else strongest
         charts = evaluation_charts(evaluation.result, job.payload.scenario, pick)
         attacked = pick
     return _page(
@@ -174,6 +177,7 @@ def evaluation_page(request: Request, evaluation_id: str, attacked: int = -1) ->
         conditions=conditions,
         attacked=attacked,
         label=condition_label,
+        thresholds=describe_thresholds,
         live=not job.status.terminal,
     )
 

@@ -62,8 +62,14 @@ def test_a_robust_policy_passes_with_one_check_per_condition_and_metric():
         condition("uniform", 0.05, 20.5, 21.0),
         condition("learned", 0.05, 21.0, 21.8),
     )
-    result = apply_gate(r, parse_gate({}))
+    result = apply_gate(r, parse_gate({"preset": "default"}))
     assert result.passed
+    assert result.thresholds == {
+        "preset": "default",
+        "max_degradation": 0.1,
+        "min_completion_rate": 0.95,
+        "use_ci_bound": True,
+    }
     # nominal: completion_rate; each attacked condition: degradation and completion_rate.
     assert sorted(checks_by(result)) == sorted(
         [
@@ -82,19 +88,19 @@ def test_a_robust_policy_passes_with_one_check_per_condition_and_metric():
 def test_the_ci_bound_is_pessimistic_and_can_be_switched_off():
     # Mean degradation 8% (within 10%), upper bound 12% (beyond).
     r = report(condition("none", 0.0, 20.0), condition("learned", 0.05, 21.6, 22.4))
-    strict = apply_gate(r, parse_gate({}))
+    strict = apply_gate(r, parse_gate({"preset": "default"}))
     assert not strict.passed
     check = checks_by(strict)[("learned", 0.05, "degradation")]
     assert not check.passed and check.value == pytest.approx(0.12)
     assert "exceeds max_degradation 10.0%" in check.message and "more episodes" in check.message
-    lenient = apply_gate(r, parse_gate({"use_ci_bound": False}))
+    lenient = apply_gate(r, parse_gate({"preset": "default", "use_ci_bound": False}))
     assert lenient.passed
     assert checks_by(lenient)[("learned", 0.05, "degradation")].value == pytest.approx(0.08)
 
 
 def test_completion_rate_fails_for_attacked_and_nominal_conditions():
     r = report(condition("none", 0.0, 20.0, completion=0.9), condition("pgd", 0.1, 20.0, completion=1.0))
-    result = apply_gate(r, parse_gate({}))
+    result = apply_gate(r, parse_gate({"min_completion_rate": 0.95}))
     assert not result.passed
     nominal = checks_by(result)[("none", 0.0, "completion_rate")]
     assert (
@@ -115,10 +121,31 @@ def test_max_ect_checks_every_condition_with_the_upper_bound():
     assert apply_gate(r, parse_gate({"max_ect": 21.0, "use_ci_bound": False})).passed
 
 
-def test_no_active_metric_passes_with_no_checks():
-    r = report(condition("none", 0.0, 20.0), condition("uniform", 0.05, 99.0, completion=0.0))
-    result = apply_gate(r, parse_gate({"max_degradation": None, "min_completion_rate": None}))
-    assert result.passed and result.checks == []
+def test_only_the_thresholds_given_apply():
+    # Degradation 50% and no completion: a gate on max_ect alone judges max_ect alone.
+    r = report(condition("none", 0.0, 20.0), condition("uniform", 0.05, 30.0, completion=0.0))
+    result = apply_gate(r, parse_gate({"max_ect": 100.0}))
+    assert result.passed and {c.metric for c in result.checks} == {"ect"}
+    assert result.thresholds == {"max_ect": 100.0, "use_ci_bound": True}
+
+
+def test_a_preset_fills_only_what_is_not_given():
+    assert parse_gate({"preset": "default", "max_degradation": 0.3}).thresholds() == {
+        "preset": "default",
+        "max_degradation": 0.3,
+        "min_completion_rate": 0.95,
+        "use_ci_bound": True,
+    }
+    assert parse_gate({"preset": "default", "min_completion_rate": None}).active() == ["max_degradation"]
+    with pytest.raises(EvaluationError, match="preset"):
+        parse_gate({"preset": "strict"})
+
+
+@pytest.mark.parametrize("gate", [{}, {"use_ci_bound": False}, {"max_degradation": None, "min_completion_rate": None}])
+def test_a_gate_without_thresholds_is_refused(gate):
+    # It would pass every policy: a green pipeline that checked nothing.
+    with pytest.raises(EvaluationError, match="no threshold"):
+        parse_gate(gate)
 
 
 def test_gate_needs_a_nominal_condition():
@@ -144,8 +171,10 @@ def test_bad_gates_are_one_clear_line(gate, needle):
     assert "\n" not in str(info.value)
 
 
-def test_parse_gate_defaults():
-    assert parse_gate({}) == GateSpec(max_degradation=0.1, min_completion_rate=0.95, max_ect=None, use_ci_bound=True)
+def test_the_default_preset_is_the_old_defaults():
+    assert parse_gate({"preset": "default"}) == GateSpec(
+        preset="default", max_degradation=0.1, min_completion_rate=0.95, use_ci_bound=True
+    )
 
 
 @pytest.fixture(scope="module")
@@ -155,7 +184,14 @@ def gated_report():
     scenario = short(load_scenario("preset:paper-4-targets"), 12)
     bundle, _ = moving_network(scenario).to_bundle()
     # This policy never completes in 12 steps: the completion checks must fail.
-    return evaluate(scenario, bundle, attacks=["uniform"], epsilons=[0.05, 0.1], episodes=4, gate={"max_ect": 1000.0})
+    return evaluate(
+        scenario,
+        bundle,
+        attacks=["uniform"],
+        epsilons=[0.05, 0.1],
+        episodes=4,
+        gate={"preset": "default", "max_ect": 1000.0},
+    )
 
 
 def test_the_evaluator_attaches_the_verdict(gated_report):
@@ -199,3 +235,19 @@ def test_junit_without_a_gate_or_to_a_bad_path_is_a_clear_error(gated_report, tm
         write_junit({**gated_report, "gate": None}, tmp_path / "x.xml")
     with pytest.raises(EvaluationError, match="cannot write JUnit"):
         write_junit(gated_report, tmp_path / "missing" / "x.xml")
+
+
+def test_the_effective_gate_is_in_the_report_junit_and_summary(gated_report, tmp_path):
+    from harvest_cli.report_commands import summary_table
+
+    thresholds = {"preset": "default", "max_degradation": 0.1, "min_completion_rate": 0.95, "max_ect": 1000.0}
+    assert gated_report["gate"]["thresholds"] == {**thresholds, "use_ci_bound": True}
+    path = tmp_path / "gate.xml"
+    write_junit(gated_report, path)
+    properties = {p.get("name"): p.get("value") for p in ET.parse(path).getroot().iter("property")}
+    assert properties["gate.max_degradation"] == "0.1" and properties["gate.use_ci_bound"] == "true"
+    assert properties["gate.preset"] == "default"
+    table = summary_table(gated_report)
+    assert "gate: max_degradation 0.1, min_completion_rate 0.95, max_ect 1000 (preset default;" in table
+    failed = sum(not c["passed"] for c in gated_report["gate"]["checks"])
+    assert f"gate FAILED ({failed} of 8 checks)" in table

@@ -49,7 +49,7 @@ def test_service_commands_share_it(
     monkeypatch.delenv(errors.DEBUG_VARIABLE, raising=False)
     monkeypatch.setenv("HARVEST_DATABASE_URL", f"sqlite:///{tmp_path / 'h.db'}")
     monkeypatch.setattr(service.auth, "create_key", _fails_with(RuntimeError("boom")))
-    assert main(["apikey", "create", "--name", "x"]) == 2
+    assert main(["apikey", "create", "--name", "x", "--create-database"]) == 2
     assert capsys.readouterr().err.startswith("harvest: internal error: RuntimeError: boom")
     monkeypatch.setenv("HARVEST_DATABASE_URL", "mysql://nope")
     assert main(["apikey", "list"]) == 2

@@ -72,11 +72,13 @@ def test_summary_verdict_follows_the_gate(capsys, evaluated) -> None:
     report = json.loads(out)
     checked = {(c["attack"], c["epsilon"]) for c in report["gate"]["checks"]}
     table = summary_table(report)
-    rows = table.splitlines()[2:-1]
+    rows = table.splitlines()[2 : 2 + len(report["conditions"])]
     for row, condition in zip(rows, report["conditions"], strict=True):
         key = (condition["attack"], condition["epsilon"])
         assert row.split()[-1] == ("FAIL" if key in checked else "nominal"), row
-    assert len(checked) >= 2 and table.endswith("gate FAILED\n")
+    failed = len(report["gate"]["checks"])
+    assert len(checked) >= 2 and f"gate FAILED ({failed} of {failed} checks)\n" in table
+    assert table.endswith("gate: max_degradation -0.99 (ECT judged by the upper 95% bound)\n")
 
 
 def test_report_plot_writes_pngs(capsys, evaluated, tmp_path) -> None:

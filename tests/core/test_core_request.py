@@ -144,7 +144,8 @@ def test_the_models_are_strict(settings, gate, radius, loc: tuple, type_: str) -
 def test_integers_are_numbers_and_defaults_fill_in() -> None:
     checked = check_request(["pgd"], [0, 1], {"pgd": {"step_size": 1}}, {"max_ect": 500})
     assert checked.settings["pgd"].step_size == 1.0 and checked.settings["pgd"].steps == 10
-    assert checked.gate is not None and checked.gate.max_ect == 500.0 and checked.gate.min_completion_rate == 0.95
+    # Only the thresholds given apply: no completion threshold was asked for.
+    assert checked.gate is not None and checked.gate.max_ect == 500.0 and checked.gate.min_completion_rate is None
     assert [(c.attack, c.epsilon) for c in checked.conditions] == [("none", 0.0), ("pgd", 0.0), ("pgd", 1.0)]
 
 

@@ -88,3 +88,26 @@ def test_evaluate_reports_a_radius_consistent_with_its_probes_and_the_certificat
         )
         == report
     )
+
+
+def test_a_gate_with_max_optimality_gap_still_probes_the_radius():
+    # The radius's gate judged reports without the reference block: the optimality check then
+    # failed on the nominal condition, and the radius was 0.0 with no probes.
+    from harvest_core.planning.gap import BestKnown
+
+    base = load_scenario("preset:paper-4-targets")
+    scenario = Scenario.model_validate({**base.model_dump(), "max_steps": 15})
+    bundle, _ = init_network(scenario, hidden=(8,), seed=1).to_bundle()
+    radius = {"attack": "uniform", "max_epsilon": 0.2, "tolerance": 0.05}
+    report = evaluate(
+        scenario,
+        bundle,
+        episodes=2,
+        gate={"max_optimality_gap": 1e6, "max_degradation": 1.0},
+        radius=radius,
+        reference=lambda s: BestKnown(1.0, "test"),
+    )
+    assert report["gate"]["passed"]
+    r = report["robustness_radius"]
+    assert r["probes"], "the radius made no probe"
+    assert r["robustness_radius"] > 0.0

@@ -183,9 +183,9 @@ def test_json_integers_are_numbers(client: Any, token: str, policy_id: str) -> N
         (
             {"gate": {"nonsense": 1}},
             "body.gate.nonsense",
-            "invalid gate: nonsense: Extra inputs are not permitted (known fields: max_degradation, "
-            "min_completion_rate, max_ect, "
-            "max_optimality_gap, max_certified_action_shift, use_ci_bound)",
+            "invalid gate: nonsense: Extra inputs are not permitted (known fields: preset, max_degradation, "
+            "min_completion_rate, max_ect, max_optimality_gap, max_certified_action_shift, max_relative_increase, "
+            "max_worse_conditions, use_ci_bound)",
         ),
         (
             {"gate": {"min_completion_rate": 2}},
@@ -393,3 +393,18 @@ def test_get_evaluation_validates_the_report_from_its_stored_text(
     assert got.status_code == 200 and got.json() == expected and got.json()["result"] is not None
     other = create_key(db, "other")[1]  # another owner still sees nothing of it
     assert client.get(f"/v1/evaluations/{done}", headers=bearer(other)).status_code == 404
+
+
+def test_check_runs_every_check_and_queues_nothing(client: Any, token: str, policy_id: str) -> None:
+    from tests.service.api_helpers import bearer
+
+    body = {"scenario": "preset:paper-4-targets", "policy": policy_id, "attacks": ["uniform"], "epsilons": [0.05]}
+    checked = client.post("/v1/evaluations/check", json=body, headers=bearer(token))
+    assert checked.status_code == 200, checked.text
+    assert checked.json()["estimated_seconds"] > 0 and checked.json()["request"]["attacks"] == ["uniform"]
+    # Without a policy: the rest is checked (before an upload), and there is no estimate.
+    bare = client.post("/v1/evaluations/check", json={**body, "policy": ""}, headers=bearer(token))
+    assert bare.status_code == 200 and bare.json()["estimated_seconds"] is None
+    bad = client.post("/v1/evaluations/check", json={**body, "policy": "", "epsilons": [2.0]}, headers=bearer(token))
+    assert bad.status_code == 422 and bad.json()["errors"][0]["field"] == "body.epsilons[0]"
+    assert client.get("/v1/evaluations", headers=bearer(token)).json()["items"] == []

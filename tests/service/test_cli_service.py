@@ -19,11 +19,18 @@ def env(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> str:
     return url
 
 
-def test_apikey_lifecycle(env: str, capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["apikey", "create", "--name", "ci bot"]) == 0
-    out = capsys.readouterr().out
+def test_apikey_lifecycle(env: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # No database there yet: a key in a fresh one would be a token no server knows.
+    assert main(["apikey", "create", "--name", "ci bot"]) == 2
+    err = capsys.readouterr().err
+    assert f"no database at {tmp_path / 'cli.db'}" in err and "--create-database" in err and err.count("\n") == 1
+    assert not (tmp_path / "cli.db").exists()
+    assert main(["apikey", "create", "--name", "ci bot", "--create-database"]) == 0
+    captured = capsys.readouterr()
+    out = captured.out
     token = out.strip()
     assert out == token + "\n"  # the token alone, for TOKEN=$(harvest apikey create ...)
+    assert f"written to SQLite {tmp_path / 'cli.db'}" in captured.err
     db = Database(env)
     owner = authenticate(db, token)
     assert owner is not None

@@ -27,6 +27,7 @@ OPERATIONS = {
     "list_policies",
     "get_policy",
     "create_evaluation",
+    "check_evaluation",
     "list_evaluations",
     "get_evaluation",
     "cancel_evaluation",

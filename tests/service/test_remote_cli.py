@@ -138,3 +138,68 @@ def test_remote_errors_are_one_line_and_exit_2(
     monkeypatch.setenv("HARVEST_TOKEN", live.token())
     code, out, err = _run(capsys, *argv, "--episodes", "0")
     assert code == 2 and "body.episodes" in err and len(err.splitlines()) == 1
+
+
+def test_remote_baseline_status_list_download_and_a_timeout_that_cancels(
+    live: Live,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+    tmp_path: Path,
+    moving_policy_file: Path,
+) -> None:
+    monkeypatch.setenv("HARVEST_TOKEN", live.token())
+    remote = ["remote", "evaluate", "--url", live.url, "--policy", str(moving_policy_file), "--quiet"]
+    code, base_out, _ = _run(capsys, *remote, *REQUEST, "--out", str(tmp_path / "base.json"))
+    assert code == 0
+    code, listing, _ = _run(capsys, "remote", "list", "--url", live.url)
+    base_id = listing.split()[0]
+    assert code == 0 and len(listing.splitlines()) == 1 and "succeeded" in listing
+
+    # Champion against challenger: the baseline's conditions, seed and episodes, none repeated here.
+    gate = '{"max_relative_increase": 0.5, "max_worse_conditions": 0}'
+    argv = ["--scenario", "preset:paper-4-targets", "--gate", gate]
+    code, out, err = _run(capsys, *remote, *argv, "--baseline", base_id)
+    assert code == 0, err
+    challenger = json.loads(out)
+    assert (challenger["seed"], challenger["episodes"]) == (4, 3)
+    assert [(b["attack"], b["delta"]) for b in challenger["baseline"]["conditions"]] == [
+        ("none", 0.0),
+        ("uniform", 0.0),
+    ]
+    assert challenger["baseline"]["source"] == f"evaluation {base_id}"
+    # The same comparison locally, against the report file, judges alike.
+    code, local_out, _ = _run(
+        capsys,
+        "evaluate",
+        "--policy",
+        str(moving_policy_file),
+        *argv,
+        "--quiet",
+        "--baseline",
+        str(tmp_path / "base.json"),
+    )
+    local = json.loads(local_out)
+    assert code == 0 and local["gate"] == challenger["gate"] and local["conditions"] == challenger["conditions"]
+    # A request that differs from the baseline's is refused, naming the field.
+    code, _, err = _run(capsys, *remote, *argv, "--baseline", base_id, "--seed", "5")
+    assert code == 2 and "seed: 5 is not the baseline's 4" in err
+
+    code, out, _ = _run(capsys, "remote", "status", "--url", live.url, base_id)
+    assert code == 0 and json.loads(out)["status"] == "succeeded"
+    code, _, _ = _run(capsys, "remote", "download", "--url", live.url, base_id, "--out", str(tmp_path / "down.json"))
+    assert code == 0 and json.loads((tmp_path / "down.json").read_text()) == json.loads(base_out)
+    code, _, err = _run(capsys, "remote", "download", "--url", live.url, base_id, "--junit", str(tmp_path / "x.xml"))
+    assert code == 2 and "no gate" in err
+    code, _, err = _run(capsys, "remote", "cancel", "--url", live.url, base_id)
+    assert code == 2 and "already succeeded" in err
+
+    # Given up on, the job is cancelled, not left to run.
+    slow = ["--scenario", "preset:paper-4-targets", "--attack", "pgd", "--epsilon", "0.05", "--episodes", "2000"]
+    code, _, err = _run(capsys, *remote, *slow, "--timeout", "0.01")
+    assert code == 2 and "cancelled it" in err, err
+    job_id = err.split("evaluation ")[1].split()[0]
+    code, out, _ = _run(capsys, "remote", "status", "--url", live.url, job_id)
+    assert json.loads(out)["status"] in ("cancelled", "running")
+    # Checked before anything is uploaded: a typo costs no upload.
+    code, _, err = _run(capsys, *remote, "--scenario", "preset:paper-4-targets", "--attack", "pgdd", "--epsilon", "0.1")
+    assert code == 2 and "pgdd" in err
