@@ -118,9 +118,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     # What needs no torch first (files, presets, the gate, epsilons): a typo is reported in
     # a fraction of the seconds importing torch and the evaluator takes.
     scenario = load_scenario(args.scenario)
-    bundle = load_bundle(args.policy)
     request = evaluate_request(args)
     baseline = baseline_request(args, request, scenario) if args.baseline else None
+    bundle = load_bundle(args.policy)  # imports torch, to hand the tensors over
 
     import torch
 

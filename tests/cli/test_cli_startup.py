@@ -88,3 +88,18 @@ def test_policy_inspect_without_torch_still_refuses_a_bad_file(tmp_path) -> None
     bad.write_bytes(bytes(data))
     result = probe("policy", "inspect", str(bad))
     assert result["code"] == 2 and not result["torch"]
+
+
+@pytest.mark.parametrize(
+    ("extra", "needle"),
+    [
+        (["--scenario", "preset:nope", "--policy", POLICY], "nope"),
+        (["--scenario", "preset:paper-4-targets", "--policy", "missing.safetensors"], "missing.safetensors"),
+        (["--scenario", "preset:paper-4-targets", "--policy", POLICY, "--gate", "{bad"], "gate"),
+        (["--scenario", "preset:paper-4-targets", "--policy", POLICY, "--gate", '{"max_ect": "x"}'], "max_ect"),
+        (["--scenario", "preset:paper-4-targets", "--policy", POLICY, "--attack", "pgd", "--epsilon", "2"], "limit"),
+    ],
+)
+def test_bad_evaluate_input_is_reported_before_torch_is_imported(extra: list[str], needle: str) -> None:
+    result = probe("evaluate", *extra)
+    assert result["code"] == 2 and not result["torch"], extra

@@ -223,3 +223,28 @@ def test_light_commands_do_not_import_torch() -> None:
         timeout=120,
     )
     assert result.returncode == 0, result.stderr
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["--scenario", "paper-4-targets"], "(the preset is preset:paper-4-targets)"),
+        (
+            ["--gate", "max_degradation: 0.1"],
+            "is neither inline JSON (an object starts with '{') nor a file that exists",
+        ),
+        (["--gate", "{}"], "no threshold given; set at least one of max_degradation"),
+        (["--attack", "pgd", "--epsilon", "2"], "epsilons[0]: 2 is over the default limit of 1"),
+        (
+            ["--attack", "pgd", "--epsilon", "0.1", "--attack-settings", '{"pgd": {"step": 3}}'],
+            "(known fields: steps, step_size",
+        ),
+    ],
+)
+def test_evaluate_mistakes_say_what_to_do(capsys, argv: list[str], needle: str) -> None:
+    base = {"--scenario": "preset:paper-4-targets", "--policy": str(REPO / "policies" / "paper-4-targets.safetensors")}
+    for flag, value in base.items():
+        if flag not in argv:
+            argv = [flag, value, *argv]
+    code, _, err = run(capsys, "evaluate", *argv, "--episodes", "1", "--quiet")
+    assert code == 2 and needle in err and err.count("\n") == 1, err

@@ -25,6 +25,16 @@ def test_a_policy_better_than_the_plan_is_the_best_known() -> None:
     block = reference_block(PAPER4, 13.0, BestKnown(14.0, "a plan"))
     assert block["best_known_ect"] == 13.0 and block["optimality_gap"] == 0.0
     assert "this policy" in block["best_known_source"]
+    # A gap of 0 by construction says nothing: the block says so.
+    assert "no better than this policy's" in block["warning"] and "--reference-time-limit" in block["warning"]
+    assert "warning" not in reference_block(PAPER4, 15.0, BestKnown(14.0, "a plan"))
+
+
+def test_a_gap_gate_passing_on_the_policy_itself_warns(moving_bundle) -> None:
+    report = run(moving_bundle, lambda scenario: BestKnown(1e6, "a short plan"), gate={"max_optimality_gap": 0.0})
+    assert report["reference"]["optimality_gap"] == 0.0 and report["gate"]["passed"]
+    (check,) = report["gate"]["checks"]
+    assert "warning: the reference plan (ECT 1e+06, a short plan) is no better" in check["message"]
 
 
 def run(bundle, reference, gate=None):
