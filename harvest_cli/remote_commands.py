@@ -188,7 +188,7 @@ def cmd_remote_list(args: argparse.Namespace) -> int:
 
 
 def cmd_remote_download(args: argparse.Namespace) -> int:
-    from harvest_cli.core_commands import _write_atomic
+    from harvest_cli.output import write_atomic
 
     def fetch(api: Any) -> tuple[Any, bytes | None]:
         job = api.get_evaluation(args.evaluation)
@@ -202,11 +202,11 @@ def cmd_remote_download(args: argparse.Namespace) -> int:
         raise HarvestError(f"evaluation {job.id} has no gate: no JUnit file to write")
     text = job.result.model_dump_json(indent=2) + "\n"
     if args.out:
-        _write_atomic(args.out, text.encode())
+        write_atomic(args.out, text.encode())
     else:
         sys.stdout.write(text)
     if junit is not None:
-        _write_atomic(args.junit, junit)
+        write_atomic(args.junit, junit)
     return 0
 
 

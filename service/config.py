@@ -6,7 +6,7 @@ from __future__ import annotations
 from pydantic import Field, SecretStr
 
 from harvest_core.evaluation.limits import MAX_EPSILON, MAX_EPSILONS
-from workers.config import DatabaseSettings
+from harvest_store.config import DatabaseSettings
 
 MiB = 2**20
 

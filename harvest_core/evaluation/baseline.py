@@ -21,6 +21,7 @@ from typing import Any
 from pydantic import BaseModel, Field, ValidationError
 
 from harvest_core.errors import EvaluationError, first_error
+from harvest_wire.report import BaselineComparison, ComparedCondition
 
 
 class BaselineCondition(BaseModel):
@@ -41,28 +42,6 @@ class Baseline(BaseModel):
     seed: int
     episodes: int
     conditions: list[BaselineCondition]
-
-
-class ComparedCondition(BaseModel):
-    attack: str
-    epsilon: float
-    baseline_ect_mean: float
-    baseline_ect_ci95: tuple[float, float]
-    baseline_completion_rate: float
-    ect_mean: float
-    ect_ci95: tuple[float, float]
-    completion_rate: float
-    delta: float = Field(description="mean ECT - baseline mean ECT (time units; positive: slower than the baseline)")
-    relative_delta: float = Field(description="mean ECT / baseline mean ECT - 1")
-    verdict: str = Field(
-        description="worse (95% interval entirely above the baseline's), better (entirely below) or ~ (overlapping)"
-    )
-
-
-class BaselineComparison(BaseModel):
-    source: str
-    policy_sha256: str = Field(description="the baseline's policy")
-    conditions: list[ComparedCondition]
 
 
 def worse_than(ci: Sequence[float], other_ci: Sequence[float]) -> str:

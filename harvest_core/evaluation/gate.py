@@ -1,13 +1,16 @@
 """The gate verdict: thresholds a report must meet for a CI pipeline to pass a policy.
 
-`parse_gate(dict) -> GateSpec` validates the thresholds; `apply_gate(report, spec)` makes one
-`GateCheck` per condition and active metric. Only the thresholds given apply: a gate is what it
-says, so a CI pipeline never fails on a threshold nobody wrote down. `"preset": "default"` asks
-for the usual pair (DEFAULT_THRESHOLDS: max_degradation 0.1, min_completion_rate 0.95); a
-threshold given beside it wins (null switches one off). A gate with no threshold at all is
-refused: it would pass every policy. The report's `gate.thresholds` is the gate that applied.
+`parse_gate(dict) -> GateSpec` validates the thresholds; `judge(conditions, spec, reference,
+baseline)` (and `apply_gate(report, spec)` on a whole report) makes one `GateCheck` per
+condition and active metric. Only the thresholds given apply: a gate is what it says, so a CI
+pipeline never fails on a threshold nobody wrote down. `"preset": "default"` asks for the usual
+pair (DEFAULT_THRESHOLDS: max_degradation 0.1, min_completion_rate 0.95); a threshold given
+beside it wins (null switches one off). A gate with no threshold at all is refused: it would
+pass every policy. The report's `gate.thresholds` is the gate that applied.
 
-- `degradation` (attacked conditions): mean ECT / nominal mean ECT - 1 <= max_degradation.
+- `degradation` (attacked conditions): mean ECT / nominal mean ECT - 1 <= max_degradation
+  (report.degradation, the rule the report's own field follows; undefined, and failed, where
+  the nominal mean ECT is 0 and the condition's is not).
 - `completion_rate` (every condition, nominal included): share of episodes done within
   max_steps >= min_completion_rate. The report has no interval for it, so it is always the
   observed rate.
@@ -35,82 +38,14 @@ with few episodes; more episodes narrow the interval.
 from __future__ import annotations
 
 import math
-from typing import Any, Literal
-
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from collections.abc import Sequence
+from typing import Any
 
 from harvest_core.errors import EvaluationError, settings_object
-from harvest_core.evaluation.report import Condition, GateCheck, GateResult, Report
-
-# What `"preset": "default"` stands for (before the gate said only what it was given, every gate
-# had these two).
-DEFAULT_THRESHOLDS: dict[str, float] = {"max_degradation": 0.1, "min_completion_rate": 0.95}
-PRESETS: dict[str, dict[str, float]] = {"default": DEFAULT_THRESHOLDS}
-
-
-class GateSpec(BaseModel):
-    """Thresholds; an absent (None) threshold switches its metric off."""
-
-    # strict: JSON types as given (an integer is a number; "0.1" and true are not).
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
-
-    preset: Literal["default"] | None = Field(
-        None,
-        description='"default": max_degradation 0.1 and min_completion_rate 0.95, unless given otherwise here',
-    )
-    # > -1: an ECT is positive, so a degradation is always above -1 and a bound at or below
-    # it is a gate that can never pass.
-    max_degradation: float | None = Field(
-        None,
-        gt=-1,
-        allow_inf_nan=False,
-        description="largest allowed relative ECT increase over nominal (0.1 = 10%); above -1",
-    )
-    min_completion_rate: float | None = Field(
-        None, ge=0, le=1, allow_inf_nan=False, description="smallest allowed share of completed episodes"
-    )
-    max_ect: float | None = Field(None, gt=0, allow_inf_nan=False, description="largest allowed ECT, in time units")
-    max_optimality_gap: float | None = Field(
-        None,
-        ge=0,
-        allow_inf_nan=False,
-        description="largest allowed nominal mean ECT / best known ECT - 1 (needs a reference)",
-    )
-    max_certified_action_shift: float | None = Field(
-        None,
-        ge=0,
-        allow_inf_nan=False,
-        description="largest allowed certified bound on the per-agent action shift (same units as positions)",
-    )
-    max_relative_increase: float | None = Field(
-        None,
-        gt=-1,
-        allow_inf_nan=False,
-        description="largest allowed ECT / baseline mean ECT - 1 per condition (needs a baseline)",
-    )
-    max_worse_conditions: int | None = Field(
-        None,
-        ge=0,
-        description="largest allowed number of conditions whose ECT interval lies entirely above the baseline's "
-        "(needs a baseline)",
-    )
-    use_ci_bound: bool = Field(True, description="judge ECT by the upper end of its 95% interval, not the mean")
-
-    @model_validator(mode="before")
-    @classmethod
-    def _expand_preset(cls, data: Any) -> Any:
-        # The preset's thresholds under the ones given (an explicit null still switches one off).
-        if isinstance(data, dict) and data.get("preset") in PRESETS:
-            return {**PRESETS[data["preset"]], **data}
-        return data
-
-    def thresholds(self) -> dict[str, Any]:
-        """The gate that applies: every threshold set, use_ci_bound, and the preset if one was named."""
-        return self.model_dump(exclude_none=True)
-
-    def active(self) -> list[str]:
-        """Names of the thresholds set."""
-        return [name for name, value in self.thresholds().items() if name not in ("preset", "use_ci_bound")]
+from harvest_core.evaluation.report import Condition, GateCheck, GateResult, Reference, Report, degradation
+from harvest_wire.report import BaselineComparison
+from harvest_wire.specs import DEFAULT_THRESHOLDS as DEFAULT_THRESHOLDS
+from harvest_wire.specs import GateSpec as GateSpec
 
 
 def describe_thresholds(thresholds: dict[str, Any]) -> str:
@@ -142,12 +77,6 @@ def parse_gate(data: Any) -> GateSpec:
     return spec
 
 
-def _label(condition: Condition) -> str:
-    if condition.attack == "none":
-        return "nominal"
-    return f"{condition.attack} at epsilon {condition.epsilon:g}"
-
-
 def _ect_value(condition: Condition, spec: GateSpec) -> tuple[float, str]:
     """The ECT the checks judge, and how to name it in a message."""
     if spec.use_ci_bound:
@@ -175,9 +104,11 @@ def _check(
 
 
 def _degradation_check(condition: Condition, nominal: Condition, spec: GateSpec, threshold: float) -> GateCheck:
-    label = _label(condition)
+    label = condition.label
     base = nominal.ect.mean
-    if not (math.isfinite(base) and base > 0):
+    ect, named = _ect_value(condition, spec)
+    value = degradation(ect, base)
+    if value is None:
         return _check(
             condition,
             "degradation",
@@ -187,17 +118,16 @@ def _degradation_check(condition: Condition, nominal: Condition, spec: GateSpec,
             f"{label}: degradation is undefined because the nominal mean ECT is {base:.4g}; check the nominal "
             "condition",
         )
-    ect, named = _ect_value(condition, spec)
-    value = ect / base - 1.0
     kind = "degradation bound" if spec.use_ci_bound else "degradation"
-    passed = math.isfinite(value) and value <= threshold
+    passed = value <= threshold
     if passed:
         message = (
             f"{label}: {kind} {value:+.2%} is within max_degradation {threshold:.1%} ({named} vs nominal {base:.4g})"
         )
     else:
         advice = "make the policy robust at this epsilon (e.g. SR²L smoothing), or relax max_degradation"
-        if spec.use_ci_bound and condition.ect.mean / base - 1.0 <= threshold:
+        mean_degradation = degradation(condition.ect.mean, base)
+        if spec.use_ci_bound and mean_degradation is not None and mean_degradation <= threshold:
             advice = (
                 "the mean is within the limit but the interval is not: run more episodes to narrow it, or " + advice
             )
@@ -209,7 +139,7 @@ def _degradation_check(condition: Condition, nominal: Condition, spec: GateSpec,
 
 
 def _completion_check(condition: Condition, threshold: float) -> GateCheck:
-    label, value = _label(condition), condition.completion_rate
+    label, value = condition.label, condition.completion_rate
     done = round(value * condition.episodes)
     passed = math.isfinite(value) and value >= threshold
     if passed:
@@ -228,7 +158,7 @@ def _completion_check(condition: Condition, threshold: float) -> GateCheck:
 
 
 def _max_ect_check(condition: Condition, spec: GateSpec, threshold: float) -> GateCheck:
-    label = _label(condition)
+    label = condition.label
     value, named = _ect_value(condition, spec)
     passed = math.isfinite(value) and value <= threshold
     verdict = "is within" if passed else "exceeds"
@@ -238,8 +168,7 @@ def _max_ect_check(condition: Condition, spec: GateSpec, threshold: float) -> Ga
     return _check(condition, "ect", value, threshold, passed, message)
 
 
-def _optimality_check(report: Report, nominal: Condition, threshold: float) -> GateCheck:
-    ref = report.reference
+def _optimality_check(ref: Reference | None, nominal: Condition, threshold: float) -> GateCheck:
     if ref is None:
         return _check(
             nominal,
@@ -273,15 +202,17 @@ def _no_baseline(condition: Condition, metric: str, field: str, threshold: float
         None,
         threshold,
         False,
-        f"{_label(condition)}: {field} is set but the report has no baseline; evaluate with --baseline",
+        f"{condition.label}: {field} is set but the report has no baseline; evaluate with --baseline",
     )
 
 
-def _relative_check(report: Report, condition: Condition, spec: GateSpec, threshold: float) -> GateCheck:
-    if report.baseline is None:
+def _relative_check(
+    baseline: BaselineComparison | None, condition: Condition, spec: GateSpec, threshold: float
+) -> GateCheck:
+    if baseline is None:
         return _no_baseline(condition, "relative_increase", "max_relative_increase", threshold)
-    label = _label(condition)
-    base = next(b for b in report.baseline.conditions if (b.attack, b.epsilon) == (condition.attack, condition.epsilon))
+    label = condition.label
+    base = next(b for b in baseline.conditions if (b.attack, b.epsilon) == (condition.attack, condition.epsilon))
     ect, named = _ect_value(condition, spec)
     value = ect / base.baseline_ect_mean - 1.0
     passed = math.isfinite(value) and value <= threshold
@@ -295,21 +226,21 @@ def _relative_check(report: Report, condition: Condition, spec: GateSpec, thresh
     return _check(condition, "relative_increase", value, threshold, passed, message)
 
 
-def _worse_check(report: Report, nominal: Condition, threshold: int) -> GateCheck:
-    if report.baseline is None:
+def _worse_check(baseline: BaselineComparison | None, nominal: Condition, threshold: int) -> GateCheck:
+    if baseline is None:
         return _no_baseline(nominal, "worse_conditions", "max_worse_conditions", threshold)
-    worse = [c for c in report.baseline.conditions if c.verdict == "worse"]
+    worse = [c for c in baseline.conditions if c.verdict == "worse"]
     passed = len(worse) <= threshold
     names = ", ".join("nominal" if c.attack == "none" else f"{c.attack} at epsilon {c.epsilon:g}" for c in worse)
     message = (
-        f"{len(worse)} of {len(report.baseline.conditions)} conditions worse than the baseline (95% interval entirely "
+        f"{len(worse)} of {len(baseline.conditions)} conditions worse than the baseline (95% interval entirely "
         f"above it){': ' + names if names else ''}; max_worse_conditions {threshold}"
     )
     return _check(nominal, "worse_conditions", float(len(worse)), threshold, passed, message)
 
 
 def _certified_check(condition: Condition, threshold: float) -> GateCheck:
-    label, value = _label(condition), condition.certified_action_shift_max
+    label, value = condition.label, condition.certified_action_shift_max
     passed = value is not None and math.isfinite(value) and value <= threshold
     if value is None:
         message = f"{label}: no certified bound was computed for this condition"
@@ -328,15 +259,28 @@ def _certified_check(condition: Condition, threshold: float) -> GateCheck:
 
 
 def apply_gate(report: Report, spec: GateSpec) -> GateResult:
-    """One check per condition and active metric, in the report's condition order; the gate
-    passes when every check does (and trivially when no metric is active)."""
-    nominal = next((c for c in report.conditions if c.attack == "none"), None)
+    """The gate's verdict on a report: `judge` on its conditions, reference and baseline."""
+    return judge(report.conditions, spec, report.reference, report.baseline)
+
+
+def judge(
+    conditions: Sequence[Condition],
+    spec: GateSpec,
+    reference: Reference | None = None,
+    baseline: BaselineComparison | None = None,
+) -> GateResult:
+    """One check per condition and active metric, in the conditions' order; the gate passes
+    when every check does. `reference`: the report's reference block, which max_optimality_gap
+    needs; `baseline`: its baseline block, which max_relative_increase and max_worse_conditions
+    need (every condition must be in it). EvaluationError without a nominal condition, the
+    baseline of the degradation."""
+    nominal = next((c for c in conditions if c.is_nominal), None)
     if nominal is None:
         raise EvaluationError(
             "the report has no nominal condition ('none', epsilon 0); the gate needs it as the baseline"
         )
     checks: list[GateCheck] = []
-    for condition in report.conditions:
+    for condition in conditions:
         attacked = condition is not nominal
         if attacked and spec.max_degradation is not None:
             checks.append(_degradation_check(condition, nominal, spec, spec.max_degradation))
@@ -345,14 +289,14 @@ def apply_gate(report: Report, spec: GateSpec) -> GateResult:
         if spec.max_ect is not None:
             checks.append(_max_ect_check(condition, spec, spec.max_ect))
         if not attacked and spec.max_optimality_gap is not None:
-            checks.append(_optimality_check(report, condition, spec.max_optimality_gap))
+            checks.append(_optimality_check(reference, condition, spec.max_optimality_gap))
         if attacked and spec.max_certified_action_shift is not None:
             checks.append(_certified_check(condition, spec.max_certified_action_shift))
         if spec.max_relative_increase is not None:
-            checks.append(_relative_check(report, condition, spec, spec.max_relative_increase))
+            checks.append(_relative_check(baseline, condition, spec, spec.max_relative_increase))
         if not attacked and spec.max_worse_conditions is not None:
-            checks.append(_worse_check(report, condition, spec.max_worse_conditions))
+            checks.append(_worse_check(baseline, condition, spec.max_worse_conditions))
     return GateResult(passed=all(c.passed for c in checks), checks=checks, thresholds=spec.thresholds())
 
 
-__all__ = ["DEFAULT_THRESHOLDS", "GateSpec", "apply_gate", "describe_thresholds", "parse_gate"]
+__all__ = ["DEFAULT_THRESHOLDS", "GateSpec", "apply_gate", "describe_thresholds", "judge", "parse_gate"]
