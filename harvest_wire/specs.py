@@ -8,7 +8,6 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-
 # What `"preset": "default"` stands for (before a gate said only what it was given, every gate
 # had these two).
 DEFAULT_THRESHOLDS: dict[str, float] = {"max_degradation": 0.1, "min_completion_rate": 0.95}

@@ -25,6 +25,7 @@ from torch import Tensor
 
 from harvest_core import __version__
 from harvest_core.attacks import get_attack
+from harvest_core.evaluation.baseline import Baseline, compare, request_of
 from harvest_core.evaluation.condition import BUDGET_RTOL as BUDGET_RTOL  # re-exported: the budget rule
 from harvest_core.evaluation.condition import (
     ConditionSpec,
@@ -35,7 +36,6 @@ from harvest_core.evaluation.condition import (
     roll_out,
     score,
 )
-from harvest_core.evaluation.baseline import Baseline, compare, request_of
 from harvest_core.evaluation.gate import GateSpec, judge, parse_gate
 from harvest_core.evaluation.radius import expected_probes, search_radius
 from harvest_core.evaluation.report import Condition, Reference, Report

@@ -12,7 +12,25 @@ from html import escape
 
 from markupsafe import Markup
 
-PALETTE = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf")
+# Tableau's 10 and four more, in an order that keeps neighbours apart: up to 14 series (one per
+# attack on a page, nominal aside) stay distinguishable by hue alone.
+PALETTE = (
+    "#1f77b4",
+    "#d62728",
+    "#2ca02c",
+    "#9467bd",
+    "#ff7f0e",
+    "#8c564b",
+    "#e377c2",
+    "#17becf",
+    "#bcbd22",
+    "#393b79",
+    "#e7ba52",
+    "#637939",
+    "#843c39",
+    "#7b4173",
+)
+NOMINAL_COLOR = "#555555"
 MIN_RATE = 0.01  # the "range": where a target's rate is at least this (SPEC §2 units)
 
 

@@ -31,10 +31,10 @@ from service.deps import Services
 from service.errors import Problem, pydantic_errors
 from service.routes.common import owned_rows, well_formed
 from service.routes.evaluations import create_evaluation
-from service.routes.policies import accept_policy
+from service.routes.policies import accept_policy, find_policy
 from service.ui import session as sessions
 from service.ui.session import UiSession
-from service.ui.views import compare_charts, evaluation_charts, paired_conditions
+from service.ui.views import compare_charts, evaluation_charts, headline, paired_conditions
 from service.verdicts import gate_passed
 from service.views import public_of, summary_of
 from workers.jobs import Job, JobStatus
@@ -162,8 +162,9 @@ def evaluation_page(request: Request, evaluation_id: str, attacked: int = -1) ->
     if job is None:
         return _not_found(request, ui, f"evaluation {evaluation_id!r}")
     evaluation = public_of(job)
-    charts, conditions = None, []
+    charts, conditions, rows = None, [], []
     if evaluation.result is not None:
+        rows = headline(evaluation.result)
         conditions = evaluation.result.conditions
         # By default the strongest attack: the condition with the largest mean ECT.
         strongest = max(range(len(conditions)), key=lambda i: (conditions[i].ect.mean, i))
@@ -178,10 +179,20 @@ def evaluation_page(request: Request, evaluation_id: str, attacked: int = -1) ->
         charts=charts,
         conditions=conditions,
         attacked=attacked,
+        headline=rows,
+        names=_names(services, ui, job),
         label=lambda condition: condition.short_label,
         thresholds=describe_thresholds,
         live=not job.status.terminal,
     )
+
+
+def _names(services: Services, ui: UiSession, job: Job) -> dict[str, str]:
+    """What a person calls the evaluation's policy and scenario: the uploaded file's name and the
+    scenario's own name (the ids are for machines)."""
+    policy = find_policy(services, ui.owner, job.payload.policy_id)
+    filename = policy.filename if policy is not None and policy.filename else job.payload.policy_id
+    return {"policy": filename, "scenario": str(job.payload.scenario.get("name", job.payload.scenario_ref))}
 
 
 @router.get("/evaluations/{evaluation_id}/report.json")

@@ -10,9 +10,45 @@ from typing import Any
 
 from markupsafe import Markup
 
+from harvest_core.attacks import ATTACK_NAMES
 from harvest_core.evaluation.report import Condition, Report
 from harvest_wire.report import NOMINAL, condition_label
-from service.ui.charts import Series, bar_chart, color, line_chart, trajectory_map
+from service.ui.charts import NOMINAL_COLOR, PALETTE, Series, bar_chart, line_chart, trajectory_map
+
+
+def attack_color(attack: str) -> str:
+    """One colour per attack on every chart of every page (its place in the registry), grey for
+    the nominal condition."""
+    if attack == NOMINAL:
+        return NOMINAL_COLOR
+    names = [a for a in ATTACK_NAMES if a != NOMINAL]
+    index = names.index(attack) if attack in names else len(names) + sum(map(ord, attack))
+    return PALETTE[index % len(PALETTE)]
+
+
+def headline(report: Report) -> list[dict[str, Any]]:
+    """The answer to "how robust?" per ε: the strongest attack (largest mean ECT) at that ε,
+    its ECT and degradation, and the largest certified action-shift bound there."""
+    by_eps: dict[float, list[Condition]] = defaultdict(list)
+    for c in report.conditions[1:]:
+        by_eps[c.epsilon].append(c)
+    rows = []
+    for eps in sorted(by_eps):
+        strongest = max(by_eps[eps], key=lambda c: c.ect.mean)
+        certified = [c.certified_action_shift_max for c in by_eps[eps] if c.certified_action_shift_max is not None]
+        rows.append(
+            {
+                "epsilon": eps,
+                "attack": strongest.attack,
+                "color": attack_color(strongest.attack),
+                "ect": strongest.ect,
+                "degradation": strongest.degradation,
+                "completion_rate": strongest.completion_rate,
+                "attacks": len(by_eps[eps]),
+                "certified_action_shift": max(certified) if certified else None,
+            }
+        )
+    return rows
 
 
 def by_attack(report: Report) -> dict[str, list[Condition]]:
@@ -42,8 +78,8 @@ def evaluation_charts(report: Report, scenario: dict[str, Any], attacked: int) -
     """The evaluation page's four figures; `attacked` picks the condition whose sample path
     is drawn against the nominal one (an index into report.conditions, 0 = nominal only)."""
     curves = by_attack(report)
-    ect = [_ect_series(a, color(i), cs) for i, (a, cs) in enumerate(curves.items())]
-    done = [_completion_series(a, color(i), cs) for i, (a, cs) in enumerate(curves.items())]
+    ect = [_ect_series(a, attack_color(a), cs) for a, cs in curves.items()]
+    done = [_completion_series(a, attack_color(a), cs) for a, cs in curves.items()]
     nominal = report.conditions[0]
     paths = [("nominal", False, nominal.sample_trajectory.positions)]
     if 0 < attacked < len(report.conditions):
@@ -51,7 +87,7 @@ def evaluation_charts(report: Report, scenario: dict[str, Any], attacked: int) -
         paths.append((c.short_label, True, c.sample_trajectory.positions))
     # Fig. 5: nominal and, per attack, its largest ε (a bar per condition would be unreadable).
     shown = [nominal] + [cs[-1] for a, cs in curves.items() if a != NOMINAL]
-    groups = [(c.short_label, color(i), c.target_completion_time_mean) for i, c in enumerate(shown)]
+    groups = [(c.short_label, attack_color(c.attack), c.target_completion_time_mean) for c in shown]
     names = [f"T{i + 1}" for i in range(len(nominal.target_completion_time_mean))]
     return {
         **_curves(ect, done, "mean ECT with its 95% interval against ε", "completion rate against ε"),
@@ -61,13 +97,14 @@ def evaluation_charts(report: Report, scenario: dict[str, Any], attacked: int) -
 
 
 def compare_charts(reports: Sequence[tuple[str, Report]]) -> dict[str, Markup]:
-    """Both evaluations on one chart: a colour per evaluation, a dash pattern per attack."""
+    """Both evaluations on one chart: the attack's colour (as on the evaluation page), solid for
+    the first evaluation and dashed for the second."""
     ect: list[Series] = []
     done: list[Series] = []
     for i, (name, report) in enumerate(reports):
-        for j, (attack, cs) in enumerate(by_attack(report).items()):
-            ect.append(_ect_series(f"{name} · {attack}", color(i), cs, dashed=j % 2 == 1))
-            done.append(_completion_series(f"{name} · {attack}", color(i), cs, dashed=j % 2 == 1))
+        for attack, cs in by_attack(report).items():
+            ect.append(_ect_series(f"{name} · {attack}", attack_color(attack), cs, dashed=i == 1))
+            done.append(_completion_series(f"{name} · {attack}", attack_color(attack), cs, dashed=i == 1))
     return _curves(ect, done, "mean ECT against ε, both evaluations", "completion rate against ε, both evaluations")
 
 

@@ -89,7 +89,15 @@ def test_dashboard_end_to_end(app_stack: tuple[TestClient, Database, Worker], po
     listing = client.get("/ui/evaluations").text
     assert listing.count("verdict-passed") == 1 and listing.count("verdict-failed") == 1 and passed in listing
     page = client.get(f"/ui/evaluations/{failed}").text
-    policy = re.search(r"<dd><code>(po_\w+)</code>", page).group(1)  # type: ignore[union-attr]
+    policy = re.search(r"<code>(po_\w+)</code> \(sha256", page).group(1)  # type: ignore[union-attr]
+    # Named as a person names them: the uploaded file and the scenario's name, not ids.
+    assert re.search(r"<h1>[^<]*\.safetensors on paper-4-targets", page), page[:2000]
+    # "How robust?" first: one headline row per epsilon, the strongest attack at each.
+    headline = page.split('id="headline"')[1].split("</table>")[0]
+    assert headline.count("<tr>") == 1 + 2 and page.index('id="headline"') < page.index('id="gate-checks"')
+    # The gate as a table, failures first, and what it checked.
+    checks = page.split('id="gate-checks"')[1].split("</table>")[0]
+    assert checks.index("FAIL") < checks.index("pass") and "Checked: max_degradation 10, min_completion_rate 0" in page
     filtered = client.get(f"/ui/evaluations?policy={policy}").text  # each run uploaded its own row
     assert failed in filtered and passed not in filtered
     for section in ("chart-ect", "chart-completion", "chart-map", "chart-targets", "gate-checks"):
