@@ -14,6 +14,7 @@ from fastapi.routing import APIRoute
 
 from harvest_store.db import redact_url
 from service import errors
+from service.api_docs import install as install_api_docs
 from service.body_limit import BodyLimitMiddleware
 from service.config import Settings
 from service.deps import Services
@@ -62,6 +63,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         description=DESCRIPTION,
         lifespan=lifespan,
         generate_unique_id_function=_operation_id,
+        docs_url=None,  # service.api_docs serves both pages from installed files, not a CDN
+        redoc_url=None,
     )
     errors.install(app)
     generate_openapi = app.openapi
@@ -82,6 +85,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for module in (evaluations, *(m for m in DOCUMENT_ORDER if m is not evaluations)):
         app.include_router(module.router)
     install_dashboard(app)  # /ui: server-rendered pages, outside the OpenAPI document
+    install_api_docs(app)
     # Outermost last: metrics time everything, including requests the body limit turns away.
     app.add_middleware(
         BodyLimitMiddleware,

@@ -147,6 +147,13 @@ def _parse_header(data: bytes) -> tuple[dict[str, object], memoryview]:
     if len(data) < 8:
         raise BundleError(f"file is truncated: {len(data)} bytes, a safetensors file has at least 8")
     (header_len,) = struct.unpack("<Q", data[:8])
+    if data[8:9] not in (b"{", b"["):
+        # Every safetensors file is an 8-byte length and then its JSON header: anything else is
+        # another kind of file, which a byte count read from its first 8 bytes would not say.
+        raise BundleError(
+            "not a safetensors file (it has no JSON header after its first 8 bytes); policies are safetensors "
+            "bundles (SPEC §5): `harvest policy import` converts SB3, CleanRL, state_dict and ONNX files"
+        )
     if header_len > len(data) - 8:
         raise BundleError(
             f"header claims {header_len} bytes but only {len(data) - 8} follow: truncated or not a safetensors file"

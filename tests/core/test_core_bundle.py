@@ -209,3 +209,10 @@ def test_manifest_must_match_the_tensors(moving_network) -> None:
         )
         with pytest.raises(BundleError, match=pattern):
             read_bundle(data)
+
+
+def test_a_file_that_is_not_safetensors_says_so() -> None:
+    # Its first 8 bytes read as a length are huge; the message must not be about that number.
+    with pytest.raises(BundleError, match="not a safetensors file") as info:
+        read_bundle(b"# a text file, not a policy\n" * 40)
+    assert "claims" not in str(info.value) and "policy import" in str(info.value)

@@ -161,7 +161,11 @@ def test_dashboard_in_chromium(
         assert svg.size["width"] > 200 and svg.size["height"] > 200, chart  # laid out, not empty
     assert len(driver.find_elements(_by("CSS_SELECTOR"), "#chart-ect polygon.band")) == 1
     assert len(driver.find_elements(_by("CSS_SELECTOR"), "#chart-map polyline.path")) == 6
-    assert len(driver.find_elements(_by("CSS_SELECTOR"), "#gate-checks li.fail")) >= 1
+    # The gate as a table, its failures first; the headline above it.
+    gate_rows = driver.find_elements(_by("CSS_SELECTOR"), "#gate-checks tbody tr")
+    assert gate_rows and "fail" in gate_rows[0].get_attribute("class")
+    assert len(driver.find_elements(_by("CSS_SELECTOR"), "#headline tbody tr")) >= 1
+    assert find(_by("ID"), "headline").location["y"] < find(_by("ID"), "gate-checks").location["y"]
     _check_page(driver, "2-evaluation")
 
     driver.get(f"{live.url}/ui/evaluations")
