@@ -332,7 +332,7 @@ async def start(request: Request) -> Response:
     ui = await run_in_threadpool(sessions.read_session, services.db, request)
     if ui is None:
         return _signin(request)
-    form = await request.form(max_files=0, max_fields=32)
+    form = await request.form(max_files=0, max_fields=64)
     if not sessions.csrf_ok(ui, str(form.get("csrf", "")), request):
         return _bad_csrf(request, ui)
     fields = {k: str(v) for k, v in form.items() if k != "attacks"}
@@ -356,8 +356,13 @@ async def start(request: Request) -> Response:
     return RedirectResponse(f"/ui/evaluations/{job.id}", status_code=303)
 
 
+def _number(fields: dict[str, Any], name: str) -> float | None:
+    text = str(fields.get(name, "")).strip()
+    return float(text) if text else None  # blank: off
+
+
 def _request_body(fields: dict[str, Any]) -> dict[str, Any]:
-    """The form as the JSON body the API takes (ValueError for a number that is not one)."""
+    """The form as the JSON body the API takes (ValueError for a number or JSON that is not one)."""
     body: dict[str, Any] = {
         "scenario": fields.get("scenario", ""),
         "policy": fields.get("policy", ""),
@@ -365,12 +370,30 @@ def _request_body(fields: dict[str, Any]) -> dict[str, Any]:
         "epsilons": [float(e) for e in fields.get("epsilons", "").replace(",", " ").split()],
         "episodes": int(fields.get("episodes") or 100),
         "seed": int(fields.get("seed") or 0),
+        "reference": fields.get("reference") == "on",
     }
+    if text := str(fields.get("attack_settings", "")).strip():
+        try:
+            body["attack_settings"] = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f'attack settings are not JSON ({exc}); e.g. {{"pgd": {{"steps": 20}}}}') from None
+    if attack := str(fields.get("radius_attack", "")).strip():
+        radius: dict[str, Any] = {"attack": attack}
+        for name in ("max_epsilon", "tolerance", "max_shift"):
+            if (value := _number(fields, f"radius_{name}")) is not None:
+                radius[name] = value
+        body["radius"] = radius
     if fields.get("gate") == "on":
         gate: dict[str, Any] = {"use_ci_bound": fields.get("use_ci_bound") == "on"}
-        for name in ("max_degradation", "min_completion_rate", "max_ect"):
-            text = fields.get(name, "").strip()
-            gate[name] = float(text) if text else None  # blank: that check is off
+        for name in (
+            "max_degradation",
+            "min_completion_rate",
+            "max_ect",
+            "max_optimality_gap",
+            "max_certified_action_shift",
+        ):
+            if (value := _number(fields, name)) is not None:
+                gate[name] = value
         body["gate"] = gate
     return body
 

@@ -147,3 +147,32 @@ def test_sign_in_redirects_only_to_the_dashboard(app_stack: tuple[TestClient, Da
     for target in ("https://evil.example/", "//evil.example", "/ui//evil.example", "/v1/policies"):
         response = client.post("/ui/signin", data={"api_key": token, "next": target}, follow_redirects=False)
         assert response.headers["location"] == "/ui/evaluations", target
+
+
+def test_the_form_asks_for_reference_radius_and_settings_and_keeps_them_after_an_error(
+    app_stack: tuple[TestClient, Database, Worker],
+) -> None:
+    client, db, _ = app_stack
+    _sign_in(client, create_key(db, "alice")[1])
+    page = client.get("/ui/new").text
+    for field in ("reference", "radius_attack", "attack_settings", "max_optimality_gap", "max_certified_action_shift"):
+        assert f'id="{field}"' in page, field
+    form = {
+        "csrf": _csrf(page),
+        "policy": "po_nope",
+        "scenario": "preset:paper-4-targets",
+        "attacks": ["pgd", "uniform"],
+        "epsilons": "0.05",
+        "attack_settings": '{"pgd": {"stepz": 3}}',
+        "reference": "on",
+        "radius_attack": "pgd",
+        "gate": "on",
+        "max_degradation": "0.2",
+    }
+    bad = client.post("/ui/evaluations", data=form)
+    # The typo is named with the fields it could have been, and every choice is still there.
+    assert bad.status_code == 422 and "stepz" in bad.text and "known fields: steps" in bad.text
+    for attack in ("pgd", "uniform"):
+        assert re.search(rf'id="attack-{attack}" checked', bad.text), attack
+    assert 'id="reference" checked' in bad.text and '<option value="pgd" selected>' in bad.text
+    assert "{&#34;pgd&#34;: {&#34;stepz&#34;: 3}}" in bad.text or '{"pgd": {"stepz": 3}}' in bad.text
