@@ -109,6 +109,8 @@ def cmd_remote_evaluate(args: argparse.Namespace) -> int:
 
     token = _token()
     request = evaluate_request(args)
+    if request.pop("attack_epsilons") is not None:  # the API has no such field (yet)
+        raise HarvestError("--attack-epsilons is local only: the service takes one list of epsilons for every attack")
     if args.baseline:  # not given: the baseline's, which the server fills in
         request["episodes"], request["seed"] = args.episodes, args.seed
     request.update(reference=args.reference, radius=radius_request(args), baseline=args.baseline)

@@ -76,10 +76,26 @@ def summary_table(report: dict[str, Any]) -> str:
         failed = sum(not c["passed"] for c in gate["checks"])
         tail += "; gate " + ("passed" if gate["passed"] else f"FAILED ({failed} of {len(gate['checks'])} checks)")
         notes.append(f"gate: {describe_thresholds(gate.get('thresholds') or {})}")
-    warning = (report.get("reference") or {}).get("warning")
-    if warning:
-        notes.append(f"reference warning: {warning}")
+    reference = report.get("reference")
+    if reference:
+        notes.append(reference_line(reference))
+        if reference.get("warning"):
+            notes.append(f"reference warning: {reference['warning']}")
     return "\n".join([*lines, tail, *notes]) + "\n"
+
+
+def reference_line(reference: dict[str, Any]) -> str:
+    """The nominal ECT against the best known plan and the proved bounds (both gaps)."""
+    line = (
+        f"reference: best known ECT {reference['best_known_ect']:.3f} (gap {reference['optimality_gap']:+.2%}); "
+        f"simple lower bound {reference['lower_bound']:.3f} (gap <= {reference['lower_bound_gap']:+.2%})"
+    )
+    if reference.get("proved_lower_bound") is not None:
+        line += (
+            f"; proved lower bound {reference['proved_lower_bound']:.3f} "
+            f"(gap <= {reference['proved_optimality_gap']:+.2%})"
+        )
+    return line
 
 
 def _read_report(path: str) -> dict[str, Any]:

@@ -8,7 +8,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
 
-from fastapi import FastAPI
+from fastapi import FastAPI, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.routing import APIRoute
 
@@ -20,7 +20,10 @@ from service.config import Settings
 from service.deps import Services
 from service.metrics import MetricsMiddleware, RequestMetrics
 from service.migrate import upgrade
+from service.openapi_limits import state_limits
 from service.routes import evaluations, health, junit, policies, presets, scenarios
+from service.security_headers import SecurityHeadersMiddleware
+from service.ui.routes import error_page
 from service.ui.routes import install as install_dashboard
 
 API_VERSION = "1.0.0"  # of the HTTP interface; fixed here so the exported document is stable
@@ -39,6 +42,11 @@ DOCUMENT_ORDER = (health, presets, scenarios, policies, evaluations, junit)
 def _operation_id(route: APIRoute) -> str:
     # Stable, readable operationIds (create_evaluation, ...) instead of path-derived ones.
     return route.name
+
+
+def _disk_full(request: Request) -> bool:
+    services = getattr(request.app.state, "services", None)  # None before the lifespan ran
+    return services is not None and health.storage_short_of_space(services) is not None
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -66,13 +74,18 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         docs_url=None,  # service.api_docs serves both pages from installed files, not a CDN
         redoc_url=None,
     )
-    errors.install(app)
+    errors.install(
+        app,
+        pages=("/ui", error_page),  # the dashboard's errors are its pages
+        disk_full=_disk_full,
+    )
     generate_openapi = app.openapi
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:
             schema = generate_openapi()  # caches in app.openapi_schema
             errors.add_problem_schemas(schema)
+            state_limits(schema)
             # The document lists the resources in the order a reader meets them, not the
             # order of matching below.
             order = [route.path for module in DOCUMENT_ORDER for route in module.router.routes]
@@ -94,5 +107,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         upload_paths=("/v1/policies", "/ui/policies"),
         body_timeout=settings.body_timeout_seconds,
     )
+    app.add_middleware(SecurityHeadersMiddleware)
     app.add_middleware(MetricsMiddleware, metrics=request_metrics)
     return app

@@ -24,7 +24,8 @@ from pydantic import BaseModel
 from torch import Tensor
 
 from harvest_core import __version__
-from harvest_core.attacks import get_attack
+from harvest_core.attacks import disruption_of, get_attack
+from harvest_core.errors import EvaluationError
 from harvest_core.evaluation.baseline import Baseline, compare, request_of
 from harvest_core.evaluation.condition import BUDGET_RTOL as BUDGET_RTOL  # re-exported: the budget rule
 from harvest_core.evaluation.condition import (
@@ -38,7 +39,7 @@ from harvest_core.evaluation.condition import (
 )
 from harvest_core.evaluation.gate import GateSpec, judge, parse_gate
 from harvest_core.evaluation.radius import expected_probes, search_radius
-from harvest_core.evaluation.report import Condition, Reference, Report
+from harvest_core.evaluation.report import Condition, Reference, Report, first_non_finite
 from harvest_core.evaluation.request import MAX_EPISODES as MAX_EPISODES
 from harvest_core.evaluation.request import CheckedRequest as CheckedRequest
 from harvest_core.evaluation.request import check_request as check_request
@@ -64,6 +65,7 @@ def evaluate(
     progress: ProgressFn | None = None,
     should_cancel: Callable[[], bool] | None = None,
     reference: Callable[[Scenario], Any] | None = None,
+    attack_epsilons: dict[str, Sequence[float]] | None = None,
     baseline: Baseline | None = None,
 ) -> dict[str, Any]:
     """Evaluate a policy bundle on a scenario: the nominal condition, then every attack at every
@@ -76,7 +78,9 @@ def evaluate(
         bundle: the policy file, read (harvest_core.policies.bundle.load_bundle); its sizes
             must fit the scenario's.
         attacks: attack names (harvest_core.attacks.ATTACKS), each at most once.
-        epsilons: L-inf budgets, each at most once; needed as soon as an attack is named.
+        epsilons: L-inf budgets, each at most once; needed as soon as an attack is named
+            (unless every attack has its own in `attack_epsilons`). Each must mean something
+            for its attack (SPEC §6b: delay counts whole steps, dropout a probability...).
         episodes: episodes per condition, 1 to MAX_EPISODES.
         seed: 0 to 2**63 - 1; every condition's generator is seeded from (seed, attack, epsilon).
         gate: thresholds (GateSpec's fields) for a pass/fail verdict in the report's `gate`.
@@ -88,6 +92,8 @@ def evaluate(
         reference: reference(scenario) -> harvest_core.planning.gap.BestKnown adds the
             report's `reference` block (SPEC §7); the caller decides how the best known plan
             is found (and cached).
+        attack_epsilons: per attack name, its own epsilons instead of `epsilons` (a delay
+            counts steps where uniform counts distance).
         baseline: an earlier report's Baseline (harvest_core.evaluation.baseline): adds the
             report's `baseline` block, champion against challenger, for the gate's
             max_relative_increase and max_worse_conditions. The request must be the
@@ -140,6 +146,8 @@ def evaluate(
         radius,
         reference=reference is not None,
         baseline=baseline is not None,
+        attack_epsilons=attack_epsilons,
+        n_agents=scenario.n_agents,
     )
     network = policy_network(bundle)
     cancelled = should_cancel or (lambda: False)
@@ -201,8 +209,17 @@ def evaluate(
         report.robustness_radius = search_radius(
             spec, gate_spec, conditions[0], report.reference, run_at, certificates.bound_at
         )
+    result = report.model_dump(mode="json")
+    where = first_non_finite(result)
+    if where is not None:
+        # The bundle's values are bounded at upload (harvest_core.policies.bundle), so this is an
+        # evaluation whose arithmetic still overflowed: no report is better than a wrong one.
+        raise EvaluationError(
+            f"the evaluation produced a non-finite number at {where}: the policy's outputs overflow under this "
+            "request (no report written)"
+        )
     report_progress(1.0)
-    return report.model_dump(mode="json")
+    return result
 
 
 def condition_seed(seed: int, attack: str, epsilon: float) -> int:
@@ -268,22 +285,35 @@ def run_condition(
     true observations episode 0 acted on (its decision states), which for the nominal condition
     are the states the certificates are taken over.
 
-    Four steps, one function each: build the attack, act (perturb, check, run the policy),
-    roll the episodes out keeping episode 0's path, and score them into a `Condition`."""
+    Five steps, one function each: build the attack, disrupt the episodes' rows (SPEC §6b;
+    nothing for an observation attack), act (perturb, check, run the policy), roll the episodes
+    out keeping episode 0's path, and score them into a `Condition`."""
     attack = get_attack(spec.attack)
     generator = torch.Generator().manual_seed(condition_seed(seed, spec.attack, spec.epsilon))
     prep_share = 0.5 if attack.prepares else 0.0
     perturbation, env = build_perturbation(
         scenario, network, spec, parsed, episodes, generator, lambda f: progress(prep_share * f), should_cancel
     )
+    disruption = disruption_of(perturbation)
+    fixed_rows = disruption.rows()  # a disruption's own episodes (failure: one per agent), reported as such
     shift = ShiftMeter()
     act = acting(network, spec, perturbation, generator, env.rho_max, shift, should_cancel)
-    state, sample = roll_out(env, act, lambda f: progress(prep_share + (1 - prep_share) * f))
+    start = disruption.disrupt(env, env.initial_state(), generator)
+    state, sample = roll_out(
+        env, act, lambda f: progress(prep_share + (1 - prep_share) * f), start, generator, kept=fixed_rows or 1
+    )
     outcome = env.outcome(state)
-    if not attack.stochastic:  # every episode is the one simulated
+    worst_case = disruption.worst_case(outcome)
+    if fixed_rows is not None:
+        episodes = fixed_rows
+        if worst_case is not None and worst_case.get("agent", 0) != 0:
+            row = int(worst_case["agent"])
+            worst_case["trajectory"] = sample.trajectory(row, int(outcome.steps[row]))
+    elif not attack.stochastic:  # every episode is the one simulated
         outcome = type(outcome)(*(t.expand(episodes, *t.shape[1:]) for t in outcome))
     # SPEC §6: over the nominal trajectory's states, at this condition's epsilon.
-    certificate = certify(spec.epsilon) if not spec.is_nominal and certify is not None else None
+    observed = attack.target == "observation"  # a disruption's epsilon is no ball to certify over
+    certificate = certify(spec.epsilon) if not spec.is_nominal and observed and certify is not None else None
     stats_rng = np.random.default_rng(condition_seed(seed, spec.attack + "/stats", spec.epsilon))
     condition = score(
         spec,
@@ -294,8 +324,9 @@ def run_condition(
         shift,
         certificate,
         perturbation.diagnostics(),
-        sample.trajectory,
+        sample.trajectory(0, int(outcome.steps[0])),
         None if nominal is None else nominal.ect.mean,
+        worst_case,
     )
     return condition, sample.decision_states(network.manifest.obs_dim)
 

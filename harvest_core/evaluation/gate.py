@@ -27,7 +27,12 @@ pass every policy. The report's `gate.thresholds` is the gate that applied.
 - `certified_action_shift` (attacked conditions, when max_certified_action_shift is set): the
   condition's certified bound on the action shift (SPEC §6) <= the threshold. A proof, not a
   measurement: it holds for every perturbation in the ball on the nominal trajectory's states,
-  whatever the attack, so it needs no interval.
+  whatever the attack, so it needs no interval. Only observation attacks have one: a
+  disruption (SPEC §6b) moves no observation within a ball, so it gets no such check.
+
+Under a disruption, every message names it as a drone operator meets it in the field
+("telemetry arriving 2 steps late", "a drone lost 50% of the way through the mission"):
+the attack's `in_the_field` words.
 
 With use_ci_bound (default) the ECT checks use the pessimistic end of the 95% interval of the
 mean: degradation_bound = ci95_upper / nominal_mean - 1, and ci95_upper <= max_ect. A policy
@@ -103,8 +108,18 @@ def _check(
     )
 
 
+def _named(condition: Condition) -> str:
+    """How a check names its condition: its label, and for a disruption what it means in the field."""
+    from harvest_core.attacks import ATTACKS  # here: the registry imports torch, parse_gate must not
+
+    attack = ATTACKS.get(condition.attack)
+    if attack is None or attack.target == "observation":
+        return condition.label
+    return f"{condition.label} (in the field: {attack.in_the_field(condition.epsilon)})"
+
+
 def _degradation_check(condition: Condition, nominal: Condition, spec: GateSpec, threshold: float) -> GateCheck:
-    label = condition.label
+    label = _named(condition)
     base = nominal.ect.mean
     ect, named = _ect_value(condition, spec)
     value = degradation(ect, base)
@@ -139,7 +154,7 @@ def _degradation_check(condition: Condition, nominal: Condition, spec: GateSpec,
 
 
 def _completion_check(condition: Condition, threshold: float) -> GateCheck:
-    label, value = condition.label, condition.completion_rate
+    label, value = _named(condition), condition.completion_rate
     done = round(value * condition.episodes)
     passed = math.isfinite(value) and value >= threshold
     if passed:
@@ -158,7 +173,7 @@ def _completion_check(condition: Condition, threshold: float) -> GateCheck:
 
 
 def _max_ect_check(condition: Condition, spec: GateSpec, threshold: float) -> GateCheck:
-    label = condition.label
+    label = _named(condition)
     value, named = _ect_value(condition, spec)
     passed = math.isfinite(value) and value <= threshold
     verdict = "is within" if passed else "exceeds"
@@ -274,6 +289,8 @@ def judge(
     needs; `baseline`: its baseline block, which max_relative_increase and max_worse_conditions
     need (every condition must be in it). EvaluationError without a nominal condition, the
     baseline of the degradation."""
+    from harvest_core.attacks import ATTACKS  # here: the registry imports torch, parse_gate must not
+
     nominal = next((c for c in conditions if c.is_nominal), None)
     if nominal is None:
         raise EvaluationError(
@@ -290,7 +307,8 @@ def judge(
             checks.append(_max_ect_check(condition, spec, spec.max_ect))
         if not attacked and spec.max_optimality_gap is not None:
             checks.append(_optimality_check(reference, condition, spec.max_optimality_gap))
-        if attacked and spec.max_certified_action_shift is not None:
+        observed = condition.attack in ATTACKS and ATTACKS[condition.attack].target == "observation"
+        if attacked and observed and spec.max_certified_action_shift is not None:
             checks.append(_certified_check(condition, spec.max_certified_action_shift))
         if spec.max_relative_increase is not None:
             checks.append(_relative_check(baseline, condition, spec, spec.max_relative_increase))

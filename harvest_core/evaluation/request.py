@@ -42,33 +42,64 @@ def first_duplicate(values: Sequence[object]) -> int | None:
     return None
 
 
-def plan_conditions(attacks: Sequence[str], epsilons: Sequence[float]) -> list[ConditionSpec]:
-    """Nominal first, then every attack at every epsilon (SPEC §7). A repeated attack or
-    epsilon is refused: merging it silently would report fewer conditions than were asked.
-    Errors carry the path of the bad item: ("attacks", 1), ("epsilons", 0), ("epsilons",)."""
-    for i, eps in enumerate(epsilons):
+def _check_epsilons(values: Sequence[float], loc: tuple[str, ...]) -> None:
+    where = ".".join(loc)
+    if not isinstance(values, list | tuple):
+        raise EvaluationError(f"{where} must be a list of numbers", loc=loc, type="list_type")
+    for i, eps in enumerate(values):
         if not (isinstance(eps, int | float) and not isinstance(eps, bool) and math.isfinite(eps) and eps >= 0):
-            raise EvaluationError(
-                f"epsilons[{i}]: epsilon must be a finite number >= 0, got {eps!r}", loc=("epsilons", i)
-            )
+            raise EvaluationError(f"{where}[{i}]: epsilon must be a finite number >= 0, got {eps!r}", loc=(*loc, i))
+    if (i := first_duplicate(values)) is not None:
+        raise EvaluationError(f"{where}[{i}]: {values[i]!r} is given twice", loc=(*loc, i), type="duplicate")
+
+
+def plan_conditions(
+    attacks: Sequence[str], epsilons: Sequence[float], attack_epsilons: dict[str, Sequence[float]] | None = None
+) -> list[ConditionSpec]:
+    """Nominal first, then every attack at every epsilon (SPEC §7): `epsilons`, or the
+    attack's own list in `attack_epsilons` (a delay counts steps where uniform counts
+    distance, so one list rarely fits both). Each epsilon must mean something for its attack
+    (SPEC §6b: delay 1.5 does not). A repeated attack or epsilon is refused: merging it
+    silently would report fewer conditions than were asked. Errors carry the path of the bad
+    item: ("attacks", 1), ("epsilons", 0), ("epsilons",), ("attack_epsilons", "delay", 0)."""
+    _check_epsilons(epsilons, ("epsilons",))
     for i, name in enumerate(attacks):
         if name != NOMINAL:
             with errors_at("attacks", i):
                 get_attack(name)
-    for field, values in (("attacks", attacks), ("epsilons", epsilons)):
-        if (i := first_duplicate(values)) is not None:
-            raise EvaluationError(f"{field}[{i}]: {values[i]!r} is given twice", loc=(field, i), type="duplicate")
+    if (i := first_duplicate(attacks)) is not None:
+        raise EvaluationError(f"attacks[{i}]: {attacks[i]!r} is given twice", loc=("attacks", i), type="duplicate")
+    own = attack_epsilons or {}
+    if not isinstance(own, dict):
+        raise EvaluationError("attack_epsilons must map attack names to lists of epsilons", loc=("attack_epsilons",))
+    for name, values in own.items():
+        if name not in attacks or name == NOMINAL:
+            raise EvaluationError(
+                f"attack_epsilons.{name}: {name!r} is not among the attacks evaluated", loc=("attack_epsilons", name)
+            )
+        _check_epsilons(values, ("attack_epsilons", name))
     real_attacks = [a for a in attacks if a != NOMINAL]
-    if real_attacks and not epsilons:
+    if any(not own.get(a, epsilons) for a in real_attacks):
         raise EvaluationError("attacks need at least one epsilon (e.g. --epsilon 0.05)", loc=("epsilons",))
-    if epsilons and not real_attacks:
+    if epsilons and not [a for a in real_attacks if a not in own]:
         # Silently running the nominal condition alone would pass for a robustness test.
         raise EvaluationError(
             "epsilons given but no attack to run them with (e.g. --attack uniform)", loc=("epsilons",)
         )
     plan = [ConditionSpec(NOMINAL, 0.0)]
-    # + 0.0: -0.0 is the same budget as 0.0 and must be reported (and seeded) as 0.0.
-    plan += [ConditionSpec(a, float(e) + 0.0) for a in real_attacks for e in epsilons]
+    for a in real_attacks:
+        values, loc = (own[a], ("attack_epsilons", a)) if a in own else (epsilons, ("epsilons",))
+        check = get_attack(a).check_epsilon
+        for i, e in enumerate(values):
+            if (why := check(float(e))) is not None:
+                where = ".".join(loc)
+                meaning = get_attack(a).epsilon_means
+                raise EvaluationError(
+                    f"{where}[{i}]: epsilon {e!r} of attack {a!r} {why} (its epsilon is the {meaning})",
+                    loc=(*loc, i),
+                )
+        # + 0.0: -0.0 is the same budget as 0.0 and must be reported (and seeded) as 0.0.
+        plan += [ConditionSpec(a, float(e) + 0.0) for e in values]
     return plan
 
 
@@ -98,15 +129,20 @@ def check_request(
     radius: dict[str, Any] | None = None,
     reference: bool | None = None,
     baseline: bool | None = None,
+    attack_epsilons: dict[str, Sequence[float]] | None = None,
+    n_agents: int | None = None,
 ) -> CheckedRequest:
     """Validate attacks, epsilons, per-attack settings, radius and gate in one pass (and,
     given the bundle, what they need of it; given `reference`, whether the report will have
     the reference block the gate may need). Every model is strict (JSON types as given).
     EvaluationError names the first problem; its `loc` is that field's path in the request,
     e.g. ("gate", "max_ect"). The service calls this at submission, so a bad request is a
-    4xx naming the field, not a failed job. `baseline`, like `reference`: whether the report
-    will have the baseline block the gate's relative thresholds need."""
-    plan = plan_conditions(attacks, epsilons)
+    4xx naming the field, not a failed job. `n_agents` (else the bundle's) bounds `agent:J`
+    in an attack's `components`; `attack_epsilons` gives attacks their own epsilons. `baseline`,
+    like `reference`: whether the report will have the baseline block the gate's relative
+    thresholds need."""
+    plan = plan_conditions(attacks, epsilons, attack_epsilons)
+    agents = n_agents if n_agents is not None else (bundle.manifest.n_agents if bundle is not None else None)
     with errors_at("radius"):
         radius_spec = parse_radius(radius)
     given = attack_settings or {}
@@ -123,6 +159,7 @@ def check_request(
     parsed: dict[str, BaseModel] = {}
     for name in dict.fromkeys(names):
         with errors_at("attack_settings", name):
+            _check_components(name, given.get(name, {}), agents)
             try:
                 parsed[name] = get_attack(name).settings_model.model_validate(given.get(name, {}))
             except ValidationError as exc:
@@ -154,6 +191,27 @@ def check_request(
     return checked
 
 
+def _check_components(name: str, settings: Any, n_agents: int | None) -> None:
+    """SPEC §6 `components`: only on an observation attack, and agent:J only for J < M."""
+    if not isinstance(settings, dict) or "components" not in settings:
+        return
+    attack = get_attack(name)
+    if not attack.has_components:
+        raise EvaluationError(
+            f"attack_settings.{name}.components: attack {name!r} has no components (it disrupts the {attack.target}, "
+            "not the observation); components apply to uniform, learned, pgd, optimal and critic",
+            loc=("components",),
+        )
+    value = settings["components"]
+    named = isinstance(value, str) and value.startswith("agent:") and value[6:].isdigit()
+    if n_agents is not None and named and int(value[6:]) >= n_agents:
+        raise EvaluationError(
+            f"attack_settings.{name}.components: {value!r} names no agent: this policy flies {n_agents} "
+            f"(agent:0 to agent:{n_agents - 1})",
+            loc=("components",),
+        )
+
+
 def parse_radius(radius: Any) -> RadiusSpec | None:
     """Validate a radius search given as a dict (None: none asked for); EvaluationError with the
     field's `loc` within it."""
@@ -163,7 +221,19 @@ def parse_radius(radius: Any) -> RadiusSpec | None:
     if spec.attack == NOMINAL:
         raise EvaluationError("radius: attack 'none' has no radius; name a real attack (e.g. pgd)", loc=("attack",))
     with errors_at("attack"):
-        get_attack(spec.attack)
+        attack = get_attack(spec.attack)
+    if spec.attack == "delay" and spec.max_epsilon < 1:
+        raise EvaluationError(
+            f"radius: for delay, max_epsilon is the longest delay tried in whole steps (at least 1), got "
+            f"{spec.max_epsilon:g}",
+            loc=("max_epsilon",),
+        )
+    if spec.attack not in ("delay", "failure") and (why := attack.check_epsilon(spec.max_epsilon)) is not None:
+        raise EvaluationError(
+            f"radius: max_epsilon {spec.max_epsilon:g} of attack {spec.attack!r} {why} (its epsilon is the "
+            f"{attack.epsilon_means})",
+            loc=("max_epsilon",),
+        )
     if spec.tolerance >= spec.max_epsilon:
         raise EvaluationError(
             f"radius: tolerance {spec.tolerance:g} must be below max_epsilon {spec.max_epsilon:g}", loc=("tolerance",)
