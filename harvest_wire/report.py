@@ -106,6 +106,12 @@ class Condition(BaseModel):
     action_shift_max: float = Field(
         0.0, description="largest per-agent |displacement taken - displacement for the true state| over every step"
     )
+    argmax_flip_rate: float | None = Field(
+        None,
+        exclude_if=lambda value: value is None,
+        description="lattice head, attacked conditions: share of steps at which the argmax (the joint move) on the "
+        "perturbed observation differs from the one on the true state",
+    )
     certified_action_shift_max: float | None = Field(
         None,
         description="proved upper bound (IBP or tighter, the smaller per state) of the per-agent action shift over the "
@@ -230,6 +236,13 @@ class Report(BaseModel):
         exclude_if=lambda value: value is None,
         description="present when evaluated against a baseline (champion against challenger): both columns and the "
         "deltas per condition",
+    )
+    certified_argmax_margin: float | None = Field(
+        None,
+        exclude_if=lambda value: value is None,
+        description="lattice head only: an epsilon (bisection of log eps on [1e-6, 10]) at which the chosen joint move "
+        "provably cannot change anywhere in the ball, at every state of the nominal trajectory (CROWN on the output "
+        "differences); 0 when a state is a near tie",
     )
     robustness_radius: RadiusResult | None = Field(
         None,

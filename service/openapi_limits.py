@@ -25,6 +25,9 @@ def state_limits(doc: dict[str, Any]) -> None:
     schemas = doc["components"]["schemas"]
     create = schemas["EvaluationCreate"]["properties"]
     create["attacks"]["items"]["enum"] = list(ATTACK_NAMES)
+    for option in create.get("attack_epsilons", {}).get("anyOf", []):
+        if option.get("type") == "object":
+            option["propertyNames"] = {"enum": list(ATTACK_NAMES)}
     schemas["RadiusSpec"]["properties"]["attack"]["enum"] = [a for a in ATTACK_NAMES if a != "none"]
     create["episodes"]["maximum"] = _DEFAULT["max_episodes"]
     create["episodes"]["description"] = "episodes per condition" + _limit_note("max_episodes")

@@ -178,6 +178,8 @@ class Attack:
     # Called at submission, so such a request is refused before it is queued.
     check_bundle: Callable[[PolicyBundle, BaseModel], None] = needs_nothing_more
     description: str = ""
+    # Which policy files it can attack, in words for `harvest attacks` (check_bundle decides).
+    applies_to: str = "every policy bundle, any action head"
     # SPEC §6b: what the attack disrupts, what its epsilon means, and the check of an epsilon
     # (None if it is valid, else why not, in words that complete "epsilon E ...").
     target: Target = "observation"

@@ -18,7 +18,7 @@ from sqlalchemy import Row
 from harvest_core.evaluation.baseline import Baseline, baseline_of_report, request_of
 from harvest_core.evaluation.cost import Estimate, describe, estimate_request
 from harvest_core.evaluation.limits import limit_problems
-from harvest_core.evaluation.request import CheckedRequest, check_request
+from harvest_core.evaluation.request import CheckedRequest, check_components, check_request
 from harvest_core.policies.bundle import PolicyBundle
 from harvest_core.sim.scenario import Scenario, scenario_sha256
 from harvest_store.blobs import BlobMissing
@@ -78,6 +78,25 @@ def _check_limits(body: EvaluationCreate, s: Settings) -> None:
         body.epsilons, max_epsilon=s.max_epsilon, max_epsilons=s.max_epsilons, whose="this server's"
     )
     errors += [field_error(["body", *loc], msg, "limit_exceeded") for loc, msg in problems]
+    for name, own in (body.attack_epsilons or {}).items():
+        if len(own) > s.max_epsilons:
+            errors.append(
+                field_error(
+                    ["body", "attack_epsilons", name],
+                    f"{len(own)} epsilons is over this server's limit of {s.max_epsilons}",
+                    "limit_exceeded",
+                )
+            )
+        # A delay counts whole steps (bounded by its own check), not a distance.
+        errors += [
+            field_error(
+                ["body", "attack_epsilons", name, i],
+                f"{e} is over this server's limit of {s.max_epsilon}",
+                "limit_exceeded",
+            )
+            for i, e in enumerate(own)
+            if name != "delay" and e > s.max_epsilon
+        ]
     if errors:
         raise Problem(
             422, "request over this server's limits: " + "; ".join(f"{e.field}: {e.msg}" for e in errors), errors=errors
@@ -90,7 +109,6 @@ def _estimate(
     """The cost model's estimate (harvest_core.evaluation.cost) of the request; over
     HARVEST_MAX_ESTIMATED_SECONDS it is a 422 naming the estimate and what to reduce."""
     limit = services.settings.max_estimated_seconds
-    gate_shift = checked.gate.max_certified_action_shift if checked.gate is not None else None
     found, parts = estimate_request(
         scenario,
         checked,
@@ -98,7 +116,6 @@ def _estimate(
         body.episodes,
         reference=body.reference,
         reference_cached=body.reference and _reference_cached(services, scenario),
-        gate_max_shift=gate_shift,
     )
     if found.seconds > limit:
         msg, where = describe(found, limit, parts)
@@ -188,8 +205,12 @@ def _accept(body: EvaluationCreate, owner: str, services: Services, *, policy_ne
             radius=radius,
             reference=body.reference,
             baseline=baseline is not None,
+            attack_epsilons=body.attack_epsilons,
         )
     scenario, scenario_ref = _resolve_scenario(services, owner, body.scenario)
+    with core_errors_at("body"):
+        # `components` "agent:J" names an agent of this scenario (J < M).
+        check_components(body.attack_settings, scenario.n_agents)
     check_limits(scenario, services.settings, ["body", "scenario"])
     if not policy_needed and not body.policy:
         return Accepted(body, scenario, scenario_ref, baseline, None, None)
@@ -257,6 +278,7 @@ def create_evaluation(
         seed=body.seed,
         gate=body.gate,
         attack_settings=body.attack_settings,
+        attack_epsilons=body.attack_epsilons,
         reference=body.reference,
         radius=None if body.radius is None else body.radius.model_dump(mode="json"),
         baseline=None if baseline is None else baseline.model_dump(mode="json"),

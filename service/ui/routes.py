@@ -25,6 +25,7 @@ from harvest_core.attacks import ATTACKS
 from harvest_core.evaluation.gate import describe_thresholds
 from harvest_core.evaluation.junit import junit_xml
 from harvest_core.evaluation.report import Report
+from harvest_core.policies.bundle import ACTION_HEADS
 from harvest_core.sim.scenario import PRESET_PREFIX, PRESETS
 from harvest_wire.report import NOMINAL
 from harvest_wire.schemas import EvaluationCreate
@@ -34,7 +35,7 @@ from service.deps import Services
 from service.errors import Problem, pydantic_errors
 from service.routes.common import owned_rows, well_formed
 from service.routes.evaluations import create_evaluation
-from service.routes.policies import accept_policy, find_policy
+from service.routes.policies import accept_policy, find_policy, upload_format_of
 from service.ui import session as sessions
 from service.ui.session import UiSession
 from service.ui.views import compare_charts, evaluation_charts, headline, paired_conditions
@@ -209,6 +210,8 @@ def evaluation_page(request: Request, evaluation_id: str, attacked: int = -1) ->
         label=lambda condition: condition.short_label,
         thresholds=describe_thresholds,
         live=not job.status.terminal,
+        # A lattice policy's report carries its certified argmax margin (and flip rates).
+        lattice=evaluation.result is not None and evaluation.result.certified_argmax_margin is not None,
     )
 
 
@@ -338,14 +341,20 @@ async def upload(request: Request) -> Response:
             return _bad_csrf(request, ui)
         file = form.get("file")
         if not isinstance(file, UploadFile):
-            return await run_in_threadpool(_new, request, services, ui, 422, upload_error="Choose a .safetensors file.")
+            return await run_in_threadpool(
+                _new, request, services, ui, 422, upload_error="Choose a .safetensors or .onnx file."
+            )
         data, filename = await file.read(limit + 1), file.filename
+        head = form.get("action_head")
+        upload_format = upload_format_of(filename)
+        # The form offers the head for ONNX files; a bundle names its own head.
+        action_head = head if upload_format == "onnx" and head in ACTION_HEADS else "polar_clip"
     if len(data) > limit:
         return await run_in_threadpool(
             _new, request, services, ui, 413, upload_error=f"Over the limit of {limit} bytes."
         )
     try:
-        row = await run_in_threadpool(accept_policy, services, ui.owner, data, filename)
+        row = await run_in_threadpool(accept_policy, services, ui.owner, data, filename, upload_format, action_head)
     except Problem as exc:
         return await run_in_threadpool(_new, request, services, ui, exc.status, upload_error=exc.detail)
     return RedirectResponse(f"/ui/new?uploaded={row.id}", status_code=303)

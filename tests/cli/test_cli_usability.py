@@ -248,3 +248,17 @@ def test_evaluate_mistakes_say_what_to_do(capsys, argv: list[str], needle: str) 
             argv = [flag, value, *argv]
     code, _, err = run(capsys, "evaluate", *argv, "--episodes", "1", "--quiet")
     assert code == 2 and needle in err and err.count("\n") == 1, err
+
+
+def test_attacks_says_which_apply_to_a_policy(capsys, tmp_path) -> None:
+    path = tmp_path / "lattice.safetensors"
+    code, _, err = run(
+        capsys, "policy", "init", "--scenario", "preset:paper-4-targets", "--action-head", "lattice", "--out", str(path)
+    )
+    assert code == 0, err
+    code, out, _ = run(capsys, "attacks", "--json", "--policy", str(path))
+    catalog = {a["name"]: a for a in json.loads(out)}
+    assert code == 0 and catalog["pgd"]["applies"] and catalog["uniform"]["applies"]
+    assert not catalog["critic"]["applies"] and "critic tensors" in catalog["critic"]["refused"]
+    code, out, _ = run(capsys, "attacks", "--policy", str(path))
+    assert code == 0 and "REFUSED: attack 'critic' needs" in out
