@@ -6,10 +6,11 @@
 
 A ```sh (or bash, console) block is one of two kinds:
 
-- a transcript: lines starting with `$ ` are commands (a trailing backslash continues one) and the
-  lines after each, up to the next `$ `, are the output the document quotes. Every number in the
-  quoted output (a `#` and what follows it is commentary) must match the number in the same place
-  of the actual output, within the block's tolerance: relative 2 % by default, or what an HTML
+- a transcript: lines starting with `$ ` are commands (a trailing backslash continues one; they
+  run in one shell, so `echo $?` sees the command before) and the lines after each, up to the
+  next `$ `, are the output the document quotes (a ` #` and what follows it is commentary). Each
+  quoted line must be printed (stdout or stderr) by its command as a line of the same words, and
+  its numbers must match within the block's tolerance: relative 2 % by default, or what an HTML
   comment `<!-- docs-check: tolerance 0.1 -->` on the line before the block says;
 - a script: the block runs as one bash script and must exit 0.
 
@@ -38,6 +39,7 @@ DIRECTIVE = re.compile(r"<!--\s*docs-check:\s*(skip|tolerance)\s*(.*?)\s*-->")
 NUMBER = re.compile(r"[-+]?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?")
 SERVER_NEEDS = ("$API", "curl ", "harvest remote", "make run", "HARVEST_TOKEN")
 DEFAULT_TOLERANCE = 0.02
+MARKER = "@@docs-check: next command@@"
 
 
 @dataclass
@@ -99,20 +101,32 @@ def transcript(body: list[str]) -> list[tuple[str, str]]:
 
 
 def numbers(text: str) -> list[float]:
-    """The numbers of a text, commentary (from ' #') left out, in order."""
-    kept = "\n".join(line.split(" #", 1)[0] for line in text.splitlines())
-    return [float(n) for n in NUMBER.findall(kept)]
+    return [float(n) for n in NUMBER.findall(text)]
+
+
+def skeleton(line: str) -> str:
+    """A line's words without its numbers: what identifies it across runs."""
+    return " ".join(NUMBER.sub("#", line).split())
 
 
 def stale_figures(quoted: str, actual: str, tolerance: float) -> list[str]:
-    """What differs between the quoted output's numbers and the actual output's, in order."""
-    want, got = numbers(quoted), numbers(actual)
-    if len(got) < len(want):
-        return [f"quoted {len(want)} numbers, the command printed {len(got)}: {actual.strip()[:200]!r}"]
+    """For each quoted line (commentary left out): the actual line of the same words, and any
+    of its numbers off by more than `tolerance` (relative)."""
+    printed = {}
+    for line in actual.splitlines():
+        printed.setdefault(skeleton(line), line)
     problems = []
-    for i, (w, g) in enumerate(zip(want, got, strict=False)):
-        if abs(g - w) > tolerance * max(abs(w), 1e-12) and not (w == 0 and g == 0):
-            problems.append(f"number {i + 1}: quoted {w:g}, now {g:g} (tolerance {tolerance:.0%})")
+    for line in quoted.splitlines():
+        line = line.split(" #", 1)[0].strip()
+        if not line:
+            continue
+        found = printed.get(skeleton(line))
+        if found is None:
+            problems.append(f"not printed any more: {line[:160]!r}")
+            continue
+        for w, g in zip(numbers(line), numbers(found), strict=True):
+            if abs(g - w) > tolerance * max(abs(w), 1e-12):
+                problems.append(f"quoted {w:g}, now {g:g} (tolerance {tolerance:.0%}) in {line[:80]!r}")
     return problems
 
 
@@ -127,27 +141,30 @@ def run_block(block: Block, env: dict[str, str], timeout: float) -> list[str]:
     """Run one block; the problems found (empty: it passed)."""
     before = untracked()
     problems: list[str] = []
-    scripts = [(block.text, None)] if not block.steps else block.steps
-    for command, quoted in scripts:
-        try:
-            done = subprocess.run(
-                ["bash", "-c", command if quoted is not None else "set -e\n" + command],
-                cwd=REPO,
-                env=env,
-                capture_output=True,
-                text=True,
-                timeout=timeout,
-                check=False,
-            )
-        except subprocess.TimeoutExpired:
-            problems.append(f"timed out after {timeout:g} s: {command.splitlines()[0][:120]}")
-            break
-        if quoted is None:
-            if done.returncode != 0:
-                tail = (done.stderr or done.stdout).strip().splitlines()[-1:] or [""]
-                problems.append(f"exit {done.returncode}: {tail[0][:300]}")
-        else:
-            problems += stale_figures(quoted, done.stdout + done.stderr, block.tolerance)
+    if block.steps:  # one shell, a marker line between the commands' outputs
+        # The marker keeps the command's status for the next one's $?.
+        script = "\n".join(f"{command}\n__s=$?; echo '{MARKER}'; (exit $__s)" for command, _ in block.steps)
+    else:
+        script = "set -e\n" + block.text
+    try:
+        done = subprocess.run(
+            ["bash", "-c", script + " 2>&1"] if block.steps else ["bash", "-c", script],
+            cwd=REPO,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+            check=False,
+        )
+    except subprocess.TimeoutExpired:
+        return [f"timed out after {timeout:g} s"]
+    if block.steps:
+        outputs = (done.stdout + done.stderr).split(MARKER + "\n")
+        for (_, quoted), actual in zip(block.steps, outputs, strict=False):
+            problems += stale_figures(quoted, actual, block.tolerance)
+    elif done.returncode != 0:
+        tail = (done.stderr or done.stdout).strip().splitlines()[-1:] or [""]
+        problems.append(f"exit {done.returncode}: {tail[0][:300]}")
     litter = sorted(untracked() - before)
     if litter:
         problems.append(f"left files in the checkout: {', '.join(litter[:5])}")

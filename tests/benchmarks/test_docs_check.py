@@ -34,6 +34,11 @@ def test_figures_within_tolerance_pass_and_stale_ones_fail(docs_check, tmp_path,
     stale = _doc(tmp_path, "<!-- docs-check: tolerance 0.01 -->\n```sh\n$ echo 'ECT 15.2'\nECT 14.0\n```\n")
     assert docs_check.main([str(stale)]) == 1
     assert "quoted 14, now 15.2" in capsys.readouterr().out
+    # One shell for the transcript: $? is the command before's; a line no longer printed is stale.
+    status = _doc(tmp_path, "```sh\n$ false\n$ echo $?\n1\n$ echo gone\nstill here\n```\n")
+    assert docs_check.main([str(status)]) == 1
+    out = capsys.readouterr().out
+    assert "not printed any more: 'still here'" in out and "now 0" not in out
 
 
 def test_scripts_must_succeed_and_skips_are_honoured(docs_check, tmp_path, capsys) -> None:
