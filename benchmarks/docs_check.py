@@ -113,7 +113,8 @@ def stale_figures(quoted: str, actual: str, tolerance: float) -> list[str]:
     """For each quoted line (commentary left out): the actual line of the same words, and any
     of its numbers off by more than `tolerance` (relative)."""
     printed = {}
-    for line in actual.splitlines():
+    for line in actual.split("\n"):
+        line = line.rsplit("\r", 1)[-1]  # what a terminal shows of a progress bar's redrawn line
         printed.setdefault(skeleton(line), line)
     problems = []
     for line in quoted.splitlines():
@@ -148,7 +149,7 @@ def run_block(block: Block, env: dict[str, str], timeout: float) -> list[str]:
         script = "set -e\n" + block.text
     try:
         done = subprocess.run(
-            ["bash", "-c", script + " 2>&1"] if block.steps else ["bash", "-c", script],
+            ["bash", "-c", "exec 2>&1\n" + script] if block.steps else ["bash", "-c", script],
             cwd=REPO,
             env=env,
             capture_output=True,

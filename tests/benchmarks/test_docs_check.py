@@ -56,3 +56,8 @@ def test_a_block_that_litters_the_checkout_fails(docs_check, tmp_path, capsys) -
         assert "left files in the checkout: docs-check-litter.md" in capsys.readouterr().out
     finally:
         litter.unlink(missing_ok=True)
+
+
+def test_a_commands_stderr_is_its_own_output(docs_check, tmp_path) -> None:
+    doc = _doc(tmp_path, "```sh\n$ echo 'error 3' >&2; echo out\nerror 3\n$ echo next\nnext\n```\n")
+    assert docs_check.main([str(doc)]) == 0
