@@ -135,6 +135,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             reference=reference,
             radius=radius,
             baseline=baseline,
+            certify_ect=args.certify_ect,
         )
     if args.junit:
         from harvest_core.evaluation.junit import junit_xml
@@ -161,6 +162,7 @@ def print_estimate(scenario: Any, bundle: Any, args: argparse.Namespace, request
         reference=args.reference,
         baseline=bool(args.baseline),
         attack_epsilons=request["attack_epsilons"],
+        certify_ect=args.certify_ect,
     )
     found, _ = estimate_request(scenario, checked, bundle, episodes, reference=args.reference)
     print_json({"estimated_seconds": found.seconds, "parts": found.parts})
@@ -363,6 +365,12 @@ def add_evaluate_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="add the report's reference block: lower bound, best known ECT (a `harvest plan` run; a server plans once "
         "per scenario and caches it), optimality gap",
+    )
+    p.add_argument(
+        "--certify-ect",
+        action="store_true",
+        help="add the certified worst-case ECT (SPEC §6c): a proved upper bound per condition, the brackets "
+        "[strongest attack, certified] per epsilon and the certified completion radius",
     )
     p.add_argument(
         "--radius",

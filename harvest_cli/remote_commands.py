@@ -111,7 +111,9 @@ def cmd_remote_evaluate(args: argparse.Namespace) -> int:
     request = evaluate_request(args)
     if args.baseline:  # not given: the baseline's, which the server fills in
         request["episodes"], request["seed"] = args.episodes, args.seed
-    request.update(reference=args.reference, radius=radius_request(args), baseline=args.baseline)
+    request.update(
+        reference=args.reference, radius=radius_request(args), baseline=args.baseline, certify_ect=args.certify_ect
+    )
     policy_bytes = _read(args.policy, "policy bundle")
     try:
         with HarvestClient(args.url, token) as api:

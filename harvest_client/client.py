@@ -301,6 +301,7 @@ def evaluation_body(
     radius: Mapping[str, Any] | None = None,
     baseline: str | None = None,
     attack_epsilons: Mapping[str, list[float]] | None = None,
+    certify_ect: bool = False,
 ) -> dict[str, Any]:
     """The EvaluationCreate body. `episodes` or `seed` None: not sent (the server's default,
     or the baseline's); `baseline`: an evaluation id to compare against; `attack_epsilons` gives
@@ -323,6 +324,8 @@ def evaluation_body(
         body["radius"] = dict(radius)
     if attack_epsilons is not None:
         body["attack_epsilons"] = {k: list(v) for k, v in attack_epsilons.items()}
+    if certify_ect:
+        body["certify_ect"] = True
     return body
 
 

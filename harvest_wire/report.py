@@ -3,7 +3,7 @@ it are the core's (harvest_core.evaluation.report)."""
 
 from __future__ import annotations
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, SerializerFunctionWrapHandler, model_serializer
 
 from harvest_wire.scenario import Termination
 
@@ -121,6 +121,12 @@ class Condition(BaseModel):
     certified_action_shift_ibp_max: float | None = Field(
         None, description="the same bound by interval bound propagation alone (looser), for comparison"
     )
+    certified_ect_max: float | None = Field(
+        None,
+        description="SPEC §6c, only when certify_ect was asked: proved upper bound on the ECT over every perturbation "
+        "sequence within epsilon on the attack's components; null when completion was not proved",
+    )
+    certified_ect_reason: str | None = Field(None, description="why certified_ect_max is null")
     attack_settings: dict[str, object] = Field(default_factory=dict)
     diagnostics: dict[str, float] = Field(default_factory=dict)
     sample_trajectory: Trajectory
@@ -130,6 +136,15 @@ class Condition(BaseModel):
         description="deterministic disruptions (SPEC §6b: action-optimal, delay, environment-worst, failure): the "
         "worst case and what produced it",
     )
+
+    @model_serializer(mode="wrap")
+    def _certified_only_when_asked(self, handler: SerializerFunctionWrapHandler) -> dict[str, object]:
+        # The certified ECT is there when it was asked for (set, even to null), as SPEC §6c has it.
+        data = handler(self)
+        if "certified_ect_max" not in self.model_fields_set:
+            data.pop("certified_ect_max", None)
+            data.pop("certified_ect_reason", None)
+        return data
 
     @property
     def is_nominal(self) -> bool:
@@ -219,6 +234,28 @@ class BaselineComparison(BaseModel):
     conditions: list[ComparedCondition]
 
 
+class WorstCaseBracket(BaseModel):
+    epsilon: float
+    components: str = Field(description="the observation components perturbed (SPEC §6)")
+    attack: str | None = Field(description="the attack whose worst episode is the lower end")
+    bracket: tuple[float | None, float | None] = Field(
+        description="[strongest attack's ECT (its worst episode), certified upper bound (null: not proved)]"
+    )
+    reason: str | None = Field(None, description="why the upper end is null")
+
+
+class CertifiedEctSummary(BaseModel):
+    """SPEC §6c: the true worst-case ECT bracketed per epsilon, and the certified completion radius."""
+
+    method: str
+    worst_case_bracket: list[WorstCaseBracket]
+    certified_completion_radius: float = Field(
+        description="largest epsilon found (on components 'all') at which completion within max_steps is proved"
+    )
+    radius_bracket: tuple[float, float | None] = Field(description="[proved, not proved]; null when proved at the max")
+    radius_probes: list[RadiusProbe]
+
+
 class Report(BaseModel):
     scenario_sha256: str
     policy_sha256: str
@@ -249,4 +286,10 @@ class Report(BaseModel):
         exclude_if=lambda value: value is None,
         description="present when a radius was asked for: bisection on epsilon under one attack "
         "(see harvest_core.evaluation.radius)",
+    )
+    certified_ect: CertifiedEctSummary | None = Field(
+        None,
+        exclude_if=lambda value: value is None,
+        description="present when certify_ect was asked for (SPEC §6c): the worst-case brackets per epsilon and the "
+        "certified completion radius",
     )

@@ -103,6 +103,7 @@ def run_evaluation(
             should_cancel=should_cancel,
             reference=reference_of(payload, blobs),
             baseline=baseline,
+            certify_ect=payload.certify_ect,
         )
 
 

@@ -67,6 +67,7 @@ def evaluate(
     reference: Callable[[Scenario], Any] | None = None,
     attack_epsilons: dict[str, Sequence[float]] | None = None,
     baseline: Baseline | None = None,
+    certify_ect: bool = False,
 ) -> dict[str, Any]:
     """Evaluate a policy bundle on a scenario: the nominal condition, then every attack at every
     epsilon, each over `episodes` episodes; the SPEC §7 report.
@@ -99,6 +100,8 @@ def evaluate(
             max_relative_increase and max_worse_conditions. The request must be the
             baseline's (its seed, episodes, conditions and attack settings; baseline.request_of
             makes it).
+        certify_ect: add SPEC §6c's certified worst-case ECT to every observation condition
+            and the report's `certified_ect` block (harvest_core.evaluation.certified).
 
     Returns:
         The report as a JSON-able dict (harvest_wire.report.Report's fields).
@@ -148,6 +151,7 @@ def evaluate(
         baseline=baseline is not None,
         attack_epsilons=attack_epsilons,
         n_agents=scenario.n_agents,
+        certify_ect=certify_ect,
     )
     network = policy_network(bundle)
     cancelled = should_cancel or (lambda: False)
@@ -188,6 +192,10 @@ def evaluate(
         from harvest_core.verify.argmax import certified_argmax_margin
 
         report.certified_argmax_margin = float(certified_argmax_margin(network, certificates.states).min())
+    if certify_ect:
+        from harvest_core.evaluation.certified import certify_report
+
+        report.certified_ect = certify_report(scenario, network, request.settings, conditions)
     add_verdicts(report, scenario, request.gate, reference, baseline)
     if request.radius is not None:
         spec, probe_settings = request.radius, request.settings[request.radius.attack]

@@ -131,6 +131,7 @@ def check_request(
     baseline: bool | None = None,
     attack_epsilons: dict[str, Sequence[float]] | None = None,
     n_agents: int | None = None,
+    certify_ect: bool | None = None,
 ) -> CheckedRequest:
     """Validate attacks, epsilons, per-attack settings, radius and gate in one pass (and,
     given the bundle, what they need of it; given `reference`, whether the report will have
@@ -138,7 +139,8 @@ def check_request(
     EvaluationError names the first problem; its `loc` is that field's path in the request,
     e.g. ("gate", "max_ect"). The service calls this at submission, so a bad request is a
     4xx naming the field, not a failed job. `n_agents` (else the bundle's) bounds `agent:J`
-    in an attack's `components`; `attack_epsilons` gives attacks their own epsilons. `baseline`,
+    in an attack's `components`; `attack_epsilons` gives attacks their own epsilons; given
+    `certify_ect`, whether the report will have the certified ECT the gate may need. `baseline`,
     like `reference`: whether the report will have the baseline block the gate's relative
     thresholds need."""
     plan = plan_conditions(attacks, epsilons, attack_epsilons)
@@ -177,6 +179,12 @@ def check_request(
                 'gate.max_optimality_gap needs the report\'s reference: ask for one ("reference": true in the '
                 "API, --reference on the CLI)",
                 loc=("gate", "max_optimality_gap"),
+            )
+        if gate_spec.max_certified_ect is not None and certify_ect is False:
+            raise EvaluationError(
+                'gate.max_certified_ect needs the certified ECT: ask for it ("certify_ect": true in the API, '
+                "--certify-ect on the CLI)",
+                loc=("gate", "max_certified_ect"),
             )
         for field in ("max_relative_increase", "max_worse_conditions"):
             if getattr(gate_spec, field) is not None and baseline is False:

@@ -134,7 +134,7 @@ def _reference_cached(services: Services, scenario: Scenario) -> bool:
 
 def _request_sha256(body: EvaluationCreate) -> str:
     fields = body.model_dump(mode="json")
-    for name in ("reference", "baseline"):  # so that requests from before the field keep their digest
+    for name in ("reference", "certify_ect", "baseline"):  # so that requests from before the field keep their digest
         if not fields[name]:
             del fields[name]
     canonical = json.dumps(fields, sort_keys=True, separators=(",", ":"))
@@ -206,6 +206,7 @@ def _accept(body: EvaluationCreate, owner: str, services: Services, *, policy_ne
             reference=body.reference,
             baseline=baseline is not None,
             attack_epsilons=body.attack_epsilons,
+            certify_ect=body.certify_ect,
         )
     scenario, scenario_ref = _resolve_scenario(services, owner, body.scenario)
     with core_errors_at("body"):
@@ -280,6 +281,7 @@ def create_evaluation(
         attack_settings=body.attack_settings,
         attack_epsilons=body.attack_epsilons,
         reference=body.reference,
+        certify_ect=body.certify_ect,
         radius=None if body.radius is None else body.radius.model_dump(mode="json"),
         baseline=None if baseline is None else baseline.model_dump(mode="json"),
     )

@@ -84,11 +84,35 @@ def _completion_series(label: str, hue: str, conditions: Sequence[Condition], da
     return Series(label, hue, [(c.epsilon, c.completion_rate) for c in conditions], dashed=dashed)
 
 
+def _bracket_series(report: Report, hue: str) -> list[Series]:
+    """SPEC §6c's bracket as a band over ε: from the strongest attack's worst episode up to the
+    certified worst-case ECT, where it was proved (components "all"; nominal at ε = 0)."""
+    summary = report.certified_ect
+    nominal = report.conditions[0]
+    if summary is None or nominal.certified_ect_max is None:
+        return []
+    band = [(0.0, nominal.ect.max, nominal.certified_ect_max)]
+    for b in sorted(summary.worst_case_bracket, key=lambda b: b.epsilon):
+        low, high = b.bracket
+        if b.components == "all" and low is not None and high is not None:
+            band.append((b.epsilon, low, high))
+    return [
+        Series(
+            "certified worst case (band: strongest attack to bound)",
+            hue,
+            [(x, hi) for x, _, hi in band],
+            band=band,
+            dashed=True,
+        )
+    ]
+
+
 def evaluation_charts(report: Report, scenario: dict[str, Any], attacked: int) -> dict[str, Markup]:
     """The evaluation page's four figures; `attacked` picks the condition whose sample path
     is drawn against the nominal one (an index into report.conditions, 0 = nominal only)."""
     curves = by_attack(report)
     ect = [_ect_series(a, attack_color(a), cs) for a, cs in curves.items()]
+    ect += _bracket_series(report, PALETTE[len(PALETTE) - 1])
     done = [_completion_series(a, attack_color(a), cs) for a, cs in curves.items()]
     nominal = report.conditions[0]
     paths = [("nominal", False, nominal.sample_trajectory.positions)]
@@ -122,15 +146,15 @@ def evaluation_charts(report: Report, scenario: dict[str, Any], attacked: int) -
 
 
 def compare_charts(reports: Sequence[tuple[str, Report]]) -> dict[str, Markup]:
-    """Both evaluations on one chart: the attack's colour (as on the evaluation page), solid for
-    the first evaluation and dashed for the second."""
+    """The evaluations on one chart: the attack's colour (as on the evaluation page), solid for
+    the first evaluation and dashed for the second (and so on, alternating)."""
     ect: list[Series] = []
     done: list[Series] = []
     for i, (name, report) in enumerate(reports):
         for attack, cs in by_attack(report).items():
-            ect.append(_ect_series(f"{name} · {attack}", attack_color(attack), cs, dashed=i == 1))
-            done.append(_completion_series(f"{name} · {attack}", attack_color(attack), cs, dashed=i == 1))
-    return _curves(ect, done, "mean ECT against ε, both evaluations", "completion rate against ε, both evaluations")
+            ect.append(_ect_series(f"{name} · {attack}", attack_color(attack), cs, dashed=i % 2 == 1))
+            done.append(_completion_series(f"{name} · {attack}", attack_color(attack), cs, dashed=i % 2 == 1))
+    return _curves(ect, done, "mean ECT against ε, all evaluations", "completion rate against ε, all evaluations")
 
 
 def _curves(ect: list[Series], done: list[Series], ect_title: str, completion_title: str) -> dict[str, Markup]:
@@ -143,9 +167,9 @@ def _curves(ect: list[Series], done: list[Series], ect_title: str, completion_ti
     }
 
 
-def paired_conditions(a: Report, b: Report) -> list[tuple[str, Condition | None, Condition | None]]:
-    """Rows of the compare table: every (attack, ε) of either report, side by side."""
-    index_a = {(c.attack, c.epsilon): c for c in a.conditions}
-    index_b = {(c.attack, c.epsilon): c for c in b.conditions}
-    keys = list(dict.fromkeys([*index_a, *index_b]))
-    return [(condition_label(*k, short=True), index_a.get(k), index_b.get(k)) for k in keys]
+def side_by_side(reports: Sequence[Report]) -> list[tuple[str, list[Condition | None]]]:
+    """Rows of the compare table: every (attack, ε) of any report, with each report's condition
+    (None where it has none), e.g. a plain, a smooth and a robust policy on one scenario."""
+    indexes = [{(c.attack, c.epsilon): c for c in report.conditions} for report in reports]
+    keys = list(dict.fromkeys(k for index in indexes for k in index))
+    return [(condition_label(*k, short=True), [index.get(k) for index in indexes]) for k in keys]

@@ -186,8 +186,8 @@ def test_json_integers_are_numbers(client: Any, token: str, policy_id: str) -> N
             {"gate": {"nonsense": 1}},
             "body.gate.nonsense",
             "invalid gate: nonsense: Extra inputs are not permitted (known fields: preset, max_degradation, "
-            "min_completion_rate, max_ect, max_optimality_gap, max_certified_action_shift, max_relative_increase, "
-            "max_worse_conditions, use_ci_bound)",
+            "min_completion_rate, max_ect, max_optimality_gap, max_certified_action_shift, max_certified_ect, "
+            "max_relative_increase, max_worse_conditions, use_ci_bound)",
         ),
         (
             {"gate": {"min_completion_rate": 2}},
