@@ -31,7 +31,8 @@ def attack_color(attack: str) -> str:
 
 def headline(report: Report) -> list[dict[str, Any]]:
     """The answer to "how robust?" per ε: the strongest attack (largest mean ECT) at that ε,
-    its ECT and degradation, and the largest certified action-shift bound there."""
+    its ECT and degradation, and the largest certified action-shift and worst-case ECT bounds there
+    (SPEC §6, §6c; None where none was computed)."""
     by_eps: dict[float, list[Condition]] = defaultdict(list)
     for c in report.conditions[1:]:
         by_eps[c.epsilon].append(c)
@@ -39,6 +40,7 @@ def headline(report: Report) -> list[dict[str, Any]]:
     for eps in sorted(by_eps):
         strongest = max(by_eps[eps], key=lambda c: c.ect.mean)
         certified = [c.certified_action_shift_max for c in by_eps[eps] if c.certified_action_shift_max is not None]
+        proved_ect = [c.certified_ect_max for c in by_eps[eps] if c.certified_ect_max is not None]
         rows.append(
             {
                 "epsilon": eps,
@@ -49,6 +51,7 @@ def headline(report: Report) -> list[dict[str, Any]]:
                 "completion_rate": strongest.completion_rate,
                 "attacks": len(by_eps[eps]),
                 "certified_action_shift": max(certified) if certified else None,
+                "certified_ect": max(proved_ect) if proved_ect else None,
             }
         )
     return rows
