@@ -174,6 +174,11 @@ class GateCheck(BaseModel):
 class GateResult(BaseModel):
     passed: bool
     checks: list[GateCheck]
+    thresholds: dict[str, float | int | bool | str] = Field(
+        default_factory=dict,
+        description="the gate that applied: every threshold set (a preset expanded), use_ci_bound, and the preset "
+        "named, if any; empty in reports from before it was recorded",
+    )
 
 
 class Reference(BaseModel):
@@ -197,6 +202,36 @@ class Reference(BaseModel):
         exclude_if=lambda value: value is None,
         description="nominal mean ECT / proved_lower_bound - 1: a proved upper bound on the true gap, tighter",
     )
+    warning: str | None = Field(
+        default=None,
+        exclude_if=lambda value: value is None,
+        description="there when the reference plan was no better than the policy itself (the gap is then 0 by "
+        "construction)",
+    )
+
+
+class ComparedCondition(BaseModel):
+    """One condition of the challenger beside the baseline's (champion against challenger)."""
+
+    attack: str
+    epsilon: float
+    baseline_ect_mean: float
+    baseline_ect_ci95: tuple[float, float]
+    baseline_completion_rate: float
+    ect_mean: float
+    ect_ci95: tuple[float, float]
+    completion_rate: float
+    delta: float = Field(description="mean ECT - baseline mean ECT (time units; positive: slower than the baseline)")
+    relative_delta: float = Field(description="mean ECT / baseline mean ECT - 1")
+    verdict: str = Field(
+        description="worse (95% interval entirely above the baseline's), better (entirely below) or ~ (overlapping)"
+    )
+
+
+class BaselineComparison(BaseModel):
+    source: str = Field(description="where the baseline came from: a report file or an evaluation id")
+    policy_sha256: str = Field(description="the baseline's policy")
+    conditions: list[ComparedCondition]
 
 
 class WorstCaseBracket(BaseModel):
@@ -233,6 +268,12 @@ class Report(BaseModel):
     # SPEC §7: there only when a reference was asked for (the CLI and the API alike).
     reference: Reference | None = Field(default=None, exclude_if=lambda value: value is None)
     gate: GateResult | None = None
+    baseline: BaselineComparison | None = Field(
+        None,
+        exclude_if=lambda value: value is None,
+        description="present when evaluated against a baseline (champion against challenger): both columns and the "
+        "deltas per condition",
+    )
     certified_argmax_margin: float | None = Field(
         None,
         exclude_if=lambda value: value is None,

@@ -128,6 +128,7 @@ def check_request(
     bundle: PolicyBundle | None = None,
     radius: dict[str, Any] | None = None,
     reference: bool | None = None,
+    baseline: bool | None = None,
     attack_epsilons: dict[str, Sequence[float]] | None = None,
     n_agents: int | None = None,
     certify_ect: bool | None = None,
@@ -139,7 +140,9 @@ def check_request(
     e.g. ("gate", "max_ect"). The service calls this at submission, so a bad request is a
     4xx naming the field, not a failed job. `n_agents` (else the bundle's) bounds `agent:J`
     in an attack's `components`; `attack_epsilons` gives attacks their own epsilons; given
-    `certify_ect`, whether the report will have the certified ECT the gate may need."""
+    `certify_ect`, whether the report will have the certified ECT the gate may need. `baseline`,
+    like `reference`: whether the report will have the baseline block the gate's relative
+    thresholds need."""
     plan = plan_conditions(attacks, epsilons, attack_epsilons)
     agents = n_agents if n_agents is not None else (bundle.manifest.n_agents if bundle is not None else None)
     with errors_at("radius"):
@@ -162,7 +165,11 @@ def check_request(
             try:
                 parsed[name] = get_attack(name).settings_model.model_validate(given.get(name, {}))
             except ValidationError as exc:
-                raise invalid(exc, EvaluationError, f"settings of attack {name!r}", "settings") from None
+                error = invalid(exc, EvaluationError, f"settings of attack {name!r}", "settings")
+                if error.type == "extra_forbidden":  # a typo: say what is spelt right
+                    known = ", ".join(get_attack(name).settings_model.model_fields) or "none"
+                    error = EvaluationError(f"{error} (known fields: {known})", loc=error.loc, type=error.type)
+                raise error from None
     gate_spec = None
     if gate is not None:
         with errors_at("gate"):
@@ -179,6 +186,13 @@ def check_request(
                 "--certify-ect on the CLI)",
                 loc=("gate", "max_certified_ect"),
             )
+        for field in ("max_relative_increase", "max_worse_conditions"):
+            if getattr(gate_spec, field) is not None and baseline is False:
+                raise EvaluationError(
+                    f"gate.{field} is relative to a baseline: give one (--baseline REPORT.json on the CLI, "
+                    '"baseline": EVALUATION_ID in the API)',
+                    loc=("gate", field),
+                )
     checked = CheckedRequest(plan, parsed, gate_spec, radius_spec)
     if bundle is not None:
         checked.check_policy(bundle)

@@ -228,3 +228,10 @@ def test_manifest_must_match_the_tensors(moving_network) -> None:
         )
         with pytest.raises(BundleError, match=pattern):
             read_bundle(data)
+
+
+def test_a_file_that_is_not_safetensors_says_so() -> None:
+    # Its first 8 bytes read as a huge length: the message says what the file is not, first.
+    with pytest.raises(BundleError) as info:
+        read_bundle(b"# a text file, not a policy\n" * 40)
+    assert str(info.value).startswith("not a safetensors file") and "policy import" in str(info.value)

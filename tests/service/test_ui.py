@@ -89,7 +89,15 @@ def test_dashboard_end_to_end(app_stack: tuple[TestClient, Database, Worker], po
     listing = client.get("/ui/evaluations").text
     assert listing.count("verdict-passed") == 1 and listing.count("verdict-failed") == 1 and passed in listing
     page = client.get(f"/ui/evaluations/{failed}").text
-    policy = re.search(r"<dd><code>(po_\w+)</code>", page).group(1)  # type: ignore[union-attr]
+    policy = re.search(r"<code>(po_\w+)</code> \(sha256", page).group(1)  # type: ignore[union-attr]
+    # Named as a person names them: the uploaded file and the scenario's name, not ids.
+    assert re.search(r"<h1>[^<]*\.safetensors on paper-4-targets", page), page[:2000]
+    # "How robust?" first: one headline row per epsilon, the strongest attack at each.
+    headline = page.split('id="headline"')[1].split("</table>")[0]
+    assert headline.count("<tr>") == 1 + 2 and page.index('id="headline"') < page.index('id="gate-checks"')
+    # The gate as a table, failures first, and what it checked.
+    checks = page.split('id="gate-checks"')[1].split("</table>")[0]
+    assert checks.index("FAIL") < checks.index("pass") and "Checked: max_degradation 10, min_completion_rate 0" in page
     filtered = client.get(f"/ui/evaluations?policy={policy}").text  # each run uploaded its own row
     assert failed in filtered and passed not in filtered
     for section in ("chart-ect", "chart-completion", "chart-map", "chart-targets", "gate-checks"):
@@ -143,6 +151,35 @@ def test_sign_in_redirects_only_to_the_dashboard(app_stack: tuple[TestClient, Da
     for target in ("https://evil.example/", "//evil.example", "/ui//evil.example", "/v1/policies"):
         response = client.post("/ui/signin", data={"api_key": token, "next": target}, follow_redirects=False)
         assert response.headers["location"] == "/ui/evaluations", target
+
+
+def test_the_form_asks_for_reference_radius_and_settings_and_keeps_them_after_an_error(
+    app_stack: tuple[TestClient, Database, Worker],
+) -> None:
+    client, db, _ = app_stack
+    _sign_in(client, create_key(db, "alice")[1])
+    page = client.get("/ui/new").text
+    for field in ("reference", "radius_attack", "attack_settings", "max_optimality_gap", "max_certified_action_shift"):
+        assert f'id="{field}"' in page, field
+    form = {
+        "csrf": _csrf(page),
+        "policy": "po_nope",
+        "scenario": "preset:paper-4-targets",
+        "attacks": ["pgd", "uniform"],
+        "epsilons": "0.05",
+        "attack_settings": '{"pgd": {"stepz": 3}}',
+        "reference": "on",
+        "radius_attack": "pgd",
+        "gate": "on",
+        "max_degradation": "0.2",
+    }
+    bad = client.post("/ui/evaluations", data=form)
+    # The typo is named with the fields it could have been, and every choice is still there.
+    assert bad.status_code == 422 and "stepz" in bad.text and "known fields: steps" in bad.text
+    for attack in ("pgd", "uniform"):
+        assert re.search(rf'id="attack-{attack}" checked', bad.text), attack
+    assert 'id="reference" checked' in bad.text and '<option value="pgd" selected>' in bad.text
+    assert "{&#34;pgd&#34;: {&#34;stepz&#34;: 3}}" in bad.text or '{"pgd": {"stepz": 3}}' in bad.text
 
 
 def test_evaluation_page_shows_both_gaps_of_the_reference(
