@@ -71,3 +71,37 @@ def test_the_openapi_document_names_every_registered_attack(client: Any) -> None
     schema = client.get("/openapi.json").json()["components"]["schemas"]
     assert schema["EvaluationCreate"]["properties"]["attacks"]["items"]["enum"] == list(ATTACK_NAMES)
     assert "worst_case" in schema["Condition"]["properties"]
+
+
+def test_a_disruption_evaluation_runs_end_to_end_and_its_page_shows_it(settings: Any, policy_bytes: bytes) -> None:
+    from harvest_store.db import Database
+    from service.auth import create_key
+    from service.main import create_app
+    from tests.service.api_helpers import TestClient
+    from workers.config import WorkerSettings
+    from workers.store import JobStore
+    from workers.worker import Worker
+
+    with TestClient(create_app(settings), base_url="http://testserver") as client:
+        db = Database(settings.database_url)
+        _, token = create_key(db, "t")
+        worker = Worker(
+            JobStore(db),
+            WorkerSettings(database_url=settings.database_url, data_dir=settings.data_dir, poll_seconds=0.05),
+        )
+        policy = upload(client, token, policy_bytes).json()["id"]
+        body = {"policy": policy, "attacks": ["delay", "failure"], "episodes": 2}
+        body["attack_epsilons"] = {"delay": [1], "failure": [0.5]}
+        job = _submit(client, token, body).json()
+        assert worker.run_once()
+        done = client.get(f"/v1/evaluations/{job['id']}", headers=bearer(token)).json()
+        assert done["status"] == "succeeded", done
+        conditions = {c["attack"]: c for c in done["result"]["conditions"]}
+        assert conditions["delay"]["worst_case"]["delay"] == 1
+        assert conditions["failure"]["episodes"] == 3 and "agent" in conditions["failure"]["worst_case"]
+        signed = client.post("/ui/signin", data={"api_key": token, "next": "/ui/new"}, follow_redirects=False)
+        assert signed.status_code == 303
+        page = client.get(f"/ui/evaluations/{job['id']}").text
+        assert 'id="chart-disruptions"' in page and "1 steps late" not in page
+        assert f"agent {conditions['failure']['worst_case']['agent']} stops at step" in page
+        db.dispose()
