@@ -148,3 +148,15 @@ def test_a_non_problem_error_body_still_raises_typed() -> None:
     api, _, _ = _scripted([lambda r: httpx.Response(404, text="<html>nginx</html>")])
     with pytest.raises(NotFound, match="nginx"):
         api.get_policy("po_000000000000000000000001")
+
+
+def test_the_client_sends_a_disruptions_own_epsilons(client: TestClient, token: str, policy_bytes: bytes) -> None:
+    api = HarvestClient(token=token, http=client)
+    policy, _ = api.ensure_policy(policy_bytes)
+    job = api.create_evaluation(
+        "preset:paper-4-targets", policy.id, attacks=["delay"], attack_epsilons={"delay": [1, 2]}, episodes=1
+    )
+    assert job.status.value == "queued"
+    with pytest.raises(InvalidRequest) as bad:
+        api.create_evaluation("preset:paper-4-targets", policy.id, attacks=["delay"], attack_epsilons={"delay": [1.5]})
+    assert bad.value.fields == ["body.attack_epsilons.delay[0]"]
