@@ -158,6 +158,12 @@ class EvaluationCreate(BaseModel):
         description="add the report's `reference` block (SPEC §7): lower bound, best known ECT (a plan computed once "
         "per scenario sha256 and cached), optimality gap; needed by the gate's max_optimality_gap",
     )
+    certify_ect: bool = Field(
+        default=False,
+        description="add SPEC §6c's certified worst-case ECT: certified_ect_max on every observation condition and "
+        "the report's `certified_ect` block (brackets per epsilon, certified completion radius); needed by the gate's "
+        "max_certified_ect",
+    )
 
     radius: RadiusSpec | None = Field(
         default=None,
@@ -206,6 +212,7 @@ class EvaluationSummary(BaseModel):
     seed: int
     gate: GateSpec | None = Field(description="the gate asked for, its defaults filled in")
     reference: bool = Field(default=False, description="the report has a `reference` block")
+    certify_ect: bool = Field(default=False, description="the report has the certified worst-case ECT (SPEC §6c)")
     attempts: int
     max_attempts: int
     cancel_requested: bool

@@ -37,6 +37,13 @@ class GateSpec(BaseModel):
         allow_inf_nan=False,
         description="largest allowed certified bound on the per-agent action shift (same units as positions)",
     )
+    max_certified_ect: float | None = Field(
+        None,
+        gt=0,
+        allow_inf_nan=False,
+        description="largest allowed certified worst-case ECT (SPEC §6c; needs certify_ect): a proof over every "
+        "perturbation sequence, not a measurement",
+    )
     use_ci_bound: bool = Field(True, description="judge ECT by the upper end of its 95% interval, not the mean")
 
 
@@ -48,7 +55,7 @@ class RadiusSpec(BaseModel):
     attack: str = Field(max_length=64, description="the attack whose radius to find (not 'none')")
     max_epsilon: float = Field(0.2, gt=0, le=10, allow_inf_nan=False, description="upper end of the search")
     tolerance: float = Field(
-        0.005, gt=0, le=10, allow_inf_nan=False, description="stop when the bracket is this narrow"
+        0.005, gt=0, le=10, allow_inf_nan=False, description="stop when the bracket is this narrow; below max_epsilon"
     )
     max_shift: float | None = Field(
         None,
