@@ -138,8 +138,10 @@ class Condition(BaseModel):
     )
 
     @model_serializer(mode="wrap")
-    def _certified_only_when_asked(self, handler: SerializerFunctionWrapHandler) -> dict[str, object]:
+    def _certified_only_when_asked(self, handler: SerializerFunctionWrapHandler):  # noqa: ANN202
         # The certified ECT is there when it was asked for (set, even to null), as SPEC §6c has it.
+        # No return annotation: pydantic then documents the fields themselves (a `dict` return
+        # type would make the API document's Condition an untyped object).
         data = handler(self)
         if "certified_ect_max" not in self.model_fields_set:
             data.pop("certified_ect_max", None)
