@@ -379,6 +379,17 @@ async def start(request: Request) -> Response:
     return RedirectResponse(f"/ui/evaluations/{job.id}", status_code=303)
 
 
+def attack_epsilons_of(text: str) -> dict[str, list[float]]:
+    """The form's "delay: 1 2; failure: 0.5" as the API's attack_epsilons (ValueError when malformed)."""
+    own: dict[str, list[float]] = {}
+    for part in filter(None, (p.strip() for p in text.split(";"))):
+        name, colon, values = part.partition(":")
+        if not colon or not name.strip():
+            raise ValueError(f"attack epsilons: {part!r} is not NAME: E E ... (e.g. delay: 1 2; failure: 0.5)")
+        own[name.strip()] = [float(e) for e in values.replace(",", " ").split()]
+    return own
+
+
 def _request_body(fields: dict[str, Any]) -> dict[str, Any]:
     """The form as the JSON body the API takes (ValueError for a number that is not one)."""
     body: dict[str, Any] = {
@@ -389,6 +400,9 @@ def _request_body(fields: dict[str, Any]) -> dict[str, Any]:
         "episodes": int(fields.get("episodes") or 100),
         "seed": int(fields.get("seed") or 0),
     }
+    own = attack_epsilons_of(fields.get("attack_epsilons", ""))
+    if own:
+        body["attack_epsilons"] = own
     if fields.get("gate") == "on":
         gate: dict[str, Any] = {"use_ci_bound": fields.get("use_ci_bound") == "on"}
         for name in ("max_degradation", "min_completion_rate", "max_ect"):

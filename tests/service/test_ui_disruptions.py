@@ -29,3 +29,14 @@ def test_disruptions_get_their_own_chart_and_the_worst_case_is_on_the_map() -> N
     worst = report.conditions[failure].worst_case
     label = "(worst case)" if worst.trajectory is not None else "failure ε=0.5"
     assert label in str(charts["map"])
+
+
+def test_the_new_evaluation_form_takes_an_attacks_own_epsilons() -> None:
+    import pytest
+
+    from service.ui.routes import attack_epsilons_of
+
+    assert attack_epsilons_of("delay: 1 2; failure: 0.5") == {"delay": [1.0, 2.0], "failure": [0.5]}
+    assert attack_epsilons_of("  ") == {}
+    with pytest.raises(ValueError, match="NAME: E E"):
+        attack_epsilons_of("delay 1 2")
