@@ -142,6 +142,7 @@ def check_request(
     `certify_ect`, whether the report will have the certified ECT the gate may need."""
     plan = plan_conditions(attacks, epsilons, attack_epsilons)
     agents = n_agents if n_agents is not None else (bundle.manifest.n_agents if bundle is not None else None)
+    _check_failure(attacks, agents)
     with errors_at("radius"):
         radius_spec = parse_radius(radius)
     given = attack_settings or {}
@@ -185,9 +186,19 @@ def check_request(
     return checked
 
 
-def check_components(attack_settings: dict[str, Any] | None, n_agents: int) -> None:
-    """Every attack's `components` against the scenario's agents (once they are known: the
-    service resolves the scenario after checking the request). EvaluationError naming the field."""
+def _check_failure(attacks: Sequence[str], n_agents: int | None) -> None:
+    if n_agents == 1 and "failure" in attacks:
+        raise EvaluationError(
+            "attacks: failure needs at least two agents: with one, the drone lost leaves no one to finish the mission",
+            loc=("attacks", list(attacks).index("failure")),
+        )
+
+
+def check_agents(attacks: Sequence[str], attack_settings: dict[str, Any] | None, n_agents: int) -> None:
+    """What the request asks of the scenario's agents, once they are known (the service resolves
+    the scenario after checking the request): `failure` needs two, and every attack's
+    `components` agent:J an agent J < M. EvaluationError naming the field."""
+    _check_failure(attacks, n_agents)
     for name, settings in (attack_settings or {}).items():
         with errors_at("attack_settings", name):
             _check_components(name, settings, n_agents)

@@ -15,7 +15,7 @@ from fastapi import APIRouter, Header, Query, Response
 from fastapi.concurrency import run_in_threadpool
 
 from harvest_core.evaluation.cost import describe, estimate_request
-from harvest_core.evaluation.request import CheckedRequest, check_components, check_request
+from harvest_core.evaluation.request import CheckedRequest, check_agents, check_request
 from harvest_core.policies.bundle import PolicyBundle
 from harvest_core.sim.scenario import Scenario, scenario_sha256
 from harvest_store.blobs import BlobMissing
@@ -185,8 +185,8 @@ def create_evaluation(
         )
     scenario, scenario_ref = _resolve_scenario(services, owner, body.scenario)
     with core_errors_at("body"):
-        # `components` "agent:J" names an agent of this scenario (J < M).
-        check_components(body.attack_settings, scenario.n_agents)
+        # failure needs two agents, and `components` "agent:J" an agent of this scenario (J < M).
+        check_agents(body.attacks, body.attack_settings, scenario.n_agents)
     check_limits(scenario, services.settings, ["body", "scenario"])
     policy = find_policy(services, owner, body.policy)
     if policy is None:

@@ -320,3 +320,11 @@ def test_action_noise_comes_after_the_clip_of_rho_and_before_the_bounds_clamp(pa
     end = env.endpoints(positions, rho, torch.zeros_like(rho), eta)
     want = t64([[[10.0, 5.0], [6.1, 4.8], [5.0, 5.0]], [[4.95, 5.05], [5.0, 5.0], [5.0, 10.0]]])
     torch.testing.assert_close(end, want, rtol=0, atol=1e-12)
+
+
+def test_failure_with_one_agent_is_refused_naming_the_field():
+    from harvest_core.evaluation.request import check_request
+
+    with pytest.raises(EvaluationError, match="at least two agents") as err:
+        check_request(["uniform", "failure"], [0.5], n_agents=1)
+    assert err.value.loc == ("attacks", 1)
