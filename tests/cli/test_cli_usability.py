@@ -15,6 +15,7 @@ from harvest_cli import train_command
 from harvest_cli.errors import OneLineParser
 from harvest_cli.main import main
 from harvest_core import __version__
+from harvest_core.attacks import ATTACK_NAMES
 from harvest_core.policies.bundle import load_bundle
 from harvest_core.sim.scenario import PRESETS, load_scenario
 
@@ -55,7 +56,9 @@ def test_presets_show_writes_a_scenario_file(capsys, tmp_path) -> None:
 def test_attacks_lists_settings_with_defaults(capsys) -> None:
     code, out, _ = run(capsys, "attacks", "--json")
     catalog = {a["name"]: a for a in json.loads(out)}
-    assert code == 0 and set(catalog) == {"none", "uniform", "learned", "pgd", "optimal", "critic"}
+    assert code == 0 and list(catalog) == list(ATTACK_NAMES)  # observation attacks and disruptions (SPEC §6b)
+    assert catalog["delay"]["disrupts"] == "timing" and "whole steps" in catalog["delay"]["epsilon_means"]
+    assert catalog["pgd"]["components"] and not catalog["failure"]["components"]
     assert catalog["pgd"]["settings"]["steps"]["default"] == 10
     assert catalog["pgd"]["settings"]["step_size"]["default"] == 0.25
     assert catalog["uniform"]["settings"]["support"]["enum"] == ["symmetric", "positive"]
