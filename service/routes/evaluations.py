@@ -18,7 +18,7 @@ from sqlalchemy import Row
 from harvest_core.evaluation.baseline import Baseline, baseline_of_report, request_of
 from harvest_core.evaluation.cost import Estimate, describe, estimate_request
 from harvest_core.evaluation.limits import limit_problems
-from harvest_core.evaluation.request import CheckedRequest, check_components, check_request
+from harvest_core.evaluation.request import CheckedRequest, check_agents, check_request
 from harvest_core.policies.bundle import PolicyBundle
 from harvest_core.sim.scenario import Scenario, scenario_sha256
 from harvest_store.blobs import BlobMissing
@@ -210,8 +210,8 @@ def _accept(body: EvaluationCreate, owner: str, services: Services, *, policy_ne
         )
     scenario, scenario_ref = _resolve_scenario(services, owner, body.scenario)
     with core_errors_at("body"):
-        # `components` "agent:J" names an agent of this scenario (J < M).
-        check_components(body.attack_settings, scenario.n_agents)
+        # failure needs two agents, and `components` "agent:J" an agent of this scenario (J < M).
+        check_agents(body.attacks, body.attack_settings, scenario.n_agents)
     check_limits(scenario, services.settings, ["body", "scenario"])
     if not policy_needed and not body.policy:
         return Accepted(body, scenario, scenario_ref, baseline, None, None)
