@@ -13,7 +13,7 @@ from tests.workers.fake_jobs import gated_report
 from tests.workers.job_helpers import make_payload
 from workers.jobs import JobStatus, ReportText
 from workers.store import JobStore
-from workers.worker import report_text
+from workers.worker import InvalidReport, report_text
 
 
 @pytest.mark.parametrize("passed", [None, True, False])
@@ -33,16 +33,13 @@ def test_a_report_is_stored_as_report_serialises_it(store: JobStore, passed: boo
     assert done is not None and done.result == json.loads(stored.text)
 
 
-def test_what_is_not_a_report_is_stored_as_it_was(store: JobStore) -> None:
-    """A stand-in's result, and a report that would not read back to itself (a NaN serialises
-    as null, which does not validate as a float): the dict, untagged, validated when read."""
-    not_a_report = {"episodes": 4}
-    assert report_text(not_a_report) is not_a_report
+def test_what_is_not_a_report_is_refused_naming_why(store: JobStore) -> None:
+    """Issue 28, D4: a result that is not a SPEC §7 report (a stand-in's dict, a report with a
+    NaN, which would serialise as null where the schema says number) is never stored: the
+    worker fails the job with this reason (tests/workers/test_worker_loop.py)."""
+    with pytest.raises(InvalidReport, match="not a SPEC §7 report"):
+        report_text({"episodes": 4})
     nan = gated_report(True)
     nan["conditions"][0]["degradation"] = math.nan
-    assert report_text(nan) is nan
-    job, _ = store.enqueue(owner="key_a", payload=make_payload(1))
-    claim = store.claim("w", 30)
-    assert claim is not None and store.finish(job.id, claim.lease_token, JobStatus.SUCCEEDED, result=not_a_report)
-    done = store.get("key_a", job.id)
-    assert done is not None and (done.result, done.result_format, done.gate_passed) == (not_a_report, None, None)
+    with pytest.raises(InvalidReport, match=r"conditions\[0\]\.degradation is not a finite number"):
+        report_text(nan)
