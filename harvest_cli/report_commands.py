@@ -31,9 +31,9 @@ def _verdict(report: dict[str, Any], condition: dict[str, Any]) -> str:
             return "pass" if all(c["passed"] for c in checks) else "FAIL"
     if condition["attack"] == NOMINAL:
         return "nominal"
-    low, high = condition["ect"]["ci95"]
-    n_low, n_high = report["conditions"][0]["ect"]["ci95"]
-    return "worse" if low > n_high else "better" if high < n_low else "~"
+    from harvest_core.evaluation.baseline import worse_than
+
+    return worse_than(condition["ect"]["ci95"], report["conditions"][0]["ect"]["ci95"])
 
 
 def worst_case_words(condition: dict[str, Any]) -> str:
@@ -44,37 +44,42 @@ def worst_case_words(condition: dict[str, Any]) -> str:
     if "agent" in worst:
         return f"agent {worst['agent']} stops at step {worst['step']}"
     if "delay" in worst:
-        return f"{worst['delay']} steps late"
+        return f"{worst['delay']} step{'' if worst['delay'] == 1 else 's'} late"
     if "factors" in worst:
         parts = []
         for name, f in worst["factors"].items():
             values = f if isinstance(f, list) else [f]
-            parts.append(f"{name} x{'/'.join(f'{v:.3g}' for v in values)}")
+            parts.append(f"{name} x{'/'.join(f'{v:.4g}' for v in values)}")
         return ", ".join(parts)
     return f"ECT {worst['ect']:.3f}"
 
 
 def summary_table(report: dict[str, Any]) -> str:
     """One row per condition: attack, epsilon, ECT mean [CI95], completion, degradation, verdict,
-    and, when a deterministic disruption ran, its worst case."""
+    when a deterministic disruption ran its worst case, and with a baseline its ECT and the change."""
+    baseline = {(b["attack"], b["epsilon"]): b for b in (report.get("baseline") or {}).get("conditions", [])}
+    header: tuple[str, ...] = ("attack", "epsilon", "ECT mean", "CI95", "completed", "degradation", "verdict")
     with_worst = any(c.get("worst_case") for c in report["conditions"])
-    header = ("attack", "epsilon", "ECT mean", "CI95", "completed", "degradation", "verdict")
     header += ("worst case",) if with_worst else ()
+    if baseline:
+        header += ("baseline ECT", "vs baseline", "")
     rows = [header]
     for c in report["conditions"]:
         low, high = c["ect"]["ci95"]
-        rows.append(
-            (
-                c["attack"],
-                f"{c['epsilon']:g}",
-                f"{c['ect']['mean']:.3f}",
-                f"[{low:.3f}, {high:.3f}]",
-                f"{c['completion_rate']:.0%}",
-                f"{c['degradation']:+.1%}",
-                _verdict(report, c),
-                *((worst_case_words(c),) if with_worst else ()),
-            )
+        row: tuple[str, ...] = (
+            c["attack"],
+            f"{c['epsilon']:g}",
+            f"{c['ect']['mean']:.3f}",
+            f"[{low:.3f}, {high:.3f}]",
+            f"{c['completion_rate']:.0%}",
+            f"{c['degradation']:+.1%}",
+            _verdict(report, c),
+            *((worst_case_words(c),) if with_worst else ()),
         )
+        if baseline:
+            b = baseline[(c["attack"], c["epsilon"])]
+            row += (f"{b['baseline_ect_mean']:.3f}", f"{b['relative_delta']:+.1%}", b["verdict"])
+        rows.append(row)
     widths = [max(len(r[i]) for r in rows) for i in range(len(header))]
     lines = [
         "  ".join(
@@ -89,10 +94,21 @@ def summary_table(report: dict[str, Any]) -> str:
         f"{report['episodes']} episodes per condition, seed {report['seed']}, termination "
         f"{report.get('termination', 'data')}"
     )
+    notes = []
+    if baseline:
+        tail += f"; baseline {report['baseline']['source']} (policy {report['baseline']['policy_sha256'][:12]})"
     if gate:
-        tail += f"; gate {'passed' if gate['passed'] else 'FAILED'}"
+        from harvest_core.evaluation.gate import describe_thresholds
+
+        failed = sum(not c["passed"] for c in gate["checks"])
+        tail += "; gate " + ("passed" if gate["passed"] else f"FAILED ({failed} of {len(gate['checks'])} checks)")
+        notes.append(f"gate: {describe_thresholds(gate.get('thresholds') or {})}")
     reference = report.get("reference")
-    return "\n".join([*lines, tail, *([reference_line(reference)] if reference else [])]) + "\n"
+    if reference:
+        notes.append(reference_line(reference))
+        if reference.get("warning"):
+            notes.append(f"reference warning: {reference['warning']}")
+    return "\n".join([*lines, tail, *notes]) + "\n"
 
 
 def reference_line(reference: dict[str, Any]) -> str:

@@ -158,11 +158,26 @@ class EvaluationCreate(BaseModel):
         description="add the report's `reference` block (SPEC §7): lower bound, best known ECT (a plan computed once "
         "per scenario sha256 and cached), optimality gap; needed by the gate's max_optimality_gap",
     )
+    certify_ect: bool = Field(
+        default=False,
+        description="add SPEC §6c's certified worst-case ECT: certified_ect_max on every observation condition and "
+        "the report's `certified_ect` block (brackets per epsilon, certified completion radius); needed by the gate's "
+        "max_certified_ect",
+    )
 
     radius: RadiusSpec | None = Field(
         default=None,
         description="also bisect epsilon under radius.attack for the largest at which the gate (or the default gate) "
         "still passes; the report's robustness_radius, with the certified radius when a shift bound is known",
+    )
+
+    baseline: str | None = Field(
+        default=None,
+        max_length=200,
+        description="champion against challenger: a succeeded evaluation id of this key; the policy is evaluated on "
+        "its scenario, seed, episodes, conditions and attack settings (any given must equal them; leave them out to "
+        "take them), and the report gains a `baseline` block (both columns, the deltas) for the gate's "
+        "max_relative_increase and max_worse_conditions",
     )
 
     _finite = field_validator("gate", "attack_settings")(_strict_json)
@@ -178,6 +193,16 @@ class EvaluationCreate(BaseModel):
         if any(len(n) > 64 for n in names):
             raise ValueError("attack names are at most 64 characters")
         return names
+
+
+class EvaluationCheck(BaseModel):
+    """POST /v1/evaluations/check: the request passed every check a submission passes."""
+
+    request: EvaluationCreate = Field(description="the request as it would run (a baseline's conditions filled in)")
+    estimated_seconds: float | None = Field(
+        description="the cost model's estimate, CPU seconds of one worker; null when checked without a policy"
+    )
+    parts: dict[str, float] | None = Field(description="the estimate by part, seconds; null without a policy")
 
 
 class EvaluationSummary(BaseModel):
@@ -206,6 +231,7 @@ class EvaluationSummary(BaseModel):
     seed: int
     gate: GateSpec | None = Field(description="the gate asked for, its defaults filled in")
     reference: bool = Field(default=False, description="the report has a `reference` block")
+    certify_ect: bool = Field(default=False, description="the report has the certified worst-case ECT (SPEC §6c)")
     attempts: int
     max_attempts: int
     cancel_requested: bool

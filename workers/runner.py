@@ -82,6 +82,11 @@ def run_evaluation(
         raise RuntimeError(
             f"{exc} (do this worker's HARVEST_BLOB_STORE and HARVEST_DATA_DIR match the API's?)"
         ) from None
+    baseline = None
+    if payload.baseline is not None:
+        from harvest_core.evaluation.baseline import Baseline
+
+        baseline = Baseline.model_validate(payload.baseline)
     with buffers_kept():  # a worker's process is ours: freed buffers kept for reuse (harvest_core.allocation)
         return evaluate(
             scenario,
@@ -97,6 +102,8 @@ def run_evaluation(
             progress=progress,
             should_cancel=should_cancel,
             reference=reference_of(payload, blobs),
+            baseline=baseline,
+            certify_ect=payload.certify_ect,
         )
 
 

@@ -26,6 +26,7 @@ from torch import Tensor
 from harvest_core import __version__
 from harvest_core.attacks import disruption_of, get_attack
 from harvest_core.errors import EvaluationError
+from harvest_core.evaluation.baseline import Baseline, compare, request_of
 from harvest_core.evaluation.condition import BUDGET_RTOL as BUDGET_RTOL  # re-exported: the budget rule
 from harvest_core.evaluation.condition import (
     ConditionSpec,
@@ -36,7 +37,7 @@ from harvest_core.evaluation.condition import (
     roll_out,
     score,
 )
-from harvest_core.evaluation.gate import GateSpec, judge
+from harvest_core.evaluation.gate import GateSpec, judge, parse_gate
 from harvest_core.evaluation.radius import expected_probes, search_radius
 from harvest_core.evaluation.report import Condition, Reference, Report, first_non_finite
 from harvest_core.evaluation.request import MAX_EPISODES as MAX_EPISODES
@@ -65,6 +66,8 @@ def evaluate(
     should_cancel: Callable[[], bool] | None = None,
     reference: Callable[[Scenario], Any] | None = None,
     attack_epsilons: dict[str, Sequence[float]] | None = None,
+    baseline: Baseline | None = None,
+    certify_ect: bool = False,
 ) -> dict[str, Any]:
     """Evaluate a policy bundle on a scenario: the nominal condition, then every attack at every
     epsilon, each over `episodes` episodes; the SPEC §7 report.
@@ -92,6 +95,13 @@ def evaluate(
             is found (and cached).
         attack_epsilons: per attack name, its own epsilons instead of `epsilons` (a delay
             counts steps where uniform counts distance).
+        baseline: an earlier report's Baseline (harvest_core.evaluation.baseline): adds the
+            report's `baseline` block, champion against challenger, for the gate's
+            max_relative_increase and max_worse_conditions. The request must be the
+            baseline's (its seed, episodes, conditions and attack settings; baseline.request_of
+            makes it).
+        certify_ect: add SPEC §6c's certified worst-case ECT to every observation condition
+            and the report's `certified_ect` block (harvest_core.evaluation.certified).
 
     Returns:
         The report as a JSON-able dict (harvest_wire.report.Report's fields).
@@ -120,6 +130,16 @@ def evaluate(
     """
     check_run(episodes, seed)
     bundle.check_scenario(scenario)
+    if baseline is not None:
+        request_of(
+            baseline,
+            scenario_sha256(scenario),
+            attacks=attacks,
+            epsilons=epsilons,
+            seed=seed,
+            episodes=episodes,
+            attack_settings=attack_settings,
+        )
     request = check_request(
         attacks,
         epsilons,
@@ -128,8 +148,10 @@ def evaluate(
         bundle,
         radius,
         reference=reference is not None,
+        baseline=baseline is not None,
         attack_epsilons=attack_epsilons,
         n_agents=scenario.n_agents,
+        certify_ect=certify_ect,
     )
     network = policy_network(bundle)
     cancelled = should_cancel or (lambda: False)
@@ -170,7 +192,11 @@ def evaluate(
         from harvest_core.verify.argmax import certified_argmax_margin
 
         report.certified_argmax_margin = float(certified_argmax_margin(network, certificates.states).min())
-    add_verdicts(report, scenario, request.gate, reference)
+    if certify_ect:
+        from harvest_core.evaluation.certified import certify_report
+
+        report.certified_ect = certify_report(scenario, network, request.settings, conditions)
+    add_verdicts(report, scenario, request.gate, reference, baseline)
     if request.radius is not None:
         spec, probe_settings = request.radius, request.settings[request.radius.attack]
         probe_units = itertools.count(len(request.conditions))
@@ -189,7 +215,9 @@ def evaluate(
                 certify=certificates.at,
             )[0]
 
-        gate_spec = request.gate if request.gate is not None else GateSpec()
+        gate_spec = request.gate if request.gate is not None else parse_gate({"preset": "default"})
+        # A probe's epsilon is in no baseline: the radius is the gate's absolute thresholds.
+        gate_spec = gate_spec.model_copy(update={"max_relative_increase": None, "max_worse_conditions": None})
         report.robustness_radius = search_radius(
             spec, gate_spec, conditions[0], report.reference, run_at, certificates.bound_at
         )
@@ -316,18 +344,25 @@ def run_condition(
 
 
 def add_verdicts(
-    report: Report, scenario: Scenario, gate: GateSpec | None, reference: Callable[[Scenario], Any] | None
+    report: Report,
+    scenario: Scenario,
+    gate: GateSpec | None,
+    reference: Callable[[Scenario], Any] | None,
+    baseline: Baseline | None = None,
 ) -> None:
     """What needs every condition, in this order: the reference block (when `reference` is
-    given), then the gate's verdict on the conditions and that block. `evaluate` and a sweep's
-    assembly (harvest_core.evaluation.sweep) both finish a report with it."""
+    given), the baseline block (when `baseline` is), then the gate's verdict on the conditions
+    and those blocks. `evaluate` and a sweep's assembly (harvest_core.evaluation.sweep) both
+    finish a report with it."""
     if reference is not None:
         from harvest_core.planning.gap import reference_block
 
         nominal = report.conditions[0]
         report.reference = Reference(**reference_block(scenario, nominal.ect.mean, reference(scenario)))
+    if baseline is not None:
+        report.baseline = compare(report.conditions, baseline)
     if gate is not None:
-        report.gate = judge(report.conditions, gate, report.reference)
+        report.gate = judge(report.conditions, gate, report.reference, report.baseline)
 
 
 def _progress_shares(report: ProgressFn, units: int) -> Callable[[int], ProgressFn]:

@@ -33,15 +33,16 @@ ReferenceFn = Callable[[Scenario], BestKnown]
 
 def plan_reference(scenario: Scenario, *, time_limit: float = DEFAULT_REFERENCE_TIME_LIMIT, seed: int = 0) -> BestKnown:
     """Run `harvest plan` with its default budget (cut at `time_limit` CPU seconds), then
-    `harvest bound` up to the plan's ECT (again at most `time_limit` CPU seconds; the presets
-    need 6 to 25)."""
+    `harvest bound` up to the plan's ECT (again at most `time_limit` CPU seconds; each preset
+    needs about 15)."""
     from harvest_core.planning.optimize import PlannerSettings, plan
     from harvest_core.verify.lower_bound import proved_lower_bound
 
     settings = PlannerSettings()
     found = plan(scenario, seed=seed, time_limit=time_limit, settings=settings)
     cut = ", cut by the time limit" if found.stopped_by_time_limit else ""
-    # Deterministic (CPU-second limits, fixed resolutions): the same scenario, the same bound.
+    # Deterministic unless the CPU limit cuts it (fixed grids, no randomness): the same
+    # scenario, the same bound, as the worker's cache assumes.
     proved = proved_lower_bound(scenario, time_limit=time_limit, upper=found.ect)
     return BestKnown(
         found.ect,
@@ -55,14 +56,23 @@ def reference_block(scenario: Scenario, nominal_mean_ect: float, best: BestKnown
     """The SPEC §7 `reference` object for a report whose nominal mean ECT is given."""
     lb = lower_bound(scenario)
     proved = best.proved_lower_bound
-    if nominal_mean_ect < best.ect:
-        best = BestKnown(nominal_mean_ect, "this policy's nominal episodes (better than the planner's plan)", proved)
-    block: dict[str, float | str] = {
+    block: dict[str, float | str] = {}
+    if nominal_mean_ect <= best.ect:
+        # The gap is then 0 by construction, which says nothing about the policy: say so, so a
+        # max_optimality_gap gate passing on it is not read as evidence.
+        block["warning"] = (
+            f"the reference plan (ECT {best.ect:.4g}, {best.source}) is no better than this policy's nominal mean "
+            f"ECT {nominal_mean_ect:.4g}, so the optimality gap is 0 by construction: give the planner more time "
+            "(--reference-time-limit) for a reference that can tell"
+        )
+        best = BestKnown(nominal_mean_ect, "this policy's nominal episodes (no worse than the planner's plan)", proved)
+    block = {
         "lower_bound": lb,
         "best_known_ect": best.ect,
         "best_known_source": best.source,
         "optimality_gap": nominal_mean_ect / best.ect - 1.0,
         "lower_bound_gap": nominal_mean_ect / lb - 1.0,
+        **block,
     }
     if proved is not None:
         proved = max(proved, lb)  # the proved bound is never below the simple one

@@ -192,8 +192,11 @@ def _parse_header(data: bytes) -> tuple[dict[str, object], memoryview]:
         raise BundleError(f"file is truncated: {len(data)} bytes, a safetensors file has at least 8")
     (header_len,) = struct.unpack("<Q", data[:8])
     if header_len > len(data) - 8:
+        # Said first: another kind of file reads as a huge length, and the number says nothing.
         raise BundleError(
-            f"header claims {header_len} bytes but only {len(data) - 8} follow: truncated or not a safetensors file"
+            f"not a safetensors file, or a truncated one: its header claims {header_len} bytes but only "
+            f"{len(data) - 8} follow; policies are safetensors bundles (SPEC §5), and `harvest policy import` "
+            "converts SB3, CleanRL, state_dict and ONNX files"
         )
     if header_len > MAX_HEADER_BYTES:
         raise BundleError(f"header of {header_len} bytes is over the {MAX_HEADER_BYTES}-byte limit")

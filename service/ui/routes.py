@@ -22,6 +22,7 @@ from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 
 from harvest_core.attacks import ATTACKS
+from harvest_core.evaluation.gate import describe_thresholds
 from harvest_core.evaluation.junit import junit_xml
 from harvest_core.evaluation.report import Report
 from harvest_core.policies.bundle import ACTION_HEADS
@@ -34,10 +35,10 @@ from service.deps import Services
 from service.errors import Problem, pydantic_errors
 from service.routes.common import owned_rows, well_formed
 from service.routes.evaluations import create_evaluation
-from service.routes.policies import accept_policy, upload_format_of
+from service.routes.policies import accept_policy, find_policy, upload_format_of
 from service.ui import session as sessions
 from service.ui.session import UiSession
-from service.ui.views import compare_charts, evaluation_charts, side_by_side
+from service.ui.views import compare_charts, evaluation_charts, headline, side_by_side
 from service.verdicts import gate_passed
 from service.views import public_of, summary_of
 from workers.jobs import Job, JobStatus
@@ -187,10 +188,13 @@ def evaluation_page(request: Request, evaluation_id: str, attacked: int = -1) ->
     if job is None:
         return _not_found(request, ui, f"evaluation {evaluation_id!r}")
     evaluation = public_of(job)
-    charts, conditions = None, []
+    charts, conditions, rows = None, [], []
     if evaluation.result is not None:
+        rows = headline(evaluation.result)
         conditions = evaluation.result.conditions
-        pick = attacked if 0 <= attacked < len(conditions) else len(conditions) - 1
+        # By default the strongest attack: the condition with the largest mean ECT.
+        strongest = max(range(len(conditions)), key=lambda i: (conditions[i].ect.mean, i))
+        pick = attacked if 0 <= attacked < len(conditions) else strongest
         charts = evaluation_charts(evaluation.result, job.payload.scenario, pick)
         attacked = pick
     return _page(
@@ -201,11 +205,22 @@ def evaluation_page(request: Request, evaluation_id: str, attacked: int = -1) ->
         charts=charts,
         conditions=conditions,
         attacked=attacked,
+        headline=rows,
+        names=_names(services, ui, job),
         label=lambda condition: condition.short_label,
+        thresholds=describe_thresholds,
         live=not job.status.terminal,
         # A lattice policy's report carries its certified argmax margin (and flip rates).
         lattice=evaluation.result is not None and evaluation.result.certified_argmax_margin is not None,
     )
+
+
+def _names(services: Services, ui: UiSession, job: Job) -> dict[str, str]:
+    """What a person calls the evaluation's policy and scenario: the uploaded file's name and the
+    scenario's own name (the ids are for machines)."""
+    policy = find_policy(services, ui.owner, job.payload.policy_id)
+    filename = policy.filename if policy is not None and policy.filename else job.payload.policy_id
+    return {"policy": filename, "scenario": str(job.payload.scenario.get("name", job.payload.scenario_ref))}
 
 
 @router.get("/evaluations/{evaluation_id}/report.json")
@@ -355,7 +370,7 @@ async def start(request: Request) -> Response:
     ui = await run_in_threadpool(sessions.read_session, services.db, request)
     if ui is None:
         return _signin(request, "/ui/new")
-    form = await request.form(max_files=0, max_fields=32)
+    form = await request.form(max_files=0, max_fields=64)
     if not sessions.csrf_ok(ui, str(form.get("csrf", "")), request):
         return _bad_csrf(request, ui)
     fields = {k: str(v) for k, v in form.items() if k != "attacks"}
@@ -379,8 +394,13 @@ async def start(request: Request) -> Response:
     return RedirectResponse(f"/ui/evaluations/{job.id}", status_code=303)
 
 
+def _number(fields: dict[str, Any], name: str) -> float | None:
+    text = str(fields.get(name, "")).strip()
+    return float(text) if text else None  # blank: off
+
+
 def _request_body(fields: dict[str, Any]) -> dict[str, Any]:
-    """The form as the JSON body the API takes (ValueError for a number that is not one)."""
+    """The form as the JSON body the API takes (ValueError for a number or JSON that is not one)."""
     body: dict[str, Any] = {
         "scenario": fields.get("scenario", ""),
         "policy": fields.get("policy", ""),
@@ -388,12 +408,30 @@ def _request_body(fields: dict[str, Any]) -> dict[str, Any]:
         "epsilons": [float(e) for e in fields.get("epsilons", "").replace(",", " ").split()],
         "episodes": int(fields.get("episodes") or 100),
         "seed": int(fields.get("seed") or 0),
+        "reference": fields.get("reference") == "on",
     }
+    if text := str(fields.get("attack_settings", "")).strip():
+        try:
+            body["attack_settings"] = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f'attack settings are not JSON ({exc}); e.g. {{"pgd": {{"steps": 20}}}}') from None
+    if attack := str(fields.get("radius_attack", "")).strip():
+        radius: dict[str, Any] = {"attack": attack}
+        for name in ("max_epsilon", "tolerance", "max_shift"):
+            if (value := _number(fields, f"radius_{name}")) is not None:
+                radius[name] = value
+        body["radius"] = radius
     if fields.get("gate") == "on":
         gate: dict[str, Any] = {"use_ci_bound": fields.get("use_ci_bound") == "on"}
-        for name in ("max_degradation", "min_completion_rate", "max_ect"):
-            text = fields.get(name, "").strip()
-            gate[name] = float(text) if text else None  # blank: that check is off
+        for name in (
+            "max_degradation",
+            "min_completion_rate",
+            "max_ect",
+            "max_optimality_gap",
+            "max_certified_action_shift",
+        ):
+            if (value := _number(fields, name)) is not None:
+                gate[name] = value
         body["gate"] = gate
     return body
 

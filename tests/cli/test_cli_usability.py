@@ -55,7 +55,10 @@ def test_presets_show_writes_a_scenario_file(capsys, tmp_path) -> None:
 def test_attacks_lists_settings_with_defaults(capsys) -> None:
     code, out, _ = run(capsys, "attacks", "--json")
     catalog = {a["name"]: a for a in json.loads(out)}
-    assert code == 0 and set(catalog) == {"none", "uniform", "learned", "pgd", "optimal", "critic"}
+    from harvest_core.attacks import ATTACK_NAMES
+
+    assert code == 0 and set(catalog) == set(ATTACK_NAMES)
+    assert {"none", "uniform", "learned", "pgd", "optimal", "critic"} <= set(catalog)
     assert catalog["pgd"]["settings"]["steps"]["default"] == 10
     assert catalog["pgd"]["settings"]["step_size"]["default"] == 0.25
     assert catalog["uniform"]["settings"]["support"]["enum"] == ["symmetric", "positive"]
@@ -223,6 +226,31 @@ def test_light_commands_do_not_import_torch() -> None:
         timeout=120,
     )
     assert result.returncode == 0, result.stderr
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["--scenario", "paper-4-targets"], "(the preset is preset:paper-4-targets)"),
+        (
+            ["--gate", "max_degradation: 0.1"],
+            "is neither inline JSON (an object starts with '{') nor a file that exists",
+        ),
+        (["--gate", "{}"], "no threshold given; set at least one of max_degradation"),
+        (["--attack", "pgd", "--epsilon", "2"], "epsilons[0]: 2 is over the default limit of 1"),
+        (
+            ["--attack", "pgd", "--epsilon", "0.1", "--attack-settings", '{"pgd": {"step": 3}}'],
+            "(known fields: steps, step_size",
+        ),
+    ],
+)
+def test_evaluate_mistakes_say_what_to_do(capsys, argv: list[str], needle: str) -> None:
+    base = {"--scenario": "preset:paper-4-targets", "--policy": str(REPO / "policies" / "paper-4-targets.safetensors")}
+    for flag, value in base.items():
+        if flag not in argv:
+            argv = [flag, value, *argv]
+    code, _, err = run(capsys, "evaluate", *argv, "--episodes", "1", "--quiet")
+    assert code == 2 and needle in err and err.count("\n") == 1, err
 
 
 def test_attacks_says_which_apply_to_a_policy(capsys, tmp_path) -> None:
