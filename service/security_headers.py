@@ -1,7 +1,8 @@
 """Headers on every response that tell a browser what it may do with it: never sniff another
 type (nosniff), never frame it (a click-jacking page), send no Referer to other sites (ids in
-the path), and, for the dashboard's pages, load nothing but this server's stylesheet (no
-script runs, whatever a stored name or payload holds)."""
+the path), and, for the dashboard's pages (/ui), load nothing but this server's stylesheet (no
+script runs, whatever a stored name or payload holds). The API's docs pages (service.api_docs)
+run Swagger UI's scripts, so the dashboard's policy is not theirs."""
 
 from __future__ import annotations
 
@@ -14,8 +15,8 @@ CONTENT_SECURITY_POLICY = (
     "default-src 'none'; style-src 'self'; img-src 'self' data:; form-action 'self'; "
     "frame-ancestors 'none'; base-uri 'none'"
 )
+DASHBOARD_PREFIX = "/ui"  # the strict policy is the dashboard's; the API's docs pages run scripts
 SECURITY_HEADERS = {
-    "Content-Security-Policy": CONTENT_SECURITY_POLICY,
     "X-Content-Type-Options": "nosniff",
     "X-Frame-Options": "DENY",
     "Referrer-Policy": "same-origin",
@@ -31,11 +32,15 @@ class SecurityHeadersMiddleware:
             await self.app(scope, receive, send)
             return
 
+        dashboard = scope["path"] == DASHBOARD_PREFIX or scope["path"].startswith(DASHBOARD_PREFIX + "/")
+
         async def with_headers(message: Message) -> None:
             if message["type"] == "http.response.start":
                 headers = MutableHeaders(scope=message)
                 for name, value in SECURITY_HEADERS.items():
                     headers.setdefault(name, value)
+                if dashboard:
+                    headers.setdefault("Content-Security-Policy", CONTENT_SECURITY_POLICY)
             await send(message)
 
         await self.app(scope, receive, with_headers)

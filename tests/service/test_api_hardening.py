@@ -11,7 +11,7 @@ from harvest_core.attacks import ATTACK_NAMES
 from harvest_store.db import Database
 from service.auth import create_key
 from service.config import Settings
-from service.security_headers import SECURITY_HEADERS
+from service.security_headers import CONTENT_SECURITY_POLICY, SECURITY_HEADERS
 from tests.conftest import HOSTILE, _Parts
 from tests.service.api_helpers import TestClient, assert_problem, bearer, upload
 
@@ -61,6 +61,8 @@ def test_every_response_carries_the_security_headers(client: TestClient, token: 
     ):
         for name, value in SECURITY_HEADERS.items():
             assert response.headers.get(name) == value, (response.url, name)
+        on_dashboard = response.url.path.startswith("/ui")
+        assert (response.headers.get("content-security-policy") == CONTENT_SECURITY_POLICY) is on_dashboard
 
 
 def test_duplicate_json_keys_are_refused(client: TestClient, token: str) -> None:
