@@ -88,7 +88,7 @@ def run_autoreset(
 ) -> Iterator[Transition]:
     """Step the whole batch `steps` times; an episode that ends starts again at once. A
     disrupted row keeps its disruption (`BatchedEnv.reset_where`) unless `on_reset(state,
-    rows)` gives the restarted rows (L,) int64 new ones (e.g. `disruption_mix.draw_mixture`)."""
+    rows)` gives the restarted rows (L,) int64 new ones (e.g. `training.disruption_mixture.Mixture`)."""
     rows = torch.arange(int(state.steps.shape[0]))
     for n in range(steps):
         obs, result = _step(env, act, state, rows, n, generator)
