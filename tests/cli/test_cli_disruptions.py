@@ -17,7 +17,7 @@ BASE = ["evaluate", "--scenario", "preset:paper-4-targets", "--policy", "policie
         (["--attack", "dropout", "--epsilon", "1"], "probability"),
         (["--attack", "environment-worst", "--epsilon", "1"], "half-width"),
         (["--attack", "failure", "--epsilon", "0"], "fraction"),
-        (["--attack", "failure", "--epsilon", "1.2"], "fraction"),
+        (["--attack", "failure", "--epsilon", "1.2"], "epsilons[0]"),  # over the CLI's limit or not a fraction
         (
             [
                 "--attack",
