@@ -14,6 +14,11 @@ from harvest_core.errors import EvaluationError
 
 MAX_EPSILON = 1.0
 MAX_EPSILONS = 16
+# The shared list holds distances and fractions; a disruption whose epsilon counts whole steps
+# (SPEC §6b `delay`) takes its own list, which this limit does not cover.
+_WHOLE_STEPS = (
+    "; a delay of whole steps takes its own list (attack_epsilons; on the CLI --attack-epsilons '{\"delay\": [2]}')"
+)
 
 
 def limit_problems(
@@ -25,7 +30,7 @@ def limit_problems(
     if len(epsilons) > max_epsilons:
         problems.append((("epsilons",), f"{len(epsilons)} epsilons is over {whose} limit of {max_epsilons}"))
     problems += [
-        (("epsilons", i), f"{e:g} is over {whose} limit of {max_epsilon:g}")
+        (("epsilons", i), f"{e:g} is over {whose} limit of {max_epsilon:g}{_WHOLE_STEPS}")
         for i, e in enumerate(epsilons)
         if e > max_epsilon
     ]
@@ -38,8 +43,8 @@ def check_epsilon_limits(epsilons: Sequence[float]) -> None:
     if problems:
         loc, message = problems[0]
         raise EvaluationError(
-            f"{'epsilons[' + str(loc[1]) + ']' if len(loc) > 1 else 'epsilons'}: {message} (observations are "
-            "normalised to [0, 1]; a server applies the same limit, HARVEST_MAX_EPSILON)",
+            f"{'epsilons[' + str(loc[1]) + ']' if len(loc) > 1 else 'epsilons'}: {message}; observations are "
+            "normalised to [0, 1], and a server applies the same limit (HARVEST_MAX_EPSILON)",
             loc=loc,
             type="limit_exceeded",
         )
