@@ -350,6 +350,11 @@ HOSTILE: dict[str, tuple[str, Callable[[_Parts], bytes]]] = {
     "weight_1e7": ("actor.0.weight.*magnitude", lambda p: p.with_value("actor.0.weight", (0, 0), 1e7)),
     "obs_scale_denormal_f64": ("obs_scale.*under", lambda p: p.with_f64_value("obs_scale", (1,), 5e-324)),
     "obs_scale_denormal_f32": ("obs_scale.*under", lambda p: p.with_value("obs_scale", (1,), 1e-40)),
+    # A divisor may be as large as a scenario's data (1e12), not larger.
+    "obs_scale_1e20": (
+        r"'obs_scale' has a value of magnitude 1e\+20, over 1e\+12",
+        lambda p: p.with_value("obs_scale", (1,), 1e20),
+    ),
     "log_std_minus_1e300": (
         "log_std.*outside",
         lambda p: p.with_f64(log_std=torch.full((p.net.manifest.action_dim,), -1e300, dtype=torch.float64)),

@@ -29,6 +29,7 @@ from harvest_wire.policy import LATTICE_MOVES as LATTICE_MOVES
 from harvest_wire.policy import MAX_LATTICE_AGENTS as MAX_LATTICE_AGENTS
 from harvest_wire.policy import ActionHead as ActionHead
 from harvest_wire.policy import PolicyManifest as PolicyManifest
+from harvest_wire.scenario import MAX_DATA
 
 if TYPE_CHECKING:
     import torch
@@ -137,8 +138,11 @@ def _check_tensors(manifest: PolicyManifest, tensors: dict[str, np.ndarray]) -> 
 # by exp(2 log_std), a gradient step multiplies through every layer. Far beyond any trained
 # network's values, far inside float32's range: a finite 1e300 or a denormal divisor is a file
 # that would fail (or yield inf) at its first step, refused here naming the tensor instead.
-MAX_PARAMETER = 1e6  # |weight|, |bias|, |obs_shift|, and |obs_scale|
+MAX_PARAMETER = 1e6  # |weight| and |bias|
 MIN_OBS_SCALE = 1e-6  # |obs_scale|: the observation is divided by it
+# The input's shift and scale are as large as what they normalise: a scenario's data volumes go
+# up to MAX_DATA (its lengths to far less); (x - shift) / scale stays well inside float32.
+MAX_NORMALISER = MAX_DATA  # |obs_shift| and |obs_scale|
 LOG_STD_RANGE = (-20.0, 20.0)  # std from 2e-9 to 5e8; its square and inverse stay in float32
 
 
@@ -154,9 +158,10 @@ def _check_range(name: str, tensor: np.ndarray) -> None:
             )
         return
     largest = float(np.abs(tensor).max())
-    if largest > MAX_PARAMETER:
+    limit = MAX_NORMALISER if name in ("obs_shift", "obs_scale") else MAX_PARAMETER
+    if largest > limit:
         raise BundleError(
-            f"tensor {name!r} has a value of magnitude {largest:.3g}, over {MAX_PARAMETER:g} (float32 evaluation and "
+            f"tensor {name!r} has a value of magnitude {largest:.3g}, over {limit:g} (float32 evaluation and "
             "the attacks' arithmetic must carry every value)"
         )
     if name == "obs_scale":

@@ -217,7 +217,7 @@ def test_harvest_serve_end_to_end(tmp_path: Path, policy_bytes: bytes) -> None:
     """What the README walks through, with the real harvest_core, and a worker killed midway."""
     stack = Stack(tmp_path, HARVEST_LEASE_SECONDS="3")
     created = subprocess.run(
-        [sys.executable, "-m", "harvest_cli.main", "apikey", "create", "--name", "e2e"],
+        [sys.executable, "-m", "harvest_cli.main", "apikey", "create", "--name", "e2e", "--create-database"],
         env=stack.env,
         cwd=REPO,
         capture_output=True,
@@ -305,7 +305,7 @@ def test_harvest_serve_sigterm_gives_the_running_job_back(tmp_path: Path, policy
     whose real evaluation is asked to stop after the grace period and released, not lost."""
     stack = Stack(tmp_path, HARVEST_GRACE_SECONDS="1")
     token = subprocess.run(
-        [sys.executable, "-m", "harvest_cli.main", "apikey", "create", "--name", "term"],
+        [sys.executable, "-m", "harvest_cli.main", "apikey", "create", "--name", "term", "--create-database"],
         env=stack.env,
         cwd=REPO,
         capture_output=True,

@@ -68,14 +68,9 @@ def test_verdict_junit_and_typed_result(stack: tuple[TestClient, str, Worker], p
     assert [j["status"] for j in (passed, failed, ungated)] == ["succeeded"] * 3
     assert (passed["verdict"], failed["verdict"], ungated["verdict"]) == ("passed", "failed", "none")
     # The job's gate is the GateSpec with its defaults filled in.
-    assert failed["gate"] == {
-        "max_degradation": 0.1,
-        "min_completion_rate": 0.95,
-        "max_ect": 0.001,
-        "max_optimality_gap": None,
-        "max_certified_action_shift": None,
-        "use_ci_bound": True,
-    }
+    # Only the threshold given applies: no default degradation or completion check is added.
+    given = {k: v for k, v in failed["gate"].items() if v is not None}
+    assert given == {"max_ect": 0.001, "use_ci_bound": True}
 
     # The list has the same verdicts, without loading the reports.
     listed = client.get("/v1/evaluations", headers=bearer(token)).json()
