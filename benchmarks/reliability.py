@@ -37,9 +37,9 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+from serve_stack import METRICS_TOKEN, REPO, Serve, wait_for
 from sqlalchemy import text
 
-REPO = Path(__file__).resolve().parents[1]
 PHASES = (
     "fuzz",
     "submit",
@@ -56,131 +56,6 @@ PHASES = (
     "bad-zips",
     "overflowing-policy",
 )
-METRICS_TOKEN = "reliability-metrics-token-0123456789"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait(predicate: Any, timeout: float, what: str) -> float:
-    start = time.monotonic()
-    while True:
-        try:
-            if predicate():
-                return time.monotonic() - start
-        except (httpx.TransportError, KeyError, ValueError):
-            pass
-        if time.monotonic() - start > timeout:
-            raise SystemExit(f"timed out after {timeout:.0f} s waiting for {what}")
-        time.sleep(0.05)
-
-
-class Serve:
-    """`harvest serve` with its workers, in a temp dir; restartable."""
-
-    def __init__(self, workdir: Path, database: str | None, workers: int) -> None:
-        self.workdir = workdir
-        self.port = _free_port()
-        self.base = f"http://127.0.0.1:{self.port}"
-        self.workers = workers
-        self.env = {
-            **os.environ,
-            "HARVEST_DATABASE_URL": database or f"sqlite:///{workdir / 'harvest.db'}",
-            "HARVEST_DATA_DIR": str(workdir / "data"),
-            "HARVEST_METRICS_TOKEN": METRICS_TOKEN,
-            "HARVEST_POLL_SECONDS": "0.05",
-            "HARVEST_BODY_TIMEOUT_SECONDS": "5",
-            "HARVEST_HEADER_TIMEOUT_SECONDS": "5",
-            "PYTHONPATH": str(REPO),
-        }
-        self.proc: subprocess.Popen[bytes] | None = None
-        self.restarts = 0
-
-    def cli(self, *args: str) -> str:
-        return subprocess.run(
-            [sys.executable, "-m", "harvest_cli.main", *args],
-            env=self.env,
-            cwd=self.workdir,
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout
-
-    def start(self) -> None:
-        log = open(self.workdir / f"serve-{self.restarts}.log", "wb")  # noqa: SIM115 - lives with the process
-        self.restarts += 1
-        self.proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "harvest_cli.main",
-                "serve",
-                "--port",
-                str(self.port),
-                "--workers",
-                str(self.workers),
-            ],
-            env=self.env,
-            cwd=self.workdir,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-        )
-        _wait(
-            lambda: httpx.get(f"{self.base}/readyz", timeout=2).json()["live_workers"] >= self.workers,
-            180,
-            "harvest serve",
-        )
-
-    def kill(self) -> None:
-        assert self.proc is not None
-        self.proc.send_signal(signal.SIGKILL)
-        self.proc.wait()
-
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-
-    def job_rows(self) -> list[dict[str, Any]]:
-        from sqlalchemy import select
-
-        from harvest_store.db import Database
-        from harvest_store.tables import jobs
-
-        db = Database(self.env["HARVEST_DATABASE_URL"], pool_size=1)
-        try:
-            with db.read() as conn:
-                return [
-                    dict(r._mapping)
-                    for r in conn.execute(
-                        select(
-                            jobs.c.id,
-                            jobs.c.status,
-                            jobs.c.attempts,
-                            jobs.c.reclaims,
-                            jobs.c.started_at,
-                            jobs.c.worker_id,
-                        )
-                    )
-                ]
-        finally:
-            db.dispose()
-
-    def worker_pids(self) -> list[int]:
-        from harvest_store.db import Database
-
-        db = Database(self.env["HARVEST_DATABASE_URL"], pool_size=1)
-        try:
-            with db.read() as conn:
-                return [r[0] for r in conn.exec_driver_sql("SELECT pid FROM worker_heartbeats")]
-        finally:
-            db.dispose()
 
 
 def phase_fuzz(serve: Serve, token: str, examples: int, log: Path | None) -> dict[str, Any]:
@@ -262,7 +137,7 @@ def phase_submit(serve: Serve, token: str, policy: str, n: int) -> dict[str, Any
     responses = asyncio.run(submit_all())
     accepted_s = time.monotonic() - started
     ids = {r.json()["id"] for r in responses if r.status_code == 202}
-    _wait(
+    wait_for(
         lambda: sum(1 for j in serve.job_rows() if j["id"] in ids and j["status"] == "succeeded") == len(ids),
         1200,
         "the jobs to finish",
@@ -289,7 +164,7 @@ def phase_kill_worker(serve: Serve, token: str, policy: str) -> dict[str, Any]:
         "episodes": 3000,
     }
     job = httpx.post(f"{serve.base}/v1/evaluations", json=body, headers=headers, timeout=30).json()["id"]
-    _wait(
+    wait_for(
         lambda: httpx.get(f"{serve.base}/v1/evaluations/{job}", headers=headers, timeout=10).json()["progress"] > 0,
         300,
         "the job to start",
@@ -302,13 +177,13 @@ def phase_kill_worker(serve: Serve, token: str, policy: str) -> dict[str, Any]:
         with db.read() as conn:
             return conn.execute(text("SELECT pid FROM worker_heartbeats WHERE current_job = :j"), {"j": job}).scalar()
 
-    _wait(lambda: holder() is not None, 60, "the job's worker to show in its heartbeat")
+    wait_for(lambda: holder() is not None, 60, "the job's worker to show in its heartbeat")
     victim = holder()
     db.dispose()
     assert victim is not None
     os.kill(victim, signal.SIGKILL)
     killed = time.time()
-    recovered = _wait(
+    recovered = wait_for(
         lambda: next(j for j in serve.job_rows() if j["id"] == job)["attempts"] == 2, 300, "the job to be claimed again"
     )
     row = next(j for j in serve.job_rows() if j["id"] == job)
@@ -358,14 +233,14 @@ def phase_kill_api(serve: Serve, token: str, policy: str, n: int) -> dict[str, A
 
     thread = threading.Thread(target=submitter)
     thread.start()
-    _wait(lambda: len(accepted) >= n // 4, 120, "some submissions")
+    wait_for(lambda: len(accepted) >= n // 4, 120, "some submissions")
     serve.kill()
     down = time.monotonic()
     serve.start()
     restart_s = time.monotonic() - down
     thread.join(timeout=600)
     ids = set(accepted.values())
-    _wait(
+    wait_for(
         lambda: sum(1 for j in serve.job_rows() if j["id"] in ids and j["status"] == "succeeded") == len(ids),
         1200,
         "the jobs to finish",
