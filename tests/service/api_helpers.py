@@ -2,12 +2,20 @@
 
 from __future__ import annotations
 
+import socket
+import threading
+import time
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import uvicorn
+
 from harvest_core.sim.scenario import PRESETS
 from service.config import Settings
+from service.main import create_app
+from service.server import uvicorn_config
 from tests.workers.fake_jobs import report_like
 
 with warnings.catch_warnings():
@@ -72,3 +80,21 @@ def assert_problem(response: Any, status: int) -> dict[str, Any]:
 
 # A valid SPEC §7 report, for tests that finish a job by hand (the API types `result`).
 MINIMAL_REPORT: dict[str, Any] = report_like("test")
+
+
+def serve_on_socket(settings: Settings) -> Iterator[int]:
+    """`create_app(settings)` under uvicorn as `harvest serve` configures it (service.server),
+    on a free loopback port in a thread: yields the port, stops the server after."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = uvicorn.Server(uvicorn_config(create_app(settings), "127.0.0.1", port, settings))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 60
+    while not server.started:
+        assert time.monotonic() < deadline and thread.is_alive(), "uvicorn did not start"
+        time.sleep(0.05)
+    yield port
+    server.should_exit = True
+    thread.join(timeout=30)

@@ -8,7 +8,6 @@ from __future__ import annotations
 import json
 import logging
 import socket
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -16,14 +15,12 @@ from typing import Any
 
 import anyio
 import pytest
-import uvicorn
 from prometheus_client.parser import text_string_to_metric_families
 
 from harvest_store.db import Database
 from service.auth import create_key
 from service.main import create_app
-from service.server import uvicorn_config
-from tests.service.api_helpers import TestClient, bearer, make_settings
+from tests.service.api_helpers import TestClient, bearer, make_settings, serve_on_socket
 
 METRICS_TOKEN = "t" * 32
 
@@ -112,22 +109,11 @@ def test_a_client_hanging_up_during_an_upload_is_not_a_server_error(
 @pytest.fixture
 def live(tmp_path: Path) -> Iterator[tuple[int, str]]:
     settings = make_settings(tmp_path, body_timeout_seconds=1.0, header_timeout_seconds=1.0)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    server = uvicorn.Server(uvicorn_config(create_app(settings), "127.0.0.1", port, settings))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 60
-    while not server.started:
-        assert time.monotonic() < deadline and thread.is_alive(), "uvicorn did not start"
-        time.sleep(0.05)
-    db = Database(settings.database_url)
-    token = create_key(db, "sock")[1]
-    db.dispose()
-    yield port, token
-    server.should_exit = True
-    thread.join(timeout=30)
+    for port in serve_on_socket(settings):
+        db = Database(settings.database_url)
+        token = create_key(db, "sock")[1]
+        db.dispose()
+        yield port, token
 
 
 def _exchange(port: int, *parts: bytes, pause: float = 0.0, keep_sending: bool = False) -> tuple[bytes, bool]:

@@ -6,36 +6,18 @@ neither stay open for ever nor shut real clients out. uvicorn as `harvest serve`
 from __future__ import annotations
 
 import socket
-import threading
-import time
 from collections.abc import Iterator
 from contextlib import ExitStack
 from pathlib import Path
 
 import httpx
 import pytest
-import uvicorn
 
-from service.main import create_app
-from service.server import uvicorn_config
-from tests.service.api_helpers import make_settings
+from tests.service.api_helpers import make_settings, serve_on_socket
 
 
 def _serve(tmp_path: Path, **settings_fields: float) -> Iterator[int]:
-    settings = make_settings(tmp_path, **settings_fields)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    server = uvicorn.Server(uvicorn_config(create_app(settings), "127.0.0.1", port, settings))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 60
-    while not server.started:
-        assert time.monotonic() < deadline and thread.is_alive(), "uvicorn did not start"
-        time.sleep(0.05)
-    yield port
-    server.should_exit = True
-    thread.join(timeout=30)
+    yield from serve_on_socket(make_settings(tmp_path, **settings_fields))
 
 
 @pytest.fixture

@@ -19,14 +19,12 @@ from typing import Any
 from urllib.parse import urlsplit, urlunsplit
 
 import pytest
-import uvicorn
 
 from harvest_store.db import Database
 from service.auth import create_key
 from service.config import Settings
 from service.main import create_app
-from service.server import uvicorn_config
-from tests.service.api_helpers import TestClient, bearer, make_settings, scenario_json
+from tests.service.api_helpers import TestClient, bearer, make_settings, scenario_json, serve_on_socket
 
 SCENARIO = scenario_json()
 
@@ -91,22 +89,6 @@ class DroppingProxy:
         self.listener.close()
 
 
-def _serve(settings: Settings) -> Iterator[int]:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    server = uvicorn.Server(uvicorn_config(create_app(settings), "127.0.0.1", port, settings))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 60
-    while not server.started:
-        assert time.monotonic() < deadline and thread.is_alive(), "uvicorn did not start"
-        time.sleep(0.05)
-    yield port
-    server.should_exit = True
-    thread.join(timeout=30)
-
-
 def _call(conn: http.client.HTTPConnection, method: str, path: str, token: str, body: Any = None) -> tuple[int, Any]:
     headers = {**bearer(token), "Content-Type": "application/json"}
     conn.request(method, path, body=None if body is None else json.dumps(body), headers=headers)
@@ -143,7 +125,7 @@ def test_a_database_that_goes_away_is_a_503_on_a_connection_kept(
     proxied_postgres: tuple[DroppingProxy, Settings],
 ) -> None:
     proxy, settings = proxied_postgres
-    for port in _serve(settings):
+    for port in serve_on_socket(settings):
         db = Database(settings.database_url)
         token = create_key(db, "alice")[1]
         db.dispose()
@@ -193,7 +175,7 @@ def test_a_real_postgresql_restart_is_503s_then_200s_on_one_connection(tmp_path:
     version = sorted(os.listdir("/etc/postgresql"))[-1]
     for url in postgres_schema_url():
         settings = make_settings(tmp_path, database_url=url, auth_cache_seconds=0)
-        for port in _serve(settings):
+        for port in serve_on_socket(settings):
             db = Database(url)
             token = create_key(db, "alice")[1]
             db.dispose()
