@@ -1,26 +1,39 @@
 """Run the command blocks of README.md and docs/*.md and compare the figures they quote.
 
-    python benchmarks/docs_check.py                       # every block of every document
-    python benchmarks/docs_check.py README.md docs/ci.md  # some documents
-    python benchmarks/docs_check.py --list                # what would run, and what is skipped
+    python benchmarks/docs_check.py                          # every block of every document
+    python benchmarks/docs_check.py README.md docs/ci.md     # some documents
+    python benchmarks/docs_check.py docs/reports.md:3        # one block (by its first line)
+    python benchmarks/docs_check.py --list                   # what would run, what is not and why
 
-A ```sh (or bash, console) block is one of two kinds:
+Every fenced block in a command language (sh, bash, console, shell, python, yaml) is run or
+marked as not run with a reason; other blocks (json, nginx, unlabelled text) are not commands.
 
-- a transcript: lines starting with `$ ` are commands (a trailing backslash continues one; they
-  run in one shell, so `echo $?` sees the command before) and the lines after each, up to the
-  next `$ `, are the output the document quotes (a ` #` and what follows it is commentary). Each
-  quoted line must be printed (stdout or stderr) by its command as a line of the same words, and
-  its numbers must match within the block's tolerance: relative 2 % by default, or what an HTML
-  comment `<!-- docs-check: tolerance 0.1 -->` on the line before the block says;
-- a script: the block runs as one bash script and must exit 0.
+- A shell block with lines starting `$ ` is a transcript: each `$ ` line is a command (a
+  trailing backslash continues it) and the lines after it, up to the next `$ `, are what the
+  document says it prints. A block without `$ ` lines runs as one bash script (`set -e`); a
+  python block runs with the environment's python. Either must exit 0.
+- An unlabelled block marked `<!-- docs-check: output -->` is what the command block before it
+  printed (stdout and stderr together).
+- A quoted line must be printed as a line of the same words (whitespace is free, `…` stands for
+  any run of non-blank characters, ` #` starts commentary) with the same numbers: exact to the
+  decimals quoted by default (deterministic ECTs, intervals, percentages); `tolerance R` allows
+  a relative band R (timings, which should be ratios); `ignore REGEX` leaves what the regex
+  matches in a quoted line uncompared.
 
-A block is skipped when the line before it is `<!-- docs-check: skip REASON -->`, and blocks that
-need a running server (curl to $API, `harvest remote`, `make run`) are skipped unless
---with-server names one (HARVEST_URL and HARVEST_TOKEN are then set for them). Every block runs
-from the repository root with .venv/bin first on PATH; files it leaves in the checkout that git
-does not know are reported as litter and fail the block (doc commands write to a scratch folder).
+Directives go in an HTML comment on the line before the block, several separated by `;`:
+`<!-- docs-check: skip REASON -->`, `<!-- docs-check: tolerance 0.25; ignore in \\d+ s -->`,
+`<!-- docs-check: output; tolerance 0.1 -->`.
 
-Exit status: 0 when every block that ran passed, 1 when one is stale or fails, 2 on bad usage.
+The blocks of one document run in order like one terminal session: shell variables and the
+working directory carry from a block to the next; the first starts at the repository root with
+.venv/bin first on PATH. Blocks that need the service (curl, `$API`, `harvest remote`) get one
+that this script starts itself (`harvest serve`, two workers, SQLite in a temporary folder, a
+free port written over the documents' 127.0.0.1:8000; HARVEST_DATABASE_URL points at its
+database); `--no-server` skips them instead. A file a block leaves in the checkout, or a tracked
+file it changes, fails the block: doc commands write to a temporary folder.
+
+Exit status: 0 when every block that ran passed, 1 when a figure is stale, a block fails or a
+command block is neither runnable nor marked skip, 2 on bad usage.
 """
 
 from __future__ import annotations
@@ -28,40 +41,82 @@ from __future__ import annotations
 import argparse
 import os
 import re
+import shlex
 import subprocess
 import sys
+import tempfile
 from dataclasses import dataclass, field
+from decimal import Decimal
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-FENCE = re.compile(r"^```(sh|bash|console|shell)\s*$")
-DIRECTIVE = re.compile(r"<!--\s*docs-check:\s*(skip|tolerance)\s*(.*?)\s*-->")
-NUMBER = re.compile(r"[-+]?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?")
-SERVER_NEEDS = ("$API", "curl ", "harvest remote", "make run", "HARVEST_TOKEN")
-DEFAULT_TOLERANCE = 0.02
+FENCE = re.compile(r"^```\s*([\w+-]*)\s*$")
+SHELL, PYTHON = {"sh", "bash", "console", "shell"}, {"python", "py"}
+UNRUNNABLE = {"yaml", "yml"}  # commands inside a CI job's configuration: a skip reason is required
+DIRECTIVE = re.compile(r"<!--\s*docs-check:\s*(.*?)\s*-->")
+NUMBER_TEXT = r"[-+]?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?"
+NUMBER = re.compile(NUMBER_TEXT)
+ELLIPSIS = "…"
+SERVER_NEEDS = ("$API", "curl ", "harvest remote", "HARVEST_TOKEN", "127.0.0.1:8000")
+DOCUMENTED_ADDRESS = "127.0.0.1:8000"
 MARKER = "@@docs-check: next command@@"
+LITTER_EXEMPT = ("__pycache__/", ".pytest_cache/", ".ruff_cache/", ".hypothesis/")
 
 
 @dataclass
 class Block:
+    """One fenced block and what its directives say."""
+
     path: Path
     line: int
+    lang: str
     text: str
-    tolerance: float = DEFAULT_TOLERANCE
+    tolerance: float = 0.0
+    ignore: list[str] = field(default_factory=list)
     skip: str | None = None
+    output_of_previous: bool = False
     steps: list[tuple[str, str]] = field(default_factory=list)  # transcript: (command, quoted output)
 
     @property
     def where(self) -> str:
-        return f"{self.path.relative_to(REPO) if self.path.is_relative_to(REPO) else self.path}:{self.line}"
+        path = self.path.relative_to(REPO) if self.path.is_relative_to(REPO) else self.path
+        return f"{path}:{self.line}"
+
+    @property
+    def kind(self) -> str:
+        if self.output_of_previous:
+            return "output"
+        if self.lang in SHELL or self.lang in PYTHON:
+            return "command"
+        return "unrunnable" if self.lang in UNRUNNABLE else "text"
+
+
+def apply_directives(block: Block, comment: str) -> None:
+    """Set a block's options from the text of its `docs-check:` comment.
+
+    Raises:
+        ValueError: an unknown directive or a tolerance that is not a number.
+    """
+    for part in (p.strip() for p in comment.split(";")):
+        word, _, rest = part.partition(" ")
+        if word == "skip":
+            block.skip = rest.strip() or "marked skip"
+        elif word == "tolerance":
+            block.tolerance = float(rest)
+        elif word == "ignore":
+            block.ignore.append(rest.strip())
+        elif word == "output":
+            block.output_of_previous = True
+        elif word:
+            raise ValueError(f"{block.where}: unknown docs-check directive {word!r}")
 
 
 def blocks_of(path: Path) -> list[Block]:
-    """The shell blocks of one Markdown file, with their directives."""
+    """The fenced blocks of one Markdown file, with their directives."""
     lines = path.read_text(encoding="utf-8").splitlines()
     found, i = [], 0
     while i < len(lines):
-        if not FENCE.match(lines[i].strip()):
+        if (m := FENCE.match(lines[i].strip())) is None:
             i += 1
             continue
         start, body = i + 1, []
@@ -69,14 +124,11 @@ def blocks_of(path: Path) -> list[Block]:
         while i < len(lines) and lines[i].strip() != "```":
             body.append(lines[i])
             i += 1
-        block = Block(path, start, "\n".join(body))
+        block = Block(path, start, m.group(1).lower(), "\n".join(body))
         before = lines[start - 2] if start >= 2 else ""
-        if (m := DIRECTIVE.search(before)) is not None:
-            if m.group(1) == "skip":
-                block.skip = m.group(2) or "marked skip"
-            else:
-                block.tolerance = float(m.group(2))
-        if any(line.startswith("$ ") for line in body):
+        if (d := DIRECTIVE.search(before)) is not None:
+            apply_directives(block, d.group(1))
+        if block.lang in SHELL and any(line.startswith("$ ") for line in body):
             block.steps = transcript(body)
         found.append(block)
         i += 1
@@ -100,106 +152,252 @@ def transcript(body: list[str]) -> list[tuple[str, str]]:
     return [(command, "\n".join(output)) for command, output in steps]
 
 
-def numbers(text: str) -> list[float]:
-    return [float(n) for n in NUMBER.findall(text)]
+def line_pattern(quoted: str, ignore: list[str]) -> re.Pattern[str]:
+    """A regex that matches a printed line with the quoted line's words, capturing its numbers."""
+    spans = sorted((m.start(), m.end()) for rx in ignore for m in re.finditer(rx, quoted))
+    parts, pos = [], 0
+    for start, end in spans:
+        if start >= pos:
+            parts.append(_words(quoted[pos:start]))
+            parts.append(".*?")
+            pos = end
+    parts.append(_words(quoted[pos:]))
+    return re.compile(r"\s*" + "".join(parts) + r"\s*")
 
 
-def skeleton(line: str) -> str:
-    """A line's words without its numbers: what identifies it across runs."""
-    return " ".join(NUMBER.sub("#", line).split())
+def _words(text: str) -> str:
+    out = []
+    for piece in re.split(f"({NUMBER_TEXT}|{ELLIPSIS}|\\s+)", text):
+        if not piece:
+            continue
+        if NUMBER.fullmatch(piece):
+            out.append(f"({NUMBER_TEXT})")
+        elif piece == ELLIPSIS:
+            out.append(r"\S*?")
+        elif piece.isspace():
+            out.append(r"\s+")
+        else:
+            out.append(re.escape(piece))
+    return "".join(out)
 
 
-def stale_figures(quoted: str, actual: str, tolerance: float) -> list[str]:
-    """For each quoted line (commentary left out): the actual line of the same words, and any
-    of its numbers off by more than `tolerance` (relative)."""
-    printed = {}
-    for line in actual.split("\n"):
-        line = line.rsplit("\r", 1)[-1]  # what a terminal shows of a progress bar's redrawn line
-        printed.setdefault(skeleton(line), line)
+def quoted_numbers(quoted: str, ignore: list[str]) -> list[str]:
+    """The numbers of a quoted line, as written, outside the ignored parts."""
+    for rx in ignore:
+        quoted = re.sub(rx, " ", quoted)
+    return [m.group(0) for m in NUMBER.finditer(quoted.replace(ELLIPSIS, " "))]
+
+
+def within(quoted: str, printed: str, tolerance: float) -> bool:
+    """Whether a printed number matches a quoted one: equal to the quoted decimals, or within
+    `tolerance` relative of it."""
+    q, p = Decimal(quoted), Decimal(printed)
+    half_quantum = Decimal(5) * Decimal(10) ** (q.as_tuple().exponent - 1)  # type: ignore[operator]
+    return abs(p - q) <= half_quantum + Decimal(str(tolerance)) * abs(q)
+
+
+def stale_figures(quoted: str, actual: str, tolerance: float = 0.0, ignore: list[str] | None = None) -> list[str]:
+    """The problems of a quoted output against what was printed: a quoted line (commentary
+    left out) printed by no line, or printed with a number off by more than the tolerance."""
+    ignore = ignore or []
+    printed = [line.rsplit("\r", 1)[-1] for line in actual.split("\n")]  # a progress bar's last redraw
     problems = []
     for line in quoted.splitlines():
         line = line.split(" #", 1)[0].strip()
         if not line:
             continue
-        found = printed.get(skeleton(line))
-        if found is None:
+        pattern, want = line_pattern(line, ignore), quoted_numbers(line, ignore)
+        matches = [m for m in map(pattern.fullmatch, printed) if m is not None]
+        if not matches:
             problems.append(f"not printed any more: {line[:160]!r}")
-            continue
-        for w, g in zip(numbers(line), numbers(found), strict=True):
-            if abs(g - w) > tolerance * max(abs(w), 1e-12):
-                problems.append(f"quoted {w:g}, now {g:g} (tolerance {tolerance:.0%}) in {line[:80]!r}")
+        elif not any(all(within(w, g, tolerance) for w, g in zip(want, m.groups(), strict=True)) for m in matches):
+            got = matches[0].groups()
+            off = next((w, g) for w, g in zip(want, got, strict=True) if not within(w, g, tolerance))
+            band = f"tolerance {tolerance:.0%}" if tolerance else "exact to the decimals quoted"
+            problems.append(f"quoted {off[0]}, now {off[1]} ({band}) in {line[:100]!r}")
     return problems
 
 
-def untracked() -> set[str]:
+def checkout_state() -> dict[str, str]:
+    """Untracked, ignored and changed paths of the checkout, with their git status and change
+    time (a file changed again after an earlier uncommitted change counts too)."""
     out = subprocess.run(
-        ["git", "status", "--porcelain", "--untracked-files=all"], cwd=REPO, capture_output=True, text=True, check=False
+        ["git", "status", "--porcelain", "--untracked-files=all", "--ignored=matching"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        check=False,
     )
-    return {line[3:] for line in out.stdout.splitlines() if line.startswith("??")}
+    state = {}
+    for line in out.stdout.splitlines():
+        path = line[3:]
+        if not any(e in path for e in LITTER_EXEMPT):
+            stat = (REPO / path).lstat() if (REPO / path).exists() else None
+            state[path] = f"{line[:2]} {stat.st_mtime_ns if stat else '-'}"
+    return state
 
 
-def run_block(block: Block, env: dict[str, str], timeout: float) -> list[str]:
-    """Run one block; the problems found (empty: it passed)."""
-    before = untracked()
-    problems: list[str] = []
-    if block.steps:  # one shell, a marker line between the commands' outputs
-        # The marker keeps the command's status for the next one's $?.
-        script = "\n".join(f"{command}\n__s=$?; echo '{MARKER}'; (exit $__s)" for command, _ in block.steps)
+class Session:
+    """The shell state one document's blocks share, and the service its blocks may need."""
+
+    def __init__(self, scratch: Path, env: dict[str, str], server: Server | None) -> None:
+        self.state = scratch / "state.sh"
+        self.state.write_text(f"cd {shlex.quote(str(REPO))}\n")
+        self.env, self.server = env, server
+
+    def script(self, body: str) -> str:
+        """The bash text that runs `body` in the session and saves the state after it."""
+        save = (
+            "__docs_check_save() { for __v in $(compgen -v); do case $__v in BASH*|EUID|PPID|UID|SHELLOPTS|"
+            "FUNCNAME|GROUPS|PIPESTATUS|RANDOM|SRANDOM|SECONDS|LINENO|SHLVL|PWD|OLDPWD|_|COMP*|DIRSTACK|"
+            "HIST*|EPOCH*|__*) ;; *) declare -p $__v 2>/dev/null;; esac; done > "
+            f"{shlex.quote(str(self.state))}; printf 'cd %q\\n' \"$PWD\" >> {shlex.quote(str(self.state))}; }}\n"
+            "trap __docs_check_save EXIT\n"
+        )
+        return f"source {shlex.quote(str(self.state))} 2>/dev/null\n{save}{body}"
+
+
+class Server:
+    """`harvest serve` (as `make run` starts it) on a free port, for the blocks that need one."""
+
+    def __init__(self, workdir: Path) -> None:
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from serve_stack import Serve
+
+        self.serve = Serve(workdir, None, workers=2)
+        self.address = self.serve.base.removeprefix("http://")
+        self.serve.start()
+
+    def stop(self) -> None:
+        self.serve.stop()
+
+
+def command_text(block: Block, session: Session) -> str:
+    """What bash runs for a block (the documented address replaced by the started server's)."""
+    if block.steps:  # one shell, a marker line between the commands' outputs; $? carries over
+        body = "exec 2>&1\n" + "\n".join(f"{c}\n__s=$?; echo '{MARKER}'; (exit $__s)" for c, _ in block.steps)
+    elif block.lang in PYTHON:
+        body = f"python - <<'__DOCS_CHECK_PY__'\n{block.text}\n__DOCS_CHECK_PY__"
     else:
-        script = "set -e\n" + block.text
+        body = "set -e\n" + block.text
+    if session.server is not None:
+        body = body.replace(DOCUMENTED_ADDRESS, session.server.address)
+    return session.script(body)
+
+
+def run_block(block: Block, session: Session, timeout: float) -> tuple[list[str], str]:
+    """Run one command block; (the problems found, empty when it passed; what it printed)."""
+    before = checkout_state()
     try:
         done = subprocess.run(
-            ["bash", "-c", "exec 2>&1\n" + script] if block.steps else ["bash", "-c", script],
+            ["bash", "-c", command_text(block, session)],
             cwd=REPO,
-            env=env,
+            env=session.env,
             capture_output=True,
             text=True,
             timeout=timeout,
             check=False,
         )
     except subprocess.TimeoutExpired:
-        return [f"timed out after {timeout:g} s"]
+        return [f"timed out after {timeout:g} s"], ""
+    printed, problems = done.stdout + done.stderr, []
     if block.steps:
-        outputs = (done.stdout + done.stderr).split(MARKER + "\n")
-        for (_, quoted), actual in zip(block.steps, outputs, strict=False):
-            problems += stale_figures(quoted, actual, block.tolerance)
+        for (_, quoted), actual in zip(block.steps, printed.split(MARKER + "\n"), strict=False):
+            problems += stale_figures(quoted, actual, block.tolerance, block.ignore)
     elif done.returncode != 0:
-        tail = (done.stderr or done.stdout).strip().splitlines()[-1:] or [""]
+        tail = printed.strip().splitlines()[-1:] or [""]
         problems.append(f"exit {done.returncode}: {tail[0][:300]}")
-    litter = sorted(untracked() - before)
+    after = checkout_state()
+    litter = sorted(p for p, s in after.items() if before.get(p) != s)
     if litter:
-        problems.append(f"left files in the checkout: {', '.join(litter[:5])}")
-    return problems
+        problems.append(f"left files in the checkout or changed tracked ones: {', '.join(litter[:5])}")
+    return problems, printed
+
+
+def needs_server(block: Block) -> bool:
+    return any(n in block.text for n in SERVER_NEEDS)
+
+
+def check_document(path: Path, blocks: list[Block], args: argparse.Namespace, ctx: dict) -> tuple[int, int]:
+    """Run one document's blocks in order; (blocks run, blocks failed)."""
+    session = Session(Path(tempfile.mkdtemp(dir=ctx["scratch"])), ctx["env"], None)
+    ran = failed = 0
+    printed, previous_ran = "", False
+    for block in blocks:
+        reason = block.skip
+        if block.kind == "text":
+            continue
+        if block.kind == "output":
+            if reason is None and not previous_ran:
+                reason = "the block it quotes did not run"
+        elif reason is None and block.kind == "unrunnable":
+            print(f"{block.where}: FAIL: a {block.lang} block with commands needs a skip directive and a reason")
+            failed += 1
+            continue
+        elif reason is None and needs_server(block) and args.no_server:
+            reason = "needs the service (--no-server)"
+        if args.only and block.line not in args.only.get(path, {block.line}):
+            reason = reason or "not selected"
+        if reason is not None or args.list:
+            print(f"{block.where}: {'not run: ' + reason if reason else 'would run'}")
+            previous_ran = previous_ran and block.kind == "output"
+            continue
+        if block.kind == "output":
+            problems = stale_figures(block.text, printed, block.tolerance, block.ignore)
+        else:
+            if needs_server(block) and session.server is None:
+                ctx["server"] = ctx.get("server") or Server(Path(tempfile.mkdtemp(dir=ctx["scratch"])))
+                session.server = ctx["server"]
+                session.env = {**session.env, "HARVEST_DATABASE_URL": session.server.serve.env["HARVEST_DATABASE_URL"]}
+                print(f"docs_check: harvest serve on {session.server.address} (the documents say {DOCUMENTED_ADDRESS})")
+            problems, printed = run_block(block, session, args.timeout)
+            previous_ran = True
+        ran += 1
+        failed += bool(problems)
+        print(f"{block.where}: {'STALE: ' + '; '.join(problems) if problems else 'ok'}", flush=True)
+    return ran, failed
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("files", nargs="*", type=Path, help="Markdown files (default: README.md and docs/*.md)")
-    parser.add_argument("--list", action="store_true", help="list the blocks and why some are skipped; run nothing")
-    parser.add_argument("--with-server", metavar="URL", help="a running harvest server for the blocks that need one")
-    parser.add_argument("--timeout", type=float, default=900.0, help="seconds per command")
+    parser.add_argument(
+        "files", nargs="*", help="Markdown files; FILE:LINE for one block (default: README.md, docs/*.md)"
+    )
+    parser.add_argument("--list", action="store_true", help="list the blocks and why some are not run; run nothing")
+    parser.add_argument("--no-server", action="store_true", help="skip the blocks that need the service")
+    parser.add_argument("--timeout", type=float, default=900.0, help="seconds per block")
     args = parser.parse_args(argv)
-    files = [f.resolve() for f in args.files] or [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
+    selected: dict[Path, set[int]] = {}
+    files: list[Path] = []
+    for item in args.files:
+        name, _, line = item.partition(":") if re.search(r":\d+$", item) else (item, "", "")
+        path = Path(name).resolve()
+        files += [path] if path not in files else []
+        if line:
+            selected.setdefault(path, set()).add(int(line))
+    files = files or [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
+    args.only = selected
     missing = [str(f) for f in files if not f.is_file()]
     if missing:
         print(f"docs_check: no such file: {', '.join(missing)}", file=sys.stderr)
         return 2
+    try:
+        documents = [(path, blocks_of(path)) for path in files]
+    except ValueError as exc:
+        print(f"docs_check: {exc}", file=sys.stderr)
+        return 2
     env = {**os.environ, "PATH": f"{REPO / '.venv' / 'bin'}{os.pathsep}{os.environ.get('PATH', '')}"}
-    if args.with_server:
-        env |= {"HARVEST_URL": args.with_server, "API": args.with_server}
-    failed = ran = 0
-    for path in files:
-        for block in blocks_of(path):
-            reason = block.skip
-            if reason is None and not args.with_server and any(n in block.text for n in SERVER_NEEDS):
-                reason = "needs a server (--with-server URL)"
-            if reason is not None or args.list:
-                print(f"{block.where}: {'skip: ' + reason if reason else 'would run'}")
-                continue
-            ran += 1
-            problems = run_block(block, env, args.timeout)
-            failed += bool(problems)
-            print(f"{block.where}: {'STALE: ' + '; '.join(problems) if problems else 'ok'}", flush=True)
+    env.pop("HARVEST_DATABASE_URL", None)
+    ran = failed = 0
+    with tempfile.TemporaryDirectory(prefix="docs-check-") as scratch:
+        ctx: dict = {"scratch": scratch, "env": env}
+        try:
+            for path, blocks in documents:
+                r, f = check_document(path, blocks, args, ctx)
+                ran, failed = ran + r, failed + f
+        finally:
+            if ctx.get("server") is not None:
+                ctx["server"].stop()
     if not args.list:
         print(f"docs_check: {ran - failed} of {ran} blocks ok")
     return 1 if failed else 0
