@@ -76,15 +76,26 @@ def main(argv: list[str] | None = None) -> int:
     # The first Adam of a process imports torch._dynamo (seconds, once per process): pay it
     # before timing, so that the figures are the attacks' own cost.
     torch.optim.Adam([torch.zeros(1, requires_grad=True)])
+    # A process's first evaluation also pays one-time costs (the compiled kernels loaded from
+    # numba's cache, lazy imports, the allocator's first buffers): seconds that would land in the
+    # nominal time subtracted below and make cheap attacks' seconds negative. Pay them untimed.
+    scenario_ref, path = POLICIES[args.policies[0]]
+    evaluate(
+        load_scenario(scenario_ref), load_bundle(ROOT / path), attacks=["uniform", "pgd"], epsilons=[0.05], episodes=2
+    )
     rows, timings = [], []
     for index in args.policies:
         scenario_ref, path = POLICIES[index]
         scenario, bundle = load_scenario(scenario_ref), load_bundle(ROOT / path)
         network = PolicyNetwork.from_bundle(bundle, dtype=torch.float32)
         network.requires_grad_(False)
-        t0, c0 = time.perf_counter(), time.process_time()
-        nominal = evaluate(scenario, bundle, episodes=args.episodes)
-        t_nominal, c_nominal = time.perf_counter() - t0, time.process_time() - c0
+        # The nominal-only cost, subtracted from each attack's evaluation (which runs it too): the
+        # least of three runs, as a single run's noise would be subtracted from every attack.
+        t_nominal = c_nominal = float("inf")
+        for _ in range(3):
+            t0, c0 = time.perf_counter(), time.process_time()
+            nominal = evaluate(scenario, bundle, episodes=args.episodes)
+            t_nominal, c_nominal = min(t_nominal, time.perf_counter() - t0), min(c_nominal, time.process_time() - c0)
         t0, c0 = time.perf_counter(), time.process_time()
         evaluate(scenario, bundle, attacks=["uniform", "learned"], epsilons=args.epsilons, episodes=args.episodes)
         t_table2, c_table2 = time.perf_counter() - t0, time.process_time() - c0
