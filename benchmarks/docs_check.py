@@ -12,8 +12,8 @@ marked as not run with a reason; other blocks (json, nginx, unlabelled text) are
   trailing backslash continues it) and the lines after it, up to the next `$ `, are what the
   document says it prints. A block without `$ ` lines runs as one bash script (`set -e`); a
   python block runs with the environment's python. Either must exit 0.
-- An unlabelled block marked `<!-- docs-check: output -->` is what the command block before it
-  printed (stdout and stderr together).
+- An unlabelled block, or a Markdown table, marked `<!-- docs-check: output -->` is what the
+  command block before it printed (stdout and stderr together).
 - A quoted line must be printed as a line of the same words (whitespace is free, `…` stands for
   any run of non-blank characters, ` #` starts commentary) with the same numbers: exact to the
   decimals quoted by default (deterministic ECTs, intervals, percentages); `tolerance R` allows
@@ -53,6 +53,9 @@ REPO = Path(__file__).resolve().parents[1]
 FENCE = re.compile(r"^```\s*([\w+-]*)\s*$")
 SHELL, PYTHON = {"sh", "bash", "console", "shell"}, {"python", "py"}
 UNRUNNABLE = {"yaml", "yml"}  # commands inside a CI job's configuration: a skip reason is required
+# Commands that do not return (the service in the foreground) or that install or run the suite:
+# a block with one of them needs a skip reason too.
+NEVER_RUN = re.compile(r"^\s*(make (run|test|install)|harvest serve|pip install)\b", re.MULTILINE)
 DIRECTIVE = re.compile(r"<!--\s*docs-check:\s*(.*?)\s*-->")
 NUMBER_TEXT = r"[-+]?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?"
 NUMBER = re.compile(NUMBER_TEXT)
@@ -90,6 +93,14 @@ class Block:
             return "command"
         return "unrunnable" if self.lang in UNRUNNABLE else "text"
 
+    @property
+    def unrunnable_why(self) -> str | None:
+        if self.kind == "unrunnable":
+            return f"a {self.lang} block with commands"
+        if self.kind == "command" and (m := NEVER_RUN.search(self.text)) is not None:
+            return f"`{m.group(1)}` does not return or installs"
+        return None
+
 
 def apply_directives(block: Block, comment: str) -> None:
     """Set a block's options from the text of its `docs-check:` comment.
@@ -116,6 +127,15 @@ def blocks_of(path: Path) -> list[Block]:
     lines = path.read_text(encoding="utf-8").splitlines()
     found, i = [], 0
     while i < len(lines):
+        if (d := DIRECTIVE.search(lines[i])) is not None and i + 1 < len(lines) and lines[i + 1].startswith("|"):
+            end = i + 1
+            while end < len(lines) and lines[end].startswith("|"):
+                end += 1
+            table = Block(path, i + 2, "table", "\n".join(lines[i + 1 : end]))
+            apply_directives(table, d.group(1))
+            found.append(table)
+            i = end
+            continue
         if (m := FENCE.match(lines[i].strip())) is None:
             i += 1
             continue
@@ -330,8 +350,8 @@ def check_document(path: Path, blocks: list[Block], args: argparse.Namespace, ct
         if block.kind == "output":
             if reason is None and not previous_ran:
                 reason = "the block it quotes did not run"
-        elif reason is None and block.kind == "unrunnable":
-            print(f"{block.where}: FAIL: a {block.lang} block with commands needs a skip directive and a reason")
+        elif reason is None and block.unrunnable_why is not None:
+            print(f"{block.where}: FAIL: {block.unrunnable_why}: it needs a skip directive with a reason")
             failed += 1
             continue
         elif reason is None and needs_server(block) and args.no_server:
@@ -387,6 +407,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"docs_check: {exc}", file=sys.stderr)
         return 2
     env = {**os.environ, "PATH": f"{REPO / '.venv' / 'bin'}{os.pathsep}{os.environ.get('PATH', '')}"}
+    # This checkout's code, whichever checkout the environment was installed from (editable).
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))
     env.pop("HARVEST_DATABASE_URL", None)
     ran = failed = 0
     with tempfile.TemporaryDirectory(prefix="docs-check-") as scratch:

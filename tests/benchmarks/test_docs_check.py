@@ -79,6 +79,9 @@ def test_an_output_block_quotes_the_block_before_and_state_carries(docs_check, t
     assert docs_check.main([str(_doc(tmp_path, start + text.replace("N", "42")))]) == 0
     assert docs_check.main([str(_doc(tmp_path, start + text.replace("N", "43")))]) == 1
     assert "quoted 43, now 42" in capsys.readouterr().out
+    table = "```sh\nprintf '| a | 1.50 |\\n|---|---|\\n'\n```\n\n<!-- docs-check: output -->\n| a | {} |\n|---|---|\n"
+    assert docs_check.main([str(_doc(tmp_path, table.format("1.50")))]) == 0
+    assert docs_check.main([str(_doc(tmp_path, table.format("1.49")))]) == 1
 
 
 def test_scripts_must_succeed_and_skips_are_honoured(docs_check, tmp_path, capsys) -> None:
@@ -92,6 +95,8 @@ def test_scripts_must_succeed_and_skips_are_honoured(docs_check, tmp_path, capsy
     assert docs_check.main([str(_doc(tmp_path, "```yaml\nrun: harvest remote evaluate\n```\n"))]) == 1
     marked = _doc(tmp_path, "<!-- docs-check: skip a CI job -->\n```yaml\nrun: harvest remote evaluate\n```\n")
     assert docs_check.main([str(marked)]) == 0
+    assert docs_check.main([str(_doc(tmp_path, "```sh\nmake run\n```\n"))]) == 1
+    assert "`make run` does not return" in capsys.readouterr().out
     assert docs_check.main([str(_doc(tmp_path, "<!-- docs-check: bogus -->\n```sh\ntrue\n```\n"))]) == 2
 
 
