@@ -286,7 +286,7 @@ class Server:
 
         self.serve = Serve(workdir, None, workers=2)
         self.address = self.serve.base.removeprefix("http://")
-        self.serve.start()
+        self.serve.start(timeout=900)  # two workers importing torch on a loaded machine
 
     def stop(self) -> None:
         self.serve.stop()
@@ -360,7 +360,7 @@ def check_document(path: Path, blocks: list[Block], args: argparse.Namespace, ct
             reason = reason or "not selected"
         if reason is not None or args.list:
             print(f"{block.where}: {'not run: ' + reason if reason else 'would run'}")
-            previous_ran = previous_ran and block.kind == "output"
+            previous_ran = previous_ran if block.kind == "output" else reason is None
             continue
         if block.kind == "output":
             problems = stale_figures(block.text, printed, block.tolerance, block.ignore)

@@ -69,7 +69,7 @@ class Serve:
             check=True,
         ).stdout
 
-    def start(self) -> None:
+    def start(self, timeout: float = 180) -> None:
         log = open(self.workdir / f"serve-{self.restarts}.log", "wb")  # noqa: SIM115 - lives with the process
         self.restarts += 1
         self.proc = subprocess.Popen(
@@ -90,7 +90,7 @@ class Serve:
         )
         wait_for(
             lambda: httpx.get(f"{self.base}/readyz", timeout=2).json()["live_workers"] >= self.workers,
-            180,
+            timeout,
             "harvest serve",
         )
 
