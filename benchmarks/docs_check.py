@@ -358,6 +358,8 @@ def check_document(path: Path, blocks: list[Block], args: argparse.Namespace, ct
             reason = "needs the service (--no-server)"
         if args.only and block.line not in args.only.get(path, {block.line}):
             reason = reason or "not selected"
+        if f"{block.where}" in args.exclude:
+            reason = reason or "excluded (--exclude)"
         if reason is not None or args.list:
             print(f"{block.where}: {'not run: ' + reason if reason else 'would run'}")
             previous_ran = previous_ran if block.kind == "output" else reason is None
@@ -386,6 +388,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--list", action="store_true", help="list the blocks and why some are not run; run nothing")
     parser.add_argument("--no-server", action="store_true", help="skip the blocks that need the service")
     parser.add_argument("--timeout", type=float, default=900.0, help="seconds per block")
+    parser.add_argument("--exclude", action="append", default=[], metavar="FILE:LINE", help="a block not to run")
     args = parser.parse_args(argv)
     selected: dict[Path, set[int]] = {}
     files: list[Path] = []
