@@ -20,7 +20,8 @@ marked as not run with a reason; other blocks (json, nginx, unlabelled text) are
   a relative band R (timings, which should be ratios); `ignore REGEX` leaves what the regex
   matches in a quoted line uncompared.
 
-Directives go in an HTML comment on the line before the block, several separated by `;`:
+Directives go in an HTML comment on the line before the block, several separated by `;` (a
+skip's reason is the whole rest of the comment):
 `<!-- docs-check: skip REASON -->`, `<!-- docs-check: tolerance 0.25; ignore in \\d+ s -->`,
 `<!-- docs-check: output; tolerance 0.1 -->`.
 
@@ -108,11 +109,12 @@ def apply_directives(block: Block, comment: str) -> None:
     Raises:
         ValueError: an unknown directive or a tolerance that is not a number.
     """
+    if comment.startswith("skip"):  # the reason is the rest, semicolons and all
+        block.skip = comment.removeprefix("skip").strip() or "marked skip"
+        return
     for part in (p.strip() for p in comment.split(";")):
         word, _, rest = part.partition(" ")
-        if word == "skip":
-            block.skip = rest.strip() or "marked skip"
-        elif word == "tolerance":
+        if word == "tolerance":
             block.tolerance = float(rest)
         elif word == "ignore":
             block.ignore.append(rest.strip())
