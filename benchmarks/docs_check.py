@@ -376,6 +376,9 @@ def check_document(path: Path, blocks: list[Block], args: argparse.Namespace, ct
                 print(f"docs_check: harvest serve on {session.server.address} (the documents say {DOCUMENTED_ADDRESS})")
             problems, printed = run_block(block, session, args.timeout)
             previous_ran = True
+            if args.outputs is not None:
+                args.outputs.mkdir(parents=True, exist_ok=True)
+                (args.outputs / f"{block.where.replace('/', '_')}.txt").write_text(printed)
         ran += 1
         failed += bool(problems)
         print(f"{block.where}: {'STALE: ' + '; '.join(problems) if problems else 'ok'}", flush=True)
@@ -391,6 +394,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-server", action="store_true", help="skip the blocks that need the service")
     parser.add_argument("--timeout", type=float, default=900.0, help="seconds per block")
     parser.add_argument("--exclude", action="append", default=[], metavar="FILE:LINE", help="a block not to run")
+    parser.add_argument("--outputs", type=Path, metavar="DIR", help="keep what each block printed in DIR")
     args = parser.parse_args(argv)
     selected: dict[Path, set[int]] = {}
     files: list[Path] = []
