@@ -29,7 +29,6 @@ import os
 import select
 import signal
 import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -59,51 +58,9 @@ PHASES = (
 
 
 def phase_fuzz(serve: Serve, token: str, examples: int, log: Path | None) -> dict[str, Any]:
-    report = serve.workdir / "schemathesis.json"
-    cmd = [
-        sys.executable,
-        "-m",
-        "schemathesis.cli",
-        "run",
-        f"{serve.base}/openapi.json",
-        "--checks",
-        "all",
-        "-H",
-        f"Authorization: Bearer {token}",
-        "--max-examples",
-        str(examples),
-        "--seed",
-        "12",
-        "--exclude-path",
-        "/metrics",
-        "--request-timeout",
-        "30",
-        "--report",
-        "ndjson",
-        "--report-ndjson-path",
-        str(report),
-    ]
-    started = time.monotonic()
-    run = subprocess.run(cmd, capture_output=True, text=True, timeout=1200, cwd=serve.workdir)
-    if log is not None:
-        log.write_text(run.stdout)  # schemathesis's own account of the run
-    statuses: dict[str, int] = {}
-    for line in report.read_text().splitlines() if report.exists() else []:
-        for body in json.loads(line).values():
-            for case in (
-                ((body.get("recorder") or {}).get("interactions") or {}).values() if isinstance(body, dict) else ()
-            ):
-                status = str((case.get("response") or {}).get("status_code", "none"))
-                statuses[status] = statuses.get(status, 0) + 1
-    tail = run.stdout.split("SUMMARY", 1)[-1].strip().splitlines()
-    return {
-        "seconds": round(time.monotonic() - started, 1),
-        "exit_code": run.returncode,
-        "responses_by_status": dict(sorted(statuses.items())),
-        "requests": sum(statuses.values()),
-        "five_xx": sum(n for s, n in statuses.items() if s.startswith("5")),
-        "summary": [line.strip() for line in tail if line.strip()][:40],
-    }
+    from fuzz_campaign import run_campaign  # benchmarks/ is on sys.path (main)
+
+    return run_campaign(serve, token, examples, seed=12, log=log)
 
 
 def _upload(serve: Serve, token: str) -> str:

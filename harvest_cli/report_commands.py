@@ -255,7 +255,9 @@ def plot_report(report: dict[str, Any], out: Path, scenario: Any = None) -> list
                 for agent in scenario.agents:
                     ax.plot(*agent.final, "k*", markersize=9)
                 if scenario.bounds is not None:
-                    ax.set(xlim=scenario.bounds[0], ylim=scenario.bounds[1])
+                    # a zero-width axis (min = max: the agents fly on a line) gets a unit margin
+                    (x0, x1), (y0, y1) = ((lo - (lo == hi), hi + (lo == hi)) for lo, hi in scenario.bounds)
+                    ax.set(xlim=(x0, x1), ylim=(y0, y1))
             ax.set_aspect("equal")
             title = f"{c['attack']} eps {c['epsilon']:g}: {len(positions) - 1} steps"
             if worst:

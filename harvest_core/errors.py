@@ -10,6 +10,8 @@ from typing import Any, TypeVar
 
 from pydantic import BaseModel, ValidationError
 
+from harvest_wire.scenario import json_integers
+
 Loc = tuple[str | int, ...]
 SHOWN_CHARS = 64
 
@@ -104,7 +106,7 @@ def settings_object(data: Any, model: type[Settings], name: str, shape: str) -> 
     if not isinstance(data, dict):
         raise EvaluationError(f"{name} must be a JSON object {shape}, got {type(data).__name__}", type="dict_type")
     try:
-        return model.model_validate(data)
+        return model.model_validate(json_integers(data, model))
     except ValidationError as exc:
         first = exc.errors()[0]
         hint = f" (known fields: {', '.join(model.model_fields)})" if first["type"] == "extra_forbidden" else ""

@@ -28,6 +28,26 @@ Termination = Literal["data", "arrival"]
 TERMINATIONS: tuple[Termination, ...] = ("data", "arrival")
 
 
+def json_integer(value: Any) -> Any:
+    """A pydantic "before" check for an integer field: JSON has no integer type of its own (JSON
+    Schema's `integer` is any number without a fraction), so 100.0 is 100; 100.5 and true stay
+    errors (pydantic's own)."""
+    if isinstance(value, bool):
+        raise ValueError("must be an integer")
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    return value
+
+
+def json_integers(data: Any, model: type[BaseModel]) -> Any:
+    """`data` (a JSON object for `model`) with json_integer applied to each field `model` types
+    as an integer (int or int | None), so that a strict model takes 3.0 there as 3."""
+    if not isinstance(data, dict):
+        return data
+    ints = {name for name, f in model.model_fields.items() if f.annotation is int or f.annotation == int | None}
+    return {k: json_integer(v) if k in ints and isinstance(v, float) else v for k, v in data.items()}
+
+
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -68,26 +88,23 @@ class Scenario(_Strict):
     )
     bounds: tuple[tuple[FiniteFloat, FiniteFloat], tuple[FiniteFloat, FiniteFloat]] | None = Field(
         default=None,
-        description="[[x_min, x_max], [y_min, y_max]], each min < max, every start and final inside; null: unbounded",
+        description=(
+            "[[x_min, x_max], [y_min, y_max]], each min <= max (min = max pins that coordinate: the agents "
+            "fly on a line), every start and final inside; null: unbounded"
+        ),
     )
 
-    @field_validator("max_steps", mode="before")
-    @classmethod
-    def _integral_steps(cls, value: Any) -> Any:
-        # JSON has no int type of its own: accept 100.0 but never 100.5 or true.
-        if isinstance(value, bool):
-            raise ValueError("must be an integer")
-        if isinstance(value, float) and value.is_integer():
-            return int(value)
-        return value
+    _integral_steps = field_validator("max_steps", mode="before")(json_integer)
 
     @model_validator(mode="after")
     def _inside_bounds(self) -> Scenario:
         if self.bounds is None:
             return self
+        # min = max is kept: SPEC §3.2's clamp to [a, a] pins that coordinate (a corridor), a
+        # meaning of its own; min > max is an empty interval, where the clamp has none.
         for axis, (low, high) in enumerate(self.bounds):
-            if not low < high:
-                raise ValueError(f"bounds[{axis}] must be [min, max] with min < max")
+            if not low <= high:
+                raise ValueError(f"bounds[{axis}] must be [min, max] with min <= max")
         # Why: a destination outside the clamped area can never be reached, so every
         # episode would be scored as failed; that is a mistake in the scenario, not a result.
         for j, agent in enumerate(self.agents):

@@ -19,7 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema, field_validat
 
 from harvest_wire.policy import PolicyManifest
 from harvest_wire.report import MAX_SEED, Report
-from harvest_wire.scenario import Scenario
+from harvest_wire.scenario import Scenario, json_integer
 from harvest_wire.specs import GateSpec, RadiusSpec
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
@@ -113,9 +113,10 @@ def verdict_of(status: JobStatus, gate_passed: bool | None) -> Verdict:
 class EvaluationCreate(BaseModel):
     """SPEC §9: the conditions are nominal plus every attack at every epsilon.
 
-    Strict JSON types: an integer where a number is expected is taken, but nothing else is
-    converted (`true` is not 1, `"5"` is not 5, `2.0` is not an integer). The same holds
-    inside `gate` and `attack_settings`."""
+    Strict JSON types: an integer where a number is expected is taken, and a number without a
+    fraction where an integer is (`5.0` is 5, as JSON Schema's `integer` has it), but nothing
+    else is converted (`true` is not 1, `"5"` is not 5, `5.5` is not an integer). The same
+    holds inside `gate` and `attack_settings`."""
 
     model_config = ConfigDict(extra="forbid", strict=True)
 
@@ -181,6 +182,7 @@ class EvaluationCreate(BaseModel):
     )
 
     _finite = field_validator("gate", "attack_settings")(_strict_json)
+    _integers = field_validator("episodes", "seed", mode="before")(json_integer)
 
     @field_validator("epsilons")
     @classmethod

@@ -94,7 +94,14 @@ class RadiusSpec(BaseModel):
     attack: str = Field(max_length=64, description="the attack whose radius to find (not 'none')")
     max_epsilon: float = Field(0.2, gt=0, le=10, allow_inf_nan=False, description="upper end of the search")
     tolerance: float = Field(
-        0.005, gt=0, le=10, allow_inf_nan=False, description="stop when the bracket is this narrow; below max_epsilon"
+        0.005,
+        gt=0,
+        le=10,
+        allow_inf_nan=False,
+        description=(
+            "stop when the bracket is this narrow; at or above max_epsilon the search is one probe at "
+            "max_epsilon (radius max_epsilon if the gate passes there, else 0)"
+        ),
     )
     max_shift: float | None = Field(
         None,

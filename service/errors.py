@@ -251,12 +251,18 @@ def _first_line(exc: BaseException) -> str:
 
 
 def _allowed_methods(request: Request) -> str:
-    """Every method some route offers for this path (Starlette names only the first route's)."""
+    """Every method some route offers for this path (Starlette names only the first route's).
+    A path the OpenAPI document names literally is that operation's resource alone:
+    /v1/evaluations/check also fits GET /v1/evaluations/{evaluation_id}, but GET there looks up
+    an evaluation called "check" (a 404), so Allow names what the document gives that path."""
     allowed = []
     for method in ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"):
         scope = {**request.scope, "method": method}
         if any(route.matches(scope)[0] is Match.FULL for route in request.app.router.routes):
             allowed.append(method)
+    documented = request.app.openapi()["paths"].get(request.scope["path"])
+    if documented is not None:
+        allowed = [m for m in allowed if m.lower() in documented]
     return ", ".join(allowed)
 
 

@@ -21,6 +21,7 @@ from service.deps import Services
 from service.metrics import MetricsMiddleware, RequestMetrics
 from service.migrate import upgrade
 from service.openapi_limits import state_limits
+from service.openapi_rules import state_rules
 from service.routes import evaluations, health, junit, policies, presets, scenarios
 from service.security_headers import SecurityHeadersMiddleware
 from service.ui.routes import error_page
@@ -86,6 +87,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             schema = generate_openapi()  # caches in app.openapi_schema
             errors.add_problem_schemas(schema)
             state_limits(schema)
+            state_rules(schema)
             # The document lists the resources in the order a reader meets them, not the
             # order of matching below.
             order = [route.path for module in DOCUMENT_ORDER for route in module.router.routes]

@@ -231,3 +231,14 @@ def relative_half_width(epsilon: float) -> str | None:
 def fraction_of_episode(epsilon: float) -> str | None:
     """failure's epsilon: the fraction f in (0, 1] of the nominal episode at which an agent stops."""
     return None if math.isfinite(epsilon) and 0 < epsilon <= 1 else "must be a fraction f with 0 < f <= 1"
+
+
+# Each check above as JSON Schema keywords of one epsilon, for the OpenAPI document
+# (service.openapi_limits): the same domain, stated where a client reads it.
+EPSILON_SCHEMAS: dict[Callable[[float], str | None], dict[str, float | str]] = {
+    at_least_zero: {"minimum": 0},
+    whole_steps: {"type": "integer", "minimum": 1, "maximum": 10_000},
+    probability_below_one: {"minimum": 0, "exclusiveMaximum": 1},
+    relative_half_width: {"minimum": 0, "exclusiveMaximum": 1},
+    fraction_of_episode: {"exclusiveMinimum": 0, "maximum": 1},
+}

@@ -5,6 +5,7 @@ alone (SPEC §6) proves the action shift stays under a bound.
 Empirical radius. With G(eps) = "the gate passes on the nominal condition and on
 (attack, eps)", bisection keeps an interval [lo, hi] with G(lo) true and G(hi) false,
 starting from [0, max_epsilon], and halves it until hi - lo <= tolerance; the radius is lo.
+A tolerance >= max_epsilon makes the search its first probe alone: max_epsilon, or 0.
 If G(max_epsilon) holds the radius is max_epsilon and the bracket is open above (hi null).
 Bisection finds *a* boundary point: if G is not monotone in eps (an attack may be luckier at
 a larger budget), a smaller eps outside the bracket may still fail; the evaluations it made

@@ -19,6 +19,7 @@ from harvest_core.evaluation.gate import GateSpec, parse_gate
 from harvest_core.evaluation.radius import RadiusSpec
 from harvest_core.evaluation.report import MAX_SEED, NOMINAL
 from harvest_core.policies.bundle import PolicyBundle
+from harvest_wire.scenario import json_integers
 
 MAX_EPISODES = 1_000_000
 
@@ -164,7 +165,8 @@ def check_request(
         with errors_at("attack_settings", name):
             _check_components(name, given.get(name, {}), agents)
             try:
-                parsed[name] = get_attack(name).settings_model.model_validate(given.get(name, {}))
+                model = get_attack(name).settings_model
+                parsed[name] = model.model_validate(json_integers(given.get(name, {}), model))
             except ValidationError as exc:
                 error = invalid(exc, EvaluationError, f"settings of attack {name!r}", "settings")
                 if error.type == "extra_forbidden":  # a typo: say what is spelt right
@@ -261,8 +263,6 @@ def parse_radius(radius: Any) -> RadiusSpec | None:
             f"{attack.epsilon_means})",
             loc=("max_epsilon",),
         )
-    if spec.tolerance >= spec.max_epsilon:
-        raise EvaluationError(
-            f"radius: tolerance {spec.tolerance:g} must be below max_epsilon {spec.max_epsilon:g}", loc=("tolerance",)
-        )
+    # A tolerance >= max_epsilon is kept: [0, max_epsilon] is then already narrow enough, so the
+    # search is its one probe at max_epsilon (radius max_epsilon if it passes, else 0).
     return spec

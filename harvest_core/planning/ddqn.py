@@ -105,7 +105,9 @@ def observation_scale(scenario: Scenario) -> tuple[Tensor, Tensor]:
         x0, x1, y0, y1 = min(xs) - 1, max(xs) + 1, min(ys) - 1, max(ys) + 1
     m = scenario.n_agents
     shift = torch.tensor([(x0 + x1) / 2, (y0 + y1) / 2] * m + [0.0] * scenario.n_targets)
-    scale = torch.tensor([(x1 - x0) / 2, (y1 - y0) / 2] * m + [max(t.data, 1e-9) for t in scenario.targets])
+    # A zero-width axis (bounds min = max) is constant: any positive divisor keeps it at 0.
+    half = [max((x1 - x0) / 2, 1e-3), max((y1 - y0) / 2, 1e-3)]
+    scale = torch.tensor(half * m + [max(t.data, 1e-9) for t in scenario.targets])
     return shift, scale
 
 

@@ -163,7 +163,11 @@ def default_obs_normalization(scenario: Scenario) -> tuple[Tensor, Tensor]:
         xs, ys = [p[0] for p in points], [p[1] for p in points]
         x0, x1, y0, y1 = min(xs) - 1, max(xs) + 1, min(ys) - 1, max(ys) + 1
     shift = [(x0 + x1) / 2, (y0 + y1) / 2] * scenario.n_agents + [t.data / 2 for t in scenario.targets]
-    scale = [(x1 - x0) / 2, (y1 - y0) / 2] * scenario.n_agents + [max(t.data / 2, 1e-3) for t in scenario.targets]
+    # A zero-width axis (bounds min = max pins that coordinate) has nothing to scale: the floor
+    # keeps the divisor valid (the input there is always 0), as for a target without data.
+    scale = [max((x1 - x0) / 2, 1e-3), max((y1 - y0) / 2, 1e-3)] * scenario.n_agents + [
+        max(t.data / 2, 1e-3) for t in scenario.targets
+    ]
     return torch.tensor(shift, dtype=torch.float64), torch.tensor(scale, dtype=torch.float64)
 
 

@@ -79,12 +79,6 @@ from harvest_core.sim.scenario import PRESETS, find_preset, parse_scenario
         ({"radius": {"attack": "none"}}, ("radius", "attack"), "value_error", "radius: attack 'none' has no radius"),
         ({"radius": {"attack": "telepathy"}}, ("radius", "attack"), "value_error", "unknown attack 'telepathy'"),
         (
-            {"radius": {"attack": "pgd", "tolerance": 0.5, "max_epsilon": 0.1}},
-            ("radius", "tolerance"),
-            "value_error",
-            "radius: tolerance 0.5 must be below max_epsilon 0.1",
-        ),
-        (
             {"radius": {"attack": "pgd", "max_epsilon": -1}},
             ("radius", "max_epsilon"),
             "greater_than",
@@ -125,7 +119,8 @@ def test_each_refusal_carries_the_path_of_its_field(request_: dict, loc: tuple, 
     [
         # JSON types as given: what a lax model would convert ("5" to 5, 1 to True, "0.1" to 0.1) is refused.
         ({"pgd": {"steps": "5"}}, None, None, ("attack_settings", "pgd", "steps"), "int_type"),
-        ({"pgd": {"steps": 5.0}}, None, None, ("attack_settings", "pgd", "steps"), "int_type"),
+        ({"pgd": {"steps": 5.5}}, None, None, ("attack_settings", "pgd", "steps"), "int_type"),
+        ({"pgd": {"steps": True}}, None, None, ("attack_settings", "pgd", "steps"), "int_type"),
         ({"pgd": {"random_start": "yes"}}, None, None, ("attack_settings", "pgd", "random_start"), "bool_type"),
         ({"uniform": {"support": 1}}, None, None, ("attack_settings", "uniform", "support"), "literal_error"),
         (None, {"max_degradation": "0.1"}, None, ("gate", "max_degradation"), "float_type"),
@@ -147,6 +142,14 @@ def test_integers_are_numbers_and_defaults_fill_in() -> None:
     # Only the thresholds given apply: no completion threshold was asked for.
     assert checked.gate is not None and checked.gate.max_ect == 500.0 and checked.gate.min_completion_rate is None
     assert [(c.attack, c.epsilon) for c in checked.conditions] == [("none", 0.0), ("pgd", 0.0), ("pgd", 1.0)]
+
+
+def test_a_number_without_a_fraction_is_an_integer() -> None:
+    """JSON Schema's integer (the OpenAPI document's) is any number without a fraction: 5.0 is 5
+    in attack settings and the gate (schemathesis ST202 when it was refused)."""
+    checked = check_request(["pgd"], [0.1], {"pgd": {"steps": 5.0}}, {"max_worse_conditions": 2.0}, baseline=True)
+    assert checked.settings["pgd"].steps == 5 and isinstance(checked.settings["pgd"].steps, int)
+    assert checked.gate is not None and checked.gate.max_worse_conditions == 2
 
 
 def test_the_optimality_gap_needs_a_reference(moving_bundle) -> None:

@@ -90,7 +90,7 @@ def test_good_scenario_parses() -> None:
         ("targets.0.position", [1, 2, 3], "targets[0].position"),
         ("agents.0.start", [1], "agents[0].start"),
         ("bounds", [[0, 10]], "bounds"),
-        ("bounds", [[5, 5], [0, 10]], "bounds[0]"),
+        ("bounds", [[5, 4], [0, 10]], "bounds[0]"),
         ("bounds", [[0, 10], [10, 0]], "bounds[1]"),
         ("agents.0.final", [11, 9], "agents[0].final"),
         ("agents.0.start", [0, -1], "agents[0].start"),

@@ -119,8 +119,12 @@ FAR = [-MAX_LENGTH, MAX_LENGTH]
             "rho_max": MAX_LENGTH,
         },
         {"targets__0__data": 0.0, "targets__0__k": LOW_RATE},
+        # A corridor: bounds min = max pin y (SPEC §3.2's clamp to [0, 0]).
+        {"bounds": [[-5.0, 5.0], [0.0, 0.0]]},
+        # Both axes pinned: the agents cannot move; the data is harvested by hovering.
+        {"bounds": [[0.0, 0.0], [0.0, 0.0]], "agents__0__final": [0.0, 0.0]},
     ],
-    ids=["weakest", "fastest-away", "strongest", "no-data"],
+    ids=["weakest", "fastest-away", "strongest", "no-data", "corridor", "pinned"],
 )
 def test_the_corners_of_the_valid_range_evaluate_to_a_finite_ect(changes: dict) -> None:
     for rho_bias in (0.0, 1e3):
@@ -145,3 +149,20 @@ def test_underflowing_rate_is_an_error_not_a_null_ect():
     )
     with pytest.raises(EvaluationError, match="not finite"):
         simulate(weak, [])
+
+
+def test_a_zero_width_axis_pins_that_coordinate() -> None:
+    """Issue 28: bounds with min = max were refused although SPEC §1 allows them; the clamp of
+    SPEC §3.2 gives them a meaning (the agents fly on a line), and a fresh policy's input
+    normalisation stays a valid bundle (no division by a zero half-range)."""
+    from harvest_core.policies.bundle import bundle_bytes, read_bundle
+
+    scenario = parse_scenario(_with(bounds=[[-5.0, 5.0], [0.0, 0.0]]))
+    net = init_network(scenario, seed=0)
+    assert bool((net.obs_scale > 0).all())
+    bundle, _ = net.to_bundle()
+    read_bundle(bundle_bytes(bundle))  # validates every tensor, obs_scale included
+    report = evaluate(scenario, bundle, attacks=["action-uniform"], epsilons=[0.5], episodes=2, seed=0)
+    for condition in report["conditions"]:
+        positions = condition["sample_trajectory"]["positions"]
+        assert len(positions) > 1 and all(p[1] == 0.0 for step in positions for p in step)

@@ -26,6 +26,17 @@ def test_bisection_brackets_a_threshold_to_the_tolerance(boundary):
     assert all(p.passed == (p.epsilon <= boundary) for p in probes)
 
 
+@pytest.mark.parametrize("passes_at_max", [True, False])
+def test_a_tolerance_covering_the_range_is_one_probe(passes_at_max):
+    """[0, max_epsilon] is already narrower than the tolerance: the search probes max_epsilon
+    alone (issue 28: the request was refused though the schema allowed it)."""
+    spec = check_request([], [], radius={"attack": "pgd", "max_epsilon": 0.2, "tolerance": 0.3}).radius
+    assert spec is not None and expected_probes(spec) == 1
+    radius, bracket, probes = bisect(lambda e: (passes_at_max, None), spec)
+    assert [p.epsilon for p in probes] == [0.2]
+    assert (radius, bracket) == ((0.2, (0.2, None)) if passes_at_max else (0.0, (0.0, 0.2)))
+
+
 def test_a_failing_nominal_condition_has_radius_zero():
     spec = RadiusSpec(attack="pgd")
     assert bisect(lambda e: (True, None), spec, start_passes=False)[:2] == (0.0, (0.0, 0.0))
@@ -35,7 +46,6 @@ def test_bad_radius_requests_are_clear_errors():
     for bad, pattern in (
         ({"attack": "none"}, "none"),
         ({"attack": "nope"}, "unknown attack"),
-        ({"attack": "pgd", "tolerance": 0.3}, "tolerance"),
         ({"attack": "pgd", "max_epsilon": -1}, "max_epsilon"),
         ("pgd", "JSON object"),
     ):

@@ -23,6 +23,19 @@ def test_unknown_route_and_method(client: Any) -> None:
     assert set(response.headers["allow"].replace(" ", "").split(",")) == {"GET", "POST"}
 
 
+def test_allow_names_what_the_literal_route_offers(client: Any) -> None:
+    """/v1/evaluations/check also fits GET /v1/evaluations/{evaluation_id}; the document (and so
+    Allow) gives that path POST alone (schemathesis ST205)."""
+    response = client.request("OPTIONS", "/v1/evaluations/check")
+    assert_problem(response, 405)
+    assert response.headers["allow"] == "POST"
+    # a parametrised path keeps every method of its routes
+    assert (
+        assert_problem(client.request("PUT", "/v1/evaluations/ev_1"), 405)
+        and client.request("PUT", "/v1/evaluations/ev_1").headers["allow"] == "GET"
+    )
+
+
 def test_malformed_json(client: Any, token: str) -> None:
     response = client.post(
         "/v1/scenarios", content=b'{"name": ', headers=bearer(token) | {"Content-Type": "application/json"}

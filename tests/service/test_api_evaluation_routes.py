@@ -131,10 +131,11 @@ def test_a_submission_is_checked_by_the_core_in_one_pass(
         ({"gate": {"nonsense": 1}}, "gate"),
         ({"surprise": True}, "body.surprise"),
         ({"policy": None}, "body.policy"),
-        # Strict JSON types: nothing is converted.
+        # Strict JSON types: nothing is converted (5.0 is an integer: test_json_integers_are_numbers).
         ({"episodes": True}, "body.episodes"),
         ({"episodes": "5"}, "body.episodes"),
-        ({"episodes": 5.0}, "body.episodes"),
+        ({"episodes": 5.5}, "body.episodes"),
+        ({"seed": 1.5}, "body.seed"),
         ({"seed": False}, "body.seed"),
         ({"seed": "1"}, "body.seed"),
         ({"seed": 2**63}, "body.seed"),
@@ -156,10 +157,14 @@ def test_json_integers_are_numbers(client: Any, token: str, policy_id: str) -> N
         "epsilons": [0, 1],
         "gate": {"max_degradation": 1, "max_ect": 500},
         "attack_settings": {"pgd": {"step_size": 1}},
+        # JSON Schema's integer is any number without a fraction: the document promises 3.0.
+        "episodes": 3.0,
+        "seed": 7.0,
     }
     response = _submit(client, token, body)
     assert response.status_code == 202, response.text
     assert response.json()["epsilons"] == [0.0, 1.0]
+    assert (response.json()["episodes"], response.json()["seed"]) == (3, 7)
 
 
 @pytest.mark.parametrize(

@@ -79,13 +79,13 @@ def test_export_and_check(tmp_path: Path) -> None:
 
 
 def test_rules_the_server_enforces_are_in_the_document() -> None:
-    """Issue 12, defect 9: the cursor's form, bounds min < max, attack settings only for the
+    """Issue 12, defect 9: the cursor's form, bounds min <= max, attack settings only for the
     attacks asked for, the multipart field count, unique attacks and epsilons."""
     doc = create_app().openapi()
     schemas = doc["components"]["schemas"]
     cursor = next(p for p in doc["paths"]["/v1/evaluations"]["get"]["parameters"] if p["name"] == "cursor")
     assert any(s.get("pattern") == "^[a-z]{2,4}_[0-9a-f]{24}$" for s in cursor["schema"]["anyOf"])
-    assert "min < max" in schemas["Scenario"]["properties"]["bounds"]["description"]
+    assert "min <= max" in schemas["Scenario"]["properties"]["bounds"]["description"]
     create = schemas["EvaluationCreate"]["properties"]
     assert "only for attacks listed in `attacks`" in create["attack_settings"]["description"]
     assert create["attacks"]["uniqueItems"] and create["epsilons"]["uniqueItems"]
