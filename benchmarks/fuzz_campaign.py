@@ -28,8 +28,11 @@ from typing import Any
 from serve_stack import REPO, Serve
 
 
-def schemathesis_command(base: str, token: str, examples: int, seed: int, report: Path) -> list[str]:
-    """The schemathesis CLI run of the campaign (`/metrics` needs its own token: left out)."""
+def schemathesis_command(
+    base: str, token: str, examples: int, seed: int, report: Path, max_time: int | None = None
+) -> list[str]:
+    """The schemathesis CLI run of the campaign (`/metrics` needs its own token: left out);
+    with `max_time`, fuzzing and stateful testing repeat until that many seconds are spent."""
     return [
         sys.executable,
         "-m",
@@ -52,6 +55,7 @@ def schemathesis_command(base: str, token: str, examples: int, seed: int, report
         "ndjson",
         "--report-ndjson-path",
         str(report),
+        *(["--max-time", str(max_time)] if max_time else []),
     ]
 
 
@@ -81,7 +85,9 @@ def read_report(report: Path) -> dict[str, Any]:
     }
 
 
-def run_campaign(serve: Serve, token: str, examples: int, seed: int = 12, log: Path | None = None) -> dict[str, Any]:
+def run_campaign(
+    serve: Serve, token: str, examples: int, seed: int = 12, log: Path | None = None, max_time: int | None = None
+) -> dict[str, Any]:
     """schemathesis against `serve` (started), with the rules' hooks; the campaign's figures.
 
     Args:
@@ -90,6 +96,7 @@ def run_campaign(serve: Serve, token: str, examples: int, seed: int = 12, log: P
         examples: schemathesis's --max-examples (per operation and phase).
         seed: schemathesis's --seed.
         log: where to write schemathesis's own account of the run (None: nowhere).
+        max_time: schemathesis's --max-time, seconds (None: the examples bound the run).
 
     Returns:
         The figures: seconds, exit code, requests by status, failing checks, rules that explained
@@ -104,7 +111,7 @@ def run_campaign(serve: Serve, token: str, examples: int, seed: int = 12, log: P
     }
     started = time.monotonic()
     run = subprocess.run(
-        schemathesis_command(serve.base, token, examples, seed, report),
+        schemathesis_command(serve.base, token, examples, seed, report, max_time),
         capture_output=True,
         text=True,
         timeout=6 * 3600,
@@ -121,6 +128,7 @@ def run_campaign(serve: Serve, token: str, examples: int, seed: int = 12, log: P
         "seconds": round(time.monotonic() - started, 1),
         "exit_code": run.returncode,
         "examples": examples,
+        "max_time": max_time,
         "seed": seed,
         **read_report(report),
         "refusals_explained_by_rule": dict(explained.most_common()),
@@ -133,6 +141,7 @@ def main() -> int:
     parser.add_argument("--database", default=None, help="a postgresql+psycopg:// URL (default: SQLite in workdir)")
     parser.add_argument("--examples", type=int, default=150, help="schemathesis --max-examples")
     parser.add_argument("--seed", type=int, default=12)
+    parser.add_argument("--max-time", type=int, default=None, help="schemathesis --max-time, seconds")
     parser.add_argument("--workdir", type=Path, default=None, help="keep the server's files here (default: a temp dir)")
     parser.add_argument("--log", type=Path, default=None, help="write schemathesis's output here")
     args = parser.parse_args()
@@ -146,7 +155,10 @@ def main() -> int:
         serve.start()
         try:
             figures = {"database": "postgresql" if args.database else "sqlite", "load_before": os.getloadavg()}
-            figures |= run_campaign(serve, token, args.examples, args.seed, args.log)
+            figures |= run_campaign(serve, token, args.examples, args.seed, args.log, args.max_time)
+            figures["requests_in_server_log"] = sum(
+                p.read_text(errors="replace").count('HTTP/1.1" ') for p in workdir.glob("serve-*.log")
+            )
             figures["load_after"] = os.getloadavg()
             logs = "".join(p.read_text(errors="replace") for p in workdir.glob("serve-*.log"))
             figures["tracebacks_in_logs"] = logs.count("Traceback")
