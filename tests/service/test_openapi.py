@@ -93,3 +93,33 @@ def test_rules_the_server_enforces_are_in_the_document() -> None:
     form = doc["paths"]["/v1/policies"]["post"]["requestBody"]["content"]["multipart/form-data"]["schema"]
     assert form["maxProperties"] == 8
     assert "415" in doc["paths"]["/v1/evaluations"]["post"]["responses"]
+
+
+def test_each_attacks_own_epsilons_are_stated_as_the_server_checks_them() -> None:
+    """attack_epsilons in the document: per attack, the domain of its epsilon (SPEC §6b) and the
+    server's limit; the largest value the schema allows is accepted, and the next one refused
+    (a schema-allowed epsilon refused was schemathesis' ST202)."""
+    import math
+
+    from harvest_core.errors import EvaluationError
+    from harvest_core.evaluation.request import plan_conditions
+
+    doc = create_app().openapi()
+    create = doc["components"]["schemas"]["EvaluationCreate"]["properties"]
+    own = next(o for o in create["attack_epsilons"]["anyOf"] if o.get("type") == "object")
+    assert "none" not in own["properties"] and own["additionalProperties"] is False
+    for attack, schema in own["properties"].items():
+        item = schema["items"]
+        if "exclusiveMaximum" in item:
+            top, beyond = math.nextafter(item["exclusiveMaximum"], 0), item["exclusiveMaximum"]
+        else:
+            top, beyond = item["maximum"], item["maximum"] + 1
+        plan_conditions([attack], [], {attack: [top]})
+        limit = 1.0 if attack != "delay" else None  # HARVEST_MAX_EPSILON's default, checked by the route
+        if limit is None or beyond <= limit:
+            with pytest.raises(EvaluationError):
+                plan_conditions([attack], [], {attack: [beyond]})
+        else:
+            assert beyond > limit
+    settings = next(o for o in create["attack_settings"]["anyOf"] if o.get("type") == "object")
+    assert settings["properties"]["pgd"]["properties"]["steps"]["type"] == "integer"
