@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable
 from typing import Any, TypeVar
 
-from harvest_cli.core_commands import SCENARIO_HELP
+from harvest_cli.inputs import SCENARIO_HELP
 from harvest_cli.output import print_json, write_atomic
 from harvest_core.errors import HarvestError
 from harvest_core.planning import MAX_TIME_LIMIT

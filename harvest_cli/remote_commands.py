@@ -31,7 +31,7 @@ def _url_argument(p: argparse.ArgumentParser) -> None:
 
 
 def register(subparsers: Any) -> None:
-    from harvest_cli.core_commands import add_evaluate_arguments
+    from harvest_cli.evaluate_options import add_evaluate_arguments
 
     fmt = argparse.ArgumentDefaultsHelpFormatter
     remote = subparsers.add_parser("remote", help="run commands on a harvest server (for CI gates)")
@@ -103,7 +103,8 @@ def _token() -> str:
 
 
 def cmd_remote_evaluate(args: argparse.Namespace) -> int:
-    from harvest_cli.core_commands import emit_report, evaluate_request, radius_request
+    from harvest_cli.evaluate_command import emit_report
+    from harvest_cli.evaluate_options import evaluate_request, radius_request
     from harvest_client import HarvestClient, HarvestClientError
     from harvest_client.errors import WaitTimeout
 
