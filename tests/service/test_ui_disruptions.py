@@ -34,7 +34,7 @@ def test_disruptions_get_their_own_chart_and_the_worst_case_is_on_the_map() -> N
 def test_the_new_evaluation_form_takes_an_attacks_own_epsilons() -> None:
     import pytest
 
-    from service.ui.routes import attack_epsilons_of
+    from service.ui.form_body import attack_epsilons_of
 
     assert attack_epsilons_of("delay: 1 2; failure: 0.5") == {"delay": [1.0, 2.0], "failure": [0.5]}
     assert attack_epsilons_of("  ") == {}
