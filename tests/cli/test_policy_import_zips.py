@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from harvest_cli.main import main
-from harvest_core.policies import imports
+from harvest_core.policies import sb3_zip
 
 DATA_JSON = json.dumps({"policy_kwargs": {}, "policy_class": {"__module__": "stable_baselines3.common.policies"}})
 
@@ -127,7 +127,7 @@ def test_a_zip_bomb_is_read_no_further_than_the_cap(
     capsys: pytest.CaptureFixture[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """A member declaring 1 kB that inflates to 64 MiB: memory stays far below what it inflates to."""
-    monkeypatch.setattr(imports, "MAX_MEMBER_BYTES", 4 * 2**20)
+    monkeypatch.setattr(sb3_zip, "MAX_MEMBER_BYTES", 4 * 2**20)
     bomb = _zip({"data": DATA_JSON.encode(), "policy.pth": b"\0" * (64 * 2**20)})
     size = struct.pack("<I", 1000)
     path = tmp_path / "bomb.zip"
@@ -145,7 +145,7 @@ def test_a_zip_bomb_is_read_no_further_than_the_cap(
 def test_a_member_declaring_more_than_the_cap_is_refused_before_inflating(
     capsys: pytest.CaptureFixture[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(imports, "MAX_MEMBER_BYTES", 2**20)
+    monkeypatch.setattr(sb3_zip, "MAX_MEMBER_BYTES", 2**20)
     path = tmp_path / "big.zip"
     path.write_bytes(_zip({"data": DATA_JSON.encode(), "policy.pth": b"\0" * (2 * 2**20)}))
     code, err = _run(capsys, path, tmp_path)
