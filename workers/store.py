@@ -1,15 +1,11 @@
 """The queue's SQL: the job's life here; the row's mapper and shared statements in workers.rows,
-sweep tasks in workers.sweep_store, the worker registry and metrics in workers.observations.
+the claim's choice (fair across owners) and the end of an attempt in workers.transitions, sweep
+tasks in workers.sweep_store, the worker registry and metrics in workers.observations.
 
 A job moves queued -> running -> succeeded | failed | cancelled, or back to queued when its
 worker disappears or gives it back. Every write a worker makes for a running job names the
 lease token it got when it claimed the job; a worker that lost its lease (it stalled, the job
 was reclaimed and handed to another) therefore cannot overwrite the new holder's work.
-
-Claims are fair across owners: the next job is the oldest queued one of the owner served least
-recently (the owner whose latest claim came first in the order of claims, `claim_seq`;
-never-served owners first), so one owner's flood of jobs takes turns with everyone else's
-instead of running ahead of them.
 
 A sweep (an evaluation of many conditions) may be split into child tasks (`fan_out`), which
 are jobs like any other (claimed, leased, fenced, reclaimed); the evaluation waits, running
@@ -34,10 +30,8 @@ from sqlalchemy import (
     Connection,
     String,
     and_,
-    bindparam,
     case,
     cast,
-    false,
     func,
     insert,
     literal,
@@ -60,7 +54,6 @@ from workers.rows import (
     TEXT_DECODE,
     TOP_LEVEL,
     UNFINISHED,
-    as_text,
     cancel_where,
     held,
     job_from,
@@ -69,6 +62,7 @@ from workers.rows import (
     sum_progress,
 )
 from workers.sweep_store import SweepTasks
+from workers.transitions import GET_JOB, SERVED, attempt_ended, next_queued
 
 __all__ = ["JobStore", "JobTotals", "Lease", "QuotaExceeded"]
 
@@ -88,55 +82,6 @@ class QuotaExceeded(Exception):
         super().__init__(f"{pending} evaluations of this API key are queued or running, the most this server allows")
         self.pending = pending
         self.limit = limit
-
-
-# Built once (and compiled once, Database.fetch_one): polling a job is the hottest query, and
-# building a statement costs more than SQLite takes to answer it. Its JSON columns come as text.
-_GET = as_text(select(jobs).where(jobs.c.owner == bindparam("owner"), jobs.c.id == bindparam("id"), TOP_LEVEL))
-_history = jobs.alias("served")
-
-
-def _next_queued() -> Any:
-    """The id of the job to claim next: of the owners with queued jobs, the one whose latest
-    claim is oldest (never served: first; ties to the owner of the oldest queued job); of its
-    jobs, the oldest (a sweep's tasks at their evaluation's place).
-
-    The owner is chosen over groups, so the last-served lookup runs once per owner with queued
-    jobs, not once per queued job. On PostgreSQL two claimers may choose the same owner; each
-    then takes another of its jobs (SKIP LOCKED), or finds none and polls again."""
-    fifo = func.coalesce(jobs.c.parent_id, jobs.c.id)
-    last_served = select(func.max(_history.c.claim_seq)).where(_history.c.owner == jobs.c.owner).scalar_subquery()
-    owner = (
-        select(jobs.c.owner)
-        .where(jobs.c.status == QUEUED)
-        .group_by(jobs.c.owner)
-        .order_by(func.coalesce(last_served, 0), func.min(fifo))
-        .limit(1)
-        .scalar_subquery()
-    )
-    return (
-        select(jobs.c.id)
-        .where(jobs.c.status == QUEUED, jobs.c.owner == owner)
-        .order_by(fifo, jobs.c.id)
-        .limit(1)
-        .with_for_update(skip_locked=True)
-        .scalar_subquery()
-    )
-
-
-def attempt_ended(*, counted: bool) -> dict[str, Any]:
-    """The columns of a running job whose attempt ended without an outcome of its own (it
-    crashed, its worker vanished, or gave it back): the one transition, composed of three
-    rules, in this order: cancelled when a cancel was asked; failed when the attempt `counted`
-    and was its last; else queued again. Unleased, with no worker, either way."""
-    cancel = jobs.c.cancel_requested
-    exhausted = (jobs.c.attempts >= jobs.c.max_attempts) if counted else false()
-    return {
-        "status": case((cancel, CANCELLED), (exhausted, FAILED), else_=QUEUED),
-        "finished_at": case((cancel | exhausted, epoch_now()), else_=None),
-        "worker_id": None,
-        **RELEASE_LEASE,
-    }
 
 
 class JobStore(StoreObservations, SweepTasks):
@@ -239,14 +184,14 @@ class JobStore(StoreObservations, SweepTasks):
             raise QuotaExceeded(pending, limit)
 
     def get(self, owner: str, job_id: str) -> Job | None:
-        row = self.db.fetch_one(_GET, {"owner": owner, "id": job_id})  # the driver's cursor: the hottest read
+        row = self.db.fetch_one(GET_JOB, {"owner": owner, "id": job_id})  # the driver's cursor: the hottest read
         return None if row is None else job_from(row, TEXT_DECODE)
 
     def get_with_result_json(self, owner: str, job_id: str, *, inline: bool = False) -> tuple[Job, str | None] | None:
         """The job (its `result` None) and its report as the JSON text stored (None if none),
         for a reader that validates it from text (the API's GET: cheaper than decoding it to
         Python first). `inline`: read on the caller's thread or raise WouldWait (Database.fetch_one)."""
-        row = self.db.fetch_one(_GET, {"owner": owner, "id": job_id}, inline=inline)
+        row = self.db.fetch_one(GET_JOB, {"owner": owner, "id": job_id}, inline=inline)
         if row is None:
             return None
         result = row.pop("result")
@@ -298,7 +243,7 @@ class JobStore(StoreObservations, SweepTasks):
     # -- the worker side -------------------------------------------------------------------
 
     def claim(self, worker_id: str, lease_seconds: float) -> Claim | None:
-        """Atomically take the next queued job (fair across owners: _next_queued), or None."""
+        """Atomically take the next queued job (fair across owners: next_queued), or None."""
         # A cheap read first: idle workers polling must not queue up on SQLite's write lock.
         with self.db.read() as conn:
             if conn.execute(select(jobs.c.id).where(jobs.c.status == QUEUED).limit(1)).first() is None:
@@ -308,14 +253,14 @@ class JobStore(StoreObservations, SweepTasks):
         with self.db.write() as conn:
             row = conn.execute(
                 update(jobs)
-                .where(jobs.c.id == _next_queued(), jobs.c.status == QUEUED)
+                .where(jobs.c.id == next_queued(), jobs.c.status == QUEUED)
                 .values(
                     status=RUNNING,
                     attempts=jobs.c.attempts + 1,
                     lease_token=token,
                     lease_expires_at=epoch_now() + lease_seconds,
                     worker_id=worker_id,
-                    claim_seq=select(func.coalesce(func.max(_history.c.claim_seq), 0) + 1).scalar_subquery(),
+                    claim_seq=select(func.coalesce(func.max(SERVED.c.claim_seq), 0) + 1).scalar_subquery(),
                     started_at=case((split, jobs.c.started_at), else_=epoch_now()),
                     progress=case((split, jobs.c.progress), else_=0.0),
                 )
