@@ -53,3 +53,69 @@ class PolicyManifest(BaseModel):
     def output_dim(self) -> int:
         """Outputs of the actor's last layer: 2M, or one per joint move (5^M) for `lattice`."""
         return LATTICE_MOVES**self.n_agents if self.action_head == "lattice" else self.action_dim
+
+
+# A policy's name and version (its tags): set at upload, shown with it, and what the dashboard's
+# history page groups by (one name, its versions). Letters, digits and . _ - (a version also +),
+# starting with a letter or digit: safe in a URL, a file name and a CSV cell as they are.
+POLICY_TAGS: tuple[str, ...] = ("name", "version")
+MAX_POLICY_NAME_CHARS = 100
+MAX_POLICY_VERSION_CHARS = 64
+POLICY_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]*$"
+POLICY_VERSION_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._+-]*$"
+_TAG_RULES = {
+    "name": (MAX_POLICY_NAME_CHARS, POLICY_NAME_PATTERN, "letters, digits and . _ -"),
+    "version": (MAX_POLICY_VERSION_CHARS, POLICY_VERSION_PATTERN, "letters, digits and . _ + -"),
+}
+
+
+def tag_problem(tag: str, value: str) -> str | None:
+    """What is wrong with `value` as the policy tag `tag` ("name" or "version"), or None.
+
+    Args:
+        tag: one of POLICY_TAGS.
+        value: the tag's text as given.
+
+    Returns:
+        A message naming the rule broken, or None for a valid value.
+
+    Raises:
+        KeyError: `tag` is not one of POLICY_TAGS.
+
+    Example:
+        >>> tag_problem("name", "ppo-smooth"), tag_problem("version", "1.2+rc1")
+        (None, None)
+        >>> tag_problem("name", "a b")
+        "must start with a letter or digit and hold only letters, digits and . _ - (got 'a b')"
+    """
+    import re
+
+    limit, pattern, allowed = _TAG_RULES[tag]
+    if not value:
+        return "must not be empty"
+    if len(value) > limit:
+        return f"at most {limit} characters, got {len(value)}"
+    if re.fullmatch(pattern[1:-1], value) is None:
+        return f"must start with a letter or digit and hold only {allowed} (got {value[:40]!r})"
+    return None
+
+
+def version_order(version: str | None) -> tuple[tuple[int, int | str], ...]:
+    """A sort key that orders versions as people number them: "2" before "10", "1.9" before
+    "1.10" (digit runs compare as numbers, the rest as text); None (no version) first.
+
+    Args:
+        version: a policy's version tag, or None.
+
+    Returns:
+        The key; equal versions give equal keys.
+
+    Example:
+        >>> sorted(["1.10", "1.9", "2", "1.9.1"], key=version_order)
+        ['1.9', '1.9.1', '1.10', '2']
+    """
+    import re
+
+    if version is None:
+        return ()
+    return tuple((0, int(part)) if part.isdigit() else (1, part) for part in re.findall(r"\d+|[^\d.+_-]+", version))

@@ -92,6 +92,10 @@ class PolicyPublic(BaseModel):
     manifest: PolicyManifest
     size_bytes: int
     filename: str | None
+    name: str | None = Field(
+        default=None, description="the policy's name tag, set at upload (the dashboard's history groups by it)"
+    )
+    version: str | None = Field(default=None, description="the policy's version tag within its name, set at upload")
     created_at: datetime
 
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from sqlalchemy import JSON, Column, Float, ForeignKey, Index, Integer, Row, String, Table, insert
+from sqlalchemy import JSON, Column, Float, ForeignKey, Index, Integer, Row, String, Table, UniqueConstraint, insert
 
 from harvest_store.db import Database
 from harvest_store.tables import metadata
@@ -46,7 +46,12 @@ policies = Table(
     Column("filename", String(255), nullable=True),
     Column("manifest", JSON, nullable=False),
     Column("created_at", Float, nullable=False),
+    # Tags set at upload (harvest_wire.policy.tag_problem); one version of a name per owner.
+    Column("name", String(100), nullable=True),
+    Column("version", String(64), nullable=True),
     Index(None, "owner", "id"),
+    Index(None, "owner", "name", "id"),  # ?name= and the history page
+    UniqueConstraint("owner", "name", "version"),
 )
 
 # A dashboard sign-in (service.ui.session): the sha256 of the cookie's random token, never the

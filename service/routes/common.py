@@ -8,7 +8,7 @@ from collections.abc import Callable, Sequence
 from typing import Annotated, Any, Protocol, TypeVar
 
 from fastapi import Query
-from sqlalchemy import Row, Table, select
+from sqlalchemy import ColumnElement, Row, Table, select
 
 from harvest_core.errors import shown
 from harvest_store.db import Database
@@ -56,11 +56,14 @@ def paginate(
     return rows, (rows[-1].id if more else None)
 
 
-def owned_rows(db: Database, table: Table, owner: str) -> Callable[[str | None, int], list[Row[Any]]]:
-    """A `paginate` fetch over the rows of one owner in `table` (service.tables: columns `id`, `owner`)."""
+def owned_rows(
+    db: Database, table: Table, owner: str, *where: ColumnElement[bool]
+) -> Callable[[str | None, int], list[Row[Any]]]:
+    """A `paginate` fetch over the rows of one owner in `table` (service.tables: columns `id`,
+    `owner`), narrowed by the conditions `where` (e.g. `policies.c.name == "ppo"`)."""
 
     def fetch(before: str | None, n: int) -> list[Row[Any]]:
-        query = select(table).where(table.c.owner == owner)
+        query = select(table).where(table.c.owner == owner, *where)
         if before is not None:
             query = query.where(table.c.id < before)
         with db.read() as conn:

@@ -29,23 +29,20 @@ def add_list_and_get(
     plural: str,
     public: Callable[[Row[Any]], PublicModel],
     model: type[PublicModel],
+    *,
+    with_list: bool = True,
 ) -> FindFn:
     """GET "" (`list_{plural}`: this key's rows of `table`, newest first, a page at a time) and
     GET "/{kind_id}" (`get_{kind}`: one of them, or a 404) on `router`, each row shown as
     `public(row)`, a `model`. -> find(services, owner, id): the row, or None where this key
-    has none with that id (for the routes that refer to one)."""
+    has none with that id (for the routes that refer to one). `with_list=False` leaves the
+    list route to the resource's module (one with filters of its own)."""
 
     def find(services: Services, owner: str, resource_id: str) -> Row[Any] | None:
         return find_owned(services.db, table, owner, resource_id)
 
-    @router.get(
-        "", name=f"list_{plural}", response_model=Page[model], description=f"This key's {plural}, newest first."
-    )
-    def list_resources(
-        owner: CurrentOwner, services: ServicesDep, limit: Limit = 50, cursor: Cursor = None
-    ) -> Page[Any]:
-        rows, next_cursor = paginate(owned_rows(services.db, table, owner), limit, cursor)
-        return Page[model](items=[public(r) for r in rows], next_cursor=next_cursor)  # type: ignore[valid-type]
+    if with_list:
+        add_list(router, table, plural, public, model)
 
     @router.get("/{" + kind + "_id}", name=f"get_{kind}", response_model=model, responses=problem_responses(404))
     def get_resource(
@@ -57,3 +54,22 @@ def add_list_and_get(
         return public(row)
 
     return find
+
+
+def add_list(
+    router: APIRouter,
+    table: Table,
+    plural: str,
+    public: Callable[[Row[Any]], PublicModel],
+    model: type[PublicModel],
+) -> None:
+    """GET "" (`list_{plural}`): this key's rows of `table`, newest first, a page at a time."""
+
+    @router.get(
+        "", name=f"list_{plural}", response_model=Page[model], description=f"This key's {plural}, newest first."
+    )
+    def list_resources(
+        owner: CurrentOwner, services: ServicesDep, limit: Limit = 50, cursor: Cursor = None
+    ) -> Page[Any]:
+        rows, next_cursor = paginate(owned_rows(services.db, table, owner), limit, cursor)
+        return Page[model](items=[public(r) for r in rows], next_cursor=next_cursor)  # type: ignore[valid-type]

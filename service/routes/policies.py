@@ -2,25 +2,38 @@
 accepted, stored content-addressed in the blob store (harvest_store.blobs: the database by default).
 An ONNX graph (field `format=onnx`, or a filename ending in .onnx) is converted into the bundle
 it computes by the CLI's own converter (harvest_core.policies.onnx_import) and stored as that
-bundle. Nothing uploaded is ever executed."""
+bundle. Nothing uploaded is ever executed.
+
+A policy may carry a name and a version (form fields `name`, `version`; harvest_wire.policy's
+rules): one version of a name per API key. The same file uploaded again under its name and
+version is the row already there (200); another file under them is a 409."""
 
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Annotated, Any, NamedTuple
 
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
-from sqlalchemy import Row
+from sqlalchemy import Row, select
+from sqlalchemy.exc import IntegrityError
 from starlette.datastructures import UploadFile as StarletteUploadFile
 from starlette.formparsers import MultiPartException
 
 from harvest_core.policies.bundle import ACTION_HEADS, PolicyManifest, read_bundle
 from harvest_store.ids import sortable_id
-from harvest_wire.schemas import PolicyPublic
+from harvest_wire.policy import (
+    MAX_POLICY_NAME_CHARS,
+    MAX_POLICY_VERSION_CHARS,
+    POLICY_NAME_PATTERN,
+    POLICY_VERSION_PATTERN,
+    tag_problem,
+)
+from harvest_wire.schemas import Page, PolicyPublic
 from service.deps import CurrentOwner, Services, ServicesDep
 from service.errors import Problem, core_errors_at, field_error, problem_responses
 from service.quotas import check_storage
+from service.routes.common import Cursor, Limit, owned_rows, paginate
 from service.routes.owned import add_list_and_get
 from service.tables import insert_row, policies
 from service.views import timestamp
@@ -35,7 +48,59 @@ def _public(row: Row[Any]) -> PolicyPublic:
         manifest=PolicyManifest.model_validate(row.manifest),
         size_bytes=row.size_bytes,
         filename=row.filename,
+        name=row.name,
+        version=row.version,
         created_at=timestamp(row.created_at),
+    )
+
+
+class PolicyTags(NamedTuple):
+    """A policy's name and version as uploaded (None: not given)."""
+
+    name: str | None = None
+    version: str | None = None
+
+
+def check_tags(name: str | None, version: str | None, loc: tuple[str, ...] = ("body",)) -> PolicyTags:
+    """The tags, validated (harvest_wire.policy.tag_problem): a 422 naming the field of each bad
+    one; a version needs a name (a history is one name's versions).
+
+    Args:
+        name: the `name` field as given, or None.
+        version: the `version` field as given, or None.
+        loc: where the fields are in the request, for the problem's `errors`.
+
+    Returns:
+        The tags.
+
+    Raises:
+        Problem: 422, naming each field at fault."""
+    errors = []
+    for tag, value in (("name", name), ("version", version)):
+        problem = None if value is None else tag_problem(tag, value)
+        if problem is not None:
+            errors.append(field_error([*loc, tag], problem, "value_error"))
+    if version is not None and name is None:
+        errors.append(field_error([*loc, "name"], "a version needs a name", "missing"))
+    if errors:
+        raise Problem(422, "bad policy tags: " + "; ".join(f"{e.field}: {e.msg}" for e in errors), errors=errors)
+    return PolicyTags(name, version)
+
+
+def _tagged(services: Services, owner: str, tags: PolicyTags) -> Row[Any] | None:
+    with services.db.read() as conn:
+        return conn.execute(
+            select(policies).where(
+                policies.c.owner == owner, policies.c.name == tags.name, policies.c.version == tags.version
+            )
+        ).first()
+
+
+def _same_tags_problem(found: Row[Any], sha256: str) -> Problem:
+    return Problem(
+        409,
+        f"policy {found.name} version {found.version} is {found.id}, another file (sha256 {found.sha256[:12]}..., "
+        f"this one {sha256[:12]}...): upload it under a new version",
     )
 
 
@@ -49,9 +114,24 @@ def accept_policy(
     filename: str | None,
     upload_format: str = "safetensors",
     action_head: str = "polar_clip",
+    tags: PolicyTags = PolicyTags(),
 ) -> Row[Any]:
+    """The row of an upload (store_policy's, whether new or the tags' own already)."""
+    return store_policy(services, owner, data, filename, upload_format, action_head, tags)[0]
+
+
+def store_policy(
+    services: Services,
+    owner: str,
+    data: bytes,
+    filename: str | None,
+    upload_format: str = "safetensors",
+    action_head: str = "polar_clip",
+    tags: PolicyTags = PolicyTags(),
+) -> tuple[Row[Any], bool]:
     """Validate or convert (BundleError -> 422), store the blob, then the row: a row never
-    names a blob that is not on disk."""
+    names a blob that is not on disk. -> (row, created): created False where this file is
+    already the policy of these tags (409 where another file is)."""
     limit = services.settings.max_upload_bytes
     with core_errors_at("body", "file"):
         if upload_format == "onnx":
@@ -62,6 +142,12 @@ def accept_policy(
             )
         else:
             bundle = read_bundle(data, max_bytes=limit)
+    if tags.name is not None:
+        found = _tagged(services, owner, tags)
+        if found is not None:
+            if found.sha256 != bundle.sha256:
+                raise _same_tags_problem(found, bundle.sha256)
+            return found, False
     check_storage(services, owner, len(data))
     services.blobs.put(bundle.sha256, data)
     values = {
@@ -72,8 +158,19 @@ def accept_policy(
         "filename": _clean_filename(filename),
         "manifest": bundle.manifest.model_dump(mode="json"),
         "created_at": time.time(),
+        "name": tags.name,
+        "version": tags.version,
     }
-    return insert_row(services.db, policies, values)
+    try:
+        return insert_row(services.db, policies, values), True
+    except IntegrityError:
+        # A concurrent upload took these tags first: the same answer as if it had been earlier.
+        found = _tagged(services, owner, tags) if tags.name is not None else None
+        if found is None:
+            raise
+        if found.sha256 != bundle.sha256:
+            raise _same_tags_problem(found, bundle.sha256) from None
+        return found, False
 
 
 def _clean_filename(name: str | None) -> str | None:
@@ -113,6 +210,20 @@ _MULTIPART = {
                             "default": "polar_clip",
                             "description": "ONNX only: the head of the bundle it becomes (SPEC §5)",
                         },
+                        "name": {
+                            "type": "string",
+                            "minLength": 1,
+                            "maxLength": MAX_POLICY_NAME_CHARS,
+                            "pattern": POLICY_NAME_PATTERN,
+                            "description": "the policy's name (its history groups its versions)",
+                        },
+                        "version": {
+                            "type": "string",
+                            "minLength": 1,
+                            "maxLength": MAX_POLICY_VERSION_CHARS,
+                            "pattern": POLICY_VERSION_PATTERN,
+                            "description": "its version within the name (needs `name`); one file per version",
+                        },
                     },
                     # One part per field: a field sent as several parts (an array) would make
                     # more parts than the object has properties, and the parser counts parts.
@@ -129,14 +240,17 @@ _MULTIPART = {
     status_code=201,
     name="upload_policy",
     response_model=PolicyPublic,
-    responses=problem_responses(400, 413, 415, 429),
+    responses={
+        200: {"description": "this file is already the policy of this name and version", "model": PolicyPublic},
+        **problem_responses(400, 409, 413, 415, 429),
+    },
     openapi_extra=_MULTIPART,
 )
 async def upload_policy(
     request: Request, owner: CurrentOwner, services: ServicesDep, response: Response
 ) -> PolicyPublic:
     """Upload a policy bundle, or an ONNX graph to convert into one (multipart/form-data, field
-    `file`; fields `format` and `action_head` for ONNX)."""
+    `file`; fields `format` and `action_head` for ONNX; `name` and `version` tag it)."""
     if not request.headers.get("content-type", "").lower().startswith("multipart/form-data"):
         raise Problem(415, "send multipart/form-data with the bundle in the field `file`")
     limit = services.settings.max_upload_bytes
@@ -153,6 +267,7 @@ async def upload_policy(
             filename = upload.filename
             upload_format = _text_field(form, "format", UPLOAD_FORMATS, upload_format_of(filename))
             action_head = _text_field(form, "action_head", ACTION_HEADS, "polar_clip")
+            tags = check_tags(_string_field(form, "name"), _string_field(form, "version"))
     except MultiPartException as exc:
         raise Problem(400, f"malformed multipart body: {exc.message}") from None
     if len(data) > limit:
@@ -163,8 +278,12 @@ async def upload_policy(
             "action_head is for ONNX uploads: a safetensors bundle names its head in its manifest",
             errors=[field_error(["body", "action_head"], "only with format onnx", "value_error")],
         )
-    row = await run_in_threadpool(accept_policy, services, owner, data, filename, upload_format, action_head)
+    row, created = await run_in_threadpool(
+        store_policy, services, owner, data, filename, upload_format, action_head, tags
+    )
     response.headers["Location"] = f"/v1/policies/{row.id}"
+    if not created:
+        response.status_code = 200
     return _public(row)
 
 
@@ -187,4 +306,50 @@ def _text_field(form: Any, name: str, choices: tuple[str, ...], default: str) ->
     return value
 
 
-find_policy = add_list_and_get(router, policies, "policy", "policies", _public, PolicyPublic)
+def _string_field(form: Any, name: str) -> str | None:
+    """A text form field as given (None: absent); a file in its place is a 422 naming it."""
+    value = form.get(name)
+    if value is None or isinstance(value, str):
+        return value
+    raise Problem(422, f"field `{name}` must be text, not a file", errors=[field_error(["body", name], "not text")])
+
+
+NameQuery = Annotated[
+    str | None,
+    Query(
+        min_length=1,
+        max_length=MAX_POLICY_NAME_CHARS,
+        pattern=POLICY_NAME_PATTERN,
+        description="only policies of this name",
+    ),
+]
+VersionQuery = Annotated[
+    str | None,
+    Query(
+        min_length=1,
+        max_length=MAX_POLICY_VERSION_CHARS,
+        pattern=POLICY_VERSION_PATTERN,
+        description="only this version (with `name`)",
+    ),
+]
+
+
+@router.get("", name="list_policies", response_model=Page[PolicyPublic])
+def list_policies(
+    owner: CurrentOwner,
+    services: ServicesDep,
+    name: NameQuery = None,
+    version: VersionQuery = None,
+    limit: Limit = 50,
+    cursor: Cursor = None,
+) -> Page[PolicyPublic]:
+    """This key's policies, newest first; `name` (and `version`) keep those tagged so."""
+    tags = check_tags(name, version, ("query",))
+    where = [policies.c.name == tags.name] if tags.name is not None else []
+    if tags.version is not None:
+        where.append(policies.c.version == tags.version)
+    rows, next_cursor = paginate(owned_rows(services.db, policies, owner, *where), limit, cursor)
+    return Page[PolicyPublic](items=[_public(r) for r in rows], next_cursor=next_cursor)
+
+
+find_policy = add_list_and_get(router, policies, "policy", "policies", _public, PolicyPublic, with_list=False)
