@@ -37,6 +37,7 @@ from harvest_core.evaluation.condition import (
     roll_out,
     score,
 )
+from harvest_core.evaluation.episodes import EpisodeTable
 from harvest_core.evaluation.gate import GateSpec, judge, parse_gate
 from harvest_core.evaluation.radius import expected_probes, search_radius
 from harvest_core.evaluation.report import Condition, Reference, Report, first_non_finite
@@ -68,6 +69,7 @@ def evaluate(
     attack_epsilons: dict[str, Sequence[float]] | None = None,
     baseline: Baseline | None = None,
     certify_ect: bool = False,
+    on_episodes: Callable[[EpisodeTable], None] | None = None,
 ) -> dict[str, Any]:
     """Evaluate a policy bundle on a scenario: the nominal condition, then every attack at every
     epsilon, each over `episodes` episodes; the SPEC §7 report.
@@ -174,6 +176,7 @@ def evaluate(
             cancelled,
             nominal=conditions[0] if conditions else None,
             certify=certificates.at if certificates.ready else None,
+            on_episodes=on_episodes,
         )
         if spec.is_nominal:
             certificates.over(states)
@@ -292,6 +295,7 @@ def run_condition(
     *,
     nominal: Condition | None,
     certify: Callable[[float], ShiftCertificate] | None = None,
+    on_episodes: Callable[[EpisodeTable], None] | None = None,
 ) -> tuple[Condition, Tensor]:
     """One condition, scored against `nominal` (None: this is the nominal condition); also the
     true observations episode 0 acted on (its decision states), which for the nominal condition
@@ -340,6 +344,8 @@ def run_condition(
         None if nominal is None else nominal.ect.mean,
         worst_case,
     )
+    if on_episodes is not None:
+        on_episodes(EpisodeTable.of(spec.attack, spec.epsilon, outcome))
     return condition, sample.decision_states(network.manifest.obs_dim)
 
 
