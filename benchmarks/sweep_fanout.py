@@ -62,7 +62,7 @@ def _run(
     ]
     try:
         deadline = time.monotonic() + 120
-        while store.live_workers(within_seconds=30) < workers:  # started (torch imported) before the clock
+        while store.registry.live(within_seconds=30) < workers:  # started (torch imported) before the clock
             if time.monotonic() > deadline:
                 raise SystemExit("the workers did not start")
             time.sleep(0.05)

@@ -78,7 +78,7 @@ class JobCollector(Collector):
 
     def collect(self) -> Iterator[Metric]:
         jobs = GaugeMetricFamily("harvest_jobs", "Evaluation jobs by status.", labels=["status"])
-        for status, n in sorted(self.store.counts_by_status().items()):
+        for status, n in sorted(self.store.metrics.counts_by_status().items()):
             jobs.add_metric([status], n)
         yield jobs
         durations = HistogramMetricFamily(
@@ -86,11 +86,11 @@ class JobCollector(Collector):
             "Run time of finished jobs (last attempt), by final status.",
             labels=["status"],
         )
-        for status, (counts, total, count) in sorted(self.store.duration_histogram(JOB_BUCKETS).items()):
+        for status, (counts, total, count) in sorted(self.store.metrics.duration_histogram(JOB_BUCKETS).items()):
             buckets = [(str(b), c) for b, c in zip(JOB_BUCKETS, counts, strict=True)] + [("+Inf", count)]
             durations.add_metric([status], buckets, total)
         yield durations
-        totals = self.store.totals()
+        totals = self.store.metrics.totals()
         gate = CounterMetricFamily(
             "harvest_gate_verdicts", "Succeeded evaluations by gate verdict (none: no gate asked).", labels=["verdict"]
         )
@@ -106,7 +106,7 @@ class JobCollector(Collector):
         yield GaugeMetricFamily(
             "harvest_workers_live",
             "Workers with a recent heartbeat.",
-            value=self.store.live_workers(within_seconds=self.lease_seconds),
+            value=self.store.registry.live(within_seconds=self.lease_seconds),
         )
 
 

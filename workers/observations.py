@@ -1,6 +1,7 @@
 """What the job store tells about itself rather than about one job: the worker registry
-(/readyz) and the queue's metrics. A base of JobStore (workers.store), apart only to keep each
-module short; a sweep's tasks are counted with the jobs that ran, not as evaluations."""
+(/readyz; WorkerRegistry, held by JobStore as `store.registry`) and the queue's metrics
+(QueueMetrics, `store.metrics`). A sweep's tasks are counted with the jobs that ran, not as
+evaluations."""
 
 from __future__ import annotations
 
@@ -21,12 +22,17 @@ class JobTotals:
     gate_verdicts: dict[str, int]
 
 
-class StoreObservations:
-    db: Database
+class WorkerRegistry:
+    """The workers that beat on the queue's database (each process its own id).
 
-    # -- the worker registry (for /readyz) ------------------------------------------------
+    Args:
+        db: the job store's database.
+    """
 
-    def worker_beat(self, worker_id: str, *, hostname: str, pid: int, current_job: str | None) -> None:
+    def __init__(self, db: Database) -> None:
+        self.db = db
+
+    def beat(self, worker_id: str, *, hostname: str, pid: int, current_job: str | None) -> None:
         with self.db.write() as conn:
             updated = conn.execute(
                 update(worker_heartbeats)
@@ -45,11 +51,11 @@ class StoreObservations:
                     )
                 )
 
-    def worker_gone(self, worker_id: str) -> None:
+    def gone(self, worker_id: str) -> None:
         with self.db.write() as conn:
             conn.execute(delete(worker_heartbeats).where(worker_heartbeats.c.id == worker_id))
 
-    def live_workers(self, within_seconds: float) -> int:
+    def live(self, within_seconds: float) -> int:
         with self.db.read() as conn:
             return conn.execute(
                 select(func.count())
@@ -57,7 +63,16 @@ class StoreObservations:
                 .where(worker_heartbeats.c.heartbeat_at >= epoch_now() - within_seconds)
             ).scalar_one()
 
-    # -- metrics -------------------------------------------------------------------------
+
+class QueueMetrics:
+    """The queue's figures for /metrics (service.metrics).
+
+    Args:
+        db: the job store's database.
+    """
+
+    def __init__(self, db: Database) -> None:
+        self.db = db
 
     def counts_by_status(self) -> dict[str, int]:
         with self.db.read() as conn:

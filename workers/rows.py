@@ -1,6 +1,6 @@
 """The job row in SQL: the status values, the mapper from a row to a Job (derived from Job's
-fields), and the statements that several of the store's transitions share (workers.store,
-workers.sweep_store)."""
+fields), a new row, the fence every write to a running attempt names (`held`), and a sweep's
+progress; the transitions themselves are in workers.transitions."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import fields
 from typing import Any
 
-from sqlalchemy import JSON, Connection, Row, Select, Text, and_, case, cast, func, select, update
+from sqlalchemy import JSON, Connection, Row, Select, Text, and_, cast, func, select, update
 
 from harvest_store.db import epoch_now
 from harvest_store.ids import new_job_id
@@ -76,21 +76,6 @@ def new_row(owner: str, payload: JobPayload, max_attempts: int) -> dict[str, Any
         "cancel_requested": False,
         "created_at": epoch_now(),
     }
-
-
-def cancel_where(which: Any) -> Any:
-    """Cancel the jobs `which` selects: queued ones at once, running ones flagged for their
-    worker; finished ones stay as they are. (Right-hand sides see each row as it was.)"""
-    queued = jobs.c.status == QUEUED
-    return (
-        update(jobs)
-        .where(which)
-        .values(
-            status=case((queued, CANCELLED), else_=jobs.c.status),
-            cancel_requested=case((jobs.c.status.in_(UNFINISHED), True), else_=jobs.c.cancel_requested),
-            finished_at=case((queued, epoch_now()), else_=jobs.c.finished_at),
-        )
-    )
 
 
 CHILD = jobs.alias("child")

@@ -7,10 +7,10 @@ worker disappears or gives it back. Every write a worker makes for a running job
 lease token it got when it claimed the job; a worker that lost its lease (it stalled, the job
 was reclaimed and handed to another) therefore cannot overwrite the new holder's work.
 
-A sweep (an evaluation of many conditions) may be split into child tasks (`fan_out`), which
-are jobs like any other (claimed, leased, fenced, reclaimed); the evaluation waits, running
-and unleased, until the last task settles it (`_settle`): queued again to be assembled when all
-succeeded, failed when one failed, cancelled when they were cancelled.
+A sweep (an evaluation of many conditions) may be split into child tasks (`sweeps.fan_out`),
+which are jobs like any other (claimed, leased, fenced, reclaimed); the evaluation waits,
+running and unleased, until the last task settles it (`workers.sweep_store.settle`): queued
+again to be assembled when all succeeded, failed when one failed, cancelled when they were.
 
 SQLite and PostgreSQL share every statement but two differences: the claim's inner SELECT is
 `FOR UPDATE SKIP LOCKED` on PostgreSQL (concurrent claimers pass over each other's rows), while
@@ -37,32 +37,37 @@ from sqlalchemy import (
     literal,
     or_,
     select,
-    update,
 )
 from sqlalchemy.exc import IntegrityError
 
 from harvest_store.db import Database, JSONText, epoch_now
 from harvest_store.tables import jobs
 from workers.jobs import Claim, Job, JobPayload, JobStatus, ReportText
-from workers.observations import JobTotals, StoreObservations
+from workers.observations import JobTotals, QueueMetrics, WorkerRegistry
 from workers.rows import (
     CANCELLED,
     FAILED,
     QUEUED,
-    RELEASE_LEASE,
     RUNNING,
     TEXT_DECODE,
     TOP_LEVEL,
     UNFINISHED,
-    cancel_where,
     held,
     job_from,
     job_of,
     new_row,
     sum_progress,
 )
-from workers.sweep_store import SweepTasks
-from workers.transitions import GET_JOB, SERVED, attempt_ended, next_queued
+from workers.sweep_store import SweepTasks, settle
+from workers.transitions import (
+    GET_JOB,
+    cancel_where,
+    claim_next,
+    end_attempt,
+    record_outcome,
+    record_progress,
+    renew_lease,
+)
 
 __all__ = ["JobStore", "JobTotals", "Lease", "QuotaExceeded"]
 
@@ -84,10 +89,15 @@ class QuotaExceeded(Exception):
         self.limit = limit
 
 
-class JobStore(StoreObservations, SweepTasks):
+class JobStore:
     """The job queue on one database: the API enqueues, reads and cancels jobs; workers claim
     them under a lease, renew it, and finish, retry or release them (see the module's
     docstring for the rules).
+
+    The store holds its collaborators on the same database: `registry` (the workers alive,
+    workers.observations.WorkerRegistry), `metrics` (the queue's figures, QueueMetrics) and
+    `sweeps` (a sweep's child tasks, workers.sweep_store.SweepTasks). Each transition is one
+    named statement of workers.transitions.
 
     Args:
         db: the shared database (harvest_store.db.Database), migrated (`harvest migrate`).
@@ -120,6 +130,9 @@ class JobStore(StoreObservations, SweepTasks):
 
     def __init__(self, db: Database) -> None:
         self.db = db
+        self.registry = WorkerRegistry(db)
+        self.metrics = QueueMetrics(db)
+        self.sweeps = SweepTasks(db)
 
     # -- the API side --------------------------------------------------------------------
 
@@ -236,7 +249,7 @@ class JobStore(StoreObservations, SweepTasks):
             if row is None:
                 return None
             if row.tasks is not None and row.status == RUNNING and row.lease_token is None:
-                self._settle(conn, [job_id])  # cancels its queued tasks; the running ones stop by heartbeat
+                settle(conn, [job_id])  # cancels its queued tasks; the running ones stop by heartbeat
                 row = conn.execute(select(jobs).where(jobs.c.id == job_id)).one()
         return job_of(row)
 
@@ -249,35 +262,15 @@ class JobStore(StoreObservations, SweepTasks):
             if conn.execute(select(jobs.c.id).where(jobs.c.status == QUEUED).limit(1)).first() is None:
                 return None
         token = secrets.token_hex(16)
-        split = jobs.c.tasks.is_not(None)  # a split sweep, claimed to be assembled: keep its run
         with self.db.write() as conn:
-            row = conn.execute(
-                update(jobs)
-                .where(jobs.c.id == next_queued(), jobs.c.status == QUEUED)
-                .values(
-                    status=RUNNING,
-                    attempts=jobs.c.attempts + 1,
-                    lease_token=token,
-                    lease_expires_at=epoch_now() + lease_seconds,
-                    worker_id=worker_id,
-                    claim_seq=select(func.coalesce(func.max(SERVED.c.claim_seq), 0) + 1).scalar_subquery(),
-                    started_at=case((split, jobs.c.started_at), else_=epoch_now()),
-                    progress=case((split, jobs.c.progress), else_=0.0),
-                )
-                .returning(*jobs.c)
-            ).first()
+            row = conn.execute(claim_next(worker_id, token, lease_seconds)).first()
         return None if row is None else Claim(job=job_of(row), lease_token=token)
 
     def heartbeat(self, job_id: str, token: str, lease_seconds: float) -> Lease:
         """Renew the lease; a lost lease means another attempt owns the job now. A sweep's task
         is asked to stop when its sweep was asked to, or failed."""
         with self.db.write() as conn:
-            row = conn.execute(
-                update(jobs)
-                .where(held(job_id, token))
-                .values(lease_expires_at=epoch_now() + lease_seconds)
-                .returning(jobs.c.cancel_requested, jobs.c.parent_id)
-            ).first()
+            row = conn.execute(renew_lease(job_id, token, lease_seconds)).first()
             if row is None:
                 return Lease(held=False, cancel_requested=False)
             stop = bool(row.cancel_requested)
@@ -297,9 +290,7 @@ class JobStore(StoreObservations, SweepTasks):
         """A task's progress also moves its sweep's: the mean over the sweep's tasks."""
         fraction = min(1.0, max(0.0, float(fraction)))
         with self.db.write() as conn:
-            row = conn.execute(
-                update(jobs).where(held(job_id, token)).values(progress=fraction).returning(jobs.c.parent_id)
-            ).first()
+            row = conn.execute(record_progress(job_id, token, fraction)).first()
             if row is not None and row.parent_id is not None:
                 sum_progress(conn, row.parent_id)
             return row is not None
@@ -330,36 +321,24 @@ class JobStore(StoreObservations, SweepTasks):
         if status is JobStatus.SUCCEEDED:
             values["progress"] = 1.0
         with self.db.write() as conn:
-            rows = conn.execute(
-                update(jobs).where(held(job_id, token)).values(**values, **RELEASE_LEASE).returning(jobs.c.parent_id)
-            ).all()
-            self._settle(conn, (r.parent_id for r in rows))
+            rows = conn.execute(record_outcome(job_id, token, values)).all()
+            settle(conn, (r.parent_id for r in rows))
             return len(rows) == 1
 
     def retry_or_fail(self, job_id: str, token: str, error: str) -> JobStatus | None:
         """An attempt failed for a reason that may not recur: queue it again, or fail it once it
         has used max_attempts. None when the lease was already lost."""
         with self.db.write() as conn:
-            row = conn.execute(
-                update(jobs)
-                .where(held(job_id, token))
-                .values(**attempt_ended(counted=True), error=error)
-                .returning(jobs.c.status, jobs.c.parent_id)
-            ).first()
+            row = conn.execute(end_attempt(held(job_id, token), counted=True, error=error)).first()
             if row is not None:
-                self._settle(conn, [row.parent_id])
+                settle(conn, [row.parent_id])
         return None if row is None else JobStatus(row.status)
 
     def release(self, job_id: str, token: str) -> bool:
         """Give a job back unfinished (the worker is shutting down): the attempt does not count."""
         with self.db.write() as conn:
-            rows = conn.execute(
-                update(jobs)
-                .where(held(job_id, token))
-                .values(**attempt_ended(counted=False), attempts=jobs.c.attempts - 1)
-                .returning(jobs.c.parent_id)
-            ).all()
-            self._settle(conn, (r.parent_id for r in rows))
+            rows = conn.execute(end_attempt(held(job_id, token), counted=False, attempts=jobs.c.attempts - 1)).all()
+            settle(conn, (r.parent_id for r in rows))
             return len(rows) == 1
 
     def reclaim_expired(self) -> int:
@@ -382,14 +361,12 @@ class JobStore(StoreObservations, SweepTasks):
         lost = literal("attempt ") + cast(jobs.c.attempts, String) + literal(f" lost its worker ({why})")
         with self.db.write() as conn:
             rows = conn.execute(
-                update(jobs)
-                .where(lost_attempts)
-                .values(
-                    **attempt_ended(counted=True),
+                end_attempt(
+                    lost_attempts,
+                    counted=True,
                     error=case((jobs.c.cancel_requested, jobs.c.error), else_=lost),
                     reclaims=jobs.c.reclaims + 1,
                 )
-                .returning(jobs.c.parent_id)
             ).all()
-            self._settle(conn, (r.parent_id for r in rows))
+            settle(conn, (r.parent_id for r in rows))
             return len(rows)

@@ -101,7 +101,7 @@ class Supervisor:
             return
         try:
             released = self.store.release_dead_worker(worker_id, f"its process exited with {code}")
-            self.store.worker_gone(worker_id)
+            self.store.registry.gone(worker_id)
         except SQLAlchemyError as exc:
             log.warning("could not release the job of dead worker %s (its lease will): %s", worker_id, exc)
             return

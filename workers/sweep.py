@@ -1,5 +1,5 @@
 """One sweep across many workers: an evaluation of many conditions is split into child tasks
-in the job store (JobStore.fan_out), which any worker on any host claims like a job; the last
+in the job store (JobStore.sweeps.fan_out), which any worker on any host claims like a job; the last
 one to finish queues the evaluation again, and whichever worker claims it then assembles the
 report from the tasks' reports (harvest_core.evaluation.sweep: the single-worker report, byte for byte).
 

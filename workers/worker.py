@@ -220,7 +220,7 @@ class Worker:
         finally:
             self._stopping.set()
             with contextlib.suppress(SQLAlchemyError):  # else the row ages out of /readyz
-                self.store.worker_gone(self.worker_id)
+                self.store.registry.gone(self.worker_id)
         log.info("worker %s stopped after %d job(s)", self.worker_id, done)
         return 0
 
@@ -278,18 +278,18 @@ class Worker:
         """The job's report; None when the job was split into tasks instead (workers.sweep)."""
         job, token = attempt.claim.job, attempt.claim.lease_token
         if job.tasks is not None:  # a split sweep whose tasks have all succeeded
-            return assemble_report(job.payload, self.store.tasks_of(job.id), self.blobs)
+            return assemble_report(job.payload, self.store.sweeps.tasks_of(job.id), self.blobs)
         parts = parts_of(
             job.payload,
             job.estimated_seconds,
             self.settings,
-            lambda: self.store.live_workers(self.settings.lease_seconds),
+            lambda: self.store.registry.live(self.settings.lease_seconds),
         )
         if parts is None:
             return self.run_job(
                 job.payload, blobs=self.blobs, progress=attempt.progress, should_cancel=attempt.should_cancel
             )
-        self._write(attempt, lambda: self.store.fan_out(job.id, token, parts))
+        self._write(attempt, lambda: self.store.sweeps.fan_out(job.id, token, parts))
         log.info("job %s split into %d tasks", job.id, len(parts))
         return None
 
@@ -375,7 +375,7 @@ class Worker:
         return True
 
     def _worker_beat(self, current_job: str | None) -> None:
-        self.store.worker_beat(self.worker_id, hostname=self._host, pid=os.getpid(), current_job=current_job)
+        self.store.registry.beat(self.worker_id, hostname=self._host, pid=os.getpid(), current_job=current_job)
 
 
 def _first_line(exc: BaseException) -> str:

@@ -28,7 +28,7 @@ async def healthz() -> Health:
 def readyz(services: ServicesDep) -> Readiness:
     try:
         services.db.ping()
-        live = services.store.live_workers(within_seconds=services.settings.lease_seconds)
+        live = services.store.registry.live(within_seconds=services.settings.lease_seconds)
     except SQLAlchemyError as exc:
         raise Problem(503, f"database unreachable: {type(exc).__name__}") from None
     full = storage_short_of_space(services)

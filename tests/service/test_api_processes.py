@@ -153,7 +153,7 @@ def test_200_concurrent_submissions(stack: Stack, policy_bytes: bytes, tmp_path:
     ids = {r.json()["id"] for r in responses}
     assert len(ids) == 200
     store = JobStore(Database(stack.url))
-    _wait_for(lambda: store.counts_by_status()["succeeded"] == 200, 180, "200 jobs to succeed", stack.logs)
+    _wait_for(lambda: store.metrics.counts_by_status()["succeeded"] == 200, 180, "200 jobs to succeed", stack.logs)
     assert _executions(tmp_path) == Counter({str(i): 1 for i in range(200)})
     assert "database is locked" not in stack.logs()
     store.db.dispose()
@@ -200,7 +200,7 @@ def test_nothing_accepted_is_lost_when_the_api_dies(stack: Stack, policy_bytes: 
         listed = client.get("/v1/evaluations?limit=200").json()["items"]
     assert {j["id"] for j in listed} == set(accepted.values())  # and no stray ones
     store = JobStore(Database(stack.url))
-    _wait_for(lambda: store.counts_by_status()["succeeded"] == n, 120, "all jobs to succeed", stack.logs)
+    _wait_for(lambda: store.metrics.counts_by_status()["succeeded"] == n, 120, "all jobs to succeed", stack.logs)
     assert _executions(tmp_path) == Counter({str(i): 1 for i in range(n)})
     store.db.dispose()
 

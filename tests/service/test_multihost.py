@@ -75,7 +75,7 @@ def test_two_workers_sharing_only_postgresql_run_uploaded_policies(
             def logs() -> str:
                 return "".join((h / "worker.log").read_text(errors="replace") for h in hosts)
 
-            _wait_for(lambda: store.live_workers(within_seconds=30) == 2, 120, "two workers", logs)
+            _wait_for(lambda: store.registry.live(within_seconds=30) == 2, 120, "two workers", logs)
             request = {
                 "scenario": "preset:paper-4-targets",
                 "policy": policy,

@@ -205,20 +205,20 @@ def test_redact_url() -> None:
 
 
 def test_worker_registry_and_metrics(store: JobStore) -> None:
-    store.worker_beat("w1", hostname="h", pid=1, current_job=None)
-    store.worker_beat("w1", hostname="h", pid=1, current_job="ev_x")
-    store.worker_beat("w2", hostname="h", pid=2, current_job=None)
-    assert store.live_workers(within_seconds=30) == 2
-    store.worker_gone("w2")
-    assert store.live_workers(within_seconds=30) == 1
+    store.registry.beat("w1", hostname="h", pid=1, current_job=None)
+    store.registry.beat("w1", hostname="h", pid=1, current_job="ev_x")
+    store.registry.beat("w2", hostname="h", pid=2, current_job=None)
+    assert store.registry.live(within_seconds=30) == 2
+    store.registry.gone("w2")
+    assert store.registry.live(within_seconds=30) == 1
     job, _ = store.enqueue(owner=OWNER, payload=make_payload())
     store.enqueue(owner=OWNER, payload=make_payload(1))
     claim = store.claim("w1", 30)
     time.sleep(0.05)
     store.finish(job.id, claim.lease_token, JobStatus.SUCCEEDED, result={})
-    counts = store.counts_by_status()
+    counts = store.metrics.counts_by_status()
     assert counts == {"queued": 1, "running": 0, "succeeded": 1, "failed": 0, "cancelled": 0}
-    hist = store.duration_histogram((0.01, 100.0))
+    hist = store.metrics.duration_histogram((0.01, 100.0))
     buckets, total, count = hist["succeeded"]
     assert count == 1 and buckets == [0, 1] and 0.04 < total < 100
 

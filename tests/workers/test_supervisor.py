@@ -102,7 +102,7 @@ def test_a_killed_workers_job_is_released_at_once_not_after_its_lease(db_url: st
     )
     sup.start()
     try:
-        _wait(lambda: store.live_workers(within_seconds=60) == 2, 120)
+        _wait(lambda: store.registry.live(within_seconds=60) == 2, 120)
         job_id = store.enqueue(owner=OWNER, payload=make_payload(5))[0].id
         _wait(lambda: store.get(OWNER, job_id).progress >= 0.2, 120)
         first = store.get(OWNER, job_id)
@@ -139,7 +139,7 @@ def test_a_frozen_worker_is_still_caught_by_its_lease(tmp_path: Path) -> None:
     sup.start()
     frozen = None
     try:
-        _wait(lambda: store.live_workers(within_seconds=30) == 2, 120)
+        _wait(lambda: store.registry.live(within_seconds=30) == 2, 120)
         job_id = store.enqueue(owner=OWNER, payload=make_payload(6))[0].id
         _wait(lambda: store.get(OWNER, job_id).progress > 0, 60)
         holder = store.get(OWNER, job_id).worker_id

@@ -77,9 +77,9 @@ def test_fan_out_report_equals_the_single_worker_report(
     job, _ = store.enqueue(owner=OWNER, payload=sweep, estimated_seconds=1000.0)
     workers = [_worker(store, tmp_path, f"w{i}", fanout_min_conditions=0) for i in range(2)]
     for w in workers:
-        store.worker_beat(w.worker_id, hostname="h", pid=1, current_job=None)
+        store.registry.beat(w.worker_id, hostname="h", pid=1, current_job=None)
     assert workers[0].run_once()  # splits it
-    tasks = store.tasks_of(job.id)
+    tasks = store.sweeps.tasks_of(job.id)
     assert [(t.payload.attacks, t.payload.epsilons, t.payload.gate) for t in tasks] == [
         (["uniform"], [e], None) for e in REQUEST["epsilons"]
     ]
@@ -89,7 +89,7 @@ def test_fan_out_report_equals_the_single_worker_report(
         turn += 1
     assert turn == len(tasks) + 1  # each task once, then the assembly
     done = store.get(OWNER, job.id)
-    assert {t.worker_id for t in store.tasks_of(job.id)} == {"w0", "w1"}  # both ran tasks
+    assert {t.worker_id for t in store.sweeps.tasks_of(job.id)} == {"w0", "w1"}  # both ran tasks
     assert (done.progress, done.attempts, done.error) == (1.0, 1, None)
     assert json.dumps(done.result) == _single_report(sweep, moving_bundle)
 
@@ -101,13 +101,13 @@ def test_a_crashed_task_is_recovered_and_the_report_is_unchanged(
     job, _ = store.enqueue(owner=OWNER, payload=payload)
     worker = _worker(store, tmp_path, "w")
     assert worker.run_once()
-    assert len(store.tasks_of(job.id)) == 2
+    assert len(store.sweeps.tasks_of(job.id)) == 2
     crashed = store.claim("crashed-worker", 30)  # a worker takes a task and dies
     assert crashed is not None and crashed.job.parent_id == job.id
     assert store.release_dead_worker("crashed-worker", "its process exited with -9") == 1  # its supervisor
     while store.get(OWNER, job.id).status is not JobStatus.SUCCEEDED:
         assert worker.run_once()
-    recovered = next(t for t in store.tasks_of(job.id) if t.id == crashed.job.id)
+    recovered = next(t for t in store.sweeps.tasks_of(job.id) if t.id == crashed.job.id)
     assert (recovered.status, recovered.attempts) == (JobStatus.SUCCEEDED, 2)
     report = store.get(OWNER, job.id).result
     assert report["robustness_radius"] is not None and report["gate"] is not None
@@ -153,5 +153,5 @@ def test_cancelling_a_split_sweep_stops_its_running_task(store: JobStore, sweep:
     assert store.request_cancel(OWNER, job.id).status is JobStatus.RUNNING  # one task still runs
     thread.join(timeout=30)
     assert not thread.is_alive()
-    assert [t.status for t in store.tasks_of(job.id)] == [JobStatus.CANCELLED] * 3
+    assert [t.status for t in store.sweeps.tasks_of(job.id)] == [JobStatus.CANCELLED] * 3
     assert store.get(OWNER, job.id).status is JobStatus.CANCELLED

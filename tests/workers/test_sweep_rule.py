@@ -35,7 +35,7 @@ def _after_one_claim(store: JobStore, tmp_path: Path, estimate: float | None, li
     """The evaluation after one worker (w0, with `live` - 1 others live) claimed it."""
     job, _ = store.enqueue(owner=OWNER, payload=make_payload(0, **SWEEP), estimated_seconds=estimate)
     for i in range(live):
-        store.worker_beat(f"w{i}", hostname="h", pid=i, current_job=None)
+        store.registry.beat(f"w{i}", hostname="h", pid=i, current_job=None)
     worker = Worker(
         store, WorkerSettings(data_dir=tmp_path, lease_seconds=30, **settings), run_job=_whole, worker_id="w0"
     )
@@ -46,7 +46,7 @@ def _after_one_claim(store: JobStore, tmp_path: Path, estimate: float | None, li
 
 
 def _split(job: Job, store: JobStore) -> bool:
-    tasks = store.tasks_of(job.id)
+    tasks = store.sweeps.tasks_of(job.id)
     if job.tasks is None:
         assert (job.status, job.result["version"], tasks) == (JobStatus.SUCCEEDED, "whole", [])
         return False
@@ -82,7 +82,7 @@ def test_when_a_sweep_is_split(
 
 
 def test_a_worker_whose_heartbeat_is_stale_is_not_counted(store: JobStore, tmp_path: Path) -> None:
-    store.worker_beat("gone", hostname="h", pid=9, current_job=None)
+    store.registry.beat("gone", hostname="h", pid=9, current_job=None)
     with store.db.write() as conn:  # its last beat, two leases ago
         conn.execute(
             update(worker_heartbeats)

@@ -19,8 +19,8 @@ def _split(store: JobStore, n: int = 3) -> tuple[str, list[str]]:
     parent, _ = store.enqueue(owner=OWNER, payload=make_payload(0))
     claim = store.claim("splitter", 30)
     assert claim is not None and claim.job.id == parent.id
-    assert store.fan_out(parent.id, claim.lease_token, [make_payload(i + 1) for i in range(n)])
-    return parent.id, [t.id for t in store.tasks_of(parent.id)]
+    assert store.sweeps.fan_out(parent.id, claim.lease_token, [make_payload(i + 1) for i in range(n)])
+    return parent.id, [t.id for t in store.sweeps.tasks_of(parent.id)]
 
 
 def _claim(store: JobStore, worker: str = "w") -> Claim:
@@ -33,7 +33,7 @@ def test_the_sweep_waits_for_its_tasks_then_is_queued_to_be_assembled(store: Job
     parent_id, task_ids = _split(store)
     waiting = store.get(OWNER, parent_id)
     assert (waiting.status, waiting.tasks, waiting.attempts, waiting.worker_id) == (JobStatus.RUNNING, 3, 0, None)
-    assert [t.payload for t in store.tasks_of(parent_id)] == [make_payload(i + 1) for i in range(3)]  # in order
+    assert [t.payload for t in store.sweeps.tasks_of(parent_id)] == [make_payload(i + 1) for i in range(3)]  # in order
     for n, task_id in enumerate(task_ids):
         claim = _claim(store)
         assert (claim.job.id, claim.job.parent_id) == (task_id, parent_id)  # a task, never the waiting sweep
@@ -44,7 +44,7 @@ def test_the_sweep_waits_for_its_tasks_then_is_queued_to_be_assembled(store: Job
     assert store.get(OWNER, parent_id).status is JobStatus.QUEUED
     assembly = _claim(store, "assembler")
     assert (assembly.job.id, assembly.job.tasks, assembly.job.attempts, assembly.job.progress) == (parent_id, 3, 1, 1.0)
-    assert [t.result for t in store.tasks_of(parent_id)] == [{"part": 0}, {"part": 1}, {"part": 2}]
+    assert [t.result for t in store.sweeps.tasks_of(parent_id)] == [{"part": 0}, {"part": 1}, {"part": 2}]
     assert store.finish(parent_id, assembly.lease_token, JobStatus.SUCCEEDED, result={"whole": True})
     assert store.get(OWNER, parent_id).result == {"whole": True}
 
@@ -54,7 +54,7 @@ def test_tasks_are_not_evaluations_to_the_api(store: JobStore) -> None:
     assert [j.id for j in store.list(OWNER)] == [parent_id]
     assert store.get(OWNER, task_ids[0]) is None
     assert store.request_cancel(OWNER, task_ids[0]) is None
-    assert store.counts_by_status()["queued"] == 0 and store.counts_by_status()["running"] == 1
+    assert store.metrics.counts_by_status()["queued"] == 0 and store.metrics.counts_by_status()["running"] == 1
 
 
 def test_a_failed_task_fails_the_sweep_and_stops_the_others(store: JobStore) -> None:
@@ -63,7 +63,7 @@ def test_a_failed_task_fails_the_sweep_and_stops_the_others(store: JobStore) -> 
     assert store.finish(first.job.id, first.lease_token, JobStatus.FAILED, error="budget exceeded")
     failed = store.get(OWNER, parent_id)
     assert failed.status is JobStatus.FAILED and failed.error == "a task of this sweep failed: budget exceeded"
-    tasks = {t.id: t for t in store.tasks_of(parent_id)}
+    tasks = {t.id: t for t in store.sweeps.tasks_of(parent_id)}
     assert tasks[task_ids[2]].status is JobStatus.CANCELLED  # was queued
     assert store.heartbeat(second.job.id, second.lease_token, 30).cancel_requested  # through its sweep's failure
     store.finish(second.job.id, second.lease_token, JobStatus.CANCELLED, error="cancelled on request")
@@ -75,7 +75,7 @@ def test_cancelling_the_sweep_cancels_its_tasks(store: JobStore) -> None:
     running = _claim(store)
     asked = store.request_cancel(OWNER, parent_id)
     assert asked is not None and asked.status is JobStatus.RUNNING and asked.cancel_requested  # a task still runs
-    statuses = [t.status for t in store.tasks_of(parent_id)]
+    statuses = [t.status for t in store.sweeps.tasks_of(parent_id)]
     assert statuses == [JobStatus.RUNNING, JobStatus.CANCELLED, JobStatus.CANCELLED]
     assert store.heartbeat(running.job.id, running.lease_token, 30).cancel_requested  # its worker stops it
     store.finish(running.job.id, running.lease_token, JobStatus.CANCELLED, error="cancelled on request")
@@ -98,7 +98,7 @@ def test_a_crashed_task_is_recovered_and_the_sweep_completes(store: JobStore) ->
         claim = _claim(store)
         store.finish(claim.job.id, claim.lease_token, JobStatus.SUCCEEDED, result={"id": claim.job.id})
     assert store.get(OWNER, parent_id).status is JobStatus.QUEUED  # ready to be assembled
-    assert [t.result for t in store.tasks_of(parent_id)] == [{"id": i} for i in task_ids]
+    assert [t.result for t in store.sweeps.tasks_of(parent_id)] == [{"id": i} for i in task_ids]
 
 
 def test_a_task_that_runs_out_of_attempts_fails_the_sweep(store: JobStore) -> None:
@@ -114,5 +114,5 @@ def test_fan_out_is_fenced(store: JobStore) -> None:
     parent, _ = store.enqueue(owner=OWNER, payload=make_payload())
     claim = _claim(store)
     assert store.release(parent.id, claim.lease_token)
-    assert not store.fan_out(parent.id, claim.lease_token, [make_payload(1)])
-    assert store.tasks_of(parent.id) == []
+    assert not store.sweeps.fan_out(parent.id, claim.lease_token, [make_payload(1)])
+    assert store.sweeps.tasks_of(parent.id) == []

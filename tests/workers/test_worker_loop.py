@@ -128,7 +128,7 @@ def test_stop_releases_the_job_after_the_grace_period(store: JobStore, tmp_path:
     assert not thread.is_alive()
     released = store.get(OWNER, jid)
     assert (released.status, released.attempts) == (JobStatus.QUEUED, 0)
-    assert store.live_workers(within_seconds=60) == 0  # it removed its row on the way out
+    assert store.registry.live(within_seconds=60) == 0  # it removed its row on the way out
 
 
 def test_stop_lets_a_short_job_finish(store: JobStore, tmp_path: Path) -> None:
@@ -184,7 +184,7 @@ def test_run_loop_drains_the_queue_and_beats(store: JobStore, tmp_path: Path, gr
     thread.start()
     try:
         _wait_for(lambda: all(_status(store, i) is JobStatus.SUCCEEDED for i in ids))
-        _wait_for(lambda: store.live_workers(within_seconds=60) == 1)
+        _wait_for(lambda: store.registry.live(within_seconds=60) == 1)
     finally:
         worker.request_stop()
         thread.join(timeout=10)

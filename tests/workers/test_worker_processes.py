@@ -100,9 +100,9 @@ def test_many_workers_claim_each_job_exactly_once(
     for _ in range(n_workers):
         pool.start("tests.workers.fake_jobs:record")
     # All of them polling before the jobs appear, so that they race for the same rows.
-    _wait_for(lambda: store.live_workers(within_seconds=30) == n_workers, 120, "workers to start", pool.logs)
+    _wait_for(lambda: store.registry.live(within_seconds=30) == n_workers, 120, "workers to start", pool.logs)
     ids = [store.enqueue(owner=OWNER, payload=make_payload(i))[0].id for i in range(n_jobs)]
-    _wait_for(lambda: store.counts_by_status()["succeeded"] == n_jobs, 120, "all jobs to succeed", pool.logs)
+    _wait_for(lambda: store.metrics.counts_by_status()["succeeded"] == n_jobs, 120, "all jobs to succeed", pool.logs)
     runs = Counter(line.split()[0] for line in log.read_text().splitlines())
     assert runs == Counter({str(i): 1 for i in range(n_jobs)})  # each ran once, none skipped
     for i, job_id in enumerate(ids):
@@ -215,5 +215,5 @@ def test_sigterm_gives_the_job_back(tmp_path: Path, workers_factory: Callable[..
     assert proc.wait(timeout=20) == 0
     job = store.get(OWNER, job_id)
     assert (job.status, job.attempts, job.worker_id) == (JobStatus.QUEUED, 0, None)
-    assert store.live_workers(within_seconds=60) == 0
+    assert store.registry.live(within_seconds=60) == 0
     store.db.dispose()
