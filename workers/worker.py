@@ -29,7 +29,6 @@ import socket
 import threading
 import time
 from collections.abc import Callable
-from enum import StrEnum
 from typing import Any
 
 from sqlalchemy.exc import SQLAlchemyError
@@ -37,6 +36,8 @@ from sqlalchemy.exc import SQLAlchemyError
 from harvest_core.errors import EvaluationCancelled, HarvestError
 from harvest_store.blobs import open_blobs
 from harvest_store.db import Database, redact_url
+from workers.attempt import Attempt, Stop
+from workers.clock import Clock, SystemClock
 from workers.config import WorkerSettings
 from workers.jobs import Claim, JobStatus, ReportText
 from workers.runner import RunJob, run_evaluation
@@ -45,84 +46,10 @@ from workers.sweep import assemble_report, parts_of
 
 log = logging.getLogger("harvest.worker")
 
-PROGRESS_INTERVAL_S = 0.25  # progress writes are throttled; the last one (1.0) always goes
 # How long a job asked to stop (cancel, time limit, shutdown) may take to notice before the
 # heartbeat thread writes its outcome for it. With one heartbeat (<= 2 s) on top, well inside
 # the supervisor's STOP_MARGIN_S, so a shut-down worker's job is released, not lost.
 STOP_WAIT_S = 2.0
-
-
-class Stop(StrEnum):
-    """Why a job is being asked to stop, most binding first."""
-
-    LOST = "lost"  # another attempt holds the job now: write nothing more
-    CANCEL = "cancel"
-    TIMEOUT = "timeout"
-    SHUTDOWN = "shutdown"
-
-
-class _Attempt:
-    """One attempt at one job, as the job's code and the heartbeat thread both see it."""
-
-    def __init__(
-        self, claim: Claim, store: JobStore, stop_deadline: Callable[[], float | None], time_limit: float
-    ) -> None:
-        self.claim = claim
-        self.store = store
-        self.lost = False  # another attempt holds the job now: write nothing more
-        self.cancel_requested = claim.job.cancel_requested
-        self.time_limit = time_limit
-        self.started = time.monotonic()
-        self.asked_to_stop_at: float | None = None  # when should_cancel first had a reason
-        self._stop_deadline = stop_deadline
-        self._last_progress = 0.0
-        self._outcome_taken = False
-        self._outcome_lock = threading.Lock()
-
-    def take_outcome(self) -> bool:
-        """True for the first caller only: the job's thread and the heartbeat thread (for a job
-        that does not stop when asked) never both write an outcome."""
-        with self._outcome_lock:
-            taken, self._outcome_taken = self._outcome_taken, True
-            return not taken
-
-    @property
-    def shutting_down(self) -> bool:
-        deadline = self._stop_deadline()
-        return deadline is not None and time.monotonic() >= deadline
-
-    @property
-    def timed_out(self) -> bool:
-        return time.monotonic() - self.started >= self.time_limit
-
-    def stop_reason(self) -> Stop | None:
-        if self.lost:
-            return Stop.LOST
-        if self.cancel_requested:
-            return Stop.CANCEL
-        if self.timed_out:
-            return Stop.TIMEOUT
-        if self.shutting_down:
-            return Stop.SHUTDOWN
-        return None
-
-    def should_cancel(self) -> bool:
-        if self.stop_reason() is None:
-            return False
-        if self.asked_to_stop_at is None:
-            self.asked_to_stop_at = time.monotonic()
-        return True
-
-    def progress(self, fraction: float) -> None:
-        now = time.monotonic()
-        if fraction < 1.0 and now - self._last_progress < PROGRESS_INTERVAL_S:
-            return
-        self._last_progress = now
-        try:
-            if not self.store.set_progress(self.claim.job.id, self.claim.lease_token, fraction):
-                self.lost = True
-        except SQLAlchemyError as exc:  # progress is advisory: the job goes on without it
-            log.warning("progress of %s not recorded: %s", self.claim.job.id, exc)
 
 
 class InvalidReport(HarvestError):
@@ -155,6 +82,18 @@ def report_text(result: dict[str, Any]) -> ReportText:
 
 
 class Worker:
+    """A worker on one job store: claims jobs and runs them under a renewed lease (the
+    module's docstring has the rules).
+
+    Args:
+        store: the job queue.
+        settings: lease, grace and time-limit periods, and where blobs are kept.
+        run_job: what runs a job's payload (harvest_core's evaluate by default).
+        worker_id: unique per process (default: host, pid and a random suffix).
+        parent_pid: stop when this process (the supervisor) is gone.
+        clock: what the periods are measured by (workers.clock; the system's by default).
+    """
+
     def __init__(
         self,
         store: JobStore,
@@ -163,8 +102,10 @@ class Worker:
         run_job: RunJob = run_evaluation,
         worker_id: str | None = None,
         parent_pid: int | None = None,
+        clock: Clock | None = None,
     ) -> None:
         self.store = store
+        self.clock = clock or SystemClock()
         self.parent_pid = parent_pid
         self.settings = settings
         self.run_job = run_job
@@ -182,11 +123,11 @@ class Worker:
         """Stop claiming; the job in hand gets the grace period. Called again (a second
         Ctrl-C), the job is asked to stop now."""
         if not self._stopping.is_set():
-            self._deadline = time.monotonic() + self.settings.grace_seconds
+            self._deadline = self.clock.monotonic() + self.settings.grace_seconds
             self._stopping.set()
             log.info("worker %s stopping (grace %.0f s)", self.worker_id, self.settings.grace_seconds)
-        elif self._deadline is not None and self._deadline > time.monotonic():
-            self._deadline = time.monotonic()
+        elif self._deadline is not None and self._deadline > self.clock.monotonic():
+            self._deadline = self.clock.monotonic()
             log.info("worker %s stopping now", self.worker_id)
 
     def run(self, *, max_jobs: int | None = None, install_signals: bool = True) -> int:
@@ -194,15 +135,15 @@ class Worker:
             signal.signal(signal.SIGTERM, self.request_stop)
             signal.signal(signal.SIGINT, self.request_stop)
         log.info("worker %s polling %s", self.worker_id, redact_url(self.store.db.url))
-        done, backoff, last_beat = 0, self.settings.poll_seconds, 0.0
+        done, backoff, last_beat = 0, self.settings.poll_seconds, None
         try:
             while not self._stopping.is_set():
                 if self._parent_gone():
                     break
                 try:
-                    if time.monotonic() - last_beat >= self.beat_interval:
+                    if last_beat is None or self.clock.monotonic() - last_beat >= self.beat_interval:
                         self._worker_beat(current_job=None)
-                        last_beat = time.monotonic()
+                        last_beat = self.clock.monotonic()
                     worked = self.run_once()
                     backoff = self.settings.poll_seconds
                 except SQLAlchemyError as exc:
@@ -237,7 +178,7 @@ class Worker:
 
     def _execute(self, claim: Claim) -> None:
         job = claim.job
-        attempt = _Attempt(claim, self.store, lambda: self._deadline, self.settings.job_timeout_seconds)
+        attempt = Attempt(claim, self.store, lambda: self._deadline, self.settings.job_timeout_seconds, self.clock)
         done = threading.Event()
         beat = threading.Thread(target=self._beat_job, args=(attempt, done), name="heartbeat", daemon=True)
         beat.start()
@@ -274,7 +215,7 @@ class Worker:
             beat.join()
         log.info("job %s attempt %d done in %.2f s", job.id, job.attempts, time.monotonic() - started)
 
-    def _run(self, attempt: _Attempt) -> dict[str, Any] | None:
+    def _run(self, attempt: Attempt) -> dict[str, Any] | None:
         """The job's report; None when the job was split into tasks instead (workers.sweep)."""
         job, token = attempt.claim.job, attempt.claim.lease_token
         if job.tasks is not None:  # a split sweep whose tasks have all succeeded
@@ -293,11 +234,11 @@ class Worker:
         log.info("job %s split into %d tasks", job.id, len(parts))
         return None
 
-    def _fail(self, attempt: _Attempt, error: str) -> None:
+    def _fail(self, attempt: Attempt, error: str) -> None:
         job, token = attempt.claim.job, attempt.claim.lease_token
         self._write(attempt, lambda: self.store.finish(job.id, token, JobStatus.FAILED, error=error))
 
-    def _write_stop(self, attempt: _Attempt, reason: Stop) -> None:
+    def _write_stop(self, attempt: Attempt, reason: Stop) -> None:
         """The outcome of a job stopped for `reason`."""
         job, token = attempt.claim.job, attempt.claim.lease_token
         if reason is Stop.LOST:
@@ -313,7 +254,7 @@ class Worker:
             log.info("job %s released to the queue (worker shutting down)", job.id)
             self._write(attempt, lambda: self.store.release(job.id, token))
 
-    def _write(self, attempt: _Attempt, write: Callable[[], bool]) -> None:
+    def _write(self, attempt: Attempt, write: Callable[[], bool]) -> None:
         """An outcome write, retried through brief database trouble. If it never lands, the
         lease lapses and another worker runs the job again: at-least-once, never lost."""
         if not attempt.take_outcome():
@@ -335,11 +276,11 @@ class Worker:
 
     # -- heartbeats ------------------------------------------------------------------------
 
-    def _beat_job(self, attempt: _Attempt, done: threading.Event) -> None:
+    def _beat_job(self, attempt: Attempt, done: threading.Event) -> None:
         """While a job runs: renew its lease, pick up a cancel request, show the worker alive,
         and write the outcome of a job that does not stop when asked."""
         job, token = attempt.claim.job, attempt.claim.lease_token
-        while not done.wait(self.beat_interval):
+        while not self.clock.wait(done, self.beat_interval):
             self._parent_gone()
             try:
                 lease = self.store.heartbeat(job.id, token, self.settings.lease_seconds)
@@ -352,7 +293,7 @@ class Worker:
                 return
             attempt.should_cancel()  # starts the clock below when there is a reason to stop
             asked = attempt.asked_to_stop_at
-            if asked is not None and time.monotonic() - asked >= STOP_WAIT_S and not done.is_set():
+            if asked is not None and self.clock.monotonic() - asked >= STOP_WAIT_S and not done.is_set():
                 reason = attempt.stop_reason()
                 if reason is not None:
                     log.warning(

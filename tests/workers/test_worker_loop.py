@@ -1,5 +1,6 @@
 """The worker loop in-process, with injected jobs: outcomes, retries, cancel, shutdown, and a
-lost lease."""
+lost lease. The periods under test (heartbeat, grace, time limit, the wait for a job asked to
+stop) run on a ManualClock the test moves, so none of them is raced by a real wait."""
 
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ from harvest_store.blobs import DatabaseBlobs
 from harvest_store.tables import jobs
 from tests.workers.fake_jobs import report_like
 from tests.workers.job_helpers import make_payload
+from workers.clock import ManualClock
 from workers.config import WorkerSettings
 from workers.jobs import JobPayload, JobStatus
 from workers.store import JobStore
@@ -37,6 +39,18 @@ def _wait_for(predicate: Callable[[], bool], timeout: float = 15.0) -> None:
         if time.monotonic() > deadline:
             raise AssertionError("condition not met in time")
         time.sleep(0.05)
+
+
+def _advance_until(clock: ManualClock, predicate: Callable[[], bool], step: float) -> None:
+    """Move the worker's clock forward by `step` at a time until `predicate` holds. How far it
+    moves before then depends on how soon the worker's threads run, which the test does not
+    assert; the real-time bound only stops a test that would otherwise hang."""
+    deadline = time.monotonic() + 30
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"condition not met with the clock at {clock.monotonic():g} s")
+        clock.advance(step)
+        time.sleep(0.02)
 
 
 def _status(store: JobStore, job_id: str) -> JobStatus:
@@ -101,29 +115,29 @@ def _cancellable(started: threading.Event) -> Callable[..., dict[str, Any]]:
 
 
 def test_cancel_stops_a_running_job(store: JobStore, tmp_path: Path) -> None:
-    started = threading.Event()
-    worker = Worker(store, _settings(tmp_path, lease_seconds=1.5), run_job=_cancellable(started))
+    started, clock = threading.Event(), ManualClock()
+    worker = Worker(store, _settings(tmp_path, lease_seconds=1.5), run_job=_cancellable(started), clock=clock)
     jid = store.enqueue(owner=OWNER, payload=make_payload())[0].id
     thread = threading.Thread(target=worker.run_once)
     thread.start()
     assert started.wait(10)
     store.request_cancel(OWNER, jid)
-    thread.join(timeout=10)
-    assert not thread.is_alive()
+    # The request reaches the job through the heartbeat (every 0.5 s of the worker's clock).
+    _advance_until(clock, lambda: not thread.is_alive(), step=0.5)
     # Cancelled, not succeeded: the request was seen while the job ran (left alone it runs 20 s
-    # and returns a result). How soon is the heartbeat's period (0.5 s here), not asserted in
-    # wall time, which a loaded machine stretches.
+    # and returns a result).
     assert _status(store, jid) is JobStatus.CANCELLED
 
 
 def test_stop_releases_the_job_after_the_grace_period(store: JobStore, tmp_path: Path) -> None:
-    started = threading.Event()
-    worker = Worker(store, _settings(tmp_path, grace_seconds=0.3), run_job=_cancellable(started))
+    started, clock = threading.Event(), ManualClock()
+    worker = Worker(store, _settings(tmp_path, grace_seconds=0.3), run_job=_cancellable(started), clock=clock)
     jid = store.enqueue(owner=OWNER, payload=make_payload())[0].id
     thread = threading.Thread(target=worker.run, kwargs={"install_signals": False})
     thread.start()
     assert started.wait(10)
     worker.request_stop()  # what SIGTERM does
+    clock.advance(0.3)  # the grace period is over: the job is asked to stop
     thread.join(timeout=10)
     assert not thread.is_alive()
     released = store.get(OWNER, jid)
@@ -132,20 +146,21 @@ def test_stop_releases_the_job_after_the_grace_period(store: JobStore, tmp_path:
 
 
 def test_stop_lets_a_short_job_finish(store: JobStore, tmp_path: Path) -> None:
-    started = threading.Event()
+    started, stop_asked = threading.Event(), threading.Event()
 
     def job(payload: JobPayload, **_: Any) -> dict[str, Any]:
         started.set()
-        time.sleep(0.5)
+        stop_asked.wait(10)  # ends within its grace period, which the unmoved clock never ends
         return report_like("test")
 
-    worker = Worker(store, _settings(tmp_path, grace_seconds=10), run_job=job)
+    worker = Worker(store, _settings(tmp_path, grace_seconds=10), run_job=job, clock=ManualClock())
     jid = store.enqueue(owner=OWNER, payload=make_payload())[0].id
     store.enqueue(owner=OWNER, payload=make_payload(1))
     thread = threading.Thread(target=worker.run, kwargs={"install_signals": False})
     thread.start()
     assert started.wait(10)
     worker.request_stop()
+    stop_asked.set()
     thread.join(timeout=10)
     assert _status(store, jid) is JobStatus.SUCCEEDED
     assert [j.status for j in store.list(OWNER)][0] is JobStatus.QUEUED  # the second was not claimed
@@ -192,12 +207,21 @@ def test_run_loop_drains_the_queue_and_beats(store: JobStore, tmp_path: Path, gr
 
 
 def test_a_job_over_its_time_limit_fails(store: JobStore, tmp_path: Path) -> None:
-    started = threading.Event()
-    worker = Worker(store, _settings(tmp_path, job_timeout_seconds=0.3), run_job=_cancellable(started))
+    clock = ManualClock()
+
+    def job(payload: JobPayload, *, should_cancel: Callable[[], bool], **_: Any) -> dict[str, Any]:
+        for _ in range(200):  # 20 s of the worker's clock, 0.1 s a step
+            if should_cancel():
+                raise EvaluationCancelled("stopped")
+            clock.advance(0.1)
+        return report_like("test")
+
+    worker = Worker(store, _settings(tmp_path, job_timeout_seconds=0.3), run_job=job, clock=clock)
     jid = store.enqueue(owner=OWNER, payload=make_payload())[0].id
     assert worker.run_once()
     failed = store.get(OWNER, jid)
-    # Failed for its time limit, not succeeded: stopped long before its own 20 s were up.
+    assert clock.monotonic() < 1.0  # stopped at its limit, not at the end of its 20 s
+    # Failed for its time limit, not succeeded.
     assert (failed.status, failed.error, failed.attempts) == (
         JobStatus.FAILED,
         "ran over the 0.3 s time limit (HARVEST_JOB_TIMEOUT_SECONDS)",
@@ -207,13 +231,14 @@ def test_a_job_over_its_time_limit_fails(store: JobStore, tmp_path: Path) -> Non
 
 def test_a_second_stop_skips_the_grace_period(store: JobStore, tmp_path: Path) -> None:
     started = threading.Event()
-    worker = Worker(store, _settings(tmp_path, grace_seconds=60), run_job=_cancellable(started))
+    # The clock never moves: the grace period cannot end by itself, only by the second stop.
+    worker = Worker(store, _settings(tmp_path, grace_seconds=60), run_job=_cancellable(started), clock=ManualClock())
     jid = store.enqueue(owner=OWNER, payload=make_payload())[0].id
     thread = threading.Thread(target=worker.run, kwargs={"install_signals": False})
     thread.start()
     assert started.wait(10)
     worker.request_stop()
-    time.sleep(0.3)
+    thread.join(timeout=0.3)  # a chance to stop too early, were the first stop to end the job
     assert thread.is_alive() and _status(store, jid) is JobStatus.RUNNING  # in its grace period
     worker.request_stop()  # a second Ctrl-C
     thread.join(timeout=10)
@@ -242,7 +267,8 @@ def test_a_job_that_ignores_should_cancel_gets_its_outcome_anyway(
         go_on.wait(30)
         return report_like("test")
 
-    worker = Worker(store, _settings(tmp_path, lease_seconds=1.5, **changes), run_job=stubborn)
+    clock = ManualClock()
+    worker = Worker(store, _settings(tmp_path, lease_seconds=1.5, **changes), run_job=stubborn, clock=clock)
     jid = store.enqueue(owner=OWNER, payload=make_payload())[0].id
     thread = threading.Thread(target=worker.run, kwargs={"install_signals": False})
     thread.start()
@@ -252,9 +278,10 @@ def test_a_job_that_ignores_should_cancel_gets_its_outcome_anyway(
             worker.request_stop()
         elif not changes:
             store.request_cancel(OWNER, jid)
-        # Written by the heartbeat thread (STOP_WAIT_S, 2 s, and a heartbeat, 0.5 s here) while
-        # the job itself is still at it: the outcome does not wait for the job.
-        _wait_for(lambda: _status(store, jid) is status, timeout=10)
+        # Written by the heartbeat thread (STOP_WAIT_S, 2 s of the worker's clock, after the
+        # heartbeat that saw the reason) while the job itself is still at it: the outcome does not
+        # wait for the job.
+        _advance_until(clock, lambda: _status(store, jid) is status, step=0.5)
         assert thread.is_alive()
     finally:
         go_on.set()
