@@ -21,7 +21,7 @@ from service.deps import Services
 from service.metrics import MetricsMiddleware, RequestMetrics
 from service.migrate import upgrade
 from service.openapi_limits import state_limits
-from service.routes import evaluations, health, junit, policies, presets, scenarios
+from service.routes import episodes, evaluations, health, junit, policies, presets, scenarios
 from service.security_headers import SecurityHeadersMiddleware
 from service.ui.routes import error_page
 from service.ui.routes import install as install_dashboard
@@ -36,7 +36,7 @@ Every `/v1` call needs `Authorization: Bearer TOKEN` (from `harvest apikey creat
 a token sees only what was created with it. Errors are `application/problem+json` (RFC 9457)."""
 
 
-DOCUMENT_ORDER = (health, presets, scenarios, policies, evaluations, junit)
+DOCUMENT_ORDER = (health, presets, scenarios, policies, evaluations, junit, episodes)
 
 
 def _operation_id(route: APIRoute) -> str:

@@ -9,6 +9,7 @@ from harvest_store.blobs import BlobMissing, BlobStore
 from workers.jobs import JobPayload
 
 if TYPE_CHECKING:
+    from harvest_core.evaluation.episodes import EpisodeTable
     from harvest_core.policies.bundle import PolicyBundle
 
 
@@ -71,6 +72,7 @@ def run_evaluation(
     from harvest_core.allocation import buffers_kept
     from harvest_core.evaluation.evaluate import evaluate
     from harvest_core.sim.scenario import parse_scenario
+    from workers.episodes import keep_episodes
 
     scenario = parse_scenario(payload.scenario)
     try:
@@ -87,8 +89,9 @@ def run_evaluation(
         from harvest_core.evaluation.baseline import Baseline
 
         baseline = Baseline.model_validate(payload.baseline)
+    tables: list[EpisodeTable] = []
     with buffers_kept():  # a worker's process is ours: freed buffers kept for reuse (harvest_core.allocation)
-        return evaluate(
+        report = evaluate(
             scenario,
             bundle,
             attacks=payload.attacks,
@@ -104,7 +107,12 @@ def run_evaluation(
             reference=reference_of(payload, blobs),
             baseline=baseline,
             certify_ect=payload.certify_ect,
+            on_episodes=tables.append,
         )
+    # Before the report is returned (and the job marked succeeded): a succeeded job's episodes
+    # are there to read.
+    keep_episodes(blobs, report, tables)
+    return report
 
 
 def reference_of(payload: JobPayload, blobs: BlobStore) -> Callable[[Any], Any] | None:

@@ -1,0 +1,72 @@
+"""Each condition's per-episode outcomes (harvest_core.evaluation.episodes), kept in the blob
+store beside the job's report, which stays the SPEC §7 report it is: the API's
+GET /v1/evaluations/{id}/episodes.csv reads them back.
+
+An entry's key is the sha256 of what decides the condition's episodes: the report's scenario,
+policy, seed, episode count and code version, and the condition's attack, epsilon and settings
+(SPEC §6: each condition draws from its own generator, seeded from these). Its content is a pure
+function of them, so a sweep's tasks, a retried attempt and a later identical job all write the
+same bytes under the same key, and the store keeps whichever came first; the nominal condition,
+which every task of a sweep runs, is stored once.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Iterable
+from typing import TYPE_CHECKING, Any
+
+from harvest_store.blobs import BlobMissing, BlobStore
+
+if TYPE_CHECKING:
+    from harvest_core.evaluation.episodes import EpisodeTable
+
+# Bump when what is stored changes: old entries are then not found (the route says so).
+KEY_VERSION = 1
+_REPORT_FIELDS = ("scenario_sha256", "policy_sha256", "seed", "episodes", "version", "termination")
+
+
+def episodes_key(report: dict[str, Any], condition: dict[str, Any]) -> str:
+    """The blob name of one condition's episodes.
+
+    Args:
+        report: the SPEC §7 report, as stored (its identity fields are read).
+        condition: one of its conditions.
+
+    Returns:
+        A sha256 hex digest (the blob stores' name form)."""
+    identity = {
+        "key": f"harvest.episodes.v{KEY_VERSION}",
+        **{k: report.get(k) for k in _REPORT_FIELDS},
+        **{k: condition.get(k) for k in ("attack", "epsilon", "attack_settings")},
+    }
+    return hashlib.sha256(json.dumps(identity, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def keep_episodes(blobs: BlobStore, report: dict[str, Any], tables: Iterable[EpisodeTable]) -> None:
+    """Store each table under its condition's key (a table of no condition of `report` is a bug:
+    RuntimeError)."""
+    from harvest_core.evaluation.episodes import encode
+
+    by_condition = {(c["attack"], c["epsilon"]): c for c in report["conditions"]}
+    for table in tables:
+        condition = by_condition.get((table.attack, table.epsilon))
+        if condition is None:
+            raise RuntimeError(f"episodes of {table.attack} at {table.epsilon} belong to no condition of the report")
+        blobs.put(episodes_key(report, condition), encode(table))
+
+
+def stored_episodes(blobs: BlobStore, report: dict[str, Any], condition: dict[str, Any]) -> EpisodeTable:
+    """One condition's stored episodes.
+
+    Raises:
+        BlobMissing: none stored (the job ran before they were kept, or on a worker that did
+            not keep them).
+        HarvestError: stored but unreadable (damaged)."""
+    from harvest_core.evaluation.episodes import decode
+
+    return decode(blobs.get(episodes_key(report, condition)))
+
+
+__all__ = ["KEY_VERSION", "BlobMissing", "episodes_key", "keep_episodes", "stored_episodes"]
