@@ -176,23 +176,42 @@ class HarvestClient:
     # ------------------------------------------------------------------ policies
 
     def upload_policy(
-        self, file: str | Path | bytes, filename: str | None = None, *, action_head: str | None = None
+        self,
+        file: str | Path | bytes,
+        filename: str | None = None,
+        *,
+        action_head: str | None = None,
+        name: str | None = None,
+        version: str | None = None,
     ) -> PolicyPublic:
         """Upload a bundle, or an ONNX graph (a filename ending in .onnx) that the service converts
-        with `action_head` (default polar_clip); a path or its bytes. Always a new row; see
-        ensure_policy."""
+        with `action_head` (default polar_clip); a path or its bytes. `name` and `version` tag it
+        (harvest_wire.policy's rules; a version needs a name). A new row, except where this file
+        is already the policy of that name and version (then that row; another file under them
+        is a Conflict); see ensure_policy."""
         data = Path(file).read_bytes() if isinstance(file, str | Path) else file
-        name = filename or (Path(file).name if isinstance(file, str | Path) else "policy.safetensors")
-        files = {"file": (name, data, "application/octet-stream")}
-        fields = {} if action_head is None else {"action_head": action_head}
+        shown = filename or (Path(file).name if isinstance(file, str | Path) else "policy.safetensors")
+        files = {"file": (shown, data, "application/octet-stream")}
+        given = {"action_head": action_head, "name": name, "version": version}
+        fields = {k: v for k, v in given.items() if v is not None}
         # Not retried on an answer: a 5xx may come after the row was written.
         return _parse(PolicyPublic, self._request("POST", "/v1/policies", files=files, data=fields, retry=False))
 
-    def list_policies(self, *, limit: int | None = None, cursor: str | None = None) -> Page[PolicyPublic]:
-        return self._get("/v1/policies", Page[PolicyPublic], limit=limit, cursor=cursor)
+    def list_policies(
+        self,
+        *,
+        limit: int | None = None,
+        cursor: str | None = None,
+        name: str | None = None,
+        version: str | None = None,
+    ) -> Page[PolicyPublic]:
+        """This token's policies, newest first; `name` (and `version`) keep those tagged so."""
+        return self._get("/v1/policies", Page[PolicyPublic], limit=limit, cursor=cursor, name=name, version=version)
 
-    def iter_policies(self, page_size: int = 200) -> Iterator[PolicyPublic]:
-        return _pages(lambda cursor: self.list_policies(limit=page_size, cursor=cursor))
+    def iter_policies(
+        self, page_size: int = 200, *, name: str | None = None, version: str | None = None
+    ) -> Iterator[PolicyPublic]:
+        return _pages(lambda cursor: self.list_policies(limit=page_size, cursor=cursor, name=name, version=version))
 
     def get_policy(self, policy_id: str) -> PolicyPublic:
         return self._get(f"/v1/policies/{_segment(policy_id)}", PolicyPublic)
@@ -201,15 +220,28 @@ class HarvestClient:
         """This token's newest policy with these bytes (policies are content-addressed)."""
         return next((p for p in self.iter_policies() if p.sha256 == sha256), None)
 
-    def ensure_policy(self, file: str | Path | bytes, filename: str | None = None) -> tuple[PolicyPublic, bool]:
-        """(policy, uploaded): the policy already uploaded with these exact bytes, or a new
-        upload; a CI job that re-runs on the same file then uploads nothing."""
+    def ensure_policy(
+        self,
+        file: str | Path | bytes,
+        filename: str | None = None,
+        *,
+        name: str | None = None,
+        version: str | None = None,
+    ) -> tuple[PolicyPublic, bool]:
+        """(policy, uploaded): the policy already uploaded with these exact bytes (and these
+        tags, when given), or a new upload; a CI job that re-runs on the same file then uploads
+        nothing."""
         data = Path(file).read_bytes() if isinstance(file, str | Path) else file
-        found = self.find_policy(hashlib.sha256(data).hexdigest())
+        sha256 = hashlib.sha256(data).hexdigest()
+        if name is None:
+            found = self.find_policy(sha256)
+        else:
+            tagged = self.iter_policies(name=name, version=version)
+            found = next((p for p in tagged if p.sha256 == sha256 and p.version == version), None)
         if found is not None:
             return found, False
-        name = filename or (Path(file).name if isinstance(file, str | Path) else None)
-        return self.upload_policy(data, name), True
+        shown = filename or (Path(file).name if isinstance(file, str | Path) else None)
+        return self.upload_policy(data, shown, name=name, version=version), True
 
     # ------------------------------------------------------------------ evaluations
 
@@ -265,6 +297,14 @@ class HarvestClient:
     def get_junit(self, evaluation_id: str) -> bytes:
         """The gate's checks as JUnit XML (Conflict until succeeded, or without a gate)."""
         return self._request("GET", f"/v1/evaluations/{_segment(evaluation_id)}/junit").content
+
+    def get_episodes_csv(self, evaluation_id: str, *, attack: str | None = None, epsilon: float | None = None) -> str:
+        """The per-episode outcomes of the evaluation's conditions (those `attack` and
+        `epsilon` pick, or all) as CSV: attack, epsilon, episode, ect, completed, steps,
+        hover_time, travel_time (Conflict until succeeded; NotFound for a condition it lacks)."""
+        params = {k: v for k, v in (("attack", attack), ("epsilon", epsilon)) if v is not None}
+        path = f"/v1/evaluations/{_segment(evaluation_id)}/episodes.csv"
+        return self._request("GET", path, params=params).text
 
     def wait(
         self,
