@@ -72,6 +72,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 )
             return plan_reference(scenario, time_limit=args.reference_time_limit, seed=request["seed"])
 
+    tables: list[Any] = []
     with buffers_kept():  # this process is ours: freed buffers kept for reuse (harvest_core.allocation)
         report = evaluate(
             scenario,
@@ -82,7 +83,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             radius=radius,
             baseline=baseline,
             certify_ect=args.certify_ect,
+            on_episodes=tables.append if args.episodes_csv else None,
         )
+    if args.episodes_csv:
+        from harvest_core.evaluation.episodes import episodes_csv
+
+        write_atomic(args.episodes_csv, episodes_csv(tables).encode())
     if args.junit:
         from harvest_core.evaluation.junit import junit_xml
 

@@ -127,6 +127,12 @@ def add_evaluate_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--junit", metavar="FILE", help="write the gate's checks as JUnit XML (needs --gate)")
     p.add_argument("--out", metavar="FILE", help="also write the report here")
+    p.add_argument(
+        "--episodes-csv",
+        metavar="FILE",
+        help="also write every condition's per-episode outcomes here as CSV (attack, epsilon, episode, ect, "
+        "completed, steps, hover_time, travel_time); the report keeps only their summaries",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.add_argument(
         "--summary",

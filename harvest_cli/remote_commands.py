@@ -32,6 +32,7 @@ def _url_argument(p: argparse.ArgumentParser) -> None:
 
 def register(subparsers: Any) -> None:
     from harvest_cli.evaluate_options import add_evaluate_arguments
+    from harvest_cli.tags import add_tag_argument
 
     fmt = argparse.ArgumentDefaultsHelpFormatter
     remote = subparsers.add_parser("remote", help="run commands on a harvest server (for CI gates)")
@@ -57,6 +58,7 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--idempotency-key", help="reuse a key to pick up the job of an earlier, interrupted run")
     add_evaluate_arguments(p)
+    add_tag_argument(p)
     p.add_argument(
         "--baseline",
         metavar="EVALUATION_ID",
@@ -92,6 +94,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("evaluation", help="evaluation id")
     p.add_argument("--out", metavar="FILE", help="write the report here instead of stdout")
     p.add_argument("--junit", metavar="FILE", help="also write the gate's checks as JUnit XML")
+    p.add_argument("--episodes-csv", metavar="FILE", help="also write the per-episode outcomes as CSV")
     p.set_defaults(func=cmd_remote_download)
 
 
@@ -105,10 +108,12 @@ def _token() -> str:
 def cmd_remote_evaluate(args: argparse.Namespace) -> int:
     from harvest_cli.evaluate_command import emit_report
     from harvest_cli.evaluate_options import evaluate_request, radius_request
+    from harvest_cli.tags import parse_tags
     from harvest_client import HarvestClient, HarvestClientError
     from harvest_client.errors import WaitTimeout
 
     token = _token()
+    tags = parse_tags(args.tag)
     request = evaluate_request(args)
     if args.baseline:  # not given: the baseline's, which the server fills in
         request["episodes"], request["seed"] = args.episodes, args.seed
@@ -121,8 +126,12 @@ def cmd_remote_evaluate(args: argparse.Namespace) -> int:
             scenario = _scenario_ref(api, args.scenario)
             # The server's checks before anything is uploaded: a typo costs no upload.
             api.check_evaluation(scenario, "", **request)
-            policy, uploaded = api.ensure_policy(policy_bytes, Path(args.policy).name)
-            _note(args, f"policy {policy.id} ({'uploaded' if uploaded else 're-used'}, sha256 {policy.sha256[:12]})")
+            policy, uploaded = api.ensure_policy(policy_bytes, Path(args.policy).name, **tags)
+            tagged = "".join(f", {k} {v}" for k, v in tags.items())
+            _note(
+                args,
+                f"policy {policy.id} ({'uploaded' if uploaded else 're-used'}, sha256 {policy.sha256[:12]}{tagged})",
+            )
             if args.estimate:
                 checked = api.check_evaluation(scenario, policy.id, **request)
                 print(json.dumps({"estimated_seconds": checked.estimated_seconds, "parts": checked.parts}, indent=2))
@@ -144,8 +153,13 @@ def cmd_remote_evaluate(args: argparse.Namespace) -> int:
                 raise HarvestError(f"evaluation {done.id} {done.status.value}{why}")
             report = done.result.model_dump(mode="json")
             junit = api.get_junit(done.id) if args.junit else None
+            episodes = api.get_episodes_csv(done.id) if args.episodes_csv else None
     except HarvestClientError as exc:
         raise HarvestError(f"{args.url}: {exc}") from None
+    if episodes is not None:
+        from harvest_cli.output import write_atomic
+
+        write_atomic(args.episodes_csv, episodes.encode())
     return emit_report(report, args, junit)
 
 
@@ -198,9 +212,10 @@ def cmd_remote_download(args: argparse.Namespace) -> int:
         if job.result is None:
             raise HarvestError(f"evaluation {job.id} is {job.status.value}: no report to download yet")
         junit = api.get_junit(job.id) if args.junit and job.result.gate is not None else None
-        return job, junit
+        episodes = api.get_episodes_csv(job.id) if args.episodes_csv else None
+        return job, junit, episodes
 
-    job, junit = _client_call(args, fetch)
+    job, junit, episodes = _client_call(args, fetch)
     if args.junit and junit is None:
         raise HarvestError(f"evaluation {job.id} has no gate: no JUnit file to write")
     text = job.result.model_dump_json(indent=2) + "\n"
@@ -210,6 +225,8 @@ def cmd_remote_download(args: argparse.Namespace) -> int:
         sys.stdout.write(text)
     if junit is not None:
         write_atomic(args.junit, junit)
+    if episodes is not None:
+        write_atomic(args.episodes_csv, episodes.encode())
     return 0
 
 
