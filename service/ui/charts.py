@@ -97,12 +97,21 @@ class _Frame:
     def py(self, y: float) -> float:
         return self.height - self.bottom - (y - self.y0) / (self.y1 - self.y0) * (self.height - self.top - self.bottom)
 
-    def axes(self, x_label: str, y_label: str, x_ticks: Sequence[float], y_ticks: Sequence[float]) -> list[str]:
+    def axes(
+        self,
+        x_label: str,
+        y_label: str,
+        x_ticks: Sequence[float],
+        y_ticks: Sequence[float],
+        x_names: Sequence[str] | None = None,
+    ) -> list[str]:
+        """The frame, its ticks (x labelled `x_names` where given, else by value) and labels."""
         out = [
             f'<rect x="{self.left}" y="{self.top}" width="{self.width - self.left - self.right}" '
             f'height="{self.height - self.top - self.bottom}" fill="#fff" stroke="#999"/>'
         ]
-        for t, text in zip(x_ticks, _tick_labels(x_ticks), strict=True):
+        x_texts = [escape(n) for n in x_names] if x_names is not None else _tick_labels(x_ticks)
+        for t, text in zip(x_ticks, x_texts, strict=True):
             if self.x0 - 1e-12 <= t <= self.x1 + 1e-12:
                 x = self.px(t)
                 out.append(
@@ -152,8 +161,10 @@ def line_chart(
     y_range: tuple[float, float] | None = None,
     width: int = 520,
     height: int = 300,
+    x_names: Sequence[str] | None = None,
 ) -> Markup:
-    """Lines with markers, each with an optional shaded band (a confidence interval)."""
+    """Lines with markers, each with an optional shaded band (a confidence interval). With
+    `x_names`, x is categorical: point x = i is `x_names[i]` (a policy's versions, in order)."""
     xs = [x for s in series for x, _ in s.points] or [0.0]
     ys = [y for s in series for _, y in s.points] + [v for s in series for _, lo, hi in s.band for v in (lo, hi)]
     ys = [y for y in ys if math.isfinite(y)] or [0.0]
@@ -161,9 +172,18 @@ def line_chart(
     if y_range is None:
         pad = (high - low) * 0.08 or abs(high) * 0.1 or 1.0
         low, high = low - pad, high + pad
-    x_ticks, y_ticks = nice_ticks(min(xs), max(xs)), nice_ticks(low, high)
-    frame = _Frame(width, height, (min(xs), max(xs)), (low, high))
-    body = frame.axes(x_label, y_label, x_ticks, y_ticks)
+    y_ticks = nice_ticks(low, high)
+    if x_names is not None:
+        x_ticks: list[float] = [float(i) for i in range(len(x_names))]
+        x_span = (-0.3, len(x_names) - 0.7)  # a margin either side of the first and last category
+    else:
+        x_ticks, x_span = nice_ticks(min(xs), max(xs)), (min(xs), max(xs))
+    frame = _Frame(width, height, x_span, (low, high))
+    body = frame.axes(x_label, y_label, x_ticks, y_ticks, x_names)
+
+    def where(x: float) -> str:
+        return x_names[int(x)] if x_names is not None else f"ε={_fmt(x)}"
+
     for s in series:
         if s.band:
             upper = " ".join(f"{frame.px(x):.1f},{frame.py(hi):.1f}" for x, _, hi in s.band)
@@ -177,7 +197,7 @@ def line_chart(
         for x, y in s.points:
             body.append(
                 f'<circle cx="{frame.px(x):.1f}" cy="{frame.py(y):.1f}" r="3" fill="{s.color}">'
-                f"<title>{escape(s.label)}: ε={_fmt(x)}, {_fmt(y)}</title></circle>"
+                f"<title>{escape(s.label)}: {escape(where(x))}, {_fmt(y)}</title></circle>"
             )
     return _svg(width, height, title, body, [(s.label, s.color, s.dashed) for s in series])
 

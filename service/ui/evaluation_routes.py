@@ -111,7 +111,10 @@ def _names(services: Services, ui: UiSession, job: Job) -> dict[str, str]:
     scenario's own name (the ids are for machines)."""
     policy = find_policy(services, ui.owner, job.payload.policy_id)
     filename = policy.filename if policy is not None and policy.filename else job.payload.policy_id
-    return {"policy": filename, "scenario": str(job.payload.scenario.get("name", job.payload.scenario_ref))}
+    names = {"policy": filename, "scenario": str(job.payload.scenario.get("name", job.payload.scenario_ref))}
+    if policy is not None and policy.name is not None:  # its tags: the history page's name
+        names.update(name=policy.name, version=policy.version or "")
+    return names
 
 
 @router.get("/evaluations/{evaluation_id}/report.json")

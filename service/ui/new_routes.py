@@ -22,7 +22,7 @@ from service.deps import Services
 from service.errors import Problem, pydantic_errors
 from service.routes.common import owned_rows
 from service.routes.evaluations import create_evaluation
-from service.routes.policies import accept_policy, upload_format_of
+from service.routes.policies import accept_policy, check_tags, upload_format_of
 from service.ui import session as sessions
 from service.ui.form_body import request_body
 from service.ui.pages import (
@@ -46,6 +46,7 @@ def new_page(request: Request, uploaded: str = "") -> Response:
 
 def _new(request: Request, services: Services, ui: UiSession, code: int = 200, **context: Any) -> HTMLResponse:
     context.setdefault("form", {})
+    context.setdefault("upload_form", {})
     return page(
         request,
         "new.html",
@@ -67,7 +68,7 @@ async def upload(request: Request) -> Response:
     if ui is None:
         return to_signin(request, "/ui/new")
     limit = services.settings.max_upload_bytes
-    async with request.form(max_files=1, max_fields=4) as form:
+    async with request.form(max_files=1, max_fields=6) as form:
         if not sessions.csrf_ok(ui, str(form.get("csrf", "")), request):
             return bad_csrf(request, ui)
         file = form.get("file")
@@ -77,6 +78,8 @@ async def upload(request: Request) -> Response:
             )
         data, filename = await file.read(limit + 1), file.filename
         head = form.get("action_head")
+        # Blank fields are "no tag"; the rest is checked as the API checks it.
+        typed = {k: str(form.get(k) or "").strip() for k in ("name", "version")}
         upload_format = upload_format_of(filename)
         # The form offers the head for ONNX files; a bundle names its own head.
         action_head = head if upload_format == "onnx" and head in ACTION_HEADS else "polar_clip"
@@ -85,9 +88,14 @@ async def upload(request: Request) -> Response:
             _new, request, services, ui, 413, upload_error=f"Over the limit of {limit} bytes."
         )
     try:
-        row = await run_in_threadpool(accept_policy, services, ui.owner, data, filename, upload_format, action_head)
+        tags = check_tags(typed["name"] or None, typed["version"] or None)
+        row = await run_in_threadpool(
+            accept_policy, services, ui.owner, data, filename, upload_format, action_head, tags
+        )
     except Problem as exc:
-        return await run_in_threadpool(_new, request, services, ui, exc.status, upload_error=exc.detail)
+        return await run_in_threadpool(
+            _new, request, services, ui, exc.status, upload_error=exc.detail, upload_form=typed
+        )
     return RedirectResponse(f"/ui/new?uploaded={row.id}", status_code=303)
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 # Imported for what importing does: each module adds its pages to the one router (service.ui.pages).
-from service.ui import evaluation_routes, new_routes, signin_routes  # noqa: F401
+from service.ui import evaluation_routes, history_routes, new_routes, signin_routes  # noqa: F401
 from service.ui.pages import HERE, error_page, router
 
 __all__ = ["error_page", "install", "router"]
