@@ -12,8 +12,9 @@ beta), MatMul by a constant followed by an optional Add of a constant, Tanh or R
 for every hidden layer), Sub and Div of the input by constants before the first layer (folded
 into obs_shift / obs_scale), Identity, and the exporters' Flatten (axis 1) / Reshape to
 [batch, n] of a [batch, n] tensor and Cast to float or double (torch's `x.to(dtype)`).
-Constants are initializers, Constant nodes, and Identity or Cast of a constant (torch's
-exporter shares equal initializers through Identity). Anything else
+Constants are initializers, Constant nodes, and Identity, Cast or Transpose of a constant
+(torch's exporter shares equal initializers through Identity; jax2onnx transposes a weight
+with Transpose: both are data, folded at reading). Anything else
 is refused with one line naming it, and so is any tensor kept in an external file: its path
 is never opened (an uploaded path is an attack on the server's files).
 """
@@ -36,7 +37,7 @@ from harvest_core.sim.scenario import Scenario
 if TYPE_CHECKING:
     import onnx
 
-ACCEPTED = "Gemm, MatMul, Add, Sub, Div, Tanh, Relu, Identity, Flatten, Reshape, Cast to float"
+ACCEPTED = "Gemm, MatMul, Add, Sub, Div, Tanh, Relu, Identity, Flatten, Reshape, Cast to float, Transpose of a constant"
 _ACTIVATIONS = {"Tanh": "tanh", "Relu": "relu"}
 _FLOAT_TYPES = (1, 11)  # TensorProto.FLOAT, DOUBLE
 _SHAPE_TYPES = (6, 7)  # INT32, INT64 (Reshape's target shape)
@@ -137,6 +138,10 @@ class _Graph:
                 tensor.CopyFrom(self.constants[node.input[0]])
                 tensor.name = node.output[0]
                 self.constants[node.output[0]] = tensor
+            elif node.op_type == "Transpose" and len(node.input) == 1 and node.input[0] in self.constants:
+                # jax2onnx writes `x @ W.T` of a jnp weight as Transpose(W): a reordering of
+                # data, folded here into a constant like the others.
+                self.constants[node.output[0]] = _transposed(node, self.constants[node.input[0]])
             else:
                 self.nodes.append(node)
         inputs = [i for i in graph.input if i.name not in self.constants]
@@ -173,6 +178,19 @@ class _Graph:
 
     def constant(self, name: str, types: tuple[int, ...] = _FLOAT_TYPES) -> np.ndarray | None:
         return _array(self.constants[name], types) if name in self.constants else None
+
+
+def _transposed(node: Any, tensor: onnx.TensorProto) -> onnx.TensorProto:
+    """The constant Transpose(tensor) computes (perm, or the reversed axes by default)."""
+    from onnx import numpy_helper
+
+    array = numpy_helper.to_array(tensor)
+    perm = list(_attrs(node).get("perm", range(array.ndim - 1, -1, -1)))
+    if sorted(perm) != list(range(array.ndim)):
+        raise BundleError(
+            f"Transpose {node.name or node.op_type!r} with perm {perm}: not a permutation of {array.ndim} axes"
+        )
+    return numpy_helper.from_array(np.ascontiguousarray(array.transpose(perm)), node.output[0])
 
 
 def _check_cast(node: Any) -> None:
@@ -302,6 +320,7 @@ def _match(graph: _Graph, node: Any, current: str, net: _Network) -> None:
         "Div": "only on the input, before the first layer",
         "Tanh": "only right after an affine layer",
         "Relu": "only right after an affine layer",
+        "Transpose": "only of a constant (a weight), not on the path from the input",
     }
     if op in where:
         raise BundleError(f"{op} {label} is accepted {where[op]}")
