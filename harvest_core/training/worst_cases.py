@@ -64,6 +64,8 @@ def search(
             mixture.worst.agents[index], mixture.worst.ects[index] = agents[order], ect[order]
         else:
             continue
-        found[f"worst_{name}"] = float(ect.max())
-        found[f"mean_{name}"] = float(ect.mean())
+        # Keyed like the evaluation set's columns (eval_NAME:EPS), so that two components of
+        # one name (environment-uniform at two radii) keep a column each.
+        found[f"worst_{name}:{eps:g}"] = float(ect.max())
+        found[f"mean_{name}:{eps:g}"] = float(ect.mean())
     return found

@@ -89,7 +89,7 @@ def test_disrupted_run_is_deterministic_and_resumes_bit_for_bit(tiny_scenario, t
     assert [r["train_ect"] for r in resumed.curve] == [r["train_ect"] for r in a.curve]
     evaluated = [r for r in a.curve if "eval_disrupted_ect" in r]
     assert evaluated and all(math.isfinite(r["eval_disrupted_ect"]) for r in evaluated)
-    assert any("worst_environment-uniform" in r for r in a.curve)
+    assert any("worst_environment-uniform:0.3" in r for r in a.curve)
 
 
 def test_evaluate_rows_matches_the_env_outcome_of_each_row_alone(tiny_scenario):

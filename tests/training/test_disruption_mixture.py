@@ -8,6 +8,7 @@ import torch
 
 from harvest_core.training.config import DisruptionConfig, parse_component
 from harvest_core.training.disruption_mixture import NOMINAL, Mixture, failure_step, undisrupted
+from harvest_core.training.worst_cases import search
 
 
 @pytest.mark.parametrize(
@@ -118,6 +119,19 @@ def test_worst_cases_are_replayed_at_the_adversarial_share():
     assert abs(replayed_env - 0.5) < 0.05
     # Half replay agent 2, the other half draw uniformly (a third of them agent 2 too).
     assert abs((d.failure_agent[fail] == 2).double().mean().item() - (0.5 + 0.5 / 3)) < 0.05
+
+
+def test_a_search_reports_each_environment_radius_in_its_own_column():
+    """Two environment components (two radii) each get their worst and mean in the curve."""
+    mix = _mixture(["environment-uniform:0.1", "environment-uniform:0.2"], nominal_share=0.0, adversarial_vertices=8)
+
+    def evaluate(rows):  # the ECT grows with the data factor of target 0, so each box has its own worst
+        return 10 * rows.factors[:, 2, 0]
+
+    found = search(mix, evaluate, torch.Generator().manual_seed(0), nominal_steps=12)
+    assert found["worst_environment-uniform:0.1"] == pytest.approx(11.0)
+    assert found["worst_environment-uniform:0.2"] == pytest.approx(12.0)
+    assert set(found) == {f"{s}_environment-uniform:{r}" for s in ("worst", "mean") for r in ("0.1", "0.2")}
 
 
 def test_the_config_refuses_an_empty_or_all_nominal_mixture():
