@@ -36,6 +36,7 @@ V1_ROUTES = [
     ("GET", "/v1/evaluations/ev_000000000000000000000000"),
     ("POST", "/v1/evaluations/ev_000000000000000000000000/cancel"),
     ("GET", "/v1/evaluations/ev_000000000000000000000000/junit"),
+    ("GET", "/v1/evaluations/ev_000000000000000000000000/episodes.csv"),
 ]
 
 

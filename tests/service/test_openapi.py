@@ -32,6 +32,7 @@ OPERATIONS = {
     "get_evaluation",
     "cancel_evaluation",
     "get_evaluation_junit",
+    "get_evaluation_episodes",
 }
 
 
