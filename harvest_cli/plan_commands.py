@@ -55,6 +55,7 @@ _positive = _bounded(
     f"between 0 (excluded) and {MAX_TIME_LIMIT:.0f} seconds",
 )
 _ect = _bounded(float, "a number", lambda v: 0 < v < 1e12, "a positive ECT")
+_weight = _bounded(float, "a number", lambda v: 0 <= v <= 1e6, "a weight from 0 to 1e6")
 
 
 def _seed(text: str) -> int:
@@ -177,7 +178,12 @@ def cmd_baseline_ddqn(args: argparse.Namespace) -> int:
             )
         info: dict[str, Any] = {"loaded": args.load}
     else:
-        cfg = DDQNConfig(transitions=args.transitions, seed=args.seed, max_steps=args.train_max_steps)
+        cfg = DDQNConfig(
+            transitions=args.transitions,
+            seed=args.seed,
+            max_steps=args.train_max_steps,
+            lambda_travel=args.lambda_travel,
+        )
         params, log = train_ddqn(scenario, cfg, progress=lambda fraction, message: say(message))
         recent = log.returns[-100:]
         info = {
@@ -300,6 +306,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=200,
         metavar="N",
         help="training episode horizon (authors: 200)",
+    )
+    p.add_argument(
+        "--lambda-travel",
+        type=_weight,
+        default=1.0,  # DDQNConfig's (a test holds them equal); the CLI does not import torch to parse
+        metavar="W",
+        help="weight of the travel time in the terminal penalty (1: the return is -ECT; the authors' 20 leaves "
+        "paper-5-targets incomplete, docs/baselines.md)",
     )
     p.add_argument("--seed", type=_seed, default=0, help="seed of initialisation, exploration and replay")
     p.add_argument("--save", metavar="FILE", help="write the trained Q-network (.safetensors)")

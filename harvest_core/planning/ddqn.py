@@ -5,7 +5,8 @@ same moves as `astar.MOVES`, agent 0 the most significant digit of the joint ind
 `astar.joint_moves` numbers them), so there are 5^M joint actions (125 for the presets), one
 output of the Q-network each. Rewards are the training rewards of SPEC §4: -1 per step and,
 when the episode ends (the scenario's termination rule, or the training horizon), the
-Lagrangian penalty lambda_1 travel_time + lambda_2 ||D - d||_2 (20 and 10 by default).
+Lagrangian penalty lambda_1 travel_time + lambda_2 ||D - d||_2 (1 and 10 by default; the
+authors' lambda_1 = 20 is `--lambda-travel 20`, see DDQNConfig).
 
 Double DQN (van Hasselt et al. 2016): the online network picks the next action, the target
 network values it,  y = r + gamma (1 - end) Q_target(s', argmax_a Q_online(s', a)),  with a
@@ -82,7 +83,13 @@ class DDQNConfig:
     eps_end: float = 0.05
     eps_fraction: float = 0.5  # share of the budget over which epsilon decays
     max_steps: int = 200  # training horizon (authors: <= 200 steps)
-    lambda_travel: float = 20.0
+    # 1, not the authors' 20: under the "data" rule an episode that completes pays its flight
+    # home as the terminal penalty, so with weight 1 the undiscounted return is -ECT. With 20 a
+    # completion far from home (5 steps of flight: a penalty of 100) is worth less than never
+    # completing (-1 per step to the horizon, discounted: about -87 at gamma 0.99 over 200
+    # steps), and on paper-5-targets, whose three destinations are far apart, the greedy policy
+    # learns to leave the last data uncollected (docs/baselines.md, "DDQN").
+    lambda_travel: float = 1.0
     lambda_data: float = 10.0
     seed: int = 0
 

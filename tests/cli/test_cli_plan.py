@@ -62,6 +62,22 @@ def test_plans_replay_to_their_ect(capsys, tmp_path, scenario_file, command) -> 
         assert "plan: horizon" in err  # progress on stderr, JSON alone on stdout
 
 
+def test_ddqn_command_defaults_are_the_trainers() -> None:
+    """The CLI parses without importing torch, so it repeats DDQNConfig's defaults: they must agree
+    (the shipped DDQN bundles are rebuilt by the command with its defaults)."""
+    from harvest_cli.main import build_parser
+    from harvest_core.planning.ddqn import DDQNConfig
+
+    args = build_parser().parse_args(["baseline", "ddqn", "--scenario", "preset:paper-4-targets"])
+    cfg = DDQNConfig()
+    assert (args.transitions, args.train_max_steps, args.lambda_travel, args.seed) == (
+        cfg.transitions,
+        cfg.max_steps,
+        cfg.lambda_travel,
+        cfg.seed,
+    )
+
+
 def test_ddqn_trains_saves_and_replays(capsys, tmp_path, scenario_file) -> None:
     q = tmp_path / "q.safetensors"
     code, out, err = run(

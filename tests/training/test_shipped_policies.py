@@ -67,3 +67,26 @@ def test_shipped_robust_policies_keep_their_figures(preset: str, capsys) -> None
     training = json.loads(load_bundle(path).metadata["harvest.training"])
     assert training["config"]["init_from"] == f"policies/{preset}-smooth.safetensors"
     assert "failure:0.5" in training["config"]["disrupt"]["components"]
+
+
+# The DDQN baselines as lattice bundles (issue 23), as measured when shipped (policies/README.md,
+# docs/policies.md): the nominal ECT of `harvest evaluate --episodes 1`.
+DDQN = {"paper-4-targets": 41.2956, "paper-5-targets": 29.2956}
+
+
+@pytest.mark.parametrize("preset", list(DDQN))
+def test_shipped_ddqn_bundles_complete_and_were_trained_by_the_documented_command(preset: str, capsys) -> None:
+    from dataclasses import asdict
+
+    from harvest_core.planning.ddqn import MANIFEST_KEY, DDQNConfig
+    from harvest_core.policies.bundle import load_bundle
+
+    path = POLICIES / f"ddqn-{preset}.safetensors"
+    nom = nominal(capsys, preset, path)
+    assert nom["completion_rate"] == 1.0
+    assert nom["ect"]["mean"] == pytest.approx(DDQN[preset], abs=1e-4)
+    # `harvest baseline ddqn --scenario preset:P --seed 0 --save FILE` trains with the defaults:
+    # the file's configuration is today's DDQNConfig(), so the command rebuilds it.
+    bundle = load_bundle(path)
+    assert bundle.manifest.action_head == "lattice"
+    assert json.loads(bundle.metadata[MANIFEST_KEY])["config"] == json.loads(json.dumps(asdict(DDQNConfig())))
