@@ -2,7 +2,7 @@
 writes, the nominal ECT and the disrupted evaluation set's mean ECT per component (and the
 adversarial searches' worst cases) against env steps, one panel per run.
 
-    python benchmarks/robust_curves.py --out curves.png policies/paper-4-targets-robust.curve.csv ...
+    python benchmarks/robust_curves.py --out curves.png [--ymax 70] policies/paper-4-targets-robust.curve.csv ...
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("curves", nargs="+", type=Path, help="curve CSVs of runs under --disrupt")
     p.add_argument("--out", type=Path, required=True, help="the PNG to write")
+    p.add_argument("--ymax", type=float, default=None, help="top of the ECT axis (default: 3x the lowest nominal ECT)")
     args = p.parse_args(argv)
     import matplotlib
 
@@ -46,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
             ax.plot(xs, ys, ":", lw=1, label=f"{key.replace('_', ' ')} (search)")
         nominal = [v for v in series(rows, "eval_ect")[1]]
         if nominal:
-            ax.set_ylim(min(nominal) - 1, 3 * min(nominal))
+            ax.set_ylim(min(nominal) - 1, args.ymax if args.ymax is not None else 3 * min(nominal))
         ax.set_title(path.name.removesuffix(".curve.csv"))
         ax.set_xlabel("environment steps (of the fine-tuning)")
         ax.set_ylabel("ECT, deterministic policy")
