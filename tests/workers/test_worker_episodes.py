@@ -73,7 +73,7 @@ def test_a_succeeded_job_has_its_conditions_episodes(
     while store.get(OWNER, job.id).status is not JobStatus.SUCCEEDED:
         assert worker.run_once(), store.get(OWNER, job.id).error
     if fanout:
-        assert len(store.tasks_of(job.id)) == 2  # it was split
+        assert len(store.sweeps.tasks_of(job.id)) == 2  # it was split
     report = store.get(OWNER, job.id).result
     single, tables = _single(payload, moving_bundle)
     assert json.dumps(report) == json.dumps(single)  # the report carries no episodes
