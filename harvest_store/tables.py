@@ -102,3 +102,18 @@ policy_blobs = Table(
     Column("size_bytes", Integer, nullable=False),
     Column("created_at", Float, nullable=False),
 )
+
+# Which job stored which per-episode blob (workers.episodes): a blob is content-addressed and may
+# serve several jobs and owners, so each owner's storage quota (service.quotas) counts its own
+# distinct entries, and a job's entries can be told apart from every other's. One row per job and
+# entry: a retried attempt or a rerun of the same job writes none twice.
+episode_blobs = Table(
+    "episode_blobs",
+    metadata,
+    Column("job_id", String(40), primary_key=True),
+    Column("sha256", String(64), primary_key=True),
+    Column("owner", String(40), nullable=False),
+    Column("size_bytes", Integer, nullable=False),
+    Column("created_at", Float, nullable=False),
+    Index(None, "owner", "sha256"),  # the quota: an owner's distinct entries
+)

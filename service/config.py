@@ -49,7 +49,9 @@ class Settings(DatabaseSettings):
         default=1000, ge=1, description="evaluations one API key may have queued or running"
     )
     max_stored_bytes_per_owner: int = Field(
-        default=1024 * MiB, ge=1, description="bytes of uploaded policies and stored scenarios one API key may keep"
+        default=1024 * MiB,
+        ge=1,
+        description="bytes of uploaded policies, stored scenarios and per-episode outcomes one API key may keep",
     )
     # What a 429 over a quota tells the client to wait before trying again.
     quota_retry_after_seconds: int = Field(default=60, ge=1)

@@ -1,6 +1,7 @@
 """Per-owner quotas (fair sharing between API keys): unfinished evaluations, counted by the job
 store when it accepts one (workers.store.QuotaExceeded), and stored bytes, the uploaded policy
-files and stored scenarios of one owner, counted here. Over either: 429 Too Many Requests with
+files, stored scenarios and the evaluations' per-episode outcomes (workers.episodes) of one owner,
+counted here. Over either: 429 Too Many Requests with
 Retry-After and an RFC 9457 problem.
 
 Stored bytes are counted before a write and not under a lock, so concurrent uploads of one
@@ -10,6 +11,7 @@ from __future__ import annotations
 
 from sqlalchemy import Text, cast, func, select
 
+from harvest_store.tables import episode_blobs
 from service.deps import Services
 from service.errors import Problem
 from service.tables import policies, scenarios
@@ -17,8 +19,15 @@ from workers.store import QuotaExceeded
 
 
 def stored_bytes(services: Services, owner: str) -> int:
-    """The owner's policy files (their sizes) and scenarios (their stored JSON's length: ASCII,
-    so characters are bytes)."""
+    """The owner's policy files (their sizes), scenarios (their stored JSON's length: ASCII,
+    so characters are bytes) and per-episode entries (their sizes, each distinct entry once:
+    the jobs, attempts and sweep tasks that wrote the same one share it)."""
+    distinct_episodes = (
+        select(episode_blobs.c.sha256, episode_blobs.c.size_bytes)
+        .where(episode_blobs.c.owner == owner)
+        .distinct()
+        .subquery()
+    )
     with services.db.read() as conn:
         files = conn.scalar(select(func.coalesce(func.sum(policies.c.size_bytes), 0)).where(policies.c.owner == owner))
         bodies = conn.scalar(
@@ -26,7 +35,8 @@ def stored_bytes(services: Services, owner: str) -> int:
                 scenarios.c.owner == owner
             )
         )
-    return int(files or 0) + int(bodies or 0)
+        episodes = conn.scalar(select(func.coalesce(func.sum(distinct_episodes.c.size_bytes), 0)))
+    return int(files or 0) + int(bodies or 0) + int(episodes or 0)
 
 
 def check_storage(services: Services, owner: str, adding: int) -> None:
@@ -36,8 +46,8 @@ def check_storage(services: Services, owner: str, adding: int) -> None:
     if used + adding > limit:
         raise _over_quota(
             f"storing {adding} more bytes would put this API key over its quota of {limit} stored bytes "
-            f"(policies and scenarios; {used} used): ask this server's operator for more "
-            "(HARVEST_MAX_STORED_BYTES_PER_OWNER)",
+            f"(policies, scenarios and evaluations' per-episode outcomes; {used} used): "
+            "ask this server's operator for more (HARVEST_MAX_STORED_BYTES_PER_OWNER)",
             services,
         )
 

@@ -8,16 +8,26 @@ policy, seed, episode count and code version, and the condition's attack, epsilo
 function of them, so a sweep's tasks, a retried attempt and a later identical job all write the
 same bytes under the same key, and the store keeps whichever came first; the nominal condition,
 which every task of a sweep runs, is stored once.
+
+Which job stored which entry is a row of harvest_store.tables.episode_blobs (`record_episodes`),
+so that the entries count toward their owner's storage quota (service.quotas), each distinct one
+once, however many jobs, attempts or sweep tasks wrote it.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import time
 from collections.abc import Iterable
 from typing import TYPE_CHECKING, Any
 
+from sqlalchemy import insert, select
+from sqlalchemy.exc import IntegrityError
+
 from harvest_store.blobs import BlobMissing, BlobStore
+from harvest_store.db import Database
+from harvest_store.tables import episode_blobs
 
 if TYPE_CHECKING:
     from harvest_core.evaluation.episodes import EpisodeTable
@@ -69,4 +79,56 @@ def stored_episodes(blobs: BlobStore, report: dict[str, Any], condition: dict[st
     return decode(blobs.get(episodes_key(report, condition)))
 
 
-__all__ = ["KEY_VERSION", "BlobMissing", "episodes_key", "keep_episodes", "stored_episodes"]
+def record_episodes(db: Database, blobs: BlobStore, *, job_id: str, owner: str, report: dict[str, Any]) -> int:
+    """Record which of `report`'s conditions' entries the job stored, with their sizes, for the
+    owner's storage quota. The sizes are read back from the store, whichever kind it is, rather
+    than handed over by the runner, so that a job's runner (workers.runner.RunJob) stays a payload
+    in and a report out.
+
+    Args:
+        db: the job store's database.
+        blobs: the store the runner wrote the entries to.
+        job_id: the job whose run produced `report` (an evaluation or a sweep's task).
+        owner: its owner.
+        report: the report (or a sweep task's part-report) the run returned.
+
+    Returns:
+        How many rows were added: 0 for entries already recorded for this job (a retried
+        attempt, a worker that took over), and for conditions without stored episodes (a
+        runner that keeps none)."""
+    conditions = report.get("conditions") if isinstance(report, dict) else None
+    sizes: dict[str, int] = {}
+    for condition in conditions if isinstance(conditions, list) else []:
+        if not isinstance(condition, dict):
+            continue  # not a report of the core's (a test's runner): nothing of it was stored
+        key = episodes_key(report, condition)
+        try:
+            sizes[key] = len(blobs.get(key))
+        except BlobMissing:
+            continue
+    if not sizes:
+        return 0
+    with db.read() as conn:
+        known = set(
+            conn.scalars(
+                select(episode_blobs.c.sha256).where(
+                    episode_blobs.c.job_id == job_id, episode_blobs.c.sha256.in_(sorted(sizes))
+                )
+            )
+        )
+    rows = [
+        {"job_id": job_id, "sha256": key, "owner": owner, "size_bytes": size, "created_at": time.time()}
+        for key, size in sorted(sizes.items())
+        if key not in known
+    ]
+    if not rows:
+        return 0
+    try:
+        with db.write() as conn:
+            conn.execute(insert(episode_blobs), rows)
+    except IntegrityError:
+        return 0  # another attempt at this job (a stale lease) recorded the same entries first
+    return len(rows)
+
+
+__all__ = ["KEY_VERSION", "BlobMissing", "episodes_key", "keep_episodes", "record_episodes", "stored_episodes"]

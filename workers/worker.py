@@ -39,6 +39,7 @@ from harvest_store.db import Database, redact_url
 from workers.attempt import Attempt, Stop
 from workers.clock import Clock, SystemClock
 from workers.config import WorkerSettings
+from workers.episodes import record_episodes
 from workers.jobs import Claim, JobStatus, ReportText
 from workers.runner import RunJob, run_evaluation
 from workers.store import JobStore
@@ -227,9 +228,13 @@ class Worker:
             lambda: self.store.registry.live(self.settings.lease_seconds),
         )
         if parts is None:
-            return self.run_job(
+            result = self.run_job(
                 job.payload, blobs=self.blobs, progress=attempt.progress, should_cancel=attempt.should_cancel
             )
+            # Before the job succeeds, as its episodes were stored: a succeeded job's entries are
+            # counted toward its owner's storage (a sweep's are its tasks', which ran them).
+            record_episodes(self.store.db, self.blobs, job_id=job.id, owner=job.owner, report=result)
+            return result
         self._write(attempt, lambda: self.store.sweeps.fan_out(job.id, token, parts))
         log.info("job %s split into %d tasks", job.id, len(parts))
         return None

@@ -75,3 +75,32 @@ def test_over_the_stored_bytes_quota_is_429(open_app: Any, policy_bytes: bytes) 
     again = client.post("/v1/scenarios", json=scenario_json(), headers=bearer(alice))
     assert f"; {len(policy_bytes) + scenario_bytes} used)" in assert_problem(again, 429)["detail"]  # scenarios count
     assert upload(client, bob, policy_bytes).status_code == 201  # another key's quota
+
+
+def test_an_evaluations_kept_episodes_count_toward_stored_bytes(
+    open_app: Any, policy_bytes: bytes, each_db_settings: Settings
+) -> None:
+    """The per-episode outcomes a worker kept count, each distinct entry once: an identical
+    later evaluation adds nothing; another key's are not counted."""
+    from workers.config import WorkerSettings
+    from workers.episodes import episodes_key
+    from workers.store import JobStore
+    from workers.worker import Worker
+
+    client, alice, bob = open_app(max_stored_bytes_per_owner=len(policy_bytes) + 1)
+    policy = upload(client, alice, policy_bytes).json()["id"]
+    body = {"scenario": "preset:paper-4-targets", "policy": policy, "attacks": ["uniform"], "epsilons": [0.05]}
+    db = Database(each_db_settings.database_url)
+    worker = Worker(JobStore(db), WorkerSettings(database_url=each_db_settings.database_url, poll_seconds=0.05))
+    jobs = []
+    for _ in range(2):  # the second, identical, writes the same entries
+        jobs.append(client.post("/v1/evaluations", json={**body, "episodes": 2}, headers=bearer(alice)).json()["id"])
+        assert worker.run_once()
+    report = client.get(f"/v1/evaluations/{jobs[1]}", headers=bearer(alice)).json()["result"]
+    blobs = client.app.state.services.blobs
+    kept = sum(len(blobs.get(episodes_key(report, c))) for c in report["conditions"])
+    assert len(report["conditions"]) == 2 and kept > 0
+    refused = assert_problem(upload(client, alice, policy_bytes), 429)["detail"]
+    assert f"; {len(policy_bytes) + kept} used)" in refused and "per-episode outcomes" in refused
+    assert upload(client, bob, policy_bytes).status_code == 201  # alice's episodes are not bob's
+    db.dispose()
