@@ -4,6 +4,7 @@
     python benchmarks/docs_check.py README.md docs/ci.md     # some documents
     python benchmarks/docs_check.py docs/reports.md:3        # one block (by its first line)
     python benchmarks/docs_check.py --list                   # what would run, what is not and why
+    nice -n 15 python benchmarks/docs_check.py --outputs /tmp/docs-check   # keep what each block printed
 
 Every fenced block in a command language (sh, bash, console, shell, python, yaml) is run or
 marked as not run with a reason; other blocks (json, nginx, unlabelled text) are not commands.
