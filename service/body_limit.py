@@ -46,6 +46,11 @@ class BodyLimitMiddleware:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
+        # A request that declares no body (a GET, the most polled) has nothing to limit: passed
+        # through without the wrappers below, which would change nothing for it.
+        if not any(name in _FRAMING for name, _ in scope["headers"]):
+            await self.app(scope, receive, send)
+            return
         headers = Headers(scope=scope)
         body_done = False
 
@@ -86,6 +91,9 @@ class BodyLimitMiddleware:
             return message
 
         await self.app(scope, limited_receive, closing_send)
+
+
+_FRAMING = (b"content-length", b"transfer-encoding")  # ASGI header names are lower-case
 
 
 def _detail(limit: int) -> str:

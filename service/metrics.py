@@ -16,6 +16,7 @@ from __future__ import annotations
 import platform
 import time
 from collections.abc import Iterator
+from typing import Any
 
 from prometheus_client import CollectorRegistry, Histogram, Info, ProcessCollector, generate_latest
 from prometheus_client.core import (
@@ -52,9 +53,16 @@ class RequestMetrics:
             {"version": __version__, "api_version": api_version, "python": platform.python_version()}
         )
         self._jobs: JobCollector | None = None
+        # The histogram's child per label set, kept: labels() takes a lock and builds its key on
+        # every call. The label values come from fixed sets (method_label, route templates).
+        self._children: dict[tuple[str, str, int], Any] = {}
 
     def observe(self, method: str, route: str, status: int, seconds: float) -> None:
-        self.requests.labels(method, route, str(status)).observe(seconds)
+        key = (method, route, status)
+        child = self._children.get(key)
+        if child is None:
+            child = self._children[key] = self.requests.labels(method, route, str(status))
+        child.observe(seconds)
 
     def watch_jobs(self, store: JobStore, lease_seconds: float) -> None:
         """From now on, each scrape also reads the queue's state from `store`."""

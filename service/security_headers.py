@@ -6,7 +6,6 @@ run Swagger UI's scripts, so the dashboard's policy is not theirs."""
 
 from __future__ import annotations
 
-from starlette.datastructures import MutableHeaders
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 # The dashboard has no script, no frame and no third-party anything (service.ui): everything
@@ -23,6 +22,11 @@ SECURITY_HEADERS = {
 }
 
 
+# As the ASGI messages carry them (lower-case names, bytes), built once.
+_RAW_HEADERS = tuple((name.lower().encode(), value.encode()) for name, value in SECURITY_HEADERS.items())
+_RAW_CSP = (b"content-security-policy", CONTENT_SECURITY_POLICY.encode())
+
+
 class SecurityHeadersMiddleware:
     def __init__(self, app: ASGIApp) -> None:
         self.app = app
@@ -36,11 +40,12 @@ class SecurityHeadersMiddleware:
 
         async def with_headers(message: Message) -> None:
             if message["type"] == "http.response.start":
-                headers = MutableHeaders(scope=message)
-                for name, value in SECURITY_HEADERS.items():
-                    headers.setdefault(name, value)
-                if dashboard:
-                    headers.setdefault("Content-Security-Policy", CONTENT_SECURITY_POLICY)
+                # Each one unless the response set its own (a set default, as MutableHeaders'
+                # setdefault, without re-encoding the names on every response).
+                headers = list(message.get("headers", ()))
+                present = {name.lower() for name, _ in headers}
+                headers += [h for h in (*_RAW_HEADERS, *((_RAW_CSP,) if dashboard else ())) if h[0] not in present]
+                message["headers"] = headers
             await send(message)
 
         await self.app(scope, receive, with_headers)

@@ -24,6 +24,7 @@ from harvest_core.sim.scenario import Scenario, scenario_sha256
 from harvest_store.blobs import BlobMissing
 from harvest_store.db import WouldWait
 from harvest_wire.schemas import EvaluationCheck, EvaluationCreate, EvaluationPublic, EvaluationSummary, Page
+from service.caller_route import CallerRoute
 from service.config import Settings
 from service.deps import AuthenticatedCaller, CurrentOwner, Services, ServicesDep
 from service.errors import Problem, core_errors_at, field_error, problem_responses
@@ -331,9 +332,6 @@ def list_evaluations(
     return Page[EvaluationSummary](items=[summary_of(j, passed.get(j.id)) for j in jobs], next_cursor=next_cursor)
 
 
-@router.get(
-    "/{evaluation_id}", name="get_evaluation", response_model=EvaluationPublic, responses=problem_responses(404)
-)
 async def get_evaluation(evaluation_id: str, caller: AuthenticatedCaller) -> Response:
     """The job: status, progress, and the report (`result`) once it has succeeded."""
     # Async, to spare the most polled route the threadpool hop (the largest part of its cost
@@ -352,6 +350,18 @@ async def get_evaluation(evaluation_id: str, caller: AuthenticatedCaller) -> Res
     job, result_json = found
     headers = None if job.status.terminal else {"Retry-After": str(services.settings.poll_after_seconds)}
     return public_json(public_json_of(job, result_json), headers)
+
+
+# Declared with add_api_route for its route class: its parameters are read directly (CallerRoute).
+router.add_api_route(
+    "/{evaluation_id}",
+    get_evaluation,
+    methods=["GET"],
+    name="get_evaluation",
+    response_model=EvaluationPublic,
+    responses=problem_responses(404),
+    route_class_override=CallerRoute,
+)
 
 
 def public_json(body: str, headers: dict[str, str] | None = None) -> Response:
