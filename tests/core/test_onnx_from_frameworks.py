@@ -1,9 +1,11 @@
-"""ONNX graphs exported from JAX (jax2onnx, plain functions and flax.nnx), kept as fixtures in
-onnx_fixtures/ (written by benchmarks/onnx_from_jax.py; JAX is not needed here): the importer
-accepts each, its tensors are the model's weights bit for bit, its outputs are JAX's on the
-probe observations, and it scores exactly what the bundle of those weights scores. jax2onnx
-writes `W.T` of a jnp weight as a Transpose node of the constant, which is folded as data; a
-Transpose on the observation's path is refused by name."""
+"""ONNX graphs exported from JAX (jax2onnx: plain functions and flax.nnx) and TensorFlow/Keras
+(tf2onnx), kept as fixtures in onnx_fixtures/ (written by benchmarks/onnx_from_jax.py and
+onnx_from_tf.py; neither framework is needed here): the importer accepts each, its tensors are
+the model's weights bit for bit, its outputs are the framework's on the probe observations, and
+it scores exactly what the bundle of those weights scores. jax2onnx writes `W.T` of a jnp
+weight as a Transpose node of the constant, which is folded as data; a Transpose on the
+observation's path is refused by name, and so is Keras's Normalization layer as tf2onnx
+exports it (its constants left as graph inputs)."""
 
 from __future__ import annotations
 
@@ -24,11 +26,13 @@ from harvest_core.policies.onnx_import import onnx_bundle
 from harvest_core.sim.scenario import Scenario, load_scenario
 
 FIXTURES = Path(__file__).parent / "onnx_fixtures"
-# fixture: (preset, action head, the operators jax2onnx wrote)
+# fixture: (preset, action head, exporter, the operators it wrote)
 CASES = {
-    "jax-lattice-relu": ("paper-4-targets", "lattice", ["Sub", "Div", "Gemm", "Add", "Relu"]),
-    "jax-transpose-tanh": ("paper-4-targets", "polar_clip", ["Transpose", "Gemm", "Add", "Tanh"]),
-    "flax-nnx-tanh": ("paper-5-targets", "polar_clip", ["Gemm", "Tanh"]),
+    "jax-lattice-relu": ("paper-4-targets", "lattice", "jax2onnx", ["Sub", "Div", "Gemm", "Add", "Relu"]),
+    "jax-transpose-tanh": ("paper-4-targets", "polar_clip", "jax2onnx", ["Transpose", "Gemm", "Add", "Tanh"]),
+    "flax-nnx-tanh": ("paper-5-targets", "polar_clip", "jax2onnx", ["Gemm", "Tanh"]),
+    "keras-lattice-relu": ("paper-4-targets", "lattice", "tf2onnx", ["MatMul", "Add", "Relu"]),
+    "keras-tanh": ("paper-5-targets", "polar_clip", "tf2onnx", ["MatMul", "Add", "Tanh"]),
 }
 
 
@@ -50,13 +54,13 @@ def weights_bundle(arrays: dict[str, np.ndarray]):
 
 
 @pytest.mark.parametrize("name", list(CASES))
-def test_jax_exported_graph_is_the_models_network_and_scores_what_its_bundle_scores(name: str) -> None:
+def test_exported_graph_is_the_models_network_and_scores_what_its_bundle_scores(name: str) -> None:
     import onnx
 
-    preset, head, ops = CASES[name]
+    preset, head, producer, ops = CASES[name]
     data, arrays = fixture(name)
     assert set(ops) == {n.op_type for n in onnx.load_from_string(data).graph.node}
-    assert onnx.load_from_string(data).producer_name == "jax2onnx"
+    assert onnx.load_from_string(data).producer_name == producer
     scenario = short(preset)
     bundle, _ = onnx_bundle(data, scenario=scenario, action_head=head)
     reference = weights_bundle(arrays)
@@ -64,7 +68,7 @@ def test_jax_exported_graph_is_the_models_network_and_scores_what_its_bundle_sco
     assert set(bundle.tensors) == set(reference.tensors)
     for key, value in reference.tensors.items():
         assert torch.equal(bundle.tensors[key], value), key
-    # JAX's own outputs (float32, its own order of sums) on the probes.
+    # The framework's own outputs (float32, its own order of sums) on the probes.
     out = PolicyNetwork.from_bundle(bundle).mean_output(torch.from_numpy(arrays["probe_obs"]).double())
     np.testing.assert_allclose(out.detach().numpy(), arrays["probe_out"], rtol=0, atol=2e-6)
     kwargs = {"attacks": ["uniform", "pgd"], "epsilons": [0.05], "episodes": 2}
@@ -115,3 +119,11 @@ def test_transpose_is_folded_only_as_data() -> None:
         with pytest.raises(BundleError) as info:
             onnx_bundle(graph, scenario=scenario)
         assert expected in str(info.value) and "\n" not in str(info.value)
+
+
+def test_keras_normalization_as_tf2onnx_exports_it_is_refused_in_one_line() -> None:
+    data, _ = fixture("keras-normalization")
+    with pytest.raises(BundleError) as info:
+        onnx_bundle(data, scenario=short("paper-4-targets"))
+    message = str(info.value)
+    assert message.startswith("the graph has 3 inputs ('obs', ") and "\n" not in message
