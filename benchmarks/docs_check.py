@@ -12,15 +12,16 @@ marked as not run with a reason; other blocks (json, nginx, unlabelled text) are
   trailing backslash continues it) and the lines after it, up to the next `$ `, are what the
   document says it prints. A block without `$ ` lines runs as one bash script (`set -e`); a
   python block runs with the environment's python. Either must exit 0.
-- An unlabelled block marked `<!-- docs-check: output -->` is what the command block before it
-  printed (stdout and stderr together).
+- An unlabelled block, or a Markdown table, marked `<!-- docs-check: output -->` is what the
+  command block before it printed (stdout and stderr together).
 - A quoted line must be printed as a line of the same words (whitespace is free, `…` stands for
   any run of non-blank characters, ` #` starts commentary) with the same numbers: exact to the
   decimals quoted by default (deterministic ECTs, intervals, percentages); `tolerance R` allows
   a relative band R (timings, which should be ratios); `ignore REGEX` leaves what the regex
   matches in a quoted line uncompared.
 
-Directives go in an HTML comment on the line before the block, several separated by `;`:
+Directives go in an HTML comment on the line before the block, several separated by `;` (a
+skip's reason is the whole rest of the comment):
 `<!-- docs-check: skip REASON -->`, `<!-- docs-check: tolerance 0.25; ignore in \\d+ s -->`,
 `<!-- docs-check: output; tolerance 0.1 -->`.
 
@@ -53,6 +54,9 @@ REPO = Path(__file__).resolve().parents[1]
 FENCE = re.compile(r"^```\s*([\w+-]*)\s*$")
 SHELL, PYTHON = {"sh", "bash", "console", "shell"}, {"python", "py"}
 UNRUNNABLE = {"yaml", "yml"}  # commands inside a CI job's configuration: a skip reason is required
+# Commands that do not return (the service in the foreground) or that install or run the suite:
+# a block with one of them needs a skip reason too.
+NEVER_RUN = re.compile(r"^\s*(make (run|test|install)|harvest serve|pip install)\b", re.MULTILINE)
 DIRECTIVE = re.compile(r"<!--\s*docs-check:\s*(.*?)\s*-->")
 NUMBER_TEXT = r"[-+]?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?"
 NUMBER = re.compile(NUMBER_TEXT)
@@ -90,6 +94,14 @@ class Block:
             return "command"
         return "unrunnable" if self.lang in UNRUNNABLE else "text"
 
+    @property
+    def unrunnable_why(self) -> str | None:
+        if self.kind == "unrunnable":
+            return f"a {self.lang} block with commands"
+        if self.kind == "command" and (m := NEVER_RUN.search(self.text)) is not None:
+            return f"`{m.group(1)}` does not return or installs"
+        return None
+
 
 def apply_directives(block: Block, comment: str) -> None:
     """Set a block's options from the text of its `docs-check:` comment.
@@ -97,11 +109,12 @@ def apply_directives(block: Block, comment: str) -> None:
     Raises:
         ValueError: an unknown directive or a tolerance that is not a number.
     """
+    if comment.startswith("skip"):  # the reason is the rest, semicolons and all
+        block.skip = comment.removeprefix("skip").strip() or "marked skip"
+        return
     for part in (p.strip() for p in comment.split(";")):
         word, _, rest = part.partition(" ")
-        if word == "skip":
-            block.skip = rest.strip() or "marked skip"
-        elif word == "tolerance":
+        if word == "tolerance":
             block.tolerance = float(rest)
         elif word == "ignore":
             block.ignore.append(rest.strip())
@@ -116,6 +129,15 @@ def blocks_of(path: Path) -> list[Block]:
     lines = path.read_text(encoding="utf-8").splitlines()
     found, i = [], 0
     while i < len(lines):
+        if (d := DIRECTIVE.search(lines[i])) is not None and i + 1 < len(lines) and lines[i + 1].startswith("|"):
+            end = i + 1
+            while end < len(lines) and lines[end].startswith("|"):
+                end += 1
+            table = Block(path, i + 2, "table", "\n".join(lines[i + 1 : end]))
+            apply_directives(table, d.group(1))
+            found.append(table)
+            i = end
+            continue
         if (m := FENCE.match(lines[i].strip())) is None:
             i += 1
             continue
@@ -266,7 +288,7 @@ class Server:
 
         self.serve = Serve(workdir, None, workers=2)
         self.address = self.serve.base.removeprefix("http://")
-        self.serve.start()
+        self.serve.start(timeout=900)  # two workers importing torch on a loaded machine
 
     def stop(self) -> None:
         self.serve.stop()
@@ -330,17 +352,19 @@ def check_document(path: Path, blocks: list[Block], args: argparse.Namespace, ct
         if block.kind == "output":
             if reason is None and not previous_ran:
                 reason = "the block it quotes did not run"
-        elif reason is None and block.kind == "unrunnable":
-            print(f"{block.where}: FAIL: a {block.lang} block with commands needs a skip directive and a reason")
+        elif reason is None and block.unrunnable_why is not None:
+            print(f"{block.where}: FAIL: {block.unrunnable_why}: it needs a skip directive with a reason")
             failed += 1
             continue
         elif reason is None and needs_server(block) and args.no_server:
             reason = "needs the service (--no-server)"
         if args.only and block.line not in args.only.get(path, {block.line}):
             reason = reason or "not selected"
+        if f"{block.where}" in args.exclude:
+            reason = reason or "excluded (--exclude)"
         if reason is not None or args.list:
             print(f"{block.where}: {'not run: ' + reason if reason else 'would run'}")
-            previous_ran = previous_ran and block.kind == "output"
+            previous_ran = previous_ran if block.kind == "output" else reason is None
             continue
         if block.kind == "output":
             problems = stale_figures(block.text, printed, block.tolerance, block.ignore)
@@ -352,6 +376,9 @@ def check_document(path: Path, blocks: list[Block], args: argparse.Namespace, ct
                 print(f"docs_check: harvest serve on {session.server.address} (the documents say {DOCUMENTED_ADDRESS})")
             problems, printed = run_block(block, session, args.timeout)
             previous_ran = True
+            if args.outputs is not None:
+                args.outputs.mkdir(parents=True, exist_ok=True)
+                (args.outputs / f"{block.where.replace('/', '_')}.txt").write_text(printed)
         ran += 1
         failed += bool(problems)
         print(f"{block.where}: {'STALE: ' + '; '.join(problems) if problems else 'ok'}", flush=True)
@@ -366,6 +393,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--list", action="store_true", help="list the blocks and why some are not run; run nothing")
     parser.add_argument("--no-server", action="store_true", help="skip the blocks that need the service")
     parser.add_argument("--timeout", type=float, default=900.0, help="seconds per block")
+    parser.add_argument("--exclude", action="append", default=[], metavar="FILE:LINE", help="a block not to run")
+    parser.add_argument("--outputs", type=Path, metavar="DIR", help="keep what each block printed in DIR")
     args = parser.parse_args(argv)
     selected: dict[Path, set[int]] = {}
     files: list[Path] = []
@@ -387,6 +416,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"docs_check: {exc}", file=sys.stderr)
         return 2
     env = {**os.environ, "PATH": f"{REPO / '.venv' / 'bin'}{os.pathsep}{os.environ.get('PATH', '')}"}
+    # This checkout's code, whichever checkout the environment was installed from (editable).
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))
     env.pop("HARVEST_DATABASE_URL", None)
     ran = failed = 0
     with tempfile.TemporaryDirectory(prefix="docs-check-") as scratch:
