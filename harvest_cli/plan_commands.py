@@ -312,8 +312,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=_weight,
         default=1.0,  # DDQNConfig's (a test holds them equal); the CLI does not import torch to parse
         metavar="W",
-        help="weight of the travel time in the terminal penalty (1: the return is -ECT; the authors' 20 leaves "
-        "paper-5-targets incomplete, docs/baselines.md)",
+        help="weight of the travel time in the terminal penalty (1: the return is -ECT; the authors' 20 puts off "
+        "completion far from home, docs/baselines.md)",
     )
     p.add_argument("--seed", type=_seed, default=0, help="seed of initialisation, exploration and replay")
     p.add_argument("--save", metavar="FILE", help="write the trained Q-network (.safetensors)")

@@ -87,8 +87,9 @@ class DDQNConfig:
     # home as the terminal penalty, so with weight 1 the undiscounted return is -ECT. With 20 a
     # completion far from home (5 steps of flight: a penalty of 100) is worth less than never
     # completing (-1 per step to the horizon, discounted: about -87 at gamma 0.99 over 200
-    # steps), and on paper-5-targets, whose three destinations are far apart, the greedy policy
-    # learns to leave the last data uncollected (docs/baselines.md, "DDQN").
+    # steps), so the Q-values put off the last data while the agents are far from home: on
+    # paper-5-targets (three destinations far apart) the greedy episode then takes 83 steps
+    # against 19 with weight 1 (docs/baselines.md, "DDQN").
     lambda_travel: float = 1.0
     lambda_data: float = 10.0
     seed: int = 0
