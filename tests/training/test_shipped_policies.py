@@ -37,7 +37,12 @@ def test_shipped_plain_and_smooth_policies_meet_their_bounds(preset: str, capsys
 # docs/robust-training.md): nominal ECT, delay 1, and failure 0.5's worst agent.
 ROBUST = {
     "paper-4-targets": {"nominal": 14.5066, "delay": 15.6981, "failure_worst": 15.3098},
-    "paper-5-targets": {"nominal": 12.4209, "delay": 15.2808, "failure_worst": 29.1523},
+    "paper-5-targets": {"nominal": 12.5743, "delay": 15.4239, "failure_worst": 29.1789},
+}
+# What each was fine-tuned from: paper-5-targets in two stages (policies/README.md).
+INIT_FROM = {
+    "paper-4-targets": "policies/paper-4-targets-smooth.safetensors",
+    "paper-5-targets": "policies/paper-5-targets-robust-stage1.safetensors",
 }
 
 
@@ -65,5 +70,16 @@ def test_shipped_robust_policies_keep_their_figures(preset: str, capsys) -> None
     from harvest_core.policies.bundle import load_bundle
 
     training = json.loads(load_bundle(path).metadata["harvest.training"])
-    assert training["config"]["init_from"] == f"policies/{preset}-smooth.safetensors"
+    assert training["config"]["init_from"] == INIT_FROM[preset]
     assert "failure:0.5" in training["config"]["disrupt"]["components"]
+    source = load_bundle(POLICIES.parent / INIT_FROM[preset])
+    assert training["init_from_sha256"] == source.sha256  # the file it names is the one it started from
+
+
+def test_paper_5_targets_robust_stage_1_is_the_fine_tune_of_the_smooth_policy() -> None:
+    from harvest_core.policies.bundle import load_bundle
+
+    stage1 = load_bundle(POLICIES / "paper-5-targets-robust-stage1.safetensors")
+    training = json.loads(stage1.metadata["harvest.training"])
+    assert training["config"]["init_from"] == "policies/paper-5-targets-smooth.safetensors"
+    assert training["init_from_sha256"] == load_bundle(POLICIES / "paper-5-targets-smooth.safetensors").sha256
