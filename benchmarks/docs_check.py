@@ -44,6 +44,7 @@ import argparse
 import os
 import re
 import shlex
+import signal
 import subprocess
 import sys
 import tempfile
@@ -311,18 +312,23 @@ def command_text(block: Block, session: Session) -> str:
 def run_block(block: Block, session: Session, timeout: float) -> tuple[list[str], str]:
     """Run one command block; (the problems found, empty when it passed; what it printed)."""
     before = checkout_state()
+    # Its own process group, so that a timeout stops what the block started, not bash alone.
+    proc = subprocess.Popen(
+        ["bash", "-c", command_text(block, session)],
+        cwd=REPO,
+        env=session.env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
-        done = subprocess.run(
-            ["bash", "-c", command_text(block, session)],
-            cwd=REPO,
-            env=session.env,
-            capture_output=True,
-            text=True,
-            timeout=timeout,
-            check=False,
-        )
+        stdout, stderr = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
         return [f"timed out after {timeout:g} s"], ""
+    done = subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr)
     printed, problems = done.stdout + done.stderr, []
     if block.steps:
         for (_, quoted), actual in zip(block.steps, printed.split(MARKER + "\n"), strict=False):

@@ -6,6 +6,7 @@ blocks and litter in the checkout."""
 from __future__ import annotations
 
 import importlib.util
+import os
 import sys
 from pathlib import Path
 
@@ -107,6 +108,16 @@ def test_a_block_that_litters_the_checkout_fails(docs_check, tmp_path, capsys) -
         assert "left files in the checkout or changed tracked ones: docs-check-litter.md" in capsys.readouterr().out
     finally:
         litter.unlink(missing_ok=True)
+
+
+def test_a_timeout_stops_what_the_block_started(docs_check, tmp_path, capsys) -> None:
+    pid_file = tmp_path / "pid"
+    doc = _doc(tmp_path, f"```sh\nsleep 60 & echo $! > {pid_file}; wait\n```\n")
+    assert docs_check.main(["--timeout", "1", str(doc)]) == 1
+    assert "timed out after 1 s" in capsys.readouterr().out
+    pid = int(pid_file.read_text())
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)
 
 
 def test_a_commands_stderr_is_its_own_output(docs_check, tmp_path) -> None:
