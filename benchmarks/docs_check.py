@@ -358,7 +358,7 @@ def check_document(path: Path, blocks: list[Block], args: argparse.Namespace, ct
             continue
         if block.kind == "output":
             if reason is None and not previous_ran:
-                reason = "the block it quotes did not run"
+                reason = "the block it quotes did not run, or failed"
         elif reason is None and block.unrunnable_why is not None:
             print(f"{block.where}: FAIL: {block.unrunnable_why}: it needs a skip directive with a reason")
             failed += 1
@@ -382,7 +382,7 @@ def check_document(path: Path, blocks: list[Block], args: argparse.Namespace, ct
                 session.env = {**session.env, "HARVEST_DATABASE_URL": session.server.serve.env["HARVEST_DATABASE_URL"]}
                 print(f"docs_check: harvest serve on {session.server.address} (the documents say {DOCUMENTED_ADDRESS})")
             problems, printed = run_block(block, session, args.timeout)
-            previous_ran = True
+            previous_ran = not problems  # a failed block's output is not compared: it is one failure
             if args.outputs is not None:
                 args.outputs.mkdir(parents=True, exist_ok=True)
                 (args.outputs / f"{block.where.replace('/', '_')}.txt").write_text(printed)

@@ -6,7 +6,6 @@ blocks and litter in the checkout."""
 from __future__ import annotations
 
 import importlib.util
-import os
 import sys
 from pathlib import Path
 
@@ -115,9 +114,10 @@ def test_a_timeout_stops_what_the_block_started(docs_check, tmp_path, capsys) ->
     doc = _doc(tmp_path, f"```sh\nsleep 60 & echo $! > {pid_file}; wait\n```\n")
     assert docs_check.main(["--timeout", "1", str(doc)]) == 1
     assert "timed out after 1 s" in capsys.readouterr().out
-    pid = int(pid_file.read_text())
-    with pytest.raises(ProcessLookupError):
-        os.kill(pid, 0)
+    # The sleep held the block's output pipe, so the check returning means it has exited: gone, or
+    # a zombie not yet reaped by whoever inherited it.
+    stat = Path(f"/proc/{int(pid_file.read_text())}/stat")
+    assert not stat.exists() or stat.read_text().rsplit(")", 1)[1].split()[0] in ("Z", "X")
 
 
 def test_a_commands_stderr_is_its_own_output(docs_check, tmp_path) -> None:
