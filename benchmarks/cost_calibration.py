@@ -1,20 +1,30 @@
-"""Calibrate the cost model (harvest_core.evaluation.cost) on this machine, then check it on a 10 x 60 network.
+"""Calibrate the cost model (harvest_core.evaluation.cost) on this machine, and check it on every
+calibration request and on held-out ones, all measured in one run.
 
-1. Calibration: times `evaluate` on a set of requests that vary each kind of work the model
-   counts (conditions, episodes, max_steps, agents, targets, layer sizes, every attack and its
-   settings, certificates), counts each request's units with `harvest_core.evaluation.cost.request_work`,
-   and fits seconds per unit by non-negative least squares on relative errors. Writes the
-   coefficients to harvest_core/evaluation/cost_coefficients.json (--out) and prints the fit: measured,
-   estimated and their ratio per request, and the median and worst relative error.
-2. Check (issue 15, "a 10 x 60 scenario evaluates within the cost model's estimate, +-30 %"):
-   requests on preset:field-10x60 at its full max_steps, none of them among the calibration
-   requests, timed against the estimate just written; prints each ratio.
+    .venv/bin/python benchmarks/cost_calibration.py --check-only       # check the shipped coefficients
+    .venv/bin/python benchmarks/cost_calibration.py --out /tmp/c.json  # measure, fit, check the fit
+    .venv/bin/python benchmarks/cost_calibration.py --out harvest_core/evaluation/cost_coefficients.json
 
-One torch thread, as the workers run. Random policies of each scenario's shape (a random
-policy never completes, so every episode runs to max_steps, the case the estimate prices).
+1. Measure: `evaluate` on the calibration requests (CALIBRATION: every kind of work the model
+   counts; every attack and disruption of the registry; learned and optimal on large scenarios;
+   a lattice head) and the held-out ones (CHECK: other scenarios, sizes and settings, none of
+   them in the fit). CPU time of this process (time.process_time), one torch thread. The
+   requests run in rounds, each request once a round, --repeats rounds; each request's figure
+   is the median of its rounds, so a change in the machine's load during the run falls on
+   every request alike rather than on the few that ran then. A probe request (PROBE) runs
+   every round too: its median against the one recorded at the fit says how much slower this
+   machine is now than then (printed; --normalise divides the measured times by it).
+2. Fit (unless --check-only): seconds per unit >= 0 by non-negative least squares on relative
+   errors, over the calibration requests; writes them with the probe's figure to --out (the
+   shipped file only when asked: harvest_core/evaluation/cost_coefficients.json).
+3. Check: estimate / CPU for every request, calibration and held-out; exit 1 when any is
+   outside 1 +- --tolerance (0.3), naming it.
 
-Usage: python benchmarks/cost_calibration.py [--repeats 2] [--check-only] [--out FILE]
-After a change to the evaluator's speed (a faster kernel), rerun this one command.
+Random policies of each scenario's shape: a random policy never completes, so every episode
+runs to max_steps, the case the estimate prices. Not priced, so not here: `certify_ect` (its
+reachability splits and bisects as far as the proof gets: 15 to 51 s of CPU on paper-4 for
+the same request shape, measured; docs/benchmarks.md). After a change to the evaluator's
+speed, rerun the last command and commit the file.
 """
 
 from __future__ import annotations
@@ -25,37 +35,15 @@ import platform
 import statistics
 import sys
 import time
+from collections.abc import Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
-
-from harvest_core import __version__
-from harvest_core.evaluation.cost import (
-    COEFFICIENTS_PATH,
-    FEATURES,
-    Coefficients,
-    Network,
-    estimate,
-    request_work,
-)
-from harvest_core.evaluation.evaluate import check_request, evaluate
-from harvest_core.policies.network import init_network
-from harvest_core.sim.scenario import PRESETS, Scenario, parse_scenario
-from harvest_core.sim.scenario_families import family_scenario
 
 Case = dict[str, Any]
-
-
-def _scenario(ref: str, steps: int | None) -> Scenario:
-    if ref.startswith("family:"):
-        agents, targets, layout = ref.removeprefix("family:").split(",")
-        scenario = parse_scenario(family_scenario(int(agents), int(targets), layout))  # type: ignore[arg-type]
-    else:
-        scenario = PRESETS[ref]
-    return scenario if steps is None else scenario.model_copy(update={"max_steps": steps})
+COMMAND = "python benchmarks/cost_calibration.py"
 
 
 def _case(
@@ -67,171 +55,246 @@ def _case(
     settings: dict[str, Any] | None = None,
     hidden: tuple[int, ...] = (64, 64),
     critic: bool = False,
+    head: str = "polar_clip",
+    own: dict[str, list[float]] | None = None,
 ) -> Case:
+    """A request: `own` gives attacks their own epsilons (a delay counts steps)."""
     return {
         "scenario": scenario,
         "steps": steps,
         "episodes": episodes,
-        "attacks": list(attacks),
+        "attacks": list(attacks) + list(own or {}),
         "epsilons": list(epsilons),
+        "attack_epsilons": own,
         "settings": settings,
         "hidden": list(hidden),
         "critic": critic,
+        "head": head,
     }
 
 
-SMALL, FIELD, CLUSTERS = "paper-4-targets", "field-10x60", "clusters-16x64"
+SMALL, P5, FIELD, CLUSTERS = "paper-4-targets", "paper-5-targets", "field-10x60", "clusters-16x64"
+OPTIMAL_SMALL = {"optimal": {"generations": 10, "restarts": 1, "warm_start_iterations": 1}}
 CALIBRATION: list[Case] = [
     _case(SMALL, 100, 100),
     _case(SMALL, 100, 2000, ("uniform",), (0.05,)),
     _case(SMALL, 100, 400, ("uniform",), (0.02, 0.05, 0.1, 0.2)),
-    _case("paper-5-targets", 100, 4000, ("uniform",), (0.05,), hidden=(16,)),
+    _case(P5, 100, 4000, ("uniform",), (0.05,), hidden=(16,)),
     _case(SMALL, 100, 200, ("pgd",), (0.05,), {"pgd": {"steps": 5}}),
     _case(SMALL, 60, 100, ("critic",), (0.05,), {"critic": {"steps": 3}}, critic=True),
     _case(SMALL, 100, 10, ("learned",), (0.05,), {"learned": {"iterations": 2}}),
-    _case(
-        SMALL,
-        60,
-        10,
-        ("optimal",),
-        (0.05,),
-        {"optimal": {"generations": 10, "restarts": 1, "warm_start_iterations": 1}},
-    ),
+    _case(SMALL, 60, 10, ("optimal",), (0.05,), OPTIMAL_SMALL),
     _case(FIELD, 60, 300, ("uniform",), (0.05,)),
     _case(FIELD, 20, 1000, ("uniform",), (0.05,)),
     _case(FIELD, 40, 100, ("pgd",), (0.05,)),
     _case(FIELD, 60, 10, ("learned",), (0.05,), {"learned": {"iterations": 1}}),
+    _case(FIELD, 120, 10, ("optimal",), (0.05,), {"optimal": {"generations": 4, "restarts": 1}}),
     _case(CLUSTERS, 50, 200, ("uniform",), (0.05,), hidden=(256, 256)),
     _case(CLUSTERS, 50, 1),
-    # Long episodes of a few rows on a large network: per-step overheads, not per-pair work,
-    # dominate there (the learned adversary's 8-episode rollouts, its 1-episode evaluation).
+    # Long episodes of a few rows on a large network: per-step overheads, not per-pair work.
     _case(CLUSTERS, 200, 8, ("learned",), (0.05,), {"learned": {"iterations": 1}}),
     _case("family:30,100,grid", 30, 100, ("uniform",), (0.05,)),
+    # The disruptions of SPEC §6b, each at least once.
+    _case(P5, 100, 2000, own={"action-uniform": [0.1]}),
+    _case(SMALL, 100, 2000, own={"dropout": [0.3]}),
+    _case(FIELD, 60, 200, own={"delay": [2]}),
+    _case(FIELD, 40, 300, own={"environment-uniform": [0.1]}),
+    _case(SMALL, 100, 100, own={"environment-worst": [0.1]}),  # 2^12 vertices, every one flown
+    _case(FIELD, 100, 100, own={"failure": [0.5]}),
+    _case(SMALL, 100, 100, own={"action-optimal": [0.1]}, settings={"action-optimal": {"generations": 10}}),
+    # A lattice head (5^3 outputs): its shift certificate and argmax margin.
+    _case(SMALL, 100, 400, ("uniform",), (0.05,), head="lattice"),
 ]
-# The done-when check: the 10 x 60 preset as it is (350 steps), requests unlike any above.
+# Held out of the fit: other scenarios, lengths, sizes and settings.
 CHECK: list[Case] = [
     _case(FIELD, None, 100, ("uniform", "pgd"), (0.05, 0.1), {"pgd": {"steps": 5}}),
     _case(FIELD, None, 500, ("uniform",), (0.05,)),
     _case(FIELD, None, 20, ("learned",), (0.05,), {"learned": {"iterations": 2}}),
+    _case(FIELD, None, 10, ("optimal",), (0.05,), {"optimal": {"generations": 3, "restarts": 1}}),
+    _case(P5, None, 1000, own={"delay": [1]}),
+    _case(P5, None, 3000, own={"dropout": [0.3], "action-uniform": [0.1], "environment-uniform": [0.1]}),
+    _case(P5, None, 100, own={"environment-worst": [0.1]}),  # 2^15: the local search
+    _case(SMALL, None, 100, own={"failure": [0.3]}),
+    _case(FIELD, 100, 100, own={"action-optimal": [0.1]}, settings={"action-optimal": {"generations": 3}}),
+    _case(P5, None, 200, ("uniform", "pgd"), (0.05,), head="lattice", hidden=(128, 128)),
+]
+PROBE: Case = _case(SMALL, 100, 400, ("uniform",), (0.05,))
+WARM: list[Case] = [
+    _case(SMALL, 5, 2, ("uniform", "pgd", "critic"), (0.05,), critic=True),
+    _case(SMALL, 5, 2, ("learned",), (0.05,), {"learned": {"iterations": 1}}),
+    _case(SMALL, 5, 2, ("uniform",), (0.05,), head="lattice"),
 ]
 
 
-def _bundle(scenario: Scenario, case: Case) -> Any:
-    critic = tuple(case["hidden"]) if case["critic"] else None
-    return init_network(scenario, hidden=case["hidden"], critic_hidden=critic, seed=0).to_bundle()[0]
+def _scenario(ref: str, steps: int | None) -> Any:
+    from harvest_core.sim.scenario import PRESETS, parse_scenario
+    from harvest_core.sim.scenario_families import family_scenario
+
+    if ref.startswith("family:"):
+        agents, targets, layout = ref.removeprefix("family:").split(",")
+        scenario = parse_scenario(family_scenario(int(agents), int(targets), layout))  # type: ignore[arg-type]
+    else:
+        scenario = PRESETS[ref]
+    return scenario if steps is None else scenario.model_copy(update={"max_steps": steps})
 
 
-def parts_of(case: Case) -> tuple[Scenario, Any, list[Any]]:
+def prepared(case: Case) -> tuple[Any, Any, list[Any]]:
+    """(scenario, bundle, the cost model's parts) of a request."""
+    from harvest_core.evaluation.cost import Network, request_work
+    from harvest_core.evaluation.evaluate import check_request
+    from harvest_core.policies.network import init_network
+
     scenario = _scenario(case["scenario"], case["steps"])
-    bundle = _bundle(scenario, case)
-    checked = check_request(case["attacks"], case["epsilons"], case["settings"], bundle=bundle)
+    critic = tuple(case["hidden"]) if case["critic"] else None
+    net = init_network(scenario, hidden=case["hidden"], critic_hidden=critic, action_head=case["head"], seed=0)
+    bundle = net.to_bundle()[0]
+    checked = check_request(
+        case["attacks"], case["epsilons"], case["settings"], bundle=bundle, attack_epsilons=case["attack_epsilons"]
+    )
     return scenario, bundle, request_work(scenario, checked, Network.of_bundle(bundle), case["episodes"])
 
 
-def measure(case: Case, repeats: int) -> tuple[float, float]:
-    """(CPU seconds, wall seconds) of the least disturbed of `repeats` runs. CPU time, because
-    the machine is shared: wall time also counts the waits for a core that others hold."""
-    scenario, bundle, _ = parts_of(case)
-    times = []
-    for _ in range(repeats):
-        cpu, wall = time.process_time(), time.perf_counter()
-        evaluate(
-            scenario,
-            bundle,
-            attacks=case["attacks"],
-            epsilons=case["epsilons"],
-            episodes=case["episodes"],
-            attack_settings=case["settings"],
-        )
-        times.append((time.process_time() - cpu, time.perf_counter() - wall))
-    return min(times)
+def units(case: Case) -> list[float]:
+    """The request's units of work, summed over its parts, in FEATURES order."""
+    return list(np.sum([p.work.vector() for p in prepared(case)[2]], axis=0))
+
+
+def _run(case: Case, scenario: Any, bundle: Any) -> float:
+    from harvest_core.evaluation.evaluate import evaluate
+
+    start = time.process_time()
+    evaluate(
+        scenario,
+        bundle,
+        attacks=case["attacks"],
+        epsilons=case["epsilons"],
+        attack_epsilons=case["attack_epsilons"],
+        episodes=case["episodes"],
+        attack_settings=case["settings"],
+    )
+    return time.process_time() - start
+
+
+def measure(cases: Sequence[Case], repeats: int) -> tuple[list[float], list[list[float]]]:
+    """Median CPU seconds of each request over `repeats` rounds (each round runs every request
+    once, in order), and every round's figures. WARM runs once before, unmeasured: a process
+    pays once what is loaded on first use (the compiled kernels; autograd and Adam: 2.5 s more
+    for the first `learned`, measured), which a worker that has run one job no longer pays."""
+    for case in WARM:
+        _run(case, *prepared(case)[:2])
+    ready = [prepared(c)[:2] for c in cases]
+    rounds = [[_run(c, *r) for c, r in zip(cases, ready, strict=True)] for _ in range(repeats)]
+    return [statistics.median(col) for col in zip(*rounds, strict=True)], rounds
+
+
+def fit(x: np.ndarray, seconds: np.ndarray) -> np.ndarray:
+    """Seconds per unit >= 0 minimising the sum of squared relative errors: x (cases, features)
+    of units, seconds (cases,) measured. A feature no case uses is priced 0."""
+    from scipy.optimize import nnls
+
+    scale = np.where(x.max(axis=0) > 0, x.max(axis=0), 1.0)  # columns of comparable size
+    w, _ = nnls((x / scale) / seconds[:, None], np.ones_like(seconds))
+    return w / scale
+
+
+def off(ratios: Sequence[float], tolerance: float) -> list[int]:
+    """Indices of the ratios estimate / measured outside 1 +- tolerance."""
+    return [i for i, r in enumerate(ratios) if not (1 - tolerance <= r <= 1 + tolerance)]
 
 
 def label(case: Case) -> str:
     steps = case["steps"] if case["steps"] is not None else "all"
     settings = json.dumps(case["settings"], separators=(",", ":")) if case["settings"] else ""
-    return (
-        f"{case['scenario']} steps={steps} E={case['episodes']} {'+'.join(case['attacks']) or 'none'} "
-        f"eps={case['epsilons']} h={case['hidden']} {settings}"
-    )
+    own = json.dumps(case["attack_epsilons"], separators=(",", ":")) if case["attack_epsilons"] else ""
+    attacks = "+".join(a for a in case["attacks"] if a not in (case["attack_epsilons"] or {}))
+    head = " lattice" if case["head"] == "lattice" else ""
+    eps = f" eps={case['epsilons']}" if case["epsilons"] else ""
+    what = attacks or ("" if own else "none")
+    return f"{case['scenario']} steps={steps} E={case['episodes']} {what}{eps}{own} h={case['hidden']}{head} {settings}"
 
 
-def fit(cases: list[Case], seconds: list[float]) -> dict[str, float]:
-    """Seconds per unit >= 0, minimising the sum of squared relative errors."""
-    from scipy.optimize import nnls
-
-    x = np.array([np.sum([p.work.vector() for p in parts_of(c)[2]], axis=0) for c in cases])
-    t = np.array(seconds)
-    scale = np.where(x.max(axis=0) > 0, x.max(axis=0), 1.0)  # columns of comparable size
-    w, _ = nnls((x / scale) / t[:, None], np.ones_like(t))
-    return {name: float(v) for name, v in zip(FEATURES, w / scale, strict=True)}
-
-
-def report(
-    cases: list[Case], measured: list[tuple[float, float]], coefficients: Coefficients, title: str
-) -> list[float]:
-    """Prints each request's CPU and wall seconds against the estimate; returns estimate / CPU."""
-    print(f"\n{title}\n{'CPU s':>9} {'wall s':>9} {'estimate s':>11} {'est/CPU':>8} {'est/wall':>8}  request")
-    ratios = []
-    for case, (cpu, wall) in zip(cases, measured, strict=True):
-        estimated = estimate(parts_of(case)[2], coefficients).seconds
-        ratios.append(estimated / cpu)
-        print(f"{cpu:9.3f} {wall:9.3f} {estimated:11.3f} {estimated / cpu:8.2f} {estimated / wall:8.2f}  {label(case)}")
+def table(cases: Sequence[Case], cpu: Sequence[float], estimated: Sequence[float], title: str) -> list[float]:
+    """Prints each request's CPU seconds against its estimate; returns estimate / CPU."""
+    print(f"\n{title}\n{'CPU s':>8} {'estimate s':>10} {'est/CPU':>7}  request")
+    ratios = [e / c for e, c in zip(estimated, cpu, strict=True)]
+    for case, c, e, r in zip(cases, cpu, estimated, ratios, strict=True):
+        print(f"{c:8.3f} {e:10.3f} {r:7.2f}  {label(case)}")
     errors = [abs(r - 1) for r in ratios]
-    print(f"relative error |estimate / CPU - 1|: median {statistics.median(errors):.1%}, worst {max(errors):.1%}")
+    print(f"|estimate / CPU - 1|: median {statistics.median(errors):.1%}, worst {max(errors):.1%}")
     return ratios
 
 
 def main(argv: list[str] | None = None) -> int:
+    import torch
+
+    from harvest_core import __version__
+    from harvest_core.evaluation.cost import COEFFICIENTS_PATH, FEATURES, Coefficients
+
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument(
-        "--repeats", type=int, default=2, help="runs per calibration request (the least disturbed is kept)"
-    )
-    parser.add_argument(
-        "--check-only", action="store_true", help="only the 10 x 60 check, with the coefficients in --out"
-    )
-    parser.add_argument("--out", type=Path, default=COEFFICIENTS_PATH, help="coefficients file to write (and check)")
+    parser.add_argument("--repeats", type=int, default=3, help="rounds over every request (medians are kept)")
+    parser.add_argument("--check-only", action="store_true", help="check --coefficients, fit nothing")
+    parser.add_argument("--coefficients", type=Path, default=COEFFICIENTS_PATH, help="the file --check-only checks")
+    parser.add_argument("--out", type=Path, help="where the fit is written (required unless --check-only)")
+    parser.add_argument("--tolerance", type=float, default=0.3, help="the bar: |estimate / CPU - 1| at most this")
+    parser.add_argument("--normalise", action="store_true", help="divide measured times by the probe's slow-down")
     parser.add_argument("--json", type=Path, help="also write the measured figures here")
     args = parser.parse_args(argv)
+    if not args.check_only and args.out is None:
+        parser.error("a fit needs --out FILE (harvest_core/evaluation/cost_coefficients.json to ship it)")
     torch.set_num_threads(1)
-    figures: dict[str, Any] = {}
-    if not args.check_only:
-        measured = [measure(c, args.repeats) for c in CALIBRATION]
-        per_unit = fit(CALIBRATION, [cpu for cpu, _ in measured])
-        ratios = report(CALIBRATION, measured, Coefficients(per_unit), "calibration (fitted on these requests)")
-        errors = [abs(r - 1) for r in ratios]
+    cases = [*CALIBRATION, *CHECK, PROBE]
+    print(f"load average before: {' '.join(f'{v:.2f}' for v in _load())}; {len(cases)} requests x {args.repeats}")
+    cpu, rounds = measure(cases, args.repeats)
+    probe = cpu.pop()
+    x = np.array([units(c) for c in cases[:-1]])
+    n = len(CALIBRATION)
+    figures: dict[str, Any] = {"load_average": _load(), "probe_cpu_s": probe, "rounds": rounds}
+    if args.check_only:
+        stored = json.loads(args.coefficients.read_text())
+        per_unit = np.array([stored["seconds_per_unit"][f] for f in FEATURES])
+        slow = probe / stored["calibration"]["probe_cpu_s"] if "probe_cpu_s" in stored["calibration"] else 1.0
+        print(f"probe: {probe:.3f} s CPU now, {slow:.2f}x its figure at the fit")
+        if args.normalise:
+            cpu = [c / slow for c in cpu]
+    else:
+        per_unit = fit(x[:n], np.array(cpu[:n]))
+        ratios = (x[:n] @ per_unit) / np.array(cpu[:n])
+        errors = np.abs(ratios - 1)
         calibration = {
-            "command": "python benchmarks/cost_calibration.py",
-            "date": datetime.now(UTC).strftime("%Y-%m-%d"),
+            "command": COMMAND,
+            "date": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
             "machine": f"{platform.machine()} {platform.processor() or platform.system()}, "
             f"torch {torch.__version__}, 1 thread",
             "harvest_version": __version__,
-            "requests": len(CALIBRATION),
-            "median_relative_error": round(statistics.median(errors), 4),
-            "worst_relative_error": round(max(errors), 4),
+            "requests": n,
+            "repeats": args.repeats,
+            "load_average": [round(v, 2) for v in _load()],
+            "probe_cpu_s": round(probe, 4),
+            "median_relative_error": round(float(np.median(errors)), 4),
+            "worst_relative_error": round(float(errors.max()), 4),
         }
-        args.out.write_text(json.dumps({"seconds_per_unit": per_unit, "calibration": calibration}, indent=2) + "\n")
-        print(f"wrote {args.out}")
-        figures["calibration"] = {
-            "requests": [label(c) for c in CALIBRATION],
-            "cpu_wall_seconds": measured,
-            "ratios": ratios,
-            **calibration,
-        }
-    coefficients = Coefficients(json.loads(args.out.read_text())["seconds_per_unit"])
-    measured = [measure(c, 1) for c in CHECK]
-    ratios = report(
-        CHECK,
-        measured,
-        coefficients,
-        "check: preset:field-10x60 (10 agents x 60 targets, 350 steps), held out of the fit",
-    )
-    figures["check"] = {"requests": [label(c) for c in CHECK], "cpu_wall_seconds": measured, "ratios": ratios}
-    within = all(0.7 <= r <= 1.3 for r in ratios)
-    print("within +-30 % of CPU time: " + ("yes" if within else "NO"))
+        seconds = {name: float(v) for name, v in zip(FEATURES, per_unit, strict=True)}
+        args.out.write_text(json.dumps({"seconds_per_unit": seconds, "calibration": calibration}, indent=2) + "\n")
+        print(f"wrote {args.out}: " + ", ".join(f"{k} {v:.3g}" for k, v in seconds.items()))
+    estimated = list(x @ per_unit)
+    Coefficients({f: float(v) for f, v in zip(FEATURES, per_unit, strict=True)})  # the same prices as estimate()
+    ratios = table(CALIBRATION, cpu[:n], estimated[:n], "calibration requests (the fit's)")
+    ratios += table(CHECK, cpu[n:], estimated[n:], "held-out requests (not in the fit)")
+    bad = off(ratios, args.tolerance)
+    figures |= {"requests": [label(c) for c in cases[:-1]], "cpu_s": cpu, "estimate_s": estimated, "ratios": ratios}
     if args.json:
         args.json.write_text(json.dumps(figures, indent=2) + "\n")
-    return 0 if within else 1
+    print(f"load average after: {' '.join(f'{v:.2f}' for v in _load())}")
+    for i in bad:
+        print(f"OFF: {label(cases[i])}: estimate / CPU {ratios[i]:.2f}")
+    print(f"within +-{args.tolerance:.0%} of CPU time on all {len(ratios)}: " + ("yes" if not bad else "NO"))
+    return 1 if bad else 0
+
+
+def _load() -> list[float]:
+    import os
+
+    return list(os.getloadavg())
 
 
 if __name__ == "__main__":

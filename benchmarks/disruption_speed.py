@@ -11,7 +11,9 @@
    enumeration limit) against as many random vertices as it flew: the worst ECT each found.
 4. The cost model's estimate of disruption conditions (a random policy of each scenario's
    shape, which never completes, so every episode runs to max_steps: the case the estimate
-   prices) against their measured CPU time: held out of the calibration fit.
+   prices) against their measured CPU time (one unmeasured run, then the median of
+   --repeats): requests other than benchmarks/cost_calibration.py's. Exits 1 when an
+   estimate is outside +-30 % of its CPU time (--tolerance).
 One torch thread. Writes its figures as JSON to --out (default: print only).
 """
 
@@ -19,6 +21,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -101,6 +105,17 @@ def local_vs_random(seed: int) -> dict:
     }
 
 
+def median_cpu_of(fn, repeats: int) -> float:
+    """The median CPU time of `repeats` runs after one unmeasured (what loads on first use)."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        start = time.process_time()
+        fn()
+        times.append(time.process_time() - start)
+    return statistics.median(times)
+
+
 def cost_check(repeats: int) -> list[dict]:
     rows = []
     for ref, attack, eps, episodes, settings in (
@@ -113,6 +128,8 @@ def cost_check(repeats: int) -> list[dict]:
         ("preset:paper-5-targets", "dropout", 0.3, 3000, None),
         ("preset:paper-5-targets", "action-uniform", 0.1, 3000, None),
         ("preset:paper-5-targets", "environment-uniform", 0.1, 3000, None),
+        ("preset:paper-5-targets", "environment-worst", 0.1, 100, None),  # 2^15 vertices: the local search
+        ("preset:paper-5-targets", "action-optimal", 0.1, 100, {"generations": 5}),
     ):
         scenario = load_scenario(ref)
         net = init_network(scenario, seed=1)
@@ -121,7 +138,7 @@ def cost_check(repeats: int) -> list[dict]:
         checked = check_request([attack], [], given, attack_epsilons={attack: [eps]})
         parts = request_work(scenario, checked, Network.of_bundle(bundle), episodes)
         estimated = estimate(parts).seconds
-        measured = cpu_of(
+        measured = median_cpu_of(
             lambda s=scenario, b=bundle, a=attack, e=eps, n=episodes, g=given: evaluate(
                 s, b, attacks=[a], attack_epsilons={a: [e]}, episodes=n, attack_settings=g
             ),
@@ -135,17 +152,19 @@ def cost_check(repeats: int) -> list[dict]:
                 "estimated_s": estimated,
                 "measured_s": measured,
                 "ratio": measured / estimated,
+                "estimate_over_cpu": estimated / measured,
             }
         )
     return rows
 
 
-def main() -> None:
+def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--episodes", type=int, default=1000)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--out", type=Path)
     parser.add_argument("--parts", nargs="*", default=["episode", "enumeration", "search", "cost"])
+    parser.add_argument("--tolerance", type=float, default=0.3, help="cost: |estimate / CPU - 1| at most this")
     args = parser.parse_args()
     torch.set_num_threads(1)
     found: dict = {}
@@ -159,12 +178,16 @@ def main() -> None:
         found["local_search_paper5"] = [local_vs_random(seed) for seed in (0, 1)]
         print(json.dumps(found["local_search_paper5"], indent=1))
     if "cost" in args.parts:
-        found["cost_model"] = cost_check(max(1, args.repeats - 1))
+        found["cost_model"] = cost_check(args.repeats)
         print(json.dumps(found["cost_model"], indent=1))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(found, indent=1) + "\n")
+    off = [r for r in found.get("cost_model", []) if abs(r["estimate_over_cpu"] - 1) > args.tolerance]
+    for r in off:
+        print(f"OFF: {r['attack']} {r['epsilon']}: estimate / CPU {r['estimate_over_cpu']:.2f}")
+    return 1 if off else 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

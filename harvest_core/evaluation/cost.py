@@ -76,8 +76,9 @@ class Network:
 
     n_agents: int
     n_targets: int
-    actor: Sequence[int]  # layer widths, input to output: [2M + T, *hidden, 2M]
+    actor: Sequence[int]  # layer widths, input to output: [2M + T, *hidden, 2M] (5^M for lattice)
     critic: Sequence[int] | None = None
+    head: str = "polar_clip"  # the manifest's action_head: a lattice head adds the argmax margin
 
     @property
     def obs_dim(self) -> int:
@@ -94,7 +95,7 @@ class Network:
         ]
         if critic:
             critic.append(1)
-        return cls(m.n_agents, m.n_targets, [m.obs_dim, *m.hidden, m.output_dim], critic or None)
+        return cls(m.n_agents, m.n_targets, [m.obs_dim, *m.hidden, m.output_dim], critic or None, m.action_head)
 
 
 def macs(widths: Sequence[int] | None) -> float:
@@ -176,14 +177,29 @@ def _disruption_preparation(name: str, net: Network, steps: int, settings: Any) 
         return _rollout(1, steps, net, forwards=1.0) + Work(fixed=1)
     if name == "environment-worst":
         dims = sum(1 if p == "height" else net.n_targets for p in settings.parameters)
-        vertices = 2**dims if 2**dims <= settings.max_vertices else settings.restarts * (1 + dims * settings.max_rounds)
-        return _rollout(vertices, steps, net, forwards=1.0) + Work(fixed=1)
+        if 2**dims <= settings.max_vertices:
+            return _rollout(2**dims, steps, net, forwards=1.0) + Work(fixed=1)
+        # The local search: its restarts, then rounds of every single flip of each (one batched
+        # rollout of restarts x dims rows a round) until no flip improves. Priced at
+        # search_rounds(dims) rounds, not max_rounds: see there.
+        rounds = search_rounds(dims, settings.max_rounds)
+        flips = _rollout(settings.restarts * dims, steps, net, forwards=1.0)
+        return _rollout(settings.restarts, steps, net, forwards=1.0) + rounds * flips + Work(fixed=1)
     if name == "action-optimal":
         push = float(settings.hidden * (net.obs_dim + 2 * net.n_agents))
         population = 2 * ((settings.population + 1) // 2)
         one = _rollout(1, steps, net, forwards=1.0, extra_macs=push)
         return one + settings.generations * _rollout(population, steps, net, forwards=1.0, extra_macs=push)
     return Work()
+
+
+def search_rounds(dims: int, max_rounds: int) -> int:
+    """Rounds environment-worst's local search is priced at: half the coordinates of a random
+    start are wrong on average, one improving flip a round, and one more round that finds none
+    (a separable ECT's count; fewer are needed where flips interact favourably, more where they do
+    not). The shipped paper-5 policies took 10 and 12 rounds at 15 dimensions
+    (benchmarks/disruption_speed.py, "search")."""
+    return min(max_rounds, math.ceil(dims / 2) + 1)
 
 
 def condition_work(name: str, net: Network, steps: int, episodes: int, settings: Any) -> Work:
@@ -233,6 +249,19 @@ def _certified(name: str) -> bool:
 def certificate_work(net: Network, steps: int) -> Work:
     """One certificate over the nominal trajectory's states (at most max_steps of them)."""
     return Work(fixed=1, cert=steps * _cert_macs(list(net.actor)), mac=steps * macs(net.actor))
+
+
+def margin_work(net: Network, steps: int) -> Work:
+    """A lattice head's certified argmax margin (harvest_core.verify.argmax): a bisection of
+    MARGIN_ITERATIONS bound propagations over the nominal states, all states at once, each priced
+    as a certificate's multiply-adds (CROWN runs only on the moves IBP has not ruled out: at
+    most the 5^M outputs the count uses); one set-up."""
+    if net.head != "lattice":
+        return Work()
+    from harvest_core.verify.argmax import MARGIN_ITERATIONS
+
+    one = certificate_work(net, steps)
+    return Work(fixed=1, cert=MARGIN_ITERATIONS * one.cert, mac=MARGIN_ITERATIONS * one.mac)
 
 
 @dataclass(frozen=True)
@@ -303,8 +332,9 @@ def request_work(
         training += _preparation(spec.attack, net, steps, settings, spec.epsilon)
         if not spec.is_nominal and _certified(spec.attack):
             attacked_epsilons.add(spec.epsilon)
-    # One certificate per distinct epsilon of an attacked condition (evaluate's `certify`).
-    certificates += len(attacked_epsilons) * certificate_work(net, steps)
+    # One certificate per distinct epsilon of an attacked condition (evaluate's `certify`), and
+    # a lattice head's argmax margin once there is a nominal trajectory (always).
+    certificates += len(attacked_epsilons) * certificate_work(net, steps) + margin_work(net, steps)
     parts = [
         Part("conditions", ["body", "episodes"], "ask for fewer episodes, attacks or epsilons", conditions),
         Part(

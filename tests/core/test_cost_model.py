@@ -194,3 +194,34 @@ def test_cli_estimate_prints_the_estimate_without_running(capsys, tmp_path) -> N
     assert "conditions" not in err  # no report, no progress: nothing ran
     assert main([*argv[:-3], "--episodes", "0", "--estimate"]) == 2
     assert "episodes must be" in capsys.readouterr().err
+
+
+def test_a_lattice_head_adds_its_argmax_margin_to_the_certificates() -> None:
+    lattice = Network(3, 4, [10, 64, 64, 125], head="lattice")
+    polar = Network(3, 4, [10, 64, 64, 125])
+    checked = check_request([], [])  # the margin is taken over the nominal states, attacked or not
+    assert estimate(request_work(SMALL, checked, lattice, 10), ONES).parts["certificates"] > 0
+    assert estimate(request_work(SMALL, checked, polar, 10), ONES).parts["certificates"] == 0
+
+
+def test_environment_worst_beyond_enumeration_is_priced_by_rounds_of_flips() -> None:
+    from harvest_core.evaluation.cost import search_rounds
+
+    assert search_rounds(15, 30) == 9 and search_rounds(15, 4) == 4
+    steps = Coefficients({"step": 1.0})  # one batched rollout a round: its steps count rounds
+
+    def flown(settings=None, targets=5):
+        scenario = PRESETS["paper-5-targets"]
+        checked = check_request(
+            ["environment-worst"],
+            [],
+            {"environment-worst": settings} if settings else None,
+            attack_epsilons={"environment-worst": [0.1]},
+        )
+        net = Network(3, targets, [3 * 2 + targets, 64, 6])
+        return estimate(request_work(scenario, checked, net, 10), steps).parts["attack training"]
+
+    # 2^15 vertices, over the limit: the restarts' rollout and 9 rounds of flips.
+    assert flown() == (1 + 9) * PRESETS["paper-5-targets"].max_steps
+    assert flown({"max_vertices": 2**15}) == 1 * PRESETS["paper-5-targets"].max_steps  # every vertex, one batch
+
