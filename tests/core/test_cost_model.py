@@ -224,4 +224,3 @@ def test_environment_worst_beyond_enumeration_is_priced_by_rounds_of_flips() -> 
     # 2^15 vertices, over the limit: the restarts' rollout and 9 rounds of flips.
     assert flown() == (1 + 9) * PRESETS["paper-5-targets"].max_steps
     assert flown({"max_vertices": 2**15}) == 1 * PRESETS["paper-5-targets"].max_steps  # every vertex, one batch
-
