@@ -303,7 +303,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--train-max-steps",
         type=_int_in(1, 10_000),
-        default=200,
+        default=50,  # DDQNConfig's (a test holds them equal)
         metavar="N",
         help="training episode horizon (authors: 200)",
     )

@@ -82,14 +82,18 @@ class DDQNConfig:
     eps_start: float = 1.0
     eps_end: float = 0.05
     eps_fraction: float = 0.5  # share of the budget over which epsilon decays
-    max_steps: int = 200  # training horizon (authors: <= 200 steps)
+    # Training horizon: 50, not the authors' 200. Episodes that complete take 12-31 steps; a
+    # 200-step horizon fills the replay buffer with long wandering episodes (early exploration
+    # rarely completes), and with the same 300k transitions 50 gave 21.49 and 27.43 against
+    # 41.30 and 29.30 (docs/baselines.md, "DDQN").
+    max_steps: int = 50
     # 1, not the authors' 20: under the "data" rule an episode that completes pays its flight
     # home as the terminal penalty, so with weight 1 the undiscounted return is -ECT. With 20 a
     # completion far from home (5 steps of flight: a penalty of 100) is worth less than never
     # completing (-1 per step to the horizon, discounted: about -87 at gamma 0.99 over 200
     # steps), so the Q-values put off the last data while the agents are far from home: on
     # paper-5-targets (three destinations far apart) the greedy episode then takes 83 steps
-    # against 19 with weight 1 (docs/baselines.md, "DDQN").
+    # against 19 with weight 1, both with 200-step episodes (docs/baselines.md, "DDQN").
     lambda_travel: float = 1.0
     lambda_data: float = 10.0
     seed: int = 0

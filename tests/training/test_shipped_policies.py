@@ -71,7 +71,7 @@ def test_shipped_robust_policies_keep_their_figures(preset: str, capsys) -> None
 
 # The DDQN baselines as lattice bundles (issue 23), as measured when shipped (policies/README.md,
 # docs/policies.md): the nominal ECT of `harvest evaluate --episodes 1`.
-DDQN = {"paper-4-targets": 41.2956, "paper-5-targets": 29.2956}
+DDQN = {"paper-4-targets": 21.4868, "paper-5-targets": 27.4340}
 
 
 @pytest.mark.parametrize("preset", list(DDQN))
