@@ -44,6 +44,7 @@ import argparse
 import os
 import re
 import shlex
+import signal
 import subprocess
 import sys
 import tempfile
@@ -311,18 +312,23 @@ def command_text(block: Block, session: Session) -> str:
 def run_block(block: Block, session: Session, timeout: float) -> tuple[list[str], str]:
     """Run one command block; (the problems found, empty when it passed; what it printed)."""
     before = checkout_state()
+    # Its own process group, so that a timeout stops what the block started, not bash alone.
+    proc = subprocess.Popen(
+        ["bash", "-c", command_text(block, session)],
+        cwd=REPO,
+        env=session.env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
-        done = subprocess.run(
-            ["bash", "-c", command_text(block, session)],
-            cwd=REPO,
-            env=session.env,
-            capture_output=True,
-            text=True,
-            timeout=timeout,
-            check=False,
-        )
+        stdout, stderr = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
         return [f"timed out after {timeout:g} s"], ""
+    done = subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr)
     printed, problems = done.stdout + done.stderr, []
     if block.steps:
         for (_, quoted), actual in zip(block.steps, printed.split(MARKER + "\n"), strict=False):
@@ -352,7 +358,7 @@ def check_document(path: Path, blocks: list[Block], args: argparse.Namespace, ct
             continue
         if block.kind == "output":
             if reason is None and not previous_ran:
-                reason = "the block it quotes did not run"
+                reason = "the block it quotes did not run, or failed"
         elif reason is None and block.unrunnable_why is not None:
             print(f"{block.where}: FAIL: {block.unrunnable_why}: it needs a skip directive with a reason")
             failed += 1
@@ -376,7 +382,7 @@ def check_document(path: Path, blocks: list[Block], args: argparse.Namespace, ct
                 session.env = {**session.env, "HARVEST_DATABASE_URL": session.server.serve.env["HARVEST_DATABASE_URL"]}
                 print(f"docs_check: harvest serve on {session.server.address} (the documents say {DOCUMENTED_ADDRESS})")
             problems, printed = run_block(block, session, args.timeout)
-            previous_ran = True
+            previous_ran = not problems  # a failed block's output is not compared: it is one failure
             if args.outputs is not None:
                 args.outputs.mkdir(parents=True, exist_ok=True)
                 (args.outputs / f"{block.where.replace('/', '_')}.txt").write_text(printed)

@@ -109,6 +109,17 @@ def test_a_block_that_litters_the_checkout_fails(docs_check, tmp_path, capsys) -
         litter.unlink(missing_ok=True)
 
 
+def test_a_timeout_stops_what_the_block_started(docs_check, tmp_path, capsys) -> None:
+    pid_file = tmp_path / "pid"
+    doc = _doc(tmp_path, f"```sh\nsleep 60 & echo $! > {pid_file}; wait\n```\n")
+    assert docs_check.main(["--timeout", "1", str(doc)]) == 1
+    assert "timed out after 1 s" in capsys.readouterr().out
+    # The sleep held the block's output pipe, so the check returning means it has exited: gone, or
+    # a zombie not yet reaped by whoever inherited it.
+    stat = Path(f"/proc/{int(pid_file.read_text())}/stat")
+    assert not stat.exists() or stat.read_text().rsplit(")", 1)[1].split()[0] in ("Z", "X")
+
+
 def test_a_commands_stderr_is_its_own_output(docs_check, tmp_path) -> None:
     doc = _doc(tmp_path, "```sh\n$ echo 'error 3' >&2; echo out\nerror 3\n$ echo next\nnext\n```\n")
     assert docs_check.main([str(doc)]) == 0
