@@ -32,15 +32,21 @@ import numpy as np
 from harvest_core.errors import BundleError
 from harvest_core.policies.bundle import DEFAULT_MAX_BYTES, PolicyBundle, PolicyManifest, encode_bundle, read_bundle
 from harvest_core.policies.imports import network_sizes
+from harvest_core.policies.onnx_graph import (
+    SHAPE_TYPES,
+    OnnxGraph,
+    check_cast,
+    node_attributes,
+    parse_model,
+    refuse_external_data,
+)
 from harvest_core.sim.scenario import Scenario
 
 if TYPE_CHECKING:
-    import onnx
+    pass
 
 ACCEPTED = "Gemm, MatMul, Add, Sub, Div, Tanh, Relu, Identity, Flatten, Reshape, Cast to float, Transpose of a constant"
 _ACTIVATIONS = {"Tanh": "tanh", "Relu": "relu"}
-_FLOAT_TYPES = (1, 11)  # TensorProto.FLOAT, DOUBLE
-_SHAPE_TYPES = (6, 7)  # INT32, INT64 (Reshape's target shape)
 
 
 @dataclass
@@ -54,169 +60,7 @@ class _Network:
     last: str = "input"  # "input", "linear" or "activation": what the current tensor is
 
 
-def _parse(data: bytes, max_bytes: int) -> onnx.ModelProto:
-    import onnx
-    from google.protobuf.message import DecodeError
-
-    if len(data) > max_bytes:
-        raise BundleError(f"ONNX file is {len(data)} bytes, over the limit of {max_bytes}")
-    model = onnx.ModelProto()
-    try:
-        model.ParseFromString(data)
-    except (DecodeError, RuntimeError, ValueError) as exc:
-        raise BundleError(f"not an ONNX model: the file is not a protobuf ModelProto ({exc})") from None
-    # A protobuf parser accepts many byte strings (an empty one, a lucky prefix): an ONNX
-    # model has an IR version and a graph with at least one node.
-    if model.ir_version <= 0 or not model.HasField("graph") or not model.graph.node:
-        raise BundleError("not an ONNX model: no IR version or no graph nodes in the protobuf")
-    return model
-
-
-def _refuse_external(model: onnx.ModelProto) -> None:
-    """Every tensor of the model must be inside the file."""
-    import onnx
-
-    def tensors() -> Any:
-        yield from model.graph.initializer
-        for sparse in model.graph.sparse_initializer:
-            yield sparse.values
-        for node in model.graph.node:
-            for attr in node.attribute:
-                if attr.HasField("t"):
-                    yield attr.t
-                yield from attr.tensors
-                if attr.HasField("g") or attr.graphs:
-                    raise BundleError(
-                        f"node {node.name or node.op_type!r} ({node.op_type}) has a subgraph: not accepted"
-                    )
-
-    for tensor in tensors():
-        if tensor.data_location == onnx.TensorProto.EXTERNAL or len(tensor.external_data):
-            where = next((e.value for e in tensor.external_data if e.key == "location"), "?")
-            raise BundleError(
-                f"tensor {tensor.name!r} is stored in an external file ({where!r}): external data is refused and never "
-                "opened; export with all tensors inside the .onnx file"
-            )
-
-
-def _array(tensor: onnx.TensorProto, types: tuple[int, ...]) -> np.ndarray:
-    from onnx import numpy_helper
-
-    if tensor.data_type not in types:
-        raise BundleError(f"constant {tensor.name!r} has ONNX data type {tensor.data_type}; expected float or double")
-    array = numpy_helper.to_array(tensor)
-    if types == _FLOAT_TYPES:
-        array = array.astype(np.float64)
-        if not np.isfinite(array).all():
-            raise BundleError(f"constant {tensor.name!r} has non-finite values (NaN or inf)")
-    return array
-
-
-class _Graph:
-    """The model's graph as a chain: constants by name, and each tensor's consumers."""
-
-    def __init__(self, model: onnx.ModelProto):
-        import onnx
-        from onnx import helper
-
-        graph = model.graph
-        self.constants: dict[str, onnx.TensorProto] = {t.name: t for t in graph.initializer}
-        self.nodes = []
-        for node in graph.node:
-            if node.op_type == "Constant":
-                attrs = {a.name: a for a in node.attribute}
-                if "value" not in attrs or len(node.output) != 1:
-                    raise BundleError(f"Constant node {node.name!r} without a tensor 'value': not accepted")
-                tensor = helper.get_attribute_value(attrs["value"])
-                tensor.name = node.output[0]
-                self.constants[node.output[0]] = tensor
-            elif node.op_type in ("Identity", "Cast") and len(node.input) == 1 and node.input[0] in self.constants:
-                # An alias of a constant (the exporter shares equal initializers this way), or
-                # a float cast of one: still a constant.
-                _check_cast(node)
-                tensor = onnx.TensorProto()
-                tensor.CopyFrom(self.constants[node.input[0]])
-                tensor.name = node.output[0]
-                self.constants[node.output[0]] = tensor
-            elif node.op_type == "Transpose" and len(node.input) == 1 and node.input[0] in self.constants:
-                # jax2onnx writes `x @ W.T` of a jnp weight as Transpose(W): a reordering of
-                # data, folded here into a constant like the others.
-                self.constants[node.output[0]] = _transposed(node, self.constants[node.input[0]])
-            else:
-                self.nodes.append(node)
-        inputs = [i for i in graph.input if i.name not in self.constants]
-        if len(inputs) != 1:
-            names = ", ".join(repr(i.name) for i in inputs) or "none"
-            raise BundleError(f"the graph has {len(inputs)} inputs ({names}); one observation input is accepted")
-        if len(graph.output) != 1:
-            names = ", ".join(repr(o.name) for o in graph.output)
-            raise BundleError(f"the graph has {len(graph.output)} outputs ({names}); one output o is accepted")
-        self.input, self.output = inputs[0], graph.output[0].name
-        self.input_width = _declared_width(self.input)
-
-    def chain(self) -> list[Any]:
-        """The nodes from the input to the output, each consuming the one before's output."""
-        order, current, seen = [], self.input.name, set()
-        while current != self.output:
-            users = [n for n in self.nodes if current in n.input]
-            if len(users) != 1:
-                what = "is not used by any node" if not users else f"is used by {len(users)} nodes"
-                raise BundleError(
-                    f"tensor {current!r} {what}: the graph must be one chain from its input to its output"
-                )
-            node = users[0]
-            if id(node) in seen or len(node.output) != 1:
-                raise BundleError(f"node {node.name or node.op_type!r} ({node.op_type}) is not a one-output link")
-            seen.add(id(node))
-            order.append(node)
-            current = node.output[0]
-        extra = [n for n in self.nodes if id(n) not in seen]
-        if extra:
-            node = extra[0]
-            raise BundleError(f"node {node.name or node.op_type!r} ({node.op_type}) is off the input-output chain")
-        return order
-
-    def constant(self, name: str, types: tuple[int, ...] = _FLOAT_TYPES) -> np.ndarray | None:
-        return _array(self.constants[name], types) if name in self.constants else None
-
-
-def _transposed(node: Any, tensor: onnx.TensorProto) -> onnx.TensorProto:
-    """The constant Transpose(tensor) computes (perm, or the reversed axes by default)."""
-    from onnx import numpy_helper
-
-    array = numpy_helper.to_array(tensor)
-    perm = list(_attrs(node).get("perm", range(array.ndim - 1, -1, -1)))
-    if sorted(perm) != list(range(array.ndim)):
-        raise BundleError(
-            f"Transpose {node.name or node.op_type!r} with perm {perm}: not a permutation of {array.ndim} axes"
-        )
-    return numpy_helper.from_array(np.ascontiguousarray(array.transpose(perm)), node.output[0])
-
-
-def _check_cast(node: Any) -> None:
-    """A Cast is accepted to float or double only: a change of precision, not of value."""
-    if node.op_type == "Cast" and _attrs(node).get("to") not in _FLOAT_TYPES:
-        raise BundleError(f"Cast {node.name or node.op_type!r} to ONNX type {_attrs(node).get('to')}: only float casts")
-
-
-def _declared_width(value_info: Any) -> int | None:
-    """n of a declared [batch, n] (or [n]) input; None when not static. Other ranks are refused."""
-    dims = value_info.type.tensor_type.shape.dim
-    if not value_info.type.tensor_type.HasField("shape"):
-        return None
-    if len(dims) not in (1, 2):
-        raise BundleError(f"the input {value_info.name!r} has rank {len(dims)}; a [batch, n] observation is accepted")
-    last = dims[-1]
-    return int(last.dim_value) if last.HasField("dim_value") else None
-
-
-def _attrs(node: Any) -> dict[str, Any]:
-    from onnx import helper
-
-    return {a.name: helper.get_attribute_value(a) for a in node.attribute}
-
-
-def _operands(graph: _Graph, node: Any, current: str) -> tuple[np.ndarray | None, ...]:
+def _operands(graph: OnnxGraph, node: Any, current: str) -> tuple[np.ndarray | None, ...]:
     """The node's inputs other than the chain's tensor, as constants (None where absent)."""
     others = [name for name in node.input if name != current]
     if list(node.input).count(current) != 1:
@@ -242,7 +86,7 @@ def _vector(value: np.ndarray, width: int, what: str) -> np.ndarray:
     raise BundleError(f"{what} has shape {list(value.shape)}; expected a scalar, [{width}] or [1, {width}]")
 
 
-def _width(net: _Network, graph: _Graph) -> int | None:
+def _width(net: _Network, graph: OnnxGraph) -> int | None:
     return net.layers[-1][0].shape[0] if net.layers else graph.input_width
 
 
@@ -258,17 +102,17 @@ def _linear(net: _Network, weight: np.ndarray, bias: np.ndarray, node: Any) -> N
     net.last = "linear"
 
 
-def _match(graph: _Graph, node: Any, current: str, net: _Network) -> None:
+def _match(graph: OnnxGraph, node: Any, current: str, net: _Network) -> None:
     """Fold one node into the network, or refuse it."""
     op, label = node.op_type, repr(node.name or node.op_type)
     if op in ("Identity", "Cast"):  # a float Cast: the exporters' x.to(dtype) of the network's input
-        _check_cast(node)
+        check_cast(node)
         return
     if op in ("Flatten", "Reshape"):
         _no_op_reshape(graph, node, current, net)
         return
     if op == "Gemm":
-        attrs = _attrs(node)
+        attrs = node_attributes(node)
         if attrs.get("transA", 0):
             raise BundleError(f"Gemm {label} with transA=1 is not a layer applied to [batch, n] observations")
         b, *rest = _operands(graph, node, current)
@@ -327,17 +171,17 @@ def _match(graph: _Graph, node: Any, current: str, net: _Network) -> None:
     raise BundleError(f"operator {op!r} (node {label}) is not supported; accepted: {ACCEPTED}")
 
 
-def _no_op_reshape(graph: _Graph, node: Any, current: str, net: _Network) -> None:
+def _no_op_reshape(graph: OnnxGraph, node: Any, current: str, net: _Network) -> None:
     label = repr(node.name or node.op_type)
     width = _width(net, graph)
     if node.op_type == "Flatten":
-        if _attrs(node).get("axis", 1) != 1:
+        if node_attributes(node).get("axis", 1) != 1:
             raise BundleError(f"Flatten {label} with axis != 1 changes a [batch, n] tensor")
         return
     shape_name = node.input[1] if len(node.input) > 1 else ""
     if node.input[0] != current or shape_name not in graph.constants:
         raise BundleError(f"Reshape {label} must reshape the chain's tensor to a constant shape")
-    shape = graph.constant(shape_name, _SHAPE_TYPES)
+    shape = graph.constant(shape_name, SHAPE_TYPES)
     assert shape is not None
     ok = shape.ndim == 1 and shape.size == 2 and shape[0] in (-1, 0, 1) and (width is None or shape[1] in (width, -1))
     if not ok:
@@ -355,9 +199,9 @@ def onnx_bundle(
     """The SPEC §5 bundle (float32) that computes what the ONNX graph computes. M and T come
     from the widths (2M outputs, or 5^M for `lattice`; 2M + T inputs), checked against
     `scenario` when given. Raises BundleError with one line naming what does not fit."""
-    model = _parse(data, max_bytes)
-    _refuse_external(model)
-    graph = _Graph(model)
+    model = parse_model(data, max_bytes)
+    refuse_external_data(model)
+    graph = OnnxGraph(model)
     net = _Network()
     current = graph.input.name
     for node in graph.chain():
