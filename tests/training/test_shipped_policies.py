@@ -87,7 +87,7 @@ def test_paper_5_targets_robust_stage_1_is_the_fine_tune_of_the_smooth_policy() 
 
 # The DDQN baselines as lattice bundles (issue 23), as measured when shipped (policies/README.md,
 # docs/policies.md): the nominal ECT of `harvest evaluate --episodes 1`.
-DDQN = {"paper-4-targets": 41.2956, "paper-5-targets": 29.2956}
+DDQN = {"paper-4-targets": 21.4868, "paper-5-targets": 27.4340}
 
 
 @pytest.mark.parametrize("preset", list(DDQN))
