@@ -59,10 +59,31 @@ _NO_RESULT = ',"result":null}'
 
 # EvaluationSummary's fields are filled by name: from the Job field of that name (times as
 # datetimes), else from the payload field of that name, except the two the payload names
-# otherwise (below) and the three _summary_fields computes. A field added to the summary under
+# otherwise (below) and the four _summary_fields computes. A field added to the summary under
 # a job's or payload's name therefore needs no code here.
 _PAYLOAD_NAMES = {"scenario": "scenario_ref", "policy": "policy_id"}
 _JOB_NAMES = frozenset(f.name for f in dataclasses.fields(Job))
+# The fields _summary_fields computes (its `computed`, by these names).
+_COMPUTED_FIELDS = ("progress", "has_result", "verdict", "eta_seconds")
+_COMPUTED, _JOB, _TIME, _PAYLOAD = range(4)
+
+
+def _field_sources() -> tuple[tuple[str, int, str], ...]:
+    """(field, where its value comes from, the attribute read there), in the summary's order:
+    decided once, since the models are fixed (on the most polled route, deciding it per request
+    cost more than filling the fields)."""
+    sources = []
+    for name, info in EvaluationSummary.model_fields.items():
+        if name in _COMPUTED_FIELDS:
+            sources.append((name, _COMPUTED, name))
+        elif name in _JOB_NAMES and name not in _PAYLOAD_NAMES:
+            sources.append((name, _TIME if info.annotation in (datetime, datetime | None) else _JOB, name))
+        else:
+            sources.append((name, _PAYLOAD, _PAYLOAD_NAMES.get(name, name)))
+    return tuple(sources)
+
+
+_FIELD_SOURCES = _field_sources()
 
 
 def _summary_fields(job: Job, gate_passed: bool | None) -> dict[str, Any]:
@@ -72,15 +93,17 @@ def _summary_fields(job: Job, gate_passed: bool | None) -> dict[str, Any]:
         "verdict": verdict_of(job.status, gate_passed),
         "eta_seconds": _eta(job),
     }
+    payload = job.payload
     fields: dict[str, Any] = {}
-    for name, info in EvaluationSummary.model_fields.items():
-        if name in computed:
-            fields[name] = computed[name]
-        elif name in _JOB_NAMES and name not in _PAYLOAD_NAMES:
-            value = getattr(job, name)
-            fields[name] = timestamp(value) if info.annotation in (datetime, datetime | None) else value
+    for name, source, attr in _FIELD_SOURCES:
+        if source == _JOB:
+            fields[name] = getattr(job, attr)
+        elif source == _PAYLOAD:
+            fields[name] = getattr(payload, attr)
+        elif source == _TIME:
+            fields[name] = timestamp(getattr(job, attr))
         else:
-            fields[name] = getattr(job.payload, _PAYLOAD_NAMES.get(name, name))
+            fields[name] = computed[name]
     return fields
 
 
