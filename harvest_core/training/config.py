@@ -139,6 +139,10 @@ class DisruptionConfig:
     best_nominal_max: float | None = None
     """keep_best considers only the evaluations whose nominal ECT is at most this (none: all), so that
     robustness is not bought with more than a chosen nominal cost"""
+    best_worst_weight: float = 0.0
+    """weight w of the adversarial search's worst ECT (the highest over its components) in keep_best's
+    score: (1 - w) x the nominal/evaluation-set score + w x the worst; with w > 0 only the updates that
+    search (every adversarial_every, and the last) are candidates"""
     eval_episodes: int = 64
     """episodes of the fixed disrupted evaluation set (drawn once from the mixture, replayed at each
     nominal evaluation with the mean action); its mean ECT is logged as eval_disrupted_ect"""
@@ -148,9 +152,11 @@ class DisruptionConfig:
             raise ValueError("--disrupt needs at least one NAME:EPS")
         for text in self.components:
             parse_component(text)
-        for name in ("nominal_share", "adversarial_share"):
+        for name in ("nominal_share", "adversarial_share", "best_worst_weight"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name} must be in [0, 1], not {getattr(self, name)}")
+        if self.best_worst_weight and not self.adversarial_every:
+            raise ValueError("best_worst_weight needs the adversarial search: set adversarial_every")
         if self.nominal_share == 1:
             raise ValueError("nominal_share 1 never disrupts: drop --disrupt instead")
 
@@ -226,6 +232,9 @@ class PPOConfig:
     action that is evaluated (with polar_clip, a wide Gaussian also biases rho upwards near 0)"""
     init_rho_bias: float = 0.75
     """initial mean rho output; 0 would put half of polar_clip's samples at rho 0"""
+    rho_bound_coef: float = 0.0
+    """weight of the penalty on polar_clip's mean rho outputs beyond [0, rho_max] (losses.rho_bound_loss):
+    with 0, a mean far above the speed limit has no gradient towards slowing down (docs/robust-training.md)"""
     penalty: PenaltyConfig = field(default_factory=PenaltyConfig)
     """the terminal penalty (PenaltyConfig)"""
     smooth: SmoothingConfig | None = None

@@ -56,3 +56,20 @@ def value_loss(new_values: Tensor, old_values: Tensor, returns: Tensor, clip_coe
         return 0.5 * unclipped.mean()
     clipped_v = old_values + (new_values - old_values).clamp(-clip_coef, clip_coef)
     return 0.5 * torch.maximum(unclipped, (clipped_v - returns) ** 2).mean()
+
+
+def rho_bound_loss(output: Tensor, rho_max: float) -> Tensor:
+    """Squared excess of polar_clip's rho outputs beyond [0, rho_max], summed over agents and
+    averaged over rows.  output (..., 2M) -> ()
+
+    polar_clip clamps the sampled rho, so where the mean rho output is far above rho_max every
+    sample flies at full speed and slowing down has no policy gradient at all; this pulls the
+    mean back to the edge, where the Gaussian's samples straddle it. Free for the deterministic
+    policy while the mean stays above rho_max (the clamped action does not change).
+
+    >>> rho_bound_loss(torch.tensor([[1.5, 0.3, -0.5, 2.0]]), 1.0)
+    tensor(0.5000)
+    """
+    rho = output[..., 0::2]
+    excess = (rho - rho_max).clamp(min=0.0) + (-rho).clamp(min=0.0)
+    return (excess * excess).sum(-1).mean()

@@ -4,7 +4,7 @@ state-independent log std, orthogonal init, Adam with a linearly annealed learni
 advantage normalisation per minibatch, clipped policy and value losses, global grad-norm
 clipping, fixed reward scaling; optionally the SR²L smoothing regulariser.
 
-Randomness comes from one explicit torch.Generator seeded in `_seeded_generators` (never the
+Randomness comes from one explicit torch.Generator seeded in `seeded_generators` (never the
 global RNG), so a run is bit-identical for a seed on the same machine and thread count.
 """
 
@@ -13,38 +13,38 @@ from __future__ import annotations
 import copy
 import math
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import torch
 from torch import Tensor
 
-from harvest_core.attacks.learned import Adversary
 from harvest_core.policies.network import PolicyNetwork, polar_action
 from harvest_core.sim.accounting import travel_time
-from harvest_core.sim.disruption import RowDisruption, agents_running
-from harvest_core.sim.env import BatchedEnv, EnvState
+from harvest_core.sim.disruption import agents_running
+from harvest_core.sim.env import EnvState
 from harvest_core.sim.rollout import run_autoreset
-from harvest_core.sim.scenario import Scenario, scenario_sha256
-from harvest_core.training.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from harvest_core.sim.scenario import Scenario
+from harvest_core.training.checkpoint import load_checkpoint, save_checkpoint
 from harvest_core.training.config import PPOConfig
-from harvest_core.training.disrupted import DisruptedTraining, observation_noise
+from harvest_core.training.disrupted import observation_noise
 from harvest_core.training.gae import gae
 from harvest_core.training.losses import (
     gaussian_entropy,
     gaussian_log_prob,
     normalize_advantages,
     policy_loss,
+    rho_bound_loss,
     value_loss,
 )
-from harvest_core.training.networks import initial_network, make_network, nominal_ect, nominal_episode
+from harvest_core.training.networks import make_network, nominal_ect, nominal_episode
+from harvest_core.training.progress import progress_line
 from harvest_core.training.rewards import data_left_norm, step_rewards
-from harvest_core.training.smoothing import adversary_update, make_adversary, smoothing_loss
+from harvest_core.training.run_state import RunState
+from harvest_core.training.smoothing import adversary_update, smoothing_loss
 
-__all__ = ["PPOConfig", "TrainResult", "make_network", "nominal_ect", "train"]
+__all__ = ["PPOConfig", "TrainResult", "collect_rollout", "make_network", "nominal_ect", "train"]
 
 
 @dataclass
@@ -61,97 +61,7 @@ class TrainResult:
         return self.env_steps / self.wall_s if self.wall_s > 0 else math.nan
 
 
-def _seeded_generators(seed: int) -> tuple[int, int, torch.Generator]:
-    """The one seeding block: seeds of the policy and adversary initialisations, and the
-    generator for every sample and shuffle of the run."""
-    return seed, seed + 1_000_003, torch.Generator().manual_seed(seed + 2_000_003)
-
-
-class _Run:
-    """Mutable state of one run; `payload`/`restore` make it a checkpoint."""
-
-    def __init__(self, scenario: Scenario, cfg: PPOConfig):
-        self.scenario, self.cfg = scenario, cfg
-        net_seed, adv_seed, self.gen = _seeded_generators(cfg.seed)
-        self.net = initial_network(scenario, cfg, seed=net_seed)
-        if cfg.log_std_final is not None and self.net.log_std is not None:
-            self.net.log_std.requires_grad_(False)  # scheduled, not learned
-        self.opt = torch.optim.Adam([p for p in self.net.parameters() if p.requires_grad], lr=cfg.lr, eps=1e-5)
-        self.adv: Adversary | None = None  # the `learned` attack's mu_phi, in float32
-        self.adv_opt: torch.optim.Optimizer | None = None
-        if cfg.smooth is not None:
-            g = torch.Generator().manual_seed(adv_seed)
-            self.adv = make_adversary(self.net, cfg.smooth.epsilon, cfg.smooth.hidden, g)
-            self.adv_opt = torch.optim.Adam(self.adv.parameters(), lr=cfg.smooth.adversary_lr)
-        # Completion instants tau_i are not used by rewards or ECT: skip their solve.
-        self.env = BatchedEnv(
-            scenario.model_copy(update={"max_steps": cfg.train_max_steps}), cfg.num_envs, completion_times=False
-        )
-        self.state: EnvState = self.env.initial_state()
-        self.disrupted: DisruptedTraining | None = None
-        if cfg.disrupt is not None:
-            _, steps = nominal_episode(scenario, self.net)
-            self.disrupted = DisruptedTraining(scenario, cfg.disrupt, cfg.num_envs, cfg.seed, steps)
-            self.state = self.disrupted.start(self.env, self.state, self.gen)
-        self.update = 0
-        self.env_steps = 0
-        self.wall = 0.0
-        self.curve: list[dict[str, float]] = []
-        self.recent: deque[tuple[float, bool, float]] = deque(maxlen=256)  # ect, done, return
-        self.ep_return = torch.zeros(cfg.num_envs, dtype=torch.float64)
-        self.best_ect = math.inf
-        self.best_params: dict[str, Tensor] | None = None
-        self.last_eligible = True  # the last evaluation met DisruptionConfig.best_nominal_max
-
-    def payload(self) -> dict[str, Any]:
-        return {
-            "scenario_sha256": scenario_sha256(self.scenario),
-            "config": self.cfg.to_dict(),
-            "net": self.net.state_dict(),
-            "opt": self.opt.state_dict(),
-            "adv": None if self.adv is None else self.adv.state_dict(),
-            "adv_opt": None if self.adv_opt is None else self.adv_opt.state_dict(),
-            "rng": self.gen.get_state(),
-            # Plain containers only (the checkpoint is read with weights_only).
-            "env_state": list(self.state[:-1]),
-            "env_disruption": None if self.state.disruption is None else list(self.state.disruption),
-            "ep_return": self.ep_return,
-            "update": self.update,
-            "env_steps": self.env_steps,
-            "wall": self.wall,
-            "curve": self.curve,
-            "recent": list(self.recent),
-            "best_ect": self.best_ect,
-            "best_params": self.best_params,
-            "disrupted": None if self.disrupted is None else self.disrupted.payload(),
-        }
-
-    def restore(self, p: dict[str, Any]) -> None:
-        if p["scenario_sha256"] != scenario_sha256(self.scenario):
-            raise CheckpointError("checkpoint was made for a different scenario")
-        self.net.load_state_dict(p["net"])
-        self.opt.load_state_dict(p["opt"])
-        if (self.adv is None) != (p["adv"] is None):
-            raise CheckpointError("checkpoint and config disagree about --smooth")
-        if self.adv is not None and self.adv_opt is not None:
-            self.adv.load_state_dict(p["adv"])
-            self.adv_opt.load_state_dict(p["adv_opt"])
-        self.gen.set_state(p["rng"])
-        saved = p.get("env_disruption")
-        self.state = EnvState(
-            *p["env_state"][: len(EnvState._fields) - 1], None if saved is None else RowDisruption(*saved)
-        )
-        self.ep_return = p["ep_return"]
-        self.update, self.env_steps, self.wall = p["update"], p["env_steps"], p["wall"]
-        self.curve, self.recent = p["curve"], deque((tuple(r) for r in p["recent"]), maxlen=256)
-        self.best_ect, self.best_params = p["best_ect"], p["best_params"]
-        if (self.disrupted is None) != (p.get("disrupted") is None):
-            raise CheckpointError("checkpoint and config disagree about --disrupt")
-        if self.disrupted is not None:
-            self.disrupted.restore(p["disrupted"])
-
-
-def _rollout(run: _Run) -> dict[str, Tensor]:
+def collect_rollout(run: RunState) -> dict[str, Tensor]:
     """num_envs x rollout_steps transitions with sampled actions; episodes restart as they end."""
     cfg, env, net = run.cfg, run.env, run.net
     st = env.tensors
@@ -216,7 +126,7 @@ def _rollout(run: _Run) -> dict[str, Tensor]:
     return {k: torch.stack(v) for k, v in buf.items()}
 
 
-def _update(run: _Run, roll: dict[str, Tensor], lr: float) -> dict[str, float]:
+def _update(run: RunState, roll: dict[str, Tensor], lr: float) -> dict[str, float]:
     cfg, net = run.cfg, run.net
     adv, ret = gae(roll["rew"], roll["val"], roll["next_val"], roll["term"], roll["ended"], cfg.gamma, cfg.gae_lambda)
     n = cfg.batch_size
@@ -232,7 +142,7 @@ def _update(run: _Run, roll: dict[str, Tensor], lr: float) -> dict[str, float]:
         group["lr"] = lr
     mb = n // cfg.num_minibatches
     stats: dict[str, list[float]] = {
-        k: [] for k in ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_frac", "smooth_div")
+        k: [] for k in ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_frac", "smooth_div", "rho_bound")
     }
     assert net.log_std is not None
     for _ in range(cfg.update_epochs):
@@ -247,6 +157,10 @@ def _update(run: _Run, roll: dict[str, Tensor], lr: float) -> dict[str, float]:
             v_loss = value_loss(net.value(obs), b["val"][idx], b["ret"][idx], cfg.clip_coef if cfg.clip_vloss else None)
             entropy = gaussian_entropy(net.log_std)
             loss = pg - cfg.ent_coef * entropy + cfg.vf_coef * v_loss
+            if cfg.rho_bound_coef and cfg.action_head == "polar_clip":
+                bound = rho_bound_loss(mean, run.env.rho_max)
+                loss = loss + cfg.rho_bound_coef * bound
+                stats["rho_bound"].append(float(bound.detach()))
             if run.adv is not None and run.adv_opt is not None and cfg.smooth is not None:
                 adversary_update(run.adv, run.adv_opt, net, obs, run.env.rho_max, cfg.smooth.adversary_steps)
                 reg = smoothing_loss(run.adv, net, obs, run.env.rho_max)
@@ -267,53 +181,50 @@ def _update(run: _Run, roll: dict[str, Tensor], lr: float) -> dict[str, float]:
     return {k: (sum(v) / len(v) if v else math.nan) for k, v in stats.items()}
 
 
-def _evaluate(run: _Run) -> tuple[float, dict[str, float]]:
-    """Nominal ECT and, with --disrupt, the disrupted evaluation set's figures; keeps the
-    best parameters by the nominal ECT, or with --disrupt by the score (config: keep_best)."""
+def _evaluate(run: RunState) -> tuple[float, dict[str, float]]:
+    """Nominal ECT and, with --disrupt, the disrupted evaluation set's figures and the score
+    they make (eval_score); records whether the nominal ECT is under the keep_best cap."""
     ect, steps = nominal_episode(run.scenario, run.net)
-    score, extra, eligible = ect, {}, True
+    extra, eligible = {}, True
     if run.disrupted is not None:
         cap = run.disrupted.cfg.best_nominal_max
         eligible = cap is None or ect <= cap
         run.disrupted.nominal_steps = steps  # N0 of the failure components follows the policy
         extra = run.disrupted.evaluate(run.net)
         share = run.disrupted.cfg.nominal_share
-        score = share * ect + (1 - share) * extra["eval_disrupted_ect"]
-        extra["eval_score"] = score
+        extra["eval_score"] = share * ect + (1 - share) * extra["eval_disrupted_ect"]
     run.last_eligible = eligible
-    if eligible and score < run.best_ect:
-        run.best_ect = score
-        run.best_params = copy.deepcopy(run.net.state_dict())
     return ect, extra
 
 
+def _keep_if_best(run: RunState, ect: float, extra: dict[str, float]) -> float:
+    """The update's score (config: keep_best, DisruptionConfig.best_worst_weight), and its
+    parameters kept when the score is the lowest so far under the cap. With a worst-case
+    weight only the updates that ran an adversarial search have a score (nan otherwise)."""
+    score = extra.get("eval_score", ect)
+    weight = run.cfg.disrupt.best_worst_weight if run.cfg.disrupt is not None else 0.0
+    if weight:
+        worst = [value for key, value in extra.items() if key.startswith("worst_")]
+        if not worst:
+            return math.nan
+        score = (1 - weight) * score + weight * max(worst)
+        extra["eval_score"] = score
+    if run.last_eligible and score < run.best_ect:
+        run.best_ect = score
+        run.best_params = copy.deepcopy(run.net.state_dict())
+    return score
+
+
+def _evaluate_and_search(run: RunState, evaluate: bool, search: bool) -> tuple[float, dict[str, float], float]:
+    """This update's evaluation (nan when not due), adversarial search, and keep_best's score."""
+    ect, extra = _evaluate(run) if evaluate else (math.nan, {})
+    if search:
+        assert run.disrupted is not None
+        extra = {**extra, **run.disrupted.search(run.net)}
+    return ect, extra, (_keep_if_best(run, ect, extra) if evaluate else math.nan)
+
+
 Logger = Callable[[str], None]
-
-
-def _duration(seconds: float) -> str:
-    seconds = max(0, round(seconds))
-    return f"{seconds // 3600}h{seconds // 60 % 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"
-
-
-def _progress_line(
-    run: _Run, total: int, train_ect: float, train_return: float, done_rate: float, eval_ect: float, disrupted: float
-) -> str:
-    """One log line. Numbers not measured yet are '-' rather than nan/inf (the nominal ECT is
-    evaluated every eval_every updates, episode statistics exist once an episode has ended);
-    the ETA extrapolates the mean wall time per update so far."""
-
-    def num(value: float, fmt: str) -> str:
-        return format(value, fmt) if math.isfinite(value) else "-"
-
-    eta = run.wall / run.update * (total - run.update) if run.update else math.nan
-    return (
-        f"update {run.update}/{total} steps {run.env_steps} ({run.env_steps / run.wall:.0f} steps/s, "
-        f"{_duration(run.wall)} elapsed, eta {_duration(eta) if math.isfinite(eta) else '-'}) "
-        f"train ECT {num(train_ect, '.2f')} return {num(train_return, '.1f')} done {num(done_rate, '.0%')} "
-        f"nominal ECT {num(eval_ect, '.3f')}"
-        + ("" if run.disrupted is None else f" disrupted ECT {num(disrupted, '.3f')}")
-        + f" best {num(run.best_ect, '.3f')}"
-    )
 
 
 def train(
@@ -329,11 +240,13 @@ def train(
     cfg.checkpoint_every updates and at the end when `checkpoint` is given. `stop_after`
     interrupts the run after that many updates in all (the schedule stays the full run's),
     checkpointing there, so that a later `resume` continues it bit for bit."""
-    run = _Run(scenario, cfg)
+    run = RunState(scenario, cfg)
     if resume is not None:
         run.restore(load_checkpoint(resume))
     total = cfg.num_updates
     final_ect = final_score = math.nan
+    every = cfg.disrupt.adversarial_every if cfg.disrupt is not None else 0
+    weighted = cfg.disrupt is not None and cfg.disrupt.best_worst_weight > 0
     while run.update < total:
         if stop_after is not None and run.update >= stop_after:
             if checkpoint is not None:
@@ -346,17 +259,15 @@ def train(
             assert run.net.log_std is not None
             with torch.no_grad():
                 run.net.log_std.fill_(cfg.init_log_std + frac * (cfg.log_std_final - cfg.init_log_std))
-        roll = _rollout(run)
+        roll = collect_rollout(run)
         stats = _update(run, roll, lr)
         run.update += 1
         is_last = run.update == total
-        evaluated = _evaluate(run) if (run.update % cfg.eval_every == 0 or is_last) else (math.nan, {})
-        eval_ect, extra = evaluated
+        # The last update searches only when its score needs the worst case found.
+        search = every > 0 and run.update % every == 0 and (not is_last or weighted)
+        eval_ect, extra, score = _evaluate_and_search(run, run.update % cfg.eval_every == 0 or is_last, search)
         if is_last:
-            final_ect, final_score = eval_ect, extra.get("eval_score", eval_ect)
-        every = cfg.disrupt.adversarial_every if cfg.disrupt is not None else 0
-        if run.disrupted is not None and every and run.update % every == 0 and not is_last:
-            extra = {**extra, **run.disrupted.search(run.net)}
+            final_ect, final_score = eval_ect, score
         dt = time.perf_counter() - t0
         run.wall += dt
         recent = list(run.recent)
@@ -380,12 +291,23 @@ def train(
         )
         if log is not None and (run.update % cfg.log_every == 0 or is_last or run.update == 1):
             disrupted = extra.get("eval_disrupted_ect", math.nan)
-            log(_progress_line(run, total, train_ect, train_return, done_rate, eval_ect, disrupted))
+            line = progress_line(
+                update=run.update,
+                total=total,
+                env_steps=run.env_steps,
+                wall=run.wall,
+                train_ect=train_ect,
+                train_return=train_return,
+                done_rate=done_rate,
+                eval_ect=eval_ect,
+                best=run.best_ect,
+                disrupted=None if run.disrupted is None else disrupted,
+            )
+            log(line)
         if checkpoint is not None and (run.update % cfg.checkpoint_every == 0 or is_last):
             save_checkpoint(checkpoint, run.payload())
     if math.isnan(final_ect):  # resumed from a finished run: nothing trained, evaluate as is
-        final_ect, evaluated = _evaluate(run)
-        final_score = evaluated.get("eval_score", final_ect)
+        final_ect, _, final_score = _evaluate_and_search(run, True, every > 0 and weighted)
     better = run.best_ect < final_score or not run.last_eligible
     kept = cfg.keep_best and run.best_params is not None and better
     if kept:

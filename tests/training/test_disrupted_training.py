@@ -15,6 +15,7 @@ from harvest_core.training.config import DisruptionConfig
 from harvest_core.training.disrupted import DisruptedTraining, apply_rows, evaluate_rows
 from harvest_core.training.disruption_mixture import Mixture
 from harvest_core.training.ppo import make_network, train
+from harvest_core.training.run_state import RunState
 
 
 def _rows_world(env, state):
@@ -58,9 +59,9 @@ def test_autoreset_redraws_during_training(tiny_scenario, tiny_config):
     # Wide factors (data 0.1 to 1.9 times) and 3 steps: some rows end, some do not.
     disrupt = DisruptionConfig(("environment-uniform:0.9",), nominal_share=0.0)
     cfg = dataclasses.replace(tiny_config, disrupt=disrupt, total_steps=256, rollout_steps=3)
-    run = ppo._Run(tiny_scenario, cfg)
+    run = RunState(tiny_scenario, cfg)
     first = run.disrupted.rows.factors.clone()
-    roll = ppo._rollout(run)
+    roll = ppo.collect_rollout(run)
     ended = roll["ended"].any(dim=0)
     assert bool(ended.any()) and not bool(ended.all())
     now = run.disrupted.rows.factors
