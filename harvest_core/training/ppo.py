@@ -264,7 +264,7 @@ def train(
         run.update += 1
         is_last = run.update == total
         # The last update searches only when its score needs the worst case found.
-        search = every > 0 and run.update % every == 0 and (not is_last or weighted)
+        search = every > 0 and ((run.update % every == 0 and not is_last) or (is_last and weighted))
         eval_ect, extra, score = _evaluate_and_search(run, run.update % cfg.eval_every == 0 or is_last, search)
         if is_last:
             final_ect, final_score = eval_ect, score

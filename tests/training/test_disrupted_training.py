@@ -134,3 +134,47 @@ def test_training_under_disruption_improves_the_disrupted_ect(tiny_scenario, tin
     plain_ect = evaluate_rows(tiny_scenario, plain.net, test_rows, torch.Generator()).mean().item()
     robust_ect = evaluate_rows(tiny_scenario, robust.net, test_rows, torch.Generator()).mean().item()
     assert robust_ect < 0.85 * plain_ect, (plain_ect, robust_ect)
+
+
+def test_best_worst_weight_scores_the_searched_worst_case(tiny_scenario, tiny_config):
+    """With a worst-case weight, a search's update is scored (1 - w) x the evaluation score +
+    w x the worst ECT found; updates without a search are no candidates (score as before), and
+    the last update searches so that it can be compared."""
+    w = 0.4
+    disrupt = DisruptionConfig(
+        ("environment-uniform:0.5", "failure:0.5"),
+        nominal_share=0.5,
+        adversarial_every=3,
+        adversarial_vertices=8,
+        eval_episodes=8,
+        best_worst_weight=w,
+    )
+    cfg = dataclasses.replace(tiny_config, total_steps=16 * 16 * 7, disrupt=disrupt, eval_every=1)
+    curve = train(tiny_scenario, cfg).curve
+    searched = [r for r in curve if any(k.startswith("worst_") for k in r)]
+    assert [r["update"] for r in searched] == [3, 6, 7]
+    for r in curve:
+        mix = 0.5 * r["eval_ect"] + 0.5 * r["eval_disrupted_ect"]
+        if r in searched:
+            worst = max(r["worst_environment-uniform:0.5"], r["worst_failure:0.5"])
+            assert r["eval_score"] == pytest.approx((1 - w) * mix + w * worst, rel=1e-12)
+        else:
+            assert r["eval_score"] == pytest.approx(mix, rel=1e-12)
+    with pytest.raises(ValueError, match="needs the adversarial search"):
+        DisruptionConfig(("environment-uniform:0.5",), best_worst_weight=0.5)
+
+
+def test_rho_bound_coef_pulls_a_mean_rho_far_above_the_limit_back(tiny_scenario, tiny_config):
+    """polar_clip with the mean rho output at 3 (rho_max 1): every sample flies at full speed,
+    so PPO alone leaves the output where it is; the bound penalty brings it to the limit."""
+    base = dataclasses.replace(tiny_config, total_steps=16 * 16 * 16, init_rho_bias=3.0, init_log_std=-3.0, lr=1e-2)
+    obs = BatchedEnv(tiny_scenario, 1).observe(BatchedEnv(tiny_scenario, 1).initial_state()).to(torch.float32)
+
+    def rho_out(coef: float) -> float:
+        net = train(tiny_scenario, dataclasses.replace(base, rho_bound_coef=coef, keep_best=False)).net
+        with torch.no_grad():
+            return float(net.mean_output(obs)[0, 0])
+
+    free, bound = rho_out(0.0), rho_out(1.0)
+    assert free > 2.5, free
+    assert bound < 1.3, bound

@@ -12,6 +12,7 @@ from harvest_core.training.losses import (
     gaussian_entropy,
     gaussian_log_prob,
     policy_loss,
+    rho_bound_loss,
     value_loss,
 )
 from harvest_core.training.rewards import (
@@ -46,6 +47,18 @@ def test_value_loss_plain_and_clipped():
     # clipped value 0.5 -> (0.5-1)^2 = 0.25 < (2-1)^2 = 1: the max keeps 1
     assert value_loss(new, old, ret, 0.5).item() == pytest.approx(0.5)
     assert value_loss(torch.tensor([-2.0]), old, torch.tensor([-3.0]), 0.5).item() == pytest.approx(0.5 * 2.5**2)
+
+
+def test_rho_bound_loss_by_hand_and_only_on_rho_outside_the_range():
+    # Two rows of two agents (rho, alpha): excesses 0.5 and 0.25 (row 0), 0 and 0.2 (row 1);
+    # the alphas (even 9 or -9) never count.
+    out = torch.tensor([[1.5, 9.0, -0.25, -9.0], [0.4, 9.0, 1.2, 0.0]], requires_grad=True)
+    loss = rho_bound_loss(out, 1.0)
+    assert loss.item() == pytest.approx(((0.5**2 + 0.25**2) + 0.2**2) / 2)
+    loss.backward()
+    # d/d rho of excess^2 / rows: 2 * 0.5 / 2 above, -2 * 0.25 / 2 below, 0 inside; alpha 0.
+    expected = torch.tensor([[0.5, 0.0, -0.25, 0.0], [0.0, 0.0, 0.2, 0.0]])
+    torch.testing.assert_close(out.grad, expected)
 
 
 def _terminal_state():
