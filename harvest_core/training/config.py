@@ -139,6 +139,9 @@ class DisruptionConfig:
     best_nominal_max: float | None = None
     """keep_best considers only the evaluations whose nominal ECT is at most this (none: all), so that
     robustness is not bought with more than a chosen nominal cost"""
+    nominal_share_step: float = 0.0
+    """dual step of the constraint nominal ECT <= best_nominal_max: at each evaluation the share of undisrupted
+    episodes moves by this x (nominal ECT / cap - 1), within [nominal_share, 0.95] (0: the share stays fixed)"""
     best_worst_weight: float = 0.0
     """weight w of the adversarial search's worst ECT (the highest over its components) in keep_best's
     score: (1 - w) x the nominal/evaluation-set score + w x the worst; with w > 0 only the updates that
@@ -155,6 +158,8 @@ class DisruptionConfig:
         for name in ("nominal_share", "adversarial_share", "best_worst_weight"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name} must be in [0, 1], not {getattr(self, name)}")
+        if self.nominal_share_step and self.best_nominal_max is None:
+            raise ValueError("nominal_share_step adapts the share to best_nominal_max: set it")
         if self.best_worst_weight and not self.adversarial_every:
             raise ValueError("best_worst_weight needs the adversarial search: set adversarial_every")
         if self.nominal_share == 1:
@@ -230,6 +235,9 @@ class PPOConfig:
     """none learns the log std (CleanRL); a number anneals it linearly from init_log_std to this
     value over the run instead, so that the sampled actions end the run as precise as the mean
     action that is evaluated (with polar_clip, a wide Gaussian also biases rho upwards near 0)"""
+    rho_log_std_offset: float = 0.0
+    """added to the log std of polar_clip's rho outputs (at the start and along the schedule): explores the
+    speed wider than the heading, whose noise the policy would otherwise learn to hedge against"""
     init_rho_bias: float = 0.75
     """initial mean rho output; 0 would put half of polar_clip's samples at rho 0"""
     rho_bound_coef: float = 0.0

@@ -28,6 +28,11 @@ from harvest_core.training.worst_cases import search
 EVAL_SEED_OFFSET, SEARCH_SEED_OFFSET = 3_000_017, 4_000_037
 
 
+# The adapted share of undisrupted episodes stays under this, so that every component keeps
+# being trained on.
+MAX_NOMINAL_SHARE = 0.95
+
+
 def apply_rows(env: BatchedEnv, state: EnvState, index: Tensor | None, rows: RowDisruptions) -> EnvState:
     """`state` with `rows` (L rows) written on the batch rows `index` (L,) (None: every row)."""
     count, agents = int(rows.component.shape[0]), int(env.tensors.starts.shape[0])
@@ -126,6 +131,19 @@ class DisruptedTraining:
 
         return search(self.mixture, evaluate, gen, self.nominal_steps)
 
+    def adapt_nominal_share(self, nominal_ect: float) -> float:
+        """One dual step of the constraint nominal ECT <= best_nominal_max (a Lagrangian, as for
+        the paper's terminal constraint): the share of undisrupted episodes rises while the
+        policy's nominal ECT is over the cap and falls back towards the configured share under
+        it, by nominal_share_step x the relative excess, within [nominal_share, 0.95]. Returns
+        the share the next draws use."""
+        cfg = self.cfg
+        if cfg.nominal_share_step and cfg.best_nominal_max is not None:
+            excess = nominal_ect / cfg.best_nominal_max - 1
+            share = self.mixture.nominal_share + cfg.nominal_share_step * excess
+            self.mixture.nominal_share = min(max(share, cfg.nominal_share), MAX_NOMINAL_SHARE)
+        return self.mixture.nominal_share
+
     def _shape(self) -> tuple[int, int]:
         return self.scenario.n_agents, self.scenario.n_targets
 
@@ -135,6 +153,7 @@ class DisruptedTraining:
             "worst": self.mixture.worst.state(),
             "nominal_steps": self.nominal_steps,
             "search_rng": self.search_gen.get_state(),
+            "nominal_share": self.mixture.nominal_share,
         }
 
     def restore(self, saved: dict[str, Any]) -> None:
@@ -142,3 +161,4 @@ class DisruptedTraining:
         self.mixture.worst.restore(saved["worst"])
         self.nominal_steps = int(saved["nominal_steps"])
         self.search_gen.set_state(saved["search_rng"])
+        self.mixture.nominal_share = float(saved.get("nominal_share", self.cfg.nominal_share))

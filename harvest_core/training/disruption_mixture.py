@@ -102,6 +102,9 @@ class Mixture:
         self.components = cfg.parsed
         self.n_agents, self.n_targets = n_agents, n_targets
         self.worst = WorstCases()
+        # The share the draws use: the config's, or where the nominal constraint adapts it
+        # (DisruptedTraining.adapt_nominal_share), the current one.
+        self.nominal_share = cfg.nominal_share
 
     def draw(self, rows: int, generator: torch.Generator, nominal_steps: int) -> RowDisruptions:
         """Fresh disruptions for `rows` rows (module docstring), from `generator` only."""
@@ -110,7 +113,7 @@ class Mixture:
         k = len(self.components)
         u = torch.rand(rows, generator=generator, dtype=torch.float64)
         pick = torch.randint(0, k, (rows,), generator=generator)
-        component = torch.where(u < cfg.nominal_share, NOMINAL, pick)
+        component = torch.where(u < self.nominal_share, NOMINAL, pick)
         # Every draw below is made for every row, used or not, so that a row's draw does not
         # depend on which components the other rows picked.
         box = torch.rand(rows, len(ENV_PARAMETERS), t, generator=generator, dtype=torch.float64) * 2 - 1

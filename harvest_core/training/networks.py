@@ -34,6 +34,8 @@ def make_network(scenario: Scenario, cfg: PPOConfig, seed: int | None = None) ->
         assert net.log_std is not None
         net.log_std.fill_(cfg.init_log_std)
         if cfg.action_head == "polar_clip":
+            net.log_std[0::2] += cfg.rho_log_std_offset
+        if cfg.action_head == "polar_clip":
             net.actor[-1].bias[0::2] = cfg.init_rho_bias
     return net
 

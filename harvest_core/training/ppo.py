@@ -193,6 +193,8 @@ def _evaluate(run: RunState) -> tuple[float, dict[str, float]]:
         extra = run.disrupted.evaluate(run.net)
         share = run.disrupted.cfg.nominal_share
         extra["eval_score"] = share * ect + (1 - share) * extra["eval_disrupted_ect"]
+        if run.disrupted.cfg.nominal_share_step:
+            extra["nominal_share"] = run.disrupted.adapt_nominal_share(ect)
     run.last_eligible = eligible
     return ect, extra
 
@@ -259,6 +261,8 @@ def train(
             assert run.net.log_std is not None
             with torch.no_grad():
                 run.net.log_std.fill_(cfg.init_log_std + frac * (cfg.log_std_final - cfg.init_log_std))
+                if cfg.action_head == "polar_clip":
+                    run.net.log_std[0::2] += cfg.rho_log_std_offset
         roll = collect_rollout(run)
         stats = _update(run, roll, lr)
         run.update += 1

@@ -12,8 +12,8 @@ from harvest_core.sim.disruption import NEVER
 from harvest_core.sim.env import BatchedEnv
 from harvest_core.training import ppo
 from harvest_core.training.config import DisruptionConfig
-from harvest_core.training.disrupted import DisruptedTraining, apply_rows, evaluate_rows
-from harvest_core.training.disruption_mixture import Mixture
+from harvest_core.training.disrupted import MAX_NOMINAL_SHARE, DisruptedTraining, apply_rows, evaluate_rows
+from harvest_core.training.disruption_mixture import NOMINAL, Mixture
 from harvest_core.training.ppo import make_network, train
 from harvest_core.training.run_state import RunState
 
@@ -178,3 +178,24 @@ def test_rho_bound_coef_pulls_a_mean_rho_far_above_the_limit_back(tiny_scenario,
     free, bound = rho_out(0.0), rho_out(1.0)
     assert free > 2.5, free
     assert bound < 1.3, bound
+
+
+def test_the_nominal_share_follows_the_nominal_constraint(tiny_scenario):
+    """A dual step per evaluation: the share of undisrupted rows rises by step x the relative
+    excess over the cap, never under the configured share nor over 0.95; the draws use it,
+    and a checkpoint keeps it."""
+    cfg = DisruptionConfig(("delay:1",), nominal_share=0.3, best_nominal_max=10.0, nominal_share_step=5.0)
+    training = DisruptedTraining(tiny_scenario, cfg, 4, seed=0, nominal_steps=4)
+    assert training.adapt_nominal_share(11.0) == pytest.approx(0.8)
+    rows = training.mixture.draw(20_000, torch.Generator().manual_seed(0), nominal_steps=4)
+    assert float((rows.component == NOMINAL).double().mean()) == pytest.approx(0.8, abs=0.01)
+    assert training.adapt_nominal_share(11.0) == MAX_NOMINAL_SHARE
+    saved = training.payload()
+    assert training.adapt_nominal_share(9.0) == pytest.approx(MAX_NOMINAL_SHARE - 0.5)
+    assert training.adapt_nominal_share(5.0) == 0.3
+    training.restore(saved)
+    assert training.mixture.nominal_share == MAX_NOMINAL_SHARE
+    fixed = DisruptedTraining(tiny_scenario, dataclasses.replace(cfg, nominal_share_step=0.0), 4, 0, 4)
+    assert fixed.adapt_nominal_share(20.0) == 0.3
+    with pytest.raises(ValueError, match="set it"):
+        DisruptionConfig(("delay:1",), nominal_share_step=1.0)
