@@ -219,18 +219,23 @@ def _json_value(name: str, kind: Any, value: Any) -> Any:
     return int(value) if kind is int else value
 
 
+# What a resumed run may change: the length of the run, which parameters it writes, and how
+# often it logs and checkpoints; none of them moves the training itself.
+RESUMABLE = ("total_steps", "keep_best", "log_every", "checkpoint_every")
+
+
 def resume_config(args: argparse.Namespace) -> Any:
-    """The checkpoint's own config; flags that repeat it are fine, flags that change it other
-    than --steps are refused (the saved optimiser, env batch and schedule depend on them)."""
+    """The checkpoint's own config; flags that repeat it are fine, flags that change it are
+    refused (the saved optimiser, env batch and schedule depend on them) except RESUMABLE's."""
     from harvest_core.training.checkpoint import load_checkpoint
 
     saved = PPOConfig.from_dict(load_checkpoint(args.resume)["config"])
     cfg = build_config(args, base=saved)
-    changed = sorted(k for k, v in cfg.to_dict().items() if k != "total_steps" and v != saved.to_dict()[k])
+    changed = sorted(k for k, v in cfg.to_dict().items() if k not in RESUMABLE and v != saved.to_dict()[k])
     if changed:
         raise HarvestError(
             "--resume continues the checkpoint's run with its own settings; these flags would change them: "
-            f"{', '.join(changed)} (only --steps may)"
+            f"{', '.join(changed)} (only --steps, --[no-]keep-best, --log-every and --checkpoint-every may)"
         )
     return cfg
 
