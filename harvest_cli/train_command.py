@@ -287,6 +287,10 @@ def run(args: argparse.Namespace) -> int:
             f"seed {cfg.seed}{f', from {cfg.init_from}' if cfg.init_from else ''}; nominal "
             f"ECT every {cfg.eval_every} updates"
         )
+    # The starting bundle's digest is read before the run: the file may move during a long one.
+    # A resumed run whose starting file is gone records none rather than fail at the end.
+    from_file = cfg.init_from is not None and (not args.resume or Path(cfg.init_from).is_file())
+    init_sha256 = _sha256(cfg.init_from) if from_file else None
     started = time.perf_counter()
     result = train(scenario, cfg, resume=args.resume, checkpoint=checkpoint, log=log)
     metadata = {
@@ -296,7 +300,7 @@ def run(args: argparse.Namespace) -> int:
                 "config": cfg.to_dict(),
                 "env_steps": result.env_steps,
                 "nominal_ect": result.nominal_ect,
-                "init_from_sha256": _sha256(cfg.init_from),
+                "init_from_sha256": init_sha256,
             },
             sort_keys=True,
         )

@@ -288,3 +288,38 @@ def test_init_from_another_architecture_is_a_user_error(tmp_path, capsys):
     assert "--init-from" in _one_error_line(capsys)
     assert main([*argv, "--init-from", str(tmp_path / "missing.safetensors")]) == 2
     _one_error_line(capsys)
+
+
+def test_a_starting_file_moved_during_the_run_is_recorded_as_it_was(tmp_path, tiny_scenario, monkeypatch):
+    """The digest of --init-from is the file the run started from, read before training, so a
+    file renamed while a long run goes on neither fails the run at its end nor is misnamed."""
+    args = [
+        "--scenario",
+        str(_scenario_file(tmp_path, tiny_scenario)),
+        "--steps",
+        "256",
+        "--num-envs",
+        "16",
+        "--train-max-steps",
+        "8",
+        "--quiet",
+        "--config",
+        '{"rollout_steps": 16, "hidden": [8, 8], "critic_hidden": [8, 8], "update_epochs": 1}',
+    ]
+    start = tmp_path / "start.safetensors"
+    assert main([*args, "--out", str(start)]) == 0
+    digest = load_bundle(start).sha256
+    real_train = ppo.train
+
+    def train_then_move(*a, **k):
+        def log(line: str) -> None:  # the first progress line: the run has read its start
+            if start.exists():
+                start.rename(tmp_path / "moved.safetensors")
+
+        return real_train(*a, **{**k, "log": log})
+
+    monkeypatch.setattr(ppo, "train", train_then_move)
+    out = tmp_path / "tuned.safetensors"
+    assert main([*args, "--out", str(out), "--init-from", str(start)]) == 0
+    training = json.loads(load_bundle(out).metadata["harvest.training"])
+    assert training["init_from_sha256"] == digest
