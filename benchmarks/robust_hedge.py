@@ -1,7 +1,7 @@
 """Can a memoryless policy survive `environment-worst`? A rule on SPEC §5's observation only.
 
     python benchmarks/robust_hedge.py --preset paper-4-targets \
-        --policy policies/paper-4-targets-robust.safetensors --target 0 --below 4.45 \
+        --policy policies/paper-4-targets-robust-stage1.safetensors --target 0 --below 4.45 \
         --radius 1.0 --slow 0.7 [--agents 0 1 2] [--r 0.1]
 
 The controller is the policy's mean action, except that every listed agent within `radius` of

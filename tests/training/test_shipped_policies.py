@@ -34,14 +34,21 @@ def test_shipped_plain_and_smooth_policies_meet_their_bounds(preset: str, capsys
 
 
 # The robust policies (issue 22), as measured when shipped (policies/README.md,
-# docs/robust-training.md): nominal ECT, delay 1, and failure 0.5's worst agent.
+# docs/robust-training.md): nominal ECT, delay 1, failure 0.5's worst agent, and
+# environment-worst r 0.1 over every vertex.
 ROBUST = {
-    "paper-4-targets": {"nominal": 14.5066, "delay": 15.6981, "failure_worst": 15.3098},
-    "paper-5-targets": {"nominal": 12.5743, "delay": 15.4239, "failure_worst": 29.1789},
+    "paper-4-targets": {"nominal": 14.9266, "delay": 16.0590, "failure_worst": 15.4324, "env_worst": 16.0734},
+    "paper-5-targets": {"nominal": 12.5743, "delay": 15.4239, "failure_worst": 29.1789, "env_worst": 39.0741},
 }
-# What each was fine-tuned from: paper-5-targets in two stages (policies/README.md).
+# Issue 22's required figures each one meets (docs/robust-training.md says why the others are
+# not): paper-4-targets trades the nominal bar (1.068x plain) for the worst model mismatch.
+MEETS = {
+    "paper-4-targets": {"environment-worst", "failure", "delay"},
+    "paper-5-targets": {"nominal", "failure"},
+}
+# What each was fine-tuned from: both in two stages (policies/README.md).
 INIT_FROM = {
-    "paper-4-targets": "policies/paper-4-targets-smooth.safetensors",
+    "paper-4-targets": "policies/paper-4-targets-robust-stage1.safetensors",
     "paper-5-targets": "policies/paper-5-targets-robust-stage1.safetensors",
 }
 
@@ -58,14 +65,19 @@ def test_shipped_robust_policies_keep_their_figures(preset: str, capsys) -> None
     path = POLICIES / f"{preset}-robust.safetensors"
     nom = nominal(capsys, preset, path)
     assert nom["completion_rate"] == 1.0
-    assert nom["ect"]["mean"] == pytest.approx(pinned["nominal"], abs=1e-4)
-    assert nom["ect"]["mean"] <= 1.05 * plain  # issue 22: nominal within 5 % of the plain policy
+    ect, meets = nom["ect"]["mean"], MEETS[preset]
+    assert ect == pytest.approx(pinned["nominal"], abs=1e-4)
+    assert (ect <= 1.05 * plain) == ("nominal" in meets)  # issue 22: nominal within 5 % of plain
     delay = evaluated(capsys, preset, path, "delay", "1")
     assert delay["ect"]["mean"] == pytest.approx(pinned["delay"], abs=1e-4)
+    assert (delay["ect"]["mean"] <= 1.15 * ect) == ("delay" in meets)
     failure = evaluated(capsys, preset, path, "failure", "0.5")
     assert failure["completion_rate"] == 1.0
     assert failure["worst_case"]["ect"] == pytest.approx(pinned["failure_worst"], abs=1e-4)
-    assert failure["worst_case"]["ect"] <= 2.5 * nom["ect"]["mean"]  # issue 22: met on both presets
+    assert (failure["worst_case"]["ect"] <= 2.5 * ect) == ("failure" in meets)
+    worst = evaluated(capsys, preset, path, "environment-worst", "0.1")["worst_case"]["ect"]
+    assert worst == pytest.approx(pinned["env_worst"], abs=1e-4)
+    assert (worst <= 1.5 * ect) == ("environment-worst" in meets)
     # Trained without seeing the world: its metadata records the fine-tuning and the mixture.
     from harvest_core.policies.bundle import load_bundle
 
@@ -76,13 +88,14 @@ def test_shipped_robust_policies_keep_their_figures(preset: str, capsys) -> None
     assert training["init_from_sha256"] == source.sha256  # the file it names is the one it started from
 
 
-def test_paper_5_targets_robust_stage_1_is_the_fine_tune_of_the_smooth_policy() -> None:
+@pytest.mark.parametrize("preset", list(ROBUST))
+def test_robust_stage_1_is_the_fine_tune_of_the_smooth_policy(preset: str) -> None:
     from harvest_core.policies.bundle import load_bundle
 
-    stage1 = load_bundle(POLICIES / "paper-5-targets-robust-stage1.safetensors")
+    stage1 = load_bundle(POLICIES / f"{preset}-robust-stage1.safetensors")
     training = json.loads(stage1.metadata["harvest.training"])
-    assert training["config"]["init_from"] == "policies/paper-5-targets-smooth.safetensors"
-    assert training["init_from_sha256"] == load_bundle(POLICIES / "paper-5-targets-smooth.safetensors").sha256
+    assert training["config"]["init_from"] == f"policies/{preset}-smooth.safetensors"
+    assert training["init_from_sha256"] == load_bundle(POLICIES / f"{preset}-smooth.safetensors").sha256
 
 
 # The DDQN baselines as lattice bundles (issue 23), as measured when shipped (policies/README.md,
