@@ -66,34 +66,13 @@ def test_train_writes_bundle_curve_and_checkpoint(tmp_path, tiny_scenario, capsy
         "--config",
         '{"rollout_steps": 16, "hidden": [8, 8], "critic_hidden": [8, 8], "update_epochs": 1}',
     ]
+    assert main(resume) == 0
+    assert out.read_bytes() == first
     # Which parameters to write is not part of the training: a finished run writes its last ones.
     assert main([*resume, "--no-keep-best"]) == 0
     capsys.readouterr()
     assert main([*resume, "--lr", "0.5"]) == 2
     assert "these flags would change them: lr" in _one_error_line(capsys)
-    assert (
-        main(
-            [
-                "--scenario",
-                str(_scenario_file(tmp_path, tiny_scenario)),
-                "--out",
-                str(out),
-                "--steps",
-                "512",
-                "--num-envs",
-                "16",
-                "--train-max-steps",
-                "8",
-                "--quiet",
-                "--resume",
-                str(tmp_path / "p.ckpt.pt"),
-                "--config",
-                '{"rollout_steps": 16, "hidden": [8, 8], "critic_hidden": [8, 8], "update_epochs": 1}',
-            ]
-        )
-        == 0
-    )
-    assert load_bundle(out).tensors.keys() == load_bundle(first and out).tensors.keys()
 
 
 def _one_error_line(capsys):
