@@ -33,8 +33,9 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from harvest_core.policies.network import lattice_action
-from harvest_core.sim.env import DTYPE, BatchedEnv, EnvState, StepResult, select_rows
+from harvest_core.sim.env import DTYPE, BatchedEnv, EnvState, StepResult
 from harvest_core.sim.scenario import Scenario, load_scenario, parse_scenario
+from harvest_core.sim.state import select_rows
 from harvest_core.training.rewards import PenaltyConfig, data_left_norm, step_rewards
 
 ENV_ID = "harvest/DataHarvesting-v0"

@@ -29,7 +29,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from harvest_core.sim.env import BatchedEnv, EnvState, StepResult, put_rows, select_rows
+from harvest_core.sim.env import BatchedEnv, EnvState, StepResult
+from harvest_core.sim.state import put_rows, select_rows
 
 ActFn = Callable[[Tensor, Tensor, int], tuple[Tensor, ...]]
 """act(obs, episodes, n) -> (rho, alpha) or (rho, alpha, eta): obs (L, 2M + T) what the
