@@ -15,14 +15,8 @@ from typing import Any
 import numpy as np
 
 from harvest_core.sim.scenario import Scenario
-from harvest_core.verify.lower_bound import (
-    PROOF_MARGIN,
-    Grid,
-    Relaxation,
-    allowed_cells,
-    covers,
-    required_data,
-)
+from harvest_core.verify.lower_bound import PROOF_MARGIN
+from harvest_core.verify.relaxation import Grid, Relaxation, allowed_cells, covers, required_data
 
 
 class CertificateError(ValueError):
