@@ -1,6 +1,6 @@
 """Python client of the harvest API: `HarvestClient(url, token)`; errors in harvest_client.errors."""
 
-from harvest_client.client import TERMINAL, HarvestClient, retry_after
+from harvest_client.client import TERMINAL, HarvestClient
 from harvest_client.errors import (
     ApiError,
     BadRequest,
@@ -15,6 +15,7 @@ from harvest_client.errors import (
     UnsupportedMediaType,
     WaitTimeout,
 )
+from harvest_client.transport import retry_after
 
 __all__ = [
     "TERMINAL",

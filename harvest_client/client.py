@@ -6,7 +6,8 @@
   422, the offending fields' paths.
 - Reads, and submissions (which always carry an Idempotency-Key, so that a retry returns the
   job the first attempt created), are retried on connection errors, 429 and 502/503/504,
-  honouring Retry-After; an upload is retried only on a connection error before any answer.
+  honouring Retry-After; an upload is retried only on a connection error before any answer
+  (harvest_client.transport).
 - wait() polls at the server's Retry-After and returns on every terminal status: succeeded,
   failed and cancelled (a failed gate is `succeeded` with verdict `failed`).
 """
@@ -23,7 +24,8 @@ from typing import Any, TypeVar
 import httpx
 from pydantic import BaseModel, TypeAdapter
 
-from harvest_client.errors import TransportError, WaitTimeout, raise_for_problem
+from harvest_client.errors import WaitTimeout
+from harvest_client.transport import iter_pages, parse_answer, path_segment, retry_after, send
 from harvest_wire.scenario import Scenario
 from harvest_wire.schemas import (
     EvaluationCheck,
@@ -39,7 +41,6 @@ from harvest_wire.schemas import (
 
 M = TypeVar("M", bound=BaseModel)
 
-RETRY_STATUSES = frozenset({429, 502, 503, 504})
 TERMINAL = frozenset({"succeeded", "failed", "cancelled"})
 
 ProgressCallback = Callable[[EvaluationPublic], None]
@@ -115,24 +116,21 @@ class HarvestClient:
         """One call, retried (when `retry`) on what a later attempt may get past; typed
         errors for every problem answer."""
         headers = {**self._headers, **kwargs.pop("headers", {})}
-        attempt = 0
-        while True:
-            try:
-                response = self._http.request(method, path, headers=headers, **kwargs)
-            except httpx.TransportError as exc:
-                if not retry or attempt >= self.retries:
-                    raise TransportError(f"{method} {path}: {type(exc).__name__}: {exc}") from exc
-                self._sleep(self.backoff * 2**attempt)
-            else:
-                if not (retry and response.status_code in RETRY_STATUSES and attempt < self.retries):
-                    raise_for_problem(response)
-                    return response
-                self._sleep(retry_after(response, self.backoff * 2**attempt))
-            attempt += 1
+        return send(
+            self._http,
+            method,
+            path,
+            headers=headers,
+            retry=retry,
+            retries=self.retries,
+            backoff=self.backoff,
+            sleep=self._sleep,
+            **kwargs,
+        )
 
     def _get(self, path: str, model: type[M], **params: Any) -> M:
         response = self._request("GET", path, params={k: v for k, v in params.items() if v is not None})
-        return _parse(model, response)
+        return parse_answer(model, response)
 
     # ------------------------------------------------------------------ health
 
@@ -153,21 +151,21 @@ class HarvestClient:
         return TypeAdapter(list[PresetPublic]).validate_python(self._request("GET", "/v1/presets").json())
 
     def get_preset(self, name: str) -> PresetPublic:
-        return self._get(f"/v1/presets/{_segment(name)}", PresetPublic)
+        return self._get(f"/v1/presets/{path_segment(name)}", PresetPublic)
 
     def create_scenario(self, scenario: Scenario | Mapping[str, Any]) -> ScenarioPublic:
         body = scenario.model_dump(mode="json") if isinstance(scenario, Scenario) else dict(scenario)
         # Creating a scenario twice makes two equal rows, harmless: safe to retry.
-        return _parse(ScenarioPublic, self._request("POST", "/v1/scenarios", json=body))
+        return parse_answer(ScenarioPublic, self._request("POST", "/v1/scenarios", json=body))
 
     def list_scenarios(self, *, limit: int | None = None, cursor: str | None = None) -> Page[ScenarioPublic]:
         return self._get("/v1/scenarios", Page[ScenarioPublic], limit=limit, cursor=cursor)
 
     def iter_scenarios(self, page_size: int = 200) -> Iterator[ScenarioPublic]:
-        return _pages(lambda cursor: self.list_scenarios(limit=page_size, cursor=cursor))
+        return iter_pages(lambda cursor: self.list_scenarios(limit=page_size, cursor=cursor))
 
     def get_scenario(self, scenario_id: str) -> ScenarioPublic:
-        return self._get(f"/v1/scenarios/{_segment(scenario_id)}", ScenarioPublic)
+        return self._get(f"/v1/scenarios/{path_segment(scenario_id)}", ScenarioPublic)
 
     def find_scenario(self, sha256: str) -> ScenarioPublic | None:
         """This token's newest scenario with this content (sha256 of its canonical JSON)."""
@@ -195,7 +193,7 @@ class HarvestClient:
         given = {"action_head": action_head, "name": name, "version": version}
         fields = {k: v for k, v in given.items() if v is not None}
         # Not retried on an answer: a 5xx may come after the row was written.
-        return _parse(PolicyPublic, self._request("POST", "/v1/policies", files=files, data=fields, retry=False))
+        return parse_answer(PolicyPublic, self._request("POST", "/v1/policies", files=files, data=fields, retry=False))
 
     def list_policies(
         self,
@@ -211,10 +209,10 @@ class HarvestClient:
     def iter_policies(
         self, page_size: int = 200, *, name: str | None = None, version: str | None = None
     ) -> Iterator[PolicyPublic]:
-        return _pages(lambda cursor: self.list_policies(limit=page_size, cursor=cursor, name=name, version=version))
+        return iter_pages(lambda cursor: self.list_policies(limit=page_size, cursor=cursor, name=name, version=version))
 
     def get_policy(self, policy_id: str) -> PolicyPublic:
-        return self._get(f"/v1/policies/{_segment(policy_id)}", PolicyPublic)
+        return self._get(f"/v1/policies/{path_segment(policy_id)}", PolicyPublic)
 
     def find_policy(self, sha256: str) -> PolicyPublic | None:
         """This token's newest policy with these bytes (policies are content-addressed)."""
@@ -259,14 +257,14 @@ class HarvestClient:
         body = evaluation_body(scenario, policy, **request)
         key = idempotency_key or f"harvest-client-{uuid.uuid4()}"
         response = self._request("POST", "/v1/evaluations", json=body, headers={"Idempotency-Key": key})
-        return _parse(EvaluationPublic, response)
+        return parse_answer(EvaluationPublic, response)
 
     def check_evaluation(self, scenario: str, policy: str = "", **request: Any) -> EvaluationCheck:
         """Every check the submission would pass, nothing queued: the request as it would run
         and the cost model's estimate (`policy` empty: the checks that need no policy, so one
         can check before uploading it; no estimate)."""
         body = evaluation_body(scenario, policy, **request)
-        return _parse(EvaluationCheck, self._request("POST", "/v1/evaluations/check", json=body))
+        return parse_answer(EvaluationCheck, self._request("POST", "/v1/evaluations/check", json=body))
 
     def list_evaluations(
         self,
@@ -283,27 +281,29 @@ class HarvestClient:
     def iter_evaluations(
         self, *, status: str | None = None, policy: str | None = None, page_size: int = 200
     ) -> Iterator[EvaluationSummary]:
-        return _pages(
+        return iter_pages(
             lambda cursor: self.list_evaluations(status=status, policy=policy, limit=page_size, cursor=cursor)
         )
 
     def get_evaluation(self, evaluation_id: str) -> EvaluationPublic:
-        return self._get(f"/v1/evaluations/{_segment(evaluation_id)}", EvaluationPublic)
+        return self._get(f"/v1/evaluations/{path_segment(evaluation_id)}", EvaluationPublic)
 
     def cancel_evaluation(self, evaluation_id: str) -> EvaluationPublic:
         """Cancel (idempotent on the server: retried like a read)."""
-        return _parse(EvaluationPublic, self._request("POST", f"/v1/evaluations/{_segment(evaluation_id)}/cancel"))
+        return parse_answer(
+            EvaluationPublic, self._request("POST", f"/v1/evaluations/{path_segment(evaluation_id)}/cancel")
+        )
 
     def get_junit(self, evaluation_id: str) -> bytes:
         """The gate's checks as JUnit XML (Conflict until succeeded, or without a gate)."""
-        return self._request("GET", f"/v1/evaluations/{_segment(evaluation_id)}/junit").content
+        return self._request("GET", f"/v1/evaluations/{path_segment(evaluation_id)}/junit").content
 
     def get_episodes_csv(self, evaluation_id: str, *, attack: str | None = None, epsilon: float | None = None) -> str:
         """The per-episode outcomes of the evaluation's conditions (those `attack` and
         `epsilon` pick, or all) as CSV: attack, epsilon, episode, ect, completed, steps,
         hover_time, travel_time (Conflict until succeeded; NotFound for a condition it lacks)."""
         params = {k: v for k, v in (("attack", attack), ("epsilon", epsilon)) if v is not None}
-        path = f"/v1/evaluations/{_segment(evaluation_id)}/episodes.csv"
+        path = f"/v1/evaluations/{path_segment(evaluation_id)}/episodes.csv"
         return self._request("GET", path, params=params).text
 
     def wait(
@@ -318,10 +318,10 @@ class HarvestClient:
         """Poll until the job is succeeded, failed or cancelled and return it (check its
         `status` and `verdict`); WaitTimeout after `timeout` seconds (None: no limit)."""
         start = time.monotonic()
-        path = f"/v1/evaluations/{_segment(evaluation_id)}"
+        path = f"/v1/evaluations/{path_segment(evaluation_id)}"
         while True:
             response = self._request("GET", path)
-            job = _parse(EvaluationPublic, response)
+            job = parse_answer(EvaluationPublic, response)
             if on_progress is not None:
                 on_progress(job)
             if job.status.value in TERMINAL:
@@ -372,40 +372,3 @@ def evaluation_body(
     if certify_ect:
         body["certify_ect"] = True
     return body
-
-
-def retry_after(response: httpx.Response, default: float) -> float:
-    """Seconds to wait from a Retry-After header (delta-seconds; the HTTP-date form and
-    anything unreadable fall back to `default`)."""
-    value = response.headers.get("Retry-After", "").strip()
-    try:
-        seconds = float(value)
-    except ValueError:
-        return default
-    return seconds if 0 <= seconds < 3600 else default
-
-
-def _segment(value: str) -> str:
-    # An id is one path segment: quote it, so "../x" cannot address another route.
-    from urllib.parse import quote
-
-    return quote(value, safe="")
-
-
-def _parse(model: type[M], response: httpx.Response) -> M:
-    try:
-        return model.model_validate_json(response.content)
-    except ValueError as exc:
-        raise TransportError(
-            f"{response.request.method} {response.request.url.path}: unexpected answer: {exc}"
-        ) from None
-
-
-def _pages(fetch: Callable[[str | None], Page[Any]]) -> Iterator[Any]:
-    cursor: str | None = None
-    while True:
-        page = fetch(cursor)
-        yield from page.items
-        if page.next_cursor is None:
-            return
-        cursor = page.next_cursor
