@@ -18,6 +18,7 @@ from service.api_docs import install as install_api_docs
 from service.body_limit import BodyLimitMiddleware
 from service.config import Settings
 from service.deps import Services
+from service.direct_routes import include_directly
 from service.metrics import MetricsMiddleware, RequestMetrics
 from service.migrate import upgrade
 from service.openapi_limits import state_limits
@@ -96,9 +97,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app.openapi = openapi  # type: ignore[method-assign]
     # Routes are tried in order, and FastAPI matches every included router's routes on the way
-    # (and the chosen router's twice): the most polled routes first (docs/benchmarks.md, API).
-    for module in (evaluations, *(m for m in DOCUMENT_ORDER if m is not evaluations)):
-        app.include_router(module.router)
+    # (and the chosen router's twice): the most polled routes first, added to the app directly
+    # so that each is matched once (service.direct_routes; docs/benchmarks.md, API).
+    include_directly(app, evaluations.router)
+    for module in DOCUMENT_ORDER:
+        if module is not evaluations:
+            app.include_router(module.router)
     install_dashboard(app)  # /ui: server-rendered pages, outside the OpenAPI document
     install_api_docs(app)
     # Outermost last: metrics time everything, including requests the body limit turns away.
