@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 import time
 from datetime import UTC, datetime
 from typing import Any
@@ -44,17 +45,52 @@ def public_json_of(job: Job, result_json: str | None) -> str:
     stored as `Report` serialises it here and now (job.result_format, report_format()) is those
     bytes: it goes into the JSON as it is, neither validated nor serialised again (on the most
     polled route, most of a finished job's cost: docs/benchmarks.md, API). Any other (stored by a
-    harvest whose Report differs, or untagged) is validated."""
-    if result_json is None or job.result_format != report_format():
+    harvest whose Report differs, or untagged) is validated. The rest of the body is serialised
+    once per Job object where it cannot change (`_HEADS`)."""
+    if result_json is None:
+        if job.result is not None:
+            return public_of(job).model_dump_json(by_alias=True)
+        return _HEADS.head(job, None)
+    if job.result_format != report_format():
         return public_of(job, result_json=result_json).model_dump_json(by_alias=True)
     # `result` is the last field: the rest serialised as ever, the stored text in its place.
-    head = EvaluationPublic(**_summary_fields(job, job.gate_passed), result=None).model_dump_json(by_alias=True)
+    head = _HEADS.head(job, job.gate_passed)
     if not head.endswith(_NO_RESULT):
         raise AssertionError(f"EvaluationPublic's JSON no longer ends with {_NO_RESULT!r}")
     return f'{head[: -len(_NO_RESULT)]},"result":{result_json}}}'
 
 
 _NO_RESULT = ',"result":null}'
+
+
+class _Heads:
+    """EvaluationPublic's JSON of a job without its report, kept for the last `size` Job objects
+    whose body cannot change: every job's but a running one's, whose ETA moves with the clock.
+    Kept by the object, not its value: JobStore.get_with_result_json hands back the same Job for
+    a row that has not changed (workers.rows.DecodedJobs), so a job polled while it waits is
+    serialised once; any other Job is serialised afresh. An entry holds its Job, so that no other
+    object can take its id while it is kept."""
+
+    def __init__(self, size: int = 1024) -> None:
+        self.size = size
+        self._kept: dict[tuple[int, bool | None], tuple[Job, str]] = {}
+        self._lock = threading.Lock()  # the API serialises on its event loop and in its threadpool
+
+    def head(self, job: Job, gate_passed: bool | None) -> str:
+        key = (id(job), gate_passed)
+        found = self._kept.get(key)
+        if found is not None and found[0] is job:
+            return found[1]
+        head = EvaluationPublic(**_summary_fields(job, gate_passed), result=None).model_dump_json(by_alias=True)
+        if job.status is not JobStatus.RUNNING:
+            with self._lock:
+                while len(self._kept) >= self.size:
+                    del self._kept[next(iter(self._kept))]  # the oldest kept first
+                self._kept[key] = (job, head)
+        return head
+
+
+_HEADS = _Heads()
 
 
 # EvaluationSummary's fields are filled by name: from the Job field of that name (times as

@@ -5,6 +5,7 @@ progress; the transitions themselves are in workers.transitions."""
 from __future__ import annotations
 
 import json
+import threading
 from collections.abc import Callable, Mapping
 from dataclasses import fields
 from typing import Any
@@ -50,6 +51,35 @@ TEXT_DECODE: dict[str, Callable[[Any], Any]] = {
     "payload": JobPayload.model_validate_json,
     "result": lambda text: None if text is None else json.loads(text),
 }
+
+
+class DecodedJobs:
+    """`job_from(row, TEXT_DECODE)`, kept for the last `size` rows by their values: a job polled
+    while it waits, or after it ended, reads back the same row every time, and decoding it (the
+    payload validated from its text) cost more than reading it (docs/benchmarks.md, API). A row
+    that differs in any column is decoded afresh; one whose decoding raises is not kept. The Job
+    handed back is shared by every reader of that row: Job is frozen, and its payload is read,
+    never written."""
+
+    def __init__(self, size: int = 1024) -> None:
+        self.size = size
+        self._jobs: dict[tuple[Any, ...], Job] = {}
+        self._lock = threading.Lock()  # the API reads on its event loop and in its threadpool
+
+    def job(self, row: Mapping[str, Any]) -> Job:
+        key = tuple(row.items())
+        try:
+            found = self._jobs.get(key)
+        except TypeError:  # a value a driver gave that cannot be a key
+            return job_from(row, TEXT_DECODE)
+        if found is not None:
+            return found
+        job = job_from(row, TEXT_DECODE)
+        with self._lock:
+            while len(self._jobs) >= self.size:
+                del self._jobs[next(iter(self._jobs))]  # the oldest kept first
+            self._jobs[key] = job
+        return job
 
 
 def as_text(query: Select[Any]) -> Select[Any]:

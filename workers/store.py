@@ -52,6 +52,7 @@ from workers.rows import (
     TEXT_DECODE,
     TOP_LEVEL,
     UNFINISHED,
+    DecodedJobs,
     held,
     job_from,
     job_of,
@@ -133,6 +134,7 @@ class JobStore:
         self.registry = WorkerRegistry(db)
         self.metrics = QueueMetrics(db)
         self.sweeps = SweepTasks(db)
+        self._polled = DecodedJobs()  # the rows get_with_result_json read lately, decoded
 
     # -- the API side --------------------------------------------------------------------
 
@@ -209,7 +211,7 @@ class JobStore:
             return None
         result = row.pop("result")
         # None is stored as JSON null (the column's type writes it so), not as SQL NULL.
-        return job_from(row, TEXT_DECODE), None if result is None or result == "null" else result
+        return self._polled.job(row), None if result is None or result == "null" else result
 
     def list(
         self,
