@@ -20,8 +20,10 @@ def`, the cheapest FastAPI route there is (harvest's GET is async).
 
 The clients share the machine with the servers, so on a small machine requests per second are
 a floor. `server_cpu_ms_per_request` (the server's CPU time over the requests it answered)
-does not depend on that, and `ratio` (harvest over bare, from it) is the figure of issue 14
-(goal: <= 1.3).
+does not depend on that, and `ratio` (harvest over bare, from it) is the figure of issues 14
+and 26 (goal: <= 1.3). The rounds alternate (harvest then bare, then bare then harvest, ...),
+and `median_round_ratio` is the median of each round's harvest over the bare round beside it:
+on a shared machine, the figure one disturbed round moves least (`round_ratios` lists them).
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ import logging
 import os
 import platform
 import socket
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -255,13 +258,35 @@ async def _run(
     }
 
 
+def summarise(rounds: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
+    """Harvest against bare from the rounds of one job: CPU per request over all rounds and
+    their `ratio`, and the median of the rounds' own ratios (each round's harvest over the bare
+    round beside it), which one round disturbed by the rest of the machine moves least."""
+    cpu = {
+        name: sum(r["server_cpu_s"] or 0 for r in rs) / max(1, sum(r["requests"] for r in rs))
+        for name, rs in rounds.items()
+    }
+    per_round = [
+        h["server_cpu_ms_per_request"] / b["server_cpu_ms_per_request"]
+        for h, b in zip(rounds["harvest"], rounds["bare"], strict=True)
+        if h["server_cpu_ms_per_request"] and b["server_cpu_ms_per_request"]
+    ]
+    return {
+        "harvest_cpu_ms_per_request": round(1000 * cpu["harvest"], 3),
+        "bare_cpu_ms_per_request": round(1000 * cpu["bare"], 3),
+        "ratio": round(cpu["harvest"] / cpu["bare"], 2) if cpu["bare"] else None,
+        "round_ratios": [round(r, 2) for r in per_round],
+        "median_round_ratio": round(statistics.median(per_round), 2) if per_round else None,
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--concurrency", type=int, default=32)
     p.add_argument("--seconds", type=float, default=5.0, help="measured seconds per server and round")
     p.add_argument("--warmup", type=float, default=1.0)
     p.add_argument(
-        "--rounds", type=int, default=2, help="harvest, bare, harvest, bare...: drift on a shared machine hits both"
+        "--rounds", type=int, default=2, help="harvest, bare, bare, harvest...: drift on a shared machine hits both"
     )
     p.add_argument("--job", choices=[*JOB_KINDS, "both"], default="both")
     p.add_argument(
@@ -319,24 +344,17 @@ def main(argv: list[str] | None = None) -> int:
                     path = f"/v1/evaluations/{job_id}"
                     size = len(httpx.get(f"{harvest_base}{path}", headers=headers).content)
                     rounds: dict[str, list[dict[str, Any]]] = {"harvest": [], "bare": []}
-                    for _ in range(args.rounds):
-                        for name, server, base in (("harvest", harvest, harvest_base), ("bare", bare, bare_base)):
+                    servers = [("harvest", harvest, harvest_base), ("bare", bare, bare_base)]
+                    for i in range(args.rounds):
+                        # harvest, bare; then bare, harvest: a drift of the machine within a
+                        # round pair falls on both servers alike.
+                        for name, server, base in servers if i % 2 == 0 else servers[::-1]:
                             rounds[name].append(
                                 asyncio.run(
                                     _run(base, token, path, args.concurrency, args.seconds, args.warmup, server.pid)
                                 )
                             )
-                    cpu = {
-                        name: sum(r["server_cpu_s"] or 0 for r in rs) / max(1, sum(r["requests"] for r in rs))
-                        for name, rs in rounds.items()
-                    }
-                    results[kind] = {
-                        "body_bytes": size,
-                        "harvest_cpu_ms_per_request": round(1000 * cpu["harvest"], 3),
-                        "bare_cpu_ms_per_request": round(1000 * cpu["bare"], 3),
-                        "ratio": round(cpu["harvest"] / cpu["bare"], 2) if cpu["bare"] else None,
-                        "rounds": rounds,
-                    }
+                    results[kind] = {"body_bytes": size, **summarise(rounds), "rounds": rounds}
             finally:
                 bare.terminate()
                 bare.wait(timeout=30)
