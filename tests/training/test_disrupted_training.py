@@ -12,9 +12,10 @@ from harvest_core.sim.disruption import NEVER
 from harvest_core.sim.env import BatchedEnv
 from harvest_core.training import ppo
 from harvest_core.training.config import DisruptionConfig
-from harvest_core.training.disrupted import DisruptedTraining, apply_rows, evaluate_rows
-from harvest_core.training.disruption_mixture import Mixture
+from harvest_core.training.disrupted import MAX_NOMINAL_SHARE, DisruptedTraining, apply_rows, evaluate_rows
+from harvest_core.training.disruption_mixture import NOMINAL, Mixture
 from harvest_core.training.ppo import make_network, train
+from harvest_core.training.run_state import RunState
 
 
 def _rows_world(env, state):
@@ -58,9 +59,9 @@ def test_autoreset_redraws_during_training(tiny_scenario, tiny_config):
     # Wide factors (data 0.1 to 1.9 times) and 3 steps: some rows end, some do not.
     disrupt = DisruptionConfig(("environment-uniform:0.9",), nominal_share=0.0)
     cfg = dataclasses.replace(tiny_config, disrupt=disrupt, total_steps=256, rollout_steps=3)
-    run = ppo._Run(tiny_scenario, cfg)
+    run = RunState(tiny_scenario, cfg)
     first = run.disrupted.rows.factors.clone()
-    roll = ppo._rollout(run)
+    roll = ppo.collect_rollout(run)
     ended = roll["ended"].any(dim=0)
     assert bool(ended.any()) and not bool(ended.all())
     now = run.disrupted.rows.factors
@@ -133,3 +134,68 @@ def test_training_under_disruption_improves_the_disrupted_ect(tiny_scenario, tin
     plain_ect = evaluate_rows(tiny_scenario, plain.net, test_rows, torch.Generator()).mean().item()
     robust_ect = evaluate_rows(tiny_scenario, robust.net, test_rows, torch.Generator()).mean().item()
     assert robust_ect < 0.85 * plain_ect, (plain_ect, robust_ect)
+
+
+def test_best_worst_weight_scores_the_searched_worst_case(tiny_scenario, tiny_config):
+    """With a worst-case weight, a search's update is scored (1 - w) x the evaluation score +
+    w x the worst ECT found; updates without a search are no candidates (score as before), and
+    the last update searches so that it can be compared."""
+    w = 0.4
+    disrupt = DisruptionConfig(
+        ("environment-uniform:0.5", "failure:0.5"),
+        nominal_share=0.5,
+        adversarial_every=3,
+        adversarial_vertices=8,
+        eval_episodes=8,
+        best_worst_weight=w,
+    )
+    cfg = dataclasses.replace(tiny_config, total_steps=16 * 16 * 7, disrupt=disrupt, eval_every=1)
+    curve = train(tiny_scenario, cfg).curve
+    searched = [r for r in curve if any(k.startswith("worst_") for k in r)]
+    assert [r["update"] for r in searched] == [3, 6, 7]
+    for r in curve:
+        mix = 0.5 * r["eval_ect"] + 0.5 * r["eval_disrupted_ect"]
+        if r in searched:
+            worst = max(r["worst_environment-uniform:0.5"], r["worst_failure:0.5"])
+            assert r["eval_score"] == pytest.approx((1 - w) * mix + w * worst, rel=1e-12)
+        else:
+            assert r["eval_score"] == pytest.approx(mix, rel=1e-12)
+    with pytest.raises(ValueError, match="needs the adversarial search"):
+        DisruptionConfig(("environment-uniform:0.5",), best_worst_weight=0.5)
+
+
+def test_rho_bound_coef_pulls_a_mean_rho_far_above_the_limit_back(tiny_scenario, tiny_config):
+    """polar_clip with the mean rho output at 3 (rho_max 1): every sample flies at full speed,
+    so PPO alone leaves the output where it is; the bound penalty brings it to the limit."""
+    base = dataclasses.replace(tiny_config, total_steps=16 * 16 * 16, init_rho_bias=3.0, init_log_std=-3.0, lr=1e-2)
+    obs = BatchedEnv(tiny_scenario, 1).observe(BatchedEnv(tiny_scenario, 1).initial_state()).to(torch.float32)
+
+    def rho_out(coef: float) -> float:
+        net = train(tiny_scenario, dataclasses.replace(base, rho_bound_coef=coef, keep_best=False)).net
+        with torch.no_grad():
+            return float(net.mean_output(obs)[0, 0])
+
+    free, bound = rho_out(0.0), rho_out(1.0)
+    assert free > 2.5, free
+    assert bound < 1.3, bound
+
+
+def test_the_nominal_share_follows_the_nominal_constraint(tiny_scenario):
+    """A dual step per evaluation: the share of undisrupted rows rises by step x the relative
+    excess over the cap, never under the configured share nor over 0.95; the draws use it,
+    and a checkpoint keeps it."""
+    cfg = DisruptionConfig(("delay:1",), nominal_share=0.3, best_nominal_max=10.0, nominal_share_step=5.0)
+    training = DisruptedTraining(tiny_scenario, cfg, 4, seed=0, nominal_steps=4)
+    assert training.adapt_nominal_share(11.0) == pytest.approx(0.8)
+    rows = training.mixture.draw(20_000, torch.Generator().manual_seed(0), nominal_steps=4)
+    assert float((rows.component == NOMINAL).double().mean()) == pytest.approx(0.8, abs=0.01)
+    assert training.adapt_nominal_share(11.0) == MAX_NOMINAL_SHARE
+    saved = training.payload()
+    assert training.adapt_nominal_share(9.0) == pytest.approx(MAX_NOMINAL_SHARE - 0.5)
+    assert training.adapt_nominal_share(5.0) == 0.3
+    training.restore(saved)
+    assert training.mixture.nominal_share == MAX_NOMINAL_SHARE
+    fixed = DisruptedTraining(tiny_scenario, dataclasses.replace(cfg, nominal_share_step=0.0), 4, 0, 4)
+    assert fixed.adapt_nominal_share(20.0) == 0.3
+    with pytest.raises(ValueError, match="set it"):
+        DisruptionConfig(("delay:1",), nominal_share_step=1.0)
