@@ -71,7 +71,7 @@ class _Heads:
     serialised once; any other Job is serialised afresh. An entry holds its Job, so that no other
     object can take its id while it is kept."""
 
-    def __init__(self, size: int = 1024) -> None:
+    def __init__(self, size: int = 256) -> None:
         self.size = size
         self._kept: dict[tuple[int, bool | None], tuple[Job, str]] = {}
         self._lock = threading.Lock()  # the API serialises on its event loop and in its threadpool

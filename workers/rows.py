@@ -57,11 +57,12 @@ class DecodedJobs:
     """`job_from(row, TEXT_DECODE)`, kept for the last `size` rows by their values: a job polled
     while it waits, or after it ended, reads back the same row every time, and decoding it (the
     payload validated from its text) cost more than reading it (docs/benchmarks.md, API). A row
-    that differs in any column is decoded afresh; one whose decoding raises is not kept. The Job
-    handed back is shared by every reader of that row: Job is frozen, and its payload is read,
-    never written."""
+    that differs in any column is decoded afresh; one whose decoding raises is not kept, nor a
+    running job's (its heartbeat and progress change the row between polls). The Job handed
+    back is shared by every reader of that row: Job is frozen, and its payload is read, never
+    written."""
 
-    def __init__(self, size: int = 1024) -> None:
+    def __init__(self, size: int = 256) -> None:
         self.size = size
         self._jobs: dict[tuple[Any, ...], Job] = {}
         self._lock = threading.Lock()  # the API reads on its event loop and in its threadpool
@@ -75,10 +76,11 @@ class DecodedJobs:
         if found is not None:
             return found
         job = job_from(row, TEXT_DECODE)
-        with self._lock:
-            while len(self._jobs) >= self.size:
-                del self._jobs[next(iter(self._jobs))]  # the oldest kept first
-            self._jobs[key] = job
+        if job.status is not JobStatus.RUNNING:
+            with self._lock:
+                while len(self._jobs) >= self.size:
+                    del self._jobs[next(iter(self._jobs))]  # the oldest kept first
+                self._jobs[key] = job
         return job
 
 

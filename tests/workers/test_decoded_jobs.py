@@ -32,9 +32,11 @@ def test_an_unchanged_row_gives_the_same_job_and_a_changed_one_a_new_job() -> No
     first = kept.job(_row())
     assert first == job_from(_row(), TEXT_DECODE)
     assert kept.job(_row()) is first  # equal values in fresh objects, as the driver gives them
-    for change in ({"status": "running"}, {"progress": 0.5}, {"payload": make_payload(2).model_dump_json()}):
+    for change in ({"status": "failed"}, {"progress": 0.5}, {"payload": make_payload(2).model_dump_json()}):
         other = kept.job(_row(**change))
         assert other is not first and other == job_from(_row(**change), TEXT_DECODE)
+    running = _row(status="running", progress=0.5)
+    assert kept.job(running) == job_from(running, TEXT_DECODE) and kept.job(running) is not kept.job(running)
     assert kept.job(_row(extra=None)) is not first  # another column, even a null one
 
 
