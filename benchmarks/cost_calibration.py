@@ -1,27 +1,34 @@
 """Calibrate the cost model (harvest_core.evaluation.cost) on this machine, and check it on every
 calibration request and on held-out ones, all measured in one run.
 
-    .venv/bin/python benchmarks/cost_calibration.py --check-only       # check the shipped coefficients
-    .venv/bin/python benchmarks/cost_calibration.py --out /tmp/c.json  # measure, fit, check the fit
+    .venv/bin/python benchmarks/cost_calibration.py --check-only          # check the shipped coefficients
+    .venv/bin/python benchmarks/cost_calibration.py --out "$TMPDIR/c.json"  # measure, fit, check the fit
     .venv/bin/python benchmarks/cost_calibration.py --out harvest_core/evaluation/cost_coefficients.json
 
 1. Measure: `evaluate` on the calibration requests (CALIBRATION: every kind of work the model
    counts; every attack and disruption of the registry; learned and optimal on large scenarios;
    a lattice head) and the held-out ones (CHECK: other scenarios, sizes and settings, none of
-   them in the fit). CPU time of this process (time.process_time), one torch thread. The
-   requests run in rounds, each request once a round, --repeats rounds; each request's figure
-   is the median of its rounds, so a change in the machine's load during the run falls on
-   every request alike rather than on the few that ran then. A probe request (PROBE) runs
-   every round too: its median against the one recorded at the fit says how much slower this
-   machine is now than then (printed; --normalise divides the measured times by it).
+   them in the fit). CPU time of this process (time.process_time), one torch thread and one
+   BLAS thread (as a worker runs), each run after a gc.collect() (the request before pays for
+   its own garbage, not this one). The requests run in rounds, each request once a round,
+   --repeats rounds; each request's figure is the median of its rounds, so a change in the
+   machine's load during the run falls on every request alike rather than on the few that ran
+   then. A probe request (PROBE) runs every round too: its median against the one recorded at
+   the fit says how much slower this machine is now than then (printed; --normalise divides
+   the measured times by it).
 2. Fit (unless --check-only): seconds per unit >= 0 by non-negative least squares on relative
    errors, over the calibration requests; writes them with the probe's figure to --out (the
    shipped file only when asked: harvest_core/evaluation/cost_coefficients.json).
 3. Check: estimate / CPU for every request, calibration and held-out; exit 1 when any is
    outside 1 +- --tolerance (0.3), naming it.
 
-Random policies of each scenario's shape: a random policy never completes, so every episode
-runs to max_steps, the case the estimate prices. Not priced, so not here: `certify_ect` (its
+Random policies of each scenario's shape, on the scenario with DATA_SCALE times each target's
+data: no target completes, so every episode runs to max_steps with every agent-target pair
+still needed, the case the estimate prices (its upper bound). With the presets' own data a
+random policy completes targets on long episodes and the channel skips their pairs: on
+field-10x60 at its 350 steps, 46 % of the pairs were still needed, and uniform at 500 episodes
+took 2.24-2.28 s of CPU against 2.74-2.83 s with no target complete (20:36 UTC, load 2.6;
+estimate 2.70 s). Not priced, so not here: `certify_ect` (its
 reachability splits and bisects as far as the proof gets: 15 to 51 s of CPU on paper-4 for
 the same request shape, measured; docs/benchmarks.md). After a change to the evaluator's
 speed, rerun the last command and commit the file.
@@ -30,6 +37,7 @@ speed, rerun the last command and commit the file.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import platform
 import statistics
@@ -44,6 +52,7 @@ import numpy as np
 
 Case = dict[str, Any]
 COMMAND = "python benchmarks/cost_calibration.py"
+DATA_SCALE = 1000.0
 
 
 def _case(
@@ -129,13 +138,18 @@ WARM: list[Case] = [
 def _scenario(ref: str, steps: int | None) -> Any:
     from harvest_core.sim.scenario import PRESETS, parse_scenario
     from harvest_core.sim.scenario_families import family_scenario
+    from harvest_wire.scenario import MAX_DATA
 
     if ref.startswith("family:"):
         agents, targets, layout = ref.removeprefix("family:").split(",")
         scenario = parse_scenario(family_scenario(int(agents), int(targets), layout))  # type: ignore[arg-type]
     else:
         scenario = PRESETS[ref]
-    return scenario if steps is None else scenario.model_copy(update={"max_steps": steps})
+    # Every target holds DATA_SCALE times its data, so none completes: the case the estimate
+    # prices (the channel skips a complete target's pairs; see the module's docstring).
+    targets = [t.model_copy(update={"data": min(MAX_DATA, t.data * DATA_SCALE)}) for t in scenario.targets]
+    update: dict[str, Any] = {"targets": targets} | ({} if steps is None else {"max_steps": steps})
+    return scenario.model_copy(update=update)
 
 
 def prepared(case: Case) -> tuple[Any, Any, list[Any]]:
@@ -162,6 +176,10 @@ def units(case: Case) -> list[float]:
 def _run(case: Case, scenario: Any, bundle: Any) -> float:
     from harvest_core.evaluation.evaluate import evaluate
 
+    # The garbage of the request before is collected now, not inside this one's timing: a
+    # one-episode clusters-16x64 request took 0.046-0.061 s of CPU right after the 200-episode
+    # 256 x 256 one, 0.027-0.028 s after a gc.collect() (20:26 UTC, load about 3).
+    gc.collect()
     start = time.process_time()
     evaluate(
         scenario,
@@ -226,6 +244,7 @@ def table(cases: Sequence[Case], cpu: Sequence[float], estimated: Sequence[float
 
 def main(argv: list[str] | None = None) -> int:
     import torch
+    from threadpoolctl import threadpool_limits
 
     from harvest_core import __version__
     from harvest_core.evaluation.cost import COEFFICIENTS_PATH, FEATURES, Coefficients
@@ -242,6 +261,10 @@ def main(argv: list[str] | None = None) -> int:
     if not args.check_only and args.out is None:
         parser.error("a fit needs --out FILE (harvest_core/evaluation/cost_coefficients.json to ship it)")
     torch.set_num_threads(1)
+    # One BLAS thread too, as a worker runs (workers.worker): numpy's second OpenBLAS thread spins
+    # on the other core, and the certificate's products made one request cost 0.38-1.61 s of CPU
+    # instead of a steady 0.32 s (clusters-16x64, 256 x 256, 200 episodes, uniform).
+    blas = threadpool_limits(limits=1, user_api="blas")
     cases = [*CALIBRATION, *CHECK, PROBE]
     print(f"load average before: {' '.join(f'{v:.2f}' for v in _load())}; {len(cases)} requests x {args.repeats}")
     cpu, rounds = measure(cases, args.repeats)
@@ -288,6 +311,7 @@ def main(argv: list[str] | None = None) -> int:
     for i in bad:
         print(f"OFF: {label(cases[i])}: estimate / CPU {ratios[i]:.2f}")
     print(f"within +-{args.tolerance:.0%} of CPU time on all {len(ratios)}: " + ("yes" if not bad else "NO"))
+    blas.restore_original_limits()
     return 1 if bad else 0
 
 

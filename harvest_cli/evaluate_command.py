@@ -44,14 +44,16 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     bundle = load_bundle(args.policy)  # imports torch, to hand the tensors over
 
     import torch
+    from threadpoolctl import threadpool_limits
 
     from harvest_cli.progress import ProgressBar
     from harvest_core.allocation import buffers_kept
     from harvest_core.evaluation.evaluate import evaluate
 
-    # One thread, as the workers use: the same request then gives the same bits from the CLI
-    # and from the service (multi-threaded reductions may round differently).
+    # One thread, torch's and BLAS's, as the workers use: the same request then gives the same
+    # bits from the CLI and from the service (multi-threaded reductions may round differently).
     torch.set_num_threads(1)
+    threadpool_limits(limits=1, user_api="blas")
     bar = ProgressBar("evaluate", enabled=not args.quiet)
     radius = radius_request(args)
     if args.estimate:

@@ -343,9 +343,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s[%(process)d] %(levelname)s %(message)s")
     import torch
+    from threadpoolctl import threadpool_limits
 
-    # Workers are processes, several a machine: one intra-op thread each avoids oversubscription.
+    # Workers are processes, several a machine: one intra-op thread each avoids oversubscription,
+    # numpy's BLAS included (its second thread spins: a certificate's products cost up to 5x the
+    # CPU time, benchmarks/cost_calibration.py), as the cost model's estimates assume.
     torch.set_num_threads(1)
+    threadpool_limits(limits=1, user_api="blas")
     settings = WorkerSettings()
     store = JobStore(Database(settings.database_url, busy_timeout_s=settings.sqlite_busy_timeout_seconds, pool_size=2))
     run_job = _load_callable(args.run_job) if args.run_job else run_evaluation

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from harvest_core.attacks import ATTACKS
-from harvest_core.evaluation.cost import FEATURES, Network, estimate, load_coefficients, request_work
+from harvest_core.evaluation.cost import FEATURES, Network, Work, estimate, load_coefficients, request_work
 from harvest_core.evaluation.evaluate import check_request
 from harvest_core.sim.scenario import PRESETS
 
@@ -76,3 +76,29 @@ def test_the_shipped_coefficients_price_every_attack(attack) -> None:
         coefficients,
     ).parts
     assert parts["conditions"] > 0
+
+
+def test_the_check_on_a_tiny_case_passes_within_the_bar_and_names_a_request_off(
+    calibration, monkeypatch, capsys
+) -> None:
+    """main() end to end on tiny requests, their CPU time stood in by the shipped estimate
+    times a known factor: --check-only exits 0 within +-30 %, 1 naming the request outside."""
+    tiny = calibration._case("paper-4-targets", 5, 3, ("uniform",), (0.05,))
+    other = calibration._case("paper-5-targets", 5, 2)
+    monkeypatch.setattr(calibration, "CALIBRATION", [tiny])
+    monkeypatch.setattr(calibration, "CHECK", [other])
+    monkeypatch.setattr(calibration, "PROBE", tiny)
+    monkeypatch.setattr(calibration, "WARM", [])
+    priced = load_coefficients()
+    factors = {calibration.label(tiny): 1.2, calibration.label(other): 1.0}
+
+    def run(case, scenario, bundle):  # the estimate, off by the case's factor
+        return factors[calibration.label(case)] * priced.price(
+            sum((p.work for p in calibration.prepared(case)[2]), Work())
+        )
+
+    monkeypatch.setattr(calibration, "_run", run)
+    assert calibration.main(["--check-only", "--repeats", "1"]) == 0
+    factors[calibration.label(other)] = 1.5  # estimate / CPU 0.67
+    assert calibration.main(["--check-only", "--repeats", "1"]) == 1
+    assert f"OFF: {calibration.label(other)}: estimate / CPU 0.67" in capsys.readouterr().out

@@ -224,3 +224,28 @@ def test_environment_worst_beyond_enumeration_is_priced_by_rounds_of_flips() -> 
     # 2^15 vertices, over the limit: the restarts' rollout and 9 rounds of flips.
     assert flown() == (1 + 9) * PRESETS["paper-5-targets"].max_steps
     assert flown({"max_vertices": 2**15}) == 1 * PRESETS["paper-5-targets"].max_steps  # every vertex, one batch
+
+
+def test_activations_are_counted_per_hidden_unit_of_every_pass() -> None:
+    """The hidden units' activations of each pass, priced apart from the multiply-adds: a
+    uniform condition passes each row twice a step (the action and the clean one), the nominal
+    condition's one row once, the certificate CERT_ACTIVATIONS times per state and unit."""
+    from harvest_core.evaluation.cost_work import CERT_ACTIVATIONS
+
+    acts = Coefficients({"act": 1.0})
+    steps, hidden = SMALL.max_steps, 64 + 64
+    parts = estimate(request_work(SMALL, check_request(["uniform"], [0.05]), NET, 100), acts).parts
+    assert parts["conditions"] == steps * hidden * (1 + 2 * 100)
+    assert parts["certificates"] == steps * hidden * CERT_ACTIVATIONS
+    wide = Network(3, 4, [10, 256, 256, 6])  # 4x the units, 16x the multiply-adds
+    assert seconds(net=wide, coefficients=acts) == 4 * seconds(coefficients=acts)
+
+
+def test_a_pair_costs_the_same_at_every_batch_size() -> None:
+    """No cache-spill term: the channel works in chunks of pairs that stay in cache."""
+    per_episode = [
+        estimate(request_work(SMALL, check_request(["uniform"], [0.05]), NET, e), ONES).parts["conditions"]
+        - estimate(request_work(SMALL, check_request([], []), NET, e), ONES).parts["conditions"]
+        for e in (10, 100, 10_000)
+    ]
+    assert per_episode[1] - per_episode[0] == pytest.approx((per_episode[2] - per_episode[1]) / 110)
