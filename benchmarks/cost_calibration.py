@@ -113,6 +113,9 @@ CALIBRATION: list[Case] = [
     _case(SMALL, 100, 100, own={"action-optimal": [0.1]}, settings={"action-optimal": {"generations": 10}}),
     # A lattice head (5^3 outputs): its shift certificate and argmax margin.
     _case(SMALL, 100, 400, ("uniform",), (0.05,), head="lattice"),
+    # A wide network, whose passes are multiply-adds more than activations (policies may be
+    # up to 4,096 wide: without it the fit can price a multiply-add at 0).
+    _case(SMALL, 100, 400, ("uniform",), (0.05,), hidden=(512, 512)),
 ]
 # Held out of the fit: other scenarios, lengths, sizes and settings.
 CHECK: list[Case] = [
@@ -126,6 +129,7 @@ CHECK: list[Case] = [
     _case(SMALL, None, 100, own={"failure": [0.3]}),
     _case(FIELD, 100, 100, own={"action-optimal": [0.1]}, settings={"action-optimal": {"generations": 3}}),
     _case(P5, None, 200, ("uniform", "pgd"), (0.05,), head="lattice", hidden=(128, 128)),
+    _case(FIELD, 60, 100, ("uniform",), (0.05,), hidden=(1024, 1024)),
 ]
 PROBE: Case = _case(SMALL, 100, 400, ("uniform",), (0.05,))
 WARM: list[Case] = [

@@ -14,9 +14,9 @@ What the counts assume, and why:
 - A pair costs the same at any batch size: the channel's compiled loop works in chunks of
   about 8,192 pairs (harvest_core.sim.channel_kernels), so a large batch does not spill out of
   the caches (field-10x60, 50 steps: 12.9 us a row-step from 100 to 4,000 rows, measured).
-- An activation (tanh) is priced apart from the multiply-adds: one costs about as much as
-  140 multiply-adds of a batched matrix product (clusters-16x64, 256 x 256, measured), so a
-  narrow network's passes are mostly its activations."""
+- An activation (tanh) is priced apart from the multiply-adds: one cost about as much as 135
+  multiply-adds of a batched matrix product (clusters-16x64, 256 x 256, 200 episodes: 4.5 ns
+  against 0.034 ns, measured), so a narrow network's passes are mostly its activations."""
 
 from __future__ import annotations
 
