@@ -20,7 +20,8 @@ calibration request and on held-out ones, all measured in one run.
    errors, over the calibration requests; writes them with the probe's figure to --out (the
    shipped file only when asked: harvest_core/evaluation/cost_coefficients.json).
 3. Check: estimate / CPU for every request, calibration and held-out; exit 1 when any is
-   outside 1 +- --tolerance (0.3), naming it.
+   outside 1 +- --tolerance (0.3), naming it; a request under --floor (FLOOR_S, 0.2) CPU
+   seconds is off only when its estimate is more than tolerance x floor (0.06 s) from it.
 
 Random policies of each scenario's shape, on the scenario with DATA_SCALE times each target's
 data: no target completes, so every episode runs to max_steps with every agent-target pair
@@ -39,6 +40,7 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import math
 import platform
 import statistics
 import sys
@@ -53,6 +55,11 @@ import numpy as np
 Case = dict[str, Any]
 COMMAND = "python benchmarks/cost_calibration.py"
 DATA_SCALE = 1000.0
+# Below this many CPU seconds a request is judged on absolute error, tolerance x FLOOR_S: the
+# machine's own noise is that large there. paper-4-targets failure 0.3 (100 steps, three
+# rollouts of 1-3 rows) took 0.136-0.244 s in eight runs in one process (21:03 UTC, load 3.3),
+# and its median of 3 rounds 0.128-0.174 s in four processes, with the same estimate (0.184 s).
+FLOOR_S = 0.2
 
 
 def _case(
@@ -219,9 +226,16 @@ def fit(x: np.ndarray, seconds: np.ndarray) -> np.ndarray:
     return w / scale
 
 
-def off(ratios: Sequence[float], tolerance: float) -> list[int]:
-    """Indices of the ratios estimate / measured outside 1 +- tolerance."""
-    return [i for i, r in enumerate(ratios) if not (1 - tolerance <= r <= 1 + tolerance)]
+def off(ratios: Sequence[float], tolerance: float, cpu: Sequence[float] | None = None, floor: float = 0.0) -> list[int]:
+    """Indices of the ratios estimate / measured outside 1 +- tolerance; a request measured
+    under `floor` CPU seconds (`cpu`, each request's) is off only when its estimate is more
+    than tolerance x floor seconds from its CPU time (see FLOOR_S)."""
+    cpu = cpu if cpu is not None else [math.inf] * len(ratios)
+    return [
+        i
+        for i, (r, c) in enumerate(zip(ratios, cpu, strict=True))
+        if not (1 - tolerance <= r <= 1 + tolerance) and not (c < floor and abs(r - 1) * c <= tolerance * floor)
+    ]
 
 
 def label(case: Case) -> str:
@@ -259,6 +273,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--coefficients", type=Path, default=COEFFICIENTS_PATH, help="the file --check-only checks")
     parser.add_argument("--out", type=Path, help="where the fit is written (required unless --check-only)")
     parser.add_argument("--tolerance", type=float, default=0.3, help="the bar: |estimate / CPU - 1| at most this")
+    parser.add_argument(
+        "--floor", type=float, default=FLOOR_S, help="CPU s below which the bar is tolerance x floor seconds"
+    )
     parser.add_argument("--normalise", action="store_true", help="divide measured times by the probe's slow-down")
     parser.add_argument("--json", type=Path, help="also write the measured figures here")
     args = parser.parse_args(argv)
@@ -307,14 +324,15 @@ def main(argv: list[str] | None = None) -> int:
     Coefficients({f: float(v) for f, v in zip(FEATURES, per_unit, strict=True)})  # the same prices as estimate()
     ratios = table(CALIBRATION, cpu[:n], estimated[:n], "calibration requests (the fit's)")
     ratios += table(CHECK, cpu[n:], estimated[n:], "held-out requests (not in the fit)")
-    bad = off(ratios, args.tolerance)
+    bad = off(ratios, args.tolerance, cpu, args.floor)
     figures |= {"requests": [label(c) for c in cases[:-1]], "cpu_s": cpu, "estimate_s": estimated, "ratios": ratios}
     if args.json:
         args.json.write_text(json.dumps(figures, indent=2) + "\n")
     print(f"load average after: {' '.join(f'{v:.2f}' for v in _load())}")
     for i in bad:
         print(f"OFF: {label(cases[i])}: estimate / CPU {ratios[i]:.2f}")
-    print(f"within +-{args.tolerance:.0%} of CPU time on all {len(ratios)}: " + ("yes" if not bad else "NO"))
+    bar = f"+-{args.tolerance:.0%} of CPU time (+-{args.tolerance * args.floor:.2g} s under {args.floor:.2g} s)"
+    print(f"within {bar} on all {len(ratios)}: " + ("yes" if not bad else "NO"))
     blas.restore_original_limits()
     return 1 if bad else 0
 

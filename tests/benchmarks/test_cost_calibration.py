@@ -56,6 +56,14 @@ def test_the_check_flags_what_is_off_and_only_that(calibration) -> None:
     assert calibration.off([1.0, 0.71, 1.29, 0.69, 1.31, 2.0], 0.3) == [3, 4, 5]
 
 
+def test_under_the_floor_the_bar_is_absolute(calibration) -> None:
+    """Below 0.2 s of CPU a request may be off by 0.3 x 0.2 = 0.06 s, not by 30 %."""
+    ratios, cpu = [1.36, 1.36, 0.5, 2.0, 0.69], [0.135, 0.3, 0.05, 0.1, 0.19]
+    assert calibration.off(ratios, 0.3, cpu, 0.2) == [1, 3]  # 0.3 s is over it; 0.1 s off by 0.1 s
+    assert calibration.off(ratios, 0.3, cpu, 0.0) == [0, 1, 2, 3, 4]
+    assert calibration.FLOOR_S == 0.2
+
+
 def test_every_attack_of_the_registry_is_calibrated_and_the_held_out_requests_are_not_in_the_fit(calibration) -> None:
     fitted = {a for c in calibration.CALIBRATION for a in c["attacks"]} | {"none"}
     assert fitted == set(ATTACKS)
@@ -98,7 +106,10 @@ def test_the_check_on_a_tiny_case_passes_within_the_bar_and_names_a_request_off(
         )
 
     monkeypatch.setattr(calibration, "_run", run)
-    assert calibration.main(["--check-only", "--repeats", "1"]) == 0
+    relative = ["--check-only", "--repeats", "1", "--floor", "0"]
+    assert calibration.main(relative) == 0
     factors[calibration.label(other)] = 1.5  # estimate / CPU 0.67
-    assert calibration.main(["--check-only", "--repeats", "1"]) == 1
+    assert calibration.main(relative) == 1
     assert f"OFF: {calibration.label(other)}: estimate / CPU 0.67" in capsys.readouterr().out
+    # Both are far under the 0.2 s floor: within 0.06 s, so the default check passes.
+    assert calibration.main(["--check-only", "--repeats", "1"]) == 0
