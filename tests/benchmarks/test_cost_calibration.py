@@ -1,5 +1,6 @@
 """benchmarks/cost_calibration.py without timing anything: the fit recovers known prices from
-synthetic measurements, the check flags a request off by more than the tolerance, the
+synthetic measurements, the check flags a request off by more than the tolerance (an absolute
+one under the floor), main() checks tiny requests end to end with stood-in CPU times, the
 calibration set covers every attack of the registry and determines every price, the held-out
 requests are not in it, and the shipped coefficients price every attack."""
 
