@@ -1,27 +1,35 @@
 """Calibrate the cost model (harvest_core.evaluation.cost) on this machine, and check it on every
 calibration request and on held-out ones, all measured in one run.
 
-    .venv/bin/python benchmarks/cost_calibration.py --check-only       # check the shipped coefficients
-    .venv/bin/python benchmarks/cost_calibration.py --out /tmp/c.json  # measure, fit, check the fit
+    .venv/bin/python benchmarks/cost_calibration.py --check-only          # check the shipped coefficients
+    .venv/bin/python benchmarks/cost_calibration.py --out "$TMPDIR/c.json"  # measure, fit, check the fit
     .venv/bin/python benchmarks/cost_calibration.py --out harvest_core/evaluation/cost_coefficients.json
 
 1. Measure: `evaluate` on the calibration requests (CALIBRATION: every kind of work the model
    counts; every attack and disruption of the registry; learned and optimal on large scenarios;
    a lattice head) and the held-out ones (CHECK: other scenarios, sizes and settings, none of
-   them in the fit). CPU time of this process (time.process_time), one torch thread. The
-   requests run in rounds, each request once a round, --repeats rounds; each request's figure
-   is the median of its rounds, so a change in the machine's load during the run falls on
-   every request alike rather than on the few that ran then. A probe request (PROBE) runs
-   every round too: its median against the one recorded at the fit says how much slower this
-   machine is now than then (printed; --normalise divides the measured times by it).
+   them in the fit). CPU time of this process (time.process_time), one torch thread and one
+   BLAS thread (as a worker runs), each run after a gc.collect() (the request before pays for
+   its own garbage, not this one). The requests run in rounds, each request once a round,
+   --repeats rounds; each request's figure is the median of its rounds, so a change in the
+   machine's load during the run falls on every request alike rather than on the few that ran
+   then. A probe request (PROBE) runs every round too: its median against the one recorded at
+   the fit says how much slower this machine is now than then (printed; --normalise divides
+   the measured times by it).
 2. Fit (unless --check-only): seconds per unit >= 0 by non-negative least squares on relative
    errors, over the calibration requests; writes them with the probe's figure to --out (the
    shipped file only when asked: harvest_core/evaluation/cost_coefficients.json).
 3. Check: estimate / CPU for every request, calibration and held-out; exit 1 when any is
-   outside 1 +- --tolerance (0.3), naming it.
+   outside 1 +- --tolerance (0.3), naming it; a request under --floor (FLOOR_S, 0.2) CPU
+   seconds is off only when its estimate is more than tolerance x floor (0.06 s) from it.
 
-Random policies of each scenario's shape: a random policy never completes, so every episode
-runs to max_steps, the case the estimate prices. Not priced, so not here: `certify_ect` (its
+Random policies of each scenario's shape, on the scenario with DATA_SCALE times each target's
+data: no target completes, so every episode runs to max_steps with every agent-target pair
+still needed, the case the estimate prices (its upper bound). With the presets' own data a
+random policy completes targets on long episodes and the channel skips their pairs: on
+field-10x60 at its 350 steps, 46 % of the pairs were still needed, and uniform at 500 episodes
+took 2.24-2.28 s of CPU against 2.74-2.83 s with no target complete (20:36 UTC, load 2.6;
+estimate 2.70 s). Not priced, so not here: `certify_ect` (its
 reachability splits and bisects as far as the proof gets: 15 to 51 s of CPU on paper-4 for
 the same request shape, measured; docs/benchmarks.md). After a change to the evaluator's
 speed, rerun the last command and commit the file.
@@ -30,7 +38,9 @@ speed, rerun the last command and commit the file.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
+import math
 import platform
 import statistics
 import sys
@@ -44,6 +54,12 @@ import numpy as np
 
 Case = dict[str, Any]
 COMMAND = "python benchmarks/cost_calibration.py"
+DATA_SCALE = 1000.0
+# Below this many CPU seconds a request is judged on absolute error, tolerance x FLOOR_S: the
+# machine's own noise is that large there. paper-4-targets failure 0.3 (100 steps, three
+# rollouts of 1-3 rows) took 0.136-0.244 s in eight runs in one process (21:03 UTC, load 3.3),
+# and its median of 3 rounds 0.128-0.174 s in four processes, with the same estimate (0.184 s).
+FLOOR_S = 0.2
 
 
 def _case(
@@ -104,6 +120,9 @@ CALIBRATION: list[Case] = [
     _case(SMALL, 100, 100, own={"action-optimal": [0.1]}, settings={"action-optimal": {"generations": 10}}),
     # A lattice head (5^3 outputs): its shift certificate and argmax margin.
     _case(SMALL, 100, 400, ("uniform",), (0.05,), head="lattice"),
+    # A wide network, whose passes are multiply-adds more than activations (policies may be
+    # up to 4,096 wide: without it the fit can price a multiply-add at 0).
+    _case(SMALL, 100, 400, ("uniform",), (0.05,), hidden=(512, 512)),
 ]
 # Held out of the fit: other scenarios, lengths, sizes and settings.
 CHECK: list[Case] = [
@@ -117,6 +136,7 @@ CHECK: list[Case] = [
     _case(SMALL, None, 100, own={"failure": [0.3]}),
     _case(FIELD, 100, 100, own={"action-optimal": [0.1]}, settings={"action-optimal": {"generations": 3}}),
     _case(P5, None, 200, ("uniform", "pgd"), (0.05,), head="lattice", hidden=(128, 128)),
+    _case(FIELD, 60, 100, ("uniform",), (0.05,), hidden=(1024, 1024)),
 ]
 PROBE: Case = _case(SMALL, 100, 400, ("uniform",), (0.05,))
 WARM: list[Case] = [
@@ -129,13 +149,18 @@ WARM: list[Case] = [
 def _scenario(ref: str, steps: int | None) -> Any:
     from harvest_core.sim.scenario import PRESETS, parse_scenario
     from harvest_core.sim.scenario_families import family_scenario
+    from harvest_wire.scenario import MAX_DATA
 
     if ref.startswith("family:"):
         agents, targets, layout = ref.removeprefix("family:").split(",")
         scenario = parse_scenario(family_scenario(int(agents), int(targets), layout))  # type: ignore[arg-type]
     else:
         scenario = PRESETS[ref]
-    return scenario if steps is None else scenario.model_copy(update={"max_steps": steps})
+    # Every target holds DATA_SCALE times its data, so none completes: the case the estimate
+    # prices (the channel skips a complete target's pairs; see the module's docstring).
+    targets = [t.model_copy(update={"data": min(MAX_DATA, t.data * DATA_SCALE)}) for t in scenario.targets]
+    update: dict[str, Any] = {"targets": targets} | ({} if steps is None else {"max_steps": steps})
+    return scenario.model_copy(update=update)
 
 
 def prepared(case: Case) -> tuple[Any, Any, list[Any]]:
@@ -162,6 +187,10 @@ def units(case: Case) -> list[float]:
 def _run(case: Case, scenario: Any, bundle: Any) -> float:
     from harvest_core.evaluation.evaluate import evaluate
 
+    # The garbage of the request before is collected now, not inside this one's timing: a
+    # one-episode clusters-16x64 request took 0.046-0.061 s of CPU right after the 200-episode
+    # 256 x 256 one, 0.027-0.028 s after a gc.collect() (20:26 UTC, load about 3).
+    gc.collect()
     start = time.process_time()
     evaluate(
         scenario,
@@ -197,9 +226,16 @@ def fit(x: np.ndarray, seconds: np.ndarray) -> np.ndarray:
     return w / scale
 
 
-def off(ratios: Sequence[float], tolerance: float) -> list[int]:
-    """Indices of the ratios estimate / measured outside 1 +- tolerance."""
-    return [i for i, r in enumerate(ratios) if not (1 - tolerance <= r <= 1 + tolerance)]
+def off(ratios: Sequence[float], tolerance: float, cpu: Sequence[float] | None = None, floor: float = 0.0) -> list[int]:
+    """Indices of the ratios estimate / measured outside 1 +- tolerance; a request measured
+    under `floor` CPU seconds (`cpu`, each request's) is off only when its estimate is more
+    than tolerance x floor seconds from its CPU time (see FLOOR_S)."""
+    cpu = cpu if cpu is not None else [math.inf] * len(ratios)
+    return [
+        i
+        for i, (r, c) in enumerate(zip(ratios, cpu, strict=True))
+        if not (1 - tolerance <= r <= 1 + tolerance) and not (c < floor and abs(r - 1) * c <= tolerance * floor)
+    ]
 
 
 def label(case: Case) -> str:
@@ -226,6 +262,7 @@ def table(cases: Sequence[Case], cpu: Sequence[float], estimated: Sequence[float
 
 def main(argv: list[str] | None = None) -> int:
     import torch
+    from threadpoolctl import threadpool_limits
 
     from harvest_core import __version__
     from harvest_core.evaluation.cost import COEFFICIENTS_PATH, FEATURES, Coefficients
@@ -236,12 +273,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--coefficients", type=Path, default=COEFFICIENTS_PATH, help="the file --check-only checks")
     parser.add_argument("--out", type=Path, help="where the fit is written (required unless --check-only)")
     parser.add_argument("--tolerance", type=float, default=0.3, help="the bar: |estimate / CPU - 1| at most this")
+    parser.add_argument(
+        "--floor", type=float, default=FLOOR_S, help="CPU s below which the bar is tolerance x floor seconds"
+    )
     parser.add_argument("--normalise", action="store_true", help="divide measured times by the probe's slow-down")
     parser.add_argument("--json", type=Path, help="also write the measured figures here")
     args = parser.parse_args(argv)
     if not args.check_only and args.out is None:
         parser.error("a fit needs --out FILE (harvest_core/evaluation/cost_coefficients.json to ship it)")
     torch.set_num_threads(1)
+    # One BLAS thread too, as a worker runs (workers.worker): numpy's second OpenBLAS thread spins
+    # on the other core, and the certificate's products made one request cost 0.38-1.61 s of CPU
+    # instead of a steady 0.32 s (clusters-16x64, 256 x 256, 200 episodes, uniform).
+    blas = threadpool_limits(limits=1, user_api="blas")
     cases = [*CALIBRATION, *CHECK, PROBE]
     print(f"load average before: {' '.join(f'{v:.2f}' for v in _load())}; {len(cases)} requests x {args.repeats}")
     cpu, rounds = measure(cases, args.repeats)
@@ -280,14 +324,16 @@ def main(argv: list[str] | None = None) -> int:
     Coefficients({f: float(v) for f, v in zip(FEATURES, per_unit, strict=True)})  # the same prices as estimate()
     ratios = table(CALIBRATION, cpu[:n], estimated[:n], "calibration requests (the fit's)")
     ratios += table(CHECK, cpu[n:], estimated[n:], "held-out requests (not in the fit)")
-    bad = off(ratios, args.tolerance)
+    bad = off(ratios, args.tolerance, cpu, args.floor)
     figures |= {"requests": [label(c) for c in cases[:-1]], "cpu_s": cpu, "estimate_s": estimated, "ratios": ratios}
     if args.json:
         args.json.write_text(json.dumps(figures, indent=2) + "\n")
     print(f"load average after: {' '.join(f'{v:.2f}' for v in _load())}")
     for i in bad:
         print(f"OFF: {label(cases[i])}: estimate / CPU {ratios[i]:.2f}")
-    print(f"within +-{args.tolerance:.0%} of CPU time on all {len(ratios)}: " + ("yes" if not bad else "NO"))
+    bar = f"+-{args.tolerance:.0%} of CPU time (+-{args.tolerance * args.floor:.2g} s under {args.floor:.2g} s)"
+    print(f"within {bar} on all {len(ratios)}: " + ("yes" if not bad else "NO"))
+    blas.restore_original_limits()
     return 1 if bad else 0
 
 
