@@ -19,13 +19,12 @@ import time
 import uuid
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
-import httpx
 from pydantic import BaseModel, TypeAdapter
 
 from harvest_client.errors import WaitTimeout
-from harvest_client.transport import iter_pages, parse_answer, path_segment, retry_after, send
+from harvest_client.transport import iter_pages, new_http_client, parse_answer, path_segment, retry_after, send
 from harvest_wire.scenario import Scenario
 from harvest_wire.schemas import (
     EvaluationCheck,
@@ -38,6 +37,9 @@ from harvest_wire.schemas import (
     Readiness,
     ScenarioPublic,
 )
+
+if TYPE_CHECKING:  # httpx is imported when a client is made (transport.new_http_client)
+    import httpx
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -94,7 +96,7 @@ class HarvestClient:
         sleep: Callable[[float], None] = time.sleep,
     ) -> None:
         self._own = http is None
-        self._http = http or httpx.Client(base_url=base_url.rstrip("/"), timeout=timeout)
+        self._http = http or new_http_client(base_url.rstrip("/"), timeout)
         self._headers = {"Authorization": f"Bearer {token}"} if token else {}
         self.retries = retries
         self.backoff = backoff

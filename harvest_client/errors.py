@@ -3,12 +3,14 @@ its status, carrying the document's detail and, for a 422, each offending field'
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import httpx
 from pydantic import ValidationError
 
 from harvest_wire.problems import FieldError, ProblemDetail
+
+if TYPE_CHECKING:  # a response or headers reach these only from a client, which imported httpx
+    import httpx
 
 
 class HarvestClientError(Exception):
@@ -37,7 +39,11 @@ class ApiError(HarvestClientError):
         self.problem = problem
         self.status = problem.status
         self.detail = problem.detail
-        self.headers = headers or httpx.Headers()
+        if headers is None:
+            import httpx
+
+            headers = httpx.Headers()
+        self.headers = headers
 
     @property
     def errors(self) -> list[FieldError]:

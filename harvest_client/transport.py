@@ -7,18 +7,30 @@ cursor-paged listing walked item by item.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 from urllib.parse import quote
 
-import httpx
 from pydantic import BaseModel
 
 from harvest_client.errors import TransportError, raise_for_problem
 from harvest_wire.schemas import Page
 
+if TYPE_CHECKING:
+    import httpx
+
 M = TypeVar("M", bound=BaseModel)
 
 RETRY_STATUSES = frozenset({429, 502, 503, 504})
+
+
+def new_http_client(base_url: str, timeout: float) -> httpx.Client:
+    """The client's own HTTP connection pool. httpx is imported here, when a client is made,
+    not with the package: it is half of `import harvest_client`'s time (it loads its command
+    line's dependencies too), which a script that only reads the errors or the wire models
+    should not pay."""
+    import httpx
+
+    return httpx.Client(base_url=base_url, timeout=timeout)
 
 
 def send(
@@ -37,6 +49,8 @@ def send(
     connection error or a RETRY_STATUSES answer, waiting Retry-After (else `backoff` seconds,
     doubling). The answer, or its problem raised as an ApiError; TransportError when the
     server cannot be reached."""
+    import httpx  # loaded by new_http_client or by whoever made `http`
+
     attempt = 0
     while True:
         try:

@@ -132,10 +132,11 @@ def test_the_checks_catch_a_wrong_arrow_and_a_private_import(tmp_path: Path):
 
 
 def test_the_client_imports_without_the_server_or_the_numeric_stack():
+    """Nor httpx, which the client imports when one is made (half of the package's import time)."""
     code = (
         "import sys, harvest_client\n"
         "heavy = {'fastapi', 'starlette', 'sqlalchemy', 'torch', 'numba', 'numpy', 'service', 'workers', "
-        "'harvest_core', 'harvest_store', 'harvest_cli'}\n"
+        "'harvest_core', 'harvest_store', 'harvest_cli', 'httpx'}\n"
         "print(','.join(sorted(m for m in sys.modules if m.split('.')[0] in heavy)))"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
