@@ -38,18 +38,25 @@ def test_shipped_plain_and_smooth_policies_meet_their_bounds(preset: str, capsys
 # environment-worst r 0.1 over every vertex.
 ROBUST = {
     "paper-4-targets": {"nominal": 14.9266, "delay": 16.0590, "failure_worst": 15.4324, "env_worst": 16.0734},
-    "paper-5-targets": {"nominal": 12.5743, "delay": 15.4239, "failure_worst": 29.1789, "env_worst": 39.0741},
+    "paper-5-targets": {"nominal": 12.6108, "delay": 15.2894, "failure_worst": 29.1935, "env_worst": 33.0027},
 }
-# Issue 22's required figures each one meets (docs/robust-training.md says why the others are
-# not): paper-4-targets trades the nominal bar (1.068x plain) for the worst model mismatch.
+# Issue 22's required figures each one meets, of those checked here (docs/robust-training.md
+# says why the others are not): paper-4-targets trades the nominal bar (1.068x plain) for the
+# worst model mismatch; paper-5-targets meets the nominal one (and r 0.2's mean, 1.46x).
 MEETS = {
     "paper-4-targets": {"environment-worst", "failure", "delay"},
     "paper-5-targets": {"nominal", "failure"},
 }
-# What each was fine-tuned from: both in two stages (policies/README.md).
+# What each was fine-tuned from (policies/README.md): paper-4-targets in two stages,
+# paper-5-targets in three.
 INIT_FROM = {
     "paper-4-targets": "policies/paper-4-targets-robust-stage1.safetensors",
-    "paper-5-targets": "policies/paper-5-targets-robust-stage1.safetensors",
+    "paper-5-targets": "policies/paper-5-targets-robust-stage2.safetensors",
+}
+STAGES = {
+    "policies/paper-4-targets-robust-stage1.safetensors": "policies/paper-4-targets-smooth.safetensors",
+    "policies/paper-5-targets-robust-stage1.safetensors": "policies/paper-5-targets-smooth.safetensors",
+    "policies/paper-5-targets-robust-stage2.safetensors": "policies/paper-5-targets-robust-stage1.safetensors",
 }
 
 
@@ -88,14 +95,13 @@ def test_shipped_robust_policies_keep_their_figures(preset: str, capsys) -> None
     assert training["init_from_sha256"] == source.sha256  # the file it names is the one it started from
 
 
-@pytest.mark.parametrize("preset", list(ROBUST))
-def test_robust_stage_1_is_the_fine_tune_of_the_smooth_policy(preset: str) -> None:
+@pytest.mark.parametrize("stage", list(STAGES))
+def test_each_earlier_stage_is_the_fine_tune_its_recipe_names(stage: str) -> None:
     from harvest_core.policies.bundle import load_bundle
 
-    stage1 = load_bundle(POLICIES / f"{preset}-robust-stage1.safetensors")
-    training = json.loads(stage1.metadata["harvest.training"])
-    assert training["config"]["init_from"] == f"policies/{preset}-smooth.safetensors"
-    assert training["init_from_sha256"] == load_bundle(POLICIES / f"{preset}-smooth.safetensors").sha256
+    training = json.loads(load_bundle(POLICIES.parent / stage).metadata["harvest.training"])
+    assert training["config"]["init_from"] == STAGES[stage]
+    assert training["init_from_sha256"] == load_bundle(POLICIES.parent / STAGES[stage]).sha256
 
 
 # The DDQN baselines as lattice bundles (issue 23), as measured when shipped (policies/README.md,
