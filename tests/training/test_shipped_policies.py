@@ -37,14 +37,14 @@ def test_shipped_plain_and_smooth_policies_meet_their_bounds(preset: str, capsys
 # docs/robust-training.md): nominal ECT, delay 1, failure 0.5's worst agent, and
 # environment-worst r 0.1 over every vertex.
 ROBUST = {
-    "paper-4-targets": {"nominal": 14.9266, "delay": 16.0590, "failure_worst": 15.4324, "env_worst": 16.0734},
+    "paper-4-targets": {"nominal": 14.6225, "delay": 15.7054, "failure_worst": 15.5600, "env_worst": 17.4910},
     "paper-5-targets": {"nominal": 12.6108, "delay": 15.2894, "failure_worst": 29.1935, "env_worst": 33.0027},
 }
 # Issue 22's required figures each one meets, of those checked here (docs/robust-training.md
-# says why the others are not): paper-4-targets trades the nominal bar (1.068x plain) for the
-# worst model mismatch; paper-5-targets meets the nominal one (and r 0.2's mean, 1.46x).
+# says why the others are not): paper-4-targets all four; paper-5-targets the nominal one and
+# failure (and r 0.2's mean, 1.46x, not checked here), not environment-worst nor delay 1.
 MEETS = {
-    "paper-4-targets": {"environment-worst", "failure", "delay"},
+    "paper-4-targets": {"nominal", "environment-worst", "failure", "delay"},
     "paper-5-targets": {"nominal", "failure"},
 }
 # What each was fine-tuned from (policies/README.md): paper-4-targets in two stages,
