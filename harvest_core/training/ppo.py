@@ -311,7 +311,7 @@ def train(
         if checkpoint is not None and (run.update % cfg.checkpoint_every == 0 or is_last):
             save_checkpoint(checkpoint, run.payload())
     if math.isnan(final_ect):  # resumed from a finished run: nothing trained, evaluate as is
-        final_ect, _, final_score = _evaluate_and_search(run, True, every > 0 and weighted)
+        final_ect, _, final_score = _evaluate_and_search(run, True, weighted)
     better = run.best_ect < final_score or not run.last_eligible
     kept = cfg.keep_best and run.best_params is not None and better
     if kept:

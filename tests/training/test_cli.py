@@ -20,25 +20,25 @@ def _scenario_file(tmp_path, scenario):
     return path
 
 
+def _tiny_run(tmp_path, scenario, steps: int) -> list[str]:
+    """`harvest train`'s arguments for a run of `steps` env steps on a tiny network, without --out."""
+    return [
+        "--scenario",
+        str(_scenario_file(tmp_path, scenario)),
+        "--steps",
+        str(steps),
+        "--num-envs",
+        "16",
+        "--train-max-steps",
+        "8",
+        "--config",
+        '{"rollout_steps": 16, "hidden": [8, 8], "critic_hidden": [8, 8], "update_epochs": 1}',
+    ]
+
+
 def test_train_writes_bundle_curve_and_checkpoint(tmp_path, tiny_scenario, capsys):
     out = tmp_path / "p.safetensors"
-    rc = main(
-        [
-            "--scenario",
-            str(_scenario_file(tmp_path, tiny_scenario)),
-            "--out",
-            str(out),
-            "--steps",
-            "512",
-            "--num-envs",
-            "16",
-            "--train-max-steps",
-            "8",
-            "--config",
-            '{"rollout_steps": 16, "hidden": [8, 8], "critic_hidden": [8, 8], "update_epochs": 1}',
-        ]
-    )
-    assert rc == 0
+    assert main([*_tiny_run(tmp_path, tiny_scenario, 512), "--out", str(out)]) == 0
     bundle = load_bundle(out)
     assert bundle.manifest.hidden == [8, 8]
     assert "harvest.training" in bundle.metadata
@@ -49,23 +49,8 @@ def test_train_writes_bundle_curve_and_checkpoint(tmp_path, tiny_scenario, capsy
     assert "steps/s" in capsys.readouterr().err
     # Resuming a finished run trains nothing more and writes the same policy.
     first = out.read_bytes()
-    resume = [
-        "--scenario",
-        str(_scenario_file(tmp_path, tiny_scenario)),
-        "--out",
-        str(out),
-        "--steps",
-        "512",
-        "--num-envs",
-        "16",
-        "--train-max-steps",
-        "8",
-        "--quiet",
-        "--resume",
-        str(tmp_path / "p.ckpt.pt"),
-        "--config",
-        '{"rollout_steps": 16, "hidden": [8, 8], "critic_hidden": [8, 8], "update_epochs": 1}',
-    ]
+    checkpoint = str(tmp_path / "p.ckpt.pt")
+    resume = [*_tiny_run(tmp_path, tiny_scenario, 512), "--out", str(out), "--quiet", "--resume", checkpoint]
     assert main(resume) == 0
     assert out.read_bytes() == first
     # Which parameters to write is not part of the training: a finished run writes its last ones.
@@ -272,19 +257,7 @@ def test_init_from_another_architecture_is_a_user_error(tmp_path, capsys):
 def test_a_starting_file_moved_during_the_run_is_recorded_as_it_was(tmp_path, tiny_scenario, monkeypatch):
     """The digest of --init-from is the file the run started from, read before training, so a
     file renamed while a long run goes on neither fails the run at its end nor is misnamed."""
-    args = [
-        "--scenario",
-        str(_scenario_file(tmp_path, tiny_scenario)),
-        "--steps",
-        "256",
-        "--num-envs",
-        "16",
-        "--train-max-steps",
-        "8",
-        "--quiet",
-        "--config",
-        '{"rollout_steps": 16, "hidden": [8, 8], "critic_hidden": [8, 8], "update_epochs": 1}',
-    ]
+    args = [*_tiny_run(tmp_path, tiny_scenario, 256), "--quiet"]
     start = tmp_path / "start.safetensors"
     assert main([*args, "--out", str(start)]) == 0
     digest = load_bundle(start).sha256
