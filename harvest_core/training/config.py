@@ -146,6 +146,11 @@ class DisruptionConfig:
     """weight w of the adversarial search's worst ECT (the highest over its components) in keep_best's
     score: (1 - w) x the nominal/evaluation-set score + w x the worst; with w > 0 only the updates that
     search (every adversarial_every, and the last) are candidates"""
+    privileged_critic: bool = False
+    """the critic also reads what each training row's disruption hides from the policy (its world factors,
+    which agent stops and when, delay, dropout, action and observation noise) and the true observation: an
+    asymmetric critic (Pinto et al. 2018) whose advantages do not carry the spread of values across worlds;
+    training only, never the policy's input, not in the bundle (training/privileged_critic.py)"""
     eval_episodes: int = 64
     """episodes of the fixed disrupted evaluation set (drawn once from the mixture, replayed at each
     nominal evaluation with the mean action); its mean ECT is logged as eval_disrupted_ect"""

@@ -29,6 +29,7 @@ from harvest_core.sim.scenario import Scenario
 from harvest_core.training.checkpoint import load_checkpoint, save_checkpoint
 from harvest_core.training.config import PPOConfig
 from harvest_core.training.disrupted import observation_noise
+from harvest_core.training.disruption_mixture import RowDisruptions
 from harvest_core.training.gae import gae
 from harvest_core.training.losses import (
     gaussian_entropy,
@@ -39,6 +40,7 @@ from harvest_core.training.losses import (
     value_loss,
 )
 from harvest_core.training.networks import make_network, nominal_ect, nominal_episode
+from harvest_core.training.privileged_critic import hidden_features
 from harvest_core.training.progress import progress_line
 from harvest_core.training.rewards import data_left_norm, step_rewards
 from harvest_core.training.run_state import RunState
@@ -66,7 +68,11 @@ def collect_rollout(run: RunState) -> dict[str, Tensor]:
     cfg, env, net = run.cfg, run.env, run.net
     st = env.tensors
     s, e = cfg.rollout_steps, cfg.num_envs
-    buf: dict[str, list[Tensor]] = {k: [] for k in ("obs", "act", "logp", "val", "next_val", "rew", "term", "ended")}
+    keys = ("obs", "act", "logp", "val", "next_val", "rew", "term", "ended")
+    critic = run.critic
+    buf: dict[str, list[Tensor]] = {k: [] for k in keys + (("true_obs", "features") if critic else ())}
+    shown: list[RowDisruptions] = []  # the rows' disruptions when they acted (before any restart)
+    agents = run.scenario.n_agents
     assert net.log_std is not None
     std = net.log_std.detach().exp()
 
@@ -76,6 +82,7 @@ def collect_rollout(run: RunState) -> dict[str, Tensor]:
         # What the controller receives: the env's view (delay, dropout) and the `uniform` noise.
         if disrupted is not None and disrupted.rows is not None:
             seen = observation_noise(seen, disrupted.rows.obs_noise, run.gen)
+            shown.append(disrupted.rows)
         obs32 = seen.to(torch.float32)
         mean = net.mean_output(obs32)
         sample = mean + std * torch.randn(mean.shape, generator=run.gen)
@@ -97,9 +104,18 @@ def collect_rollout(run: RunState) -> dict[str, Tensor]:
             res, state = tr.result, tr.state
             # The critic judges the true state (an asymmetric critic: it is not the policy, and a
             # delayed row's value depends on where the agents are, not on what they were shown).
-            buf["val"].append(net.value(tr.obs.to(torch.float32)))
             ended = res.terminated | res.truncated
             nxt = res.state  # before the reset: where the ended episodes ended
+            true_obs, next_obs = tr.obs.to(torch.float32), env.observe(nxt).to(torch.float32)
+            if critic is None:
+                buf["val"].append(net.value(true_obs))
+                buf["next_val"].append(net.value(next_obs))
+            else:
+                features = hidden_features(shown[-1], nxt.steps - 1, agents)
+                buf["val"].append(critic(true_obs, features))
+                buf["next_val"].append(critic(next_obs, hidden_features(shown[-1], nxt.steps, agents)))
+                buf["true_obs"].append(true_obs)
+                buf["features"].append(features)
             # In the row's own world: its data, and its stopped agents out of travel (SPEC §6b).
             d = nxt.disruption
             running = None if d is None else agents_running(d, nxt.steps)
@@ -115,7 +131,6 @@ def collect_rollout(run: RunState) -> dict[str, Tensor]:
                 run.ep_return = torch.where(ended, 0.0, run.ep_return)
             term = ended if not cfg.bootstrap_truncated else res.terminated
             for k, v in (
-                ("next_val", net.value(env.observe(nxt).to(torch.float32))),
                 ("rew", rew.to(torch.float32)),
                 ("term", term),
                 ("ended", ended),
@@ -138,12 +153,18 @@ def _update(run: RunState, roll: dict[str, Tensor], lr: float) -> dict[str, floa
         "adv": adv.reshape(n),
         "ret": ret.reshape(n),
     }
-    for group in run.opt.param_groups:
+    critic, critic_opt = run.critic, run.critic_opt
+    if critic is not None:
+        b["true_obs"] = roll["true_obs"].reshape(n, -1)
+        b["features"] = roll["features"].reshape(n, -1)
+    for group in [*run.opt.param_groups, *(run.critic_opt.param_groups if run.critic_opt else [])]:
         group["lr"] = lr
     mb = n // cfg.num_minibatches
     stats: dict[str, list[float]] = {
         k: [] for k in ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_frac", "smooth_div", "rho_bound")
     }
+    if critic is not None:
+        stats["bundle_value_loss"] = []  # the bundle's critic; value_loss is the privileged one's
     assert net.log_std is not None
     for _ in range(cfg.update_epochs):
         perm = torch.randperm(n, generator=run.gen)
@@ -154,9 +175,19 @@ def _update(run: RunState, roll: dict[str, Tensor], lr: float) -> dict[str, floa
             new_logp = gaussian_log_prob(b["act"][idx], mean, net.log_std)
             mb_adv = normalize_advantages(b["adv"][idx]) if cfg.norm_adv else b["adv"][idx]
             pg, kl, clip_frac = policy_loss(new_logp, b["logp"][idx], mb_adv, cfg.clip_coef)
-            v_loss = value_loss(net.value(obs), b["val"][idx], b["ret"][idx], cfg.clip_coef if cfg.clip_vloss else None)
+            clip = cfg.clip_coef if cfg.clip_vloss else None
+            if critic is None:
+                v_loss = value_loss(net.value(obs), b["val"][idx], b["ret"][idx], clip)
+            else:
+                # The advantages are the privileged critic's; the bundle's critic still learns
+                # the values, of the true observation, so that a later fine-tune starts from them.
+                true_obs = b["true_obs"][idx]
+                v_loss = value_loss(critic(true_obs, b["features"][idx]), b["val"][idx], b["ret"][idx], clip)
+                bundle_v_loss = value_loss(net.value(true_obs), b["val"][idx], b["ret"][idx], None)
+                loss_of_critics = v_loss + bundle_v_loss
+                stats["bundle_value_loss"].append(float(bundle_v_loss.detach()))
             entropy = gaussian_entropy(net.log_std)
-            loss = pg - cfg.ent_coef * entropy + cfg.vf_coef * v_loss
+            loss = pg - cfg.ent_coef * entropy + cfg.vf_coef * (v_loss if critic is None else loss_of_critics)
             if cfg.rho_bound_coef and cfg.action_head == "polar_clip":
                 bound = rho_bound_loss(mean, run.env.rho_max)
                 loss = loss + cfg.rho_bound_coef * bound
@@ -167,9 +198,14 @@ def _update(run: RunState, roll: dict[str, Tensor], lr: float) -> dict[str, floa
                 loss = loss + cfg.smooth.coef * reg
                 stats["smooth_div"].append(float(reg.detach()))
             run.opt.zero_grad(set_to_none=True)
+            if critic is not None and critic_opt is not None:
+                critic_opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.max_grad_norm)
             run.opt.step()
+            if critic is not None and critic_opt is not None:
+                torch.nn.utils.clip_grad_norm_(critic.parameters(), cfg.max_grad_norm)
+                critic_opt.step()
             for k, v in (
                 ("policy_loss", pg),
                 ("value_loss", v_loss),

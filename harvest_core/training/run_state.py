@@ -18,6 +18,7 @@ from harvest_core.training.checkpoint import CheckpointError
 from harvest_core.training.config import PPOConfig
 from harvest_core.training.disrupted import DisruptedTraining
 from harvest_core.training.networks import initial_network, nominal_episode
+from harvest_core.training.privileged_critic import PrivilegedCritic, feature_count
 from harvest_core.training.smoothing import make_adversary
 
 __all__ = ["RunState", "seeded_generators"]
@@ -56,6 +57,11 @@ class RunState:
             _, steps = nominal_episode(scenario, self.net)
             self.disrupted = DisruptedTraining(scenario, cfg.disrupt, cfg.num_envs, cfg.seed, steps)
             self.state = self.disrupted.start(self.env, self.state, self.gen)
+        self.critic: PrivilegedCritic | None = None  # training-only, never in the bundle
+        self.critic_opt: torch.optim.Optimizer | None = None
+        if cfg.disrupt is not None and cfg.disrupt.privileged_critic:
+            self.critic = PrivilegedCritic(self.net, feature_count(scenario.n_agents, scenario.n_targets))
+            self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr, eps=1e-5)
         self.update = 0
         self.env_steps = 0
         self.wall = 0.0
@@ -87,6 +93,8 @@ class RunState:
             "best_ect": self.best_ect,
             "best_params": self.best_params,
             "disrupted": None if self.disrupted is None else self.disrupted.payload(),
+            "critic": None if self.critic is None else self.critic.state_dict(),
+            "critic_opt": None if self.critic_opt is None else self.critic_opt.state_dict(),
         }
 
     def restore(self, p: dict[str, Any]) -> None:
@@ -112,3 +120,8 @@ class RunState:
             raise CheckpointError("checkpoint and config disagree about --disrupt")
         if self.disrupted is not None:
             self.disrupted.restore(p["disrupted"])
+        if (self.critic is None) != (p.get("critic") is None):
+            raise CheckpointError("checkpoint and config disagree about --disrupt-privileged-critic")
+        if self.critic is not None and self.critic_opt is not None:
+            self.critic.load_state_dict(p["critic"])
+            self.critic_opt.load_state_dict(p["critic_opt"])

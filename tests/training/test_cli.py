@@ -212,8 +212,9 @@ def test_user_errors_stay_one_line_under_harvest_debug(tmp_path, capsys, monkeyp
 def test_disrupt_options_land_on_the_config():
     argv = ["--scenario", "s.json", "--out", "p", "--disrupt", "environment-uniform:0.15", "failure:0.3", "delay:1"]
     argv += ["action-uniform:0.05", "--disrupt-nominal-share", "0.4", "--disrupt-adversarial-every", "10"]
-    argv += ["--init-from", "policies/paper-4-targets.safetensors"]
+    argv += ["--init-from", "policies/paper-4-targets.safetensors", "--disrupt-privileged-critic"]
     cfg = train_command.build_config(_parser().parse_args(argv))
+    assert cfg.disrupt.privileged_critic
     assert cfg.disrupt.components == ("environment-uniform:0.15", "failure:0.3", "delay:1", "action-uniform:0.05")
     assert cfg.disrupt.parsed[1] == ("failure", 0.3)
     assert (cfg.disrupt.nominal_share, cfg.disrupt.adversarial_every) == (0.4, 10)
@@ -232,6 +233,7 @@ def test_disrupt_options_land_on_the_config():
         (["--disrupt", "dropout:1"], "[0, 1)"),
         (["--disrupt", "warp:1"], "cannot train under"),
         (["--disrupt-nominal-share", "0.5"], "needs --disrupt"),
+        (["--disrupt-privileged-critic"], "needs --disrupt"),
         (["--disrupt", "delay:1", "--disrupt-nominal-share", "1.5"], "nominal_share"),
     ],
 )
