@@ -104,6 +104,8 @@ def _add_fields(group: argparse._ArgumentGroup, cls: type, prefix: str = "") -> 
             options.update(type=_float_or_none, metavar="FLOAT|none")
         elif kind == tuple[int, ...]:
             options.update(type=integer_at_least(1), nargs="+", metavar="WIDTH")
+        elif kind == tuple[str, ...] and f.name == "best_worst_max":  # checked by the config
+            options.update(type=str, nargs="+", metavar="NAME:EPS=RATIO")
         elif kind == tuple[str, ...]:
             options.update(type=_component, nargs="+", metavar="NAME:EPS")
         elif kind == str | None:

@@ -80,6 +80,8 @@ TRAINABLE_DISRUPTIONS: dict[str, tuple[str, Any]] = {
     "failure": ("a fraction in (0, 1]", lambda e: 0 < e <= 1),
     "uniform": ("a distance >= 0", lambda e: e >= 0),
 }
+# The components the adversarial search has worst cases of (training/worst_cases.py).
+SEARCHED_DISRUPTIONS = ("environment-uniform", "failure")
 
 
 def parse_component(text: str) -> tuple[str, float]:
@@ -146,6 +148,11 @@ class DisruptionConfig:
     """weight w of the adversarial search's worst ECT (the highest over its components) in keep_best's
     score: (1 - w) x the nominal/evaluation-set score + w x the worst; with w > 0 only the updates that
     search (every adversarial_every, and the last) are candidates"""
+    best_worst_max: tuple[str, ...] = ()
+    """NAME:EPS=RATIO bounds, e.g. environment-uniform:0.1=1.5 failure:0.5=2.5: keep_best considers only the
+    updates whose adversarial search found each named component's worst ECT at most RATIO x their nominal
+    ECT (a gate's bars on the worst case; with best_nominal_max, both must hold); only searching updates,
+    and the last, which then searches too, are candidates"""
     privileged_critic: bool = False
     """the critic also reads what each training row's disruption hides from the policy (its world factors,
     which agent stops and when, delay, dropout, action and observation noise) and the true observation: an
@@ -167,6 +174,16 @@ class DisruptionConfig:
             raise ValueError("nominal_share_step adapts the share to best_nominal_max: set it")
         if self.best_worst_weight and not self.adversarial_every:
             raise ValueError("best_worst_weight needs the adversarial search: set adversarial_every")
+        bounds = self.worst_bounds  # parses them: a malformed one is refused here
+        if bounds and not self.adversarial_every:
+            raise ValueError("best_worst_max needs the adversarial search: set adversarial_every")
+        searched = {f"{name}:{eps:g}" for name, eps in self.parsed if name in SEARCHED_DISRUPTIONS}
+        for key in bounds:
+            if key not in searched:
+                raise ValueError(
+                    f"best_worst_max {key}: not a searched component of the mixture "
+                    f"({', '.join(sorted(searched)) or 'none: only environment-uniform and failure are searched'})"
+                )
         if self.nominal_share == 1:
             raise ValueError("nominal_share 1 never disrupts: drop --disrupt instead")
 
@@ -174,6 +191,28 @@ class DisruptionConfig:
     def parsed(self) -> tuple[tuple[str, float], ...]:
         """(name, epsilon) of each component, in the order given."""
         return tuple(parse_component(text) for text in self.components)
+
+    @property
+    def worst_bounds(self) -> dict[str, float]:
+        """best_worst_max as {"NAME:EPS" (the curve's worst_ column suffix): ratio}.
+
+        >>> DisruptionConfig(("failure:0.5",), adversarial_every=5, best_worst_max=("failure:0.5=2.5",)).worst_bounds
+        {'failure:0.5': 2.5}
+        """
+        out: dict[str, float] = {}
+        for text in self.best_worst_max:
+            component, sep, ratio = text.rpartition("=")
+            if not sep:
+                raise ValueError(f"best_worst_max {text!r}: not NAME:EPS=RATIO")
+            name, eps = parse_component(component)
+            try:
+                value = float(ratio)
+            except ValueError:
+                raise ValueError(f"best_worst_max {text!r}: ratio {ratio!r} is not a number") from None
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"best_worst_max {text!r}: the ratio must be a positive number")
+            out[f"{name}:{eps:g}"] = value
+        return out
 
 
 @dataclass(frozen=True)
@@ -286,8 +325,13 @@ class PPOConfig:
         if data.get("smooth") is not None:
             data["smooth"] = SmoothingConfig(**{**data["smooth"], "hidden": tuple(data["smooth"]["hidden"])})
         if data.get("disrupt") is not None:
+            saved = data["disrupt"]
             data["disrupt"] = DisruptionConfig(
-                **{**data["disrupt"], "components": tuple(data["disrupt"]["components"])}
+                **{
+                    **saved,
+                    "components": tuple(saved["components"]),
+                    "best_worst_max": tuple(saved.get("best_worst_max", ())),
+                }
             )
         for key in ("hidden", "critic_hidden"):
             data[key] = tuple(data[key])

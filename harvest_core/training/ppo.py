@@ -240,13 +240,21 @@ def _keep_if_best(run: RunState, ect: float, extra: dict[str, float]) -> float:
     parameters kept when the score is the lowest so far under the cap. With a worst-case
     weight only the updates that ran an adversarial search have a score (nan otherwise)."""
     score = extra.get("eval_score", ect)
-    weight = run.cfg.disrupt.best_worst_weight if run.cfg.disrupt is not None else 0.0
+    d = run.cfg.disrupt
+    weight = d.best_worst_weight if d is not None else 0.0
+    searched = any(key.startswith("worst_") for key in extra)
     if weight:
-        worst = [value for key, value in extra.items() if key.startswith("worst_")]
-        if not worst:
+        if not searched:
             return math.nan
-        score = (1 - weight) * score + weight * max(worst)
+        score = (1 - weight) * score + weight * max(v for k, v in extra.items() if k.startswith("worst_"))
         extra["eval_score"] = score
+    if d is not None and d.best_worst_max:
+        # The worst cases' bars: an update is a candidate only where its search met every one.
+        bounds = d.worst_bounds
+        run.last_eligible = run.last_eligible and searched and all(
+            extra[f"worst_{key}"] <= ratio * ect for key, ratio in bounds.items()
+        )
+        extra["eval_eligible"] = float(run.last_eligible)
     if run.last_eligible and score < run.best_ect:
         run.best_ect = score
         run.best_params = copy.deepcopy(run.net.state_dict())
@@ -284,7 +292,8 @@ def train(
     total = cfg.num_updates
     final_ect = final_score = math.nan
     every = cfg.disrupt.adversarial_every if cfg.disrupt is not None else 0
-    weighted = cfg.disrupt is not None and cfg.disrupt.best_worst_weight > 0
+    # Whether keep_best needs the last update's search (its score or its candidacy uses it).
+    searches_last = cfg.disrupt is not None and (cfg.disrupt.best_worst_weight > 0 or bool(cfg.disrupt.best_worst_max))
     while run.update < total:
         if stop_after is not None and run.update >= stop_after:
             if checkpoint is not None:
@@ -304,7 +313,7 @@ def train(
         run.update += 1
         is_last = run.update == total
         # The last update searches only when its score needs the worst case found.
-        search = every > 0 and ((run.update % every == 0 and not is_last) or (is_last and weighted))
+        search = every > 0 and ((run.update % every == 0 and not is_last) or (is_last and searches_last))
         eval_ect, extra, score = _evaluate_and_search(run, run.update % cfg.eval_every == 0 or is_last, search)
         if is_last:
             final_ect, final_score = eval_ect, score
@@ -347,7 +356,7 @@ def train(
         if checkpoint is not None and (run.update % cfg.checkpoint_every == 0 or is_last):
             save_checkpoint(checkpoint, run.payload())
     if math.isnan(final_ect):  # resumed from a finished run: nothing trained, evaluate as is
-        final_ect, _, final_score = _evaluate_and_search(run, True, weighted)
+        final_ect, _, final_score = _evaluate_and_search(run, True, searches_last)
     better = run.best_ect < final_score or not run.last_eligible
     kept = cfg.keep_best and run.best_params is not None and better
     if kept:

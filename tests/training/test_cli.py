@@ -213,8 +213,10 @@ def test_disrupt_options_land_on_the_config():
     argv = ["--scenario", "s.json", "--out", "p", "--disrupt", "environment-uniform:0.15", "failure:0.3", "delay:1"]
     argv += ["action-uniform:0.05", "--disrupt-nominal-share", "0.4", "--disrupt-adversarial-every", "10"]
     argv += ["--init-from", "policies/paper-4-targets.safetensors", "--disrupt-privileged-critic"]
+    argv += ["--disrupt-best-worst-max", "environment-uniform:0.15=1.5", "failure:0.3=2.5"]
     cfg = train_command.build_config(_parser().parse_args(argv))
     assert cfg.disrupt.privileged_critic
+    assert cfg.disrupt.worst_bounds == {"environment-uniform:0.15": 1.5, "failure:0.3": 2.5}
     assert cfg.disrupt.components == ("environment-uniform:0.15", "failure:0.3", "delay:1", "action-uniform:0.05")
     assert cfg.disrupt.parsed[1] == ("failure", 0.3)
     assert (cfg.disrupt.nominal_share, cfg.disrupt.adversarial_every) == (0.4, 10)
@@ -234,6 +236,11 @@ def test_disrupt_options_land_on_the_config():
         (["--disrupt", "warp:1"], "cannot train under"),
         (["--disrupt-nominal-share", "0.5"], "needs --disrupt"),
         (["--disrupt-privileged-critic"], "needs --disrupt"),
+        (
+            ["--disrupt", "failure:0.5", "--disrupt-adversarial-every", "5", "--disrupt-best-worst-max", "failure:0.5"],
+            "RATIO",
+        ),
+        (["--disrupt", "failure:0.5", "--disrupt-best-worst-max", "failure:0.5=2"], "adversarial search"),
         (["--disrupt", "delay:1", "--disrupt-nominal-share", "1.5"], "nominal_share"),
     ],
 )

@@ -199,3 +199,60 @@ def test_the_nominal_share_follows_the_nominal_constraint(tiny_scenario):
     assert fixed.adapt_nominal_share(20.0) == 0.3
     with pytest.raises(ValueError, match="set it"):
         DisruptionConfig(("delay:1",), nominal_share_step=1.0)
+
+
+def test_best_worst_max_keeps_only_updates_whose_search_met_the_bars(tiny_scenario, tiny_config):
+    """With worst-case bars, an update is a candidate only where its search found each named
+    component's worst ECT within RATIO x its nominal ECT; the kept parameters are the best
+    candidate's, and with bars no update meets the last parameters are written."""
+    disrupt = DisruptionConfig(
+        ("environment-uniform:0.5",), nominal_share=0.5, adversarial_every=2, adversarial_vertices=8, eval_episodes=8
+    )
+    base = dataclasses.replace(tiny_config, total_steps=16 * 16 * 9, disrupt=disrupt, eval_every=1)
+    plain = train(tiny_scenario, base)
+    ratios = [
+        r["worst_environment-uniform:0.5"] / r["eval_ect"] for r in plain.curve if "worst_environment-uniform:0.5" in r
+    ]
+    # A bar between the searched updates' ratios: some are candidates, some not.
+    bar = sorted(ratios)[len(ratios) // 2]
+    bars = (f"environment-uniform:0.5={bar!r}",)
+    cfg = dataclasses.replace(base, disrupt=dataclasses.replace(disrupt, best_worst_max=bars))
+    result = train(tiny_scenario, cfg)
+    candidates = []
+    for r in result.curve:
+        if "worst_environment-uniform:0.5" not in r:
+            assert r.get("eval_eligible", 0.0) == 0.0  # no search, no candidate
+            continue
+        met = r["worst_environment-uniform:0.5"] <= bar * r["eval_ect"]
+        assert r["eval_eligible"] == float(met)
+        if met:
+            candidates.append(r)
+    assert candidates and len(candidates) < len([r for r in result.curve if "worst_environment-uniform:0.5" in r])
+    best = min(candidates, key=lambda r: r["eval_score"])
+    assert result.nominal_ect == pytest.approx(best["eval_ect"], rel=1e-9)
+    # Training is the same run: only the selection differs.
+    assert [r["train_ect"] for r in result.curve] == [r["train_ect"] for r in plain.curve]
+    # The one agent's failure never completes (worst ECT inf): no update meets a bar on it.
+    with_failure = dataclasses.replace(disrupt, components=("environment-uniform:0.5", "failure:0.5"))
+    never = dataclasses.replace(base, disrupt=dataclasses.replace(with_failure, best_worst_max=("failure:0.5=100",)))
+    last = train(tiny_scenario, never)
+    assert not any(r.get("eval_eligible") for r in last.curve)
+    assert last.nominal_ect == last.final_ect
+
+
+@pytest.mark.parametrize(
+    "bars, words",
+    [
+        (("failure:0.5",), "NAME:EPS=RATIO"),
+        (("failure:0.5=x",), "not a number"),
+        (("failure:0.5=0",), "positive"),
+        (("failure:0.3=2",), "not a searched component"),
+        (("delay:1=2",), "not a searched component"),
+        (("warp:1=2",), "cannot train under"),
+    ],
+)
+def test_best_worst_max_refuses_malformed_bars(bars, words):
+    with pytest.raises(ValueError, match=words):
+        DisruptionConfig(("failure:0.5", "delay:1"), adversarial_every=5, best_worst_max=bars)
+    with pytest.raises(ValueError, match="needs the adversarial search"):
+        DisruptionConfig(("failure:0.5",), best_worst_max=("failure:0.5=2",))
