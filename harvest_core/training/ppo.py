@@ -251,8 +251,10 @@ def _keep_if_best(run: RunState, ect: float, extra: dict[str, float]) -> float:
     if d is not None and d.best_worst_max:
         # The worst cases' bars: an update is a candidate only where its search met every one.
         bounds = d.worst_bounds
-        run.last_eligible = run.last_eligible and searched and all(
-            extra[f"worst_{key}"] <= ratio * ect for key, ratio in bounds.items()
+        run.last_eligible = (
+            run.last_eligible
+            and searched
+            and all(extra[f"worst_{key}"] <= ratio * ect for key, ratio in bounds.items())
         )
         extra["eval_eligible"] = float(run.last_eligible)
     if run.last_eligible and score < run.best_ect:
