@@ -38,25 +38,27 @@ def test_shipped_plain_and_smooth_policies_meet_their_bounds(preset: str, capsys
 # environment-worst r 0.1 over every vertex.
 ROBUST = {
     "paper-4-targets": {"nominal": 14.6225, "delay": 15.7054, "failure_worst": 15.5600, "env_worst": 17.4910},
-    "paper-5-targets": {"nominal": 12.6108, "delay": 15.2894, "failure_worst": 29.1935, "env_worst": 33.0027},
+    "paper-5-targets": {"nominal": 12.6360, "delay": 13.6735, "failure_worst": 20.2745, "env_worst": 18.5096},
 }
-# Issue 22's required figures each one meets, of those checked here (docs/robust-training.md
-# says why the others are not): paper-4-targets all four; paper-5-targets the nominal one and
-# failure (and r 0.2's mean, 1.46x, not checked here), not environment-worst nor delay 1.
+# Issue 22's required figures each one meets, of those checked here (and r 0.2's mean, 1.09x
+# and 1.34x, not checked here): both all four. paper-5-targets' nominal one by 0.0016.
 MEETS = {
     "paper-4-targets": {"nominal", "environment-worst", "failure", "delay"},
-    "paper-5-targets": {"nominal", "failure"},
+    "paper-5-targets": {"nominal", "environment-worst", "failure", "delay"},
 }
-# What each was fine-tuned from (policies/README.md): paper-4-targets in two stages,
-# paper-5-targets in three.
+# What each was fine-tuned from (policies/README.md): both in two stages.
 INIT_FROM = {
     "paper-4-targets": "policies/paper-4-targets-robust-stage1.safetensors",
-    "paper-5-targets": "policies/paper-5-targets-robust-stage2.safetensors",
+    "paper-5-targets": "policies/paper-5-targets-robust-v2-stage1.safetensors",
 }
+# Every earlier stage and what it was fine-tuned from; paper-5-targets' earlier line
+# (stage1 -> stage2 -> stage3) is kept for the record.
 STAGES = {
     "policies/paper-4-targets-robust-stage1.safetensors": "policies/paper-4-targets-smooth.safetensors",
+    "policies/paper-5-targets-robust-v2-stage1.safetensors": "policies/paper-5-targets-smooth.safetensors",
     "policies/paper-5-targets-robust-stage1.safetensors": "policies/paper-5-targets-smooth.safetensors",
     "policies/paper-5-targets-robust-stage2.safetensors": "policies/paper-5-targets-robust-stage1.safetensors",
+    "policies/paper-5-targets-robust-stage3.safetensors": "policies/paper-5-targets-robust-stage2.safetensors",
 }
 
 
