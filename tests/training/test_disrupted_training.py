@@ -71,12 +71,14 @@ def test_autoreset_redraws_during_training(tiny_scenario, tiny_config):
     torch.testing.assert_close(torch.stack([k, bandwidth, data], dim=1), now, rtol=1e-12, atol=0)
 
 
-def test_disrupted_run_is_deterministic_and_resumes_bit_for_bit(tiny_scenario, tiny_config, tmp_path):
+@pytest.mark.parametrize("privileged", [False, True], ids=["critic", "privileged-critic"])
+def test_disrupted_run_is_deterministic_and_resumes_bit_for_bit(tiny_scenario, tiny_config, tmp_path, privileged):
     disrupt = DisruptionConfig(
         ("environment-uniform:0.3", "delay:1", "dropout:0.2", "action-uniform:0.05", "uniform:0.05"),
         adversarial_every=2,
         adversarial_vertices=8,
         eval_episodes=8,
+        privileged_critic=privileged,
     )
     cfg = dataclasses.replace(tiny_config, total_steps=16 * 16 * 4, disrupt=disrupt, eval_every=2, keep_best=False)
     a, b = train(tiny_scenario, cfg), train(tiny_scenario, cfg)
@@ -88,6 +90,7 @@ def test_disrupted_run_is_deterministic_and_resumes_bit_for_bit(tiny_scenario, t
         torch.equal(x, y) for x, y in zip(a.net.state_dict().values(), resumed.net.state_dict().values(), strict=True)
     )
     assert [r["train_ect"] for r in resumed.curve] == [r["train_ect"] for r in a.curve]
+    assert [r["value_loss"] for r in resumed.curve] == [r["value_loss"] for r in a.curve]
     evaluated = [r for r in a.curve if "eval_disrupted_ect" in r]
     assert evaluated and all(math.isfinite(r["eval_disrupted_ect"]) for r in evaluated)
     assert any("worst_environment-uniform:0.3" in r for r in a.curve)

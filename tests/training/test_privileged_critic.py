@@ -100,22 +100,14 @@ def test_the_rollout_gives_it_each_rows_disruption_and_true_observation(tiny_sce
     assert torch.equal(roll["features"][1][kept], now[kept])
 
 
-def test_a_privileged_run_is_deterministic_resumes_and_differs(tiny_scenario, tiny_config, tmp_path):
-    cfg = dataclasses.replace(
-        _config(tiny_config, adversarial_every=2, adversarial_vertices=8),
-        total_steps=16 * 16 * 4,
-        eval_every=2,
-        keep_best=False,
-    )
-    a, b = train(tiny_scenario, cfg), train(tiny_scenario, cfg)
-    assert all(torch.equal(x, y) for x, y in zip(a.net.state_dict().values(), b.net.state_dict().values(), strict=True))
+def test_a_privileged_run_differs_keeps_its_critic_out_of_the_bundle_and_resumes_only_itself(
+    tiny_scenario, tiny_config, tmp_path
+):
+    """(Determinism and resume, with and without it: test_disrupted_training.py.)"""
+    cfg = dataclasses.replace(_config(tiny_config), total_steps=16 * 16 * 4, eval_every=2, keep_best=False)
     half = tmp_path / "half.ckpt.pt"
     train(tiny_scenario, cfg, checkpoint=half, stop_after=2)
-    resumed = train(tiny_scenario, cfg, resume=half)
-    assert all(
-        torch.equal(x, y) for x, y in zip(a.net.state_dict().values(), resumed.net.state_dict().values(), strict=True)
-    )
-    assert [r["value_loss"] for r in resumed.curve] == [r["value_loss"] for r in a.curve]
+    a = train(tiny_scenario, cfg, resume=half)
     assert all("bundle_value_loss" in r for r in a.curve)
     plain = train(tiny_scenario, _config_like(cfg, privileged=False))
     assert not torch.equal(plain.net.actor[0].weight, a.net.actor[0].weight)
