@@ -238,7 +238,8 @@ def _evaluate(run: RunState) -> tuple[float, dict[str, float]]:
 def _keep_if_best(run: RunState, ect: float, extra: dict[str, float]) -> float:
     """The update's score (config: keep_best, DisruptionConfig.best_worst_weight), and its
     parameters kept when the score is the lowest so far under the cap. With a worst-case
-    weight only the updates that ran an adversarial search have a score (nan otherwise)."""
+    weight only the updates that ran an adversarial search have a score (nan otherwise); with
+    worst-case bars (best_worst_max) only those whose search met every bar are candidates."""
     score = extra.get("eval_score", ect)
     d = run.cfg.disrupt
     weight = d.best_worst_weight if d is not None else 0.0
@@ -314,7 +315,7 @@ def train(
         stats = _update(run, roll, lr)
         run.update += 1
         is_last = run.update == total
-        # The last update searches only when its score needs the worst case found.
+        # The last update searches only when keep_best's score or candidacy needs the worst case.
         search = every > 0 and ((run.update % every == 0 and not is_last) or (is_last and searches_last))
         eval_ect, extra, score = _evaluate_and_search(run, run.update % cfg.eval_every == 0 or is_last, search)
         if is_last:
