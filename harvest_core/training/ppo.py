@@ -157,7 +157,7 @@ def _update(run: RunState, roll: dict[str, Tensor], lr: float) -> dict[str, floa
     if critic is not None:
         b["true_obs"] = roll["true_obs"].reshape(n, -1)
         b["features"] = roll["features"].reshape(n, -1)
-    for group in [*run.opt.param_groups, *(run.critic_opt.param_groups if run.critic_opt else [])]:
+    for group in [*run.opt.param_groups, *(critic_opt.param_groups if critic_opt is not None else [])]:
         group["lr"] = lr
     mb = n // cfg.num_minibatches
     stats: dict[str, list[float]] = {
@@ -178,16 +178,17 @@ def _update(run: RunState, roll: dict[str, Tensor], lr: float) -> dict[str, floa
             clip = cfg.clip_coef if cfg.clip_vloss else None
             if critic is None:
                 v_loss = value_loss(net.value(obs), b["val"][idx], b["ret"][idx], clip)
+                critics_loss = v_loss
             else:
                 # The advantages are the privileged critic's; the bundle's critic still learns
                 # the values, of the true observation, so that a later fine-tune starts from them.
                 true_obs = b["true_obs"][idx]
                 v_loss = value_loss(critic(true_obs, b["features"][idx]), b["val"][idx], b["ret"][idx], clip)
                 bundle_v_loss = value_loss(net.value(true_obs), b["val"][idx], b["ret"][idx], None)
-                loss_of_critics = v_loss + bundle_v_loss
+                critics_loss = v_loss + bundle_v_loss
                 stats["bundle_value_loss"].append(float(bundle_v_loss.detach()))
             entropy = gaussian_entropy(net.log_std)
-            loss = pg - cfg.ent_coef * entropy + cfg.vf_coef * (v_loss if critic is None else loss_of_critics)
+            loss = pg - cfg.ent_coef * entropy + cfg.vf_coef * critics_loss
             if cfg.rho_bound_coef and cfg.action_head == "polar_clip":
                 bound = rho_bound_loss(mean, run.env.rho_max)
                 loss = loss + cfg.rho_bound_coef * bound
@@ -198,12 +199,12 @@ def _update(run: RunState, roll: dict[str, Tensor], lr: float) -> dict[str, floa
                 loss = loss + cfg.smooth.coef * reg
                 stats["smooth_div"].append(float(reg.detach()))
             run.opt.zero_grad(set_to_none=True)
-            if critic is not None and critic_opt is not None:
+            if critic_opt is not None:
                 critic_opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.max_grad_norm)
             run.opt.step()
-            if critic is not None and critic_opt is not None:
+            if critic is not None and critic_opt is not None:  # made together (RunState)
                 torch.nn.utils.clip_grad_norm_(critic.parameters(), cfg.max_grad_norm)
                 critic_opt.step()
             for k, v in (
